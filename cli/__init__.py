@@ -1,0 +1,1 @@
+"""The click front end of piezo-ident, installed as ``piezo_ident.cli``."""

@@ -1,0 +1,91 @@
+"""Shared pieces of the commands: recording options, summaries, the error wrapper.
+
+Only click is imported here: ``piezo-ident --help`` must stay instant.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import warnings
+
+import click
+
+from piezo_ident.errors import PiezoIdentError, PiezoIdentWarning
+
+AXIS = click.Choice(["y", "z"])
+UNITS = click.Choice(["m", "mm", "um", "nm"])
+
+
+def recording_options(fn):
+    """``--time-col``, ``--input-col``, ``--output-col``, ``--output-unit``, ``--sample-time`` (contract section 1)."""
+    opts = [
+        click.option("--time-col", default=None, metavar="NAME",
+                     help="Time column in s (default 't'; 'none' when the file has no time column)."),
+        click.option("--input-col", default=None, metavar="NAME",
+                     help="Input-voltage column in V (default u_<axis>; a 1-based number for text files without a header)."),
+        click.option("--output-col", default=None, metavar="NAME",
+                     help="Measured-deflection column (default <axis>)."),
+        click.option("--output-unit", type=UNITS, default="um", show_default=True,
+                     help="Unit of the output column; converted to µm."),
+        click.option("--sample-time", "sample_time_s", type=float, default=None, metavar="S",
+                     help="Sample time in s, for files without a time column."),
+    ]
+    for opt in reversed(opts):
+        fn = opt(fn)
+    return fn
+
+
+def json_option(fn):
+    """``--json``: print the result summary as one JSON object on stdout."""
+    return click.option("--json", "as_json", is_flag=True, help="Print the result summary as one JSON object on stdout.")(fn)
+
+
+def emit(summary: dict, as_json: bool, text: str | None = None) -> None:
+    """Print a summary: human text, or one JSON object when ``--json`` was given."""
+    if as_json:
+        from piezo_ident.modelfile import _clean
+
+        click.echo(json.dumps(_clean(summary), allow_nan=False))
+    elif text:
+        click.echo(text)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    text = str(message)
+    click.echo(f"warning: {text}", err=True)
+
+
+class PiezoGroup(click.Group):
+    """A group that turns library errors into one sentence and exit code 2."""
+
+    def invoke(self, ctx: click.Context):
+        old = warnings.showwarning
+        warnings.showwarning = _show_warning
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("always", PiezoIdentWarning)
+                warnings.showwarning = _show_warning
+                return super().invoke(ctx)
+        except PiezoIdentError as exc:
+            _fail(ctx, str(exc))
+        except (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as exc:
+            where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+            _fail(ctx, f"cannot use{where}: {exc.strerror or exc}")
+        finally:
+            warnings.showwarning = old
+
+
+def _fail(ctx: click.Context, message: str) -> None:
+    message = " ".join(message.split())
+    if not message.endswith((".", "?", "!")):
+        message += "."
+    click.echo(f"Error: {message[0].upper()}{message[1:]}", err=True)
+    ctx.exit(2)
+
+
+def not_landed(command: str, issue: int):
+    """A command whose issue has not landed yet: says so and exits 2."""
+    click.echo(f"Error: '{command}' is not available yet in this version (tracked as issue #{issue}).", err=True)
+    sys.exit(2)

@@ -1,0 +1,38 @@
+"""``piezo-ident``: the console script.
+
+Each command lives in its own module of this package, imports only click at
+module level, and calls one function of :mod:`piezo_ident`.
+"""
+
+from __future__ import annotations
+
+import click
+
+from piezo_ident import __version__
+
+from .common import PiezoGroup
+from .demo import demo
+from .export import export
+from .fit_dynamics import fit_dynamics
+from .fit_hysteresis import fit_hysteresis
+from .synth_imc import synth_imc
+from .validate import validate
+
+
+@click.group(cls=PiezoGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="piezo-ident")
+def main() -> None:
+    """From raw recordings of a piezo micropositioner to a verified IMC controller.
+
+    \b
+    The four steps (paper: Rakotondrabe et al., 2-DOF piezoactuator):
+      fit-hysteresis  Prandtl-Ishlinskii model and its exact inverse
+      fit-dynamics    D(s) with D(0) = 1 from step recordings
+      synth-imc       IMC controller from a settling-time spec -> CONTROLLER.json
+      validate        closed loop on the coupled nonlinear 2-DOF plant
+    'piezo-ident demo' runs them all on the embedded dataset.
+    """
+
+
+for _cmd in (fit_hysteresis, fit_dynamics, synth_imc, validate, export, demo):
+    main.add_command(_cmd)

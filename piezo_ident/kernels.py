@@ -1,0 +1,130 @@
+"""Compiled hot loops: the play-operator bank and the Prandtl-Ishlinskii output.
+
+These functions know nothing of files, JSON or models: plain float64 arrays
+in, arrays out.  They are compiled with numba (``cache=True``, so a CLI run
+loads the machine code from ``__pycache__`` instead of recompiling).
+
+The play operator (paper eq. 1, contract section 3 step 5) is::
+
+    p[k, i] = max(u[k] - r[i], min(u[k] + r[i], p[k-1, i])),   p[-1, i] = p0[i]
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def _play_bank(u, radii, p0, out):
+    n = radii.shape[0]
+    state = p0.copy()
+    for k in range(u.shape[0]):
+        uk = u[k]
+        for i in range(n):
+            lo = uk - radii[i]
+            hi = uk + radii[i]
+            s = state[i]
+            if s < lo:
+                s = lo
+            elif s > hi:
+                s = hi
+            state[i] = s
+            out[k, i] = s
+    return state
+
+
+@njit(cache=True, nogil=True)
+def _pi_output(u, radii, weights, offset, p0, out):
+    n = radii.shape[0]
+    state = p0.copy()
+    for k in range(u.shape[0]):
+        uk = u[k]
+        acc = offset
+        for i in range(n):
+            lo = uk - radii[i]
+            hi = uk + radii[i]
+            s = state[i]
+            if s < lo:
+                s = lo
+            elif s > hi:
+                s = hi
+            state[i] = s
+            acc += weights[i] * s
+        out[k] = acc
+    return state
+
+
+def _as_f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def play_bank(u, radii, initial_state=None) -> np.ndarray:
+    """Outputs of a bank of play operators driven by one input.
+
+    Parameters
+    ----------
+    u : array_like, shape (N,)
+        Input samples (for example voltage in V).
+    radii : array_like, shape (n,)
+        Radii of the operators, each >= 0, in the unit of ``u``.
+    initial_state : array_like, shape (n,), optional
+        Operator states before the first sample (``p[-1]``); zeros when omitted.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N, n)
+        ``p[k, i]``, the state of operator ``i`` after sample ``k``.
+
+    References
+    ----------
+    Paper eq. 1; contract section 3, step 5.
+    """
+    u = _as_f64(u).ravel()
+    radii = _as_f64(radii).ravel()
+    p0 = np.zeros_like(radii) if initial_state is None else _as_f64(initial_state).ravel()
+    if p0.shape != radii.shape:
+        raise ValueError("initial_state must have one entry per radius")
+    out = np.empty((u.shape[0], radii.shape[0]))
+    _play_bank(u, radii, p0, out)
+    return out
+
+
+def pi_output(u, radii, weights, offset: float = 0.0, initial_state=None,
+              return_state: bool = False):
+    """Output of a Prandtl-Ishlinskii model ``offset + sum_i w_i p_i[u]``.
+
+    Parameters
+    ----------
+    u : array_like, shape (N,)
+        Input samples.
+    radii, weights : array_like, shape (n,)
+        Operator radii (>= 0) and weights.
+    offset : float
+        Constant added to the output.
+    initial_state : array_like, shape (n,), optional
+        Operator states before the first sample; zeros when omitted.
+    return_state : bool
+        Also return the operator states after the last sample.
+
+    Returns
+    -------
+    y : numpy.ndarray, shape (N,)
+    state : numpy.ndarray, shape (n,)
+        Only when ``return_state`` is true.
+
+    References
+    ----------
+    Paper eq. 2.
+    """
+    u = _as_f64(u).ravel()
+    radii = _as_f64(radii).ravel()
+    weights = _as_f64(weights).ravel()
+    if weights.shape != radii.shape:
+        raise ValueError("weights and radii must have the same length")
+    p0 = np.zeros_like(radii) if initial_state is None else _as_f64(initial_state).ravel()
+    if p0.shape != radii.shape:
+        raise ValueError("initial_state must have one entry per radius")
+    out = np.empty(u.shape[0])
+    state = _pi_output(u, radii, weights, float(offset), p0, out)
+    return (out, state) if return_state else out

@@ -1,0 +1,159 @@
+"""MODEL.json: one file per device, every axis and every part, merged atomically.
+
+Layout (contract section 4 names the per-axis keys users rely on)::
+
+    {"schema": "piezo-ident/model", "version": 1, "producer": "piezo-ident 0.1.0",
+     "axes": {"y": {"hysteresis": {...}, "dynamics": {...},
+                    "coupling": {"z": {"hysteresis": {...}, "dynamics": {...}}},
+                    "sensor": {"noise_std_um": ..., "quantum_um": ...}},
+              "z": {...}}}
+
+``axes.<out>.coupling.<in>`` is the cross path from input axis ``<in>`` to
+the output of axis ``<out>`` (paper eq. 6, ``c_y`` and ``c_z``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+from .errors import InputError, ModelError
+
+MODEL_SCHEMA = "piezo-ident/model"
+MODEL_VERSION = 1
+AXES = ("y", "z")
+
+
+def _clean(obj: Any) -> Any:
+    """Convert numpy scalars/arrays to plain JSON types and refuse NaN/inf."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _clean(obj.tolist())
+    if isinstance(obj, (np.bool_, bool)):
+        return bool(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        if not math.isfinite(f):
+            raise ValueError("refusing to write a NaN or infinite number to JSON")
+        return f
+    return obj
+
+
+def write_json_atomic(path: str | os.PathLike, data: dict) -> None:
+    """Write ``data`` as JSON to ``path`` through a temporary file and a rename.
+
+    A failure at any point leaves an existing file untouched and no partial file behind.
+    """
+    path = Path(path)
+    text = json.dumps(_clean(data), indent=2, allow_nan=False) + "\n"
+    directory = path.parent if str(path.parent) else Path(".")
+    if not directory.is_dir():
+        raise InputError(f"cannot write {path}: directory {directory} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def read_json(path: str | os.PathLike, what: str = "file") -> dict:
+    """Read a JSON object, with one clear sentence when it is missing or malformed."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{what} {path} does not exist")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{what} {path} is not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{what} {path} does not hold a JSON object")
+    return data
+
+
+def new_model() -> dict:
+    """An empty model document."""
+    return {"schema": MODEL_SCHEMA, "version": MODEL_VERSION, "producer": f"piezo-ident {__version__}", "axes": {}}
+
+
+def check_model(data: dict, source: str = "model") -> dict:
+    """Check the header of a model document and return it."""
+    if data.get("schema") != MODEL_SCHEMA:
+        raise ModelError(f"{source} is not a piezo-ident model file (schema {data.get('schema')!r})")
+    if data.get("version") != MODEL_VERSION:
+        raise ModelError(f"{source} has model format version {data.get('version')!r}; "
+                         f"this piezo-ident reads version {MODEL_VERSION}")
+    if not isinstance(data.get("axes", {}), dict):
+        raise ModelError(f"{source} has no 'axes' object")
+    data.setdefault("axes", {})
+    return data
+
+
+def load_model(path: str | os.PathLike) -> dict:
+    """Load and check a MODEL.json."""
+    return check_model(read_json(path, "model file"), str(path))
+
+
+def get_section(model: dict, axis: str, part: str, source: str = "the model") -> dict:
+    """``axes.<axis>.<part>``, or a clear :class:`ModelError` when it is absent."""
+    sec = model.get("axes", {}).get(axis, {}).get(part)
+    if not isinstance(sec, dict):
+        raise ModelError(f"{source} has no {part} for axis {axis}; run fit-{part if part in ('hysteresis', 'dynamics') else 'hysteresis'} first")
+    return sec
+
+
+def update_model(path: str | os.PathLike, axis: str, part: str, section: dict,
+                 coupling_from: str | None = None) -> dict:
+    """Replace one section of MODEL.json (creating the file if needed), keep the rest, atomically.
+
+    Parameters
+    ----------
+    path : path-like
+        The model file.
+    axis : {'y', 'z'}
+        The output axis.
+    part : str
+        ``'hysteresis'``, ``'dynamics'``, ``'sensor'`` ... (or, with ``coupling_from``,
+        the part of the coupling path).
+    section : dict
+        The new content.
+    coupling_from : str, optional
+        Store under ``axes.<axis>.coupling.<coupling_from>.<part>`` instead.
+
+    Returns
+    -------
+    dict
+        The whole document as written.
+    """
+    path = Path(path)
+    model = load_model(path) if path.exists() else new_model()
+    model["producer"] = f"piezo-ident {__version__}"
+    ax = model["axes"].setdefault(axis, {})
+    if coupling_from is None:
+        ax[part] = section
+    else:
+        ax.setdefault("coupling", {}).setdefault(coupling_from, {})[part] = section
+    write_json_atomic(path, model)
+    return model
