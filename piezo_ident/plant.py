@@ -144,7 +144,8 @@ class Cantilever:
             for i, sec in ax.get("coupling", {}).items():
                 if "hysteresis" in sec and "dynamics" in sec:
                     paths[(i, o)] = PlantPath(PIModel.from_dict(sec["hysteresis"]), Dynamics.from_dict(sec["dynamics"]))
-            sensor = ax.get("sensor", {})
+            # the sensor section when present, else what fit-dynamics estimated from the steps
+            sensor = ax.get("sensor") or ax["dynamics"]
             noise[o] = float(sensor.get("noise_std_um", 0.0))
             quantum = max(quantum, float(sensor.get("quantum_um", 0.0)))
             if ts is None:
