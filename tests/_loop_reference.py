@@ -1,0 +1,103 @@
+"""An independent plain-Python closed loop (contract section 3 six lines + the 2-DOF plant), for the tests.
+
+Nothing here uses the project's kernels or discretisation: the play operators are
+per-sample max/min, the ZOH is computed with a matrix exponential of a companion
+realisation written here, and the controller follows the contract text literally.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import expm
+
+
+def zoh_companion(num, den, ts):
+    """Controllable-canonical realisation of num/den (descending powers of s), ZOH-sampled."""
+    den0 = float(den[0])
+    den = np.asarray(den, float) / den0
+    num = np.asarray(num, float) / den0
+    n = den.size - 1
+    num = np.concatenate([np.zeros(n + 1 - num.size), num])
+    d = num[0]
+    # strictly proper part: num - d*den
+    sp = num - d * den  # sp[0] == 0
+    a = np.zeros((n, n))
+    a[0, :] = -den[1:]
+    a[1:, :-1] = np.eye(n - 1)
+    b = np.zeros(n)
+    b[0] = 1.0
+    c = sp[1:].copy()
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n] = a * ts
+    m[:n, n] = b * ts
+    e = expm(m)
+    return e[:n, :n], e[:n, n], c, d
+
+
+def play_step(state, radii, v):
+    out = []
+    for s, r in zip(state, radii):
+        out.append(max(v - r, min(v + r, s)))
+    return out
+
+
+def reference_loop(plant, ctrl, r, dist, noise, quantum):
+    """Per-sample reference of the closed loop; r, dist, noise of shape (N, 2) (columns y, z)."""
+    axes = ("y", "z")
+    n = r.shape[0]
+    ts = plant.sample_time_s
+    lo_p, hi_p = plant.voltage_limits_v
+    paths = []
+    for (i, o), path in plant.paths.items():
+        h = path.hysteresis
+        a, b, c, d = zoh_companion(path.dynamics.num, path.dynamics.den, ts)
+        h_rest = h.offset + sum(w * s for w, s in zip(h.weights, h.initial_state))
+        x = np.linalg.solve(np.eye(b.size) - a, b * h_rest)
+        paths.append(dict(i=axes.index(i), o=axes.index(o), h=h, a=a, b=b, c=c, d=d, x=x,
+                          p=list(h.initial_state), hprev=h_rest))
+    cs = [ctrl.axes[ax] for ax in axes]
+    cstate = [list(c.compensator.initial_state) for c in cs]
+    M = np.zeros((n, 2)); Y = np.zeros((n, 2)); V = np.zeros((n, 2)); U = np.zeros((n, 2))
+    YH = np.zeros((n, 2)); E = np.zeros((n, 2))
+    for k in range(n):
+        for ax in range(2):
+            y = dist[k, ax]
+            for p in paths:
+                if p["o"] == ax:
+                    y += float(p["c"] @ p["x"]) + p["d"] * p["hprev"]
+            Y[k, ax] = y
+            m = y + noise[k, ax]
+            if quantum > 0:
+                m = np.round(m / quantum) * quantum
+            M[k, ax] = m
+        for ax in range(2):
+            c = cs[ax]
+            gb, ga = c.internal_model.b, c.internal_model.a
+            qb, qa = c.imc_controller.b, c.imc_controller.a
+            yh = 0.0
+            for j in range(1, len(gb)):
+                yh += gb[j] * (V[k - j, ax] if k - j >= 0 else 0.0)
+            for j in range(1, len(ga)):
+                yh -= ga[j] * (YH[k - j, ax] if k - j >= 0 else 0.0)
+            YH[k, ax] = yh
+            e = r[k, ax] - (M[k, ax] - yh)
+            E[k, ax] = e
+            v = 0.0
+            for j in range(len(qb)):
+                v += qb[j] * (E[k - j, ax] if k - j >= 0 else 0.0)
+            for j in range(1, len(qa)):
+                v -= qa[j] * (V[k - j, ax] if k - j >= 0 else 0.0)
+            V[k, ax] = v
+            cstate[ax] = play_step(cstate[ax], c.compensator.radii, v)
+            u = c.compensator.offset + sum(w * s for w, s in zip(c.compensator.weights, cstate[ax]))
+            lo, hi = c.voltage_limits_v
+            U[k, ax] = min(hi, max(lo, u))
+        for p in paths:
+            dl = p["h"].delay_samples
+            uin = U[k - dl, p["i"]] if k >= dl else U[0, p["i"]]
+            uin = min(hi_p, max(lo_p, uin))
+            p["p"] = play_step(p["p"], p["h"].radii, uin)
+            h = p["h"].offset + sum(w * s for w, s in zip(p["h"].weights, p["p"]))
+            p["x"] = p["a"] @ p["x"] + p["b"] * h
+            p["hprev"] = h
+    return dict(m=M, y_true=Y, v=V, u=U, yhat=YH, e=E)
