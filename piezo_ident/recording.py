@@ -423,15 +423,16 @@ def _check_time(t: np.ndarray, src: str, name: str) -> float:
             f"Recording {src}: time column '{name}' is not strictly increasing at data row {i + 1} "
             f"({t[i]:.9g} s after {t[i - 1]:.9g} s)."
         )
-    ts = float((t[-1] - t[0]) / (len(t) - 1))
-    jitter = np.abs(dt - ts) >= JITTER_TOLERANCE * ts
+    # the median step is the reference: one gap must not shift it and hide where the gap is
+    ref = float(np.median(dt))
+    jitter = np.abs(dt - ref) >= JITTER_TOLERANCE * ref
     if jitter.any():
         i = int(np.argmax(jitter)) + 1
         raise InputError(
             f"Recording {src}: time column '{name}' is not uniformly sampled at data row {i + 1} "
-            f"(step {dt[i - 1]:.6g} s against a mean of {ts:.6g} s; at most 1 % jitter is accepted)."
+            f"(step {dt[i - 1]:.6g} s against a typical step of {ref:.6g} s; at most 1 % jitter is accepted)."
         )
-    return ts
+    return float((t[-1] - t[0]) / (len(t) - 1))
 
 
 def _modal_length(raw: Mapping[str, np.ndarray]) -> int:
@@ -510,8 +511,10 @@ def _read_table(path: Path, src: str) -> _Table:
         raise
     except PermissionError as exc:
         raise InputError(f"Recording {src} cannot be opened: permission denied.") from exc
-    except (OSError, ValueError, EOFError, UnicodeDecodeError) as exc:
-        # EOFError/BadGzipFile: truncated or corrupt compressed files; ValueError: pandas/pyarrow/scipy parse errors
+    except Exception as exc:  # noqa: BLE001
+        # Only the third-party readers run in this block, and a corrupt file makes them raise almost
+        # anything (zlib.error, struct.error, EOFError, MemoryError for absurd sizes, pandas/pyarrow
+        # parse errors): each one means "this file cannot be read", which is bad input, not a bug.
         msg = " ".join(str(exc).split()) or type(exc).__name__
         raise InputError(f"Recording {src} cannot be read: {msg.rstrip('.')}.") from exc
 

@@ -1,0 +1,18 @@
+"""Shared test fixtures (kept small on purpose)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+REAL_DATA_DIR = REPO_ROOT.parent / "shared" / "datasets" / "yan9a-piezo-micromanipulator"
+
+
+@pytest.fixture
+def REAL_DATA() -> Path:  # noqa: N802 - the name says it is a fixed location
+    """Folder of the real recordings (never copied into the project); skips when absent."""
+    if not REAL_DATA_DIR.is_dir():
+        pytest.skip(f"real recordings not available at {REAL_DATA_DIR}")
+    return REAL_DATA_DIR
