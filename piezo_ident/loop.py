@@ -166,7 +166,7 @@ def pack_controller(controller) -> PackedController:
                             float(controller.sample_time_s))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
                  out_m, out_y, out_v, out_u, out_yhat, out_e):  # pragma: no cover - compiled
     n = r.shape[0]
