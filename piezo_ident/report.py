@@ -1,0 +1,196 @@
+"""Figures of the recordings and the report page (Markdown and self-contained HTML).
+
+The figures follow the paper's: static characteristics and coupling (fig. 2),
+open-loop steps (fig. 3).  Fits and closed-loop figures come from the modules
+that make them; :func:`write_report` assembles everything into ``report.md`` and
+``report.html`` (PNG figures embedded, so the page is one file).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+AXES = ("y", "z")
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+@dataclass
+class Section:
+    """One section of the report: a title, Markdown text, tables and figures."""
+
+    title: str
+    text: str = ""
+    tables: list = field(default_factory=list)     # each: (header list, rows list of lists)
+    figures: list = field(default_factory=list)    # each: (png path, caption)
+
+
+def figure_static_characteristics(sines: dict, out_png: str | Path) -> Path:
+    """Paper fig. 2: each output against each input for the sine experiments.
+
+    Parameters
+    ----------
+    sines : dict
+        ``{input_axis: Recording}`` of a sine on that input (other input at 0 V),
+        with columns ``u_y``, ``u_z``, ``y``, ``z``.
+    out_png : path-like
+        Where to write the figure.
+    """
+    plt = _plt()
+    fig, axs = plt.subplots(2, 2, figsize=(9, 7.5), constrained_layout=True)
+    letters = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}
+    for col, i in enumerate(AXES):
+        rec = sines.get(i)
+        for row, o in enumerate(AXES):
+            ax = axs[row, col]
+            if rec is None:
+                ax.set_visible(False)
+                continue
+            u, y = rec[f"u_{i}"], rec[o]
+            step = max(1, u.size // 20000)
+            ax.plot(u[::step], y[::step], lw=0.6, color="C0" if i == o else "C3")
+            kind = "direct" if i == o else "coupling"
+            ax.set_title(f"({letters[(i, o)]}) {o} vs U_{i} ({kind})", fontsize=10)
+            ax.set_xlabel(f"U_{i} [V]")
+            ax.set_ylabel(f"{o} [µm]")
+            ax.grid(alpha=0.3)
+    fig.suptitle("Static characteristics: 0.1 Hz sine on one input, the other at 0 V (paper fig. 2)")
+    out_png = Path(out_png)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def figure_open_loop_steps(steps: dict, out_png: str | Path, models: dict | None = None) -> Path:
+    """Paper fig. 3: open-loop step responses, direct and coupled.
+
+    Parameters
+    ----------
+    steps : dict
+        ``{input_axis: Recording}`` of a voltage step on that input.
+    out_png : path-like
+        Where to write the figure.
+    models : dict, optional
+        ``{(input_axis, output_axis): yhat}``, model responses on the same time grid, drawn dashed.
+    """
+    plt = _plt()
+    fig, axs = plt.subplots(2, 2, figsize=(9, 7), constrained_layout=True)
+    for col, i in enumerate(AXES):
+        rec = steps.get(i)
+        for row, o in enumerate(AXES):
+            ax = axs[row, col]
+            if rec is None:
+                ax.set_visible(False)
+                continue
+            t_ms = rec.time_s * 1e3
+            ax.plot(t_ms, rec[o], lw=0.8, color="C0" if i == o else "C3", label="measured")
+            if models and (i, o) in models:
+                ax.plot(t_ms, models[(i, o)], "k--", lw=1.0, label="model")
+                ax.legend(fontsize=8)
+            ax.set_title(f"{o} for a step on U_{i} ({'direct' if i == o else 'coupling'})", fontsize=10)
+            ax.set_xlabel("t [ms]")
+            ax.set_ylabel(f"{o} [µm]")
+            ax.grid(alpha=0.3)
+    fig.suptitle("Open-loop step responses (paper fig. 3)")
+    out_png = Path(out_png)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def _md_table(header: list, rows: list) -> str:
+    lines = ["| " + " | ".join(str(h) for h in header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _html_table(header: list, rows: list) -> str:
+    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _md_to_html(text: str) -> str:
+    """Paragraphs, bullet lists and inline code: enough for the report's prose."""
+    out, items = [], []
+    for block in text.strip().split("\n\n"):
+        lines = [ln for ln in block.splitlines() if ln.strip()]
+        if lines and all(ln.lstrip().startswith("- ") for ln in lines):
+            items = "".join(f"<li>{_inline(ln.lstrip()[2:])}</li>" for ln in lines)
+            out.append(f"<ul>{items}</ul>")
+        elif lines:
+            out.append(f"<p>{_inline(' '.join(lines))}</p>")
+    return "\n".join(out)
+
+
+def _inline(s: str) -> str:
+    import re
+
+    s = html.escape(s)
+    s = re.sub(r"`([^`]+)`", r"<code>\1</code>", s)
+    return re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", s)
+
+
+_CSS = """body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}
+th{background:#f3f3f3}td:first-child,th:first-child{text-align:left}img{max-width:100%}
+figure{margin:1.5em 0}figcaption{color:#555;font-size:90%}code{background:#f3f3f3;padding:0 3px}"""
+
+
+def write_report(out_dir: str | Path, title: str, sections: list[Section], intro: str = "") -> tuple[Path, Path]:
+    """Write ``report.md`` (figures linked) and ``report.html`` (figures embedded) into ``out_dir``.
+
+    Figures must already be inside ``out_dir`` (or below it) so the Markdown links work.
+
+    Returns
+    -------
+    (Path, Path)
+        The Markdown and the HTML file.
+    """
+    out_dir = Path(out_dir)
+    md = [f"# {title}", ""]
+    if intro:
+        md += [intro.strip(), ""]
+    body = [f"<h1>{html.escape(title)}</h1>", _md_to_html(intro) if intro else ""]
+    fig_no = 0
+    for sec in sections:
+        md += [f"## {sec.title}", ""]
+        body.append(f"<h2>{html.escape(sec.title)}</h2>")
+        if sec.text:
+            md += [sec.text.strip(), ""]
+            body.append(_md_to_html(sec.text))
+        for header, rows in sec.tables:
+            md += [_md_table(header, rows), ""]
+            body.append(_html_table(header, rows))
+        for png, caption in sec.figures:
+            fig_no += 1
+            png = Path(png)
+            rel = png.resolve().relative_to(out_dir.resolve()).as_posix()
+            md += [f"![Figure {fig_no}]({rel})", "", f"*Figure {fig_no}. {caption}*", ""]
+            data = base64.b64encode(png.read_bytes()).decode("ascii")
+            body.append(f'<figure><img alt="Figure {fig_no}" src="data:image/png;base64,{data}">'
+                        f"<figcaption>Figure {fig_no}. {html.escape(caption)}</figcaption></figure>")
+    md_path, html_path = out_dir / "report.md", out_dir / "report.html"
+    md_path.write_text("\n".join(md), encoding="utf-8")
+    html_path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+                         f"<style>{_CSS}</style></head><body>{''.join(body)}</body></html>\n", encoding="utf-8")
+    return md_path, html_path
+
+
+def fmt(x: float, digits: int = 3) -> str:
+    """A number for a table: significant digits, no exponent for ordinary magnitudes."""
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "–"
+    return f"{x:.{digits}g}"
