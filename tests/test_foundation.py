@@ -1,0 +1,294 @@
+"""Foundation: D(s) and its sampling convention, the play operator, the simulated plant, the embedded
+dataset, the CLI shell and the installed layout."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from piezo_ident import __version__
+from piezo_ident.dynamics import Dynamics, paper_dynamics
+from piezo_ident.hysteresis import PIModel
+from piezo_ident.kernels import pi_output, play_bank
+from piezo_ident.plant import paper_cantilever
+
+REPO = Path(__file__).resolve().parents[1]
+TS = 2e-4
+
+
+# --------------------------------------------------------------------------- (a) D(s)
+
+
+def _all_test_dynamics() -> dict[str, Dynamics]:
+    d = dict(paper_dynamics())
+    d["strictly proper"] = Dynamics(zeros=[], poles=[-2100.0, -180.0])
+    d["relative degree 1"] = Dynamics(zeros=[-6000.0], poles=[-1900.0, -160.0])
+    d["non-minimum phase"] = Dynamics(zeros=[4000.0], poles=[-900.0 + 1500j, -900.0 - 1500j])
+    return d
+
+
+@pytest.mark.parametrize("name", list(_all_test_dynamics()))
+def test_dc_gain_is_one(name):
+    import control
+
+    dyn = _all_test_dynamics()[name]
+    assert abs(dyn(0.0) - 1.0) < 1e-12
+    assert control.dcgain(dyn.to_tf()) == pytest.approx(1.0, abs=1e-12)
+    b, a = dyn.sensor_tf(TS)
+    assert b[0] == 0.0 and a[0] == 1.0
+    assert np.sum(b) / np.sum(a) == pytest.approx(1.0, abs=1e-9)
+
+
+def _sensor_vs_control(dyn: Dynamics, u: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """(m from sensor_tf, the same computed from python-control's ZOH response).
+
+    python-control's ZOH model gives ``y_k = C x_k + D u_k``: the output at ``t = kT`` just after the
+    hold switched to ``u_k``.  The sensor reads the left limit ``m_k = y(kT-) = C x_k + D u_{k-1}``
+    (contract section 3), hence ``m_k = y_k - D (u_k - u_{k-1})`` with ``u_{-1} = 0`` (at rest).
+    """
+    import control
+    from scipy.signal import lfilter
+
+    sysd = control.sample_system(dyn.to_tf(), ts, method="zoh")
+    feedthrough = float(np.asarray(control.ss(sysd).D).ravel()[0])
+    t = np.arange(u.size) * ts
+    y = np.asarray(control.forced_response(sysd, T=t, U=u).outputs).ravel()
+    u_prev = np.concatenate([[0.0], u[:-1]])
+    b, a = dyn.sensor_tf(ts)
+    return lfilter(b, a, u), y - feedthrough * (u - u_prev)
+
+
+@pytest.mark.parametrize("name", list(_all_test_dynamics()))
+def test_sensor_step_response_matches_python_control_zoh(name):
+    import control
+    from scipy.signal import lfilter
+
+    dyn = _all_test_dynamics()[name]
+    n = 400
+    sysd = control.sample_system(dyn.to_tf(), TS, method="zoh")
+    resp = control.step_response(sysd, T=np.arange(n) * TS)
+    y = np.asarray(resp.outputs).ravel()
+    feedthrough = float(np.asarray(control.ss(sysd).D).ravel()[0])
+    b, a = dyn.sensor_tf(TS)
+    m = lfilter(b, a, np.ones(n))
+    # for a unit step u_k - u_{k-1} is 1 at k = 0 and 0 afterwards
+    expected = y.copy()
+    expected[0] -= feedthrough
+    np.testing.assert_allclose(m, expected, rtol=0, atol=1e-9)
+    assert m[0] == 0.0  # read before the step is applied
+    assert m[-1] == pytest.approx(1.0, abs=1e-3)  # settled to D(0) = 1 after 80 ms
+
+
+@pytest.mark.parametrize("name", ["y", "z"])
+def test_sensor_response_to_arbitrary_input_matches_python_control(name):
+    dyn = paper_dynamics()[name]
+    u = np.random.default_rng(7).uniform(-10, 10, 300)
+    m, expected = _sensor_vs_control(dyn, u, TS)
+    np.testing.assert_allclose(m, expected, rtol=0, atol=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    poles=st.lists(st.floats(-20000.0, -20.0), min_size=1, max_size=3),
+    zeros=st.lists(st.floats(-30000.0, -50.0) | st.floats(50.0, 30000.0), max_size=3),
+)
+def test_sensor_convention_holds_for_random_dynamics(poles, zeros):
+    zeros = zeros[: len(poles)]
+    dyn = Dynamics(zeros=zeros, poles=poles)
+    assert abs(dyn(0.0) - 1.0) < 1e-9
+    u = np.random.default_rng(1).uniform(-1, 1, 120)
+    m, expected = _sensor_vs_control(dyn, u, TS)
+    np.testing.assert_allclose(m, expected, rtol=0, atol=1e-9 * max(1.0, np.abs(expected).max()))
+
+
+# --------------------------------------------------------------------------- (b) play operator
+
+
+def test_play_bank_and_pi_output_hand_computed():
+    # radius 0 follows u; radius 1 starts at 0.5 and is dragged only when |u - p| would exceed 1:
+    #   u = 1   : p in [0, 2]     -> stays 0.5
+    #   u = 2   : p in [1, 3]     -> pushed up to 1
+    #   u = 0.5 : p in [-0.5, 1.5]-> stays 1
+    #   u = -1  : p in [-2, 0]    -> pushed down to 0
+    #   u = 0   : p in [-1, 1]    -> stays 0
+    u = np.array([1.0, 2.0, 0.5, -1.0, 0.0])
+    p = play_bank(u, [0.0, 1.0], initial_state=[0.0, 0.5])
+    np.testing.assert_array_equal(p, [[1.0, 0.5], [2.0, 1.0], [0.5, 1.0], [-1.0, 0.0], [0.0, 0.0]])
+    # H = 0.1 + 2 p_0 + 0.5 p_1
+    expected = [2.35, 4.6, 1.6, -1.9, 0.1]
+    np.testing.assert_allclose(pi_output(u, [0.0, 1.0], [2.0, 0.5], 0.1, [0.0, 0.5]), expected, atol=1e-15)
+    model = PIModel(radii=[0.0, 1.0], weights=[2.0, 0.5], offset=0.1, initial_state=[0.0, 0.5])
+    np.testing.assert_allclose(model.output(u), expected, atol=1e-15)
+
+
+def test_play_operator_wipes_out_memory_on_a_large_excursion():
+    # after u sweeps beyond +-r every initial state is forgotten: p = u - r on the way up
+    u = np.linspace(0.0, 6.0, 61)
+    radii = np.array([0.5, 1.5, 3.0])
+    for p0 in ([-3.0, 2.0, 0.0], [1.0, -1.0, 3.0]):
+        p = play_bank(u, radii, initial_state=p0)
+        np.testing.assert_allclose(p[-1], 6.0 - radii, atol=1e-15)
+
+
+# --------------------------------------------------------------------------- (c) the plant
+
+
+def _drive(axis: str, u_axis: np.ndarray) -> dict[str, np.ndarray]:
+    u = {a: np.zeros(u_axis.size) for a in ("y", "z")}
+    u[axis] = u_axis
+    return u
+
+
+@pytest.mark.parametrize("axis", ["y", "z"])
+def test_plant_about_30_um_at_10_v_and_coupling_of_a_few_percent(axis):
+    plant = paper_cantilever()
+    other = "z" if axis == "y" else "y"
+    step = plant.simulate(_drive(axis, np.full(2500, 10.0)))  # 0.5 s: settled (slowest pole 165 rad/s)
+    assert 27.0 < step[axis][-1] < 33.0
+    t = np.arange(20000) * TS  # two periods of 0.5 Hz
+    sine = plant.simulate(_drive(axis, 10.0 * np.sin(2 * np.pi * 0.5 * t)))
+    ratio = np.ptp(sine[other]) / np.ptp(sine[axis])
+    assert 0.01 < ratio < 0.06, ratio
+    # a hysteresis loop, not a line: at u = 0 the falling branch (t = 3 s) lies above the rising one (t = 2 s)
+    width = sine[axis][15000] - sine[axis][10000]
+    assert 1.0 < width < 0.3 * np.ptp(sine[axis]), width
+
+
+def test_plant_clips_voltages_and_reads_sensor_before_the_new_input():
+    plant = paper_cantilever()
+    u = np.r_[np.zeros(10), np.full(490, 20.0)]
+    over = plant.simulate(_drive("y", u))
+    at_limit = plant.simulate(_drive("y", np.clip(u, -10.0, 10.0)))
+    np.testing.assert_array_equal(over["y"], at_limit["y"])
+    assert over["y"][10] == 0.0  # the step applied at k = 10 is seen from k = 11 on
+    assert abs(over["y"][11]) > 0.01  # (D_y has a right-half-plane zero: the first move is downwards)
+
+
+def test_plant_sensor_noise_and_quantisation():
+    plant = paper_cantilever()
+    rest = plant.simulate(_drive("y", np.zeros(20000)), rng=np.random.default_rng(5))
+    for ax in ("y", "z"):
+        # 20 nm Gaussian plus uniform rounding of a 10 nm quantum: sqrt(0.02^2 + 0.01^2/12) = 20.2 nm
+        assert 0.0185 < np.std(rest[ax]) < 0.0220
+        assert abs(np.mean(rest[ax])) < 1e-3
+        q = rest[ax] / 0.01
+        np.testing.assert_allclose(q, np.round(q), atol=1e-9)
+    again = plant.simulate(_drive("y", np.zeros(20000)), rng=np.random.default_rng(5))
+    np.testing.assert_array_equal(again["y"], rest["y"])  # all randomness through the Generator
+
+
+# --------------------------------------------------------------------------- (d) the dataset
+
+
+def test_dataset_regenerates_bit_for_bit(tmp_path):
+    from piezo_ident.dataset import make_paper_dataset
+
+    shipped = REPO / "datasets" / "paper-cantilever"
+    written = make_paper_dataset(tmp_path)
+    names = sorted(p.name for p in written)
+    assert names == sorted(p.name for p in shipped.iterdir() if p.name != "README.md")
+    for name in names:
+        assert (tmp_path / name).read_bytes() == (shipped / name).read_bytes(), name
+
+
+def test_dataset_reads_back_through_the_recording_reader():
+    from piezo_ident.recording import load_axis_data
+
+    d = load_axis_data(REPO / "datasets" / "paper-cantilever" / "sine_y_10V.csv.gz", "y")
+    assert d.n_samples == 100000 and d.sample_time_s == pytest.approx(TS, rel=1e-9)
+    assert 27.0 < d.output_um.max() < 33.0
+    truth = json.loads((REPO / "datasets" / "paper-cantilever" / "truth.json").read_text())
+    assert truth["schema"] == "piezo-ident/model" and set(truth["axes"]) == {"y", "z"}
+
+
+# --------------------------------------------------------------------------- (e) the CLI shell
+
+
+def test_cli_help_and_version():
+    from piezo_ident.cli.main import main
+
+    runner = CliRunner()
+    res = runner.invoke(main, ["--help"])
+    assert res.exit_code == 0
+    for name in main.commands:
+        assert name in res.output
+    res = runner.invoke(main, ["--version"])
+    assert res.exit_code == 0
+    assert __version__ in res.output and "piezo-ident" in res.output
+
+
+def test_every_command_has_help_text():
+    from piezo_ident.cli.main import main
+
+    expected = {"fit-hysteresis", "fit-dynamics", "synth-imc", "validate", "export", "demo"}
+    assert expected <= set(main.commands)
+    runner = CliRunner()
+    for name, cmd in main.commands.items():
+        assert cmd.help and cmd.help.strip(), name
+        assert cmd.get_short_help_str().strip(), name
+        res = runner.invoke(main, [name, "--help"])
+        assert res.exit_code == 0, (name, res.output)
+        assert "Usage:" in res.output and cmd.help.split()[0] in res.output
+
+
+HEAVY = ("scipy", "cvxpy", "control", "matplotlib", "pandas", "numba")
+
+
+def test_cli_import_stays_light():
+    code = (
+        "import sys, json; import piezo_ident.cli.main; "
+        f"print(json.dumps(sorted(m for m in {HEAVY!r} if m in sys.modules)))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert json.loads(out.stdout) == []
+
+
+# --------------------------------------------------------------------------- (f) the wheel
+
+
+def _build_wheel(src: Path, out: Path) -> Path | None:
+    base = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(src)]
+    for extra in (["--no-build-isolation"], []):  # the venv's setuptools first; else an isolated build
+        try:
+            proc = subprocess.run(base + extra, capture_output=True, text=True, timeout=240)
+        except subprocess.TimeoutExpired:
+            continue
+        wheels = sorted(out.glob("piezo_ident-*.whl"))
+        if proc.returncode == 0 and wheels:
+            return wheels[0]
+    return None
+
+
+def test_wheel_installs_cli_inside_the_package(tmp_path):
+    src = tmp_path / "src"
+    shutil.copytree(
+        REPO, src,
+        ignore=shutil.ignore_patterns(".git", ".venv", ".ci-venv", "__pycache__", "*.egg-info", "build", "dist",
+                                      ".pytest_cache", ".hypothesis", "datasets", "reports", "out", "*.nbi", "*.nbc"),
+    )
+    wheel = _build_wheel(src, tmp_path / "wheels")
+    if wheel is None:
+        pytest.skip("could not build a wheel here (no network for an isolated build, and the venv's setuptools "
+                    "is older than pyproject's build requirement)")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    assert "piezo_ident/cli/main.py" in names
+    assert not any(n.startswith("cli/") for n in names)
+    for module in (REPO / "cli").glob("*.py"):
+        assert f"piezo_ident/cli/{module.name}" in names, module.name
+    # every subpackage of the source tree is shipped (the package list in pyproject is explicit)
+    for init in (REPO / "piezo_ident").rglob("__init__.py"):
+        rel = init.relative_to(REPO).as_posix()
+        assert rel in names, rel
+    entry = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
+    text = zipfile.ZipFile(wheel).read(entry).decode()
+    assert "piezo-ident = piezo_ident.cli.main:main" in text
