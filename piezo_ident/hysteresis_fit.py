@@ -1,0 +1,871 @@
+"""Identification of a Prandtl-Ishlinskii model from a recording (paper eq. 2).
+
+The fit, :class:`PIFit`, has three nested parts:
+
+* **weights and offset** by constrained least squares (cvxpy + OSQP): the
+  model is linear in them, and the analytic inverse of eq. 4-5 needs
+  ``w_1 >= eps`` and every partial sum ``S_k = sum_{j<=k} w_j >= eps``;
+  optionally ``w_i >= 0`` for ``i >= 2`` (monotone loops);
+* **radii** by variable projection: an outer nonlinear least-squares search
+  over the radius gaps (``r_1 = 0``, ``r_{k+1} - r_k >= min_gap``) with the
+  weights solved exactly inside (unconstrained least squares during the
+  search, Kaufman's Jacobian), starting from a uniform grid over the input
+  range; the final weights always come from the constrained problem;
+* **nuisances**: the input-to-output delay (scanned, the residual decides)
+  and the operator states at the first sample, from the one-parameter family
+  ``z0_i = clip(u_prev, u_0 - r_i, u_0 + r_i)`` (the states after a monotone
+  move from ``u_prev`` to ``u_0``; ``u_prev = u_0`` is the centred state),
+  unless ``start_s`` excludes the start-up from the fit.
+
+When the linear dynamics D(s) of the axis are known they are accounted for:
+the play regressors are passed through the sampled sensor model
+``Dynamics.sensor_tf`` (initial condition at rest) before the weights are
+fitted, which is still linear in the weights.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numba import njit
+
+from .errors import FitError, InputError, ModelError, NotFittedError, PiezoIdentWarning
+from .hysteresis import PIModel
+
+AUTO_OPERATOR_CANDIDATES = (2, 3, 4, 6, 8, 10, 12, 15, 20)
+
+
+# --------------------------------------------------------------------------- compiled kernel
+
+@njit(cache=True, nogil=True)
+def _fit_bank(u, radii, p0, dr0, dq0, fb, fa, zi_unit, rows, phi, d_r, d_q):
+    """Play bank with derivatives, optionally filtered by an IIR, sampled at ``rows``.
+
+    For operator i the state p_i, its derivative wrt r_i (``d_r``) and wrt the
+    initial-state parameter u_prev (``d_q``) are tracked.  When ``fb`` has more
+    than one coefficient, the three signals pass through the filter
+    ``fb/fa`` (direct form II transposed, started at rest at the values before
+    the first sample).  Only the rows listed (ascending) in ``rows`` are written.
+    """
+    n = radii.shape[0]
+    m = fa.shape[0] - 1
+    filt = m > 0
+    s = p0.copy()
+    sr = dr0.copy()
+    sq = dq0.copy()
+    zp = np.zeros((n, max(m, 1)))
+    zr = np.zeros((n, max(m, 1)))
+    zq = np.zeros((n, max(m, 1)))
+    if filt:
+        for i in range(n):
+            for j in range(m):
+                zp[i, j] = zi_unit[j] * p0[i]
+                zr[i, j] = zi_unit[j] * dr0[i]
+                zq[i, j] = zi_unit[j] * dq0[i]
+    nxt = 0
+    n_rows = rows.shape[0]
+    for k in range(u.shape[0]):
+        if nxt >= n_rows:
+            break
+        uk = u[k]
+        write = rows[nxt] == k
+        for i in range(n):
+            lo = uk - radii[i]
+            hi = uk + radii[i]
+            if s[i] < lo:
+                s[i] = lo
+                sr[i] = -1.0
+                sq[i] = 0.0
+            elif s[i] > hi:
+                s[i] = hi
+                sr[i] = 1.0
+                sq[i] = 0.0
+            if filt:
+                xp = s[i]
+                xr = sr[i]
+                xq = sq[i]
+                yp = fb[0] * xp + zp[i, 0]
+                yr = fb[0] * xr + zr[i, 0]
+                yq = fb[0] * xq + zq[i, 0]
+                for j in range(m - 1):
+                    zp[i, j] = fb[j + 1] * xp + zp[i, j + 1] - fa[j + 1] * yp
+                    zr[i, j] = fb[j + 1] * xr + zr[i, j + 1] - fa[j + 1] * yr
+                    zq[i, j] = fb[j + 1] * xq + zq[i, j + 1] - fa[j + 1] * yq
+                zp[i, m - 1] = fb[m] * xp - fa[m] * yp
+                zr[i, m - 1] = fb[m] * xr - fa[m] * yr
+                zq[i, m - 1] = fb[m] * xq - fa[m] * yq
+            else:
+                yp = s[i]
+                yr = sr[i]
+                yq = sq[i]
+            if write:
+                phi[nxt, i] = yp
+                d_r[nxt, i] = yr
+                d_q[nxt, i] = yq
+        if write:
+            nxt += 1
+
+
+# --------------------------------------------------------------------------- results
+
+@dataclass(frozen=True)
+class FitMetrics:
+    """Errors of a hysteresis model against a measured output.
+
+    All errors are ``measured - model`` over the evaluated samples, in the
+    output unit (µm) and in % of the measured output range; the ``line_*``
+    entries are the same for the best straight line ``a u + b`` (same delay),
+    the uncompensated reference.
+    """
+
+    rms_error_um: float
+    max_error_um: float
+    rms_error_pct: float
+    max_error_pct: float
+    line_rms_error_um: float
+    line_max_error_um: float
+    line_rms_error_pct: float
+    line_max_error_pct: float
+    output_range_um: float
+    n_samples: int
+    first_sample: int
+    dynamics_accounted: bool
+
+    def to_dict(self) -> dict:
+        return {k: (bool(v) if isinstance(v, (bool, np.bool_)) else
+                    int(v) if isinstance(v, (int, np.integer)) else float(v))
+                for k, v in self.__dict__.items()}
+
+
+@dataclass(frozen=True)
+class HysteresisFit:
+    """The result of :meth:`PIFit.fit`: model, metrics and how they were obtained.
+
+    Attributes
+    ----------
+    model : PIModel
+        The fitted model (radii in V, weights in µm/V, offset in µm, initial
+        state, delay).
+    metrics : FitMetrics
+        Errors on the fitted recording (all samples after the start-up).
+    sample_time_s : float
+        Sample time of the fitted recording.
+    dynamics_accounted : bool
+        Whether the play regressors were passed through D(s).
+    initial_state_method : str
+        ``'estimated'`` or ``'excluded'`` (start-up excluded, centred state assumed).
+    operator_table : list of dict
+        With ``n_operators='auto'``: the candidates and their held-out errors.
+    settings : dict
+        The fitter's settings, for the record.
+    solver : dict
+        What the constrained least-squares solve reported.
+    """
+
+    model: PIModel
+    metrics: FitMetrics
+    sample_time_s: float
+    dynamics_accounted: bool
+    initial_state_method: str
+    operator_table: list = field(default_factory=list)
+    settings: dict = field(default_factory=dict)
+    solver: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- helpers
+
+def _sensor_filter(dynamics, sample_time_s: float):
+    """``(b, a, zi_unit)`` of the sampled D, or an identity filter when ``dynamics`` is None."""
+    if dynamics is None:
+        return np.array([1.0]), np.array([1.0]), np.zeros(1)
+    from scipy.signal import lfilter_zi
+
+    b, a = dynamics.sensor_tf(sample_time_s)
+    m = max(b.size, a.size)
+    b = np.concatenate([b, np.zeros(m - b.size)])
+    a = np.concatenate([a, np.zeros(m - a.size)])
+    return b, a, np.ascontiguousarray(lfilter_zi(b, a), dtype=np.float64)
+
+
+def _initial_state(u0: float, radii: np.ndarray, u_prev: float):
+    """States after a monotone move from ``u_prev`` to ``u0`` and their derivatives (wrt r_i, u_prev)."""
+    lo, hi = u0 - radii, u0 + radii
+    z0 = np.clip(u_prev, lo, hi)
+    dr = np.where(u_prev < lo, -1.0, np.where(u_prev > hi, 1.0, 0.0))
+    dq = np.where((u_prev >= lo) & (u_prev <= hi) & (radii > 0), 1.0, 0.0)
+    return z0, dr, dq
+
+
+def _filter_output(h: np.ndarray, rest: float, filt) -> np.ndarray:
+    """The hysteresis output ``h`` seen through the sensor filter (at rest at ``rest`` before the start)."""
+    b, a, zi = filt
+    if a.size == 1:
+        return h
+    from scipy.signal import lfilter
+
+    return lfilter(b, a, h, zi=zi * rest)[0]
+
+
+def _reversals(u: np.ndarray, threshold: float) -> int:
+    """Number of direction changes of ``u`` larger than ``threshold`` (a noise-proof turning-point count)."""
+    count, direction = 0, 0
+    ref_lo = ref_hi = u[0]
+    for x in u[:: max(1, u.size // 200_000)]:
+        if direction >= 0:
+            if x > ref_hi:
+                ref_hi = x
+            if ref_hi - x > threshold:
+                if direction > 0:
+                    count += 1
+                direction, ref_lo = -1, x
+        if direction <= 0:
+            if x < ref_lo:
+                ref_lo = x
+            if x - ref_lo > threshold:
+                if direction < 0:
+                    count += 1
+                direction, ref_hi = 1, x
+    return count
+
+
+def _line_fit(u: np.ndarray, y: np.ndarray):
+    a = np.column_stack([u, np.ones_like(u)])
+    coef, *_ = np.linalg.lstsq(a, y, rcond=None)
+    return y - a @ coef, coef
+
+
+def _delayed(u: np.ndarray, d: int) -> np.ndarray:
+    if d <= 0:
+        return u
+    return np.concatenate([np.full(min(d, u.size), u[0]), u[:-d]])
+
+
+def model_output(model: PIModel, u_v, sample_time_s: float | None = None, dynamics=None) -> np.ndarray:
+    """Predicted measured output: the PI model, then D(s) when given (at rest before the first sample).
+
+    Parameters
+    ----------
+    model : PIModel
+    u_v : array_like, shape (N,)
+        Input voltage in V.
+    sample_time_s : float, optional
+        Needed with ``dynamics``.
+    dynamics : Dynamics, optional
+
+    Returns
+    -------
+    numpy.ndarray, shape (N,)
+        Output in µm.
+    """
+    h = model.output(u_v)
+    if dynamics is None:
+        return h
+    rest = model.offset + float(model.weights @ model.initial_state)
+    return _filter_output(h, rest, _sensor_filter(dynamics, float(sample_time_s)))
+
+
+def _metrics(u: np.ndarray, y: np.ndarray, pred: np.ndarray, first: int, delay: int,
+             dynamics_accounted: bool) -> FitMetrics:
+    first = int(max(first, delay, 0))
+    ys, ps = y[first:], pred[first:]
+    if ys.size < 2:
+        raise InputError("too few samples remain after the start-up to evaluate the model")
+    rng = float(np.ptp(ys))
+    if rng <= 0:
+        raise FitError("the measured output does not vary, so there is nothing to compare the model with")
+    err = ys - ps
+    line_err, _ = _line_fit(_delayed(u, delay)[first:], ys)
+    pct = 100.0 / rng
+    return FitMetrics(
+        rms_error_um=float(np.sqrt(np.mean(err ** 2))), max_error_um=float(np.max(np.abs(err))),
+        rms_error_pct=float(np.sqrt(np.mean(err ** 2)) * pct), max_error_pct=float(np.max(np.abs(err)) * pct),
+        line_rms_error_um=float(np.sqrt(np.mean(line_err ** 2))), line_max_error_um=float(np.max(np.abs(line_err))),
+        line_rms_error_pct=float(np.sqrt(np.mean(line_err ** 2)) * pct),
+        line_max_error_pct=float(np.max(np.abs(line_err)) * pct),
+        output_range_um=rng, n_samples=int(ys.size), first_sample=first, dynamics_accounted=bool(dynamics_accounted),
+    )
+
+
+def _check_data(u, y, sample_time_s):
+    u = np.asarray(u, dtype=np.float64).ravel()
+    y = np.asarray(y, dtype=np.float64).ravel()
+    if u.shape != y.shape:
+        raise InputError(f"the input has {u.size} samples but the output has {y.size}")
+    if u.size < 16:
+        raise InputError(f"the recording has only {u.size} samples; a hysteresis fit needs at least 16")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+        raise InputError("the input or the output contains NaN or infinite values")
+    if not (sample_time_s is not None and np.isfinite(sample_time_s) and sample_time_s > 0):
+        raise InputError(f"the sample time must be a positive number of seconds, not {sample_time_s!r}")
+    return u, y, float(sample_time_s)
+
+
+# --------------------------------------------------------------------------- the fitter
+
+class PIFit:
+    """Fit a Prandtl-Ishlinskii model (radii, weights, offset, initial state, delay) to a recording.
+
+    Parameters
+    ----------
+    n_operators : int or 'auto'
+        Number of play operators (the first is the linear term, ``r_1 = 0``).
+        ``'auto'`` chooses among :data:`AUTO_OPERATOR_CANDIDATES` by the error
+        on held-out parts of the recording (see :attr:`operator_table_`).
+    delay : 'auto' or int
+        Input-to-output delay in samples; ``'auto'`` scans ``0 .. max_delay_s``.
+    start_s : float, optional
+        Exclude the samples before this time (s from the first sample) from the
+        fit and its metrics; the operator states at the start are then not
+        estimated (the centred state ``z0_i = u_0`` is assumed).
+    monotone : bool
+        Also require ``w_i >= 0`` for ``i >= 2`` (loops with monotone branches).
+    invertible : bool
+        Require ``w_1 >= eps`` and every partial sum ``S_k >= eps`` (eq. 4-5 need
+        them). ``False`` for coupling paths, whose model is never inverted.
+    dynamics : Dynamics, optional
+        The axis dynamics D(s); when given, the play regressors pass through it.
+    voltage_limits_v : (float, float)
+        The stated input range, for the coverage warning.
+    max_delay_s : float
+        Longest delay tried by ``delay='auto'`` (at least 10 samples are tried).
+    min_slope_fraction : float
+        ``eps`` as a fraction of the slope of the best straight line.
+    search_rows, final_rows : int
+        Rows (subsampled evenly) used by the radii search and by the final
+        constrained solve; metrics always use every sample.
+    max_iterations : int
+        Evaluations of the radii search.
+    """
+
+    def __init__(self, n_operators: int | str = 15, delay: int | str = "auto", start_s: float | None = None,
+                 monotone: bool = False, invertible: bool = True, dynamics=None,
+                 voltage_limits_v: tuple[float, float] = (-10.0, 10.0), max_delay_s: float = 0.02,
+                 min_slope_fraction: float = 1e-3, search_rows: int = 5_000, final_rows: int = 200_000,
+                 max_iterations: int = 60):
+        self.n_operators = n_operators
+        self.delay = delay
+        self.start_s = start_s
+        self.monotone = monotone
+        self.invertible = invertible
+        self.dynamics = dynamics
+        self.voltage_limits_v = voltage_limits_v
+        self.max_delay_s = max_delay_s
+        self.min_slope_fraction = min_slope_fraction
+        self.search_rows = search_rows
+        self.final_rows = final_rows
+        self.max_iterations = max_iterations
+
+    # ----------------------------------------------------------------- public
+
+    def fit(self, u_v, y_um, sample_time_s: float) -> "PIFit":
+        """Identify the model from one recording.
+
+        Parameters
+        ----------
+        u_v : array_like, shape (N,)
+            Applied input voltage in V.
+        y_um : array_like, shape (N,)
+            Measured output in µm.
+        sample_time_s : float
+            Sample time in s.
+
+        Returns
+        -------
+        PIFit
+            ``self``, with ``model_``, ``metrics_``, ``result_``, ``delay_samples_``,
+            ``operator_table_`` set.
+
+        Raises
+        ------
+        InputError
+            Inconsistent arrays, or an input that is not persistently exciting.
+        FitError
+            The constrained least-squares problem could not be solved.
+
+        Warns
+        -----
+        PiezoIdentWarning
+            Input amplitude below half the stated range, less than one full
+            period, clipped output.
+
+        References
+        ----------
+        Paper eq. 2 (model), eq. 4-5 (the conditions that keep it invertible).
+        """
+        u, y, ts = _check_data(u_v, y_um, sample_time_s)
+        self._validate_settings()
+        first = self._first_sample(u.size, ts)
+        self._check_excitation(u[first:], y[first:])
+        filt = _sensor_filter(self.dynamics, ts)
+        max_delay = self._max_delay(u.size - first, ts)
+
+        table: list[dict] = []
+        if self.n_operators == "auto":
+            n, table = self._choose_n(u, y, first, filt, max_delay)
+        else:
+            n = int(self.n_operators)
+        radii, u_prev, delay = self._search(u, y, first, filt, n, max_delay)
+        model, solver = self._final_weights(u, y, first, filt, radii, u_prev, delay)
+        pred = model_output(model, u, ts, self.dynamics)
+        metrics = _metrics(u, y, pred, first, delay, self.dynamics is not None)
+        self.model_ = model
+        self.metrics_ = metrics
+        self.delay_samples_ = delay
+        self.operator_table_ = table
+        self.sample_time_s_ = ts
+        self.result_ = HysteresisFit(
+            model=model, metrics=metrics, sample_time_s=ts, dynamics_accounted=self.dynamics is not None,
+            initial_state_method="excluded" if self.start_s is not None else "estimated",
+            operator_table=table, settings=self.get_params(), solver=solver)
+        return self
+
+    def evaluate(self, u_v, y_um, sample_time_s: float | None = None, start_s: float | None = None) -> FitMetrics:
+        """Errors of the fitted model on another recording (held-out validation).
+
+        The operator states at the first sample of that recording are estimated
+        the same way as in :meth:`fit` (weights, radii and delay stay fixed),
+        unless ``start_s`` excludes its start-up.
+
+        Parameters
+        ----------
+        u_v, y_um : array_like, shape (N,)
+            Input in V and measured output in µm.
+        sample_time_s : float, optional
+            Its sample time (default: the fitted recording's); used by D(s).
+        start_s : float, optional
+            Exclude the samples before this time.
+
+        Returns
+        -------
+        FitMetrics
+        """
+        model = self._fitted()
+        ts = self.sample_time_s_ if sample_time_s is None else sample_time_s
+        u, y, ts = _check_data(u_v, y_um, ts)
+        first = 0 if start_s is None else min(int(round(start_s / ts)), u.size - 2)
+        filt = _sensor_filter(self.dynamics, ts)
+        if start_s is None:
+            u_prev = self._best_u_prev(u, y, first, filt, model)
+        else:
+            u_prev = float(u[0])
+        z0, _, _ = _initial_state(float(u[0]), model.radii, u_prev)
+        m = replace(model, initial_state=z0)
+        pred = model_output(m, u, ts, self.dynamics)
+        return _metrics(u, y, pred, first, m.delay_samples, self.dynamics is not None)
+
+    def score(self, u_v, y_um, sample_time_s: float | None = None) -> float:
+        """Coefficient of determination R² of the model on a recording (1 is perfect)."""
+        met = self.evaluate(u_v, y_um, sample_time_s)
+        y = np.asarray(y_um, dtype=float)[met.first_sample:]
+        return float(1.0 - met.rms_error_um ** 2 / np.var(y))
+
+    def get_params(self) -> dict:
+        """The settings, as plain JSON values."""
+        return {
+            "n_operators": self.n_operators, "delay": self.delay, "start_s": self.start_s,
+            "monotone": bool(self.monotone), "invertible": bool(self.invertible),
+            "dynamics": self.dynamics is not None,
+            "voltage_limits_v": [float(v) for v in self.voltage_limits_v],
+            "max_delay_s": float(self.max_delay_s), "min_slope_fraction": float(self.min_slope_fraction),
+        }
+
+    # ----------------------------------------------------------------- checks
+
+    def _fitted(self) -> PIModel:
+        if not hasattr(self, "model_"):
+            raise NotFittedError("this PIFit has not been fitted yet; call fit(u, y, sample_time_s) first")
+        return self.model_
+
+    def _validate_settings(self) -> None:
+        n = self.n_operators
+        if not (n == "auto" or (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and 1 <= n <= 100)):
+            raise InputError(f"the number of operators must be an integer from 1 to 100 or 'auto', not {n!r}")
+        d = self.delay
+        if not (d == "auto" or (isinstance(d, (int, np.integer)) and not isinstance(d, bool) and d >= 0)):
+            raise InputError(f"the delay must be 'auto' or a number of samples >= 0, not {d!r}")
+        if self.start_s is not None and not (np.isfinite(self.start_s) and self.start_s >= 0):
+            raise InputError(f"the start time must be >= 0 s, not {self.start_s!r}")
+        lo, hi = (float(v) for v in self.voltage_limits_v)
+        if not hi > lo:
+            raise InputError(f"the voltage limits must be (low, high) with low < high, not {self.voltage_limits_v!r}")
+
+    def _first_sample(self, n_samples: int, ts: float) -> int:
+        if self.start_s is None:
+            return 0
+        first = int(round(self.start_s / ts))
+        if first >= n_samples - 16:
+            raise InputError(f"--start {self.start_s:g} s leaves fewer than 16 samples of the "
+                             f"{n_samples * ts:g} s recording")
+        return first
+
+    def _max_delay(self, n_samples: int, ts: float) -> int:
+        if self.delay != "auto":
+            if int(self.delay) >= n_samples // 2:
+                raise InputError(f"a delay of {self.delay} samples is longer than half the recording")
+            return int(self.delay)
+        return int(min(max(10, round(self.max_delay_s / ts)), n_samples // 10))
+
+    def _check_excitation(self, u: np.ndarray, y: np.ndarray) -> None:
+        span = float(np.ptp(u))
+        scale = max(float(np.max(np.abs(u))), 1e-12)
+        if span <= 1e-9 * scale or span == 0.0:
+            raise InputError(f"the input stays at {u[0]:.6g} V, so it is not persistently exciting: "
+                             "record a periodic sweep (e.g. a 0.1 Hz sine) over the working range")
+        if np.ptp(y) == 0.0:
+            raise InputError("the measured output never changes, so there is no hysteresis to identify")
+        n_rev = _reversals(u, 0.05 * span)
+        if n_rev == 0:
+            raise InputError("the input never changes direction (by more than 5 % of its span), so it is not "
+                             "persistently exciting for a hysteresis model: record at least one full "
+                             "up-and-down sweep")
+        if n_rev < 2:
+            warnings.warn(f"the input changes direction only {n_rev} time(s): less than one full period, "
+                          "so part of the hysteresis loop is not seen", PiezoIdentWarning, stacklevel=3)
+        lo, hi = (float(v) for v in self.voltage_limits_v)
+        if span < 0.5 * (hi - lo):
+            warnings.warn(f"the input covers {span:.3g} V, less than half of the stated range "
+                          f"[{lo:g}, {hi:g}] V; the model is only valid inside [{u.min():.3g}, {u.max():.3g}] V",
+                          PiezoIdentWarning, stacklevel=3)
+        for name, ext in (("maximum", float(np.max(y))), ("minimum", float(np.min(y)))):
+            at = np.flatnonzero(y == ext)
+            if at.size >= 10 and np.ptp(u[at]) > 0.05 * span:
+                warnings.warn(f"the output sits at its {name} {ext:.6g} for {at.size} samples while the input "
+                              f"moves by {np.ptp(u[at]):.3g} V: it looks clipped (sensor or amplifier at its "
+                              "limit); those samples bias the fit", PiezoIdentWarning, stacklevel=3)
+
+    # ----------------------------------------------------------------- the numerical core
+
+    def _rows(self, n_samples: int, first: int, max_delay: int, max_rows: int,
+              mask: np.ndarray | None = None) -> np.ndarray:
+        rows = np.arange(first, n_samples - max_delay)
+        if mask is not None:
+            rows = rows[mask[rows]]
+        step = max(1, int(np.ceil(rows.size / max_rows)))
+        return np.ascontiguousarray(rows[::step], dtype=np.int64)
+
+    def _regressors(self, u, radii, u_prev, filt, rows):
+        z0, dr0, dq0 = _initial_state(float(u[0]), radii, u_prev)
+        n = radii.size
+        phi = np.empty((rows.size, n))
+        d_r = np.empty((rows.size, n))
+        d_q = np.empty((rows.size, n))
+        b, a, zi = filt
+        _fit_bank(u, radii, z0, dr0, dq0, b, a, zi, rows, phi, d_r, d_q)
+        return phi, d_r, d_q
+
+    def _initial_radii(self, u: np.ndarray, n: int) -> np.ndarray:
+        half_span = 0.5 * float(np.ptp(u))
+        return np.arange(n) * half_span / n
+
+    def _estimate_initial_state(self) -> bool:
+        return self.start_s is None
+
+    def _scan_delay(self, u, y, radii, u_prev, filt, rows, max_delay) -> int:
+        if self.delay != "auto":
+            return int(self.delay)
+        phi, _, _ = self._regressors(u, radii, u_prev, filt, rows)
+        a = np.column_stack([phi, np.ones(rows.size)])
+        q, _ = np.linalg.qr(a)
+        sse = []
+        for d in range(max_delay + 1):
+            t = y[rows + d]
+            sse.append(float(t @ t - np.sum((q.T @ t) ** 2)))
+        return int(np.argmin(sse))
+
+    def _search(self, u, y, first, filt, n, max_delay, mask=None):
+        """Variable projection over the radius gaps (and u_prev): returns radii, u_prev, delay."""
+        from scipy.linalg import cho_factor, cho_solve
+        from scipy.optimize import least_squares
+
+        rows = self._rows(u.size, first, max_delay, self.search_rows, mask)
+        radii = self._initial_radii(u, n)
+        u_prev = float(u[0])
+        estimate_state = self._estimate_initial_state()
+        delay = self._scan_delay(u, y, radii, u_prev, filt, rows, max_delay)
+        if n == 1:
+            return radii, u_prev, delay
+        # r_k = h (1 - exp(-s_k)), s_k = sum_{j<k} g_j, g_j >= g_min: ascending, r_1 = 0, all below h,
+        # with h half a grid step below half the input span, so that every operator moves by at least
+        # that much at the turning points (a radius closer to the half span leaves a weight the data
+        # hardly determine)
+        half_span = 0.5 * float(np.ptp(u)) * (1.0 - 0.5 / n)
+        g_min = 0.2 / n  # 20 % of the starting grid's step: no near-duplicate operators
+        for _ in range(2):
+            target = y[rows + delay]
+            s0 = -np.log1p(-np.minimum(radii[1:] / half_span, 1 - 1e-9))
+            x0 = np.diff(np.concatenate([[0.0], s0]))
+            lb = np.full(n - 1, g_min)
+            ub = np.full(n - 1, 20.0)
+            if estimate_state:
+                x0 = np.append(x0, u_prev)
+                lb = np.append(lb, u[0] - 2 * half_span)
+                ub = np.append(ub, u[0] + 2 * half_span)
+            x0 = np.clip(x0, lb, ub)
+            cache: dict = {}
+
+            def unpack(x):
+                r = np.concatenate([[0.0], half_span * -np.expm1(-np.cumsum(x[: n - 1]))])
+                return r, (float(x[n - 1]) if estimate_state else u_prev)
+
+            def evaluate(x):
+                key = x.tobytes()
+                if key not in cache:
+                    cache.clear()
+                    r, q0 = unpack(x)
+                    r = r.copy()
+                    phi, d_r, d_q = self._regressors(u, r, q0, filt, rows)
+                    a = np.column_stack([phi, np.ones(rows.size)])
+                    col = np.linalg.norm(a, axis=0)
+                    col[col == 0] = 1.0
+                    a_s = a / col
+                    gram = a_s.T @ a_s
+                    gram[np.diag_indices_from(gram)] += 1e-9 * np.trace(gram) / gram.shape[0]
+                    cho = cho_factor(gram)
+                    coef = cho_solve(cho, a_s.T @ target) / col
+                    res = a @ coef - target
+                    w = coef[:n]
+                    # d(A w)/d r_k = w_k d_r[:, k];  d r_k / d g_j = h exp(-s_k) for j < k
+                    dr_cols = d_r * (w * np.concatenate([[0.0], half_span - r[1:]]))
+                    g = np.cumsum(dr_cols[:, ::-1], axis=1)[:, ::-1][:, 1:]
+                    if estimate_state:
+                        g = np.column_stack([g, d_q @ w])
+                    # Kaufman's variable-projection Jacobian: (I - P_A) d(A w)/d theta
+                    jac = g - a_s @ cho_solve(cho, a_s.T @ g)
+                    cache[key] = (res, jac)
+                return cache[key]
+
+            sol = least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1], bounds=(lb, ub),
+                                method="trf", tr_solver="lsmr", x_scale="jac", max_nfev=self.max_iterations, ftol=1e-10,
+                                xtol=1e-10, gtol=1e-10)
+            radii, u_prev = unpack(sol.x)
+            new_delay = self._scan_delay(u, y, radii, u_prev, filt, rows, max_delay)
+            if new_delay == delay:
+                break
+            delay = new_delay
+        return radii, u_prev, delay
+
+    def _final_weights(self, u, y, first, filt, radii, u_prev, delay):
+        rows = self._rows(u.size, first, delay, self.final_rows)
+        phi, _, _ = self._regressors(u, radii, u_prev, filt, rows)
+        weights, offset, solver = constrained_weights(
+            phi, y[rows + delay], invertible=self.invertible, monotone=self.monotone,
+            min_slope_fraction=self.min_slope_fraction, input_span=float(np.ptp(u)))
+        z0, _, _ = _initial_state(float(u[0]), radii, u_prev)
+        model = PIModel(radii=radii, weights=weights, offset=offset, initial_state=z0, delay_samples=delay)
+        if self.invertible and not model.is_invertible():
+            raise FitError(f"the constrained fit returned a model that cannot be inverted "
+                           f"({model.invertibility_problem()})")
+        return model, solver
+
+    def _best_u_prev(self, u, y, first, filt, model: PIModel) -> float:
+        """1-D search of the initial-state parameter with everything else fixed (for held-out data)."""
+        from scipy.optimize import minimize_scalar
+
+        d = model.delay_samples
+        rows = self._rows(u.size, first, d, self.search_rows)
+        target = y[rows + d]
+
+        def sse(q0):
+            phi, _, _ = self._regressors(u, model.radii, q0, filt, rows)
+            res = phi @ model.weights + model.offset - target
+            return float(res @ res)
+
+        span = float(np.ptp(u))
+        r_max = float(model.radii.max())
+        lo, hi = u[0] - r_max - 1e-9 * span, u[0] + r_max + 1e-9 * span
+        grid = np.linspace(lo, hi, 21)
+        best = grid[int(np.argmin([sse(g) for g in grid]))]
+        step = (hi - lo) / 20
+        res = minimize_scalar(sse, bounds=(max(lo, best - step), min(hi, best + step)), method="bounded",
+                              options={"xatol": 1e-6 * max(span, 1e-12)})
+        return float(res.x) if res.fun <= sse(best) else float(best)
+
+    def _choose_n(self, u, y, first, filt, max_delay):
+        """Pick n by the error on held-out cycles (or interleaved blocks when there are too few cycles)."""
+        train = _holdout_mask(u, first)
+        val = ~train
+        val[:first] = False
+        table = []
+        for n in AUTO_OPERATOR_CANDIDATES:
+            radii, u_prev, delay = self._search(u, y, first, filt, n, max_delay, mask=train)
+            rows_t = self._rows(u.size, first, delay, self.final_rows, train)
+            phi, _, _ = self._regressors(u, radii, u_prev, filt, rows_t)
+            w, c, _ = constrained_weights(phi, y[rows_t + delay], invertible=self.invertible,
+                                          monotone=self.monotone, min_slope_fraction=self.min_slope_fraction,
+                                          input_span=float(np.ptp(u)))
+            rows_v = self._rows(u.size, first, delay, self.final_rows, val)
+            phi_v, _, _ = self._regressors(u, radii, u_prev, filt, rows_v)
+            err_v = y[rows_v + delay] - (phi_v @ w + c)
+            err_t = y[rows_t + delay] - (phi @ w + c)
+            rng = float(np.ptp(y[first:]))
+            table.append({"n_operators": n, "train_rms_pct": float(100 * np.sqrt(np.mean(err_t ** 2)) / rng),
+                          "heldout_rms_pct": float(100 * np.sqrt(np.mean(err_v ** 2)) / rng),
+                          "heldout_max_pct": float(100 * np.max(np.abs(err_v)) / rng)})
+        best = min(row["heldout_rms_pct"] for row in table)
+        # the smallest n within 2 % (relative) of the best held-out error: more operators buy nothing
+        chosen = next(row["n_operators"] for row in table if row["heldout_rms_pct"] <= 1.02 * best)
+        for row in table:
+            row["chosen"] = row["n_operators"] == chosen
+        return chosen, table
+
+
+def _holdout_mask(u: np.ndarray, first: int) -> np.ndarray:
+    """Training mask: alternate full input cycles when there are at least four, else alternate blocks.
+
+    A cycle runs from one turning point of the input to the next-but-one, so
+    every cycle holds a rising and a falling branch.
+    """
+    n = u.size
+    span = float(np.ptp(u[first:]))
+    turns = _turning_points(u, 0.05 * span)
+    turns = [t for t in turns if t > first]
+    edges = [first] + turns[1::2] + [n]
+    mask = np.zeros(n, dtype=bool)
+    if len(edges) - 1 >= 4:
+        for j in range(len(edges) - 1):
+            if j % 2 == 0:
+                mask[edges[j]:edges[j + 1]] = True
+    else:
+        block = max(1, (n - first) // 40)
+        idx = np.arange(n)
+        mask = ((idx - first) // block) % 2 == 0
+    return mask
+
+
+def _turning_points(u: np.ndarray, threshold: float) -> list[int]:
+    """Indices of the input's turning points (direction changes larger than ``threshold``)."""
+    points, direction = [], 0
+    i_hi = i_lo = 0
+    for k in range(u.size):
+        x = u[k]
+        if direction >= 0:
+            if x > u[i_hi]:
+                i_hi = k
+            if u[i_hi] - x > threshold:
+                if direction > 0:
+                    points.append(i_hi)
+                direction, i_lo = -1, k
+        if direction <= 0:
+            if x < u[i_lo]:
+                i_lo = k
+            if x - u[i_lo] > threshold:
+                if direction < 0:
+                    points.append(i_lo)
+                direction, i_hi = 1, k
+    return points
+
+
+def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool = True, monotone: bool = False,
+                        min_slope_fraction: float = 1e-3, input_span: float | None = None):
+    """Weights and offset by constrained least squares (cvxpy + OSQP).
+
+    Minimises ``||phi w + c - target||^2`` subject to ``w_1 >= eps`` and
+    ``sum_{j<=k} w_j >= eps`` for every k (``invertible``), and ``w_i >= 0``
+    for ``i >= 2`` (``monotone``), with ``eps = min_slope_fraction`` times the
+    slope of the best straight line through ``(phi[:, 0], target)``.
+
+    Parameters
+    ----------
+    phi : numpy.ndarray, shape (M, n)
+        Play-operator regressors (first column: the linear operator, r = 0).
+    target : numpy.ndarray, shape (M,)
+        Measured output, µm.
+    invertible, monotone : bool
+    min_slope_fraction : float
+    input_span : float, optional
+        Unused except for the record.
+
+    Returns
+    -------
+    weights : numpy.ndarray, shape (n,)
+    offset : float
+    solver : dict
+        ``status``, ``solver``, ``attempt`` and the objective, for the record.
+
+    Raises
+    ------
+    FitError
+        When OSQP fails twice (default then tighter settings), or the solution
+        violates the constraints.
+
+    References
+    ----------
+    Paper eq. 2 (linear in the weights) and eq. 5 (the partial sums must stay positive).
+    """
+    import cvxpy as cp
+
+    m, n = phi.shape
+    a = np.column_stack([phi, np.ones(m)])
+    scale = np.linalg.norm(a, axis=0) / np.sqrt(m)
+    scale[scale == 0] = 1.0
+    q, r = np.linalg.qr(a / scale)
+    rhs = q.T @ target
+    slope = abs(_line_fit(phi[:, 0], target)[1][0])
+    eps = float(min_slope_fraction * slope)
+    v = cp.Variable(n + 1)
+    w = cp.multiply(1.0 / scale[:n], v[:n])
+    cons = []
+    if invertible:
+        if eps <= 0:
+            raise FitError("the output does not follow the input (best straight line has zero slope), "
+                           "so no invertible model can be fitted")
+        cons.append(cp.cumsum(w) >= eps)
+    if monotone and n > 1:
+        cons.append(w[1:] >= 0)
+    # A relative ridge of 1e-8 (the scaled columns have squared norm m) fixes the weight of an operator
+    # the data never move (its column is constant) at 0 instead of an arbitrary value; it changes
+    # well-determined weights by about 1e-8 relative.
+    ridge = 1e-8 * m
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(r @ v - rhs) + ridge * cp.sum_squares(v[:n])), cons)
+    attempts = [dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200_000, polish=True),
+                dict(eps_abs=1e-11, eps_rel=1e-11, max_iter=2_000_000, polish=True, rho=1e-3,
+                     adaptive_rho=True, scaling=25)]
+    status, errors = None, []
+    for k, opts in enumerate(attempts, start=1):
+        try:
+            problem.solve(solver=cp.OSQP, warm_start=False, **opts)
+            status = problem.status
+        except cp.error.SolverError as exc:
+            status = f"solver error: {exc}"
+        if status == cp.OPTIMAL and v.value is not None:
+            break
+        errors.append(f"attempt {k}: {status}")
+    else:
+        raise FitError("the constrained least-squares problem for the PI weights was not solved by OSQP ("
+                       + "; ".join(errors) + ")")
+    x = np.asarray(v.value, dtype=float) / scale
+    weights, offset = x[:n], float(x[n])
+    if invertible:
+        sums = np.cumsum(weights)
+        if np.any(sums < eps * (1 - 1e-6)):
+            raise FitError(f"OSQP returned weights whose partial sums go below {eps:g} "
+                           f"(smallest {sums.min():g}); the fit is not usable")
+        weights = weights.copy()
+    res = a[:, :n] @ weights + offset - target
+    return weights, offset, {"solver": "OSQP", "status": str(status), "attempt": len(errors) + 1,
+                             "eps": eps, "rms_residual": float(np.sqrt(np.mean(res ** 2)))}
+
+
+# --------------------------------------------------------------------------- convenience
+
+def fit_hysteresis(u_v, y_um, sample_time_s: float, **settings) -> HysteresisFit:
+    """Fit a PI model; shorthand for ``PIFit(**settings).fit(u_v, y_um, sample_time_s).result_``."""
+    return PIFit(**settings).fit(u_v, y_um, sample_time_s).result_
+
+
+def load_hysteresis(model: dict, axis: str, coupling_from: str | None = None, source: str = "the model") -> PIModel:
+    """The hysteresis of ``axes.<axis>`` (or of its coupling path from ``coupling_from``) of a model document.
+
+    Raises
+    ------
+    ModelError
+        When the model holds no hysteresis there, or it is not valid.
+    """
+    ax = model.get("axes", {}).get(axis, {})
+    sec = ax.get("coupling", {}).get(coupling_from, {}) if coupling_from else ax
+    if not isinstance(sec.get("hysteresis"), dict):
+        where = f"the coupling path from {coupling_from} to {axis}" if coupling_from else f"axis {axis}"
+        raise ModelError(f"{source} has no hysteresis for {where}; run fit-hysteresis first")
+    return PIModel.from_dict(sec["hysteresis"])
