@@ -1,0 +1,181 @@
+"""Step-response metrics of a closed-loop run: settling, static error, overshoot, coupling.
+
+Every metric is computed on one *segment*: from the sample where a step is
+applied (to the reference or to the output disturbance of one axis) to the
+next change.  The signal is the true deflection
+(:attr:`piezo_ident.loop.ClosedLoopResult.y_true`, the plant output plus the
+disturbance, without the sensor noise that the controller nevertheless sees)
+unless ``signal='measured'`` asks for the sensor samples.
+
+Definitions (``s`` the step size, ``T`` the sample time, tail = the last
+``tail_fraction`` of the segment, at least one sample):
+
+- final value ``y_f`` = mean of the tail; static error = ``y_f - r_f``;
+- settling time = time from the step to the first sample after the last one
+  outside ``y_f ± band·|s|`` (0 when none is outside; ``inf`` when the
+  signal is still outside in the tail: it did not settle in the segment);
+- overshoot = largest excursion beyond ``y_f`` in the step's direction, in % of ``|s|``;
+  undershoot = largest excursion against the step's direction from the level
+  just before it (the all-pass factor of a non-minimum-phase plant makes one);
+- disturbance steps: the peak deviation ``max |y - r|`` instead of the overshoot;
+- coupling (reference steps, other axis with a constant reference): peak of
+  ``|y_other - r_other|`` in the segment and its tail mean, in µm and as a
+  ratio of ``|s|`` (paper section IV-D: at most 0.3/23 and about 0.5/11).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .errors import InputError
+
+AXES = ("y", "z")
+
+
+@dataclass(frozen=True)
+class StepEvent:
+    """One step applied in an experiment.
+
+    Attributes
+    ----------
+    axis : str
+        The axis whose reference (or output disturbance) steps.
+    kind : str
+        ``'reference'`` or ``'disturbance'``.
+    start, stop : int
+        Sample index of the step and the end of its segment (exclusive).
+    size_um : float
+        Step size in µm (signed).
+    """
+
+    axis: str
+    kind: str
+    start: int
+    stop: int
+    size_um: float
+
+
+@dataclass(frozen=True)
+class StepMetrics:
+    """The metrics of one step (see the module docstring for the definitions).
+
+    Times in s, levels in µm, ``overshoot_pct``/``undershoot_pct`` in % of the step
+    (reference steps only), ``peak_deviation_um`` the largest ``|y - r|`` after a
+    disturbance step (disturbances only), ratios as fractions of the step.
+    Coupling fields are ``nan`` when the other axis is not at a constant
+    reference during the segment, and for disturbances.
+    """
+
+    axis: str
+    kind: str
+    step_time_s: float
+    size_um: float
+    band: float
+    settling_time_s: float
+    static_error_um: float
+    overshoot_pct: float
+    undershoot_pct: float
+    peak_deviation_um: float
+    coupling_peak_um: float
+    coupling_peak_ratio: float
+    static_coupling_um: float
+    static_coupling_ratio: float
+
+    @property
+    def settled(self) -> bool:
+        return math.isfinite(self.settling_time_s)
+
+    def to_dict(self) -> dict:
+        """As plain JSON values (``inf``/``nan`` become ``None``)."""
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
+
+
+def settling_time(y: np.ndarray, step_size: float, band: float, sample_time_s: float,
+                  tail_fraction: float = 0.1) -> tuple[float, float]:
+    """Settling time of a step response and its final value.
+
+    Parameters
+    ----------
+    y : numpy.ndarray, shape (n,)
+        The response from the step sample on (``y[0]`` is read at the step).
+    step_size : float
+        Size of the step (its magnitude sets the band).
+    band : float
+        Relative half-width of the band (0.05 for the 5 % band).
+    sample_time_s : float
+    tail_fraction : float
+        Part of the segment averaged for the final value.
+
+    Returns
+    -------
+    settling_time_s : float
+        ``inf`` when ``y`` is outside the band in the tail.
+    final_um : float
+    """
+    y = np.asarray(y, dtype=float)
+    if y.size < 2:
+        raise InputError("a step segment needs at least two samples")
+    n_tail = max(1, int(round(tail_fraction * y.size)))
+    final = float(np.mean(y[-n_tail:]))
+    outside = np.flatnonzero(np.abs(y - final) > band * abs(step_size))
+    if outside.size == 0:
+        return 0.0, final
+    last = int(outside[-1])
+    if last >= y.size - n_tail:
+        return math.inf, final
+    return (last + 1) * sample_time_s, final
+
+
+def step_metrics(result, event: StepEvent, *, band: float = 0.05, signal: str = "true",
+                 tail_fraction: float = 0.1) -> StepMetrics:
+    """Metrics of one step of a closed-loop run.
+
+    Parameters
+    ----------
+    result : ClosedLoopResult
+    event : StepEvent
+    band : float
+        Relative settling band (0.05 = 5 %).
+    signal : {'true', 'measured'}
+        The true deflection (default) or the sensor samples.
+    tail_fraction : float
+
+    Returns
+    -------
+    StepMetrics
+    """
+    if signal not in ("true", "measured"):
+        raise InputError(f"signal must be 'true' or 'measured', not {signal!r}")
+    ys = result.y_true if signal == "true" else result.m
+    ts = result.sample_time_s
+    seg = slice(event.start, event.stop)
+    y = ys[event.axis][seg]
+    size = float(event.size_um)
+    if size == 0.0:
+        raise InputError("a step of size 0 has no metrics")
+    t_s, final = settling_time(y, size, band, ts, tail_fraction)
+    r_final = float(result.r[event.axis][event.stop - 1])
+    sign = math.copysign(1.0, size)
+    over = under = peak_dev = math.nan
+    if event.kind == "reference":
+        over = max(0.0, float(np.max(sign * (y - final)))) / abs(size) * 100.0
+        under = max(0.0, float(np.max(-sign * (y - y[0])))) / abs(size) * 100.0
+    else:
+        peak_dev = float(np.max(np.abs(y - result.r[event.axis][seg])))
+    c_peak = c_static = math.nan
+    other = AXES[1 - AXES.index(event.axis)]
+    # the other axis must hold one reference from the sample before the step to the end of the segment
+    around = slice(max(event.start - 1, 0), event.stop)
+    r_other = result.r[other][around]
+    if event.kind == "reference" and np.all(r_other == r_other[0]) and np.all(result.d[other][around] == 0.0):
+        dev = ys[other][seg] - result.r[other][seg]
+        n_tail = max(1, int(round(tail_fraction * dev.size)))
+        c_peak = float(np.max(np.abs(dev)))
+        c_static = float(np.mean(dev[-n_tail:]))
+    return StepMetrics(axis=event.axis, kind=event.kind, step_time_s=event.start * ts, size_um=size, band=band,
+                       settling_time_s=t_s, static_error_um=final - r_final, overshoot_pct=over,
+                       undershoot_pct=under, peak_deviation_um=peak_dev, coupling_peak_um=c_peak, coupling_peak_ratio=c_peak / abs(size),
+                       static_coupling_um=c_static, static_coupling_ratio=c_static / abs(size))

@@ -1,0 +1,220 @@
+"""The paper's closed-loop experiments (section IV-D, fig. 9 and 10) on a simulated plant.
+
+- ``step_y``: a step ``y_r = 23 µm`` with ``z_r = 0`` (fig. 9-a, 9-c: direct and coupled axis);
+- ``step_z``: a step ``z_r = 11 µm`` with ``y_r = 0`` (fig. 9-d, 9-b);
+- ``series``: a series of simultaneous steps on both axes (fig. 10);
+- ``disturbance``: both axes held at a reference, then a step output
+  disturbance on y and later one on z (the rejection the IMC structure promises, eq. 9).
+
+Each experiment is one call of the compiled loop (:func:`piezo_ident.loop.simulate_closed_loop`)
+and lists the steps it applied, so that :mod:`piezo_ident.metrics` can measure them.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError, PiezoIdentWarning
+from .loop import ClosedLoopResult, simulate_closed_loop
+from .metrics import StepEvent
+
+AXES = ("y", "z")
+
+#: paper section IV-D
+PAPER_STEP_UM = {"y": 23.0, "z": 11.0}
+#: levels of the series, as fractions of each axis's step amplitude (steps of 25 to 100 %)
+SERIES_LEVELS = {"y": (0.5, 1.0, 0.25, 0.75, 0.0), "z": (1.0, 0.5, 0.0, 0.75, 0.25)}
+#: disturbance experiment: hold level and disturbance size, as fractions of the step amplitude
+DISTURBANCE_HOLD = 0.5
+DISTURBANCE_SIZE = 0.1
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One simulated experiment: the closed-loop run and the steps applied in it."""
+
+    name: str
+    title: str
+    result: ClosedLoopResult
+    events: tuple[StepEvent, ...]
+
+
+def _n(duration_s: float, ts: float) -> int:
+    return int(round(duration_s / ts))
+
+
+def _check_duration(duration_s: float, ts: float, what: str) -> int:
+    n = _n(duration_s, ts)
+    if not (np.isfinite(duration_s) and n >= 20):
+        raise InputError(f"the {what} must last at least 20 samples ({20 * ts:g} s), not {duration_s!r} s")
+    return n
+
+
+def reachable_um(plant, axis: str) -> float:
+    """The static deflection of an axis's direct path at the plant's upper voltage limit (initial loading curve), µm."""
+    path = plant.direct(axis)
+    u = np.linspace(0.0, float(plant.voltage_limits_v[1]), 401)
+    return float(path.hysteresis.output(u)[-1])
+
+
+def step_amplitudes(plant, step_um: dict | None = None, *, max_fraction: float = 0.8) -> dict:
+    """The paper's step sizes (23 µm on y, 11 µm on z), capped at ``max_fraction`` of what each axis reaches.
+
+    A plant smaller than the paper's device cannot follow a 23 µm step; the
+    step is then reduced (with a :class:`PiezoIdentWarning`) instead of
+    measuring the voltage limit.
+    """
+    step_um = dict(PAPER_STEP_UM if step_um is None else step_um)
+    out = {}
+    for ax in AXES:
+        amp = float(step_um[ax])
+        cap = max_fraction * reachable_um(plant, ax)
+        if not cap > 0:
+            raise InputError(f"axis {ax} of the plant does not move at its upper voltage limit")
+        if amp > cap:
+            warnings.warn(f"a {amp:g} µm step on {ax} is beyond {max_fraction:.0%} of the {cap / max_fraction:.3g} µm "
+                          f"the plant reaches at {plant.voltage_limits_v[1]:g} V; using {cap:.3g} µm", PiezoIdentWarning,
+                          stacklevel=2)
+            amp = cap
+        out[ax] = amp
+    return out
+
+
+def step_experiment(controller, plant, axis: str, step_um: float, *, duration_s: float, step_time_s: float,
+                    rng: np.random.Generator | None = None) -> Experiment:
+    """A reference step on one axis, the other held at 0 (paper fig. 9).
+
+    Parameters
+    ----------
+    controller : Controller
+    plant : Cantilever
+    axis : {'y', 'z'}
+    step_um : float
+        Step size in µm.
+    duration_s, step_time_s : float
+        Length of the run and time of the step, in s.
+    rng : numpy.random.Generator, optional
+        Sensor noise (ideal sensor when omitted).
+
+    Returns
+    -------
+    Experiment
+    """
+    ts = float(plant.sample_time_s)
+    n = _check_duration(duration_s, ts, "step experiment")
+    k0 = _n(step_time_s, ts)
+    if not 0 < k0 < n - 20:
+        raise InputError(f"the step time {step_time_s:g} s must leave samples before and at least 20 after it")
+    r = {ax: np.zeros(n) for ax in AXES}
+    r[axis][k0:] = step_um
+    res = simulate_closed_loop(controller, plant, r, rng=rng)
+    other = AXES[1 - AXES.index(axis)]
+    return Experiment(name=f"step_{axis}", title=f"{axis}_r = {step_um:.3g} µm step, {other}_r = 0",
+                      result=res, events=(StepEvent(axis, "reference", k0, n, float(step_um)),))
+
+
+def series_experiment(controller, plant, levels_um: dict, *, segment_s: float, start_s: float,
+                      rng: np.random.Generator | None = None) -> Experiment:
+    """A series of steps on both axes at the same instants (paper fig. 10).
+
+    Parameters
+    ----------
+    levels_um : dict
+        ``{'y': [...], 'z': [...]}`` reference levels in µm, one per segment, same count per axis;
+        the run starts at 0 and the first level is applied at ``start_s``.
+    segment_s : float
+        Duration of each level in s.
+    """
+    ts = float(plant.sample_time_s)
+    counts = {len(levels_um[ax]) for ax in AXES}
+    if len(counts) != 1 or 0 in counts:
+        raise InputError("the series needs the same, non-zero number of levels on both axes")
+    n_seg = _check_duration(segment_s, ts, "series segment")
+    k0 = max(1, _n(start_s, ts))
+    n_levels = counts.pop()
+    n = k0 + n_levels * n_seg
+    r = {ax: np.zeros(n) for ax in AXES}
+    events = []
+    for ax in AXES:
+        prev = 0.0
+        for i, level in enumerate(levels_um[ax]):
+            a, b = k0 + i * n_seg, k0 + (i + 1) * n_seg
+            r[ax][a:b] = level
+            if level != prev:
+                events.append(StepEvent(ax, "reference", a, b, float(level - prev)))
+            prev = level
+    res = simulate_closed_loop(controller, plant, r, rng=rng)
+    events.sort(key=lambda e: (e.start, e.axis))
+    return Experiment(name="series", title="series of steps on both axes", result=res, events=tuple(events))
+
+
+def disturbance_experiment(controller, plant, hold_um: dict, disturbance_um: dict, *, segment_s: float,
+                           start_s: float, rng: np.random.Generator | None = None) -> Experiment:
+    """Both axes held at ``hold_um``; a step output disturbance on y, then one on z.
+
+    Layout: rest until ``start_s``, the references step to ``hold_um`` and settle for
+    ``segment_s``; then ``disturbance_um['y']`` is added to the y output for the
+    rest of the run, and ``segment_s`` later ``disturbance_um['z']`` to z.
+    """
+    ts = float(plant.sample_time_s)
+    n_seg = _check_duration(segment_s, ts, "disturbance segment")
+    k0 = max(1, _n(start_s, ts))
+    k1, k2 = k0 + n_seg, k0 + 2 * n_seg
+    n = k0 + 3 * n_seg
+    r = {ax: np.zeros(n) for ax in AXES}
+    d = {ax: np.zeros(n) for ax in AXES}
+    for ax in AXES:
+        r[ax][k0:] = hold_um[ax]
+    d["y"][k1:] = disturbance_um["y"]
+    d["z"][k2:] = disturbance_um["z"]
+    res = simulate_closed_loop(controller, plant, r, disturbance=d, rng=rng)
+    events = (StepEvent("y", "disturbance", k1, n, float(disturbance_um["y"])),
+              StepEvent("z", "disturbance", k2, n, float(disturbance_um["z"])))
+    return Experiment(name="disturbance", title="step output disturbance on y, then on z", result=res,
+                      events=events)
+
+
+def paper_experiments(controller, plant, *, settling_time_s: float, rng: np.random.Generator | None = None,
+                      step_um: dict | None = None, segment_s: float | None = None) -> dict[str, Experiment]:
+    """The four experiments of paper section IV-D, sized for a settling-time spec.
+
+    Parameters
+    ----------
+    controller : Controller
+    plant : Cantilever
+        Its sample time must equal the controller's.
+    settling_time_s : float
+        The spec; each step is followed for ``segment_s`` (default ``max(5 spec, 0.1 s)``).
+    rng : numpy.random.Generator, optional
+        Sensor noise for every run (ideal sensor when omitted).
+    step_um : dict, optional
+        Step sizes per axis (default the paper's 23 and 11 µm), capped by :func:`step_amplitudes`.
+    segment_s : float, optional
+
+    Returns
+    -------
+    dict
+        ``{'step_y', 'step_z', 'series', 'disturbance'}`` -> :class:`Experiment`.
+
+    References
+    ----------
+    Paper section IV-D, fig. 9 and 10.
+    """
+    if not (np.isfinite(settling_time_s) and settling_time_s > 0):
+        raise InputError(f"the settling time must be positive, not {settling_time_s!r}")
+    seg = max(5.0 * settling_time_s, 0.1) if segment_s is None else float(segment_s)
+    pre = 0.1 * seg
+    amp = step_amplitudes(plant, step_um)
+    exps = {}
+    for ax in AXES:
+        exps[f"step_{ax}"] = step_experiment(controller, plant, ax, amp[ax], duration_s=pre + seg,
+                                             step_time_s=pre, rng=rng)
+    levels = {ax: [f * amp[ax] for f in SERIES_LEVELS[ax]] for ax in AXES}
+    exps["series"] = series_experiment(controller, plant, levels, segment_s=seg, start_s=pre, rng=rng)
+    exps["disturbance"] = disturbance_experiment(
+        controller, plant, {ax: DISTURBANCE_HOLD * amp[ax] for ax in AXES},
+        {ax: DISTURBANCE_SIZE * amp[ax] for ax in AXES}, segment_s=seg, start_s=pre, rng=rng)
+    return exps

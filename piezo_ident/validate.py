@@ -1,0 +1,373 @@
+"""Closed-loop validation of a controller on the coupled nonlinear plant of a model file.
+
+:func:`validate_controller` builds the 2-DOF plant of MODEL.json (direct
+hysteresis and dynamics of each axis, the coupling paths where the model has
+them, the sensor noise and quantisation, the voltage limits), runs the paper's
+experiments (:mod:`piezo_ident.simulate`) through the compiled loop
+(:mod:`piezo_ident.loop`), measures them (:mod:`piezo_ident.metrics`) and
+checks them against the settling-time spec.
+
+Pass criteria, for a spec ``T_s`` in a band ``b`` and a tolerance ``tol``:
+
+- every reference step (the two single-axis steps and every step of the
+  series) settles within ``(1 + tol) T_s`` in the ``±b`` band;
+- every output disturbance step is rejected within ``(1 + tol) T_s``
+  (IMC: the disturbance response is ``1 - T``, the same dynamics as the tracking);
+- the static error of every step is within ``tol · b · |step|`` (a tenth of the
+  settling band: the loop has integral action, so a larger residual means a
+  saturated or mis-matched loop).
+
+Coupling is reported, not judged: the paper treats it as a disturbance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError, ModelError
+from .metrics import StepMetrics, step_metrics
+from .simulate import Experiment, paper_experiments
+
+AXES = ("y", "z")
+DEFAULT_BAND = 0.05
+
+
+@dataclass(frozen=True)
+class AxisSummary:
+    """The headline numbers of one axis (the table of the CLI).
+
+    ``settling_time_s`` is the axis's single step (paper fig. 9); ``worst_settling_time_s`` the
+    slowest of all its reference steps and disturbance rejections; coupling from the single step
+    of the *other* axis onto this one, as the paper reports it (fig. 9-b, 9-c).
+    """
+
+    axis: str
+    step_um: float
+    settling_time_s: float
+    worst_settling_time_s: float
+    static_error_um: float
+    worst_static_error_um: float
+    overshoot_pct: float
+    undershoot_pct: float
+    coupling_peak_um: float
+    coupling_peak_ratio: float
+    static_coupling_um: float
+    disturbance_settling_time_s: float
+
+    def to_dict(self) -> dict:
+        from dataclasses import asdict
+
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class ValidationResult:
+    """The outcome of :func:`validate_controller`.
+
+    Attributes
+    ----------
+    passed : bool
+        True when every criterion holds (see the module docstring).
+    reasons : tuple of str
+        One sentence per missed criterion (empty when passed).
+    settling_time_s, settling_band, tolerance : float
+        The spec it was judged against.
+    axes : dict
+        ``{'y': AxisSummary, 'z': AxisSummary}``.
+    metrics : dict
+        ``{experiment name: [StepMetrics, ...]}``, one per step applied.
+    experiments : dict
+        ``{experiment name: Experiment}`` (the closed-loop runs, for the figures).
+    plant : Cantilever
+        The plant simulated.
+    seed : int or None
+    """
+
+    passed: bool
+    reasons: tuple
+    settling_time_s: float
+    settling_band: float
+    tolerance: float
+    axes: dict
+    metrics: dict
+    experiments: dict = field(repr=False)
+    plant: object = field(repr=False)
+    design: str | None = None
+
+    def to_dict(self) -> dict:
+        """A JSON-ready summary (no time series)."""
+        return {
+            "passed": self.passed,
+            "reasons": list(self.reasons),
+            "settling_time_s": self.settling_time_s,
+            "settling_band": self.settling_band,
+            "tolerance": self.tolerance,
+            "design": self.design,
+            "sample_time_s": float(self.plant.sample_time_s),
+            "coupling_paths": sorted(f"{i}->{o}" for (i, o) in self.plant.paths if i != o),
+            "noise_std_um": {ax: float(self.plant.noise_std_um.get(ax, 0.0)) for ax in AXES},
+            "quantum_um": float(self.plant.quantum_um),
+            "axes": {ax: s.to_dict() for ax, s in self.axes.items()},
+            "experiments": {name: [m.to_dict() for m in ms] for name, ms in self.metrics.items()},
+        }
+
+
+def _find(d: dict, keys: tuple[str, ...]):
+    """First of ``keys`` in ``d`` or in its ``design`` / ``spec`` sub-objects."""
+    for where in (d, d.get("design") if isinstance(d.get("design"), dict) else {},
+                  d.get("spec") if isinstance(d.get("spec"), dict) else {}):
+        for k in keys:
+            if k in where and isinstance(where[k], (int, float)) and not isinstance(where[k], bool):
+                return float(where[k])
+    return None
+
+
+def controller_spec(controller) -> tuple[float | None, float | None, str | None]:
+    """The settling-time spec, its band and the design choice written in a controller's extra keys.
+
+    Looks at the top-level extra keys, then at those of each axis, in the
+    object itself and in a ``design`` or ``spec`` sub-object.
+
+    Returns
+    -------
+    settling_time_s, settling_band, design : float or None, float or None, str or None
+    """
+    places = [controller.extra] + [controller.axes[ax].extra for ax in controller.axes]
+    ts = band = None
+    design = None
+    for p in places:
+        if ts is None:
+            ts = _find(p, ("settling_time_s", "settling_time"))
+        if band is None:
+            band = _find(p, ("settling_band",))
+        if design is None:
+            for where in (p, p.get("design") if isinstance(p.get("design"), dict) else {}):
+                val = where.get("design") if isinstance(where.get("design"), str) else where.get("kind")
+                if isinstance(val, str):
+                    design = val
+                    break
+    return ts, band, design
+
+
+def model_sample_time(model: dict) -> float | None:
+    """The sample time a model file states (sensor section, else dynamics section), or None."""
+    for ax in AXES:
+        sec = model.get("axes", {}).get(ax, {})
+        for part in ("sensor", "dynamics"):
+            val = sec.get(part, {}).get("sample_time") if isinstance(sec.get(part), dict) else None
+            if isinstance(val, (int, float)) and not isinstance(val, bool) and val > 0:
+                return float(val)
+    return None
+
+
+def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
+    """The coupled plant of a model file at the controller's sample time.
+
+    Parameters
+    ----------
+    model : dict
+        A MODEL.json document (both axes with hysteresis and dynamics; coupling paths where present).
+    sample_time_s : float
+        The controller's sample time.
+    resample : bool
+        Allow a model fitted at another sample time: D(s) is continuous, so it is
+        re-sampled by ZOH; the hysteresis delays are converted to the new period.
+
+    Raises
+    ------
+    ModelError
+        When the model lacks an axis, or states another sample time and ``resample`` is false.
+    """
+    from .hysteresis import PIModel
+    from .plant import Cantilever, PlantPath
+
+    if not isinstance(model, dict) or not isinstance(model.get("axes"), dict):
+        raise ModelError("the model has no 'axes' object")
+    for ax in AXES:
+        sec = model["axes"].get(ax)
+        if not isinstance(sec, dict) or "hysteresis" not in sec or "dynamics" not in sec:
+            raise ModelError(f"the model has no complete hysteresis and dynamics for axis {ax}; "
+                             f"fit both before validating")
+    ts_model = model_sample_time(model)
+    if ts_model is not None and not math.isclose(ts_model, sample_time_s, rel_tol=1e-9):
+        if not resample:
+            raise ModelError(f"the controller runs at a sample time of {sample_time_s:g} s but the model was "
+                             f"fitted at {ts_model:g} s; synthesise the controller at the model's sample time "
+                             f"or ask for resampling")
+    plant = Cantilever.from_model(model, sample_time_s=sample_time_s)
+    if ts_model is not None and resample and not math.isclose(ts_model, sample_time_s, rel_tol=1e-9):
+        paths = {}
+        for key, path in plant.paths.items():
+            h = path.hysteresis
+            delay = int(round(h.delay_samples * ts_model / sample_time_s))
+            h2 = PIModel(h.radii, h.weights, h.offset, h.initial_state, delay, h.input_unit, h.output_unit, h.extra)
+            paths[key] = PlantPath(h2, path.dynamics)
+        plant = Cantilever(paths=paths, sample_time_s=sample_time_s, noise_std_um=plant.noise_std_um,
+                           quantum_um=plant.quantum_um, voltage_limits_v=plant.voltage_limits_v)
+    return plant
+
+
+def _warn_saturation(controller, exps: dict) -> None:
+    """Warn when the controller's voltage reaches its limits: the linear IMC analysis does not hold there."""
+    import warnings
+
+    from .errors import PiezoIdentWarning
+
+    for name, e in exps.items():
+        for ax in AXES:
+            lo, hi = controller.axes[ax].voltage_limits_v
+            u = e.result.u[ax]
+            hit = np.flatnonzero((u <= lo) | (u >= hi))
+            if hit.size:
+                warnings.warn(f"the {ax} voltage reaches its limit [{lo:g}, {hi:g}] V in the {name} experiment "
+                              f"(first at t = {e.result.t[hit[0]] * 1e3:.1f} ms, {hit.size} samples): the loop "
+                              f"saturates there", PiezoIdentWarning, stacklevel=3)
+
+
+def _criteria(metrics: dict, spec_s: float, tol: float, design: str | None = None) -> list[str]:
+    """One sentence per (experiment, axis, criterion) missed: the worst step, and how many more."""
+    limit = (1.0 + tol) * spec_s
+    groups: dict[tuple, list] = {}
+    for name, ms in metrics.items():
+        for m in ms:
+            if not m.settled or m.settling_time_s > limit:
+                groups.setdefault((name, m.axis, m.kind, "settling"), []).append(m)
+            if abs(m.static_error_um) > tol * m.band * abs(m.size_um):
+                groups.setdefault((name, m.axis, m.kind, "static"), []).append(m)
+    reasons = []
+    for (name, ax, kind, crit), ms in groups.items():
+        if crit == "settling":
+            m = max(ms, key=lambda x: x.settling_time_s)
+        else:
+            m = max(ms, key=lambda x: abs(x.static_error_um) / abs(x.size_um))
+        what = (f"the {m.size_um:.3g} µm {ax} step" if kind == "reference"
+                else f"the {m.size_um:.3g} µm output disturbance on {ax}")
+        where = "" if name.startswith("step_") else f" of the {name} experiment (t = {m.step_time_s * 1e3:.1f} ms)"
+        more = f" (and {len(ms) - 1} more of its {ax} steps)" if len(ms) > 1 else ""
+        band = f"{m.band:.0%} band"
+        if crit == "settling" and not m.settled:
+            reasons.append(f"{what}{where} does not settle in the {band} within the run{more}")
+        elif crit == "settling":
+            verb = "settles" if kind == "reference" else "is rejected"
+            reasons.append(f"{what}{where} {verb} in {m.settling_time_s * 1e3:.1f} ms ({band}), more than "
+                           f"{tol:.0%} over the {spec_s * 1e3:.3g} ms spec{more}")
+        else:
+            reasons.append(f"{what}{where} leaves a static error of {m.static_error_um:.3g} µm, more than "
+                           f"{tol:.0%} of the settling band ({tol * m.band * abs(m.size_um):.3g} µm){more}")
+    if design == "static" and any(k[3] == "settling" for k in groups):
+        reasons.append("the static design (Q = F/K, paper eq. 10) leaves the plant's own dynamics in the loop "
+                       "(T = F·D), so the loop is slower than the filter F; the full design inverts D's "
+                       "minimum-phase part")
+    return reasons
+
+
+def _summaries(metrics: dict) -> dict:
+    out = {}
+    for ax in AXES:
+        other = AXES[1 - AXES.index(ax)]
+        own = metrics[f"step_{ax}"][0]
+        cross = metrics[f"step_{other}"][0]
+        mine = [m for ms in metrics.values() for m in ms if m.axis == ax]
+        refs = [m for m in mine if m.kind == "reference"]
+        dist = [m for m in mine if m.kind == "disturbance"]
+        out[ax] = AxisSummary(
+            axis=ax, step_um=own.size_um, settling_time_s=own.settling_time_s,
+            worst_settling_time_s=max(m.settling_time_s for m in mine),
+            static_error_um=own.static_error_um,
+            worst_static_error_um=max((m.static_error_um for m in refs), key=abs),
+            overshoot_pct=own.overshoot_pct, undershoot_pct=own.undershoot_pct,
+            coupling_peak_um=cross.coupling_peak_um, coupling_peak_ratio=cross.coupling_peak_ratio,
+            static_coupling_um=cross.static_coupling_um,
+            disturbance_settling_time_s=max(m.settling_time_s for m in dist) if dist else math.nan)
+    return out
+
+
+def validate_controller(controller, model: dict, *, rng: np.random.Generator | None = None,
+                        settling_time_s: float | None = None, settling_band: float | None = None,
+                        tolerance: float = 0.10, resample: bool = False, step_um: dict | None = None,
+                        segment_s: float | None = None) -> ValidationResult:
+    """Validate a controller on the coupled nonlinear 2-DOF plant of a model file.
+
+    Parameters
+    ----------
+    controller : Controller
+        The controller (contract section 3), axes y and z.
+    model : dict
+        The MODEL.json document; its coupling paths, sensor noise and quantisation
+        and voltage limits are part of the simulated plant.
+    rng : numpy.random.Generator, optional
+        Sensor noise; ``numpy.random.default_rng(0)`` when omitted.
+    settling_time_s : float, optional
+        The spec; by default the one written in the controller (its design keys).
+    settling_band : float, optional
+        Relative band of the spec; by default the controller's, else 0.05 (5 %).
+    tolerance : float
+        Relative margin on the spec before the validation fails (0.10 = 10 %).
+    resample : bool
+        Accept a model stated at another sample time (see :func:`build_plant`).
+    step_um : dict, optional
+        Step sizes per axis; the paper's 23 and 11 µm by default.
+    segment_s : float, optional
+        Length of each step segment; ``max(5 spec, 0.1 s)`` by default.
+
+    Returns
+    -------
+    ValidationResult
+
+    Raises
+    ------
+    ModelError
+        When the model lacks an axis, the sample times differ, or the controller lacks an axis.
+    InputError
+        When no settling-time spec is known or the spec, band or tolerance is not usable.
+
+    References
+    ----------
+    Paper section IV-D (fig. 9 and 10), eq. 9.
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    for ax in AXES:
+        if ax not in controller.axes:
+            raise ModelError(f"the controller has no axis {ax}; the 2-DOF validation needs both y and z")
+    spec_c, band_c, design = controller_spec(controller)
+    spec = settling_time_s if settling_time_s is not None else spec_c
+    if spec is None:
+        raise InputError("the controller does not state its settling-time spec; give one")
+    band = settling_band if settling_band is not None else (band_c if band_c is not None else DEFAULT_BAND)
+    ts = float(controller.sample_time_s)
+    if not (math.isfinite(spec) and spec >= 3 * ts):
+        raise InputError(f"the settling time {spec:g} s is shorter than three samples of {ts:g} s")
+    if not (0.0 < band < 1.0):
+        raise InputError(f"the settling band must be between 0 and 1, not {band:g}")
+    if not (math.isfinite(tolerance) and tolerance >= 0):
+        raise InputError(f"the tolerance must be a non-negative number, not {tolerance:g}")
+    plant = build_plant(model, ts, resample=resample)
+    exps: dict[str, Experiment] = paper_experiments(controller, plant, settling_time_s=spec, rng=rng,
+                                                    step_um=step_um, segment_s=segment_s)
+    _warn_saturation(controller, exps)
+    metrics: dict[str, list[StepMetrics]] = {
+        name: [step_metrics(e.result, ev, band=band) for ev in e.events] for name, e in exps.items()}
+    reasons = _criteria(metrics, spec, tolerance, design)
+    return ValidationResult(passed=not reasons, reasons=tuple(reasons), settling_time_s=float(spec),
+                            settling_band=float(band), tolerance=float(tolerance), axes=_summaries(metrics),
+                            metrics=metrics, experiments=exps, plant=plant, design=design)
+
+
+def format_table(result: ValidationResult) -> str:
+    """The per-axis table printed by ``piezo-ident validate``."""
+    spec_ms = result.settling_time_s * 1e3
+
+    def ms(x: float) -> str:
+        return "never" if not math.isfinite(x) else f"{x * 1e3:.1f}"
+
+    head = (f"{'axis':<4} {'step µm':>7} {'settle ms':>9} {'spec ms':>7} {'worst ms':>8} {'static µm':>9} "
+            f"{'over %':>6} {'under %':>7} {'coupl. peak':>11} {'static coupl. µm':>16}")
+    lines = [head]
+    for ax, s in result.axes.items():
+        lines.append(f"{ax:<4} {s.step_um:>7.3g} {ms(s.settling_time_s):>9} {spec_ms:>7.3g} "
+                     f"{ms(s.worst_settling_time_s):>8} {s.static_error_um:>9.3f} {s.overshoot_pct:>6.2f} "
+                     f"{s.undershoot_pct:>7.2f} {s.coupling_peak_ratio:>10.2%} {s.static_coupling_um:>16.3f}")
+    return "\n".join(lines)
