@@ -30,13 +30,14 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Mapping
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, PiezoIdentWarning
 
 __all__ = [
     "Recording",
@@ -63,7 +64,7 @@ _TEXT_EXTS = (".dat", ".txt", ".tsv", ".asc", ".prn")
 _REFUSED_TEXT_EXTS = (".json", ".xml", ".html", ".htm", ".yaml", ".yml", ".toml", ".md")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Recording:
     """A uniformly sampled recording read from one file.
 
@@ -117,7 +118,7 @@ class Recording:
         return str(name) in self.signals
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class AxisData:
     """Input voltage and measured deflection of one path, ready for a fitter.
 
@@ -237,9 +238,11 @@ def read_recording(
         tname = _DEFAULT_TIME_COL
     else:
         tname = None
+    if tname is None and sample_time_s is None and time_col is not None:
+        raise InputError(f"Recording {src} is read without a time column, so it needs a sample time in s (--sample-time).")
     if tname is None and sample_time_s is None:
         raise InputError(
-            f"Recording {src} has no time column '{_DEFAULT_TIME_COL if time_col is None else time_col}' "
+            f"Recording {src} has no time column '{_DEFAULT_TIME_COL}' "
             f"(columns present: {_list(table.names)}): give the time column (--time-col) "
             f"or the sample time in s (--sample-time)."
         )
@@ -376,6 +379,7 @@ def load_axis_data(
         min_samples=min_samples,
     )
     u = rec[in_col]
+    y = rec[out_col]
     if require_excitation:
         span = float(np.ptp(u))
         scale = float(np.max(np.abs(u)))
@@ -384,8 +388,13 @@ def load_axis_data(
                 f"Recording {rec.source}: input column '{in_col}' never changes "
                 f"(it stays at {u[0]:.6g} V over all {rec.n_samples} rows), so there is nothing to identify."
             )
+        if float(np.ptp(y)) == 0.0:
+            warnings.warn(
+                f"Recording {rec.source}: output column '{out_col}' never changes (is it the right column?)",
+                PiezoIdentWarning, stacklevel=2,
+            )
     return AxisData(
-        recording=rec, input_v=u, output_um=rec[out_col], input_col=in_col, output_col=out_col,
+        recording=rec, input_v=u, output_um=y, input_col=in_col, output_col=out_col,
         axis=axis, from_axis=from_axis,
     )
 
@@ -430,7 +439,7 @@ def _check_time(t: np.ndarray, src: str, name: str) -> float:
         i = int(np.argmax(jitter)) + 1
         raise InputError(
             f"Recording {src}: time column '{name}' is not uniformly sampled at data row {i + 1} "
-            f"(step {dt[i - 1]:.6g} s against a typical step of {ref:.6g} s; at most 1 % jitter is accepted)."
+            f"(step {dt[i - 1]:.6g} s against a typical step of {ref:.6g} s; at most 1 % jitter is accepted; a rounded time column can be replaced by --time-col none --sample-time S)."
         )
     return float((t[-1] - t[0]) / (len(t) - 1))
 
@@ -581,9 +590,10 @@ def _read_text(path: Path, src: str, kind: str) -> _Table:
         opts = dict(sep=sep)
     headerless = all(_is_number(tok) for tok in tokens)
     if headerless:
-        df = pd.read_csv(path, header=None, skiprows=skip, names=[str(i + 1) for i in range(len(tokens))], **opts)
+        df = pd.read_csv(path, header=None, skiprows=skip, names=[str(i + 1) for i in range(len(tokens))],
+                         encoding_errors="replace", **opts)
     else:
-        df = pd.read_csv(path, header=0, skiprows=skip, **opts)
+        df = pd.read_csv(path, header=0, skiprows=skip, encoding_errors="replace", **opts)
         df.columns = [str(c).strip() for c in df.columns]
     return _frame_table(df, src, headerless)
 
@@ -718,8 +728,8 @@ def _mat_to_float(val, src: str, name: str) -> np.ndarray:
     arr = np.asarray(val)
     if arr.ndim == 0:
         arr = arr.reshape(1)
-    if arr.ndim > 1:
-        arr = arr.reshape(-1) if 1 in arr.shape or min(arr.shape) == max(arr.shape) == 1 else arr
+    if arr.ndim > 1 and sum(d > 1 for d in arr.shape) <= 1:
+        arr = arr.reshape(-1)
     if arr.ndim != 1:
         raise InputError(f"Recording {src}: column '{name}' is a {arr.shape} array, not a vector.")
     if arr.dtype.kind == "c":

@@ -563,3 +563,32 @@ def test_gzip_text_recording(tmp_path):
         np.savetxt(fh, np.column_stack([cols["u_y"], cols["y"]]), fmt="%.17g")
     d = load_axis_data(path, "y", input_col="1", output_col="2", sample_time_s=TS)
     np.testing.assert_allclose(d.output_um, cols["y"], rtol=1e-15)
+
+
+def test_time_none_without_sample_time(good_csv):
+    _err([str(good_csv), "without a time column", "--sample-time"], read_recording, good_csv, time_col="none")
+
+
+def test_output_that_never_changes_is_a_warning(tmp_path):
+    from piezo_ident.errors import PiezoIdentWarning
+
+    path = tmp_path / "dead_sensor.csv"
+    _write_csv(path, {**_signals(50), "y": np.zeros(50)})
+    with pytest.warns(PiezoIdentWarning, match="output column 'y' never changes"):
+        load_axis_data(path, "y")
+    res = CliRunner().invoke(_cli, ["load", str(path), "-o", str(tmp_path / "o.json")])
+    assert res.exit_code == 0
+    assert res.stderr.startswith("warning: Recording") and "'y' never changes" in res.stderr
+
+
+def test_latin1_header_and_bom(tmp_path):
+    cols = _signals(30)
+    path = tmp_path / "excel.csv"
+    body = "\n".join(f"{a:.17g};{b:.17g};{c:.17g}" for a, b, c in zip(cols["t"], cols["u_y"], cols["y"]))
+    path.write_bytes("Zeit (s);Spannung;Weg \xb5m\n".encode("latin-1") + body.encode() + b"\n")
+    d = load_axis_data(path, "y", time_col="1", input_col="2", output_col="3")
+    np.testing.assert_allclose(d.output_um, cols["y"], rtol=1e-15)
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + b"t,u_y,y\n" + "\n".join(
+        f"{a:.17g},{b:.17g},{c:.17g}" for a, b, c in zip(cols["t"], cols["u_y"], cols["y"])).encode())
+    assert load_axis_data(bom, "y").recording.time_col == "t"
