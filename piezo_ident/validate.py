@@ -15,7 +15,8 @@ Pass criteria, for a spec ``T_s`` in a band ``b`` and a tolerance ``tol``:
   (IMC: the disturbance response is ``1 - T``, the same dynamics as the tracking);
 - the static error of every step is within ``tol · b · |step|`` (a tenth of the
   settling band: the loop has integral action, so a larger residual means a
-  saturated or mis-matched loop).
+  saturated or mis-matched loop), or within one sensor-noise standard deviation
+  when that is larger (the residual of the noise the loop feeds back).
 
 Coupling is reported, not judged: the paper treats it as a disturbance.
 """
@@ -144,11 +145,11 @@ def controller_spec(controller) -> tuple[float | None, float | None, str | None]
         if band is None:
             band = _find(p, ("settling_band",))
         if design is None:
-            for where in (p, p.get("design") if isinstance(p.get("design"), dict) else {}):
-                val = where.get("design") if isinstance(where.get("design"), str) else where.get("kind")
-                if isinstance(val, str):
-                    design = val
-                    break
+            sub = p.get("design")
+            if isinstance(sub, dict) and isinstance(sub.get("method"), str):
+                design = sub["method"]
+            elif isinstance(sub, str):
+                design = sub
     return ts, band, design
 
 
@@ -156,7 +157,7 @@ def model_sample_time(model: dict) -> float | None:
     """The sample time a model file states (sensor section, else dynamics section), or None."""
     for ax in AXES:
         sec = model.get("axes", {}).get(ax, {})
-        for part in ("sensor", "dynamics"):
+        for part in ("sensor", "dynamics", "hysteresis"):
             val = sec.get(part, {}).get("sample_time") if isinstance(sec.get(part), dict) else None
             if isinstance(val, (int, float)) and not isinstance(val, bool) and val > 0:
                 return float(val)
@@ -227,7 +228,13 @@ def _warn_saturation(controller, exps: dict) -> None:
                               f"saturates there", PiezoIdentWarning, stacklevel=3)
 
 
-def _criteria(metrics: dict, spec_s: float, tol: float, design: str | None = None) -> list[str]:
+def _static_limit(m: StepMetrics, tol: float, noise_um: dict) -> float:
+    """``tol`` of the settling band, but never below one sensor-noise standard deviation."""
+    return max(tol * m.band * abs(m.size_um), float(noise_um.get(m.axis, 0.0)))
+
+
+def _criteria(metrics: dict, spec_s: float, tol: float, noise_um: dict, design: str | None = None,
+              design_reasons: dict | None = None) -> list[str]:
     """One sentence per (experiment, axis, criterion) missed: the worst step, and how many more."""
     limit = (1.0 + tol) * spec_s
     groups: dict[tuple, list] = {}
@@ -235,7 +242,7 @@ def _criteria(metrics: dict, spec_s: float, tol: float, design: str | None = Non
         for m in ms:
             if not m.settled or m.settling_time_s > limit:
                 groups.setdefault((name, m.axis, m.kind, "settling"), []).append(m)
-            if abs(m.static_error_um) > tol * m.band * abs(m.size_um):
+            if abs(m.static_error_um) > _static_limit(m, tol, noise_um):
                 groups.setdefault((name, m.axis, m.kind, "static"), []).append(m)
     reasons = []
     for (name, ax, kind, crit), ms in groups.items():
@@ -255,12 +262,12 @@ def _criteria(metrics: dict, spec_s: float, tol: float, design: str | None = Non
             reasons.append(f"{what}{where} {verb} in {m.settling_time_s * 1e3:.1f} ms ({band}), more than "
                            f"{tol:.0%} over the {spec_s * 1e3:.3g} ms spec{more}")
         else:
-            reasons.append(f"{what}{where} leaves a static error of {m.static_error_um:.3g} µm, more than "
-                           f"{tol:.0%} of the settling band ({tol * m.band * abs(m.size_um):.3g} µm){more}")
+            reasons.append(f"{what}{where} leaves a static error of {m.static_error_um:.3g} µm "
+                           f"(limit {_static_limit(m, tol, noise_um):.3g} µm){more}")
     if design == "static" and any(k[3] == "settling" for k in groups):
-        reasons.append("the static design (Q = F/K, paper eq. 10) leaves the plant's own dynamics in the loop "
-                       "(T = F·D), so the loop is slower than the filter F; the full design inverts D's "
-                       "minimum-phase part")
+        said = [f"axis {ax}: {r}" for ax, r in (design_reasons or {}).items() if r]
+        reasons += said or ["the static design (Q = F/K, paper eq. 10) leaves the plant's own dynamics in the "
+                            "loop (T = F·D), so the loop is slower than the filter F; use the full design"]
     return reasons
 
 
@@ -350,7 +357,12 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
     _warn_saturation(controller, exps)
     metrics: dict[str, list[StepMetrics]] = {
         name: [step_metrics(e.result, ev, band=band) for ev in e.events] for name, e in exps.items()}
-    reasons = _criteria(metrics, spec, tolerance, design)
+    design_reasons = {}
+    for ax in AXES:
+        nominal = controller.axes[ax].extra.get("nominal")
+        if isinstance(nominal, dict) and isinstance(nominal.get("reason"), str):
+            design_reasons[ax] = nominal["reason"]
+    reasons = _criteria(metrics, spec, tolerance, plant.noise_std_um, design, design_reasons)
     return ValidationResult(passed=not reasons, reasons=tuple(reasons), settling_time_s=float(spec),
                             settling_band=float(band), tolerance=float(tolerance), axes=_summaries(metrics),
                             metrics=metrics, experiments=exps, plant=plant, design=design)
