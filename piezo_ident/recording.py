@@ -239,7 +239,9 @@ def read_recording(
     else:
         tname = None
     if tname is None and sample_time_s is None and time_col is not None:
-        raise InputError(f"Recording {src} is read without a time column, so it needs a sample time in s (--sample-time).")
+        raise InputError(
+            f"Recording {src} is read without a time column, so it needs a sample time in s (--sample-time)."
+        )
     if tname is None and sample_time_s is None:
         raise InputError(
             f"Recording {src} has no time column '{_DEFAULT_TIME_COL}' "
@@ -249,27 +251,29 @@ def read_recording(
     if sample_time_s is not None:
         sample_time_s = float(sample_time_s)
         if not (math.isfinite(sample_time_s) and sample_time_s > 0):
-            raise InputError(f"The sample time given for {src} must be a positive number of seconds, not {sample_time_s!r}.")
+            raise InputError(
+                f"The sample time given for {src} must be a positive number of seconds, not {sample_time_s!r}."
+            )
 
     if requested is None:
         keys = [n for n in table.names if n != tname]
         resolved = list(keys)
         if not keys:
-            raise InputError(f"Recording {src} has no signal columns besides the time (columns present: {_list(table.names)}).")
+            raise InputError(
+                f"Recording {src} has no signal columns besides the time (columns present: {_list(table.names)})."
+            )
     else:
         keys = requested
         resolved = [table.resolve(k, what="column") for k in keys]
 
     # ---- numbers, lengths, finiteness
+    time_raw = table.numeric(tname) if tname is not None else None
     raw = {k: table.numeric(r) for k, r in zip(keys, resolved)}
     if columns is None:
         # a struct may carry parameter vectors next to the signals: keep the signals' length only
-        n_ref = len(table.numeric(tname)) if tname is not None else _modal_length(raw)
-        dropped = [k for k, v in raw.items() if len(v) != n_ref]
-        for k in dropped:
-            del raw[k]
+        n_ref = len(time_raw) if time_raw is not None else _modal_length(raw)
+        raw = {k: v for k, v in raw.items() if len(v) == n_ref}
     lengths = {k: len(v) for k, v in raw.items()}
-    time_raw = table.numeric(tname) if tname is not None else None
     if time_raw is not None:
         lengths = {tname: len(time_raw), **lengths}
     if len(set(lengths.values())) > 1:
@@ -439,7 +443,8 @@ def _check_time(t: np.ndarray, src: str, name: str) -> float:
         i = int(np.argmax(jitter)) + 1
         raise InputError(
             f"Recording {src}: time column '{name}' is not uniformly sampled at data row {i + 1} "
-            f"(step {dt[i - 1]:.6g} s against a typical step of {ref:.6g} s; at most 1 % jitter is accepted; a rounded time column can be replaced by --time-col none --sample-time S)."
+            f"(step {dt[i - 1]:.6g} s against a typical step of {ref:.6g} s; at most 1 % jitter is accepted; "
+            f"a rounded time column can be replaced by --time-col none --sample-time S)."
         )
     return float((t[-1] - t[0]) / (len(t) - 1))
 
