@@ -630,8 +630,8 @@ def _series_to_float(col, src: str, name: str) -> np.ndarray:
     if pdt.is_bool_dtype(col.dtype):
         return _not_numeric(src, name, 0, col.iloc[0] if len(col) else "")
     if pdt.is_datetime64_any_dtype(col.dtype):
-        v = col.to_numpy()
-        return (v - v[0]) / np.timedelta64(1, "s") if len(v) else np.zeros(0)
+        # absolute timestamps (also time-zone aware): seconds since the first sample
+        return (col - col.iloc[0]).dt.total_seconds().to_numpy(dtype=np.float64) if len(col) else np.zeros(0)
     if pdt.is_timedelta64_dtype(col.dtype):
         return col.dt.total_seconds().to_numpy(dtype=np.float64)
     if pdt.is_numeric_dtype(col.dtype) and not pdt.is_complex_dtype(col.dtype):

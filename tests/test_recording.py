@@ -592,3 +592,14 @@ def test_latin1_header_and_bom(tmp_path):
     bom.write_bytes(b"\xef\xbb\xbf" + b"t,u_y,y\n" + "\n".join(
         f"{a:.17g},{b:.17g},{c:.17g}" for a, b, c in zip(cols["t"], cols["u_y"], cols["y"])).encode())
     assert load_axis_data(bom, "y").recording.time_col == "t"
+
+
+@pytest.mark.parametrize("tz", [None, "Europe/Paris"])
+def test_parquet_timestamp_time_column(tmp_path, tz):
+    cols = _signals(50)
+    stamps = pd.Timestamp("2026-12-13 04:00:00", tz=tz) + pd.to_timedelta(cols["t"], unit="s")
+    path = tmp_path / "stamped.parquet"
+    pd.DataFrame({"t": stamps, "u_y": cols["u_y"], "y": cols["y"]}).to_parquet(path)
+    d = load_axis_data(path, "y")
+    np.testing.assert_allclose(d.time_s, cols["t"], atol=1e-9)
+    assert d.sample_time_s == pytest.approx(TS, rel=1e-6)
