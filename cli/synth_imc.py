@@ -1,13 +1,80 @@
-"""`piezo-ident synth-imc` (placeholder until issue #5 lands)."""
+"""`piezo-ident synth-imc`: the IMC controller of every axis from a settling-time spec (contract sections 2-3)."""
 
 from __future__ import annotations
 
 import click
 
-from .common import not_landed
+from .common import emit, json_option
 
 
-@click.command("synth-imc", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-def synth_imc() -> None:
-    """Synthesise the IMC controller from a settling-time spec."""
-    not_landed("synth-imc", 5)
+def _pct(x: float) -> str:
+    return f"{100.0 * x:.2f} %"
+
+
+def _text(result, path: str) -> str:
+    lines = []
+    s = result.summary()
+    for ax, d in result.designs.items():
+        a = s["axes"][ax]
+        n = d.nominal
+        ts = "never (within the record)" if a["settling_time_s"] is None else f"{a['settling_time_s'] * 1e3:.2f} ms"
+        lines.append(f"axis {ax}: {d.design} design, tau = {d.tau_s * 1e3:.3f} ms, filter order {d.filter_order}, "
+                     f"K = {d.static_gain:g}")
+        lines.append(f"  nominal: settles in {ts} ({_pct(d.settling_band)} band, spec "
+                     f"{d.settling_time_s * 1e3:.4g} ms), overshoot {_pct(n.overshoot)}, "
+                     f"undershoot {_pct(n.undershoot)}, static error {n.static_error:.1e}")
+        r = d.robustness
+        rob = (f"  robustness: stable for any multiplicative model error below {_pct(r.min_tolerated)} at every "
+               f"frequency (min of 1/|T| at {r.min_tolerated_at_rad_s / (2 * 3.141592653589793):.3g} Hz)")
+        if r.margin is not None:
+            rob += (f"; {r.margin:.3g}x the fit's 1-sigma uncertainty at worst "
+                    f"({r.margin_at_rad_s / (2 * 3.141592653589793):.4g} Hz)")
+        lines.append(rob)
+        if d.voltage is not None:
+            v = d.voltage
+            lines.append(f"  voltage: a full-range step of {v.step_um:.3g} um peaks at {v.peak_u_v:.3g} V"
+                         + ("" if v.within_limits else f"; steps up to {v.max_step_um:.3g} um stay within the limits"))
+        if not n.meets_spec:
+            lines.append(f"  MISSES THE SPEC: {n.reason}")
+    lines.append(f"wrote {path} (sample time {result.controller.sample_time_s * 1e3:.4g} ms)")
+    if not result.meets_spec:
+        lines.append("the nominal design misses the settling-time spec (see above)")
+    return "\n".join(lines)
+
+
+@click.command("synth-imc")
+@click.argument("model_path", metavar="MODEL.json", type=click.Path(dir_okay=False))
+@click.option("--settling-time", "settling_time_s", type=float, required=True, metavar="S",
+              help="Closed-loop settling time wanted, in s (e.g. 0.02).")
+@click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False), metavar="CONTROLLER.json",
+              help="Controller file to write (contract section 3).")
+@click.option("--sample-time", "sample_time_s", type=float, default=None, metavar="T",
+              help="Loop sample time in s (default: the model's).")
+@click.option("--design", type=click.Choice(["full", "static"]), default="full", show_default=True,
+              help="full: invert the minimum-phase part of D (all-pass of the NMP zeros kept); "
+                   "static: the paper's Q = F/K.")
+@click.option("--settling-band", type=float, default=0.05, show_default=True, metavar="FRACTION",
+              help="Settling band as a fraction of the step (0.05: the paper's 20 ms = 3 tau).")
+@json_option
+def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_s: float | None, design: str,
+              settling_band: float, as_json: bool) -> None:
+    """Synthesise the IMC controller from a settling-time spec.
+
+    Per axis: the hysteresis compensator (the exact PI inverse), the internal
+    model Ĝ = K D sampled for the loop (strictly causal) and the IMC filter Q
+    designed in discrete time, with the nominal settling time, overshoot,
+    undershoot and robustness figure.  Exit 1 when the nominal design misses
+    the spec (the file is still written).
+    """
+    from piezo_ident.controller import save_controller
+    from piezo_ident.imc import synthesize_controller
+    from piezo_ident.modelfile import load_model
+
+    model = load_model(model_path)
+    result = synthesize_controller(model, settling_time_s, sample_time_s=sample_time_s, design=design,
+                                   settling_band=settling_band)
+    save_controller(result.controller, output)
+    summary = dict(result.summary(), output=output, settling_time_s=settling_time_s, settling_band=settling_band)
+    emit(summary, as_json, _text(result, output))
+    if not result.meets_spec:
+        click.get_current_context().exit(1)
