@@ -1,13 +1,67 @@
-"""`piezo-ident validate` (placeholder until issue #5 lands)."""
+"""`piezo-ident validate`: the closed loop on the coupled nonlinear plant of MODEL.json."""
 
 from __future__ import annotations
 
 import click
 
-from .common import not_landed
+from .common import json_option
 
 
-@click.command("validate", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-def validate() -> None:
-    """Simulate the closed loop on the coupled nonlinear plant and report the metrics."""
-    not_landed("validate", 5)
+@click.command("validate")
+@click.argument("controller_path", metavar="CONTROLLER.json", type=click.Path(dir_okay=False))
+@click.option("--model", "model_path", required=True, metavar="MODEL.json", type=click.Path(dir_okay=False),
+              help="The model whose coupled plant (hysteresis, dynamics, coupling, sensor) is simulated.")
+@click.option("--report", "report_dir", default=None, metavar="DIR", type=click.Path(file_okay=False),
+              help="Write figures like paper fig. 9/10 and validation.md into DIR.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the sensor noise.")
+@click.option("--settling-time", "settling_time_s", type=float, default=None, metavar="S",
+              help="Settling-time spec in s (default: the one written in the controller).")
+@click.option("--settling-band", type=float, default=None, metavar="FRACTION",
+              help="Band of the spec, e.g. 0.05 (default: the controller's, else 0.05).")
+@click.option("--resample", is_flag=True,
+              help="Accept a model fitted at another sample time (D(s) is re-sampled at the controller's).")
+@json_option
+def validate(controller_path, model_path, report_dir, seed, settling_time_s, settling_band, resample,
+             as_json) -> None:
+    """Simulate the closed loop on the coupled nonlinear plant and report the metrics.
+
+    Runs the paper's experiments (section IV-D): a 23 µm step on y, an 11 µm
+    step on z, a series of steps on both axes and step output disturbances,
+    with the contract's six-line loop on both axes against the plant of
+    MODEL.json (coupling paths, sensor noise, quantisation, voltage limits).
+    Exits 1 when a step settles more than 10 % slower than the spec.
+    """
+    import numpy as np
+
+    from piezo_ident.controller import load_controller
+    from piezo_ident.modelfile import load_model
+    from piezo_ident.validate import format_table, validate_controller
+
+    controller = load_controller(controller_path)
+    model = load_model(model_path)
+    result = validate_controller(controller, model, rng=np.random.default_rng(seed), settling_time_s=settling_time_s,
+                                 settling_band=settling_band, resample=resample)
+    summary = result.to_dict()
+    if report_dir is not None:
+        from piezo_ident.plots_validate import write_validation_report
+
+        written = write_validation_report(result, report_dir, controller_path=str(controller_path),
+                                          model_path=str(model_path))
+        summary["report"] = {"markdown": str(written["markdown"]), "figures": [str(f) for f in written["figures"]]}
+    if as_json:
+        from .common import emit
+
+        emit(summary, True)
+    else:
+        verdict = "PASSED" if result.passed else "MISSED THE SPEC"
+        lines = [f"validate {controller_path} on {model_path}: {verdict} "
+                 f"(spec {result.settling_time_s * 1e3:.3g} ms in the ±{result.settling_band:.0%} band, "
+                 f"tolerance {result.tolerance:.0%}; coupling paths: "
+                 f"{', '.join(summary['coupling_paths']) or 'none'})",
+                 format_table(result)]
+        lines += [f"  - {r}" for r in result.reasons]
+        if report_dir is not None:
+            lines.append(f"report: {summary['report']['markdown']}")
+        click.echo("\n".join(lines))
+    if not result.passed:
+        raise SystemExit(1)

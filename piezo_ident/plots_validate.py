@@ -1,0 +1,227 @@
+"""Figures of the closed-loop validation (like paper fig. 9 and 10) and ``validation.md``.
+
+matplotlib (Agg backend) is imported inside the functions only.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+AXES = ("y", "z")
+LETTERS = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, out_png: Path) -> Path:
+    """Save through a temporary file and a rename (no half-written PNG)."""
+    out_png = Path(out_png)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out_png.stem}.", suffix=".png", dir=out_png.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, out_png)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    finally:
+        _plt().close(fig)
+    return out_png
+
+
+def figure_steps(result, out_png) -> Path:
+    """Paper fig. 9: the two single-axis steps, direct and coupled axes.
+
+    Columns: the y_r step and the z_r step; rows: the y and z deflections.
+    Solid: the true deflection; light: the sensor samples; dashed: the reference;
+    shaded: the settling band around the reference after the step; dotted
+    vertical lines: the spec and spec + tolerance.
+    """
+    plt = _plt()
+    fig, axs = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
+    spec, band, tol = result.settling_time_s, result.settling_band, result.tolerance
+    for col, step_ax in enumerate(AXES):
+        exp = result.experiments[f"step_{step_ax}"]
+        res, ev = exp.result, exp.events[0]
+        t_ms = (res.t - res.t[ev.start]) * 1e3
+        met = result.metrics[f"step_{step_ax}"][0]
+        for row, out_ax in enumerate(AXES):
+            ax = axs[row, col]
+            ax.plot(t_ms, res.m[out_ax], color="0.75", lw=0.6, label="sensor")
+            ax.plot(t_ms, res.y_true[out_ax], color="C0", lw=1.3, label="deflection")
+            ax.plot(t_ms, res.r[out_ax], "k--", lw=1.0, label="reference")
+            if out_ax == step_ax:
+                level = float(res.r[out_ax][-1])
+                half = band * abs(ev.size_um)
+                after = t_ms >= 0
+                ax.fill_between(t_ms[after], level - half, level + half, color="C2", alpha=0.15, lw=0,
+                                label=f"±{band:.0%} band")
+                for x, ls in ((spec * 1e3, ":"), (spec * (1 + tol) * 1e3, "-.")):
+                    ax.axvline(x, color="C3", ls=ls, lw=0.9)
+                ts = met.settling_time_s
+                txt = ("settles in " + (f"{ts * 1e3:.1f} ms" if math.isfinite(ts) else "never")
+                       + f" (spec {spec * 1e3:.3g} ms)\nstatic error {met.static_error_um:+.3f} µm")
+                ax.set_title(f"({LETTERS[(step_ax, out_ax)]}) {out_ax} for a {ev.size_um:.3g} µm {step_ax}_r step")
+            else:
+                peak = met.coupling_peak_um
+                txt = (f"coupling peak {peak:.3f} µm = {met.coupling_peak_ratio:.2%} of the step\n"
+                       f"static coupling {met.static_coupling_um:+.3f} µm")
+                ax.set_title(f"({LETTERS[(step_ax, out_ax)]}) {out_ax} (coupled) for the {step_ax}_r step")
+            ax.text(0.98, 0.04, txt, transform=ax.transAxes, ha="right", va="bottom", fontsize=8,
+                    bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.8"})
+            ax.set_xlabel("time from the step (ms)")
+            ax.set_ylabel(f"{out_ax} (µm)")
+            ax.grid(alpha=0.3)
+            if row == 0 and col == 0:
+                ax.legend(loc="center right", fontsize=8)
+    fig.suptitle("Closed-loop step responses (cf. paper fig. 9)")
+    return _save(fig, out_png)
+
+
+def figure_series(result, out_png, name: str = "series", title: str | None = None) -> Path:
+    """Paper fig. 10 (or the disturbance run): both axes over the whole experiment, and the voltages."""
+    plt = _plt()
+    exp = result.experiments[name]
+    res = exp.result
+    fig, axs = plt.subplots(3, 1, figsize=(10, 8), sharex=True, constrained_layout=True,
+                            gridspec_kw={"height_ratios": [3, 3, 2]})
+    for row, out_ax in enumerate(AXES):
+        ax = axs[row]
+        ax.plot(res.t, res.m[out_ax], color="0.75", lw=0.6, label="sensor")
+        ax.plot(res.t, res.y_true[out_ax], color="C0", lw=1.2, label="deflection")
+        ax.plot(res.t, res.r[out_ax], "k--", lw=1.0, label="reference")
+        if np.any(res.d[out_ax] != 0):
+            ax.plot(res.t, res.d[out_ax], color="C1", lw=0.9, label="output disturbance")
+        for ev in exp.events:
+            if ev.axis == out_ax:
+                ax.axvspan(res.t[ev.start], res.t[ev.start] + result.settling_time_s, color="C3", alpha=0.08)
+        ax.set_ylabel(f"{out_ax} (µm)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    for out_ax in AXES:
+        axs[2].plot(res.t, res.u[out_ax], lw=1.0, label=f"U_{out_ax}")
+    axs[2].set_ylabel("voltage (V)")
+    axs[2].set_xlabel("time (s)")
+    axs[2].grid(alpha=0.3)
+    axs[2].legend(loc="upper right", fontsize=8)
+    fig.suptitle(title or exp.title + " (shaded: the settling-time spec after each step)")
+    return _save(fig, out_png)
+
+
+def _fmt_ms(x) -> str:
+    return "never" if x is None or not math.isfinite(x) else f"{x * 1e3:.1f}"
+
+
+def _md_table(header: list, rows: list) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_validation_report(result, out_dir, *, controller_path: str = "", model_path: str = "") -> dict:
+    """Write ``steps.png``, ``series.png``, ``disturbance.png`` and ``validation.md`` into ``out_dir``.
+
+    Parameters
+    ----------
+    result : ValidationResult
+    out_dir : path-like
+        Created when absent.
+    controller_path, model_path : str
+        Named in the page.
+
+    Returns
+    -------
+    dict
+        ``{'markdown': Path, 'figures': [Path, ...]}``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    figs = [figure_steps(result, out / "steps.png"), figure_series(result, out / "series.png"),
+            figure_series(result, out / "disturbance.png", name="disturbance",
+                          title="Step output disturbances (shaded: the settling-time spec after each)")]
+    spec_ms = result.settling_time_s * 1e3
+    verdict = "**passed**" if result.passed else "**missed the spec**"
+    rows = []
+    for ax, s in result.axes.items():
+        rows.append([ax, f"{s.step_um:.3g}", _fmt_ms(s.settling_time_s), f"{spec_ms:.3g}",
+                     _fmt_ms(s.worst_settling_time_s), f"{s.static_error_um:+.4f}", f"{s.overshoot_pct:.2f}",
+                     f"{s.undershoot_pct:.2f}", f"{s.coupling_peak_ratio:.2%}", f"{s.static_coupling_um:+.4f}",
+                     _fmt_ms(s.disturbance_settling_time_s)])
+    header = ["axis", "step (µm)", "settling (ms)", "spec (ms)", "worst settling (ms)", "static error (µm)",
+              "overshoot (%)", "undershoot (%)", "coupling peak (of the other step)", "static coupling (µm)",
+              "disturbance rejected (ms)"]
+    step_rows = []
+    for name, ms in result.metrics.items():
+        for m in ms:
+            step_rows.append([name, m.axis, m.kind, f"{m.step_time_s * 1e3:.1f}", f"{m.size_um:+.3g}",
+                              _fmt_ms(m.settling_time_s), f"{m.static_error_um:+.4f}",
+                              "" if not math.isfinite(m.overshoot_pct) else f"{m.overshoot_pct:.2f}",
+                              "" if not math.isfinite(m.coupling_peak_ratio) else f"{m.coupling_peak_ratio:.2%}"])
+    p = result.plant
+    coupling = sorted(f"U_{i} → {o}" for (i, o) in p.paths if i != o)
+    lines = [
+        "# Closed-loop validation",
+        "",
+        f"Controller `{controller_path}` on the plant of `{model_path}`: {verdict} "
+        f"(settling time {spec_ms:.3g} ms in the ±{result.settling_band:.0%} band, tolerance "
+        f"{result.tolerance:.0%}; design: {result.design or 'not stated'}).",
+        "",
+        f"Plant: sample time {p.sample_time_s * 1e3:.3g} ms, coupling paths "
+        f"{', '.join(coupling) if coupling else 'none (two independent axes)'}, sensor noise "
+        + ", ".join(f"{ax} {p.noise_std_um.get(ax, 0.0):.3g} µm" for ax in AXES)
+        + f", quantum {p.quantum_um:.3g} µm, voltage limits {p.voltage_limits_v[0]:g} to "
+        f"{p.voltage_limits_v[1]:g} V. Metrics on the true deflection (the sensor adds its noise).",
+        "",
+        "## Summary per axis",
+        "",
+        _md_table(header, rows),
+        "",
+    ]
+    if result.reasons:
+        lines += ["## Why it missed the spec", ""] + [f"- {r}." for r in result.reasons] + [""]
+    lines += [
+        "## Figures",
+        "",
+        "![Step responses](steps.png)",
+        "",
+        "*Step responses (cf. paper fig. 9): direct axes (a, d) and coupled axes (b, c); dashed the reference, "
+        "shaded the settling band, dotted the spec and dash-dotted spec + tolerance.*",
+        "",
+        "![Series of steps](series.png)",
+        "",
+        "*A series of steps on both axes (cf. paper fig. 10) and the voltages.*",
+        "",
+        "![Output disturbance](disturbance.png)",
+        "",
+        "*Step output disturbances, rejected by the IMC loop (paper eq. 9).*",
+        "",
+        "## Every step",
+        "",
+        _md_table(["experiment", "axis", "kind", "at (ms)", "size (µm)", "settling (ms)", "static error (µm)",
+                   "overshoot (%)", "coupling peak"], step_rows),
+        "",
+    ]
+    md = out / "validation.md"
+    fd, tmp = tempfile.mkstemp(prefix=".validation.", suffix=".md", dir=out)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write("\n".join(lines))
+        os.replace(tmp, md)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return {"markdown": md, "figures": figs}
