@@ -1,0 +1,143 @@
+"""All benchmarks of piezo-ident in one run, as ratios against baselines measured in the same run.
+
+    python benchmarks/run.py            # full sizes, prints tables
+    python benchmarks/run.py --json     # one JSON object, for machines
+    python benchmarks/run.py --smoke    # small sizes (what CI runs)
+
+Measured:
+
+- the play-operator bank (numba) against a plain C loop compiled in the same run;
+- the closed-loop simulation (numba) against a plain C version of the same loop;
+- ``fit-hysteresis`` and ``fit-dynamics`` end to end (CLI, fresh process) on the embedded dataset and on a
+  1e6-sample recording, against the time to read that recording (pandas) in the same run;
+- CLI start-up (``piezo-ident --help``) against a bare ``python -c pass``.
+
+Goals: play bank within 2x of C, loop within 3x of C, ``--help`` under 0.3 s, fit-hysteresis of 1e6 samples
+under 10 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+
+
+def _cli() -> list[str]:
+    exe = shutil.which("piezo-ident")
+    return [exe] if exe else [sys.executable, "-m", "piezo_ident.cli.main"]
+
+
+def _time_cmd(cmd: list[str], repeat: int = 1) -> float:
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        dt = time.perf_counter() - t0
+        if proc.returncode not in (0, 1):
+            raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()}")
+        best = min(best, dt)
+    return best
+
+
+def bench_startup(repeat: int = 5) -> dict:
+    """``piezo-ident --help`` against ``python -c pass`` (fresh processes)."""
+    base = _time_cmd([sys.executable, "-c", "pass"], repeat)
+    helpt = _time_cmd(_cli() + ["--help"], repeat)
+    return {"name": "cli --help", "seconds": helpt, "baseline": "python -c pass", "baseline_seconds": base,
+            "ratio": helpt / base, "goal_seconds": 0.3, "ok": helpt < 0.3}
+
+
+def _long_recordings(tmp: Path, n: int) -> tuple[Path, Path]:
+    """A 0.1 Hz sine and a step series of ``n`` samples each, simulated with the paper cantilever."""
+    import pandas as pd
+
+    from piezo_ident.plant import paper_cantilever
+
+    plant = paper_cantilever()
+    rng = np.random.default_rng(7)
+    t = np.arange(n) * plant.sample_time_s
+    u = 10 * np.sin(2 * np.pi * 0.1 * t)
+    m = plant.simulate({"y": u, "z": 0 * u}, rng)
+    sine = tmp / "sine_long.csv"
+    pd.DataFrame({"t": t, "u_y": u, "u_z": 0 * u, "y": m["y"], "z": m["z"]}).to_csv(sine, index=False)
+    levels = np.where((np.arange(n) // 20000) % 2 == 1, 8.0, 0.0)
+    m = plant.simulate({"y": levels, "z": 0 * levels}, rng)
+    step = tmp / "steps_long.csv"
+    pd.DataFrame({"t": t, "u_y": levels, "u_z": 0 * levels, "y": m["y"], "z": m["z"]}).to_csv(step, index=False)
+    return sine, step
+
+
+def bench_fits(n_long: int) -> list[dict]:
+    """End-to-end fits through the CLI, each against reading its recording with pandas."""
+    import pandas as pd
+
+    data = ROOT / "datasets" / "paper-cantilever"
+    rows = []
+    with tempfile.TemporaryDirectory() as tmpd:
+        tmp = Path(tmpd)
+        sine_long, step_long = _long_recordings(tmp, n_long)
+        cases = [
+            ("fit-hysteresis", data / "sine_y_10V.csv.gz"),
+            ("fit-hysteresis", sine_long),
+            ("fit-dynamics", data / "step_y_10V.csv.gz"),
+            ("fit-dynamics", step_long),
+        ]
+        for cmd, path in cases:
+            t0 = time.perf_counter()
+            n = len(pd.read_csv(path))
+            read_s = time.perf_counter() - t0
+            out = tmp / f"model_{cmd}_{path.stem}.json"
+            secs = _time_cmd(_cli() + [cmd, str(path), "--axis", "y", "-o", str(out)])
+            rows.append({"name": f"{cmd} {path.name}", "samples": n, "seconds": secs,
+                         "baseline": "pandas.read_csv of the same file", "baseline_seconds": read_s,
+                         "ratio": secs / read_s})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="piezo-ident benchmarks")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--smoke", action="store_true", help="small sizes (CI)")
+    args = ap.parse_args(argv)
+
+    import bench_loop
+    import bench_play
+
+    small = args.smoke
+    result = {
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                    "cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__},
+        "play_bank": bench_play.run(sizes=(10_000,) if small else (100_000, 1_000_000), repeats=3 if small else 7),
+        "closed_loop": bench_loop.run(sizes=(5_000,) if small else (5_000, 50_000, 500_000), repeat=2 if small else 5),
+        "startup": bench_startup(repeat=2 if small else 5),
+        "fits": bench_fits(20_000 if small else 1_000_000),
+    }
+    try:
+        import bench_export_c
+
+        result["c_export"] = bench_export_c.run()
+    except ImportError:
+        pass
+    if args.json:
+        print(json.dumps(result, indent=None, default=float))
+    else:
+        print(json.dumps(result, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
