@@ -1,0 +1,344 @@
+"""C99 writer: the contract's six-line loop for the axes y and z.
+
+The generated ``piezo_controller.h`` / ``piezo_controller.c`` are
+self-contained: no ``malloc``, no recursion, no library call, only
+``<stddef.h>``; every parameter is a ``static const`` array printed with
+``%.17g`` (a double round-trips exactly; in ``float`` mode the value is first
+rounded to the nearest float, printed with ``%.17g`` and an ``f`` suffix, so
+the float literal is exact too).
+
+The arithmetic is the contract's (section 3), in the order the project's
+reference loop uses: the internal model and the IMC controller as direct-form
+difference equations (``a[0] = 1``), the play operators as
+``max(v - r, min(v + r, p))``, the weighted sum accumulated from the offset,
+then the clip.  With ``double`` the C code agrees with
+``Controller.replay`` to rounding (tests: 1e-12 relative).
+
+Precision and signature: ``float_type='float'`` makes *everything* single
+precision, the arguments of :c:func:`piezo_controller_step` included
+(``float r_y, ..., float *u_y``), so that a target with a single-precision
+FPU (Cortex-M4F) never touches software-emulated double.  User code that
+wants to compile against either variant uses ``piezo_controller_real_t``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import __version__
+from ..errors import ModelError
+
+C_AXES = ("y", "z")
+
+
+def _literal(x: float, float_type: str) -> str:
+    """A C literal that converts back to exactly ``x`` (rounded to float first in float mode)."""
+    if float_type == "float":
+        x = float(np.float32(x))
+        if not np.isfinite(x):
+            raise ModelError(f"the parameter {x!r} does not fit in a float")
+    text = "%.17g" % x
+    if not any(c in text for c in ".en"):
+        text += ".0"
+    return text + ("f" if float_type == "float" else "")
+
+
+def _array(name: str, values, float_type: str, ctype: str) -> str:
+    values = list(values)
+    body = ",\n    ".join(", ".join(_literal(v, float_type) for v in values[i:i + 4])
+                          for i in range(0, len(values), 4))
+    return f"static const {ctype} {name}[{len(values)}] = {{\n    {body}\n}};\n"
+
+
+def _axis_parts(doc: dict, axis: str) -> dict:
+    ax = doc["axes"][axis]
+    comp = ax["compensator"]
+    radii = [float(x) for x in comp["radii"]]
+    weights = [float(x) for x in comp["weights"]]
+    state = [float(x) for x in comp.get("initial_state") or [0.0] * len(radii)]
+    if not (len(radii) == len(weights) == len(state)) or not radii:
+        raise ModelError(f"axis {axis}: the compensator needs as many weights and initial states as radii")
+    q, g = ax["imc_controller"], ax["internal_model"]
+    parts = {
+        "radii": radii, "weights": weights, "initial_state": state,
+        "offset": float(comp.get("offset", 0.0)),
+        "u_min": float(ax["voltage_limits"][0]), "u_max": float(ax["voltage_limits"][1]),
+        "b_q": [float(x) for x in q["b"]], "a_q": [float(x) for x in q["a"]],
+        "b_g": [float(x) for x in g["b"]], "a_g": [float(x) for x in g["a"]],
+    }
+    if parts["a_q"][0] != 1.0 or parts["a_g"][0] != 1.0:
+        raise ModelError(f"axis {axis}: the transfer functions need a[0] = 1")
+    if parts["b_g"][0] != 0.0:
+        raise ModelError(f"axis {axis}: the internal model must be strictly causal (b[0] = 0)")
+    if not parts["u_min"] < parts["u_max"]:
+        raise ModelError(f"axis {axis}: the voltage limits must be [low, high] with low < high")
+    parts["n_e"] = len(parts["b_q"]) - 1
+    parts["n_v"] = max(len(parts["b_g"]) - 1, len(parts["a_q"]) - 1)
+    parts["n_yhat"] = len(parts["a_g"]) - 1
+    return parts
+
+
+def render_c(doc: dict, *, sha256: str, float_type: str = "double",
+             source: tuple[str, str] | None = None) -> dict[str, str]:
+    """The two C files of a controller document.
+
+    Parameters
+    ----------
+    doc : dict
+        A schema-checked CONTROLLER.json document with the axes ``y`` and ``z``.
+    sha256 : str
+        SHA-256 of the normalised document, for the header comment.
+    float_type : {'double', 'float'}
+        Arithmetic and argument type of the generated code.
+    source : (str, str), optional
+        Name and SHA-256 of the CONTROLLER.json file it came from.
+
+    Returns
+    -------
+    dict
+        ``{'piezo_controller.h': text, 'piezo_controller.c': text}``.
+
+    Raises
+    ------
+    ModelError
+        When the axes are not exactly ``y`` and ``z`` or a section is inconsistent.
+
+    References
+    ----------
+    Contract section 3.
+    """
+    axes = sorted(doc.get("axes", {}))
+    if axes != list(C_AXES):
+        raise ModelError(f"the C export needs a controller with exactly the axes y and z "
+                         f"(piezo_controller_step takes both); this one has {', '.join(axes) or 'none'}")
+    real = "float" if float_type == "float" else "double"
+    parts = {ax: _axis_parts(doc, ax) for ax in C_AXES}
+    sizes = {
+        "OPERATORS": max(len(p["radii"]) for p in parts.values()),
+        "E_HISTORY": max(1, max(p["n_e"] for p in parts.values())),
+        "V_HISTORY": max(1, max(p["n_v"] for p in parts.values())),
+        "YHAT_HISTORY": max(1, max(p["n_yhat"] for p in parts.values())),
+    }
+    sample_time_s = float(doc["sample_time"])
+    comment = _header_comment(doc, sha256, real, source, sample_time_s, parts)
+    return {"piezo_controller.h": _header(comment, real, sizes, sample_time_s),
+            "piezo_controller.c": _source(comment, real, parts)}
+
+
+def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
+    lines = [
+        "Generated by piezo-ident %s; do not edit, regenerate with" % __version__,
+        "    piezo-ident export CONTROLLER.json --format c -o DIR%s" % (" --float" if real == "float" else ""),
+        "",
+        "Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):",
+        "    " + sha256,
+    ]
+    if source is not None:
+        lines += [f"Read from {source[0]}, SHA-256 of the file:", "    " + source[1]]
+    lines += [
+        f"Sample time: {sample_time_s!r} s; call piezo_controller_step once per sample.",
+        "Arithmetic: " + real + (" (every operation, arguments included)" if real == "float" else "") + ".",
+        "Operators: y %d, z %d; IMC controller order: y %d, z %d; internal model order: y %d, z %d." % (
+            len(parts["y"]["radii"]), len(parts["z"]["radii"]),
+            len(parts["y"]["a_q"]) - 1, len(parts["z"]["a_q"]) - 1,
+            len(parts["y"]["a_g"]) - 1, len(parts["z"]["a_g"]) - 1),
+        "",
+        "Per axis, at every sample k (contract section 3; r, m, v in um, u in V):",
+        "  1. read the sensor m_k (sampled before u_k is applied);",
+        "  2. yhat_k = internal model (b_g, a_g) from v_0 ... v_{k-1} (b_g[0] = 0);",
+        "  3. e_k = r_k - (m_k - yhat_k);",
+        "  4. v_k = IMC controller (b_q, a_q) for input e_k;",
+        "  5. p_i = max(v_k - radius_i, min(v_k + radius_i, p_i)),",
+        "     u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);",
+        "  6. apply u_k, held until sample k+1.",
+        "Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1.",
+        "Inputs must be finite: a NaN stays in the filter states until piezo_controller_reset.",
+        "No malloc, no recursion, no library call; the state is one plain struct.",
+    ]
+    return "/*\n" + "\n".join((" * " + s).rstrip() for s in lines) + "\n */\n"
+
+
+def _header(comment: str, real: str, sizes: dict, sample_time_s: float) -> str:
+    defines = "\n".join(f"#define PIEZO_CONTROLLER_MAX_{k} {v}" for k, v in sizes.items())
+    return f"""{comment}
+#ifndef PIEZO_CONTROLLER_H
+#define PIEZO_CONTROLLER_H
+
+#include <stddef.h>
+
+#ifdef __cplusplus
+extern "C" {{
+#endif
+
+/* The arithmetic type of this build: the arguments of piezo_controller_step have this type. */
+typedef {real} piezo_controller_real_t;
+
+#define PIEZO_CONTROLLER_SAMPLE_TIME_S {"%.17g" % sample_time_s}
+#define PIEZO_CONTROLLER_USES_FLOAT {1 if real == "float" else 0}
+
+/* Array sizes of the state (the larger of the two axes, at least 1). */
+{defines}
+
+/* The state of one axis between two samples. */
+typedef struct {{
+    {real} p[PIEZO_CONTROLLER_MAX_OPERATORS];   /* play-operator states p_i after the last sample */
+    {real} e[PIEZO_CONTROLLER_MAX_E_HISTORY];   /* e_{{k-1}}, e_{{k-2}}, ... */
+    {real} v[PIEZO_CONTROLLER_MAX_V_HISTORY];   /* v_{{k-1}}, v_{{k-2}}, ... (um) */
+    {real} yhat[PIEZO_CONTROLLER_MAX_YHAT_HISTORY]; /* yhat_{{k-1}}, yhat_{{k-2}}, ... (um) */
+}} piezo_controller_axis_state_t;
+
+/* The whole controller state: allocate one (static or on the stack), reset it once, then step it. */
+typedef struct {{
+    piezo_controller_axis_state_t y;
+    piezo_controller_axis_state_t z;
+}} piezo_controller_state_t;
+
+/* Put the state where the controller starts: operator initial states, zero filter histories. */
+void piezo_controller_reset(piezo_controller_state_t *s);
+
+/* One sample of both axes: references r (um) and sensor readings m (um, read before the new
+ * voltage is applied) in, voltages u (V) out. Call once per PIEZO_CONTROLLER_SAMPLE_TIME_S. */
+void piezo_controller_step(piezo_controller_state_t *s, {real} r_y, {real} r_z, {real} m_y, {real} m_z,
+                           {real} *u_y, {real} *u_z);
+
+#ifdef __cplusplus
+}}
+#endif
+
+#endif /* PIEZO_CONTROLLER_H */
+"""
+
+
+def _source(comment: str, real: str, parts: dict) -> str:
+    zero = _literal(0.0, "float" if real == "float" else "double")
+    fl = "float" if real == "float" else "double"
+    arrays = []
+    params = []
+    for ax in C_AXES:
+        p = parts[ax]
+        for key in ("radii", "weights", "initial_state", "b_q", "a_q", "b_g", "a_g"):
+            arrays.append(_array(f"{ax}_{key}", p[key], fl, real))
+        params.append(f"""static const axis_params_t {ax}_params = {{
+    {len(p["radii"])}, {ax}_radii, {ax}_weights, {ax}_initial_state,
+    {_literal(p["offset"], fl)}, {_literal(p["u_min"], fl)}, {_literal(p["u_max"], fl)},
+    {len(p["b_q"])}, {ax}_b_q, {len(p["a_q"])}, {ax}_a_q,
+    {len(p["b_g"])}, {ax}_b_g, {len(p["a_g"])}, {ax}_a_g,
+    {p["n_e"]}, {p["n_v"]}, {p["n_yhat"]}
+}};
+""")
+    body = f"""{comment}
+#include "piezo_controller.h"
+
+/* The parameters of one axis (pointers to the static const arrays below). */
+typedef struct {{
+    size_t n_operators;
+    const {real} *radii;          /* compensator play-operator radii (um) */
+    const {real} *weights;        /* compensator weights (V/um) */
+    const {real} *initial_state;  /* operator states before the first sample (um) */
+    {real} offset;                /* compensator offset (V) */
+    {real} u_min, u_max;          /* voltage limits (V) */
+    size_t nb_q; const {real} *b_q; size_t na_q; const {real} *a_q;  /* IMC controller Q(z) */
+    size_t nb_g; const {real} *b_g; size_t na_g; const {real} *a_g;  /* internal model G^(z) */
+    size_t n_e, n_v, n_yhat;      /* history lengths used by this axis */
+}} axis_params_t;
+
+{"".join(arrays)}
+{"".join(params)}
+"""
+    return body + _STEP_CODE.replace("REAL", real).replace("ZERO", zero)
+
+
+# The loop itself, the same for every controller (REAL and ZERO are substituted).
+_STEP_CODE = """
+/* Shift a history by one sample: h[0] becomes x, the oldest value drops out. */
+static void push(REAL *h, size_t n, REAL x)
+{
+    size_t i;
+    if (n == 0) {
+        return;
+    }
+    for (i = n - 1; i > 0; --i) {
+        h[i] = h[i - 1];
+    }
+    h[0] = x;
+}
+
+static void axis_reset(const axis_params_t *P, piezo_controller_axis_state_t *S)
+{
+    size_t i;
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_OPERATORS; ++i) {
+        S->p[i] = i < P->n_operators ? P->initial_state[i] : ZERO;
+    }
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_E_HISTORY; ++i) {
+        S->e[i] = ZERO;
+    }
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_V_HISTORY; ++i) {
+        S->v[i] = ZERO;
+    }
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_YHAT_HISTORY; ++i) {
+        S->yhat[i] = ZERO;
+    }
+}
+
+/* The six lines of contract section 3 for one axis; returns u_k. */
+static REAL axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S, REAL r, REAL m)
+{
+    REAL yhat = ZERO, e, v, u;
+    size_t i;
+
+    /* 2. yhat_k from v_{k-1}, v_{k-2}, ... only (b_g[0] == 0) */
+    for (i = 1; i < P->nb_g; ++i) {
+        yhat += P->b_g[i] * S->v[i - 1];
+    }
+    for (i = 1; i < P->na_g; ++i) {
+        yhat -= P->a_g[i] * S->yhat[i - 1];
+    }
+    /* 3. */
+    e = r - (m - yhat);
+    /* 4. v_k = Q(z) e_k */
+    v = P->b_q[0] * e;
+    for (i = 1; i < P->nb_q; ++i) {
+        v += P->b_q[i] * S->e[i - 1];
+    }
+    for (i = 1; i < P->na_q; ++i) {
+        v -= P->a_q[i] * S->v[i - 1];
+    }
+    /* 5. play operators, weighted sum, clip */
+    u = P->offset;
+    for (i = 0; i < P->n_operators; ++i) {
+        REAL lo = v - P->radii[i];
+        REAL hi = v + P->radii[i];
+        REAL p = S->p[i];
+        if (p < lo) {
+            p = lo;
+        } else if (p > hi) {
+            p = hi;
+        }
+        S->p[i] = p;
+        u += P->weights[i] * p;
+    }
+    if (u < P->u_min) {
+        u = P->u_min;
+    } else if (u > P->u_max) {
+        u = P->u_max;
+    }
+    push(S->e, P->n_e, e);
+    push(S->v, P->n_v, v);
+    push(S->yhat, P->n_yhat, yhat);
+    return u;
+}
+
+void piezo_controller_reset(piezo_controller_state_t *s)
+{
+    axis_reset(&y_params, &s->y);
+    axis_reset(&z_params, &s->z);
+}
+
+void piezo_controller_step(piezo_controller_state_t *s, REAL r_y, REAL r_z, REAL m_y, REAL m_z,
+                           REAL *u_y, REAL *u_z)
+{
+    *u_y = axis_step(&y_params, &s->y, r_y, m_y);
+    *u_z = axis_step(&z_params, &s->z, r_z, m_z);
+}
+"""
+

@@ -1,0 +1,192 @@
+"""Build and drive the generated C controller on the host: replay sequences, time the step.
+
+The tests and ``benchmarks/bench_export_c.py`` use this to check the C code
+against :meth:`piezo_ident.controller.Controller.replay`; a user can run the
+same check on an export before flashing it.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
+
+
+def find_cc() -> str | None:
+    """The C compiler to use: ``$CC``, else ``cc``, ``gcc`` or ``clang`` on the PATH; None when there is none."""
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+@dataclass(frozen=True)
+class CHarness:
+    """A compiled harness program linked with an exported ``piezo_controller.c``.
+
+    Attributes
+    ----------
+    executable : pathlib.Path
+        The program (see :func:`harness_c` for its command line).
+    """
+
+    executable: Path
+
+    @classmethod
+    def build(cls, c_dir, *, cc: str | None = None, opt: str = "-O2", extra_flags=()) -> "CHarness":
+        """Compile ``harness.c`` with the export in ``c_dir`` using the strict C99 flags.
+
+        Parameters
+        ----------
+        c_dir : path-like
+            Directory holding ``piezo_controller.h`` and ``piezo_controller.c``;
+            ``harness.c`` and the program ``harness`` are written there.
+        cc : str, optional
+            Compiler (default :func:`find_cc`).
+        opt : str
+            Optimisation flag.
+        extra_flags : sequence of str
+            More flags (e.g. ``-Wdouble-promotion`` for the float build).
+
+        Raises
+        ------
+        InputError
+            No compiler, or the code does not compile (the compiler's message is included).
+        """
+        c_dir = Path(c_dir)
+        cc = cc or find_cc()
+        if cc is None:
+            raise InputError("no C compiler found (set CC or install cc)")
+        (c_dir / "harness.c").write_text(harness_c(), encoding="utf-8")
+        exe = c_dir / "harness"
+        cmd = [cc, *STRICT_FLAGS, *extra_flags, opt, "-o", str(exe),
+               str(c_dir / "harness.c"), str(c_dir / "piezo_controller.c")]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise InputError(f"the exported C code does not compile with {' '.join(cmd)}: {proc.stderr.strip()}")
+        return cls(exe)
+
+    def _input_file(self, directory: str, r: dict, m: dict) -> str:
+        rows = np.column_stack([np.asarray(r["y"], float), np.asarray(r["z"], float),
+                                np.asarray(m["y"], float), np.asarray(m["z"], float)])
+        path = os.path.join(directory, "input.txt")
+        with open(path, "w", encoding="ascii") as fh:
+            fh.write(f"{rows.shape[0]}\n")
+            for row in rows:
+                fh.write("%.17g %.17g %.17g %.17g\n" % tuple(row))
+        return path
+
+    def replay(self, r: dict, m: dict) -> dict:
+        """Run the C loop on ``r = {'y': r_y, 'z': r_z}``, ``m = {...}`` (µm, shape (N,)); returns ``{'y': U_y, 'z': U_z}`` (V)."""
+        with tempfile.TemporaryDirectory() as tmp:
+            inp = self._input_file(tmp, r, m)
+            proc = subprocess.run([str(self.executable), inp], capture_output=True, text=True, check=True)
+        u = np.loadtxt(proc.stdout.splitlines(), ndmin=2)
+        return {"y": u[:, 0], "z": u[:, 1]}
+
+    def ns_per_step(self, r: dict, m: dict, *, repeats: int = 200) -> float:
+        """Wall-clock ns of one ``piezo_controller_step`` (both axes), looping ``repeats`` times over the sequence."""
+        with tempfile.TemporaryDirectory() as tmp:
+            inp = self._input_file(tmp, r, m)
+            proc = subprocess.run([str(self.executable), inp, str(int(repeats))], capture_output=True,
+                                  text=True, check=True)
+        return float(proc.stdout.split()[1])
+
+
+def harness_c() -> str:
+    """A small C driver for the generated controller: replay sequences, or time the step.
+
+    ``harness INPUT`` reads ``N`` and then ``N`` lines ``r_y r_z m_y m_z``
+    (µm) from INPUT, resets the controller, steps it once per line and prints
+    ``u_y u_z`` (V) per line with ``%.17g``.  ``harness INPUT REPEATS`` steps
+    through the sequence REPEATS times without printing and prints
+    ``ns_per_step <t> checksum <sum of u>``: the wall-clock cost of one call
+    of ``piezo_controller_step`` (both axes).  It works with both the double
+    and the float build (through ``piezo_controller_real_t``).
+
+    Returns
+    -------
+    str
+        The C99 source (POSIX ``clock_gettime`` for the timing).
+    """
+    return _HARNESS
+
+
+_HARNESS = r"""/* Driver for piezo_controller.c generated by piezo-ident: replay a sequence or time the step. */
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+
+#include "piezo_controller.h"
+
+int main(int argc, char **argv)
+{
+    FILE *f;
+    long n, k, rep, reps = 0;
+    double *x;
+    piezo_controller_state_t s;
+    piezo_controller_real_t uy, uz;
+
+    if (argc < 2 || (f = fopen(argv[1], "r")) == NULL || fscanf(f, "%ld", &n) != 1 || n <= 0) {
+        fprintf(stderr, "usage: harness INPUT [REPEATS]; INPUT: N, then N lines r_y r_z m_y m_z\n");
+        return 2;
+    }
+    if (argc > 2) {
+        reps = strtol(argv[2], NULL, 10);
+    }
+    x = (double *)malloc((size_t)n * 4 * sizeof(double));
+    if (x == NULL) {
+        return 3;
+    }
+    for (k = 0; k < 4 * n; ++k) {
+        if (fscanf(f, "%lf", &x[k]) != 1) {
+            fprintf(stderr, "harness: short input at value %ld\n", k);
+            return 2;
+        }
+    }
+    fclose(f);
+    piezo_controller_reset(&s);
+    if (reps <= 0) {
+        for (k = 0; k < n; ++k) {
+            const double *row = x + 4 * k;
+            piezo_controller_step(&s, (piezo_controller_real_t)row[0], (piezo_controller_real_t)row[1],
+                                  (piezo_controller_real_t)row[2], (piezo_controller_real_t)row[3], &uy, &uz);
+            printf("%.17g %.17g\n", (double)uy, (double)uz);
+        }
+    } else {
+        struct timespec t0, t1;
+        double sum = 0.0, ns;
+        piezo_controller_real_t *xr = (piezo_controller_real_t *)malloc((size_t)n * 4 * sizeof(*xr));
+        if (xr == NULL) {
+            return 3;
+        }
+        for (k = 0; k < 4 * n; ++k) {
+            xr[k] = (piezo_controller_real_t)x[k];
+        }
+        clock_gettime(CLOCK_MONOTONIC, &t0);
+        for (rep = 0; rep < reps; ++rep) {
+            for (k = 0; k < n; ++k) {
+                const piezo_controller_real_t *row = xr + 4 * k;
+                piezo_controller_step(&s, row[0], row[1], row[2], row[3], &uy, &uz);
+                sum += (double)uy + (double)uz;
+            }
+        }
+        clock_gettime(CLOCK_MONOTONIC, &t1);
+        ns = ((double)(t1.tv_sec - t0.tv_sec) * 1e9 + (double)(t1.tv_nsec - t0.tv_nsec)) / ((double)reps * (double)n);
+        printf("ns_per_step %.3f checksum %.17g\n", ns, sum);
+        free(xr);
+    }
+    free(x);
+    return 0;
+}
+"""

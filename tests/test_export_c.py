@@ -1,0 +1,392 @@
+"""The C99 export: compiled with strict flags, driven by a harness, compared with Controller.replay.
+
+Sequences are closed-loop recordings of the controller against the coupled
+paper cantilever (``piezo_ident.loop.simulate_closed_loop``, sensor noise and
+quantisation included): what the firmware would see.  The C code replays the
+recorded ``r`` and ``m`` open loop, exactly as :meth:`Controller.replay` does.
+
+Tolerances
+----------
+double: ``|U_C - U_py| <= 1e-12 * max|U_py|`` (both are IEEE double with the
+same operations; only the order of the weighted sum differs).
+
+float: a first-order rounding-error bound computed from the controller and
+the double trajectory (:func:`float_error_bound`, derivation in its
+docstring); the test asserts the observed error is below twice the bound
+(the factor 2 covers the neglected second-order terms and the double
+reference's own rounding, both many orders of magnitude smaller).
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from piezo_ident.controller import AxisController, Controller, DiscreteTF
+from piezo_ident.dynamics import Dynamics, paper_dynamics
+from piezo_ident.errors import InputError, ModelError
+from piezo_ident.export import controller_sha256, export_controller, normalised_json
+from piezo_ident.export.harness import CHarness, find_cc
+from piezo_ident.hysteresis import PIModel
+from piezo_ident.loop import simulate_closed_loop
+from piezo_ident.plant import paper_cantilever
+
+TS = 2e-4
+N = 2500  # 0.5 s at 5 kHz
+CC = find_cc()
+needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler (cc, gcc or clang) on the PATH: C export not compiled")
+
+
+# --------------------------------------------------------------------------- controllers
+
+def static_controller() -> Controller:
+    """The paper's static design Q = F/K with K = 1 after compensation, F first order (tau = 20/3 ms)."""
+    pc = paper_cantilever(TS)
+    lam = np.exp(-TS / (0.02 / 3))
+    axes = {}
+    for ax in "yz":
+        path = pc.paths[(ax, ax)]
+        bg, ag = path.dynamics.sensor_tf(TS)
+        axes[ax] = AxisController(path.hysteresis.inverse(), (-10.0, 10.0),
+                                  DiscreteTF([1.0 - lam], [1.0, -lam]), DiscreteTF(bg, ag))
+    return Controller(TS, axes)
+
+
+def hand_built_controller() -> Controller:
+    """Different orders per axis, offsets, non-zero initial states, limits that clip on both sides.
+
+    y: compensator of a PI model with offset and initial state; Q = A_G F / B_G(1) with a
+    double pole (second-order Q); Ĝ of D_y.  z: FIR Q (a = [1]); Ĝ of third order.
+    """
+    pc = paper_cantilever(TS)
+    d = paper_dynamics()
+    hy = pc.paths[("y", "y")].hysteresis
+    hy = PIModel(hy.radii, hy.weights, offset=0.3, initial_state=[0.5, 0.4, 0.2, 0.0, 0.0, -0.1, 0.05])
+    bg, ag = d["y"].sensor_tf(TS)
+    lam = np.exp(-TS / (0.02 / 6))
+    bq = np.convolve(ag, [(1.0 - lam) ** 2]) / bg.sum()
+    y = AxisController(hy.inverse(), (-1.5, 8.2), DiscreteTF(bq, [1.0, -2.0 * lam, lam * lam]), DiscreteTF(bg, ag))
+    hz = pc.paths[("z", "z")].hysteresis
+    hz = PIModel(hz.radii, hz.weights, offset=-0.2, initial_state=np.linspace(0.3, -0.2, hz.radii.size))
+    dz = Dynamics(zeros=d["z"].zeros, poles=np.concatenate([d["z"].poles, [-5000.0]]))
+    bg, ag = dz.sensor_tf(TS)
+    z = AxisController(hz.inverse(), (-1.4, 10.0), DiscreteTF([0.6, 0.4], [1.0]), DiscreteTF(bg, ag))
+    return Controller(TS, {"y": y, "z": z}, extra={"note": "hand-built for the export tests"})
+
+
+def imc_controller() -> Controller:
+    """The project's IMC design for the paper cantilever at 20 ms (skips when imc.py has not landed)."""
+    try:
+        from piezo_ident.imc import synthesize_controller
+    except ImportError:
+        pytest.skip("piezo_ident.imc.synthesize_controller is not available yet: IMC-designed variant skipped")
+    c = synthesize_controller(paper_cantilever(TS).to_model(), 0.02)
+    return getattr(c, "controller", c)
+
+
+CONTROLLERS = {"static": static_controller, "hand_built": hand_built_controller, "imc": imc_controller}
+
+
+def sequences(controller: Controller, seed: int = 7):
+    """Closed-loop r and m (µm) of the paper's experiments: steps of 23 µm (y), 11 µm (z), then others,
+    and a 2 µm output disturbance on y; sensor noise and quantisation from the plant."""
+    k = np.arange(N)
+    r = {"y": np.where(k < 50, 0.0, np.where(k < 1200, 23.0, 8.0)),
+         "z": np.where(k < 300, 0.0, np.where(k < 1800, 11.0, -3.0))}
+    dist = {"y": np.where(k >= 2000, 2.0, 0.0), "z": np.zeros(N)}
+    res = simulate_closed_loop(controller, paper_cantilever(controller.sample_time_s), r, disturbance=dist,
+                               rng=np.random.default_rng(seed))
+    return res.r, res.m
+
+
+# --------------------------------------------------------------------------- builds (cached per module)
+
+@pytest.fixture(scope="module")
+def builds(tmp_path_factory):
+    cache = {}
+
+    def get(name: str, float_type: str = "double"):
+        key = (name, float_type)
+        if key not in cache:
+            controller = CONTROLLERS[name]()
+            out = tmp_path_factory.mktemp(f"c_{name}_{float_type}")
+            result = export_controller(controller, "c", out, float_type=float_type)
+            extra = ("-Wdouble-promotion", "-Wconversion", "-Wshadow") if float_type == "float" else ("-Wshadow",)
+            harness = CHarness.build(out, cc=CC, extra_flags=extra)
+            r, m = sequences(controller)
+            cache[key] = (controller, result, harness, r, m)
+        return cache[key]
+
+    return get
+
+
+# --------------------------------------------------------------------------- the float error bound
+
+U32 = 2.0 ** -24  # unit roundoff of IEEE single precision (round to nearest)
+
+
+def _gamma(n: int) -> float:
+    return n * U32 / (1.0 - n * U32)
+
+
+def float_error_bound(ax: AxisController, r, m, ref) -> np.ndarray:
+    """First-order bound on |U_float - U_double| per sample, for one axis.
+
+    Derivation.  Every float operation is ``fl(a o b) = (a o b)(1 + d)``, |d| <= u = 2^-24, and
+    storing a coefficient c as float gives c(1 + d).  A sum of n products with stored
+    coefficients has an absolute error <= gamma_{n+2} * sum |c_i x_i| (gamma_n = n u / (1 - n u)).
+    Call eps_G, eps_e, eps_Q the local errors of lines 2, 3 and 4 at each sample (line 3 includes
+    the rounding of r and m to float); the computed trajectory then obeys
+
+        A_Q dv = B_Q de + eps_Q,   A_G dyhat = B_G dv + eps_G,   de = dyhat + eps_e,
+
+    so (A_Q A_G - B_Q B_G) dv = B_Q eps_G + B_Q A_G eps_e + A_G eps_Q and
+    |dv_k| <= sum_j |h_G|_{k-j} eps_G_j + |h_e|_{k-j} eps_e_j + |h_Q|_{k-j} eps_Q_j with the
+    impulse responses h of those three transfer functions (their l1 norm grows with k when
+    Q(1) G(1) = 1: the IMC loop holds an integrator, so the bound grows with the horizon).
+    The play operator is a clamp, 1-Lipschitz in each argument, so
+    dp_i,k <= max(u |p_i,-1|, max_{j<=k} (dv_j + u r_i + u (|v_j| + r_i))); the weighted sum adds
+    sum |w_i| dp_i + gamma_{n+2} (|offset| + sum |w_i p_i|); the clip is 1-Lipschitz and its
+    limits are rounded (u |limit|).  Second-order terms (u^2) are dropped.
+    """
+    r = np.asarray(r, float)
+    m = np.asarray(m, float)
+    v, yhat, e = ref["v"], ref["yhat"], ref["e"]
+    n = r.size
+    bq, aq = ax.imc_controller.b, ax.imc_controller.a
+    bg, ag = ax.internal_model.b, ax.internal_model.a
+
+    def past(x, i):
+        return np.concatenate([np.zeros(i), x[:-i]]) if i else x
+
+    def local(terms):
+        return _gamma(len(terms) + 2) * np.sum([np.abs(t) for t in terms], axis=0) if terms else np.zeros(n)
+
+    eps_g = local([bg[i] * past(v, i) for i in range(1, bg.size)] + [ag[i] * past(yhat, i) for i in range(1, ag.size)])
+    eps_e = _gamma(2) * (np.abs(r) + np.abs(m) + np.abs(m - yhat) + np.abs(e))
+    eps_q = local([bq[i] * past(e, i) for i in range(bq.size)] + [aq[i] * past(v, i) for i in range(1, aq.size)])
+    den = np.polysub(np.convolve(aq, ag)[::-1], np.convolve(bq, bg)[::-1])[::-1]  # coefficients in z^-1
+    den = np.trim_zeros(den, "b")
+    assert den[0] == 1.0
+    imp = np.zeros(n)
+    imp[0] = 1.0
+    h_g = np.abs(lfilter(bq, den, imp))
+    h_e = np.abs(lfilter(np.convolve(bq, ag), den, imp))
+    h_q = np.abs(lfilter(ag, den, imp))
+    dv = (np.convolve(h_g, eps_g)[:n] + np.convolve(h_e, eps_e)[:n] + np.convolve(h_q, eps_q)[:n])
+
+    comp = ax.compensator
+    radii, w, p0 = comp.radii, comp.weights, comp.initial_state
+    # the double trajectory of the play operators
+    p = np.empty((n, radii.size))
+    state = p0.copy()
+    for k in range(n):
+        state = np.maximum(v[k] - radii, np.minimum(v[k] + radii, state))
+        p[k] = state
+    dlo = dv[:, None] + U32 * radii[None, :] + U32 * (np.abs(v)[:, None] + radii[None, :])
+    dp = np.maximum(np.maximum.accumulate(dlo, axis=0), U32 * np.abs(p0)[None, :])
+    du = dp @ np.abs(w) + _gamma(radii.size + 2) * (abs(comp.offset) + np.abs(p) @ np.abs(w))
+    lim = U32 * max(abs(x) for x in ax.voltage_limits_v)
+    return np.maximum(du, lim)
+
+
+# --------------------------------------------------------------------------- tests
+
+@needs_cc
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+def test_c_double_matches_replay(builds, name):
+    controller, _, harness, r, m = builds(name)
+    ref = controller.replay(r, m)
+    u_c = harness.replay(r, m)
+    for ax in "yz":
+        scale = np.max(np.abs(ref["u"][ax]))
+        np.testing.assert_allclose(u_c[ax], ref["u"][ax], rtol=0.0, atol=1e-12 * scale,
+                                   err_msg=f"{name}, axis {ax}")
+
+
+@needs_cc
+def test_hand_built_exercises_clipping_and_operators(builds):
+    # the comparison above means something only if both clip sides and the operators were used
+    controller, _, _, r, m = builds("hand_built")
+    ref = controller.replay(r, m)
+    hits = {}
+    for ax in "yz":
+        lo, hi = controller.axes[ax].voltage_limits_v
+        hits[ax] = (np.sum(ref["u"][ax] == lo), np.sum(ref["u"][ax] == hi))
+    assert hits["y"][1] > 0 and hits["z"][0] > 0
+    for ax in "yz":
+        comp = controller.axes[ax].compensator
+        state, moved = comp.initial_state.copy(), np.zeros(comp.radii.size, bool)
+        for vk in ref["v"][ax]:
+            new = np.maximum(vk - comp.radii, np.minimum(vk + comp.radii, state))
+            moved |= new != state
+            state = new
+        # y (23 µm step) moves every play operator; z (11 µm) the ones with radius below ~11 µm
+        assert moved.all() if ax == "y" else moved.sum() >= comp.radii.size // 2, (ax, moved)
+
+
+@needs_cc
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+def test_c_float_within_derived_bound(builds, name, record_property):
+    controller, _, harness, r, m = builds(name, "float")
+    ref = controller.replay(r, m)
+    u_c = harness.replay(r, m)
+    for ax in "yz":
+        ax_ref = {key: ref[key][ax] for key in ("v", "yhat", "e")}
+        bound = float_error_bound(controller.axes[ax], r[ax], m[ax], ax_ref)
+        err = np.abs(u_c[ax] - ref["u"][ax])
+        assert np.all(err <= 2.0 * bound), (name, ax, float(np.max(err / bound)))
+        span = np.ptp(controller.axes[ax].voltage_limits_v)
+        record_property(f"{name}_{ax}_float_max_err_V", float(err.max()))
+        record_property(f"{name}_{ax}_float_bound_V", float(bound.max()))
+        # Observed: a few mV after 0.5 s, growing with time (the IMC loop's integrator integrates the
+        # rounding, and rounding the coefficients moves its pole off z = 1); the worst-case bound grows
+        # linearly with the horizon.  Regression guard at 1e-3 of the voltage range (20 mV of 20 V).
+        assert err.max() < 1e-3 * span, (name, ax, float(err.max()))
+
+
+@needs_cc
+def test_c_step_is_far_below_the_sample_period(builds):
+    controller, _, _, r, m = builds("static")
+    harness = builds("static")[2]
+    ns = harness.ns_per_step(r, m, repeats=40)
+    # 1 % of the 200 µs period, on any host; the measured figure is ~100x lower (benchmarks/)
+    assert 0.0 < ns < 0.01 * controller.sample_time_s * 1e9, ns
+
+
+@needs_cc
+def test_c_literals_round_trip_exactly(builds):
+    for float_type in ("double", "float"):
+        controller, result, _, _, _ = builds("hand_built", float_type)
+        source = (result.files[1]).read_text()
+        for ax in "yz":
+            a = controller.axes[ax]
+            expect = {"radii": a.compensator.radii, "weights": a.compensator.weights,
+                      "initial_state": a.compensator.initial_state, "b_q": a.imc_controller.b,
+                      "a_q": a.imc_controller.a, "b_g": a.internal_model.b, "a_g": a.internal_model.a}
+            for key, values in expect.items():
+                body = re.search(rf"{ax}_{key}\[(\d+)\] = \{{(.*?)\}};", source, re.S)
+                assert body, (ax, key)
+                got = np.array([float(t.strip().rstrip("f")) for t in body.group(2).split(",")])
+                assert int(body.group(1)) == len(values)
+                want = np.asarray(values, float)
+                if float_type == "float":
+                    assert all(t.strip().endswith("f") for t in body.group(2).split(","))
+                    want = want.astype(np.float32).astype(float)
+                assert np.array_equal(got, want), (float_type, ax, key)
+
+
+@needs_cc
+def test_c_header_names_the_controller_and_version(builds, tmp_path):
+    from piezo_ident import __version__
+
+    controller, result, _, _, _ = builds("hand_built")
+    header = result.files[0].read_text()
+    source = result.files[1].read_text()
+    digest = controller_sha256(controller.to_dict())
+    assert result.controller_sha256 == digest
+    for text in (header, source):
+        assert digest in text and f"piezo-ident {__version__}" in text
+    # the hash is `sha256sum` of the --format json output
+    js = export_controller(controller, "json", tmp_path / "c.json")
+    import hashlib
+
+    assert hashlib.sha256(js.files[0].read_bytes()).hexdigest() == digest
+    assert js.files[0].read_text() == normalised_json(controller.to_dict())
+
+
+@needs_cc
+def test_c_is_self_contained(builds):
+    _, result, _, _, _ = builds("hand_built")
+    header, source = (f.read_text() for f in result.files)
+    includes = set(re.findall(r"#include\s*([<\"][^>\"]+[>\"])", header + source))
+    assert includes <= {"<stddef.h>", "<math.h>", '"piezo_controller.h"'}
+    code = re.sub(r"/\*.*?\*/", "", source, flags=re.S)
+    for word in ("malloc", "calloc", "realloc", "free(", "printf"):
+        assert word not in code
+    # no mutable file-scope data: every file-scope object is static const (the state is the caller's)
+    assert not re.search(r"^static\s+(?!const)[\w\s\*]+?\w+\s*(\[[^\]]*\])?\s*[=;]", code, re.M)
+    assert len(re.findall(r"^static const (double|axis_params_t) \w+", code, re.M)) == 16
+    # no recursion: no function body calls the function it belongs to
+    for name, body in re.findall(r"^\w[\w\s\*]*?\b(\w+)\([^;{]*\)\s*\{(.*?)^\}", code, re.S | re.M):
+        assert not re.search(rf"\b{name}\s*\(", body), name
+    assert "void piezo_controller_reset(piezo_controller_state_t *s);" in header
+    assert ("void piezo_controller_step(piezo_controller_state_t *s, double r_y, double r_z, double m_y, "
+            "double m_z,\n                           double *u_y, double *u_z);") in header
+
+
+@needs_cc
+def test_c_float_signature_uses_float(builds):
+    _, result, _, _, _ = builds("hand_built", "float")
+    header = result.files[0].read_text()
+    assert "typedef float piezo_controller_real_t;" in header
+    assert "float r_y, float r_z, float m_y, float m_z" in header and "float *u_y, float *u_z" in header
+
+
+@needs_cc
+def test_c_reset_restarts_and_state_is_plain(builds, tmp_path):
+    # a user program: reset, run, reset again -> the same voltages (the reset restores initial states)
+    _, result, _, _, _ = builds("hand_built")
+    d = result.files[0].parent
+    (tmp_path / "user.c").write_text(r"""
+#include <stdio.h>
+#include "piezo_controller.h"
+static piezo_controller_state_t s;  /* static storage, no allocation */
+int main(void)
+{
+    double a[2][50], uy, uz;
+    int pass, k;
+    for (pass = 0; pass < 2; ++pass) {
+        piezo_controller_reset(&s);
+        for (k = 0; k < 50; ++k) {
+            piezo_controller_step(&s, 5.0, -2.0, 0.1 * k, -0.05 * k, &uy, &uz);
+            a[pass][k] = uy + 1000.0 * uz;
+        }
+    }
+    for (k = 0; k < 50; ++k) {
+        if (a[0][k] != a[1][k]) { printf("differ at %d\n", k); return 1; }
+    }
+    printf("ok\n");
+    return 0;
+}
+""")
+    exe = tmp_path / "user"
+    subprocess.run([CC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-I", str(d), "-o", str(exe),
+                    str(tmp_path / "user.c"), str(d / "piezo_controller.c")], check=True, capture_output=True)
+    out = subprocess.run([str(exe)], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "ok"
+
+
+def test_c_needs_exactly_axes_y_and_z(tmp_path):
+    c = hand_built_controller()
+    one = Controller(TS, {"y": c.axes["y"]})
+    with pytest.raises(ModelError, match="exactly the axes y and z"):
+        export_controller(one, "c", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    three = Controller(TS, {"x": c.axes["y"], "y": c.axes["y"], "z": c.axes["z"]})
+    with pytest.raises(ModelError, match="this one has x, y, z"):
+        export_controller(three, "c", tmp_path / "out")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_c_refuses_an_existing_file_and_float_elsewhere(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("keep")
+    with pytest.raises(InputError, match="existing file"):
+        export_controller(hand_built_controller(), "c", f)
+    assert f.read_text() == "keep"
+    with pytest.raises(InputError, match="C export only"):
+        export_controller(hand_built_controller(), "json", tmp_path / "x.json", float_type="float")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+@pytest.mark.skipif(shutil.which("cc") is None and CC is None, reason="no C compiler")
+def test_broken_compiler_is_one_sentence(tmp_path):
+    export_controller(hand_built_controller(), "c", tmp_path)
+    with pytest.raises(InputError, match="does not compile"):
+        CHarness.build(tmp_path, cc=CC, extra_flags=("-DPIEZO_BROKEN", "-include", "/nonexistent/header.h"))
