@@ -114,20 +114,7 @@ class Dynamics:
 
         ``m(z) = [C (zI - A)^-1 B + D z^-1] u(z)`` (ZOH), so ``b[0] == 0`` exactly.
         """
-        from scipy.signal import cont2discrete
-
-        if not sample_time_s > 0:
-            raise ModelError("the sample time must be positive")
-        numd, dend, _ = cont2discrete((self.num, self.den), float(sample_time_s), method="zoh")
-        numd = np.asarray(numd, dtype=float).ravel()
-        dend = np.asarray(dend, dtype=float).ravel()
-        numd = np.concatenate([np.zeros(dend.size - numd.size), numd])
-        dd = numd[0] / dend[0]
-        b = np.concatenate([numd - dd * dend, [0.0]]) + np.concatenate([[0.0], dd * dend])
-        b[0] = 0.0
-        a = np.concatenate([dend, [0.0]])
-        a = np.trim_zeros(a, "b")
-        return b / a[0], a / a[0]
+        return sensor_tf_coefficients(self.num, self.den, sample_time_s)
 
     def to_dict(self) -> dict:
         """The contract's ``dynamics`` section (model.json, section 4)."""
@@ -156,6 +143,41 @@ class Dynamics:
             if isinstance(exc, ModelError):
                 raise
             raise ModelError(f"the dynamics section is not valid: {exc}") from None
+
+
+def sensor_tf_coefficients(num, den, sample_time_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Strictly causal ZOH model ``(b, a)`` of ``num(s)/den(s)``, sensor read before the new input.
+
+    The function behind :meth:`Dynamics.sensor_tf`, usable on raw coefficients
+    (fitters call it inside their loops without building a :class:`Dynamics`).
+
+    Parameters
+    ----------
+    num, den : array_like, shape (m+1,), (n+1,)
+        Coefficients in descending powers of s, ``m <= n``.
+    sample_time_s : float
+        Sample time in s.
+
+    Returns
+    -------
+    b, a : ndarray
+        Coefficients in powers of z^-1 with ``a[0] == 1`` and ``b[0] == 0``:
+        ``m(z) = [C (zI - A)^-1 B + D z^-1] u(z)``.
+    """
+    from scipy.signal import cont2discrete
+
+    if not sample_time_s > 0:
+        raise ModelError("the sample time must be positive")
+    numd, dend, _ = cont2discrete((num, den), float(sample_time_s), method="zoh")
+    numd = np.asarray(numd, dtype=float).ravel()
+    dend = np.asarray(dend, dtype=float).ravel()
+    numd = np.concatenate([np.zeros(dend.size - numd.size), numd])
+    dd = numd[0] / dend[0]
+    b = np.concatenate([numd - dd * dend, [0.0]]) + np.concatenate([[0.0], dd * dend])
+    b[0] = 0.0
+    a = np.concatenate([dend, [0.0]])
+    a = np.trim_zeros(a, "b")
+    return b / a[0], a / a[0]
 
 
 def paper_dynamics() -> dict[str, Dynamics]:
