@@ -525,7 +525,7 @@ def _solve_tau(plus: DiscreteTF, order: int, settling_time_s: float, sample_time
     """The largest τ whose nominal loop F_τ Ĝ₊ settles within the spec (None when none does)."""
     def settles(tau: float) -> bool:
         m, _ = _settling([_filter_tf(tau, order, sample_time_s), plus], settling_time_s, sample_time_s, band)
-        return m.settling_time_s <= settling_time_s
+        return m.settling_time_s <= settling_time_s * (1.0 - 1e-9)  # rounding margin for the final Q Ĝ
 
     lo_tau = sample_time_s / 50.0
     if not settles(lo_tau):
