@@ -1,13 +1,38 @@
-"""`piezo-ident export` (placeholder until issue #7 lands)."""
+"""``piezo-ident export``: CONTROLLER.json as C99, a MATLAB script, or normalised JSON (issue #7)."""
 
 from __future__ import annotations
 
 import click
 
-from .common import not_landed
+from .common import emit, json_option
 
 
-@click.command("export", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-def export() -> None:
-    """Export CONTROLLER.json as C99, MATLAB or normalised JSON."""
-    not_landed("export", 7)
+@click.command("export")
+@click.argument("controller_path", metavar="CONTROLLER.json", type=click.Path(dir_okay=False))
+@click.option("--format", "fmt", type=click.Choice(["json", "c", "matlab"]), required=True,
+              help="c: piezo_controller.h/.c (PATH is a directory); matlab: a .m script; json: the file normalised.")
+@click.option("-o", "--output", "out_path", required=True, metavar="PATH", type=click.Path(),
+              help="Output directory (c, created if missing) or file (json, matlab; an existing directory gets the default name).")
+@click.option("--float", "use_float", is_flag=True,
+              help="C code in single precision (float arithmetic and arguments), for single-precision FPUs.")
+@json_option
+def export(controller_path: str, fmt: str, out_path: str, use_float: bool, as_json: bool) -> None:
+    """Export CONTROLLER.json as C99, MATLAB or normalised JSON.
+
+    \b
+    The C files implement the contract's six-line loop for both axes:
+      piezo_controller_reset(&s);  then once per sample
+      piezo_controller_step(&s, r_y, r_z, m_y, m_z, &u_y, &u_z);
+    no malloc, no recursion, only <stddef.h>. Nothing is written when anything fails.
+    """
+    from piezo_ident.controller import load_controller
+    from piezo_ident.export import export_controller
+
+    if use_float and fmt != "c":
+        raise click.UsageError("--float applies to --format c only")
+    controller = load_controller(controller_path)
+    result = export_controller(controller, fmt, out_path, float_type="float" if use_float else "double",
+                               source=controller_path)
+    files = ", ".join(str(f) for f in result.files)
+    emit(result.to_dict(), as_json, f"wrote {files} ({fmt}{', float' if use_float else ''}; "
+                                    f"controller sha256 {result.controller_sha256[:16]}...)")

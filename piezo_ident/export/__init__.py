@@ -24,13 +24,15 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import InputError
+from ..errors import InputError, PiezoIdentWarning
 
 FORMATS = ("json", "c", "matlab")
 FLOAT_TYPES = ("double", "float")
@@ -103,7 +105,9 @@ def normalised_json(doc: dict) -> str:
     Floats are written as Python's shortest round-trip representation, so
     ``json.loads`` gives back the same doubles bit for bit.
     """
-    return json.dumps(doc, sort_keys=True, indent=2, allow_nan=False, ensure_ascii=True) + "\n"
+    from ..modelfile import _clean
+
+    return json.dumps(_clean(doc), sort_keys=True, indent=2, allow_nan=False, ensure_ascii=True) + "\n"
 
 
 def controller_sha256(doc: dict) -> str:
@@ -172,13 +176,17 @@ def export_controller(controller, fmt: str, out_path, *, float_type: str = "doub
         from .matlab import render_matlab
 
         target = _file_target(out_path, DEFAULT_NAMES["matlab"])
+        if not (target.suffix == ".m" and re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", target.stem)):
+            warnings.warn(f"MATLAB can run {target.name} only through run(); a script called by its name needs "
+                          "a name of letters, digits and underscores starting with a letter, ending in .m",
+                          PiezoIdentWarning, stacklevel=2)
         files = {target.name: render_matlab(doc, sha256=digest, script_name=target.stem, source=provenance)}
         written = _install_files(files, target.parent, create=False)
     else:
         from .c import render_c
 
         if out_path.exists() and not out_path.is_dir():
-            raise InputError(f"{out_path} is an existing file; --format c writes a directory of C files")
+            raise InputError(f"the output {out_path} is an existing file; --format c writes a directory of C files")
         files = render_c(doc, sha256=digest, float_type=float_type, source=provenance)
         written = _install_files(files, out_path, create=True)
     return ExportResult(files=written, format=fmt, float_type=float_type, controller_sha256=digest)
