@@ -778,6 +778,7 @@ class StepFit:
         self.sample_time_s_ = float(ts)
         self.sources_ = [r.source for r in prob.records]
         self.predictions_ = preds
+        self.records_ = prob.records
         self.theta_ = theta
         self.covariance_ = cov
 

@@ -222,6 +222,7 @@ def estimate_quantum(output_um) -> float:
         return 0.0
     q = float(np.min(gaps))
     q = float(np.median(gaps[gaps < 1.5 * q]))  # the typical one-level gap, free of float round-off
+    q = float(f"{q:.9g}")
     multiples = (levels - levels[0]) / q
     if np.max(np.abs(multiples - np.round(multiples))) > 1e-3:
         return 0.0
