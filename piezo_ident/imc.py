@@ -643,7 +643,7 @@ def _uncertainty(dynamics: Dynamics, omega: np.ndarray, sample_time_s: float) ->
 
 def _robustness(q: DiscreteTF, g: DiscreteTF, dynamics: Dynamics, sample_time_s: float) -> Robustness:
     nyq = math.pi / sample_time_s
-    omega = np.geomspace(nyq * 1e-5, nyq, 500)
+    omega = np.geomspace(nyq * 1e-5, nyq, 300)
     t = np.abs(q.freqresp(omega, sample_time_s) * g.freqresp(omega, sample_time_s))
     tol = 1.0 / np.maximum(t, 1e-300)
     k = int(np.argmin(tol))

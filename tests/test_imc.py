@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 
@@ -288,6 +289,7 @@ def test_not_invertible_hysteresis_is_a_model_error():
         synthesize_controller(model, 0.02)
 
 
+@pytest.mark.filterwarnings("ignore:.*full-range step")
 def test_sample_time_from_the_model_or_given():
     model = paper_model()
     with warnings.catch_warnings():
@@ -325,3 +327,29 @@ def test_controller_round_trips_with_the_design_record(tmp_path):
     h = PIModel.from_dict(paper_model()["axes"]["y"]["hysteresis"])
     v = np.concatenate([np.linspace(0, 25, 200), np.linspace(25, 5, 200)])
     np.testing.assert_allclose(h.output(ax.compensator.output(v)), v, atol=1e-12)
+
+
+def test_continuous_forms_are_consistent_and_the_file_matches_the_schema(tmp_path):
+    import jsonschema
+
+    from piezo_ident.controller import controller_schema, save_controller
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        res = synthesize_controller(paper_model(), 0.02)
+    path = tmp_path / "c.json"
+    save_controller(res.controller, path)
+    doc = json.loads(path.read_text())
+    jsonschema.Draft202012Validator(controller_schema()).validate(doc)
+    s = np.array([30.0j, 500.0 + 2000.0j, -100.0 + 9000.0j])
+    for ax in ("y", "z"):
+        ct = doc["axes"][ax]["continuous_time"]
+        ev = lambda tf: np.polyval(tf["num"], s) / np.polyval(tf["den"], s)  # noqa: E731
+        np.testing.assert_allclose(ev(ct["D"]), paper_dynamics()[ax](s), rtol=1e-9)
+        np.testing.assert_allclose(ev(ct["D_plus"]) * ev(ct["D_minus"]), ev(ct["D"]), rtol=1e-9)
+        jw = np.array([1j, 300j, 5e4j])
+        ap = np.polyval(ct["D_plus"]["num"], jw) / np.polyval(ct["D_plus"]["den"], jw)
+        np.testing.assert_allclose(np.abs(ap), 1.0, rtol=1e-12)  # all-pass on the imaginary axis
+        np.testing.assert_allclose(ev(ct["Q"]) * ev(ct["D_minus"]), ev(ct["F"]), rtol=1e-9)  # Q = F / (K D_-)
+        tau = doc["axes"][ax]["design"]["tau"]
+        np.testing.assert_allclose(ev(ct["F"]), 1.0 / (tau * s + 1.0), rtol=1e-12)
