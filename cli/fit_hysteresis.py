@@ -1,13 +1,58 @@
-"""`piezo-ident fit-hysteresis` (placeholder until issue #3 lands)."""
+"""`piezo-ident fit-hysteresis`: Prandtl-Ishlinskii model and its exact inverse from a sine recording."""
 
 from __future__ import annotations
 
 import click
 
-from .common import not_landed
+from .common import AXIS, emit, json_option, recording_options
 
 
-@click.command("fit-hysteresis", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-def fit_hysteresis() -> None:
-    """Fit a Prandtl-Ishlinskii hysteresis model (and its inverse) to a sine recording."""
-    not_landed("fit-hysteresis", 3)
+@click.command("fit-hysteresis")
+@click.argument("data", type=click.Path(dir_okay=False))
+@click.option("--axis", type=AXIS, required=True, help="Output axis of the path.")
+@click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False),
+              metavar="MODEL.json", help="Model file to write into (created, or merged: only this section changes).")
+@click.option("--operators", default="15", show_default=True, metavar="N|auto",
+              help="Number of play operators, or 'auto' to choose it from held-out error.")
+@click.option("--validate", "validate_path", type=click.Path(dir_okay=False), default=None, metavar="DATA2",
+              help="Held-out recording (same columns) for validation metrics.")
+@click.option("--delay", default="auto", show_default=True, metavar="auto|N",
+              help="Input-to-output delay in samples, or 'auto' to estimate it.")
+@click.option("--start", "start_s", type=float, default=None, metavar="S",
+              help="Exclude the start-up before S seconds from the fit (else the initial state is estimated).")
+@click.option("--monotone", is_flag=True, help="Also require w_i >= 0 for i >= 2 (monotone branches).")
+@click.option("--with-dynamics", is_flag=True,
+              help="Require the path's dynamics from MODEL.json (used anyway when present).")
+@click.option("--from-axis", type=AXIS, default=None,
+              help="Input axis of a coupling path (e.g. --axis z --from-axis y fits U_y -> z).")
+@click.option("--voltage-limits", nargs=2, type=float, default=None, metavar="LO HI",
+              help="Stated input range in V (default: MODEL.json's, else -10 10).")
+@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
+              help="Write figures: measured vs model loops, compensated linearity.")
+@recording_options
+@json_option
+def fit_hysteresis(data, axis, model_path, operators, validate_path, delay, start_s, monotone, with_dynamics,
+                   from_axis, voltage_limits, plot_dir, time_col, input_col, output_col, output_unit,
+                   sample_time_s, as_json) -> None:
+    """Fit a Prandtl-Ishlinskii hysteresis model (and its inverse) to a sine recording.
+
+    Writes axes.<axis>.hysteresis of MODEL.json (axes.<axis>.coupling.<from>.hysteresis with --from-axis):
+    radii, weights, offset, initial state, delay, fit and validation metrics and the inverse.
+    """
+    from piezo_ident.hysteresis_fit import fit_axis_hysteresis, summary_text
+    from piezo_ident.modelfile import update_model
+
+    fit = fit_axis_hysteresis(
+        data, axis, model_path=model_path, from_axis=from_axis, validate_path=validate_path,
+        operators=operators, delay=delay, start_s=start_s, monotone=monotone, with_dynamics=with_dynamics,
+        voltage_limits_v=tuple(voltage_limits) if voltage_limits else None, time_col=time_col,
+        input_col=input_col, output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s)
+    figures = []
+    if plot_dir is not None:
+        from piezo_ident.plots_hysteresis import plot_fit
+
+        figures = [str(p) for p in plot_fit(fit, plot_dir)]
+    update_model(model_path, axis, "hysteresis", fit.section, coupling_from=fit.from_axis)
+    summary = dict(fit.summary, model=str(model_path), figures=figures)
+    text = summary_text(fit, model_path) + "".join(f"\nfigure {p}" for p in figures)
+    emit(summary, as_json, text)

@@ -29,7 +29,7 @@ import warnings
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .errors import FitError, InputError, ModelError, NotFittedError, PiezoIdentWarning
 from .hysteresis import PIModel
@@ -40,72 +40,92 @@ AUTO_OPERATOR_CANDIDATES = (2, 3, 4, 6, 8, 10, 12, 15, 20)
 # --------------------------------------------------------------------------- compiled kernel
 
 @njit(cache=True, nogil=True)
-def _fit_bank(u, radii, p0, dr0, dq0, fb, fa, zi_unit, rows, phi, d_r, d_q):
-    """Play bank with derivatives, optionally filtered by an IIR, sampled at ``rows``.
-
-    For operator i the state p_i, its derivative wrt r_i (``d_r``) and wrt the
-    initial-state parameter u_prev (``d_q``) are tracked.  When ``fb`` has more
-    than one coefficient, the three signals pass through the filter
-    ``fb/fa`` (direct form II transposed, started at rest at the values before
-    the first sample).  Only the rows listed (ascending) in ``rows`` are written.
-    """
-    n = radii.shape[0]
+def _fit_one(u, r, p0, dr0, dq0, fb, fa, zi_unit, rows, phi, d_r, d_q, i):
+    """One operator of :func:`_fit_bank` (operator-major: its filter states stay in registers)."""
     m = fa.shape[0] - 1
-    filt = m > 0
-    s = p0.copy()
-    sr = dr0.copy()
-    sq = dq0.copy()
-    zp = np.zeros((n, max(m, 1)))
-    zr = np.zeros((n, max(m, 1)))
-    zq = np.zeros((n, max(m, 1)))
-    if filt:
-        for i in range(n):
-            for j in range(m):
-                zp[i, j] = zi_unit[j] * p0[i]
-                zr[i, j] = zi_unit[j] * dr0[i]
-                zq[i, j] = zi_unit[j] * dq0[i]
+    s, sr, sq = p0, dr0, dq0
+    # filter states, at rest at the values before the first sample (orders up to 3 in scalars)
+    zp0 = zi_unit[0] * s if m > 0 else 0.0
+    zr0 = zi_unit[0] * sr if m > 0 else 0.0
+    zq0 = zi_unit[0] * sq if m > 0 else 0.0
+    zp1 = zi_unit[1] * s if m > 1 else 0.0
+    zr1 = zi_unit[1] * sr if m > 1 else 0.0
+    zq1 = zi_unit[1] * sq if m > 1 else 0.0
+    zp2 = zi_unit[2] * s if m > 2 else 0.0
+    zr2 = zi_unit[2] * sr if m > 2 else 0.0
+    zq2 = zi_unit[2] * sq if m > 2 else 0.0
+    b0 = fb[0]
+    b1 = fb[1] if m > 0 else 0.0
+    b2 = fb[2] if m > 1 else 0.0
+    b3 = fb[3] if m > 2 else 0.0
+    a1 = fa[1] if m > 0 else 0.0
+    a2 = fa[2] if m > 1 else 0.0
+    a3 = fa[3] if m > 2 else 0.0
     nxt = 0
     n_rows = rows.shape[0]
     for k in range(u.shape[0]):
         if nxt >= n_rows:
             break
         uk = u[k]
-        write = rows[nxt] == k
-        for i in range(n):
-            lo = uk - radii[i]
-            hi = uk + radii[i]
-            if s[i] < lo:
-                s[i] = lo
-                sr[i] = -1.0
-                sq[i] = 0.0
-            elif s[i] > hi:
-                s[i] = hi
-                sr[i] = 1.0
-                sq[i] = 0.0
-            if filt:
-                xp = s[i]
-                xr = sr[i]
-                xq = sq[i]
-                yp = fb[0] * xp + zp[i, 0]
-                yr = fb[0] * xr + zr[i, 0]
-                yq = fb[0] * xq + zq[i, 0]
-                for j in range(m - 1):
-                    zp[i, j] = fb[j + 1] * xp + zp[i, j + 1] - fa[j + 1] * yp
-                    zr[i, j] = fb[j + 1] * xr + zr[i, j + 1] - fa[j + 1] * yr
-                    zq[i, j] = fb[j + 1] * xq + zq[i, j + 1] - fa[j + 1] * yq
-                zp[i, m - 1] = fb[m] * xp - fa[m] * yp
-                zr[i, m - 1] = fb[m] * xr - fa[m] * yr
-                zq[i, m - 1] = fb[m] * xq - fa[m] * yq
-            else:
-                yp = s[i]
-                yr = sr[i]
-                yq = sq[i]
-            if write:
-                phi[nxt, i] = yp
-                d_r[nxt, i] = yr
-                d_q[nxt, i] = yq
-        if write:
+        lo = uk - r
+        hi = uk + r
+        if s < lo:
+            s = lo
+            sr = -1.0
+            sq = 0.0
+        elif s > hi:
+            s = hi
+            sr = 1.0
+            sq = 0.0
+        if m == 0:
+            yp, yr, yq = s, sr, sq
+        else:
+            yp = b0 * s + zp0
+            yr = b0 * sr + zr0
+            yq = b0 * sq + zq0
+            zp0 = b1 * s + zp1 - a1 * yp
+            zr0 = b1 * sr + zr1 - a1 * yr
+            zq0 = b1 * sq + zq1 - a1 * yq
+            zp1 = b2 * s + zp2 - a2 * yp
+            zr1 = b2 * sr + zr2 - a2 * yr
+            zq1 = b2 * sq + zq2 - a2 * yq
+            zp2 = b3 * s - a3 * yp
+            zr2 = b3 * sr - a3 * yr
+            zq2 = b3 * sq - a3 * yq
+            # states decaying towards 0 (d_q after the first clamp) would become subnormal
+            # numbers, which are about 100x slower: flush them to zero
+            if abs(zq0) < 1e-150:
+                zq0 = 0.0
+            if abs(zq1) < 1e-150:
+                zq1 = 0.0
+            if abs(zq2) < 1e-150:
+                zq2 = 0.0
+            if abs(zp0) < 1e-150:
+                zp0 = 0.0
+            if abs(zp1) < 1e-150:
+                zp1 = 0.0
+            if abs(zp2) < 1e-150:
+                zp2 = 0.0
+        if rows[nxt] == k:
+            phi[nxt, i] = yp
+            d_r[nxt, i] = yr
+            d_q[nxt, i] = yq
             nxt += 1
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _fit_bank(u, radii, p0, dr0, dq0, fb, fa, zi_unit, rows, phi, d_r, d_q):
+    """Play bank with derivatives, optionally filtered by an IIR (order <= 3), sampled at ``rows``.
+
+    For operator i the state p_i, its derivative wrt r_i (``d_r``) and wrt the
+    initial-state parameter u_prev (``d_q``) are tracked.  When ``fa`` has more
+    than one coefficient, the three signals pass through the filter ``fb/fa``
+    (direct form II transposed, ``fb`` and ``fa`` of equal length, started at
+    rest at the values before the first sample).  Only the rows listed
+    (ascending) in ``rows`` are written.
+    """
+    for i in prange(radii.shape[0]):
+        _fit_one(u, radii[i], p0[i], dr0[i], dq0[i], fb, fa, zi_unit, rows, phi, d_r, d_q, i)
 
 
 # --------------------------------------------------------------------------- results
@@ -184,6 +204,8 @@ def _sensor_filter(dynamics, sample_time_s: float):
 
     b, a = dynamics.sensor_tf(sample_time_s)
     m = max(b.size, a.size)
+    if m > 4:
+        raise ModelError(f"D(s) of order {m - 1} is not supported by the fit (at most 3 poles)")
     b = np.concatenate([b, np.zeros(m - b.size)])
     a = np.concatenate([a, np.zeros(m - a.size)])
     return b, a, np.ascontiguousarray(lfilter_zi(b, a), dtype=np.float64)
@@ -210,24 +232,7 @@ def _filter_output(h: np.ndarray, rest: float, filt) -> np.ndarray:
 
 def _reversals(u: np.ndarray, threshold: float) -> int:
     """Number of direction changes of ``u`` larger than ``threshold`` (a noise-proof turning-point count)."""
-    count, direction = 0, 0
-    ref_lo = ref_hi = u[0]
-    for x in u[:: max(1, u.size // 200_000)]:
-        if direction >= 0:
-            if x > ref_hi:
-                ref_hi = x
-            if ref_hi - x > threshold:
-                if direction > 0:
-                    count += 1
-                direction, ref_lo = -1, x
-        if direction <= 0:
-            if x < ref_lo:
-                ref_lo = x
-            if x - ref_lo > threshold:
-                if direction < 0:
-                    count += 1
-                direction, ref_hi = 1, x
-    return count
+    return len(_turning_points(u, threshold))
 
 
 def _line_fit(u: np.ndarray, y: np.ndarray):
@@ -335,6 +340,10 @@ class PIFit:
     search_rows, final_rows : int
         Rows (subsampled evenly) used by the radii search and by the final
         constrained solve; metrics always use every sample.
+    search_samples : int
+        The radii search runs on the first ``search_samples`` samples after the
+        start (extended to two full input cycles when the record has them); the
+        delay and the weights are then solved on the whole record.
     max_iterations : int
         Evaluations of the radii search.
     """
@@ -343,7 +352,7 @@ class PIFit:
                  monotone: bool = False, invertible: bool = True, dynamics=None,
                  voltage_limits_v: tuple[float, float] = (-10.0, 10.0), max_delay_s: float = 0.02,
                  min_slope_fraction: float = 1e-3, search_rows: int = 5_000, final_rows: int = 200_000,
-                 max_iterations: int = 60):
+                 search_samples: int = 250_000, max_iterations: int = 60):
         self.n_operators = n_operators
         self.delay = delay
         self.start_s = start_s
@@ -355,6 +364,7 @@ class PIFit:
         self.min_slope_fraction = min_slope_fraction
         self.search_rows = search_rows
         self.final_rows = final_rows
+        self.search_samples = search_samples
         self.max_iterations = max_iterations
 
     # ----------------------------------------------------------------- public
@@ -579,34 +589,39 @@ class PIFit:
         from scipy.linalg import cho_factor, cho_solve
         from scipy.optimize import least_squares
 
-        rows = self._rows(u.size, first, max_delay, self.search_rows, mask)
+        end = self._search_end(u, first)
+        rows = self._rows(end, first, max_delay, self.search_rows, mask)
         radii = self._initial_radii(u, n)
         u_prev = float(u[0])
         estimate_state = self._estimate_initial_state()
         delay = self._scan_delay(u, y, radii, u_prev, filt, rows, max_delay)
         if n == 1:
             return radii, u_prev, delay
-        # r_k = h (1 - exp(-s_k)), s_k = sum_{j<k} g_j, g_j >= g_min: ascending, r_1 = 0, all below h,
-        # with h half a grid step below half the input span, so that every operator moves by at least
-        # that much at the turning points (a radius closer to the half span leaves a weight the data
-        # hardly determine)
-        half_span = 0.5 * float(np.ptp(u)) * (1.0 - 0.5 / n)
-        g_min = 0.2 / n  # 20 % of the starting grid's step: no near-duplicate operators
+        # r_k = delta (k - 1) + H (1 - exp(-s_k)),  s_k = sum_{j<k} g_j,  g_j >= 0:
+        # ascending with gaps >= delta (20 % of the starting grid's step: no near-duplicate operators),
+        # r_1 = 0, and every radius below h, half a grid step below half the input span, so that every
+        # operator moves by at least that much at the turning points (a radius closer to the half span
+        # leaves a weight that the data hardly determine).
+        h0 = 0.5 * float(np.ptp(u))
+        delta = 0.2 * h0 / n
+        big_h = h0 * (1.0 - 0.5 / n) - delta * (n - 1)
+        steps = delta * np.arange(n)
         for _ in range(2):
             target = y[rows + delay]
-            s0 = -np.log1p(-np.minimum(radii[1:] / half_span, 1 - 1e-9))
-            x0 = np.diff(np.concatenate([[0.0], s0]))
-            lb = np.full(n - 1, g_min)
-            ub = np.full(n - 1, 20.0)
+            frac = np.clip((radii[1:] - steps[1:]) / big_h, 0.0, 1.0 - 1e-9)
+            x0 = np.diff(np.concatenate([[0.0], -np.log1p(-frac)]))
+            x0 = np.maximum(x0, 0.0)
+            lb = np.zeros(n - 1)
+            ub = np.full(n - 1, 30.0)
             if estimate_state:
                 x0 = np.append(x0, u_prev)
-                lb = np.append(lb, u[0] - 2 * half_span)
-                ub = np.append(ub, u[0] + 2 * half_span)
+                lb = np.append(lb, u[0] - 2 * h0)
+                ub = np.append(ub, u[0] + 2 * h0)
             x0 = np.clip(x0, lb, ub)
             cache: dict = {}
 
             def unpack(x):
-                r = np.concatenate([[0.0], half_span * -np.expm1(-np.cumsum(x[: n - 1]))])
+                r = steps + big_h * -np.expm1(-np.concatenate([[0.0], np.cumsum(x[: n - 1])]))
                 return r, (float(x[n - 1]) if estimate_state else u_prev)
 
             def evaluate(x):
@@ -614,7 +629,6 @@ class PIFit:
                 if key not in cache:
                     cache.clear()
                     r, q0 = unpack(x)
-                    r = r.copy()
                     phi, d_r, d_q = self._regressors(u, r, q0, filt, rows)
                     a = np.column_stack([phi, np.ones(rows.size)])
                     col = np.linalg.norm(a, axis=0)
@@ -626,8 +640,8 @@ class PIFit:
                     coef = cho_solve(cho, a_s.T @ target) / col
                     res = a @ coef - target
                     w = coef[:n]
-                    # d(A w)/d r_k = w_k d_r[:, k];  d r_k / d g_j = h exp(-s_k) for j < k
-                    dr_cols = d_r * (w * np.concatenate([[0.0], half_span - r[1:]]))
+                    # d(A w)/d r_k = w_k d_r[:, k];  d r_k / d g_j = H exp(-s_k) for j < k
+                    dr_cols = d_r * (w * (big_h - (r - steps)))
                     g = np.cumsum(dr_cols[:, ::-1], axis=1)[:, ::-1][:, 1:]
                     if estimate_state:
                         g = np.column_stack([g, d_q @ w])
@@ -645,6 +659,17 @@ class PIFit:
                 break
             delay = new_delay
         return radii, u_prev, delay
+
+    def _search_end(self, u: np.ndarray, first: int) -> int:
+        """End of the stretch the radii search runs on: at most ``search_samples`` samples, but at least
+        two full input cycles when the record has them (the kernel runs over every sample up to it)."""
+        if u.size - first <= self.search_samples:
+            return u.size
+        turns = [t for t in _turning_points(u[first:], 0.05 * float(np.ptp(u[first:])))]
+        end = first + self.search_samples
+        if len(turns) >= 5:
+            end = max(end, first + turns[4] + 1)
+        return int(min(u.size, end))
 
     def _final_weights(self, u, y, first, filt, radii, u_prev, delay):
         rows = self._rows(u.size, first, delay, self.final_rows)
@@ -734,27 +759,51 @@ def _holdout_mask(u: np.ndarray, first: int) -> np.ndarray:
     return mask
 
 
-def _turning_points(u: np.ndarray, threshold: float) -> list[int]:
-    """Indices of the input's turning points (direction changes larger than ``threshold``)."""
-    points, direction = [], 0
-    i_hi = i_lo = 0
-    for k in range(u.size):
+@njit(cache=True, nogil=True)
+def _turning_kernel(u, threshold, out):
+    count, direction = 0, 0
+    i_hi = 0
+    i_lo = 0
+    for k in range(u.shape[0]):
         x = u[k]
         if direction >= 0:
             if x > u[i_hi]:
                 i_hi = k
             if u[i_hi] - x > threshold:
                 if direction > 0:
-                    points.append(i_hi)
-                direction, i_lo = -1, k
+                    out[count] = i_hi
+                    count += 1
+                direction = -1
+                i_lo = k
         if direction <= 0:
             if x < u[i_lo]:
                 i_lo = k
             if x - u[i_lo] > threshold:
                 if direction < 0:
-                    points.append(i_lo)
-                direction, i_hi = 1, k
-    return points
+                    out[count] = i_lo
+                    count += 1
+                direction = 1
+                i_hi = k
+    return count
+
+
+def _turning_points(u: np.ndarray, threshold: float) -> list[int]:
+    """Indices of the input's turning points (direction changes larger than ``threshold``)."""
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    out = np.empty(u.size, dtype=np.int64)
+    count = _turning_kernel(u, float(threshold), out)
+    return [int(x) for x in out[:count]]
+
+
+def _osqp_polish_key() -> str:
+    """OSQP 1.x renamed the ``polish`` setting ``polishing``."""
+    import osqp
+
+    try:
+        major = int(str(osqp.__version__).split(".")[0])
+    except (AttributeError, ValueError):
+        major = 1
+    return "polishing" if major >= 1 else "polish"
 
 
 def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool = True, monotone: bool = False,
@@ -819,9 +868,10 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     # well-determined weights by about 1e-8 relative.
     ridge = 1e-8 * m
     problem = cp.Problem(cp.Minimize(cp.sum_squares(r @ v - rhs) + ridge * cp.sum_squares(v[:n])), cons)
-    attempts = [dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200_000, polish=True),
-                dict(eps_abs=1e-11, eps_rel=1e-11, max_iter=2_000_000, polish=True, rho=1e-3,
-                     adaptive_rho=True, scaling=25)]
+    polish = {_osqp_polish_key(): True}
+    attempts = [dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200_000, **polish),
+                dict(eps_abs=1e-11, eps_rel=1e-11, max_iter=2_000_000, rho=1e-3, adaptive_rho=True,
+                     scaling=25, **polish)]
     status, errors = None, []
     for k, opts in enumerate(attempts, start=1):
         try:
@@ -869,3 +919,217 @@ def load_hysteresis(model: dict, axis: str, coupling_from: str | None = None, so
         where = f"the coupling path from {coupling_from} to {axis}" if coupling_from else f"axis {axis}"
         raise ModelError(f"{source} has no hysteresis for {where}; run fit-hysteresis first")
     return PIModel.from_dict(sec["hysteresis"])
+
+
+# --------------------------------------------------------------------------- one recording -> one model section
+
+@dataclass(frozen=True)
+class AxisHysteresisFit:
+    """What ``fit-hysteresis`` produces: the fitted path, its model-file section and a summary.
+
+    Attributes
+    ----------
+    fitter : PIFit
+        The fitted estimator (``fitter.model_``, ``fitter.metrics_``).
+    section : dict
+        The ``hysteresis`` section for MODEL.json (contract section 4 keys plus
+        ``units``, ``metrics``, ``validation``, ``inverse``, ``sample_time``,
+        ``source``, ``fit``).
+    summary : dict
+        The short result summary (for ``--json``).
+    axis, from_axis : str
+        Output axis, and input axis of a coupling path (None for the direct path).
+    data, validation_data : AxisData
+        The recordings used (validation may be None).
+    dynamics : Dynamics or None
+        The D(s) accounted for.
+    dynamics_source : str or None
+        Where it came from.
+    """
+
+    fitter: PIFit
+    section: dict
+    summary: dict
+    axis: str
+    from_axis: str | None
+    data: object
+    validation_data: object
+    dynamics: object
+    dynamics_source: str | None
+
+
+def parse_operators(value) -> int | str:
+    """``'auto'`` or a positive integer, from a CLI string."""
+    text = str(value).strip().lower()
+    if text == "auto":
+        return "auto"
+    try:
+        n = int(text)
+    except ValueError:
+        raise InputError(f"--operators must be a whole number or 'auto', not {value!r}") from None
+    if not 1 <= n <= 100:
+        raise InputError(f"--operators must be between 1 and 100, not {n}")
+    return n
+
+
+def parse_delay(value) -> int | str:
+    """``'auto'`` or a number of samples >= 0, from a CLI string."""
+    text = str(value).strip().lower()
+    if text == "auto":
+        return "auto"
+    try:
+        d = int(text)
+    except ValueError:
+        raise InputError(f"--delay must be 'auto' or a whole number of samples, not {value!r}") from None
+    if d < 0:
+        raise InputError(f"--delay must be >= 0 samples, not {d}")
+    return d
+
+
+def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str | None = None,
+                        validate_path=None, operators="15", delay="auto", start_s: float | None = None,
+                        monotone: bool = False, with_dynamics: bool = False,
+                        voltage_limits_v: tuple[float, float] | None = None,
+                        time_col=None, input_col=None, output_col=None, output_unit: str = "um",
+                        sample_time_s: float | None = None) -> AxisHysteresisFit:
+    """Fit the hysteresis of one path from a recording file (the library side of ``fit-hysteresis``).
+
+    Parameters
+    ----------
+    data_path : path-like
+        The recording (see :func:`piezo_ident.recording.load_axis_data`).
+    axis : {'y', 'z'}
+        Output axis.
+    model_path : path-like, optional
+        An existing MODEL.json: its dynamics for this path (when present) are
+        accounted for, and its ``voltage_limits`` are the stated input range.
+    from_axis : {'y', 'z'}, optional
+        Input axis of a coupling path (e.g. ``'y'`` with ``axis='z'``: U_y -> z);
+        such a path is fitted with free-sign weights (``invertible=False``).
+    validate_path : path-like, optional
+        A held-out recording (same columns) for the validation metrics.
+    operators : int, 'auto' or str
+    delay : int, 'auto' or str
+    start_s : float, optional
+        Start-up to exclude, in s (also applied to the validation recording).
+    monotone, with_dynamics : bool
+        ``with_dynamics`` requires dynamics for this path in ``model_path``.
+    voltage_limits_v : (float, float), optional
+        Stated input range (default: the model file's, else ±10 V).
+    time_col, input_col, output_col, output_unit, sample_time_s
+        The recording options (contract section 1).
+
+    Returns
+    -------
+    AxisHysteresisFit
+
+    Raises
+    ------
+    InputError, ModelError, FitError
+    """
+    from .dynamics import Dynamics
+    from .modelfile import load_model
+    from .recording import load_axis_data
+    from pathlib import Path
+
+    if axis not in ("y", "z"):
+        raise InputError(f"the axis must be 'y' or 'z', not {axis!r}")
+    if from_axis == axis:
+        from_axis = None
+    n_ops = parse_operators(operators)
+    d = parse_delay(delay)
+    rec_kw = dict(time_col=time_col, input_col=input_col, output_col=output_col, output_unit=output_unit,
+                  sample_time_s=sample_time_s)
+    model_doc = None
+    if model_path is not None and Path(model_path).exists():
+        model_doc = load_model(model_path)
+    dynamics, dyn_source = None, None
+    if model_doc is not None:
+        ax = model_doc.get("axes", {}).get(axis, {})
+        holder = ax.get("coupling", {}).get(from_axis, {}) if from_axis else ax
+        if isinstance(holder.get("dynamics"), dict):
+            dynamics = Dynamics.from_dict(holder["dynamics"])
+            dyn_source = str(model_path)
+    if with_dynamics and dynamics is None:
+        where = f"the coupling path from {from_axis} to {axis}" if from_axis else f"axis {axis}"
+        if model_doc is None:
+            raise ModelError(f"--with-dynamics needs dynamics for {where} in the model file, "
+                             f"but {model_path} does not exist yet; run fit-dynamics first")
+        raise ModelError(f"--with-dynamics needs dynamics for {where}, but model file {model_path} has none; "
+                         "run fit-dynamics first")
+    if voltage_limits_v is None:
+        lim = (model_doc or {}).get("axes", {}).get(from_axis or axis, {}).get("voltage_limits")
+        voltage_limits_v = tuple(float(v) for v in lim) if lim else (-10.0, 10.0)
+    data = load_axis_data(data_path, axis, from_axis=from_axis, **rec_kw)
+    val = load_axis_data(validate_path, axis, from_axis=from_axis, **rec_kw) if validate_path else None
+    invertible = from_axis is None
+    fitter = PIFit(n_operators=n_ops, delay=d, start_s=start_s, monotone=monotone, invertible=invertible,
+                   dynamics=dynamics, voltage_limits_v=voltage_limits_v)
+    fitter.fit(data.input_v, data.output_um, data.sample_time_s)
+    val_metrics = None
+    if val is not None:
+        val_start = start_s if start_s is not None and start_s < val.n_samples * val.sample_time_s / 2 else None
+        val_metrics = fitter.evaluate(val.input_v, val.output_um, val.sample_time_s, start_s=val_start)
+    model = fitter.model_
+    res = fitter.result_
+    units = {"input": "V", "output": "um", "radii": "V", "weights": "um/V", "offset": "um",
+             "initial_state": "V", "delay_samples": "samples", "sample_time": "s"}
+    section = model.to_dict()
+    section["units"] = units
+    section["metrics"] = fitter.metrics_.to_dict()
+    if val_metrics is not None:
+        section["validation"] = dict(val_metrics.to_dict(), source=Path(val.source).name)
+    if invertible:
+        section["inverse"] = model.inverse().to_dict()
+    section["sample_time"] = float(data.sample_time_s)
+    section["source"] = Path(data.source).name
+    section["fit"] = {
+        "method": "variable projection over the radii; weights by constrained least squares (cvxpy/OSQP)",
+        "settings": fitter.get_params(),
+        "n_operators": int(model.n_operators),
+        "delay": "estimated" if d == "auto" else "given",
+        "initial_state": res.initial_state_method,
+        "dynamics_accounted": bool(res.dynamics_accounted),
+        "dynamics_source": dyn_source,
+        "input_column": data.input_col, "output_column": data.output_col,
+        "solver": res.solver,
+        "operator_table": res.operator_table,
+    }
+    path_name = f"{from_axis}->{axis}" if from_axis else axis
+    summary = {
+        "axis": axis, "from_axis": from_axis, "path": path_name, "n_operators": int(model.n_operators),
+        "delay_samples": int(model.delay_samples), "dynamics_accounted": bool(res.dynamics_accounted),
+        "invertible": bool(model.is_invertible()), "metrics": fitter.metrics_.to_dict(),
+        "validation": None if val_metrics is None else val_metrics.to_dict(),
+        "operator_table": res.operator_table, "source": Path(data.source).name,
+    }
+    return AxisHysteresisFit(fitter=fitter, section=section, summary=summary, axis=axis, from_axis=from_axis,
+                             data=data, validation_data=val, dynamics=dynamics, dynamics_source=dyn_source)
+
+
+def summary_text(fit: AxisHysteresisFit, model_path=None) -> str:
+    """The few lines ``fit-hysteresis`` prints."""
+    s = fit.summary
+    m = s["metrics"]
+    lines = [f"fit-hysteresis {s['path']}: {s['n_operators']} operators, delay {s['delay_samples']} samples, "
+             f"dynamics {'accounted for' if s['dynamics_accounted'] else 'not accounted for'}"
+             + ("" if s["from_axis"] else f", {'invertible' if s['invertible'] else 'NOT invertible'}")]
+    if s["operator_table"]:
+        lines.append("  operators  train RMS %  held-out RMS %  held-out max %")
+        for row in s["operator_table"]:
+            mark = "  <- chosen" if row.get("chosen") else ""
+            lines.append(f"  {row['n_operators']:>9}  {row['train_rms_pct']:11.3f}  {row['heldout_rms_pct']:14.3f}"
+                         f"  {row['heldout_max_pct']:14.3f}{mark}")
+
+    def fmt(label, mm):
+        return (f"  {label:<10} RMS {mm['rms_error_um']:.4g} um ({mm['rms_error_pct']:.3g} %), "
+                f"max {mm['max_error_um']:.4g} um ({mm['max_error_pct']:.3g} %) of {mm['output_range_um']:.4g} um; "
+                f"straight line: RMS {mm['line_rms_error_pct']:.3g} %, max {mm['line_max_error_pct']:.3g} %")
+
+    lines.append(fmt("fit", m))
+    if s["validation"]:
+        lines.append(fmt("validation", s["validation"]))
+    if model_path is not None:
+        where = f"axes.{fit.axis}.coupling.{fit.from_axis}.hysteresis" if fit.from_axis else f"axes.{fit.axis}.hysteresis"
+        lines.append(f"wrote {where} to {model_path}")
+    return "\n".join(lines)

@@ -1,0 +1,146 @@
+"""Figures of a hysteresis fit: measured vs model loops (paper fig. 5), compensated linearity (fig. 7-a).
+
+matplotlib is imported inside the functions, with the Agg backend (no display needed).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .hysteresis_fit import _delayed, _line_fit, model_output
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _thin(n: int, max_points: int = 20_000) -> slice:
+    return slice(None, None, max(1, n // max_points))
+
+
+def plot_fit(fit, out_dir) -> list[Path]:
+    """Write the figures of a fit into ``out_dir`` (created if needed).
+
+    Parameters
+    ----------
+    fit : piezo_ident.hysteresis_fit.AxisHysteresisFit
+    out_dir : path-like
+
+    Returns
+    -------
+    list of Path
+        ``hysteresis_<path>_loops.png`` (measured vs model output against the
+        input voltage, and the error over time) and, for an invertible model,
+        ``hysteresis_<path>_compensated.png`` (the linearity with the inverse
+        in front of the actuator).
+
+    References
+    ----------
+    Paper fig. 5 and fig. 7-a.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tag = f"{fit.from_axis}{fit.axis}" if fit.from_axis else fit.axis
+    paths = [plot_loops(fit, out_dir / f"hysteresis_{tag}_loops.png")]
+    if fit.fitter.model_.is_invertible():
+        paths.append(plot_compensated(fit, out_dir / f"hysteresis_{tag}_compensated.png"))
+    return paths
+
+
+def plot_loops(fit, path) -> Path:
+    """Measured and model output against the input (fig. 5), with the error over time."""
+    plt = _pyplot()
+    f = fit.fitter
+    model, met = f.model_, f.metrics_
+    data = fit.data
+    u, y, ts = data.input_v, data.output_um, data.sample_time_s
+    pred = model_output(model, u, ts, fit.dynamics)
+    first = met.first_sample
+    sl = _thin(u.size - first)
+    t = np.arange(u.size) * ts
+    ud = _delayed(u, model.delay_samples)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.2, 1]})
+    ax1.plot(ud[first:][sl], y[first:][sl], ".", ms=1.5, color="0.55", label="measured")
+    ax1.plot(ud[first:][sl], pred[first:][sl], "-", lw=0.9, color="C0", label=f"PI model, n = {model.n_operators}")
+    ax1.set_xlabel(f"input voltage (delayed {model.delay_samples} samples) [V]")
+    ax1.set_ylabel(f"output {fit.axis} [µm]")
+    path_name = f"U_{fit.from_axis} → {fit.axis}" if fit.from_axis else f"U_{fit.axis} → {fit.axis}"
+    ax1.set_title(f"{path_name}: measured and model loops")
+    ax1.legend(loc="best", markerscale=6)
+    ax1.grid(alpha=0.3)
+    err = y - pred
+    ax2.plot(t[first:][sl], err[first:][sl], lw=0.6, color="C3")
+    ax2.set_xlabel("time [s]")
+    ax2.set_ylabel("measured − model [µm]")
+    ax2.set_title(f"error: RMS {met.rms_error_um:.3g} µm ({met.rms_error_pct:.2f} %), "
+                  f"max {met.max_error_um:.3g} µm ({met.max_error_pct:.2f} %)", fontsize=9)
+    ax2.grid(alpha=0.3)
+    dyn = "dynamics D(s) accounted for" if met.dynamics_accounted else "no dynamics"
+    fig.suptitle(f"{Path(data.source).name}: straight line would leave RMS {met.line_rms_error_pct:.2f} %, "
+                 f"max {met.line_max_error_pct:.2f} % of range; {dyn}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_compensated(fit, path) -> Path:
+    """Linearity without and with the compensator (fig. 7-a).
+
+    Left: the measured output against the best straight-line reference of the
+    applied voltage (the uncompensated actuator).  Right: the measured output
+    against the reference ``v = H(u)`` for which the compensator H^-1 outputs
+    exactly the applied voltage ``u``, so the points show what the compensated
+    actuator does on this recording; the model-only check ``H(H^-1(v))`` for a
+    sine reference over the range is the dashed line (its max error is printed).
+    """
+    plt = _pyplot()
+    f = fit.fitter
+    model, met = f.model_, f.metrics_
+    data = fit.data
+    u, y, ts = data.input_v, data.output_um, data.sample_time_s
+    first = met.first_sample
+    d = model.delay_samples
+    ud = _delayed(u, d)
+    ref_comp = model_output(model, u, ts, fit.dynamics)[first:]
+    ys = y[first:]
+    _, coef = _line_fit(ud[first:], ys)
+    ref_line = coef[0] * ud[first:] + coef[1]
+    # model-only identity check: a sine reference over the fitted output range through H^-1 then H
+    lo, hi = float(ref_comp.min()), float(ref_comp.max())
+    k = np.arange(4000)
+    v = 0.5 * (lo + hi) + 0.5 * (hi - lo) * np.sin(2 * np.pi * k / 2000.0)
+    inv = model.inverse()
+    back = model.output(inv.output(v), apply_delay=False)
+    ident_err = float(np.max(np.abs(back - v)))
+    rng = float(np.ptp(ys))
+
+    def stats(ref):
+        e = ys - ref
+        return 100 * np.sqrt(np.mean(e ** 2)) / rng, 100 * np.max(np.abs(e)) / rng
+
+    sl = _thin(ys.size)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
+    for ax, ref, title in ((axes[0], ref_line, "uncompensated (best straight line)"),
+                           (axes[1], ref_comp, "with the PI compensator H⁻¹")):
+        rms, mx = stats(ref)
+        ax.plot(ref[sl], ys[sl], ".", ms=1.5, color="C0" if ax is axes[1] else "0.5", label="measured")
+        ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="ideal: output = reference")
+        ax.set_title(f"{title}\nerror RMS {rms:.2f} %, max {mx:.2f} % of range", fontsize=10)
+        ax.set_xlabel("reference [µm]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", markerscale=6, fontsize=8)
+    axes[0].set_ylabel(f"output {fit.axis} [µm]")
+    fig.suptitle(f"compensated linearity (paper fig. 7-a); model-only check max |H(H⁻¹(v)) − v| = "
+                 f"{ident_err:.1e} µm", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
