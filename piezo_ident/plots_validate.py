@@ -69,8 +69,8 @@ def figure_steps(result, out_png) -> Path:
                 after = t_ms >= 0
                 ax.fill_between(t_ms[after], level - half, level + half, color="C2", alpha=0.15, lw=0,
                                 label=f"±{band:.0%} band")
-                for x, ls in ((spec * 1e3, ":"), (spec * (1 + tol) * 1e3, "-.")):
-                    ax.axvline(x, color="C3", ls=ls, lw=0.9)
+                for x, ls, lab in ((spec * 1e3, ":", "spec"), (spec * (1 + tol) * 1e3, "-.", f"spec + {tol:.0%}")):
+                    ax.axvline(x, color="C3", ls=ls, lw=0.9, label=lab)
                 ts = met.settling_time_s
                 txt = ("settles in " + (f"{ts * 1e3:.1f} ms" if math.isfinite(ts) else "never")
                        + f" (spec {spec * 1e3:.3g} ms)\nstatic error {met.static_error_um:+.3f} µm")
@@ -161,7 +161,8 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
                      f"{s.undershoot_pct:.2f}", f"{s.coupling_peak_ratio:.2%}", f"{s.static_coupling_um:+.4f}",
                      _fmt_ms(s.disturbance_settling_time_s)])
     header = ["axis", "step (µm)", "settling (ms)", "spec (ms)", "worst settling (ms)", "static error (µm)",
-              "overshoot (%)", "undershoot (%)", "coupling peak (of the other step)", "static coupling (µm)",
+              "overshoot (%)", "undershoot (%)", "coupling peak (other axis / this step)",
+              "static coupling on the other axis (µm)",
               "disturbance rejected (ms)"]
     step_rows = []
     for name, ms in result.metrics.items():

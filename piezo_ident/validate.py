@@ -41,8 +41,9 @@ class AxisSummary:
     """The headline numbers of one axis (the table of the CLI).
 
     ``settling_time_s`` is the axis's single step (paper fig. 9); ``worst_settling_time_s`` the
-    slowest of all its reference steps and disturbance rejections; coupling from the single step
-    of the *other* axis onto this one, as the paper reports it (fig. 9-b, 9-c).
+    slowest of all its reference steps and disturbance rejections; the coupling is what this
+    axis's single step does to the *other* axis, relative to this step, as the paper reports it
+    (the y_r step moves z by at most 0.3/23, fig. 9-c; the z_r step moves y by about 0.5/11, fig. 9-b).
     """
 
     axis: str
@@ -274,9 +275,8 @@ def _criteria(metrics: dict, spec_s: float, tol: float, noise_um: dict, design: 
 def _summaries(metrics: dict) -> dict:
     out = {}
     for ax in AXES:
-        other = AXES[1 - AXES.index(ax)]
         own = metrics[f"step_{ax}"][0]
-        cross = metrics[f"step_{other}"][0]
+        cross = own
         mine = [m for ms in metrics.values() for m in ms if m.axis == ax]
         refs = [m for m in mine if m.kind == "reference"]
         dist = [m for m in mine if m.kind == "disturbance"]
@@ -377,9 +377,11 @@ def format_table(result: ValidationResult) -> str:
 
     head = (f"{'axis':<4} {'step µm':>7} {'settle ms':>9} {'spec ms':>7} {'worst ms':>8} {'static µm':>9} "
             f"{'over %':>6} {'under %':>7} {'coupl. peak':>11} {'static coupl. µm':>16}")
+    note = "coupling: what the axis's step does to the other axis (peak / step; static in µm)"
     lines = [head]
     for ax, s in result.axes.items():
         lines.append(f"{ax:<4} {s.step_um:>7.3g} {ms(s.settling_time_s):>9} {spec_ms:>7.3g} "
                      f"{ms(s.worst_settling_time_s):>8} {s.static_error_um:>9.3f} {s.overshoot_pct:>6.2f} "
                      f"{s.undershoot_pct:>7.2f} {s.coupling_peak_ratio:>10.2%} {s.static_coupling_um:>16.3f}")
+    lines.append(note)
     return "\n".join(lines)

@@ -235,6 +235,11 @@ def test_cli_bad_inputs_exit_2_with_one_sentence(files):
     (files / "v7.json").write_text(json.dumps(doc))
     res = run("validate", files / "v7.json", "--model", files / "model.json")
     assert res.exit_code == 2 and "version 7" in res.output and "Traceback" not in res.output
+    doc = json.loads((files / "full.json").read_text())
+    del doc["axes"]["y"]["imc_controller"]
+    (files / "noq.json").write_text(json.dumps(doc))
+    res = run("validate", files / "noq.json", "--model", files / "model.json")
+    assert res.exit_code == 2 and "schema" in res.output and "Traceback" not in res.output
     res = run("validate", files / "missing.json", "--model", files / "model.json")
     assert res.exit_code == 2 and "does not exist" in res.output
     model = json.loads((files / "model.json").read_text())
