@@ -895,7 +895,8 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
     -----
     PiezoIdentWarning
         The sample time differs from the model's; a hysteresis delay that is not a whole number
-        of the new samples; a full-range step that saturates the voltage; a missed spec (static).
+        of the new samples; a full-range step that saturates the voltage; a fit uncertainty larger
+        than the tolerated model error; a missed spec (static).
     """
     from .modelfile import check_model, get_section
 
@@ -973,6 +974,12 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
             warnings.warn(sentence + "; larger steps saturate and settle more slowly", PiezoIdentWarning,
                           stacklevel=2)
         d = _with_voltage(d, vd)
+        r = d.robustness
+        if r.margin is not None and r.margin < 1.0:
+            warnings.warn(f"axis {ax}: the fit's 1-sigma model uncertainty exceeds what the loop tolerates "
+                          f"(1/|T| is {r.margin:.2g} times the uncertainty at {r.margin_at_rad_s / (2 * math.pi):.3g} "
+                          f"Hz); robust stability is not guaranteed, ask for a slower settling time",
+                          PiezoIdentWarning, stacklevel=2)
         if not d.nominal.meets_spec:
             warnings.warn(f"axis {ax}: {d.nominal.reason}", PiezoIdentWarning, stacklevel=2)
         designs[ax] = d

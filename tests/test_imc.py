@@ -353,3 +353,17 @@ def test_continuous_forms_are_consistent_and_the_file_matches_the_schema(tmp_pat
         np.testing.assert_allclose(ev(ct["Q"]) * ev(ct["D_minus"]), ev(ct["F"]), rtol=1e-9)  # Q = F / (K D_-)
         tau = doc["axes"][ax]["design"]["tau"]
         np.testing.assert_allclose(ev(ct["F"]), 1.0 / (tau * s + 1.0), rtol=1e-12)
+
+
+def test_uncertainty_beyond_the_tolerated_error_warns():
+    model = paper_model()
+    dyn = model["axes"]["z"]["dynamics"]
+    # badly determined poles (-1992 +- 1900 and -165 +- 160 rad/s), in the layout fit-dynamics writes
+    dyn["uncertainty"] = {"zeros_std": [[0.0, 0.0], [0.0, 0.0]], "poles_std": [[1900.0, 0.0], [160.0, 0.0]]}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = synthesize_controller(model, 0.02)
+    r = res.designs["z"].robustness
+    assert r.margin is not None and r.margin < 1.0
+    assert any("robust stability is not guaranteed" in str(w.message) for w in caught)
+    assert res.designs["y"].robustness.margin is None
