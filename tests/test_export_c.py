@@ -390,3 +390,103 @@ def test_broken_compiler_is_one_sentence(tmp_path):
     export_controller(hand_built_controller(), "c", tmp_path)
     with pytest.raises(InputError, match="does not compile"):
         CHarness.build(tmp_path, cc=CC, extra_flags=("-DPIEZO_BROKEN", "-include", "/nonexistent/header.h"))
+
+
+# --------------------------------------------------------------------------- the C code in the closed loop
+
+class _Plant:
+    """The coupled paper cantilever stepped one sample at a time (conventions of piezo_ident.loop)."""
+
+    def __init__(self, plant):
+        self.paths = []
+        for in_ax, out_ax, path in plant.path_list():
+            h = path.hysteresis
+            a, b, c, d = path.dynamics.state_space(plant.sample_time_s)
+            a = np.atleast_2d(a)
+            h_rest = h.offset + float(h.weights @ h.initial_state)
+            x = np.linalg.solve(np.eye(b.size) - a, b * h_rest)
+            assert h.delay_samples == 0
+            self.paths.append({"in": in_ax, "out": out_ax, "h": h, "A": a, "B": b, "C": c, "D": d, "x": x,
+                               "p": h.initial_state.copy(), "h_prev": h_rest})
+        self.limits = plant.voltage_limits_v
+
+    def deflection(self) -> dict:
+        y = {"y": 0.0, "z": 0.0}
+        for p in self.paths:
+            y[p["out"]] += float(p["C"] @ p["x"]) + p["D"] * p["h_prev"]
+        return y
+
+    def apply(self, u: dict) -> None:
+        for p in self.paths:
+            uk = min(self.limits[1], max(self.limits[0], u[p["in"]]))
+            h = p["h"]
+            p["p"] = np.maximum(uk - h.radii, np.minimum(uk + h.radii, p["p"]))
+            hk = h.offset + float(h.weights @ p["p"])
+            p["x"] = p["A"] @ p["x"] + p["B"] * hk
+            p["h_prev"] = hk
+
+
+def _c_library(c_dir, tmp_path, float_type):
+    import ctypes
+
+    (tmp_path / "size.c").write_text('#include "piezo_controller.h"\n'
+                                     "size_t state_size(void) { return sizeof(piezo_controller_state_t); }\n")
+    so = tmp_path / f"libpiezo_{float_type}.so"
+    subprocess.run([CC, "-std=c99", "-O2", "-shared", "-fPIC", "-I", str(c_dir), "-o", str(so),
+                    str(c_dir / "piezo_controller.c"), str(tmp_path / "size.c")], check=True, capture_output=True)
+    lib = ctypes.CDLL(str(so))
+    real = ctypes.c_float if float_type == "float" else ctypes.c_double
+    lib.state_size.restype = ctypes.c_size_t
+    lib.piezo_controller_step.argtypes = [ctypes.c_void_p, real, real, real, real,
+                                          ctypes.POINTER(real), ctypes.POINTER(real)]
+    lib.piezo_controller_reset.argtypes = [ctypes.c_void_p]
+    return lib, real
+
+
+def _c_closed_loop(lib, real, plant, r, noise, quantum):
+    import ctypes
+
+    state = ctypes.create_string_buffer(lib.state_size())
+    lib.piezo_controller_reset(state)
+    pl = _Plant(plant)
+    uy, uz = real(), real()
+    n = r["y"].size
+    out = {"y_true": {"y": np.empty(n), "z": np.empty(n)}, "u": {"y": np.empty(n), "z": np.empty(n)}}
+    for k in range(n):
+        y = pl.deflection()
+        m = {ax: y[ax] + noise[k, i] for i, ax in enumerate("yz")}
+        if quantum > 0:
+            m = {ax: np.round(m[ax] / quantum) * quantum for ax in m}
+        lib.piezo_controller_step(state, r["y"][k], r["z"][k], m["y"], m["z"], ctypes.byref(uy), ctypes.byref(uz))
+        u = {"y": uy.value, "z": uz.value}
+        for ax in "yz":
+            out["y_true"][ax][k], out["u"][ax][k] = y[ax], u[ax]
+        pl.apply(u)
+    return out
+
+
+@needs_cc
+@pytest.mark.parametrize("name", ["static", "imc"])
+def test_c_in_the_closed_loop(builds, name, tmp_path):
+    """The float build positions like the double one: the drift of the open-loop replay does not survive
+    the feedback (the plant closes the IMC loop's integrator).  The double build in the loop reproduces
+    the project's closed-loop simulation."""
+    controller, result_d, _, _, _ = builds(name)
+    _, result_f, _, _, _ = builds(name, "float")
+    plant = paper_cantilever(TS)
+    n = 10_000  # 2 s
+    k = np.arange(n)
+    r = {"y": np.where((k // 2500) % 2 == 1, 23.0, 3.0), "z": np.where(((k + 1250) // 2500) % 2 == 1, 11.0, -2.0)}
+    noise = np.random.default_rng(3).standard_normal((n, 2)) * 0.02
+    sim = simulate_closed_loop(controller, plant, r, noise_um=noise)
+    runs = {}
+    for float_type, result in (("double", result_d), ("float", result_f)):
+        lib, real = _c_library(result.files[0].parent, tmp_path, float_type)
+        runs[float_type] = _c_closed_loop(lib, real, plant, r, noise, plant.quantum_um)
+    for ax in "yz":
+        np.testing.assert_allclose(runs["double"]["y_true"][ax], sim.y_true[ax], rtol=0, atol=1e-9)
+        # float vs double: position within half a sensor quantum (5 nm of 10 nm) at every sample.
+        # Measured: <= 0.9 nm, not growing over 8 s (with quantisation; 0.25 nm without, where no
+        # sensor sample can flip a quantisation level).
+        dy = np.abs(runs["float"]["y_true"][ax] - runs["double"]["y_true"][ax])
+        assert dy.max() < 0.5 * plant.quantum_um, (name, ax, float(dy.max()))
