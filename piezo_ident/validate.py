@@ -10,7 +10,9 @@ checks them against the settling-time spec.
 Pass criteria, for a spec ``T_s`` in a band ``b`` and a tolerance ``tol``:
 
 - every reference step (the two single-axis steps and every step of the
-  series) settles within ``(1 + tol) T_s`` in the ``±b`` band;
+  series) settles within ``(1 + tol) T_s`` in the ``±b`` band (plus half a
+  sample: settling times are whole samples); in the series both axes step
+  at the same instants, so the coupling adds to each transient;
 - every output disturbance step is rejected within ``(1 + tol) T_s``
   (IMC: the disturbance response is ``1 - T``, the same dynamics as the tracking);
 - the static error of every step is within ``tol · b · |step|`` (a tenth of the
@@ -234,10 +236,11 @@ def _static_limit(m: StepMetrics, tol: float, noise_um: dict) -> float:
     return max(tol * m.band * abs(m.size_um), float(noise_um.get(m.axis, 0.0)))
 
 
-def _criteria(metrics: dict, spec_s: float, tol: float, noise_um: dict, design: str | None = None,
-              design_reasons: dict | None = None) -> list[str]:
+def _criteria(metrics: dict, spec_s: float, tol: float, noise_um: dict, sample_time_s: float,
+              design: str | None = None, design_reasons: dict | None = None) -> list[str]:
     """One sentence per (experiment, axis, criterion) missed: the worst step, and how many more."""
-    limit = (1.0 + tol) * spec_s
+    # settling times are whole samples: half a sample of slack keeps the verdict off float rounding
+    limit = (1.0 + tol) * spec_s + 0.5 * sample_time_s
     groups: dict[tuple, list] = {}
     for name, ms in metrics.items():
         for m in ms:
@@ -254,6 +257,8 @@ def _criteria(metrics: dict, spec_s: float, tol: float, noise_um: dict, design: 
         what = (f"the {m.size_um:.3g} µm {ax} step" if kind == "reference"
                 else f"the {m.size_um:.3g} µm output disturbance on {ax}")
         where = "" if name.startswith("step_") else f" of the {name} experiment (t = {m.step_time_s * 1e3:.1f} ms)"
+        if name == "series":
+            where = where[:-1] + ", both axes stepping: the coupling adds to the transient)"
         more = f" (and {len(ms) - 1} more of its {ax} steps)" if len(ms) > 1 else ""
         band = f"{m.band:.0%} band"
         if crit == "settling" and not m.settled:
@@ -362,7 +367,7 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
         nominal = controller.axes[ax].extra.get("nominal")
         if isinstance(nominal, dict) and isinstance(nominal.get("reason"), str):
             design_reasons[ax] = nominal["reason"]
-    reasons = _criteria(metrics, spec, tolerance, plant.noise_std_um, design, design_reasons)
+    reasons = _criteria(metrics, spec, tolerance, plant.noise_std_um, ts, design, design_reasons)
     return ValidationResult(passed=not reasons, reasons=tuple(reasons), settling_time_s=float(spec),
                             settling_band=float(band), tolerance=float(tolerance), axes=_summaries(metrics),
                             metrics=metrics, experiments=exps, plant=plant, design=design)
