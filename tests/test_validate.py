@@ -9,6 +9,8 @@ import warnings
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from piezo_ident.controller import Controller, save_controller
 from piezo_ident.dynamics import Dynamics
@@ -58,6 +60,18 @@ def test_settling_time_of_a_first_order_response_is_3_tau_in_the_5_percent_band(
     again = settling_time(np.concatenate([y[:1000], y[:1000]]), 2.0, 0.05, ts)[0]
     assert abs(again - (0.1 + tau * math.log(20))) <= ts
     assert settling_time(y + 0.2 * np.sin(2 * np.pi * 200 * t), 2.0, 0.05, ts)[0] == math.inf
+
+
+@settings(max_examples=40, deadline=None)
+@given(tau=st.floats(1e-3, 2e-2), band=st.floats(0.01, 0.2), size=st.floats(-30, 30).filter(lambda x: abs(x) > 0.1))
+def test_settling_time_of_first_order_steps_is_tau_ln_one_over_band(tau, band, size):
+    ts = 2e-4
+    t = np.arange(int(12 * tau / ts) + 10) * ts
+    y = size * (1 - np.exp(-t / tau))
+    t_s, final = settling_time(y, size, band, ts)
+    assert abs(final - size) < 1e-4 * abs(size)
+    # the final value is the tail mean (off by < 1e-4 of the step), so allow one sample more
+    assert abs(t_s - tau * math.log(1 / band)) <= 2 * ts
 
 
 def test_step_metrics_overshoot_undershoot_and_coupling_on_made_up_signals():
