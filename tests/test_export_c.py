@@ -8,20 +8,30 @@ recorded ``r`` and ``m`` open loop, exactly as :meth:`Controller.replay` does.
 Tolerances
 ----------
 double: ``|U_C - U_py| <= 1e-12 * max|U_py|`` (both are IEEE double with the
-same operations; only the order of the weighted sum differs).
+same operations; only the order of the weighted sum differs).  Measured: a
+few 1e-15 V.
 
-float: a first-order rounding-error bound computed from the controller and
-the double trajectory (:func:`float_error_bound`, derivation in its
-docstring); the test asserts the observed error is below twice the bound
-(the factor 2 covers the neglected second-order terms and the double
-reference's own rounding, both many orders of magnitude smaller).
+float, open-loop replay: below twice a first-order rounding-error bound
+computed from the controller and the double trajectory
+(:func:`float_error_bound`, derivation in its docstring; the factor 2 covers
+the neglected second-order terms).  That bound is a worst case and grows
+linearly with the horizon, because the IMC loop holds an integrator (Q(1)
+Ĝ(1) = 1) that integrates rounding errors; rounding the coefficients to float
+also moves its pole off z = 1.  The observed replay error is 0.1-3 mV after
+0.5 s (a regression guard asserts < 1e-3 of the voltage range).
+
+float, closed loop: what the drift means on a real target.  The C code runs
+inside a per-sample simulation of the coupled plant (ctypes): the feedback
+closes the integrator, and the float build positions like the double build
+within half a sensor quantum (measured <= 0.9 nm, bounded over 8 s); the
+double build reproduces ``simulate_closed_loop`` to 1e-9 µm.
 """
 
 from __future__ import annotations
 
 import re
-import shutil
 import subprocess
+import warnings
 
 import numpy as np
 import pytest
@@ -29,7 +39,7 @@ from scipy.signal import lfilter
 
 from piezo_ident.controller import AxisController, Controller, DiscreteTF
 from piezo_ident.dynamics import Dynamics, paper_dynamics
-from piezo_ident.errors import InputError, ModelError
+from piezo_ident.errors import InputError, ModelError, PiezoIdentWarning
 from piezo_ident.export import controller_sha256, export_controller, normalised_json
 from piezo_ident.export.harness import CHarness, find_cc
 from piezo_ident.hysteresis import PIModel
@@ -85,7 +95,9 @@ def imc_controller() -> Controller:
         from piezo_ident.imc import synthesize_controller
     except ImportError:
         pytest.skip("piezo_ident.imc.synthesize_controller is not available yet: IMC-designed variant skipped")
-    c = synthesize_controller(paper_cantilever(TS).to_model(), 0.02)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)  # about full-range steps; not the subject here
+        c = synthesize_controller(paper_cantilever(TS).to_model(), 0.02)
     return getattr(c, "controller", c)
 
 
@@ -252,8 +264,7 @@ def test_c_float_within_derived_bound(builds, name, record_property):
 
 @needs_cc
 def test_c_step_is_far_below_the_sample_period(builds):
-    controller, _, _, r, m = builds("static")
-    harness = builds("static")[2]
+    controller, _, harness, r, m = builds("static")
     ns = harness.ns_per_step(r, m, repeats=40)
     # 1 % of the 200 µs period, on any host; the measured figure is ~100x lower (benchmarks/)
     assert 0.0 < ns < 0.01 * controller.sample_time_s * 1e9, ns
@@ -292,6 +303,7 @@ def test_c_header_names_the_controller_and_version(builds, tmp_path):
     assert result.controller_sha256 == digest
     for text in (header, source):
         assert digest in text and f"piezo-ident {__version__}" in text
+    assert f'#define PIEZO_CONTROLLER_SHA256 "{digest}"' in header
     # the hash is `sha256sum` of the --format json output
     js = export_controller(controller, "json", tmp_path / "c.json")
     import hashlib
@@ -385,7 +397,7 @@ def test_c_refuses_an_existing_file_and_float_elsewhere(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
 
-@pytest.mark.skipif(shutil.which("cc") is None and CC is None, reason="no C compiler")
+@needs_cc
 def test_broken_compiler_is_one_sentence(tmp_path):
     export_controller(hand_built_controller(), "c", tmp_path)
     with pytest.raises(InputError, match="does not compile"):

@@ -121,7 +121,7 @@ def render_c(doc: dict, *, sha256: str, float_type: str = "double",
     }
     sample_time_s = float(doc["sample_time"])
     comment = _header_comment(doc, sha256, real, source, sample_time_s, parts)
-    return {"piezo_controller.h": _header(comment, real, sizes, sample_time_s),
+    return {"piezo_controller.h": _header(comment, real, sizes, sample_time_s, sha256),
             "piezo_controller.c": _source(comment, real, parts)}
 
 
@@ -158,7 +158,7 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
     return "/*\n" + "\n".join((" * " + s).rstrip() for s in lines) + "\n */\n"
 
 
-def _header(comment: str, real: str, sizes: dict, sample_time_s: float) -> str:
+def _header(comment: str, real: str, sizes: dict, sample_time_s: float, sha256: str) -> str:
     defines = "\n".join(f"#define PIEZO_CONTROLLER_MAX_{k} {v}" for k, v in sizes.items())
     return f"""{comment}
 #ifndef PIEZO_CONTROLLER_H
@@ -174,6 +174,8 @@ extern "C" {{
 typedef {real} piezo_controller_real_t;
 
 #define PIEZO_CONTROLLER_SAMPLE_TIME_S {"%.17g" % sample_time_s}
+#define PIEZO_CONTROLLER_SHA256 "{sha256}"   /* of the normalised CONTROLLER.json */
+#define PIEZO_CONTROLLER_GENERATOR "piezo-ident {__version__}"
 #define PIEZO_CONTROLLER_USES_FLOAT {1 if real == "float" else 0}
 
 /* Array sizes of the state (the larger of the two axes, at least 1). */
