@@ -130,8 +130,9 @@ def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
         c = np.asarray(c, dtype=float).ravel()
         nx = b.size
         h_rest = h.offset + float(h.weights @ h.initial_state)
-        # at rest with the hysteresis output held at h_rest: x = A x + B h_rest
-        x0 = np.linalg.solve(np.eye(nx) - a, b * h_rest) if nx else np.zeros(0)
+        # at rest with the hysteresis output held at h_rest: x = A x + B h_rest.  Least squares: a static
+        # D(s) comes back from tf2ss with a dummy state (A = 1, B = C = 0), for which x0 = 0.
+        x0 = np.linalg.lstsq(np.eye(nx) - a, b * h_rest, rcond=None)[0] if nx else np.zeros(0)
         ints += [AXES.index(in_ax), AXES.index(out_ax), h.n_operators, h.delay_samples, nx, len(floats)]
         floats += list(h.radii) + list(h.weights) + list(h.initial_state) + [h.offset]
         floats += list(a.ravel()) + list(b) + list(c) + [float(d)] + list(x0) + [h_rest]
