@@ -188,3 +188,18 @@ def test_bad_inputs():
     one_axis = Controller(TS, {"y": ctrl.axes["y"]})
     with pytest.raises(ModelError, match="no axis z"):
         simulate_closed_loop(one_axis, plant, {"y": np.zeros(10), "z": 0.0})
+
+
+def test_static_coupling_path_is_seen_one_sample_late():
+    """A path with D(s) = 1 (no poles): the sensor reads the hysteresis output of the previous voltage."""
+    base = paper_cantilever()
+    paths = dict(base.paths)
+    paths[("y", "z")] = PlantPath(base.paths[("y", "z")].hysteresis, Dynamics(zeros=[], poles=[]))
+    plant = Cantilever(paths=paths)
+    ctrl = hand_controller(plant)
+    res = simulate_closed_loop(ctrl, plant, {"y": np.full(400, 10.0), "z": 0.0})
+    direct_only = Cantilever(paths={k: v for k, v in paths.items() if k != ("y", "z")})
+    h = paths[("y", "z")].hysteresis.output(np.clip(res.u["y"], -10, 10))
+    expected = direct_only.noiseless_output(res.u)["z"] + np.concatenate([[0.0], h[:-1]])
+    np.testing.assert_allclose(res.y_true["z"], expected, rtol=0, atol=1e-9)
+    assert np.max(np.abs(h)) > 0.1
