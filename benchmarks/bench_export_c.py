@@ -116,3 +116,6 @@ if __name__ == "__main__":
             row = res[t]
             print(f"{t:>7} {row['ns_per_step']:>9.1f} {row['fraction_of_period']:>10.1e} "
                   f"{row['max_abs_diff_v']:>15.1e} V")
+        print("(open-loop replay of a recorded r, m: in float the IMC loop's integrator integrates rounding, "
+              "so the difference grows with the length; in closed loop it stays below 1 nm of position, "
+              "see tests/test_export_c.py)")
