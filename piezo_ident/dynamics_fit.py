@@ -114,18 +114,18 @@ def as_step_records(data, sample_time_s: float | None = None) -> list[StepRecord
         else:
             raise InputError(f"cannot fit dynamics to {type(item).__name__}: give AxisData, StepRecord or (u, y) arrays")
         if not (np.isfinite(rec.sample_time_s) and rec.sample_time_s > 0):
-            raise InputError(f"{rec.source}: the sample time must be positive, not {rec.sample_time_s}")
+            raise InputError(f"Recording {rec.source}: the sample time must be positive, not {rec.sample_time_s}")
         if rec.input_v.shape != rec.output_um.shape or rec.input_v.ndim != 1:
-            raise InputError(f"{rec.source}: input and output must be 1-D arrays of one length")
+            raise InputError(f"Recording {rec.source}: input and output must be 1-D arrays of one length")
         if not (np.all(np.isfinite(rec.input_v)) and np.all(np.isfinite(rec.output_um))):
-            raise InputError(f"{rec.source}: the data contain NaN or infinite values")
+            raise InputError(f"Recording {rec.source}: the data contain NaN or infinite values")
         records.append(rec)
     if not records:
         raise InputError("no recording to fit")
     ts0 = records[0].sample_time_s
     for rec in records[1:]:
         if abs(rec.sample_time_s - ts0) > 0.01 * ts0:
-            raise InputError(f"{rec.source} has sample time {rec.sample_time_s:g} s but {records[0].source} has "
+            raise InputError(f"Recording {rec.source} has sample time {rec.sample_time_s:g} s but {records[0].source} has "
                              f"{ts0:g} s; fit recordings of one sample time together")
     return records
 
@@ -180,6 +180,8 @@ class _Layout:
         self.n_records, self.n_steps = n_records, n_steps
         self.n_dyn = n_poles + n_zeros
         self.size = self.n_dyn + n_records + n_steps
+        self.lo_den = np.full(n_poles, -np.inf)     # pole-parameter range, enforced by clipping
+        self.hi_den = np.full(n_poles, np.inf)
 
     # slices of the parameter vector
     @property
@@ -224,7 +226,7 @@ class _Layout:
 
     def sensor_tf(self, theta: np.ndarray, sample_time_s: float) -> tuple[np.ndarray, np.ndarray]:
         """The sampled sensor model ``(b, a)`` of D for these parameters."""
-        td = theta[self.den_slice]
+        td = np.clip(theta[self.den_slice], self.lo_den, self.hi_den)
         return _sensor_tf_x(self.num_x(theta[self.num_slice]), self.den_x(td), self.omega, sample_time_s,
                             self.poles(td))
 
@@ -449,6 +451,7 @@ class StepFit:
                 "record longer steps or lower the orders"
             )
         lo, hi = self._bounds(lay, omega_lo, omega_hi)
+        lay.lo_den, lay.hi_den = lo[:npl], hi[:npl]
         alpha0 = np.array([s.delta_um for st in prob.steps for s in st])
         y00 = np.array([st[0].baseline_um for st in prob.steps])
 
@@ -478,9 +481,10 @@ class StepFit:
                 break
             theta = np.clip(theta, lo + 1e-9, hi - 1e-9)
             try:
-                res = least_squares(self._residual, theta, jac=self._jacobian, bounds=(lo, hi),
-                                    args=(prob, lay), x_scale="jac", method="trf", max_nfev=self.max_nfev,
-                                    xtol=1e-10, ftol=1e-10, gtol=1e-10)
+                # Levenberg-Marquardt (MINPACK): its QR needs no threaded LAPACK, which matters for
+                # records of many steps; the pole range is kept by clipping inside the model
+                res = least_squares(self._residual, theta, jac=self._jacobian, args=(prob, lay), x_scale="jac",
+                                    method="lm", max_nfev=self.max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10)
             except (ValueError, np.linalg.LinAlgError, FloatingPointError):
                 continue
             if not np.all(np.isfinite(res.fun)):
@@ -491,7 +495,9 @@ class StepFit:
                 best, agreed = res, 1
         if best is None:
             raise FitError("the output-error refinement of D(s) failed from every starting point")
-        self._finish(prob, lay, best.x)
+        theta = best.x.copy()
+        theta[:npl] = np.clip(theta[:npl], lo[:npl], hi[:npl])
+        self._finish(prob, lay, theta)
         return self
 
     def predict(self, data, sample_time_s: float | None = None) -> list[np.ndarray]:
@@ -593,7 +599,7 @@ class StepFit:
             for s in st:
                 if sigma_eff > 0:
                     snr = abs(s.delta_um) / sigma_eff
-                    where = f"{rec.source}: the step at t = {s.time_s:.6g} s changes the output by {s.delta_um:.3g} µm"
+                    where = f"Recording {rec.source}: the step at t = {s.time_s:.6g} s changes the output by {s.delta_um:.3g} µm"
                     if snr < MIN_SNR:
                         raise InputError(f"{where}, only {snr:.1f} times the noise std ({sigma_eff:.3g} µm): "
                                          "too small to identify the dynamics")
@@ -601,7 +607,7 @@ class StepFit:
                         warnings.warn(f"{where}, only {snr:.1f} times the noise std ({sigma_eff:.3g} µm): "
                                       "expect poorly determined zeros and poles", PiezoIdentWarning, stacklevel=3)
                 elif s.delta_um == 0:
-                    raise InputError(f"{rec.source}: the output does not respond to the step at t = {s.time_s:.6g} s")
+                    raise InputError(f"Recording {rec.source}: the output does not respond to the step at t = {s.time_s:.6g} s")
         self.noise_std_baseline_um_, self.quantum_um_ = noise, q
         return _Problem(records, steps, ws, offsets, np.concatenate([r.output_um for r in records]),
                         records[0].sample_time_s)
@@ -740,10 +746,11 @@ class StepFit:
             raise FitError(f"the data cannot support {lay.nz} zeros and {lay.np_} poles: {p} parameters, {n} samples")
         jac = self._jacobian(theta, prob, lay, central=True)
         s2 = float(resid @ resid) / (n - p)
-        u, sv, vt = np.linalg.svd(jac, full_matrices=False)
-        keep = sv > sv[0] * 1e-12
-        inv = (vt[keep].T / sv[keep] ** 2) @ vt[keep]
-        cov = s2 * inv
+        # s^2 (J^T J)^-1 with the columns scaled to unit norm (pseudo-inverse if rank-deficient)
+        scale = np.linalg.norm(jac, axis=0)
+        scale[scale == 0] = 1.0
+        js = jac / scale
+        cov = s2 * np.linalg.pinv(js.T @ js, rcond=1e-13, hermitian=True) / np.outer(scale, scale)
         zstd = _zero_uncertainty(zeros, theta[lay.num_slice], cov[lay.num_slice, lay.num_slice], lay)
         pstd = _pole_uncertainty(poles, theta[lay.den_slice], cov[lay.den_slice, lay.den_slice], lay)
         gain_std = _gain_std(lay, theta, cov)
@@ -791,10 +798,20 @@ class StepFit:
                     poor.append(f"{kind} {_fmt_root(ru.value)} rad/s (std {np.hypot(ru.std_re, ru.std_im):.3g}, "
                                 f"{100 * ru.relative_std:.0f} %)")
         self.poorly_determined_ = poor
+        cancel = []
+        for zu in zstd:
+            if zu.value.imag < 0 or not pstd:
+                continue
+            pu = min(pstd, key=lambda q: abs(zu.value - q.value))
+            gap = abs(zu.value - pu.value)
+            spread = np.hypot(zu.std_re, zu.std_im) + np.hypot(pu.std_re, pu.std_im)
+            if gap < 0.3 * abs(pu.value) and gap < max(0.05 * abs(pu.value), spread):
+                cancel.append(f"zero {_fmt_root(zu.value)} and pole {_fmt_root(pu.value)}")
         if poor:
+            hint = (f" ({'; '.join(cancel)} nearly cancel: the data support a lower order)" if cancel else "")
             warnings.warn(
                 "the data do not determine these parameters of D(s) well (relative std over "
-                f"{100 * POORLY_DETERMINED_REL_STD:.0f} %): " + "; ".join(poor)
+                f"{100 * POORLY_DETERMINED_REL_STD:.0f} %): " + "; ".join(poor) + hint
                 + f"; a model with fewer zeros/poles (now {lay.nz}/{lay.np_}) or a cleaner step would pin them down",
                 PiezoIdentWarning, stacklevel=3)
 

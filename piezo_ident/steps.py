@@ -120,14 +120,14 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
     u = np.asarray(input_v, dtype=float).ravel()
     y = np.asarray(output_um, dtype=float).ravel()
     if u.shape != y.shape:
-        raise InputError(f"{source}: the input and output columns have different lengths ({u.size}, {y.size})")
+        raise InputError(f"Recording {source}: the input and output columns have different lengths ({u.size}, {y.size})")
     n = u.size
     if n < MIN_BASELINE_SAMPLES + MIN_SEGMENT_SAMPLES:
-        raise InputError(f"{source} has only {n} samples; a step recording needs a baseline and a settled step")
+        raise InputError(f"Recording {source} has only {n} samples; a step recording needs a baseline and a settled step")
     du = np.diff(u)
     span = float(np.ptp(u))
     if span == 0.0:
-        raise InputError(f"{source}: there is no step in the input column, it stays at {u[0]:.6g} V")
+        raise InputError(f"Recording {source}: there is no step in the input column, it stays at {u[0]:.6g} V")
     threshold = max(STEP_FRACTION * span, STEP_NOISE_FACTOR * _robust_std(du))
     big = np.flatnonzero(np.abs(du) > threshold)
     # group consecutive changes of one sign into one event: (first du index, last du index)
@@ -145,12 +145,12 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
             kept.append((i0 + 1, i1 + 1))
     if not kept:
         raise InputError(
-            f"{source}: there is no step in the input column (no jump of more than {threshold:.3g} V "
+            f"Recording {source}: there is no step in the input column (no jump of more than {threshold:.3g} V "
             f"followed by {MIN_SEGMENT_SAMPLES} samples at a new level; the input spans {span:.3g} V)"
         )
     if kept[0][0] < MIN_BASELINE_SAMPLES:
         raise InputError(
-            f"{source}: the first step is at sample {kept[0][0]}, which leaves no baseline before it "
+            f"Recording {source}: the first step is at sample {kept[0][0]}, which leaves no baseline before it "
             f"(at least {MIN_BASELINE_SAMPLES} samples at the initial level are needed)"
         )
     steps: list[Step] = []
@@ -173,7 +173,7 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
                           level_before_v=lb, level_after_v=la, baseline_um=base, settled_um=settled))
         prev_end, prev_settled_from = k1, tail_from
     if not steps:
-        raise InputError(f"{source}: there is no step in the input column")
+        raise InputError(f"Recording {source}: there is no step in the input column")
     return steps
 
 

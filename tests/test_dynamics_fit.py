@@ -1,0 +1,357 @@
+"""StepFit: recovery of known D(s) from simulated steps, uncertainty calibration, bad inputs.
+
+Tolerances: a pole/zero is compared with the truth both in % (the acceptance of issue 4) and in
+units of the standard deviation the fit reports (the fit must not be confidently wrong).  One
+0.2 s step at 5 kHz with 20 nm noise pins the slow pole to ~0.05 % but the fast pole only to
+~3-5 % (one standard deviation; the fast transient lasts ~10 samples): the 2 % claim for every
+pole is tested on records with several steps, as an experimenter would record them.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from piezo_ident.dynamics import Dynamics, paper_dynamics, sensor_tf_coefficients
+from piezo_ident.dynamics_fit import StepFit, StepRecord, _Layout, fit_step_dynamics
+from piezo_ident.errors import FitError, InputError, NotFittedError, PiezoIdentWarning
+from piezo_ident.plant import paper_cantilever
+from piezo_ident.steps import estimate_quantum, find_steps
+
+TS = 2e-4
+DATASET = Path(__file__).resolve().parents[1] / "datasets" / "paper-cantilever"
+
+
+def simulate_steps(dyn: Dynamics, levels_v, segment: int = 250, baseline: int = 100, gain_um_per_v: float = 3.0,
+                   noise_um: float = 0.02, quantum_um: float = 0.01, seed: int = 0, y0_um: float = 0.7):
+    """Sensor samples of baseline + K·D(s)·U for a staircase input (contract sensor convention)."""
+    from scipy.signal import lfilter
+
+    u = np.concatenate([np.zeros(baseline)] + [np.full(segment, lv) for lv in levels_v])
+    b, a = dyn.sensor_tf(TS)
+    y = y0_um + gain_um_per_v * lfilter(b, a, u)
+    rng = np.random.default_rng(seed)
+    y = y + rng.normal(0.0, noise_um, y.size)
+    if quantum_um:
+        y = np.round(y / quantum_um) * quantum_um
+    return u, y
+
+
+def paper_step(axis: str, seed: int, n: int = 1000, levels=None, segment: int = 200):
+    """The paper's experiment on the simulated cantilever: 10 V step(s) of the axis, the other at 0 V."""
+    plant = paper_cantilever()
+    k = np.arange(n)
+    if levels is None:
+        u = np.where(k >= 100, 10.0, 0.0)
+    else:
+        u = np.where(k < 100, 0.0, np.asarray(levels)[np.minimum((k - 100) // segment, len(levels) - 1)])
+    inputs = {"y": np.zeros(n), "z": np.zeros(n)}
+    inputs[axis] = u
+    return u, plant.simulate(inputs, np.random.default_rng(seed))
+
+
+def true_secant_gain(axis: str, du: float = 10.0) -> float:
+    h = paper_cantilever().direct(axis).hysteresis
+    return float(h.output(np.array([0.0, du]))[-1] - h.output(np.array([0.0]))[0]) / du
+
+
+def assert_roots_close(fitted, fitted_std, truth, rel_tol=None, n_sigma=4.0):
+    """Match each true root to the nearest fitted one; check % and sigma distance."""
+    fitted = np.asarray(fitted)
+    for r in truth:
+        i = int(np.argmin(np.abs(fitted - r)))
+        err = abs(fitted[i] - r)
+        sd = np.hypot(fitted_std[i].std_re, fitted_std[i].std_im)
+        assert err <= n_sigma * sd + 1e-9 * abs(r), (r, fitted[i], sd)
+        if rel_tol is not None:
+            assert err <= rel_tol * abs(r), (r, fitted[i], err / abs(r))
+
+
+# --------------------------------------------------------------------------- the sampled model
+
+
+@settings(max_examples=40, deadline=None)
+@given(nz=st.integers(0, 3), extra=st.integers(0, 2), omega=st.floats(50.0, 20000.0),
+       theta=st.lists(st.floats(-2.5, 2.5), min_size=8, max_size=8))
+def test_parametrisation_is_stable_has_unit_dc_gain_and_the_exact_zoh_sensor_model(nz, extra, omega, theta):
+    npl = max(nz, 1) + extra
+    lay = _Layout(nz, npl, omega, 1, 1)
+    th = np.concatenate([theta[:npl], theta[npl: npl + nz] if nz else [], [0.0, 1.0]])[: lay.size]
+    th = np.concatenate([th, np.zeros(lay.size - th.size)])
+    num, den = lay.tf_s(th)
+    assert num[-1] / den[-1] == pytest.approx(1.0, rel=1e-12)          # D(0) = 1 by construction
+    poles = lay.poles(th[lay.den_slice])
+    assert np.all(poles.real < 0)                                       # stable by construction
+    np.testing.assert_allclose(np.real(np.poly(poles)), den, rtol=1e-9)        # they are the roots of den
+    b1, a1 = lay.sensor_tf(th, TS)
+    b2, a2 = sensor_tf_coefficients(num, den, TS)
+    assert b1[0] == 0.0
+    np.testing.assert_allclose(a1, a2, atol=1e-10)
+    np.testing.assert_allclose(b1, b2, atol=1e-10 * max(1.0, np.max(np.abs(b2))))
+
+
+# --------------------------------------------------------------------------- the paper's experiment
+
+
+@pytest.mark.parametrize("axis", ["y", "z"])
+def test_paper_single_step_recovers_eq8(axis):
+    u, m = paper_step(axis, seed=11)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        f = StepFit(2, 2).fit((u, m[axis], TS))
+    truth = paper_dynamics()[axis]
+    d = f.dynamics_
+    assert d(0.0).real == pytest.approx(1.0, abs=1e-12)
+    assert f.metrics_.fit_percent >= 99.0
+    # slow pole: a fraction of a percent; the fast one within 4 reported sigma and 10 %
+    slow = d.poles[np.argmin(np.abs(d.poles))]
+    assert abs(slow - truth.poles[np.argmin(np.abs(truth.poles))]) < 0.005 * 170
+    assert_roots_close(d.poles, f.poles_std_, truth.poles, rel_tol=0.10)
+    assert abs(f.static_gain_ - true_secant_gain(axis)) < 5 * f.static_gain_std_ + 1e-3
+    assert f.noise_std_um_ == pytest.approx(0.02, rel=0.1)
+    assert f.quantum_um_ == pytest.approx(0.01, rel=1e-6)
+    if axis == "y":
+        nmp = d.zeros[d.zeros.real > 0]
+        assert nmp.size == 1 and abs(nmp[0].imag) == 0          # the +3601 zero, right sign
+        assert_roots_close(d.zeros, f.zeros_std_, truth.zeros)        # far zero: ~12 % std from one step
+    else:
+        complex_found = np.all(np.abs(d.zeros.imag) > 0)
+        warned = any("do not determine" in str(w.message) for w in caught)
+        assert complex_found or warned
+        if complex_found:
+            assert_roots_close(d.zeros, f.zeros_std_, truth.zeros)
+
+
+@pytest.mark.parametrize("axis", ["y", "z"])
+def test_paper_square_wave_40_steps_poles_within_2_percent(axis):
+    levels = [10.0, 0.0] * 20
+    u, m = paper_step(axis, seed=5, n=100 + 200 * len(levels), levels=levels)
+    f = StepFit().fit((u, m[axis], TS))
+    truth = paper_dynamics()[axis]
+    assert len(f.steps_[0]) == 40
+    assert f.metrics_.fit_percent >= 99.0
+    assert_roots_close(f.dynamics_.poles, f.poles_std_, truth.poles, rel_tol=0.02)
+    assert_roots_close(f.dynamics_.zeros, f.zeros_std_, truth.zeros, rel_tol=0.06)
+    if axis == "y":
+        assert np.sum(f.dynamics_.zeros.real > 0) == 1
+    else:
+        assert np.all(np.abs(f.dynamics_.zeros.imag) > 0.5 * 3124.66)
+    # up and down steps of a hysteretic plant have different secant gains: each its own amplitude
+    amps = f.amplitudes_um_
+    assert np.all(amps[0::2] > 0) and np.all(amps[1::2] < 0)
+
+
+def test_several_files_fitted_together_share_d():
+    d = paper_dynamics()["y"]
+    recs = [StepRecord(*simulate_steps(d, [lv], segment=900, gain_um_per_v=g, seed=s, y0_um=y0), TS, f"r{s}")
+            for s, (lv, g, y0) in enumerate([(10.0, 3.0, 0.5), (5.0, 2.6, -1.0), (-8.0, 3.2, 2.0)])]
+    one = StepFit().fit(recs[0])
+    three = StepFit().fit(recs)
+    assert len(three.steps_) == 3 and [len(s) for s in three.steps_] == [1, 1, 1]
+    np.testing.assert_allclose(three.baselines_um_, [0.5, -1.0, 2.0], atol=0.01)
+    np.testing.assert_allclose(three.amplitudes_um_, [30.0, 13.0, -25.6], rtol=2e-3)
+    fast = lambda f: max(f.poles_std_, key=lambda r: abs(r.value)).std_re  # noqa: E731
+    assert fast(three) < fast(one)
+    assert_roots_close(three.dynamics_.poles, three.poles_std_, d.poles, rel_tol=0.04)
+
+
+# --------------------------------------------------------------------------- plants the tests make up
+
+
+MADE_UP = {
+    "first order": (Dynamics([], [-300.0]), 0, 1),
+    "three poles, complex pair": (Dynamics([-5000.0], [-200.0, -1500 + 2500j, -1500 - 2500j]), 1, 3),
+    "light damping": (Dynamics([-2000.0], [-500 + 3000j, -500 - 3000j]), 1, 2),
+    "NMP zero, real poles": (Dynamics([4000.0], [-400.0, -3000.0]), 1, 2),
+    "two real zeros": (Dynamics([-900.0, -6000.0], [-250.0, -1200.0]), 2, 2),
+}
+
+
+@pytest.mark.parametrize("name", list(MADE_UP))
+def test_made_up_plants_recovered(name):
+    dyn, nz, npl = MADE_UP[name]
+    u, y = simulate_steps(dyn, [10.0, 0.0] * 5, segment=250, seed=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PiezoIdentWarning)     # well-determined: no warning expected
+        f = StepFit(nz, npl).fit((u, y, TS))
+    assert f.metrics_.fit_percent >= 99.0
+    assert_roots_close(f.dynamics_.poles, f.poles_std_, dyn.poles, rel_tol=0.02)
+    assert_roots_close(f.dynamics_.zeros, f.zeros_std_, dyn.zeros, rel_tol=0.05)
+    assert f.static_gain_ == pytest.approx(3.0, rel=1e-3)
+    assert f.dynamics_(0.0).real == pytest.approx(1.0, abs=1e-12)
+
+
+def test_reported_std_matches_the_scatter_over_noise_realisations():
+    # 20 independent paper steps of D_y: the Jacobian std of the fast pole is the real scatter
+    truth = -2328.0
+    est, sd = [], []
+    for seed in range(20):
+        u, m = paper_step("y", seed=200 + seed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PiezoIdentWarning)
+            f = StepFit().fit((u, m["y"], TS))
+        i = int(np.argmax(np.abs(f.dynamics_.poles)))
+        est.append(f.dynamics_.poles[i].real)
+        sd.append(f.poles_std_[i].std_re)
+    est, sd = np.array(est), np.array(sd)
+    scatter = est.std(ddof=1)
+    assert 0.6 < np.mean(sd) / scatter < 1.6                     # sampling error of a 20-sample std ~ 16 %
+    assert abs(est.mean() - truth) < 3 * scatter / np.sqrt(est.size)   # no bias beyond the noise
+
+
+# --------------------------------------------------------------------------- the embedded dataset
+
+
+def test_embedded_dataset_against_truth_json():
+    from piezo_ident.recording import load_axis_data
+
+    truth = json.loads((DATASET / "truth.json").read_text())
+    for axis in ("y", "z"):
+        data = load_axis_data(DATASET / f"step_{axis}_10V.csv.gz", axis)
+        res = fit_step_dynamics(data)
+        f, sec = res.fitter, res.section
+        true = Dynamics.from_dict(truth["axes"][axis]["dynamics"])
+        assert sec["metrics"]["fit_percent"] >= 99.0
+        assert_roots_close(f.dynamics_.poles, f.poles_std_, true.poles, rel_tol=0.06)
+        assert_roots_close(f.dynamics_.zeros, f.zeros_std_, true.zeros, rel_tol=0.35)
+        slow = np.min(np.abs(f.dynamics_.poles))
+        assert slow == pytest.approx(np.min(np.abs(true.poles)), rel=0.005)
+        assert sec["static_gain"] == pytest.approx(true_secant_gain(axis), rel=1e-3)
+        assert sec["noise_std_um"] == pytest.approx(truth["axes"][axis]["sensor"]["noise_std_um"], rel=0.1)
+        assert sec["quantum_um"] == pytest.approx(truth["axes"][axis]["sensor"]["quantum_um"], rel=1e-6)
+        assert sec["sample_time"] == pytest.approx(2e-4)
+        if axis == "y":
+            assert np.sum(f.dynamics_.zeros.real > 0) == 1
+    # the cross path U_y -> z: 0.6 µm against 20 nm noise, orders chosen by BIC
+    data = load_axis_data(DATASET / "step_y_10V.csv.gz", "z", from_axis="y")
+    res = fit_step_dynamics(data, coupling=True)
+    true = Dynamics.from_dict(truth["axes"]["z"]["coupling"]["y"]["dynamics"])
+    assert res.section["order_selection"]["chosen"] == [0, 2]
+    assert_roots_close(res.fitter.dynamics_.poles, res.fitter.poles_std_, true.poles)
+    slow = np.min(np.abs(res.fitter.dynamics_.poles))
+    assert slow == pytest.approx(180.0, rel=0.05)
+
+
+# --------------------------------------------------------------------------- steps, noise, quantum
+
+
+def test_find_steps_levels_times_and_slewed_steps():
+    u = np.zeros(1000)
+    u[100:] = 10.0
+    u[400:403] = [7.0, 4.0, 1.0]     # a slewed step down over 3 samples
+    u[403:] = -2.0
+    u[700:] = 5.0
+    y = np.where(u > 0, 3 * u, 0.0) + np.where(u < 0, 3 * u, 0.0) + 1.0
+    steps = find_steps(u, y, TS)
+    assert [s.start_index for s in steps] == [100, 400, 700]
+    assert [s.end_index for s in steps] == [100, 403, 700]
+    assert [s.delta_v for s in steps] == [10.0, -12.0, 7.0]
+    assert steps[1].time_s == pytest.approx(400 * TS)
+    assert steps[0].baseline_um == pytest.approx(1.0)
+    assert [s.static_gain_um_per_v for s in steps] == pytest.approx([3.0, 3.0, 3.0])
+
+
+def test_quantum_estimate():
+    rng = np.random.default_rng(0)
+    y = rng.normal(5.0, 0.05, 2000)
+    assert estimate_quantum(np.round(y / 0.01) * 0.01) == pytest.approx(0.01, rel=1e-6)
+    assert estimate_quantum(np.round(y / 0.004) * 0.004) == pytest.approx(0.004, rel=1e-6)
+    assert estimate_quantum(y) == 0.0
+
+
+def test_slewed_step_fitted_like_the_plant_saw_it():
+    from scipy.signal import lfilter
+
+    d = paper_dynamics()["z"]
+    u = np.zeros(1100)
+    u[100:104] = [2.5, 5.0, 7.5, 10.0]
+    u[104:] = 10.0
+    b, a = d.sensor_tf(TS)
+    y = 3.0 * lfilter(b, a, u) + np.random.default_rng(1).normal(0, 0.02, u.size)
+    f = StepFit().fit((u, y, TS))
+    assert_roots_close(f.dynamics_.poles, f.poles_std_, d.poles, rel_tol=0.1)
+    assert f.metrics_.fit_percent >= 99.0
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_no_step_is_a_clear_error():
+    with pytest.raises(InputError, match="no step"):
+        StepFit().fit((np.zeros(500), np.zeros(500), TS))
+    u = 10 * np.sin(np.arange(2000) * 2e-3)
+    with pytest.raises(InputError, match="no step"):
+        StepFit().fit((u, 3 * u, TS))
+
+
+def test_step_without_baseline_is_refused():
+    u = np.full(800, 10.0)
+    u[:2] = 0.0
+    with pytest.raises(InputError, match="baseline"):
+        StepFit().fit((u, u.copy(), TS))
+
+
+def test_tiny_step_is_an_error_and_a_small_one_a_warning():
+    d = paper_dynamics()["y"]
+    u, y = simulate_steps(d, [0.02], segment=900)          # 0.06 µm against 20 nm noise
+    with pytest.raises(InputError, match="too small"):
+        StepFit().fit((u, y, TS))
+    u, y = simulate_steps(d, [0.1], segment=900)           # 0.3 µm: about 15 noise std
+    with pytest.warns(PiezoIdentWarning, match="times the noise std"):
+        StepFit().fit((u, y, TS))
+
+
+def test_unsettled_step_warns():
+    d = Dynamics([], [-40.0, -900.0])                      # tau = 25 ms, record ends 20 ms after the step
+    u, y = simulate_steps(d, [10.0], segment=100)
+    with pytest.warns(PiezoIdentWarning, match="does not settle"):
+        f = StepFit(0, 2).fit((u, y, TS))
+    assert f.unsettled_
+
+
+def test_orders_the_data_cannot_support():
+    d = Dynamics([], [-300.0])
+    u, y = simulate_steps(d, [10.0], segment=900)
+    with pytest.raises(InputError, match="proper"):
+        StepFit(3, 2).fit((u, y, TS))
+    with pytest.raises(InputError, match="at least one pole"):
+        StepFit(0, 0).fit((u, y, TS))
+    with pytest.raises(FitError, match="faster than the sample time"):
+        StepFit(0, 3).fit((u, y, TS))                     # two extra poles have nothing to show
+    u, y = simulate_steps(d, [10.0], segment=12, baseline=10)
+    with pytest.raises(FitError, match="cannot support"):
+        StepFit(4, 4).fit((u, y, TS))                     # 11 parameters, 12 samples after the step
+    with pytest.warns(PiezoIdentWarning, match="do not determine"):
+        u, y = simulate_steps(d, [10.0], segment=900)
+        StepFit(2, 2).fit((u, y, TS))                     # zeros and an extra pole of a first-order plant
+
+
+def test_mixed_sample_times_and_unfitted_use():
+    d = Dynamics([], [-300.0])
+    u, y = simulate_steps(d, [10.0], segment=400)
+    with pytest.raises(InputError, match="sample time"):
+        StepFit(0, 1).fit([(u, y, TS), (u, y, 2 * TS)])
+    with pytest.raises(InputError, match="sample time"):
+        StepFit(0, 1).fit((u, y))
+    with pytest.raises(NotFittedError):
+        StepFit().validate((u, y, TS))
+
+
+def test_validation_on_another_recording():
+    d = paper_dynamics()["z"]
+    u, y = simulate_steps(d, [10.0], segment=900, seed=1)
+    u2, y2 = simulate_steps(d, [5.0, -5.0], segment=600, seed=2, gain_um_per_v=2.7)
+    res = fit_step_dynamics((u, y, TS), validate=(u2, y2, TS))
+    v = res.section["validation"]
+    assert v["fit_percent"] >= 99.0
+    assert v["residual_rms_um"] == pytest.approx(0.02, rel=0.15)
+    assert v["static_gain"] == pytest.approx(2.7, rel=2e-3)
+    assert len(v["steps"]) == 2
+    json.dumps(res.section, allow_nan=False)             # the section is plain JSON
+    assert "D(s) =" in res.text() and "validation" in res.text()
