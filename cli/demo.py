@@ -1,13 +1,72 @@
-"""`piezo-ident demo` (placeholder until issue #6 lands)."""
+"""`piezo-ident demo`: the whole chain on the embedded dataset."""
 
 from __future__ import annotations
 
+import time
+
 import click
 
-from .common import not_landed
+from .common import emit, json_option
 
 
-@click.command("demo", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-def demo() -> None:
-    """Run the whole pipeline on the embedded dataset."""
-    not_landed("demo", 6)
+@click.command("demo")
+@click.option("--out", "out_dir", default="piezo-ident-demo", show_default=True, type=click.Path(file_okay=False),
+              metavar="DIR", help="Where model.json, controller.json and the report go.")
+@click.option("--dataset", "dataset_dir", default=None, type=click.Path(file_okay=False, exists=True), metavar="DIR",
+              help="A dataset folder laid out like datasets/paper-cantilever (default: the embedded one).")
+@click.option("--settling-time", "settling_time_s", type=float, default=0.02, show_default=True, metavar="S",
+              help="Closed-loop settling-time spec in s (5 % band).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sensor noise in the simulations.")
+@click.option("--no-report", is_flag=True, help="Skip the figures and the report page.")
+@json_option
+def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: int, no_report: bool,
+         as_json: bool) -> None:
+    """Run the whole pipeline on the embedded dataset.
+
+    Fits both axes (hysteresis with its inverse, dynamics, coupling),
+    synthesises the IMC controller (full design, and the paper's static one
+    for comparison), validates both in closed loop on the identified model
+    and on the simulated device, and writes model.json, controller.json and a
+    report (report.html, report.md, figures/) into DIR.  Exit 1 when the full
+    design misses the spec.
+    """
+    from pathlib import Path
+
+    from piezo_ident.dataset import default_dataset_dir, make_paper_dataset
+    from piezo_ident.pipeline import run_pipeline
+
+    t0 = time.perf_counter()
+    say = (lambda line: None) if as_json else (
+        lambda line: click.echo(f"[{time.perf_counter() - t0:5.1f} s] {line}"))
+    out = Path(out_dir)
+    data = Path(dataset_dir) if dataset_dir else default_dataset_dir()
+    if data is None:
+        data = out / "dataset"
+        say(f"no source checkout here: regenerating the embedded dataset into {data} (seed 2011)")
+        make_paper_dataset(data)
+    else:
+        say(f"dataset {data}")
+    truth = data / "truth.json"
+    res = run_pipeline(data, out, settling_time_s=settling_time_s, seed=seed, report=not no_report,
+                       device_model=truth if truth.exists() else None, progress=say)
+    summary = {
+        "passed": res.passed,
+        "model": str(res.model_path), "controller": str(res.controller_path),
+        "static_controller": str(res.static_controller_path),
+        "report": str(res.report.get("html")) if res.report else None,
+        "validation": {name: v.to_dict()["axes"] for name, v in res.validation.items()},
+        "seconds": time.perf_counter() - t0,
+    }
+    lines = ["", f"{'run':16s} {'axis':4s} {'settling':>10s} {'static error':>13s} {'coupling':>9s}  spec"]
+    for name, val in res.validation.items():
+        for ax, s in val.axes.items():
+            st = "never" if s.settling_time_s != s.settling_time_s or s.settling_time_s == float("inf") \
+                else f"{s.settling_time_s * 1e3:.1f} ms"
+            lines.append(f"{name:16s} {ax:4s} {st:>10s} {s.static_error_um * 1e3:+10.1f} nm "
+                         f"{100 * s.coupling_peak_ratio:8.2f} %  {'met' if val.passed else 'MISSED'}")
+    lines.append(f"\nwrote {res.model_path}, {res.controller_path}"
+                 + (f", {res.report['html']}" if res.report else "")
+                 + f" in {time.perf_counter() - t0:.1f} s")
+    emit(summary, as_json, "\n".join(lines))
+    if not res.passed:
+        click.get_current_context().exit(1)

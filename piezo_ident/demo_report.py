@@ -1,0 +1,236 @@
+"""The report of a pipeline run: figures like the paper's, our numbers beside the paper's.
+
+Written by :func:`piezo_ident.pipeline.run_pipeline`; the committed copy lives in
+``reports/paper-cantilever/``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .report import Section, figure_open_loop_steps, figure_static_characteristics, fmt, write_report
+
+AXES = ("y", "z")
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def compensated_characteristics(controller, plant, amplitude_um: dict | None = None, n: int = 20000) -> dict:
+    """Open-loop sines through the compensators into a plant (paper fig. 7).
+
+    Each axis in turn gets a slow sine reference (``0.9 x`` its reachable range unless given) through its
+    compensator, the other axis held at 0 µm.  Returns ``{input_axis: {'ref', 'y', 'z', 'u'}}`` and, per axis,
+    the hysteresis (max |output - best line| in % of range) before and after compensation.
+    """
+    ts = plant.sample_time_s
+    out = {}
+    for ax in AXES:
+        comp = controller.axes[ax].compensator
+        lo, hi = controller.axes[ax].voltage_limits_v
+        path = plant.direct(ax).hysteresis
+        reach = 0.9 * min(abs(float(path.output(np.array([hi]))[0] - path.offset)),
+                          abs(float(path.output(np.array([lo]))[0] - path.offset)))
+        amp = (amplitude_um or {}).get(ax, reach)
+        k = np.arange(n)
+        ref = amp * np.sin(2 * np.pi * k / (n / 1.25))  # 1.25 periods: the virgin curve and a full loop
+        u = {a: np.zeros(n) for a in AXES}
+        # the other axis gets its compensator's voltage for a 0 µm reference
+        for a in AXES:
+            c = controller.axes[a].compensator
+            u[a] = np.clip(c.output(ref if a == ax else np.zeros(n)), *controller.axes[a].voltage_limits_v)
+        y = plant.simulate(u)  # noiseless: the figure shows the characteristic
+        volt = 10.0 * np.sin(2 * np.pi * k / (n / 1.25))
+        y_raw = plant.simulate({ax: volt, ("z" if ax == "y" else "y"): np.zeros(n)})
+        out[ax] = {"ref": ref, "u": u, "y": y, "before_pct": _nonlinearity_pct(volt, y_raw[ax]),
+                   "after_pct": _nonlinearity_pct(ref, y[ax]), "amplitude_um": amp}
+    return out
+
+
+def _nonlinearity_pct(x: np.ndarray, y: np.ndarray) -> float:
+    """Max |y - best straight line in x| in % of the range of y, after the virgin curve."""
+    first = x.size // 5
+    a = np.vstack([x[first:], np.ones(x.size - first)]).T
+    coef, *_ = np.linalg.lstsq(a, y[first:], rcond=None)
+    return float(100 * np.max(np.abs(a @ coef - y[first:])) / np.ptp(y[first:]))
+
+
+def figure_compensated(data: dict, out_png: Path) -> Path:
+    """Paper fig. 7: outputs against the compensated references (direct: linear; cross: remaining coupling)."""
+    plt = _plt()
+    fig, axs = plt.subplots(2, 2, figsize=(9, 7.5), constrained_layout=True)
+    for col, i in enumerate(AXES):
+        d = data[i]
+        for row, o in enumerate(AXES):
+            ax = axs[row, col]
+            ax.plot(d["ref"], d["y"][o], lw=0.8, color="C0" if i == o else "C3")
+            if i == o:
+                ax.plot(d["ref"], d["ref"], "k--", lw=0.8, label="unit slope")
+                ax.legend(fontsize=8, loc="upper left")
+                ax.set_title(f"{o} vs {i}_hc: nonlinearity {d['before_pct']:.1f} % -> {d['after_pct']:.2f} %",
+                             fontsize=10)
+            else:
+                ax.set_title(f"{o} vs {i}_hc (remaining coupling)", fontsize=10)
+            ax.set_xlabel(f"{i}_hc [µm]")
+            ax.set_ylabel(f"{o} [µm]")
+            ax.grid(alpha=0.3)
+    fig.suptitle("Compensated static characteristics on the device (paper fig. 7)")
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def _ms(x) -> str:
+    return "never" if x is None or not math.isfinite(x) else f"{x * 1e3:.1f} ms"
+
+
+def write_demo_report(res, files: dict, *, device_model=None) -> dict:
+    """Figures and ``report.md`` / ``report.html`` for a :class:`~piezo_ident.pipeline.PipelineResult`."""
+    from .modelfile import load_model
+    from .plant import Cantilever
+    from .plots_dynamics import plot_step_fit
+    from .plots_hysteresis import plot_fit
+    from .plots_validate import figure_series, figure_steps
+    from .recording import read_recording
+
+    out = Path(res.out_dir)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    model_plant = Cantilever.from_model(res.model)
+    device = Cantilever.from_model(load_model(device_model)) if device_model else model_plant
+    device_name = "the simulated device (truth.json)" if device_model else "the identified model"
+    sections = []
+
+    # -- recordings: fig. 2 and 3 ------------------------------------------------------------------------
+    sines = {ax: read_recording(files[f"sine_{ax}_10V"]) for ax in AXES}
+    steps = {ax: read_recording(files[f"step_{ax}"]) for ax in AXES}
+    f2 = figure_static_characteristics(sines, fig_dir / "fig2_static_characteristics.png")
+    models = {}
+    for i in AXES:
+        u = {a: steps[i][f"u_{a}"] for a in AXES}
+        sim = model_plant.simulate(u)
+        for o in AXES:
+            models[(i, o)] = sim[o]
+    f3 = figure_open_loop_steps(steps, fig_dir / "fig3_open_loop_steps.png", models)
+    sections.append(Section(
+        "Recordings and identification",
+        "The embedded dataset: 0.1 Hz sines of 10 V and 5 V on each input (the other at 0 V) and 10 V steps, "
+        "recorded at 5 kHz. The cross-axis columns are the coupling. Dashed in the step figure: the identified "
+        "model (hysteresis, dynamics and coupling) driven by the same voltages.",
+        tables=[_identification_table(res)],
+        figures=[(f2, "Static characteristics, direct and coupled (paper fig. 2)."),
+                 (f3, "Open-loop steps, measured and identified model (paper fig. 3).")]))
+
+    # -- hysteresis and dynamics fits: fig. 5 and fits ---------------------------------------------------
+    figs = []
+    for ax in AXES:
+        for p in plot_fit(res.hysteresis_fits[(ax, ax)], fig_dir):
+            kind = "loops" if p.name.endswith("_loops.png") else "compensated"
+            figs.append((p, f"Axis {ax}: PI model vs measurement (paper fig. 5)" if kind == "loops"
+                         else f"Axis {ax}: the fitted model with its exact inverse in front (paper fig. 7-a)."))
+    for ax in AXES:
+        fit = res.dynamics_fits[(ax, ax)]
+        for p in plot_step_fit(fit.fitter, fig_dir, f"dynamics_{ax}"):
+            figs.append((p, f"Axis {ax}: step fit of D(s) and its residual."))
+    sections.append(Section("Fits", "", figures=figs))
+
+    # -- compensation: fig. 7 -------------------------------------------------------------------------------
+    comp = compensated_characteristics(res.synthesis["full"].controller, device)
+    f7 = figure_compensated(comp, fig_dir / "fig7_compensated.png")
+    sections.append(Section(
+        "Hysteresis compensation",
+        f"Slow sine references through the compensators (the exact inverse of the fitted PI models) into "
+        f"{device_name}, open loop. Nonlinearity: the largest distance to the best straight line, in % of the "
+        f"output range, for the raw 10 V sine (before) and the compensated reference (after).",
+        figures=[(f7, "Compensated characteristics and remaining coupling (paper fig. 7).")]))
+
+    # -- closed loop: fig. 9 and 10 ----------------------------------------------------------------------
+    val = res.validation.get("full on device", res.validation["full"])
+    f9 = figure_steps(val, fig_dir / "fig9_closed_loop_steps.png")
+    f10 = figure_series(val, fig_dir / "fig10_step_series.png")
+    f10d = figure_series(val, fig_dir / "fig10b_disturbance.png", name="disturbance")
+    vs = res.validation["static"]
+    f9s = figure_steps(vs, fig_dir / "fig9_static_design.png")
+    sections.append(Section(
+        "Closed loop",
+        f"The full IMC design (non-minimum-phase zero kept in an all-pass factor, the rest of D inverted) on "
+        f"{device_name}, with the contract's six-line loop at 0.2 ms, ±10 V limits, sensor noise and "
+        f"quantisation. The paper's static design C = F/K is shown for comparison on the identified model: "
+        f"its slow poles of D stay in the loop.",
+        tables=[_validation_table(res)],
+        figures=[(f9, "Closed-loop steps, full design (paper fig. 9)."),
+                 (f10, "Series of steps on both axes (paper fig. 10)."),
+                 (f10d, "Step output disturbances, rejected."),
+                 (f9s, "Closed-loop steps with the paper's static design C = F/K.")]))
+
+    sections.append(Section("Beside the paper", "", tables=[_paper_table(res, comp)]))
+    intro = ("Generated by `piezo-ident demo`: the four commands on the embedded dataset "
+             "`datasets/paper-cantilever/` (a simulated 2-DOF piezocantilever recorded like the paper's "
+             "experiments). Model: `model.json`; controller: `controller.json` (static design: "
+             "`controller_static.json`).")
+    md, html = write_report(out, "piezo-ident report: 2-DOF piezocantilever", sections, intro=intro)
+    return {"markdown": md, "html": html, "figures": sorted(fig_dir.glob("*.png"))}
+
+
+def _identification_table(res) -> tuple[list, list]:
+    rows = []
+    for (i, o), fit in res.hysteresis_fits.items():
+        m = fit.fitter.metrics_
+        v = fit.section.get("validation", {})
+        d = res.dynamics_fits[(i, o)]
+        dyn = d.fitter.dynamics_
+        rows.append([f"U_{i} -> {o}" + ("" if i == o else " (coupling)"), fit.fitter.model_.n_operators,
+                     f"{m.rms_error_um * 1e3:.0f} nm ({m.rms_error_pct:.2f} %)",
+                     f"{v['rms_error_um'] * 1e3:.0f} nm" if "rms_error_um" in v else "–",
+                     f"{m.line_rms_error_pct:.2f} %",
+                     f"{d.fitter.metrics_.fit_percent:.2f} %",
+                     ", ".join(f"{p.real:.0f}" + (f"{p.imag:+.0f}j" if abs(p.imag) > 1e-9 else "")
+                               for p in dyn.poles),
+                     ", ".join(f"{z.real:.0f}" + (f"{z.imag:+.0f}j" if abs(z.imag) > 1e-9 else "")
+                               for z in dyn.zeros) or "–"])
+    return (["path", "PI operators", "hysteresis RMS (10 V)", "held-out RMS (5 V)", "straight line RMS",
+             "step fit", "poles [rad/s]", "zeros [rad/s]"], rows)
+
+
+def _validation_table(res) -> tuple[list, list]:
+    rows = []
+    for name, val in res.validation.items():
+        for ax, s in val.axes.items():
+            rows.append([name, ax, f"{s.step_um:.3g} µm", _ms(s.settling_time_s), _ms(s.worst_settling_time_s),
+                         f"{s.static_error_um * 1e3:+.1f} nm", f"{s.overshoot_pct:.1f} %",
+                         f"{s.undershoot_pct:.1f} %", f"{100 * s.coupling_peak_ratio:.2f} %",
+                         "yes" if val.passed else "no"])
+    return (["run", "axis", "step", "settling", "worst settling", "static error", "overshoot", "undershoot",
+             "coupling peak", "spec met"], rows)
+
+
+def _paper_table(res, comp) -> tuple[list, list]:
+    full = res.validation.get("full on device", res.validation["full"])
+    static = res.validation["static"]
+    y, z = full.axes["y"], full.axes["z"]
+    rows = [
+        ["settling time, y_r = 23 µm (5 % band)", "≈ 20 ms", _ms(y.settling_time_s),
+         _ms(static.axes["y"].settling_time_s)],
+        ["settling time, z_r = 11 µm (5 % band)", "≈ 20 ms", _ms(z.settling_time_s),
+         _ms(static.axes["z"].settling_time_s)],
+        ["static error y / z", "null", f"{y.static_error_um * 1e3:+.1f} / {z.static_error_um * 1e3:+.1f} nm",
+         f"{static.axes['y'].static_error_um * 1e3:+.1f} / {static.axes['z'].static_error_um * 1e3:+.1f} nm"],
+        ["coupling peak on z for the y_r step", "≤ 0.3/23 = 1.3 %", f"{100 * y.coupling_peak_ratio:.2f} %",
+         f"{100 * static.axes['y'].coupling_peak_ratio:.2f} %"],
+        ["coupling peak on y for the z_r step", "≈ 0.5/11 = 4.5 %", f"{100 * z.coupling_peak_ratio:.2f} %",
+         f"{100 * static.axes['z'].coupling_peak_ratio:.2f} %"],
+        ["hysteresis y before -> after compensation", "clearly reduced (fig. 7)",
+         f"{comp['y']['before_pct']:.1f} % -> {comp['y']['after_pct']:.2f} %", "(same compensator)"],
+        ["hysteresis z before -> after compensation", "clearly reduced (fig. 7)",
+         f"{comp['z']['before_pct']:.1f} % -> {comp['z']['after_pct']:.2f} %", "(same compensator)"],
+    ]
+    return (["quantity", "paper", "piezo-ident, full design", "paper's static design C = F/K"], rows)

@@ -1,0 +1,161 @@
+"""The whole chain in one short function: recordings -> model -> controller -> verified closed loop.
+
+:func:`run_pipeline` is exactly what a user does by hand with the four commands
+(the README shows both); ``piezo-ident demo`` calls it on the embedded dataset::
+
+    fit-dynamics   step_<ax>_10V        --axis <ax>                  (D(s), K, sensor noise)
+    fit-hysteresis sine_<ax>_10V        --axis <ax> --validate sine_<ax>_5V   (dynamics accounted for)
+    fit-dynamics   step_<in>_10V        --axis <out> --from-axis <in>        (coupling paths)
+    fit-hysteresis sine_<in>_10V        --axis <out> --from-axis <in>
+    synth-imc      model.json --settling-time 0.02 [--design static]
+    validate       controller.json --model model.json
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+AXES = ("y", "z")
+CROSS = (("y", "z"), ("z", "y"))  # (input axis, output axis)
+
+
+@dataclass
+class PipelineResult:
+    """What :func:`run_pipeline` produced: files, fits, designs and validations."""
+
+    out_dir: Path
+    model_path: Path
+    controller_path: Path
+    static_controller_path: Path
+    model: dict
+    dynamics_fits: dict = field(default_factory=dict)      # {(in, out): DynamicsFitResult}
+    hysteresis_fits: dict = field(default_factory=dict)    # {(in, out): AxisHysteresisFit}
+    synthesis: dict = field(default_factory=dict)          # {'full'|'static': SynthesisResult}
+    validation: dict = field(default_factory=dict)         # {name: ValidationResult}
+    report: dict = field(default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        """True when the full design meets the spec on the identified model."""
+        return bool(self.validation["full"].passed)
+
+
+def _files(dataset_dir: Path) -> dict:
+    names = {f"sine_{ax}_{a}V": dataset_dir / f"sine_{ax}_{a}V.csv.gz" for ax in AXES for a in (10, 5)}
+    names.update({f"step_{ax}": dataset_dir / f"step_{ax}_10V.csv.gz" for ax in AXES})
+    missing = [str(p) for p in names.values() if not p.exists()]
+    if missing:
+        from .errors import InputError
+
+        raise InputError(f"the dataset folder {dataset_dir} lacks {', '.join(missing)}")
+    return names
+
+
+def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_s: float = 0.02,
+                 settling_band: float = 0.05, seed: int = 0, device_model: str | Path | None = None,
+                 report: bool = True, progress: Callable[[str], None] | None = None) -> PipelineResult:
+    """Fit both axes and the coupling, synthesise the IMC (full and static), validate, report.
+
+    Parameters
+    ----------
+    dataset_dir : path-like
+        A folder laid out like ``datasets/paper-cantilever`` (``sine_<axis>_{10,5}V.csv.gz``,
+        ``step_<axis>_10V.csv.gz``).
+    out_dir : path-like
+        Where ``model.json``, ``controller.json``, ``controller_static.json`` and the report go.
+    settling_time_s, settling_band : float
+        The closed-loop spec (paper: 20 ms, 5 % band).
+    seed : int
+        Seed of the sensor noise in the closed-loop simulations.
+    device_model : path-like, optional
+        The true plant (``truth.json`` of a simulated dataset): the controller is also
+        validated on it, as it would be on the real device.
+    report : bool
+        Write the report (figures, ``report.md``, ``report.html``) into ``out_dir``.
+    progress : callable, optional
+        Called with one line per stage.
+
+    Returns
+    -------
+    PipelineResult
+    """
+    from .controller import save_controller
+    from .dynamics_fit import fit_step_dynamics
+    from .hysteresis_fit import fit_axis_hysteresis
+    from .imc import synthesize_controller
+    from .modelfile import load_model, update_model
+    from .recording import load_axis_data
+    from .validate import validate_controller
+
+    say = progress or (lambda line: None)
+    dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
+    files = _files(dataset_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model_path = out_dir / "model.json"
+    if model_path.exists():
+        model_path.unlink()  # a fresh model: the demo is the whole chain
+    res = PipelineResult(out_dir, model_path, out_dir / "controller.json", out_dir / "controller_static.json", {})
+
+    for ax in AXES:
+        fit = fit_step_dynamics([load_axis_data(files[f"step_{ax}"], ax)])
+        update_model(model_path, ax, "dynamics", fit.section)
+        res.dynamics_fits[(ax, ax)] = fit
+        d = fit.fitter.dynamics_
+        say(f"fit-dynamics   {ax}: fit {fit.fitter.metrics_.fit_percent:.2f} %, poles "
+            f"{', '.join(f'{p.real:.0f}' for p in d.poles)} rad/s, zeros "
+            f"{', '.join(_root(z) for z in d.zeros)}, K = {fit.fitter.static_gain_:.3f} µm/V")
+    for ax in AXES:
+        fit = fit_axis_hysteresis(files[f"sine_{ax}_10V"], ax, model_path=model_path,
+                                  validate_path=files[f"sine_{ax}_5V"])
+        update_model(model_path, ax, "hysteresis", fit.section)
+        res.hysteresis_fits[(ax, ax)] = fit
+        m, v = fit.fitter.metrics_, fit.section.get("validation", {})
+        say(f"fit-hysteresis {ax}: {fit.fitter.model_.n_operators} operators, RMS {m.rms_error_um * 1e3:.0f} nm "
+            f"({m.rms_error_pct:.2f} % of range; straight line {m.line_rms_error_pct:.1f} %), held-out 5 V RMS "
+            f"{v.get('rms_error_um', float('nan')) * 1e3:.0f} nm")
+    for i, o in CROSS:
+        dfit = fit_step_dynamics([load_axis_data(files[f"step_{i}"], o, from_axis=i)], coupling=True)
+        update_model(model_path, o, "dynamics", dfit.section, coupling_from=i)
+        hfit = fit_axis_hysteresis(files[f"sine_{i}_10V"], o, model_path=model_path, from_axis=i,
+                                   validate_path=files[f"sine_{i}_5V"])
+        update_model(model_path, o, "hysteresis", hfit.section, coupling_from=i)
+        res.dynamics_fits[(i, o)], res.hysteresis_fits[(i, o)] = dfit, hfit
+        say(f"coupling  U_{i} -> {o}: {hfit.fitter.metrics_.output_range_um / 2:.2f} µm at 10 V, hysteresis RMS "
+            f"{hfit.fitter.metrics_.rms_error_um * 1e3:.0f} nm, step fit {dfit.fitter.metrics_.fit_percent:.1f} % "
+            f"(orders {dfit.section['orders']})")
+    res.model = load_model(model_path)
+
+    for design, path in (("full", res.controller_path), ("static", res.static_controller_path)):
+        syn = synthesize_controller(res.model, settling_time_s, design=design, settling_band=settling_band)
+        save_controller(syn.controller, path)
+        res.synthesis[design] = syn
+        nominal = ", ".join(f"{ax} {d.nominal.settling_time_s * 1e3:.1f} ms" if d.nominal.settling_time_s
+                            else f"{ax} never" for ax, d in syn.designs.items())
+        say(f"synth-imc {design:6s}: nominal settling {nominal} (spec {settling_time_s * 1e3:g} ms)"
+            + ("" if syn.meets_spec else " -> misses the spec"))
+
+    targets = [("full", res.synthesis["full"].controller, res.model),
+               ("static", res.synthesis["static"].controller, res.model)]
+    if device_model is not None:
+        targets.append(("full on device", res.synthesis["full"].controller, load_model(device_model)))
+    for name, ctrl, plant_model in targets:
+        val = validate_controller(ctrl, plant_model, rng=np.random.default_rng(seed))
+        res.validation[name] = val
+        cells = ", ".join(f"{ax} {s.settling_time_s * 1e3:.1f} ms / err {s.static_error_um * 1e3:.0f} nm / "
+                          f"coupling {100 * s.coupling_peak_ratio:.2f} %" for ax, s in val.axes.items())
+        say(f"validate {name:14s}: {'PASSED' if val.passed else 'MISSED'} ({cells})")
+
+    if report:
+        from .demo_report import write_demo_report
+
+        res.report = write_demo_report(res, files, device_model=device_model)
+        say(f"report: {res.report['html']}")
+    return res
+
+
+def _root(z: complex) -> str:
+    return f"{z.real:.0f}" if abs(z.imag) < 1e-9 else f"{z.real:.0f}{z.imag:+.0f}j"
