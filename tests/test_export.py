@@ -14,7 +14,7 @@ from click.testing import CliRunner
 from piezo_ident.cli.main import main
 from piezo_ident.controller import AxisController, Controller, DiscreteTF, load_controller, save_controller
 from piezo_ident.errors import InputError, ModelError, PiezoIdentWarning
-from piezo_ident.export import controller_sha256, export_controller, normalised_json
+from piezo_ident.export import export_controller, normalised_json
 from piezo_ident.export.matlab import render_matlab
 from piezo_ident.hysteresis import PIModel
 from piezo_ident.plant import paper_cantilever
