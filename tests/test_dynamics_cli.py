@@ -106,3 +106,12 @@ def test_unsettled_step_is_a_warning_on_stderr(tmp_path):
     assert res.exit_code == 0, res.output
     assert "warning: the step does not settle" in res.stderr
     assert (tmp_path / "m.json").exists()
+
+
+def test_real_sine_recording_has_no_step(tmp_path, REAL_DATA):  # noqa: N803
+    # a measured 1 Hz sine (no step): one clear sentence, exit 2, no model written
+    res = run(REAL_DATA / "Model_Vi_Do.dat", "--axis", "y", "-o", tmp_path / "m.json", "--input-col", "1",
+              "--output-col", "5", "--time-col", "none", "--sample-time", "0.005")
+    assert res.exit_code == 2
+    assert "no step in the input column" in res.stderr
+    assert not (tmp_path / "m.json").exists()
