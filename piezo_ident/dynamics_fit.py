@@ -7,7 +7,7 @@ folded into K, section IV-B)::
 
 where ``w_j`` is the normalised j-th input step (0 before it, 1 after it)
 and ``D w`` is D(s) sampled exactly as the project's sensor sees it: ZOH
-input, sensor read *before* the new input (:func:`sensor_tf_coefficients`,
+input, sensor read *before* the new input (:func:`piezo_ident.dynamics.sensor_tf_coefficients`,
 ``b[0] = 0``), simulated with ``scipy.signal.lfilter``.
 
 Parametrisation (D(0) = 1 and stability by construction)::
@@ -41,9 +41,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from .dynamics import Dynamics, sensor_tf_coefficients
+from .dynamics import Dynamics
 from .errors import FitError, InputError, NotFittedError, PiezoIdentWarning
-from .steps import Step, estimate_noise_std, estimate_quantum, find_steps, unit_step_inputs
+from .steps import estimate_noise_std, estimate_quantum, find_steps, unit_step_inputs
 
 #: a root whose standard deviation exceeds this fraction of its magnitude is reported as poorly determined
 POORLY_DETERMINED_REL_STD = 0.5
@@ -305,7 +305,7 @@ def _expm_small(m):
 
 def _sensor_tf_x(num_x: np.ndarray, den_x: np.ndarray, omega: float, sample_time_s: float,
                  poles: np.ndarray | None = None):
-    """Sensor model ``(b, a)`` of ``n(x)/d(x)``, ``x = s/omega`` (same result as :func:`sensor_tf_coefficients`).
+    """Sensor model ``(b, a)`` of ``n(x)/d(x)``, ``x = s/omega`` (same as :func:`piezo_ident.dynamics.sensor_tf_coefficients`).
 
     The controllable canonical form in the scaled variable keeps the matrix
     exponential well conditioned; ``a = prod(1 - exp(p T) z^-1)`` and
