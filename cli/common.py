@@ -81,7 +81,7 @@ def _fail(ctx: click.Context, message: str) -> None:
     message = " ".join(message.split())
     if not message.endswith((".", "?", "!")):
         message += "."
-    click.echo(f"Error: {message[0].upper()}{message[1:]}", err=True)
+    click.echo(f"Error: {message}", err=True)
     ctx.exit(2)
 
 

@@ -212,11 +212,14 @@ class Controller:
         ``{'y': AxisController, 'z': AxisController}`` (any non-empty set of axis names).
     extra : dict
         Free top-level keys (design, producer details, ...).
+    producer : str, optional
+        Who made the file ("piezo-ident X.Y.Z"); a file read back keeps its own.
     """
 
     sample_time_s: float
     axes: dict
     extra: dict = field(default_factory=dict, compare=False, repr=False)
+    producer: str | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         ts = float(self.sample_time_s)
@@ -238,7 +241,8 @@ class Controller:
         d = {
             "schema": CONTROLLER_SCHEMA,
             "version": CONTROLLER_VERSION,
-            "producer": f"piezo-ident {__version__}",
+            # a file read back keeps the producer it was made by, so its hash does not change on upgrade
+            "producer": self.producer or f"piezo-ident {__version__}",
             "sample_time": self.sample_time_s,
             "axes": {name: ax.to_dict() for name, ax in self.axes.items()},
         }
@@ -280,7 +284,8 @@ class Controller:
         axes = {name: AxisController.from_dict(ax, where=f"{source}, axis {name}")
                 for name, ax in d["axes"].items()}
         extra = {k: v for k, v in d.items() if k not in _TOP_KEYS}
-        return cls(sample_time_s=float(d["sample_time"]), axes=axes, extra=extra)
+        producer = d.get("producer") if isinstance(d.get("producer"), str) else None
+        return cls(sample_time_s=float(d["sample_time"]), axes=axes, extra=extra, producer=producer)
 
     def replay(self, r: dict, m: dict) -> dict:
         """Run the contract's six lines open loop on given reference and sensor sequences.

@@ -93,7 +93,8 @@ class Cantilever:
             h = path.hysteresis.output(clipped[i])
             h_rest = path.hysteresis.offset + float(path.hysteresis.weights @ path.hysteresis.initial_state)
             b, a = path.dynamics.sensor_tf(self.sample_time_s)
-            zi = lfilter_zi(b, a) * h_rest
+            # a static D (no poles) has no filter state
+            zi = lfilter_zi(b, a) * h_rest if len(a) > 1 else np.zeros(max(len(a), len(b)) - 1)
             out[o] += lfilter(b, a, h, zi=zi)[0]
         return out
 
