@@ -74,12 +74,15 @@ class StepRecord:
         Sample time in s.
     source : str
         Where the data came from, for messages and provenance.
+    start_time_s : float
+        Time of the first sample in s.
     """
 
     input_v: np.ndarray
     output_um: np.ndarray
     sample_time_s: float
     source: str = "array"
+    start_time_s: float = 0.0
 
 
 def as_step_records(data, sample_time_s: float | None = None) -> list[StepRecord]:
@@ -103,8 +106,10 @@ def as_step_records(data, sample_time_s: float | None = None) -> list[StepRecord
         if isinstance(item, StepRecord):
             rec = item
         elif hasattr(item, "input_v") and hasattr(item, "output_um"):
+            t = getattr(item, "time_s", None)
             rec = StepRecord(np.asarray(item.input_v, float), np.asarray(item.output_um, float),
-                             float(item.sample_time_s), str(getattr(item, "source", f"recording {i + 1}")))
+                             float(item.sample_time_s), str(getattr(item, "source", f"recording {i + 1}")),
+                             float(t[0]) if t is not None and len(t) else 0.0)
         elif isinstance(item, tuple) and len(item) in (2, 3):
             ts = item[2] if len(item) == 3 else sample_time_s
             if ts is None:
@@ -587,7 +592,7 @@ class StepFit:
         steps, ws, offsets = [], [], []
         k = 0
         for rec in records:
-            st = find_steps(rec.input_v, rec.output_um, rec.sample_time_s, rec.source)
+            st = find_steps(rec.input_v, rec.output_um, rec.sample_time_s, rec.source, rec.start_time_s)
             steps.append(st)
             ws.append(unit_step_inputs(rec.input_v, st))
             offsets.append(k)
@@ -836,10 +841,10 @@ class StepFit:
         from scipy.signal import lfilter
 
         self._check_fitted()
-        b, a = self.dynamics_.sensor_tf(records[0].sample_time_s)
         preds, steps, alphas = [], [], []
         for rec in records:
-            st = find_steps(rec.input_v, rec.output_um, rec.sample_time_s, rec.source)
+            b, a = self.dynamics_.sensor_tf(rec.sample_time_s)   # D is continuous: any sample time
+            st = find_steps(rec.input_v, rec.output_um, rec.sample_time_s, rec.source, rec.start_time_s)
             w = unit_step_inputs(rec.input_v, st)
             A = np.column_stack([np.ones(rec.output_um.size)] + [lfilter(b, a, wj) for wj in w])
             coef, *_ = np.linalg.lstsq(A, rec.output_um, rcond=None)

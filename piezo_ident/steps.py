@@ -40,7 +40,7 @@ class Step:
     end_index : int
         First sample at the new level (``start_index`` for a jump within one sample).
     time_s : float
-        Time of ``start_index`` (s, from the recording's first sample).
+        Time of ``start_index`` in s (on the recording's time axis).
     segment_end : int
         One past the last sample before the next step (or the record's end).
     level_before_v, level_after_v : float
@@ -89,7 +89,8 @@ def _robust_std(x: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(x - np.median(x))))
 
 
-def find_steps(input_v, output_um, sample_time_s: float, source: str = "the recording") -> list[Step]:
+def find_steps(input_v, output_um, sample_time_s: float, source: str = "the recording",
+               start_time_s: float = 0.0) -> list[Step]:
     """Find the steps of an input column and the output levels around them.
 
     A step is a run of consecutive sample-to-sample changes of one sign, each
@@ -106,6 +107,8 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
         Sample time in s.
     source : str
         Name of the recording, for messages.
+    start_time_s : float
+        Time of the first sample (the steps' ``time_s`` are ``start_time_s + k T``).
 
     Returns
     -------
@@ -169,7 +172,7 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
         lb, la = float(np.median(before)), float(np.median(after))
         if la == lb:
             continue
-        steps.append(Step(start_index=k0, end_index=k1, time_s=k0 * float(sample_time_s), segment_end=seg_end,
+        steps.append(Step(start_index=k0, end_index=k1, time_s=float(start_time_s) + k0 * float(sample_time_s), segment_end=seg_end,
                           level_before_v=lb, level_after_v=la, baseline_um=base, settled_um=settled))
         prev_end, prev_settled_from = k1, tail_from
     if not steps:

@@ -58,6 +58,9 @@ def test_json_summary_validation_coupling_and_plots(tmp_path):
     assert summary["orders"] == {"zeros": 2, "poles": 2}
     for f in summary["figures"]:
         assert Path(f).stat().st_size > 10_000
+    res = run(STEP_Z, STEP_Z, "--axis", "z", "-o", tmp_path / "two.json", "--json")   # files fitted together
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["n_steps"] == 2
     res = run(STEP_Y, "--axis", "z", "--from-axis", "y", "-o", model)
     assert res.exit_code == 0, res.output
     doc = json.loads(model.read_text())

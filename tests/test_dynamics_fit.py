@@ -354,4 +354,12 @@ def test_validation_on_another_recording():
     assert v["static_gain"] == pytest.approx(2.7, rel=2e-3)
     assert len(v["steps"]) == 2
     json.dumps(res.section, allow_nan=False)             # the section is plain JSON
+    # D(s) is continuous-time: it validates on a recording at another sample time
+    from scipy.signal import lfilter
+
+    b, a = d.sensor_tf(TS / 2)
+    u3 = np.where(np.arange(2000) >= 200, 10.0, 0.0)
+    y3 = 3.0 * lfilter(b, a, u3) + np.random.default_rng(3).normal(0, 0.02, u3.size)
+    v3 = res.fitter.validate((u3, y3, TS / 2))
+    assert v3["fit_percent"] >= 99.0 and v3["steps"][0]["time_s"] == pytest.approx(200 * TS / 2)
     assert "D(s) =" in res.text() and "validation" in res.text()
