@@ -363,3 +363,39 @@ def test_validation_on_another_recording():
     v3 = res.fitter.validate((u3, y3, TS / 2))
     assert v3["fit_percent"] >= 99.0 and v3["steps"][0]["time_s"] == pytest.approx(200 * TS / 2)
     assert "D(s) =" in res.text() and "validation" in res.text()
+
+
+def test_random_plants_recovered_or_refused_with_reason():
+    # 16 plants drawn at random (real/complex poles, LHP/RHP/complex zeros, 3 poles): each fit lands within
+    # 4 reported sigma of every true pole with fit >= 99 %, or says why the data cannot support the order
+    rng = np.random.default_rng(20261213)
+    refused = 0
+    for trial in range(16):
+        kind = trial % 4
+        p1 = -np.exp(rng.uniform(np.log(80), np.log(600)))
+        wn, zeta = np.exp(rng.uniform(np.log(400), np.log(3000))), rng.uniform(0.15, 0.7)
+        pair = [complex(-zeta * wn, wn * np.sqrt(1 - zeta**2)), complex(-zeta * wn, -wn * np.sqrt(1 - zeta**2))]
+        fast = p1 * np.exp(rng.uniform(np.log(3), np.log(15)))
+        if kind == 0:
+            zeros, poles = [rng.choice([-1, 1]) * rng.uniform(2000, 8000), -rng.uniform(2000, 8000)], [p1, fast]
+        elif kind == 1:
+            zeros, poles = [-rng.uniform(1000, 8000)], pair
+        elif kind == 2:
+            wz, zz = rng.uniform(2000, 6000), rng.uniform(0.3, 0.9)
+            zeros = [complex(-zz * wz, wz * np.sqrt(1 - zz**2)), complex(-zz * wz, -wz * np.sqrt(1 - zz**2))]
+            poles = [p1, fast]
+        else:
+            zeros, poles = [], [p1] + pair
+        dyn = Dynamics(zeros, poles)
+        u, y = simulate_steps(dyn, [10.0], segment=max(900, int(6 / abs(p1) / TS)), seed=trial)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PiezoIdentWarning)
+            try:
+                f = StepFit(len(zeros), len(poles)).fit((u, y, TS))
+            except FitError as exc:
+                assert "cannot support" in str(exc)
+                refused += 1
+                continue
+        assert f.metrics_.fit_percent >= 99.0, (trial, dyn)
+        assert_roots_close(f.dynamics_.poles, f.poles_std_, dyn.poles)
+    assert refused <= 2
