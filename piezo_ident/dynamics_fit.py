@@ -373,10 +373,12 @@ class StepFit:
     dynamics_ : Dynamics
         The fitted D(s); D(0) = 1 exactly by construction.
     static_gain_ : float
-        K in µm/V (least-squares over the steps of the fitted amplitudes over ΔU).
+        K in µm/V: the least-squares slope ``Σ α_j ΔU_j / Σ ΔU_j²`` of the fitted step amplitudes
+        against the input steps (one step: α / ΔU).
     static_gain_std_ : float
     static_gain_data_ : float
-        K read directly from the data: settled mean after minus baseline mean, over ΔU.
+        K read directly from the data: settled mean after minus baseline mean of each step, same
+        weighting.
     metrics_ : FitMetrics
     zeros_std_, poles_std_ : list of RootUncertainty
     gain_std_ : float
@@ -545,7 +547,7 @@ class StepFit:
             "n_samples": int(ys.size),
             "per_record_fit_percent": [_fit_percent(r.output_um, p - r.output_um) for p, r in zip(preds, records)],
             "static_gain": float(alphas @ du / (du @ du)),
-            "static_gain_data": float(np.mean([s.static_gain_um_per_v for st in steps for s in st])),
+            "static_gain_data": float(np.array([s.delta_um for st in steps for s in st]) @ du / (du @ du)),
             "steps": [s.to_dict() for st in steps for s in st],
             "source": [r.source for r in records],
         }
@@ -774,7 +776,8 @@ class StepFit:
         self.dynamics_ = dyn
         self.static_gain_ = k_static
         self.static_gain_std_ = k_std
-        self.static_gain_data_ = float(np.mean([s.static_gain_um_per_v for s in steps_flat]))
+        dy = np.array([s.delta_um for s in steps_flat])
+        self.static_gain_data_ = float(dy @ du / (du @ du))     # same weighting as static_gain_
         self.metrics_ = FitMetrics(
             fit_percent=self._overall_fit(prob.records, preds),
             residual_rms_um=float(np.sqrt(np.mean(resid**2))),

@@ -51,8 +51,11 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     for kind, preds, recs, fits in sets:
         for i, (pred, rec, fit) in enumerate(zip(preds, recs, fits)):
             t_ms = np.arange(rec.output_um.size) * rec.sample_time_s * 1e3
-            fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True,
-                                           gridspec_kw={"height_ratios": [3, 1.4]})
+            fig = plt.figure(figsize=(10, 6))
+            grid = fig.add_gridspec(2, 2, width_ratios=[3, 1], height_ratios=[3, 1.4])
+            ax1 = fig.add_subplot(grid[0, 0])
+            ins = fig.add_subplot(grid[0, 1])
+            ax2 = fig.add_subplot(grid[1, :])
             ax1.plot(t_ms, rec.output_um, ".", ms=2.5, color="0.55", label="measured")
             ax1.plot(t_ms, pred, "-", lw=1.4, color="C0", label="model: baseline + K ΔU · D(s) step")
             ax1.set_ylabel("output (µm)")
@@ -60,18 +63,18 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
             ps = ", ".join(_root(p) for p in d.poles if p.imag >= 0)
             ax1.set_title(f"{Path(rec.source).name} ({kind}): fit {fit:.2f} %\n"
                           f"zeros {zs}; poles {ps} rad/s; K = {fitter.static_gain_:.4g} µm/V", fontsize=9)
-            ax1.legend(loc="lower right", fontsize=8)
+            ax1.legend(loc="best", fontsize=8)
             ax1.grid(alpha=0.3)
-            k0 = _first_step_index(fitter, rec, kind)
+            k0 = _first_step_index(rec)
             if k0 is not None:
-                # the first milliseconds after the step: where the zeros show (non-minimum-phase dip)
-                lo, hi = max(k0 - 5, 0), min(k0 + 25, rec.output_um.size)
-                ins = ax1.inset_axes([0.45, 0.25, 0.32, 0.4])
-                ins.plot(t_ms[lo:hi], rec.output_um[lo:hi], ".", ms=3, color="0.55")
+                # the first samples after the first step: where the zeros show (non-minimum-phase dip)
+                lo, hi = max(k0 - 5, 0), min(k0 + 30, rec.output_um.size)
+                ins.plot(t_ms[lo:hi], rec.output_um[lo:hi], ".", ms=4, color="0.55")
                 ins.plot(t_ms[lo:hi], pred[lo:hi], "-", lw=1.2, color="C0")
-                ins.set_title("first samples after the step", fontsize=7)
-                ins.tick_params(labelsize=6)
-                ins.grid(alpha=0.3)
+            ins.set_title("first samples after the step", fontsize=8)
+            ins.set_xlabel("time (ms)", fontsize=8)
+            ins.tick_params(labelsize=7)
+            ins.grid(alpha=0.3)
             res_nm = (rec.output_um - pred) * 1e3
             ax2.plot(t_ms, res_nm, "-", lw=0.7, color="C3")
             ax2.axhline(0.0, color="k", lw=0.6)
@@ -88,7 +91,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     return written
 
 
-def _first_step_index(fitter, rec, kind: str):
+def _first_step_index(rec):
     from .steps import find_steps
 
     try:
