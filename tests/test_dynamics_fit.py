@@ -92,8 +92,14 @@ def test_parametrisation_is_stable_has_unit_dc_gain_and_the_exact_zoh_sensor_mod
     b1, a1 = lay.sensor_tf(th, TS)
     b2, a2 = sensor_tf_coefficients(num, den, TS)
     assert b1[0] == 0.0
-    np.testing.assert_allclose(a1, a2, atol=1e-10)
-    np.testing.assert_allclose(b1, b2, atol=1e-10 * max(1.0, np.max(np.abs(b2))))
+    np.testing.assert_allclose(a1, np.real(np.poly(np.exp(poles * TS))), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(a1, a2, atol=1e-8)      # scipy's a comes from the eigenvalues of its expm
+    # the sampled step responses (what the fit compares with the data) agree with cont2discrete's
+    from scipy.signal import lfilter
+
+    s1, s2 = lfilter(b1, a1, np.ones(60)), lfilter(b2, a2, np.ones(60))
+    assert s1[0] == 0.0 and s2[0] == 0.0
+    np.testing.assert_allclose(s1, s2, atol=1e-7 * max(1.0, np.max(np.abs(s2))))
 
 
 # --------------------------------------------------------------------------- the paper's experiment
