@@ -14,8 +14,9 @@ The fit, :class:`PIFit`, has three nested parts:
 * **nuisances**: the input-to-output delay (scanned, the residual decides)
   and the operator states at the first sample, from the one-parameter family
   ``z0_i = clip(u_prev, u_0 - r_i, u_0 + r_i)`` (the states after a monotone
-  move from ``u_prev`` to ``u_0``; ``u_prev = u_0`` is the centred state),
-  unless ``start_s`` excludes the start-up from the fit.
+  move from ``u_prev`` to ``u_0``; ``u_prev = u_0`` is the centred state);
+  ``start_s`` in addition excludes a start-up transient (e.g. a settling
+  sensor) from the fit.
 
 When the linear dynamics D(s) of the axis are known they are accounted for:
 the play regressors are passed through the sampled sensor model
@@ -175,7 +176,7 @@ class HysteresisFit:
     dynamics_accounted : bool
         Whether the play regressors were passed through D(s).
     initial_state_method : str
-        ``'estimated'`` or ``'excluded'`` (start-up excluded, centred state assumed).
+        ``'estimated'``, or ``'estimated, start-up before S s excluded'``.
     operator_table : list of dict
         With ``n_operators='auto'``: the candidates and their held-out errors.
     settings : dict
@@ -322,8 +323,8 @@ class PIFit:
         Input-to-output delay in samples; ``'auto'`` scans ``0 .. max_delay_s``.
     start_s : float, optional
         Exclude the samples before this time (s from the first sample) from the
-        fit and its metrics; the operator states at the start are then not
-        estimated (the centred state ``z0_i = u_0`` is assumed).
+        fit and its metrics (a start-up transient the model cannot explain);
+        the operator states at the first sample are still estimated.
     monotone : bool
         Also require ``w_i >= 0`` for ``i >= 2`` (loops with monotone branches).
     invertible : bool
@@ -346,13 +347,16 @@ class PIFit:
         delay and the weights are then solved on the whole record.
     max_iterations : int
         Evaluations of the radii search.
+    swap_passes : int
+        At most this many times, the least useful operator is moved to the best
+        place on a fine grid and the search re-run (escapes local minima).
     """
 
     def __init__(self, n_operators: int | str = 15, delay: int | str = "auto", start_s: float | None = None,
                  monotone: bool = False, invertible: bool = True, dynamics=None,
                  voltage_limits_v: tuple[float, float] = (-10.0, 10.0), max_delay_s: float = 0.02,
                  min_slope_fraction: float = 1e-3, search_rows: int = 5_000, final_rows: int = 200_000,
-                 search_samples: int = 250_000, max_iterations: int = 60):
+                 search_samples: int = 100_000, max_iterations: int = 60, swap_passes: int = 2):
         self.n_operators = n_operators
         self.delay = delay
         self.start_s = start_s
@@ -365,6 +369,7 @@ class PIFit:
         self.search_rows = search_rows
         self.final_rows = final_rows
         self.search_samples = search_samples
+        self.swap_passes = swap_passes
         self.max_iterations = max_iterations
 
     # ----------------------------------------------------------------- public
@@ -427,7 +432,8 @@ class PIFit:
         self.sample_time_s_ = ts
         self.result_ = HysteresisFit(
             model=model, metrics=metrics, sample_time_s=ts, dynamics_accounted=self.dynamics is not None,
-            initial_state_method="excluded" if self.start_s is not None else "estimated",
+            initial_state_method=("estimated" if self.start_s is None
+                                  else f"estimated, start-up before {self.start_s:g} s excluded"),
             operator_table=table, settings=self.get_params(), solver=solver)
         return self
 
@@ -435,8 +441,8 @@ class PIFit:
         """Errors of the fitted model on another recording (held-out validation).
 
         The operator states at the first sample of that recording are estimated
-        the same way as in :meth:`fit` (weights, radii and delay stay fixed),
-        unless ``start_s`` excludes its start-up.
+        the same way as in :meth:`fit` (weights, radii and delay stay fixed);
+        ``start_s`` excludes its start-up from the metrics.
 
         Parameters
         ----------
@@ -456,10 +462,7 @@ class PIFit:
         u, y, ts = _check_data(u_v, y_um, ts)
         first = 0 if start_s is None else min(int(round(start_s / ts)), u.size - 2)
         filt = _sensor_filter(self.dynamics, ts)
-        if start_s is None:
-            u_prev = self._best_u_prev(u, y, first, filt, model)
-        else:
-            u_prev = float(u[0])
+        u_prev = self._best_u_prev(u, y, first, filt, model)
         z0, _, _ = _initial_state(float(u[0]), model.radii, u_prev)
         m = replace(model, initial_state=z0)
         pred = model_output(m, u, ts, self.dynamics)
@@ -533,6 +536,13 @@ class PIFit:
         if n_rev < 2:
             warnings.warn(f"the input changes direction only {n_rev} time(s): less than one full period, "
                           "so part of the hysteresis loop is not seen", PiezoIdentWarning, stacklevel=3)
+        if self.invertible:
+            slope = float(_line_fit(u, y)[1][0])
+            if slope <= 0:
+                raise InputError(f"the output falls as the input rises (best straight-line slope {slope:.3g} "
+                                 "per V), but an invertible hysteresis model needs a rising characteristic: "
+                                 "check the sign of the output column (a coupling path is fitted with "
+                                 "--from-axis, without that requirement)")
         lo, hi = (float(v) for v in self.voltage_limits_v)
         if span < 0.5 * (hi - lo):
             warnings.warn(f"the input covers {span:.3g} V, less than half of the stated range "
@@ -570,18 +580,18 @@ class PIFit:
         return np.arange(n) * half_span / n
 
     def _estimate_initial_state(self) -> bool:
-        return self.start_s is None
+        return True
 
     def _scan_delay(self, u, y, radii, u_prev, filt, rows, max_delay) -> int:
         if self.delay != "auto":
             return int(self.delay)
         phi, _, _ = self._regressors(u, radii, u_prev, filt, rows)
-        a = np.column_stack([phi, np.ones(rows.size)])
-        q, _ = np.linalg.qr(a)
+        basis = _range_basis(np.column_stack([phi, np.ones(rows.size)]))
         sse = []
         for d in range(max_delay + 1):
             t = y[rows + d]
-            sse.append(float(t @ t - np.sum((q.T @ t) ** 2)))
+            res = t - basis @ (basis.T @ t)
+            sse.append(float(res @ res))
         return int(np.argmin(sse))
 
     def _search(self, u, y, first, filt, n, max_delay, mask=None):
@@ -594,71 +604,176 @@ class PIFit:
         radii = self._initial_radii(u, n)
         u_prev = float(u[0])
         estimate_state = self._estimate_initial_state()
-        delay = self._scan_delay(u, y, radii, u_prev, filt, rows, max_delay)
+        h0 = 0.5 * float(np.ptp(u))
+        r_max = h0 * (1.0 - 0.5 / n)
+        # the delay is scanned with a fine uniform grid of operators, flexible enough to fit any loop
+        # of the data, so that wrong starting radii do not pass for a delay
+        grid = np.linspace(0.0, r_max, max(4 * n, 40))
+        delay = self._scan_delay(u, y, grid, u_prev, filt, rows, max_delay)
         if n == 1:
             return radii, u_prev, delay
-        # r_k = delta (k - 1) + H (1 - exp(-s_k)),  s_k = sum_{j<k} g_j,  g_j >= 0:
-        # ascending with gaps >= delta (20 % of the starting grid's step: no near-duplicate operators),
-        # r_1 = 0, and every radius below h, half a grid step below half the input span, so that every
-        # operator moves by at least that much at the turning points (a radius closer to the half span
-        # leaves a weight that the data hardly determine).
-        h0 = 0.5 * float(np.ptp(u))
-        delta = 0.2 * h0 / n
-        big_h = h0 * (1.0 - 0.5 / n) - delta * (n - 1)
-        steps = delta * np.arange(n)
-        for _ in range(2):
+        if estimate_state:
+            # the initial-state parameter has a zero gradient wherever every operator has been clamped
+            # before the first fitted row, so it starts from the best of a coarse scan (fine grid, LS)
             target = y[rows + delay]
-            frac = np.clip((radii[1:] - steps[1:]) / big_h, 0.0, 1.0 - 1e-9)
-            x0 = np.diff(np.concatenate([[0.0], -np.log1p(-frac)]))
-            x0 = np.maximum(x0, 0.0)
-            lb = np.zeros(n - 1)
-            ub = np.full(n - 1, 30.0)
-            if estimate_state:
-                x0 = np.append(x0, u_prev)
-                lb = np.append(lb, u[0] - 2 * h0)
-                ub = np.append(ub, u[0] + 2 * h0)
-            x0 = np.clip(x0, lb, ub)
-            cache: dict = {}
+            best_sse = np.inf
+            for q0 in u[0] + h0 * np.linspace(-2.0, 2.0, 9):
+                phi, _, _ = self._regressors(u, grid, q0, filt, rows)
+                sse = _projection_sse(np.column_stack([phi, np.ones(rows.size)]), target)
+                if sse < best_sse * (1 - 1e-9):
+                    best_sse, u_prev = sse, float(q0)
+        # Parameters: the gaps g_j = r_{j+1} - r_j >= delta (20 % of the starting grid's step, so no
+        # two operators nearly coincide: a near-duplicate pair acts as a derivative and buys noise with
+        # huge opposite weights), r_1 = 0.  The largest radius should stay below r_max, half a grid
+        # step below half the input span, so every operator moves at the turning points; that is a
+        # penalty residual rather than a hard bound, so no gradient dies at the limit.
+        delta = 0.2 * h0 / n
+        target = y[rows + delay]
+        y_scale = max(float(np.std(target)), 1e-12)
+        penalty = 10.0 * np.sqrt(rows.size) * y_scale / h0
+        n_x = n - 1 + int(estimate_state)
+        lb = np.full(n_x, delta)
+        ub = np.full(n_x, r_max)
+        if estimate_state:
+            lb[-1], ub[-1] = u[0] - 2 * h0, u[0] + 2 * h0
 
-            def unpack(x):
-                r = steps + big_h * -np.expm1(-np.concatenate([[0.0], np.cumsum(x[: n - 1])]))
-                return r, (float(x[n - 1]) if estimate_state else u_prev)
+        def to_x(r_free, q0):
+            g = np.diff(np.concatenate([[0.0], _spread(np.sort(r_free), delta, r_max)]))
+            x = np.append(g, q0) if estimate_state else g
+            return np.clip(x, lb, ub)
 
-            def evaluate(x):
-                key = x.tobytes()
-                if key not in cache:
-                    cache.clear()
-                    r, q0 = unpack(x)
-                    phi, d_r, d_q = self._regressors(u, r, q0, filt, rows)
-                    a = np.column_stack([phi, np.ones(rows.size)])
-                    col = np.linalg.norm(a, axis=0)
-                    col[col == 0] = 1.0
-                    a_s = a / col
-                    gram = a_s.T @ a_s
-                    gram[np.diag_indices_from(gram)] += 1e-9 * np.trace(gram) / gram.shape[0]
-                    cho = cho_factor(gram)
-                    coef = cho_solve(cho, a_s.T @ target) / col
-                    res = a @ coef - target
-                    w = coef[:n]
-                    # d(A w)/d r_k = w_k d_r[:, k];  d r_k / d g_j = H exp(-s_k) for j < k
-                    dr_cols = d_r * (w * (big_h - (r - steps)))
-                    g = np.cumsum(dr_cols[:, ::-1], axis=1)[:, ::-1][:, 1:]
-                    if estimate_state:
-                        g = np.column_stack([g, d_q @ w])
-                    # Kaufman's variable-projection Jacobian: (I - P_A) d(A w)/d theta
-                    jac = g - a_s @ cho_solve(cho, a_s.T @ g)
-                    cache[key] = (res, jac)
-                return cache[key]
+        def unpack(x):
+            r = np.concatenate([[0.0], np.cumsum(x[: n - 1])])
+            return r, (float(x[n - 1]) if estimate_state else u_prev)
 
-            sol = least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1], bounds=(lb, ub),
-                                method="trf", tr_solver="lsmr", x_scale="jac", max_nfev=self.max_iterations, ftol=1e-10,
-                                xtol=1e-10, gtol=1e-10)
-            radii, u_prev = unpack(sol.x)
-            new_delay = self._scan_delay(u, y, radii, u_prev, filt, rows, max_delay)
-            if new_delay == delay:
+        cache: dict = {}
+
+        def evaluate(x):
+            key = x.tobytes()
+            if key not in cache:
+                cache.clear()
+                r, q0 = unpack(x)
+                phi, d_r, d_q = self._regressors(u, r, q0, filt, rows)
+                a = np.column_stack([phi, np.ones(rows.size)])
+                col = np.linalg.norm(a, axis=0)
+                col[col == 0] = 1.0
+                a_s = a / col
+                gram = a_s.T @ a_s
+                gram[np.diag_indices_from(gram)] += 1e-9 * np.trace(gram) / gram.shape[0]
+                cho = cho_factor(gram)
+                coef = cho_solve(cho, a_s.T @ target) / col
+                res = a @ coef - target
+                w = coef[:n]
+                # d(A w)/d r_k = w_k d_r[:, k];  r_k = sum_{j<k} g_j
+                dr_cols = d_r * w
+                g = np.cumsum(dr_cols[:, ::-1], axis=1)[:, ::-1][:, 1:]
+                if estimate_state:
+                    g = np.column_stack([g, d_q @ w])
+                # Kaufman's variable-projection Jacobian: (I - P_A) d(A w)/d theta
+                jac = g - a_s @ cho_solve(cho, a_s.T @ g)
+                over = r[-1] - r_max
+                res = np.append(res, penalty * max(over, 0.0))
+                pen_row = np.zeros(n_x)
+                if over > 0:
+                    pen_row[: n - 1] = penalty
+                jac = np.vstack([jac, pen_row])
+                cache[key] = (res, jac)
+            return cache[key]
+
+        def solve(x_start, max_nfev):
+            return least_squares(lambda x: evaluate(x)[0], x_start, jac=lambda x: evaluate(x)[1],
+                                 bounds=(lb, ub), method="trf", tr_solver="lsmr", x_scale="jac",
+                                 max_nfev=max_nfev, ftol=1e-10, xtol=1e-10, gtol=1e-10)
+
+        # a short run from every start (the uniform grid first), then the best one to convergence
+        starts = [radii[1:], self._greedy_start(u, y, rows, delay, u_prev, filt, n, r_max),
+                  self._density_start(u, y, rows, delay, u_prev, filt, n, r_max)]
+        best = None
+        for start in starts:
+            sol = solve(to_x(start, u_prev), max(5, self.max_iterations // 6))
+            if best is None or sol.cost < best.cost:
+                best = sol
+        if best.status == 0:        # stopped by the evaluation budget, not converged
+            best = solve(best.x, self.max_iterations)
+        # swap moves: a radius stuck where it does little cannot cross the others to where it is
+        # needed, so move the least useful operator to the best place on a fine grid and re-polish
+        fine = np.linspace(0.0, r_max, max(8 * n, 80) + 1)[1:]
+        for _ in range(self.swap_passes):
+            r, q0 = unpack(best.x)
+            phi_cur, _, _ = self._regressors(u, r, q0, filt, rows)
+            phi_fine, _, _ = self._regressors(u, fine, q0, filt, rows)
+            i_out, j_in = _swap_candidate(phi_cur, phi_fine, target)
+            if i_out is None:
                 break
-            delay = new_delay
+            r_new = np.append(np.delete(r[1:], i_out - 1), fine[j_in])
+            sol = solve(to_x(r_new, q0), max(5, self.max_iterations // 3))
+            if sol.cost < best.cost * (1.0 - 1e-6):
+                best = sol
+            else:
+                break
+        radii, u_prev = unpack(best.x)
         return radii, u_prev, delay
+
+    def _greedy_start(self, u, y, rows, delay, u_prev, filt, n, r_max) -> np.ndarray:
+        """A second starting point: n - 1 radii picked from a fine uniform grid by forward selection.
+
+        Starting with the linear operator and the offset, the grid operator (of ``8 n``, at least 80,
+        radii spaced uniformly over ``(0, r_max]``) that most reduces the residual is added, n - 1
+        times (orthogonal matching pursuit).  The uniform grid is the first start; the better of the
+        two searches is kept (the radius problem has local minima).
+        """
+        m = max(8 * n, 80)
+        fine = np.linspace(0.0, r_max, m + 1)
+        phi, _, _ = self._regressors(u, fine, u_prev, filt, rows)
+        target = y[rows + delay]
+        cand = phi[:, 1:].copy()
+        cand -= cand.mean(axis=0)
+        basis = np.column_stack([phi[:, 0], np.ones(rows.size)])
+        q, _ = np.linalg.qr(basis)
+        chosen: list[int] = []
+        for _ in range(n - 1):
+            res = target - q @ (q.T @ target)
+            c = cand - q @ (q.T @ cand)
+            norm2 = np.einsum("ij,ij->j", c, c)
+            gain = np.where(norm2 > 1e-12 * norm2.max(), (c.T @ res) ** 2 / np.maximum(norm2, 1e-300), -1.0)
+            gain[chosen] = -1.0
+            j = int(np.argmax(gain))
+            if gain[j] <= 0:
+                break
+            chosen.append(j)
+            v = c[:, j] / np.sqrt(norm2[j])
+            q = np.column_stack([q, v - q @ (q.T @ v)])
+            q[:, -1] /= np.linalg.norm(q[:, -1])
+        radii = np.sort(fine[1:][chosen])
+        if radii.size < n - 1:
+            radii = np.sort(np.concatenate([radii, np.linspace(0.0, r_max, n)[1: n - radii.size]]))
+        return radii
+
+    def _density_start(self, u, y, rows, delay, u_prev, filt, n, r_max) -> np.ndarray:
+        """A third starting point: radii at the quantiles of the weight density of a fine-grid fit.
+
+        A non-negative least-squares fit on ``4 n`` (at least 40) uniformly spaced radii shows where
+        along the radius axis the loop needs weight; the n - 1 free radii start at the midpoints of
+        equal-weight bins of that density.
+        """
+        from scipy.optimize import nnls
+
+        m = max(4 * n, 40)
+        fine = np.linspace(0.0, r_max, m)
+        phi, _, _ = self._regressors(u, fine, u_prev, filt, rows)
+        target = y[rows + delay]
+        # columns: +linear, -linear (the first weight may take either sign in nnls), the rest, +-offset
+        a = np.column_stack([phi[:, 0], -phi[:, 0], phi[:, 1:], np.ones(rows.size), -np.ones(rows.size)])
+        scale = np.linalg.norm(a, axis=0)
+        scale[scale == 0] = 1.0
+        coef, _ = nnls(a / scale, target, maxiter=50 * m)
+        w = coef[2: m + 1] / scale[2: m + 1]
+        if not np.any(w > 0):
+            return np.linspace(0.0, r_max, n)[1:]
+        cum = np.concatenate([[0.0], np.cumsum(w)]) / np.sum(w)
+        edges = np.concatenate([[0.5 * fine[1]], 0.5 * (fine[1:-1] + fine[2:]), [r_max]])
+        q = (np.arange(1, n) - 0.5) / (n - 1)
+        return np.interp(q, cum, edges)
 
     def _search_end(self, u: np.ndarray, first: int) -> int:
         """End of the stretch the radii search runs on: at most ``search_samples`` samples, but at least
@@ -734,6 +849,72 @@ class PIFit:
         for row in table:
             row["chosen"] = row["n_operators"] == chosen
         return chosen, table
+
+
+def _range_basis(a: np.ndarray) -> np.ndarray:
+    """Orthonormal basis of the numerical range of ``a`` (a fine operator grid has nearly collinear
+    columns; a plain QR would add arbitrary directions for them)."""
+    a = a / np.maximum(np.linalg.norm(a, axis=0), 1e-300)
+    gram = a.T @ a
+    vals, vecs = np.linalg.eigh(gram)
+    keep = vals > 1e-20 * vals[-1]
+    return (a @ vecs[:, keep]) / np.sqrt(vals[keep])
+
+
+def _projection_sse(a: np.ndarray, target: np.ndarray) -> float:
+    """Residual sum of squares of the least-squares fit of ``target`` by the columns of ``a``."""
+    basis = _range_basis(a)
+    res = target - basis @ (basis.T @ target)
+    return float(res @ res)
+
+
+def _spread(r: np.ndarray, delta: float, r_max: float) -> np.ndarray:
+    """Sorted radii moved apart so that consecutive ones (and the first from 0) differ by >= delta."""
+    out = np.array(r, dtype=float)
+    prev = 0.0
+    for k in range(out.size):
+        out[k] = max(out[k], prev + delta)
+        prev = out[k]
+    # pull back under r_max from the top when pushed over it, keeping the spacing
+    top = r_max
+    for k in range(out.size - 1, -1, -1):
+        out[k] = min(out[k], top)
+        top = out[k] - delta
+    return out
+
+
+def _swap_candidate(phi: np.ndarray, phi_fine: np.ndarray, target: np.ndarray):
+    """The least useful operator (index >= 1) of ``phi`` and the fine-grid column that best replaces it.
+
+    Returns ``(i_out, j_in)``, or ``(None, None)`` when no replacement reduces the residual.
+    """
+    m, n = phi.shape
+    a = np.column_stack([phi, np.ones(m)])
+    col = np.linalg.norm(a, axis=0)
+    col[col == 0] = 1.0
+    a_s = a / col
+    gram = a_s.T @ a_s
+    gram[np.diag_indices_from(gram)] += 1e-12 * np.trace(gram) / gram.shape[0]
+    g_inv = np.linalg.inv(gram)
+    coef = g_inv @ (a_s.T @ target)
+    sse_full = float(np.sum((a_s @ coef - target) ** 2))
+    # deleting column i raises the SSE by coef_i^2 / (G^-1)_ii
+    increase = coef[1:n] ** 2 / np.diag(g_inv)[1:n]
+    if increase.size == 0:
+        return None, None
+    best_i = int(np.argmin(increase)) + 1
+    best_sse = sse_full + float(increase[best_i - 1])
+    q, _ = np.linalg.qr(np.delete(a, best_i, axis=1))
+    res = target - q @ (q.T @ target)
+    cand = phi_fine - q @ (q.T @ phi_fine)
+    norm2 = np.einsum("ij,ij->j", cand, cand)
+    ok = norm2 > 1e-10 * max(float(norm2.max()), 1e-300)
+    gain = np.where(ok, (cand.T @ res) ** 2 / np.where(ok, norm2, 1.0), -1.0)
+    j = int(np.argmax(gain))
+    # worth trying only when the best replacement beats keeping the current operator
+    if best_sse - gain[j] >= sse_full * (1.0 - 1e-9):
+        return None, None
+    return best_i, j
 
 
 def _holdout_mask(u: np.ndarray, first: int) -> np.ndarray:
@@ -849,25 +1030,38 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     a = np.column_stack([phi, np.ones(m)])
     scale = np.linalg.norm(a, axis=0) / np.sqrt(m)
     scale[scale == 0] = 1.0
-    q, r = np.linalg.qr(a / scale)
-    rhs = q.T @ target
     slope = abs(_line_fit(phi[:, 0], target)[1][0])
     eps = float(min_slope_fraction * slope)
-    v = cp.Variable(n + 1)
-    w = cp.multiply(1.0 / scale[:n], v[:n])
-    cons = []
-    if invertible:
-        if eps <= 0:
-            raise FitError("the output does not follow the input (best straight line has zero slope), "
-                           "so no invertible model can be fitted")
-        cons.append(cp.cumsum(w) >= eps)
-    if monotone and n > 1:
-        cons.append(w[1:] >= 0)
+    if invertible and eps <= 0:
+        raise FitError("the output does not follow the input (best straight line has zero slope), "
+                       "so no invertible model can be fitted")
     # A relative ridge of 1e-8 (the scaled columns have squared norm m) fixes the weight of an operator
     # the data never move (its column is constant) at 0 instead of an arbitrary value; it changes
-    # well-determined weights by about 1e-8 relative.
-    ridge = 1e-8 * m
-    problem = cp.Problem(cp.Minimize(cp.sum_squares(r @ v - rhs) + ridge * cp.sum_squares(v[:n])), cons)
+    # well-determined weights by about 1e-8 relative, and it makes R below nonsingular.
+    ridge_rows = np.sqrt(1e-8 * m) * np.eye(n, n + 1)
+    q, r = np.linalg.qr(np.vstack([a / scale, ridge_rows]))
+    rhs = q.T @ np.concatenate([target, np.zeros(n)])
+    # Whitened variables xi = R v (v: the scaled weights and offset): the objective is ||xi - rhs||^2,
+    # perfectly conditioned for OSQP; the ill-conditioning of the play regressors (neighbouring
+    # operators are strongly correlated) moves into the few linear constraints.
+    r_inv = np.linalg.solve(r, np.eye(n + 1))
+    to_w = np.eye(n, n + 1) / scale[:n, None]          # v -> weights
+    rows_g, rows_h = [], []
+    if invertible:
+        rows_g.append(np.tril(np.ones((n, n))) @ to_w)   # partial sums S_k >= eps
+        rows_h.append(np.full(n, eps))
+    if monotone and n > 1:
+        rows_g.append(to_w[1:])                          # w_i >= 0, i >= 2
+        rows_h.append(np.zeros(n - 1))
+    xi = cp.Variable(n + 1)
+    cons = []
+    if rows_g:
+        g = np.vstack(rows_g) @ r_inv
+        h = np.concatenate(rows_h)
+        norm = np.linalg.norm(g, axis=1)
+        norm[norm == 0] = 1.0
+        cons.append((g / norm[:, None]) @ xi >= h / norm)
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(xi - rhs)), cons)
     polish = {_osqp_polish_key(): True}
     attempts = [dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200_000, **polish),
                 dict(eps_abs=1e-11, eps_rel=1e-11, max_iter=2_000_000, rho=1e-3, adaptive_rho=True,
@@ -879,13 +1073,13 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
             status = problem.status
         except cp.error.SolverError as exc:
             status = f"solver error: {exc}"
-        if status == cp.OPTIMAL and v.value is not None:
+        if status == cp.OPTIMAL and xi.value is not None:
             break
         errors.append(f"attempt {k}: {status}")
     else:
         raise FitError("the constrained least-squares problem for the PI weights was not solved by OSQP ("
                        + "; ".join(errors) + ")")
-    x = np.asarray(v.value, dtype=float) / scale
+    x = (r_inv @ np.asarray(xi.value, dtype=float)) / scale
     weights, offset = x[:n], float(x[n])
     if invertible:
         sums = np.cumsum(weights)
