@@ -6,9 +6,17 @@ module level, and calls one function of :mod:`piezo_ident`.
 
 from __future__ import annotations
 
-import click
+import os
 
-from piezo_ident import __version__
+# The fits and designs call LAPACK on tiny matrices thousands of times; a threaded BLAS makes each
+# call 10-100x slower on a busy 2-core machine.  Set before numpy is first imported; a user's own
+# setting wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import click  # noqa: E402
+
+from piezo_ident import __version__  # noqa: E402
 
 from .common import PiezoGroup
 from .demo import demo
