@@ -1,12 +1,12 @@
 """Shared test fixtures (kept small on purpose)."""
 
+from __future__ import annotations
+
 import os
 
 # single-threaded BLAS, as the CLI sets it: LAPACK on tiny matrices is far faster that way
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
-
-from __future__ import annotations
 
 from pathlib import Path
 
