@@ -1,0 +1,200 @@
+"""`piezo-ident fit-hysteresis` through click's CliRunner: exit codes, merge, JSON, plots, errors."""
+
+from __future__ import annotations
+
+import gzip
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from piezo_ident.cli.main import main
+from piezo_ident.hysteresis import PIModel
+from piezo_ident.plant import paper_cantilever
+
+TS = 2e-4
+
+
+def _write_csv(path: Path, u_y: np.ndarray, y: np.ndarray, z: np.ndarray | None = None) -> Path:
+    t = np.arange(u_y.size) * TS
+    z = np.zeros_like(y) if z is None else z
+    rows = np.column_stack([t, u_y, np.zeros_like(u_y), y, z])
+    header = "t,u_y,u_z,y,z\n"
+    text = header + "\n".join(",".join(f"{v:.6f}" for v in r) for r in rows) + "\n"
+    if path.suffix == ".gz":
+        path.write_bytes(gzip.compress(text.encode()))
+    else:
+        path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    """Small simulated sine recordings (1 Hz, 2 s, 5 kHz) of the paper cantilever: 10 V and 5 V."""
+    d = tmp_path_factory.mktemp("rec")
+    plant = paper_cantilever(TS)
+    rng = np.random.default_rng(5)
+    t = np.arange(10_000) * TS
+    out = {}
+    for amp in (10.0, 5.0):
+        u = amp * np.sin(2 * np.pi * t)
+        m = plant.simulate({"y": u}, rng)
+        out[amp] = _write_csv(d / f"sine_{amp:g}V.csv", u, m["y"], m["z"])
+    return out
+
+
+@pytest.fixture
+def truth_without_hysteresis(tmp_path):
+    """A model file holding the true dynamics (and other sections) but no hysteresis."""
+    doc = paper_cantilever(TS).to_model()
+    for ax in doc["axes"].values():
+        ax.pop("hysteresis")
+        for c in ax.get("coupling", {}).values():
+            c.pop("hysteresis")
+    doc["axes"]["y"]["note"] = {"kept": True}
+    path = tmp_path / "model.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def test_help_text():
+    res = run("fit-hysteresis", "--help")
+    assert res.exit_code == 0
+    for opt in ("--axis", "--operators", "--validate", "--delay", "--start", "--monotone", "--with-dynamics",
+                "--from-axis", "--plot", "--json", "--input-col", "--sample-time"):
+        assert opt in res.output
+
+
+def test_fit_new_file_with_validation_and_json(recordings, tmp_path):
+    out = tmp_path / "m.json"
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", out, "--validate", recordings[5.0],
+              "--operators", "8", "--json")
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["n_operators"] == 8 and summary["dynamics_accounted"] is False
+    assert summary["validation"]["rms_error_pct"] < 1.0
+    doc = json.loads(out.read_text())
+    sec = doc["axes"]["y"]["hysteresis"]
+    for key in ("radii", "weights", "offset", "initial_state", "delay_samples", "units", "metrics", "validation",
+                "inverse", "sample_time", "source", "fit"):
+        assert key in sec
+    assert sec["source"] == "sine_10V.csv" and sec["sample_time"] == pytest.approx(TS)
+    assert sec["validation"]["source"] == "sine_5V.csv"
+    model = PIModel.from_dict(sec)
+    inv = PIModel.from_dict(sec["inverse"])
+    np.testing.assert_allclose(inv.weights, model.inverse().weights, rtol=1e-12)
+
+
+def test_existing_dynamics_are_accounted_and_other_sections_kept(recordings, truth_without_hysteresis):
+    path = truth_without_hysteresis
+    before = json.loads(path.read_text())
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", path, "--validate", recordings[5.0])
+    assert res.exit_code == 0, res.output
+    assert "dynamics accounted for" in res.output and "wrote axes.y.hysteresis" in res.output
+    doc = json.loads(path.read_text())
+    y = doc["axes"]["y"]
+    assert y["hysteresis"]["fit"]["dynamics_accounted"] is True
+    assert y["hysteresis"]["metrics"]["dynamics_accounted"] is True
+    # held-out 5 V error at the sensor-noise level once D(s) is accounted for
+    assert y["hysteresis"]["validation"]["rms_error_um"] < 2 * 0.02
+    assert y["dynamics"] == before["axes"]["y"]["dynamics"]
+    assert y["note"] == {"kept": True} and doc["axes"]["z"] == before["axes"]["z"]
+    assert y["coupling"] == before["axes"]["y"]["coupling"]
+
+
+def test_coupling_path_stored_under_coupling(recordings, truth_without_hysteresis):
+    path = truth_without_hysteresis
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "z", "--from-axis", "y", "-o", path,
+              "--operators", "3", "--json")
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["path"] == "y->z" and summary["dynamics_accounted"] is True
+    doc = json.loads(path.read_text())
+    sec = doc["axes"]["z"]["coupling"]["y"]["hysteresis"]
+    assert "inverse" not in sec and sec["fit"]["settings"]["invertible"] is False
+    assert "hysteresis" not in doc["axes"]["z"]
+    truth = paper_cantilever(TS).paths[("y", "z")].hysteresis
+    u = 10 * np.sin(2 * np.pi * np.arange(10_000) * TS)
+    err = PIModel.from_dict(sec).output(u) - truth.output(u)
+    assert np.max(np.abs(err)) < 0.05 * np.ptp(truth.output(u))     # 0.6 µm path, 20 nm noise
+
+
+def test_auto_operators_prints_the_table(recordings, tmp_path):
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", tmp_path / "m.json", "--operators", "auto")
+    assert res.exit_code == 0, res.output
+    assert "held-out RMS %" in res.output and "<- chosen" in res.output
+
+
+def test_plots_are_written(recordings, tmp_path):
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", tmp_path / "m.json", "--operators", "7",
+              "--plot", tmp_path / "figs")
+    assert res.exit_code == 0, res.output
+    for name in ("hysteresis_y_loops.png", "hysteresis_y_compensated.png"):
+        png = tmp_path / "figs" / name
+        assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+# --------------------------------------------------------------------------- errors: exit 2, nothing written
+
+def _assert_clean_failure(res, path: Path, before: bytes | None, fragment: str):
+    assert res.exit_code == 2, res.output
+    assert "Traceback" not in res.output
+    assert res.stderr.startswith("Error: ") and fragment in res.stderr
+    if before is None:
+        assert not path.exists()
+    else:
+        assert path.read_bytes() == before
+    assert not list(path.parent.glob(f".{path.name}.*.tmp"))
+
+
+def test_missing_recording(tmp_path):
+    out = tmp_path / "m.json"
+    res = run("fit-hysteresis", tmp_path / "nope.csv", "--axis", "y", "-o", out)
+    _assert_clean_failure(res, out, None, "nope.csv")
+
+
+def test_not_persistently_exciting_input(tmp_path):
+    u = np.linspace(-10, 10, 5000)
+    data = _write_csv(tmp_path / "ramp.csv", u, paper_cantilever().direct("y").hysteresis.output(u))
+    out = tmp_path / "m.json"
+    out.write_text(json.dumps({"schema": "piezo-ident/model", "version": 1, "axes": {}}))
+    before = out.read_bytes()
+    res = run("fit-hysteresis", data, "--axis", "y", "-o", out)
+    _assert_clean_failure(res, out, before, "never changes direction")
+
+
+def test_with_dynamics_but_model_has_none(recordings, tmp_path):
+    out = tmp_path / "m.json"
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", out, "--with-dynamics")
+    _assert_clean_failure(res, out, None, "run fit-dynamics first")
+    out.write_text(json.dumps({"schema": "piezo-ident/model", "version": 1, "axes": {"y": {}}}))
+    before = out.read_bytes()
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", out, "--with-dynamics")
+    _assert_clean_failure(res, out, before, "has none")
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--operators", "abc"], "--operators must be"),
+    (["--operators", "0"], "between 1 and 100"),
+    (["--delay", "-3"], "--delay must be"),
+    (["--start", "99"], "leaves fewer than 16 samples"),
+    (["--input-col", "volts"], "volts"),
+])
+def test_bad_options(recordings, tmp_path, args, fragment):
+    out = tmp_path / "m.json"
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", out, *args)
+    _assert_clean_failure(res, out, None, fragment)
+
+
+def test_not_a_model_file_is_left_untouched(recordings, tmp_path):
+    out = tmp_path / "m.json"
+    out.write_text('{"schema": "something-else"}')
+    before = out.read_bytes()
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", out)
+    _assert_clean_failure(res, out, before, "not a piezo-ident model file")
