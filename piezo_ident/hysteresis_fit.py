@@ -1087,6 +1087,12 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
             raise FitError(f"OSQP returned weights whose partial sums go below {eps:g} "
                            f"(smallest {sums.min():g}); the fit is not usable")
         weights = weights.copy()
+    if monotone and n > 1:
+        # OSQP meets w_i >= 0 to its tolerance; make it exact (the change is below 1e-9 of w_1)
+        tiny = weights[1:] < 0
+        if np.any(weights[1:][tiny] < -1e-9 * max(abs(weights[0]), 1e-300)):
+            raise FitError("OSQP returned negative weights although monotone loops were required")
+        weights[1:][tiny] = 0.0
     res = a[:, :n] @ weights + offset - target
     return weights, offset, {"solver": "OSQP", "status": str(status), "attempt": len(errors) + 1,
                              "eps": eps, "rms_residual": float(np.sqrt(np.mean(res ** 2)))}
