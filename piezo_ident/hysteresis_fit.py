@@ -592,7 +592,11 @@ class PIFit:
             t = y[rows + d]
             res = t - basis @ (basis.T @ t)
             sse.append(float(res @ res))
-        return int(np.argmin(sse))
+        sse = np.asarray(sse)
+        # the shortest delay whose residual is within 4 noise variances of the best: where the data
+        # hardly tell delays apart (slow input, low signal-to-noise), do not chase the noise
+        sigma2 = sse.min() / max(rows.size - basis.shape[1], 1)
+        return int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0])
 
     def _search(self, u, y, first, filt, n, max_delay, mask=None):
         """Variable projection over the radius gaps (and u_prev): returns radii, u_prev, delay."""
