@@ -7,16 +7,29 @@ The fit, :class:`PIFit`, has three nested parts:
   ``w_1 >= eps`` and every partial sum ``S_k = sum_{j<=k} w_j >= eps``;
   optionally ``w_i >= 0`` for ``i >= 2`` (monotone loops);
 * **radii** by variable projection: an outer nonlinear least-squares search
-  over the radius gaps (``r_1 = 0``, ``r_{k+1} - r_k >= min_gap``) with the
-  weights solved exactly inside (unconstrained least squares during the
-  search, Kaufman's Jacobian), starting from a uniform grid over the input
-  range; the final weights always come from the constrained problem;
-* **nuisances**: the input-to-output delay (scanned, the residual decides)
-  and the operator states at the first sample, from the one-parameter family
-  ``z0_i = clip(u_prev, u_0 - r_i, u_0 + r_i)`` (the states after a monotone
-  move from ``u_prev`` to ``u_0``; ``u_prev = u_0`` is the centred state);
-  ``start_s`` in addition excludes a start-up transient (e.g. a settling
-  sensor) from the fit.
+  (scipy ``least_squares``, trust-region reflective) over the radius gaps
+  (``r_1 = 0``, ``r_{k+1} - r_k >= delta``, the top radius kept half a grid
+  step inside the input's half span) with the weights solved exactly inside
+  (unconstrained least squares during the search, Kaufman's Jacobian, the
+  play-operator derivatives tracked by the compiled kernel).  The radius
+  problem has local minima, so it starts from the uniform grid over the
+  input range and from two data-driven grids (forward selection on a fine
+  grid; equal-weight quantiles of a non-negative fine-grid fit), keeps the
+  best, and then tries "swap" moves (the least useful operator moved to the
+  best place on a fine grid).  The final weights always come from the
+  constrained problem;
+* **nuisances**: the input-to-output delay (scanned with a fine operator
+  grid; the shortest delay within four noise variances of the best residual
+  wins) and the operator states at the first sample, from the one-parameter
+  family ``z0_i = clip(u_prev, u_0 - r_i, u_0 + r_i)`` (the states after a
+  monotone move from ``u_prev`` to ``u_0``; ``u_prev = u_0`` is the centred
+  state), estimated with the radii; ``start_s`` in addition excludes a
+  start-up transient (e.g. a settling sensor) from the fit.
+
+Long records: the radii search runs on at most ``search_samples`` samples
+(at least two input cycles) and ``search_rows`` evenly spaced rows of them;
+the final weights use up to ``final_rows`` rows of the whole record, and the
+metrics every sample.
 
 When the linear dynamics D(s) of the axis are known they are accounted for:
 the play regressors are passed through the sampled sensor model
