@@ -145,6 +145,10 @@ def work(tmp_path_factory):
     cells = rows[50].split(",")
     cells[3] = "abc"
     (d / "nonnumeric.csv").write_text("\n".join(rows[:50] + [",".join(cells)] + rows[51:]) + "\n")
+    for name, value in (("nancell.csv", "nan"), ("emptycell.csv", ""), ("infcell.csv", "inf")):
+        cells = rows[60].split(",")
+        cells[3] = value
+        (d / name).write_text("\n".join(rows[:60] + [",".join(cells)] + rows[61:]) + "\n")
     (d / "notjson.json").write_text("not json {")
     write_json(d / "other_schema.json", {"schema": "someone-else/thing", "version": 1, "axes": {}})
     write_json(d / "version99.json", {"schema": "piezo-ident/model", "version": 99, "axes": {}})
@@ -307,6 +311,9 @@ FIT_DATA_CASES = {
     "directory": ("adir", "directory"),
     "empty file": ("empty.csv", "empty"),
     "non-numeric cell": ("nonnumeric.csv", "non-numeric"),
+    "NaN cell": ("nancell.csv", "row 60"),
+    "empty cell": ("emptycell.csv", "row 60"),
+    "inf cell": ("infcell.csv", "infinite"),
 }
 
 
@@ -566,6 +573,49 @@ def test_validate_bad_options(work, opt, val):
 def test_validate_nan_settling_time_message(work):
     msg = bad(["validate", work["controller"], "--model", work["model"], "--settling-time", "nan"])
     assert "positive" in msg or "finite" in msg
+
+
+NAN_CONTROLLER = {
+    "offset": lambda d: d["axes"]["y"]["compensator"].__setitem__("offset", math.nan),
+    "initial_state": lambda d: d["axes"]["z"]["compensator"]["initial_state"].__setitem__(1, math.nan),
+}
+NAN_REASON = ("a NaN literal in compensator.offset / initial_state passes load_controller (hysteresis.py:61 checks "
+              "only radii and weights): validate simulates NaNs and exits 1, export dies with a traceback from "
+              "modelfile._clean (a bare ValueError, modelfile.py:49)")
+
+
+@pytest.mark.parametrize("field", list(NAN_CONTROLLER))
+@pytest.mark.parametrize("command", ["validate", "export-c", "export-json"])
+@pytest.mark.xfail(strict=True, reason=NAN_REASON)
+def test_controller_with_nan_is_bad_input(work, tmp_path, command, field):
+    c = edited(work["controller"], tmp_path / "C.json", NAN_CONTROLLER[field])
+    assert "NaN" in c.read_text()
+    if command == "validate":
+        args = ["validate", c, "--model", work["model"]]
+    else:
+        args = ["export", c, "--format", command.split("-")[1], "-o", tmp_path / "out"]
+    bad(args)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("field", ["weights", "radii"])
+def test_controller_with_nan_weights_is_bad_input(work, tmp_path, field):
+    c = edited(work["controller"], tmp_path / "C.json",
+               lambda d: d["axes"]["z"]["compensator"][field].__setitem__(1, math.nan))
+    bad(["validate", c, "--model", work["model"]], contains="axis z")
+    bad(["export", c, "--format", "c", "-o", tmp_path / "out"], contains="axis z")
+
+
+@pytest.mark.xfail(strict=True, reason="a NaN hysteresis offset in MODEL.json is not refused on reading "
+                                       "(hysteresis.py:61): validate says the plant 'does not move at its upper "
+                                       "voltage limit', synth-imc fails only when writing the controller")
+def test_model_with_nan_offset_is_refused_by_name(work, tmp_path, controller_copy):
+    m = edited(work["model"], tmp_path / "M.json",
+               lambda d: d["axes"]["z"]["hysteresis"].__setitem__("offset", math.nan))
+    for args in (["synth-imc", m, "--settling-time", "0.02", "-o", controller_copy],
+                 ["validate", work["controller"], "--model", m]):
+        msg = bad(args, controller_copy)
+        assert "nan" in msg.lower() or "finite" in msg.lower(), msg
 
 
 def test_validate_report_under_a_file(work, tmp_path):
