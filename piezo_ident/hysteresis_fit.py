@@ -8,8 +8,8 @@ The fit, :class:`PIFit`, has three nested parts:
   optionally ``w_i >= 0`` for ``i >= 2`` (monotone loops);
 * **radii** by variable projection: an outer nonlinear least-squares search
   (scipy ``least_squares``, trust-region reflective) over the radius gaps
-  (``r_1 = 0``, ``r_{k+1} - r_k >= delta``, the top radius kept half a grid
-  step inside the input's half span) with the weights solved exactly inside
+  (``r_1 = 0``, ``r_{k+1} - r_k >= delta``, the top radius kept a little
+  inside the input's half span) with the weights solved exactly inside
   (unconstrained least squares during the search, Kaufman's Jacobian, the
   play-operator derivatives tracked by the compiled kernel).  The radius
   problem has local minima, so it starts from the uniform grid over the
@@ -622,7 +622,7 @@ class PIFit:
         u_prev = float(u[0])
         estimate_state = self._estimate_initial_state()
         h0 = 0.5 * float(np.ptp(u))
-        r_max = h0 * (1.0 - 0.5 / n)
+        r_max = h0 * (1.0 - 0.5 / max(n, 10))
         # the delay is scanned with a fine uniform grid of operators, flexible enough to fit any loop
         # of the data, so that wrong starting radii do not pass for a delay
         grid = np.linspace(0.0, r_max, max(4 * n, 40))
@@ -639,12 +639,12 @@ class PIFit:
                 sse = _projection_sse(np.column_stack([phi, np.ones(rows.size)]), target)
                 if sse < best_sse * (1 - 1e-9):
                     best_sse, u_prev = sse, float(q0)
-        # Parameters: the gaps g_j = r_{j+1} - r_j >= delta (20 % of the starting grid's step, so no
-        # two operators nearly coincide: a near-duplicate pair acts as a derivative and buys noise with
-        # huge opposite weights), r_1 = 0.  The largest radius should stay below r_max, half a grid
-        # step below half the input span, so every operator moves at the turning points; that is a
-        # penalty residual rather than a hard bound, so no gradient dies at the limit.
-        delta = 0.2 * h0 / n
+        # Parameters: the gaps g_j = r_{j+1} - r_j >= delta (2 % of the input's half span h0, 20 % of
+        # the grid step for n >= 10, so no two operators nearly coincide: a near-duplicate pair acts as
+        # a derivative and buys noise with huge opposite weights), r_1 = 0.  The largest radius should
+        # stay below r_max = h0 (1 - 0.5 / max(n, 10)), so every operator moves at the turning points;
+        # that is a penalty residual rather than a hard bound, so no gradient dies at the limit.
+        delta = 0.2 * h0 / max(n, 10)
         target = y[rows + delay]
         y_scale = max(float(np.std(target)), 1e-12)
         penalty = 10.0 * np.sqrt(rows.size) * y_scale / h0

@@ -11,7 +11,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from scipy.signal import lfilter, lfilter_zi
 
@@ -376,3 +376,25 @@ def test_solver_failure_is_a_fit_error(monkeypatch):
     phi = play_bank(sine(10.0)[::20], [0.0, 2.0])
     with pytest.raises(FitError, match="not solved by OSQP.*attempt 1.*attempt 2"):
         constrained_weights(phi, phi @ [1.0, 0.2])
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow],
+          phases=[Phase.explicit, Phase.reuse, Phase.generate])      # no shrinking: each example is a fit
+@given(data=st.data())
+def test_fitted_models_of_random_plants_invert_exactly(data):
+    n_true = data.draw(st.integers(2, 6))
+    radii = np.concatenate([[0.0], np.cumsum(data.draw(st.lists(st.floats(0.3, 2.5), min_size=n_true - 1,
+                                                                 max_size=n_true - 1)))])
+    weights = np.concatenate([[data.draw(st.floats(0.5, 3.0))],
+                              data.draw(st.lists(st.floats(0.0, 0.5), min_size=n_true - 1, max_size=n_true - 1))])
+    truth = PIModel(radii=radii, weights=weights, offset=data.draw(st.floats(-5, 5)))
+    u = sine(10.0)[::5]                           # 1 kHz: rate independent, and quicker
+    y = measure(truth, u, np.random.default_rng(data.draw(st.integers(0, 2 ** 31))))
+    # at least as many operators as the truth: the fit must reach the noise level
+    f = quiet_fit(PIFit(n_operators=data.draw(st.integers(n_true, 10))), u, y, 5 * TS)
+    assert f.metrics_.rms_error_um < 1.3 * NOISE
+    fitted = f.model_
+    v = _full_loop_reference(fitted, data.draw(st.integers(0, 1)))
+    v = np.concatenate([[fitted.output(np.array([0.0]), apply_delay=False)[0]], v])
+    back = fitted.output(fitted.inverse().output(v), apply_delay=False)
+    assert np.max(np.abs(back - v)) < 1e-9 * np.ptp(v)
