@@ -19,7 +19,7 @@ from .common import AXIS, emit, json_option, recording_options
 @click.option("--delay", default="auto", show_default=True, metavar="auto|N",
               help="Input-to-output delay in samples, or 'auto' to estimate it.")
 @click.option("--start", "start_s", type=float, default=None, metavar="S",
-              help="Exclude the start-up before S seconds from the fit (else the initial state is estimated).")
+              help="Exclude the start-up before S seconds from the fit (the initial state is estimated either way).")
 @click.option("--monotone", is_flag=True, help="Also require w_i >= 0 for i >= 2 (monotone branches).")
 @click.option("--with-dynamics", is_flag=True,
               help="Require the path's dynamics from MODEL.json (used anyway when present).")
