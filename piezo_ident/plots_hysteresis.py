@@ -39,7 +39,7 @@ def plot_fit(fit, out_dir) -> list[Path]:
         ``hysteresis_<path>_loops.png`` (measured vs model output against the
         input voltage, and the error over time) and, for an invertible model,
         ``hysteresis_<path>_compensated.png`` (the linearity with the inverse
-        in front of the actuator).
+        in front of the actuator; direct paths only).
 
     References
     ----------
@@ -49,7 +49,7 @@ def plot_fit(fit, out_dir) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     tag = f"{fit.from_axis}{fit.axis}" if fit.from_axis else fit.axis
     paths = [plot_loops(fit, out_dir / f"hysteresis_{tag}_loops.png")]
-    if fit.fitter.model_.is_invertible():
+    if fit.from_axis is None and fit.fitter.model_.is_invertible():   # a coupling path is never inverted
         paths.append(plot_compensated(fit, out_dir / f"hysteresis_{tag}_compensated.png"))
     return paths
 
