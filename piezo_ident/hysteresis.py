@@ -64,6 +64,8 @@ class PIModel:
         state = np.zeros_like(radii) if self.initial_state is None else _vec(self.initial_state)
         if state.shape != radii.shape:
             raise ModelError("the PI initial state needs one entry per operator")
+        if not (np.isfinite(float(self.offset)) and np.all(np.isfinite(state))):
+            raise ModelError("the PI offset and initial state must be finite numbers")
         if int(self.delay_samples) < 0:
             raise ModelError("delay_samples must be >= 0")
         object.__setattr__(self, "radii", radii)

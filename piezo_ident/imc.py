@@ -62,6 +62,7 @@ from .hysteresis import PIModel
 DESIGNS = ("full", "static")
 #: a settling time shorter than this many sample periods is refused
 MIN_SETTLING_SAMPLES = 10
+MAX_HORIZON_SAMPLES = 2_000_000
 #: sampled zeros with a modulus above this are not inverted (on or too close to the unit circle)
 UNIT_CIRCLE_RADIUS = 0.99
 #: sampled zeros in the left half of the z-plane with a modulus above this make Q ring: not inverted
@@ -506,12 +507,39 @@ def _step_response(tfs, n: int) -> np.ndarray:
     return y
 
 
+def check_spec(settling_time_s: float, sample_time_s: float, settling_band: float = 0.05, name: str = "") -> None:
+    """Refuse a settling-time spec, sample time or band that no design can be judged against.
+
+    Raises
+    ------
+    ModelError
+        A non-positive or non-finite value, a band outside (0, 1), a spec shorter than
+        ``MIN_SETTLING_SAMPLES`` samples, or one so long that its step response would need
+        more than ``MAX_HORIZON_SAMPLES`` samples.
+    """
+    ts, spec, band = float(sample_time_s), float(settling_time_s), float(settling_band)
+    if not (math.isfinite(ts) and ts > 0):
+        raise ModelError(f"{name}the sample time must be a positive number of seconds, not {sample_time_s!r}")
+    if not (0.0 < band < 1.0):
+        raise ModelError(f"{name}the settling band must be between 0 and 1 (a fraction such as 0.05), not {band:g}")
+    if not (math.isfinite(spec) and spec > 0):
+        raise ModelError(f"{name}the settling time must be a positive number of seconds, not {settling_time_s!r}")
+    if spec < MIN_SETTLING_SAMPLES * ts:
+        raise ModelError(f"{name}a settling time of {spec * 1e3:.4g} ms is only {spec / ts:.3g} sample periods of "
+                         f"{ts * 1e3:.4g} ms; ask for at least {MIN_SETTLING_SAMPLES} sample periods "
+                         f"({MIN_SETTLING_SAMPLES * ts * 1e3:.4g} ms)")
+    if 5.0 * spec / ts > MAX_HORIZON_SAMPLES:
+        raise ModelError(f"{name}a settling time of {spec:g} s is {spec / ts:.3g} sample periods of {ts * 1e3:.4g} ms, "
+                         f"too long to design and check at that sample time (at most "
+                         f"{MAX_HORIZON_SAMPLES * ts / 5:g} s); use a longer sample time")
+
+
 def _horizon(settling_time_s: float, sample_time_s: float, tfs) -> int:
     slow = _slowest_time_constant_s(tfs, sample_time_s)
     if not math.isfinite(slow):
         raise ModelError("the designed loop has a pole on or outside the unit circle")
     t = max(5.0 * settling_time_s, 12.0 * slow)
-    return int(min(max(64, math.ceil(t / sample_time_s) + 1), 2_000_000))
+    return int(min(max(64, math.ceil(t / sample_time_s) + 1), MAX_HORIZON_SAMPLES))
 
 
 def _settling(tfs, settling_time_s: float, sample_time_s: float, band: float) -> tuple[StepMetrics, np.ndarray]:
@@ -702,16 +730,7 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
         raise ModelError(f"unknown IMC design {design!r}; use 'full' or 'static'")
     ts, spec, band = float(sample_time_s), float(settling_time_s), float(settling_band)
     name = f"axis {axis}: " if axis else ""
-    if not (math.isfinite(ts) and ts > 0):
-        raise ModelError(f"{name}the sample time must be positive, not {sample_time_s!r}")
-    if not (0.0 < band < 1.0):
-        raise ModelError(f"{name}the settling band must be between 0 and 1 (a fraction such as 0.05), not {band:g}")
-    if not (math.isfinite(spec) and spec > 0):
-        raise ModelError(f"{name}the settling time must be positive, not {settling_time_s!r}")
-    if spec < MIN_SETTLING_SAMPLES * ts:
-        raise ModelError(f"{name}a settling time of {spec * 1e3:.4g} ms is only {spec / ts:.3g} sample periods of "
-                         f"{ts * 1e3:.4g} ms; ask for at least {MIN_SETTLING_SAMPLES} sample periods "
-                         f"({MIN_SETTLING_SAMPLES * ts * 1e3:.4g} ms)")
+    check_spec(spec, ts, band, name)
     if not (math.isfinite(static_gain) and static_gain != 0):
         raise ModelError(f"{name}the static gain K must be a non-zero number, not {static_gain!r}")
     g = internal_model_tf(dynamics, ts, static_gain=static_gain, delay_samples=delay_samples)
@@ -928,12 +947,15 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
     designs, axis_ctrl = {}, {}
     for ax in axes:
         sec = model["axes"][ax]
-        hyst = PIModel.from_dict(sec["hysteresis"])
+        try:
+            hyst = PIModel.from_dict(sec["hysteresis"])
+            dyn = Dynamics.from_dict(sec["dynamics"])
+        except ModelError as exc:
+            raise ModelError(f"axis {ax} of the model: {exc}") from None
         why = hyst.invertibility_problem()
         if why is not None:
             raise ModelError(f"axis {ax}: the hysteresis model cannot be inverted into a compensator: {why}")
         comp = hyst.inverse()
-        dyn = Dynamics.from_dict(sec["dynamics"])
         limits = sec.get("voltage_limits", (-10.0, 10.0))
         try:
             limits = tuple(float(v) for v in limits)

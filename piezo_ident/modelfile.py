@@ -46,7 +46,7 @@ def _clean(obj: Any) -> Any:
     if isinstance(obj, (np.floating, float)):
         f = float(obj)
         if not math.isfinite(f):
-            raise ValueError("refusing to write a NaN or infinite number to JSON")
+            raise ModelError("refusing to write a NaN or infinite number to JSON")
         return f
     return obj
 
@@ -60,7 +60,8 @@ def write_json_atomic(path: str | os.PathLike, data: dict) -> None:
     text = json.dumps(_clean(data), indent=2, allow_nan=False) + "\n"
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
-        raise InputError(f"cannot write {path}: directory {directory} does not exist")
+        why = "is not a directory" if directory.exists() else "does not exist"
+        raise InputError(f"cannot write {path}: {directory} {why}")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
     try:
         umask = os.umask(0)
@@ -84,8 +85,11 @@ def read_json(path: str | os.PathLike, what: str = "file") -> dict:
     path = Path(path)
     if not path.exists():
         raise InputError(f"{what} {path} does not exist")
+    def _refuse(constant: str):
+        raise InputError(f"{what} {path} contains {constant}, which is not a JSON number")
+
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_text(encoding="utf-8"), parse_constant=_refuse)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{what} {path} is not valid JSON ({exc})") from None
     if not isinstance(data, dict):

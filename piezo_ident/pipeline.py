@@ -13,6 +13,9 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -37,6 +40,18 @@ class PipelineResult:
     synthesis: dict = field(default_factory=dict)          # {'full'|'static': SynthesisResult}
     validation: dict = field(default_factory=dict)         # {name: ValidationResult}
     report: dict = field(default_factory=dict)
+
+    def rebase(self, out_dir: Path) -> None:
+        """Point the paths at ``out_dir`` after the staged files were moved there."""
+        old = self.out_dir
+        self.out_dir = out_dir
+        for name in ("model_path", "controller_path", "static_controller_path"):
+            setattr(self, name, out_dir / getattr(self, name).relative_to(old))
+        for key, value in list(self.report.items()):
+            if isinstance(value, Path):
+                self.report[key] = out_dir / value.relative_to(old)
+            elif isinstance(value, list):
+                self.report[key] = [out_dir / Path(v).relative_to(old) for v in value]
 
     @property
     def passed(self) -> bool:
@@ -83,6 +98,44 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
     -------
     PipelineResult
     """
+    from .errors import InputError
+    from .imc import check_spec
+
+    say = progress or (lambda line: None)
+    dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
+    files = _files(dataset_dir)
+    check_spec(settling_time_s, _sample_time(files), settling_band)  # before minutes of fitting, not after
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"cannot write into {out_dir}: it is a file, not a directory")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # Everything is made in a staging folder and moved into place at the end: a run that fails
+    # leaves the previous model, controllers and report as they were.
+    with tempfile.TemporaryDirectory(prefix=".piezo-ident-", dir=out_dir) as staging:
+        res = _run(Path(staging), files, settling_time_s, settling_band, seed, device_model, report, say)
+        _publish(Path(staging), out_dir)
+    res.rebase(out_dir)
+    if res.report:
+        say(f"report: {res.report['html']}")
+    return res
+
+
+def _sample_time(files: dict) -> float:
+    from .recording import read_recording
+
+    return read_recording(files["step_y"]).sample_time_s
+
+
+def _publish(staging: Path, out_dir: Path) -> None:
+    """Move the staged results into ``out_dir``, replacing what an earlier run left there."""
+    for item in staging.iterdir():
+        target = out_dir / item.name
+        if item.is_dir() and target.is_dir():
+            shutil.rmtree(target)
+        os.replace(item, target)
+
+
+def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: float, seed: int,
+         device_model, report: bool, say) -> PipelineResult:
     from .controller import save_controller
     from .dynamics_fit import fit_step_dynamics
     from .hysteresis_fit import fit_axis_hysteresis
@@ -91,13 +144,7 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
     from .recording import load_axis_data
     from .validate import validate_controller
 
-    say = progress or (lambda line: None)
-    dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
-    files = _files(dataset_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     model_path = out_dir / "model.json"
-    if model_path.exists():
-        model_path.unlink()  # a fresh model: the demo is the whole chain
     res = PipelineResult(out_dir, model_path, out_dir / "controller.json", out_dir / "controller_static.json", {})
 
     for ax in AXES:
@@ -153,7 +200,6 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
         from .demo_report import write_demo_report
 
         res.report = write_demo_report(res, files, device_model=device_model)
-        say(f"report: {res.report['html']}")
     return res
 
 

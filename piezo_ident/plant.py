@@ -141,10 +141,14 @@ class Cantilever:
             ax = model.get("axes", {}).get(o)
             if not ax or "hysteresis" not in ax or "dynamics" not in ax:
                 raise ModelError(f"the model has no complete hysteresis and dynamics for axis {o}")
-            paths[(o, o)] = PlantPath(PIModel.from_dict(ax["hysteresis"]), Dynamics.from_dict(ax["dynamics"]))
-            for i, sec in ax.get("coupling", {}).items():
-                if "hysteresis" in sec and "dynamics" in sec:
-                    paths[(i, o)] = PlantPath(PIModel.from_dict(sec["hysteresis"]), Dynamics.from_dict(sec["dynamics"]))
+            try:
+                paths[(o, o)] = PlantPath(PIModel.from_dict(ax["hysteresis"]), Dynamics.from_dict(ax["dynamics"]))
+                for i, sec in ax.get("coupling", {}).items():
+                    if "hysteresis" in sec and "dynamics" in sec:
+                        paths[(i, o)] = PlantPath(PIModel.from_dict(sec["hysteresis"]),
+                                                  Dynamics.from_dict(sec["dynamics"]))
+            except ModelError as exc:
+                raise ModelError(f"axis {o} of the model: {exc}") from None
             # the sensor section when present, else what fit-dynamics estimated from the steps
             sensor = ax.get("sensor") or ax["dynamics"]
             noise[o] = float(sensor.get("noise_std_um", 0.0))

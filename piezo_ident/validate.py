@@ -350,7 +350,9 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
         raise InputError("the controller does not state its settling-time spec; give one")
     band = settling_band if settling_band is not None else (band_c if band_c is not None else DEFAULT_BAND)
     ts = float(controller.sample_time_s)
-    if not (math.isfinite(spec) and spec >= 3 * ts):
+    if not (math.isfinite(spec) and spec > 0):
+        raise InputError(f"the settling time must be a positive number of seconds, not {spec!r}")
+    if spec < 3 * ts:
         raise InputError(f"the settling time {spec:g} s is shorter than three samples of {ts:g} s")
     if not (0.0 < band < 1.0):
         raise InputError(f"the settling band must be between 0 and 1, not {band:g}")

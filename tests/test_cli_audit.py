@@ -417,8 +417,6 @@ def test_fit_output_under_a_file_fails_cleanly(work, tmp_path, command):
     g.check()
 
 
-@pytest.mark.xfail(strict=True, reason="modelfile.write_json_atomic says 'directory X does not exist' when X is a "
-                                       "file (modelfile.py:63; same in export/__init__.py:210)")
 def test_output_under_a_file_says_not_a_directory(work, tmp_path):
     blocker = tmp_path / "afile"
     blocker.write_text("x")
@@ -488,15 +486,10 @@ def test_synth_imc_unwritable_output(work, tmp_path, where):
     assert sorted(p.name for p in tmp_path.iterdir()) == listing
 
 
-@pytest.mark.xfail(strict=True, reason="imc._horizon caps the check at 2e6 samples (imc.py:514), so a 1e6 s spec "
-                                       "is reported as 'never settles' with exit 1 and a file written; should be "
-                                       "refused (exit 2) like a too-short one")
 def test_synth_imc_absurdly_long_settling_time(work, controller_copy):
     bad(["synth-imc", work["model"], "--settling-time", "1e6", "-o", controller_copy], controller_copy)
 
 
-@pytest.mark.xfail(strict=True, reason="a bad value inside MODEL.json names neither the file nor the axis "
-                                       "(hysteresis.py:61 raised through imc.py:931 without context)")
 def test_synth_imc_bad_model_value_names_the_axis(work, tmp_path, controller_copy):
     m = edited(work["model"], tmp_path / "M.json",
                lambda d: d["axes"]["z"]["hysteresis"]["weights"].__setitem__(0, math.nan))
@@ -568,8 +561,6 @@ def test_validate_bad_options(work, opt, val):
     bad(["validate", work["controller"], "--model", work["model"], opt, val])
 
 
-@pytest.mark.xfail(strict=True, reason="validate.py:354 says 'the settling time nan s is shorter than three samples' "
-                                       "for nan (and for -1); should say it must be a positive number")
 def test_validate_nan_settling_time_message(work):
     msg = bad(["validate", work["controller"], "--model", work["model"], "--settling-time", "nan"])
     assert "positive" in msg or "finite" in msg
@@ -579,14 +570,9 @@ NAN_CONTROLLER = {
     "offset": lambda d: d["axes"]["y"]["compensator"].__setitem__("offset", math.nan),
     "initial_state": lambda d: d["axes"]["z"]["compensator"]["initial_state"].__setitem__(1, math.nan),
 }
-NAN_REASON = ("a NaN literal in compensator.offset / initial_state passes load_controller (hysteresis.py:61 checks "
-              "only radii and weights): validate simulates NaNs and exits 1, export dies with a traceback from "
-              "modelfile._clean (a bare ValueError, modelfile.py:49)")
-
 
 @pytest.mark.parametrize("field", list(NAN_CONTROLLER))
 @pytest.mark.parametrize("command", ["validate", "export-c", "export-json"])
-@pytest.mark.xfail(strict=True, reason=NAN_REASON)
 def test_controller_with_nan_is_bad_input(work, tmp_path, command, field):
     c = edited(work["controller"], tmp_path / "C.json", NAN_CONTROLLER[field])
     assert "NaN" in c.read_text()
@@ -602,13 +588,11 @@ def test_controller_with_nan_is_bad_input(work, tmp_path, command, field):
 def test_controller_with_nan_weights_is_bad_input(work, tmp_path, field):
     c = edited(work["controller"], tmp_path / "C.json",
                lambda d: d["axes"]["z"]["compensator"][field].__setitem__(1, math.nan))
-    bad(["validate", c, "--model", work["model"]], contains="axis z")
-    bad(["export", c, "--format", "c", "-o", tmp_path / "out"], contains="axis z")
+    # a NaN literal is refused when the file is read, naming the file
+    bad(["validate", c, "--model", work["model"]], contains="NaN")
+    bad(["export", c, "--format", "c", "-o", tmp_path / "out"], contains="NaN")
 
 
-@pytest.mark.xfail(strict=True, reason="a NaN hysteresis offset in MODEL.json is not refused on reading "
-                                       "(hysteresis.py:61): validate says the plant 'does not move at its upper "
-                                       "voltage limit', synth-imc fails only when writing the controller")
 def test_model_with_nan_offset_is_refused_by_name(work, tmp_path, controller_copy):
     m = edited(work["model"], tmp_path / "M.json",
                lambda d: d["axes"]["z"]["hysteresis"].__setitem__("offset", math.nan))
@@ -687,9 +671,6 @@ def test_demo_bad_locations(work, tmp_path):
     bad(["demo", "--dataset", tmp_path / "nope", "--out", tmp_path / "o"])
 
 
-@pytest.mark.xfail(strict=True, reason="pipeline.run_pipeline deletes and rebuilds DIR/model.json (pipeline.py:99-125) "
-                                       "before the settling time is checked (pipeline.py:133), so a failed demo "
-                                       "rewrites model.json next to the previous controller.json")
 def test_demo_bad_settling_time_leaves_previous_output(demo_run, small_dataset):
     out, first = demo_run
     assert first.exit_code == 0

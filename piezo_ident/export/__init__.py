@@ -207,7 +207,8 @@ def _file_target(out_path: Path, default_name: str) -> Path:
     if out_path.is_dir():
         return out_path / default_name
     if not out_path.parent.is_dir():
-        raise InputError(f"cannot write {out_path}: directory {out_path.parent} does not exist")
+        why = "is not a directory" if out_path.parent.exists() else "does not exist"
+        raise InputError(f"cannot write {out_path}: {out_path.parent} {why}")
     return out_path
 
 
