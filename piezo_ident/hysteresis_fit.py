@@ -598,17 +598,19 @@ class PIFit:
     def _scan_delay(self, u, y, radii, u_prev, filt, rows, max_delay) -> int:
         if self.delay != "auto":
             return int(self.delay)
-        phi, _, _ = self._regressors(u, radii, u_prev, filt, rows)
-        basis = _range_basis(np.column_stack([phi, np.ones(rows.size)]))
-        sse = []
-        for d in range(max_delay + 1):
-            t = y[rows + d]
-            res = t - basis @ (basis.T @ t)
-            sse.append(float(res @ res))
-        sse = np.asarray(sse)
+        # Every candidate is scored on the SAME output samples (the regressors move, not the target):
+        # shifting the target instead compares residuals over different noise samples, whose spread
+        # (about sqrt(2 / rows) of the residual) then decides the delay.
+        target_rows = rows + max_delay
+        t = y[target_rows]
+        ones = np.ones(rows.size)
+        sse = np.array([_projection_sse(np.column_stack([self._regressors(u, radii, u_prev, filt,
+                                                                          target_rows - d)[0], ones]), t)
+                        for d in range(max_delay + 1)])
+        n_params = radii.size + 1
         # the shortest delay whose residual is within 4 noise variances of the best: where the data
         # hardly tell delays apart (slow input, low signal-to-noise), do not chase the noise
-        sigma2 = sse.min() / max(rows.size - basis.shape[1], 1)
+        sigma2 = sse.min() / max(rows.size - n_params, 1)
         return int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0])
 
     def _search(self, u, y, first, filt, n, max_delay, mask=None):
