@@ -51,6 +51,13 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
+def mode_from_umask(mode: int) -> int:
+    """``mode`` less the process umask: what ``open()`` would have given a new file (mkstemp gives 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return mode & ~umask
+
+
 def write_json_atomic(path: str | os.PathLike, data: dict) -> None:
     """Write ``data`` as JSON to ``path`` through a temporary file and a rename.
 
@@ -64,9 +71,7 @@ def write_json_atomic(path: str | os.PathLike, data: dict) -> None:
         raise InputError(f"cannot write {path}: {directory} {why}")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
     try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        os.chmod(tmp, mode_from_umask(0o666))
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
             fh.flush()

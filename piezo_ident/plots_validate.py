@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .modelfile import mode_from_umask
+
 AXES = ("y", "z")
 LETTERS = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}
 
@@ -32,6 +34,7 @@ def _save(fig, out_png: Path) -> Path:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=110)
+        os.chmod(tmp, mode_from_umask(0o666))
         os.replace(tmp, out_png)
     except BaseException:
         if os.path.exists(tmp):

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import InputError, PiezoIdentWarning
+from ..modelfile import mode_from_umask
 
 FORMATS = ("json", "c", "matlab")
 FLOAT_TYPES = ("double", "float")
@@ -212,12 +213,6 @@ def _file_target(out_path: Path, default_name: str) -> Path:
     return out_path
 
 
-def _mode_from_umask(mode: int) -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return mode & ~umask
-
-
 def _install_files(files: dict[str, str], directory: Path, *, create: bool) -> list[Path]:
     """Write ``{name: text}`` into ``directory`` through a temporary directory and renames.
 
@@ -243,7 +238,7 @@ def _install_files(files: dict[str, str], directory: Path, *, create: bool) -> l
                 created.append(d)
             tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".tmp", dir=directory.parent))
             _write_all(files, tmp)
-            os.chmod(tmp, _mode_from_umask(0o777))
+            os.chmod(tmp, mode_from_umask(0o777))
             os.rename(tmp, directory)
             tmp = None
         else:
@@ -266,7 +261,7 @@ def _install_files(files: dict[str, str], directory: Path, *, create: bool) -> l
 
 
 def _write_all(files: dict[str, str], directory: Path) -> None:
-    mode = _mode_from_umask(0o666)
+    mode = mode_from_umask(0o666)
     for name, text in files.items():
         path = directory / name
         with open(path, "w", encoding="utf-8", newline="\n") as fh:
