@@ -1,0 +1,87 @@
+"""The main job: `piezo-ident demo` on the embedded dataset, and the committed report it regenerates."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from piezo_ident.cli.main import main
+
+ROOT = Path(__file__).resolve().parent.parent
+COMMITTED = ROOT / "reports" / "paper-cantilever"
+
+
+def _paper_table(md: str) -> dict[str, list[str]]:
+    """Rows of the 'Beside the paper' table: {quantity: [paper, full design, static design]}."""
+    part = md.split("## Beside the paper", 1)[1]
+    rows = {}
+    for line in part.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 4 and not set(cells[0]) <= {"-"} and cells[0] != "quantity":
+            rows[cells[0]] = cells[1:]
+    return rows
+
+
+def _numbers(cell: str) -> list[float]:
+    return [float(x) for x in re.findall(r"[-+]?\d+(?:\.\d+)?", cell)]
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    result = CliRunner().invoke(main, ["demo", "--out", str(out), "--json"])
+    return out, result
+
+
+def test_demo_passes_and_writes_everything(demo_run):
+    out, result = demo_run
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["passed"] is True
+    for name in ("model.json", "controller.json", "controller_static.json", "report.md", "report.html"):
+        assert (out / name).is_file(), name
+    # the paper's headline numbers, on the identified model and on the simulated device (truth.json)
+    for run in ("full", "full on device"):
+        for ax in ("y", "z"):
+            a = summary["validation"][run][ax]
+            assert a["settling_time_s"] <= 0.022, (run, ax, a["settling_time_s"])
+            assert abs(a["static_error_um"]) < 0.05
+            assert a["coupling_peak_ratio"] < 0.02
+    for ax in ("y", "z"):  # the paper's static design: about 30 ms, not 20
+        assert summary["validation"]["static"][ax]["settling_time_s"] > 0.025
+
+
+def test_report_links_every_figure_and_embeds_them(demo_run):
+    out, _ = demo_run
+    md = (out / "report.md").read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert len(links) >= 10
+    for rel in links:
+        assert (out / rel).is_file(), rel
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == len(links)
+    assert "src=\"figures/" not in html  # self-contained
+
+
+def test_committed_report_is_what_the_demo_makes(demo_run):
+    """The report in reports/ regenerates: same figures, same headline numbers (within a sample or a few nm)."""
+    out, _ = demo_run
+    committed = (COMMITTED / "report.md").read_text()
+    fresh = (out / "report.md").read_text()
+    assert re.findall(r"\]\((figures/[^)]+)\)", committed) == re.findall(r"\]\((figures/[^)]+)\)", fresh)
+    for f in re.findall(r"\]\((figures/[^)]+)\)", committed):
+        assert (COMMITTED / f).is_file(), f"reports/paper-cantilever/{f} is missing: regenerate the report"
+    old, new = _paper_table(committed), _paper_table(fresh)
+    assert old.keys() == new.keys()
+    for key in old:
+        for a, b in zip(old[key][1:], new[key][1:]):
+            na, nb = _numbers(a), _numbers(b)
+            assert len(na) == len(nb), (key, a, b)
+            # ms within about one sample (0.2 ms), nm within 2 nm, % within 0.05 percentage points
+            tol = 0.25 if "ms" in a else 2.0 if "nm" in a else 0.05
+            for x, y in zip(na, nb):
+                assert abs(x - y) <= tol, (key, a, b)
