@@ -37,7 +37,9 @@ sys.path.insert(0, str(HERE))
 
 
 def _cli() -> list[str]:
-    exe = shutil.which("piezo-ident")
+    """The console script of the Python running this file (its venv), else the one on PATH."""
+    beside = Path(sys.executable).with_name("piezo-ident")
+    exe = str(beside) if beside.exists() else shutil.which("piezo-ident")
     return [exe] if exe else [sys.executable, "-m", "piezo_ident.cli.main"]
 
 
@@ -74,7 +76,8 @@ def _long_recordings(tmp: Path, n: int) -> tuple[Path, Path]:
     m = plant.simulate({"y": u, "z": 0 * u}, rng)
     sine = tmp / "sine_long.csv"
     pd.DataFrame({"t": t, "u_y": u, "u_z": 0 * u, "y": m["y"], "z": m["z"]}).to_csv(sine, index=False)
-    levels = np.where((np.arange(n) // 20000) % 2 == 1, 8.0, 0.0)
+    period = max(2000, n // 50)  # about 50 steps (4 s apart at 5 kHz for 1e6 samples)
+    levels = np.where((np.arange(n) // period) % 2 == 1, 8.0, 0.0)
     m = plant.simulate({"y": levels, "z": 0 * levels}, rng)
     step = tmp / "steps_long.csv"
     pd.DataFrame({"t": t, "u_y": levels, "u_z": 0 * levels, "y": m["y"], "z": m["z"]}).to_csv(step, index=False)
@@ -102,6 +105,8 @@ def bench_fits(n_long: int) -> list[dict]:
             read_s = time.perf_counter() - t0
             out = tmp / f"model_{cmd}_{path.stem}.json"
             secs = _time_cmd(_cli() + [cmd, str(path), "--axis", "y", "-o", str(out)])
+            if not out.exists():
+                raise RuntimeError(f"{cmd} {path.name} wrote no model file")
             rows.append({"name": f"{cmd} {path.name}", "samples": n, "seconds": secs,
                          "baseline": "pandas.read_csv of the same file", "baseline_seconds": read_s,
                          "ratio": secs / read_s})

@@ -44,3 +44,7 @@ def main() -> None:
 
 for _cmd in (fit_hysteresis, fit_dynamics, synth_imc, validate, export, demo):
     main.add_command(_cmd)
+
+
+if __name__ == "__main__":
+    main()

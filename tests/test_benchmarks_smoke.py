@@ -1,0 +1,25 @@
+"""CI runs the benchmark script at small sizes: it must run end to end and its kernels must agree with C."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
+def test_benchmark_smoke_run():
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run.py"), "--smoke", "--json"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(proc.stdout)
+    assert all(row["max_abs_diff"] == 0 for row in result["play_bank"])
+    assert all(row["max_abs_diff"] <= 1e-9 for row in result["closed_loop"])
+    assert {f["name"].split()[0] for f in result["fits"]} == {"fit-hysteresis", "fit-dynamics"}
+    assert result["startup"]["seconds"] > 0
