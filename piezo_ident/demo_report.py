@@ -11,18 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .report import Section, figure_open_loop_steps, figure_static_characteristics, fmt, write_report
+from .report import Section, figure_open_loop_steps, figure_static_characteristics, pyplot, write_report
 
 AXES = ("y", "z")
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def compensated_characteristics(controller, plant, amplitude_um: dict | None = None, n: int = 20000) -> dict:
@@ -66,7 +57,7 @@ def _nonlinearity_pct(x: np.ndarray, y: np.ndarray) -> float:
 
 def figure_compensated(data: dict, out_png: Path) -> Path:
     """Paper fig. 7: outputs against the compensated references (direct: linear; cross: remaining coupling)."""
-    plt = _plt()
+    plt = pyplot()
     fig, axs = plt.subplots(2, 2, figsize=(9, 7.5), constrained_layout=True)
     for col, i in enumerate(AXES):
         d = data[i]

@@ -29,12 +29,10 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     list of Path
         The files written.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from .dynamics_fit import as_step_records
+    from .report import pyplot
+
+    plt = pyplot()
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -10,15 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .hysteresis_fit import _delayed, _line_fit, model_output
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
+from .report import pyplot
 
 
 def _thin(n: int, max_points: int = 20_000) -> slice:
@@ -56,7 +48,7 @@ def plot_fit(fit, out_dir) -> list[Path]:
 
 def plot_loops(fit, path) -> Path:
     """Measured and model output against the input (fig. 5), with the error over time."""
-    plt = _pyplot()
+    plt = pyplot()
     f = fit.fitter
     model, met = f.model_, f.metrics_
     data = fit.data
@@ -101,7 +93,7 @@ def plot_compensated(fit, path) -> Path:
     actuator does on this recording; the model-only check ``H(H^-1(v))`` for a
     sine reference over the range is the dashed line (its max error is printed).
     """
-    plt = _pyplot()
+    plt = pyplot()
     f = fit.fitter
     model, met = f.model_, f.metrics_
     data = fit.data

@@ -13,18 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from .modelfile import mode_from_umask
+from .report import pyplot
 
 AXES = ("y", "z")
 LETTERS = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _save(fig, out_png: Path) -> Path:
@@ -41,7 +33,7 @@ def _save(fig, out_png: Path) -> Path:
             os.unlink(tmp)
         raise
     finally:
-        _plt().close(fig)
+        pyplot().close(fig)
     return out_png
 
 
@@ -53,7 +45,7 @@ def figure_steps(result, out_png) -> Path:
     shaded: the settling band around the reference after the step; dotted
     vertical lines: the spec and spec + tolerance.
     """
-    plt = _plt()
+    plt = pyplot()
     fig, axs = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
     spec, band, tol = result.settling_time_s, result.settling_band, result.tolerance
     for col, step_ax in enumerate(AXES):
@@ -96,7 +88,7 @@ def figure_steps(result, out_png) -> Path:
 
 def figure_series(result, out_png, name: str = "series", title: str | None = None) -> Path:
     """Paper fig. 10 (or the disturbance run): both axes over the whole experiment, and the voltages."""
-    plt = _plt()
+    plt = pyplot()
     exp = result.experiments[name]
     res = exp.result
     fig, axs = plt.subplots(3, 1, figsize=(10, 8), sharex=True, constrained_layout=True,

@@ -18,7 +18,8 @@ import numpy as np
 AXES = ("y", "z")
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (files only, no display), imported on first use."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -48,7 +49,7 @@ def figure_static_characteristics(sines: dict, out_png: str | Path) -> Path:
     out_png : path-like
         Where to write the figure.
     """
-    plt = _plt()
+    plt = pyplot()
     fig, axs = plt.subplots(2, 2, figsize=(9, 7.5), constrained_layout=True)
     letters = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}
     for col, i in enumerate(AXES):
@@ -85,7 +86,7 @@ def figure_open_loop_steps(steps: dict, out_png: str | Path, models: dict | None
     models : dict, optional
         ``{(input_axis, output_axis): yhat}``, model responses on the same time grid, drawn dashed.
     """
-    plt = _plt()
+    plt = pyplot()
     fig, axs = plt.subplots(2, 2, figsize=(9, 7), constrained_layout=True)
     for col, i in enumerate(AXES):
         rec = steps.get(i)
@@ -187,10 +188,3 @@ def write_report(out_dir: str | Path, title: str, sections: list[Section], intro
     html_path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
                          f"<style>{_CSS}</style></head><body>{''.join(body)}</body></html>\n", encoding="utf-8")
     return md_path, html_path
-
-
-def fmt(x: float, digits: int = 3) -> str:
-    """A number for a table: significant digits, no exponent for ordinary magnitudes."""
-    if x is None or (isinstance(x, float) and not np.isfinite(x)):
-        return "–"
-    return f"{x:.{digits}g}"
