@@ -27,9 +27,31 @@ discrete time mapped to continuous-time poles through the matrix logarithm
 overshoot, and a grid of log-spaced poles), each with the numerator and the
 levels solved by linear least squares for its poles; the best few are
 refined by ``scipy.optimize.least_squares`` on the output error of all
-parameters jointly, and the best result is kept.  Standard deviations come
-from ``sigma^2 (J^T J)^-1`` at the optimum, propagated to the roots to first
-order.
+parameters jointly, and the best result is kept.
+
+Long step trains: the optimiser does not see every sample.  It fits "rows":
+every sample of a transient window after each step (12 slowest time
+constants of a rough estimate from the rise time, widened and refined again
+if the fit turns out slower; 200 to 5000 samples), and means over blocks of
+the settled rest (block length 10 % of the time since the step, at most
+1024 samples), weighted by the square root of the block length.  The blocks
+cover every sample and the model is block-averaged exactly like the data
+(from the cumulative sum of its step response), so this is an exact linear
+map of data and model, not an approximation of the model: only the
+within-block detail of the settled parts is dropped, which carries no
+information on D(s) once the transient has decayed.  A 1e6-sample record of
+50 steps becomes about 2e4 rows.
+
+Statistics: the fit percentage, the residual RMS and the noise estimate are
+computed on every sample (the model is simulated over the whole record
+after the fit).  Standard deviations come from ``s^2 (J^T J)^-1`` at the
+optimum, with ``J`` on the fitted rows and ``s^2`` the larger of
+``RSS / (rows - parameters)`` on those rows and of the same on all samples;
+with white noise this is the all-sample covariance (a block mean of n
+samples has variance sigma^2 / n, its weight sqrt(n) restores it), and when
+block means scatter more than white noise implies (drift, coloured noise)
+the rows' ``s^2`` grows with them instead of the result being over-confident.  Propagated
+to the roots to first order.
 """
 
 from __future__ import annotations
@@ -43,7 +65,7 @@ from numba import njit
 
 from .dynamics import Dynamics
 from .errors import FitError, InputError, NotFittedError, PiezoIdentWarning
-from .steps import estimate_noise_std, estimate_quantum, find_steps, unit_step_inputs
+from .steps import estimate_noise_std, estimate_quantum, find_steps, step_increments
 
 #: a root whose standard deviation exceeds this fraction of its magnitude is reported as poorly determined
 POORLY_DETERMINED_REL_STD = 0.5
@@ -153,18 +175,27 @@ class RootUncertainty:
 
 @dataclass(frozen=True)
 class FitMetrics:
-    """What tfest/compare users read: fit percentage, residual RMS, sizes."""
+    """What tfest/compare users read: fit percentage, residual RMS, sizes.
+
+    ``fit_percent``, ``residual_rms_um`` and ``n_samples`` are over every sample of the records;
+    ``n_rows_fitted`` is the number of rows the optimiser and the covariance used (each transient
+    sample, block means of the settled parts), ``resolved_samples_per_step`` how many samples after
+    each step were kept one by one.
+    """
 
     fit_percent: float
     residual_rms_um: float
     n_samples: int
     n_parameters: int
     per_record_fit_percent: list = field(default_factory=list)
+    n_rows_fitted: int = 0
+    resolved_samples_per_step: int = 0
 
     def to_dict(self) -> dict:
         return {"fit_percent": self.fit_percent, "residual_rms_um": self.residual_rms_um,
                 "n_samples": self.n_samples, "n_parameters": self.n_parameters,
-                "per_record_fit_percent": list(self.per_record_fit_percent)}
+                "per_record_fit_percent": list(self.per_record_fit_percent),
+                "n_rows_fitted": self.n_rows_fitted, "resolved_samples_per_step": self.resolved_samples_per_step}
 
 
 def _fit_percent(y: np.ndarray, r: np.ndarray) -> float:
@@ -346,14 +377,218 @@ def _sensor_tf_x(num_x: np.ndarray, den_x: np.ndarray, omega: float, sample_time
 # --------------------------------------------------------------------------- the fitter
 
 
+# --------------------------------------------------------------------------- compressed rows
+#
+# A long step train is tens of thousands of settled samples per step that inform only the level.  The
+# fit therefore works on "rows": every sample of the first `resolved` samples after each step (the
+# transient, RESOLVED_TIME_CONSTANTS slowest time constants of a first estimate), and means over blocks
+# of the rest whose length grows with the time since the step (BLOCK_GROWTH of it, at most MAX_BLOCK
+# samples).  The blocks cover the whole record, and the model is averaged over each block exactly like
+# the data (from the cumulative sum of its step response), so the compression is an exact linear map of
+# data and model: no approximation of the model, only the within-block detail of the settled tail is
+# dropped.  A block mean of n samples is weighted by sqrt(n), which keeps its information on the level
+# (white noise: variance sigma^2 / n).
+
+#: samples after each step kept one by one, in slowest time constants of the current estimate ...
+RESOLVED_TIME_CONSTANTS = 12.0
+#: ... but at least MIN_RESOLVED and at most MAX_RESOLVED samples, and at most RESOLVED_ROW_BUDGET over all steps
+MIN_RESOLVED = 200
+MAX_RESOLVED = 5000
+RESOLVED_ROW_BUDGET = 200_000
+#: after the resolved part a block spans this fraction of the time since the step, at most MAX_BLOCK samples
+BLOCK_GROWTH = 0.1
+MAX_BLOCK = 1024
+#: the step response is computed until it is this close (relative) to its final value
+RESPONSE_SETTLED_RTOL = 1e-14
+
+
+@njit(cache=True, nogil=True)
+def _block_step_columns(row_a, row_b, inc_pos, inc_val, inc_col, n_cols, dev_cumsum, final_value):
+    """Block means of shifted, scaled unit-step responses: the model's step columns on the fitted rows.
+
+    ``out[r, c] = mean over k in [row_a[r], row_b[r]) of sum_q val_q s(k - pos_q)`` for the increments
+    ``q`` of column ``c``, with ``s(l) = final_value + dev(l)`` (0 for ``l < 0``), ``dev`` known through
+    ``dev_cumsum[m] = sum_{l < m} dev(l)`` and zero beyond its length.
+    """
+    m_rows = row_a.size
+    n_dev = dev_cumsum.size - 1
+    out = np.zeros((m_rows, n_cols))
+    for q in range(inc_pos.size):
+        p, v, c = inc_pos[q], inc_val[q], inc_col[q]
+        for r in range(m_rows):
+            hi = row_b[r] - p
+            if hi <= 0:
+                continue
+            lo = row_a[r] - p
+            if lo < 0:
+                lo = 0
+            hc = hi if hi < n_dev else n_dev
+            lc = lo if lo < n_dev else n_dev
+            out[r, c] += v * ((hi - lo) * final_value + dev_cumsum[hc] - dev_cumsum[lc]) / (row_b[r] - row_a[r])
+    return out
+
+
+def _step_response_cumsum(b, a, n_max: int, first_length: int = 4096) -> tuple[np.ndarray, float]:
+    """``(cumsum of s - s_final with a leading 0, s_final)`` of the unit-step response of ``b/a``.
+
+    Computed until the response has settled to RESPONSE_SETTLED_RTOL over the last quarter of the
+    computed length (then the rest is its final value), or for all ``n_max`` samples.
+    """
+    from scipy.signal import lfilter
+
+    final = float(np.sum(b) / np.sum(a))
+    length = int(min(n_max, first_length))
+    while True:
+        s = lfilter(b, a, np.ones(length))
+        if length >= n_max:
+            break
+        tail = s[-max(length // 4, 16):]
+        if np.max(np.abs(tail - final)) <= RESPONSE_SETTLED_RTOL * max(1.0, float(np.max(np.abs(s)))):
+            break
+        length = int(min(n_max, 4 * length))
+    return np.concatenate([[0.0], np.cumsum(s - final)]), final
+
+
+def _row_blocks(n: int, step_starts, resolved: int) -> np.ndarray:
+    """Edges of the fitted rows of one record (``edges[0] = 0``, ``edges[-1] = n``)."""
+    starts = [int(k) for k in step_starts]
+    edges = [np.arange(0, starts[0], MAX_BLOCK)]          # the baseline: flat, in blocks
+    for j, s0 in enumerate(starts):
+        end = starts[j + 1] if j + 1 < len(starts) else n
+        stop = min(end, s0 + resolved)
+        edges.append(np.arange(s0, stop))
+        k, tail = stop, []
+        while k < end:
+            tail.append(k)
+            k += min(MAX_BLOCK, max(1, int(BLOCK_GROWTH * (k - s0))))
+        edges.append(np.array(tail, dtype=np.int64))
+    edges.append(np.array([n]))
+    return np.concatenate(edges).astype(np.int64)
+
+
 @dataclass
 class _Problem:
+    """The step records and the fitted rows (see the comment above :data:`RESOLVED_TIME_CONSTANTS`)."""
+
     records: list
     steps: list            # list (per record) of list of Step
-    w: list                # per record: (n_steps_r, N_r) normalised step inputs
+    increments: list       # per record: (positions, values, global step index) of the normalised step inputs
     step_offsets: list     # per record: index of its first step in the alpha vector
-    y: np.ndarray          # all outputs concatenated
     sample_time_s: float
+    resolved: int = 0      # samples after each step fitted one by one
+    row_a: list = field(default_factory=list)      # per record: first sample of each row
+    row_b: list = field(default_factory=list)      # per record: one past its last sample
+    row_slices: list = field(default_factory=list)  # per record: its rows in the stacked arrays
+    y: np.ndarray = None       # block means of the output, all records stacked
+    weight: np.ndarray = None  # sqrt(block length)
+    n_max: int = 0
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.y.size)
+
+    n_steps_total: int = 0     # columns of the step amplitudes (more than the own steps for a window problem)
+
+    @property
+    def n_steps(self) -> int:
+        return self.n_steps_total or sum(len(s) for s in self.steps)
+
+    def set_rows(self, resolved: int) -> None:
+        """(Re)build the fitted rows with ``resolved`` samples kept one by one after each step."""
+        self.resolved = int(resolved)
+        self.row_a, self.row_b, self.row_slices = [], [], []
+        ys, ws, start = [], [], 0
+        for rec, st in zip(self.records, self.steps):
+            edges = _row_blocks(rec.output_um.size, [s.start_index for s in st], self.resolved)
+            a, b = edges[:-1], edges[1:]
+            length = (b - a).astype(float)
+            ys.append(np.add.reduceat(rec.output_um, a) / length)
+            ws.append(np.sqrt(length))
+            self.row_a.append(a)
+            self.row_b.append(b)
+            self.row_slices.append(slice(start, start + a.size))
+            start += a.size
+        self.y, self.weight = np.concatenate(ys), np.concatenate(ws)
+        self.n_max = max(r.output_um.size for r in self.records)
+
+    def transient_windows(self) -> tuple["_Problem", list[int]]:
+        """A problem for ranking starting points: each step's transient window as its own record.
+
+        A window runs from a quarter of ``resolved`` before the step (at most back to the previous
+        step) to ``resolved`` after it, so each starts ``RESOLVED_TIME_CONSTANTS`` rough time constants
+        after the previous step, where that one has settled: its response is the level plus this
+        step's alone, and the step responses are needed for ``resolved`` lags, not the record length.
+        A record whose windows would cover half of it is kept whole.  Returns the problem (rows set)
+        and, per original record, the index of its first piece.
+        """
+        from dataclasses import replace
+
+        records, steps, incs, offsets, first = [], [], [], [], []
+        pre = max(self.resolved // 4, 8)
+        for rec, st, (pos, val, col), off in zip(self.records, self.steps, self.increments, self.step_offsets):
+            n = rec.output_um.size
+            starts = [s.start_index for s in st] + [n]
+            windows = [(max(starts[j] - pre, starts[j - 1] if j else 0), min(starts[j + 1], starts[j] + self.resolved))
+                       for j in range(len(st))]
+            first.append(len(records))
+            if sum(hi - lo for lo, hi in windows) >= n / 2:
+                records.append(rec)
+                steps.append(st)
+                incs.append((pos, val, col))
+                offsets.append(off)
+                continue
+            for j, (lo, hi) in enumerate(windows):
+                mine = col == off + j
+                records.append(StepRecord(rec.input_v[lo:hi], rec.output_um[lo:hi], rec.sample_time_s, rec.source,
+                                          rec.start_time_s + lo * rec.sample_time_s))
+                steps.append([replace(st[j], start_index=st[j].start_index - lo, end_index=st[j].end_index - lo,
+                                      segment_end=hi - lo)])
+                incs.append((pos[mine] - lo, val[mine], col[mine]))
+                offsets.append(off + j)
+        out = _Problem(records, steps, incs, offsets, self.sample_time_s)
+        out.n_steps_total = self.n_steps
+        out.set_rows(self.resolved)
+        return out, first
+
+    def step_columns(self, b, a) -> np.ndarray:
+        """(n_rows, n_steps): block means of each normalised step input filtered by ``b/a``."""
+        dev, final = _step_response_cumsum(b, a, self.n_max)
+        out = np.zeros((self.n_rows, self.n_steps))
+        for r, (pos, val, col) in enumerate(self.increments):
+            out[self.row_slices[r]] = _block_step_columns(self.row_a[r], self.row_b[r], pos, val, col,
+                                                          self.n_steps, dev, final)
+        return out
+
+    def level_columns(self) -> np.ndarray:
+        """(n_rows, n_records): 1 on the rows of each record."""
+        out = np.zeros((self.n_rows, len(self.records)))
+        for r, sl in enumerate(self.row_slices):
+            out[sl, r] = 1.0
+        return out
+
+    def full_outputs(self, b, a, levels, amplitudes) -> list[np.ndarray]:
+        """Model outputs on every sample of every record (levels + amplitude-scaled steps through ``b/a``)."""
+        from scipy.signal import lfilter
+
+        out = []
+        for r, (rec, (pos, val, col)) in enumerate(zip(self.records, self.increments)):
+            d = np.zeros(rec.output_um.size)
+            np.add.at(d, pos, val * amplitudes[col])
+            out.append(levels[r] + lfilter(b, a, np.cumsum(d)))
+        return out
+
+
+def _tau_samples(poles, sample_time_s: float) -> float:
+    """Slowest decay time constant of the poles, in samples."""
+    p = np.asarray(poles, dtype=complex)
+    if p.size == 0:
+        return 0.0
+    return float(1.0 / max(np.min(np.abs(p.real)), 1e-300) / sample_time_s)
+
+
+def _resolved_for(tau_samples: float, n_steps: int) -> int:
+    cap = max(MIN_RESOLVED, min(MAX_RESOLVED, RESOLVED_ROW_BUDGET // max(n_steps, 1)))
+    return int(np.clip(np.ceil(RESOLVED_TIME_CONSTANTS * tau_samples), MIN_RESOLVED, cap))
 
 
 class StepFit:
@@ -435,8 +670,6 @@ class StepFit:
             Orders the data cannot support (more parameters than informative samples,
             a pole faster than the sample time resolves), or no converged fit.
         """
-        from scipy.optimize import least_squares
-
         nz, npl = int(self.n_zeros), int(self.n_poles)
         if npl < 1:
             raise InputError(f"D(s) needs at least one pole, not {npl}")
@@ -460,16 +693,18 @@ class StepFit:
         lo, hi = self._bounds(lay, omega_lo, omega_hi)
         lay.lo_den, lay.hi_den = lo[:npl], hi[:npl]
         alpha0 = np.array([s.delta_um for st in prob.steps for s in st])
-        y00 = np.array([st[0].baseline_um for st in prob.steps])
+        rough = _rise_overshoot_poles(prob, npl)
+        prob.set_rows(_resolved_for(_tau_samples(rough, ts) if rough is not None else np.inf, n_steps))
 
         # --- starts: poles from several guesses, numerator and levels by linear least squares
         candidates = []
-        for poles in self._start_poles(prob, lay, omega_lo, omega_hi, alpha0, y00):
+        windows, first_piece = prob.transient_windows()
+        for poles in self._start_poles(windows, lay, omega_lo, omega_hi, alpha0):
             td = lay.theta_den_from_poles(poles)
             if td is None:
                 continue
             td = np.clip(td, lo[: npl] + 1e-9, hi[: npl] - 1e-9)
-            start = self._linear_start(prob, lay, td, alpha0)
+            start = self._linear_start(windows, first_piece, lay, td, alpha0)
             if start is not None:
                 candidates.append(start)
         if not candidates:
@@ -482,8 +717,28 @@ class StepFit:
             if len(chosen) >= self.n_starts:
                 break
 
+        best = self._refine([theta for _, theta in chosen], prob, lay, lo, hi)
+        if best is None:
+            raise FitError("the output-error refinement of D(s) failed from every starting point")
+        # the rows were chosen from a rough time constant; if the fit is slower, resolve more and refine
+        resolved = _resolved_for(_tau_samples(lay.poles(np.clip(best.x[:npl], lo[:npl], hi[:npl])), ts), n_steps)
+        if resolved > prob.resolved:
+            prob.set_rows(resolved)
+            again = self._refine([best.x], prob, lay, lo, hi)
+            if again is None:
+                raise FitError("the output-error refinement of D(s) failed on the longer transient window")
+            best = again
+        theta = best.x.copy()
+        theta[:npl] = np.clip(theta[:npl], lo[:npl], hi[:npl])
+        self._finish(prob, lay, theta)
+        return self
+
+    def _refine(self, starts, prob, lay, lo, hi):
+        """Nonlinear least squares from each start until two agree; the best result (or None)."""
+        from scipy.optimize import least_squares
+
         best, agreed = None, 0
-        for _, theta in chosen:
+        for theta in starts:
             if agreed >= 2:    # two starts reached the same optimum: it is not a local accident
                 break
             theta = np.clip(theta, lo + 1e-9, hi - 1e-9)
@@ -500,12 +755,7 @@ class StepFit:
                 agreed = max(agreed, 1) + 1
             if best is None or res.cost < best.cost - 1e-7 * best.cost:
                 best, agreed = res, 1
-        if best is None:
-            raise FitError("the output-error refinement of D(s) failed from every starting point")
-        theta = best.x.copy()
-        theta[:npl] = np.clip(theta[:npl], lo[:npl], hi[:npl])
-        self._finish(prob, lay, theta)
-        return self
+        return best
 
     def predict(self, data, sample_time_s: float | None = None) -> list[np.ndarray]:
         """Model outputs (µm) for recordings, with baselines and step amplitudes re-fitted linearly.
@@ -591,12 +841,13 @@ class StepFit:
             raise NotFittedError("this StepFit is not fitted yet; call fit() first")
 
     def _problem(self, records: list[StepRecord]) -> _Problem:
-        steps, ws, offsets = [], [], []
+        steps, incs, offsets = [], [], []
         k = 0
         for rec in records:
             st = find_steps(rec.input_v, rec.output_um, rec.sample_time_s, rec.source, rec.start_time_s)
             steps.append(st)
-            ws.append(unit_step_inputs(rec.input_v, st))
+            pos, val, idx = step_increments(rec.input_v, st)
+            incs.append((pos, val, idx + k))
             offsets.append(k)
             k += len(st)
         q = max(estimate_quantum(r.output_um) for r in records)
@@ -616,8 +867,7 @@ class StepFit:
                 elif s.delta_um == 0:
                     raise InputError(f"Recording {rec.source}: the output does not respond to the step at t = {s.time_s:.6g} s")
         self.noise_std_baseline_um_, self.quantum_um_ = noise, q
-        return _Problem(records, steps, ws, offsets, np.concatenate([r.output_um for r in records]),
-                        records[0].sample_time_s)
+        return _Problem(records, steps, incs, offsets, records[0].sample_time_s)
 
     @staticmethod
     def _omega_range(prob: _Problem) -> tuple[float, float]:
@@ -638,35 +888,25 @@ class StepFit:
         return lo, hi
 
     @staticmethod
-    def _simulate(prob: _Problem, lay: _Layout, theta: np.ndarray) -> np.ndarray:
-        from scipy.signal import lfilter
-
-        b, a = lay.sensor_tf(theta, prob.sample_time_s)
+    def _rows_model(prob: _Problem, lay: _Layout, theta: np.ndarray, columns: np.ndarray | None = None) -> np.ndarray:
+        """The model on the fitted rows (block means, unweighted)."""
+        if columns is None:
+            columns = prob.step_columns(*lay.sensor_tf(theta, prob.sample_time_s))
         y0 = theta[lay.y0_slice]
-        alpha = theta[lay.alpha_slice]
-        out = []
-        for r, (w, off) in enumerate(zip(prob.w, prob.step_offsets)):
-            drive = alpha[off: off + w.shape[0]] @ w
-            out.append(y0[r] + lfilter(b, a, drive))
-        return np.concatenate(out)
+        out = columns @ theta[lay.alpha_slice]
+        for r, sl in enumerate(prob.row_slices):
+            out[sl] += y0[r]
+        return out
 
     def _residual(self, theta, prob, lay) -> np.ndarray:
-        return self._simulate(prob, lay, theta) - prob.y
+        return prob.weight * (self._rows_model(prob, lay, theta) - prob.y)
 
     def _jacobian(self, theta, prob, lay, central: bool = False) -> np.ndarray:
-        from scipy.signal import lfilter
-
-        n = prob.y.size
-        jac = np.zeros((n, lay.size))
-        b, a = lay.sensor_tf(theta, prob.sample_time_s)
-        row = 0
-        for r, (w, off) in enumerate(zip(prob.w, prob.step_offsets)):
-            nr = w.shape[1]
-            jac[row: row + nr, lay.n_dyn + r] = 1.0
-            for j in range(w.shape[0]):
-                jac[row: row + nr, lay.alpha_slice.start + off + j] = lfilter(b, a, w[j])
-            row += nr
-        base = None if central else self._simulate(prob, lay, theta)
+        jac = np.zeros((prob.n_rows, lay.size))
+        columns = prob.step_columns(*lay.sensor_tf(theta, prob.sample_time_s))
+        jac[:, lay.y0_slice] = prob.weight[:, None] * prob.level_columns()
+        jac[:, lay.alpha_slice] = prob.weight[:, None] * columns
+        base = None if central else self._rows_model(prob, lay, theta, columns)
         for i in range(lay.n_dyn):
             h = 1e-6 * max(1.0, abs(theta[i]))
             tp = theta.copy()
@@ -674,48 +914,51 @@ class StepFit:
             if central:
                 tm = theta.copy()
                 tm[i] -= h
-                jac[:, i] = (self._simulate(prob, lay, tp) - self._simulate(prob, lay, tm)) / (2 * h)
+                jac[:, i] = (self._rows_model(prob, lay, tp) - self._rows_model(prob, lay, tm)) / (2 * h)
             else:
-                jac[:, i] = (self._simulate(prob, lay, tp) - base) / h
+                jac[:, i] = (self._rows_model(prob, lay, tp) - base) / h
+        jac[:, : lay.n_dyn] *= prob.weight[:, None]
         return jac
 
-    def _linear_start(self, prob, lay, td, alpha0):
-        """Numerator and baselines by linear least squares for given poles: (cost, theta) or None."""
-        from scipy.signal import lfilter
+    def _linear_start(self, prob, first_piece, lay, td, alpha0):
+        """Numerator and levels by linear least squares for given poles: (cost, theta) or None.
 
+        ``prob`` is the window problem of :meth:`_Problem.transient_windows`; each piece's level is
+        projected out (Frisch-Waugh), the level of a record's first piece is its baseline.
+        """
         denx = lay.den_x(td)
+        poles = lay.poles(td)
         regs = []
         for i in range(lay.nz + 1):
             numx = np.zeros(i + 1)
             numx[0] = 1.0                      # x^i
-            b, a = _sensor_tf_x(numx, denx, lay.omega, prob.sample_time_s, lay.poles(td))
-            cols = []
-            for w, off in zip(prob.w, prob.step_offsets):
-                cols.append(lfilter(b, a, alpha0[off: off + w.shape[0]] @ w))
-            regs.append(np.concatenate(cols))
-        n = prob.y.size
-        ones = np.zeros((n, len(prob.records)))
-        row = 0
-        for r, w in enumerate(prob.w):
-            ones[row: row + w.shape[1], r] = 1.0
-            row += w.shape[1]
-        A = np.column_stack([ones] + regs)
-        if not np.all(np.isfinite(A)):
+            b, a = _sensor_tf_x(numx, denx, lay.omega, prob.sample_time_s, poles)
+            regs.append(prob.step_columns(b, a) @ alpha0)
+        R = np.column_stack(regs)
+        if not np.all(np.isfinite(R)):
             return None
-        coef, *_ = np.linalg.lstsq(A, prob.y, rcond=None)
-        gamma = coef[len(prob.records):]
+        w2 = prob.weight**2
+        Rc, yc = R.copy(), prob.y.copy()
+        for sl in prob.row_slices:                  # remove each piece's weighted mean
+            ws = w2[sl] / np.sum(w2[sl])
+            Rc[sl] -= ws @ R[sl]
+            yc[sl] -= ws @ prob.y[sl]
+        gamma, *_ = np.linalg.lstsq(prob.weight[:, None] * Rc, prob.weight * yc, rcond=None)
         if not abs(gamma[0]) > 1e-12:
             return None
-        theta = np.concatenate([td, gamma[1:] / gamma[0], coef[: len(prob.records)], gamma[0] * alpha0])
-        cost = float(np.sum((A @ coef - prob.y) ** 2))
+        rest = prob.y - R @ gamma
+        levels = np.array([np.sum(w2[sl] * rest[sl]) / np.sum(w2[sl]) for sl in prob.row_slices])
+        cost = float(np.sum(w2 * (rest - np.concatenate([np.full(sl.stop - sl.start, lv)
+                                                           for sl, lv in zip(prob.row_slices, levels)])) ** 2))
+        theta = np.concatenate([td, gamma[1:] / gamma[0], levels[first_piece], gamma[0] * alpha0])
         return cost, theta
 
-    def _start_poles(self, prob, lay, omega_lo, omega_hi, alpha0, y00):
+    def _start_poles(self, prob, lay, omega_lo, omega_hi, alpha0):
         """Candidate pole sets: Steiglitz-McBride, rise time/overshoot, a log-spaced grid."""
         ts = prob.sample_time_s
         npl = lay.np_
         out = []
-        sm = _steiglitz_mcbride_poles(prob, npl, alpha0, y00)
+        sm = _steiglitz_mcbride_poles(prob, npl, alpha0)
         if sm is not None:
             out.append(_to_continuous(sm, ts, omega_lo, omega_hi))
         rt = _rise_overshoot_poles(prob, npl)
@@ -752,7 +995,16 @@ class StepFit:
         if n <= p:
             raise FitError(f"the data cannot support {lay.nz} zeros and {lay.np_} poles: {p} parameters, {n} samples")
         jac = self._jacobian(theta, prob, lay, central=True)
-        s2 = float(resid @ resid) / (n - p)
+        # the reported fit is on every sample of every record, not on the fitted rows
+        alpha = theta[lay.alpha_slice]
+        preds = prob.full_outputs(*lay.sensor_tf(theta, ts), theta[lay.y0_slice], alpha)
+        full_resid = np.concatenate([pr - r.output_um for pr, r in zip(preds, prob.records)])
+        n_all = int(full_resid.size)
+        s2_all = float(full_resid @ full_resid) / max(n_all - p, 1)
+        # J on the fitted rows: every transient sample, sqrt(n)-weighted block means of the settled parts.
+        # With white noise the rows' s2 and the all-sample s2 both estimate sigma^2; if block means scatter
+        # more than white noise implies (drift, coloured noise) the rows' s2 grows: take the larger
+        s2 = max(float(resid @ resid) / (n - p), s2_all)
         # s^2 (J^T J)^-1 with the columns scaled to unit norm (pseudo-inverse if rank-deficient)
         scale = np.linalg.norm(jac, axis=0)
         scale[scale == 0] = 1.0
@@ -761,18 +1013,12 @@ class StepFit:
         zstd = _zero_uncertainty(zeros, theta[lay.num_slice], cov[lay.num_slice, lay.num_slice], lay)
         pstd = _pole_uncertainty(poles, theta[lay.den_slice], cov[lay.den_slice, lay.den_slice], lay)
         gain_std = _gain_std(lay, theta, cov)
-        alpha = theta[lay.alpha_slice]
         steps_flat = [s for st in prob.steps for s in st]
         du = np.array([s.delta_v for s in steps_flat])
         k_static = float(alpha @ du / (du @ du))
         ca = cov[lay.alpha_slice, lay.alpha_slice]
         k_std = float(np.sqrt(max(du @ ca @ du, 0.0)) / (du @ du))
 
-        preds, start = [], 0
-        full = self._simulate(prob, lay, theta)
-        for rec in prob.records:
-            preds.append(full[start: start + rec.output_um.size])
-            start += rec.output_um.size
         self.dynamics_ = dyn
         self.static_gain_ = k_static
         self.static_gain_std_ = k_std
@@ -780,13 +1026,14 @@ class StepFit:
         self.static_gain_data_ = float(dy @ du / (du @ du))     # same weighting as static_gain_
         self.metrics_ = FitMetrics(
             fit_percent=self._overall_fit(prob.records, preds),
-            residual_rms_um=float(np.sqrt(np.mean(resid**2))),
-            n_samples=int(n), n_parameters=int(p),
+            residual_rms_um=float(np.sqrt(np.mean(full_resid**2))),
+            n_samples=n_all, n_parameters=int(p),
             per_record_fit_percent=[_fit_percent(r.output_um, pr - r.output_um) for r, pr in zip(prob.records, preds)],
+            n_rows_fitted=int(n), resolved_samples_per_step=int(prob.resolved),
         )
         self.zeros_std_, self.poles_std_, self.gain_std_ = zstd, pstd, gain_std
-        # sensor noise from the residual (many more samples than the baseline), quantisation removed
-        self.noise_std_um_ = float(np.sqrt(max(s2 - self.quantum_um_**2 / 12.0, 0.0)))
+        # sensor noise from the residual of every sample (many more than the baseline), quantisation removed
+        self.noise_std_um_ = float(np.sqrt(max(s2_all - self.quantum_um_**2 / 12.0, 0.0)))
         self.amplitudes_um_ = alpha.copy()
         self.baselines_um_ = theta[lay.y0_slice].copy()
         self.steps_ = prob.steps
@@ -841,17 +1088,19 @@ class StepFit:
                 PiezoIdentWarning, stacklevel=3)
 
     def _linear_refit(self, records):
-        from scipy.signal import lfilter
-
+        """Per record: D kept, its baseline and step amplitudes by (row-compressed) linear least squares."""
         self._check_fitted()
+        tau = _tau_samples(self.dynamics_.poles, 1.0)          # in s; D is continuous: any sample time
         preds, steps, alphas = [], [], []
         for rec in records:
-            b, a = self.dynamics_.sensor_tf(rec.sample_time_s)   # D is continuous: any sample time
+            b, a = self.dynamics_.sensor_tf(rec.sample_time_s)
             st = find_steps(rec.input_v, rec.output_um, rec.sample_time_s, rec.source, rec.start_time_s)
-            w = unit_step_inputs(rec.input_v, st)
-            A = np.column_stack([np.ones(rec.output_um.size)] + [lfilter(b, a, wj) for wj in w])
-            coef, *_ = np.linalg.lstsq(A, rec.output_um, rcond=None)
-            preds.append(A @ coef)
+            pos, val, idx = step_increments(rec.input_v, st)
+            prob = _Problem([rec], [st], [(pos, val, idx)], [0], rec.sample_time_s)
+            prob.set_rows(_resolved_for(tau / rec.sample_time_s, len(st)))
+            A = prob.weight[:, None] * np.column_stack([prob.level_columns(), prob.step_columns(b, a)])
+            coef, *_ = np.linalg.lstsq(A, prob.weight * prob.y, rcond=None)
+            preds.append(prob.full_outputs(b, a, coef[:1], coef[1:])[0])
             steps.append(st)
             alphas.append(coef[1:])
         return preds, steps, np.concatenate(alphas)
@@ -866,14 +1115,19 @@ class StepFit:
 # --------------------------------------------------------------------------- starts
 
 
-def _steiglitz_mcbride_poles(prob: _Problem, npl: int, alpha0, y00, iterations: int = 8):
-    """Discrete-time output-error poles by Steiglitz-McBride iterations on ``y - y0`` vs the scaled steps."""
+def _steiglitz_mcbride_poles(prob: _Problem, npl: int, alpha0, iterations: int = 8):
+    """Discrete-time output-error poles by Steiglitz-McBride iterations on ``y - baseline`` vs the scaled steps.
+
+    ``prob`` is the window problem of :meth:`_Problem.transient_windows`: each piece starts at rest
+    at the baseline of its first step.
+    """
     from scipy.signal import lfilter
 
     pairs = []
-    for r, (rec, w, off) in enumerate(zip(prob.records, prob.w, prob.step_offsets)):
-        drive = alpha0[off: off + w.shape[0]] @ w
-        pairs.append((drive, rec.output_um - y00[r]))
+    for rec, st, (pos, val, col) in zip(prob.records, prob.steps, prob.increments):
+        d = np.zeros(rec.output_um.size)
+        np.add.at(d, pos, val * alpha0[col])
+        pairs.append((np.cumsum(d), rec.output_um - st[0].baseline_um))
     a = np.array([1.0])
     for _ in range(iterations):
         rows, rhs = [], []

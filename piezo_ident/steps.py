@@ -204,6 +204,45 @@ def unit_step_inputs(input_v, steps: list[Step]) -> np.ndarray:
     return w
 
 
+def step_increments(input_v, steps: list[Step]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The normalised step inputs of :func:`unit_step_inputs` as their nonzero sample-to-sample increments.
+
+    ``w_j = cumsum`` of its increments, so a linear model's response to ``w_j`` is the sum of
+    its unit-step responses shifted to ``positions`` and scaled by ``values``.  This is O(number of
+    steps) in memory where the dense ``w`` is O(steps x samples).
+
+    Parameters
+    ----------
+    input_v : array_like, shape (N,)
+        Input voltage in V.
+    steps : list of Step
+
+    Returns
+    -------
+    positions : ndarray of int, shape (n,)
+        Sample index of each increment.
+    values : ndarray of float, shape (n,)
+        Increment of the normalised input (they sum to 1 per step).
+    step_index : ndarray of int, shape (n,)
+        Index into ``steps`` of each increment.
+    """
+    u = np.asarray(input_v, dtype=float).ravel()
+    pos, val, idx = [], [], []
+    for j, st in enumerate(steps):
+        w = np.ones(st.end_index - st.start_index + 1)
+        if st.end_index > st.start_index:
+            w[:-1] = np.clip((u[st.start_index:st.end_index] - st.level_before_v) / st.delta_v, 0.0, 1.0)
+        dw = np.diff(np.concatenate([[0.0], w]))
+        keep = dw != 0.0
+        pos.append(np.arange(st.start_index, st.end_index + 1)[keep])
+        val.append(dw[keep])
+        idx.append(np.full(int(np.sum(keep)), j))
+    if not pos:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+    return (np.concatenate(pos).astype(np.int64), np.concatenate(val),
+            np.concatenate(idx).astype(np.int64))
+
+
 def estimate_quantum(output_um) -> float:
     """The sensor's quantisation step: the smallest nonzero difference of output levels, µm.
 

@@ -93,7 +93,9 @@ def test_parametrisation_is_stable_has_unit_dc_gain_and_the_exact_zoh_sensor_mod
     b2, a2 = sensor_tf_coefficients(num, den, TS)
     assert b1[0] == 0.0
     np.testing.assert_allclose(a1, np.real(np.poly(np.exp(poles * TS))), rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(a1, a2, atol=1e-8)      # scipy's a comes from the eigenvalues of its expm
+    # scipy's a comes from the eigenvalues of its expm, which lose ~1e-8 on badly conditioned 5-pole
+    # examples (scipy warns BadCoefficients there); the exact check is the one against exp(p T) above
+    np.testing.assert_allclose(a1, a2, atol=1e-6)
     # the sampled step responses (what the fit compares with the data) agree with cont2discrete's
     from scipy.signal import lfilter
 
