@@ -46,6 +46,7 @@ def test_fit_writes_the_dynamics_section_and_keeps_the_rest(tmp_path):
         assert key in dyn, key
     assert dyn["num"][-1] / dyn["den"][-1] == pytest.approx(1.0, rel=1e-12)
     assert len(dyn["uncertainty"]["poles_std"]) == 2
+    assert dyn["metrics"]["n_samples"] == 1000 and 0 < dyn["metrics"]["n_rows_fitted"] <= 1000
     assert dyn["steps"][0]["time_s"] == pytest.approx(0.02)
 
 

@@ -407,3 +407,94 @@ def test_random_plants_recovered_or_refused_with_reason():
         assert f.metrics_.fit_percent >= 99.0, (trial, dyn)
         assert_roots_close(f.dynamics_.poles, f.poles_std_, dyn.poles)
     assert refused <= 2
+
+
+# --------------------------------------------------------------------------- long step trains
+
+
+def step_train(n_steps: int, period: int, noise_um: float, quantum_um: float, seed: int, level_v: float = 8.0):
+    """The benchmark's recipe: the paper cantilever, input toggling 0 V / level_v every `period` samples."""
+    import dataclasses
+
+    plant = dataclasses.replace(paper_cantilever(), noise_std_um={"y": noise_um, "z": noise_um}, quantum_um=quantum_um)
+    k = np.arange(2000 + n_steps * period)
+    u = np.where(k < 2000, 0.0, np.where(((k - 2000) // period) % 2 == 0, level_v, 0.0))
+    return u, plant.simulate({"y": u, "z": 0 * u}, np.random.default_rng(seed))["y"]
+
+
+def test_long_step_train_fits_few_rows_and_recovers_the_poles_within_1_percent():
+    # 20 steps x 10000 samples (202k samples).  At 5 nm noise the fast pole's reported std is ~0.2 %
+    # (measured), so 1 % is a 5-sigma claim; the slow one is pinned to ~0.003 %
+    u, y = step_train(20, 10_000, noise_um=0.005, quantum_um=0.001, seed=21)
+    f = StepFit().fit((u, y, TS))
+    truth = paper_dynamics()["y"]
+    m = f.metrics_
+    assert len(f.steps_[0]) == 20 and m.n_samples == y.size
+    assert_roots_close(f.dynamics_.poles, f.poles_std_, truth.poles, rel_tol=0.01)
+    assert_roots_close(f.dynamics_.zeros, f.zeros_std_, truth.zeros, rel_tol=0.05)
+    # the optimiser saw a bounded number of rows: the transients one by one, block means of the rest
+    assert m.n_rows_fitted < 0.06 * y.size
+    assert m.n_rows_fitted <= 20 * (m.resolved_samples_per_step + 80) + y.size // 1024 + 10
+    assert m.resolved_samples_per_step >= 12 * 29           # 12 time constants of the 172 rad/s pole
+    # ... but the reported statistics are over every sample
+    resid = f.predictions_[0] - y
+    assert f.predictions_[0].size == y.size
+    assert m.residual_rms_um == pytest.approx(np.sqrt(np.mean(resid**2)), rel=1e-12)
+    assert m.fit_percent == pytest.approx(100 * (1 - np.linalg.norm(resid) / np.linalg.norm(y - y.mean())), abs=1e-9)
+    assert f.noise_std_um_ == pytest.approx(0.005, rel=0.05)
+    assert f.section()["metrics"]["n_rows_fitted"] == m.n_rows_fitted
+
+
+@pytest.mark.parametrize("plant", ["paper", "creep"])
+def test_row_compression_matches_fitting_every_sample(plant, monkeypatch):
+    """The compressed fit against the same fit on every sample (blocks of one sample).
+
+    The block means are an exact linear map of data and model; only within-block detail of the
+    settled parts is dropped, so estimates and standard deviations must agree to a small fraction of
+    a standard deviation (measured: 1e-5 sigma, std ratio 1 +- 1e-7).  "creep" has a 10 % creep
+    with a 20 rad/s pole behind a 2000 rad/s one: the rise time suggests a short transient window,
+    the fit finds the slow pole and widens it (12 time constants = 3000 samples).
+    """
+    import piezo_ident.dynamics_fit as dfm
+
+    if plant == "paper":
+        u, y = step_train(8, 4000, noise_um=0.02, quantum_um=0.01, seed=8)
+        nz, npl = 2, 2
+    else:
+        from scipy.signal import lfilter
+
+        k = np.arange(500 + 6 * 8000)
+        u = np.where(k < 500, 0.0, np.where(((k - 500) // 8000) % 2 == 0, 10.0, 0.0))
+        b, a = Dynamics([-22.0], [-20.0, -2000.0]).sensor_tf(TS)
+        y = 3.0 * lfilter(b, a, u) + np.random.default_rng(3).normal(0, 0.02, u.size)
+        nz, npl = 1, 2
+    fast = StepFit(nz, npl).fit((u, y, TS))
+    monkeypatch.setattr(dfm, "MAX_BLOCK", 1)
+    monkeypatch.setattr(dfm, "BLOCK_GROWTH", 0.0)
+    every = StepFit(nz, npl).fit((u, y, TS))
+    assert every.metrics_.n_rows_fitted == y.size
+    assert fast.metrics_.n_rows_fitted < 0.4 * y.size
+    if plant == "creep":
+        assert fast.metrics_.resolved_samples_per_step >= 3000
+    for a_roots, b_roots in ((fast.poles_std_, every.poles_std_), (fast.zeros_std_, every.zeros_std_)):
+        for ra, rb in zip(sorted(a_roots, key=lambda r: abs(r.value)), sorted(b_roots, key=lambda r: abs(r.value))):
+            assert abs(ra.value - rb.value) < 0.01 * rb.std_re
+            assert ra.std_re == pytest.approx(rb.std_re, rel=0.01)
+    assert abs(fast.static_gain_ - every.static_gain_) < 0.01 * every.static_gain_std_
+    assert fast.static_gain_std_ == pytest.approx(every.static_gain_std_, rel=0.01)
+    assert fast.metrics_.residual_rms_um == pytest.approx(every.metrics_.residual_rms_um, rel=1e-6)
+
+
+def test_drift_inflates_the_reported_uncertainty_instead_of_hiding_in_block_means():
+    # a slow random-walk drift on a long record: the block means scatter more than white noise of the
+    # residual's size implies, so the rows' s^2 (and the stds) must grow, not shrink with the compression
+    u, y = step_train(8, 4000, noise_um=0.02, quantum_um=0.0, seed=9)
+    clean = StepFit().fit((u, y, TS))
+    drift = np.cumsum(np.random.default_rng(10).normal(0, 0.002, y.size))
+    drifting = StepFit().fit((u, y + drift - drift.mean(), TS))
+    # measured: the all-sample residual RMS grows x2.7, the K std x7.6; an all-sample s^2 alone would
+    # give about x2.7, a white-noise view of the block means even less
+    rms = lambda f: f.metrics_.residual_rms_um  # noqa: E731
+    assert drifting.static_gain_std_ / clean.static_gain_std_ > 1.5 * rms(drifting) / rms(clean)
+    slow = lambda f: min(f.poles_std_, key=lambda r: abs(r.value)).std_re  # noqa: E731
+    assert slow(drifting) > slow(clean)
