@@ -415,16 +415,19 @@ def _block_step_columns(row_a, row_b, inc_pos, inc_val, inc_col, n_cols, dev_cum
     out = np.zeros((m_rows, n_cols))
     for q in range(inc_pos.size):
         p, v, c = inc_pos[q], inc_val[q], inc_col[q]
-        for r in range(m_rows):
-            hi = row_b[r] - p
-            if hi <= 0:
-                continue
+        # rows are in time order: skip those that end before the increment ...
+        for r in range(np.searchsorted(row_b, p, side="right"), m_rows):
             lo = row_a[r] - p
+            if lo >= n_dev:
+                # ... and past the computed response it is at its final value (here and in every later row)
+                for rr in range(r, m_rows):
+                    out[rr, c] += v * final_value
+                break
+            hi = row_b[r] - p
             if lo < 0:
                 lo = 0
             hc = hi if hi < n_dev else n_dev
-            lc = lo if lo < n_dev else n_dev
-            out[r, c] += v * ((hi - lo) * final_value + dev_cumsum[hc] - dev_cumsum[lc]) / (row_b[r] - row_a[r])
+            out[r, c] += v * ((hi - lo) * final_value + dev_cumsum[hc] - dev_cumsum[lo]) / (row_b[r] - row_a[r])
     return out
 
 
@@ -553,6 +556,9 @@ class _Problem:
     def step_columns(self, b, a) -> np.ndarray:
         """(n_rows, n_steps): block means of each normalised step input filtered by ``b/a``."""
         dev, final = _step_response_cumsum(b, a, self.n_max)
+        if len(self.records) == 1:
+            pos, val, col = self.increments[0]
+            return _block_step_columns(self.row_a[0], self.row_b[0], pos, val, col, self.n_steps, dev, final)
         out = np.zeros((self.n_rows, self.n_steps))
         for r, (pos, val, col) in enumerate(self.increments):
             out[self.row_slices[r]] = _block_step_columns(self.row_a[r], self.row_b[r], pos, val, col,
