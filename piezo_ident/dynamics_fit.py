@@ -592,6 +592,23 @@ def _tau_samples(poles, sample_time_s: float) -> float:
     return float(1.0 / max(np.min(np.abs(p.real)), 1e-300) / sample_time_s)
 
 
+def _rough_tau_samples(prob: "_Problem") -> float:
+    """63 % rise time in samples of the normalised step responses averaged over all steps.
+
+    A low estimate of the slowest time constant (an oscillation or a creep decays after it), from
+    data averaged over the steps so that noise on small steps does not fake an overshoot.  Low is
+    the safe side: :meth:`StepFit.fit` widens the transient window when the fit is slower.
+    """
+    length = min(s.segment_end - s.start_index for st in prob.steps for s in st)
+    mean = np.zeros(length)
+    for rec, st in zip(prob.records, prob.steps):
+        for s in st:
+            mean += (rec.output_um[s.start_index: s.start_index + length] - s.baseline_um) / s.delta_um
+    mean /= prob.n_steps
+    above = np.flatnonzero(mean >= 0.632)
+    return float(above[0] + 1) if above.size else float(length)
+
+
 def _resolved_for(tau_samples: float, n_steps: int) -> int:
     cap = max(MIN_RESOLVED, min(MAX_RESOLVED, RESOLVED_ROW_BUDGET // max(n_steps, 1)))
     return int(np.clip(np.ceil(RESOLVED_TIME_CONSTANTS * tau_samples), MIN_RESOLVED, cap))
@@ -699,8 +716,7 @@ class StepFit:
         lo, hi = self._bounds(lay, omega_lo, omega_hi)
         lay.lo_den, lay.hi_den = lo[:npl], hi[:npl]
         alpha0 = np.array([s.delta_um for st in prob.steps for s in st])
-        rough = _rise_overshoot_poles(prob, npl)
-        prob.set_rows(_resolved_for(_tau_samples(rough, ts) if rough is not None else np.inf, n_steps))
+        prob.set_rows(_resolved_for(_rough_tau_samples(prob), n_steps))
 
         # --- starts: poles from several guesses, numerator and levels by linear least squares
         candidates = []
