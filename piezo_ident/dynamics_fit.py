@@ -30,9 +30,10 @@ refined by ``scipy.optimize.least_squares`` on the output error of all
 parameters jointly, and the best result is kept.
 
 Long step trains: the optimiser does not see every sample.  It fits "rows":
-every sample of a transient window after each step (12 slowest time
-constants of a rough estimate from the rise time, widened and refined again
-if the fit turns out slower; 200 to 5000 samples), and means over blocks of
+every sample of a transient window after each step (12 times a low
+estimate of the slowest time constant, the 63 % rise time of the step
+responses averaged over all steps; widened and refined again when the
+fitted slowest pole is slower; 200 to 5000 samples), and means over blocks of
 the settled rest (block length 10 % of the time since the step, at most
 1024 samples), weighted by the square root of the block length.  The blocks
 cover every sample and the model is block-averaged exactly like the data
@@ -692,6 +693,15 @@ class StepFit:
         FitError
             Orders the data cannot support (more parameters than informative samples,
             a pole faster than the sample time resolves), or no converged fit.
+
+        Notes
+        -----
+        The optimiser and the covariance work on compressed rows (module docstring): every
+        sample of each step's transient window, and sqrt(n)-weighted means of n-sample blocks of
+        the settled parts, ``metrics_.n_rows_fitted`` rows in all.  The covariance is
+        ``s^2 (J^T J)^-1`` with ``J`` on those rows and ``s^2`` the larger of the residual variance
+        on those rows and on all samples.  ``metrics_`` (fit %, residual RMS, ``n_samples``),
+        ``noise_std_um_`` and ``predictions_`` are over every sample of the records.
         """
         nz, npl = int(self.n_zeros), int(self.n_poles)
         if npl < 1:

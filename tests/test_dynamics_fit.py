@@ -498,3 +498,41 @@ def test_drift_inflates_the_reported_uncertainty_instead_of_hiding_in_block_mean
     assert drifting.static_gain_std_ / clean.static_gain_std_ > 1.5 * rms(drifting) / rms(clean)
     slow = lambda f: min(f.poles_std_, key=lambda r: abs(r.value)).std_re  # noqa: E731
     assert slow(drifting) > slow(clean)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n_steps=st.integers(1, 6), slew=st.integers(0, 4),
+       resolved=st.integers(3, 60), pole=st.floats(30.0, 3000.0))
+def test_row_columns_are_exact_block_means_of_the_filtered_step_inputs(seed, n_steps, slew, resolved, pole):
+    # the compressed model against brute force: lfilter every dense normalised step input, average
+    # it over each row's block.  Small blocks and slow poles exercise the truncated step response
+    import piezo_ident.dynamics_fit as dfm
+    from scipy.signal import lfilter
+
+    from piezo_ident.steps import step_increments, unit_step_inputs
+
+    rng = np.random.default_rng(seed)
+    seg = rng.integers(40, 400, n_steps)
+    levels = rng.choice([-1, 1], n_steps) * rng.uniform(2, 8, n_steps)
+    u = np.concatenate([np.zeros(30)] + [np.full(s, lv) for s, lv in zip(seg, levels)])
+    for k in np.flatnonzero(np.diff(u))[::-1]:      # slew each step over `slew` samples
+        u[k + 1: k + 1 + slew] = u[k] + (u[min(k + 1 + slew, u.size - 1)] - u[k]) * np.arange(1, slew + 1) / (slew + 1)
+    y = u + rng.normal(0, 0.01, u.size)
+    steps = find_steps(u, y, TS)
+    rec = StepRecord(u, y, TS)
+    prob = dfm._Problem([rec], [steps], [step_increments(u, steps)], [0], TS)
+    prob.set_rows(resolved)
+    b, a = Dynamics([-4 * pole], [-pole, -7 * pole]).sensor_tf(TS)
+    original = dfm._step_response_cumsum
+    dfm._step_response_cumsum = lambda b_, a_, n: original(b_, a_, n, first_length=32)   # settles or grows 4x
+    try:
+        got = prob.step_columns(b, a)
+    finally:
+        dfm._step_response_cumsum = original
+    w = unit_step_inputs(u, steps)
+    edges = np.concatenate([prob.row_a[0], [u.size]])
+    want = np.column_stack([np.add.reduceat(lfilter(b, a, wj), edges[:-1]) / np.diff(edges) for wj in w])
+    np.testing.assert_allclose(got, want, atol=1e-10)
+    assert edges[0] == 0 and np.all(np.diff(edges) > 0)          # the rows cover every sample once
+    full = prob.full_outputs(b, a, [0.3], np.arange(1.0, len(steps) + 1))[0]
+    np.testing.assert_allclose(full, 0.3 + lfilter(b, a, np.arange(1.0, len(steps) + 1) @ w), atol=1e-10)
