@@ -34,6 +34,7 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
 
     from piezo_ident.dataset import default_dataset_dir, make_paper_dataset
     from piezo_ident.pipeline import run_pipeline
+    from piezo_ident.report import format_ms
 
     t0 = time.perf_counter()
     say = (lambda line: None) if as_json else (
@@ -60,9 +61,7 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
     lines = ["", f"{'run':16s} {'axis':4s} {'settling':>10s} {'static error':>13s} {'coupling':>9s}  spec"]
     for name, val in res.validation.items():
         for ax, s in val.axes.items():
-            st = "never" if s.settling_time_s != s.settling_time_s or s.settling_time_s == float("inf") \
-                else f"{s.settling_time_s * 1e3:.1f} ms"
-            lines.append(f"{name:16s} {ax:4s} {st:>10s} {s.static_error_um * 1e3:+10.1f} nm "
+            lines.append(f"{name:16s} {ax:4s} {format_ms(s.settling_time_s):>10s} {s.static_error_um * 1e3:+10.1f} nm "
                          f"{100 * s.coupling_peak_ratio:8.2f} %  {'met' if val.passed else 'MISSED'}")
     lines.append(f"\nwrote {res.model_path}, {res.controller_path}"
                  + (f", {res.report['html']}" if res.report else "")

@@ -6,12 +6,12 @@ Written by :func:`piezo_ident.pipeline.run_pipeline`; the committed copy lives i
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 
-from .report import Section, figure_open_loop_steps, figure_static_characteristics, pyplot, write_report
+from .report import (Section, figure_open_loop_steps, figure_static_characteristics, format_ms, pyplot,
+                     write_report)
 
 AXES = ("y", "z")
 
@@ -23,10 +23,8 @@ def compensated_characteristics(controller, plant, amplitude_um: dict | None = N
     compensator, the other axis held at 0 µm.  Returns ``{input_axis: {'ref', 'y', 'z', 'u'}}`` and, per axis,
     the hysteresis (max |output - best line| in % of range) before and after compensation.
     """
-    ts = plant.sample_time_s
     out = {}
     for ax in AXES:
-        comp = controller.axes[ax].compensator
         lo, hi = controller.axes[ax].voltage_limits_v
         path = plant.direct(ax).hysteresis
         reach = 0.9 * min(abs(float(path.output(np.array([hi]))[0] - path.offset)),
@@ -37,8 +35,8 @@ def compensated_characteristics(controller, plant, amplitude_um: dict | None = N
         u = {a: np.zeros(n) for a in AXES}
         # the other axis gets its compensator's voltage for a 0 µm reference
         for a in AXES:
-            c = controller.axes[a].compensator
-            u[a] = np.clip(c.output(ref if a == ax else np.zeros(n)), *controller.axes[a].voltage_limits_v)
+            c = controller.axes[a]
+            u[a] = np.clip(c.compensator.output(ref if a == ax else np.zeros(n)), *c.voltage_limits_v)
         y = plant.simulate(u)  # noiseless: the figure shows the characteristic
         volt = 10.0 * np.sin(2 * np.pi * k / (n / 1.25))
         y_raw = plant.simulate({ax: volt, ("z" if ax == "y" else "y"): np.zeros(n)})
@@ -78,10 +76,6 @@ def figure_compensated(data: dict, out_png: Path) -> Path:
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
     return out_png
-
-
-def _ms(x) -> str:
-    return "never" if x is None or not math.isfinite(x) else f"{x * 1e3:.1f} ms"
 
 
 def write_demo_report(res, files: dict, *, device_model=None) -> dict:
@@ -196,7 +190,8 @@ def _validation_table(res) -> tuple[list, list]:
     rows = []
     for name, val in res.validation.items():
         for ax, s in val.axes.items():
-            rows.append([name, ax, f"{s.step_um:.3g} µm", _ms(s.settling_time_s), _ms(s.worst_settling_time_s),
+            rows.append([name, ax, f"{s.step_um:.3g} µm", format_ms(s.settling_time_s),
+                         format_ms(s.worst_settling_time_s),
                          f"{s.static_error_um * 1e3:+.1f} nm", f"{s.overshoot_pct:.1f} %",
                          f"{s.undershoot_pct:.1f} %", f"{100 * s.coupling_peak_ratio:.2f} %",
                          "yes" if val.passed else "no"])
@@ -209,10 +204,10 @@ def _paper_table(res, comp) -> tuple[list, list]:
     static = res.validation["static"]
     y, z = full.axes["y"], full.axes["z"]
     rows = [
-        ["settling time, y_r = 23 µm (5 % band)", "≈ 20 ms", _ms(y.settling_time_s),
-         _ms(static.axes["y"].settling_time_s)],
-        ["settling time, z_r = 11 µm (5 % band)", "≈ 20 ms", _ms(z.settling_time_s),
-         _ms(static.axes["z"].settling_time_s)],
+        ["settling time, y_r = 23 µm (5 % band)", "≈ 20 ms", format_ms(y.settling_time_s),
+         format_ms(static.axes["y"].settling_time_s)],
+        ["settling time, z_r = 11 µm (5 % band)", "≈ 20 ms", format_ms(z.settling_time_s),
+         format_ms(static.axes["z"].settling_time_s)],
         ["static error y / z", "null", f"{y.static_error_um * 1e3:+.1f} / {z.static_error_um * 1e3:+.1f} nm",
          f"{static.axes['y'].static_error_um * 1e3:+.1f} / {static.axes['z'].static_error_um * 1e3:+.1f} nm"],
         ["coupling peak on z for the y_r step", "≤ 0.3/23 = 1.3 %", f"{100 * y.coupling_peak_ratio:.2f} %",

@@ -142,6 +142,7 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
     from .imc import synthesize_controller
     from .modelfile import load_model, update_model
     from .recording import load_axis_data
+    from .report import format_ms
     from .validate import validate_controller
 
     model_path = out_dir / "model.json"
@@ -180,8 +181,7 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
         syn = synthesize_controller(res.model, settling_time_s, design=design, settling_band=settling_band)
         save_controller(syn.controller, path)
         res.synthesis[design] = syn
-        nominal = ", ".join(f"{ax} {d.nominal.settling_time_s * 1e3:.1f} ms" if d.nominal.settling_time_s
-                            else f"{ax} never" for ax, d in syn.designs.items())
+        nominal = ", ".join(f"{ax} {format_ms(d.nominal.settling_time_s)}" for ax, d in syn.designs.items())
         say(f"synth-imc {design:6s}: nominal settling {nominal} (spec {settling_time_s * 1e3:g} ms)"
             + ("" if syn.meets_spec else " -> misses the spec"))
 
@@ -192,7 +192,7 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
     for name, ctrl, plant_model in targets:
         val = validate_controller(ctrl, plant_model, rng=np.random.default_rng(seed))
         res.validation[name] = val
-        cells = ", ".join(f"{ax} {s.settling_time_s * 1e3:.1f} ms / err {s.static_error_um * 1e3:.0f} nm / "
+        cells = ", ".join(f"{ax} {format_ms(s.settling_time_s)} / err {s.static_error_um * 1e3:.0f} nm / "
                           f"coupling {100 * s.coupling_peak_ratio:.2f} %" for ax, s in val.axes.items())
         say(f"validate {name:14s}: {'PASSED' if val.passed else 'MISSED'} ({cells})")
 

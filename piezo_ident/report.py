@@ -188,3 +188,8 @@ def write_report(out_dir: str | Path, title: str, sections: list[Section], intro
     html_path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
                          f"<style>{_CSS}</style></head><body>{''.join(body)}</body></html>\n", encoding="utf-8")
     return md_path, html_path
+
+
+def format_ms(t_s: float | None) -> str:
+    """A time in s as "12.3 ms", or "never" for a response that does not settle (None, inf, nan)."""
+    return "never" if t_s is None or not np.isfinite(t_s) else f"{t_s * 1e3:.1f} ms"
