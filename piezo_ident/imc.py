@@ -137,6 +137,18 @@ def step_metrics(response, sample_time_s: float, *, band: float = 0.05, referenc
     Returns
     -------
     StepMetrics
+
+    Notes
+    -----
+    The settling time is ``(k + f) T``, ``k`` the last sample (counted from ``step_index``)
+    outside ``final ± band·|step|`` and ``f`` in [0, 1] the linear interpolation to the
+    band edge between ``y_k`` and ``y_{k+1}``; ``inf`` only when the last sample is outside.
+    Interpolating makes it a continuous function of the filter's τ, which the design
+    bisects on.  :func:`piezo_ident.metrics.settling_time` (used by the closed-loop
+    validation) reports whole samples instead, ``(k + 1) T``, with the final value the
+    mean of a 10 % tail and ``inf`` whenever the last outside sample lies in that tail: on
+    the same samples and final value, when both are finite,
+    ``this <= metrics.settling_time < this + T``.
     """
     y = np.asarray(response, dtype=float).ravel()
     if y.size < 2:

@@ -112,8 +112,24 @@ def settling_time(y: np.ndarray, step_size: float, band: float, sample_time_s: f
     Returns
     -------
     settling_time_s : float
-        ``inf`` when ``y`` is outside the band in the tail.
+        ``(k + 1) T`` for ``k`` the last sample outside ``final ± band·|step_size|``: the
+        first sample the sensor sees inside for good, whole samples only; 0 when no sample
+        is outside; ``inf`` when that last sample lies in the tail (a noisy signal that
+        leaves the band in the tail has not settled in the segment).
     final_um : float
+        Mean of the tail.
+
+    Notes
+    -----
+    :func:`piezo_ident.imc.step_metrics`, which picks the design's τ, answers another
+    question on another signal: a noise-free computed response, its final value the exact
+    static gain, the time interpolated linearly to the band crossing between samples ``k``
+    and ``k + 1`` (a continuous function of τ for the bisection), ``inf`` only when the
+    last sample is outside.  On the same samples and final value, when both are finite,
+    ``imc.step_metrics <= this < imc.step_metrics + T`` (the validation's limit adds half a
+    sample to ``(1 + tolerance) · spec`` only to keep whole-sample times off float rounding).  Using the interpolated time here would move every
+    reported time by up to a sample; using whole samples there would make τ a step
+    function of the spec.
     """
     y = np.asarray(y, dtype=float)
     if y.size < 2:
