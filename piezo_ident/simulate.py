@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError, PiezoIdentWarning
+from .imc import MAX_HORIZON_SAMPLES
 from .loop import ClosedLoopResult, simulate_closed_loop
 from .metrics import StepEvent
 
@@ -42,14 +43,21 @@ class Experiment:
     events: tuple[StepEvent, ...]
 
 
-def _n(duration_s: float, ts: float) -> int:
+def _n(duration_s: float, ts: float, what: str = "time") -> int:
+    if not np.isfinite(duration_s):
+        raise InputError(f"the {what} must be a finite number of seconds, not {duration_s!r}")
     return int(round(duration_s / ts))
 
 
 def _check_duration(duration_s: float, ts: float, what: str) -> int:
-    n = _n(duration_s, ts)
-    if not (np.isfinite(duration_s) and n >= 20):
+    """``duration_s`` in samples: at least 20, and no longer than the horizon a design is checked on."""
+    n = _n(duration_s, ts, what)
+    if n < 20:
         raise InputError(f"the {what} must last at least 20 samples ({20 * ts:g} s), not {duration_s!r} s")
+    if n > MAX_HORIZON_SAMPLES:
+        raise InputError(f"the {what} of {duration_s:g} s is {n} samples of {ts:g} s, too long to simulate (at most "
+                         f"{MAX_HORIZON_SAMPLES} samples, {MAX_HORIZON_SAMPLES * ts:g} s); ask for a shorter "
+                         f"settling time or segment")
     return n
 
 
@@ -105,7 +113,7 @@ def step_experiment(controller, plant, axis: str, step_um: float, *, duration_s:
     """
     ts = float(plant.sample_time_s)
     n = _check_duration(duration_s, ts, "step experiment")
-    k0 = _n(step_time_s, ts)
+    k0 = _n(step_time_s, ts, "step time")
     if not 0 < k0 < n - 20:
         raise InputError(f"the step time {step_time_s:g} s must leave samples before and at least 20 after it")
     r = {ax: np.zeros(n) for ax in AXES}
@@ -133,7 +141,7 @@ def series_experiment(controller, plant, levels_um: dict, *, segment_s: float, s
     if len(counts) != 1 or 0 in counts:
         raise InputError("the series needs the same, non-zero number of levels on both axes")
     n_seg = _check_duration(segment_s, ts, "series segment")
-    k0 = max(1, _n(start_s, ts))
+    k0 = max(1, _n(start_s, ts, "start time"))
     n_levels = counts.pop()
     n = k0 + n_levels * n_seg
     r = {ax: np.zeros(n) for ax in AXES}
@@ -161,7 +169,7 @@ def disturbance_experiment(controller, plant, hold_um: dict, disturbance_um: dic
     """
     ts = float(plant.sample_time_s)
     n_seg = _check_duration(segment_s, ts, "disturbance segment")
-    k0 = max(1, _n(start_s, ts))
+    k0 = max(1, _n(start_s, ts, "start time"))
     k1, k2 = k0 + n_seg, k0 + 2 * n_seg
     n = k0 + 3 * n_seg
     r = {ax: np.zeros(n) for ax in AXES}

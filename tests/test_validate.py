@@ -277,3 +277,13 @@ def test_whole_sample_settling_time_is_the_interpolated_one_rounded_up_to_the_ne
     whole, final = settling_time(y, size, band, ts)
     interpolated = design_step_metrics(y, ts, band=band, reference=size, final=final).settling_time_s
     assert interpolated <= whole < interpolated + ts
+
+
+def test_absurd_experiment_lengths_are_refused_before_anything_is_allocated(full, truth_model):
+    ctrl = full.controller
+    # 1000 s spec -> 5000 s segments = 2.5e7 samples per run: refused in one sentence, not a MemoryError
+    with pytest.raises(InputError, match="too long to simulate"):
+        validate_controller(ctrl, truth_model, settling_time_s=1e3)
+    for bad in (math.nan, math.inf):
+        with pytest.raises(InputError, match="finite"):
+            validate_controller(ctrl, truth_model, segment_s=bad)
