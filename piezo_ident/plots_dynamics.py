@@ -29,7 +29,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     list of Path
         The files written.
     """
-    from .dynamics_fit import as_step_records
+    from .dynamics_fit import _fit_percent, as_step_records
     from .report import pyplot
 
     plt = pyplot()
@@ -37,17 +37,16 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     fitter._check_fitted()
-    sets = [("fit", fitter.predictions_, fitter.records_, fitter.metrics_.per_record_fit_percent)]
+    sets = [("fit", fitter.predictions_, fitter.records_, fitter.steps_, fitter.metrics_.per_record_fit_percent)]
     if validation is not None:
         recs = as_step_records(validation)
-        preds = fitter.predict(recs)
-        fits = [100.0 * (1 - np.linalg.norm(p - r.output_um) / np.linalg.norm(r.output_um - r.output_um.mean()))
-                for p, r in zip(preds, recs)]
-        sets.append(("validation", preds, recs, fits))
+        preds, steps, _ = fitter._linear_refit(recs)     # the predictions of predict(), with their steps
+        fits = [_fit_percent(r.output_um, p - r.output_um) for p, r in zip(preds, recs)]
+        sets.append(("validation", preds, recs, steps, fits))
     d = fitter.dynamics_
     written = []
-    for kind, preds, recs, fits in sets:
-        for i, (pred, rec, fit) in enumerate(zip(preds, recs, fits)):
+    for kind, preds, recs, steps, fits in sets:
+        for i, (pred, rec, rec_steps, fit) in enumerate(zip(preds, recs, steps, fits)):
             t_ms = np.arange(rec.output_um.size) * rec.sample_time_s * 1e3
             fig = plt.figure(figsize=(10, 6))
             grid = fig.add_gridspec(2, 2, width_ratios=[3, 1], height_ratios=[3, 1.4])
@@ -63,12 +62,11 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
                           f"zeros {zs}; poles {ps} rad/s; K = {fitter.static_gain_:.4g} µm/V", fontsize=9)
             ax1.legend(loc="best", fontsize=8)
             ax1.grid(alpha=0.3)
-            k0 = _first_step_index(rec)
-            if k0 is not None:
-                # the first samples after the first step: where the zeros show (non-minimum-phase dip)
-                lo, hi = max(k0 - 5, 0), min(k0 + 30, rec.output_um.size)
-                ins.plot(t_ms[lo:hi], rec.output_um[lo:hi], ".", ms=4, color="0.55")
-                ins.plot(t_ms[lo:hi], pred[lo:hi], "-", lw=1.2, color="C0")
+            # the first samples after the first step: where the zeros show (non-minimum-phase dip)
+            k0 = rec_steps[0].start_index
+            lo, hi = max(k0 - 5, 0), min(k0 + 30, rec.output_um.size)
+            ins.plot(t_ms[lo:hi], rec.output_um[lo:hi], ".", ms=4, color="0.55")
+            ins.plot(t_ms[lo:hi], pred[lo:hi], "-", lw=1.2, color="C0")
             ins.set_title("first samples after the step", fontsize=8)
             ins.set_xlabel("time (ms)", fontsize=8)
             ins.tick_params(labelsize=7)
@@ -87,15 +85,6 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
             plt.close(fig)
             written.append(path)
     return written
-
-
-def _first_step_index(rec):
-    from .steps import find_steps
-
-    try:
-        return find_steps(rec.input_v, rec.output_um, rec.sample_time_s, rec.source)[0].start_index
-    except ValueError:
-        return None
 
 
 def _root(r: complex) -> str:
