@@ -1247,7 +1247,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     InputError, ModelError, FitError
     """
     from .dynamics import Dynamics
-    from .modelfile import load_model
+    from .modelfile import load_model, voltage_limits
     from .recording import load_axis_data
     from pathlib import Path
 
@@ -1277,8 +1277,8 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         raise ModelError(f"--with-dynamics needs dynamics for {where}, but model file {model_path} has none; "
                          "run fit-dynamics first")
     if voltage_limits_v is None:
-        lim = (model_doc or {}).get("axes", {}).get(from_axis or axis, {}).get("voltage_limits")
-        voltage_limits_v = tuple(float(v) for v in lim) if lim else (-10.0, 10.0)
+        in_axis = from_axis or axis
+        voltage_limits_v = voltage_limits((model_doc or {}).get("axes", {}).get(in_axis, {}), in_axis)
     data = load_axis_data(data_path, axis, from_axis=from_axis, **rec_kw)
     val = load_axis_data(validate_path, axis, from_axis=from_axis, **rec_kw) if validate_path else None
     invertible = from_axis is None

@@ -90,6 +90,7 @@ def read_json(path: str | os.PathLike, what: str = "file") -> dict:
     path = Path(path)
     if not path.exists():
         raise InputError(f"{what} {path} does not exist")
+
     def _refuse(constant: str):
         raise InputError(f"{what} {path} contains {constant}, which is not a JSON number")
 
@@ -117,7 +118,34 @@ def check_model(data: dict, source: str = "model") -> dict:
     if not isinstance(data.get("axes", {}), dict):
         raise ModelError(f"{source} has no 'axes' object")
     data.setdefault("axes", {})
+    # every reader walks axes.<axis>(.coupling.<in>).<part> with dict methods: refuse other shapes here, once
+    for axis, ax in data["axes"].items():
+        if not isinstance(ax, dict):
+            raise ModelError(f"{source}: axes.{axis} is not a JSON object")
+        coupling = ax.get("coupling", {})
+        if not isinstance(coupling, dict) or not all(isinstance(v, dict) for v in coupling.values()):
+            raise ModelError(f"{source}: axes.{axis}.coupling must map input axes to JSON objects")
     return data
+
+
+def voltage_limits(axis_section: dict, axis: str, default: tuple[float, float] = (-10.0, 10.0)) -> tuple[float, float]:
+    """``voltage_limits`` of one axis of a model document as ``(low, high)`` in V, or ``default`` when absent.
+
+    Raises
+    ------
+    ModelError
+        When the entry is not two finite numbers with low < high.
+    """
+    limits = axis_section.get("voltage_limits")
+    if limits is None:
+        return default
+    try:
+        lo, hi = (float(v) for v in limits)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError
+    except (TypeError, ValueError):
+        raise ModelError(f"axis {axis}: voltage_limits must be [low, high] in V with low < high") from None
+    return lo, hi
 
 
 def load_model(path: str | os.PathLike) -> dict:

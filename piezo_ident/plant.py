@@ -135,6 +135,8 @@ class Cantilever:
     @classmethod
     def from_model(cls, model: dict, sample_time_s: float | None = None) -> "Cantilever":
         """Build the plant described by a MODEL.json document (coupling paths where present)."""
+        from .modelfile import voltage_limits
+
         paths = {}
         noise, quantum, ts, limits = {}, 0.0, sample_time_s, (-10.0, 10.0)
         for o in AXES:
@@ -156,7 +158,7 @@ class Cantilever:
             if ts is None:
                 ts = sensor.get("sample_time") or ax["dynamics"].get("sample_time")
             if "voltage_limits" in ax:
-                limits = tuple(float(v) for v in ax["voltage_limits"])
+                limits = voltage_limits(ax, o)
         if ts is None:
             raise ModelError("the model does not say its sample time; give one")
         return cls(paths=paths, sample_time_s=float(ts), noise_std_um=noise, quantum_um=quantum,

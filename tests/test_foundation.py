@@ -20,7 +20,7 @@ from piezo_ident import __version__
 from piezo_ident.dynamics import Dynamics, paper_dynamics
 from piezo_ident.hysteresis import PIModel
 from piezo_ident.kernels import pi_output, play_bank
-from piezo_ident.plant import paper_cantilever
+from piezo_ident.plant import Cantilever, paper_cantilever
 
 REPO = Path(__file__).resolve().parents[1]
 TS = 2e-4
@@ -292,3 +292,14 @@ def test_wheel_installs_cli_inside_the_package(tmp_path):
     entry = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry).decode()
     assert "piezo-ident = piezo_ident.cli.main:main" in text
+
+
+def test_plant_from_model_refuses_malformed_voltage_limits():
+    from piezo_ident.errors import ModelError
+
+    doc = paper_cantilever().to_model()
+    assert Cantilever.from_model(doc).voltage_limits_v == (-10.0, 10.0)
+    for bad in ([-10.0], [10.0, -10.0], "ab", [0.0, float("inf")]):
+        doc["axes"]["z"]["voltage_limits"] = bad
+        with pytest.raises(ModelError, match="axis z: voltage_limits"):
+            Cantilever.from_model(doc)

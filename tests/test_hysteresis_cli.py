@@ -198,3 +198,28 @@ def test_not_a_model_file_is_left_untouched(recordings, tmp_path):
     before = out.read_bytes()
     res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", out)
     _assert_clean_failure(res, out, before, "not a piezo-ident model file")
+
+
+@pytest.mark.parametrize("edit,fragment", [
+    (lambda ax: ax.__setitem__("voltage_limits", [-10.0]), "voltage_limits must be [low, high]"),
+    (lambda ax: ax.__setitem__("voltage_limits", "ab"), "voltage_limits must be [low, high]"),
+    (lambda ax: ax.__setitem__("coupling", []), "axes.y.coupling must map"),
+])
+def test_malformed_model_sections_are_one_sentence(recordings, truth_without_hysteresis, edit, fragment):
+    doc = json.loads(truth_without_hysteresis.read_text())
+    edit(doc["axes"]["y"])
+    truth_without_hysteresis.write_text(json.dumps(doc))
+    before = truth_without_hysteresis.read_bytes()
+    res = CliRunner().invoke(main, ["fit-hysteresis", str(recordings[10.0]), "--axis", "y",
+                                    "-o", str(truth_without_hysteresis), "--operators", "3"])
+    assert res.exit_code == 2, res.output
+    assert fragment in res.output and "Traceback" not in res.output
+    assert truth_without_hysteresis.read_bytes() == before
+
+
+def test_axis_that_is_not_an_object_is_refused(tmp_path):
+    from piezo_ident.errors import ModelError
+    from piezo_ident.modelfile import check_model
+
+    with pytest.raises(ModelError, match=r"axes\.y is not a JSON object"):
+        check_model({"schema": "piezo-ident/model", "version": 1, "axes": {"y": [1]}})
