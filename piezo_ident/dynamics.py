@@ -149,7 +149,9 @@ def sensor_tf_coefficients(num, den, sample_time_s: float) -> tuple[np.ndarray, 
     """Strictly causal ZOH model ``(b, a)`` of ``num(s)/den(s)``, sensor read before the new input.
 
     The function behind :meth:`Dynamics.sensor_tf`, usable on raw coefficients
-    (fitters call it inside their loops without building a :class:`Dynamics`).
+    without building a :class:`Dynamics`.  The step fitter's inner loop uses its own
+    compiled, frequency-scaled twin (``piezo_ident.dynamics_fit._sensor_tf_x``; a
+    property test holds the two together).
 
     Parameters
     ----------

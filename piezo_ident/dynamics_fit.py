@@ -7,8 +7,11 @@ folded into K, section IV-B)::
 
 where ``w_j`` is the normalised j-th input step (0 before it, 1 after it)
 and ``D w`` is D(s) sampled exactly as the project's sensor sees it: ZOH
-input, sensor read *before* the new input (:func:`piezo_ident.dynamics.sensor_tf_coefficients`,
-``b[0] = 0``), simulated with ``scipy.signal.lfilter``.
+input, sensor read *before* the new input (``b[0] = 0``; the same model as
+:meth:`piezo_ident.dynamics.Dynamics.sensor_tf`, computed in the inner loop by
+:func:`_sensor_tf_x`).  On the fitted rows ``D w`` comes from the cumulative
+unit-step response (:func:`_block_step_columns`); on every sample from
+``scipy.signal.lfilter``.
 
 Parametrisation (D(0) = 1 and stability by construction)::
 
