@@ -490,6 +490,18 @@ class _Problem:
     weight: np.ndarray = None  # sqrt(block length)
     n_max: int = 0
 
+    @classmethod
+    def from_records(cls, records: list) -> "_Problem":
+        """Find the steps of each record and number them across the records (rows not set yet)."""
+        steps, incs, offsets = [], [], []
+        for rec in records:
+            st = find_steps(rec.input_v, rec.output_um, rec.sample_time_s, rec.source, rec.start_time_s)
+            pos, val, idx = step_increments(rec.input_v, st)
+            offsets.append(sum(len(s) for s in steps))
+            incs.append((pos, val, idx + offsets[-1]))
+            steps.append(st)
+        return cls(records, steps, incs, offsets, records[0].sample_time_s)
+
     @property
     def n_rows(self) -> int:
         return int(self.y.size)
@@ -715,7 +727,7 @@ class StepFit:
             raise InputError(f"{nz} zeros and {npl} poles: D(s) must be proper (no more zeros than poles)")
         prob = self._problem(as_step_records(data, sample_time_s))
         ts = prob.sample_time_s
-        n_steps = sum(len(s) for s in prob.steps)
+        n_steps = prob.n_steps
         omega_lo, omega_hi = self._omega_range(prob)
         omega_ref = float(np.sqrt(omega_lo * omega_hi))
         lay = _Layout(nz, npl, omega_ref, len(prob.records), n_steps)
@@ -876,15 +888,8 @@ class StepFit:
             raise NotFittedError("this StepFit is not fitted yet; call fit() first")
 
     def _problem(self, records: list[StepRecord]) -> _Problem:
-        steps, incs, offsets = [], [], []
-        k = 0
-        for rec in records:
-            st = find_steps(rec.input_v, rec.output_um, rec.sample_time_s, rec.source, rec.start_time_s)
-            steps.append(st)
-            pos, val, idx = step_increments(rec.input_v, st)
-            incs.append((pos, val, idx + k))
-            offsets.append(k)
-            k += len(st)
+        prob = _Problem.from_records(records)
+        steps = prob.steps
         q = max(estimate_quantum(r.output_um) for r in records)
         noise = float(np.sqrt(np.mean([estimate_noise_std(r.output_um, st, q) ** 2 for r, st in zip(records, steps)])))
         sigma_eff = max(noise, q / np.sqrt(12.0))
@@ -902,7 +907,7 @@ class StepFit:
                 elif s.delta_um == 0:
                     raise InputError(f"Recording {rec.source}: the output does not respond to the step at t = {s.time_s:.6g} s")
         self.noise_std_baseline_um_, self.quantum_um_ = noise, q
-        return _Problem(records, steps, incs, offsets, records[0].sample_time_s)
+        return prob
 
     @staticmethod
     def _omega_range(prob: _Problem) -> tuple[float, float]:
@@ -1129,9 +1134,8 @@ class StepFit:
         preds, steps, alphas = [], [], []
         for rec in records:
             b, a = self.dynamics_.sensor_tf(rec.sample_time_s)
-            st = find_steps(rec.input_v, rec.output_um, rec.sample_time_s, rec.source, rec.start_time_s)
-            pos, val, idx = step_increments(rec.input_v, st)
-            prob = _Problem([rec], [st], [(pos, val, idx)], [0], rec.sample_time_s)
+            prob = _Problem.from_records([rec])
+            st = prob.steps[0]
             prob.set_rows(_resolved_for(tau / rec.sample_time_s, len(st)))
             A = prob.weight[:, None] * np.column_stack([prob.level_columns(), prob.step_columns(b, a)])
             coef, *_ = np.linalg.lstsq(A, prob.weight * prob.y, rcond=None)
