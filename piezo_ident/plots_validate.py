@@ -19,22 +19,32 @@ AXES = ("y", "z")
 LETTERS = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}
 
 
-def _save(fig, out_png: Path) -> Path:
-    """Save through a temporary file and a rename (no half-written PNG)."""
-    out_png = Path(out_png)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out_png.stem}.", suffix=".png", dir=out_png.parent)
+def _write_atomic(path: Path, write) -> Path:
+    """``write(tmp)`` into a temporary file next to ``path``, then rename it into place.
+
+    No half-written file is left behind, and the file gets the mode ``open()`` would give
+    it (mkstemp's is 0600).
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110)
+        write(tmp)
         os.chmod(tmp, mode_from_umask(0o666))
-        os.replace(tmp, out_png)
+        os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    return path
+
+
+def _save(fig, out_png: Path) -> Path:
+    """Save a figure atomically and close it."""
+    try:
+        return _write_atomic(out_png, lambda tmp: fig.savefig(tmp, dpi=110))
     finally:
         pyplot().close(fig)
-    return out_png
 
 
 def figure_steps(result, out_png) -> Path:
@@ -210,14 +220,5 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
                    "overshoot (%)", "coupling peak"], step_rows),
         "",
     ]
-    md = out / "validation.md"
-    fd, tmp = tempfile.mkstemp(prefix=".validation.", suffix=".md", dir=out)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write("\n".join(lines))
-        os.replace(tmp, md)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    md = _write_atomic(out / "validation.md", lambda tmp: Path(tmp).write_text("\n".join(lines), encoding="utf-8"))
     return {"markdown": md, "figures": figs}

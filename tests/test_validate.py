@@ -230,6 +230,12 @@ def test_cli_full_design_passes_and_writes_the_report(files):
     assert "| axis |" in md and "steps.png" in md and "series.png" in md
     for png in ("steps.png", "series.png", "disturbance.png"):
         assert (out / png).stat().st_size > 10_000
+    # every file gets the mode open() gives (not mkstemp's 0600) and no temporary file stays behind
+    from piezo_ident.modelfile import mode_from_umask
+
+    for f in ("validation.md", "steps.png", "series.png", "disturbance.png"):
+        assert (out / f).stat().st_mode & 0o777 == mode_from_umask(0o666), f
+    assert sorted(p.name for p in out.iterdir()) == ["disturbance.png", "series.png", "steps.png", "validation.md"]
     res = run("validate", files / "full.json", "--model", files / "model.json", "--json", "--seed", 3)
     assert res.exit_code == 0
     summary = json.loads(res.output)
