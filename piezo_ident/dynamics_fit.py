@@ -506,11 +506,10 @@ class _Problem:
     def n_rows(self) -> int:
         return int(self.y.size)
 
-    n_steps_total: int = 0     # columns of the step amplitudes (more than the own steps for a window problem)
-
     @property
     def n_steps(self) -> int:
-        return self.n_steps_total or sum(len(s) for s in self.steps)
+        """Columns of the step amplitudes (a window problem keeps every step, one per piece)."""
+        return sum(len(s) for s in self.steps)
 
     def set_rows(self, resolved: int) -> None:
         """(Re)build the fitted rows with ``resolved`` samples kept one by one after each step."""
@@ -565,7 +564,6 @@ class _Problem:
                 incs.append((pos[mine] - lo, val[mine], col[mine]))
                 offsets.append(off + j)
         out = _Problem(records, steps, incs, offsets, self.sample_time_s)
-        out.n_steps_total = self.n_steps
         out.set_rows(self.resolved)
         return out, first
 
