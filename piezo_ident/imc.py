@@ -929,7 +929,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         of the new samples; a full-range step that saturates the voltage; a fit uncertainty larger
         than the tolerated model error; a missed spec (static).
     """
-    from .modelfile import check_model, get_section
+    from .modelfile import check_model, get_section, voltage_limits
 
     model = check_model(model)
     if not axes:
@@ -968,14 +968,12 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         if why is not None:
             raise ModelError(f"axis {ax}: the hysteresis model cannot be inverted into a compensator: {why}")
         comp = hyst.inverse()
-        limits = sec.get("voltage_limits", (-10.0, 10.0))
+        limits = voltage_limits(sec, ax)
         try:
-            limits = tuple(float(v) for v in limits)
-            if len(limits) != 2 or not limits[0] < limits[1]:
-                raise ValueError
+            k = float(sec.get("compensated_gain", 1.0))
         except (TypeError, ValueError):
-            raise ModelError(f"axis {ax}: voltage_limits must be [low, high] in V with low < high") from None
-        k = float(sec.get("compensated_gain", 1.0))
+            raise ModelError(f"axis {ax}: compensated_gain must be a number, not "
+                             f"{sec.get('compensated_gain')!r}") from None
         delay = hyst.delay_samples
         model_ts = ax_ts[ax]
         if model_ts is not None and abs(model_ts / ts - 1.0) > 1e-9:

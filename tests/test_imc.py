@@ -367,3 +367,17 @@ def test_uncertainty_beyond_the_tolerated_error_warns():
     assert r.margin is not None and r.margin < 1.0
     assert any("robust stability is not guaranteed" in str(w.message) for w in caught)
     assert res.designs["y"].robustness.margin is None
+
+
+@pytest.mark.parametrize("key,value,needle", [
+    ("compensated_gain", "abc", "compensated_gain must be a number"),
+    ("compensated_gain", [1.0], "compensated_gain must be a number"),
+    ("voltage_limits", [-10.0, math.inf], "voltage_limits must be"),
+    ("voltage_limits", [10.0, -10.0], "voltage_limits must be"),
+    ("voltage_limits", [-10.0, 0.0, 10.0], "voltage_limits must be"),
+])
+def test_bad_axis_entries_are_one_model_error(key, value, needle):
+    model = paper_model()
+    model["axes"]["y"][key] = value
+    with pytest.raises(ModelError, match=needle):
+        synthesize_controller(model, 0.02)
