@@ -144,10 +144,14 @@ def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
 def pack_controller(controller) -> PackedController:
     """Pack a :class:`piezo_ident.controller.Controller` (axes ``y`` and ``z``) into flat arrays.
 
+    The kernel relies on what :class:`~piezo_ident.controller.AxisController` and
+    :class:`~piezo_ident.controller.DiscreteTF` already guarantee: ``a[0] == 1`` exactly and
+    ``internal_model.b[0] == 0`` exactly (it never reads that coefficient).
+
     Raises
     ------
     ModelError
-        When the controller lacks an axis or its internal model is not strictly causal.
+        When the controller lacks an axis.
     """
     ints: list[int] = []
     floats: list[float] = []
@@ -156,13 +160,10 @@ def pack_controller(controller) -> PackedController:
             raise ModelError(f"the controller has no axis {ax}; the 2-DOF loop needs both y and z")
         c = controller.axes[ax]
         comp, q, g = c.compensator, c.imc_controller, c.internal_model
-        if g.b[0] != 0.0:
-            raise ModelError(f"the internal model of axis {ax} is not strictly causal (b[0] = {g.b[0]:g})")
-        qa0, ga0 = float(q.a[0]), float(g.a[0])
         ints += [comp.n_operators, q.b.size, q.a.size, g.b.size, g.a.size, len(floats)]
         floats += list(comp.radii) + list(comp.weights) + list(comp.initial_state) + [comp.offset]
         floats += [float(c.voltage_limits_v[0]), float(c.voltage_limits_v[1])]
-        floats += list(q.b / qa0) + list(q.a / qa0) + list(g.b / ga0) + list(g.a / ga0)
+        floats += list(q.b) + list(q.a) + list(g.b) + list(g.a)
     return PackedController(np.asarray(ints, dtype=np.int64), np.asarray(floats, dtype=np.float64),
                             float(controller.sample_time_s))
 
