@@ -592,9 +592,6 @@ class PIFit:
         half_span = 0.5 * float(np.ptp(u))
         return np.arange(n) * half_span / n
 
-    def _estimate_initial_state(self) -> bool:
-        return True
-
     def _scan_delay(self, u, y, radii, u_prev, filt, rows, max_delay) -> int:
         if self.delay != "auto":
             return int(self.delay)
@@ -622,7 +619,6 @@ class PIFit:
         rows = self._rows(end, first, max_delay, self.search_rows, mask)
         radii = self._initial_radii(u, n)
         u_prev = float(u[0])
-        estimate_state = self._estimate_initial_state()
         h0 = 0.5 * float(np.ptp(u))
         r_max = h0 * (1.0 - 0.5 / max(n, 10))
         # the delay is scanned with a fine uniform grid of operators, flexible enough to fit any loop
@@ -631,39 +627,36 @@ class PIFit:
         delay = self._scan_delay(u, y, grid, u_prev, filt, rows, max_delay)
         if n == 1:
             return radii, u_prev, delay
-        if estimate_state:
-            # the initial-state parameter has a zero gradient wherever every operator has been clamped
-            # before the first fitted row, so it starts from the best of a coarse scan (fine grid, LS)
-            target = y[rows + delay]
-            best_sse = np.inf
-            for q0 in u[0] + h0 * np.linspace(-2.0, 2.0, 9):
-                phi, _, _ = self._regressors(u, grid, q0, filt, rows)
-                sse = _projection_sse(np.column_stack([phi, np.ones(rows.size)]), target)
-                if sse < best_sse * (1 - 1e-9):
-                    best_sse, u_prev = sse, float(q0)
+        # the initial-state parameter has a zero gradient wherever every operator has been clamped
+        # before the first fitted row, so it starts from the best of a coarse scan (fine grid, LS)
+        target = y[rows + delay]
+        best_sse = np.inf
+        for q0 in u[0] + h0 * np.linspace(-2.0, 2.0, 9):
+            phi, _, _ = self._regressors(u, grid, q0, filt, rows)
+            sse = _projection_sse(np.column_stack([phi, np.ones(rows.size)]), target)
+            if sse < best_sse * (1 - 1e-9):
+                best_sse, u_prev = sse, float(q0)
         # Parameters: the gaps g_j = r_{j+1} - r_j >= delta (2 % of the input's half span h0, 20 % of
         # the grid step for n >= 10, so no two operators nearly coincide: a near-duplicate pair acts as
         # a derivative and buys noise with huge opposite weights), r_1 = 0.  The largest radius should
         # stay below r_max = h0 (1 - 0.5 / max(n, 10)), so every operator moves at the turning points;
         # that is a penalty residual rather than a hard bound, so no gradient dies at the limit.
         delta = 0.2 * h0 / max(n, 10)
-        target = y[rows + delay]
         y_scale = max(float(np.std(target)), 1e-12)
         penalty = 10.0 * np.sqrt(rows.size) * y_scale / h0
-        n_x = n - 1 + int(estimate_state)
+        # x = (the n - 1 gaps, u_prev)
+        n_x = n
         lb = np.full(n_x, delta)
         ub = np.full(n_x, r_max)
-        if estimate_state:
-            lb[-1], ub[-1] = u[0] - 2 * h0, u[0] + 2 * h0
+        lb[-1], ub[-1] = u[0] - 2 * h0, u[0] + 2 * h0
 
         def to_x(r_free, q0):
             g = np.diff(np.concatenate([[0.0], _spread(np.sort(r_free), delta, r_max)]))
-            x = np.append(g, q0) if estimate_state else g
-            return np.clip(x, lb, ub)
+            return np.clip(np.append(g, q0), lb, ub)
 
         def unpack(x):
             r = np.concatenate([[0.0], np.cumsum(x[: n - 1])])
-            return r, (float(x[n - 1]) if estimate_state else u_prev)
+            return r, float(x[n - 1])
 
         cache: dict = {}
 
@@ -686,8 +679,7 @@ class PIFit:
                 # d(A w)/d r_k = w_k d_r[:, k];  r_k = sum_{j<k} g_j
                 dr_cols = d_r * w
                 g = np.cumsum(dr_cols[:, ::-1], axis=1)[:, ::-1][:, 1:]
-                if estimate_state:
-                    g = np.column_stack([g, d_q @ w])
+                g = np.column_stack([g, d_q @ w])
                 # Kaufman's variable-projection Jacobian: (I - P_A) d(A w)/d theta
                 jac = g - a_s @ cho_solve(cho, a_s.T @ g)
                 over = r[-1] - r_max
@@ -810,7 +802,7 @@ class PIFit:
         phi, _, _ = self._regressors(u, radii, u_prev, filt, rows)
         weights, offset, solver = constrained_weights(
             phi, y[rows + delay], invertible=self.invertible, monotone=self.monotone,
-            min_slope_fraction=self.min_slope_fraction, input_span=float(np.ptp(u)))
+            min_slope_fraction=self.min_slope_fraction)
         z0, _, _ = _initial_state(float(u[0]), radii, u_prev)
         model = PIModel(radii=radii, weights=weights, offset=offset, initial_state=z0, delay_samples=delay)
         if self.invertible and not model.is_invertible():
@@ -852,8 +844,7 @@ class PIFit:
             rows_t = self._rows(u.size, first, delay, self.final_rows, train)
             phi, _, _ = self._regressors(u, radii, u_prev, filt, rows_t)
             w, c, _ = constrained_weights(phi, y[rows_t + delay], invertible=self.invertible,
-                                          monotone=self.monotone, min_slope_fraction=self.min_slope_fraction,
-                                          input_span=float(np.ptp(u)))
+                                          monotone=self.monotone, min_slope_fraction=self.min_slope_fraction)
             rows_v = self._rows(u.size, first, delay, self.final_rows, val)
             phi_v, _, _ = self._regressors(u, radii, u_prev, filt, rows_v)
             err_v = y[rows_v + delay] - (phi_v @ w + c)
@@ -1007,7 +998,7 @@ def _osqp_polish_key() -> str:
 
 
 def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool = True, monotone: bool = False,
-                        min_slope_fraction: float = 1e-3, input_span: float | None = None):
+                        min_slope_fraction: float = 1e-3):
     """Weights and offset by constrained least squares (cvxpy + OSQP).
 
     Minimises ``||phi w + c - target||^2`` subject to ``w_1 >= eps`` and
@@ -1023,8 +1014,6 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
         Measured output, µm.
     invertible, monotone : bool
     min_slope_fraction : float
-    input_span : float, optional
-        Unused except for the record.
 
     Returns
     -------
