@@ -294,3 +294,14 @@ def test_cli_c_refuses_a_one_axis_controller(tmp_path):
     assert not (tmp_path / "fw").exists()
     # the other formats take any axes
     assert run("export", one, "--format", "matlab", "-o", tmp_path / "one.m").exit_code == 0
+
+
+def test_matlab_ghat_uses_k_only_when_the_script_defines_it():
+    doc = small_controller().to_dict()
+    ax = doc["axes"]["y"]
+    for k, defined in ((2.0, True), (True, False)):  # a bool is no gain: neither written nor used
+        ax["continuous_time"] = {"D": {"num": [1.0], "den": [1e-3, 1.0]}, "K": k}
+        text = render_matlab(doc, sha256="0" * 64)
+        assert ("piezo_y.continuous_time.K = 2.0;" in text) is defined
+        assert ("Ghat_y_c = piezo_y.continuous_time.K * D_y_c;" in text) is defined
+        assert defined or "Ghat_y_c = 1 * D_y_c;" in text

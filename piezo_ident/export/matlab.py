@@ -53,6 +53,13 @@ def _continuous_entries(ax: dict) -> list[tuple[str, list, list]]:
     return out
 
 
+def _static_gain(ax: dict):
+    """``continuous_time.K`` of an axis when it is a number (not a bool), else None."""
+    ct = ax.get("continuous_time")
+    k = ct.get("K") if isinstance(ct, dict) else None
+    return k if isinstance(k, (int, float)) and not isinstance(k, bool) else None
+
+
 def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controller",
                   source: tuple[str, str] | None = None) -> str:
     """The text of the MATLAB script for a controller document.
@@ -135,13 +142,12 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
             f"{v}.internal_model.b = {_row(a['internal_model']['b'])};",
             f"{v}.internal_model.a = {_row(a['internal_model']['a'])};",
         ]
-        ct = a.get("continuous_time") if isinstance(a.get("continuous_time"), dict) else {}
         for name, num, den in _continuous_entries(a):
             key = _ident(name, "continuous-time entry")
             lines.append(f"{v}.continuous_time.{key}.num = {_row(num)};")
             lines.append(f"{v}.continuous_time.{key}.den = {_row(den)};")
-        if isinstance(ct.get("K"), (int, float)) and not isinstance(ct.get("K"), bool):
-            lines.append(f"{v}.continuous_time.K = {_num(ct['K'])};")
+        if _static_gain(a) is not None:
+            lines.append(f"{v}.continuous_time.K = {_num(_static_gain(a))};")
         lines.append("")
 
     lines += [
@@ -163,9 +169,8 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
         entries = {_ident(name, "continuous-time entry") for name, _, _ in _continuous_entries(a)}
         for key in sorted(entries):
             lines.append(f"    {key}_{n}_c = tf({v}.continuous_time.{key}.num, {v}.continuous_time.{key}.den);")
-        ct = a.get("continuous_time") if isinstance(a.get("continuous_time"), dict) else {}
         if "D" in entries and "Ghat" not in entries:
-            gain = f"{v}.continuous_time.K" if isinstance(ct.get("K"), (int, float)) else "1"
+            gain = f"{v}.continuous_time.K" if _static_gain(a) is not None else "1"
             lines.append(f"    Ghat_{n}_c = {gain} * D_{n}_c;")
     lines += [
         "else",
