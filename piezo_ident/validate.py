@@ -87,7 +87,8 @@ class ValidationResult:
         ``{experiment name: Experiment}`` (the closed-loop runs, for the figures).
     plant : Cantilever
         The plant simulated.
-    seed : int or None
+    design : str or None
+        The design choice the controller states (``'full'``, ``'static'``), None when it states none.
     """
 
     passed: bool
@@ -281,7 +282,6 @@ def _summaries(metrics: dict) -> dict:
     out = {}
     for ax in AXES:
         own = metrics[f"step_{ax}"][0]
-        cross = own
         mine = [m for ms in metrics.values() for m in ms if m.axis == ax]
         refs = [m for m in mine if m.kind == "reference"]
         dist = [m for m in mine if m.kind == "disturbance"]
@@ -291,8 +291,8 @@ def _summaries(metrics: dict) -> dict:
             static_error_um=own.static_error_um,
             worst_static_error_um=max((m.static_error_um for m in refs), key=abs),
             overshoot_pct=own.overshoot_pct, undershoot_pct=own.undershoot_pct,
-            coupling_peak_um=cross.coupling_peak_um, coupling_peak_ratio=cross.coupling_peak_ratio,
-            static_coupling_um=cross.static_coupling_um,
+            coupling_peak_um=own.coupling_peak_um, coupling_peak_ratio=own.coupling_peak_ratio,
+            static_coupling_um=own.static_coupling_um,
             disturbance_settling_time_s=max(m.settling_time_s for m in dist) if dist else math.nan)
     return out
 
