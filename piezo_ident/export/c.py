@@ -7,12 +7,13 @@ self-contained: no ``malloc``, no recursion, no library call, only
 rounded to the nearest float, printed with ``%.17g`` and an ``f`` suffix, so
 the float literal is exact too).
 
-The arithmetic is the contract's (section 3), in the order the project's
-reference loop uses: the internal model and the IMC controller as direct-form
-difference equations (``a[0] = 1``), the play operators as
-``max(v - r, min(v + r, p))``, the weighted sum accumulated from the offset,
-then the clip.  With ``double`` the C code agrees with
-``Controller.replay`` to rounding (tests: 1e-12 relative).
+The arithmetic is the contract's (section 3), in the order of the compiled
+closed loop (:func:`piezo_ident.loop._closed_loop`): the internal model and the
+IMC controller as direct-form difference equations (``a[0] = 1``), the play
+operators as ``max(v - r, min(v + r, p))``, the weighted sum accumulated from
+the offset, then the clip.  ``Controller.replay`` adds the offset to a numpy
+dot product instead, so with ``double`` the C code agrees with it to rounding
+(tests: 1e-12 relative), not bit for bit.
 
 Precision and signature: ``float_type='float'`` makes *everything* single
 precision, the arguments of :c:func:`piezo_controller_step` included
