@@ -408,12 +408,23 @@ def load_controller(path: str | os.PathLike) -> Controller:
 
 
 def save_controller(controller: Controller, path: str | os.PathLike) -> None:
-    """Write a controller to ``path`` atomically (``allow_nan=False``)."""
+    """Write a controller to ``path`` atomically (``allow_nan=False``).
+
+    Raises
+    ------
+    InputError
+        When the file cannot be written (its directory is missing, read-only or full);
+        an existing file is then left untouched.
+    ModelError
+        When the controller holds values JSON cannot carry.
+    """
     from .modelfile import write_json_atomic
 
     d = controller.to_dict()
     try:
         write_json_atomic(path, d)
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
     except ValueError as exc:
         if isinstance(exc, (InputError, ModelError)):
             raise

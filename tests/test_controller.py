@@ -145,3 +145,21 @@ def test_replay_clips_to_the_voltage_limits_and_checks_axes():
         c.replay({"y": np.zeros(3)}, {"y": np.zeros(4)})
     with pytest.raises(InputError, match="axes"):
         c.replay({"y": np.zeros(3)}, {"z": np.zeros(3)})
+
+
+def test_save_on_a_read_only_or_full_disk_is_one_input_error(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    c = Controller.from_dict(contract_example())
+    target = tmp_path / "c.json"
+    save_controller(c, target)
+    before = target.read_bytes()
+
+    def refuse(src, dst):
+        raise OSError(errno.EROFS, "Read-only file system", str(dst))
+
+    monkeypatch.setattr(os, "replace", refuse)
+    with pytest.raises(InputError, match="cannot write .*Read-only file system"):
+        save_controller(c, target)
+    assert target.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["c.json"]
