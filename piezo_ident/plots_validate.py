@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
 from .modelfile import mode_from_umask
 from .report import pyplot
 
@@ -26,15 +27,18 @@ def _write_atomic(path: Path, write) -> Path:
     it (mkstemp's is 0600).
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+        os.close(fd)
         write(tmp)
         os.chmod(tmp, mode_from_umask(0o666))
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as exc:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
         raise
     return path
 
@@ -151,9 +155,17 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
     -------
     dict
         ``{'markdown': Path, 'figures': [Path, ...]}``.
+
+    Raises
+    ------
+    InputError
+        When the directory cannot be created or a file cannot be written (no partial file is left).
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the report directory {out}: {exc.strerror or exc}") from None
     figs = [figure_steps(result, out / "steps.png"), figure_series(result, out / "series.png"),
             figure_series(result, out / "disturbance.png", name="disturbance",
                           title="Step output disturbances (shaded: the settling-time spec after each)")]

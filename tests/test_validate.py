@@ -293,3 +293,18 @@ def test_absurd_experiment_lengths_are_refused_before_anything_is_allocated(full
     for bad in (math.nan, math.inf):
         with pytest.raises(InputError, match="finite"):
             validate_controller(ctrl, truth_model, segment_s=bad)
+
+
+def test_report_on_a_read_only_disk_is_one_input_error(full_result, tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from piezo_ident.plots_validate import write_validation_report
+
+    def refuse(src, dst):
+        raise OSError(errno.EROFS, "Read-only file system", str(dst))
+
+    monkeypatch.setattr(os, "replace", refuse)
+    with pytest.raises(InputError, match="cannot write .*steps.png: Read-only file system"):
+        write_validation_report(full_result, tmp_path / "rep")
+    assert list((tmp_path / "rep").iterdir()) == []
