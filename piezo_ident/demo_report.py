@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .report import (Section, figure_open_loop_steps, figure_static_characteristics, format_ms, pyplot,
-                     write_report)
+                     save_figure, write_report)
 
 AXES = ("y", "z")
 
@@ -73,9 +73,7 @@ def figure_compensated(data: dict, out_png: Path) -> Path:
             ax.set_ylabel(f"{o} [µm]")
             ax.grid(alpha=0.3)
     fig.suptitle("Compensated static characteristics on the device (paper fig. 7)")
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png)
 
 
 def write_demo_report(res, files: dict, *, device_model=None) -> dict:

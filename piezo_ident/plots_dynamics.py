@@ -30,7 +30,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
         The files written.
     """
     from .dynamics_fit import _fit_percent, as_step_records
-    from .report import pyplot
+    from .report import pyplot, save_figure
 
     plt = pyplot()
 
@@ -81,9 +81,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
             fig.tight_layout()
             name = f"{stem}_{i + 1}.png" if kind == "fit" else f"{stem}_validation_{i + 1}.png"
             path = out_dir / name
-            fig.savefig(path, dpi=110)
-            plt.close(fig)
-            written.append(path)
+            written.append(save_figure(fig, path))
     return written
 
 

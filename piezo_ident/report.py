@@ -10,12 +10,37 @@ from __future__ import annotations
 
 import base64
 import html
+import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 AXES = ("y", "z")
+
+
+def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
+    """Save a figure through a temporary file and a rename (no half-written PNG), then close it.
+
+    The file gets the mode ``open()`` would give it (``mkstemp``'s own is 0600).
+    """
+    from .modelfile import mode_from_umask
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        os.chmod(tmp, mode_from_umask(0o666))
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    finally:
+        pyplot().close(fig)
+    return path
 
 
 def pyplot():
@@ -68,10 +93,7 @@ def figure_static_characteristics(sines: dict, out_png: str | Path) -> Path:
             ax.set_ylabel(f"{o} [µm]")
             ax.grid(alpha=0.3)
     fig.suptitle("Static characteristics: 0.1 Hz sine on one input, the other at 0 V (paper fig. 2)")
-    out_png = Path(out_png)
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png)
 
 
 def figure_open_loop_steps(steps: dict, out_png: str | Path, models: dict | None = None) -> Path:
@@ -105,10 +127,7 @@ def figure_open_loop_steps(steps: dict, out_png: str | Path, models: dict | None
             ax.set_ylabel(f"{o} [µm]")
             ax.grid(alpha=0.3)
     fig.suptitle("Open-loop step responses (paper fig. 3)")
-    out_png = Path(out_png)
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png)
 
 
 def _md_table(header: list, rows: list) -> str:
