@@ -610,8 +610,29 @@ class PIFit:
         sigma2 = sse.min() / max(rows.size - n_params, 1)
         return int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0])
 
-    def _search(self, u, y, first, filt, n, max_delay, mask=None):
-        """Variable projection over the radius gaps (and u_prev): returns radii, u_prev, delay."""
+    def _scan_u_prev(self, u, y, grid, filt, rows, delay) -> float:
+        """Starting value of the initial-state parameter u_prev: the best of a coarse scan (grid, LS).
+
+        Its gradient is zero wherever every operator has been clamped before the first fitted row, so
+        the search cannot start from an arbitrary value.
+        """
+        h0 = 0.5 * float(np.ptp(u))
+        target = y[rows + delay]
+        best_sse, u_prev = np.inf, float(u[0])
+        for q0 in u[0] + h0 * np.linspace(-2.0, 2.0, 9):
+            phi, _, _ = self._regressors(u, grid, q0, filt, rows)
+            sse = _projection_sse(np.column_stack([phi, np.ones(rows.size)]), target)
+            if sse < best_sse * (1 - 1e-9):
+                best_sse, u_prev = sse, float(q0)
+        return u_prev
+
+    def _search(self, u, y, first, filt, n, max_delay, mask=None, scans: dict | None = None):
+        """Variable projection over the radius gaps (and u_prev): returns radii, u_prev, delay.
+
+        ``scans`` (optional, for several calls on the same data, filter and mask) keeps the delay and
+        the starting u_prev found with each scanning grid: they depend on nothing else, and candidates
+        up to n = 10 share one grid.
+        """
         from scipy.linalg import cho_factor, cho_solve
         from scipy.optimize import least_squares
 
@@ -624,18 +645,18 @@ class PIFit:
         # the delay is scanned with a fine uniform grid of operators, flexible enough to fit any loop
         # of the data, so that wrong starting radii do not pass for a delay
         grid = np.linspace(0.0, r_max, max(4 * n, 40))
-        delay = self._scan_delay(u, y, grid, u_prev, filt, rows, max_delay)
         if n == 1:
-            return radii, u_prev, delay
-        # the initial-state parameter has a zero gradient wherever every operator has been clamped
-        # before the first fitted row, so it starts from the best of a coarse scan (fine grid, LS)
+            return radii, u_prev, self._scan_delay(u, y, grid, u_prev, filt, rows, max_delay)
+        key = (grid.tobytes(), rows.tobytes())
+        if scans is None or key not in scans:
+            delay = self._scan_delay(u, y, grid, u_prev, filt, rows, max_delay)
+            scan = (delay, self._scan_u_prev(u, y, grid, filt, rows, delay))
+            if scans is not None:
+                scans[key] = scan
+        else:
+            scan = scans[key]
+        delay, u_prev = scan
         target = y[rows + delay]
-        best_sse = np.inf
-        for q0 in u[0] + h0 * np.linspace(-2.0, 2.0, 9):
-            phi, _, _ = self._regressors(u, grid, q0, filt, rows)
-            sse = _projection_sse(np.column_stack([phi, np.ones(rows.size)]), target)
-            if sse < best_sse * (1 - 1e-9):
-                best_sse, u_prev = sse, float(q0)
         # Parameters: the gaps g_j = r_{j+1} - r_j >= delta (2 % of the input's half span h0, 20 % of
         # the grid step for n >= 10, so no two operators nearly coincide: a near-duplicate pair acts as
         # a derivative and buys noise with huge opposite weights), r_1 = 0.  The largest radius should
@@ -839,8 +860,9 @@ class PIFit:
         val = ~train
         val[:first] = False
         table = []
+        scans: dict = {}
         for n in AUTO_OPERATOR_CANDIDATES:
-            radii, u_prev, delay = self._search(u, y, first, filt, n, max_delay, mask=train)
+            radii, u_prev, delay = self._search(u, y, first, filt, n, max_delay, mask=train, scans=scans)
             rows_t = self._rows(u.size, first, delay, self.final_rows, train)
             phi, _, _ = self._regressors(u, radii, u_prev, filt, rows_t)
             w, c, _ = constrained_weights(phi, y[rows_t + delay], invertible=self.invertible,

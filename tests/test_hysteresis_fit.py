@@ -398,3 +398,25 @@ def test_fitted_models_of_random_plants_invert_exactly(data):
     v = np.concatenate([[fitted.output(np.array([0.0]), apply_delay=False)[0]], v])
     back = fitted.output(fitted.inverse().output(v), apply_delay=False)
     assert np.max(np.abs(back - v)) < 1e-9 * np.ptp(v)
+
+
+def test_operator_candidates_share_the_delay_and_state_scans(monkeypatch):
+    """Candidates with the same scanning grid reuse its delay and u_prev scan, with unchanged results."""
+    rng = np.random.default_rng(11)
+    u = sine(10.0)[::4]
+    y = measure(PAPER_Y, sine(10.0), rng)[::4]
+    ts = 4 * TS
+    fitter = PIFit()
+    filt = _sensor_filter(None, ts)
+    scans: dict = {}
+    for n in (2, 4):
+        (r1, q1, d1), (r2, q2, d2) = (fitter._search(u, y, 0, filt, n, 10, scans=scans),
+                                      fitter._search(u, y, 0, filt, n, 10))
+        assert np.array_equal(r1, r2) and (q1, d1) == (q2, d2)
+    assert len(scans) == 1          # n = 2 and n = 4 scan with the same 40-operator grid
+    calls = []
+    original = PIFit._scan_delay
+    monkeypatch.setattr(PIFit, "_scan_delay", lambda self, *a: calls.append(a[2].size) or original(self, *a))
+    quiet_fit(PIFit(n_operators="auto"), u, y, ts)
+    grids = {max(4 * n, 40) for n in AUTO_OPERATOR_CANDIDATES}
+    assert len(calls) == len(grids) + 1     # one scan per distinct grid, and the final fit's
