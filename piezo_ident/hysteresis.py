@@ -18,6 +18,31 @@ from .errors import ModelError
 from .kernels import pi_output
 
 
+def delayed(u, delay_samples: int) -> np.ndarray:
+    """``u`` delayed by ``delay_samples`` samples: ``u_{k-d}``, with ``u_0`` before the first sample.
+
+    Parameters
+    ----------
+    u : array_like, shape (N,)
+        Input samples.
+    delay_samples : int
+        The delay d >= 0 (0 returns the input as it is).
+
+    Returns
+    -------
+    numpy.ndarray, shape (N,)
+
+    References
+    ----------
+    Contract section 4 (``delay_samples`` of the hysteresis model).
+    """
+    u = np.asarray(u, dtype=np.float64).ravel()
+    d = int(delay_samples)
+    if d <= 0 or u.size == 0:
+        return u
+    return np.concatenate([np.full(min(d, u.size), u[0]), u[: max(u.size - d, 0)]])
+
+
 def _vec(a) -> np.ndarray:
     return np.asarray(a, dtype=np.float64).ravel().copy()
 
@@ -94,10 +119,7 @@ class PIModel:
         numpy.ndarray, shape (N,)
             Output samples, in ``output_unit``.
         """
-        u = np.asarray(u, dtype=np.float64).ravel()
-        d = self.delay_samples if apply_delay else 0
-        if d:
-            u = np.concatenate([np.full(min(d, u.size), u[0] if u.size else 0.0), u[:-d] if d < u.size else u[:0]])
+        u = delayed(u, self.delay_samples if apply_delay else 0)
         return pi_output(u, self.radii, self.weights, self.offset, self.initial_state)
 
     def __call__(self, u) -> np.ndarray:

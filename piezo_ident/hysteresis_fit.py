@@ -46,7 +46,7 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import FitError, InputError, ModelError, NotFittedError, PiezoIdentWarning
-from .hysteresis import PIModel
+from .hysteresis import PIModel, delayed
 
 AUTO_OPERATOR_CANDIDATES = (2, 3, 4, 6, 8, 10, 12, 15, 20)
 
@@ -255,12 +255,6 @@ def _line_fit(u: np.ndarray, y: np.ndarray):
     return y - a @ coef, coef
 
 
-def _delayed(u: np.ndarray, d: int) -> np.ndarray:
-    if d <= 0:
-        return u
-    return np.concatenate([np.full(min(d, u.size), u[0]), u[:-d]])
-
-
 def model_output(model: PIModel, u_v, sample_time_s: float | None = None, dynamics=None) -> np.ndarray:
     """Predicted measured output: the PI model, then D(s) when given (at rest before the first sample).
 
@@ -295,7 +289,7 @@ def _metrics(u: np.ndarray, y: np.ndarray, pred: np.ndarray, first: int, delay: 
     if rng <= 0:
         raise FitError("the measured output does not vary, so there is nothing to compare the model with")
     err = ys - ps
-    line_err, _ = _line_fit(_delayed(u, delay)[first:], ys)
+    line_err, _ = _line_fit(delayed(u, delay)[first:], ys)
     pct = 100.0 / rng
     return FitMetrics(
         rms_error_um=float(np.sqrt(np.mean(err ** 2))), max_error_um=float(np.max(np.abs(err))),

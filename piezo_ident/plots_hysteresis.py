@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .hysteresis_fit import _delayed, _line_fit, model_output
+from .hysteresis import delayed
+from .hysteresis_fit import _line_fit, model_output
 from .report import pyplot
 
 
@@ -57,7 +58,7 @@ def plot_loops(fit, path) -> Path:
     first = met.first_sample
     sl = _thin(u.size - first)
     t = np.arange(u.size) * ts
-    ud = _delayed(u, model.delay_samples)
+    ud = delayed(u, model.delay_samples)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.2, 1]})
     ax1.plot(ud[first:][sl], y[first:][sl], ".", ms=1.5, color="0.55", label="measured")
     ax1.plot(ud[first:][sl], pred[first:][sl], "-", lw=0.9, color="C0", label=f"PI model, n = {model.n_operators}")
@@ -100,7 +101,7 @@ def plot_compensated(fit, path) -> Path:
     u, y, ts = data.input_v, data.output_um, data.sample_time_s
     first = met.first_sample
     d = model.delay_samples
-    ud = _delayed(u, d)
+    ud = delayed(u, d)
     ref_comp = model_output(model, u, ts, fit.dynamics)[first:]
     ys = y[first:]
     _, coef = _line_fit(ud[first:], ys)
