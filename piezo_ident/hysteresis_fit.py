@@ -1137,12 +1137,9 @@ def load_hysteresis(model: dict, axis: str, coupling_from: str | None = None, so
     ModelError
         When the model holds no hysteresis there, or it is not valid.
     """
-    ax = model.get("axes", {}).get(axis, {})
-    sec = ax.get("coupling", {}).get(coupling_from, {}) if coupling_from else ax
-    if not isinstance(sec.get("hysteresis"), dict):
-        where = f"the coupling path from {coupling_from} to {axis}" if coupling_from else f"axis {axis}"
-        raise ModelError(f"{source} has no hysteresis for {where}; run fit-hysteresis first")
-    return PIModel.from_dict(sec["hysteresis"])
+    from .modelfile import get_section
+
+    return PIModel.from_dict(get_section(model, axis, "hysteresis", source, coupling_from=coupling_from))
 
 
 # --------------------------------------------------------------------------- one recording -> one model section
@@ -1252,7 +1249,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     InputError, ModelError, FitError
     """
     from .dynamics import Dynamics
-    from .modelfile import load_model, voltage_limits
+    from .modelfile import load_model, path_section, voltage_limits
     from .recording import load_axis_data
     from pathlib import Path
 
@@ -1269,8 +1266,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         model_doc = load_model(model_path)
     dynamics, dyn_source = None, None
     if model_doc is not None:
-        ax = model_doc.get("axes", {}).get(axis, {})
-        holder = ax.get("coupling", {}).get(from_axis, {}) if from_axis else ax
+        holder = path_section(model_doc, axis, from_axis)
         if isinstance(holder.get("dynamics"), dict):
             dynamics = Dynamics.from_dict(holder["dynamics"])
             dyn_source = str(model_path)

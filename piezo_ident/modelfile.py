@@ -153,11 +153,22 @@ def load_model(path: str | os.PathLike) -> dict:
     return check_model(read_json(path, "model file"), str(path))
 
 
-def get_section(model: dict, axis: str, part: str, source: str = "the model") -> dict:
-    """``axes.<axis>.<part>``, or a clear :class:`ModelError` when it is absent."""
-    sec = model.get("axes", {}).get(axis, {}).get(part)
+def path_section(model: dict, axis: str, coupling_from: str | None = None) -> dict:
+    """The object holding one path's parts: ``axes.<axis>``, or ``axes.<axis>.coupling.<coupling_from>``
+    for a cross path; ``{}`` when the model has none."""
+    ax = model.get("axes", {}).get(axis, {})
+    return ax.get("coupling", {}).get(coupling_from, {}) if coupling_from else ax
+
+
+def get_section(model: dict, axis: str, part: str, source: str = "the model",
+                coupling_from: str | None = None) -> dict:
+    """``axes.<axis>.<part>`` (of the coupling path from ``coupling_from`` when given), or a clear
+    :class:`ModelError` when it is absent."""
+    sec = path_section(model, axis, coupling_from).get(part)
     if not isinstance(sec, dict):
-        raise ModelError(f"{source} has no {part} for axis {axis}; run fit-{part if part in ('hysteresis', 'dynamics') else 'hysteresis'} first")
+        where = f"the coupling path from {coupling_from} to {axis}" if coupling_from else f"axis {axis}"
+        command = f"fit-{part if part in ('hysteresis', 'dynamics') else 'hysteresis'}"
+        raise ModelError(f"{source} has no {part} for {where}; run {command} first")
     return sec
 
 
