@@ -1232,7 +1232,8 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     operators : int, 'auto' or str
     delay : int, 'auto' or str
     start_s : float, optional
-        Start-up to exclude, in s (also applied to the validation recording).
+        Start-up to exclude, in s; also excluded from the validation metrics when it is shorter than
+        half the validation recording (else they use every sample of it).
     monotone, with_dynamics : bool
         ``with_dynamics`` requires dynamics for this path in ``model_path``.
     voltage_limits_v : (float, float), optional
