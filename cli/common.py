@@ -92,7 +92,8 @@ class PiezoGroup(click.Group):
                 return super().invoke(ctx)
         except PiezoIdentError as exc:
             _fail(ctx, str(exc))
-        except (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as exc:
+        except OSError as exc:
+            # any file-system failure the library did not already word (full disk, read-only, ...)
             where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
             _fail(ctx, f"cannot use{where}: {exc.strerror or exc}")
         finally:
@@ -106,8 +107,3 @@ def _fail(ctx: click.Context, message: str) -> None:
     click.echo(f"Error: {message}", err=True)
     ctx.exit(2)
 
-
-def not_landed(command: str, issue: int):
-    """A command whose issue has not landed yet: says so and exits 2."""
-    click.echo(f"Error: '{command}' is not available yet in this version (tracked as issue #{issue}).", err=True)
-    sys.exit(2)

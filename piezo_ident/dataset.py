@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .modelfile import write_bytes_atomic, write_json_atomic
 from .plant import AXES, Cantilever, paper_cantilever
 
 DEFAULT_SEED = 2011
@@ -34,8 +35,10 @@ def _csv_gz(path: Path, columns: dict[str, np.ndarray], fmts: dict[str, str]) ->
     data = np.column_stack([columns[c] for c in names])
     np.savetxt(buf, data, delimiter=",", fmt=[fmts[c] for c in names])
     raw = re.sub(r"-(0\.0+)(?=,|\n)", r"\1", buf.getvalue()).encode("ascii")
-    with open(path, "wb") as fh, gzip.GzipFile(filename="", mode="wb", fileobj=fh, mtime=0, compresslevel=9) as gz:
+    packed = io.BytesIO()
+    with gzip.GzipFile(filename="", mode="wb", fileobj=packed, mtime=0, compresslevel=9) as gz:
         gz.write(raw)
+    write_bytes_atomic(path, packed.getvalue())   # an interrupted run leaves no truncated recording
 
 
 FORMATS = {"t": "%.4f", "u_y": "%.6f", "u_z": "%.6f", "y": "%.2f", "z": "%.2f"}
@@ -78,8 +81,6 @@ def make_paper_dataset(out_dir: str | Path, seed: int = DEFAULT_SEED) -> list[Pa
     list of Path
         The files written: one ``.csv.gz`` per experiment and ``truth.json``.
     """
-    from .modelfile import write_json_atomic
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     plant = paper_cantilever()

@@ -63,25 +63,46 @@ def write_json_atomic(path: str | os.PathLike, data: dict) -> None:
 
     A failure at any point leaves an existing file untouched and no partial file behind.
     """
-    path = Path(path)
     text = json.dumps(_clean(data), indent=2, allow_nan=False) + "\n"
+    write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same directory and a rename.
+
+    A failure at any point leaves an existing file untouched and no partial file behind; the new file
+    gets the permissions ``open()`` would have given it.
+
+    Raises
+    ------
+    InputError
+        When the directory does not exist or is not a directory, or the file cannot be written
+        there (permissions, a full disk, a directory of that name).
+    """
+    path = Path(path)
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
         why = "is not a directory" if directory.exists() else "does not exist"
         raise InputError(f"cannot write {path}: {directory} {why}")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from exc
     try:
         os.chmod(tmp, mode_from_umask(0o666))
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError):
+            # read-only or full disk, or a directory in the way: one sentence, the old file intact
+            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from exc
         raise
 
 

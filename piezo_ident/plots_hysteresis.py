@@ -11,7 +11,7 @@ import numpy as np
 
 from .hysteresis import delayed
 from .hysteresis_fit import _line_fit, model_output
-from .report import pyplot
+from .report import pyplot, save_figure
 
 
 def _thin(n: int, max_points: int = 20_000) -> slice:
@@ -79,9 +79,7 @@ def plot_loops(fit, path) -> Path:
     fig.suptitle(f"{Path(data.source).name}: straight line would leave RMS {met.line_rms_error_pct:.2f} %, "
                  f"max {met.line_max_error_pct:.2f} % of range; {dyn}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, dpi=120)
 
 
 def plot_compensated(fit, path) -> Path:
@@ -134,6 +132,4 @@ def plot_compensated(fit, path) -> Path:
     fig.suptitle(f"compensated linearity (paper fig. 7-a); model-only check max |H(H⁻¹(v)) − v| = "
                  f"{ident_err:.1e} µm", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, dpi=120)

@@ -6,49 +6,16 @@ matplotlib (Agg backend) is imported inside the functions only.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
-from .modelfile import mode_from_umask
-from .report import pyplot
+from .modelfile import write_bytes_atomic
+from .report import pyplot, save_figure
 
 AXES = ("y", "z")
 LETTERS = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}
-
-
-def _write_atomic(path: Path, write) -> Path:
-    """``write(tmp)`` into a temporary file next to ``path``, then rename it into place.
-
-    No half-written file is left behind, and the file gets the mode ``open()`` would give
-    it (mkstemp's is 0600).
-    """
-    path = Path(path)
-    tmp = None
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-        os.close(fd)
-        write(tmp)
-        os.chmod(tmp, mode_from_umask(0o666))
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
-        raise
-    return path
-
-
-def _save(fig, out_png: Path) -> Path:
-    """Save a figure atomically and close it."""
-    try:
-        return _write_atomic(out_png, lambda tmp: fig.savefig(tmp, dpi=110))
-    finally:
-        pyplot().close(fig)
 
 
 def figure_steps(result, out_png) -> Path:
@@ -97,7 +64,7 @@ def figure_steps(result, out_png) -> Path:
             if row == 0 and col == 0:
                 ax.legend(loc="center right", fontsize=8)
     fig.suptitle("Closed-loop step responses (cf. paper fig. 9)")
-    return _save(fig, out_png)
+    return save_figure(fig, out_png)
 
 
 def figure_series(result, out_png, name: str = "series", title: str | None = None) -> Path:
@@ -127,7 +94,7 @@ def figure_series(result, out_png, name: str = "series", title: str | None = Non
     axs[2].grid(alpha=0.3)
     axs[2].legend(loc="upper right", fontsize=8)
     fig.suptitle(title or exp.title + " (shaded: the settling-time spec after each step)")
-    return _save(fig, out_png)
+    return save_figure(fig, out_png)
 
 
 def _fmt_ms(x) -> str:
@@ -232,5 +199,6 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
                    "overshoot (%)", "coupling peak"], step_rows),
         "",
     ]
-    md = _write_atomic(out / "validation.md", lambda tmp: Path(tmp).write_text("\n".join(lines), encoding="utf-8"))
+    md = out / "validation.md"
+    write_bytes_atomic(md, "\n".join(lines).encode("utf-8"))
     return {"markdown": md, "figures": figs}

@@ -23,20 +23,25 @@ AXES = ("y", "z")
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     """Save a figure through a temporary file and a rename (no half-written PNG), then close it.
 
-    The file gets the mode ``open()`` would give it (``mkstemp``'s own is 0600).
+    The file gets the mode ``open()`` would give it (``mkstemp``'s own is 0600); an OSError
+    (read-only or full disk) is an InputError naming the file.
     """
+    from .errors import InputError
     from .modelfile import mode_from_umask
 
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+        os.close(fd)
         fig.savefig(tmp, dpi=dpi)
         os.chmod(tmp, mode_from_umask(0o666))
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as exc:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from exc
         raise
     finally:
         pyplot().close(fig)
