@@ -35,7 +35,8 @@ step-invariant image of ``1 / (τs + 1)^n`` advanced by one sample (the sample
 that ``Ĝ₊``'s ``z^-1`` delays again): for ``n = 1`` and a minimum-phase plant
 the nominal response at ``t = kT`` is exactly ``1 - exp(-kT/τ)``.  The order
 ``n`` is the relative degree of ``D₋(s)`` (at least 1, the paper's first-order
-behaviour), so that the continuous counterpart ``F / D₋`` is proper.  ``F(1)``
+behaviour), so that the continuous counterpart ``F / D₋`` is proper; zeros above the
+Nyquist frequency do not count (:func:`filter_order`).  ``F(1)``
 is 1 and the numerator of ``Q`` is scaled so that ``Q(1) Ĝ(1) = 1`` to
 rounding: no static error.
 
@@ -481,6 +482,33 @@ def _factor(g: DiscreteTF):
     return plus, minus, inverted, allpass, removed
 
 
+def filter_order(dynamics: Dynamics, sample_time_s: float) -> int:
+    """Order n of the full design's filter F: the relative degree of D(s) seen at the sample rate (at least 1).
+
+    A zero above the Nyquist frequency ``π / T`` changes ``|D(jω)|`` by less than a factor
+    ``√2`` anywhere the loop runs, so it does not count: a step fit often places a
+    poorly determined zero pair far out (at ten times the Nyquist frequency, say), and
+    counting it would lower ``n`` and make ``Q = F / Ĝ₋`` ask for a high-frequency gain
+    (voltage, noise) the true plant does not need.  Poles always count, so ``F / D₋(s)``
+    stays proper.
+
+    Parameters
+    ----------
+    dynamics : Dynamics
+        D(s), zeros and poles in rad/s.
+    sample_time_s : float
+        Loop sample time, in s.
+
+    Returns
+    -------
+    int
+        ``max(1, n_poles - n_zeros below the Nyquist frequency)``.
+    """
+    nyquist = math.pi / float(sample_time_s)
+    n_zeros = int(np.count_nonzero(np.abs(dynamics.zeros) < nyquist))
+    return max(1, int(dynamics.poles.size) - n_zeros)
+
+
 def _filter_tf(tau_s: float, order: int, sample_time_s: float) -> DiscreteTF:
     alpha = math.exp(-sample_time_s / tau_s)
     b, a = np.array([1.0]), np.array([1.0])
@@ -749,7 +777,7 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
     plus, minus, inverted, allpass, removed = _factor(g)
 
     if design == "full":
-        order = max(1, len(dynamics.poles) - len(dynamics.zeros))
+        order = filter_order(dynamics, ts)
         tau = _solve_tau(plus, order, spec, ts, band)
         if tau is None:
             m, _ = _settling([_filter_tf(ts / 50.0, order, ts), plus], spec, ts, band)

@@ -15,8 +15,8 @@ from piezo_ident.controller import Controller
 from piezo_ident.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import ModelError, PiezoIdentWarning
 from piezo_ident.hysteresis import PIModel
-from piezo_ident.imc import (MIN_SETTLING_SAMPLES, design_imc, internal_model_tf, model_error, step_metrics,
-                             synthesize_controller)
+from piezo_ident.imc import (MIN_SETTLING_SAMPLES, design_imc, filter_order, internal_model_tf, model_error,
+                             step_metrics, synthesize_controller)
 from piezo_ident.plant import paper_cantilever
 
 TS = 2e-4
@@ -214,6 +214,23 @@ def test_made_up_plants_meet_their_specs(kind, spec_ms, scale):
     if kind == "nmp":
         assert des.allpass_zeros.size == 1 and n.undershoot > 0.0
         assert des.robustness.min_tolerated >= 1.0 - 1e-9
+
+
+def test_zeros_beyond_nyquist_do_not_lower_the_filter_order():
+    # A step fit of a 0/2 plant (poles -3000, -400 rad/s, 10 kHz) with the default 2/2 orders put a
+    # poorly determined zero pair at 86 krad/s, 2.7 times the Nyquist frequency: counted, it made F
+    # first order and the voltage of a full-range step 28 V instead of the true plant's 10 V.
+    ts = 1e-4
+    truth = Dynamics(zeros=[], poles=[-3000.0, -400.0])
+    fitted = Dynamics(zeros=[complex(1819, 86104), complex(1819, -86104)], poles=[-3006.0, -400.0])
+    assert filter_order(fitted, ts) == filter_order(truth, ts) == 2
+    assert filter_order(fitted, 0.1 * ts) == 1  # at 100 kHz the zeros are inside the band and count
+    nyq = np.array([0.999 * math.pi / ts])
+    q_true = abs(design_imc(truth, 0.01, ts).imc_controller.freqresp(nyq, ts)[0])
+    des = design_imc(fitted, 0.01, ts)
+    assert des.filter_order == 2 and des.nominal.meets_spec
+    # the far zeros change |D| by under 6 % in the band: Q's gain at Nyquist is the true plant's within that
+    assert abs(des.imc_controller.freqresp(nyq, ts)[0]) == pytest.approx(q_true, rel=0.06)
 
 
 def test_delay_and_static_gain_enter_the_internal_model():
