@@ -82,6 +82,9 @@ WARN_SNR = 20.0
 MAX_POLE_TIMES_TS = 4.0
 #: informative samples (after the first step) needed per parameter
 SAMPLES_PER_PARAMETER = 5
+#: a residual RMS above this multiple of the baseline's noise means D(s) does not describe the step
+#: (with a 20-sample baseline, white noise alone exceeds 2x with a probability of about 3e-4)
+MISFIT_NOISE_RATIO = 2.0
 #: candidate orders (zeros, poles) for a coupling path when none are given
 COUPLING_ORDER_CANDIDATES = ((0, 1), (0, 2), (1, 2), (2, 2))
 
@@ -657,7 +660,11 @@ class StepFit:
         Standard deviation of the high-frequency gain ``k`` of D(s).
     noise_std_um_, quantum_um_ : float
         Sensor noise (before quantisation, from the residual with the quantisation variance
-        q²/12 removed) and quantisation step (smallest gap between output levels).
+        q²/12 removed; from the baseline when ``misfit_`` is set) and quantisation step
+        (smallest gap between output levels).
+    misfit_ : str or None
+        Set (and warned) when the residual RMS exceeds ``MISFIT_NOISE_RATIO`` times the
+        baseline's noise: the model structure does not describe the step.
     noise_std_baseline_um_ : float
         Sensor noise estimated from the baseline before the first step (used for the
         step-size check before fitting).
@@ -877,6 +884,8 @@ class StepFit:
             "source": list(self.sources_),
             "method": "output error on the ZOH-sampled model (sensor read before the new input), D(0) = 1 by construction",
         })
+        if self.misfit_ is not None:
+            d["misfit"] = self.misfit_
         return d
 
     # ------------------------------------------------------------------ internals
@@ -1070,8 +1079,20 @@ class StepFit:
             n_rows_fitted=int(n), resolved_samples_per_step=int(prob.resolved),
         )
         self.zeros_std_, self.poles_std_, self.gain_std_ = zstd, pstd, gain_std
-        # sensor noise from the residual of every sample (many more than the baseline), quantisation removed
-        self.noise_std_um_ = float(np.sqrt(max(s2_all - self.quantum_um_**2 / 12.0, 0.0)))
+        # sensor noise from the residual of every sample (many more than the baseline), quantisation removed,
+        # unless the residual is mostly model error: then the baseline before the step is the noise
+        baseline_rms = float(np.hypot(self.noise_std_baseline_um_, self.quantum_um_ / np.sqrt(12.0)))
+        ratio = self.metrics_.residual_rms_um / baseline_rms if baseline_rms > 0 else 1.0
+        self.misfit_ = None
+        if ratio > MISFIT_NOISE_RATIO:
+            self.misfit_ = (f"D(s) with {lay.nz} zeros and {lay.np_} poles does not describe the step: its residual "
+                            f"({1000 * self.metrics_.residual_rms_um:.3g} nm RMS, fit {self.metrics_.fit_percent:.2f} %) "
+                            f"is {ratio:.1f} times the sensor noise of the baseline before the step "
+                            f"({1000 * baseline_rms:.3g} nm); try more poles (--poles {lay.np_ + 1}, e.g. for a "
+                            f"resonance) or check the recording for drift")
+            self.noise_std_um_ = float(self.noise_std_baseline_um_)
+        else:
+            self.noise_std_um_ = float(np.sqrt(max(s2_all - self.quantum_um_**2 / 12.0, 0.0)))
         self.amplitudes_um_ = alpha.copy()
         self.baselines_um_ = theta[lay.y0_slice].copy()
         self.steps_ = prob.steps
@@ -1100,12 +1121,17 @@ class StepFit:
             spread = np.hypot(zu.std_re, zu.std_im) + np.hypot(pu.std_re, pu.std_im)
             if gap < 0.3 * abs(pu.value) and gap < max(0.05 * abs(pu.value), spread):
                 cancel.append(f"zero {_fmt_root(zu.value)} and pole {_fmt_root(pu.value)}")
+        if self.misfit_ is not None:
+            warnings.warn(self.misfit_, PiezoIdentWarning, stacklevel=3)
         if poor:
-            hint = (f" ({'; '.join(cancel)} nearly cancel: the data support a lower order)" if cancel else "")
+            # with a misfit, a too low order is the likelier cause: do not advise a lower one
+            hint = (f" ({'; '.join(cancel)} nearly cancel: the data support a lower order)"
+                    if cancel and self.misfit_ is None else "")
+            advice = (f"; a model with fewer zeros/poles (now {lay.nz}/{lay.np_}) or a cleaner step would pin them down"
+                      if self.misfit_ is None else "; the model does not describe the step (see the warning above)")
             warnings.warn(
                 "the data do not determine these parameters of D(s) well (relative std over "
-                f"{100 * POORLY_DETERMINED_REL_STD:.0f} %): " + "; ".join(poor) + hint
-                + f"; a model with fewer zeros/poles (now {lay.nz}/{lay.np_}) or a cleaner step would pin them down",
+                f"{100 * POORLY_DETERMINED_REL_STD:.0f} %): " + "; ".join(poor) + hint + advice,
                 PiezoIdentWarning, stacklevel=3)
 
         b, a = dyn.sensor_tf(ts)

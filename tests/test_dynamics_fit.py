@@ -536,3 +536,27 @@ def test_row_columns_are_exact_block_means_of_the_filtered_step_inputs(seed, n_s
     assert edges[0] == 0 and np.all(np.diff(edges) > 0)          # the rows cover every sample once
     full = prob.full_outputs(b, a, [0.3], np.arange(1.0, len(steps) + 1))[0]
     np.testing.assert_allclose(full, 0.3 + lfilter(b, a, np.arange(1.0, len(steps) + 1) @ w), atol=1e-10)
+
+
+def test_too_low_order_is_a_misfit_warning_and_the_noise_comes_from_the_baseline():
+    # a resonance (zeta 0.3 at 1500 rad/s) and a real pole fitted with the default 2/2: fit 97.5 %, a residual
+    # 12 times the 20 nm noise; it used to be reported as 230 nm of sensor noise (and validate simulated that)
+    # with only a hint to *lower* the order
+    wn, zeta = 1500.0, 0.3
+    pair = [complex(-zeta * wn, s * wn * np.sqrt(1 - zeta**2)) for s in (1, -1)]
+    dyn = Dynamics([], pair + [-300.0])
+    u, y = simulate_steps(dyn, [10.0], segment=900, seed=4)
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always", PiezoIdentWarning)
+        f = StepFit(2, 2).fit((u, y, TS))
+    texts = [str(w.message) for w in rec]
+    assert any("does not describe the step" in t and "--poles 3" in t for t in texts), texts
+    assert not any("fewer zeros/poles" in t or "lower order" in t for t in texts), texts
+    assert f.misfit_ is not None and f.section()["misfit"] == f.misfit_
+    assert f.noise_std_um_ == pytest.approx(0.02, rel=0.25)  # the baseline's 100 samples: ~7 % std
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PiezoIdentWarning)
+        good = StepFit(0, 3).fit((u, y, TS))
+    assert good.misfit_ is None and "misfit" not in good.section()
+    assert good.noise_std_um_ == pytest.approx(0.02, rel=0.1)
+    assert_roots_close(good.dynamics_.poles, good.poles_std_, dyn.poles)
