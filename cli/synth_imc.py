@@ -12,6 +12,8 @@ def _pct(x: float) -> str:
 
 
 def _text(result, path: str) -> str:
+    from piezo_ident.imc import format_apart
+
     lines = []
     s = result.summary()
     for ax, d in result.designs.items():
@@ -32,8 +34,10 @@ def _text(result, path: str) -> str:
         lines.append(rob)
         if d.voltage is not None:
             v = d.voltage
-            lines.append(f"  voltage: a full-range step of {v.step_um:.3g} um peaks at {v.peak_u_v:.3g} V"
-                         + ("" if v.within_limits else f"; steps up to {v.max_step_um:.3g} um stay within the limits"))
+            peak = format_apart(v.peak_u_v, v.voltage_limits_v[1])[0]
+            top, step = format_apart(v.max_step_um, v.step_um)
+            lines.append(f"  voltage: a full-range step of {step} um peaks at {peak} V"
+                         + ("" if v.within_limits else f"; steps up to {top} um stay within the limits"))
         if not n.meets_spec:
             lines.append(f"  MISSES THE SPEC: {n.reason}")
     lines.append(f"wrote {path} (sample time {result.controller.sample_time_s * 1e3:.4g} ms)")

@@ -418,6 +418,30 @@ class IMCDesign:
 
 
 # --------------------------------------------------------------------------- design
+def format_apart(x: float, ref: float, digits: int = 3) -> tuple[str, str]:
+    """``x`` and ``ref`` printed with ``digits`` significant digits, more when they would print the same.
+
+    A message that compares two numbers ("settles in 20 ms, not 20 ms") must show the difference.
+
+    Parameters
+    ----------
+    x, ref : float
+        The number reported and the one it is compared with (same unit).
+    digits : int
+        Significant digits at least.
+
+    Returns
+    -------
+    tuple of str
+        ``(x, ref)`` formatted, with up to 9 significant digits.
+    """
+    for d in range(digits, 10):
+        a, b = f"{x:.{d}g}", f"{ref:.{d}g}"
+        if a != b:
+            return a, b
+    return a, b
+
+
 def _poly_from_roots(roots) -> np.ndarray:
     """Coefficients of prod(1 - r z^-1) in powers of z^-1 (real)."""
     roots = np.asarray(roots, dtype=complex)
@@ -800,14 +824,14 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
     meets = metrics.settling_time_s <= spec * (1.0 + 1e-9)
     reason = None
     if not meets:
+        got_ms, spec_ms = format_apart(metrics.settling_time_s * 1e3, spec * 1e3)
         if design == "static":
             slow = dynamics.poles[np.argmin(np.abs(dynamics.poles))]
             reason = (f"the static design Q = F/K (paper eq. 10) leaves the poles of D in the loop (the slowest at "
                       f"{slow.real:.4g} rad/s, time constant {-1e3 / slow.real:.3g} ms), so the nominal loop settles "
-                      f"in {metrics.settling_time_s * 1e3:.3g} ms, not {spec * 1e3:.3g} ms; use the full design")
+                      f"in {got_ms} ms, not {spec_ms} ms; use the full design")
         else:
-            reason = (f"the nominal loop settles in {metrics.settling_time_s * 1e3:.3g} ms, "
-                      f"not {spec * 1e3:.3g} ms")
+            reason = f"the nominal loop settles in {got_ms} ms, not {spec_ms} ms"
     nominal = NominalPrediction(settling_time_s=metrics.settling_time_s, overshoot=metrics.overshoot,
                                 undershoot=metrics.undershoot, static_error=abs(1.0 - q.dc_gain() * g.dc_gain()),
                                 spec_settling_time_s=spec, band=band, meets_spec=bool(meets), reason=reason,
@@ -1021,13 +1045,15 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         vd = voltage_demand(d.imc_controller, hyst, comp, limits, n)
         if not vd.within_limits:
             share = vd.max_step_um / vd.step_um if vd.step_um else 0.0
-            asks = (f"{vd.peak_u_v:.3g} V" if vd.peak_u_v > limits[1] else "") + \
+            asks = (f"{format_apart(vd.peak_u_v, limits[1])[0]} V" if vd.peak_u_v > limits[1] else "") + \
                 (" and " if vd.peak_u_v > limits[1] and vd.trough_u_v < limits[0] else "") + \
-                (f"{vd.trough_u_v:.3g} V" if vd.trough_u_v < limits[0] else "")
-            sentence = (f"axis {ax}: a full-range step of {vd.step_um:.3g} µm asks for {asks} "
+                (f"{format_apart(vd.trough_u_v, limits[0])[0]} V" if vd.trough_u_v < limits[0] else "")
+            max_um, step_txt = format_apart(vd.max_step_um, vd.step_um)
+            pct = format_apart(100 * share, 100.0, digits=2)[0] if share > 0.995 else f"{100 * share:.0f}"
+            sentence = (f"axis {ax}: a full-range step of {step_txt} µm asks for {asks} "
                         f"through Q and the compensator, beyond the "
-                        f"[{limits[0]:g}, {limits[1]:g}] V limits; only steps up to {vd.max_step_um:.3g} µm "
-                        f"({100 * share:.0f} % of the range) reach the spec")
+                        f"[{limits[0]:g}, {limits[1]:g}] V limits; only steps up to {max_um} µm "
+                        f"({pct} % of the range) reach the spec")
             if share < MIN_FEASIBLE_STEP_SHARE:
                 raise ModelError(f"a settling time of {settling_time_s * 1e3:.4g} ms is faster than the loop can "
                                  f"reach within the voltage limits ({sentence}); ask for a slower settling time")

@@ -15,8 +15,8 @@ from piezo_ident.controller import Controller
 from piezo_ident.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import ModelError, PiezoIdentWarning
 from piezo_ident.hysteresis import PIModel
-from piezo_ident.imc import (MIN_SETTLING_SAMPLES, design_imc, filter_order, internal_model_tf, model_error,
-                             step_metrics, synthesize_controller)
+from piezo_ident.imc import (MIN_SETTLING_SAMPLES, design_imc, filter_order, format_apart, internal_model_tf,
+                             model_error, step_metrics, synthesize_controller)
 from piezo_ident.plant import paper_cantilever
 
 TS = 2e-4
@@ -231,6 +231,19 @@ def test_zeros_beyond_nyquist_do_not_lower_the_filter_order():
     assert des.filter_order == 2 and des.nominal.meets_spec
     # the far zeros change |D| by under 6 % in the band: Q's gain at Nyquist is the true plant's within that
     assert abs(des.imc_controller.freqresp(nyq, ts)[0]) == pytest.approx(q_true, rel=0.06)
+
+
+def test_messages_that_compare_two_numbers_show_the_difference():
+    assert format_apart(20.0379, 20.0) == ("20.04", "20")
+    assert format_apart(10.0003, 10.0) == ("10.0003", "10")
+    assert format_apart(30.2, 20.0) == ("30.2", "20")
+    # a resonance (zeta 0.2 at 2500 rad/s) under the static design misses 20 ms by 0.04 ms: the reason
+    # used to read "settles in 20 ms, not 20 ms"
+    wn, zeta = 2500.0, 0.2
+    d = Dynamics([], [complex(-zeta * wn, s * wn * math.sqrt(1 - zeta**2)) for s in (1, -1)])
+    des = design_imc(d, 0.02, TS, design="static")
+    assert not des.nominal.meets_spec and 0.02 < des.nominal.settling_time_s < 0.0201
+    assert "settles in 20.04 ms, not 20 ms" in des.nominal.reason
 
 
 def test_delay_and_static_gain_enter_the_internal_model():
