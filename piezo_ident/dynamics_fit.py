@@ -656,6 +656,9 @@ class StepFit:
         weighting.
     metrics_ : FitMetrics
     zeros_std_, poles_std_ : list of RootUncertainty
+    roots_covariance_ : dict
+        Joint covariance of the roots' real and imaginary parts (``parameters``, ``matrix``),
+        written to ``uncertainty.covariance``; ``synth-imc`` propagates it to the frequency response.
     gain_std_ : float
         Standard deviation of the high-frequency gain ``k`` of D(s).
     noise_std_um_, quantum_um_ : float
@@ -876,6 +879,7 @@ class StepFit:
                 "zeros_std": [u.to_list() for u in self.zeros_std_],
                 "poles_std": [u.to_list() for u in self.poles_std_],
                 "poorly_determined": list(self.poorly_determined_),
+                "covariance": self.roots_covariance_,
             },
             "noise_std_um": self.noise_std_um_,
             "noise_std_baseline_um": self.noise_std_baseline_um_,
@@ -1060,6 +1064,7 @@ class StepFit:
         zstd = _zero_uncertainty(zeros, theta[lay.num_slice], cov[lay.num_slice, lay.num_slice], lay)
         pstd = _pole_uncertainty(poles, theta[lay.den_slice], cov[lay.den_slice, lay.den_slice], lay)
         gain_std = _gain_std(lay, theta, cov)
+        self.roots_covariance_ = _roots_covariance(zeros, poles, theta, cov, lay)
         steps_flat = [s for st in prob.steps for s in st]
         du = np.array([s.delta_v for s in steps_flat])
         k_static = float(alpha @ du / (du @ du))
@@ -1296,17 +1301,57 @@ def _to_uncertainty(roots, grads, cov) -> list[RootUncertainty]:
     return out
 
 
-def _zero_uncertainty(zeros, c, cov, lay: _Layout) -> list[RootUncertainty]:
+def _zero_grads(zeros, c, lay: _Layout) -> list[np.ndarray]:
+    """d zero / d theta[num_slice] for each zero."""
     grads = []
     for z in zeros:
         x = z / lay.omega
         dn = sum(i * c[i - 1] * x ** (i - 1) for i in range(1, lay.nz + 1))
         dn = dn if abs(dn) > 1e-300 else 1e-300
         grads.append(np.array([-(x**i) / dn * lay.omega for i in range(1, lay.nz + 1)], dtype=complex))
-    return _to_uncertainty(zeros, grads, cov)
+    return grads
+
+
+def _zero_uncertainty(zeros, c, cov, lay: _Layout) -> list[RootUncertainty]:
+    return _to_uncertainty(zeros, _zero_grads(zeros, c, lay), cov)
 
 
 def _pole_uncertainty(poles, td, cov, lay: _Layout) -> list[RootUncertainty]:
+    return _to_uncertainty(poles, _pole_grads(poles, td, lay), cov)
+
+
+def _roots_covariance(zeros, poles, theta: np.ndarray, cov: np.ndarray, lay: _Layout) -> dict:
+    """Joint covariance of the zeros' and poles' real and imaginary parts (rad/s)², cross terms included.
+
+    One entry per real root (its real part) and two per conjugate pair (the member with
+    a positive imaginary part); ``parameters`` names them as ``[kind, index, part]``, the
+    index into the section's ``zeros`` or ``poles``.  A zero and a pole that nearly cancel
+    move together: their separate standard deviations overstate what D(s) can be off by.
+    """
+    rows, labels = [], []
+    for kind, roots, grads, sl in (
+            ("zero", zeros, _zero_grads(zeros, theta[lay.num_slice], lay), lay.num_slice),
+            ("pole", poles, _pole_grads(poles, theta[lay.den_slice], lay), lay.den_slice)):
+        for i, (r, g) in enumerate(zip(roots, grads)):
+            if r.imag < 0:
+                continue
+            full = np.zeros(lay.n_dyn, dtype=complex)
+            full[sl] = g
+            rows.append(full.real)
+            labels.append([kind, i, "re"])
+            if r.imag > 0:
+                rows.append(full.imag)
+                labels.append([kind, i, "im"])
+    if not rows:
+        return {"parameters": [], "matrix": []}
+    jr = np.array(rows)
+    c = jr @ cov[: lay.n_dyn, : lay.n_dyn] @ jr.T
+    c = 0.5 * (c + c.T)
+    return {"parameters": labels, "matrix": [[float(x) for x in row] for row in c]}
+
+
+def _pole_grads(poles, td, lay: _Layout) -> list[np.ndarray]:
+    """d pole / d theta[den_slice] for each pole."""
     grads = []
     for k, p in enumerate(poles):
         g = np.zeros(lay.np_, dtype=complex)
@@ -1322,7 +1367,7 @@ def _pole_uncertainty(poles, td, cov, lay: _Layout) -> list[RootUncertainty]:
         else:
             g[-1] = p
         grads.append(g)
-    return _to_uncertainty(poles, grads, cov)
+    return grads
 
 
 def _gain_std(lay: _Layout, theta: np.ndarray, cov: np.ndarray) -> float:

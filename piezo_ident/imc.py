@@ -675,6 +675,54 @@ def _uncertainty_std(dynamics: Dynamics) -> tuple[np.ndarray | None, np.ndarray 
     return None, None
 
 
+def _roots_covariance(dynamics: Dynamics) -> tuple[list, np.ndarray] | None:
+    """The joint covariance ``uncertainty.covariance`` of the roots (fit-dynamics writes it), None when absent or unusable."""
+    sec = (dynamics.extra or {}).get("uncertainty")
+    cov = sec.get("covariance") if isinstance(sec, dict) else None
+    if not isinstance(cov, dict):
+        return None
+    labels = cov.get("parameters")
+    try:
+        matrix = np.asarray(cov.get("matrix"), dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if not isinstance(labels, list) or not labels or matrix.shape != (len(labels), len(labels)) \
+            or not np.all(np.isfinite(matrix)):
+        return None
+    sizes = {"zero": dynamics.zeros.size, "pole": dynamics.poles.size}
+    for lab in labels:
+        if not (isinstance(lab, list) and len(lab) == 3 and lab[0] in sizes and isinstance(lab[1], int)
+                and 0 <= lab[1] < sizes[lab[0]] and lab[2] in ("re", "im")):
+            return None
+    return labels, matrix
+
+
+def _relative_error(nominal: Dynamics, actual: Dynamics, omega_rad_s, sample_time_s: float) -> np.ndarray:
+    """``G/Ĝ - 1`` (complex) on a frequency grid, both sampled with the sensor convention."""
+    g0 = internal_model_tf(nominal, sample_time_s).freqresp(omega_rad_s, sample_time_s)
+    g1 = internal_model_tf(actual, sample_time_s).freqresp(omega_rad_s, sample_time_s)
+    return g1 / g0 - 1.0
+
+
+def _covariance_uncertainty(dynamics: Dynamics, labels: list, matrix: np.ndarray, omega: np.ndarray,
+                            sample_time_s: float) -> np.ndarray | None:
+    """1-σ of ``|G/Ĝ - 1|`` from the roots' joint covariance (first order: ``sqrt(dᴴ C d)``)."""
+    derivs = []
+    for kind, index, part in labels:
+        r = (dynamics.zeros if kind == "zero" else dynamics.poles)[index]
+        h = 1e-6 * max(abs(r), 1.0)
+        step = h if part == "re" else 1j * h
+        plus = _perturbed(dynamics, kind[0], index, step)
+        minus = _perturbed(dynamics, kind[0], index, -step)
+        if plus is None or minus is None:
+            return None
+        derivs.append((_relative_error(dynamics, plus, omega, sample_time_s)
+                       - _relative_error(dynamics, minus, omega, sample_time_s)) / (2.0 * h))
+    d = np.array(derivs)                                   # (parameters, frequencies)
+    var = np.einsum("pw,pq,qw->w", d.real, matrix, d.real) + np.einsum("pw,pq,qw->w", d.imag, matrix, d.imag)
+    return np.sqrt(np.maximum(var, 0.0))
+
+
 def model_error(nominal: Dynamics, actual: Dynamics, omega_rad_s, sample_time_s: float) -> np.ndarray:
     """``|G/Ĝ - 1|`` on a frequency grid for two D(s) sampled with the sensor convention.
 
@@ -689,9 +737,7 @@ def model_error(nominal: Dynamics, actual: Dynamics, omega_rad_s, sample_time_s:
     ndarray, shape (M,)
         The multiplicative model error to compare with :attr:`Robustness.tolerated`.
     """
-    g0 = internal_model_tf(nominal, sample_time_s).freqresp(omega_rad_s, sample_time_s)
-    g1 = internal_model_tf(actual, sample_time_s).freqresp(omega_rad_s, sample_time_s)
-    return np.abs(g1 / g0 - 1.0)
+    return np.abs(_relative_error(nominal, actual, omega_rad_s, sample_time_s))
 
 
 def _perturbed(dynamics: Dynamics, which: str, index: int, delta: complex) -> Dynamics | None:
@@ -709,6 +755,13 @@ def _perturbed(dynamics: Dynamics, which: str, index: int, delta: complex) -> Dy
 
 
 def _uncertainty(dynamics: Dynamics, omega: np.ndarray, sample_time_s: float) -> np.ndarray | None:
+    """1-σ multiplicative model error on ``omega``: from the roots' joint covariance when the model has it,
+    else from each root's standard deviation on its own (root-sum-square)."""
+    joint = _roots_covariance(dynamics)
+    if joint is not None:
+        unc = _covariance_uncertainty(dynamics, *joint, omega, sample_time_s)
+        if unc is not None:
+            return unc
     ps, zs = _uncertainty_std(dynamics)
     if ps is None and zs is None:
         return None

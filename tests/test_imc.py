@@ -246,6 +246,41 @@ def test_messages_that_compare_two_numbers_show_the_difference():
     assert "settles in 20.04 ms, not 20 ms" in des.nominal.reason
 
 
+@pytest.mark.parametrize("seed", [3, 4, 10])
+def test_a_nearly_cancelling_pole_zero_pair_does_not_fake_a_robustness_problem(seed):
+    # a first-order device (pole -250 rad/s) fitted with the default 2/2: a zero and a pole land
+    # together (e.g. -35 and -35 rad/s), each with a std near 100 % but moving together. Perturbed one by
+    # one they claimed a model error beyond 1/|T| (margin 0.009-0.6: "robust stability is not guaranteed");
+    # the joint covariance written by fit-dynamics keeps the cancellation, and its 1-sigma band holds the
+    # true error (measured within 2.2 sigma over 12 noise seeds; 4 allowed)
+    from scipy.signal import lfilter
+
+    from piezo_ident.dynamics_fit import StepFit
+
+    truth = Dynamics([], [-250.0])
+    b, a = truth.sensor_tf(TS)
+    u = np.concatenate([np.zeros(100), np.full(900, 10.0)])
+    rng = np.random.default_rng(seed)
+    y = np.round((0.5 + 3.0 * lfilter(b, a, u) + rng.normal(0, 0.02, u.size)) / 0.01) * 0.01
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        fit = StepFit(2, 2).fit((u, y, TS))
+    sec = fit.section()
+    cov = sec["uncertainty"]["covariance"]
+    stds = {("zero", i): s for i, s in enumerate(sec["uncertainty"]["zeros_std"])}
+    stds.update({("pole", i): s for i, s in enumerate(sec["uncertainty"]["poles_std"])})
+    for k, (kind, i, part) in enumerate(cov["parameters"]):
+        assert math.sqrt(cov["matrix"][k][k]) == pytest.approx(stds[kind, i][part == "im"], rel=1e-9)
+    d = Dynamics.from_dict(sec)
+    rob = design_imc(d, 0.02, TS).robustness
+    assert rob.margin > 1.0
+    band = rob.omega_rad_s < 0.5 * math.pi / TS
+    err = model_error(d, truth, rob.omega_rad_s, TS)
+    assert np.all(err[band] <= 4.0 * rob.uncertainty[band])
+    sec["uncertainty"].pop("covariance")  # the per-root stds alone: the old, overstated figure
+    assert design_imc(Dynamics.from_dict(sec), 0.02, TS).robustness.margin < 1.0
+
+
 def test_delay_and_static_gain_enter_the_internal_model():
     d = Dynamics(zeros=[], poles=[-500.0])
     g = internal_model_tf(d, TS, static_gain=2.0, delay_samples=3)
