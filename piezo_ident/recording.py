@@ -9,7 +9,8 @@ Supported formats, chosen by the file name:
 
 * ``.csv`` and ``.csv.gz``: comma- (or semicolon-/tab-) separated with a header
   line; a file whose first line is all numbers has no header and its columns
-  are named ``"1"``, ``"2"``, ... (1-based).
+  are named ``"1"``, ``"2"``, ... (1-based).  With a semicolon, tab or
+  whitespace separator, decimal commas (``1,25``) are read too.
 * ``.parquet`` / ``.pq``.
 * ``.mat`` (MATLAB v5/v7 via :func:`scipy.io.loadmat`): plain top-level
   vectors, a struct of vectors (columns named by field), or a dSPACE-like
@@ -61,6 +62,8 @@ _AXES = ("y", "z")
 _NO_TIME = "none"
 _DEFAULT_TIME_COL = "t"
 _TEXT_EXTS = (".dat", ".txt", ".tsv", ".asc", ".prn")
+#: Lines read ahead to find the separator, the header and a decimal comma.
+_SNIFF_LINES = 20
 _REFUSED_TEXT_EXTS = (".json", ".xml", ".html", ".htm", ".yaml", ".yml", ".toml", ".md")
 
 
@@ -570,37 +573,56 @@ def _is_number(token: str) -> bool:
     return True
 
 
+def _decimal_comma(rows: list[list[str]]) -> bool:
+    """True when the data cells use a decimal comma (``1,25``; European spreadsheets).
+
+    Only asked when the column separator is not a comma.  Some cell must have a
+    comma, and every non-empty cell must be a number once it is read as a point.
+    """
+    cells = [tok for row in rows for tok in row if tok]
+    return (any("," in tok for tok in cells)
+            and all(tok.count(",") <= 1 and _is_number(tok.replace(",", ".")) for tok in cells))
+
+
 def _read_text(path: Path, src: str, kind: str) -> _Table:
     import pandas as pd
 
     skip = 0
-    first = None
+    lines: list[str] = []
     with _open_text(path) as fh:
         for line in fh:
-            stripped = line.strip()
+            stripped = line.strip().lstrip("\ufeff")
             if not stripped or stripped.startswith(("#", "%")):
-                skip += 1
+                if not lines:
+                    skip += 1
                 continue
-            first = stripped
-            break
-    if first is None:
+            lines.append(stripped)
+            if len(lines) == _SNIFF_LINES:
+                break
+    if not lines:
         raise InputError(f"Recording {src} contains no data.")
+    first = lines[0]
     if kind == "csv":
-        sep = next((s for s in (",", ";", "\t") if s in first), ",")
-        tokens = [tok.strip().strip('"') for tok in first.split(sep)]
+        # ';' and tab first: a file separated by them may have decimal commas
+        sep = next((s for s in (";", "\t", ",") if s in first), ",")
+        split = lambda text: [tok.strip().strip('"') for tok in text.split(sep)]  # noqa: E731
         opts = dict(sep=sep, skipinitialspace=True)
     else:
         sep = r"\s+"
-        tokens = first.split()
+        split = str.split
         opts = dict(sep=sep)
-    headerless = all(_is_number(tok) for tok in tokens)
+    tokens = split(first)
+    comma = sep != "," and _decimal_comma([tokens])
+    headerless = all(_is_number(tok.replace(",", ".") if comma else tok) for tok in tokens)
+    if sep != "," and _decimal_comma([split(text) for text in (lines if headerless else lines[1:])]):
+        opts["decimal"] = ","
     if headerless:
         df = pd.read_csv(path, header=None, skiprows=skip, names=[str(i + 1) for i in range(len(tokens))],
                          encoding_errors="replace", **opts)
     else:
         df = pd.read_csv(path, header=0, skiprows=skip, encoding_errors="replace", **opts)
         df.columns = [str(c).strip() for c in df.columns]
-    return _frame_table(df, src, headerless)
+    return _frame_table(df, src, headerless, decimal=opts.get("decimal", "."))
 
 
 def _read_parquet(path: Path, src: str) -> _Table:
@@ -611,19 +633,19 @@ def _read_parquet(path: Path, src: str) -> _Table:
     return _frame_table(df, src, headerless=False)
 
 
-def _frame_table(df, src: str, headerless: bool) -> _Table:
+def _frame_table(df, src: str, headerless: bool, decimal: str = ".") -> _Table:
     names = list(df.columns)
 
     def get(name: str) -> np.ndarray:
         col = df[name]
         if isinstance(col, type(df)):  # duplicated header name
             col = col.iloc[:, 0]
-        return _series_to_float(col, src, name)
+        return _series_to_float(col, src, name, decimal)
 
     return _Table(src, names, get, headerless)
 
 
-def _series_to_float(col, src: str, name: str) -> np.ndarray:
+def _series_to_float(col, src: str, name: str, decimal: str = ".") -> np.ndarray:
     import pandas as pd
     from pandas.api import types as pdt
 
@@ -636,7 +658,9 @@ def _series_to_float(col, src: str, name: str) -> np.ndarray:
         return col.dt.total_seconds().to_numpy(dtype=np.float64)
     if pdt.is_numeric_dtype(col.dtype) and not pdt.is_complex_dtype(col.dtype):
         return col.to_numpy(dtype=np.float64, na_value=np.nan)
-    coerced = pd.to_numeric(col, errors="coerce")
+    # pandas leaves a whole column as text when one cell does not parse, decimal commas included
+    text = col.astype("string").str.replace(",", ".", regex=False) if decimal == "," else col
+    coerced = pd.to_numeric(text, errors="coerce")
     bad = (coerced.isna() & col.notna()).to_numpy()
     if bad.any():
         i = int(np.argmax(bad))
