@@ -612,16 +612,33 @@ def _read_text(path: Path, src: str, kind: str) -> _Table:
         split = str.split
         opts = dict(sep=sep)
     tokens = split(first)
+    while kind == "csv" and len(tokens) > 1 and not tokens[-1]:
+        tokens.pop()  # a separator at the end of the line (spreadsheet exports)
     comma = sep != "," and _decimal_comma([tokens])
     headerless = all(_is_number(tok.replace(",", ".") if comma else tok) for tok in tokens)
     if sep != "," and _decimal_comma([split(text) for text in (lines if headerless else lines[1:])]):
         opts["decimal"] = ","
+    if kind == "csv":
+        # Data rows one field longer than the header: pandas would silently take the first column as
+        # row names and shift every other column onto the next name.  An empty last field is a
+        # trailing separator (dropped); anything else cannot be matched to the names.
+        rows = [split(text) for text in lines[0 if headerless else 1:]]
+        if rows and all(len(r) == len(tokens) + 1 for r in rows):
+            if not all(not r[-1] for r in rows):
+                raise InputError(
+                    f"Recording {src}: its data rows have {len(tokens) + 1} fields but the header names "
+                    f"{len(tokens)} columns ({_list(tokens)}), so the values cannot be matched to the names: "
+                    f"name every column in the header.")
+            opts["index_col"] = False
     if headerless:
         df = pd.read_csv(path, header=None, skiprows=skip, names=[str(i + 1) for i in range(len(tokens))],
                          encoding_errors="replace", **opts)
     else:
         df = pd.read_csv(path, header=0, skiprows=skip, encoding_errors="replace", **opts)
         df.columns = [str(c).strip() for c in df.columns]
+        # columns with neither a name nor a value (a separator at the end of every line)
+        empty = [c for c in df.columns if c.startswith("Unnamed: ") and df[c].isna().all()]
+        df = df.drop(columns=empty)
     return _frame_table(df, src, headerless, decimal=opts.get("decimal", "."))
 
 
@@ -629,6 +646,8 @@ def _read_parquet(path: Path, src: str) -> _Table:
     import pandas as pd
 
     df = pd.read_parquet(path)
+    if any(name is not None for name in df.index.names):
+        df = df.reset_index()  # a named index (pandas' to_parquet keeps e.g. the time as index) is a column
     df.columns = [str(c) for c in df.columns]
     return _frame_table(df, src, headerless=False)
 

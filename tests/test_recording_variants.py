@@ -70,3 +70,42 @@ def test_mixed_decimal_marks_are_refused_by_cell(tmp_path):
     path.write_text("\n".join(lines) + "\n")
     with pytest.raises(InputError, match=r"mixed.csv.*column 'u_y'.*data row 40"):
         load_axis_data(path, "y")
+
+
+@pytest.mark.parametrize("header_end", ["", ","])
+def test_separator_at_the_end_of_every_data_row(tmp_path, header_end):
+    # pandas used to take 't' as row names and shift u_y -> t, y -> u_y, NaN -> y
+    t, u, y = _cols()
+    path = tmp_path / "trailing.csv"
+    path.write_text("t,u_y,y" + header_end + "\n" + "".join(f"{float(a)!r},{float(b)!r},{float(c)!r},\n" for a, b, c in zip(t, u, y)))
+    rec = read_recording(path)
+    assert rec.columns == ["u_y", "y"]
+    np.testing.assert_array_equal(rec["u_y"], u)
+    np.testing.assert_array_equal(rec["y"], y)
+
+
+def test_headerless_csv_with_trailing_separator_is_headerless(tmp_path):
+    t, u, y = _cols()
+    path = tmp_path / "nohead.csv"
+    path.write_text("".join(f"{float(a)!r},{float(b)!r},{float(c)!r},\n" for a, b, c in zip(t, u, y)))
+    d = load_axis_data(path, "y", time_col="1", input_col="2", output_col="3")
+    assert d.n_samples == N
+    np.testing.assert_array_equal(d.output_um, y)
+
+
+def test_data_rows_with_an_unnamed_extra_value_are_refused(tmp_path):
+    t, u, y = _cols()
+    path = tmp_path / "extra.csv"
+    path.write_text("t,u_y,y\n" + "".join(f"{float(a)!r},{float(b)!r},{float(c)!r},7\n" for a, b, c in zip(t, u, y)))
+    with pytest.raises(InputError, match=r"extra.csv: its data rows have 4 fields but the header names 3"):
+        load_axis_data(path, "y")
+
+
+def test_parquet_with_the_time_as_named_index(tmp_path):
+    pd = pytest.importorskip("pandas")
+    t, u, y = _cols()
+    path = tmp_path / "indexed.parquet"
+    pd.DataFrame({"u_y": u, "y": y}, index=pd.Index(t, name="t")).to_parquet(path)
+    d = load_axis_data(path, "y")
+    assert d.recording.time_col == "t"
+    np.testing.assert_array_equal(d.time_s, t)
