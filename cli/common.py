@@ -27,8 +27,9 @@ def recording_options(fn):
                      help="Input-voltage column in V (default u_<axis>; a 1-based number for text files without a header)."),
         click.option("--output-col", default=None, metavar="NAME",
                      help="Measured-deflection column (default <axis>)."),
-        click.option("--output-unit", type=UNITS, default="um", show_default=True,
-                     help="Unit of the output column; converted to µm."),
+        click.option("--output-unit", type=UNITS, default=None,
+                     help="Unit of the output column, converted to µm (default: the unit in its header, "
+                          "e.g. 'y [nm]', else um)."),
         click.option("--sample-time", "sample_time_s", type=float, default=None, metavar="S",
                      help="Sample time in s, for files without a time column."),
     ]

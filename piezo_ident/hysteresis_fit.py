@@ -1211,7 +1211,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
                         validate_path=None, operators="15", delay="auto", start_s: float | None = None,
                         monotone: bool = False, with_dynamics: bool = False,
                         voltage_limits_v: tuple[float, float] | None = None,
-                        time_col=None, input_col=None, output_col=None, output_unit: str = "um",
+                        time_col=None, input_col=None, output_col=None, output_unit: str | None = None,
                         sample_time_s: float | None = None) -> AxisHysteresisFit:
     """Fit the hysteresis of one path from a recording file (the library side of ``fit-hysteresis``).
 

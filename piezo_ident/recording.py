@@ -22,7 +22,9 @@ Supported formats, chosen by the file name:
   ``%`` are comments.
 
 A column may always be given by its 1-based position (``"5"``) when no column
-has that name.  Every problem raises :class:`~piezo_ident.errors.InputError`
+has that name, and by its name without the unit at its end (``"y"`` for
+``"y [nm]"``).  Such a unit is applied: a length unit on an output column is
+converted to µm, a time unit (``t [ms]``, ``time_us``) to s.  Every problem raises :class:`~piezo_ident.errors.InputError`
 with one sentence that names the file, the column and the first bad row.  Rows
 are *data rows* counted from 1, not counting a header line.
 """
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,6 +64,12 @@ EXCITATION_RTOL = 1e-9
 _AXES = ("y", "z")
 _NO_TIME = "none"
 _DEFAULT_TIME_COL = "t"
+#: Factor from each time unit accepted in a column header (``t [ms]``, ``time_us``) to s.
+TIME_UNITS_TO_S: dict[str, float] = {"s": 1.0, "sec": 1.0, "ms": 1e-3, "msec": 1e-3, "us": 1e-6, "µs": 1e-6,
+                                     "μs": 1e-6, "ns": 1e-9, "min": 60.0}
+# a unit at the end of a column name: "y [um]", "y (mm)", "t[ms]"; and the time suffixes "t_ms", "time_us"
+_UNIT_RE = re.compile(r"^(?P<base>.*?)\s*[\[(]\s*(?P<unit>[^\[\]()]*?)\s*[\])]$")
+_TIME_SUFFIX_RE = re.compile(r"^(?P<base>t|time)_(?P<unit>s|ms|us|ns)$", re.IGNORECASE)
 _TEXT_EXTS = (".dat", ".txt", ".tsv", ".asc", ".prn")
 #: Lines read ahead to find the separator, the header and a decimal comma.
 _SNIFF_LINES = 20
@@ -180,7 +189,7 @@ def read_recording(
     sample_time_s: float | None = None,
     columns: Iterable[str | int] | None = None,
     output_columns: Iterable[str | int] = (),
-    output_unit: str = "um",
+    output_unit: str | None = None,
     min_samples: int = 2,
 ) -> Recording:
     """Read a recording and check that it is usable.
@@ -201,8 +210,10 @@ def read_recording(
     output_columns : iterable of str or int
         Columns measured in ``output_unit``; they are converted to µm (and added
         to ``columns`` when missing there).
-    output_unit : {"m", "mm", "um", "nm"}
-        Unit of the output columns.
+    output_unit : {"m", "mm", "um", "nm"}, optional
+        Unit of the output columns.  Default: the unit in the column's header
+        (``y [nm]``, ``y (mm)``), else µm.  A header unit that contradicts it is
+        an error.
     min_samples : int
         Fewest samples accepted (at least 2).
 
@@ -220,7 +231,8 @@ def read_recording(
         data) row.
     """
     src = str(path)
-    factor = _unit_factor(output_unit, src)
+    if output_unit is not None:
+        _unit_factor(output_unit, src)
     table = _read_table(Path(path), src)
 
     # ---- which columns
@@ -237,10 +249,8 @@ def read_recording(
         tname = None
     elif time_col is not None:
         tname = table.resolve(str(time_col).strip(), what="time column")
-    elif _DEFAULT_TIME_COL in table.names:
-        tname = _DEFAULT_TIME_COL
     else:
-        tname = None
+        tname = _default_time_col(table.names)
     if tname is None and sample_time_s is None and time_col is not None:
         raise InputError(
             f"Recording {src} is read without a time column, so it needs a sample time in s (--sample-time)."
@@ -294,7 +304,7 @@ def read_recording(
 
     # ---- time
     if time_raw is not None:
-        time_s = time_raw
+        time_s = time_raw if tname in table.timestamps else time_raw * _time_factor(tname, src)
         ts = _check_time(time_s, src, tname)
         if sample_time_s is not None and abs(ts - sample_time_s) > JITTER_TOLERANCE * sample_time_s:
             raise InputError(
@@ -308,10 +318,11 @@ def read_recording(
     # ---- units
     signals: dict[str, np.ndarray] = {}
     units: dict[str, str] = {}
+    file_name = dict(zip(keys, resolved))
     for k in raw:
         v = raw[k]
         if k in outputs:
-            v = v * factor
+            v = v * _output_factor(output_unit, file_name[k], src)
             units[k] = "um"
         else:
             units[k] = ""
@@ -331,7 +342,7 @@ def load_axis_data(
     input_col: str | int | None = None,
     output_col: str | int | None = None,
     time_col: str | None = None,
-    output_unit: str = "um",
+    output_unit: str | None = None,
     sample_time_s: float | None = None,
     min_samples: int = 16,
     require_excitation: bool = True,
@@ -409,6 +420,48 @@ def load_axis_data(
 # --------------------------------------------------------------------------- checks
 
 
+def _split_unit(name: str) -> tuple[str, str | None]:
+    """``"y [um]"`` -> ``("y", "um")``; ``"t_ms"`` -> ``("t", "ms")``; a name without a unit -> ``(name, None)``."""
+    m = _UNIT_RE.match(name) or _TIME_SUFFIX_RE.match(name)
+    if m is None or not m.group("base"):
+        return name, None
+    return m.group("base").strip(), m.group("unit").strip()
+
+
+def _default_time_col(names: list[str]) -> str | None:
+    """``t``, else the one column named ``t`` or ``time`` with a time unit (``t [ms]``, ``Time (s)``, ``time_us``)."""
+    if _DEFAULT_TIME_COL in names:
+        return _DEFAULT_TIME_COL
+    found = [c for c in names
+             if (lambda b, u: b.lower() in ("t", "time") and u is not None and u.lower() in TIME_UNITS_TO_S)(
+                 *_split_unit(c))]
+    return found[0] if len(found) == 1 else None
+
+
+def _time_factor(name: str, src: str) -> float:
+    unit = _split_unit(name)[1]
+    if unit is None:
+        return 1.0
+    key = unit.lower() if unit.lower() in TIME_UNITS_TO_S else unit
+    if key not in TIME_UNITS_TO_S:
+        raise InputError(f"Recording {src}: time column '{name}' has the unit '{unit}', which is not a time "
+                         f"unit ({', '.join(TIME_UNITS_TO_S)}).")
+    return TIME_UNITS_TO_S[key]
+
+
+def _output_factor(unit: str | None, name: str, src: str) -> float:
+    """Factor to µm of output column ``name``: the stated unit, else the header's, else 1."""
+    header = _split_unit(name)[1]
+    header_factor = OUTPUT_UNITS_TO_UM.get(header) if header is not None else None
+    if unit is None:
+        return 1.0 if header_factor is None else header_factor
+    factor = _unit_factor(unit, src)
+    if header_factor is not None and header_factor != factor:
+        raise InputError(f"Recording {src}: column '{name}' is in {header} by its header, but the output unit "
+                         f"was given as {unit} (--output-unit): make them agree.")
+    return factor
+
+
 def _unit_factor(unit: str, src: str) -> float:
     key = str(unit).strip()
     if key not in OUTPUT_UNITS_TO_UM:
@@ -471,11 +524,13 @@ def _list(names: Iterable[str]) -> str:
 class _Table:
     """Columns of a file before checking: name -> raw values, in file order."""
 
-    def __init__(self, src: str, names: list[str], getter, headerless: bool = False):
+    def __init__(self, src: str, names: list[str], getter, headerless: bool = False,
+                 timestamps: frozenset = frozenset()):
         self.src = src
         self.names = names
         self._get = getter
         self.headerless = headerless
+        self.timestamps = timestamps  # datetime/timedelta columns, already in s
 
     def resolve(self, name: str, what: str) -> str:
         if name in self.names:
@@ -489,6 +544,11 @@ class _Table:
         folded = [c for c in self.names if c.lower() == name.lower()]
         if len(folded) == 1:
             return folded[0]
+        # a unit in the header: "y" is "y [um]"
+        for same in (lambda a, b: a == b, lambda a, b: a.lower() == b.lower()):
+            united = [c for c in self.names if _split_unit(c)[1] is not None and same(_split_unit(c)[0], name)]
+            if len(united) == 1:
+                return united[0]
         hint = " (a file without a header has its columns numbered from 1)" if self.headerless else ""
         raise InputError(
             f"Recording {self.src} has no {what} '{name}' (columns present: {_list(self.names)}){hint}."
@@ -653,7 +713,12 @@ def _read_parquet(path: Path, src: str) -> _Table:
 
 
 def _frame_table(df, src: str, headerless: bool, decimal: str = ".") -> _Table:
+    from pandas.api import types as pdt
+
     names = list(df.columns)
+    dtypes = [df.dtypes.iloc[i] for i in range(len(names))]
+    stamps = frozenset(c for c, dt in zip(names, dtypes)
+                       if pdt.is_datetime64_any_dtype(dt) or pdt.is_timedelta64_dtype(dt))
 
     def get(name: str) -> np.ndarray:
         col = df[name]
@@ -661,7 +726,7 @@ def _frame_table(df, src: str, headerless: bool, decimal: str = ".") -> _Table:
             col = col.iloc[:, 0]
         return _series_to_float(col, src, name, decimal)
 
-    return _Table(src, names, get, headerless)
+    return _Table(src, names, get, headerless, stamps)
 
 
 def _series_to_float(col, src: str, name: str, decimal: str = ".") -> np.ndarray:

@@ -109,3 +109,77 @@ def test_parquet_with_the_time_as_named_index(tmp_path):
     d = load_axis_data(path, "y")
     assert d.recording.time_col == "t"
     np.testing.assert_array_equal(d.time_s, t)
+
+
+# --------------------------------------------------------------------------- units in the header
+
+
+def _write(path, names, t, u, y):
+    path.write_text(",".join(names) + "\n" + "".join(f"{float(a)!r},{float(b)!r},{float(c)!r}\n"
+                                                     for a, b, c in zip(t, u, y)))
+
+
+@pytest.mark.parametrize("tname, scale", [("t [s]", 1.0), ("t [ms]", 1e3), ("Time (ms)", 1e3), ("time_us", 1e6),
+                                          ("t[ms]", 1e3), ("TIME [s]", 1.0)])
+def test_time_unit_in_the_header_is_applied(tmp_path, tname, scale):
+    # 'time_ms' given with --time-col used to be read as seconds: a 1 ms recording became 1 s
+    t, u, y = _cols()
+    path = tmp_path / "units.csv"
+    _write(path, [tname, "u_y [V]", "y [um]"], t * scale + 12.5 * scale, u, y)
+    for kw in ({}, {"time_col": tname}):
+        d = load_axis_data(path, "y", **kw)
+        assert d.recording.time_col == tname
+        assert d.sample_time_s == pytest.approx(TS, rel=1e-9)
+        assert d.time_s[0] == pytest.approx(12.5)
+        np.testing.assert_array_equal(d.input_v, u)
+
+
+@pytest.mark.parametrize("unit, factor", [("nm", 1e-3), ("mm", 1e3), ("um", 1.0), ("µm", 1.0), ("m", 1e6)])
+def test_output_unit_in_the_header_is_applied(tmp_path, unit, factor):
+    t, u, y = _cols()
+    path = tmp_path / "units.csv"
+    _write(path, ["t", "u_y", f"y ({unit})"], t, u, y)
+    np.testing.assert_allclose(load_axis_data(path, "y").output_um, y * factor, rtol=1e-15)
+    np.testing.assert_allclose(load_axis_data(path, "y", output_unit=unit.replace("µ", "u")).output_um,
+                               y * factor, rtol=1e-15)
+
+
+def test_output_unit_contradicting_the_header_is_refused(tmp_path):
+    t, u, y = _cols()
+    path = tmp_path / "units.csv"
+    _write(path, ["t", "u_y", "y [mm]"], t, u, y)
+    with pytest.raises(InputError, match=r"units.csv: column 'y \[mm\]' is in mm by its header.*given as um"):
+        load_axis_data(path, "y", output_unit="um")
+
+
+def test_a_non_time_unit_on_the_time_column_is_refused(tmp_path):
+    t, u, y = _cols()
+    path = tmp_path / "units.csv"
+    _write(path, ["t [samples]", "u_y", "y"], np.arange(N), u, y)
+    with pytest.raises(InputError, match=r"time column 't \[samples\]' has the unit 'samples'"):
+        load_axis_data(path, "y", time_col="t [samples]")
+
+
+def test_a_non_length_output_unit_is_read_as_it_is(tmp_path):
+    t, u, y = _cols()
+    path = tmp_path / "units.csv"
+    _write(path, ["t", "u_y", "y [V]"], t, u, y)
+    np.testing.assert_array_equal(load_axis_data(path, "y").output_um, y)
+
+
+def test_cli_reads_header_units(tmp_path):
+    from click.testing import CliRunner
+
+    from piezo_ident.cli.main import main as cli
+
+    t = np.arange(4000) * TS
+    u = 5.0 + 5.0 * np.sin(2 * np.pi * 2.0 * t)
+    path = tmp_path / "sine.csv"
+    _write(path, ["time [ms]", "u_y [V]", "y [nm]"], t * 1e3, u, 3000.0 * u)
+    res = CliRunner().invoke(cli, ["fit-hysteresis", str(path), "--axis", "y", "-o", str(tmp_path / "m.json"),
+                                   "--operators", "2", "--voltage-limits", "0", "10", "--json"])
+    assert res.exit_code == 0, res.output
+    import json
+    hyst = json.loads((tmp_path / "m.json").read_text())["axes"]["y"]["hysteresis"]
+    assert hyst["sample_time"] == pytest.approx(TS)
+    assert sum(hyst["weights"]) == pytest.approx(3.0, rel=1e-3)
