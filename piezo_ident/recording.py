@@ -9,7 +9,8 @@ Supported formats, chosen by the file name:
 
 * ``.csv`` and ``.csv.gz``: comma- (or semicolon-/tab-) separated with a header
   line; a file whose first line is all numbers has no header and its columns
-  are named ``"1"``, ``"2"``, ... (1-based).
+  are named ``"1"``, ``"2"``, ... (1-based).  With a semicolon, tab or
+  whitespace separator, decimal commas (``1,25``) are read too.
 * ``.parquet`` / ``.pq``.
 * ``.mat`` (MATLAB v5/v7 via :func:`scipy.io.loadmat`): plain top-level
   vectors, a struct of vectors (columns named by field), or a dSPACE-like
@@ -21,7 +22,9 @@ Supported formats, chosen by the file name:
   ``%`` are comments.
 
 A column may always be given by its 1-based position (``"5"``) when no column
-has that name.  Every problem raises :class:`~piezo_ident.errors.InputError`
+has that name, and by its name without the unit at its end (``"y"`` for
+``"y [nm]"``).  Such a unit is applied: a length unit on an output column is
+converted to µm, a time unit (``t [ms]``, ``time_us``) to s.  Every problem raises :class:`~piezo_ident.errors.InputError`
 with one sentence that names the file, the column and the first bad row.  Rows
 are *data rows* counted from 1, not counting a header line.
 """
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,7 +64,15 @@ EXCITATION_RTOL = 1e-9
 _AXES = ("y", "z")
 _NO_TIME = "none"
 _DEFAULT_TIME_COL = "t"
+#: Factor from each time unit accepted in a column header (``t [ms]``, ``time_us``) to s.
+TIME_UNITS_TO_S: dict[str, float] = {"s": 1.0, "sec": 1.0, "ms": 1e-3, "msec": 1e-3, "us": 1e-6, "µs": 1e-6,
+                                     "μs": 1e-6, "ns": 1e-9, "min": 60.0}
+# a unit at the end of a column name: "y [um]", "y (mm)", "t[ms]"; and the time suffixes "t_ms", "time_us"
+_UNIT_RE = re.compile(r"^(?P<base>.*?)\s*[\[(]\s*(?P<unit>[^\[\]()]*?)\s*[\])]$")
+_TIME_SUFFIX_RE = re.compile(r"^(?P<base>t|time)_(?P<unit>s|ms|us|ns)$", re.IGNORECASE)
 _TEXT_EXTS = (".dat", ".txt", ".tsv", ".asc", ".prn")
+#: Lines read ahead to find the separator, the header and a decimal comma.
+_SNIFF_LINES = 20
 _REFUSED_TEXT_EXTS = (".json", ".xml", ".html", ".htm", ".yaml", ".yml", ".toml", ".md")
 
 
@@ -177,7 +189,7 @@ def read_recording(
     sample_time_s: float | None = None,
     columns: Iterable[str | int] | None = None,
     output_columns: Iterable[str | int] = (),
-    output_unit: str = "um",
+    output_unit: str | None = None,
     min_samples: int = 2,
 ) -> Recording:
     """Read a recording and check that it is usable.
@@ -198,8 +210,10 @@ def read_recording(
     output_columns : iterable of str or int
         Columns measured in ``output_unit``; they are converted to µm (and added
         to ``columns`` when missing there).
-    output_unit : {"m", "mm", "um", "nm"}
-        Unit of the output columns.
+    output_unit : {"m", "mm", "um", "nm"}, optional
+        Unit of the output columns.  Default: the unit in the column's header
+        (``y [nm]``, ``y (mm)``), else µm.  A header unit that contradicts it is
+        an error.
     min_samples : int
         Fewest samples accepted (at least 2).
 
@@ -217,7 +231,8 @@ def read_recording(
         data) row.
     """
     src = str(path)
-    factor = _unit_factor(output_unit, src)
+    if output_unit is not None:
+        _unit_factor(output_unit, src)
     table = _read_table(Path(path), src)
 
     # ---- which columns
@@ -234,10 +249,8 @@ def read_recording(
         tname = None
     elif time_col is not None:
         tname = table.resolve(str(time_col).strip(), what="time column")
-    elif _DEFAULT_TIME_COL in table.names:
-        tname = _DEFAULT_TIME_COL
     else:
-        tname = None
+        tname = _default_time_col(table.names)
     if tname is None and sample_time_s is None and time_col is not None:
         raise InputError(
             f"Recording {src} is read without a time column, so it needs a sample time in s (--sample-time)."
@@ -291,7 +304,7 @@ def read_recording(
 
     # ---- time
     if time_raw is not None:
-        time_s = time_raw
+        time_s = time_raw if tname in table.timestamps else time_raw * _time_factor(tname, src)
         ts = _check_time(time_s, src, tname)
         if sample_time_s is not None and abs(ts - sample_time_s) > JITTER_TOLERANCE * sample_time_s:
             raise InputError(
@@ -305,10 +318,11 @@ def read_recording(
     # ---- units
     signals: dict[str, np.ndarray] = {}
     units: dict[str, str] = {}
+    file_name = dict(zip(keys, resolved))
     for k in raw:
         v = raw[k]
         if k in outputs:
-            v = v * factor
+            v = v * _output_factor(output_unit, file_name[k], src)
             units[k] = "um"
         else:
             units[k] = ""
@@ -328,7 +342,7 @@ def load_axis_data(
     input_col: str | int | None = None,
     output_col: str | int | None = None,
     time_col: str | None = None,
-    output_unit: str = "um",
+    output_unit: str | None = None,
     sample_time_s: float | None = None,
     min_samples: int = 16,
     require_excitation: bool = True,
@@ -406,6 +420,48 @@ def load_axis_data(
 # --------------------------------------------------------------------------- checks
 
 
+def _split_unit(name: str) -> tuple[str, str | None]:
+    """``"y [um]"`` -> ``("y", "um")``; ``"t_ms"`` -> ``("t", "ms")``; a name without a unit -> ``(name, None)``."""
+    m = _UNIT_RE.match(name) or _TIME_SUFFIX_RE.match(name)
+    if m is None or not m.group("base"):
+        return name, None
+    return m.group("base").strip(), m.group("unit").strip()
+
+
+def _default_time_col(names: list[str]) -> str | None:
+    """``t``, else the one column named ``t`` or ``time`` with a time unit (``t [ms]``, ``Time (s)``, ``time_us``)."""
+    if _DEFAULT_TIME_COL in names:
+        return _DEFAULT_TIME_COL
+    found = [c for c in names
+             if (lambda b, u: b.lower() in ("t", "time") and u is not None and u.lower() in TIME_UNITS_TO_S)(
+                 *_split_unit(c))]
+    return found[0] if len(found) == 1 else None
+
+
+def _time_factor(name: str, src: str) -> float:
+    unit = _split_unit(name)[1]
+    if unit is None:
+        return 1.0
+    key = unit.lower() if unit.lower() in TIME_UNITS_TO_S else unit
+    if key not in TIME_UNITS_TO_S:
+        raise InputError(f"Recording {src}: time column '{name}' has the unit '{unit}', which is not a time "
+                         f"unit ({', '.join(TIME_UNITS_TO_S)}).")
+    return TIME_UNITS_TO_S[key]
+
+
+def _output_factor(unit: str | None, name: str, src: str) -> float:
+    """Factor to µm of output column ``name``: the stated unit, else the header's, else 1."""
+    header = _split_unit(name)[1]
+    header_factor = OUTPUT_UNITS_TO_UM.get(header) if header is not None else None
+    if unit is None:
+        return 1.0 if header_factor is None else header_factor
+    factor = _unit_factor(unit, src)
+    if header_factor is not None and header_factor != factor:
+        raise InputError(f"Recording {src}: column '{name}' is in {header} by its header, but the output unit "
+                         f"was given as {unit} (--output-unit): make them agree.")
+    return factor
+
+
 def _unit_factor(unit: str, src: str) -> float:
     key = str(unit).strip()
     if key not in OUTPUT_UNITS_TO_UM:
@@ -468,11 +524,13 @@ def _list(names: Iterable[str]) -> str:
 class _Table:
     """Columns of a file before checking: name -> raw values, in file order."""
 
-    def __init__(self, src: str, names: list[str], getter, headerless: bool = False):
+    def __init__(self, src: str, names: list[str], getter, headerless: bool = False,
+                 timestamps: frozenset = frozenset()):
         self.src = src
         self.names = names
         self._get = getter
         self.headerless = headerless
+        self.timestamps = timestamps  # datetime/timedelta columns, already in s
 
     def resolve(self, name: str, what: str) -> str:
         if name in self.names:
@@ -486,6 +544,11 @@ class _Table:
         folded = [c for c in self.names if c.lower() == name.lower()]
         if len(folded) == 1:
             return folded[0]
+        # a unit in the header: "y" is "y [um]"
+        for same in (lambda a, b: a == b, lambda a, b: a.lower() == b.lower()):
+            united = [c for c in self.names if _split_unit(c)[1] is not None and same(_split_unit(c)[0], name)]
+            if len(united) == 1:
+                return united[0]
         hint = " (a file without a header has its columns numbered from 1)" if self.headerless else ""
         raise InputError(
             f"Recording {self.src} has no {what} '{name}' (columns present: {_list(self.names)}){hint}."
@@ -570,60 +633,103 @@ def _is_number(token: str) -> bool:
     return True
 
 
+def _decimal_comma(rows: list[list[str]]) -> bool:
+    """True when the data cells use a decimal comma (``1,25``; European spreadsheets).
+
+    Only asked when the column separator is not a comma.  Some cell must have a
+    comma, and every non-empty cell must be a number once it is read as a point.
+    """
+    cells = [tok for row in rows for tok in row if tok]
+    return (any("," in tok for tok in cells)
+            and all(tok.count(",") <= 1 and _is_number(tok.replace(",", ".")) for tok in cells))
+
+
 def _read_text(path: Path, src: str, kind: str) -> _Table:
     import pandas as pd
 
     skip = 0
-    first = None
+    lines: list[str] = []
     with _open_text(path) as fh:
         for line in fh:
-            stripped = line.strip()
+            stripped = line.strip().lstrip("\ufeff")
             if not stripped or stripped.startswith(("#", "%")):
-                skip += 1
+                if not lines:
+                    skip += 1
                 continue
-            first = stripped
-            break
-    if first is None:
+            lines.append(stripped)
+            if len(lines) == _SNIFF_LINES:
+                break
+    if not lines:
         raise InputError(f"Recording {src} contains no data.")
+    first = lines[0]
     if kind == "csv":
-        sep = next((s for s in (",", ";", "\t") if s in first), ",")
-        tokens = [tok.strip().strip('"') for tok in first.split(sep)]
+        # ';' and tab first: a file separated by them may have decimal commas
+        sep = next((s for s in (";", "\t", ",") if s in first), ",")
+        split = lambda text: [tok.strip().strip('"') for tok in text.split(sep)]  # noqa: E731
         opts = dict(sep=sep, skipinitialspace=True)
     else:
         sep = r"\s+"
-        tokens = first.split()
+        split = str.split
         opts = dict(sep=sep)
-    headerless = all(_is_number(tok) for tok in tokens)
+    tokens = split(first)
+    while kind == "csv" and len(tokens) > 1 and not tokens[-1]:
+        tokens.pop()  # a separator at the end of the line (spreadsheet exports)
+    comma = sep != "," and _decimal_comma([tokens])
+    headerless = all(_is_number(tok.replace(",", ".") if comma else tok) for tok in tokens)
+    if sep != "," and _decimal_comma([split(text) for text in (lines if headerless else lines[1:])]):
+        opts["decimal"] = ","
+    if kind == "csv":
+        # Data rows one field longer than the header: pandas would silently take the first column as
+        # row names and shift every other column onto the next name.  An empty last field is a
+        # trailing separator (dropped); anything else cannot be matched to the names.
+        rows = [split(text) for text in lines[0 if headerless else 1:]]
+        if rows and all(len(r) == len(tokens) + 1 for r in rows):
+            if not all(not r[-1] for r in rows):
+                raise InputError(
+                    f"Recording {src}: its data rows have {len(tokens) + 1} fields but the header names "
+                    f"{len(tokens)} columns ({_list(tokens)}), so the values cannot be matched to the names: "
+                    f"name every column in the header.")
+            opts["index_col"] = False
     if headerless:
         df = pd.read_csv(path, header=None, skiprows=skip, names=[str(i + 1) for i in range(len(tokens))],
                          encoding_errors="replace", **opts)
     else:
         df = pd.read_csv(path, header=0, skiprows=skip, encoding_errors="replace", **opts)
         df.columns = [str(c).strip() for c in df.columns]
-    return _frame_table(df, src, headerless)
+        # columns with neither a name nor a value (a separator at the end of every line)
+        empty = [c for c in df.columns if c.startswith("Unnamed: ") and df[c].isna().all()]
+        df = df.drop(columns=empty)
+    return _frame_table(df, src, headerless, decimal=opts.get("decimal", "."))
 
 
 def _read_parquet(path: Path, src: str) -> _Table:
     import pandas as pd
 
     df = pd.read_parquet(path)
+    if any(name is not None for name in df.index.names):
+        df = df.reset_index()  # a named index (pandas' to_parquet keeps e.g. the time as index) is a column
     df.columns = [str(c) for c in df.columns]
     return _frame_table(df, src, headerless=False)
 
 
-def _frame_table(df, src: str, headerless: bool) -> _Table:
+def _frame_table(df, src: str, headerless: bool, decimal: str = ".") -> _Table:
+    from pandas.api import types as pdt
+
     names = list(df.columns)
+    dtypes = [df.dtypes.iloc[i] for i in range(len(names))]
+    stamps = frozenset(c for c, dt in zip(names, dtypes)
+                       if pdt.is_datetime64_any_dtype(dt) or pdt.is_timedelta64_dtype(dt))
 
     def get(name: str) -> np.ndarray:
         col = df[name]
         if isinstance(col, type(df)):  # duplicated header name
             col = col.iloc[:, 0]
-        return _series_to_float(col, src, name)
+        return _series_to_float(col, src, name, decimal)
 
-    return _Table(src, names, get, headerless)
+    return _Table(src, names, get, headerless, stamps)
 
 
-def _series_to_float(col, src: str, name: str) -> np.ndarray:
+def _series_to_float(col, src: str, name: str, decimal: str = ".") -> np.ndarray:
     import pandas as pd
     from pandas.api import types as pdt
 
@@ -636,7 +742,9 @@ def _series_to_float(col, src: str, name: str) -> np.ndarray:
         return col.dt.total_seconds().to_numpy(dtype=np.float64)
     if pdt.is_numeric_dtype(col.dtype) and not pdt.is_complex_dtype(col.dtype):
         return col.to_numpy(dtype=np.float64, na_value=np.nan)
-    coerced = pd.to_numeric(col, errors="coerce")
+    # pandas leaves a whole column as text when one cell does not parse, decimal commas included
+    text = col.astype("string").str.replace(",", ".", regex=False) if decimal == "," else col
+    coerced = pd.to_numeric(text, errors="coerce")
     bad = (coerced.isna() & col.notna()).to_numpy()
     if bad.any():
         i = int(np.argmax(bad))
