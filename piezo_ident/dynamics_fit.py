@@ -85,6 +85,8 @@ SAMPLES_PER_PARAMETER = 5
 #: a residual RMS above this multiple of the baseline's noise means D(s) does not describe the step
 #: (with a 20-sample baseline, white noise alone exceeds 2x with a probability of about 3e-4)
 MISFIT_NOISE_RATIO = 2.0
+#: how every FitError about orders the data cannot carry begins
+CANNOT_SUPPORT = "the data cannot support"
 #: candidate orders (zeros, poles) for a coupling path when none are given
 COUPLING_ORDER_CANDIDATES = ((0, 1), (0, 2), (1, 2), (2, 2))
 
@@ -1447,7 +1449,9 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
     ----------
     data : AxisData or list of AxisData (or the array forms of :meth:`StepFit.fit`)
     n_zeros, n_poles : int, optional
-        Orders.  Default 2 and 2 (paper eq. 8) for a direct path.  For a coupling path
+        Orders.  Default 2 and 2 (paper eq. 8) for a direct path; when neither is given and the
+        data cannot support 2/2 (a first-order device, say), they are chosen by BIC as for a
+        coupling path, with a warning.  For a coupling path
         (``coupling=True``) the orders not given are chosen by the Bayesian information
         criterion among (zeros, poles) = (0, 1), (0, 2), (1, 2), (2, 2): a cross path of a
         few % of the range is often too small against the noise to support 2/2.
@@ -1466,8 +1470,20 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
         As :meth:`StepFit.fit`.
     """
     if not coupling or (n_zeros is not None and n_poles is not None):
-        fitter = StepFit(2 if n_zeros is None else n_zeros, 2 if n_poles is None else n_poles).fit(data)
-        chosen = None
+        try:
+            fitter = StepFit(2 if n_zeros is None else n_zeros, 2 if n_poles is None else n_poles).fit(data)
+            chosen = None
+        except FitError as exc:
+            # the default 2/2 is the paper's structure, not the user's choice: a first-order device often
+            # cannot support it (a second pole beyond what the sample time resolves); choose a lower order
+            if coupling or n_zeros is not None or n_poles is not None or not str(exc).startswith(CANNOT_SUPPORT):
+                raise
+            fitter, chosen = _select_orders(data, None, None)
+            z, p = chosen["chosen"]
+            warnings.warn(f"the default orders 2/2 do not fit these data ({exc}); the orders were chosen by BIC "
+                          f"among {', '.join(f'{a}/{b}' for a, b in COUPLING_ORDER_CANDIDATES)}: {z} zero"
+                          f"{'' if z == 1 else 's'} and {p} pole{'' if p == 1 else 's'} (give --zeros and --poles "
+                          f"to fix them)", PiezoIdentWarning, stacklevel=2)
     else:
         fitter, chosen = _select_orders(data, n_zeros, n_poles)
     section = fitter.section()
