@@ -85,6 +85,10 @@ SAMPLES_PER_PARAMETER = 5
 #: a residual RMS above this multiple of the baseline's noise means D(s) does not describe the step
 #: (with a 20-sample baseline, white noise alone exceeds 2x with a probability of about 3e-4)
 MISFIT_NOISE_RATIO = 2.0
+#: higher orders a direct path's default 2/2 fit is compared with (the lower ones show as poorly determined roots)
+HIGHER_ORDER_CANDIDATES = ((0, 3), (1, 3))
+#: a BIC this much lower is very strong evidence for the other order (Kass and Raftery, 1995)
+BIC_MARGIN = 10.0
 #: how every FitError about orders the data cannot carry begins
 CANNOT_SUPPORT = "the data cannot support"
 #: candidate orders (zeros, poles) for a coupling path when none are given
@@ -1489,6 +1493,10 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
     section = fitter.section()
     if chosen is not None:
         section["order_selection"] = chosen
+    elif not coupling and n_zeros is None and n_poles is None:
+        better = _higher_order_check(data, fitter)
+        if better is not None:
+            section["order_check"] = better
     if validate is not None:
         section["validation"] = fitter.validate(validate)
     summary = {
@@ -1505,6 +1513,44 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
     if chosen is not None:
         summary["order_selection"] = chosen
     return DynamicsFitResult(fitter, section, summary)
+
+
+def _higher_order_check(data, fitter: StepFit) -> dict | None:
+    """Fit ``HIGHER_ORDER_CANDIDATES`` beside the default 2/2 and warn when one is clearly better.
+
+    A third pole (a second mechanical mode, an amplifier pole) fitted with 2/2 often comes
+    out as a pair of complex right-half-plane zeros with a residual at the noise level; the
+    full IMC design then keeps them as an all-pass and asks for far more voltage than the
+    device needs.  The default stays 2/2 (the paper's structure); the user is told which
+    orders the data prefer.
+
+    Returns
+    -------
+    dict or None
+        ``{"criterion": "BIC", "suggested": [z, p], "candidates": [...]}`` when a candidate's BIC is
+        more than ``BIC_MARGIN`` below the 2/2 fit's (a warning was issued), else None.
+    """
+    base = fitter.bic()
+    cands = []
+    for z, p in HIGHER_ORDER_CANDIDATES:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PiezoIdentWarning)
+            try:
+                f = StepFit(z, p).fit(data)
+            except (FitError, InputError):
+                continue
+        cands.append({"zeros": z, "poles": p, "bic": f.bic()})
+    if not cands:
+        return None
+    best = min(cands, key=lambda c: c["bic"])
+    if not best["bic"] < base - BIC_MARGIN:
+        return None
+    z, p = best["zeros"], best["poles"]
+    warnings.warn(f"the data prefer {z} zero{'' if z == 1 else 's'} and {p} poles to the default 2/2 (BIC lower by "
+                  f"{base - best['bic']:.0f}); the 2/2 fit may stand in for the extra pole with spurious zeros that the "
+                  f"IMC design then keeps: rerun with --zeros {z} --poles {p}", PiezoIdentWarning, stacklevel=3)
+    return {"criterion": "BIC", "suggested": [z, p], "default_bic": base,
+            "candidates": cands}
 
 
 def _select_orders(data, n_zeros, n_poles):

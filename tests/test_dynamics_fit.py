@@ -580,3 +580,20 @@ def test_default_orders_a_first_order_device_cannot_support_fall_back_to_bic(see
     assert res.section["orders"] == {"zeros": 0, "poles": 1}
     assert res.section["order_selection"]["chosen"] == [0, 1]
     assert_roots_close(res.fitter.dynamics_.poles, res.fitter.poles_std_, truth.poles, rel_tol=0.01)
+
+
+def test_a_third_pole_behind_the_default_2_2_is_pointed_out():
+    # poles -2500, -1200, -200 rad/s: 2/2 fits to the noise with complex right-half-plane zeros
+    # (+2163 +/- 3196j in the audit run), which the full IMC design keeps as an all-pass, asking 26 V, not 10 V
+    dyn = Dynamics([], [-2500.0, -1200.0, -200.0])
+    u, y = simulate_steps(dyn, [10.0], segment=900, seed=2)
+    with pytest.warns(PiezoIdentWarning, match=r"prefer 0 zeros and 3 poles.*--zeros 0 --poles 3"):
+        res = fit_step_dynamics((u, y, TS))
+    assert res.section["orders"] == {"zeros": 2, "poles": 2}          # the default is kept, the user is told
+    check = res.section["order_check"]
+    assert check["suggested"] == [0, 3] and min(c["bic"] for c in check["candidates"]) < check["default_bic"] - 10
+    # the paper's structure is not second-guessed
+    from piezo_ident.recording import load_axis_data
+
+    data = [load_axis_data(DATASET / "step_z_10V.csv.gz", "z")]
+    assert "order_check" not in fit_step_dynamics(data).section
