@@ -70,6 +70,9 @@ UNIT_CIRCLE_RADIUS = 0.99
 RINGING_RADIUS = 0.2
 #: a full-range step that stays within the voltage limits only below this share of the range is an error
 MIN_FEASIBLE_STEP_SHARE = 0.1
+#: ... and one that loses less than this share of the range to the limits is not worth a warning: the
+#: full-range step aims exactly at the output of the upper limit, so the last µV of overshoot crosses it
+NEGLIGIBLE_STEP_LOSS = 1e-3
 
 _DOMAIN_NOTE = ("designed in discrete time on the sampled internal model (ZOH, sensor read before the new "
                 "input), so the nominal closed loop is exactly F(z) Ĝ₊(z) at the samples the target runs")
@@ -1096,8 +1099,8 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
                        delay_samples=delay, axis=ax)
         n = d.nominal.response.size
         vd = voltage_demand(d.imc_controller, hyst, comp, limits, n)
-        if not vd.within_limits:
-            share = vd.max_step_um / vd.step_um if vd.step_um else 0.0
+        share = vd.max_step_um / vd.step_um if vd.step_um else 0.0
+        if not vd.within_limits and share < 1.0 - NEGLIGIBLE_STEP_LOSS:
             asks = (f"{format_apart(vd.peak_u_v, limits[1])[0]} V" if vd.peak_u_v > limits[1] else "") + \
                 (" and " if vd.peak_u_v > limits[1] and vd.trough_u_v < limits[0] else "") + \
                 (f"{format_apart(vd.trough_u_v, limits[0])[0]} V" if vd.trough_u_v < limits[0] else "")

@@ -347,6 +347,27 @@ def test_full_range_saturation_is_a_warning_with_numbers():
     assert not v.within_limits and 0.5 * v.step_um < v.max_step_um < v.step_um
 
 
+def test_a_full_range_step_that_grazes_the_limit_is_not_a_warning():
+    # poles -3000, -400 rad/s at 10 kHz, 10 ms: the full-range step aims exactly at the output of +10 V and
+    # its voltage overshoots it by 3 mV, so 99.97 % of the range reaches the spec. That was a warning
+    # ("asks for 10 V ... beyond the [-10, 10] V limits; only steps up to 30 µm (100 % of the range)")
+    import dataclasses
+
+    from piezo_ident.plant import PlantPath
+
+    plant = paper_cantilever(sample_time_s=1e-4)
+    paths = dict(plant.paths)
+    paths[("z", "z")] = PlantPath(paths[("z", "z")].hysteresis, Dynamics([], [-3000.0, -400.0]))
+    model = dataclasses.replace(plant, paths=paths).to_model()
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always", PiezoIdentWarning)
+        res = synthesize_controller(model, 0.01)
+    v = res.designs["z"].voltage
+    assert not v.within_limits and 1.0 - 1e-3 < v.max_step_um / v.step_um < 1.0  # recorded as it is
+    assert not any(str(w.message).startswith("axis z: a full-range step") for w in rec)
+    assert any(str(w.message).startswith("axis y: a full-range step") for w in rec)  # 19.9 V: still said
+
+
 def test_not_invertible_hysteresis_is_a_model_error():
     model = paper_model()
     model["axes"]["y"]["hysteresis"]["weights"][0] = -1.0
