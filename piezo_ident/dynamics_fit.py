@@ -85,6 +85,12 @@ SAMPLES_PER_PARAMETER = 5
 #: a residual RMS above this multiple of the baseline's noise means D(s) does not describe the step
 #: (with a 20-sample baseline, white noise alone exceeds 2x with a probability of about 3e-4)
 MISFIT_NOISE_RATIO = 2.0
+#: higher orders a direct path's default 2/2 fit is compared with (the lower ones show as poorly determined roots)
+HIGHER_ORDER_CANDIDATES = ((0, 3), (1, 3))
+#: a BIC this much lower is very strong evidence for the other order (Kass and Raftery, 1995)
+BIC_MARGIN = 10.0
+#: how every FitError about orders the data cannot carry begins
+CANNOT_SUPPORT = "the data cannot support"
 #: candidate orders (zeros, poles) for a coupling path when none are given
 COUPLING_ORDER_CANDIDATES = ((0, 1), (0, 2), (1, 2), (2, 2))
 
@@ -1447,7 +1453,9 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
     ----------
     data : AxisData or list of AxisData (or the array forms of :meth:`StepFit.fit`)
     n_zeros, n_poles : int, optional
-        Orders.  Default 2 and 2 (paper eq. 8) for a direct path.  For a coupling path
+        Orders.  Default 2 and 2 (paper eq. 8) for a direct path; when neither is given and the
+        data cannot support 2/2 (a first-order device, say), they are chosen by BIC as for a
+        coupling path, with a warning.  For a coupling path
         (``coupling=True``) the orders not given are chosen by the Bayesian information
         criterion among (zeros, poles) = (0, 1), (0, 2), (1, 2), (2, 2): a cross path of a
         few % of the range is often too small against the noise to support 2/2.
@@ -1466,13 +1474,29 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
         As :meth:`StepFit.fit`.
     """
     if not coupling or (n_zeros is not None and n_poles is not None):
-        fitter = StepFit(2 if n_zeros is None else n_zeros, 2 if n_poles is None else n_poles).fit(data)
-        chosen = None
+        try:
+            fitter = StepFit(2 if n_zeros is None else n_zeros, 2 if n_poles is None else n_poles).fit(data)
+            chosen = None
+        except FitError as exc:
+            # the default 2/2 is the paper's structure, not the user's choice: a first-order device often
+            # cannot support it (a second pole beyond what the sample time resolves); choose a lower order
+            if coupling or n_zeros is not None or n_poles is not None or not str(exc).startswith(CANNOT_SUPPORT):
+                raise
+            fitter, chosen = _select_orders(data, None, None)
+            z, p = chosen["chosen"]
+            warnings.warn(f"the default orders 2/2 do not fit these data ({exc}); the orders were chosen by BIC "
+                          f"among {', '.join(f'{a}/{b}' for a, b in COUPLING_ORDER_CANDIDATES)}: {z} zero"
+                          f"{'' if z == 1 else 's'} and {p} pole{'' if p == 1 else 's'} (give --zeros and --poles "
+                          f"to fix them)", PiezoIdentWarning, stacklevel=2)
     else:
         fitter, chosen = _select_orders(data, n_zeros, n_poles)
     section = fitter.section()
     if chosen is not None:
         section["order_selection"] = chosen
+    elif not coupling and n_zeros is None and n_poles is None:
+        better = _higher_order_check(data, fitter)
+        if better is not None:
+            section["order_check"] = better
     if validate is not None:
         section["validation"] = fitter.validate(validate)
     summary = {
@@ -1489,6 +1513,44 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
     if chosen is not None:
         summary["order_selection"] = chosen
     return DynamicsFitResult(fitter, section, summary)
+
+
+def _higher_order_check(data, fitter: StepFit) -> dict | None:
+    """Fit ``HIGHER_ORDER_CANDIDATES`` beside the default 2/2 and warn when one is clearly better.
+
+    A third pole (a second mechanical mode, an amplifier pole) fitted with 2/2 often comes
+    out as a pair of complex right-half-plane zeros with a residual at the noise level; the
+    full IMC design then keeps them as an all-pass and asks for far more voltage than the
+    device needs.  The default stays 2/2 (the paper's structure); the user is told which
+    orders the data prefer.
+
+    Returns
+    -------
+    dict or None
+        ``{"criterion": "BIC", "suggested": [z, p], "candidates": [...]}`` when a candidate's BIC is
+        more than ``BIC_MARGIN`` below the 2/2 fit's (a warning was issued), else None.
+    """
+    base = fitter.bic()
+    cands = []
+    for z, p in HIGHER_ORDER_CANDIDATES:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PiezoIdentWarning)
+            try:
+                f = StepFit(z, p).fit(data)
+            except (FitError, InputError):
+                continue
+        cands.append({"zeros": z, "poles": p, "bic": f.bic()})
+    if not cands:
+        return None
+    best = min(cands, key=lambda c: c["bic"])
+    if not best["bic"] < base - BIC_MARGIN:
+        return None
+    z, p = best["zeros"], best["poles"]
+    warnings.warn(f"the data prefer {z} zero{'' if z == 1 else 's'} and {p} poles to the default 2/2 (BIC lower by "
+                  f"{base - best['bic']:.0f}); the 2/2 fit may stand in for the extra pole with spurious zeros that the "
+                  f"IMC design then keeps: rerun with --zeros {z} --poles {p}", PiezoIdentWarning, stacklevel=3)
+    return {"criterion": "BIC", "suggested": [z, p], "default_bic": base,
+            "candidates": cands}
 
 
 def _select_orders(data, n_zeros, n_poles):
