@@ -586,9 +586,18 @@ class PIFit:
         half_span = 0.5 * float(np.ptp(u))
         return np.arange(n) * half_span / n
 
-    def _scan_delay(self, u, y, radii, u_prev, filt, rows, max_delay) -> int:
+    def _scan_delay(self, u, y, radii, filt, rows, max_delay) -> tuple[int, float]:
+        """The delay and the starting u_prev: returns ``(delay, u_prev)``.
+
+        The delays are scored with the u_prev scanned at delay 0, not with an arbitrary guess: the
+        start-up mismatch a wrong initial state leaves is what the delay would otherwise be chosen to
+        absorb (an exact, noise-free PI recording starting off its loop came out 19 samples late).
+        u_prev is then scanned again at the chosen delay.
+        """
         if self.delay != "auto":
-            return int(self.delay)
+            d = int(self.delay)
+            return d, self._scan_u_prev(u, y, radii, filt, rows, d)[1]
+        u_prev = self._scan_u_prev(u, y, radii, filt, rows, 0)[1]
         # Every candidate is scored on the SAME output samples (the regressors move, not the target):
         # shifting the target instead compares residuals over different noise samples, whose spread
         # (about sqrt(2 / rows) of the residual) then decides the delay.
@@ -602,23 +611,26 @@ class PIFit:
         # the shortest delay whose residual is within 4 noise variances of the best: where the data
         # hardly tell delays apart (slow input, low signal-to-noise), do not chase the noise
         sigma2 = sse.min() / max(rows.size - n_params, 1)
-        return int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0])
+        d = int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0])
+        return d, (u_prev if d == 0 else self._scan_u_prev(u, y, radii, filt, rows, d)[1])
 
-    def _scan_u_prev(self, u, y, grid, filt, rows, delay) -> float:
+    def _scan_u_prev(self, u, y, grid, filt, rows, delay, target=None) -> tuple[float, float]:
         """Starting value of the initial-state parameter u_prev: the best of a coarse scan (grid, LS).
 
         Its gradient is zero wherever every operator has been clamped before the first fitted row, so
-        the search cannot start from an arbitrary value.
+        the search cannot start from an arbitrary value.  Returns ``(sse, u_prev)``; the target is
+        ``y[rows + delay]`` unless given.
         """
         h0 = 0.5 * float(np.ptp(u))
-        target = y[rows + delay]
+        if target is None:
+            target = y[rows + delay]
         best_sse, u_prev = np.inf, float(u[0])
         for q0 in u[0] + h0 * np.linspace(-2.0, 2.0, 9):
             phi, _, _ = self._regressors(u, grid, q0, filt, rows)
             sse = _projection_sse(np.column_stack([phi, np.ones(rows.size)]), target)
             if sse < best_sse * (1 - 1e-9):
                 best_sse, u_prev = sse, float(q0)
-        return u_prev
+        return best_sse, u_prev
 
     def _search(self, u, y, first, filt, n, max_delay, mask=None, scans: dict | None = None):
         """Variable projection over the radius gaps (and u_prev): returns radii, u_prev, delay.
@@ -640,11 +652,10 @@ class PIFit:
         # of the data, so that wrong starting radii do not pass for a delay
         grid = np.linspace(0.0, r_max, max(4 * n, 40))
         if n == 1:
-            return radii, u_prev, self._scan_delay(u, y, grid, u_prev, filt, rows, max_delay)
+            return radii, u_prev, self._scan_delay(u, y, grid, filt, rows, max_delay)[0]
         key = (grid.tobytes(), rows.tobytes())
         if scans is None or key not in scans:
-            delay = self._scan_delay(u, y, grid, u_prev, filt, rows, max_delay)
-            scan = (delay, self._scan_u_prev(u, y, grid, filt, rows, delay))
+            scan = self._scan_delay(u, y, grid, filt, rows, max_delay)
             if scans is not None:
                 scans[key] = scan
         else:

@@ -1,0 +1,34 @@
+"""Hysteresis fits on recordings as real devices give them: a start off the loop."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from piezo_ident.errors import PiezoIdentWarning
+from piezo_ident.hysteresis import PIModel
+from piezo_ident.hysteresis_fit import PIFit
+
+TS = 1e-3
+T = np.arange(8000) * TS
+U = 5.0 + 5.0 * np.sin(2 * np.pi * 1.0 * T)          # starts mid-range, 0..10 V
+TRUTH = PIModel(radii=[0.0, 1.0, 2.0, 3.0], weights=[2.0, 0.5, 0.3, 0.2], offset=-100.0)
+
+
+def _fit(y, **kw) -> PIFit:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        return PIFit(n_operators=kw.pop("n", 6), voltage_limits_v=(0.0, 10.0), **kw).fit(U, y, TS)
+
+
+@pytest.mark.parametrize("delay", [0, 3])
+def test_delay_is_not_taken_for_a_start_off_the_loop(delay):
+    # All operator states at 0 while u starts at 5 V: the first sample jumps onto the loop.  The delay
+    # used to be scanned with the initial state guessed as "u has always been u[0]", and came out
+    # 19 samples (truth 0) with a 3.4 % max error on this exact, noise-free recording.
+    y = TRUTH.output(np.concatenate([np.full(delay, U[0]), U[: U.size - delay]]))
+    f = _fit(y)
+    assert f.model_.delay_samples == delay
+    assert f.metrics_.max_error_pct < 1e-3
