@@ -10,7 +10,7 @@ again a PI model, computed analytically by :meth:`PIModel.inverse`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -129,20 +129,35 @@ class PIModel:
         """Cumulative weights ``S_k = sum_{j<=k} w_j`` (the slopes of the initial loading curve)."""
         return np.cumsum(self.weights)
 
+    def is_decreasing(self) -> bool:
+        """True for a falling characteristic (first weight negative): the output falls as the input rises."""
+        return bool(self.weights[0] < 0.0)
+
+    def negated(self) -> "PIModel":
+        """The model of ``-H[u]``: weights and offset negated (same radii, state and delay)."""
+        return replace(self, weights=-self.weights, offset=-self.offset)
+
     def invertibility_problem(self) -> str | None:
-        """Why the analytic inverse does not exist, or ``None`` when it does."""
+        """Why the analytic inverse does not exist, or ``None`` when it does.
+
+        The inverse exists for a strictly increasing model (``w_1 > 0`` and every
+        partial sum ``S_k > 0``) and, by symmetry, for a strictly decreasing one
+        (``w_1 < 0`` and every ``S_k < 0``: a device whose output falls as the
+        voltage rises).
+        """
         if np.any(np.diff(self.radii) < 0):
             return "its radii are not in ascending order"
         if self.radii[0] != 0.0:
             return f"its first radius is {self.radii[0]:g}, not 0 (eq. 4-5 need a linear first operator)"
-        if self.weights[0] <= 0.0:
-            return f"its first weight is {self.weights[0]:g}, not positive"
-        sums = self.partial_sums()
+        if self.weights[0] == 0.0:
+            return "its first weight is 0, not positive (or negative, for a falling characteristic)"
+        sign, word = (-1.0, "negative") if self.is_decreasing() else (1.0, "positive")
+        sums = sign * self.partial_sums()
         bad = np.flatnonzero(sums <= 0.0)
         if bad.size:
             k = int(bad[0])
-            return (f"the sum of its first {k + 1} weights is {sums[k]:g}, not positive "
-                    "(the model is not strictly increasing there)")
+            return (f"the sum of its first {k + 1} weights is {sign * sums[k]:g}, not {word} like the first weight "
+                    f"(the model is not strictly {'de' if sign < 0 else 'in'}creasing there)")
         return None
 
     def is_invertible(self) -> bool:
@@ -167,11 +182,17 @@ class PIModel:
         References
         ----------
         Paper eq. 4-5; Kuhnen and Janocha (2001). The initial state follows
-        ``z'_0i = S_i z_0i + sum_{j>i} w_j z_0j``.
+        ``z'_0i = S_i z_0i + sum_{j>i} w_j z_0j``.  A decreasing model
+        ``H = -G`` has the inverse ``H^-1[v] = G^-1[-v]``, again a PI model
+        (weights and initial state of ``G^-1`` negated), because the play
+        operator is odd: ``p_r[-v; -z] = -p_r[v; z]``.
         """
         why = self.invertibility_problem()
         if why is not None:
             raise ModelError(f"the hysteresis model cannot be inverted: {why}")
+        if self.is_decreasing():
+            g_inv = self.negated().inverse()
+            return replace(g_inv, weights=-g_inv.weights, initial_state=-g_inv.initial_state)
         w, r, z0 = self.weights, self.radii, self.initial_state
         s = self.partial_sums()
         n = w.size

@@ -416,12 +416,16 @@ class PIFit:
         ----------
         Paper eq. 2 (model), eq. 4-5 (the conditions that keep it invertible).
         """
-        u, y, ts = _check_data(u_v, y_um, sample_time_s)
+        u, y_meas, ts = _check_data(u_v, y_um, sample_time_s)
         self._validate_settings()
         first = self._first_sample(u.size, ts)
-        self._check_excitation(u[first:], y[first:])
+        self._check_excitation(u[first:], y_meas[first:])
         filt = _sensor_filter(self.dynamics, ts)
         max_delay = self._max_delay(u.size - first, ts)
+        # A falling characteristic is fitted as the rising one of -y (the constraints of eq. 4-5 are
+        # written for it) and negated at the end; every step of the fit is odd in y.
+        falling = self.invertible and float(_line_fit(u[first:], y_meas[first:])[1][0]) < 0
+        y = -y_meas if falling else y_meas
 
         table: list[dict] = []
         if self.n_operators == "auto":
@@ -430,8 +434,10 @@ class PIFit:
             n = int(self.n_operators)
         radii, u_prev, delay = self._search(u, y, first, filt, n, max_delay)
         model, solver = self._final_weights(u, y, first, filt, radii, u_prev, delay)
+        if falling:
+            model = model.negated()
         pred = model_output(model, u, ts, self.dynamics)
-        metrics = _metrics(u, y, pred, first, delay, self.dynamics is not None)
+        metrics = _metrics(u, y_meas, pred, first, delay, self.dynamics is not None)
         self.model_ = model
         self.metrics_ = metrics
         self.delay_samples_ = delay
@@ -545,11 +551,14 @@ class PIFit:
                           "so part of the hysteresis loop is not seen", PiezoIdentWarning, stacklevel=3)
         if self.invertible:
             slope = float(_line_fit(u, y)[1][0])
-            if slope <= 0:
-                raise InputError(f"the output falls as the input rises (best straight-line slope {slope:.3g} "
-                                 "per V), but an invertible hysteresis model needs a rising characteristic: "
-                                 "check the sign of the output column (a coupling path is fitted with "
-                                 "--from-axis, without that requirement)")
+            if slope == 0:
+                raise InputError("the output does not follow the input (best straight-line slope 0), so there "
+                                 "is no invertible hysteresis model to fit: check the input and output columns")
+            if slope < 0:
+                warnings.warn(f"the output falls as the input rises (best straight-line slope {slope:.3g} per V): "
+                              "fitted as a falling characteristic (w_1 < 0 and every partial sum < 0), whose "
+                              "inverse falls too; the compensator expects references in the same signed "
+                              "output coordinate as the recording", PiezoIdentWarning, stacklevel=3)
         lo, hi = (float(v) for v in self.voltage_limits_v)
         if span < 0.5 * (hi - lo):
             warnings.warn(f"the input covers {span:.3g} V, less than half of the stated range "

@@ -184,8 +184,12 @@ def test_coupling_path_weights_free_in_sign():
     f = quiet_fit(PIFit(n_operators=3, delay=0, invertible=False), u, y)
     np.testing.assert_allclose(f.model_.weights, truth.weights, atol=2e-3)
     assert f.metrics_.rms_error_um < 1.2 * 0.005
-    with pytest.raises(InputError, match="falls as the input rises"):
-        quiet_fit(PIFit(n_operators=3, delay=0, invertible=True), u, y)
+    # fitted as an invertible, falling characteristic (it used to be refused), with the same accuracy
+    with pytest.warns(PiezoIdentWarning, match="falls as the input rises"):
+        g = PIFit(n_operators=3, delay=0, invertible=True, voltage_limits_v=(-10, 10)).fit(u, y, TS)
+    np.testing.assert_allclose(g.model_.weights, truth.weights, atol=2e-3)
+    assert g.metrics_.rms_error_um < 1.2 * 0.005
+    assert g.model_.is_decreasing() and g.model_.is_invertible()
 
 
 def test_constrained_weights_equal_least_squares_when_inactive_and_hold_when_active():
