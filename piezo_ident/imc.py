@@ -844,6 +844,25 @@ def voltage_demand(q: DiscreteTF, hysteresis: PIModel, compensator: PIModel, vol
                          max_step_um=float(max_step), within_limits=within)
 
 
+def _warn_start_up(axis: str, hysteresis: PIModel, compensator: PIModel, limits: tuple) -> None:
+    """Warn when the loop's first sample saturates: a sensor offset far from 0 µm at 0 V.
+
+    The six-line loop (contract section 3) starts its filters at zero, so its first
+    compensator input is v = 0 µm, whatever the sensor reads at rest.
+    """
+    lo, hi = (float(v) for v in limits)
+    u_first = float(compensator.output(np.array([0.0]))[0])
+    tol = 1e-9 * max(abs(lo), abs(hi), 1.0)
+    if lo - tol <= u_first <= hi + tol:
+        return
+    rest = float(hysteresis.output(np.array([0.0]), apply_delay=False)[0])
+    warnings.warn(f"axis {axis}: the model reads {rest:.4g} µm at 0 V (a sensor offset); the loop starts from "
+                  f"v = 0 µm (its filters start at zero), for which the compensator asks {u_first:.4g} V, beyond "
+                  f"the [{lo:g}, {hi:g}] V limits, so the first samples saturate the actuator and the loop "
+                  f"recovers slowly: subtract the sensor's reading at 0 V from the recordings before fitting "
+                  f"and from the measurement on the target", PiezoIdentWarning, stacklevel=3)
+
+
 # --------------------------------------------------------------------------- whole controller
 @dataclass(frozen=True)
 class SynthesisResult:
@@ -969,6 +988,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
             raise ModelError(f"axis {ax}: the hysteresis model cannot be inverted into a compensator: {why}")
         comp = hyst.inverse()
         limits = voltage_limits(sec, ax)
+        _warn_start_up(ax, hyst, comp, limits)
         try:
             k = float(sec.get("compensated_gain", 1.0))
         except (TypeError, ValueError):

@@ -12,6 +12,7 @@ and lists the steps it applied, so that :mod:`piezo_ident.metrics` can measure t
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -61,11 +62,27 @@ def _check_duration(duration_s: float, ts: float, what: str) -> int:
     return n
 
 
+def rest_um(plant) -> dict:
+    """The static deflection of each axis with both inputs at 0 V, µm (the sensor offset of a real device).
+
+    Every experiment starts there and steps relative to it: a sensor that reads −100 µm at rest
+    must not be asked to go to 0 µm first.
+    """
+    out = {ax: 0.0 for ax in AXES}
+    for _, o, path in plant.path_list():
+        out[o] += float(path.hysteresis.output(np.array([0.0]), apply_delay=False)[0])
+    return out
+
+
 def reachable_um(plant, axis: str) -> float:
-    """The static deflection of an axis's direct path at the plant's upper voltage limit (initial loading curve), µm."""
+    """The static displacement of an axis's direct path from 0 V to the plant's upper voltage limit, µm.
+
+    On the initial loading curve; negative for a falling characteristic.
+    """
     path = plant.direct(axis)
     u = np.linspace(0.0, float(plant.voltage_limits_v[1]), 401)
-    return float(path.hysteresis.output(u)[-1])
+    h = path.hysteresis.output(u, apply_delay=False)
+    return float(h[-1] - h[0])
 
 
 def step_amplitudes(plant, step_um: dict | None = None, *, max_fraction: float = 0.8) -> dict:
@@ -79,15 +96,18 @@ def step_amplitudes(plant, step_um: dict | None = None, *, max_fraction: float =
     out = {}
     for ax in AXES:
         amp = float(step_um[ax])
-        cap = max_fraction * reachable_um(plant, ax)
+        reach = reachable_um(plant, ax)
+        cap = max_fraction * abs(reach)
         if not cap > 0:
-            raise InputError(f"axis {ax} of the plant does not move at its upper voltage limit")
-        if amp > cap:
-            warnings.warn(f"a {amp:g} µm step on {ax} is beyond {max_fraction:.0%} of the {cap / max_fraction:.3g} µm "
-                          f"the plant reaches at {plant.voltage_limits_v[1]:g} V; using {cap:.3g} µm", PiezoIdentWarning,
-                          stacklevel=2)
-            amp = cap
-        out[ax] = amp
+            raise InputError(f"axis {ax} of the plant does not move between 0 V and its upper voltage limit "
+                             f"{plant.voltage_limits_v[1]:g} V")
+        if abs(amp) > cap:
+            warnings.warn(f"a {abs(amp):g} µm step on {ax} is beyond {max_fraction:.0%} of the {abs(reach):.3g} µm "
+                          f"the plant moves from 0 to {plant.voltage_limits_v[1]:g} V; using {cap:.3g} µm",
+                          PiezoIdentWarning, stacklevel=2)
+            amp = math.copysign(cap, amp)
+        # a falling characteristic moves the other way at the upper limit: so do the steps
+        out[ax] = amp if reach > 0 else -amp
     return out
 
 
@@ -116,8 +136,9 @@ def step_experiment(controller, plant, axis: str, step_um: float, *, duration_s:
     k0 = _n(step_time_s, ts, "step time")
     if not 0 < k0 < n - 20:
         raise InputError(f"the step time {step_time_s:g} s must leave samples before and at least 20 after it")
-    r = {ax: np.zeros(n) for ax in AXES}
-    r[axis][k0:] = step_um
+    rest = rest_um(plant)
+    r = {ax: np.full(n, rest[ax]) for ax in AXES}
+    r[axis][k0:] += step_um
     res = simulate_closed_loop(controller, plant, r, rng=rng)
     other = AXES[1 - AXES.index(axis)]
     return Experiment(name=f"step_{axis}", title=f"{axis}_r = {step_um:.3g} µm step, {other}_r = 0",
@@ -132,7 +153,8 @@ def series_experiment(controller, plant, levels_um: dict, *, segment_s: float, s
     ----------
     levels_um : dict
         ``{'y': [...], 'z': [...]}`` reference levels in µm, one per segment, same count per axis;
-        the run starts at 0 and the first level is applied at ``start_s``.
+        relative to the rest deflection (:func:`rest_um`), where the run starts; the first level
+        is applied at ``start_s``.
     segment_s : float
         Duration of each level in s.
     """
@@ -144,13 +166,14 @@ def series_experiment(controller, plant, levels_um: dict, *, segment_s: float, s
     k0 = max(1, _n(start_s, ts, "start time"))
     n_levels = counts.pop()
     n = k0 + n_levels * n_seg
-    r = {ax: np.zeros(n) for ax in AXES}
+    rest = rest_um(plant)
+    r = {ax: np.full(n, rest[ax]) for ax in AXES}
     events = []
     for ax in AXES:
         prev = 0.0
         for i, level in enumerate(levels_um[ax]):
             a, b = k0 + i * n_seg, k0 + (i + 1) * n_seg
-            r[ax][a:b] = level
+            r[ax][a:b] = rest[ax] + level
             if level != prev:
                 events.append(StepEvent(ax, "reference", a, b, float(level - prev)))
             prev = level
@@ -172,10 +195,11 @@ def disturbance_experiment(controller, plant, hold_um: dict, disturbance_um: dic
     k0 = max(1, _n(start_s, ts, "start time"))
     k1, k2 = k0 + n_seg, k0 + 2 * n_seg
     n = k0 + 3 * n_seg
-    r = {ax: np.zeros(n) for ax in AXES}
+    rest = rest_um(plant)
+    r = {ax: np.full(n, rest[ax]) for ax in AXES}
     d = {ax: np.zeros(n) for ax in AXES}
     for ax in AXES:
-        r[ax][k0:] = hold_um[ax]
+        r[ax][k0:] += hold_um[ax]
     d["y"][k1:] = disturbance_um["y"]
     d["z"][k2:] = disturbance_um["z"]
     res = simulate_closed_loop(controller, plant, r, disturbance=d, rng=rng)

@@ -65,7 +65,7 @@ def test_falling_characteristic_is_fitted_like_the_rising_one():
 
 
 def test_cli_falling_device_end_to_end(tmp_path):
-    """fit-dynamics, fit-hysteresis and synth-imc on a device whose output falls with U."""
+    """fit-dynamics, fit-hysteresis, synth-imc and validate on a device whose output falls with U."""
     from scipy.signal import cont2discrete, lfilter
 
     ts = 2e-4
@@ -100,3 +100,7 @@ def test_cli_falling_device_end_to_end(tmp_path):
     assert res.exit_code == 0, res.output
     comp = json.loads((tmp_path / "controller.json").read_text())["axes"]["y"]["compensator"]
     assert comp["weights"][0] < 0 and min(comp["radii"]) >= 0
+    res = run(cli, ["validate", ctrl, "--model", model, "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["passed"] and summary["axes"]["y"]["step_um"] < 0

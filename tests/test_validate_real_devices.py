@@ -1,0 +1,85 @@
+"""validate on devices as real recordings give them: a falling characteristic, a sensor offset."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from piezo_ident.errors import PiezoIdentWarning
+from piezo_ident.plant import Cantilever, PlantPath, paper_cantilever
+from piezo_ident.simulate import reachable_um, rest_um, step_amplitudes
+from piezo_ident.validate import validate_controller
+
+SPEC_S = 0.02
+SEGMENT_S = 0.1
+
+
+def _plant(sign: float = 1.0, offset: float = 0.0) -> Cantilever:
+    base = paper_cantilever()
+    paths = dict(base.paths)
+    for ax in ("y", "z"):
+        h = base.direct(ax).hysteresis
+        paths[(ax, ax)] = PlantPath(type(h)(h.radii, sign * h.weights, offset=offset), base.direct(ax).dynamics)
+    return Cantilever(paths=paths)
+
+
+def _validate(plant: Cantilever):
+    from piezo_ident.imc import synthesize_controller
+
+    model = plant.to_model()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        ctrl = synthesize_controller(model, SPEC_S).controller
+        return validate_controller(ctrl, model, segment_s=SEGMENT_S)
+
+
+def test_reach_and_steps_are_relative_to_rest_and_signed():
+    rising, falling, offset = _plant(), _plant(-1.0), _plant(offset=-100.0)
+    assert rest_um(offset) == {"y": -100.0, "z": -100.0}
+    assert reachable_um(offset, "y") == pytest.approx(reachable_um(rising, "y"), rel=1e-12)
+    assert reachable_um(falling, "y") == pytest.approx(-reachable_um(rising, "y"), rel=1e-12)
+    # a sensor offset used to make validate refuse: "axis y of the plant does not move at its upper voltage limit"
+    assert step_amplitudes(offset) == step_amplitudes(rising) == {"y": 23.0, "z": 11.0}
+    assert step_amplitudes(falling) == {"y": -23.0, "z": -11.0}
+
+
+def test_falling_device_is_validated_like_the_rising_one():
+    # the loop is odd in the hysteresis: negated plant -> negated steps, same settling (within one
+    # sample: the same sensor noise is added, not negated).  It used to be refused ("does not move").
+    up, down = _validate(_plant()), _validate(_plant(-1.0))
+    ts = paper_cantilever().sample_time_s
+    for ax in ("y", "z"):
+        assert down.axes[ax].step_um == pytest.approx(-up.axes[ax].step_um, rel=1e-12)
+        assert abs(down.axes[ax].settling_time_s - up.axes[ax].settling_time_s) <= ts * 1.0001
+        assert abs(down.axes[ax].static_error_um) < 0.05
+    assert down.passed and up.passed
+
+
+def test_references_start_at_the_rest_deflection():
+    from piezo_ident.simulate import step_experiment
+    from piezo_ident.imc import synthesize_controller
+
+    plant = _plant(offset=-100.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        ctrl = synthesize_controller(plant.to_model(), SPEC_S).controller
+    exp = step_experiment(ctrl, plant, "y", 23.0, duration_s=0.05, step_time_s=0.01)
+    r = exp.result.r
+    assert r["y"][0] == r["z"][0] == -100.0
+    assert r["y"][-1] == pytest.approx(-77.0)
+
+
+def test_sensor_offset_warns_that_the_loop_starts_saturated():
+    # measured here: a -100 µm offset makes the 23 µm y step settle in 67 ms instead of 20 ms
+    from piezo_ident.imc import synthesize_controller
+
+    with pytest.warns(PiezoIdentWarning, match=r"axis y: the model reads -100 µm at 0 V \(a sensor offset\)"):
+        synthesize_controller(_plant(offset=-100.0).to_model(), SPEC_S)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always", PiezoIdentWarning)
+        synthesize_controller(_plant().to_model(), SPEC_S)
+    assert not [w for w in seen if "sensor offset" in str(w.message)]
+    res = _validate(_plant(offset=-100.0))
+    assert not res.passed
