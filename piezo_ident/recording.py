@@ -278,6 +278,11 @@ def read_recording(
     else:
         keys = requested
         resolved = [table.resolve(k, what="column") for k in keys]
+        for k, r in zip(keys, resolved):
+            if tname is not None and r == tname:
+                raise InputError(
+                    f"Recording {src}: column '{k}' is its time column, so it cannot also be the input or the "
+                    f"output (to use it as a signal, read the file with --time-col none and --sample-time).")
 
     # ---- numbers, lengths, finiteness
     time_raw = table.numeric(tname) if tname is not None else None
@@ -322,7 +327,9 @@ def read_recording(
     for k in raw:
         v = raw[k]
         if k in outputs:
-            v = v * _output_factor(output_unit, file_name[k], src)
+            with np.errstate(over="ignore"):
+                v = v * _output_factor(output_unit, file_name[k], src)
+            _check_finite([(file_name[k], v)], src, after="once converted to µm")
             units[k] = "um"
         else:
             units[k] = ""
@@ -469,7 +476,7 @@ def _unit_factor(unit: str, src: str) -> float:
     return OUTPUT_UNITS_TO_UM[key]
 
 
-def _check_finite(cols: list[tuple[str, np.ndarray]], src: str) -> None:
+def _check_finite(cols: list[tuple[str, np.ndarray]], src: str, after: str = "") -> None:
     first: tuple[int, str, float] | None = None
     for name, v in cols:
         bad = ~np.isfinite(v)
@@ -480,7 +487,8 @@ def _check_finite(cols: list[tuple[str, np.ndarray]], src: str) -> None:
     if first is not None:
         i, name, val = first
         what = "a missing or NaN value" if math.isnan(val) else f"an infinite value ({val})"
-        raise InputError(f"Recording {src}: column '{name}' has {what} at data row {i + 1}.")
+        when = f" {after}" if after else ""
+        raise InputError(f"Recording {src}: column '{name}' has {what}{when} at data row {i + 1}.")
 
 
 def _check_time(t: np.ndarray, src: str, name: str) -> float:

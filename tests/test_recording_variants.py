@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -183,3 +185,29 @@ def test_cli_reads_header_units(tmp_path):
     hyst = json.loads((tmp_path / "m.json").read_text())["axes"]["y"]["hysteresis"]
     assert hyst["sample_time"] == pytest.approx(TS)
     assert sum(hyst["weights"]) == pytest.approx(3.0, rel=1e-3)
+
+
+# --------------------------------------------------------------------------- odd bad inputs
+
+
+@pytest.mark.parametrize("which", ["output_col", "input_col"])
+def test_the_time_column_cannot_be_a_signal(tmp_path, which):
+    # --output-col t used to fit the time as the deflection, exit 0
+    t, u, y = _cols()
+    path = tmp_path / "rec.csv"
+    _write(path, ["t", "u_y", "y"], t, u, y)
+    with pytest.raises(InputError, match=r"rec.csv: column 't' is its time column"):
+        load_axis_data(path, "y", **{which: "t"})
+    assert load_axis_data(path, "y", output_col="1", time_col="none", sample_time_s=TS).output_col == "1"
+
+
+def test_an_output_overflowing_in_its_unit_conversion_is_named(tmp_path):
+    t, u, y = _cols()
+    path = tmp_path / "huge.csv"
+    y = y * 1e303
+    _write(path, ["t", "u_y", "y"], t, u, y)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no numpy overflow warning either
+        with pytest.raises(InputError, match=r"huge.csv: column 'y' has an infinite value \(inf\) once converted "
+                                             r"to µm at data row 1"):
+            load_axis_data(path, "y", output_unit="m")
