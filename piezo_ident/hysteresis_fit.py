@@ -301,6 +301,31 @@ def _metrics(u: np.ndarray, y: np.ndarray, pred: np.ndarray, first: int, delay: 
     )
 
 
+def _warn_start_up(u: np.ndarray, err: np.ndarray, first: int, ts: float) -> None:
+    """Warn when the first 5 % of the record hold errors far above the rest: a start-up transient.
+
+    The real recording Model_Vi_Do.dat starts with the sensor still settling: 6.2 µm of error in
+    its first samples against at most 0.9 µm after them, which then is the "max error" reported.
+    The start suggested is the input's first turning point after the transient (the transient's
+    tail shows once its worst samples are dropped and the initial state refitted).
+    """
+    e = np.abs(err[first:])
+    head = max(16, e.size // 20)
+    if e.size < 4 * head:
+        return
+    rest = float(np.max(e[head:]))
+    bad = np.flatnonzero(e[:head] > 2.0 * rest)
+    if not bad.size:
+        return
+    last = int(bad[-1])
+    turns = [k for k in _turning_points(u[first:], 0.05 * float(np.ptp(u[first:]))) if k > last]
+    suggest = (first + (turns[0] if turns else 2 * last + 1) + 1) * ts
+    warnings.warn(f"the largest errors are in the first {(first + last + 1) * ts:.3g} s (up to "
+                  f"{float(np.max(e[:head])):.3g} against at most {rest:.3g} after): a start-up transient the model "
+                  f"cannot follow, which then dominates the max error and biases the fit; exclude it with "
+                  f"--start {suggest:.2g} (start_s)", PiezoIdentWarning, stacklevel=3)
+
+
 def _check_data(u, y, sample_time_s):
     u = np.asarray(u, dtype=np.float64).ravel()
     y = np.asarray(y, dtype=np.float64).ravel()
@@ -438,6 +463,7 @@ class PIFit:
             model = model.negated()
         pred = model_output(model, u, ts, self.dynamics)
         metrics = _metrics(u, y_meas, pred, first, delay, self.dynamics is not None)
+        _warn_start_up(u, y_meas - pred, metrics.first_sample, ts)
         self.model_ = model
         self.metrics_ = metrics
         self.delay_samples_ = delay

@@ -32,3 +32,23 @@ def test_delay_is_not_taken_for_a_start_off_the_loop(delay):
     f = _fit(y)
     assert f.model_.delay_samples == delay
     assert f.metrics_.max_error_pct < 1e-3
+
+
+def test_start_up_transient_is_warned_with_a_start_that_removes_it():
+    # the real Model_Vi_Do.dat starts with the sensor settling (6.2 µm error against 0.9 µm after):
+    # it then is the reported max error, with no hint that --start exists
+    y = TRUTH.output(U) - 20.0 * np.exp(-np.arange(U.size) / 3.0)
+    with pytest.warns(PiezoIdentWarning, match=r"start-up transient.*--start (\S+) \(start_s\)") as rec:
+        PIFit(n_operators=6, voltage_limits_v=(0.0, 10.0)).fit(U, y, TS)
+    msg = next(str(w.message) for w in rec if "start-up transient" in str(w.message))
+    start = float(msg.split("--start ")[1].split()[0])
+    assert 0.0 < start <= 0.3   # the input's first turning point after the transient (0.25 s)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always", PiezoIdentWarning)
+        f = PIFit(n_operators=6, voltage_limits_v=(0.0, 10.0), start_s=start).fit(U, y, TS)
+    assert not [w for w in seen if "start-up transient" in str(w.message)]
+    assert f.metrics_.max_error_pct < 1e-3
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always", PiezoIdentWarning)
+        PIFit(n_operators=6, voltage_limits_v=(0.0, 10.0)).fit(U, TRUTH.output(U), TS)
+    assert not [w for w in seen if "start-up transient" in str(w.message)]
