@@ -301,6 +301,31 @@ def _metrics(u: np.ndarray, y: np.ndarray, pred: np.ndarray, first: int, delay: 
     )
 
 
+def _warn_start_up(u: np.ndarray, err: np.ndarray, first: int, ts: float) -> None:
+    """Warn when the first 5 % of the record hold errors far above the rest: a start-up transient.
+
+    The real recording Model_Vi_Do.dat starts with the sensor still settling: 6.2 µm of error in
+    its first samples against at most 0.9 µm after them, which then is the "max error" reported.
+    The start suggested is the input's first turning point after the transient (the transient's
+    tail shows once its worst samples are dropped and the initial state refitted).
+    """
+    e = np.abs(err[first:])
+    head = max(16, e.size // 20)
+    if e.size < 4 * head:
+        return
+    rest = float(np.max(e[head:]))
+    bad = np.flatnonzero(e[:head] > 2.0 * rest)
+    if not bad.size:
+        return
+    last = int(bad[-1])
+    turns = [k for k in _turning_points(u[first:], 0.05 * float(np.ptp(u[first:]))) if k > last]
+    suggest = (first + (turns[0] if turns else 2 * last + 1) + 1) * ts
+    warnings.warn(f"the largest errors are in the first {(first + last + 1) * ts:.3g} s (up to "
+                  f"{float(np.max(e[:head])):.3g} against at most {rest:.3g} after): a start-up transient the model "
+                  f"cannot follow, which then dominates the max error and biases the fit; exclude it with "
+                  f"--start {suggest:.2g} (start_s)", PiezoIdentWarning, stacklevel=3)
+
+
 def _check_data(u, y, sample_time_s):
     u = np.asarray(u, dtype=np.float64).ravel()
     y = np.asarray(y, dtype=np.float64).ravel()
@@ -416,12 +441,16 @@ class PIFit:
         ----------
         Paper eq. 2 (model), eq. 4-5 (the conditions that keep it invertible).
         """
-        u, y, ts = _check_data(u_v, y_um, sample_time_s)
+        u, y_meas, ts = _check_data(u_v, y_um, sample_time_s)
         self._validate_settings()
         first = self._first_sample(u.size, ts)
-        self._check_excitation(u[first:], y[first:])
+        self._check_excitation(u[first:], y_meas[first:])
         filt = _sensor_filter(self.dynamics, ts)
         max_delay = self._max_delay(u.size - first, ts)
+        # A falling characteristic is fitted as the rising one of -y (the constraints of eq. 4-5 are
+        # written for it) and negated at the end; every step of the fit is odd in y.
+        falling = self.invertible and float(_line_fit(u[first:], y_meas[first:])[1][0]) < 0
+        y = -y_meas if falling else y_meas
 
         table: list[dict] = []
         if self.n_operators == "auto":
@@ -430,8 +459,11 @@ class PIFit:
             n = int(self.n_operators)
         radii, u_prev, delay = self._search(u, y, first, filt, n, max_delay)
         model, solver = self._final_weights(u, y, first, filt, radii, u_prev, delay)
+        if falling:
+            model = model.negated()
         pred = model_output(model, u, ts, self.dynamics)
-        metrics = _metrics(u, y, pred, first, delay, self.dynamics is not None)
+        metrics = _metrics(u, y_meas, pred, first, delay, self.dynamics is not None)
+        _warn_start_up(u, y_meas - pred, metrics.first_sample, ts)
         self.model_ = model
         self.metrics_ = metrics
         self.delay_samples_ = delay
@@ -545,11 +577,14 @@ class PIFit:
                           "so part of the hysteresis loop is not seen", PiezoIdentWarning, stacklevel=3)
         if self.invertible:
             slope = float(_line_fit(u, y)[1][0])
-            if slope <= 0:
-                raise InputError(f"the output falls as the input rises (best straight-line slope {slope:.3g} "
-                                 "per V), but an invertible hysteresis model needs a rising characteristic: "
-                                 "check the sign of the output column (a coupling path is fitted with "
-                                 "--from-axis, without that requirement)")
+            if slope == 0:
+                raise InputError("the output does not follow the input (best straight-line slope 0), so there "
+                                 "is no invertible hysteresis model to fit: check the input and output columns")
+            if slope < 0:
+                warnings.warn(f"the output falls as the input rises (best straight-line slope {slope:.3g} per V): "
+                              "fitted as a falling characteristic (w_1 < 0 and every partial sum < 0), whose "
+                              "inverse falls too; the compensator expects references in the same signed "
+                              "output coordinate as the recording", PiezoIdentWarning, stacklevel=3)
         lo, hi = (float(v) for v in self.voltage_limits_v)
         if span < 0.5 * (hi - lo):
             warnings.warn(f"the input covers {span:.3g} V, less than half of the stated range "
@@ -586,9 +621,18 @@ class PIFit:
         half_span = 0.5 * float(np.ptp(u))
         return np.arange(n) * half_span / n
 
-    def _scan_delay(self, u, y, radii, u_prev, filt, rows, max_delay) -> int:
+    def _scan_delay(self, u, y, radii, filt, rows, max_delay) -> tuple[int, float]:
+        """The delay and the starting u_prev: returns ``(delay, u_prev)``.
+
+        The delays are scored with the u_prev scanned at delay 0, not with an arbitrary guess: the
+        start-up mismatch a wrong initial state leaves is what the delay would otherwise be chosen to
+        absorb (an exact, noise-free PI recording starting off its loop came out 19 samples late).
+        u_prev is then scanned again at the chosen delay.
+        """
         if self.delay != "auto":
-            return int(self.delay)
+            d = int(self.delay)
+            return d, self._scan_u_prev(u, y, radii, filt, rows, d)[1]
+        u_prev = self._scan_u_prev(u, y, radii, filt, rows, 0)[1]
         # Every candidate is scored on the SAME output samples (the regressors move, not the target):
         # shifting the target instead compares residuals over different noise samples, whose spread
         # (about sqrt(2 / rows) of the residual) then decides the delay.
@@ -602,23 +646,26 @@ class PIFit:
         # the shortest delay whose residual is within 4 noise variances of the best: where the data
         # hardly tell delays apart (slow input, low signal-to-noise), do not chase the noise
         sigma2 = sse.min() / max(rows.size - n_params, 1)
-        return int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0])
+        d = int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0])
+        return d, (u_prev if d == 0 else self._scan_u_prev(u, y, radii, filt, rows, d)[1])
 
-    def _scan_u_prev(self, u, y, grid, filt, rows, delay) -> float:
+    def _scan_u_prev(self, u, y, grid, filt, rows, delay, target=None) -> tuple[float, float]:
         """Starting value of the initial-state parameter u_prev: the best of a coarse scan (grid, LS).
 
         Its gradient is zero wherever every operator has been clamped before the first fitted row, so
-        the search cannot start from an arbitrary value.
+        the search cannot start from an arbitrary value.  Returns ``(sse, u_prev)``; the target is
+        ``y[rows + delay]`` unless given.
         """
         h0 = 0.5 * float(np.ptp(u))
-        target = y[rows + delay]
+        if target is None:
+            target = y[rows + delay]
         best_sse, u_prev = np.inf, float(u[0])
         for q0 in u[0] + h0 * np.linspace(-2.0, 2.0, 9):
             phi, _, _ = self._regressors(u, grid, q0, filt, rows)
             sse = _projection_sse(np.column_stack([phi, np.ones(rows.size)]), target)
             if sse < best_sse * (1 - 1e-9):
                 best_sse, u_prev = sse, float(q0)
-        return u_prev
+        return best_sse, u_prev
 
     def _search(self, u, y, first, filt, n, max_delay, mask=None, scans: dict | None = None):
         """Variable projection over the radius gaps (and u_prev): returns radii, u_prev, delay.
@@ -640,11 +687,10 @@ class PIFit:
         # of the data, so that wrong starting radii do not pass for a delay
         grid = np.linspace(0.0, r_max, max(4 * n, 40))
         if n == 1:
-            return radii, u_prev, self._scan_delay(u, y, grid, u_prev, filt, rows, max_delay)
+            return radii, u_prev, self._scan_delay(u, y, grid, filt, rows, max_delay)[0]
         key = (grid.tobytes(), rows.tobytes())
         if scans is None or key not in scans:
-            delay = self._scan_delay(u, y, grid, u_prev, filt, rows, max_delay)
-            scan = (delay, self._scan_u_prev(u, y, grid, filt, rows, delay))
+            scan = self._scan_delay(u, y, grid, filt, rows, max_delay)
             if scans is not None:
                 scans[key] = scan
         else:
