@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from piezo_ident.dynamics import Dynamics, paper_dynamics, sensor_tf_coefficients
@@ -79,6 +79,7 @@ def assert_roots_close(fitted, fitted_std, truth, rel_tol=None, n_sigma=4.0):
 @settings(max_examples=40, deadline=None)
 @given(nz=st.integers(0, 3), extra=st.integers(0, 2), omega=st.floats(50.0, 20000.0),
        theta=st.lists(st.floats(-2.5, 2.5), min_size=8, max_size=8))
+@example(nz=3, extra=2, omega=16974.0, theta=[0.0, 2.5, 2.0, 0.0, 0.0, 0.0, 0.0, 2.0])   # scipy off by 1.7e-7
 def test_parametrisation_is_stable_has_unit_dc_gain_and_the_exact_zoh_sensor_model(nz, extra, omega, theta):
     npl = max(nz, 1) + extra
     lay = _Layout(nz, npl, omega, 1, 1)
@@ -101,7 +102,35 @@ def test_parametrisation_is_stable_has_unit_dc_gain_and_the_exact_zoh_sensor_mod
 
     s1, s2 = lfilter(b1, a1, np.ones(60)), lfilter(b2, a2, np.ones(60))
     assert s1[0] == 0.0 and s2[0] == 0.0
-    np.testing.assert_allclose(s1, s2, atol=1e-7 * max(1.0, np.max(np.abs(s2))))
+    scale = max(1.0, np.max(np.abs(s2)))
+    exact = _sampled_step_by_residues(num, den, poles, TS, 60)
+    if exact is None:       # poles too close for the residue formula to be a reference
+        np.testing.assert_allclose(s1, s2, atol=1e-6 * scale)
+    else:
+        # a step is exact under ZOH, so the samples are the continuous step response at kT: the
+        # compiled model agrees to rounding; cont2discrete's expm loses up to ~2e-7 on badly
+        # conditioned 5-pole examples (hypothesis found 1.7e-7 at poles -8487±58634j, -123081, -2341, -16974)
+        np.testing.assert_allclose(s1, exact, atol=1e-10 * scale)
+        np.testing.assert_allclose(s2, exact, atol=1e-6 * scale)
+
+
+def _sampled_step_by_residues(num, den, poles, ts, n):
+    """Step response of num/den at t = kT (0 at k = 0, the sensor being read first), by partial fractions.
+
+    None when two poles are within 1e-3 of their size of each other (the formula is then ill-conditioned).
+    """
+    poles = np.asarray(poles, dtype=complex)
+    sep = min((abs(a - b) / max(abs(a), abs(b)) for i, a in enumerate(poles) for b in poles[i + 1:]), default=1.0)
+    if sep < 1e-3:
+        return None
+    k = np.arange(n)
+    y = np.full(n, np.polyval(num, 0.0) / np.polyval(den, 0.0), dtype=complex)
+    for i, p in enumerate(poles):
+        residue = np.polyval(num, p) / (den[0] * np.prod([p - q for j, q in enumerate(poles) if j != i]))
+        y += residue / p * np.exp(p * k * ts)
+    y = y.real
+    y[0] = 0.0
+    return y
 
 
 # --------------------------------------------------------------------------- the paper's experiment
