@@ -5,7 +5,6 @@ Only click is imported here: ``piezo-ident --help`` must stay instant.
 
 from __future__ import annotations
 
-import functools
 import json
 import sys
 import warnings

@@ -19,7 +19,6 @@ import copy
 import gzip
 import json
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -700,15 +699,15 @@ def script():
     return SCRIPT
 
 
-def test_help_is_fast(script):
+def test_help_through_the_console_script(script):
     best = math.inf
     for _ in range(3):
         t0 = time.perf_counter()
         p = _script("--help")
         best = min(best, time.perf_counter() - t0)
         assert p.returncode == 0 and "fit-hysteresis" in p.stdout
+    # the start-up time is benchmarks/run.py's; the imports behind it are test_foundation's
     print(f"piezo-ident --help: best of 3 = {best * 1e3:.0f} ms")
-    assert best < 1.0
 
 
 def test_cli_import_is_light():

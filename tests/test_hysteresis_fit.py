@@ -6,7 +6,6 @@ so this is the paper's 0.1 Hz experiment in a tenth of the samples.
 
 from __future__ import annotations
 
-import time
 import warnings
 
 import numpy as np
@@ -291,21 +290,17 @@ def test_real_recording_model_vi_do(REAL_DATA):
           f"inverse recovers the voltage to {u_rms_pct:.3f} % RMS")
 
 
-# --------------------------------------------------------------------------- speed
+# --------------------------------------------------------------------------- size
+# Speed is measured by benchmarks/run.py (ratios against C in the same run), not asserted here.
 
-def test_fit_of_a_million_samples_with_dynamics_is_fast():
+def test_fit_of_a_million_samples_with_dynamics():
     plant = paper_cantilever(TS)
     n = 1_000_000
     t = np.arange(n) * TS
     u = 10.0 * np.sin(2 * np.pi * 0.1 * t)
     y = plant.simulate({"y": u}, np.random.default_rng(20))["y"]
-    quiet_fit(PIFit(dynamics=plant.direct("y").dynamics), u[::50], y[::50], TS * 50)  # compile/load kernels
-    t0 = time.perf_counter()
     f = PIFit(dynamics=plant.direct("y").dynamics).fit(u, y, TS)
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 10.0
     assert f.metrics_.n_samples >= n - 200 and f.metrics_.rms_error_um < 1.5 * NOISE
-    print(f"1e6-sample fit with dynamics: {elapsed:.2f} s")
 
 
 # --------------------------------------------------------------------------- bad input and warnings

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import shutil
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -150,17 +149,18 @@ def test_noise_from_rng_and_ideal_sensor():
     assert np.allclose(np.round(a.m["y"] / 0.01) * 0.01, a.m["y"], atol=1e-12)
 
 
-def test_ten_seconds_of_both_axes_take_a_fraction_of_a_second():
+def test_ten_seconds_of_both_axes_track_a_square_wave():
+    """Speed is benchmarks/bench_loop.py's (a ratio against C); here 50 000 samples of both axes just work."""
     plant = paper_cantilever()
     ctrl = hand_controller(plant)
     n = int(10.0 / TS)
     r = {"y": np.where(np.arange(n) % 5000 < 2500, 20.0, 5.0), "z": np.where(np.arange(n) % 4000 < 2000, 3.0, 15.0)}
-    simulate_closed_loop(ctrl, plant, {"y": r["y"][:10], "z": r["z"][:10]})  # load the compiled kernel
-    t0 = time.perf_counter()
     res = simulate_closed_loop(ctrl, plant, r, rng=np.random.default_rng(0))
-    elapsed = time.perf_counter() - t0
     assert res.n_samples == 50_000
-    assert elapsed < 0.5, f"10 s of closed loop took {elapsed:.3f} s"
+    for ax in ("y", "z"):
+        # the end of every half period is settled on its level (a few sensor quanta)
+        ends = np.flatnonzero(np.diff(r[ax]) != 0)
+        assert np.all(np.abs(res.y_true[ax][ends] - r[ax][ends]) < 0.1), ax
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler for the benchmark's C loop")
