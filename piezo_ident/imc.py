@@ -552,6 +552,25 @@ def _series(*tfs: DiscreteTF) -> DiscreteTF:
     return DiscreteTF(b, a)
 
 
+def _slowest_visible_pole(dynamics: Dynamics) -> complex:
+    """The slowest pole of D whose mode carries at least 5 % of the largest mode of the step response.
+
+    A pole a zero nearly cancels (a fit's near pair) barely shows in the response; naming it as what
+    keeps the static design slow would mislead.  Falls back to the slowest pole (repeated poles).
+    """
+    poles = np.asarray(dynamics.poles, dtype=complex)
+    zeros = np.asarray(dynamics.zeros, dtype=complex)
+    slowest = poles[np.argmin(np.abs(poles))]
+    amp = np.empty(poles.size)
+    for i, p in enumerate(poles):
+        others = np.delete(poles, i)
+        if np.any(others == p):
+            return slowest
+        amp[i] = abs(np.prod(p - zeros) / (np.prod(p - others) * p))   # |residue of D(s)/s| up to the gain
+    visible = poles[amp >= 0.05 * amp.max()]
+    return visible[np.argmin(np.abs(visible))]
+
+
 def _slowest_time_constant_s(tfs, sample_time_s: float) -> float:
     slow = 0.0
     for tf in tfs:
@@ -882,7 +901,7 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
     if not meets:
         got_ms, spec_ms = format_apart(metrics.settling_time_s * 1e3, spec * 1e3)
         if design == "static":
-            slow = dynamics.poles[np.argmin(np.abs(dynamics.poles))]
+            slow = _slowest_visible_pole(dynamics)
             reason = (f"the static design Q = F/K (paper eq. 10) leaves the poles of D in the loop (the slowest at "
                       f"{slow.real:.4g} rad/s, time constant {-1e3 / slow.real:.3g} ms), so the nominal loop settles "
                       f"in {got_ms} ms, not {spec_ms} ms; use the full design")

@@ -118,6 +118,14 @@ def test_static_design_is_predicted_at_about_30ms_and_flagged(axis):
     np.testing.assert_allclose(des.imc_controller.b, des.filter.b)  # Q = F / K with K = 1
 
 
+def test_static_design_reason_names_the_slow_pole_the_response_shows():
+    """A fit's near pole/zero pair at -40 rad/s barely shows; the static design is slow because of -172."""
+    d = Dynamics(zeros=[-40.4, -7461.0], poles=[-40.0, -172.0, -2328.0])
+    des = design_imc(d, 0.02, TS, design="static")
+    assert not des.nominal.meets_spec
+    assert "-172 rad/s" in des.nominal.reason and "-40 rad/s" not in des.nominal.reason
+
+
 def test_synthesize_static_warns_and_records_the_reason():
     with pytest.warns(PiezoIdentWarning, match="settles in 3"):
         res = synthesize_controller(paper_model(), 0.02, design="static")
