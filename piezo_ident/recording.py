@@ -58,6 +58,9 @@ OUTPUT_UNITS_TO_UM: dict[str, float] = {"m": 1e6, "mm": 1e3, "um": 1.0, "µm": 1
 #: Largest accepted relative deviation of one time step from the mean step (contract section 1).
 JITTER_TOLERANCE = 0.01
 
+#: A sample time read from a unitless time column at or above this (s) is warned about: ms, not s?
+SLOW_SAMPLE_TIME_S = 0.05
+
 #: Relative range of an input below which it counts as never changing.
 EXCITATION_RTOL = 1e-9
 
@@ -316,6 +319,12 @@ def read_recording(
                 f"Recording {src}: time column '{tname}' gives a sample time of {ts:.6g} s "
                 f"but {sample_time_s:.6g} s was given (--sample-time)."
             )
+        if (sample_time_s is None and ts >= SLOW_SAMPLE_TIME_S and _split_unit(tname)[1] is None
+                and tname not in table.timestamps):
+            warnings.warn(
+                f"Recording {src}: time column '{tname}' gives a sample time of {ts:.6g} s, slow for a piezo "
+                f"actuator: if it is not in seconds, name its unit in the header (e.g. '{tname} [ms]') or "
+                f"give --time-col none --sample-time S", PiezoIdentWarning, stacklevel=2)
     else:
         ts = float(sample_time_s)
         time_s = np.arange(n, dtype=np.float64) * ts

@@ -211,3 +211,18 @@ def test_an_output_overflowing_in_its_unit_conversion_is_named(tmp_path):
         with pytest.raises(InputError, match=r"huge.csv: column 'y' has an infinite value \(inf\) once converted "
                                              r"to µm at data row 1"):
             load_axis_data(path, "y", output_unit="m")
+
+
+def test_a_unitless_time_column_in_ms_is_warned_about(tmp_path):
+    from piezo_ident.errors import PiezoIdentWarning
+
+    t, u, y = _cols()
+    path = tmp_path / "ms.csv"
+    _write(path, ["time", "u_y", "y"], t * 1e3, u, y)       # 0, 1, 2, ... ms in a column without a unit
+    with pytest.warns(PiezoIdentWarning, match=r"ms.csv: time column 'time' gives a sample time of 1 s.*'time \[ms\]'"):
+        d = load_axis_data(path, "y", time_col="time")
+    assert d.sample_time_s == pytest.approx(1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _write(path, ["time [ms]", "u_y", "y"], t * 1e3, u, y)
+        assert load_axis_data(path, "y").sample_time_s == pytest.approx(TS)
