@@ -49,6 +49,9 @@ from .errors import FitError, InputError, ModelError, NotFittedError, PiezoIdent
 from .hysteresis import PIModel, delayed
 
 AUTO_OPERATOR_CANDIDATES = (2, 3, 4, 6, 8, 10, 12, 15, 20)
+#: ``delay="auto"`` warns when delays more than 2 samples apart all leave a residual within this
+#: relative margin of the best one (the real Model_Vi_Do.dat: 1 to 6 samples within 1 %).
+DELAY_AMBIGUITY_RTOL = 0.01
 
 
 # --------------------------------------------------------------------------- compiled kernel
@@ -457,7 +460,10 @@ class PIFit:
             n, table = self._choose_n(u, y, first, filt, max_delay)
         else:
             n = int(self.n_operators)
+        self.delay_range_ = None
         radii, u_prev, delay = self._search(u, y, first, filt, n, max_delay)
+        if self.delay == "auto" and self.invertible and self.delay_range_ is not None:
+            self._warn_delay_range(u[first:], ts, delay)
         model, solver = self._final_weights(u, y, first, filt, radii, u_prev, delay)
         if falling:
             model = model.negated()
@@ -647,7 +653,28 @@ class PIFit:
         # hardly tell delays apart (slow input, low signal-to-noise), do not chase the noise
         sigma2 = sse.min() / max(rows.size - n_params, 1)
         d = int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0])
+        close = np.flatnonzero(sse <= (1.0 + DELAY_AMBIGUITY_RTOL) * sse.min())
+        self.delay_range_ = (int(close[0]), int(close[-1]))
         return d, (u_prev if d == 0 else self._scan_u_prev(u, y, radii, filt, rows, d)[1])
+
+    def _warn_delay_range(self, u: np.ndarray, ts: float, delay: int) -> None:
+        """Warn when delays that fit about equally well differ enough to matter for the compensator.
+
+        A delay the compensator does not invert, wrong by dd samples, leaves a tracking error of about
+        2 pi f dd T of the amplitude at the input frequency f; warned when that exceeds 1 %.
+        """
+        lo, hi = self.delay_range_
+        f_in = _reversals(u, 0.05 * float(np.ptp(u))) / (2.0 * u.size * ts)
+        share = 2.0 * np.pi * f_in * (hi - lo) * ts
+        if hi - lo < 2 or share < 0.01:
+            return
+        warnings.warn(f"the delay is poorly determined: every delay from {lo} to {hi} samples "
+                      f"({lo * ts * 1e3:.3g}-{hi * ts * 1e3:.3g} ms) leaves a residual within "
+                      f"{100 * DELAY_AMBIGUITY_RTOL:g} % of the best, as a delay widens the loop like hysteresis "
+                      f"does at one frequency; {delay} was chosen, and a compensator off by that range would "
+                      f"miss by up to {100 * share:.2g} % of the amplitude at {f_in:.3g} Hz: give --delay N if "
+                      f"the sensor's delay is known (from a step recording or its data sheet), or record "
+                      f"several frequencies", PiezoIdentWarning, stacklevel=3)
 
     def _scan_u_prev(self, u, y, grid, filt, rows, delay, target=None) -> tuple[float, float]:
         """Starting value of the initial-state parameter u_prev: the best of a coarse scan (grid, LS).

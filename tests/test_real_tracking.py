@@ -35,11 +35,21 @@ def real():
 def _fit(real, delay) -> PIFit:
     ident, _, fits = real
     if delay not in fits:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", PiezoIdentWarning)
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always", PiezoIdentWarning)
             fits[delay] = PIFit(delay=delay, start_s=1.0, voltage_limits_v=(0.0, 3.6)).fit(
                 ident.input_v, ident.output_um, TS)
+        fits[delay].warnings = [str(w.message) for w in seen]
     return fits[delay]
+
+
+def test_the_delay_of_the_real_run_is_warned_as_poorly_determined(real):
+    # measured: delays 2..6 samples within 1 % of the best residual; the authors assume at most 1
+    f = _fit(real, "auto")
+    assert any("delay is poorly determined" in w for w in f.warnings)
+    lo, hi = f.delay_range_
+    assert lo <= f.model_.delay_samples <= hi and hi - lo >= 2
+    assert not any("delay is poorly determined" in w for w in _fit(real, 1).warnings)
 
 
 @pytest.mark.parametrize("delay, max_mv", [("auto", 110.0), (1, 45.0)])
