@@ -125,6 +125,25 @@ class PIModel:
     def __call__(self, u) -> np.ndarray:
         return self.output(u)
 
+    def at_rest(self, u: float = 0.0) -> "PIModel":
+        """The model with its operators in the state they take when the input rests at ``u``.
+
+        ``p_i = clip(z_i, u - r_i, u + r_i)``: what the first sample at ``u`` does to the initial
+        state.  A fitted model starts in the state of its recording's first sample (a sine that began
+        at 5 V); a simulation or a compensator that starts with the actuator at 0 V needs this one.
+
+        Parameters
+        ----------
+        u : float
+            The input it rests at, in ``input_unit``.
+
+        Returns
+        -------
+        PIModel
+        """
+        u = float(u)
+        return replace(self, initial_state=np.clip(self.initial_state, u - self.radii, u + self.radii))
+
     def partial_sums(self) -> np.ndarray:
         """Cumulative weights ``S_k = sum_{j<=k} w_j`` (the slopes of the initial loading curve)."""
         return np.cumsum(self.weights)

@@ -986,6 +986,8 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         why = hyst.invertibility_problem()
         if why is not None:
             raise ModelError(f"axis {ax}: the hysteresis model cannot be inverted into a compensator: {why}")
+        # the compensator starts as if the actuator rests at 0 V, not in the state the fitted recording began in
+        hyst = hyst.at_rest(0.0)
         comp = hyst.inverse()
         limits = voltage_limits(sec, ax)
         _warn_start_up(ax, hyst, comp, limits)

@@ -203,16 +203,18 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
                              f"fitted at {ts_model:g} s; synthesise the controller at the model's sample time "
                              f"or ask for resampling")
     plant = Cantilever.from_model(model, sample_time_s=sample_time_s)
-    if ts_model is not None and resample and not math.isclose(ts_model, sample_time_s, rel_tol=1e-9):
-        paths = {}
-        for key, path in plant.paths.items():
-            h = path.hysteresis
+    resampled = ts_model is not None and resample and not math.isclose(ts_model, sample_time_s, rel_tol=1e-9)
+    paths = {}
+    for key, path in plant.paths.items():
+        # the experiments start with the actuator resting at 0 V, not in the state of the first sample of
+        # the recording the model was fitted from (a sine starting at 5 V left an 11.8 µm kick at k = 0)
+        h = path.hysteresis.at_rest(0.0)
+        if resampled:
             delay = int(round(h.delay_samples * ts_model / sample_time_s))
-            h2 = PIModel(h.radii, h.weights, h.offset, h.initial_state, delay, h.input_unit, h.output_unit, h.extra)
-            paths[key] = PlantPath(h2, path.dynamics)
-        plant = Cantilever(paths=paths, sample_time_s=sample_time_s, noise_std_um=plant.noise_std_um,
-                           quantum_um=plant.quantum_um, voltage_limits_v=plant.voltage_limits_v)
-    return plant
+            h = PIModel(h.radii, h.weights, h.offset, h.initial_state, delay, h.input_unit, h.output_unit, h.extra)
+        paths[key] = PlantPath(h, path.dynamics)
+    return Cantilever(paths=paths, sample_time_s=sample_time_s, noise_std_um=plant.noise_std_um,
+                      quantum_um=plant.quantum_um, voltage_limits_v=plant.voltage_limits_v)
 
 
 def _warn_saturation(controller, exps: dict) -> None:

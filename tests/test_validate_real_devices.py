@@ -83,3 +83,36 @@ def test_sensor_offset_warns_that_the_loop_starts_saturated():
     assert not [w for w in seen if "sensor offset" in str(w.message)]
     res = _validate(_plant(offset=-100.0))
     assert not res.passed
+
+
+def test_pi_model_at_rest():
+    from piezo_ident.hysteresis import PIModel
+
+    h = PIModel(radii=[0.0, 1.0, 2.5], weights=[2.0, 0.6, 0.4], initial_state=[5.0, 4.0, 2.5])
+    r = h.at_rest(0.0)
+    np.testing.assert_array_equal(r.initial_state, [0.0, 1.0, 2.5])
+    # resting there changes nothing: the first output at 0 V is the same
+    assert r.output(np.zeros(3))[0] == h.output(np.zeros(3))[0]
+    np.testing.assert_array_equal(r.at_rest(0.0).initial_state, r.initial_state)
+
+
+def test_validation_starts_with_the_actuator_resting_at_0_v():
+    # a model fitted on a sine that began at 5 V keeps that first state: the plant used to start there with
+    # D at rest on its output while U = 0, an 11.8 µm kick at k = 0 that was then read as "coupling"
+    from piezo_ident.hysteresis import PIModel
+    from piezo_ident.imc import synthesize_controller
+    from piezo_ident.simulate import step_experiment
+    from piezo_ident.validate import build_plant
+
+    model = _plant().to_model()
+    for ax in ("y", "z"):
+        h = PIModel.from_dict(model["axes"][ax]["hysteresis"])
+        model["axes"][ax]["hysteresis"]["initial_state"] = [5.0] * h.n_operators   # resting at 5 V
+    plant = build_plant(model, paper_cantilever().sample_time_s)
+    for _, _, path in plant.path_list():
+        np.testing.assert_array_equal(path.hysteresis.initial_state, path.hysteresis.at_rest(0.0).initial_state)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        ctrl = synthesize_controller(model, SPEC_S).controller
+    exp = step_experiment(ctrl, plant, "y", 23.0, duration_s=0.05, step_time_s=0.01)
+    assert abs(exp.result.y_true["z"][0] - exp.result.r["z"][0]) < 0.05
