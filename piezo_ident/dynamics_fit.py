@@ -89,6 +89,9 @@ MISFIT_NOISE_RATIO = 2.0
 HIGHER_ORDER_CANDIDATES = ((0, 3), (1, 3))
 #: a BIC this much lower is very strong evidence for the other order (Kass and Raftery, 1995)
 BIC_MARGIN = 10.0
+#: the higher-order check fits its candidates on at most this many samples (the first steps of a long
+#: step train): 49 steps of 1e6 samples took 21 s for a check whose verdict a few steps already give
+HIGHER_ORDER_CHECK_SAMPLES = 100_000
 #: how every FitError about orders the data cannot carry begins
 CANNOT_SUPPORT = "the data cannot support"
 #: candidate orders (zeros, poles) for a coupling path when none are given
@@ -1530,7 +1533,15 @@ def _higher_order_check(data, fitter: StepFit) -> dict | None:
         ``{"criterion": "BIC", "suggested": [z, p], "candidates": [...]}`` when a candidate's BIC is
         more than ``BIC_MARGIN`` below the 2/2 fit's (a warning was issued), else None.
     """
-    base = fitter.bic()
+    base, data = fitter.bic(), as_step_records(data, fitter.sample_time_s_)
+    subset = _first_samples(data, HIGHER_ORDER_CHECK_SAMPLES)
+    if subset is not None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PiezoIdentWarning)
+            try:
+                base, data = StepFit(fitter.n_zeros, fitter.n_poles).fit(subset).bic(), subset
+            except (FitError, InputError):
+                pass                                   # the subset cut a step short: check on everything
     cands = []
     for z, p in HIGHER_ORDER_CANDIDATES:
         with warnings.catch_warnings():
@@ -1551,6 +1562,20 @@ def _higher_order_check(data, fitter: StepFit) -> dict | None:
                   f"IMC design then keeps: rerun with --zeros {z} --poles {p}", PiezoIdentWarning, stacklevel=3)
     return {"criterion": "BIC", "suggested": [z, p], "default_bic": base,
             "candidates": cands}
+
+
+def _first_samples(records: list[StepRecord], n_max: int) -> list[StepRecord] | None:
+    """The records cut to their first ``n_max`` samples in all, or None when they are no longer than that."""
+    if sum(r.input_v.size for r in records) <= n_max:
+        return None
+    out, left = [], n_max
+    for r in records:
+        if left <= 0:
+            break
+        k = min(left, r.input_v.size)
+        out.append(StepRecord(r.input_v[:k], r.output_um[:k], r.sample_time_s, r.source, r.start_time_s))
+        left -= k
+    return out
 
 
 def _select_orders(data, n_zeros, n_poles):

@@ -626,3 +626,31 @@ def test_a_third_pole_behind_the_default_2_2_is_pointed_out():
 
     data = [load_axis_data(DATASET / "step_z_10V.csv.gz", "z")]
     assert "order_check" not in fit_step_dynamics(data).section
+
+
+def test_the_higher_order_check_of_a_long_step_train_looks_at_its_first_samples(monkeypatch):
+    """On a long record the candidates are fitted on its first steps, against a 2/2 fit of the same samples."""
+    import piezo_ident.dynamics_fit as dfit
+
+    dyn = Dynamics([], [-2500.0, -1200.0, -200.0])
+    u, y = simulate_steps(dyn, [10.0, 0.0, 10.0, 0.0, 10.0, 0.0], segment=900, seed=2)
+    monkeypatch.setattr(dfit, "HIGHER_ORDER_CHECK_SAMPLES", 2000)       # the first two steps of six
+    seen = []
+    real_fit = dfit.StepFit.fit
+
+    def spy(self, data, sample_time_s=None):
+        out = real_fit(self, data, sample_time_s)
+        seen.append((self.n_zeros, self.n_poles, self.metrics_.n_samples))
+        return out
+
+    monkeypatch.setattr(dfit.StepFit, "fit", spy)
+    with pytest.warns(PiezoIdentWarning, match=r"prefer 0 zeros and 3 poles"):
+        res = fit_step_dynamics((u, y, TS))
+    assert seen[0] == (2, 2, u.size)                                     # the fit itself: every sample
+    assert [s[2] for s in seen[1:]] == [2000, 2000, 2000]                # 2/2, 0/3, 1/3 on the first 2000
+    assert res.section["order_check"]["suggested"] == [0, 3]
+    # a short record is checked whole
+    recs = dfit.as_step_records((u, y, TS))
+    assert dfit._first_samples(recs, u.size) is None
+    cut = dfit._first_samples(recs + recs, u.size + 10)
+    assert [r.input_v.size for r in cut] == [u.size, 10]
