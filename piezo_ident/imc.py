@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -971,23 +971,28 @@ def voltage_demand(q: DiscreteTF, hysteresis: PIModel, compensator: PIModel, vol
                          max_step_um=float(max_step), within_limits=within)
 
 
-def _warn_start_up(axis: str, hysteresis: PIModel, compensator: PIModel, limits: tuple) -> None:
-    """Warn when the loop's first sample saturates: a sensor offset far from 0 µm at 0 V.
+def tared(hysteresis: PIModel) -> PIModel:
+    """The hysteresis model measured from its output at rest at 0 V (its offset lowered by that output).
 
-    The six-line loop (contract section 3) starts its filters at zero, so its first
-    compensator input is v = 0 µm, whatever the sensor reads at rest.
+    The compensator is the inverse of this model, so that its input v is the deflection from rest
+    and v = 0 asks for 0 V.  The six-line loop (contract section 3) starts its filters at zero, i.e.
+    at v = 0: with the inverse of the untared model a sensor that reads -100 µm at 0 V would make
+    the first sample ask for the voltage that reads 0 µm (32 V on the paper's device), saturate
+    and recover slowly.  Tared, the rest reading is a constant output disturbance that the loop
+    sees from its first sample (``m_0 - yhat_0 = rest``), so it starts bumplessly and still
+    tracks references in the sensor's own coordinates with no static error.
+
+    Parameters
+    ----------
+    hysteresis : PIModel
+        Its initial state the one at rest at 0 V (:meth:`PIModel.at_rest`).
+
+    Returns
+    -------
+    PIModel
     """
-    lo, hi = (float(v) for v in limits)
-    u_first = float(compensator.output(np.array([0.0]))[0])
-    tol = 1e-9 * max(abs(lo), abs(hi), 1.0)
-    if lo - tol <= u_first <= hi + tol:
-        return
     rest = float(hysteresis.output(np.array([0.0]), apply_delay=False)[0])
-    warnings.warn(f"axis {axis}: the model reads {rest:.4g} µm at 0 V (a sensor offset); the loop starts from "
-                  f"v = 0 µm (its filters start at zero), for which the compensator asks {u_first:.4g} V, beyond "
-                  f"the [{lo:g}, {hi:g}] V limits, so the first samples saturate the actuator and the loop "
-                  f"recovers slowly: subtract the sensor's reading at 0 V from the recordings before fitting "
-                  f"and from the measurement on the target", PiezoIdentWarning, stacklevel=3)
+    return replace(hysteresis, offset=hysteresis.offset - rest)
 
 
 # --------------------------------------------------------------------------- whole controller
@@ -1114,10 +1119,9 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         if why is not None:
             raise ModelError(f"axis {ax}: the hysteresis model cannot be inverted into a compensator: {why}")
         # the compensator starts as if the actuator rests at 0 V, not in the state the fitted recording began in
-        hyst = hyst.at_rest(0.0)
+        hyst = tared(hyst.at_rest(0.0))
         comp = hyst.inverse()
         limits = voltage_limits(sec, ax)
-        _warn_start_up(ax, hyst, comp, limits)
         try:
             k = float(sec.get("compensated_gain", 1.0))
         except (TypeError, ValueError):

@@ -71,18 +71,27 @@ def test_references_start_at_the_rest_deflection():
     assert r["y"][-1] == pytest.approx(-77.0)
 
 
-def test_sensor_offset_warns_that_the_loop_starts_saturated():
-    # measured here: a -100 µm offset makes the 23 µm y step settle in 67 ms instead of 20 ms
+def test_sensor_offset_starts_bumplessly_and_validates_like_no_offset():
+    # the compensator inverted the untared model: with a -100 µm offset the loop's first sample
+    # (v = 0) asked 32 V and the 23 µm y step settled in 67 ms instead of 20 ms
     from piezo_ident.imc import synthesize_controller
+    from piezo_ident.simulate import step_experiment
 
-    with pytest.warns(PiezoIdentWarning, match=r"axis y: the model reads -100 µm at 0 V \(a sensor offset\)"):
-        synthesize_controller(_plant(offset=-100.0).to_model(), SPEC_S)
-    with warnings.catch_warnings(record=True) as seen:
-        warnings.simplefilter("always", PiezoIdentWarning)
-        synthesize_controller(_plant().to_model(), SPEC_S)
-    assert not [w for w in seen if "sensor offset" in str(w.message)]
-    res = _validate(_plant(offset=-100.0))
-    assert not res.passed
+    plant = _plant(offset=-100.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        ctrl = synthesize_controller(plant.to_model(), SPEC_S).controller
+    for ax in ("y", "z"):
+        assert abs(float(ctrl.axes[ax].compensator.output(np.array([0.0]))[0])) < 1e-9   # v = 0 asks 0 V
+    exp = step_experiment(ctrl, plant, "y", 23.0, duration_s=0.05, step_time_s=0.01)
+    k0 = int(round(0.01 / plant.sample_time_s))
+    assert np.max(np.abs(exp.result.u["y"][:k0])) < 0.05          # at rest before the step: no kick
+    with_offset, without = _validate(plant), _validate(_plant())
+    assert with_offset.passed and without.passed
+    ts = plant.sample_time_s
+    for ax in ("y", "z"):
+        assert abs(with_offset.axes[ax].settling_time_s - without.axes[ax].settling_time_s) <= ts * 1.0001
+        assert abs(with_offset.axes[ax].static_error_um) < 0.05
 
 
 def test_pi_model_at_rest():
