@@ -194,7 +194,7 @@ def get_section(model: dict, axis: str, part: str, source: str = "the model",
 
 
 def update_model(path: str | os.PathLike, axis: str, part: str, section: dict,
-                 coupling_from: str | None = None) -> dict:
+                 coupling_from: str | None = None, axis_fields: dict | None = None) -> dict:
     """Replace one section of MODEL.json (creating the file if needed), keep the rest, atomically.
 
     Parameters
@@ -210,6 +210,8 @@ def update_model(path: str | os.PathLike, axis: str, part: str, section: dict,
         The new content.
     coupling_from : str, optional
         Store under ``axes.<axis>.coupling.<coupling_from>.<part>`` instead.
+    axis_fields : dict, optional
+        Keys set on ``axes.<axis>`` itself in the same write (e.g. ``voltage_limits``).
 
     Returns
     -------
@@ -224,5 +226,6 @@ def update_model(path: str | os.PathLike, axis: str, part: str, section: dict,
         ax[part] = section
     else:
         ax.setdefault("coupling", {}).setdefault(coupling_from, {})[part] = section
+    ax.update(axis_fields or {})
     write_json_atomic(path, model)
     return model

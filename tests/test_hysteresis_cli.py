@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -223,3 +224,34 @@ def test_axis_that_is_not_an_object_is_refused(tmp_path):
 
     with pytest.raises(ModelError, match=r"axes\.y is not a JSON object"):
         check_model({"schema": "piezo-ident/model", "version": 1, "axes": {"y": [1]}})
+
+
+def test_stated_voltage_limits_are_the_axis_limits_synth_imc_uses(recordings, tmp_path):
+    # --voltage-limits was only the fit's stated range: a 0..100 V user got a controller clipping at ±10 V
+    from piezo_ident.imc import synthesize_controller
+
+    path = tmp_path / "model.json"
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", path, "--operators", "5",
+              "--voltage-limits", "-12", "12")
+    assert res.exit_code == 0, res.output
+    assert json.loads(path.read_text())["axes"]["y"]["voltage_limits"] == [-12.0, 12.0]
+    res = run("fit-hysteresis", recordings[10.0], "--axis", "z", "--from-axis", "y", "-o", path,
+              "--operators", "3", "--voltage-limits", "-11", "11")
+    assert res.exit_code == 0, res.output
+    doc = json.loads(path.read_text())
+    assert "voltage_limits" not in doc["axes"]["z"] and doc["axes"]["y"]["voltage_limits"] == [-12.0, 12.0]
+    # a later fit without the option keeps them, and reads them as its stated range
+    res = run("fit-hysteresis", recordings[5.0], "--axis", "y", "-o", path, "--operators", "5", "--json")
+    assert res.exit_code == 0, res.output
+    doc = json.loads(path.read_text())
+    assert doc["axes"]["y"]["voltage_limits"] == [-12.0, 12.0]
+    assert doc["axes"]["y"]["hysteresis"]["fit"]["settings"]["voltage_limits_v"] == [-12.0, 12.0]
+    doc["axes"]["z"] = {k: v for k, v in doc["axes"]["y"].items() if k != "coupling"}   # synth needs both axes
+    from piezo_ident.dynamics import paper_dynamics
+
+    for ax in ("y", "z"):
+        doc["axes"][ax]["dynamics"] = paper_dynamics()[ax].to_dict()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ctrl = synthesize_controller(doc, 0.02).controller
+    assert tuple(ctrl.axes["y"].voltage_limits_v) == (-12.0, 12.0)
