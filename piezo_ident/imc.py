@@ -938,11 +938,15 @@ def voltage_demand(q: DiscreteTF, hysteresis: PIModel, compensator: PIModel, vol
     Returns
     -------
     VoltageDemand
-        For the step from the rest output to the output at the upper limit (initial loading curve).
+        For the step from the rest output (at the operating voltage,
+        :func:`piezo_ident.modelfile.operating_voltage`) to the output at the upper limit.
     """
+    from .modelfile import operating_voltage
+
     lo, hi = (float(v) for v in voltage_limits_v)
-    rest = float(hysteresis.output(np.array([0.0]), apply_delay=False)[0])
-    top = float(hysteresis.output(np.array([0.0, hi]), apply_delay=False)[-1])
+    u_op = operating_voltage((lo, hi))
+    rest = float(hysteresis.output(np.array([u_op]), apply_delay=False)[0])
+    top = float(hysteresis.output(np.array([u_op, hi]), apply_delay=False)[-1])
     step = top - rest
     qs = q.filter(np.ones(int(n_samples)))
 
@@ -971,11 +975,12 @@ def voltage_demand(q: DiscreteTF, hysteresis: PIModel, compensator: PIModel, vol
                          max_step_um=float(max_step), within_limits=within)
 
 
-def tared(hysteresis: PIModel) -> PIModel:
-    """The hysteresis model measured from its output at rest at 0 V (its offset lowered by that output).
+def tared(hysteresis: PIModel, u_rest_v: float = 0.0) -> PIModel:
+    """The hysteresis model measured from its output at rest at ``u_rest_v`` (its offset lowered by that output).
 
     The compensator is the inverse of this model, so that its input v is the deflection from rest
-    and v = 0 asks for 0 V.  The six-line loop (contract section 3) starts its filters at zero, i.e.
+    and v = 0 asks for ``u_rest_v`` (the operating voltage, :func:`piezo_ident.modelfile.operating_voltage`:
+    0 V on the paper's ±10 V amplifiers).  The six-line loop (contract section 3) starts its filters at zero, i.e.
     at v = 0: with the inverse of the untared model a sensor that reads -100 µm at 0 V would make
     the first sample ask for the voltage that reads 0 µm (32 V on the paper's device), saturate
     and recover slowly.  Tared, the rest reading is a constant output disturbance that the loop
@@ -985,13 +990,15 @@ def tared(hysteresis: PIModel) -> PIModel:
     Parameters
     ----------
     hysteresis : PIModel
-        Its initial state the one at rest at 0 V (:meth:`PIModel.at_rest`).
+        Its initial state the one at rest at ``u_rest_v`` (:meth:`PIModel.at_rest`).
+    u_rest_v : float
+        The voltage it rests at, V.
 
     Returns
     -------
     PIModel
     """
-    rest = float(hysteresis.output(np.array([0.0]), apply_delay=False)[0])
+    rest = float(hysteresis.output(np.array([float(u_rest_v)]), apply_delay=False)[0])
     return replace(hysteresis, offset=hysteresis.offset - rest)
 
 
@@ -1080,7 +1087,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         of the new samples; a full-range step that saturates the voltage; a fit uncertainty larger
         than the tolerated model error; a missed spec (static).
     """
-    from .modelfile import check_model, get_section, voltage_limits
+    from .modelfile import check_model, get_section, operating_voltage, voltage_limits
 
     model = check_model(model)
     if not axes:
@@ -1118,10 +1125,12 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         why = hyst.invertibility_problem()
         if why is not None:
             raise ModelError(f"axis {ax}: the hysteresis model cannot be inverted into a compensator: {why}")
-        # the compensator starts as if the actuator rests at 0 V, not in the state the fitted recording began in
-        hyst = tared(hyst.at_rest(0.0))
-        comp = hyst.inverse()
+        # the compensator starts as if the actuator rests at its operating voltage (0 V on a bipolar
+        # amplifier), not in the state the fitted recording began in
         limits = voltage_limits(sec, ax)
+        u_op = operating_voltage(limits)
+        hyst = tared(hyst.at_rest(u_op), u_op)
+        comp = hyst.inverse()
         try:
             k = float(sec.get("compensated_gain", 1.0))
         except (TypeError, ValueError):

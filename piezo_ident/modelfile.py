@@ -169,6 +169,27 @@ def voltage_limits(axis_section: dict, axis: str, default: tuple[float, float] =
     return lo, hi
 
 
+def operating_voltage(limits: tuple[float, float]) -> float:
+    """The voltage an axis rests at between experiments and where its controller starts, in V.
+
+    0 V when it lies in the middle half of the amplifier range (a bipolar amplifier such as the
+    paper's ±10 V), else the middle of the range (a unipolar 0–100 V stack: at 0 V it could not
+    move down, e.g. to hold its position against the other axis's coupling).
+
+    Parameters
+    ----------
+    limits : (float, float)
+        ``(low, high)`` amplifier limits in V.
+
+    Returns
+    -------
+    float
+    """
+    lo, hi = (float(v) for v in limits)
+    quarter = 0.25 * (hi - lo)
+    return 0.0 if lo + quarter <= 0.0 <= hi - quarter else 0.5 * (lo + hi)
+
+
 def load_model(path: str | os.PathLike) -> dict:
     """Load and check a MODEL.json."""
     return check_model(read_json(path, "model file"), str(path))

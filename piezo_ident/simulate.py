@@ -63,24 +63,31 @@ def _check_duration(duration_s: float, ts: float, what: str) -> int:
 
 
 def rest_um(plant) -> dict:
-    """The static deflection of each axis with both inputs at 0 V, µm (the sensor offset of a real device).
+    """The static deflection of each axis with both inputs at the operating voltage, µm.
 
-    Every experiment starts there and steps relative to it: a sensor that reads −100 µm at rest
-    must not be asked to go to 0 µm first.
+    The operating voltage is 0 V on a bipolar amplifier (:func:`piezo_ident.modelfile.operating_voltage`);
+    the deflection there includes the sensor offset of a real device.  Every experiment starts
+    there and steps relative to it: a sensor that reads −100 µm at rest must not be asked to go
+    to 0 µm first.
     """
+    from .modelfile import operating_voltage
+
+    u_op = operating_voltage(plant.voltage_limits_v)
     out = {ax: 0.0 for ax in AXES}
     for _, o, path in plant.path_list():
-        out[o] += float(path.hysteresis.output(np.array([0.0]), apply_delay=False)[0])
+        out[o] += float(path.hysteresis.output(np.array([u_op]), apply_delay=False)[0])
     return out
 
 
 def reachable_um(plant, axis: str) -> float:
-    """The static displacement of an axis's direct path from 0 V to the plant's upper voltage limit, µm.
+    """The static displacement of an axis's direct path from the operating voltage to the upper limit, µm.
 
     On the initial loading curve; negative for a falling characteristic.
     """
+    from .modelfile import operating_voltage
+
     path = plant.direct(axis)
-    u = np.linspace(0.0, float(plant.voltage_limits_v[1]), 401)
+    u = np.linspace(operating_voltage(plant.voltage_limits_v), float(plant.voltage_limits_v[1]), 401)
     h = path.hysteresis.output(u, apply_delay=False)
     return float(h[-1] - h[0])
 
@@ -99,11 +106,11 @@ def step_amplitudes(plant, step_um: dict | None = None, *, max_fraction: float =
         reach = reachable_um(plant, ax)
         cap = max_fraction * abs(reach)
         if not cap > 0:
-            raise InputError(f"axis {ax} of the plant does not move between 0 V and its upper voltage limit "
+            raise InputError(f"axis {ax} of the plant does not move between its operating voltage and its upper limit "
                              f"{plant.voltage_limits_v[1]:g} V")
         if abs(amp) > cap:
             warnings.warn(f"a {abs(amp):g} µm step on {ax} is beyond {max_fraction:.0%} of the {abs(reach):.3g} µm "
-                          f"the plant moves from 0 to {plant.voltage_limits_v[1]:g} V; using {cap:.3g} µm",
+                          f"the plant moves from its operating voltage to {plant.voltage_limits_v[1]:g} V; using {cap:.3g} µm",
                           PiezoIdentWarning, stacklevel=2)
             amp = math.copysign(cap, amp)
         # a falling characteristic moves the other way at the upper limit: so do the steps

@@ -32,6 +32,7 @@ import numpy as np
 
 from .errors import InputError, ModelError
 from .metrics import StepMetrics, step_metrics
+from .modelfile import operating_voltage
 from .simulate import Experiment, paper_experiments
 
 AXES = ("y", "z")
@@ -204,11 +205,13 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
                              f"or ask for resampling")
     plant = Cantilever.from_model(model, sample_time_s=sample_time_s)
     resampled = ts_model is not None and resample and not math.isclose(ts_model, sample_time_s, rel_tol=1e-9)
+    u_op = operating_voltage(plant.voltage_limits_v)
     paths = {}
     for key, path in plant.paths.items():
-        # the experiments start with the actuator resting at 0 V, not in the state of the first sample of
-        # the recording the model was fitted from (a sine starting at 5 V left an 11.8 µm kick at k = 0)
-        h = path.hysteresis.at_rest(0.0)
+        # the experiments start with the actuator resting at its operating voltage (0 V on a bipolar amplifier),
+        # not in the state of the first sample of the recording the model was fitted from (a sine starting at
+        # 5 V left an 11.8 µm kick at k = 0)
+        h = path.hysteresis.at_rest(u_op)
         if resampled:
             delay = int(round(h.delay_samples * ts_model / sample_time_s))
             h = PIModel(h.radii, h.weights, h.offset, h.initial_state, delay, h.input_unit, h.output_unit, h.extra)

@@ -1,4 +1,4 @@
-"""validate on devices as real recordings give them: a falling characteristic, a sensor offset."""
+"""validate on devices as real recordings give them: a falling characteristic, a sensor offset, a unipolar amplifier."""
 
 from __future__ import annotations
 
@@ -125,3 +125,45 @@ def test_validation_starts_with_the_actuator_resting_at_0_v():
         ctrl = synthesize_controller(model, SPEC_S).controller
     exp = step_experiment(ctrl, plant, "y", 23.0, duration_s=0.05, step_time_s=0.01)
     assert abs(exp.result.y_true["z"][0] - exp.result.r["z"][0]) < 0.05
+
+
+def _unipolar_plant() -> Cantilever:
+    """The paper's device behind a 0..100 V amplifier: every path's hysteresis stretched 10x in voltage."""
+    from piezo_ident.hysteresis import PIModel
+
+    base = paper_cantilever()
+    paths = {k: PlantPath(PIModel(radii=10.0 * p.hysteresis.radii, weights=p.hysteresis.weights / 10.0), p.dynamics)
+             for k, p in base.paths.items()}
+    return Cantilever(paths=paths, voltage_limits_v=(0.0, 100.0))
+
+
+def test_operating_voltage():
+    from piezo_ident.modelfile import operating_voltage
+
+    assert operating_voltage((-10.0, 10.0)) == 0.0
+    assert operating_voltage((-5.0, 15.0)) == 0.0        # 0 V in the middle half of the range
+    assert operating_voltage((0.0, 100.0)) == 50.0
+    assert operating_voltage((-20.0, 150.0)) == 65.0
+    assert operating_voltage((-2.0, 100.0)) == 49.0
+
+
+def test_unipolar_amplifier_works_around_the_middle_of_its_range():
+    # at 0 V a 0..100 V stack cannot move down: resting there, the series experiment held an axis at 0 V
+    # against the other's coupling and left static errors of 1.5-18 um; the controller now starts at,
+    # and the experiments step from, the operating point at 50 V (mid-range, where 0 V is for +-10 V)
+    from piezo_ident.imc import synthesize_controller
+
+    plant = _unipolar_plant()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        ctrl = synthesize_controller(plant.to_model(), SPEC_S).controller
+    for ax in ("y", "z"):
+        assert float(ctrl.axes[ax].compensator.output(np.array([0.0]))[0]) == pytest.approx(50.0, abs=1e-9)
+    assert rest_um(plant)["y"] == pytest.approx(float(plant.direct("y").hysteresis.output(np.array([50.0]))[0]) +
+                                                float(plant.paths[("z", "y")].hysteresis.output(np.array([50.0]))[0]))
+    unipolar, bipolar = _validate(plant), _validate(paper_cantilever())
+    assert unipolar.passed, [a.__dict__ for a in unipolar.axes.values()]
+    ts = plant.sample_time_s
+    for ax in ("y", "z"):
+        assert abs(unipolar.axes[ax].settling_time_s - bipolar.axes[ax].settling_time_s) <= 2 * ts * 1.0001
+        assert abs(unipolar.axes[ax].static_error_um) < 0.05
