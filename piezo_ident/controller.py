@@ -136,7 +136,7 @@ class AxisController:
     Parameters
     ----------
     compensator : PIModel
-        The hysteresis compensator from µm to V: the inverse of the axis PI model tared at 0 V
+        The hysteresis compensator from µm to V: the inverse of the axis PI model tared at its operating voltage
         (eq. 4-5; :func:`piezo_ident.imc.tared`), so its input is the deflection from rest; no delay.
     voltage_limits_v : tuple of float
         ``(low, high)`` amplifier limits in V, ``low < high``.
