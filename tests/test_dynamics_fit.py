@@ -595,13 +595,9 @@ def test_too_low_order_is_a_misfit_warning_and_the_noise_comes_from_the_baseline
 def test_default_orders_a_first_order_device_cannot_support_fall_back_to_bic(seed):
     # a first-order device (pole -250 rad/s), one 10 V step: for 2 of 12 noise seeds the default 2/2 put the
     # second pole at -28 000 to -34 000 rad/s, beyond what 0.2 ms resolves, and fit-dynamics stopped with exit 2
-    from scipy.signal import lfilter
+    from _first_order_step import TRUTH as truth, first_order_step
 
-    truth = Dynamics([], [-250.0])
-    b, a = truth.sensor_tf(TS)
-    u = np.concatenate([np.zeros(100), np.full(900, 10.0)])
-    rng = np.random.default_rng(seed)
-    y = np.round((0.5 + 3.0 * lfilter(b, a, u) + rng.normal(0, 0.02, u.size)) / 0.01) * 0.01
+    u, y = first_order_step(seed)
     with pytest.raises(FitError, match="faster than the sample time"):
         fit_step_dynamics((u, y, TS), n_zeros=2, n_poles=2)   # orders the user asked for: still an error
     with pytest.warns(PiezoIdentWarning, match=r"default orders 2/2 do not fit.*0 zeros and 1 pole "):

@@ -261,15 +261,10 @@ def test_a_nearly_cancelling_pole_zero_pair_does_not_fake_a_robustness_problem(s
     # one they claimed a model error beyond 1/|T| (margin 0.009-0.6: "robust stability is not guaranteed");
     # the joint covariance written by fit-dynamics keeps the cancellation, and its 1-sigma band holds the
     # true error (measured within 2.2 sigma over 12 noise seeds; 4 allowed)
-    from scipy.signal import lfilter
-
+    from _first_order_step import TRUTH as truth, first_order_step
     from piezo_ident.dynamics_fit import StepFit
 
-    truth = Dynamics([], [-250.0])
-    b, a = truth.sensor_tf(TS)
-    u = np.concatenate([np.zeros(100), np.full(900, 10.0)])
-    rng = np.random.default_rng(seed)
-    y = np.round((0.5 + 3.0 * lfilter(b, a, u) + rng.normal(0, 0.02, u.size)) / 0.01) * 0.01
+    u, y = first_order_step(seed)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
         fit = StepFit(2, 2).fit((u, y, TS))
