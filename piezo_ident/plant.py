@@ -138,7 +138,7 @@ class Cantilever:
         from .modelfile import voltage_limits
 
         paths = {}
-        noise, quantum, ts, limits = {}, 0.0, sample_time_s, (-10.0, 10.0)
+        noise, quantum, ts, limits = {}, 0.0, sample_time_s, {}
         for o in AXES:
             ax = model.get("axes", {}).get(o)
             if not ax or "hysteresis" not in ax or "dynamics" not in ax:
@@ -157,12 +157,17 @@ class Cantilever:
             quantum = max(quantum, float(sensor.get("quantum_um", 0.0)))
             if ts is None:
                 ts = sensor.get("sample_time") or ax["dynamics"].get("sample_time")
-            if "voltage_limits" in ax:
-                limits = voltage_limits(ax, o)
+            limits[o] = voltage_limits(ax, o)
         if ts is None:
             raise ModelError("the model does not say its sample time; give one")
+        if limits["y"] != limits["z"]:
+            # one amplifier range for both inputs (the compiled loop clips both to it): refuse rather than
+            # clip one axis to the other's range
+            raise ModelError(f"the simulated plant has one voltage range for both axes, but the model gives "
+                             f"y {list(limits['y'])} V and z {list(limits['z'])} V (axes.<axis>.voltage_limits, "
+                             f"default [-10, 10]); give both axes the same range")
         return cls(paths=paths, sample_time_s=float(ts), noise_std_um=noise, quantum_um=quantum,
-                   voltage_limits_v=limits)
+                   voltage_limits_v=limits["y"])
 
 
 def paper_cantilever(sample_time_s: float = 2e-4) -> Cantilever:

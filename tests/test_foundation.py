@@ -303,3 +303,18 @@ def test_plant_from_model_refuses_malformed_voltage_limits():
         doc["axes"]["z"]["voltage_limits"] = bad
         with pytest.raises(ModelError, match="axis z: voltage_limits"):
             Cantilever.from_model(doc)
+
+
+def test_plant_from_model_refuses_two_voltage_ranges():
+    # the compiled loop clips both inputs to one range: a model with y at 0..100 V and z at the default
+    # +-10 V used to give a plant clipping both at the range of whichever axis came last
+    from piezo_ident.errors import ModelError
+
+    doc = paper_cantilever().to_model()
+    doc["axes"]["y"]["voltage_limits"] = [0.0, 100.0]
+    with pytest.raises(ModelError, match=r"one voltage range for both axes.*y \[0.0, 100.0\] V and z \[-10.0, 10.0\] V"):
+        Cantilever.from_model(doc)
+    doc["axes"]["z"]["voltage_limits"] = [0.0, 100.0]
+    assert Cantilever.from_model(doc).voltage_limits_v == (0.0, 100.0)
+    del doc["axes"]["y"]["voltage_limits"], doc["axes"]["z"]["voltage_limits"]
+    assert Cantilever.from_model(doc).voltage_limits_v == (-10.0, 10.0)
