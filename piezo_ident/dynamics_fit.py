@@ -71,6 +71,11 @@ from .dynamics import Dynamics
 from .errors import FitError, InputError, NotFittedError, PiezoIdentWarning
 from .steps import estimate_noise_std, estimate_quantum, find_steps, step_increments
 
+
+class OrdersNotSupported(FitError):
+    """The data cannot carry the orders asked for (too few samples, a pole faster than the sample time)."""
+
+
 #: a root whose standard deviation exceeds this fraction of its magnitude is reported as poorly determined
 POORLY_DETERMINED_REL_STD = 0.5
 #: a step response that is farther than this from its final value at the end of its segment has not settled
@@ -92,8 +97,6 @@ BIC_MARGIN = 10.0
 #: the higher-order check fits its candidates on at most this many samples (the first steps of a long
 #: step train): 49 steps of 1e6 samples took 21 s for a check whose verdict a few steps already give
 HIGHER_ORDER_CHECK_SAMPLES = 100_000
-#: how every FitError about orders the data cannot carry begins
-CANNOT_SUPPORT = "the data cannot support"
 #: candidate orders (zeros, poles) for a coupling path when none are given
 COUPLING_ORDER_CANDIDATES = ((0, 1), (0, 2), (1, 2), (2, 2))
 
@@ -750,7 +753,7 @@ class StepFit:
         lay = _Layout(nz, npl, omega_ref, len(prob.records), n_steps)
         informative = sum(rec.input_v.size - st[0].start_index for rec, st in zip(prob.records, prob.steps))
         if informative < SAMPLES_PER_PARAMETER * lay.size:
-            raise FitError(
+            raise OrdersNotSupported(
                 f"the data cannot support {nz} zeros and {npl} poles: {lay.size} parameters but only "
                 f"{informative} samples after the steps (at least {SAMPLES_PER_PARAMETER} per parameter); "
                 "record longer steps or lower the orders"
@@ -1044,7 +1047,7 @@ class StepFit:
         poles = lay.poles(theta[lay.den_slice])
         for p in poles:
             if abs(p) * ts > MAX_POLE_TIMES_TS or abs(p.imag) * ts > np.pi:
-                raise FitError(
+                raise OrdersNotSupported(
                     f"the data cannot support {lay.np_} poles: the fitted pole at {_fmt_root(p)} rad/s is faster "
                     f"than the sample time {ts:g} s resolves (|p|·T = {abs(p) * ts:.2g}); use fewer poles"
                 )
@@ -1053,7 +1056,8 @@ class StepFit:
         resid = self._residual(theta, prob, lay)
         n, p = resid.size, lay.size
         if n <= p:
-            raise FitError(f"the data cannot support {lay.nz} zeros and {lay.np_} poles: {p} parameters, {n} samples")
+            raise OrdersNotSupported(f"the data cannot support {lay.nz} zeros and {lay.np_} poles: {p} parameters, "
+                                     f"{n} samples")
         jac = self._jacobian(theta, prob, lay, central=True)
         # the reported fit is on every sample of every record, not on the fitted rows
         alpha = theta[lay.alpha_slice]
@@ -1480,10 +1484,10 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
         try:
             fitter = StepFit(2 if n_zeros is None else n_zeros, 2 if n_poles is None else n_poles).fit(data)
             chosen = None
-        except FitError as exc:
+        except OrdersNotSupported as exc:
             # the default 2/2 is the paper's structure, not the user's choice: a first-order device often
             # cannot support it (a second pole beyond what the sample time resolves); choose a lower order
-            if coupling or n_zeros is not None or n_poles is not None or not str(exc).startswith(CANNOT_SUPPORT):
+            if coupling or n_zeros is not None or n_poles is not None:
                 raise
             fitter, chosen = _select_orders(data, None, None)
             z, p = chosen["chosen"]
