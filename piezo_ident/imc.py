@@ -59,6 +59,7 @@ from .controller import AxisController, Controller, DiscreteTF
 from .dynamics import Dynamics
 from .errors import ModelError, PiezoIdentWarning
 from .hysteresis import PIModel
+from .modelfile import check_model, get_section, operating_voltage, voltage_limits
 
 DESIGNS = ("full", "static")
 #: a settling time shorter than this many sample periods is refused
@@ -941,8 +942,6 @@ def voltage_demand(q: DiscreteTF, hysteresis: PIModel, compensator: PIModel, vol
         For the step from the rest output (at the operating voltage,
         :func:`piezo_ident.modelfile.operating_voltage`) to the output at the upper limit.
     """
-    from .modelfile import operating_voltage
-
     lo, hi = (float(v) for v in voltage_limits_v)
     u_op = operating_voltage((lo, hi))
     rest = float(hysteresis.output(np.array([u_op]), apply_delay=False)[0])
@@ -1087,8 +1086,6 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         of the new samples; a full-range step that saturates the voltage; a fit uncertainty larger
         than the tolerated model error; a missed spec (static).
     """
-    from .modelfile import check_model, get_section, operating_voltage, voltage_limits
-
     model = check_model(model)
     if not axes:
         raise ModelError("give at least one axis to design")

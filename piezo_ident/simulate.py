@@ -22,6 +22,7 @@ from .errors import InputError, PiezoIdentWarning
 from .imc import MAX_HORIZON_SAMPLES
 from .loop import ClosedLoopResult, simulate_closed_loop
 from .metrics import StepEvent
+from .modelfile import operating_voltage
 
 AXES = ("y", "z")
 
@@ -70,8 +71,6 @@ def rest_um(plant) -> dict:
     there and steps relative to it: a sensor that reads −100 µm at rest must not be asked to go
     to 0 µm first.
     """
-    from .modelfile import operating_voltage
-
     u_op = operating_voltage(plant.voltage_limits_v)
     out = {ax: 0.0 for ax in AXES}
     for _, o, path in plant.path_list():
@@ -84,8 +83,6 @@ def reachable_um(plant, axis: str) -> float:
 
     On the initial loading curve; negative for a falling characteristic.
     """
-    from .modelfile import operating_voltage
-
     path = plant.direct(axis)
     u = np.linspace(operating_voltage(plant.voltage_limits_v), float(plant.voltage_limits_v[1]), 401)
     h = path.hysteresis.output(u, apply_delay=False)
