@@ -448,9 +448,11 @@ def _default_time_col(names: list[str]) -> str | None:
     """``t``, else the one column named ``t`` or ``time`` with a time unit (``t [ms]``, ``Time (s)``, ``time_us``)."""
     if _DEFAULT_TIME_COL in names:
         return _DEFAULT_TIME_COL
-    found = [c for c in names
-             if (lambda b, u: b.lower() in ("t", "time") and u is not None and u.lower() in TIME_UNITS_TO_S)(
-                 *_split_unit(c))]
+    def timed(name: str) -> bool:
+        base, unit = _split_unit(name)
+        return base.lower() in ("t", "time") and unit is not None and unit.lower() in TIME_UNITS_TO_S
+
+    found = [c for c in names if timed(c)]
     return found[0] if len(found) == 1 else None
 
 
@@ -458,7 +460,7 @@ def _time_factor(name: str, src: str) -> float:
     unit = _split_unit(name)[1]
     if unit is None:
         return 1.0
-    key = unit.lower() if unit.lower() in TIME_UNITS_TO_S else unit
+    key = unit.lower()                     # every key is lower case
     if key not in TIME_UNITS_TO_S:
         raise InputError(f"Recording {src}: time column '{name}' has the unit '{unit}', which is not a time "
                          f"unit ({', '.join(TIME_UNITS_TO_S)}).")
