@@ -26,7 +26,7 @@ Coupling is reported, not judged: the paper treats it as a disturbance.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -187,7 +187,6 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
     ModelError
         When the model lacks an axis, or states another sample time and ``resample`` is false.
     """
-    from .hysteresis import PIModel
     from .plant import Cantilever, PlantPath
 
     if not isinstance(model, dict) or not isinstance(model.get("axes"), dict):
@@ -214,7 +213,7 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
         h = path.hysteresis.at_rest(u_op)
         if resampled:
             delay = int(round(h.delay_samples * ts_model / sample_time_s))
-            h = PIModel(h.radii, h.weights, h.offset, h.initial_state, delay, h.input_unit, h.output_unit, h.extra)
+            h = replace(h, delay_samples=delay)
         paths[key] = PlantPath(h, path.dynamics)
     return Cantilever(paths=paths, sample_time_s=sample_time_s, noise_std_um=plant.noise_std_um,
                       quantum_um=plant.quantum_um, voltage_limits_v=plant.voltage_limits_v)
