@@ -1,7 +1,7 @@
 """Benchmark: the cost of one ``piezo_controller_step`` (both axes) of the exported C code.
 
 The controller is the project's IMC design for the paper cantilever (20 ms
-settling time; the paper's static design Q = F/K when ``piezo_ident.imc`` is
+settling time; the paper's static design Q = F/K when ``piezo_ident.control.imc`` is
 not available).  It is exported with ``export_controller(..., 'c')`` in double
 and in float, compiled with ``cc -std=c99 -Wall -Wextra -Werror -pedantic -O2``
 together with the harness of :mod:`piezo_ident.export.harness`, and stepped
@@ -21,10 +21,10 @@ import numpy as np
 
 
 def _controller():
-    from piezo_ident.plant import paper_cantilever
+    from piezo_ident.simulate.plant import paper_cantilever
 
     try:
-        from piezo_ident.imc import synthesize_controller
+        from piezo_ident.control.imc import synthesize_controller
     except ImportError:
         synthesize_controller = None
     if synthesize_controller is not None:
@@ -34,7 +34,7 @@ def _controller():
             warnings.simplefilter("ignore")
             res = synthesize_controller(paper_cantilever().to_model(), 0.02)
         return getattr(res, "controller", res), "imc full design, 20 ms"
-    from piezo_ident.controller import AxisController, Controller, DiscreteTF
+    from piezo_ident.control.controller import AxisController, Controller, DiscreteTF
 
     pc = paper_cantilever()
     ts = pc.sample_time_s
@@ -49,8 +49,8 @@ def _controller():
 
 
 def _sequences(controller, n: int):
-    from piezo_ident.loop import simulate_closed_loop
-    from piezo_ident.plant import paper_cantilever
+    from piezo_ident.simulate.loop import simulate_closed_loop
+    from piezo_ident.simulate.plant import paper_cantilever
 
     k = np.arange(n)
     period = max(n // 4, 1)

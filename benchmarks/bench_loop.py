@@ -1,6 +1,6 @@
 """Benchmark: the compiled closed-loop kernel against a plain C version of the same loop.
 
-The C function below runs exactly the loop of :func:`piezo_ident.loop._closed_loop` on
+The C function below runs exactly the loop of :func:`piezo_ident.simulate.loop._closed_loop` on
 the same packed arrays (same layout, same operation order); it is compiled with
 ``cc -O2`` into a temporary directory and called through ctypes.  Both run the
 2-DOF closed loop of the paper's plant (4 paths) with a hand-made static IMC
@@ -132,9 +132,9 @@ def _ptr(a: np.ndarray, kind):
 
 
 def _setup():
-    from piezo_ident.controller import AxisController, Controller, DiscreteTF
-    from piezo_ident.loop import pack_controller, pack_plant
-    from piezo_ident.plant import paper_cantilever
+    from piezo_ident.control.controller import AxisController, Controller, DiscreteTF
+    from piezo_ident.simulate.loop import pack_controller, pack_plant
+    from piezo_ident.simulate.plant import paper_cantilever
 
     plant = paper_cantilever()
     ts = plant.sample_time_s
@@ -175,7 +175,7 @@ def run(sizes=(5_000, 50_000, 500_000), repeat: int = 5) -> list[dict]:
         Per size: ``n_samples``, ``simulated_s`` (at 5 kHz), ``numba_s``, ``c_s``, ``ratio``
         (numba / C) and ``max_abs_diff_um`` between the two sensor outputs.
     """
-    from piezo_ident.loop import _closed_loop
+    from piezo_ident.simulate.loop import _closed_loop
 
     pp, pc = _setup()
     rng = np.random.default_rng(0)

@@ -90,7 +90,7 @@ def run(sizes=(100_000, 1_000_000), n_operators: int = 15, repeats: int = 7) -> 
         allocates its output), the ratios ``kernel_over_c`` and ``api_over_c``,
         and ``max_abs_diff`` between the C and numba outputs (must be 0).
     """
-    from piezo_ident.kernels import _play_bank, play_bank
+    from piezo_ident.models.play import _play_bank, play_bank
 
     rng = np.random.default_rng(1)
     rows = []

@@ -67,7 +67,7 @@ def _long_recordings(tmp: Path, n: int) -> tuple[Path, Path]:
     """A 0.1 Hz sine and a step series of ``n`` samples each, simulated with the paper cantilever."""
     import pandas as pd
 
-    from piezo_ident.plant import paper_cantilever
+    from piezo_ident.simulate.plant import paper_cantilever
 
     plant = paper_cantilever()
     rng = np.random.default_rng(7)

@@ -45,7 +45,7 @@ def json_option(fn):
 def emit(summary: dict, as_json: bool, text: str | None = None) -> None:
     """Print a summary: human text, or one JSON object when ``--json`` was given."""
     if as_json:
-        from piezo_ident.modelfile import _clean
+        from piezo_ident.io.modelfile import _clean
 
         click.echo(json.dumps(_clean(summary), allow_nan=False))
     elif text:

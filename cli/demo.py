@@ -32,9 +32,9 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
     """
     from pathlib import Path
 
-    from piezo_ident.dataset import default_dataset_dir, make_paper_dataset
+    from piezo_ident.simulate.dataset import default_dataset_dir, make_paper_dataset
     from piezo_ident.pipeline import run_pipeline
-    from piezo_ident.report import format_ms
+    from piezo_ident.report.common import format_ms
 
     t0 = time.perf_counter()
     say = (lambda line: None) if as_json else (

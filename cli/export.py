@@ -25,7 +25,7 @@ def export(controller_path: str, fmt: str, out_path: str, use_float: bool, as_js
       piezo_controller_step(&s, r_y, r_z, m_y, m_z, &u_y, &u_z);
     no malloc, no recursion, only <stddef.h>. Nothing is written when anything fails.
     """
-    from piezo_ident.controller import load_controller
+    from piezo_ident.control.controller import load_controller
     from piezo_ident.export import export_controller
 
     if use_float and fmt != "c":

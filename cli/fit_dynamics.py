@@ -35,9 +35,9 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, validate_paths, from_
     axes.<axis>.dynamics of MODEL.json, or to axes.<axis>.coupling.<from>.dynamics
     with --from-axis.
     """
-    from piezo_ident.dynamics_fit import fit_step_dynamics
-    from piezo_ident.modelfile import load_model, update_model
-    from piezo_ident.recording import load_axis_data
+    from piezo_ident.identify.dynamics_fit import fit_step_dynamics
+    from piezo_ident.io.modelfile import load_model, update_model
+    from piezo_ident.io.recording import load_axis_data
 
     coupling = from_axis is not None and from_axis != axis
     kw = dict(from_axis=from_axis if coupling else None, input_col=input_col, output_col=output_col,
@@ -53,7 +53,7 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, validate_paths, from_
     summary = dict(result.summary, model=str(model_path), axis=axis, from_axis=from_axis if coupling else None)
     text = result.text()
     if plot_dir is not None:
-        from piezo_ident.plots_dynamics import plot_step_fit
+        from piezo_ident.report.dynamics import plot_step_fit
 
         stem = f"dynamics_{axis}" + (f"_from_{from_axis}" if coupling else "")
         figures = plot_step_fit(result.fitter, plot_dir, stem, validation=validation)

@@ -40,8 +40,8 @@ def fit_hysteresis(data, axis, model_path, operators, validate_path, delay, star
     Writes axes.<axis>.hysteresis of MODEL.json (axes.<axis>.coupling.<from>.hysteresis with --from-axis):
     radii, weights, offset, initial state, delay, fit and validation metrics and the inverse.
     """
-    from piezo_ident.hysteresis_fit import fit_axis_hysteresis, summary_text
-    from piezo_ident.modelfile import update_model
+    from piezo_ident.identify.hysteresis_fit import fit_axis_hysteresis, summary_text
+    from piezo_ident.io.modelfile import update_model
 
     fit = fit_axis_hysteresis(
         data, axis, model_path=model_path, from_axis=from_axis, validate_path=validate_path,
@@ -50,7 +50,7 @@ def fit_hysteresis(data, axis, model_path, operators, validate_path, delay, star
         input_col=input_col, output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s)
     figures = []
     if plot_dir is not None:
-        from piezo_ident.plots_hysteresis import plot_fit
+        from piezo_ident.report.hysteresis import plot_fit
 
         figures = [str(p) for p in plot_fit(fit, plot_dir)]
     # the stated range of a direct path is the amplifier's: synth-imc and validate clip to it

@@ -12,7 +12,7 @@ def _pct(x: float) -> str:
 
 
 def _text(result, path: str) -> str:
-    from piezo_ident.imc import format_apart
+    from piezo_ident.control.imc import format_apart
 
     lines = []
     s = result.summary()
@@ -70,9 +70,9 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
     undershoot and robustness figure.  Exit 1 when the nominal design misses
     the spec (the file is still written).
     """
-    from piezo_ident.controller import save_controller
-    from piezo_ident.imc import synthesize_controller
-    from piezo_ident.modelfile import load_model
+    from piezo_ident.control.controller import save_controller
+    from piezo_ident.control.imc import synthesize_controller
+    from piezo_ident.io.modelfile import load_model
 
     model = load_model(model_path)
     result = synthesize_controller(model, settling_time_s, sample_time_s=sample_time_s, design=design,

@@ -33,9 +33,9 @@ def validate(controller_path, model_path, report_dir, seed, settling_time_s, set
     """
     import numpy as np
 
-    from piezo_ident.controller import load_controller
-    from piezo_ident.modelfile import load_model
-    from piezo_ident.validate import format_table, validate_controller
+    from piezo_ident.control.controller import load_controller
+    from piezo_ident.io.modelfile import load_model
+    from piezo_ident.simulate.validate import format_table, validate_controller
 
     controller = load_controller(controller_path)
     model = load_model(model_path)
@@ -43,7 +43,7 @@ def validate(controller_path, model_path, report_dir, seed, settling_time_s, set
                                  settling_band=settling_band, resample=resample)
     summary = result.to_dict()
     if report_dir is not None:
-        from piezo_ident.plots_validate import write_validation_report
+        from piezo_ident.report.validation import write_validation_report
 
         written = write_validation_report(result, report_dir, controller_path=str(controller_path),
                                           model_path=str(model_path))

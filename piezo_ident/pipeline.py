@@ -64,7 +64,7 @@ def _files(dataset_dir: Path) -> dict:
     names.update({f"step_{ax}": dataset_dir / f"step_{ax}_10V.csv.gz" for ax in AXES})
     missing = [str(p) for p in names.values() if not p.exists()]
     if missing:
-        from .errors import InputError
+        from piezo_ident.errors import InputError
 
         raise InputError(f"the dataset folder {dataset_dir} lacks {', '.join(missing)}")
     return names
@@ -98,8 +98,8 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
     -------
     PipelineResult
     """
-    from .errors import InputError
-    from .imc import check_spec
+    from piezo_ident.errors import InputError
+    from piezo_ident.control.imc import check_spec
 
     say = progress or (lambda line: None)
     dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
@@ -120,7 +120,7 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
 
 
 def _sample_time(files: dict) -> float:
-    from .recording import read_recording
+    from piezo_ident.io.recording import read_recording
 
     return read_recording(files["step_y"]).sample_time_s
 
@@ -136,14 +136,14 @@ def _publish(staging: Path, out_dir: Path) -> None:
 
 def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: float, seed: int,
          device_model, report: bool, say) -> PipelineResult:
-    from .controller import save_controller
-    from .dynamics_fit import fit_step_dynamics
-    from .hysteresis_fit import fit_axis_hysteresis
-    from .imc import synthesize_controller
-    from .modelfile import load_model, update_model
-    from .recording import load_axis_data
-    from .report import format_ms
-    from .validate import validate_controller
+    from piezo_ident.control.controller import save_controller
+    from piezo_ident.identify.dynamics_fit import fit_step_dynamics
+    from piezo_ident.identify.hysteresis_fit import fit_axis_hysteresis
+    from piezo_ident.control.imc import synthesize_controller
+    from piezo_ident.io.modelfile import load_model, update_model
+    from piezo_ident.io.recording import load_axis_data
+    from piezo_ident.report.common import format_ms
+    from piezo_ident.simulate.validate import validate_controller
 
     model_path = out_dir / "model.json"
     res = PipelineResult(out_dir, model_path, out_dir / "controller.json", out_dir / "controller_static.json", {})
@@ -197,7 +197,7 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
         say(f"validate {name:14s}: {'PASSED' if val.passed else 'MISSED'} ({cells})")
 
     if report:
-        from .demo_report import write_demo_report
+        from piezo_ident.report.demo import write_demo_report
 
         res.report = write_demo_report(res, files, device_model=device_model)
     return res

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import lfilter
 
-from piezo_ident.dynamics import Dynamics
+from piezo_ident.models.dynamics import Dynamics
 
 TS = 2e-4
 TRUTH = Dynamics([], [-250.0])

@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from piezo_ident.controller import (AxisController, Controller, DiscreteTF, controller_schema,
+from piezo_ident.control.controller import (AxisController, Controller, DiscreteTF, controller_schema,
                                     load_controller, save_controller)
 from piezo_ident.errors import InputError, ModelError
-from piezo_ident.hysteresis import PIModel
+from piezo_ident.models.hysteresis import PIModel
 
 
 def tiny_controller() -> Controller:

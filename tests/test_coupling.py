@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 
 from piezo_ident.errors import PiezoIdentWarning
-from piezo_ident.plant import paper_cantilever
-from piezo_ident.validate import build_plant, validate_controller
+from piezo_ident.simulate.plant import paper_cantilever
+from piezo_ident.simulate.validate import build_plant, validate_controller
 
 SEGMENT_S = 0.1
 
 
 @pytest.fixture(scope="module")
 def setup():
-    from piezo_ident.imc import synthesize_controller
+    from piezo_ident.control.imc import synthesize_controller
 
     truth = paper_cantilever()
     model = truth.to_model()

@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from piezo_ident.cli.main import main
-from piezo_ident.modelfile import new_model, write_json_atomic
+from piezo_ident.io.modelfile import new_model, write_json_atomic
 
 DATASET = Path(__file__).resolve().parents[1] / "datasets" / "paper-cantilever"
 STEP_Y = str(DATASET / "step_y_10V.csv.gz")
@@ -99,7 +99,7 @@ def test_bad_input_exit_2_no_file_no_traceback(tmp_path):
 def test_unsettled_step_is_a_warning_on_stderr(tmp_path):
     from scipy.signal import lfilter
 
-    from piezo_ident.dynamics import Dynamics
+    from piezo_ident.models.dynamics import Dynamics
 
     u = np.zeros(200)
     u[100:] = 10.0

@@ -18,11 +18,11 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from piezo_ident.dynamics import Dynamics, paper_dynamics, sensor_tf_coefficients
-from piezo_ident.dynamics_fit import StepFit, StepRecord, _Layout, fit_step_dynamics
+from piezo_ident.models.dynamics import Dynamics, paper_dynamics, sensor_tf_coefficients
+from piezo_ident.identify.dynamics_fit import StepFit, StepRecord, _Layout, fit_step_dynamics
 from piezo_ident.errors import FitError, InputError, NotFittedError, PiezoIdentWarning
-from piezo_ident.plant import paper_cantilever
-from piezo_ident.steps import estimate_quantum, find_steps
+from piezo_ident.simulate.plant import paper_cantilever
+from piezo_ident.identify.steps import estimate_quantum, find_steps
 
 TS = 2e-4
 DATASET = Path(__file__).resolve().parents[1] / "datasets" / "paper-cantilever"
@@ -246,7 +246,7 @@ def test_reported_std_matches_the_scatter_over_noise_realisations():
 
 
 def test_embedded_dataset_against_truth_json():
-    from piezo_ident.recording import load_axis_data
+    from piezo_ident.io.recording import load_axis_data
 
     truth = json.loads((DATASET / "truth.json").read_text())
     for axis in ("y", "z"):
@@ -484,7 +484,7 @@ def test_row_compression_matches_fitting_every_sample(plant, monkeypatch):
     with a 20 rad/s pole behind a 2000 rad/s one: the rise time suggests a short transient window,
     the fit finds the slow pole and widens it (12 time constants = 3000 samples).
     """
-    import piezo_ident.dynamics_fit as dfm
+    import piezo_ident.identify.dynamics_fit as dfm
 
     if plant == "paper":
         u, y = step_train(8, 4000, noise_um=0.02, quantum_um=0.01, seed=8)
@@ -535,10 +535,10 @@ def test_drift_inflates_the_reported_uncertainty_instead_of_hiding_in_block_mean
 def test_row_columns_are_exact_block_means_of_the_filtered_step_inputs(seed, n_steps, slew, resolved, pole):
     # the compressed model against brute force: lfilter every dense normalised step input, average
     # it over each row's block.  Small blocks and slow poles exercise the truncated step response
-    import piezo_ident.dynamics_fit as dfm
+    import piezo_ident.identify.dynamics_fit as dfm
     from scipy.signal import lfilter
 
-    from piezo_ident.steps import step_increments, unit_step_inputs
+    from piezo_ident.identify.steps import step_increments, unit_step_inputs
 
     rng = np.random.default_rng(seed)
     seg = rng.integers(40, 400, n_steps)
@@ -618,7 +618,7 @@ def test_a_third_pole_behind_the_default_2_2_is_pointed_out():
     check = res.section["order_check"]
     assert check["suggested"] == [0, 3] and min(c["bic"] for c in check["candidates"]) < check["default_bic"] - 10
     # the paper's structure is not second-guessed
-    from piezo_ident.recording import load_axis_data
+    from piezo_ident.io.recording import load_axis_data
 
     data = [load_axis_data(DATASET / "step_z_10V.csv.gz", "z")]
     assert "order_check" not in fit_step_dynamics(data).section
@@ -626,7 +626,7 @@ def test_a_third_pole_behind_the_default_2_2_is_pointed_out():
 
 def test_the_higher_order_check_of_a_long_step_train_looks_at_its_first_samples(monkeypatch):
     """On a long record the candidates are fitted on its first steps, against a 2/2 fit of the same samples."""
-    import piezo_ident.dynamics_fit as dfit
+    import piezo_ident.identify.dynamics_fit as dfit
 
     dyn = Dynamics([], [-2500.0, -1200.0, -200.0])
     u, y = simulate_steps(dyn, [10.0, 0.0, 10.0, 0.0, 10.0, 0.0], segment=900, seed=2)

@@ -12,12 +12,12 @@ import pytest
 from click.testing import CliRunner
 
 from piezo_ident.cli.main import main
-from piezo_ident.controller import AxisController, Controller, DiscreteTF, load_controller, save_controller
+from piezo_ident.control.controller import AxisController, Controller, DiscreteTF, load_controller, save_controller
 from piezo_ident.errors import InputError, ModelError, PiezoIdentWarning
 from piezo_ident.export import export_controller, normalised_json
 from piezo_ident.export.matlab import render_matlab
-from piezo_ident.hysteresis import PIModel
-from piezo_ident.plant import paper_cantilever
+from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.simulate.plant import paper_cantilever
 
 TS = 2e-4
 

@@ -1,7 +1,7 @@
 """The C99 export: compiled with strict flags, driven by a harness, compared with Controller.replay.
 
 Sequences are closed-loop recordings of the controller against the coupled
-paper cantilever (``piezo_ident.loop.simulate_closed_loop``, sensor noise and
+paper cantilever (``piezo_ident.simulate.loop.simulate_closed_loop``, sensor noise and
 quantisation included): what the firmware would see.  The C code replays the
 recorded ``r`` and ``m`` open loop, exactly as :meth:`Controller.replay` does.
 
@@ -37,14 +37,14 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from piezo_ident.controller import AxisController, Controller, DiscreteTF
-from piezo_ident.dynamics import Dynamics, paper_dynamics
+from piezo_ident.control.controller import AxisController, Controller, DiscreteTF
+from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import InputError, ModelError, PiezoIdentWarning
 from piezo_ident.export import controller_sha256, export_controller, normalised_json
 from piezo_ident.export.harness import CHarness, find_cc
-from piezo_ident.hysteresis import PIModel
-from piezo_ident.loop import simulate_closed_loop
-from piezo_ident.plant import paper_cantilever
+from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.simulate.loop import simulate_closed_loop
+from piezo_ident.simulate.plant import paper_cantilever
 
 TS = 2e-4
 N = 2500  # 0.5 s at 5 kHz
@@ -92,9 +92,9 @@ def hand_built_controller() -> Controller:
 def imc_controller() -> Controller:
     """The project's IMC design for the paper cantilever at 20 ms (skips when imc.py has not landed)."""
     try:
-        from piezo_ident.imc import synthesize_controller
+        from piezo_ident.control.imc import synthesize_controller
     except ImportError:
-        pytest.skip("piezo_ident.imc.synthesize_controller is not available yet: IMC-designed variant skipped")
+        pytest.skip("piezo_ident.control.imc.synthesize_controller is not available yet: IMC-designed variant skipped")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)  # about full-range steps; not the subject here
         c = synthesize_controller(paper_cantilever(TS).to_model(), 0.02)
@@ -407,7 +407,7 @@ def test_broken_compiler_is_one_sentence(tmp_path):
 # --------------------------------------------------------------------------- the C code in the closed loop
 
 class _Plant:
-    """The coupled paper cantilever stepped one sample at a time (conventions of piezo_ident.loop)."""
+    """The coupled paper cantilever stepped one sample at a time (conventions of piezo_ident.simulate.loop)."""
 
     def __init__(self, plant):
         self.paths = []

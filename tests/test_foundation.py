@@ -17,10 +17,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from piezo_ident import __version__
-from piezo_ident.dynamics import Dynamics, paper_dynamics
-from piezo_ident.hysteresis import PIModel
-from piezo_ident.kernels import pi_output, play_bank
-from piezo_ident.plant import Cantilever, paper_cantilever
+from piezo_ident.models.dynamics import Dynamics, paper_dynamics
+from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.models.play import pi_output, play_bank
+from piezo_ident.simulate.plant import Cantilever, paper_cantilever
 
 REPO = Path(__file__).resolve().parents[1]
 TS = 2e-4
@@ -191,7 +191,7 @@ def test_plant_sensor_noise_and_quantisation():
 
 
 def test_dataset_regenerates_bit_for_bit(tmp_path):
-    from piezo_ident.dataset import make_paper_dataset
+    from piezo_ident.simulate.dataset import make_paper_dataset
 
     shipped = REPO / "datasets" / "paper-cantilever"
     written = make_paper_dataset(tmp_path)
@@ -202,7 +202,7 @@ def test_dataset_regenerates_bit_for_bit(tmp_path):
 
 
 def test_dataset_reads_back_through_the_recording_reader():
-    from piezo_ident.recording import load_axis_data
+    from piezo_ident.io.recording import load_axis_data
 
     d = load_axis_data(REPO / "datasets" / "paper-cantilever" / "sine_y_10V.csv.gz", "y")
     assert d.n_samples == 100000 and d.sample_time_s == pytest.approx(TS, rel=1e-9)

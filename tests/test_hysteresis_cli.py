@@ -12,8 +12,8 @@ import pytest
 from click.testing import CliRunner
 
 from piezo_ident.cli.main import main
-from piezo_ident.hysteresis import PIModel
-from piezo_ident.plant import paper_cantilever
+from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.simulate.plant import paper_cantilever
 
 TS = 2e-4
 
@@ -220,7 +220,7 @@ def test_malformed_model_sections_are_one_sentence(recordings, truth_without_hys
 
 def test_axis_that_is_not_an_object_is_refused(tmp_path):
     from piezo_ident.errors import ModelError
-    from piezo_ident.modelfile import check_model
+    from piezo_ident.io.modelfile import check_model
 
     with pytest.raises(ModelError, match=r"axes\.y is not a JSON object"):
         check_model({"schema": "piezo-ident/model", "version": 1, "axes": {"y": [1]}})
@@ -228,7 +228,7 @@ def test_axis_that_is_not_an_object_is_refused(tmp_path):
 
 def test_stated_voltage_limits_are_the_axis_limits_synth_imc_uses(recordings, tmp_path):
     # --voltage-limits was only the fit's stated range: a 0..100 V user got a controller clipping at ±10 V
-    from piezo_ident.imc import synthesize_controller
+    from piezo_ident.control.imc import synthesize_controller
 
     path = tmp_path / "model.json"
     res = run("fit-hysteresis", recordings[10.0], "--axis", "y", "-o", path, "--operators", "5",
@@ -247,7 +247,7 @@ def test_stated_voltage_limits_are_the_axis_limits_synth_imc_uses(recordings, tm
     assert doc["axes"]["y"]["voltage_limits"] == [-12.0, 12.0]
     assert doc["axes"]["y"]["hysteresis"]["fit"]["settings"]["voltage_limits_v"] == [-12.0, 12.0]
     doc["axes"]["z"] = {k: v for k, v in doc["axes"]["y"].items() if k != "coupling"}   # synth needs both axes
-    from piezo_ident.dynamics import paper_dynamics
+    from piezo_ident.models.dynamics import paper_dynamics
 
     for ax in ("y", "z"):
         doc["axes"][ax]["dynamics"] = paper_dynamics()[ax].to_dict()

@@ -14,13 +14,13 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from scipy.signal import lfilter, lfilter_zi
 
-from piezo_ident.dynamics import Dynamics, paper_dynamics
+from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import FitError, InputError, ModelError, NotFittedError, PiezoIdentWarning
-from piezo_ident.hysteresis import PIModel
-from piezo_ident.hysteresis_fit import (AUTO_OPERATOR_CANDIDATES, PIFit, _fit_bank, _initial_state,
+from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.identify.hysteresis_fit import (AUTO_OPERATOR_CANDIDATES, PIFit, _fit_bank, _initial_state,
                                         _sensor_filter, constrained_weights, fit_hysteresis, load_hysteresis)
-from piezo_ident.kernels import play_bank
-from piezo_ident.plant import paper_cantilever
+from piezo_ident.models.play import play_bank
+from piezo_ident.simulate.plant import paper_cantilever
 
 TS = 2e-4            # 5 kHz
 NOISE = 0.02         # µm, the paper's sensor
@@ -267,7 +267,7 @@ def test_inverse_of_fitted_model_and_compensation_against_the_truth():
 # --------------------------------------------------------------------------- real data
 
 def test_real_recording_model_vi_do(REAL_DATA):
-    from piezo_ident.recording import load_axis_data
+    from piezo_ident.io.recording import load_axis_data
 
     data = load_axis_data(REAL_DATA / "Model_Vi_Do.dat", "y", input_col="1", output_col="5", sample_time_s=0.005)
     with warnings.catch_warnings(record=True) as caught:

@@ -11,13 +11,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from piezo_ident.controller import Controller
-from piezo_ident.dynamics import Dynamics, paper_dynamics
+from piezo_ident.control.controller import Controller
+from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import ModelError, PiezoIdentWarning
-from piezo_ident.hysteresis import PIModel
-from piezo_ident.imc import (MIN_SETTLING_SAMPLES, design_imc, filter_order, format_apart, internal_model_tf,
+from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.control.imc import (MIN_SETTLING_SAMPLES, design_imc, filter_order, format_apart, internal_model_tf,
                              model_error, step_metrics, synthesize_controller)
-from piezo_ident.plant import paper_cantilever
+from piezo_ident.simulate.plant import paper_cantilever
 
 TS = 2e-4
 
@@ -262,7 +262,7 @@ def test_a_nearly_cancelling_pole_zero_pair_does_not_fake_a_robustness_problem(s
     # the joint covariance written by fit-dynamics keeps the cancellation, and its 1-sigma band holds the
     # true error (measured within 2.2 sigma over 12 noise seeds; 4 allowed)
     from _first_order_step import TRUTH as truth, first_order_step
-    from piezo_ident.dynamics_fit import StepFit
+    from piezo_ident.identify.dynamics_fit import StepFit
 
     u, y = first_order_step(seed)
     with warnings.catch_warnings():
@@ -356,7 +356,7 @@ def test_a_full_range_step_that_grazes_the_limit_is_not_a_warning():
     # ("asks for 10 V ... beyond the [-10, 10] V limits; only steps up to 30 µm (100 % of the range)")
     import dataclasses
 
-    from piezo_ident.plant import PlantPath
+    from piezo_ident.simulate.plant import PlantPath
 
     plant = paper_cantilever(sample_time_s=1e-4)
     paths = dict(plant.paths)
@@ -398,7 +398,7 @@ def test_sample_time_from_the_model_or_given():
 
 
 def test_controller_round_trips_with_the_design_record(tmp_path):
-    from piezo_ident.controller import load_controller, save_controller
+    from piezo_ident.control.controller import load_controller, save_controller
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
@@ -421,7 +421,7 @@ def test_controller_round_trips_with_the_design_record(tmp_path):
 def test_continuous_forms_are_consistent_and_the_file_matches_the_schema(tmp_path):
     import jsonschema
 
-    from piezo_ident.controller import controller_schema, save_controller
+    from piezo_ident.control.controller import controller_schema, save_controller
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)

@@ -8,8 +8,8 @@ import pytest
 from click.testing import CliRunner
 
 from piezo_ident.cli.main import main
-from piezo_ident.controller import load_controller
-from piezo_ident.plant import paper_cantilever
+from piezo_ident.control.controller import load_controller
+from piezo_ident.simulate.plant import paper_cantilever
 
 
 @pytest.fixture

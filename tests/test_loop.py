@@ -11,12 +11,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from piezo_ident.controller import AxisController, Controller, DiscreteTF
-from piezo_ident.dynamics import Dynamics
+from piezo_ident.control.controller import AxisController, Controller, DiscreteTF
+from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.errors import InputError, ModelError
-from piezo_ident.hysteresis import PIModel
-from piezo_ident.loop import simulate_closed_loop
-from piezo_ident.plant import Cantilever, PlantPath, paper_cantilever
+from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.simulate.loop import simulate_closed_loop
+from piezo_ident.simulate.plant import Cantilever, PlantPath, paper_cantilever
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _loop_reference import reference_loop  # noqa: E402

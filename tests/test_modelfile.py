@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from piezo_ident.errors import InputError
-from piezo_ident.modelfile import write_bytes_atomic, write_json_atomic
+from piezo_ident.io.modelfile import write_bytes_atomic, write_json_atomic
 
 
 def _left_over(directory):
@@ -55,7 +55,7 @@ def test_missing_directory_is_an_input_error(tmp_path):
 def test_cli_reports_an_unworded_os_error_in_one_sentence(tmp_path, monkeypatch):
     """An OSError the library did not word (e.g. ENOSPC inside a plot library) is one sentence, exit 2."""
     from piezo_ident.cli.main import main
-    import piezo_ident.hysteresis_fit as cmd
+    import piezo_ident.identify.hysteresis_fit as cmd
 
     def boom(*args, **kwargs):
         raise OSError(errno.EROFS, "Read-only file system", str(tmp_path / "model.json"))

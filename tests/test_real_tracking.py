@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from piezo_ident.errors import PiezoIdentWarning
-from piezo_ident.hysteresis_fit import PIFit
-from piezo_ident.recording import load_axis_data, read_recording
+from piezo_ident.identify.hysteresis_fit import PIFit
+from piezo_ident.io.recording import load_axis_data, read_recording
 
 TS = 0.005
 COMPENSATED = slice(7432, None)

@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from piezo_ident.cli.common import AXIS, PiezoGroup, recording_options
 from piezo_ident.errors import InputError
-from piezo_ident.recording import AxisData, Recording, load_axis_data, read_recording
+from piezo_ident.io.recording import AxisData, Recording, load_axis_data, read_recording
 
 TS = 2e-4
 N = 400
@@ -461,7 +461,7 @@ def _cli() -> None:
 @recording_options
 def _load(data, axis, out, time_col, input_col, output_col, output_unit, sample_time_s) -> None:
     """Load one axis and write a summary JSON."""
-    from piezo_ident.modelfile import write_json_atomic
+    from piezo_ident.io.modelfile import write_json_atomic
 
     d = load_axis_data(data, axis, time_col=time_col, input_col=input_col, output_col=output_col,
                        output_unit=output_unit, sample_time_s=sample_time_s)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from piezo_ident.errors import InputError
-from piezo_ident.recording import load_axis_data, read_recording
+from piezo_ident.io.recording import load_axis_data, read_recording
 
 TS = 1e-3
 N = 60

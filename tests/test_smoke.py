@@ -1,6 +1,6 @@
 import numpy as np
 
-from piezo_ident.kernels import play_bank
+from piezo_ident.models.play import play_bank
 
 
 def test_play_operator_hand_computed():

@@ -12,20 +12,20 @@ from click.testing import CliRunner
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from piezo_ident.controller import Controller, save_controller
-from piezo_ident.dynamics import Dynamics
+from piezo_ident.control.controller import Controller, save_controller
+from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.errors import InputError, ModelError, PiezoIdentWarning
-from piezo_ident.metrics import StepEvent, settling_time, step_metrics
-from piezo_ident.modelfile import write_json_atomic
-from piezo_ident.plant import Cantilever, PlantPath, paper_cantilever
-from piezo_ident.validate import format_table, validate_controller
+from piezo_ident.simulate.metrics import StepEvent, settling_time, step_metrics
+from piezo_ident.io.modelfile import write_json_atomic
+from piezo_ident.simulate.plant import Cantilever, PlantPath, paper_cantilever
+from piezo_ident.simulate.validate import format_table, validate_controller
 
 SPEC_S = 0.02
 SEGMENT_S = 0.1  # 5 x the spec after each step: enough for a 10 % tail and short tests
 
 
 def synth(model: dict, design: str = "full", sample_time_s=None):
-    from piezo_ident.imc import synthesize_controller
+    from piezo_ident.control.imc import synthesize_controller
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
@@ -75,7 +75,7 @@ def test_settling_time_of_first_order_steps_is_tau_ln_one_over_band(tau, band, s
 
 
 def test_step_metrics_overshoot_undershoot_and_coupling_on_made_up_signals():
-    from piezo_ident.loop import ClosedLoopResult
+    from piezo_ident.simulate.loop import ClosedLoopResult
 
     n, ts = 1000, 1e-4
     t = np.arange(n) * ts
@@ -139,7 +139,7 @@ def test_static_design_is_reported_missing_the_spec_with_the_reason(truth_model)
 def test_model_error_of_20_percent_on_the_poles_still_settles_without_static_error(full, factor):
     """IMC robustness: a plant whose poles are 20 % off the design model's still settles, no static error;
     the design's robustness figure predicted it (|ΔG/G| < 1/|T| at every frequency)."""
-    from piezo_ident.imc import model_error
+    from piezo_ident.control.imc import model_error
 
     base = paper_cantilever()
     paths = dict(base.paths)
@@ -231,7 +231,7 @@ def test_cli_full_design_passes_and_writes_the_report(files):
     for png in ("steps.png", "series.png", "disturbance.png"):
         assert (out / png).stat().st_size > 10_000
     # every file gets the mode open() gives (not mkstemp's 0600) and no temporary file stays behind
-    from piezo_ident.modelfile import mode_from_umask
+    from piezo_ident.io.modelfile import mode_from_umask
 
     for f in ("validation.md", "steps.png", "series.png", "disturbance.png"):
         assert (out / f).stat().st_mode & 0o777 == mode_from_umask(0o666), f
@@ -275,7 +275,7 @@ def test_cli_bad_inputs_exit_2_with_one_sentence(files):
 @given(tau=st.floats(1e-3, 2e-2), band=st.floats(0.01, 0.2), size=st.floats(-30, 30).filter(lambda x: abs(x) > 0.1))
 def test_whole_sample_settling_time_is_the_interpolated_one_rounded_up_to_the_next_sample(tau, band, size):
     """metrics.settling_time (validate) and imc.step_metrics (design) on the same samples and final value."""
-    from piezo_ident.imc import step_metrics as design_step_metrics
+    from piezo_ident.control.imc import step_metrics as design_step_metrics
 
     ts = 2e-4
     t = np.arange(int(12 * tau / ts) + 10) * ts
@@ -299,7 +299,7 @@ def test_report_on_a_read_only_disk_is_one_input_error(full_result, tmp_path, mo
     import errno
     import os
 
-    from piezo_ident.plots_validate import write_validation_report
+    from piezo_ident.report.validation import write_validation_report
 
     def refuse(src, dst):
         raise OSError(errno.EROFS, "Read-only file system", str(dst))

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from piezo_ident.errors import PiezoIdentWarning
-from piezo_ident.plant import Cantilever, PlantPath, paper_cantilever
-from piezo_ident.simulate import reachable_um, rest_um, step_amplitudes
-from piezo_ident.validate import validate_controller
+from piezo_ident.simulate.plant import Cantilever, PlantPath, paper_cantilever
+from piezo_ident.simulate.experiments import reachable_um, rest_um, step_amplitudes
+from piezo_ident.simulate.validate import validate_controller
 
 SPEC_S = 0.02
 SEGMENT_S = 0.1
@@ -26,7 +26,7 @@ def _plant(sign: float = 1.0, offset: float = 0.0) -> Cantilever:
 
 
 def _validate(plant: Cantilever):
-    from piezo_ident.imc import synthesize_controller
+    from piezo_ident.control.imc import synthesize_controller
 
     model = plant.to_model()
     with warnings.catch_warnings():
@@ -58,8 +58,8 @@ def test_falling_device_is_validated_like_the_rising_one():
 
 
 def test_references_start_at_the_rest_deflection():
-    from piezo_ident.simulate import step_experiment
-    from piezo_ident.imc import synthesize_controller
+    from piezo_ident.simulate.experiments import step_experiment
+    from piezo_ident.control.imc import synthesize_controller
 
     plant = _plant(offset=-100.0)
     with warnings.catch_warnings():
@@ -74,8 +74,8 @@ def test_references_start_at_the_rest_deflection():
 def test_sensor_offset_starts_bumplessly_and_validates_like_no_offset():
     # the compensator inverted the untared model: with a -100 µm offset the loop's first sample
     # (v = 0) asked 32 V and the 23 µm y step settled in 67 ms instead of 20 ms
-    from piezo_ident.imc import synthesize_controller
-    from piezo_ident.simulate import step_experiment
+    from piezo_ident.control.imc import synthesize_controller
+    from piezo_ident.simulate.experiments import step_experiment
 
     plant = _plant(offset=-100.0)
     with warnings.catch_warnings():
@@ -95,7 +95,7 @@ def test_sensor_offset_starts_bumplessly_and_validates_like_no_offset():
 
 
 def test_pi_model_at_rest():
-    from piezo_ident.hysteresis import PIModel
+    from piezo_ident.models.hysteresis import PIModel
 
     h = PIModel(radii=[0.0, 1.0, 2.5], weights=[2.0, 0.6, 0.4], initial_state=[5.0, 4.0, 2.5])
     r = h.at_rest(0.0)
@@ -108,10 +108,10 @@ def test_pi_model_at_rest():
 def test_validation_starts_with_the_actuator_resting_at_0_v():
     # a model fitted on a sine that began at 5 V keeps that first state: the plant used to start there with
     # D at rest on its output while U = 0, an 11.8 µm kick at k = 0 that was then read as "coupling"
-    from piezo_ident.hysteresis import PIModel
-    from piezo_ident.imc import synthesize_controller
-    from piezo_ident.simulate import step_experiment
-    from piezo_ident.validate import build_plant
+    from piezo_ident.models.hysteresis import PIModel
+    from piezo_ident.control.imc import synthesize_controller
+    from piezo_ident.simulate.experiments import step_experiment
+    from piezo_ident.simulate.validate import build_plant
 
     model = _plant().to_model()
     for ax in ("y", "z"):
@@ -129,7 +129,7 @@ def test_validation_starts_with_the_actuator_resting_at_0_v():
 
 def _unipolar_plant() -> Cantilever:
     """The paper's device behind a 0..100 V amplifier: every path's hysteresis stretched 10x in voltage."""
-    from piezo_ident.hysteresis import PIModel
+    from piezo_ident.models.hysteresis import PIModel
 
     base = paper_cantilever()
     paths = {k: PlantPath(PIModel(radii=10.0 * p.hysteresis.radii, weights=p.hysteresis.weights / 10.0), p.dynamics)
@@ -138,7 +138,7 @@ def _unipolar_plant() -> Cantilever:
 
 
 def test_operating_voltage():
-    from piezo_ident.modelfile import operating_voltage
+    from piezo_ident.io.modelfile import operating_voltage
 
     assert operating_voltage((-10.0, 10.0)) == 0.0
     assert operating_voltage((-5.0, 15.0)) == 0.0        # 0 V in the middle half of the range
@@ -151,7 +151,7 @@ def test_unipolar_amplifier_works_around_the_middle_of_its_range():
     # at 0 V a 0..100 V stack cannot move down: resting there, the series experiment held an axis at 0 V
     # against the other's coupling and left static errors of 1.5-18 um; the controller now starts at,
     # and the experiments step from, the operating point at 50 V (mid-range, where 0 V is for +-10 V)
-    from piezo_ident.imc import synthesize_controller
+    from piezo_ident.control.imc import synthesize_controller
 
     plant = _unipolar_plant()
     with warnings.catch_warnings():

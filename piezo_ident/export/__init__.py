@@ -32,8 +32,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import InputError, PiezoIdentWarning
-from ..modelfile import mode_from_umask
+from piezo_ident.errors import InputError, PiezoIdentWarning
+from piezo_ident.io.modelfile import mode_from_umask
 
 FORMATS = ("json", "c", "matlab")
 FLOAT_TYPES = ("double", "float")
@@ -75,7 +75,7 @@ def controller_document(controller) -> dict:
 
     Parameters
     ----------
-    controller : piezo_ident.controller.Controller or mapping
+    controller : piezo_ident.control.controller.Controller or mapping
         A controller object, or a CONTROLLER.json document (checked against
         the schema by ``Controller.from_dict``).
 
@@ -89,13 +89,13 @@ def controller_document(controller) -> dict:
     ModelError
         When the document does not follow contract section 3.
     """
-    from ..controller import Controller
+    from piezo_ident.control.controller import Controller
 
     if isinstance(controller, Mapping):
         controller = Controller.from_dict(dict(controller))
     elif not isinstance(controller, Controller):
         raise InputError(f"cannot export a {type(controller).__name__}: give a Controller or a CONTROLLER.json document")
-    from ..modelfile import _clean
+    from piezo_ident.io.modelfile import _clean
 
     return _clean(controller.to_dict())
 
@@ -106,7 +106,7 @@ def normalised_json(doc: dict) -> str:
     Floats are written as Python's shortest round-trip representation, so
     ``json.loads`` gives back the same doubles bit for bit.
     """
-    from ..modelfile import _clean
+    from piezo_ident.io.modelfile import _clean
 
     return json.dumps(_clean(doc), sort_keys=True, indent=2, allow_nan=False, ensure_ascii=True) + "\n"
 
@@ -122,7 +122,7 @@ def export_controller(controller, fmt: str, out_path, *, float_type: str = "doub
 
     Parameters
     ----------
-    controller : piezo_ident.controller.Controller or mapping
+    controller : piezo_ident.control.controller.Controller or mapping
         The controller (a CONTROLLER.json document is schema-checked first).
     fmt : {'json', 'c', 'matlab'}
         Output format.

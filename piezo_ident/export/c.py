@@ -8,7 +8,7 @@ rounded to the nearest float, printed with ``%.17g`` and an ``f`` suffix, so
 the float literal is exact too).
 
 The arithmetic is the contract's (section 3), in the order of the compiled
-closed loop (:func:`piezo_ident.loop._closed_loop`): the internal model and the
+closed loop (:func:`piezo_ident.simulate.loop._closed_loop`): the internal model and the
 IMC controller as direct-form difference equations (``a[0] = 1``), the play
 operators as ``max(v - r, min(v + r, p))``, the weighted sum accumulated from
 the offset, then the clip.  ``Controller.replay`` adds the offset to a numpy
@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import __version__
-from ..errors import ModelError
+from piezo_ident import __version__
+from piezo_ident.errors import ModelError
 
 C_AXES = ("y", "z")
 

@@ -1,7 +1,7 @@
 """Build and drive the generated C controller on the host: replay sequences, time the step.
 
 The tests and ``benchmarks/bench_export_c.py`` use this to check the C code
-against :meth:`piezo_ident.controller.Controller.replay`; a user can run the
+against :meth:`piezo_ident.control.controller.Controller.replay`; a user can run the
 same check on an export before flashing it.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from piezo_ident.errors import InputError
 
 STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
 

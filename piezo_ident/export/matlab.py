@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import re
 
-from .. import __version__
-from ..errors import ModelError
+from piezo_ident import __version__
+from piezo_ident.errors import ModelError
 
 _IDENT = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 

@@ -3,8 +3,8 @@
 :func:`validate_controller` builds the 2-DOF plant of MODEL.json (direct
 hysteresis and dynamics of each axis, the coupling paths where the model has
 them, the sensor noise and quantisation, the voltage limits), runs the paper's
-experiments (:mod:`piezo_ident.simulate`) through the compiled loop
-(:mod:`piezo_ident.loop`), measures them (:mod:`piezo_ident.metrics`) and
+experiments (:mod:`piezo_ident.simulate.experiments`) through the compiled loop
+(:mod:`piezo_ident.simulate.loop`), measures them (:mod:`piezo_ident.simulate.metrics`) and
 checks them against the settling-time spec.
 
 Pass criteria, for a spec ``T_s`` in a band ``b`` and a tolerance ``tol``:
@@ -30,10 +30,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .errors import InputError, ModelError
-from .metrics import StepMetrics, step_metrics
-from .modelfile import operating_voltage
-from .simulate import Experiment, paper_experiments
+from piezo_ident.errors import InputError, ModelError
+from piezo_ident.simulate.metrics import StepMetrics, step_metrics
+from piezo_ident.io.modelfile import operating_voltage
+from piezo_ident.simulate.experiments import Experiment, paper_experiments
 
 AXES = ("y", "z")
 DEFAULT_BAND = 0.05
@@ -187,7 +187,7 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
     ModelError
         When the model lacks an axis, or states another sample time and ``resample`` is false.
     """
-    from .plant import Cantilever, PlantPath
+    from piezo_ident.simulate.plant import Cantilever, PlantPath
 
     if not isinstance(model, dict) or not isinstance(model.get("axes"), dict):
         raise ModelError("the model has no 'axes' object")
@@ -223,7 +223,7 @@ def _warn_saturation(controller, exps: dict) -> None:
     """Warn when the controller's voltage reaches its limits: the linear IMC analysis does not hold there."""
     import warnings
 
-    from .errors import PiezoIdentWarning
+    from piezo_ident.errors import PiezoIdentWarning
 
     for name, e in exps.items():
         for ax in AXES:

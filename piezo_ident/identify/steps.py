@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .errors import InputError
+from piezo_ident.errors import InputError
 
 #: a jump of the input counts as a step when it exceeds this fraction of the input range
 STEP_FRACTION = 0.05

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .report import (Section, figure_open_loop_steps, figure_static_characteristics, format_ms, pyplot,
+from piezo_ident.report.common import (Section, figure_open_loop_steps, figure_static_characteristics, format_ms, pyplot,
                      save_figure, write_report)
 
 AXES = ("y", "z")
@@ -78,12 +78,12 @@ def figure_compensated(data: dict, out_png: Path) -> Path:
 
 def write_demo_report(res, files: dict, *, device_model=None) -> dict:
     """Figures and ``report.md`` / ``report.html`` for a :class:`~piezo_ident.pipeline.PipelineResult`."""
-    from .modelfile import load_model
-    from .plant import Cantilever
-    from .plots_dynamics import plot_step_fit
-    from .plots_hysteresis import plot_fit
-    from .plots_validate import figure_series, figure_steps
-    from .recording import read_recording
+    from piezo_ident.io.modelfile import load_model
+    from piezo_ident.simulate.plant import Cantilever
+    from piezo_ident.report.dynamics import plot_step_fit
+    from piezo_ident.report.hysteresis import plot_fit
+    from piezo_ident.report.validation import figure_series, figure_steps
+    from piezo_ident.io.recording import read_recording
 
     out = Path(res.out_dir)
     fig_dir = out / "figures"

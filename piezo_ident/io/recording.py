@@ -41,7 +41,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from .errors import InputError, PiezoIdentWarning
+from piezo_ident.errors import InputError, PiezoIdentWarning
 
 __all__ = [
     "Recording",

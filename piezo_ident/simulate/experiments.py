@@ -6,8 +6,8 @@
 - ``disturbance``: both axes held at a reference, then a step output
   disturbance on y and later one on z (the rejection the IMC structure promises, eq. 9).
 
-Each experiment is one call of the compiled loop (:func:`piezo_ident.loop.simulate_closed_loop`)
-and lists the steps it applied, so that :mod:`piezo_ident.metrics` can measure them.
+Each experiment is one call of the compiled loop (:func:`piezo_ident.simulate.loop.simulate_closed_loop`)
+and lists the steps it applied, so that :mod:`piezo_ident.simulate.metrics` can measure them.
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError, PiezoIdentWarning
-from .imc import MAX_HORIZON_SAMPLES
-from .loop import ClosedLoopResult, simulate_closed_loop
-from .metrics import StepEvent
-from .modelfile import operating_voltage
+from piezo_ident.errors import InputError, PiezoIdentWarning
+from piezo_ident.control.imc import MAX_HORIZON_SAMPLES
+from piezo_ident.simulate.loop import ClosedLoopResult, simulate_closed_loop
+from piezo_ident.simulate.metrics import StepEvent
+from piezo_ident.io.modelfile import operating_voltage
 
 AXES = ("y", "z")
 
@@ -66,7 +66,7 @@ def _check_duration(duration_s: float, ts: float, what: str) -> int:
 def rest_um(plant) -> dict:
     """The static deflection of each axis with both inputs at the operating voltage, µm.
 
-    The operating voltage is 0 V on a bipolar amplifier (:func:`piezo_ident.modelfile.operating_voltage`);
+    The operating voltage is 0 V on a bipolar amplifier (:func:`piezo_ident.io.modelfile.operating_voltage`);
     the deflection there includes the sensor offset of a real device.  Every experiment starts
     there and steps relative to it: a sensor that reads −100 µm at rest must not be asked to go
     to 0 µm first.

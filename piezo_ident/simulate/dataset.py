@@ -1,11 +1,11 @@
 """The embedded dataset ``datasets/paper-cantilever/``: recordings like the paper's experiments.
 
-Made with :func:`piezo_ident.plant.paper_cantilever` (section II-B of the paper):
+Made with :func:`piezo_ident.simulate.plant.paper_cantilever` (section II-B of the paper):
 per axis a 0.1 Hz sine at 10 V and at 5 V (the other axis at 0 V) and a 10 V
 step of 0.2 s with a 20 ms baseline; the true parameters beside them in
 ``truth.json``.  Regenerate bit-for-bit with::
 
-    python -m piezo_ident.dataset --out datasets/paper-cantilever --seed 2011
+    python -m piezo_ident.simulate.dataset --out datasets/paper-cantilever --seed 2011
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .modelfile import write_bytes_atomic, write_json_atomic
-from .plant import AXES, Cantilever, paper_cantilever
+from piezo_ident.io.modelfile import write_bytes_atomic, write_json_atomic
+from piezo_ident.simulate.plant import AXES, Cantilever, paper_cantilever
 
 DEFAULT_SEED = 2011
 SINE_FREQ_HZ = 0.1
@@ -91,7 +91,7 @@ def make_paper_dataset(out_dir: str | Path, seed: int = DEFAULT_SEED) -> list[Pa
         _csv_gz(path, cols, FORMATS)
         written.append(path)
     truth = plant.to_model()
-    truth["generator"] = {"function": "piezo_ident.dataset.make_paper_dataset", "seed": int(seed)}
+    truth["generator"] = {"function": "piezo_ident.simulate.dataset.make_paper_dataset", "seed": int(seed)}
     write_json_atomic(out_dir / "truth.json", truth)
     written.append(out_dir / "truth.json")
     return written

@@ -8,7 +8,7 @@ folded into K, section IV-B)::
 where ``w_j`` is the normalised j-th input step (0 before it, 1 after it)
 and ``D w`` is D(s) sampled exactly as the project's sensor sees it: ZOH
 input, sensor read *before* the new input (``b[0] = 0``; the same model as
-:meth:`piezo_ident.dynamics.Dynamics.sensor_tf`, computed in the inner loop by
+:meth:`piezo_ident.models.dynamics.Dynamics.sensor_tf`, computed in the inner loop by
 :func:`_sensor_tf_x`).  On the fitted rows ``D w`` comes from the cumulative
 unit-step response (:func:`_block_step_columns`); on every sample from
 ``scipy.signal.lfilter``.
@@ -67,9 +67,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from .dynamics import Dynamics
-from .errors import FitError, InputError, NotFittedError, PiezoIdentWarning
-from .steps import estimate_noise_std, estimate_quantum, find_steps, step_increments
+from piezo_ident.models.dynamics import Dynamics
+from piezo_ident.errors import FitError, InputError, NotFittedError, PiezoIdentWarning
+from piezo_ident.identify.steps import estimate_noise_std, estimate_quantum, find_steps, step_increments
 
 
 class OrdersNotSupported(FitError):
@@ -360,7 +360,7 @@ def _expm_small(m):
 
 def _sensor_tf_x(num_x: np.ndarray, den_x: np.ndarray, omega: float, sample_time_s: float,
                  poles: np.ndarray | None = None):
-    """Sensor model ``(b, a)`` of ``n(x)/d(x)``, ``x = s/omega`` (same as :func:`piezo_ident.dynamics.sensor_tf_coefficients`).
+    """Sensor model ``(b, a)`` of ``n(x)/d(x)``, ``x = s/omega`` (same as :func:`piezo_ident.models.dynamics.sensor_tf_coefficients`).
 
     The controllable canonical form in the scaled variable keeps the matrix
     exponential well conditioned; ``a = prod(1 - exp(p T) z^-1)`` and

@@ -16,7 +16,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     Parameters
     ----------
     fitter : StepFit
-        A fitted :class:`piezo_ident.dynamics_fit.StepFit`.
+        A fitted :class:`piezo_ident.identify.dynamics_fit.StepFit`.
     out_dir : path-like
         Folder (created if needed).
     stem : str
@@ -29,8 +29,8 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     list of Path
         The files written.
     """
-    from .dynamics_fit import _fit_percent, as_step_records
-    from .report import pyplot, save_figure
+    from piezo_ident.identify.dynamics_fit import _fit_percent, as_step_records
+    from piezo_ident.report.common import pyplot, save_figure
 
     plt = pyplot()
 

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .modelfile import write_bytes_atomic
-from .report import pyplot, save_figure
+from piezo_ident.errors import InputError
+from piezo_ident.io.modelfile import write_bytes_atomic
+from piezo_ident.report.common import pyplot, save_figure
 
 AXES = ("y", "z")
 LETTERS = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}

@@ -25,9 +25,9 @@ from importlib import resources
 
 import numpy as np
 
-from . import __version__
-from .errors import InputError, ModelError
-from .hysteresis import PIModel
+from piezo_ident import __version__
+from piezo_ident.errors import InputError, ModelError
+from piezo_ident.models.hysteresis import PIModel
 
 CONTROLLER_SCHEMA = "piezo-ident/controller"
 CONTROLLER_VERSION = 1
@@ -137,7 +137,7 @@ class AxisController:
     ----------
     compensator : PIModel
         The hysteresis compensator from µm to V: the inverse of the axis PI model tared at its operating voltage
-        (eq. 4-5; :func:`piezo_ident.imc.tared`), so its input is the deflection from rest; no delay.
+        (eq. 4-5; :func:`piezo_ident.control.imc.tared`), so its input is the deflection from rest; no delay.
     voltage_limits_v : tuple of float
         ``(low, high)`` amplifier limits in V, ``low < high``.
     imc_controller : DiscreteTF
@@ -403,7 +403,7 @@ def load_controller(path: str | os.PathLike) -> Controller:
     ModelError
         When it is not a piezo-ident controller of a known version or does not match the schema.
     """
-    from .modelfile import read_json
+    from piezo_ident.io.modelfile import read_json
 
     return Controller.from_dict(read_json(path, "controller file"), source=str(path))
 
@@ -419,7 +419,7 @@ def save_controller(controller: Controller, path: str | os.PathLike) -> None:
     ModelError
         When the controller holds values JSON cannot carry.
     """
-    from .modelfile import write_json_atomic
+    from piezo_ident.io.modelfile import write_json_atomic
 
     d = controller.to_dict()
     try:

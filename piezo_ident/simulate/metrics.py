@@ -3,7 +3,7 @@
 Every metric is computed on one *segment*: from the sample where a step is
 applied (to the reference or to the output disturbance of one axis) to the
 next change.  The signal is the true deflection
-(:attr:`piezo_ident.loop.ClosedLoopResult.y_true`, the plant output plus the
+(:attr:`piezo_ident.simulate.loop.ClosedLoopResult.y_true`, the plant output plus the
 disturbance, without the sensor noise that the controller nevertheless sees)
 unless ``signal='measured'`` asks for the sensor samples.
 
@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .errors import InputError
+from piezo_ident.errors import InputError
 
 AXES = ("y", "z")
 
@@ -121,7 +121,7 @@ def settling_time(y: np.ndarray, step_size: float, band: float, sample_time_s: f
 
     Notes
     -----
-    :func:`piezo_ident.imc.step_metrics`, which picks the design's τ, answers another
+    :func:`piezo_ident.control.imc.step_metrics`, which picks the design's τ, answers another
     question on another signal: a noise-free computed response, its final value the exact
     static gain, the time interpolated linearly to the band crossing between samples ``k``
     and ``k + 1`` (a continuous function of τ for the bisection), ``inf`` only when the

@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .dynamics import Dynamics, paper_dynamics
-from .errors import InputError, ModelError
-from .hysteresis import PIModel
+from piezo_ident.models.dynamics import Dynamics, paper_dynamics
+from piezo_ident.errors import InputError, ModelError
+from piezo_ident.models.hysteresis import PIModel
 
 AXES = ("y", "z")
 
@@ -115,7 +115,7 @@ class Cantilever:
 
     def to_model(self) -> dict:
         """The plant as a MODEL.json document (the truth file of a simulated dataset)."""
-        from .modelfile import new_model
+        from piezo_ident.io.modelfile import new_model
 
         model = new_model()
         for i, o, path in self.path_list():
@@ -135,7 +135,7 @@ class Cantilever:
     @classmethod
     def from_model(cls, model: dict, sample_time_s: float | None = None) -> "Cantilever":
         """Build the plant described by a MODEL.json document (coupling paths where present)."""
-        from .modelfile import voltage_limits
+        from piezo_ident.io.modelfile import voltage_limits
 
         paths = {}
         noise, quantum, ts, limits = {}, 0.0, sample_time_s, {}

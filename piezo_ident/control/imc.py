@@ -11,7 +11,7 @@ Where the design is done, and why
 ---------------------------------
 The design is done **in discrete time**, on the internal model the real-time
 target runs.  ``Ĝ(z)`` is ``K D(s)`` sampled with the project's sensor
-convention (:meth:`piezo_ident.dynamics.Dynamics.sensor_tf`: ZOH, the sensor
+convention (:meth:`piezo_ident.models.dynamics.Dynamics.sensor_tf`: ZOH, the sensor
 sample ``m_k`` is read before ``U_k`` is applied, so ``Ĝ`` is strictly causal,
 ``b[0] == 0``), times ``z^-d`` for a hysteresis delay of ``d`` samples.  The
 designed ``Q(z)`` then gives the nominal closed loop ``T(z) = F(z) Ĝ₊(z)``
@@ -55,11 +55,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .controller import AxisController, Controller, DiscreteTF
-from .dynamics import Dynamics
-from .errors import ModelError, PiezoIdentWarning
-from .hysteresis import PIModel
-from .modelfile import check_model, get_section, operating_voltage, voltage_limits
+from piezo_ident.control.controller import AxisController, Controller, DiscreteTF
+from piezo_ident.models.dynamics import Dynamics
+from piezo_ident.errors import ModelError, PiezoIdentWarning
+from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.io.modelfile import check_model, get_section, operating_voltage, voltage_limits
 
 DESIGNS = ("full", "static")
 #: a settling time shorter than this many sample periods is refused
@@ -149,7 +149,7 @@ def step_metrics(response, sample_time_s: float, *, band: float = 0.05, referenc
     outside ``final ± band·|step|`` and ``f`` in [0, 1] the linear interpolation to the
     band edge between ``y_k`` and ``y_{k+1}``; ``inf`` only when the last sample is outside.
     Interpolating makes it a continuous function of the filter's τ, which the design
-    bisects on.  :func:`piezo_ident.metrics.settling_time` (used by the closed-loop
+    bisects on.  :func:`piezo_ident.simulate.metrics.settling_time` (used by the closed-loop
     validation) reports whole samples instead, ``(k + 1) T``, with the final value the
     mean of a 10 % tail and ``inf`` whenever the last outside sample lies in that tail: on
     the same samples and final value, when both are finite,
@@ -940,7 +940,7 @@ def voltage_demand(q: DiscreteTF, hysteresis: PIModel, compensator: PIModel, vol
     -------
     VoltageDemand
         For the step from the rest output (at the operating voltage,
-        :func:`piezo_ident.modelfile.operating_voltage`) to the output at the upper limit.
+        :func:`piezo_ident.io.modelfile.operating_voltage`) to the output at the upper limit.
     """
     lo, hi = (float(v) for v in voltage_limits_v)
     u_op = operating_voltage((lo, hi))
@@ -978,7 +978,7 @@ def tared(hysteresis: PIModel, u_rest_v: float = 0.0) -> PIModel:
     """The hysteresis model measured from its output at rest at ``u_rest_v`` (its offset lowered by that output).
 
     The compensator is the inverse of this model, so that its input v is the deflection from rest
-    and v = 0 asks for ``u_rest_v`` (the operating voltage, :func:`piezo_ident.modelfile.operating_voltage`:
+    and v = 0 asks for ``u_rest_v`` (the operating voltage, :func:`piezo_ident.io.modelfile.operating_voltage`:
     0 V on the paper's ±10 V amplifiers).  The six-line loop (contract section 3) starts its filters at zero, i.e.
     at v = 0: with the inverse of the untared model a sensor that reads -100 µm at 0 V would make
     the first sample ask for the voltage that reads 0 µm (32 V on the paper's device), saturate
@@ -1009,7 +1009,7 @@ class SynthesisResult:
     Attributes
     ----------
     controller : Controller
-        Ready for :func:`piezo_ident.controller.save_controller`.
+        Ready for :func:`piezo_ident.control.controller.save_controller`.
     designs : dict
         ``{axis: IMCDesign}``.
     """
@@ -1056,7 +1056,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
     Parameters
     ----------
     model : dict
-        A MODEL.json document (checked with :func:`piezo_ident.modelfile.check_model`).
+        A MODEL.json document (checked with :func:`piezo_ident.io.modelfile.check_model`).
     settling_time_s : float
         Closed-loop settling time wanted, in s.
     sample_time_s : float, optional

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .errors import ModelError
-from .kernels import pi_output
+from piezo_ident.errors import ModelError
+from piezo_ident.models.play import pi_output
 
 
 def delayed(u, delay_samples: int) -> np.ndarray:

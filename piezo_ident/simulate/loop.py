@@ -2,7 +2,7 @@
 
 One kernel call runs, at every sample ``k`` and for both axes at once, the
 contract's six real-time lines (contract section 3) against the 2-DOF plant
-of :mod:`piezo_ident.plant` (paper eq. 6)::
+of :mod:`piezo_ident.simulate.plant` (paper eq. 6)::
 
     plant, per path (in -> out):  m_out += C x_k + D h_{k-1}              (sensor, before U_k)
     sensor, per axis:             m_k = quantise(sum_paths + d_k + noise_k)
@@ -11,10 +11,10 @@ of :mod:`piezo_ident.plant` (paper eq. 6)::
     plant, per path:              h_k = PI(clip(U_{k - delay}, plant limits));  x_{k+1} = A x_k + B h_k
 
 ``(A, B, C, D)`` is the ZOH sampling of each path's ``D(s)`` with the sensor
-convention of :meth:`piezo_ident.dynamics.Dynamics.state_space`; each path
+convention of :meth:`piezo_ident.models.dynamics.Dynamics.state_space`; each path
 starts at rest at its hysteresis rest output, the controller's filters start
 at rest (zeros) and its play operators at the compensator's initial state,
-exactly as :meth:`piezo_ident.controller.Controller.replay`.
+exactly as :meth:`piezo_ident.control.controller.Controller.replay`.
 
 The plant and the controller are packed once into flat ``int64`` and
 ``float64`` arrays (:func:`pack_plant`, :func:`pack_controller`); the kernel
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .errors import InputError, ModelError
+from piezo_ident.errors import InputError, ModelError
 
 AXES = ("y", "z")
 
@@ -105,7 +105,7 @@ class ClosedLoopResult:
 
 
 def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
-    """Pack a :class:`piezo_ident.plant.Cantilever` into the kernel's flat arrays.
+    """Pack a :class:`piezo_ident.simulate.plant.Cantilever` into the kernel's flat arrays.
 
     Parameters
     ----------
@@ -142,10 +142,10 @@ def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
 
 
 def pack_controller(controller) -> PackedController:
-    """Pack a :class:`piezo_ident.controller.Controller` (axes ``y`` and ``z``) into flat arrays.
+    """Pack a :class:`piezo_ident.control.controller.Controller` (axes ``y`` and ``z``) into flat arrays.
 
-    The kernel relies on what :class:`~piezo_ident.controller.AxisController` and
-    :class:`~piezo_ident.controller.DiscreteTF` already guarantee: ``a[0] == 1`` exactly and
+    The kernel relies on what :class:`~piezo_ident.control.controller.AxisController` and
+    :class:`~piezo_ident.control.controller.DiscreteTF` already guarantee: ``a[0] == 1`` exactly and
     ``internal_model.b[0] == 0`` exactly (it never reads that coefficient).
 
     Raises

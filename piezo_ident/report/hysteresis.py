@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .hysteresis import delayed
-from .hysteresis_fit import _line_fit, model_output
-from .report import pyplot, save_figure
+from piezo_ident.models.hysteresis import delayed
+from piezo_ident.identify.hysteresis_fit import _line_fit, model_output
+from piezo_ident.report.common import pyplot, save_figure
 
 
 def _thin(n: int, max_points: int = 20_000) -> slice:
@@ -23,7 +23,7 @@ def plot_fit(fit, out_dir) -> list[Path]:
 
     Parameters
     ----------
-    fit : piezo_ident.hysteresis_fit.AxisHysteresisFit
+    fit : piezo_ident.identify.hysteresis_fit.AxisHysteresisFit
     out_dir : path-like
 
     Returns

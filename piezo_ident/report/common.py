@@ -26,8 +26,8 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     The file gets the mode ``open()`` would give it (``mkstemp``'s own is 0600); an OSError
     (read-only or full disk) is an InputError naming the file.
     """
-    from .errors import InputError
-    from .modelfile import mode_from_umask
+    from piezo_ident.errors import InputError
+    from piezo_ident.io.modelfile import mode_from_umask
 
     path = Path(path)
     tmp = None

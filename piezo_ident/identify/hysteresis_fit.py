@@ -45,8 +45,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numba import njit, prange
 
-from .errors import FitError, InputError, ModelError, NotFittedError, PiezoIdentWarning
-from .hysteresis import PIModel, delayed
+from piezo_ident.errors import FitError, InputError, ModelError, NotFittedError, PiezoIdentWarning
+from piezo_ident.models.hysteresis import PIModel, delayed
 
 AUTO_OPERATOR_CANDIDATES = (2, 3, 4, 6, 8, 10, 12, 15, 20)
 #: ``delay="auto"`` warns when delays more than 2 samples apart all leave a residual within this
@@ -1210,7 +1210,7 @@ def load_hysteresis(model: dict, axis: str, coupling_from: str | None = None, so
     ModelError
         When the model holds no hysteresis there, or it is not valid.
     """
-    from .modelfile import get_section
+    from piezo_ident.io.modelfile import get_section
 
     return PIModel.from_dict(get_section(model, axis, "hysteresis", source, coupling_from=coupling_from))
 
@@ -1291,7 +1291,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     Parameters
     ----------
     data_path : path-like
-        The recording (see :func:`piezo_ident.recording.load_axis_data`).
+        The recording (see :func:`piezo_ident.io.recording.load_axis_data`).
     axis : {'y', 'z'}
         Output axis.
     model_path : path-like, optional
@@ -1322,9 +1322,9 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     ------
     InputError, ModelError, FitError
     """
-    from .dynamics import Dynamics
-    from .modelfile import load_model, path_section, voltage_limits
-    from .recording import load_axis_data
+    from piezo_ident.models.dynamics import Dynamics
+    from piezo_ident.io.modelfile import load_model, path_section, voltage_limits
+    from piezo_ident.io.recording import load_axis_data
     from pathlib import Path
 
     if axis not in ("y", "z"):

@@ -21,8 +21,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .errors import InputError, ModelError
+from piezo_ident import __version__
+from piezo_ident.errors import InputError, ModelError
 
 MODEL_SCHEMA = "piezo-ident/model"
 MODEL_VERSION = 1
