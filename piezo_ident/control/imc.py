@@ -59,7 +59,8 @@ from piezo_ident.control.controller import AxisController, Controller, DiscreteT
 from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.errors import ModelError, PiezoIdentWarning
 from piezo_ident.models.hysteresis import PIModel
-from piezo_ident.io.modelfile import check_model, get_section, operating_voltage, voltage_limits
+from piezo_ident.io.modelfile import (axis_sample_time, check_model, delay_in_samples, get_section, hysteresis_delay_s,
+                                      model_sample_time, operating_voltage, section_sample_time, voltage_limits)
 
 DESIGNS = ("full", "static")
 #: a settling time shorter than this many sample periods is refused
@@ -1028,20 +1029,6 @@ class SynthesisResult:
                 "axes": {ax: d.summary() for ax, d in self.designs.items()}}
 
 
-def _model_sample_time(ax: dict) -> float | None:
-    for part in ("dynamics", "hysteresis", "sensor"):
-        sec = ax.get(part)
-        if isinstance(sec, dict) and sec.get("sample_time") is not None:
-            try:
-                ts = float(sec["sample_time"])
-            except (TypeError, ValueError):
-                raise ModelError(f"the model's {part} sample_time is not a number") from None
-            if ts > 0 and math.isfinite(ts):
-                return ts
-            raise ModelError(f"the model's {part} sample_time must be positive, not {sec['sample_time']!r}")
-    return None
-
-
 def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s: float | None = None,
                           design: str = "full", settling_band: float = 0.05, axes=("y", "z")) -> SynthesisResult:
     """The controller of contract section 3 from a MODEL.json document and a settling-time spec.
@@ -1096,16 +1083,11 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
             raise ModelError(f"the model has no axis {ax}; run fit-hysteresis and fit-dynamics for it first")
         get_section(model, ax, "hysteresis")
         get_section(model, ax, "dynamics")
-        ax_ts[ax] = _model_sample_time(sec)
-    known = {ax: t for ax, t in ax_ts.items() if t is not None}
+        ax_ts[ax] = axis_sample_time(sec, ax)
     if sample_time_s is None:
-        if not known:
+        ts = model_sample_time(model, axes)
+        if ts is None:
             raise ModelError("the model does not state its sample time; give one with --sample-time")
-        values = sorted(set(known.values()))
-        if max(values) / min(values) - 1.0 > 1e-9:
-            raise ModelError("the axes of the model were fitted at different sample times ("
-                             + ", ".join(f"{a}: {t:g} s" for a, t in known.items()) + "); give one with --sample-time")
-        ts = values[0]
     else:
         ts = float(sample_time_s)
         if not (math.isfinite(ts) and ts > 0):
@@ -1133,16 +1115,15 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         except (TypeError, ValueError):
             raise ModelError(f"axis {ax}: compensated_gain must be a number, not "
                              f"{sec.get('compensated_gain')!r}") from None
-        delay = hyst.delay_samples
+        # the delay counts samples of the hysteresis recording, whatever the rate of the steps or the loop
+        hyst_ts = section_sample_time(sec["hysteresis"], f"axes.{ax}.hysteresis") or ax_ts[ax] or ts
+        delay, exact = delay_in_samples(hysteresis_delay_s(sec["hysteresis"], hyst_ts), ts)
+        if abs(exact - delay) > 1e-6:
+            warnings.warn(f"axis {ax}: the hysteresis delay of {hyst.delay_samples} samples at {hyst_ts:g} s "
+                          f"is {exact:.3g} samples at {ts:g} s; the design uses {delay}", PiezoIdentWarning,
+                          stacklevel=2)
         model_ts = ax_ts[ax]
         if model_ts is not None and abs(model_ts / ts - 1.0) > 1e-9:
-            if delay:
-                exact = delay * model_ts / ts
-                delay = int(round(exact))
-                if abs(exact - delay) > 1e-6:
-                    warnings.warn(f"axis {ax}: the hysteresis delay of {hyst.delay_samples} samples at {model_ts:g} s "
-                                  f"is {exact:.3g} samples at {ts:g} s; the design uses {delay}", PiezoIdentWarning,
-                                  stacklevel=2)
             warnings.warn(f"axis {ax}: the model was fitted at a sample time of {model_ts:g} s and the controller "
                           f"runs at {ts:g} s; D(s) is resampled (fine for a continuous-time model, but its "
                           f"accuracy was only checked at {model_ts:g} s)", PiezoIdentWarning, stacklevel=2)

@@ -190,6 +190,94 @@ def operating_voltage(limits: tuple[float, float]) -> float:
     return 0.0 if lo + quarter <= 0.0 <= hi - quarter else 0.5 * (lo + hi)
 
 
+# where a section states the sample time of the recording it was fitted from, in the order the loop's
+# default sample time is looked for (a plant's truth file has a sensor section; fits write their own)
+SAMPLE_TIME_PARTS = ("sensor", "dynamics", "hysteresis")
+
+
+def section_sample_time(section: dict, where: str = "the model's section") -> float | None:
+    """The sample time one model section states (its ``sample_time`` key) in s, or None when absent.
+
+    Raises
+    ------
+    ModelError
+        When the key is there but not a positive finite number.
+    """
+    if not isinstance(section, dict) or section.get("sample_time") is None:
+        return None
+    value = section["sample_time"]
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        ts = float(value)
+    except (TypeError, ValueError):
+        raise ModelError(f"{where}: sample_time must be a number of seconds, not {value!r}") from None
+    if not (math.isfinite(ts) and ts > 0):
+        raise ModelError(f"{where}: sample_time must be positive, not {value!r}")
+    return ts
+
+
+def axis_sample_time(axis_section: dict, axis: str) -> float | None:
+    """The sample time of one axis: the first section of :data:`SAMPLE_TIME_PARTS` that states one."""
+    for part in SAMPLE_TIME_PARTS:
+        ts = section_sample_time(axis_section.get(part), f"axes.{axis}.{part}")
+        if ts is not None:
+            return ts
+    return None
+
+
+def model_sample_time(model: dict, axes=AXES) -> float | None:
+    """The one sample time of a model document: the default sample time of its controller and plant.
+
+    Each axis gives :func:`axis_sample_time`; the axes must agree.  Sections fitted from recordings at
+    other rates keep their own sample time, which converts their delays (:func:`hysteresis_delay_s`).
+
+    Returns
+    -------
+    float or None
+        In s; None when no section states one.
+
+    Raises
+    ------
+    ModelError
+        When two axes state different sample times.
+    """
+    known = {}
+    for ax in axes:
+        sec = model.get("axes", {}).get(ax)
+        ts = axis_sample_time(sec, ax) if isinstance(sec, dict) else None
+        if ts is not None:
+            known[ax] = ts
+    if not known:
+        return None
+    values = sorted(set(known.values()))
+    if values[-1] / values[0] - 1.0 > 1e-9:
+        raise ModelError("the axes of the model were fitted at different sample times ("
+                         + ", ".join(f"{a}: {t:g} s" for a, t in known.items()) + "); give one with --sample-time")
+    return values[0]
+
+
+def hysteresis_delay_s(section: dict, default_sample_time_s: float | None, where: str = "the hysteresis") -> float:
+    """The delay of a hysteresis section in s: ``delay_samples`` counted at the section's own sample time.
+
+    ``delay_samples`` counts samples of the recording the hysteresis was fitted from, which need not be the
+    rate of the steps or of the loop; ``default_sample_time_s`` serves a section that states no sample time.
+    """
+    n = section.get("delay_samples", 0) or 0
+    if not n:
+        return 0.0
+    ts = section_sample_time(section, where) or default_sample_time_s
+    if ts is None:
+        raise ModelError(f"{where} has a delay of {n} samples but no sample time to count them in")
+    return float(n) * ts
+
+
+def delay_in_samples(delay_s: float, sample_time_s: float) -> tuple[int, float]:
+    """A delay in s as whole samples of ``sample_time_s``: ``(rounded, exact)``."""
+    exact = float(delay_s) / float(sample_time_s)
+    return int(round(exact)), exact
+
+
 def load_model(path: str | os.PathLike) -> dict:
     """Load and check a MODEL.json."""
     return check_model(read_json(path, "model file"), str(path))

@@ -15,6 +15,18 @@ import numpy as np
 from numba import njit
 
 
+@njit(inline="always", cache=True)
+def play(u: float, r: float, p_prev: float) -> float:
+    """One play operator step: ``max(u - r, min(u + r, p_prev))`` (the one copy every compiled loop inlines)."""
+    lo = u - r
+    if p_prev < lo:
+        return lo
+    hi = u + r
+    if p_prev > hi:
+        return hi
+    return p_prev
+
+
 @njit(cache=True, nogil=True)
 def _play_bank(u, radii, p0, out):
     n = radii.shape[0]
@@ -22,13 +34,7 @@ def _play_bank(u, radii, p0, out):
     for k in range(u.shape[0]):
         uk = u[k]
         for i in range(n):
-            lo = uk - radii[i]
-            hi = uk + radii[i]
-            s = state[i]
-            if s < lo:
-                s = lo
-            elif s > hi:
-                s = hi
+            s = play(uk, radii[i], state[i])
             state[i] = s
             out[k, i] = s
     return state
@@ -42,13 +48,7 @@ def _pi_output(u, radii, weights, offset, p0, out):
         uk = u[k]
         acc = offset
         for i in range(n):
-            lo = uk - radii[i]
-            hi = uk + radii[i]
-            s = state[i]
-            if s < lo:
-                s = lo
-            elif s > hi:
-                s = hi
+            s = play(uk, radii[i], state[i])
             state[i] = s
             acc += weights[i] * s
         out[k] = acc

@@ -13,7 +13,7 @@ before ``U_k`` is applied (contract section 3).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -135,31 +135,40 @@ class Cantilever:
     @classmethod
     def from_model(cls, model: dict, sample_time_s: float | None = None) -> "Cantilever":
         """Build the plant described by a MODEL.json document (coupling paths where present)."""
-        from piezo_ident.io.modelfile import voltage_limits
+        from piezo_ident.io.modelfile import (axis_sample_time, delay_in_samples, hysteresis_delay_s,
+                                              model_sample_time, voltage_limits)
+
+        ts = sample_time_s if sample_time_s is not None else model_sample_time(model)
+        if ts is None:
+            raise ModelError("the model does not say its sample time; give one")
+
+        def path(sec: dict, axis_ts: float | None, where: str) -> PlantPath:
+            # a delay counts samples of the recording its hysteresis was fitted from: convert it to the plant's
+            h = PIModel.from_dict(sec["hysteresis"])
+            delay, _ = delay_in_samples(hysteresis_delay_s(sec["hysteresis"], axis_ts or ts, where), ts)
+            if delay != h.delay_samples:
+                h = replace(h, delay_samples=delay)
+            return PlantPath(h, Dynamics.from_dict(sec["dynamics"]))
 
         paths = {}
-        noise, quantum, ts, limits = {}, 0.0, sample_time_s, {}
+        noise, quantum, limits = {}, 0.0, {}
         for o in AXES:
             ax = model.get("axes", {}).get(o)
             if not ax or "hysteresis" not in ax or "dynamics" not in ax:
                 raise ModelError(f"the model has no complete hysteresis and dynamics for axis {o}")
+            axis_ts = axis_sample_time(ax, o)
             try:
-                paths[(o, o)] = PlantPath(PIModel.from_dict(ax["hysteresis"]), Dynamics.from_dict(ax["dynamics"]))
+                paths[(o, o)] = path(ax, axis_ts, f"axes.{o}.hysteresis")
                 for i, sec in ax.get("coupling", {}).items():
                     if "hysteresis" in sec and "dynamics" in sec:
-                        paths[(i, o)] = PlantPath(PIModel.from_dict(sec["hysteresis"]),
-                                                  Dynamics.from_dict(sec["dynamics"]))
+                        paths[(i, o)] = path(sec, axis_ts, f"axes.{o}.coupling.{i}.hysteresis")
             except ModelError as exc:
                 raise ModelError(f"axis {o} of the model: {exc}") from None
             # the sensor section when present, else what fit-dynamics estimated from the steps
             sensor = ax.get("sensor") or ax["dynamics"]
             noise[o] = float(sensor.get("noise_std_um", 0.0))
             quantum = max(quantum, float(sensor.get("quantum_um", 0.0)))
-            if ts is None:
-                ts = sensor.get("sample_time") or ax["dynamics"].get("sample_time")
             limits[o] = voltage_limits(ax, o)
-        if ts is None:
-            raise ModelError("the model does not say its sample time; give one")
         if limits["y"] != limits["z"]:
             # one amplifier range for both inputs (the compiled loop clips both to it): refuse rather than
             # clip one axis to the other's range

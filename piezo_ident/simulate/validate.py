@@ -26,13 +26,13 @@ Coupling is reported, not judged: the paper treats it as a disturbance.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.simulate.metrics import StepMetrics, step_metrics
-from piezo_ident.io.modelfile import operating_voltage
+from piezo_ident.io.modelfile import model_sample_time, operating_voltage
 from piezo_ident.simulate.experiments import Experiment, paper_experiments
 
 AXES = ("y", "z")
@@ -158,17 +158,6 @@ def controller_spec(controller) -> tuple[float | None, float | None, str | None]
     return ts, band, design
 
 
-def model_sample_time(model: dict) -> float | None:
-    """The sample time a model file states (sensor section, else dynamics section), or None."""
-    for ax in AXES:
-        sec = model.get("axes", {}).get(ax, {})
-        for part in ("sensor", "dynamics", "hysteresis"):
-            val = sec.get(part, {}).get("sample_time") if isinstance(sec.get(part), dict) else None
-            if isinstance(val, (int, float)) and not isinstance(val, bool) and val > 0:
-                return float(val)
-    return None
-
-
 def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
     """The coupled plant of a model file at the controller's sample time.
 
@@ -203,18 +192,13 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
                              f"fitted at {ts_model:g} s; synthesise the controller at the model's sample time "
                              f"or ask for resampling")
     plant = Cantilever.from_model(model, sample_time_s=sample_time_s)
-    resampled = ts_model is not None and resample and not math.isclose(ts_model, sample_time_s, rel_tol=1e-9)
     u_op = operating_voltage(plant.voltage_limits_v)
     paths = {}
     for key, path in plant.paths.items():
         # the experiments start with the actuator resting at its operating voltage (0 V on a bipolar amplifier),
         # not in the state of the first sample of the recording the model was fitted from (a sine starting at
         # 5 V left an 11.8 µm kick at k = 0)
-        h = path.hysteresis.at_rest(u_op)
-        if resampled:
-            delay = int(round(h.delay_samples * ts_model / sample_time_s))
-            h = replace(h, delay_samples=delay)
-        paths[key] = PlantPath(h, path.dynamics)
+        paths[key] = PlantPath(path.hysteresis.at_rest(u_op), path.dynamics)
     return Cantilever(paths=paths, sample_time_s=sample_time_s, noise_std_um=plant.noise_std_um,
                       quantum_um=plant.quantum_um, voltage_limits_v=plant.voltage_limits_v)
 
