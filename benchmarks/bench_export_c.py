@@ -34,7 +34,8 @@ def _controller():
             warnings.simplefilter("ignore")
             res = synthesize_controller(paper_cantilever().to_model(), 0.02)
         return getattr(res, "controller", res), "imc full design, 20 ms"
-    from piezo_ident.control.controller import AxisController, Controller, DiscreteTF
+    from piezo_ident.control.controller import AxisController, Controller
+    from piezo_ident.control.discrete import DiscreteTF
 
     pc = paper_cantilever()
     ts = pc.sample_time_s

@@ -132,7 +132,8 @@ def _ptr(a: np.ndarray, kind):
 
 
 def _setup():
-    from piezo_ident.control.controller import AxisController, Controller, DiscreteTF
+    from piezo_ident.control.controller import AxisController, Controller
+    from piezo_ident.control.discrete import DiscreteTF
     from piezo_ident.simulate.loop import pack_controller, pack_plant
     from piezo_ident.simulate.plant import paper_cantilever
 

@@ -5,8 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from piezo_ident.control.controller import (AxisController, Controller, DiscreteTF, controller_schema,
-                                    load_controller, save_controller)
+from piezo_ident.control.controller import (AxisController, Controller, controller_schema, load_controller,
+                                            save_controller)
+from piezo_ident.control.discrete import DiscreteTF
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.models.hysteresis import PIModel
 

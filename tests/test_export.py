@@ -12,7 +12,8 @@ import pytest
 from click.testing import CliRunner
 
 from piezo_ident.cli.main import main
-from piezo_ident.control.controller import AxisController, Controller, DiscreteTF, load_controller, save_controller
+from piezo_ident.control.controller import AxisController, Controller, load_controller, save_controller
+from piezo_ident.control.discrete import DiscreteTF
 from piezo_ident.errors import InputError, ModelError, PiezoIdentWarning
 from piezo_ident.export import export_controller, normalised_json
 from piezo_ident.export.matlab import render_matlab

@@ -37,7 +37,8 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from piezo_ident.control.controller import AxisController, Controller, DiscreteTF
+from piezo_ident.control.controller import AxisController, Controller
+from piezo_ident.control.discrete import DiscreteTF
 from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import InputError, ModelError, PiezoIdentWarning
 from piezo_ident.export import controller_sha256, export_controller, normalised_json
@@ -90,15 +91,12 @@ def hand_built_controller() -> Controller:
 
 
 def imc_controller() -> Controller:
-    """The project's IMC design for the paper cantilever at 20 ms (skips when imc.py has not landed)."""
-    try:
-        from piezo_ident.control.imc import synthesize_controller
-    except ImportError:
-        pytest.skip("piezo_ident.control.imc.synthesize_controller is not available yet: IMC-designed variant skipped")
+    """The project's IMC design for the paper cantilever at 20 ms."""
+    from piezo_ident.control.imc import synthesize_controller
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)  # about full-range steps; not the subject here
-        c = synthesize_controller(paper_cantilever(TS).to_model(), 0.02)
-    return getattr(c, "controller", c)
+        return synthesize_controller(paper_cantilever(TS).to_model(), 0.02).controller
 
 
 CONTROLLERS = {"static": static_controller, "hand_built": hand_built_controller, "imc": imc_controller}

@@ -16,7 +16,8 @@ from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import ModelError, PiezoIdentWarning
 from piezo_ident.models.hysteresis import PIModel
 from piezo_ident.control.imc import (MIN_SETTLING_SAMPLES, design_imc, filter_order, format_apart, internal_model_tf,
-                             model_error, step_metrics, synthesize_controller)
+                                     model_error, synthesize_controller)
+from piezo_ident.control.settling import step_metrics
 from piezo_ident.simulate.plant import paper_cantilever
 
 TS = 2e-4

@@ -11,7 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from piezo_ident.control.controller import AxisController, Controller, DiscreteTF
+from piezo_ident.control.controller import AxisController, Controller
+from piezo_ident.control.discrete import DiscreteTF
 from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.models.hysteresis import PIModel

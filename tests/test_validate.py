@@ -274,8 +274,8 @@ def test_cli_bad_inputs_exit_2_with_one_sentence(files):
 @settings(max_examples=40, deadline=None)
 @given(tau=st.floats(1e-3, 2e-2), band=st.floats(0.01, 0.2), size=st.floats(-30, 30).filter(lambda x: abs(x) > 0.1))
 def test_whole_sample_settling_time_is_the_interpolated_one_rounded_up_to_the_next_sample(tau, band, size):
-    """metrics.settling_time (validate) and imc.step_metrics (design) on the same samples and final value."""
-    from piezo_ident.control.imc import step_metrics as design_step_metrics
+    """metrics.settling_time (validate) and settling.step_metrics (design) on the same samples and final value."""
+    from piezo_ident.control.settling import step_metrics as design_step_metrics
 
     ts = 2e-4
     t = np.arange(int(12 * tau / ts) + 10) * ts

@@ -26,6 +26,7 @@ from importlib import resources
 import numpy as np
 
 from piezo_ident import __version__
+from piezo_ident.control.discrete import DiscreteTF
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.models.hysteresis import PIModel
 
@@ -34,99 +35,6 @@ CONTROLLER_VERSION = 1
 
 _AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model")
 _TOP_KEYS = ("schema", "version", "producer", "sample_time", "axes")
-
-
-def _coeffs(x, what: str) -> np.ndarray:
-    try:
-        arr = np.asarray(x, dtype=np.float64).ravel().copy()
-    except (TypeError, ValueError):
-        raise ModelError(f"{what} must be a list of numbers") from None
-    if arr.size == 0:
-        raise ModelError(f"{what} must hold at least one coefficient")
-    if not np.all(np.isfinite(arr)):
-        raise ModelError(f"{what} must hold finite numbers")
-    return arr
-
-
-@dataclass(frozen=True)
-class DiscreteTF:
-    """A discrete transfer function in powers of ``z^-1`` with ``a[0] == 1``.
-
-    ``a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ...``
-
-    Parameters
-    ----------
-    b : array_like, shape (nb,)
-        Numerator coefficients (powers of z^-1).
-    a : array_like, shape (na,)
-        Denominator coefficients, ``a[0] == 1`` exactly (use :meth:`normalised` otherwise).
-    """
-
-    b: np.ndarray
-    a: np.ndarray
-
-    def __post_init__(self) -> None:
-        b = _coeffs(self.b, "the numerator b")
-        a = _coeffs(self.a, "the denominator a")
-        if a[0] != 1.0:
-            raise ModelError(f"a transfer function needs a[0] = 1, not {a[0]:g}")
-        object.__setattr__(self, "b", b)
-        object.__setattr__(self, "a", a)
-
-    @classmethod
-    def normalised(cls, b, a) -> "DiscreteTF":
-        """Build from any ``(b, a)`` with ``a[0] != 0``, dividing both by ``a[0]``."""
-        a = _coeffs(a, "the denominator a")
-        if a[0] == 0.0:
-            raise ModelError("a transfer function needs a[0] != 0")
-        a0 = a[0]
-        a = a / a0
-        a[0] = 1.0
-        return cls(_coeffs(b, "the numerator b") / a0, a)
-
-    @property
-    def is_strictly_causal(self) -> bool:
-        """True when ``b[0] == 0`` exactly (the output at k depends on inputs before k only)."""
-        return bool(self.b[0] == 0.0)
-
-    def dc_gain(self) -> float:
-        """The static gain ``H(z = 1) = sum(b) / sum(a)`` (inf when ``sum(a) == 0``)."""
-        den = float(np.sum(self.a))
-        num = float(np.sum(self.b))
-        return math.inf if den == 0.0 else num / den
-
-    def evaluate(self, z) -> np.ndarray:
-        """``H(z)`` at complex points ``z`` (array_like)."""
-        zi = 1.0 / np.asarray(z, dtype=complex)
-        return np.polyval(self.b[::-1], zi) / np.polyval(self.a[::-1], zi)
-
-    def freqresp(self, omega_rad_s, sample_time_s: float) -> np.ndarray:
-        """``H(e^{j omega T})`` for angular frequencies ``omega_rad_s`` (rad/s)."""
-        return self.evaluate(np.exp(1j * np.asarray(omega_rad_s, dtype=float) * float(sample_time_s)))
-
-    def filter(self, x) -> np.ndarray:
-        """Output for the input sequence ``x`` (shape (N,)), starting at rest."""
-        from scipy.signal import lfilter
-
-        return lfilter(self.b, self.a, np.asarray(x, dtype=np.float64))
-
-    def poles(self) -> np.ndarray:
-        """Poles in the z-plane."""
-        return np.roots(np.trim_zeros(self.a, "b")) if self.a.size > 1 else np.zeros(0, dtype=complex)
-
-    def zeros(self) -> np.ndarray:
-        """Finite zeros in the z-plane (leading zeros of ``b`` are delays, not zeros)."""
-        b = np.trim_zeros(np.trim_zeros(self.b, "f"), "b")
-        return np.roots(b) if b.size > 1 else np.zeros(0, dtype=complex)
-
-    def to_dict(self) -> dict:
-        """``{"b": [...], "a": [...]}`` as plain floats."""
-        return {"b": [float(x) for x in self.b], "a": [float(x) for x in self.a]}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "DiscreteTF":
-        """From ``{"b": [...], "a": [...]}`` (``a[0]`` must be 1)."""
-        return cls(d["b"], d["a"])
 
 
 @dataclass(frozen=True)

@@ -121,7 +121,7 @@ def settling_time(y: np.ndarray, step_size: float, band: float, sample_time_s: f
 
     Notes
     -----
-    :func:`piezo_ident.control.imc.step_metrics`, which picks the design's τ, answers another
+    :func:`piezo_ident.control.settling.step_metrics`, which picks the design's τ, answers another
     question on another signal: a noise-free computed response, its final value the exact
     static gain, the time interpolated linearly to the band crossing between samples ``k``
     and ``k + 1`` (a continuous function of τ for the bisection), ``inf`` only when the

@@ -1,0 +1,334 @@
+"""The IMC design of one axis (paper section IV-C, fig. 8, eq. 9-10): :func:`design_imc` and :class:`IMCDesign`.
+
+``design='full'`` (default)
+    ``Ĝ = Ĝ₊ Ĝ₋`` (:func:`piezo_ident.control.imc.factor.factorise`) and ``Q = F / Ĝ₋``: the
+    nominal closed loop is ``T = Q Ĝ = F Ĝ₊``.  The order ``n`` of F is the relative degree of
+    ``D₋(s)`` (:func:`piezo_ident.control.imc.factor.filter_order`), so that the continuous
+    counterpart ``F / D₋`` is proper; τ is the largest that meets the spec
+    (:func:`piezo_ident.control.imc.filter.solve_tau`).
+``design='static'``
+    The paper's choice (eq. 10): ``Q = F / K`` with a first-order F and ``τ = t_s / ln(1 / band)``;
+    the poles of D stay in the loop.
+
+Either way the numerator of ``Q`` is scaled so that ``Q(1) Ĝ(1) = 1`` to rounding: no static error.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from piezo_ident.control.discrete import DiscreteTF, series
+from piezo_ident.control.imc.factor import factorise, filter_order, internal_model_tf
+from piezo_ident.control.imc.filter import check_spec, continuous_filter, filter_tf, nominal_settling, solve_tau
+from piezo_ident.control.imc.robustness import Robustness, robustness_figure
+from piezo_ident.control.imc.voltage import VoltageDemand
+from piezo_ident.control.settling import finite_or_none
+from piezo_ident.errors import ModelError
+from piezo_ident.models.dynamics import Dynamics
+
+DESIGNS = ("full", "static")
+
+DOMAIN_NOTE = ("designed in discrete time on the sampled internal model (ZOH, sensor read before the new "
+               "input), so the nominal closed loop is exactly F(z) Ĝ₊(z) at the samples the target runs")
+
+
+@dataclass(frozen=True)
+class NominalPrediction:
+    """What the design predicts for a unit reference step with a perfect model and no saturation.
+
+    Attributes
+    ----------
+    settling_time_s, overshoot, undershoot, static_error : float
+        From :func:`step_metrics` on the nominal closed loop ``T = Q Ĝ`` (fractions of the step).
+    spec_settling_time_s, band : float
+        The spec it is compared with.
+    meets_spec : bool
+        Settling time within the spec (and the voltage demand within the limits, when checked).
+    reason : str or None
+        Why the spec is missed, in one sentence.
+    time_s, response : ndarray, shape (N,)
+        The nominal step response ``T`` at ``t = kT`` (reference steps at ``k = 0``).
+    """
+
+    settling_time_s: float
+    overshoot: float
+    undershoot: float
+    static_error: float
+    spec_settling_time_s: float
+    band: float
+    meets_spec: bool
+    reason: str | None
+    time_s: np.ndarray = field(repr=False)
+    response: np.ndarray = field(repr=False)
+
+    def to_dict(self) -> dict:
+        return {"settling_time": finite_or_none(self.settling_time_s), "overshoot": self.overshoot,
+                "undershoot": self.undershoot, "static_error": self.static_error,
+                "spec_settling_time": self.spec_settling_time_s, "settling_band": self.band,
+                "meets_spec": bool(self.meets_spec), "reason": self.reason}
+
+
+
+@dataclass(frozen=True)
+class IMCDesign:
+    """The IMC design of one axis.
+
+    Attributes
+    ----------
+    axis, design : str
+    sample_time_s, settling_time_s, settling_band : float
+        The design inputs.
+    tau_s : float
+        Filter time constant τ of ``F = 1 / (τs + 1)^n``.
+    filter_order : int
+        ``n``.
+    static_gain : float
+        ``K`` of eq. 7.
+    delay_samples : int
+        Delay of the internal model beyond the sensor's ``z^-1``.
+    internal_model, imc_controller, filter : DiscreteTF
+        ``Ĝ(z)``, ``Q(z)``, ``F(z)``.
+    noninvertible, invertible : DiscreteTF
+        ``Ĝ₊(z)`` (unit DC gain) and ``Ĝ₋(z)`` with ``Ĝ = Ĝ₊ Ĝ₋``.
+    inverted_zeros, allpass_zeros, removed_zeros : ndarray of complex
+        Sampled zeros of Ĝ that Q cancels, that go into the all-pass factor, and that
+        are replaced by their static gain.
+    dynamics : Dynamics
+        The continuous D(s) the design started from.
+    nominal : NominalPrediction
+    robustness : Robustness
+    voltage : VoltageDemand or None
+    """
+
+    axis: str
+    design: str
+    sample_time_s: float
+    settling_time_s: float
+    settling_band: float
+    tau_s: float
+    filter_order: int
+    static_gain: float
+    delay_samples: int
+    internal_model: DiscreteTF
+    imc_controller: DiscreteTF
+    filter: DiscreteTF
+    noninvertible: DiscreteTF
+    invertible: DiscreteTF
+    inverted_zeros: np.ndarray = field(repr=False)
+    allpass_zeros: np.ndarray = field(repr=False)
+    removed_zeros: np.ndarray = field(repr=False)
+    dynamics: Dynamics = field(repr=False)
+    nominal: NominalPrediction
+    robustness: Robustness
+    voltage: VoltageDemand | None = None
+
+    @property
+    def meets_spec(self) -> bool:
+        return self.nominal.meets_spec
+
+    def continuous_forms(self) -> dict:
+        """The continuous-time counterparts (for the record; the loop runs the discrete forms).
+
+        ``D(s)``, ``F(s) = 1/(τs+1)^n``, ``D₊(s)`` (all-pass of the right-half-plane zeros),
+        ``D₋(s) = D / D₊`` and ``Q(s) = F / (K D₋)`` (full) or ``F / K`` (static), each as
+        ``{"num": [...], "den": [...]}`` in descending powers of s.
+        """
+        d = self.dynamics
+        _, f_den = continuous_filter(self.tau_s, self.filter_order)
+        rhp = d.zeros[d.zeros.real > 0]
+        ap_num = np.real(np.poly(rhp)) if rhp.size else np.array([1.0])
+        ap_den = np.real(np.poly(-rhp.conj())) if rhp.size else np.array([1.0])
+        sign = (-1.0) ** rhp.size
+        ap_num, ap_den = sign * ap_num, ap_den  # D₊(0) = 1
+        lhp_zeros = np.concatenate([d.zeros[d.zeros.real <= 0], -rhp.conj()])
+        dm = Dynamics(zeros=lhp_zeros, poles=d.poles)
+        if self.design == "full":
+            q_num = np.polymul([1.0], dm.den) / (self.static_gain * dm.gain)
+            q_den = np.polymul(f_den, np.real(np.poly(dm.zeros)) if dm.zeros.size else [1.0])
+        else:
+            q_num, q_den = np.array([1.0 / self.static_gain]), f_den
+        tf = lambda n, dd: {"num": [float(x) for x in n], "den": [float(x) for x in dd]}  # noqa: E731
+        return {"D": tf(d.num, d.den), "F": tf([1.0], f_den), "D_plus": tf(ap_num, ap_den),
+                "D_minus": tf(dm.num, dm.den), "Q": tf(q_num, q_den), "K": self.static_gain,
+                "note": "continuous-time counterparts for reference; the loop runs imc_controller and internal_model"}
+
+    def to_dict(self) -> dict:
+        """The design record written next to the contract keys of the axis in CONTROLLER.json."""
+        zl = lambda z: [[float(x.real), float(x.imag)] for x in np.asarray(z)]  # noqa: E731
+        d = {
+            "design": {"method": self.design, "domain": "discrete", "why": DOMAIN_NOTE,
+                       "settling_time": self.settling_time_s, "settling_band": self.settling_band,
+                       "sample_time": self.sample_time_s, "tau": self.tau_s, "filter_order": self.filter_order,
+                       "static_gain": self.static_gain, "delay_samples": self.delay_samples,
+                       "filter": self.filter.to_dict(), "noninvertible": self.noninvertible.to_dict(),
+                       "invertible": self.invertible.to_dict(), "inverted_zeros": zl(self.inverted_zeros),
+                       "allpass_zeros": zl(self.allpass_zeros), "removed_zeros": zl(self.removed_zeros)},
+            "continuous_time": self.continuous_forms(),
+            "nominal": self.nominal.to_dict(),
+            "robustness": self.robustness.to_dict(),
+        }
+        if self.voltage is not None:
+            d["voltage_demand"] = self.voltage.to_dict()
+        return d
+
+    def summary(self) -> dict:
+        """A short summary for the terminal and ``--json``."""
+        r = self.robustness
+        s = {"design": self.design, "tau_s": self.tau_s, "filter_order": self.filter_order,
+             "settling_time_s": finite_or_none(self.nominal.settling_time_s),
+             "overshoot": self.nominal.overshoot, "undershoot": self.nominal.undershoot,
+             "static_error": self.nominal.static_error, "meets_spec": bool(self.nominal.meets_spec),
+             "reason": self.nominal.reason, "min_tolerated_error": r.min_tolerated,
+             "min_tolerated_at_hz": r.min_tolerated_at_rad_s / (2 * math.pi),
+             "uncertainty_margin": r.margin,
+             "uncertainty_margin_at_hz": None if r.margin_at_rad_s is None else r.margin_at_rad_s / (2 * math.pi)}
+        if self.voltage is not None:
+            s["peak_voltage_v"] = self.voltage.peak_u_v
+            s["max_step_um"] = self.voltage.max_step_um
+        return s
+
+
+
+def format_apart(x: float, ref: float, digits: int = 3) -> tuple[str, str]:
+    """``x`` and ``ref`` printed with ``digits`` significant digits, more when they would print the same.
+
+    A message that compares two numbers ("settles in 20 ms, not 20 ms") must show the difference.
+
+    Parameters
+    ----------
+    x, ref : float
+        The number reported and the one it is compared with (same unit).
+    digits : int
+        Significant digits at least.
+
+    Returns
+    -------
+    tuple of str
+        ``(x, ref)`` formatted, with up to 9 significant digits.
+    """
+    for d in range(digits, 10):
+        a, b = f"{x:.{d}g}", f"{ref:.{d}g}"
+        if a != b:
+            return a, b
+    return a, b
+
+
+def _slowest_visible_pole(dynamics: Dynamics) -> complex:
+    """The slowest pole of D whose mode carries at least 5 % of the largest mode of the step response.
+
+    A pole a zero nearly cancels (a fit's near pair) barely shows in the response; naming it as what
+    keeps the static design slow would mislead.  Falls back to the slowest pole (repeated poles).
+    """
+    poles = np.asarray(dynamics.poles, dtype=complex)
+    zeros = np.asarray(dynamics.zeros, dtype=complex)
+    slowest = poles[np.argmin(np.abs(poles))]
+    amp = np.empty(poles.size)
+    for i, p in enumerate(poles):
+        others = np.delete(poles, i)
+        if np.any(others == p):
+            return slowest
+        amp[i] = abs(np.prod(p - zeros) / (np.prod(p - others) * p))   # |residue of D(s)/s| up to the gain
+    visible = poles[amp >= 0.05 * amp.max()]
+    return visible[np.argmin(np.abs(visible))]
+
+
+
+def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float, *, design: str = "full",
+               settling_band: float = 0.05, static_gain: float = 1.0, delay_samples: int = 0,
+               axis: str = "") -> IMCDesign:
+    """Design the IMC filter Q and internal model Ĝ of one axis from a settling-time spec.
+
+    Parameters
+    ----------
+    dynamics : Dynamics
+        D(s) of the axis, D(0) = 1 (zeros and poles in rad/s).
+    settling_time_s : float
+        Closed-loop settling time wanted, in s (in the band ``settling_band``).
+    sample_time_s : float
+        Loop sample time, in s.
+    design : {'full', 'static'}
+        ``'full'``: Q = F / Ĝ₋ (Ĝ₊ = delay, all-pass and ringing zeros not inverted);
+        ``'static'``: the paper's Q = F / K (eq. 10).
+    settling_band : float
+        Settling band as a fraction of the step (0.05: the paper's 20 ms ≈ 3τ).
+    static_gain : float
+        K of eq. 7.
+    delay_samples : int
+        Input delay of the axis in samples (the hysteresis delay).
+    axis : str
+        Name, for messages.
+
+    Returns
+    -------
+    IMCDesign
+        With the nominal prediction and the robustness figure (no voltage check:
+        see :func:`piezo_ident.control.imc.voltage.voltage_demand`).
+
+    Raises
+    ------
+    ModelError
+        Unknown design, a settling time shorter than ``MIN_SETTLING_SAMPLES`` samples,
+        or one the non-invertible part (delay, non-minimum-phase zeros) alone cannot meet.
+
+    References
+    ----------
+    Paper section IV-C, fig. 8, eq. 9-10; Morari and Zafiriou, Robust Process Control (1989), ch. 3 and 7.
+    """
+    if design not in DESIGNS:
+        raise ModelError(f"unknown IMC design {design!r}; use 'full' or 'static'")
+    ts, spec, band = float(sample_time_s), float(settling_time_s), float(settling_band)
+    name = f"axis {axis}: " if axis else ""
+    check_spec(spec, ts, band, name)
+    if not (math.isfinite(static_gain) and static_gain != 0):
+        raise ModelError(f"{name}the static gain K must be a non-zero number, not {static_gain!r}")
+    g = internal_model_tf(dynamics, ts, static_gain=static_gain, delay_samples=delay_samples)
+    fac = factorise(g)
+    plus, minus = fac.plus, fac.minus
+    inverted, allpass, removed = fac.inverted_zeros, fac.allpass_zeros, fac.removed_zeros
+
+    if design == "full":
+        order = filter_order(dynamics, ts)
+        tau = solve_tau(plus, order, spec, ts, band)
+        if tau is None:
+            m, _ = nominal_settling([filter_tf(ts / 50.0, order, ts), plus], spec, ts, band)
+            raise ModelError(f"{name}a settling time of {spec * 1e3:.4g} ms cannot be reached: the part of the model "
+                             f"that cannot be inverted (the sensor's one-sample delay, {delay_samples} more samples "
+                             f"of delay and {allpass.size + removed.size} non-invertible zeros) alone settles in "
+                             f"{m.settling_time_s * 1e3:.4g} ms")
+        filt = filter_tf(tau, order, ts)
+        q = series(filt, DiscreteTF(minus.a, [1.0]))
+        q = DiscreteTF.normalised(q.b, np.convolve(q.a, minus.b))
+    else:
+        order = 1
+        tau = spec / math.log(1.0 / band)
+        filt = filter_tf(tau, order, ts)
+        q = DiscreteTF(filt.b / static_gain, filt.a)
+    # no static error: Q(1) Ĝ(1) = 1 to rounding
+    q = DiscreteTF(q.b / (q.dc_gain() * g.dc_gain()), q.a)
+
+    metrics, y = nominal_settling([q, g], spec, ts, band)
+    meets = metrics.settling_time_s <= spec * (1.0 + 1e-9)
+    reason = None
+    if not meets:
+        got_ms, spec_ms = format_apart(metrics.settling_time_s * 1e3, spec * 1e3)
+        if design == "static":
+            slow = _slowest_visible_pole(dynamics)
+            reason = (f"the static design Q = F/K (paper eq. 10) leaves the poles of D in the loop (the slowest at "
+                      f"{slow.real:.4g} rad/s, time constant {-1e3 / slow.real:.3g} ms), so the nominal loop settles "
+                      f"in {got_ms} ms, not {spec_ms} ms; use the full design")
+        else:
+            reason = f"the nominal loop settles in {got_ms} ms, not {spec_ms} ms"
+    nominal = NominalPrediction(settling_time_s=metrics.settling_time_s, overshoot=metrics.overshoot,
+                                undershoot=metrics.undershoot, static_error=abs(1.0 - q.dc_gain() * g.dc_gain()),
+                                spec_settling_time_s=spec, band=band, meets_spec=bool(meets), reason=reason,
+                                time_s=np.arange(y.size) * ts, response=y)
+    robust = robustness_figure(q, g, dynamics, ts)
+    return IMCDesign(axis=axis, design=design, sample_time_s=ts, settling_time_s=spec, settling_band=band,
+                     tau_s=float(tau), filter_order=int(order), static_gain=float(static_gain),
+                     delay_samples=int(delay_samples), internal_model=g, imc_controller=q, filter=filt,
+                     noninvertible=plus, invertible=minus, inverted_zeros=inverted, allpass_zeros=allpass,
+                     removed_zeros=removed, dynamics=dynamics, nominal=nominal, robustness=robust)
+
