@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from piezo_ident.control.settling import band_settling_time
 from piezo_ident.errors import InputError
 
 AXES = ("y", "z")
@@ -121,28 +122,23 @@ def settling_time(y: np.ndarray, step_size: float, band: float, sample_time_s: f
 
     Notes
     -----
-    :func:`piezo_ident.control.settling.step_metrics`, which picks the design's τ, answers another
-    question on another signal: a noise-free computed response, its final value the exact
-    static gain, the time interpolated linearly to the band crossing between samples ``k``
-    and ``k + 1`` (a continuous function of τ for the bisection), ``inf`` only when the
-    last sample is outside.  On the same samples and final value, when both are finite,
-    ``imc.step_metrics <= this < imc.step_metrics + T`` (the validation's limit adds half a
-    sample to ``(1 + tolerance) · spec`` only to keep whole-sample times off float rounding).  Using the interpolated time here would move every
-    reported time by up to a sample; using whole samples there would make τ a step
-    function of the spec.
+    :func:`piezo_ident.control.settling.band_settling_time` in whole samples, the one settling
+    time of the project.  The design's :func:`piezo_ident.control.settling.step_metrics`, which
+    picks τ, asks it another question on another signal: a noise-free computed response, its
+    final value the exact static gain, the time interpolated linearly to the band crossing
+    between samples ``k`` and ``k + 1`` (a continuous function of τ for the bisection), ``inf``
+    only when the last sample is outside.  On the same samples and final value, when both are
+    finite, ``step_metrics <= this < step_metrics + T`` (the validation's limit adds half a
+    sample to ``(1 + tolerance) · spec`` only to keep whole-sample times off float rounding).
+    Using the interpolated time here would move every reported time by up to a sample; using
+    whole samples there would make τ a step function of the spec.
     """
     y = np.asarray(y, dtype=float)
     if y.size < 2:
         raise InputError("a step segment needs at least two samples")
     n_tail = max(1, int(round(tail_fraction * y.size)))
     final = float(np.mean(y[-n_tail:]))
-    outside = np.flatnonzero(np.abs(y - final) > band * abs(step_size))
-    if outside.size == 0:
-        return 0.0, final
-    last = int(outside[-1])
-    if last >= y.size - n_tail:
-        return math.inf, final
-    return (last + 1) * sample_time_s, final
+    return band_settling_time(y, final, band * abs(step_size), sample_time_s, tail_samples=n_tail), final
 
 
 def step_metrics(result, event: StepEvent, *, band: float = 0.05, signal: str = "true",
