@@ -81,6 +81,23 @@ class AxisController:
             raise ModelError(f"extra keys {sorted(clash)} clash with the contract's axis keys")
         object.__setattr__(self, "voltage_limits_v", (lo, hi))
 
+    def to_tf(self, sample_time_s: float) -> dict:
+        """The two filters of this axis as python-control transfer functions.
+
+        Parameters
+        ----------
+        sample_time_s : float
+            The loop sample time in s (the controller's; :meth:`Controller.to_tf` passes it).
+
+        Returns
+        -------
+        dict
+            ``{"imc_controller": Q, "internal_model": Ĝ}``, each a discrete ``control.TransferFunction``
+            (:meth:`piezo_ident.control.discrete.DiscreteTF.to_tf`); ``Q * Ĝ`` is the nominal closed loop.
+        """
+        return {"imc_controller": self.imc_controller.to_tf(sample_time_s),
+                "internal_model": self.internal_model.to_tf(sample_time_s)}
+
     def to_dict(self) -> dict:
         """This axis as the contract's JSON object (plus the extra keys)."""
         c = self.compensator
@@ -195,6 +212,22 @@ class Controller:
         extra = {k: v for k, v in d.items() if k not in _TOP_KEYS}
         producer = d.get("producer") if isinstance(d.get("producer"), str) else None
         return cls(sample_time_s=float(d["sample_time"]), axes=axes, extra=extra, producer=producer)
+
+    def to_tf(self) -> dict:
+        """Every axis's filters as python-control transfer functions, at this controller's sample time.
+
+        Returns
+        -------
+        dict
+            ``{axis: {"imc_controller": Q, "internal_model": Ĝ}}`` (:meth:`AxisController.to_tf`).
+
+        Examples
+        --------
+        >>> import control                                           # doctest: +SKIP
+        >>> tfs = load_controller("controller.json").to_tf()         # doctest: +SKIP
+        >>> control.bode_plot(tfs["y"]["imc_controller"])            # doctest: +SKIP
+        """
+        return {name: ax.to_tf(self.sample_time_s) for name, ax in self.axes.items()}
 
     def replay(self, r: dict, m: dict) -> dict:
         """Run the contract's six lines open loop on given reference and sensor sequences.

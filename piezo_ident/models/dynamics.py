@@ -90,7 +90,21 @@ class Dynamics:
         return np.polyval(self.num, s) / np.polyval(self.den, s)
 
     def to_tf(self):
-        """As a ``control.TransferFunction``."""
+        """D(s) as a continuous ``control.TransferFunction`` of python-control.
+
+        Returns
+        -------
+        control.TransferFunction
+            ``num(s) / den(s)`` (:attr:`num`, :attr:`den`, descending powers of s), D(0) = 1.
+
+        Notes
+        -----
+        ``control.sample_system(D.to_tf(), T, method="zoh")`` is python-control's ZOH model,
+        ``y_k = C x_k + D u_k``; the project's sensor convention (:meth:`sensor_tf`, the internal
+        model) reads the sensor before the new input, ``m_k = C x_k + D u_{k-1}``.  The two
+        agree for a strictly proper D(s); for the internal model itself convert
+        ``internal_model_tf(...)`` with :meth:`piezo_ident.control.discrete.DiscreteTF.to_tf`.
+        """
         import control
 
         return control.tf(self.num, self.den)

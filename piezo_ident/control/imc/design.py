@@ -155,6 +155,22 @@ class IMCDesign:
                 "D_minus": tf(dm.num, dm.den), "Q": tf(q_num, q_den), "K": self.static_gain,
                 "note": "continuous-time counterparts for reference; the loop runs imc_controller and internal_model"}
 
+    def to_tf(self) -> dict:
+        """The design's transfer functions as python-control objects.
+
+        Returns
+        -------
+        dict
+            Discrete (``dt`` = :attr:`sample_time_s`): ``"imc_controller"`` Q(z), ``"internal_model"`` Ĝ(z),
+            ``"filter"`` F(z), ``"noninvertible"`` Ĝ₊(z), ``"invertible"`` Ĝ₋(z); continuous:
+            ``"dynamics"`` D(s) (:meth:`piezo_ident.models.dynamics.Dynamics.to_tf`).
+        """
+        ts = self.sample_time_s
+        tfs = {key: getattr(self, key).to_tf(ts)
+               for key in ("imc_controller", "internal_model", "filter", "noninvertible", "invertible")}
+        tfs["dynamics"] = self.dynamics.to_tf()
+        return tfs
+
     def to_dict(self) -> dict:
         """The design record written next to the contract keys of the axis in CONTROLLER.json."""
         zl = lambda z: [[float(x.real), float(x.imag)] for x in np.asarray(z)]  # noqa: E731
