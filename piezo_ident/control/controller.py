@@ -49,11 +49,18 @@ class AxisController:
     voltage_limits_v : tuple of float
         ``(low, high)`` amplifier limits in V, ``low < high``.
     imc_controller : DiscreteTF
-        ``Q(z)``: error e (µm) to compensator input v (µm).
+        ``Q(z)``: error e (µm) to compensator input v (µm); stable.
     internal_model : DiscreteTF
-        ``Ĝ(z)``: v (µm) to predicted sensor sample yhat (µm); strictly causal (``b[0] == 0``).
+        ``Ĝ(z)``: v (µm) to predicted sensor sample yhat (µm); strictly causal (``b[0] == 0``), stable.
     extra : dict
         Free keys written next to the contract keys (continuous-time forms, design inputs, ...).
+
+    Raises
+    ------
+    ModelError
+        A rule of contract section 3 broken, among them a pole of ``imc_controller`` or
+        ``internal_model`` on or outside the unit circle (:meth:`DiscreteTF.is_stable`): IMC runs
+        both filters open loop, so an unstable one diverges whatever the plant does.
     """
 
     compensator: PIModel
@@ -76,6 +83,8 @@ class AxisController:
         if not self.internal_model.is_strictly_causal:
             raise ModelError(f"the internal model must be strictly causal: its b[0] is "
                              f"{self.internal_model.b[0]:g}, not exactly 0")
+        for key in ("imc_controller", "internal_model"):
+            _check_stable(getattr(self, key), key)
         clash = set(self.extra) & set(_AXIS_KEYS)
         if clash:
             raise ModelError(f"extra keys {sorted(clash)} clash with the contract's axis keys")
@@ -124,6 +133,18 @@ class AxisController:
                        extra={k: v for k, v in d.items() if k not in _AXIS_KEYS})
         except ModelError as exc:
             raise ModelError(f"{where}: {exc}") from None
+
+
+def _check_stable(tf: DiscreteTF, key: str) -> None:
+    """Refuse a filter with a pole on or outside the unit circle: the target would run it into overflow."""
+    if tf.is_stable():
+        return
+    poles = tf.poles()
+    worst = complex(poles[np.argmax(np.abs(poles))])
+    at = f"{worst.real:.4g}" if abs(worst.imag) < 1e-12 * max(1.0, abs(worst)) else \
+        f"{worst.real:.4g}{worst.imag:+.4g}j"
+    raise ModelError(f"the {key} filter is unstable: it has a pole at z = {at} (modulus {abs(worst):.4g}), and "
+                     f"every pole of {key} must lie strictly inside the unit circle")
 
 
 @dataclass(frozen=True)
@@ -195,7 +216,8 @@ class Controller:
         ModelError
             When the document is not a piezo-ident controller, has an unknown
             version, does not match the shipped JSON Schema, or breaks a rule the
-            schema cannot state (``a[0] == 1``, ``internal_model.b[0] == 0``,
+            schema cannot state (``a[0] == 1``, ``internal_model.b[0] == 0``, every pole of
+            ``imc_controller`` and ``internal_model`` strictly inside the unit circle,
             ``low < high``, as many weights as radii).
         """
         if not isinstance(d, dict):

@@ -100,28 +100,20 @@ class DiscreteTF:
         return np.roots(b) if b.size > 1 else np.zeros(0, dtype=complex)
 
     def is_stable(self) -> bool:
-        """True when every pole lies strictly inside the unit circle.
+        """True when every pole (:meth:`poles`) lies strictly inside the unit circle.
 
-        Decided on the coefficients by the Schur-Cohn step-down recursion (every reflection
-        coefficient of modulus below 1), not on :meth:`poles`: the computed roots of a repeated
-        pole near ``z = 1`` (a slow high-order filter) scatter by about ``eps^(1/n)`` and can land
-        outside the circle although the filter is stable.
+        The poles are the eigenvalues of the companion matrix (``numpy.roots``), exact to rounding
+        for separate poles; a cluster of ``n`` poles within about ``eps^(1/n)`` of the circle (a
+        slow filter of high order: ``(1 - α z^-1)^3`` with ``1 - α < 1e-5``) is at the limit of
+        what double-precision coefficients can say, there neither this nor any test on the
+        stored coefficients in floating point is reliable.
 
         Returns
         -------
         bool
-
-        References
-        ----------
-        Jury, *Theory and Application of the z-Transform Method* (1964), the Schur-Cohn test.
         """
-        c = np.trim_zeros(self.a, "b").astype(float)
-        for m in range(c.size - 1, 0, -1):
-            k = c[m]
-            if not abs(k) < 1.0:
-                return False
-            c = (c[:m] - k * c[m:0:-1]) / (1.0 - k * k)
-        return True
+        p = self.poles()
+        return bool(p.size == 0 or np.max(np.abs(p)) < 1.0)
 
     def to_tf(self, sample_time_s: float):
         """This filter as a discrete ``control.TransferFunction`` of python-control.

@@ -145,7 +145,7 @@ def pack_controller(controller) -> PackedController:
     """Pack a :class:`piezo_ident.control.controller.Controller` (axes ``y`` and ``z``) into flat arrays.
 
     The kernel relies on what :class:`~piezo_ident.control.controller.AxisController` and
-    :class:`~piezo_ident.control.controller.DiscreteTF` already guarantee: ``a[0] == 1`` exactly and
+    :class:`~piezo_ident.control.discrete.DiscreteTF` already guarantee: ``a[0] == 1`` exactly and
     ``internal_model.b[0] == 0`` exactly (it never reads that coefficient).
 
     Raises

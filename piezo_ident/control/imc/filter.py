@@ -63,11 +63,11 @@ def continuous_filter(tau_s: float, order: int) -> tuple[np.ndarray, np.ndarray]
 def _slowest_time_constant_s(tfs, sample_time_s: float) -> float:
     slow = 0.0
     for tf in tfs:
+        if not tf.is_stable():
+            return math.inf
         p = tf.poles()
         if p.size:
             r = float(np.max(np.abs(p)))
-            if r >= 1.0:
-                return math.inf
             if r > 0:
                 slow = max(slow, -sample_time_s / math.log(r))
     return slow
