@@ -82,7 +82,7 @@ class IMCDesign:
     sample_time_s, settling_time_s, settling_band : float
         The design inputs.
     tau_s : float
-        Filter time constant τ of ``F = 1 / (τs + 1)^n``.
+        Filter time constant τ of ``F(s) = 1 / (τs + 1)^n`` (:attr:`filter` is its step-invariant image).
     filter_order : int
         ``n``.
     static_gain : float
@@ -135,6 +135,12 @@ class IMCDesign:
         ``D(s)``, ``F(s) = 1/(τs+1)^n``, ``D₊(s)`` (all-pass of the right-half-plane zeros),
         ``D₋(s) = D / D₊`` and ``Q(s) = F / (K D₋)`` (full) or ``F / K`` (static), each as
         ``{"num": [...], "den": [...]}`` in descending powers of s.
+
+        Two of them are exact images of what runs: ``internal_model`` is ``K D(s)`` sampled with the
+        sensor convention, and :attr:`filter` is the ZOH image of ``F(s)`` advanced by one sample
+        (:func:`piezo_ident.control.imc.filter.filter_tf`).  ``D₊``, ``D₋`` and ``Q(s)`` are the
+        continuous design's factors; the discrete ``Ĝ₊``, ``Ĝ₋`` and ``Q(z)`` also handle the
+        sampling zeros, which have no continuous counterpart.
         """
         d = self.dynamics
         _, f_den = continuous_filter(self.tau_s, self.filter_order)

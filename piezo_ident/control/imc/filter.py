@@ -1,9 +1,15 @@
 """The IMC filter F(z) and the search for its time constant τ (paper eq. 10).
 
-The filter ``F(z) = ((1 - α) / (1 - α z^-1))^n``, ``α = exp(-T/τ)``, is the
-step-invariant image of ``1 / (τs + 1)^n`` advanced by one sample (the sample
-that ``Ĝ₊``'s ``z^-1`` delays again): for ``n = 1`` and a minimum-phase plant
-the nominal response at ``t = kT`` is exactly ``1 - exp(-kT/τ)``.  ``F(1) = 1``.
+The filter ``F(z)`` (:func:`filter_tf`) is the step-invariant (ZOH) image of
+``F(s) = 1 / (τs + 1)^n`` advanced by one sample (the sample that ``Ĝ₊``'s
+``z^-1`` delays again): its poles are the n-fold ``α = exp(-T/τ)``, ``F(1) = 1``,
+and for ``n = 1`` it is ``(1 - α) / (1 - α z^-1)``.  When Q inverts every
+sampled zero of Ĝ (``Ĝ₊ = z^-1``), the nominal response at ``t = kT`` is
+exactly that of ``F(s)``: ``1 - exp(-t/τ) Σ_{j<n} (t/τ)^j / j!``.  (The
+filter used to be ``((1 - α) / (1 - α z^-1))^n``, a cascade of first-order
+step-invariant sections: the same for ``n = 1``, but for ``n >= 2`` not the
+image of the ``F(s)`` that CONTROLLER.json reports; it led ``F(s)`` by about
+half a sample per order and had a larger gain at the Nyquist frequency.)
 
 ``τ`` comes from the spec: for the full design the largest ``τ`` whose nominal
 closed loop ``F Ĝ₊`` (sampled step response, settling time = last time outside
@@ -29,7 +35,7 @@ MAX_HORIZON_SAMPLES = 2_000_000
 
 
 def filter_tf(tau_s: float, order: int, sample_time_s: float) -> DiscreteTF:
-    """``F(z)`` of time constant ``tau_s`` and order ``order`` at the sample time (see the module docstring).
+    """``F(z)``: the step-invariant image of ``1 / (τs + 1)^n`` advanced by one sample.
 
     Parameters
     ----------
@@ -43,15 +49,30 @@ def filter_tf(tau_s: float, order: int, sample_time_s: float) -> DiscreteTF:
     Returns
     -------
     DiscreteTF
-        ``F(1) = 1``, not strictly causal (``b[0] > 0``).
-    """
-    alpha = math.exp(-sample_time_s / tau_s)
-    b, a = np.array([1.0]), np.array([1.0])
-    for _ in range(order):
-        b = np.convolve(b, [1.0 - alpha])
-        a = np.convolve(a, [1.0, -alpha])
-    return DiscreteTF(b, a)
+        ``F(1) = 1`` to rounding, not strictly causal (``b[0] > 0``); its unit-step response at
+        sample ``k`` is the prototype's at ``t = (k + 1) T``.
 
+    Notes
+    -----
+    ``z^-1 F(z)`` is the ZOH image of ``F(s)``: ``(1 - z^-1) Σ_k s(kT) z^-k`` with
+    ``s(t) = P(n, t/τ)`` the prototype's step response (the regularised lower incomplete gamma
+    function, accurate where ``1 - exp(-x) Σ_j x^j/j!`` would cancel, T << τ).  Its denominator
+    is ``(1 - α z^-1)^n``, ``α = exp(-T/τ)``; the numerator, of degree ``n - 1`` in ``z^-1``, is
+    the first ``n`` terms of ``(1 - α z^-1)^n (1 - z^-1) Σ_k s((k+1)T) z^-k``.  For ``n = 1``
+    it is ``(1 - α) / (1 - α z^-1)``.
+    """
+    from scipy.special import gammainc
+
+    x = sample_time_s / tau_s
+    alpha = math.exp(-x)
+    a = np.array([1.0])
+    for _ in range(order):
+        a = np.convolve(a, [1.0, -alpha])
+    s = gammainc(order, x * np.arange(1, order + 1))
+    b = np.convolve(np.convolve(a, [1.0, -1.0]), s)[:order]
+    # F(1) = 1 on the coefficients as stored (for n = 1 this makes b exactly [1 - α])
+    b[np.argmax(np.abs(b))] += np.sum(a) - np.sum(b)
+    return DiscreteTF(b, a)
 
 
 def continuous_filter(tau_s: float, order: int) -> tuple[np.ndarray, np.ndarray]:
