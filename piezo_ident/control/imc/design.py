@@ -21,15 +21,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from piezo_ident.control.discrete import DiscreteTF, series
-from piezo_ident.control.imc.factor import factorise, filter_order, internal_model_tf
+from piezo_ident.control.imc.factor import Factorisation, factorise, filter_order, internal_model_tf
 from piezo_ident.control.imc.filter import check_spec, continuous_filter, filter_tf, nominal_settling, solve_tau
 from piezo_ident.control.imc.robustness import Robustness, robustness_figure
 from piezo_ident.control.imc.voltage import VoltageDemand
 from piezo_ident.control.settling import finite_or_none
 from piezo_ident.errors import ModelError
 from piezo_ident.models.dynamics import Dynamics
-
-DESIGNS = ("full", "static")
 
 DOMAIN_NOTE = ("designed in discrete time on the sampled internal model (ZOH, sensor read before the new "
                "input), so the nominal closed loop is exactly F(z) Ĝ₊(z) at the samples the target runs")
@@ -258,6 +256,49 @@ def _slowest_visible_pole(dynamics: Dynamics) -> complex:
 
 
 
+@dataclass(frozen=True)
+class _Problem:
+    """What every design of Q starts from: the axis, its sampled model and the spec."""
+
+    dynamics: Dynamics
+    fac: Factorisation
+    spec: float
+    ts: float
+    band: float
+    static_gain: float
+    delay_samples: int
+    name: str
+
+
+def _full_design(p: _Problem) -> tuple[float, int, DiscreteTF, DiscreteTF]:
+    """``Q = F / Ĝ₋`` with the largest τ whose ``F Ĝ₊`` meets the spec: ``(τ, n, F, Q)``, Q before its DC scaling."""
+    order = filter_order(p.dynamics, p.ts)
+    tau = solve_tau(p.fac.plus, order, p.spec, p.ts, p.band)
+    if tau is None:
+        m, _ = nominal_settling([filter_tf(p.ts / 50.0, order, p.ts), p.fac.plus], p.spec, p.ts, p.band)
+        n_zeros = p.fac.allpass_zeros.size + p.fac.removed_zeros.size
+        raise ModelError(f"{p.name}a settling time of {p.spec * 1e3:.4g} ms cannot be reached: the part of the model "
+                         f"that cannot be inverted (the sensor's one-sample delay, {p.delay_samples} more samples "
+                         f"of delay and {n_zeros} non-invertible zeros) alone settles in "
+                         f"{m.settling_time_s * 1e3:.4g} ms")
+    filt = filter_tf(tau, order, p.ts)
+    minus = p.fac.minus
+    q = series(filt, DiscreteTF(minus.a, [1.0]))
+    return tau, order, filt, DiscreteTF.normalised(q.b, np.convolve(q.a, minus.b))
+
+
+def _static_design(p: _Problem) -> tuple[float, int, DiscreteTF, DiscreteTF]:
+    """The paper's ``Q = F / K`` (eq. 10), first order, ``τ = t_s / ln(1 / band)``: ``(τ, 1, F, Q)``."""
+    tau = p.spec / math.log(1.0 / p.band)
+    filt = filter_tf(tau, 1, p.ts)
+    return tau, 1, filt, DiscreteTF(filt.b / p.static_gain, filt.a)
+
+
+#: the designs of Q by name; a new one (a resonant plant's, say) is one more entry
+_DESIGNERS = {"full": _full_design, "static": _static_design}
+DESIGNS = tuple(_DESIGNERS)
+
+
 def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float, *, design: str = "full",
                settling_band: float = 0.05, static_gain: float = 1.0, delay_samples: int = 0,
                axis: str = "") -> IMCDesign:
@@ -300,7 +341,7 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
     Paper section IV-C, fig. 8, eq. 9-10; Morari and Zafiriou, Robust Process Control (1989), ch. 3 and 7.
     """
     if design not in DESIGNS:
-        raise ModelError(f"unknown IMC design {design!r}; use 'full' or 'static'")
+        raise ModelError(f"unknown IMC design {design!r}; use " + " or ".join(repr(d) for d in DESIGNS))
     ts, spec, band = float(sample_time_s), float(settling_time_s), float(settling_band)
     name = f"axis {axis}: " if axis else ""
     check_spec(spec, ts, band, name)
@@ -310,24 +351,8 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
     fac = factorise(g)
     plus, minus = fac.plus, fac.minus
     inverted, allpass, removed = fac.inverted_zeros, fac.allpass_zeros, fac.removed_zeros
-
-    if design == "full":
-        order = filter_order(dynamics, ts)
-        tau = solve_tau(plus, order, spec, ts, band)
-        if tau is None:
-            m, _ = nominal_settling([filter_tf(ts / 50.0, order, ts), plus], spec, ts, band)
-            raise ModelError(f"{name}a settling time of {spec * 1e3:.4g} ms cannot be reached: the part of the model "
-                             f"that cannot be inverted (the sensor's one-sample delay, {delay_samples} more samples "
-                             f"of delay and {allpass.size + removed.size} non-invertible zeros) alone settles in "
-                             f"{m.settling_time_s * 1e3:.4g} ms")
-        filt = filter_tf(tau, order, ts)
-        q = series(filt, DiscreteTF(minus.a, [1.0]))
-        q = DiscreteTF.normalised(q.b, np.convolve(q.a, minus.b))
-    else:
-        order = 1
-        tau = spec / math.log(1.0 / band)
-        filt = filter_tf(tau, order, ts)
-        q = DiscreteTF(filt.b / static_gain, filt.a)
+    tau, order, filt, q = _DESIGNERS[design](_Problem(dynamics, fac, spec, ts, band, static_gain, int(delay_samples),
+                                                      name))
     # no static error: Q(1) Ĝ(1) = 1 to rounding
     q = DiscreteTF(q.b / (q.dc_gain() * g.dc_gain()), q.a)
 
