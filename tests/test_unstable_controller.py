@@ -16,19 +16,14 @@ from piezo_ident.control.discrete import DiscreteTF
 from piezo_ident.errors import ModelError
 from piezo_ident.models.hysteresis import PIModel
 from piezo_ident.simulate.plant import paper_cantilever
+from test_controller import contract_example
 
 TS = 2e-4
 
 
 def good_document() -> dict:
-    """Both axes: a first-order Q and a stable, strictly causal Ĝ (contract section 3)."""
-    ax = {"compensator": {"radii": [0.0, 0.41], "weights": [0.52, -0.03], "offset": 0.0,
-                          "initial_state": [0.0, 0.0]},
-          "voltage_limits": [-10.0, 10.0],
-          "imc_controller": {"b": [0.03, 0.01], "a": [1.0, -0.96]},
-          "internal_model": {"b": [0.0, 0.02, 0.01], "a": [1.0, -1.6, 0.63]}}
-    return {"schema": "piezo-ident/controller", "version": 1, "sample_time": TS,
-            "axes": {"y": ax, "z": json.loads(json.dumps(ax))}}
+    """The example document of contract section 3: a first-order Q and a stable, strictly causal Ĝ on both axes."""
+    return contract_example()
 
 
 # (axis, filter, denominator, what the sentence must say)

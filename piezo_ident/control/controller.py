@@ -12,6 +12,9 @@ Per axis and per sample ``k`` the real-time target runs six lines:
 
 :meth:`Controller.replay` is the project's reference implementation of these
 lines (plain numpy, one sample at a time, filters at rest before ``k = 0``).
+:meth:`Controller.to_tf` hands the filters to python-control.  Both filters
+are checked on construction, and so on every read: ``a[0] == 1``, the internal
+model strictly causal, every pole strictly inside the unit circle.
 """
 
 from __future__ import annotations
