@@ -12,6 +12,9 @@ Per axis and per sample ``k`` the real-time target runs six lines:
 
 :meth:`Controller.replay` is the project's reference implementation of these
 lines (plain numpy, one sample at a time, filters at rest before ``k = 0``).
+:meth:`Controller.to_tf` hands the filters to python-control.  Both filters
+are checked on construction, and so on every read: ``a[0] == 1``, the internal
+model strictly causal, every pole strictly inside the unit circle.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from importlib import resources
 import numpy as np
 
 from piezo_ident import __version__
+from piezo_ident.control.discrete import DiscreteTF
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.models.hysteresis import PIModel
 
@@ -34,99 +38,6 @@ CONTROLLER_VERSION = 1
 
 _AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model")
 _TOP_KEYS = ("schema", "version", "producer", "sample_time", "axes")
-
-
-def _coeffs(x, what: str) -> np.ndarray:
-    try:
-        arr = np.asarray(x, dtype=np.float64).ravel().copy()
-    except (TypeError, ValueError):
-        raise ModelError(f"{what} must be a list of numbers") from None
-    if arr.size == 0:
-        raise ModelError(f"{what} must hold at least one coefficient")
-    if not np.all(np.isfinite(arr)):
-        raise ModelError(f"{what} must hold finite numbers")
-    return arr
-
-
-@dataclass(frozen=True)
-class DiscreteTF:
-    """A discrete transfer function in powers of ``z^-1`` with ``a[0] == 1``.
-
-    ``a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ...``
-
-    Parameters
-    ----------
-    b : array_like, shape (nb,)
-        Numerator coefficients (powers of z^-1).
-    a : array_like, shape (na,)
-        Denominator coefficients, ``a[0] == 1`` exactly (use :meth:`normalised` otherwise).
-    """
-
-    b: np.ndarray
-    a: np.ndarray
-
-    def __post_init__(self) -> None:
-        b = _coeffs(self.b, "the numerator b")
-        a = _coeffs(self.a, "the denominator a")
-        if a[0] != 1.0:
-            raise ModelError(f"a transfer function needs a[0] = 1, not {a[0]:g}")
-        object.__setattr__(self, "b", b)
-        object.__setattr__(self, "a", a)
-
-    @classmethod
-    def normalised(cls, b, a) -> "DiscreteTF":
-        """Build from any ``(b, a)`` with ``a[0] != 0``, dividing both by ``a[0]``."""
-        a = _coeffs(a, "the denominator a")
-        if a[0] == 0.0:
-            raise ModelError("a transfer function needs a[0] != 0")
-        a0 = a[0]
-        a = a / a0
-        a[0] = 1.0
-        return cls(_coeffs(b, "the numerator b") / a0, a)
-
-    @property
-    def is_strictly_causal(self) -> bool:
-        """True when ``b[0] == 0`` exactly (the output at k depends on inputs before k only)."""
-        return bool(self.b[0] == 0.0)
-
-    def dc_gain(self) -> float:
-        """The static gain ``H(z = 1) = sum(b) / sum(a)`` (inf when ``sum(a) == 0``)."""
-        den = float(np.sum(self.a))
-        num = float(np.sum(self.b))
-        return math.inf if den == 0.0 else num / den
-
-    def evaluate(self, z) -> np.ndarray:
-        """``H(z)`` at complex points ``z`` (array_like)."""
-        zi = 1.0 / np.asarray(z, dtype=complex)
-        return np.polyval(self.b[::-1], zi) / np.polyval(self.a[::-1], zi)
-
-    def freqresp(self, omega_rad_s, sample_time_s: float) -> np.ndarray:
-        """``H(e^{j omega T})`` for angular frequencies ``omega_rad_s`` (rad/s)."""
-        return self.evaluate(np.exp(1j * np.asarray(omega_rad_s, dtype=float) * float(sample_time_s)))
-
-    def filter(self, x) -> np.ndarray:
-        """Output for the input sequence ``x`` (shape (N,)), starting at rest."""
-        from scipy.signal import lfilter
-
-        return lfilter(self.b, self.a, np.asarray(x, dtype=np.float64))
-
-    def poles(self) -> np.ndarray:
-        """Poles in the z-plane."""
-        return np.roots(np.trim_zeros(self.a, "b")) if self.a.size > 1 else np.zeros(0, dtype=complex)
-
-    def zeros(self) -> np.ndarray:
-        """Finite zeros in the z-plane (leading zeros of ``b`` are delays, not zeros)."""
-        b = np.trim_zeros(np.trim_zeros(self.b, "f"), "b")
-        return np.roots(b) if b.size > 1 else np.zeros(0, dtype=complex)
-
-    def to_dict(self) -> dict:
-        """``{"b": [...], "a": [...]}`` as plain floats."""
-        return {"b": [float(x) for x in self.b], "a": [float(x) for x in self.a]}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "DiscreteTF":
-        """From ``{"b": [...], "a": [...]}`` (``a[0]`` must be 1)."""
-        return cls(d["b"], d["a"])
 
 
 @dataclass(frozen=True)
@@ -141,11 +52,18 @@ class AxisController:
     voltage_limits_v : tuple of float
         ``(low, high)`` amplifier limits in V, ``low < high``.
     imc_controller : DiscreteTF
-        ``Q(z)``: error e (µm) to compensator input v (µm).
+        ``Q(z)``: error e (µm) to compensator input v (µm); stable.
     internal_model : DiscreteTF
-        ``Ĝ(z)``: v (µm) to predicted sensor sample yhat (µm); strictly causal (``b[0] == 0``).
+        ``Ĝ(z)``: v (µm) to predicted sensor sample yhat (µm); strictly causal (``b[0] == 0``), stable.
     extra : dict
         Free keys written next to the contract keys (continuous-time forms, design inputs, ...).
+
+    Raises
+    ------
+    ModelError
+        A rule of contract section 3 broken, among them a pole of ``imc_controller`` or
+        ``internal_model`` on or outside the unit circle (:meth:`DiscreteTF.is_stable`): IMC runs
+        both filters open loop, so an unstable one diverges whatever the plant does.
     """
 
     compensator: PIModel
@@ -168,10 +86,29 @@ class AxisController:
         if not self.internal_model.is_strictly_causal:
             raise ModelError(f"the internal model must be strictly causal: its b[0] is "
                              f"{self.internal_model.b[0]:g}, not exactly 0")
+        for key in ("imc_controller", "internal_model"):
+            _check_stable(getattr(self, key), key)
         clash = set(self.extra) & set(_AXIS_KEYS)
         if clash:
             raise ModelError(f"extra keys {sorted(clash)} clash with the contract's axis keys")
         object.__setattr__(self, "voltage_limits_v", (lo, hi))
+
+    def to_tf(self, sample_time_s: float) -> dict:
+        """The two filters of this axis as python-control transfer functions.
+
+        Parameters
+        ----------
+        sample_time_s : float
+            The loop sample time in s (the controller's; :meth:`Controller.to_tf` passes it).
+
+        Returns
+        -------
+        dict
+            ``{"imc_controller": Q, "internal_model": Ĝ}``, each a discrete ``control.TransferFunction``
+            (:meth:`piezo_ident.control.discrete.DiscreteTF.to_tf`); ``Q * Ĝ`` is the nominal closed loop.
+        """
+        return {"imc_controller": self.imc_controller.to_tf(sample_time_s),
+                "internal_model": self.internal_model.to_tf(sample_time_s)}
 
     def to_dict(self) -> dict:
         """This axis as the contract's JSON object (plus the extra keys)."""
@@ -199,6 +136,18 @@ class AxisController:
                        extra={k: v for k, v in d.items() if k not in _AXIS_KEYS})
         except ModelError as exc:
             raise ModelError(f"{where}: {exc}") from None
+
+
+def _check_stable(tf: DiscreteTF, key: str) -> None:
+    """Refuse a filter with a pole on or outside the unit circle: the target would run it into overflow."""
+    if tf.is_stable():
+        return
+    poles = tf.poles()
+    worst = complex(poles[np.argmax(np.abs(poles))])
+    at = f"{worst.real:.4g}" if abs(worst.imag) < 1e-12 * max(1.0, abs(worst)) else \
+        f"{worst.real:.4g}{worst.imag:+.4g}j"
+    raise ModelError(f"the {key} filter is unstable: it has a pole at z = {at} (modulus {abs(worst):.4g}), and "
+                     f"every pole of {key} must lie strictly inside the unit circle")
 
 
 @dataclass(frozen=True)
@@ -270,7 +219,8 @@ class Controller:
         ModelError
             When the document is not a piezo-ident controller, has an unknown
             version, does not match the shipped JSON Schema, or breaks a rule the
-            schema cannot state (``a[0] == 1``, ``internal_model.b[0] == 0``,
+            schema cannot state (``a[0] == 1``, ``internal_model.b[0] == 0``, every pole of
+            ``imc_controller`` and ``internal_model`` strictly inside the unit circle,
             ``low < high``, as many weights as radii).
         """
         if not isinstance(d, dict):
@@ -287,6 +237,22 @@ class Controller:
         extra = {k: v for k, v in d.items() if k not in _TOP_KEYS}
         producer = d.get("producer") if isinstance(d.get("producer"), str) else None
         return cls(sample_time_s=float(d["sample_time"]), axes=axes, extra=extra, producer=producer)
+
+    def to_tf(self) -> dict:
+        """Every axis's filters as python-control transfer functions, at this controller's sample time.
+
+        Returns
+        -------
+        dict
+            ``{axis: {"imc_controller": Q, "internal_model": Ĝ}}`` (:meth:`AxisController.to_tf`).
+
+        Examples
+        --------
+        >>> import control                                           # doctest: +SKIP
+        >>> tfs = load_controller("controller.json").to_tf()         # doctest: +SKIP
+        >>> control.bode_plot(tfs["y"]["imc_controller"])            # doctest: +SKIP
+        """
+        return {name: ax.to_tf(self.sample_time_s) for name, ax in self.axes.items()}
 
     def replay(self, r: dict, m: dict) -> dict:
         """Run the contract's six lines open loop on given reference and sensor sequences.
