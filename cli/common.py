@@ -18,17 +18,24 @@ UNITS = click.Choice(["m", "mm", "um", "nm"])
 
 
 def recording_options(fn):
-    """``--time-col``, ``--input-col``, ``--output-col``, ``--output-unit``, ``--sample-time`` (contract section 1)."""
+    """``--time-col``, ``--input-col``, ``--output-col``, ``--output-unit``, ``--sensor-gain``, ``--sample-time``.
+
+    The recording options of contract section 1 (:func:`piezo_ident.io.recording.load_axis_data`).
+    """
     opts = [
         click.option("--time-col", default=None, metavar="NAME",
                      help="Time column in s (default 't'; 'none' when the file has no time column)."),
         click.option("--input-col", default=None, metavar="NAME",
-                     help="Input-voltage column in V (default u_<axis>; a 1-based number for text files without a header)."),
+                     help="Input-voltage column in V, or in the voltage unit of its header, e.g. 'u_y [mV]' "
+                          "(default u_<axis>; a 1-based number for text files without a header)."),
         click.option("--output-col", default=None, metavar="NAME",
                      help="Measured-deflection column (default <axis>)."),
         click.option("--output-unit", type=UNITS, default=None,
                      help="Unit of the output column, converted to µm (default: the unit in its header, "
                           "e.g. 'y [nm]', else um)."),
+        click.option("--sensor-gain", "sensor_gain_um_per_v", type=float, default=None, metavar="UM_PER_V",
+                     help="Gain of the sensor in µm/V, for an output column holding the sensor's voltage "
+                          "('y [V]', 'y [mV]', or a column without a unit)."),
         click.option("--sample-time", "sample_time_s", type=float, default=None, metavar="S",
                      help="Sample time in s, for files without a time column."),
     ]

@@ -27,7 +27,8 @@ from .common import AXIS, emit, json_option, recording_options
 @recording_options
 @json_option
 def fit_dynamics(data, axis, model_path, n_zeros, n_poles, validate_paths, from_axis, plot_dir,
-                 time_col, input_col, output_col, output_unit, sample_time_s, as_json) -> None:
+                 time_col, input_col, output_col, output_unit, sensor_gain_um_per_v, sample_time_s,
+                 as_json) -> None:
     """Fit D(s) (zeros, poles, D(0) = 1) and the static gain K to step recordings.
 
     DATA are one or more step recordings of the axis (several steps per file
@@ -41,7 +42,8 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, validate_paths, from_
 
     coupling = from_axis is not None and from_axis != axis
     kw = dict(from_axis=from_axis if coupling else None, input_col=input_col, output_col=output_col,
-              time_col=time_col, output_unit=output_unit, sample_time_s=sample_time_s)
+              time_col=time_col, output_unit=output_unit, sample_time_s=sample_time_s,
+              sensor_gain_um_per_v=sensor_gain_um_per_v)
     records = [load_axis_data(p, axis, **kw) for p in data]
     validation = [load_axis_data(p, axis, **kw) for p in validate_paths] or None
     if Path(model_path).exists():

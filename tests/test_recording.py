@@ -188,7 +188,7 @@ def test_output_unit_conversion(tmp_path, unit, factor):
     d = load_axis_data(path, "y", output_unit=unit)
     np.testing.assert_allclose(d.output_um, cols["y"], rtol=1e-14)
     np.testing.assert_array_equal(d.input_v, cols["u_y"])  # the input is never scaled
-    assert d.recording.units == {"u_y": "", "y": "um"}
+    assert d.recording.units == {"u_y": "V", "y": "um"}
 
 
 def test_time_none_uses_sample_time_and_matching_time_is_accepted(tmp_path):
@@ -459,12 +459,14 @@ def _cli() -> None:
 @click.option("--axis", type=AXIS, default="y")
 @click.option("-o", "--out", "out", required=True)
 @recording_options
-def _load(data, axis, out, time_col, input_col, output_col, output_unit, sample_time_s) -> None:
+def _load(data, axis, out, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v,
+          sample_time_s) -> None:
     """Load one axis and write a summary JSON."""
     from piezo_ident.io.modelfile import write_json_atomic
 
     d = load_axis_data(data, axis, time_col=time_col, input_col=input_col, output_col=output_col,
-                       output_unit=output_unit, sample_time_s=sample_time_s)
+                       output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v,
+                       sample_time_s=sample_time_s)
     write_json_atomic(out, {"n": d.n_samples, "ts": d.sample_time_s, "max_um": float(d.output_um.max())})
     click.echo(f"{d.n_samples} samples")
 

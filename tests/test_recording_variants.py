@@ -162,11 +162,14 @@ def test_a_non_time_unit_on_the_time_column_is_refused(tmp_path):
         load_axis_data(path, "y", time_col="t [samples]")
 
 
-def test_a_non_length_output_unit_is_read_as_it_is(tmp_path):
+def test_a_sensor_voltage_output_needs_the_sensor_gain(tmp_path):
+    # 'y [V]' was read as µm as it stood (issue #11): a sensor's volts are only µm through its gain
     t, u, y = _cols()
     path = tmp_path / "units.csv"
     _write(path, ["t", "u_y", "y [V]"], t, u, y)
-    np.testing.assert_array_equal(load_axis_data(path, "y").output_um, y)
+    with pytest.raises(InputError, match=r"units.csv: column 'y \[V\]' is a sensor output in V.*--sensor-gain"):
+        load_axis_data(path, "y")
+    np.testing.assert_allclose(load_axis_data(path, "y", sensor_gain_um_per_v=2.5).output_um, 2.5 * y, rtol=1e-15)
 
 
 def test_cli_reads_header_units(tmp_path):

@@ -1285,7 +1285,8 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
                         monotone: bool = False, with_dynamics: bool = False,
                         voltage_limits_v: tuple[float, float] | None = None,
                         time_col=None, input_col=None, output_col=None, output_unit: str | None = None,
-                        sample_time_s: float | None = None) -> AxisHysteresisFit:
+                        sample_time_s: float | None = None,
+                        sensor_gain_um_per_v: float | None = None) -> AxisHysteresisFit:
     """Fit the hysteresis of one path from a recording file (the library side of ``fit-hysteresis``).
 
     Parameters
@@ -1311,8 +1312,8 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         ``with_dynamics`` requires dynamics for this path in ``model_path``.
     voltage_limits_v : (float, float), optional
         Stated input range (default: the model file's, else ±10 V).
-    time_col, input_col, output_col, output_unit, sample_time_s
-        The recording options (contract section 1).
+    time_col, input_col, output_col, output_unit, sample_time_s, sensor_gain_um_per_v
+        The recording options (contract section 1; :func:`piezo_ident.io.recording.load_axis_data`).
 
     Returns
     -------
@@ -1334,7 +1335,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     n_ops = parse_operators(operators)
     d = parse_delay(delay)
     rec_kw = dict(time_col=time_col, input_col=input_col, output_col=output_col, output_unit=output_unit,
-                  sample_time_s=sample_time_s)
+                  sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v)
     model_doc = None
     if model_path is not None and Path(model_path).exists():
         model_doc = load_model(model_path)

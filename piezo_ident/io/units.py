@@ -1,0 +1,195 @@
+"""Units in column headers and options: parsing and the factors to the project's units.
+
+Every number the library computes with is in s, V, µm (and Hz for frequencies).
+A column header may state its unit at its end (``y [nm]``, ``u_y (mV)``,
+``t[ms]``, and the time suffixes ``t_ms``, ``time_us``); such a unit is read
+and converted, or refused with one sentence, never ignored:
+
+* the time in s (:data:`TIME_UNITS_TO_S`);
+* an input voltage in V (:data:`VOLTAGE_UNITS_TO_V`);
+* a deflection in µm (:data:`OUTPUT_UNITS_TO_UM`), or a sensor output in volts
+  converted with the sensor's gain in µm/V (``--sensor-gain``);
+* a frequency in Hz (:data:`FREQUENCY_UNITS_TO_HZ`).
+
+A bracket holding only digits (``Out1[2]``, a signal index) is part of the
+name, not a unit.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import re
+
+from piezo_ident.errors import InputError
+
+__all__ = [
+    "OUTPUT_UNITS_TO_UM",
+    "VOLTAGE_UNITS_TO_V",
+    "TIME_UNITS_TO_S",
+    "FREQUENCY_UNITS_TO_HZ",
+    "split_unit",
+    "check_output_options",
+    "time_factor",
+    "input_factor",
+    "output_factor",
+    "frequency_factor",
+    "response_factor",
+]
+
+#: Factor from each accepted output (length) unit to µm.
+OUTPUT_UNITS_TO_UM: dict[str, float] = {"m": 1e6, "mm": 1e3, "um": 1.0, "µm": 1.0, "μm": 1.0, "nm": 1e-3}
+
+#: Factor from each accepted voltage unit to V (input columns, and sensor outputs with ``--sensor-gain``).
+VOLTAGE_UNITS_TO_V: dict[str, float] = {"V": 1.0, "mV": 1e-3, "kV": 1e3, "uV": 1e-6, "µV": 1e-6, "μV": 1e-6}
+
+#: Factor from each time unit accepted in a column header (``t [ms]``, ``time_us``) to s; keys are lower case.
+TIME_UNITS_TO_S: dict[str, float] = {"s": 1.0, "sec": 1.0, "ms": 1e-3, "msec": 1e-3, "us": 1e-6, "µs": 1e-6,
+                                     "μs": 1e-6, "ns": 1e-9, "min": 60.0}
+
+#: Factor from each frequency unit accepted in a header (``f [kHz]``) to Hz.
+FREQUENCY_UNITS_TO_HZ: dict[str, float] = {"Hz": 1.0, "hz": 1.0, "kHz": 1e3, "khz": 1e3, "MHz": 1e6,
+                                           "rad/s": 1.0 / (2.0 * math.pi)}
+
+_LENGTHS = "m, mm, um or nm"
+_VOLTS = "V, mV, kV or uV"
+
+# a unit at the end of a column name: "y [um]", "y (mm)", "t[ms]"; and the time suffixes "t_ms", "time_us"
+_UNIT_RE = re.compile(r"^(?P<base>.*?)\s*[\[(]\s*(?P<unit>[^\[\]()]*?)\s*[\])]$")
+_TIME_SUFFIX_RE = re.compile(r"^(?P<base>t|time)_(?P<unit>s|ms|us|ns)$", re.IGNORECASE)
+
+
+def split_unit(name: str) -> tuple[str, str | None]:
+    """``"y [um]"`` -> ``("y", "um")``; ``"t_ms"`` -> ``("t", "ms")``; a name without a unit -> ``(name, None)``.
+
+    An empty bracket or one of digits only (a signal index such as ``Out1[2]``) is no unit.
+    """
+    m = _UNIT_RE.match(name) or _TIME_SUFFIX_RE.match(name)
+    if m is None or not m.group("base").strip():
+        return name, None
+    unit = m.group("unit").strip()
+    if not unit or unit.isdigit():
+        return name, None
+    return m.group("base").strip(), unit
+
+
+def check_output_options(output_unit: str | None, sensor_gain_um_per_v: float | None, src: str) -> None:
+    """Refuse an unknown ``--output-unit``, a sensor gain that is not a nonzero number, or both together."""
+    if output_unit is not None:
+        _length_factor(output_unit, src)
+    if sensor_gain_um_per_v is not None:
+        gain = sensor_gain_um_per_v
+        if isinstance(gain, bool) or not isinstance(gain, numbers.Real) or not math.isfinite(gain) or gain == 0:
+            raise InputError(f"The sensor gain given for {src} must be a nonzero number of µm per V "
+                             f"(--sensor-gain), not {gain!r}.")
+        if output_unit is not None:
+            raise InputError(f"For {src}, give either the output unit (--output-unit, a length) or the sensor "
+                             f"gain (--sensor-gain, for a sensor output in V), not both.")
+
+
+def time_factor(name: str, src: str, what: str = "Recording") -> float:
+    """Factor to s of time column ``name``: its header unit, else 1 (the column is taken as seconds)."""
+    unit = split_unit(name)[1]
+    if unit is None:
+        return 1.0
+    key = unit.lower()
+    if key not in TIME_UNITS_TO_S:
+        raise InputError(f"{what} {src}: time column '{name}' has the unit '{unit}', which is not a time "
+                         f"unit ({', '.join(TIME_UNITS_TO_S)}).")
+    return TIME_UNITS_TO_S[key]
+
+
+def input_factor(name: str, src: str, what: str = "Recording") -> float:
+    """Factor to V of input-voltage column ``name``: its header unit, else 1 (the column is taken as volts)."""
+    unit = split_unit(name)[1]
+    if unit is None:
+        return 1.0
+    if unit not in VOLTAGE_UNITS_TO_V:
+        raise InputError(f"{what} {src}: input column '{name}' has the unit '{unit}', which is not a voltage "
+                         f"({_VOLTS}).")
+    return VOLTAGE_UNITS_TO_V[unit]
+
+
+def output_factor(name: str, src: str, output_unit: str | None = None,
+                  sensor_gain_um_per_v: float | None = None, what: str = "Recording") -> float:
+    """Factor to µm of output column ``name``.
+
+    The header's unit, the stated ``output_unit`` and the sensor gain must agree:
+    a length unit converts to µm; a voltage (``y [V]``, ``y [mV]``) is a sensor
+    output, converted to V and multiplied by ``sensor_gain_um_per_v`` (refused
+    without it); without a header unit the stated unit applies, or the gain
+    (the column is then in V), or µm.
+
+    Raises
+    ------
+    InputError
+        An unknown unit, a voltage without a sensor gain, or a header contradicting the options.
+    """
+    return _output_unit_factor(split_unit(name)[1], f"column '{name}'", src, output_unit, sensor_gain_um_per_v,
+                               what)
+
+
+def frequency_factor(name: str, src: str, what: str = "Frequency response") -> float:
+    """Factor to Hz of frequency column ``name``: its header unit, else 1 (the column is taken in Hz)."""
+    unit = split_unit(name)[1]
+    if unit is None:
+        return 1.0
+    if unit not in FREQUENCY_UNITS_TO_HZ:
+        raise InputError(f"{what} {src}: frequency column '{name}' has the unit '{unit}', which is not a "
+                         f"frequency (Hz, kHz or rad/s).")
+    return FREQUENCY_UNITS_TO_HZ[unit]
+
+
+def response_factor(name: str, src: str, output_unit: str | None = None,
+                    sensor_gain_um_per_v: float | None = None, what: str = "Frequency response") -> float:
+    """Factor to µm/V of a response column (``re``, ``im``, ``mag``): output unit per V of input.
+
+    The header may state ``<output unit>/<voltage>`` (``mag [nm/V]``, ``re [um/mV]``)
+    or the output unit alone (``mag [nm]``, per V); the output unit follows
+    :func:`output_factor`.
+    """
+    unit = split_unit(name)[1]
+    per = 1.0
+    if unit is not None and "/" in unit:
+        unit, _, denominator = (part.strip() for part in unit.partition("/"))
+        if denominator not in VOLTAGE_UNITS_TO_V:
+            raise InputError(f"{what} {src}: column '{name}' has the unit '{split_unit(name)[1]}', which is not "
+                             f"an output unit per input voltage (e.g. um/V).")
+        per = VOLTAGE_UNITS_TO_V[denominator]
+    return _output_unit_factor(unit, f"column '{name}'", src, output_unit, sensor_gain_um_per_v, what) / per
+
+
+def _output_unit_factor(header: str | None, where: str, src: str, output_unit: str | None,
+                        sensor_gain_um_per_v: float | None, what: str) -> float:
+    gain = sensor_gain_um_per_v
+    if header is None:
+        if gain is not None:
+            return float(gain)
+        return 1.0 if output_unit is None else _length_factor(output_unit, src)
+    if header in OUTPUT_UNITS_TO_UM:
+        factor = OUTPUT_UNITS_TO_UM[header]
+        if gain is not None:
+            raise InputError(f"{what} {src}: {where} is in {header} by its header, but a sensor gain was given "
+                             f"(--sensor-gain, for a sensor output in V): leave it out.")
+        if output_unit is not None and _length_factor(output_unit, src) != factor:
+            raise InputError(f"{what} {src}: {where} is in {header} by its header, but the output unit "
+                             f"was given as {output_unit} (--output-unit): make them agree.")
+        return factor
+    if header in VOLTAGE_UNITS_TO_V:
+        if output_unit is not None:
+            raise InputError(f"{what} {src}: {where} is a sensor output in {header} by its header, but the output "
+                             f"unit was given as {output_unit} (--output-unit): give the sensor gain in µm/V "
+                             f"(--sensor-gain) instead.")
+        if gain is None:
+            raise InputError(f"{what} {src}: {where} is a sensor output in {header}, not a deflection: give the "
+                             f"sensor gain in µm/V (--sensor-gain) to convert it to µm.")
+        return VOLTAGE_UNITS_TO_V[header] * float(gain)
+    raise InputError(f"{what} {src}: {where} has the unit '{header}', which is neither a length ({_LENGTHS}) "
+                     f"nor a sensor voltage ({_VOLTS}, with --sensor-gain).")
+
+
+def _length_factor(unit: str, src: str) -> float:
+    key = str(unit).strip()
+    if key not in OUTPUT_UNITS_TO_UM:
+        raise InputError(f"Unknown output unit {unit!r} for {src}: use {_LENGTHS}.")
+    return OUTPUT_UNITS_TO_UM[key]
