@@ -190,7 +190,8 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
         if not resample:
             raise ModelError(f"the controller runs at a sample time of {sample_time_s:g} s but the model was "
                              f"fitted at {ts_model:g} s; synthesise the controller at the model's sample time "
-                             f"or ask for resampling")
+                             f"(synth-imc without --sample-time) or re-sample the model at the controller's "
+                             f"(validate --resample)")
     plant = Cantilever.from_model(model, sample_time_s=sample_time_s)
     u_op = operating_voltage(plant.voltage_limits_v)
     paths = {}
