@@ -52,9 +52,9 @@ def json_option(fn):
 def emit(summary: dict, as_json: bool, text: str | None = None) -> None:
     """Print a summary: human text, or one JSON object when ``--json`` was given."""
     if as_json:
-        from piezo_ident.io.modelfile import _clean
+        from piezo_ident.io.files import to_json_types
 
-        click.echo(json.dumps(_clean(summary), allow_nan=False))
+        click.echo(json.dumps(to_json_types(summary), allow_nan=False))
     elif text:
         click.echo(text)
 

@@ -13,9 +13,6 @@
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -100,6 +97,7 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
     """
     from piezo_ident.errors import InputError
     from piezo_ident.control.imc import check_spec
+    from piezo_ident.io.files import staged_directory
 
     say = progress or (lambda line: None)
     dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
@@ -107,12 +105,10 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
     check_spec(settling_time_s, _sample_time(files), settling_band)  # before minutes of fitting, not after
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"cannot write into {out_dir}: it is a file, not a directory")
-    out_dir.mkdir(parents=True, exist_ok=True)
     # Everything is made in a staging folder and moved into place at the end: a run that fails
-    # leaves the previous model, controllers and report as they were.
-    with tempfile.TemporaryDirectory(prefix=".piezo-ident-", dir=out_dir) as staging:
-        res = _run(Path(staging), files, settling_time_s, settling_band, seed, device_model, report, say)
-        _publish(Path(staging), out_dir)
+    # leaves the previous model, controllers and report as they were (and no new folder).
+    with staged_directory(out_dir) as staging:
+        res = _run(staging, files, settling_time_s, settling_band, seed, device_model, report, say)
     res.rebase(out_dir)
     if res.report:
         say(f"report: {res.report['html']}")
@@ -123,15 +119,6 @@ def _sample_time(files: dict) -> float:
     from piezo_ident.io.recording import read_recording
 
     return read_recording(files["step_y"]).sample_time_s
-
-
-def _publish(staging: Path, out_dir: Path) -> None:
-    """Move the staged results into ``out_dir``, replacing what an earlier run left there."""
-    for item in staging.iterdir():
-        target = out_dir / item.name
-        if item.is_dir() and target.is_dir():
-            shutil.rmtree(target)
-        os.replace(item, target)
 
 
 def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: float, seed: int,

@@ -172,7 +172,7 @@ def test_matlab_warns_about_a_name_matlab_cannot_call(tmp_path):
 # --------------------------------------------------------------------------- atomic writes
 
 def test_failure_while_writing_leaves_nothing(tmp_path, monkeypatch):
-    import piezo_ident.export as ex
+    import piezo_ident.io.files as ex  # the export writes its files through the one writer
 
     calls = {"n": 0}
     real_open = open

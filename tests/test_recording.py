@@ -462,7 +462,7 @@ def _cli() -> None:
 def _load(data, axis, out, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v,
           sample_time_s) -> None:
     """Load one axis and write a summary JSON."""
-    from piezo_ident.io.modelfile import write_json_atomic
+    from piezo_ident.io.files import write_json_atomic
 
     d = load_axis_data(data, axis, time_col=time_col, input_col=input_col, output_col=output_col,
                        output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v,

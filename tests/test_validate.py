@@ -16,7 +16,7 @@ from piezo_ident.control.controller import Controller, save_controller
 from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.errors import InputError, ModelError, PiezoIdentWarning
 from piezo_ident.simulate.metrics import StepEvent, settling_time, step_metrics
-from piezo_ident.io.modelfile import write_json_atomic
+from piezo_ident.io.files import write_json_atomic
 from piezo_ident.simulate.plant import Cantilever, PlantPath, paper_cantilever
 from piezo_ident.simulate.validate import format_table, validate_controller
 
@@ -231,7 +231,7 @@ def test_cli_full_design_passes_and_writes_the_report(files):
     for png in ("steps.png", "series.png", "disturbance.png"):
         assert (out / png).stat().st_size > 10_000
     # every file gets the mode open() gives (not mkstemp's 0600) and no temporary file stays behind
-    from piezo_ident.io.modelfile import mode_from_umask
+    from piezo_ident.io.files import mode_from_umask
 
     for f in ("validation.md", "steps.png", "series.png", "disturbance.png"):
         assert (out / f).stat().st_mode & 0o777 == mode_from_umask(0o666), f

@@ -2,8 +2,8 @@
 
 :func:`export_controller` is the one entry point (the ``export`` command calls
 it).  Every writer renders its files into memory first; the files are then
-written into a temporary directory next to the destination and renamed into
-place, so a failed export leaves no partial file behind.
+written together by :func:`piezo_ident.io.files.write_files_atomic` (a staging
+directory renamed into place), so a failed export leaves no partial file behind.
 
 Writers
 -------
@@ -22,18 +22,14 @@ Writers
 from __future__ import annotations
 
 import hashlib
-import json
-import os
 import re
-import shutil
-import tempfile
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from piezo_ident.errors import InputError, PiezoIdentWarning
-from piezo_ident.io.modelfile import mode_from_umask
+from piezo_ident.io.files import json_text, to_json_types, write_files_atomic
 
 FORMATS = ("json", "c", "matlab")
 FLOAT_TYPES = ("double", "float")
@@ -95,9 +91,7 @@ def controller_document(controller) -> dict:
         controller = Controller.from_dict(dict(controller))
     elif not isinstance(controller, Controller):
         raise InputError(f"cannot export a {type(controller).__name__}: give a Controller or a CONTROLLER.json document")
-    from piezo_ident.io.modelfile import _clean
-
-    return _clean(controller.to_dict())
+    return to_json_types(controller.to_dict())
 
 
 def normalised_json(doc: dict) -> str:
@@ -106,9 +100,7 @@ def normalised_json(doc: dict) -> str:
     Floats are written as Python's shortest round-trip representation, so
     ``json.loads`` gives back the same doubles bit for bit.
     """
-    from piezo_ident.io.modelfile import _clean
-
-    return json.dumps(_clean(doc), sort_keys=True, indent=2, allow_nan=False, ensure_ascii=True) + "\n"
+    return json_text(doc, sort_keys=True)
 
 
 def controller_sha256(doc: dict) -> str:
@@ -172,7 +164,7 @@ def export_controller(controller, fmt: str, out_path, *, float_type: str = "doub
     if fmt == "json":
         target = _file_target(out_path, DEFAULT_NAMES["json"])
         files = {target.name: text}
-        written = _install_files(files, target.parent, create=False)
+        written = write_files_atomic(files, target.parent, create=False)
     elif fmt == "matlab":
         from .matlab import render_matlab
 
@@ -182,14 +174,14 @@ def export_controller(controller, fmt: str, out_path, *, float_type: str = "doub
                           "a name of letters, digits and underscores starting with a letter, ending in .m",
                           PiezoIdentWarning, stacklevel=2)
         files = {target.name: render_matlab(doc, sha256=digest, script_name=target.stem, source=provenance)}
-        written = _install_files(files, target.parent, create=False)
+        written = write_files_atomic(files, target.parent, create=False)
     else:
         from .c import render_c
 
         if out_path.exists() and not out_path.is_dir():
             raise InputError(f"the output {out_path} is an existing file; --format c writes a directory of C files")
         files = render_c(doc, sha256=digest, float_type=float_type, source=provenance)
-        written = _install_files(files, out_path, create=True)
+        written = write_files_atomic(files, out_path, create=True)
     return ExportResult(files=written, format=fmt, float_type=float_type, controller_sha256=digest)
 
 
@@ -211,74 +203,6 @@ def _file_target(out_path: Path, default_name: str) -> Path:
         why = "is not a directory" if out_path.parent.exists() else "does not exist"
         raise InputError(f"cannot write {out_path}: {out_path.parent} {why}")
     return out_path
-
-
-def _install_files(files: dict[str, str], directory: Path, *, create: bool) -> list[Path]:
-    """Write ``{name: text}`` into ``directory`` through a temporary directory and renames.
-
-    When ``directory`` does not exist (and ``create``), the temporary
-    directory itself is renamed into place: atomic.  When it exists, each
-    file is renamed over its old version only after every file was written
-    completely, so a failure leaves the old files untouched and nothing new.
-    Directories created on the way are removed again on failure.
-    """
-    created: list[Path] = []
-    tmp: Path | None = None
-    try:
-        if create and not directory.exists():
-            missing = []
-            p = directory.parent
-            while not p.exists() and p != p.parent:
-                missing.append(p)
-                p = p.parent
-            if not p.is_dir():
-                raise InputError(f"cannot create the directory {directory}: {p} is not a directory")
-            for d in reversed(missing):
-                d.mkdir()
-                created.append(d)
-            tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".tmp", dir=directory.parent))
-            _write_all(files, tmp)
-            os.chmod(tmp, mode_from_umask(0o777))
-            os.rename(tmp, directory)
-            tmp = None
-        else:
-            if not directory.is_dir():
-                raise InputError(f"cannot write into {directory}: it is not a directory")
-            tmp = Path(tempfile.mkdtemp(prefix=".piezo-export.", suffix=".tmp", dir=directory))
-            _write_all(files, tmp)
-            for name in files:
-                os.replace(tmp / name, directory / name)
-            os.rmdir(tmp)
-            tmp = None
-    except OSError as exc:
-        _cleanup(tmp, created)
-        where = exc.filename or directory
-        raise InputError(f"cannot write into {directory} ({where}: {exc.strerror or exc})") from None
-    except BaseException:
-        _cleanup(tmp, created)
-        raise
-    return [directory / name for name in files]
-
-
-def _write_all(files: dict[str, str], directory: Path) -> None:
-    mode = mode_from_umask(0o666)
-    for name, text in files.items():
-        path = directory / name
-        with open(path, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(path, mode)
-
-
-def _cleanup(tmp: Path | None, created: list[Path]) -> None:
-    if tmp is not None:
-        shutil.rmtree(tmp, ignore_errors=True)
-    for d in reversed(created):
-        try:
-            d.rmdir()
-        except OSError:
-            pass
 
 
 __all__ = ["ExportResult", "FORMATS", "controller_document", "controller_sha256", "export_controller",

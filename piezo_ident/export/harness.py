@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from piezo_ident.errors import InputError
+from piezo_ident.io.files import write_text_atomic
 
 STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
 
@@ -66,7 +67,7 @@ class CHarness:
         cc = cc or find_cc()
         if cc is None:
             raise InputError("no C compiler found (set CC or install cc)")
-        (c_dir / "harness.c").write_text(harness_c(), encoding="utf-8")
+        write_text_atomic(c_dir / "harness.c", harness_c())
         exe = c_dir / "harness"
         cmd = [cc, *STRICT_FLAGS, *extra_flags, opt, "-o", str(exe),
                str(c_dir / "harness.c"), str(c_dir / "piezo_controller.c")]
@@ -79,10 +80,8 @@ class CHarness:
         rows = np.column_stack([np.asarray(r["y"], float), np.asarray(r["z"], float),
                                 np.asarray(m["y"], float), np.asarray(m["z"], float)])
         path = os.path.join(directory, "input.txt")
-        with open(path, "w", encoding="ascii") as fh:
-            fh.write(f"{rows.shape[0]}\n")
-            for row in rows:
-                fh.write("%.17g %.17g %.17g %.17g\n" % tuple(row))
+        write_text_atomic(path, f"{rows.shape[0]}\n" + "".join("%.17g %.17g %.17g %.17g\n" % tuple(row)
+                                                             for row in rows))
         return path
 
     def replay(self, r: dict, m: dict) -> dict:

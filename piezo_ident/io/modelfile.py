@@ -14,114 +14,19 @@ the output of axis ``<out>`` (paper eq. 6, ``c_y`` and ``c_z``).
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import tempfile
 from pathlib import Path
-from typing import Any
 
 from piezo_ident import __version__
-from piezo_ident.errors import InputError, ModelError
+from piezo_ident.errors import ModelError
+# the writer and the JSON helpers live in io.files; these names stay importable from here (the same objects)
+from piezo_ident.io.files import mode_from_umask, read_json, write_bytes_atomic, write_json_atomic  # noqa: F401
+from piezo_ident.io.files import to_json_types as _clean  # noqa: F401
 
 MODEL_SCHEMA = "piezo-ident/model"
 MODEL_VERSION = 1
 AXES = ("y", "z")
-
-
-def _clean(obj: Any) -> Any:
-    """Convert numpy scalars/arrays to plain JSON types and refuse NaN/inf."""
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _clean(obj.tolist())
-    if isinstance(obj, (np.bool_, bool)):
-        return bool(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        if not math.isfinite(f):
-            raise ModelError("refusing to write a NaN or infinite number to JSON")
-        return f
-    return obj
-
-
-def mode_from_umask(mode: int) -> int:
-    """``mode`` less the process umask: what ``open()`` would have given a new file (mkstemp gives 0600)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return mode & ~umask
-
-
-def write_json_atomic(path: str | os.PathLike, data: dict) -> None:
-    """Write ``data`` as JSON to ``path`` through a temporary file and a rename.
-
-    A failure at any point leaves an existing file untouched and no partial file behind.
-    """
-    text = json.dumps(_clean(data), indent=2, allow_nan=False) + "\n"
-    write_bytes_atomic(path, text.encode("utf-8"))
-
-
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same directory and a rename.
-
-    A failure at any point leaves an existing file untouched and no partial file behind; the new file
-    gets the permissions ``open()`` would have given it.
-
-    Raises
-    ------
-    InputError
-        When the directory does not exist or is not a directory, or the file cannot be written
-        there (permissions, a full disk, a directory of that name).
-    """
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    if not directory.is_dir():
-        why = "is not a directory" if directory.exists() else "does not exist"
-        raise InputError(f"cannot write {path}: {directory} {why}")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    except OSError as exc:
-        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from exc
-    try:
-        os.chmod(tmp, mode_from_umask(0o666))
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(exc, OSError):
-            # read-only or full disk, or a directory in the way: one sentence, the old file intact
-            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from exc
-        raise
-
-
-def read_json(path: str | os.PathLike, what: str = "file") -> dict:
-    """Read a JSON object, with one clear sentence when it is missing or malformed."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{what} {path} does not exist")
-
-    def _refuse(constant: str):
-        raise InputError(f"{what} {path} contains {constant}, which is not a JSON number")
-
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"), parse_constant=_refuse)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{what} {path} is not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise InputError(f"{what} {path} does not hold a JSON object")
-    return data
 
 
 def new_model() -> dict:

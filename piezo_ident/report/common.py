@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import base64
 import html
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,28 +19,17 @@ AXES = ("y", "z")
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
-    """Save a figure through a temporary file and a rename (no half-written PNG), then close it.
+    """Save a figure atomically (:func:`piezo_ident.io.files.atomic_path`: no half-written PNG), then close it.
 
-    The file gets the mode ``open()`` would give it (``mkstemp``'s own is 0600); an OSError
-    (read-only or full disk) is an InputError naming the file.
+    The format follows the name's suffix (PNG without one); the file gets the mode ``open()``
+    would give it; an OSError (read-only or full disk) is an InputError naming the file.
     """
-    from piezo_ident.errors import InputError
-    from piezo_ident.io.modelfile import mode_from_umask
+    from piezo_ident.io.files import atomic_path
 
     path = Path(path)
-    tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-        os.close(fd)
-        fig.savefig(tmp, dpi=dpi)
-        os.chmod(tmp, mode_from_umask(0o666))
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from exc
-        raise
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=dpi, format=path.suffix[1:].lower() or "png")
     finally:
         pyplot().close(fig)
     return path
@@ -207,10 +194,12 @@ def write_report(out_dir: str | Path, title: str, sections: list[Section], intro
             data = base64.b64encode(png.read_bytes()).decode("ascii")
             body.append(f'<figure><img alt="Figure {fig_no}" src="data:image/png;base64,{data}">'
                         f"<figcaption>Figure {fig_no}. {html.escape(caption)}</figcaption></figure>")
+    from piezo_ident.io.files import write_text_atomic
+
     md_path, html_path = out_dir / "report.md", out_dir / "report.html"
-    md_path.write_text("\n".join(md), encoding="utf-8")
-    html_path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-                         f"<style>{_CSS}</style></head><body>{''.join(body)}</body></html>\n", encoding="utf-8")
+    write_text_atomic(md_path, "\n".join(md))
+    write_text_atomic(html_path, f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
+                                 f"</title><style>{_CSS}</style></head><body>{''.join(body)}</body></html>\n")
     return md_path, html_path
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from piezo_ident.errors import InputError
-from piezo_ident.io.modelfile import write_bytes_atomic
+from piezo_ident.io.files import write_bytes_atomic
 from piezo_ident.report.common import pyplot, save_figure
 
 AXES = ("y", "z")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from piezo_ident.io.modelfile import write_bytes_atomic, write_json_atomic
+from piezo_ident.io.files import write_bytes_atomic, write_json_atomic
 from piezo_ident.simulate.plant import AXES, Cantilever, paper_cantilever
 
 DEFAULT_SEED = 2011
