@@ -32,14 +32,14 @@ def test_fit_writes_the_dynamics_section_and_keeps_the_rest(tmp_path):
     model = tmp_path / "model.json"
     doc = new_model()
     doc["axes"] = {"y": {"hysteresis": {"radii": [0.0], "weights": [3.0], "offset": 0.0}},
-                   "z": {"dynamics": {"keep": "me"}}}
+                   "z": {"dynamics": {"zeros": [], "poles": [[-300.0, 0.0]], "keep": "me"}}}
     write_json_atomic(model, doc)
     res = run(STEP_Y, "--axis", "y", "-o", model)
     assert res.exit_code == 0, res.output
     assert "fit 99.7" in res.output and "(s - 3600" in res.output
     out = json.loads(model.read_text())
     assert out["axes"]["y"]["hysteresis"]["weights"] == [3.0]
-    assert out["axes"]["z"]["dynamics"] == {"keep": "me"}
+    assert out["axes"]["z"]["dynamics"] == {"zeros": [], "poles": [[-300.0, 0.0]], "keep": "me"}
     dyn = out["axes"]["y"]["dynamics"]
     for key in ("gain", "zeros", "poles", "num", "den", "static_gain", "sample_time", "metrics", "uncertainty",
                 "noise_std_um", "quantum_um", "steps", "source"):

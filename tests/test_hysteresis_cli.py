@@ -202,9 +202,10 @@ def test_not_a_model_file_is_left_untouched(recordings, tmp_path):
 
 
 @pytest.mark.parametrize("edit,fragment", [
-    (lambda ax: ax.__setitem__("voltage_limits", [-10.0]), "voltage_limits must be [low, high]"),
-    (lambda ax: ax.__setitem__("voltage_limits", "ab"), "voltage_limits must be [low, high]"),
-    (lambda ax: ax.__setitem__("coupling", []), "axes.y.coupling must map"),
+    (lambda ax: ax.__setitem__("voltage_limits", [-10.0]), "axes/y/voltage_limits: it has 1 entry"),
+    (lambda ax: ax.__setitem__("voltage_limits", "ab"), "axes/y/voltage_limits: \"ab\" is not an array"),
+    (lambda ax: ax.__setitem__("voltage_limits", [10.0, -10.0]), "voltage_limits must be [low, high]"),
+    (lambda ax: ax.__setitem__("coupling", []), "axes/y/coupling: [] is not a JSON object"),
 ])
 def test_malformed_model_sections_are_one_sentence(recordings, truth_without_hysteresis, edit, fragment):
     doc = json.loads(truth_without_hysteresis.read_text())
@@ -222,7 +223,7 @@ def test_axis_that_is_not_an_object_is_refused(tmp_path):
     from piezo_ident.errors import ModelError
     from piezo_ident.io.modelfile import check_model
 
-    with pytest.raises(ModelError, match=r"axes\.y is not a JSON object"):
+    with pytest.raises(ModelError, match=r"at axes/y: \[1\] is not a JSON object"):
         check_model({"schema": "piezo-ident/model", "version": 1, "axes": {"y": [1]}})
 
 

@@ -463,7 +463,7 @@ def test_uncertainty_beyond_the_tolerated_error_warns():
     ("compensated_gain", [1.0], "compensated_gain must be a number"),
     ("voltage_limits", [-10.0, math.inf], "voltage_limits must be"),
     ("voltage_limits", [10.0, -10.0], "voltage_limits must be"),
-    ("voltage_limits", [-10.0, 0.0, 10.0], "voltage_limits must be"),
+    ("voltage_limits", [-10.0, 0.0, 10.0], "axes/y/voltage_limits: it has 3 entries where at most 2"),
 ])
 def test_bad_axis_entries_are_one_model_error(key, value, needle):
     model = paper_model()

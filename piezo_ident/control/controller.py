@@ -378,19 +378,9 @@ def controller_schema() -> dict:
 
 
 def _check_schema(d: dict, source: str) -> None:
-    import jsonschema
+    from piezo_ident.io.schema import CONTROLLER_SCHEMA_FILE, check_document
 
-    validator = jsonschema.Draft202012Validator(controller_schema())
-    err = jsonschema.exceptions.best_match(validator.iter_errors(d))
-    if err is None:
-        return
-    where = "/".join(str(p) for p in err.absolute_path) or "the top level"
-    raise ModelError(f"{source} does not match the controller schema at {where}: {_short(err.message)}")
-
-
-def _short(msg: str, limit: int = 160) -> str:
-    msg = " ".join(msg.split())
-    return msg if len(msg) <= limit else msg[: limit - 3] + "..."
+    check_document(d, CONTROLLER_SCHEMA_FILE, source, "controller")
 
 
 def load_controller(path: str | os.PathLike) -> Controller:

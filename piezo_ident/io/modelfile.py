@@ -20,9 +20,13 @@ from pathlib import Path
 
 from piezo_ident import __version__
 from piezo_ident.errors import ModelError
-# the writer and the JSON helpers live in io.files; these names stay importable from here (the same objects)
-from piezo_ident.io.files import mode_from_umask, read_json, write_bytes_atomic, write_json_atomic  # noqa: F401
-from piezo_ident.io.files import to_json_types as _clean  # noqa: F401
+from piezo_ident.io.files import read_json, to_json_types, write_json_atomic
+from piezo_ident.io.schema import MODEL_SCHEMA_FILE, check_document
+
+# The writer and the JSON helpers live in io.files; their old names here are the same objects, for code
+# written against them (new code imports piezo_ident.io.files).
+from piezo_ident.io.files import mode_from_umask, write_bytes_atomic  # noqa: E402,F401  isort:skip
+from piezo_ident.io.files import to_json_types as _clean  # noqa: E402,F401  isort:skip
 
 MODEL_SCHEMA = "piezo-ident/model"
 MODEL_VERSION = 1
@@ -35,22 +39,26 @@ def new_model() -> dict:
 
 
 def check_model(data: dict, source: str = "model") -> dict:
-    """Check the header of a model document and return it."""
+    """Check a model document against the shipped schema (``piezo_ident/data/model.schema.json``) and return it.
+
+    Every reader walks ``axes.<axis>(.coupling.<in>).<part>`` with dict methods and reads the
+    contract's keys (section 4) as numbers and lists: the schema guarantees those shapes, once, here.
+
+    Raises
+    ------
+    ModelError
+        When it is not a piezo-ident model, has another format version, or does not match the
+        schema (the message names ``source`` and the place in the document).
+    """
+    if not isinstance(data, dict):
+        raise ModelError(f"{source} does not hold a JSON object")
     if data.get("schema") != MODEL_SCHEMA:
         raise ModelError(f"{source} is not a piezo-ident model file (schema {data.get('schema')!r})")
-    if data.get("version") != MODEL_VERSION:
+    if data.get("version") != MODEL_VERSION or isinstance(data.get("version"), bool):
         raise ModelError(f"{source} has model format version {data.get('version')!r}; "
                          f"this piezo-ident reads version {MODEL_VERSION}")
-    if not isinstance(data.get("axes", {}), dict):
-        raise ModelError(f"{source} has no 'axes' object")
+    check_document(data, MODEL_SCHEMA_FILE, source, "model")
     data.setdefault("axes", {})
-    # every reader walks axes.<axis>(.coupling.<in>).<part> with dict methods: refuse other shapes here, once
-    for axis, ax in data["axes"].items():
-        if not isinstance(ax, dict):
-            raise ModelError(f"{source}: axes.{axis} is not a JSON object")
-        coupling = ax.get("coupling", {})
-        if not isinstance(coupling, dict) or not all(isinstance(v, dict) for v in coupling.values()):
-            raise ModelError(f"{source}: axes.{axis}.coupling must map input axes to JSON objects")
     return data
 
 
@@ -241,5 +249,6 @@ def update_model(path: str | os.PathLike, axis: str, part: str, section: dict,
     else:
         ax.setdefault("coupling", {}).setdefault(coupling_from, {})[part] = section
     ax.update(axis_fields or {})
+    check_model(to_json_types(model), str(path))  # never write a file that would be refused on reading
     write_json_atomic(path, model)
     return model
