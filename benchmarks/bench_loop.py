@@ -1,7 +1,7 @@
 """Benchmark: the compiled closed-loop kernel against a plain C version of the same loop.
 
 The C function below runs exactly the loop of :func:`piezo_ident.simulate.loop._closed_loop` on
-the same packed arrays (same layout, same operation order); it is compiled with
+the same packed arrays (the layout's names as C macros, same operation order); it is compiled with
 ``cc -O2`` into a temporary directory and called through ctypes.  Both run the
 2-DOF closed loop of the paper's plant (4 paths) with a hand-made static IMC
 controller, on references of several lengths; the outputs are compared too.
@@ -28,30 +28,34 @@ C_SOURCE = r"""
 
 static double clampd(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
+static double filter_output(const int64_t *rec, const double *cf, double acc, const double *x, const double *y,
+                            int64_t k, int ax)
+{
+    int64_t bo = rec[FILTER_B], nb = rec[FILTER_NB], ao = rec[FILTER_A], na = rec[FILTER_NA];
+    for (int64_t j = 1; j < nb; j++) if (k - j >= 0) acc += cf[bo + j] * x[2 * (k - j) + ax];
+    for (int64_t j = 1; j < na; j++) if (k - j >= 0) acc -= cf[ao + j] * y[2 * (k - j) + ax];
+    return acc;
+}
+
 void closed_loop(const int64_t *pi, const double *pf, int64_t npf, const int64_t *ci, const double *cf,
                  int64_t ncf, const double *r, const double *d, const double *noise, double quantum,
                  int64_t n, double *m, double *y, double *v, double *u, double *yhat, double *e)
 {
-    int64_t np_ = pi[0];
-    double plo = pf[0], phi = pf[1];
+    int64_t np_ = pi[PLANT_N_PATHS];
+    double plo = pf[PLANT_U_LOW], phi = pf[PLANT_U_HIGH];
     double *work = malloc(sizeof(double) * npf), *cwork = malloc(sizeof(double) * ncf);
     double hprev[16], xtmp[64];
     memcpy(work, pf, sizeof(double) * npf);
     memcpy(cwork, cf, sizeof(double) * ncf);
-    for (int64_t p = 0; p < np_; p++) {
-        const int64_t *q = pi + 1 + 6 * p;
-        int64_t nop = q[2], nx = q[4], off = q[5];
-        hprev[p] = pf[off + 3 * nop + 1 + nx * nx + 2 * nx + 1 + nx];
-    }
+    for (int64_t p = 0; p < np_; p++) hprev[p] = pf[pi[PLANT_HEADER + PATH_INTS * p + PATH_H_REST]];
     for (int64_t k = 0; k < n; k++) {
         for (int ax = 0; ax < 2; ax++) y[2 * k + ax] = d[2 * k + ax];
         for (int64_t p = 0; p < np_; p++) {
-            const int64_t *q = pi + 1 + 6 * p;
-            int64_t oax = q[1], nop = q[2], nx = q[4], off = q[5];
-            int64_t ao = off + 3 * nop + 1, co = ao + nx * nx + nx, dO = co + nx, xo = dO + 1;
-            double acc = pf[dO] * hprev[p];
+            const int64_t *q = pi + PLANT_HEADER + PATH_INTS * p;
+            int64_t nx = q[PATH_NX], co = q[PATH_C], xo = q[PATH_X];
+            double acc = pf[q[PATH_D]] * hprev[p];
             for (int64_t j = 0; j < nx; j++) acc += pf[co + j] * work[xo + j];
-            y[2 * k + oax] += acc;
+            y[2 * k + q[PATH_OUT_AXIS]] += acc;
         }
         for (int ax = 0; ax < 2; ax++) {
             double mk = y[2 * k + ax] + noise[2 * k + ax];
@@ -59,41 +63,34 @@ void closed_loop(const int64_t *pi, const double *pf, int64_t npf, const int64_t
             m[2 * k + ax] = mk;
         }
         for (int ax = 0; ax < 2; ax++) {
-            const int64_t *q = ci + 6 * ax;
-            int64_t nop = q[0], nqb = q[1], nqa = q[2], ngb = q[3], nga = q[4], off = q[5];
-            int64_t ro = off, wo = off + nop, so = off + 2 * nop, oo = off + 3 * nop;
-            int64_t qbo = oo + 3, qao = qbo + nqb, gbo = qao + nqa, gao = gbo + ngb;
-            double acc = 0.0;
-            for (int64_t j = 1; j < ngb; j++) if (k - j >= 0) acc += cf[gbo + j] * v[2 * (k - j) + ax];
-            for (int64_t j = 1; j < nga; j++) if (k - j >= 0) acc -= cf[gao + j] * yhat[2 * (k - j) + ax];
-            yhat[2 * k + ax] = acc;
-            double ek = r[2 * k + ax] - (m[2 * k + ax] - acc);
+            const int64_t *q = ci + AXIS_INTS * ax;
+            double yh = filter_output(q + AXIS_G, cf, 0.0, v, yhat, k, ax);
+            yhat[2 * k + ax] = yh;
+            double ek = r[2 * k + ax] - (m[2 * k + ax] - yh);
             e[2 * k + ax] = ek;
-            acc = cf[qbo] * ek;
-            for (int64_t j = 1; j < nqb; j++) if (k - j >= 0) acc += cf[qbo + j] * e[2 * (k - j) + ax];
-            for (int64_t j = 1; j < nqa; j++) if (k - j >= 0) acc -= cf[qao + j] * v[2 * (k - j) + ax];
-            double vk = acc;
+            double vk = filter_output(q + AXIS_Q, cf, cf[q[AXIS_Q + FILTER_B]] * ek, e, v, k, ax);
             v[2 * k + ax] = vk;
-            double uk = cf[oo];
+            int64_t nop = q[AXIS_N_OPS], ro = q[AXIS_RADII], wo = q[AXIS_WEIGHTS], so = q[AXIS_STATE];
+            double uk = cf[q[AXIS_OFFSET]];
             for (int64_t i = 0; i < nop; i++) {
                 double s = clampd(cwork[so + i], vk - cf[ro + i], vk + cf[ro + i]);
                 cwork[so + i] = s;
                 uk += cf[wo + i] * s;
             }
-            u[2 * k + ax] = clampd(uk, cf[oo + 1], cf[oo + 2]);
+            u[2 * k + ax] = clampd(uk, cf[q[AXIS_U_LOW]], cf[q[AXIS_U_HIGH]]);
         }
         for (int64_t p = 0; p < np_; p++) {
-            const int64_t *q = pi + 1 + 6 * p;
-            int64_t iax = q[0], nop = q[2], delay = q[3], nx = q[4], off = q[5];
+            const int64_t *q = pi + PLANT_HEADER + PATH_INTS * p;
+            int64_t iax = q[PATH_IN_AXIS], delay = q[PATH_DELAY];
             double uin = clampd(k >= delay ? u[2 * (k - delay) + iax] : u[iax], plo, phi);
-            double h = pf[off + 3 * nop];
-            int64_t so = off + 2 * nop;
+            int64_t nop = q[PATH_N_OPS], ro = q[PATH_RADII], wo = q[PATH_WEIGHTS], so = q[PATH_STATE];
+            double h = pf[q[PATH_OFFSET]];
             for (int64_t i = 0; i < nop; i++) {
-                double s = clampd(work[so + i], uin - pf[off + i], uin + pf[off + i]);
+                double s = clampd(work[so + i], uin - pf[ro + i], uin + pf[ro + i]);
                 work[so + i] = s;
-                h += pf[off + nop + i] * s;
+                h += pf[wo + i] * s;
             }
-            int64_t ao = off + 3 * nop + 1, bo = ao + nx * nx, xo = bo + 2 * nx + 1;
+            int64_t nx = q[PATH_NX], ao = q[PATH_A], bo = q[PATH_B], xo = q[PATH_X];
             for (int64_t i = 0; i < nx; i++) {
                 double acc = pf[bo + i] * h;
                 for (int64_t j = 0; j < nx; j++) acc += pf[ao + i * nx + j] * work[xo + j];
@@ -109,6 +106,14 @@ void closed_loop(const int64_t *pi, const double *pf, int64_t npf, const int64_t
 """
 
 
+def _layout_defines() -> str:
+    """The packed-array layout of piezo_ident.simulate.loop as C macros (one source of truth for both loops)."""
+    from piezo_ident.simulate import loop
+
+    names = sorted(n for n in vars(loop) if n.isupper() and n.startswith(("PLANT_", "PATH_", "AXIS_", "FILTER_")))
+    return "".join(f"#define {n} {int(getattr(loop, n))}\n" for n in names)
+
+
 def _compile(tmp: str):
     cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if cc is None:
@@ -116,7 +121,7 @@ def _compile(tmp: str):
     src = os.path.join(tmp, "loop.c")
     lib = os.path.join(tmp, "libloop.so")
     with open(src, "w") as fh:
-        fh.write(C_SOURCE)
+        fh.write(_layout_defines() + C_SOURCE)
     subprocess.run([cc, "-O2", "-shared", "-fPIC", src, "-o", lib, "-lm"], check=True)
     so = ctypes.CDLL(lib)
     pd = ctypes.POINTER(ctypes.c_double)

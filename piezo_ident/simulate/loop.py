@@ -18,7 +18,11 @@ exactly as :meth:`piezo_ident.control.controller.Controller.replay`.
 
 The plant and the controller are packed once into flat ``int64`` and
 ``float64`` arrays (:func:`pack_plant`, :func:`pack_controller`); the kernel
-(:func:`_closed_loop`) knows nothing of the dataclasses.
+(:func:`_closed_loop`) knows nothing of the dataclasses.  The layout is the
+named offsets below (``PLANT_*``, ``PATH_*``, ``AXIS_*``, ``FILTER_*``): one
+record of ints per path and per axis, holding sizes and the offset of each
+block of numbers, written and read by those names only.  The play operators
+are :func:`piezo_ident.models.play.play`, inlined.
 """
 
 from __future__ import annotations
@@ -29,22 +33,74 @@ import numpy as np
 from numba import njit
 
 from piezo_ident.errors import InputError, ModelError
+from piezo_ident.models.play import play
 
 AXES = ("y", "z")
 
-# plant: ints[0] = number of paths, then per path _PLANT_INTS ints:
-#   in_axis, out_axis, n_ops, delay_samples, nx, float offset
-# floats at that offset: radii[n], weights[n], p0[n], pi_offset, A[nx*nx] (row major), B[nx], C[nx], D, x0[nx], h_rest
-# floats[0:2] = plant voltage limits (low, high)
-_PLANT_INTS = 6
-# controller: per axis (y then z) _CTRL_INTS ints: n_ops, nqb, nqa, ngb, nga, float offset
-# floats at that offset: radii[n], weights[n], p0[n], comp_offset, v_low, v_high, qb[nqb], qa[nqa], gb[ngb], ga[nga]
-_CTRL_INTS = 6
+# ---------------------------------------------------------------------------------------------- packed layout
+# Both objects are packed into one int64 array (sizes, and the start of every block of numbers) and one float64
+# array (the numbers).  The names below are the only place the layout is written down: pack_plant and
+# pack_controller fill records by them, the kernel reads by them (numba freezes them as constants).
+#
+# plant ints: [PLANT_N_PATHS] then one record of PATH_INTS per path at PLANT_HEADER + p * PATH_INTS
+PLANT_N_PATHS = 0
+PLANT_HEADER = 1
+PATH_IN_AXIS = 0          # 0 = y, 1 = z
+PATH_OUT_AXIS = 1
+PATH_N_OPS = 2            # play operators n
+PATH_DELAY = 3            # input delay in samples
+PATH_NX = 4               # states of the sampled D(s)
+PATH_RADII = 5            # float offsets of the path's blocks: radii[n]
+PATH_WEIGHTS = 6          # weights[n]
+PATH_STATE = 7            # play states[n] (initial state; evolves in the kernel's copy)
+PATH_OFFSET = 8           # PI offset (1)
+PATH_A = 9                # A[nx * nx], row major
+PATH_B = 10               # B[nx]
+PATH_C = 11               # C[nx]
+PATH_D = 12               # D (1)
+PATH_X = 13               # x[nx] (rest state; evolves in the kernel's copy)
+PATH_H_REST = 14          # hysteresis rest output (1): h_{-1}
+PATH_INTS = 15
+# plant floats: the plant's voltage limits first
+PLANT_U_LOW = 0
+PLANT_U_HIGH = 1
+# a filter record: FILTER_INTS ints (b[nb] then a[na], in powers of z^-1; a[0] == 1 is never read)
+FILTER_B = 0              # float offset of b
+FILTER_NB = 1
+FILTER_A = 2              # float offset of a
+FILTER_NA = 3
+FILTER_INTS = 4
+# controller ints: one record of AXIS_INTS per axis (y, then z) at ax * AXIS_INTS.  A 2x2 controller (contract
+# section 3, version 2) appends the filter records of its cross terms after AXIS_G and raises AXIS_INTS.
+AXIS_N_OPS = 0            # compensator play operators n
+AXIS_RADII = 1            # float offsets: radii[n]
+AXIS_WEIGHTS = 2          # weights[n]
+AXIS_STATE = 3            # play states[n] (initial state; evolves in the kernel's copy)
+AXIS_OFFSET = 4           # compensator offset (1)
+AXIS_U_LOW = 5            # controller voltage limits (1 each)
+AXIS_U_HIGH = 6
+AXIS_Q = 7                # filter record of imc_controller Q(z): e -> v
+AXIS_G = AXIS_Q + FILTER_INTS  # filter record of internal_model G^(z): v -> yhat (b[0] == 0, never read)
+AXIS_INTS = AXIS_G + FILTER_INTS
+
+
+def _put(floats: list[float], values) -> int:
+    """Append ``values`` to the float array under construction; their offset."""
+    offset = len(floats)
+    floats.extend(float(v) for v in np.ravel(values))
+    return offset
+
+
+def _filter_record(floats: list[float], tf) -> list[int]:
+    rec = [0] * FILTER_INTS
+    rec[FILTER_B], rec[FILTER_NB] = _put(floats, tf.b), int(tf.b.size)
+    rec[FILTER_A], rec[FILTER_NA] = _put(floats, tf.a), int(tf.a.size)
+    return rec
 
 
 @dataclass(frozen=True)
 class PackedPlant:
-    """The plant as flat arrays for the kernel (see the module source for the layout)."""
+    """The plant as flat arrays for the kernel (layout: the ``PLANT_*`` and ``PATH_*`` offsets)."""
 
     ints: np.ndarray
     floats: np.ndarray
@@ -55,7 +111,7 @@ class PackedPlant:
 
 @dataclass(frozen=True)
 class PackedController:
-    """The controller of both axes as flat arrays for the kernel."""
+    """The controller of both axes as flat arrays for the kernel (layout: the ``AXIS_*`` and ``FILTER_*`` offsets)."""
 
     ints: np.ndarray
     floats: np.ndarray
@@ -120,8 +176,10 @@ def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
     """
     ts = float(plant.sample_time_s if sample_time_s is None else sample_time_s)
     paths = plant.path_list()
-    ints = [len(paths)]
-    floats: list[float] = [float(plant.voltage_limits_v[0]), float(plant.voltage_limits_v[1])]
+    ints = [0] * PLANT_HEADER
+    ints[PLANT_N_PATHS] = len(paths)
+    floats: list[float] = [0.0, 0.0]
+    floats[PLANT_U_LOW], floats[PLANT_U_HIGH] = (float(v) for v in plant.voltage_limits_v)
     for in_ax, out_ax, path in paths:
         h = path.hysteresis
         a, b, c, d = path.dynamics.state_space(ts)
@@ -133,9 +191,20 @@ def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
         # at rest with the hysteresis output held at h_rest: x = A x + B h_rest.  Least squares: a static
         # D(s) comes back from tf2ss with a dummy state (A = 1, B = C = 0), for which x0 = 0.
         x0 = np.linalg.lstsq(np.eye(nx) - a, b * h_rest, rcond=None)[0] if nx else np.zeros(0)
-        ints += [AXES.index(in_ax), AXES.index(out_ax), h.n_operators, h.delay_samples, nx, len(floats)]
-        floats += list(h.radii) + list(h.weights) + list(h.initial_state) + [h.offset]
-        floats += list(a.ravel()) + list(b) + list(c) + [float(d)] + list(x0) + [h_rest]
+        rec = [0] * PATH_INTS
+        rec[PATH_IN_AXIS], rec[PATH_OUT_AXIS] = AXES.index(in_ax), AXES.index(out_ax)
+        rec[PATH_N_OPS], rec[PATH_DELAY], rec[PATH_NX] = h.n_operators, h.delay_samples, nx
+        rec[PATH_RADII] = _put(floats, h.radii)
+        rec[PATH_WEIGHTS] = _put(floats, h.weights)
+        rec[PATH_STATE] = _put(floats, h.initial_state)
+        rec[PATH_OFFSET] = _put(floats, h.offset)
+        rec[PATH_A] = _put(floats, a)
+        rec[PATH_B] = _put(floats, b)
+        rec[PATH_C] = _put(floats, c)
+        rec[PATH_D] = _put(floats, d)
+        rec[PATH_X] = _put(floats, x0)
+        rec[PATH_H_REST] = _put(floats, h_rest)
+        ints += rec
     noise = np.array([float(plant.noise_std_um.get(ax, 0.0)) for ax in AXES])
     return PackedPlant(np.asarray(ints, dtype=np.int64), np.asarray(floats, dtype=np.float64), ts,
                        noise, float(plant.quantum_um))
@@ -159,34 +228,57 @@ def pack_controller(controller) -> PackedController:
         if ax not in controller.axes:
             raise ModelError(f"the controller has no axis {ax}; the 2-DOF loop needs both y and z")
         c = controller.axes[ax]
-        comp, q, g = c.compensator, c.imc_controller, c.internal_model
-        ints += [comp.n_operators, q.b.size, q.a.size, g.b.size, g.a.size, len(floats)]
-        floats += list(comp.radii) + list(comp.weights) + list(comp.initial_state) + [comp.offset]
-        floats += [float(c.voltage_limits_v[0]), float(c.voltage_limits_v[1])]
-        floats += list(q.b) + list(q.a) + list(g.b) + list(g.a)
+        comp = c.compensator
+        rec = [0] * AXIS_INTS
+        rec[AXIS_N_OPS] = comp.n_operators
+        rec[AXIS_RADII] = _put(floats, comp.radii)
+        rec[AXIS_WEIGHTS] = _put(floats, comp.weights)
+        rec[AXIS_STATE] = _put(floats, comp.initial_state)
+        rec[AXIS_OFFSET] = _put(floats, comp.offset)
+        rec[AXIS_U_LOW] = _put(floats, c.voltage_limits_v[0])
+        rec[AXIS_U_HIGH] = _put(floats, c.voltage_limits_v[1])
+        rec[AXIS_Q:AXIS_Q + FILTER_INTS] = _filter_record(floats, c.imc_controller)
+        rec[AXIS_G:AXIS_G + FILTER_INTS] = _filter_record(floats, c.internal_model)
+        ints += rec
     return PackedController(np.asarray(ints, dtype=np.int64), np.asarray(floats, dtype=np.float64),
                             float(controller.sample_time_s))
+
+
+@njit(inline="always", cache=True)
+def _filter_output(cf, ci, rec, acc, x, y, k, ax):  # pragma: no cover - compiled
+    """``acc + sum_{j>=1} b_j x[k-j] - sum_{j>=1} a_j y[k-j]`` of the filter record at ``ci[rec:]`` (column ``ax``).
+
+    ``acc`` carries the ``b_0 x_k`` term (0 for a strictly causal filter); samples before k = 0 are 0.
+    ``y`` is the filter's own past output: a filter whose output is summed with another's (the cross
+    terms of a 2x2 controller) needs an output history of its own.
+    """
+    bo = ci[rec + FILTER_B]
+    nb = ci[rec + FILTER_NB]
+    ao = ci[rec + FILTER_A]
+    na = ci[rec + FILTER_NA]
+    for j in range(1, nb):
+        if k - j >= 0:
+            acc += cf[bo + j] * x[k - j, ax]
+    for j in range(1, na):
+        if k - j >= 0:
+            acc -= cf[ao + j] * y[k - j, ax]
+    return acc
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
                  out_m, out_y, out_v, out_u, out_yhat, out_e):  # pragma: no cover - compiled
     n = r.shape[0]
-    n_paths = pi[0]
-    plo = pf[0]
-    phi = pf[1]
+    n_paths = pi[PLANT_N_PATHS]
+    plo = pf[PLANT_U_LOW]
+    phi = pf[PLANT_U_HIGH]
     work = pf.copy()  # the play states and x evolve in this copy; pf is read only
     hprev = np.empty(n_paths)
     max_nx = 1
     for p in range(n_paths):
-        base = 1 + p * 6
-        nop = pi[base + 2]
-        nx = pi[base + 4]
-        off = pi[base + 5]
-        if nx > max_nx:
-            max_nx = nx
-        xo = off + 3 * nop + 1 + nx * nx + 2 * nx + 1
-        hprev[p] = pf[xo + nx]  # h_{-1} = the hysteresis rest output (x starts at x0 in the copy)
+        rec = PLANT_HEADER + p * PATH_INTS
+        max_nx = max(max_nx, pi[rec + PATH_NX])
+        hprev[p] = pf[pi[rec + PATH_H_REST]]  # h_{-1} = the hysteresis rest output (x starts at x0 in the copy)
     xtmp = np.empty(max_nx)
     cwork = cf.copy()
     for k in range(n):
@@ -194,19 +286,14 @@ def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
         for ax in range(2):
             out_y[k, ax] = d[k, ax]
         for p in range(n_paths):
-            base = 1 + p * 6
-            oax = pi[base + 1]
-            nop = pi[base + 2]
-            nx = pi[base + 4]
-            off = pi[base + 5]
-            ao = off + 3 * nop + 1
-            co = ao + nx * nx + nx
-            do = co + nx
-            xo = do + 1
-            acc = pf[do] * hprev[p]
+            rec = PLANT_HEADER + p * PATH_INTS
+            nx = pi[rec + PATH_NX]
+            co = pi[rec + PATH_C]
+            xo = pi[rec + PATH_X]
+            acc = pf[pi[rec + PATH_D]] * hprev[p]
             for j in range(nx):
                 acc += pf[co + j] * work[xo + j]
-            out_y[k, oax] += acc
+            out_y[k, pi[rec + PATH_OUT_AXIS]] += acc
         for ax in range(2):
             mk = out_y[k, ax] + noise[k, ax]
             if quantum > 0.0:
@@ -214,85 +301,52 @@ def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
             out_m[k, ax] = mk
         # 2.-5. the controller of each axis
         for ax in range(2):
-            base = ax * 6
-            nop = ci[base]
-            nqb = ci[base + 1]
-            nqa = ci[base + 2]
-            ngb = ci[base + 3]
-            nga = ci[base + 4]
-            off = ci[base + 5]
-            ro = off
-            wo = off + nop
-            so = off + 2 * nop
-            oo = off + 3 * nop
-            qbo = oo + 3
-            qao = qbo + nqb
-            gbo = qao + nqa
-            gao = gbo + ngb
-            acc = 0.0
-            for j in range(1, ngb):
-                if k - j >= 0:
-                    acc += cf[gbo + j] * out_v[k - j, ax]
-            for j in range(1, nga):
-                if k - j >= 0:
-                    acc -= cf[gao + j] * out_yhat[k - j, ax]
-            out_yhat[k, ax] = acc
-            ek = r[k, ax] - (out_m[k, ax] - acc)
+            rec = ax * AXIS_INTS
+            yhat = _filter_output(cf, ci, rec + AXIS_G, 0.0, out_v, out_yhat, k, ax)
+            out_yhat[k, ax] = yhat
+            ek = r[k, ax] - (out_m[k, ax] - yhat)
             out_e[k, ax] = ek
-            acc = cf[qbo] * ek
-            for j in range(1, nqb):
-                if k - j >= 0:
-                    acc += cf[qbo + j] * out_e[k - j, ax]
-            for j in range(1, nqa):
-                if k - j >= 0:
-                    acc -= cf[qao + j] * out_v[k - j, ax]
-            vk = acc
+            vk = _filter_output(cf, ci, rec + AXIS_Q, cf[ci[rec + AXIS_Q + FILTER_B]] * ek, out_e, out_v, k, ax)
             out_v[k, ax] = vk
-            uk = cf[oo]
+            nop = ci[rec + AXIS_N_OPS]
+            ro = ci[rec + AXIS_RADII]
+            wo = ci[rec + AXIS_WEIGHTS]
+            so = ci[rec + AXIS_STATE]
+            uk = cf[ci[rec + AXIS_OFFSET]]
             for i in range(nop):
-                s = cwork[so + i]
-                lo = vk - cf[ro + i]
-                hi = vk + cf[ro + i]
-                if s < lo:
-                    s = lo
-                elif s > hi:
-                    s = hi
+                s = play(vk, cf[ro + i], cwork[so + i])
                 cwork[so + i] = s
                 uk += cf[wo + i] * s
-            if uk < cf[oo + 1]:
-                uk = cf[oo + 1]
-            elif uk > cf[oo + 2]:
-                uk = cf[oo + 2]
+            ulo = cf[ci[rec + AXIS_U_LOW]]
+            uhi = cf[ci[rec + AXIS_U_HIGH]]
+            if uk < ulo:
+                uk = ulo
+            elif uk > uhi:
+                uk = uhi
             out_u[k, ax] = uk
         # 6. U_k is applied and held: the plant moves to k + 1
         for p in range(n_paths):
-            base = 1 + p * 6
-            iax = pi[base]
-            nop = pi[base + 2]
-            delay = pi[base + 3]
-            nx = pi[base + 4]
-            off = pi[base + 5]
+            rec = PLANT_HEADER + p * PATH_INTS
+            iax = pi[rec + PATH_IN_AXIS]
+            delay = pi[rec + PATH_DELAY]
             uin = out_u[k - delay, iax] if k >= delay else out_u[0, iax]
             if uin < plo:
                 uin = plo
             elif uin > phi:
                 uin = phi
-            h = pf[off + 3 * nop]
-            so = off + 2 * nop
+            nop = pi[rec + PATH_N_OPS]
+            ro = pi[rec + PATH_RADII]
+            wo = pi[rec + PATH_WEIGHTS]
+            so = pi[rec + PATH_STATE]
+            h = pf[pi[rec + PATH_OFFSET]]
             for i in range(nop):
-                s = work[so + i]
-                rad = pf[off + i]
-                lo = uin - rad
-                hi = uin + rad
-                if s < lo:
-                    s = lo
-                elif s > hi:
-                    s = hi
+                s = play(uin, pf[ro + i], work[so + i])
                 work[so + i] = s
-                h += pf[off + nop + i] * s
-            ao = off + 3 * nop + 1
-            bo = ao + nx * nx
-            xo = bo + 2 * nx + 1
+                h += pf[wo + i] * s
+            nx = pi[rec + PATH_NX]
+            ao = pi[rec + PATH_A]
+            bo = pi[rec + PATH_B]
+            xo = pi[rec + PATH_X]
             for i in range(nx):
                 acc = pf[bo + i] * h
                 for j in range(nx):
