@@ -229,3 +229,64 @@ def test_a_unitless_time_column_in_ms_is_warned_about(tmp_path):
         warnings.simplefilter("error")
         _write(path, ["time [ms]", "u_y", "y"], t * 1e3, u, y)
         assert load_axis_data(path, "y").sample_time_s == pytest.approx(TS)
+
+
+# --------------------------------------------------------------------------- units in any header (issue #11)
+
+
+@pytest.mark.parametrize("name, split", [
+    ("y [um]", ("y", "um")), ("u_y (mV)", ("u_y", "mV")), ("t[ms]", ("t", "ms")), ("time_us", ("time", "us")),
+    ("Out1[2]", ("Out1[2]", None)), ("y []", ("y []", None)), ("y", ("y", None)), ("[V]", ("[V]", None)),
+])
+def test_split_unit(name, split):
+    from piezo_ident.io.units import split_unit
+
+    assert split_unit(name) == split
+
+
+@pytest.mark.parametrize("header, scale", [("u_y [mV]", 1e3), ("u_y (kV)", 1e-3), ("u_y [uV]", 1e6),
+                                           ("u_y [µV]", 1e6), ("u_y [V]", 1.0)])
+def test_input_voltage_units_are_converted_to_volts(tmp_path, header, scale):
+    t, u, y = _cols()
+    path = tmp_path / "units.csv"
+    _write(path, ["t", header, "y"], t, u * scale, y)
+    d = load_axis_data(path, "y")
+    np.testing.assert_allclose(d.input_v, u, rtol=1e-15)
+    assert d.input_col == "u_y" and d.recording.units == {"u_y": "V", "y": "um"}
+
+
+def test_an_input_in_another_unit_is_refused(tmp_path):
+    t, u, y = _cols()
+    path = tmp_path / "units.csv"
+    _write(path, ["t", "u_y [A]", "y"], t, u, y)
+    with pytest.raises(InputError, match=r"units.csv: input column 'u_y \[A\]' has the unit 'A', which is not a "
+                                         r"voltage"):
+        load_axis_data(path, "y")
+
+
+def test_a_signal_index_in_brackets_is_part_of_the_name(tmp_path):
+    # dSPACE/Simulink names such as 'Out1[2]' are not units: read as they are, by their full name
+    t, u, y = _cols()
+    path = tmp_path / "idx.csv"
+    _write(path, ["t", "In1[1]", "Out1[2]"], t, u, y)
+    d = load_axis_data(path, "y", input_col="In1[1]", output_col="Out1[2]")
+    np.testing.assert_array_equal(d.output_um, y)
+
+
+def test_columns_read_as_they_are_report_their_stated_unit(tmp_path):
+    t, u, y = _cols()
+    path = tmp_path / "rec.csv"
+    _write(path, ["t [ms]", "temp [degC]", "y"], t * 1e3, u, y)
+    rec = read_recording(path)
+    assert rec.units == {"temp [degC]": "degC", "y": ""}
+
+
+def test_sensor_gain_must_be_a_nonzero_number(tmp_path):
+    t, u, y = _cols()
+    path = tmp_path / "rec.csv"
+    _write(path, ["t", "u_y", "y [V]"], t, u, y)
+    for gain in (0.0, float("nan"), float("inf"), True):
+        with pytest.raises(InputError, match="nonzero number of µm per V"):
+            load_axis_data(path, "y", sensor_gain_um_per_v=gain)
+    # an inverted sensor: a negative gain is a sign, not a mistake
+    np.testing.assert_allclose(load_axis_data(path, "y", sensor_gain_um_per_v=-2.0).output_um, -2.0 * y)

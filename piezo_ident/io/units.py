@@ -89,25 +89,29 @@ def check_output_options(output_unit: str | None, sensor_gain_um_per_v: float | 
 
 def time_factor(name: str, src: str, what: str = "Recording") -> float:
     """Factor to s of time column ``name``: its header unit, else 1 (the column is taken as seconds)."""
-    unit = split_unit(name)[1]
-    if unit is None:
-        return 1.0
-    key = unit.lower()
-    if key not in TIME_UNITS_TO_S:
-        raise InputError(f"{what} {src}: time column '{name}' has the unit '{unit}', which is not a time "
-                         f"unit ({', '.join(TIME_UNITS_TO_S)}).")
-    return TIME_UNITS_TO_S[key]
+    return _header_factor(name, src, what, "time", TIME_UNITS_TO_S, f"a time unit ({', '.join(TIME_UNITS_TO_S)})",
+                          fold=True)
 
 
 def input_factor(name: str, src: str, what: str = "Recording") -> float:
     """Factor to V of input-voltage column ``name``: its header unit, else 1 (the column is taken as volts)."""
+    return _header_factor(name, src, what, "input", VOLTAGE_UNITS_TO_V, f"a voltage ({_VOLTS})")
+
+
+def frequency_factor(name: str, src: str, what: str = "Frequency response") -> float:
+    """Factor to Hz of frequency column ``name``: its header unit, else 1 (the column is taken in Hz)."""
+    return _header_factor(name, src, what, "frequency", FREQUENCY_UNITS_TO_HZ, "a frequency (Hz, kHz or rad/s)")
+
+
+def _header_factor(name: str, src: str, what: str, column: str, factors: dict[str, float], accepted: str,
+                   fold: bool = False) -> float:
     unit = split_unit(name)[1]
     if unit is None:
         return 1.0
-    if unit not in VOLTAGE_UNITS_TO_V:
-        raise InputError(f"{what} {src}: input column '{name}' has the unit '{unit}', which is not a voltage "
-                         f"({_VOLTS}).")
-    return VOLTAGE_UNITS_TO_V[unit]
+    key = unit.lower() if fold else unit   # time units are matched without case: every key is lower case
+    if key not in factors:
+        raise InputError(f"{what} {src}: {column} column '{name}' has the unit '{unit}', which is not {accepted}.")
+    return factors[key]
 
 
 def output_factor(name: str, src: str, output_unit: str | None = None,
@@ -127,17 +131,6 @@ def output_factor(name: str, src: str, output_unit: str | None = None,
     """
     return _output_unit_factor(split_unit(name)[1], f"column '{name}'", src, output_unit, sensor_gain_um_per_v,
                                what)
-
-
-def frequency_factor(name: str, src: str, what: str = "Frequency response") -> float:
-    """Factor to Hz of frequency column ``name``: its header unit, else 1 (the column is taken in Hz)."""
-    unit = split_unit(name)[1]
-    if unit is None:
-        return 1.0
-    if unit not in FREQUENCY_UNITS_TO_HZ:
-        raise InputError(f"{what} {src}: frequency column '{name}' has the unit '{unit}', which is not a "
-                         f"frequency (Hz, kHz or rad/s).")
-    return FREQUENCY_UNITS_TO_HZ[unit]
 
 
 def response_factor(name: str, src: str, output_unit: str | None = None,
