@@ -85,3 +85,11 @@ def test_committed_report_is_what_the_demo_makes(demo_run):
             tol = 0.25 if "ms" in a else 2.0 if "nm" in a else 0.05
             for x, y in zip(na, nb):
                 assert abs(x - y) <= tol, (key, a, b)
+
+
+def test_a_source_checkout_runs_the_demo_on_its_embedded_dataset():
+    # after the move to piezo_ident/simulate/ this looked one folder too high and found nothing, so every demo
+    # regenerated the dataset first (25 s of a 3-minute run on a loaded machine)
+    from piezo_ident.simulate.dataset import default_dataset_dir
+
+    assert default_dataset_dir() == ROOT / "datasets" / "paper-cantilever"
