@@ -26,8 +26,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from piezo_ident.errors import FitError
+from piezo_ident.identify.dynamics_fit import _expm_small
 from piezo_ident.models.dynamics import Dynamics
 
 #: a root whose standard deviation exceeds this fraction of its magnitude is reported as poorly determined
@@ -69,6 +71,17 @@ class RationalForm:
     @property
     def size(self) -> int:
         return self.nz + self.np_
+
+    def bounds(self, omega_lo: float, omega_hi: float) -> tuple[np.ndarray, np.ndarray]:
+        """Parameter bounds keeping every pole's magnitude in ``[omega_lo, omega_hi]`` rad/s (zeros free)."""
+        lo, hi = np.full(self.size, -np.inf), np.full(self.size, np.inf)
+        wl, wh = np.log(omega_lo / self.omega_ref), np.log(omega_hi / self.omega_ref)
+        for q in range(self.n_pq):
+            lo[2 * q], hi[2 * q] = wl, wh
+            lo[2 * q + 1], hi[2 * q + 1] = np.log(1e-4), np.log(1e2)
+        if self.n_pl:
+            lo[self.np_ - 1], hi[self.np_ - 1] = wl, wh
+        return lo, hi
 
     def log_response(self, theta: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``log D(s)`` and its derivatives with respect to ``theta``, shape (M,) and (M, size)."""
@@ -241,13 +254,15 @@ def continuous_response(form: RationalForm, theta: np.ndarray, static_gain: floa
 
 
 def _augmented_exp(a: np.ndarray, b: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(exp(A t), int_0^t exp(A r) dr B)`` from one matrix exponential."""
-    from scipy.linalg import expm
+    """``(exp(A t), int_0^t exp(A r) dr B)`` from one matrix exponential.
 
+    The step fit's compiled exponential: ``scipy.linalg.expm`` calls threaded BLAS and took
+    milliseconds per 7x7 matrix on a loaded machine, the compiled one microseconds.
+    """
     n = a.shape[0]
     m = np.zeros((n + 1, n + 1))
     m[:n, :n], m[:n, n] = a * t, b * t
-    e = expm(m)
+    e = _expm_small(m)
     return e[:n, :n], e[:n, n]
 
 
@@ -266,30 +281,54 @@ def zoh_sensor_tf(form: RationalForm, theta: np.ndarray, delay_s: float, sample_
     """
     ts = float(sample_time_s)
     a_c, b_c, c_c, d_c = form.state_space(theta)
-    n = a_c.shape[0]
     steps = max(float(delay_s), 0.0) / ts
     m = int(np.floor(steps + 1e-12))
     frac = min(max(steps - m, 0.0), 1.0)
     if frac < 1e-12:
         frac = 0.0
-    e1, g_late = _augmented_exp(a_c, b_c, (1.0 - frac) * ts)
+    _, poles = form.roots(theta)
+    b, a = _zoh_kernel(a_c, b_c, c_c, float(d_c), np.exp(poles * ts), ts, frac)
+    return np.concatenate([np.zeros(m), b]), a
+
+
+@njit(cache=True, nogil=True)
+def _zoh_kernel(a_c, b_c, c_c, d_c, zpoles, ts, frac):
+    """``(b, a)`` of :func:`zoh_sensor_tf` without the whole-sample shift (compiled: called in every Jacobian)."""
+    n = a_c.shape[0]
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n] = a_c * ((1.0 - frac) * ts)
+    m[:n, n] = b_c * ((1.0 - frac) * ts)
+    e1 = _expm_small(m)
+    phi_late = np.ascontiguousarray(e1[:n, :n])
+    g0 = np.ascontiguousarray(e1[:n, n])
+    g1 = np.zeros(n)
+    phi = phi_late
     if frac > 0.0:
-        e2, g_early = _augmented_exp(a_c, b_c, frac * ts)
-        phi, g0, g1 = e1 @ e2, g_late, e1 @ g_early
-    else:
-        phi, g0, g1 = e1, g_late, np.zeros(n)
+        m[:n, :n] = a_c * (frac * ts)
+        m[:n, n] = b_c * (frac * ts)
+        e2 = _expm_small(m)
+        phi = phi_late @ np.ascontiguousarray(e2[:n, :n])
+        g1 = phi_late @ np.ascontiguousarray(e2[:n, n])
     h = np.zeros(n + 2)
-    h[1] = c_c @ g0 + d_c
+    h[1] = np.dot(c_c, g0) + d_c
     row = c_c.copy()                      # C Phi^(k-2)
     for k in range(2, n + 2):
         nxt = row @ phi
-        h[k] = nxt @ g0 + row @ g1
+        h[k] = np.dot(nxt, g0) + np.dot(row, g1)
         row = nxt
-    _, poles = form.roots(theta)
-    a = np.real(np.poly(np.exp(poles * ts)))
-    b = np.convolve(a, h)[: n + 2]
-    b[0] = 0.0
-    return np.concatenate([np.zeros(m), b]), a
+    ac = np.zeros(n + 1, dtype=np.complex128)
+    ac[0] = 1.0
+    for i in range(zpoles.size):           # prod (1 - z_i q^-1)
+        for k in range(i + 1, 0, -1):
+            ac[k] -= zpoles[i] * ac[k - 1]
+    a = ac.real.copy()
+    b = np.zeros(n + 2)
+    for k in range(1, n + 2):
+        acc = 0.0
+        for j in range(min(k, n) + 1):
+            acc += a[j] * h[k - j]
+        b[k] = acc
+    return b, a
 
 
 def sampled_response(form: RationalForm, theta: np.ndarray, static_gain: float, delay_s: float,
@@ -363,7 +402,8 @@ def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int =
     cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
     if not np.isfinite(cost):
         raise FitError("the model cannot be evaluated at the starting point")
-    j = jac(x, r)
+    with np.errstate(all="ignore"):
+        j = jac(x, r)
     lam = 1e-3
     for it in range(1, max_iter + 1):
         g = j.T @ r
@@ -396,7 +436,10 @@ def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int =
         decrease = (cost - c_new) / cost
         x, r, cost = x_new, r_new, c_new
         lam = max(lam / 10.0, 1e-12)
-        j = jac(x, r)
+        with np.errstate(all="ignore"):
+            j = jac(x, r)
+        if not np.all(np.isfinite(j)):
+            return LMResult(x, cost, False, "the Jacobian is not finite", it, r, j)
         if decrease < ftol:
             return LMResult(x, cost, True, "the cost no longer decreases", it, r, j)
     return LMResult(x, cost, False, f"no convergence in {max_iter} iterations", max_iter, r, j)

@@ -1,0 +1,411 @@
+"""Fit ``G(s) = K D(s) exp(-s delay_s)`` (D(0) = 1) to a broadband recording (chirp, multisine, PRBS, noise).
+
+Method, and why:
+
+1. **Richness.**  The input's spectrum (Welch, Blackman-Harris window, 1024-sample segments) is
+   searched for frequency lines within 60 dB of the strongest one, counted per main-lobe width
+   (8 bins): a sine is one line, a multisine as many lines as it has tones, a PRBS or a chirp hundreds.
+   Each line carries two real numbers (gain and phase), so ``n`` lines are persistently exciting of
+   order ``2 n``; a model of ``z`` zeros and ``p`` poles with its static gain and delay needs
+   ``2 n >= z + p + 2``.  An input poorer than that is refused (InputError) before any fit.
+2. **Start and order: the record's own frequency response.**  An H1 estimate with its coherence
+   (Welch, Hann window, segments of about N/8 samples) on the excited lines is fitted by
+   :func:`~piezo_ident.identify.dynamics.frequency.fit_frequency_response` with the model sampled
+   exactly (ZOH, sensor convention): vector fitting finds lightly damped modes that a time-domain
+   start (Steiglitz-McBride, SRIVC) started from a wrong guess would need many iterations for, and
+   its order search ranks the candidates cheaply.
+3. **Refinement: output error with the exact ZOH simulation** of the continuous model, in the time
+   domain on every sample: ``y_k = offset + K (b/a)(u - u_0)_k + C Phi^k x_0 + e_k`` with ``b/a``
+   from :func:`~piezo_ident.identify.dynamics.rational.zoh_sensor_tf` (fractional delay, sensor read
+   before the new input) and the free response ``C Phi^k x_0`` of an unknown initial state: the record
+   need not start at rest, the initial state is estimated with the other parameters.  Before the
+   record the input is taken as its first sample.  Output error is the maximum-likelihood
+   criterion for white sensor noise and is unbiased for coloured noise too; the FRF start puts it in
+   the basin of the optimum, so a few Levenberg-Marquardt iterations converge.
+4. **Order (when not forced).**  The frequency-response search proposes its choice and the best
+   two other candidates of its level and the next; each is refined in the time domain and the one
+   with the lowest BIC (ties: fewer parameters, then fewer zeros) is kept.  A candidate whose residual
+   is at the noise level -- uncorrelated with the input over the last 50 samples, the
+   cross-correlation test of Ljung (1999, section 16.6) at the 1 % level -- ends the search.
+
+Standard deviations: ``s^2 (J^T J)^-1`` on all samples (central differences at the optimum),
+mapped to the roots and the modes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from piezo_ident.errors import FitError, InputError
+from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
+from piezo_ident.identify.dynamics.frequency import MAX_POLES, _FrfData, search_frf_orders
+from piezo_ident.identify.dynamics.rational import (Candidate, _augmented_exp, bic, covariance, format_root,
+                                                    levenberg_marquardt, root_uncertainty, search_orders,
+                                                    zoh_sensor_tf)
+
+#: input spectrum lines count down to this fraction of the strongest bin's power (60 dB)
+LINE_THRESHOLD = 1e-6
+#: Welch segment of the richness count, and the main-lobe width of its Blackman-Harris window in bins
+LINE_SEGMENT = 1024
+LINE_LOBE_BINS = 8
+#: the frequency-response start uses at most this many lines (log-spaced selection)
+FRF_MAX_POINTS = 400
+#: lags of the residual-input cross-correlation test, and its level
+XCORR_LAGS = 50
+XCORR_LEVEL = 0.01
+#: samples per parameter needed
+SAMPLES_PER_PARAMETER = 10
+#: the time-domain search refines this many candidates of the frequency-response search at most
+TIME_CANDIDATES = 3
+
+
+@njit(cache=True, nogil=True)
+def _free_rows(phi, c, n_rows):
+    """``C Phi^k`` for ``k = 0 .. n_rows - 1``: the free response of each initial state, shape (n_rows, n)."""
+    n = c.size
+    out = np.zeros((n_rows, n))
+    row = c.copy()
+    for k in range(n_rows):
+        for j in range(n):
+            out[k, j] = row[j]
+        nxt = np.zeros(n)
+        for j in range(n):
+            acc = 0.0
+            for i in range(n):
+                acc += row[i] * phi[i, j]
+            nxt[j] = acc
+        row = nxt
+    return out
+
+
+def excitation_lines(input_v, sample_time_s: float) -> int:
+    """Number of distinct frequency lines the input excites (module docstring, step 1).
+
+    Parameters
+    ----------
+    input_v : array_like, shape (N,)
+        Input in V.
+    sample_time_s : float
+        Sample time in s.
+
+    Returns
+    -------
+    int
+        Lines above 0 Hz within 60 dB of the strongest, one per main-lobe width of the window.
+    """
+    from scipy.signal import welch
+
+    u = np.asarray(input_v, dtype=float)
+    seg = int(min(LINE_SEGMENT, u.size))
+    _, p = welch(u, fs=1.0 / sample_time_s, window="blackmanharris", nperseg=seg, detrend="constant")
+    if not np.max(p) > 0:
+        return 0
+    above = p > LINE_THRESHOLD * np.max(p)
+    above[0] = False
+    lines, run = 0, 0
+    for a in np.append(above, False):
+        if a:
+            run += 1
+        elif run:
+            lines += max(1, int(round(run / LINE_LOBE_BINS)))
+            run = 0
+    return lines
+
+
+def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | None = None,
+                  n_poles: int | None = None, max_poles: int = MAX_POLES,
+                  max_delay_s: float | None = None) -> DynamicsEstimate:
+    """Fit K, D(s) (D(0) = 1), an input delay and the initial state to a broadband recording.
+
+    Parameters
+    ----------
+    input_v : array_like, shape (N,)
+        Input voltage in V, held over each sample period (ZOH).
+    output_um : array_like, shape (N,)
+        Measured output in µm, each sample read before the new input is applied.
+    sample_time_s : float
+        Sample time in s.
+    n_zeros, n_poles : int, optional
+        Force the orders; those not given are chosen from the data (module docstring).
+    max_poles : int
+        Largest number of poles tried when ``n_poles`` is not given.
+    max_delay_s : float, optional
+        Largest delay tried (default 20 samples).
+
+    Returns
+    -------
+    DynamicsEstimate
+        ``metrics``: ``fit_percent``, ``residual_rms_um``, ``noise_estimate_um`` (the residual RMS when it
+        passes the noise test), ``xcorr_chi2`` and ``xcorr_limit`` (the cross-correlation test),
+        ``at_noise_level``, ``excitation_lines``, ``n_samples``, ``n_parameters``, ``converged``,
+        ``iterations``, ``offset_um``.
+
+    Raises
+    ------
+    InputError
+        Unusable arrays or sample time; an input not rich enough for the asked orders (module
+        docstring, step 1).
+    FitError
+        Orders the data cannot carry (too few samples, a pole faster than the sample time), no
+        converged fit.
+
+    References
+    ----------
+    Paper eq. 6-8 (the form of D(s)); contract section 3 (the sensor convention).
+    """
+    u, y, ts = _validate(input_v, output_um, sample_time_s)
+    lines = excitation_lines(u, ts)
+    need = None if n_zeros is None or n_poles is None else n_zeros + n_poles + 2
+    if need is not None and 2 * lines < need:
+        raise InputError(
+            f"the input is not rich enough for {n_zeros} zeros and {n_poles} poles: their {need} parameters (with "
+            f"the static gain and the delay) need at least {int(np.ceil(need / 2))} distinct excited frequencies "
+            f"(persistent excitation of order {need}), but the input excites {lines} (lines within 60 dB of its "
+            "strongest); use a chirp, multisine or PRBS, or fewer poles")
+    if need is None and 2 * lines < 3:
+        raise InputError(f"the input excites {lines} frequency line{'s' if lines != 1 else ''} (within 60 dB of its "
+                         "strongest): not rich enough for even one pole with its gain and delay (3 parameters need "
+                         "2 lines); use a chirp, multisine or PRBS")
+    max_poles = int(min(max_poles, 2 * lines - 2))
+    rec = _Record(u, y, ts, lines)
+    if need is not None and need + n_poles + 1 > rec.n / SAMPLES_PER_PARAMETER:
+        raise FitError(f"{rec.n} samples cannot carry {n_zeros} zeros and {n_poles} poles: with the initial state "
+                       f"and the offset that is {need + n_poles + 1} parameters, at least {SAMPLES_PER_PARAMETER} "
+                       "samples each")
+    frf = rec.frequency_response(max_delay_s)
+    fitter, chosen, tried = search_frf_orders(frf, n_zeros, n_poles, max_poles)
+    proposals = _proposals(chosen, tried, forced=need is not None, fitter=fitter, lines=lines)
+    oe = _OutputError(rec, frf.max_delay_s)
+    if need is not None:
+        best = oe(proposals[0])
+        if best.error is not None:
+            raise FitError(best.error)
+        cands = [best]
+    else:
+        best, cands = search_orders([(c.n_zeros, c.n_poles) for c in proposals],
+                                    lambda z, p: oe(next(c for c in proposals if (c.n_zeros, c.n_poles) == (z, p))),
+                                    patience=len(proposals))
+    return oe.estimate(best, cands)
+
+
+def _validate(input_v, output_um, sample_time_s):
+    u = np.asarray(input_v, dtype=float).ravel()
+    y = np.asarray(output_um, dtype=float).ravel()
+    if u.size != y.size:
+        raise InputError(f"input ({u.size} samples) and output ({y.size} samples) must have one length")
+    if not (np.isfinite(sample_time_s) and sample_time_s > 0):
+        raise InputError(f"the sample time must be positive, not {sample_time_s}")
+    if u.size < 64:
+        raise InputError(f"a broadband record needs at least 64 samples, not {u.size}")
+    for name, a in (("input", u), ("output", y)):
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"the {name} has a NaN or infinite value at sample {int(np.flatnonzero(~np.isfinite(a))[0]) + 1}")
+    if np.ptp(u) == 0:
+        raise InputError("the input is constant: it excites nothing")
+    return u, y, float(sample_time_s)
+
+
+def _proposals(chosen: Candidate, tried: list, *, forced: bool, fitter, lines: int) -> list:
+    """The frequency-response candidates the time domain refines: the choice and its best rivals."""
+    if forced:
+        return [chosen]
+    level = chosen.n_zeros + chosen.n_poles
+    rivals = [c for c in tried if c.error is None and c is not chosen and level <= c.n_zeros + c.n_poles <= level + 1]
+    # the next level was not reached when the search ended at the noise level: fit its candidates now
+    for z in range(0, (level + 1) // 2 + 1):
+        p = level + 1 - z
+        if 2 * lines >= level + 3 and not any((c.n_zeros, c.n_poles) == (z, p) for c in tried) and z <= p:
+            cand = fitter(z, p)
+            if cand.error is None:
+                rivals.append(cand)
+    rivals.sort(key=lambda c: c.bic)
+    return [chosen] + rivals[: TIME_CANDIDATES - 1]
+
+
+class _Record:
+    """The record, centred input, and its frequency response for the start."""
+
+    def __init__(self, u, y, ts, lines):
+        self.u, self.y, self.ts, self.lines = u, y, ts, lines
+        self.n = u.size
+        self.du = u - u[0]
+        self.y_scale = float(np.std(y)) or 1.0
+
+    def frequency_response(self, max_delay_s) -> _FrfData:
+        """H1 and coherence (Welch, Hann) on the excited lines, log-spaced selection, as fit data (sampled)."""
+        from scipy.signal import csd, welch
+
+        fs = 1.0 / self.ts
+        seg = int(2 ** np.round(np.log2(max(self.n / 8, 256))))
+        seg = min(seg, self.n)
+        uc, yc = self.u - np.mean(self.u), self.y - np.mean(self.y)
+        f, puu = welch(uc, fs=fs, nperseg=seg)
+        _, pyy = welch(yc, fs=fs, nperseg=seg)
+        _, puy = csd(uc, yc, fs=fs, nperseg=seg)
+        keep = (f > 0) & (puu > LINE_THRESHOLD * np.max(puu)) & (pyy > 0)
+        idx = np.flatnonzero(keep)
+        if idx.size < 3:
+            raise InputError("the input excites fewer than 3 frequency lines of the record's frequency response")
+        if idx.size > FRF_MAX_POINTS:
+            pick = np.unique(np.round(np.geomspace(1, idx.size, FRF_MAX_POINTS)).astype(int) - 1)
+            idx = idx[pick]
+        h = puy[idx] / puu[idx]
+        coh = np.clip(np.abs(puy[idx]) ** 2 / (puu[idx] * pyy[idx]), 0.0, 1.0)
+        if max_delay_s is None:
+            max_delay_s = 20.0 * self.ts
+        return _FrfData.build(f[idx], h, coh, self.ts, True, max_delay_s)
+
+
+class _OutputError:
+    """Time-domain output-error refinement of one candidate and the result."""
+
+    def __init__(self, rec: _Record, max_delay_s: float):
+        self.rec, self.max_delay_s = rec, max_delay_s
+
+    # parameter vector: [theta (nz + np), K / k_unit, delay / T, offset / y_scale, x0 (n) / y_scale]
+    def _parts(self, form, x, k_unit):
+        p = form.size
+        return x[:p], x[p] * k_unit, x[p + 1] * self.rec.ts, x[p + 2] * self.rec.y_scale, x[p + 3:] * self.rec.y_scale
+
+    def _columns(self, form, theta, delay):
+        """Forced response to ``u - u_0`` (unit gain) and the free-response rows (as long as they last)."""
+        from scipy.signal import lfilter
+
+        rec = self.rec
+        b, a = zoh_sensor_tf(form, theta, delay, rec.ts)
+        forced = lfilter(b, a, rec.du)
+        a_c, b_c, c_c, _ = form.state_space(theta)
+        phi, _ = _augmented_exp(a_c, b_c, rec.ts)
+        _, poles = form.roots(theta)
+        slow = max(float(np.min(np.abs(poles.real))), 1e-12)
+        n_rows = int(min(rec.n, np.ceil(25.0 / (slow * rec.ts)) + 1))
+        return forced, _free_rows(phi, c_c, n_rows)
+
+    def model(self, form, x, k_unit):
+        theta, k, delay, offset, x0 = self._parts(form, x, k_unit)
+        forced, free = self._columns(form, theta, delay)
+        out = k * forced
+        out += offset
+        out[: free.shape[0]] += free @ x0
+        return out
+
+    def residual(self, form, x, k_unit):
+        return self.model(form, x, k_unit) - self.rec.y
+
+    def jacobian(self, form, x, k_unit, central=False):
+        rec = self.rec
+        p = form.size
+        theta, k, delay, offset, x0 = self._parts(form, x, k_unit)
+        forced, free = self._columns(form, theta, delay)
+        base = k * forced + offset
+        base[: free.shape[0]] += free @ x0
+        jac = np.zeros((rec.n, x.size), order="F")
+        for i in range(p + 2):
+            if i == p:
+                continue
+            h = 1e-6 * max(1.0, abs(x[i]))
+            xp = x.copy()
+            xp[i] += h
+            if central:
+                xm = x.copy()
+                xm[i] -= h
+                jac[:, i] = (self.model(form, xp, k_unit) - self.model(form, xm, k_unit)) / (2 * h)
+            else:
+                jac[:, i] = (self.model(form, xp, k_unit) - base) / h
+        jac[:, p] = forced * k_unit
+        jac[:, p + 2] = rec.y_scale
+        jac[: free.shape[0], p + 3:] = free * rec.y_scale
+        return jac
+
+    def __call__(self, cand: Candidate) -> Candidate:
+        rec = self.rec
+        form, frf_res, frf_k_unit = cand.payload
+        theta = frf_res.x[:-2].copy()
+        k0 = frf_res.x[-2] * frf_k_unit
+        delay0 = frf_res.x[-1] * rec.ts
+        k_unit = abs(k0) if k0 != 0 else 1.0
+        n_state = form.np_
+        n_par = form.size + 3 + n_state
+        if n_par * SAMPLES_PER_PARAMETER > rec.n:
+            return Candidate(cand.n_zeros, cand.n_poles, n_par,
+                             error=f"{rec.n} samples cannot carry {n_par} parameters")
+        # gain, offset and initial state for the start by linear least squares
+        forced, free_rows = self._columns(form, theta, delay0)
+        free = np.zeros((rec.n, free_rows.shape[1]))
+        free[: free_rows.shape[0]] = free_rows
+        lin = np.column_stack([forced, np.ones(rec.n), free])
+        coef, *_ = np.linalg.lstsq(lin, rec.y, rcond=None)
+        x0 = np.concatenate([theta, [coef[0] / k_unit, delay0 / rec.ts], coef[1:] / rec.y_scale])
+        lower, upper = np.full(x0.size, -np.inf), np.full(x0.size, np.inf)
+        lower[form.size + 1], upper[form.size + 1] = 0.0, self.max_delay_s / rec.ts
+        try:
+            res = levenberg_marquardt(lambda x: self.residual(form, x, k_unit),
+                                      lambda x, r: self.jacobian(form, x, k_unit), x0, lower=lower, upper=upper,
+                                      max_iter=60, ftol=1e-9)
+        except (FitError, np.linalg.LinAlgError, ValueError) as exc:
+            return Candidate(cand.n_zeros, cand.n_poles, n_par, error=f"the output-error fit failed ({exc})")
+        error = self._check(form, res.x)
+        chi2, limit = self._xcorr(res.residual)
+        return Candidate(cand.n_zeros, cand.n_poles, n_par, bic=bic(res.cost, rec.n, n_par),
+                         residual_rms=float(np.sqrt(res.cost / rec.n)), noise_ratio=chi2 / XCORR_LAGS,
+                         at_noise_level=bool(chi2 <= limit and error is None), error=error,
+                         payload=(form, res, k_unit, chi2, limit))
+
+    def _check(self, form, x) -> str | None:
+        _, poles = form.roots(x[: form.size])
+        ts = self.rec.ts
+        for p in poles:
+            if abs(p) * ts > 4.0 or abs(p.imag) * ts > np.pi:
+                return (f"the data cannot carry {form.np_} poles: the fitted pole at {format_root(p)} rad/s is faster "
+                        f"than the sample time {ts:g} s resolves; use fewer poles")
+        return None
+
+    def _xcorr(self, resid: np.ndarray) -> tuple[float, float]:
+        """Ljung's residual-input cross-correlation statistic over lags 0..XCORR_LAGS-1 and its 1 % limit."""
+        from scipy.linalg import solve_toeplitz
+        from scipy.special import chdtri
+
+        u = self.rec.u - np.mean(self.rec.u)
+        e = resid - np.mean(resid)
+        n, m = u.size, XCORR_LAGS
+        size = 1 << int(np.ceil(np.log2(2 * n)))
+        fu, fe = np.fft.rfft(u, size), np.fft.rfft(e, size)
+        ru = np.fft.irfft(fu * np.conj(fu), size)[:m] / n            # sum_k u_k u_{k-lag}
+        reu = np.fft.irfft(fe * np.conj(fu), size)[:m] / n           # sum_k e_k u_{k-lag}
+        var_e = float(e @ e) / n
+        try:
+            stat = float(n * reu @ solve_toeplitz(ru, reu) / max(var_e, 1e-300))
+        except (np.linalg.LinAlgError, ValueError):
+            stat = float("inf")
+        return stat, float(chdtri(m, XCORR_LEVEL))
+
+    def estimate(self, chosen: Candidate, tried: list) -> DynamicsEstimate:
+        rec = self.rec
+        form, res, k_unit, chi2, limit = chosen.payload
+        if not res.converged:
+            warn_not_converged("output-error fit of the broadband record", res.message)
+        x = res.x
+        theta, k, delay, offset, _ = self._parts(form, x, k_unit)
+        jac = self.jacobian(form, x, k_unit, central=True)
+        cov, s2 = covariance(jac, res.cost, rec.n)
+        unc, modes = root_uncertainty(form, theta, cov[: form.size, : form.size])
+        p = form.size
+        r = res.residual
+        rms = float(np.sqrt(np.mean(r**2)))
+        at_noise = bool(chi2 <= limit)
+        metrics = {
+            "fit_percent": float(100.0 * (1.0 - np.linalg.norm(r) / max(np.linalg.norm(rec.y - np.mean(rec.y)), 1e-300))),
+            "residual_rms_um": rms, "noise_estimate_um": rms if at_noise else None,
+            "xcorr_chi2": float(chi2), "xcorr_limit": float(limit), "at_noise_level": at_noise,
+            "excitation_lines": int(rec.lines), "n_samples": int(rec.n), "n_parameters": int(chosen.n_parameters),
+            "converged": bool(res.converged), "iterations": int(res.iterations), "offset_um": float(offset),
+        }
+        method = ("broadband record: start and order candidates from its H1 frequency response (vector fitting, "
+                  "exact ZOH model), then output error on every sample with the exact ZOH simulation of K D(s) "
+                  "exp(-s delay) (sensor convention), the initial state and the offset estimated jointly")
+        return DynamicsEstimate(
+            static_gain=float(k), static_gain_std=float(np.sqrt(max(cov[p, p], 0.0)) * k_unit),
+            dynamics=form.dynamics(theta), delay_s=float(delay),
+            delay_std_s=float(np.sqrt(max(cov[p + 1, p + 1], 0.0)) * rec.ts), uncertainty=unc, metrics=metrics,
+            candidates=[c.to_dict() for c in tried], method=method, sample_time_s=rec.ts, modes=modes)
