@@ -262,6 +262,10 @@ class _OutputError:
 
     def __init__(self, rec: _Record, max_delay_s: float):
         self.rec, self.max_delay_s = rec, max_delay_s
+        # the first samples also see inputs from before the record, through the delay: not fitted
+        # (from the (delay + 2)-th sample on, everything before the record acts through the initial state)
+        self.first = int(min(np.ceil(max_delay_s / rec.ts) + 2, rec.n // 10))
+        self.n_fit = rec.n - self.first
 
     # parameter vector: [theta (nz + np), K / k_unit, delay / T, offset / y_scale, x0 (n) / y_scale]
     def _parts(self, form, x, k_unit):
@@ -291,7 +295,7 @@ class _OutputError:
         return out
 
     def residual(self, form, x, k_unit):
-        return self.model(form, x, k_unit) - self.rec.y
+        return (self.model(form, x, k_unit) - self.rec.y)[self.first:]
 
     def jacobian(self, form, x, k_unit, central=False):
         rec = self.rec
@@ -316,7 +320,7 @@ class _OutputError:
         jac[:, p] = forced * k_unit
         jac[:, p + 2] = rec.y_scale
         jac[: free.shape[0], p + 3:] = free * rec.y_scale
-        return jac
+        return jac[self.first:]
 
     def __call__(self, cand: Candidate) -> Candidate:
         rec = self.rec
@@ -327,7 +331,7 @@ class _OutputError:
         k_unit = abs(k0) if k0 != 0 else 1.0
         n_state = form.np_
         n_par = form.size + 3 + n_state
-        if n_par * SAMPLES_PER_PARAMETER > rec.n:
+        if n_par * SAMPLES_PER_PARAMETER > self.n_fit:
             return Candidate(cand.n_zeros, cand.n_poles, n_par,
                              error=f"{rec.n} samples cannot carry {n_par} parameters")
         # gain, offset and initial state for the start by linear least squares
@@ -335,7 +339,7 @@ class _OutputError:
         free = np.zeros((rec.n, free_rows.shape[1]))
         free[: free_rows.shape[0]] = free_rows
         lin = np.column_stack([forced, np.ones(rec.n), free])
-        coef, *_ = np.linalg.lstsq(lin, rec.y, rcond=None)
+        coef, *_ = np.linalg.lstsq(lin[self.first:], rec.y[self.first:], rcond=None)
         x0 = np.concatenate([theta, [coef[0] / k_unit, delay0 / rec.ts], coef[1:] / rec.y_scale])
         lower, upper = np.full(x0.size, -np.inf), np.full(x0.size, np.inf)
         lower[form.size + 1], upper[form.size + 1] = 0.0, self.max_delay_s / rec.ts
@@ -347,8 +351,8 @@ class _OutputError:
             return Candidate(cand.n_zeros, cand.n_poles, n_par, error=f"the output-error fit failed ({exc})")
         error = self._check(form, res.x)
         chi2, limit = self._xcorr(res.residual)
-        return Candidate(cand.n_zeros, cand.n_poles, n_par, bic=bic(res.cost, rec.n, n_par),
-                         residual_rms=float(np.sqrt(res.cost / rec.n)), noise_ratio=chi2 / XCORR_LAGS,
+        return Candidate(cand.n_zeros, cand.n_poles, n_par, bic=bic(res.cost, self.n_fit, n_par),
+                         residual_rms=float(np.sqrt(res.cost / self.n_fit)), noise_ratio=chi2 / XCORR_LAGS,
                          at_noise_level=bool(chi2 <= limit and error is None), error=error,
                          payload=(form, res, k_unit, chi2, limit))
 
@@ -366,7 +370,7 @@ class _OutputError:
         from scipy.linalg import solve_toeplitz
         from scipy.special import chdtri
 
-        u = self.rec.u - np.mean(self.rec.u)
+        u = self.rec.u[self.first:] - np.mean(self.rec.u[self.first:])
         e = resid - np.mean(resid)
         n, m = u.size, XCORR_LAGS
         size = 1 << int(np.ceil(np.log2(2 * n)))
@@ -388,17 +392,18 @@ class _OutputError:
         x = res.x
         theta, k, delay, offset, _ = self._parts(form, x, k_unit)
         jac = self.jacobian(form, x, k_unit, central=True)
-        cov, s2 = covariance(jac, res.cost, rec.n)
+        cov, s2 = covariance(jac, res.cost, self.n_fit)
         unc, modes = root_uncertainty(form, theta, cov[: form.size, : form.size])
         p = form.size
         r = res.residual
+        y_fit = rec.y[self.first:]
         rms = float(np.sqrt(np.mean(r**2)))
         at_noise = bool(chi2 <= limit)
         metrics = {
-            "fit_percent": float(100.0 * (1.0 - np.linalg.norm(r) / max(np.linalg.norm(rec.y - np.mean(rec.y)), 1e-300))),
+            "fit_percent": float(100.0 * (1.0 - np.linalg.norm(r) / max(np.linalg.norm(y_fit - np.mean(y_fit)), 1e-300))),
             "residual_rms_um": rms, "noise_estimate_um": rms if at_noise else None,
             "xcorr_chi2": float(chi2), "xcorr_limit": float(limit), "at_noise_level": at_noise,
-            "excitation_lines": int(rec.lines), "n_samples": int(rec.n), "n_parameters": int(chosen.n_parameters),
+            "excitation_lines": int(rec.lines), "n_samples": int(rec.n), "n_samples_fitted": int(self.n_fit), "n_parameters": int(chosen.n_parameters),
             "converged": bool(res.converged), "iterations": int(res.iterations), "offset_um": float(offset),
         }
         method = ("broadband record: start and order candidates from its H1 frequency response (vector fitting, "
