@@ -40,8 +40,8 @@ from numba import njit
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
 from piezo_ident.identify.dynamics.frequency import MAX_POLES, _FrfData, search_frf_orders
-from piezo_ident.identify.dynamics.rational import (Candidate, _augmented_exp, bic, covariance, format_root,
-                                                    levenberg_marquardt, root_uncertainty, search_orders,
+from piezo_ident.identify.dynamics.rational import (BIC_TIE, Candidate, _augmented_exp, bic, choose_candidate,
+                                                    covariance, format_root, levenberg_marquardt, root_uncertainty,
                                                     zoh_sensor_tf)
 
 #: input spectrum lines count down to this fraction of the strongest bin's power (60 dB)
@@ -56,8 +56,8 @@ XCORR_LAGS = 50
 XCORR_LEVEL = 0.01
 #: samples per parameter needed
 SAMPLES_PER_PARAMETER = 10
-#: the time-domain search refines this many candidates of the frequency-response search at most
-TIME_CANDIDATES = 3
+#: the time-domain search refines this many candidates per level (the best by the frequency-response BIC)
+TIME_CANDIDATES = 2
 
 
 @njit(cache=True, nogil=True)
@@ -175,18 +175,47 @@ def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | No
                        "samples each")
     frf = rec.frequency_response(max_delay_s)
     fitter, chosen, tried = search_frf_orders(frf, n_zeros, n_poles, max_poles)
-    proposals = _proposals(chosen, tried, forced=need is not None, fitter=fitter, lines=lines)
     oe = _OutputError(rec, frf.max_delay_s)
     if need is not None:
-        best = oe(proposals[0])
+        best = oe(chosen)
         if best.error is not None:
             raise FitError(best.error)
-        cands = [best]
-    else:
-        best, cands = search_orders([(c.n_zeros, c.n_poles) for c in proposals],
-                                    lambda z, p: oe(next(c for c in proposals if (c.n_zeros, c.n_poles) == (z, p))),
-                                    patience=len(proposals))
-    return oe.estimate(best, cands)
+        return oe.estimate(best, [best])
+    cands = _search_time_domain(oe, fitter, chosen, tried, max_level=min(2 * lines - 2, 2 * max_poles), max_poles=max_poles)
+    return oe.estimate(choose_candidate(cands), cands)
+
+
+def _search_time_domain(oe, fitter, chosen: Candidate, tried: list, *, max_level: int, max_poles: int,
+                        patience: int = 2) -> list:
+    """Output-error fits level by level from the frequency-response choice up (module docstring, step 4)."""
+    frf = {(c.n_zeros, c.n_poles): c for c in tried}
+    level = chosen.n_zeros + chosen.n_poles
+    out, best, stale = [], np.inf, 0
+    while level <= max_level:
+        here = []
+        for z in range(0, level // 2 + 1):
+            if level - z > max_poles:
+                continue
+            if (z, level - z) not in frf:
+                frf[(z, level - z)] = fitter(z, level - z)
+            here.append(frf[(z, level - z)])
+        ranked = sorted((c for c in here if c.error is None), key=lambda c: c.bic)[:TIME_CANDIDATES]
+        if chosen in here and chosen not in ranked:
+            ranked = [chosen] + ranked[: TIME_CANDIDATES - 1]
+        fitted = [oe(c) for c in ranked]
+        out += fitted
+        ok = [c for c in fitted if c.error is None]
+        if any(c.at_noise_level for c in ok):
+            break
+        level_best = min((c.bic for c in ok), default=np.inf)
+        if level_best < best - BIC_TIE:
+            best, stale = level_best, 0
+        else:
+            stale += 1
+            if stale >= patience:
+                break
+        level += 1
+    return out
 
 
 def _validate(input_v, output_um, sample_time_s):
@@ -206,23 +235,6 @@ def _validate(input_v, output_um, sample_time_s):
     return u, y, float(sample_time_s)
 
 
-def _proposals(chosen: Candidate, tried: list, *, forced: bool, fitter, lines: int) -> list:
-    """The frequency-response candidates the time domain refines: the choice and its best rivals."""
-    if forced:
-        return [chosen]
-    level = chosen.n_zeros + chosen.n_poles
-    rivals = [c for c in tried if c.error is None and c is not chosen and level <= c.n_zeros + c.n_poles <= level + 1]
-    # the next level was not reached when the search ended at the noise level: fit its candidates now
-    for z in range(0, (level + 1) // 2 + 1):
-        p = level + 1 - z
-        if 2 * lines >= level + 3 and not any((c.n_zeros, c.n_poles) == (z, p) for c in tried) and z <= p:
-            cand = fitter(z, p)
-            if cand.error is None:
-                rivals.append(cand)
-    rivals.sort(key=lambda c: c.bic)
-    return [chosen] + rivals[: TIME_CANDIDATES - 1]
-
-
 class _Record:
     """The record, centred input, and its frequency response for the start."""
 
@@ -237,7 +249,7 @@ class _Record:
         from scipy.signal import csd, welch
 
         fs = 1.0 / self.ts
-        seg = int(2 ** np.round(np.log2(max(self.n / 8, 256))))
+        seg = int(2 ** np.round(np.log2(max(self.n / 32, 256))))
         seg = min(seg, self.n)
         uc, yc = self.u - np.mean(self.u), self.y - np.mean(self.y)
         f, puu = welch(uc, fs=fs, nperseg=seg)
@@ -248,13 +260,49 @@ class _Record:
         if idx.size < 3:
             raise InputError("the input excites fewer than 3 frequency lines of the record's frequency response")
         if idx.size > FRF_MAX_POINTS:
-            pick = np.unique(np.round(np.geomspace(1, idx.size, FRF_MAX_POINTS)).astype(int) - 1)
+            # half log-spaced (the low decades), half evenly spaced (modes near the Nyquist frequency)
+            half = FRF_MAX_POINTS // 2
+            pick = np.union1d(np.round(np.geomspace(1, idx.size, half)).astype(int) - 1,
+                              np.round(np.linspace(0, idx.size - 1, half)).astype(int))
             idx = idx[pick]
         h = puy[idx] / puu[idx]
         coh = np.clip(np.abs(puy[idx]) ** 2 / (puu[idx] * pyy[idx]), 0.0, 1.0)
         if max_delay_s is None:
             max_delay_s = 20.0 * self.ts
-        return _FrfData.build(f[idx], h, coh, self.ts, True, max_delay_s)
+        data = _FrfData.build(f[idx], h, coh, self.ts, True, max_delay_s)
+        # the relative variance of H1 is (1 - coh^2) / (n coh^2) for n averages (Bendat and Piersol); Welch's
+        # 50 %-overlapping Hann segments average like n / 1.056 independent ones
+        n_avg = max((self.n - seg) // (seg // 2) + 1, 1) / 1.056
+        c2 = np.maximum(coh**2, 1e-12)
+        data.noise_level = float(np.sqrt(np.mean(data.weight**2 * (1.0 - c2) / (n_avg * c2))))
+        # the delay cannot exceed the record's own dead time (a poorly excited top decade can hide the delay's
+        # phase, and extra real poles then pass for a delay): the grid stops one sample beyond it
+        dead = self.dead_time_s(max_delay_s)
+        data.delay_grid = data.delay_grid[data.delay_grid <= dead + 1.0001 * self.ts]
+        return data
+
+    def dead_time_s(self, max_delay_s: float) -> float:
+        """Dead time from the impulse response (Wiener-Hopf equations on the first lags): first lag above 10 %.
+
+        An upper estimate of the delay: a response of high relative degree rises slowly after it.
+
+        The sampled response without delay starts at lag 1 (sensor read before the new input).
+        """
+        from scipy.linalg import solve_toeplitz
+
+        lags = int(np.ceil(max_delay_s / self.ts)) + 40
+        u = self.u - np.mean(self.u)
+        y = self.y - np.mean(self.y)
+        size = 1 << int(np.ceil(np.log2(2 * self.n)))
+        fu, fy = np.fft.rfft(u, size), np.fft.rfft(y, size)
+        ruu = np.fft.irfft(fu * np.conj(fu), size)[:lags]
+        ryu = np.fft.irfft(fy * np.conj(fu), size)[:lags]
+        try:
+            h = solve_toeplitz(ruu, ryu)
+        except (np.linalg.LinAlgError, ValueError):
+            return 0.0
+        first = int(np.flatnonzero(np.abs(h) >= 0.1 * np.max(np.abs(h)))[0])
+        return float(np.clip(first - 1, 0, max_delay_s / self.ts) * self.ts)
 
 
 class _OutputError:
@@ -346,7 +394,7 @@ class _OutputError:
         try:
             res = levenberg_marquardt(lambda x: self.residual(form, x, k_unit),
                                       lambda x, r: self.jacobian(form, x, k_unit), x0, lower=lower, upper=upper,
-                                      max_iter=60, ftol=1e-9)
+                                      max_iter=30, ftol=1e-9)
         except (FitError, np.linalg.LinAlgError, ValueError) as exc:
             return Candidate(cand.n_zeros, cand.n_poles, n_par, error=f"the output-error fit failed ({exc})")
         error = self._check(form, res.x)

@@ -8,7 +8,7 @@ Method, and why:
    iterations written in a partial-fraction basis, which stays well conditioned over decades of
    frequency and finds lightly damped modes from poles started on the imaginary axis.  With the
    poles fixed, K and the numerator of the asked number of zeros follow by linear least squares.
-   The two best delays of the grid give the starts of step 2.
+   The three best delays of the grid give the starts of step 2.
 2. **Refinement: weighted nonlinear least squares on the relative complex error** ``G(jw)/H - 1``
    of K, D(s) and the delay jointly (Levenberg-Marquardt).  Relative error: a stage's response spans
    decades in magnitude and an absolute complex error would fit the low-frequency plateau and
@@ -139,6 +139,7 @@ class _FrfData:
 
     def __init__(self, omega, h, weight, sample_time_s, sampled, max_delay_s):
         self.omega, self.h, self.weight = omega, h, weight
+        self.noise_level = None        # expected RMS of the weighted residual when known (else model-free)
         self.s = 1j * omega
         self.sample_time_s, self.sampled = sample_time_s, sampled
         self.omega_ref = float(np.sqrt(omega[0] * omega[-1]))
@@ -244,6 +245,25 @@ def _clean_poles(p: np.ndarray) -> np.ndarray:
     return np.array(out, dtype=complex)
 
 
+def resonance_peaks(omega: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Frequencies (rad/s) of resonance peaks of ``|h|``, most prominent first.
+
+    A peak is a local maximum of ``log|h|`` standing more than 0.3 (35 %) and four times the point-to-point
+    scatter above the running median over the neighbouring tenth of the points: lightly damped modes,
+    which vector fitting started from poles spread over the band can miss where the data are noisy.
+    """
+    m = np.log(np.abs(h))
+    n = m.size
+    k = max(3, n // 20)
+    pad = np.concatenate([np.full(k, m[0]), m, np.full(k, m[-1])])
+    windows = np.lib.stride_tricks.sliding_window_view(pad, 2 * k + 1)
+    prom = m - np.median(windows, axis=1)
+    scatter = np.median(np.abs(np.diff(m, 2))) / 0.6745 / np.sqrt(6.0) if n > 3 else 0.0
+    is_max = np.r_[False, (m[1:-1] > m[:-2]) & (m[1:-1] >= m[2:]), False]
+    found = np.flatnonzero(is_max & (prom > max(0.3, 4.0 * scatter)))
+    return omega[found[np.argsort(-prom[found])]]
+
+
 def vector_fit_poles(s: np.ndarray, h: np.ndarray, weight: np.ndarray, n_poles: int,
                      iterations: int = VF_ITERATIONS) -> np.ndarray:
     """Poles of a rational fit to ``h(s)`` by vector fitting (relocation of the zeros of sigma).
@@ -254,7 +274,10 @@ def vector_fit_poles(s: np.ndarray, h: np.ndarray, weight: np.ndarray, n_poles: 
     w_abs = np.abs(s.imag)
     lo, hi = w_abs[0], w_abs[-1]
     n_pairs = n_poles // 2
-    im = np.geomspace(lo, hi, n_pairs) if n_pairs > 1 else np.array([np.sqrt(lo * hi)] * n_pairs)
+    peaks = resonance_peaks(w_abs, h)[:n_pairs]
+    rest = n_pairs - peaks.size
+    im = np.geomspace(lo, hi, rest) if rest > 1 else np.array([np.sqrt(lo * hi)] * rest)
+    im = np.concatenate([peaks, im])
     poles = [complex(-0.01 * b, b) for b in im]
     poles = [q for p in poles for q in (p, p.conjugate())]
     if n_poles % 2:
@@ -359,17 +382,6 @@ class _OrderFitter:
     def __init__(self, data: _FrfData, strict: bool):
         self.data, self.strict = data, strict
         self._vf: dict[int, list] = {}
-        self._cont = None
-
-    def continuous_view(self) -> _FrfData:
-        """The sampled data as a continuous response: the hold's half-sample delay taken out."""
-        if self._cont is None:
-            d = self.data
-            half = 0.5 * d.omega * d.sample_time_s
-            self._cont = _FrfData(d.omega, d.h * np.exp(1j * half) / np.sinc(half / np.pi), d.weight,
-                                  d.sample_time_s, False, d.max_delay_s)
-            self._cont.delay_unit = d.delay_unit
-        return self._cont
 
     def _vf_poles(self, n_poles: int) -> list:
         if n_poles not in self._vf:
@@ -387,7 +399,7 @@ class _OrderFitter:
         return self._vf[n_poles]
 
     def starts(self, n_zeros: int, n_poles: int) -> list:
-        """The best two delays of the grid, each with its vector-fitting poles and least-squares numerator."""
+        """The best three delays of the grid, each with its vector-fitting poles and least-squares numerator."""
         ranked = []
         for tau, hd, poles in self._vf_poles(n_poles):
             with np.errstate(all="ignore"):
@@ -400,7 +412,7 @@ class _OrderFitter:
         for r in ranked:
             if all(abs(r[1] - q[1]) > 1.5 * step for q in picked):
                 picked.append(r)
-            if len(picked) == 2:
+            if len(picked) == 3:
                 break
         return picked
 
@@ -442,13 +454,8 @@ class _OrderFitter:
             x0[:-2] = np.clip(x0[:-2], lower[:-2] + 1e-9, upper[:-2] - 1e-9)
             lower[-1], upper[-1] = 0.0, d.max_delay_s / d.delay_unit
             try:
-                # a sampled response is first fitted as continuous with the hold's half sample taken out
-                # (analytic Jacobian), then polished with the exact sampled model from there
-                for view in ([self.continuous_view(), d] if d.sampled else [d]):
-                    res = levenberg_marquardt(lambda x: self.residual(form, k_unit, x, view),
-                                              lambda x, r: self.jacobian(form, k_unit, x, view),
-                                              x0, lower=lower, upper=upper, max_iter=200)
-                    x0 = res.x
+                res = levenberg_marquardt(lambda x: self.residual(form, k_unit, x), lambda x, r: self.jacobian(form, k_unit, x),
+                                          x0, lower=lower, upper=upper, max_iter=100)
             except (FitError, np.linalg.LinAlgError, ValueError):
                 continue
             if best is None or res.cost < best[1].cost:
@@ -458,7 +465,7 @@ class _OrderFitter:
         form, res, k_unit = best
         error = self._check(form, res.x)
         r = res.residual[: d.omega.size] + 1j * res.residual[d.omega.size:]
-        noise = local_noise(r[d.weight > 0])
+        noise = local_noise(r[d.weight > 0]) if d.noise_level is None else d.noise_level
         rms = float(np.sqrt(np.mean(np.abs(r) ** 2)))
         ratio = rms / noise if noise > 0 else np.inf
         return Candidate(n_zeros, n_poles, n_par, bic=bic(res.cost, 2 * d.omega.size, n_par), residual_rms=rms,
@@ -494,7 +501,7 @@ class _OrderFitter:
         g = d.model(form, theta, gain, delay)
         rel = g / d.h - 1.0
         r = d.weight * rel
-        noise = local_noise(r[d.weight > 0])
+        noise = local_noise(r[d.weight > 0]) if d.noise_level is None else d.noise_level
         metrics = {
             "relative_error_rms": float(np.sqrt(np.mean(np.abs(rel) ** 2))),
             "weighted_residual_rms": float(np.sqrt(np.mean(np.abs(r) ** 2))),

@@ -642,10 +642,15 @@ def search_orders(orders, fit_one, *, patience: int = 2) -> tuple[Candidate, lis
             stale += 1
             if stale >= patience and np.isfinite(best):
                 break
+    return choose_candidate(tried), tried
+
+
+def choose_candidate(tried: list) -> Candidate:
+    """The lowest BIC; among those within :data:`BIC_TIE` of it, the fewest parameters, then the fewest zeros."""
     ok = [c for c in tried if c.error is None]
     if not ok:
         reasons = "; ".join(sorted({c.error for c in tried if c.error}))
         raise FitError(f"no candidate order could be fitted ({reasons})")
     lowest = min(c.bic for c in ok)
     tied = [c for c in ok if c.bic <= lowest + BIC_TIE]
-    return min(tied, key=lambda c: (c.n_parameters, c.n_zeros)), tried
+    return min(tied, key=lambda c: (c.n_parameters, c.n_zeros))
