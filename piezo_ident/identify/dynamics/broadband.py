@@ -3,8 +3,8 @@
 Method, and why:
 
 1. **Richness.**  The input's spectrum (Welch, Blackman-Harris window, 1024-sample segments) is
-   searched for frequency lines within 60 dB of the strongest one, counted per main-lobe width
-   (8 bins): a sine is one line, a multisine as many lines as it has tones, a PRBS or a chirp hundreds.
+   searched for frequency lines within 60 dB of the strongest one (the peaks of each run of bins above
+   that level, at most one per main-lobe width of 8 bins): a sine is one line, a multisine as many lines as it has tones, a PRBS or a chirp hundreds.
    Each line carries two real numbers (gain and phase), so ``n`` lines are persistently exciting of
    order ``2 n``; a model of ``z`` zeros and ``p`` poles with its static gain and delay needs
    ``2 n >= z + p + 2``.  An input poorer than that is refused (InputError) before any fit.
@@ -98,18 +98,20 @@ def excitation_lines(input_v, sample_time_s: float) -> int:
 
     u = np.asarray(input_v, dtype=float)
     seg = int(min(LINE_SEGMENT, u.size))
-    _, p = welch(u, fs=1.0 / sample_time_s, window="blackmanharris", nperseg=seg, detrend="constant")
+    _, p = welch(u - np.mean(u), fs=1.0 / sample_time_s, window="blackmanharris", nperseg=seg, detrend=False)
     if not np.max(p) > 0:
         return 0
     above = p > LINE_THRESHOLD * np.max(p)
     above[0] = False
-    lines, run = 0, 0
-    for a in np.append(above, False):
-        if a:
-            run += 1
-        elif run:
-            lines += max(1, int(round(run / LINE_LOBE_BINS)))
-            run = 0
+    peak = np.r_[False, (p[1:-1] > p[:-2]) & (p[1:-1] >= p[2:]), False] & above
+    lines, start = 0, None
+    for k, a in enumerate(np.append(above, False)):
+        if a and start is None:
+            start = k
+        elif not a and start is not None:
+            # a run of bins above the threshold: its peaks, at most one per main-lobe width
+            lines += max(1, min(int(np.sum(peak[start:k])), int(np.ceil((k - start) / LINE_LOBE_BINS))))
+            start = None
     return lines
 
 
@@ -439,6 +441,7 @@ class _OutputError:
             warn_not_converged("output-error fit of the broadband record", res.message)
         x = res.x
         theta, k, delay, offset, _ = self._parts(form, x, k_unit)
+        offset -= k * rec.u[0]                    # the model works with u - u_0: the output at 0 V
         jac = self.jacobian(form, x, k_unit, central=True)
         cov, s2 = covariance(jac, res.cost, self.n_fit)
         unc, modes = root_uncertainty(form, theta, cov[: form.size, : form.size])
