@@ -41,7 +41,8 @@ from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
 from piezo_ident.identify.dynamics.frequency import MAX_POLES, _FrfData, search_frf_orders
 from piezo_ident.identify.dynamics.rational import (BIC_TIE, Candidate, _augmented_exp, bic, choose_candidate,
-                                                    covariance, format_root, levenberg_marquardt, root_uncertainty,
+                                                    covariance, format_root, least_squares_qr, levenberg_marquardt,
+                                                    root_uncertainty,
                                                     zoh_sensor_tf)
 
 #: input spectrum lines count down to this fraction of the strongest bin's power (60 dB)
@@ -389,7 +390,7 @@ class _OutputError:
         free = np.zeros((rec.n, free_rows.shape[1]))
         free[: free_rows.shape[0]] = free_rows
         lin = np.column_stack([forced, np.ones(rec.n), free])
-        coef, *_ = np.linalg.lstsq(lin[self.first:], rec.y[self.first:], rcond=None)
+        coef = least_squares_qr(lin[self.first:], rec.y[self.first:])
         x0 = np.concatenate([theta, [coef[0] / k_unit, delay0 / rec.ts], coef[1:] / rec.y_scale])
         lower, upper = np.full(x0.size, -np.inf), np.full(x0.size, np.inf)
         lower[form.size + 1], upper[form.size + 1] = 0.0, self.max_delay_s / rec.ts

@@ -36,7 +36,8 @@ import numpy as np
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
 from piezo_ident.identify.dynamics.rational import (Candidate, RationalForm, bic, continuous_response, covariance,
-                                                    format_root, levenberg_marquardt, order_grid, root_uncertainty,
+                                                    format_root, least_squares_qr, levenberg_marquardt, order_grid,
+                                                    root_uncertainty,
                                                     sampled_response, search_orders)
 
 #: candidate orders go up to this many poles by default
@@ -295,10 +296,7 @@ def vector_fit_poles(s: np.ndarray, h: np.ndarray, weight: np.ndarray, n_poles: 
         ar = np.vstack([ar, row_w * relax])
         br = np.zeros(ar.shape[0])
         br[-1] = row_w * s.size
-        scale = np.linalg.norm(ar, axis=0)
-        scale[scale == 0] = 1.0
-        sol, *_ = np.linalg.lstsq(ar / scale, br, rcond=None)
-        sol = sol / scale
+        sol = least_squares_qr(ar, br)
         dt = sol[-1]
         if not abs(dt) > 1e-8:
             dt = 1.0
@@ -330,10 +328,7 @@ def numerator_fit(data: _FrfData, hd: np.ndarray, poles: np.ndarray, n_zeros: in
     rows = (x[:, None] ** np.arange(n_zeros + 1)[None, :]) / (den * hd)[:, None] * data.weight[:, None]
     ar = np.vstack([rows.real, rows.imag])
     br = np.concatenate([data.weight, np.zeros(data.weight.size)])
-    scale = np.linalg.norm(ar, axis=0)
-    scale[scale == 0] = 1.0
-    g, *_ = np.linalg.lstsq(ar / scale, br, rcond=None)
-    g = g / scale
+    g = least_squares_qr(ar, br)
     if not (np.all(np.isfinite(g)) and abs(g[0]) > 0):
         return None
     cost = float(np.sum((ar @ g - br) ** 2))

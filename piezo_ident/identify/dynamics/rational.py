@@ -445,6 +445,66 @@ def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int =
     return LMResult(x, cost, False, f"no convergence in {max_iter} iterations", max_iter, r, j)
 
 
+def least_squares_qr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``argmin |a x - b|`` by Householder QR of the column-scaled ``a`` (tall, real), compiled.
+
+    LAPACK's QR and SVD of these small problems (every vector-fitting iteration) cost tens of
+    milliseconds when OpenBLAS threads compete for a loaded machine, the compiled loop a fraction
+    of one.  A column with no independent part gets a zero coefficient.
+    """
+    a = np.asarray(a, dtype=float)
+    scale = np.linalg.norm(a, axis=0)
+    scale[scale == 0] = 1.0
+    return _householder_lstsq(np.asfortranarray(a / scale), np.asarray(b, dtype=float).copy()) / scale
+
+
+@njit(cache=True, nogil=True)
+def _householder_lstsq(a, b):
+    m, n = a.shape
+    r = a.copy()
+    y = b.copy()
+    for j in range(n):
+        norm = 0.0
+        for i in range(j, m):
+            norm += r[i, j] * r[i, j]
+        norm = np.sqrt(norm)
+        if norm == 0.0:
+            continue
+        alpha = -norm if r[j, j] > 0 else norm
+        v = r[j:, j].copy()
+        v[0] -= alpha
+        vv = 0.0
+        for i in range(v.size):
+            vv += v[i] * v[i]
+        if vv == 0.0:
+            continue
+        for k in range(j, n):
+            dot = 0.0
+            for i in range(v.size):
+                dot += v[i] * r[j + i, k]
+            f = 2.0 * dot / vv
+            for i in range(v.size):
+                r[j + i, k] -= f * v[i]
+        dot = 0.0
+        for i in range(v.size):
+            dot += v[i] * y[j + i]
+        f = 2.0 * dot / vv
+        for i in range(v.size):
+            y[j + i] -= f * v[i]
+    x = np.zeros(n)
+    big = 0.0
+    for j in range(n):
+        big = max(big, abs(r[j, j]))
+    for j in range(n - 1, -1, -1):
+        if abs(r[j, j]) <= 1e-13 * big:
+            continue
+        acc = y[j]
+        for k in range(j + 1, n):
+            acc -= r[j, k] * x[k]
+        x[j] = acc / r[j, j]
+    return x
+
+
 def covariance(jac: np.ndarray, cost: float, n_residuals: int) -> tuple[np.ndarray, float]:
     """``s^2 (J^T J)^-1`` with ``s^2 = cost / (rows - parameters)``, columns scaled to unit norm first."""
     p = jac.shape[1]
