@@ -13,13 +13,16 @@ Method, and why:
    :func:`~piezo_ident.identify.dynamics.frequency.fit_frequency_response` with the model sampled
    exactly (ZOH, sensor convention): vector fitting finds lightly damped modes that a time-domain
    start (Steiglitz-McBride, SRIVC) started from a wrong guess would need many iterations for, and
-   its order search ranks the candidates cheaply.
+   its order search ranks the candidates cheaply.  Its delay grid stops one sample beyond the
+   record's dead time (the first lag of the Wiener-Hopf impulse response above 10 % of its peak),
+   so extra real poles cannot pass for a delay that the record does not show.
 3. **Refinement: output error with the exact ZOH simulation** of the continuous model, in the time
    domain on every sample: ``y_k = offset + K (b/a)(u - u_0)_k + C Phi^k x_0 + e_k`` with ``b/a``
    from :func:`~piezo_ident.identify.dynamics.rational.zoh_sensor_tf` (fractional delay, sensor read
    before the new input) and the free response ``C Phi^k x_0`` of an unknown initial state: the record
-   need not start at rest, the initial state is estimated with the other parameters.  Before the
-   record the input is taken as its first sample.  Output error is the maximum-likelihood
+   need not start at rest, the initial state is estimated with the other parameters.  The first
+   ``max_delay / T + 2`` samples are not fitted: through the delay they also see inputs from before
+   the record; from then on everything before the record acts through the initial state, exactly.  Output error is the maximum-likelihood
    criterion for white sensor noise and is unbiased for coloured noise too; the FRF start puts it in
    the basin of the optimum, so a few Levenberg-Marquardt iterations converge.
 4. **Order (when not forced).**  The frequency-response search proposes its choice and the best
@@ -134,7 +137,8 @@ def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | No
     max_poles : int
         Largest number of poles tried when ``n_poles`` is not given.
     max_delay_s : float, optional
-        Largest delay tried (default 20 samples).
+        Largest delay tried (default 20 samples); 0 fits no delay (for a rig known to have none: a
+        fraction of a sample of delay and zeros near the Nyquist frequency are otherwise hard to tell apart).
 
     Returns
     -------

@@ -5,8 +5,9 @@ Method, and why:
 1. **Start: vector fitting over a grid of delays.**  For each delay on a grid (phase steps of a
    quarter turn at the top frequency, up to ``max_delay_s``) the delay is taken out of the data and
    the poles are found by vector fitting (Gustavsen and Semlyen 1999): Sanathanan-Koerner
-   iterations written in a partial-fraction basis, which stays well conditioned over decades of
-   frequency and finds lightly damped modes from poles started on the imaginary axis.  With the
+   iterations written in a partial-fraction basis, in its relaxed form (Gustavsen 2006), which stays
+   well conditioned over decades of frequency; its starting pole pairs sit at the resonance peaks of
+   ``|H|`` (a lightly damped mode in a noisy top decade is otherwise missed), the rest spread over the band.  With the
    poles fixed, K and the numerator of the asked number of zeros follow by linear least squares.
    The three best delays of the grid give the starts of step 2.
 2. **Refinement: weighted nonlinear least squares on the relative complex error** ``G(jw)/H - 1``
