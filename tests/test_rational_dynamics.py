@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 from scipy.signal import lsim
 
 from piezo_ident.identify.dynamics import sample_dynamics
-from piezo_ident.identify.dynamics.rational import (Candidate, RationalForm, choose_candidate, levenberg_marquardt,
-                                                    order_grid)
+from piezo_ident.identify.dynamics.orders import Candidate, choose_candidate, order_grid
+from piezo_ident.identify.dynamics.rational import RationalForm, levenberg_marquardt
 from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 
 roots_st = st.tuples(

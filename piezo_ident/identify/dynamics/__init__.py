@@ -4,6 +4,7 @@
 - :func:`fit_broadband`: from a chirp, multisine or PRBS recording (``broadband``).
 - :class:`DynamicsEstimate`: the result of both, with its MODEL.json section.
 - :func:`sample_dynamics`: the exact ZOH model of D(s) with a fractional input delay (``rational``).
+- order selection (candidates, BIC, the noise-level stop, the tie rule) in ``orders``.
 """
 
 from piezo_ident.identify.dynamics.broadband import excitation_lines, fit_broadband

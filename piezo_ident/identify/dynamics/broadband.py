@@ -43,10 +43,9 @@ from numba import njit
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
 from piezo_ident.identify.dynamics.frequency import MAX_POLES, _FrfData, search_frf_orders
-from piezo_ident.identify.dynamics.rational import (BIC_TIE, Candidate, _augmented_exp, bic, choose_candidate,
-                                                    covariance, format_root, least_squares_qr, levenberg_marquardt,
-                                                    root_uncertainty,
-                                                    zoh_sensor_tf)
+from piezo_ident.identify.dynamics.orders import BIC_TIE, Candidate, bic, choose_candidate
+from piezo_ident.identify.dynamics.rational import (_augmented_exp, covariance, format_root, least_squares_qr,
+                                                    levenberg_marquardt, root_uncertainty, zoh_sensor_tf)
 
 #: input spectrum lines count down to this fraction of the strongest bin's power (60 dB)
 LINE_THRESHOLD = 1e-6

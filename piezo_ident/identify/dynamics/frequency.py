@@ -36,10 +36,10 @@ import numpy as np
 
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
-from piezo_ident.identify.dynamics.rational import (Candidate, RationalForm, bic, continuous_response, covariance,
-                                                    format_root, least_squares_qr, levenberg_marquardt, order_grid,
-                                                    root_uncertainty,
-                                                    sampled_response, search_orders)
+from piezo_ident.identify.dynamics.orders import Candidate, bic, order_grid, search_orders
+from piezo_ident.identify.dynamics.rational import (RationalForm, continuous_response, covariance, format_root,
+                                                    least_squares_qr, levenberg_marquardt, root_uncertainty,
+                                                    sampled_response)
 
 #: candidate orders go up to this many poles by default
 MAX_POLES = 8
