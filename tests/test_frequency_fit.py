@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from piezo_ident.control.imc import _roots_covariance
-from piezo_ident.errors import FitError, InputError, PiezoIdentWarning
+from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics import fit_frequency_response
 from piezo_ident.models.dynamics import Dynamics
 from tests._dyn_plants import TS, mode_and_slow_pole, noisy_frf, paper_dy, two_mode_stage
