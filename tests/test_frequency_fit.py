@@ -16,7 +16,7 @@ import warnings
 import numpy as np
 import pytest
 
-from piezo_ident.control.imc import _roots_covariance
+from piezo_ident.control.imc.robustness import _roots_covariance
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics import fit_frequency_response
 from piezo_ident.models.dynamics import Dynamics
