@@ -35,29 +35,21 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, validate_paths, from_
     axes.<axis>.dynamics of MODEL.json, or to axes.<axis>.coupling.<from>.dynamics
     with --from-axis.
     """
-    from piezo_ident.identify.dynamics_fit import fit_step_dynamics
-    from piezo_ident.io.modelfile import load_model, update_model
-    from piezo_ident.io.recording import load_axis_data
+    from piezo_ident.identify.dynamics import fit_axis_dynamics
+    from piezo_ident.io.modelfile import update_model
 
-    coupling = from_axis is not None and from_axis != axis
-    kw = dict(from_axis=from_axis if coupling else None, input_col=input_col, output_col=output_col,
-              time_col=time_col, output_unit=output_unit, sample_time_s=sample_time_s)
-    records = [load_axis_data(p, axis, **kw) for p in data]
-    validation = [load_axis_data(p, axis, **kw) for p in validate_paths] or None
-    if Path(model_path).exists():
-        load_model(model_path)  # refuse a foreign file before fitting, not after
     if plot_dir is not None:
-        Path(plot_dir).mkdir(parents=True, exist_ok=True)
-    result = fit_step_dynamics(records, n_zeros=n_zeros, n_poles=n_poles, coupling=coupling, validate=validation)
-    update_model(model_path, axis, "dynamics", result.section, coupling_from=from_axis if coupling else None)
-    summary = dict(result.summary, model=str(model_path), axis=axis, from_axis=from_axis if coupling else None)
-    text = result.text()
+        Path(plot_dir).mkdir(parents=True, exist_ok=True)   # an unusable folder fails before the fit, not after
+    fit = fit_axis_dynamics(data, axis, model_path=model_path, from_axis=from_axis, n_zeros=n_zeros, n_poles=n_poles,
+                            validate_paths=validate_paths, time_col=time_col, input_col=input_col,
+                            output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s)
+    update_model(model_path, axis, "dynamics", fit.section, coupling_from=fit.from_axis)
+    summary, text = dict(fit.summary), fit.text()
     if plot_dir is not None:
         from piezo_ident.report.dynamics import plot_step_fit
 
-        stem = f"dynamics_{axis}" + (f"_from_{from_axis}" if coupling else "")
-        figures = plot_step_fit(result.fitter, plot_dir, stem, validation=validation)
+        stem = f"dynamics_{axis}" + (f"_from_{fit.from_axis}" if fit.from_axis else "")
+        figures = plot_step_fit(fit.fitter, plot_dir, stem, validation=fit.validation_data)
         summary["figures"] = [str(f) for f in figures]
         text += "\n  figures: " + ", ".join(str(f) for f in figures)
-    where = f"axes.{axis}.coupling.{from_axis}.dynamics" if coupling else f"axes.{axis}.dynamics"
-    emit(summary, as_json, text + f"\n  wrote {where} to {model_path}")
+    emit(summary, as_json, text + f"\n  wrote {fit.where} to {model_path}")

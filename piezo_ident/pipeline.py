@@ -35,7 +35,7 @@ class PipelineResult:
     controller_path: Path
     static_controller_path: Path
     model: dict
-    dynamics_fits: dict = field(default_factory=dict)      # {(in, out): DynamicsFitResult}
+    dynamics_fits: dict = field(default_factory=dict)      # {(in, out): AxisDynamicsFit}
     hysteresis_fits: dict = field(default_factory=dict)    # {(in, out): AxisHysteresisFit}
     synthesis: dict = field(default_factory=dict)          # {'full'|'static': SynthesisResult}
     validation: dict = field(default_factory=dict)         # {name: ValidationResult}
@@ -137,11 +137,10 @@ def _publish(staging: Path, out_dir: Path) -> None:
 def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: float, seed: int,
          device_model, report: bool, say) -> PipelineResult:
     from piezo_ident.control.controller import save_controller
-    from piezo_ident.identify.dynamics_fit import fit_step_dynamics
+    from piezo_ident.identify.dynamics import fit_axis_dynamics
     from piezo_ident.identify.hysteresis_fit import fit_axis_hysteresis
     from piezo_ident.control.imc import synthesize_controller
     from piezo_ident.io.modelfile import load_model, update_model
-    from piezo_ident.io.recording import load_axis_data
     from piezo_ident.report.common import format_ms
     from piezo_ident.simulate.validate import validate_controller
 
@@ -149,7 +148,7 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
     res = PipelineResult(out_dir, model_path, out_dir / "controller.json", out_dir / "controller_static.json", {})
 
     for ax in AXES:
-        fit = fit_step_dynamics([load_axis_data(files[f"step_{ax}"], ax)])
+        fit = fit_axis_dynamics(files[f"step_{ax}"], ax, model_path=model_path)
         update_model(model_path, ax, "dynamics", fit.section)
         res.dynamics_fits[(ax, ax)] = fit
         d = fit.fitter.dynamics_
@@ -166,7 +165,7 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
             f"({m.rms_error_pct:.2f} % of range; straight line {m.line_rms_error_pct:.1f} %), held-out 5 V RMS "
             f"{v.get('rms_error_um', float('nan')) * 1e3:.0f} nm")
     for i, o in CROSS:
-        dfit = fit_step_dynamics([load_axis_data(files[f"step_{i}"], o, from_axis=i)], coupling=True)
+        dfit = fit_axis_dynamics(files[f"step_{i}"], o, model_path=model_path, from_axis=i)
         update_model(model_path, o, "dynamics", dfit.section, coupling_from=i)
         hfit = fit_axis_hysteresis(files[f"sine_{i}_10V"], o, model_path=model_path, from_axis=i,
                                    validate_path=files[f"sine_{i}_5V"])

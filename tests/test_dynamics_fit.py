@@ -19,7 +19,8 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from piezo_ident.models.dynamics import Dynamics, paper_dynamics, sensor_tf_coefficients
-from piezo_ident.identify.dynamics_fit import StepFit, StepRecord, _Layout, fit_step_dynamics
+from piezo_ident.identify.dynamics import StepFit, StepRecord, fit_step_dynamics
+from piezo_ident.identify.dynamics.layout import Layout
 from piezo_ident.errors import FitError, InputError, NotFittedError, PiezoIdentWarning
 from piezo_ident.simulate.plant import paper_cantilever
 from piezo_ident.identify.steps import estimate_quantum, find_steps
@@ -82,7 +83,7 @@ def assert_roots_close(fitted, fitted_std, truth, rel_tol=None, n_sigma=4.0):
 @example(nz=3, extra=2, omega=16974.0, theta=[0.0, 2.5, 2.0, 0.0, 0.0, 0.0, 0.0, 2.0])   # scipy off by 1.7e-7
 def test_parametrisation_is_stable_has_unit_dc_gain_and_the_exact_zoh_sensor_model(nz, extra, omega, theta):
     npl = max(nz, 1) + extra
-    lay = _Layout(nz, npl, omega, 1, 1)
+    lay = Layout(nz, npl, omega, 1, 1)
     th = np.concatenate([theta[:npl], theta[npl: npl + nz] if nz else [], [0.0, 1.0]])[: lay.size]
     th = np.concatenate([th, np.zeros(lay.size - th.size)])
     num, den = lay.tf_s(th)
@@ -484,7 +485,7 @@ def test_row_compression_matches_fitting_every_sample(plant, monkeypatch):
     with a 20 rad/s pole behind a 2000 rad/s one: the rise time suggests a short transient window,
     the fit finds the slow pole and widens it (12 time constants = 3000 samples).
     """
-    import piezo_ident.identify.dynamics_fit as dfm
+    import piezo_ident.identify.dynamics.rows as rows
 
     if plant == "paper":
         u, y = step_train(8, 4000, noise_um=0.02, quantum_um=0.01, seed=8)
@@ -498,8 +499,8 @@ def test_row_compression_matches_fitting_every_sample(plant, monkeypatch):
         y = 3.0 * lfilter(b, a, u) + np.random.default_rng(3).normal(0, 0.02, u.size)
         nz, npl = 1, 2
     fast = StepFit(nz, npl).fit((u, y, TS))
-    monkeypatch.setattr(dfm, "MAX_BLOCK", 1)
-    monkeypatch.setattr(dfm, "BLOCK_GROWTH", 0.0)
+    monkeypatch.setattr(rows, "MAX_BLOCK", 1)
+    monkeypatch.setattr(rows, "BLOCK_GROWTH", 0.0)
     every = StepFit(nz, npl).fit((u, y, TS))
     assert every.metrics_.n_rows_fitted == y.size
     assert fast.metrics_.n_rows_fitted < 0.4 * y.size
@@ -535,7 +536,7 @@ def test_drift_inflates_the_reported_uncertainty_instead_of_hiding_in_block_mean
 def test_row_columns_are_exact_block_means_of_the_filtered_step_inputs(seed, n_steps, slew, resolved, pole):
     # the compressed model against brute force: lfilter every dense normalised step input, average
     # it over each row's block.  Small blocks and slow poles exercise the truncated step response
-    import piezo_ident.identify.dynamics_fit as dfm
+    import piezo_ident.identify.dynamics.rows as rows
     from scipy.signal import lfilter
 
     from piezo_ident.identify.steps import step_increments, unit_step_inputs
@@ -549,15 +550,15 @@ def test_row_columns_are_exact_block_means_of_the_filtered_step_inputs(seed, n_s
     y = u + rng.normal(0, 0.01, u.size)
     steps = find_steps(u, y, TS)
     rec = StepRecord(u, y, TS)
-    prob = dfm._Problem([rec], [steps], [step_increments(u, steps)], [0], TS)
+    prob = rows.Problem([rec], [steps], [step_increments(u, steps)], [0], TS)
     prob.set_rows(resolved)
     b, a = Dynamics([-4 * pole], [-pole, -7 * pole]).sensor_tf(TS)
-    original = dfm._step_response_cumsum
-    dfm._step_response_cumsum = lambda b_, a_, n: original(b_, a_, n, first_length=32)   # settles or grows 4x
+    original = rows.step_response_cumsum
+    rows.step_response_cumsum = lambda b_, a_, n: original(b_, a_, n, first_length=32)   # settles or grows 4x
     try:
         got = prob.step_columns(b, a)
     finally:
-        dfm._step_response_cumsum = original
+        rows.step_response_cumsum = original
     w = unit_step_inputs(u, steps)
     edges = np.concatenate([prob.row_a[0], [u.size]])
     want = np.column_stack([np.add.reduceat(lfilter(b, a, wj), edges[:-1]) / np.diff(edges) for wj in w])
@@ -626,27 +627,28 @@ def test_a_third_pole_behind_the_default_2_2_is_pointed_out():
 
 def test_the_higher_order_check_of_a_long_step_train_looks_at_its_first_samples(monkeypatch):
     """On a long record the candidates are fitted on its first steps, against a 2/2 fit of the same samples."""
-    import piezo_ident.identify.dynamics_fit as dfit
+    import piezo_ident.identify.dynamics.orders as orders
+    from piezo_ident.identify.dynamics.records import as_step_records, first_samples
 
     dyn = Dynamics([], [-2500.0, -1200.0, -200.0])
     u, y = simulate_steps(dyn, [10.0, 0.0, 10.0, 0.0, 10.0, 0.0], segment=900, seed=2)
-    monkeypatch.setattr(dfit, "HIGHER_ORDER_CHECK_SAMPLES", 2000)       # the first two steps of six
+    monkeypatch.setattr(orders, "HIGHER_ORDER_CHECK_SAMPLES", 2000)       # the first two steps of six
     seen = []
-    real_fit = dfit.StepFit.fit
+    real_fit = StepFit.fit
 
     def spy(self, data, sample_time_s=None):
         out = real_fit(self, data, sample_time_s)
         seen.append((self.n_zeros, self.n_poles, self.metrics_.n_samples))
         return out
 
-    monkeypatch.setattr(dfit.StepFit, "fit", spy)
+    monkeypatch.setattr(StepFit, "fit", spy)
     with pytest.warns(PiezoIdentWarning, match=r"prefer 0 zeros and 3 poles"):
         res = fit_step_dynamics((u, y, TS))
     assert seen[0] == (2, 2, u.size)                                     # the fit itself: every sample
     assert [s[2] for s in seen[1:]] == [2000, 2000, 2000]                # 2/2, 0/3, 1/3 on the first 2000
     assert res.section["order_check"]["suggested"] == [0, 3]
     # a short record is checked whole
-    recs = dfit.as_step_records((u, y, TS))
-    assert dfit._first_samples(recs, u.size) is None
-    cut = dfit._first_samples(recs + recs, u.size + 10)
+    recs = as_step_records((u, y, TS))
+    assert first_samples(recs, u.size) is None
+    cut = first_samples(recs + recs, u.size + 10)
     assert [r.input_v.size for r in cut] == [u.size, 10]

@@ -262,7 +262,7 @@ def test_a_nearly_cancelling_pole_zero_pair_does_not_fake_a_robustness_problem(s
     # the joint covariance written by fit-dynamics keeps the cancellation, and its 1-sigma band holds the
     # true error (measured within 2.2 sigma over 12 noise seeds; 4 allowed)
     from _first_order_step import TRUTH as truth, first_order_step
-    from piezo_ident.identify.dynamics_fit import StepFit
+    from piezo_ident.identify.dynamics import StepFit
 
     u, y = first_order_step(seed)
     with warnings.catch_warnings():

@@ -150,7 +150,7 @@ def sensor_tf_coefficients(num, den, sample_time_s: float) -> tuple[np.ndarray, 
 
     The function behind :meth:`Dynamics.sensor_tf`, usable on raw coefficients
     without building a :class:`Dynamics`.  The step fitter's inner loop uses its own
-    compiled, frequency-scaled twin (``piezo_ident.identify.dynamics_fit._sensor_tf_x``; a
+    compiled, frequency-scaled twin (``piezo_ident.identify.dynamics.layout.sensor_tf_x``; a
     property test holds the two together).
 
     Parameters

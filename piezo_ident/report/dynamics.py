@@ -16,7 +16,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     Parameters
     ----------
     fitter : StepFit
-        A fitted :class:`piezo_ident.identify.dynamics_fit.StepFit`.
+        A fitted :class:`piezo_ident.identify.dynamics.StepFit`.
     out_dir : path-like
         Folder (created if needed).
     stem : str
@@ -29,7 +29,8 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     list of Path
         The files written.
     """
-    from piezo_ident.identify.dynamics_fit import _fit_percent, as_step_records
+    from piezo_ident.identify.dynamics.metrics import fit_percent
+    from piezo_ident.identify.dynamics.records import as_step_records
     from piezo_ident.report.common import pyplot, save_figure
 
     plt = pyplot()
@@ -41,7 +42,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     if validation is not None:
         recs = as_step_records(validation)
         preds, steps, _ = fitter._linear_refit(recs)     # the predictions of predict(), with their steps
-        fits = [_fit_percent(r.output_um, p - r.output_um) for p, r in zip(preds, recs)]
+        fits = [fit_percent(r.output_um, p - r.output_um) for p, r in zip(preds, recs)]
         sets.append(("validation", preds, recs, steps, fits))
     d = fitter.dynamics_
     written = []

@@ -1,0 +1,133 @@
+"""What the data can and cannot tell: orders they support, step sizes against the noise, misfit, settling.
+
+Checks before the fit refuse what cannot be identified (orders that are not proper, more parameters
+than informative samples, steps lost in the noise); checks after it refuse poles faster than the
+sample time resolves and describe what deserves a warning (a residual well above the sensor noise,
+a step that does not settle inside its record).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from piezo_ident.errors import FitError, InputError, PiezoIdentWarning
+from piezo_ident.identify.dynamics.layout import Layout
+from piezo_ident.identify.dynamics.rows import Problem
+from piezo_ident.identify.dynamics.text import fmt_root
+from piezo_ident.identify.steps import estimate_noise_std, estimate_quantum
+
+#: a step response that is farther than this from its final value at the end of its segment has not settled
+SETTLED_TOLERANCE = 0.02
+#: steps smaller than this many noise standard deviations are refused; below WARN_SNR they are warned about
+MIN_SNR = 5.0
+WARN_SNR = 20.0
+#: a pole with |p| T above this decays within one sample: the data cannot show it
+MAX_POLE_TIMES_TS = 4.0
+#: informative samples (after the first step) needed per parameter
+SAMPLES_PER_PARAMETER = 5
+#: a residual RMS above this multiple of the baseline's noise means D(s) does not describe the step
+#: (with a 20-sample baseline, white noise alone exceeds 2x with a probability of about 3e-4)
+MISFIT_NOISE_RATIO = 2.0
+
+
+class OrdersNotSupported(FitError):
+    """The data cannot carry the orders asked for (too few samples, a pole faster than the sample time)."""
+
+
+def check_orders(n_zeros: int, n_poles: int) -> None:
+    """Refuse orders that do not make a proper D(s) with at least one pole (InputError)."""
+    if n_poles < 1:
+        raise InputError(f"D(s) needs at least one pole, not {n_poles}")
+    if n_zeros < 0:
+        raise InputError(f"the number of zeros cannot be negative ({n_zeros})")
+    if n_zeros > n_poles:
+        raise InputError(f"{n_zeros} zeros and {n_poles} poles: D(s) must be proper (no more zeros than poles)")
+
+
+def check_enough_samples(prob: Problem, lay: Layout) -> None:
+    """Refuse more parameters than the samples after the steps can pin down (OrdersNotSupported)."""
+    informative = sum(rec.input_v.size - st[0].start_index for rec, st in zip(prob.records, prob.steps))
+    if informative < SAMPLES_PER_PARAMETER * lay.size:
+        raise OrdersNotSupported(
+            f"the data cannot support {lay.nz} zeros and {lay.np_} poles: {lay.size} parameters but only "
+            f"{informative} samples after the steps (at least {SAMPLES_PER_PARAMETER} per parameter); "
+            "record longer steps or lower the orders"
+        )
+
+
+def check_step_sizes(prob: Problem) -> tuple[float, float]:
+    """Sensor noise of the baselines and quantisation step, both µm; each step checked against them.
+
+    Raises
+    ------
+    InputError
+        A step below ``MIN_SNR`` noise standard deviations, or one the output does not respond to.
+
+    Warns
+    -----
+    PiezoIdentWarning
+        A step below ``WARN_SNR`` noise standard deviations.
+    """
+    records, steps = prob.records, prob.steps
+    q = max(estimate_quantum(r.output_um) for r in records)
+    noise = float(np.sqrt(np.mean([estimate_noise_std(r.output_um, st, q) ** 2 for r, st in zip(records, steps)])))
+    sigma_eff = max(noise, q / np.sqrt(12.0))
+    for rec, st in zip(records, steps):
+        for s in st:
+            if sigma_eff > 0:
+                snr = abs(s.delta_um) / sigma_eff
+                where = f"Recording {rec.source}: the step at t = {s.time_s:.6g} s changes the output by {s.delta_um:.3g} µm"
+                if snr < MIN_SNR:
+                    raise InputError(f"{where}, only {snr:.1f} times the noise std ({sigma_eff:.3g} µm): "
+                                     "too small to identify the dynamics")
+                if snr < WARN_SNR:
+                    # stacklevel 3: the caller of StepFit.fit
+                    warnings.warn(f"{where}, only {snr:.1f} times the noise std ({sigma_eff:.3g} µm): "
+                                  "expect poorly determined zeros and poles", PiezoIdentWarning, stacklevel=3)
+            elif s.delta_um == 0:
+                raise InputError(f"Recording {rec.source}: the output does not respond to the step at t = {s.time_s:.6g} s")
+    return noise, q
+
+
+def check_poles_resolved(poles, sample_time_s: float, n_poles: int) -> None:
+    """Refuse a fitted pole that decays within one sample (OrdersNotSupported)."""
+    ts = sample_time_s
+    for p in poles:
+        if abs(p) * ts > MAX_POLE_TIMES_TS or abs(p.imag) * ts > np.pi:
+            raise OrdersNotSupported(
+                f"the data cannot support {n_poles} poles: the fitted pole at {fmt_root(p)} rad/s is faster "
+                f"than the sample time {ts:g} s resolves (|p|·T = {abs(p) * ts:.2g}); use fewer poles"
+            )
+
+
+def misfit(residual_rms_um: float, fit_percent: float, baseline_rms_um: float, n_zeros: int,
+           n_poles: int) -> str | None:
+    """The misfit message when the residual exceeds ``MISFIT_NOISE_RATIO`` times the baseline's noise, else None."""
+    ratio = residual_rms_um / baseline_rms_um if baseline_rms_um > 0 else 1.0
+    if not ratio > MISFIT_NOISE_RATIO:
+        return None
+    return (f"D(s) with {n_zeros} zeros and {n_poles} poles does not describe the step: its residual "
+            f"({1000 * residual_rms_um:.3g} nm RMS, fit {fit_percent:.2f} %) "
+            f"is {ratio:.1f} times the sensor noise of the baseline before the step "
+            f"({1000 * baseline_rms_um:.3g} nm); try more poles (--poles {n_poles + 1}, e.g. for a "
+            f"resonance) or check the recording for drift")
+
+
+def unsettled_steps(dynamics, prob: Problem) -> list[str]:
+    """The steps whose response under ``dynamics`` is not within ``SETTLED_TOLERANCE`` at the end of their segment."""
+    from scipy.signal import lfilter
+
+    ts = prob.sample_time_s
+    b, a = dynamics.sensor_tf(ts)
+    longest = max(s.segment_end - s.end_index for st in prob.steps for s in st)
+    unit = lfilter(b, a, np.ones(longest + 1))
+    unsettled = []
+    for rec, st in zip(prob.records, prob.steps):
+        for s in st:
+            reached = unit[s.segment_end - s.end_index]
+            if abs(reached - 1.0) > SETTLED_TOLERANCE:
+                unsettled.append(f"{rec.source} at t = {s.time_s:.6g} s ({100 * reached:.1f} % of its final value "
+                                 f"after {(s.segment_end - s.start_index) * ts:.4g} s)")
+    return unsettled

@@ -1,0 +1,94 @@
+"""From the starting points to the best parameters: nonlinear least squares, and whether they converged.
+
+The best few starts (:func:`piezo_ident.identify.dynamics.starts.ranked_starts`) are refined by
+``scipy.optimize.least_squares`` (Levenberg-Marquardt) on the output error of all parameters jointly
+until two agree; the rows were chosen from a rough time constant, so when the fitted slowest pole is
+slower the transient window is widened and the best result refined again.  The optimiser's status is
+kept: a refinement that stopped at its evaluation budget is not an optimum, and the fitter says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from piezo_ident.errors import FitError
+from piezo_ident.identify.dynamics.layout import Layout
+from piezo_ident.identify.dynamics.rows import Problem, resolved_for, tau_samples
+from piezo_ident.identify.dynamics.starts import ranked_starts
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """The best parameters found and how the optimiser stopped.
+
+    Attributes
+    ----------
+    theta : ndarray, shape (lay.size,)
+        The parameters, pole parameters clipped to their range.
+    converged : bool
+        The optimiser met its tolerances; False when it stopped at ``max_nfev`` evaluations
+        (``scipy.optimize.least_squares`` status 0).
+    n_evaluations : int
+        Residual evaluations of the final refinement.
+    """
+
+    theta: np.ndarray
+    converged: bool
+    n_evaluations: int
+
+
+def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_lo: float, omega_hi: float, *,
+             n_starts: int, max_nfev: int) -> Refinement:
+    """Rank the starts, refine the best, widen the transient window if the fit is slower, refine again.
+
+    ``prob`` must have its rows set; they are rebuilt (``prob.set_rows``) when the window is widened.
+
+    Raises
+    ------
+    FitError
+        No start, or every refinement failed.
+    """
+    npl = lay.np_
+    starts = ranked_starts(prob, lay, lo, hi, omega_lo, omega_hi, n_starts)
+    best = refine(starts, prob, lay, lo, hi, max_nfev)
+    if best is None:
+        raise FitError("the output-error refinement of D(s) failed from every starting point")
+    # the rows were chosen from a rough time constant; if the fit is slower, resolve more and refine
+    resolved = resolved_for(tau_samples(lay.poles(np.clip(best.x[:npl], lo[:npl], hi[:npl])), prob.sample_time_s),
+                            prob.n_steps)
+    if resolved > prob.resolved:
+        prob.set_rows(resolved)
+        again = refine([best.x], prob, lay, lo, hi, max_nfev)
+        if again is None:
+            raise FitError("the output-error refinement of D(s) failed on the longer transient window")
+        best = again
+    theta = best.x.copy()
+    theta[:npl] = np.clip(theta[:npl], lo[:npl], hi[:npl])
+    return Refinement(theta, converged=bool(best.status > 0), n_evaluations=int(best.nfev))
+
+
+def refine(starts, prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, max_nfev: int):
+    """Nonlinear least squares from each start until two agree; the best ``OptimizeResult`` (or None)."""
+    from scipy.optimize import least_squares
+
+    best, agreed = None, 0
+    for theta in starts:
+        if agreed >= 2:    # two starts reached the same optimum: it is not a local accident
+            break
+        theta = np.clip(theta, lo + 1e-9, hi - 1e-9)
+        try:
+            # Levenberg-Marquardt (MINPACK): its QR needs no threaded LAPACK, which matters for
+            # records of many steps; the pole range is kept by clipping inside the model
+            res = least_squares(prob.residual, theta, jac=prob.jacobian, args=(lay,), x_scale="jac",
+                                method="lm", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10)
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+            continue
+        if not np.all(np.isfinite(res.fun)):
+            continue
+        if best is not None and abs(res.cost - best.cost) <= 1e-7 * best.cost:
+            agreed = max(agreed, 1) + 1
+        if best is None or res.cost < best.cost - 1e-7 * best.cost:
+            best, agreed = res, 1
+    return best

@@ -1,0 +1,209 @@
+"""Starting points of the nonlinear fit: candidate poles, each completed by linear least squares.
+
+Several guesses of the poles (a Steiglitz-McBride output-error estimate in discrete time mapped to
+continuous-time poles through ``p = ln(z) / T``, a first/second-order guess from the rise time and
+the overshoot, and a grid of log-spaced real poles and damped pairs), each with the numerator and the
+levels solved by linear least squares for its poles on the transient windows of the steps; the best
+few distinct ones are refined (:mod:`piezo_ident.identify.dynamics.refine`).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from piezo_ident.errors import FitError
+from piezo_ident.identify.dynamics.layout import Layout, sensor_tf_x
+from piezo_ident.identify.dynamics.rows import Problem
+
+
+def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_lo: float, omega_hi: float,
+                  n_starts: int) -> list[np.ndarray]:
+    """The ``n_starts`` best distinct starting parameter vectors (lowest linear-least-squares cost first).
+
+    Parameters
+    ----------
+    prob : Problem
+        The fit's problem, rows set (its transient windows rank the starts).
+    lay : Layout
+    lo, hi : ndarray, shape (lay.size,)
+        Parameter range (:meth:`Layout.bounds`).
+    omega_lo, omega_hi : float
+        Range of the pole speeds in rad/s.
+    n_starts : int
+
+    Raises
+    ------
+    FitError
+        No candidate pole set gave a usable start.
+    """
+    npl = lay.np_
+    alpha0 = np.array([s.delta_um for st in prob.steps for s in st])
+    candidates = []
+    windows, first_piece = prob.transient_windows()
+    for poles in start_poles(windows, lay, omega_lo, omega_hi, alpha0):
+        td = lay.theta_den_from_poles(poles)
+        if td is None:
+            continue
+        td = np.clip(td, lo[: npl] + 1e-9, hi[: npl] - 1e-9)
+        start = linear_start(windows, first_piece, lay, td, alpha0)
+        if start is not None:
+            candidates.append(start)
+    if not candidates:
+        raise FitError("no usable starting point for the dynamic fit")
+    candidates.sort(key=lambda c: c[0])
+    chosen = []
+    for cost, theta in candidates:
+        if all(np.max(np.abs(theta[: npl] - t[: npl])) > 0.05 for _, t in chosen):
+            chosen.append((cost, theta))
+        if len(chosen) >= n_starts:
+            break
+    return [theta for _, theta in chosen]
+
+
+def linear_start(prob: Problem, first_piece, lay: Layout, td, alpha0):
+    """Numerator and levels by linear least squares for given poles: (cost, theta) or None.
+
+    ``prob`` is the window problem of :meth:`Problem.transient_windows`; each piece's level is
+    projected out (Frisch-Waugh), the level of a record's first piece is its baseline.
+    """
+    denx = lay.den_x(td)
+    poles = lay.poles(td)
+    regs = []
+    for i in range(lay.nz + 1):
+        numx = np.zeros(i + 1)
+        numx[0] = 1.0                      # x^i
+        b, a = sensor_tf_x(numx, denx, lay.omega, prob.sample_time_s, poles)
+        regs.append(prob.step_columns(b, a) @ alpha0)
+    R = np.column_stack(regs)
+    if not np.all(np.isfinite(R)):
+        return None
+    w2 = prob.weight**2
+    Rc, yc = R.copy(), prob.y.copy()
+    for sl in prob.row_slices:                  # remove each piece's weighted mean
+        ws = w2[sl] / np.sum(w2[sl])
+        Rc[sl] -= ws @ R[sl]
+        yc[sl] -= ws @ prob.y[sl]
+    gamma, *_ = np.linalg.lstsq(prob.weight[:, None] * Rc, prob.weight * yc, rcond=None)
+    if not abs(gamma[0]) > 1e-12:
+        return None
+    rest = prob.y - R @ gamma
+    levels = np.array([np.sum(w2[sl] * rest[sl]) / np.sum(w2[sl]) for sl in prob.row_slices])
+    cost = float(np.sum(w2 * (rest - np.concatenate([np.full(sl.stop - sl.start, lv)
+                                                       for sl, lv in zip(prob.row_slices, levels)])) ** 2))
+    theta = np.concatenate([td, gamma[1:] / gamma[0], levels[first_piece], gamma[0] * alpha0])
+    return cost, theta
+
+
+def start_poles(prob: Problem, lay: Layout, omega_lo: float, omega_hi: float, alpha0) -> list[np.ndarray]:
+    """Candidate pole sets: Steiglitz-McBride, rise time/overshoot, a log-spaced grid."""
+    ts = prob.sample_time_s
+    npl = lay.np_
+    out = []
+    sm = steiglitz_mcbride_poles(prob, npl, alpha0)
+    if sm is not None:
+        out.append(to_continuous(sm, ts, omega_lo, omega_hi))
+    rt = rise_overshoot_poles(prob, npl)
+    if rt is not None:
+        out.append(rt)
+    top = min(omega_hi / 4.0, 3.0 / ts)
+    bottom = max(omega_lo * 3.0, 1e-6)
+    n_grid = 10 if npl <= 3 else 6
+    grid = -np.geomspace(bottom, top, n_grid)
+    out += [np.array(c, dtype=complex) for c in itertools.combinations_with_replacement(grid, npl)]
+    if npl >= 2:
+        for wn in np.geomspace(bottom, top, n_grid):
+            for zeta in (0.15, 0.4, 0.7):
+                pair = [complex(-zeta * wn, wn * np.sqrt(1 - zeta**2)), complex(-zeta * wn, -wn * np.sqrt(1 - zeta**2))]
+                rest = [complex(-min(5.0 * wn * (k + 1), top)) for k in range(npl - 2)]
+                out.append(np.array(pair + rest))
+    return out
+
+
+def steiglitz_mcbride_poles(prob: Problem, npl: int, alpha0, iterations: int = 8):
+    """Discrete-time output-error poles by Steiglitz-McBride iterations on ``y - baseline`` vs the scaled steps.
+
+    ``prob`` is the window problem of :meth:`Problem.transient_windows`: each piece starts at rest
+    at the baseline of its first step.
+    """
+    from scipy.signal import lfilter
+
+    pairs = []
+    for rec, st, (pos, val, col) in zip(prob.records, prob.steps, prob.increments):
+        d = np.zeros(rec.output_um.size)
+        np.add.at(d, pos, val * alpha0[col])
+        pairs.append((np.cumsum(d), rec.output_um - st[0].baseline_um))
+    a = np.array([1.0])
+    for _ in range(iterations):
+        rows, rhs = [], []
+        for u, y in pairs:
+            uf, yf = lfilter([1.0], a, u), lfilter([1.0], a, y)
+            n = yf.size
+            k = np.arange(npl + 1, n)
+            cols = [-yf[k - i] for i in range(1, npl + 1)] + [uf[k - i] for i in range(1, npl + 2)]
+            rows.append(np.column_stack(cols))
+            rhs.append(yf[k])
+        A, bb = np.vstack(rows), np.concatenate(rhs)
+        if not np.all(np.isfinite(A)):
+            return None
+        coef, *_ = np.linalg.lstsq(A, bb, rcond=None)
+        a_new = np.concatenate([[1.0], coef[:npl]])
+        z = np.roots(a_new)
+        if np.any(np.abs(z) >= 1.0):   # keep the prefilter stable
+            z = np.where(np.abs(z) >= 1.0, 0.999 * z / np.abs(z), z)
+            a_new = np.real(np.poly(z))
+        a = a_new
+    return np.roots(a)
+
+
+def to_continuous(zd: np.ndarray, ts: float, omega_lo: float, omega_hi: float) -> np.ndarray:
+    """``p = ln(z) / T`` for discrete poles, made stable, conjugate-closed and within range."""
+    out = []
+    for z in zd:
+        if abs(z) < np.exp(-omega_hi * ts):
+            z = np.exp(-omega_hi * ts / 2)
+        if abs(z.imag) < 1e-12 or z.real <= 0 and abs(z.imag) < 1e-9:
+            p = complex(np.log(max(abs(z), 1e-300)) / ts)
+        else:
+            p = complex(np.log(complex(z)) / ts)
+        if p.real > -omega_lo:
+            p = complex(-omega_lo * 2, p.imag)
+        out.append(p)
+    out = np.array(out)
+    # conjugate-closed: real poles stay, complex ones paired exactly
+    res = [p for p in out if p.imag == 0]
+    res += [complex(p.real, s * p.imag) for p in out if p.imag > 0 for s in (1, -1)]
+    return np.array(res) if len(res) == len(out) else np.real(out).astype(complex)
+
+
+def rise_overshoot_poles(prob: Problem, npl: int):
+    """A first/second-order guess from the first step: overshoot and peak time, or the 63 % rise time."""
+    rec, st = prob.records[0], prob.steps[0][0]
+    ts = rec.sample_time_s
+    seg = rec.output_um[st.end_index: st.segment_end]
+    if seg.size < 5 or st.delta_um == 0:
+        return None
+    v = (seg - st.baseline_um) / st.delta_um
+    peak = int(np.argmax(v))
+    over = float(v[peak] - 1.0)
+    if over > 0.02 and peak > 0:
+        lm = np.log(over)
+        zeta = -lm / np.sqrt(np.pi**2 + lm**2)
+        wd = np.pi / (peak * ts + ts)
+        wn = wd / np.sqrt(1 - zeta**2)
+        poles = [complex(-zeta * wn, wd), complex(-zeta * wn, -wd)]
+        base = wn
+    else:
+        above = np.flatnonzero(v >= 0.632)
+        if above.size == 0:
+            return None
+        base = 1.0 / ((above[0] + 1) * ts)
+        poles = [complex(-base)]
+    k = 1
+    while len(poles) < npl:
+        poles.append(complex(-min(5.0 * k * base, 3.0 / ts)))
+        k += 1
+    if len(poles) > npl:  # one pole asked, underdamped data: use the decay rate
+        poles = [complex(-abs(poles[0]))]
+    return np.array(poles)
