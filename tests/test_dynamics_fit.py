@@ -652,3 +652,20 @@ def test_the_higher_order_check_of_a_long_step_train_looks_at_its_first_samples(
     assert first_samples(recs, u.size) is None
     cut = first_samples(recs + recs, u.size + 10)
     assert [r.input_v.size for r in cut] == [u.size, 10]
+
+
+def test_a_refinement_stopped_at_its_budget_is_said_not_hidden():
+    # issue 11: least_squares status 0 (max_nfev reached) was accepted silently.  The parametrisation keeps
+    # D(0) = 1 and stability, so the result is a valid D(s), but not the best fit: the user is told, and so is
+    # the model file
+    d = paper_dynamics()["y"]
+    u, y = simulate_steps(d, [10.0], segment=900, seed=1)
+    with pytest.warns(PiezoIdentWarning, match=r"stopped at its budget of 3 evaluations .* before converging"):
+        f = StepFit(max_nfev=3).fit((u, y, TS))
+    assert f.not_converged_ is not None and f.section()["not_converged"] == f.not_converged_
+    assert "max_nfev=6" in f.not_converged_ and "fewer zeros/poles" in f.not_converged_
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PiezoIdentWarning)        # the default budget converges here: no warning
+        g = StepFit().fit((u, y, TS))
+    assert g.not_converged_ is None and "not_converged" not in g.section()
+    assert_roots_close(g.dynamics_.poles, g.poles_std_, d.poles)

@@ -38,6 +38,15 @@ class Refinement:
     converged: bool
     n_evaluations: int
 
+    def not_converged(self, lay: Layout, fit_percent: float, max_nfev: int) -> str | None:
+        """What to tell the user when the refinement did not converge (None when it did)."""
+        if self.converged:
+            return None
+        return (f"the least-squares refinement of D(s) ({lay.nz} zeros, {lay.np_} poles) stopped at its budget of "
+                f"{max_nfev} evaluations of the model before converging (fit {fit_percent:.2f} %): the zeros and poles "
+                "may be off the best fit and their standard deviations unreliable; try fewer zeros/poles, a longer or "
+                f"cleaner step recording, or from Python StepFit(max_nfev={2 * max_nfev})")
+
 
 def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_lo: float, omega_hi: float, *,
              n_starts: int, max_nfev: int) -> Refinement:

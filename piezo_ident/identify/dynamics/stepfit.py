@@ -243,11 +243,7 @@ class StepFit:
         self.steps_, self.sample_time_s_, self.sources_ = prob.steps, float(ts), [r.source for r in prob.records]
         self.predictions_, self.records_, self.theta_, self.covariance_ = preds, prob.records, theta, cov
         self.poorly_determined_ = poorly_determined(unc)
-        self.not_converged_ = None if found.converged else (
-            f"the least-squares refinement of D(s) ({lay.nz} zeros, {lay.np_} poles) stopped after "
-            f"{found.n_evaluations} evaluations of the model, its budget, before converging (fit {m.fit_percent:.2f} %): "
-            "the zeros and poles may be off the best fit and their standard deviations unreliable; try fewer "
-            f"zeros/poles, a longer or cleaner step recording, or from Python StepFit(max_nfev={2 * self.max_nfev})")
+        self.not_converged_ = found.not_converged(lay, m.fit_percent, self.max_nfev)
         for message in (self.not_converged_, self.misfit_):
             if message is not None:
                 warnings.warn(message, PiezoIdentWarning, stacklevel=3)
