@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from scipy.signal import lsim
 
 from piezo_ident.identify.dynamics import sample_dynamics
-from piezo_ident.identify.dynamics.orders import Candidate, choose_candidate, order_grid
+from piezo_ident.identify.dynamics.order_search import Candidate, choose_candidate, order_grid
 from piezo_ident.identify.dynamics.rational import RationalForm, levenberg_marquardt
 from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 

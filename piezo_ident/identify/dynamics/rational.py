@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit
 
 from piezo_ident.errors import FitError
-from piezo_ident.identify.dynamics_fit import _expm_small
+from piezo_ident.identify.dynamics.layout import expm_small as _expm_small
 from piezo_ident.models.dynamics import Dynamics
 
 #: a root whose standard deviation exceeds this fraction of its magnitude is reported as poorly determined
