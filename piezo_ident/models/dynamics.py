@@ -1,13 +1,15 @@
-"""The linear dynamic part D(s) of an axis (paper eq. 6-8), with D(0) = 1.
+"""The linear dynamic part D(s) of an axis (paper eq. 6-8), with D(0) = 1, and its input delay.
 
-``D(s) = gain * prod(s - zeros) / prod(s - poles)``, zeros and poles in rad/s.
-The measured output of an axis is D(s) applied to its hysteresis output.
+``D(s) = gain * prod(s - zeros) / prod(s - poles)``, zeros and poles in rad/s, any order (zeros <= poles).
+The measured output of an axis is ``D(s) exp(-s delay_s)`` applied to its hysteresis output (contract
+section 4; ``delay_s`` >= 0, 0 by default).
 
-Sampling convention (contract section 3): the sensor sample ``m_k`` is read
-at ``t = kT`` *before* the new input ``u_k`` is applied, so it sees the
-input ``u_{k-1}`` held over the previous interval.  For a biproper D(s)
-this is the left limit ``y(kT-) = C x_k + D u_{k-1}``: the sampled model is
-strictly causal (``b[0] == 0``).
+Sampling convention (contract section 3): the sensor sample ``m_k`` is read at ``t = kT`` *before* the
+new input ``u_k`` is applied, so it sees the input ``u_{k-1}`` held over the previous interval.  For a
+biproper D(s) this is the left limit ``y(kT-) = C x_k + D u_{k-1}``: the sampled model is strictly causal
+(``b[0] == 0``).  Every sampled form (:meth:`Dynamics.sensor_tf`, :meth:`Dynamics.state_space`,
+:meth:`Dynamics.sampled`) includes the delay exactly, its fraction of a sample too, through the one ZOH
+implementation of :mod:`piezo_ident.models.sampling`.
 """
 
 from __future__ import annotations
@@ -43,11 +45,17 @@ class Dynamics:
     gain : float, optional
         High-frequency factor ``k``; computed so that D(0) = 1 when omitted.
         When given it must give D(0) = 1 to 1e-9.
+    delay_s : float, optional
+        Input delay in s (>= 0): the path is ``D(s) exp(-s delay_s)``.  :meth:`__call__`, :attr:`num`,
+        :attr:`den` and :meth:`to_tf` are the rational part D(s) alone; the sampled forms include the delay.
+    extra : dict, optional
+        Other keys of the model-file section (kept on a round trip).
     """
 
     zeros: np.ndarray
     poles: np.ndarray
     gain: float | None = None
+    delay_s: float = 0.0
     extra: dict = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -66,9 +74,16 @@ class Dynamics:
         k = 1.0 / dc
         if self.gain is not None and not np.isclose(float(self.gain) * dc, 1.0, rtol=1e-9, atol=0):
             raise ModelError(f"D(s) must have D(0) = 1, but gain {self.gain:g} gives D(0) = {self.gain * dc:.6g}")
+        try:
+            delay = float(self.delay_s)
+        except (TypeError, ValueError):
+            raise ModelError(f"the delay of D(s) must be a number of seconds, not {self.delay_s!r}") from None
+        if not (np.isfinite(delay) and delay >= 0.0):
+            raise ModelError(f"the delay of D(s) must be >= 0 s, not {delay:g} s")
         object.__setattr__(self, "zeros", z)
         object.__setattr__(self, "poles", p)
         object.__setattr__(self, "gain", float(k if self.gain is None else self.gain))
+        object.__setattr__(self, "delay_s", delay)
 
     @property
     def num(self) -> np.ndarray:
@@ -109,26 +124,54 @@ class Dynamics:
 
         return control.tf(self.num, self.den)
 
-    def state_space(self, sample_time_s: float):
-        """ZOH state-space matrices ``(A, B, C, D)`` of D sampled at ``sample_time_s``.
+    def realisation(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """A continuous realisation ``(A, B, C, D)`` of D(s) (without the delay): a cascade of sections.
 
-        The sensor sample at ``k`` is ``C x_k + D u_{k-1}`` (see module docstring),
-        with ``x_{k+1} = A x_k + B u_k``.
+        Each section is 1 at s = 0 and scaled by its own frequency
+        (:func:`piezo_ident.models.sampling.cascade_realisation`); empty matrices for a static D = 1.
         """
-        from scipy.signal import cont2discrete, tf2ss
+        from piezo_ident.models.sampling import cascade_realisation
 
-        if not sample_time_s > 0:
-            raise ModelError("the sample time must be positive")
-        a, b, c, d = tf2ss(self.num, self.den)
-        ad, bd, cd, dd, _ = cont2discrete((a, b, c, d), float(sample_time_s), method="zoh")
-        return ad, bd.ravel(), cd.ravel(), float(np.asarray(dd).ravel()[0])
+        if self.poles.size == 0:
+            return np.zeros((0, 0)), np.zeros(0), np.zeros(0), 1.0
+        return cascade_realisation(self.zeros, self.poles)
+
+    def sampled(self, sample_time_s: float):
+        """``D(s) exp(-s delay_s)`` sampled for a loop: whole samples of delay, then a state space.
+
+        Returns
+        -------
+        piezo_ident.models.sampling.SampledPath
+            ``delay_samples`` and ``(a, b, c, d)`` with ``w_k = u_{k - delay_samples}``,
+            ``x_{k+1} = a x_k + b w_k``, ``m_k = c x_k + d w_{k-1}``; the fraction of a sample is one
+            state of ``x``.
+        """
+        from piezo_ident.models.sampling import sampled_path
+
+        _check_sample_time(sample_time_s)
+        return sampled_path(*self.realisation(), sample_time_s, self.delay_s)
+
+    def state_space(self, sample_time_s: float):
+        """ZOH state-space matrices ``(A, B, C, D)`` of ``D(s) exp(-s delay_s)`` sampled at ``sample_time_s``.
+
+        The sensor sample at ``k`` is ``C x_k + D u_{k-1}`` (see module docstring), with
+        ``x_{k+1} = A x_k + B u_k``; a delay is part of the states (whole samples as a shift register,
+        the fraction as in :meth:`sampled`).
+        """
+        return self.sampled(sample_time_s).with_delay_states()
 
     def sensor_tf(self, sample_time_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Strictly causal sampled model ``(b, a)`` in powers of z^-1, sensor read before the new input.
 
-        ``m(z) = [C (zI - A)^-1 B + D z^-1] u(z)`` (ZOH), so ``b[0] == 0`` exactly.
+        ``m(z) = z^-m [C (zI - A)^-1 (G0 + G1 z^-1) + D z^-1] u(z)`` (ZOH, delay ``(m + f) T``:
+        :mod:`piezo_ident.models.sampling`), so ``b[0] == 0`` exactly and ``b`` starts with ``m``
+        more zeros; ``a[0] == 1``.
         """
-        return sensor_tf_coefficients(self.num, self.den, sample_time_s)
+        from piezo_ident.models.sampling import zoh_sensor_tf_ss
+
+        _check_sample_time(sample_time_s)
+        return zoh_sensor_tf_ss(*self.realisation(), self.poles, sample_time_s, self.delay_s,
+                                strictly_proper=self.relative_degree > 0)
 
     def to_dict(self) -> dict:
         """The contract's ``dynamics`` section (model.json, section 4)."""
@@ -139,6 +182,8 @@ class Dynamics:
             "num": [float(x) for x in self.num],
             "den": [float(x) for x in self.den],
         }
+        if self.delay_s > 0.0:
+            d["delay_s"] = float(self.delay_s)
         d.update(self.extra)
         return d
 
@@ -146,11 +191,12 @@ class Dynamics:
     def from_dict(cls, d: dict) -> "Dynamics":
         """Build from a ``dynamics`` section; other keys are kept in ``extra``."""
         try:
-            known = {"gain", "zeros", "poles", "num", "den"}
+            known = {"gain", "zeros", "poles", "num", "den", "delay_s"}
             return cls(
                 zeros=np.asarray(d["zeros"], dtype=float).reshape(-1, 2),
                 poles=np.asarray(d["poles"], dtype=float).reshape(-1, 2),
                 gain=d.get("gain"),
+                delay_s=d.get("delay_s") or 0.0,
                 extra={k: v for k, v in d.items() if k not in known},
             )
         except (KeyError, TypeError, ValueError) as exc:
@@ -159,13 +205,12 @@ class Dynamics:
             raise ModelError(f"the dynamics section is not valid: {exc}") from None
 
 
-def sensor_tf_coefficients(num, den, sample_time_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Strictly causal ZOH model ``(b, a)`` of ``num(s)/den(s)``, sensor read before the new input.
+def sensor_tf_coefficients(num, den, sample_time_s: float, delay_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Strictly causal ZOH model ``(b, a)`` of ``num(s)/den(s) exp(-s delay_s)``, sensor read before the new input.
 
-    The function behind :meth:`Dynamics.sensor_tf`, usable on raw coefficients
-    without building a :class:`Dynamics`.  The step fitter's inner loop uses its own
-    compiled, frequency-scaled twin (``piezo_ident.identify.dynamics.layout.sensor_tf_x``; a
-    property test holds the two together).
+    :meth:`Dynamics.sensor_tf` on raw coefficients, without building a :class:`Dynamics` (no D(0) = 1
+    needed): a controllable canonical realisation in ``x = s / omega`` (omega the geometric mean of the
+    poles' magnitudes) through the same ZOH of :mod:`piezo_ident.models.sampling`.
 
     Parameters
     ----------
@@ -173,27 +218,42 @@ def sensor_tf_coefficients(num, den, sample_time_s: float) -> tuple[np.ndarray, 
         Coefficients in descending powers of s, ``m <= n``.
     sample_time_s : float
         Sample time in s.
+    delay_s : float
+        Input delay in s.
 
     Returns
     -------
     b, a : ndarray
-        Coefficients in powers of z^-1 with ``a[0] == 1`` and ``b[0] == 0``:
-        ``m(z) = [C (zI - A)^-1 B + D z^-1] u(z)``.
+        Coefficients in powers of z^-1 with ``a[0] == 1`` and ``b[0] == 0``.
     """
-    from scipy.signal import cont2discrete
+    from piezo_ident.models.sampling import canonical_realisation, zoh_sensor_tf_ss
 
-    if not sample_time_s > 0:
-        raise ModelError("the sample time must be positive")
-    numd, dend, _ = cont2discrete((num, den), float(sample_time_s), method="zoh")
-    numd = np.asarray(numd, dtype=float).ravel()
-    dend = np.asarray(dend, dtype=float).ravel()
-    numd = np.concatenate([np.zeros(dend.size - numd.size), numd])
-    dd = numd[0] / dend[0]
-    b = np.concatenate([numd - dd * dend, [0.0]]) + np.concatenate([[0.0], dd * dend])
-    b[0] = 0.0
-    a = np.concatenate([dend, [0.0]])
-    a = np.trim_zeros(a, "b")
-    return b / a[0], a / a[0]
+    _check_sample_time(sample_time_s)
+    num = np.trim_zeros(np.atleast_1d(np.asarray(num, dtype=float)), "f")
+    den = np.trim_zeros(np.atleast_1d(np.asarray(den, dtype=float)), "f")
+    if num.size > den.size:
+        raise ModelError("num(s)/den(s) must be proper")
+    poles = np.roots(den) if den.size > 1 else np.zeros(0, dtype=complex)
+    mags = np.abs(poles[np.abs(poles) > 0])
+    omega = float(np.exp(np.mean(np.log(mags)))) if mags.size else 1.0
+    n = den.size - 1
+    scale = omega ** np.arange(n, -1, -1, dtype=float)          # p(omega x) in descending powers of x
+    num_x = num * scale[den.size - num.size:]
+    den_x = den * scale
+    if n == 0:
+        return zoh_sensor_tf_ss(np.zeros((0, 0)), np.zeros(0), np.zeros(0), num_x[-1] / den_x[0], poles,
+                                sample_time_s, delay_s)
+    return zoh_sensor_tf_ss(*canonical_realisation(num_x, den_x, omega), poles, sample_time_s, delay_s,
+                            strictly_proper=num.size < den.size)
+
+
+def _check_sample_time(sample_time_s: float) -> None:
+    try:
+        ok = bool(np.isfinite(float(sample_time_s)) and float(sample_time_s) > 0)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ModelError(f"the sample time must be positive, not {sample_time_s!r}")
 
 
 def paper_dynamics() -> dict[str, Dynamics]:

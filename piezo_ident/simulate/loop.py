@@ -4,17 +4,19 @@ One kernel call runs, at every sample ``k`` and for both axes at once, the
 contract's six real-time lines (contract section 3) against the 2-DOF plant
 of :mod:`piezo_ident.simulate.plant` (paper eq. 6)::
 
-    plant, per path (in -> out):  m_out += C x_k + D h_{k-1}              (sensor, before U_k)
+    plant, per path (in -> out):  m_out += C x_k + D w_{k-1}              (sensor, before U_k)
     sensor, per axis:             m_k = quantise(sum_paths + d_k + noise_k)
     controller, per axis:         yhat_k = Ĝ(v_0..v_{k-1});  e_k = r_k - (m_k - yhat_k)
                                   v_k = Q(e_k);  U_k = clip(comp(v_k), controller limits)
-    plant, per path:              h_k = PI(clip(U_{k - delay}, plant limits));  x_{k+1} = A x_k + B h_k
+    plant, per path:              h_k = PI(clip(U_{k - delay}, plant limits));  w_k = h_{k - m}
+                                  x_{k+1} = A x_k + B w_k
 
-``(A, B, C, D)`` is the ZOH sampling of each path's ``D(s)`` with the sensor
-convention of :meth:`piezo_ident.models.dynamics.Dynamics.state_space`; each path
-starts at rest at its hysteresis rest output, the controller's filters start
-at rest (zeros) and its play operators at the compensator's initial state,
-exactly as :meth:`piezo_ident.control.controller.Controller.replay`.
+``(A, B, C, D)`` and ``m`` are the ZOH sampling of each path's ``D(s) exp(-s delay_s)`` with the sensor
+convention (:meth:`piezo_ident.models.dynamics.Dynamics.sampled`): the whole samples ``m`` of the delay
+are a ring buffer of past hysteresis outputs (``delay`` is the hysteresis model's own input delay), the
+fraction of a sample is one more state of ``x``.  Each path starts at rest at its hysteresis rest output
+(the ring buffer full of it), the controller's filters start at rest (zeros) and its play operators at
+the compensator's initial state, exactly as :meth:`piezo_ident.control.controller.Controller.replay`.
 
 The plant and the controller are packed once into flat ``int64`` and
 ``float64`` arrays (:func:`pack_plant`, :func:`pack_controller`); the kernel
@@ -60,7 +62,9 @@ PATH_C = 11               # C[nx]
 PATH_D = 12               # D (1)
 PATH_X = 13               # x[nx] (rest state; evolves in the kernel's copy)
 PATH_H_REST = 14          # hysteresis rest output (1): h_{-1}
-PATH_INTS = 15
+PATH_W_DELAY = 15         # whole samples m of the delay of D(s) exp(-s delay_s)
+PATH_W_BUF = 16           # ring buffer[m] of h_{k-m} .. h_{k-1} (at rest: h_rest; evolves in the kernel's copy)
+PATH_INTS = 17
 # plant floats: the plant's voltage limits first
 PLANT_U_LOW = 0
 PLANT_U_HIGH = 1
@@ -182,15 +186,15 @@ def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
     floats[PLANT_U_LOW], floats[PLANT_U_HIGH] = (float(v) for v in plant.voltage_limits_v)
     for in_ax, out_ax, path in paths:
         h = path.hysteresis
-        a, b, c, d = path.dynamics.state_space(ts)
-        a = np.atleast_2d(np.asarray(a, dtype=float))
-        b = np.asarray(b, dtype=float).ravel()
-        c = np.asarray(c, dtype=float).ravel()
+        sp = path.dynamics.sampled(ts)
+        a = np.atleast_2d(np.asarray(sp.a, dtype=float))
+        b = np.asarray(sp.b, dtype=float).ravel()
+        c = np.asarray(sp.c, dtype=float).ravel()
+        d = float(sp.d)
         nx = b.size
         h_rest = h.offset + float(h.weights @ h.initial_state)
-        # at rest with the hysteresis output held at h_rest: x = A x + B h_rest.  Least squares: a static
-        # D(s) comes back from tf2ss with a dummy state (A = 1, B = C = 0), for which x0 = 0.
-        x0 = np.linalg.lstsq(np.eye(nx) - a, b * h_rest, rcond=None)[0] if nx else np.zeros(0)
+        # at rest with the hysteresis output held at h_rest: x = A x + B h_rest
+        x0 = np.linalg.solve(np.eye(nx) - a, b * h_rest) if nx else np.zeros(0)
         rec = [0] * PATH_INTS
         rec[PATH_IN_AXIS], rec[PATH_OUT_AXIS] = AXES.index(in_ax), AXES.index(out_ax)
         rec[PATH_N_OPS], rec[PATH_DELAY], rec[PATH_NX] = h.n_operators, h.delay_samples, nx
@@ -204,6 +208,8 @@ def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
         rec[PATH_D] = _put(floats, d)
         rec[PATH_X] = _put(floats, x0)
         rec[PATH_H_REST] = _put(floats, h_rest)
+        rec[PATH_W_DELAY] = int(sp.delay_samples)
+        rec[PATH_W_BUF] = _put(floats, np.full(int(sp.delay_samples), h_rest))
         ints += rec
     noise = np.array([float(plant.noise_std_um.get(ax, 0.0)) for ax in AXES])
     return PackedPlant(np.asarray(ints, dtype=np.int64), np.asarray(floats, dtype=np.float64), ts,
@@ -343,6 +349,12 @@ def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
                 s = play(uin, pf[ro + i], work[so + i])
                 work[so + i] = s
                 h += pf[wo + i] * s
+            md = pi[rec + PATH_W_DELAY]
+            if md > 0:                       # w_k = h_{k-m} from the ring buffer, h_k in its place
+                slot = pi[rec + PATH_W_BUF] + k % md
+                w = work[slot]
+                work[slot] = h
+                h = w
             nx = pi[rec + PATH_NX]
             ao = pi[rec + PATH_A]
             bo = pi[rec + PATH_B]

@@ -35,7 +35,7 @@ The modules, in the order a design uses them
 
 from piezo_ident.control.imc.design import DESIGNS, IMCDesign, NominalPrediction, design_imc, format_apart
 from piezo_ident.control.imc.factor import (RINGING_RADIUS, UNIT_CIRCLE_RADIUS, Factorisation, factorise,
-                                            filter_order, internal_model_tf)
+                                            filter_order, fractional_delay_zeros, internal_model_tf)
 from piezo_ident.control.imc.filter import (MAX_HORIZON_SAMPLES, MIN_SETTLING_SAMPLES, check_spec, continuous_filter,
                                             filter_tf, solve_tau)
 from piezo_ident.control.imc.robustness import Robustness, model_error, model_uncertainty, robustness_figure
@@ -45,7 +45,8 @@ from piezo_ident.control.imc.voltage import (MIN_FEASIBLE_STEP_SHARE, NEGLIGIBLE
 
 __all__ = [
     "DESIGNS", "IMCDesign", "NominalPrediction", "design_imc", "format_apart",
-    "RINGING_RADIUS", "UNIT_CIRCLE_RADIUS", "Factorisation", "factorise", "filter_order", "internal_model_tf",
+    "RINGING_RADIUS", "UNIT_CIRCLE_RADIUS", "Factorisation", "factorise", "filter_order", "fractional_delay_zeros",
+    "internal_model_tf",
     "MAX_HORIZON_SAMPLES", "MIN_SETTLING_SAMPLES", "check_spec", "continuous_filter", "filter_tf", "solve_tau",
     "Robustness", "model_error", "model_uncertainty", "robustness_figure",
     "SynthesisResult", "synthesize_controller",

@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from piezo_ident.control.discrete import DiscreteTF, series
-from piezo_ident.control.imc.factor import Factorisation, factorise, filter_order, internal_model_tf
+from piezo_ident.control.imc.factor import (Factorisation, factorise, filter_order, fractional_delay_zeros,
+                                            internal_model_tf)
 from piezo_ident.control.imc.filter import check_spec, continuous_filter, filter_tf, nominal_settling, solve_tau
 from piezo_ident.control.imc.robustness import Robustness, robustness_figure
 from piezo_ident.control.imc.voltage import VoltageDemand
@@ -278,7 +279,8 @@ def _full_design(p: _Problem) -> tuple[float, int, DiscreteTF, DiscreteTF]:
         m, _ = nominal_settling([filter_tf(p.ts / 50.0, order, p.ts), p.fac.plus], p.spec, p.ts, p.band)
         n_zeros = p.fac.allpass_zeros.size + p.fac.removed_zeros.size
         raise ModelError(f"{p.name}a settling time of {p.spec * 1e3:.4g} ms cannot be reached: the part of the model "
-                         f"that cannot be inverted (the sensor's one-sample delay, {p.delay_samples} more samples "
+                         f"that cannot be inverted (the sensor's one-sample delay, "
+                         f"{p.delay_samples + p.dynamics.delay_s / p.ts:.3g} more samples "
                          f"of delay and {n_zeros} non-invertible zeros) alone settles in "
                          f"{m.settling_time_s * 1e3:.4g} ms")
     filt = filter_tf(tau, order, p.ts)
@@ -348,7 +350,7 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
     if not (math.isfinite(static_gain) and static_gain != 0):
         raise ModelError(f"{name}the static gain K must be a non-zero number, not {static_gain!r}")
     g = internal_model_tf(dynamics, ts, static_gain=static_gain, delay_samples=delay_samples)
-    fac = factorise(g)
+    fac = factorise(g, fractional_delay_zeros(dynamics, ts))    # the input delay of D belongs to Ĝ₊
     plus, minus = fac.plus, fac.minus
     inverted, allpass, removed = fac.inverted_zeros, fac.allpass_zeros, fac.removed_zeros
     tau, order, filt, q = _DESIGNERS[design](_Problem(dynamics, fac, spec, ts, band, static_gain, int(delay_samples),

@@ -1,12 +1,14 @@
 """The internal model Ĝ(z) and its factorisation Ĝ = Ĝ₊ Ĝ₋ (paper fig. 8; Morari and Zafiriou ch. 5).
 
-``Ĝ(z)`` is ``K D(s)`` sampled with the project's sensor convention
+``Ĝ(z)`` is ``K D(s) exp(-s delay_s)`` sampled with the project's sensor convention
 (:meth:`piezo_ident.models.dynamics.Dynamics.sensor_tf`: ZOH, the sensor sample ``m_k`` is read before
-``U_k`` is applied, so ``Ĝ`` is strictly causal, ``b[0] == 0``), times ``z^-d`` for a hysteresis
-delay of ``d`` samples.
+``U_k`` is applied, so ``Ĝ`` is strictly causal, ``b[0] == 0``; the input delay of D exactly, its
+fraction of a sample too), times ``z^-d`` for a hysteresis delay of ``d`` samples.
 
-``Ĝ₊`` holds what the IMC filter must not invert: the ``z^-1`` of the sensor convention and any
-delay, every sampled zero outside the unit circle (the image of a non-minimum-phase zero of D(s),
+``Ĝ₊`` holds what the IMC filter must not invert: the ``z^-1`` of the sensor convention and every
+delay (whole samples as ``z^-m``; the fraction of a sample of ``delay_s`` shows as one more sampled zero
+on the negative real axis, :func:`fractional_delay_zeros`, always put into ``Ĝ₊`` with its static gain),
+every sampled zero outside the unit circle (the image of a non-minimum-phase zero of D(s),
 or a sampling zero) as a discrete all-pass factor ``(1 - ζ z^-1) / (1 - z^-1 / ζ̄)``, and, replaced
 by their static gain ``(1 - ζ z^-1) / (1 - ζ)``, zeros too close to the unit circle or in the left
 half of the z-plane (inverting those makes ``Q`` ring at up to the Nyquist frequency).
@@ -59,12 +61,12 @@ def _poly_from_roots(roots) -> np.ndarray:
 
 def internal_model_tf(dynamics: Dynamics, sample_time_s: float, *, static_gain: float = 1.0,
                       delay_samples: int = 0) -> DiscreteTF:
-    """``Ĝ(z) = K z^-d D`` sampled with the sensor convention (ZOH, strictly causal), ``Ĝ(1) = K``.
+    """``Ĝ(z) = K z^-d D e^(-s delay_s)`` sampled with the sensor convention (ZOH, strictly causal), ``Ĝ(1) = K``.
 
     Parameters
     ----------
     dynamics : Dynamics
-        D(s), D(0) = 1.
+        D(s), D(0) = 1, any order, with its input delay ``delay_s`` (sampled exactly).
     sample_time_s : float
         Sample time in s.
     static_gain : float
@@ -84,13 +86,56 @@ def internal_model_tf(dynamics: Dynamics, sample_time_s: float, *, static_gain: 
     return DiscreteTF.normalised(b, a)
 
 
-def factorise(g: DiscreteTF) -> Factorisation:
+def fractional_delay_zeros(dynamics: Dynamics, sample_time_s: float) -> np.ndarray:
+    """The sampled zero that the fraction of a sample of ``dynamics.delay_s`` adds to Ĝ (none or one).
+
+    A strictly proper D(s) sampled with a delay of ``(m + f) T``, ``0 < f < 1``, has one more zero than
+    without the fraction (at ``-f / (1 - f)`` for a first-order D at small ``pT``: from the origin at
+    ``f = 0`` to minus infinity as ``f -> 1``, where it becomes one more sample of delay).  It is the
+    zero of the sampled model with the fraction that is left over when each zero of the model without it
+    is matched to its nearest one.  A biproper D(s) gains no zero (the sensor reads the left limit).
+
+    Parameters
+    ----------
+    dynamics : Dynamics
+    sample_time_s : float
+
+    Returns
+    -------
+    ndarray of complex, shape (0,) or (1,)
+    """
+    from dataclasses import replace
+
+    from piezo_ident.models.sampling import split_delay
+
+    m, frac = split_delay(dynamics.delay_s, sample_time_s)
+    if frac == 0.0 or dynamics.relative_degree == 0:
+        return np.zeros(0, dtype=complex)
+
+    def zeros_of(delay_s):
+        b, _ = replace(dynamics, delay_s=delay_s, extra={}).sensor_tf(sample_time_s)
+        b = np.trim_zeros(np.where(np.abs(b) > 1e-13 * np.max(np.abs(b)), b, 0.0))
+        return list(np.roots(b)) if b.size > 1 else []
+
+    with_frac, without = zeros_of(dynamics.delay_s), zeros_of(m * sample_time_s)
+    for z in without:
+        if not with_frac:
+            break
+        with_frac.pop(int(np.argmin([abs(w - z) for w in with_frac])))
+    left = [w for w in with_frac if abs(w.imag) <= 1e-9 * max(abs(w), 1.0) and w.real < 0]
+    return np.array(left[:1], dtype=complex).real.astype(complex)
+
+
+def factorise(g: DiscreteTF, delay_zeros=()) -> Factorisation:
     """Split Ĝ into Ĝ₊ (delay, all-pass of outer zeros, static gain of ringing zeros) and Ĝ₋.
 
     Parameters
     ----------
     g : DiscreteTF
         The internal model (:func:`internal_model_tf`), strictly causal.
+    delay_zeros : array_like of complex
+        Sampled zeros that are the image of a fractional input delay (:func:`fractional_delay_zeros`):
+        the zero of Ĝ nearest to each goes into Ĝ₊ with its static gain, wherever it lies.
 
     Returns
     -------
@@ -102,8 +147,11 @@ def factorise(g: DiscreteTF) -> Factorisation:
     nz = np.flatnonzero(np.abs(b) > 1e-13 * scale)
     n_delay = int(nz[0])
     c = b[n_delay: int(nz[-1]) + 1]
-    zeros = np.roots(c) if c.size > 1 else np.zeros(0, dtype=complex)
+    zeros = list(np.roots(c)) if c.size > 1 else []
     inverted, allpass, removed = [], [], []
+    for dz in np.asarray(delay_zeros, dtype=complex).ravel():
+        if zeros:
+            removed.append(zeros.pop(int(np.argmin([abs(z - dz) for z in zeros]))))
     for z in zeros:
         mod = abs(z)
         ringing = z.real < 0 and mod > RINGING_RADIUS

@@ -175,7 +175,7 @@ def _perturbed(dynamics: Dynamics, which: str, index: int, delta: complex) -> Dy
         partner = int(np.argmin(np.abs(arr - np.conj(x)) + (np.arange(arr.size) == index) * 1e300))
         arr[partner] = np.conj(arr[index])
     try:
-        return Dynamics(zeros=z, poles=p)
+        return Dynamics(zeros=z, poles=p, delay_s=dynamics.delay_s)
     except ModelError:
         return None
 

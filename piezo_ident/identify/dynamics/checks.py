@@ -27,6 +27,8 @@ WARN_SNR = 20.0
 MAX_POLE_TIMES_TS = 4.0
 #: informative samples (after the first step) needed per parameter
 SAMPLES_PER_PARAMETER = 5
+#: the output has left its baseline when it is farther than this many noise standard deviations from it
+DEAD_TIME_NOISE_FACTOR = 4.0
 #: a residual RMS above this multiple of the baseline's noise means D(s) does not describe the step
 #: (with a 20-sample baseline, white noise alone exceeds 2x with a probability of about 3e-4)
 MISFIT_NOISE_RATIO = 2.0
@@ -89,6 +91,26 @@ def check_step_sizes(prob: Problem) -> tuple[float, float]:
             elif s.delta_um == 0:
                 raise InputError(f"Recording {rec.source}: the output does not respond to the step at t = {s.time_s:.6g} s")
     return noise, q
+
+
+def dead_time_samples(prob: Problem, noise_std_um: float, quantum_um: float) -> int:
+    """The samples after a step before its output visibly moves: an upper bound of the input delay.
+
+    Per step, the first ``j >= 1`` with ``|m_{k0 + j} - baseline| > DEAD_TIME_NOISE_FACTOR`` noise standard
+    deviations (either direction: a non-minimum-phase dip counts), ``k0`` the first sample of the new input;
+    the smallest over the steps.  Without a delay the sensor sees the step at ``j = 1`` (read before the new
+    input); a delay of ``d`` samples keeps it at the baseline up to ``j <= d``, so ``d`` is below the returned
+    ``j``.  A high relative degree also rises slowly: the bound is an upper one, the fit decides.
+    """
+    thr = DEAD_TIME_NOISE_FACTOR * float(np.hypot(noise_std_um, quantum_um / np.sqrt(12.0)))
+    best = None
+    for rec, st in zip(prob.records, prob.steps):
+        for s in st:
+            seg = rec.output_um[s.start_index + 1: s.segment_end]
+            moved = np.flatnonzero(np.abs(seg - s.baseline_um) > thr)
+            j = int(moved[0]) + 1 if moved.size else int(seg.size)
+            best = j if best is None else min(best, j)
+    return max(int(best or 1), 1)
 
 
 def check_poles_resolved(poles, sample_time_s: float, n_poles: int) -> None:

@@ -10,9 +10,10 @@ i.e. quadratic factors ``s^2 + a1 s + a0`` with ``a1 = omega_ref e^ta > 0``
 and ``a0 = omega_ref^2 e^tb > 0`` (stable; real or complex pairs, and the
 optimiser moves freely between them), plus one real pole ``-omega_ref e^t``
 for an odd number of poles.  Since ``n(0) = d(0) = 1``, D(0) = 1 exactly, and
-``m <= n`` keeps D(s) proper.  The static gain K is not a parameter of D: the
-data's own linear parameters (here each step's amplitude ``alpha_j = K_j dU_j``
-and each record's level) follow the dynamic ones in the vector.
+``m <= n`` keeps D(s) proper.  An input delay, when fitted, is one more dynamic
+parameter (in samples, kept in ``[0, max_delay_samples]``).  The static gain K is
+not a parameter of D: the data's own linear parameters (here each step's amplitude
+``alpha_j = K_j dU_j`` and each record's level) follow the dynamic ones in the vector.
 
 The sensor sees D(s) sampled with a ZOH input and read *before* the new input
 (``b[0] = 0``; the same model as :meth:`piezo_ident.models.dynamics.Dynamics.sensor_tf`),
@@ -22,7 +23,8 @@ computed in the inner loop by :func:`sensor_tf_x` in the scaled variable ``x``.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from piezo_ident.models.sampling import canonical_realisation, zoh_sensor_tf_ss
 
 
 class Layout:
@@ -36,14 +38,19 @@ class Layout:
         The scale ``omega_ref`` of ``x = s / omega_ref`` in rad/s.
     n_records, n_steps : int
         Levels (one per record) and step amplitudes (one per step) after the dynamic parameters.
+    max_delay_samples : float, optional
+        Fit an input delay in ``[0, max_delay_samples]`` samples (None: no delay parameter).
     """
 
-    def __init__(self, n_zeros: int, n_poles: int, omega_ref: float, n_records: int, n_steps: int):
+    def __init__(self, n_zeros: int, n_poles: int, omega_ref: float, n_records: int, n_steps: int,
+                 max_delay_samples: float | None = None):
         self.nz, self.np_ = n_zeros, n_poles
         self.n_quad, self.n_lin = n_poles // 2, n_poles % 2
         self.omega = float(omega_ref)
         self.n_records, self.n_steps = n_records, n_steps
-        self.n_dyn = n_poles + n_zeros
+        self.n_delay = 0 if max_delay_samples is None else 1
+        self.max_delay = float(max_delay_samples or 0.0)
+        self.n_dyn = n_poles + n_zeros + self.n_delay
         self.size = self.n_dyn + n_records + n_steps
         self.lo_den = np.full(n_poles, -np.inf)     # pole-parameter range, enforced by clipping
         self.hi_den = np.full(n_poles, np.inf)
@@ -55,7 +62,27 @@ class Layout:
 
     @property
     def num_slice(self):
-        return slice(self.np_, self.n_dyn)
+        return slice(self.np_, self.np_ + self.nz)
+
+    @property
+    def delay_slice(self):
+        return slice(self.np_ + self.nz, self.n_dyn)
+
+    def delay_samples(self, theta: np.ndarray) -> float:
+        """The input delay in samples (0 without a delay parameter), folded into ``[0, max_delay]``.
+
+        The parameter is reflected at both ends (a triangle wave) rather than clipped: a clipped value
+        would leave the unconstrained optimiser a flat cost beyond the bound, where it stops; reflected,
+        the cost rises again and the optimum may sit exactly at a bound (no delay).
+        """
+        if not self.n_delay:
+            return 0.0
+        span = self.max_delay
+        x = abs(float(theta[self.np_ + self.nz]))
+        if span <= 0.0:
+            return 0.0
+        x = x % (2.0 * span)
+        return 2.0 * span - x if x > span else x
 
     @property
     def y0_slice(self):
@@ -75,6 +102,8 @@ class Layout:
             lo[2 * q + 1], hi[2 * q + 1] = 2 * np.log(omega_lo / w), 2 * np.log(omega_hi / w)
         if self.n_lin:
             lo[self.np_ - 1], hi[self.np_ - 1] = np.log(omega_lo / w), np.log(omega_hi / w)
+        if self.n_delay:
+            lo[self.np_ + self.nz], hi[self.np_ + self.nz] = 0.0, self.max_delay
         return lo, hi
 
     def den_x(self, td: np.ndarray) -> np.ndarray:
@@ -105,7 +134,7 @@ class Layout:
         """The sampled sensor model ``(b, a)`` of D for these parameters."""
         td = np.clip(theta[self.den_slice], self.lo_den, self.hi_den)
         return sensor_tf_x(self.num_x(theta[self.num_slice]), self.den_x(td), self.omega, sample_time_s,
-                           self.poles(td))
+                           self.poles(td), self.delay_samples(theta) * sample_time_s)
 
     def zeros(self, c: np.ndarray) -> np.ndarray:
         """The zeros of D in rad/s (conjugate pairs exact) for the numerator parameters ``c``."""
@@ -176,64 +205,16 @@ def clean_roots(r: np.ndarray) -> np.ndarray:
     return np.array(out, dtype=complex)
 
 
-@njit(cache=True, nogil=True)
-def expm_small(m):
-    """exp(m) for a small dense matrix: Taylor series of order 18 after scaling to norm 1/4, then squaring.
-
-    Compiled and free of LAPACK calls: a BLAS-threaded matrix exponential of a 4x4 matrix
-    costs milliseconds on a loaded machine, this one microseconds.
-    """
-    n = m.shape[0]
-    norm = 0.0
-    for i in range(n):
-        row = 0.0
-        for j in range(n):
-            row += abs(m[i, j])
-        norm = max(norm, row)
-    squarings = 0
-    if norm > 0.25:
-        squarings = int(np.ceil(np.log2(norm / 0.25)))
-    a = m / (2.0 ** squarings)
-    e = np.eye(n)
-    term = np.eye(n)
-    for k in range(1, 19):
-        term = (term @ a) / k
-        e = e + term
-    for _ in range(squarings):
-        e = e @ e
-    return e
-
-
 def sensor_tf_x(num_x: np.ndarray, den_x: np.ndarray, omega: float, sample_time_s: float,
-                poles: np.ndarray | None = None):
-    """Sensor model ``(b, a)`` of ``n(x)/d(x)``, ``x = s/omega`` (same as :func:`piezo_ident.models.dynamics.sensor_tf_coefficients`).
+                poles: np.ndarray | None = None, delay_s: float = 0.0):
+    """Sensor model ``(b, a)`` of ``n(x)/d(x) exp(-s delay_s)``, ``x = s/omega`` (as :meth:`Dynamics.sensor_tf`).
 
-    The controllable canonical form in the scaled variable keeps the matrix
-    exponential well conditioned; ``a = prod(1 - exp(p T) z^-1)`` and
-    ``b = (a * h)[:n + 2]`` from the first ``n + 2`` samples ``h`` of the
-    sensor's impulse response, exactly.
+    The controllable canonical form in the scaled variable keeps the matrix exponential well
+    conditioned; the sampling is the project's one ZOH (:func:`piezo_ident.models.sampling.zoh_sensor_tf_ss`:
+    ``a = prod(1 - exp(p T) z^-1)`` and ``b`` from the first samples of the sensor's impulse response,
+    exactly, a fractional delay included).
     """
-    den = np.asarray(den_x, float) / den_x[0]
-    num = np.asarray(num_x, float) / den_x[0]
-    n = den.size - 1
-    num = np.concatenate([np.zeros(n + 1 - num.size), num])
-    d_ff = num[0]
-    c = num[1:] - d_ff * den[1:]
-    m = np.zeros((n + 1, n + 1))
-    m[0, :n] = -den[1:]
-    m[1:n, : n - 1] += np.eye(n - 1)
-    m[0, n] = 1.0
-    e = expm_small(m * (omega * sample_time_s))
-    phi, gam = e[:n, :n], e[:n, n]
-    h = np.zeros(n + 2)
-    x = gam.copy()
-    h[1] = float(np.sum(c * x)) + d_ff
-    for k in range(2, n + 2):
-        x = phi @ x
-        h[k] = float(np.sum(c * x))
     if poles is None:
-        poles = np.roots(den) * omega
-    a = np.real(np.poly(np.exp(np.asarray(poles) * sample_time_s)))
-    b = np.convolve(a, h)[: n + 2]
-    b[0] = 0.0
-    return b, a
+        poles = np.roots(np.asarray(den_x, float)) * omega
+    return zoh_sensor_tf_ss(*canonical_realisation(num_x, den_x, omega), poles, sample_time_s, delay_s,
+                            strictly_proper=len(num_x) < len(den_x))

@@ -29,6 +29,7 @@ class Candidate:
     at_noise_level: bool = False
     error: str | None = None
     payload: object = field(default=None, repr=False, compare=False)
+    delay: bool = False          # an input delay fitted that the other candidates may lack (step fit)
 
     def to_dict(self) -> dict:
         out = {"zeros": int(self.n_zeros), "poles": int(self.n_poles), "n_parameters": int(self.n_parameters)}
@@ -56,7 +57,7 @@ def order_grid(max_poles: int, n_zeros: int | None = None, n_poles: int | None =
     return sorted(out, key=lambda zp: (zp[0] + zp[1], zp[0]))
 
 
-def search_orders(orders, fit_one, *, patience: int = 2) -> tuple[Candidate, list[Candidate]]:
+def search_orders(orders, fit_one, *, patience: int = 2, patience_at_noise: int = 0) -> tuple[Candidate, list[Candidate]]:
     """Fit candidate orders level by level (``zeros + poles``) and choose one by BIC.
 
     Parameters
@@ -67,6 +68,9 @@ def search_orders(orders, fit_one, *, patience: int = 2) -> tuple[Candidate, lis
         ``fit_one(n_zeros, n_poles) -> Candidate`` (``error`` set when that order cannot be fitted).
     patience : int
         The search also ends after this many levels without a BIC below the best one so far.
+    patience_at_noise : int
+        Once a candidate's residual is at the noise level, the search ends after this many more levels
+        without a lower BIC (0: at the end of that level).
 
     Returns
     -------
@@ -75,7 +79,8 @@ def search_orders(orders, fit_one, *, patience: int = 2) -> tuple[Candidate, lis
     Notes
     -----
     The search ends after the first level at which a candidate's residual is at the noise level
-    (a higher order can only fit the noise).  Among the candidates tried, those within
+    (a higher order can only fit the noise), or ``patience_at_noise`` levels later when a noise
+    estimate is too coarse to tell a missing fast zero (the step fit's, from its baseline).  Among the candidates tried, those within
     :data:`BIC_TIE` of the lowest BIC tie; of these the one with the fewest parameters is chosen,
     then the one with the fewest zeros: a lightly damped mode (two poles) is preferred to a pair of
     zeros that merely shapes the response around it.
@@ -84,29 +89,34 @@ def search_orders(orders, fit_one, *, patience: int = 2) -> tuple[Candidate, lis
     levels: dict[int, list] = {}
     for zp in orders:
         levels.setdefault(zp[0] + zp[1], []).append(zp)
-    best, stale = np.inf, 0
+    best, stale, noise_reached = np.inf, 0, False
     for level in sorted(levels):
         here = [fit_one(z, p) for z, p in levels[level]]
         tried += here
         ok = [c for c in here if c.error is None]
         level_best = min((c.bic for c in ok), default=np.inf)
         if any(c.at_noise_level for c in ok):
-            break
+            if patience_at_noise == 0:
+                break
+            noise_reached = True
         if level_best < best - BIC_TIE:
             best, stale = level_best, 0
         else:
             stale += 1
             if stale >= patience and np.isfinite(best):
                 break
+        if noise_reached and stale >= patience_at_noise:
+            break
     return choose_candidate(tried), tried
 
 
 def choose_candidate(tried: list) -> Candidate:
-    """The lowest BIC; among those within :data:`BIC_TIE` of it, the fewest parameters, then the fewest zeros."""
+    """The lowest BIC; among those within :data:`BIC_TIE` of it, the fewest parameters, then the fewest zeros,
+    then no delay (a fast pole before a delay the other candidates do without)."""
     ok = [c for c in tried if c.error is None]
     if not ok:
         reasons = "; ".join(sorted({c.error for c in tried if c.error}))
         raise FitError(f"no candidate order could be fitted ({reasons})")
     lowest = min(c.bic for c in ok)
     tied = [c for c in ok if c.bic <= lowest + BIC_TIE]
-    return min(tied, key=lambda c: (c.n_parameters, c.n_zeros))
+    return min(tied, key=lambda c: (c.n_parameters, c.n_zeros, c.delay))

@@ -1,154 +1,208 @@
-"""Which orders of D(s) to fit: the paper's 2/2, BIC among candidates, and the check for a third pole.
+"""Which orders of D(s), and whether an input delay, the step fit uses: chosen from the data by default.
 
-A direct path is fitted with 2 zeros and 2 poles (paper eq. 8) unless the user gives the orders; when
-the data cannot support the default (a first-order device, say) the orders are chosen by the Bayesian
-information criterion among ``COUPLING_ORDER_CANDIDATES``, with a warning.  A coupling path (a few % of
-the range, often too small against the noise to support 2/2) has its orders chosen by BIC.  A default
-2/2 fit is compared with ``HIGHER_ORDER_CANDIDATES`` and the user is told when one is clearly better.
+The same search as the frequency-response and broadband fits (:mod:`piezo_ident.identify.dynamics.order_search`:
+one logic for all): candidates ``(zeros, poles)`` up to ``MAX_STEP_POLES`` poles, level by level of
+``zeros + poles``, fewer zeros first; each fitted by :class:`StepFit` and scored by the Bayesian information
+criterion ``N ln(RSS / N) + p ln N`` on every sample.  The search ends one level after a candidate's residual
+reached the noise level (``NOISE_RATIO_LIMIT`` times the sensor noise of the baseline before the steps,
+quantisation included) without a lower BIC -- one level more than the frequency-response fits, because the
+baseline's noise estimate is too coarse to tell a fast zero the BIC still sees (the paper's D_y: 1/2 is at
+the noise level, 2/2 lower by 50) -- or after two levels without a lower BIC.  Among the candidates tried,
+those within ``BIC_TIE`` of the lowest tie; of these the one with the fewest parameters, then the fewest
+zeros, then without a delay, is chosen: a lightly damped mode (two poles) is never replaced by a pair of
+zeros that merely shapes the response around it (the default 2/2 did that, with a spurious right-half-plane
+zero).
+
+The delay: with ``delay="auto"`` each order is also fitted with an input delay when the data show a dead time
+(the output still within the noise at the first sample after each step,
+:func:`~piezo_ident.identify.dynamics.checks.dead_time_samples`), and the delay is kept only when its BIC is
+lower by more than ``BIC_TIE`` (one parameter more must pay for itself); ``"fit"`` always fits one, ``"none"``
+never.  Given orders (``n_zeros`` and ``n_poles``) are fitted as asked, the delay decided the same way.
+
+A long record (over ``ORDER_SEARCH_SAMPLES`` samples) is searched on its first samples (a few steps already
+tell the order), and the chosen order is then fitted on everything.
 """
 
 from __future__ import annotations
 
 import warnings
 
+import numpy as np
+
 from piezo_ident.errors import FitError, InputError, PiezoIdentWarning
-from piezo_ident.identify.dynamics.checks import OrdersNotSupported
+from piezo_ident.identify.dynamics.order_search import BIC_TIE, Candidate, order_grid, search_orders
 from piezo_ident.identify.dynamics.records import as_step_records, first_samples
 from piezo_ident.identify.dynamics.stepfit import StepFit
 
-#: higher orders a direct path's default 2/2 fit is compared with (the lower ones show as poorly determined roots)
-HIGHER_ORDER_CANDIDATES = ((0, 3), (1, 3))
-#: a BIC this much lower is very strong evidence for the other order (Kass and Raftery, 1995)
-BIC_MARGIN = 10.0
-#: the higher-order check fits its candidates on at most this many samples (the first steps of a long
-#: step train): 49 steps of 1e6 samples took 21 s for a check whose verdict a few steps already give
-HIGHER_ORDER_CHECK_SAMPLES = 100_000
-#: candidate orders (zeros, poles) for a coupling path when none are given
-COUPLING_ORDER_CANDIDATES = ((0, 1), (0, 2), (1, 2), (2, 2))
+#: candidate orders go up to this many poles
+MAX_STEP_POLES = 6
+#: a residual RMS up to this multiple of the baseline's noise counts as the noise level (with a baseline of
+#: 100 samples the noise estimate itself scatters by about 7 %: 1.15 is two of those plus what quantisation adds)
+NOISE_RATIO_LIMIT = 1.15
+#: the orders of a long record are searched on at most this many samples (49 steps of 1e6 samples: minutes)
+ORDER_SEARCH_SAMPLES = 100_000
+#: the delay modes
+DELAY_MODES = ("auto", "fit", "none")
 
 
-def choose_orders(data, n_zeros: int | None, n_poles: int | None, coupling: bool) -> tuple[StepFit, dict]:
-    """The fit of the chosen orders and what to add to its section about the choice.
+def choose_orders(data, n_zeros: int | None, n_poles: int | None, coupling: bool = False,
+                  delay: str = "auto") -> tuple[StepFit, dict]:
+    """The fit of the chosen orders (and delay) and the table of candidates it was chosen from.
 
     Parameters
     ----------
     data : as :meth:`StepFit.fit`
     n_zeros, n_poles : int or None
-        Orders given by the user (None: chosen here, see the module docstring).
+        Orders given by the user; those not given are chosen (module docstring).
     coupling : bool
-        The data are a cross path.
+        The data are a cross path (same search; recorded in the table).
+    delay : {'auto', 'fit', 'none'}
+        Whether to fit an input delay (module docstring).
 
     Returns
     -------
     fitter : StepFit
-        Fitted.
+        Fitted on all the data.
     extra : dict
-        ``{"order_selection": ...}`` when the orders were chosen by BIC, ``{"order_check": ...}``
-        when a higher order is clearly better than the default 2/2, else empty.
+        ``{"order_selection": {...}}``: ``criterion``, ``chosen`` ``[z, p]``, ``delay`` (fitted or not),
+        ``forced`` (the user gave both orders), ``noise_ratio_limit``, ``searched_samples`` and
+        ``candidates`` (zeros, poles, delay, parameters, BIC, residual RMS, its ratio to the noise, at the
+        noise level, error), the table ``--verbose`` prints.
 
     Raises
     ------
-    InputError, FitError
-        As :meth:`StepFit.fit`; OrdersNotSupported for orders the user gave.
+    InputError
+        As :meth:`StepFit.fit` (no step, a step lost in the noise ...), an unknown delay mode.
+    FitError
+        No candidate could be fitted; OrdersNotSupported for orders the user gave.
     """
-    if coupling and (n_zeros is None or n_poles is None):
-        fitter, chosen = select_orders(data, n_zeros, n_poles)
-        return fitter, {"order_selection": chosen}
+    if delay not in DELAY_MODES:
+        raise InputError(f"the delay must be one of {', '.join(DELAY_MODES)}, not {delay!r}")
+    records = as_step_records(data)
+    forced = n_zeros is not None and n_poles is not None
+    subset = None if forced else first_samples(records, ORDER_SEARCH_SAMPLES)
+    search = _Search(subset or records, delay, strict=forced)
     try:
-        fitter = StepFit(2 if n_zeros is None else n_zeros, 2 if n_poles is None else n_poles).fit(data)
-    except OrdersNotSupported as exc:
-        # the default 2/2 is the paper's structure, not the user's choice: a first-order device often
-        # cannot support it (a second pole beyond what the sample time resolves); choose a lower order
-        if coupling or n_zeros is not None or n_poles is not None:
+        if forced:
+            chosen = search(int(n_zeros), int(n_poles))
+            tried = [chosen]
+            if chosen.error is not None:
+                raise search.errors[(int(n_zeros), int(n_poles))]
+        else:
+            orders = order_grid(max(MAX_STEP_POLES, n_poles or 0), n_zeros, n_poles)
+            chosen, tried = search_orders(orders, search, patience_at_noise=1)
+    except InputError:
+        if subset is None:
             raise
-        fitter, chosen = select_orders(data, None, None)
-        z, p = chosen["chosen"]
-        warnings.warn(f"the default orders 2/2 do not fit these data ({exc}); the orders were chosen by BIC "
-                      f"among {', '.join(f'{a}/{b}' for a, b in COUPLING_ORDER_CANDIDATES)}: {z} zero"
-                      f"{'' if z == 1 else 's'} and {p} pole{'' if p == 1 else 's'} (give --zeros and --poles "
-                      f"to fix them)", PiezoIdentWarning, stacklevel=3)
-        return fitter, {"order_selection": chosen}
-    if not coupling and n_zeros is None and n_poles is None:
-        better = higher_order_check(data, fitter)
-        if better is not None:
-            return fitter, {"order_check": better}
-    return fitter, {}
-
-
-def select_orders(data, n_zeros: int | None, n_poles: int | None) -> tuple[StepFit, dict]:
-    """Fit the candidate orders allowed by the given ones; the fit of lowest BIC and the table of candidates.
-
-    The chosen fit's warnings are re-issued (the other candidates' are dropped).
-    """
-    cands = [(z, p) for z, p in COUPLING_ORDER_CANDIDATES
-             if (n_zeros is None or z == n_zeros) and (n_poles is None or p == n_poles)]
-    if not cands:
-        cands = [(n_zeros if n_zeros is not None else 0, n_poles if n_poles is not None else 2)]
-    results = []
-    errors = []
-    for z, p in cands:
+        # the first samples cut a step short: search on everything
+        subset, search = None, _Search(records, delay, strict=forced)
+        chosen, tried = search_orders(order_grid(max(MAX_STEP_POLES, n_poles or 0), n_zeros, n_poles), search,
+                                      patience_at_noise=1)
+    fitter, caught = chosen.payload
+    use_delay = bool(fitter.fit_delay)
+    if subset is not None:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            try:
-                f = StepFit(z, p).fit(data)
-            except FitError as exc:
-                errors.append(str(exc))
-                continue
-        results.append((f.bic(), z, p, f, caught))
-    if not results:
-        raise FitError(errors[0] if errors else "no order could be fitted")
-    results.sort(key=lambda r: r[0])
-    bic, z, p, f, caught = results[0]
-    for w in caught:
+            fitter = StepFit(chosen.n_zeros, chosen.n_poles, fit_delay=use_delay).fit(records)
+    for w in caught:                      # the chosen fit's warnings (the other candidates' are dropped)
         if issubclass(w.category, PiezoIdentWarning):
-            warnings.warn(w.message, w.category, stacklevel=4)
-    chosen = {"criterion": "BIC", "chosen": [z, p],
-              "candidates": [{"zeros": rz, "poles": rp, "bic": rb} for rb, rz, rp, _, _ in results]}
-    return f, chosen
+            warnings.warn(w.message, w.category, stacklevel=3)
+    table = [row for zp in search.order for row in search.rows[zp]]
+    selection = {"criterion": "BIC", "chosen": [int(chosen.n_zeros), int(chosen.n_poles)], "delay": use_delay,
+                 "forced": forced, "coupling": bool(coupling), "noise_ratio_limit": NOISE_RATIO_LIMIT,
+                 "bic_tie": BIC_TIE, "searched_samples": int(sum(r.input_v.size for r in (subset or records))),
+                 "candidates": table}
+    return fitter, {"order_selection": selection}
 
 
-def higher_order_check(data, fitter: StepFit) -> dict | None:
-    """Fit ``HIGHER_ORDER_CANDIDATES`` beside the default 2/2 and warn when one is clearly better.
+class _Search:
+    """``fit_one(z, p)`` of the order search: StepFit without and (when the mode says) with a delay."""
 
-    A third pole (a second mechanical mode, an amplifier pole) fitted with 2/2 often comes
-    out as a pair of complex right-half-plane zeros with a residual at the noise level; the
-    full IMC design then keeps them as an all-pass and asks for far more voltage than the
-    device needs.  The default stays 2/2 (the paper's structure); the user is told which
-    orders the data prefer.  On a long record (over ``HIGHER_ORDER_CHECK_SAMPLES``) the
-    candidates are fitted on its first samples, against a 2/2 fit of the same samples.
+    def __init__(self, records, delay: str, strict: bool):
+        self.records, self.delay, self.strict = records, delay, strict
+        self.rows: dict = {}
+        self.order: list = []
+        self.errors: dict = {}
+        self.dead_time = dead_time_of(records) if delay == "auto" else None
 
-    Returns
-    -------
-    dict or None
-        ``{"criterion": "BIC", "suggested": [z, p], "candidates": [...]}`` when a candidate's BIC is
-        more than ``BIC_MARGIN`` below the 2/2 fit's (a warning was issued), else None.
-    """
-    base, data = fitter.bic(), as_step_records(data, fitter.sample_time_s_)
-    subset = first_samples(data, HIGHER_ORDER_CHECK_SAMPLES)
-    if subset is not None:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", PiezoIdentWarning)
+    def _fit(self, z: int, p: int, fit_delay: bool):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            f = StepFit(z, p, fit_delay=fit_delay).fit(self.records)
+        return f, caught
+
+    def _row(self, z, p, fit_delay, f=None, error=None) -> dict:
+        row = {"zeros": z, "poles": p, "delay": bool(fit_delay)}
+        if f is None:
+            row["error"] = error
+            return row
+        base = float(np.hypot(f.noise_std_baseline_um_, f.quantum_um_ / np.sqrt(12.0)))
+        ratio = f.metrics_.residual_rms_um / base if base > 0 else None
+        row.update(n_parameters=int(f.metrics_.n_parameters), bic=float(f.bic()),
+                   residual_rms_um=float(f.metrics_.residual_rms_um), noise_ratio=ratio,
+                   at_noise_level=bool(ratio is not None and ratio <= NOISE_RATIO_LIMIT),
+                   fit_percent=float(f.metrics_.fit_percent))
+        if f.fit_delay:
+            row["delay_s"] = float(f.delay_s_)
+        return row
+
+    def __call__(self, z: int, p: int) -> Candidate:
+        self.order.append((z, p))
+        self.rows[(z, p)] = rows = []
+        fits = []
+        variants = {"none": (False,), "fit": (True,), "auto": (False, True)}[self.delay]
+        for fit_delay in variants:
+            if fit_delay and self.delay == "auto" and self.dead_time < 2:
+                break                               # the output moves at the first sample: no dead time to fit
             try:
-                base, data = StepFit(fitter.n_zeros, fitter.n_poles).fit(subset).bic(), subset
-            except (FitError, InputError):
-                pass                                   # the subset cut a step short: check on everything
-    cands = []
-    for z, p in HIGHER_ORDER_CANDIDATES:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", PiezoIdentWarning)
-            try:
-                f = StepFit(z, p).fit(data)
-            except (FitError, InputError):
+                f, caught = self._fit(z, p, fit_delay)
+            except FitError as exc:
+                rows.append(self._row(z, p, fit_delay, error=str(exc)))
+                self.errors[(z, p)] = exc
                 continue
-        cands.append({"zeros": z, "poles": p, "bic": f.bic()})
-    if not cands:
-        return None
-    best = min(cands, key=lambda c: c["bic"])
-    if not best["bic"] < base - BIC_MARGIN:
-        return None
-    z, p = best["zeros"], best["poles"]
-    warnings.warn(f"the data prefer {z} zero{'' if z == 1 else 's'} and {p} poles to the default 2/2 (BIC lower by "
-                  f"{base - best['bic']:.0f}); the 2/2 fit may stand in for the extra pole with spurious zeros that the "
-                  f"IMC design then keeps: rerun with --zeros {z} --poles {p}", PiezoIdentWarning, stacklevel=4)
-    return {"criterion": "BIC", "suggested": [z, p], "default_bic": base,
-            "candidates": cands}
+            rows.append(self._row(z, p, fit_delay, f))
+            fits.append((f, caught, rows[-1]))
+        if not fits:
+            return Candidate(z, p, error=rows[-1]["error"] if rows else "no fit")
+        # a delay must lower the BIC by more than a tie to be kept
+        best = fits[0]
+        for cand in fits[1:]:
+            if cand[2]["bic"] < best[2]["bic"] - (BIC_TIE if not best[0].fit_delay else 0.0):
+                best = cand
+        f, caught, row = best
+        row["chosen_variant"] = True
+        return Candidate(z, p, row["n_parameters"], bic=row["bic"], residual_rms=row["residual_rms_um"],
+                         noise_ratio=row["noise_ratio"], at_noise_level=row["at_noise_level"], payload=(f, caught),
+                         delay=bool(f.fit_delay))
+
+
+def dead_time_of(records) -> int:
+    """The dead time of step records in samples (:func:`~piezo_ident.identify.dynamics.checks.dead_time_samples`)."""
+    from piezo_ident.identify.dynamics.checks import check_step_sizes, dead_time_samples
+    from piezo_ident.identify.dynamics.rows import Problem
+
+    prob = Problem.from_records(records)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)     # the fits say it again
+        noise, q = check_step_sizes(prob)
+    return dead_time_samples(prob, noise, q)
+
+
+def candidates_text(selection: dict) -> str:
+    """The candidates table of an order selection, one line per fitted variant (for ``--verbose``)."""
+    lines = ["  orders tried (BIC: lower is better; * chosen):",
+             f"    {'zeros':>5} {'poles':>5} {'delay':>9} {'params':>6} {'BIC':>12} {'RMS nm':>9} {'/noise':>7}"]
+    chosen = selection.get("chosen")
+    for row in selection.get("candidates", []):
+        mark = "*" if [row.get("zeros"), row.get("poles")] == chosen and row.get("chosen_variant") \
+            and bool(row.get("delay")) == bool(selection.get("delay")) else " "
+        delay = (f"{row['delay_s'] * 1e3:.4g} ms" if row.get("delay") and "delay_s" in row
+                 else ("fitted" if row.get("delay") else "none"))
+        if "error" in row:
+            lines.append(f"  {mark} {row['zeros']:>5} {row['poles']:>5} {delay:>9}  not fitted: {row['error']}")
+            continue
+        ratio = row.get("noise_ratio")
+        lines.append(f"  {mark} {row['zeros']:>5} {row['poles']:>5} {delay:>9} {row['n_parameters']:>6} "
+                     f"{row['bic']:>12.1f} {1e3 * row['residual_rms_um']:>9.3g} "
+                     f"{'' if ratio is None else f'{ratio:.2f}':>7}")
+    return "\n".join(lines)

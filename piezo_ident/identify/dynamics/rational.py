@@ -18,7 +18,8 @@ Sampling: :func:`zoh_sensor_tf` samples ``K D(s) e^(-s delay)`` exactly with a z
 for any delay (a whole number of samples plus a fraction), with the sensor read before the new input
 (``b[0] = 0``: the convention of :meth:`piezo_ident.models.dynamics.Dynamics.sensor_tf`), from a
 cascade realisation of the factors (each section scaled by its own frequency, so a slow real pole
-beside a kHz mode stays well conditioned).
+beside a kHz mode stays well conditioned), through the project's one ZOH implementation
+(:mod:`piezo_ident.models.sampling`).
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ import numpy as np
 from numba import njit
 
 from piezo_ident.errors import FitError
-from piezo_ident.identify.dynamics.layout import expm_small as _expm_small
 from piezo_ident.models.dynamics import Dynamics
+from piezo_ident.models.sampling import (cascade, expm_small, first_order_section, pair_roots, quadratic_section,
+                                         zoh_sensor_tf_ss)
 
 #: a root whose standard deviation exceeds this fraction of its magnitude is reported as poorly determined
 POORLY_DETERMINED_REL_STD = 0.5
@@ -184,7 +186,7 @@ class RationalForm:
             elif zl:
                 b, wq = zl.pop(0)
                 n1 = b / wq
-            sections.append(_quadratic_section(wn, 2.0 * zeta * wn, n1, n2))
+            sections.append(quadratic_section(wn, 2.0 * zeta * wn, n1, n2))
             i += 2
         if self.n_pl:
             w = self.omega_ref * np.exp(theta[i])
@@ -192,24 +194,8 @@ class RationalForm:
             if zl:
                 b, wq = zl.pop(0)
                 n1 = b / wq
-            d = w * n1
-            sections.append((np.array([[-w]]), np.array([w]), np.array([1.0 - d]), d))
-        a, b, c, d = sections[0]
-        for a2, b2, c2, d2 in sections[1:]:
-            n1, n2 = a.shape[0], a2.shape[0]
-            big = np.zeros((n1 + n2, n1 + n2))
-            big[:n1, :n1], big[n1:, n1:], big[n1:, :n1] = a, a2, np.outer(b2, c)
-            a, b, c, d = big, np.concatenate([b, b2 * d]), np.concatenate([d2 * c, c2]), d2 * d
-        return a, b, c, float(d)
-
-
-def _quadratic_section(wn: float, a1: float, n1: float, n2: float):
-    """``wn^2 (n2 s^2 + n1 s + 1) / (s^2 + a1 s + wn^2)`` with states scaled by ``wn``."""
-    a0 = wn * wn
-    d = a0 * n2
-    c1, c0 = a0 * n1 - d * a1, a0 - d * a0           # remainder c1 s + c0 over the monic denominator
-    a = np.array([[-a1, -wn], [wn, 0.0]])
-    return a, np.array([wn, 0.0]), np.array([c1 / wn, c0 / wn**2]), d
+            sections.append(first_order_section(w, n1))
+        return cascade(sections)
 
 
 def _quadratic_roots(b1: float, b2: float) -> list[complex]:
@@ -227,17 +213,10 @@ def _quadratic_roots(b1: float, b2: float) -> list[complex]:
 
 def _pair_up(roots: np.ndarray, n_pairs: int) -> tuple[list, complex | None]:
     """Conjugate pairs, then real roots paired by magnitude; the odd real root (the fastest) alone."""
-    roots = np.asarray(roots, dtype=complex)
-    tol = 1e-9
-    upper = [r for r in roots if r.imag > tol * max(abs(r), 1e-300)]
-    reals = sorted((complex(r.real) for r in roots if abs(r.imag) <= tol * max(abs(r), 1e-300)), key=abs)
-    pairs = [(r, r.conjugate()) for r in upper]
-    lone = reals.pop() if (len(reals) % 2) else None
-    while reals:
-        pairs.append((reals.pop(0), reals.pop(0)))
-    if len(pairs) != n_pairs:
-        raise FitError("the zeros and poles do not pair into conjugate factors")
-    return pairs, lone
+    try:
+        return pair_roots(roots, n_pairs)
+    except ValueError:
+        raise FitError("the zeros and poles do not pair into conjugate factors") from None
 
 
 # --------------------------------------------------------------------------- evaluation and sampling
@@ -260,7 +239,7 @@ def _augmented_exp(a: np.ndarray, b: np.ndarray, t: float) -> tuple[np.ndarray, 
     n = a.shape[0]
     m = np.zeros((n + 1, n + 1))
     m[:n, :n], m[:n, n] = a * t, b * t
-    e = _expm_small(m)
+    e = expm_small(m)
     return e[:n, :n], e[:n, n]
 
 
@@ -277,56 +256,9 @@ def zoh_sensor_tf(form: RationalForm, theta: np.ndarray, delay_s: float, sample_
     b : ndarray, shape (m + n + 2,)
     a : ndarray, shape (n + 1,)
     """
-    ts = float(sample_time_s)
     a_c, b_c, c_c, d_c = form.state_space(theta)
-    steps = max(float(delay_s), 0.0) / ts
-    m = int(np.floor(steps + 1e-12))
-    frac = min(max(steps - m, 0.0), 1.0)
-    if frac < 1e-12:
-        frac = 0.0
     _, poles = form.roots(theta)
-    b, a = _zoh_kernel(a_c, b_c, c_c, float(d_c), np.exp(poles * ts), ts, frac)
-    return np.concatenate([np.zeros(m), b]), a
-
-
-@njit(cache=True, nogil=True)
-def _zoh_kernel(a_c, b_c, c_c, d_c, zpoles, ts, frac):
-    """``(b, a)`` of :func:`zoh_sensor_tf` without the whole-sample shift (compiled: called in every Jacobian)."""
-    n = a_c.shape[0]
-    m = np.zeros((n + 1, n + 1))
-    m[:n, :n] = a_c * ((1.0 - frac) * ts)
-    m[:n, n] = b_c * ((1.0 - frac) * ts)
-    e1 = _expm_small(m)
-    phi_late = np.ascontiguousarray(e1[:n, :n])
-    g0 = np.ascontiguousarray(e1[:n, n])
-    g1 = np.zeros(n)
-    phi = phi_late
-    if frac > 0.0:
-        m[:n, :n] = a_c * (frac * ts)
-        m[:n, n] = b_c * (frac * ts)
-        e2 = _expm_small(m)
-        phi = phi_late @ np.ascontiguousarray(e2[:n, :n])
-        g1 = phi_late @ np.ascontiguousarray(e2[:n, n])
-    h = np.zeros(n + 2)
-    h[1] = np.dot(c_c, g0) + d_c
-    row = c_c.copy()                      # C Phi^(k-2)
-    for k in range(2, n + 2):
-        nxt = row @ phi
-        h[k] = np.dot(nxt, g0) + np.dot(row, g1)
-        row = nxt
-    ac = np.zeros(n + 1, dtype=np.complex128)
-    ac[0] = 1.0
-    for i in range(zpoles.size):           # prod (1 - z_i q^-1)
-        for k in range(i + 1, 0, -1):
-            ac[k] -= zpoles[i] * ac[k - 1]
-    a = ac.real.copy()
-    b = np.zeros(n + 2)
-    for k in range(1, n + 2):
-        acc = 0.0
-        for j in range(min(k, n) + 1):
-            acc += a[j] * h[k - j]
-        b[k] = acc
-    return b, a
+    return zoh_sensor_tf_ss(a_c, b_c, c_c, d_c, poles, sample_time_s, delay_s, strictly_proper=form.nz < form.np_)
 
 
 def sampled_response(form: RationalForm, theta: np.ndarray, static_gain: float, delay_s: float,
@@ -359,9 +291,9 @@ def sample_dynamics(dynamics: Dynamics, sample_time_s: float, delay_s: float = 0
     b, a : ndarray
         Coefficients in powers of z^-1, ``a[0] = 1``, ``b[0] = 0``.
     """
-    scale = float(np.exp(np.mean(np.log(np.abs(np.concatenate([dynamics.poles, dynamics.zeros]))))))
-    form, theta = RationalForm.from_roots(dynamics.zeros, dynamics.poles, scale)
-    return zoh_sensor_tf(form, theta, delay_s, sample_time_s)
+    from dataclasses import replace
+
+    return replace(dynamics, delay_s=float(delay_s), extra={}).sensor_tf(sample_time_s)
 
 
 # --------------------------------------------------------------------------- the optimiser

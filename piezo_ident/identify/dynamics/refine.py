@@ -49,7 +49,7 @@ class Refinement:
 
 
 def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_lo: float, omega_hi: float, *,
-             n_starts: int, max_nfev: int) -> Refinement:
+             n_starts: int, max_nfev: int, delay_starts=(0.0,)) -> Refinement:
     """Rank the starts, refine the best, widen the transient window if the fit is slower, refine again.
 
     ``prob`` must have its rows set; they are rebuilt (``prob.set_rows``) when the window is widened.
@@ -60,7 +60,7 @@ def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_l
         No start, or every refinement failed.
     """
     npl = lay.np_
-    starts = ranked_starts(prob, lay, lo, hi, omega_lo, omega_hi, n_starts)
+    starts = ranked_starts(prob, lay, lo, hi, omega_lo, omega_hi, n_starts, delay_starts)
     best = refine(starts, prob, lay, lo, hi, max_nfev)
     if best is None:
         raise FitError("the output-error refinement of D(s) failed from every starting point")
@@ -75,6 +75,8 @@ def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_l
         best = again
     theta = best.x.copy()
     theta[:npl] = np.clip(theta[:npl], lo[:npl], hi[:npl])
+    if lay.n_delay:
+        theta[lay.delay_slice] = lay.delay_samples(theta)     # the folded value itself
     return Refinement(theta, converged=bool(best.status > 0), n_evaluations=int(best.nfev))
 
 

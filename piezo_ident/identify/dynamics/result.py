@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from piezo_ident.identify.dynamics.orders import choose_orders
+from piezo_ident.identify.dynamics.orders import candidates_text, choose_orders
 from piezo_ident.identify.dynamics.stepfit import StepFit
 from piezo_ident.identify.dynamics.text import fmt_root, poly_text
 
@@ -18,8 +18,8 @@ class DynamicsFitResult:
     fitter : StepFit
         Fitted (D(s) in ``fitter.dynamics_``, K in ``fitter.static_gain_``).
     section : dict
-        The section (:meth:`StepFit.section` plus ``order_selection`` / ``order_check`` /
-        ``validation`` when they apply).
+        The section (:meth:`StepFit.section` plus ``order_selection``, the candidates the orders were
+        chosen from, and ``validation`` when it applies).
     summary : dict
         The short result summary (for ``--json``).
     """
@@ -28,29 +28,29 @@ class DynamicsFitResult:
     section: dict
     summary: dict
 
-    def text(self) -> str:
-        """A tfest/compare-style summary."""
-        return summary_text(self.fitter, self.section)
+    def text(self, verbose: bool = False) -> str:
+        """A tfest/compare-style summary (with the table of candidate orders when ``verbose``)."""
+        return summary_text(self.fitter, self.section, verbose)
 
 
 def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None = None, coupling: bool = False,
-                      validate=None) -> DynamicsFitResult:
+                      validate=None, delay: str = "auto") -> DynamicsFitResult:
     """Fit D(s) and K to step recordings and assemble the model-file section (the ``fit-dynamics`` command).
 
     Parameters
     ----------
     data : AxisData or list of AxisData (or the array forms of :meth:`StepFit.fit`)
     n_zeros, n_poles : int, optional
-        Orders.  Default 2 and 2 (paper eq. 8) for a direct path; when neither is given and the
-        data cannot support 2/2 (a first-order device, say), they are chosen by BIC as for a
-        coupling path, with a warning.  For a coupling path
-        (``coupling=True``) the orders not given are chosen by the Bayesian information
-        criterion among (zeros, poles) = (0, 1), (0, 2), (1, 2), (2, 2): a cross path of a
-        few % of the range is often too small against the noise to support 2/2.
+        Orders; those not given are chosen from the data, up to 6 poles, by the Bayesian information
+        criterion checked against the sensor noise, a mode preferred to zeros on ties
+        (:mod:`piezo_ident.identify.dynamics.orders`).  The paper's device comes out 2/2 (eq. 8).
     coupling : bool
-        The data are a cross path (U_y -> z or U_z -> y).
+        The data are a cross path (U_y -> z or U_z -> y); same order search.
     validate : AxisData or list, optional
         Other recordings; their metrics go to ``section['validation']``.
+    delay : {'auto', 'fit', 'none'}
+        The input delay: fitted when the data show a dead time and it pays for its parameter
+        (``'auto'``), always (``'fit'``), never (``'none'``).
 
     Returns
     -------
@@ -61,7 +61,7 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
     InputError, FitError
         As :meth:`StepFit.fit`.
     """
-    fitter, extra = choose_orders(data, n_zeros, n_poles, coupling)
+    fitter, extra = choose_orders(data, n_zeros, n_poles, coupling, delay)
     section = fitter.section()
     section.update(extra)
     if validate is not None:
@@ -73,7 +73,8 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
         "fit_percent": fitter.metrics_.fit_percent, "residual_rms_um": fitter.metrics_.residual_rms_um,
         "uncertainty": section["uncertainty"], "noise_std_um": fitter.noise_std_um_,
         "quantum_um": fitter.quantum_um_, "sample_time": fitter.sample_time_s_,
-        "n_steps": len(section["steps"]), "orders": section["orders"],
+        "n_steps": len(section["steps"]), "orders": section["orders"], "delay_s": fitter.delay_s_,
+        "kind": "step",
     }
     if "validation" in section:
         summary["validation"] = {k: section["validation"][k] for k in ("fit_percent", "residual_rms_um", "static_gain")}
@@ -82,8 +83,8 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
     return DynamicsFitResult(fitter, section, summary)
 
 
-def summary_text(fitter: StepFit, section: dict) -> str:
-    """The few lines ``fit-dynamics`` prints: D(s), K, the roots with their std, fit and noise."""
+def summary_text(fitter: StepFit, section: dict, verbose: bool = False) -> str:
+    """The few lines ``fit-dynamics`` prints: D(s), K, the roots with their std, fit and noise (and the candidates)."""
     f = fitter
     d = f.dynamics_
     lines = [f"D(s) = {d.gain:.6g} · " + poly_text(d.zeros) + " / " + poly_text(d.poles) + "   (D(0) = 1)"]
@@ -93,6 +94,9 @@ def summary_text(fitter: StepFit, section: dict) -> str:
         for ru in roots:
             lines.append(f"  {kind} {fmt_root(ru.value):>22} rad/s  ± {ru.std_re:.3g} (re) ± {ru.std_im:.3g} (im)")
     lines.append(f"  gain {d.gain:.6g} ± {f.gain_std_:.3g}")
+    if f.fit_delay:
+        lines.append(f"  input delay {1e3 * f.delay_s_:.4g} ms ± {1e3 * f.delay_std_s_:.2g} "
+                     f"({f.delay_s_ / f.sample_time_s_:.3g} samples)")
     m = f.metrics_
     lines.append(f"  fit {m.fit_percent:.2f} %, residual RMS {1000 * m.residual_rms_um:.3g} nm, "
                  f"{sum(len(s) for s in f.steps_)} step(s) in {len(f.sources_)} recording(s), "
@@ -101,4 +105,12 @@ def summary_text(fitter: StepFit, section: dict) -> str:
     if "validation" in section:
         v = section["validation"]
         lines.append(f"  validation: fit {v['fit_percent']:.2f} %, residual RMS {1000 * v['residual_rms_um']:.3g} nm")
+    sel = section.get("order_selection")
+    if sel is not None and not sel.get("forced"):
+        z, p = sel["chosen"]
+        lines.append(f"  orders {z}/{p}{' with a delay' if sel.get('delay') else ''} chosen by BIC among "
+                     f"{sum(1 for c in sel['candidates'] if 'error' not in c)} fitted candidates"
+                     + ("" if verbose else " (--verbose lists them)"))
+    if verbose and sel is not None:
+        lines.append(candidates_text(sel))
     return "\n".join(lines)

@@ -4,7 +4,9 @@ Several guesses of the poles (a Steiglitz-McBride output-error estimate in discr
 continuous-time poles through ``p = ln(z) / T``, a first/second-order guess from the rise time and
 the overshoot, and a grid of log-spaced real poles and damped pairs), each with the numerator and the
 levels solved by linear least squares for its poles on the transient windows of the steps; the best
-few distinct ones are refined (:mod:`piezo_ident.identify.dynamics.refine`).
+few distinct ones are refined (:mod:`piezo_ident.identify.dynamics.refine`).  With a delay parameter the
+guesses are made without delay, and the best ``DELAY_START_POLES`` of them are tried again at each delay
+of a grid up to the dead time.
 """
 
 from __future__ import annotations
@@ -17,9 +19,12 @@ from piezo_ident.errors import FitError
 from piezo_ident.identify.dynamics.layout import Layout, sensor_tf_x
 from piezo_ident.identify.dynamics.rows import Problem
 
+#: with a delay parameter, this many of the best pole guesses are tried again at each delay of the grid
+DELAY_START_POLES = 8
+
 
 def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_lo: float, omega_hi: float,
-                  n_starts: int) -> list[np.ndarray]:
+                  n_starts: int, delay_starts=(0.0,)) -> list[np.ndarray]:
     """The ``n_starts`` best distinct starting parameter vectors (lowest linear-least-squares cost first).
 
     Parameters
@@ -32,6 +37,8 @@ def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, om
     omega_lo, omega_hi : float
         Range of the pole speeds in rad/s.
     n_starts : int
+    delay_starts : sequence of float
+        Delays in samples to start from (used when ``lay`` has a delay parameter).
 
     Raises
     ------
@@ -47,23 +54,31 @@ def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, om
         if td is None:
             continue
         td = np.clip(td, lo[: npl] + 1e-9, hi[: npl] - 1e-9)
-        start = linear_start(windows, first_piece, lay, td, alpha0)
+        start = linear_start(windows, first_piece, lay, td, alpha0, 0.0)
         if start is not None:
             candidates.append(start)
     if not candidates:
         raise FitError("no usable starting point for the dynamic fit")
     candidates.sort(key=lambda c: c[0])
+    if lay.n_delay:
+        for delay in (d for d in delay_starts if d > 0):
+            for _, theta in candidates[:DELAY_START_POLES]:
+                start = linear_start(windows, first_piece, lay, theta[:npl], alpha0, float(delay))
+                if start is not None:
+                    candidates.append(start)
+        candidates.sort(key=lambda c: c[0])
     chosen = []
+    dyn = np.r_[: npl, lay.delay_slice]            # distinct in the poles or the delay
     for cost, theta in candidates:
-        if all(np.max(np.abs(theta[: npl] - t[: npl])) > 0.05 for _, t in chosen):
+        if all(np.max(np.abs(theta[dyn] - t[dyn])) > 0.05 for _, t in chosen):
             chosen.append((cost, theta))
         if len(chosen) >= n_starts:
             break
     return [theta for _, theta in chosen]
 
 
-def linear_start(prob: Problem, first_piece, lay: Layout, td, alpha0):
-    """Numerator and levels by linear least squares for given poles: (cost, theta) or None.
+def linear_start(prob: Problem, first_piece, lay: Layout, td, alpha0, delay_samples: float = 0.0):
+    """Numerator and levels by linear least squares for given poles (and delay): (cost, theta) or None.
 
     ``prob`` is the window problem of :meth:`Problem.transient_windows`; each piece's level is
     projected out (Frisch-Waugh), the level of a record's first piece is its baseline.
@@ -74,7 +89,7 @@ def linear_start(prob: Problem, first_piece, lay: Layout, td, alpha0):
     for i in range(lay.nz + 1):
         numx = np.zeros(i + 1)
         numx[0] = 1.0                      # x^i
-        b, a = sensor_tf_x(numx, denx, lay.omega, prob.sample_time_s, poles)
+        b, a = sensor_tf_x(numx, denx, lay.omega, prob.sample_time_s, poles, delay_samples * prob.sample_time_s)
         regs.append(prob.step_columns(b, a) @ alpha0)
     R = np.column_stack(regs)
     if not np.all(np.isfinite(R)):
@@ -92,7 +107,8 @@ def linear_start(prob: Problem, first_piece, lay: Layout, td, alpha0):
     levels = np.array([np.sum(w2[sl] * rest[sl]) / np.sum(w2[sl]) for sl in prob.row_slices])
     cost = float(np.sum(w2 * (rest - np.concatenate([np.full(sl.stop - sl.start, lv)
                                                        for sl, lv in zip(prob.row_slices, levels)])) ** 2))
-    theta = np.concatenate([td, gamma[1:] / gamma[0], levels[first_piece], gamma[0] * alpha0])
+    theta = np.concatenate([td, gamma[1:] / gamma[0], [delay_samples] * lay.n_delay, levels[first_piece],
+                            gamma[0] * alpha0])
     return cost, theta
 
 

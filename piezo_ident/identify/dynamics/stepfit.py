@@ -8,7 +8,8 @@ import numpy as np
 
 from piezo_ident.errors import NotFittedError, PiezoIdentWarning
 from piezo_ident.identify.dynamics.checks import (OrdersNotSupported, check_enough_samples, check_orders,
-                                                  check_poles_resolved, check_step_sizes, misfit, unsettled_steps)
+                                                  check_poles_resolved, check_step_sizes, dead_time_samples, misfit,
+                                                  unsettled_steps)
 from piezo_ident.identify.dynamics.layout import Layout
 from piezo_ident.identify.dynamics.metrics import FitMetrics, fit_percent, overall_fit, static_gain, validation_metrics
 from piezo_ident.identify.dynamics.records import as_step_records
@@ -25,7 +26,10 @@ class StepFit:
     Parameters
     ----------
     n_zeros, n_poles : int
-        Orders of D(s) (paper eq. 8: 2 and 2).  ``n_zeros <= n_poles``.
+        Orders of D(s) (paper eq. 8: 2 and 2).  ``n_zeros <= n_poles``, any order the data carry.
+    fit_delay : bool
+        Fit an input delay too, between 0 and the dead time the data show (the samples after each step
+        before its output leaves the noise, :func:`~piezo_ident.identify.dynamics.checks.dead_time_samples`).
     n_starts : int
         How many of the best starting points are refined by nonlinear least squares.
     max_nfev : int
@@ -34,7 +38,11 @@ class StepFit:
     Attributes
     ----------
     dynamics_ : Dynamics
-        The fitted D(s); D(0) = 1 exactly by construction.
+        The fitted D(s) (with its ``delay_s``); D(0) = 1 exactly by construction.
+    delay_s_, delay_std_s_ : float
+        The input delay in s and its standard deviation (0 and 0 without ``fit_delay``).
+    dead_time_samples_ : int
+        The dead time the data show (the bound of the delay), in samples.
     static_gain_ : float
         K in µm/V: the least-squares slope ``Σ α_j ΔU_j / Σ ΔU_j²`` of the fitted step amplitudes
         against the input steps (one step: α / ΔU).
@@ -76,9 +84,11 @@ class StepFit:
     Paper section IV-B and eq. 7-8 (D identified from the raw step response).
     """
 
-    def __init__(self, n_zeros: int = 2, n_poles: int = 2, *, n_starts: int = 4, max_nfev: int = 400):
+    def __init__(self, n_zeros: int = 2, n_poles: int = 2, *, fit_delay: bool = False, n_starts: int = 4,
+                 max_nfev: int = 400):
         self.n_zeros = n_zeros
         self.n_poles = n_poles
+        self.fit_delay = fit_delay
         self.n_starts = n_starts
         self.max_nfev = max_nfev
 
@@ -120,12 +130,15 @@ class StepFit:
         prob = Problem.from_records(as_step_records(data, sample_time_s))
         self.noise_std_baseline_um_, self.quantum_um_ = check_step_sizes(prob)
         omega_lo, omega_hi = prob.omega_range()
-        lay = Layout(nz, npl, float(np.sqrt(omega_lo * omega_hi)), len(prob.records), prob.n_steps)
+        self.dead_time_samples_ = dead = dead_time_samples(prob, self.noise_std_baseline_um_, self.quantum_um_)
+        lay = Layout(nz, npl, float(np.sqrt(omega_lo * omega_hi)), len(prob.records), prob.n_steps,
+                     max_delay_samples=float(dead) if self.fit_delay else None)
         check_enough_samples(prob, lay)
         lo, hi = lay.bounds(omega_lo, omega_hi)
         lay.lo_den, lay.hi_den = lo[:npl], hi[:npl]
         prob.set_rows(resolved_for(rough_tau_samples(prob), prob.n_steps))
-        found = estimate(prob, lay, lo, hi, omega_lo, omega_hi, n_starts=self.n_starts, max_nfev=self.max_nfev)
+        found = estimate(prob, lay, lo, hi, omega_lo, omega_hi, n_starts=self.n_starts, max_nfev=self.max_nfev,
+                         delay_starts=np.unique(np.round(np.linspace(0.0, dead - 1.0, min(dead, 8)))))
         self._finish(prob, lay, found)
         return self
 
@@ -177,6 +190,10 @@ class StepFit:
             "static_gain_data": self.static_gain_data_,
             "sample_time": self.sample_time_s_,
             "orders": {"zeros": int(self.n_zeros), "poles": int(self.n_poles)},
+            "delay_s": self.delay_s_,
+            "delay_std_s": self.delay_std_s_,
+            "delay_fitted": bool(self.fit_delay),
+            "dead_time_samples": int(self.dead_time_samples_),
             "metrics": self.metrics_.to_dict(),
             "uncertainty": {
                 "gain_std": self.gain_std_,
@@ -210,7 +227,8 @@ class StepFit:
         poles = lay.poles(theta[lay.den_slice])
         check_poles_resolved(poles, ts, lay.np_)
         zeros = lay.zeros(theta[lay.num_slice])
-        dyn = Dynamics(zeros=zeros, poles=poles)
+        delay_s = lay.delay_samples(theta) * ts
+        dyn = Dynamics(zeros=zeros, poles=poles, delay_s=delay_s)
         resid = prob.residual(theta, lay)
         n, p = resid.size, lay.size
         if n <= p:
@@ -232,6 +250,9 @@ class StepFit:
             per_record_fit_percent=[fit_percent(r.output_um, pr - r.output_um) for r, pr in zip(prob.records, preds)],
             n_rows_fitted=int(n), resolved_samples_per_step=int(prob.resolved))
         self.zeros_std_, self.poles_std_, self.gain_std_ = unc.zeros_std, unc.poles_std, unc.gain_std
+        self.delay_s_ = float(delay_s)
+        self.delay_std_s_ = (float(np.sqrt(max(cov[lay.delay_slice, lay.delay_slice][0, 0], 0.0))) * ts
+                             if lay.n_delay else 0.0)
         self.roots_covariance_ = unc.roots_covariance
         # sensor noise from the residual of every sample (many more than the baseline), quantisation removed,
         # unless the residual is mostly model error: then the baseline before the step is the noise
