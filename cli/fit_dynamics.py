@@ -1,4 +1,4 @@
-"""`piezo-ident fit-dynamics`: D(s) (zeros, poles, D(0) = 1) and K from step recordings (contract section 2)."""
+"""`piezo-ident fit-dynamics`: K, D(s) (D(0) = 1) and an input delay from steps, a broadband record or an FRF."""
 
 from __future__ import annotations
 
@@ -15,42 +15,63 @@ from .common import AXIS, emit, json_option, recording_options
 @click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",
               help="Model file; only axes.<axis>.dynamics (or the coupling path) is replaced.")
 @click.option("--zeros", "n_zeros", type=click.IntRange(min=0), default=None,
-              help="Number of zeros of D(s) [default 2; coupling paths: chosen by BIC].")
+              help="Number of zeros of D(s) [default: chosen from the data].")
 @click.option("--poles", "n_poles", type=click.IntRange(min=1), default=None,
-              help="Number of poles of D(s) [default 2; coupling paths: chosen by BIC].")
+              help="Number of poles of D(s) [default: chosen from the data, up to 6 for steps, 8 otherwise].")
+@click.option("--kind", type=click.Choice(["auto", "step", "broadband", "frf"]), default="auto", show_default=True,
+              help="The kind of data: auto decides by the data (see above).")
+@click.option("--delay", type=click.Choice(["auto", "fit", "none"]), default="auto", show_default=True,
+              help="Input delay: auto fits one when the data show it, fit always, none never.")
 @click.option("--validate", "validate_paths", multiple=True, type=click.Path(dir_okay=False), metavar="DATA2",
-              help="Another step recording to compute the same metrics on (repeatable).")
+              help="Another step recording to compute the same metrics on (repeatable; step fits).")
 @click.option("--from-axis", type=AXIS, default=None,
               help="Input axis of a coupling path (e.g. --axis z --from-axis y fits U_y -> z).")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
-              help="Write measured-vs-model step figures (PNG) into DIR.")
+              help="Write figures (PNG) into DIR: the step against the model, the Bode plot against the FRF, "
+                   "or a zoom and the residual spectrum of a broadband record.")
+@click.option("--verbose", is_flag=True, help="List the candidate orders the fit chose from.")
 @recording_options
 @json_option
-def fit_dynamics(data, axis, model_path, n_zeros, n_poles, validate_paths, from_axis, plot_dir,
-                 time_col, input_col, output_col, output_unit, sensor_gain_um_per_v, sample_time_s, as_json) -> None:
-    """Fit D(s) (zeros, poles, D(0) = 1) and the static gain K to step recordings.
+def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate_paths, from_axis, plot_dir,
+                 verbose, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v, sample_time_s,
+                 as_json) -> None:
+    """Fit K, D(s) (D(0) = 1, any order) and an input delay to DATA.
 
-    DATA are one or more step recordings of the axis (several steps per file
-    allowed; all files are fitted together).  The result goes to
-    axes.<axis>.dynamics of MODEL.json, or to axes.<axis>.coupling.<from>.dynamics
-    with --from-axis.
+    DATA are step recordings (one or more steps per file; all files fitted
+    together), one broadband recording (chirp, multisine, PRBS), or one
+    frequency-response file (columns f and re/im or mag/phase, optional
+    coherence).  The data decide which: a file with a frequency column and a
+    response but no time column is a frequency response; a time recording
+    whose input is piecewise constant with at most 50 steps is a step
+    recording; any other input is broadband (refused when it excites too few
+    frequencies for the model).  --kind forces one.  For a frequency
+    response, --sample-time T says it was measured on the sampled rig.  The
+    orders not given are chosen by BIC against the noise level (a lightly
+    damped mode is kept as two poles, not replaced by zeros).
+
+    The result goes to axes.<axis>.dynamics of MODEL.json, or to
+    axes.<axis>.coupling.<from>.dynamics with --from-axis.
     """
     from piezo_ident.identify.dynamics import fit_axis_dynamics
-    from piezo_ident.io.modelfile import update_model
+    from piezo_ident.io.modelfile import path_section, update_model
 
     if plot_dir is not None:
         Path(plot_dir).mkdir(parents=True, exist_ok=True)   # an unusable folder fails before the fit, not after
     fit = fit_axis_dynamics(data, axis, model_path=model_path, from_axis=from_axis, n_zeros=n_zeros, n_poles=n_poles,
                             validate_paths=validate_paths, time_col=time_col, input_col=input_col,
                             output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s,
-                            sensor_gain_um_per_v=sensor_gain_um_per_v)
-    update_model(model_path, axis, "dynamics", fit.section, coupling_from=fit.from_axis)
-    summary, text = dict(fit.summary), fit.text()
+                            sensor_gain_um_per_v=sensor_gain_um_per_v, kind=kind, delay=delay)
+    doc = update_model(model_path, axis, "dynamics", fit.section, coupling_from=fit.from_axis)
+    summary = dict(fit.summary, kind_reason=fit.kind_reason)
+    text = f"{fit.kind} fit ({fit.kind_reason})\n" + fit.text(verbose)
     if plot_dir is not None:
-        from piezo_ident.report.dynamics import plot_step_fit
+        from piezo_ident.report.dynamics import plot_dynamics_fit
 
         stem = f"dynamics_{axis}" + (f"_from_{fit.from_axis}" if fit.from_axis else "")
-        figures = plot_step_fit(fit.fitter, plot_dir, stem, validation=fit.validation_data)
+        figures = plot_dynamics_fit(fit, plot_dir, stem)
         summary["figures"] = [str(f) for f in figures]
         text += "\n  figures: " + ", ".join(str(f) for f in figures)
+    if "hysteresis" not in path_section(doc, axis, fit.from_axis):
+        text += ("\n  next: fit-hysteresis on a sine recording of the path (it uses this D(s)); synth-imc and "
+                 "validate need both")
     emit(summary, as_json, text + f"\n  wrote {fit.where} to {model_path}")

@@ -593,46 +593,43 @@ def test_too_low_order_is_a_misfit_warning_and_the_noise_comes_from_the_baseline
 
 
 @pytest.mark.parametrize("seed", [1, 8])
-def test_default_orders_a_first_order_device_cannot_support_fall_back_to_bic(seed):
-    # a first-order device (pole -250 rad/s), one 10 V step: for 2 of 12 noise seeds the default 2/2 put the
-    # second pole at -28 000 to -34 000 rad/s, beyond what 0.2 ms resolves, and fit-dynamics stopped with exit 2
+def test_default_orders_of_a_first_order_device_are_one_pole(seed):
+    # a first-order device (pole -250 rad/s), one 10 V step: for 2 of 12 noise seeds a 2/2 fit puts the
+    # second pole at -28 000 to -34 000 rad/s, beyond what 0.2 ms resolves: the orders the user asks for
+    # stay an error, the default search picks one pole (no warning: nothing was asked that failed)
     from _first_order_step import TRUTH as truth, first_order_step
 
     u, y = first_order_step(seed)
     with pytest.raises(FitError, match="faster than the sample time"):
         fit_step_dynamics((u, y, TS), n_zeros=2, n_poles=2)   # orders the user asked for: still an error
-    with pytest.warns(PiezoIdentWarning, match=r"default orders 2/2 do not fit.*0 zeros and 1 pole "):
-        res = fit_step_dynamics((u, y, TS))
+    res = fit_step_dynamics((u, y, TS))
     assert res.section["orders"] == {"zeros": 0, "poles": 1}
     assert res.section["order_selection"]["chosen"] == [0, 1]
     assert_roots_close(res.fitter.dynamics_.poles, res.fitter.poles_std_, truth.poles, rel_tol=0.01)
 
 
-def test_a_third_pole_behind_the_default_2_2_is_pointed_out():
+def test_a_third_pole_is_found_not_replaced_by_zeros():
     # poles -2500, -1200, -200 rad/s: 2/2 fits to the noise with complex right-half-plane zeros
-    # (+2163 +/- 3196j in the audit run), which the full IMC design keeps as an all-pass, asking 26 V, not 10 V
+    # (+2163 +/- 3196j in the audit run), which the full IMC design keeps as an all-pass, asking 26 V, not 10 V.
+    # The default search prefers the three poles (fewer parameters at a BIC within the tie of 2/2's)
     dyn = Dynamics([], [-2500.0, -1200.0, -200.0])
     u, y = simulate_steps(dyn, [10.0], segment=900, seed=2)
-    with pytest.warns(PiezoIdentWarning, match=r"prefer 0 zeros and 3 poles.*--zeros 0 --poles 3"):
-        res = fit_step_dynamics((u, y, TS))
-    assert res.section["orders"] == {"zeros": 2, "poles": 2}          # the default is kept, the user is told
-    check = res.section["order_check"]
-    assert check["suggested"] == [0, 3] and min(c["bic"] for c in check["candidates"]) < check["default_bic"] - 10
-    # the paper's structure is not second-guessed
-    from piezo_ident.io.recording import load_axis_data
-
-    data = [load_axis_data(DATASET / "step_z_10V.csv.gz", "z")]
-    assert "order_check" not in fit_step_dynamics(data).section
+    res = fit_step_dynamics((u, y, TS))
+    assert res.section["orders"] == {"zeros": 0, "poles": 3}
+    table = res.section["order_selection"]["candidates"]
+    assert {(c["zeros"], c["poles"]) for c in table} >= {(0, 3), (1, 2), (2, 2)}
+    assert np.all(res.fitter.dynamics_.poles.real < 0) and res.fitter.dynamics_.zeros.size == 0
+    assert np.min(np.abs(res.fitter.dynamics_.poles)) == pytest.approx(200.0, rel=0.02)
 
 
-def test_the_higher_order_check_of_a_long_step_train_looks_at_its_first_samples(monkeypatch):
-    """On a long record the candidates are fitted on its first steps, against a 2/2 fit of the same samples."""
+def test_the_order_search_of_a_long_step_train_looks_at_its_first_samples(monkeypatch):
+    """On a long record the candidates are fitted on its first steps; the chosen order then on everything."""
     import piezo_ident.identify.dynamics.orders as orders
     from piezo_ident.identify.dynamics.records import as_step_records, first_samples
 
     dyn = Dynamics([], [-2500.0, -1200.0, -200.0])
     u, y = simulate_steps(dyn, [10.0, 0.0, 10.0, 0.0, 10.0, 0.0], segment=900, seed=2)
-    monkeypatch.setattr(orders, "HIGHER_ORDER_CHECK_SAMPLES", 2000)       # the first two steps of six
+    monkeypatch.setattr(orders, "ORDER_SEARCH_SAMPLES", 2000)       # the first two steps of six
     seen = []
     real_fit = StepFit.fit
 
@@ -642,12 +639,13 @@ def test_the_higher_order_check_of_a_long_step_train_looks_at_its_first_samples(
         return out
 
     monkeypatch.setattr(StepFit, "fit", spy)
-    with pytest.warns(PiezoIdentWarning, match=r"prefer 0 zeros and 3 poles"):
-        res = fit_step_dynamics((u, y, TS))
-    assert seen[0] == (2, 2, u.size)                                     # the fit itself: every sample
-    assert [s[2] for s in seen[1:]] == [2000, 2000, 2000]                # 2/2, 0/3, 1/3 on the first 2000
-    assert res.section["order_check"]["suggested"] == [0, 3]
-    # a short record is checked whole
+    res = fit_step_dynamics((u, y, TS))
+    assert res.section["orders"] == {"zeros": 0, "poles": 3}
+    assert {s[2] for s in seen[:-1]} == {2000}                       # every candidate on the first 2000
+    assert seen[-1] == (0, 3, u.size)                                # the chosen order: every sample
+    assert res.section["order_selection"]["searched_samples"] == 2000
+    assert res.fitter.metrics_.n_samples == u.size
+    # a short record is searched whole
     recs = as_step_records((u, y, TS))
     assert first_samples(recs, u.size) is None
     cut = first_samples(recs + recs, u.size + 10)

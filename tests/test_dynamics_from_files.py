@@ -37,7 +37,7 @@ def test_a_coupling_path_and_a_from_axis_equal_to_the_axis():
     assert cross.data[0].input_col == "u_y" and cross.data[0].output_col == "z"
     direct = fit_axis_dynamics([STEP_Z, STEP_Z], "z", from_axis="z", n_zeros=2, n_poles=2)
     assert direct.from_axis is None and direct.where == "axes.z.dynamics"
-    assert direct.summary["n_steps"] == 2 and "order_selection" not in direct.section
+    assert direct.summary["n_steps"] == 2 and direct.section["order_selection"]["forced"] is True
 
 
 def test_bad_files_are_refused_before_fitting(tmp_path, monkeypatch):

@@ -72,6 +72,16 @@ class DynamicsEstimate:
         s = 2j * np.pi * np.asarray(frequency_hz, dtype=float)
         return self.static_gain * self.dynamics(s) * np.exp(-s * self.delay_s)
 
+    @property
+    def delayed_dynamics(self) -> Dynamics:
+        """D(s) with its delay (``Dynamics.delay_s``): what the plant, the internal model and the loop sample."""
+        return Dynamics(self.dynamics.zeros, self.dynamics.poles, self.dynamics.gain, delay_s=self.delay_s)
+
+    def order_selection(self, forced: bool = False) -> dict:
+        """The candidates the orders were chosen from, in the shape of the step fit's ``order_selection``."""
+        return {"criterion": "BIC", "chosen": [self.orders["zeros"], self.orders["poles"]], "delay": True,
+                "forced": bool(forced), "candidates": _jsonable(self.candidates)}
+
     def section(self) -> dict:
         """The ``axes.<axis>.dynamics`` section of MODEL.json (contract section 4)."""
         d = Dynamics(self.dynamics.zeros, self.dynamics.poles, self.dynamics.gain).to_dict()
@@ -83,6 +93,30 @@ class DynamicsEstimate:
         if self.sample_time_s is not None:
             d["sample_time"] = float(self.sample_time_s)
         return d
+
+    def text(self, what: str = "the data") -> str:
+        """A few lines like the step fit's: D(s), K, the delay, the modes, the roots with their std, the fit."""
+        from piezo_ident.identify.dynamics.text import fmt_root, poly_text
+
+        d, u, m = self.dynamics, self.uncertainty, self.metrics
+        lines = [f"D(s) = {d.gain:.6g} · " + poly_text(d.zeros) + " / " + poly_text(d.poles) + "   (D(0) = 1)",
+                 f"  static gain K = {self.static_gain:.6g} ± {self.static_gain_std:.2g} µm/V",
+                 f"  input delay {1e3 * self.delay_s:.4g} ms ± {1e3 * self.delay_std_s:.2g}"
+                 + (f" ({self.delay_s / self.sample_time_s:.3g} samples)" if self.sample_time_s else "")]
+        for mode in self.modes:
+            lines.append(f"  mode {mode['frequency_hz']:.5g} ± {mode['frequency_std_hz']:.2g} Hz, damping "
+                         f"{mode['damping']:.3g} ± {mode['damping_std']:.2g}")
+        for kind, roots, stds in (("zero", d.zeros, u.get("zeros_std", [])), ("pole", d.poles, u.get("poles_std", []))):
+            for r, sd in zip(roots, stds):
+                lines.append(f"  {kind} {fmt_root(r):>22} rad/s  ± {sd[0]:.3g} (re) ± {sd[1]:.3g} (im)")
+        if "relative_error_rms" in m:
+            lines.append(f"  fit {m['fit_percent']:.2f} %, relative error {100 * m['relative_error_rms']:.3g} % RMS "
+                         f"over {m['n_points']} points of {what}")
+        else:
+            lines.append(f"  fit {m['fit_percent']:.2f} %, residual RMS {1e3 * m['residual_rms_um']:.3g} nm over "
+                         f"{m['n_samples']} samples of {what}"
+                         + ("" if self.sample_time_s is None else f", sample time {self.sample_time_s:g} s"))
+        return "\n".join(lines)
 
 
 def warn_not_converged(what: str, message: str) -> None:

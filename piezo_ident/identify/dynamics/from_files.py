@@ -1,87 +1,145 @@
-"""The file layer of the dynamics fit: recordings and MODEL.json in, the fitted section out.
+"""The file layer of the dynamics fit: data files and MODEL.json in, the fitted section out.
 
-The numerical fit (:func:`piezo_ident.identify.dynamics.result.fit_step_dynamics`,
-:class:`piezo_ident.identify.dynamics.stepfit.StepFit`) takes arrays; this is the one thin layer that
-reads the recording files of a path and refuses a foreign model file before minutes of fitting.
-Writing the section is the caller's (``update_model(model_path, fit.axis, "dynamics", fit.section,
-coupling_from=fit.from_axis)``).
+:func:`fit_axis_dynamics` takes step recordings, a broadband recording or a frequency-response file and
+decides by the data which fit they call for (:mod:`piezo_ident.identify.dynamics.kinds`: an FRF file by its
+columns; a time recording whose input is a few clean steps -> the step fit; any other input -> the
+broadband fit), unless ``kind`` forces one.  The numerical fits take arrays
+(:func:`~piezo_ident.identify.dynamics.result.fit_step_dynamics`,
+:func:`~piezo_ident.identify.dynamics.broadband.fit_broadband`,
+:func:`~piezo_ident.identify.dynamics.frequency.fit_frequency_response`); this is the one thin layer that
+reads the files and refuses a foreign model file before minutes of fitting.  Writing the section is the
+caller's (``update_model(model_path, fit.axis, "dynamics", fit.section, coupling_from=fit.from_axis)``).
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from piezo_ident.errors import InputError
+from piezo_ident.identify.dynamics.kinds import check_kind, time_record_kind
 from piezo_ident.identify.dynamics.result import fit_step_dynamics, summary_text
-from piezo_ident.identify.dynamics.stepfit import StepFit
 
 
 @dataclass(frozen=True)
 class AxisDynamicsFit:
-    """The dynamics of one path fitted from recording files (what ``fit-dynamics`` writes and prints).
+    """The dynamics of one path fitted from data files (what ``fit-dynamics`` writes and prints).
 
     Attributes
     ----------
-    fitter : StepFit
-        The fitted model (D(s) in ``fitter.dynamics_``, K in ``fitter.static_gain_``).
+    fitter : StepFit or None
+        The step fit (D(s) in ``fitter.dynamics_``, K in ``fitter.static_gain_``); None for the other kinds.
     section : dict
         What goes to ``axes.<axis>.dynamics`` (or ``axes.<axis>.coupling.<from_axis>.dynamics``)
         of MODEL.json.
     summary : dict
-        The short result summary (for ``--json``), with ``model``, ``axis`` and ``from_axis``.
+        The short result summary (for ``--json``), with ``kind``, ``model``, ``axis`` and ``from_axis``.
     axis, from_axis : str
         Output axis, and input axis of a coupling path (None for the direct path).
-    data : list of AxisData
-        The recordings fitted.
+    data : list
+        The recordings fitted (AxisData), or the frequency response (one FrequencyResponse).
     validation_data : list of AxisData or None
-        The recordings the fit was validated on.
+        The recordings a step fit was validated on.
+    kind : {'step', 'broadband', 'frf'}
+        The fit made.
+    estimate : DynamicsEstimate or None
+        The broadband or frequency-response fit.
+    kind_reason : str
+        Why this kind (the data's rule, or "given").
     """
 
-    fitter: StepFit
+    fitter: object
     section: dict
     summary: dict
     axis: str
     from_axis: str | None
     data: list
     validation_data: list | None
+    kind: str = "step"
+    estimate: object = None
+    kind_reason: str = field(default="", compare=False)
 
     @property
     def where(self) -> str:
         """The section's place in MODEL.json, e.g. ``axes.z.coupling.y.dynamics``."""
         return f"axes.{self.axis}.coupling.{self.from_axis}.dynamics" if self.from_axis else f"axes.{self.axis}.dynamics"
 
-    def text(self) -> str:
-        """A tfest/compare-style summary (D(s), K, the roots with their std, fit, noise)."""
-        return summary_text(self.fitter, self.section)
+    @property
+    def dynamics(self):
+        """The fitted D(s) with its input delay (:class:`~piezo_ident.models.dynamics.Dynamics`)."""
+        return self.fitter.dynamics_ if self.fitter is not None else self.estimate.delayed_dynamics
+
+    @property
+    def static_gain(self) -> float:
+        """K in µm/V."""
+        return float(self.fitter.static_gain_ if self.fitter is not None else self.estimate.static_gain)
+
+    @property
+    def fit_percent(self) -> float:
+        return float(self.fitter.metrics_.fit_percent if self.fitter is not None
+                     else self.estimate.metrics["fit_percent"])
+
+    def text(self, verbose: bool = False) -> str:
+        """A tfest/compare-style summary (D(s), K, the delay, the roots with their std, fit, noise)."""
+        if self.fitter is not None:
+            return summary_text(self.fitter, self.section, verbose)
+        from piezo_ident.identify.dynamics.orders import candidates_text
+
+        what = "the frequency response" if self.kind == "frf" else "the broadband record"
+        lines = [self.estimate.text(what)]
+        sel = self.section["order_selection"]
+        z, p = sel["chosen"]
+        if not sel["forced"]:
+            n = sum(1 for c in sel["candidates"] if "error" not in c)
+            lines.append(f"  orders {z}/{p} chosen by BIC among {n} fitted candidates"
+                         + ("" if verbose else " (--verbose lists them)"))
+        if verbose:
+            lines.append(candidates_text(sel, *(("rel. RMS %", 100.0) if self.kind == "frf" else ("RMS nm", 1e3))))
+        return "\n".join(lines)
 
 
 def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str | None = None,
                       n_zeros: int | None = None, n_poles: int | None = None, validate_paths=(),
                       time_col=None, input_col=None, output_col=None, output_unit: str | None = None,
-                      sample_time_s: float | None = None,
-                      sensor_gain_um_per_v: float | None = None) -> AxisDynamicsFit:
-    """Fit D(s) and K of one path to step recording files (the library side of ``fit-dynamics``).
+                      sample_time_s: float | None = None, sensor_gain_um_per_v: float | None = None,
+                      kind: str = "auto", delay: str = "auto") -> AxisDynamicsFit:
+    """Fit K, D(s) and an input delay of one path to data files (the library side of ``fit-dynamics``).
+
+    The kind of data decides the fit (``kind='auto'``, :mod:`piezo_ident.identify.dynamics.kinds`):
+
+    * a frequency-response file (columns ``f`` and ``re``/``im`` or a magnitude and phase, no time column)
+      -> :func:`~piezo_ident.identify.dynamics.frequency.fit_frequency_response`;
+    * time recordings whose input is piecewise constant with at most 50 steps -> the step fit (all files
+      together: one D(s), a baseline per file, an amplitude per step);
+    * any other time recording (chirp, multisine, PRBS, noise) -> the broadband fit (one file), which
+      refuses an input not rich enough for the model.
 
     Parameters
     ----------
     data_paths : path-like or sequence of path-like
-        Step recordings of the path (see :func:`piezo_ident.io.recording.load_axis_data`), fitted
-        together: one D(s), a baseline per file, an amplitude per step.
+        The data files (see above).
     axis : {'y', 'z'}
         Output axis.
     model_path : path-like, optional
         The MODEL.json the section is for: when it exists it must be a piezo-ident model (checked
         before fitting); named in the summary.
     from_axis : {'y', 'z'}, optional
-        Input axis of a coupling path (e.g. ``'y'`` with ``axis='z'``: U_y -> z); its orders, when
-        not given, are chosen by BIC.  Equal to ``axis`` (or None): the direct path.
+        Input axis of a coupling path (e.g. ``'y'`` with ``axis='z'``: U_y -> z).  Equal to ``axis``
+        (or None): the direct path.
     n_zeros, n_poles : int, optional
-        Orders of D(s) (see :func:`piezo_ident.identify.dynamics.result.fit_step_dynamics`).
+        Orders of D(s); those not given are chosen from the data (BIC against the noise level).
     validate_paths : sequence of path-like
-        Other step recordings (same columns) for the validation metrics.
+        Other step recordings (same columns) for the validation metrics of a step fit.
     time_col, input_col, output_col, output_unit, sample_time_s, sensor_gain_um_per_v
-        The recording options (see :func:`piezo_ident.io.recording.load_axis_data`).
+        The recording options (see :func:`piezo_ident.io.recording.load_axis_data`).  For a frequency
+        response, ``output_unit`` and ``sensor_gain_um_per_v`` as for recordings, and ``sample_time_s``
+        says it was measured on the sampled rig at that sample time (compared as the ZOH-sampled model,
+        and written as the model's sample time); without it the response is continuous-time.
+    kind : {'auto', 'step', 'broadband', 'frf'}
+        Force the fit instead of the rule above.
+    delay : {'auto', 'fit', 'none'}
+        The input delay: fitted when the data show one (``'auto'``: the step fit when a dead time pays for
+        its parameter, the other fits up to 20 samples), always, or never.
 
     Returns
     -------
@@ -90,35 +148,140 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
     Raises
     ------
     InputError
-        A recording that cannot be read or fitted (no step, no baseline, a step lost in the noise).
+        A file that cannot be read or fitted (no step and not broadband either, an input not rich enough,
+        an FRF with frequencies not increasing ...), mixed kinds of files, several broadband or FRF files.
     ModelError
         ``model_path`` exists but is not a piezo-ident model.
     FitError
-        Orders the data cannot support, or every refinement failed.
+        Orders the data cannot carry, or no fit converged.
     """
     from pathlib import Path
 
+    from piezo_ident.identify.dynamics.orders import DELAY_MODES
+    from piezo_ident.io.frf import file_kind
     from piezo_ident.io.modelfile import load_model
     from piezo_ident.io.recording import load_axis_data
 
+    check_kind(kind)
+    if delay not in DELAY_MODES:
+        raise InputError(f"the delay must be one of {', '.join(DELAY_MODES)}, not {delay!r}")
     paths = _paths(data_paths)
     if not paths:
-        raise InputError("give at least one step recording to fit the dynamics to")
+        raise InputError("give at least one step recording, broadband recording or frequency-response file "
+                         "to fit the dynamics to")
     if from_axis == axis:
         from_axis = None
+    if axis not in ("y", "z"):
+        raise InputError(f"Axis must be 'y' or 'z', not {axis!r}.")
+    file_kinds = [file_kind(p) for p in paths] if kind in ("auto", "frf") else ["time"] * len(paths)
+    if kind == "frf" or (kind == "auto" and "frequency_response" in file_kinds):
+        if len(paths) > 1:
+            what = "frequency-response files" if all(k == "frequency_response" for k in file_kinds) else \
+                "a frequency-response file with time recordings"
+            raise InputError(f"give one frequency-response file on its own, not {what} "
+                             f"({', '.join(str(p) for p in paths)})")
+        if any(v is not None for v in (time_col, input_col, output_col)) or validate_paths:
+            raise InputError(f"{paths[0]} is a frequency response: --time-col, --input-col, --output-col and "
+                             "--validate apply to time recordings only")
+        if model_path is not None and Path(model_path).exists():
+            load_model(model_path)
+        return _fit_frf(paths[0], axis, from_axis, model_path, n_zeros, n_poles, output_unit, sample_time_s,
+                        sensor_gain_um_per_v, delay, "given" if kind == "frf" else "its columns are a frequency response")
     kw = dict(from_axis=from_axis, input_col=input_col, output_col=output_col, time_col=time_col,
               output_unit=output_unit, sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v)
     records = [load_axis_data(p, axis, **kw) for p in paths]
     validation = [load_axis_data(p, axis, **kw) for p in _paths(validate_paths)] or None
     if model_path is not None and Path(model_path).exists():
         load_model(model_path)  # refuse a foreign file before fitting, not after
+    kinds = {}
+    if kind == "auto":
+        kinds = {r.source: time_record_kind(r.input_v, r.output_um, r.sample_time_s, r.source) for r in records}
+        found = {k.kind for k in kinds.values()}
+        if len(found) > 1:
+            detail = "; ".join(f"{src}: {k.kind} ({k.reason})" for src, k in kinds.items())
+            raise InputError(f"the recordings are of different kinds ({detail}): fit step recordings together, "
+                             "or one broadband recording, or force one with --kind")
+        kind = found.pop()
+    if kind == "broadband":
+        if len(records) > 1:
+            raise InputError(f"a broadband fit takes one recording, not {len(records)} "
+                             f"({', '.join(r.source for r in records)}); fit them one at a time")
+        if validation:
+            raise InputError("--validate takes the step recordings of a step fit; a broadband fit is checked "
+                             "by its own residual (fit %, the residual-input cross-correlation)")
+        reason = kinds[records[0].source].reason if kinds else "given"
+        return _fit_broadband(records[0], axis, from_axis, model_path, n_zeros, n_poles, delay, reason,
+                              auto=bool(kinds))
+    reason = "; ".join(k.reason for k in kinds.values()) if kinds else "given"
     result = fit_step_dynamics(records, n_zeros=n_zeros, n_poles=n_poles, coupling=from_axis is not None,
-                               validate=validation)
+                               validate=validation, delay=delay)
+    section = result.section
     summary = dict(result.summary)
     if model_path is not None:
         summary["model"] = str(model_path)
     summary.update(axis=axis, from_axis=from_axis)
-    return AxisDynamicsFit(result.fitter, result.section, summary, axis, from_axis, records, validation)
+    return AxisDynamicsFit(result.fitter, section, summary, axis, from_axis, records, validation, "step",
+                           kind_reason=reason)
+
+
+def _estimate_summary(est, kind: str, section: dict, axis, from_axis, model_path) -> dict:
+    d = est.dynamics
+    summary = {"kind": kind, "gain": d.gain, "zeros": section["zeros"], "poles": section["poles"],
+               "static_gain": est.static_gain, "static_gain_std": est.static_gain_std, "delay_s": est.delay_s,
+               "delay_std_s": est.delay_std_s, "fit_percent": est.metrics.get("fit_percent"),
+               "orders": est.orders, "modes": section["modes"], "uncertainty": section["uncertainty"],
+               "metrics": section["metrics"], "sample_time": est.sample_time_s,
+               "order_selection": section["order_selection"], "axis": axis, "from_axis": from_axis}
+    if model_path is not None:
+        summary["model"] = str(model_path)
+    return summary
+
+
+def _estimate_section(est, kind: str, source: str, forced: bool) -> dict:
+    section = est.section()
+    section.pop("candidates", None)
+    section.update(kind=kind, source=[source], order_selection=est.order_selection(forced))
+    return section
+
+
+def _max_delay(delay: str):
+    return 0.0 if delay == "none" else None
+
+
+def _fit_frf(path, axis, from_axis, model_path, n_zeros, n_poles, output_unit, sample_time_s, sensor_gain, delay,
+             reason) -> AxisDynamicsFit:
+    from piezo_ident.identify.dynamics.frequency import fit_frequency_response
+    from piezo_ident.io.frf import read_frequency_response
+
+    frf = read_frequency_response(path, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain)
+    try:
+        est = fit_frequency_response(frf.frequency_hz, frf.response_um_per_v, coherence=frf.coherence,
+                                     n_zeros=n_zeros, n_poles=n_poles, sample_time_s=sample_time_s,
+                                     sampled=sample_time_s is not None, max_delay_s=_max_delay(delay))
+    except InputError as exc:
+        raise InputError(f"Frequency response {frf.source}: {exc}") from None
+    section = _estimate_section(est, "frf", frf.source, n_zeros is not None and n_poles is not None)
+    section["sampled"] = sample_time_s is not None
+    summary = _estimate_summary(est, "frf", section, axis, from_axis, model_path)
+    return AxisDynamicsFit(None, section, summary, axis, from_axis, [frf], None, "frf", est, reason)
+
+
+def _fit_broadband(rec, axis, from_axis, model_path, n_zeros, n_poles, delay, reason, auto) -> AxisDynamicsFit:
+    from piezo_ident.identify.dynamics.broadband import fit_broadband
+
+    try:
+        est = fit_broadband(rec.input_v, rec.output_um, rec.sample_time_s, n_zeros=n_zeros, n_poles=n_poles,
+                            max_delay_s=_max_delay(delay))
+    except InputError as exc:
+        why = str(exc)
+        if auto and "rich enough" in why:
+            # neither a step recording nor a usable broadband one: say both
+            raise InputError(f"Recording {rec.source} is not a step recording ({reason}), and as a broadband "
+                             f"recording {why}") from None
+        raise InputError(f"Recording {rec.source}: {why}") from None
+    section = _estimate_section(est, "broadband", rec.source, n_zeros is not None and n_poles is not None)
+    summary = _estimate_summary(est, "broadband", section, axis, from_axis, model_path)
+    return AxisDynamicsFit(None, section, summary, axis, from_axis, [rec], None, "broadband", est, reason)
 
 
 def _paths(value) -> list:

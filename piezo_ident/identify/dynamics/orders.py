@@ -188,21 +188,33 @@ def dead_time_of(records) -> int:
     return dead_time_samples(prob, noise, q)
 
 
-def candidates_text(selection: dict) -> str:
-    """The candidates table of an order selection, one line per fitted variant (for ``--verbose``)."""
+def candidates_text(selection: dict, rms_label: str = "RMS nm", rms_scale: float = 1e3) -> str:
+    """The candidates table of an order selection, one line per fitted variant (for ``--verbose``).
+
+    ``selection`` is an ``order_selection`` section: ``chosen`` ``[z, p]``, ``delay`` and ``candidates`` rows
+    (``zeros``, ``poles``, ``delay``, ``n_parameters``, ``bic``, ``residual_rms_um`` or ``residual_rms``,
+    ``noise_ratio``, ``error``); ``rms_scale`` converts the residual RMS to ``rms_label``.
+    """
     lines = ["  orders tried (BIC: lower is better; * chosen):",
-             f"    {'zeros':>5} {'poles':>5} {'delay':>9} {'params':>6} {'BIC':>12} {'RMS nm':>9} {'/noise':>7}"]
+             f"    {'zeros':>5} {'poles':>5} {'delay':>9} {'params':>6} {'BIC':>12} {rms_label:>10} {'/noise':>7}"]
     chosen = selection.get("chosen")
+    marked = False
     for row in selection.get("candidates", []):
-        mark = "*" if [row.get("zeros"), row.get("poles")] == chosen and row.get("chosen_variant") \
-            and bool(row.get("delay")) == bool(selection.get("delay")) else " "
-        delay = (f"{row['delay_s'] * 1e3:.4g} ms" if row.get("delay") and "delay_s" in row
-                 else ("fitted" if row.get("delay") else "none"))
+        here = [row.get("zeros"), row.get("poles")] == chosen and "error" not in row and \
+            bool(row.get("delay", selection.get("delay"))) == bool(selection.get("delay"))
+        mark = "*" if here and not marked else " "
+        marked = marked or here
+        if "delay" not in row:
+            delay = "fitted"
+        else:
+            delay = (f"{row['delay_s'] * 1e3:.3g} ms" if row.get("delay") and "delay_s" in row
+                     else ("fitted" if row.get("delay") else "none"))
         if "error" in row:
             lines.append(f"  {mark} {row['zeros']:>5} {row['poles']:>5} {delay:>9}  not fitted: {row['error']}")
             continue
         ratio = row.get("noise_ratio")
+        rms = row.get("residual_rms_um", row.get("residual_rms"))
         lines.append(f"  {mark} {row['zeros']:>5} {row['poles']:>5} {delay:>9} {row['n_parameters']:>6} "
-                     f"{row['bic']:>12.1f} {1e3 * row['residual_rms_um']:>9.3g} "
+                     f"{row['bic']:>12.1f} {'' if rms is None else f'{rms * rms_scale:.3g}':>10} "
                      f"{'' if ratio is None else f'{ratio:.2f}':>7}")
     return "\n".join(lines)

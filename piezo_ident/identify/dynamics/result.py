@@ -63,7 +63,7 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
     """
     fitter, extra = choose_orders(data, n_zeros, n_poles, coupling, delay)
     section = fitter.section()
-    section.update(extra)
+    section.update(extra, kind="step")
     if validate is not None:
         section["validation"] = fitter.validate(validate)
     summary = {
