@@ -111,9 +111,9 @@ class Layout:
         d = np.array([1.0])
         for q in range(self.n_quad):
             ta, tb = td[2 * q], td[2 * q + 1]
-            d = np.polymul(d, [np.exp(-tb), np.exp(ta - tb), 1.0])
+            d = np.convolve(d, [np.exp(-tb), np.exp(ta - tb), 1.0])
         if self.n_lin:
-            d = np.polymul(d, [np.exp(-td[-1]), 1.0])
+            d = np.convolve(d, [np.exp(-td[-1]), 1.0])
         return d
 
     def num_x(self, c: np.ndarray) -> np.ndarray:

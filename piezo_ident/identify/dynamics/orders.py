@@ -41,6 +41,9 @@ MAX_STEP_POLES = 6
 NOISE_RATIO_LIMIT = 1.15
 #: the orders of a long record are searched on at most this many samples (49 steps of 1e6 samples: minutes)
 ORDER_SEARCH_SAMPLES = 100_000
+#: each candidate's refinement gets this evaluation budget; the chosen one is refitted with the full one when
+#: it stopped there (candidates that need more are the ill-fitting ones: 3 s of a 8 s search went to one)
+SEARCH_MAX_NFEV = 120
 #: the delay modes
 DELAY_MODES = ("auto", "fit", "none")
 
@@ -100,7 +103,7 @@ def choose_orders(data, n_zeros: int | None, n_poles: int | None, coupling: bool
                                       patience_at_noise=1)
     fitter, caught = chosen.payload
     use_delay = bool(fitter.fit_delay)
-    if subset is not None:
+    if subset is not None or fitter.not_converged_ is not None:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             fitter = StepFit(chosen.n_zeros, chosen.n_poles, fit_delay=use_delay).fit(records)
@@ -128,7 +131,7 @@ class _Search:
     def _fit(self, z: int, p: int, fit_delay: bool):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            f = StepFit(z, p, fit_delay=fit_delay).fit(self.records)
+            f = StepFit(z, p, fit_delay=fit_delay, max_nfev=400 if self.strict else SEARCH_MAX_NFEV).fit(self.records)
         return f, caught
 
     def _row(self, z, p, fit_delay, f=None, error=None) -> dict:
