@@ -101,3 +101,86 @@ def reference_loop(plant, ctrl, r, dist, noise, quantum):
             p["x"] = p["a"] @ p["x"] + p["b"] * h
             p["hprev"] = h
     return dict(m=M, y_true=Y, v=V, u=U, yhat=YH, e=E)
+
+
+def reference_loop_fine(plant, ctrl, r, dist, noise, quantum, fine: int = 40):
+    """The closed loop with every path's ``D(s) exp(-s delay_s)`` simulated ``fine`` times finer than the loop.
+
+    Independent of the project's sampling of a delay: each path is a modal realisation (partial fractions of
+    ``num/den``, distinct poles: ``x_i' = p_i x_i + u``, ``y = sum r_i x_i + k u``, exact ZOH per pole), which
+    stays accurate over the many fine steps where a companion form of six poles drifts; the residues come from
+    the roots directly; its input over a fine step is the hysteresis output of the loop sample the delayed time
+    falls in (``delay_s`` must be a whole number of fine steps), so the delay, whole samples and fraction, is
+    exact.  The sensor reads the left limit ``y(kT-)``: ``C x(kT) + D`` times the input of the last fine step.
+    """
+    axes = ("y", "z")
+    n = r.shape[0]
+    ts = plant.sample_time_s
+    lo_p, hi_p = plant.voltage_limits_v
+    paths = []
+    for (i, o), path in plant.paths.items():
+        h = path.hysteresis
+        dyn = path.dynamics
+        poles = dyn.poles
+        # residues r_i = k prod(p_i - z) / prod_{j != i}(p_i - p_j), from the roots themselves
+        res = np.array([dyn.gain * np.prod(pi - dyn.zeros) / np.prod([pi - pj for j, pj in enumerate(poles) if j != i_])
+                        for i_, pi in enumerate(poles)])
+        direct = [dyn.gain] if dyn.zeros.size == poles.size else []
+        step = ts / fine
+        a = np.diag(np.exp(poles * step))
+        b = (np.exp(poles * step) - 1.0) / poles
+        c = res
+        d = float(np.real(direct[0])) if len(direct) else 0.0
+        shift = path.dynamics.delay_s / ts * fine
+        assert abs(shift - round(shift)) < 1e-6, "the delay must be a whole number of fine steps"
+        h_rest = h.offset + sum(w * s for w, s in zip(h.weights, h.initial_state))
+        x = np.linalg.solve(np.eye(b.size) - a, b * h_rest)
+        paths.append(dict(i=axes.index(i), o=axes.index(o), h=h, a=a, b=b, c=c, d=d, x=x, shift=int(round(shift)),
+                          p=list(h.initial_state), rest=h_rest, H=[]))
+
+    def held(p, j):                 # the path's input over fine step j (global fine index)
+        k = (j - p["shift"]) // fine
+        return p["H"][k] if k >= 0 else p["rest"]
+
+    cs = [ctrl.axes[ax] for ax in axes]
+    cstate = [list(c.compensator.initial_state) for c in cs]
+    M = np.zeros((n, 2)); Y = np.zeros((n, 2)); V = np.zeros((n, 2)); U = np.zeros((n, 2))
+    YH = np.zeros((n, 2)); E = np.zeros((n, 2))
+    for k in range(n):
+        for p in paths:             # the interval [(k-1)T, kT): inputs of samples up to k-1 only
+            if k > 0:
+                for j in range((k - 1) * fine, k * fine):
+                    p["x"] = p["a"] @ p["x"] + p["b"] * held(p, j)
+        for ax in range(2):
+            y = dist[k, ax]
+            for p in paths:
+                if p["o"] == ax:
+                    y += float(np.real(p["c"] @ p["x"])) + p["d"] * held(p, k * fine - 1)
+            Y[k, ax] = y
+            m = y + noise[k, ax]
+            if quantum > 0:
+                m = np.round(m / quantum) * quantum
+            M[k, ax] = m
+        for ax in range(2):
+            c = cs[ax]
+            gb, ga = c.internal_model.b, c.internal_model.a
+            qb, qa = c.imc_controller.b, c.imc_controller.a
+            yh = sum(gb[j] * V[k - j, ax] for j in range(1, len(gb)) if k - j >= 0)
+            yh -= sum(ga[j] * YH[k - j, ax] for j in range(1, len(ga)) if k - j >= 0)
+            YH[k, ax] = yh
+            e = r[k, ax] - (M[k, ax] - yh)
+            E[k, ax] = e
+            v = sum(qb[j] * E[k - j, ax] for j in range(len(qb)) if k - j >= 0)
+            v -= sum(qa[j] * V[k - j, ax] for j in range(1, len(qa)) if k - j >= 0)
+            V[k, ax] = v
+            cstate[ax] = play_step(cstate[ax], c.compensator.radii, v)
+            u = c.compensator.offset + sum(w * s for w, s in zip(c.compensator.weights, cstate[ax]))
+            lo, hi = c.voltage_limits_v
+            U[k, ax] = min(hi, max(lo, u))
+        for p in paths:
+            dl = p["h"].delay_samples
+            uin = U[k - dl, p["i"]] if k >= dl else U[0, p["i"]]
+            uin = min(hi_p, max(lo_p, uin))
+            p["p"] = play_step(p["p"], p["h"].radii, uin)
+            p["H"].append(p["h"].offset + sum(w * s for w, s in zip(p["h"].weights, p["p"])))
+    return dict(m=M, y_true=Y, v=V, u=U, yhat=YH, e=E)

@@ -20,7 +20,7 @@ from piezo_ident.simulate.loop import simulate_closed_loop
 from piezo_ident.simulate.plant import Cantilever, PlantPath, paper_cantilever
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _loop_reference import reference_loop  # noqa: E402
+from _loop_reference import reference_loop, reference_loop_fine  # noqa: E402
 
 TS = 2e-4
 
@@ -96,6 +96,43 @@ def test_kernel_matches_independent_python_loop(quantum):
     assert np.any(u > 9.0), "the test must reach the plant's limits"
     for name in ("m", "y_true", "v", "u", "yhat", "e"):
         np.testing.assert_allclose(stack(getattr(res, name)), ref[name], rtol=0, atol=1e-9, err_msg=name)
+
+
+def delayed_plant() -> Cantilever:
+    """Input delays of D(s): 2.25 samples on a 6-pole y path (two modes and a pair of real poles, a zero pair),
+    0.5 sample on z (first order) with a hysteresis delay on top, 3 whole samples on a coupling path."""
+    base = awkward_plant()
+    w1, w2 = 2 * np.pi * 300.0, 2 * np.pi * 1200.0
+    d6 = Dynamics(zeros=[-4000 + 6000j, -4000 - 6000j],
+                  poles=[complex(-0.04 * w1, w1), complex(-0.04 * w1, -w1), complex(-0.02 * w2, w2),
+                         complex(-0.02 * w2, -w2), -150.0, -5000.0], delay_s=2.25 * TS)
+    paths = dict(base.paths)
+    paths[("y", "y")] = PlantPath(base.direct("y").hysteresis, d6)
+    paths[("z", "z")] = PlantPath(base.direct("z").hysteresis, Dynamics([], [-900.0], delay_s=0.5 * TS))
+    paths[("y", "z")] = PlantPath(base.paths[("y", "z")].hysteresis, Dynamics([], [-300.0], delay_s=3 * TS))
+    # no quantisation: the rest output of y sits on a half quantum, where 1e-16 decides the rounding
+    return Cantilever(paths=paths, sample_time_s=TS, noise_std_um=base.noise_std_um, quantum_um=0.0,
+                      voltage_limits_v=base.voltage_limits_v)
+
+
+def test_delays_of_d_match_a_loop_simulated_forty_times_finer():
+    """The kernel's plant side (whole samples as a ring buffer, the fraction as a state) against the plant of
+    each path simulated at T/40 with its delay as whole fine steps; the internal model carries the delay too."""
+    plant = delayed_plant()
+    ctrl = hand_controller(plant, tau_s=0.01)
+    for ax in ("y", "z"):                     # Ĝ with the delay: b starts with the whole samples
+        m = int(plant.direct(ax).dynamics.delay_s / TS)
+        assert np.all(ctrl.axes[ax].internal_model.b[: m + 1] == 0.0)
+    rng = np.random.default_rng(4)
+    r, d, noise = signals(400, rng)
+    res = simulate_closed_loop(ctrl, plant, r, disturbance=d, noise_um=noise)
+    ref = reference_loop_fine(plant, ctrl, r, d, noise, plant.quantum_um)
+    for name in ("m", "y_true", "u", "v", "e"):
+        np.testing.assert_allclose(stack(getattr(res, name)), ref[name], rtol=0, atol=1e-9, err_msg=name)
+    # and the open-loop plant simulator (plant.py, through sensor_tf) agrees with the kernel's plant
+    y = plant.noiseless_output(res.u)
+    for ax in ("y", "z"):
+        np.testing.assert_allclose(y[ax] + res.d[ax], res.y_true[ax], rtol=0, atol=1e-9)
 
 
 def test_kernel_matches_controller_replay_and_plant_simulator():
