@@ -207,12 +207,27 @@ def get_section(model: dict, axis: str, part: str, source: str = "the model",
                 coupling_from: str | None = None) -> dict:
     """``axes.<axis>.<part>`` (of the coupling path from ``coupling_from`` when given), or a clear
     :class:`ModelError` when it is absent."""
-    sec = path_section(model, axis, coupling_from).get(part)
+    holder = path_section(model, axis, coupling_from)
+    sec = holder.get(part)
     if not isinstance(sec, dict):
         where = f"the coupling path from {coupling_from} to {axis}" if coupling_from else f"axis {axis}"
-        command = f"fit-{part if part in ('hysteresis', 'dynamics') else 'hysteresis'}"
-        raise ModelError(f"{source} has no {part} for {where}; run {command} first")
+        raise ModelError(f"{source} has no {part} for {where}; {next_fit(holder, part)}")
     return sec
+
+
+def next_fit(path: dict, missing: str = "hysteresis") -> str:
+    """What to fit next for a path without ``missing``, as a clause (``"run fit-hysteresis ... first"``).
+
+    A dynamics section fitted from a frequency response alone (``static_gain`` K and D(s), no hysteresis) is
+    completed by the hysteresis fit of a sine recording, which uses that D(s).
+    """
+    if missing == "hysteresis":
+        has_dyn = isinstance(path.get("dynamics"), dict)
+        return ("run fit-hysteresis on a sine recording of it first" + (" (it uses the dynamics already in the "
+                "model)" if has_dyn else ""))
+    if missing == "dynamics":
+        return "run fit-dynamics on a step, broadband or frequency-response recording of it first"
+    return "run fit-hysteresis first"
 
 
 def update_model(path: str | os.PathLike, axis: str, part: str, section: dict,

@@ -32,7 +32,7 @@ import numpy as np
 
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.simulate.metrics import StepMetrics, step_metrics
-from piezo_ident.io.modelfile import model_sample_time, operating_voltage
+from piezo_ident.io.modelfile import model_sample_time, next_fit, operating_voltage
 from piezo_ident.simulate.experiments import Experiment, paper_experiments
 
 AXES = ("y", "z")
@@ -183,8 +183,10 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
     for ax in AXES:
         sec = model["axes"].get(ax)
         if not isinstance(sec, dict) or "hysteresis" not in sec or "dynamics" not in sec:
-            raise ModelError(f"the model has no complete hysteresis and dynamics for axis {ax}; "
-                             f"fit both before validating")
+            sec = sec if isinstance(sec, dict) else {}
+            missing = [p for p in ("hysteresis", "dynamics") if p not in sec]
+            raise ModelError(f"the model has no {' and no '.join(missing)} for axis {ax}, which validate needs "
+                             f"to simulate it; {next_fit(sec, missing[0])}")
     ts_model = model_sample_time(model)
     if ts_model is not None and not math.isclose(ts_model, sample_time_s, rel_tol=1e-9):
         if not resample:
