@@ -72,6 +72,50 @@ def test_sampled_forms_of_one_model_agree(dyn, delay):
     np.testing.assert_allclose(impulse(b2, a2), h, rtol=0, atol=1e-9 * np.max(np.abs(h)))
 
 
+def _exact_sensor_output(dyn: Dynamics, u: np.ndarray, ts: float, delay_s: float = 0.0) -> np.ndarray:
+    """``m_k = y(kT-)`` for a ZOH input, from the partial fractions of D(s)/s in 40-digit arithmetic (distinct poles)."""
+    import mpmath as mp
+
+    mp.mp.dps = 40
+    k, zs, ps = mp.mpf(dyn.gain), [mp.mpc(z) for z in dyn.zeros], [mp.mpc(p) for p in dyn.poles]
+    res = []
+    for i, p in enumerate(ps):
+        num = k
+        for z in zs:
+            num *= p - z
+        den = mp.mpf(1)
+        for j, q in enumerate(ps):
+            if j != i:
+                den *= p - q
+        res.append(num / den / p)
+
+    def step(t):                      # unit-step response at t > 0 (the direct term is in it: D(0) = 1)
+        return mp.re(1 + sum(r * mp.e ** (p * t) for r, p in zip(res, ps))) if t > 0 else mp.mpf(0)
+
+    du = np.diff(np.concatenate([[0.0], u]))
+    t_d = mp.mpf(delay_s)
+    out = []
+    for n in range(u.size):
+        # left limit at nT: the step of sample j has acted for nT - jT - delay (nothing when that is <= 0)
+        out.append(float(sum(mp.mpf(du[j]) * step(mp.mpf(ts) * (n - j) - t_d) for j in range(n))))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("dyn, delay", [
+    (Dynamics([50.0, 50.0, 50.0], [-4993.0, -4994.0, -7459.0]), 0.0),        # nearly repeated poles, triple zero
+    (Dynamics([-7461.0, 3601.0], [-2328.0, -172.0]), 0.35),                   # the paper's biproper D_y, 0.35 sample
+    (six_pole(0.0), 2.25),
+])
+def test_sampling_is_exact_to_rounding(dyn, delay):
+    """The ZOH with the sensor convention against an extended-precision partial-fraction reference."""
+    u = np.random.default_rng(1).uniform(-1, 1, 120)
+    d = Dynamics(dyn.zeros, dyn.poles, delay_s=delay * TS)
+    b, a = d.sensor_tf(TS)
+    m = lfilter(b, a, u)
+    exact = _exact_sensor_output(d, u, TS, delay * TS)
+    assert np.max(np.abs(m - exact)) <= 1e-10 * np.max(np.abs(exact))
+
+
 def test_the_delay_round_trips_through_the_model_file_and_is_checked():
     d = stage_dynamics()
     sec = json.loads(json.dumps(d.to_dict(), allow_nan=False))

@@ -183,37 +183,7 @@ class StepFit:
     def section(self) -> dict:
         """The ``axes.<axis>.dynamics`` section of MODEL.json (contract section 4, plus provenance)."""
         self._check_fitted()
-        d = self.dynamics_.to_dict()
-        d.update({
-            "static_gain": self.static_gain_,
-            "static_gain_std": self.static_gain_std_,
-            "static_gain_data": self.static_gain_data_,
-            "sample_time": self.sample_time_s_,
-            "orders": {"zeros": int(self.n_zeros), "poles": int(self.n_poles)},
-            "delay_s": self.delay_s_,
-            "delay_std_s": self.delay_std_s_,
-            "delay_fitted": bool(self.fit_delay),
-            "dead_time_samples": int(self.dead_time_samples_),
-            "metrics": self.metrics_.to_dict(),
-            "uncertainty": {
-                "gain_std": self.gain_std_,
-                "zeros_std": [u.to_list() for u in self.zeros_std_],
-                "poles_std": [u.to_list() for u in self.poles_std_],
-                "poorly_determined": list(self.poorly_determined_),
-                "covariance": self.roots_covariance_,
-            },
-            "noise_std_um": self.noise_std_um_,
-            "noise_std_baseline_um": self.noise_std_baseline_um_,
-            "quantum_um": self.quantum_um_,
-            "steps": [dict(s.to_dict(), source=src) for src, st in zip(self.sources_, self.steps_) for s in st],
-            "source": list(self.sources_),
-            "method": "output error on the ZOH-sampled model (sensor read before the new input), D(0) = 1 by construction",
-        })
-        if self.misfit_ is not None:
-            d["misfit"] = self.misfit_
-        if self.not_converged_ is not None:
-            d["not_converged"] = self.not_converged_
-        return d
+        return step_section(self)
 
     # ------------------------------------------------------------------ internals
 
@@ -282,3 +252,38 @@ class StepFit:
         """Per record: D kept, its baseline and step amplitudes by (row-compressed) linear least squares."""
         self._check_fitted()
         return refit_levels(self.dynamics_, records)
+
+
+def step_section(fit: "StepFit") -> dict:
+    """The MODEL.json section of a fitted :class:`StepFit` (:meth:`StepFit.section`)."""
+    d = fit.dynamics_.to_dict()
+    d.update({
+        "static_gain": fit.static_gain_,
+        "static_gain_std": fit.static_gain_std_,
+        "static_gain_data": fit.static_gain_data_,
+        "sample_time": fit.sample_time_s_,
+        "orders": {"zeros": int(fit.n_zeros), "poles": int(fit.n_poles)},
+        "delay_s": fit.delay_s_,
+        "delay_std_s": fit.delay_std_s_,
+        "delay_fitted": bool(fit.fit_delay),
+        "dead_time_samples": int(fit.dead_time_samples_),
+        "metrics": fit.metrics_.to_dict(),
+        "uncertainty": {
+            "gain_std": fit.gain_std_,
+            "zeros_std": [u.to_list() for u in fit.zeros_std_],
+            "poles_std": [u.to_list() for u in fit.poles_std_],
+            "poorly_determined": list(fit.poorly_determined_),
+            "covariance": fit.roots_covariance_,
+        },
+        "noise_std_um": fit.noise_std_um_,
+        "noise_std_baseline_um": fit.noise_std_baseline_um_,
+        "quantum_um": fit.quantum_um_,
+        "steps": [dict(s.to_dict(), source=src) for src, st in zip(fit.sources_, fit.steps_) for s in st],
+        "source": list(fit.sources_),
+        "method": "output error on the ZOH-sampled model (sensor read before the new input), D(0) = 1 by construction",
+    })
+    if fit.misfit_ is not None:
+        d["misfit"] = fit.misfit_
+    if fit.not_converged_ is not None:
+        d["not_converged"] = fit.not_converged_
+    return d
