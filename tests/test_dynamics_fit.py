@@ -667,3 +667,28 @@ def test_a_refinement_stopped_at_its_budget_is_said_not_hidden():
         g = StepFit().fit((u, y, TS))
     assert g.not_converged_ is None and "not_converged" not in g.section()
     assert_roots_close(g.dynamics_.poles, g.poles_std_, d.poles)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_lightly_damped_mode_from_one_step_with_default_options(seed):
+    """Issue 12's acceptance: a 300 Hz mode (zeta 0.04) and a 15 Hz real pole, one 5 V step at 10 kHz, 10 nm noise.
+
+    The default orders come out 0/3 with the mode within 1 % (measured: 0.01 %); the old default 2/2 replaced the
+    mode with a spurious right-half-plane zero (fit ~96 %), and its BIC says so."""
+    from _dyn_plants import TS as ts, mode_and_slow_pole, record
+
+    truth = mode_and_slow_pole()
+    u = np.where(np.arange(3000) >= 200, 5.0, 0.0)
+    u, y = record(truth, 2.0, 0, u, 0.01, seed, ts=ts)
+    res = fit_step_dynamics((u, y, ts))
+    assert res.section["orders"] == {"zeros": 0, "poles": 3} and res.fitter.delay_s_ == 0.0
+    pair = [p for p in res.fitter.dynamics_.poles if p.imag > 0][0]
+    true_pair = [p for p in truth.poles if p.imag > 0][0]
+    assert abs(pair) == pytest.approx(abs(true_pair), rel=0.01)
+    assert -pair.real / abs(pair) == pytest.approx(0.04, rel=0.1)
+    with pytest.warns(PiezoIdentWarning, match="does not describe the step"):
+        old = fit_step_dynamics((u, y, ts), n_zeros=2, n_poles=2, delay="none")
+    assert np.any(old.fitter.dynamics_.zeros.real > 0) and not np.any(old.fitter.dynamics_.poles.imag != 0)
+    assert old.fitter.bic() > res.fitter.bic() + 100
+    table = res.section["order_selection"]["candidates"]
+    assert any(c["zeros"] == 2 and c["poles"] == 2 for c in table)           # it was tried and lost
