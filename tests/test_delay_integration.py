@@ -205,6 +205,8 @@ def test_matlab_export_of_a_six_pole_delayed_internal_model(tmp_path):
     # every coefficient of the internal model is written, to full precision
     for coef in np.concatenate([g.b[3:], g.a[1:]]):
         assert f"{coef:.17g}" in text or repr(float(coef)) in text
+    # the continuous plant carries its delay
+    assert "continuous_time.delay_s = 0.000225" in text and "Ghat_y_c.InputDelay" in text
 
 
 @pytest.mark.skipif(__import__("piezo_ident.export.harness", fromlist=["find_cc"]).find_cc() is None,

@@ -60,6 +60,13 @@ def _static_gain(ax: dict):
     return k if isinstance(k, (int, float)) and not isinstance(k, bool) else None
 
 
+def _delay(ax: dict):
+    """``continuous_time.delay_s`` of an axis when it is a positive number, else None."""
+    ct = ax.get("continuous_time")
+    d = ct.get("delay_s") if isinstance(ct, dict) else None
+    return d if isinstance(d, (int, float)) and not isinstance(d, bool) and d > 0 else None
+
+
 def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controller",
                   source: tuple[str, str] | None = None) -> str:
     """The text of the MATLAB script for a controller document.
@@ -148,6 +155,8 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
             lines.append(f"{v}.continuous_time.{key}.den = {_row(den)};")
         if _static_gain(a) is not None:
             lines.append(f"{v}.continuous_time.K = {_num(_static_gain(a))};")
+        if _delay(a):
+            lines.append(f"{v}.continuous_time.delay_s = {_num(_delay(a))};")
         lines.append("")
 
     lines += [
@@ -172,6 +181,10 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
         if "D" in entries and "Ghat" not in entries:
             gain = f"{v}.continuous_time.K" if _static_gain(a) is not None else "1"
             lines.append(f"    Ghat_{n}_c = {gain} * D_{n}_c;")
+            if _delay(a):
+                # the plant K D(s) e^(-s delay_s); Octave's control package has no InputDelay
+                lines.append(f"    if exist('OCTAVE_VERSION', 'builtin') == 0, Ghat_{n}_c.InputDelay = "
+                             f"{v}.continuous_time.delay_s; end")
     lines += [
         "else",
         "    warning('piezo_controller:notf', ['tf is not available (Control System Toolbox): ', ...",

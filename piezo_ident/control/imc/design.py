@@ -133,7 +133,8 @@ class IMCDesign:
 
         ``D(s)``, ``F(s) = 1/(τs+1)^n``, ``D₊(s)`` (all-pass of the right-half-plane zeros),
         ``D₋(s) = D / D₊`` and ``Q(s) = F / (K D₋)`` (full) or ``F / K`` (static), each as
-        ``{"num": [...], "den": [...]}`` in descending powers of s.
+        ``{"num": [...], "den": [...]}`` in descending powers of s; ``delay_s`` the input delay of the
+        plant ``K D(s) e^(-s delay_s)`` (not inverted: it is part of Ĝ₊).
 
         Two of them are exact images of what runs: ``internal_model`` is ``K D(s)`` sampled with the
         sensor convention, and :attr:`filter` is the ZOH image of ``F(s)`` advanced by one sample
@@ -158,6 +159,7 @@ class IMCDesign:
         tf = lambda n, dd: {"num": [float(x) for x in n], "den": [float(x) for x in dd]}  # noqa: E731
         return {"D": tf(d.num, d.den), "F": tf([1.0], f_den), "D_plus": tf(ap_num, ap_den),
                 "D_minus": tf(dm.num, dm.den), "Q": tf(q_num, q_den), "K": self.static_gain,
+                "delay_s": float(d.delay_s),
                 "note": "continuous-time counterparts for reference; the loop runs imc_controller and internal_model"}
 
     def to_tf(self) -> dict:
