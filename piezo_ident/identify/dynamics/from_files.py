@@ -173,12 +173,25 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
         from_axis = None
     if axis not in ("y", "z"):
         raise InputError(f"Axis must be 'y' or 'z', not {axis!r}.")
-    file_kinds = [file_kind(p) for p in paths] if kind in ("auto", "frf") else ["time"] * len(paths)
-    if kind == "frf" or (kind == "auto" and "frequency_response" in file_kinds):
+    kw = dict(from_axis=from_axis, input_col=input_col, output_col=output_col, time_col=time_col,
+              output_unit=output_unit, sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v)
+    records = None
+    if kind != "frf":
+        try:
+            records = [load_axis_data(p, axis, **kw) for p in paths]
+        except InputError as exc:
+            # not time recordings of this axis: a frequency-response file? (decided by its columns)
+            if kind != "auto":
+                raise
+            try:
+                is_frf = any(file_kind(p) == "frequency_response" for p in paths)
+            except InputError:
+                raise exc from None
+            if not is_frf:
+                raise
+    if records is None:
         if len(paths) > 1:
-            what = "frequency-response files" if all(k == "frequency_response" for k in file_kinds) else \
-                "a frequency-response file with time recordings"
-            raise InputError(f"give one frequency-response file on its own, not {what} "
+            raise InputError(f"give one frequency-response file on its own, not {len(paths)} files "
                              f"({', '.join(str(p) for p in paths)})")
         if any(v is not None for v in (time_col, input_col, output_col)) or validate_paths:
             raise InputError(f"{paths[0]} is a frequency response: --time-col, --input-col, --output-col and "
@@ -187,9 +200,6 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
             load_model(model_path)
         return _fit_frf(paths[0], axis, from_axis, model_path, n_zeros, n_poles, output_unit, sample_time_s,
                         sensor_gain_um_per_v, delay, "given" if kind == "frf" else "its columns are a frequency response")
-    kw = dict(from_axis=from_axis, input_col=input_col, output_col=output_col, time_col=time_col,
-              output_unit=output_unit, sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v)
-    records = [load_axis_data(p, axis, **kw) for p in paths]
     validation = [load_axis_data(p, axis, **kw) for p in _paths(validate_paths)] or None
     if model_path is not None and Path(model_path).exists():
         load_model(model_path)  # refuse a foreign file before fitting, not after
