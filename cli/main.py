@@ -20,9 +20,11 @@ from piezo_ident import __version__  # noqa: E402
 
 from .common import PiezoGroup
 from .demo import demo
+from .excite import excite
 from .export import export
 from .fit_dynamics import fit_dynamics
 from .fit_hysteresis import fit_hysteresis
+from .simulate_plan import simulate_plan
 from .synth_imc import synth_imc
 from .validate import validate
 
@@ -39,10 +41,12 @@ def main() -> None:
       synth-imc       IMC controller from a settling-time spec -> CONTROLLER.json
       validate        closed loop on the coupled nonlinear 2-DOF plant
     'piezo-ident demo' runs them all on the embedded dataset.
+    'piezo-ident excite' says what to record on the rig (an experiment plan);
+    'piezo-ident simulate-plan' plays it on a simulated device.
     """
 
 
-for _cmd in (fit_hysteresis, fit_dynamics, synth_imc, validate, export, demo):
+for _cmd in (fit_hysteresis, fit_dynamics, synth_imc, validate, export, demo, excite, simulate_plan):
     main.add_command(_cmd)
 
 

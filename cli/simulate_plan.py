@@ -1,0 +1,31 @@
+"""``piezo-ident simulate-plan``: play a plan on a simulated device (what the rig does), for demos and tests."""
+
+from __future__ import annotations
+
+import click
+
+from .common import emit, json_option
+
+
+@click.command("simulate-plan")
+@click.argument("plan_dir", metavar="PLAN_DIR", type=click.Path())
+@click.option("--device", "device_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",
+              help="The simulated device: a model file with both axes (e.g. a dataset's truth.json).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sensor noise.")
+@json_option
+def simulate_plan(plan_dir, device_path, seed, as_json) -> None:
+    """Play every file of PLAN_DIR on a simulated device and write its y and z into the files.
+
+    The device (hysteresis, dynamics, coupling paths, sensor noise and
+    quantisation of the model file) rests at the plan's operating voltages
+    and plays the files in the plan's order; the measured outputs (um) are
+    written into each file as columns y and z, other columns kept.
+    """
+    import numpy as np
+
+    from piezo_ident.simulate.plan import simulate_plan as play
+
+    result = play(plan_dir, device_path, np.random.default_rng(seed))
+    summary = dict(result.to_dict(), device=str(device_path), seed=seed)
+    emit(summary, as_json, f"played {len(result.files)} files ({result.total_duration_s:.0f} s of rig time) on "
+                           f"{device_path}; wrote y and z into each file of {plan_dir}")

@@ -1,0 +1,380 @@
+"""The experiment plan: what to record on the rig so that every fit is well determined (contract section 2b).
+
+:func:`design_plan` returns a :class:`~piezo_ident.io.plan.Plan` of, per driven input axis ``a`` (the other
+input resting at its operating voltage in every file, so each file shows both the direct path ``a -> a`` and
+the cross path ``a -> other``):
+
+``hysteresis_<a>``
+    A slow, smooth sweep between turning points (raised-cosine moves, zero speed at every reversal, a
+    full-range sweep in ``SWEEP_FULL_RANGE_S``): the first loading curve and the major loop, then
+    first-order reversal curves from the top (down to 50, 0, -50 % of the range) and from the bottom
+    (up to -50, 0, 50 %), then a decaying alternation back to rest.  The reversals at many levels on
+    both branches determine the PI radii (where each operator starts to move) and their weights, and the
+    major loop the full range the compensator must cover.  Fits the hysteresis of both paths.
+``hysteresis_<a>_check``
+    Another slow sweep, with different reversal levels and minor loops away from the centre; held out
+    (validates the hysteresis of both paths, never fitted).  It starts with a full swing, which wipes the
+    operators' memory, so the comparison does not depend on the state the device was in.
+``steps_<a>``
+    A step train: a rest baseline, then steps between levels of 20 to 90 % of the range in both
+    directions (sizes from 20 to 180 %), each held ``STEP_HOLD_S``; genuine one-sample steps (their
+    high-frequency content is what determines the fast poles), ending at rest.  Fits D(s) and K of both
+    paths; with a dozen steps the fast pole's standard deviation is a few times smaller than from one step.
+``broadband_<a>``
+    A periodic random-phase multisine of modest amplitude (10 % of the range) around the operating
+    voltage, lines from ``1 / BROADBAND_PERIOD_S`` to 40 % of the sample rate (80 % of Nyquist), faded in
+    and out over one period each (raised cosine) so that it starts and ends at rest.  For a broadband or
+    frequency-response fit of the small-signal dynamics (fast and lightly damped modes); the step train
+    carries the dynamics fit on its own.
+
+Every file starts and ends at rest at the operating voltage and stays within the voltage limits; the
+hysteresis sweeps cover the whole range (each side of the operating voltage scaled to its own limit).
+``duration`` scales the sweeps' duration, the number of step blocks and of multisine periods: ``'short'``
+(x0.5), ``'default'`` (x1, about 2 minutes of rig time), ``'long'`` (x2).  The step hold time is a
+property of the device (its slowest pole), not of the duration option.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from piezo_ident.errors import InputError
+from piezo_ident.io.modelfile import operating_voltage
+from piezo_ident.io.plan import AXES, INPUT_RESOLUTION_V, Plan, PlanExperiment, inputs_checksum, quantize_inputs
+
+__all__ = ["design_plan", "Plan", "PlanExperiment", "DURATIONS"]
+
+DURATIONS = {"short": 0.5, "default": 1.0, "long": 2.0}
+MIN_SCALE, MAX_SCALE = 0.25, 4.0
+#: sample times the plan can use: below 1 µs no rig samples, above 10 ms a step is only a few samples of a
+#: piezo's dynamics (and the files of a 1 µs plan already hold 1e8 rows)
+MIN_SAMPLE_TIME_S, MAX_SAMPLE_TIME_S = 1e-6, 1e-2
+#: rest at the operating voltage at the start and the end of every file
+REST_S = 0.2
+#: a sweep over the whole voltage range takes this long at scale 1 (mean speed range / 3 s; the paper's
+#: 0.1 Hz, 10 V sine sweeps the range in 5 s): slow against any piezo's dynamics, which the hysteresis
+#: fit accounts for anyway
+SWEEP_FULL_RANGE_S = 3.0
+#: no move, however small, is faster than this
+MIN_MOVE_S = 0.1
+#: turning points of the fitted sweep, as fractions of the range on each side of the operating voltage
+HYSTERESIS_TURNS = (1.0, -1.0, 1.0,                 # first loading curve, major loop
+                    0.5, 1.0, 0.0, 1.0, -0.5, 1.0,  # reversal curves from the top
+                    -1.0, -0.5, -1.0, 0.0, -1.0, 0.5, -1.0,   # ... and from the bottom
+                    1.0, -0.6, 0.4, -0.2, 0.1, 0.0)            # decaying back to rest
+#: turning points of the held-out sweep: a full swing (memory wiped), then other levels and off-centre minor loops
+CHECK_TURNS = (1.0, -1.0, 0.6, -0.2, 0.3, -0.7, 0.8, 0.1, 0.5, -0.9, -0.4, -0.6, 0.7, -0.4, 0.2, -0.1, 0.0)
+#: step levels (fractions of the range on each side), in blocks that each end at rest
+STEP_BLOCKS = ((0.9, -0.9, 0.0), (0.5, -0.5, 0.0), (-0.7, 0.3, -0.3, 0.7, 0.0))
+#: each step level is held this long: many time constants of a piezo's slowest pole (1/172 rad/s = 6 ms for
+#: the paper's; the fit warns when a step has not settled)
+STEP_HOLD_S = 0.3
+STEP_BASELINE_S = 0.2
+BROADBAND_AMPLITUDE = 0.1
+BROADBAND_PERIOD_S = 0.4
+BROADBAND_PERIODS = 6
+#: highest multisine line as a fraction of the sample rate (Nyquist is 0.5)
+BROADBAND_MAX_FRACTION = 0.4
+#: lines: every harmonic up to this one, then about this ratio apart (log spacing)
+BROADBAND_DENSE_HARMONICS = 10
+BROADBAND_LINE_RATIO = 1.05
+#: the multisine's phases are random, from this fixed seed, so that a plan is the same every time
+BROADBAND_SEED = 20110
+#: clipping iterations that lower the multisine's crest factor
+BROADBAND_CREST_ITERATIONS = 60
+
+
+def _scale(duration) -> tuple[str, float]:
+    if isinstance(duration, str):
+        key = duration.strip().lower()
+        if key in DURATIONS:
+            return key, DURATIONS[key]
+        try:
+            value = float(key)
+        except ValueError:
+            raise InputError(f"the duration must be short, default, long or a scale factor, not {duration!r}") from None
+    else:
+        value = float(duration)
+    if not (math.isfinite(value) and MIN_SCALE <= value <= MAX_SCALE):
+        raise InputError(f"the duration scale must be between {MIN_SCALE:g} and {MAX_SCALE:g}, not {duration!r}")
+    named = [k for k, v in DURATIONS.items() if v == value]
+    return (named[0] if named else f"x{value:g}"), value
+
+
+def _limits(voltage_limits, axes) -> dict:
+    if voltage_limits is None:
+        voltage_limits = (-10.0, 10.0)
+    if not isinstance(voltage_limits, dict):
+        voltage_limits = {ax: voltage_limits for ax in AXES}
+    out = {}
+    for ax in AXES:
+        lim = voltage_limits.get(ax, (-10.0, 10.0))
+        try:
+            lo, hi = (float(v) for v in lim)
+        except (TypeError, ValueError):
+            raise InputError(f"the voltage limits of axis {ax} must be two numbers LOW HIGH in V, not {lim!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise InputError(f"the voltage limits of axis {ax} must be LOW < HIGH in V, not {lo:g} and {hi:g}")
+        out[ax] = (lo, hi)
+    return out
+
+
+def _level(fraction: float, limits: tuple[float, float], op: float) -> float:
+    """A fraction of the range on its side of the operating voltage (+1: the high limit, -1: the low)."""
+    lo, hi = limits
+    return op + fraction * ((hi - op) if fraction >= 0 else (op - lo))
+
+
+def _moves(levels, start: float, limits, ts: float, sweep_s: float) -> tuple[np.ndarray, list]:
+    """Raised-cosine moves through ``levels`` from ``start`` (zero speed at every turning point), and the
+    index at which each level is reached."""
+    span = limits[1] - limits[0]
+    parts, reached, here, n_done = [], [], start, 0
+    for target in levels:
+        dur = max(MIN_MOVE_S, sweep_s * abs(target - here) / span)
+        n = max(2, int(round(dur / ts)))
+        x = np.arange(1, n + 1) / n
+        parts.append(here + (target - here) * 0.5 * (1.0 - np.cos(np.pi * x)))
+        n_done += n
+        reached.append(n_done - 1)
+        here = target
+    return np.concatenate(parts), reached
+
+
+def _rest(n: int, op: float) -> np.ndarray:
+    return np.full(n, op)
+
+
+def _sweep(turns, limits, op, ts, sweep_s, rest_n) -> tuple[np.ndarray, dict]:
+    levels = [_level(f, limits, op) for f in turns]
+    moves, reached = _moves(levels, op, limits, ts, sweep_s)
+    u = np.concatenate([_rest(rest_n, op), moves, _rest(rest_n, op)])
+    turn_samples = [rest_n + k for k in reached]
+    # after the swing to one limit and then the other, every operator's state is known (p_i = low + r_i for
+    # every radius up to half the range): samples from there on do not depend on the device's history
+    wiped = turn_samples[1] + 1
+    return u, {"turning_points_v": levels, "turning_point_samples": turn_samples, "full_range_sweep_s": sweep_s,
+               "memory_wiped_sample": wiped, "memory_wiped_s": wiped * ts}
+
+
+def _steps(blocks, limits, op, ts, rest_n, hold_s: float) -> tuple[np.ndarray, list]:
+    levels = [_level(f, limits, op) for block in blocks for f in block]
+    hold = int(round(hold_s / ts))
+    base = max(20, int(round(STEP_BASELINE_S / ts)))
+    u = np.concatenate([_rest(base, op)] + [np.full(hold, v) for v in levels] + [_rest(rest_n, op)])
+    return u, levels
+
+
+def _multisine_lines(ts: float, period_n: int) -> np.ndarray:
+    """Harmonic numbers: every one up to ``BROADBAND_DENSE_HARMONICS``, then about log-spaced."""
+    k_max = int(np.floor(BROADBAND_MAX_FRACTION * period_n))
+    lines, k = [], 1
+    while k <= k_max:
+        lines.append(k)
+        k = k + 1 if k < BROADBAND_DENSE_HARMONICS else max(k + 1, int(round(k * BROADBAND_LINE_RATIO)))
+    return np.array(lines, dtype=int)
+
+
+def _low_crest_multisine(lines: np.ndarray, period_n: int) -> tuple[np.ndarray, float]:
+    """One period of ``sum_l cos(2 pi l k / N + phi_l)`` with phases chosen for a low crest factor.
+
+    Random phases (fixed seed), then clipping iterations: clip the peaks, keep the phases of the clipped
+    signal's spectrum at the lines, restore flat amplitudes (Van der Ouderaa et al., 1988).
+    """
+    rng = np.random.default_rng(BROADBAND_SEED)
+    phase = rng.uniform(0.0, 2 * np.pi, lines.size)
+    best, best_crest = None, np.inf
+    for _ in range(BROADBAND_CREST_ITERATIONS):
+        spec = np.zeros(period_n // 2 + 1, dtype=complex)
+        spec[lines] = 0.5 * period_n * np.exp(1j * phase)
+        x = np.fft.irfft(spec, period_n)
+        peak = float(np.max(np.abs(x)))
+        crest = peak / float(np.sqrt(np.mean(x ** 2)))
+        if crest < best_crest:
+            best, best_crest = x, crest
+        phase = np.angle(np.fft.rfft(np.clip(x, -0.8 * peak, 0.8 * peak))[lines])
+    return best, best_crest
+
+
+def _multisine(limits, op, ts, periods: int, rest_n: int) -> tuple[np.ndarray, dict]:
+    """Faded-in, steady (``periods``) and faded-out periods of a random-phase multisine, at rest around it."""
+    period_n = max(8, int(round(BROADBAND_PERIOD_S / ts)))
+    lines = _multisine_lines(ts, period_n)
+    if lines.size < 3:
+        raise InputError(f"a sample time of {ts:g} s leaves only {lines.size} multisine lines below "
+                         f"{BROADBAND_MAX_FRACTION:g} of the sample rate; the plan needs a faster sample time")
+    best, best_crest = _low_crest_multisine(lines, period_n)
+    amp = BROADBAND_AMPLITUDE * min(limits[1] - op, op - limits[0])
+    one = best / np.max(np.abs(best)) * amp
+    fade = 0.5 * (1.0 - np.cos(np.pi * np.arange(period_n) / period_n))
+    signal = np.concatenate([one * fade, np.tile(one, periods), one * fade[::-1]])
+    u = np.concatenate([_rest(rest_n, op), op + signal, _rest(rest_n, op)])
+    details = {"period_s": period_n * ts, "period_samples": period_n, "steady_periods": periods,
+               "fade_periods": [1, 1], "first_steady_sample": rest_n + period_n,
+               "lines_hz": [float(f) for f in lines / (period_n * ts)], "amplitude_v": float(amp),
+               "crest_factor": best_crest, "band_hz": [float(lines[0] / (period_n * ts)),
+                                                        float(lines[-1] / (period_n * ts))]}
+    return u, details
+
+
+def _sections(axis: str, kind: str) -> tuple[tuple, tuple]:
+    other = "z" if axis == "y" else "y"
+    part = "dynamics" if kind in ("steps", "broadband") else "hysteresis"
+    sections = (f"axes.{axis}.{part}", f"axes.{other}.coupling.{axis}.{part}")
+    return ((), sections) if kind == "hysteresis_check" else (sections, ())
+
+
+PURPOSE = {
+    "hysteresis": ("slow sweep of U_{a} over its whole range (major loop and reversal curves at many levels), "
+                   "U_{o} held: fits the hysteresis of {a} and of the coupling U_{a} -> {o}"),
+    "hysteresis_check": ("another slow sweep of U_{a} (other reversal levels, off-centre minor loops), U_{o} held: "
+                         "held out, validates the hysteresis of {a} and of U_{a} -> {o}"),
+    "steps": ("step train on U_{a} (several sizes, both directions), U_{o} held: fits D(s) and K of {a} and of "
+              "the coupling U_{a} -> {o}, every pole"),
+    "broadband": ("small multisine on U_{a} around its operating voltage ({band}), U_{o} held: the "
+                  "small-signal dynamics of {a} and of U_{a} -> {o} for a broadband fit"),
+}
+
+
+def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, duration="default",
+                step_hold_s: float | None = None) -> Plan:
+    """Design the experiments that identify the device (hysteresis, dynamics and coupling of every path).
+
+    Parameters
+    ----------
+    sample_time_s : float
+        Sample time of the rig in s (1 µs to 10 ms).
+    voltage_limits : (float, float) or dict, optional
+        Amplifier limits in V, one pair for both inputs or ``{'y': (lo, hi), 'z': (lo, hi)}``
+        (default ±10 V).  Each input rests at :func:`~piezo_ident.io.modelfile.operating_voltage` of its
+        limits (0 V on a bipolar amplifier, mid-range on a unipolar one).
+    axes : sequence of {'y', 'z'}
+        The inputs to drive (both by default; the other input is held in every file anyway).
+    duration : {'short', 'default', 'long'} or float
+        Scale of the sweeps' duration, of the number of step blocks and of multisine periods
+        (0.5, 1, 2; any factor from 0.25 to 4).
+    step_hold_s : float, optional
+        How long each step level is held (default ``STEP_HOLD_S``, 0.3 s): several times the device's
+        slowest time constant.
+
+    Returns
+    -------
+    Plan
+        Experiments in the order to play them (per axis: steps, broadband, hysteresis, held-out check).
+
+    Raises
+    ------
+    InputError
+        An unknown axis, limits that are not LOW < HIGH, a sample time outside 1 µs .. 10 ms, a duration
+        scale outside 0.25 .. 4.
+
+    References
+    ----------
+    Paper section II-B (the characterisation: sines at two amplitudes, steps, the other input at 0 V),
+    eq. 2 (PI model) and eq. 6 (additive coupling: each file drives one input and shows both outputs).
+    """
+    try:
+        ts = float(sample_time_s)
+    except (TypeError, ValueError):
+        raise InputError(f"the sample time must be a number of seconds, not {sample_time_s!r}") from None
+    if not (math.isfinite(ts) and MIN_SAMPLE_TIME_S <= ts <= MAX_SAMPLE_TIME_S):
+        raise InputError(f"the plan needs a sample time from {MIN_SAMPLE_TIME_S:g} s to {MAX_SAMPLE_TIME_S:g} s, "
+                         f"not {sample_time_s!r} s")
+    axes = tuple(dict.fromkeys(str(a).strip() for a in axes))
+    bad = [a for a in axes if a not in AXES]
+    if bad or not axes:
+        raise InputError(f"the axes must be y, z or both, not {', '.join(bad) or 'none'}")
+    label, scale = _scale(duration)
+    limits = _limits(voltage_limits, axes)
+    op = {ax: operating_voltage(limits[ax]) for ax in AXES}
+    hold = STEP_HOLD_S if step_hold_s is None else float(step_hold_s)
+    if not (math.isfinite(hold) and hold >= 20 * ts):
+        raise InputError(f"each step must be held at least 20 samples ({20 * ts:g} s), not {step_hold_s!r} s")
+    rest_n = max(20, int(round(REST_S / ts)))
+    sweep_s = SWEEP_FULL_RANGE_S * scale
+    n_blocks = max(1, int(round(len(STEP_BLOCKS) * scale)))
+    blocks = [tuple(s * f for f in STEP_BLOCKS[i % len(STEP_BLOCKS)])
+              for i, s in ((i, 1 if (i // len(STEP_BLOCKS)) % 2 == 0 else -1) for i in range(n_blocks))]
+    periods = max(2, int(round(BROADBAND_PERIODS * scale)))
+
+    experiments = []
+    for ax in axes:
+        other = "z" if ax == "y" else "y"
+        lim, o = limits[ax], op[ax]
+        made = {}
+        u, levels = _steps(blocks, lim, o, ts, rest_n, hold)
+        made["steps"] = (u, {"levels_v": levels, "hold_s": hold, "baseline_s": STEP_BASELINE_S,
+                             "step_sizes_v": list(np.abs(np.diff([o] + levels)))})
+        u, det = _multisine(lim, o, ts, periods, rest_n)
+        made["broadband"] = (u, det)
+        made["hysteresis"] = _sweep(HYSTERESIS_TURNS, lim, o, ts, sweep_s, rest_n)
+        made["hysteresis_check"] = _sweep(CHECK_TURNS, lim, o, ts, sweep_s, rest_n)
+        for kind, (u, det) in made.items():
+            inputs = {ax: _on_grid(u, lim), other: _on_grid(np.full(u.size, op[other]), limits[other])}
+            _check_inside(inputs, limits, kind)
+            fits, validates = _sections(ax, kind)
+            band = (f"{det['band_hz'][0]:g} to {det['band_hz'][1]:g} Hz" if kind == "broadband" else "")
+            name = f"{kind}_{ax}.csv" if kind != "hysteresis_check" else f"hysteresis_{ax}_check.csv"
+            experiments.append(PlanExperiment(
+                file=name, kind=kind, axis=ax, purpose=PURPOSE[kind].format(a=ax, o=other, band=band),
+                fits=fits, validates=validates, n_samples=int(u.size), duration_s=float(u.size * ts),
+                inputs=inputs, inputs_sha256=inputs_checksum(inputs["y"], inputs["z"]), details=det))
+    design = {"function": "piezo_ident.identify.plan.design_plan", "step_hold_s": hold,
+              "full_range_sweep_s": sweep_s, "step_blocks": n_blocks, "broadband_periods": periods,
+              "rest_s": rest_n * ts}
+    return Plan(sample_time_s=ts, voltage_limits_v=limits, operating_voltage_v=op, axes=axes, duration=label,
+                scale=scale, experiments=tuple(experiments), design=design)
+
+
+def _on_grid(u: np.ndarray, limits: tuple[float, float]) -> np.ndarray:
+    """``u`` on the 1 µV grid the files are printed at, and not past a limit by the rounding."""
+    lo, hi = quantize_inputs(limits)
+    lo, hi = (lo if lo >= limits[0] else lo + INPUT_RESOLUTION_V), (hi if hi <= limits[1] else hi - INPUT_RESOLUTION_V)
+    return np.clip(quantize_inputs(u), lo, hi)
+
+
+def _check_inside(inputs: dict, limits: dict, kind: str) -> None:
+    # the design keeps every level inside; this guards the arithmetic (a rounding to 1 µV past a limit)
+    for ax, u in inputs.items():
+        lo, hi = limits[ax]
+        if u.min() < lo - 1e-9 or u.max() > hi + 1e-9 or u[0] != u[-1]:
+            raise AssertionError(f"the {kind} design left the limits or its rest on axis {ax}")
+
+
+def write_experiment_plan(plan_dir, *, fmt: str = "csv", **design) -> tuple[Plan, list]:
+    """Design a plan (:func:`design_plan` with ``design``) and write it into ``plan_dir`` (the ``excite`` command).
+
+    Returns
+    -------
+    (Plan, list of Path)
+        The plan (its file names with the chosen format's extension) and the files written, ``plan.json`` last.
+
+    Raises
+    ------
+    InputError
+        Bad design settings, an unknown format, a PLAN_DIR that is a file or not empty; nothing is written then.
+    """
+    from dataclasses import replace
+
+    from piezo_ident.io.plan import FORMATS, check_plan_dir, write_plan
+
+    if fmt not in FORMATS:
+        raise InputError(f"the plan format must be one of {', '.join(FORMATS)}, not {fmt!r}")
+    check_plan_dir(plan_dir)                   # before the design, not after it
+    plan = design_plan(**design)
+    plan = replace(plan, experiments=tuple(replace(e, file=e.file.rsplit(".", 1)[0] + f".{fmt}")
+                                           for e in plan.experiments))
+    return plan, write_plan(plan, plan_dir, fmt)
+
+
+def plan_summary(plan: Plan) -> dict:
+    """The short summary of a plan (for ``--json``): settings, rig time, and per file its duration and use."""
+    return {"sample_time": plan.sample_time_s,
+            "voltage_limits": {ax: list(v) for ax, v in plan.voltage_limits_v.items()},
+            "operating_voltage": dict(plan.operating_voltage_v), "axes": list(plan.axes),
+            "duration": plan.duration, "scale": plan.scale, "total_duration_s": plan.total_duration_s,
+            "experiments": [{"file": e.file, "duration_s": e.duration_s, "n_samples": e.n_samples,
+                             "purpose": e.purpose, "fits": list(e.fits), "validates": list(e.validates)}
+                            for e in plan.experiments]}

@@ -1,0 +1,449 @@
+"""PLAN_DIR: the experiment plan on disk (contract section 2b) and the recordings made from it.
+
+``piezo-ident excite -o PLAN_DIR`` writes one file per experiment (CSV with columns ``t``, ``u_y``, ``u_z``,
+or MATLAB ``.mat`` with those vectors) and ``PLAN_DIR/plan.json``::
+
+    {"schema": "piezo-ident/plan", "version": 1, "sample_time": 0.0002,
+     "voltage_limits": {"y": [-10.0, 10.0], "z": [-10.0, 10.0]},
+     "experiments": [{"file": "steps_y.csv", "purpose": "...", "duration_s": 4.1, "n_samples": 20500,
+                      "fits": ["axes.y.dynamics", "axes.z.coupling.y.dynamics"], "validates": [],
+                      "inputs_sha256": "...", ...}]}
+
+The user plays each file and writes the measured outputs ``y`` and ``z`` (µm) into it (same rows, other
+columns kept).  :func:`load_experiment` then checks a recorded file against the plan: the inputs are the
+planned ones (their checksum over the values rounded to the printed precision, 1 µV), the length is the
+planned one (a cut or resampled file is refused), the time column gives the plan's sample time, and the
+output columns are there.  Writes go to a staging directory that is renamed into place: a failed
+``excite`` leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from piezo_ident import __version__
+from piezo_ident.errors import InputError
+from piezo_ident.io.modelfile import mode_from_umask, read_json, write_bytes_atomic, write_json_atomic
+
+PLAN_SCHEMA = "piezo-ident/plan"
+PLAN_VERSION = 1
+PLAN_FILE = "plan.json"
+AXES = ("y", "z")
+FORMATS = ("csv", "mat")
+#: the inputs are designed on, printed at and checked against this grid (CSV ``%.6f``)
+INPUT_RESOLUTION_V = 1e-6
+_STEPS_PER_V = 1_000_000
+INPUT_FORMAT = "%.6f"
+#: time column: 12 significant digits keep a 1 µs step uniform to 0.1 % for 100 s
+TIME_FORMAT = "%.12g"
+#: measured outputs written by :func:`write_outputs` (10 pm: far below any sensor's resolution)
+OUTPUT_FORMAT = "%.5f"
+
+
+@dataclass(frozen=True)
+class PlanExperiment:
+    """One file of the plan.
+
+    Attributes
+    ----------
+    file : str
+        File name inside PLAN_DIR (``steps_y.csv``).
+    kind : {'hysteresis', 'hysteresis_check', 'steps', 'broadband'}
+    axis : str
+        The input driven; the other input rests at its operating voltage throughout.
+    purpose : str
+        One sentence: what the file is for.
+    fits, validates : tuple of str
+        The MODEL.json sections fitted from it (``axes.z.coupling.y.dynamics``), and the sections it is
+        held-out validation for.
+    n_samples : int
+    duration_s : float
+        ``n_samples`` times the plan's sample time.
+    inputs : dict or None
+        ``{'y': U_y, 'z': U_z}`` in V, shape (n_samples,), on the 1 µV grid; None for a plan read from disk.
+    inputs_sha256 : str
+        :func:`inputs_checksum` of ``inputs``.
+    details : dict
+        What the design chose (turning points, step levels, band, ...), for the record.
+    """
+
+    file: str
+    kind: str
+    axis: str
+    purpose: str
+    fits: tuple
+    validates: tuple
+    n_samples: int
+    duration_s: float
+    inputs: dict | None = field(default=None, repr=False)
+    inputs_sha256: str = ""
+    details: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"file": self.file, "purpose": self.purpose, "kind": self.kind, "axis": self.axis,
+                "duration_s": float(self.duration_s), "n_samples": int(self.n_samples),
+                "fits": list(self.fits), "validates": list(self.validates),
+                "inputs_sha256": self.inputs_sha256, "details": self.details}
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The experiment plan: what to play on the rig, at which sample time, within which limits.
+
+    Attributes
+    ----------
+    sample_time_s : float
+    voltage_limits_v : dict
+        ``{axis: (low, high)}`` in V, both axes.
+    operating_voltage_v : dict
+        ``{axis: V}``: where each input rests before, between and after the experiments
+        (:func:`piezo_ident.io.modelfile.operating_voltage`).
+    axes : tuple of str
+        The inputs the plan drives.
+    duration : str
+        ``'short'``, ``'default'``, ``'long'`` or ``'x<scale>'``.
+    scale : float
+        Duration scale of the design (1 for the default plan).
+    experiments : tuple of PlanExperiment
+    design : dict
+        The settings the design used, for the record.
+    """
+
+    sample_time_s: float
+    voltage_limits_v: dict
+    operating_voltage_v: dict
+    axes: tuple
+    duration: str
+    scale: float
+    experiments: tuple
+    design: dict = field(default_factory=dict)
+
+    @property
+    def total_duration_s(self) -> float:
+        """Rig time of the whole plan in s (the files' durations, back to back)."""
+        return float(sum(e.duration_s for e in self.experiments))
+
+    def experiment(self, file: str) -> PlanExperiment:
+        for e in self.experiments:
+            if e.file == file:
+                return e
+        raise InputError(f"the plan has no experiment file {file!r} "
+                         f"(it lists {', '.join(e.file for e in self.experiments)})")
+
+    def to_dict(self) -> dict:
+        """The ``plan.json`` document (contract section 2b, plus durations, fits and checksums)."""
+        return {
+            "schema": PLAN_SCHEMA, "version": PLAN_VERSION, "producer": f"piezo-ident {__version__}",
+            "sample_time": float(self.sample_time_s),
+            "voltage_limits": {ax: [float(v) for v in lim] for ax, lim in self.voltage_limits_v.items()},
+            "operating_voltage": {ax: float(v) for ax, v in self.operating_voltage_v.items()},
+            "axes": list(self.axes), "duration": self.duration, "scale": float(self.scale),
+            "total_duration_s": self.total_duration_s,
+            "units": {"t": "s", "u_y": "V", "u_z": "V", "y": "um", "z": "um"},
+            "instructions": ("Play each file on the rig from its first sample, with the device at rest at its "
+                             "operating voltage before it; write the measured outputs as columns y and z (um) "
+                             "into the same file (same rows, same name, other columns kept); then run "
+                             "piezo-ident fit-all on this folder."),
+            "input_resolution_v": INPUT_RESOLUTION_V,
+            "design": self.design,
+            "experiments": [e.to_dict() for e in self.experiments],
+        }
+
+
+# --------------------------------------------------------------------------- checksum
+
+def quantize_inputs(u_v) -> np.ndarray:
+    """Input samples on the 1 µV grid the plan is printed and checked at.
+
+    Whole µV divided by 10^6 (a correctly rounded division): the same doubles as the printed ``%.6f`` text reads
+    back as, so a plan read from its files equals the designed one exactly.
+    """
+    return np.round(np.asarray(u_v, dtype=float) * _STEPS_PER_V) / _STEPS_PER_V
+
+
+def inputs_checksum(u_y, u_z) -> str:
+    """SHA-256 (hex) of both input columns as whole µV (int64, little-endian, u_y then u_z).
+
+    Equal for any two files whose inputs agree to the printed precision, however they were printed.
+    """
+    h = hashlib.sha256()
+    for u in (u_y, u_z):
+        q = np.round(np.asarray(u, dtype=float) * _STEPS_PER_V).astype("<i8")
+        h.update(q.tobytes())
+    return h.hexdigest()
+
+
+# --------------------------------------------------------------------------- writing
+
+def _csv_bytes(columns: dict[str, np.ndarray], formats: dict[str, str]) -> bytes:
+    buf = io.StringIO()
+    names = list(columns)
+    buf.write(",".join(names) + "\n")
+    np.savetxt(buf, np.column_stack([columns[c] for c in names]), delimiter=",", fmt=[formats[c] for c in names])
+    # "-0.000000" is a valid number but reads as an accident
+    return buf.getvalue().replace("-0.000000,", "0.000000,").replace("-0.000000\n", "0.000000\n").encode("ascii")
+
+
+def _mat_bytes(columns: dict[str, np.ndarray]) -> bytes:
+    from scipy.io import savemat
+
+    buf = io.BytesIO()
+    savemat(buf, {k: np.asarray(v, dtype=float).reshape(-1, 1) for k, v in columns.items()}, do_compression=True)
+    return buf.getvalue()
+
+
+def experiment_columns(plan: Plan, exp: PlanExperiment) -> dict[str, np.ndarray]:
+    """``{'t', 'u_y', 'u_z'}`` of one planned file (time from 0 in steps of the sample time)."""
+    if exp.inputs is None:
+        raise InputError(f"the plan read from disk has no signals for {exp.file}; design it again")
+    t = np.arange(exp.n_samples) * plan.sample_time_s
+    return {"t": t, "u_y": exp.inputs["y"], "u_z": exp.inputs["z"]}
+
+
+def check_plan_dir(plan_dir: str | os.PathLike) -> Path:
+    """Refuse a PLAN_DIR that is a file or a directory with something in it."""
+    d = Path(plan_dir)
+    if d.exists() and not d.is_dir():
+        raise InputError(f"cannot write the plan into {d}: it is a file, not a directory")
+    if d.is_dir() and any(d.iterdir()):
+        raise InputError(f"cannot write the plan into {d}: the directory is not empty (give a new or empty one, "
+                         f"so that no earlier recording is overwritten)")
+    parent = d.parent if str(d.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"cannot write the plan into {d}: {parent} does not exist")
+    return d
+
+
+def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv") -> list[Path]:
+    """Write the plan's files and ``plan.json`` into a new (or empty) directory, all or nothing.
+
+    Parameters
+    ----------
+    plan : Plan
+        A designed plan (with its signals).
+    plan_dir : path-like
+        Created; an existing directory must be empty.
+    fmt : {'csv', 'mat'}
+
+    Returns
+    -------
+    list of Path
+        The files written, ``plan.json`` last.
+
+    Raises
+    ------
+    InputError
+        An unknown format, a PLAN_DIR that is a file or not empty, or a directory that cannot be written
+        (nothing is left behind then).
+    """
+    if fmt not in FORMATS:
+        raise InputError(f"the plan format must be one of {', '.join(FORMATS)}, not {fmt!r}")
+    target = check_plan_dir(plan_dir)
+    wrong = [e.file for e in plan.experiments if not e.file.endswith(f".{fmt}")]
+    if wrong:
+        raise InputError(f"the plan's file {wrong[0]} does not end in .{fmt}, the format asked for")
+    parent = target.parent if str(target.parent) else Path(".")
+    try:
+        staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
+    except OSError as exc:
+        raise InputError(f"cannot write the plan into {target}: {exc.strerror or exc}") from None
+    try:
+        for exp in plan.experiments:
+            cols = experiment_columns(plan, exp)
+            data = (_csv_bytes(cols, {"t": TIME_FORMAT, "u_y": INPUT_FORMAT, "u_z": INPUT_FORMAT}) if fmt == "csv"
+                    else _mat_bytes(cols))
+            write_bytes_atomic(staging / exp.file, data)
+        doc = plan.to_dict()
+        doc["format"] = fmt
+        write_json_atomic(staging / PLAN_FILE, doc)
+        os.chmod(staging, mode_from_umask(0o777))          # mkdtemp made it 0700
+        if target.is_dir():
+            target.rmdir()                      # empty (checked above): the rename needs it gone or empty
+        os.rename(staging, target)
+    except BaseException as exc:
+        shutil.rmtree(staging, ignore_errors=True)
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write the plan into {target}: {exc.strerror or exc}") from None
+        raise
+    return [target / e.file for e in plan.experiments] + [target / PLAN_FILE]
+
+
+# --------------------------------------------------------------------------- reading
+
+@lru_cache(maxsize=1)
+def _schema_text() -> str:
+    return resources.files("piezo_ident.data").joinpath("plan.schema.json").read_text(encoding="utf-8")
+
+
+def plan_schema() -> dict:
+    """The JSON Schema (draft 2020-12) of ``plan.json`` shipped with the package."""
+    return json.loads(_schema_text())
+
+
+def _check_schema(doc: dict, source: str) -> None:
+    import jsonschema
+
+    validator = jsonschema.Draft202012Validator(plan_schema())
+    err = jsonschema.exceptions.best_match(validator.iter_errors(doc))
+    if err is None:
+        return
+    where = "/".join(str(p) for p in err.absolute_path) or "the top level"
+    msg = " ".join(err.message.split())
+    raise InputError(f"{source} does not match the plan schema at {where}: {msg[:160]}")
+
+
+def read_plan(plan_dir: str | os.PathLike) -> Plan:
+    """Read ``PLAN_DIR/plan.json``, checked against the plan schema.
+
+    Returns
+    -------
+    Plan
+        Without signals (``inputs`` is None): the files hold them.
+
+    Raises
+    ------
+    InputError
+        No plan.json, not JSON, not a piezo-ident plan of a known version, not matching the schema,
+        or listing a file twice.
+    """
+    d = Path(plan_dir)
+    if not d.is_dir():
+        raise InputError(f"the plan directory {d} does not exist" if not d.exists()
+                         else f"{d} is a file, not a plan directory")
+    path = d / PLAN_FILE
+    doc = read_json(path, "plan file")
+    if doc.get("schema") != PLAN_SCHEMA:
+        raise InputError(f"{path} is not a piezo-ident plan (schema {doc.get('schema')!r})")
+    if doc.get("version") != PLAN_VERSION:
+        raise InputError(f"{path} has plan format version {doc.get('version')!r}; this piezo-ident reads "
+                         f"version {PLAN_VERSION}")
+    _check_schema(doc, str(path))
+    files = [e["file"] for e in doc["experiments"]]
+    twice = sorted({f for f in files if files.count(f) > 1})
+    if twice:
+        raise InputError(f"{path} lists the file {twice[0]} twice")
+    ts = float(doc["sample_time"])
+    limits = {ax: (float(v[0]), float(v[1])) for ax, v in doc["voltage_limits"].items()}
+    for ax, (lo, hi) in limits.items():
+        if not lo < hi:
+            raise InputError(f"{path}: the voltage limits of axis {ax} must be [low, high] with low < high")
+    from piezo_ident.io.modelfile import operating_voltage
+
+    op = {ax: float(doc.get("operating_voltage", {}).get(ax, operating_voltage(limits[ax]))) for ax in limits}
+    exps = tuple(PlanExperiment(
+        file=e["file"], kind=e.get("kind", ""), axis=e.get("axis", ""), purpose=e["purpose"],
+        fits=tuple(e.get("fits", ())), validates=tuple(e.get("validates", ())),
+        n_samples=int(e["n_samples"]), duration_s=float(e.get("duration_s", e["n_samples"] * ts)),
+        inputs=None, inputs_sha256=e["inputs_sha256"], details=e.get("details", {})) for e in doc["experiments"])
+    return Plan(sample_time_s=ts, voltage_limits_v=limits, operating_voltage_v=op,
+                axes=tuple(doc.get("axes", sorted({e.axis for e in exps}))), duration=str(doc.get("duration", "")),
+                scale=float(doc.get("scale", 1.0)), experiments=exps, design=doc.get("design", {}))
+
+
+def load_experiment(plan_dir: str | os.PathLike, plan: Plan, exp: PlanExperiment, *, require_outputs: bool = True):
+    """Read one file of the plan and check it against the plan.
+
+    Parameters
+    ----------
+    plan_dir : path-like
+    plan : Plan
+        From :func:`read_plan`.
+    exp : PlanExperiment
+        One of ``plan.experiments``.
+    require_outputs : bool
+        Also require the measured columns ``y`` and ``z`` (µm; a unit in the header is converted).
+
+    Returns
+    -------
+    piezo_ident.io.recording.Recording
+        With signals ``u_y``, ``u_z`` (and ``y``, ``z`` in µm).
+
+    Raises
+    ------
+    InputError
+        One sentence naming the file: missing or unreadable, a column missing, fewer or more rows than
+        planned (cut or resampled), a sample time that disagrees with the plan's, or inputs that are not the
+        planned ones (rounded to 1 µV).
+    """
+    from piezo_ident.io.recording import JITTER_TOLERANCE, read_recording
+
+    path = Path(plan_dir) / exp.file
+    if not path.exists():
+        raise InputError(f"the plan's file {path} is missing")
+    outputs = ["y", "z"] if require_outputs else []
+    rec = read_recording(path, columns=["u_y", "u_z"], output_columns=outputs)
+    if rec.n_samples != exp.n_samples:
+        raise InputError(f"{path} has {rec.n_samples} rows but the plan wrote {exp.n_samples}: a file that was cut, "
+                         f"extended or resampled cannot be matched to its inputs; record it again from the plan's file")
+    ts = plan.sample_time_s
+    if abs(rec.sample_time_s - ts) > JITTER_TOLERANCE * ts:
+        raise InputError(f"{path}: its time column gives a sample time of {rec.sample_time_s:.6g} s but the plan's "
+                         f"is {ts:.6g} s; record at the plan's sample time (or make a plan for yours with "
+                         f"excite --sample-time)")
+    if inputs_checksum(rec["u_y"], rec["u_z"]) != exp.inputs_sha256:
+        where = _first_difference(plan, exp, rec)
+        raise InputError(f"{path}: the inputs u_y, u_z are not the ones the plan wrote{where}; keep the columns "
+                         f"t, u_y, u_z of the plan's file as they are and add the measured y and z")
+    return rec
+
+
+def _first_difference(plan: Plan, exp: PlanExperiment, rec) -> str:
+    """`` (first at data row k, u_y ...)`` when the planned signals are at hand, else ``''``."""
+    if exp.inputs is None:
+        return " (their checksum over the values rounded to 1 µV differs)"
+    for ax in AXES:
+        bad = np.flatnonzero(np.abs(quantize_inputs(rec[f"u_{ax}"]) - exp.inputs[ax]) > 0.5 * INPUT_RESOLUTION_V)
+        if bad.size:
+            k = int(bad[0])
+            return (f" (first at data row {k + 1}: u_{ax} is {rec[f'u_{ax}'][k]:.6f} V, "
+                    f"planned {exp.inputs[ax][k]:.6f} V)")
+    return ""
+
+
+def load_recordings(plan_dir: str | os.PathLike, plan: Plan | None = None) -> dict:
+    """Every file of the plan, checked (:func:`load_experiment`): ``{file: Recording}``."""
+    plan = read_plan(plan_dir) if plan is None else plan
+    return {e.file: load_experiment(plan_dir, plan, e) for e in plan.experiments}
+
+
+def write_outputs(path: str | os.PathLike, outputs: dict[str, np.ndarray]) -> None:
+    """Put measured output columns (µm) into a plan file, keeping its rows and every other column, atomically.
+
+    Parameters
+    ----------
+    path : path-like
+        A ``.csv`` or ``.mat`` file of a plan.
+    outputs : dict
+        ``{'y': ..., 'z': ...}``, each of the file's length; existing columns of those names are replaced.
+    """
+    path = Path(path)
+    if path.suffix == ".mat":
+        from scipy.io import loadmat, savemat
+
+        data = {k: v for k, v in loadmat(path).items() if not k.startswith("__")}
+        data.update({k: np.asarray(v, dtype=float).reshape(-1, 1) for k, v in outputs.items()})
+        buf = io.BytesIO()
+        savemat(buf, data, do_compression=True)
+        write_bytes_atomic(path, buf.getvalue())
+        return
+    import pandas as pd
+
+    frame = pd.read_csv(path, dtype=str, keep_default_na=False)
+    for name, values in outputs.items():
+        values = np.asarray(values, dtype=float)
+        if values.shape != (len(frame),):
+            raise InputError(f"{path} has {len(frame)} rows but {values.size} values of {name} were given")
+        frame[name] = [OUTPUT_FORMAT % v for v in values]
+    text = frame.to_csv(index=False, lineterminator="\n")
+    write_bytes_atomic(path, text.encode("utf-8"))
