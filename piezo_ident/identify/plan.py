@@ -16,12 +16,15 @@ the cross path ``a -> other``):
     (validates the hysteresis of both paths, never fitted).  It starts with a full swing, which wipes the
     operators' memory, so the comparison does not depend on the state the device was in.
 ``steps_<a>``
-    A step train: a rest baseline, then steps between levels of 20 to 90 % of the range in both
-    directions (sizes from 20 to 180 %), each held ``STEP_HOLD_S``; genuine one-sample steps (their
-    high-frequency content is what determines the fast poles), ending at rest.  Fits D(s) and K of both
-    paths; with a dozen steps the fast pole's standard deviation is a few times smaller than from one step.
+    A step train: a rest baseline, then eleven steps between levels at 30 to 90 % of each side's range, in
+    both directions, of six sizes from 25 to 90 % of the whole range (none smaller: a cross path of 2 % of
+    the range must still stand 5 noise deviations out of the noise, or the step fit refuses the file), each
+    held ``STEP_HOLD_S``; genuine one-sample steps (their high-frequency content determines the fast poles),
+    ending at rest.  Fits D(s) and K of both paths; the fast pole's standard deviation is a third of what
+    the paper's single 10 V step gives.
 ``broadband_<a>``
-    A periodic random-phase multisine of modest amplitude (10 % of the range) around the operating
+    A periodic multisine (flat amplitudes, phases clipped for a low crest factor) of modest amplitude
+    (10 % of each side's range) around the operating
     voltage, lines from ``1 / BROADBAND_PERIOD_S`` to 40 % of the sample rate (80 % of Nyquist), faded in
     and out over one period each (raised cosine) so that it starts and ends at rest.  For a broadband or
     frequency-response fit of the small-signal dynamics (fast and lightly damped modes); the step train
@@ -30,7 +33,7 @@ the cross path ``a -> other``):
 Every file starts and ends at rest at the operating voltage and stays within the voltage limits; the
 hysteresis sweeps cover the whole range (each side of the operating voltage scaled to its own limit).
 ``duration`` scales the sweeps' duration, the number of step blocks and of multisine periods: ``'short'``
-(x0.5), ``'default'`` (x1, about 2 minutes of rig time), ``'long'`` (x2).  The step hold time is a
+(x0.5, 70 s of rig time for both axes), ``'default'`` (x1, 135 s), ``'long'`` (x2, 263 s).  The step hold time is a
 property of the device (its slowest pole), not of the duration option.
 """
 
@@ -295,8 +298,10 @@ def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, 
     rest_n = max(20, int(round(REST_S / ts)))
     sweep_s = SWEEP_FULL_RANGE_S * scale
     n_blocks = max(1, int(round(len(STEP_BLOCKS) * scale)))
-    blocks = [tuple(s * f for f in STEP_BLOCKS[i % len(STEP_BLOCKS)])
-              for i, s in ((i, 1 if (i // len(STEP_BLOCKS)) % 2 == 0 else -1) for i in range(n_blocks))]
+    blocks = []
+    for i in range(n_blocks):                 # past the three blocks they repeat mirrored, then as they were
+        sign = -1.0 if (i // len(STEP_BLOCKS)) % 2 else 1.0
+        blocks.append(tuple(sign * f for f in STEP_BLOCKS[i % len(STEP_BLOCKS)]))
     periods = max(2, int(round(BROADBAND_PERIODS * scale)))
 
     experiments = []

@@ -34,7 +34,8 @@ import numpy as np
 
 from piezo_ident import __version__
 from piezo_ident.errors import InputError
-from piezo_ident.io.modelfile import mode_from_umask, read_json, write_bytes_atomic, write_json_atomic
+from piezo_ident.io.modelfile import (mode_from_umask, operating_voltage, read_json, write_bytes_atomic,
+                                      write_json_atomic)
 
 PLAN_SCHEMA = "piezo-ident/plan"
 PLAN_VERSION = 1
@@ -149,7 +150,7 @@ class Plan:
             "voltage_limits": {ax: [float(v) for v in lim] for ax, lim in self.voltage_limits_v.items()},
             "operating_voltage": {ax: float(v) for ax, v in self.operating_voltage_v.items()},
             "axes": list(self.axes), "duration": self.duration, "scale": float(self.scale),
-            "total_duration_s": self.total_duration_s,
+            "total_duration_s": round(self.total_duration_s, 9),
             "units": {"t": "s", "u_y": "V", "u_z": "V", "y": "um", "z": "um"},
             "instructions": ("Play each file on the rig from its first sample, with the device at rest at its "
                              "operating voltage before it; write the measured outputs as columns y and z (um) "
@@ -338,8 +339,6 @@ def read_plan(plan_dir: str | os.PathLike) -> Plan:
     for ax, (lo, hi) in limits.items():
         if not lo < hi:
             raise InputError(f"{path}: the voltage limits of axis {ax} must be [low, high] with low < high")
-    from piezo_ident.io.modelfile import operating_voltage
-
     op = {ax: float(doc.get("operating_voltage", {}).get(ax, operating_voltage(limits[ax]))) for ax in limits}
     exps = tuple(PlanExperiment(
         file=e["file"], kind=e.get("kind", ""), axis=e.get("axis", ""), purpose=e["purpose"],

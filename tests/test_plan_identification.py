@@ -1,0 +1,106 @@
+"""The default plan identifies the device (issue #14): played on simulated devices, fitted with today's fits.
+
+For the embedded device and three made-up ones (other poles and zeros; 8 % cross coupling; a lightly damped
+mode, three poles) the default plan is played (:func:`simulate_plan`), every direct path fitted from its
+files (``tests/_plan_fit.py``: the rules fit-all will follow), and
+
+- every pole of D(s) lies within two of its stated standard deviations of the true pole (real and imaginary
+  part; a 95 % event each when the deviations are right: over 20 seeds 85-95 % of the embedded device's poles
+  were, see the report of issue #14);
+- the held-out static map (the fitted PI model on the held-out sweep against the device's true hysteresis
+  output) is within 0.05 % of the output range, RMS; its maximum within 0.1 %;
+- the controller synthesised from the fitted model (20 ms spec) meets the spec within 10 % on the true device
+  wherever the controller synthesised from the true model does, and is never more than 1 ms slower than that
+  one (the 8 % coupling makes the paper's decentralised IMC miss the spec in the series experiment even with
+  the true model: that is the controller's structure, not the identification).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from _plan_devices import DEVICES
+from _plan_fit import identify, static_map_error
+from piezo_ident.control.imc import synthesize_controller
+from piezo_ident.identify.plan import design_plan
+from piezo_ident.io.plan import write_plan
+from piezo_ident.simulate.plan import simulate_plan
+from piezo_ident.simulate.validate import validate_controller
+
+pytestmark = pytest.mark.slow
+SPEC_S = 0.02
+
+
+def _validate(model: dict, truth: dict):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")          # the voltage-demand warnings of a full-range step
+        ctrl = synthesize_controller(model, SPEC_S).controller
+        return validate_controller(ctrl, truth, rng=np.random.default_rng(0))
+
+
+@pytest.fixture(scope="module", params=sorted(DEVICES))
+def identified(request, tmp_path_factory):
+    name = request.param
+    device = DEVICES[name]()
+    work = tmp_path_factory.mktemp(name)
+    plan = design_plan()
+    write_plan(plan, work / "plan")
+    sim = simulate_plan(work / "plan", device, np.random.default_rng(0))
+    fits = identify(work / "plan", work)
+    return name, device, plan, sim, fits
+
+
+def test_every_pole_is_within_two_standard_deviations(identified):
+    name, device, _, _, fits = identified
+    for ax in "yz":
+        fitter = fits.dynamics[(ax, ax)].fitter
+        true = device.paths[(ax, ax)].dynamics.poles
+        assert len(fitter.poles_std_) == len(true), (name, ax, fitter.dynamics_.poles)
+        for ru in fitter.poles_std_:
+            p = min(true, key=lambda q: abs(q - ru.value))
+            assert abs(ru.value.real - p.real) <= 2 * ru.std_re, (name, ax, ru, p)
+            assert abs(ru.value.imag - p.imag) <= max(2 * ru.std_im, 1e-9 * abs(p)), (name, ax, ru, p)
+            assert ru.relative_std < 0.1, (name, ax, ru)              # and determined, not merely wide
+
+
+def test_the_held_out_static_map_is_within_half_a_permille_of_the_range(identified):
+    name, _, plan, sim, fits = identified
+    for ax in "yz":
+        err = static_map_error(fits, sim, plan, (ax, ax))
+        assert err["rms_pct"] <= 0.05 and err["max_pct"] <= 0.1, (name, ax, err)
+        # against the noisy held-out recording: the sensor noise (20 nm) and nothing more
+        val = fits.hysteresis[(ax, ax)].section["validation"]
+        assert val["rms_error_um"] <= 1.1 * np.hypot(0.02, 0.01 / np.sqrt(12)), (name, ax, val)
+
+
+def test_the_controller_from_the_fitted_model_does_what_the_true_model_s_does(identified):
+    name, device, _, _, fits = identified
+    truth = device.to_model()
+    fitted, reference = _validate(fits.model, truth), _validate(truth, truth)
+    for ax in "yz":
+        f, r = fitted.axes[ax], reference.axes[ax]
+        assert f.settling_time_s <= 1.1 * SPEC_S + 1e-4, (name, ax, f)      # the single step: half a sample
+        assert f.worst_settling_time_s <= r.worst_settling_time_s + 1e-3, (name, ax, f, r)
+    if reference.passed:
+        assert fitted.passed, (name, fitted.reasons)
+
+
+def test_the_cross_paths_of_the_embedded_device_are_identified_too(tmp_path):
+    device = DEVICES["paper"]()
+    plan = design_plan()
+    write_plan(plan, tmp_path / "plan")
+    sim = simulate_plan(tmp_path / "plan", device, np.random.default_rng(1))
+    fits = identify(tmp_path / "plan", tmp_path, paths=(("y", "z"), ("z", "y")))
+    noise = np.hypot(0.02, 0.01 / np.sqrt(12))
+    for path in (("y", "z"), ("z", "y")):
+        err = static_map_error(fits, sim, plan, path)
+        assert err["rms_pct"] <= 0.05, (path, err)          # of the output's range, like the direct paths
+        step = fits.dynamics[path].fitter
+        # a cross path is a few % of the range: the step fit's residual is the sensor noise
+        assert step.metrics_.residual_rms_um <= 1.1 * noise, (path, step.metrics_)
+        slow = min(step.dynamics_.poles, key=abs)
+        true_slow = min(device.paths[path].dynamics.poles, key=abs)
+        assert abs(slow - true_slow) <= 0.02 * abs(true_slow), (path, slow, true_slow)
