@@ -104,3 +104,23 @@ def test_the_cross_paths_of_the_embedded_device_are_identified_too(tmp_path):
         slow = min(step.dynamics_.poles, key=abs)
         true_slow = min(device.paths[path].dynamics.poles, key=abs)
         assert abs(slow - true_slow) <= 0.02 * abs(true_slow), (path, slow, true_slow)
+
+
+def test_the_short_plan_still_identifies_the_embedded_device(tmp_path):
+    # half the rig time (70 s): the fast poles' deviations grow by about 1.2x, the static map stays well inside
+    # 0.05 %.  Poles are checked at 3 sigma here: with four poles a 2-sigma check is a 4-in-5 event (seed 0
+    # of this plan has one at 2.4 sigma), and this test is about the option, not the deviations
+    device = DEVICES["paper"]()
+    plan = design_plan(duration="short")
+    assert plan.total_duration_s <= 90.0
+    write_plan(plan, tmp_path / "plan")
+    sim = simulate_plan(tmp_path / "plan", device, np.random.default_rng(0))
+    fits = identify(tmp_path / "plan", tmp_path)
+    for ax in "yz":
+        for ru in fits.dynamics[(ax, ax)].fitter.poles_std_:
+            p = min(device.paths[(ax, ax)].dynamics.poles, key=lambda q: abs(q - ru.value))
+            assert abs(ru.value - p) <= 3 * np.hypot(ru.std_re, ru.std_im), (ax, ru, p)
+        err = static_map_error(fits, sim, plan, (ax, ax))
+        assert err["rms_pct"] <= 0.05 and err["max_pct"] <= 0.1, (ax, err)
+    truth = device.to_model()
+    assert _validate(fits.model, truth).passed

@@ -33,8 +33,20 @@ the cross path ``a -> other``):
 Every file starts and ends at rest at the operating voltage and stays within the voltage limits; the
 hysteresis sweeps cover the whole range (each side of the operating voltage scaled to its own limit).
 ``duration`` scales the sweeps' duration, the number of step blocks and of multisine periods: ``'short'``
-(x0.5, 70 s of rig time for both axes), ``'default'`` (x1, 135 s), ``'long'`` (x2, 263 s).  The step hold time is a
+(x0.5, 70 s of rig time for both axes), ``'default'`` (x1, 135 s), ``'long'`` (x2, 265 s).  The step hold time is a
 property of the device (its slowest pole), not of the duration option.
+
+What the options cost, measured on the embedded device (sensor noise 20 nm) with seeds 0 and 1
+(``tests/test_plan_identification.py`` holds the checks)::
+
+    option   rig time  fast pole std (y, z)   slow pole std   static map RMS / max (% of range)   20 ms spec
+    short      70 s      1.08 %, 1.87 %          0.02 %           0.003-0.004 / 0.016-0.023            met
+    default   135 s      0.89 %, 1.56 %          0.016 %          0.001-0.005 / 0.005-0.025            met
+    long      265 s      0.62 %, 1.07 %          0.011 %          0.002-0.004 / 0.015-0.020            met
+
+The poles' deviations fall as one over the root of the number of steps; the static map is at the limit of
+the 15-operator model already with the short plan (the held-out error against the recording is the sensor
+noise with every option).  The paper's single 10 V step gives deviations three times the default plan's.
 """
 
 from __future__ import annotations

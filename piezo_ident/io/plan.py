@@ -187,13 +187,14 @@ def inputs_checksum(u_y, u_z) -> str:
 
 # --------------------------------------------------------------------------- writing
 
-def _csv_bytes(columns: dict[str, np.ndarray], formats: dict[str, str]) -> bytes:
+def _csv_bytes(columns: dict[str, np.ndarray]) -> bytes:
+    """``t,u_y,u_z`` as text: the time to 12 digits, the inputs to the µV they are designed on."""
     buf = io.StringIO()
-    names = list(columns)
-    buf.write(",".join(names) + "\n")
-    np.savetxt(buf, np.column_stack([columns[c] for c in names]), delimiter=",", fmt=[formats[c] for c in names])
-    # "-0.000000" is a valid number but reads as an accident
-    return buf.getvalue().replace("-0.000000,", "0.000000,").replace("-0.000000\n", "0.000000\n").encode("ascii")
+    buf.write(",".join(columns) + "\n")
+    # + 0.0 turns -0.0 into 0.0: "-0.000000" would read as an accident
+    np.savetxt(buf, np.column_stack(list(columns.values())) + 0.0, delimiter=",",
+               fmt=[TIME_FORMAT, INPUT_FORMAT, INPUT_FORMAT])
+    return buf.getvalue().encode("ascii")
 
 
 def _mat_bytes(columns: dict[str, np.ndarray]) -> bytes:
@@ -262,8 +263,7 @@ def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv") -> lis
     try:
         for exp in plan.experiments:
             cols = experiment_columns(plan, exp)
-            data = (_csv_bytes(cols, {"t": TIME_FORMAT, "u_y": INPUT_FORMAT, "u_z": INPUT_FORMAT}) if fmt == "csv"
-                    else _mat_bytes(cols))
+            data = _csv_bytes(cols) if fmt == "csv" else _mat_bytes(cols)
             write_bytes_atomic(staging / exp.file, data)
         doc = plan.to_dict()
         doc["format"] = fmt
