@@ -40,7 +40,7 @@ def fit_hysteresis(data, axis, model_path, operators, validate_path, delay, star
     Writes axes.<axis>.hysteresis of MODEL.json (axes.<axis>.coupling.<from>.hysteresis with --from-axis):
     radii, weights, offset, initial state, delay, fit and validation metrics and the inverse.
     """
-    from piezo_ident.identify.hysteresis_fit import fit_axis_hysteresis, summary_text
+    from piezo_ident.identify.hysteresis.from_files import fit_axis_hysteresis, summary_text
     from piezo_ident.io.modelfile import update_model
 
     fit = fit_axis_hysteresis(

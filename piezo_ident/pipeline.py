@@ -138,7 +138,7 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
          device_model, report: bool, say) -> PipelineResult:
     from piezo_ident.control.controller import save_controller
     from piezo_ident.identify.dynamics_fit import fit_step_dynamics
-    from piezo_ident.identify.hysteresis_fit import fit_axis_hysteresis
+    from piezo_ident.identify.hysteresis.from_files import fit_axis_hysteresis
     from piezo_ident.control.imc import synthesize_controller
     from piezo_ident.io.modelfile import load_model, update_model
     from piezo_ident.io.recording import load_axis_data

@@ -19,7 +19,7 @@ STAGES = ("errors", "models", "io", "identify", "control", "simulate", "export",
 MAX_MODULE_LINES = 700
 MAX_CLASS_LINES = 250
 # modules being split into packages under issue #10 (strict: an entry must go once its module is small)
-PENDING_SPLIT = {"piezo_ident.control.imc", "piezo_ident.identify.dynamics_fit", "piezo_ident.identify.hysteresis_fit",
+PENDING_SPLIT = {"piezo_ident.control.imc", "piezo_ident.identify.dynamics_fit",
                  "piezo_ident.io.recording"}
 
 

@@ -17,8 +17,11 @@ from scipy.signal import lfilter, lfilter_zi
 from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import FitError, InputError, ModelError, NotFittedError, PiezoIdentWarning
 from piezo_ident.models.hysteresis import PIModel
-from piezo_ident.identify.hysteresis_fit import (AUTO_OPERATOR_CANDIDATES, PIFit, _fit_bank, _initial_state,
-                                        _sensor_filter, constrained_weights, fit_hysteresis, load_hysteresis)
+import piezo_ident.identify.hysteresis.radii as radii_module
+from piezo_ident.identify.hysteresis import (AUTO_OPERATOR_CANDIDATES, PIFit, constrained_weights, fit_hysteresis,
+                                             load_hysteresis)
+from piezo_ident.identify.hysteresis.bank import fit_bank, initial_state, sensor_filter
+from piezo_ident.identify.hysteresis.radii import search_radii
 from piezo_ident.models.play import play_bank
 from piezo_ident.simulate.plant import paper_cantilever
 
@@ -59,12 +62,12 @@ def test_fit_kernel_matches_play_bank_and_lfilter():
     rng = np.random.default_rng(3)
     u = np.cumsum(rng.normal(0, 0.3, 3000))
     radii = np.array([0.0, 0.4, 1.1, 2.5])
-    z0, dr0, dq0 = _initial_state(float(u[0]), radii, float(u[0]) + 0.7)
+    z0, dr0, dq0 = initial_state(float(u[0]), radii, float(u[0]) + 0.7)
     rows = np.arange(0, 3000, 7, dtype=np.int64)
     for dyn in (None, paper_dynamics()["y"], paper_dynamics()["z"]):
-        b, a, zi = _sensor_filter(dyn, TS)
+        b, a, zi = sensor_filter(dyn, TS)
         phi, d_r, d_q = (np.empty((rows.size, 4)) for _ in range(3))
-        _fit_bank(u, radii, z0, dr0, dq0, b, a, zi, rows, phi, d_r, d_q)
+        fit_bank(u, radii, z0, dr0, dq0, b, a, zi, rows, phi, d_r, d_q)
         ref = play_bank(u, radii, z0)
         if dyn is not None:
             ref = np.column_stack([lfilter(b, a, ref[:, i], zi=zi * z0[i])[0] for i in range(4)])
@@ -77,7 +80,7 @@ def test_fit_kernel_matches_play_bank_and_lfilter():
             rm[i] -= h
             fd = []
             for rr in (rp, rm):
-                zz, _, _ = _initial_state(float(u[0]), rr, float(u[0]) + 0.7)
+                zz, _, _ = initial_state(float(u[0]), rr, float(u[0]) + 0.7)
                 out = play_bank(u, rr, zz)[:, i]
                 if dyn is not None:
                     out = lfilter(b, a, out, zi=zi * zz[i])[0]
@@ -405,17 +408,15 @@ def test_operator_candidates_share_the_delay_and_state_scans(monkeypatch):
     u = sine(10.0)[::4]
     y = measure(PAPER_Y, sine(10.0), rng)[::4]
     ts = 4 * TS
-    fitter = PIFit()
-    filt = _sensor_filter(None, ts)
+    filt = sensor_filter(None, ts)
     scans: dict = {}
     for n in (2, 4):
-        (r1, q1, d1), (r2, q2, d2) = (fitter._search(u, y, 0, filt, n, 10, scans=scans),
-                                      fitter._search(u, y, 0, filt, n, 10))
-        assert np.array_equal(r1, r2) and (q1, d1) == (q2, d2)
+        s1, s2 = search_radii(u, y, 0, filt, n, 10, scans=scans), search_radii(u, y, 0, filt, n, 10)
+        assert np.array_equal(s1.radii, s2.radii) and (s1.u_prev, s1.delay_samples) == (s2.u_prev, s2.delay_samples)
     assert len(scans) == 1          # n = 2 and n = 4 scan with the same 40-operator grid
     calls = []
-    original = PIFit._scan_delay
-    monkeypatch.setattr(PIFit, "_scan_delay", lambda self, *a: calls.append(a[2].size) or original(self, *a))
+    original = radii_module.scan_delay
+    monkeypatch.setattr(radii_module, "scan_delay", lambda *a: calls.append(a[2].size) or original(*a))
     quiet_fit(PIFit(n_operators="auto"), u, y, ts)
     grids = {max(4 * n, 40) for n in AUTO_OPERATOR_CANDIDATES}
     assert len(calls) == len(grids) + 1     # one scan per distinct grid, and the final fit's

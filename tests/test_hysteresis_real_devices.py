@@ -17,7 +17,7 @@ from click.testing import CliRunner
 from piezo_ident.cli.main import main as cli
 from piezo_ident.errors import ModelError, PiezoIdentWarning
 from piezo_ident.models.hysteresis import PIModel
-from piezo_ident.identify.hysteresis_fit import PIFit
+from piezo_ident.identify.hysteresis import PIFit
 
 TS = 1e-3
 T = np.arange(8000) * TS

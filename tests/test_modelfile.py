@@ -55,7 +55,7 @@ def test_missing_directory_is_an_input_error(tmp_path):
 def test_cli_reports_an_unworded_os_error_in_one_sentence(tmp_path, monkeypatch):
     """An OSError the library did not word (e.g. ENOSPC inside a plot library) is one sentence, exit 2."""
     from piezo_ident.cli.main import main
-    import piezo_ident.identify.hysteresis_fit as cmd
+    import piezo_ident.identify.hysteresis.from_files as cmd
 
     def boom(*args, **kwargs):
         raise OSError(errno.EROFS, "Read-only file system", str(tmp_path / "model.json"))

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from piezo_ident.errors import PiezoIdentWarning
-from piezo_ident.identify.hysteresis_fit import PIFit
+from piezo_ident.identify.hysteresis import PIFit
 from piezo_ident.io.recording import load_axis_data, read_recording
 
 TS = 0.005

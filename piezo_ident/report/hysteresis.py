@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from piezo_ident.models.hysteresis import delayed
-from piezo_ident.identify.hysteresis_fit import _line_fit, model_output
+from piezo_ident.identify.hysteresis.bank import model_output
+from piezo_ident.identify.hysteresis.metrics import line_fit
 from piezo_ident.report.common import pyplot, save_figure
 
 
@@ -23,7 +24,7 @@ def plot_fit(fit, out_dir) -> list[Path]:
 
     Parameters
     ----------
-    fit : piezo_ident.identify.hysteresis_fit.AxisHysteresisFit
+    fit : piezo_ident.identify.hysteresis.AxisHysteresisFit
     out_dir : path-like
 
     Returns
@@ -102,7 +103,7 @@ def plot_compensated(fit, path) -> Path:
     ud = delayed(u, d)
     ref_comp = model_output(model, u, ts, fit.dynamics)[first:]
     ys = y[first:]
-    _, coef = _line_fit(ud[first:], ys)
+    _, coef = line_fit(ud[first:], ys)
     ref_line = coef[0] * ud[first:] + coef[1]
     # model-only identity check: a sine reference over the fitted output range through H^-1 then H
     lo, hi = float(ref_comp.min()), float(ref_comp.max())

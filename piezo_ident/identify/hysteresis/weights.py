@@ -1,0 +1,133 @@
+"""The PI weights and offset by constrained least squares (cvxpy + OSQP), status checked.
+
+The model is linear in the weights (paper eq. 2); the analytic inverse of eq. 4-5 needs
+``w_1 >= eps`` and every partial sum ``S_k = sum_{j<=k} w_j >= eps``; optionally ``w_i >= 0`` for
+``i >= 2`` (monotone loops).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from piezo_ident.errors import FitError
+from piezo_ident.identify.hysteresis.metrics import line_fit
+
+
+def _osqp_polish_key() -> str:
+    """OSQP 1.x renamed the ``polish`` setting ``polishing``."""
+    import osqp
+
+    try:
+        major = int(str(osqp.__version__).split(".")[0])
+    except (AttributeError, ValueError):
+        major = 1
+    return "polishing" if major >= 1 else "polish"
+
+
+def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool = True, monotone: bool = False,
+                        min_slope_fraction: float = 1e-3):
+    """Weights and offset by constrained least squares (cvxpy + OSQP).
+
+    Minimises ``||phi w + c - target||^2`` subject to ``w_1 >= eps`` and
+    ``sum_{j<=k} w_j >= eps`` for every k (``invertible``), and ``w_i >= 0``
+    for ``i >= 2`` (``monotone``), with ``eps = min_slope_fraction`` times the
+    slope of the best straight line through ``(phi[:, 0], target)``.
+
+    Parameters
+    ----------
+    phi : numpy.ndarray, shape (M, n)
+        Play-operator regressors (first column: the linear operator, r = 0).
+    target : numpy.ndarray, shape (M,)
+        Measured output, µm.
+    invertible, monotone : bool
+    min_slope_fraction : float
+
+    Returns
+    -------
+    weights : numpy.ndarray, shape (n,)
+    offset : float
+    solver : dict
+        ``status``, ``solver``, ``attempt`` and the objective, for the record.
+
+    Raises
+    ------
+    FitError
+        When OSQP fails twice (default then tighter settings), or the solution
+        violates the constraints.
+
+    References
+    ----------
+    Paper eq. 2 (linear in the weights) and eq. 5 (the partial sums must stay positive).
+    """
+    import cvxpy as cp
+
+    m, n = phi.shape
+    a = np.column_stack([phi, np.ones(m)])
+    scale = np.linalg.norm(a, axis=0) / np.sqrt(m)
+    scale[scale == 0] = 1.0
+    slope = abs(line_fit(phi[:, 0], target)[1][0])
+    eps = float(min_slope_fraction * slope)
+    if invertible and eps <= 0:
+        raise FitError("the output does not follow the input (best straight line has zero slope), "
+                       "so no invertible model can be fitted")
+    # A relative ridge of 1e-8 (the scaled columns have squared norm m) fixes the weight of an operator
+    # the data never move (its column is constant) at 0 instead of an arbitrary value; it changes
+    # well-determined weights by about 1e-8 relative, and it makes R below nonsingular.
+    ridge_rows = np.sqrt(1e-8 * m) * np.eye(n, n + 1)
+    q, r = np.linalg.qr(np.vstack([a / scale, ridge_rows]))
+    rhs = q.T @ np.concatenate([target, np.zeros(n)])
+    # Whitened variables xi = R v (v: the scaled weights and offset): the objective is ||xi - rhs||^2,
+    # perfectly conditioned for OSQP; the ill-conditioning of the play regressors (neighbouring
+    # operators are strongly correlated) moves into the few linear constraints.
+    r_inv = np.linalg.solve(r, np.eye(n + 1))
+    to_w = np.eye(n, n + 1) / scale[:n, None]          # v -> weights
+    rows_g, rows_h = [], []
+    if invertible:
+        rows_g.append(np.tril(np.ones((n, n))) @ to_w)   # partial sums S_k >= eps
+        rows_h.append(np.full(n, eps))
+    if monotone and n > 1:
+        rows_g.append(to_w[1:])                          # w_i >= 0, i >= 2
+        rows_h.append(np.zeros(n - 1))
+    xi = cp.Variable(n + 1)
+    cons = []
+    if rows_g:
+        g = np.vstack(rows_g) @ r_inv
+        h = np.concatenate(rows_h)
+        norm = np.linalg.norm(g, axis=1)
+        norm[norm == 0] = 1.0
+        cons.append((g / norm[:, None]) @ xi >= h / norm)
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(xi - rhs)), cons)
+    polish = {_osqp_polish_key(): True}
+    attempts = [dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200_000, **polish),
+                dict(eps_abs=1e-11, eps_rel=1e-11, max_iter=2_000_000, rho=1e-3, adaptive_rho=True,
+                     scaling=25, **polish)]
+    status, errors = None, []
+    for k, opts in enumerate(attempts, start=1):
+        try:
+            problem.solve(solver=cp.OSQP, warm_start=False, **opts)
+            status = problem.status
+        except cp.error.SolverError as exc:
+            status = f"solver error: {exc}"
+        if status == cp.OPTIMAL and xi.value is not None:
+            break
+        errors.append(f"attempt {k}: {status}")
+    else:
+        raise FitError("the constrained least-squares problem for the PI weights was not solved by OSQP ("
+                       + "; ".join(errors) + ")")
+    x = (r_inv @ np.asarray(xi.value, dtype=float)) / scale
+    weights, offset = x[:n], float(x[n])
+    if invertible:
+        sums = np.cumsum(weights)
+        if np.any(sums < eps * (1 - 1e-6)):
+            raise FitError(f"OSQP returned weights whose partial sums go below {eps:g} "
+                           f"(smallest {sums.min():g}); the fit is not usable")
+        weights = weights.copy()
+    if monotone and n > 1:
+        # OSQP meets w_i >= 0 to its tolerance; make it exact (the change is below 1e-9 of w_1)
+        tiny = weights[1:] < 0
+        if np.any(weights[1:][tiny] < -1e-9 * max(abs(weights[0]), 1e-300)):
+            raise FitError("OSQP returned negative weights although monotone loops were required")
+        weights[1:][tiny] = 0.0
+    res = a[:, :n] @ weights + offset - target
+    return weights, offset, {"solver": "OSQP", "status": str(status), "attempt": len(errors) + 1,
+                             "eps": eps, "rms_residual": float(np.sqrt(np.mean(res ** 2)))}
