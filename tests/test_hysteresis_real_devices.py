@@ -18,6 +18,7 @@ from piezo_ident.cli.main import main as cli
 from piezo_ident.errors import ModelError, PiezoIdentWarning
 from piezo_ident.models.hysteresis import PIModel
 from piezo_ident.identify.hysteresis import PIFit
+from piezo_ident.identify.hysteresis.delay import warn_delay_range
 
 TS = 1e-3
 T = np.arange(8000) * TS
@@ -142,15 +143,12 @@ def test_start_up_transient_is_warned_with_a_start_that_removes_it():
 
 
 def test_poorly_determined_delay_is_warned_only_when_it_matters():
-    f = PIFit(voltage_limits_v=(0.0, 10.0))
     u = 5.0 + 5.0 * np.sin(2 * np.pi * 1.0 * np.arange(8000) * 0.005)   # 1 Hz at 200 Hz, as the real run
-    f.delay_range_ = (2, 6)
     with pytest.warns(PiezoIdentWarning, match=r"delay is poorly determined: every delay from 2 to 6 samples "
                                                r"\(10-30 ms\).*up to 13 % of the amplitude at 1 Hz"):
-        f._warn_delay_range(u, 0.005, 4)
+        warn_delay_range(u, 0.005, 4, (2, 6))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        f.delay_range_ = (0, 5)          # 1 ms at 0.1 Hz (the embedded dataset): 0.3 % of the amplitude
-        f._warn_delay_range(5.0 * np.sin(2 * np.pi * 0.1 * np.arange(50_000) * 2e-4), 2e-4, 0)
-        f.delay_range_ = (3, 4)
-        f._warn_delay_range(u, 0.005, 4)
+        # 1 ms at 0.1 Hz (the embedded dataset): 0.3 % of the amplitude
+        warn_delay_range(5.0 * np.sin(2 * np.pi * 0.1 * np.arange(50_000) * 2e-4), 2e-4, 0, (0, 5))
+        warn_delay_range(u, 0.005, 4, (3, 4))
