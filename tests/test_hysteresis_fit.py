@@ -20,7 +20,7 @@ from piezo_ident.models.hysteresis import PIModel
 import piezo_ident.identify.hysteresis.radii as radii_module
 from piezo_ident.identify.hysteresis import (AUTO_OPERATOR_CANDIDATES, PIFit, constrained_weights, fit_hysteresis,
                                              load_hysteresis)
-from piezo_ident.identify.hysteresis.bank import fit_bank, initial_state, sensor_filter
+from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sensor_filter
 from piezo_ident.identify.hysteresis.radii import search_radii
 from piezo_ident.models.play import play_bank
 from piezo_ident.simulate.plant import paper_cantilever
@@ -62,15 +62,16 @@ def test_fit_kernel_matches_play_bank_and_lfilter():
     rng = np.random.default_rng(3)
     u = np.cumsum(rng.normal(0, 0.3, 3000))
     radii = np.array([0.0, 0.4, 1.1, 2.5])
-    z0, dr0, dq0 = initial_state(float(u[0]), radii, float(u[0]) + 0.7)
+    u_prev = float(u[0]) + 0.7
+    z0, _, _ = initial_state(float(u[0]), radii, u_prev)
     rows = np.arange(0, 3000, 7, dtype=np.int64)
     for dyn in (None, paper_dynamics()["y"], paper_dynamics()["z"]):
-        b, a, zi = sensor_filter(dyn, TS)
-        phi, d_r, d_q = (np.empty((rows.size, 4)) for _ in range(3))
-        fit_bank(u, radii, z0, dr0, dq0, b, a, zi, rows, phi, d_r, d_q)
+        phi, d_r, d_q = regressors(u, radii, u_prev, sensor_filter(dyn, TS), rows, derivatives=True)
+        assert np.array_equal(phi, regressors(u, radii, u_prev, sensor_filter(dyn, TS), rows))
         ref = play_bank(u, radii, z0)
         if dyn is not None:
-            ref = np.column_stack([lfilter(b, a, ref[:, i], zi=zi * z0[i])[0] for i in range(4)])
+            b, a = dyn.sensor_tf(TS)
+            ref = np.column_stack([lfilter(b, a, ref[:, i], zi=lfilter_zi(b, a) * z0[i])[0] for i in range(4)])
         np.testing.assert_allclose(phi, ref[rows], rtol=0, atol=1e-11)
         # derivative wrt the radii against central differences (away from switching instants)
         h = 1e-7
@@ -80,10 +81,10 @@ def test_fit_kernel_matches_play_bank_and_lfilter():
             rm[i] -= h
             fd = []
             for rr in (rp, rm):
-                zz, _, _ = initial_state(float(u[0]), rr, float(u[0]) + 0.7)
+                zz, _, _ = initial_state(float(u[0]), rr, u_prev)
                 out = play_bank(u, rr, zz)[:, i]
                 if dyn is not None:
-                    out = lfilter(b, a, out, zi=zi * zz[i])[0]
+                    out = lfilter(b, a, out, zi=lfilter_zi(b, a) * zz[i])[0]
                 fd.append(out[rows])
             np.testing.assert_allclose(d_r[:, i], (fd[0] - fd[1]) / (2 * h), atol=1e-5)
 

@@ -166,13 +166,10 @@ def sensor_tf_coefficients(num, den, sample_time_s: float) -> tuple[np.ndarray, 
         Coefficients in powers of z^-1 with ``a[0] == 1`` and ``b[0] == 0``:
         ``m(z) = [C (zI - A)^-1 B + D z^-1] u(z)``.
     """
-    from scipy.signal import cont2discrete
-
     if not sample_time_s > 0:
         raise ModelError("the sample time must be positive")
-    numd, dend, _ = cont2discrete((num, den), float(sample_time_s), method="zoh")
-    numd = np.asarray(numd, dtype=float).ravel()
-    dend = np.asarray(dend, dtype=float).ravel()
+    numd, dend = _zoh(np.atleast_1d(np.asarray(num, dtype=float)), np.atleast_1d(np.asarray(den, dtype=float)),
+                      float(sample_time_s))
     numd = np.concatenate([np.zeros(dend.size - numd.size), numd])
     dd = numd[0] / dend[0]
     b = np.concatenate([numd - dd * dend, [0.0]]) + np.concatenate([[0.0], dd * dend])
@@ -180,6 +177,33 @@ def sensor_tf_coefficients(num, den, sample_time_s: float) -> tuple[np.ndarray, 
     a = np.concatenate([dend, [0.0]])
     a = np.trim_zeros(a, "b")
     return b / a[0], a / a[0]
+
+
+def _zoh(num: np.ndarray, den: np.ndarray, sample_time_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """ZOH model of ``num(s)/den(s)``: ``(numd, dend)`` in powers of z^-1 (what scipy's ``cont2discrete`` gives).
+
+    The controllable canonical form ``(A, B, C, D)`` sampled through the exponential of the block
+    matrix ``[[A, B], [0, 0]] T`` (Van Loan), then ``dend = det(zI - A_d)`` and
+    ``numd = det(zI - A_d + B_d C) + (D - 1) dend``; without scipy.signal, whose import is slow.
+    """
+    from scipy.linalg import expm
+
+    num, den = num / den[0], den / den[0]
+    n = den.size - 1
+    if n == 0:
+        return num[-1:].copy(), np.ones(1)
+    num = np.concatenate([np.zeros(n + 1 - num.size), num])
+    d_ff = num[0]
+    c = num[1:] - d_ff * den[1:]
+    m = np.zeros((n + 1, n + 1))
+    m[0, :n] = -den[1:]
+    m[1:n, : n - 1] = np.eye(n - 1)
+    m[0, n] = 1.0
+    e = expm(m * sample_time_s)
+    a_d, b_d = e[:n, :n], e[:n, n]
+    dend = np.real(np.poly(a_d))
+    numd = np.real(np.poly(a_d - np.outer(b_d, c))) + (d_ff - 1.0) * dend
+    return numd, dend
 
 
 def paper_dynamics() -> dict[str, Dynamics]:

@@ -1,114 +1,228 @@
 """The compiled play bank of the fit: operator outputs and their derivatives, seen through D(s).
 
-For every operator ``i`` the kernel tracks the state ``p_i`` (paper eq. 1, one
-step by :func:`piezo_ident.models.play.play`), its derivative with respect to
-the radius ``r_i`` and with respect to the initial-state parameter ``u_prev``
-(see :func:`initial_state`).  When the axis dynamics are known the three
-signals pass through the sampled sensor model ``Dynamics.sensor_tf`` (at rest
-at their values before the first sample), so the regressors stay linear in
-the weights.
+For every operator ``i`` the kernel tracks the state ``p_i`` (paper eq. 1, one step by
+:func:`piezo_ident.models.play.play`), and on request its derivative with respect to the radius
+``r_i`` and with respect to the initial-state parameter ``u_prev`` (see :func:`initial_state`).
+When the axis dynamics are known the signals pass through the sampled sensor model
+``Dynamics.sensor_tf`` (at rest at their values before the first sample), so the regressors stay
+linear in the weights.
+
+The sensor model runs as a cascade of second-order sections (any order; a high-order polynomial in
+direct form loses accuracy with poles near the unit circle), over a vector of operators at each
+sample, so the loops run in SIMD registers; operator chunks run in parallel threads.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numba
 import numpy as np
 from numba import njit, prange
 
-from piezo_ident.errors import ModelError
 from piezo_ident.models.hysteresis import PIModel
 from piezo_ident.models.play import play
 
+#: filter states below this are flushed to 0 (a decaying state would become a subnormal number,
+#: about 100x slower); far below any value the fit resolves
+_TINY = 1e-150
+#: how often (samples) the flush runs: a state cannot fall from 1e-150 through the subnormal
+#: range and stay there for long in 64 samples
+_FLUSH_EVERY = 64
 
-@njit(cache=True, nogil=True)
-def _fit_one(u, r, p0, dr0, dq0, fb, fa, zi_unit, rows, phi, d_r, d_q, i):
-    """One operator of :func:`fit_bank` (operator-major: its filter states stay in registers)."""
-    m = fa.shape[0] - 1
-    s, sr, sq = p0, dr0, dq0
-    # filter states, at rest at the values before the first sample (orders up to 3 in scalars)
-    zp0 = zi_unit[0] * s if m > 0 else 0.0
-    zr0 = zi_unit[0] * sr if m > 0 else 0.0
-    zq0 = zi_unit[0] * sq if m > 0 else 0.0
-    zp1 = zi_unit[1] * s if m > 1 else 0.0
-    zr1 = zi_unit[1] * sr if m > 1 else 0.0
-    zq1 = zi_unit[1] * sq if m > 1 else 0.0
-    zp2 = zi_unit[2] * s if m > 2 else 0.0
-    zr2 = zi_unit[2] * sr if m > 2 else 0.0
-    zq2 = zi_unit[2] * sq if m > 2 else 0.0
-    b0 = fb[0]
-    b1 = fb[1] if m > 0 else 0.0
-    b2 = fb[2] if m > 1 else 0.0
-    b3 = fb[3] if m > 2 else 0.0
-    a1 = fa[1] if m > 0 else 0.0
-    a2 = fa[2] if m > 1 else 0.0
-    a3 = fa[3] if m > 2 else 0.0
+
+@dataclass(frozen=True)
+class SensorFilter:
+    """The sampled sensor model as second-order sections (identity when ``sos`` has no rows).
+
+    Attributes
+    ----------
+    sos : numpy.ndarray, shape (L, 6)
+        ``[b0, b1, b2, 1, a1, a2]`` per section, in powers of z^-1 (direct form II transposed).
+    zi : numpy.ndarray, shape (L, 2)
+        The section states at rest at a unit input of the cascade.
+    """
+
+    sos: np.ndarray
+    zi: np.ndarray
+
+    @property
+    def is_identity(self) -> bool:
+        return self.sos.shape[0] == 0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def _section(x, z0, z1, width, b0, b1, b2, a1, a2):
+    """One second-order section (direct form II transposed) on the signals ``x[:width]``, in place."""
+    for j in range(width):
+        v = x[j]
+        y = b0 * v + z0[j]
+        z0[j] = b1 * v - a1 * y + z1[j]
+        z1[j] = b2 * v - a2 * y
+        x[j] = y
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1):
+    """Operators ``i0 .. i1 - 1`` of :func:`fit_bank`."""
+    derivs = d_r.shape[0] > 0
+    m = i1 - i0
+    # the signals: x[:n] the states p, x[n:2n] their d/dr, x[2n:] their d/du_prev, with n = m padded
+    # to a multiple of 8 (idle operators), so the loops over them run in SIMD registers
+    n = (m + 7) // 8 * 8
+    width = 3 * n if derivs else n
+    n_sec = sos.shape[0]
+    r = np.zeros(n)
+    s = np.zeros(n)
+    sr = np.zeros(n)
+    sq = np.zeros(n)
+    r[:m] = radii[i0:i1]
+    s[:m] = p0[i0:i1]
+    sr[:m] = dr0[i0:i1]
+    sq[:m] = dq0[i0:i1]
+    x = np.zeros(3 * n)
+    z = np.empty((2 * n_sec, 3 * n))
+    for j in range(n):
+        x[j] = s[j]
+        x[n + j] = sr[j]
+        x[2 * n + j] = sq[j]
+    for t in range(2 * n_sec):
+        c = zi[t // 2, t % 2]
+        for j in range(3 * n):
+            z[t, j] = c * x[j]
     nxt = 0
     n_rows = rows.shape[0]
     for k in range(u.shape[0]):
         if nxt >= n_rows:
             break
-        new = play(u[k], r, s)
-        # the side that clamped, from the returned value: pushed up to u - r (d/dr = -1) or down to
-        # u + r (d/dr = +1); either way the state no longer depends on the initial state
-        if new > s:
-            sr = -1.0
-            sq = 0.0
-        elif new < s:
-            sr = 1.0
-            sq = 0.0
-        s = new
-        if m == 0:
-            yp, yr, yq = s, sr, sq
+        uk = u[k]
+        if derivs:
+            for j in range(n):
+                old = s[j]
+                new = play(uk, r[j], old)
+                moved = new != old
+                # the side that clamped, from the returned value: pushed up to u - r (d/dr = -1) or
+                # down to u + r (d/dr = +1); either way the state no longer depends on u_prev
+                sr[j] = (-1.0 if new > old else 1.0) if moved else sr[j]
+                sq[j] = 0.0 if moved else sq[j]
+                s[j] = new
+            for j in range(n):
+                x[j] = s[j]
+                x[n + j] = sr[j]
+                x[2 * n + j] = sq[j]
         else:
-            yp = b0 * s + zp0
-            yr = b0 * sr + zr0
-            yq = b0 * sq + zq0
-            zp0 = b1 * s + zp1 - a1 * yp
-            zr0 = b1 * sr + zr1 - a1 * yr
-            zq0 = b1 * sq + zq1 - a1 * yq
-            zp1 = b2 * s + zp2 - a2 * yp
-            zr1 = b2 * sr + zr2 - a2 * yr
-            zq1 = b2 * sq + zq2 - a2 * yq
-            zp2 = b3 * s - a3 * yp
-            zr2 = b3 * sr - a3 * yr
-            zq2 = b3 * sq - a3 * yq
-            # states decaying towards 0 (d_q after the first clamp) would become subnormal
-            # numbers, which are about 100x slower: flush them to zero
-            if abs(zq0) < 1e-150:
-                zq0 = 0.0
-            if abs(zq1) < 1e-150:
-                zq1 = 0.0
-            if abs(zq2) < 1e-150:
-                zq2 = 0.0
-            if abs(zp0) < 1e-150:
-                zp0 = 0.0
-            if abs(zp1) < 1e-150:
-                zp1 = 0.0
-            if abs(zp2) < 1e-150:
-                zp2 = 0.0
+            for j in range(n):
+                new = play(uk, r[j], s[j])
+                s[j] = new
+                x[j] = new
+        if n_sec and k % _FLUSH_EVERY == 0:
+            for t in range(2 * n_sec):
+                for j in range(width):
+                    if abs(z[t, j]) < _TINY:
+                        z[t, j] = 0.0
+        for sec in range(n_sec):
+            _section(x, z[2 * sec], z[2 * sec + 1], width,
+                     sos[sec, 0], sos[sec, 1], sos[sec, 2], sos[sec, 4], sos[sec, 5])
         if rows[nxt] == k:
-            phi[nxt, i] = yp
-            d_r[nxt, i] = yr
-            d_q[nxt, i] = yq
+            for j in range(m):
+                phi[nxt, i0 + j] = x[j]
+            if derivs:
+                for j in range(m):
+                    d_r[nxt, i0 + j] = x[n + j]
+                    d_q[nxt, i0 + j] = x[2 * n + j]
             nxt += 1
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def fit_bank(u, radii, p0, dr0, dq0, fb, fa, zi_unit, rows, phi, d_r, d_q):
-    """Play bank with derivatives, optionally filtered by an IIR (order <= 3), sampled at ``rows``.
+def fit_bank(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, n_threads):
+    """Play bank, optionally with derivatives, through second-order sections, sampled at ``rows``.
 
-    For operator i the state p_i, its derivative wrt r_i (``d_r``) and wrt the
-    initial-state parameter u_prev (``d_q``) are tracked.  When ``fa`` has more
-    than one coefficient, the three signals pass through the filter ``fb/fa``
-    (direct form II transposed, ``fb`` and ``fa`` of equal length, started at
-    rest at the values before the first sample).  Only the rows listed
-    (ascending) in ``rows`` are written.
+    For operator i the state p_i and, when ``d_r`` has rows, its derivative wrt r_i (``d_r``)
+    and wrt the initial-state parameter u_prev (``d_q``) are tracked, then passed through the
+    sections ``sos`` (none: no filter), started at rest at their values before the first sample
+    (``zi`` are the section states at rest at a unit input).  Only the rows listed (ascending) in
+    ``rows`` are written.  The operators are split into at most ``n_threads`` parallel chunks.
     """
-    for i in prange(radii.shape[0]):
-        _fit_one(u, radii[i], p0[i], dr0[i], dq0[i], fb, fa, zi_unit, rows, phi, d_r, d_q, i)
+    n = radii.shape[0]
+    n_chunks = max(1, min(n_threads, (n + 7) // 8))
+    size = ((n + n_chunks - 1) // n_chunks + 7) // 8 * 8
+    for c in prange(n_chunks):
+        i0 = c * size
+        i1 = min(n, i0 + size)
+        if i1 > i0:
+            _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1)
 
 
-def sensor_filter(dynamics, sample_time_s: float):
-    """``(b, a, zi_unit)`` of the sampled D, or an identity filter when ``dynamics`` is None.
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def _sos_filter(h, sos, z, out):
+    """One signal through the sections (states ``z``, shape (L, 2), updated in place)."""
+    n_sec = sos.shape[0]
+    for k in range(h.shape[0]):
+        v = h[k]
+        for sec in range(n_sec):
+            y = sos[sec, 0] * v + z[sec, 0]
+            z[sec, 0] = sos[sec, 1] * v - sos[sec, 4] * y + z[sec, 1]
+            z[sec, 1] = sos[sec, 2] * v - sos[sec, 5] * y
+            v = y
+        out[k] = v
+
+
+def _quadratics(roots: np.ndarray, n_delays: int = 0) -> list[np.ndarray]:
+    """``roots`` (and ``n_delays`` factors z^-1) as factors ``[1, c1, c2]`` in powers of z^-1, two at a time."""
+    tol = 1e-12 * max(1.0, float(np.max(np.abs(roots)))) if roots.size else 0.0
+    pairs = sorted((r for r in roots if r.imag > tol), key=lambda r: -abs(r))
+    real = sorted((float(r.real) for r in roots if abs(r.imag) <= tol), key=lambda r: -abs(r))
+    out = [np.array([1.0, -2.0 * p.real, abs(p) ** 2]) for p in pairs]
+    linear = [np.array([0.0, 1.0])] * n_delays + [np.array([1.0, -x]) for x in real]
+    for i in range(0, len(linear), 2):
+        out.append(np.convolve(linear[i], linear[i + 1] if i + 1 < len(linear) else np.array([1.0, 0.0])))
+    return out
+
+
+def tf_to_sections(b, a) -> SensorFilter:
+    """Second-order sections of ``b(z^-1) / a(z^-1)``, and their states at rest at a unit input.
+
+    Every section gets a unit DC gain except the first, which carries the DC gain of ``b/a``; the
+    cascade is ``b/a`` itself (same poles, zeros and gain).
+
+    Parameters
+    ----------
+    b, a : array_like
+        Numerator and denominator in powers of z^-1, ``a[0] != 0``; no zero at z = 1 (a DC gain of 0).
+
+    Returns
+    -------
+    SensorFilter
+    """
+    b = np.trim_zeros(np.asarray(b, dtype=np.float64), "b")
+    a = np.trim_zeros(np.asarray(a, dtype=np.float64), "b")
+    b, a = b / a[0], a / a[0]
+    if b.size <= 1 and a.size == 1:
+        if b.size == 1 and b[0] != 1.0:
+            return SensorFilter(np.array([[b[0], 0.0, 0.0, 1.0, 0.0, 0.0]]), np.zeros((1, 2)))
+        return SensorFilter(np.zeros((0, 6)), np.zeros((0, 2)))
+    lead = int(np.flatnonzero(b)[0])
+    num = _quadratics(np.roots(b[lead:]), lead)
+    den = _quadratics(np.roots(a))
+    n_sec = max(len(num), len(den))
+    num += [np.array([1.0, 0.0, 0.0])] * (n_sec - len(num))
+    den += [np.array([1.0, 0.0, 0.0])] * (n_sec - len(den))
+    dc = float(np.sum(b) / np.sum(a))
+    sos = np.zeros((n_sec, 6))
+    zi = np.zeros((n_sec, 2))
+    level = 1.0
+    for i, (bb, aa) in enumerate(zip(num, den)):
+        bb = bb * (float(np.sum(aa)) / float(np.sum(bb))) * (dc if i == 0 else 1.0)
+        g = float(np.sum(bb) / np.sum(aa))
+        sos[i, :3], sos[i, 3:] = bb, aa
+        # at rest at input v: y = g v, z1 = (b2 - a2 g) v, z0 = (b1 + b2 - (a1 + a2) g) v
+        zi[i] = level * np.array([bb[1] + bb[2] - (aa[1] + aa[2]) * g, bb[2] - aa[2] * g])
+        level *= g
+    return SensorFilter(sos, zi)
+
+
+def sensor_filter(dynamics, sample_time_s: float) -> SensorFilter:
+    """The sampled sensor model of ``dynamics`` (any order), or the identity when it is None.
 
     Parameters
     ----------
@@ -118,27 +232,12 @@ def sensor_filter(dynamics, sample_time_s: float):
 
     Returns
     -------
-    b, a : numpy.ndarray, shape (m+1,)
-        The strictly causal sensor model in powers of z^-1 (equal lengths).
-    zi_unit : numpy.ndarray, shape (m,)
-        The filter state at rest at a unit input (``scipy.signal.lfilter_zi``).
-
-    Raises
-    ------
-    ModelError
-        When D(s) has more than 3 poles.
+    SensorFilter
+        ``Dynamics.sensor_tf`` as second-order sections.
     """
     if dynamics is None:
-        return np.array([1.0]), np.array([1.0]), np.zeros(1)
-    from scipy.signal import lfilter_zi
-
-    b, a = dynamics.sensor_tf(sample_time_s)
-    m = max(b.size, a.size)
-    if m > 4:
-        raise ModelError(f"D(s) of order {m - 1} is not supported by the fit (at most 3 poles)")
-    b = np.concatenate([b, np.zeros(m - b.size)])
-    a = np.concatenate([a, np.zeros(m - a.size)])
-    return b, a, np.ascontiguousarray(lfilter_zi(b, a), dtype=np.float64)
+        return SensorFilter(np.zeros((0, 6)), np.zeros((0, 2)))
+    return tf_to_sections(*dynamics.sensor_tf(sample_time_s))
 
 
 def initial_state(u0: float, radii: np.ndarray, u_prev: float):
@@ -166,26 +265,50 @@ def sample_rows(n_samples: int, first: int, max_delay: int, max_rows: int,
     return np.ascontiguousarray(rows[::step], dtype=np.int64)
 
 
-def regressors(u: np.ndarray, radii: np.ndarray, u_prev: float, filt, rows: np.ndarray):
-    """The play regressors ``phi`` and their derivatives ``d_r``, ``d_q`` at ``rows``, each (rows, n)."""
+def regressors(u: np.ndarray, radii: np.ndarray, u_prev: float, filt: SensorFilter, rows: np.ndarray,
+               derivatives: bool = False, ones: bool = False):
+    """The play regressors at ``rows`` through the sensor filter, and on request their derivatives.
+
+    Parameters
+    ----------
+    u : numpy.ndarray, shape (N,)
+        Input in V.
+    radii : numpy.ndarray, shape (n,)
+        In V.
+    u_prev : float
+        The initial-state parameter (see :func:`initial_state`), in V.
+    filt : SensorFilter
+    rows : numpy.ndarray of int64, shape (M,)
+        Ascending sample indices.
+    derivatives : bool
+        Also return the derivatives wrt the radii and wrt ``u_prev``.
+    ones : bool
+        Append a column of ones to ``phi`` (the offset's regressor).
+
+    Returns
+    -------
+    phi : numpy.ndarray, shape (M, n) or (M, n + 1)
+        Or ``(phi, d_r, d_q)``, ``d_r`` and ``d_q`` of shape (M, n), with ``derivatives``.
+    """
     z0, dr0, dq0 = initial_state(float(u[0]), radii, u_prev)
     n = radii.size
-    phi = np.empty((rows.size, n))
-    d_r = np.empty((rows.size, n))
-    d_q = np.empty((rows.size, n))
-    b, a, zi = filt
-    fit_bank(u, radii, z0, dr0, dq0, b, a, zi, rows, phi, d_r, d_q)
-    return phi, d_r, d_q
+    phi = np.empty((rows.size, n + 1 if ones else n))
+    d_r = np.empty((rows.size if derivatives else 0, n))
+    d_q = np.empty((rows.size if derivatives else 0, n))
+    fit_bank(u, np.ascontiguousarray(radii, dtype=np.float64), z0, dr0, dq0, filt.sos, filt.zi, rows,
+             phi, d_r, d_q, numba.get_num_threads())
+    if ones:
+        phi[:, n] = 1.0
+    return (phi, d_r, d_q) if derivatives else phi
 
 
-def filter_output(h: np.ndarray, rest: float, filt) -> np.ndarray:
+def filter_output(h: np.ndarray, rest: float, filt: SensorFilter) -> np.ndarray:
     """The hysteresis output ``h`` seen through the sensor filter (at rest at ``rest`` before the start)."""
-    b, a, zi = filt
-    if a.size == 1:
+    if filt.is_identity:
         return h
-    from scipy.signal import lfilter
-
-    return lfilter(b, a, h, zi=zi * rest)[0]
+    out = np.empty(h.size)
+    _sos_filter(np.ascontiguousarray(h, dtype=np.float64), filt.sos, filt.zi * rest, out)
+    return out
 
 
 def model_output(model: PIModel, u_v, sample_time_s: float | None = None, dynamics=None) -> np.ndarray:

@@ -13,29 +13,45 @@ import warnings
 import numpy as np
 
 from piezo_ident.errors import PiezoIdentWarning
-from piezo_ident.identify.hysteresis.bank import regressors, sample_rows
+from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sample_rows
 from piezo_ident.identify.hysteresis.checks import reversals
 from piezo_ident.models.hysteresis import PIModel
 
 #: ``delay="auto"`` warns when delays more than 2 samples apart all leave a residual within this
 #: relative margin of the best one (the real Model_Vi_Do.dat: 1 to 6 samples within 1 %).
 DELAY_AMBIGUITY_RTOL = 0.01
+#: regressor values the delay scan holds at once (64 MB)
+_SCAN_VALUES = 8_000_000
 
 
-def range_basis(a: np.ndarray) -> np.ndarray:
-    """Orthonormal basis of the numerical range of ``a`` (a fine operator grid has nearly collinear
-    columns; a plain QR would add arbitrary directions for them)."""
-    a = a / np.maximum(np.linalg.norm(a, axis=0), 1e-300)
-    gram = a.T @ a
-    vals, vecs = np.linalg.eigh(gram)
-    keep = vals > 1e-20 * vals[-1]
-    return (a @ vecs[:, keep]) / np.sqrt(vals[keep])
+def lsq_sse(a: np.ndarray, target: np.ndarray, gram: np.ndarray | None = None) -> float:
+    """Residual sum of squares of the least-squares fit of ``target`` by the columns of ``a``.
 
+    The coefficients come from the normal equations of the column-scaled ``a`` (``gram = a.T @ a``
+    when given), the residual is then formed explicitly, so the coefficients' rounding errors enter
+    the sum only squared.  Directions whose eigenvalue is below 1e-20 of the largest (a fine
+    operator grid has nearly collinear columns) are left out, as a numerical range.
+    """
+    from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
-def projection_sse(a: np.ndarray, target: np.ndarray) -> float:
-    """Residual sum of squares of the least-squares fit of ``target`` by the columns of ``a``."""
-    basis = range_basis(a)
-    res = target - basis @ (basis.T @ target)
+    if gram is None:
+        gram = a.T @ a
+    norm = np.sqrt(np.diag(gram))
+    norm[norm == 0] = 1.0
+    g = gram / np.outer(norm, norm)
+    rhs = (a.T @ target) / norm
+    coef = None
+    try:
+        cho = cho_factor(g, lower=True, check_finite=False)
+        if np.min(np.abs(np.diag(cho[0]))) ** 2 > 1e-12:
+            coef = cho_solve(cho, rhs, check_finite=False)
+    except LinAlgError:
+        pass
+    if coef is None:
+        vals, vecs = np.linalg.eigh(g)
+        keep = vals > 1e-20 * vals[-1]
+        coef = vecs[:, keep] @ ((vecs[:, keep].T @ rhs) / vals[keep])
+    res = target - a @ (coef / norm)
     return float(res @ res)
 
 
@@ -44,18 +60,72 @@ def scan_u_prev(u, y, grid, filt, rows, delay, target=None) -> tuple[float, floa
 
     Its gradient is zero wherever every operator has been clamped before the first fitted row, so
     the search cannot start from an arbitrary value.  Returns ``(sse, u_prev)``; the target is
-    ``y[rows + delay]`` unless given.
+    ``y[rows + delay]`` unless given.  Values giving the same initial states (every operator
+    clamped on the same side) are scored once: the first of them is kept, as a strict
+    improvement is needed to move on.
     """
     h0 = 0.5 * float(np.ptp(u))
     if target is None:
         target = y[rows + delay]
     best_sse, u_prev = np.inf, float(u[0])
+    seen = set()
     for q0 in u[0] + h0 * np.linspace(-2.0, 2.0, 9):
-        phi, _, _ = regressors(u, grid, q0, filt, rows)
-        sse = projection_sse(np.column_stack([phi, np.ones(rows.size)]), target)
+        key = initial_state(float(u[0]), grid, float(q0))[0].tobytes()
+        if key in seen:
+            continue
+        seen.add(key)
+        sse = lsq_sse(regressors(u, grid, q0, filt, rows, ones=True), target)
         if sse < best_sse * (1 - 1e-9):
             best_sse, u_prev = sse, float(q0)
     return best_sse, u_prev
+
+
+def delay_sse(u, grid, u_prev, filt, rows, target, max_delay) -> np.ndarray:
+    """SSE of the fit of ``target`` by ``[phi(rows + max_delay - d), 1]`` for every d = 0..max_delay.
+
+    One pass of the play bank gives the regressors of every delay (a few passes when they would not
+    fit in memory); the Gram matrix of delay d is the one of ``d - s`` (s the row spacing) plus and
+    minus the few rows where the two row sets differ, so only about s of them are formed in full.
+    """
+    n_delays = max_delay + 1
+    end = rows + max_delay
+    shift = int(np.median(np.diff(rows))) if rows.size > 1 else 1
+    grams: dict[int, np.ndarray] = {}
+    sse = np.empty(n_delays)
+    span = int(end[-1] - end[0] + n_delays)
+    per_block = n_delays if span * (grid.size + 1) <= _SCAN_VALUES else max(
+        1, _SCAN_VALUES // (rows.size * (grid.size + 1)))
+    for lo in range(0, n_delays, per_block):
+        block = range(lo, min(n_delays, lo + per_block))
+        # the rows of every delay of the block, and of the delay one row spacing shorter (its Gram update)
+        lo_row = int(end[0]) - block[-1]
+        marks = np.zeros(int(end[-1]) - lo_row + shift + 1, dtype=bool)
+        for d in block:
+            marks[end - d - lo_row] = True
+            if d >= shift:
+                marks[end - d + shift - lo_row] = True
+        union = np.flatnonzero(marks) + lo_row
+        a_all = regressors(u, grid, u_prev, filt, union, ones=True)
+        for d in block:
+            idx = np.searchsorted(union, end - d)
+            step = idx[1] - idx[0] if idx.size > 1 else 1
+            if idx.size > 1 and np.all(np.diff(idx) == step):
+                a = a_all[idx[0]: idx[-1] + 1: step]           # evenly spaced: a view, not a copy
+            else:
+                a = a_all[idx]
+            gram = None
+            if d - shift in grams:
+                here, there = end - d, end - d + shift
+                add = np.searchsorted(union, np.setdiff1d(here, there, assume_unique=True))
+                rem = np.searchsorted(union, np.setdiff1d(there, here, assume_unique=True))
+                if add.size + rem.size < rows.size // 4:
+                    gram = grams[d - shift] + a_all[add].T @ a_all[add] - a_all[rem].T @ a_all[rem]
+            if gram is None:
+                gram = a.T @ a
+            grams[d] = gram
+            grams.pop(d - shift, None)          # each Gram matrix serves the next delay of its class only
+            sse[d] = lsq_sse(a, target, gram)
+    return sse
 
 
 def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto"):
@@ -74,11 +144,7 @@ def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto"):
     # Every candidate is scored on the SAME output samples (the regressors move, not the target):
     # shifting the target instead compares residuals over different noise samples, whose spread
     # (about sqrt(2 / rows) of the residual) then decides the delay.
-    target_rows = rows + max_delay
-    t = y[target_rows]
-    ones = np.ones(rows.size)
-    sse = np.array([projection_sse(np.column_stack([regressors(u, grid, u_prev, filt, target_rows - d)[0], ones]), t)
-                    for d in range(max_delay + 1)])
+    sse = delay_sse(u, grid, u_prev, filt, rows, y[rows + max_delay], max_delay)
     n_params = grid.size + 1
     # the shortest delay whose residual is within 4 noise variances of the best: where the data
     # hardly tell delays apart (slow input, low signal-to-noise), do not chase the noise
@@ -118,8 +184,7 @@ def best_u_prev(u, y, first, filt, model: PIModel, max_rows: int) -> float:
     target = y[rows + d]
 
     def sse(q0):
-        phi, _, _ = regressors(u, model.radii, q0, filt, rows)
-        res = phi @ model.weights + model.offset - target
+        res = regressors(u, model.radii, q0, filt, rows) @ model.weights + model.offset - target
         return float(res @ res)
 
     span = float(np.ptp(u))

@@ -298,7 +298,7 @@ class PIFit:
     def _final_weights(self, u, y, first, filt, found):
         delay = found.delay_samples
         rows = sample_rows(u.size, first, delay, self.final_rows)
-        phi, _, _ = regressors(u, found.radii, found.u_prev, filt, rows)
+        phi = regressors(u, found.radii, found.u_prev, filt, rows)
         weights, offset, solver = self._weights(phi, y[rows + delay])
         z0, _, _ = initial_state(float(u[0]), found.radii, found.u_prev)
         model = PIModel(radii=found.radii, weights=weights, offset=offset, initial_state=z0, delay_samples=delay)
@@ -325,10 +325,10 @@ def _choose_n(fitter: PIFit, u, y, first, filt, max_delay):
         found = fitter._search(u, y, first, filt, n, max_delay, mask=train, scans=scans)
         d = found.delay_samples
         rows_t = sample_rows(u.size, first, d, fitter.final_rows, train)
-        phi, _, _ = regressors(u, found.radii, found.u_prev, filt, rows_t)
+        phi = regressors(u, found.radii, found.u_prev, filt, rows_t)
         w, c, _ = fitter._weights(phi, y[rows_t + d])
         rows_v = sample_rows(u.size, first, d, fitter.final_rows, val)
-        phi_v, _, _ = regressors(u, found.radii, found.u_prev, filt, rows_v)
+        phi_v = regressors(u, found.radii, found.u_prev, filt, rows_v)
         err_v = y[rows_v + d] - (phi_v @ w + c)
         err_t = y[rows_t + d] - (phi @ w + c)
         table.append({"n_operators": n, "train_rms_pct": float(100 * np.sqrt(np.mean(err_t ** 2)) / rng),

@@ -132,15 +132,16 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
         r = np.concatenate([[0.0], np.cumsum(x[: n - 1])])
         return r, float(x[n - 1])
 
-    cache: dict = {}
+    # The residual needs only the regressors, the Jacobian also their derivatives: least_squares asks
+    # for the Jacobian only at the points it accepts, so the derivatives are computed then, at the
+    # point whose residual was computed last (the regressors are the same bits either way).
+    last: dict = {}
 
-    def evaluate(x):
+    def residual(x):
         key = x.tobytes()
-        if key not in cache:
-            cache.clear()
+        if last.get("key") != key:
             r, q0 = unpack(x)
-            phi, d_r, d_q = regressors(u, r, q0, filt, rows)
-            a = np.column_stack([phi, np.ones(rows.size)])
+            a = regressors(u, r, q0, filt, rows, ones=True)
             col = np.linalg.norm(a, axis=0)
             col[col == 0] = 1.0
             a_s = a / col
@@ -148,27 +149,38 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
             gram[np.diag_indices_from(gram)] += 1e-9 * np.trace(gram) / gram.shape[0]
             cho = cho_factor(gram)
             coef = cho_solve(cho, a_s.T @ target) / col
-            res = a @ coef - target
-            w = coef[:n]
+            over = r[-1] - r_max
+            res = np.append(a @ coef - target, penalty * max(over, 0.0))
+            last.clear()
+            last.update(key=key, res=res, a_s=a_s, cho=cho, w=coef[:n], over=over)
+        return last["res"]
+
+    def jacobian(x):
+        residual(x)
+        if "jac" not in last:
+            r, q0 = unpack(x)
+            _, d_r, d_q = regressors(u, r, q0, filt, rows, derivatives=True)
+            w, a_s, cho = last["w"], last["a_s"], last["cho"]
             # d(A w)/d r_k = w_k d_r[:, k];  r_k = sum_{j<k} g_j
             dr_cols = d_r * w
             g = np.cumsum(dr_cols[:, ::-1], axis=1)[:, ::-1][:, 1:]
             g = np.column_stack([g, d_q @ w])
             # Kaufman's variable-projection Jacobian: (I - P_A) d(A w)/d theta
             jac = g - a_s @ cho_solve(cho, a_s.T @ g)
-            over = r[-1] - r_max
-            res = np.append(res, penalty * max(over, 0.0))
             pen_row = np.zeros(n_x)
-            if over > 0:
+            if last["over"] > 0:
                 pen_row[: n - 1] = penalty
-            jac = np.vstack([jac, pen_row])
-            cache[key] = (res, jac)
-        return cache[key]
+            last["jac"] = np.vstack([jac, pen_row])
+        return last["jac"]
+
+    # stop when a step improves the sum of squares by less than 1 % of one noise variance (the cost is
+    # about rows / 2 noise variances): far below what the data resolve
+    ftol = 0.01 / rows.size
 
     def solve(x_start, max_nfev):
-        return least_squares(lambda x: evaluate(x)[0], x_start, jac=lambda x: evaluate(x)[1],
+        return least_squares(residual, x_start, jac=jacobian,
                              bounds=(lb, ub), method="trf", tr_solver="lsmr", x_scale="jac",
-                             max_nfev=max_nfev, ftol=1e-10, xtol=1e-10, gtol=1e-10)
+                             max_nfev=max_nfev, ftol=ftol, xtol=1e-8, gtol=1e-8)
 
     # a short run from every start (the uniform grid first), then the best one to convergence
     starts = [radii[1:], greedy_start(u, y, rows, d, u_prev, filt, n, r_max),
@@ -185,8 +197,8 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
     fine = np.linspace(0.0, r_max, max(8 * n, 80) + 1)[1:]
     for _ in range(swap_passes):
         r, q0 = unpack(best.x)
-        phi_cur, _, _ = regressors(u, r, q0, filt, rows)
-        phi_fine, _, _ = regressors(u, fine, q0, filt, rows)
+        phi_cur = regressors(u, r, q0, filt, rows)
+        phi_fine = regressors(u, fine, q0, filt, rows)
         i_out, j_in = swap_candidate(phi_cur, phi_fine, target)
         if i_out is None:
             break
@@ -216,16 +228,17 @@ def greedy_start(u, y, rows, delay, u_prev, filt, n, r_max) -> np.ndarray:
     """
     m = max(8 * n, 80)
     fine = np.linspace(0.0, r_max, m + 1)
-    phi, _, _ = regressors(u, fine, u_prev, filt, rows)
+    phi = regressors(u, fine, u_prev, filt, rows)
     target = y[rows + delay]
     cand = phi[:, 1:].copy()
     cand -= cand.mean(axis=0)
-    basis = np.column_stack([phi[:, 0], np.ones(rows.size)])
-    q, _ = np.linalg.qr(basis)
+    q, _ = np.linalg.qr(np.column_stack([phi[:, 0], np.ones(rows.size)]))
+    # the candidates and the residual, kept orthogonal to the chosen columns (each new direction is
+    # projected out once: modified Gram-Schmidt)
+    res = target - q @ (q.T @ target)
+    c = cand - q @ (q.T @ cand)
     chosen: list[int] = []
     for _ in range(n - 1):
-        res = target - q @ (q.T @ target)
-        c = cand - q @ (q.T @ cand)
         norm2 = np.einsum("ij,ij->j", c, c)
         gain = np.where(norm2 > 1e-12 * norm2.max(), (c.T @ res) ** 2 / np.maximum(norm2, 1e-300), -1.0)
         gain[chosen] = -1.0
@@ -234,8 +247,11 @@ def greedy_start(u, y, rows, delay, u_prev, filt, n, r_max) -> np.ndarray:
             break
         chosen.append(j)
         v = c[:, j] / np.sqrt(norm2[j])
-        q = np.column_stack([q, v - q @ (q.T @ v)])
-        q[:, -1] /= np.linalg.norm(q[:, -1])
+        v -= q @ (q.T @ v)
+        v /= np.linalg.norm(v)
+        q = np.column_stack([q, v])
+        res -= v * (v @ res)
+        c -= np.outer(v, v @ c)
     radii = np.sort(fine[1:][chosen])
     if radii.size < n - 1:
         radii = np.sort(np.concatenate([radii, np.linspace(0.0, r_max, n)[1: n - radii.size]]))
@@ -253,7 +269,7 @@ def density_start(u, y, rows, delay, u_prev, filt, n, r_max) -> np.ndarray:
 
     m = max(4 * n, 40)
     fine = np.linspace(0.0, r_max, m)
-    phi, _, _ = regressors(u, fine, u_prev, filt, rows)
+    phi = regressors(u, fine, u_prev, filt, rows)
     target = y[rows + delay]
     # columns: +linear, -linear (the first weight may take either sign in nnls), the rest, +-offset
     a = np.column_stack([phi[:, 0], -phi[:, 0], phi[:, 1:], np.ones(rows.size), -np.ones(rows.size)])

@@ -74,8 +74,11 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     # the data never move (its column is constant) at 0 instead of an arbitrary value; it changes
     # well-determined weights by about 1e-8 relative, and it makes R below nonsingular.
     ridge_rows = np.sqrt(1e-8 * m) * np.eye(n, n + 1)
-    q, r = np.linalg.qr(np.vstack([a / scale, ridge_rows]))
-    rhs = q.T @ np.concatenate([target, np.zeros(n)])
+    # R of [A; ridge | target; 0] holds R of A and Q^T target: the exact reduction to n + 1 rows
+    # (Q itself, m x (n + 1), is never formed)
+    r_aug = np.linalg.qr(np.column_stack([np.vstack([a / scale, ridge_rows]),
+                                          np.concatenate([target, np.zeros(n)])]), mode="r")
+    r, rhs = r_aug[: n + 1, : n + 1], r_aug[: n + 1, n + 1]
     # Whitened variables xi = R v (v: the scaled weights and offset): the objective is ||xi - rhs||^2,
     # perfectly conditioned for OSQP; the ill-conditioning of the play regressors (neighbouring
     # operators are strongly correlated) moves into the few linear constraints.
