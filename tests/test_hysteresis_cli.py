@@ -255,3 +255,32 @@ def test_stated_voltage_limits_are_the_axis_limits_synth_imc_uses(recordings, tm
         warnings.simplefilter("ignore")
         ctrl = synthesize_controller(doc, 0.02).controller
     assert tuple(ctrl.axes["y"].voltage_limits_v) == (-12.0, 12.0)
+
+
+def test_three_pole_dynamics_from_the_model_file_are_accounted_for(tmp_path):
+    """A 3-pole D(s) (as fit-dynamics reports one) used to stop fit-hysteresis: 'D(s) of order 4 is not supported'."""
+    from scipy.signal import lfilter, lfilter_zi
+
+    from piezo_ident.models.dynamics import Dynamics
+
+    dyn = Dynamics(zeros=[-7461.0], poles=[-172.0, -2333.0, -9000.0])
+    hyst = paper_cantilever(TS).direct("y").hysteresis
+    b, a = dyn.sensor_tf(TS)
+    assert len(a) == 4                                     # 3 poles and the sensor's sample of delay
+    rng = np.random.default_rng(8)
+    t = np.arange(10_000) * TS
+    paths = {}
+    for amp in (10.0, 5.0):
+        u = amp * np.sin(2 * np.pi * t)
+        h = hyst.output(u)
+        y = lfilter(b, a, h, zi=lfilter_zi(b, a) * h[0])[0] + rng.normal(0.0, 0.02, u.size)
+        paths[amp] = _write_csv(tmp_path / f"sine_{amp:g}V.csv", u, y)
+    model = tmp_path / "model.json"
+    model.write_text(json.dumps({"schema": "piezo-ident/model", "version": 1,
+                                 "axes": {"y": {"dynamics": dyn.to_dict()}}}))
+    res = run("fit-hysteresis", paths[10.0], "--axis", "y", "-o", model, "--validate", paths[5.0], "--json",
+              "--with-dynamics")
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["dynamics_accounted"] is True
+    assert summary["validation"]["rms_error_um"] < 1.2 * 0.02       # the sensor noise

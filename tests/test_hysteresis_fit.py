@@ -50,6 +50,19 @@ def measure(h: PIModel, u: np.ndarray, rng: np.random.Generator | None, dynamics
 PAPER_Y = paper_cantilever().direct("y").hysteresis   # 7 operators, radii 0 .. 7.3 V
 
 
+def _mode(freq_hz: float, zeta: float) -> complex:
+    w = 2 * np.pi * freq_hz
+    return complex(-zeta * w, w * np.sqrt(1 - zeta ** 2))
+
+
+# higher-order D(s) (issue #12): a lightly damped mode (zeta 0.02 at 600 Hz) beside the paper's two poles,
+# and a second, damped mode; the fit used to refuse anything beyond 3 poles
+LIGHT = _mode(600.0, 0.02)
+D4 = Dynamics(zeros=[-7461.0], poles=[-172.0, -2333.0, LIGHT, LIGHT.conjugate()])
+D6 = Dynamics(zeros=[-7461.0, 3601.0], poles=[-172.0, -2333.0, LIGHT, LIGHT.conjugate(), _mode(1500.0, 0.3),
+                                              _mode(1500.0, 0.3).conjugate()])
+
+
 def quiet_fit(fitter: PIFit, u, y, ts=TS) -> PIFit:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
@@ -65,7 +78,7 @@ def test_fit_kernel_matches_play_bank_and_lfilter():
     u_prev = float(u[0]) + 0.7
     z0, _, _ = initial_state(float(u[0]), radii, u_prev)
     rows = np.arange(0, 3000, 7, dtype=np.int64)
-    for dyn in (None, paper_dynamics()["y"], paper_dynamics()["z"]):
+    for dyn in (None, paper_dynamics()["y"], paper_dynamics()["z"], D4, D6):
         phi, d_r, d_q = regressors(u, radii, u_prev, sensor_filter(dyn, TS), rows, derivatives=True)
         assert np.array_equal(phi, regressors(u, radii, u_prev, sensor_filter(dyn, TS), rows))
         ref = play_bank(u, radii, z0)
@@ -134,6 +147,26 @@ def test_dynamics_accounted_gives_noise_level_held_out_error():
     without = quiet_fit(PIFit(delay=0), u, y)
     assert not without.metrics_.dynamics_accounted
     assert without.evaluate(u5, y5).rms_error_um > 3 * NOISE
+
+
+@pytest.mark.parametrize("dyn", [D4, D6], ids=["4 poles", "6 poles"])
+def test_higher_order_dynamics_are_accounted_for(dyn):
+    """A D(s) of any order (here with a mode at zeta 0.02) passes through the fit; the truth is recovered."""
+    rng = np.random.default_rng(22)
+    u, u5 = sine(10.0), sine(5.0)
+    y, y5 = measure(PAPER_Y, u, rng, dyn), measure(PAPER_Y, u5, rng, dyn)
+    f = quiet_fit(PIFit(n_operators=7, dynamics=dyn), u, y)
+    assert f.metrics_.dynamics_accounted and f.delay_samples_ == 0
+    assert f.metrics_.rms_error_um < 1.1 * NOISE
+    np.testing.assert_allclose(f.model_.radii, PAPER_Y.radii, atol=0.05)     # V
+    assert f.evaluate(u5, y5).rms_error_um < 1.2 * NOISE
+    # the hysteresis itself, against the noiseless truth on held-out inputs: within a tenth of the noise
+    # (the fit's own noise uncertainty is about NOISE * sqrt(8 / 10000) = 0.6 nm)
+    for u_val in (u5, 6.0 * np.sin(2 * np.pi * T) + 2.0 * np.sin(2 * np.pi * 3.0 * T)):
+        err = f.model_.at_rest(0.0).output(u_val) - PAPER_Y.at_rest(0.0).output(u_val)
+        assert np.sqrt(np.mean(err ** 2)) < 0.1 * NOISE
+    # ignoring D (and with no delay to absorb its lag) misses by far more than the noise
+    assert quiet_fit(PIFit(n_operators=7, delay=0), u, y).evaluate(u5, y5).rms_error_um > 3 * NOISE
 
 
 def test_delay_is_estimated():
