@@ -8,6 +8,9 @@ Measured:
 
 - the play-operator bank (numba) against a plain C loop compiled in the same run;
 - the closed-loop simulation (numba) against a plain C version of the same loop;
+- the hysteresis fit's play bank with derivatives through D(s) (2 and 6 poles) against a plain C loop, and
+  ``fit-hysteresis`` as the demo runs it (dynamics in MODEL.json, ``--validate``) against a fresh process that
+  only imports what the fit needs (bench_hysteresis.py);
 - ``fit-hysteresis`` and ``fit-dynamics`` end to end (CLI, fresh process) on the embedded dataset and on a
   1e6-sample recording, against the time to read that recording (pandas) in the same run;
 - CLI start-up (``piezo-ident --help``) against a bare ``python -c pass``.
@@ -119,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--smoke", action="store_true", help="small sizes (CI)")
     args = ap.parse_args(argv)
 
+    import bench_hysteresis
     import bench_loop
     import bench_play
 
@@ -130,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
         "closed_loop": bench_loop.run(sizes=(5_000,) if small else (5_000, 50_000, 500_000), repeat=2 if small else 5),
         "startup": bench_startup(repeat=2 if small else 5),
         "fits": bench_fits(20_000 if small else 1_000_000),
+        "hysteresis_fit": {"kernel": bench_hysteresis.run_kernel(n_samples=10_000 if small else 100_000,
+                                                                 repeats=3 if small else 7),
+                           "cli": bench_hysteresis.run_cli(_cli(), repeat=1 if small else 3)},
     }
     try:
         import bench_export_c

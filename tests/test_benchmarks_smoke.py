@@ -23,3 +23,6 @@ def test_benchmark_smoke_run():
     assert all(row["max_abs_diff"] <= 1e-9 for row in result["closed_loop"])
     assert {f["name"].split()[0] for f in result["fits"]} == {"fit-hysteresis", "fit-dynamics"}
     assert result["startup"]["seconds"] > 0
+    # the fit's play bank (second-order sections) against the C loop (direct form): equal to rounding
+    assert all(row["max_abs_diff"] <= 1e-9 for row in result["hysteresis_fit"]["kernel"])
+    assert result["hysteresis_fit"]["cli"]["seconds"] > result["hysteresis_fit"]["cli"]["baseline_seconds"] > 0
