@@ -284,3 +284,26 @@ def test_three_pole_dynamics_from_the_model_file_are_accounted_for(tmp_path):
     summary = json.loads(res.stdout)
     assert summary["dynamics_accounted"] is True
     assert summary["validation"]["rms_error_um"] < 1.2 * 0.02       # the sensor noise
+
+
+def test_output_in_nm_gives_the_x1000_model_without_a_solver_warning(tmp_path):
+    """The same recording with the output in nm (no unit stated, read as um): no third-party warning."""
+    plant = paper_cantilever(TS)
+    t = np.arange(10_000) * TS
+    u = 10.0 * np.sin(2 * np.pi * t)
+    y = plant.simulate({"y": u}, np.random.default_rng(9))["y"]
+    sections = {}
+    for name, scale in (("um", 1.0), ("nm", 1000.0)):
+        out = tmp_path / f"{name}.json"          # the true D(s) in the model file, as after fit-dynamics
+        out.write_text(json.dumps({"schema": "piezo-ident/model", "version": 1,
+                                   "axes": {"y": {"dynamics": plant.direct("y").dynamics.to_dict()}}}))
+        res = CliRunner().invoke(main, ["fit-hysteresis", str(_write_csv(tmp_path / f"{name}.csv", u, scale * y)),
+                                        "--axis", "y", "-o", str(out), "--operators", "7"])
+        assert res.exit_code == 0, res.output
+        assert "warning" not in res.output.lower() and "inaccurate" not in res.output.lower(), res.output
+        sections[name] = json.loads(out.read_text())["axes"]["y"]["hysteresis"]
+    um, nm = sections["um"], sections["nm"]
+    assert nm["fit"]["solver"]["status"] == "optimal"
+    np.testing.assert_allclose(nm["radii"], um["radii"], rtol=0, atol=1e-6)                 # V
+    np.testing.assert_allclose(np.array(nm["weights"]) / 1000.0, um["weights"], rtol=1e-6, atol=1e-9)
+    assert nm["metrics"]["rms_error_um"] == pytest.approx(1000.0 * um["metrics"]["rms_error_um"], rel=1e-6)

@@ -414,6 +414,41 @@ def test_solver_failure_is_a_fit_error(monkeypatch):
         constrained_weights(phi, phi @ [1.0, 0.2])
 
 
+def test_radii_search_that_stops_at_its_budget_is_warned():
+    # issue #11: the search's own status used to be dropped after its re-solves
+    u = sine(10.0)
+    y = measure(PAPER_Y, u, np.random.default_rng(23))
+    with pytest.warns(PiezoIdentWarning, match=r"radii stopped at its evaluation budget \(max_iterations = 1\)"):
+        f = PIFit(n_operators=8, max_iterations=1, swap_passes=0).fit(u, y, TS)
+    assert f.result_.solver["radii_search"]["converged"] is False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PiezoIdentWarning)
+        g = PIFit(n_operators=8).fit(u, y, TS)
+    assert g.result_.solver["radii_search"]["converged"] is True and g.result_.solver["status"] == "optimal"
+
+
+@pytest.mark.parametrize("n_operators", [7, 15])
+def test_output_unit_does_not_change_the_fit(n_operators):
+    # issue #11: the same recording with the output in nm (x 1000, no unit stated) let OSQP stop at its
+    # iteration limit and cvxpy's "Solution may be inaccurate" reach the user
+    dyn = paper_dynamics()["y"]
+    u = sine(10.0)
+    y = measure(PAPER_Y, u, np.random.default_rng(24), dyn)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")            # no warning of anyone's
+        um = PIFit(n_operators=n_operators, dynamics=dyn).fit(u, y, TS)
+        nm = PIFit(n_operators=n_operators, dynamics=dyn).fit(u, 1000.0 * y, TS)
+    assert nm.result_.solver["status"] == "optimal" and nm.delay_samples_ == um.delay_samples_
+    assert nm.metrics_.rms_error_um == pytest.approx(1000.0 * um.metrics_.rms_error_um, rel=1e-4)
+    # the x 1000 model: with as many operators as the truth the same numbers to rounding; with 15 the
+    # radii search (stopping within 1 % of a noise variance) may end elsewhere along a flat valley,
+    # which moves the output by far less than the noise
+    bound = 1e-9 if n_operators == 7 else 0.02 * NOISE
+    assert np.max(np.abs(nm.model_.output(u) / 1000.0 - um.model_.output(u))) < bound
+    np.testing.assert_allclose(nm.model_.weights / 1000.0, um.model_.weights,
+                               rtol=0, atol=1e-9 if n_operators == 7 else 0.01 * np.max(um.model_.weights))
+
+
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow],
           phases=[Phase.explicit, Phase.reuse, Phase.generate])      # no shrinking: each example is a fit
 @given(data=st.data())

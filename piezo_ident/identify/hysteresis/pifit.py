@@ -14,11 +14,12 @@ sampled sensor model before the weights are fitted, which is still linear in the
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from piezo_ident.errors import FitError, InputError, NotFittedError
+from piezo_ident.errors import FitError, InputError, NotFittedError, PiezoIdentWarning
 from piezo_ident.identify.hysteresis.bank import initial_state, model_output, regressors, sample_rows, sensor_filter
 from piezo_ident.identify.hysteresis.checks import check_data, check_excitation, holdout_mask, warn_start_up
 from piezo_ident.identify.hysteresis.delay import best_u_prev, warn_delay_range
@@ -52,7 +53,8 @@ class HysteresisFit:
     settings : dict
         The fitter's settings, for the record.
     solver : dict
-        What the constrained least-squares solve reported.
+        What the constrained least-squares solve reported, and under ``radii_search`` whether the
+        radii search converged and how many evaluations it took.
     """
 
     model: PIModel
@@ -182,7 +184,13 @@ class PIFit:
         found = self._search(u, y, first, filt, n, max_delay)
         if self.delay == "auto" and self.invertible and found.delay_range is not None:
             warn_delay_range(u[first:], ts, found.delay_samples, found.delay_range)
+        if not found.converged:
+            warnings.warn(f"the search for the operator radii stopped at its evaluation budget (max_iterations = "
+                          f"{self.max_iterations}) before converging, so the model may fit slightly worse than it "
+                          f"could; allow more evaluations or fit fewer operators (--operators)",
+                          PiezoIdentWarning, stacklevel=2)
         model, solver = self._final_weights(u, y, first, filt, found)
+        solver = dict(solver, radii_search=found.record())
         if falling:
             model = model.negated()
         pred = model_output(model, u, ts, self.dynamics)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from piezo_ident.errors import FitError
 from piezo_ident.identify.hysteresis.bank import regressors, sample_rows
 from piezo_ident.identify.hysteresis.checks import turning_points
 from piezo_ident.identify.hysteresis.delay import scan_delay
@@ -37,12 +38,23 @@ class RadiiSearch:
     delay_samples : int
     delay_range : (int, int) or None
         The delays that fit about as well (``delay='auto'`` only).
+    converged : bool
+        Whether the last solve of the search met its tolerances (not its evaluation budget).
+    evaluations : int
+        Residual evaluations of the whole search.
     """
 
     radii: np.ndarray
     u_prev: float
     delay_samples: int
     delay_range: tuple[int, int] | None
+    converged: bool = True
+    evaluations: int = 0
+
+    def record(self) -> dict:
+        """The search's outcome, as plain JSON values (for the model file's ``fit.solver``)."""
+        return {"method": "scipy least_squares (trf), variable projection", "converged": bool(self.converged),
+                "evaluations": int(self.evaluations)}
 
 
 def search_end(u: np.ndarray, first: int, search_samples: int) -> int:
@@ -186,12 +198,15 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
     starts = [radii[1:], greedy_start(u, y, rows, d, u_prev, filt, n, r_max),
               density_start(u, y, rows, d, u_prev, filt, n, r_max)]
     best = None
+    evaluations = 0
     for start in starts:
         sol = solve(to_x(start, u_prev), max(5, max_iterations // 6))
+        evaluations += sol.nfev
         if best is None or sol.cost < best.cost:
             best = sol
     if best.status == 0:        # stopped by the evaluation budget, not converged
         best = solve(best.x, max_iterations)
+        evaluations += best.nfev
     # swap moves: a radius stuck where it does little cannot cross the others to where it is
     # needed, so move the least useful operator to the best place on a fine grid and re-polish
     fine = np.linspace(0.0, r_max, max(8 * n, 80) + 1)[1:]
@@ -204,12 +219,19 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
             break
         r_new = np.append(np.delete(r[1:], i_out - 1), fine[j_in])
         sol = solve(to_x(r_new, q0), max(5, max_iterations // 3))
+        evaluations += sol.nfev
         if sol.cost < best.cost * (1.0 - 1e-6):
             best = sol
         else:
             break
+    if best.status == 0:        # a swap that gained but stopped at its budget: polish it
+        best = solve(best.x, max_iterations)
+        evaluations += best.nfev
+    if not np.isfinite(best.cost):
+        raise FitError("the radii search of the hysteresis fit ended on a non-finite residual; "
+                       "check the recording for extreme values")
     radii, u_prev = unpack(best.x)
-    return RadiiSearch(radii, u_prev, d, d_range)
+    return RadiiSearch(radii, u_prev, d, d_range, converged=best.status > 0, evaluations=evaluations)
 
 
 def initial_radii(u: np.ndarray, n: int) -> np.ndarray:

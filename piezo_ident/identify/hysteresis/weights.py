@@ -7,6 +7,8 @@ The model is linear in the weights (paper eq. 2); the analytic inverse of eq. 4-
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from piezo_ident.errors import FitError
@@ -65,6 +67,13 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     a = np.column_stack([phi, np.ones(m)])
     scale = np.linalg.norm(a, axis=0) / np.sqrt(m)
     scale[scale == 0] = 1.0
+    # The output in its own unit (RMS 1) before the solver: OSQP's tolerances are absolute, so the same
+    # recording in nm instead of um would otherwise ask for 1000x more digits (and stop at its iteration
+    # limit); the weights and offset are scaled back at the end.
+    target = np.asarray(target, dtype=np.float64)
+    unit = float(np.sqrt(np.mean(target ** 2)))
+    unit = unit if np.isfinite(unit) and unit > 0 else 1.0
+    target = target / unit
     slope = abs(line_fit(phi[:, 0], target)[1][0])
     eps = float(min_slope_fraction * slope)
     if invertible and eps <= 0:
@@ -106,11 +115,15 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
                      scaling=25, **polish)]
     status, errors = None, []
     for k, opts in enumerate(attempts, start=1):
-        try:
-            problem.solve(solver=cp.OSQP, warm_start=False, **opts)
-            status = problem.status
-        except cp.error.SolverError as exc:
-            status = f"solver error: {exc}"
+        # cvxpy's own warnings ("Solution may be inaccurate", ...) stay here: the status says it, and a
+        # failed attempt is retried or reported as a FitError in our words
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                problem.solve(solver=cp.OSQP, warm_start=False, **opts)
+                status = problem.status
+            except cp.error.SolverError as exc:
+                status = f"solver error: {exc}"
         if status == cp.OPTIMAL and xi.value is not None:
             break
         errors.append(f"attempt {k}: {status}")
@@ -132,5 +145,5 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
             raise FitError("OSQP returned negative weights although monotone loops were required")
         weights[1:][tiny] = 0.0
     res = a[:, :n] @ weights + offset - target
-    return weights, offset, {"solver": "OSQP", "status": str(status), "attempt": len(errors) + 1,
-                             "eps": eps, "rms_residual": float(np.sqrt(np.mean(res ** 2)))}
+    return weights * unit, offset * unit, {"solver": "OSQP", "status": str(status), "attempt": len(errors) + 1,
+                                           "eps": eps * unit, "rms_residual": float(np.sqrt(np.mean(res ** 2))) * unit}
