@@ -99,7 +99,7 @@ def make_paper_dataset(out_dir: str | Path, seed: int = DEFAULT_SEED) -> list[Pa
 
 def default_dataset_dir() -> Path | None:
     """``datasets/paper-cantilever`` of a source checkout, when there is one."""
-    here = Path(__file__).resolve().parent.parent / "datasets" / "paper-cantilever"
+    here = Path(__file__).resolve().parents[2] / "datasets" / "paper-cantilever"      # piezo_ident/simulate/ -> root
     return here if (here / "truth.json").exists() else None
 
 
