@@ -96,7 +96,10 @@ def test_parametrisation_is_stable_has_unit_dc_gain_and_the_exact_zoh_sensor_mod
     np.testing.assert_allclose(a1, np.real(np.poly(np.exp(poles * TS))), rtol=1e-12, atol=1e-15)
     # scipy's a comes from the eigenvalues of its expm, which lose ~1e-8 on badly conditioned 5-pole
     # examples (scipy warns BadCoefficients there); the exact check is the one against exp(p T) above
-    np.testing.assert_allclose(a1, a2, atol=1e-6)
+    # (a pole at exp(p T) ~ 1e-17 leaves a last coefficient ~1e-17 that scipy's expm rounds to an exact 0,
+    # which sensor_tf_coefficients trims: compare with zeros appended)
+    size = max(a1.size, a2.size)
+    np.testing.assert_allclose(np.pad(a1, (0, size - a1.size)), np.pad(a2, (0, size - a2.size)), atol=1e-6)
     # the sampled step responses (what the fit compares with the data) agree with cont2discrete's
     from scipy.signal import lfilter
 
