@@ -13,9 +13,6 @@
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -35,7 +32,7 @@ class PipelineResult:
     controller_path: Path
     static_controller_path: Path
     model: dict
-    dynamics_fits: dict = field(default_factory=dict)      # {(in, out): DynamicsFitResult}
+    dynamics_fits: dict = field(default_factory=dict)      # {(in, out): AxisDynamicsFit}
     hysteresis_fits: dict = field(default_factory=dict)    # {(in, out): AxisHysteresisFit}
     synthesis: dict = field(default_factory=dict)          # {'full'|'static': SynthesisResult}
     validation: dict = field(default_factory=dict)         # {name: ValidationResult}
@@ -100,6 +97,7 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
     """
     from piezo_ident.errors import InputError
     from piezo_ident.control.imc import check_spec
+    from piezo_ident.io.files import staged_directory
 
     say = progress or (lambda line: None)
     dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
@@ -107,12 +105,10 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
     check_spec(settling_time_s, _sample_time(files), settling_band)  # before minutes of fitting, not after
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"cannot write into {out_dir}: it is a file, not a directory")
-    out_dir.mkdir(parents=True, exist_ok=True)
     # Everything is made in a staging folder and moved into place at the end: a run that fails
-    # leaves the previous model, controllers and report as they were.
-    with tempfile.TemporaryDirectory(prefix=".piezo-ident-", dir=out_dir) as staging:
-        res = _run(Path(staging), files, settling_time_s, settling_band, seed, device_model, report, say)
-        _publish(Path(staging), out_dir)
+    # leaves the previous model, controllers and report as they were (and no new folder).
+    with staged_directory(out_dir) as staging:
+        res = _run(staging, files, settling_time_s, settling_band, seed, device_model, report, say)
     res.rebase(out_dir)
     if res.report:
         say(f"report: {res.report['html']}")
@@ -125,23 +121,13 @@ def _sample_time(files: dict) -> float:
     return read_recording(files["step_y"]).sample_time_s
 
 
-def _publish(staging: Path, out_dir: Path) -> None:
-    """Move the staged results into ``out_dir``, replacing what an earlier run left there."""
-    for item in staging.iterdir():
-        target = out_dir / item.name
-        if item.is_dir() and target.is_dir():
-            shutil.rmtree(target)
-        os.replace(item, target)
-
-
 def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: float, seed: int,
          device_model, report: bool, say) -> PipelineResult:
     from piezo_ident.control.controller import save_controller
-    from piezo_ident.identify.dynamics_fit import fit_step_dynamics
+    from piezo_ident.identify.dynamics import fit_axis_dynamics
     from piezo_ident.identify.hysteresis.from_files import fit_axis_hysteresis
     from piezo_ident.control.imc import synthesize_controller
     from piezo_ident.io.modelfile import load_model, update_model
-    from piezo_ident.io.recording import load_axis_data
     from piezo_ident.report.common import format_ms
     from piezo_ident.simulate.validate import validate_controller
 
@@ -149,7 +135,7 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
     res = PipelineResult(out_dir, model_path, out_dir / "controller.json", out_dir / "controller_static.json", {})
 
     for ax in AXES:
-        fit = fit_step_dynamics([load_axis_data(files[f"step_{ax}"], ax)])
+        fit = fit_axis_dynamics(files[f"step_{ax}"], ax, model_path=model_path)
         update_model(model_path, ax, "dynamics", fit.section)
         res.dynamics_fits[(ax, ax)] = fit
         d = fit.fitter.dynamics_
@@ -166,7 +152,7 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
             f"({m.rms_error_pct:.2f} % of range; straight line {m.line_rms_error_pct:.1f} %), held-out 5 V RMS "
             f"{v.get('rms_error_um', float('nan')) * 1e3:.0f} nm")
     for i, o in CROSS:
-        dfit = fit_step_dynamics([load_axis_data(files[f"step_{i}"], o, from_axis=i)], coupling=True)
+        dfit = fit_axis_dynamics(files[f"step_{i}"], o, model_path=model_path, from_axis=i)
         update_model(model_path, o, "dynamics", dfit.section, coupling_from=i)
         hfit = fit_axis_hysteresis(files[f"sine_{i}_10V"], o, model_path=model_path, from_axis=i,
                                    validate_path=files[f"sine_{i}_5V"])

@@ -12,7 +12,8 @@ import pytest
 from click.testing import CliRunner
 
 from piezo_ident.cli.main import main
-from piezo_ident.control.controller import AxisController, Controller, DiscreteTF, load_controller, save_controller
+from piezo_ident.control.controller import AxisController, Controller, load_controller, save_controller
+from piezo_ident.control.discrete import DiscreteTF
 from piezo_ident.errors import InputError, ModelError, PiezoIdentWarning
 from piezo_ident.export import export_controller, normalised_json
 from piezo_ident.export.matlab import render_matlab
@@ -172,7 +173,7 @@ def test_matlab_warns_about_a_name_matlab_cannot_call(tmp_path):
 # --------------------------------------------------------------------------- atomic writes
 
 def test_failure_while_writing_leaves_nothing(tmp_path, monkeypatch):
-    import piezo_ident.export as ex
+    import piezo_ident.io.files as ex  # the export writes its files through the one writer
 
     calls = {"n": 0}
     real_open = open

@@ -16,7 +16,8 @@ from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import ModelError, PiezoIdentWarning
 from piezo_ident.models.hysteresis import PIModel
 from piezo_ident.control.imc import (MIN_SETTLING_SAMPLES, design_imc, filter_order, format_apart, internal_model_tf,
-                             model_error, step_metrics, synthesize_controller)
+                                     model_error, synthesize_controller)
+from piezo_ident.control.settling import step_metrics
 from piezo_ident.simulate.plant import paper_cantilever
 
 TS = 2e-4
@@ -262,7 +263,7 @@ def test_a_nearly_cancelling_pole_zero_pair_does_not_fake_a_robustness_problem(s
     # the joint covariance written by fit-dynamics keeps the cancellation, and its 1-sigma band holds the
     # true error (measured within 2.2 sigma over 12 noise seeds; 4 allowed)
     from _first_order_step import TRUTH as truth, first_order_step
-    from piezo_ident.identify.dynamics_fit import StepFit
+    from piezo_ident.identify.dynamics import StepFit
 
     u, y = first_order_step(seed)
     with warnings.catch_warnings():
@@ -463,7 +464,7 @@ def test_uncertainty_beyond_the_tolerated_error_warns():
     ("compensated_gain", [1.0], "compensated_gain must be a number"),
     ("voltage_limits", [-10.0, math.inf], "voltage_limits must be"),
     ("voltage_limits", [10.0, -10.0], "voltage_limits must be"),
-    ("voltage_limits", [-10.0, 0.0, 10.0], "voltage_limits must be"),
+    ("voltage_limits", [-10.0, 0.0, 10.0], "axes/y/voltage_limits: it has 3 entries where at most 2"),
 ])
 def test_bad_axis_entries_are_one_model_error(key, value, needle):
     model = paper_model()

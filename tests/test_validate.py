@@ -16,7 +16,7 @@ from piezo_ident.control.controller import Controller, save_controller
 from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.errors import InputError, ModelError, PiezoIdentWarning
 from piezo_ident.simulate.metrics import StepEvent, settling_time, step_metrics
-from piezo_ident.io.modelfile import write_json_atomic
+from piezo_ident.io.files import write_json_atomic
 from piezo_ident.simulate.plant import Cantilever, PlantPath, paper_cantilever
 from piezo_ident.simulate.validate import format_table, validate_controller
 
@@ -231,7 +231,7 @@ def test_cli_full_design_passes_and_writes_the_report(files):
     for png in ("steps.png", "series.png", "disturbance.png"):
         assert (out / png).stat().st_size > 10_000
     # every file gets the mode open() gives (not mkstemp's 0600) and no temporary file stays behind
-    from piezo_ident.io.modelfile import mode_from_umask
+    from piezo_ident.io.files import mode_from_umask
 
     for f in ("validation.md", "steps.png", "series.png", "disturbance.png"):
         assert (out / f).stat().st_mode & 0o777 == mode_from_umask(0o666), f
@@ -274,8 +274,8 @@ def test_cli_bad_inputs_exit_2_with_one_sentence(files):
 @settings(max_examples=40, deadline=None)
 @given(tau=st.floats(1e-3, 2e-2), band=st.floats(0.01, 0.2), size=st.floats(-30, 30).filter(lambda x: abs(x) > 0.1))
 def test_whole_sample_settling_time_is_the_interpolated_one_rounded_up_to_the_next_sample(tau, band, size):
-    """metrics.settling_time (validate) and imc.step_metrics (design) on the same samples and final value."""
-    from piezo_ident.control.imc import step_metrics as design_step_metrics
+    """metrics.settling_time (validate) and settling.step_metrics (design) on the same samples and final value."""
+    from piezo_ident.control.settling import step_metrics as design_step_metrics
 
     ts = 2e-4
     t = np.arange(int(12 * tau / ts) + 10) * ts

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from piezo_ident.io.modelfile import write_bytes_atomic, write_json_atomic
+from piezo_ident.io.files import write_bytes_atomic, write_json_atomic
 from piezo_ident.simulate.plant import AXES, Cantilever, paper_cantilever
 
 DEFAULT_SEED = 2011
@@ -99,7 +99,7 @@ def make_paper_dataset(out_dir: str | Path, seed: int = DEFAULT_SEED) -> list[Pa
 
 def default_dataset_dir() -> Path | None:
     """``datasets/paper-cantilever`` of a source checkout, when there is one."""
-    here = Path(__file__).resolve().parents[2] / "datasets" / "paper-cantilever"      # piezo_ident/simulate/ -> root
+    here = Path(__file__).resolve().parents[2] / "datasets" / "paper-cantilever"   # piezo_ident/simulate/ -> root
     return here if (here / "truth.json").exists() else None
 
 

@@ -62,6 +62,16 @@ class AxisHysteresisFit:
     dynamics: object
     dynamics_source: str | None
 
+    @property
+    def where(self) -> str:
+        """The section's place in MODEL.json, e.g. ``axes.z.coupling.y.hysteresis``."""
+        return (f"axes.{self.axis}.coupling.{self.from_axis}.hysteresis" if self.from_axis
+                else f"axes.{self.axis}.hysteresis")
+
+    def text(self, model_path=None) -> str:
+        """The few lines ``fit-hysteresis`` prints (see :func:`summary_text`)."""
+        return summary_text(self, model_path)
+
 
 def parse_operators(value) -> int | str:
     """``'auto'`` or a positive integer, from a CLI string."""
@@ -96,7 +106,8 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
                         monotone: bool = False, with_dynamics: bool = False,
                         voltage_limits_v: tuple[float, float] | None = None,
                         time_col=None, input_col=None, output_col=None, output_unit: str | None = None,
-                        sample_time_s: float | None = None) -> AxisHysteresisFit:
+                        sample_time_s: float | None = None,
+                        sensor_gain_um_per_v: float | None = None) -> AxisHysteresisFit:
     """Fit the hysteresis of one path from a recording file (the library side of ``fit-hysteresis``).
 
     Parameters
@@ -122,8 +133,8 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         ``with_dynamics`` requires dynamics for this path in ``model_path``.
     voltage_limits_v : (float, float), optional
         Stated input range (default: the model file's, else ±10 V).
-    time_col, input_col, output_col, output_unit, sample_time_s
-        The recording options (contract section 1).
+    time_col, input_col, output_col, output_unit, sample_time_s, sensor_gain_um_per_v
+        The recording options (contract section 1; :func:`piezo_ident.io.recording.load_axis_data`).
 
     Returns
     -------
@@ -144,7 +155,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     n_ops = parse_operators(operators)
     d = parse_delay(delay)
     rec_kw = dict(time_col=time_col, input_col=input_col, output_col=output_col, output_unit=output_unit,
-                  sample_time_s=sample_time_s)
+                  sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v)
     model_doc = None
     if model_path is not None and Path(model_path).exists():
         model_doc = load_model(model_path)
@@ -234,6 +245,5 @@ def summary_text(fit: AxisHysteresisFit, model_path=None) -> str:
     if s["validation"]:
         lines.append(fmt("validation", s["validation"]))
     if model_path is not None:
-        where = f"axes.{fit.axis}.coupling.{fit.from_axis}.hysteresis" if fit.from_axis else f"axes.{fit.axis}.hysteresis"
-        lines.append(f"wrote {where} to {model_path}")
+        lines.append(f"wrote {fit.where} to {model_path}")
     return "\n".join(lines)
