@@ -90,8 +90,11 @@ def test_roots_round_trip_and_unit_dc_gain(r):
     d = _dyn(*r)
     form, theta = RationalForm.from_roots(d.zeros, d.poles, 1000.0)
     z, p = form.roots(theta)
-    np.testing.assert_allclose(np.sort_complex(z), np.sort_complex(d.zeros), rtol=1e-9)
-    np.testing.assert_allclose(np.sort_complex(p), np.sort_complex(d.poles), rtol=1e-9)
+    # matched root by root: sorting puts -20 before -20 + 2000j or after it by a rounding of the real part
+    for got, want in ((z, d.zeros), (p, d.poles)):
+        assert got.size == want.size
+        for w in want:
+            assert np.min(np.abs(got - w)) <= 1e-9 * abs(w), (got, want)
     logd, _ = form.log_response(theta, np.array([0.0, 1j * 500.0, 1j * 5000.0]))
     assert abs(logd[0]) < 1e-12                                     # D(0) = 1
     np.testing.assert_allclose(np.exp(logd[1:]), d(np.array([500j, 5000j])), rtol=1e-9)
