@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from piezo_ident.errors import ModelError
-from piezo_ident.identify.dynamics_fit import fit_step_dynamics
-from piezo_ident.identify.hysteresis_fit import fit_axis_hysteresis
+from piezo_ident.identify.dynamics import fit_step_dynamics
+from piezo_ident.identify.hysteresis import fit_axis_hysteresis
 from piezo_ident.io.modelfile import load_model, update_model
 from piezo_ident.io.plan import read_plan
 from piezo_ident.io.recording import load_axis_data

@@ -19,12 +19,9 @@ model strictly causal, every pole strictly inside the unit circle.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
-from functools import lru_cache
-from importlib import resources
 
 import numpy as np
 
@@ -333,14 +330,11 @@ def _replay_axis(ax: AxisController, r: np.ndarray, m: np.ndarray):
     return v, u, yhat, e
 
 
-@lru_cache(maxsize=1)
-def _schema_text() -> str:
-    return resources.files("piezo_ident.data").joinpath("controller.schema.json").read_text(encoding="utf-8")
-
-
 def controller_schema() -> dict:
     """The JSON Schema (draft 2020-12) of CONTROLLER.json shipped with the package."""
-    return json.loads(_schema_text())
+    from piezo_ident.io.schema import CONTROLLER_SCHEMA_FILE, load_schema
+
+    return load_schema(CONTROLLER_SCHEMA_FILE)
 
 
 def _check_schema(d: dict, source: str) -> None:

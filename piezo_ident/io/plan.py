@@ -21,20 +21,17 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
-from functools import lru_cache
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from piezo_ident import __version__
 from piezo_ident.errors import InputError
-from piezo_ident.io.modelfile import (mode_from_umask, operating_voltage, read_json, write_bytes_atomic,
+from piezo_ident.io.files import staged_directory
+from piezo_ident.io.schema import PLAN_SCHEMA_FILE, check_document, load_schema
+from piezo_ident.io.modelfile import (operating_voltage, read_json, write_bytes_atomic,
                                       write_json_atomic)
 
 PLAN_SCHEMA = "piezo-ident/plan"
@@ -255,12 +252,8 @@ def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv") -> lis
     wrong = [e.file for e in plan.experiments if not e.file.endswith(f".{fmt}")]
     if wrong:
         raise InputError(f"the plan's file {wrong[0]} does not end in .{fmt}, the format asked for")
-    parent = target.parent if str(target.parent) else Path(".")
-    try:
-        staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
-    except OSError as exc:
-        raise InputError(f"cannot write the plan into {target}: {exc.strerror or exc}") from None
-    try:
+    # an empty PLAN_DIR (checked above) or a new one: the files appear together or not at all
+    with staged_directory(target) as staging:
         for exp in plan.experiments:
             cols = experiment_columns(plan, exp)
             data = _csv_bytes(cols) if fmt == "csv" else _mat_bytes(cols)
@@ -268,40 +261,18 @@ def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv") -> lis
         doc = plan.to_dict()
         doc["format"] = fmt
         write_json_atomic(staging / PLAN_FILE, doc)
-        os.chmod(staging, mode_from_umask(0o777))          # mkdtemp made it 0700
-        if target.is_dir():
-            target.rmdir()                      # empty (checked above): the rename needs it gone or empty
-        os.rename(staging, target)
-    except BaseException as exc:
-        shutil.rmtree(staging, ignore_errors=True)
-        if isinstance(exc, OSError):
-            raise InputError(f"cannot write the plan into {target}: {exc.strerror or exc}") from None
-        raise
     return [target / e.file for e in plan.experiments] + [target / PLAN_FILE]
 
 
 # --------------------------------------------------------------------------- reading
 
-@lru_cache(maxsize=1)
-def _schema_text() -> str:
-    return resources.files("piezo_ident.data").joinpath("plan.schema.json").read_text(encoding="utf-8")
-
-
 def plan_schema() -> dict:
     """The JSON Schema (draft 2020-12) of ``plan.json`` shipped with the package."""
-    return json.loads(_schema_text())
+    return load_schema(PLAN_SCHEMA_FILE)
 
 
 def _check_schema(doc: dict, source: str) -> None:
-    import jsonschema
-
-    validator = jsonschema.Draft202012Validator(plan_schema())
-    err = jsonschema.exceptions.best_match(validator.iter_errors(doc))
-    if err is None:
-        return
-    where = "/".join(str(p) for p in err.absolute_path) or "the top level"
-    msg = " ".join(err.message.split())
-    raise InputError(f"{source} does not match the plan schema at {where}: {msg[:160]}")
+    check_document(doc, PLAN_SCHEMA_FILE, source, "plan", error=InputError)
 
 
 def read_plan(plan_dir: str | os.PathLike) -> Plan:

@@ -19,6 +19,7 @@ __all__ = ["MODEL_SCHEMA_FILE", "CONTROLLER_SCHEMA_FILE", "load_schema", "check_
 
 MODEL_SCHEMA_FILE = "model.schema.json"
 CONTROLLER_SCHEMA_FILE = "controller.schema.json"
+PLAN_SCHEMA_FILE = "plan.schema.json"
 
 _TYPE_WORDS = {"number": "a number", "integer": "a whole number", "string": "a string", "array": "an array",
                "object": "a JSON object", "boolean": "true or false", "null": "null"}
@@ -41,7 +42,7 @@ def _validator(name: str):
     return jsonschema.Draft202012Validator(load_schema(name))
 
 
-def check_document(doc, schema_name: str, source: str, what: str) -> None:
+def check_document(doc, schema_name: str, source: str, what: str, error: type = ModelError) -> None:
     """Refuse ``doc`` unless it matches the shipped schema ``schema_name``.
 
     Parameters
@@ -53,11 +54,13 @@ def check_document(doc, schema_name: str, source: str, what: str) -> None:
     source : str
         How messages name the document (usually its file name).
     what : str
-        What the schema describes, for messages (``"model"``, ``"controller"``).
+        What the schema describes, for messages (``"model"``, ``"controller"``, ``"plan"``).
+    error : type
+        The exception raised (:class:`ModelError` by default; a plan the user edited is an InputError).
 
     Raises
     ------
-    ModelError
+    ModelError (or ``error``)
         ``"<source> does not match the <what> schema at <path>: <reason>."``, for the most
         relevant error (:func:`jsonschema.exceptions.best_match`).
     """
@@ -69,7 +72,7 @@ def check_document(doc, schema_name: str, source: str, what: str) -> None:
     where = "/".join(str(p) for p in err.absolute_path) or "the top level"
     meaning = err.schema.get("description", "") if isinstance(err.schema, dict) else ""
     hint = f" ({meaning.rstrip('.')})" if meaning and len(meaning) <= 80 else ""
-    raise ModelError(f"{source} does not match the {what} schema at {where}: {_reason(err)}{hint}")
+    raise error(f"{source} does not match the {what} schema at {where}: {_reason(err)}{hint}")
 
 
 def _reason(err) -> str:
