@@ -38,12 +38,44 @@ def _text(result, path: str) -> str:
             top, step = format_apart(v.max_step_um, v.step_um)
             lines.append(f"  voltage: a full-range step of {step} um peaks at {peak} V"
                          + ("" if v.within_limits else f"; steps up to {top} um stay within the limits"))
+        lines += _resonance_lines(d)
         if not n.meets_spec:
             lines.append(f"  MISSES THE SPEC: {n.reason}")
+        elif not d.robust:
+            lines.append(f"  NOT ROBUST: {d.resonance.reason}")
     lines.append(f"wrote {path} (sample time {result.controller.sample_time_s * 1e3:.4g} ms)")
     if not result.meets_spec:
-        lines.append("the nominal design misses the settling-time spec (see above)")
+        lines.append("the design misses the settling-time spec, nominally or with a mode off by its "
+                     "uncertainty (see above)")
     return "\n".join(lines)
+
+
+def _ms(x) -> str:
+    return "never" if x is None or x == float("inf") else f"{x * 1e3:.3g} ms"
+
+
+def _resonance_lines(d) -> list[str]:
+    """One line per mode of D(s): what the design did with it and the worst loop with it moved."""
+    r = d.resonance
+    if r is None:
+        return []
+    c = r.check
+    lines = [f"  modes: each checked with its frequency and damping moved over its uncertainty "
+             f"({len(c.cases) - 1} perturbed loops)"]
+    for m in r.modes:
+        mode = m.mode
+        fit = ("no uncertainty stated" if mode.frequency_std is None else
+               f"fit ±{100 * mode.frequency_std / mode.frequency_rad_s:.2g} % (1 sigma)")
+        ws = None if m.worst_settling_time_s == float("inf") else m.worst_settling_time_s
+        lines.append(f"    {mode.frequency_hz:.4g} Hz, zeta {mode.damping:.3g} ({fit}; checked "
+                     f"±{100 * mode.frequency_error:.3g} %, zeta ±{mode.damping_error:.2g}): {m.treatment}; "
+                     f"worst loop settles in {_ms(ws)}, overshoot {_pct(m.worst_overshoot)}")
+    ws = None if c.worst_settling_time_s == float("inf") else c.worst_settling_time_s
+    verdict = "robust" if r.robust else "not robust"
+    lines.append(f"  {verdict}: worst perturbed loop settles in {_ms(ws)} (spec {d.settling_time_s * 1e3:.4g} ms "
+                 f"+ {100 * r.tolerance:.0f} %), overshoot at most {_pct(c.worst_overshoot)} "
+                 f"(limit {_pct(r.max_overshoot)})")
+    return lines
 
 
 @click.command("synth-imc")
@@ -54,8 +86,10 @@ def _text(result, path: str) -> str:
               help="Controller file to write (contract section 3).")
 @click.option("--sample-time", "sample_time_s", type=float, default=None, metavar="T",
               help="Loop sample time in s (default: the model's).")
-@click.option("--design", type=click.Choice(["full", "static"]), default="full", show_default=True,
-              help="full: invert the minimum-phase part of D (all-pass of the NMP zeros kept); "
+@click.option("--design", type=click.Choice(["full", "cancel", "static"]), default="full", show_default=True,
+              help="full: invert the minimum-phase part of D (all-pass of the NMP zeros kept), cancelling a "
+                   "lightly damped mode only where the loop meets the spec with the mode off by its uncertainty "
+                   "(else a notch or a slower filter at the mode); cancel: invert every pole; "
                    "static: the paper's Q = F/K.")
 @click.option("--settling-band", type=float, default=0.05, show_default=True, metavar="FRACTION",
               help="Settling band as a fraction of the step (0.05: the paper's 20 ms = 3 tau).")
@@ -67,8 +101,10 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
     Per axis: the hysteresis compensator (the exact PI inverse), the internal
     model Ĝ = K D sampled for the loop (strictly causal) and the IMC filter Q
     designed in discrete time, with the nominal settling time, overshoot,
-    undershoot and robustness figure.  Exit 1 when the nominal design misses
-    the spec (the file is still written).
+    undershoot and robustness figure; each lightly damped mode of D(s) is
+    checked with its frequency and damping moved over the fit's uncertainty
+    (at least 3 % in frequency).  Exit 1 when the design misses the spec,
+    nominally or on such a perturbed plant (the file is still written).
     """
     from piezo_ident.control.controller import save_controller
     from piezo_ident.control.imc import synthesize_controller

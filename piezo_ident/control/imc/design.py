@@ -1,10 +1,15 @@
 """The IMC design of one axis (paper section IV-C, fig. 8, eq. 9-10): :func:`design_imc` and :class:`IMCDesign`.
 
 ``design='full'`` (default)
+    ``cancel`` where that is robust: on a plant without complex poles exactly ``cancel``; a lightly
+    damped mode is cancelled only when the loop still meets the spec with the mode moved over its
+    uncertainty, else kept in Ĝ₊ with F notched or slowed at it
+    (:mod:`piezo_ident.control.imc.resonant`, which says how it decides).
+``design='cancel'``
     ``Ĝ = Ĝ₊ Ĝ₋`` (:func:`piezo_ident.control.imc.factor.factorise`) and ``Q = F / Ĝ₋``: the
-    nominal closed loop is ``T = Q Ĝ = F Ĝ₊``.  The order ``n`` of F is the relative degree of
-    ``D₋(s)`` (:func:`piezo_ident.control.imc.factor.filter_order`), so that the continuous
-    counterpart ``F / D₋`` is proper; τ is the largest that meets the spec
+    nominal closed loop is ``T = Q Ĝ = F Ĝ₊``, every pole of D cancelled.  The order ``n`` of F is the
+    relative degree of ``D₋(s)`` (:func:`piezo_ident.control.imc.factor.filter_order`), so that the
+    continuous counterpart ``F / D₋`` is proper; τ is the largest that meets the spec
     (:func:`piezo_ident.control.imc.filter.solve_tau`).
 ``design='static'``
     The paper's choice (eq. 10): ``Q = F / K`` with a first-order F and ``τ = t_s / ln(1 / band)``;
@@ -23,6 +28,7 @@ import numpy as np
 from piezo_ident.control.discrete import DiscreteTF, series
 from piezo_ident.control.imc.factor import Factorisation, factorise, filter_order, internal_model_tf
 from piezo_ident.control.imc.filter import check_spec, continuous_filter, filter_tf, nominal_settling, solve_tau
+from piezo_ident.control.imc.resonant import ResonanceReport, checked_report, robust_full_design
 from piezo_ident.control.imc.robustness import Robustness, robustness_figure
 from piezo_ident.control.imc.voltage import VoltageDemand
 from piezo_ident.control.settling import finite_or_none
@@ -99,6 +105,13 @@ class IMCDesign:
     nominal : NominalPrediction
     robustness : Robustness
     voltage : VoltageDemand or None
+    resonance : ResonanceReport or None
+        The modes of D(s) (complex pole pairs), what the design did with each, and the loop checked
+        with each mode moved over its uncertainty; None when D(s) has no complex poles.
+    kept_poles : ndarray of complex
+        Poles of D(s) the design leaves in the loop (in Ĝ₊): the modes it does not cancel (all, for static).
+    notches_rad_s : ndarray
+        Frequencies of the notch zeros of F (on the unit circle), in rad/s.
     """
 
     axis: str
@@ -122,16 +135,33 @@ class IMCDesign:
     nominal: NominalPrediction
     robustness: Robustness
     voltage: VoltageDemand | None = None
+    resonance: ResonanceReport | None = field(default=None, repr=False)
+    kept_poles: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=complex), repr=False)
+    notches_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+
+    @property
+    def robust(self) -> bool:
+        """True unless the loop misses the spec with a mode moved over its uncertainty (:attr:`resonance`)."""
+        return self.resonance is None or self.resonance.robust
 
     @property
     def meets_spec(self) -> bool:
-        return self.nominal.meets_spec
+        """The nominal loop meets the spec, and so does every loop with a mode moved over its uncertainty."""
+        return self.nominal.meets_spec and self.robust
+
+    @property
+    def reason(self) -> str | None:
+        """Why the spec is missed (nominally, or robustly), None when it is met."""
+        if not self.nominal.meets_spec:
+            return self.nominal.reason
+        return None if self.robust else self.resonance.reason
 
     def continuous_forms(self) -> dict:
         """The continuous-time counterparts (for the record; the loop runs the discrete forms).
 
-        ``D(s)``, ``F(s) = 1/(τs+1)^n``, ``D₊(s)`` (all-pass of the right-half-plane zeros),
-        ``D₋(s) = D / D₊`` and ``Q(s) = F / (K D₋)`` (full) or ``F / K`` (static), each as
+        ``D(s)``, ``F(s) = N(s)/(τs+1)^n`` (``N(s) = Π (s² + ω²)/ω²`` over F's notches, 1 without),
+        ``D₊(s)`` (all-pass of the right-half-plane zeros, times the modes left in the loop at unit DC
+        gain), ``D₋(s) = D / D₊`` and ``Q(s) = F / (K D₋)`` (full, cancel) or ``F / K`` (static), each as
         ``{"num": [...], "den": [...]}`` in descending powers of s.
 
         Two of them are exact images of what runs: ``internal_model`` is ``K D(s)`` sampled with the
@@ -148,14 +178,23 @@ class IMCDesign:
         sign = (-1.0) ** rhp.size
         ap_num, ap_den = sign * ap_num, ap_den  # D₊(0) = 1
         lhp_zeros = np.concatenate([d.zeros[d.zeros.real <= 0], -rhp.conj()])
-        dm = Dynamics(zeros=lhp_zeros, poles=d.poles)
-        if self.design == "full":
-            q_num = np.polymul([1.0], dm.den) / (self.static_gain * dm.gain)
+        f_num = np.array([1.0])
+        for w in self.notches_rad_s:                      # F's notch: (s² + ω²) / ω² each
+            f_num = np.polymul(f_num, [1.0 / w ** 2, 0.0, 1.0])
+        kept = np.asarray(self.kept_poles, dtype=complex) if self.design != "static" else np.zeros(0, complex)
+        if kept.size:                                     # the modes left in the loop go to D₊ at unit DC
+            k_den = np.real(np.poly(kept))
+            ap_num, ap_den = ap_num * k_den[-1], np.polymul(ap_den, k_den)
+        rest = np.array([x for x in d.poles if not np.any(np.abs(kept - x) < 1e-9 * max(abs(x), 1.0))],
+                        dtype=complex)
+        dm = Dynamics(zeros=lhp_zeros, poles=rest)
+        if self.design != "static":
+            q_num = np.polymul(f_num, dm.den) / (self.static_gain * dm.gain)
             q_den = np.polymul(f_den, np.real(np.poly(dm.zeros)) if dm.zeros.size else [1.0])
         else:
             q_num, q_den = np.array([1.0 / self.static_gain]), f_den
         tf = lambda n, dd: {"num": [float(x) for x in n], "den": [float(x) for x in dd]}  # noqa: E731
-        return {"D": tf(d.num, d.den), "F": tf([1.0], f_den), "D_plus": tf(ap_num, ap_den),
+        return {"D": tf(d.num, d.den), "F": tf(f_num, f_den), "D_plus": tf(ap_num, ap_den),
                 "D_minus": tf(dm.num, dm.den), "Q": tf(q_num, q_den), "K": self.static_gain,
                 "note": "continuous-time counterparts for reference; the loop runs imc_controller and internal_model"}
 
@@ -192,6 +231,8 @@ class IMCDesign:
         }
         if self.voltage is not None:
             d["voltage_demand"] = self.voltage.to_dict()
+        if self.resonance is not None:
+            d["resonance"] = self.resonance.to_dict()
         return d
 
     def summary(self) -> dict:
@@ -200,14 +241,17 @@ class IMCDesign:
         s = {"design": self.design, "tau_s": self.tau_s, "filter_order": self.filter_order,
              "settling_time_s": finite_or_none(self.nominal.settling_time_s),
              "overshoot": self.nominal.overshoot, "undershoot": self.nominal.undershoot,
-             "static_error": self.nominal.static_error, "meets_spec": bool(self.nominal.meets_spec),
-             "reason": self.nominal.reason, "min_tolerated_error": r.min_tolerated,
+             "static_error": self.nominal.static_error, "meets_spec": bool(self.meets_spec),
+             "reason": self.reason, "min_tolerated_error": r.min_tolerated,
              "min_tolerated_at_hz": r.min_tolerated_at_rad_s / (2 * math.pi),
              "uncertainty_margin": r.margin,
              "uncertainty_margin_at_hz": None if r.margin_at_rad_s is None else r.margin_at_rad_s / (2 * math.pi)}
         if self.voltage is not None:
             s["peak_voltage_v"] = self.voltage.peak_u_v
             s["max_step_um"] = self.voltage.max_step_um
+        if self.resonance is not None:
+            s["resonance"] = self.resonance.summary()
+            s["robust"] = bool(self.robust)
         return s
 
 
@@ -268,34 +312,66 @@ class _Problem:
     static_gain: float
     delay_samples: int
     name: str
+    g: DiscreteTF
 
 
-def _full_design(p: _Problem) -> tuple[float, int, DiscreteTF, DiscreteTF]:
-    """``Q = F / Ĝ₋`` with the largest τ whose ``F Ĝ₊`` meets the spec: ``(τ, n, F, Q)``, Q before its DC scaling."""
+@dataclass(frozen=True)
+class _Designed:
+    """What a designer of Q returns: τ, F's order, F, Q before its DC scaling, the factors, the modes' report."""
+
+    tau: float
+    order: int
+    filt: DiscreteTF
+    q: DiscreteTF
+    plus: DiscreteTF
+    minus: DiscreteTF
+    resonance: ResonanceReport | None = None
+    kept_poles: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=complex))
+    notches_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def _unreachable(p: _Problem, order: int) -> ModelError:
+    m, _ = nominal_settling([filter_tf(p.ts / 50.0, order, p.ts), p.fac.plus], p.spec, p.ts, p.band)
+    n_zeros = p.fac.allpass_zeros.size + p.fac.removed_zeros.size
+    return ModelError(f"{p.name}a settling time of {p.spec * 1e3:.4g} ms cannot be reached: the part of the model "
+                      f"that cannot be inverted (the sensor's one-sample delay, {p.delay_samples} more samples "
+                      f"of delay and {n_zeros} non-invertible zeros) alone settles in "
+                      f"{m.settling_time_s * 1e3:.4g} ms")
+
+
+def _cancel_design(p: _Problem) -> _Designed:
+    """``Q = F / Ĝ₋`` with the largest τ whose ``F Ĝ₊`` meets the spec, every pole of D cancelled."""
     order = filter_order(p.dynamics, p.ts)
     tau = solve_tau(p.fac.plus, order, p.spec, p.ts, p.band)
     if tau is None:
-        m, _ = nominal_settling([filter_tf(p.ts / 50.0, order, p.ts), p.fac.plus], p.spec, p.ts, p.band)
-        n_zeros = p.fac.allpass_zeros.size + p.fac.removed_zeros.size
-        raise ModelError(f"{p.name}a settling time of {p.spec * 1e3:.4g} ms cannot be reached: the part of the model "
-                         f"that cannot be inverted (the sensor's one-sample delay, {p.delay_samples} more samples "
-                         f"of delay and {n_zeros} non-invertible zeros) alone settles in "
-                         f"{m.settling_time_s * 1e3:.4g} ms")
+        raise _unreachable(p, order)
     filt = filter_tf(tau, order, p.ts)
     minus = p.fac.minus
     q = series(filt, DiscreteTF(minus.a, [1.0]))
-    return tau, order, filt, DiscreteTF.normalised(q.b, np.convolve(q.a, minus.b))
+    q = DiscreteTF.normalised(q.b, np.convolve(q.a, minus.b))
+    return _Designed(tau, order, filt, q, p.fac.plus, minus, checked_report(p, q, "cancel"))
 
 
-def _static_design(p: _Problem) -> tuple[float, int, DiscreteTF, DiscreteTF]:
+def _full_design(p: _Problem) -> _Designed:
+    """``cancel`` where cancelling each mode is robust, else the mode kept in Ĝ₊ and F shaped against it."""
+    tau, cand, report = robust_full_design(p, p.g)
+    if tau is None:
+        raise _unreachable(p, filter_order(p.dynamics, p.ts))
+    s = cand.structure
+    filt, q = s.unscaled_q(tau, p.ts)
+    return _Designed(tau, s.order, filt, q, s.plus, s.minus, report, s.kept, s.notches_rad_s)
+
+
+def _static_design(p: _Problem) -> _Designed:
     """The paper's ``Q = F / K`` (eq. 10), first order, ``τ = t_s / ln(1 / band)``: ``(τ, 1, F, Q)``."""
     tau = p.spec / math.log(1.0 / p.band)
     filt = filter_tf(tau, 1, p.ts)
-    return tau, 1, filt, DiscreteTF(filt.b / p.static_gain, filt.a)
+    q = DiscreteTF(filt.b / p.static_gain, filt.a)
+    return _Designed(tau, 1, filt, q, p.fac.plus, p.fac.minus, checked_report(p, q, "keep"), p.dynamics.poles)
 
 
-#: the designs of Q by name; a new one (a resonant plant's, say) is one more entry
-_DESIGNERS = {"full": _full_design, "static": _static_design}
+#: the designs of Q by name
+_DESIGNERS = {"full": _full_design, "cancel": _cancel_design, "static": _static_design}
 DESIGNS = tuple(_DESIGNERS)
 
 
@@ -312,8 +388,10 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
         Closed-loop settling time wanted, in s (in the band ``settling_band``).
     sample_time_s : float
         Loop sample time, in s.
-    design : {'full', 'static'}
-        ``'full'``: Q = F / Ĝ₋ (Ĝ₊ = delay, all-pass and ringing zeros not inverted);
+    design : {'full', 'cancel', 'static'}
+        ``'cancel'``: Q = F / Ĝ₋ (Ĝ₊ = delay, all-pass and ringing zeros not inverted), every pole cancelled;
+        ``'full'``: ``'cancel'`` where cancelling each lightly damped mode is robust, the mode kept in
+        Ĝ₊ with F notched or slowed at it where not (:mod:`piezo_ident.control.imc.resonant`);
         ``'static'``: the paper's Q = F / K (eq. 10).
     settling_band : float
         Settling band as a fraction of the step (0.05: the paper's 20 ms ≈ 3τ).
@@ -349,10 +427,9 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
         raise ModelError(f"{name}the static gain K must be a non-zero number, not {static_gain!r}")
     g = internal_model_tf(dynamics, ts, static_gain=static_gain, delay_samples=delay_samples)
     fac = factorise(g)
-    plus, minus = fac.plus, fac.minus
     inverted, allpass, removed = fac.inverted_zeros, fac.allpass_zeros, fac.removed_zeros
-    tau, order, filt, q = _DESIGNERS[design](_Problem(dynamics, fac, spec, ts, band, static_gain, int(delay_samples),
-                                                      name))
+    res = _DESIGNERS[design](_Problem(dynamics, fac, spec, ts, band, static_gain, int(delay_samples), name, g))
+    tau, order, filt, q, plus, minus = res.tau, res.order, res.filt, res.q, res.plus, res.minus
     # no static error: Q(1) Ĝ(1) = 1 to rounding
     q = DiscreteTF(q.b / (q.dc_gain() * g.dc_gain()), q.a)
 
@@ -377,5 +454,6 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
                      tau_s=float(tau), filter_order=int(order), static_gain=float(static_gain),
                      delay_samples=int(delay_samples), internal_model=g, imc_controller=q, filter=filt,
                      noninvertible=plus, invertible=minus, inverted_zeros=inverted, allpass_zeros=allpass,
-                     removed_zeros=removed, dynamics=dynamics, nominal=nominal, robustness=robust)
+                     removed_zeros=removed, dynamics=dynamics, nominal=nominal, robustness=robust,
+                     resonance=res.resonance, kept_poles=res.kept_poles, notches_rad_s=res.notches_rad_s)
 

@@ -39,8 +39,8 @@ class SynthesisResult:
 
     @property
     def meets_spec(self) -> bool:
-        """True when every axis's nominal prediction meets the spec."""
-        return all(d.nominal.meets_spec for d in self.designs.values())
+        """True when every axis meets the spec nominally and, with its modes moved over their uncertainty, robustly."""
+        return all(d.meets_spec for d in self.designs.values())
 
     def summary(self) -> dict:
         """Per-axis summary plus the overall verdict (for the CLI and ``--json``)."""
@@ -68,7 +68,8 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
     sample_time_s : float, optional
         Loop sample time; defaults to the model's (``axes.<ax>.dynamics.sample_time``,
         else ``hysteresis.sample_time``, else ``sensor.sample_time``).
-    design : {'full', 'static'}
+    design : {'full', 'cancel', 'static'}
+        See :func:`piezo_ident.control.imc.design.design_imc`.
     settling_band : float
         Fraction of the step (default 0.05).
     axes : sequence of str
@@ -90,7 +91,8 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
     PiezoIdentWarning
         The sample time differs from the model's; a hysteresis delay that is not a whole number
         of the new samples; a full-range step that saturates the voltage; a fit uncertainty larger
-        than the tolerated model error; a missed spec (static).
+        than the tolerated model error; a missed spec (static); a spec the loop misses with a mode moved
+        over its uncertainty (the reason says what would meet it).
     """
     model = check_model(model)
     if not axes:
@@ -175,13 +177,15 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
                           PiezoIdentWarning, stacklevel=2)
         if not d.nominal.meets_spec:
             warnings.warn(f"axis {ax}: {d.nominal.reason}", PiezoIdentWarning, stacklevel=2)
+        elif not d.robust:
+            warnings.warn(f"axis {ax}: {d.resonance.reason}", PiezoIdentWarning, stacklevel=2)
         designs[ax] = d
         axis_ctrl[ax] = AxisController(compensator=comp, voltage_limits_v=limits, imc_controller=d.imc_controller,
                                        internal_model=d.internal_model, extra=d.to_dict())
     extra = {"design": {"method": design, "domain": "discrete", "why": DOMAIN_NOTE,
                         "settling_time": float(settling_time_s), "settling_band": float(settling_band),
                         "sample_time": ts, "model_sample_time": {a: t for a, t in ax_ts.items()},
-                        "meets_spec": all(d.nominal.meets_spec for d in designs.values())}}
+                        "meets_spec": all(d.meets_spec for d in designs.values())}}
     controller = Controller(sample_time_s=ts, axes=axis_ctrl, extra=extra)
     return SynthesisResult(controller=controller, designs=designs)
 
