@@ -28,8 +28,9 @@ from piezo_ident.control.imc.filter import MAX_HORIZON_SAMPLES
 from piezo_ident.control.settling import finite_or_none, step_metrics
 from piezo_ident.models.dynamics import Dynamics
 
-#: a robust design's loops may settle this much later than the spec (the validation's default tolerance)
-ROBUST_TOLERANCE = 0.10
+#: a robust design's loops may settle this much later than the spec: half the validation's default 10 %, the
+#: other half left to what the check does not model (the hysteresis compensation, noise, whole samples)
+ROBUST_TOLERANCE = 0.05
 #: ... and overshoot by at most this much of the step
 MAX_OVERSHOOT = 0.05
 
