@@ -27,8 +27,14 @@ The modules, in the order a design uses them
     ``1 / |T|`` and the fit's 1-σ model error (:func:`robustness_figure`, :func:`model_error`).
 :mod:`~piezo_ident.control.imc.voltage`
     The voltage a full-range step asks for (:func:`voltage_demand`), the tared hysteresis (:func:`tared`).
+:mod:`~piezo_ident.control.imc.modes`
+    The lightly damped modes of D(s), their fitted uncertainty, the plants a design is checked on.
+:mod:`~piezo_ident.control.imc.robust`
+    The IMC loop against a perturbed plant (compiled) and the check of a design on those plants.
+:mod:`~piezo_ident.control.imc.resonant`
+    The full design's per-mode decision: cancel, notch, wide notch or keep.
 :mod:`~piezo_ident.control.imc.design`
-    One axis: :func:`design_imc` -> :class:`IMCDesign`.
+    One axis: :func:`design_imc` -> :class:`IMCDesign` (the registry of designs: full, cancel, static).
 :mod:`~piezo_ident.control.imc.synthesis`
     The whole controller from a MODEL.json document: :func:`synthesize_controller`.
 """
@@ -38,6 +44,9 @@ from piezo_ident.control.imc.factor import (RINGING_RADIUS, UNIT_CIRCLE_RADIUS, 
                                             filter_order, internal_model_tf)
 from piezo_ident.control.imc.filter import (MAX_HORIZON_SAMPLES, MIN_SETTLING_SAMPLES, check_spec, continuous_filter,
                                             filter_tf, solve_tau)
+from piezo_ident.control.imc.modes import Mode, find_modes, perturbed_plants
+from piezo_ident.control.imc.resonant import ModeDecision, ResonanceReport
+from piezo_ident.control.imc.robust import MAX_OVERSHOOT, ROBUST_TOLERANCE, Check, check_design
 from piezo_ident.control.imc.robustness import Robustness, model_error, model_uncertainty, robustness_figure
 from piezo_ident.control.imc.synthesis import SynthesisResult, synthesize_controller
 from piezo_ident.control.imc.voltage import (MIN_FEASIBLE_STEP_SHARE, NEGLIGIBLE_STEP_LOSS, VoltageDemand, tared,
@@ -47,6 +56,8 @@ __all__ = [
     "DESIGNS", "IMCDesign", "NominalPrediction", "design_imc", "format_apart",
     "RINGING_RADIUS", "UNIT_CIRCLE_RADIUS", "Factorisation", "factorise", "filter_order", "internal_model_tf",
     "MAX_HORIZON_SAMPLES", "MIN_SETTLING_SAMPLES", "check_spec", "continuous_filter", "filter_tf", "solve_tau",
+    "Mode", "find_modes", "perturbed_plants", "ModeDecision", "ResonanceReport",
+    "MAX_OVERSHOOT", "ROBUST_TOLERANCE", "Check", "check_design",
     "Robustness", "model_error", "model_uncertainty", "robustness_figure",
     "SynthesisResult", "synthesize_controller",
     "MIN_FEASIBLE_STEP_SHARE", "NEGLIGIBLE_STEP_LOSS", "VoltageDemand", "tared", "voltage_demand",

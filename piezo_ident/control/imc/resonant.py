@@ -287,13 +287,13 @@ def _mode_decisions(modes, chosen: Candidate, cancel_check: Check, meta, spec: f
         ws, wo = _per_mode(chosen.check, meta, k) if chosen.check is not None else (math.inf, math.inf)
         cs, co = _per_mode(cancel_check, meta, k)
         if t == "cancel":
-            why = f"cancelled (inverted in Q): with the mode off by {err} the loop {_fmt(cs, co)}"
+            why = f"cancelled (inverted in Q): with the mode off by {err} the loop {_fmt(ws, wo)}"
         else:
             what = {"notch": "kept in Ĝ₊ with a notch of F at the mode",
                     "wide notch": "kept in Ĝ₊ with a wide notch of F over the mode's frequency error",
                     "keep": "kept in Ĝ₊, F slow at the mode"}[t]
-            why = (f"{what}: cancelled, the loop with the mode off by {err} {_fmt(cs, co)} "
-                   f"(spec {spec * 1e3:.3g} ms); so it {_fmt(ws, wo)}")
+            why = (f"{what}, because cancelled, the loop with the mode off by {err} {_fmt(cs, co)} "
+                   f"(spec {spec * 1e3:.3g} ms); kept, the worst such loop {_fmt(ws, wo)}")
         out.append(ModeDecision(m, t, why, ws, wo))
     return tuple(out)
 
