@@ -194,6 +194,7 @@ def perturbed_plants(dynamics: Dynamics, modes: list[Mode]) -> list[Perturbed]:
     if len(modes) > 1:
         for sf in (1.0, -1.0):
             changes = {m.index: (1.0 + sf * m.frequency_error, m.damping - m.damping_error) for m in modes}
-            out.append(Perturbed(f"every mode at {'+' if sf > 0 else '-'}its frequency error, lower damping",
+            out.append(Perturbed(f"every mode moved {'up' if sf > 0 else 'down'} by its frequency error, at its "
+                                 f"lower damping",
                                  tuple(range(len(modes))), with_modes(dynamics, changes)))
     return out
