@@ -17,8 +17,11 @@ from scipy.signal import lfilter, lfilter_zi
 from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import FitError, InputError, ModelError, NotFittedError, PiezoIdentWarning
 from piezo_ident.models.hysteresis import PIModel
-from piezo_ident.identify.hysteresis_fit import (AUTO_OPERATOR_CANDIDATES, PIFit, _fit_bank, _initial_state,
-                                        _sensor_filter, constrained_weights, fit_hysteresis, load_hysteresis)
+import piezo_ident.identify.hysteresis.radii as radii_module
+from piezo_ident.identify.hysteresis import (AUTO_OPERATOR_CANDIDATES, PIFit, constrained_weights, fit_hysteresis,
+                                             load_hysteresis)
+from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sensor_filter
+from piezo_ident.identify.hysteresis.radii import search_radii
 from piezo_ident.models.play import play_bank
 from piezo_ident.simulate.plant import paper_cantilever
 
@@ -47,6 +50,19 @@ def measure(h: PIModel, u: np.ndarray, rng: np.random.Generator | None, dynamics
 PAPER_Y = paper_cantilever().direct("y").hysteresis   # 7 operators, radii 0 .. 7.3 V
 
 
+def _mode(freq_hz: float, zeta: float) -> complex:
+    w = 2 * np.pi * freq_hz
+    return complex(-zeta * w, w * np.sqrt(1 - zeta ** 2))
+
+
+# higher-order D(s) (issue #12): a lightly damped mode (zeta 0.02 at 600 Hz) beside the paper's two poles,
+# and a second, damped mode; the fit used to refuse anything beyond 3 poles
+LIGHT = _mode(600.0, 0.02)
+D4 = Dynamics(zeros=[-7461.0], poles=[-172.0, -2333.0, LIGHT, LIGHT.conjugate()])
+D6 = Dynamics(zeros=[-7461.0, 3601.0], poles=[-172.0, -2333.0, LIGHT, LIGHT.conjugate(), _mode(1500.0, 0.3),
+                                              _mode(1500.0, 0.3).conjugate()])
+
+
 def quiet_fit(fitter: PIFit, u, y, ts=TS) -> PIFit:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
@@ -59,15 +75,16 @@ def test_fit_kernel_matches_play_bank_and_lfilter():
     rng = np.random.default_rng(3)
     u = np.cumsum(rng.normal(0, 0.3, 3000))
     radii = np.array([0.0, 0.4, 1.1, 2.5])
-    z0, dr0, dq0 = _initial_state(float(u[0]), radii, float(u[0]) + 0.7)
+    u_prev = float(u[0]) + 0.7
+    z0, _, _ = initial_state(float(u[0]), radii, u_prev)
     rows = np.arange(0, 3000, 7, dtype=np.int64)
-    for dyn in (None, paper_dynamics()["y"], paper_dynamics()["z"]):
-        b, a, zi = _sensor_filter(dyn, TS)
-        phi, d_r, d_q = (np.empty((rows.size, 4)) for _ in range(3))
-        _fit_bank(u, radii, z0, dr0, dq0, b, a, zi, rows, phi, d_r, d_q)
+    for dyn in (None, paper_dynamics()["y"], paper_dynamics()["z"], D4, D6):
+        phi, d_r, d_q = regressors(u, radii, u_prev, sensor_filter(dyn, TS), rows, derivatives=True)
+        assert np.array_equal(phi, regressors(u, radii, u_prev, sensor_filter(dyn, TS), rows))
         ref = play_bank(u, radii, z0)
         if dyn is not None:
-            ref = np.column_stack([lfilter(b, a, ref[:, i], zi=zi * z0[i])[0] for i in range(4)])
+            b, a = dyn.sensor_tf(TS)
+            ref = np.column_stack([lfilter(b, a, ref[:, i], zi=lfilter_zi(b, a) * z0[i])[0] for i in range(4)])
         np.testing.assert_allclose(phi, ref[rows], rtol=0, atol=1e-11)
         # derivative wrt the radii against central differences (away from switching instants)
         h = 1e-7
@@ -77,10 +94,10 @@ def test_fit_kernel_matches_play_bank_and_lfilter():
             rm[i] -= h
             fd = []
             for rr in (rp, rm):
-                zz, _, _ = _initial_state(float(u[0]), rr, float(u[0]) + 0.7)
+                zz, _, _ = initial_state(float(u[0]), rr, u_prev)
                 out = play_bank(u, rr, zz)[:, i]
                 if dyn is not None:
-                    out = lfilter(b, a, out, zi=zi * zz[i])[0]
+                    out = lfilter(b, a, out, zi=lfilter_zi(b, a) * zz[i])[0]
                 fd.append(out[rows])
             np.testing.assert_allclose(d_r[:, i], (fd[0] - fd[1]) / (2 * h), atol=1e-5)
 
@@ -130,6 +147,26 @@ def test_dynamics_accounted_gives_noise_level_held_out_error():
     without = quiet_fit(PIFit(delay=0), u, y)
     assert not without.metrics_.dynamics_accounted
     assert without.evaluate(u5, y5).rms_error_um > 3 * NOISE
+
+
+@pytest.mark.parametrize("dyn", [D4, D6], ids=["4 poles", "6 poles"])
+def test_higher_order_dynamics_are_accounted_for(dyn):
+    """A D(s) of any order (here with a mode at zeta 0.02) passes through the fit; the truth is recovered."""
+    rng = np.random.default_rng(22)
+    u, u5 = sine(10.0), sine(5.0)
+    y, y5 = measure(PAPER_Y, u, rng, dyn), measure(PAPER_Y, u5, rng, dyn)
+    f = quiet_fit(PIFit(n_operators=7, dynamics=dyn), u, y)
+    assert f.metrics_.dynamics_accounted and f.delay_samples_ == 0
+    assert f.metrics_.rms_error_um < 1.1 * NOISE
+    np.testing.assert_allclose(f.model_.radii, PAPER_Y.radii, atol=0.05)     # V
+    assert f.evaluate(u5, y5).rms_error_um < 1.2 * NOISE
+    # the hysteresis itself, against the noiseless truth on held-out inputs: within a tenth of the noise
+    # (the fit's own noise uncertainty is about NOISE * sqrt(8 / 10000) = 0.6 nm)
+    for u_val in (u5, 6.0 * np.sin(2 * np.pi * T) + 2.0 * np.sin(2 * np.pi * 3.0 * T)):
+        err = f.model_.at_rest(0.0).output(u_val) - PAPER_Y.at_rest(0.0).output(u_val)
+        assert np.sqrt(np.mean(err ** 2)) < 0.1 * NOISE
+    # ignoring D (and with no delay to absorb its lag) misses by far more than the noise
+    assert quiet_fit(PIFit(n_operators=7, delay=0), u, y).evaluate(u5, y5).rms_error_um > 3 * NOISE
 
 
 def test_delay_is_estimated():
@@ -377,6 +414,41 @@ def test_solver_failure_is_a_fit_error(monkeypatch):
         constrained_weights(phi, phi @ [1.0, 0.2])
 
 
+def test_radii_search_that_stops_at_its_budget_is_warned():
+    # issue #11: the search's own status used to be dropped after its re-solves
+    u = sine(10.0)
+    y = measure(PAPER_Y, u, np.random.default_rng(23))
+    with pytest.warns(PiezoIdentWarning, match=r"radii stopped at its evaluation budget \(max_iterations = 1\)"):
+        f = PIFit(n_operators=8, max_iterations=1, swap_passes=0).fit(u, y, TS)
+    assert f.result_.solver["radii_search"]["converged"] is False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PiezoIdentWarning)
+        g = PIFit(n_operators=8).fit(u, y, TS)
+    assert g.result_.solver["radii_search"]["converged"] is True and g.result_.solver["status"] == "optimal"
+
+
+@pytest.mark.parametrize("n_operators", [7, 15])
+def test_output_unit_does_not_change_the_fit(n_operators):
+    # issue #11: the same recording with the output in nm (x 1000, no unit stated) let OSQP stop at its
+    # iteration limit and cvxpy's "Solution may be inaccurate" reach the user
+    dyn = paper_dynamics()["y"]
+    u = sine(10.0)
+    y = measure(PAPER_Y, u, np.random.default_rng(24), dyn)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")            # no warning of anyone's
+        um = PIFit(n_operators=n_operators, dynamics=dyn).fit(u, y, TS)
+        nm = PIFit(n_operators=n_operators, dynamics=dyn).fit(u, 1000.0 * y, TS)
+    assert nm.result_.solver["status"] == "optimal" and nm.delay_samples_ == um.delay_samples_
+    assert nm.metrics_.rms_error_um == pytest.approx(1000.0 * um.metrics_.rms_error_um, rel=1e-4)
+    # the x 1000 model: with as many operators as the truth the same numbers to rounding; with 15 the
+    # radii search (stopping within 1 % of a noise variance) may end elsewhere along a flat valley,
+    # which moves the output by far less than the noise
+    bound = 1e-9 if n_operators == 7 else 0.02 * NOISE
+    assert np.max(np.abs(nm.model_.output(u) / 1000.0 - um.model_.output(u))) < bound
+    np.testing.assert_allclose(nm.model_.weights / 1000.0, um.model_.weights,
+                               rtol=0, atol=1e-9 if n_operators == 7 else 0.01 * np.max(um.model_.weights))
+
+
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow],
           phases=[Phase.explicit, Phase.reuse, Phase.generate])      # no shrinking: each example is a fit
 @given(data=st.data())
@@ -405,17 +477,15 @@ def test_operator_candidates_share_the_delay_and_state_scans(monkeypatch):
     u = sine(10.0)[::4]
     y = measure(PAPER_Y, sine(10.0), rng)[::4]
     ts = 4 * TS
-    fitter = PIFit()
-    filt = _sensor_filter(None, ts)
+    filt = sensor_filter(None, ts)
     scans: dict = {}
     for n in (2, 4):
-        (r1, q1, d1), (r2, q2, d2) = (fitter._search(u, y, 0, filt, n, 10, scans=scans),
-                                      fitter._search(u, y, 0, filt, n, 10))
-        assert np.array_equal(r1, r2) and (q1, d1) == (q2, d2)
+        s1, s2 = search_radii(u, y, 0, filt, n, 10, scans=scans), search_radii(u, y, 0, filt, n, 10)
+        assert np.array_equal(s1.radii, s2.radii) and (s1.u_prev, s1.delay_samples) == (s2.u_prev, s2.delay_samples)
     assert len(scans) == 1          # n = 2 and n = 4 scan with the same 40-operator grid
     calls = []
-    original = PIFit._scan_delay
-    monkeypatch.setattr(PIFit, "_scan_delay", lambda self, *a: calls.append(a[2].size) or original(self, *a))
+    original = radii_module.scan_delay
+    monkeypatch.setattr(radii_module, "scan_delay", lambda *a: calls.append(a[2].size) or original(*a))
     quiet_fit(PIFit(n_operators="auto"), u, y, ts)
     grids = {max(4 * n, 40) for n in AUTO_OPERATOR_CANDIDATES}
     assert len(calls) == len(grids) + 1     # one scan per distinct grid, and the final fit's
