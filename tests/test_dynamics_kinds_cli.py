@@ -5,7 +5,8 @@ at 10 kHz, 10 nm sensor noise.  From one step (default options), a PRBS record a
 measured on the rig, fit-dynamics must find the mode within 1 % (the issue's acceptance asks it of the step)
 and the delay within a tenth of a sample (the noise leaves it determined to ~0.02 samples); synth-imc then
 designs on that model and validate runs the controller against the true plant (exit 0: every step settles
-within 10 % of the spec).  The hysteresis of the model is the true one: the dynamics are what is under test.
+within 10 % of the spec).  Axis y's hysteresis is fitted by fit-hysteresis from a 2 Hz sine with the fitted
+D(s) (its delay included: the hysteresis fit must then find no delay of its own); axis z is the truth's.
 
 Bad input: one sentence on stderr, exit 2, no model file written.
 """
@@ -37,9 +38,9 @@ def stage_files(tmp_path_factory):
     return write_stage(tmp_path_factory.mktemp("stage"))
 
 
-def model_without_y_dynamics(files, path: Path) -> Path:
+def model_without_y(files, path: Path) -> Path:
     doc = json.loads(files["truth"].read_text())
-    del doc["axes"]["y"]["dynamics"]
+    del doc["axes"]["y"]["dynamics"], doc["axes"]["y"]["hysteresis"]
     path.write_text(json.dumps(doc))
     return path
 
@@ -47,7 +48,7 @@ def model_without_y_dynamics(files, path: Path) -> Path:
 @pytest.mark.slow
 @pytest.mark.parametrize("kind, extra", [("step", ()), ("prbs", ()), ("frf", ("--sample-time", TS))])
 def test_each_kind_of_data_to_a_controller_validated_on_the_true_device(stage_files, tmp_path, kind, extra):
-    model = model_without_y_dynamics(stage_files, tmp_path / "model.json")
+    model = model_without_y(stage_files, tmp_path / "model.json")
     res = run("fit-dynamics", stage_files[kind], "--axis", "y", "-o", model, "--json", *extra)
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
@@ -62,6 +63,12 @@ def test_each_kind_of_data_to_a_controller_validated_on_the_true_device(stage_fi
     assert -slow.real == pytest.approx(2 * np.pi * SLOW_HZ, rel=0.02)
     assert sec["delay_s"] / TS == pytest.approx(DELAY_SAMPLES, abs=0.1)
     assert sec["order_selection"]["candidates"] and sec["kind"] == summary["kind"]
+    res = run("fit-hysteresis", stage_files["sine"], "--axis", "y", "-o", model, "--json")
+    assert res.exit_code == 0, res.output
+    hyst = json.loads(model.read_text())["axes"]["y"]["hysteresis"]
+    assert hyst["delay_samples"] == 0                       # the delay is D's: not counted twice
+    assert hyst["fit"]["dynamics_accounted"] is True
+    assert hyst["metrics"]["rms_error_um"] < 1.5 * 0.01     # the sensor noise (10 nm) and little more
     ctrl = tmp_path / "controller.json"
     res = run("synth-imc", model, "--settling-time", 0.02, "-o", ctrl, "--json")
     assert res.exit_code == 0, res.output
