@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from piezo_ident.control.discrete import DiscreteTF, series
-from piezo_ident.control.imc.factor import Factorisation, factorise, filter_order, internal_model_tf
+from piezo_ident.control.imc.factor import (Factorisation, factorise, filter_order, fractional_delay_zeros,
+                                            internal_model_tf)
 from piezo_ident.control.imc.filter import check_spec, continuous_filter, filter_tf, nominal_settling, solve_tau
 from piezo_ident.control.imc.resonant import ResonanceReport, checked_report, robust_full_design
 from piezo_ident.control.imc.robustness import Robustness, robustness_figure
@@ -162,7 +163,8 @@ class IMCDesign:
         ``D(s)``, ``F(s) = N(s)/(τs+1)^n`` (``N(s) = Π (s² + ω²)/ω²`` over F's notches, 1 without),
         ``D₊(s)`` (all-pass of the right-half-plane zeros, times the modes left in the loop at unit DC
         gain), ``D₋(s) = D / D₊`` and ``Q(s) = F / (K D₋)`` (full, cancel) or ``F / K`` (static), each as
-        ``{"num": [...], "den": [...]}`` in descending powers of s.
+        ``{"num": [...], "den": [...]}`` in descending powers of s; ``delay_s`` the input delay of the
+        plant ``K D(s) e^(-s delay_s)`` (not inverted: it is part of Ĝ₊).
 
         Two of them are exact images of what runs: ``internal_model`` is ``K D(s)`` sampled with the
         sensor convention, and :attr:`filter` is the ZOH image of ``F(s)`` advanced by one sample
@@ -196,6 +198,7 @@ class IMCDesign:
         tf = lambda n, dd: {"num": [float(x) for x in n], "den": [float(x) for x in dd]}  # noqa: E731
         return {"D": tf(d.num, d.den), "F": tf(f_num, f_den), "D_plus": tf(ap_num, ap_den),
                 "D_minus": tf(dm.num, dm.den), "Q": tf(q_num, q_den), "K": self.static_gain,
+                "delay_s": float(d.delay_s),
                 "note": "continuous-time counterparts for reference; the loop runs imc_controller and internal_model"}
 
     def to_tf(self) -> dict:
@@ -334,7 +337,8 @@ def _unreachable(p: _Problem, order: int) -> ModelError:
     m, _ = nominal_settling([filter_tf(p.ts / 50.0, order, p.ts), p.fac.plus], p.spec, p.ts, p.band)
     n_zeros = p.fac.allpass_zeros.size + p.fac.removed_zeros.size
     return ModelError(f"{p.name}a settling time of {p.spec * 1e3:.4g} ms cannot be reached: the part of the model "
-                      f"that cannot be inverted (the sensor's one-sample delay, {p.delay_samples} more samples "
+                      f"that cannot be inverted (the sensor's one-sample delay, "
+                      f"{p.delay_samples + p.dynamics.delay_s / p.ts:.3g} more samples "
                       f"of delay and {n_zeros} non-invertible zeros) alone settles in "
                       f"{m.settling_time_s * 1e3:.4g} ms")
 
@@ -426,7 +430,7 @@ def design_imc(dynamics: Dynamics, settling_time_s: float, sample_time_s: float,
     if not (math.isfinite(static_gain) and static_gain != 0):
         raise ModelError(f"{name}the static gain K must be a non-zero number, not {static_gain!r}")
     g = internal_model_tf(dynamics, ts, static_gain=static_gain, delay_samples=delay_samples)
-    fac = factorise(g)
+    fac = factorise(g, fractional_delay_zeros(dynamics, ts))    # the input delay of D belongs to Ĝ₊
     inverted, allpass, removed = fac.inverted_zeros, fac.allpass_zeros, fac.removed_zeros
     res = _DESIGNERS[design](_Problem(dynamics, fac, spec, ts, band, static_gain, int(delay_samples), name, g))
     tau, order, filt, q, plus, minus = res.tau, res.order, res.filt, res.q, res.plus, res.minus
