@@ -140,7 +140,7 @@ def test_closed_loop_on_the_nonlinear_axis_matches_the_nominal_prediction():
     """Compensator + Q + Ĝ against the PI hysteresis and D(s) of the paper cantilever, no noise."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
-        res = synthesize_controller(paper_model(), 0.02)
+        res = synthesize_controller(paper_model(), 0.02, decouple="off")  # one axis at a time: no cross terms
     plant = paper_cantilever()
     for ax, step in (("y", 23.0), ("z", 11.0)):
         path = plant.direct(ax)
@@ -160,7 +160,7 @@ def test_closed_loop_on_the_nonlinear_axis_matches_the_nominal_prediction():
 def test_robust_to_poles_20_percent_off_and_the_figure_predicts_it():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
-        res = synthesize_controller(paper_model(), 0.02)
+        res = synthesize_controller(paper_model(), 0.02, decouple="off")  # one axis at a time: no cross terms
     true = paper_cantilever()
     for ax in ("y", "z"):
         d = true.direct(ax).dynamics

@@ -66,7 +66,7 @@ def test_alignment_on_two_worked_examples():
 def paper_synthesis():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)  # full-range steps saturate: not the subject
-        return synthesize_controller(paper_cantilever().to_model(), 0.02)
+        return synthesize_controller(paper_cantilever().to_model(), 0.02, decouple="off")
 
 
 def test_the_controller_filters_per_axis(paper_synthesis):
@@ -98,3 +98,16 @@ def test_the_design_transfer_functions(design):
     z = np.exp(1j * w * TS)
     np.testing.assert_allclose(np.asarray((tfs["noninvertible"] * tfs["invertible"])(z)).ravel(),
                                np.asarray(tfs["internal_model"](z)).ravel(), rtol=1e-9)
+
+
+def test_the_cross_terms_convert_too():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        ctrl = synthesize_controller(paper_cantilever().to_model(), 0.02).controller
+    tfs = ctrl.to_tf()
+    for a, o in (("y", "z"), ("z", "y")):
+        pair = tfs[a]["cross"][o]
+        assert set(pair) == {"imc_controller", "internal_model"}
+        term = ctrl.axes[a].cross[o]
+        _check_same(term.imc_controller, pair["imc_controller"], ctrl.sample_time_s, n=300)
+        _check_same(term.internal_model, pair["internal_model"], ctrl.sample_time_s, n=300)

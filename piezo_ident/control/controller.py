@@ -10,6 +10,12 @@ Per axis and per sample ``k`` the real-time target runs six lines:
    ``U_k = clip(offset + sum_i weights_i p_{i,k}, voltage_limits)``;
 6. apply ``U_k``, held until ``k + 1``.
 
+Version 2 (a 2x2 IMC): an axis ``a`` may carry ``cross`` terms keyed by the other axis ``o``
+(:class:`CrossTerm`): line 2 adds the output of ``cross.o.internal_model`` (input ``v_o``, strictly
+causal) to ``yhat_a``, line 4 adds the output of ``cross.o.imc_controller`` (input ``e_o``) to ``v_a``,
+and both axes' ``e_k`` are formed before either ``v_k``.  A controller with any cross term is written as
+version 2, one without as version 1; both are read.
+
 :meth:`Controller.replay` is the project's reference implementation of these
 lines (plain numpy, one sample at a time, filters at rest before ``k = 0``).
 :meth:`Controller.to_tf` hands the filters to python-control.  Both filters
@@ -34,9 +40,60 @@ from piezo_ident.errors import InputError, ModelError
 from piezo_ident.models.hysteresis import PIModel
 
 CONTROLLER_SCHEMA = "piezo-ident/controller"
-CONTROLLER_VERSION = 1
+#: the newest format: version 2 adds the cross terms of a 2x2 IMC; a file without them is written as version 1
+CONTROLLER_VERSION = 2
+CONTROLLER_VERSIONS = (1, 2)
 
-_AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model")
+_AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model", "cross")
+_CROSS_KEYS = ("imc_controller", "internal_model")
+
+
+@dataclass(frozen=True)
+class CrossTerm:
+    """The cross terms of one axis ``a`` from the other axis ``o`` (contract section 3, version 2).
+
+    Parameters
+    ----------
+    imc_controller : DiscreteTF
+        ``Q_ao(z)``: the other axis's error ``e_o`` (µm) to a contribution to ``v_a`` (µm); stable.
+    internal_model : DiscreteTF
+        ``Ĝ_ao(z)``: the other axis's ``v_o`` (µm) to a contribution to ``yhat_a`` (µm), the coupling path in
+        the compensated domain; strictly causal (``b[0] == 0``), stable.
+    extra : dict
+        Free keys written beside the two filters (the design record of the cross path).
+
+    Raises
+    ------
+    ModelError
+        An internal model that is not strictly causal, or a filter with a pole on or outside the unit circle.
+    """
+
+    imc_controller: DiscreteTF
+    internal_model: DiscreteTF
+    extra: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for key in _CROSS_KEYS:
+            if not isinstance(getattr(self, key), DiscreteTF):
+                raise ModelError(f"the cross {key} must be a discrete transfer function")
+        if not self.internal_model.is_strictly_causal:
+            raise ModelError(f"the cross internal model must be strictly causal: its b[0] is "
+                             f"{self.internal_model.b[0]:g}, not exactly 0")
+        for key in _CROSS_KEYS:
+            _check_stable(getattr(self, key), f"cross {key}")
+        clash = set(self.extra) & set(_CROSS_KEYS)
+        if clash:
+            raise ModelError(f"extra keys {sorted(clash)} clash with the cross terms' keys")
+
+    def to_dict(self) -> dict:
+        d = {"imc_controller": self.imc_controller.to_dict(), "internal_model": self.internal_model.to_dict()}
+        d.update(self.extra)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CrossTerm":
+        return cls(DiscreteTF.from_dict(d["imc_controller"]), DiscreteTF.from_dict(d["internal_model"]),
+                   extra={k: v for k, v in d.items() if k not in _CROSS_KEYS})
 _TOP_KEYS = ("schema", "version", "producer", "sample_time", "axes")
 
 
@@ -57,6 +114,9 @@ class AxisController:
         ``Ĝ(z)``: v (µm) to predicted sensor sample yhat (µm); strictly causal (``b[0] == 0``), stable.
     extra : dict
         Free keys written next to the contract keys (continuous-time forms, design inputs, ...).
+    cross : dict
+        ``{other axis: CrossTerm}`` (version 2); empty for the decentralised loop of version 1.
+        :class:`Controller` checks that every key names another of its axes.
 
     Raises
     ------
@@ -71,6 +131,7 @@ class AxisController:
     imc_controller: DiscreteTF
     internal_model: DiscreteTF
     extra: dict = field(default_factory=dict, compare=False, repr=False)
+    cross: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not isinstance(self.compensator, PIModel):
@@ -91,7 +152,15 @@ class AxisController:
         clash = set(self.extra) & set(_AXIS_KEYS)
         if clash:
             raise ModelError(f"extra keys {sorted(clash)} clash with the contract's axis keys")
+        if not isinstance(self.cross, dict):
+            raise ModelError("the cross terms must be a dict {other axis: CrossTerm}")
+        for other, term in self.cross.items():
+            if not (isinstance(other, str) and other):
+                raise ModelError(f"the cross terms must be keyed by an axis name, not {other!r}")
+            if not isinstance(term, CrossTerm):
+                raise ModelError(f"the cross terms from axis {other} are not a CrossTerm")
         object.__setattr__(self, "voltage_limits_v", (lo, hi))
+        object.__setattr__(self, "cross", dict(self.cross))
 
     def to_tf(self, sample_time_s: float) -> dict:
         """The two filters of this axis as python-control transfer functions.
@@ -105,10 +174,16 @@ class AxisController:
         -------
         dict
             ``{"imc_controller": Q, "internal_model": Ĝ}``, each a discrete ``control.TransferFunction``
-            (:meth:`piezo_ident.control.discrete.DiscreteTF.to_tf`); ``Q * Ĝ`` is the nominal closed loop.
+            (:meth:`piezo_ident.control.discrete.DiscreteTF.to_tf`); ``Q * Ĝ`` is the nominal closed loop of
+            a version-1 axis.  With cross terms also ``"cross": {other axis: {"imc_controller": Q_ao,
+            "internal_model": Ĝ_ao}}``.
         """
-        return {"imc_controller": self.imc_controller.to_tf(sample_time_s),
-                "internal_model": self.internal_model.to_tf(sample_time_s)}
+        tfs = {"imc_controller": self.imc_controller.to_tf(sample_time_s),
+               "internal_model": self.internal_model.to_tf(sample_time_s)}
+        if self.cross:
+            tfs["cross"] = {o: {key: getattr(t, key).to_tf(sample_time_s) for key in _CROSS_KEYS}
+                            for o, t in self.cross.items()}
+        return tfs
 
     def to_dict(self) -> dict:
         """This axis as the contract's JSON object (plus the extra keys)."""
@@ -120,6 +195,8 @@ class AxisController:
             "imc_controller": self.imc_controller.to_dict(),
             "internal_model": self.internal_model.to_dict(),
         }
+        if self.cross:
+            d["cross"] = {o: t.to_dict() for o, t in self.cross.items()}
         d.update(self.extra)
         return d
 
@@ -130,10 +207,16 @@ class AxisController:
         try:
             compensator = PIModel(radii=comp["radii"], weights=comp["weights"], offset=comp.get("offset", 0.0),
                                   initial_state=comp.get("initial_state"), input_unit="um", output_unit="V")
+            cross = {}
+            for other, term in (d.get("cross") or {}).items():
+                try:
+                    cross[other] = CrossTerm.from_dict(term)
+                except ModelError as exc:
+                    raise ModelError(f"its cross terms from axis {other}: {exc}") from None
             return cls(compensator=compensator, voltage_limits_v=tuple(d["voltage_limits"]),
                        imc_controller=DiscreteTF.from_dict(d["imc_controller"]),
                        internal_model=DiscreteTF.from_dict(d["internal_model"]),
-                       extra={k: v for k, v in d.items() if k not in _AXIS_KEYS})
+                       extra={k: v for k, v in d.items() if k not in _AXIS_KEYS}, cross=cross)
         except ModelError as exc:
             raise ModelError(f"{where}: {exc}") from None
 
@@ -180,17 +263,35 @@ class Controller:
         for name, ax in self.axes.items():
             if not isinstance(ax, AxisController):
                 raise ModelError(f"axis {name} of the controller is not an AxisController")
+        for name, ax in self.axes.items():
+            for other in ax.cross:
+                if other == name:
+                    raise ModelError(f"axis {name} of the controller has cross terms from its own axis; "
+                                     f"cross terms are keyed by the other axis")
+                if other not in self.axes:
+                    raise ModelError(f"axis {name} of the controller has cross terms from axis {other}, which "
+                                     f"the controller does not have (its axes are {', '.join(sorted(self.axes))})")
         clash = set(self.extra) & set(_TOP_KEYS)
         if clash:
             raise ModelError(f"extra keys {sorted(clash)} clash with the contract's top-level keys")
         object.__setattr__(self, "sample_time_s", ts)
         object.__setattr__(self, "axes", dict(self.axes))
 
+    @property
+    def version(self) -> int:
+        """The format version this controller is written in: 2 when any axis has cross terms, else 1."""
+        return 2 if self.is_mimo else 1
+
+    @property
+    def is_mimo(self) -> bool:
+        """True when any axis carries cross terms (a 2x2 IMC, contract section 3, version 2)."""
+        return any(ax.cross for ax in self.axes.values())
+
     def to_dict(self) -> dict:
         """CONTROLLER.json as a dict (contract section 3, plus producer and the extra keys)."""
         d = {
             "schema": CONTROLLER_SCHEMA,
-            "version": CONTROLLER_VERSION,
+            "version": self.version,
             # a file read back keeps the producer it was made by, so its hash does not change on upgrade
             "producer": self.producer or f"piezo-ident {__version__}",
             "sample_time": self.sample_time_s,
@@ -221,22 +322,32 @@ class Controller:
             version, does not match the shipped JSON Schema, or breaks a rule the
             schema cannot state (``a[0] == 1``, ``internal_model.b[0] == 0``, every pole of
             ``imc_controller`` and ``internal_model`` strictly inside the unit circle,
-            ``low < high``, as many weights as radii).
+            ``low < high``, as many weights as radii; for version 2 the same for every cross
+            term, which must be keyed by another axis of the file).
         """
         if not isinstance(d, dict):
             raise ModelError(f"{source} does not hold a JSON object")
         if d.get("schema") != CONTROLLER_SCHEMA:
             raise ModelError(f"{source} is not a piezo-ident controller file (schema {d.get('schema')!r}, "
                              f"expected {CONTROLLER_SCHEMA!r})")
-        if d.get("version") != CONTROLLER_VERSION or isinstance(d.get("version"), bool):
-            raise ModelError(f"{source} has controller format version {d.get('version')!r}; "
-                             f"this piezo-ident reads version {CONTROLLER_VERSION} only")
+        version = d.get("version")
+        if version not in CONTROLLER_VERSIONS or isinstance(version, bool):
+            raise ModelError(f"{source} has controller format version {version!r}; "
+                             f"this piezo-ident reads versions 1 and 2")
+        axes_doc = d.get("axes") if isinstance(d.get("axes"), dict) else {}
+        crossed = sorted(n for n, ax in axes_doc.items() if isinstance(ax, dict) and "cross" in ax)
+        if version == 1 and crossed:
+            raise ModelError(f"{source} says version 1 but axis {crossed[0]} has cross terms; a controller with "
+                             f"cross terms is version 2")
         _check_schema(d, source)
         axes = {name: AxisController.from_dict(ax, where=f"{source}, axis {name}")
                 for name, ax in d["axes"].items()}
         extra = {k: v for k, v in d.items() if k not in _TOP_KEYS}
         producer = d.get("producer") if isinstance(d.get("producer"), str) else None
-        return cls(sample_time_s=float(d["sample_time"]), axes=axes, extra=extra, producer=producer)
+        try:
+            return cls(sample_time_s=float(d["sample_time"]), axes=axes, extra=extra, producer=producer)
+        except ModelError as exc:
+            raise ModelError(f"{source}: {exc}") from None
 
     def to_tf(self) -> dict:
         """Every axis's filters as python-control transfer functions, at this controller's sample time.
@@ -260,11 +371,13 @@ class Controller:
         This is the reference implementation (plain numpy, one sample at a
         time, all filters at rest and the play operators at ``initial_state``
         before ``k = 0``); no plant is involved: ``m`` is taken as measured.
+        With cross terms (version 2) every axis's ``e_k`` is formed before any ``v_k``.
 
         Parameters
         ----------
         r : dict
-            ``{axis: reference r_k}``, each shape (N,), in µm; axes of this controller.
+            ``{axis: reference r_k}``, each shape (N,), in µm; axes of this controller (with cross terms,
+            the axes they name too).
         m : dict
             ``{axis: sensor samples m_k}``, same axes and lengths as ``r``, in µm.
 
@@ -277,60 +390,86 @@ class Controller:
         Raises
         ------
         InputError
-            When an axis is unknown, missing from ``m``, or the lengths differ.
+            When an axis is unknown, missing from ``m``, the lengths differ, or an axis's cross
+            terms name an axis that is not given.
         """
         if set(r) != set(m):
             raise InputError(f"the reference has axes {sorted(r)} but the measurement has {sorted(m)}")
-        out = {"v": {}, "u": {}, "yhat": {}, "e": {}}
+        rr, mm = {}, {}
         for name in r:
             if name not in self.axes:
                 raise InputError(f"the controller has no axis {name!r} (it has {sorted(self.axes)})")
-            rr = np.asarray(r[name], dtype=np.float64).ravel()
-            mm = np.asarray(m[name], dtype=np.float64).ravel()
-            if rr.shape != mm.shape:
-                raise InputError(f"axis {name}: the reference has {rr.size} samples but the measurement {mm.size}")
-            v, u, yhat, e = _replay_axis(self.axes[name], rr, mm)
-            out["v"][name], out["u"][name], out["yhat"][name], out["e"][name] = v, u, yhat, e
-        return out
+            rr[name] = np.asarray(r[name], dtype=np.float64).ravel()
+            mm[name] = np.asarray(m[name], dtype=np.float64).ravel()
+            if rr[name].shape != mm[name].shape:
+                raise InputError(f"axis {name}: the reference has {rr[name].size} samples but the measurement "
+                                 f"{mm[name].size}")
+            for other in self.axes[name].cross:
+                if other not in r:
+                    raise InputError(f"axis {name} has cross terms from axis {other}: give the reference and the "
+                                     f"measurement of {other} too")
+        sizes = {x.size for x in rr.values()}
+        if len(sizes) > 1 and self.is_mimo:
+            raise InputError("the axes of a controller with cross terms need sequences of one common length")
+        return _replay(self.axes, rr, mm)
 
 
-def _replay_axis(ax: AxisController, r: np.ndarray, m: np.ndarray):
-    n = r.size
-    bq, aq = ax.imc_controller.b, ax.imc_controller.a
-    bg, ag = ax.internal_model.b, ax.internal_model.a
-    comp = ax.compensator
-    radii, weights, offset = comp.radii, comp.weights, comp.offset
-    lo, hi = ax.voltage_limits_v
-    p = comp.initial_state.copy()
-    v = np.zeros(n)
-    u = np.zeros(n)
-    yhat = np.zeros(n)
-    e = np.zeros(n)
+def _replay(axes: dict, r: dict, m: dict) -> dict:
+    """The six lines of every axis in ``r``, sample by sample (contract section 3, both versions).
+
+    Every filter keeps the history of its own output (a sum of two filter outputs is not the history
+    of either); a version-1 axis has no cross term, and its lines reduce to the version-1 loop.
+    """
+    names = list(r)
+    out = {key: {} for key in ("v", "u", "yhat", "e")}
+    hist = {}
+    for a in names:
+        n = r[a].size
+        for key in ("v", "u", "yhat", "e"):
+            out[key][a] = np.zeros(n)
+        hist[a] = {"g": np.zeros(n), "q": np.zeros(n), "gx": {o: np.zeros(n) for o in axes[a].cross},
+                   "qx": {o: np.zeros(n) for o in axes[a].cross}, "p": axes[a].compensator.initial_state.copy()}
 
     def past(x: np.ndarray, k: int, i: int) -> float:
         return x[k - i] if k - i >= 0 else 0.0
 
-    for k in range(n):
-        # line 2: yhat_k from v_0..v_{k-1} (bg[0] == 0, so v_k is never needed)
+    def strictly_causal_part(tf: DiscreteTF, x: np.ndarray, y: np.ndarray, k: int) -> float:
         acc = 0.0
-        for i in range(1, bg.size):
-            acc += bg[i] * past(v, k, i)
-        for i in range(1, ag.size):
-            acc -= ag[i] * past(yhat, k, i)
-        yhat[k] = acc
-        # line 3
-        e[k] = r[k] - (m[k] - yhat[k])
-        # line 4
-        acc = 0.0
-        for i in range(bq.size):
-            acc += bq[i] * past(e, k, i)
-        for i in range(1, aq.size):
-            acc -= aq[i] * past(v, k, i)
-        v[k] = acc
-        # line 5
-        p = np.maximum(v[k] - radii, np.minimum(v[k] + radii, p))
-        u[k] = min(hi, max(lo, offset + float(weights @ p)))
-    return v, u, yhat, e
+        for i in range(1, tf.b.size):
+            acc += tf.b[i] * past(x, k, i)
+        for i in range(1, tf.a.size):
+            acc -= tf.a[i] * past(y, k, i)
+        return acc
+
+    n_max = max((x.size for x in r.values()), default=0)
+    for k in range(n_max):
+        active = [a for a in names if k < r[a].size]
+        # lines 2-3 of every axis before line 4 of any (version 2)
+        for a in active:
+            ax, h = axes[a], hist[a]
+            h["g"][k] = strictly_causal_part(ax.internal_model, out["v"][a], h["g"], k)
+            yhat = h["g"][k]
+            for o, term in ax.cross.items():
+                h["gx"][o][k] = strictly_causal_part(term.internal_model, out["v"][o], h["gx"][o], k)
+                yhat += h["gx"][o][k]
+            out["yhat"][a][k] = yhat
+            out["e"][a][k] = r[a][k] - (m[a][k] - yhat)
+        for a in active:
+            ax, h = axes[a], hist[a]
+            q = ax.imc_controller
+            h["q"][k] = q.b[0] * out["e"][a][k] + strictly_causal_part(q, out["e"][a], h["q"], k)
+            v = h["q"][k]
+            for o, term in ax.cross.items():
+                qx = term.imc_controller
+                h["qx"][o][k] = qx.b[0] * out["e"][o][k] + strictly_causal_part(qx, out["e"][o], h["qx"][o], k)
+                v += h["qx"][o][k]
+            out["v"][a][k] = v
+            # line 5
+            comp = ax.compensator
+            h["p"] = np.maximum(v - comp.radii, np.minimum(v + comp.radii, h["p"]))
+            lo, hi = ax.voltage_limits_v
+            out["u"][a][k] = min(hi, max(lo, comp.offset + float(comp.weights @ h["p"])))
+    return out
 
 
 @lru_cache(maxsize=1)

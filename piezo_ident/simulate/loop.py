@@ -6,15 +6,18 @@ of :mod:`piezo_ident.simulate.plant` (paper eq. 6)::
 
     plant, per path (in -> out):  m_out += C x_k + D h_{k-1}              (sensor, before U_k)
     sensor, per axis:             m_k = quantise(sum_paths + d_k + noise_k)
-    controller, per axis:         yhat_k = Ĝ(v_0..v_{k-1});  e_k = r_k - (m_k - yhat_k)
-                                  v_k = Q(e_k);  U_k = clip(comp(v_k), controller limits)
+    controller, per axis:         yhat_k = Ĝ(v_0..v_{k-1}) [+ Ĝ_cross(v_other)];  e_k = r_k - (m_k - yhat_k)
+                                  (both axes' e_k first, then)
+                                  v_k = Q(e_k) [+ Q_cross(e_other)];  U_k = clip(comp(v_k), controller limits)
     plant, per path:              h_k = PI(clip(U_{k - delay}, plant limits));  x_{k+1} = A x_k + B h_k
 
 ``(A, B, C, D)`` is the ZOH sampling of each path's ``D(s)`` with the sensor
 convention of :meth:`piezo_ident.models.dynamics.Dynamics.state_space`; each path
 starts at rest at its hysteresis rest output, the controller's filters start
 at rest (zeros) and its play operators at the compensator's initial state,
-exactly as :meth:`piezo_ident.control.controller.Controller.replay`.
+exactly as :meth:`piezo_ident.control.controller.Controller.replay`.  The bracketed cross terms are those of
+a version-2 controller (a 2x2 IMC); a version-1 axis gets zero cross filters (``b = [0]``, ``a = [1]``), which
+add exactly 0, so its loop is the version-1 loop to the bit.
 
 The plant and the controller are packed once into flat ``int64`` and
 ``float64`` arrays (:func:`pack_plant`, :func:`pack_controller`); the kernel
@@ -70,8 +73,9 @@ FILTER_NB = 1
 FILTER_A = 2              # float offset of a
 FILTER_NA = 3
 FILTER_INTS = 4
-# controller ints: one record of AXIS_INTS per axis (y, then z) at ax * AXIS_INTS.  A 2x2 controller (contract
-# section 3, version 2) appends the filter records of its cross terms after AXIS_G and raises AXIS_INTS.
+# controller ints: one record of AXIS_INTS per axis (y, then z) at ax * AXIS_INTS; the cross terms of a 2x2
+# controller (contract section 3, version 2) from the other axis are the records AXIS_QX and AXIS_GX (zero
+# filters for a version-1 axis).
 AXIS_N_OPS = 0            # compensator play operators n
 AXIS_RADII = 1            # float offsets: radii[n]
 AXIS_WEIGHTS = 2          # weights[n]
@@ -81,7 +85,9 @@ AXIS_U_LOW = 5            # controller voltage limits (1 each)
 AXIS_U_HIGH = 6
 AXIS_Q = 7                # filter record of imc_controller Q(z): e -> v
 AXIS_G = AXIS_Q + FILTER_INTS  # filter record of internal_model G^(z): v -> yhat (b[0] == 0, never read)
-AXIS_INTS = AXIS_G + FILTER_INTS
+AXIS_QX = AXIS_G + FILTER_INTS  # filter record of cross.<other>.imc_controller: e_other -> added to v
+AXIS_GX = AXIS_QX + FILTER_INTS  # filter record of cross.<other>.internal_model: v_other -> added to yhat (b[0] == 0)
+AXIS_INTS = AXIS_GX + FILTER_INTS
 
 
 def _put(floats: list[float], values) -> int:
@@ -215,19 +221,24 @@ def pack_controller(controller) -> PackedController:
 
     The kernel relies on what :class:`~piezo_ident.control.controller.AxisController` and
     :class:`~piezo_ident.control.discrete.DiscreteTF` already guarantee: ``a[0] == 1`` exactly and
-    ``internal_model.b[0] == 0`` exactly (it never reads that coefficient).
+    ``internal_model.b[0] == 0`` exactly (it never reads that coefficient), for the cross terms too.
 
     Raises
     ------
     ModelError
         When the controller lacks an axis.
     """
+    from piezo_ident.control.discrete import DiscreteTF
+
     ints: list[int] = []
     floats: list[float] = []
+    zero = DiscreteTF([0.0], [1.0])
     for ax in AXES:
         if ax not in controller.axes:
             raise ModelError(f"the controller has no axis {ax}; the 2-DOF loop needs both y and z")
+    for i, ax in enumerate(AXES):
         c = controller.axes[ax]
+        cross = c.cross.get(AXES[1 - i])
         comp = c.compensator
         rec = [0] * AXIS_INTS
         rec[AXIS_N_OPS] = comp.n_operators
@@ -239,14 +250,16 @@ def pack_controller(controller) -> PackedController:
         rec[AXIS_U_HIGH] = _put(floats, c.voltage_limits_v[1])
         rec[AXIS_Q:AXIS_Q + FILTER_INTS] = _filter_record(floats, c.imc_controller)
         rec[AXIS_G:AXIS_G + FILTER_INTS] = _filter_record(floats, c.internal_model)
+        rec[AXIS_QX:AXIS_QX + FILTER_INTS] = _filter_record(floats, zero if cross is None else cross.imc_controller)
+        rec[AXIS_GX:AXIS_GX + FILTER_INTS] = _filter_record(floats, zero if cross is None else cross.internal_model)
         ints += rec
     return PackedController(np.asarray(ints, dtype=np.int64), np.asarray(floats, dtype=np.float64),
                             float(controller.sample_time_s))
 
 
 @njit(inline="always", cache=True)
-def _filter_output(cf, ci, rec, acc, x, y, k, ax):  # pragma: no cover - compiled
-    """``acc + sum_{j>=1} b_j x[k-j] - sum_{j>=1} a_j y[k-j]`` of the filter record at ``ci[rec:]`` (column ``ax``).
+def _filter_output(cf, ci, rec, acc, x, y, k, xcol, ycol):  # pragma: no cover - compiled
+    """``acc + sum_{j>=1} b_j x[k-j, xcol] - sum_{j>=1} a_j y[k-j, ycol]`` of the filter record at ``ci[rec:]``.
 
     ``acc`` carries the ``b_0 x_k`` term (0 for a strictly causal filter); samples before k = 0 are 0.
     ``y`` is the filter's own past output: a filter whose output is summed with another's (the cross
@@ -258,10 +271,10 @@ def _filter_output(cf, ci, rec, acc, x, y, k, ax):  # pragma: no cover - compile
     na = ci[rec + FILTER_NA]
     for j in range(1, nb):
         if k - j >= 0:
-            acc += cf[bo + j] * x[k - j, ax]
+            acc += cf[bo + j] * x[k - j, xcol]
     for j in range(1, na):
         if k - j >= 0:
-            acc -= cf[ao + j] * y[k - j, ax]
+            acc -= cf[ao + j] * y[k - j, ycol]
     return acc
 
 
@@ -281,6 +294,11 @@ def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
         hprev[p] = pf[pi[rec + PATH_H_REST]]  # h_{-1} = the hysteresis rest output (x starts at x0 in the copy)
     xtmp = np.empty(max_nx)
     cwork = cf.copy()
+    # each filter's own output history (the sums v and yhat are not the history of any one filter)
+    g_own = np.zeros((n, 2))
+    gx_own = np.zeros((n, 2))
+    q_own = np.zeros((n, 2))
+    qx_own = np.zeros((n, 2))
     for k in range(n):
         # 1. sensor: read before U_k is applied
         for ax in range(2):
@@ -299,14 +317,28 @@ def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
             if quantum > 0.0:
                 mk = np.round(mk / quantum) * quantum
             out_m[k, ax] = mk
-        # 2.-5. the controller of each axis
+        # 2.-3. the prediction and the error of both axes before any v_k (the cross terms need both e_k)
         for ax in range(2):
             rec = ax * AXIS_INTS
-            yhat = _filter_output(cf, ci, rec + AXIS_G, 0.0, out_v, out_yhat, k, ax)
+            other = 1 - ax
+            g = _filter_output(cf, ci, rec + AXIS_G, 0.0, out_v, g_own, k, ax, ax)
+            gx = _filter_output(cf, ci, rec + AXIS_GX, 0.0, out_v, gx_own, k, other, ax)
+            g_own[k, ax] = g
+            gx_own[k, ax] = gx
+            yhat = g + gx
             out_yhat[k, ax] = yhat
-            ek = r[k, ax] - (out_m[k, ax] - yhat)
-            out_e[k, ax] = ek
-            vk = _filter_output(cf, ci, rec + AXIS_Q, cf[ci[rec + AXIS_Q + FILTER_B]] * ek, out_e, out_v, k, ax)
+            out_e[k, ax] = r[k, ax] - (out_m[k, ax] - yhat)
+        # 4.-5. v_k and the compensator of each axis
+        for ax in range(2):
+            rec = ax * AXIS_INTS
+            other = 1 - ax
+            q = _filter_output(cf, ci, rec + AXIS_Q, cf[ci[rec + AXIS_Q + FILTER_B]] * out_e[k, ax], out_e, q_own,
+                               k, ax, ax)
+            qx = _filter_output(cf, ci, rec + AXIS_QX, cf[ci[rec + AXIS_QX + FILTER_B]] * out_e[k, other], out_e,
+                                qx_own, k, other, ax)
+            q_own[k, ax] = q
+            qx_own[k, ax] = qx
+            vk = q + qx
             out_v[k, ax] = vk
             nop = ci[rec + AXIS_N_OPS]
             ro = ci[rec + AXIS_RADII]

@@ -3,6 +3,8 @@
 Per axis: the compensator (the tared hysteresis model's analytic inverse, eq. 4-5), the IMC design
 of :mod:`piezo_ident.control.imc.design` on the axis's D(s), and the checks that need the whole
 axis (the voltage a full-range step asks for, the fit's uncertainty against the tolerated error).
+When the model holds coupling paths, the cross terms of the 2x2 IMC that cancel them
+(:mod:`piezo_ident.control.imc.decouple`).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import warnings
 from dataclasses import dataclass, replace
 
 from piezo_ident.control.controller import AxisController, Controller
+from piezo_ident.control.imc.decouple import CouplingResult, couple
 from piezo_ident.control.imc.design import DOMAIN_NOTE, IMCDesign, design_imc, format_apart
 from piezo_ident.control.imc.voltage import (MIN_FEASIBLE_STEP_SHARE, NEGLIGIBLE_STEP_LOSS, VoltageDemand, tared,
                                              voltage_demand)
@@ -31,25 +34,38 @@ class SynthesisResult:
     controller : Controller
         Ready for :func:`piezo_ident.control.controller.save_controller`.
     designs : dict
-        ``{axis: IMCDesign}``.
+        ``{axis: IMCDesign}`` (the per-axis designs; with cross terms the controller's diagonal ``Q`` is
+        scaled by ``coupling.mimo.diagonal_scale``).
+    coupling : CouplingResult or None
+        The coupling paths, the cross terms and the predicted coupling (None when the model has no coupling).
     """
 
     controller: Controller
     designs: dict
+    coupling: CouplingResult | None = None
 
     @property
     def meets_spec(self) -> bool:
         """True when every axis's nominal prediction meets the spec."""
         return all(d.nominal.meets_spec for d in self.designs.values())
 
+    @property
+    def meets_coupling_target(self) -> bool:
+        """False when a stated coupling target is missed by the predicted coupling."""
+        return self.coupling is None or self.coupling.meets_target
+
     def summary(self) -> dict:
         """Per-axis summary plus the overall verdict (for the CLI and ``--json``)."""
-        return {"sample_time_s": self.controller.sample_time_s, "meets_spec": self.meets_spec,
-                "axes": {ax: d.summary() for ax, d in self.designs.items()}}
+        s = {"sample_time_s": self.controller.sample_time_s, "meets_spec": self.meets_spec,
+             "version": self.controller.version, "axes": {ax: d.summary() for ax, d in self.designs.items()}}
+        if self.coupling is not None:
+            s["coupling"] = self.coupling.summary()
+        return s
 
 
 def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s: float | None = None,
-                          design: str = "full", settling_band: float = 0.05, axes=("y", "z")) -> SynthesisResult:
+                          design: str = "full", settling_band: float = 0.05, axes=("y", "z"), decouple: str = "auto",
+                          coupling_target: float | None = None) -> SynthesisResult:
     """The controller of contract section 3 from a MODEL.json document and a settling-time spec.
 
     Per axis: compensator = the analytic inverse of the hysteresis (eq. 4-5),
@@ -73,6 +89,12 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         Fraction of the step (default 0.05).
     axes : sequence of str
         Axes to design.
+    decouple : {'auto', 'on', 'off'}
+        Cross terms of a 2x2 IMC that cancel the model's coupling paths (contract section 3, version 2):
+        ``'auto'`` when the model holds them, ``'on'`` required, ``'off'`` the decentralised version-1
+        controller (:func:`piezo_ident.control.imc.decouple.couple`).
+    coupling_target : float, optional
+        Coupling peak allowed (fraction of the step): warns when the prediction misses it.
 
     Returns
     -------
@@ -83,14 +105,15 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
     ModelError
         A missing or unusable section, a hysteresis that cannot be inverted, no sample time
         anywhere, axes fitted at different sample times with none given, a spec the design
-        cannot reach, or a spec so fast that even a tenth of the full-range step saturates.
+        cannot reach, or a spec so fast that even a tenth of the full-range step saturates; with
+        cross terms, coupling paths fitted at another sample time than the direct paths.
 
     Warns
     -----
     PiezoIdentWarning
         The sample time differs from the model's; a hysteresis delay that is not a whole number
         of the new samples; a full-range step that saturates the voltage; a fit uncertainty larger
-        than the tolerated model error; a missed spec (static).
+        than the tolerated model error; a missed spec (static); a predicted coupling above the target.
     """
     model = check_model(model)
     if not axes:
@@ -112,7 +135,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         if not (math.isfinite(ts) and ts > 0):
             raise ModelError(f"the sample time must be positive, not {sample_time_s!r}")
 
-    designs, axis_ctrl = {}, {}
+    designs, axis_ctrl, tared_by_axis, limits_by_axis = {}, {}, {}, {}
     for ax in axes:
         sec = model["axes"][ax]
         try:
@@ -129,6 +152,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         u_op = operating_voltage(limits)
         hyst = tared(hyst.at_rest(u_op), u_op)
         comp = hyst.inverse()
+        tared_by_axis[ax], limits_by_axis[ax] = hyst, limits
         try:
             k = float(sec.get("compensated_gain", 1.0))
         except (TypeError, ValueError):
@@ -178,12 +202,17 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         designs[ax] = d
         axis_ctrl[ax] = AxisController(compensator=comp, voltage_limits_v=limits, imc_controller=d.imc_controller,
                                        internal_model=d.internal_model, extra=d.to_dict())
+    axis_ctrl, coupling = couple(model, designs, axis_ctrl, tared_by_axis, limits_by_axis, ts, ax_ts,
+                                 decouple=decouple, coupling_target=coupling_target)
     extra = {"design": {"method": design, "domain": "discrete", "why": DOMAIN_NOTE,
                         "settling_time": float(settling_time_s), "settling_band": float(settling_band),
                         "sample_time": ts, "model_sample_time": {a: t for a, t in ax_ts.items()},
-                        "meets_spec": all(d.nominal.meets_spec for d in designs.values())}}
+                        "meets_spec": all(d.nominal.meets_spec for d in designs.values()),
+                        "decouple": decouple}}
+    if coupling is not None:
+        extra["coupling"] = coupling.to_dict()
     controller = Controller(sample_time_s=ts, axes=axis_ctrl, extra=extra)
-    return SynthesisResult(controller=controller, designs=designs)
+    return SynthesisResult(controller=controller, designs=designs, coupling=coupling)
 
 
 def _with_voltage(d: IMCDesign, vd: VoltageDemand) -> IMCDesign:
