@@ -1,5 +1,8 @@
 """An independent plain-Python closed loop (contract section 3 six lines + the 2-DOF plant), for the tests.
 
+Both versions of the contract: with cross terms (version 2) the errors of both axes are formed before
+either v, and every filter keeps its own output history.
+
 Nothing here uses the project's kernels or discretisation: the play operators are
 per-sample max/min, the ZOH is computed with a matrix exponential of a companion
 realisation written here, and the controller follows the contract text literally.
@@ -59,6 +62,9 @@ def reference_loop(plant, ctrl, r, dist, noise, quantum):
     cstate = [list(c.compensator.initial_state) for c in cs]
     M = np.zeros((n, 2)); Y = np.zeros((n, 2)); V = np.zeros((n, 2)); U = np.zeros((n, 2))
     YH = np.zeros((n, 2)); E = np.zeros((n, 2))
+    # every filter's own output history (version 2: yhat and v are sums of two filters)
+    GO = np.zeros((n, 2)); QO = np.zeros((n, 2)); GXO = np.zeros((n, 2)); QXO = np.zeros((n, 2))
+    cross = [c.cross.get(axes[1 - i]) for i, c in enumerate(cs)]
     for k in range(n):
         for ax in range(2):
             y = dist[k, ax]
@@ -70,23 +76,30 @@ def reference_loop(plant, ctrl, r, dist, noise, quantum):
             if quantum > 0:
                 m = np.round(m / quantum) * quantum
             M[k, ax] = m
+        def filt(tf, x, y, k, col, ycol):
+            acc = 0.0
+            for j in range(len(tf.b)):
+                acc += tf.b[j] * (x[k - j, col] if k - j >= 0 else 0.0)
+            for j in range(1, len(tf.a)):
+                acc -= tf.a[j] * (y[k - j, ycol] if k - j >= 0 else 0.0)
+            return acc
+
+        for ax in range(2):       # lines 2-3 of both axes first
+            c = cs[ax]
+            GO[k, ax] = filt(c.internal_model, V, GO, k, ax, ax)   # b[0] == 0: V[k] is not used
+            yh = GO[k, ax]
+            if cross[ax] is not None:
+                GXO[k, ax] = filt(cross[ax].internal_model, V, GXO, k, 1 - ax, ax)
+                yh += GXO[k, ax]
+            YH[k, ax] = yh
+            E[k, ax] = r[k, ax] - (M[k, ax] - yh)
         for ax in range(2):
             c = cs[ax]
-            gb, ga = c.internal_model.b, c.internal_model.a
-            qb, qa = c.imc_controller.b, c.imc_controller.a
-            yh = 0.0
-            for j in range(1, len(gb)):
-                yh += gb[j] * (V[k - j, ax] if k - j >= 0 else 0.0)
-            for j in range(1, len(ga)):
-                yh -= ga[j] * (YH[k - j, ax] if k - j >= 0 else 0.0)
-            YH[k, ax] = yh
-            e = r[k, ax] - (M[k, ax] - yh)
-            E[k, ax] = e
-            v = 0.0
-            for j in range(len(qb)):
-                v += qb[j] * (E[k - j, ax] if k - j >= 0 else 0.0)
-            for j in range(1, len(qa)):
-                v -= qa[j] * (V[k - j, ax] if k - j >= 0 else 0.0)
+            QO[k, ax] = filt(c.imc_controller, E, QO, k, ax, ax)
+            v = QO[k, ax]
+            if cross[ax] is not None:
+                QXO[k, ax] = filt(cross[ax].imc_controller, E, QXO, k, 1 - ax, ax)
+                v += QXO[k, ax]
             V[k, ax] = v
             cstate[ax] = play_step(cstate[ax], c.compensator.radii, v)
             u = c.compensator.offset + sum(w * s for w, s in zip(c.compensator.weights, cstate[ax]))
@@ -101,3 +114,58 @@ def reference_loop(plant, ctrl, r, dist, noise, quantum):
             p["x"] = p["a"] @ p["x"] + p["b"] * h
             p["hprev"] = h
     return dict(m=M, y_true=Y, v=V, u=U, yhat=YH, e=E)
+
+
+def reference_replay(doc, r, m):
+    """The contract's six lines (section 3, version 1 and 2) on a CONTROLLER.json document, open loop.
+
+    Written from the contract text alone, on the JSON lists: per axis a and other axis o, line 2 is
+    the output of a's internal_model (input v_a) plus that of cross.o.internal_model (input v_o), line 4
+    the output of a's imc_controller (input e_a) plus that of cross.o.imc_controller (input e_o); every
+    filter keeps its own output history; both axes' e_k are formed before either v_k.
+    r, m: {axis: sequence}; returns {'u': {axis: array}, 'v': ..., 'e': ..., 'yhat': ...}.
+    """
+    axes = list(r)
+    n = len(r[axes[0]])
+
+    def tf(d):
+        return [float(x) for x in d["b"]], [float(x) for x in d["a"]]
+
+    filt = {}   # (axis, name) -> (b, a, input signal name, input axis)
+    for a in axes:
+        ax = doc["axes"][a]
+        filt[(a, "G")] = tf(ax["internal_model"]) + ("v", a)
+        filt[(a, "Q")] = tf(ax["imc_controller"]) + ("e", a)
+        for o, term in (ax.get("cross") or {}).items():
+            filt[(a, "Gx")] = tf(term["internal_model"]) + ("v", o)
+            filt[(a, "Qx")] = tf(term["imc_controller"]) + ("e", o)
+    sig = {name: {a: [0.0] * n for a in axes} for name in ("v", "e", "yhat", "u")}
+    own = {key: [0.0] * n for key in filt}
+    state = {a: [float(x) for x in (doc["axes"][a]["compensator"].get("initial_state")
+                                    or [0.0] * len(doc["axes"][a]["compensator"]["radii"]))] for a in axes}
+
+    def output(key, k):
+        b, a_, name, src = filt[key]
+        x = sig[name][src]
+        acc = b[0] * x[k] if name == "e" else 0.0      # the internal models are strictly causal: b[0] == 0
+        for i in range(1, len(b)):
+            acc += b[i] * (x[k - i] if k - i >= 0 else 0.0)
+        for i in range(1, len(a_)):
+            acc -= a_[i] * (own[key][k - i] if k - i >= 0 else 0.0)
+        own[key][k] = acc
+        return acc
+
+    for k in range(n):
+        for a in axes:                                   # lines 1-3, every axis
+            yh = output((a, "G"), k) + (output((a, "Gx"), k) if (a, "Gx") in filt else 0.0)
+            sig["yhat"][a][k] = yh
+            sig["e"][a][k] = float(r[a][k]) - (float(m[a][k]) - yh)
+        for a in axes:                                   # lines 4-5, every axis
+            v = output((a, "Q"), k) + (output((a, "Qx"), k) if (a, "Qx") in filt else 0.0)
+            sig["v"][a][k] = v
+            comp = doc["axes"][a]["compensator"]
+            state[a] = play_step(state[a], comp["radii"], v)
+            u = float(comp.get("offset", 0.0)) + sum(w * s for w, s in zip(comp["weights"], state[a]))
+            lo, hi = doc["axes"][a]["voltage_limits"]
+            sig["u"][a][k] = min(hi, max(lo, u))
+    return {name: {a: np.array(sig[name][a]) for a in axes} for name in sig}

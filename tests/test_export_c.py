@@ -90,16 +90,26 @@ def hand_built_controller() -> Controller:
     return Controller(TS, {"y": y, "z": z}, extra={"note": "hand-built for the export tests"})
 
 
-def imc_controller() -> Controller:
-    """The project's IMC design for the paper cantilever at 20 ms."""
+def imc_controller(decouple: str = "off") -> Controller:
+    """The project's IMC design for the paper cantilever at 20 ms (decentralised: version 1)."""
     from piezo_ident.control.imc import synthesize_controller
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)  # about full-range steps; not the subject here
-        return synthesize_controller(paper_cantilever(TS).to_model(), 0.02).controller
+        return synthesize_controller(paper_cantilever(TS).to_model(), 0.02, decouple=decouple).controller
 
 
-CONTROLLERS = {"static": static_controller, "hand_built": hand_built_controller, "imc": imc_controller}
+def mimo_controller() -> Controller:
+    """The 2x2 IMC of the paper cantilever (cross terms: version 2)."""
+    c = imc_controller("on")
+    assert c.version == 2
+    return c
+
+
+CONTROLLERS = {"static": static_controller, "hand_built": hand_built_controller, "imc": imc_controller,
+               "mimo": mimo_controller}
+#: the float error bound below is derived for the version-1 loop
+V1 = [name for name in CONTROLLERS if name != "mimo"]
 
 
 def sequences(controller: Controller, seed: int = 7):
@@ -241,7 +251,7 @@ def test_hand_built_exercises_clipping_and_operators(builds):
 
 
 @needs_cc
-@pytest.mark.parametrize("name", list(CONTROLLERS))
+@pytest.mark.parametrize("name", V1)
 def test_c_float_within_derived_bound(builds, name, record_property):
     controller, _, harness, r, m = builds(name, "float")
     ref = controller.replay(r, m)
@@ -476,7 +486,7 @@ def _c_closed_loop(lib, real, plant, r, noise, quantum):
 
 
 @needs_cc
-@pytest.mark.parametrize("name", ["static", "imc"])
+@pytest.mark.parametrize("name", ["static", "imc", "mimo"])
 def test_c_in_the_closed_loop(builds, name, tmp_path):
     """The float build positions like the double one: the drift of the open-loop replay does not survive
     the feedback (the plant closes the IMC loop's integrator).  The double build in the loop reproduces

@@ -433,8 +433,8 @@ def _replay(axes: dict, r: dict, m: dict) -> dict:
     def past(x: np.ndarray, k: int, i: int) -> float:
         return x[k - i] if k - i >= 0 else 0.0
 
-    def strictly_causal_part(tf: DiscreteTF, x: np.ndarray, y: np.ndarray, k: int) -> float:
-        acc = 0.0
+    def strictly_causal_part(tf: DiscreteTF, x: np.ndarray, y: np.ndarray, k: int, acc: float = 0.0) -> float:
+        # the b_0 x_k term (if any) comes in as acc: the sums run in the order of the compiled loop and the C code
         for i in range(1, tf.b.size):
             acc += tf.b[i] * past(x, k, i)
         for i in range(1, tf.a.size):
@@ -457,11 +457,11 @@ def _replay(axes: dict, r: dict, m: dict) -> dict:
         for a in active:
             ax, h = axes[a], hist[a]
             q = ax.imc_controller
-            h["q"][k] = q.b[0] * out["e"][a][k] + strictly_causal_part(q, out["e"][a], h["q"], k)
+            h["q"][k] = strictly_causal_part(q, out["e"][a], h["q"], k, q.b[0] * out["e"][a][k])
             v = h["q"][k]
             for o, term in ax.cross.items():
                 qx = term.imc_controller
-                h["qx"][o][k] = qx.b[0] * out["e"][o][k] + strictly_causal_part(qx, out["e"][o], h["qx"][o], k)
+                h["qx"][o][k] = strictly_causal_part(qx, out["e"][o], h["qx"][o], k, qx.b[0] * out["e"][o][k])
                 v += h["qx"][o][k]
             out["v"][a][k] = v
             # line 5

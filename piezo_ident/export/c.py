@@ -1,4 +1,4 @@
-"""C99 writer: the contract's six-line loop for the axes y and z.
+"""C99 writer: the contract's six-line loop for the axes y and z (version 1, and version 2's cross terms).
 
 The generated ``piezo_controller.h`` / ``piezo_controller.c`` are
 self-contained: no ``malloc``, no recursion, no library call, only
@@ -14,6 +14,13 @@ operators as ``max(v - r, min(v + r, p))``, the weighted sum accumulated from
 the offset, then the clip.  ``Controller.replay`` adds the offset to a numpy
 dot product instead, so with ``double`` the C code agrees with it to rounding
 (tests: 1e-12 relative), not bit for bit.
+
+Version 2 (cross terms, a 2x2 IMC): the loop is split in two passes per sample, as the contract
+asks: first the prediction and the error of both axes (line 2 adds the cross internal model, fed by
+the other axis's past ``v``), then ``v`` and the voltage of both axes (line 4 adds the cross IMC
+controller, fed by the other axis's ``e``), and only then are the histories shifted.  Every filter
+keeps the history of its own output (``v`` and ``yhat`` are sums of two filters).  A version-1
+controller gets the version-1 code, unchanged.
 
 Precision and signature: ``float_type='float'`` makes *everything* single
 precision, the arguments of :c:func:`piezo_controller_step` included
@@ -76,7 +83,35 @@ def _axis_parts(doc: dict, axis: str) -> dict:
     parts["n_e"] = len(parts["b_q"]) - 1
     parts["n_v"] = max(len(parts["b_g"]) - 1, len(parts["a_q"]) - 1)
     parts["n_yhat"] = len(parts["a_g"]) - 1
+    other = C_AXES[1 - C_AXES.index(axis)]
+    cross = (ax.get("cross") or {})
+    unknown = sorted(set(cross) - {other})
+    if unknown:
+        raise ModelError(f"axis {axis}: cross terms from axis {unknown[0]}, which is not the other axis {other}")
+    term = cross.get(other)
+    zero_q, zero_g = {"b": [0.0], "a": [1.0]}, {"b": [0.0], "a": [1.0]}
+    qx, gx = (term["imc_controller"], term["internal_model"]) if term else (zero_q, zero_g)
+    parts.update({"b_qx": [float(x) for x in qx["b"]], "a_qx": [float(x) for x in qx["a"]],
+                  "b_gx": [float(x) for x in gx["b"]], "a_gx": [float(x) for x in gx["a"]],
+                  "has_cross": term is not None})
+    if parts["a_qx"][0] != 1.0 or parts["a_gx"][0] != 1.0:
+        raise ModelError(f"axis {axis}: the cross transfer functions need a[0] = 1")
+    if parts["b_gx"][0] != 0.0:
+        raise ModelError(f"axis {axis}: the cross internal model must be strictly causal (b[0] = 0)")
     return parts
+
+
+def _mimo_sizes(parts: dict) -> None:
+    """History lengths of a version-2 controller: each input history serves this axis's filter and the
+    other axis's cross filter; each filter has an output history of its own."""
+    for ax in C_AXES:
+        p, o = parts[ax], parts[C_AXES[1 - C_AXES.index(ax)]]
+        # double: the other axis's cross Q (direct form) reads this axis's e history too
+        p["n_e"] = max(len(p["b_q"]), len(o["b_qx"])) - 1
+        p["n_v"] = max(len(p["b_g"]), len(o["b_gx"])) - 1
+        p["n_q"] = len(p["a_q"]) - 1
+        p["n_yhat"] = len(p["a_g"]) - 1
+        p["n_gx"] = len(p["a_gx"]) - 1
 
 
 def render_c(doc: dict, *, sha256: str, float_type: str = "double",
@@ -114,6 +149,17 @@ def render_c(doc: dict, *, sha256: str, float_type: str = "double",
                          f"(piezo_controller_step takes both); this one has {', '.join(axes) or 'none'}")
     real = "float" if float_type == "float" else "double"
     parts = {ax: _axis_parts(doc, ax) for ax in C_AXES}
+    if any(p["has_cross"] for p in parts.values()):
+        _mimo_sizes(parts)
+        from piezo_ident.export.c_mimo import history_sizes
+
+        sizes = history_sizes(parts, real)
+        sample_time_s = float(doc["sample_time"])
+        comment = _header_comment(doc, sha256, real, source, sample_time_s, parts)
+        from piezo_ident.export.c_mimo import mimo_source, state_fields
+
+        return {"piezo_controller.h": _header(comment, real, sizes, sample_time_s, sha256, state_fields(real)),
+                "piezo_controller.c": mimo_source(comment, real, parts)}
     sizes = {
         "OPERATORS": max(len(p["radii"]) for p in parts.values()),
         "E_HISTORY": max(1, max(p["n_e"] for p in parts.values())),
@@ -152,6 +198,18 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
         "  5. p_i = max(v_k - radius_i, min(v_k + radius_i, p_i)),",
         "     u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);",
         "  6. apply u_k, held until sample k+1.",
+    ]
+    if any(p.get("has_cross") for p in parts.values()):
+        lines += [
+            "Version 2, cross terms (axis a, other axis o):",
+            "  2. yhat_a,k += cross internal model (b_gx, a_gx) from v_o,0 ... v_o,k-1 (b_gx[0] = 0);",
+            "  4. v_a,k += cross IMC controller (b_qx, a_qx) for input e_o,k;",
+            "  both axes' e_k (line 3) are formed before either v_k (line 4).",
+            "Cross orders: IMC controller y %d, z %d; internal model y %d, z %d." % (
+                len(parts["y"]["a_qx"]) - 1, len(parts["z"]["a_qx"]) - 1,
+                len(parts["y"]["a_gx"]) - 1, len(parts["z"]["a_gx"]) - 1),
+        ]
+    lines += [
         "Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1.",
         "Inputs must be finite: a NaN stays in the filter states until piezo_controller_reset.",
         "No malloc, no recursion, no library call; the state is one plain struct.",
@@ -159,8 +217,16 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
     return "/*\n" + "\n".join((" * " + s).rstrip() for s in lines) + "\n */\n"
 
 
-def _header(comment: str, real: str, sizes: dict, sample_time_s: float, sha256: str) -> str:
+_STATE_FIELDS = """    REAL p[PIEZO_CONTROLLER_MAX_OPERATORS];   /* play-operator states p_i after the last sample */
+    REAL e[PIEZO_CONTROLLER_MAX_E_HISTORY];   /* e_{k-1}, e_{k-2}, ... */
+    REAL v[PIEZO_CONTROLLER_MAX_V_HISTORY];   /* v_{k-1}, v_{k-2}, ... (um) */
+    REAL yhat[PIEZO_CONTROLLER_MAX_YHAT_HISTORY]; /* yhat_{k-1}, yhat_{k-2}, ... (um) */"""
+
+
+def _header(comment: str, real: str, sizes: dict, sample_time_s: float, sha256: str,
+            state_fields: str | None = None) -> str:
     defines = "\n".join(f"#define PIEZO_CONTROLLER_MAX_{k} {v}" for k, v in sizes.items())
+    fields = state_fields if state_fields is not None else _STATE_FIELDS.replace("REAL", real)
     return f"""{comment}
 #ifndef PIEZO_CONTROLLER_H
 #define PIEZO_CONTROLLER_H
@@ -184,10 +250,7 @@ typedef {real} piezo_controller_real_t;
 
 /* The state of one axis between two samples. */
 typedef struct {{
-    {real} p[PIEZO_CONTROLLER_MAX_OPERATORS];   /* play-operator states p_i after the last sample */
-    {real} e[PIEZO_CONTROLLER_MAX_E_HISTORY];   /* e_{{k-1}}, e_{{k-2}}, ... */
-    {real} v[PIEZO_CONTROLLER_MAX_V_HISTORY];   /* v_{{k-1}}, v_{{k-2}}, ... (um) */
-    {real} yhat[PIEZO_CONTROLLER_MAX_YHAT_HISTORY]; /* yhat_{{k-1}}, yhat_{{k-2}}, ... (um) */
+{fields}
 }} piezo_controller_axis_state_t;
 
 /* The whole controller state: allocate one (static or on the stack), reset it once, then step it. */
