@@ -24,11 +24,12 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
     """Run the whole pipeline on the embedded dataset.
 
     Fits both axes (hysteresis with its inverse, dynamics, coupling),
-    synthesises the IMC controller (full design, and the paper's static one
-    for comparison), validates both in closed loop on the identified model
-    and on the simulated device, and writes model.json, controller.json and a
-    report (report.html, report.md, figures/) into DIR.  Exit 1 when the full
-    design misses the spec.
+    synthesises the IMC controller (the full design with cross terms that
+    cancel the coupling; for comparison the same without them and the paper's
+    static one), validates them in closed loop on the identified model and on
+    the simulated device, and writes model.json, controller.json and a report
+    (report.html, report.md, figures/) into DIR.  Exit 1 when the full design
+    misses the spec.
     """
     from pathlib import Path
 
@@ -54,14 +55,15 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
         "passed": res.passed,
         "model": str(res.model_path), "controller": str(res.controller_path),
         "static_controller": str(res.static_controller_path),
+        "decentralised_controller": str(res.decentralised_controller_path),
         "report": str(res.report.get("html")) if res.report else None,
         "validation": {name: v.to_dict()["axes"] for name, v in res.validation.items()},
         "seconds": time.perf_counter() - t0,
     }
-    lines = ["", f"{'run':16s} {'axis':4s} {'settling':>10s} {'static error':>13s} {'coupling':>9s}  spec"]
+    lines = ["", f"{'run':24s} {'axis':4s} {'settling':>10s} {'static error':>13s} {'coupling':>9s}  spec"]
     for name, val in res.validation.items():
         for ax, s in val.axes.items():
-            lines.append(f"{name:16s} {ax:4s} {format_ms(s.settling_time_s):>10s} {s.static_error_um * 1e3:+10.1f} nm "
+            lines.append(f"{name:24s} {ax:4s} {format_ms(s.settling_time_s):>10s} {s.static_error_um * 1e3:+10.1f} nm "
                          f"{100 * s.coupling_peak_ratio:8.2f} %  {'met' if val.passed else 'MISSED'}")
     lines.append(f"\nwrote {res.model_path}, {res.controller_path}"
                  + (f", {res.report['html']}" if res.report else "")

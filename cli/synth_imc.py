@@ -11,6 +11,11 @@ def _pct(x: float) -> str:
     return f"{100.0 * x:.2f} %"
 
 
+def _pct3(x: float) -> str:
+    """A small fraction in % to three significant digits (coupling peaks: 0.0913 %, 1.68 %)."""
+    return "< 0.0001 %" if abs(x) < 1e-6 else f"{100.0 * x:.3g} %"
+
+
 def _text(result, path: str) -> str:
     from piezo_ident.control.imc import format_apart
 
@@ -40,10 +45,40 @@ def _text(result, path: str) -> str:
                          + ("" if v.within_limits else f"; steps up to {top} um stay within the limits"))
         if not n.meets_spec:
             lines.append(f"  MISSES THE SPEC: {n.reason}")
-    lines.append(f"wrote {path} (sample time {result.controller.sample_time_s * 1e3:.4g} ms)")
+    lines += _coupling_text(result)
+    lines.append(f"wrote {path} (version {result.controller.version}, sample time "
+                 f"{result.controller.sample_time_s * 1e3:.4g} ms)")
     if not result.meets_spec:
         lines.append("the nominal design misses the settling-time spec (see above)")
+    if not result.meets_coupling_target:
+        lines.append("the predicted coupling misses the coupling target (see above)")
     return "\n".join(lines)
+
+
+def _coupling_text(result) -> list[str]:
+    c = result.coupling
+    if c is None:
+        return []
+    other = {"y": "z", "z": "y"}
+    paths = ", ".join(f"U_{p.in_axis} -> {p.out_axis} {p.gain:.3g} um/um" for p in c.paths.values())
+    lines = [f"coupling: {'cancelled by cross terms (2x2 IMC)' if c.decoupled else 'not cancelled (--decouple off)'}; "
+             f"paths linearised in the compensated domain: {paths or 'none above the noise'}"]
+    for ax, peak in c.predicted.items():
+        lines.append(f"  predicted peak of {other.get(ax, 'the other axis')} for a {ax} step: {_pct3(peak)} of the step"
+                     + (f" (without cross terms {_pct3(c.predicted_decentralised[ax])})" if c.decoupled else ""))
+    if c.target is not None:
+        lines.append(f"  target {_pct3(c.target)}: {'met' if c.meets_target else 'MISSED'}")
+    if c.mimo is not None and c.mimo.robustness is not None:
+        r = c.mimo.robustness
+        hz = 1.0 / (2 * 3.141592653589793)
+        lines.append(f"  2x2 robustness: stable for output-multiplicative model errors below {_pct(r.small_gain_min)} "
+                     f"(1/max sv(G^Q), worst at {r.small_gain_at_rad_s * hz:.3g} Hz); for independent relative errors "
+                     f"of all four paths below {_pct(r.paths_min)} (structured singular value bound); for relative errors "
+                     f"of the cross paths alone below {r.cross_min:.3g} ({100 * r.cross_min:.3g} %)")
+    else:
+        lines.append(f"  coupled loop: max sv(Q (G - G^)) = {c.coupled_loop_gain:.3g} on the identified cross paths "
+                     f"({'below 1: stable' if c.coupled_loop_gain < 1 else 'not below 1: stability not guaranteed'})")
+    return lines
 
 
 @click.command("synth-imc")
@@ -59,16 +94,24 @@ def _text(result, path: str) -> str:
                    "static: the paper's Q = F/K.")
 @click.option("--settling-band", type=float, default=0.05, show_default=True, metavar="FRACTION",
               help="Settling band as a fraction of the step (0.05: the paper's 20 ms = 3 tau).")
+@click.option("--decouple", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+              help="Cancel the coupling paths of MODEL.json with cross terms (a 2x2 IMC, controller version 2): "
+                   "auto when the model has them; off gives the decentralised version-1 controller.")
+@click.option("--coupling-target", type=float, default=None, metavar="FRACTION",
+              help="Coupling peak allowed, as a fraction of the step (e.g. 0.003): exit 1 when the prediction "
+                   "on the identified model misses it.")
 @json_option
 def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_s: float | None, design: str,
-              settling_band: float, as_json: bool) -> None:
+              settling_band: float, decouple: str, coupling_target: float | None, as_json: bool) -> None:
     """Synthesise the IMC controller from a settling-time spec.
 
     Per axis: the hysteresis compensator (the exact PI inverse), the internal
     model Ĝ = K D sampled for the loop (strictly causal) and the IMC filter Q
     designed in discrete time, with the nominal settling time, overshoot,
-    undershoot and robustness figure.  Exit 1 when the nominal design misses
-    the spec (the file is still written).
+    undershoot and robustness figure.  When MODEL.json holds coupling paths,
+    the cross terms that cancel them (a 2x2 IMC), the coupling predicted on the
+    identified model and the stability margins of the 2x2 loop.  Exit 1 when the
+    nominal design misses the spec or the coupling target (the file is still written).
     """
     from piezo_ident.control.controller import save_controller
     from piezo_ident.control.imc import synthesize_controller
@@ -76,9 +119,9 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
 
     model = load_model(model_path)
     result = synthesize_controller(model, settling_time_s, sample_time_s=sample_time_s, design=design,
-                                   settling_band=settling_band)
+                                   settling_band=settling_band, decouple=decouple, coupling_target=coupling_target)
     save_controller(result.controller, output)
     summary = dict(result.summary(), output=output, settling_time_s=settling_time_s, settling_band=settling_band)
     emit(summary, as_json, _text(result, output))
-    if not result.meets_spec:
+    if not (result.meets_spec and result.meets_coupling_target):
         click.get_current_context().exit(1)

@@ -7,7 +7,9 @@
     fit-hysteresis sine_<ax>_10V        --axis <ax> --validate sine_<ax>_5V   (dynamics accounted for)
     fit-dynamics   step_<in>_10V        --axis <out> --from-axis <in>        (coupling paths)
     fit-hysteresis sine_<in>_10V        --axis <out> --from-axis <in>
-    synth-imc      model.json --settling-time 0.02 [--design static]
+    synth-imc      model.json --settling-time 0.02                  (2x2 IMC: cross terms cancel the coupling)
+    synth-imc      model.json --settling-time 0.02 --decouple off   (decentralised, for comparison)
+    synth-imc      model.json --settling-time 0.02 --design static --decouple off   (the paper's C = F/K)
     validate       controller.json --model model.json
 """
 
@@ -31,10 +33,11 @@ class PipelineResult:
     model_path: Path
     controller_path: Path
     static_controller_path: Path
+    decentralised_controller_path: Path
     model: dict
     dynamics_fits: dict = field(default_factory=dict)      # {(in, out): AxisDynamicsFit}
     hysteresis_fits: dict = field(default_factory=dict)    # {(in, out): AxisHysteresisFit}
-    synthesis: dict = field(default_factory=dict)          # {'full'|'static': SynthesisResult}
+    synthesis: dict = field(default_factory=dict)          # {'full'|'decentralised'|'static': SynthesisResult}
     validation: dict = field(default_factory=dict)         # {name: ValidationResult}
     report: dict = field(default_factory=dict)
 
@@ -42,7 +45,7 @@ class PipelineResult:
         """Point the paths at ``out_dir`` after the staged files were moved there."""
         old = self.out_dir
         self.out_dir = out_dir
-        for name in ("model_path", "controller_path", "static_controller_path"):
+        for name in ("model_path", "controller_path", "static_controller_path", "decentralised_controller_path"):
             setattr(self, name, out_dir / getattr(self, name).relative_to(old))
         for key, value in list(self.report.items()):
             if isinstance(value, Path):
@@ -70,7 +73,7 @@ def _files(dataset_dir: Path) -> dict:
 def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_s: float = 0.02,
                  settling_band: float = 0.05, seed: int = 0, device_model: str | Path | None = None,
                  report: bool = True, progress: Callable[[str], None] | None = None) -> PipelineResult:
-    """Fit both axes and the coupling, synthesise the IMC (full and static), validate, report.
+    """Fit both axes and the coupling, synthesise the IMC (2x2, decentralised, static), validate, report.
 
     Parameters
     ----------
@@ -78,7 +81,9 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
         A folder laid out like ``datasets/paper-cantilever`` (``sine_<axis>_{10,5}V.csv.gz``,
         ``step_<axis>_10V.csv.gz``).
     out_dir : path-like
-        Where ``model.json``, ``controller.json``, ``controller_static.json`` and the report go.
+        Where ``model.json``, ``controller.json`` (the full design; with cross terms cancelling the coupling
+        when the model has coupling paths), ``controller_decentralised.json`` (the same without cross terms),
+        ``controller_static.json`` (the paper's static design, decentralised) and the report go.
     settling_time_s, settling_band : float
         The closed-loop spec (paper: 20 ms, 5 % band).
     seed : int
@@ -132,7 +137,8 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
     from piezo_ident.simulate.validate import validate_controller
 
     model_path = out_dir / "model.json"
-    res = PipelineResult(out_dir, model_path, out_dir / "controller.json", out_dir / "controller_static.json", {})
+    res = PipelineResult(out_dir, model_path, out_dir / "controller.json", out_dir / "controller_static.json",
+                         out_dir / "controller_decentralised.json", {})
 
     for ax in AXES:
         fit = fit_axis_dynamics(files[f"step_{ax}"], ax, model_path=model_path)
@@ -163,24 +169,35 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
             f"(orders {dfit.section['orders']})")
     res.model = load_model(model_path)
 
-    for design, path in (("full", res.controller_path), ("static", res.static_controller_path)):
-        syn = synthesize_controller(res.model, settling_time_s, design=design, settling_band=settling_band)
+    # the main controller cancels the coupling (2x2 IMC) when the model has coupling paths; the decentralised
+    # one is the same design without cross terms, the static one the paper's C = F/K (decentralised, as the paper)
+    runs = (("full", "full", "auto", res.controller_path),
+            ("decentralised", "full", "off", res.decentralised_controller_path),
+            ("static", "static", "off", res.static_controller_path))
+    for name, design, decouple, path in runs:
+        syn = synthesize_controller(res.model, settling_time_s, design=design, settling_band=settling_band,
+                                    decouple=decouple)
         save_controller(syn.controller, path)
-        res.synthesis[design] = syn
+        res.synthesis[name] = syn
         nominal = ", ".join(f"{ax} {format_ms(d.nominal.settling_time_s)}" for ax, d in syn.designs.items())
-        say(f"synth-imc {design:6s}: nominal settling {nominal} (spec {settling_time_s * 1e3:g} ms)"
+        coupling = "" if syn.coupling is None else ", predicted coupling " + ", ".join(
+            f"{ax} step {100 * p:.2f} %" for ax, p in syn.coupling.predicted.items())
+        say(f"synth-imc {name:13s}: nominal settling {nominal} (spec {settling_time_s * 1e3:g} ms){coupling}"
             + ("" if syn.meets_spec else " -> misses the spec"))
 
     targets = [("full", res.synthesis["full"].controller, res.model),
+               ("decentralised", res.synthesis["decentralised"].controller, res.model),
                ("static", res.synthesis["static"].controller, res.model)]
     if device_model is not None:
-        targets.append(("full on device", res.synthesis["full"].controller, load_model(device_model)))
+        device = load_model(device_model)
+        targets += [("full on device", res.synthesis["full"].controller, device),
+                    ("decentralised on device", res.synthesis["decentralised"].controller, device)]
     for name, ctrl, plant_model in targets:
         val = validate_controller(ctrl, plant_model, rng=np.random.default_rng(seed))
         res.validation[name] = val
         cells = ", ".join(f"{ax} {format_ms(s.settling_time_s)} / err {s.static_error_um * 1e3:.0f} nm / "
                           f"coupling {100 * s.coupling_peak_ratio:.2f} %" for ax, s in val.axes.items())
-        say(f"validate {name:14s}: {'PASSED' if val.passed else 'MISSED'} ({cells})")
+        say(f"validate {name:23s}: {'PASSED' if val.passed else 'MISSED'} ({cells})")
 
     if report:
         from piezo_ident.report.demo import write_demo_report

@@ -673,7 +673,8 @@ def test_demo_bad_locations(work, tmp_path):
 def test_demo_bad_settling_time_leaves_previous_output(demo_run, small_dataset):
     out, first = demo_run
     assert first.exit_code == 0
-    guards = [Guard(out / n) for n in ("model.json", "controller.json", "controller_static.json")]
+    guards = [Guard(out / n) for n in ("model.json", "controller.json", "controller_static.json",
+                                       "controller_decentralised.json")]
     t0 = time.perf_counter()
     bad(["demo", "--dataset", small_dataset, "--out", out, "--no-report", "--settling-time", "-1"])
     for g in guards:

@@ -42,7 +42,8 @@ def test_demo_passes_and_writes_everything(demo_run):
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["passed"] is True
-    for name in ("model.json", "controller.json", "controller_static.json", "report.md", "report.html"):
+    for name in ("model.json", "controller.json", "controller_static.json", "controller_decentralised.json",
+                 "report.md", "report.html"):
         assert (out / name).is_file(), name
     # the paper's headline numbers, on the identified model and on the simulated device (truth.json)
     for run in ("full", "full on device"):
@@ -53,6 +54,26 @@ def test_demo_passes_and_writes_everything(demo_run):
             assert a["coupling_peak_ratio"] < 0.02
     for ax in ("y", "z"):  # the paper's static design: about 30 ms, not 20
         assert summary["validation"]["static"][ax]["settling_time_s"] > 0.025
+
+
+def test_demo_cancels_the_coupling_on_the_device(demo_run):
+    """Issue #13 acceptance on the embedded dataset's chain, the simulated true device (truth.json), noise-free
+    deflection: coupling peak <= 0.3 % of the step on both axes (the decentralised design: 0.8 and 1.7 %),
+    settling within 10 % of the 20 ms spec, static error <= 50 nm."""
+    out, result = demo_run
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert json.loads((out / "controller.json").read_text())["version"] == 2
+    assert json.loads((out / "controller_decentralised.json").read_text())["version"] == 1
+    for ax in ("y", "z"):
+        a = summary["validation"]["full on device"][ax]
+        d = summary["validation"]["decentralised on device"][ax]
+        assert a["coupling_peak_ratio"] <= 0.003, (ax, a["coupling_peak_ratio"])
+        assert a["worst_settling_time_s"] <= 1.1 * 0.02 + 0.5 * 2e-4, (ax, a["worst_settling_time_s"])
+        assert abs(a["worst_static_error_um"]) <= 0.05, (ax, a["worst_static_error_um"])
+        assert a["coupling_peak_ratio"] < 0.25 * d["coupling_peak_ratio"], (ax, a, d)
+        # what synth-imc predicted on the identified model is what the device shows, within the sensor noise
+        # the loop feeds back (20 nm on a 23 or 11 µm step: 0.1 to 0.2 %)
+        assert abs(a["nominal_coupling_peak_ratio"] - a["coupling_peak_ratio"]) < 0.02 / abs(a["step_um"]) * 1.5
 
 
 def test_report_links_every_figure_and_embeds_them(demo_run):

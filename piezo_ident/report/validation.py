@@ -67,6 +67,48 @@ def figure_steps(result, out_png) -> Path:
     return save_figure(fig, out_png)
 
 
+def figure_coupling(results: dict, out_png) -> Path:
+    """Paper fig. 9-b and 9-c for several controllers: the other axis's response to each single-axis step.
+
+    Parameters
+    ----------
+    results : dict
+        ``{label: ValidationResult}``, e.g. ``{"with cross terms": ..., "decentralised": ...}``, validated on the
+        same plant with the same steps.
+    out_png : path-like
+
+    Returns
+    -------
+    Path
+
+    Left: z (coupled) for the y_r step; right: y for the z_r step; the true deflection (noise-free) of each
+    controller minus the reference, in µm, with its peak in % of the step in the legend.
+    """
+    plt = pyplot()
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    for col, step_ax in enumerate(AXES):
+        out_ax = AXES[1 - col]
+        ax = axs[col]
+        size = None
+        for i, (label, result) in enumerate(results.items()):
+            exp = result.experiments[f"step_{step_ax}"]
+            res, ev = exp.result, exp.events[0]
+            met = result.metrics[f"step_{step_ax}"][0]
+            size = ev.size_um
+            t_ms = (res.t - res.t[ev.start]) * 1e3
+            dev = res.y_true[out_ax] - res.r[out_ax]
+            ax.plot(t_ms, dev * 1e3, lw=1.3, color=f"C{i}",
+                    label=f"{label}: peak {met.coupling_peak_um * 1e3:.0f} nm = {met.coupling_peak_ratio:.2%}")
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.set_title(f"({LETTERS[(step_ax, out_ax)]}) {out_ax} (coupled) for a {size:.3g} µm {step_ax}_r step")
+        ax.set_xlabel("time from the step (ms)")
+        ax.set_ylabel(f"{out_ax} - {out_ax}_r (nm)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    fig.suptitle("Coupling with and without cross terms (cf. paper fig. 9-b, 9-c; noise-free deflection)")
+    return save_figure(fig, out_png)
+
+
 def figure_series(result, out_png, name: str = "series", title: str | None = None) -> Path:
     """Paper fig. 10 (or the disturbance run): both axes over the whole experiment, and the voltages."""
     plt = pyplot()
@@ -99,6 +141,17 @@ def figure_series(result, out_png, name: str = "series", title: str | None = Non
 
 def _fmt_ms(x) -> str:
     return "never" if x is None or not math.isfinite(x) else f"{x * 1e3:.1f}"
+
+
+def _fmt_ratio(x) -> str:
+    return "–" if x is None or not math.isfinite(x) else f"{x:.2%}"
+
+
+def _decentralised(result, ax: str):
+    """The nominal coupling synth-imc predicted for the decentralised design (None when not recorded)."""
+    rec = getattr(result, "coupling_record", None) or {}
+    peaks = rec.get("nominal_peak_decentralised") if isinstance(rec, dict) else None
+    return peaks.get(ax) if isinstance(peaks, dict) else None
 
 
 def _md_table(header: list, rows: list) -> str:
@@ -142,10 +195,12 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
     for ax, s in result.axes.items():
         rows.append([ax, f"{s.step_um:.3g}", _fmt_ms(s.settling_time_s), f"{spec_ms:.3g}",
                      _fmt_ms(s.worst_settling_time_s), f"{s.static_error_um:+.4f}", f"{s.overshoot_pct:.2f}",
-                     f"{s.undershoot_pct:.2f}", f"{s.coupling_peak_ratio:.2%}", f"{s.static_coupling_um:+.4f}",
+                     f"{s.undershoot_pct:.2f}", f"{s.coupling_peak_ratio:.2%}", _fmt_ratio(s.nominal_coupling_peak_ratio),
+                     _fmt_ratio(_decentralised(result, ax)), f"{s.static_coupling_um:+.4f}",
                      _fmt_ms(s.disturbance_settling_time_s)])
     header = ["axis", "step (µm)", "settling (ms)", "spec (ms)", "worst settling (ms)", "static error (µm)",
               "overshoot (%)", "undershoot (%)", "coupling peak (other axis / this step)",
+              "nominal coupling predicted (this controller)", "nominal coupling without cross terms",
               "static coupling on the other axis (µm)",
               "disturbance rejected (ms)"]
     step_rows = []
@@ -193,6 +248,16 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
         "",
         "*Step output disturbances, rejected by the IMC loop (paper eq. 9).*",
         "",
+    ]
+    if result.coupling_record is not None:
+        lines += [
+            "Coupling: the nominal columns are what synth-imc predicted on the identified model (cross paths "
+            "linearised) for this controller and for the same design without cross terms; the controller "
+            + ("cancels the coupling paths with cross terms (a 2x2 IMC, CONTROLLER.json version 2)."
+               if result.decoupled else "has no cross terms (the coupling is rejected as a disturbance)."),
+            "",
+        ]
+    lines += [
         "## Every step",
         "",
         _md_table(["experiment", "axis", "kind", "at (ms)", "size (µm)", "settling (ms)", "static error (µm)",

@@ -20,7 +20,9 @@ Pass criteria, for a spec ``T_s`` in a band ``b`` and a tolerance ``tol``:
   saturated or mis-matched loop), or within one sensor-noise standard deviation
   when that is larger (the residual of the noise the loop feeds back).
 
-Coupling is reported, not judged: the paper treats it as a disturbance.
+Coupling is reported, not judged (the paper treats it as a disturbance), beside the nominal coupling
+synth-imc predicted for the controller on the identified model (``coupling.nominal_peak`` of
+CONTROLLER.json; with cross terms, a 2x2 IMC, it cancels the coupling paths).
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ class AxisSummary:
     slowest of all its reference steps and disturbance rejections; the coupling is what this
     axis's single step does to the *other* axis, relative to this step, as the paper reports it
     (the y_r step moves z by at most 0.3/23, fig. 9-c; the z_r step moves y by about 0.5/11, fig. 9-b).
+    ``nominal_coupling_peak_ratio`` is what synth-imc predicted for it (None when the controller does not say).
     """
 
     axis: str
@@ -61,6 +64,7 @@ class AxisSummary:
     coupling_peak_ratio: float
     static_coupling_um: float
     disturbance_settling_time_s: float
+    nominal_coupling_peak_ratio: float | None = None
 
     def to_dict(self) -> dict:
         from dataclasses import asdict
@@ -90,6 +94,11 @@ class ValidationResult:
         The plant simulated.
     design : str or None
         The design choice the controller states (``'full'``, ``'static'``), None when it states none.
+    decoupled : bool
+        True when the controller has cross terms (contract section 3, version 2).
+    coupling_record : dict or None
+        The ``coupling`` record synth-imc wrote into the controller (predicted peaks with and without cross
+        terms, the cross paths, the 2x2 margins), when there is one.
     """
 
     passed: bool
@@ -102,6 +111,8 @@ class ValidationResult:
     experiments: dict = field(repr=False)
     plant: object = field(repr=False)
     design: str | None = None
+    decoupled: bool = False
+    coupling_record: dict | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict:
         """A JSON-ready summary (no time series)."""
@@ -112,6 +123,8 @@ class ValidationResult:
             "settling_band": self.settling_band,
             "tolerance": self.tolerance,
             "design": self.design,
+            "decoupled": self.decoupled,
+            "nominal_coupling": _nominal_record(self.coupling_record),
             "sample_time_s": float(self.plant.sample_time_s),
             "coupling_paths": sorted(f"{i}->{o}" for (i, o) in self.plant.paths if i != o),
             "noise_std_um": {ax: float(self.plant.noise_std_um.get(ax, 0.0)) for ax in AXES},
@@ -267,7 +280,24 @@ def _criteria(metrics: dict, spec_s: float, tol: float, noise_um: dict, sample_t
     return reasons
 
 
-def _summaries(metrics: dict) -> dict:
+def _nominal_record(rec) -> dict | None:
+    if not isinstance(rec, dict):
+        return None
+    return {k: rec.get(k) for k in ("nominal_peak", "nominal_peak_decentralised", "target") if k in rec}
+
+
+def nominal_coupling(controller) -> dict:
+    """``{step axis: predicted coupling peak}`` that synth-imc wrote into a controller (``coupling.nominal_peak``)."""
+    rec = controller.extra.get("coupling")
+    peaks = rec.get("nominal_peak") if isinstance(rec, dict) else None
+    if not isinstance(peaks, dict):
+        return {}
+    return {ax: float(v) for ax, v in peaks.items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
+
+
+def _summaries(metrics: dict, nominal: dict | None = None) -> dict:
+    nominal = nominal or {}
     out = {}
     for ax in AXES:
         own = metrics[f"step_{ax}"][0]
@@ -282,7 +312,8 @@ def _summaries(metrics: dict) -> dict:
             overshoot_pct=own.overshoot_pct, undershoot_pct=own.undershoot_pct,
             coupling_peak_um=own.coupling_peak_um, coupling_peak_ratio=own.coupling_peak_ratio,
             static_coupling_um=own.static_coupling_um,
-            disturbance_settling_time_s=max(m.settling_time_s for m in dist) if dist else math.nan)
+            disturbance_settling_time_s=max(m.settling_time_s for m in dist) if dist else math.nan,
+            nominal_coupling_peak_ratio=nominal.get(ax))
     return out
 
 
@@ -360,8 +391,11 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
             design_reasons[ax] = nominal["reason"]
     reasons = _criteria(metrics, spec, tolerance, plant.noise_std_um, ts, design, design_reasons)
     return ValidationResult(passed=not reasons, reasons=tuple(reasons), settling_time_s=float(spec),
-                            settling_band=float(band), tolerance=float(tolerance), axes=_summaries(metrics),
-                            metrics=metrics, experiments=exps, plant=plant, design=design)
+                            settling_band=float(band), tolerance=float(tolerance),
+                            axes=_summaries(metrics, nominal_coupling(controller)), metrics=metrics, experiments=exps,
+                            plant=plant, design=design, decoupled=bool(getattr(controller, "is_mimo", False)),
+                            coupling_record=controller.extra.get("coupling")
+                            if isinstance(controller.extra.get("coupling"), dict) else None)
 
 
 def format_table(result: ValidationResult) -> str:
@@ -372,12 +406,16 @@ def format_table(result: ValidationResult) -> str:
         return "never" if not math.isfinite(x) else f"{x * 1e3:.1f}"
 
     head = (f"{'axis':<4} {'step µm':>7} {'settle ms':>9} {'spec ms':>7} {'worst ms':>8} {'static µm':>9} "
-            f"{'over %':>6} {'under %':>7} {'coupl. peak':>11} {'static coupl. µm':>16}")
-    note = "coupling: what the axis's step does to the other axis (peak / step; static in µm)"
+            f"{'over %':>6} {'under %':>7} {'coupl. peak':>11} {'nominal':>8} {'static coupl. µm':>16}")
+    note = ("coupling: what the axis's step does to the other axis (peak / step; static in µm); nominal: the peak "
+            "synth-imc predicted on the identified model"
+            + (" (cross terms cancel the coupling paths)" if result.decoupled else ""))
     lines = [head]
     for ax, s in result.axes.items():
+        nominal = "–" if s.nominal_coupling_peak_ratio is None else f"{s.nominal_coupling_peak_ratio:.2%}"
         lines.append(f"{ax:<4} {s.step_um:>7.3g} {ms(s.settling_time_s):>9} {spec_ms:>7.3g} "
                      f"{ms(s.worst_settling_time_s):>8} {s.static_error_um:>9.3f} {s.overshoot_pct:>6.2f} "
-                     f"{s.undershoot_pct:>7.2f} {s.coupling_peak_ratio:>10.2%} {s.static_coupling_um:>16.3f}")
+                     f"{s.undershoot_pct:>7.2f} {s.coupling_peak_ratio:>10.2%} {nominal:>8} "
+                     f"{s.static_coupling_um:>16.3f}")
     lines.append(note)
     return "\n".join(lines)
