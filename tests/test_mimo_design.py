@@ -27,7 +27,7 @@ from hypothesis import HealthCheck, assume, given, settings, strategies as st
 
 from piezo_ident.cli.main import main
 from piezo_ident.control.imc import design_imc, synthesize_controller
-from piezo_ident.control.imc.coupling import CrossPath, cross_internal_model, predict_coupling
+from piezo_ident.control.imc.coupling import CrossPath, cross_internal_model
 from piezo_ident.control.imc.mimo import design_cross_controller
 from piezo_ident.errors import ModelError, PiezoIdentWarning
 from piezo_ident.models.dynamics import Dynamics, paper_dynamics

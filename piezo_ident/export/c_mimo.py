@@ -91,7 +91,7 @@ def mimo_source(comment: str, real: str, parts: dict) -> str:
     -------
     str
     """
-    from piezo_ident.export.c import C_AXES, _array, _literal
+    from piezo_ident.export.c_literals import C_AXES, _array, _literal
 
     fl = "float" if real == "float" else "double"
     zero = _literal(0.0, fl)
