@@ -1,8 +1,9 @@
 """Benchmark: the cost of one ``piezo_controller_step`` (both axes) of the exported C code.
 
-The controller is the project's IMC design for the paper cantilever (20 ms
-settling time; the paper's static design Q = F/K when ``piezo_ident.control.imc`` is
-not available).  It is exported with ``export_controller(..., 'c')`` in double
+The controllers are the project's IMC designs for the paper cantilever (20 ms
+settling time): the 2x2 IMC with cross terms (CONTROLLER.json version 2, the
+default) and the decentralised one (version 1, ``--decouple off``), side by side;
+the paper's static design Q = F/K when ``piezo_ident.control.imc`` is not available.  It is exported with ``export_controller(..., 'c')`` in double
 and in float, compiled with ``cc -std=c99 -Wall -Wextra -Werror -pedantic -O2``
 together with the harness of :mod:`piezo_ident.export.harness`, and stepped
 through a closed-loop recording (r and m of the paper's step experiments)
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 
-def _controller():
+def _controller(decouple: str = "auto"):
     from piezo_ident.simulate.plant import paper_cantilever
 
     try:
@@ -32,8 +33,13 @@ def _controller():
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = synthesize_controller(paper_cantilever().to_model(), 0.02)
-        return getattr(res, "controller", res), "imc full design, 20 ms"
+            try:
+                res = synthesize_controller(paper_cantilever().to_model(), 0.02, decouple=decouple)
+            except TypeError:  # before the 2x2 IMC
+                res = synthesize_controller(paper_cantilever().to_model(), 0.02)
+        ctrl = getattr(res, "controller", res)
+        kind = "2x2, cross terms" if getattr(ctrl, "is_mimo", False) else "decentralised"
+        return ctrl, f"imc full design, 20 ms, {kind}"
     from piezo_ident.control.controller import AxisController, Controller
     from piezo_ident.control.discrete import DiscreteTF
 
@@ -62,6 +68,12 @@ def _sequences(controller, n: int):
 
 
 def run(n_samples: int = 20_000, repeats: int = 50, runs: int = 5) -> dict:
+    """Both controllers (:func:`run_one`): ``{"mimo": ..., "decentralised": ...}``."""
+    return {"mimo": run_one("auto", n_samples, repeats, runs),
+            "decentralised": run_one("off", n_samples, repeats, runs)}
+
+
+def run_one(decouple: str = "auto", n_samples: int = 20_000, repeats: int = 50, runs: int = 5) -> dict:
     """Export, compile and time the C step; check it against ``Controller.replay`` on the way.
 
     Parameters
@@ -86,7 +98,7 @@ def run(n_samples: int = 20_000, repeats: int = 50, runs: int = 5) -> dict:
 
     if find_cc() is None:
         return {"skipped": "no C compiler"}
-    controller, label = _controller()
+    controller, label = _controller(decouple)
     r, m = _sequences(controller, n_samples)
     ref = controller.replay(r, m)["u"]
     period_ns = controller.sample_time_s * 1e9
@@ -106,10 +118,10 @@ def run(n_samples: int = 20_000, repeats: int = 50, runs: int = 5) -> dict:
 
 
 if __name__ == "__main__":
-    res = run()
-    if "skipped" in res:
-        print(res["skipped"])
-    else:
+    for res in run().values():
+        if "skipped" in res:
+            print(res["skipped"])
+            break
         print(f"controller: {res['controller']}; {res['n_samples']} samples; sample period "
               f"{res['sample_period_ns'] / 1e3:.0f} us")
         print(f"{'type':>7} {'ns/step':>9} {'of period':>10} {'max |U_C - U_py|':>17}")

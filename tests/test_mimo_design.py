@@ -127,7 +127,7 @@ def test_diagonal_keeps_the_siso_targets(paper):
 
         y = linear_loop(q, g, g, r)
         siso = paper.designs[a].nominal.response[:n]
-        assert np.max(np.abs(y[a] - siso)) < 3e-3
+        assert np.max(np.abs(y[a] - siso)) < 1e-4    # measured 1.3e-5 (y), 3.2e-5 (z)
         assert y[a][-1] == pytest.approx(1.0, abs=1e-6)    # 100 ms after the step: no static error
 
 
