@@ -314,6 +314,7 @@ def test_coupling_paths_at_another_sample_time_are_refused(tmp_path):
     lines = [ln for ln in res.stderr.splitlines() if ln.strip() and not ln.startswith("warning:")]
     assert len(lines) == 1, res.stderr
     assert "coupling path from z to y" in lines[0] and "0.0001 s" in lines[0] and "0.0002 s" in lines[0]
+    assert "axes.y.coupling.z.dynamics" in lines[0]
     assert not out.exists()
     # without cross terms the design does not use the path's discrete model: it goes through
     res = CliRunner().invoke(main, ["synth-imc", str(model_path), "--settling-time", "0.02", "-o", str(out),
@@ -327,3 +328,20 @@ def test_bad_options():
         synth(model, decouple="maybe")
     with pytest.raises(ModelError, match="coupling target must be a positive"):
         synth(model, coupling_target=-0.1)
+
+
+def test_hysteresis_parts_compare_with_the_direct_hysteresis():
+    """Sines decimated 10x for every hysteresis fit (direct and coupling at 2 ms, the steps at 0.2 ms): like
+    with like, nothing to refuse; a coupling hysteresis at another rate than the direct one is refused."""
+    model = paper_cantilever(TS).to_model()
+    for a, o in (("y", "z"), ("z", "y")):
+        model["axes"][a]["hysteresis"]["sample_time"] = 2e-3
+        model["axes"][a]["coupling"][o]["hysteresis"]["sample_time"] = 2e-3
+        model["axes"][a]["dynamics"]["sample_time"] = TS
+        model["axes"][a]["coupling"][o]["dynamics"]["sample_time"] = TS
+    res = synth(model)
+    assert res.controller.version == 2
+    model["axes"]["z"]["coupling"]["y"]["hysteresis"]["sample_time"] = 1e-3
+    with pytest.raises(ModelError, match=r"axes\.z\.coupling\.y\.hysteresis\) was fitted at a sample time of 0.001 s "
+                                         r"but the direct path of axis z \(axes\.z\.hysteresis\) at 0.002 s"):
+        synth(model)

@@ -94,22 +94,27 @@ def coupling_sections(model: dict, axes) -> dict:
 def check_sample_times(model: dict, sections: dict) -> None:
     """Refuse coupling paths fitted at another sample time than the direct paths of the axis they move.
 
+    Like with like: a coupling path's dynamics against the axis's direct dynamics, its hysteresis against
+    the direct hysteresis (slow sines are often recorded, or decimated, at another rate than steps), each
+    against the axis's sample time when the direct part states none.
+
     Raises
     ------
     ModelError
         Naming the path, both sample times and what to do.
     """
     for (o, a), sec in sections.items():
-        direct = axis_sample_time(model["axes"][a], a)
-        if direct is None:
-            continue
+        axis = model["axes"][a]
+        fallback = axis_sample_time(axis, a)
         for part in ("dynamics", "hysteresis"):
+            direct = section_sample_time(axis.get(part), f"axes.{a}.{part}") or fallback
             where = f"axes.{a}.coupling.{o}.{part}"
             ts = section_sample_time(sec[part], where)
-            if ts is not None and abs(ts / direct - 1.0) > 1e-9:
+            if direct is not None and ts is not None and abs(ts / direct - 1.0) > 1e-9:
                 raise ModelError(f"the coupling path from {o} to {a} ({where}) was fitted at a sample time of "
-                                 f"{ts:g} s but the direct paths of axis {a} at {direct:g} s; fit the coupling from "
-                                 f"recordings at {direct:g} s, or design without cross terms (--decouple off)")
+                                 f"{ts:g} s but the direct path of axis {a} (axes.{a}.{part}) at {direct:g} s; fit "
+                                 f"the coupling from recordings at {direct:g} s, or design without cross terms "
+                                 f"(--decouple off)")
 
 
 def static_cross_gain(coupling: PIModel, direct_tared: PIModel, limits_v: tuple) -> tuple[float, float, float]:
