@@ -23,7 +23,9 @@ def setup():
     model = truth.to_model()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
-        ctrl = synthesize_controller(model, 0.02).controller
+        # the decentralised controller, which rejects the coupling as a disturbance (the 2x2 IMC that cancels it
+        # is tests/test_mimo_design.py)
+        ctrl = synthesize_controller(model, 0.02, decouple="off").controller
     coupled = validate_controller(ctrl, model, rng=np.random.default_rng(0), segment_s=SEGMENT_S)
     uncoupled_model = json.loads(json.dumps(model))
     for ax in ("y", "z"):
