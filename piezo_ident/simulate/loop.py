@@ -16,8 +16,10 @@ convention of :meth:`piezo_ident.models.dynamics.Dynamics.state_space`; each pat
 starts at rest at its hysteresis rest output, the controller's filters start
 at rest (zeros) and its play operators at the compensator's initial state,
 exactly as :meth:`piezo_ident.control.controller.Controller.replay`.  The bracketed cross terms are those of
-a version-2 controller (a 2x2 IMC); a version-1 axis gets zero cross filters (``b = [0]``, ``a = [1]``), which
-add exactly 0, so its loop is the version-1 loop to the bit.
+a version-2 controller (a 2x2 IMC), run by :func:`_closed_loop_mimo`; a version-1 controller runs
+:func:`_closed_loop`, the version-1 lines as they were (its cross records are zero filters, ``b = [0]``,
+``a = [1]``, never read).  A version-2 controller with one axis without cross terms gets zero filters there,
+which add exactly 0.
 
 The plant and the controller are packed once into flat ``int64`` and
 ``float64`` arrays (:func:`pack_plant`, :func:`pack_controller`); the kernel
@@ -83,7 +85,8 @@ AXIS_STATE = 3            # play states[n] (initial state; evolves in the kernel
 AXIS_OFFSET = 4           # compensator offset (1)
 AXIS_U_LOW = 5            # controller voltage limits (1 each)
 AXIS_U_HIGH = 6
-AXIS_Q = 7                # filter record of imc_controller Q(z): e -> v
+AXIS_CROSS = 7            # 1 when the axis has cross terms (version 2), else 0
+AXIS_Q = 8                # filter record of imc_controller Q(z): e -> v
 AXIS_G = AXIS_Q + FILTER_INTS  # filter record of internal_model G^(z): v -> yhat (b[0] == 0, never read)
 AXIS_QX = AXIS_G + FILTER_INTS  # filter record of cross.<other>.imc_controller: e_other -> added to v
 AXIS_GX = AXIS_QX + FILTER_INTS  # filter record of cross.<other>.internal_model: v_other -> added to yhat (b[0] == 0)
@@ -122,6 +125,11 @@ class PackedController:
     ints: np.ndarray
     floats: np.ndarray
     sample_time_s: float
+
+    @property
+    def has_cross(self) -> bool:
+        """True when an axis has cross terms: the version-2 kernel runs it."""
+        return bool(self.ints[AXIS_CROSS] or self.ints[AXIS_INTS + AXIS_CROSS])
 
 
 @dataclass(frozen=True)
@@ -248,6 +256,7 @@ def pack_controller(controller) -> PackedController:
         rec[AXIS_OFFSET] = _put(floats, comp.offset)
         rec[AXIS_U_LOW] = _put(floats, c.voltage_limits_v[0])
         rec[AXIS_U_HIGH] = _put(floats, c.voltage_limits_v[1])
+        rec[AXIS_CROSS] = int(cross is not None)
         rec[AXIS_Q:AXIS_Q + FILTER_INTS] = _filter_record(floats, c.imc_controller)
         rec[AXIS_G:AXIS_G + FILTER_INTS] = _filter_record(floats, c.internal_model)
         rec[AXIS_QX:AXIS_QX + FILTER_INTS] = _filter_record(floats, zero if cross is None else cross.imc_controller)
@@ -278,51 +287,137 @@ def _filter_output(cf, ci, rec, acc, x, y, k, xcol, ycol):  # pragma: no cover -
     return acc
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
-                 out_m, out_y, out_v, out_u, out_yhat, out_e):  # pragma: no cover - compiled
-    n = r.shape[0]
+@njit(inline="always", cache=True)
+def _plant_state(pi, pf):  # pragma: no cover - compiled
+    """The plant's working copy (play states and x evolve in it; pf is read only), h_{-1} per path, scratch."""
     n_paths = pi[PLANT_N_PATHS]
-    plo = pf[PLANT_U_LOW]
-    phi = pf[PLANT_U_HIGH]
-    work = pf.copy()  # the play states and x evolve in this copy; pf is read only
+    work = pf.copy()
     hprev = np.empty(n_paths)
     max_nx = 1
     for p in range(n_paths):
         rec = PLANT_HEADER + p * PATH_INTS
         max_nx = max(max_nx, pi[rec + PATH_NX])
         hprev[p] = pf[pi[rec + PATH_H_REST]]  # h_{-1} = the hysteresis rest output (x starts at x0 in the copy)
-    xtmp = np.empty(max_nx)
+    return work, hprev, np.empty(max_nx)
+
+
+@njit(inline="always", cache=True)
+def _sense(pi, pf, work, hprev, d, noise, quantum, out_m, out_y, k):  # pragma: no cover - compiled
+    """Line 1 of both axes: the true deflection and the sensor sample, read before U_k is applied."""
+    for ax in range(2):
+        out_y[k, ax] = d[k, ax]
+    for p in range(pi[PLANT_N_PATHS]):
+        rec = PLANT_HEADER + p * PATH_INTS
+        nx = pi[rec + PATH_NX]
+        co = pi[rec + PATH_C]
+        xo = pi[rec + PATH_X]
+        acc = pf[pi[rec + PATH_D]] * hprev[p]
+        for j in range(nx):
+            acc += pf[co + j] * work[xo + j]
+        out_y[k, pi[rec + PATH_OUT_AXIS]] += acc
+    for ax in range(2):
+        mk = out_y[k, ax] + noise[k, ax]
+        if quantum > 0.0:
+            mk = np.round(mk / quantum) * quantum
+        out_m[k, ax] = mk
+
+
+@njit(inline="always", cache=True)
+def _compensate(cf, ci, cwork, rec, vk):  # pragma: no cover - compiled
+    """Line 5 of one axis: the play operators of its compensator, the weighted sum, the clip: U_k."""
+    nop = ci[rec + AXIS_N_OPS]
+    ro = ci[rec + AXIS_RADII]
+    wo = ci[rec + AXIS_WEIGHTS]
+    so = ci[rec + AXIS_STATE]
+    uk = cf[ci[rec + AXIS_OFFSET]]
+    for i in range(nop):
+        s = play(vk, cf[ro + i], cwork[so + i])
+        cwork[so + i] = s
+        uk += cf[wo + i] * s
+    ulo = cf[ci[rec + AXIS_U_LOW]]
+    uhi = cf[ci[rec + AXIS_U_HIGH]]
+    if uk < ulo:
+        uk = ulo
+    elif uk > uhi:
+        uk = uhi
+    return uk
+
+
+@njit(inline="always", cache=True)
+def _advance(pi, pf, work, hprev, xtmp, out_u, k):  # pragma: no cover - compiled
+    """Line 6: U_k is applied and held, every path of the plant moves to k + 1."""
+    plo = pf[PLANT_U_LOW]
+    phi = pf[PLANT_U_HIGH]
+    for p in range(pi[PLANT_N_PATHS]):
+        rec = PLANT_HEADER + p * PATH_INTS
+        iax = pi[rec + PATH_IN_AXIS]
+        delay = pi[rec + PATH_DELAY]
+        uin = out_u[k - delay, iax] if k >= delay else out_u[0, iax]
+        if uin < plo:
+            uin = plo
+        elif uin > phi:
+            uin = phi
+        nop = pi[rec + PATH_N_OPS]
+        ro = pi[rec + PATH_RADII]
+        wo = pi[rec + PATH_WEIGHTS]
+        so = pi[rec + PATH_STATE]
+        h = pf[pi[rec + PATH_OFFSET]]
+        for i in range(nop):
+            s = play(uin, pf[ro + i], work[so + i])
+            work[so + i] = s
+            h += pf[wo + i] * s
+        nx = pi[rec + PATH_NX]
+        ao = pi[rec + PATH_A]
+        bo = pi[rec + PATH_B]
+        xo = pi[rec + PATH_X]
+        for i in range(nx):
+            acc = pf[bo + i] * h
+            for j in range(nx):
+                acc += pf[ao + i * nx + j] * work[xo + j]
+            xtmp[i] = acc
+        for i in range(nx):
+            work[xo + i] = xtmp[i]
+        hprev[p] = h
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
+                 out_m, out_y, out_v, out_u, out_yhat, out_e):  # pragma: no cover - compiled
+    """The version-1 loop: each axis on its own (its v and yhat are the histories of its two filters)."""
+    work, hprev, xtmp = _plant_state(pi, pf)
     cwork = cf.copy()
-    # each filter's own output history (the sums v and yhat are not the history of any one filter)
+    for k in range(r.shape[0]):
+        _sense(pi, pf, work, hprev, d, noise, quantum, out_m, out_y, k)
+        for ax in range(2):
+            rec = ax * AXIS_INTS
+            yhat = _filter_output(cf, ci, rec + AXIS_G, 0.0, out_v, out_yhat, k, ax, ax)
+            out_yhat[k, ax] = yhat
+            ek = r[k, ax] - (out_m[k, ax] - yhat)
+            out_e[k, ax] = ek
+            vk = _filter_output(cf, ci, rec + AXIS_Q, cf[ci[rec + AXIS_Q + FILTER_B]] * ek, out_e, out_v, k, ax, ax)
+            out_v[k, ax] = vk
+            out_u[k, ax] = _compensate(cf, ci, cwork, rec, vk)
+        _advance(pi, pf, work, hprev, xtmp, out_u, k)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _closed_loop_mimo(pi, pf, ci, cf, r, d, noise, quantum,
+                      out_m, out_y, out_v, out_u, out_yhat, out_e):  # pragma: no cover - compiled
+    """The version-2 loop: both axes' e_k before either v_k, every filter with its own output history."""
+    n = r.shape[0]
+    work, hprev, xtmp = _plant_state(pi, pf)
+    cwork = cf.copy()
     g_own = np.zeros((n, 2))
     gx_own = np.zeros((n, 2))
     q_own = np.zeros((n, 2))
     qx_own = np.zeros((n, 2))
     for k in range(n):
-        # 1. sensor: read before U_k is applied
-        for ax in range(2):
-            out_y[k, ax] = d[k, ax]
-        for p in range(n_paths):
-            rec = PLANT_HEADER + p * PATH_INTS
-            nx = pi[rec + PATH_NX]
-            co = pi[rec + PATH_C]
-            xo = pi[rec + PATH_X]
-            acc = pf[pi[rec + PATH_D]] * hprev[p]
-            for j in range(nx):
-                acc += pf[co + j] * work[xo + j]
-            out_y[k, pi[rec + PATH_OUT_AXIS]] += acc
-        for ax in range(2):
-            mk = out_y[k, ax] + noise[k, ax]
-            if quantum > 0.0:
-                mk = np.round(mk / quantum) * quantum
-            out_m[k, ax] = mk
-        # 2.-3. the prediction and the error of both axes before any v_k (the cross terms need both e_k)
+        _sense(pi, pf, work, hprev, d, noise, quantum, out_m, out_y, k)
+        # 2.-3. the prediction and the error of both axes (the cross Q of each needs the other's e_k)
         for ax in range(2):
             rec = ax * AXIS_INTS
-            other = 1 - ax
             g = _filter_output(cf, ci, rec + AXIS_G, 0.0, out_v, g_own, k, ax, ax)
-            gx = _filter_output(cf, ci, rec + AXIS_GX, 0.0, out_v, gx_own, k, other, ax)
+            gx = _filter_output(cf, ci, rec + AXIS_GX, 0.0, out_v, gx_own, k, 1 - ax, ax)
             g_own[k, ax] = g
             gx_own[k, ax] = gx
             yhat = g + gx
@@ -331,62 +426,16 @@ def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
         # 4.-5. v_k and the compensator of each axis
         for ax in range(2):
             rec = ax * AXIS_INTS
-            other = 1 - ax
             q = _filter_output(cf, ci, rec + AXIS_Q, cf[ci[rec + AXIS_Q + FILTER_B]] * out_e[k, ax], out_e, q_own,
                                k, ax, ax)
-            qx = _filter_output(cf, ci, rec + AXIS_QX, cf[ci[rec + AXIS_QX + FILTER_B]] * out_e[k, other], out_e,
-                                qx_own, k, other, ax)
+            qx = _filter_output(cf, ci, rec + AXIS_QX, cf[ci[rec + AXIS_QX + FILTER_B]] * out_e[k, 1 - ax], out_e,
+                                qx_own, k, 1 - ax, ax)
             q_own[k, ax] = q
             qx_own[k, ax] = qx
             vk = q + qx
             out_v[k, ax] = vk
-            nop = ci[rec + AXIS_N_OPS]
-            ro = ci[rec + AXIS_RADII]
-            wo = ci[rec + AXIS_WEIGHTS]
-            so = ci[rec + AXIS_STATE]
-            uk = cf[ci[rec + AXIS_OFFSET]]
-            for i in range(nop):
-                s = play(vk, cf[ro + i], cwork[so + i])
-                cwork[so + i] = s
-                uk += cf[wo + i] * s
-            ulo = cf[ci[rec + AXIS_U_LOW]]
-            uhi = cf[ci[rec + AXIS_U_HIGH]]
-            if uk < ulo:
-                uk = ulo
-            elif uk > uhi:
-                uk = uhi
-            out_u[k, ax] = uk
-        # 6. U_k is applied and held: the plant moves to k + 1
-        for p in range(n_paths):
-            rec = PLANT_HEADER + p * PATH_INTS
-            iax = pi[rec + PATH_IN_AXIS]
-            delay = pi[rec + PATH_DELAY]
-            uin = out_u[k - delay, iax] if k >= delay else out_u[0, iax]
-            if uin < plo:
-                uin = plo
-            elif uin > phi:
-                uin = phi
-            nop = pi[rec + PATH_N_OPS]
-            ro = pi[rec + PATH_RADII]
-            wo = pi[rec + PATH_WEIGHTS]
-            so = pi[rec + PATH_STATE]
-            h = pf[pi[rec + PATH_OFFSET]]
-            for i in range(nop):
-                s = play(uin, pf[ro + i], work[so + i])
-                work[so + i] = s
-                h += pf[wo + i] * s
-            nx = pi[rec + PATH_NX]
-            ao = pi[rec + PATH_A]
-            bo = pi[rec + PATH_B]
-            xo = pi[rec + PATH_X]
-            for i in range(nx):
-                acc = pf[bo + i] * h
-                for j in range(nx):
-                    acc += pf[ao + i * nx + j] * work[xo + j]
-                xtmp[i] = acc
-            for i in range(nx):
-                work[xo + i] = xtmp[i]
-            hprev[p] = h
+            out_u[k, ax] = _compensate(cf, ci, cwork, rec, vk)
+        _advance(pi, pf, work, hprev, xtmp, out_u, k)
 
 
 def _as_n2(x, n: int | None, what: str) -> np.ndarray:
@@ -419,8 +468,9 @@ def run_packed(plant: PackedPlant, controller: PackedController, r: np.ndarray, 
     """One kernel call on packed arrays; returns the raw (N, 2) arrays ``m, y_true, v, u, yhat, e``."""
     n = r.shape[0]
     out = {name: np.zeros((n, 2)) for name in ("m", "y_true", "v", "u", "yhat", "e")}
-    _closed_loop(plant.ints, plant.floats, controller.ints, controller.floats, r, d, noise_um,
-                 float(quantum_um), out["m"], out["y_true"], out["v"], out["u"], out["yhat"], out["e"])
+    kernel = _closed_loop_mimo if controller.has_cross else _closed_loop
+    kernel(plant.ints, plant.floats, controller.ints, controller.floats, r, d, noise_um,
+           float(quantum_um), out["m"], out["y_true"], out["v"], out["u"], out["yhat"], out["e"])
     return out
 
 
