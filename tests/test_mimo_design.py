@@ -345,3 +345,28 @@ def test_hysteresis_parts_compare_with_the_direct_hysteresis():
     with pytest.raises(ModelError, match=r"axes\.z\.coupling\.y\.hysteresis\) was fitted at a sample time of 0.001 s "
                                          r"but the direct path of axis z \(axes\.z\.hysteresis\) at 0.002 s"):
         synth(model)
+
+
+@pytest.mark.slow
+def test_eight_percent_coupling_device_through_the_whole_chain(tmp_path):
+    """Issue #13 acceptance, the demo's chain on a made-up device (cross paths 8 % of the range): recordings like
+    the embedded dataset's, every path identified, the 2x2 IMC validated on the true device.  Measured: coupling
+    0.02 % (y step) and 0.23 % (z step), worst settling 20.2 ms, static errors <= 5 nm; decentralised 3.1 %."""
+    from piezo_ident.io.files import write_json_atomic
+    from piezo_ident.pipeline import run_pipeline
+    from piezo_ident.simulate.dataset import FORMATS, _csv_gz, recordings
+
+    device = coupled_device(0.08)
+    data = tmp_path / "dataset"
+    data.mkdir()
+    for stem, cols in recordings(device, np.random.default_rng(7)).items():
+        _csv_gz(data / f"{stem}.csv.gz", cols, FORMATS)
+    write_json_atomic(data / "truth.json", device.to_model())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        res = run_pipeline(data, tmp_path / "out", report=False, device_model=data / "truth.json")
+    _check_acceptance(res.validation["full on device"], "8 % device, identified")
+    dec = res.validation["decentralised on device"]
+    assert not dec.passed
+    for ax in ("y", "z"):
+        assert res.validation["full on device"].axes[ax].coupling_peak_ratio < 0.1 * dec.axes[ax].coupling_peak_ratio
