@@ -37,7 +37,9 @@ SPEC_S = 0.02
 def _validate(model: dict, truth: dict):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")          # the voltage-demand warnings of a full-range step
-        ctrl = synthesize_controller(model, SPEC_S).controller
+        # the decentralised IMC for both: the fits here are of the direct paths, so the fitted model has no
+        # coupling paths to cancel while the true one has (the 2x2 IMC is tests/test_mimo_design.py)
+        ctrl = synthesize_controller(model, SPEC_S, decouple="off").controller
         return validate_controller(ctrl, truth, rng=np.random.default_rng(0))
 
 
