@@ -6,8 +6,9 @@ of :mod:`piezo_ident.simulate.plant` (paper eq. 6)::
 
     plant, per path (in -> out):  m_out += C x_k + D w_{k-1}              (sensor, before U_k)
     sensor, per axis:             m_k = quantise(sum_paths + d_k + noise_k)
-    controller, per axis:         yhat_k = Ĝ(v_0..v_{k-1});  e_k = r_k - (m_k - yhat_k)
-                                  v_k = Q(e_k);  U_k = clip(comp(v_k), controller limits)
+    controller, per axis:         yhat_k = Ĝ(v_0..v_{k-1}) [+ Ĝ_cross(v_other)];  e_k = r_k - (m_k - yhat_k)
+                                  (both axes' e_k first, then)
+                                  v_k = Q(e_k) [+ Q_cross(e_other)];  U_k = clip(comp(v_k), controller limits)
     plant, per path:              h_k = PI(clip(U_{k - delay}, plant limits));  w_k = h_{k - m}
                                   x_{k+1} = A x_k + B w_k
 
@@ -17,6 +18,10 @@ are a ring buffer of past hysteresis outputs (``delay`` is the hysteresis model'
 fraction of a sample is one more state of ``x``.  Each path starts at rest at its hysteresis rest output
 (the ring buffer full of it), the controller's filters start at rest (zeros) and its play operators at
 the compensator's initial state, exactly as :meth:`piezo_ident.control.controller.Controller.replay`.
+The bracketed cross terms are those of a version-2 controller (a 2x2 IMC), run by
+:func:`_closed_loop_mimo`; a version-1 controller runs :func:`_closed_loop`, the version-1 lines as they
+were (its cross records are zero filters, ``b = [0]``, ``a = [1]``, never read).  A version-2 controller
+with one axis without cross terms gets zero filters there, which add exactly 0.
 
 The plant and the controller are packed once into flat ``int64`` and
 ``float64`` arrays (:func:`pack_plant`, :func:`pack_controller`); the kernel
@@ -74,8 +79,9 @@ FILTER_NB = 1
 FILTER_A = 2              # float offset of a
 FILTER_NA = 3
 FILTER_INTS = 4
-# controller ints: one record of AXIS_INTS per axis (y, then z) at ax * AXIS_INTS.  A 2x2 controller (contract
-# section 3, version 2) appends the filter records of its cross terms after AXIS_G and raises AXIS_INTS.
+# controller ints: one record of AXIS_INTS per axis (y, then z) at ax * AXIS_INTS; the cross terms of a 2x2
+# controller (contract section 3, version 2) from the other axis are the records AXIS_QX and AXIS_GX (zero
+# filters for a version-1 axis).
 AXIS_N_OPS = 0            # compensator play operators n
 AXIS_RADII = 1            # float offsets: radii[n]
 AXIS_WEIGHTS = 2          # weights[n]
@@ -83,9 +89,12 @@ AXIS_STATE = 3            # play states[n] (initial state; evolves in the kernel
 AXIS_OFFSET = 4           # compensator offset (1)
 AXIS_U_LOW = 5            # controller voltage limits (1 each)
 AXIS_U_HIGH = 6
-AXIS_Q = 7                # filter record of imc_controller Q(z): e -> v
+AXIS_CROSS = 7            # 1 when the axis has cross terms (version 2), else 0
+AXIS_Q = 8                # filter record of imc_controller Q(z): e -> v
 AXIS_G = AXIS_Q + FILTER_INTS  # filter record of internal_model G^(z): v -> yhat (b[0] == 0, never read)
-AXIS_INTS = AXIS_G + FILTER_INTS
+AXIS_QX = AXIS_G + FILTER_INTS  # filter record of cross.<other>.imc_controller: e_other -> added to v
+AXIS_GX = AXIS_QX + FILTER_INTS  # filter record of cross.<other>.internal_model: v_other -> added to yhat (b[0] == 0)
+AXIS_INTS = AXIS_GX + FILTER_INTS
 
 
 def _put(floats: list[float], values) -> int:
@@ -120,6 +129,11 @@ class PackedController:
     ints: np.ndarray
     floats: np.ndarray
     sample_time_s: float
+
+    @property
+    def has_cross(self) -> bool:
+        """True when an axis has cross terms: the version-2 kernel runs it."""
+        return bool(self.ints[AXIS_CROSS] or self.ints[AXIS_INTS + AXIS_CROSS])
 
 
 @dataclass(frozen=True)
@@ -221,19 +235,24 @@ def pack_controller(controller) -> PackedController:
 
     The kernel relies on what :class:`~piezo_ident.control.controller.AxisController` and
     :class:`~piezo_ident.control.discrete.DiscreteTF` already guarantee: ``a[0] == 1`` exactly and
-    ``internal_model.b[0] == 0`` exactly (it never reads that coefficient).
+    ``internal_model.b[0] == 0`` exactly (it never reads that coefficient), for the cross terms too.
 
     Raises
     ------
     ModelError
         When the controller lacks an axis.
     """
+    from piezo_ident.control.discrete import DiscreteTF
+
     ints: list[int] = []
     floats: list[float] = []
+    zero = DiscreteTF([0.0], [1.0])
     for ax in AXES:
         if ax not in controller.axes:
             raise ModelError(f"the controller has no axis {ax}; the 2-DOF loop needs both y and z")
+    for i, ax in enumerate(AXES):
         c = controller.axes[ax]
+        cross = c.cross.get(AXES[1 - i])
         comp = c.compensator
         rec = [0] * AXIS_INTS
         rec[AXIS_N_OPS] = comp.n_operators
@@ -243,16 +262,19 @@ def pack_controller(controller) -> PackedController:
         rec[AXIS_OFFSET] = _put(floats, comp.offset)
         rec[AXIS_U_LOW] = _put(floats, c.voltage_limits_v[0])
         rec[AXIS_U_HIGH] = _put(floats, c.voltage_limits_v[1])
+        rec[AXIS_CROSS] = int(cross is not None)
         rec[AXIS_Q:AXIS_Q + FILTER_INTS] = _filter_record(floats, c.imc_controller)
         rec[AXIS_G:AXIS_G + FILTER_INTS] = _filter_record(floats, c.internal_model)
+        rec[AXIS_QX:AXIS_QX + FILTER_INTS] = _filter_record(floats, zero if cross is None else cross.imc_controller)
+        rec[AXIS_GX:AXIS_GX + FILTER_INTS] = _filter_record(floats, zero if cross is None else cross.internal_model)
         ints += rec
     return PackedController(np.asarray(ints, dtype=np.int64), np.asarray(floats, dtype=np.float64),
                             float(controller.sample_time_s))
 
 
 @njit(inline="always", cache=True)
-def _filter_output(cf, ci, rec, acc, x, y, k, ax):  # pragma: no cover - compiled
-    """``acc + sum_{j>=1} b_j x[k-j] - sum_{j>=1} a_j y[k-j]`` of the filter record at ``ci[rec:]`` (column ``ax``).
+def _filter_output(cf, ci, rec, acc, x, y, k, xcol, ycol):  # pragma: no cover - compiled
+    """``acc + sum_{j>=1} b_j x[k-j, xcol] - sum_{j>=1} a_j y[k-j, ycol]`` of the filter record at ``ci[rec:]``.
 
     ``acc`` carries the ``b_0 x_k`` term (0 for a strictly causal filter); samples before k = 0 are 0.
     ``y`` is the filter's own past output: a filter whose output is summed with another's (the cross
@@ -264,109 +286,168 @@ def _filter_output(cf, ci, rec, acc, x, y, k, ax):  # pragma: no cover - compile
     na = ci[rec + FILTER_NA]
     for j in range(1, nb):
         if k - j >= 0:
-            acc += cf[bo + j] * x[k - j, ax]
+            acc += cf[bo + j] * x[k - j, xcol]
     for j in range(1, na):
         if k - j >= 0:
-            acc -= cf[ao + j] * y[k - j, ax]
+            acc -= cf[ao + j] * y[k - j, ycol]
     return acc
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
-                 out_m, out_y, out_v, out_u, out_yhat, out_e):  # pragma: no cover - compiled
-    n = r.shape[0]
+@njit(inline="always", cache=True)
+def _plant_state(pi, pf):  # pragma: no cover - compiled
+    """The plant's working copy (play states and x evolve in it; pf is read only), h_{-1} per path, scratch."""
     n_paths = pi[PLANT_N_PATHS]
-    plo = pf[PLANT_U_LOW]
-    phi = pf[PLANT_U_HIGH]
-    work = pf.copy()  # the play states and x evolve in this copy; pf is read only
+    work = pf.copy()
     hprev = np.empty(n_paths)
     max_nx = 1
     for p in range(n_paths):
         rec = PLANT_HEADER + p * PATH_INTS
         max_nx = max(max_nx, pi[rec + PATH_NX])
         hprev[p] = pf[pi[rec + PATH_H_REST]]  # h_{-1} = the hysteresis rest output (x starts at x0 in the copy)
-    xtmp = np.empty(max_nx)
-    cwork = cf.copy()
-    for k in range(n):
-        # 1. sensor: read before U_k is applied
-        for ax in range(2):
-            out_y[k, ax] = d[k, ax]
-        for p in range(n_paths):
-            rec = PLANT_HEADER + p * PATH_INTS
-            nx = pi[rec + PATH_NX]
-            co = pi[rec + PATH_C]
-            xo = pi[rec + PATH_X]
-            acc = pf[pi[rec + PATH_D]] * hprev[p]
+    return work, hprev, np.empty(max_nx)
+
+
+@njit(inline="always", cache=True)
+def _sense(pi, pf, work, hprev, d, noise, quantum, out_m, out_y, k):  # pragma: no cover - compiled
+    """Line 1 of both axes: the true deflection and the sensor sample, read before U_k is applied."""
+    for ax in range(2):
+        out_y[k, ax] = d[k, ax]
+    for p in range(pi[PLANT_N_PATHS]):
+        rec = PLANT_HEADER + p * PATH_INTS
+        nx = pi[rec + PATH_NX]
+        co = pi[rec + PATH_C]
+        xo = pi[rec + PATH_X]
+        acc = pf[pi[rec + PATH_D]] * hprev[p]
+        for j in range(nx):
+            acc += pf[co + j] * work[xo + j]
+        out_y[k, pi[rec + PATH_OUT_AXIS]] += acc
+    for ax in range(2):
+        mk = out_y[k, ax] + noise[k, ax]
+        if quantum > 0.0:
+            mk = np.round(mk / quantum) * quantum
+        out_m[k, ax] = mk
+
+
+@njit(inline="always", cache=True)
+def _compensate(cf, ci, cwork, rec, vk):  # pragma: no cover - compiled
+    """Line 5 of one axis: the play operators of its compensator, the weighted sum, the clip: U_k."""
+    nop = ci[rec + AXIS_N_OPS]
+    ro = ci[rec + AXIS_RADII]
+    wo = ci[rec + AXIS_WEIGHTS]
+    so = ci[rec + AXIS_STATE]
+    uk = cf[ci[rec + AXIS_OFFSET]]
+    for i in range(nop):
+        s = play(vk, cf[ro + i], cwork[so + i])
+        cwork[so + i] = s
+        uk += cf[wo + i] * s
+    ulo = cf[ci[rec + AXIS_U_LOW]]
+    uhi = cf[ci[rec + AXIS_U_HIGH]]
+    if uk < ulo:
+        uk = ulo
+    elif uk > uhi:
+        uk = uhi
+    return uk
+
+
+@njit(inline="always", cache=True)
+def _advance(pi, pf, work, hprev, xtmp, out_u, k):  # pragma: no cover - compiled
+    """Line 6: U_k is applied and held, every path of the plant moves to k + 1."""
+    plo = pf[PLANT_U_LOW]
+    phi = pf[PLANT_U_HIGH]
+    for p in range(pi[PLANT_N_PATHS]):
+        rec = PLANT_HEADER + p * PATH_INTS
+        iax = pi[rec + PATH_IN_AXIS]
+        delay = pi[rec + PATH_DELAY]
+        uin = out_u[k - delay, iax] if k >= delay else out_u[0, iax]
+        if uin < plo:
+            uin = plo
+        elif uin > phi:
+            uin = phi
+        nop = pi[rec + PATH_N_OPS]
+        ro = pi[rec + PATH_RADII]
+        wo = pi[rec + PATH_WEIGHTS]
+        so = pi[rec + PATH_STATE]
+        h = pf[pi[rec + PATH_OFFSET]]
+        for i in range(nop):
+            s = play(uin, pf[ro + i], work[so + i])
+            work[so + i] = s
+            h += pf[wo + i] * s
+        md = pi[rec + PATH_W_DELAY]
+        if md > 0:                       # w_k = h_{k-m} from the ring buffer, h_k in its place
+            slot = pi[rec + PATH_W_BUF] + k % md
+            w = work[slot]
+            work[slot] = h
+            h = w
+        nx = pi[rec + PATH_NX]
+        ao = pi[rec + PATH_A]
+        bo = pi[rec + PATH_B]
+        xo = pi[rec + PATH_X]
+        for i in range(nx):
+            acc = pf[bo + i] * h
             for j in range(nx):
-                acc += pf[co + j] * work[xo + j]
-            out_y[k, pi[rec + PATH_OUT_AXIS]] += acc
-        for ax in range(2):
-            mk = out_y[k, ax] + noise[k, ax]
-            if quantum > 0.0:
-                mk = np.round(mk / quantum) * quantum
-            out_m[k, ax] = mk
-        # 2.-5. the controller of each axis
+                acc += pf[ao + i * nx + j] * work[xo + j]
+            xtmp[i] = acc
+        for i in range(nx):
+            work[xo + i] = xtmp[i]
+        hprev[p] = h
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
+                 out_m, out_y, out_v, out_u, out_yhat, out_e):  # pragma: no cover - compiled
+    """The version-1 loop: each axis on its own (its v and yhat are the histories of its two filters)."""
+    work, hprev, xtmp = _plant_state(pi, pf)
+    cwork = cf.copy()
+    for k in range(r.shape[0]):
+        _sense(pi, pf, work, hprev, d, noise, quantum, out_m, out_y, k)
         for ax in range(2):
             rec = ax * AXIS_INTS
-            yhat = _filter_output(cf, ci, rec + AXIS_G, 0.0, out_v, out_yhat, k, ax)
+            yhat = _filter_output(cf, ci, rec + AXIS_G, 0.0, out_v, out_yhat, k, ax, ax)
             out_yhat[k, ax] = yhat
             ek = r[k, ax] - (out_m[k, ax] - yhat)
             out_e[k, ax] = ek
-            vk = _filter_output(cf, ci, rec + AXIS_Q, cf[ci[rec + AXIS_Q + FILTER_B]] * ek, out_e, out_v, k, ax)
+            vk = _filter_output(cf, ci, rec + AXIS_Q, cf[ci[rec + AXIS_Q + FILTER_B]] * ek, out_e, out_v, k, ax, ax)
             out_v[k, ax] = vk
-            nop = ci[rec + AXIS_N_OPS]
-            ro = ci[rec + AXIS_RADII]
-            wo = ci[rec + AXIS_WEIGHTS]
-            so = ci[rec + AXIS_STATE]
-            uk = cf[ci[rec + AXIS_OFFSET]]
-            for i in range(nop):
-                s = play(vk, cf[ro + i], cwork[so + i])
-                cwork[so + i] = s
-                uk += cf[wo + i] * s
-            ulo = cf[ci[rec + AXIS_U_LOW]]
-            uhi = cf[ci[rec + AXIS_U_HIGH]]
-            if uk < ulo:
-                uk = ulo
-            elif uk > uhi:
-                uk = uhi
-            out_u[k, ax] = uk
-        # 6. U_k is applied and held: the plant moves to k + 1
-        for p in range(n_paths):
-            rec = PLANT_HEADER + p * PATH_INTS
-            iax = pi[rec + PATH_IN_AXIS]
-            delay = pi[rec + PATH_DELAY]
-            uin = out_u[k - delay, iax] if k >= delay else out_u[0, iax]
-            if uin < plo:
-                uin = plo
-            elif uin > phi:
-                uin = phi
-            nop = pi[rec + PATH_N_OPS]
-            ro = pi[rec + PATH_RADII]
-            wo = pi[rec + PATH_WEIGHTS]
-            so = pi[rec + PATH_STATE]
-            h = pf[pi[rec + PATH_OFFSET]]
-            for i in range(nop):
-                s = play(uin, pf[ro + i], work[so + i])
-                work[so + i] = s
-                h += pf[wo + i] * s
-            md = pi[rec + PATH_W_DELAY]
-            if md > 0:                       # w_k = h_{k-m} from the ring buffer, h_k in its place
-                slot = pi[rec + PATH_W_BUF] + k % md
-                w = work[slot]
-                work[slot] = h
-                h = w
-            nx = pi[rec + PATH_NX]
-            ao = pi[rec + PATH_A]
-            bo = pi[rec + PATH_B]
-            xo = pi[rec + PATH_X]
-            for i in range(nx):
-                acc = pf[bo + i] * h
-                for j in range(nx):
-                    acc += pf[ao + i * nx + j] * work[xo + j]
-                xtmp[i] = acc
-            for i in range(nx):
-                work[xo + i] = xtmp[i]
-            hprev[p] = h
+            out_u[k, ax] = _compensate(cf, ci, cwork, rec, vk)
+        _advance(pi, pf, work, hprev, xtmp, out_u, k)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _closed_loop_mimo(pi, pf, ci, cf, r, d, noise, quantum,
+                      out_m, out_y, out_v, out_u, out_yhat, out_e):  # pragma: no cover - compiled
+    """The version-2 loop: both axes' e_k before either v_k, every filter with its own output history."""
+    n = r.shape[0]
+    work, hprev, xtmp = _plant_state(pi, pf)
+    cwork = cf.copy()
+    g_own = np.zeros((n, 2))
+    gx_own = np.zeros((n, 2))
+    q_own = np.zeros((n, 2))
+    qx_own = np.zeros((n, 2))
+    for k in range(n):
+        _sense(pi, pf, work, hprev, d, noise, quantum, out_m, out_y, k)
+        # 2.-3. the prediction and the error of both axes (the cross Q of each needs the other's e_k)
+        for ax in range(2):
+            rec = ax * AXIS_INTS
+            g = _filter_output(cf, ci, rec + AXIS_G, 0.0, out_v, g_own, k, ax, ax)
+            gx = _filter_output(cf, ci, rec + AXIS_GX, 0.0, out_v, gx_own, k, 1 - ax, ax)
+            g_own[k, ax] = g
+            gx_own[k, ax] = gx
+            yhat = g + gx
+            out_yhat[k, ax] = yhat
+            out_e[k, ax] = r[k, ax] - (out_m[k, ax] - yhat)
+        # 4.-5. v_k and the compensator of each axis
+        for ax in range(2):
+            rec = ax * AXIS_INTS
+            q = _filter_output(cf, ci, rec + AXIS_Q, cf[ci[rec + AXIS_Q + FILTER_B]] * out_e[k, ax], out_e, q_own,
+                               k, ax, ax)
+            qx = _filter_output(cf, ci, rec + AXIS_QX, cf[ci[rec + AXIS_QX + FILTER_B]] * out_e[k, 1 - ax], out_e,
+                                qx_own, k, 1 - ax, ax)
+            q_own[k, ax] = q
+            qx_own[k, ax] = qx
+            vk = q + qx
+            out_v[k, ax] = vk
+            out_u[k, ax] = _compensate(cf, ci, cwork, rec, vk)
+        _advance(pi, pf, work, hprev, xtmp, out_u, k)
 
 
 def _as_n2(x, n: int | None, what: str) -> np.ndarray:
@@ -399,8 +480,9 @@ def run_packed(plant: PackedPlant, controller: PackedController, r: np.ndarray, 
     """One kernel call on packed arrays; returns the raw (N, 2) arrays ``m, y_true, v, u, yhat, e``."""
     n = r.shape[0]
     out = {name: np.zeros((n, 2)) for name in ("m", "y_true", "v", "u", "yhat", "e")}
-    _closed_loop(plant.ints, plant.floats, controller.ints, controller.floats, r, d, noise_um,
-                 float(quantum_um), out["m"], out["y_true"], out["v"], out["u"], out["yhat"], out["e"])
+    kernel = _closed_loop_mimo if controller.has_cross else _closed_loop
+    kernel(plant.ints, plant.floats, controller.ints, controller.floats, r, d, noise_um,
+           float(quantum_um), out["m"], out["y_true"], out["v"], out["u"], out["yhat"], out["e"])
     return out
 
 
