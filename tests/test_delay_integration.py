@@ -161,13 +161,16 @@ def test_the_delay_is_in_the_noninvertible_part_of_the_internal_model():
 
 def test_design_on_a_delayed_mode_stage_meets_the_spec_on_the_plant():
     """Full IMC design on the stage with its 2.6-sample delay: the nominal loop is F Ĝ₊ (delay not inverted),
-    and the compiled loop on the true plant (delay exactly as sampled) settles like the nominal prediction."""
+    and the compiled loop on the true plant (delay exactly as sampled) settles like the nominal prediction.
+
+    The per-axis (version-1) design: with the 2x2 design the cross filter moves the other axis at once, and its
+    coupling path (no delay of its own) reaches y before the direct path's delay has passed."""
     from piezo_ident.control.imc import synthesize_controller
 
     model = stage().to_model()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
-        res = synthesize_controller(model, 0.02)
+        res = synthesize_controller(model, 0.02, decouple="off")
     dy = res.designs["y"]
     assert dy.meets_spec and dy.internal_model.b[:3].tolist() == [0.0, 0.0, 0.0]
     n = 2000
@@ -190,7 +193,8 @@ def delayed_six_pole_controller():
     plant = Cantilever(paths=paths, sample_time_s=TS, noise_std_um=base.noise_std_um, quantum_um=0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
-        ctrl = synthesize_controller(plant.to_model(), 0.02).controller
+        # per axis (version 1): these tests follow the delay; the 2x2 controller's replay has its own tests
+        ctrl = synthesize_controller(plant.to_model(), 0.02, decouple="off").controller
     return plant, ctrl
 
 
