@@ -418,7 +418,7 @@ def test_radii_search_that_stops_at_its_budget_is_warned():
     # issue #11: the search's own status used to be dropped after its re-solves
     u = sine(10.0)
     y = measure(PAPER_Y, u, np.random.default_rng(23))
-    with pytest.warns(PiezoIdentWarning, match=r"radii stopped at its evaluation budget \(max_iterations = 1\)"):
+    with pytest.warns(PiezoIdentWarning, match=r"radii stopped at its budget of 1 evaluation before"):
         f = PIFit(n_operators=8, max_iterations=1, swap_passes=0).fit(u, y, TS)
     assert f.result_.solver["radii_search"]["converged"] is False
     with warnings.catch_warnings():

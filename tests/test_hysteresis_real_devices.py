@@ -122,24 +122,28 @@ def test_delay_is_not_taken_for_a_start_off_the_loop(delay):
     assert f.metrics_.max_error_pct < 1e-3
 
 
-def test_start_up_transient_is_warned_with_a_start_that_removes_it():
+def test_start_up_transient_is_left_out_with_a_warning_naming_its_time_range():
     # the real Model_Vi_Do.dat starts with the sensor settling (6.2 µm error against 0.9 µm after):
-    # it then is the reported max error, with no hint that --start exists
+    # it used to be the reported max error and to bias the fit, with at most a hint that --start exists
     y = TRUTH.output(U) - 20.0 * np.exp(-np.arange(U.size) / 3.0)
-    with pytest.warns(PiezoIdentWarning, match=r"start-up transient.*--start (\S+) \(start_s\)") as rec:
-        PIFit(n_operators=6, voltage_limits_v=(0.0, 10.0)).fit(U, y, TS)
-    msg = next(str(w.message) for w in rec if "start-up transient" in str(w.message))
-    start = float(msg.split("--start ")[1].split()[0])
-    assert 0.0 < start <= 0.3   # the input's first turning point after the transient (0.25 s)
+    with pytest.warns(PiezoIdentWarning, match=r"transients .* 0-(\S+) s \(at the start\)") as rec:
+        f = PIFit(n_operators=6, voltage_limits_v=(0.0, 10.0)).fit(U, y, TS)
+    msg = next(str(w.message) for w in rec if "(at the start)" in str(w.message))
+    end_s = float(msg.split("0-")[1].split()[0])
+    # the transient is 20 µm with a 3 ms time constant: at least 40 ms, at most the first 5 % of the record
+    assert 0.04 <= end_s <= 0.05 * U.size * TS
+    assert f.result_.excluded_s == [[0.0, pytest.approx(end_s, rel=1e-3)]]
+    # left out of the fit and of its errors: the model is the truth, to rounding
+    assert f.metrics_.max_error_pct < 1e-3 and f.metrics_.n_samples == U.size - round(end_s / TS)
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always", PiezoIdentWarning)
-        f = PIFit(n_operators=6, voltage_limits_v=(0.0, 10.0), start_s=start).fit(U, y, TS)
-    assert not [w for w in seen if "start-up transient" in str(w.message)]
+        f = PIFit(n_operators=6, voltage_limits_v=(0.0, 10.0), start_s=0.3).fit(U, y, TS)
+    assert not [w for w in seen if "transients" in str(w.message)] and f.result_.excluded_s == []
     assert f.metrics_.max_error_pct < 1e-3
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always", PiezoIdentWarning)
         PIFit(n_operators=6, voltage_limits_v=(0.0, 10.0)).fit(U, TRUTH.output(U), TS)
-    assert not [w for w in seen if "start-up transient" in str(w.message)]
+    assert not [w for w in seen if "transients" in str(w.message)]
 
 
 def test_poorly_determined_delay_is_warned_only_when_it_matters():

@@ -1,7 +1,7 @@
 """Checks of a recording before a hysteresis fit: consistent arrays, a persistently exciting input.
 
 Also the input's turning points (a noise-proof count of direction changes, compiled), which the
-excitation check, the held-out split and the start-up warning share.
+excitation check and the held-out split share.
 """
 
 from __future__ import annotations
@@ -131,31 +131,6 @@ def check_excitation(u: np.ndarray, y: np.ndarray, *, invertible: bool,
             warnings.warn(f"the output sits at its {name} {ext:.6g} for {at.size} samples while the input "
                           f"moves by {np.ptp(u[at]):.3g} V: it looks clipped (sensor or amplifier at its "
                           "limit); those samples bias the fit", PiezoIdentWarning, stacklevel=3)
-
-
-def warn_start_up(u: np.ndarray, err: np.ndarray, first: int, ts: float) -> None:
-    """Warn when the first 5 % of the record hold errors far above the rest: a start-up transient.
-
-    The real recording Model_Vi_Do.dat starts with the sensor still settling: 6.2 µm of error in
-    its first samples against at most 0.9 µm after them, which then is the "max error" reported.
-    The start suggested is the input's first turning point after the transient (the transient's
-    tail shows once its worst samples are dropped and the initial state refitted).
-    """
-    e = np.abs(err[first:])
-    head = max(16, e.size // 20)
-    if e.size < 4 * head:
-        return
-    rest = float(np.max(e[head:]))
-    bad = np.flatnonzero(e[:head] > 2.0 * rest)
-    if not bad.size:
-        return
-    last = int(bad[-1])
-    turns = [k for k in turning_points(u[first:], 0.05 * float(np.ptp(u[first:]))) if k > last]
-    suggest = (first + (turns[0] if turns else 2 * last + 1) + 1) * ts
-    warnings.warn(f"the largest errors are in the first {(first + last + 1) * ts:.3g} s (up to "
-                  f"{float(np.max(e[:head])):.3g} against at most {rest:.3g} after): a start-up transient the model "
-                  f"cannot follow, which then dominates the max error and biases the fit; exclude it with "
-                  f"--start {suggest:.2g} (start_s)", PiezoIdentWarning, stacklevel=3)
 
 
 def holdout_mask(u: np.ndarray, first: int) -> np.ndarray:

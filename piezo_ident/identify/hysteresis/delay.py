@@ -175,12 +175,12 @@ def warn_delay_range(u: np.ndarray, ts: float, delay: int, delay_range: tuple[in
                   f"several frequencies", PiezoIdentWarning, stacklevel=3)
 
 
-def best_u_prev(u, y, first, filt, model: PIModel, max_rows: int) -> float:
-    """1-D search of the initial-state parameter with everything else fixed (for held-out data)."""
+def best_u_prev(u, y, first, filt, model: PIModel, max_rows: int, keep: np.ndarray | None = None) -> float:
+    """1-D search of the initial-state parameter with everything else fixed (for held-out data; rows in ``keep``)."""
     from scipy.optimize import minimize_scalar
 
     d = model.delay_samples
-    rows = sample_rows(u.size, first, d, max_rows)
+    rows = sample_rows(u.size, first, d, max_rows, keep)
     target = y[rows + d]
 
     def sse(q0):

@@ -180,11 +180,12 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     invertible = from_axis is None
     fitter = PIFit(n_operators=n_ops, delay=d, start_s=start_s, monotone=monotone, invertible=invertible,
                    dynamics=dynamics, voltage_limits_v=voltage_limits_v)
-    fitter.fit(data.input_v, data.output_um, data.sample_time_s)
+    fitter.fit(data.input_v, data.output_um, data.sample_time_s, recording=f"recording {Path(data.source).name}")
     val_metrics = None
     if val is not None:
         val_start = start_s if start_s is not None and start_s < val.n_samples * val.sample_time_s / 2 else None
-        val_metrics = fitter.evaluate(val.input_v, val.output_um, val.sample_time_s, start_s=val_start)
+        val_metrics = fitter.evaluate(val.input_v, val.output_um, val.sample_time_s, start_s=val_start,
+                                      recording=f"validation recording {Path(val.source).name}")
     model = fitter.model_
     res = fitter.result_
     units = {"input": "V", "output": "um", "radii": "V", "weights": "um/V", "offset": "um",
@@ -207,6 +208,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         "dynamics_accounted": bool(res.dynamics_accounted),
         "dynamics_source": dyn_source,
         "input_column": data.input_col, "output_column": data.output_col,
+        "transients_excluded_s": res.excluded_s,
         "solver": res.solver,
         "operator_table": res.operator_table,
     }
@@ -217,6 +219,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         "invertible": bool(model.is_invertible()), "metrics": fitter.metrics_.to_dict(),
         "validation": None if val_metrics is None else val_metrics.to_dict(),
         "operator_table": res.operator_table, "source": Path(data.source).name,
+        "transients_excluded_s": res.excluded_s,
     }
     return AxisHysteresisFit(fitter=fitter, section=section, summary=summary, axis=axis, from_axis=from_axis,
                              data=data, validation_data=val, dynamics=dynamics, dynamics_source=dyn_source)
@@ -241,6 +244,10 @@ def summary_text(fit: AxisHysteresisFit, model_path=None) -> str:
                 f"max {mm['max_error_um']:.4g} um ({mm['max_error_pct']:.3g} %) of {mm['output_range_um']:.4g} um; "
                 f"straight line: RMS {mm['line_rms_error_pct']:.3g} %, max {mm['line_max_error_pct']:.3g} %")
 
+    if s.get("transients_excluded_s"):
+        ranges = ", ".join(f"{a:.4g}-{b:.4g} s" for a, b in s["transients_excluded_s"][:5])
+        more = len(s["transients_excluded_s"]) - 5
+        lines.append(f"  transients left out of the fit: {ranges}" + (f" and {more} more" if more > 0 else ""))
     lines.append(fmt("fit", m))
     if s["validation"]:
         lines.append(fmt("validation", s["validation"]))

@@ -47,8 +47,8 @@ def line_fit(u: np.ndarray, y: np.ndarray):
 
 
 def fit_metrics(u: np.ndarray, y: np.ndarray, pred: np.ndarray, first: int, delay: int,
-                dynamics_accounted: bool) -> FitMetrics:
-    """:class:`FitMetrics` of the prediction ``pred`` of ``y`` from sample ``max(first, delay)`` on.
+                dynamics_accounted: bool, keep: np.ndarray | None = None) -> FitMetrics:
+    """:class:`FitMetrics` of the prediction ``pred`` of ``y`` from sample ``max(first, delay)`` on (inside ``keep``).
 
     Parameters
     ----------
@@ -58,6 +58,8 @@ def fit_metrics(u: np.ndarray, y: np.ndarray, pred: np.ndarray, first: int, dela
         First evaluated sample; the model's delay in samples (the straight line gets the same delay).
     dynamics_accounted : bool
         For the record.
+    keep : numpy.ndarray of bool, shape (N,), optional
+        The samples evaluated (default: all); transients left out of the fit are left out here too.
 
     Raises
     ------
@@ -67,14 +69,15 @@ def fit_metrics(u: np.ndarray, y: np.ndarray, pred: np.ndarray, first: int, dela
         A constant measured output.
     """
     first = int(max(first, delay, 0))
-    ys, ps = y[first:], pred[first:]
+    sel = np.arange(first, y.size) if keep is None else first + np.flatnonzero(keep[first:])
+    ys, ps = y[sel], pred[sel]
     if ys.size < 2:
-        raise InputError("too few samples remain after the start-up to evaluate the model")
+        raise InputError("too few samples remain after the start-up and the transients to evaluate the model")
     rng = float(np.ptp(ys))
     if rng <= 0:
         raise FitError("the measured output does not vary, so there is nothing to compare the model with")
     err = ys - ps
-    line_err, _ = line_fit(delayed(u, delay)[first:], ys)
+    line_err, _ = line_fit(delayed(u, delay)[sel], ys)
     pct = 100.0 / rng
     return FitMetrics(
         rms_error_um=float(np.sqrt(np.mean(err ** 2))), max_error_um=float(np.max(np.abs(err))),

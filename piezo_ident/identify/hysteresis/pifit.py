@@ -21,14 +21,18 @@ import numpy as np
 
 from piezo_ident.errors import FitError, InputError, NotFittedError, PiezoIdentWarning
 from piezo_ident.identify.hysteresis.bank import initial_state, model_output, regressors, sample_rows, sensor_filter
-from piezo_ident.identify.hysteresis.checks import check_data, check_excitation, holdout_mask, warn_start_up
+from piezo_ident.identify.hysteresis.checks import check_data, check_excitation, holdout_mask
 from piezo_ident.identify.hysteresis.delay import best_u_prev, warn_delay_range
 from piezo_ident.identify.hysteresis.metrics import FitMetrics, fit_metrics, line_fit
 from piezo_ident.identify.hysteresis.radii import search_radii
+from piezo_ident.identify.hysteresis.transients import (find_jumps, measure_transients, merge, output_mask, row_mask,
+                                                        same_windows, settled_error, warn_transients)
 from piezo_ident.identify.hysteresis.weights import constrained_weights
 from piezo_ident.models.hysteresis import PIModel
 
 AUTO_OPERATOR_CANDIDATES = (2, 3, 4, 6, 8, 10, 12, 15, 20)
+#: fits at most, when transients after jumps are found and left out (see :meth:`PIFit.fit`)
+MAX_PASSES = 3
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,9 @@ class HysteresisFit:
     solver : dict
         What the constrained least-squares solve reported, and under ``radii_search`` whether the
         radii search converged and how many evaluations it took.
+    excluded_s : list of [float, float]
+        The time ranges (s from the first sample) left out as transients the model does not follow
+        (see :mod:`piezo_ident.identify.hysteresis.transients`).
     """
 
     model: PIModel
@@ -65,6 +72,7 @@ class HysteresisFit:
     operator_table: list = field(default_factory=list)
     settings: dict = field(default_factory=dict)
     solver: dict = field(default_factory=dict)
+    excluded_s: list = field(default_factory=list)
 
 
 class PIFit:
@@ -129,7 +137,7 @@ class PIFit:
         self.swap_passes = swap_passes
         self.max_iterations = max_iterations
 
-    def fit(self, u_v, y_um, sample_time_s: float) -> "PIFit":
+    def fit(self, u_v, y_um, sample_time_s: float, *, recording: str = "the recording") -> "PIFit":
         """Identify the model from one recording.
 
         Parameters
@@ -140,12 +148,14 @@ class PIFit:
             Measured output in µm.
         sample_time_s : float
             Sample time in s.
+        recording : str
+            How warnings name the recording (e.g. its file name).
 
         Returns
         -------
         PIFit
             ``self``, with ``model_``, ``metrics_``, ``result_``, ``delay_samples_``,
-            ``operator_table_`` set.
+            ``operator_table_``, ``transients_`` set.
 
         Raises
         ------
@@ -158,7 +168,14 @@ class PIFit:
         -----
         PiezoIdentWarning
             Input amplitude below half the stated range, less than one full
-            period, clipped output.
+            period, clipped output; transients left out (with their time ranges).
+
+        Notes
+        -----
+        Where the input jumps (or at the start), a transient the model does not follow (without
+        D(s), the actuator's dynamics; with D(s), what it does not explain) is found from the residual
+        and left out of the fit and its metrics, and the fit repeated; the operators still run through
+        it, so the initial state stays the one before the jump.
 
         References
         ----------
@@ -176,26 +193,38 @@ class PIFit:
         falling = self.invertible and float(line_fit(u[first:], y_meas[first:])[1][0]) < 0
         y = -y_meas if falling else y_meas
 
-        table: list[dict] = []
-        if self.n_operators == "auto":
-            n, table = _choose_n(self, u, y, first, filt, max_delay)
-        else:
-            n = int(self.n_operators)
-        found = self._search(u, y, first, filt, n, max_delay)
+        # The transients after the input's jumps (and at the start) that the model does not follow are
+        # left out and the fit repeated, until the windows stop growing (at most MAX_PASSES fits; one
+        # when there are none, as on a plain sine or when D(s) explains them).
+        jumps = find_jumps(u, first)
+        transients: list = []
+        for n_pass in range(1, MAX_PASSES + 1):
+            keep = row_mask(u.size, transients, max_delay) if transients else None
+            n, table, found, model, solver = _fit_pass(self, u, y, first, filt, max_delay, keep)
+            if n_pass == MAX_PASSES:
+                break
+            err = y - model_output(model, u, ts, self.dynamics)
+            err[:max(first, found.delay_samples)] = np.nan
+            found_now = measure_transients(err, first, jumps, transients)
+            grown = merge(transients, found_now if n_pass == 1 else [t for t in found_now if t.strong])
+            if same_windows(grown, transients):
+                break
+            transients = grown
         if self.delay == "auto" and self.invertible and found.delay_range is not None:
             warn_delay_range(u[first:], ts, found.delay_samples, found.delay_range)
         if not found.converged:
-            warnings.warn(f"the search for the operator radii stopped at its evaluation budget (max_iterations = "
-                          f"{self.max_iterations}) before converging, so the model may fit slightly worse than it "
+            warnings.warn(f"the search for the operator radii stopped at its budget of {self.max_iterations} "
+                          f"evaluation{'s' if self.max_iterations != 1 else ''} before converging, so the model may fit slightly worse than it "
                           f"could; allow more evaluations or fit fewer operators (--operators)",
                           PiezoIdentWarning, stacklevel=2)
-        model, solver = self._final_weights(u, y, first, filt, found)
         solver = dict(solver, radii_search=found.record())
         if falling:
             model = model.negated()
         pred = model_output(model, u, ts, self.dynamics)
-        metrics = fit_metrics(u, y_meas, pred, first, found.delay_samples, self.dynamics is not None)
-        warn_start_up(u, y_meas - pred, metrics.first_sample, ts)
+        keep = output_mask(u.size, transients)
+        metrics = fit_metrics(u, y_meas, pred, first, found.delay_samples, self.dynamics is not None, keep)
+        warn_transients(transients, ts, dynamics_known=self.dynamics is not None,
+                        settled_um=settled_error((y_meas - pred)[first:], keep[first:]), recording=recording)
         self.model_ = model
         self.metrics_ = metrics
         self.delay_samples_ = found.delay_samples
@@ -206,15 +235,19 @@ class PIFit:
             model=model, metrics=metrics, sample_time_s=ts, dynamics_accounted=self.dynamics is not None,
             initial_state_method=("estimated" if self.start_s is None
                                   else f"estimated, start-up before {self.start_s:g} s excluded"),
-            operator_table=table, settings=self.get_params(), solver=solver)
+            operator_table=table, settings=self.get_params(), solver=solver,
+            excluded_s=[list(t.seconds(ts)) for t in transients])
+        self.transients_ = transients
         return self
 
-    def evaluate(self, u_v, y_um, sample_time_s: float | None = None, start_s: float | None = None) -> FitMetrics:
+    def evaluate(self, u_v, y_um, sample_time_s: float | None = None, start_s: float | None = None, *,
+                 recording: str = "the validation recording") -> FitMetrics:
         """Errors of the fitted model on another recording (held-out validation).
 
         The operator states at the first sample of that recording are estimated
         the same way as in :meth:`fit` (weights, radii and delay stay fixed);
-        ``start_s`` excludes its start-up from the metrics.
+        ``start_s`` excludes its start-up from the metrics, and transients after its jumps that the
+        model does not follow are left out as in :meth:`fit` (with a warning naming their time ranges).
 
         Parameters
         ----------
@@ -224,6 +257,8 @@ class PIFit:
             Its sample time (default: the fitted recording's); used by D(s).
         start_s : float, optional
             Exclude the samples before this time.
+        recording : str
+            How warnings name the recording.
 
         Returns
         -------
@@ -234,11 +269,25 @@ class PIFit:
         u, y, ts = check_data(u_v, y_um, ts)
         first = 0 if start_s is None else min(int(round(start_s / ts)), u.size - 2)
         filt = sensor_filter(self.dynamics, ts)
-        u_prev = best_u_prev(u, y, first, filt, model, self.search_rows)
-        z0, _, _ = initial_state(float(u[0]), model.radii, u_prev)
-        m = replace(model, initial_state=z0)
-        pred = model_output(m, u, ts, self.dynamics)
-        return fit_metrics(u, y, pred, first, m.delay_samples, self.dynamics is not None)
+        transients: list = []
+        for n_pass in range(2):
+            keep = row_mask(u.size, transients, model.delay_samples) if transients else None
+            u_prev = best_u_prev(u, y, first, filt, model, self.search_rows, keep)
+            z0, _, _ = initial_state(float(u[0]), model.radii, u_prev)
+            m = replace(model, initial_state=z0)
+            pred = model_output(m, u, ts, self.dynamics)
+            if n_pass:
+                break
+            err = y - pred
+            err[:max(first, m.delay_samples)] = np.nan
+            transients = measure_transients(err, first, find_jumps(u, first))
+            if not transients:
+                break
+        keep = output_mask(u.size, transients)
+        warn_transients(transients, ts, dynamics_known=self.dynamics is not None,
+                        settled_um=settled_error((y - pred)[first:], keep[first:]), recording=recording,
+                        fitted=False)
+        return fit_metrics(u, y, pred, first, m.delay_samples, self.dynamics is not None, keep)
 
     def score(self, u_v, y_um, sample_time_s: float | None = None) -> float:
         """Coefficient of determination R² of the model on a recording (1 is perfect)."""
@@ -303,9 +352,9 @@ class PIFit:
         return constrained_weights(phi, target, invertible=self.invertible, monotone=self.monotone,
                                    min_slope_fraction=self.min_slope_fraction)
 
-    def _final_weights(self, u, y, first, filt, found):
+    def _final_weights(self, u, y, first, filt, found, keep=None):
         delay = found.delay_samples
-        rows = sample_rows(u.size, first, delay, self.final_rows)
+        rows = sample_rows(u.size, first, delay, self.final_rows, keep)
         phi = regressors(u, found.radii, found.u_prev, filt, rows)
         weights, offset, solver = self._weights(phi, y[rows + delay])
         z0, _, _ = initial_state(float(u[0]), found.radii, found.u_prev)
@@ -321,11 +370,26 @@ def fit_hysteresis(u_v, y_um, sample_time_s: float, **settings) -> HysteresisFit
     return PIFit(**settings).fit(u_v, y_um, sample_time_s).result_
 
 
-def _choose_n(fitter: PIFit, u, y, first, filt, max_delay):
+def _fit_pass(fitter: PIFit, u, y, first, filt, max_delay, keep):
+    """One fit with the rows ``keep`` (None: all): ``(n, operator_table, search, model, solver)``."""
+    table: list[dict] = []
+    if fitter.n_operators == "auto":
+        n, table = _choose_n(fitter, u, y, first, filt, max_delay, keep)
+    else:
+        n = int(fitter.n_operators)
+    found = fitter._search(u, y, first, filt, n, max_delay, mask=keep)
+    model, solver = fitter._final_weights(u, y, first, filt, found, keep)
+    return n, table, found, model, solver
+
+
+def _choose_n(fitter: PIFit, u, y, first, filt, max_delay, keep=None):
     """Pick n by the error on held-out cycles (or interleaved blocks when there are too few cycles)."""
     train = holdout_mask(u, first)
     val = ~train
     val[:first] = False
+    if keep is not None:
+        train &= keep
+        val &= keep
     table = []
     scans: dict = {}
     rng = float(np.ptp(y[first:]))
