@@ -301,7 +301,12 @@ def test_output_in_nm_gives_the_x1000_model_without_a_solver_warning(tmp_path):
         res = CliRunner().invoke(main, ["fit-hysteresis", str(_write_csv(tmp_path / f"{name}.csv", u, scale * y)),
                                         "--axis", "y", "-o", str(out), "--operators", "7"])
         assert res.exit_code == 0, res.output
-        assert "warning" not in res.output.lower() and "inaccurate" not in res.output.lower(), res.output
+        warned = [line for line in res.output.splitlines() if "warning" in line.lower()]
+        assert "inaccurate" not in res.output.lower(), res.output
+        if name == "um":
+            assert not warned, res.output
+        else:      # 60 mm read as um: the one warning is ours, naming the likely unit mistake (issue #11)
+            assert len(warned) == 1 and "if it is in nm, give --output-unit nm" in warned[0], res.output
         sections[name] = json.loads(out.read_text())["axes"]["y"]["hysteresis"]
     um, nm = sections["um"], sections["nm"]
     assert nm["fit"]["solver"]["status"] == "optimal"

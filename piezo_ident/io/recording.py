@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
 import numpy as np
@@ -77,6 +77,9 @@ class Recording:
     time_col : str or None
         Name of the time column in the file, or None when the time was built
         from the sample time.
+    header_units : dict of str to str
+        Column name -> the unit its header in the file states (``"nm"`` for ``y [nm]``), for the
+        columns whose header states one.
     """
 
     source: str
@@ -85,6 +88,7 @@ class Recording:
     signals: dict[str, np.ndarray]
     units: dict[str, str]
     time_col: str | None = None
+    header_units: dict[str, str] = field(default_factory=dict)
 
     @property
     def n_samples(self) -> int:
@@ -344,7 +348,9 @@ def read_recording(
         signals[k] = v
     time_s = np.ascontiguousarray(time_s, dtype=np.float64)
     time_s.setflags(write=False)
-    return Recording(source=src, time_s=time_s, sample_time_s=float(ts), signals=signals, units=units, time_col=tname)
+    header_units = {k: split_unit(file_name[k])[1] for k in signals if split_unit(file_name[k])[1] is not None}
+    return Recording(source=src, time_s=time_s, sample_time_s=float(ts), signals=signals, units=units, time_col=tname,
+                     header_units=header_units)
 
 
 def load_axis_data(

@@ -35,6 +35,8 @@ __all__ = [
     "output_factor",
     "frequency_factor",
     "response_factor",
+    "implausible_scale",
+    "warn_implausible_scale",
 ]
 
 #: Factor from each accepted output (length) unit to µm.
@@ -186,3 +188,116 @@ def _length_factor(unit: str, src: str) -> float:
     if key not in OUTPUT_UNITS_TO_UM:
         raise InputError(f"Unknown output unit {unit!r} for {src}: use {_LENGTHS}.")
     return OUTPUT_UNITS_TO_UM[key]
+
+
+#: more than a piezo actuator gives: about 1 mm/V (long stacks and amplified actuators stay well below)
+MAX_PLAUSIBLE_GAIN_UM_PER_V = 1000.0
+#: less than a piezo actuator gives on its own axis: about 1 nm/V
+MIN_PLAUSIBLE_GAIN_UM_PER_V = 1e-3
+#: more than a piezo actuator moves: 10 mm
+MAX_PLAUSIBLE_RANGE_UM = 10_000.0
+#: more than a piezo amplifier gives: 2 kV
+MAX_PLAUSIBLE_INPUT_V = 2000.0
+
+
+def implausible_scale(src: str, output_col: str, *, output_range_um: float, input_col: str | None = None,
+                      input_range_v: float | None = None, gain_um_per_v: float | None = None,
+                      header_unit: str | None = None, output_unit: str | None = None,
+                      sensor_gain_um_per_v: float | None = None, coupling: bool = False) -> str | None:
+    """A sentence naming the likely unit mistake when a recording's scale is implausible for a piezo actuator.
+
+    Checked in this order, the first that applies is said: an input span over 2 kV (mV read as V), an
+    output range over 10 mm (nm read as µm), a static gain over 1 mm/V (nm read as µm), a gain below
+    1 nm/V on an axis's own path (mm or m read as µm).
+
+    Parameters
+    ----------
+    src : str
+        The recording's name.
+    output_col : str
+        The output column.
+    output_range_um : float
+        Peak-to-peak output, in µm (after the conversion).
+    input_col : str, optional
+    input_range_v : float, optional
+        Peak-to-peak input, in V.
+    gain_um_per_v : float, optional
+        The static gain (the dynamics fit's K, or the hysteresis's output range over its input range).
+    header_unit, output_unit, sensor_gain_um_per_v : optional
+        How the output was converted: the unit its header states, ``--output-unit``, ``--sensor-gain``.
+    coupling : bool
+        A coupling path (no lower bound on its gain).
+
+    Returns
+    -------
+    str or None
+    """
+    header = header_unit
+    where = f"Recording {src}, output column '{output_col}'"
+    if sensor_gain_um_per_v is not None:
+        how = f"(converted with the sensor gain {sensor_gain_um_per_v:g} µm/V)"
+        check = "check the sensor gain (--sensor-gain, in µm per V of the sensor's output)"
+        big_fix = small_fix = check
+    elif header is not None:
+        how = f"(in {header} by its header)"
+        big_fix = small_fix = f"check the unit in the header of column '{output_col}'"
+    elif output_unit is not None:
+        how = f"(in {output_unit}, as --output-unit says)"
+        big_fix = small_fix = "check --output-unit"
+    else:
+        how = "(read as µm: no unit in its header nor --output-unit)"
+        big_fix = "if it is in nm, give --output-unit nm (or write the unit in its header, e.g. 'y [nm]')"
+        small_fix = "if it is in mm or m, give --output-unit mm (or m)"
+    if input_range_v is not None and input_range_v > MAX_PLAUSIBLE_INPUT_V:
+        col = f" '{input_col}'" if input_col else ""
+        return (f"Recording {src}: the input column{col} spans {input_range_v:.4g} V, more than a piezo amplifier "
+                f"gives (about {MAX_PLAUSIBLE_INPUT_V / 1000:g} kV at most): if it is in mV, write the unit in its "
+                f"header (e.g. 'u_y [mV]').")
+    if output_range_um > MAX_PLAUSIBLE_RANGE_UM:
+        return (f"{where} spans {output_range_um:.4g} µm ({output_range_um / 1000:.3g} mm) {how}, more than a "
+                f"piezo actuator moves (about {MAX_PLAUSIBLE_RANGE_UM / 1000:g} mm at most): {big_fix}.")
+    if gain_um_per_v is not None and abs(gain_um_per_v) > MAX_PLAUSIBLE_GAIN_UM_PER_V:
+        return (f"{where} gives a static gain of {gain_um_per_v:.4g} µm/V ({gain_um_per_v / 1000:.3g} mm/V) {how}, "
+                f"more than a piezo actuator gives (about {MAX_PLAUSIBLE_GAIN_UM_PER_V / 1000:g} mm/V at most): "
+                f"{big_fix}.")
+    if (gain_um_per_v is not None and not coupling and 0 < abs(gain_um_per_v) < MIN_PLAUSIBLE_GAIN_UM_PER_V):
+        return (f"{where} gives a static gain of {gain_um_per_v:.3g} µm/V ({gain_um_per_v * 1000:.3g} nm/V) {how}, "
+                f"less than a piezo actuator gives on its own axis (about {MIN_PLAUSIBLE_GAIN_UM_PER_V * 1000:g} "
+                f"nm/V at least): {small_fix}.")
+    return None
+
+
+def warn_implausible_scale(data, gain_um_per_v: float | None = None, *, output_unit: str | None = None,
+                           sensor_gain_um_per_v: float | None = None, stacklevel: int = 3) -> None:
+    """Warn, naming the likely unit mistake, when a recording's scale is implausible for a piezo actuator.
+
+    Parameters
+    ----------
+    data : piezo_ident.io.recording.AxisData
+        The recording.
+    gain_um_per_v : float, optional
+        Its static gain in µm/V (default: the output's range over the input's).
+    output_unit, sensor_gain_um_per_v : optional
+        The recording options it was read with.
+
+    See Also
+    --------
+    implausible_scale : the bounds and the sentence.
+    """
+    import warnings
+    from pathlib import Path
+
+    import numpy as np
+
+    from piezo_ident.errors import PiezoIdentWarning
+
+    y_range = float(np.ptp(data.output_um))
+    u_range = float(np.ptp(data.input_v))
+    if gain_um_per_v is None and u_range > 0:
+        gain_um_per_v = y_range / u_range
+    msg = implausible_scale(Path(data.source).name, data.output_col, output_range_um=y_range,
+                            input_col=data.input_col, input_range_v=u_range, gain_um_per_v=gain_um_per_v,
+                            header_unit=data.recording.header_units.get(data.output_col), output_unit=output_unit,
+                            sensor_gain_um_per_v=sensor_gain_um_per_v, coupling=data.from_axis is not None)
+    if msg:
+        warnings.warn(msg, PiezoIdentWarning, stacklevel=stacklevel)

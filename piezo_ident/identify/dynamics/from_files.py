@@ -100,6 +100,7 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
 
     from piezo_ident.io.modelfile import load_model
     from piezo_ident.io.recording import load_axis_data
+    from piezo_ident.io.units import warn_implausible_scale
 
     paths = _paths(data_paths)
     if not paths:
@@ -112,6 +113,9 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
     validation = [load_axis_data(p, axis, **kw) for p in _paths(validate_paths)] or None
     if model_path is not None and Path(model_path).exists():
         load_model(model_path)  # refuse a foreign file before fitting, not after
+    for rec in records + (validation or []):
+        # a step recording's output range over its input range is the static gain, overshoot aside
+        warn_implausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v)
     result = fit_step_dynamics(records, n_zeros=n_zeros, n_poles=n_poles, coupling=from_axis is not None,
                                validate=validation)
     summary = dict(result.summary)

@@ -177,6 +177,11 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         voltage_limits_v = voltage_limits((model_doc or {}).get("axes", {}).get(in_axis, {}), in_axis)
     data = load_axis_data(data_path, axis, from_axis=from_axis, **rec_kw)
     val = load_axis_data(validate_path, axis, from_axis=from_axis, **rec_kw) if validate_path else None
+    from piezo_ident.io.units import warn_implausible_scale
+
+    for rec in (data, val):
+        if rec is not None:
+            warn_implausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v)
     invertible = from_axis is None
     fitter = PIFit(n_operators=n_ops, delay=d, start_s=start_s, monotone=monotone, invertible=invertible,
                    dynamics=dynamics, voltage_limits_v=voltage_limits_v)
