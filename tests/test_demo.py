@@ -93,3 +93,36 @@ def test_a_source_checkout_runs_the_demo_on_its_embedded_dataset():
     from piezo_ident.simulate.dataset import default_dataset_dir
 
     assert default_dataset_dir() == ROOT / "datasets" / "paper-cantilever"
+
+
+def _strings(doc):
+    if isinstance(doc, dict):
+        for v in doc.values():
+            yield from _strings(v)
+    elif isinstance(doc, list):
+        for v in doc:
+            yield from _strings(v)
+    elif isinstance(doc, str):
+        yield doc
+
+
+def test_provenance_names_files_never_a_machine_path_nor_the_staging_folder(demo_run):
+    """Issue #11: the model's `source` fields held absolute paths and `dynamics_source` the demo's staging folder."""
+    out, result = demo_run
+    assert result.exit_code == 0, result.output
+    machine = [str(out), str(out.resolve()), str(ROOT), "/tmp/", ".piezo-ident-"]
+    for path in sorted(out.rglob("*")):
+        if path.suffix not in (".json", ".md", ".html"):
+            continue
+        text = path.read_text()
+        for fragment in machine:
+            assert fragment not in text, f"{path.name} holds {fragment!r}"
+        if path.suffix == ".json":
+            for s in _strings(json.loads(text)):
+                assert not Path(s).is_absolute() and "\\\\" not in s, f"{path.name} holds the path {s!r}"
+    model = json.loads((out / "model.json").read_text())
+    y = model["axes"]["y"]
+    assert y["dynamics"]["source"] == ["step_y_10V.csv.gz"]
+    assert {s["source"] for s in y["dynamics"]["steps"]} == {"step_y_10V.csv.gz"}
+    assert y["hysteresis"]["source"] == "sine_y_10V.csv.gz"
+    assert y["hysteresis"]["fit"]["dynamics_source"] == "model.json"

@@ -215,6 +215,33 @@ def get_section(model: dict, axis: str, part: str, source: str = "the model",
     return sec
 
 
+def source_name(path) -> str:
+    """How MODEL.json names a file a section was made from: its name alone.
+
+    Never the absolute path of the machine that made it, nor a temporary staging folder (the demo
+    writes its model into one and moves it into place); the recordings beside a model are found by
+    their names.
+    """
+    return Path(str(path)).name
+
+
+def name_sources(section):
+    """``section`` with every ``source`` and ``dynamics_source`` value (a path, or a list of them) reduced
+    to the file name (:func:`source_name`), in nested dicts and lists too; returns the same object."""
+    if isinstance(section, dict):
+        for key, value in section.items():
+            if key in ("source", "dynamics_source") and isinstance(value, (str, os.PathLike)):
+                section[key] = source_name(value)
+            elif key in ("source", "dynamics_source") and isinstance(value, list):
+                section[key] = [source_name(v) if isinstance(v, (str, os.PathLike)) else v for v in value]
+            else:
+                name_sources(value)
+    elif isinstance(section, list):
+        for item in section:
+            name_sources(item)
+    return section
+
+
 def update_model(path: str | os.PathLike, axis: str, part: str, section: dict,
                  coupling_from: str | None = None, axis_fields: dict | None = None) -> dict:
     """Replace one section of MODEL.json (creating the file if needed), keep the rest, atomically.

@@ -98,7 +98,7 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
     """
     from pathlib import Path
 
-    from piezo_ident.io.modelfile import load_model
+    from piezo_ident.io.modelfile import load_model, name_sources
     from piezo_ident.io.recording import load_axis_data
     from piezo_ident.io.units import warn_implausible_scale
 
@@ -118,6 +118,7 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
         warn_implausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v)
     result = fit_step_dynamics(records, n_zeros=n_zeros, n_poles=n_poles, coupling=from_axis is not None,
                                validate=validation)
+    name_sources(result.section)     # provenance by file name, never a machine's absolute path
     summary = dict(result.summary)
     if model_path is not None:
         summary["model"] = str(model_path)

@@ -144,7 +144,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     ------
     InputError, ModelError, FitError
     """
-    from piezo_ident.io.modelfile import load_model, path_section, voltage_limits
+    from piezo_ident.io.modelfile import load_model, path_section, source_name, voltage_limits
     from piezo_ident.io.recording import load_axis_data
     from piezo_ident.models.dynamics import Dynamics
 
@@ -164,7 +164,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         holder = path_section(model_doc, axis, from_axis)
         if isinstance(holder.get("dynamics"), dict):
             dynamics = Dynamics.from_dict(holder["dynamics"])
-            dyn_source = str(model_path)
+            dyn_source = source_name(model_path)
     if with_dynamics and dynamics is None:
         where = f"the coupling path from {from_axis} to {axis}" if from_axis else f"axis {axis}"
         if model_doc is None:
