@@ -32,7 +32,7 @@ def recording_options(fn):
                      help="Measured-deflection column (default <axis>)."),
         click.option("--output-unit", type=UNITS, default=None,
                      help="Unit of the output column, converted to µm (default: the unit in its header, "
-                          "e.g. 'y [nm]', else um)."),
+                          "e.g. 'y [nm]', else µm)."),
         click.option("--sensor-gain", "sensor_gain_um_per_v", type=float, default=None, metavar="UM_PER_V",
                      help="Gain of the sensor in µm/V, for an output column holding the sensor's voltage "
                           "('y [V]', 'y [mV]', or a column without a unit)."),

@@ -34,7 +34,7 @@ def excite(plan_dir, sample_time_s, voltage_limits, axes, fmt, duration, as_json
     (hysteresis) and another held out for validation.  Every file has the
     columns t, u_y, u_z (both inputs, the idle one held at its operating
     voltage), starts and ends at rest there and stays within the limits.
-    Play each file from its first sample and write the measured y and z (um)
+    Play each file from its first sample and write the measured y and z (µm)
     into it as two more columns; then fit-all PLAN_DIR.
     """
     from piezo_ident.identify.plan import plan_summary, write_experiment_plan

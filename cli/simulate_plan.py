@@ -18,7 +18,7 @@ def simulate_plan(plan_dir, device_path, seed, as_json) -> None:
 
     The device (hysteresis, dynamics, coupling paths, sensor noise and
     quantisation of the model file) rests at the plan's operating voltages
-    and plays the files in the plan's order; the measured outputs (um) are
+    and plays the files in the plan's order; the measured outputs (µm) are
     written into each file as columns y and z, other columns kept.
     """
     import numpy as np

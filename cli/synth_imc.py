@@ -36,8 +36,8 @@ def _text(result, path: str) -> str:
             v = d.voltage
             peak = format_apart(v.peak_u_v, v.voltage_limits_v[1])[0]
             top, step = format_apart(v.max_step_um, v.step_um)
-            lines.append(f"  voltage: a full-range step of {step} um peaks at {peak} V"
-                         + ("" if v.within_limits else f"; steps up to {top} um stay within the limits"))
+            lines.append(f"  voltage: a full-range step of {step} µm peaks at {peak} V"
+                         + ("" if v.within_limits else f"; steps up to {top} µm stay within the limits"))
         lines += _resonance_lines(d)
         if not n.meets_spec:
             lines.append(f"  MISSES THE SPEC: {n.reason}")

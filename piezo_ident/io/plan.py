@@ -150,7 +150,7 @@ class Plan:
             "total_duration_s": round(self.total_duration_s, 9),
             "units": {"t": "s", "u_y": "V", "u_z": "V", "y": "um", "z": "um"},
             "instructions": ("Play each file on the rig from its first sample, with the device at rest at its "
-                             "operating voltage before it; write the measured outputs as columns y and z (um) "
+                             "operating voltage before it; write the measured outputs as columns y and z (in µm) "
                              "into the same file (same rows, same name, other columns kept); then run "
                              "piezo-ident fit-all on this folder."),
             "input_resolution_v": INPUT_RESOLUTION_V,

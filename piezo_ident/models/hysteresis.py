@@ -92,7 +92,7 @@ class PIModel:
         if not (np.isfinite(float(self.offset)) and np.all(np.isfinite(state))):
             raise ModelError("the PI offset and initial state must be finite numbers")
         if int(self.delay_samples) < 0:
-            raise ModelError("delay_samples must be >= 0")
+            raise ModelError(f"the delay of a PI model must be a number of samples >= 0, not {self.delay_samples}")
         object.__setattr__(self, "radii", radii)
         object.__setattr__(self, "weights", weights)
         object.__setattr__(self, "initial_state", state)

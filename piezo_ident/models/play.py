@@ -84,7 +84,7 @@ def play_bank(u, radii, initial_state=None) -> np.ndarray:
     radii = _as_f64(radii).ravel()
     p0 = np.zeros_like(radii) if initial_state is None else _as_f64(initial_state).ravel()
     if p0.shape != radii.shape:
-        raise ValueError("initial_state must have one entry per radius")
+        raise ValueError("the initial state must have one entry per operator")
     out = np.empty((u.shape[0], radii.shape[0]))
     _play_bank(u, radii, p0, out)
     return out
@@ -124,7 +124,7 @@ def pi_output(u, radii, weights, offset: float = 0.0, initial_state=None,
         raise ValueError("weights and radii must have the same length")
     p0 = np.zeros_like(radii) if initial_state is None else _as_f64(initial_state).ravel()
     if p0.shape != radii.shape:
-        raise ValueError("initial_state must have one entry per radius")
+        raise ValueError("the initial state must have one entry per operator")
     out = np.empty(u.shape[0])
     state = _pi_output(u, radii, weights, float(offset), p0, out)
     return (out, state) if return_state else out

@@ -61,16 +61,19 @@ def figure_compensated(data: dict, out_png: Path) -> Path:
         d = data[i]
         for row, o in enumerate(AXES):
             ax = axs[row, col]
-            ax.plot(d["ref"], d["y"][o], lw=0.8, color="C0" if i == o else "C3")
             if i == o:
-                ax.plot(d["ref"], d["ref"], "k--", lw=0.8, label="unit slope")
-                ax.legend(fontsize=8, loc="upper left")
+                # the unit slope as a wide pale band underneath, so the measured curve shows on top of it
+                ax.plot(d["ref"], d["ref"], color="0.8", lw=5, solid_capstyle="butt", zorder=1,
+                        label="unit slope (ideal)")
+                ax.plot(d["ref"], d["y"][o], lw=1.0, color="C0", zorder=3, label="measured, compensated")
                 ax.set_title(f"{o} vs {i}_hc: nonlinearity {d['before_pct']:.1f} % -> {d['after_pct']:.2f} %",
                              fontsize=10)
             else:
+                ax.plot(d["ref"], d["y"][o], lw=1.0, color="C3", zorder=3, label="measured coupling")
                 ax.set_title(f"{o} vs {i}_hc (remaining coupling)", fontsize=10)
-            ax.set_xlabel(f"{i}_hc [µm]")
-            ax.set_ylabel(f"{o} [µm]")
+            ax.legend(fontsize=8, loc="upper left")
+            ax.set_xlabel(f"compensated reference {i}_hc [µm]")
+            ax.set_ylabel(f"output {o} [µm]")
             ax.grid(alpha=0.3)
     fig.suptitle("Compensated static characteristics on the device (paper fig. 7)")
     return save_figure(fig, out_png)
@@ -142,7 +145,8 @@ def write_demo_report(res, files: dict, *, device_model=None) -> dict:
     f10 = figure_series(val, fig_dir / "fig10_step_series.png")
     f10d = figure_series(val, fig_dir / "fig10b_disturbance.png", name="disturbance")
     vs = res.validation["static"]
-    f9s = figure_steps(vs, fig_dir / "fig9_static_design.png")
+    f9s = figure_steps(vs, fig_dir / "fig9_static_design.png",
+                       title="Closed-loop step responses with the paper's static design C = F/K (cf. paper fig. 9)")
     sections.append(Section(
         "Closed loop",
         f"The full IMC design (non-minimum-phase zero kept in an all-pass factor, the rest of D inverted) on "
@@ -206,7 +210,7 @@ def _paper_table(res, comp) -> tuple[list, list]:
          format_ms(static.axes["y"].settling_time_s)],
         ["settling time, z_r = 11 µm (5 % band)", "≈ 20 ms", format_ms(z.settling_time_s),
          format_ms(static.axes["z"].settling_time_s)],
-        ["static error y / z", "null", f"{y.static_error_um * 1e3:+.1f} / {z.static_error_um * 1e3:+.1f} nm",
+        ["static error y / z", "0 (\"the static error is null\")", f"{y.static_error_um * 1e3:+.1f} / {z.static_error_um * 1e3:+.1f} nm",
          f"{static.axes['y'].static_error_um * 1e3:+.1f} / {static.axes['z'].static_error_um * 1e3:+.1f} nm"],
         ["coupling peak on z for the y_r step", "≤ 0.3/23 = 1.3 %", f"{100 * y.coupling_peak_ratio:.2f} %",
          f"{100 * static.axes['y'].coupling_peak_ratio:.2f} %"],

@@ -57,6 +57,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
             ax1.plot(t_ms, rec.output_um, ".", ms=2.5, color="0.55", label="measured")
             ax1.plot(t_ms, pred, "-", lw=1.4, color="C0", label="model: baseline + K ΔU · D(s) step")
             ax1.set_ylabel("output (µm)")
+            ax1.set_xlabel("time (ms)")
             zs = ", ".join(_root(z) for z in d.zeros if z.imag >= 0) or "none"
             ps = ", ".join(_root(p) for p in d.poles if p.imag >= 0)
             ax1.set_title(f"{Path(rec.source).name} ({kind}): fit {fit:.2f} %\n"
@@ -70,6 +71,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
             ins.plot(t_ms[lo:hi], pred[lo:hi], "-", lw=1.2, color="C0")
             ins.set_title("first samples after the step", fontsize=8)
             ins.set_xlabel("time (ms)", fontsize=8)
+            ins.set_ylabel("output (µm)", fontsize=8)
             ins.tick_params(labelsize=7)
             ins.grid(alpha=0.3)
             res_nm = (rec.output_um - pred) * 1e3

@@ -12,6 +12,7 @@ import numpy as np
 from piezo_ident.models.hysteresis import delayed
 from piezo_ident.identify.hysteresis.bank import model_output
 from piezo_ident.identify.hysteresis.metrics import line_fit
+from piezo_ident.identify.hysteresis.transients import output_mask
 from piezo_ident.report.common import pyplot, save_figure
 
 
@@ -73,6 +74,10 @@ def plot_loops(fit, path) -> Path:
     ax2.plot(t[first:][sl], err[first:][sl], lw=0.6, color="C3")
     ax2.set_xlabel("time [s]")
     ax2.set_ylabel("measured − model [µm]")
+    for k, (t0, t1) in enumerate(f.result_.excluded_s):
+        ax2.axvspan(t0, t1, color="0.6", alpha=0.3, lw=0, label="transient, left out" if k == 0 else None)
+    if f.result_.excluded_s:
+        ax2.legend(loc="upper right", fontsize=8)
     ax2.set_title(f"error: RMS {met.rms_error_um:.3g} µm ({met.rms_error_pct:.2f} %), "
                   f"max {met.max_error_um:.3g} µm ({met.max_error_pct:.2f} %)", fontsize=9)
     ax2.grid(alpha=0.3)
@@ -101,10 +106,12 @@ def plot_compensated(fit, path) -> Path:
     first = met.first_sample
     d = model.delay_samples
     ud = delayed(u, d)
-    ref_comp = model_output(model, u, ts, fit.dynamics)[first:]
-    ys = y[first:]
-    _, coef = line_fit(ud[first:], ys)
-    ref_line = coef[0] * ud[first:] + coef[1]
+    # the samples the fit's errors count: after the start, outside the transients it left out
+    keep = first + np.flatnonzero(output_mask(u.size, getattr(f, "transients_", []))[first:])
+    ref_comp = model_output(model, u, ts, fit.dynamics)[keep]
+    ys = y[keep]
+    _, coef = line_fit(ud[keep], ys)
+    ref_line = coef[0] * ud[keep] + coef[1]
     # model-only identity check: a sine reference over the fitted output range through H^-1 then H
     lo, hi = float(ref_comp.min()), float(ref_comp.max())
     k = np.arange(4000)
@@ -123,13 +130,16 @@ def plot_compensated(fit, path) -> Path:
     for ax, ref, title in ((axes[0], ref_line, "uncompensated (best straight line)"),
                            (axes[1], ref_comp, "with the PI compensator H⁻¹")):
         rms, mx = stats(ref)
-        ax.plot(ref[sl], ys[sl], ".", ms=1.5, color="C0" if ax is axes[1] else "0.5", label="measured")
-        ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="ideal: output = reference")
+        # the ideal line as a wide pale band underneath, so the measured points show on top of it
+        ax.plot([lo, hi], [lo, hi], color="0.8", lw=5, solid_capstyle="butt", zorder=1,
+                label="ideal: output = reference")
+        ax.plot(ref[sl], ys[sl], ".", ms=1.5, color="C0" if ax is axes[1] else "0.4", zorder=3, label="measured")
         ax.set_title(f"{title}\nerror RMS {rms:.2f} %, max {mx:.2f} % of range", fontsize=10)
         ax.set_xlabel("reference [µm]")
+        ax.set_ylabel(f"output {fit.axis} [µm]")
+        ax.tick_params(labelleft=True)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper left", markerscale=6, fontsize=8)
-    axes[0].set_ylabel(f"output {fit.axis} [µm]")
     fig.suptitle(f"compensated linearity (paper fig. 7-a); model-only check max |H(H⁻¹(v)) − v| = "
                  f"{ident_err:.1e} µm", fontsize=9)
     fig.tight_layout()

@@ -18,8 +18,8 @@ AXES = ("y", "z")
 LETTERS = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}
 
 
-def figure_steps(result, out_png) -> Path:
-    """Paper fig. 9: the two single-axis steps, direct and coupled axes.
+def figure_steps(result, out_png, title: str = "Closed-loop step responses (cf. paper fig. 9)") -> Path:
+    """Paper fig. 9: the two single-axis steps, direct and coupled axes (``title`` on top).
 
     Columns: the y_r step and the z_r step; rows: the y and z deflections.
     Solid: the true deflection; light: the sensor samples; dashed: the reference;
@@ -63,7 +63,7 @@ def figure_steps(result, out_png) -> Path:
             ax.grid(alpha=0.3)
             if row == 0 and col == 0:
                 ax.legend(loc="center right", fontsize=8)
-    fig.suptitle("Closed-loop step responses (cf. paper fig. 9)")
+    fig.suptitle(title)
     return save_figure(fig, out_png)
 
 
@@ -85,6 +85,8 @@ def figure_series(result, out_png, name: str = "series", title: str | None = Non
             if ev.axis == out_ax:
                 ax.axvspan(res.t[ev.start], res.t[ev.start] + result.settling_time_s, color="C3", alpha=0.08)
         ax.set_ylabel(f"{out_ax} (µm)")
+        ax.set_xlabel("time (s)")
+        ax.tick_params(labelbottom=True)
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize=8)
     for out_ax in AXES:

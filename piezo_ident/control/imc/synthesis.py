@@ -134,7 +134,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         try:
             k = float(sec.get("compensated_gain", 1.0))
         except (TypeError, ValueError):
-            raise ModelError(f"axis {ax}: compensated_gain must be a number, not "
+            raise ModelError(f"axes.{ax}.compensated_gain must be a number, not "
                              f"{sec.get('compensated_gain')!r}") from None
         # the delay counts samples of the hysteresis recording, whatever the rate of the steps or the loop
         hyst_ts = section_sample_time(sec["hysteresis"], f"axes.{ax}.hysteresis") or ax_ts[ax] or ts

@@ -117,7 +117,7 @@ def check_excitation(u: np.ndarray, y: np.ndarray, *, invertible: bool,
                              "is no invertible hysteresis model to fit: check the input and output columns")
         if slope < 0:
             warnings.warn(f"the output falls as the input rises (best straight-line slope {slope:.3g} per V): "
-                          "fitted as a falling characteristic (w_1 < 0 and every partial sum < 0), whose "
+                          "fitted as a falling characteristic (a negative first weight and every partial sum of the weights negative), whose "
                           "inverse falls too; the compensator expects references in the same signed "
                           "output coordinate as the recording", PiezoIdentWarning, stacklevel=3)
     lo, hi = (float(v) for v in voltage_limits_v)

@@ -245,8 +245,8 @@ def summary_text(fit: AxisHysteresisFit, model_path=None) -> str:
                          f"  {row['heldout_max_pct']:14.3f}{mark}")
 
     def fmt(label, mm):
-        return (f"  {label:<10} RMS {mm['rms_error_um']:.4g} um ({mm['rms_error_pct']:.3g} %), "
-                f"max {mm['max_error_um']:.4g} um ({mm['max_error_pct']:.3g} %) of {mm['output_range_um']:.4g} um; "
+        return (f"  {label:<10} RMS {mm['rms_error_um']:.4g} µm ({mm['rms_error_pct']:.3g} %), "
+                f"max {mm['max_error_um']:.4g} µm ({mm['max_error_pct']:.3g} %) of {mm['output_range_um']:.4g} µm; "
                 f"straight line: RMS {mm['line_rms_error_pct']:.3g} %, max {mm['line_max_error_pct']:.3g} %")
 
     if s.get("transients_excluded_s"):

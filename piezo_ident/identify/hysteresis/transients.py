@@ -267,10 +267,10 @@ def warn_transients(transients: list[Transient], sample_time_s: float, *, dynami
     else:
         what = ("transients (the actuator or its sensor settling, after a jump of the input or at the start) "
                 "that a hysteresis model alone cannot follow")
-        advice = ("to fit the actuator's transients instead, run fit-dynamics on a step recording first "
-                  "(fit-hysteresis then accounts for its dynamics)")
+        advice = ("to fit the actuator's transients instead, run fit-dynamics on a step recording first: "
+                  "fit-hysteresis then accounts for its dynamics")
     left = "the fit and of its errors" if fitted else "the errors"
     warnings.warn(f"{recording} holds {what}: {describe(transients, sample_time_s)}, with errors up to "
                   f"{worst:.3g} µm against at most {settled_um:.3g} µm elsewhere; these "
-                  f"{share * sample_time_s:.3g} s are left out of {left} ({advice})",
+                  f"{share * sample_time_s:.3g} s are left out of {left}; {advice}",
                   PiezoIdentWarning, stacklevel=stacklevel)
