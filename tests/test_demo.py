@@ -30,10 +30,38 @@ def _numbers(cell: str) -> list[float]:
     return [float(x) for x in re.findall(r"[-+]?\d+(?:\.\d+)?", cell)]
 
 
+#: what each figure the demo saved shows: {file name: {"title": suptitle, "axes": [per-axes dict]}}
+FIGURES: dict = {}
+
+
+def _recording_save_figure(original):
+    def save(fig, path, *args, **kwargs):
+        FIGURES[Path(path).name] = {
+            "title": fig._suptitle.get_text() if fig._suptitle is not None else "",
+            "axes": [{"title": ax.get_title(), "xlabel": ax.get_xlabel(), "ylabel": ax.get_ylabel(),
+                      "legend": ax.get_legend() is not None, "n_artists": len(ax.lines) + len(ax.collections),
+                      "lines": [(line.get_label(), line.get_zorder()) for line in ax.lines]}
+                     for ax in fig.axes],
+        }
+        return original(fig, path, *args, **kwargs)
+    return save
+
+
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
+    import sys
+
+    import piezo_ident.report.common as common
+    import piezo_ident.report.demo  # noqa: F401 - its figure modules, so their save_figure can be watched
+
     out = tmp_path_factory.mktemp("demo")
-    result = CliRunner().invoke(main, ["demo", "--out", str(out), "--json"])
+    original = common.save_figure
+    watched = [m for name, m in list(sys.modules.items())
+               if name.startswith("piezo_ident.report") and getattr(m, "save_figure", None) is original]
+    with pytest.MonkeyPatch.context() as mp:
+        for module in watched:
+            mp.setattr(module, "save_figure", _recording_save_figure(original))
+        result = CliRunner().invoke(main, ["demo", "--out", str(out), "--json"])
     return out, result
 
 
@@ -126,3 +154,30 @@ def test_provenance_names_files_never_a_machine_path_nor_the_staging_folder(demo
     assert {s["source"] for s in y["dynamics"]["steps"]} == {"step_y_10V.csv.gz"}
     assert y["hysteresis"]["source"] == "sine_y_10V.csv.gz"
     assert y["hysteresis"]["fit"]["dynamics_source"] == "model.json"
+
+
+def test_figures_label_every_axis_with_its_unit_and_show_the_compensated_curve(demo_run):
+    """Issue #11: the compensated characteristic hid under its unit-slope line (no legend entry), the static
+    design's figure carried the full design's title, some axes had no label."""
+    out, result = demo_run
+    assert result.exit_code == 0, result.output
+    links = re.findall(r"\]\(figures/([^)]+)\)", (out / "report.md").read_text())
+    assert set(links) <= set(FIGURES), set(links) - set(FIGURES)
+    unit = re.compile(r"[\[(][^\])]+[\])]")
+    for name in links:
+        for ax in FIGURES[name]["axes"]:
+            if ax["n_artists"]:
+                assert unit.search(ax["xlabel"]) and unit.search(ax["ylabel"]), (name, ax["title"], ax)
+    for ax in FIGURES["fig7_compensated.png"]["axes"]:
+        assert ax["legend"], ax["title"]
+        lines = dict(ax["lines"])
+        if "unit slope (ideal)" in lines:           # a direct panel: the measured curve is drawn above the line
+            assert lines["measured, compensated"] > lines["unit slope (ideal)"], ax
+    for ax in FIGURES["hysteresis_y_compensated.png"]["axes"]:
+        lines = dict(ax["lines"])
+        assert lines["measured"] > lines["ideal: output = reference"], ax
+    assert "static design" in FIGURES["fig9_static_design.png"]["title"]
+    assert "static design" not in FIGURES["fig9_closed_loop_steps.png"]["title"]
+    # the paper's "the static error is null", said as the paper says it, not as a JSON null
+    paper = _paper_table((out / "report.md").read_text())["static error y / z"][0]
+    assert paper != "null" and "0" in paper and "the static error is null" in paper
