@@ -172,10 +172,8 @@ class PIFit:
 
         Notes
         -----
-        Where the input jumps (or at the start), a transient the model does not follow (without
-        D(s), the actuator's dynamics; with D(s), what it does not explain) is found from the residual
-        and left out of the fit and its metrics, and the fit repeated; the operators still run through
-        it, so the initial state stays the one before the jump.
+        A transient the model does not follow, after a jump of the input or at the start, is left out
+        of the fit and its metrics (:mod:`~piezo_ident.identify.hysteresis.transients`).
 
         References
         ----------
@@ -193,23 +191,7 @@ class PIFit:
         falling = self.invertible and float(line_fit(u[first:], y_meas[first:])[1][0]) < 0
         y = -y_meas if falling else y_meas
 
-        # The transients after the input's jumps (and at the start) that the model does not follow are
-        # left out and the fit repeated, until the windows stop growing (at most MAX_PASSES fits; one
-        # when there are none, as on a plain sine or when D(s) explains them).
-        jumps = find_jumps(u, first)
-        transients: list = []
-        for n_pass in range(1, MAX_PASSES + 1):
-            keep = row_mask(u.size, transients, max_delay) if transients else None
-            n, table, found, model, solver = _fit_pass(self, u, y, first, filt, max_delay, keep)
-            if n_pass == MAX_PASSES:
-                break
-            err = y - model_output(model, u, ts, self.dynamics)
-            err[:max(first, found.delay_samples)] = np.nan
-            found_now = measure_transients(err, first, jumps, transients)
-            grown = merge(transients, found_now if n_pass == 1 else [t for t in found_now if t.strong])
-            if same_windows(grown, transients):
-                break
-            transients = grown
+        n, table, found, model, solver, transients = _fit_passes(self, u, y, first, filt, max_delay, ts)
         if self.delay == "auto" and self.invertible and found.delay_range is not None:
             warn_delay_range(u[first:], ts, found.delay_samples, found.delay_range)
         if not found.converged:
@@ -244,10 +226,9 @@ class PIFit:
                  recording: str = "the validation recording") -> FitMetrics:
         """Errors of the fitted model on another recording (held-out validation).
 
-        The operator states at the first sample of that recording are estimated
-        the same way as in :meth:`fit` (weights, radii and delay stay fixed);
-        ``start_s`` excludes its start-up from the metrics, and transients after its jumps that the
-        model does not follow are left out as in :meth:`fit` (with a warning naming their time ranges).
+        The operator states at its first sample are estimated as in :meth:`fit` (weights, radii and
+        delay stay fixed); ``start_s`` excludes its start-up from the metrics, and transients the model
+        does not follow are left out as in :meth:`fit` (with a warning naming their time ranges).
 
         Parameters
         ----------
@@ -268,26 +249,7 @@ class PIFit:
         ts = self.sample_time_s_ if sample_time_s is None else sample_time_s
         u, y, ts = check_data(u_v, y_um, ts)
         first = 0 if start_s is None else min(int(round(start_s / ts)), u.size - 2)
-        filt = sensor_filter(self.dynamics, ts)
-        transients: list = []
-        for n_pass in range(2):
-            keep = row_mask(u.size, transients, model.delay_samples) if transients else None
-            u_prev = best_u_prev(u, y, first, filt, model, self.search_rows, keep)
-            z0, _, _ = initial_state(float(u[0]), model.radii, u_prev)
-            m = replace(model, initial_state=z0)
-            pred = model_output(m, u, ts, self.dynamics)
-            if n_pass:
-                break
-            err = y - pred
-            err[:max(first, m.delay_samples)] = np.nan
-            transients = measure_transients(err, first, find_jumps(u, first))
-            if not transients:
-                break
-        keep = output_mask(u.size, transients)
-        warn_transients(transients, ts, dynamics_known=self.dynamics is not None,
-                        settled_um=settled_error((y - pred)[first:], keep[first:]), recording=recording,
-                        fitted=False)
-        return fit_metrics(u, y, pred, first, m.delay_samples, self.dynamics is not None, keep)
+        return _evaluate(self, model, u, y, ts, first, recording)
 
     def score(self, u_v, y_um, sample_time_s: float | None = None) -> float:
         """Coefficient of determination R² of the model on a recording (1 is perfect)."""
@@ -368,6 +330,55 @@ class PIFit:
 def fit_hysteresis(u_v, y_um, sample_time_s: float, **settings) -> HysteresisFit:
     """Fit a PI model; shorthand for ``PIFit(**settings).fit(u_v, y_um, sample_time_s).result_``."""
     return PIFit(**settings).fit(u_v, y_um, sample_time_s).result_
+
+
+def _fit_passes(fitter: PIFit, u, y, first, filt, max_delay, ts):
+    """The fit, repeated without the transients it finds: ``(n, operator_table, search, model, solver, transients)``.
+
+    The transients after the input's jumps (and at the start) that the model does not follow are left
+    out and the fit repeated, until the windows stop growing (at most :data:`MAX_PASSES` fits; one when
+    there are none, as on a plain sine or when D(s) explains them).  After the first pass only strong
+    transients may widen (see :attr:`~piezo_ident.identify.hysteresis.transients.Transient.strong`).
+    """
+    jumps = find_jumps(u, first)
+    transients: list = []
+    for n_pass in range(1, MAX_PASSES + 1):
+        keep = row_mask(u.size, transients, max_delay) if transients else None
+        n, table, found, model, solver = _fit_pass(fitter, u, y, first, filt, max_delay, keep)
+        if n_pass == MAX_PASSES:
+            break
+        err = y - model_output(model, u, ts, fitter.dynamics)
+        err[:max(first, found.delay_samples)] = np.nan
+        found_now = measure_transients(err, first, jumps, transients)
+        grown = merge(transients, found_now if n_pass == 1 else [t for t in found_now if t.strong])
+        if same_windows(grown, transients):
+            break
+        transients = grown
+    return n, table, found, model, solver, transients
+
+
+def _evaluate(fitter: PIFit, model: PIModel, u, y, ts: float, first: int, recording: str) -> FitMetrics:
+    """:meth:`PIFit.evaluate` on checked arrays: the initial state estimated, transients left out, the metrics."""
+    filt = sensor_filter(fitter.dynamics, ts)
+    transients: list = []
+    for n_pass in range(2):
+        keep = row_mask(u.size, transients, model.delay_samples) if transients else None
+        u_prev = best_u_prev(u, y, first, filt, model, fitter.search_rows, keep)
+        z0, _, _ = initial_state(float(u[0]), model.radii, u_prev)
+        m = replace(model, initial_state=z0)
+        pred = model_output(m, u, ts, fitter.dynamics)
+        if n_pass:
+            break
+        err = y - pred
+        err[:max(first, m.delay_samples)] = np.nan
+        transients = measure_transients(err, first, find_jumps(u, first))
+        if not transients:
+            break
+    keep = output_mask(u.size, transients)
+    warn_transients(transients, ts, dynamics_known=fitter.dynamics is not None,
+                    settled_um=settled_error((y - pred)[first:], keep[first:]), recording=recording,
+                    fitted=False)
+    return fit_metrics(u, y, pred, first, m.delay_samples, fitter.dynamics is not None, keep)
 
 
 def _fit_pass(fitter: PIFit, u, y, first, filt, max_delay, keep):
