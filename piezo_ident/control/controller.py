@@ -77,9 +77,9 @@ class AxisController:
         try:
             lo, hi = (float(v) for v in self.voltage_limits_v)
         except (TypeError, ValueError):
-            raise ModelError("the voltage limits must be two numbers [low, high] in V") from None
+            raise ModelError("voltage_limits must be two numbers [low, high] in V") from None
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise ModelError(f"the voltage limits must be finite with low < high, not [{lo:g}, {hi:g}] V")
+            raise ModelError(f"voltage_limits must be finite with low < high, not [{lo:g}, {hi:g}] V")
         if not self.internal_model.is_strictly_causal:
             raise ModelError(f"the internal model must be strictly causal: its b[0] is "
                              f"{self.internal_model.b[0]:g}, not exactly 0")
