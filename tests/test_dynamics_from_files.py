@@ -10,6 +10,7 @@ import pytest
 import piezo_ident.identify.dynamics.from_files as from_files
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.identify.dynamics import AxisDynamicsFit, fit_axis_dynamics, fit_step_dynamics
+from piezo_ident.io.modelfile import name_sources
 from piezo_ident.io.recording import load_axis_data
 
 DATASET = Path(__file__).resolve().parents[1] / "datasets" / "paper-cantilever"
@@ -22,7 +23,9 @@ def test_the_file_layer_fits_what_the_array_layer_fits():
     fit = fit_axis_dynamics(str(STEP_Z), "z", validate_paths=[STEP_Z])
     direct = fit_step_dynamics([load_axis_data(STEP_Z, "z")], validate=[load_axis_data(STEP_Z, "z")])
     assert isinstance(fit, AxisDynamicsFit)
-    assert json.dumps(fit.section, allow_nan=False) == json.dumps(direct.section, allow_nan=False)
+    # the file layer names the recordings by their file names (provenance, issue #11), the rest is the same
+    assert fit.section["source"] == [STEP_Z.name] and {s["source"] for s in fit.section["steps"]} == {STEP_Z.name}
+    assert json.dumps(fit.section, allow_nan=False) == json.dumps(name_sources(direct.section), allow_nan=False)
     assert fit.axis == "z" and fit.from_axis is None and fit.where == "axes.z.dynamics"
     assert fit.summary == dict(direct.summary, axis="z", from_axis=None)      # no model file given: none named
     assert fit.text() == direct.text() and "validation: fit" in fit.text()

@@ -78,7 +78,7 @@ def voltage_limits(axis_section: dict, axis: str, default: tuple[float, float] =
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError
     except (TypeError, ValueError):
-        raise ModelError(f"axes.{axis}.voltage_limits must be [low, high] in V with low < high") from None
+        raise ModelError(f"axis {axis}: voltage_limits must be [low, high] in V with low < high") from None
     return lo, hi
 
 
