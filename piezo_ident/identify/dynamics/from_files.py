@@ -159,8 +159,9 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
 
     from piezo_ident.identify.dynamics.orders import DELAY_MODES
     from piezo_ident.io.frf import file_kind
-    from piezo_ident.io.modelfile import load_model
+    from piezo_ident.io.modelfile import load_model, name_sources
     from piezo_ident.io.recording import load_axis_data
+    from piezo_ident.io.units import warn_implausible_scale
 
     check_kind(kind)
     if delay not in DELAY_MODES:
@@ -223,9 +224,12 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
         return _fit_broadband(records[0], axis, from_axis, model_path, n_zeros, n_poles, delay, reason,
                               auto=bool(kinds))
     reason = "; ".join(k.reason for k in kinds.values()) if kinds else "given"
+    for rec in records + (validation or []):
+        # a step recording's output range over its input range is the static gain, overshoot aside
+        warn_implausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v)
     result = fit_step_dynamics(records, n_zeros=n_zeros, n_poles=n_poles, coupling=from_axis is not None,
                                validate=validation, delay=delay)
-    section = result.section
+    section = name_sources(result.section)     # provenance by file name, never a machine's absolute path
     summary = dict(result.summary)
     if model_path is not None:
         summary["model"] = str(model_path)
@@ -248,6 +252,9 @@ def _estimate_summary(est, kind: str, section: dict, axis, from_axis, model_path
 
 
 def _estimate_section(est, kind: str, source: str, forced: bool) -> dict:
+    from piezo_ident.io.modelfile import source_name
+
+    source = source_name(source)                  # provenance by file name
     section = est.section()
     section.pop("candidates", None)
     section.update(kind=kind, source=[source], order_selection=est.order_selection(forced))

@@ -144,7 +144,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     ------
     InputError, ModelError, FitError
     """
-    from piezo_ident.io.modelfile import load_model, path_section, voltage_limits
+    from piezo_ident.io.modelfile import load_model, path_section, source_name, voltage_limits
     from piezo_ident.io.recording import load_axis_data
     from piezo_ident.models.dynamics import Dynamics
 
@@ -164,7 +164,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         holder = path_section(model_doc, axis, from_axis)
         if isinstance(holder.get("dynamics"), dict):
             dynamics = Dynamics.from_dict(holder["dynamics"])
-            dyn_source = str(model_path)
+            dyn_source = source_name(model_path)
     if with_dynamics and dynamics is None:
         where = f"the coupling path from {from_axis} to {axis}" if from_axis else f"axis {axis}"
         if model_doc is None:
@@ -177,14 +177,20 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         voltage_limits_v = voltage_limits((model_doc or {}).get("axes", {}).get(in_axis, {}), in_axis)
     data = load_axis_data(data_path, axis, from_axis=from_axis, **rec_kw)
     val = load_axis_data(validate_path, axis, from_axis=from_axis, **rec_kw) if validate_path else None
+    from piezo_ident.io.units import warn_implausible_scale
+
+    for rec in (data, val):
+        if rec is not None:
+            warn_implausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v)
     invertible = from_axis is None
     fitter = PIFit(n_operators=n_ops, delay=d, start_s=start_s, monotone=monotone, invertible=invertible,
                    dynamics=dynamics, voltage_limits_v=voltage_limits_v)
-    fitter.fit(data.input_v, data.output_um, data.sample_time_s)
+    fitter.fit(data.input_v, data.output_um, data.sample_time_s, recording=f"recording {Path(data.source).name}")
     val_metrics = None
     if val is not None:
         val_start = start_s if start_s is not None and start_s < val.n_samples * val.sample_time_s / 2 else None
-        val_metrics = fitter.evaluate(val.input_v, val.output_um, val.sample_time_s, start_s=val_start)
+        val_metrics = fitter.evaluate(val.input_v, val.output_um, val.sample_time_s, start_s=val_start,
+                                      recording=f"validation recording {Path(val.source).name}")
     model = fitter.model_
     res = fitter.result_
     units = {"input": "V", "output": "um", "radii": "V", "weights": "um/V", "offset": "um",
@@ -207,6 +213,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         "dynamics_accounted": bool(res.dynamics_accounted),
         "dynamics_source": dyn_source,
         "input_column": data.input_col, "output_column": data.output_col,
+        "transients_excluded_s": res.excluded_s,
         "solver": res.solver,
         "operator_table": res.operator_table,
     }
@@ -217,6 +224,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         "invertible": bool(model.is_invertible()), "metrics": fitter.metrics_.to_dict(),
         "validation": None if val_metrics is None else val_metrics.to_dict(),
         "operator_table": res.operator_table, "source": Path(data.source).name,
+        "transients_excluded_s": res.excluded_s,
     }
     return AxisHysteresisFit(fitter=fitter, section=section, summary=summary, axis=axis, from_axis=from_axis,
                              data=data, validation_data=val, dynamics=dynamics, dynamics_source=dyn_source)
@@ -237,10 +245,14 @@ def summary_text(fit: AxisHysteresisFit, model_path=None) -> str:
                          f"  {row['heldout_max_pct']:14.3f}{mark}")
 
     def fmt(label, mm):
-        return (f"  {label:<10} RMS {mm['rms_error_um']:.4g} um ({mm['rms_error_pct']:.3g} %), "
-                f"max {mm['max_error_um']:.4g} um ({mm['max_error_pct']:.3g} %) of {mm['output_range_um']:.4g} um; "
+        return (f"  {label:<10} RMS {mm['rms_error_um']:.4g} µm ({mm['rms_error_pct']:.3g} %), "
+                f"max {mm['max_error_um']:.4g} µm ({mm['max_error_pct']:.3g} %) of {mm['output_range_um']:.4g} µm; "
                 f"straight line: RMS {mm['line_rms_error_pct']:.3g} %, max {mm['line_max_error_pct']:.3g} %")
 
+    if s.get("transients_excluded_s"):
+        ranges = ", ".join(f"{a:.4g}-{b:.4g} s" for a, b in s["transients_excluded_s"][:5])
+        more = len(s["transients_excluded_s"]) - 5
+        lines.append(f"  transients left out of the fit: {ranges}" + (f" and {more} more" if more > 0 else ""))
     lines.append(fmt("fit", m))
     if s["validation"]:
         lines.append(fmt("validation", s["validation"]))
