@@ -33,7 +33,8 @@ from __future__ import annotations
 
 from piezo_ident import __version__
 from piezo_ident.errors import ModelError
-from piezo_ident.export.c_literals import C_AXES, _array, _literal  # noqa: F401  (shared with c_mimo)
+from piezo_ident.export.c_fragments import COMPENSATE, PARAMS_HEAD, PUSH, RESET, params_head
+from piezo_ident.export.c_literals import C_AXES, _array, _literal
 
 
 def _axis_parts(doc: dict, axis: str) -> dict:
@@ -263,10 +264,7 @@ def _source(comment: str, real: str, parts: dict) -> str:
         for key in ("radii", "weights", "initial_state", "b_q", "a_q", "b_g", "a_g"):
             arrays.append(_array(f"{ax}_{key}", p[key], fl, real))
         params.append(f"""static const axis_params_t {ax}_params = {{
-    {len(p["radii"])}, {ax}_radii, {ax}_weights, {ax}_initial_state,
-    {_literal(p["offset"], fl)}, {_literal(p["u_min"], fl)}, {_literal(p["u_max"], fl)},
-    {len(p["b_q"])}, {ax}_b_q, {len(p["a_q"])}, {ax}_a_q,
-    {len(p["b_g"])}, {ax}_b_g, {len(p["a_g"])}, {ax}_a_g,
+{params_head(p, ax, fl)}
     {p["n_e"]}, {p["n_v"]}, {p["n_yhat"]}
 }};
 """)
@@ -275,38 +273,19 @@ def _source(comment: str, real: str, parts: dict) -> str:
 
 /* The parameters of one axis (pointers to the static const arrays below). */
 typedef struct {{
-    size_t n_operators;
-    const {real} *radii;          /* compensator play-operator radii (um) */
-    const {real} *weights;        /* compensator weights (V/um) */
-    const {real} *initial_state;  /* operator states before the first sample (um) */
-    {real} offset;                /* compensator offset (V) */
-    {real} u_min, u_max;          /* voltage limits (V) */
-    size_t nb_q; const {real} *b_q; size_t na_q; const {real} *a_q;  /* IMC controller Q(z) */
-    size_t nb_g; const {real} *b_g; size_t na_g; const {real} *a_g;  /* internal model G^(z) */
+{PARAMS_HEAD.format(real=real)}
     size_t n_e, n_v, n_yhat;      /* history lengths used by this axis */
 }} axis_params_t;
 
 {"".join(arrays)}
 {"".join(params)}
 """
-    return body + _STEP_CODE.replace("REAL", real).replace("ZERO", zero)
+    code = PUSH + _STEP_CODE.replace("COMPENSATE", COMPENSATE).replace("RESET_ENTRY", RESET)
+    return body + code.replace("REAL", real).replace("ZERO", zero)
 
 
 # The loop itself, the same for every controller (REAL and ZERO are substituted).
 _STEP_CODE = """
-/* Shift a history by one sample: h[0] becomes x, the oldest value drops out. */
-static void push(REAL *h, size_t n, REAL x)
-{
-    size_t i;
-    if (n == 0) {
-        return;
-    }
-    for (i = n - 1; i > 0; --i) {
-        h[i] = h[i - 1];
-    }
-    h[0] = x;
-}
-
 static void axis_reset(const axis_params_t *P, piezo_controller_axis_state_t *S)
 {
     size_t i;
@@ -323,7 +302,7 @@ static void axis_reset(const axis_params_t *P, piezo_controller_axis_state_t *S)
         S->yhat[i] = ZERO;
     }
 }
-
+COMPENSATE
 /* The six lines of contract section 3 for one axis; returns u_k. */
 static REAL axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S, REAL r, REAL m)
 {
@@ -347,37 +326,14 @@ static REAL axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S, 
     for (i = 1; i < P->na_q; ++i) {
         v -= P->a_q[i] * S->v[i - 1];
     }
-    /* 5. play operators, weighted sum, clip */
-    u = P->offset;
-    for (i = 0; i < P->n_operators; ++i) {
-        REAL lo = v - P->radii[i];
-        REAL hi = v + P->radii[i];
-        REAL p = S->p[i];
-        if (p < lo) {
-            p = lo;
-        } else if (p > hi) {
-            p = hi;
-        }
-        S->p[i] = p;
-        u += P->weights[i] * p;
-    }
-    if (u < P->u_min) {
-        u = P->u_min;
-    } else if (u > P->u_max) {
-        u = P->u_max;
-    }
+    /* 5. */
+    u = compensate(P, S, v);
     push(S->e, P->n_e, e);
     push(S->v, P->n_v, v);
     push(S->yhat, P->n_yhat, yhat);
     return u;
 }
-
-void piezo_controller_reset(piezo_controller_state_t *s)
-{
-    axis_reset(&y_params, &s->y);
-    axis_reset(&z_params, &s->z);
-}
-
+RESET_ENTRY
 void piezo_controller_step(piezo_controller_state_t *s, REAL r_y, REAL r_z, REAL m_y, REAL m_z,
                            REAL *u_y, REAL *u_z)
 {

@@ -91,6 +91,7 @@ def mimo_source(comment: str, real: str, parts: dict) -> str:
     -------
     str
     """
+    from piezo_ident.export.c_fragments import COMPENSATE, PARAMS_HEAD, PUSH, RESET, params_head
     from piezo_ident.export.c_literals import C_AXES, _array, _literal
 
     fl = "float" if real == "float" else "double"
@@ -108,10 +109,7 @@ def mimo_source(comment: str, real: str, parts: dict) -> str:
         cross = (f"{p['n_sections']}, {ax}_sos_qx," if sections else
                  f"{len(p['b_qx'])}, {ax}_b_qx, {len(p['a_qx'])}, {ax}_a_qx, {len(p['a_qx']) - 1},")
         params.append(f"""static const axis_params_t {ax}_params = {{
-    {len(p["radii"])}, {ax}_radii, {ax}_weights, {ax}_initial_state,
-    {_literal(p["offset"], fl)}, {_literal(p["u_min"], fl)}, {_literal(p["u_max"], fl)},
-    {len(p["b_q"])}, {ax}_b_q, {len(p["a_q"])}, {ax}_a_q,
-    {len(p["b_g"])}, {ax}_b_g, {len(p["a_g"])}, {ax}_a_g,
+{params_head(p, ax, fl)}
     {cross}
     {len(p["b_gx"])}, {ax}_b_gx, {len(p["a_gx"])}, {ax}_a_gx,
     {p["n_e"]}, {p["n_v"]}, {p["n_q"]}, {p["n_yhat"]}, {p["n_gx"]}
@@ -125,14 +123,7 @@ def mimo_source(comment: str, real: str, parts: dict) -> str:
 /* The parameters of one axis (pointers to the static const arrays below); "x" marks the cross terms
  * from the other axis. */
 typedef struct {{
-    size_t n_operators;
-    const {real} *radii;          /* compensator play-operator radii (um) */
-    const {real} *weights;        /* compensator weights (V/um) */
-    const {real} *initial_state;  /* operator states before the first sample (um) */
-    {real} offset;                /* compensator offset (V) */
-    {real} u_min, u_max;          /* voltage limits (V) */
-    size_t nb_q; const {real} *b_q; size_t na_q; const {real} *a_q;      /* IMC controller Q(z) */
-    size_t nb_g; const {real} *b_g; size_t na_g; const {real} *a_g;      /* internal model G^(z) */
+{PARAMS_HEAD.format(real=real)}
     {cross_param}
     size_t nb_gx; const {real} *b_gx; size_t na_gx; const {real} *a_gx;  /* cross internal model (input v_o) */
     size_t n_e, n_v, n_q, n_yhat, n_gx;                                  /* history lengths of this axis */
@@ -149,6 +140,7 @@ typedef struct {{
     step = _STEP_CODE.replace("CROSS_Q", _CROSS_SECTIONS if sections else _CROSS_DIRECT)
     step = step.replace("CROSS_RESET", _RESET_SECTIONS if sections else _RESET_DIRECT)
     step = step.replace("CROSS_PUSH", _PUSH_SECTIONS if sections else _PUSH_DIRECT)
+    step = PUSH + step.replace("COMPENSATE", COMPENSATE).replace("RESET_ENTRY", RESET)
     return body + step.replace("REAL", real).replace("ZERO", zero)
 
 
@@ -196,19 +188,6 @@ _PUSH_SECTIONS = """for (i = 0; i < P->n_sections; ++i) {
 
 
 _STEP_CODE = """
-/* Shift a history by one sample: h[0] becomes x, the oldest value drops out. */
-static void push(REAL *h, size_t n, REAL x)
-{
-    size_t i;
-    if (n == 0) {
-        return;
-    }
-    for (i = n - 1; i > 0; --i) {
-        h[i] = h[i - 1];
-    }
-    h[0] = x;
-}
-
 static void fill(REAL *h, size_t n)
 {
     size_t i;
@@ -254,36 +233,18 @@ static void axis_predict(const axis_params_t *P, const piezo_controller_axis_sta
     N->e = r - (m - (N->g + N->gx));
 }
 
+COMPENSATE
 /* Lines 4-5 of one axis: v from its own error and the other axis's, the compensator; returns u_k. */
 static REAL axis_control(const axis_params_t *P, piezo_controller_axis_state_t *S,
                          const piezo_controller_axis_state_t *O, REAL e, REAL e_other, axis_now_t *N)
 {
-    REAL v, u;
-    size_t i;
+    REAL v;
 
     N->q = past(P->nb_q, P->b_q, S->e, P->na_q, P->a_q, S->q, P->b_q[0] * e);
     N->qx = cross_q(P, S, O, e_other, N);
     v = N->q + N->qx;
     N->v = v;
-    u = P->offset;
-    for (i = 0; i < P->n_operators; ++i) {
-        REAL lo = v - P->radii[i];
-        REAL hi = v + P->radii[i];
-        REAL p = S->p[i];
-        if (p < lo) {
-            p = lo;
-        } else if (p > hi) {
-            p = hi;
-        }
-        S->p[i] = p;
-        u += P->weights[i] * p;
-    }
-    if (u < P->u_min) {
-        u = P->u_min;
-    } else if (u > P->u_max) {
-        u = P->u_max;
-    }
-    return u;
+    return compensate(P, S, v);
 }
 
 static void axis_push(const axis_params_t *P, piezo_controller_axis_state_t *S, const axis_now_t *N)
@@ -297,12 +258,7 @@ static void axis_push(const axis_params_t *P, piezo_controller_axis_state_t *S, 
     push(S->gx, P->n_gx, N->gx);
 }
 
-void piezo_controller_reset(piezo_controller_state_t *s)
-{
-    axis_reset(&y_params, &s->y);
-    axis_reset(&z_params, &s->z);
-}
-
+RESET_ENTRY
 void piezo_controller_step(piezo_controller_state_t *s, REAL r_y, REAL r_z, REAL m_y, REAL m_z,
                            REAL *u_y, REAL *u_z)
 {

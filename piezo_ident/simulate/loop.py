@@ -329,24 +329,34 @@ def _sense(pi, pf, work, hprev, d, noise, quantum, out_m, out_y, k):  # pragma: 
 
 
 @njit(inline="always", cache=True)
+def _clip(x, lo, hi):  # pragma: no cover - compiled
+    """``x`` limited to ``[lo, hi]``."""
+    if x < lo:
+        return lo
+    if x > hi:
+        return hi
+    return x
+
+
+@njit(inline="always", cache=True)
+def _weighted_plays(x, f, work, ro, wo, so, nop, acc):  # pragma: no cover - compiled
+    """``acc + sum_i w_i p_i`` after moving the play operators (radii ``f[ro:]``, states ``work[so:]``) to ``x``."""
+    for i in range(nop):
+        s = play(x, f[ro + i], work[so + i])
+        work[so + i] = s
+        acc += f[wo + i] * s
+    return acc
+
+
+@njit(inline="always", cache=True)
 def _compensate(cf, ci, cwork, rec, vk):  # pragma: no cover - compiled
     """Line 5 of one axis: the play operators of its compensator, the weighted sum, the clip: U_k."""
     nop = ci[rec + AXIS_N_OPS]
     ro = ci[rec + AXIS_RADII]
     wo = ci[rec + AXIS_WEIGHTS]
     so = ci[rec + AXIS_STATE]
-    uk = cf[ci[rec + AXIS_OFFSET]]
-    for i in range(nop):
-        s = play(vk, cf[ro + i], cwork[so + i])
-        cwork[so + i] = s
-        uk += cf[wo + i] * s
-    ulo = cf[ci[rec + AXIS_U_LOW]]
-    uhi = cf[ci[rec + AXIS_U_HIGH]]
-    if uk < ulo:
-        uk = ulo
-    elif uk > uhi:
-        uk = uhi
-    return uk
+    uk = _weighted_plays(vk, cf, cwork, ro, wo, so, nop, cf[ci[rec + AXIS_OFFSET]])
+    return _clip(uk, cf[ci[rec + AXIS_U_LOW]], cf[ci[rec + AXIS_U_HIGH]])
 
 
 @njit(inline="always", cache=True)
@@ -358,20 +368,9 @@ def _advance(pi, pf, work, hprev, xtmp, out_u, k):  # pragma: no cover - compile
         rec = PLANT_HEADER + p * PATH_INTS
         iax = pi[rec + PATH_IN_AXIS]
         delay = pi[rec + PATH_DELAY]
-        uin = out_u[k - delay, iax] if k >= delay else out_u[0, iax]
-        if uin < plo:
-            uin = plo
-        elif uin > phi:
-            uin = phi
-        nop = pi[rec + PATH_N_OPS]
-        ro = pi[rec + PATH_RADII]
-        wo = pi[rec + PATH_WEIGHTS]
-        so = pi[rec + PATH_STATE]
-        h = pf[pi[rec + PATH_OFFSET]]
-        for i in range(nop):
-            s = play(uin, pf[ro + i], work[so + i])
-            work[so + i] = s
-            h += pf[wo + i] * s
+        uin = _clip(out_u[k - delay, iax] if k >= delay else out_u[0, iax], plo, phi)
+        h = _weighted_plays(uin, pf, work, pi[rec + PATH_RADII], pi[rec + PATH_WEIGHTS], pi[rec + PATH_STATE],
+                            pi[rec + PATH_N_OPS], pf[pi[rec + PATH_OFFSET]])
         md = pi[rec + PATH_W_DELAY]
         if md > 0:                       # w_k = h_{k-m} from the ring buffer, h_k in its place
             slot = pi[rec + PATH_W_BUF] + k % md

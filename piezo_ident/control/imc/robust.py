@@ -35,6 +35,19 @@ ROBUST_TOLERANCE = 0.05
 MAX_OVERSHOOT = 0.05
 
 
+@njit(inline="always", cache=True)
+def _difference_equation(b, a, x, y, k, first):  # pragma: no cover - compiled
+    """``y_k = sum_{i >= first} b_i x_{k-i} - sum_{i >= 1} a_i y_{k-i}`` (``a_0 = 1``; samples before 0 are 0)."""
+    acc = 0.0
+    for i in range(first, b.size):
+        if k - i >= 0:
+            acc += b[i] * x[k - i]
+    for i in range(1, a.size):
+        if k - i >= 0:
+            acc -= a[i] * y[k - i]
+    return acc
+
+
 @njit(cache=True)
 def _imc_step(qb, qa, gb, ga, pa, pb, pc, pd, gain, delay, n):  # pragma: no cover - compiled
     """Unit reference step through the IMC loop (Q, Ĝ difference equations) against a state-space plant."""
@@ -51,23 +64,9 @@ def _imc_step(qb, qa, gb, ga, pa, pb, pc, pd, gain, delay, n):  # pragma: no cov
         for i in range(nx):
             acc += pc[i] * x[i]
         y[k] = gain * acc
-        acc = 0.0
-        for i in range(1, gb.size):
-            if k - i >= 0:
-                acc += gb[i] * v[k - i]
-        for i in range(1, ga.size):
-            if k - i >= 0:
-                acc -= ga[i] * yh[k - i]
-        yh[k] = acc
+        yh[k] = _difference_equation(gb, ga, v, yh, k, 1)
         e[k] = 1.0 - (y[k] - yh[k])
-        acc = 0.0
-        for i in range(qb.size):
-            if k - i >= 0:
-                acc += qb[i] * e[k - i]
-        for i in range(1, qa.size):
-            if k - i >= 0:
-                acc -= qa[i] * v[k - i]
-        v[k] = acc
+        v[k] = _difference_equation(qb, qa, e, v, k, 0)
         h = v[k - delay] if k >= delay else 0.0
         for i in range(nx):
             s = pb[i] * h

@@ -46,6 +46,7 @@ from piezo_ident.identify.dynamics.frequency import MAX_POLES, _FrfData, search_
 from piezo_ident.identify.dynamics.order_search import BIC_TIE, Candidate, bic, choose_candidate
 from piezo_ident.identify.dynamics.rational import (_augmented_exp, covariance, format_root, least_squares_qr,
                                                     levenberg_marquardt, root_uncertainty, zoh_sensor_tf)
+from piezo_ident.identify.dynamics.numdiff import finite_differences
 
 #: input spectrum lines count down to this fraction of the strongest bin's power (60 dB)
 LINE_THRESHOLD = 1e-6
@@ -359,18 +360,9 @@ class _OutputError:
         base = k * forced + offset
         base[: free.shape[0]] += free @ x0
         jac = np.zeros((rec.n, x.size), order="F")
-        for i in range(p + 2):
-            if i == p:
-                continue
-            h = 1e-6 * max(1.0, abs(x[i]))
-            xp = x.copy()
-            xp[i] += h
-            if central:
-                xm = x.copy()
-                xm[i] -= h
-                jac[:, i] = (self.model(form, xp, k_unit) - self.model(form, xm, k_unit)) / (2 * h)
-            else:
-                jac[:, i] = (self.model(form, xp, k_unit) - base) / h
+        moved = [i for i in range(p + 2) if i != p]
+        jac[:, moved] = finite_differences(lambda xi: self.model(form, xi, k_unit), x, moved, central=central,
+                                           base=base)
         jac[:, p] = forced * k_unit
         jac[:, p + 2] = rec.y_scale
         jac[: free.shape[0], p + 3:] = free * rec.y_scale

@@ -33,6 +33,7 @@ from piezo_ident.errors import FitError
 from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.models.sampling import (cascade, expm_small, first_order_section, pair_roots, quadratic_section,
                                          zoh_sensor_tf_ss)
+from piezo_ident.identify.dynamics.numdiff import finite_differences
 
 #: a root whose standard deviation exceeds this fraction of its magnitude is reported as poorly determined
 POORLY_DETERMINED_REL_STD = 0.5
@@ -513,13 +514,7 @@ def root_uncertainty(form: RationalForm, theta: np.ndarray, cov: np.ndarray) -> 
     def gain(t):
         return form.dynamics(t).gain
 
-    gg = np.zeros(form.size)
-    for i in range(form.size):
-        h = 1e-6 * max(1.0, abs(theta[i]))
-        tp, tm = theta.copy(), theta.copy()
-        tp[i] += h
-        tm[i] -= h
-        gg[i] = (gain(tp) - gain(tm)) / (2 * h)
+    gg = finite_differences(gain, theta, range(form.size), central=True)
     modes = []
     for i, (p, g) in enumerate(zip(poles, jp)):
         if p.imag <= 0:

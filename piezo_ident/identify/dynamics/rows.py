@@ -32,6 +32,7 @@ from numba import njit
 
 from piezo_ident.identify.dynamics.records import StepRecord
 from piezo_ident.identify.steps import find_steps, step_increments
+from piezo_ident.identify.dynamics.numdiff import finite_differences
 
 #: samples after each step kept one by one, in slowest time constants of the current estimate ...
 RESOLVED_TIME_CONSTANTS = 12.0
@@ -264,16 +265,8 @@ class Problem:
         jac[:, lay.y0_slice] = self.weight[:, None] * self.level_columns()
         jac[:, lay.alpha_slice] = self.weight[:, None] * columns
         base = None if central else self.model(theta, lay, columns)
-        for i in range(lay.n_dyn):
-            h = 1e-6 * max(1.0, abs(theta[i]))
-            tp = theta.copy()
-            tp[i] += h
-            if central:
-                tm = theta.copy()
-                tm[i] -= h
-                jac[:, i] = (self.model(tp, lay) - self.model(tm, lay)) / (2 * h)
-            else:
-                jac[:, i] = (self.model(tp, lay) - base) / h
+        jac[:, : lay.n_dyn] = finite_differences(lambda t: self.model(t, lay), theta, range(lay.n_dyn),
+                                                 central=central, base=base)
         jac[:, : lay.n_dyn] *= self.weight[:, None]
         return jac
 

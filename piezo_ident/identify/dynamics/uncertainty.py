@@ -17,6 +17,7 @@ import numpy as np
 
 from piezo_ident.identify.dynamics.layout import Layout
 from piezo_ident.identify.dynamics.text import fmt_root
+from piezo_ident.identify.dynamics.numdiff import finite_differences
 
 #: a root whose standard deviation exceeds this fraction of its magnitude is reported as poorly determined
 POORLY_DETERMINED_REL_STD = 0.5
@@ -203,10 +204,5 @@ def _gain_std(lay: Layout, theta: np.ndarray, cov: np.ndarray) -> float:
         return num[0]
 
     g = np.zeros(lay.size)
-    for i in range(lay.n_dyn):
-        h = 1e-6 * max(1.0, abs(theta[i]))
-        tp, tm = theta.copy(), theta.copy()
-        tp[i] += h
-        tm[i] -= h
-        g[i] = (gain(tp) - gain(tm)) / (2 * h)
+    g[: lay.n_dyn] = finite_differences(gain, theta, range(lay.n_dyn), central=True)
     return float(np.sqrt(max(g @ cov @ g, 0.0)))

@@ -73,30 +73,29 @@ class AxisHysteresisFit:
         return summary_text(self, model_path)
 
 
-def parse_operators(value) -> int | str:
-    """``'auto'`` or a positive integer, from a CLI string."""
+def _auto_or_whole(value, message: str) -> int | str:
+    """``'auto'`` or the whole number of a CLI string; ``message`` (with ``{value}``) when it is neither."""
     text = str(value).strip().lower()
     if text == "auto":
         return "auto"
     try:
-        n = int(text)
+        return int(text)
     except ValueError:
-        raise InputError(f"--operators must be a whole number or 'auto', not {value!r}") from None
-    if not 1 <= n <= 100:
+        raise InputError(message.format(value=repr(value))) from None
+
+
+def parse_operators(value) -> int | str:
+    """``'auto'`` or a positive integer, from a CLI string."""
+    n = _auto_or_whole(value, "--operators must be a whole number or 'auto', not {value}")
+    if n != "auto" and not 1 <= n <= 100:
         raise InputError(f"--operators must be between 1 and 100, not {n}")
     return n
 
 
 def parse_delay(value) -> int | str:
     """``'auto'`` or a number of samples >= 0, from a CLI string."""
-    text = str(value).strip().lower()
-    if text == "auto":
-        return "auto"
-    try:
-        d = int(text)
-    except ValueError:
-        raise InputError(f"--delay must be 'auto' or a whole number of samples, not {value!r}") from None
-    if d < 0:
+    d = _auto_or_whole(value, "--delay must be 'auto' or a whole number of samples, not {value}")
+    if d != "auto" and d < 0:
         raise InputError(f"--delay must be >= 0 samples, not {d}")
     return d
 
