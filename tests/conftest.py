@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-REAL_DATA_DIR = REPO_ROOT.parent / "shared" / "datasets" / "yan9a-piezo-micromanipulator"
+REAL_DATA_DIR = Path(os.environ.get("PIEZO_IDENT_REAL_DATA",
+                                    REPO_ROOT.parent / "shared" / "datasets" / "yan9a-piezo-micromanipulator"))
 
 
 @pytest.fixture
