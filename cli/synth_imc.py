@@ -87,13 +87,31 @@ def _resonance_lines(d) -> list[str]:
     return lines
 
 
+def _cross_margin(fraction: float) -> str:
+    """The tolerated relative error of the cross paths in words ("any" where no finite error destabilises)."""
+    if not fraction < 1e6:
+        return "of any size (the loop stays stable whatever the cross paths are)"
+    return f"below {100 * fraction:.3g} %"
+
+
+def _coupling_state(c) -> str:
+    """Whether the cross terms were made, and whether they lower the predicted coupling."""
+    if not c.decoupled:
+        return "not cancelled (--decouple off)"
+    lower = any(c.predicted[ax] < 0.9 * c.predicted_decentralised[ax] for ax in c.predicted
+                if ax in c.predicted_decentralised)
+    if lower:
+        return "cancelled by cross terms (2x2 IMC)"
+    return "cross terms made (2x2 IMC), but they do not lower the predicted peak (the cross paths are too weak or too uncertain to cancel)"
+
+
 def _coupling_text(result) -> list[str]:
     c = result.coupling
     if c is None:
         return []
     other = {"y": "z", "z": "y"}
-    paths = ", ".join(f"U_{p.in_axis} -> {p.out_axis} {p.gain:.3g} um/um" for p in c.paths.values())
-    lines = [f"coupling: {'cancelled by cross terms (2x2 IMC)' if c.decoupled else 'not cancelled (--decouple off)'}; "
+    paths = ", ".join(f"U_{p.in_axis} -> {p.out_axis} {p.gain:.3g} µm/µm" for p in c.paths.values())
+    lines = [f"coupling: {_coupling_state(c)}; "
              f"paths linearised in the compensated domain: {paths or 'none above the noise'}"]
     for ax, peak in c.predicted.items():
         lines.append(f"  predicted peak of {other.get(ax, 'the other axis')} for a {ax} step: {_pct3(peak)} of the step"
@@ -106,7 +124,7 @@ def _coupling_text(result) -> list[str]:
         lines.append(f"  2x2 robustness: stable for output-multiplicative model errors below {_pct(r.small_gain_min)} "
                      f"(1/max sv(G^Q), worst at {r.small_gain_at_rad_s * hz:.3g} Hz); for independent relative errors "
                      f"of all four paths below {_pct(r.paths_min)} (structured singular value bound); for relative errors "
-                     f"of the cross paths alone below {r.cross_min:.3g} ({100 * r.cross_min:.3g} %)")
+                     f"of the cross paths alone {_cross_margin(r.cross_min)}")
     else:
         lines.append(f"  coupled loop: max sv(Q (G - G^)) = {c.coupled_loop_gain:.3g} on the identified cross paths "
                      f"({'below 1: stable' if c.coupled_loop_gain < 1 else 'not below 1: stability not guaranteed'})")

@@ -339,7 +339,7 @@ def _unreachable(p: _Problem, order: int) -> ModelError:
     return ModelError(f"{p.name}a settling time of {p.spec * 1e3:.4g} ms cannot be reached: the part of the model "
                       f"that cannot be inverted (the sensor's one-sample delay, "
                       f"{p.delay_samples + p.dynamics.delay_s / p.ts:.3g} more samples "
-                      f"of delay and {n_zeros} non-invertible zeros) alone settles in "
+                      f"of delay and {n_zeros} non-invertible zero{'' if n_zeros == 1 else 's'}) alone settles in "
                       f"{m.settling_time_s * 1e3:.4g} ms")
 
 

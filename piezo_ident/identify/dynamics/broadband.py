@@ -453,6 +453,7 @@ class _OutputError:
             "excitation_lines": int(rec.lines), "n_samples": int(rec.n), "n_samples_fitted": int(self.n_fit), "n_parameters": int(chosen.n_parameters),
             "converged": bool(res.converged), "iterations": int(res.iterations), "offset_um": float(offset),
         }
+        _warn_unexplained(metrics, at_noise)
         method = ("broadband record: start and order candidates from its H1 frequency response (vector fitting, "
                   "exact ZOH model), then output error on every sample with the exact ZOH simulation of K D(s) "
                   "exp(-s delay) (sensor convention), the initial state and the offset estimated jointly")
@@ -461,3 +462,31 @@ class _OutputError:
             dynamics=form.dynamics(theta), delay_s=float(delay),
             delay_std_s=float(np.sqrt(max(cov[p + 1, p + 1], 0.0)) * rec.ts), uncertainty=unc, metrics=metrics,
             candidates=[c.to_dict() for c in tried], method=method, sample_time_s=rec.ts, modes=modes)
+
+
+#: below this fit % a broadband model leaves more of the output unexplained than a linear stage measured with a
+#: decent sensor would (10 % of the output's variation in RMS)
+POOR_FIT_PERCENT = 90.0
+
+
+def _warn_unexplained(metrics: dict, at_noise: bool) -> None:
+    """Warn when the linear model explains little of the output, whatever the residual-input correlation says.
+
+    The correlation test cannot see a nonlinear response: the best linear model of a hysteretic device leaves a
+    residual uncorrelated with the input by construction, so the order search may stop "at the noise level" on a
+    residual that is mostly hysteresis.  The fit % says what the test cannot.
+    """
+    import warnings
+
+    from piezo_ident.errors import PiezoIdentWarning
+
+    fit = metrics["fit_percent"]
+    if fit >= POOR_FIT_PERCENT:
+        return
+    warnings.warn(f"the linear model explains only {fit:.1f} % of the broadband record (residual "
+                  f"{1e3 * metrics['residual_rms_um']:.3g} nm RMS"
+                  + (", uncorrelated with the input" if at_noise else "")
+                  + "): either the sensor noise is that large, or the device is not linear at this amplitude "
+                  "(hysteresis, drift); the dynamics and their standard deviations may then be biased: fit them "
+                  "from step recordings, or through the hysteresis model (fit-all)", PiezoIdentWarning, stacklevel=4)
+

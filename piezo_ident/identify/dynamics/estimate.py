@@ -101,7 +101,7 @@ class DynamicsEstimate:
         d, u, m = self.dynamics, self.uncertainty, self.metrics
         lines = [f"D(s) = {d.gain:.6g} · " + poly_text(d.zeros) + " / " + poly_text(d.poles) + "   (D(0) = 1)",
                  f"  static gain K = {self.static_gain:.6g} ± {self.static_gain_std:.2g} µm/V",
-                 f"  input delay {1e3 * self.delay_s:.4g} ms ± {1e3 * self.delay_std_s:.2g}"
+                 f"  input delay {1e3 * self.delay_s:.4g} ± {1e3 * self.delay_std_s:.2g} ms"
                  + (f" ({self.delay_s / self.sample_time_s:.3g} samples)" if self.sample_time_s else "")]
         for mode in self.modes:
             lines.append(f"  mode {mode['frequency_hz']:.5g} ± {mode['frequency_std_hz']:.2g} Hz, damping "

@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 
-from piezo_ident.errors import InputError
+from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.kinds import check_kind, time_record_kind
 from piezo_ident.identify.dynamics.result import fit_step_dynamics, summary_text
 
@@ -94,7 +94,8 @@ class AxisDynamicsFit:
             lines.append(f"  orders {z}/{p} chosen by BIC among {n} fitted candidates"
                          + ("" if verbose else " (--verbose lists them)"))
         if verbose:
-            lines.append(candidates_text(sel, *(("rel. RMS %", 100.0) if self.kind == "frf" else ("RMS nm", 1e3))))
+            lines.append(candidates_text(sel, *(("rel. RMS %", 100.0, "/noise") if self.kind == "frf"
+                                                  else ("RMS nm", 1e3, "xcorr"))))
         return "\n".join(lines)
 
 
@@ -275,8 +276,8 @@ def _fit_frf(path, axis, from_axis, model_path, n_zeros, n_poles, output_unit, s
         est = fit_frequency_response(frf.frequency_hz, frf.response_um_per_v, coherence=frf.coherence,
                                      n_zeros=n_zeros, n_poles=n_poles, sample_time_s=sample_time_s,
                                      sampled=sample_time_s is not None, max_delay_s=_max_delay(delay))
-    except InputError as exc:
-        raise InputError(f"Frequency response {frf.source}: {exc}") from None
+    except (InputError, FitError) as exc:
+        raise type(exc)(f"Frequency response {frf.source}: {exc}") from None
     section = _estimate_section(est, "frf", frf.source, n_zeros is not None and n_poles is not None)
     section["sampled"] = sample_time_s is not None
     summary = _estimate_summary(est, "frf", section, axis, from_axis, model_path)

@@ -191,15 +191,18 @@ def dead_time_of(records) -> int:
     return dead_time_samples(prob, noise, q)
 
 
-def candidates_text(selection: dict, rms_label: str = "RMS nm", rms_scale: float = 1e3) -> str:
+def candidates_text(selection: dict, rms_label: str = "RMS nm", rms_scale: float = 1e3,
+                    ratio_label: str = "/noise") -> str:
     """The candidates table of an order selection, one line per fitted variant (for ``--verbose``).
 
     ``selection`` is an ``order_selection`` section: ``chosen`` ``[z, p]``, ``delay`` and ``candidates`` rows
     (``zeros``, ``poles``, ``delay``, ``n_parameters``, ``bic``, ``residual_rms_um`` or ``residual_rms``,
-    ``noise_ratio``, ``error``); ``rms_scale`` converts the residual RMS to ``rms_label``.
+    ``noise_ratio``, ``error``); ``rms_scale`` converts the residual RMS to ``rms_label``; ``ratio_label`` heads
+    the ``noise_ratio`` column (for a broadband record it is the residual-input correlation over its expected
+    value, not a residual over the noise).
     """
     lines = ["  orders tried (BIC: lower is better; * chosen):",
-             f"    {'zeros':>5} {'poles':>5} {'delay':>9} {'params':>6} {'BIC':>12} {rms_label:>10} {'/noise':>7}"]
+             f"    {'zeros':>5} {'poles':>5} {'delay':>9} {'params':>6} {'BIC':>12} {rms_label:>10} {ratio_label:>7}"]
     chosen = selection.get("chosen")
     marked = False
     for row in selection.get("candidates", []):

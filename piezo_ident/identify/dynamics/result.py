@@ -95,7 +95,7 @@ def summary_text(fitter: StepFit, section: dict, verbose: bool = False) -> str:
             lines.append(f"  {kind} {fmt_root(ru.value):>22} rad/s  ± {ru.std_re:.3g} (re) ± {ru.std_im:.3g} (im)")
     lines.append(f"  gain {d.gain:.6g} ± {f.gain_std_:.3g}")
     if f.fit_delay:
-        lines.append(f"  input delay {1e3 * f.delay_s_:.4g} ms ± {1e3 * f.delay_std_s_:.2g} "
+        lines.append(f"  input delay {1e3 * f.delay_s_:.4g} ± {1e3 * f.delay_std_s_:.2g} ms "
                      f"({f.delay_s_ / f.sample_time_s_:.3g} samples)")
     m = f.metrics_
     lines.append(f"  fit {m.fit_percent:.2f} %, residual RMS {1000 * m.residual_rms_um:.3g} nm, "
