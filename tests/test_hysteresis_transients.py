@@ -104,7 +104,10 @@ def test_a_jump_inside_a_sine_is_found_where_it_is(at, size_v, slew, sign):
     assert len(jumps) == 1
     j = jumps[0]
     assert j.start == at and j.end == at - 1 + slew
-    assert j.after_v - j.before_v == pytest.approx(sign * size_v, abs=0.05)
+    # the levels are the samples before and after the slew: the sine itself moves by up to its slope
+    # (4 V x 2 pi x 1 Hz) times the slew's duration in between
+    sine_moves_v = 4.0 * 2 * np.pi * 1.0 * slew * TS
+    assert j.after_v - j.before_v == pytest.approx(sign * size_v, abs=sine_moves_v + 1e-9)
 
 
 def test_every_step_of_a_step_train_is_a_jump_and_small_steps_are_not():
