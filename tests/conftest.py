@@ -23,3 +23,12 @@ def REAL_DATA() -> Path:  # noqa: N802 - the name says it is a fixed location
     if not REAL_DATA_DIR.is_dir():
         pytest.skip(f"real recordings not available at {REAL_DATA_DIR}")
     return REAL_DATA_DIR
+
+
+# CI runs the same hypothesis examples every time (a failure there is reproducible, never a flake of the
+# draw); a developer's run draws new ones and finds new edge cases.
+from hypothesis import settings as _hypothesis_settings  # noqa: E402
+
+_hypothesis_settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
+if os.environ.get("CI"):
+    _hypothesis_settings.load_profile("ci")
