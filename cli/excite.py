@@ -20,7 +20,7 @@ def _axes(value: str) -> tuple[str, ...]:
               metavar="LO HI", help="Amplifier limits of both inputs in V (e.g. 0 100 for a unipolar stack).")
 @click.option("--axes", "axes", default="y,z", show_default=True, metavar="y,z",
               help="The inputs to drive (the other is held at its operating voltage in every file anyway).")
-@click.option("--format", "fmt", type=click.Choice(["csv", "mat"]), default="csv", show_default=True,
+@click.option("--format", "fmt", type=click.Choice(["csv", "csv.gz", "mat"]), default="csv", show_default=True,
               help="File format of the experiments.")
 @click.option("--duration", default="default", show_default=True, metavar="short|default|long|SCALE",
               help="Rig time: short (x0.5), default (about 2 min), long (x2), or a scale factor 0.25 to 4.")

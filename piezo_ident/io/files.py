@@ -31,8 +31,8 @@ from typing import Any
 
 from piezo_ident.errors import InputError, ModelError
 
-__all__ = ["atomic_path", "json_text", "mode_from_umask", "read_json", "staged_directory", "to_json_types",
-           "write_bytes_atomic", "write_files_atomic", "write_json_atomic", "write_text_atomic"]
+__all__ = ["atomic_path", "gzip_bytes", "json_text", "mode_from_umask", "read_json", "staged_directory",
+           "to_json_types", "write_bytes_atomic", "write_files_atomic", "write_json_atomic", "write_text_atomic"]
 
 
 # --------------------------------------------------------------------------- JSON
@@ -168,6 +168,18 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     """
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         fh.write(data)
+
+
+def gzip_bytes(data: bytes, compresslevel: int = 9) -> bytes:
+    """``data`` gzip-compressed with no time stamp and no file name in the header: the same bytes every run
+    (a dataset regenerates bit for bit)."""
+    import gzip
+    import io
+
+    packed = io.BytesIO()
+    with gzip.GzipFile(filename="", mode="wb", fileobj=packed, mtime=0, compresslevel=compresslevel) as gz:
+        gz.write(data)
+    return packed.getvalue()
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:

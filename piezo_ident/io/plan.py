@@ -1,7 +1,7 @@
 """PLAN_DIR: the experiment plan on disk (contract section 2b) and the recordings made from it.
 
 ``piezo-ident excite -o PLAN_DIR`` writes one file per experiment (CSV with columns ``t``, ``u_y``, ``u_z``,
-or MATLAB ``.mat`` with those vectors) and ``PLAN_DIR/plan.json``::
+plain or gzip-compressed ``.csv.gz``, or MATLAB ``.mat`` with those vectors) and ``PLAN_DIR/plan.json``::
 
     {"schema": "piezo-ident/plan", "version": 1, "sample_time": 0.0002,
      "voltage_limits": {"y": [-10.0, 10.0], "z": [-10.0, 10.0]},
@@ -29,7 +29,7 @@ import numpy as np
 
 from piezo_ident import __version__
 from piezo_ident.errors import InputError
-from piezo_ident.io.files import staged_directory
+from piezo_ident.io.files import gzip_bytes, staged_directory
 from piezo_ident.io.schema import PLAN_SCHEMA_FILE, check_document, load_schema
 from piezo_ident.io.modelfile import (operating_voltage, read_json, write_bytes_atomic,
                                       write_json_atomic)
@@ -38,7 +38,7 @@ PLAN_SCHEMA = "piezo-ident/plan"
 PLAN_VERSION = 1
 PLAN_FILE = "plan.json"
 AXES = ("y", "z")
-FORMATS = ("csv", "mat")
+FORMATS = ("csv", "csv.gz", "mat")
 #: the inputs are designed on, printed at and checked against this grid (CSV ``%.6f``)
 INPUT_RESOLUTION_V = 1e-6
 _STEPS_PER_V = 1_000_000
@@ -233,7 +233,7 @@ def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv") -> lis
         A designed plan (with its signals).
     plan_dir : path-like
         Created; an existing directory must be empty.
-    fmt : {'csv', 'mat'}
+    fmt : {'csv', 'csv.gz', 'mat'}
 
     Returns
     -------
@@ -256,7 +256,9 @@ def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv") -> lis
     with staged_directory(target) as staging:
         for exp in plan.experiments:
             cols = experiment_columns(plan, exp)
-            data = _csv_bytes(cols) if fmt == "csv" else _mat_bytes(cols)
+            data = _mat_bytes(cols) if fmt == "mat" else _csv_bytes(cols)
+            if fmt == "csv.gz":
+                data = gzip_bytes(data)
             write_bytes_atomic(staging / exp.file, data)
         doc = plan.to_dict()
         doc["format"] = fmt
@@ -393,7 +395,7 @@ def write_outputs(path: str | os.PathLike, outputs: dict[str, np.ndarray]) -> No
     Parameters
     ----------
     path : path-like
-        A ``.csv`` or ``.mat`` file of a plan.
+        A ``.csv``, ``.csv.gz`` or ``.mat`` file of a plan.
     outputs : dict
         ``{'y': ..., 'z': ...}``, each of the file's length; existing columns of those names are replaced.
     """
@@ -415,5 +417,5 @@ def write_outputs(path: str | os.PathLike, outputs: dict[str, np.ndarray]) -> No
         if values.shape != (len(frame),):
             raise InputError(f"{path} has {len(frame)} rows but {values.size} values of {name} were given")
         frame[name] = [OUTPUT_FORMAT % v for v in values]
-    text = frame.to_csv(index=False, lineterminator="\n")
-    write_bytes_atomic(path, text.encode("utf-8"))
+    data = frame.to_csv(index=False, lineterminator="\n").encode("utf-8")
+    write_bytes_atomic(path, gzip_bytes(data) if path.name.lower().endswith(".gz") else data)
