@@ -1,4 +1,4 @@
-"""`piezo-ident demo`: the whole chain on the embedded dataset."""
+"""`piezo-ident demo`: the whole workflow (excite, simulate-plan, fit-all, synth-imc, validate, export) on the embedded device."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ from .common import emit, json_option
 @click.option("--out", "out_dir", default="piezo-ident-demo", show_default=True, type=click.Path(file_okay=False),
               metavar="DIR", help="Where model.json, controller.json and the report go.")
 @click.option("--dataset", "dataset_dir", default=None, type=click.Path(file_okay=False, exists=True), metavar="DIR",
-              help="A dataset folder laid out like datasets/paper-cantilever (default: the embedded one).")
+              help="A recorded plan (plan.json and its files with y and z), e.g. datasets/paper-cantilever or your "
+                   "own; default: the default plan, played on the embedded simulated device.")
 @click.option("--settling-time", "settling_time_s", type=float, default=0.02, show_default=True, metavar="S",
               help="Closed-loop settling-time spec in s (5 % band).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sensor noise in the simulations.")
@@ -21,39 +22,44 @@ from .common import emit, json_option
 @json_option
 def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: int, no_report: bool,
          as_json: bool) -> None:
-    """Run the whole pipeline on the embedded dataset.
+    """Run the whole workflow on the embedded simulated device.
 
-    Fits both axes (hysteresis with its inverse, dynamics, coupling),
-    synthesises the IMC controller (full design, and the paper's static one
-    for comparison), validates both in closed loop on the identified model
-    and on the simulated device, and writes model.json, controller.json and a
-    report (report.html, report.md, figures/) into DIR.  Exit 1 when the full
-    design misses the spec.
+    excite (the default experiment plan, into DIR/plan), simulate-plan (played
+    on the device of datasets/paper-cantilever/truth.json: the embedded
+    dataset's recordings), fit-all (every path), synth-imc (full design, and
+    the paper's static one for comparison), validate (on the identified model
+    and on the device), export (C and MATLAB, DIR/export), and a report
+    (report.html, report.md, figures/) into DIR.  Exit 1 when the full design
+    misses the spec.
     """
+    import tempfile
     from pathlib import Path
 
-    from piezo_ident.simulate.dataset import default_dataset_dir, make_paper_dataset
+    from piezo_ident.io.files import write_json_atomic
     from piezo_ident.pipeline import run_pipeline
     from piezo_ident.report.common import format_ms
+    from piezo_ident.simulate.dataset import default_dataset_dir
+    from piezo_ident.simulate.plant import paper_cantilever
 
     t0 = time.perf_counter()
     say = (lambda line: None) if as_json else (
         lambda line: click.echo(f"[{time.perf_counter() - t0:5.1f} s] {line}"))
     out = Path(out_dir)
-    data = Path(dataset_dir) if dataset_dir else default_dataset_dir()
-    if data is None:
-        data = out / "dataset"
-        say(f"no source checkout here: regenerating the embedded dataset into {data} (seed 2011)")
-        make_paper_dataset(data)
-    else:
-        say(f"dataset {data}")
-    truth = data / "truth.json"
-    res = run_pipeline(data, out, settling_time_s=settling_time_s, seed=seed, report=not no_report,
-                       device_model=truth if truth.exists() else None, progress=say)
+    with tempfile.TemporaryDirectory(prefix="piezo-ident-demo-") as tmp:
+        data = Path(dataset_dir) if dataset_dir else None
+        embedded = default_dataset_dir()
+        truth = (data or embedded or Path(tmp)) / "truth.json"
+        if not truth.exists() and data is None:
+            # no source checkout: the embedded device is the same plant, written as a model file
+            write_json_atomic(truth, paper_cantilever().to_model())
+        res = run_pipeline(data, out, settling_time_s=settling_time_s, seed=seed, report=not no_report,
+                           device_model=truth if truth.exists() else None, progress=say)
     summary = {
         "passed": res.passed,
         "model": str(res.model_path), "controller": str(res.controller_path),
         "static_controller": str(res.static_controller_path),
+        "plan": str(res.plan_dir), "export": [str(p) for p in res.exported],
+        "plan_fit": res.plan_fit.summary(),
         "report": str(res.report.get("html")) if res.report else None,
         "validation": {name: v.to_dict()["axes"] for name, v in res.validation.items()},
         "seconds": time.perf_counter() - t0,
@@ -63,7 +69,7 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
         for ax, s in val.axes.items():
             lines.append(f"{name:16s} {ax:4s} {format_ms(s.settling_time_s):>10s} {s.static_error_um * 1e3:+10.1f} nm "
                          f"{100 * s.coupling_peak_ratio:8.2f} %  {'met' if val.passed else 'MISSED'}")
-    lines.append(f"\nwrote {res.model_path}, {res.controller_path}"
+    lines.append(f"\nwrote {res.model_path}, {res.controller_path}, {res.out_dir / 'export'}"
                  + (f", {res.report['html']}" if res.report else "")
                  + f" in {time.perf_counter() - t0:.1f} s")
     emit(summary, as_json, "\n".join(lines))

@@ -22,6 +22,7 @@ from .common import PiezoGroup
 from .demo import demo
 from .excite import excite
 from .export import export
+from .fit_all import fit_all
 from .fit_dynamics import fit_dynamics
 from .fit_hysteresis import fit_hysteresis
 from .simulate_plan import simulate_plan
@@ -42,11 +43,12 @@ def main() -> None:
       validate        closed loop on the coupled nonlinear 2-DOF plant
     'piezo-ident demo' runs them all on the embedded dataset.
     'piezo-ident excite' says what to record on the rig (an experiment plan);
-    'piezo-ident simulate-plan' plays it on a simulated device.
+    'piezo-ident simulate-plan' plays it on a simulated device;
+    'piezo-ident fit-all' fits every path from its recordings.
     """
 
 
-for _cmd in (fit_hysteresis, fit_dynamics, synth_imc, validate, export, demo, excite, simulate_plan):
+for _cmd in (fit_hysteresis, fit_dynamics, synth_imc, validate, export, demo, excite, simulate_plan, fit_all):
     main.add_command(_cmd)
 
 

@@ -1,14 +1,17 @@
-"""The whole chain in one short function: recordings -> model -> controller -> verified closed loop.
+"""The whole chain in one short function: experiment plan -> recordings -> model -> controller -> verified loop.
 
-:func:`run_pipeline` is exactly what a user does by hand with the four commands
-(the README shows both); ``piezo-ident demo`` calls it on the embedded dataset::
+:func:`run_pipeline` is exactly what a user does by hand with the commands (the README shows both);
+``piezo-ident demo`` calls it with the embedded simulated device in place of the rig::
 
-    fit-dynamics   step_<ax>_10V        --axis <ax>                  (D(s), K, sensor noise)
-    fit-hysteresis sine_<ax>_10V        --axis <ax> --validate sine_<ax>_5V   (dynamics accounted for)
-    fit-dynamics   step_<in>_10V        --axis <out> --from-axis <in>        (coupling paths)
-    fit-hysteresis sine_<in>_10V        --axis <out> --from-axis <in>
+    excite         -o plan/                                   (the default experiment plan)
+    simulate-plan  plan/ --device truth.json --seed 2012      (the rig: y and z written into each file)
+    fit-all        plan/ -o model.json                        (every path, in order; the experiment's report page)
     synth-imc      model.json --settling-time 0.02 [--design static]
     validate       controller.json --model model.json
+    export         controller.json --format c -o export/      (and --format matlab)
+
+Given a recorded plan (``dataset_dir``: the embedded ``datasets/paper-cantilever`` or the user's own
+recordings), the first two steps are skipped.
 """
 
 from __future__ import annotations
@@ -25,7 +28,12 @@ CROSS = (("y", "z"), ("z", "y"))  # (input axis, output axis)
 
 @dataclass
 class PipelineResult:
-    """What :func:`run_pipeline` produced: files, fits, designs and validations."""
+    """What :func:`run_pipeline` produced: files, fits, designs and validations.
+
+    ``plan_fit`` is the :class:`~piezo_ident.identify.fit_all.PlanFit`; ``dynamics_fits`` and
+    ``hysteresis_fits`` are its fits by path; ``simulated`` the
+    :class:`~piezo_ident.simulate.plan.SimulatedPlan` when the plan was played here (else None).
+    """
 
     out_dir: Path
     model_path: Path
@@ -37,6 +45,10 @@ class PipelineResult:
     synthesis: dict = field(default_factory=dict)          # {'full'|'static': SynthesisResult}
     validation: dict = field(default_factory=dict)         # {name: ValidationResult}
     report: dict = field(default_factory=dict)
+    plan_dir: Path | None = None
+    plan_fit: object = None
+    simulated: object = None
+    exported: list = field(default_factory=list)
 
     def rebase(self, out_dir: Path) -> None:
         """Point the paths at ``out_dir`` after the staged files were moved there."""
@@ -44,6 +56,11 @@ class PipelineResult:
         self.out_dir = out_dir
         for name in ("model_path", "controller_path", "static_controller_path"):
             setattr(self, name, out_dir / getattr(self, name).relative_to(old))
+        if self.plan_dir is not None and self.plan_dir.is_relative_to(old):
+            self.plan_dir = out_dir / self.plan_dir.relative_to(old)
+        self.exported = [out_dir / Path(p).relative_to(old) for p in self.exported]
+        if self.plan_fit is not None:
+            self.plan_fit.plan_dir, self.plan_fit.model_path = self.plan_dir, self.model_path
         for key, value in list(self.report.items()):
             if isinstance(value, Path):
                 self.report[key] = out_dir / value.relative_to(old)
@@ -56,36 +73,32 @@ class PipelineResult:
         return bool(self.validation["full"].passed)
 
 
-def _files(dataset_dir: Path) -> dict:
-    names = {f"sine_{ax}_{a}V": dataset_dir / f"sine_{ax}_{a}V.csv.gz" for ax in AXES for a in (10, 5)}
-    names.update({f"step_{ax}": dataset_dir / f"step_{ax}_10V.csv.gz" for ax in AXES})
-    missing = [str(p) for p in names.values() if not p.exists()]
-    if missing:
-        from piezo_ident.errors import InputError
-
-        raise InputError(f"the dataset folder {dataset_dir} lacks {', '.join(missing)}")
-    return names
-
-
-def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_s: float = 0.02,
+def run_pipeline(dataset_dir: str | Path | None, out_dir: str | Path, *, settling_time_s: float = 0.02,
                  settling_band: float = 0.05, seed: int = 0, device_model: str | Path | None = None,
-                 report: bool = True, progress: Callable[[str], None] | None = None) -> PipelineResult:
-    """Fit both axes and the coupling, synthesise the IMC (full and static), validate, report.
+                 play_seed: int | None = None, report: bool = True,
+                 progress: Callable[[str], None] | None = None) -> PipelineResult:
+    """Plan and play the experiment (or take a recorded one), fit everything, synthesise the IMC (full and
+    static), validate, export, report.
 
     Parameters
     ----------
-    dataset_dir : path-like
-        A folder laid out like ``datasets/paper-cantilever`` (``sine_<axis>_{10,5}V.csv.gz``,
-        ``step_<axis>_10V.csv.gz``).
+    dataset_dir : path-like or None
+        A recorded plan (``plan.json`` and its files with y and z, e.g. ``datasets/paper-cantilever``);
+        None: the default plan is written into ``out_dir/plan`` (``excite``, in ``.mat`` files: the fastest to
+        write and read) and played on ``device_model`` (``simulate-plan``).
     out_dir : path-like
-        Where ``model.json``, ``controller.json``, ``controller_static.json`` and the report go.
+        Where ``model.json``, ``controller.json``, ``controller_static.json``, ``export/`` (the C and MATLAB
+        files of the controller), the played plan and the report go.
     settling_time_s, settling_band : float
         The closed-loop spec (paper: 20 ms, 5 % band).
     seed : int
         Seed of the sensor noise in the closed-loop simulations.
     device_model : path-like, optional
-        The true plant (``truth.json`` of a simulated dataset): the controller is also
-        validated on it, as it would be on the real device.
+        The true plant (``truth.json`` of a simulated dataset): the plan is played on it when
+        ``dataset_dir`` is None, and the controller is also validated on it, as it would be on the real device.
+    play_seed : int, optional
+        Seed of the sensor noise of the played plan (default
+        :data:`piezo_ident.simulate.dataset.PLAN_SEED`: the embedded dataset's recordings).
     report : bool
         Write the report (figures, ``report.md``, ``report.html``) into ``out_dir``.
     progress : callable, optional
@@ -98,70 +111,66 @@ def run_pipeline(dataset_dir: str | Path, out_dir: str | Path, *, settling_time_
     from piezo_ident.errors import InputError
     from piezo_ident.control.imc import check_spec
     from piezo_ident.io.files import staged_directory
+    from piezo_ident.io.plan import read_plan
 
     say = progress or (lambda line: None)
-    dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
-    files = _files(dataset_dir)
-    check_spec(settling_time_s, _sample_time(files), settling_band)  # before minutes of fitting, not after
+    out_dir = Path(out_dir)
+    if dataset_dir is None:
+        if device_model is None:
+            raise InputError("give a recorded plan or a device model to play the plan on")
+        from piezo_ident.identify.plan import design_plan
+
+        sample_time_s = design_plan().sample_time_s
+    else:
+        sample_time_s = read_plan(dataset_dir).sample_time_s
+    check_spec(settling_time_s, sample_time_s, settling_band)  # before minutes of fitting, not after
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"cannot write into {out_dir}: it is a file, not a directory")
     # Everything is made in a staging folder and moved into place at the end: a run that fails
     # leaves the previous model, controllers and report as they were (and no new folder).
     with staged_directory(out_dir) as staging:
-        res = _run(staging, files, settling_time_s, settling_band, seed, device_model, report, say)
+        plan_dir, simulated = _recorded_plan(staging, dataset_dir, device_model, play_seed, say)
+        res = _run(staging, plan_dir, settling_time_s, settling_band, seed, device_model, report, say, simulated)
     res.rebase(out_dir)
     if res.report:
         say(f"report: {res.report['html']}")
     return res
 
 
-def _sample_time(files: dict) -> float:
-    from piezo_ident.io.recording import read_recording
+def _recorded_plan(out_dir: Path, dataset_dir, device_model, play_seed, say):
+    """The recorded plan to fit: ``dataset_dir``, or the default plan written and played in ``out_dir/plan``."""
+    if dataset_dir is not None:
+        say(f"recorded plan {dataset_dir}")
+        return Path(dataset_dir), None
+    from piezo_ident.simulate.dataset import PLAN_SEED, record_default_plan
 
-    return read_recording(files["step_y"]).sample_time_s
+    seed = PLAN_SEED if play_seed is None else play_seed
+    plan, simulated = record_default_plan(out_dir / "plan", device_model, seed, fmt="mat")
+    say(f"excite: the default plan, {len(plan.experiments)} files, {plan.total_duration_s:.0f} s of rig time; "
+        f"simulate-plan: played on {device_model} (seed {seed})")
+    return out_dir / "plan", simulated
 
 
-def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: float, seed: int,
-         device_model, report: bool, say) -> PipelineResult:
+def _run(out_dir: Path, plan_dir: Path, settling_time_s: float, settling_band: float, seed: int,
+         device_model, report: bool, say, simulated=None) -> PipelineResult:
     from piezo_ident.control.controller import save_controller
-    from piezo_ident.identify.dynamics import fit_axis_dynamics
-    from piezo_ident.identify.hysteresis.from_files import fit_axis_hysteresis
     from piezo_ident.control.imc import synthesize_controller
-    from piezo_ident.io.modelfile import load_model, update_model
+    from piezo_ident.identify.fit_all import fit_plan
+    from piezo_ident.io.modelfile import load_model
     from piezo_ident.report.common import format_ms
     from piezo_ident.simulate.validate import validate_controller
 
     model_path = out_dir / "model.json"
     res = PipelineResult(out_dir, model_path, out_dir / "controller.json", out_dir / "controller_static.json", {})
 
-    for ax in AXES:
-        fit = fit_axis_dynamics(files[f"step_{ax}"], ax, model_path=model_path)
-        update_model(model_path, ax, "dynamics", fit.section)
-        res.dynamics_fits[(ax, ax)] = fit
-        d = fit.fitter.dynamics_
-        say(f"fit-dynamics   {ax}: fit {fit.fitter.metrics_.fit_percent:.2f} %, poles "
-            f"{', '.join(f'{p.real:.0f}' for p in d.poles)} rad/s, zeros "
-            f"{', '.join(_root(z) for z in d.zeros)}, K = {fit.fitter.static_gain_:.3f} µm/V")
-    for ax in AXES:
-        fit = fit_axis_hysteresis(files[f"sine_{ax}_10V"], ax, model_path=model_path,
-                                  validate_path=files[f"sine_{ax}_5V"])
-        update_model(model_path, ax, "hysteresis", fit.section)
-        res.hysteresis_fits[(ax, ax)] = fit
-        m, v = fit.fitter.metrics_, fit.section.get("validation", {})
-        say(f"fit-hysteresis {ax}: {fit.fitter.model_.n_operators} operators, RMS {m.rms_error_um * 1e3:.0f} nm "
-            f"({m.rms_error_pct:.2f} % of range; straight line {m.line_rms_error_pct:.1f} %), held-out 5 V RMS "
-            f"{v.get('rms_error_um', float('nan')) * 1e3:.0f} nm")
-    for i, o in CROSS:
-        dfit = fit_axis_dynamics(files[f"step_{i}"], o, model_path=model_path, from_axis=i)
-        update_model(model_path, o, "dynamics", dfit.section, coupling_from=i)
-        hfit = fit_axis_hysteresis(files[f"sine_{i}_10V"], o, model_path=model_path, from_axis=i,
-                                   validate_path=files[f"sine_{i}_5V"])
-        update_model(model_path, o, "hysteresis", hfit.section, coupling_from=i)
-        res.dynamics_fits[(i, o)], res.hysteresis_fits[(i, o)] = dfit, hfit
-        say(f"coupling  U_{i} -> {o}: {hfit.fitter.metrics_.output_range_um / 2:.2f} µm at 10 V, hysteresis RMS "
-            f"{hfit.fitter.metrics_.rms_error_um * 1e3:.0f} nm, step fit {dfit.fitter.metrics_.fit_percent:.1f} % "
-            f"(orders {dfit.section['orders']})")
-    res.model = load_model(model_path)
+    res.plan_dir, res.simulated = plan_dir, simulated
+    res.plan_fit = fit_plan(plan_dir, model_path, progress=lambda line: say("fit-all " + line))
+    if not res.plan_fit.complete:
+        from piezo_ident.errors import FitError
+
+        raise FitError("fit-all could not fit both axes: " + "; ".join(res.plan_fit.notes))
+    res.dynamics_fits, res.hysteresis_fits = res.plan_fit.dynamics, res.plan_fit.hysteresis
+    res.model = res.plan_fit.model
 
     for design, path in (("full", res.controller_path), ("static", res.static_controller_path)):
         syn = synthesize_controller(res.model, settling_time_s, design=design, settling_band=settling_band)
@@ -182,12 +191,20 @@ def _run(out_dir: Path, files: dict, settling_time_s: float, settling_band: floa
                           f"coupling {100 * s.coupling_peak_ratio:.2f} %" for ax, s in val.axes.items())
         say(f"validate {name:14s}: {'PASSED' if val.passed else 'MISSED'} ({cells})")
 
+    res.exported = _export(res.synthesis["full"].controller, out_dir / "export")
+    say(f"export: {', '.join(p.name for p in res.exported)} (C99 and MATLAB) in export/")
+
     if report:
         from piezo_ident.report.demo import write_demo_report
 
-        res.report = write_demo_report(res, files, device_model=device_model)
+        res.report = write_demo_report(res, device_model=device_model)
     return res
 
 
-def _root(z: complex) -> str:
-    return f"{z.real:.0f}" if abs(z.imag) < 1e-9 else f"{z.real:.0f}{z.imag:+.0f}j"
+def _export(controller, out_dir: Path) -> list:
+    """The controller as C99 (``piezo_controller.h/.c``) and a MATLAB script, as ``export`` writes them."""
+    from piezo_ident.export import export_controller
+
+    files = list(export_controller(controller, "c", out_dir).files)
+    files += export_controller(controller, "matlab", out_dir / "piezo_controller.m").files
+    return files

@@ -45,6 +45,8 @@ import numpy as np
 from piezo_ident.errors import FitError, InputError, ModelError, PiezoIdentWarning
 from piezo_ident.io.plan import AXES, Plan
 
+DIRECT_OPERATORS = 15
+CROSS_OPERATORS = 7
 #: the plan's experiment kinds fit-all uses
 KINDS = ("steps", "broadband", "hysteresis", "hysteresis_check")
 
@@ -373,7 +375,8 @@ class _Fitter:
             fit, caught = _caught(lambda: fit_axis_hysteresis(
                 self.plan_dir / sweep.file, o, model_path=self.work, from_axis=cross,
                 validate_path=None if check is None else self.plan_dir / check.file, start_s=start_s,
-                delay=delay, voltage_limits_v=tuple(self.plan.voltage_limits_v[i])))
+                delay=delay, operators=DIRECT_OPERATORS if pf.is_direct else CROSS_OPERATORS,
+                voltage_limits_v=tuple(self.plan.voltage_limits_v[i])))
         except (InputError, FitError, ModelError) as exc:
             pf.notes.append(f"no hysteresis: the fit of {sweep.file} failed ({_sentence(exc)})")
             return

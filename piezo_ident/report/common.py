@@ -55,7 +55,7 @@ class Section:
     figures: list = field(default_factory=list)    # each: (png path, caption)
 
 
-def figure_static_characteristics(sines: dict, out_png: str | Path) -> Path:
+def figure_static_characteristics(sines: dict, out_png: str | Path, title: str | None = None) -> Path:
     """Paper fig. 2: each output against each input for the sine experiments.
 
     Parameters
@@ -65,6 +65,8 @@ def figure_static_characteristics(sines: dict, out_png: str | Path) -> Path:
         with columns ``u_y``, ``u_z``, ``y``, ``z``.
     out_png : path-like
         Where to write the figure.
+    title : str, optional
+        The figure's title (default: the paper's sine experiment).
     """
     plt = pyplot()
     fig, axs = plt.subplots(2, 2, figsize=(9, 7.5), constrained_layout=True)
@@ -84,7 +86,7 @@ def figure_static_characteristics(sines: dict, out_png: str | Path) -> Path:
             ax.set_xlabel(f"U_{i} [V]")
             ax.set_ylabel(f"{o} [µm]")
             ax.grid(alpha=0.3)
-    fig.suptitle("Static characteristics: 0.1 Hz sine on one input, the other at 0 V (paper fig. 2)")
+    fig.suptitle(title or "Static characteristics: 0.1 Hz sine on one input, the other at 0 V (paper fig. 2)")
     return save_figure(fig, out_png)
 
 

@@ -151,3 +151,37 @@ def _hysteresis_outputs(plant: Cantilever, u: dict) -> tuple[dict, dict]:
         outputs[(i, o)], states[(i, o)] = pi_output(delayed(np.clip(u[i], lo, hi), h.delay_samples), h.radii,
                                                     h.weights, h.offset, h.initial_state, return_state=True)
     return outputs, states
+
+
+def static_map_error(fit, simulated: SimulatedPlan, path: tuple) -> dict:
+    """Held-out static-map error of one fitted path against the simulated device's true hysteresis output.
+
+    On the held-out sweep of the path's input (kind ``hysteresis_check``), from the sample where it has wiped
+    the operators' memory: the fitted PI model of path ``(in, out)`` against the true static output of
+    ``out`` (its own path plus the other input's constant contribution, which the fitted offset carries).
+
+    Parameters
+    ----------
+    fit : piezo_ident.identify.fit_all.PlanFit
+        Fitted from the files ``simulated`` wrote.
+    simulated : SimulatedPlan
+    path : (str, str)
+        ``(input axis, output axis)``.
+
+    Returns
+    -------
+    dict
+        ``rms_um``, ``max_um`` and, in % of the true static range of ``out`` on its own held-out sweep,
+        ``rms_pct``, ``max_pct``.
+    """
+    i, o = path
+    checks = {e.axis: e for e in fit.plan.experiments if e.kind == "hysteresis_check"}
+    check, own = checks[i], checks[o]
+    k0 = int(check.details["memory_wiped_sample"])
+    u = fit.recordings[check.file][f"u_{i}"]
+    true = sum(out for (a, b), out in simulated.static_um[check.file].items() if b == o)
+    err = (fit.hysteresis[path].fitter.model_.output(u) - true)[k0:]
+    own_true = sum(out for (a, b), out in simulated.static_um[own.file].items() if b == o)
+    span = float(np.ptp(own_true[int(own.details["memory_wiped_sample"]):]))
+    rms, peak = float(np.sqrt(np.mean(err ** 2))), float(np.max(np.abs(err)))
+    return {"rms_um": rms, "max_um": peak, "rms_pct": 100 * rms / span, "max_pct": 100 * peak / span}

@@ -1,0 +1,43 @@
+"""``piezo-ident fit-all``: every fit a recorded experiment plan supports, into one MODEL.json (contract 2b)."""
+
+from __future__ import annotations
+
+import click
+
+from .common import emit, json_option
+
+
+@click.command("fit-all")
+@click.argument("plan_dir", metavar="PLAN_DIR", type=click.Path())
+@click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",
+              help="Model file to write (an existing one is merged: the fitted sections replace theirs).")
+@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
+              help="Write figures: the recorded signals of each input, every step fit and hysteresis fit.")
+@json_option
+def fit_all(plan_dir, model_path, plot_dir, as_json) -> None:
+    """Fit every path from the recordings of an experiment plan (made by excite).
+
+    \b
+    Checks that each file is the one the plan wrote (same inputs, same
+    length, the plan's sample time, measured y and z), then fits in order:
+    the dynamics of every path from the step trains (cross paths too weak
+    to see are recorded as negligible), the hysteresis with those dynamics
+    from the sweeps, validated on the held-out sweeps, and a broadband check
+    of each D(s).  MODEL.json is written once, at the end.  A missing file
+    skips the fits that need it.  Exit 1 when an input the plan drives ends
+    without the hysteresis and dynamics of its own axis (the model is still
+    written), 2 on bad input (nothing is written).
+    """
+    from piezo_ident.identify.fit_all import fit_plan
+
+    say = (lambda line: None) if as_json else (lambda line: click.echo(line, err=True))
+    fit = fit_plan(plan_dir, model_path, progress=say)
+    figures = []
+    if plot_dir is not None:
+        from piezo_ident.report.experiment import plot_plan_fit
+
+        figures = [str(p) for p in plot_plan_fit(fit, plot_dir)]
+    summary = dict(fit.summary(), figures=figures)
+    emit(summary, as_json, fit.text() + "".join(f"\nfigure {p}" for p in figures))
+    if not fit.complete:
+        click.get_current_context().exit(1)
