@@ -50,5 +50,14 @@ def lightly_damped() -> Cantilever:
     return replace(base, paths=paths)
 
 
+def unipolar() -> Cantilever:
+    """The embedded device on a 0-100 V amplifier: every radius 5x, every weight / 5 (the same output range)."""
+    base = paper_cantilever()
+    paths = {k: replace(p, hysteresis=replace(p.hysteresis, radii=p.hysteresis.radii * 5,
+                                              weights=p.hysteresis.weights / 5))
+             for k, p in base.paths.items()}
+    return replace(base, paths=paths, voltage_limits_v=(0.0, 100.0))
+
+
 DEVICES = {"paper": paper_cantilever, "other_poles": other_poles, "strong_coupling": strong_coupling,
            "lightly_damped": lightly_damped}

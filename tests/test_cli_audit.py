@@ -234,14 +234,16 @@ def test_synth_imc_text_mode_and_sample_time_option(work, tmp_path):
 
 @pytest.fixture(scope="module")
 def small_dataset(work):
-    """The embedded dataset with the sines decimated 10x (same layout), for a fast demo."""
+    """A recorded plan like the embedded one, a quarter of its length (sweeps 4x faster), for a fast demo."""
+    import numpy as np
+
+    from piezo_ident.identify.plan import write_experiment_plan
+    from piezo_ident.simulate.plan import simulate_plan
+
     d = work["dir"] / "small-dataset"
-    d.mkdir()
-    for ax in "yz":
-        shutil.copy(STEP[ax], d / STEP[ax].name)
-        for v in ("10V", "5V"):
-            decimate(DATA / f"sine_{ax}_{v}.csv.gz", d / f"sine_{ax}_{v}.csv.gz")
+    write_experiment_plan(d, duration=0.25)
     shutil.copy(DATA / "truth.json", d / "truth.json")
+    simulate_plan(d, d / "truth.json", np.random.default_rng(0))
     return d
 
 
@@ -666,7 +668,7 @@ def test_export_missing_controller(work, tmp_path):
 def test_demo_bad_locations(work, tmp_path):
     (tmp_path / "afile").write_text("x")
     bad(["demo", "--out", tmp_path / "afile"])
-    bad(["demo", "--dataset", work["dir"] / "adir", "--out", tmp_path / "o"], contains="lacks")
+    bad(["demo", "--dataset", work["dir"] / "adir", "--out", tmp_path / "o"], contains="has no plan.json")
     bad(["demo", "--dataset", tmp_path / "nope", "--out", tmp_path / "o"])
 
 

@@ -1,4 +1,5 @@
-"""The main job: `piezo-ident demo` on the embedded dataset, and the committed report it regenerates."""
+"""The main job: `piezo-ident demo` (excite, simulate-plan, fit-all, synth-imc, validate, export), and the
+committed report it regenerates."""
 
 from __future__ import annotations
 
@@ -23,6 +24,18 @@ def _paper_table(md: str) -> dict[str, list[str]]:
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if len(cells) == 4 and not set(cells[0]) <= {"-"} and cells[0] != "quantity":
             rows[cells[0]] = cells[1:]
+    return rows
+
+
+def _uncertainty_table(md: str) -> dict:
+    """Rows of the experiment page's uncertainty table: {(path, parameter, n): [value, std, relative std]}."""
+    part = md.split("## The experiment", 1)[1].split("\n## ", 1)[0]
+    rows, seen = {}, {}
+    for line in part.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and cells[1] in ("pole", "zero", "K"):
+            n = seen[(cells[0], cells[1])] = seen.get((cells[0], cells[1]), 0) + 1
+            rows[(cells[0], cells[1], n)] = cells[2:]
     return rows
 
 
@@ -53,6 +66,29 @@ def test_demo_passes_and_writes_everything(demo_run):
             assert a["coupling_peak_ratio"] < 0.02
     for ax in ("y", "z"):  # the paper's static design: about 30 ms, not 20
         assert summary["validation"]["static"][ax]["settling_time_s"] > 0.025
+    # the chain: the plan written and played, every path fitted, the controller exported
+    assert sorted(p.name for p in (out / "export").iterdir()) == ["piezo_controller.c", "piezo_controller.h",
+                                                                 "piezo_controller.m"]
+    assert summary["plan_fit"]["complete"] is True and len(summary["plan_fit"]["paths"]) == 4
+    assert (out / "plan" / "plan.json").is_file()
+
+
+def test_the_demo_plays_the_embedded_dataset(demo_run):
+    """The demo's recorded plan (excite + simulate-plan on truth.json, seed 2012, in .mat) holds the embedded
+    dataset's recordings: the same planned inputs, the same outputs to the 10 pm the CSV files are printed at."""
+    import numpy as np
+
+    from piezo_ident.io.plan import load_recordings, read_plan
+
+    out, _ = demo_run
+    embedded = ROOT / "datasets" / "paper-cantilever"
+    mine, theirs = load_recordings(out / "plan"), load_recordings(embedded)
+    plan = read_plan(embedded)
+    assert [e.inputs_sha256 for e in read_plan(out / "plan").experiments] == [e.inputs_sha256 for e in plan.experiments]
+    for e in plan.experiments:
+        a, b = mine[e.file.replace(".csv.gz", ".mat")], theirs[e.file]
+        for col in ("y", "z"):
+            np.testing.assert_allclose(a[col], b[col], rtol=0, atol=6e-6, err_msg=f"{e.file} {col}")
 
 
 def test_report_links_every_figure_and_embeds_them(demo_run):
@@ -75,6 +111,13 @@ def test_committed_report_is_what_the_demo_makes(demo_run):
     assert re.findall(r"\]\((figures/[^)]+)\)", committed) == re.findall(r"\]\((figures/[^)]+)\)", fresh)
     for f in re.findall(r"\]\((figures/[^)]+)\)", committed):
         assert (COMMITTED / f).is_file(), f"reports/paper-cantilever/{f} is missing: regenerate the report"
+    old, new = _uncertainty_table(committed), _uncertainty_table(fresh)
+    assert old.keys() == new.keys() and len(old) >= 12
+    for key in old:
+        # the same plan, the same seed: the same fits up to the floating point of another machine
+        (va, sa, ra), (vb, sb, rb) = (_numbers(c) for c in old[key]), (_numbers(c) for c in new[key])
+        assert vb == pytest.approx(va, rel=1e-3), (key, old[key], new[key])
+        assert sb == pytest.approx(sa, rel=0.02), (key, old[key], new[key])
     old, new = _paper_table(committed), _paper_table(fresh)
     assert old.keys() == new.keys()
     for key in old:

@@ -190,15 +190,33 @@ def test_plant_sensor_noise_and_quantisation():
 # --------------------------------------------------------------------------- (d) the dataset
 
 
+@pytest.mark.slow
 def test_dataset_regenerates_bit_for_bit(tmp_path):
+    # the recorded plan (excite + simulate-plan, csv.gz), the paper's experiment, truth.json and README.md: 20 s
     from piezo_ident.simulate.dataset import make_paper_dataset
 
     shipped = REPO / "datasets" / "paper-cantilever"
-    written = make_paper_dataset(tmp_path)
+    written = make_paper_dataset(tmp_path / "ds")
     names = sorted(p.name for p in written)
-    assert names == sorted(p.name for p in shipped.iterdir() if p.name != "README.md")
+    assert names == sorted(p.name for p in shipped.iterdir())
     for name in names:
-        assert (tmp_path / name).read_bytes() == (shipped / name).read_bytes(), name
+        assert (tmp_path / "ds" / name).read_bytes() == (shipped / name).read_bytes(), name
+
+
+def test_the_dataset_is_the_recorded_default_plan():
+    """Every file plan.json lists is there and passes the plan's checks (inputs, length, sample time, y and z),
+    and the plan is the one excite writes by default (same files, same inputs)."""
+    from piezo_ident.identify.plan import design_plan
+    from piezo_ident.io.plan import load_recordings, read_plan
+
+    shipped = REPO / "datasets" / "paper-cantilever"
+    plan = read_plan(shipped)
+    recs = load_recordings(shipped, plan)
+    fresh = design_plan()
+    assert [e.file for e in plan.experiments] == [e.file + ".gz" for e in fresh.experiments]
+    assert [e.inputs_sha256 for e in plan.experiments] == [e.inputs_sha256 for e in fresh.experiments]
+    for rec in recs.values():
+        assert {"y", "z"} <= set(rec.columns)
 
 
 def test_dataset_reads_back_through_the_recording_reader():

@@ -221,7 +221,7 @@ def test_a_missing_plan_is_refused(tmp_path):
     with pytest.raises(InputError, match="does not exist"):
         read_plan(tmp_path / "nothing")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(InputError, match="plan.json does not exist"):
+    with pytest.raises(InputError, match="has no plan.json: it is not an experiment plan"):
         read_plan(tmp_path / "empty")
 
 

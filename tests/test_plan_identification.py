@@ -1,8 +1,8 @@
-"""The default plan identifies the device (issue #14): played on simulated devices, fitted with today's fits.
+"""The default plan identifies the device (issue #14): played on simulated devices, fitted by fit-all.
 
 For the embedded device and three made-up ones (other poles and zeros; 8 % cross coupling; a lightly damped
-mode, three poles) the default plan is played (:func:`simulate_plan`), every direct path fitted from its
-files (``tests/_plan_fit.py``: the rules fit-all will follow), and
+mode, three poles) the default plan is played (:func:`simulate_plan`), every path fitted from its files by
+:func:`~piezo_ident.identify.fit_all.fit_plan` (``piezo-ident fit-all``), and
 
 - every pole of D(s) lies within two of its stated standard deviations of the true pole (real and imaginary
   part; a 95 % event each when the deviations are right: over 20 seeds 85-95 % of the embedded device's poles
@@ -12,7 +12,10 @@ files (``tests/_plan_fit.py``: the rules fit-all will follow), and
 - the controller synthesised from the fitted model (20 ms spec) meets the spec within 10 % on the true device
   wherever the controller synthesised from the true model does, and is never more than 1 ms slower than that
   one (the 8 % coupling makes the paper's decentralised IMC miss the spec in the series experiment even with
-  the true model: that is the controller's structure, not the identification).
+  the true model: that is the controller's structure, not the identification);
+- the coupling is within issue #13's target (0.3 % of the step) with what synth-imc designs by default: that
+  needs the 2x2 IMC (control/imc/mimo.py, controller version 2), not merged yet: expected to fail until then;
+- a unipolar plan (``--voltage-limits 0 100``) on a unipolar device is fitted and controlled the same way.
 """
 
 from __future__ import annotations
@@ -22,12 +25,12 @@ import warnings
 import numpy as np
 import pytest
 
-from _plan_devices import DEVICES
-from _plan_fit import identify, static_map_error
+from _plan_devices import DEVICES, unipolar
 from piezo_ident.control.imc import synthesize_controller
+from piezo_ident.identify.fit_all import fit_plan
 from piezo_ident.identify.plan import design_plan
 from piezo_ident.io.plan import write_plan
-from piezo_ident.simulate.plan import simulate_plan
+from piezo_ident.simulate.plan import simulate_plan, static_map_error
 from piezo_ident.simulate.validate import validate_controller
 
 pytestmark = pytest.mark.slow
@@ -49,7 +52,7 @@ def identified(request, tmp_path_factory):
     plan = design_plan()
     write_plan(plan, work / "plan")
     sim = simulate_plan(work / "plan", device, np.random.default_rng(0))
-    fits = identify(work / "plan", work)
+    fits = fit_plan(work / "plan", work / "model.json")
     return name, device, plan, sim, fits
 
 
@@ -69,7 +72,7 @@ def test_every_pole_is_within_two_standard_deviations(identified):
 def test_the_held_out_static_map_is_within_half_a_permille_of_the_range(identified):
     name, _, plan, sim, fits = identified
     for ax in "yz":
-        err = static_map_error(fits, sim, plan, (ax, ax))
+        err = static_map_error(fits, sim, (ax, ax))
         assert err["rms_pct"] <= 0.05 and err["max_pct"] <= 0.1, (name, ax, err)
         # against the noisy held-out recording: the sensor noise (20 nm) and nothing more
         val = fits.hysteresis[(ax, ax)].section["validation"]
@@ -88,22 +91,59 @@ def test_the_controller_from_the_fitted_model_does_what_the_true_model_s_does(id
         assert fitted.passed, (name, fitted.reasons)
 
 
-def test_the_cross_paths_of_the_embedded_device_are_identified_too(tmp_path):
-    device = DEVICES["paper"]()
-    plan = design_plan()
-    write_plan(plan, tmp_path / "plan")
-    sim = simulate_plan(tmp_path / "plan", device, np.random.default_rng(1))
-    fits = identify(tmp_path / "plan", tmp_path, paths=(("y", "z"), ("z", "y")))
+@pytest.mark.xfail(strict=True, reason="issue #13: the coupling target needs the 2x2 IMC (control/imc/mimo.py, "
+                                      "controller version 2), not merged yet; the decentralised IMC leaves 0.8-8 %")
+def test_the_coupling_is_within_the_mimo_target(identified):
+    name, device, _, _, fits = identified
+    fitted = _validate(fits.model, device.to_model())
+    for ax in "yz":
+        assert fitted.axes[ax].coupling_peak_ratio <= 0.003, (name, ax, fitted.axes[ax].coupling_peak_ratio)
+
+
+def test_the_cross_paths_are_identified_too(identified):
+    name, device, _, sim, fits = identified
     noise = np.hypot(0.02, 0.01 / np.sqrt(12))
     for path in (("y", "z"), ("z", "y")):
-        err = static_map_error(fits, sim, plan, path)
-        assert err["rms_pct"] <= 0.05, (path, err)          # of the output's range, like the direct paths
+        err = static_map_error(fits, sim, path)
+        assert err["rms_pct"] <= 0.05, (name, path, err)     # of the output's range, like the direct paths
         step = fits.dynamics[path].fitter
         # a cross path is a few % of the range: the step fit's residual is the sensor noise
-        assert step.metrics_.residual_rms_um <= 1.1 * noise, (path, step.metrics_)
+        assert step.metrics_.residual_rms_um <= 1.1 * noise, (name, path, step.metrics_)
         slow = min(step.dynamics_.poles, key=abs)
         true_slow = min(device.paths[path].dynamics.poles, key=abs)
-        assert abs(slow - true_slow) <= 0.02 * abs(true_slow), (path, slow, true_slow)
+        assert abs(slow - true_slow) <= 0.02 * abs(true_slow), (name, path, slow, true_slow)
+
+
+def test_the_broadband_record_confirms_every_direct_d(identified):
+    name, _, _, _, fits = identified
+    for ax in "yz":
+        bb = fits.paths[(ax, ax)].broadband
+        assert bb is not None, (name, ax, fits.notes)
+        assert bb.agrees, (name, ax, bb.sentence())
+        assert bb.max_difference_pct <= 1.0, (name, ax, bb.sentence())
+
+
+def test_a_unipolar_plan_is_fitted_and_controlled(tmp_path):
+    """``excite --voltage-limits 0 100`` on a 0-100 V stack: the plan rests at 50 V, fit-all fits it, and the
+    controller from the fitted model meets the spec on the true device."""
+    device = unipolar()
+    plan = design_plan(voltage_limits=(0.0, 100.0))
+    assert plan.operating_voltage_v == {"y": 50.0, "z": 50.0}
+    write_plan(plan, tmp_path / "plan")
+    simulate_plan(tmp_path / "plan", device, np.random.default_rng(2))
+    fits = fit_plan(tmp_path / "plan", tmp_path / "model.json")
+    assert fits.complete
+    for ax in "yz":
+        assert fits.model["axes"][ax]["voltage_limits"] == [0.0, 100.0]
+        assert fits.model["axes"][ax]["hysteresis"]["initial_state"] == [50.0] * len(
+            fits.model["axes"][ax]["hysteresis"]["radii"])
+    truth = device.to_model()
+    fitted, reference = _validate(fits.model, truth), _validate(truth, truth)
+    for ax in "yz":
+        f, r = fitted.axes[ax], reference.axes[ax]
+        assert f.settling_time_s <= 1.1 * SPEC_S + 1e-4, (ax, f)
+        assert f.worst_settling_time_s <= r.worst_settling_time_s + 1e-3, (ax, f, r)
+        assert abs(f.static_error_um) <= 0.05, (ax, f)
 
 
 def test_the_short_plan_still_identifies_the_embedded_device(tmp_path):
@@ -115,12 +155,12 @@ def test_the_short_plan_still_identifies_the_embedded_device(tmp_path):
     assert plan.total_duration_s <= 90.0
     write_plan(plan, tmp_path / "plan")
     sim = simulate_plan(tmp_path / "plan", device, np.random.default_rng(0))
-    fits = identify(tmp_path / "plan", tmp_path)
+    fits = fit_plan(tmp_path / "plan", tmp_path / "model.json")
     for ax in "yz":
         for ru in fits.dynamics[(ax, ax)].fitter.poles_std_:
             p = min(device.paths[(ax, ax)].dynamics.poles, key=lambda q: abs(q - ru.value))
             assert abs(ru.value - p) <= 3 * np.hypot(ru.std_re, ru.std_im), (ax, ru, p)
-        err = static_map_error(fits, sim, plan, (ax, ax))
+        err = static_map_error(fits, sim, (ax, ax))
         assert err["rms_pct"] <= 0.05 and err["max_pct"] <= 0.1, (ax, err)
     truth = device.to_model()
     assert _validate(fits.model, truth).passed

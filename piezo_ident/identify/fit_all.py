@@ -165,7 +165,7 @@ class PlanFit:
 
 
 def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
-             progress: Callable[[str], None] | None = None) -> PlanFit:
+             progress: Callable[[str], None] | None = None, workers: int | None = None) -> PlanFit:
     """Fit every path a recorded plan supports and write MODEL.json once (the ``fit-all`` command).
 
     Parameters
@@ -175,7 +175,11 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
     model_path : path-like
         MODEL.json to write (an existing one is merged: the fitted sections replace theirs).
     progress : callable, optional
-        Called with one line per fit.
+        Called with one line per fit (with two workers, each input's lines once its fits are done).
+    workers : int, optional
+        Processes to fit the inputs' paths in (each input's files and paths are independent of the other's):
+        default 2 on a machine with two cores or more where processes can be forked, else 1.  The result is
+        the same either way.
 
     Returns
     -------
@@ -218,21 +222,26 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
     for name in missing:
         say(f"missing {name}: the fits that need it are skipped")
     files = _files(plan)
-    paths = {(a, o): PathFit((a, o)) for a in plan.axes for o in (a, _other(a))}
+    doc = _start(base, plan, [(a, o) for a in plan.axes for o in (a, _other(a))])
+    paths = {}
     with tempfile.TemporaryDirectory(prefix="piezo-ident-fit-all-") as tmp:
-        work = Path(tmp) / "model.json"
-        doc = _start(base, plan, paths)
-        write_json_atomic(work, doc)
-        fitter = _Fitter(plan, plan_dir, work, recordings, files, say)
-        for a in plan.axes:
-            for o in (a, _other(a)):
-                fitter.dynamics(paths[(a, o)])
-        for a in plan.axes:
-            for o in (a, _other(a)):
-                fitter.hysteresis(paths[(a, o)])
-        for a in plan.axes:
-            fitter.broadband(paths[(a, a)])
-        doc = load_model(work)
+        jobs = [_Branch(a, plan, plan_dir, Path(tmp) / f"model_{a}.json", doc, set(recordings), files,
+                        {e.file: recordings[e.file] for e in plan.experiments
+                         if e.axis == a and e.kind == "broadband" and e.file in recordings})
+                for a in plan.axes]
+        for fits, lines, sections in _run_branches(jobs, workers, say):
+            for line in lines:
+                say(line)
+            for pf in fits.values():
+                for w in pf.warnings:
+                    warnings.warn(w, PiezoIdentWarning, stacklevel=2)
+            paths.update(fits)
+            for (i, o), sec in sections.items():
+                if i == o:
+                    doc["axes"][o].update(sec)
+                else:
+                    doc["axes"][o].setdefault("coupling", {})[i] = sec
+    paths = {k: paths[k] for a in plan.axes for k in ((a, a), (a, _other(a)))}
     doc["plan_fit"] = _record(plan, plan_dir, paths, missing)
     for a in plan.axes:
         if not paths[(a, a)].complete:
@@ -255,7 +264,7 @@ def _files(plan: Plan) -> dict:
     return out
 
 
-def _start(base: dict, plan: Plan, paths: dict) -> dict:
+def _start(base: dict, plan: Plan, paths: list) -> dict:
     """The working document: the existing model, the plan's voltage limits, the paths to fit cleared."""
     import copy
 
@@ -273,17 +282,100 @@ def _start(base: dict, plan: Plan, paths: dict) -> dict:
     return doc
 
 
-class _Fitter:
-    """The fits of one plan, each on the working model file (:func:`fit_plan`)."""
+@dataclass
+class _Branch:
+    """The fits of one input's paths: its files only, its own working model file."""
 
-    def __init__(self, plan: Plan, plan_dir: Path, work: Path, recordings: dict, files: dict, say):
-        self.plan, self.plan_dir, self.work, self.recordings, self.files, self.say = (
-            plan, plan_dir, work, recordings, files, say)
+    axis: str
+    plan: Plan
+    plan_dir: Path
+    work: Path
+    doc: dict
+    recorded: set
+    files: dict
+    broadband: dict
+
+
+def _run_branches(jobs: list, workers: int | None, say) -> list:
+    """``[(PathFits, progress lines, sections)]`` per branch, in order.
+
+    With two workers the second input's fits run in another Python process (``python -m
+    piezo_ident.identify.fit_all JOB RESULT``, the job and its result pickled in the temporary directory)
+    while this one fits the first input's: the two share nothing but the plan.  A fresh interpreter rather
+    than :mod:`multiprocessing`: a fork of a process that has run a hysteresis fit (numba's OpenMP threads)
+    may abort, and a spawned child would re-run the caller's script when it has no ``__main__`` guard.  Its
+    start-up (the imports, about 2 s) overlaps the first input's fits.  When it fails for any reason its
+    branch is fitted here instead: the same fits, the same result.
+    """
+    if workers is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers = 2 if cores >= 2 else 1
+    if workers < 2 or len(jobs) < 2:
+        return [_fit_branch(job, say) for job in jobs]
+    import pickle
+    import subprocess
+    import sys
+
+    children = []
+    for job in jobs[1:]:
+        job_file, out_file = job.work.with_suffix(".job.pickle"), job.work.with_suffix(".result.pickle")
+        try:
+            job_file.write_bytes(pickle.dumps(job))
+            proc = subprocess.Popen([sys.executable, "-m", "piezo_ident.identify.fit_all", str(job_file),
+                                     str(out_file)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.DEVNULL)
+        except (OSError, pickle.PicklingError):
+            proc = None
+        children.append((job, proc, out_file))
+    results = [_fit_branch(jobs[0], say)]
+    for job, proc, out_file in children:
+        result = None
+        if proc is not None and proc.wait() == 0:
+            try:
+                result = pickle.loads(out_file.read_bytes())
+            except (OSError, pickle.UnpicklingError, EOFError, AttributeError):
+                result = None
+        results.append(result if result is not None else _fit_branch(job, say))
+    return results
+
+
+def _fit_branch(job: _Branch, say=None):
+    """Every fit of one input's paths (:func:`fit_plan`): ``(PathFits, progress lines, sections)``."""
+    from piezo_ident.io.files import write_json_atomic
+    from piezo_ident.io.modelfile import load_model, path_section
+
+    lines = []
+    fitter = _Fitter(job, say or lines.append)
+    a, o = job.axis, _other(job.axis)
+    fits = {(a, a): PathFit((a, a)), (a, o): PathFit((a, o))}
+    write_json_atomic(job.work, job.doc)
+    for pf in fits.values():
+        fitter.dynamics(pf)
+    for pf in fits.values():
+        fitter.hysteresis(pf)
+    fitter.broadband(fits[(a, a)])
+    doc = load_model(job.work)
+    sections = {}
+    for (i, out) in fits:
+        sec = path_section(doc, out, None if i == out else i)
+        if i == out:
+            sections[(i, out)] = {k: sec[k] for k in ("dynamics", "hysteresis") if k in sec}
+        elif sec:
+            sections[(i, out)] = sec
+    return fits, lines, sections
+
+
+class _Fitter:
+    """The fits of one input's paths, each on the branch's working model file (:func:`fit_plan`)."""
+
+    def __init__(self, job: _Branch, say):
+        self.plan, self.plan_dir, self.work, self.files = job.plan, job.plan_dir, job.work, job.files
+        self.recorded, self.broadband_recordings, self.say = job.recorded, job.broadband, say
 
     def _file(self, kind: str, axis: str):
         """The plan's experiment of this kind on this input, when it was recorded (else None)."""
         exp = self.files.get((kind, axis))
-        return exp if exp is not None and exp.file in self.recordings else None
+        return exp if exp is not None and exp.file in self.recorded else None
 
     def _absent(self, kind: str, axis: str) -> str:
         exp = self.files.get((kind, axis))
@@ -329,8 +421,8 @@ class _Fitter:
                 pf.notes.append(f"the step train prefers {z} zero{'' if z == 1 else 's'} and {p} poles to the "
                                 f"default 2/2 (BIC lower by {check['default_bic'] - min(c['bic'] for c in check['candidates']):.0f}): fitted with those")
                 fit = refit
-                # the first fit's advice to rerun with other orders has been followed
-                caught = [m for m in caught if "--zeros" not in m] + caught2
+                # the first fit's advice (other orders) has been followed: its warnings are the refit's now
+                caught = caught2
         pf.dynamics = fit
         pf.warnings += _grouped(pf.label + " dynamics", caught)
         update_model(self.work, o, "dynamics", fit.section, coupling_from=cross)
@@ -381,6 +473,11 @@ class _Fitter:
             pf.notes.append(f"no hysteresis: the fit of {sweep.file} failed ({_sentence(exc)})")
             return
         fit = _rested(fit, self.plan.operating_voltage_v[i])
+        if pf.dynamics is not None:
+            # the working copy the fit read D(s) from is gone: name where D(s) came from instead
+            source = f"{Path(pf.dynamics.data[0].source).name} (the step fit of fit-all)"
+            fit.section["fit"] = dict(fit.section["fit"], dynamics_source=source)
+            fit = replace(fit, dynamics_source=source)
         pf.hysteresis = fit
         pf.warnings += _grouped(pf.label + " hysteresis", caught)
         update_model(self.work, o, "hysteresis", fit.section, coupling_from=cross)
@@ -404,7 +501,7 @@ class _Fitter:
         if not pf.complete:
             pf.notes.append(f"no broadband check of D(s): it needs the path's dynamics and hysteresis")
             return
-        rec = self.recordings[exp.file]
+        rec = self.broadband_recordings[exp.file]
         try:
             bb, caught = _caught(lambda: check_broadband(
                 exp.file, rec[f"u_{i}"], rec[o], rec.sample_time_s, PIModel.from_dict(pf.hysteresis.section),
@@ -419,7 +516,6 @@ class _Fitter:
         if not bb.agrees:
             pf.warnings.append(f"{pf.label}: the broadband record {exp.file} disagrees with the step fit's D(s) by "
                                f"{bb.max_sigma:.1f} standard deviations ({bb.sentence()}); look at both fits' figures")
-            warnings.warn(pf.warnings[-1], PiezoIdentWarning, stacklevel=4)
         self.say(f"broadband  {pf.label}: {exp.file}, {bb.sentence()}")
 
 
@@ -448,7 +544,7 @@ def _caught(fn):
 
 
 def _grouped(where: str, messages: list) -> list:
-    """One line per kind of message (``(and N more like it)``), each re-issued as a PiezoIdentWarning."""
+    """One line per kind of message (``(and N more like it)``): :func:`fit_plan` re-issues them."""
     kinds: dict = {}
     for m in messages:
         kinds.setdefault(re.sub(r"[-+]?\d[\d.]*(e[-+]?\d+)?", "#", m), []).append(m)
@@ -456,7 +552,6 @@ def _grouped(where: str, messages: list) -> list:
     for same in kinds.values():
         more = f" (and {len(same) - 1} more like it)" if len(same) > 1 else ""
         out.append(f"{where}: {same[0]}{more}")
-        warnings.warn(out[-1], PiezoIdentWarning, stacklevel=4)
     return out
 
 
@@ -483,3 +578,20 @@ def _record(plan: Plan, plan_dir: Path, paths: dict, missing: list) -> dict:
     return {"plan_dir": str(plan_dir), "sample_time": plan.sample_time_s, "rig_time_s": plan.total_duration_s,
             "duration": plan.duration, "missing": list(missing), "paths": out,
             "method": "piezo_ident.identify.fit_all.fit_plan"}
+
+
+def _worker(job_file: str, out_file: str) -> None:
+    """The other process of :func:`_run_branches`: one branch from a pickled job to a pickled result."""
+    import pickle
+
+    job = pickle.loads(Path(job_file).read_bytes())
+    Path(out_file).write_bytes(pickle.dumps(_fit_branch(job)))
+
+
+if __name__ == "__main__":
+    import sys
+
+    # through the package's own module, not this __main__ copy: the result's classes must unpickle in the parent
+    from piezo_ident.identify import fit_all
+
+    fit_all._worker(*sys.argv[1:3])

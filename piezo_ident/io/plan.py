@@ -296,6 +296,9 @@ def read_plan(plan_dir: str | os.PathLike) -> Plan:
         raise InputError(f"the plan directory {d} does not exist" if not d.exists()
                          else f"{d} is a file, not a plan directory")
     path = d / PLAN_FILE
+    if not path.exists():
+        raise InputError(f"{d} has no {PLAN_FILE}: it is not an experiment plan (write one with "
+                         f"piezo-ident excite -o DIR, record its files, then give that DIR)")
     doc = read_json(path, "plan file")
     if doc.get("schema") != PLAN_SCHEMA:
         raise InputError(f"{path} is not a piezo-ident plan (schema {doc.get('schema')!r})")
