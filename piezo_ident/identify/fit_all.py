@@ -316,18 +316,27 @@ def _run_branches(jobs: list, workers: int | None, say) -> list:
     import subprocess
     import sys
 
+    from piezo_ident.io.files import write_bytes_atomic
+
     children = []
     for job in jobs[1:]:
         job_file, out_file = job.work.with_suffix(".job.pickle"), job.work.with_suffix(".result.pickle")
         try:
-            job_file.write_bytes(pickle.dumps(job))
+            write_bytes_atomic(job_file, pickle.dumps(job))
             proc = subprocess.Popen([sys.executable, "-m", "piezo_ident.identify.fit_all", str(job_file),
                                      str(out_file)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                     stderr=subprocess.DEVNULL)
-        except (OSError, pickle.PicklingError):
+        except (OSError, InputError, pickle.PicklingError):
             proc = None
         children.append((job, proc, out_file))
-    results = [_fit_branch(jobs[0], say)]
+    try:
+        results = [_fit_branch(jobs[0], say)]
+    except BaseException:
+        for _, proc, _ in children:             # nothing waits for them any more
+            if proc is not None:
+                proc.kill()
+                proc.wait()
+        raise
     for job, proc, out_file in children:
         result = None
         if proc is not None and proc.wait() == 0:
@@ -584,8 +593,10 @@ def _worker(job_file: str, out_file: str) -> None:
     """The other process of :func:`_run_branches`: one branch from a pickled job to a pickled result."""
     import pickle
 
+    from piezo_ident.io.files import write_bytes_atomic
+
     job = pickle.loads(Path(job_file).read_bytes())
-    Path(out_file).write_bytes(pickle.dumps(_fit_branch(job)))
+    write_bytes_atomic(out_file, pickle.dumps(_fit_branch(job)))
 
 
 if __name__ == "__main__":
