@@ -26,9 +26,11 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
 
     excite (the default experiment plan, into DIR/plan), simulate-plan (played
     on the device of datasets/paper-cantilever/truth.json: the embedded
-    dataset's recordings), fit-all (every path), synth-imc (full design, and
-    the paper's static one for comparison), validate (on the identified model
-    and on the device), export (C and MATLAB, DIR/export), and a report
+    dataset's recordings), fit-all (every path: both axes and the coupling),
+    synth-imc (the full design with cross terms that cancel the coupling; for
+    comparison the same without them and the paper's static one), validate
+    (on the identified model and on the device), export (C and MATLAB,
+    DIR/export), and writes model.json, controller.json and a report
     (report.html, report.md, figures/) into DIR.  Exit 1 when the full design
     misses the spec.
     """
@@ -58,16 +60,17 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
         "passed": res.passed,
         "model": str(res.model_path), "controller": str(res.controller_path),
         "static_controller": str(res.static_controller_path),
+        "decentralised_controller": str(res.decentralised_controller_path),
         "plan": str(res.plan_dir), "export": [str(p) for p in res.exported],
         "plan_fit": res.plan_fit.summary(),
         "report": str(res.report.get("html")) if res.report else None,
         "validation": {name: v.to_dict()["axes"] for name, v in res.validation.items()},
         "seconds": time.perf_counter() - t0,
     }
-    lines = ["", f"{'run':16s} {'axis':4s} {'settling':>10s} {'static error':>13s} {'coupling':>9s}  spec"]
+    lines = ["", f"{'run':24s} {'axis':4s} {'settling':>10s} {'static error':>13s} {'coupling':>9s}  spec"]
     for name, val in res.validation.items():
         for ax, s in val.axes.items():
-            lines.append(f"{name:16s} {ax:4s} {format_ms(s.settling_time_s):>10s} {s.static_error_um * 1e3:+10.1f} nm "
+            lines.append(f"{name:24s} {ax:4s} {format_ms(s.settling_time_s):>10s} {s.static_error_um * 1e3:+10.1f} nm "
                          f"{100 * s.coupling_peak_ratio:8.2f} %  {'met' if val.passed else 'MISSED'}")
     lines.append(f"\nwrote {res.model_path}, {res.controller_path}, {res.out_dir / 'export'}"
                  + (f", {res.report['html']}" if res.report else "")

@@ -6,7 +6,9 @@
     excite         -o plan/                                   (the default experiment plan)
     simulate-plan  plan/ --device truth.json --seed 2012      (the rig: y and z written into each file)
     fit-all        plan/ -o model.json                        (every path, in order; the experiment's report page)
-    synth-imc      model.json --settling-time 0.02 [--design static]
+    synth-imc      model.json --settling-time 0.02                  (2x2 IMC: cross terms cancel the coupling)
+    synth-imc      model.json --settling-time 0.02 --decouple off   (decentralised, for comparison)
+    synth-imc      model.json --settling-time 0.02 --design static --decouple off   (the paper's C = F/K)
     validate       controller.json --model model.json
     export         controller.json --format c -o export/      (and --format matlab)
 
@@ -39,10 +41,11 @@ class PipelineResult:
     model_path: Path
     controller_path: Path
     static_controller_path: Path
+    decentralised_controller_path: Path
     model: dict
     dynamics_fits: dict = field(default_factory=dict)      # {(in, out): AxisDynamicsFit}
     hysteresis_fits: dict = field(default_factory=dict)    # {(in, out): AxisHysteresisFit}
-    synthesis: dict = field(default_factory=dict)          # {'full'|'static': SynthesisResult}
+    synthesis: dict = field(default_factory=dict)          # {'full'|'decentralised'|'static': SynthesisResult}
     validation: dict = field(default_factory=dict)         # {name: ValidationResult}
     report: dict = field(default_factory=dict)
     plan_dir: Path | None = None
@@ -54,7 +57,7 @@ class PipelineResult:
         """Point the paths at ``out_dir`` after the staged files were moved there."""
         old = self.out_dir
         self.out_dir = out_dir
-        for name in ("model_path", "controller_path", "static_controller_path"):
+        for name in ("model_path", "controller_path", "static_controller_path", "decentralised_controller_path"):
             setattr(self, name, out_dir / getattr(self, name).relative_to(old))
         if self.plan_dir is not None and self.plan_dir.is_relative_to(old):
             self.plan_dir = out_dir / self.plan_dir.relative_to(old)
@@ -77,8 +80,8 @@ def run_pipeline(dataset_dir: str | Path | None, out_dir: str | Path, *, settlin
                  settling_band: float = 0.05, seed: int = 0, device_model: str | Path | None = None,
                  play_seed: int | None = None, report: bool = True,
                  progress: Callable[[str], None] | None = None) -> PipelineResult:
-    """Plan and play the experiment (or take a recorded one), fit everything, synthesise the IMC (full and
-    static), validate, export, report.
+    """Plan and play the experiment (or take a recorded one), fit every path, synthesise the IMC (2x2,
+    decentralised, static), validate, export, report.
 
     Parameters
     ----------
@@ -87,8 +90,10 @@ def run_pipeline(dataset_dir: str | Path | None, out_dir: str | Path, *, settlin
         None: the default plan is written into ``out_dir/plan`` (``excite``, in ``.mat`` files: the fastest to
         write and read) and played on ``device_model`` (``simulate-plan``).
     out_dir : path-like
-        Where ``model.json``, ``controller.json``, ``controller_static.json``, ``export/`` (the C and MATLAB
-        files of the controller), the played plan and the report go.
+        Where ``model.json``, ``controller.json`` (the full design; with cross terms cancelling the coupling
+        when the model has coupling paths), ``controller_decentralised.json`` (the same without cross terms),
+        ``controller_static.json`` (the paper's static design, decentralised), ``export/`` (the C and MATLAB
+        files of ``controller.json``), the played plan and the report go.
     settling_time_s, settling_band : float
         The closed-loop spec (paper: 20 ms, 5 % band).
     seed : int
@@ -161,7 +166,8 @@ def _run(out_dir: Path, plan_dir: Path, settling_time_s: float, settling_band: f
     from piezo_ident.simulate.validate import validate_controller
 
     model_path = out_dir / "model.json"
-    res = PipelineResult(out_dir, model_path, out_dir / "controller.json", out_dir / "controller_static.json", {})
+    res = PipelineResult(out_dir, model_path, out_dir / "controller.json", out_dir / "controller_static.json",
+                         out_dir / "controller_decentralised.json", {})
 
     res.plan_dir, res.simulated = plan_dir, simulated
     res.plan_fit = fit_plan(plan_dir, model_path, progress=lambda line: say("fit-all " + line))
@@ -172,24 +178,35 @@ def _run(out_dir: Path, plan_dir: Path, settling_time_s: float, settling_band: f
     res.dynamics_fits, res.hysteresis_fits = res.plan_fit.dynamics, res.plan_fit.hysteresis
     res.model = res.plan_fit.model
 
-    for design, path in (("full", res.controller_path), ("static", res.static_controller_path)):
-        syn = synthesize_controller(res.model, settling_time_s, design=design, settling_band=settling_band)
+    # the main controller cancels the coupling (2x2 IMC) when the model has coupling paths; the decentralised
+    # one is the same design without cross terms, the static one the paper's C = F/K (decentralised, as the paper)
+    runs = (("full", "full", "auto", res.controller_path),
+            ("decentralised", "full", "off", res.decentralised_controller_path),
+            ("static", "static", "off", res.static_controller_path))
+    for name, design, decouple, path in runs:
+        syn = synthesize_controller(res.model, settling_time_s, design=design, settling_band=settling_band,
+                                    decouple=decouple)
         save_controller(syn.controller, path)
-        res.synthesis[design] = syn
+        res.synthesis[name] = syn
         nominal = ", ".join(f"{ax} {format_ms(d.nominal.settling_time_s)}" for ax, d in syn.designs.items())
-        say(f"synth-imc {design:6s}: nominal settling {nominal} (spec {settling_time_s * 1e3:g} ms)"
+        coupling = "" if syn.coupling is None else ", predicted coupling " + ", ".join(
+            f"{ax} step {100 * p:.2f} %" for ax, p in syn.coupling.predicted.items())
+        say(f"synth-imc {name:13s}: nominal settling {nominal} (spec {settling_time_s * 1e3:g} ms){coupling}"
             + ("" if syn.meets_spec else " -> misses the spec"))
 
     targets = [("full", res.synthesis["full"].controller, res.model),
+               ("decentralised", res.synthesis["decentralised"].controller, res.model),
                ("static", res.synthesis["static"].controller, res.model)]
     if device_model is not None:
-        targets.append(("full on device", res.synthesis["full"].controller, load_model(device_model)))
+        device = load_model(device_model)
+        targets += [("full on device", res.synthesis["full"].controller, device),
+                    ("decentralised on device", res.synthesis["decentralised"].controller, device)]
     for name, ctrl, plant_model in targets:
         val = validate_controller(ctrl, plant_model, rng=np.random.default_rng(seed))
         res.validation[name] = val
         cells = ", ".join(f"{ax} {format_ms(s.settling_time_s)} / err {s.static_error_um * 1e3:.0f} nm / "
                           f"coupling {100 * s.coupling_peak_ratio:.2f} %" for ax, s in val.axes.items())
-        say(f"validate {name:14s}: {'PASSED' if val.passed else 'MISSED'} ({cells})")
+        say(f"validate {name:23s}: {'PASSED' if val.passed else 'MISSED'} ({cells})")
 
     res.exported = _export(res.synthesis["full"].controller, out_dir / "export")
     say(f"export: {', '.join(p.name for p in res.exported)} (C99 and MATLAB) in export/")

@@ -43,10 +43,38 @@ def _numbers(cell: str) -> list[float]:
     return [float(x) for x in re.findall(r"[-+]?\d+(?:\.\d+)?", cell)]
 
 
+#: what each figure the demo saved shows: {file name: {"title": suptitle, "axes": [per-axes dict]}}
+FIGURES: dict = {}
+
+
+def _recording_save_figure(original):
+    def save(fig, path, *args, **kwargs):
+        FIGURES[Path(path).name] = {
+            "title": fig._suptitle.get_text() if fig._suptitle is not None else "",
+            "axes": [{"title": ax.get_title(), "xlabel": ax.get_xlabel(), "ylabel": ax.get_ylabel(),
+                      "legend": ax.get_legend() is not None, "n_artists": len(ax.lines) + len(ax.collections),
+                      "lines": [(line.get_label(), line.get_zorder()) for line in ax.lines]}
+                     for ax in fig.axes],
+        }
+        return original(fig, path, *args, **kwargs)
+    return save
+
+
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
+    import sys
+
+    import piezo_ident.report.common as common
+    import piezo_ident.report.demo  # noqa: F401 - its figure modules, so their save_figure can be watched
+
     out = tmp_path_factory.mktemp("demo")
-    result = CliRunner().invoke(main, ["demo", "--out", str(out), "--json"])
+    original = common.save_figure
+    watched = [m for name, m in list(sys.modules.items())
+               if name.startswith("piezo_ident.report") and getattr(m, "save_figure", None) is original]
+    with pytest.MonkeyPatch.context() as mp:
+        for module in watched:
+            mp.setattr(module, "save_figure", _recording_save_figure(original))
+        result = CliRunner().invoke(main, ["demo", "--out", str(out), "--json"])
     return out, result
 
 
@@ -55,7 +83,8 @@ def test_demo_passes_and_writes_everything(demo_run):
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["passed"] is True
-    for name in ("model.json", "controller.json", "controller_static.json", "report.md", "report.html"):
+    for name in ("model.json", "controller.json", "controller_static.json", "controller_decentralised.json",
+                 "report.md", "report.html"):
         assert (out / name).is_file(), name
     # the paper's headline numbers, on the identified model and on the simulated device (truth.json)
     for run in ("full", "full on device"):
@@ -89,6 +118,26 @@ def test_the_demo_plays_the_embedded_dataset(demo_run):
         a, b = mine[e.file.replace(".csv.gz", ".mat")], theirs[e.file]
         for col in ("y", "z"):
             np.testing.assert_allclose(a[col], b[col], rtol=0, atol=6e-6, err_msg=f"{e.file} {col}")
+
+
+def test_demo_cancels_the_coupling_on_the_device(demo_run):
+    """Issue #13 acceptance on the embedded dataset's chain, the simulated true device (truth.json), noise-free
+    deflection: coupling peak <= 0.3 % of the step on both axes (the decentralised design: 0.8 and 1.7 %),
+    settling within 10 % of the 20 ms spec, static error <= 50 nm."""
+    out, result = demo_run
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert json.loads((out / "controller.json").read_text())["version"] == 2
+    assert json.loads((out / "controller_decentralised.json").read_text())["version"] == 1
+    for ax in ("y", "z"):
+        a = summary["validation"]["full on device"][ax]
+        d = summary["validation"]["decentralised on device"][ax]
+        assert a["coupling_peak_ratio"] <= 0.003, (ax, a["coupling_peak_ratio"])
+        assert a["worst_settling_time_s"] <= 1.1 * 0.02 + 0.5 * 2e-4, (ax, a["worst_settling_time_s"])
+        assert abs(a["worst_static_error_um"]) <= 0.05, (ax, a["worst_static_error_um"])
+        assert a["coupling_peak_ratio"] < 0.25 * d["coupling_peak_ratio"], (ax, a, d)
+        # what synth-imc predicted on the identified model is what the device shows, within the sensor noise
+        # the loop feeds back (20 nm on a 23 or 11 µm step: 0.1 to 0.2 %)
+        assert abs(a["nominal_coupling_peak_ratio"] - a["coupling_peak_ratio"]) < 0.02 / abs(a["step_um"]) * 1.5
 
 
 def test_report_links_every_figure_and_embeds_them(demo_run):
@@ -136,3 +185,63 @@ def test_a_source_checkout_runs_the_demo_on_its_embedded_dataset():
     from piezo_ident.simulate.dataset import default_dataset_dir
 
     assert default_dataset_dir() == ROOT / "datasets" / "paper-cantilever"
+
+
+def _strings(doc):
+    if isinstance(doc, dict):
+        for v in doc.values():
+            yield from _strings(v)
+    elif isinstance(doc, list):
+        for v in doc:
+            yield from _strings(v)
+    elif isinstance(doc, str):
+        yield doc
+
+
+def test_provenance_names_files_never_a_machine_path_nor_the_staging_folder(demo_run):
+    """Issue #11: the model's `source` fields held absolute paths and `dynamics_source` the demo's staging folder."""
+    out, result = demo_run
+    assert result.exit_code == 0, result.output
+    machine = [str(out), str(out.resolve()), str(ROOT), "/tmp/", ".piezo-ident-"]
+    for path in sorted(out.rglob("*")):
+        if path.suffix not in (".json", ".md", ".html"):
+            continue
+        text = path.read_text()
+        for fragment in machine:
+            assert fragment not in text, f"{path.name} holds {fragment!r}"
+        if path.suffix == ".json":
+            for s in _strings(json.loads(text)):
+                assert not Path(s).is_absolute() and "\\\\" not in s, f"{path.name} holds the path {s!r}"
+    model = json.loads((out / "model.json").read_text())
+    y = model["axes"]["y"]
+    assert y["dynamics"]["source"] == ["step_y_10V.csv.gz"]
+    assert {s["source"] for s in y["dynamics"]["steps"]} == {"step_y_10V.csv.gz"}
+    assert y["hysteresis"]["source"] == "sine_y_10V.csv.gz"
+    assert y["hysteresis"]["fit"]["dynamics_source"] == "model.json"
+
+
+def test_figures_label_every_axis_with_its_unit_and_show_the_compensated_curve(demo_run):
+    """Issue #11: the compensated characteristic hid under its unit-slope line (no legend entry), the static
+    design's figure carried the full design's title, some axes had no label."""
+    out, result = demo_run
+    assert result.exit_code == 0, result.output
+    links = re.findall(r"\]\(figures/([^)]+)\)", (out / "report.md").read_text())
+    assert set(links) <= set(FIGURES), set(links) - set(FIGURES)
+    unit = re.compile(r"[\[(][^\])]+[\])]")
+    for name in links:
+        for ax in FIGURES[name]["axes"]:
+            if ax["n_artists"]:
+                assert unit.search(ax["xlabel"]) and unit.search(ax["ylabel"]), (name, ax["title"], ax)
+    for ax in FIGURES["fig7_compensated.png"]["axes"]:
+        assert ax["legend"], ax["title"]
+        lines = dict(ax["lines"])
+        if "unit slope (ideal)" in lines:           # a direct panel: the measured curve is drawn above the line
+            assert lines["measured, compensated"] > lines["unit slope (ideal)"], ax
+    for ax in FIGURES["hysteresis_y_compensated.png"]["axes"]:
+        lines = dict(ax["lines"])
+        assert lines["measured"] > lines["ideal: output = reference"], ax
+    assert "static design" in FIGURES["fig9_static_design.png"]["title"]
+    assert "static design" not in FIGURES["fig9_closed_loop_steps.png"]["title"]
+    # the paper's "the static error is null", said as the paper says it, not as a JSON null
+    paper = _paper_table((out / "report.md").read_text())["static error y / z"][0]
+    assert paper != "null" and "0" in paper and "the static error is null" in paper

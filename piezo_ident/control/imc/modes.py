@@ -159,7 +159,7 @@ def with_modes(dynamics: Dynamics, changes: dict) -> Dynamics:
         partner = int(np.argmin(np.abs(poles - np.conj(p)) + (np.arange(poles.size) == index) * 1e300))
         q = _pair(abs(p) * factor, damping)
         poles[index], poles[partner] = q, q.conjugate()
-    return Dynamics(zeros=dynamics.zeros, poles=poles)
+    return Dynamics(zeros=dynamics.zeros, poles=poles, delay_s=dynamics.delay_s)
 
 
 @dataclass(frozen=True)
