@@ -1,7 +1,8 @@
 """Simulated devices the experiment plan is tried on (tests of issue #14): the embedded one and made-up ones.
 
 Each differs from the embedded device in what the plan must determine without being told: other poles and
-zeros and another hysteresis, a strong (8 %) cross coupling, a lightly damped mechanical mode (three poles).
+zeros and another hysteresis, a strong (8 %) cross coupling, a lightly damped mechanical mode (three poles),
+an input delay of a fraction of a sample more than two.
 """
 
 from __future__ import annotations
@@ -47,6 +48,15 @@ def lightly_damped() -> Cantilever:
     paths = dict(base.paths)
     paths[("y", "y")] = replace(paths[("y", "y")], dynamics=mode(250.0, 0.05, -200.0))
     paths[("z", "z")] = replace(paths[("z", "z")], dynamics=mode(400.0, 0.08, -250.0))
+    return replace(base, paths=paths)
+
+
+def delayed() -> Cantilever:
+    """The embedded device behind an input delay of 2.6 samples (0.52 ms: an amplifier and a converter), on
+    every path (one dead time for the whole rig)."""
+    base = paper_cantilever()
+    delay_s = 2.6 * base.sample_time_s
+    paths = {k: replace(p, dynamics=replace(p.dynamics, delay_s=delay_s)) for k, p in base.paths.items()}
     return replace(base, paths=paths)
 
 

@@ -214,10 +214,14 @@ def test_provenance_names_files_never_a_machine_path_nor_the_staging_folder(demo
                 assert not Path(s).is_absolute() and "\\\\" not in s, f"{path.name} holds the path {s!r}"
     model = json.loads((out / "model.json").read_text())
     y = model["axes"]["y"]
-    assert y["dynamics"]["source"] == ["step_y_10V.csv.gz"]
-    assert {s["source"] for s in y["dynamics"]["steps"]} == {"step_y_10V.csv.gz"}
-    assert y["hysteresis"]["source"] == "sine_y_10V.csv.gz"
-    assert y["hysteresis"]["fit"]["dynamics_source"] == "model.json"
+    assert y["dynamics"]["source"] == ["steps_y.mat"]
+    assert {s["source"] for s in y["dynamics"]["steps"]} == {"steps_y.mat"}
+    assert y["dynamics"]["broadband_check"]["file"] == "broadband_y.mat"
+    assert y["hysteresis"]["source"] == "hysteresis_y.mat"
+    assert y["hysteresis"]["validation"]["source"] == "hysteresis_y_check.mat"
+    assert y["hysteresis"]["fit"]["dynamics_source"] == "steps_y.mat (the step fit of fit-all)"
+    assert model["axes"]["z"]["coupling"]["y"]["dynamics"]["source"] == ["steps_y.mat"]
+    assert model["plan_fit"]["plan_dir"] == "plan"
 
 
 def test_figures_label_every_axis_with_its_unit_and_show_the_compensated_curve(demo_run):

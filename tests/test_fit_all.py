@@ -259,7 +259,28 @@ def test_a_plan_whose_sample_time_differs_from_the_recordings(copy_of, tmp_path)
 def test_a_cut_recording(copy_of, tmp_path):
     frame = pd.read_csv(copy_of / "broadband_z.csv", dtype=str)
     frame.iloc[:-10].to_csv(copy_of / "broadband_z.csv", index=False)
-    assert_bad_input(run(["fit-all", copy_of, "-o", tmp_path / "m.json"]), "cut, extended or resampled")
+    res = run(["fit-all", copy_of, "-o", tmp_path / "m.json"])
+    assert_bad_input(res, "cut, extended or resampled")
+    assert "broadband_z.csv" in res.stderr
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_a_resampled_recording(copy_of, tmp_path):
+    # decimated by 2 (every other row, its time column kept): fewer rows than planned
+    frame = pd.read_csv(copy_of / "steps_y.csv", dtype=str)
+    frame.iloc[::2].to_csv(copy_of / "steps_y.csv", index=False)
+    res = run(["fit-all", copy_of, "-o", tmp_path / "m.json"])
+    assert_bad_input(res, "cut, extended or resampled")
+    assert "steps_y.csv" in res.stderr
+    # the same rows on another time base (a rig at 2.5 kHz): the sample time disagrees with the plan's
+    frame = pd.read_csv(copy_of / "hysteresis_z.csv", dtype=str)
+    frame["t"] = [f"{k * 4e-4:.6f}" for k in range(len(frame))]
+    (copy_of / "steps_y.csv").unlink()
+    frame.to_csv(copy_of / "hysteresis_z.csv", index=False)
+    res = run(["fit-all", copy_of, "-o", tmp_path / "m.json"])
+    assert_bad_input(res, "sample time of 0.0004 s but the plan's is 0.0002 s")
+    assert "hysteresis_z.csv" in res.stderr
+    assert not (tmp_path / "m.json").exists()
 
 
 def test_a_foreign_model_file_is_refused_before_fitting(recorded, tmp_path):

@@ -9,13 +9,15 @@ mode, three poles) the default plan is played (:func:`simulate_plan`), every pat
   were, see the report of issue #14);
 - the held-out static map (the fitted PI model on the held-out sweep against the device's true hysteresis
   output) is within 0.05 % of the output range, RMS; its maximum within 0.1 %;
-- the controller synthesised from the fitted model (20 ms spec) meets the spec within 10 % on the true device
+- the controller synthesised from the fitted model (20 ms spec; what synth-imc designs by default: the 2x2
+  IMC, its cross terms cancelling the fitted coupling paths) meets the spec within 10 % on the true device
   wherever the controller synthesised from the true model does, and is never more than 1 ms slower than that
-  one (the 8 % coupling makes the paper's decentralised IMC miss the spec in the series experiment even with
-  the true model: that is the controller's structure, not the identification);
-- the coupling is within issue #13's target (0.3 % of the step) with what synth-imc designs by default: that
-  needs the 2x2 IMC (control/imc/mimo.py, controller version 2), not merged yet: expected to fail until then;
-- a unipolar plan (``--voltage-limits 0 100``) on a unipolar device is fitted and controlled the same way.
+  one;
+- the coupling on the true device is within issue #13's target (0.3 % of the step on both axes, measured on
+  the noise-free deflection) with that controller;
+- a unipolar plan (``--voltage-limits 0 100``) on a unipolar device is fitted and controlled the same way;
+- a device behind an input delay (2.6 samples on every path): the model carries a delay on every path and the
+  controller meets the spec and the coupling target on the true device.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import warnings
 import numpy as np
 import pytest
 
-from _plan_devices import DEVICES, unipolar
+from _plan_devices import DEVICES, delayed, unipolar
 from piezo_ident.control.imc import synthesize_controller
 from piezo_ident.identify.fit_all import fit_plan
 from piezo_ident.identify.plan import design_plan
@@ -40,9 +42,8 @@ SPEC_S = 0.02
 def _validate(model: dict, truth: dict):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")          # the voltage-demand warnings of a full-range step
-        # the decentralised IMC for both: the fits here are of the direct paths, so the fitted model has no
-        # coupling paths to cancel while the true one has (the 2x2 IMC is tests/test_mimo_design.py)
-        ctrl = synthesize_controller(model, SPEC_S, decouple="off").controller
+        # synth-imc's default: the 2x2 IMC when the model has coupling paths (fit-all fits them)
+        ctrl = synthesize_controller(model, SPEC_S).controller
         return validate_controller(ctrl, truth, rng=np.random.default_rng(0))
 
 
@@ -93,12 +94,12 @@ def test_the_controller_from_the_fitted_model_does_what_the_true_model_s_does(id
         assert fitted.passed, (name, fitted.reasons)
 
 
-@pytest.mark.xfail(strict=True, reason="issue #13: the coupling target needs the 2x2 IMC (control/imc/mimo.py, "
-                                      "controller version 2), not merged yet; the decentralised IMC leaves 0.8-8 %")
 def test_the_coupling_is_within_the_mimo_target(identified):
     name, device, _, _, fits = identified
     fitted = _validate(fits.model, device.to_model())
+    assert fitted.decoupled, name                              # the 2x2 IMC: cross terms from the fitted paths
     for ax in "yz":
+        # the true deflection (noise-free) of the other axis, its peak over the step
         assert fitted.axes[ax].coupling_peak_ratio <= 0.003, (name, ax, fitted.axes[ax].coupling_peak_ratio)
 
 
@@ -166,3 +167,43 @@ def test_the_short_plan_still_identifies_the_embedded_device(tmp_path):
         assert err["rms_pct"] <= 0.05 and err["max_pct"] <= 0.1, (ax, err)
     truth = device.to_model()
     assert _validate(fits.model, truth).passed
+
+
+def test_a_delayed_device_is_fitted_with_its_delay_and_controlled(tmp_path):
+    """A dead time of 2.6 samples on every path: fit-all's model carries a delay on every path (the step fit
+    chooses one when it pays), the delayed responses of the direct paths are the device's, and the 2x2 IMC from
+    the fitted model meets the spec and the coupling target on the true device.
+
+    A delay of a fraction of a sample trades against the zeros of D(s) (on this device the step fit finds
+    0.43-0.45 ms with zeros moved to match): the parameters are not the device's one by one, the response is;
+    hence the check on the response (1 % of D(0) up to 1 kHz, 35 times the 30 Hz closed-loop bandwidth), not on
+    the delay or the zeros.
+    """
+    from piezo_ident.models.dynamics import Dynamics
+
+    device = delayed()
+    write_plan(design_plan(), tmp_path / "plan")
+    sim = simulate_plan(tmp_path / "plan", device, np.random.default_rng(0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")          # the broadband check's roots, traded against the delay
+        fits = fit_plan(tmp_path / "plan", tmp_path / "model.json")
+    assert fits.complete
+    f_hz = np.geomspace(1.0, 1000.0, 300)
+    s = 2j * np.pi * f_hz
+    for (i, o), true in device.paths.items():
+        sec = fits.model["axes"][o]["dynamics"] if i == o else fits.model["axes"][o]["coupling"][i]["dynamics"]
+        d = Dynamics.from_dict(sec)
+        assert 0.0 < d.delay_s <= true.dynamics.delay_s + 3 * device.sample_time_s, ((i, o), d.delay_s)
+        if i == o:
+            diff = np.abs(d(s) * np.exp(-s * d.delay_s) - true.dynamics(s) * np.exp(-s * true.dynamics.delay_s))
+            assert diff.max() <= 0.01, ((i, o), diff.max())
+            err = static_map_error(fits, sim, (i, o))
+            assert err["rms_pct"] <= 0.05 and err["max_pct"] <= 0.1, (o, err)
+    truth = device.to_model()
+    fitted, reference = _validate(fits.model, truth), _validate(truth, truth)
+    assert fitted.decoupled and fitted.passed, fitted.reasons
+    for ax in "yz":
+        f, r = fitted.axes[ax], reference.axes[ax]
+        assert f.settling_time_s <= 1.1 * SPEC_S + 1e-4, (ax, f)
+        assert f.worst_settling_time_s <= r.worst_settling_time_s + 1e-3, (ax, f, r)
+        assert f.coupling_peak_ratio <= 0.003, (ax, f.coupling_peak_ratio)

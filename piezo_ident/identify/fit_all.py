@@ -4,11 +4,11 @@
 (:func:`piezo_ident.io.plan.load_experiment`: the planned inputs, the planned length, the plan's sample time,
 the output columns ``y`` and ``z``), then per input ``a`` the plan drives (``o`` the other axis):
 
-1. **dynamics** from ``steps_<a>`` with :func:`~piezo_ident.identify.dynamics.fit_axis_dynamics`: the direct
-   path ``a -> a`` with the default orders, refitted with the orders its higher-order check suggests when it
-   suggests any (a third pole that 2/2 would fake with spurious zeros); the cross path ``a -> o`` with its
-   orders chosen by BIC.  A cross path the step fit cannot see above the sensor noise is recorded as
-   negligible (``axes.<o>.coupling.<a>.negligible``: no hysteresis, no dynamics, so every reader leaves it out);
+1. **dynamics** from ``steps_<a>`` with :func:`~piezo_ident.identify.dynamics.fit_axis_dynamics` (a step
+   fit, as the plan says): the direct path ``a -> a`` and the cross path ``a -> o``, each with its orders
+   chosen from the data (BIC against the noise level) and an input delay when the data show one.  A cross
+   path the step fit cannot see above the sensor noise is recorded as negligible
+   (``axes.<o>.coupling.<a>.negligible``: no hysteresis, no dynamics, so every reader leaves it out);
 2. **hysteresis** of both paths from ``hysteresis_<a>`` with
    :func:`~piezo_ident.identify.hysteresis.fit_axis_hysteresis`, each path's dynamics accounted for, from
    the sample where the sweep has wiped the operators' memory (the plan's ``memory_wiped_s``: the state before
@@ -403,35 +403,22 @@ class _Fitter:
         data = self.plan_dir / exp.file
         cross = None if pf.is_direct else i
         try:
-            fit, caught = _caught(lambda: fit_axis_dynamics(data, o, from_axis=cross))
+            # the plan says what the file is (a step train): no guessing from the data; the orders and the
+            # delay are chosen from the data (BIC against the noise level, a dead time when it pays)
+            fit, caught = _caught(lambda: fit_axis_dynamics(data, o, from_axis=cross, kind="step"), self.plan_dir)
         except (InputError, FitError) as exc:
             if pf.is_direct:
-                pf.notes.append(f"no dynamics: the step fit of {exp.file} failed ({_sentence(exc)})")
+                pf.notes.append(f"no dynamics: the step fit of {exp.file} failed ({_sentence(exc, self.plan_dir)})")
                 return
-            pf.negligible = {"reason": _sentence(exc), "source": exp.file,
+            reason = _sentence(exc, self.plan_dir)
+            pf.negligible = {"reason": reason, "source": exp.file,
                              "meaning": "the step fit cannot see this cross path above the sensor noise: left out "
                                         "of the model (no hysteresis, no dynamics)"}
-            pf.notes.append(f"negligible: {_sentence(exc)}")
+            pf.notes.append(f"negligible: {reason}")
             holder = {"negligible": pf.negligible}
             self._set_path(o, i, holder)
-            self.say(f"dynamics   {pf.label}: negligible ({_sentence(exc)})")
+            self.say(f"dynamics   {pf.label}: negligible ({reason})")
             return
-        check = fit.section.get("order_check")
-        if check is not None and pf.is_direct:
-            z, p = (int(v) for v in check["suggested"])
-            try:
-                refit, caught2 = _caught(lambda: fit_axis_dynamics(data, o, n_zeros=z, n_poles=p))
-            except (InputError, FitError) as exc:
-                pf.notes.append(f"the step train prefers {z} zeros and {p} poles to 2/2, but that fit failed "
-                                f"({_sentence(exc)}); kept 2/2")
-            else:
-                refit.section["order_check"] = check
-                refit.section["orders_from"] = "the higher-order check of the default 2/2 fit (BIC)"
-                pf.notes.append(f"the step train prefers {z} zero{'' if z == 1 else 's'} and {p} poles to the "
-                                f"default 2/2 (BIC lower by {check['default_bic'] - min(c['bic'] for c in check['candidates']):.0f}): fitted with those")
-                fit = refit
-                # the first fit's advice (other orders) has been followed: its warnings are the refit's now
-                caught = caught2
         pf.dynamics = fit
         pf.warnings += _grouped(pf.label + " dynamics", caught)
         update_model(self.work, o, "dynamics", fit.section, coupling_from=cross)
@@ -477,9 +464,9 @@ class _Fitter:
                 self.plan_dir / sweep.file, o, model_path=self.work, from_axis=cross,
                 validate_path=None if check is None else self.plan_dir / check.file, start_s=start_s,
                 delay=delay, operators=DIRECT_OPERATORS if pf.is_direct else CROSS_OPERATORS,
-                voltage_limits_v=tuple(self.plan.voltage_limits_v[i])))
+                voltage_limits_v=tuple(self.plan.voltage_limits_v[i])), self.plan_dir)
         except (InputError, FitError, ModelError) as exc:
-            pf.notes.append(f"no hysteresis: the fit of {sweep.file} failed ({_sentence(exc)})")
+            pf.notes.append(f"no hysteresis: the fit of {sweep.file} failed ({_sentence(exc, self.plan_dir)})")
             return
         fit = _rested(fit, self.plan.operating_voltage_v[i])
         if pf.dynamics is not None:
@@ -514,9 +501,10 @@ class _Fitter:
         try:
             bb, caught = _caught(lambda: check_broadband(
                 exp.file, rec[f"u_{i}"], rec[o], rec.sample_time_s, PIModel.from_dict(pf.hysteresis.section),
-                pf.dynamics.section, exp.details))
+                pf.dynamics.section, exp.details), self.plan_dir)
         except (InputError, FitError) as exc:
-            pf.notes.append(f"no broadband check of D(s): the fit of {exp.file} failed ({_sentence(exc)})")
+            pf.notes.append(f"no broadband check of D(s): the fit of {exp.file} failed "
+                            f"({_sentence(exc, self.plan_dir)})")
             return
         pf.broadband = bb
         pf.warnings += _grouped(pf.label + " broadband check", caught)
@@ -544,12 +532,23 @@ def _rested(fit, operating_voltage_v: float):
     return replace(fit, section=section)
 
 
-def _caught(fn):
-    """``fn()`` and the texts of the PiezoIdentWarnings it issued (kept back: fit-all re-issues them grouped)."""
+def _caught(fn, plan_dir: Path | None = None):
+    """``fn()`` and the texts of the PiezoIdentWarnings it issued (kept back: fit-all re-issues them grouped,
+    naming the plan's files by their names in the plan folder, :func:`_in_plan`)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = fn()
-    return result, [str(w.message) for w in caught if issubclass(w.category, PiezoIdentWarning)]
+    return result, [_in_plan(str(w.message), plan_dir) for w in caught if issubclass(w.category, PiezoIdentWarning)]
+
+
+def _in_plan(text: str, plan_dir: Path | None) -> str:
+    """``text`` with the plan folder's path taken off the files it names: the fits are given the files' paths,
+    fit-all's messages name them as the plan does (the demo's plan is in a staging folder nobody has seen)."""
+    if plan_dir is None:
+        return text
+    for prefix in {str(plan_dir), str(Path(plan_dir).resolve())}:
+        text = text.replace(prefix + os.sep, "")
+    return text
 
 
 def _grouped(where: str, messages: list) -> list:
@@ -564,8 +563,8 @@ def _grouped(where: str, messages: list) -> list:
     return out
 
 
-def _sentence(exc: Exception) -> str:
-    return " ".join(str(exc).split()).rstrip(".")
+def _sentence(exc: Exception, plan_dir: Path | None = None) -> str:
+    return " ".join(_in_plan(str(exc), plan_dir).split()).rstrip(".")
 
 
 def _record(plan: Plan, plan_dir: Path, paths: dict, missing: list) -> dict:
@@ -584,8 +583,9 @@ def _record(plan: Plan, plan_dir: Path, paths: dict, missing: list) -> dict:
         if pf.negligible is not None:
             entry["negligible"] = True
         out[pf.label] = entry
-    return {"plan_dir": str(plan_dir), "sample_time": plan.sample_time_s, "rig_time_s": plan.total_duration_s,
-            "duration": plan.duration, "missing": list(missing), "paths": out,
+    # provenance by name: the plan folder's own name, never a machine's path (nor the demo's staging folder)
+    return {"plan_dir": Path(plan_dir).resolve().name, "sample_time": plan.sample_time_s,
+            "rig_time_s": plan.total_duration_s, "duration": plan.duration, "missing": list(missing), "paths": out,
             "method": "piezo_ident.identify.fit_all.fit_plan"}
 
 

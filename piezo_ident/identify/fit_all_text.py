@@ -29,6 +29,10 @@ def _roots_text(section: dict) -> str:
         roots = [r for r in roots_with_std(section, kind) if r[0].imag >= 0]
         if roots:
             parts.append(f"{kind} " + ", ".join(fmt_root_std(*r) for r in roots))
+    delay = float(section.get("delay_s") or 0.0)
+    if delay > 0.0:
+        std = section.get("delay_std_s")
+        parts.append(f"delay {1e3 * delay:.3g} ms" + (f" ± {1e3 * float(std):.2g}" if std else ""))
     return "; ".join(parts) or "–"
 
 

@@ -131,6 +131,10 @@ def uncertainty_rows(fit) -> tuple[list, list]:
                 rows.append([pf.label, kind[:-1], shown, std, f"{100 * rel:.2g} %"])
         k, ks = s["static_gain"], s.get("static_gain_std", float("nan"))
         rows.append([pf.label, "K", f"{k:.5g} µm/V", f"{ks:.2g}", f"{100 * ks / abs(k):.2g} %"])
+        delay = float(s.get("delay_s") or 0.0)
+        if delay > 0.0:
+            ds = float(s.get("delay_std_s") or float("nan"))
+            rows.append([pf.label, "delay", f"{1e3 * delay:.4g} ms", f"{1e3 * ds:.2g} ms", f"{100 * ds / delay:.2g} %"])
     return ["path", "parameter", "value [rad/s]", "std", "relative std"], rows
 
 
