@@ -10,7 +10,7 @@ from .common import emit, json_option
 
 
 @click.command("demo")
-@click.option("--out", "out_dir", default="piezo-ident-demo", show_default=True, type=click.Path(file_okay=False),
+@click.option("-o", "--out", "out_dir", default="piezo-ident-demo", show_default=True, type=click.Path(file_okay=False),
               metavar="DIR", help="Where model.json, controller.json and the report go.")
 @click.option("--dataset", "dataset_dir", default=None, type=click.Path(file_okay=False, exists=True), metavar="DIR",
               help="A recorded plan (plan.json and its files with y and z), e.g. datasets/paper-cantilever or your "
