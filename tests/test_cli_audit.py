@@ -254,6 +254,7 @@ def demo_run(work, small_dataset):
     return out, res
 
 
+@pytest.mark.slow  # a demo on a quarter-length plan: 15-30 s
 def test_demo_json_one_object(demo_run):
     out, res = demo_run
     assert res.exit_code == 0, res.stderr
@@ -672,6 +673,7 @@ def test_demo_bad_locations(work, tmp_path):
     bad(["demo", "--dataset", tmp_path / "nope", "--out", tmp_path / "o"])
 
 
+@pytest.mark.slow  # a demo on a quarter-length plan: 15-30 s
 def test_demo_bad_settling_time_leaves_previous_output(demo_run, small_dataset):
     out, first = demo_run
     assert first.exit_code == 0

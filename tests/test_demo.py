@@ -78,6 +78,7 @@ def demo_run(tmp_path_factory):
     return out, result
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_demo_passes_and_writes_everything(demo_run):
     out, result = demo_run
     assert result.exit_code == 0, result.output
@@ -102,6 +103,7 @@ def test_demo_passes_and_writes_everything(demo_run):
     assert (out / "plan" / "plan.json").is_file()
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_the_demo_plays_the_embedded_dataset(demo_run):
     """The demo's recorded plan (excite + simulate-plan on truth.json, seed 2012, in .mat) holds the embedded
     dataset's recordings: the same planned inputs, the same outputs to the 10 pm the CSV files are printed at."""
@@ -120,6 +122,7 @@ def test_the_demo_plays_the_embedded_dataset(demo_run):
             np.testing.assert_allclose(a[col], b[col], rtol=0, atol=6e-6, err_msg=f"{e.file} {col}")
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_demo_cancels_the_coupling_on_the_device(demo_run):
     """Issue #13 acceptance on the embedded dataset's chain, the simulated true device (truth.json), noise-free
     deflection: coupling peak <= 0.3 % of the step on both axes (the decentralised design: 0.8 and 1.7 %),
@@ -140,6 +143,7 @@ def test_demo_cancels_the_coupling_on_the_device(demo_run):
         assert abs(a["nominal_coupling_peak_ratio"] - a["coupling_peak_ratio"]) < 0.02 / abs(a["step_um"]) * 1.5
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_report_links_every_figure_and_embeds_them(demo_run):
     out, _ = demo_run
     md = (out / "report.md").read_text()
@@ -152,6 +156,7 @@ def test_report_links_every_figure_and_embeds_them(demo_run):
     assert "src=\"figures/" not in html  # self-contained
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_committed_report_is_what_the_demo_makes(demo_run):
     """The report in reports/ regenerates: same figures, same headline numbers (within a sample or a few nm)."""
     out, _ = demo_run
@@ -198,6 +203,7 @@ def _strings(doc):
         yield doc
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_provenance_names_files_never_a_machine_path_nor_the_staging_folder(demo_run):
     """Issue #11: the model's `source` fields held absolute paths and `dynamics_source` the demo's staging folder."""
     out, result = demo_run
@@ -224,6 +230,7 @@ def test_provenance_names_files_never_a_machine_path_nor_the_staging_folder(demo
     assert model["plan_fit"]["plan_dir"] == "plan"
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_figures_label_every_axis_with_its_unit_and_show_the_compensated_curve(demo_run):
     """Issue #11: the compensated characteristic hid under its unit-slope line (no legend entry), the static
     design's figure carried the full design's title, some axes had no label."""

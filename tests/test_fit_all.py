@@ -85,6 +85,7 @@ def copy_of_z(recorded_z, tmp_path):
     return target
 
 
+@pytest.mark.slow  # fit-all --plot on a quarter-length plan: 15-40 s
 def test_fit_all_fits_every_path_and_writes_one_model(fitted):
     d, sim, model, res, _ = fitted
     assert res.exit_code == 0, res.stderr
@@ -101,10 +102,15 @@ def test_fit_all_fits_every_path_and_writes_one_model(fitted):
         assert sec["hysteresis"]["validation"]["source"] == f"hysteresis_{ax}_check.csv"
         assert sec["dynamics"]["broadband_check"]["file"] == f"broadband_{ax}.csv"
     assert doc["plan_fit"]["paths"]["U_y -> z"]["dynamics"] == "steps_y.csv"
+    # provenance by name: the plan folder's name, the files' names, never a path of this machine
+    assert doc["plan_fit"]["plan_dir"] == "plan"
+    text = model.read_text()
+    assert str(d.parent) not in text and str(d.resolve().parent) not in text
     paths = {p["path"]: p for p in summary["paths"]}
     assert set(paths) == {"y", "z", "U_y -> z", "U_z -> y"}
 
 
+@pytest.mark.slow  # fit-all --plot on a quarter-length plan: 15-40 s
 def test_each_fit_is_at_the_noise_and_the_static_map_is_the_device_s(fitted):
     d, sim, model, res, _ = fitted
     summary = json.loads(res.stdout)
@@ -126,6 +132,7 @@ def test_the_library_call_is_the_command_and_the_static_map_is_the_device_s(fitt
         assert err["rms_pct"] <= 0.05, (path, err)
 
 
+@pytest.mark.slow  # fit-all --plot on a quarter-length plan: 15-40 s
 def test_the_broadband_check_agrees_with_the_step_fit(fitted):
     _, _, _, res, _ = fitted
     for p in json.loads(res.stdout)["paths"]:
@@ -139,6 +146,7 @@ def test_the_broadband_check_agrees_with_the_step_fit(fitted):
         assert bb["max_difference_pct"] <= 1.0, bb
 
 
+@pytest.mark.slow  # fit-all --plot on a quarter-length plan: 15-40 s
 def test_the_figures_are_written(fitted):
     _, _, _, res, figs = fitted
     names = sorted(p.name for p in figs.iterdir())
@@ -229,7 +237,9 @@ def test_a_recording_whose_inputs_differ_from_the_plan(copy_of, tmp_path):
     model = tmp_path / "m.json"
     model.write_text(TRUTH.read_text())
     before = model.read_bytes()
-    assert_bad_input(run(["fit-all", copy_of, "-o", model]), "not the ones the plan wrote")
+    res = run(["fit-all", copy_of, "-o", model])
+    assert_bad_input(res, "not the ones the plan wrote")
+    assert "hysteresis_y.csv" in res.stderr
     assert model.read_bytes() == before                   # the existing model untouched
 
 
@@ -252,7 +262,9 @@ def test_a_plan_whose_sample_time_differs_from_the_recordings(copy_of, tmp_path)
     doc = json.loads((copy_of / "plan.json").read_text())
     doc["sample_time"] = 4e-4
     (copy_of / "plan.json").write_text(json.dumps(doc))
-    assert_bad_input(run(["fit-all", copy_of, "-o", tmp_path / "m.json"]), "sample time of 0.0002 s but the plan's is 0.0004 s")
+    res = run(["fit-all", copy_of, "-o", tmp_path / "m.json"])
+    assert_bad_input(res, "sample time of 0.0002 s but the plan's is 0.0004 s")
+    assert "steps_y.csv" in res.stderr                   # the first file read
     assert not (tmp_path / "m.json").exists()
 
 
@@ -311,6 +323,7 @@ def test_a_cross_path_below_the_noise_is_recorded_as_negligible(tmp_path):
     doc = json.loads((tmp_path / "m.json").read_text())
     cross = doc["axes"]["z"]["coupling"]["y"]
     assert set(cross) == {"negligible"} and "noise" in cross["negligible"]["reason"]
+    assert str(tmp_path) not in (tmp_path / "m.json").read_text()     # the reason names the file, not its path
     assert doc["plan_fit"]["paths"]["U_y -> z"]["negligible"] is True
     summary = json.loads(res.stdout)
     paths = {p["path"]: p for p in summary["paths"]}

@@ -90,17 +90,22 @@ def figure_static_characteristics(sines: dict, out_png: str | Path, title: str |
     return save_figure(fig, out_png)
 
 
-def figure_open_loop_steps(steps: dict, out_png: str | Path, models: dict | None = None) -> Path:
+def figure_open_loop_steps(steps: dict, out_png: str | Path, models: dict | None = None, *,
+                           stimulus: str = "a step", title: str | None = None) -> Path:
     """Paper fig. 3: open-loop step responses, direct and coupled.
 
     Parameters
     ----------
     steps : dict
-        ``{input_axis: Recording}`` of a voltage step on that input.
+        ``{input_axis: Recording}`` of a voltage step (or a step train) on that input.
     out_png : path-like
         Where to write the figure.
     models : dict, optional
         ``{(input_axis, output_axis): yhat}``, model responses on the same time grid, drawn dashed.
+    stimulus : str
+        What the recordings are, for the panel titles (``"a step"``, ``"the step train"``).
+    title : str, optional
+        The figure's title (default: the paper's step experiment).
     """
     plt = pyplot()
     fig, axs = plt.subplots(2, 2, figsize=(9, 7), constrained_layout=True)
@@ -116,11 +121,11 @@ def figure_open_loop_steps(steps: dict, out_png: str | Path, models: dict | None
             if models and (i, o) in models:
                 ax.plot(t_ms, models[(i, o)], "k--", lw=1.0, label="model")
                 ax.legend(fontsize=8)
-            ax.set_title(f"{o} for a step on U_{i} ({'direct' if i == o else 'coupling'})", fontsize=10)
+            ax.set_title(f"{o} for {stimulus} on U_{i} ({'direct' if i == o else 'coupling'})", fontsize=10)
             ax.set_xlabel("t [ms]")
             ax.set_ylabel(f"{o} [µm]")
             ax.grid(alpha=0.3)
-    fig.suptitle("Open-loop step responses (paper fig. 3)")
+    fig.suptitle(title or "Open-loop step responses (paper fig. 3)")
     return save_figure(fig, out_png)
 
 

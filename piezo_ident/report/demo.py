@@ -119,7 +119,8 @@ def write_demo_report(res, *, device_model=None) -> dict:
         sim = model_plant.simulate(u)
         for o in AXES:
             models[(i, o)] = sim[o]
-    f3 = figure_open_loop_steps(steps, fig_dir / "fig3_open_loop_steps.png", models)
+    f3 = figure_open_loop_steps(steps, fig_dir / "fig3_open_loop_steps.png", models, stimulus="the step train",
+                                title="Open-loop step trains, measured and identified model (cf. paper fig. 3)")
     sections.append(Section(
         "Recordings and identification",
         "The recorded plan's hysteresis sweeps (each output against the swept input, the other input held at "
