@@ -3,7 +3,7 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     d70a9dd8a5e856577a27cd5650794db6750e41892364515c41891f6bee3165f8
+ *     94e3b4a7a8627e15bf7f512bdf26b13fd3d5e4783e986d9fd501f9619823f8c4
  * Sample time: 0.0002 s; call piezo_controller_step once per sample.
  * Arithmetic: double.
  * Operators: y 15, z 15; IMC controller order: y 3, z 3; internal model order: y 2, z 2.
@@ -16,6 +16,11 @@
  *   5. p_i = max(v_k - radius_i, min(v_k + radius_i, p_i)),
  *      u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);
  *   6. apply u_k, held until sample k+1.
+ * Version 2, cross terms (axis a, other axis o):
+ *   2. yhat_a,k += cross internal model (b_gx, a_gx) from v_o,0 ... v_o,k-1 (b_gx[0] = 0);
+ *   4. v_a,k += cross IMC controller (b_qx, a_qx) for input e_o,k;
+ *   both axes' e_k (line 3) are formed before either v_k (line 4).
+ * Cross orders: IMC controller y 7, z 7; internal model y 2, z 2.
  * Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1.
  * Inputs must be finite: a NaN stays in the filter states until piezo_controller_reset.
  * No malloc, no recursion, no library call; the state is one plain struct.
@@ -23,7 +28,8 @@
 
 #include "piezo_controller.h"
 
-/* The parameters of one axis (pointers to the static const arrays below). */
+/* The parameters of one axis (pointers to the static const arrays below); "x" marks the cross terms
+ * from the other axis. */
 typedef struct {
     size_t n_operators;
     const double *radii;          /* compensator play-operator radii (um) */
@@ -31,22 +37,29 @@ typedef struct {
     const double *initial_state;  /* operator states before the first sample (um) */
     double offset;                /* compensator offset (V) */
     double u_min, u_max;          /* voltage limits (V) */
-    size_t nb_q; const double *b_q; size_t na_q; const double *a_q;  /* IMC controller Q(z) */
-    size_t nb_g; const double *b_g; size_t na_g; const double *a_g;  /* internal model G^(z) */
-    size_t n_e, n_v, n_yhat;      /* history lengths used by this axis */
+    size_t nb_q; const double *b_q; size_t na_q; const double *a_q;      /* IMC controller Q(z) */
+    size_t nb_g; const double *b_g; size_t na_g; const double *a_g;      /* internal model G^(z) */
+    size_t nb_qx; const double *b_qx; size_t na_qx; const double *a_qx; size_t n_qx;  /* cross IMC controller (input e_o) */
+    size_t nb_gx; const double *b_gx; size_t na_gx; const double *a_gx;  /* cross internal model (input v_o) */
+    size_t n_e, n_v, n_q, n_yhat, n_gx;                                  /* history lengths of this axis */
 } axis_params_t;
 
+/* The values of one axis at sample k, kept until both axes are done. */
+typedef struct {
+    double g, gx, e, q, qx, v;
+} axis_now_t;
+
 static const double y_radii[15] = {
-    0.0, 1.741998932608007, 2.0783294795516505, 2.4975673146618775,
-    2.8366888937298542, 3.1774722107580611, 3.5169701643326041, 4.1291713985180722,
-    4.570714341342283, 7.5788181032451432, 8.021297187758762, 8.4222964722013458,
-    11.764894604499199, 16.185013218080304, 20.886084417512262
+    0.0, 1.74191581244195, 2.0782094999583429, 2.4967464945435793,
+    2.8358519242155857, 3.1766418942497192, 3.5164699954068723, 4.1319113585015694,
+    4.5704819940588282, 7.5842601501682401, 8.0216736801323254, 8.4227994645361601,
+    11.764927160693567, 16.184870697688041, 20.886111903662069
 };
 static const double y_weights[15] = {
-    0.4545730715683009, -0.058090851303296304, -0.0058634864954742036, 0.0025718784728968841,
-    -0.0019351525704583341, 0.0014813212323500097, -0.00071486308477706486, -0.00024183012008503559,
-    -0.034607594383508251, -0.0028448257763224751, -0.021621988849142421, 0.0030697901200946675,
-    -0.01322729078496054, -0.0081091735877985328, -0.004840663160200342
+    0.45457329891295289, -0.058069299377223167, -0.0058958008941260567, 0.0025905414376429701,
+    -0.0019509186523665538, 0.0015043482140830481, -0.00074264589816703738, -0.00020416760677720422,
+    -0.034633933114365661, -0.0029082721832671974, -0.02153441520388023, 0.0030465666981904227,
+    -0.013226975029430562, -0.0081093848909427144, -0.0048405603859103313
 };
 static const double y_initial_state[15] = {
     0.0, 0.0, 0.0, 0.0,
@@ -55,28 +68,43 @@ static const double y_initial_state[15] = {
     0.0, 0.0, 0.0
 };
 static const double y_b_q[3] = {
-    1.0206293214196873, -1.632956826672991, 0.6249677545198421
+    1.0215359509792779, -1.6344074052389574, 0.62552293138812343
 };
 static const double y_a_q[4] = {
-    1.0, -1.6742369011192886, 0.80648860585604676, -0.1196114554702198
+    1.0, -1.6742369589361672, 0.8064886835882864, -0.1196114764736899
 };
 static const double y_b_g[4] = {
-    0.0, -0.011203205821900694, 0.033209487275241374, -0.0096215213829990605
+    0.0, -0.011203206462748647, 0.03320948939748046, -0.0096215233809291232
 };
 static const double y_a_g[3] = {
-    1.0, -1.5999509247897767, 0.61233568486011836
+    1.0, -1.5999509402211065, 0.6123356997749092
+};
+static const double y_b_gx[4] = {
+    0.0, 0.0003141361414470474, 0.00025894798899262633, 0.0
+};
+static const double y_a_gx[3] = {
+    1.0, -1.5462029287531787, 0.55950400360910779
+};
+static const double y_b_qx[10] = {
+    -0.052360564520268868, 0.21748222571665526, -0.37588746246940402, 0.35172082353092249,
+    -0.19403785876168389, 0.064018457160714623, -0.011920530563607024, 0.00097799161675014411,
+    6.9501498922366939e-06, -2.6780545516767512e-06
+};
+static const double y_a_qx[8] = {
+    1.0, -4.1018431196943075, 7.0470314549612914, -6.6066816488036224,
+    3.6706547878209292, -1.2126917669756629, 0.22059374905215284, -0.017002093655612192
 };
 static const double z_radii[15] = {
-    0.0, 0.37138900835313743, 0.64030222508787349, 1.2134936184869916,
-    3.3682425402088327, 6.3081056323491485, 8.8454478712742173, 9.5540254672819405,
-    11.090632403156885, 13.484293755545517, 16.817663232475244, 18.694202599700258,
-    20.421455161652506, 23.496511565870954, 27.466437430142989
+    0.0, 0.35470258526737392, 0.62098807296612879, 1.2232850852494781,
+    1.5471758995775455, 2.0019776270493108, 3.3704622315026298, 6.3128664291960259,
+    9.4787454784068128, 10.974279517220236, 13.484215759250471, 16.73440959945701,
+    18.505838172077212, 23.474602804303935, 25.004539584711868
 };
 static const double z_weights[15] = {
-    0.49980606454347992, 0.0010385675240731195, -0.002535815275100264, -0.081932787422992245,
-    -0.046002552143325104, -0.025254492247602556, -0.0013650592921371169, -0.01486173863571315,
-    6.6352103320374491e-05, -0.010490478285570575, -0.00043046232931986993, -0.0058589899106103209,
-    0.00037359435519662189, -0.0038013624831014117, -0.00013525126832054658
+    0.49982549299621754, 0.00089024102584546721, -0.0021899506672842387, -0.086470948306311829,
+    0.0055737845578067097, -0.0013182328591930977, -0.045966031479070316, -0.025299317007928139,
+    -0.015846515337985055, -0.00027003117437685085, -0.010491259808314592, -1.6344213700363392e-06,
+    -0.0059334006579704751, -0.0035021334044973962, -0.00035993893870034583
 };
 static const double z_initial_state[15] = {
     0.0, 0.0, 0.0, 0.0,
@@ -85,16 +113,30 @@ static const double z_initial_state[15] = {
     0.0, 0.0, 0.0
 };
 static const double z_b_q[3] = {
-    1.0214792166934514, -1.6705161461661227, 0.66004937896959204
+    1.0223866477533727, -1.6720001504838045, 0.66063573509480178
 };
 static const double z_a_q[4] = {
-    1.0, -1.851230005408067, 1.1086310076900108, -0.24638855278502295
+    1.0, -1.851230004318082, 1.1086310045446186, -0.24638855075905744
 };
 static const double z_b_g[4] = {
-    0.0, 0.02889246218081902, -0.025446835408903069, 0.0073352577697864988
+    0.0, 0.028892462147872004, -0.025446835348392868, 0.007335257701106648
 };
 static const double z_a_g[3] = {
-    1.0, -1.6353892657489564, 0.64617015029065883
+    1.0, -1.635389267023307, 0.64617015152389279
+};
+static const double z_b_gx[4] = {
+    0.0, 0.0001351426355986609, 0.00011600298457303244, 0.0
+};
+static const double z_a_gx[3] = {
+    1.0, -1.6199603570842238, 0.63215191874770249
+};
+static const double z_b_qx[7] = {
+    -0.0047781687856493314, 0.011357543618722448, -0.0052460236506557695, -0.006168590959169792,
+    0.0064568905733179529, -0.0016228363924518637, -0.0
+};
+static const double z_a_qx[8] = {
+    1.0, -4.1749403699752818, 7.3060608726780032, -6.9766204147681679,
+    3.9455834340083764, -1.3260528678183001, 0.24522348432955807, -0.01919663621181104
 };
 
 static const axis_params_t y_params = {
@@ -102,14 +144,18 @@ static const axis_params_t y_params = {
     0.0, -10.0, 10.0,
     3, y_b_q, 4, y_a_q,
     4, y_b_g, 3, y_a_g,
-    2, 3, 2
+    10, y_b_qx, 8, y_a_qx, 7,
+    4, y_b_gx, 3, y_a_gx,
+    6, 3, 3, 2, 2
 };
 static const axis_params_t z_params = {
     15, z_radii, z_weights, z_initial_state,
     0.0, -10.0, 10.0,
     3, z_b_q, 4, z_a_q,
     4, z_b_g, 3, z_a_g,
-    2, 3, 2
+    7, z_b_qx, 8, z_a_qx, 7,
+    4, z_b_gx, 3, z_a_gx,
+    9, 3, 3, 2, 2
 };
 
 
@@ -126,47 +172,70 @@ static void push(double *h, size_t n, double x)
     h[0] = x;
 }
 
+static void fill(double *h, size_t n)
+{
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        h[i] = 0.0;
+    }
+}
+
 static void axis_reset(const axis_params_t *P, piezo_controller_axis_state_t *S)
 {
     size_t i;
     for (i = 0; i < PIEZO_CONTROLLER_MAX_OPERATORS; ++i) {
         S->p[i] = i < P->n_operators ? P->initial_state[i] : 0.0;
     }
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_E_HISTORY; ++i) {
-        S->e[i] = 0.0;
-    }
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_V_HISTORY; ++i) {
-        S->v[i] = 0.0;
-    }
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_YHAT_HISTORY; ++i) {
-        S->yhat[i] = 0.0;
-    }
+    fill(S->e, PIEZO_CONTROLLER_MAX_E_HISTORY);
+    fill(S->v, PIEZO_CONTROLLER_MAX_V_HISTORY);
+    fill(S->q, PIEZO_CONTROLLER_MAX_Q_HISTORY);
+    fill(S->yhat, PIEZO_CONTROLLER_MAX_YHAT_HISTORY);
+    fill(S->qx, PIEZO_CONTROLLER_MAX_QX_HISTORY);
+    fill(S->gx, PIEZO_CONTROLLER_MAX_GX_HISTORY);
 }
 
-/* The six lines of contract section 3 for one axis; returns u_k. */
-static double axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S, double r, double m)
+/* sum_{i>=1} b[i] x[i-1] - sum_{i>=1} a[i] y[i-1]: a filter's output from past samples only */
+static double past(size_t nb, const double *b, const double *x, size_t na, const double *a, const double *y, double acc)
 {
-    double yhat = 0.0, e, v, u;
+    size_t i;
+    for (i = 1; i < nb; ++i) {
+        acc += b[i] * x[i - 1];
+    }
+    for (i = 1; i < na; ++i) {
+        acc -= a[i] * y[i - 1];
+    }
+    return acc;
+}
+
+
+/* The cross IMC controller in the file's direct form: input e_o (the other axis's error history). */
+static double cross_q(const axis_params_t *P, const piezo_controller_axis_state_t *S,
+                    const piezo_controller_axis_state_t *O, double x, axis_now_t *N)
+{
+    (void)N;
+    return past(P->nb_qx, P->b_qx, O->e, P->na_qx, P->a_qx, S->qx, P->b_qx[0] * x);
+}
+
+/* Lines 2-3 of one axis: the prediction (own and cross internal model) and the error. */
+static void axis_predict(const axis_params_t *P, const piezo_controller_axis_state_t *S,
+                         const piezo_controller_axis_state_t *O, double r, double m, axis_now_t *N)
+{
+    N->g = past(P->nb_g, P->b_g, S->v, P->na_g, P->a_g, S->yhat, 0.0);
+    N->gx = past(P->nb_gx, P->b_gx, O->v, P->na_gx, P->a_gx, S->gx, 0.0);
+    N->e = r - (m - (N->g + N->gx));
+}
+
+/* Lines 4-5 of one axis: v from its own error and the other axis's, the compensator; returns u_k. */
+static double axis_control(const axis_params_t *P, piezo_controller_axis_state_t *S,
+                         const piezo_controller_axis_state_t *O, double e, double e_other, axis_now_t *N)
+{
+    double v, u;
     size_t i;
 
-    /* 2. yhat_k from v_{k-1}, v_{k-2}, ... only (b_g[0] == 0) */
-    for (i = 1; i < P->nb_g; ++i) {
-        yhat += P->b_g[i] * S->v[i - 1];
-    }
-    for (i = 1; i < P->na_g; ++i) {
-        yhat -= P->a_g[i] * S->yhat[i - 1];
-    }
-    /* 3. */
-    e = r - (m - yhat);
-    /* 4. v_k = Q(z) e_k */
-    v = P->b_q[0] * e;
-    for (i = 1; i < P->nb_q; ++i) {
-        v += P->b_q[i] * S->e[i - 1];
-    }
-    for (i = 1; i < P->na_q; ++i) {
-        v -= P->a_q[i] * S->v[i - 1];
-    }
-    /* 5. play operators, weighted sum, clip */
+    N->q = past(P->nb_q, P->b_q, S->e, P->na_q, P->a_q, S->q, P->b_q[0] * e);
+    N->qx = cross_q(P, S, O, e_other, N);
+    v = N->q + N->qx;
+    N->v = v;
     u = P->offset;
     for (i = 0; i < P->n_operators; ++i) {
         double lo = v - P->radii[i];
@@ -185,10 +254,19 @@ static double axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S
     } else if (u > P->u_max) {
         u = P->u_max;
     }
-    push(S->e, P->n_e, e);
-    push(S->v, P->n_v, v);
-    push(S->yhat, P->n_yhat, yhat);
     return u;
+}
+
+static void axis_push(const axis_params_t *P, piezo_controller_axis_state_t *S, const axis_now_t *N)
+{
+    size_t i;
+    push(S->e, P->n_e, N->e);
+    push(S->v, P->n_v, N->v);
+    push(S->q, P->n_q, N->q);
+    push(S->yhat, P->n_yhat, N->g);
+    (void)i;
+    push(S->qx, P->n_qx, N->qx);
+    push(S->gx, P->n_gx, N->gx);
 }
 
 void piezo_controller_reset(piezo_controller_state_t *s)
@@ -200,6 +278,12 @@ void piezo_controller_reset(piezo_controller_state_t *s)
 void piezo_controller_step(piezo_controller_state_t *s, double r_y, double r_z, double m_y, double m_z,
                            double *u_y, double *u_z)
 {
-    *u_y = axis_step(&y_params, &s->y, r_y, m_y);
-    *u_z = axis_step(&z_params, &s->z, r_z, m_z);
+    axis_now_t ny, nz;
+    /* both axes' errors before either v (contract section 3, version 2) */
+    axis_predict(&y_params, &s->y, &s->z, r_y, m_y, &ny);
+    axis_predict(&z_params, &s->z, &s->y, r_z, m_z, &nz);
+    *u_y = axis_control(&y_params, &s->y, &s->z, ny.e, nz.e, &ny);
+    *u_z = axis_control(&z_params, &s->z, &s->y, nz.e, ny.e, &nz);
+    axis_push(&y_params, &s->y, &ny);
+    axis_push(&z_params, &s->z, &nz);
 }

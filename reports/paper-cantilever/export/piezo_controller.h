@@ -3,7 +3,7 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     d70a9dd8a5e856577a27cd5650794db6750e41892364515c41891f6bee3165f8
+ *     94e3b4a7a8627e15bf7f512bdf26b13fd3d5e4783e986d9fd501f9619823f8c4
  * Sample time: 0.0002 s; call piezo_controller_step once per sample.
  * Arithmetic: double.
  * Operators: y 15, z 15; IMC controller order: y 3, z 3; internal model order: y 2, z 2.
@@ -16,6 +16,11 @@
  *   5. p_i = max(v_k - radius_i, min(v_k + radius_i, p_i)),
  *      u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);
  *   6. apply u_k, held until sample k+1.
+ * Version 2, cross terms (axis a, other axis o):
+ *   2. yhat_a,k += cross internal model (b_gx, a_gx) from v_o,0 ... v_o,k-1 (b_gx[0] = 0);
+ *   4. v_a,k += cross IMC controller (b_qx, a_qx) for input e_o,k;
+ *   both axes' e_k (line 3) are formed before either v_k (line 4).
+ * Cross orders: IMC controller y 7, z 7; internal model y 2, z 2.
  * Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1.
  * Inputs must be finite: a NaN stays in the filter states until piezo_controller_reset.
  * No malloc, no recursion, no library call; the state is one plain struct.
@@ -34,22 +39,28 @@ extern "C" {
 typedef double piezo_controller_real_t;
 
 #define PIEZO_CONTROLLER_SAMPLE_TIME_S 0.00020000000000000001
-#define PIEZO_CONTROLLER_SHA256 "d70a9dd8a5e856577a27cd5650794db6750e41892364515c41891f6bee3165f8"   /* of the normalised CONTROLLER.json */
+#define PIEZO_CONTROLLER_SHA256 "94e3b4a7a8627e15bf7f512bdf26b13fd3d5e4783e986d9fd501f9619823f8c4"   /* of the normalised CONTROLLER.json */
 #define PIEZO_CONTROLLER_GENERATOR "piezo-ident 0.1.0"
 #define PIEZO_CONTROLLER_USES_FLOAT 0
 
 /* Array sizes of the state (the larger of the two axes, at least 1). */
 #define PIEZO_CONTROLLER_MAX_OPERATORS 15
-#define PIEZO_CONTROLLER_MAX_E_HISTORY 2
+#define PIEZO_CONTROLLER_MAX_E_HISTORY 9
 #define PIEZO_CONTROLLER_MAX_V_HISTORY 3
+#define PIEZO_CONTROLLER_MAX_Q_HISTORY 3
 #define PIEZO_CONTROLLER_MAX_YHAT_HISTORY 2
+#define PIEZO_CONTROLLER_MAX_GX_HISTORY 2
+#define PIEZO_CONTROLLER_MAX_QX_HISTORY 7
 
 /* The state of one axis between two samples. */
 typedef struct {
-    double p[PIEZO_CONTROLLER_MAX_OPERATORS];   /* play-operator states p_i after the last sample */
-    double e[PIEZO_CONTROLLER_MAX_E_HISTORY];   /* e_{k-1}, e_{k-2}, ... */
-    double v[PIEZO_CONTROLLER_MAX_V_HISTORY];   /* v_{k-1}, v_{k-2}, ... (um) */
-    double yhat[PIEZO_CONTROLLER_MAX_YHAT_HISTORY]; /* yhat_{k-1}, yhat_{k-2}, ... (um) */
+    double p[PIEZO_CONTROLLER_MAX_OPERATORS];     /* play-operator states p_i after the last sample */
+    double e[PIEZO_CONTROLLER_MAX_E_HISTORY];     /* e_{k-1}, ...: input of Q and of the other axis's cross Q */
+    double v[PIEZO_CONTROLLER_MAX_V_HISTORY];     /* v_{k-1}, ... (um): input of G^ and of the other axis's cross G^ */
+    double q[PIEZO_CONTROLLER_MAX_Q_HISTORY];     /* past outputs of Q (um) */
+    double yhat[PIEZO_CONTROLLER_MAX_YHAT_HISTORY]; /* past outputs of G^ (um) */
+    double qx[PIEZO_CONTROLLER_MAX_QX_HISTORY];   /* past outputs of the cross Q (um) */
+    double gx[PIEZO_CONTROLLER_MAX_GX_HISTORY];   /* past outputs of the cross G^ (um) */
 } piezo_controller_axis_state_t;
 
 /* The whole controller state: allocate one (static or on the stack), reset it once, then step it. */
