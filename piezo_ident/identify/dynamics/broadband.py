@@ -46,6 +46,7 @@ from piezo_ident.identify.dynamics.frequency import MAX_POLES, _FrfData, search_
 from piezo_ident.identify.dynamics.order_search import BIC_TIE, Candidate, bic, choose_candidate
 from piezo_ident.identify.dynamics.rational import (_augmented_exp, covariance, format_root, least_squares_qr,
                                                     levenberg_marquardt, root_uncertainty, zoh_sensor_tf)
+from piezo_ident.identify.dynamics.numdiff import finite_differences
 
 #: input spectrum lines count down to this fraction of the strongest bin's power (60 dB)
 LINE_THRESHOLD = 1e-6
@@ -359,18 +360,9 @@ class _OutputError:
         base = k * forced + offset
         base[: free.shape[0]] += free @ x0
         jac = np.zeros((rec.n, x.size), order="F")
-        for i in range(p + 2):
-            if i == p:
-                continue
-            h = 1e-6 * max(1.0, abs(x[i]))
-            xp = x.copy()
-            xp[i] += h
-            if central:
-                xm = x.copy()
-                xm[i] -= h
-                jac[:, i] = (self.model(form, xp, k_unit) - self.model(form, xm, k_unit)) / (2 * h)
-            else:
-                jac[:, i] = (self.model(form, xp, k_unit) - base) / h
+        moved = [i for i in range(p + 2) if i != p]
+        jac[:, moved] = finite_differences(lambda xi: self.model(form, xi, k_unit), x, moved, central=central,
+                                           base=base)
         jac[:, p] = forced * k_unit
         jac[:, p + 2] = rec.y_scale
         jac[: free.shape[0], p + 3:] = free * rec.y_scale
@@ -461,6 +453,7 @@ class _OutputError:
             "excitation_lines": int(rec.lines), "n_samples": int(rec.n), "n_samples_fitted": int(self.n_fit), "n_parameters": int(chosen.n_parameters),
             "converged": bool(res.converged), "iterations": int(res.iterations), "offset_um": float(offset),
         }
+        _warn_unexplained(metrics, at_noise)
         method = ("broadband record: start and order candidates from its H1 frequency response (vector fitting, "
                   "exact ZOH model), then output error on every sample with the exact ZOH simulation of K D(s) "
                   "exp(-s delay) (sensor convention), the initial state and the offset estimated jointly")
@@ -469,3 +462,31 @@ class _OutputError:
             dynamics=form.dynamics(theta), delay_s=float(delay),
             delay_std_s=float(np.sqrt(max(cov[p + 1, p + 1], 0.0)) * rec.ts), uncertainty=unc, metrics=metrics,
             candidates=[c.to_dict() for c in tried], method=method, sample_time_s=rec.ts, modes=modes)
+
+
+#: below this fit % a broadband model leaves more of the output unexplained than a linear stage measured with a
+#: decent sensor would (10 % of the output's variation in RMS)
+POOR_FIT_PERCENT = 90.0
+
+
+def _warn_unexplained(metrics: dict, at_noise: bool) -> None:
+    """Warn when the linear model explains little of the output, whatever the residual-input correlation says.
+
+    The correlation test cannot see a nonlinear response: the best linear model of a hysteretic device leaves a
+    residual uncorrelated with the input by construction, so the order search may stop "at the noise level" on a
+    residual that is mostly hysteresis.  The fit % says what the test cannot.
+    """
+    import warnings
+
+    from piezo_ident.errors import PiezoIdentWarning
+
+    fit = metrics["fit_percent"]
+    if fit >= POOR_FIT_PERCENT:
+        return
+    warnings.warn(f"the linear model explains only {fit:.1f} % of the broadband record (residual "
+                  f"{1e3 * metrics['residual_rms_um']:.3g} nm RMS"
+                  + (", uncorrelated with the input" if at_noise else "")
+                  + "): either the sensor noise is that large, or the device is not linear at this amplitude "
+                  "(hysteresis, drift); the dynamics and their standard deviations may then be biased: fit them "
+                  "from step recordings, or through the hysteresis model (fit-all)", PiezoIdentWarning, stacklevel=4)
+
