@@ -225,18 +225,12 @@ static void axis_predict(const axis_params_t *P, const piezo_controller_axis_sta
     N->e = r - (m - (N->g + N->gx));
 }
 
-/* Lines 4-5 of one axis: v from its own error and the other axis's, the compensator; returns u_k. */
-static double axis_control(const axis_params_t *P, piezo_controller_axis_state_t *S,
-                         const piezo_controller_axis_state_t *O, double e, double e_other, axis_now_t *N)
-{
-    double v, u;
-    size_t i;
 
-    N->q = past(P->nb_q, P->b_q, S->e, P->na_q, P->a_q, S->q, P->b_q[0] * e);
-    N->qx = cross_q(P, S, O, e_other, N);
-    v = N->q + N->qx;
-    N->v = v;
-    u = P->offset;
+/* Line 5: u_k = the compensator's play operators at v, weighted from the offset, clipped to the limits. */
+static double compensate(const axis_params_t *P, piezo_controller_axis_state_t *S, double v)
+{
+    double u = P->offset;
+    size_t i;
     for (i = 0; i < P->n_operators; ++i) {
         double lo = v - P->radii[i];
         double hi = v + P->radii[i];
@@ -257,6 +251,19 @@ static double axis_control(const axis_params_t *P, piezo_controller_axis_state_t
     return u;
 }
 
+/* Lines 4-5 of one axis: v from its own error and the other axis's, the compensator; returns u_k. */
+static double axis_control(const axis_params_t *P, piezo_controller_axis_state_t *S,
+                         const piezo_controller_axis_state_t *O, double e, double e_other, axis_now_t *N)
+{
+    double v;
+
+    N->q = past(P->nb_q, P->b_q, S->e, P->na_q, P->a_q, S->q, P->b_q[0] * e);
+    N->qx = cross_q(P, S, O, e_other, N);
+    v = N->q + N->qx;
+    N->v = v;
+    return compensate(P, S, v);
+}
+
 static void axis_push(const axis_params_t *P, piezo_controller_axis_state_t *S, const axis_now_t *N)
 {
     size_t i;
@@ -268,6 +275,7 @@ static void axis_push(const axis_params_t *P, piezo_controller_axis_state_t *S, 
     push(S->qx, P->n_qx, N->qx);
     push(S->gx, P->n_gx, N->gx);
 }
+
 
 void piezo_controller_reset(piezo_controller_state_t *s)
 {
