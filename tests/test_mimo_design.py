@@ -349,22 +349,19 @@ def test_hysteresis_parts_compare_with_the_direct_hysteresis():
 
 @pytest.mark.slow
 def test_eight_percent_coupling_device_through_the_whole_chain(tmp_path):
-    """Issue #13 acceptance, the demo's chain on a made-up device (cross paths 8 % of the range): recordings like
-    the embedded dataset's, every path identified, the 2x2 IMC validated on the true device.  Measured: coupling
-    0.02 % (y step) and 0.23 % (z step), worst settling 20.2 ms, static errors <= 5 nm; decentralised 3.1 %."""
+    """Issue #13 acceptance, the demo's chain on a made-up device (cross paths 8 % of the range): the default
+    plan played on it (excite, simulate-plan), every path identified (fit-all), the 2x2 IMC validated on the
+    true device.  Measured: coupling 0.02 % (y step) and 0.25 % (z step), worst settling 20.2 ms, static errors
+    <= 5 nm; decentralised 3.1 % and the series' z step in 23.4 ms."""
     from piezo_ident.io.files import write_json_atomic
     from piezo_ident.pipeline import run_pipeline
-    from piezo_ident.simulate.dataset import FORMATS, _csv_gz, recordings
 
     device = coupled_device(0.08)
-    data = tmp_path / "dataset"
-    data.mkdir()
-    for stem, cols in recordings(device, np.random.default_rng(7)).items():
-        _csv_gz(data / f"{stem}.csv.gz", cols, FORMATS)
-    write_json_atomic(data / "truth.json", device.to_model())
+    write_json_atomic(tmp_path / "truth.json", device.to_model())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
-        res = run_pipeline(data, tmp_path / "out", report=False, device_model=data / "truth.json")
+        res = run_pipeline(None, tmp_path / "out", report=False, device_model=tmp_path / "truth.json", play_seed=7)
+    assert res.plan_fit.complete and len(res.plan_fit.hysteresis) == 4       # both cross paths fitted
     _check_acceptance(res.validation["full on device"], "8 % device, identified")
     dec = res.validation["decentralised on device"]
     assert not dec.passed
