@@ -44,7 +44,7 @@ def figure_plan_signals(plan, recordings: dict, axis: str, out_png) -> Path:
     exps = [e for e in plan.experiments if e.axis == axis]
     # a fixed layout: constrained layout measured every tick label of the twelve panels (seconds per figure)
     fig, axs = plt.subplots(3, len(exps), figsize=(3.6 * len(exps), 7.5), squeeze=False)
-    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.07, top=0.87, wspace=0.28, hspace=0.25)
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.07, top=0.87, wspace=0.3, hspace=0.38)
     for col, exp in enumerate(exps):
         rec = recordings.get(exp.file)
         top, mid, bot = axs[0, col], axs[1, col], axs[2, col]
@@ -70,13 +70,15 @@ def figure_plan_signals(plan, recordings: dict, axis: str, out_png) -> Path:
             k1 = (d["first_steady_sample"] + d["steady_periods"] * d["period_samples"]) * plan.sample_time_s
             for a in (top, mid, bot):
                 a.axvspan(k0, k1, color="C2", alpha=0.08, lw=0)
-        if col == 0:
-            top.set_ylabel("input [V]")
-            mid.set_ylabel(f"{axis} [µm] (direct)")
-            bot.set_ylabel(f"{other} [µm] (coupling)")
+        # every panel its own labels with units (the columns have different time scales and ranges)
+        first = col == 0
+        top.set_ylabel("input [V]", fontsize=10 if first else 8)
+        mid.set_ylabel(f"{axis} [µm]" + (" (direct)" if first else ""), fontsize=10 if first else 8)
+        bot.set_ylabel(f"{other} [µm]" + (" (coupling)" if first else ""), fontsize=10 if first else 8)
+        if first:
             top.legend(fontsize=7, loc="upper right")
-        bot.set_xlabel("t [s]")
         for a in (top, mid, bot):
+            a.set_xlabel("t [s]", fontsize=10 if a is bot else 8)
             a.grid(alpha=0.3)
             a.tick_params(labelsize=7)
     fig.suptitle(f"Experiments on U_{axis} (U_{other} held at {plan.operating_voltage_v[other]:g} V): "
