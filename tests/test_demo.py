@@ -1,4 +1,5 @@
-"""The main job: `piezo-ident demo` on the embedded dataset, and the committed report it regenerates."""
+"""The main job: `piezo-ident demo` (excite, simulate-plan, fit-all, synth-imc, validate, export), and the
+committed report it regenerates."""
 
 from __future__ import annotations
 
@@ -23,6 +24,18 @@ def _paper_table(md: str) -> dict[str, list[str]]:
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if len(cells) == 4 and not set(cells[0]) <= {"-"} and cells[0] != "quantity":
             rows[cells[0]] = cells[1:]
+    return rows
+
+
+def _uncertainty_table(md: str) -> dict:
+    """Rows of the experiment page's uncertainty table: {(path, parameter, n): [value, std, relative std]}."""
+    part = md.split("## The experiment", 1)[1].split("\n## ", 1)[0]
+    rows, seen = {}, {}
+    for line in part.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and cells[1] in ("pole", "zero", "K"):
+            n = seen[(cells[0], cells[1])] = seen.get((cells[0], cells[1]), 0) + 1
+            rows[(cells[0], cells[1], n)] = cells[2:]
     return rows
 
 
@@ -65,6 +78,7 @@ def demo_run(tmp_path_factory):
     return out, result
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_demo_passes_and_writes_everything(demo_run):
     out, result = demo_run
     assert result.exit_code == 0, result.output
@@ -82,8 +96,33 @@ def test_demo_passes_and_writes_everything(demo_run):
             assert a["coupling_peak_ratio"] < 0.02
     for ax in ("y", "z"):  # the paper's static design: about 30 ms, not 20
         assert summary["validation"]["static"][ax]["settling_time_s"] > 0.025
+    # the chain: the plan written and played, every path fitted, the controller exported
+    assert sorted(p.name for p in (out / "export").iterdir()) == ["piezo_controller.c", "piezo_controller.h",
+                                                                 "piezo_controller.m"]
+    assert summary["plan_fit"]["complete"] is True and len(summary["plan_fit"]["paths"]) == 4
+    assert (out / "plan" / "plan.json").is_file()
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
+def test_the_demo_plays_the_embedded_dataset(demo_run):
+    """The demo's recorded plan (excite + simulate-plan on truth.json, seed 2012, in .mat) holds the embedded
+    dataset's recordings: the same planned inputs, the same outputs to the 10 pm the CSV files are printed at."""
+    import numpy as np
+
+    from piezo_ident.io.plan import load_recordings, read_plan
+
+    out, _ = demo_run
+    embedded = ROOT / "datasets" / "paper-cantilever"
+    mine, theirs = load_recordings(out / "plan"), load_recordings(embedded)
+    plan = read_plan(embedded)
+    assert [e.inputs_sha256 for e in read_plan(out / "plan").experiments] == [e.inputs_sha256 for e in plan.experiments]
+    for e in plan.experiments:
+        a, b = mine[e.file.replace(".csv.gz", ".mat")], theirs[e.file]
+        for col in ("y", "z"):
+            np.testing.assert_allclose(a[col], b[col], rtol=0, atol=6e-6, err_msg=f"{e.file} {col}")
+
+
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_demo_cancels_the_coupling_on_the_device(demo_run):
     """Issue #13 acceptance on the embedded dataset's chain, the simulated true device (truth.json), noise-free
     deflection: coupling peak <= 0.3 % of the step on both axes (the decentralised design: 0.8 and 1.7 %),
@@ -104,6 +143,7 @@ def test_demo_cancels_the_coupling_on_the_device(demo_run):
         assert abs(a["nominal_coupling_peak_ratio"] - a["coupling_peak_ratio"]) < 0.02 / abs(a["step_um"]) * 1.5
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_report_links_every_figure_and_embeds_them(demo_run):
     out, _ = demo_run
     md = (out / "report.md").read_text()
@@ -116,6 +156,7 @@ def test_report_links_every_figure_and_embeds_them(demo_run):
     assert "src=\"figures/" not in html  # self-contained
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_committed_report_is_what_the_demo_makes(demo_run):
     """The report in reports/ regenerates: same figures, same headline numbers (within a sample or a few nm)."""
     out, _ = demo_run
@@ -124,6 +165,13 @@ def test_committed_report_is_what_the_demo_makes(demo_run):
     assert re.findall(r"\]\((figures/[^)]+)\)", committed) == re.findall(r"\]\((figures/[^)]+)\)", fresh)
     for f in re.findall(r"\]\((figures/[^)]+)\)", committed):
         assert (COMMITTED / f).is_file(), f"reports/paper-cantilever/{f} is missing: regenerate the report"
+    old, new = _uncertainty_table(committed), _uncertainty_table(fresh)
+    assert old.keys() == new.keys() and len(old) >= 12
+    for key in old:
+        # the same plan, the same seed: the same fits up to the floating point of another machine
+        (va, sa, ra), (vb, sb, rb) = (_numbers(c) for c in old[key]), (_numbers(c) for c in new[key])
+        assert vb == pytest.approx(va, rel=1e-3), (key, old[key], new[key])
+        assert sb == pytest.approx(sa, rel=0.02), (key, old[key], new[key])
     old, new = _paper_table(committed), _paper_table(fresh)
     assert old.keys() == new.keys()
     for key in old:
@@ -155,6 +203,7 @@ def _strings(doc):
         yield doc
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_provenance_names_files_never_a_machine_path_nor_the_staging_folder(demo_run):
     """Issue #11: the model's `source` fields held absolute paths and `dynamics_source` the demo's staging folder."""
     out, result = demo_run
@@ -171,12 +220,17 @@ def test_provenance_names_files_never_a_machine_path_nor_the_staging_folder(demo
                 assert not Path(s).is_absolute() and "\\\\" not in s, f"{path.name} holds the path {s!r}"
     model = json.loads((out / "model.json").read_text())
     y = model["axes"]["y"]
-    assert y["dynamics"]["source"] == ["step_y_10V.csv.gz"]
-    assert {s["source"] for s in y["dynamics"]["steps"]} == {"step_y_10V.csv.gz"}
-    assert y["hysteresis"]["source"] == "sine_y_10V.csv.gz"
-    assert y["hysteresis"]["fit"]["dynamics_source"] == "model.json"
+    assert y["dynamics"]["source"] == ["steps_y.mat"]
+    assert {s["source"] for s in y["dynamics"]["steps"]} == {"steps_y.mat"}
+    assert y["dynamics"]["broadband_check"]["file"] == "broadband_y.mat"
+    assert y["hysteresis"]["source"] == "hysteresis_y.mat"
+    assert y["hysteresis"]["validation"]["source"] == "hysteresis_y_check.mat"
+    assert y["hysteresis"]["fit"]["dynamics_source"] == "steps_y.mat (the step fit of fit-all)"
+    assert model["axes"]["z"]["coupling"]["y"]["dynamics"]["source"] == ["steps_y.mat"]
+    assert model["plan_fit"]["plan_dir"] == "plan"
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_figures_label_every_axis_with_its_unit_and_show_the_compensated_curve(demo_run):
     """Issue #11: the compensated characteristic hid under its unit-slope line (no legend entry), the static
     design's figure carried the full design's title, some axes had no label."""
