@@ -28,8 +28,10 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
     cancel the coupling; for comparison the same without them and the paper's
     static one), validates them in closed loop on the identified model and on
     the simulated device, and writes model.json, controller.json and a report
-    (report.html, report.md, figures/) into DIR.  Exit 1 when the full design
-    misses the spec.
+    (report.html, report.md, figures/) into DIR.  Then the same chain on the
+    second embedded device, a resonant flexure stage (datasets/resonant-stage:
+    broadband records and frequency responses, a 5 ms spec), into
+    DIR/resonant-stage.  Exit 1 when a full design misses its spec.
     """
     from pathlib import Path
 
@@ -51,6 +53,9 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
     truth = data / "truth.json"
     res = run_pipeline(data, out, settling_time_s=settling_time_s, seed=seed, report=not no_report,
                        device_model=truth if truth.exists() else None, progress=say)
+    from piezo_ident.pipeline_stage import run_demo_stage
+
+    stage = run_demo_stage(out, seed=seed, report=not no_report, progress=say)   # the second embedded device
     summary = {
         "passed": res.passed,
         "model": str(res.model_path), "controller": str(res.controller_path),
@@ -60,14 +65,16 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
         "validation": {name: v.to_dict()["axes"] for name, v in res.validation.items()},
         "seconds": time.perf_counter() - t0,
     }
+    summary["resonant_stage"] = stage.summary()
     lines = ["", f"{'run':24s} {'axis':4s} {'settling':>10s} {'static error':>13s} {'coupling':>9s}  spec"]
     for name, val in res.validation.items():
         for ax, s in val.axes.items():
             lines.append(f"{name:24s} {ax:4s} {format_ms(s.settling_time_s):>10s} {s.static_error_um * 1e3:+10.1f} nm "
                          f"{100 * s.coupling_peak_ratio:8.2f} %  {'met' if val.passed else 'MISSED'}")
+    lines += stage.table_lines()
     lines.append(f"\nwrote {res.model_path}, {res.controller_path}"
                  + (f", {res.report['html']}" if res.report else "")
                  + f" in {time.perf_counter() - t0:.1f} s")
     emit(summary, as_json, "\n".join(lines))
-    if not res.passed:
+    if not (res.passed and stage.passed):
         click.get_current_context().exit(1)

@@ -40,7 +40,8 @@ def _stage(module: str) -> int | None:
     parts = module.split(".")
     if len(parts) < 2:
         return None                              # piezo_ident itself (the version): importable from anywhere
-    return STAGES.index(parts[1]) if parts[1] in STAGES else None
+    stage = "pipeline" if parts[1].startswith("pipeline_") else parts[1]   # pipeline_stage: another chain
+    return STAGES.index(stage) if stage in STAGES else None
 
 
 def _package(module: str, path: Path) -> str:

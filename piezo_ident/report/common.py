@@ -135,7 +135,7 @@ def _html_table(header: list, rows: list) -> str:
 
 
 def _md_to_html(text: str) -> str:
-    """Paragraphs, bullet lists and inline code: enough for the report's prose."""
+    """Paragraphs, bullet lists, inline code and links: enough for the report's prose."""
     out, items = [], []
     for block in text.strip().split("\n\n"):
         lines = [ln for ln in block.splitlines() if ln.strip()]
@@ -152,6 +152,7 @@ def _inline(s: str) -> str:
 
     s = html.escape(s)
     s = re.sub(r"`([^`]+)`", r"<code>\1</code>", s)
+    s = re.sub(r"\[([^\]]+)\]\(([^)\s]+)\)", r'<a href="\2">\1</a>', s)     # [text](relative link)
     return re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", s)
 
 
