@@ -7,9 +7,11 @@
     fit-dynamics   frf_<ax>.csv --axis <ax> --sample-time 1e-4 -o model_frf.json        (the same from the FRF)
     fit-hysteresis sine_<ax>_10V.csv.gz --axis <ax> -o model.json --validate sine_<ax>_5V.csv.gz
     synth-imc      model.json --settling-time 0.005 -o controller.json                  (modes: cancel/notch/keep)
-    validate       controller.json --model truth.json --step 8                          (on the true device)
+    validate       controller.json --model truth.json                                   (on the true device)
     export         controller.json --format c -o export/   (and --format matlab)
 
+The chain validates with steps of ``STEP_UM`` (8 µm, two thirds of each range); the ``validate`` command
+takes the paper's 23 and 11 µm capped at 80 % of each axis's range (10.5 and 9.5 µm here) and passes too.
 The FRF model gets the hysteresis fitted with the broadband D(s) (``model_frf.json``: the same file with the
 FRF's dynamics) and its own controller, validated on the true device too; the faster specs of
 ``SURVEY_SPECS_S`` are designed on the broadband model to show where the design stops being robust or
@@ -34,7 +36,7 @@ AXES = ("y", "z")
 #: the demo's folder of this device's outputs (inside the demo's folder)
 STAGE_DIR = "resonant-stage"
 SPEC_S = 0.005
-#: validation steps: about two thirds of each axis's range (13.1 and 11.9 µm at 10 V)
+#: validation steps: about two thirds of each axis's range (13.1 and 11.8 µm at 10 V)
 STEP_UM = {"y": 8.0, "z": 8.0}
 #: each step of the validation is followed for this many spec lengths (the default 0.1 s is 20 of them at 5 ms)
 SEGMENT_SPECS = 10

@@ -202,3 +202,28 @@ def test_figures_label_every_axis_with_its_unit_and_show_the_compensated_curve(d
     # the paper's "the static error is null", said as the paper says it, not as a JSON null
     paper = _paper_table((out / "report.md").read_text())["static error y / z"][0]
     assert paper != "null" and "0" in paper and "the static error is null" in paper
+
+
+def test_the_demo_runs_the_second_device_and_links_its_page(demo_run):
+    """Issue #12: the second embedded device (the resonant stage of datasets/resonant-stage), identified from a
+    broadband record and an FRF and controlled at 5 ms, beside the paper's cantilever: on its own page in
+    DIR/resonant-stage, linked from the cantilever's; its spec met on the true device (within 15 %, overshoot
+    <= 5 %)."""
+    out, result = demo_run
+    assert result.exit_code == 0, result.output
+    stage = json.loads(result.stdout.strip().splitlines()[-1])["resonant_stage"]
+    assert stage["passed"] is True and stage["settling_time_s"] == 0.005
+    for kind in ("broadband", "frf"):
+        for ax in ("y", "z"):
+            a = stage["validation"][kind][ax]
+            assert a["worst_settling_time_s"] <= 1.15 * 0.005 + 0.5e-4, (kind, ax, a)
+            assert a["overshoot_pct"] <= 5.0
+            assert abs(stage["identification"][ax][kind]["frequency_error"]) < 0.01
+    md = (out / "report.md").read_text()
+    assert "## The second embedded device: a resonant stage" in md
+    assert "[resonant-stage/report.html](resonant-stage/report.html)" in md
+    assert '<a href="resonant-stage/report.html">' in (out / "report.html").read_text()
+    page = out / "resonant-stage" / "report.md"
+    assert page.is_file() and (out / "resonant-stage" / "report.html").is_file()
+    assert "# piezo-ident report: a resonant flexure stage" in page.read_text()
+    assert (out / "resonant-stage" / "export" / "piezo_controller.c").is_file()

@@ -185,7 +185,8 @@ def write_stage_report(res, files: dict) -> dict:
              "- `fit-dynamics frf_y.csv --axis y --sample-time 1e-4 -o model_frf.json` (and z)\n"
              "- `fit-hysteresis sine_y_10V.csv.gz --axis y -o model.json --validate sine_y_5V.csv.gz` (and z)\n"
              f"- `synth-imc model.json --settling-time {spec:g} -o controller.json`\n"
-             f"- `validate controller.json --model truth.json` (with the steps of `pipeline_stage.STEP_UM`)\n"
+             "- `validate controller.json --model truth.json` (its steps: the paper's 23 and 11 µm capped at 80 % "
+             "of each range; the page's are 8 µm)\n"
              "- `export controller.json --format c -o export/` (and `--format matlab`)")
     md, html_path = write_report(out, "piezo-ident report: a resonant flexure stage", sections,
                                  intro=intro)

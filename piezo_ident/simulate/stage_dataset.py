@@ -19,7 +19,7 @@ time recording):
 * ``truth.json``: the device as a MODEL.json.
 
 Both small-signal experiments stay within ±0.5 V of rest, below every PI operator's radius but the first
-(0.7 V and 0.5 V): there the hysteresis is the gain of its first operator, and the broadband and
+(0.7 V and 0.6 V): there the hysteresis is the gain of its first operator, and the broadband and
 frequency-response fits see ``w_0 D(s) exp(-s delay)``.  Regenerate bit for bit with::
 
     python -m piezo_ident.simulate.stage_dataset --out datasets/resonant-stage --seed 2718
@@ -86,7 +86,7 @@ def stage_dynamics(axis: str) -> Dynamics:
 def resonant_stage() -> Cantilever:
     """The made-up 2-axis flexure stage of this dataset (module docstring), as the project's plant."""
     hy = PIModel(radii=[0.0, 0.7, 1.6, 2.8, 4.2, 5.8], weights=[1.05, 0.12, 0.08, 0.06, 0.04, 0.03])
-    hz = PIModel(radii=[0.0, 0.5, 1.4, 2.5, 3.9, 5.5, 7.2], weights=[0.95, 0.10, 0.07, 0.05, 0.04, 0.03, 0.02])
+    hz = PIModel(radii=[0.0, 0.6, 1.5, 2.6, 4.0, 5.6, 7.2], weights=[0.95, 0.10, 0.07, 0.05, 0.04, 0.03, 0.02])
     delay = DELAY_SAMPLES * SAMPLE_TIME_S
     # the cross paths: a linear 0.6 % / 0.5 % of the range, through the output axis's mode (the same flexure)
     cz_y = PlantPath(PIModel([0.0], [0.008]), Dynamics([], mode_poles(*MODES["y"]), delay_s=delay))
