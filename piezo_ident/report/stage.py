@@ -38,9 +38,9 @@ def demo_link_section(stage_dir: str = "resonant-stage") -> Section:
 
 def _sampled(dyn, gain: float, ts: float, f_hz: np.ndarray) -> np.ndarray:
     """``gain`` times the ZOH-sampled response of ``dyn`` with its delay (sensor convention) at ``f_hz``."""
-    b, a = dyn.sensor_tf(ts)
-    zinv = np.exp(-2j * np.pi * np.asarray(f_hz) * ts)
-    return gain * np.polyval(b[::-1], zinv) / np.polyval(a[::-1], zinv)
+    from piezo_ident.control.discrete import DiscreteTF
+
+    return gain * DiscreteTF.normalised(*dyn.sensor_tf(ts)).freqresp(2 * np.pi * np.asarray(f_hz), ts)
 
 
 def _truth_paths(files: dict) -> dict:
@@ -60,12 +60,11 @@ def figure_bode(res, files: dict, truth: dict, out_png: Path) -> Path:
     itself: a fit whose error lies on it describes the data to the noise.
     """
     plt = pyplot()
-    fig, axs = plt.subplots(3, 2, figsize=(12, 9), sharex="col", gridspec_kw={"height_ratios": [3, 2, 1.6]},
-                            constrained_layout=True)
+    fig, axs = plt.subplots(3, 2, figsize=(12, 9), sharex="col", gridspec_kw={"height_ratios": [3, 2, 1.6]})
     for col, ax in enumerate(AXES):
         frf = res.dynamics_fits[("frf", ax)].data[0]
         f, h = np.asarray(frf.frequency_hz), np.asarray(frf.response_um_per_v)
-        fine = np.geomspace(f[0], f[-1], 1500)
+        fine = np.geomspace(f[0], f[-1], 400)
         curves = {}
         for kind, style in (("frf", ("C1", "-", "FRF fit")), ("broadband", ("C0", "--", "broadband fit"))):
             est = res.dynamics_fits[(kind, ax)].estimate
@@ -94,10 +93,12 @@ def figure_bode(res, files: dict, truth: dict, out_png: Path) -> Path:
         a3.set_ylabel("|G/H - 1| [1]")
         a3.set_xlabel("frequency [Hz]")
         for a in (a1, a2, a3):
-            a.grid(alpha=0.3, which="both")
+            a.grid(alpha=0.3)            # major lines only: the minor ones of six log axes double the drawing time
         a1.legend(loc="lower left", fontsize=8)
         a3.legend(loc="upper left", fontsize=7)
     fig.suptitle("Resonant stage: measured frequency responses, the two fitted models and the truth")
+    # fixed margins: a layout engine measures the figure by drawing it once more (as long as the save itself)
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.06, top=0.925, hspace=0.08, wspace=0.18)
     return save_figure(fig, out_png)
 
 
