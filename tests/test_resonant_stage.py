@@ -195,6 +195,21 @@ def test_a_dataset_folder_without_its_files_is_one_sentence_naming_them(tmp_path
         run_resonant_stage(DATASET, tmp_path / "file")
 
 
+def test_without_a_source_checkout_the_demo_regenerates_the_dataset_into_its_folder(tmp_path, monkeypatch):
+    import piezo_ident.pipeline_stage as ps
+
+    calls = []
+    monkeypatch.setattr(sd, "default_stage_dir", lambda: None)
+    monkeypatch.setattr(ps, "run_resonant_stage", lambda data, out, **kw: calls.append((data, out)) or
+                        ps.StageResult(out, data, ps.SPEC_S))
+    lines = []
+    res = ps.run_demo_stage(tmp_path, report=False, progress=lines.append)
+    data = tmp_path / "resonant-stage" / "dataset"
+    assert calls == [(data, tmp_path / "resonant-stage")] and res.seconds["total"] > 0
+    assert _digest(data / "frf_z.csv") == _digest(DATASET / "frf_z.csv")
+    assert "regenerating the resonant stage's dataset" in lines[0] and "seed 2718" in lines[0]
+
+
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory):
     from piezo_ident.pipeline_stage import run_demo_stage
