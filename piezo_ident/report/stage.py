@@ -253,11 +253,11 @@ def _identification_table(res, truth: dict) -> tuple[list, list]:
             m = main_mode(est)
             rows.append([ax, kind, f"{est.orders['zeros']}/{est.orders['poles']}",
                          f"{_pm(m['frequency_hz'], m['frequency_std_hz'], '.3f')} Hz",
-                         f"{100 * e['frequency_error']:+.4f} % ({e['frequency_sigmas']:+.1f} σ)",
+                         f"{100 * e['frequency_error']:+.2g} % ({e['frequency_sigmas']:+.1f} σ)",
                          _pm(m["damping"], m["damping_std"], ".5f"),
-                         f"{100 * e['damping_error']:+.3f} % ({e['damping_sigmas']:+.1f} σ)",
+                         f"{100 * e['damping_error']:+.2g} % ({e['damping_sigmas']:+.1f} σ)",
                          _pm(est.delay_s / ts, est.delay_std_s / ts, ".4f"),
-                         f"{e['delay_error_samples']:+.4f} ({e['delay_sigmas']:+.1f} σ)",
+                         f"{e['delay_error_samples']:+.2g} ({e['delay_sigmas']:+.1f} σ)",
                          f"{_pm(est.static_gain, est.static_gain_std, '.5f')} µm/V"])
         rows.append([ax, "**truth**", "0/" + str(dyn.poles.size), f"{f0:.3f} Hz", "", f"{z0:.5f}", "",
                      f"{dyn.delay_s / ts:.4f}", "", f"{w0:.5f} µm/V"])

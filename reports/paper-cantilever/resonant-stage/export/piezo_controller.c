@@ -31,8 +31,8 @@ typedef struct {
     const double *initial_state;  /* operator states before the first sample (um) */
     double offset;                /* compensator offset (V) */
     double u_min, u_max;          /* voltage limits (V) */
-    size_t nb_q; const double *b_q; size_t na_q; const double *a_q;  /* IMC controller Q(z) */
-    size_t nb_g; const double *b_g; size_t na_g; const double *a_g;  /* internal model G^(z) */
+    size_t nb_q; const double *b_q; size_t na_q; const double *a_q;      /* IMC controller Q(z) */
+    size_t nb_g; const double *b_g; size_t na_g; const double *a_g;      /* internal model G^(z) */
     size_t n_e, n_v, n_yhat;      /* history lengths used by this axis */
 } axis_params_t;
 
@@ -147,6 +147,31 @@ static void axis_reset(const axis_params_t *P, piezo_controller_axis_state_t *S)
     }
 }
 
+/* Line 5: u_k = the compensator's play operators at v, weighted from the offset, clipped to the limits. */
+static double compensate(const axis_params_t *P, piezo_controller_axis_state_t *S, double v)
+{
+    double u = P->offset;
+    size_t i;
+    for (i = 0; i < P->n_operators; ++i) {
+        double lo = v - P->radii[i];
+        double hi = v + P->radii[i];
+        double p = S->p[i];
+        if (p < lo) {
+            p = lo;
+        } else if (p > hi) {
+            p = hi;
+        }
+        S->p[i] = p;
+        u += P->weights[i] * p;
+    }
+    if (u < P->u_min) {
+        u = P->u_min;
+    } else if (u > P->u_max) {
+        u = P->u_max;
+    }
+    return u;
+}
+
 /* The six lines of contract section 3 for one axis; returns u_k. */
 static double axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S, double r, double m)
 {
@@ -170,25 +195,8 @@ static double axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S
     for (i = 1; i < P->na_q; ++i) {
         v -= P->a_q[i] * S->v[i - 1];
     }
-    /* 5. play operators, weighted sum, clip */
-    u = P->offset;
-    for (i = 0; i < P->n_operators; ++i) {
-        double lo = v - P->radii[i];
-        double hi = v + P->radii[i];
-        double p = S->p[i];
-        if (p < lo) {
-            p = lo;
-        } else if (p > hi) {
-            p = hi;
-        }
-        S->p[i] = p;
-        u += P->weights[i] * p;
-    }
-    if (u < P->u_min) {
-        u = P->u_min;
-    } else if (u > P->u_max) {
-        u = P->u_max;
-    }
+    /* 5. */
+    u = compensate(P, S, v);
     push(S->e, P->n_e, e);
     push(S->v, P->n_v, v);
     push(S->yhat, P->n_yhat, yhat);
