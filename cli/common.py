@@ -20,7 +20,7 @@ UNITS = click.Choice(["m", "mm", "um", "nm"])
 def recording_options(fn):
     """``--time-col``, ``--input-col``, ``--output-col``, ``--output-unit``, ``--sensor-gain``, ``--sample-time``.
 
-    The recording options of contract section 1 (:func:`piezo_ident.io.recording.load_axis_data`).
+    The recording options of docs/file-formats.md, recordings (:func:`piezo_ident.io.recording.load_axis_data`).
     """
     opts = [
         click.option("--time-col", default=None, metavar="NAME",
@@ -76,7 +76,7 @@ class PiezoGroup(click.Group):
             click.echo(exc.ctx.get_help(), err=True)
             sys.exit(2)
         except click.UsageError as exc:
-            # click would print the usage block and a hint first: the contract asks for one sentence
+            # click would print the usage block and a hint first: the house rule is one sentence
             where = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
             message = " ".join(exc.format_message().split()).rstrip(".")
             click.echo(f"Error: {message}{where}.", err=True)

@@ -1,4 +1,4 @@
-"""``piezo-ident excite``: the experiments to record on the rig, written into PLAN_DIR (contract section 2b)."""
+"""``piezo-ident excite``: the experiments to record on the rig, written into PLAN_DIR (docs/file-formats.md, the experiment plan)."""
 
 from __future__ import annotations
 

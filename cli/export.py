@@ -20,7 +20,7 @@ def export(controller_path: str, fmt: str, out_path: str, use_float: bool, as_js
     """Export CONTROLLER.json as C99, MATLAB or normalised JSON.
 
     \b
-    The C files implement the contract's six-line loop for both axes:
+    The C files implement the six-line loop of docs/realtime-loop.md for both axes:
       piezo_controller_reset(&s);  then once per sample
       piezo_controller_step(&s, r_y, r_z, m_y, m_z, &u_y, &u_z);
     no malloc, no recursion, only <stddef.h>. Nothing is written when anything fails.

@@ -1,4 +1,4 @@
-"""``piezo-ident fit-all``: every fit a recorded experiment plan supports, into one MODEL.json (contract 2b)."""
+"""``piezo-ident fit-all``: every fit a recorded experiment plan supports, into one MODEL.json (docs/file-formats.md, the experiment plan)."""
 
 from __future__ import annotations
 

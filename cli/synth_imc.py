@@ -1,4 +1,4 @@
-"""`piezo-ident synth-imc`: the IMC controller of every axis from a settling-time spec (contract sections 2-3)."""
+"""`piezo-ident synth-imc`: the IMC controller of every axis from a settling-time spec (docs/realtime-loop.md)."""
 
 from __future__ import annotations
 
@@ -136,7 +136,7 @@ def _coupling_text(result) -> list[str]:
 @click.option("--settling-time", "settling_time_s", type=float, required=True, metavar="S",
               help="Closed-loop settling time wanted, in s (e.g. 0.02).")
 @click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False), metavar="CONTROLLER.json",
-              help="Controller file to write (contract section 3).")
+              help="Controller file to write (docs/realtime-loop.md).")
 @click.option("--sample-time", "sample_time_s", type=float, default=None, metavar="T",
               help="Loop sample time in s (default: the model's).")
 @click.option("--design", type=click.Choice(["full", "cancel", "static"]), default="full", show_default=True,

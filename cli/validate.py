@@ -27,7 +27,7 @@ def validate(controller_path, model_path, report_dir, seed, settling_time_s, set
 
     Runs the paper's experiments (section IV-D): a 23 µm step on y, an 11 µm
     step on z, a series of steps on both axes and step output disturbances,
-    with the contract's six-line loop on both axes against the plant of
+    with the six-line loop of docs/realtime-loop.md on both axes against the plant of
     MODEL.json (coupling paths, sensor noise, quantisation, voltage limits).
     Exits 1 when a step settles more than 10 % slower than the spec.
     """

@@ -1,4 +1,4 @@
-"""The contract's controller (CONTROLLER.json, contract section 3): build, check, load, save, replay.
+"""The controller (CONTROLLER.json, docs/realtime-loop.md): build, check, load, save, replay.
 
 Per axis and per sample ``k`` the real-time target runs six lines:
 
@@ -47,7 +47,7 @@ _CROSS_KEYS = ("imc_controller", "internal_model")
 
 @dataclass(frozen=True)
 class CrossTerm:
-    """The cross terms of one axis ``a`` from the other axis ``o`` (contract section 3, version 2).
+    """The cross terms of one axis ``a`` from the other axis ``o`` (docs/realtime-loop.md, version 2).
 
     Parameters
     ----------
@@ -96,7 +96,7 @@ _TOP_KEYS = ("schema", "version", "producer", "sample_time", "axes")
 
 @dataclass(frozen=True)
 class AxisController:
-    """The controller of one axis (contract section 3).
+    """The controller of one axis (docs/realtime-loop.md).
 
     Parameters
     ----------
@@ -110,7 +110,7 @@ class AxisController:
     internal_model : DiscreteTF
         ``Ĝ(z)``: v (µm) to predicted sensor sample yhat (µm); strictly causal (``b[0] == 0``), stable.
     extra : dict
-        Free keys written next to the contract keys (continuous-time forms, design inputs, ...).
+        Free keys written next to the keys of docs/realtime-loop.md (continuous-time forms, design inputs, ...).
     cross : dict
         ``{other axis: CrossTerm}`` (version 2); empty for the decentralised loop of version 1.
         :class:`Controller` checks that every key names another of its axes.
@@ -118,7 +118,7 @@ class AxisController:
     Raises
     ------
     ModelError
-        A rule of contract section 3 broken, among them a pole of ``imc_controller`` or
+        A rule of docs/realtime-loop.md broken, among them a pole of ``imc_controller`` or
         ``internal_model`` on or outside the unit circle (:meth:`DiscreteTF.is_stable`): IMC runs
         both filters open loop, so an unstable one diverges whatever the plant does.
     """
@@ -134,7 +134,7 @@ class AxisController:
         if not isinstance(self.compensator, PIModel):
             raise ModelError("the compensator must be a PIModel")
         if self.compensator.delay_samples:
-            raise ModelError("the compensator cannot have a delay (the contract's loop has none)")
+            raise ModelError("the compensator cannot have a delay (the real-time loop has none)")
         try:
             lo, hi = (float(v) for v in self.voltage_limits_v)
         except (TypeError, ValueError):
@@ -148,7 +148,7 @@ class AxisController:
             _check_stable(getattr(self, key), key)
         clash = set(self.extra) & set(_AXIS_KEYS)
         if clash:
-            raise ModelError(f"extra keys {sorted(clash)} clash with the contract's axis keys")
+            raise ModelError(f"extra keys {sorted(clash)} clash with CONTROLLER.json's own axis keys")
         if not isinstance(self.cross, dict):
             raise ModelError("the cross terms must be a dict {other axis: CrossTerm}")
         for other, term in self.cross.items():
@@ -183,7 +183,7 @@ class AxisController:
         return tfs
 
     def to_dict(self) -> dict:
-        """This axis as the contract's JSON object (plus the extra keys)."""
+        """This axis as its CONTROLLER.json object (plus the extra keys)."""
         c = self.compensator
         d = {
             "compensator": {"radii": [float(x) for x in c.radii], "weights": [float(x) for x in c.weights],
@@ -270,7 +270,7 @@ class Controller:
                                      f"the controller does not have (its axes are {', '.join(sorted(self.axes))})")
         clash = set(self.extra) & set(_TOP_KEYS)
         if clash:
-            raise ModelError(f"extra keys {sorted(clash)} clash with the contract's top-level keys")
+            raise ModelError(f"extra keys {sorted(clash)} clash with CONTROLLER.json's own top-level keys")
         object.__setattr__(self, "sample_time_s", ts)
         object.__setattr__(self, "axes", dict(self.axes))
 
@@ -281,11 +281,11 @@ class Controller:
 
     @property
     def is_mimo(self) -> bool:
-        """True when any axis carries cross terms (a 2x2 IMC, contract section 3, version 2)."""
+        """True when any axis carries cross terms (a 2x2 IMC, docs/realtime-loop.md, version 2)."""
         return any(ax.cross for ax in self.axes.values())
 
     def to_dict(self) -> dict:
-        """CONTROLLER.json as a dict (contract section 3, plus producer and the extra keys)."""
+        """CONTROLLER.json as a dict (docs/realtime-loop.md, plus producer and the extra keys)."""
         d = {
             "schema": CONTROLLER_SCHEMA,
             "version": self.version,
@@ -363,7 +363,7 @@ class Controller:
         return {name: ax.to_tf(self.sample_time_s) for name, ax in self.axes.items()}
 
     def replay(self, r: dict, m: dict) -> dict:
-        """Run the contract's six lines open loop on given reference and sensor sequences.
+        """Run the six real-time lines open loop on given reference and sensor sequences.
 
         This is the reference implementation (plain numpy, one sample at a
         time, all filters at rest and the play operators at ``initial_state``
@@ -412,7 +412,7 @@ class Controller:
 
 
 def _replay(axes: dict, r: dict, m: dict) -> dict:
-    """The six lines of every axis in ``r``, sample by sample (contract section 3, both versions).
+    """The six lines of every axis in ``r``, sample by sample (docs/realtime-loop.md, both versions).
 
     Every filter keeps the history of its own output (a sum of two filter outputs is not the history
     of either); a version-1 axis has no cross term, and its lines reduce to the version-1 loop.

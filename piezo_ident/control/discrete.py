@@ -1,6 +1,6 @@
 """Discrete transfer functions in powers of ``z^-1``: the filters the real-time target runs.
 
-:class:`DiscreteTF` is the one representation of ``imc_controller`` and ``internal_model`` (contract
+:class:`DiscreteTF` is the one representation of ``imc_controller`` and ``internal_model`` (docs/realtime-loop.md
 section 3) and of every factor the IMC design works with.  It evaluates, filters, and converts to a
 ``control.TransferFunction`` of python-control (:meth:`DiscreteTF.to_tf`) for users who continue
 the analysis there.

@@ -8,11 +8,11 @@ directory renamed into place), so a failed export leaves no partial file behind.
 Writers
 -------
 ``json``
-    The contract file (contract section 3), schema-checked, with sorted keys
+    The controller file (docs/realtime-loop.md), schema-checked, with sorted keys
     and two-space indentation: :func:`normalised_json`.  Its SHA-256 names the
     controller in the headers of the other formats.
 ``c``
-    ``piezo_controller.h`` and ``piezo_controller.c``: the contract's six-line
+    ``piezo_controller.h`` and ``piezo_controller.c``: the six-line
     loop for both axes in self-contained C99 (:mod:`piezo_ident.export.c`).
 ``matlab``
     A ``.m`` script with the compensator parameters and the ``tf`` objects of
@@ -67,7 +67,7 @@ class ExportResult:
 
 
 def controller_document(controller) -> dict:
-    """The contract document of a controller, schema-checked.
+    """The document of a controller, schema-checked.
 
     Parameters
     ----------
@@ -83,7 +83,7 @@ def controller_document(controller) -> dict:
     Raises
     ------
     ModelError
-        When the document does not follow contract section 3.
+        When the document does not follow docs/realtime-loop.md.
     """
     from piezo_ident.control.controller import Controller
 
@@ -147,7 +147,7 @@ def export_controller(controller, fmt: str, out_path, *, float_type: str = "doub
 
     References
     ----------
-    Contract section 3 (the six-line loop); paper section IV (dSPACE at 0.2 ms).
+    docs/realtime-loop.md (the six-line loop); paper section IV (dSPACE at 0.2 ms).
     """
     if fmt not in FORMATS:
         raise InputError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")

@@ -1,4 +1,4 @@
-"""C99 writer: the contract's six-line loop for the axes y and z (version 1, and version 2's cross terms).
+"""C99 writer: the six-line loop of docs/realtime-loop.md for the axes y and z (version 1, and version 2's cross terms).
 
 The generated ``piezo_controller.h`` / ``piezo_controller.c`` are
 self-contained: no ``malloc``, no recursion, no library call, only
@@ -7,7 +7,7 @@ self-contained: no ``malloc``, no recursion, no library call, only
 rounded to the nearest float, printed with ``%.17g`` and an ``f`` suffix, so
 the float literal is exact too).
 
-The arithmetic is the contract's (section 3), in the order of the compiled
+The arithmetic is the real-time loop's (docs/realtime-loop.md), in the order of the compiled
 closed loop (:func:`piezo_ident.simulate.loop._closed_loop`): the internal model and the
 IMC controller as direct-form difference equations (``a[0] = 1``), the play
 operators as ``max(v - r, min(v + r, p))``, the weighted sum accumulated from
@@ -15,7 +15,7 @@ the offset, then the clip.  ``Controller.replay`` adds the offset to a numpy
 dot product instead, so with ``double`` the C code agrees with it to rounding
 (tests: 1e-12 relative), not bit for bit.
 
-Version 2 (cross terms, a 2x2 IMC): the loop is split in two passes per sample, as the contract
+Version 2 (cross terms, a 2x2 IMC): the loop is split in two passes per sample, as the real-time loop
 asks: first the prediction and the error of both axes (line 2 adds the cross internal model, fed by
 the other axis's past ``v``), then ``v`` and the voltage of both axes (line 4 adds the cross IMC
 controller, fed by the other axis's ``e``), and only then are the histories shifted.  Every filter
@@ -120,7 +120,7 @@ def render_c(doc: dict, *, sha256: str, float_type: str = "double",
 
     References
     ----------
-    Contract section 3.
+    docs/realtime-loop.md.
     """
     axes = sorted(doc.get("axes", {}))
     if axes != list(C_AXES):
@@ -169,7 +169,7 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
             len(parts["y"]["a_q"]) - 1, len(parts["z"]["a_q"]) - 1,
             len(parts["y"]["a_g"]) - 1, len(parts["z"]["a_g"]) - 1),
         "",
-        "Per axis, at every sample k (contract section 3; r, m, v in um, u in V):",
+        "Per axis, at every sample k (docs/realtime-loop.md; r, m, v in um, u in V):",
         "  1. read the sensor m_k (sampled before u_k is applied);",
         "  2. yhat_k = internal model (b_g, a_g) from v_0 ... v_{k-1} (b_g[0] = 0);",
         "  3. e_k = r_k - (m_k - yhat_k);",
@@ -303,7 +303,7 @@ static void axis_reset(const axis_params_t *P, piezo_controller_axis_state_t *S)
     }
 }
 COMPENSATE
-/* The six lines of contract section 3 for one axis; returns u_k. */
+/* The six lines of docs/realtime-loop.md for one axis; returns u_k. */
 static REAL axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S, REAL r, REAL m)
 {
     REAL yhat = ZERO, e, v, u;

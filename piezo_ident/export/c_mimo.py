@@ -263,7 +263,7 @@ void piezo_controller_step(piezo_controller_state_t *s, REAL r_y, REAL r_z, REAL
                            REAL *u_y, REAL *u_z)
 {
     axis_now_t ny, nz;
-    /* both axes' errors before either v (contract section 3, version 2) */
+    /* both axes' errors before either v (docs/realtime-loop.md, version 2) */
     axis_predict(&y_params, &s->y, &s->z, r_y, m_y, &ny);
     axis_predict(&z_params, &s->z, &s->y, r_z, m_z, &nz);
     *u_y = axis_control(&y_params, &s->y, &s->z, ny.e, nz.e, &ny);

@@ -1,7 +1,7 @@
 """MATLAB/Simulink writer: a ``.m`` script with the parameters and the ``tf`` objects.
 
 Running the script defines, per axis ``<ax>``, a struct ``piezo_<ax>`` with
-the contract's numbers (compensator, voltage limits, ``imc_controller`` and
+the controller's numbers (compensator, voltage limits, ``imc_controller`` and
 ``internal_model`` coefficients in powers of z^-1, ready for Simulink's
 *Discrete Filter* block), and, when the Control System Toolbox is present,
 the discrete ``tf`` objects ``Q_<ax>`` and ``Ghat_<ax>`` (sample time ``Ts``,
@@ -93,7 +93,7 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
 
     References
     ----------
-    Contract section 3; paper fig. 8 (Q and Ĝ_i = K_i D_i).
+    docs/realtime-loop.md; paper fig. 8 (Q and Ĝ_i = K_i D_i).
     """
     ts = float(doc["sample_time"])
     axes = doc["axes"]
@@ -132,7 +132,7 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
         "% piezo_y.imc_controller.a realises Q_y (the internal model likewise); the compensator is a",
         "% MATLAB Function block running step 5 below.",
         "%",
-        "% Per axis, at every sample k (contract section 3; r, m, v in um, U in V):",
+        "% Per axis, at every sample k (docs/realtime-loop.md; r, m, v in um, U in V):",
         "%   1. read the sensor m_k (sampled before U_k is applied);",
         "%   2. yhat_k = internal model from v_0 ... v_{k-1} (b(1) = 0);",
         "%   3. e_k = r_k - (m_k - yhat_k);",

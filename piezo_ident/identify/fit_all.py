@@ -1,4 +1,4 @@
-"""Fit everything a recorded experiment plan supports, in the right order (``piezo-ident fit-all``, contract 2b).
+"""Fit everything a recorded experiment plan supports, in the right order (``piezo-ident fit-all``; docs/file-formats.md).
 
 :func:`fit_plan` reads ``PLAN_DIR/plan.json`` and every recorded file, checks each against the plan
 (:func:`piezo_ident.io.plan.load_experiment`: the planned inputs, the planned length, the plan's sample time,
@@ -198,7 +198,7 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
     References
     ----------
     Paper section II-B (the characterisation), IV-B (dynamics, eq. 7-8), III (hysteresis, eq. 2), eq. 6
-    (coupling); contract section 2b.
+    (coupling); docs/file-formats.md, the experiment plan.
     """
     from piezo_ident.io.files import write_json_atomic
     from piezo_ident.io.modelfile import check_model, load_model, new_model

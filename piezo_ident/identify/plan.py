@@ -1,4 +1,4 @@
-"""The experiment plan: what to record on the rig so that every fit is well determined (contract section 2b).
+"""The experiment plan: what to record on the rig so that every fit is well determined (docs/file-formats.md, the experiment plan).
 
 :func:`design_plan` returns a :class:`~piezo_ident.io.plan.Plan` of, per driven input axis ``a`` (the other
 input resting at its operating voltage in every file, so each file shows both the direct path ``a -> a`` and

@@ -36,7 +36,7 @@ class Step:
     ----------
     start_index : int
         First sample ``k`` whose input ``u_k`` differs from the old level (the input applied
-        after the sensor sample ``m_k``; contract section 3).
+        after the sensor sample ``m_k``; docs/realtime-loop.md).
     end_index : int
         First sample at the new level (``start_index`` for a jump within one sample).
     time_s : float

@@ -1,6 +1,6 @@
 """Every file the project writes goes through here: one atomic writer and the JSON helpers.
 
-The guarantee (contract section 2: "every write is atomic"): a run that fails at
+The guarantee ("every write is atomic", docs/file-formats.md): a run that fails at
 any point leaves an existing file as it was and no partial or temporary file
 behind; a new file gets the permissions ``open()`` would have given it; a
 file-system failure (missing or read-only directory, full disk, a directory in

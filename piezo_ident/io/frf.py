@@ -1,4 +1,4 @@
-"""Frequency-response files: a measured G(jω) from a signal analyser or a swept sine (contract section 1).
+"""Frequency-response files: a measured G(jω) from a signal analyser or a swept sine (docs/file-formats.md, recordings).
 
 A frequency-response (FRF) file is a table read like a recording (CSV, ``.csv.gz``,
 Parquet, MATLAB ``.mat``, whitespace-separated text: :mod:`piezo_ident.io.readers`)

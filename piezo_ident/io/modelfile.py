@@ -1,6 +1,6 @@
 """MODEL.json: one file per device, every axis and every part, merged atomically.
 
-Layout (contract section 4 names the per-axis keys users rely on)::
+Layout (docs/file-formats.md, MODEL.json names the per-axis keys users rely on)::
 
     {"schema": "piezo-ident/model", "version": 1, "producer": "piezo-ident 0.1.0",
      "axes": {"y": {"hysteresis": {...}, "dynamics": {...},
@@ -42,7 +42,7 @@ def check_model(data: dict, source: str = "model") -> dict:
     """Check a model document against the shipped schema (``piezo_ident/data/model.schema.json``) and return it.
 
     Every reader walks ``axes.<axis>(.coupling.<in>).<part>`` with dict methods and reads the
-    contract's keys (section 4) as numbers and lists: the schema guarantees those shapes, once, here.
+    documented keys (docs/file-formats.md) as numbers and lists: the schema guarantees those shapes, once, here.
 
     Raises
     ------

@@ -1,4 +1,4 @@
-"""PLAN_DIR: the experiment plan on disk (contract section 2b) and the recordings made from it.
+"""PLAN_DIR: the experiment plan on disk (docs/file-formats.md, the experiment plan) and the recordings made from it.
 
 ``piezo-ident excite -o PLAN_DIR`` writes one file per experiment (CSV with columns ``t``, ``u_y``, ``u_z``,
 plain or gzip-compressed ``.csv.gz``, or MATLAB ``.mat`` with those vectors) and ``PLAN_DIR/plan.json``::
@@ -140,7 +140,7 @@ class Plan:
                          f"(it lists {', '.join(e.file for e in self.experiments)})")
 
     def to_dict(self) -> dict:
-        """The ``plan.json`` document (contract section 2b, plus durations, fits and checksums)."""
+        """The ``plan.json`` document (docs/file-formats.md, the experiment plan, plus durations, fits and checksums)."""
         return {
             "schema": PLAN_SCHEMA, "version": PLAN_VERSION, "producer": f"piezo-ident {__version__}",
             "sample_time": float(self.sample_time_s),

@@ -1,4 +1,4 @@
-"""Recordings: time series of one device from CSV, Parquet, MATLAB and plain-text files (contract section 1).
+"""Recordings: time series of one device from CSV, Parquet, MATLAB and plain-text files (docs/file-formats.md, recordings).
 
 One type, :class:`Recording`, holds the time vector, the sample time, the named
 signals (float64; inputs in V, outputs in µm) and their units.  :func:`read_recording`
@@ -42,7 +42,7 @@ __all__ = [
     "JITTER_TOLERANCE",
 ]
 
-#: Largest accepted relative deviation of one time step from the mean step (contract section 1).
+#: Largest accepted relative deviation of one time step from the mean step (docs/file-formats.md, recordings).
 JITTER_TOLERANCE = 0.01
 
 #: A sample time read from a unitless time column at or above this (s) is warned about: ms, not s?

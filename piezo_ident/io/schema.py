@@ -1,6 +1,6 @@
 """The JSON Schemas shipped with the package, and the one check of a document against them.
 
-``piezo_ident/data/model.schema.json`` (MODEL.json, contract section 4) and
+``piezo_ident/data/model.schema.json`` (MODEL.json, docs/file-formats.md) and
 ``controller.schema.json`` (CONTROLLER.json, section 3), both draft 2020-12.
 :func:`check_document` refuses a document that does not match with one
 sentence naming the file and the place in the document, as a path of keys and

@@ -1,10 +1,10 @@
 """The linear dynamic part D(s) of an axis (paper eq. 6-8), with D(0) = 1, and its input delay.
 
 ``D(s) = gain * prod(s - zeros) / prod(s - poles)``, zeros and poles in rad/s, any order (zeros <= poles).
-The measured output of an axis is ``D(s) exp(-s delay_s)`` applied to its hysteresis output (contract
+The measured output of an axis is ``D(s) exp(-s delay_s)`` applied to its hysteresis output (docs/realtime-loop.md
 section 4; ``delay_s`` >= 0, 0 by default).
 
-Sampling convention (contract section 3): the sensor sample ``m_k`` is read at ``t = kT`` *before* the
+Sampling convention (docs/realtime-loop.md): the sensor sample ``m_k`` is read at ``t = kT`` *before* the
 new input ``u_k`` is applied, so it sees the input ``u_{k-1}`` held over the previous interval.  For a
 biproper D(s) this is the left limit ``y(kT-) = C x_k + D u_{k-1}``: the sampled model is strictly causal
 (``b[0] == 0``).  Every sampled form (:meth:`Dynamics.sensor_tf`, :meth:`Dynamics.state_space`,
@@ -174,7 +174,7 @@ class Dynamics:
                                 strictly_proper=self.relative_degree > 0)
 
     def to_dict(self) -> dict:
-        """The contract's ``dynamics`` section (model.json, section 4)."""
+        """The ``dynamics`` section of MODEL.json (docs/file-formats.md)."""
         d = {
             "gain": float(self.gain),
             "zeros": [[float(x.real), float(x.imag)] for x in self.zeros],

@@ -34,7 +34,7 @@ def delayed(u, delay_samples: int) -> np.ndarray:
 
     References
     ----------
-    Contract section 4 (``delay_samples`` of the hysteresis model).
+    docs/file-formats.md, MODEL.json (``delay_samples`` of the hysteresis model).
     """
     u = np.asarray(u, dtype=np.float64).ravel()
     d = int(delay_samples)
@@ -235,7 +235,7 @@ class PIModel:
         )
 
     def to_dict(self) -> dict:
-        """The contract's ``hysteresis`` section (model.json, section 4)."""
+        """The ``hysteresis`` section of MODEL.json (docs/file-formats.md)."""
         d = {
             "radii": [float(x) for x in self.radii],
             "weights": [float(x) for x in self.weights],

@@ -4,7 +4,7 @@ These functions know nothing of files, JSON or models: plain float64 arrays
 in, arrays out.  They are compiled with numba (``cache=True``, so a CLI run
 loads the machine code from ``__pycache__`` instead of recompiling).
 
-The play operator (paper eq. 1, contract section 3 step 5) is::
+The play operator (paper eq. 1, docs/realtime-loop.md, line 5) is::
 
     p[k, i] = max(u[k] - r[i], min(u[k] + r[i], p[k-1, i])),   p[-1, i] = p0[i]
 """
@@ -78,7 +78,7 @@ def play_bank(u, radii, initial_state=None) -> np.ndarray:
 
     References
     ----------
-    Paper eq. 1; contract section 3, step 5.
+    Paper eq. 1; docs/realtime-loop.md, step 5.
     """
     u = _as_f64(u).ravel()
     radii = _as_f64(radii).ravel()

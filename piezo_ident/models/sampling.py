@@ -5,7 +5,7 @@ Every sampled form of a linear path in the project comes from here: :meth:`Dynam
 fit, report figures), the step fit's inner loop (:func:`piezo_ident.identify.dynamics.layout.sensor_tf_x`)
 and the frequency-response and broadband fits (:func:`piezo_ident.identify.dynamics.rational.zoh_sensor_tf`).
 
-Convention (contract section 3): the input ``u_k`` is held over ``[kT, (k+1)T)``; the sensor sample ``m_k``
+Convention (docs/realtime-loop.md): the input ``u_k`` is held over ``[kT, (k+1)T)``; the sensor sample ``m_k``
 is read at ``t = kT`` *before* ``u_k`` is applied, i.e. the left limit ``y(kT-)``.  With an input delay
 ``delay_s = (m + f) T`` (``m`` whole samples, ``0 <= f < 1``) the plant sees ``u_{k-m-1}`` over the first
 ``f T`` of the interval ``[kT, (k+1)T)`` and ``u_{k-m}`` over the rest, so for a continuous realisation

@@ -1,7 +1,7 @@
 """The closed loop of both axes against the coupled nonlinear plant, compiled.
 
 One kernel call runs, at every sample ``k`` and for both axes at once, the
-contract's six real-time lines (contract section 3) against the 2-DOF plant
+six real-time lines of docs/realtime-loop.md against the 2-DOF plant
 of :mod:`piezo_ident.simulate.plant` (paper eq. 6)::
 
     plant, per path (in -> out):  m_out += C x_k + D w_{k-1}              (sensor, before U_k)
@@ -80,7 +80,7 @@ FILTER_A = 2              # float offset of a
 FILTER_NA = 3
 FILTER_INTS = 4
 # controller ints: one record of AXIS_INTS per axis (y, then z) at ax * AXIS_INTS; the cross terms of a 2x2
-# controller (contract section 3, version 2) from the other axis are the records AXIS_QX and AXIS_GX (zero
+# controller (docs/realtime-loop.md, version 2) from the other axis are the records AXIS_QX and AXIS_GX (zero
 # filters for a version-1 axis).
 AXIS_N_OPS = 0            # compensator play operators n
 AXIS_RADII = 1            # float offsets: radii[n]
@@ -487,12 +487,12 @@ def run_packed(plant: PackedPlant, controller: PackedController, r: np.ndarray, 
 
 def simulate_closed_loop(controller, plant, reference, *, disturbance=None,
                          rng: np.random.Generator | None = None, noise_um=None) -> ClosedLoopResult:
-    """Run the contract's six-line loop on both axes against the coupled nonlinear plant.
+    """Run the six-line loop of docs/realtime-loop.md on both axes against the coupled nonlinear plant.
 
     Parameters
     ----------
     controller : Controller
-        The controller (axes ``y`` and ``z``), contract section 3.
+        The controller (axes ``y`` and ``z``), docs/realtime-loop.md.
     plant : Cantilever
         The coupled plant; its sample time must equal the controller's.
     reference : dict or array_like
@@ -518,7 +518,7 @@ def simulate_closed_loop(controller, plant, reference, *, disturbance=None,
 
     References
     ----------
-    Paper fig. 8 and eq. 6; contract section 3.
+    Paper fig. 8 and eq. 6; docs/realtime-loop.md.
     """
     ts_c, ts_p = float(controller.sample_time_s), float(plant.sample_time_s)
     if not np.isclose(ts_c, ts_p, rtol=1e-9, atol=0.0):

@@ -4,7 +4,7 @@
 planned length), runs the device's open-loop response (:meth:`piezo_ident.simulate.plant.Cantilever.simulate`,
 sensor noise and quantisation included) and writes the measured ``y`` and ``z`` (µm) into the same file
 (same rows, other columns kept), each file atomically.  The device rests at the plan's operating voltages
-before every file, as the contract asks of the user.
+before every file, as the plan asks of the user.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ Each output axis ``o`` is the sum of paths from each input axis ``i``
 with the direct paths ``(y, y)`` and ``(z, z)`` and the coupling paths
 ``(z, y)`` (U_z -> y) and ``(y, z)`` (U_y -> z).  The inputs are held by a
 zero-order hold at ``sample_time_s``; the sensor sample ``m_k`` is read
-before ``U_k`` is applied (contract section 3).
+before ``U_k`` is applied (docs/realtime-loop.md).
 """
 
 from __future__ import annotations

@@ -95,7 +95,7 @@ class ValidationResult:
     design : str or None
         The design choice the controller states (``'full'``, ``'static'``), None when it states none.
     decoupled : bool
-        True when the controller has cross terms (contract section 3, version 2).
+        True when the controller has cross terms (docs/realtime-loop.md, version 2).
     coupling_record : dict or None
         The ``coupling`` record synth-imc wrote into the controller (predicted peaks with and without cross
         terms, the cross paths, the 2x2 margins), when there is one.
@@ -328,7 +328,7 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
     Parameters
     ----------
     controller : Controller
-        The controller (contract section 3), axes y and z.
+        The controller (docs/realtime-loop.md), axes y and z.
     model : dict
         The MODEL.json document; its coupling paths, sensor noise and quantisation
         and voltage limits are part of the simulated plant.

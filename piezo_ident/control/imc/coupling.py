@@ -211,7 +211,7 @@ def _filter_sum(tfs: dict, x: dict, axis: str) -> np.ndarray:
 
 
 def linear_loop(q: dict, ghat: dict, g: dict, reference: dict, axes=("y", "z")) -> dict:
-    """The IMC loop of contract section 3 on a linear plant, compensators left out (the compensated domain).
+    """The IMC loop of docs/realtime-loop.md on a linear plant, compensators left out (the compensated domain).
 
     The loop is ``v = Q (r - (G - Ĝ) v)``, ``y = G v``; ``G - Ĝ`` is strictly causal, so the
     iteration ``v <- Q (r - (G - Ĝ) v)`` from ``v = Q r`` makes one more sample exact at each pass

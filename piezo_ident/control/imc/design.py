@@ -218,7 +218,7 @@ class IMCDesign:
         return tfs
 
     def to_dict(self) -> dict:
-        """The design record written next to the contract keys of the axis in CONTROLLER.json."""
+        """The design record written next to the keys of docs/realtime-loop.md of the axis in CONTROLLER.json."""
         zl = lambda z: [[float(x.real), float(x.imag)] for x in np.asarray(z)]  # noqa: E731
         d = {
             "design": {"method": self.design, "domain": "discrete", "why": DOMAIN_NOTE,

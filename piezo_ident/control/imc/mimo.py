@@ -1,4 +1,4 @@
-"""The 2x2 IMC: cross terms that cancel the coupling instead of rejecting it (contract section 3, version 2).
+"""The 2x2 IMC: cross terms that cancel the coupling instead of rejecting it (docs/realtime-loop.md, version 2).
 
 The plant in the compensated domain (µm in, µm out) is ``G = [[G_aa, G_ao], [G_oa, G_oo]]`` with the
 direct paths ``G_aa = K_a z^-d D_a`` of the SISO design and the linearised cross paths

@@ -1,4 +1,4 @@
-"""The controller of contract section 3 from a MODEL.json document: :func:`synthesize_controller`.
+"""The controller of docs/realtime-loop.md from a MODEL.json document: :func:`synthesize_controller`.
 
 Per axis: the compensator (the tared hysteresis model's analytic inverse, eq. 4-5), the IMC design
 of :mod:`piezo_ident.control.imc.design` on the axis's D(s), and the checks that need the whole
@@ -66,7 +66,7 @@ class SynthesisResult:
 def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s: float | None = None,
                           design: str = "full", settling_band: float = 0.05, axes=("y", "z"), decouple: str = "auto",
                           coupling_target: float | None = None) -> SynthesisResult:
-    """The controller of contract section 3 from a MODEL.json document and a settling-time spec.
+    """The controller of docs/realtime-loop.md from a MODEL.json document and a settling-time spec.
 
     Per axis: compensator = the analytic inverse of the hysteresis (eq. 4-5),
     voltage limits from ``axes.<ax>.voltage_limits`` (±10 V when absent),
@@ -91,7 +91,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
     axes : sequence of str
         Axes to design.
     decouple : {'auto', 'on', 'off'}
-        Cross terms of a 2x2 IMC that cancel the model's coupling paths (contract section 3, version 2):
+        Cross terms of a 2x2 IMC that cancel the model's coupling paths (docs/realtime-loop.md, version 2):
         ``'auto'`` when the model holds them, ``'on'`` required, ``'off'`` the decentralised version-1
         controller (:func:`piezo_ident.control.imc.decouple.couple`).
     coupling_target : float, optional

@@ -115,7 +115,7 @@ def tared(hysteresis: PIModel, u_rest_v: float = 0.0) -> PIModel:
 
     The compensator is the inverse of this model, so that its input v is the deflection from rest
     and v = 0 asks for ``u_rest_v`` (the operating voltage, :func:`piezo_ident.io.modelfile.operating_voltage`:
-    0 V on the paper's ±10 V amplifiers).  The six-line loop (contract section 3) starts its filters at zero, i.e.
+    0 V on the paper's ±10 V amplifiers).  The six-line loop (docs/realtime-loop.md) starts its filters at zero, i.e.
     at v = 0: with the inverse of the untared model a sensor that reads -100 µm at 0 V would make
     the first sample ask for the voltage that reads 0 µm (32 V on the paper's device), saturate
     and recover slowly.  Tared, the rest reading is a constant output disturbance that the loop
