@@ -265,8 +265,8 @@ def sample_rows(n_samples: int, first: int, max_delay: int, max_rows: int,
     return np.ascontiguousarray(rows[::step], dtype=np.int64)
 
 
-def regressors(u: np.ndarray, radii: np.ndarray, u_prev: float, filt: SensorFilter, rows: np.ndarray,
-               derivatives: bool = False, ones: bool = False):
+def regressors(u: np.ndarray, radii: np.ndarray, u_prev: float | None, filt: SensorFilter, rows: np.ndarray,
+               derivatives: bool = False, ones: bool = False, states: np.ndarray | None = None):
     """The play regressors at ``rows`` through the sensor filter, and on request their derivatives.
 
     Parameters
@@ -284,13 +284,21 @@ def regressors(u: np.ndarray, radii: np.ndarray, u_prev: float, filt: SensorFilt
         Also return the derivatives wrt the radii and wrt ``u_prev``.
     ones : bool
         Append a column of ones to ``phi`` (the offset's regressor).
+    states : numpy.ndarray, shape (n,), optional
+        The operator states before the first sample, one per operator, instead of the family of
+        ``u_prev`` (which is then ignored); ``d_q[:, i]`` is then the derivative wrt ``states[i]``
+        (see :mod:`~piezo_ident.identify.hysteresis.memory`), ``d_r`` wrt the radii at fixed states.
 
     Returns
     -------
     phi : numpy.ndarray, shape (M, n) or (M, n + 1)
         Or ``(phi, d_r, d_q)``, ``d_r`` and ``d_q`` of shape (M, n), with ``derivatives``.
     """
-    z0, dr0, dq0 = initial_state(float(u[0]), radii, u_prev)
+    if states is None:
+        z0, dr0, dq0 = initial_state(float(u[0]), radii, u_prev)
+    else:
+        z0 = np.ascontiguousarray(states, dtype=np.float64)
+        dr0, dq0 = np.zeros(radii.size), np.ones(radii.size)
     n = radii.size
     phi = np.empty((rows.size, n + 1 if ones else n))
     d_r = np.empty((rows.size if derivatives else 0, n))

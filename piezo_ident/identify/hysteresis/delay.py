@@ -128,7 +128,13 @@ def delay_sse(u, grid, u_prev, filt, rows, target, max_delay) -> np.ndarray:
     return sse
 
 
-def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto"):
+def _shortest_close(sse: np.ndarray, n_rows: int, n_params: int) -> tuple[int, float]:
+    """The shortest delay whose residual is within 4 noise variances of the best, and that tolerance."""
+    sigma2 = sse.min() / max(n_rows - n_params, 1)
+    return int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0]), 4.0 * sigma2
+
+
+def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto", wiped: int | None = None):
     """The delay and the starting u_prev: returns ``(delay, u_prev, delay_range)``.
 
     ``delay_range`` is ``(lo, hi)``, the delays within :data:`DELAY_AMBIGUITY_RTOL` of the best
@@ -136,6 +142,17 @@ def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto"):
     not with an arbitrary guess: the start-up mismatch a wrong initial state leaves is what the
     delay would otherwise be chosen to absorb (an exact, noise-free PI recording starting off its
     loop came out 19 samples late).  u_prev is then scanned again at the chosen delay.
+
+    ``wiped`` (a row index, see :mod:`~piezo_ident.identify.hysteresis.memory`) is where the input
+    has wiped the memory of every grid operator: from there on the regressors do not depend on the
+    initial state at all.  A recording that starts with a memory no u_prev represents (the previous
+    file of a plan: steps and a multisine) leaves a mismatch before it that the delay absorbs (69
+    samples instead of 0 on such a plan's sweep), so the delays are then also scored on the rows
+    from ``wiped`` on alone, and when those contradict the choice made on every row (its residual
+    there more than :data:`DELAY_AMBIGUITY_RTOL` and 4 noise variances above their best; on that plan's
+    sweep it was 55 000 noise variances, 14 times the residual) their choice is taken.  When they do
+    not, every row decides, as they determine the delay best (a sine that starts from the centred state;
+    a weak coupling path, whose residual hardly depends on the delay).
     """
     if delay != "auto":
         d = int(delay)
@@ -148,8 +165,13 @@ def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto"):
     n_params = grid.size + 1
     # the shortest delay whose residual is within 4 noise variances of the best: where the data
     # hardly tell delays apart (slow input, low signal-to-noise), do not chase the noise
-    sigma2 = sse.min() / max(rows.size - n_params, 1)
-    d = int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0])
+    d, _ = _shortest_close(sse, rows.size, n_params)
+    after = rows[rows >= wiped] if wiped is not None else rows[:0]
+    if after.size >= 4 * n_params and after.size < rows.size:
+        sse_after = delay_sse(u, grid, u_prev, filt, after, y[after + max_delay], max_delay)
+        d_after, tol = _shortest_close(sse_after, after.size, n_params)
+        if sse_after[d] > max(sse_after.min() + tol, (1.0 + DELAY_AMBIGUITY_RTOL) * sse_after.min()):
+            d, sse = d_after, sse_after
     close = np.flatnonzero(sse <= (1.0 + DELAY_AMBIGUITY_RTOL) * sse.min())
     delay_range = (int(close[0]), int(close[-1]))
     return d, (u_prev if d == 0 else scan_u_prev(u, y, grid, filt, rows, d)[1]), delay_range

@@ -23,8 +23,10 @@ from piezo_ident.errors import FitError, InputError, NotFittedError, PiezoIdentW
 from piezo_ident.identify.hysteresis.bank import initial_state, model_output, regressors, sample_rows, sensor_filter
 from piezo_ident.identify.hysteresis.checks import check_data, check_excitation, holdout_mask
 from piezo_ident.identify.hysteresis.delay import best_u_prev, warn_delay_range
+from piezo_ident.identify.hysteresis.memory import (TRY_RMS_FACTOR, MemoryOutcome, enough_after, estimate_memory,
+                                                    memory_window, rms_ratio, start_cause, warn_memory, wiped_sample)
 from piezo_ident.identify.hysteresis.metrics import FitMetrics, fit_metrics, line_fit
-from piezo_ident.identify.hysteresis.radii import search_radii
+from piezo_ident.identify.hysteresis.radii import search_radii, top_radius
 from piezo_ident.identify.hysteresis.transients import (find_jumps, measure_transients, merge, output_mask, row_mask,
                                                         same_windows, settled_error, warn_transients)
 from piezo_ident.identify.hysteresis.weights import constrained_weights
@@ -51,7 +53,8 @@ class HysteresisFit:
     dynamics_accounted : bool
         Whether the play regressors were passed through D(s).
     initial_state_method : str
-        ``'estimated'``, or ``'estimated, start-up before S s excluded'``.
+        ``'estimated'`` or ``'estimated per operator'`` (see ``memory``), followed by
+        ``', start-up before S s excluded'`` with ``start_s``.
     operator_table : list of dict
         With ``n_operators='auto'``: the candidates and their held-out errors.
     settings : dict
@@ -60,8 +63,12 @@ class HysteresisFit:
         What the constrained least-squares solve reported, and under ``radii_search`` whether the
         radii search converged and how many evaluations it took.
     excluded_s : list of [float, float]
-        The time ranges (s from the first sample) left out as transients the model does not follow
-        (see :mod:`piezo_ident.identify.hysteresis.transients`).
+        The time ranges (s from the first sample) left out: transients the model does not follow (see
+        :mod:`piezo_ident.identify.hysteresis.transients`) and a start no operator memory explains
+        (``memory.window``).
+    memory : MemoryOutcome
+        How the memory the recording starts with was dealt with
+        (:mod:`piezo_ident.identify.hysteresis.memory`).
     """
 
     model: PIModel
@@ -73,6 +80,7 @@ class HysteresisFit:
     settings: dict = field(default_factory=dict)
     solver: dict = field(default_factory=dict)
     excluded_s: list = field(default_factory=list)
+    memory: MemoryOutcome = field(default_factory=MemoryOutcome)
 
 
 class PIFit:
@@ -173,7 +181,9 @@ class PIFit:
         Notes
         -----
         A transient the model does not follow, after a jump of the input or at the start, is left out
-        of the fit and its metrics (:mod:`~piezo_ident.identify.hysteresis.transients`).
+        of the fit and its metrics (:mod:`~piezo_ident.identify.hysteresis.transients`).  The memory the
+        recording starts with (what the actuator did before it) is estimated per operator when the
+        one-parameter initial state cannot represent it (:mod:`~piezo_ident.identify.hysteresis.memory`).
 
         References
         ----------
@@ -191,7 +201,7 @@ class PIFit:
         falling = self.invertible and float(line_fit(u[first:], y_meas[first:])[1][0]) < 0
         y = -y_meas if falling else y_meas
 
-        n, table, found, model, solver, transients = _fit_passes(self, u, y, first, filt, max_delay, ts)
+        (n, table, found, model, solver, transients), memory = _fit_passes(self, u, y, first, filt, max_delay, ts)
         if self.delay == "auto" and self.invertible and found.delay_range is not None:
             warn_delay_range(u[first:], ts, found.delay_samples, found.delay_range)
         if not found.converged:
@@ -207,6 +217,7 @@ class PIFit:
         metrics = fit_metrics(u, y_meas, pred, first, found.delay_samples, self.dynamics is not None, keep)
         warn_transients(transients, ts, dynamics_known=self.dynamics is not None,
                         settled_um=settled_error((y_meas - pred)[first:], keep[first:]), recording=recording)
+        warn_memory(memory.window, ts, recording=recording)
         self.model_ = model
         self.metrics_ = metrics
         self.delay_samples_ = found.delay_samples
@@ -215,10 +226,10 @@ class PIFit:
         self.sample_time_s_ = ts
         self.result_ = HysteresisFit(
             model=model, metrics=metrics, sample_time_s=ts, dynamics_accounted=self.dynamics is not None,
-            initial_state_method=("estimated" if self.start_s is None
-                                  else f"estimated, start-up before {self.start_s:g} s excluded"),
+            initial_state_method=(memory.initial_state if self.start_s is None
+                                  else f"{memory.initial_state}, start-up before {self.start_s:g} s excluded"),
             operator_table=table, settings=self.get_params(), solver=solver,
-            excluded_s=[list(t.seconds(ts)) for t in transients])
+            excluded_s=[list(t.seconds(ts)) for t in transients], memory=memory)
         self.transients_ = transients
         return self
 
@@ -314,12 +325,12 @@ class PIFit:
         return constrained_weights(phi, target, invertible=self.invertible, monotone=self.monotone,
                                    min_slope_fraction=self.min_slope_fraction)
 
-    def _final_weights(self, u, y, first, filt, found, keep=None):
+    def _final_weights(self, u, y, first, filt, found, keep=None, states=None):
         delay = found.delay_samples
         rows = sample_rows(u.size, first, delay, self.final_rows, keep)
-        phi = regressors(u, found.radii, found.u_prev, filt, rows)
+        phi = regressors(u, found.radii, found.u_prev, filt, rows, states=states)
         weights, offset, solver = self._weights(phi, y[rows + delay])
-        z0, _, _ = initial_state(float(u[0]), found.radii, found.u_prev)
+        z0 = initial_state(float(u[0]), found.radii, found.u_prev)[0] if states is None else states
         model = PIModel(radii=found.radii, weights=weights, offset=offset, initial_state=z0, delay_samples=delay)
         if self.invertible and not model.is_invertible():
             raise FitError(f"the constrained fit returned a model that cannot be inverted "
@@ -333,12 +344,13 @@ def fit_hysteresis(u_v, y_um, sample_time_s: float, **settings) -> HysteresisFit
 
 
 def _fit_passes(fitter: PIFit, u, y, first, filt, max_delay, ts):
-    """The fit, repeated without the transients it finds: ``(n, operator_table, search, model, solver, transients)``.
+    """The fit, repeated without the transients it finds, then the memory stage.
 
-    The transients after the input's jumps (and at the start) that the model does not follow are left
-    out and the fit repeated, until the windows stop growing (at most :data:`MAX_PASSES` fits; one when
-    there are none, as on a plain sine or when D(s) explains them).  After the first pass only strong
-    transients may widen (see :attr:`~piezo_ident.identify.hysteresis.transients.Transient.strong`).
+    Returns ``((n, operator_table, search, model, solver, transients), memory)``.  The transients after the
+    input's jumps (and at the start) that the model does not follow are left out and the fit repeated,
+    until the windows stop growing (at most :data:`MAX_PASSES` fits; one when there are none, as on a
+    plain sine or when D(s) explains them).  After the first pass only strong transients may widen (see
+    :attr:`~piezo_ident.identify.hysteresis.transients.Transient.strong`).  Then :func:`_memory_stage`.
     """
     jumps = find_jumps(u, first)
     transients: list = []
@@ -354,11 +366,72 @@ def _fit_passes(fitter: PIFit, u, y, first, filt, max_delay, ts):
         if same_windows(grown, transients):
             break
         transients = grown
-    return n, table, found, model, solver, transients
+    return _memory_stage(fitter, u, y, first, filt, max_delay, ts, (n, table, found, model, solver, transients))
+
+
+def _error(model: PIModel, u, y, ts: float, dynamics, first: int) -> np.ndarray:
+    """Measured minus predicted output (µm), NaN before the first fitted sample and the delay."""
+    err = y - model_output(model, u, ts, dynamics)
+    err[:max(first, model.delay_samples)] = np.nan
+    return err
+
+
+def _memory_stage(fitter: PIFit, u, y, first, filt, max_delay, ts, passes):
+    """The passes' result, or a better one when the recording starts with a memory the fit's state misses.
+
+    ``wiped`` is where the input has wiped every fitted operator's memory of the time before the
+    recording (:func:`~piezo_ident.identify.hysteresis.memory.wiped_sample`).  When the samples before it
+    misfit against those after it, or a transient was found at the start, the radii and weights are
+    fitted on the samples after it alone (which no initial state affects), a reachable state per
+    operator is fitted to the samples before it, and then (:func:`~piezo_ident.identify.hysteresis.memory.start_cause`):
+
+    * ``memory``: that state fits them; the weights are solved again on every sample with it;
+    * ``settling`` (the transient at the start accounts for the misfit) or ``family`` (the one-parameter
+      state fits them as well): the passes' result as it was;
+    * ``unexplained``: neither; the samples before the wiping are left out, with a warning.
+
+    Returns ``(passes, MemoryOutcome)``.
+    """
+    n, table, found, model, solver, transients = passes
+    d = model.delay_samples
+    # the delay scan's grid reaches a little higher than the fitted radii: it too must see wiped rows only
+    wiped = wiped_sample(u, max(float(model.radii.max()), top_radius(u, n)))
+    if not enough_after(u, first, wiped) or wiped + d >= u.size:
+        return passes, MemoryOutcome()
+    outcome = MemoryOutcome(wiped=wiped + d)
+    after_jumps = [t for t in transients if t.jump is not None]
+    at_start = [t for t in transients if t.jump is None]
+    keep = output_mask(u.size, after_jumps)
+    err = _error(model, u, y, ts, fitter.dynamics, first)
+    if not at_start and rms_ratio(err, first, wiped + d, keep) <= TRY_RMS_FACTOR:
+        return passes, outcome
+    window = memory_window(err, first, wiped + d, keep)
+    n2, table2, found2, model2, solver2 = _fit_pass(fitter, u, y, first, filt, max_delay,
+                                                    row_mask(u.size, [window] + after_jumps, max_delay))
+    d2 = model2.delay_samples
+    wiped2 = min(wiped_sample(u, max(float(model2.radii.max()), top_radius(u, n2))), u.size - d2 - 1)
+    states = estimate_memory(u, y, model2, filt, first, wiped2, keep, max(fitter.search_rows, 5_000))
+    err2 = _error(replace(model2, initial_state=states), u, y, ts, fitter.dynamics, first)
+    cause = start_cause(err, err2, first, wiped2 + d2, keep, at_start, n2)
+    if cause in ("settling", "family"):
+        return passes, outcome
+    outcome = MemoryOutcome(wiped=wiped2 + d2)
+    if cause == "memory":
+        rows_keep = row_mask(u.size, after_jumps, max_delay) if after_jumps else None
+        model3, solver3 = fitter._final_weights(u, y, first, filt, found2, rows_keep, states=states)
+        return (n2, table2, found2, model3, solver3, after_jumps), replace(outcome, initial_state="estimated per operator")
+    window = memory_window(err2, first, wiped2 + d2, keep)
+    return ((n2, table2, found2, model2, solver2, sorted([window] + after_jumps, key=lambda t: t.start)),
+            replace(outcome, initial_state="left out", window=window))
 
 
 def _evaluate(fitter: PIFit, model: PIModel, u, y, ts: float, first: int, recording: str) -> FitMetrics:
-    """:meth:`PIFit.evaluate` on checked arrays: the initial state estimated, transients left out, the metrics."""
+    """:meth:`PIFit.evaluate` on checked arrays: the initial state estimated, transients left out, the metrics.
+
+    The initial state is the best of the one-parameter family; when the samples before the input has
+    wiped the operators' memory misfit with it (or a transient was found at the start), a reachable state
+    per operator is fitted to them and kept if it fits, else they are left out as in :func:`_memory_stage`.
+    """
     filt = sensor_filter(fitter.dynamics, ts)
     transients: list = []
     for n_pass in range(2):
@@ -374,11 +447,37 @@ def _evaluate(fitter: PIFit, model: PIModel, u, y, ts: float, first: int, record
         transients = measure_transients(err, first, find_jumps(u, first))
         if not transients:
             break
+    m, transients, window = _evaluate_memory(fitter, m, u, y, ts, first, filt, transients)
+    pred = model_output(m, u, ts, fitter.dynamics)
     keep = output_mask(u.size, transients)
     warn_transients(transients, ts, dynamics_known=fitter.dynamics is not None,
                     settled_um=settled_error((y - pred)[first:], keep[first:]), recording=recording,
                     fitted=False)
+    warn_memory(window, ts, recording=recording, fitted=False)
     return fit_metrics(u, y, pred, first, m.delay_samples, fitter.dynamics is not None, keep)
+
+
+def _evaluate_memory(fitter: PIFit, m: PIModel, u, y, ts: float, first: int, filt, transients):
+    """The memory stage of an evaluation: ``(model with its initial state, transients, window left out)``."""
+    d = m.delay_samples
+    wiped = wiped_sample(u, float(m.radii.max()))
+    if not enough_after(u, first, wiped) or wiped + d >= u.size:
+        return m, transients, None
+    after_jumps = [t for t in transients if t.jump is not None]
+    at_start = [t for t in transients if t.jump is None]
+    keep = output_mask(u.size, after_jumps)
+    err = _error(m, u, y, ts, fitter.dynamics, first)
+    if not at_start and rms_ratio(err, first, wiped + d, keep) <= TRY_RMS_FACTOR:
+        return m, transients, None
+    mm = replace(m, initial_state=estimate_memory(u, y, m, filt, first, wiped, keep, max(fitter.search_rows, 5_000)))
+    err2 = _error(mm, u, y, ts, fitter.dynamics, first)
+    cause = start_cause(err, err2, first, wiped + d, keep, at_start, m.n_operators)
+    if cause == "memory":
+        return mm, after_jumps, None
+    if cause in ("settling", "family"):
+        return m, transients, None
+    window = memory_window(err2, first, wiped + d, keep)
+    return mm, sorted([window] + after_jumps, key=lambda t: t.start), window
 
 
 def _fit_pass(fitter: PIFit, u, y, first, filt, max_delay, keep):

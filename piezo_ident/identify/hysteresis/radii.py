@@ -23,6 +23,7 @@ from piezo_ident.errors import FitError
 from piezo_ident.identify.hysteresis.bank import regressors, sample_rows
 from piezo_ident.identify.hysteresis.checks import turning_points
 from piezo_ident.identify.hysteresis.delay import scan_delay
+from piezo_ident.identify.hysteresis.memory import wiped_sample
 
 
 @dataclass(frozen=True)
@@ -106,16 +107,18 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
     rows = sample_rows(end, first, max_delay, search_rows, mask)
     radii = initial_radii(u, n)
     h0 = 0.5 * float(np.ptp(u))
-    r_max = h0 * (1.0 - 0.5 / max(n, 10))
+    r_max = top_radius(u, n)
     # the delay is scanned with a fine uniform grid of operators, flexible enough to fit any loop
     # of the data, so that wrong starting radii do not pass for a delay
     grid = np.linspace(0.0, r_max, max(4 * n, 40))
+    # from this row on the input has wiped every grid operator's memory of the time before the recording
+    wiped = wiped_sample(u, r_max)
     if n == 1:
-        d, _, d_range = scan_delay(u, y, grid, filt, rows, max_delay, delay)
+        d, _, d_range = scan_delay(u, y, grid, filt, rows, max_delay, delay, wiped)
         return RadiiSearch(radii, float(u[0]), d, d_range)
     key = (grid.tobytes(), rows.tobytes())
     if scans is None or key not in scans:
-        scan = scan_delay(u, y, grid, filt, rows, max_delay, delay)
+        scan = scan_delay(u, y, grid, filt, rows, max_delay, delay, wiped)
         if scans is not None:
             scans[key] = scan
     else:
@@ -232,6 +235,15 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
                        "check the recording for extreme values")
     radii, u_prev = unpack(best.x)
     return RadiiSearch(radii, u_prev, d, d_range, converged=best.status > 0, evaluations=evaluations)
+
+
+def top_radius(u: np.ndarray, n: int) -> float:
+    """The largest radius the search of ``n`` radii allows (the penalty's threshold) and the delay grid's top.
+
+    ``h (1 - 0.5 / max(n, 10))`` with h the input's half span: every operator still moves at the input's
+    turning points.
+    """
+    return 0.5 * float(np.ptp(u)) * (1.0 - 0.5 / max(n, 10))
 
 
 def initial_radii(u: np.ndarray, n: int) -> np.ndarray:

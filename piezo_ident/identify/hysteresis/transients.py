@@ -66,6 +66,9 @@ class Transient:
         Largest error of the fit there, in µm (the output unit).
     settled_um : float
         Largest error of the fit outside every head, in µm (what it was compared with).
+    memory : bool
+        A start that neither a settling transient nor any operator memory explains, up to where the input
+        has swept its range (see :mod:`~piezo_ident.identify.hysteresis.memory`); warned about there.
     """
 
     start: int
@@ -73,6 +76,7 @@ class Transient:
     jump: Jump | None
     max_error_um: float
     settled_um: float = 0.0
+    memory: bool = False
 
     @property
     def strong(self) -> bool:
@@ -231,7 +235,7 @@ def describe(transients: list[Transient], sample_time_s: float, limit: int = 3) 
     parts = []
     for t in transients[:limit]:
         t0, t1 = t.seconds(sample_time_s)
-        why = ("at the start" if t.jump is None else
+        why = ("before the input had swept its range" if t.memory else "at the start" if t.jump is None else
                f"after the jump from {t.jump.before_v:.3g} to {t.jump.after_v:.3g} V")
         parts.append(f"{t0:.4g}-{t1:.4g} s ({why})")
     more = len(transients) - limit
@@ -257,6 +261,7 @@ def warn_transients(transients: list[Transient], sample_time_s: float, *, dynami
     fitted : bool
         Whether the recording was fitted (else only its errors were computed: a validation).
     """
+    transients = [t for t in transients if not t.memory]
     if not transients:
         return
     worst = max(t.max_error_um for t in transients)
