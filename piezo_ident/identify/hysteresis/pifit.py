@@ -180,10 +180,7 @@ class PIFit:
 
         Notes
         -----
-        A transient the model does not follow, after a jump of the input or at the start, is left out
-        of the fit and its metrics (:mod:`~piezo_ident.identify.hysteresis.transients`).  The memory the
-        recording starts with (what the actuator did before it) is estimated per operator when the
-        one-parameter initial state cannot represent it (:mod:`~piezo_ident.identify.hysteresis.memory`).
+        Transients are left out (:mod:`.transients`), the memory at the start estimated (:mod:`.memory`).
 
         References
         ----------
