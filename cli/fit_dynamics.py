@@ -29,11 +29,15 @@ from .common import AXIS, emit, json_option, recording_options
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
               help="Write figures (PNG) into DIR: the step against the model, the Bode plot against the FRF, "
                    "or a zoom and the residual spectrum of a broadband record.")
+@click.option("--voltage-limits", nargs=2, type=float, default=None, metavar="LO HI",
+              help="Input range of the amplifier in V (default: MODEL.json's, else the plan's when DATA are files of "
+                   "a plan, else -10 10: an input outside it is refused); for a direct path it is stored as "
+                   "axes.<axis>.voltage_limits, the limits synth-imc and validate use.")
 @click.option("--verbose", is_flag=True, help="List the candidate orders the fit chose from.")
 @recording_options
 @json_option
 def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate_paths, from_axis, plot_dir,
-                 verbose, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v, sample_time_s,
+                 voltage_limits, verbose, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v, sample_time_s,
                  as_json) -> None:
     """Fit K, D(s) (D(0) = 1, any order) and an input delay to DATA.
 
@@ -60,8 +64,10 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate
     fit = fit_axis_dynamics(data, axis, model_path=model_path, from_axis=from_axis, n_zeros=n_zeros, n_poles=n_poles,
                             validate_paths=validate_paths, time_col=time_col, input_col=input_col,
                             output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s,
-                            sensor_gain_um_per_v=sensor_gain_um_per_v, kind=kind, delay=delay)
-    doc = update_model(model_path, axis, "dynamics", fit.section, coupling_from=fit.from_axis)
+                            sensor_gain_um_per_v=sensor_gain_um_per_v, kind=kind, delay=delay,
+                            voltage_limits_v=tuple(voltage_limits) if voltage_limits else None)
+    doc = update_model(model_path, axis, "dynamics", fit.section, coupling_from=fit.from_axis,
+                       axis_fields=fit.axis_fields())
     summary = dict(fit.summary, kind_reason=fit.kind_reason)
     text = f"{fit.kind} fit ({fit.kind_reason})\n" + fit.text(verbose)
     if plot_dir is not None:

@@ -26,8 +26,9 @@ from .common import AXIS, emit, json_option, recording_options
 @click.option("--from-axis", type=AXIS, default=None,
               help="Input axis of a coupling path (e.g. --axis z --from-axis y fits U_y -> z).")
 @click.option("--voltage-limits", nargs=2, type=float, default=None, metavar="LO HI",
-              help="Input range of the amplifier in V (default: MODEL.json's, else -10 10); for a direct path it is "
-                   "stored as axes.<axis>.voltage_limits, the limits synth-imc and validate use.")
+              help="Input range of the amplifier in V (default: MODEL.json's, else the plan's when DATA is a file of "
+                   "a plan, else -10 10: an input outside it is refused); for a direct path it is stored as "
+                   "axes.<axis>.voltage_limits, the limits synth-imc and validate use.")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
               help="Write figures: measured vs model loops, compensated linearity.")
 @recording_options
@@ -55,8 +56,8 @@ def fit_hysteresis(data, axis, model_path, operators, validate_path, delay, star
 
         figures = [str(p) for p in plot_fit(fit, plot_dir)]
     # the stated range of a direct path is the amplifier's: synth-imc and validate clip to it
-    fields = {"voltage_limits": [float(v) for v in voltage_limits]} if voltage_limits and not fit.from_axis else None
-    update_model(model_path, axis, "hysteresis", fit.section, coupling_from=fit.from_axis, axis_fields=fields)
+    update_model(model_path, axis, "hysteresis", fit.section, coupling_from=fit.from_axis,
+                 axis_fields=fit.axis_fields())
     summary = dict(fit.summary, model=str(model_path), figures=figures)
     text = summary_text(fit, model_path) + "".join(f"\nfigure {p}" for p in figures)
     emit(summary, as_json, text)

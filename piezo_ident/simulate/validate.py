@@ -34,6 +34,7 @@ import numpy as np
 
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.simulate.metrics import StepMetrics, step_metrics
+from piezo_ident.io.limits import check_model_limits, warn_controller_limits
 from piezo_ident.io.modelfile import model_sample_time, next_fit, operating_voltage
 from piezo_ident.simulate.experiments import Experiment, paper_experiments
 
@@ -354,7 +355,9 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
     Raises
     ------
     ModelError
-        When the model lacks an axis, the sample times differ, or the controller lacks an axis.
+        When the model lacks an axis, the sample times differ, the controller lacks an axis, or an axis
+        states no voltage limits while its fits' inputs went beyond the assumed ±10 V
+        (:func:`piezo_ident.io.limits.check_model_limits`).
     InputError
         When no settling-time spec is known or the spec, band or tolerance is not usable.
 
@@ -381,6 +384,12 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
     if not (math.isfinite(tolerance) and tolerance >= 0):
         raise InputError(f"the tolerance must be a non-negative number, not {tolerance:g}")
     plant = build_plant(model, ts, resample=resample)
+    # the plant is clipped to the model's limits, the controller to its own: say when they are not the
+    # amplifier the model was fitted on, or not the same
+    for ax in AXES:
+        check_model_limits(model, ax)
+    warn_controller_limits({ax: controller.axes[ax].voltage_limits_v for ax in AXES},
+                           {ax: plant.voltage_limits_v for ax in AXES})
     exps: dict[str, Experiment] = paper_experiments(controller, plant, settling_time_s=spec, rng=rng,
                                                     step_um=step_um, segment_s=segment_s)
     _warn_saturation(controller, exps)

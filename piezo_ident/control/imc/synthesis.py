@@ -19,6 +19,7 @@ from piezo_ident.control.imc.design import DOMAIN_NOTE, IMCDesign, design_imc, f
 from piezo_ident.control.imc.voltage import (MIN_FEASIBLE_STEP_SHARE, NEGLIGIBLE_STEP_LOSS, VoltageDemand, tared,
                                              voltage_demand)
 from piezo_ident.errors import ModelError, PiezoIdentWarning
+from piezo_ident.io.limits import check_model_limits
 from piezo_ident.io.modelfile import (axis_sample_time, check_model, delay_in_samples, get_section, hysteresis_delay_s,
                                       model_sample_time, operating_voltage, section_sample_time, voltage_limits)
 from piezo_ident.models.dynamics import Dynamics
@@ -150,6 +151,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
             raise ModelError(f"axis {ax}: the hysteresis model cannot be inverted into a compensator: {why}")
         # the compensator starts as if the actuator rests at its operating voltage (0 V on a bipolar
         # amplifier), not in the state the fitted recording began in
+        check_model_limits(model, ax)
         limits = voltage_limits(sec, ax)
         u_op = operating_voltage(limits)
         hyst = tared(hyst.at_rest(u_op), u_op)

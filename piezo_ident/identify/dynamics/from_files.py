@@ -46,6 +46,9 @@ class AxisDynamicsFit:
         The broadband or frequency-response fit.
     kind_reason : str
         Why this kind (the data's rule, or "given").
+    voltage_limits : StatedLimits or None
+        The input range the recordings were checked against (None for a frequency response), see
+        :func:`piezo_ident.io.limits.stated_limits`.
     """
 
     fitter: object
@@ -58,6 +61,13 @@ class AxisDynamicsFit:
     kind: str = "step"
     estimate: object = None
     kind_reason: str = field(default="", compare=False)
+    voltage_limits: object = field(default=None, compare=False)
+
+    def axis_fields(self) -> dict | None:
+        """The fields of ``axes.<axis>`` to write with the section (:func:`piezo_ident.io.limits.limits_fields`)."""
+        from piezo_ident.io.limits import limits_fields
+
+        return limits_fields(self.voltage_limits, self.from_axis)
 
     @property
     def where(self) -> str:
@@ -102,7 +112,8 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
                       n_zeros: int | None = None, n_poles: int | None = None, validate_paths=(),
                       time_col=None, input_col=None, output_col=None, output_unit: str | None = None,
                       sample_time_s: float | None = None, sensor_gain_um_per_v: float | None = None,
-                      kind: str = "auto", delay: str = "auto") -> AxisDynamicsFit:
+                      kind: str = "auto", delay: str = "auto",
+                      voltage_limits_v: tuple[float, float] | None = None) -> AxisDynamicsFit:
     """Fit K, D(s) and an input delay of one path to data files (the library side of ``fit-dynamics``).
 
     The kind of data decides the fit (``kind='auto'``, :mod:`piezo_ident.identify.dynamics.kinds`):
@@ -140,6 +151,11 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
     delay : {'auto', 'fit', 'none'}
         The input delay: fitted when the data show one (``'auto'``: the step fit when a dead time pays for
         its parameter, the other fits up to 20 samples), always, or never.
+    voltage_limits_v : (float, float), optional
+        The amplifier's input range in V (default: the model file's, else the plan's when the recordings are
+        files of a plan, else ±10 V); a time recording whose input leaves the default range is refused, one
+        that leaves a stated range warned about (:func:`piezo_ident.io.limits.check_input_range`).  The
+        section records the input range the recordings covered (``input_range_v``).
 
     Returns
     -------
@@ -159,9 +175,8 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
 
     from piezo_ident.identify.dynamics.orders import DELAY_MODES
     from piezo_ident.io.frf import file_kind
-    from piezo_ident.io.modelfile import load_model, name_sources
+    from piezo_ident.io.modelfile import load_model
     from piezo_ident.io.recording import load_axis_data
-    from piezo_ident.io.units import warn_implausible_scale
 
     check_kind(kind)
     if delay not in DELAY_MODES:
@@ -202,8 +217,47 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
         return _fit_frf(paths[0], axis, from_axis, model_path, n_zeros, n_poles, output_unit, sample_time_s,
                         sensor_gain_um_per_v, delay, "given" if kind == "frf" else "its columns are a frequency response")
     validation = [load_axis_data(p, axis, **kw) for p in _paths(validate_paths)] or None
+    model_doc = None
     if model_path is not None and Path(model_path).exists():
-        load_model(model_path)  # refuse a foreign file before fitting, not after
+        model_doc = load_model(model_path)  # refuse a foreign file before fitting, not after
+    limits = _checked_limits(paths[0], records + (validation or []), from_axis or axis, voltage_limits_v,
+                             model_doc, model_path)
+    return _with_limits(_fit_records(records, validation, axis, from_axis, model_path, n_zeros, n_poles, kind,
+                                     delay, output_unit, sensor_gain_um_per_v), limits, records)
+
+
+def _checked_limits(first_path, records, in_axis, given, model_doc, model_path):
+    """The input range in use, with every recording's input checked against it (refused or warned)."""
+    from pathlib import Path
+
+    from piezo_ident.io.limits import check_input_range, stated_limits
+
+    limits = stated_limits(first_path, in_axis, given=given, model_doc=model_doc,
+                           model_name=None if model_path is None else Path(model_path).name)
+    for rec in records:
+        check_input_range(rec.input_v, limits, recording=f"recording {Path(rec.source).name}", column=rec.input_col,
+                          stacklevel=4)
+    return limits
+
+
+def _with_limits(fit: AxisDynamicsFit, limits, records) -> AxisDynamicsFit:
+    """The fit with the input range its recordings covered recorded (``input_range_v``) and its limits attached."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from piezo_ident.io.limits import input_range
+
+    fit.section["input_range_v"] = input_range(np.concatenate([r.input_v for r in records]))
+    return replace(fit, voltage_limits=limits)
+
+
+def _fit_records(records, validation, axis, from_axis, model_path, n_zeros, n_poles, kind, delay, output_unit,
+                 sensor_gain_um_per_v) -> AxisDynamicsFit:
+    """The step or broadband fit of time recordings (``kind`` 'auto' decides by the data)."""
+    from piezo_ident.io.modelfile import name_sources
+    from piezo_ident.io.units import warn_implausible_scale
+
     kinds = {}
     if kind == "auto":
         kinds = {r.source: time_record_kind(r.input_v, r.output_um, r.sample_time_s, r.source) for r in records}

@@ -50,6 +50,10 @@ class AxisHysteresisFit:
         The D(s) accounted for.
     dynamics_source : str or None
         Where it came from.
+    voltage_limits : StatedLimits or None
+        The input range in use and where it came from (:func:`piezo_ident.io.limits.stated_limits`); a
+        direct path's stated limits (``voltage_limits.stated``) belong in ``axes.<axis>.voltage_limits``
+        (see :meth:`axis_fields`).
     """
 
     fitter: PIFit
@@ -61,6 +65,13 @@ class AxisHysteresisFit:
     validation_data: object
     dynamics: object
     dynamics_source: str | None
+    voltage_limits: object = None
+
+    def axis_fields(self) -> dict | None:
+        """The fields of ``axes.<axis>`` to write with the section (:func:`piezo_ident.io.limits.limits_fields`)."""
+        from piezo_ident.io.limits import limits_fields
+
+        return limits_fields(self.voltage_limits, self.from_axis)
 
     @property
     def where(self) -> str:
@@ -131,7 +142,10 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     monotone, with_dynamics : bool
         ``with_dynamics`` requires dynamics for this path in ``model_path``.
     voltage_limits_v : (float, float), optional
-        Stated input range (default: the model file's, else ±10 V).
+        Stated input range (default: the model file's, else the plan's when the recording is a file of a
+        plan, else ±10 V: :func:`piezo_ident.io.limits.stated_limits`).  A recording whose input leaves
+        the default range is refused, one that leaves a stated range warned about
+        (:func:`piezo_ident.io.limits.check_input_range`).
     time_col, input_col, output_col, output_unit, sample_time_s, sensor_gain_um_per_v
         The recording options (contract section 1; :func:`piezo_ident.io.recording.load_axis_data`).
 
@@ -143,7 +157,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     ------
     InputError, ModelError, FitError
     """
-    from piezo_ident.io.modelfile import load_model, path_section, source_name, voltage_limits
+    from piezo_ident.io.modelfile import load_model, path_section, source_name
     from piezo_ident.io.recording import load_axis_data
     from piezo_ident.models.dynamics import Dynamics
 
@@ -171,19 +185,21 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
                              f"but {model_path} does not exist yet; run fit-dynamics first")
         raise ModelError(f"--with-dynamics needs dynamics for {where}, but model file {model_path} has none; "
                          "run fit-dynamics first")
-    if voltage_limits_v is None:
-        in_axis = from_axis or axis
-        voltage_limits_v = voltage_limits((model_doc or {}).get("axes", {}).get(in_axis, {}), in_axis)
     data = load_axis_data(data_path, axis, from_axis=from_axis, **rec_kw)
     val = load_axis_data(validate_path, axis, from_axis=from_axis, **rec_kw) if validate_path else None
+    from piezo_ident.io.limits import check_input_range, input_range, stated_limits
     from piezo_ident.io.units import warn_implausible_scale
 
+    limits = stated_limits(data_path, from_axis or axis, given=voltage_limits_v, model_doc=model_doc,
+                           model_name=None if model_path is None else Path(model_path).name)
     for rec in (data, val):
         if rec is not None:
+            check_input_range(rec.input_v, limits, recording=f"recording {Path(rec.source).name}",
+                              column=rec.input_col)
             warn_implausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v)
     invertible = from_axis is None
     fitter = PIFit(n_operators=n_ops, delay=d, start_s=start_s, monotone=monotone, invertible=invertible,
-                   dynamics=dynamics, voltage_limits_v=voltage_limits_v)
+                   dynamics=dynamics, voltage_limits_v=limits.limits_v)
     fitter.fit(data.input_v, data.output_um, data.sample_time_s, recording=f"recording {Path(data.source).name}")
     val_metrics = None
     if val is not None:
@@ -192,6 +208,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
                                       recording=f"validation recording {Path(val.source).name}")
     model = fitter.model_
     res = fitter.result_
+    memory_s = [] if res.memory.window is None else [list(res.memory.window.seconds(data.sample_time_s))]
     units = {"input": "V", "output": "um", "radii": "V", "weights": "um/V", "offset": "um",
              "initial_state": "V", "delay_samples": "samples", "sample_time": "s"}
     section = model.to_dict()
@@ -203,6 +220,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         section["inverse"] = model.inverse().to_dict()
     section["sample_time"] = float(data.sample_time_s)
     section["source"] = Path(data.source).name
+    section["input_range_v"] = input_range(data.input_v)
     section["fit"] = {
         "method": "variable projection over the radii; weights by constrained least squares (cvxpy/OSQP)",
         "settings": fitter.get_params(),
@@ -212,7 +230,9 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         "dynamics_accounted": bool(res.dynamics_accounted),
         "dynamics_source": dyn_source,
         "input_column": data.input_col, "output_column": data.output_col,
-        "transients_excluded_s": res.excluded_s,
+        "transients_excluded_s": [w for w in res.excluded_s if w not in memory_s],
+        "memory": res.memory.record(data.sample_time_s),
+        "voltage_limits_from": limits.source,
         "solver": res.solver,
         "operator_table": res.operator_table,
     }
@@ -223,10 +243,13 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         "invertible": bool(model.is_invertible()), "metrics": fitter.metrics_.to_dict(),
         "validation": None if val_metrics is None else val_metrics.to_dict(),
         "operator_table": res.operator_table, "source": Path(data.source).name,
-        "transients_excluded_s": res.excluded_s,
+        "transients_excluded_s": [w for w in res.excluded_s if w not in memory_s],
+        "memory_excluded_s": memory_s[0] if memory_s else None,
+        "voltage_limits_v": list(limits.limits_v), "voltage_limits_from": limits.source,
     }
     return AxisHysteresisFit(fitter=fitter, section=section, summary=summary, axis=axis, from_axis=from_axis,
-                             data=data, validation_data=val, dynamics=dynamics, dynamics_source=dyn_source)
+                             data=data, validation_data=val, dynamics=dynamics, dynamics_source=dyn_source,
+                             voltage_limits=limits)
 
 
 def summary_text(fit: AxisHysteresisFit, model_path=None) -> str:
@@ -252,6 +275,12 @@ def summary_text(fit: AxisHysteresisFit, model_path=None) -> str:
         ranges = ", ".join(f"{a:.4g}-{b:.4g} s" for a, b in s["transients_excluded_s"][:5])
         more = len(s["transients_excluded_s"]) - 5
         lines.append(f"  transients left out of the fit: {ranges}" + (f" and {more} more" if more > 0 else ""))
+    if s.get("memory_excluded_s"):
+        a, b = s["memory_excluded_s"]
+        lines.append(f"  start left out of the fit (before the input had swept its range): {a:.4g}-{b:.4g} s")
+    if s.get("voltage_limits_from") == "plan":
+        lo, hi = s["voltage_limits_v"]
+        lines.append(f"  voltage limits {lo:g} to {hi:g} V, from the plan the recording belongs to")
     lines.append(fmt("fit", m))
     if s["validation"]:
         lines.append(fmt("validation", s["validation"]))
