@@ -23,9 +23,11 @@ def test_the_file_layer_fits_what_the_array_layer_fits():
     fit = fit_axis_dynamics(str(STEP_Z), "z", validate_paths=[STEP_Z])
     direct = fit_step_dynamics([load_axis_data(STEP_Z, "z")], validate=[load_axis_data(STEP_Z, "z")])
     assert isinstance(fit, AxisDynamicsFit)
-    # the file layer names the recordings by their file names (provenance, issue #11), the rest is the same
+    # the file layer names the recordings by their file names (provenance, issue #11) and records the input
+    # range they covered (synth-imc and validate compare it with the voltage limits); the rest is the same
     assert fit.section["source"] == [STEP_Z.name] and {s["source"] for s in fit.section["steps"]} == {STEP_Z.name}
-    assert json.dumps(fit.section, allow_nan=False) == json.dumps(name_sources(direct.section), allow_nan=False)
+    assert json.dumps(fit.section, allow_nan=False) == json.dumps(
+        dict(name_sources(direct.section), input_range_v=[0.0, 10.0]), allow_nan=False)
     assert fit.axis == "z" and fit.from_axis is None and fit.where == "axes.z.dynamics"
     assert fit.summary == dict(direct.summary, axis="z", from_axis=None)      # no model file given: none named
     assert fit.text() == direct.text() and "validation: fit" in fit.text()
