@@ -77,6 +77,10 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate
         figures = plot_dynamics_fit(fit, plot_dir, stem)
         summary["figures"] = [str(f) for f in figures]
         text += "\n  figures: " + ", ".join(str(f) for f in figures)
+    fields = fit.axis_fields()
+    if fields and fit.voltage_limits.source == "plan":
+        lo, hi = fields["voltage_limits"]
+        text += f"\n  voltage limits {lo:g} to {hi:g} V from {fit.voltage_limits.where}, written to axes.{axis}.voltage_limits"
     if "hysteresis" not in path_section(doc, axis, fit.from_axis):
         text += ("\n  next: fit-hysteresis on a sine recording of the path (it uses this D(s)); synth-imc and "
                  "validate need both")

@@ -245,6 +245,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         "operator_table": res.operator_table, "source": Path(data.source).name,
         "transients_excluded_s": [w for w in res.excluded_s if w not in memory_s],
         "memory_excluded_s": memory_s[0] if memory_s else None,
+        "memory": res.memory.record(data.sample_time_s),
         "voltage_limits_v": list(limits.limits_v), "voltage_limits_from": limits.source,
     }
     return AxisHysteresisFit(fitter=fitter, section=section, summary=summary, axis=axis, from_axis=from_axis,
@@ -278,6 +279,9 @@ def summary_text(fit: AxisHysteresisFit, model_path=None) -> str:
     if s.get("memory_excluded_s"):
         a, b = s["memory_excluded_s"]
         lines.append(f"  start left out of the fit (before the input had swept its range): {a:.4g}-{b:.4g} s")
+    elif (s.get("memory") or {}).get("initial_state") == "estimated per operator":
+        lines.append(f"  start: the operator states the actuator's history left, fitted per operator up to "
+                     f"{s['memory']['wiped_s']:.4g} s (where the input had swept its range)")
     if s.get("voltage_limits_from") == "plan":
         lo, hi = s["voltage_limits_v"]
         lines.append(f"  voltage limits {lo:g} to {hi:g} V, from the plan the recording belongs to")
