@@ -276,7 +276,7 @@ class MemoryOutcome:
     ----------
     wiped : int or None
         The output sample from which every operator's state is the input's (the wiping row plus the
-        delay); None when the stretch after it is too short to judge by (:func:`enough_after`).
+        delay); None when the input never wipes them.
     initial_state : str
         ``'estimated'`` (the one-parameter family fits), ``'estimated per operator'`` (the samples before
         the wiping misfit with it, and a reachable state per operator fits them) or ``'left out'``

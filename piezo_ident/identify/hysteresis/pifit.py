@@ -373,6 +373,25 @@ def _error(model: PIModel, u, y, ts: float, dynamics, first: int) -> np.ndarray:
     return err
 
 
+def _start(fitter: PIFit, model: PIModel, u, y, ts: float, first: int, transients: list, wiped: int):
+    """``(err, keep, after_jumps, at_start)`` when the start is worth a state per operator, else None.
+
+    It is when the stretch after the wiping (row ``wiped``) can judge it, and either a transient was found
+    at the start or the RMS error before the wiping exceeds :data:`~piezo_ident.identify.hysteresis.memory.TRY_RMS_FACTOR`
+    times the one after it (``keep`` leaves out the transients after the input's jumps).
+    """
+    end = wiped + model.delay_samples
+    if not enough_after(u, first, wiped) or end >= u.size:
+        return None
+    after_jumps = [t for t in transients if t.jump is not None]
+    at_start = [t for t in transients if t.jump is None]
+    keep = output_mask(u.size, after_jumps)
+    err = _error(model, u, y, ts, fitter.dynamics, first)
+    if not at_start and rms_ratio(err, first, end, keep) <= TRY_RMS_FACTOR:
+        return None
+    return err, keep, after_jumps, at_start
+
+
 def _memory_stage(fitter: PIFit, u, y, first, filt, max_delay, ts, passes):
     """The passes' result, or a better one when the recording starts with a memory the fit's state misses.
 
@@ -393,15 +412,10 @@ def _memory_stage(fitter: PIFit, u, y, first, filt, max_delay, ts, passes):
     d = model.delay_samples
     # the delay scan's grid reaches a little higher than the fitted radii: it too must see wiped rows only
     wiped = wiped_sample(u, max(float(model.radii.max()), top_radius(u, n)))
-    if not enough_after(u, first, wiped) or wiped + d >= u.size:
-        return passes, MemoryOutcome()
-    outcome = MemoryOutcome(wiped=wiped + d)
-    after_jumps = [t for t in transients if t.jump is not None]
-    at_start = [t for t in transients if t.jump is None]
-    keep = output_mask(u.size, after_jumps)
-    err = _error(model, u, y, ts, fitter.dynamics, first)
-    if not at_start and rms_ratio(err, first, wiped + d, keep) <= TRY_RMS_FACTOR:
-        return passes, outcome
+    start = _start(fitter, model, u, y, ts, first, transients, wiped)
+    if start is None:
+        return passes, MemoryOutcome(wiped=wiped + d if wiped + d < u.size else None)
+    err, keep, after_jumps, at_start = start
     window = memory_window(err, first, wiped + d, keep)
     n2, table2, found2, model2, solver2 = _fit_pass(fitter, u, y, first, filt, max_delay,
                                                     row_mask(u.size, [window] + after_jumps, max_delay))
@@ -411,7 +425,7 @@ def _memory_stage(fitter: PIFit, u, y, first, filt, max_delay, ts, passes):
     err2 = _error(replace(model2, initial_state=states), u, y, ts, fitter.dynamics, first)
     cause = start_cause(err, err2, first, wiped2 + d2, keep, at_start, n2)
     if cause in ("settling", "family"):
-        return passes, outcome
+        return passes, MemoryOutcome(wiped=wiped + d)
     outcome = MemoryOutcome(wiped=wiped2 + d2)
     if cause == "memory":
         rows_keep = row_mask(u.size, after_jumps, max_delay) if after_jumps else None
@@ -458,14 +472,10 @@ def _evaluate_memory(fitter: PIFit, m: PIModel, u, y, ts: float, first: int, fil
     """The memory stage of an evaluation: ``(model with its initial state, transients, window left out)``."""
     d = m.delay_samples
     wiped = wiped_sample(u, float(m.radii.max()))
-    if not enough_after(u, first, wiped) or wiped + d >= u.size:
+    start = _start(fitter, m, u, y, ts, first, transients, wiped)
+    if start is None:
         return m, transients, None
-    after_jumps = [t for t in transients if t.jump is not None]
-    at_start = [t for t in transients if t.jump is None]
-    keep = output_mask(u.size, after_jumps)
-    err = _error(m, u, y, ts, fitter.dynamics, first)
-    if not at_start and rms_ratio(err, first, wiped + d, keep) <= TRY_RMS_FACTOR:
-        return m, transients, None
+    err, keep, after_jumps, at_start = start
     mm = replace(m, initial_state=estimate_memory(u, y, m, filt, first, wiped, keep, max(fitter.search_rows, 5_000)))
     err2 = _error(mm, u, y, ts, fitter.dynamics, first)
     cause = start_cause(err, err2, first, wiped + d, keep, at_start, m.n_operators)
