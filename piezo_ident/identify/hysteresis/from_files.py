@@ -37,7 +37,7 @@ class AxisHysteresisFit:
     fitter : PIFit
         The fitted estimator (``fitter.model_``, ``fitter.metrics_``).
     section : dict
-        The ``hysteresis`` section for MODEL.json (contract section 4 keys plus
+        The ``hysteresis`` section for MODEL.json (docs/file-formats.md, MODEL.json keys plus
         ``units``, ``metrics``, ``validation``, ``inverse``, ``sample_time``,
         ``source``, ``fit``).
     summary : dict
@@ -147,7 +147,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         the default range is refused, one that leaves a stated range warned about
         (:func:`piezo_ident.io.limits.check_input_range`).
     time_col, input_col, output_col, output_unit, sample_time_s, sensor_gain_um_per_v
-        The recording options (contract section 1; :func:`piezo_ident.io.recording.load_axis_data`).
+        The recording options (docs/file-formats.md, recordings; :func:`piezo_ident.io.recording.load_axis_data`).
 
     Returns
     -------
