@@ -636,8 +636,8 @@ def test_the_order_search_of_a_long_step_train_looks_at_its_first_samples(monkey
     seen = []
     real_fit = StepFit.fit
 
-    def spy(self, data, sample_time_s=None):
-        out = real_fit(self, data, sample_time_s)
+    def spy(self, data, sample_time_s=None, **kw):
+        out = real_fit(self, data, sample_time_s, **kw)
         seen.append((self.n_zeros, self.n_poles, self.metrics_.n_samples))
         return out
 

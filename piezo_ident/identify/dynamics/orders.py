@@ -32,6 +32,7 @@ import numpy as np
 from piezo_ident.errors import FitError, InputError, PiezoIdentWarning
 from piezo_ident.identify.dynamics.order_search import BIC_TIE, Candidate, order_grid, search_orders
 from piezo_ident.identify.dynamics.records import as_step_records, first_samples
+from piezo_ident.identify.dynamics.starts import StartCache
 from piezo_ident.identify.dynamics.stepfit import StepFit
 
 #: candidate orders go up to this many poles
@@ -127,11 +128,13 @@ class _Search:
         self.order: list = []
         self.errors: dict = {}
         self.dead_time = dead_time_of(records) if delay == "auto" else None
+        self.starts = StartCache()             # every candidate's starting points share their common parts
 
     def _fit(self, z: int, p: int, fit_delay: bool):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            f = StepFit(z, p, fit_delay=fit_delay, max_nfev=400 if self.strict else SEARCH_MAX_NFEV).fit(self.records)
+            f = StepFit(z, p, fit_delay=fit_delay, max_nfev=400 if self.strict else SEARCH_MAX_NFEV).fit(
+                self.records, starts=self.starts)
         return f, caught
 
     def _row(self, z, p, fit_delay, f=None, error=None) -> dict:

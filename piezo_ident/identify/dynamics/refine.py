@@ -16,7 +16,7 @@ import numpy as np
 from piezo_ident.errors import FitError
 from piezo_ident.identify.dynamics.layout import Layout
 from piezo_ident.identify.dynamics.rows import Problem, resolved_for, tau_samples
-from piezo_ident.identify.dynamics.starts import ranked_starts
+from piezo_ident.identify.dynamics.starts import StartCache, ranked_starts
 
 
 @dataclass(frozen=True)
@@ -49,10 +49,11 @@ class Refinement:
 
 
 def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_lo: float, omega_hi: float, *,
-             n_starts: int, max_nfev: int, delay_starts=(0.0,)) -> Refinement:
+             n_starts: int, max_nfev: int, delay_starts=(0.0,), cache: StartCache | None = None) -> Refinement:
     """Rank the starts, refine the best, widen the transient window if the fit is slower, refine again.
 
     ``prob`` must have its rows set; they are rebuilt (``prob.set_rows``) when the window is widened.
+    ``cache``: the starts' shared parts (:class:`~piezo_ident.identify.dynamics.starts.StartCache`).
 
     Raises
     ------
@@ -60,7 +61,7 @@ def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_l
         No start, or every refinement failed.
     """
     npl = lay.np_
-    starts = ranked_starts(prob, lay, lo, hi, omega_lo, omega_hi, n_starts, delay_starts)
+    starts = ranked_starts(prob, lay, lo, hi, omega_lo, omega_hi, n_starts, delay_starts, cache)
     best = refine(starts, prob, lay, lo, hi, max_nfev)
     if best is None:
         raise FitError("the output-error refinement of D(s) failed from every starting point")

@@ -48,31 +48,36 @@ RESPONSE_SETTLED_RTOL = 1e-14
 
 
 @njit(cache=True, nogil=True)
-def block_step_columns(row_a, row_b, inc_pos, inc_val, inc_col, n_cols, dev_cumsum, final_value):
+def block_step_columns(row_a, row_b, rec_rows, inc_pos, inc_val, inc_col, rec_incs, n_cols, dev_cumsum, final_value):
     """Block means of shifted, scaled unit-step responses: the model's step columns on the fitted rows.
 
-    ``out[r, c] = mean over k in [row_a[r], row_b[r]) of sum_q val_q s(k - pos_q)`` for the increments
+    For each record ``r`` (its rows ``rec_rows[r]:rec_rows[r + 1]``, its increments
+    ``rec_incs[r]:rec_incs[r + 1]``, positions within the record):
+    ``out[row, c] = mean over k in [row_a[row], row_b[row]) of sum_q val_q s(k - pos_q)`` for the increments
     ``q`` of column ``c``, with ``s(l) = final_value + dev(l)`` (0 for ``l < 0``), ``dev`` known through
-    ``dev_cumsum[m] = sum_{l < m} dev(l)`` and zero beyond its length.
+    ``dev_cumsum[m] = sum_{l < m} dev(l)`` and zero beyond its length.  All records in one call: a window
+    problem has one record per step.
     """
-    m_rows = row_a.size
     n_dev = dev_cumsum.size - 1
-    out = np.zeros((m_rows, n_cols))
-    for q in range(inc_pos.size):
-        p, v, c = inc_pos[q], inc_val[q], inc_col[q]
-        # rows are in time order: skip those that end before the increment ...
-        for r in range(np.searchsorted(row_b, p, side="right"), m_rows):
-            lo = row_a[r] - p
-            if lo >= n_dev:
-                # ... and past the computed response it is at its final value (here and in every later row)
-                for rr in range(r, m_rows):
-                    out[rr, c] += v * final_value
-                break
-            hi = row_b[r] - p
-            if lo < 0:
-                lo = 0
-            hc = hi if hi < n_dev else n_dev
-            out[r, c] += v * ((hi - lo) * final_value + dev_cumsum[hc] - dev_cumsum[lo]) / (row_b[r] - row_a[r])
+    out = np.zeros((row_a.size, n_cols))
+    for rec in range(rec_rows.size - 1):
+        r0, r1 = rec_rows[rec], rec_rows[rec + 1]
+        ra, rb = row_a[r0:r1], row_b[r0:r1]
+        for q in range(rec_incs[rec], rec_incs[rec + 1]):
+            p, v, c = inc_pos[q], inc_val[q], inc_col[q]
+            # rows are in time order: skip those that end before the increment ...
+            for r in range(np.searchsorted(rb, p, side="right"), r1 - r0):
+                lo = ra[r] - p
+                if lo >= n_dev:
+                    # ... and past the computed response it is at its final value (here and in every later row)
+                    for rr in range(r, r1 - r0):
+                        out[r0 + rr, c] += v * final_value
+                    break
+                hi = rb[r] - p
+                if lo < 0:
+                    lo = 0
+                hc = hi if hi < n_dev else n_dev
+                out[r0 + r, c] += v * ((hi - lo) * final_value + dev_cumsum[hc] - dev_cumsum[lo]) / (rb[r] - ra[r])
     return out
 
 
@@ -130,6 +135,8 @@ class Problem:
     y: np.ndarray = None       # block means of the output, all records stacked
     weight: np.ndarray = None  # sqrt(block length)
     n_max: int = 0
+    stacked: tuple = None      # the rows and increments of all records as the kernel takes them
+    last_columns: tuple = None  # (key, columns) of the last parameters the model was evaluated at
 
     @classmethod
     def from_records(cls, records: list) -> "Problem":
@@ -175,6 +182,12 @@ class Problem:
             start += a.size
         self.y, self.weight = np.concatenate(ys), np.concatenate(ws)
         self.n_max = max(r.output_um.size for r in self.records)
+        bounds = np.cumsum([0] + [inc[0].size for inc in self.increments])
+        self.stacked = (np.concatenate(self.row_a), np.concatenate(self.row_b),
+                        np.array([0] + [sl.stop for sl in self.row_slices], dtype=np.int64),
+                        *(np.concatenate([inc[k] for inc in self.increments]) for k in range(3)),
+                        bounds.astype(np.int64))
+        self.last_columns = None
 
     def transient_windows(self) -> tuple["Problem", list[int]]:
         """A problem for ranking starting points: each step's transient window as its own record.
@@ -217,14 +230,17 @@ class Problem:
     def step_columns(self, b, a) -> np.ndarray:
         """(n_rows, n_steps): block means of each normalised step input filtered by ``b/a``."""
         dev, final = step_response_cumsum(b, a, self.n_max)
-        if len(self.records) == 1:
-            pos, val, col = self.increments[0]
-            return block_step_columns(self.row_a[0], self.row_b[0], pos, val, col, self.n_steps, dev, final)
-        out = np.zeros((self.n_rows, self.n_steps))
-        for r, (pos, val, col) in enumerate(self.increments):
-            out[self.row_slices[r]] = block_step_columns(self.row_a[r], self.row_b[r], pos, val, col,
-                                                         self.n_steps, dev, final)
-        return out
+        return block_step_columns(*self.stacked, self.n_steps, dev, final)
+
+    def columns_at(self, theta: np.ndarray, lay) -> np.ndarray:
+        """:meth:`step_columns` of the parameters ``theta``; the last ones are kept (the optimiser asks for the
+        Jacobian where it has just evaluated the residual)."""
+        key = (id(lay), theta.tobytes())
+        if self.last_columns is not None and self.last_columns[0] == key:
+            return self.last_columns[1]
+        columns = self.step_columns(*lay.sensor_tf(theta, self.sample_time_s))
+        self.last_columns = (key, columns)
+        return columns
 
     def level_columns(self) -> np.ndarray:
         """(n_rows, n_records): 1 on the rows of each record."""
@@ -247,7 +263,7 @@ class Problem:
     def model(self, theta: np.ndarray, lay, columns: np.ndarray | None = None) -> np.ndarray:
         """The model on the fitted rows (block means, unweighted) for the parameters ``theta`` of ``lay``."""
         if columns is None:
-            columns = self.step_columns(*lay.sensor_tf(theta, self.sample_time_s))
+            columns = self.columns_at(theta, lay)
         y0 = theta[lay.y0_slice]
         out = columns @ theta[lay.alpha_slice]
         for r, sl in enumerate(self.row_slices):
@@ -261,7 +277,7 @@ class Problem:
     def jacobian(self, theta: np.ndarray, lay, central: bool = False) -> np.ndarray:
         """d residual / d theta: exact for the levels and amplitudes, finite differences for D(s)."""
         jac = np.zeros((self.n_rows, lay.size))
-        columns = self.step_columns(*lay.sensor_tf(theta, self.sample_time_s))
+        columns = self.columns_at(theta, lay)
         jac[:, lay.y0_slice] = self.weight[:, None] * self.level_columns()
         jac[:, lay.alpha_slice] = self.weight[:, None] * columns
         base = None if central else self.model(theta, lay, columns)

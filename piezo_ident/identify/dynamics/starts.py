@@ -21,10 +21,81 @@ from piezo_ident.identify.dynamics.rows import Problem
 
 #: with a delay parameter, this many of the best pole guesses are tried again at each delay of the grid
 DELAY_START_POLES = 8
+#: a :class:`StartCache` keeps at most this many regressor values (8 bytes each) for the other candidates
+CACHE_FLOATS = 4_000_000
+
+
+class StartCache:
+    """The parts of the starting points that every candidate order of one order search shares.
+
+    An order search fits about 20 candidate orders to the same records; their starting points share the
+    transient windows (which depend on the records and the resolved length only), the candidate poles of
+    each number of poles (:func:`start_poles`, a Steiglitz-McBride estimate among them), and each candidate
+    pole set's regressors (the windows' step responses to each power of the numerator through those poles,
+    the same for every number of zeros).  Each is computed for the first candidate that needs it and reused
+    by the others: the starts are the same as without the cache.  Use one cache for one set of records.
+    """
+
+    def __init__(self, max_floats: int = CACHE_FLOATS):
+        self.max_floats = max_floats
+        self.windows: dict = {}
+        self.poles: dict = {}
+        self.regressors: dict = {}
+        self.floats = 0
+
+    def windows_of(self, prob: Problem) -> "Windows":
+        key = prob.resolved
+        if key not in self.windows:
+            self.windows[key] = Windows(prob)
+        return self.windows[key]
+
+    def poles_of(self, win: "Windows", lay: Layout, omega_lo: float, omega_hi: float) -> list:
+        key = (win.resolved, lay.np_, omega_lo, omega_hi)
+        if key not in self.poles:
+            self.poles[key] = start_poles(win.prob, lay, omega_lo, omega_hi, win.alpha0)
+        return self.poles[key]
+
+    def regressors_of(self, win: "Windows", lay: Layout, td: np.ndarray, delay_samples: float) -> list:
+        key = (win.resolved, lay.omega, td.tobytes(), float(delay_samples))
+        regs = self.regressors.get(key)
+        if regs is None:
+            regs = []
+            if self.floats < self.max_floats:
+                self.regressors[key] = regs
+                self.floats += win.prob.n_rows * (lay.nz + 1)
+        while len(regs) <= lay.nz:
+            regs.append(win.regressor(lay, td, len(regs), delay_samples))
+        return regs[: lay.nz + 1]
+
+
+class Windows:
+    """The window problem of a step fit's problem (:meth:`Problem.transient_windows`) as the linear starts
+    use it: each piece's weighted mean removed from the output, the pieces as index arrays."""
+
+    def __init__(self, prob: Problem):
+        self.resolved = prob.resolved
+        win, self.first_piece = prob.transient_windows()
+        self.prob = win
+        self.alpha0 = np.array([s.delta_um for st in prob.steps for s in st])
+        self.starts = np.array([sl.start for sl in win.row_slices])
+        self.piece = np.repeat(np.arange(len(win.row_slices)), [sl.stop - sl.start for sl in win.row_slices])
+        self.w2 = win.weight**2
+        self.w2_sum = np.add.reduceat(self.w2, self.starts)
+        self.ws = self.w2 / self.w2_sum[self.piece]
+        self.wyc = win.weight * (win.y - np.add.reduceat(self.ws * win.y, self.starts)[self.piece])
+
+    def regressor(self, lay: Layout, td: np.ndarray, power: int, delay_samples: float) -> np.ndarray:
+        """The windows' response (block means, steps scaled by their size) to ``x^power / d(x)`` with delay."""
+        win = self.prob
+        numx = np.zeros(power + 1)
+        numx[0] = 1.0                      # x^power
+        b, a = sensor_tf_x(numx, lay.den_x(td), lay.omega, win.sample_time_s, lay.poles(td),
+                           delay_samples * win.sample_time_s)
+        return win.step_columns(b, a) @ self.alpha0
 
 
 def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_lo: float, omega_hi: float,
-                  n_starts: int, delay_starts=(0.0,)) -> list[np.ndarray]:
+                  n_starts: int, delay_starts=(0.0,), cache: StartCache | None = None) -> list[np.ndarray]:
     """The ``n_starts`` best distinct starting parameter vectors (lowest linear-least-squares cost first).
 
     Parameters
@@ -39,22 +110,24 @@ def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, om
     n_starts : int
     delay_starts : sequence of float
         Delays in samples to start from (used when ``lay`` has a delay parameter).
+    cache : StartCache, optional
+        What the other candidate orders of the same records computed already (None: a fresh one).
 
     Raises
     ------
     FitError
         No candidate pole set gave a usable start.
     """
+    cache = cache if cache is not None else StartCache()
     npl = lay.np_
-    alpha0 = np.array([s.delta_um for st in prob.steps for s in st])
+    win = cache.windows_of(prob)
     candidates = []
-    windows, first_piece = prob.transient_windows()
-    for poles in start_poles(windows, lay, omega_lo, omega_hi, alpha0):
+    for poles in cache.poles_of(win, lay, omega_lo, omega_hi):
         td = lay.theta_den_from_poles(poles)
         if td is None:
             continue
         td = np.clip(td, lo[: npl] + 1e-9, hi[: npl] - 1e-9)
-        start = linear_start(windows, first_piece, lay, td, alpha0, 0.0)
+        start = linear_start(win, lay, td, cache.regressors_of(win, lay, td, 0.0), 0.0)
         if start is not None:
             candidates.append(start)
     if not candidates:
@@ -63,7 +136,8 @@ def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, om
     if lay.n_delay:
         for delay in (d for d in delay_starts if d > 0):
             for _, theta in candidates[:DELAY_START_POLES]:
-                start = linear_start(windows, first_piece, lay, theta[:npl], alpha0, float(delay))
+                td = theta[:npl]
+                start = linear_start(win, lay, td, cache.regressors_of(win, lay, td, float(delay)), float(delay))
                 if start is not None:
                     candidates.append(start)
         candidates.sort(key=lambda c: c[0])
@@ -77,38 +151,24 @@ def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, om
     return [theta for _, theta in chosen]
 
 
-def linear_start(prob: Problem, first_piece, lay: Layout, td, alpha0, delay_samples: float = 0.0):
+def linear_start(win: Windows, lay: Layout, td, regressors: list, delay_samples: float = 0.0):
     """Numerator and levels by linear least squares for given poles (and delay): (cost, theta) or None.
 
-    ``prob`` is the window problem of :meth:`Problem.transient_windows`; each piece's level is
+    ``regressors`` are :meth:`Windows.regressor` of the powers ``0 .. lay.nz``; each piece's level is
     projected out (Frisch-Waugh), the level of a record's first piece is its baseline.
     """
-    denx = lay.den_x(td)
-    poles = lay.poles(td)
-    regs = []
-    for i in range(lay.nz + 1):
-        numx = np.zeros(i + 1)
-        numx[0] = 1.0                      # x^i
-        b, a = sensor_tf_x(numx, denx, lay.omega, prob.sample_time_s, poles, delay_samples * prob.sample_time_s)
-        regs.append(prob.step_columns(b, a) @ alpha0)
-    R = np.column_stack(regs)
+    R = np.column_stack(regressors)
     if not np.all(np.isfinite(R)):
         return None
-    w2 = prob.weight**2
-    Rc, yc = R.copy(), prob.y.copy()
-    for sl in prob.row_slices:                  # remove each piece's weighted mean
-        ws = w2[sl] / np.sum(w2[sl])
-        Rc[sl] -= ws @ R[sl]
-        yc[sl] -= ws @ prob.y[sl]
-    gamma, *_ = np.linalg.lstsq(prob.weight[:, None] * Rc, prob.weight * yc, rcond=None)
+    Rc = R - np.add.reduceat(win.ws[:, None] * R, win.starts, axis=0)[win.piece]
+    gamma, *_ = np.linalg.lstsq(win.prob.weight[:, None] * Rc, win.wyc, rcond=None)
     if not abs(gamma[0]) > 1e-12:
         return None
-    rest = prob.y - R @ gamma
-    levels = np.array([np.sum(w2[sl] * rest[sl]) / np.sum(w2[sl]) for sl in prob.row_slices])
-    cost = float(np.sum(w2 * (rest - np.concatenate([np.full(sl.stop - sl.start, lv)
-                                                       for sl, lv in zip(prob.row_slices, levels)])) ** 2))
-    theta = np.concatenate([td, gamma[1:] / gamma[0], [delay_samples] * lay.n_delay, levels[first_piece],
-                            gamma[0] * alpha0])
+    rest = win.prob.y - R @ gamma
+    levels = np.add.reduceat(win.w2 * rest, win.starts) / win.w2_sum
+    cost = float(np.sum(win.w2 * (rest - levels[win.piece]) ** 2))
+    theta = np.concatenate([td, gamma[1:] / gamma[0], [delay_samples] * lay.n_delay, levels[win.first_piece],
+                            gamma[0] * win.alpha0])
     return cost, theta
 
 

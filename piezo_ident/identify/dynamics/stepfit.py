@@ -15,6 +15,7 @@ from piezo_ident.identify.dynamics.metrics import FitMetrics, fit_percent, overa
 from piezo_ident.identify.dynamics.records import as_step_records
 from piezo_ident.identify.dynamics.refine import Refinement, estimate
 from piezo_ident.identify.dynamics.rows import Problem, refit_levels, resolved_for, rough_tau_samples
+from piezo_ident.identify.dynamics.starts import StartCache
 from piezo_ident.identify.dynamics.uncertainty import (dynamics_uncertainty, parameter_covariance, poorly_determined,
                                                        poorly_determined_warning)
 from piezo_ident.models.dynamics import Dynamics
@@ -92,7 +93,7 @@ class StepFit:
         self.n_starts = n_starts
         self.max_nfev = max_nfev
 
-    def fit(self, data, sample_time_s: float | None = None) -> "StepFit":
+    def fit(self, data, sample_time_s: float | None = None, *, starts: StartCache | None = None) -> "StepFit":
         """Fit the model to one or several step recordings.
 
         Parameters
@@ -102,6 +103,9 @@ class StepFit:
             and each step its own amplitude.
         sample_time_s : float, optional
             Sample time for array data without one.
+        starts : StartCache, optional
+            Shared by the fits of several orders to the same ``data`` (an order search): the starting
+            points' common parts are computed once (:class:`~piezo_ident.identify.dynamics.starts.StartCache`).
 
         Returns
         -------
@@ -138,7 +142,7 @@ class StepFit:
         lay.lo_den, lay.hi_den = lo[:npl], hi[:npl]
         prob.set_rows(resolved_for(rough_tau_samples(prob), prob.n_steps))
         found = estimate(prob, lay, lo, hi, omega_lo, omega_hi, n_starts=self.n_starts, max_nfev=self.max_nfev,
-                         delay_starts=np.unique(np.round(np.linspace(0.0, dead - 1.0, min(dead, 8)))))
+                         delay_starts=np.unique(np.round(np.linspace(0.0, dead - 1.0, min(dead, 8)))), cache=starts)
         self._finish(prob, lay, found)
         return self
 
