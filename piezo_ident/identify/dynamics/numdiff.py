@@ -10,7 +10,8 @@ RELATIVE_STEP = 1e-6
 
 
 def finite_differences(fun: Callable[[np.ndarray], np.ndarray | float], x: np.ndarray, indices: Iterable[int], *,
-                       central: bool = False, base: np.ndarray | float | None = None) -> np.ndarray:
+                       central: bool = False, base: np.ndarray | float | None = None,
+                       vectorised: bool = False) -> np.ndarray:
     """The derivatives of ``fun`` with respect to ``x[i]``, ``i`` in ``indices``.
 
     Parameters
@@ -25,6 +26,9 @@ def finite_differences(fun: Callable[[np.ndarray], np.ndarray | float], x: np.nd
         Central differences (two evaluations per index) instead of forward ones.
     base : array_like, optional
         ``fun(x)`` when the caller has it already (forward differences only).
+    vectorised : bool
+        ``fun`` takes a list of points and returns their values stacked along its last axis: every point
+        in one call.
 
     Returns
     -------
@@ -32,19 +36,31 @@ def finite_differences(fun: Callable[[np.ndarray], np.ndarray | float], x: np.nd
         One derivative per index, along the last axis.
     """
     x = np.asarray(x, dtype=float)
-    if not central and base is None:
-        base = fun(x)
-    columns = []
+    steps, points = [], []
     for i in indices:
         h = RELATIVE_STEP * max(1.0, abs(x[i]))
-        xp = x.copy()
-        xp[i] += h
-        if central:
-            xm = x.copy()
-            xm[i] -= h
-            columns.append((np.asarray(fun(xp)) - np.asarray(fun(xm))) / (2 * h))
-        else:
-            columns.append((np.asarray(fun(xp)) - base) / h)
-    if not columns:
-        return np.zeros(np.shape(fun(x)) + (0,))
+        for sign in ((1.0, -1.0) if central else (1.0,)):
+            moved = x.copy()
+            moved[i] += sign * h
+            points.append(moved)
+        steps.append(h)
+    with_base = not central and base is None
+    if with_base:
+        points.insert(0, x)
+    if vectorised:
+        values = np.asarray(fun(points)) if points else None
+        value = (lambda k: values[..., k])
+    else:
+        done = [np.asarray(fun(p)) for p in points]
+        value = done.__getitem__
+    if not steps:
+        if base is None:
+            base = value(0) if with_base else (np.asarray(fun([x]))[..., 0] if vectorised else fun(x))
+        return np.zeros(np.shape(base) + (0,))
+    first = 1 if with_base else 0
+    if not central:
+        base = value(0) if with_base else base
+        columns = [(value(first + k) - base) / h for k, h in enumerate(steps)]
+    else:
+        columns = [(value(2 * k) - value(2 * k + 1)) / (2 * h) for k, h in enumerate(steps)]
     return np.stack(columns, axis=-1)

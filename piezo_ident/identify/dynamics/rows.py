@@ -7,7 +7,7 @@ the step responses averaged over all steps, widened and refined again when the f
 slower), and means over blocks of the rest whose length grows with the time since the step
 (BLOCK_GROWTH of it, at most MAX_BLOCK samples).  The blocks cover the whole record, and the model is
 averaged over each block exactly like the data (from the cumulative sum of its step response,
-:func:`block_step_columns`), so the compression is an exact linear map of data and model: no
+:func:`block_step_sums`), so the compression is an exact linear map of data and model: no
 approximation of the model, only the within-block detail of the settled tail is dropped, which
 carries no information on D(s) once the transient has decayed.  A block mean of n samples is weighted
 by sqrt(n), which keeps its information on the level (white noise: variance sigma^2 / n).  A 1e6-sample
@@ -48,58 +48,103 @@ RESPONSE_SETTLED_RTOL = 1e-14
 
 
 @njit(cache=True, nogil=True)
-def block_step_columns(row_a, row_b, rec_rows, inc_pos, inc_val, inc_col, rec_incs, n_cols, dev_cumsum, final_value):
-    """Block means of shifted, scaled unit-step responses: the model's step columns on the fitted rows.
+def block_step_sums(row_a, row_b, rec_rows, inc_pos, inc_w, inc_out, inc_resp, rec_incs, n_out, dev_cumsum, n_dev,
+                    final):
+    """Block means of shifted, weighted unit-step responses: the step columns (or the model) on the fitted rows.
 
     For each record ``r`` (its rows ``rec_rows[r]:rec_rows[r + 1]``, its increments
     ``rec_incs[r]:rec_incs[r + 1]``, positions within the record):
-    ``out[row, c] = mean over k in [row_a[row], row_b[row]) of sum_q val_q s(k - pos_q)`` for the increments
-    ``q`` of column ``c``, with ``s(l) = final_value + dev(l)`` (0 for ``l < 0``), ``dev`` known through
-    ``dev_cumsum[m] = sum_{l < m} dev(l)`` and zero beyond its length.  All records in one call: a window
-    problem has one record per step.
+    ``out[row, inc_out[q]] += mean over k in [row_a[row], row_b[row]) of inc_w[q] s_j(k - inc_pos[q])``,
+    ``j = inc_resp[q]``, with ``s_j(l) = final[j] + dev_j(l)`` (0 for ``l < 0``), ``dev_j`` known through
+    ``dev_cumsum[j, m] = sum_{l < m} dev_j(l)`` for ``m <= n_dev[j]`` and zero beyond.  All records in one
+    call (a window problem has one record per step); the step columns are one response with an output per
+    step, the model of several parameter vectors (a Jacobian's) one response and one output per vector.
     """
-    n_dev = dev_cumsum.size - 1
-    out = np.zeros((row_a.size, n_cols))
+    out = np.zeros((row_a.size, n_out))
+    # past its computed response an increment adds its final value to every later row of its record: kept as
+    # a difference (added at the first such row, removed after the record's last) and summed up at the end
+    settled = np.zeros((row_a.size + 1, n_out))
     for rec in range(rec_rows.size - 1):
         r0, r1 = rec_rows[rec], rec_rows[rec + 1]
         ra, rb = row_a[r0:r1], row_b[r0:r1]
         for q in range(rec_incs[rec], rec_incs[rec + 1]):
-            p, v, c = inc_pos[q], inc_val[q], inc_col[q]
+            p, v, c, j = inc_pos[q], inc_w[q], inc_out[q], inc_resp[q]
+            nd, fv = n_dev[j], final[j]
             # rows are in time order: skip those that end before the increment ...
             for r in range(np.searchsorted(rb, p, side="right"), r1 - r0):
                 lo = ra[r] - p
-                if lo >= n_dev:
+                if lo >= nd:
                     # ... and past the computed response it is at its final value (here and in every later row)
-                    for rr in range(r, r1 - r0):
-                        out[r0 + rr, c] += v * final_value
+                    settled[r0 + r, c] += v * fv
+                    settled[r1, c] -= v * fv
                     break
                 hi = rb[r] - p
                 if lo < 0:
                     lo = 0
-                hc = hi if hi < n_dev else n_dev
-                out[r0 + r, c] += v * ((hi - lo) * final_value + dev_cumsum[hc] - dev_cumsum[lo]) / (rb[r] - ra[r])
+                hc = hi if hi < nd else nd
+                out[r0 + r, c] += v * ((hi - lo) * fv + dev_cumsum[j, hc] - dev_cumsum[j, lo]) / (rb[r] - ra[r])
+    for c in range(n_out):
+        acc = 0.0
+        for r in range(row_a.size):
+            acc += settled[r, c]
+            out[r, c] += acc
     return out
 
 
-def step_response_cumsum(b, a, n_max: int, first_length: int = 4096) -> tuple[np.ndarray, float]:
+@njit(cache=True, nogil=True)
+def settled_step_response(b, a, final, n_max, first_length, rtol):
+    """The unit-step response of ``b / a`` (as ``lfilter(b, a, ones(n))``) until it has settled.
+
+    Computed for ``first_length`` samples, then for twice as many (continuing, not restarting) until the
+    last quarter of the computed samples is within ``rtol`` of the final value ``final`` (``sum(b) / sum(a)``;
+    relative to the largest sample, at least 1), or for all ``n_max`` samples.
+    """
+    n = max(b.size, a.size)
+    bb, aa = np.zeros(n), np.zeros(n)
+    bb[: b.size] = b / a[0]
+    aa[: a.size] = a / a[0]
+    z = np.zeros(n)
+    length = min(n_max, first_length)
+    s = np.empty(length)
+    k, peak = 0, 0.0
+    while True:
+        while k < length:
+            y = bb[0] + z[0]
+            for i in range(n - 2):
+                z[i] = bb[i + 1] + z[i + 1] - aa[i + 1] * y
+            if n > 1:
+                z[n - 2] = bb[n - 1] - aa[n - 1] * y
+            s[k] = y
+            peak = max(peak, abs(y))
+            k += 1
+        if length >= n_max:
+            break
+        tail = 0.0
+        for i in range(max(length - max(length // 4, 16), 0), length):
+            tail = max(tail, abs(s[i] - final))
+        if tail <= rtol * max(1.0, peak):
+            break
+        length = min(n_max, 2 * length)
+        grown = np.empty(length)
+        grown[:k] = s
+        s = grown
+    return s
+
+
+def step_response_cumsum(b, a, n_max: int, first_length: int = 512) -> tuple[np.ndarray, float]:
     """``(cumsum of s - s_final with a leading 0, s_final)`` of the unit-step response of ``b/a``.
 
     Computed until the response has settled to RESPONSE_SETTLED_RTOL over the last quarter of the
-    computed length (then the rest is its final value), or for all ``n_max`` samples.
+    computed length (then the rest is its final value), or for all ``n_max`` samples
+    (:func:`settled_step_response`).
     """
-    from scipy.signal import lfilter
-
+    b, a = np.asarray(b, dtype=float), np.asarray(a, dtype=float)
     final = float(np.sum(b) / np.sum(a))
-    length = int(min(n_max, first_length))
-    while True:
-        s = lfilter(b, a, np.ones(length))
-        if length >= n_max:
-            break
-        tail = s[-max(length // 4, 16):]
-        if np.max(np.abs(tail - final)) <= RESPONSE_SETTLED_RTOL * max(1.0, float(np.max(np.abs(s)))):
-            break
-        length = int(min(n_max, 4 * length))
-    return np.concatenate([[0.0], np.cumsum(s - final)]), final
+    s = settled_step_response(b, a, final, int(n_max), int(first_length), RESPONSE_SETTLED_RTOL)
+    out = np.empty(s.size + 1)
+    out[0] = 0.0
+    np.cumsum(s - final, out=out[1:])
+    return out, final
 
 
 def row_blocks(n: int, step_starts, resolved: int) -> np.ndarray:
@@ -136,7 +181,7 @@ class Problem:
     weight: np.ndarray = None  # sqrt(block length)
     n_max: int = 0
     stacked: tuple = None      # the rows and increments of all records as the kernel takes them
-    last_columns: tuple = None  # (key, columns) of the last parameters the model was evaluated at
+    tiled: dict = field(default_factory=dict)   # {n: the increments repeated for n responses}
 
     @classmethod
     def from_records(cls, records: list) -> "Problem":
@@ -182,12 +227,12 @@ class Problem:
             start += a.size
         self.y, self.weight = np.concatenate(ys), np.concatenate(ws)
         self.n_max = max(r.output_um.size for r in self.records)
-        bounds = np.cumsum([0] + [inc[0].size for inc in self.increments])
+        inc = [np.concatenate([i[k] for i in self.increments]) for k in range(3)]
         self.stacked = (np.concatenate(self.row_a), np.concatenate(self.row_b),
                         np.array([0] + [sl.stop for sl in self.row_slices], dtype=np.int64),
-                        *(np.concatenate([inc[k] for inc in self.increments]) for k in range(3)),
-                        bounds.astype(np.int64))
-        self.last_columns = None
+                        inc[0].astype(np.int64), inc[1].astype(float), inc[2].astype(np.int64),
+                        np.cumsum([0] + [i[0].size for i in self.increments]).astype(np.int64))
+        self.tiled = {}
 
     def transient_windows(self) -> tuple["Problem", list[int]]:
         """A problem for ranking starting points: each step's transient window as its own record.
@@ -230,17 +275,27 @@ class Problem:
     def step_columns(self, b, a) -> np.ndarray:
         """(n_rows, n_steps): block means of each normalised step input filtered by ``b/a``."""
         dev, final = step_response_cumsum(b, a, self.n_max)
-        return block_step_columns(*self.stacked, self.n_steps, dev, final)
+        row_a, row_b, rec_rows, pos, val, col, rec_incs = self.stacked
+        return block_step_sums(row_a, row_b, rec_rows, pos, val, col, np.zeros(pos.size, np.int64), rec_incs,
+                               self.n_steps, dev[None, :], np.array([dev.size - 1]), np.array([final]))
 
-    def columns_at(self, theta: np.ndarray, lay) -> np.ndarray:
-        """:meth:`step_columns` of the parameters ``theta``; the last ones are kept (the optimiser asks for the
-        Jacobian where it has just evaluated the residual)."""
-        key = (id(lay), theta.tobytes())
-        if self.last_columns is not None and self.last_columns[0] == key:
-            return self.last_columns[1]
-        columns = self.step_columns(*lay.sensor_tf(theta, self.sample_time_s))
-        self.last_columns = (key, columns)
-        return columns
+    def step_models(self, responses: list, alpha: np.ndarray) -> np.ndarray:
+        """(n_rows, len(responses)): ``step_columns(b, a) @ alpha`` for each ``(b, a)`` of ``responses``."""
+        devs = [step_response_cumsum(b, a, self.n_max) for b, a in responses]
+        n = len(devs)
+        dev = np.zeros((n, max(d.size for d, _ in devs)))
+        for j, (d, _) in enumerate(devs):
+            dev[j, : d.size] = d
+        row_a, row_b, rec_rows, pos, val, col, rec_incs = self.stacked
+        if n not in self.tiled:
+            # each record's increments once per response
+            self.tiled[n] = (
+                np.concatenate([np.tile(np.arange(rec_incs[r], rec_incs[r + 1]), n) for r in range(rec_incs.size - 1)]),
+                np.concatenate([np.repeat(np.arange(n), rec_incs[r + 1] - rec_incs[r]) for r in range(rec_incs.size - 1)]))
+        idx, which = self.tiled[n]
+        return block_step_sums(row_a, row_b, rec_rows, pos[idx], val[idx] * alpha[col[idx]], which, which,
+                               rec_incs * n, n, dev, np.array([d.size - 1 for d, _ in devs]),
+                               np.array([f for _, f in devs]))
 
     def level_columns(self) -> np.ndarray:
         """(n_rows, n_records): 1 on the rows of each record."""
@@ -262,10 +317,11 @@ class Problem:
 
     def model(self, theta: np.ndarray, lay, columns: np.ndarray | None = None) -> np.ndarray:
         """The model on the fitted rows (block means, unweighted) for the parameters ``theta`` of ``lay``."""
-        if columns is None:
-            columns = self.columns_at(theta, lay)
+        if columns is None:     # the model alone: its step part in one sum, not through the step columns
+            out = self.step_models([lay.sensor_tf(theta, self.sample_time_s)], theta[lay.alpha_slice])[:, 0]
+        else:
+            out = columns @ theta[lay.alpha_slice]
         y0 = theta[lay.y0_slice]
-        out = columns @ theta[lay.alpha_slice]
         for r, sl in enumerate(self.row_slices):
             out[sl] += y0[r]
         return out
@@ -277,13 +333,14 @@ class Problem:
     def jacobian(self, theta: np.ndarray, lay, central: bool = False) -> np.ndarray:
         """d residual / d theta: exact for the levels and amplitudes, finite differences for D(s)."""
         jac = np.zeros((self.n_rows, lay.size))
-        columns = self.columns_at(theta, lay)
+        columns = self.step_columns(*lay.sensor_tf(theta, self.sample_time_s))
         jac[:, lay.y0_slice] = self.weight[:, None] * self.level_columns()
         jac[:, lay.alpha_slice] = self.weight[:, None] * columns
-        base = None if central else self.model(theta, lay, columns)
-        jac[:, : lay.n_dyn] = finite_differences(lambda t: self.model(t, lay), theta, range(lay.n_dyn),
-                                                 central=central, base=base)
-        jac[:, : lay.n_dyn] *= self.weight[:, None]
+        # the dynamic parameters by finite differences, the models of all the moved parameters in one sum
+        alpha = theta[lay.alpha_slice]
+        jac[:, : lay.n_dyn] = self.weight[:, None] * finite_differences(
+            lambda points: self.step_models([lay.sensor_tf(t, self.sample_time_s) for t in points], alpha),
+            theta, range(lay.n_dyn), central=central, vectorised=True)
         return jac
 
 
