@@ -40,7 +40,7 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
     from pathlib import Path
 
     from piezo_ident.io.files import write_json_atomic
-    from piezo_ident.pipeline import run_pipeline
+    from piezo_ident.pipeline import run_demo
     from piezo_ident.report.common import format_ms
     from piezo_ident.simulate.dataset import default_dataset_dir
     from piezo_ident.simulate.plant import paper_cantilever
@@ -56,11 +56,9 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
         if not truth.exists() and data is None:
             # no source checkout: the embedded device is the same plant, written as a model file
             write_json_atomic(truth, paper_cantilever().to_model())
-        res = run_pipeline(data, out, settling_time_s=settling_time_s, seed=seed, report=not no_report,
-                           device_model=truth if truth.exists() else None, progress=say)
-        from piezo_ident.pipeline_stage import run_demo_stage
-
-        stage = run_demo_stage(out, seed=seed, report=not no_report, progress=say)   # the second embedded device
+        # the second embedded device's chain runs beside the cantilever's (on a second core)
+        res, stage = run_demo(data, out, settling_time_s=settling_time_s, seed=seed, report=not no_report,
+                              device_model=truth if truth.exists() else None, progress=say)
     summary = {
         "passed": res.passed,
         "model": str(res.model_path), "controller": str(res.controller_path),

@@ -225,3 +225,62 @@ def _export(controller, out_dir: Path) -> list:
     files = list(export_controller(controller, "c", out_dir).files)
     files += export_controller(controller, "matlab", out_dir / "piezo_controller.m").files
     return files
+
+
+def run_demo(dataset_dir: str | Path | None, out_dir: str | Path, *, workers: int | None = None,
+             progress: Callable[[str], None] | None = None, **pipeline) -> tuple:
+    """The demo's two chains: :func:`run_pipeline` (the cantilever) and
+    :func:`~piezo_ident.pipeline_stage.run_demo_stage` (the resonant stage, into ``out_dir/resonant-stage``).
+
+    Parameters
+    ----------
+    dataset_dir, out_dir, progress, **pipeline
+        As :func:`run_pipeline` (``pipeline``: ``settling_time_s``, ``seed``, ``device_model``, ``report`` ...;
+        ``seed`` and ``report`` are the resonant stage's too).
+    workers : int, optional
+        2 (the default on a machine with two cores or more): the resonant stage runs in another interpreter
+        (:class:`~piezo_ident.io.worker.Elsewhere`) from the start, beside the cantilever's chain (its lines are
+        said once it is done); 1: one after the other.  The outputs are the same.
+
+    Returns
+    -------
+    (PipelineResult, StageResult)
+
+    Notes
+    -----
+    The two chains share no file: each makes its outputs in its own staging folder inside ``out_dir`` (made
+    first for that) and moves them into place when done.  When the cantilever's chain fails, the other
+    interpreter is stopped and a folder this call made is removed again; outputs already there stay as they
+    were.
+    """
+    import shutil
+
+    from piezo_ident.errors import InputError
+    from piezo_ident.io.worker import Elsewhere, second_core
+    from piezo_ident.pipeline_stage import STAGE_DIR, run_demo_stage
+
+    out = Path(out_dir)
+    stage_kw = {k: pipeline[k] for k in ("seed", "report") if k in pipeline}
+    if workers is None:
+        workers = 2 if second_core() else 1
+    if workers < 2:
+        res = run_pipeline(dataset_dir, out, progress=progress, **pipeline)
+        return res, run_demo_stage(out, progress=progress, **stage_kw)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"cannot write into {out}: it is a file, not a directory")
+    made = [p for p in (out, *out.parents) if not p.exists()]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot write into {out}: {exc.strerror or exc}") from None
+    stage = Elsewhere.start(run_demo_stage, out, progress=progress, **stage_kw)
+    try:
+        res = run_pipeline(dataset_dir, out, progress=progress, **pipeline)
+    except BaseException:
+        stage.cancel()
+        for left in out.glob(f".{STAGE_DIR}.*.tmp"):       # its staging folder, when it was stopped in its work
+            shutil.rmtree(left, ignore_errors=True)
+        for p in made:                                       # out_dir first, then the parents made for it
+            shutil.rmtree(p, ignore_errors=True)
+        raise
+    return res, stage.result()

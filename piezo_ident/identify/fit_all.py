@@ -178,7 +178,8 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
         Called with one line per fit (with two workers, each input's lines once its fits are done).
     workers : int, optional
         Processes to fit the inputs' paths in (each input's files and paths are independent of the other's):
-        default 2 on a machine with two cores or more where processes can be forked, else 1.  The result is
+        default 2 on a machine with two cores or more (the second in another interpreter:
+        :class:`piezo_ident.io.worker.Elsewhere`), else 1.  The result is
         the same either way.
 
     Returns
@@ -299,53 +300,25 @@ class _Branch:
 def _run_branches(jobs: list, workers: int | None, say) -> list:
     """``[(PathFits, progress lines, sections)]`` per branch, in order.
 
-    With two workers the second input's fits run in another Python process (``python -m
-    piezo_ident.identify.fit_all JOB RESULT``, the job and its result pickled in the temporary directory)
-    while this one fits the first input's: the two share nothing but the plan.  A fresh interpreter rather
-    than :mod:`multiprocessing`: a fork of a process that has run a hysteresis fit (numba's OpenMP threads)
-    may abort, and a spawned child would re-run the caller's script when it has no ``__main__`` guard.  Its
-    start-up (the imports, about 2 s) overlaps the first input's fits.  When it fails for any reason its
-    branch is fitted here instead: the same fits, the same result.
+    With two workers the second input's fits run in another Python process
+    (:class:`piezo_ident.io.worker.Elsewhere`) while this one fits the first input's: the two share nothing
+    but the plan.  Its start-up (the imports) overlaps the first input's fits; when it fails for any reason
+    its branch is fitted here instead: the same fits, the same result.
     """
+    from piezo_ident.io.worker import Elsewhere, second_core
+
     if workers is None:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        workers = 2 if cores >= 2 else 1
+        workers = 2 if second_core() else 1
     if workers < 2 or len(jobs) < 2:
         return [_fit_branch(job, say) for job in jobs]
-    import pickle
-    import subprocess
-    import sys
-
-    from piezo_ident.io.files import write_bytes_atomic
-
-    children = []
-    for job in jobs[1:]:
-        job_file, out_file = job.work.with_suffix(".job.pickle"), job.work.with_suffix(".result.pickle")
-        try:
-            write_bytes_atomic(job_file, pickle.dumps(job))
-            proc = subprocess.Popen([sys.executable, "-m", "piezo_ident.identify.fit_all", str(job_file),
-                                     str(out_file)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                    stderr=subprocess.DEVNULL)
-        except (OSError, InputError, pickle.PicklingError):
-            proc = None
-        children.append((job, proc, out_file))
+    children = [Elsewhere.start(_fit_branch, job) for job in jobs[1:]]
     try:
         results = [_fit_branch(jobs[0], say)]
     except BaseException:
-        for _, proc, _ in children:             # nothing waits for them any more
-            if proc is not None:
-                proc.kill()
-                proc.wait()
+        for child in children:              # nothing waits for them any more
+            child.cancel()
         raise
-    for job, proc, out_file in children:
-        result = None
-        if proc is not None and proc.wait() == 0:
-            try:
-                result = pickle.loads(out_file.read_bytes())
-            except (OSError, pickle.UnpicklingError, EOFError, AttributeError):
-                result = None
-        results.append(result if result is not None else _fit_branch(job, say))
-    return results
+    return results + [child.result() for child in children]
 
 
 def _fit_branch(job: _Branch, say=None):
@@ -587,22 +560,3 @@ def _record(plan: Plan, plan_dir: Path, paths: dict, missing: list) -> dict:
     return {"plan_dir": Path(plan_dir).resolve().name, "sample_time": plan.sample_time_s,
             "rig_time_s": plan.total_duration_s, "duration": plan.duration, "missing": list(missing), "paths": out,
             "method": "piezo_ident.identify.fit_all.fit_plan"}
-
-
-def _worker(job_file: str, out_file: str) -> None:
-    """The other process of :func:`_run_branches`: one branch from a pickled job to a pickled result."""
-    import pickle
-
-    from piezo_ident.io.files import write_bytes_atomic
-
-    job = pickle.loads(Path(job_file).read_bytes())
-    write_bytes_atomic(out_file, pickle.dumps(_fit_branch(job)))
-
-
-if __name__ == "__main__":
-    import sys
-
-    # through the package's own module, not this __main__ copy: the result's classes must unpickle in the parent
-    from piezo_ident.identify import fit_all
-
-    fit_all._worker(*sys.argv[1:3])

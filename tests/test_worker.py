@@ -1,0 +1,90 @@
+"""piezo_ident.io.worker: a call in a second interpreter gives what the call here gives, or is made here."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+
+from piezo_ident.errors import InputError, PiezoIdentWarning
+from piezo_ident.io.worker import Elsewhere
+
+TESTS = Path(__file__).resolve().parent
+
+
+@pytest.fixture
+def importable(monkeypatch):
+    """The other interpreter finds the tests' helper modules (as it finds piezo_ident's)."""
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+    import _worker_calls
+
+    return _worker_calls
+
+
+def test_a_call_runs_in_another_interpreter_its_lines_and_warnings_said_here_in_order(importable):
+    lines = []
+    job = Elsewhere.start(importable.where, "a", progress=lines.append)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pid, tag = job.result()
+    assert pid != os.getpid() and tag == "a"
+    assert lines == ["a: first", "a: second"]
+    assert [(w.category, str(w.message)) for w in caught] == [(PiezoIdentWarning, "a: a warning")]
+    assert job.folder is None                              # its temporary folder is gone
+
+
+def test_a_call_that_fails_there_is_made_here_and_raises_here(importable):
+    pids = []
+    job = Elsewhere.start(importable.fails, pids)
+    with pytest.raises(InputError, match="x.csv has no column y"):
+        job.result()
+    assert pids == [os.getpid()]                            # the list of this process: the call made here
+
+
+def test_an_interpreter_that_cannot_start_means_the_call_is_made_here(importable, monkeypatch):
+    monkeypatch.setattr(sys, "executable", str(TESTS / "no-such-python"))
+    lines = []
+    job = Elsewhere.start(importable.where, "b", progress=lines.append)
+    assert job.proc is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        assert job.result() == (os.getpid(), "b")
+    assert lines == ["b: first", "b: second"]
+
+
+def test_a_fit_there_is_the_fit_here(importable):
+    # the same function on the same data: the same numbers to the last bit (what fit-all's second input relies on)
+    there = Elsewhere.start(importable.step_fit_section, 3)
+    pid_here, here = importable.step_fit_section(3)
+    pid_there, section = there.result()
+    assert pid_there != pid_here == os.getpid()
+    assert json.dumps(section, sort_keys=True) == json.dumps(here, sort_keys=True)
+
+
+def test_a_cancelled_call_leaves_nothing(importable):
+    job = Elsewhere.start(importable.step_fit_section, 4)
+    folder = job.folder
+    job.cancel()
+    assert job.proc.poll() is not None and not folder.exists()
+
+
+def test_the_demo_that_fails_leaves_no_new_folder_and_stops_its_second_chain(tmp_path):
+    from piezo_ident.pipeline import run_demo
+
+    empty = tmp_path / "not-a-plan"
+    empty.mkdir()
+    out = tmp_path / "new" / "demo"
+    with pytest.raises(InputError):
+        run_demo(empty, out, workers=2)
+    assert not (tmp_path / "new").exists()
+    old = tmp_path / "old"
+    (old / "resonant-stage").mkdir(parents=True)
+    (old / "resonant-stage" / "report.md").write_text("before")
+    with pytest.raises(InputError):
+        run_demo(empty, old, workers=2)
+    assert sorted(p.name for p in old.iterdir()) == ["resonant-stage"]
+    assert (old / "resonant-stage" / "report.md").read_text() == "before"
