@@ -65,7 +65,7 @@ def demo_run(tmp_path_factory):
     import sys
 
     import piezo_ident.report.common as common
-    import piezo_ident.report.demo  # noqa: F401 - its figure modules, so their save_figure can be watched
+    import piezo_ident.report.demo  # its figure modules, so their save_figure can be watched
 
     out = tmp_path_factory.mktemp("demo")
     original = common.save_figure
@@ -74,6 +74,8 @@ def demo_run(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         for module in watched:
             mp.setattr(module, "save_figure", _recording_save_figure(original))
+        # every figure drawn in this process, where save_figure is watched (test_worker: the other's are the same)
+        mp.setattr(piezo_ident.report.demo, "FIGURES_ELSEWHERE", False)
         result = CliRunner().invoke(main, ["demo", "--out", str(out), "--json"])
     return out, result
 

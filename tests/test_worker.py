@@ -88,3 +88,20 @@ def test_the_demo_that_fails_leaves_no_new_folder_and_stops_its_second_chain(tmp
         run_demo(empty, old, workers=2)
     assert sorted(p.name for p in old.iterdir()) == ["resonant-stage"]
     assert (old / "resonant-stage" / "report.md").read_text() == "before"
+
+
+def test_a_figure_drawn_there_is_the_figure_drawn_here(tmp_path):
+    # the demo's report draws about half its figures in the other interpreter: the same bytes
+    import numpy as np
+
+    from piezo_ident.report.common import draw_figures, figure_static_characteristics
+
+    u = 10 * np.sin(np.linspace(0.0, 20.0, 3000))
+    rec = {"u_y": u, "y": 3 * u + 0.2 * np.cos(u), "z": 0.1 * u}
+    (tmp_path / "there").mkdir()
+    (tmp_path / "here").mkdir()
+    there = Elsewhere.start(draw_figures, [(figure_static_characteristics, ({"y": rec}, tmp_path / "there" / "f.png"),
+                                            {})])
+    here = draw_figures([(figure_static_characteristics, ({"y": rec}, tmp_path / "here" / "f.png"), {})])
+    assert there.result() == [tmp_path / "there" / "f.png"] and there.proc.returncode == 0
+    assert (tmp_path / "there" / "f.png").read_bytes() == here[0].read_bytes()

@@ -35,6 +35,12 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     return path
 
 
+def draw_figures(jobs: list) -> list:
+    """``[function(*args, **kwargs) for function, args, kwargs in jobs]``: figures drawn together, e.g. in a second
+    interpreter (:class:`piezo_ident.io.worker.Elsewhere`) while this one draws the others."""
+    return [function(*args, **kwargs) for function, args, kwargs in jobs]
+
+
 def pyplot():
     """matplotlib.pyplot on the Agg backend (files only, no display), imported on first use."""
     import matplotlib

@@ -140,7 +140,7 @@ def uncertainty_rows(fit) -> tuple[list, list]:
     return ["path", "parameter", "value [rad/s]", "std", "relative std"], rows
 
 
-def experiment_section(fit, fig_dir, *, static_map=None, paper=None) -> Section:
+def experiment_section(fit, fig_dir, *, static_map=None, paper=None, drawn: dict | None = None) -> Section:
     """The report page on the experiment plan.
 
     Parameters
@@ -152,8 +152,11 @@ def experiment_section(fit, fig_dir, *, static_map=None, paper=None) -> Section:
         (known for a simulated device only).
     paper : dict, optional
         ``{axis: {'fast_pole_std_pct', 'slow_pole_std_pct'}}``: the same fit on the paper's single 10 V step.
+    drawn : dict, optional
+        ``{axis: path}`` of the :func:`figure_plan_signals` figures when they are drawn already (else here).
     """
-    figs = [(figure_plan_signals(fit.plan, fit.recordings, ax, Path(fig_dir) / f"experiment_{ax}.png"),
+    drawn = drawn or {}
+    figs = [(drawn.get(ax) or figure_plan_signals(fit.plan, fit.recordings, ax, Path(fig_dir) / f"experiment_{ax}.png"),
              f"The experiments on U_{ax}: the planned input (black, the other input held, grey) and the recorded "
              f"outputs, direct (blue) and coupled (red). Dashed: where the sweep has wiped the operators' memory "
              f"(the hysteresis fit and its held-out check start there); shaded: the multisine's steady periods.")
