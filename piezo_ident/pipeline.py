@@ -256,7 +256,7 @@ def run_demo(dataset_dir: str | Path | None, out_dir: str | Path, *, workers: in
     import shutil
 
     from piezo_ident.errors import InputError
-    from piezo_ident.io.worker import Elsewhere, second_core
+    from piezo_ident.io.worker import Elsewhere, second_core, sharing_cores
     from piezo_ident.pipeline_stage import STAGE_DIR, run_demo_stage
 
     out = Path(out_dir)
@@ -275,7 +275,8 @@ def run_demo(dataset_dir: str | Path | None, out_dir: str | Path, *, workers: in
         raise InputError(f"cannot write into {out}: {exc.strerror or exc}") from None
     stage = Elsewhere.start(run_demo_stage, out, progress=progress, **stage_kw)
     try:
-        res = run_pipeline(dataset_dir, out, progress=progress, **pipeline)
+        with sharing_cores():
+            res = run_pipeline(dataset_dir, out, progress=progress, **pipeline)
     except BaseException:
         stage.cancel()
         for left in out.glob(f".{STAGE_DIR}.*.tmp"):       # its staging folder, when it was stopped in its work

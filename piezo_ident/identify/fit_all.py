@@ -305,7 +305,7 @@ def _run_branches(jobs: list, workers: int | None, say) -> list:
     but the plan.  Its start-up (the imports) overlaps the first input's fits; when it fails for any reason
     its branch is fitted here instead: the same fits, the same result.
     """
-    from piezo_ident.io.worker import Elsewhere, second_core
+    from piezo_ident.io.worker import Elsewhere, second_core, sharing_cores
 
     if workers is None:
         workers = 2 if second_core() else 1
@@ -313,7 +313,8 @@ def _run_branches(jobs: list, workers: int | None, say) -> list:
         return [_fit_branch(job, say) for job in jobs]
     children = [Elsewhere.start(_fit_branch, job) for job in jobs[1:]]
     try:
-        results = [_fit_branch(jobs[0], say)]
+        with sharing_cores():
+            results = [_fit_branch(jobs[0], say)]
     except BaseException:
         for child in children:              # nothing waits for them any more
             child.cancel()

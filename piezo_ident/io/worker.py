@@ -23,6 +23,8 @@ import subprocess
 import sys
 import tempfile
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,6 +33,21 @@ def second_core() -> bool:
     """Whether this process may use a second core: two or more cores in its affinity set."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return cores >= 2
+
+
+@contextmanager
+def sharing_cores() -> Iterator[None]:
+    """The compiled parallel kernels (numba's) use one thread here while other interpreters work beside this
+    one (theirs use one too): each process has a core, and threads of two processes competing for the same
+    cores only wait on each other.  Their results do not depend on the number of threads."""
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 class Elsewhere:
@@ -57,8 +74,10 @@ class Elsewhere:
             self.folder = Path(tempfile.mkdtemp(prefix="piezo-ident-worker-"))
             job = self.folder / "job.pickle"
             write_bytes_atomic(job, pickle.dumps((function, args, kwargs, progress is not None)))
+            env = dict(os.environ)
+            env.setdefault("NUMBA_NUM_THREADS", "1")        # beside this one (sharing_cores)
             self.proc = subprocess.Popen([sys.executable, "-m", "piezo_ident.io.worker", str(job),
-                                          str(self.folder / "result.pickle")],
+                                          str(self.folder / "result.pickle")], env=env,
                                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         except Exception:           # unpicklable, no interpreter, no temporary folder: made here instead
             self.proc = None
