@@ -232,7 +232,7 @@ def _sections(res, sections: list, fig_dir: Path, model_plant, device, device_na
     sections.append(Section(
         "Closed loop",
         f"The full IMC design (non-minimum-phase zero kept in an all-pass factor, the rest of D inverted) on "
-        f"{device_name}, with the contract's six-line loop at 0.2 ms, ±10 V limits, sensor noise and "
+        f"{device_name}, with the six-line loop of docs/realtime-loop.md at 0.2 ms, ±10 V limits, sensor noise and "
         f"quantisation. {mimo}The paper's static design C = F/K is shown for comparison on the identified model: "
         f"its slow poles of D stay in the loop.",
         tables=[_validation_table(res)],

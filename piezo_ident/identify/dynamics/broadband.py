@@ -159,7 +159,7 @@ def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | No
 
     References
     ----------
-    Paper eq. 6-8 (the form of D(s)); contract section 3 (the sensor convention).
+    Paper eq. 6-8 (the form of D(s)); docs/realtime-loop.md (the sensor convention).
     """
     u, y, ts = _validate(input_v, output_um, sample_time_s)
     lines = excitation_lines(u, ts)

@@ -83,7 +83,7 @@ class DynamicsEstimate:
                 "forced": bool(forced), "candidates": _jsonable(self.candidates)}
 
     def section(self) -> dict:
-        """The ``axes.<axis>.dynamics`` section of MODEL.json (contract section 4)."""
+        """The ``axes.<axis>.dynamics`` section of MODEL.json (docs/file-formats.md, MODEL.json)."""
         d = Dynamics(self.dynamics.zeros, self.dynamics.poles, self.dynamics.gain).to_dict()
         d.update({"static_gain": float(self.static_gain), "static_gain_std": float(self.static_gain_std),
                   "delay_s": float(self.delay_s), "delay_std_s": float(self.delay_std_s),

@@ -100,7 +100,7 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
 
     References
     ----------
-    Paper eq. 6-8 (the form of D(s)); contract section 4 (``static_gain``, ``delay_s``).
+    Paper eq. 6-8 (the form of D(s)); docs/file-formats.md, MODEL.json (``static_gain``, ``delay_s``).
     """
     data = _FrfData.build(frequency_hz, response, coherence, sample_time_s, sampled, max_delay_s)
     fitter, chosen, tried = search_frf_orders(data, n_zeros, n_poles, max_poles)

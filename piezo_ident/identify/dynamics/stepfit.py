@@ -185,7 +185,7 @@ class StepFit:
         return float(n * np.log(max(self.metrics_.residual_rms_um, 1e-300) ** 2) + p * np.log(n))
 
     def section(self) -> dict:
-        """The ``axes.<axis>.dynamics`` section of MODEL.json (contract section 4, plus provenance)."""
+        """The ``axes.<axis>.dynamics`` section of MODEL.json (docs/file-formats.md, MODEL.json, plus provenance)."""
         self._check_fitted()
         return step_section(self)
 
