@@ -8,7 +8,7 @@
  * Arithmetic: double.
  * Operators: y 15, z 15; IMC controller order: y 4, z 3; internal model order: y 3, z 2.
  *
- * Per axis, at every sample k (contract section 3; r, m, v in um, u in V):
+ * Per axis, at every sample k (docs/realtime-loop.md; r, m, v in um, u in V):
  *   1. read the sensor m_k (sampled before u_k is applied);
  *   2. yhat_k = internal model (b_g, a_g) from v_0 ... v_{k-1} (b_g[0] = 0);
  *   3. e_k = r_k - (m_k - yhat_k);
@@ -172,7 +172,7 @@ static double compensate(const axis_params_t *P, piezo_controller_axis_state_t *
     return u;
 }
 
-/* The six lines of contract section 3 for one axis; returns u_k. */
+/* The six lines of docs/realtime-loop.md for one axis; returns u_k. */
 static double axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S, double r, double m)
 {
     double yhat = 0.0, e, v, u;

@@ -8,7 +8,7 @@
  * Arithmetic: double.
  * Operators: y 15, z 15; IMC controller order: y 4, z 3; internal model order: y 3, z 2.
  *
- * Per axis, at every sample k (contract section 3; r, m, v in um, u in V):
+ * Per axis, at every sample k (docs/realtime-loop.md; r, m, v in um, u in V):
  *   1. read the sensor m_k (sampled before u_k is applied);
  *   2. yhat_k = internal model (b_g, a_g) from v_0 ... v_{k-1} (b_g[0] = 0);
  *   3. e_k = r_k - (m_k - yhat_k);

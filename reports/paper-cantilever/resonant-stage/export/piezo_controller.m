@@ -18,7 +18,7 @@
 % piezo_y.imc_controller.a realises Q_y (the internal model likewise); the compensator is a
 % MATLAB Function block running step 5 below.
 %
-% Per axis, at every sample k (contract section 3; r, m, v in um, U in V):
+% Per axis, at every sample k (docs/realtime-loop.md; r, m, v in um, U in V):
 %   1. read the sensor m_k (sampled before U_k is applied);
 %   2. yhat_k = internal model from v_0 ... v_{k-1} (b(1) = 0);
 %   3. e_k = r_k - (m_k - yhat_k);
