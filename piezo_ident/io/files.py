@@ -312,3 +312,19 @@ def _remove(staging: Path | None, created: list[Path]) -> None:
             d.rmdir()
         except OSError:
             pass
+
+
+def scratch_directory(prefix: str) -> Path:
+    """A new private temporary folder (the caller removes it): the one place outside a staged write that makes one.
+
+    Parameters
+    ----------
+    prefix : str
+        The start of its name, saying who made it (e.g. ``"piezo-ident-worker-"``).
+
+    Returns
+    -------
+    Path
+        The folder, in the system's temporary directory, readable and writable by this user only.
+    """
+    return Path(tempfile.mkdtemp(prefix=prefix))

@@ -21,7 +21,6 @@ import pickle
 import shutil
 import subprocess
 import sys
-import tempfile
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -67,11 +66,11 @@ class Elsewhere:
               **kwargs) -> "Elsewhere":
         """Start ``function(*args, **kwargs)`` in a fresh interpreter (never raises: a call that cannot be
         started there is made by :meth:`result`)."""
-        from piezo_ident.io.files import write_bytes_atomic
+        from piezo_ident.io.files import scratch_directory, write_bytes_atomic
 
         self = cls(function, args, kwargs, progress)
         try:
-            self.folder = Path(tempfile.mkdtemp(prefix="piezo-ident-worker-"))
+            self.folder = scratch_directory("piezo-ident-worker-")
             job = self.folder / "job.pickle"
             write_bytes_atomic(job, pickle.dumps((function, args, kwargs, progress is not None)))
             env = dict(os.environ)
