@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_play import _best_of, _ptr  # the same timing and pointer helpers as the play-bank benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -80,19 +81,6 @@ def _compile(workdir: Path) -> ctypes.CDLL:
                              ctypes.POINTER(ctypes.c_long), size, dbl, dbl, dbl]
     dll.fit_bank.restype = None
     return dll
-
-
-def _ptr(a: np.ndarray):
-    return a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
-
-
-def _best_of(fn, repeats: int) -> float:
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def _six_poles():
