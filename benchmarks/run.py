@@ -13,10 +13,12 @@ Measured:
   only imports what the fit needs (bench_hysteresis.py);
 - ``fit-hysteresis`` and ``fit-dynamics`` end to end (CLI, fresh process) on the embedded dataset and on a
   1e6-sample recording, against the time to read that recording (pandas) in the same run;
-- CLI start-up (``piezo-ident --help``) against a bare ``python -c pass``.
+- CLI start-up (``piezo-ident --help``) against a bare ``python -c pass``;
+- ``piezo-ident demo`` end to end and stage by stage (bench_demo.py; ``--no-report`` with ``--smoke``) against a
+  fresh interpreter importing what each of its processes imports, with the machine's load.
 
 Goals: play bank within 2x of C, loop within 3x of C, ``--help`` under 0.3 s, fit-hysteresis of 1e6 samples
-under 10 s.
+under 10 s, the demo within 15 s on an idle 2-core machine.
 """
 
 from __future__ import annotations
@@ -122,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--smoke", action="store_true", help="small sizes (CI)")
     args = ap.parse_args(argv)
 
+    import bench_demo
     import bench_hysteresis
     import bench_loop
     import bench_play
@@ -137,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         "hysteresis_fit": {"kernel": bench_hysteresis.run_kernel(n_samples=10_000 if small else 100_000,
                                                                  repeats=3 if small else 7),
                            "cli": bench_hysteresis.run_cli(_cli(), repeat=1 if small else 3)},
+        "demo": bench_demo.run(_cli(), report=not small, repeat_baseline=1 if small else 3),
     }
     try:
         import bench_export_c

@@ -240,7 +240,9 @@ def run_demo(dataset_dir: str | Path | None, out_dir: str | Path, *, workers: in
     workers : int, optional
         2 (the default on a machine with two cores or more): the resonant stage runs in another interpreter
         (:class:`~piezo_ident.io.worker.Elsewhere`) from the start, beside the cantilever's chain (its lines are
-        said once it is done); 1: one after the other.  The outputs are the same.
+        said once it is done), and that interpreter then takes the calls the cantilever's chain makes
+        elsewhere (:func:`~piezo_ident.io.worker.interpreters`); 1: one after the other.  The outputs are the
+        same.
 
     Returns
     -------
@@ -256,7 +258,7 @@ def run_demo(dataset_dir: str | Path | None, out_dir: str | Path, *, workers: in
     import shutil
 
     from piezo_ident.errors import InputError
-    from piezo_ident.io.worker import Elsewhere, second_core, sharing_cores
+    from piezo_ident.io.worker import Elsewhere, interpreters, second_core, sharing_cores
     from piezo_ident.pipeline_stage import STAGE_DIR, run_demo_stage
 
     out = Path(out_dir)
@@ -273,15 +275,16 @@ def run_demo(dataset_dir: str | Path | None, out_dir: str | Path, *, workers: in
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"cannot write into {out}: {exc.strerror or exc}") from None
-    stage = Elsewhere.start(run_demo_stage, out, progress=progress, **stage_kw)
-    try:
-        with sharing_cores():
-            res = run_pipeline(dataset_dir, out, progress=progress, **pipeline)
-    except BaseException:
-        stage.cancel()
-        for left in out.glob(f".{STAGE_DIR}.*.tmp"):       # its staging folder, when it was stopped in its work
-            shutil.rmtree(left, ignore_errors=True)
-        for p in made:                                       # out_dir first, then the parents made for it
-            shutil.rmtree(p, ignore_errors=True)
-        raise
-    return res, stage.result()
+    with interpreters():         # the one the resonant stage ran in then draws report figures, fit-all's ...
+        stage = Elsewhere.start(run_demo_stage, out, progress=progress, **stage_kw)
+        try:
+            with sharing_cores():
+                res = run_pipeline(dataset_dir, out, progress=progress, **pipeline)
+        except BaseException:
+            stage.cancel()
+            for left in out.glob(f".{STAGE_DIR}.*.tmp"):     # its staging folder, when it was stopped in its work
+                shutil.rmtree(left, ignore_errors=True)
+            for p in made:                                   # out_dir first, then the parents made for it
+                shutil.rmtree(p, ignore_errors=True)
+            raise
+        return res, stage.result()

@@ -27,3 +27,9 @@ def test_benchmark_smoke_run():
     # the fit's play bank (second-order sections) against the C loop (direct form): equal to rounding
     assert all(row["max_abs_diff"] <= 1e-9 for row in result["hysteresis_fit"]["kernel"])
     assert result["hysteresis_fit"]["cli"]["seconds"] > result["hysteresis_fit"]["cli"]["baseline_seconds"] > 0
+    # the demo's stages, read from its progress lines: each one there, together its wall time
+    demo = result["demo"]
+    assert set(demo["stages"]) == {"excite + simulate-plan", "fit-all", "synth-imc, validate, export",
+                                   "resonant stage (beside, its own time)"}
+    assert sum(v for k, v in demo["stages"].items() if "beside" not in k) <= demo["seconds"]
+    assert demo["seconds"] > demo["baseline_seconds"] > 0 and demo["cpu_seconds"] > 0

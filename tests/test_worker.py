@@ -49,7 +49,7 @@ def test_an_interpreter_that_cannot_start_means_the_call_is_made_here(importable
     monkeypatch.setattr(sys, "executable", str(TESTS / "no-such-python"))
     lines = []
     job = Elsewhere.start(importable.where, "b", progress=lines.append)
-    assert job.proc is None
+    assert job.interpreter is None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
         assert job.result() == (os.getpid(), "b")
@@ -69,7 +69,7 @@ def test_a_cancelled_call_leaves_nothing(importable):
     job = Elsewhere.start(importable.step_fit_section, 4)
     folder = job.folder
     job.cancel()
-    assert job.proc.poll() is not None and not folder.exists()
+    assert job.interpreter.proc.poll() is not None and not folder.exists()
 
 
 def test_the_demo_that_fails_leaves_no_new_folder_and_stops_its_second_chain(tmp_path):
@@ -103,5 +103,23 @@ def test_a_figure_drawn_there_is_the_figure_drawn_here(tmp_path):
     there = Elsewhere.start(draw_figures, [(figure_static_characteristics, ({"y": rec}, tmp_path / "there" / "f.png"),
                                             {})])
     here = draw_figures([(figure_static_characteristics, ({"y": rec}, tmp_path / "here" / "f.png"), {})])
-    assert there.result() == [tmp_path / "there" / "f.png"] and there.proc.returncode == 0
+    assert there.result() == [tmp_path / "there" / "f.png"] and there.answered
     assert (tmp_path / "there" / "f.png").read_bytes() == here[0].read_bytes()
+
+
+def test_inside_interpreters_one_that_is_done_takes_the_next_call(importable):
+    import piezo_ident.io.worker as worker
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        with worker.interpreters():
+            first = Elsewhere.start(importable.where, "a", progress=lambda line: None)
+            pid_a, _ = first.result()
+            busy = Elsewhere.start(importable.step_fit_section, 5)       # the same interpreter, at work ...
+            beside = Elsewhere.start(importable.where, "c", progress=lambda line: None)    # ... so a new one
+            pid_c, _ = beside.result()
+            pid_b, _ = busy.result()
+            pool = list(worker._POOL)
+        assert pid_b == pid_a != pid_c and os.getpid() not in (pid_a, pid_c)
+        assert len(pool) == 2 and all(i.proc.poll() is not None for i in pool)     # all stopped at the end
+        assert worker._POOL is None

@@ -1,23 +1,26 @@
 """A function call in a second Python interpreter beside this one: the one way the chains use the second core.
 
-:meth:`Elsewhere.start` pickles ``(function, args, kwargs)`` into a temporary folder and starts ``python -m
-piezo_ident.io.worker JOB RESULT``; the child imports the function's module, calls it, and pickles its return
-value together with the warnings it raised; :meth:`Elsewhere.result` waits for it, raises those warnings
-again here and returns the value.  A fresh interpreter rather than :mod:`multiprocessing`: a fork of a process
-that has run a compiled parallel kernel (numba's threads) may abort, and a spawned child would re-run the
-caller's script when it has no ``__main__`` guard.  The child's start-up (the imports, one or two seconds)
-runs while this process works.
+:meth:`Elsewhere.start` pickles ``(function, args, kwargs)`` into a temporary folder and hands it to another
+interpreter (``python -m piezo_ident.io.worker``); that one imports the function's module, calls it, pickles
+its return value together with the progress lines and the warnings it raised, and says ``done`` on its
+standard output; :meth:`Elsewhere.result` waits for that, says the lines and raises the warnings again here,
+and returns the value.  A fresh interpreter rather than :mod:`multiprocessing`: a fork of a process that has
+run a compiled parallel kernel (numba's threads) may abort, and a spawned child would re-run the caller's
+script when it has no ``__main__`` guard.  Its start-up (the imports, one or two seconds) runs while this
+process works.  Inside :func:`interpreters` (the demo's), an interpreter whose call is done takes the next
+call instead of a new one starting: its imports are paid once.
 
-When the child fails for any reason (it could not start, it raised, it was killed, its result does not
-unpickle), :meth:`Elsewhere.result` calls the function here instead: the same call, the same result, and an
-exception it raises is raised here as it would have been without the second interpreter.  The function must
-be importable by name (a module-level function) and its arguments and result picklable.
+When the other interpreter fails for any reason (it could not start, the call raised, it was killed, its
+result does not unpickle), :meth:`Elsewhere.result` calls the function here instead: the same call, the same
+result, and an exception it raises is raised here as it would have been without the second interpreter.  The
+function must be importable by name (a module-level function) and its arguments and result picklable.
 """
 
 from __future__ import annotations
 
 import os
 import pickle
+import select
 import shutil
 import subprocess
 import sys
@@ -27,6 +30,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable
+
+#: the reusable interpreters of the innermost :func:`interpreters` block (None outside one)
+_POOL: list | None = None
 
 
 def second_core() -> bool:
@@ -50,6 +56,65 @@ def sharing_cores() -> Iterator[None]:
         numba.set_num_threads(before)
 
 
+@contextmanager
+def interpreters() -> Iterator[None]:
+    """Inside the block an interpreter that is done with its call takes the next one (:class:`Elsewhere`);
+    at its end they all stop (one still at work is stopped: its call is then made here if asked for)."""
+    global _POOL
+    outer, _POOL = _POOL, []
+    try:
+        yield
+    finally:
+        pool, _POOL = _POOL, outer
+        for child in pool:
+            child.stop()
+
+
+class _Interpreter:
+    """Another interpreter serving calls one after the other (``python -m piezo_ident.io.worker``)."""
+
+    def __init__(self):
+        env = dict(os.environ)
+        env.setdefault("NUMBA_NUM_THREADS", "1")        # beside this one (sharing_cores)
+        self.proc = subprocess.Popen([sys.executable, "-m", "piezo_ident.io.worker"], env=env, bufsize=0,
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        self.call: Elsewhere | None = None            # the call it works on (None: free)
+
+    def send(self, call: "Elsewhere", job: Path, result: Path) -> None:
+        self.call = call
+        self.proc.stdin.write(f"{job}\t{result}\n".encode())
+
+    def answer(self, block: bool) -> bool | None:
+        """True when the call is done, False when it failed (or the interpreter is gone), None: not yet."""
+        if not block and not select.select([self.proc.stdout], [], [], 0)[0]:
+            return None
+        line = self.proc.stdout.readline()
+        self.call = None
+        return line.strip() == b"done"
+
+    def free(self) -> bool:
+        """Whether it can take a call: alive, and done with the one it had (its answer kept for that one)."""
+        call = self.call
+        if call is not None and self.proc.poll() is None:
+            answer = self.answer(block=False)
+            if answer is not None:
+                call.answered = answer
+        return self.call is None and self.proc.poll() is None
+
+    def stop(self) -> None:
+        try:
+            self.proc.stdin.close()                    # it ends after the call it works on
+        except OSError:
+            pass
+        if self.call is not None:
+            self.proc.kill()
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
 class Elsewhere:
     """A call of ``function(*args, **kwargs)`` running in another interpreter (:meth:`start`).
 
@@ -60,13 +125,14 @@ class Elsewhere:
     def __init__(self, function: Callable, args: tuple, kwargs: dict, progress: Callable[[str], None] | None):
         self.function, self.args, self.kwargs, self.progress = function, args, kwargs, progress
         self.folder: Path | None = None
-        self.proc: subprocess.Popen | None = None
+        self.interpreter: _Interpreter | None = None
+        self.answered: bool | None = None              # the interpreter's answer once read
 
     @classmethod
     def start(cls, function: Callable, *args, progress: Callable[[str], None] | None = None,
               **kwargs) -> "Elsewhere":
-        """Start ``function(*args, **kwargs)`` in a fresh interpreter (never raises: a call that cannot be
-        started there is made by :meth:`result`)."""
+        """Start ``function(*args, **kwargs)`` in another interpreter: a free one of the :func:`interpreters`
+        block, else a new one (never raises: a call that cannot be started there is made by :meth:`result`)."""
         from piezo_ident.io.files import write_bytes_atomic
 
         self = cls(function, args, kwargs, progress)
@@ -74,21 +140,29 @@ class Elsewhere:
             self.folder = Path(tempfile.mkdtemp(prefix="piezo-ident-worker-"))
             job = self.folder / "job.pickle"
             write_bytes_atomic(job, pickle.dumps((function, args, kwargs, progress is not None)))
-            env = dict(os.environ)
-            env.setdefault("NUMBA_NUM_THREADS", "1")        # beside this one (sharing_cores)
-            self.proc = subprocess.Popen([sys.executable, "-m", "piezo_ident.io.worker", str(job),
-                                          str(self.folder / "result.pickle")], env=env,
-                                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            free = [i for i in _POOL if i.free()] if _POOL is not None else []
+            interpreter = free[0] if free else _Interpreter()
+            if not free and _POOL is not None:
+                _POOL.append(interpreter)
+            interpreter.send(self, job, self.folder / "result.pickle")
+            if _POOL is None:
+                interpreter.proc.stdin.close()          # one call, then it ends
+            self.interpreter = interpreter
         except Exception:           # unpicklable, no interpreter, no temporary folder: made here instead
-            self.proc = None
+            self.interpreter = None
         return self
 
     def result(self) -> Any:
         """The call's return value (waits for the other interpreter; made here when it failed)."""
         outcome = None
         try:
-            if self.proc is not None and self.proc.wait() == 0:
-                outcome = pickle.loads((self.folder / "result.pickle").read_bytes())
+            if self.interpreter is not None:
+                if self.answered is None and self.interpreter.call is self:
+                    self.answered = self.interpreter.answer(block=True)
+                if self.answered:
+                    outcome = pickle.loads((self.folder / "result.pickle").read_bytes())
+                if _POOL is None or self.interpreter not in _POOL:
+                    self.interpreter.stop()
         except Exception:
             outcome = None
         finally:
@@ -104,10 +178,13 @@ class Elsewhere:
         return value
 
     def cancel(self) -> None:
-        """Stop the other interpreter (nothing waits for it any more)."""
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
+        """Stop the other interpreter's work on this call (nothing waits for it any more)."""
+        i = self.interpreter
+        if i is not None and i.call is self:
+            i.proc.kill()
+            i.proc.wait()
+            if _POOL is not None and i in _POOL:
+                _POOL.remove(i)
         self._clean()
 
     def _clean(self) -> None:
@@ -117,7 +194,7 @@ class Elsewhere:
 
 
 def _run(job_file: str, result_file: str) -> None:
-    """The other interpreter of :class:`Elsewhere`: one call from a pickled job to a pickled result."""
+    """One call from a pickled job to a pickled result (in the other interpreter)."""
     from piezo_ident.errors import PiezoIdentWarning
     from piezo_ident.io.files import write_bytes_atomic
 
@@ -131,8 +208,26 @@ def _run(job_file: str, result_file: str) -> None:
     write_bytes_atomic(result_file, pickle.dumps((value, lines, [(w.category, str(w.message)) for w in caught])))
 
 
+def _serve() -> None:
+    """The other interpreter: a call for each ``JOB<tab>RESULT`` line on its input, ``done`` (or ``failed``)
+    on its output after each; anything the calls print goes nowhere (the output is the answers')."""
+    answers = os.fdopen(os.dup(1), "w")
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    sys.stdout = open(os.devnull, "w")
+    for line in sys.stdin:
+        job, result = line.rstrip("\n").split("\t")
+        try:
+            _run(job, result)
+            answer = "done"
+        except BaseException:        # the caller makes the call itself and sees the error there
+            answer = "failed"
+        answers.write(answer + "\n")
+        answers.flush()
+
+
 if __name__ == "__main__":
     # through the package's own module, not this __main__ copy (the pickles name their classes by module)
     from piezo_ident.io import worker
 
-    worker._run(*sys.argv[1:3])
+    worker._serve()
