@@ -424,6 +424,9 @@ class _OrderFitter:
             base = self.residual(form, k_unit, x, d)
             jac = np.zeros((base.size, x.size))
             for i in range(x.size):
+                if i == x.size - 2 and x[i] != 0.0:     # the gain: the response is proportional to it
+                    jac[:, i] = (base + np.concatenate([d.weight, np.zeros_like(d.weight)])) / x[i]
+                    continue
                 h = 1e-7 * max(1.0, abs(x[i]))
                 xp = x.copy()
                 xp[i] += h
