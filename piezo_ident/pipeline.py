@@ -258,7 +258,7 @@ def run_demo(dataset_dir: str | Path | None, out_dir: str | Path, *, workers: in
     import shutil
 
     from piezo_ident.errors import InputError
-    from piezo_ident.io.worker import Elsewhere, interpreters, second_core, sharing_cores
+    from piezo_ident.io.worker import Elsewhere, interpreters, second_core, sharing_cores, warm
     from piezo_ident.pipeline_stage import STAGE_DIR, run_demo_stage
 
     out = Path(out_dir)
@@ -277,6 +277,10 @@ def run_demo(dataset_dir: str | Path | None, out_dir: str | Path, *, workers: in
         raise InputError(f"cannot write into {out}: {exc.strerror or exc}") from None
     with interpreters():         # the one the resonant stage ran in then draws report figures, fit-all's ...
         stage = Elsewhere.start(run_demo_stage, out, progress=progress, **stage_kw)
+        # an interpreter for fit-all's second input, its imports done while this one plays the plan
+        Elsewhere.start(warm, "piezo_ident.identify.fit_all", "piezo_ident.identify.dynamics",
+                        "piezo_ident.identify.broadband_check", "piezo_ident.identify.hysteresis.from_files",
+                        "scipy.optimize", "scipy.signal", "scipy.io", "cvxpy")
         try:
             with sharing_cores():
                 res = run_pipeline(dataset_dir, out, progress=progress, **pipeline)

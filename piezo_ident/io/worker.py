@@ -31,8 +31,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable
 
-#: the reusable interpreters of the innermost :func:`interpreters` block (None outside one)
+#: the reusable interpreters of the innermost :func:`interpreters` block (None outside one), and its calls
 _POOL: list | None = None
+_CALLS: list = []
 
 
 def second_core() -> bool:
@@ -60,14 +61,24 @@ def sharing_cores() -> Iterator[None]:
 def interpreters() -> Iterator[None]:
     """Inside the block an interpreter that is done with its call takes the next one (:class:`Elsewhere`);
     at its end they all stop (one still at work is stopped: its call is then made here if asked for)."""
-    global _POOL
-    outer, _POOL = _POOL, []
+    global _POOL, _CALLS
+    outer, _POOL, outer_calls, _CALLS = _POOL, [], _CALLS, []
     try:
         yield
     finally:
-        pool, _POOL = _POOL, outer
+        pool, calls, _POOL, _CALLS = _POOL, _CALLS, outer, outer_calls
         for child in pool:
             child.stop()
+        for call in calls:                             # those nobody asked for (a warm-up)
+            call._clean()
+
+
+def warm(*modules: str) -> None:
+    """Import ``modules`` (a call that readies an interpreter of :func:`interpreters` for the next ones)."""
+    import importlib
+
+    for name in modules:
+        importlib.import_module(name)
 
 
 class _Interpreter:
@@ -144,6 +155,8 @@ class Elsewhere:
             interpreter = free[0] if free else _Interpreter()
             if not free and _POOL is not None:
                 _POOL.append(interpreter)
+            if _POOL is not None:
+                _CALLS.append(self)
             interpreter.send(self, job, self.folder / "result.pickle")
             if _POOL is None:
                 interpreter.proc.stdin.close()          # one call, then it ends
