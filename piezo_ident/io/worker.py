@@ -21,7 +21,6 @@ from __future__ import annotations
 import os
 import pickle
 import select
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -136,6 +135,7 @@ class Elsewhere:
     def __init__(self, function: Callable, args: tuple, kwargs: dict, progress: Callable[[str], None] | None):
         self.function, self.args, self.kwargs, self.progress = function, args, kwargs, progress
         self.folder: Path | None = None
+        self._tmp: tempfile.TemporaryDirectory | None = None
         self.interpreter: _Interpreter | None = None
         self.answered: bool | None = None              # the interpreter's answer once read
 
@@ -148,7 +148,8 @@ class Elsewhere:
 
         self = cls(function, args, kwargs, progress)
         try:
-            self.folder = Path(tempfile.mkdtemp(prefix="piezo-ident-worker-"))
+            self._tmp = tempfile.TemporaryDirectory(prefix="piezo-ident-worker-")
+            self.folder = Path(self._tmp.name)
             job = self.folder / "job.pickle"
             write_bytes_atomic(job, pickle.dumps((function, args, kwargs, progress is not None)))
             free = [i for i in _POOL if i.free()] if _POOL is not None else []
@@ -201,9 +202,9 @@ class Elsewhere:
         self._clean()
 
     def _clean(self) -> None:
-        if self.folder is not None:
-            shutil.rmtree(self.folder, ignore_errors=True)
-            self.folder = None
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = self.folder = None
 
 
 def _run(job_file: str, result_file: str) -> None:
@@ -225,9 +226,8 @@ def _serve() -> None:
     """The other interpreter: a call for each ``JOB<tab>RESULT`` line on its input, ``done`` (or ``failed``)
     on its output after each; anything the calls print goes nowhere (the output is the answers')."""
     answers = os.fdopen(os.dup(1), "w")
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
-    sys.stdout = open(os.devnull, "w")
+    sys.stdout.flush()
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 1)     # the calls' prints (Python's and C's) go nowhere
     for line in sys.stdin:
         job, result = line.rstrip("\n").split("\t")
         try:
