@@ -3,7 +3,7 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     4e21fc194806b7069afabbe3bf38e35ed8c1ab3023a978f29955173e1e98b7ef
+ *     3043e231728b41e4f7ee5589fc3f6b0b720bb5bff5ff8fe96415d73cf12441a3
  * Sample time: 0.0001 s; call piezo_controller_step once per sample.
  * Arithmetic: double.
  * Operators: y 15, z 15; IMC controller order: y 4, z 3; internal model order: y 3, z 2.
@@ -34,7 +34,7 @@ extern "C" {
 typedef double piezo_controller_real_t;
 
 #define PIEZO_CONTROLLER_SAMPLE_TIME_S 0.0001
-#define PIEZO_CONTROLLER_SHA256 "4e21fc194806b7069afabbe3bf38e35ed8c1ab3023a978f29955173e1e98b7ef"   /* of the normalised CONTROLLER.json */
+#define PIEZO_CONTROLLER_SHA256 "3043e231728b41e4f7ee5589fc3f6b0b720bb5bff5ff8fe96415d73cf12441a3"   /* of the normalised CONTROLLER.json */
 #define PIEZO_CONTROLLER_GENERATOR "piezo-ident 0.1.0"
 #define PIEZO_CONTROLLER_USES_FLOAT 0
 
