@@ -17,9 +17,8 @@ TESTS = Path(__file__).resolve().parent
 
 
 @pytest.fixture
-def importable(monkeypatch):
-    """The other interpreter finds the tests' helper modules (as it finds piezo_ident's)."""
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+def importable():
+    """The tests' helper module: the other interpreter finds it where this one does (its sys.path)."""
     import _worker_calls
 
     return _worker_calls
@@ -123,3 +122,16 @@ def test_inside_interpreters_one_that_is_done_takes_the_next_call(importable):
         assert pid_b == pid_a != pid_c and os.getpid() not in (pid_a, pid_c)
         assert len(pool) == 2 and all(i.proc.poll() is not None for i in pool)     # all stopped at the end
         assert worker._POOL is None
+
+
+def test_a_piezo_ident_folder_where_it_runs_does_not_replace_the_one_in_use(importable, tmp_path, monkeypatch):
+    # the demo run from inside another checkout: its children ran that piezo_ident (no io.worker there: each
+    # call was made here, one after the other)
+    (tmp_path / "piezo_ident").mkdir()
+    (tmp_path / "piezo_ident" / "__init__.py").write_text("raise ImportError('the wrong piezo_ident')\n")
+    monkeypatch.chdir(tmp_path)
+    job = Elsewhere.start(importable.where, "d", progress=lambda line: None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        pid, _ = job.result()
+    assert job.answered and pid != os.getpid()

@@ -86,7 +86,10 @@ class _Interpreter:
     def __init__(self):
         env = dict(os.environ)
         env.setdefault("NUMBA_NUM_THREADS", "1")        # beside this one (sharing_cores)
-        self.proc = subprocess.Popen([sys.executable, "-m", "piezo_ident.io.worker"], env=env, bufsize=0,
+        # the modules this interpreter sees, in its order, and not the working directory's first (-P): a
+        # folder named piezo_ident where the demo runs (a source checkout) must not replace the one in use
+        env["PYTHONPATH"] = os.pathsep.join(os.path.abspath(p) if p else os.getcwd() for p in sys.path)
+        self.proc = subprocess.Popen([sys.executable, "-P", "-m", "piezo_ident.io.worker"], env=env, bufsize=0,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
         self.call: Elsewhere | None = None            # the call it works on (None: free)
 
