@@ -17,9 +17,8 @@ TESTS = Path(__file__).resolve().parent
 
 
 @pytest.fixture
-def importable(monkeypatch):
-    """The other interpreter finds the tests' helper modules (as it finds piezo_ident's)."""
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+def importable():
+    """The tests' helper module: the other interpreter finds it where this one does (its sys.path)."""
     import _worker_calls
 
     return _worker_calls
@@ -49,7 +48,7 @@ def test_an_interpreter_that_cannot_start_means_the_call_is_made_here(importable
     monkeypatch.setattr(sys, "executable", str(TESTS / "no-such-python"))
     lines = []
     job = Elsewhere.start(importable.where, "b", progress=lines.append)
-    assert job.proc is None
+    assert job.interpreter is None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
         assert job.result() == (os.getpid(), "b")
@@ -69,7 +68,7 @@ def test_a_cancelled_call_leaves_nothing(importable):
     job = Elsewhere.start(importable.step_fit_section, 4)
     folder = job.folder
     job.cancel()
-    assert job.proc.poll() is not None and not folder.exists()
+    assert job.interpreter.proc.poll() is not None and not folder.exists()
 
 
 def test_the_demo_that_fails_leaves_no_new_folder_and_stops_its_second_chain(tmp_path):
@@ -103,5 +102,36 @@ def test_a_figure_drawn_there_is_the_figure_drawn_here(tmp_path):
     there = Elsewhere.start(draw_figures, [(figure_static_characteristics, ({"y": rec}, tmp_path / "there" / "f.png"),
                                             {})])
     here = draw_figures([(figure_static_characteristics, ({"y": rec}, tmp_path / "here" / "f.png"), {})])
-    assert there.result() == [tmp_path / "there" / "f.png"] and there.proc.returncode == 0
+    assert there.result() == [tmp_path / "there" / "f.png"] and there.answered
     assert (tmp_path / "there" / "f.png").read_bytes() == here[0].read_bytes()
+
+
+def test_inside_interpreters_one_that_is_done_takes_the_next_call(importable):
+    import piezo_ident.io.worker as worker
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        with worker.interpreters():
+            first = Elsewhere.start(importable.where, "a", progress=lambda line: None)
+            pid_a, _ = first.result()
+            busy = Elsewhere.start(importable.step_fit_section, 5)       # the same interpreter, at work ...
+            beside = Elsewhere.start(importable.where, "c", progress=lambda line: None)    # ... so a new one
+            pid_c, _ = beside.result()
+            pid_b, _ = busy.result()
+            pool = list(worker._POOL)
+        assert pid_b == pid_a != pid_c and os.getpid() not in (pid_a, pid_c)
+        assert len(pool) == 2 and all(i.proc.poll() is not None for i in pool)     # all stopped at the end
+        assert worker._POOL is None
+
+
+def test_a_piezo_ident_folder_where_it_runs_does_not_replace_the_one_in_use(importable, tmp_path, monkeypatch):
+    # the demo run from inside another checkout: its children ran that piezo_ident (no io.worker there: each
+    # call was made here, one after the other)
+    (tmp_path / "piezo_ident").mkdir()
+    (tmp_path / "piezo_ident" / "__init__.py").write_text("raise ImportError('the wrong piezo_ident')\n")
+    monkeypatch.chdir(tmp_path)
+    job = Elsewhere.start(importable.where, "d", progress=lambda line: None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        pid, _ = job.result()
+    assert job.answered and pid != os.getpid()
