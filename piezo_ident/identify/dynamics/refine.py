@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezo_ident.errors import FitError
+from piezo_ident.identify.dynamics.compressed import CompressedProblem
 from piezo_ident.identify.dynamics.layout import Layout
 from piezo_ident.identify.dynamics.rows import Problem, resolved_for, tau_samples
 from piezo_ident.identify.dynamics.starts import StartCache, ranked_starts
@@ -93,7 +94,9 @@ def refine(starts, prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, m
         try:
             # Levenberg-Marquardt (MINPACK): its QR needs no threaded LAPACK, which matters for
             # records of many steps; the pole range is kept by clipping inside the model
-            res = least_squares(prob.residual, theta, jac=prob.jacobian, args=(lay,), x_scale="jac",
+            # on n + 1 rows instead of the m fitted ones: the same iterates (module compressed)
+            small = CompressedProblem(prob, lay)
+            res = least_squares(small.residual, theta, jac=small.jacobian, x_scale="jac",
                                 method="lm", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):
             continue

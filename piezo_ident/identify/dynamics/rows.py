@@ -330,8 +330,12 @@ class Problem:
         """Weighted residual on the fitted rows: what the least squares minimise."""
         return self.weight * (self.model(theta, lay) - self.y)
 
-    def jacobian(self, theta: np.ndarray, lay, central: bool = False) -> np.ndarray:
-        """d residual / d theta: exact for the levels and amplitudes, finite differences for D(s)."""
+    def jacobian(self, theta: np.ndarray, lay, central: bool = False, base_steps: np.ndarray | None = None) -> np.ndarray:
+        """d residual / d theta: exact for the levels and amplitudes, finite differences for D(s).
+
+        ``base_steps``: the step part of the model at ``theta`` (``step_models`` of its response), when the
+        caller has it (forward differences then start from it).
+        """
         jac = np.zeros((self.n_rows, lay.size))
         columns = self.step_columns(*lay.sensor_tf(theta, self.sample_time_s))
         jac[:, lay.y0_slice] = self.weight[:, None] * self.level_columns()
@@ -340,7 +344,8 @@ class Problem:
         alpha = theta[lay.alpha_slice]
         jac[:, : lay.n_dyn] = self.weight[:, None] * finite_differences(
             lambda points: self.step_models([lay.sensor_tf(t, self.sample_time_s) for t in points], alpha),
-            theta, range(lay.n_dyn), central=central, vectorised=True)
+            theta, range(lay.n_dyn), central=central, vectorised=True,
+            base=None if central or base_steps is None else base_steps)
         return jac
 
 

@@ -16,6 +16,7 @@ import itertools
 import numpy as np
 
 from piezo_ident.errors import FitError
+from piezo_ident.identify.dynamics.compressed import r_factor
 from piezo_ident.identify.dynamics.layout import Layout, sensor_tf_x
 from piezo_ident.identify.dynamics.rows import Problem
 
@@ -91,7 +92,7 @@ class Windows:
         numx[0] = 1.0                      # x^power
         b, a = sensor_tf_x(numx, lay.den_x(td), lay.omega, win.sample_time_s, lay.poles(td),
                            delay_samples * win.sample_time_s)
-        return win.step_columns(b, a) @ self.alpha0
+        return win.step_models([(b, a)], self.alpha0)[:, 0]
 
 
 def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_lo: float, omega_hi: float,
@@ -161,7 +162,7 @@ def linear_start(win: Windows, lay: Layout, td, regressors: list, delay_samples:
     if not np.all(np.isfinite(R)):
         return None
     Rc = R - np.add.reduceat(win.ws[:, None] * R, win.starts, axis=0)[win.piece]
-    gamma, *_ = np.linalg.lstsq(win.prob.weight[:, None] * Rc, win.wyc, rcond=None)
+    gamma = least_squares_small(win.prob.weight[:, None] * Rc, win.wyc)
     if not abs(gamma[0]) > 1e-12:
         return None
     rest = win.prob.y - R @ gamma
@@ -170,6 +171,19 @@ def linear_start(win: Windows, lay: Layout, td, regressors: list, delay_samples:
     theta = np.concatenate([td, gamma[1:] / gamma[0], [delay_samples] * lay.n_delay, levels[win.first_piece],
                             gamma[0] * win.alpha0])
     return cost, theta
+
+
+def least_squares_small(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``argmin ‖a x - b‖`` for a tall ``a`` of a few columns: from the R factor of ``[a b]`` (compiled
+    Householder QR), ``numpy.linalg.lstsq`` (minimum norm) when ``a`` is numerically rank deficient."""
+    t = r_factor(np.column_stack([a, b]))
+    k = a.shape[1]
+    d = np.abs(np.diag(t)[:k])
+    if d.min() <= 1e-10 * d.max():
+        return np.linalg.lstsq(a, b, rcond=None)[0]
+    from scipy.linalg import solve_triangular
+
+    return solve_triangular(t[:k, :k], t[:k, k], check_finite=False)
 
 
 def start_poles(prob: Problem, lay: Layout, omega_lo: float, omega_hi: float, alpha0) -> list[np.ndarray]:

@@ -1,0 +1,120 @@
+"""The step fit's least squares on n + 1 rows: the same Levenberg-Marquardt iterates, a fraction of the work.
+
+MINPACK's Levenberg-Marquardt (``scipy.optimize.least_squares(method="lm")``) uses the residual
+``r`` (m rows) only through its norm, and the Jacobian ``J`` (m x n) only through a QR factorisation:
+its step, scaling, gradient test and predicted reduction depend on ``JᵀJ``, ``Jᵀr`` and ``‖r‖`` alone.
+With ``[r J] = U T`` (``U`` m x (n+1) orthonormal, ``T`` upper triangular, ``T[0, 0] = ‖r‖``), the
+problem of n + 1 rows
+
+    g(θ) = (‖r(θ)‖, 0, ..., 0),      J_g(θ) = T[:, 1:]
+
+has the same ``‖g‖``, ``J_gᵀJ_g = JᵀJ`` and ``J_gᵀg = Jᵀr`` at every point, so the optimiser takes the
+same steps (in exact arithmetic) while its own QR is of an (n+1) x n matrix instead of m x n (m is
+thousands of rows, n a dozen or two).  ``T`` is computed by Householder QR in a compiled kernel
+(:func:`householder_r`), as stable as MINPACK's own QR.
+
+References
+----------
+J. J. Moré, "The Levenberg-Marquardt algorithm: implementation and theory", Numerical Analysis,
+Lecture Notes in Mathematics 630, 1978 (the step from R and Qᵀr).  T. Fukaya et al., "CholeskyQR2:
+a simple and communication-avoiding algorithm for computing a tall-skinny QR factorization", 2014.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def householder_r(at: np.ndarray) -> np.ndarray:
+    """The R factor (k x k, upper triangular, ``R[0, 0] >= 0``) of ``A = at.T`` (m x k, m >= k) by Householder QR.
+
+    ``at`` is ``A`` transposed, C-contiguous (each column of ``A`` a contiguous row), and is overwritten.
+    The reflections of the columns to the right are dot products and updates along contiguous rows
+    (reassociated sums: vectorised, rounding of the order of a plain dot product).
+    """
+    k, m = at.shape
+    r = np.zeros((k, k))
+    for j in range(k):
+        v = at[j, j:]
+        norm2 = 0.0
+        for i in range(v.size):
+            norm2 += v[i] * v[i]
+        norm = np.sqrt(norm2)
+        if norm == 0.0:
+            continue                      # a zero column: R[j, j] = 0, nothing to reflect
+        alpha = -norm if v[0] > 0 else norm
+        v0 = v[0] - alpha                 # v - alpha e1, with |v0| = |v[0]| + norm (no cancellation)
+        vnorm2 = norm2 - v[0] * v[0] + v0 * v0
+        v[0] = v0
+        r[j, j] = alpha
+        for c in range(j + 1, k):
+            w = at[c, j:]
+            s = 0.0
+            for i in range(v.size):
+                s += v[i] * w[i]
+            f = 2.0 * s / vnorm2
+            for i in range(v.size):
+                w[i] -= f * v[i]
+            r[j, c] = w[0]
+    if r[0, 0] < 0.0:
+        for c in range(k):
+            r[0, c] = -r[0, c]
+    return r
+
+
+def r_factor(a: np.ndarray) -> np.ndarray:
+    """An upper-triangular ``T`` with ``TᵀT = AᵀA`` and ``T[0, 0] >= 0`` for a tall ``A`` (m x k, m >= k)."""
+    return householder_r(np.array(a.T, order="C", dtype=float))
+
+
+class CompressedProblem:
+    """``residual`` and ``jacobian`` of a step fit's problem on n + 1 rows (module docstring).
+
+    Parameters
+    ----------
+    prob : Problem
+        The step fit's problem, rows set.
+    lay : Layout
+
+    Notes
+    -----
+    The full residual at the last point is kept: MINPACK asks for the Jacobian where it has just
+    evaluated the residual, and the forward differences of the dynamic parameters start from the
+    model computed there.
+    """
+
+    def __init__(self, prob, lay):
+        self.prob, self.lay = prob, lay
+        self._at = None
+        self._steps = self._r = None
+
+    def _evaluate(self, theta: np.ndarray) -> None:
+        if self._at is not None and np.array_equal(theta, self._at):
+            return
+        prob, lay = self.prob, self.lay
+        steps = prob.step_models([lay.sensor_tf(theta, prob.sample_time_s)], theta[lay.alpha_slice])[:, 0]
+        model = steps.copy()
+        y0 = theta[lay.y0_slice]
+        for r, sl in enumerate(prob.row_slices):
+            model[sl] += y0[r]
+        self._at, self._steps, self._r = np.array(theta, dtype=float), steps, prob.weight * (model - prob.y)
+
+    def full_residual(self, theta: np.ndarray) -> np.ndarray:
+        """The weighted residual on all fitted rows (:meth:`Problem.residual`)."""
+        self._evaluate(theta)
+        return self._r
+
+    def residual(self, theta: np.ndarray) -> np.ndarray:
+        """``(‖r‖, 0, ..., 0)``, ``lay.size + 1`` rows."""
+        self._evaluate(theta)
+        out = np.zeros(self.lay.size + 1)
+        out[0] = np.sqrt(np.dot(self._r, self._r))
+        return out
+
+    def jacobian(self, theta: np.ndarray) -> np.ndarray:
+        """``T[:, 1:]`` of ``[r J] = U T``: (lay.size + 1, lay.size)."""
+        self._evaluate(theta)
+        jac = self.prob.jacobian(theta, self.lay, base_steps=self._steps)
+        t = r_factor(np.column_stack([self._r, jac]))
+        return t[:, 1:]
