@@ -237,7 +237,7 @@ def steiglitz_mcbride_poles(prob: Problem, npl: int, alpha0, iterations: int = 8
         A, bb = np.vstack(rows), np.concatenate(rhs)
         if not np.all(np.isfinite(A)):
             return None
-        coef, *_ = np.linalg.lstsq(A, bb, rcond=None)
+        coef = least_squares_small(A, bb)
         a_new = np.concatenate([[1.0], coef[:npl]])
         z = np.roots(a_new)
         if np.any(np.abs(z) >= 1.0):   # keep the prefilter stable
