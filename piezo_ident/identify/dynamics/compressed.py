@@ -48,14 +48,27 @@ def householder_r(at: np.ndarray) -> np.ndarray:
         vnorm2 = norm2 - v[0] * v[0] + v0 * v0
         v[0] = v0
         r[j, j] = alpha
-        for c in range(j + 1, k):
+        c = j + 1
+        while c + 1 < k:                  # two columns per pass over v
+            w1, w2 = at[c, j:], at[c + 1, j:]
+            s1 = s2 = 0.0
+            for i in range(v.size):
+                s1 += v[i] * w1[i]
+                s2 += v[i] * w2[i]
+            f1, f2 = 2.0 * s1 / vnorm2, 2.0 * s2 / vnorm2
+            for i in range(v.size):
+                w1[i] -= f1 * v[i]
+                w2[i] -= f2 * v[i]
+            r[j, c], r[j, c + 1] = w1[0], w2[0]
+            c += 2
+        if c < k:
             w = at[c, j:]
-            s = 0.0
+            s1 = 0.0
             for i in range(v.size):
-                s += v[i] * w[i]
-            f = 2.0 * s / vnorm2
+                s1 += v[i] * w[i]
+            f1 = 2.0 * s1 / vnorm2
             for i in range(v.size):
-                w[i] -= f * v[i]
+                w[i] -= f1 * v[i]
             r[j, c] = w[0]
     if r[0, 0] < 0.0:
         for c in range(k):
@@ -115,6 +128,7 @@ class CompressedProblem:
     def jacobian(self, theta: np.ndarray) -> np.ndarray:
         """``T[:, 1:]`` of ``[r J] = U T``: (lay.size + 1, lay.size)."""
         self._evaluate(theta)
-        jac = self.prob.jacobian(theta, self.lay, base_steps=self._steps)
-        t = r_factor(np.column_stack([self._r, jac]))
-        return t[:, 1:]
+        at = np.empty((self.lay.size + 1, self.prob.n_rows))     # [r J] transposed, as the QR kernel takes it
+        at[0] = self._r
+        self.prob.jacobian(theta, self.lay, base_steps=self._steps, out_t=at[1:])
+        return householder_r(at)[:, 1:]

@@ -330,23 +330,28 @@ class Problem:
         """Weighted residual on the fitted rows: what the least squares minimise."""
         return self.weight * (self.model(theta, lay) - self.y)
 
-    def jacobian(self, theta: np.ndarray, lay, central: bool = False, base_steps: np.ndarray | None = None) -> np.ndarray:
-        """d residual / d theta: exact for the levels and amplitudes, finite differences for D(s).
+    def jacobian(self, theta: np.ndarray, lay, central: bool = False, base_steps: np.ndarray | None = None,
+                 out_t: np.ndarray | None = None) -> np.ndarray:
+        """d residual / d theta, (n_rows, lay.size): exact for the levels and amplitudes, finite differences for D(s).
 
         ``base_steps``: the step part of the model at ``theta`` (``step_models`` of its response), when the
-        caller has it (forward differences then start from it).
+        caller has it (forward differences then start from it).  ``out_t``: an array of shape
+        (lay.size, n_rows) to write the transposed Jacobian into (the result is then its transpose, a view).
         """
-        jac = np.zeros((self.n_rows, lay.size))
+        jt = np.empty((lay.size, self.n_rows)) if out_t is None else out_t
+        w = self.weight
         columns = self.step_columns(*lay.sensor_tf(theta, self.sample_time_s))
-        jac[:, lay.y0_slice] = self.weight[:, None] * self.level_columns()
-        jac[:, lay.alpha_slice] = self.weight[:, None] * columns
+        jt[lay.alpha_slice] = (w[:, None] * columns).T
+        jt[lay.y0_slice] = 0.0
+        for r, sl in enumerate(self.row_slices):
+            jt[lay.n_dyn + r, sl] = w[sl]
         # the dynamic parameters by finite differences, the models of all the moved parameters in one sum
         alpha = theta[lay.alpha_slice]
-        jac[:, : lay.n_dyn] = self.weight[:, None] * finite_differences(
+        jt[: lay.n_dyn] = (w[:, None] * finite_differences(
             lambda points: self.step_models([lay.sensor_tf(t, self.sample_time_s) for t in points], alpha),
             theta, range(lay.n_dyn), central=central, vectorised=True,
-            base=None if central or base_steps is None else base_steps)
-        return jac
+            base=None if central or base_steps is None else base_steps)).T
+        return jt.T
 
 
 def tau_samples(poles, sample_time_s: float) -> float:
