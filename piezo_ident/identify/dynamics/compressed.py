@@ -41,8 +41,10 @@ def householder_r(at: np.ndarray) -> np.ndarray:
         for i in range(v.size):
             norm2 += v[i] * v[i]
         norm = np.sqrt(norm2)
-        if norm == 0.0:
-            continue                      # a zero column: R[j, j] = 0, nothing to reflect
+        if norm == 0.0:                   # a zero column: R[j, j] = 0, nothing to reflect
+            for c in range(j + 1, k):
+                r[j, c] = at[c, j]
+            continue
         alpha = -norm if v[0] > 0 else norm
         v0 = v[0] - alpha                 # v - alpha e1, with |v0| = |v[0]| + norm (no cancellation)
         vnorm2 = norm2 - v[0] * v[0] + v0 * v0

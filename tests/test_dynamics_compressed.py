@@ -1,0 +1,113 @@
+"""The step fit's least squares on n + 1 rows (identify/dynamics/compressed.py) against the full problem.
+
+The compressed problem must carry everything MINPACK's Levenberg-Marquardt uses: ``‖r‖``, ``JᵀJ`` and
+``Jᵀr`` (to rounding: 1e-10 relative to their scale), and the refinement from it must land where
+``scipy.optimize.least_squares`` lands on all the fitted rows (1e-3 standard deviations of each
+parameter: far below anything a user could see, far above rounding).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.signal import lfilter
+
+from piezo_ident.identify.dynamics.compressed import CompressedProblem, householder_r, r_factor
+from piezo_ident.identify.dynamics.layout import Layout
+from piezo_ident.identify.dynamics.records import StepRecord
+from piezo_ident.identify.dynamics.rows import Problem, resolved_for, rough_tau_samples
+from piezo_ident.identify.dynamics.starts import least_squares_small, ranked_starts
+from piezo_ident.identify.dynamics.uncertainty import parameter_covariance
+from piezo_ident.models.dynamics import Dynamics
+
+TS = 2e-4
+
+
+@settings(max_examples=40, deadline=None)
+@given(m=st.integers(20, 3000), k=st.integers(1, 25), spread=st.floats(0.0, 6.0), seed=st.integers(0, 2**31 - 1))
+def test_r_factor_is_the_r_of_householder_qr(m, k, spread, seed):
+    """|R| equals LAPACK's up to the rows' signs; RᵀR = AᵀA; R[0, 0] >= 0 (columns of norms over 10^spread)."""
+    from scipy.linalg import qr
+
+    k = min(k, m)
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(m, k)) * 10.0 ** rng.uniform(-spread, spread, k)
+    t = r_factor(a)
+    ref = qr(a, mode="r")[0][:k]
+    scale = np.linalg.norm(a, axis=0)
+    assert t[0, 0] >= 0.0
+    assert np.allclose(np.tril(t, -1), 0.0)
+    np.testing.assert_allclose(np.abs(t) / scale, np.abs(ref) / scale, atol=1e-12)
+    np.testing.assert_allclose((t.T @ t) / np.outer(scale, scale), (a.T @ a) / np.outer(scale, scale), atol=1e-12)
+
+
+def test_r_factor_of_a_zero_column_and_a_negative_first_entry():
+    a = np.column_stack([-np.ones(50), np.zeros(50), np.arange(50.0)])
+    t = householder_r(np.array(a.T, order="C"))
+    assert t[0, 0] == pytest.approx(np.sqrt(50.0))
+    assert t[1, 1] == 0.0
+    np.testing.assert_allclose(t.T @ t, a.T @ a, atol=1e-9)
+
+
+def test_small_least_squares_matches_lstsq_and_falls_back_when_rank_deficient():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(400, 4)), rng.normal(size=400)
+    np.testing.assert_allclose(least_squares_small(a, b), np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-12)
+    a[:, 3] = a[:, 0] + a[:, 1]          # rank 3: the minimum-norm solution, as lstsq gives it
+    np.testing.assert_allclose(least_squares_small(a, b), np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-10)
+
+
+def _step_problem(zeros, poles, n_zeros, n_poles, seed=0):
+    """A 6-step train of D (3 µm/V, 20 nm noise) as the step fit sets it up: (problem, layout, lo, hi, starts)."""
+    dyn = Dynamics(zeros=zeros, poles=poles)
+    levels = [0.0, 4.0, -2.0, 7.0, 1.0, 9.0, 3.0]
+    u = np.concatenate([np.full(300 if j == 0 else 600, lv) for j, lv in enumerate(levels)])
+    b, a = dyn.sensor_tf(TS)
+    rng = np.random.default_rng(seed)
+    y = 0.4 + 3.0 * lfilter(b, a, u) + rng.normal(0.0, 0.02, u.size)
+    prob = Problem.from_records([StepRecord(u, y, TS)])
+    omega_lo, omega_hi = prob.omega_range()
+    lay = Layout(n_zeros, n_poles, float(np.sqrt(omega_lo * omega_hi)), 1, prob.n_steps)
+    lo, hi = lay.bounds(omega_lo, omega_hi)
+    lay.lo_den, lay.hi_den = lo[:n_poles], hi[:n_poles]
+    prob.set_rows(resolved_for(rough_tau_samples(prob), prob.n_steps))
+    starts = ranked_starts(prob, lay, lo, hi, omega_lo, omega_hi, 2)
+    return prob, lay, lo, hi, starts
+
+
+def test_compressed_problem_carries_the_norm_the_normal_matrix_and_the_gradient():
+    prob, lay, lo, hi, starts = _step_problem([-3000.0], [-400.0, -2500.0], 1, 2)
+    theta = np.clip(starts[0], lo + 1e-9, hi - 1e-9) * 1.01          # off the optimum: a real gradient
+    small = CompressedProblem(prob, lay)
+    g, jg = small.residual(theta), small.jacobian(theta)
+    r, j = prob.residual(theta, lay), prob.jacobian(theta, lay)
+    assert g.shape == (lay.size + 1,) and jg.shape == (lay.size + 1, lay.size)
+    assert np.linalg.norm(g) == pytest.approx(np.linalg.norm(r), rel=1e-12)
+    scale = np.linalg.norm(j, axis=0)
+    np.testing.assert_allclose((jg.T @ jg) / np.outer(scale, scale), (j.T @ j) / np.outer(scale, scale), atol=1e-10)
+    np.testing.assert_allclose(jg.T @ g / scale, j.T @ r / scale, atol=1e-10 * np.linalg.norm(r))
+
+
+@pytest.mark.parametrize("zeros, poles, nz, npl", [
+    ([], [-300.0], 0, 1),
+    ([-3000.0], [-400.0, -2500.0], 1, 2),
+    ([], [-150.0 + 900.0j, -150.0 - 900.0j, -4000.0], 0, 3),
+    ([-2500.0, 4000.0], [-300.0, -2200.0], 2, 2),
+])
+def test_levenberg_marquardt_on_n_plus_1_rows_lands_where_the_full_problem_does(zeros, poles, nz, npl):
+    from scipy.optimize import least_squares
+
+    prob, lay, lo, hi, starts = _step_problem(zeros, poles, nz, npl)
+    opts = dict(x_scale="jac", method="lm", max_nfev=400, xtol=1e-10, ftol=1e-10, gtol=1e-10)
+    theta0 = np.clip(starts[0], lo + 1e-9, hi - 1e-9)
+    full = least_squares(prob.residual, theta0, jac=prob.jacobian, args=(lay,), **opts)
+    small = CompressedProblem(prob, lay)
+    comp = least_squares(small.residual, theta0, jac=small.jacobian, **opts)
+    assert full.status > 0 and comp.status > 0
+    assert comp.cost == pytest.approx(full.cost, rel=1e-9)
+    resid = prob.residual(full.x, lay)
+    cov, _ = parameter_covariance(resid, prob.jacobian(full.x, lay, central=True), resid / prob.weight)
+    sigma = np.sqrt(np.diag(cov))
+    assert np.all(np.abs(comp.x - full.x) <= 1e-3 * sigma + 1e-9 * np.abs(full.x))
