@@ -16,7 +16,7 @@ import itertools
 import numpy as np
 
 from piezo_ident.errors import FitError
-from piezo_ident.identify.dynamics.compressed import r_factor
+from piezo_ident.identify.dynamics.compressed import householder_r
 from piezo_ident.identify.dynamics.layout import Layout, sensor_tf_x
 from piezo_ident.identify.dynamics.rows import Problem
 
@@ -176,8 +176,11 @@ def linear_start(win: Windows, lay: Layout, td, regressors: list, delay_samples:
 def least_squares_small(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``argmin ‖a x - b‖`` for a tall ``a`` of a few columns: from the R factor of ``[a b]`` (compiled
     Householder QR), ``numpy.linalg.lstsq`` (minimum norm) when ``a`` is numerically rank deficient."""
-    t = r_factor(np.column_stack([a, b]))
     k = a.shape[1]
+    at = np.empty((k + 1, a.shape[0]))           # [a b] transposed, as the QR kernel takes it
+    at[:k] = a.T
+    at[k] = b
+    t = householder_r(at)
     d = np.abs(np.diag(t)[:k])
     if d.min() <= 1e-10 * d.max():
         return np.linalg.lstsq(a, b, rcond=None)[0]
