@@ -33,3 +33,14 @@ def test_benchmark_smoke_run():
                                    "resonant stage (beside, its own time)"}
     assert sum(v for k, v in demo["stages"].items() if "beside" not in k) <= demo["seconds"]
     assert demo["seconds"] > demo["baseline_seconds"] > 0 and demo["cpu_seconds"] > 0
+
+
+@pytest.mark.slow
+def test_step_fit_benchmark_smoke_run():
+    """The step-fit benchmark runs, and the n+1-row search chooses what the all-rows search chooses."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_step_fit.py"), "--smoke", "--json"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = json.loads(proc.stdout)["step_fit"]
+    assert [r["orders"] for r in rows] == [[2, 2]]           # the paper's eq. 8 from one 10 V step
+    assert all(r["cpu_seconds"] > 0 and r["baseline_cpu_seconds"] > 0 for r in rows)
