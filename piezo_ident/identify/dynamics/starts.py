@@ -16,6 +16,7 @@ import itertools
 import numpy as np
 
 from piezo_ident.errors import FitError
+from piezo_ident.identify.dynamics.compressed import householder_r
 from piezo_ident.identify.dynamics.layout import Layout, sensor_tf_x
 from piezo_ident.identify.dynamics.rows import Problem
 
@@ -91,7 +92,7 @@ class Windows:
         numx[0] = 1.0                      # x^power
         b, a = sensor_tf_x(numx, lay.den_x(td), lay.omega, win.sample_time_s, lay.poles(td),
                            delay_samples * win.sample_time_s)
-        return win.step_columns(b, a) @ self.alpha0
+        return win.step_models([(b, a)], self.alpha0)[:, 0]
 
 
 def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_lo: float, omega_hi: float,
@@ -161,7 +162,7 @@ def linear_start(win: Windows, lay: Layout, td, regressors: list, delay_samples:
     if not np.all(np.isfinite(R)):
         return None
     Rc = R - np.add.reduceat(win.ws[:, None] * R, win.starts, axis=0)[win.piece]
-    gamma, *_ = np.linalg.lstsq(win.prob.weight[:, None] * Rc, win.wyc, rcond=None)
+    gamma = least_squares_small(win.prob.weight[:, None] * Rc, win.wyc)
     if not abs(gamma[0]) > 1e-12:
         return None
     rest = win.prob.y - R @ gamma
@@ -170,6 +171,22 @@ def linear_start(win: Windows, lay: Layout, td, regressors: list, delay_samples:
     theta = np.concatenate([td, gamma[1:] / gamma[0], [delay_samples] * lay.n_delay, levels[win.first_piece],
                             gamma[0] * win.alpha0])
     return cost, theta
+
+
+def least_squares_small(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``argmin ‖a x - b‖`` for a tall ``a`` of a few columns: from the R factor of ``[a b]`` (compiled
+    Householder QR), ``numpy.linalg.lstsq`` (minimum norm) when ``a`` is numerically rank deficient."""
+    k = a.shape[1]
+    at = np.empty((k + 1, a.shape[0]))           # [a b] transposed, as the QR kernel takes it
+    at[:k] = a.T
+    at[k] = b
+    t = householder_r(at)
+    d = np.abs(np.diag(t)[:k])
+    if d.min() <= 1e-10 * d.max():
+        return np.linalg.lstsq(a, b, rcond=None)[0]
+    from scipy.linalg import solve_triangular
+
+    return solve_triangular(t[:k, :k], t[:k, k], check_finite=False)
 
 
 def start_poles(prob: Problem, lay: Layout, omega_lo: float, omega_hi: float, alpha0) -> list[np.ndarray]:
@@ -223,7 +240,7 @@ def steiglitz_mcbride_poles(prob: Problem, npl: int, alpha0, iterations: int = 8
         A, bb = np.vstack(rows), np.concatenate(rhs)
         if not np.all(np.isfinite(A)):
             return None
-        coef, *_ = np.linalg.lstsq(A, bb, rcond=None)
+        coef = least_squares_small(A, bb)
         a_new = np.concatenate([[1.0], coef[:npl]])
         z = np.roots(a_new)
         if np.any(np.abs(z) >= 1.0):   # keep the prefilter stable
