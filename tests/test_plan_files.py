@@ -164,6 +164,22 @@ def test_mat_plans_round_trip(tmp_path):
     assert np.all(rec["y"] == 1.0)
 
 
+def test_uncompressed_mat_plan_holds_the_same_signals_and_is_compressed_by_simulate_plan(tmp_path):
+    # the demo writes its plan uncompressed (simulate-plan rewrites every file at once, compressed)
+    plan, packed = write_experiment_plan(tmp_path / "packed", fmt="mat", duration="short", sample_time_s=1e-3)
+    _, loose = write_experiment_plan(tmp_path / "loose", fmt="mat", compress=False, duration="short",
+                                     sample_time_s=1e-3)
+    e = plan.experiments[0]
+    a = load_experiment(tmp_path / "packed", read_plan(tmp_path / "packed"), e, require_outputs=False)
+    b = load_experiment(tmp_path / "loose", read_plan(tmp_path / "loose"), e, require_outputs=False)
+    for col in ("t", "u_y", "u_z"):
+        np.testing.assert_array_equal(a[col], b[col])
+    loose_size = loose[0].stat().st_size
+    assert loose_size > 2 * packed[0].stat().st_size
+    write_outputs(loose[0], {"y": np.zeros(e.n_samples), "z": np.zeros(e.n_samples)})
+    assert loose[0].stat().st_size < loose_size            # written back compressed, with two more columns
+
+
 def test_excite_refuses_a_directory_that_is_not_empty_or_a_file(tmp_path, short_plan):
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "old.csv").write_text("t\n0\n")

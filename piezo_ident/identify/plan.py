@@ -360,8 +360,10 @@ def _check_inside(inputs: dict, limits: dict, kind: str) -> None:
             raise AssertionError(f"the {kind} design left the limits or its rest on axis {ax}")
 
 
-def write_experiment_plan(plan_dir, *, fmt: str = "csv", **design) -> tuple[Plan, list]:
+def write_experiment_plan(plan_dir, *, fmt: str = "csv", compress: bool = True, **design) -> tuple[Plan, list]:
     """Design a plan (:func:`design_plan` with ``design``) and write it into ``plan_dir`` (the ``excite`` command).
+
+    ``compress``: as :func:`piezo_ident.io.plan.write_plan` (``.mat`` files only).
 
     Returns
     -------
@@ -383,7 +385,7 @@ def write_experiment_plan(plan_dir, *, fmt: str = "csv", **design) -> tuple[Plan
     plan = design_plan(**design)
     plan = replace(plan, experiments=tuple(replace(e, file=e.file.rsplit(".", 1)[0] + f".{fmt}")
                                            for e in plan.experiments))
-    return plan, write_plan(plan, plan_dir, fmt)
+    return plan, write_plan(plan, plan_dir, fmt, compress=compress)
 
 
 def plan_summary(plan: Plan) -> dict:

@@ -194,11 +194,11 @@ def _csv_bytes(columns: dict[str, np.ndarray]) -> bytes:
     return buf.getvalue().encode("ascii")
 
 
-def _mat_bytes(columns: dict[str, np.ndarray]) -> bytes:
+def _mat_bytes(columns: dict[str, np.ndarray], compress: bool = True) -> bytes:
     from scipy.io import savemat
 
     buf = io.BytesIO()
-    savemat(buf, {k: np.asarray(v, dtype=float).reshape(-1, 1) for k, v in columns.items()}, do_compression=True)
+    savemat(buf, {k: np.asarray(v, dtype=float).reshape(-1, 1) for k, v in columns.items()}, do_compression=compress)
     return buf.getvalue()
 
 
@@ -224,7 +224,7 @@ def check_plan_dir(plan_dir: str | os.PathLike) -> Path:
     return d
 
 
-def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv") -> list[Path]:
+def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv", *, compress: bool = True) -> list[Path]:
     """Write the plan's files and ``plan.json`` into a new (or empty) directory, all or nothing.
 
     Parameters
@@ -234,6 +234,10 @@ def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv") -> lis
     plan_dir : path-like
         Created; an existing directory must be empty.
     fmt : {'csv', 'csv.gz', 'mat'}
+    compress : bool
+        ``.mat`` files zlib-compressed inside (MATLAB's compression, a fifth of the size); False: written
+        uncompressed, about twice as fast, for files that are rewritten at once (``simulate-plan`` after
+        ``excite`` in the demo, which compresses them then).
 
     Returns
     -------
@@ -256,7 +260,7 @@ def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv") -> lis
     with staged_directory(target) as staging:
         for exp in plan.experiments:
             cols = experiment_columns(plan, exp)
-            data = _mat_bytes(cols) if fmt == "mat" else _csv_bytes(cols)
+            data = _mat_bytes(cols, compress) if fmt == "mat" else _csv_bytes(cols)
             if fmt == "csv.gz":
                 data = gzip_bytes(data)
             write_bytes_atomic(staging / exp.file, data)

@@ -103,7 +103,9 @@ def record_default_plan(plan_dir: str | Path, device, seed: int = PLAN_SEED, fmt
     from piezo_ident.identify.plan import write_experiment_plan
     from piezo_ident.simulate.plan import simulate_plan
 
-    plan, _ = write_experiment_plan(plan_dir, fmt=fmt)
+    # simulate-plan rewrites every file at once (compressed again when the format compresses): the first
+    # write need not spend its CPU on zlib (a .mat plan: 0.7 s of the demo's excite step)
+    plan, _ = write_experiment_plan(plan_dir, fmt=fmt, compress=False)
     return plan, simulate_plan(plan_dir, device, np.random.default_rng(seed))
 
 
