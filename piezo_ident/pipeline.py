@@ -87,8 +87,8 @@ def run_pipeline(dataset_dir: str | Path | None, out_dir: str | Path, *, settlin
     ----------
     dataset_dir : path-like or None
         A recorded plan (``plan.json`` and its files with y and z, e.g. ``datasets/paper-cantilever``);
-        None: the default plan is written into ``out_dir/plan`` (``excite``, in ``.mat`` files: the fastest to
-        write and read) and played on ``device_model`` (``simulate-plan``).
+        None: the default plan is written into ``out_dir/plan`` (``excite``, in uncompressed ``.mat`` files:
+        the fastest to write and read) and played on ``device_model`` (``simulate-plan``).
     out_dir : path-like
         Where ``model.json``, ``controller.json`` (the full design; with cross terms cancelling the coupling
         when the model has coupling paths), ``controller_decentralised.json`` (the same without cross terms),
@@ -150,7 +150,8 @@ def _recorded_plan(out_dir: Path, dataset_dir, device_model, play_seed, say):
     from piezo_ident.simulate.dataset import PLAN_SEED, record_default_plan
 
     seed = PLAN_SEED if play_seed is None else play_seed
-    plan, simulated = record_default_plan(out_dir / "plan", device_model, seed, fmt="mat")
+    # uncompressed .mat: 27 MB instead of 7 MB, but no zlib (0.7 s of CPU to write, 0.1 s per reading)
+    plan, simulated = record_default_plan(out_dir / "plan", device_model, seed, fmt="mat", compress=False)
     say(f"excite: the default plan, {len(plan.experiments)} files, {plan.total_duration_s:.0f} s of rig time; "
         f"simulate-plan: played on {device_model} (seed {seed})")
     return out_dir / "plan", simulated

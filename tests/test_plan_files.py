@@ -178,6 +178,11 @@ def test_uncompressed_mat_plan_holds_the_same_signals_and_is_compressed_by_simul
     assert loose_size > 2 * packed[0].stat().st_size
     write_outputs(loose[0], {"y": np.zeros(e.n_samples), "z": np.zeros(e.n_samples)})
     assert loose[0].stat().st_size < loose_size            # written back compressed, with two more columns
+    e1, size1 = plan.experiments[1], loose[1].stat().st_size
+    write_outputs(loose[1], {"y": np.ones(e1.n_samples), "z": np.zeros(e1.n_samples)}, compress=False)
+    assert loose[1].stat().st_size > size1                  # uncompressed, two more columns
+    rec = load_experiment(tmp_path / "loose", read_plan(tmp_path / "loose"), plan.experiments[1])
+    assert np.all(rec["y"] == 1.0)
 
 
 def test_excite_refuses_a_directory_that_is_not_empty_or_a_file(tmp_path, short_plan):

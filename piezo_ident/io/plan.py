@@ -396,7 +396,7 @@ def load_recordings(plan_dir: str | os.PathLike, plan: Plan | None = None) -> di
     return {e.file: load_experiment(plan_dir, plan, e) for e in plan.experiments}
 
 
-def write_outputs(path: str | os.PathLike, outputs: dict[str, np.ndarray]) -> None:
+def write_outputs(path: str | os.PathLike, outputs: dict[str, np.ndarray], *, compress: bool = True) -> None:
     """Put measured output columns (µm) into a plan file, keeping its rows and every other column, atomically.
 
     Parameters
@@ -405,6 +405,9 @@ def write_outputs(path: str | os.PathLike, outputs: dict[str, np.ndarray]) -> No
         A ``.csv``, ``.csv.gz`` or ``.mat`` file of a plan.
     outputs : dict
         ``{'y': ..., 'z': ...}``, each of the file's length; existing columns of those names are replaced.
+    compress : bool
+        A ``.mat`` file written zlib-compressed inside (as :func:`write_plan`); False: about four times the
+        size, written and read faster.
     """
     path = Path(path)
     if path.suffix == ".mat":
@@ -413,7 +416,7 @@ def write_outputs(path: str | os.PathLike, outputs: dict[str, np.ndarray]) -> No
         data = {k: v for k, v in loadmat(path).items() if not k.startswith("__")}
         data.update({k: np.asarray(v, dtype=float).reshape(-1, 1) for k, v in outputs.items()})
         buf = io.BytesIO()
-        savemat(buf, data, do_compression=True)
+        savemat(buf, data, do_compression=compress)
         write_bytes_atomic(path, buf.getvalue())
         return
     import pandas as pd

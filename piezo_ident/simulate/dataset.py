@@ -93,8 +93,11 @@ def write_paper_experiment(out_dir: str | Path, plant: Cantilever | None = None,
     return written
 
 
-def record_default_plan(plan_dir: str | Path, device, seed: int = PLAN_SEED, fmt: str = PLAN_FORMAT):
+def record_default_plan(plan_dir: str | Path, device, seed: int = PLAN_SEED, fmt: str = PLAN_FORMAT, *,
+                        compress: bool = True):
     """``piezo-ident excite`` (the default plan) into a new or empty ``plan_dir``, then ``simulate-plan`` on ``device``.
+
+    ``compress``: the played ``.mat`` files compressed (:func:`piezo_ident.io.plan.write_outputs`).
 
     Returns
     -------
@@ -106,7 +109,7 @@ def record_default_plan(plan_dir: str | Path, device, seed: int = PLAN_SEED, fmt
     # simulate-plan rewrites every file at once (compressed again when the format compresses): the first
     # write need not spend its CPU on zlib (a .mat plan: 0.7 s of the demo's excite step)
     plan, _ = write_experiment_plan(plan_dir, fmt=fmt, compress=False)
-    return plan, simulate_plan(plan_dir, device, np.random.default_rng(seed))
+    return plan, simulate_plan(plan_dir, device, np.random.default_rng(seed), compress=compress)
 
 
 def make_paper_dataset(out_dir: str | Path, seed: int = DEFAULT_SEED, plan_seed: int = PLAN_SEED) -> list[Path]:

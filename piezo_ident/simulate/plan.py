@@ -67,7 +67,8 @@ def device_from(device, sample_time_s: float) -> Cantilever:
         raise ModelError(f"{where} cannot serve as the simulated device: {exc}") from None
 
 
-def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator | None = None) -> SimulatedPlan:
+def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator | None = None, *,
+                  compress: bool = True) -> SimulatedPlan:
     """Play every file of a plan on a simulated device and write the measured outputs into the files.
 
     Parameters
@@ -80,6 +81,8 @@ def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator 
         from its sensor section).
     rng : numpy.random.Generator, optional
         Sensor noise; ``numpy.random.default_rng(0)`` when omitted.
+    compress : bool
+        ``.mat`` files written back compressed (:func:`~piezo_ident.io.plan.write_outputs`).
 
     Returns
     -------
@@ -119,7 +122,7 @@ def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator 
     files = []
     for exp in plan.experiments:
         path = plan_dir / exp.file
-        write_outputs(path, {ax: outputs[exp.file][ax] for ax in AXES})
+        write_outputs(path, {ax: outputs[exp.file][ax] for ax in AXES}, compress=compress)
         files.append(path)
     return SimulatedPlan(plan_dir=plan_dir, files=tuple(files), device=plant, total_duration_s=plan.total_duration_s,
                          static_um=static)
