@@ -164,3 +164,13 @@ def test_save_on_a_read_only_or_full_disk_is_one_input_error(tmp_path, monkeypat
     with pytest.raises(InputError, match="cannot write .*Read-only file system"):
         save_controller(c, target)
     assert target.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["c.json"]
+
+
+def test_poles_are_computed_once_and_handed_out_as_copies():
+    tf = DiscreteTF([0.2, 0.1], [1.0, -1.1, 0.3])
+    p = tf.poles()
+    np.testing.assert_allclose(np.sort(p.real), [0.5, 0.6], rtol=1e-12)
+    p[:] = 7.0                                   # the caller's copy: the filter's poles stay as they were
+    np.testing.assert_allclose(np.sort(tf.poles().real), [0.5, 0.6], rtol=1e-12)
+    assert tf.is_stable()
+    assert not DiscreteTF([1.0], [1.0, -1.0]).is_stable()

@@ -91,8 +91,12 @@ class DiscreteTF:
         return lfilter(self.b, self.a, np.asarray(x, dtype=np.float64))
 
     def poles(self) -> np.ndarray:
-        """Poles in the z-plane."""
-        return np.roots(np.trim_zeros(self.a, "b")) if self.a.size > 1 else np.zeros(0, dtype=complex)
+        """Poles in the z-plane (computed once per filter: the IMC design asks for them thousands of times)."""
+        p = self.__dict__.get("_poles")
+        if p is None:
+            p = np.roots(np.trim_zeros(self.a, "b")) if self.a.size > 1 else np.zeros(0, dtype=complex)
+            object.__setattr__(self, "_poles", p)
+        return p.copy()
 
     def zeros(self) -> np.ndarray:
         """Finite zeros in the z-plane (leading zeros of ``b`` are delays, not zeros)."""
