@@ -9,7 +9,7 @@ linear in the weights.
 
 The sensor model runs as a cascade of second-order sections (any order; a high-order polynomial in
 direct form loses accuracy with poles near the unit circle), over a vector of operators at each
-sample, so the loops run in SIMD registers; operator chunks run in parallel threads.
+sample, so the loops run in SIMD registers; operator chunks run in parallel threads (:func:`fit_bank`).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from piezo_ident.models.hysteresis import PIModel
 from piezo_ident.models.play import play
@@ -133,24 +133,66 @@ def _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1):
             nxt += 1
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def fit_bank(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, n_threads):
+def fit_bank(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, n_threads: int = 1) -> None:
     """Play bank, optionally with derivatives, through second-order sections, sampled at ``rows``.
 
     For operator i the state p_i and, when ``d_r`` has rows, its derivative wrt r_i (``d_r``)
     and wrt the initial-state parameter u_prev (``d_q``) are tracked, then passed through the
     sections ``sos`` (none: no filter), started at rest at their values before the first sample
     (``zi`` are the section states at rest at a unit input).  Only the rows listed (ascending) in
-    ``rows`` are written.  The operators are split into at most ``n_threads`` parallel chunks.
+    ``rows`` are written.  The operators are split into at most ``n_threads`` chunks of a multiple
+    of 8 operators, run by the compiled kernel in parallel threads (it releases the GIL).
+
+    Python threads rather than numba's ``parallel=True``: a parallel region cost about 4 ms of CPU
+    per call on top of 1-6 ms of work (its OpenMP threads spin after each region), and the radii
+    search calls the bank about a hundred times; loading that parallel kernel from the cache also
+    cost a fresh process about 0.1 s.
     """
     n = radii.shape[0]
-    n_chunks = max(1, min(n_threads, (n + 7) // 8))
+    # a second thread pays only for work well above the cost of handing it over (about 0.1 ms)
+    work = (int(rows[-1]) + 1 if rows.size else 0) * n
+    n_chunks = max(1, min(n_threads, (n + 7) // 8, work // _WORK_PER_THREAD + 1))
     size = ((n + n_chunks - 1) // n_chunks + 7) // 8 * 8
-    for c in prange(n_chunks):
-        i0 = c * size
-        i1 = min(n, i0 + size)
-        if i1 > i0:
-            _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1)
+    bounds = [(i0, min(n, i0 + size)) for i0 in range(0, n, size)] or [(0, 0)]
+    if len(bounds) == 1:
+        _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, 0, n)
+        return
+    pool = _thread_pool(len(bounds) - 1)
+    others = [pool.submit(_bank_chunk, u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1)
+              for i0, i1 in bounds[1:]]
+    i0, i1 = bounds[0]
+    _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1)
+    for job in others:
+        job.result()
+
+
+#: operator-samples below which the bank runs in one thread (about 0.5 ms of work)
+_WORK_PER_THREAD = 200_000
+_POOL: dict = {}
+
+
+def _thread_pool(workers: int):
+    """The threads that run the bank's further chunks (made once per process, reused)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = _POOL.get("pool")
+    if pool is None or pool._max_workers < workers:
+        pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="piezo-ident-bank")
+        _POOL["pool"] = pool
+    return pool
+
+
+def bank_threads() -> int:
+    """Threads the bank may use: numba's setting (``NUMBA_NUM_THREADS``, or ``numba.set_num_threads``).
+
+    ``numba.get_num_threads`` starts numba's threading layer, which this kernel does not need, so it is
+    asked only once that layer runs (e.g. after ``set_num_threads``); else the configured number.
+    """
+    from numba.np.ufunc import parallel
+
+    if parallel._is_initialized:
+        return int(numba.get_num_threads())
+    return int(numba.config.NUMBA_NUM_THREADS)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
@@ -304,7 +346,7 @@ def regressors(u: np.ndarray, radii: np.ndarray, u_prev: float | None, filt: Sen
     d_r = np.empty((rows.size if derivatives else 0, n))
     d_q = np.empty((rows.size if derivatives else 0, n))
     fit_bank(u, np.ascontiguousarray(radii, dtype=np.float64), z0, dr0, dq0, filt.sos, filt.zi, rows,
-             phi, d_r, d_q, numba.get_num_threads())
+             phi, d_r, d_q, bank_threads())
     if ones:
         phi[:, n] = 1.0
     return (phi, d_r, d_q) if derivatives else phi
