@@ -7,12 +7,59 @@ The model is linear in the weights (paper eq. 2); the analytic inverse of eq. 4-
 
 from __future__ import annotations
 
+import sys
+import threading
 import warnings
 
 import numpy as np
 
 from piezo_ident.errors import FitError
 from piezo_ident.identify.hysteresis.metrics import line_fit
+
+
+#: the background import of :func:`prefetch_solver` (its thread, and what it raised)
+_PREFETCH: dict = {}
+
+
+def prefetch_solver() -> None:
+    """Start importing cvxpy (with OSQP) in a background thread, for :func:`constrained_weights` to use later.
+
+    Importing cvxpy takes about 0.7 s (most of it scipy.stats, which cvxpy imports), as long as the rest of a
+    ``fit-hysteresis`` run's numerical work; the radii search before the constrained solve spends most of
+    its time in the compiled bank, which releases the GIL, so the import runs beside it.  Call it where the
+    calling thread's further imports are known not to be among cvxpy's (as ``fit_axis_hysteresis`` does,
+    after reading the recordings): two threads importing the same not-yet-loaded modules in opposite
+    orders can deadlock, which Python detects and reports as an import error in one of them.  The modules
+    both sides use (scipy.optimize, scipy.sparse, scipy.linalg) are imported here first, in the calling
+    thread.  A failure in the background (cvxpy missing, ...) is not lost: :func:`constrained_weights` then
+    imports cvxpy itself and reports it.  Does nothing when cvxpy is already imported or being imported.
+    """
+    if "cvxpy" in sys.modules or "thread" in _PREFETCH:
+        return
+    import scipy.linalg  # noqa: F401
+    import scipy.optimize  # noqa: F401
+    import scipy.sparse  # noqa: F401
+
+    def run():
+        try:
+            import cvxpy  # noqa: F401
+            import osqp  # noqa: F401
+        except BaseException as exc:        # reported by the import in constrained_weights
+            _PREFETCH["error"] = exc
+
+    thread = threading.Thread(target=run, name="piezo-ident-import-cvxpy", daemon=True)
+    _PREFETCH["thread"] = thread
+    thread.start()
+
+
+def _cvxpy():
+    """cvxpy, once a background import of :func:`prefetch_solver` (if any) has ended."""
+    thread = _PREFETCH.get("thread")
+    if thread is not None:
+        thread.join()
+    import cvxpy
+
+    return cvxpy
 
 
 def _osqp_polish_key() -> str:
@@ -61,7 +108,7 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     ----------
     Paper eq. 2 (linear in the weights) and eq. 5 (the partial sums must stay positive).
     """
-    import cvxpy as cp
+    cp = _cvxpy()
 
     m, n = phi.shape
     a = np.column_stack([phi, np.ones(m)])
