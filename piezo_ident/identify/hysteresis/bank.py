@@ -120,6 +120,19 @@ def _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1):
                 for j in range(width):
                     if abs(z[t, j]) < _TINY:
                         z[t, j] = 0.0
+            if width == 3 * n:
+                # every operator has moved (d/du_prev = 0 from then on) and the filter has forgotten the
+                # time before: the d/du_prev signals are exactly 0 from here on, so they leave the loop
+                dead = True
+                for j in range(2 * n, 3 * n):
+                    if x[j] != 0.0:
+                        dead = False
+                for t in range(2 * n_sec):
+                    for j in range(2 * n, 3 * n):
+                        if z[t, j] != 0.0:
+                            dead = False
+                if dead:
+                    width = 2 * n
         for sec in range(n_sec):
             _section(x, z[2 * sec], z[2 * sec + 1], width,
                      sos[sec, 0], sos[sec, 1], sos[sec, 2], sos[sec, 4], sos[sec, 5])

@@ -147,16 +147,16 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
         r = np.concatenate([[0.0], np.cumsum(x[: n - 1])])
         return r, float(x[n - 1])
 
-    # The residual needs only the regressors, the Jacobian also their derivatives: least_squares asks
-    # for the Jacobian only at the points it accepts, so the derivatives are computed then, at the
-    # point whose residual was computed last (the regressors are the same bits either way).
+    # The regressors and their derivatives come from one pass of the bank (the derivatives cost it about
+    # twice the regressors alone): least_squares asks for the Jacobian at the points it accepts, nearly
+    # every point it tries, and always right after their residual.
     last: dict = {}
 
     def residual(x):
         key = x.tobytes()
         if last.get("key") != key:
             r, q0 = unpack(x)
-            a = regressors(u, r, q0, filt, rows, ones=True)
+            a, d_r, d_q = regressors(u, r, q0, filt, rows, derivatives=True, ones=True)
             col = np.linalg.norm(a, axis=0)
             col[col == 0] = 1.0
             a_s = a / col
@@ -167,15 +167,13 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
             over = r[-1] - r_max
             res = np.append(a @ coef - target, penalty * max(over, 0.0))
             last.clear()
-            last.update(key=key, res=res, a_s=a_s, cho=cho, w=coef[:n], over=over)
+            last.update(key=key, res=res, a_s=a_s, cho=cho, w=coef[:n], over=over, d_r=d_r, d_q=d_q)
         return last["res"]
 
     def jacobian(x):
         residual(x)
         if "jac" not in last:
-            r, q0 = unpack(x)
-            _, d_r, d_q = regressors(u, r, q0, filt, rows, derivatives=True)
-            w, a_s, cho = last["w"], last["a_s"], last["cho"]
+            w, a_s, cho, d_r, d_q = last["w"], last["a_s"], last["cho"], last["d_r"], last["d_q"]
             # d(A w)/d r_k = w_k d_r[:, k];  r_k = sum_{j<k} g_j
             dr_cols = d_r * w
             g = np.cumsum(dr_cols[:, ::-1], axis=1)[:, ::-1][:, 1:]
