@@ -108,10 +108,12 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     ----------
     Paper eq. 2 (linear in the weights) and eq. 5 (the partial sums must stay positive).
     """
-    cp = _cvxpy()
-
     m, n = phi.shape
-    a = np.column_stack([phi, np.ones(m)])
+    # [A; ridge | target; 0] (below) in one array: A = [phi, 1] is written once, scaled in place
+    aug = np.empty((m + n, n + 2))
+    a = aug[:m, : n + 1]
+    a[:, :n] = phi
+    a[:, n] = 1.0
     scale = np.linalg.norm(a, axis=0) / np.sqrt(m)
     scale[scale == 0] = 1.0
     # The output in its own unit (RMS 1) before the solver: OSQP's tolerances are absolute, so the same
@@ -126,14 +128,17 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     if invertible and eps <= 0:
         raise FitError("the output does not follow the input (best straight line has zero slope), "
                        "so no invertible model can be fitted")
+    a /= scale
     # A relative ridge of 1e-8 (the scaled columns have squared norm m) fixes the weight of an operator
     # the data never move (its column is constant) at 0 instead of an arbitrary value; it changes
     # well-determined weights by about 1e-8 relative, and it makes R below nonsingular.
-    ridge_rows = np.sqrt(1e-8 * m) * np.eye(n, n + 1)
     # R of [A; ridge | target; 0] holds R of A and Q^T target: the exact reduction to n + 1 rows
     # (Q itself, m x (n + 1), is never formed)
-    r_aug = np.linalg.qr(np.column_stack([np.vstack([a / scale, ridge_rows]),
-                                          np.concatenate([target, np.zeros(n)])]), mode="r")
+    aug[m:, : n + 1] = np.sqrt(1e-8 * m) * np.eye(n, n + 1)
+    aug[:m, n + 1] = target
+    aug[m:, n + 1] = 0.0
+    r_aug = np.linalg.qr(aug, mode="r")
+    del aug, a
     r, rhs = r_aug[: n + 1, : n + 1], r_aug[: n + 1, n + 1]
     # Whitened variables xi = R v (v: the scaled weights and offset): the objective is ||xi - rhs||^2,
     # perfectly conditioned for OSQP; the ill-conditioning of the play regressors (neighbouring
@@ -147,6 +152,7 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     if monotone and n > 1:
         rows_g.append(to_w[1:])                          # w_i >= 0, i >= 2
         rows_h.append(np.zeros(n - 1))
+    cp = _cvxpy()
     xi = cp.Variable(n + 1)
     cons = []
     if rows_g:
@@ -191,6 +197,6 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
         if np.any(weights[1:][tiny] < -1e-9 * max(abs(weights[0]), 1e-300)):
             raise FitError("OSQP returned negative weights although monotone loops were required")
         weights[1:][tiny] = 0.0
-    res = a[:, :n] @ weights + offset - target
+    res = phi @ weights + offset - target
     return weights * unit, offset * unit, {"solver": "OSQP", "status": str(status), "attempt": len(errors) + 1,
                                            "eps": eps * unit, "rms_residual": float(np.sqrt(np.mean(res ** 2))) * unit}
