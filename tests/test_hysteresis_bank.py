@@ -41,7 +41,7 @@ def _bank(u, radii, u_prev, filt, rows, n_threads):
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(n_ops=st.integers(1, 30), seed=st.integers(0, 2 ** 16), offset=st.floats(-12.0, 12.0),
+@given(n_ops=st.integers(1, 70), seed=st.integers(0, 2 ** 16), offset=st.floats(-12.0, 12.0),
        threads=st.integers(2, 4), which=st.sampled_from(sorted(FILTERS)))
 def test_threaded_chunks_give_the_same_bits_as_one_thread(n_ops, seed, offset, threads, which):
     u = _input(20_000, seed)

@@ -153,8 +153,8 @@ def fit_bank(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, n_threads: in
     and wrt the initial-state parameter u_prev (``d_q``) are tracked, then passed through the
     sections ``sos`` (none: no filter), started at rest at their values before the first sample
     (``zi`` are the section states at rest at a unit input).  Only the rows listed (ascending) in
-    ``rows`` are written.  The operators are split into at most ``n_threads`` chunks of a multiple
-    of 8 operators, run by the compiled kernel in parallel threads (it releases the GIL).
+    ``rows`` are written.  The operators are split into at most ``n_threads`` chunks of at least 16
+    operators (a multiple of 8), run by the compiled kernel in parallel threads (it releases the GIL).
 
     Python threads rather than numba's ``parallel=True``: a parallel region cost about 4 ms of CPU
     per call on top of 1-6 ms of work (its OpenMP threads spin after each region), and the radii
@@ -162,9 +162,12 @@ def fit_bank(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, n_threads: in
     cost a fresh process about 0.1 s.
     """
     n = radii.shape[0]
-    # a second thread pays only for work well above the cost of handing it over (about 0.1 ms)
+    # Chunks of at least 16 operators: the loop over the samples costs about as much as 10 operators (a
+    # chunk of 8 takes 90 % of the time of one of 16), so splitting 15 operators in two would buy 10 % of
+    # wall time for 80 % more CPU.  A second thread pays only for work well above the cost of handing it
+    # over (about 0.1 ms).
     work = (int(rows[-1]) + 1 if rows.size else 0) * n
-    n_chunks = max(1, min(n_threads, (n + 7) // 8, work // _WORK_PER_THREAD + 1))
+    n_chunks = max(1, min(n_threads, n // _MIN_CHUNK, work // _WORK_PER_THREAD + 1))
     size = ((n + n_chunks - 1) // n_chunks + 7) // 8 * 8
     bounds = [(i0, min(n, i0 + size)) for i0 in range(0, n, size)] or [(0, 0)]
     if len(bounds) == 1:
@@ -181,6 +184,8 @@ def fit_bank(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, n_threads: in
 
 #: operator-samples below which the bank runs in one thread (about 0.5 ms of work)
 _WORK_PER_THREAD = 200_000
+#: the fewest operators a chunk of the bank gets to itself
+_MIN_CHUNK = 16
 _POOL: dict = {}
 
 
