@@ -119,3 +119,42 @@ def test_a_failed_background_import_is_reported_by_the_solve(monkeypatch):
     phi = np.column_stack([np.linspace(-1, 1, 50), np.abs(np.linspace(-1, 1, 50))])
     w, c, rec = weights.constrained_weights(phi, phi @ [1.0, 0.5])
     np.testing.assert_allclose(w, [1.0, 0.5], atol=1e-6)
+
+
+def test_cvxpy_imported_without_scipy_stats_and_scipy_stats_intact_afterwards():
+    code = """
+import sys
+from piezo_ident.identify.hysteresis import weights
+weights._import_cvxpy_lean()
+assert 'cvxpy' in sys.modules and 'scipy.stats' not in sys.modules
+assert not [m for m in sys.modules if m.startswith('scipy.stats')]
+import numpy as np, cvxpy as cp, scipy.stats
+quantum_rel_entr = sys.modules['cvxpy.atoms.quantum_rel_entr']
+p = np.array([0.2, 0.3, 0.5])
+assert quantum_rel_entr.entropy(p) == scipy.stats.entropy(p)
+assert scipy.stats.norm.cdf(0.0) == 0.5 and scipy.stats._entropy.entropy is scipy.stats.entropy
+x = cp.Variable(2)
+cp.Problem(cp.Minimize(cp.sum_squares(x - [1.0, 2.0])), [x >= 1.5]).solve(solver=cp.OSQP)
+assert np.allclose(x.value, [1.5, 2.0], atol=1e-4)
+print('ok')
+"""
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "ok"
+
+
+def test_a_module_wanting_more_of_scipy_stats_is_imported_the_plain_way(tmp_path):
+    # another cvxpy version might take more than entropy from scipy.stats at import: then the stand-in
+    # fails it, and the module is imported again with the real scipy.stats
+    (tmp_path / "wants_norm").mkdir()
+    (tmp_path / "wants_norm" / "__init__.py").write_text("from scipy.stats import entropy, norm\nHALF = norm.cdf(0.0)\n")
+    code = f"""
+import sys
+sys.path.insert(0, {str(tmp_path)!r})
+from piezo_ident.identify.hysteresis import weights
+weights._import_cvxpy_lean('wants_norm')
+import wants_norm, scipy.stats
+assert wants_norm.HALF == 0.5 and wants_norm.norm is scipy.stats.norm and hasattr(scipy.stats, 'norm')
+print('ok')
+"""
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "ok"

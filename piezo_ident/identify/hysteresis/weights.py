@@ -24,9 +24,9 @@ _PREFETCH: dict = {}
 def prefetch_solver() -> None:
     """Start importing cvxpy (with OSQP) in a background thread, for :func:`constrained_weights` to use later.
 
-    Importing cvxpy takes about 0.7 s (most of it scipy.stats, which cvxpy imports), as long as the rest of a
-    ``fit-hysteresis`` run's numerical work; the radii search before the constrained solve spends most of
-    its time in the compiled bank, which releases the GIL, so the import runs beside it.  Call it where the
+    Importing cvxpy takes about 0.7 s, most of it scipy.stats, which it skips (:func:`_import_cvxpy_lean`:
+    0.15 s); the radii search before the constrained solve spends most of its time in the compiled bank,
+    which releases the GIL, so the import runs beside it.  Call it where the
     calling thread's further imports are known not to be among cvxpy's (as ``fit_axis_hysteresis`` does,
     after reading the recordings): two threads importing the same not-yet-loaded modules in opposite
     orders can deadlock, which Python detects and reports as an import error in one of them.  The modules
@@ -42,7 +42,7 @@ def prefetch_solver() -> None:
 
     def run():
         try:
-            import cvxpy  # noqa: F401
+            _import_cvxpy_lean()
             import osqp  # noqa: F401
         except BaseException as exc:        # reported by the import in constrained_weights
             _PREFETCH["error"] = exc
@@ -50,6 +50,53 @@ def prefetch_solver() -> None:
     thread = threading.Thread(target=run, name="piezo-ident-import-cvxpy", daemon=True)
     _PREFETCH["thread"] = thread
     thread.start()
+
+
+def _import_cvxpy_lean(module: str = "cvxpy") -> None:
+    """``import cvxpy`` without importing scipy.stats, which cvxpy imports for one function.
+
+    cvxpy's quantum relative entropy atom takes ``entropy`` from scipy.stats when cvxpy is imported;
+    importing scipy.stats builds the docstrings of a hundred distributions (about 0.55 s of the 0.7 s
+    cvxpy costs).  During cvxpy's import ``scipy.stats`` is a stand-in package holding that one function
+    (from its own module, ``scipy.stats._entropy``); afterwards the stand-in and the submodules loaded
+    under it are gone again, so a later ``import scipy.stats`` loads the real package as usual.  If cvxpy
+    wants anything else of scipy.stats at import (another version), or anything fails, the modules this
+    attempt loaded are removed and cvxpy is imported the plain way.  Only for a thread whose process
+    imports nothing of scipy.stats meanwhile (see :func:`prefetch_solver`).  ``module``: for the tests.
+    """
+    import importlib
+    import importlib.util
+    import types
+
+    if "scipy.stats" in sys.modules or module in sys.modules:
+        importlib.import_module(module)
+        return
+    import scipy
+
+    before = set(sys.modules)
+    spec = importlib.util.find_spec("scipy.stats")
+    stand_in = types.ModuleType("scipy.stats", "stand-in for scipy.stats while cvxpy is imported")
+    stand_in.__path__ = list(spec.submodule_search_locations or [])
+    stand_in.__package__ = "scipy.stats"
+    sys.modules["scipy.stats"] = stand_in
+    ok = False
+    try:
+        from scipy.stats._entropy import entropy
+
+        stand_in.entropy = entropy
+        importlib.import_module(module)
+        ok = True
+    except Exception:
+        pass
+    finally:
+        for name in set(sys.modules) - before:
+            if (name == "scipy.stats" or name.startswith("scipy.stats.")
+                    or not ok and (name == module or name.startswith(module + "."))):
+                del sys.modules[name]
+        if vars(scipy).get("stats") is stand_in:
+            delattr(scipy, "stats")
+    if not ok:
+        importlib.import_module(module)
 
 
 def _cvxpy():
