@@ -6,9 +6,9 @@
   issue #10), on the very same arrays; for D(s) of 2 poles (the paper's D_y) and of 6 (with a mode at
   zeta 0.02, which the fit refused before issue #12).
 - ``fit-hysteresis`` on the embedded ``sine_y_10V`` with the dynamics in MODEL.json and ``--validate
-  sine_y_5V``, as the demo runs it, fresh process, against a fresh process that only imports what the
-  fit needs (numpy, numba and its compiled-code cache, pandas, scipy.optimize, cvxpy): the floor no fit
-  can go below.
+  sine_y_5V``, as the demo runs it, fresh process (wall and CPU seconds), against a fresh process that only
+  imports what the fit needs (numpy, numba and its compiled-code cache, pandas, scipy.optimize, cvxpy as the
+  fit imports it): the floor no fit can go below.
 
 Run ``python benchmarks/bench_hysteresis.py`` (prints a table) or call :func:`run_kernel` / :func:`run_cli`.
 """
@@ -149,30 +149,42 @@ def run_kernel(n_samples: int = 100_000, n_operators: int = 15, repeats: int = 7
     return out
 
 
-def _time_process(cmd: list[str], repeat: int) -> float:
-    best = np.inf
+def _time_process(cmd: list[str], repeat: int) -> tuple[float, float]:
+    """Best wall time and best CPU time (user + system of the child, all its threads) of ``repeat`` runs."""
+    import resource
+
+    best, best_cpu = np.inf, np.inf
     for _ in range(repeat):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True)
         dt = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
         if proc.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
         best = min(best, dt)
-    return best
+        best_cpu = min(best_cpu, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
+    return best, best_cpu
 
 
 def run_cli(cli: list[str], repeat: int = 3) -> dict:
     """``fit-hysteresis`` as the demo runs it (dynamics in MODEL.json, --validate), fresh processes.
 
+    The baseline imports what the fit needs (numpy, numba and a kernel from its cache, pandas,
+    scipy.optimize, and cvxpy the way the fit imports it: without scipy.stats, see
+    :func:`piezo_ident.identify.hysteresis.weights.prefetch_solver`): the floor no fit can go below, as the
+    fit imports cvxpy beside its numerical work.
+
     Returns
     -------
     dict
-        ``seconds`` (best of ``repeat``), ``baseline`` and ``baseline_seconds`` (a fresh process importing
-        what the fit needs and loading a compiled kernel from the cache), ``ratio``, ``goal_seconds``.
+        ``seconds`` and ``cpu_seconds`` (best of ``repeat``; CPU of every thread), ``baseline``,
+        ``baseline_seconds`` and ``baseline_cpu_seconds``, ``ratio``, ``goal_seconds``.
     """
     data = ROOT / "datasets" / "paper-cantilever"
     env_cmd = [sys.executable, "-c", "import os; os.environ.setdefault('OPENBLAS_NUM_THREADS', '1'); "
-               "import numpy as np, pandas, scipy.optimize, cvxpy; from piezo_ident.models.play import play_bank; "
+               "import numpy as np, pandas, scipy.optimize; from piezo_ident.models.play import play_bank; "
+               "from piezo_ident.identify.hysteresis.weights import _import_cvxpy_lean; _import_cvxpy_lean(); "
                "play_bank(np.zeros(3), np.zeros(1))"]
     with tempfile.TemporaryDirectory(prefix="bench_hysteresis_") as tmp:
         model = Path(tmp) / "model.json"
@@ -181,14 +193,16 @@ def run_cli(cli: list[str], repeat: int = 3) -> dict:
         dyn_only = model.read_bytes()
         cmd = cli + ["fit-hysteresis", str(data / "sine_y_10V.csv.gz"), "--axis", "y", "-o", str(model),
                      "--validate", str(data / "sine_y_5V.csv.gz")]
-        best = np.inf
+        best, best_cpu = np.inf, np.inf
         for _ in range(repeat):
             model.write_bytes(dyn_only)
-            best = min(best, _time_process(cmd, 1))
-    base = _time_process(env_cmd, repeat)
+            wall, cpu = _time_process(cmd, 1)
+            best, best_cpu = min(best, wall), min(best_cpu, cpu)
+    base, base_cpu = _time_process(env_cmd, repeat)
     return {"name": "fit-hysteresis sine_y_10V.csv.gz with dynamics and --validate (as the demo)",
-            "seconds": best, "baseline": "python importing numpy, numba (cached kernel), pandas, scipy.optimize, "
-            "cvxpy", "baseline_seconds": base, "ratio": best / base, "goal_seconds": 1.0}
+            "seconds": best, "cpu_seconds": best_cpu,
+            "baseline": "python importing numpy, numba (cached kernel), pandas, scipy.optimize, cvxpy (as the fit does)",
+            "baseline_seconds": base, "baseline_cpu_seconds": base_cpu, "ratio": best / base, "goal_seconds": 1.0}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -200,8 +214,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{1e3 * r['numba_1thread_s']:9.2f} {r['numba_over_c']:6.2f} {r['numba_1thread_over_c']:6.2f} "
               f"{r['max_abs_diff']:8.1e}")
     row = run_cli(_cli())
-    print(f"{row['name']}: {row['seconds']:.2f} s; import floor {row['baseline_seconds']:.2f} s "
-          f"({row['ratio']:.2f}x)")
+    print(f"{row['name']}: {row['seconds']:.2f} s ({row['cpu_seconds']:.2f} s CPU); import floor "
+          f"{row['baseline_seconds']:.2f} s ({row['baseline_cpu_seconds']:.2f} s CPU) ({row['ratio']:.2f}x)")
     return 0
 
 
