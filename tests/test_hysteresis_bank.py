@@ -158,3 +158,30 @@ print('ok')
 """
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           check=True).stdout.strip() == "ok"
+
+
+def test_a_fit_that_fails_early_waits_for_the_background_import(tmp_path):
+    # the fit refuses an input that never reverses before the constrained solve: fit_axis_hysteresis still
+    # waits for the prefetch, so its stand-in for scipy.stats never outlives the call (scipy.signal imports it)
+    rec = tmp_path / "ramp.csv"
+    t = np.arange(2000) * TS
+    rec.write_text("t,u_y,u_z,y,z\n" + "".join(f"{x:.4f},{20 * x:.5f},0.0,{60 * x:.5f},0.0\n" for x in t))
+    code = f"""
+import sys
+from piezo_ident.errors import InputError
+from piezo_ident.identify.hysteresis import weights
+from piezo_ident.identify.hysteresis.from_files import fit_axis_hysteresis
+try:
+    fit_axis_hysteresis({str(rec)!r}, 'y')
+except InputError:
+    pass
+else:
+    raise SystemExit('no InputError')
+assert 'thread' in weights._PREFETCH and not weights._PREFETCH['thread'].is_alive()
+assert 'scipy.stats' not in sys.modules and 'cvxpy' in sys.modules
+import scipy.signal, scipy.stats
+assert hasattr(scipy.stats, 'scoreatpercentile')
+print('ok')
+"""
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "ok"

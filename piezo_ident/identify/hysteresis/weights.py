@@ -26,10 +26,11 @@ def prefetch_solver() -> None:
 
     Importing cvxpy takes about 0.7 s, most of it scipy.stats, which it skips (:func:`_import_cvxpy_lean`:
     0.15 s); the radii search before the constrained solve spends most of its time in the compiled bank,
-    which releases the GIL, so the import runs beside it.  Call it where the
-    calling thread's further imports are known not to be among cvxpy's (as ``fit_axis_hysteresis`` does,
-    after reading the recordings): two threads importing the same not-yet-loaded modules in opposite
-    orders can deadlock, which Python detects and reports as an import error in one of them.  The modules
+    which releases the GIL, so the import runs beside it.  Call it where the calling thread's imports
+    until :func:`finish_prefetch` are known not to be among cvxpy's nor scipy.stats (which scipy.signal
+    imports), as ``fit_axis_hysteresis`` does around the fit: two threads importing the same not-yet-loaded
+    modules in opposite orders can deadlock, which Python detects and reports as an import error in one of
+    them, and scipy.stats is a stand-in while cvxpy is imported.  The modules
     both sides use (scipy.optimize, scipy.sparse, scipy.linalg) are imported here first, in the calling
     thread.  A failure in the background (cvxpy missing, ...) is not lost: :func:`constrained_weights` then
     imports cvxpy itself and reports it.  Does nothing when cvxpy is already imported or being imported.
@@ -99,11 +100,18 @@ def _import_cvxpy_lean(module: str = "cvxpy") -> None:
         importlib.import_module(module)
 
 
-def _cvxpy():
-    """cvxpy, once a background import of :func:`prefetch_solver` (if any) has ended."""
+def finish_prefetch() -> None:
+    """Wait for the background import of :func:`prefetch_solver`, if one runs (its stand-in for scipy.stats
+    must not outlive the caller's known imports: ``fit_axis_hysteresis`` waits for it also when the fit fails
+    before the constrained solve)."""
     thread = _PREFETCH.get("thread")
     if thread is not None:
         thread.join()
+
+
+def _cvxpy():
+    """cvxpy, once a background import of :func:`prefetch_solver` (if any) has ended."""
+    finish_prefetch()
     import cvxpy
 
     return cvxpy
