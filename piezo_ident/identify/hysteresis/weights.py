@@ -7,12 +7,114 @@ The model is linear in the weights (paper eq. 2); the analytic inverse of eq. 4-
 
 from __future__ import annotations
 
+import sys
+import threading
 import warnings
 
 import numpy as np
 
 from piezo_ident.errors import FitError
 from piezo_ident.identify.hysteresis.metrics import line_fit
+
+
+#: the background import of :func:`prefetch_solver` (its thread, and what it raised)
+_PREFETCH: dict = {}
+
+
+def prefetch_solver() -> None:
+    """Start importing cvxpy (with OSQP) in a background thread, for :func:`constrained_weights` to use later.
+
+    Importing cvxpy takes about 0.7 s, most of it scipy.stats, which it skips (:func:`_import_cvxpy_lean`:
+    0.15 s); the radii search before the constrained solve spends most of its time in the compiled bank,
+    which releases the GIL, so the import runs beside it.  Call it where the calling thread's imports
+    until :func:`finish_prefetch` are known not to be among cvxpy's nor scipy.stats (which scipy.signal
+    imports), as ``fit_axis_hysteresis`` does around the fit: two threads importing the same not-yet-loaded
+    modules in opposite orders can deadlock, which Python detects and reports as an import error in one of
+    them, and scipy.stats is a stand-in while cvxpy is imported.  The modules
+    both sides use (scipy.optimize, scipy.sparse, scipy.linalg) are imported here first, in the calling
+    thread.  A failure in the background (cvxpy missing, ...) is not lost: :func:`constrained_weights` then
+    imports cvxpy itself and reports it.  Does nothing when cvxpy is already imported or being imported.
+    """
+    if "cvxpy" in sys.modules or "thread" in _PREFETCH:
+        return
+    import scipy.linalg  # noqa: F401
+    import scipy.optimize  # noqa: F401
+    import scipy.sparse  # noqa: F401
+
+    def run():
+        try:
+            _import_cvxpy_lean()
+            import osqp  # noqa: F401
+        except BaseException as exc:        # reported by the import in constrained_weights
+            _PREFETCH["error"] = exc
+
+    thread = threading.Thread(target=run, name="piezo-ident-import-cvxpy", daemon=True)
+    _PREFETCH["thread"] = thread
+    thread.start()
+
+
+def _import_cvxpy_lean(module: str = "cvxpy") -> None:
+    """``import cvxpy`` without importing scipy.stats, which cvxpy imports for one function.
+
+    cvxpy's quantum relative entropy atom takes ``entropy`` from scipy.stats when cvxpy is imported;
+    importing scipy.stats builds the docstrings of a hundred distributions (about 0.55 s of the 0.7 s
+    cvxpy costs).  During cvxpy's import ``scipy.stats`` is a stand-in package holding that one function
+    (from its own module, ``scipy.stats._entropy``); afterwards the stand-in and the submodules loaded
+    under it are gone again, so a later ``import scipy.stats`` loads the real package as usual.  If cvxpy
+    wants anything else of scipy.stats at import (another version), or anything fails, the modules this
+    attempt loaded are removed and cvxpy is imported the plain way.  Only for a thread whose process
+    imports nothing of scipy.stats meanwhile (see :func:`prefetch_solver`).  ``module``: for the tests.
+    """
+    import importlib
+    import importlib.util
+    import types
+
+    if "scipy.stats" in sys.modules or module in sys.modules:
+        importlib.import_module(module)
+        return
+    import scipy
+
+    before = set(sys.modules)
+    spec = importlib.util.find_spec("scipy.stats")
+    stand_in = types.ModuleType("scipy.stats", "stand-in for scipy.stats while cvxpy is imported")
+    stand_in.__path__ = list(spec.submodule_search_locations or [])
+    stand_in.__package__ = "scipy.stats"
+    sys.modules["scipy.stats"] = stand_in
+    ok = False
+    try:
+        from scipy.stats._entropy import entropy
+
+        stand_in.entropy = entropy
+        importlib.import_module(module)
+        ok = True
+    except Exception:
+        pass
+    finally:
+        for name in set(sys.modules) - before:
+            if (name == "scipy.stats" or name.startswith("scipy.stats.")
+                    or not ok and (name == module or name.startswith(module + "."))):
+                del sys.modules[name]
+        if vars(scipy).get("stats") is stand_in:
+            delattr(scipy, "stats")
+    if not ok:
+        importlib.import_module(module)
+
+
+def finish_prefetch() -> None:
+    """Wait for the background import of :func:`prefetch_solver`, if one runs (its stand-in for scipy.stats
+    must not outlive the caller's known imports: ``fit_axis_hysteresis`` waits for it also when the fit fails
+    before the constrained solve)."""
+    thread = _PREFETCH.get("thread")
+    if thread is not None:
+        thread.join()
+
+
+def _cvxpy():
+    """cvxpy, once a background import of :func:`prefetch_solver` (if any) has ended."""
+    finish_prefetch()
+    import cvxpy
+
+    return cvxpy
 
 
 def _osqp_polish_key() -> str:
@@ -61,10 +163,12 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     ----------
     Paper eq. 2 (linear in the weights) and eq. 5 (the partial sums must stay positive).
     """
-    import cvxpy as cp
-
     m, n = phi.shape
-    a = np.column_stack([phi, np.ones(m)])
+    # [A; ridge | target; 0] (below) in one array: A = [phi, 1] is written once, scaled in place
+    aug = np.empty((m + n, n + 2))
+    a = aug[:m, : n + 1]
+    a[:, :n] = phi
+    a[:, n] = 1.0
     scale = np.linalg.norm(a, axis=0) / np.sqrt(m)
     scale[scale == 0] = 1.0
     # The output in its own unit (RMS 1) before the solver: OSQP's tolerances are absolute, so the same
@@ -79,14 +183,17 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     if invertible and eps <= 0:
         raise FitError("the output does not follow the input (best straight line has zero slope), "
                        "so no invertible model can be fitted")
+    a /= scale
     # A relative ridge of 1e-8 (the scaled columns have squared norm m) fixes the weight of an operator
     # the data never move (its column is constant) at 0 instead of an arbitrary value; it changes
     # well-determined weights by about 1e-8 relative, and it makes R below nonsingular.
-    ridge_rows = np.sqrt(1e-8 * m) * np.eye(n, n + 1)
     # R of [A; ridge | target; 0] holds R of A and Q^T target: the exact reduction to n + 1 rows
     # (Q itself, m x (n + 1), is never formed)
-    r_aug = np.linalg.qr(np.column_stack([np.vstack([a / scale, ridge_rows]),
-                                          np.concatenate([target, np.zeros(n)])]), mode="r")
+    aug[m:, : n + 1] = np.sqrt(1e-8 * m) * np.eye(n, n + 1)
+    aug[:m, n + 1] = target
+    aug[m:, n + 1] = 0.0
+    r_aug = np.linalg.qr(aug, mode="r")
+    del aug, a
     r, rhs = r_aug[: n + 1, : n + 1], r_aug[: n + 1, n + 1]
     # Whitened variables xi = R v (v: the scaled weights and offset): the objective is ||xi - rhs||^2,
     # perfectly conditioned for OSQP; the ill-conditioning of the play regressors (neighbouring
@@ -100,6 +207,7 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     if monotone and n > 1:
         rows_g.append(to_w[1:])                          # w_i >= 0, i >= 2
         rows_h.append(np.zeros(n - 1))
+    cp = _cvxpy()
     xi = cp.Variable(n + 1)
     cons = []
     if rows_g:
@@ -144,6 +252,6 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
         if np.any(weights[1:][tiny] < -1e-9 * max(abs(weights[0]), 1e-300)):
             raise FitError("OSQP returned negative weights although monotone loops were required")
         weights[1:][tiny] = 0.0
-    res = a[:, :n] @ weights + offset - target
+    res = phi @ weights + offset - target
     return weights * unit, offset * unit, {"solver": "OSQP", "status": str(status), "attempt": len(errors) + 1,
                                            "eps": eps * unit, "rms_residual": float(np.sqrt(np.mean(res ** 2))) * unit}
