@@ -185,3 +185,23 @@ print('ok')
 """
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           check=True).stdout.strip() == "ok"
+
+
+def test_a_program_with_threads_of_its_own_gets_the_plain_background_import():
+    # another thread of the caller's could import scipy.stats while the stand-in is in place: no stand-in then
+    code = """
+import sys, threading
+from piezo_ident.identify.hysteresis import weights
+stop = threading.Event()
+other = threading.Thread(target=stop.wait, daemon=True)
+other.start()
+calls = []
+weights._import_cvxpy_lean = lambda *a: calls.append(a)
+weights.prefetch_solver()
+weights.finish_prefetch()
+stop.set()
+assert calls == [] and 'cvxpy' in sys.modules and 'error' not in weights._PREFETCH
+print('ok')
+"""
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "ok"

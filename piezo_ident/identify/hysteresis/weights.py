@@ -30,7 +30,8 @@ def prefetch_solver() -> None:
     until :func:`finish_prefetch` are known not to be among cvxpy's nor scipy.stats (which scipy.signal
     imports), as ``fit_axis_hysteresis`` does around the fit: two threads importing the same not-yet-loaded
     modules in opposite orders can deadlock, which Python detects and reports as an import error in one of
-    them, and scipy.stats is a stand-in while cvxpy is imported.  The modules
+    them, and scipy.stats is a stand-in while cvxpy is imported (only when the calling thread is the process's
+    only one: a program with threads of its own gets the plain import, in the background all the same).  The modules
     both sides use (scipy.optimize, scipy.sparse, scipy.linalg) are imported here first, in the calling
     thread.  A failure in the background (cvxpy missing, ...) is not lost: :func:`constrained_weights` then
     imports cvxpy itself and reports it.  Does nothing when cvxpy is already imported or being imported.
@@ -41,9 +42,16 @@ def prefetch_solver() -> None:
     import scipy.optimize  # noqa: F401
     import scipy.sparse  # noqa: F401
 
+    # the stand-in for scipy.stats only where no other thread of the process (a caller's own) could import
+    # scipy.stats meanwhile: this one is then the only other, and its imports are known (above)
+    lean = threading.active_count() == 1
+
     def run():
         try:
-            _import_cvxpy_lean()
+            if lean:
+                _import_cvxpy_lean()
+            else:
+                import cvxpy  # noqa: F401
             import osqp  # noqa: F401
         except BaseException as exc:        # reported by the import in constrained_weights
             _PREFETCH["error"] = exc
