@@ -260,6 +260,7 @@ def test_figures_label_every_axis_with_its_unit_and_show_the_compensated_curve(d
     assert paper != "null" and "0" in paper and "the static error is null" in paper
 
 
+@pytest.mark.slow  # the whole demo: 30-60 s, once for the module
 def test_the_demo_runs_the_second_device_and_links_its_page(demo_run):
     """Issue #12: the second embedded device (the resonant stage of datasets/resonant-stage), identified from a
     broadband record and an FRF and controlled at 5 ms, beside the paper's cantilever: on its own page in
