@@ -108,6 +108,11 @@ def choose_orders(data, n_zeros: int | None, n_poles: int | None, coupling: bool
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             fitter = StepFit(chosen.n_zeros, chosen.n_poles, fit_delay=use_delay).fit(records)
+    else:
+        with warnings.catch_warnings(record=True) as later:
+            warnings.simplefilter("always")
+            fitter.complete()             # the candidates were ranked without their uncertainty
+        caught = list(caught) + list(later)
     for w in caught:                      # the chosen fit's warnings (the other candidates' are dropped)
         if issubclass(w.category, PiezoIdentWarning):
             warnings.warn(w.message, w.category, stacklevel=3)
@@ -134,7 +139,7 @@ class _Search:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             f = StepFit(z, p, fit_delay=fit_delay, max_nfev=400 if self.strict else SEARCH_MAX_NFEV).fit(
-                self.records, starts=self.starts)
+                self.records, starts=self.starts, uncertainty=False)
         return f, caught
 
     def _row(self, z, p, fit_delay, f=None, error=None) -> dict:

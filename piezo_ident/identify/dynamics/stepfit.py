@@ -93,7 +93,8 @@ class StepFit:
         self.n_starts = n_starts
         self.max_nfev = max_nfev
 
-    def fit(self, data, sample_time_s: float | None = None, *, starts: StartCache | None = None) -> "StepFit":
+    def fit(self, data, sample_time_s: float | None = None, *, starts: StartCache | None = None,
+            uncertainty: bool = True) -> "StepFit":
         """Fit the model to one or several step recordings.
 
         Parameters
@@ -106,6 +107,11 @@ class StepFit:
         starts : StartCache, optional
             Shared by the fits of several orders to the same ``data`` (an order search): the starting
             points' common parts are computed once (:class:`~piezo_ident.identify.dynamics.starts.StartCache`).
+        uncertainty : bool
+            Compute the covariance and what comes from it (standard deviations, the static gain, the
+            sensor noise, the poorly-determined and unsettled warnings) now; False leaves them to
+            :meth:`complete` (an order search ranks candidates by their fit and BIC alone and completes
+            the chosen one).
 
         Returns
         -------
@@ -144,6 +150,23 @@ class StepFit:
         found = estimate(prob, lay, lo, hi, omega_lo, omega_hi, n_starts=self.n_starts, max_nfev=self.max_nfev,
                          delay_starts=np.unique(np.round(np.linspace(0.0, dead - 1.0, min(dead, 8)))), cache=starts)
         self._finish(prob, lay, found)
+        self._pending = (prob, lay, found)
+        if uncertainty:
+            self.complete()
+        return self
+
+    def complete(self) -> "StepFit":
+        """The covariance and what comes from it, for a fit made with ``uncertainty=False`` (else nothing to do).
+
+        Returns
+        -------
+        StepFit
+            self.
+        """
+        pending = getattr(self, "_pending", None)
+        if pending is not None:
+            self._uncertainty(*pending)
+            self._pending = None
         return self
 
     def predict(self, data, sample_time_s: float | None = None) -> list[np.ndarray]:
@@ -180,7 +203,7 @@ class StepFit:
 
     def bic(self) -> float:
         """Bayesian information criterion ``N ln(RSS / N) + p ln N`` of the fit (for order selection)."""
-        self._check_fitted()
+        self._check_fitted(complete=False)
         n, p = self.metrics_.n_samples, self.metrics_.n_parameters
         return float(n * np.log(max(self.metrics_.residual_rms_um, 1e-300) ** 2) + p * np.log(n))
 
@@ -191,66 +214,74 @@ class StepFit:
 
     # ------------------------------------------------------------------ internals
 
-    def _check_fitted(self) -> None:
+    def _check_fitted(self, complete: bool = True) -> None:
         if not hasattr(self, "dynamics_"):
             raise NotFittedError("this StepFit is not fitted yet; call fit() first")
+        if complete:
+            self.complete()               # what a fit with uncertainty=False left for later
 
     def _finish(self, prob: Problem, lay: Layout, found: Refinement) -> None:
-        """The learned attributes from the refined parameters; warnings about what they cannot tell."""
+        """The fitted D(s) and the fit on every sample (what ranks a candidate); warnings about its fit."""
         ts, theta = prob.sample_time_s, found.theta
         poles = lay.poles(theta[lay.den_slice])
         check_poles_resolved(poles, ts, lay.np_)
         zeros = lay.zeros(theta[lay.num_slice])
         delay_s = lay.delay_samples(theta) * ts
-        dyn = Dynamics(zeros=zeros, poles=poles, delay_s=delay_s)
-        resid = prob.residual(theta, lay)
-        n, p = resid.size, lay.size
+        n, p = prob.n_rows, lay.size
         if n <= p:
             raise OrdersNotSupported(f"the data cannot support {lay.nz} zeros and {lay.np_} poles: {p} parameters, "
                                      f"{n} samples")
-        jac = prob.jacobian(theta, lay, central=True)
         # the reported fit is on every sample of every record, not on the fitted rows
         alpha = theta[lay.alpha_slice]
         preds = prob.full_outputs(*lay.sensor_tf(theta, ts), theta[lay.y0_slice], alpha)
         full_resid = np.concatenate([pr - r.output_um for pr, r in zip(preds, prob.records)])
-        cov, s2_all = parameter_covariance(resid, jac, full_resid)
-        unc = dynamics_uncertainty(lay, theta, cov, zeros, poles)
-        self.dynamics_ = dyn
-        self.static_gain_, self.static_gain_std_, self.static_gain_data_ = static_gain(
-            [s for st in prob.steps for s in st], alpha, cov[lay.alpha_slice, lay.alpha_slice])
+        self.dynamics_ = Dynamics(zeros=zeros, poles=poles, delay_s=delay_s)
         self.metrics_ = m = FitMetrics(
             fit_percent=overall_fit(prob.records, preds), residual_rms_um=float(np.sqrt(np.mean(full_resid**2))),
             n_samples=int(full_resid.size), n_parameters=int(p),
             per_record_fit_percent=[fit_percent(r.output_um, pr - r.output_um) for r, pr in zip(prob.records, preds)],
             n_rows_fitted=int(n), resolved_samples_per_step=int(prob.resolved))
-        self.zeros_std_, self.poles_std_, self.gain_std_ = unc.zeros_std, unc.poles_std, unc.gain_std
         self.delay_s_ = float(delay_s)
+        baseline_rms = float(np.hypot(self.noise_std_baseline_um_, self.quantum_um_ / np.sqrt(12.0)))
+        self.misfit_ = misfit(m.residual_rms_um, m.fit_percent, baseline_rms, lay.nz, lay.np_)
+        self.amplitudes_um_, self.baselines_um_ = alpha.copy(), theta[lay.y0_slice].copy()
+        self.steps_, self.sample_time_s_, self.sources_ = prob.steps, float(ts), [r.source for r in prob.records]
+        self.predictions_, self.records_, self.theta_ = preds, prob.records, theta
+        self._full_resid, self._roots = full_resid, (zeros, poles)
+        self.not_converged_ = found.not_converged(lay, m.fit_percent, self.max_nfev)
+        for message in (self.not_converged_, self.misfit_):
+            if message is not None:
+                warnings.warn(message, PiezoIdentWarning, stacklevel=3)
+
+    def _uncertainty(self, prob: Problem, lay: Layout, found: Refinement) -> None:
+        """The covariance of the parameters and what follows from it; warnings about what they cannot tell."""
+        ts, theta, full_resid = prob.sample_time_s, found.theta, self._full_resid
+        resid = prob.residual(theta, lay)
+        jac = prob.jacobian(theta, lay, central=True)
+        cov, s2_all = parameter_covariance(resid, jac, full_resid)
+        unc = dynamics_uncertainty(lay, theta, cov, *self._roots)
+        alpha = theta[lay.alpha_slice]
+        self.static_gain_, self.static_gain_std_, self.static_gain_data_ = static_gain(
+            [s for st in prob.steps for s in st], alpha, cov[lay.alpha_slice, lay.alpha_slice])
+        self.zeros_std_, self.poles_std_, self.gain_std_ = unc.zeros_std, unc.poles_std, unc.gain_std
         self.delay_std_s_ = (float(np.sqrt(max(cov[lay.delay_slice, lay.delay_slice][0, 0], 0.0))) * ts
                              if lay.n_delay else 0.0)
         self.roots_covariance_ = unc.roots_covariance
         # sensor noise from the residual of every sample (many more than the baseline), quantisation removed,
         # unless the residual is mostly model error: then the baseline before the step is the noise
-        baseline_rms = float(np.hypot(self.noise_std_baseline_um_, self.quantum_um_ / np.sqrt(12.0)))
-        self.misfit_ = misfit(m.residual_rms_um, m.fit_percent, baseline_rms, lay.nz, lay.np_)
         self.noise_std_um_ = (float(self.noise_std_baseline_um_) if self.misfit_ is not None
                               else float(np.sqrt(max(s2_all - self.quantum_um_**2 / 12.0, 0.0))))
-        self.amplitudes_um_, self.baselines_um_ = alpha.copy(), theta[lay.y0_slice].copy()
-        self.steps_, self.sample_time_s_, self.sources_ = prob.steps, float(ts), [r.source for r in prob.records]
-        self.predictions_, self.records_, self.theta_, self.covariance_ = preds, prob.records, theta, cov
+        self.covariance_ = cov
         self.poorly_determined_ = poorly_determined(unc)
-        self.not_converged_ = found.not_converged(lay, m.fit_percent, self.max_nfev)
-        for message in (self.not_converged_, self.misfit_):
-            if message is not None:
-                warnings.warn(message, PiezoIdentWarning, stacklevel=3)
         if self.poorly_determined_:
             warnings.warn(poorly_determined_warning(self.poorly_determined_, unc, lay.nz, lay.np_,
-                                                    misfit=self.misfit_ is not None), PiezoIdentWarning, stacklevel=3)
+                                                    misfit=self.misfit_ is not None), PiezoIdentWarning, stacklevel=4)
         self.unsettled_ = unsettled_steps(self.dynamics_, prob)
         if self.unsettled_:
             warnings.warn(
                 "the step does not settle inside the record: " + "; ".join(self.unsettled_)
                 + "; the static gain and the slowest pole are extrapolated, record longer after the step",
-                PiezoIdentWarning, stacklevel=3)
+                PiezoIdentWarning, stacklevel=4)
 
     def _linear_refit(self, records):
         """Per record: D kept, its baseline and step amplitudes by (row-compressed) linear least squares."""
