@@ -63,9 +63,10 @@ class StartCache:
             regs = []
             if self.floats < self.max_floats:
                 self.regressors[key] = regs
-                self.floats += win.prob.n_rows * (lay.nz + 1)
+                self.floats += 2 * win.prob.n_rows * (lay.nz + 1)
         while len(regs) <= lay.nz:
-            regs.append(win.regressor(lay, td, len(regs), delay_samples))
+            reg = win.regressor(lay, td, len(regs), delay_samples)
+            regs.append((reg, win.centred(reg)))
         return regs[: lay.nz + 1]
 
 
@@ -84,6 +85,10 @@ class Windows:
         self.w2_sum = np.add.reduceat(self.w2, self.starts)
         self.ws = self.w2 / self.w2_sum[self.piece]
         self.wyc = win.weight * (win.y - np.add.reduceat(self.ws * win.y, self.starts)[self.piece])
+
+    def centred(self, column: np.ndarray) -> np.ndarray:
+        """A regressor with each piece's weighted mean removed, times the rows' weights (the levels projected out)."""
+        return self.prob.weight * (column - np.add.reduceat(self.ws * column, self.starts)[self.piece])
 
     def regressor(self, lay: Layout, td: np.ndarray, power: int, delay_samples: float) -> np.ndarray:
         """The windows' response (block means, steps scaled by their size) to ``x^power / d(x)`` with delay."""
@@ -155,14 +160,14 @@ def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, om
 def linear_start(win: Windows, lay: Layout, td, regressors: list, delay_samples: float = 0.0):
     """Numerator and levels by linear least squares for given poles (and delay): (cost, theta) or None.
 
-    ``regressors`` are :meth:`Windows.regressor` of the powers ``0 .. lay.nz``; each piece's level is
-    projected out (Frisch-Waugh), the level of a record's first piece is its baseline.
+    ``regressors`` are ``(regressor, centred)`` of the powers ``0 .. lay.nz``: :meth:`Windows.regressor` and
+    :meth:`Windows.centred` of it (each piece's level projected out, Frisch-Waugh); the level of a record's
+    first piece is its baseline.
     """
-    R = np.column_stack(regressors)
+    R = np.column_stack([r for r, _ in regressors])
     if not np.all(np.isfinite(R)):
         return None
-    Rc = R - np.add.reduceat(win.ws[:, None] * R, win.starts, axis=0)[win.piece]
-    gamma = least_squares_small(win.prob.weight[:, None] * Rc, win.wyc)
+    gamma = least_squares_small(np.column_stack([c for _, c in regressors]), win.wyc)
     if not abs(gamma[0]) > 1e-12:
         return None
     rest = win.prob.y - R @ gamma
