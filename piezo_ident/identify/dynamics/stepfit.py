@@ -165,7 +165,7 @@ class StepFit:
         """
         pending = getattr(self, "_pending", None)
         if pending is not None:
-            self._uncertainty(*pending)
+            _uncertainty(self, *pending)
             self._pending = None
         return self
 
@@ -253,40 +253,42 @@ class StepFit:
             if message is not None:
                 warnings.warn(message, PiezoIdentWarning, stacklevel=3)
 
-    def _uncertainty(self, prob: Problem, lay: Layout, found: Refinement) -> None:
-        """The covariance of the parameters and what follows from it; warnings about what they cannot tell."""
-        ts, theta, full_resid = prob.sample_time_s, found.theta, self._full_resid
-        resid = prob.residual(theta, lay)
-        jac = prob.jacobian(theta, lay, central=True)
-        cov, s2_all = parameter_covariance(resid, jac, full_resid)
-        unc = dynamics_uncertainty(lay, theta, cov, *self._roots)
-        alpha = theta[lay.alpha_slice]
-        self.static_gain_, self.static_gain_std_, self.static_gain_data_ = static_gain(
-            [s for st in prob.steps for s in st], alpha, cov[lay.alpha_slice, lay.alpha_slice])
-        self.zeros_std_, self.poles_std_, self.gain_std_ = unc.zeros_std, unc.poles_std, unc.gain_std
-        self.delay_std_s_ = (float(np.sqrt(max(cov[lay.delay_slice, lay.delay_slice][0, 0], 0.0))) * ts
-                             if lay.n_delay else 0.0)
-        self.roots_covariance_ = unc.roots_covariance
-        # sensor noise from the residual of every sample (many more than the baseline), quantisation removed,
-        # unless the residual is mostly model error: then the baseline before the step is the noise
-        self.noise_std_um_ = (float(self.noise_std_baseline_um_) if self.misfit_ is not None
-                              else float(np.sqrt(max(s2_all - self.quantum_um_**2 / 12.0, 0.0))))
-        self.covariance_ = cov
-        self.poorly_determined_ = poorly_determined(unc)
-        if self.poorly_determined_:
-            warnings.warn(poorly_determined_warning(self.poorly_determined_, unc, lay.nz, lay.np_,
-                                                    misfit=self.misfit_ is not None), PiezoIdentWarning, stacklevel=4)
-        self.unsettled_ = unsettled_steps(self.dynamics_, prob)
-        if self.unsettled_:
-            warnings.warn(
-                "the step does not settle inside the record: " + "; ".join(self.unsettled_)
-                + "; the static gain and the slowest pole are extrapolated, record longer after the step",
-                PiezoIdentWarning, stacklevel=4)
-
     def _linear_refit(self, records):
         """Per record: D kept, its baseline and step amplitudes by (row-compressed) linear least squares."""
         self._check_fitted()
         return refit_levels(self.dynamics_, records)
+
+
+def _uncertainty(fit: StepFit, prob: Problem, lay: Layout, found: Refinement) -> None:
+    """The covariance of a step fit's parameters and what follows from it (:meth:`StepFit.complete`); warnings
+    about what they cannot tell."""
+    ts, theta, full_resid = prob.sample_time_s, found.theta, fit._full_resid
+    resid = prob.residual(theta, lay)
+    jac = prob.jacobian(theta, lay, central=True)
+    cov, s2_all = parameter_covariance(resid, jac, full_resid)
+    unc = dynamics_uncertainty(lay, theta, cov, *fit._roots)
+    alpha = theta[lay.alpha_slice]
+    fit.static_gain_, fit.static_gain_std_, fit.static_gain_data_ = static_gain(
+        [s for st in prob.steps for s in st], alpha, cov[lay.alpha_slice, lay.alpha_slice])
+    fit.zeros_std_, fit.poles_std_, fit.gain_std_ = unc.zeros_std, unc.poles_std, unc.gain_std
+    fit.delay_std_s_ = (float(np.sqrt(max(cov[lay.delay_slice, lay.delay_slice][0, 0], 0.0))) * ts
+                         if lay.n_delay else 0.0)
+    fit.roots_covariance_ = unc.roots_covariance
+    # sensor noise from the residual of every sample (many more than the baseline), quantisation removed,
+    # unless the residual is mostly model error: then the baseline before the step is the noise
+    fit.noise_std_um_ = (float(fit.noise_std_baseline_um_) if fit.misfit_ is not None
+                          else float(np.sqrt(max(s2_all - fit.quantum_um_**2 / 12.0, 0.0))))
+    fit.covariance_ = cov
+    fit.poorly_determined_ = poorly_determined(unc)
+    if fit.poorly_determined_:
+        warnings.warn(poorly_determined_warning(fit.poorly_determined_, unc, lay.nz, lay.np_,
+                                                misfit=fit.misfit_ is not None), PiezoIdentWarning, stacklevel=4)
+    fit.unsettled_ = unsettled_steps(fit.dynamics_, prob)
+    if fit.unsettled_:
+        warnings.warn(
+            "the step does not settle inside the record: " + "; ".join(fit.unsettled_)
+            + "; the static gain and the slowest pole are extrapolated, record longer after the step",
+            PiezoIdentWarning, stacklevel=4)
 
 
 def step_section(fit: "StepFit") -> dict:
