@@ -150,7 +150,7 @@ def _recorded_plan(out_dir: Path, dataset_dir, device_model, play_seed, say):
     from piezo_ident.simulate.dataset import PLAN_SEED, record_default_plan
 
     seed = PLAN_SEED if play_seed is None else play_seed
-    # uncompressed .mat: 27 MB instead of 7 MB, but no zlib (0.7 s of CPU to write, 0.1 s per reading)
+    # uncompressed .mat: 26 MB instead of 7 MB, but no zlib (0.7 s of CPU to write, 0.1 s per reading)
     plan, simulated = record_default_plan(out_dir / "plan", device_model, seed, fmt="mat", compress=False)
     say(f"excite: the default plan, {len(plan.experiments)} files, {plan.total_duration_s:.0f} s of rig time; "
         f"simulate-plan: played on {device_model} (seed {seed})")

@@ -166,9 +166,16 @@ def test_save_on_a_read_only_or_full_disk_is_one_input_error(tmp_path, monkeypat
     assert target.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["c.json"]
 
 
-def test_poles_are_computed_once_and_handed_out_as_copies():
+def test_poles_are_computed_once_and_handed_out_as_copies(monkeypatch):
+    calls = []
+    roots = np.roots
+    monkeypatch.setattr(np, "roots", lambda c: calls.append(1) or roots(c))
     tf = DiscreteTF([0.2, 0.1], [1.0, -1.1, 0.3])
     p = tf.poles()
+    tf.poles()
+    assert len(calls) == 1
+    with pytest.raises(ValueError):              # the coefficients cannot change under the cached poles
+        tf.a[1] = -2.0
     np.testing.assert_allclose(np.sort(p.real), [0.5, 0.6], rtol=1e-12)
     p[:] = 7.0                                   # the caller's copy: the filter's poles stay as they were
     np.testing.assert_allclose(np.sort(tf.poles().real), [0.5, 0.6], rtol=1e-12)

@@ -2,7 +2,8 @@
 
 A pole parameter beyond the upper end of its range no longer changes the model (it is clipped), so its
 Jacobian column is zero and Levenberg-Marquardt leaves it there: the refinement is known to end with a
-pole the data cannot show, and the order search stops it (``refine.CUT_BEYOND_RANGE``).  These tests hold
+pole the data cannot show, and the order search can stop it (``refine.CUT_BEYOND_RANGE``, off by default:
+its docstring says why).  These tests hold
 the cut search to the reference that runs every refinement to its end: every candidate's verdict, BIC and
 the chosen fit exactly equal (the cut only skips work whose outcome is decided).
 """

@@ -107,7 +107,7 @@ print(repr(w.tolist()), repr(c), rec['status'])
     np.testing.assert_allclose(float(out[-2]), c, rtol=1e-9, atol=1e-12)
 
 
-def test_a_failed_background_import_is_reported_by_the_solve(monkeypatch):
+def test_a_failed_background_import_is_not_raised_and_the_solve_imports_cvxpy_itself(monkeypatch):
     import piezo_ident.identify.hysteresis.weights as weights
 
     class Done:

@@ -50,6 +50,10 @@ class DiscreteTF:
         a = _coeffs(self.a, "the denominator a")
         if a[0] != 1.0:
             raise ModelError(f"a transfer function needs a[0] = 1, not {a[0]:g}")
+        # read-only: the poles are computed once (poles()), so the coefficients must not change under them
+        b, a = b.copy(), a.copy()
+        b.setflags(write=False)
+        a.setflags(write=False)
         object.__setattr__(self, "b", b)
         object.__setattr__(self, "a", a)
 

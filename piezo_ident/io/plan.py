@@ -235,7 +235,7 @@ def write_plan(plan: Plan, plan_dir: str | os.PathLike, fmt: str = "csv", *, com
         Created; an existing directory must be empty.
     fmt : {'csv', 'csv.gz', 'mat'}
     compress : bool
-        ``.mat`` files zlib-compressed inside (MATLAB's compression, a fifth of the size); False: written
+        ``.mat`` files zlib-compressed inside (MATLAB's compression, about a quarter of the size); False: written
         uncompressed, about twice as fast, for files that are rewritten at once (``simulate-plan`` after
         ``excite`` in the demo, which compresses them then).
 

@@ -16,8 +16,8 @@ thousands of rows, n a dozen or two).  ``T`` is computed by Householder QR in a 
 References
 ----------
 J. J. Moré, "The Levenberg-Marquardt algorithm: implementation and theory", Numerical Analysis,
-Lecture Notes in Mathematics 630, 1978 (the step from R and Qᵀr).  T. Fukaya et al., "CholeskyQR2:
-a simple and communication-avoiding algorithm for computing a tall-skinny QR factorization", 2014.
+Lecture Notes in Mathematics 630, 1978 (the step from R and Qᵀr).  G. H. Golub and C. F. Van Loan,
+"Matrix Computations", 4th ed., 2013, section 5.2 (Householder QR).
 """
 
 from __future__ import annotations
@@ -153,11 +153,6 @@ class CompressedProblem:
         for r, sl in enumerate(prob.row_slices):
             model[sl] += y0[r]
         self._at, self._steps, self._r = np.array(theta, dtype=float), steps, prob.weight * (model - prob.y)
-
-    def full_residual(self, theta: np.ndarray) -> np.ndarray:
-        """The weighted residual on all fitted rows (:meth:`Problem.residual`)."""
-        self._evaluate(theta)
-        return self._r
 
     def residual(self, theta: np.ndarray) -> np.ndarray:
         """``(‖r‖, 0, ..., 0)``, ``lay.size + 1`` rows."""

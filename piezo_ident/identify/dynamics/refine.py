@@ -89,7 +89,8 @@ def refine(starts, prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, m
     Raises
     ------
     OrdersNotSupported
-        When the best refinement certainly ends with a pole the sample time cannot resolve
+        Only with :data:`CUT_BEYOND_RANGE` (off by default): when the best refinement certainly ends with a
+        pole the sample time cannot resolve
         (:func:`pole_beyond_range`), found before every refinement ran to its end: the verdict the
         full refinements give (:class:`~piezo_ident.identify.dynamics.checks.OrdersNotSupported` from
         :func:`~piezo_ident.identify.dynamics.checks.check_poles_resolved`), for less work.
@@ -127,8 +128,13 @@ def refine(starts, prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, m
 
 #: two refinements whose costs are this close (relative) reached the same optimum
 AGREEMENT_RTOL = 1e-7
-#: cut a refinement once a pole parameter is beyond its range (False: every refinement to its end, the reference)
-CUT_BEYOND_RANGE = True
+#: cut a refinement once a pole parameter is beyond its range (False, the default: every refinement to its end).
+#: Off because its early verdict is the full search's only when the cut start lies among the starts the full
+#: search refines before two agree, and when the transient window is not widened afterwards: neither is known
+#: before the refinements end (a review built starts where the cut verdict refuses a candidate the full search
+#: accepts).  On the embedded steps and the simulated plants of tests/test_dynamics_order_prune.py the two agree
+#: to the last bit, for a few % less CPU; kept as an option for that measurement, not used by any command.
+CUT_BEYOND_RANGE = False
 
 
 def _better(best, agreed: int, res):
