@@ -194,9 +194,9 @@ def _thread_pool(workers: int):
     from concurrent.futures import ThreadPoolExecutor
 
     pool = _POOL.get("pool")
-    if pool is None or pool._max_workers < workers:
+    if pool is None or _POOL.get("workers", 0) < workers:
         pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="piezo-ident-bank")
-        _POOL["pool"] = pool
+        _POOL["pool"], _POOL["workers"] = pool, workers
     return pool
 
 
@@ -208,7 +208,7 @@ def bank_threads() -> int:
     """
     from numba.np.ufunc import parallel
 
-    if parallel._is_initialized:
+    if getattr(parallel, "_is_initialized", False):       # a private flag of numba's: absent, the configured number
         return int(numba.get_num_threads())
     return int(numba.config.NUMBA_NUM_THREADS)
 
