@@ -36,15 +36,16 @@ def main() -> None:
     """From raw recordings of a piezo micropositioner to a verified IMC controller.
 
     \b
-    The four steps (paper: Rakotondrabe et al., 2-DOF piezoactuator):
-      fit-hysteresis  Prandtl-Ishlinskii model and its exact inverse
-      fit-dynamics    D(s) with D(0) = 1 from step recordings
+    The workflow (paper: Rakotondrabe et al., 2-DOF piezoactuator):
+      excite          the experiments to record on the rig (an experiment plan)
+      fit-all         every path's hysteresis and dynamics from the recorded plan
       synth-imc       IMC controller from a settling-time spec -> CONTROLLER.json
       validate        closed loop on the coupled nonlinear 2-DOF plant
-    'piezo-ident demo' runs them all on the embedded dataset.
-    'piezo-ident excite' says what to record on the rig (an experiment plan);
-    'piezo-ident simulate-plan' plays it on a simulated device;
-    'piezo-ident fit-all' fits every path from its recordings.
+      export          C99 / MATLAB / JSON for the real-time target
+    The single fits: fit-hysteresis (Prandtl-Ishlinskii model and its exact
+    inverse), fit-dynamics (D(s) with D(0) = 1 from steps, broadband records or
+    frequency responses). 'piezo-ident simulate-plan' plays a plan on a
+    simulated device; 'piezo-ident demo' runs it all on the embedded dataset.
     """
 
 

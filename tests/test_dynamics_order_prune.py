@@ -49,7 +49,8 @@ def test_a_pole_parameter_beyond_its_range_makes_a_pole_the_data_cannot_show_wha
     omega_hi = 20.0 / ts                                    # Problem.omega_range
     lay, lo, hi = _layout(0, npl, lo_ratio * omega_hi, omega_hi)
     theta = lo.copy()
-    theta[:npl] = lo[:npl] + np.array(u[:npl]) * (hi[:npl] - lo[:npl])
+    # inside the range, its ends included (lo + 1.0 * (hi - lo) can round one step above hi)
+    theta[:npl] = np.clip(lo[:npl] + np.array(u[:npl]) * (hi[:npl] - lo[:npl]), lo[:npl], hi[:npl])
     assert not pole_beyond_range(theta, lay, ts)            # inside the range: nothing is decided
     j = which % npl
     theta[j] = hi[j] + past

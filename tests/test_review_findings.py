@@ -68,3 +68,35 @@ def test_synth_imc_margin_and_cancellation_wording():
     strong = SimpleNamespace(decoupled=True, predicted={"y": 0.0004, "z": 0.0013},
                              predicted_decentralised={"y": 0.008, "z": 0.017})
     assert _coupling_state(strong).startswith("cancelled")
+
+
+def test_a_settling_time_in_milliseconds_typed_as_seconds_is_said(tmp_path):
+    """A new user typed --settling-time 20 meaning 20 ms: the design ran for 20 s without a word."""
+    import warnings as _w
+
+    from piezo_ident.control.imc.synthesis import synthesize_controller
+    from piezo_ident.errors import PiezoIdentWarning
+    from piezo_ident.io.modelfile import load_model
+
+    from pathlib import Path
+
+    model = load_model(Path(__file__).resolve().parents[1] / "reports" / "paper-cantilever" / "model.json")
+    with _w.catch_warnings(record=True) as caught:
+        _w.simplefilter("always")
+        synthesize_controller(model, 20.0, axes=("y",), decouple="off")
+    said = [str(w.message) for w in caught if issubclass(w.category, PiezoIdentWarning)]
+    assert any("20 s is long" in m and "20 ms is 0.02" in m for m in said), said
+    with _w.catch_warnings(record=True) as caught:
+        _w.simplefilter("always")
+        synthesize_controller(model, 0.02, axes=("y",), decouple="off")
+    assert not any("is long for a piezo stage" in str(w.message) for w in caught)
+
+
+def test_fit_all_on_a_plan_not_yet_recorded_says_to_record_it(tmp_path):
+    """A new user ran fit-all on the plan excite wrote: the sentence named the missing column only."""
+    runner = CliRunner()
+    assert runner.invoke(main, ["excite", "-o", str(tmp_path / "plan"), "--duration", "short"]).exit_code == 0
+    res = runner.invoke(main, ["fit-all", str(tmp_path / "plan"), "-o", str(tmp_path / "m.json")])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert "no measurement yet" in res.output and "simulate-plan" in res.output
+    assert not (tmp_path / "m.json").exists()

@@ -361,7 +361,15 @@ def load_experiment(plan_dir: str | os.PathLike, plan: Plan, exp: PlanExperiment
     if not path.exists():
         raise InputError(f"the plan's file {path} is missing")
     outputs = ["y", "z"] if require_outputs else []
-    rec = read_recording(path, columns=["u_y", "u_z"], output_columns=outputs)
+    try:
+        rec = read_recording(path, columns=["u_y", "u_z"], output_columns=outputs)
+    except InputError as exc:
+        if any(f"has no column '{c}'" in str(exc) for c in outputs):
+            # the plan's file as excite wrote it: inputs only
+            raise InputError(f"{str(exc).rstrip('.')}: the file holds the plan's inputs but no measurement yet; "
+                             f"record it on the rig (or play the plan on a simulated device with simulate-plan), "
+                             f"adding the measured y and z, before fitting it") from None
+        raise
     if rec.n_samples != exp.n_samples:
         raise InputError(f"{path} has {rec.n_samples} rows but the plan wrote {exp.n_samples}: a file that was cut, "
                          f"extended or resampled cannot be matched to its inputs; record it again from the plan's file")

@@ -64,6 +64,10 @@ class SynthesisResult:
         return s
 
 
+#: a settling-time spec from this long on (s) is most likely milliseconds typed as seconds: said, not refused
+LONG_SPEC_S = 1.0
+
+
 def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s: float | None = None,
                           design: str = "full", settling_band: float = 0.05, axes=("y", "z"), decouple: str = "auto",
                           coupling_target: float | None = None) -> SynthesisResult:
@@ -116,7 +120,8 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         The sample time differs from the model's; a hysteresis delay that is not a whole number
         of the new samples; a full-range step that saturates the voltage; a fit uncertainty larger
         than the tolerated model error; a missed spec (static); a spec the loop misses with a mode moved
-        over its uncertainty (the reason says what would meet it); a predicted coupling above the target.
+        over its uncertainty (the reason says what would meet it); a predicted coupling above the target;
+        a settling time of :data:`LONG_SPEC_S` or more (milliseconds typed as seconds, most likely).
     """
     model = check_model(model)
     if not axes:
@@ -138,6 +143,11 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         if not (math.isfinite(ts) and ts > 0):
             raise ModelError(f"the sample time must be positive, not {sample_time_s!r}")
 
+    spec = float(settling_time_s)
+    if math.isfinite(spec) and spec >= LONG_SPEC_S:
+        warnings.warn(f"a settling time of {spec:g} s is long for a piezo stage (the loop would be thousands of "
+                      f"times slower than the device); settling times are in seconds: {spec:g} ms is "
+                      f"{spec * 1e-3:g}", PiezoIdentWarning, stacklevel=2)
     designs, axis_ctrl, tared_by_axis, limits_by_axis = {}, {}, {}, {}
     for ax in axes:
         sec = model["axes"][ax]
