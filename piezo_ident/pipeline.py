@@ -18,6 +18,7 @@ recordings), the first two steps are skipped.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -161,6 +162,7 @@ def _run(out_dir: Path, plan_dir: Path, settling_time_s: float, settling_band: f
          device_model, report: bool, say, simulated=None) -> PipelineResult:
     from piezo_ident.control.controller import save_controller
     from piezo_ident.control.imc import synthesize_controller
+    from piezo_ident.errors import PiezoIdentWarning
     from piezo_ident.identify.fit_all import fit_plan
     from piezo_ident.io.modelfile import load_model
     from piezo_ident.report.common import format_ms
@@ -184,9 +186,21 @@ def _run(out_dir: Path, plan_dir: Path, settling_time_s: float, settling_band: f
     runs = (("full", "full", "auto", res.controller_path),
             ("decentralised", "full", "off", res.decentralised_controller_path),
             ("static", "static", "off", res.static_controller_path))
+    said: set = set()
     for name, design, decouple, path in runs:
-        syn = synthesize_controller(res.model, settling_time_s, design=design, settling_band=settling_band,
-                                    decouple=decouple)
+        # the comparison designs' warnings once, and named: the same sentence twice reads as two problems
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", PiezoIdentWarning)
+            syn = synthesize_controller(res.model, settling_time_s, design=design, settling_band=settling_band,
+                                        decouple=decouple)
+        for w in caught:
+            text = str(w.message)
+            if not issubclass(w.category, PiezoIdentWarning):
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+            elif text not in said:
+                said.add(text)
+                named = text if name == "full" or f"{name} design" in text else f"the {name} design: {text}"
+                warnings.warn(named, PiezoIdentWarning, stacklevel=2)
         save_controller(syn.controller, path)
         res.synthesis[name] = syn
         nominal = ", ".join(f"{ax} {format_ms(d.nominal.settling_time_s)}" for ax, d in syn.designs.items())

@@ -86,6 +86,8 @@ def test_demo_passes_and_writes_everything(demo_run):
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["passed"] is True
+    said = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
+    assert said and len(said) == len(set(said)), said       # each warning once (the comparison designs' too)
     for name in ("model.json", "controller.json", "controller_static.json", "controller_decentralised.json",
                  "report.md", "report.html"):
         assert (out / name).is_file(), name
