@@ -28,18 +28,13 @@ sys.path.insert(0, str(ROOT))
 class _AllRows:
     """The baseline: ``refine`` given the residual and Jacobian on every fitted row."""
 
-    def __init__(self, prob, lay, stop_beyond_range: bool = False):
-        self.prob, self.lay, self.stop_beyond_range = prob, lay, stop_beyond_range
+    def __init__(self, prob, lay):
+        self.prob, self.lay = prob, lay
 
     def residual(self, theta):
         return self.prob.residual(theta, self.lay)
 
     def jacobian(self, theta):
-        from piezo_ident.identify.dynamics.compressed import PoleBeyondRange, pole_beyond_range
-
-        if self.stop_beyond_range and pole_beyond_range(theta, self.lay, self.prob.sample_time_s):
-            r = self.prob.residual(theta, self.lay)
-            raise PoleBeyondRange(np.array(theta, dtype=float), 0.5 * float(r @ r))
         return self.prob.jacobian(theta, self.lay)
 
 

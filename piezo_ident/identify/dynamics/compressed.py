@@ -25,8 +25,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from piezo_ident.identify.dynamics.checks import MAX_POLE_TIMES_TS
-
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 def householder_r(at: np.ndarray) -> np.ndarray:
@@ -86,39 +84,6 @@ def r_factor(a: np.ndarray) -> np.ndarray:
     return householder_r(np.array(a.T, order="C", dtype=float))
 
 
-class PoleBeyondRange(Exception):
-    """A refinement cut at an iterate ``theta`` (cost ``cost``, the optimiser's ``‖r‖² / 2``) where a pole
-    parameter is beyond the upper end of its range (:func:`pole_beyond_range`)."""
-
-    def __init__(self, theta: np.ndarray, cost: float):
-        super().__init__("a pole parameter beyond the upper end of its range")
-        self.theta, self.cost = theta, cost
-
-
-def pole_beyond_range(theta: np.ndarray, lay, sample_time_s: float) -> bool:
-    """Whether a pole parameter of ``theta`` is beyond the upper end of its range, where it makes a pole
-    faster than the sample time resolves whatever the other parameters are.
-
-    The model clips the pole parameters to their range, so beyond it the parameter no longer changes the
-    residual: its Jacobian column is zero (the forward difference moves it further out), Levenberg-Marquardt's
-    step leaves it where it is, and the refinement ends with that parameter at the end of its range.  At the
-    upper end, a quadratic factor ``s² + a1 s + a0`` has a pole of at least ``a1 / 2`` (its first parameter
-    there) or ``sqrt(a0)`` (its second), a first-order factor its own; when that is above
-    ``MAX_POLE_TIMES_TS / T`` the refinement will certainly end with a pole the data cannot show.
-    """
-    hi, w = lay.hi_den, lay.omega
-    for j in np.flatnonzero(theta[: lay.np_] > hi):
-        if j >= 2 * lay.n_quad:
-            fastest = w * np.exp(hi[j])                         # the first-order factor's pole
-        elif j % 2 == 0:
-            fastest = w * np.exp(hi[j]) / 2.0                   # a1 / 2
-        else:
-            fastest = w * np.exp(hi[j] / 2.0)                   # sqrt(a0)
-        if fastest * sample_time_s > MAX_POLE_TIMES_TS:
-            return True
-    return False
-
-
 class CompressedProblem:
     """``residual`` and ``jacobian`` of a step fit's problem on n + 1 rows (module docstring).
 
@@ -127,9 +92,6 @@ class CompressedProblem:
     prob : Problem
         The step fit's problem, rows set.
     lay : Layout
-    stop_beyond_range : bool
-        Raise :class:`PoleBeyondRange` instead of a Jacobian at an iterate where :func:`pole_beyond_range`
-        holds (the refinement's end is then known to have a pole the data cannot show).
 
     Notes
     -----
@@ -138,20 +100,17 @@ class CompressedProblem:
     model computed there.
     """
 
-    def __init__(self, prob, lay, stop_beyond_range: bool = False):
-        self.prob, self.lay, self.stop_beyond_range = prob, lay, stop_beyond_range
+    def __init__(self, prob, lay):
+        self.prob, self.lay = prob, lay
         self._at = None
         self._steps = self._r = None
 
     def _evaluate(self, theta: np.ndarray) -> None:
         if self._at is not None and np.array_equal(theta, self._at):
             return
-        prob, lay = self.prob, self.lay
-        steps = prob.step_models([lay.sensor_tf(theta, prob.sample_time_s)], theta[lay.alpha_slice])[:, 0]
-        model = steps.copy()
-        y0 = theta[lay.y0_slice]
-        for r, sl in enumerate(prob.row_slices):
-            model[sl] += y0[r]
+        prob = self.prob
+        steps = prob.step_part(theta, self.lay)
+        model = prob.add_levels(steps.copy(), theta, self.lay)      # the steps stay: the differences' base
         self._at, self._steps, self._r = np.array(theta, dtype=float), steps, prob.weight * (model - prob.y)
 
     def residual(self, theta: np.ndarray) -> np.ndarray:
@@ -164,8 +123,6 @@ class CompressedProblem:
     def jacobian(self, theta: np.ndarray) -> np.ndarray:
         """``T[:, 1:]`` of ``[r J] = U T``: (lay.size + 1, lay.size)."""
         self._evaluate(theta)
-        if self.stop_beyond_range and pole_beyond_range(theta, self.lay, self.prob.sample_time_s):
-            raise PoleBeyondRange(np.array(theta, dtype=float), 0.5 * float(np.dot(self._r, self._r)))
         at = np.empty((self.lay.size + 1, self.prob.n_rows))     # [r J] transposed, as the QR kernel takes it
         at[0] = self._r
         self.prob.jacobian(theta, self.lay, base_steps=self._steps, out_t=at[1:])

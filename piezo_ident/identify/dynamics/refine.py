@@ -14,8 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezo_ident.errors import FitError
-from piezo_ident.identify.dynamics.checks import check_poles_resolved
-from piezo_ident.identify.dynamics.compressed import CompressedProblem, PoleBeyondRange, pole_beyond_range
+from piezo_ident.identify.dynamics.compressed import CompressedProblem
 from piezo_ident.identify.dynamics.layout import Layout
 from piezo_ident.identify.dynamics.rows import Problem, resolved_for, tau_samples
 from piezo_ident.identify.dynamics.starts import StartCache, ranked_starts
@@ -84,57 +83,17 @@ def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_l
 
 
 def refine(starts, prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, max_nfev: int):
-    """Nonlinear least squares from each start until two agree; the best ``OptimizeResult`` (or None).
-
-    Raises
-    ------
-    OrdersNotSupported
-        Only with :data:`CUT_BEYOND_RANGE` (off by default): when the best refinement certainly ends with a
-        pole the sample time cannot resolve
-        (:func:`pole_beyond_range`), found before every refinement ran to its end: the verdict the
-        full refinements give (:class:`~piezo_ident.identify.dynamics.checks.OrdersNotSupported` from
-        :func:`~piezo_ident.identify.dynamics.checks.check_poles_resolved`), for less work.
-    """
-    results: dict = {}
-    cut = False                       # a refinement was stopped with a pole parameter beyond its range
-    for k in range(len(starts)):
-        if not cut and _agreed(results, k) >= 2:
-            break
-        results[k] = _refine_one(starts[k], prob, lay, lo, hi, max_nfev, stop_beyond_range=CUT_BEYOND_RANGE)
-        cut = cut or isinstance(results[k], PoleBeyondRange)
-    if cut:
-        # every start was refined (a superset of those the loop without cuts refines): if one of the cut ones
-        # is lower than every other result, the best ends with its pole beyond the range whatever the others do
-        # (its cost only falls further; beyond the range, its pole parameter stays where it is)
-        ts = prob.sample_time_s
-        beyond = [(r.cost, r.theta if isinstance(r, PoleBeyondRange) else r.x) for r in results.values()
-                  if r is not None and (isinstance(r, PoleBeyondRange) or pole_beyond_range(r.x, lay, ts))]
-        rest = [r.cost for r in results.values() if r is not None and not isinstance(r, PoleBeyondRange)
-                and not pole_beyond_range(r.x, lay, ts)]
-        cost, theta = min(beyond, key=lambda b: b[0])
-        if not rest or cost < min(rest) * (1.0 - AGREEMENT_RTOL):
-            check_poles_resolved(lay.poles(np.clip(theta[: lay.np_], lo[: lay.np_], hi[: lay.np_])), ts, lay.np_)
-        # undecided: the cut refinements to their end, then the same choice as without cuts
-        for k, r in results.items():
-            if isinstance(r, PoleBeyondRange):
-                results[k] = _refine_one(starts[k], prob, lay, lo, hi, max_nfev, stop_beyond_range=False)
+    """Nonlinear least squares from each start until two agree; the best ``OptimizeResult`` (or None)."""
     best, agreed = None, 0
-    for k in range(len(starts)):
-        if agreed >= 2 or k not in results:
+    for theta in starts:
+        if agreed >= 2:    # two starts reached the same optimum: it is not a local accident
             break
-        best, agreed = _better(best, agreed, results[k])
+        best, agreed = _better(best, agreed, _refine_one(theta, prob, lay, lo, hi, max_nfev))
     return best
 
 
 #: two refinements whose costs are this close (relative) reached the same optimum
 AGREEMENT_RTOL = 1e-7
-#: cut a refinement once a pole parameter is beyond its range (False, the default: every refinement to its end).
-#: Off because its early verdict is the full search's only when the cut start lies among the starts the full
-#: search refines before two agree, and when the transient window is not widened afterwards: neither is known
-#: before the refinements end (a review built starts where the cut verdict refuses a candidate the full search
-#: accepts).  On the embedded steps and the simulated plants of tests/test_dynamics_order_prune.py the two agree
-#: to the last bit, for a few % less CPU; kept as an option for that measurement, not used by any command.
-CUT_BEYOND_RANGE = False
 
 
 def _better(best, agreed: int, res):
@@ -148,28 +107,18 @@ def _better(best, agreed: int, res):
     return best, agreed
 
 
-def _agreed(results: dict, k: int) -> int:
-    """How many of the refinements before ``k`` reached the best optimum (all of them complete)."""
-    best, agreed = None, 0
-    for j in range(k):
-        best, agreed = _better(best, agreed, results[j])
-    return agreed
-
-
-def _refine_one(theta, prob: Problem, lay: Layout, lo, hi, max_nfev: int, stop_beyond_range: bool):
-    """One refinement: its ``OptimizeResult``, None when it failed, or :class:`PoleBeyondRange` when cut."""
+def _refine_one(theta, prob: Problem, lay: Layout, lo, hi, max_nfev: int):
+    """One refinement: its ``OptimizeResult``, or None when it failed."""
     from scipy.optimize import least_squares
 
     theta = np.clip(theta, lo + 1e-9, hi - 1e-9)
-    small = CompressedProblem(prob, lay, stop_beyond_range=stop_beyond_range)
+    small = CompressedProblem(prob, lay)
     try:
         # Levenberg-Marquardt (MINPACK): its QR needs no threaded LAPACK, which matters for
         # records of many steps; the pole range is kept by clipping inside the model
         # on n + 1 rows instead of the m fitted ones: the same iterates (module compressed)
         res = least_squares(small.residual, theta, jac=small.jacobian, x_scale="jac",
                             method="lm", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10)
-    except PoleBeyondRange as cut:
-        return cut
     except (ValueError, np.linalg.LinAlgError, FloatingPointError):
         return None
     if not np.all(np.isfinite(res.fun)):

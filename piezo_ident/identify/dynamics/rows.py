@@ -317,10 +317,16 @@ class Problem:
 
     def model(self, theta: np.ndarray, lay, columns: np.ndarray | None = None) -> np.ndarray:
         """The model on the fitted rows (block means, unweighted) for the parameters ``theta`` of ``lay``."""
-        if columns is None:     # the model alone: its step part in one sum, not through the step columns
-            out = self.step_models([lay.sensor_tf(theta, self.sample_time_s)], theta[lay.alpha_slice])[:, 0]
-        else:
-            out = columns @ theta[lay.alpha_slice]
+        # the model alone: its step part in one sum, not through the step columns
+        out = self.step_part(theta, lay) if columns is None else columns @ theta[lay.alpha_slice]
+        return self.add_levels(out, theta, lay)
+
+    def step_part(self, theta: np.ndarray, lay) -> np.ndarray:
+        """The model's step part on the fitted rows (without the records' levels), a new array."""
+        return self.step_models([lay.sensor_tf(theta, self.sample_time_s)], theta[lay.alpha_slice])[:, 0]
+
+    def add_levels(self, out: np.ndarray, theta: np.ndarray, lay) -> np.ndarray:
+        """``out`` (a step part on the fitted rows) with each record's level of ``theta`` added, in place."""
         y0 = theta[lay.y0_slice]
         for r, sl in enumerate(self.row_slices):
             out[sl] += y0[r]
