@@ -33,6 +33,10 @@ from typing import Any, Callable
 #: the reusable interpreters of the innermost :func:`interpreters` block (None outside one), and its calls
 _POOL: list | None = None
 _CALLS: list = []
+#: how many :func:`sharing_cores` blocks this interpreter is in
+_SHARING = 0
+#: set to "1" in the environment of the other interpreters (:func:`cores_shared`)
+ONE_THREAD_ENV = "PIEZO_IDENT_ONE_THREAD"
 
 
 def second_core() -> bool:
@@ -43,17 +47,22 @@ def second_core() -> bool:
 
 @contextmanager
 def sharing_cores() -> Iterator[None]:
-    """The compiled parallel kernels (numba's) use one thread here while other interpreters work beside this
-    one (theirs use one too): each process has a core, and threads of two processes competing for the same
-    cores only wait on each other.  Their results do not depend on the number of threads."""
-    import numba
-
-    before = numba.get_num_threads()
-    numba.set_num_threads(1)
+    """The hysteresis fit's play bank (:func:`piezo_ident.identify.hysteresis.bank.bank_threads`) uses one
+    thread here while other interpreters work beside this one (theirs use one too): each process has a core,
+    and threads of two processes competing for the same cores only wait on each other.  Its results do not
+    depend on the number of threads."""
+    global _SHARING
+    _SHARING += 1
     try:
         yield
     finally:
-        numba.set_num_threads(before)
+        _SHARING -= 1
+
+
+def cores_shared() -> bool:
+    """Whether this interpreter is inside :func:`sharing_cores`, or is one of the others (started with one
+    thread each)."""
+    return _SHARING > 0 or os.environ.get(ONE_THREAD_ENV) == "1"
 
 
 @contextmanager
@@ -85,7 +94,7 @@ class _Interpreter:
 
     def __init__(self):
         env = dict(os.environ)
-        env.setdefault("NUMBA_NUM_THREADS", "1")        # beside this one (sharing_cores)
+        env[ONE_THREAD_ENV] = "1"                       # beside this one (sharing_cores)
         # the modules this interpreter sees, in its order, and not the working directory's first (-P): a
         # folder named piezo_ident where the demo runs (a source checkout) must not replace the one in use
         env["PYTHONPATH"] = os.pathsep.join(os.path.abspath(p) if p else os.getcwd() for p in sys.path)

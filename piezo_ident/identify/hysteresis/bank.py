@@ -201,12 +201,19 @@ def _thread_pool(workers: int):
 
 
 def bank_threads() -> int:
-    """Threads the bank may use: numba's setting (``NUMBA_NUM_THREADS``, or ``numba.set_num_threads``).
+    """Threads the bank may use: one while other interpreters work beside this one
+    (:func:`piezo_ident.io.worker.cores_shared`), else numba's setting (``NUMBA_NUM_THREADS``, or
+    ``numba.set_num_threads``).
 
     ``numba.get_num_threads`` starts numba's threading layer, which this kernel does not need, so it is
     asked only once that layer runs (e.g. after ``set_num_threads``); else the configured number.
     """
     from numba.np.ufunc import parallel
+
+    from piezo_ident.io.worker import cores_shared
+
+    if cores_shared():
+        return 1
 
     if getattr(parallel, "_is_initialized", False):       # a private flag of numba's: absent, the configured number
         return int(numba.get_num_threads())
