@@ -39,7 +39,7 @@ from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_co
 from piezo_ident.identify.dynamics.order_search import Candidate, bic, order_grid, search_orders
 from piezo_ident.identify.dynamics.rational import (RationalForm, continuous_response, covariance, format_root,
                                                     least_squares_qr, levenberg_marquardt, root_uncertainty,
-                                                    sampled_response)
+                                                    sampled_ratios, sampled_response)
 
 #: candidate orders go up to this many poles by default
 MAX_POLES = 8
@@ -150,6 +150,8 @@ class _FrfData:
         step = 0.5 * np.pi / top
         self.delay_grid = np.arange(0.0, max_delay_s + 0.5 * step, step)
         self.delay_unit = sample_time_s if sampled else 1.0 / top
+        # e^(-j w T) of the sampled model, as sampled_response forms it
+        self.zinv = np.exp(-1j * omega * sample_time_s) if sampled else None
 
     @classmethod
     def build(cls, frequency_hz, response, coherence, sample_time_s, sampled, max_delay_s) -> "_FrfData":
@@ -414,23 +416,35 @@ class _OrderFitter:
 
     def residual(self, form, k_unit, x, d=None):
         d = self.data if d is None else d
+        if d.sampled:
+            return self._sampled_residuals(form, k_unit, np.asarray(x, dtype=float)[None, :], d)[0]
         g = d.model(form, x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit)
         r = d.weight * (g / d.h - 1.0)
         return np.concatenate([r.real, r.imag])
 
-    def jacobian(self, form, k_unit, x, d=None):
+    @staticmethod
+    def _sampled_residuals(form, k_unit, xs, d):
+        """The residuals of the sampled model at each row of ``xs`` (one compiled call for all rows)."""
+        ratios = sampled_ratios(form, xs[:, :-2], xs[:, -1] * d.delay_unit, d.sample_time_s, d.zinv)
+        r = d.weight * ((xs[:, -2] * k_unit)[:, None] * ratios / d.h - 1.0)
+        return np.hstack([r.real, r.imag])
+
+    def jacobian(self, form, k_unit, x, d=None, base=None):
+        """d residual / d x: forward differences for the sampled model (``base``: the residual at x, when known)."""
         d = self.data if d is None else d
         if d.sampled:
-            base = self.residual(form, k_unit, x, d)
+            base = self.residual(form, k_unit, x, d) if base is None else base
             jac = np.zeros((base.size, x.size))
-            for i in range(x.size):
-                if i == x.size - 2 and x[i] != 0.0:     # the gain: the response is proportional to it
-                    jac[:, i] = (base + np.concatenate([d.weight, np.zeros_like(d.weight)])) / x[i]
-                    continue
-                h = 1e-7 * max(1.0, abs(x[i]))
-                xp = x.copy()
-                xp[i] += h
-                jac[:, i] = (self.residual(form, k_unit, xp, d) - base) / h
+            gain = x.size - 2
+            moved = [i for i in range(x.size) if not (i == gain and x[i] != 0.0)]
+            steps = np.array([1e-7 * max(1.0, abs(x[i])) for i in moved])
+            xs = np.repeat(np.asarray(x, dtype=float)[None, :], len(moved), axis=0)
+            xs[np.arange(len(moved)), moved] += steps
+            moved_r = self._sampled_residuals(form, k_unit, xs, d)
+            for k, i in enumerate(moved):
+                jac[:, i] = (moved_r[k] - base) / steps[k]
+            if x[gain] != 0.0:              # the gain: the response is proportional to it
+                jac[:, gain] = (base + np.concatenate([d.weight, np.zeros_like(d.weight)])) / x[gain]
             return jac
         logd, dlog = form.log_response(x[:-2], d.s)
         gh = d.weight * x[-2] * k_unit * np.exp(logd - d.s * x[-1] * d.delay_unit) / d.h
@@ -453,7 +467,7 @@ class _OrderFitter:
             x0[:-2] = np.clip(x0[:-2], lower[:-2] + 1e-9, upper[:-2] - 1e-9)
             lower[-1], upper[-1] = 0.0, d.max_delay_s / d.delay_unit
             try:
-                res = levenberg_marquardt(lambda x: self.residual(form, k_unit, x), lambda x, r: self.jacobian(form, k_unit, x),
+                res = levenberg_marquardt(lambda x: self.residual(form, k_unit, x), lambda x, r: self.jacobian(form, k_unit, x, base=r),
                                           x0, lower=lower, upper=upper, max_iter=100)
             except (FitError, np.linalg.LinAlgError, ValueError):
                 continue
