@@ -461,7 +461,7 @@ def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int =
     x = np.asarray(x0, dtype=float).copy()
     lo = np.full(x.size, -np.inf) if lower is None else np.asarray(lower, float)
     hi = np.full(x.size, np.inf) if upper is None else np.asarray(upper, float)
-    x = np.clip(x, lo, hi)
+    x = np.minimum(np.maximum(x, lo), hi)          # np.clip's values, without its overhead in the loop below
     with np.errstate(all="ignore"):
         r = fun(x)
     cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
@@ -473,30 +473,40 @@ def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int =
     for it in range(1, max_iter + 1):
         g = j.T @ r
         a = j.T @ j
-        d = np.maximum(np.diag(a).copy(), 1e-12 * max(float(np.max(np.diag(a))), 1e-300))
+        diag = np.diag(a)
+        d = np.maximum(diag, 1e-12 * max(float(np.max(diag)), 1e-300))
         free = ~(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)))
-        if np.max(np.abs(g[free]) / np.sqrt(d[free] * max(cost, 1e-300)), initial=0.0) < gtol:
+        every = bool(free.all())
+        g_free, d_free = (g, d) if every else (g[free], d[free])
+        if np.max(np.abs(g_free) / np.sqrt(d_free * max(cost, 1e-300)), initial=0.0) < gtol:
             return LMResult(x, cost, True, "gradient vanishes", it, r, j)
+        # what the damping loop does not change, once per iteration
+        a_free = a if every else a[np.ix_(free, free)]
+        d_diag, minus_g = np.diag(d_free), -g_free
         while True:
-            step = np.zeros(x.size)
-            af = a[np.ix_(free, free)] + lam * np.diag(d[free])
+            af = a_free + lam * d_diag
             try:
-                step[free] = np.linalg.solve(af, -g[free])
+                solved = np.linalg.solve(af, minus_g)
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 if lam > 1e16:
                     return LMResult(x, cost, False, "the normal equations are singular", it, r, j)
                 continue
-            x_new = np.clip(x + step, lo, hi)
+            if every:
+                step = solved
+            else:
+                step = np.zeros(x.size)
+                step[free] = solved
+            x_new = np.minimum(np.maximum(x + step, lo), hi)
             with np.errstate(all="ignore"):
                 r_new = fun(x_new)
-            c_new = float(r_new @ r_new) if np.all(np.isfinite(r_new)) else np.inf
+            c_new = float(r_new @ r_new) if np.isfinite(r_new).all() else np.inf
             if c_new < cost:
                 break
             lam *= 10.0
             if lam > 1e16:
                 # no step lowers the cost: a minimum to working precision when the gradient is small
-                small = np.max(np.abs(g[free]) / np.sqrt(d[free] * max(cost, 1e-300)), initial=0.0) < 1e-5
+                small = np.max(np.abs(g_free) / np.sqrt(d_free * max(cost, 1e-300)), initial=0.0) < 1e-5
                 return LMResult(x, cost, bool(small), "no step lowers the cost", it, r, j)
         decrease = (cost - c_new) / cost
         x, r, cost = x_new, r_new, c_new
