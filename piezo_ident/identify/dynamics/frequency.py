@@ -269,16 +269,17 @@ def resonance_peaks(omega: np.ndarray, h: np.ndarray) -> np.ndarray:
 
 
 def vector_fit_poles(s: np.ndarray, h: np.ndarray, weight: np.ndarray, n_poles: int,
-                     iterations: int = VF_ITERATIONS) -> np.ndarray:
+                     iterations: int = VF_ITERATIONS, peaks: np.ndarray | None = None) -> np.ndarray:
     """Poles of a rational fit to ``h(s)`` by vector fitting (relocation of the zeros of sigma).
 
     ``weight`` multiplies each equation (``w / |h|`` for a relative error).  Poles start as
-    lightly damped pairs spread logarithmically over the band (a real one more for an odd count).
+    lightly damped pairs spread logarithmically over the band (a real one more for an odd count),
+    the first ones at the resonance peaks of ``|h|`` (``peaks``, rad/s: :func:`resonance_peaks` when not given).
     """
     w_abs = np.abs(s.imag)
     lo, hi = w_abs[0], w_abs[-1]
     n_pairs = n_poles // 2
-    peaks = resonance_peaks(w_abs, h)[:n_pairs]
+    peaks = (resonance_peaks(w_abs, h) if peaks is None else np.asarray(peaks, dtype=float))[:n_pairs]
     rest = n_pairs - peaks.size
     im = np.geomspace(lo, hi, rest) if rest > 1 else np.array([np.sqrt(lo * hi)] * rest)
     im = np.concatenate([peaks, im])
@@ -287,19 +288,19 @@ def vector_fit_poles(s: np.ndarray, h: np.ndarray, weight: np.ndarray, n_poles: 
     if n_poles % 2:
         poles.append(complex(-np.sqrt(lo * hi)))
     poles = np.array(poles, dtype=complex)
+    ones, minus_h, w_col = np.ones(s.size), -h, weight[:, None]
+    row_w = np.linalg.norm(weight * h) / s.size
+    br = np.zeros(2 * s.size + 1)
+    br[-1] = row_w * s.size
     for _ in range(iterations):
         phi = _vf_basis(s, poles)
         n = phi.shape[1]
         # relaxed vector fitting (Gustavsen 2006): sigma = dt + sum ct phi, with sum Re(sigma) fixed
-        a = np.column_stack([phi, np.ones(s.size), -h[:, None] * phi, -h]) * weight[:, None]
-        ar = np.vstack([a.real, a.imag])
+        a = np.column_stack([phi, ones, minus_h[:, None] * phi, minus_h]) * w_col
         relax = np.zeros(2 * n + 2)
-        relax[n + 1:] = np.concatenate([np.sum(phi.real, axis=0), [s.size]])
-        row_w = np.linalg.norm(weight * h) / s.size
-        ar = np.vstack([ar, row_w * relax])
-        br = np.zeros(ar.shape[0])
-        br[-1] = row_w * s.size
-        sol = least_squares_qr(ar, br)
+        relax[n + 1:2 * n + 1] = np.sum(phi.real, axis=0)
+        relax[-1] = s.size
+        sol = least_squares_qr(np.vstack([a.real, a.imag, row_w * relax]), br)
         dt = sol[-1]
         if not abs(dt) > 1e-8:
             dt = 1.0
@@ -380,17 +381,28 @@ class _OrderFitter:
     def __init__(self, data: _FrfData, strict: bool):
         self.data, self.strict = data, strict
         self._vf: dict[int, list] = {}
+        self._delays = None
+
+    def _delayed(self) -> list:
+        """Per delay of the grid: ``(tau, hd, weight / |hd|, resonance peaks of |hd|)``, the same for every order."""
+        if self._delays is None:
+            d = self.data
+            half = np.exp(1j * d.omega * d.sample_time_s / 2) if d.sampled else 1.0
+            self._delays = []
+            for tau in d.delay_grid:
+                hd = d.h * np.exp(1j * d.omega * tau) * half
+                with np.errstate(all="ignore"):
+                    self._delays.append((tau, hd, d.weight / np.abs(hd), resonance_peaks(d.omega, hd)))
+        return self._delays
 
     def _vf_poles(self, n_poles: int) -> list:
         if n_poles not in self._vf:
             d = self.data
-            half = np.exp(1j * d.omega * d.sample_time_s / 2) if d.sampled else 1.0
             out = []
-            for tau in d.delay_grid:
-                hd = d.h * np.exp(1j * d.omega * tau) * half
+            for tau, hd, w, peaks in self._delayed():
                 with np.errstate(all="ignore"):
                     try:
-                        out.append((tau, hd, vector_fit_poles(d.s, hd, d.weight / np.abs(hd), n_poles)))
+                        out.append((tau, hd, vector_fit_poles(d.s, hd, w, n_poles, peaks=peaks)))
                     except np.linalg.LinAlgError:
                         continue
             self._vf[n_poles] = out
