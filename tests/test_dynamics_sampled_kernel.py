@@ -1,4 +1,4 @@
-"""The sampled fits' compiled model (rational.sampled_ratios) against the plain way (zoh_sensor_tf, sampled_response).
+"""The sampled fits' compiled model (identify/dynamics/sampled.py) against the plain way (zoh_sensor_tf, sampled_response).
 
 The kernel repeats the plain path's floating-point operations in their order, so on one machine the two
 agree to the last bit (checked here with 1e-13 relative: a few rounding errors, where a porting slip
@@ -15,7 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from piezo_ident.identify.dynamics.frequency import _FrfData, _OrderFitter
-from piezo_ident.identify.dynamics.rational import RationalForm, sampled_ratios, sampled_response
+from piezo_ident.identify.dynamics.rational import RationalForm, sampled_response
+from piezo_ident.identify.dynamics.sampled import sampled_ratios
 
 TS = 1e-4
 OMEGA = 2 * np.pi * np.geomspace(5.0, 0.5 / TS, 200)

@@ -39,7 +39,8 @@ from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_co
 from piezo_ident.identify.dynamics.order_search import Candidate, bic, order_grid, search_orders
 from piezo_ident.identify.dynamics.rational import (RationalForm, continuous_response, covariance, format_root,
                                                     least_squares_qr, levenberg_marquardt, root_uncertainty,
-                                                    sampled_ratios, sampled_response)
+                                                    sampled_response)
+from piezo_ident.identify.dynamics.sampled import sampled_ratios
 
 #: candidate orders go up to this many poles by default
 MAX_POLES = 8
@@ -479,7 +480,8 @@ class _OrderFitter:
             x0[:-2] = np.clip(x0[:-2], lower[:-2] + 1e-9, upper[:-2] - 1e-9)
             lower[-1], upper[-1] = 0.0, d.max_delay_s / d.delay_unit
             try:
-                res = levenberg_marquardt(lambda x: self.residual(form, k_unit, x), lambda x, r: self.jacobian(form, k_unit, x, base=r),
+                res = levenberg_marquardt(lambda x: self.residual(form, k_unit, x),
+                                          lambda x, r: self.jacobian(form, k_unit, x, base=r),
                                           x0, lower=lower, upper=upper, max_iter=100)
             except (FitError, np.linalg.LinAlgError, ValueError):
                 continue
