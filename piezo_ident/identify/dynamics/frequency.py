@@ -40,6 +40,7 @@ from piezo_ident.identify.dynamics.order_search import Candidate, bic, order_gri
 from piezo_ident.identify.dynamics.rational import (RationalForm, continuous_response, covariance, format_root,
                                                     least_squares_qr, levenberg_marquardt, root_uncertainty,
                                                     sampled_response)
+from piezo_ident.identify.dynamics.sampled import sampled_ratios
 
 #: candidate orders go up to this many poles by default
 MAX_POLES = 8
@@ -150,6 +151,8 @@ class _FrfData:
         step = 0.5 * np.pi / top
         self.delay_grid = np.arange(0.0, max_delay_s + 0.5 * step, step)
         self.delay_unit = sample_time_s if sampled else 1.0 / top
+        # e^(-j w T) of the sampled model, as sampled_response forms it
+        self.zinv = np.exp(-1j * omega * sample_time_s) if sampled else None
 
     @classmethod
     def build(cls, frequency_hz, response, coherence, sample_time_s, sampled, max_delay_s) -> "_FrfData":
@@ -267,16 +270,17 @@ def resonance_peaks(omega: np.ndarray, h: np.ndarray) -> np.ndarray:
 
 
 def vector_fit_poles(s: np.ndarray, h: np.ndarray, weight: np.ndarray, n_poles: int,
-                     iterations: int = VF_ITERATIONS) -> np.ndarray:
+                     iterations: int = VF_ITERATIONS, peaks: np.ndarray | None = None) -> np.ndarray:
     """Poles of a rational fit to ``h(s)`` by vector fitting (relocation of the zeros of sigma).
 
     ``weight`` multiplies each equation (``w / |h|`` for a relative error).  Poles start as
-    lightly damped pairs spread logarithmically over the band (a real one more for an odd count).
+    lightly damped pairs spread logarithmically over the band (a real one more for an odd count),
+    the first ones at the resonance peaks of ``|h|`` (``peaks``, rad/s: :func:`resonance_peaks` when not given).
     """
     w_abs = np.abs(s.imag)
     lo, hi = w_abs[0], w_abs[-1]
     n_pairs = n_poles // 2
-    peaks = resonance_peaks(w_abs, h)[:n_pairs]
+    peaks = (resonance_peaks(w_abs, h) if peaks is None else np.asarray(peaks, dtype=float))[:n_pairs]
     rest = n_pairs - peaks.size
     im = np.geomspace(lo, hi, rest) if rest > 1 else np.array([np.sqrt(lo * hi)] * rest)
     im = np.concatenate([peaks, im])
@@ -285,19 +289,19 @@ def vector_fit_poles(s: np.ndarray, h: np.ndarray, weight: np.ndarray, n_poles: 
     if n_poles % 2:
         poles.append(complex(-np.sqrt(lo * hi)))
     poles = np.array(poles, dtype=complex)
+    ones, minus_h, w_col = np.ones(s.size), -h, weight[:, None]
+    row_w = np.linalg.norm(weight * h) / s.size
+    br = np.zeros(2 * s.size + 1)
+    br[-1] = row_w * s.size
     for _ in range(iterations):
         phi = _vf_basis(s, poles)
         n = phi.shape[1]
         # relaxed vector fitting (Gustavsen 2006): sigma = dt + sum ct phi, with sum Re(sigma) fixed
-        a = np.column_stack([phi, np.ones(s.size), -h[:, None] * phi, -h]) * weight[:, None]
-        ar = np.vstack([a.real, a.imag])
+        a = np.column_stack([phi, ones, minus_h[:, None] * phi, minus_h]) * w_col
         relax = np.zeros(2 * n + 2)
-        relax[n + 1:] = np.concatenate([np.sum(phi.real, axis=0), [s.size]])
-        row_w = np.linalg.norm(weight * h) / s.size
-        ar = np.vstack([ar, row_w * relax])
-        br = np.zeros(ar.shape[0])
-        br[-1] = row_w * s.size
-        sol = least_squares_qr(ar, br)
+        relax[n + 1:2 * n + 1] = np.sum(phi.real, axis=0)
+        relax[-1] = s.size
+        sol = least_squares_qr(np.vstack([a.real, a.imag, row_w * relax]), br)
         dt = sol[-1]
         if not abs(dt) > 1e-8:
             dt = 1.0
@@ -378,17 +382,28 @@ class _OrderFitter:
     def __init__(self, data: _FrfData, strict: bool):
         self.data, self.strict = data, strict
         self._vf: dict[int, list] = {}
+        self._delays = None
+
+    def _delayed(self) -> list:
+        """Per delay of the grid: ``(tau, hd, weight / |hd|, resonance peaks of |hd|)``, the same for every order."""
+        if self._delays is None:
+            d = self.data
+            half = np.exp(1j * d.omega * d.sample_time_s / 2) if d.sampled else 1.0
+            self._delays = []
+            for tau in d.delay_grid:
+                hd = d.h * np.exp(1j * d.omega * tau) * half
+                with np.errstate(all="ignore"):
+                    self._delays.append((tau, hd, d.weight / np.abs(hd), resonance_peaks(d.omega, hd)))
+        return self._delays
 
     def _vf_poles(self, n_poles: int) -> list:
         if n_poles not in self._vf:
             d = self.data
-            half = np.exp(1j * d.omega * d.sample_time_s / 2) if d.sampled else 1.0
             out = []
-            for tau in d.delay_grid:
-                hd = d.h * np.exp(1j * d.omega * tau) * half
+            for tau, hd, w, peaks in self._delayed():
                 with np.errstate(all="ignore"):
                     try:
-                        out.append((tau, hd, vector_fit_poles(d.s, hd, d.weight / np.abs(hd), n_poles)))
+                        out.append((tau, hd, vector_fit_poles(d.s, hd, w, n_poles, peaks=peaks)))
                     except np.linalg.LinAlgError:
                         continue
             self._vf[n_poles] = out
@@ -414,23 +429,35 @@ class _OrderFitter:
 
     def residual(self, form, k_unit, x, d=None):
         d = self.data if d is None else d
+        if d.sampled:
+            return self._sampled_residuals(form, k_unit, np.asarray(x, dtype=float)[None, :], d)[0]
         g = d.model(form, x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit)
         r = d.weight * (g / d.h - 1.0)
         return np.concatenate([r.real, r.imag])
 
-    def jacobian(self, form, k_unit, x, d=None):
+    @staticmethod
+    def _sampled_residuals(form, k_unit, xs, d):
+        """The residuals of the sampled model at each row of ``xs`` (one compiled call for all rows)."""
+        ratios = sampled_ratios(form, xs[:, :-2], xs[:, -1] * d.delay_unit, d.sample_time_s, d.zinv)
+        r = d.weight * ((xs[:, -2] * k_unit)[:, None] * ratios / d.h - 1.0)
+        return np.hstack([r.real, r.imag])
+
+    def jacobian(self, form, k_unit, x, d=None, base=None):
+        """d residual / d x: forward differences for the sampled model (``base``: the residual at x, when known)."""
         d = self.data if d is None else d
         if d.sampled:
-            base = self.residual(form, k_unit, x, d)
+            base = self.residual(form, k_unit, x, d) if base is None else base
             jac = np.zeros((base.size, x.size))
-            for i in range(x.size):
-                if i == x.size - 2 and x[i] != 0.0:     # the gain: the response is proportional to it
-                    jac[:, i] = (base + np.concatenate([d.weight, np.zeros_like(d.weight)])) / x[i]
-                    continue
-                h = 1e-7 * max(1.0, abs(x[i]))
-                xp = x.copy()
-                xp[i] += h
-                jac[:, i] = (self.residual(form, k_unit, xp, d) - base) / h
+            gain = x.size - 2
+            moved = [i for i in range(x.size) if not (i == gain and x[i] != 0.0)]
+            steps = np.array([1e-7 * max(1.0, abs(x[i])) for i in moved])
+            xs = np.repeat(np.asarray(x, dtype=float)[None, :], len(moved), axis=0)
+            xs[np.arange(len(moved)), moved] += steps
+            moved_r = self._sampled_residuals(form, k_unit, xs, d)
+            for k, i in enumerate(moved):
+                jac[:, i] = (moved_r[k] - base) / steps[k]
+            if x[gain] != 0.0:              # the gain: the response is proportional to it
+                jac[:, gain] = (base + np.concatenate([d.weight, np.zeros_like(d.weight)])) / x[gain]
             return jac
         logd, dlog = form.log_response(x[:-2], d.s)
         gh = d.weight * x[-2] * k_unit * np.exp(logd - d.s * x[-1] * d.delay_unit) / d.h
@@ -453,7 +480,8 @@ class _OrderFitter:
             x0[:-2] = np.clip(x0[:-2], lower[:-2] + 1e-9, upper[:-2] - 1e-9)
             lower[-1], upper[-1] = 0.0, d.max_delay_s / d.delay_unit
             try:
-                res = levenberg_marquardt(lambda x: self.residual(form, k_unit, x), lambda x, r: self.jacobian(form, k_unit, x),
+                res = levenberg_marquardt(lambda x: self.residual(form, k_unit, x),
+                                          lambda x, r: self.jacobian(form, k_unit, x, base=r),
                                           x0, lower=lower, upper=upper, max_iter=100)
             except (FitError, np.linalg.LinAlgError, ValueError):
                 continue
