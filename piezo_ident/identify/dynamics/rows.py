@@ -131,6 +131,19 @@ def settled_step_response(b, a, final, n_max, first_length, rtol):
     return s
 
 
+@njit(cache=True, nogil=True)
+def settled_step_cumsum(b, a, final, n_max, first_length, rtol):
+    """``[0, cumsum(s - final)]`` of :func:`settled_step_response` (``np.cumsum``'s sequential sums)."""
+    s = settled_step_response(b, a, final, n_max, first_length, rtol)
+    out = np.empty(s.size + 1)
+    out[0] = 0.0
+    acc = 0.0
+    for k in range(s.size):
+        acc += s[k] - final
+        out[k + 1] = acc
+    return out
+
+
 def step_response_cumsum(b, a, n_max: int, first_length: int = 512) -> tuple[np.ndarray, float]:
     """``(cumsum of s - s_final with a leading 0, s_final)`` of the unit-step response of ``b/a``.
 
@@ -140,11 +153,7 @@ def step_response_cumsum(b, a, n_max: int, first_length: int = 512) -> tuple[np.
     """
     b, a = np.asarray(b, dtype=float), np.asarray(a, dtype=float)
     final = float(np.sum(b) / np.sum(a))
-    s = settled_step_response(b, a, final, int(n_max), int(first_length), RESPONSE_SETTLED_RTOL)
-    out = np.empty(s.size + 1)
-    out[0] = 0.0
-    np.cumsum(s - final, out=out[1:])
-    return out, final
+    return settled_step_cumsum(b, a, final, int(n_max), int(first_length), RESPONSE_SETTLED_RTOL), final
 
 
 def row_blocks(n: int, step_starts, resolved: int) -> np.ndarray:
