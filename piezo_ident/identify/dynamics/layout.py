@@ -23,8 +23,9 @@ computed in the inner loop by :func:`sensor_tf_x` in the scaled variable ``x``.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
-from piezo_ident.models.sampling import canonical_realisation, zoh_sensor_tf_ss
+from piezo_ident.models.sampling import canonical_realisation, split_delay, zoh_kernel, zoh_sensor_tf_ss
 
 
 class Layout:
@@ -131,7 +132,18 @@ class Layout:
         return num / den[0], den / den[0]
 
     def sensor_tf(self, theta: np.ndarray, sample_time_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """The sampled sensor model ``(b, a)`` of D for these parameters."""
+        """The sampled sensor model ``(b, a)`` of D for these parameters.
+
+        In one compiled call (:func:`layout_sensor_tf`: the fits ask for it at every point of every finite
+        difference); :meth:`sensor_tf_steps` is the same computation step by step.
+        """
+        m, frac = split_delay(self.delay_samples(theta) * sample_time_s, sample_time_s)
+        theta = np.asarray(theta, dtype=float)
+        return layout_sensor_tf(theta[self.num_slice], theta[self.den_slice], self.lo_den, self.hi_den, self.n_quad,
+                                self.n_lin, self.omega, float(sample_time_s), m, frac)
+
+    def sensor_tf_steps(self, theta: np.ndarray, sample_time_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`sensor_tf` through :meth:`den_x`, :meth:`poles` and :func:`sensor_tf_x` (what it compiles)."""
         td = np.clip(theta[self.den_slice], self.lo_den, self.hi_den)
         return sensor_tf_x(self.num_x(theta[self.num_slice]), self.den_x(td), self.omega, sample_time_s,
                            self.poles(td), self.delay_samples(theta) * sample_time_s)
@@ -218,3 +230,71 @@ def sensor_tf_x(num_x: np.ndarray, den_x: np.ndarray, omega: float, sample_time_
         poles = np.roots(np.asarray(den_x, float)) * omega
     return zoh_sensor_tf_ss(*canonical_realisation(num_x, den_x, omega), poles, sample_time_s, delay_s,
                             strictly_proper=len(num_x) < len(den_x))
+
+
+@njit(cache=True, nogil=True)
+def layout_sensor_tf(c, td_raw, lo_den, hi_den, n_quad, n_lin, omega, ts, m, frac):
+    """``(b, a)`` of :meth:`Layout.sensor_tf`, compiled: the pole parameters clipped to their range, ``d(x)`` and
+    ``n(x)`` (:meth:`Layout.den_x`, :meth:`Layout.num_x`), the poles (:meth:`Layout.poles`), the controllable
+    canonical realisation in x (:func:`~piezo_ident.models.sampling.canonical_realisation`) and the project's ZOH
+    (:func:`~piezo_ident.models.sampling.zoh_kernel`), the delay split into ``m`` whole samples and ``frac``.
+    """
+    npl = td_raw.size
+    td = np.empty(npl)
+    for i in range(npl):
+        td[i] = min(max(td_raw[i], lo_den[i]), hi_den[i])
+    den = np.ones(1)
+    for q in range(n_quad):
+        ta, tb = td[2 * q], td[2 * q + 1]
+        den = _convolve(den, np.array([np.exp(-tb), np.exp(ta - tb), 1.0]))
+    if n_lin:
+        den = _convolve(den, np.array([np.exp(-td[npl - 1]), 1.0]))
+    poles = np.empty(npl, dtype=np.complex128)
+    for q in range(n_quad):
+        a1 = omega * np.exp(td[2 * q])
+        a0 = omega * omega * np.exp(td[2 * q + 1])
+        disc = a1 * a1 - 4.0 * a0
+        if disc >= 0:
+            big = -(a1 + np.sqrt(disc)) / 2.0
+            poles[2 * q], poles[2 * q + 1] = big, a0 / big
+        else:
+            im = np.sqrt(-disc) / 2.0
+            poles[2 * q], poles[2 * q + 1] = complex(-a1 / 2.0, im), complex(-a1 / 2.0, -im)
+    if n_lin:
+        poles[npl - 1] = -omega * np.exp(td[npl - 1])
+    n = npl
+    if n == 0:                                  # a static path: the sensor reads the held input
+        b = np.zeros(m + 2)
+        b[m + 1] = 1.0
+        return b, np.ones(1)
+    # the canonical realisation of n(x) / d(x) (descending powers), scaled by omega
+    nx = np.zeros(n + 1)
+    for i in range(c.size):                     # n(x) = c_m x^m + ... + c_1 x + 1
+        nx[n - 1 - i] = c[i]
+    nx[n] = 1.0
+    lead = den[0]
+    a_c = np.zeros((n, n))
+    d_ff = nx[0] / lead
+    c_c = np.empty(n)
+    for i in range(n):
+        a_c[0, i] = -(den[i + 1] / lead)
+        c_c[i] = nx[i + 1] / lead - d_ff * (den[i + 1] / lead)
+    for i in range(1, n):
+        a_c[i, i - 1] += 1.0
+    b_c = np.zeros(n)
+    b_c[0] = 1.0
+    b0, a = zoh_kernel(omega * a_c, omega * b_c, c_c, d_ff, np.exp(poles * ts), ts, frac)
+    if frac == 0.0 and c.size < npl:
+        b0[b0.size - 1] = 0.0                   # zero in theory (strictly proper, no fractional delay)
+    b = np.zeros(m + b0.size)
+    b[m:] = b0
+    return b, a
+
+
+@njit(cache=True, nogil=True)
+def _convolve(u, v):
+    out = np.zeros(u.size + v.size - 1)
+    for i in range(u.size):
+        for j in range(v.size):
+            out[i + j] += u[i] * v[j]
+    return out
