@@ -32,7 +32,7 @@ from numba import njit
 
 from piezo_ident.identify.dynamics.records import StepRecord
 from piezo_ident.identify.steps import find_steps, step_increments
-from piezo_ident.identify.dynamics.numdiff import finite_differences
+from piezo_ident.identify.dynamics.numdiff import RELATIVE_STEP, finite_differences
 
 #: samples after each step kept one by one, in slowest time constants of the current estimate ...
 RESOLVED_TIME_CONSTANTS = 12.0
@@ -142,6 +142,25 @@ def settled_step_cumsum(b, a, final, n_max, first_length, rtol):
         acc += s[k] - final
         out[k + 1] = acc
     return out
+
+
+@njit(cache=True, nogil=True)
+def weighted_transpose(columns, w, out):
+    """``out[k, i] = w[i] * columns[i, k]``: weighted columns written as rows of a transposed Jacobian."""
+    for i in range(columns.shape[0]):
+        for k in range(columns.shape[1]):
+            out[k, i] = w[i] * columns[i, k]
+
+
+@njit(cache=True, nogil=True)
+def weighted_differences(values, first, base, steps, w, out):
+    """``out[k, i] = w[i] * ((values[i, first + k] - base[i]) / steps[k])``: forward differences, weighted, as
+    rows of a transposed Jacobian (the arithmetic of :func:`~piezo_ident.identify.dynamics.numdiff.finite_differences`
+    then the weighting, in the same order)."""
+    for k in range(steps.size):
+        h = steps[k]
+        for i in range(base.size):
+            out[k, i] = w[i] * ((values[i, first + k] - base[i]) / h)
 
 
 def step_response_cumsum(b, a, n_max: int, first_length: int = 512) -> tuple[np.ndarray, float]:
@@ -356,16 +375,32 @@ class Problem:
         jt = np.empty((lay.size, self.n_rows)) if out_t is None else out_t
         w = self.weight
         columns = self.step_columns(*lay.sensor_tf(theta, self.sample_time_s))
-        jt[lay.alpha_slice] = (w[:, None] * columns).T
+        weighted_transpose(columns, w, jt[lay.alpha_slice])       # (w[:, None] * columns).T
         jt[lay.y0_slice] = 0.0
         for r, sl in enumerate(self.row_slices):
             jt[lay.n_dyn + r, sl] = w[sl]
         # the dynamic parameters by finite differences, the models of all the moved parameters in one sum
         alpha = theta[lay.alpha_slice]
-        jt[: lay.n_dyn] = (w[:, None] * finite_differences(
-            lambda points: self.step_models([lay.sensor_tf(t, self.sample_time_s) for t in points], alpha),
-            theta, range(lay.n_dyn), central=central, vectorised=True,
-            base=None if central or base_steps is None else base_steps)).T
+        models = lambda points: self.step_models([lay.sensor_tf(t, self.sample_time_s) for t in points], alpha)
+        if central:
+            jt[: lay.n_dyn] = (w[:, None] * finite_differences(models, theta, range(lay.n_dyn), central=True,
+                                                                vectorised=True)).T
+            return jt.T
+        # forward differences as finite_differences takes them, weighted and transposed in one compiled pass
+        theta = np.asarray(theta, dtype=float)
+        steps = RELATIVE_STEP * np.maximum(1.0, np.abs(theta[: lay.n_dyn]))
+        points = []
+        for i in range(lay.n_dyn):
+            moved = theta.copy()
+            moved[i] += steps[i]
+            points.append(moved)
+        if base_steps is None:
+            values = models([theta] + points)
+            base, first = np.ascontiguousarray(values[:, 0]), 1
+        else:
+            values = models(points) if points else np.zeros((self.n_rows, 0))
+            base, first = np.asarray(base_steps, dtype=float), 0
+        weighted_differences(values, first, base, steps, w, jt[: lay.n_dyn])
         return jt.T
 
 
