@@ -111,3 +111,39 @@ def test_levenberg_marquardt_on_n_plus_1_rows_lands_where_the_full_problem_does(
     cov, _ = parameter_covariance(resid, prob.jacobian(full.x, lay, central=True), resid / prob.weight)
     sigma = np.sqrt(np.diag(cov))
     assert np.all(np.abs(comp.x - full.x) <= 1e-3 * sigma + 1e-9 * np.abs(full.x))
+
+
+@settings(max_examples=60, deadline=None)
+@given(m=st.integers(1, 2000), k=st.integers(1, 20), seed=st.integers(0, 2**31 - 1), dense=st.integers(0, 20),
+       records=st.integers(1, 3))
+def test_staircase_r_is_householder_r(m, k, seed, dense, records):
+    """Columns zero before their start (step columns of one or several records) or dense, any order, zero
+    columns: RᵀR = AᵀA, R upper triangular with R[0, 0] >= 0, |R| as LAPACK's."""
+    from scipy.linalg import qr
+
+    from piezo_ident.identify.dynamics.compressed import staircase_r
+
+    k = min(k, m)                                # the kernel's contract: m >= k
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(m, k)) * 10.0 ** rng.uniform(-3, 3, k)
+    bounds = np.sort(rng.integers(0, m + 1, records - 1))
+    edges = np.r_[0, bounds, m]
+    for c in range(min(dense, k), k):            # the rest: a step in one record, zero before it and after the record
+        r = rng.integers(records)
+        lo, hi = edges[r], edges[r + 1]
+        start = rng.integers(lo, hi + 1)
+        a[:start, c] = 0.0
+        a[hi:, c] = 0.0
+    at = np.array(a.T, order="C")
+    keep = at.copy()
+    t = staircase_r(at)
+    np.testing.assert_array_equal(at, keep)
+    scale = np.linalg.norm(a, axis=0)
+    scale[scale == 0.0] = 1.0
+    assert t[0, 0] >= 0.0
+    assert np.all(np.tril(t, -1) == 0.0)
+    np.testing.assert_allclose((t.T @ t) / np.outer(scale, scale), (a.T @ a) / np.outer(scale, scale), atol=1e-12)
+    ref = qr(a, mode="r")[0][:k]
+    # with a rank-deficient A (zero columns, a step on the last row) R's rows are not unique: compare full rank
+    if np.all(np.abs(np.diag(ref)) > 1e-9 * scale):
+        np.testing.assert_allclose(np.abs(t) / scale, np.abs(ref) / scale, atol=1e-11)

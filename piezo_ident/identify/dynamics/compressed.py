@@ -11,7 +11,8 @@ problem of n + 1 rows
 has the same ``‖g‖``, ``J_gᵀJ_g = JᵀJ`` and ``J_gᵀg = Jᵀr`` at every point, so the optimiser takes the
 same steps (in exact arithmetic) while its own QR is of an (n+1) x n matrix instead of m x n (m is
 thousands of rows, n a dozen or two).  ``T`` is computed by Householder QR in a compiled kernel
-(:func:`householder_r`), as stable as MINPACK's own QR.
+(:func:`householder_r`), as stable as MINPACK's own QR; the Jacobian's step columns, zero before their
+steps, are reflected only where they are not (:func:`staircase_r`: about half the work).
 
 References
 ----------
@@ -79,6 +80,67 @@ def householder_r(at: np.ndarray) -> np.ndarray:
     return r
 
 
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def staircase_r(at: np.ndarray) -> np.ndarray:
+    """:func:`householder_r` of ``A = at.T`` (m x k) for columns that start late: the same R (to rounding and
+    the signs of rows 1 and on), with the work of the zeros before each column's first nonzero left out.
+
+    A step column of a step fit is zero before its step.  The rows are taken in reverse order (which
+    leaves ``AᵀA`` and hence R as they are) and the columns by increasing length of what remains, so
+    that each column's Householder reflection spans only the rows where it or an earlier reflection
+    left something: ``R_p`` of the permuted columns.  ``R_p`` with its columns put back in their order is
+    ``k x k`` with the same ``AᵀA``; its own QR (:func:`householder_r`, k x k) is R.  ``at`` is not changed.
+    """
+    k, m = at.shape
+    length = np.empty(k, dtype=np.int64)      # rows up to the last nonzero, in reversed order
+    for c in range(k):
+        first = m
+        for i in range(m):
+            if at[c, i] != 0.0:
+                first = i
+                break
+        length[c] = m - first
+    order = np.argsort(length, kind="mergesort")
+    w = np.empty((k, m))
+    for j in range(k):
+        src = at[order[j]]
+        for i in range(m):
+            w[j, i] = src[m - 1 - i]
+    rp = np.zeros((k, k))
+    reach = 0
+    for j in range(k):
+        reach = max(reach, length[order[j]], j + 1)     # this column is zero past ``reach`` (and so are later ones' updates)
+        hi = min(reach, m)
+        v = w[j, j:hi]
+        norm2 = 0.0
+        for i in range(v.size):
+            norm2 += v[i] * v[i]
+        norm = np.sqrt(norm2)
+        if norm == 0.0:
+            for c in range(j + 1, k):
+                rp[j, c] = w[c, j]
+            continue
+        alpha = -norm if v[0] > 0 else norm
+        v0 = v[0] - alpha
+        vnorm2 = norm2 - v[0] * v[0] + v0 * v0
+        v[0] = v0
+        rp[j, j] = alpha
+        for c in range(j + 1, k):
+            u = w[c, j:hi]
+            s1 = 0.0
+            for i in range(v.size):
+                s1 += v[i] * u[i]
+            f1 = 2.0 * s1 / vnorm2
+            for i in range(v.size):
+                u[i] -= f1 * v[i]
+            rp[j, c] = u[0]
+    back = np.empty((k, k))                  # back[c] = column c of A's R_p, in A's order (R_p transposed)
+    for j in range(k):
+        for i in range(k):
+            back[order[j], i] = rp[i, j]
+    return householder_r(back)
+
+
 def r_factor(a: np.ndarray) -> np.ndarray:
     """An upper-triangular ``T`` with ``TᵀT = AᵀA`` and ``T[0, 0] >= 0`` for a tall ``A`` (m x k, m >= k)."""
     return householder_r(np.array(a.T, order="C", dtype=float))
@@ -126,4 +188,4 @@ class CompressedProblem:
         at = np.empty((self.lay.size + 1, self.prob.n_rows))     # [r J] transposed, as the QR kernel takes it
         at[0] = self._r
         self.prob.jacobian(theta, self.lay, base_steps=self._steps, out_t=at[1:])
-        return householder_r(at)[:, 1:]
+        return staircase_r(at)[:, 1:]          # the step columns are zero before their steps
