@@ -33,3 +33,8 @@ def step_fit_section(seed: int) -> tuple:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
         return os.getpid(), fit_step_dynamics((u, y, TS)).section
+
+
+def pid_of(tag: str) -> tuple:
+    """The process id it ran in and its tag."""
+    return os.getpid(), tag

@@ -151,3 +151,26 @@ def test_the_bank_uses_one_thread_while_interpreters_share_the_cores(monkeypatch
     assert bank_threads() == 4
     monkeypatch.setenv(ONE_THREAD_ENV, "1")              # an interpreter started beside another
     assert cores_shared() and bank_threads() == 1
+
+
+def test_spread_calls_go_to_free_interpreters_and_here_in_the_order_of_the_jobs(importable):
+    import piezo_ident.io.worker as worker
+    from piezo_ident.io.worker import Spread
+
+    jobs = [((tag,), {}) for tag in "abcdef"]
+    outside = Spread(importable.pid_of, jobs).results()            # no interpreters block: all made here
+    assert outside == [(os.getpid(), tag) for tag in "abcdef"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        with worker.interpreters():
+            busy = Elsewhere.start(importable.step_fit_section, 7)  # one interpreter at work ...
+            ready = Elsewhere.start(worker.warm, "piezo_ident.errors")
+            ready.result()                                           # ... and one free
+            spread = Spread(importable.pid_of, jobs)
+            spread.feed()
+            assert len(spread.running) >= 1 and len(worker._POOL) == 2      # free ones took calls, none started
+            values = spread.results()
+            busy.result()
+    assert [tag for _, tag in values] == list("abcdef")
+    pids = {pid for pid, _ in values}
+    assert os.getpid() in pids and len(pids) <= 3          # here, the free one, and the other once it was done

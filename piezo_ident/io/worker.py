@@ -155,6 +155,18 @@ class Elsewhere:
               **kwargs) -> "Elsewhere":
         """Start ``function(*args, **kwargs)`` in another interpreter: a free one of the :func:`interpreters`
         block, else a new one (never raises: a call that cannot be started there is made by :meth:`result`)."""
+        return cls._start(function, args, kwargs, progress, new=True)
+
+    @classmethod
+    def start_if_free(cls, function: Callable, *args, **kwargs) -> "Elsewhere | None":
+        """:meth:`start` in a free interpreter of the :func:`interpreters` block; None when none is free (no
+        new interpreter is started)."""
+        if _POOL is None or not any(i.free() for i in _POOL):
+            return None
+        return cls._start(function, args, kwargs, None, new=False)
+
+    @classmethod
+    def _start(cls, function: Callable, args: tuple, kwargs: dict, progress, new: bool) -> "Elsewhere":
         from piezo_ident.io.files import scratch_directory, write_bytes_atomic
 
         self = cls(function, args, kwargs, progress)
@@ -163,6 +175,8 @@ class Elsewhere:
             job = self.folder / "job.pickle"
             write_bytes_atomic(job, pickle.dumps((function, args, kwargs, progress is not None)))
             free = [i for i in _POOL if i.free()] if _POOL is not None else []
+            if not free and not new:
+                raise RuntimeError("no free interpreter")
             interpreter = free[0] if free else _Interpreter()
             if not free and _POOL is not None:
                 _POOL.append(interpreter)
@@ -215,6 +229,56 @@ class Elsewhere:
         if self.folder is not None:
             shutil.rmtree(self.folder, ignore_errors=True)
             self.folder = None
+
+
+class Spread:
+    """Calls of one function spread over this interpreter and the free ones of the :func:`interpreters` block:
+    each waiting call goes to an interpreter as soon as one is free (:meth:`feed`, e.g. between pieces of
+    this interpreter's own work), and :meth:`results` makes here those still waiting when nothing else is left.
+    No interpreter is started for them: how the calls are shared follows how long each really takes.
+
+    Parameters
+    ----------
+    function : callable
+        Module-level (importable by name), as for :class:`Elsewhere`.
+    jobs : list of (tuple, dict)
+        The calls' positional and keyword arguments, in the order of the results.
+    """
+
+    def __init__(self, function: Callable, jobs: list):
+        self.function = function
+        self.waiting = list(enumerate(jobs))
+        self.running: dict = {}
+        self.done: dict = {}
+
+    def feed(self) -> None:
+        """Hand waiting calls to the interpreters that are free now."""
+        while self.waiting:
+            index, (args, kwargs) = self.waiting[0]
+            call = Elsewhere.start_if_free(self.function, *args, **kwargs)
+            if call is None:
+                return
+            self.waiting.pop(0)
+            self.running[index] = call
+
+    def results(self) -> list:
+        """The calls' values in the order of ``jobs``: the waiting ones handed out or made here, then the others'."""
+        while self.waiting:
+            self.feed()
+            if self.waiting:
+                index, (args, kwargs) = self.waiting.pop(0)
+                self.done[index] = self.function(*args, **kwargs)
+        for index, call in self.running.items():
+            self.done[index] = call.result()
+        self.running = {}
+        return [self.done[i] for i in sorted(self.done)]
+
+    def cancel(self) -> None:
+        """Stop the calls at work elsewhere; nothing more is handed out."""
+        self.waiting = []
+        for call in self.running.values():
+            call.cancel()
+        self.running = {}
 
 
 def _run(job_file: str, result_file: str) -> None:
