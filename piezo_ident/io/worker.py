@@ -243,17 +243,19 @@ class Spread:
         Module-level (importable by name), as for :class:`Elsewhere`.
     jobs : list of (tuple, dict)
         The calls' positional and keyword arguments, in the order of the results.
+    elsewhere : bool
+        False: every call is made here.
     """
 
-    def __init__(self, function: Callable, jobs: list):
-        self.function = function
+    def __init__(self, function: Callable, jobs: list, elsewhere: bool = True):
+        self.function, self.elsewhere = function, elsewhere
         self.waiting = list(enumerate(jobs))
         self.running: dict = {}
         self.done: dict = {}
 
     def feed(self) -> None:
         """Hand waiting calls to the interpreters that are free now."""
-        while self.waiting:
+        while self.waiting and self.elsewhere:
             index, (args, kwargs) = self.waiting[0]
             call = Elsewhere.start_if_free(self.function, *args, **kwargs)
             if call is None:

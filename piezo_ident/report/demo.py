@@ -14,7 +14,8 @@ from piezo_ident.report.common import (Section, figure_open_loop_steps, figure_s
                      save_figure, write_report)
 
 AXES = ("y", "z")
-#: draw about half the figures in a second interpreter when there is a second core (False: all of them here)
+#: hand about half the figures to the other interpreters of an interpreters block as they become free (False:
+#: all of them here)
 FIGURES_ELSEWHERE = True
 
 
@@ -84,7 +85,7 @@ def figure_compensated(data: dict, out_png: Path) -> Path:
 def write_demo_report(res, *, device_model=None) -> dict:
     """Figures and ``report.md`` / ``report.html`` for a :class:`~piezo_ident.pipeline.PipelineResult`."""
     from piezo_ident.io.modelfile import load_model
-    from piezo_ident.io.worker import Elsewhere, second_core
+    from piezo_ident.io.worker import Spread
     from piezo_ident.simulate.plant import Cantilever
     from piezo_ident.report.common import draw_figures
     from piezo_ident.report.experiment import figure_plan_signals
@@ -100,8 +101,8 @@ def write_demo_report(res, *, device_model=None) -> dict:
     sections: list = []
     plan_fit = res.plan_fit
 
-    # about half the figures (the plan's signals, the hysteresis fits, the closed-loop steps) are drawn in a
-    # second interpreter while this one computes and draws the others
+    # about half the figures (the plan's signals, the hysteresis fits, the closed-loop steps), one by one, go to
+    # the other interpreters as they become free while this one computes and draws the others
     val = res.validation.get("full on device", res.validation["full"])
     plan = plan_fit.plan
     far = [(figure_plan_signals, (plan, {e.file: plan_fit.recordings[e.file] for e in plan.experiments
@@ -111,14 +112,13 @@ def write_demo_report(res, *, device_model=None) -> dict:
     far += [(figure_steps, (val, fig_dir / "fig9_closed_loop_steps.png"), {}),
             (figure_steps, (res.validation["static"], fig_dir / "fig9_static_design.png"),
              {"title": "Closed-loop step responses with the paper's static design C = F/K (cf. paper fig. 9)"})]
-    elsewhere = Elsewhere.start(draw_figures, far) if FIGURES_ELSEWHERE and second_core() else None
+    spread = Spread(draw_figures, [(([job],), {}) for job in far], elsewhere=FIGURES_ELSEWHERE)
     try:
-        drawn = draw_figures(far) if elsewhere is None else None     # the other interpreter's: see the end
+        spread.feed()
         comp = _sections(res, sections, fig_dir, model_plant, device if device_model else None, device_name,
-                         val, drawn, elsewhere)
+                         val, spread)
     except BaseException:
-        if elsewhere is not None:
-            elsewhere.cancel()
+        spread.cancel()
         raise
 
     sections.append(Section("Beside the paper", "", tables=[_paper_table(res, comp)]))
@@ -134,12 +134,12 @@ def write_demo_report(res, *, device_model=None) -> dict:
     return {"markdown": md, "html": html, "figures": sorted(fig_dir.glob("*.png"))}
 
 
-def _sections(res, sections: list, fig_dir: Path, model_plant, device, device_name: str, val, drawn,
-              elsewhere) -> dict:
+def _sections(res, sections: list, fig_dir: Path, model_plant, device, device_name: str, val, spread) -> dict:
     """The report's sections up to the closed loop (:func:`write_demo_report`), appended to ``sections``; the
-    figures of the plan's signals and of the closed loop are ``drawn`` already, or drawn by ``elsewhere``.
-    ``device``: the true device (None: the identified model is the device).  Returns the compensated
-    characteristics (:func:`compensated_characteristics`)."""
+    figures of the plan's signals, of the hysteresis fits and of the closed loop are ``spread``'s
+    (:class:`~piezo_ident.io.worker.Spread`: handed to free interpreters between this one's figures, collected
+    at the end).  ``device``: the true device (None: the identified model is the device).  Returns the
+    compensated characteristics (:func:`compensated_characteristics`)."""
     from piezo_ident.report.dynamics import plot_step_fit
     from piezo_ident.report.experiment import experiment_section, paper_step_comparison
     from piezo_ident.report.validation import figure_coupling, figure_series
@@ -171,8 +171,10 @@ def _sections(res, sections: list, fig_dir: Path, model_plant, device, device_na
         sim = model_plant.simulate(u)
         for o in AXES:
             models[(i, o)] = sim[o]
+    spread.feed()
     f3 = figure_open_loop_steps(steps, fig_dir / "fig3_open_loop_steps.png", models, stimulus="the step train",
                                 title="Open-loop step trains, measured and identified model (cf. paper fig. 3)")
+    spread.feed()
     sections.append(Section(
         "Recordings and identification",
         "The recorded plan's hysteresis sweeps (each output against the swept input, the other input held at "
@@ -182,7 +184,24 @@ def _sections(res, sections: list, fig_dir: Path, model_plant, device, device_na
         figures=[(f2, "Static characteristics of the hysteresis sweeps, direct and coupled (paper fig. 2)."),
                  (f3, "Open-loop step trains, measured and identified model (paper fig. 3).")]))
 
-    drawn = drawn if elsewhere is None else elsewhere.result()
+    # this interpreter's figures first, the spread ones (some perhaps still to draw here) at the end
+    step_fits = []
+    for ax in AXES:
+        step_fits += [(p, ax) for p in plot_step_fit(res.dynamics_fits[(ax, ax)].fitter, fig_dir, f"dynamics_{ax}")]
+        spread.feed()
+    comp = compensated_characteristics(res.synthesis["full"].controller, device)
+    f7 = figure_compensated(comp, fig_dir / "fig7_compensated.png")
+    spread.feed()
+    f10 = figure_series(val, fig_dir / "fig10_step_series.png")
+    spread.feed()
+    f10d = figure_series(val, fig_dir / "fig10b_disturbance.png", name="disturbance")
+    spread.feed()
+    dec = res.validation.get("decentralised on device", res.validation.get("decentralised"))
+    fc = None
+    if dec is not None and val.decoupled:
+        fc = figure_coupling({"with cross terms (2x2 IMC)": val, "decentralised (no cross terms)": dec},
+                             fig_dir / "fig9bc_coupling.png")
+    drawn = [value for values in spread.results() for value in values]
     n_plan = len(plan.axes)
     sections[experiment] = experiment_section(plan_fit, fig_dir, static_map=static_map, paper=paper,
                                               drawn=dict(zip(plan.axes, drawn)))
@@ -194,15 +213,10 @@ def _sections(res, sections: list, fig_dir: Path, model_plant, device, device_na
             kind = "loops" if p.name.endswith("_loops.png") else "compensated"
             figs.append((p, f"Axis {ax}: PI model vs measurement (paper fig. 5)" if kind == "loops"
                          else f"Axis {ax}: the fitted model with its exact inverse in front (paper fig. 7-a)."))
-    for ax in AXES:
-        fit = res.dynamics_fits[(ax, ax)]
-        for p in plot_step_fit(fit.fitter, fig_dir, f"dynamics_{ax}"):
-            figs.append((p, f"Axis {ax}: step fit of D(s) and its residual."))
+    figs += [(p, f"Axis {ax}: step fit of D(s) and its residual.") for p, ax in step_fits]
     sections.append(Section("Fits", "", figures=figs))
 
     # -- compensation: fig. 7 -------------------------------------------------------------------------------
-    comp = compensated_characteristics(res.synthesis["full"].controller, device)
-    f7 = figure_compensated(comp, fig_dir / "fig7_compensated.png")
     sections.append(Section(
         "Hysteresis compensation",
         f"Slow sine references through the compensators (the exact inverse of the fitted PI models) into "
@@ -212,13 +226,6 @@ def _sections(res, sections: list, fig_dir: Path, model_plant, device, device_na
 
     # -- closed loop: fig. 9 and 10 ----------------------------------------------------------------------
     f9, f9s = drawn[n_plan + len(AXES):]
-    f10 = figure_series(val, fig_dir / "fig10_step_series.png")
-    f10d = figure_series(val, fig_dir / "fig10b_disturbance.png", name="disturbance")
-    dec = res.validation.get("decentralised on device", res.validation.get("decentralised"))
-    fc = None
-    if dec is not None and val.decoupled:
-        fc = figure_coupling({"with cross terms (2x2 IMC)": val, "decentralised (no cross terms)": dec},
-                             fig_dir / "fig9bc_coupling.png")
     figs = [(f9, "Closed-loop steps, full design (paper fig. 9)."),
             (f10, "Series of steps on both axes (paper fig. 10)."),
             (f10d, "Step output disturbances, rejected."),
