@@ -147,3 +147,52 @@ def test_staircase_r_is_householder_r(m, k, seed, dense, records):
     # with a rank-deficient A (zero columns, a step on the last row) R's rows are not unique: compare full rank
     if np.all(np.abs(np.diag(ref)) > 1e-9 * scale):
         np.testing.assert_allclose(np.abs(t) / scale, np.abs(ref) / scale, atol=1e-11)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), nz=st.integers(0, 2), n_steps=st.integers(1, 4))
+def test_compiled_linear_start_is_the_numpy_one(seed, nz, n_steps):
+    """The compiled linear start (numerator and levels for given poles) against the numpy formulation it
+    replaces: column_stack, least squares, the pieces' weighted means by reduceat, the weighted squares."""
+    from piezo_ident.identify.dynamics.starts import StartCache, Windows, linear_start
+
+    rng = np.random.default_rng(seed)
+    d = Dynamics([], [-300.0, -2500.0])
+    u = np.repeat(rng.uniform(-5, 5, n_steps + 1), 600)
+    u[:600] = 0.0
+    b, a = d.sensor_tf(TS)
+    y = 0.7 + lfilter(b, a, 2.0 * u) + rng.normal(0, 0.02, u.size)
+    prob = Problem.from_records([StepRecord(u, y, TS, "x.csv", 0.0)])
+    prob.set_rows(resolved_for(rough_tau_samples(prob), prob.n_steps))
+    omega_lo, omega_hi = prob.omega_range()
+    lay = Layout(nz, 2, float(np.sqrt(omega_lo * omega_hi)), 1, prob.n_steps)
+    win = Windows(prob)
+    td = lay.theta_den_from_poles(np.array([-250.0, -3000.0]) * rng.uniform(0.5, 2.0))
+    rt, ct = StartCache().regressors_of(win, lay, td, 0.0)
+    cost, theta = linear_start(win, lay, td, (rt, ct))
+    # the numpy way
+    gamma = np.linalg.lstsq(ct.T, win.wyc, rcond=None)[0]
+    rest = win.prob.y - rt.T @ gamma
+    levels = np.add.reduceat(win.w2 * rest, win.starts) / win.w2_sum
+    cost_np = float(np.sum(win.w2 * (rest - levels[win.piece]) ** 2))
+    theta_np = np.concatenate([td, gamma[1:] / gamma[0], levels[win.first_piece], gamma[0] * win.alpha0])
+    assert cost == pytest.approx(cost_np, rel=1e-9)
+    np.testing.assert_allclose(theta, theta_np, rtol=1e-8, atol=1e-12)
+
+
+def test_linear_start_kernel_says_rank_deficient_and_not_finite():
+    from piezo_ident.identify.dynamics.starts import _NOT_FINITE, _OK, _RANK_DEFICIENT, _linear_start
+
+    rng = np.random.default_rng(2)
+    ct = rng.normal(size=(2, 300))
+    ct[1] = ct[0]
+    rt, y, w2 = ct.copy(), rng.normal(size=300), np.ones(300)
+    starts, w2_sum = np.array([0, 150]), np.array([150.0, 150.0])
+    assert _linear_start(rt, ct, y, y, w2, starts, w2_sum)[0] == _RANK_DEFICIENT
+    gamma = np.linalg.lstsq(ct.T, y, rcond=None)[0]
+    status, g, levels, cost = _linear_start(rt, ct, y, y, w2, starts, w2_sum, gamma)
+    assert status == _OK and np.array_equal(g, gamma)
+    rest = y - rt.T @ gamma
+    np.testing.assert_allclose(levels, [rest[:150].mean(), rest[150:].mean()], rtol=1e-12)
+    rt[0, 7] = np.nan
+    assert _linear_start(rt, ct, y, y, w2, starts, w2_sum)[0] == _NOT_FINITE

@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+from numba import njit
 
 from piezo_ident.errors import FitError
 from piezo_ident.identify.dynamics.compressed import householder_r
@@ -56,18 +57,20 @@ class StartCache:
             self.poles[key] = start_poles(win.prob, lay, omega_lo, omega_hi, win.alpha0)
         return self.poles[key]
 
-    def regressors_of(self, win: "Windows", lay: Layout, td: np.ndarray, delay_samples: float) -> list:
+    def regressors_of(self, win: "Windows", lay: Layout, td: np.ndarray, delay_samples: float) -> tuple:
+        """``(regressors, centred)``, each of shape ``(lay.nz + 1, rows)``: :meth:`Windows.regressor` of the powers
+        ``0 .. lay.nz`` and :meth:`Windows.centred` of each, as rows."""
         key = (win.resolved, lay.omega, td.tobytes(), float(delay_samples))
         regs = self.regressors.get(key)
-        if regs is None:
-            regs = []
-            if self.floats < self.max_floats:
+        if regs is None or regs[0].shape[0] <= lay.nz:
+            have = 0 if regs is None else regs[0].shape[0]
+            new = [win.regressor(lay, td, power, delay_samples) for power in range(have, lay.nz + 1)]
+            more = (np.array(new), np.array([win.centred(reg) for reg in new]))
+            regs = more if regs is None else (np.concatenate([regs[0], more[0]]), np.concatenate([regs[1], more[1]]))
+            if key in self.regressors or self.floats < self.max_floats:
+                self.floats += 2 * win.prob.n_rows * len(new)
                 self.regressors[key] = regs
-                self.floats += 2 * win.prob.n_rows * (lay.nz + 1)
-        while len(regs) <= lay.nz:
-            reg = win.regressor(lay, td, len(regs), delay_samples)
-            regs.append((reg, win.centred(reg)))
-        return regs[: lay.nz + 1]
+        return regs[0][: lay.nz + 1], regs[1][: lay.nz + 1]
 
 
 class Windows:
@@ -157,25 +160,76 @@ def ranked_starts(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, om
     return [theta for _, theta in chosen]
 
 
-def linear_start(win: Windows, lay: Layout, td, regressors: list, delay_samples: float = 0.0):
+def linear_start(win: Windows, lay: Layout, td, regressors: tuple, delay_samples: float = 0.0):
     """Numerator and levels by linear least squares for given poles (and delay): (cost, theta) or None.
 
-    ``regressors`` are ``(regressor, centred)`` of the powers ``0 .. lay.nz``: :meth:`Windows.regressor` and
-    :meth:`Windows.centred` of it (each piece's level projected out, Frisch-Waugh); the level of a record's
-    first piece is its baseline.
+    ``regressors`` are ``(regressors, centred)`` of the powers ``0 .. lay.nz`` as rows
+    (:meth:`StartCache.regressors_of`: :meth:`Windows.regressor` and :meth:`Windows.centred` of it, each piece's
+    level projected out, Frisch-Waugh); the level of a record's first piece is its baseline.  The arithmetic in
+    one compiled call (:func:`_linear_start`); numpy's minimum-norm ``lstsq`` when the centred regressors are
+    numerically rank deficient.
     """
-    R = np.column_stack([r for r, _ in regressors])
-    if not np.all(np.isfinite(R)):
+    rt, ct = regressors
+    status, gamma, levels, cost = _linear_start(rt, ct, win.wyc, win.prob.y, win.w2, win.starts, win.w2_sum)
+    if status == _RANK_DEFICIENT:
+        gamma = np.linalg.lstsq(ct.T, win.wyc, rcond=None)[0]
+        status, gamma, levels, cost = _linear_start(rt, ct, win.wyc, win.prob.y, win.w2, win.starts, win.w2_sum,
+                                                    gamma)
+    if status != _OK:
         return None
-    gamma = least_squares_small(np.column_stack([c for _, c in regressors]), win.wyc)
-    if not abs(gamma[0]) > 1e-12:
-        return None
-    rest = win.prob.y - R @ gamma
-    levels = np.add.reduceat(win.w2 * rest, win.starts) / win.w2_sum
-    cost = float(np.sum(win.w2 * (rest - levels[win.piece]) ** 2))
     theta = np.concatenate([td, gamma[1:] / gamma[0], [delay_samples] * lay.n_delay, levels[win.first_piece],
                             gamma[0] * win.alpha0])
     return cost, theta
+
+
+_OK, _NOT_FINITE, _RANK_DEFICIENT, _NO_GAIN = 0, 1, 2, 3
+
+
+@njit(cache=True, nogil=True)
+def _linear_start(rt, ct, wyc, y, w2, starts, w2_sum, gamma=None):
+    """``(status, gamma, levels, cost)`` of :func:`linear_start`: ``gamma`` minimising ``‖ctᵀ gamma - wyc‖``
+    (from the R factor of ``[ctᵀ wyc]``, as :func:`least_squares_small`; given: kept), the rest ``y - rtᵀ
+    gamma``, each piece's weighted mean of it and the weighted squares about those means."""
+    q, n = rt.shape
+    levels = np.zeros(starts.size)
+    for k in range(q):
+        for i in range(n):
+            if not np.isfinite(rt[k, i]):
+                return _NOT_FINITE, np.zeros(q), levels, 0.0
+    if gamma is None:
+        at = np.empty((q + 1, n))
+        at[:q] = ct
+        at[q] = wyc
+        t = householder_r(at)
+        dmax, dmin = 0.0, np.inf
+        for k in range(q):
+            dmax, dmin = max(dmax, abs(t[k, k])), min(dmin, abs(t[k, k]))
+        if dmin <= 1e-10 * dmax:
+            return _RANK_DEFICIENT, np.zeros(q), levels, 0.0
+        gamma = np.empty(q)
+        for k in range(q - 1, -1, -1):            # back substitution
+            acc = t[k, q]
+            for j in range(k + 1, q):
+                acc -= t[k, j] * gamma[j]
+            gamma[k] = acc / t[k, k]
+    if not abs(gamma[0]) > 1e-12:
+        return _NO_GAIN, gamma, levels, 0.0
+    rest = y.copy()
+    for k in range(q):
+        g = gamma[k]
+        for i in range(n):
+            rest[i] -= rt[k, i] * g
+    cost = 0.0
+    for p in range(starts.size):
+        hi = starts[p + 1] if p + 1 < starts.size else n
+        acc = 0.0
+        for i in range(starts[p], hi):
+            acc += w2[i] * rest[i]
+        levels[p] = acc / w2_sum[p]
+        for i in range(starts[p], hi):
+            d = rest[i] - levels[p]
+            cost += w2[i] * d * d
+    return _OK, gamma, levels, cost
 
 
 def least_squares_small(a: np.ndarray, b: np.ndarray) -> np.ndarray:
