@@ -38,42 +38,7 @@ def householder_r(at: np.ndarray) -> np.ndarray:
     k, m = at.shape
     r = np.zeros((k, k))
     for j in range(k):
-        v = at[j, j:]
-        norm2 = 0.0
-        for i in range(v.size):
-            norm2 += v[i] * v[i]
-        norm = np.sqrt(norm2)
-        if norm == 0.0:                   # a zero column: R[j, j] = 0, nothing to reflect
-            for c in range(j + 1, k):
-                r[j, c] = at[c, j]
-            continue
-        alpha = -norm if v[0] > 0 else norm
-        v0 = v[0] - alpha                 # v - alpha e1, with |v0| = |v[0]| + norm (no cancellation)
-        vnorm2 = norm2 - v[0] * v[0] + v0 * v0
-        v[0] = v0
-        r[j, j] = alpha
-        c = j + 1
-        while c + 1 < k:                  # two columns per pass over v
-            w1, w2 = at[c, j:], at[c + 1, j:]
-            s1 = s2 = 0.0
-            for i in range(v.size):
-                s1 += v[i] * w1[i]
-                s2 += v[i] * w2[i]
-            f1, f2 = 2.0 * s1 / vnorm2, 2.0 * s2 / vnorm2
-            for i in range(v.size):
-                w1[i] -= f1 * v[i]
-                w2[i] -= f2 * v[i]
-            r[j, c], r[j, c + 1] = w1[0], w2[0]
-            c += 2
-        if c < k:
-            w = at[c, j:]
-            s1 = 0.0
-            for i in range(v.size):
-                s1 += v[i] * w[i]
-            f1 = 2.0 * s1 / vnorm2
-            for i in range(v.size):
-                w[i] -= f1 * v[i]
-            r[j, c] = w[0]
+        _reflect(at, j, m, r)
     if r[0, 0] < 0.0:
         for c in range(k):
             r[0, c] = -r[0, c]
@@ -110,35 +75,55 @@ def staircase_r(at: np.ndarray) -> np.ndarray:
     reach = 0
     for j in range(k):
         reach = max(reach, length[order[j]], j + 1)     # this column is zero past ``reach`` (and so are later ones' updates)
-        hi = min(reach, m)
-        v = w[j, j:hi]
-        norm2 = 0.0
-        for i in range(v.size):
-            norm2 += v[i] * v[i]
-        norm = np.sqrt(norm2)
-        if norm == 0.0:
-            for c in range(j + 1, k):
-                rp[j, c] = w[c, j]
-            continue
-        alpha = -norm if v[0] > 0 else norm
-        v0 = v[0] - alpha
-        vnorm2 = norm2 - v[0] * v[0] + v0 * v0
-        v[0] = v0
-        rp[j, j] = alpha
-        for c in range(j + 1, k):
-            u = w[c, j:hi]
-            s1 = 0.0
-            for i in range(v.size):
-                s1 += v[i] * u[i]
-            f1 = 2.0 * s1 / vnorm2
-            for i in range(v.size):
-                u[i] -= f1 * v[i]
-            rp[j, c] = u[0]
+        _reflect(w, j, min(reach, m), rp)
     back = np.empty((k, k))                  # back[c] = column c of A's R_p, in A's order (R_p transposed)
     for j in range(k):
         for i in range(k):
             back[order[j], i] = rp[i, j]
     return householder_r(back)
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"}, inline="always")
+def _reflect(at, j, hi, r):
+    """Step ``j`` of Householder QR on rows ``j:hi`` of ``at`` (columns as rows): row ``j`` of R into ``r``, the
+    reflection applied to the columns to the right (two per pass over the reflector)."""
+    k = at.shape[0]
+    v = at[j, j:hi]
+    norm2 = 0.0
+    for i in range(v.size):
+        norm2 += v[i] * v[i]
+    norm = np.sqrt(norm2)
+    if norm == 0.0:                   # a zero column: R[j, j] = 0, nothing to reflect
+        for c in range(j + 1, k):
+            r[j, c] = at[c, j]
+        return
+    alpha = -norm if v[0] > 0 else norm
+    v0 = v[0] - alpha                 # v - alpha e1, with |v0| = |v[0]| + norm (no cancellation)
+    vnorm2 = norm2 - v[0] * v[0] + v0 * v0
+    v[0] = v0
+    r[j, j] = alpha
+    c = j + 1
+    while c + 1 < k:                  # two columns per pass over v
+        w1, w2 = at[c, j:hi], at[c + 1, j:hi]
+        s1 = s2 = 0.0
+        for i in range(v.size):
+            s1 += v[i] * w1[i]
+            s2 += v[i] * w2[i]
+        f1, f2 = 2.0 * s1 / vnorm2, 2.0 * s2 / vnorm2
+        for i in range(v.size):
+            w1[i] -= f1 * v[i]
+            w2[i] -= f2 * v[i]
+        r[j, c], r[j, c + 1] = w1[0], w2[0]
+        c += 2
+    if c < k:
+        w = at[c, j:hi]
+        s1 = 0.0
+        for i in range(v.size):
+            s1 += v[i] * w[i]
+        f1 = 2.0 * s1 / vnorm2
+        for i in range(v.size):
+            w[i] -= f1 * v[i]
+        r[j, c] = w[0]
 
 
 def r_factor(a: np.ndarray) -> np.ndarray:
