@@ -11,7 +11,8 @@ problem of n + 1 rows
 has the same ``‖g‖``, ``J_gᵀJ_g = JᵀJ`` and ``J_gᵀg = Jᵀr`` at every point, so the optimiser takes the
 same steps (in exact arithmetic) while its own QR is of an (n+1) x n matrix instead of m x n (m is
 thousands of rows, n a dozen or two).  ``T`` is computed by Householder QR in a compiled kernel
-(:func:`householder_r`), as stable as MINPACK's own QR.
+(:func:`householder_r`), as stable as MINPACK's own QR; the Jacobian's step columns, zero before their
+steps, are reflected only where they are not (:func:`staircase_r`: about half the work).
 
 References
 ----------
@@ -37,46 +38,92 @@ def householder_r(at: np.ndarray) -> np.ndarray:
     k, m = at.shape
     r = np.zeros((k, k))
     for j in range(k):
-        v = at[j, j:]
-        norm2 = 0.0
-        for i in range(v.size):
-            norm2 += v[i] * v[i]
-        norm = np.sqrt(norm2)
-        if norm == 0.0:                   # a zero column: R[j, j] = 0, nothing to reflect
-            for c in range(j + 1, k):
-                r[j, c] = at[c, j]
-            continue
-        alpha = -norm if v[0] > 0 else norm
-        v0 = v[0] - alpha                 # v - alpha e1, with |v0| = |v[0]| + norm (no cancellation)
-        vnorm2 = norm2 - v[0] * v[0] + v0 * v0
-        v[0] = v0
-        r[j, j] = alpha
-        c = j + 1
-        while c + 1 < k:                  # two columns per pass over v
-            w1, w2 = at[c, j:], at[c + 1, j:]
-            s1 = s2 = 0.0
-            for i in range(v.size):
-                s1 += v[i] * w1[i]
-                s2 += v[i] * w2[i]
-            f1, f2 = 2.0 * s1 / vnorm2, 2.0 * s2 / vnorm2
-            for i in range(v.size):
-                w1[i] -= f1 * v[i]
-                w2[i] -= f2 * v[i]
-            r[j, c], r[j, c + 1] = w1[0], w2[0]
-            c += 2
-        if c < k:
-            w = at[c, j:]
-            s1 = 0.0
-            for i in range(v.size):
-                s1 += v[i] * w[i]
-            f1 = 2.0 * s1 / vnorm2
-            for i in range(v.size):
-                w[i] -= f1 * v[i]
-            r[j, c] = w[0]
+        _reflect(at, j, m, r)
     if r[0, 0] < 0.0:
         for c in range(k):
             r[0, c] = -r[0, c]
     return r
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def staircase_r(at: np.ndarray) -> np.ndarray:
+    """:func:`householder_r` of ``A = at.T`` (m x k) for columns that start late: the same R (to rounding and
+    the signs of rows 1 and on), with the work of the zeros before each column's first nonzero left out.
+
+    A step column of a step fit is zero before its step.  The rows are taken in reverse order (which
+    leaves ``AᵀA`` and hence R as they are) and the columns by increasing length of what remains, so
+    that each column's Householder reflection spans only the rows where it or an earlier reflection
+    left something: ``R_p`` of the permuted columns.  ``R_p`` with its columns put back in their order is
+    ``k x k`` with the same ``AᵀA``; its own QR (:func:`householder_r`, k x k) is R.  ``at`` is not changed.
+    """
+    k, m = at.shape
+    length = np.empty(k, dtype=np.int64)      # rows up to the last nonzero, in reversed order
+    for c in range(k):
+        first = m
+        for i in range(m):
+            if at[c, i] != 0.0:
+                first = i
+                break
+        length[c] = m - first
+    order = np.argsort(length, kind="mergesort")
+    w = np.empty((k, m))
+    for j in range(k):
+        src = at[order[j]]
+        for i in range(m):
+            w[j, i] = src[m - 1 - i]
+    rp = np.zeros((k, k))
+    reach = 0
+    for j in range(k):
+        reach = max(reach, length[order[j]], j + 1)     # this column is zero past ``reach`` (and so are later ones' updates)
+        _reflect(w, j, min(reach, m), rp)
+    back = np.empty((k, k))                  # back[c] = column c of A's R_p, in A's order (R_p transposed)
+    for j in range(k):
+        for i in range(k):
+            back[order[j], i] = rp[i, j]
+    return householder_r(back)
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"}, inline="always")
+def _reflect(at, j, hi, r):
+    """Step ``j`` of Householder QR on rows ``j:hi`` of ``at`` (columns as rows): row ``j`` of R into ``r``, the
+    reflection applied to the columns to the right (two per pass over the reflector)."""
+    k = at.shape[0]
+    v = at[j, j:hi]
+    norm2 = 0.0
+    for i in range(v.size):
+        norm2 += v[i] * v[i]
+    norm = np.sqrt(norm2)
+    if norm == 0.0:                   # a zero column: R[j, j] = 0, nothing to reflect
+        for c in range(j + 1, k):
+            r[j, c] = at[c, j]
+        return
+    alpha = -norm if v[0] > 0 else norm
+    v0 = v[0] - alpha                 # v - alpha e1, with |v0| = |v[0]| + norm (no cancellation)
+    vnorm2 = norm2 - v[0] * v[0] + v0 * v0
+    v[0] = v0
+    r[j, j] = alpha
+    c = j + 1
+    while c + 1 < k:                  # two columns per pass over v
+        w1, w2 = at[c, j:hi], at[c + 1, j:hi]
+        s1 = s2 = 0.0
+        for i in range(v.size):
+            s1 += v[i] * w1[i]
+            s2 += v[i] * w2[i]
+        f1, f2 = 2.0 * s1 / vnorm2, 2.0 * s2 / vnorm2
+        for i in range(v.size):
+            w1[i] -= f1 * v[i]
+            w2[i] -= f2 * v[i]
+        r[j, c], r[j, c + 1] = w1[0], w2[0]
+        c += 2
+    if c < k:
+        w = at[c, j:hi]
+        s1 = 0.0
+        for i in range(v.size):
+            s1 += v[i] * w[i]
+        f1 = 2.0 * s1 / vnorm2
+        for i in range(v.size):
+            w[i] -= f1 * v[i]
+        r[j, c] = w[0]
 
 
 def r_factor(a: np.ndarray) -> np.ndarray:
@@ -126,4 +173,4 @@ class CompressedProblem:
         at = np.empty((self.lay.size + 1, self.prob.n_rows))     # [r J] transposed, as the QR kernel takes it
         at[0] = self._r
         self.prob.jacobian(theta, self.lay, base_steps=self._steps, out_t=at[1:])
-        return householder_r(at)[:, 1:]
+        return staircase_r(at)[:, 1:]          # the step columns are zero before their steps
