@@ -28,11 +28,36 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
 
     path = Path(path)
     try:
+        _lay_out_once(fig, dpi)
         with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=dpi, format=path.suffix[1:].lower() or "png")
     finally:
         pyplot().close(fig)
     return path
+
+
+def _lay_out_once(fig, dpi: float) -> None:
+    """Run the figure's layout engine (constrained layout) now, at the saving dpi, and switch it off.
+
+    With an engine set, ``savefig`` draws the whole figure once without output so the engine can run, then
+    draws it again for the file: the first draw costs as much as the second and changes nothing the engine
+    has not already placed.  The engine run here is the one that draw would make (same dpi, so the same
+    renderer and the same text sizes); the file then comes from one draw.
+    """
+    engine = fig.get_layout_engine()
+    if engine is None or not fig.axes:
+        return
+    fig.set_dpi(dpi)
+    try:
+        engine.execute(fig)
+    except ValueError:          # as Figure.draw does: a figure too small for its margins is drawn as it is
+        pass
+    import matplotlib
+
+    # None, not "none" (a placeholder engine would still make savefig draw twice), and None as itself whatever
+    # the rc parameters say a new figure gets
+    with matplotlib.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
+        fig.set_layout_engine(None)
 
 
 def draw_figures(jobs: list) -> list:
