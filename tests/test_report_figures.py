@@ -61,3 +61,49 @@ def test_save_figure_without_layout_engine_unchanged(tmp_path):
     plt.close(figs[0])
     path = save_figure(figs[1], tmp_path / "g.png")
     assert np.array_equal(_pixels(buf.getvalue()), _pixels(path.read_bytes()))
+
+
+def test_png_opaque_figure_written_as_rgb_same_pixels(tmp_path):
+    """An opaque figure's PNG is RGB (no alpha channel to compress) with savefig's pixels and dpi."""
+    from PIL import Image
+
+    plt = pyplot()
+    ref, fig = _constrained_figure(110), _constrained_figure(110)
+    buf = io.BytesIO()
+    ref.savefig(buf, dpi=110, format="png")
+    plt.close(ref)
+    path = save_figure(fig, tmp_path / "f.png")
+    with Image.open(path) as im:
+        assert im.mode == "RGB"
+        assert tuple(round(d) for d in im.info["dpi"]) == (110, 110)
+    assert np.array_equal(_pixels(buf.getvalue()), _pixels(path.read_bytes()))
+
+
+def test_png_transparent_figure_keeps_its_alpha(tmp_path):
+    from PIL import Image
+
+    plt = pyplot()
+    figs = []
+    for _ in range(2):
+        fig, ax = plt.subplots(figsize=(3, 2))
+        fig.patch.set_alpha(0.0)
+        ax.patch.set_alpha(0.3)
+        ax.plot([0, 1], [0, 1], color="C1")
+        figs.append(fig)
+    buf = io.BytesIO()
+    figs[0].savefig(buf, dpi=90, format="png")
+    plt.close(figs[0])
+    path = save_figure(figs[1], tmp_path / "t.png", dpi=90)
+    with Image.open(path) as im:
+        assert im.mode == "RGBA"
+    a = _pixels(buf.getvalue())
+    assert a[..., 3].min() < 255
+    assert np.array_equal(a, _pixels(path.read_bytes()))
+
+
+def test_other_formats_still_go_through_savefig(tmp_path):
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(3, 2), constrained_layout=True)
+    ax.plot([0, 1], [1, 0])
+    path = save_figure(fig, tmp_path / "f.svg")
+    assert path.read_text().lstrip().startswith("<?xml")

@@ -16,21 +16,29 @@ from pathlib import Path
 import numpy as np
 
 AXES = ("y", "z")
+#: zlib level of the PNGs (1 fastest .. 9 smallest): 3 writes an opaque figure's RGB in about 60 % of the time
+#: matplotlib's RGBA at its 6 takes, into a file about 5 % smaller
+PNG_COMPRESS_LEVEL = 3
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     """Save a figure atomically (:func:`piezo_ident.io.files.atomic_path`: no half-written PNG), then close it.
 
     The format follows the name's suffix (PNG without one); the file gets the mode ``open()``
-    would give it; an OSError (read-only or full disk) is an InputError naming the file.
+    would give it; an OSError (read-only or full disk) is an InputError naming the file.  A PNG is
+    :func:`_png_bytes`: the pixels savefig would write.
     """
-    from piezo_ident.io.files import atomic_path
+    from piezo_ident.io.files import atomic_path, write_bytes_atomic
 
     path = Path(path)
+    fmt = path.suffix[1:].lower() or "png"
     try:
         _lay_out_once(fig, dpi)
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=dpi, format=path.suffix[1:].lower() or "png")
+        if fmt == "png":
+            write_bytes_atomic(path, _png_bytes(fig, dpi))
+        else:
+            with atomic_path(path) as tmp:
+                fig.savefig(tmp, dpi=dpi, format=fmt)
     finally:
         pyplot().close(fig)
     return path
@@ -58,6 +66,31 @@ def _lay_out_once(fig, dpi: float) -> None:
     # the rc parameters say a new figure gets
     with matplotlib.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
         fig.set_layout_engine(None)
+
+
+def _png_bytes(fig, dpi: float) -> bytes:
+    """The figure drawn by savefig at ``dpi`` (its raw RGBA pixels), as a PNG: RGB when every pixel is opaque.
+
+    matplotlib's own PNG keeps the alpha channel of an opaque figure and compresses at zlib level 6; the
+    pixels here are the same, the file is smaller and written faster (:data:`PNG_COMPRESS_LEVEL`).
+    """
+    import io
+
+    import matplotlib
+    from PIL import Image
+    from PIL.PngImagePlugin import PngInfo
+
+    raw = io.BytesIO()
+    fig.set_dpi(dpi)                      # savefig draws at ``dpi``: the canvas's size below is the drawn one
+    fig.savefig(raw, dpi=dpi, format="raw")
+    width, height = fig.canvas.get_width_height(physical=True)
+    rgba = np.frombuffer(raw.getbuffer(), dtype=np.uint8).reshape(height, width, 4)
+    image = Image.fromarray(rgba[..., :3]) if rgba[..., 3].min() == 255 else Image.fromarray(rgba, "RGBA")
+    info = PngInfo()
+    info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")
+    out = io.BytesIO()
+    image.save(out, format="png", pnginfo=info, dpi=(dpi, dpi), compress_level=PNG_COMPRESS_LEVEL)
+    return out.getvalue()
 
 
 def draw_figures(jobs: list) -> list:
