@@ -107,3 +107,46 @@ def test_other_formats_still_go_through_savefig(tmp_path):
     ax.plot([0, 1], [1, 0])
     path = save_figure(fig, tmp_path / "f.svg")
     assert path.read_text().lstrip().startswith("<?xml")
+
+
+def test_old_objects_frozen_inside_the_block_only():
+    """Objects older than the block are left alone by the collector inside it; new garbage cycles are still
+    collected; everything is back to normal afterwards, also after an exception."""
+    import gc
+    import weakref
+
+    from piezo_ident.report.common import old_objects_frozen
+
+    assert gc.get_freeze_count() == 0
+
+    class Node:
+        pass
+
+    with old_objects_frozen():
+        assert gc.get_freeze_count() > 0
+        a = Node()
+        a.me = a                     # a cycle made inside the block
+        ref = weakref.ref(a)
+        del a
+        gc.collect()
+        assert ref() is None         # collected
+    assert gc.get_freeze_count() == 0
+    with pytest.raises(RuntimeError):
+        with old_objects_frozen():
+            raise RuntimeError("boom")
+    assert gc.get_freeze_count() == 0
+
+
+def test_old_objects_frozen_leaves_someone_elses_freeze():
+    import gc
+
+    from piezo_ident.report.common import old_objects_frozen
+
+    gc.freeze()
+    try:
+        n = gc.get_freeze_count()
+        with old_objects_frozen():
+            pass
+        assert gc.get_freeze_count() == n      # not undone by the block
+    finally:
+        gc.unfreeze()

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from piezo_ident.report.common import (Section, figure_open_loop_steps, figure_static_characteristics, format_ms, pyplot,
-                     save_figure, write_report)
+from piezo_ident.report.common import (Section, figure_open_loop_steps, figure_static_characteristics, format_ms,
+                                      old_objects_frozen, pyplot, save_figure, write_report)
 
 AXES = ("y", "z")
 #: draw about half the figures in a second interpreter when there is a second core (False: all of them here)
@@ -81,6 +81,7 @@ def figure_compensated(data: dict, out_png: Path) -> Path:
     return save_figure(fig, out_png)
 
 
+@old_objects_frozen()
 def write_demo_report(res, *, device_model=None) -> dict:
     """Figures and ``report.md`` / ``report.html`` for a :class:`~piezo_ident.pipeline.PipelineResult`."""
     from piezo_ident.io.modelfile import load_model
