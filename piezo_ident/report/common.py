@@ -49,10 +49,13 @@ def _lay_out_once(fig, dpi: float) -> None:
     """Run the figure's layout engine (constrained layout) now, at the saving dpi, and switch it off.
 
     With an engine set, ``savefig`` draws the whole figure once without output so the engine can run, then
-    draws it again for the file: the first draw costs as much as the second and changes nothing the engine
-    has not already placed.  The engine run here is the one that draw would make (same dpi, so the same
-    renderer and the same text sizes); the file then comes from one draw.
+    draws it again for the file; the first draw (every tick, text and transform, without the pixels) places
+    nothing the engine has not placed already.  The engine run here is the one that draw would make (same
+    dpi, so the same renderer and the same text sizes: the PNG is byte for byte the same); the file then
+    comes from one draw.
     """
+    import matplotlib
+
     engine = fig.get_layout_engine()
     if engine is None or not fig.axes:
         return
@@ -61,8 +64,6 @@ def _lay_out_once(fig, dpi: float) -> None:
         engine.execute(fig)
     except ValueError:          # as Figure.draw does: a figure too small for its margins is drawn as it is
         pass
-    import matplotlib
-
     # None, not "none" (a placeholder engine would still make savefig draw twice), and None as itself whatever
     # the rc parameters say a new figure gets
     with matplotlib.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
@@ -85,6 +86,10 @@ def _png_bytes(fig, dpi: float) -> bytes:
     fig.set_dpi(dpi)                      # savefig draws at ``dpi``: the canvas's size below is the drawn one
     fig.savefig(raw, dpi=dpi, format="raw")
     width, height = fig.canvas.get_width_height(physical=True)
+    if raw.getbuffer().nbytes != 4 * width * height:      # not the size drawn (a canvas of another kind)
+        out = io.BytesIO()
+        fig.savefig(out, dpi=dpi, format="png")
+        return out.getvalue()
     rgba = np.frombuffer(raw.getbuffer(), dtype=np.uint8).reshape(height, width, 4)
     image = Image.fromarray(rgba[..., :3]) if rgba[..., 3].min() == 255 else Image.fromarray(rgba, "RGBA")
     info = PngInfo()
