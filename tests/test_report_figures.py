@@ -144,9 +144,10 @@ def test_old_objects_frozen_leaves_someone_elses_freeze():
 
     gc.freeze()
     try:
-        n = gc.get_freeze_count()
+        assert gc.get_freeze_count() > 0
         with old_objects_frozen():
             pass
-        assert gc.get_freeze_count() == n      # not undone by the block
+        # not undone by the block (unfreeze empties it; frozen objects freed meanwhile leave it, so no equality)
+        assert gc.get_freeze_count() > 0
     finally:
         gc.unfreeze()
