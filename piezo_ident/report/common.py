@@ -10,35 +10,122 @@ from __future__ import annotations
 
 import base64
 import html
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 AXES = ("y", "z")
+#: zlib level of the PNGs (1 fastest .. 9 smallest): 3 writes an opaque figure's RGB in about 60 % of the time
+#: matplotlib's RGBA at its 6 takes, into a file about 5 % smaller
+PNG_COMPRESS_LEVEL = 3
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     """Save a figure atomically (:func:`piezo_ident.io.files.atomic_path`: no half-written PNG), then close it.
 
     The format follows the name's suffix (PNG without one); the file gets the mode ``open()``
-    would give it; an OSError (read-only or full disk) is an InputError naming the file.
+    would give it; an OSError (read-only or full disk) is an InputError naming the file.  A PNG is
+    :func:`_png_bytes`: the pixels savefig would write.
     """
-    from piezo_ident.io.files import atomic_path
+    from piezo_ident.io.files import atomic_path, write_bytes_atomic
 
     path = Path(path)
+    fmt = path.suffix[1:].lower() or "png"
     try:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=dpi, format=path.suffix[1:].lower() or "png")
+        _lay_out_once(fig, dpi)
+        if fmt == "png":
+            write_bytes_atomic(path, _png_bytes(fig, dpi))
+        else:
+            with atomic_path(path) as tmp:
+                fig.savefig(tmp, dpi=dpi, format=fmt)
     finally:
         pyplot().close(fig)
     return path
 
 
+def _lay_out_once(fig, dpi: float) -> None:
+    """Run the figure's layout engine (constrained layout) now, at the saving dpi, and switch it off.
+
+    With an engine set, ``savefig`` draws the whole figure once without output so the engine can run, then
+    draws it again for the file; the first draw (every tick, text and transform, without the pixels) places
+    nothing the engine has not placed already.  The engine run here is the one that draw would make (same
+    dpi, so the same renderer and the same text sizes: the PNG is byte for byte the same); the file then
+    comes from one draw.
+    """
+    import matplotlib
+
+    engine = fig.get_layout_engine()
+    if engine is None or not fig.axes:
+        return
+    fig.set_dpi(dpi)
+    try:
+        engine.execute(fig)
+    except ValueError:          # as Figure.draw does: a figure too small for its margins is drawn as it is
+        pass
+    # None, not "none" (a placeholder engine would still make savefig draw twice), and None as itself whatever
+    # the rc parameters say a new figure gets
+    with matplotlib.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
+        fig.set_layout_engine(None)
+
+
+def _png_bytes(fig, dpi: float) -> bytes:
+    """The figure drawn by savefig at ``dpi`` (its raw RGBA pixels), as a PNG: RGB when every pixel is opaque.
+
+    matplotlib's own PNG keeps the alpha channel of an opaque figure and compresses at zlib level 6; the
+    pixels here are the same, the file is smaller and written faster (:data:`PNG_COMPRESS_LEVEL`).
+    """
+    import io
+
+    import matplotlib
+    from PIL import Image
+    from PIL.PngImagePlugin import PngInfo
+
+    raw = io.BytesIO()
+    fig.set_dpi(dpi)                      # savefig draws at ``dpi``: the canvas's size below is the drawn one
+    fig.savefig(raw, dpi=dpi, format="raw")
+    width, height = fig.canvas.get_width_height(physical=True)
+    if raw.getbuffer().nbytes != 4 * width * height:      # not the size drawn (a canvas of another kind)
+        out = io.BytesIO()
+        fig.savefig(out, dpi=dpi, format="png")
+        return out.getvalue()
+    rgba = np.frombuffer(raw.getbuffer(), dtype=np.uint8).reshape(height, width, 4)
+    image = Image.fromarray(rgba[..., :3]) if rgba[..., 3].min() == 255 else Image.fromarray(rgba, "RGBA")
+    info = PngInfo()
+    info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")
+    out = io.BytesIO()
+    image.save(out, format="png", pnginfo=info, dpi=(dpi, dpi), compress_level=PNG_COMPRESS_LEVEL)
+    return out.getvalue()
+
+
+@contextmanager
+def old_objects_frozen():
+    """The garbage collector leaves the objects that exist now alone inside the block (``gc.freeze``).
+
+    A figure makes tens of thousands of Python objects (artists, transforms, ticks, texts): enough to start
+    several full collections per report, each walking every object of the interpreter (the pipeline's fits,
+    recordings, modules) for the figures' cycles.  Frozen, a full collection walks the objects made since;
+    garbage among the frozen ones waits for the block's end.  Does nothing when something froze objects
+    already (that freeze is its owner's to undo).
+    """
+    import gc
+
+    if gc.get_freeze_count():
+        yield
+        return
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def draw_figures(jobs: list) -> list:
     """``[function(*args, **kwargs) for function, args, kwargs in jobs]``: figures drawn together, e.g. in a second
     interpreter (:class:`piezo_ident.io.worker.Elsewhere`) while this one draws the others."""
-    return [function(*args, **kwargs) for function, args, kwargs in jobs]
+    with old_objects_frozen():
+        return [function(*args, **kwargs) for function, args, kwargs in jobs]
 
 
 def pyplot():
