@@ -136,6 +136,17 @@ def _osqp_polish_key() -> str:
     return "polishing" if major >= 1 else "polish"
 
 
+def _column_norms(phi: np.ndarray) -> np.ndarray:
+    """The column norms of ``[phi, 1]`` bit for bit as ``np.linalg.norm(a, axis=0)`` gives them for a row-major
+    ``a``: the squares of a row-major (M, n + 1) array summed over its rows (numpy adds the rows one after the
+    other; the columns of a column-major array, or of a single-column one, it sums pairwise: other roundings)."""
+    m, n = phi.shape
+    sq = np.empty((m, n + 1))
+    np.multiply(phi, phi, out=sq[:, :n])
+    sq[:, n] = 1.0
+    return np.sqrt(np.add.reduce(sq, axis=0))
+
+
 def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool = True, monotone: bool = False,
                         min_slope_fraction: float = 1e-3):
     """Weights and offset by constrained least squares (cvxpy + OSQP).
@@ -172,12 +183,14 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     Paper eq. 2 (linear in the weights) and eq. 5 (the partial sums must stay positive).
     """
     m, n = phi.shape
-    # [A; ridge | target; 0] (below) in one array: A = [phi, 1] is written once, scaled in place
-    aug = np.empty((m + n, n + 2))
+    # [A; ridge | target; 0] (below) in one array: A = [phi, 1] is written once, scaled in place.  In
+    # column-major order, as LAPACK takes it: numpy's QR would otherwise copy it into that order first, and
+    # the Householder reduction of the copy took about twice as long (a tall matrix of 200 000 rows).
+    aug = np.empty((m + n, n + 2), order="F")
     a = aug[:m, : n + 1]
     a[:, :n] = phi
     a[:, n] = 1.0
-    scale = np.linalg.norm(a, axis=0) / np.sqrt(m)
+    scale = _column_norms(phi) / np.sqrt(m)
     scale[scale == 0] = 1.0
     # The output in its own unit (RMS 1) before the solver: OSQP's tolerances are absolute, so the same
     # recording in nm instead of um would otherwise ask for 1000x more digits (and stop at its iteration
