@@ -57,3 +57,78 @@ def test_constrained_weights_unchanged():
     x = v / scale * unit
     assert np.allclose(w, x[:n], rtol=1e-6, atol=1e-9)
     assert c == pytest.approx(x[n], rel=1e-6, abs=1e-9)
+
+
+def _delay_sse_before(u, grid, u_prev, filt, rows, target, max_delay, scan_values=8_000_000):
+    """delay.delay_sse as it was before its bank was shared (np.searchsorted and np.setdiff1d throughout)."""
+    from piezo_ident.identify.hysteresis.delay import lsq_sse
+
+    n_delays = max_delay + 1
+    end = rows + max_delay
+    shift = int(np.median(np.diff(rows))) if rows.size > 1 else 1
+    grams: dict = {}
+    sse = np.empty(n_delays)
+    span = int(end[-1] - end[0] + n_delays)
+    per_block = n_delays if span * (grid.size + 1) <= scan_values else max(
+        1, scan_values // (rows.size * (grid.size + 1)))
+    for lo in range(0, n_delays, per_block):
+        block = range(lo, min(n_delays, lo + per_block))
+        lo_row = int(end[0]) - block[-1]
+        marks = np.zeros(int(end[-1]) - lo_row + shift + 1, dtype=bool)
+        for d in block:
+            marks[end - d - lo_row] = True
+            if d >= shift:
+                marks[end - d + shift - lo_row] = True
+        union = np.flatnonzero(marks) + lo_row
+        a_all = regressors(u, grid, u_prev, filt, union, ones=True)
+        for d in block:
+            idx = np.searchsorted(union, end - d)
+            step = idx[1] - idx[0] if idx.size > 1 else 1
+            a = a_all[idx[0]: idx[-1] + 1: step] if idx.size > 1 and np.all(np.diff(idx) == step) else a_all[idx]
+            gram = None
+            if d - shift in grams:
+                here, there = end - d, end - d + shift
+                add = np.searchsorted(union, np.setdiff1d(here, there, assume_unique=True))
+                rem = np.searchsorted(union, np.setdiff1d(there, here, assume_unique=True))
+                if add.size + rem.size < rows.size // 4:
+                    gram = grams[d - shift] + a_all[add].T @ a_all[add] - a_all[rem].T @ a_all[rem]
+            if gram is None:
+                gram = a.T @ a
+            grams[d] = gram
+            grams.pop(d - shift, None)
+            sse[d] = lsq_sse(a, target, gram)
+    return sse
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_delay_scan_bank_shared_same_bits(seed, monkeypatch):
+    """delay_sse with the index shortcuts, and on the rows after the wiping from the whole scan's bank."""
+    import piezo_ident.identify.hysteresis.delay as delay
+    from piezo_ident.identify.hysteresis.bank import sample_rows
+
+    rng = np.random.default_rng(seed)
+    n_samples = int(rng.choice([4000, 30_000]))
+    t = np.arange(n_samples) * TS
+    u = 9 * np.sin(2 * np.pi * rng.uniform(0.5, 3) * t) + 0.5 * np.sin(2 * np.pi * 7 * t)
+    filt = sensor_filter(paper_dynamics()["y"] if seed % 2 else None, TS)
+    grid = np.linspace(0.0, 8.0, 40)
+    y = regressors(u, grid[::4], 0.5, filt, np.arange(n_samples, dtype=np.int64)) @ rng.uniform(0, 1, 10)
+    y = y + rng.normal(0, 0.01, n_samples)
+    max_delay = int(rng.choice([10, 40]))
+    mask = None
+    if seed % 3 == 0:           # rows not evenly spaced: a left-out stretch and a few single samples
+        mask = np.ones(n_samples, bool)
+        mask[rng.integers(0, n_samples, 5)] = False
+        mask[n_samples // 3: n_samples // 3 + n_samples // 10] = False
+    scan_values = 200_000 if seed == 4 else 8_000_000      # several passes of the bank
+    monkeypatch.setattr(delay, "_SCAN_VALUES", scan_values)
+    rows = sample_rows(n_samples, 0, max_delay, 2000, mask)
+    after = rows[rows >= n_samples // 3]
+    target, target_after = y[rows + max_delay], y[after + max_delay]
+    bank = delay.delay_bank(u, grid, 0.5, filt, rows, max_delay)
+    assert (bank is None) == (seed == 4)
+    for b in (None, bank):
+        assert np.array_equal(delay.delay_sse(u, grid, 0.5, filt, rows, target, max_delay, b),
+                              _delay_sse_before(u, grid, 0.5, filt, rows, target, max_delay, scan_values))
+        assert np.array_equal(delay.delay_sse(u, grid, 0.5, filt, after, target_after, max_delay, b),
+                              _delay_sse_before(u, grid, 0.5, filt, after, target_after, max_delay, scan_values))

@@ -9,6 +9,7 @@ The initial states come from the one-parameter family ``z0_i = clip(u_prev, u_0 
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -55,14 +56,15 @@ def lsq_sse(a: np.ndarray, target: np.ndarray, gram: np.ndarray | None = None) -
     return float(res @ res)
 
 
-def scan_u_prev(u, y, grid, filt, rows, delay, target=None) -> tuple[float, float]:
+def scan_u_prev(u, y, grid, filt, rows, delay, target=None, banks: dict | None = None) -> tuple[float, float]:
     """Starting value of the initial-state parameter u_prev: the best of a coarse scan (grid, LS).
 
     Its gradient is zero wherever every operator has been clamped before the first fitted row, so
     the search cannot start from an arbitrary value.  Returns ``(sse, u_prev)``; the target is
     ``y[rows + delay]`` unless given.  Values giving the same initial states (every operator
     clamped on the same side) are scored once: the first of them is kept, as a strict
-    improvement is needed to move on.
+    improvement is needed to move on.  ``banks`` (a dict, for several scans of the same ``u``, ``grid``,
+    ``filt`` and ``rows``) keeps the regressors of each value: they do not depend on the delay.
     """
     h0 = 0.5 * float(np.ptp(u))
     if target is None:
@@ -74,40 +76,112 @@ def scan_u_prev(u, y, grid, filt, rows, delay, target=None) -> tuple[float, floa
         if key in seen:
             continue
         seen.add(key)
-        sse = lsq_sse(regressors(u, grid, q0, filt, rows, ones=True), target)
+        a = None if banks is None else banks.get(key)
+        if a is None:
+            a = regressors(u, grid, q0, filt, rows, ones=True)
+            if banks is not None:
+                banks[key] = a
+        sse = lsq_sse(a, target)
         if sse < best_sse * (1 - 1e-9):
             best_sse, u_prev = sse, float(q0)
     return best_sse, u_prev
 
 
-def delay_sse(u, grid, u_prev, filt, rows, target, max_delay) -> np.ndarray:
+@dataclass(frozen=True)
+class DelayBank:
+    """The grid's regressors (and a column of ones) at every row a delay scan needs, from one pass of the bank.
+
+    Attributes
+    ----------
+    union : numpy.ndarray of int64, shape (K,)
+        The rows, ascending.
+    a_all : numpy.ndarray, shape (K, n + 1)
+        The regressors there (a row's values do not depend on which other rows the bank wrote).
+    """
+
+    union: np.ndarray
+    a_all: np.ndarray
+
+    def positions(self, samples: np.ndarray) -> np.ndarray:
+        """Where ``samples`` (ascending, all in :attr:`union`) are in it."""
+        if self.union.size and int(self.union[-1]) - int(self.union[0]) + 1 == self.union.size:
+            return samples - self.union[0]          # every row from the first on: no search needed
+        return np.searchsorted(self.union, samples)
+
+    def covers(self, samples: np.ndarray) -> bool:
+        """Whether every one of ``samples`` (ascending) is a row of :attr:`union`."""
+        if samples.size == 0:
+            return True
+        pos = np.searchsorted(self.union, samples)
+        return bool(pos[-1] < self.union.size and np.array_equal(self.union[np.minimum(pos, self.union.size - 1)],
+                                                                 samples))
+
+
+def _not_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The elements of ``a`` that are not in ``b`` (both ascending, unique): ``np.setdiff1d(a, b, True)``."""
+    if b.size == 0:
+        return a
+    pos = np.minimum(np.searchsorted(b, a), b.size - 1)
+    return a[b[pos] != a]
+
+
+def _block_rows(rows: np.ndarray, max_delay: int, block: range, shift: int) -> np.ndarray:
+    """The rows of every delay of ``block``, and of the delay one row spacing shorter (its Gram update)."""
+    end = rows + max_delay
+    lo_row = int(end[0]) - block[-1]
+    marks = np.zeros(int(end[-1]) - lo_row + shift + 1, dtype=bool)
+    for d in block:
+        marks[end - d - lo_row] = True
+        if d >= shift:
+            marks[end - d + shift - lo_row] = True
+    return np.flatnonzero(marks) + lo_row
+
+
+def _row_shift(rows: np.ndarray) -> int:
+    return int(np.median(np.diff(rows))) if rows.size > 1 else 1
+
+
+def _per_block(rows: np.ndarray, grid: np.ndarray, max_delay: int) -> int:
+    """Delays whose regressors one pass of the bank holds (all, unless they would exceed :data:`_SCAN_VALUES`)."""
+    n_delays = max_delay + 1
+    end = rows + max_delay
+    span = int(end[-1] - end[0] + n_delays)
+    return n_delays if span * (grid.size + 1) <= _SCAN_VALUES else max(
+        1, _SCAN_VALUES // (rows.size * (grid.size + 1)))
+
+
+def delay_bank(u, grid, u_prev, filt, rows, max_delay) -> DelayBank | None:
+    """The regressors every delay of :func:`delay_sse` needs, when one pass of the bank holds them (else None)."""
+    if _per_block(rows, grid, max_delay) < max_delay + 1:
+        return None
+    union = _block_rows(rows, max_delay, range(0, max_delay + 1), _row_shift(rows))
+    return DelayBank(union, regressors(u, grid, u_prev, filt, union, ones=True))
+
+
+def delay_sse(u, grid, u_prev, filt, rows, target, max_delay, bank: DelayBank | None = None) -> np.ndarray:
     """SSE of the fit of ``target`` by ``[phi(rows + max_delay - d), 1]`` for every d = 0..max_delay.
 
     One pass of the play bank gives the regressors of every delay (a few passes when they would not
     fit in memory); the Gram matrix of delay d is the one of ``d - s`` (s the row spacing) plus and
     minus the few rows where the two row sets differ, so only about s of them are formed in full.
+    ``bank`` (:func:`delay_bank`, e.g. of a superset of ``rows`` with the same spacing) is used when it holds
+    every row needed: the values are the same, from no further pass of the bank.
     """
     n_delays = max_delay + 1
     end = rows + max_delay
-    shift = int(np.median(np.diff(rows))) if rows.size > 1 else 1
+    shift = _row_shift(rows)
     grams: dict[int, np.ndarray] = {}
     sse = np.empty(n_delays)
-    span = int(end[-1] - end[0] + n_delays)
-    per_block = n_delays if span * (grid.size + 1) <= _SCAN_VALUES else max(
-        1, _SCAN_VALUES // (rows.size * (grid.size + 1)))
+    per_block = _per_block(rows, grid, max_delay)
     for lo in range(0, n_delays, per_block):
         block = range(lo, min(n_delays, lo + per_block))
-        # the rows of every delay of the block, and of the delay one row spacing shorter (its Gram update)
-        lo_row = int(end[0]) - block[-1]
-        marks = np.zeros(int(end[-1]) - lo_row + shift + 1, dtype=bool)
+        union = _block_rows(rows, max_delay, block, shift)
+        here_bank = bank if bank is not None and per_block == n_delays and bank.covers(union) else None
+        if here_bank is None:
+            here_bank = DelayBank(union, regressors(u, grid, u_prev, filt, union, ones=True))
+        a_all = here_bank.a_all
         for d in block:
-            marks[end - d - lo_row] = True
-            if d >= shift:
-                marks[end - d + shift - lo_row] = True
-        union = np.flatnonzero(marks) + lo_row
-        a_all = regressors(u, grid, u_prev, filt, union, ones=True)
-        for d in block:
-            idx = np.searchsorted(union, end - d)
+            idx = here_bank.positions(end - d)
             step = idx[1] - idx[0] if idx.size > 1 else 1
             if idx.size > 1 and np.all(np.diff(idx) == step):
                 a = a_all[idx[0]: idx[-1] + 1: step]           # evenly spaced: a view, not a copy
@@ -116,8 +190,8 @@ def delay_sse(u, grid, u_prev, filt, rows, target, max_delay) -> np.ndarray:
             gram = None
             if d - shift in grams:
                 here, there = end - d, end - d + shift
-                add = np.searchsorted(union, np.setdiff1d(here, there, assume_unique=True))
-                rem = np.searchsorted(union, np.setdiff1d(there, here, assume_unique=True))
+                add = here_bank.positions(_not_in(here, there))
+                rem = here_bank.positions(_not_in(there, here))
                 if add.size + rem.size < rows.size // 4:
                     gram = grams[d - shift] + a_all[add].T @ a_all[add] - a_all[rem].T @ a_all[rem]
             if gram is None:
@@ -157,24 +231,27 @@ def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto", wiped: int | Non
     if delay != "auto":
         d = int(delay)
         return d, scan_u_prev(u, y, grid, filt, rows, d)[1], None
-    u_prev = scan_u_prev(u, y, grid, filt, rows, 0)[1]
+    banks: dict = {}
+    u_prev = scan_u_prev(u, y, grid, filt, rows, 0, banks=banks)[1]
     # Every candidate is scored on the SAME output samples (the regressors move, not the target):
     # shifting the target instead compares residuals over different noise samples, whose spread
     # (about sqrt(2 / rows) of the residual) then decides the delay.
-    sse = delay_sse(u, grid, u_prev, filt, rows, y[rows + max_delay], max_delay)
+    bank = delay_bank(u, grid, u_prev, filt, rows, max_delay)
+    sse = delay_sse(u, grid, u_prev, filt, rows, y[rows + max_delay], max_delay, bank)
     n_params = grid.size + 1
     # the shortest delay whose residual is within 4 noise variances of the best: where the data
     # hardly tell delays apart (slow input, low signal-to-noise), do not chase the noise
     d, _ = _shortest_close(sse, rows.size, n_params)
     after = rows[rows >= wiped] if wiped is not None else rows[:0]
     if after.size >= 4 * n_params and after.size < rows.size:
-        sse_after = delay_sse(u, grid, u_prev, filt, after, y[after + max_delay], max_delay)
+        # the rows after the wiping are rows of the whole scan's bank (the same regressors)
+        sse_after = delay_sse(u, grid, u_prev, filt, after, y[after + max_delay], max_delay, bank)
         d_after, tol = _shortest_close(sse_after, after.size, n_params)
         if sse_after[d] > max(sse_after.min() + tol, (1.0 + DELAY_AMBIGUITY_RTOL) * sse_after.min()):
             d, sse = d_after, sse_after
     close = np.flatnonzero(sse <= (1.0 + DELAY_AMBIGUITY_RTOL) * sse.min())
     delay_range = (int(close[0]), int(close[-1]))
-    return d, (u_prev if d == 0 else scan_u_prev(u, y, grid, filt, rows, d)[1]), delay_range
+    return d, (u_prev if d == 0 else scan_u_prev(u, y, grid, filt, rows, d, banks=banks)[1]), delay_range
 
 
 def warn_delay_range(u: np.ndarray, ts: float, delay: int, delay_range: tuple[int, int]) -> None:
