@@ -132,3 +132,25 @@ def test_delay_scan_bank_shared_same_bits(seed, monkeypatch):
                               _delay_sse_before(u, grid, 0.5, filt, rows, target, max_delay, scan_values))
         assert np.array_equal(delay.delay_sse(u, grid, 0.5, filt, after, target_after, max_delay, b),
                               _delay_sse_before(u, grid, 0.5, filt, after, target_after, max_delay, scan_values))
+
+
+def test_density_start_from_the_scan_bank():
+    """The density start takes the delay scan's grid regressors at the u_prev found: the same start."""
+    from piezo_ident.identify.hysteresis.bank import initial_state, sample_rows
+    from piezo_ident.identify.hysteresis.delay import scan_delay
+    from piezo_ident.identify.hysteresis.radii import density_start, top_radius
+
+    _, y = _bank(20_000, 6, 11, paper_dynamics()["y"])
+    rng = np.random.default_rng(11)
+    u = 8 * np.sin(2 * np.pi * np.arange(20_000) / (20_000 / 3.3)) + 0.3 * np.cumsum(rng.normal(0, 0.05, 20_000))
+    filt = sensor_filter(paper_dynamics()["y"], TS)
+    n = 7
+    r_max = top_radius(u, n)
+    grid = np.linspace(0.0, r_max, max(4 * n, 40))
+    rows = sample_rows(u.size, 0, 20, 3000)
+    banks: dict = {}
+    d, u_prev, _ = scan_delay(u, y, grid, filt, rows, 20, "auto", None, banks)
+    phi = banks[initial_state(float(u[0]), grid, u_prev)[0].tobytes()]
+    assert np.array_equal(phi[:, :-1], regressors(u, grid, u_prev, filt, rows))
+    assert np.array_equal(density_start(u, y, rows, d, u_prev, filt, n, r_max, grid_phi=(grid, phi)),
+                          density_start(u, y, rows, d, u_prev, filt, n, r_max))

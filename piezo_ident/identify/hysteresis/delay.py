@@ -208,7 +208,7 @@ def _shortest_close(sse: np.ndarray, n_rows: int, n_params: int) -> tuple[int, f
     return int(np.flatnonzero(sse <= sse.min() + 4.0 * sigma2)[0]), 4.0 * sigma2
 
 
-def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto", wiped: int | None = None):
+def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto", wiped: int | None = None, banks: dict | None = None):
     """The delay and the starting u_prev: returns ``(delay, u_prev, delay_range)``.
 
     ``delay_range`` is ``(lo, hi)``, the delays within :data:`DELAY_AMBIGUITY_RTOL` of the best
@@ -227,11 +227,14 @@ def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto", wiped: int | Non
     sweep it was 55 000 noise variances, 14 times the residual) their choice is taken.  When they do
     not, every row decides, as they determine the delay best (a sine that starts from the centred state;
     a weak coupling path, whose residual hardly depends on the delay).
+
+    ``banks`` (a dict) receives the grid's regressors (with a column of ones) at ``rows`` of each u_prev
+    scanned, by :func:`~piezo_ident.identify.hysteresis.bank.initial_state` (see :func:`scan_u_prev`).
     """
+    banks = {} if banks is None else banks
     if delay != "auto":
         d = int(delay)
-        return d, scan_u_prev(u, y, grid, filt, rows, d)[1], None
-    banks: dict = {}
+        return d, scan_u_prev(u, y, grid, filt, rows, d, banks=banks)[1], None
     u_prev = scan_u_prev(u, y, grid, filt, rows, 0, banks=banks)[1]
     # Every candidate is scored on the SAME output samples (the regressors move, not the target):
     # shifting the target instead compares residuals over different noise samples, whose spread

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezo_ident.errors import FitError
-from piezo_ident.identify.hysteresis.bank import regressors, sample_rows
+from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sample_rows
 from piezo_ident.identify.hysteresis.checks import turning_points
 from piezo_ident.identify.hysteresis.delay import scan_delay
 from piezo_ident.identify.hysteresis.memory import wiped_sample
@@ -118,12 +118,15 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
         return RadiiSearch(radii, float(u[0]), d, d_range)
     key = (grid.tobytes(), rows.tobytes())
     if scans is None or key not in scans:
-        scan = scan_delay(u, y, grid, filt, rows, max_delay, delay, wiped)
+        banks: dict = {}
+        d, u_prev, d_range = scan_delay(u, y, grid, filt, rows, max_delay, delay, wiped, banks)
+        # the grid's regressors at the u_prev found (the density start's fine grid is this grid)
+        scan = (d, u_prev, d_range, banks.get(initial_state(float(u[0]), grid, u_prev)[0].tobytes()))
         if scans is not None:
             scans[key] = scan
     else:
         scan = scans[key]
-    d, u_prev, d_range = scan
+    d, u_prev, d_range, grid_phi = scan
     target = y[rows + d]
     # Parameters: the gaps g_j = r_{j+1} - r_j >= delta (2 % of the input's half span h0, 20 % of
     # the grid step for n >= 10, so no two operators nearly coincide: a near-duplicate pair acts as
@@ -197,7 +200,7 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
 
     # a short run from every start (the uniform grid first), then the best one to convergence
     starts = [radii[1:], greedy_start(u, y, rows, d, u_prev, filt, n, r_max),
-              density_start(u, y, rows, d, u_prev, filt, n, r_max)]
+              density_start(u, y, rows, d, u_prev, filt, n, r_max, grid_phi=(grid, grid_phi))]
     best = None
     evaluations = 0
     for start in starts:
@@ -290,18 +293,23 @@ def greedy_start(u, y, rows, delay, u_prev, filt, n, r_max) -> np.ndarray:
     return radii
 
 
-def density_start(u, y, rows, delay, u_prev, filt, n, r_max) -> np.ndarray:
+def density_start(u, y, rows, delay, u_prev, filt, n, r_max, grid_phi=None) -> np.ndarray:
     """A third starting point: radii at the quantiles of the weight density of a fine-grid fit.
 
     A non-negative least-squares fit on ``4 n`` (at least 40) uniformly spaced radii shows where
     along the radius axis the loop needs weight; the n - 1 free radii start at the midpoints of
-    equal-weight bins of that density.
+    equal-weight bins of that density.  ``grid_phi``: ``(radii, regressors)`` already at hand (at
+    ``rows``, from ``u_prev``, a column of ones after them may follow), used when ``radii`` are those radii.
     """
     from scipy.optimize import nnls
 
     m = max(4 * n, 40)
     fine = np.linspace(0.0, r_max, m)
-    phi = regressors(u, fine, u_prev, filt, rows)
+    have, phi = grid_phi if grid_phi is not None else (None, None)
+    if phi is not None and have is not None and np.array_equal(have, fine) and phi.shape[0] == rows.size:
+        phi = phi[:, :m]
+    else:
+        phi = regressors(u, fine, u_prev, filt, rows)
     target = y[rows + delay]
     # columns: +linear, -linear (the first weight may take either sign in nnls), the rest, +-offset
     a = np.column_stack([phi[:, 0], -phi[:, 0], phi[:, 1:], np.ones(rows.size), -np.ones(rows.size)])
