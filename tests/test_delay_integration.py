@@ -103,6 +103,7 @@ def _exact_sensor_output(dyn: Dynamics, u: np.ndarray, ts: float, delay_s: float
 
 @pytest.mark.parametrize("dyn, delay", [
     (Dynamics([50.0, 50.0, 50.0], [-4993.0, -4994.0, -7459.0]), 0.0),        # nearly repeated poles, triple zero
+    (Dynamics([-54.0, 50.0, 50.0], [-12025.0, -12323.0, -12419.0]), 0.0),   # ... high-frequency gain 1e7
     (Dynamics([-7461.0, 3601.0], [-2328.0, -172.0]), 0.35),                   # the paper's biproper D_y, 0.35 sample
     (six_pole(0.0), 2.25),
 ])

@@ -108,10 +108,12 @@ def test_sensor_convention_holds_for_random_dynamics(poles, zeros):
     assert abs(dyn(0.0) - 1.0) < 1e-9
     u = np.random.default_rng(1).uniform(-1, 1, 120)
     m, expected = _sensor_vs_control(dyn, u, TS)
-    # python-control samples the transfer-function form: with nearly repeated poles and a triple zero
-    # (poles -4993, -4994, -7459, zeros 50, 50, 50) it is off by 1.3e-9 of the peak against a 40-digit
-    # partial-fraction reference, the project's cascade by 3e-11 (tests/test_delay_integration.py)
-    np.testing.assert_allclose(m, expected, rtol=0, atol=1e-8 * max(1.0, np.abs(expected).max()))
+    # python-control samples the transfer-function form: with nearly repeated poles and slow zeros it is
+    # off by up to 1e-8 of the peak against a 40-digit partial-fraction reference (poles -12025, -12323,
+    # -12419, zeros -54, 50, 50: 1.005e-8), the project's cascade by 3e-11 (tests/test_delay_integration.py
+    # holds ours to that reference on those cases); a convention error (a sample late, the feedthrough
+    # read after the input) is of the order of the output itself
+    np.testing.assert_allclose(m, expected, rtol=0, atol=1e-7 * max(1.0, np.abs(expected).max()))
 
 
 # --------------------------------------------------------------------------- (b) play operator
