@@ -3,7 +3,7 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     660dc88c7a93c095855e76fa3ebc64df30a1f5a59606fb0473ecb95244d7bb43
+ *     38b7c0423d4c1c97938dcbd8b98d1a9f97779b58b9c44226f2266a2b130b8a46
  * Sample time: 0.0002 s; call piezo_controller_step once per sample.
  * Arithmetic: double.
  * Operators: y 15, z 15; IMC controller order: y 3, z 3; internal model order: y 2, z 2.
@@ -39,7 +39,7 @@ extern "C" {
 typedef double piezo_controller_real_t;
 
 #define PIEZO_CONTROLLER_SAMPLE_TIME_S 0.00020000000000000001
-#define PIEZO_CONTROLLER_SHA256 "660dc88c7a93c095855e76fa3ebc64df30a1f5a59606fb0473ecb95244d7bb43"   /* of the normalised CONTROLLER.json */
+#define PIEZO_CONTROLLER_SHA256 "38b7c0423d4c1c97938dcbd8b98d1a9f97779b58b9c44226f2266a2b130b8a46"   /* of the normalised CONTROLLER.json */
 #define PIEZO_CONTROLLER_GENERATOR "piezo-ident 0.1.0"
 #define PIEZO_CONTROLLER_USES_FLOAT 0
 
