@@ -196,3 +196,45 @@ def test_linear_start_kernel_says_rank_deficient_and_not_finite():
     np.testing.assert_allclose(levels, [rest[:150].mean(), rest[150:].mean()], rtol=1e-12)
     rt[0, 7] = np.nan
     assert _linear_start(rt, ct, y, y, w2, starts, w2_sum)[0] == _NOT_FINITE
+
+
+def test_the_qr_kernels_refuse_fewer_rows_than_columns():
+    from piezo_ident.identify.dynamics.compressed import staircase_r
+
+    at = np.ones((5, 3))
+    for kernel in (householder_r, staircase_r):
+        with pytest.raises(ValueError, match="rows"):
+            kernel(at.copy())
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), nz=st.integers(0, 2), n_records=st.integers(2, 3),
+       delay=st.sampled_from([0.0, 1.0, 2.5]))
+def test_compiled_linear_start_on_several_records_with_a_delay(seed, nz, n_records, delay):
+    """As the one-record test, on several records (pieces of several records) and at a delay."""
+    from piezo_ident.identify.dynamics.starts import StartCache, Windows, linear_start
+
+    rng = np.random.default_rng(seed)
+    d = Dynamics([], [-300.0, -2500.0])
+    b, a = d.sensor_tf(TS)
+    records = []
+    for r in range(n_records):
+        u = np.repeat(rng.uniform(-5, 5, 4), 500)
+        u[:500] = 0.0
+        records.append(StepRecord(u, 0.3 * r + lfilter(b, a, 2.0 * u) + rng.normal(0, 0.02, u.size), TS,
+                                  f"r{r}.csv", 0.0))
+    prob = Problem.from_records(records)
+    prob.set_rows(resolved_for(rough_tau_samples(prob), prob.n_steps))
+    omega_lo, omega_hi = prob.omega_range()
+    lay = Layout(nz, 2, float(np.sqrt(omega_lo * omega_hi)), n_records, prob.n_steps, max_delay_samples=4.0)
+    win = Windows(prob)
+    td = lay.theta_den_from_poles(np.array([-250.0, -3000.0]) * rng.uniform(0.5, 2.0))
+    rt, ct = StartCache().regressors_of(win, lay, td, delay)
+    cost, theta = linear_start(win, lay, td, (rt, ct), delay)
+    gamma = np.linalg.lstsq(ct.T, win.wyc, rcond=None)[0]
+    rest = win.prob.y - rt.T @ gamma
+    levels = np.add.reduceat(win.w2 * rest, win.starts) / win.w2_sum
+    cost_np = float(np.sum(win.w2 * (rest - levels[win.piece]) ** 2))
+    theta_np = np.concatenate([td, gamma[1:] / gamma[0], [delay], levels[win.first_piece], gamma[0] * win.alpha0])
+    assert cost == pytest.approx(cost_np, rel=1e-9)
+    np.testing.assert_allclose(theta, theta_np, rtol=1e-8, atol=1e-12)

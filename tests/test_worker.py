@@ -170,7 +170,43 @@ def test_spread_calls_go_to_free_interpreters_and_here_in_the_order_of_the_jobs(
             spread.feed()
             assert len(spread.running) >= 1 and len(worker._POOL) == 2      # free ones took calls, none started
             values = spread.results()
+            pool = list(worker._POOL)
             busy.result()
     assert [tag for _, tag in values] == list("abcdef")
     pids = {pid for pid, _ in values}
-    assert os.getpid() in pids and len(pids) <= 3          # here, the free one, and the other once it was done
+    assert os.getpid() in pids and len(pids) >= 2          # here, and in the free one at least
+    assert len(pool) == 2                                  # results() started no interpreter either
+
+
+def test_spread_without_elsewhere_and_after_cancel(importable):
+    import piezo_ident.io.worker as worker
+    from piezo_ident.io.worker import Spread
+
+    jobs = [((tag,), {}) for tag in "ab"]
+    with worker.interpreters():
+        ready = Elsewhere.start(worker.warm, "piezo_ident.errors")
+        ready.result()
+        here = Spread(importable.pid_of, jobs, elsewhere=False)
+        here.feed()
+        assert here.running == {} and here.results() == [(os.getpid(), "a"), (os.getpid(), "b")]
+        spread = Spread(importable.step_fit_section, [((8,), {})])
+        spread.feed()
+        assert len(spread.running) == 1
+        spread.cancel()
+        with pytest.raises(RuntimeError, match="cancelled"):
+            spread.results()
+
+
+def test_a_spread_call_that_fails_there_is_made_here_and_raises_here(importable):
+    import piezo_ident.io.worker as worker
+    from piezo_ident.io.worker import Spread
+
+    pids: list = []
+    with worker.interpreters():
+        Elsewhere.start(worker.warm, "piezo_ident.errors").result()
+        spread = Spread(importable.fails, [((pids,), {})])
+        spread.feed()
+        assert len(spread.running) == 1
+        with pytest.raises(InputError, match="no column y"):
+            spread.results()
+    assert pids == [os.getpid()]           # the other interpreter's attempt is not seen here; this one's is

@@ -249,6 +249,7 @@ class Spread:
 
     def __init__(self, function: Callable, jobs: list, elsewhere: bool = True):
         self.function, self.elsewhere = function, elsewhere
+        self.n_jobs, self.cancelled = len(jobs), False
         self.waiting = list(enumerate(jobs))
         self.running: dict = {}
         self.done: dict = {}
@@ -264,7 +265,15 @@ class Spread:
             self.running[index] = call
 
     def results(self) -> list:
-        """The calls' values in the order of ``jobs``: the waiting ones handed out or made here, then the others'."""
+        """The calls' values in the order of ``jobs``: the waiting ones handed out or made here, then the others'.
+
+        Raises
+        ------
+        RuntimeError
+            After :meth:`cancel` (the calls were not all made).
+        """
+        if self.cancelled:
+            raise RuntimeError("the spread calls were cancelled")
         while self.waiting:
             self.feed()
             if self.waiting:
@@ -276,7 +285,8 @@ class Spread:
         return [self.done[i] for i in sorted(self.done)]
 
     def cancel(self) -> None:
-        """Stop the calls at work elsewhere; nothing more is handed out."""
+        """Stop the calls at work elsewhere; nothing more is handed out (:meth:`results` then raises)."""
+        self.cancelled = True
         self.waiting = []
         for call in self.running.values():
             call.cancel()

@@ -84,7 +84,11 @@ def figure_compensated(data: dict, out_png: Path) -> Path:
 
 @old_objects_frozen()
 def write_demo_report(res, *, device_model=None) -> dict:
-    """Figures and ``report.md`` / ``report.html`` for a :class:`~piezo_ident.pipeline.PipelineResult`."""
+    """Figures and ``report.md`` / ``report.html`` for a :class:`~piezo_ident.pipeline.PipelineResult`.
+
+    Inside an :func:`~piezo_ident.io.worker.interpreters` block (the demo's) about half the figures go to its
+    interpreters as they become free; outside one, or with none free, all are drawn here (the same files).
+    """
     from piezo_ident.io.modelfile import load_model
     from piezo_ident.io.worker import Spread
     from piezo_ident.simulate.plant import Cantilever

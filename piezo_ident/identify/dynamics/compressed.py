@@ -12,7 +12,8 @@ has the same ``‖g‖``, ``J_gᵀJ_g = JᵀJ`` and ``J_gᵀg = Jᵀr`` at every
 same steps (in exact arithmetic) while its own QR is of an (n+1) x n matrix instead of m x n (m is
 thousands of rows, n a dozen or two).  ``T`` is computed by Householder QR in a compiled kernel
 (:func:`householder_r`), as stable as MINPACK's own QR; the Jacobian's step columns, zero before their
-steps, are reflected only where they are not (:func:`staircase_r`: about half the work).
+steps, are reflected only where they are not (:func:`staircase_r`: about half the work on one record; with
+several records a step column of an early record still spans the later ones' rows, and the gain is small).
 
 References
 ----------
@@ -36,6 +37,8 @@ def householder_r(at: np.ndarray) -> np.ndarray:
     (reassociated sums: vectorised, rounding of the order of a plain dot product).
     """
     k, m = at.shape
+    if m < k:
+        raise ValueError("householder_r needs at least as many rows as columns")
     r = np.zeros((k, k))
     for j in range(k):
         _reflect(at, j, m, r)
@@ -57,6 +60,8 @@ def staircase_r(at: np.ndarray) -> np.ndarray:
     ``k x k`` with the same ``AᵀA``; its own QR (:func:`householder_r`, k x k) is R.  ``at`` is not changed.
     """
     k, m = at.shape
+    if m < k:
+        raise ValueError("staircase_r needs at least as many rows as columns")
     length = np.empty(k, dtype=np.int64)      # rows up to the last nonzero, in reversed order
     for c in range(k):
         first = m

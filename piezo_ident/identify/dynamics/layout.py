@@ -45,6 +45,8 @@ class Layout:
 
     def __init__(self, n_zeros: int, n_poles: int, omega_ref: float, n_records: int, n_steps: int,
                  max_delay_samples: float | None = None):
+        if not 0 <= n_zeros <= n_poles:
+            raise ValueError(f"a layout needs 0 <= zeros <= poles (D(s) proper), not {n_zeros} zeros and {n_poles} poles")
         self.nz, self.np_ = n_zeros, n_poles
         self.n_quad, self.n_lin = n_poles // 2, n_poles % 2
         self.omega = float(omega_ref)
@@ -135,7 +137,7 @@ class Layout:
         """The sampled sensor model ``(b, a)`` of D for these parameters.
 
         In one compiled call (:func:`layout_sensor_tf`: the fits ask for it at every point of every finite
-        difference); :meth:`sensor_tf_steps` is the same computation step by step.
+        difference); :meth:`sensor_tf_steps` is the same computation step by step (the same to rounding).
         """
         m, frac = split_delay(self.delay_samples(theta) * sample_time_s, sample_time_s)
         theta = np.asarray(theta, dtype=float)
@@ -232,12 +234,13 @@ def sensor_tf_x(num_x: np.ndarray, den_x: np.ndarray, omega: float, sample_time_
                             strictly_proper=len(num_x) < len(den_x))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def layout_sensor_tf(c, td_raw, lo_den, hi_den, n_quad, n_lin, omega, ts, m, frac):
     """``(b, a)`` of :meth:`Layout.sensor_tf`, compiled: the pole parameters clipped to their range, ``d(x)`` and
     ``n(x)`` (:meth:`Layout.den_x`, :meth:`Layout.num_x`), the poles (:meth:`Layout.poles`), the controllable
     canonical realisation in x (:func:`~piezo_ident.models.sampling.canonical_realisation`) and the project's ZOH
     (:func:`~piezo_ident.models.sampling.zoh_kernel`), the delay split into ``m`` whole samples and ``frac``.
+    Divisions by zero give inf or nan, as numpy's (a rejected point for the optimiser, not an exception).
     """
     npl = td_raw.size
     td = np.empty(npl)

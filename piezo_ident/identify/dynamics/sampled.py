@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from piezo_ident.identify.dynamics.rational import RationalForm, _polynomial_ratio
-from piezo_ident.models.sampling import FRACTION_TOL, zoh_kernel
+from piezo_ident.models.sampling import split_delay, zoh_kernel
 
 
 def sampled_ratios(form: RationalForm, thetas: np.ndarray, delays_s: np.ndarray, sample_time_s: float,
@@ -45,15 +45,19 @@ def sampled_ratios(form: RationalForm, thetas: np.ndarray, delays_s: np.ndarray,
     """
     thetas = np.ascontiguousarray(np.atleast_2d(thetas), dtype=float)
     exps = np.exp(thetas[:, : form.np_])
+    # the delays split by the one split_delay (not compiled in: the kernels' cache would keep an old tolerance)
+    split = [split_delay(d, sample_time_s) for d in np.asarray(delays_s, dtype=float).reshape(thetas.shape[0])]
     return _sampled_ratio_rows(form.n_pq, form.n_pl, form.n_zq, form.n_zl, form.omega_ref,
                                np.ascontiguousarray(form.zero_scales, dtype=float), thetas, exps,
-                               np.ascontiguousarray(delays_s, dtype=float).reshape(thetas.shape[0]),
+                               np.array([m for m, _ in split], dtype=np.int64), np.array([f for _, f in split]),
                                float(sample_time_s), np.ascontiguousarray(zinv, dtype=np.complex128), 2.0)
 
 
-@njit(cache=True, nogil=True)
-def _sampled_ratio_rows(n_pq, n_pl, n_zq, n_zl, omega_ref, zero_scales, thetas, exps, delays_s, ts, zinv, two):
-    """The compiled body of :func:`sampled_ratios`: state_space, roots, split_delay, zoh_sensor_tf_ss as written.
+@njit(cache=True, nogil=True, error_model="numpy")
+def _sampled_ratio_rows(n_pq, n_pl, n_zq, n_zl, omega_ref, zero_scales, thetas, exps, whole, fraction, ts, zinv,
+                        two):
+    """The compiled body of :func:`sampled_ratios`: state_space, roots, zoh_sensor_tf_ss as written, for the
+    delays split into ``whole`` samples and the ``fraction`` of one (divisions by zero give inf or nan, as numpy's).
 
     ``two`` is 2.0 passed at run time: ``x ** two`` is then libm's ``pow`` as numpy's ``x ** 2`` is, where a
     constant 2 would be compiled to ``x * x`` (which differs from ``pow`` in the last bit now and then).
@@ -127,11 +131,7 @@ def _sampled_ratio_rows(n_pq, n_pl, n_zq, n_zl, omega_ref, zero_scales, thetas, 
                     c_c[off + i] = sc[i]
                 d_c = dd * d_c
             off += size
-        steps = max(delays_s[row], 0.0) / ts
-        m = int(np.floor(steps + FRACTION_TOL))
-        frac = min(max(steps - m, 0.0), 1.0)
-        if frac < FRACTION_TOL:
-            frac = 0.0
+        m, frac = whole[row], fraction[row]
         b, a = zoh_kernel(a_c, b_c, c_c, d_c, np.exp(poles * ts), ts, frac)
         if frac == 0.0 and n_zq * 2 + n_zl < n:
             b[b.size - 1] = 0.0

@@ -25,6 +25,9 @@ from piezo_ident.identify.dynamics.rows import Problem
 DELAY_START_POLES = 8
 #: a :class:`StartCache` keeps at most this many regressor values (8 bytes each) for the other candidates
 CACHE_FLOATS = 4_000_000
+#: a small least-squares problem is solved from its R factor unless a diagonal entry is below this fraction of
+#: the largest (numerically rank deficient: numpy's minimum-norm lstsq then)
+RANK_RTOL = 1e-10
 
 
 class StartCache:
@@ -204,7 +207,7 @@ def _linear_start(rt, ct, wyc, y, w2, starts, w2_sum, gamma=None):
         dmax, dmin = 0.0, np.inf
         for k in range(q):
             dmax, dmin = max(dmax, abs(t[k, k])), min(dmin, abs(t[k, k]))
-        if dmin <= 1e-10 * dmax:
+        if dmin <= RANK_RTOL * dmax:
             return _RANK_DEFICIENT, np.zeros(q), levels, 0.0
         gamma = np.empty(q)
         for k in range(q - 1, -1, -1):            # back substitution
@@ -241,7 +244,7 @@ def least_squares_small(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     at[k] = b
     t = householder_r(at)
     d = np.abs(np.diag(t)[:k])
-    if d.min() <= 1e-10 * d.max():
+    if d.min() <= RANK_RTOL * d.max():
         return np.linalg.lstsq(a, b, rcond=None)[0]
     from scipy.linalg import solve_triangular
 
