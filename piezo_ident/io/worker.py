@@ -75,6 +75,8 @@ def interpreters() -> Iterator[None]:
         yield
     finally:
         pool, calls, _POOL, _CALLS = _POOL, _CALLS, outer, outer_calls
+        for child in pool:                             # all told first: they end side by side
+            child.stop(wait=False)
         for child in pool:
             child.stop()
         for call in calls:                             # those nobody asked for (a warm-up)
@@ -123,13 +125,17 @@ class _Interpreter:
                 call.answered = answer
         return self.call is None and self.proc.poll() is None
 
-    def stop(self) -> None:
+    def stop(self, wait: bool = True) -> None:
+        """End it: after the call it works on, or at once when that call is still running (killed); ``wait``:
+        until it has ended (else :meth:`stop` again waits)."""
         try:
             self.proc.stdin.close()                    # it ends after the call it works on
         except OSError:
             pass
         if self.call is not None:
             self.proc.kill()
+        if not wait:
+            return
         try:
             self.proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
@@ -323,6 +329,9 @@ def _serve() -> None:
             answer = "failed"
         answers.write(answer + "\n")
         answers.flush()
+    # every result is written and answered: end without the interpreter's tear-down of everything the calls
+    # loaded (half a second or more, which the caller would wait for)
+    os._exit(0)
 
 
 if __name__ == "__main__":
