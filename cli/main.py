@@ -53,5 +53,32 @@ for _cmd in (fit_hysteresis, fit_dynamics, synth_imc, validate, export, demo, ex
     main.add_command(_cmd)
 
 
+def run() -> None:
+    """The console script: :func:`main`, then the process ends without Python's tear-down of everything the
+    command loaded (half a second to a second after a fit or the demo, which the user would wait for).
+
+    Every file a command writes is written and closed (atomically) before it returns, and its temporary
+    folders are removed by then; what it printed is flushed here.  An exception click does not turn into
+    an exit takes the usual way out (its traceback).
+    """
+    import sys
+
+    try:
+        main()
+        code = 0
+    except SystemExit as exc:
+        if exc.code is None or isinstance(exc.code, int):
+            code = exc.code or 0
+        else:
+            print(exc.code, file=sys.stderr)
+            code = 1
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):   # a closed pipe (piezo-ident ... | head): nothing more to say
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
     main()

@@ -314,7 +314,7 @@ def test_wheel_installs_cli_inside_the_package(tmp_path):
         assert rel in names, rel
     entry = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry).decode()
-    assert "piezo-ident = piezo_ident.cli.main:main" in text
+    assert "piezo-ident = piezo_ident.cli.main:run" in text
 
 
 def test_plant_from_model_refuses_malformed_voltage_limits():
@@ -341,3 +341,19 @@ def test_plant_from_model_refuses_two_voltage_ranges():
     assert Cantilever.from_model(doc).voltage_limits_v == (0.0, 100.0)
     del doc["axes"]["y"]["voltage_limits"], doc["axes"]["z"]["voltage_limits"]
     assert Cantilever.from_model(doc).voltage_limits_v == (-10.0, 10.0)
+
+
+@pytest.mark.parametrize("argv, code, out, err", [
+    (["--version"], 0, "piezo-ident, version", ""),
+    (["fit-hysteresis", "nothere.csv", "--axis", "y", "-o", "m.json"], 2, "", "nothere.csv does not exist"),
+])
+def test_the_console_script_says_everything_and_keeps_the_exit_code(tmp_path, argv, code, out, err):
+    """run() ends the process without Python's tear-down: what was printed still arrives, the code is click's."""
+    import subprocess
+    import sys
+
+    script = f"import sys; sys.argv = ['piezo-ident'] + {argv!r}; from piezo_ident.cli.main import run; run()"
+    proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True)
+    assert proc.returncode == code, proc.stderr
+    assert out in proc.stdout and err in proc.stderr
+    assert "Traceback" not in proc.stderr
