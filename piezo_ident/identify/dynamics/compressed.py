@@ -38,7 +38,7 @@ def householder_r(at: np.ndarray) -> np.ndarray:
     """
     k, m = at.shape
     if m < k:
-        raise ValueError("householder_r needs at least as many rows as columns")
+        raise ValueError("an R factor needs at least as many rows as columns")
     r = np.zeros((k, k))
     for j in range(k):
         _reflect(at, j, m, r)
@@ -61,7 +61,7 @@ def staircase_r(at: np.ndarray) -> np.ndarray:
     """
     k, m = at.shape
     if m < k:
-        raise ValueError("staircase_r needs at least as many rows as columns")
+        raise ValueError("an R factor needs at least as many rows as columns")
     length = np.empty(k, dtype=np.int64)      # rows up to the last nonzero, in reversed order
     for c in range(k):
         first = m
