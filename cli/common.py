@@ -100,11 +100,54 @@ class PiezoGroup(click.Group):
         except PiezoIdentError as exc:
             _fail(ctx, str(exc))
         except OSError as exc:
+            code = stdout_failure(exc)
+            if code is not None:                  # the output's reader left, or its disk is full: not bad input
+                ctx.exit(code)
             # any file-system failure the library did not already word (full disk, read-only, ...)
             where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
             _fail(ctx, f"cannot use{where}: {exc.strerror or exc}")
         finally:
             warnings.showwarning = old
+
+
+#: the exit code of a command whose output's reader went away: click's own for the same case (--help | true)
+BROKEN_PIPE_EXIT = 1
+
+
+def stdout_failure(exc: OSError) -> int | None:
+    """The exit code when ``exc`` is the standard output failing (else None), after saying so.
+
+    A closed pipe (``piezo-ident demo | head -1``) ends quietly with :data:`BROKEN_PIPE_EXIT`; any other
+    failure of the standard output (a full disk behind ``> file``) gets one sentence on the standard error and
+    exit 1: the files the command wrote are whole, what it printed is not.  Either way the standard output is
+    pointed at the null device, so that nothing tries to write the rest of it again on the way out.
+    """
+    import os
+
+    if isinstance(exc, BrokenPipeError):
+        code = BROKEN_PIPE_EXIT
+    elif getattr(exc, "filename", None) is None and _raised_writing_output(exc):
+        try:
+            click.echo(f"Error: cannot write to the standard output: {exc.strerror or exc}.", err=True)
+        except OSError:
+            pass
+        code = 1
+    else:
+        return None
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return code
+
+
+def _raised_writing_output(exc: BaseException) -> bool:
+    """Whether ``exc`` came from writing what the command says (``click.echo``, ``print``), not from a file."""
+    import traceback
+
+    return any(frame.f_code.co_name == "echo" and "click" in frame.f_code.co_filename
+               for frame, _ in traceback.walk_tb(exc.__traceback__))
 
 
 def _fail(ctx: click.Context, message: str) -> None:

@@ -17,7 +17,8 @@ from .common import emit, json_option
                    "own; default: the default plan, played on the embedded simulated device.")
 @click.option("--settling-time", "settling_time_s", type=float, default=0.02, show_default=True, metavar="S",
               help="Closed-loop settling-time spec in s (5 % band).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sensor noise in the simulations.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of the sensor noise in the simulations (0 or more).")
 @click.option("--no-report", is_flag=True, help="Skip the figures and the report page.")
 @json_option
 def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: int, no_report: bool,

@@ -63,6 +63,8 @@ def run() -> None:
     """
     import sys
 
+    from .common import stdout_failure
+
     try:
         main()
         code = 0
@@ -72,6 +74,10 @@ def run() -> None:
         else:
             print(exc.code, file=sys.stderr)
             code = 1
+    except OSError as exc:                      # the standard output failing before a command ran (--help)
+        code = stdout_failure(exc)
+        if code is None:
+            raise
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()

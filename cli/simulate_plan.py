@@ -11,7 +11,7 @@ from .common import emit, json_option
 @click.argument("plan_dir", metavar="PLAN_DIR", type=click.Path())
 @click.option("--device", "device_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",
               help="The simulated device: a model file with both axes (e.g. a dataset's truth.json).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sensor noise.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the sensor noise (0 or more).")
 @json_option
 def simulate_plan(plan_dir, device_path, seed, as_json) -> None:
     """Play every file of PLAN_DIR on a simulated device and write its y and z into the files.

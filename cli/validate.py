@@ -13,7 +13,7 @@ from .common import json_option
               help="The model whose coupled plant (hysteresis, dynamics, coupling, sensor) is simulated.")
 @click.option("--report", "report_dir", default=None, metavar="DIR", type=click.Path(file_okay=False),
               help="Write figures like paper fig. 9/10 and validation.md into DIR.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the sensor noise.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0), help="Seed of the sensor noise (0 or more).")
 @click.option("--settling-time", "settling_time_s", type=float, default=None, metavar="S",
               help="Settling-time spec in s (default: the one written in the controller).")
 @click.option("--settling-band", type=float, default=None, metavar="FRACTION",

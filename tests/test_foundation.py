@@ -357,3 +357,46 @@ def test_the_console_script_says_everything_and_keeps_the_exit_code(tmp_path, ar
     assert proc.returncode == code, proc.stderr
     assert out in proc.stdout and err in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def _console(argv: list, **kwargs):
+    import subprocess
+    import sys
+
+    script = f"import sys; sys.argv = ['piezo-ident'] + {argv!r}; from piezo_ident.cli.main import run; run()"
+    return subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full here")
+@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["excite", "--help"]])
+def test_a_full_standard_output_is_one_sentence_and_exit_1(argv):
+    with open("/dev/full", "w") as full:
+        proc = _console(argv, stdout=full)
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    assert err.strip() == "Error: cannot write to the standard output: No space left on device."
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["excite", "-o", "plan"]])
+def test_a_reader_that_leaves_ends_the_command_quietly(argv, tmp_path):
+    import subprocess
+
+    from piezo_ident.cli.common import BROKEN_PIPE_EXIT
+
+    proc = _console(argv, stdout=subprocess.PIPE, cwd=tmp_path)
+    proc.stdout.close()                       # before the command writes: its write finds no reader
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode in (BROKEN_PIPE_EXIT, 0)   # 0 only if it wrote into the pipe before it was closed
+    assert err == ""
+    assert "Traceback" not in err and "Error" not in err
+
+
+@pytest.mark.parametrize("command", [["validate", "c.json", "--model", "m.json"], ["demo"],
+                                     ["simulate-plan", "plan", "--device", "truth.json"]])
+def test_a_negative_seed_is_refused_by_the_option(command, tmp_path):
+    from click.testing import CliRunner
+
+    from piezo_ident.cli.main import main
+
+    result = CliRunner().invoke(main, command + ["--seed", "-1"])
+    assert result.exit_code == 2 and "--seed" in result.output and "Traceback" not in result.output
