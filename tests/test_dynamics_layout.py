@@ -47,3 +47,14 @@ def test_a_point_that_divides_by_zero_is_nan_not_an_exception():
 def test_a_layout_with_more_zeros_than_poles_is_refused():
     with pytest.raises(ValueError, match="zeros <= poles"):
         Layout(3, 2, 2000.0, 1, 1)
+
+
+def test_forward_points_are_the_points_finite_differences_moves():
+    from piezo_ident.identify.dynamics.numdiff import finite_differences, forward_points
+
+    x = np.array([0.3, -250.0, 1e-9, 4.0])
+    seen = []
+    finite_differences(lambda p: seen.append(np.array(p)) or 0.0, x, [0, 1, 3], base=0.0)
+    steps, points = forward_points(x, [0, 1, 3])
+    np.testing.assert_array_equal(points, np.array(seen))
+    np.testing.assert_array_equal(steps, [1e-6, 2.5e-4, 4e-6])

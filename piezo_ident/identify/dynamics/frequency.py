@@ -36,6 +36,7 @@ import numpy as np
 
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
+from piezo_ident.identify.dynamics.numdiff import forward_points
 from piezo_ident.identify.dynamics.order_search import Candidate, bic, order_grid, search_orders
 from piezo_ident.identify.dynamics.rational import (RationalForm, continuous_response, covariance, format_root,
                                                     least_squares_qr, levenberg_marquardt, root_uncertainty,
@@ -450,9 +451,7 @@ class _OrderFitter:
             jac = np.zeros((base.size, x.size))
             gain = x.size - 2
             moved = [i for i in range(x.size) if not (i == gain and x[i] != 0.0)]
-            steps = np.array([1e-7 * max(1.0, abs(x[i])) for i in moved])
-            xs = np.repeat(np.asarray(x, dtype=float)[None, :], len(moved), axis=0)
-            xs[np.arange(len(moved)), moved] += steps
+            steps, xs = forward_points(x, moved, relative_step=1e-7)
             moved_r = self._sampled_residuals(form, k_unit, xs, d)
             for k, i in enumerate(moved):
                 jac[:, i] = (moved_r[k] - base) / steps[k]

@@ -38,7 +38,7 @@ def finite_differences(fun: Callable[[np.ndarray], np.ndarray | float], x: np.nd
     x = np.asarray(x, dtype=float)
     steps, points = [], []
     for i in indices:
-        h = RELATIVE_STEP * max(1.0, abs(x[i]))
+        h = step_size(x[i])
         for sign in ((1.0, -1.0) if central else (1.0,)):
             moved = x.copy()
             moved[i] += sign * h
@@ -64,3 +64,28 @@ def finite_differences(fun: Callable[[np.ndarray], np.ndarray | float], x: np.nd
     else:
         columns = [(value(2 * k) - value(2 * k + 1)) / (2 * h) for k, h in enumerate(steps)]
     return np.stack(columns, axis=-1)
+
+
+def step_size(value: float, relative_step: float = RELATIVE_STEP) -> float:
+    """The finite-difference step of a parameter at ``value``: ``relative_step * max(1, |value|)``."""
+    return relative_step * max(1.0, abs(float(value)))
+
+
+def forward_points(x: np.ndarray, indices: Iterable[int],
+                   relative_step: float = RELATIVE_STEP) -> tuple[np.ndarray, np.ndarray]:
+    """The steps and moved points of forward differences (:func:`finite_differences`'), for callers that evaluate
+    and difference them themselves.
+
+    Returns
+    -------
+    steps : ndarray, shape (k,)
+        :func:`step_size` of each ``x[i]``, ``i`` in ``indices``.
+    points : ndarray, shape (k, x.size)
+        Row ``j``: ``x`` with ``x[indices[j]]`` moved by ``steps[j]``.
+    """
+    x = np.asarray(x, dtype=float)
+    idx = [int(i) for i in indices]
+    steps = np.array([step_size(x[i], relative_step) for i in idx])
+    points = np.repeat(x[None, :], len(idx), axis=0)
+    points[np.arange(len(idx)), idx] += steps
+    return steps, points

@@ -32,7 +32,7 @@ from numba import njit
 
 from piezo_ident.identify.dynamics.records import StepRecord
 from piezo_ident.identify.steps import find_steps, step_increments
-from piezo_ident.identify.dynamics.numdiff import RELATIVE_STEP, finite_differences
+from piezo_ident.identify.dynamics.numdiff import finite_differences, forward_points
 
 #: samples after each step kept one by one, in slowest time constants of the current estimate ...
 RESOLVED_TIME_CONSTANTS = 12.0
@@ -388,17 +388,12 @@ class Problem:
             return jt.T
         # forward differences as finite_differences takes them, weighted and transposed in one compiled pass
         theta = np.asarray(theta, dtype=float)
-        steps = RELATIVE_STEP * np.maximum(1.0, np.abs(theta[: lay.n_dyn]))
-        points = []
-        for i in range(lay.n_dyn):
-            moved = theta.copy()
-            moved[i] += steps[i]
-            points.append(moved)
+        steps, points = forward_points(theta, range(lay.n_dyn))
         if base_steps is None:
-            values = models([theta] + points)
+            values = models([theta, *points])
             base, first = np.ascontiguousarray(values[:, 0]), 1
         else:
-            values = models(points) if points else np.zeros((self.n_rows, 0))
+            values = models(list(points)) if len(points) else np.zeros((self.n_rows, 0))
             base, first = np.asarray(base_steps, dtype=float), 0
         weighted_differences(values, first, base, steps, w, jt[: lay.n_dyn])
         return jt.T
