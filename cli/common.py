@@ -143,7 +143,7 @@ def stdout_failure(exc: OSError) -> int | None:
 
 
 def _raised_writing_output(exc: BaseException) -> bool:
-    """Whether ``exc`` came from writing what the command says (``click.echo``, ``print``), not from a file."""
+    """Whether ``exc`` came from writing what the command says (``click.echo``), not from a file."""
     import traceback
 
     return any(frame.f_code.co_name == "echo" and "click" in frame.f_code.co_filename

@@ -255,7 +255,7 @@ class Spread:
 
     def __init__(self, function: Callable, jobs: list, elsewhere: bool = True):
         self.function, self.elsewhere = function, elsewhere
-        self.n_jobs, self.cancelled = len(jobs), False
+        self.cancelled = False
         self.waiting = list(enumerate(jobs))
         self.running: dict = {}
         self.done: dict = {}
