@@ -1,6 +1,6 @@
 """Benchmark: the compiled closed-loop kernel against a plain C version of the same loop.
 
-The C function below runs exactly the loop of :func:`piezo_ident.simulate.loop._closed_loop` on
+The C function below runs exactly the loop of :func:`piezo_ident.simulate.loop._closed_loop` (N axes) on
 the same packed arrays (the layout's names as C macros, same operation order); it is compiled with
 ``cc -O2`` into a temporary directory and called through ctypes.  Both run the
 2-DOF closed loop of the paper's plant (4 paths) with a hand-made static IMC
@@ -28,12 +28,13 @@ C_SOURCE = r"""
 
 static double clampd(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
-static double filter_output(const int64_t *rec, const double *cf, double acc, const double *x, const double *y,
-                            int64_t k, int ax)
+/* acc + sum_{j>=1} b_j x[k-j] - sum_{j>=1} a_j y[k-j]; x and y are row-major with nx and ny columns */
+static double filter_output(const int64_t *rec, const double *cf, double acc, const double *x, int64_t nx, int64_t xcol,
+                            const double *y, int64_t ny, int64_t ycol, int64_t k)
 {
     int64_t bo = rec[FILTER_B], nb = rec[FILTER_NB], ao = rec[FILTER_A], na = rec[FILTER_NA];
-    for (int64_t j = 1; j < nb; j++) if (k - j >= 0) acc += cf[bo + j] * x[2 * (k - j) + ax];
-    for (int64_t j = 1; j < na; j++) if (k - j >= 0) acc -= cf[ao + j] * y[2 * (k - j) + ax];
+    for (int64_t j = 1; j < nb; j++) if (k - j >= 0) acc += cf[bo + j] * x[nx * (k - j) + xcol];
+    for (int64_t j = 1; j < na; j++) if (k - j >= 0) acc -= cf[ao + j] * y[ny * (k - j) + ycol];
     return acc;
 }
 
@@ -41,35 +42,57 @@ void closed_loop(const int64_t *pi, const double *pf, int64_t npf, const int64_t
                  int64_t ncf, const double *r, const double *d, const double *noise, double quantum,
                  int64_t n, double *m, double *y, double *v, double *u, double *yhat, double *e)
 {
-    int64_t np_ = pi[PLANT_N_PATHS];
+    int64_t np_ = pi[PLANT_N_PATHS], na = pi[PLANT_N_AXES], nt = 2 * na * na;
     double plo = pf[PLANT_U_LOW], phi = pf[PLANT_U_HIGH];
     double *work = malloc(sizeof(double) * npf), *cwork = malloc(sizeof(double) * ncf);
-    double hprev[16], xtmp[64];
+    double *own = calloc((size_t)(n * nt), sizeof(double));
+    double hprev[64], xtmp[64];
     memcpy(work, pf, sizeof(double) * npf);
     memcpy(cwork, cf, sizeof(double) * ncf);
     for (int64_t p = 0; p < np_; p++) hprev[p] = pf[pi[PLANT_HEADER + PATH_INTS * p + PATH_H_REST]];
     for (int64_t k = 0; k < n; k++) {
-        for (int ax = 0; ax < 2; ax++) y[2 * k + ax] = d[2 * k + ax];
+        for (int64_t ax = 0; ax < na; ax++) y[na * k + ax] = d[na * k + ax];
         for (int64_t p = 0; p < np_; p++) {
             const int64_t *q = pi + PLANT_HEADER + PATH_INTS * p;
             int64_t nx = q[PATH_NX], co = q[PATH_C], xo = q[PATH_X];
             double acc = pf[q[PATH_D]] * hprev[p];
             for (int64_t j = 0; j < nx; j++) acc += pf[co + j] * work[xo + j];
-            y[2 * k + q[PATH_OUT_AXIS]] += acc;
+            y[na * k + q[PATH_OUT_AXIS]] += acc;
         }
-        for (int ax = 0; ax < 2; ax++) {
-            double mk = y[2 * k + ax] + noise[2 * k + ax];
+        for (int64_t ax = 0; ax < na; ax++) {
+            double mk = y[na * k + ax] + noise[na * k + ax];
             if (quantum > 0.0) mk = nearbyint(mk / quantum) * quantum;
-            m[2 * k + ax] = mk;
+            m[na * k + ax] = mk;
         }
-        for (int ax = 0; ax < 2; ax++) {
-            const int64_t *q = ci + AXIS_INTS * ax;
-            double yh = filter_output(q + AXIS_G, cf, 0.0, v, yhat, k, ax);
-            yhat[2 * k + ax] = yh;
-            double ek = r[2 * k + ax] - (m[2 * k + ax] - yh);
-            e[2 * k + ax] = ek;
-            double vk = filter_output(q + AXIS_Q, cf, cf[q[AXIS_Q + FILTER_B]] * ek, e, v, k, ax);
-            v[2 * k + ax] = vk;
+        /* the table entry (a, o) is at CTRL_HEADER + na * AXIS_INTS + (a * na + o) * TERM_INTS; own first */
+        for (int64_t a = 0; a < na; a++) {
+            double yh = 0.0;
+            for (int64_t t = 0; t < na; t++) {
+                int64_t o = t == 0 ? a : (t <= a ? t - 1 : t);
+                const int64_t *q = ci + CTRL_HEADER + na * AXIS_INTS + (a * na + o) * TERM_INTS;
+                if (!q[TERM_PRESENT]) continue;
+                int64_t col = 2 * (a * na + o) + 1;
+                double g = filter_output(q + TERM_G, cf, 0.0, v, na, o, own, nt, col, k);
+                own[nt * k + col] = g;
+                yh = t == 0 ? g : yh + g;
+            }
+            yhat[na * k + a] = yh;
+            e[na * k + a] = r[na * k + a] - (m[na * k + a] - yh);
+        }
+        for (int64_t a = 0; a < na; a++) {
+            double vk = 0.0;
+            for (int64_t t = 0; t < na; t++) {
+                int64_t o = t == 0 ? a : (t <= a ? t - 1 : t);
+                const int64_t *q = ci + CTRL_HEADER + na * AXIS_INTS + (a * na + o) * TERM_INTS;
+                if (!q[TERM_PRESENT]) continue;
+                int64_t col = 2 * (a * na + o);
+                double x = filter_output(q + TERM_Q, cf, cf[q[TERM_Q + FILTER_B]] * e[na * k + o], e, na, o,
+                                         own, nt, col, k);
+                own[nt * k + col] = x;
+                vk = t == 0 ? x : vk + x;
+            }
+            v[na * k + a] = vk;
+            const int64_t *q = ci + CTRL_HEADER + AXIS_INTS * a;
             int64_t nop = q[AXIS_N_OPS], ro = q[AXIS_RADII], wo = q[AXIS_WEIGHTS], so = q[AXIS_STATE];
             double uk = cf[q[AXIS_OFFSET]];
             for (int64_t i = 0; i < nop; i++) {
@@ -77,18 +100,25 @@ void closed_loop(const int64_t *pi, const double *pf, int64_t npf, const int64_t
                 cwork[so + i] = s;
                 uk += cf[wo + i] * s;
             }
-            u[2 * k + ax] = clampd(uk, cf[q[AXIS_U_LOW]], cf[q[AXIS_U_HIGH]]);
+            u[na * k + a] = clampd(uk, cf[q[AXIS_U_LOW]], cf[q[AXIS_U_HIGH]]);
         }
         for (int64_t p = 0; p < np_; p++) {
             const int64_t *q = pi + PLANT_HEADER + PATH_INTS * p;
             int64_t iax = q[PATH_IN_AXIS], delay = q[PATH_DELAY];
-            double uin = clampd(k >= delay ? u[2 * (k - delay) + iax] : u[iax], plo, phi);
+            double uin = clampd(k >= delay ? u[na * (k - delay) + iax] : u[iax], plo, phi);
             int64_t nop = q[PATH_N_OPS], ro = q[PATH_RADII], wo = q[PATH_WEIGHTS], so = q[PATH_STATE];
             double h = pf[q[PATH_OFFSET]];
             for (int64_t i = 0; i < nop; i++) {
                 double s = clampd(work[so + i], uin - pf[ro + i], uin + pf[ro + i]);
                 work[so + i] = s;
                 h += pf[wo + i] * s;
+            }
+            int64_t md = q[PATH_W_DELAY];
+            if (md > 0) {
+                int64_t slot = q[PATH_W_BUF] + k % md;
+                double w = work[slot];
+                work[slot] = h;
+                h = w;
             }
             int64_t nx = q[PATH_NX], ao = q[PATH_A], bo = q[PATH_B], xo = q[PATH_X];
             for (int64_t i = 0; i < nx; i++) {
@@ -100,6 +130,7 @@ void closed_loop(const int64_t *pi, const double *pf, int64_t npf, const int64_t
             hprev[p] = h;
         }
     }
+    free(own);
     free(work);
     free(cwork);
 }
@@ -107,11 +138,15 @@ void closed_loop(const int64_t *pi, const double *pf, int64_t npf, const int64_t
 
 
 def _layout_defines() -> str:
-    """The packed-array layout of piezo_ident.simulate.loop as C macros (one source of truth for both loops)."""
+    """The packed-array layout (piezo_ident.simulate.loop, piezo_ident.control.realtime) as C macros."""
+    from piezo_ident.control import realtime
     from piezo_ident.simulate import loop
 
-    names = sorted(n for n in vars(loop) if n.isupper() and n.startswith(("PLANT_", "PATH_", "AXIS_", "FILTER_")))
-    return "".join(f"#define {n} {int(getattr(loop, n))}\n" for n in names)
+    out = []
+    for mod, prefixes in ((loop, ("PLANT_", "PATH_")), (realtime, ("CTRL_", "AXIS_", "FILTER_", "TERM_"))):
+        names = sorted(n for n in vars(mod) if n.isupper() and n.startswith(prefixes))
+        out += [f"#define {n} {int(getattr(mod, n))}\n" for n in names]
+    return "".join(out)
 
 
 def _compile(tmp: str):

@@ -10,14 +10,15 @@ Per axis and per sample ``k`` the real-time target runs six lines:
    ``U_k = clip(offset + sum_i weights_i p_{i,k}, voltage_limits)``;
 6. apply ``U_k``, held until ``k + 1``.
 
-Version 2 (a 2x2 IMC): an axis ``a`` may carry ``cross`` terms keyed by the other axis ``o``
-(:class:`CrossTerm`): line 2 adds the output of ``cross.o.internal_model`` (input ``v_o``, strictly
-causal) to ``yhat_a``, line 4 adds the output of ``cross.o.imc_controller`` (input ``e_o``) to ``v_a``,
-and both axes' ``e_k`` are formed before either ``v_k``.  A controller with any cross term is written as
-version 2, one without as version 1; both are read.
+Axes are named by the user (one or more, ``[A-Za-z][A-Za-z0-9_]*``).  Version 2 (an N x N IMC): an axis
+``a`` may carry ``cross`` terms keyed by any other axis ``o`` (:class:`CrossTerm`): line 2 adds the output
+of every ``cross.o.internal_model`` (input ``v_o``, strictly causal) to ``yhat_a``, line 4 adds the output
+of every ``cross.o.imc_controller`` (input ``e_o``) to ``v_a``, and every axis's ``e_k`` is formed before
+any ``v_k``.  A controller with any cross term is written as version 2, one without as version 1; both
+are read.
 
-:meth:`Controller.replay` is the project's reference implementation of these
-lines (plain numpy, one sample at a time, filters at rest before ``k = 0``).
+:meth:`Controller.replay` runs these lines as the project's one definition of them
+(:mod:`piezo_ident.control.realtime`, compiled; the closed-loop simulation runs the same function).
 :meth:`Controller.to_tf` hands the filters to python-control.  Both filters
 are checked on construction, and so on every read: ``a[0] == 1``, the internal
 model strictly causal, every pole strictly inside the unit circle.
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +43,8 @@ CONTROLLER_SCHEMA = "piezo-ident/controller"
 CONTROLLER_VERSION = 2
 CONTROLLER_VERSIONS = (1, 2)
 
+#: an axis name (contract section 1): a letter, then letters, digits or underscores
+AXIS_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 _AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model", "cross")
 _CROSS_KEYS = ("imc_controller", "internal_model")
 
@@ -239,7 +243,8 @@ class Controller:
     sample_time_s : float
         Loop sample time in s.
     axes : dict
-        ``{'y': AxisController, 'z': AxisController}`` (any non-empty set of axis names).
+        ``{axis: AxisController}``: one or more axes named ``[A-Za-z][A-Za-z0-9_]*`` (the paper's ``y``, ``z``;
+        ``x``; ``x``, ``y``, ``z``; ...), in the order the loop runs them.
     extra : dict
         Free top-level keys (design, producer details, ...).
     producer : str, optional
@@ -258,6 +263,8 @@ class Controller:
         if not self.axes:
             raise ModelError("a controller needs at least one axis")
         for name, ax in self.axes.items():
+            if not (isinstance(name, str) and AXIS_NAME.fullmatch(name)):
+                raise ModelError(f"the axis name {name!r} must be a letter followed by letters, digits or _")
             if not isinstance(ax, AxisController):
                 raise ModelError(f"axis {name} of the controller is not an AxisController")
         for name, ax in self.axes.items():
@@ -365,9 +372,9 @@ class Controller:
     def replay(self, r: dict, m: dict) -> dict:
         """Run the six real-time lines open loop on given reference and sensor sequences.
 
-        This is the reference implementation (plain numpy, one sample at a
-        time, all filters at rest and the play operators at ``initial_state``
-        before ``k = 0``); no plant is involved: ``m`` is taken as measured.
+        It runs the project's one definition of the loop (:func:`piezo_ident.control.realtime.controller_step`,
+        the lines the closed-loop simulation runs too), all filters at rest and the play operators at
+        ``initial_state`` before ``k = 0``; no plant is involved: ``m`` is taken as measured.
         With cross terms (version 2) every axis's ``e_k`` is formed before any ``v_k``.
 
         Parameters
@@ -408,65 +415,27 @@ class Controller:
         sizes = {x.size for x in rr.values()}
         if len(sizes) > 1 and self.is_mimo:
             raise InputError("the axes of a controller with cross terms need sequences of one common length")
-        return _replay(self.axes, rr, mm)
+        return _replay(self, rr, mm)
 
 
-def _replay(axes: dict, r: dict, m: dict) -> dict:
-    """The six lines of every axis in ``r``, sample by sample (docs/realtime-loop.md, both versions).
+def _replay(controller: "Controller", r: dict, m: dict) -> dict:
+    """The loop's lines (control.realtime, the one definition) on every axis in ``r``, open loop.
 
-    Every filter keeps the history of its own output (a sum of two filter outputs is not the history
-    of either); a version-1 axis has no cross term, and its lines reduce to the version-1 loop.
+    Axes of one common length run together; without cross terms, axes of different lengths run one by one.
     """
+    from piezo_ident.control.realtime import pack_controller, replay_packed
+
     names = list(r)
+    groups = [names] if len({r[a].size for a in names}) <= 1 else [[a] for a in names]
     out = {key: {} for key in ("v", "u", "yhat", "e")}
-    hist = {}
-    for a in names:
-        n = r[a].size
-        for key in ("v", "u", "yhat", "e"):
-            out[key][a] = np.zeros(n)
-        hist[a] = {"g": np.zeros(n), "q": np.zeros(n), "gx": {o: np.zeros(n) for o in axes[a].cross},
-                   "qx": {o: np.zeros(n) for o in axes[a].cross}, "p": axes[a].compensator.initial_state.copy()}
-
-    def past(x: np.ndarray, k: int, i: int) -> float:
-        return x[k - i] if k - i >= 0 else 0.0
-
-    def strictly_causal_part(tf: DiscreteTF, x: np.ndarray, y: np.ndarray, k: int, acc: float = 0.0) -> float:
-        # the b_0 x_k term (if any) comes in as acc: the sums run in the order of the compiled loop and the C code
-        for i in range(1, tf.b.size):
-            acc += tf.b[i] * past(x, k, i)
-        for i in range(1, tf.a.size):
-            acc -= tf.a[i] * past(y, k, i)
-        return acc
-
-    n_max = max((x.size for x in r.values()), default=0)
-    for k in range(n_max):
-        active = [a for a in names if k < r[a].size]
-        # lines 2-3 of every axis before line 4 of any (version 2)
-        for a in active:
-            ax, h = axes[a], hist[a]
-            h["g"][k] = strictly_causal_part(ax.internal_model, out["v"][a], h["g"], k)
-            yhat = h["g"][k]
-            for o, term in ax.cross.items():
-                h["gx"][o][k] = strictly_causal_part(term.internal_model, out["v"][o], h["gx"][o], k)
-                yhat += h["gx"][o][k]
-            out["yhat"][a][k] = yhat
-            out["e"][a][k] = r[a][k] - (m[a][k] - yhat)
-        for a in active:
-            ax, h = axes[a], hist[a]
-            q = ax.imc_controller
-            h["q"][k] = strictly_causal_part(q, out["e"][a], h["q"], k, q.b[0] * out["e"][a][k])
-            v = h["q"][k]
-            for o, term in ax.cross.items():
-                qx = term.imc_controller
-                h["qx"][o][k] = strictly_causal_part(qx, out["e"][o], h["qx"][o], k, qx.b[0] * out["e"][o][k])
-                v += h["qx"][o][k]
-            out["v"][a][k] = v
-            # line 5
-            comp = ax.compensator
-            h["p"] = np.maximum(v - comp.radii, np.minimum(v + comp.radii, h["p"]))
-            lo, hi = ax.voltage_limits_v
-            out["u"][a][k] = min(hi, max(lo, comp.offset + float(comp.weights @ h["p"])))
-    return out
+    for group in groups:
+        pc = pack_controller(controller, group)
+        res = replay_packed(pc, np.stack([r[a] for a in group], axis=1).reshape(-1, len(group)),
+                            np.stack([m[a] for a in group], axis=1).reshape(-1, len(group)))
+        for key in out:
+            for i, a in enumerate(group):
+                out[key][a] = res[key][:, i].copy()
+    return {key: {a: out[key][a] for a in names} for key in out}
 
 
 def controller_schema() -> dict:

@@ -1,19 +1,22 @@
-"""The simulated 2-DOF piezocantilever: hysteresis, dynamics, coupling, sensor.
+"""The simulated piezo device of N named axes: hysteresis, dynamics, coupling, sensor.
 
 Each output axis ``o`` is the sum of paths from each input axis ``i``
 (paper eq. 6)::
 
     m_o = sum_i D_io( H_io( clip(U_i) ) ) + noise, quantised
 
-with the direct paths ``(y, y)`` and ``(z, z)`` and the coupling paths
-``(z, y)`` (U_z -> y) and ``(y, z)`` (U_y -> z).  The inputs are held by a
-zero-order hold at ``sample_time_s``; the sensor sample ``m_k`` is read
-before ``U_k`` is applied (docs/realtime-loop.md).
+with a direct path ``(a, a)`` for every axis and any coupling paths ``(i, o)``
+(``U_i -> o``, keyed ``(input, output)``): the paper's 2-DOF cantilever has the axes
+``y``, ``z`` and the coupling paths ``(z, y)`` and ``(y, z)``; a single stack has one
+axis; an XYZ stage three axes and up to six coupling paths.  The inputs are held by a
+zero-order hold at ``sample_time_s``; the sensor sample ``m_k`` is read before ``U_k``
+is applied (docs/realtime-loop.md).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import re
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -21,7 +24,11 @@ from piezo_ident.models.dynamics import Dynamics, paper_dynamics
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.models.hysteresis import PIModel
 
-AXES = ("y", "z")
+#: the paper's two axes: the default where one is needed (the embedded datasets' writers import it as AXES)
+DEFAULT_AXES = ("y", "z")
+AXES = DEFAULT_AXES
+_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+_DEFAULT_NOISE_UM = 0.02
 
 
 @dataclass(frozen=True)
@@ -34,61 +41,85 @@ class PlantPath:
 
 @dataclass(frozen=True)
 class Cantilever:
-    """A 2-DOF piezocantilever with additive output coupling.
+    """A piezo device of N named axes with additive output coupling (the paper's 2-DOF cantilever, a stack, a stage).
 
     Parameters
     ----------
     paths : dict
-        ``{(input_axis, output_axis): PlantPath}``; the direct paths are required.
+        ``{(input_axis, output_axis): PlantPath}``; a direct path ``(a, a)`` for every axis.
     sample_time_s : float
         ZOH sample time.
-    noise_std_um : dict
-        Gaussian sensor-noise standard deviation per output axis, in µm.
+    noise_std_um : dict, optional
+        Gaussian sensor-noise standard deviation per output axis, in µm (an axis not named has none);
+        default 0.02 µm on every axis.
     quantum_um : float
         Sensor quantisation step in µm (0 for none).
     voltage_limits_v : tuple
         Amplifier limits applied to each input, in V.
+    axes : tuple of str, optional
+        The axis names in order; default: the direct paths' axes in the order of ``paths``.  Names match
+        ``[A-Za-z][A-Za-z0-9_]*``.
     """
 
     paths: dict
     sample_time_s: float = 2e-4
-    noise_std_um: dict = field(default_factory=lambda: {"y": 0.02, "z": 0.02})
+    noise_std_um: dict | None = None
     quantum_um: float = 0.01
     voltage_limits_v: tuple = (-10.0, 10.0)
+    axes: tuple | None = None
 
     def __post_init__(self) -> None:
-        for ax in AXES:
+        for key in self.paths:
+            if not (isinstance(key, tuple) and len(key) == 2):
+                raise ModelError(f"the plant's paths are keyed (input axis, output axis), not {key!r}")
+        axes = tuple(i for (i, o) in self.paths if i == o) if self.axes is None else tuple(self.axes)
+        if not axes:
+            raise ModelError("the plant needs at least one axis with a direct path")
+        if len(set(axes)) != len(axes):
+            raise ModelError(f"the plant's axes {list(axes)} name an axis twice")
+        for ax in axes:
+            if not (isinstance(ax, str) and _NAME.fullmatch(ax)):
+                raise ModelError(f"the axis name {ax!r} must be a letter followed by letters, digits or _")
             if (ax, ax) not in self.paths:
                 raise ModelError(f"the plant has no direct path for axis {ax}")
+        for i, o in self.paths:
+            if i not in axes or o not in axes:
+                raise ModelError(f"the plant has a path from {i} to {o} but its axes are {', '.join(axes)}")
         if not self.sample_time_s > 0:
             raise ModelError("the plant sample time must be positive")
+        object.__setattr__(self, "axes", axes)
+        if self.noise_std_um is None:
+            object.__setattr__(self, "noise_std_um", {ax: _DEFAULT_NOISE_UM for ax in axes})
 
     def direct(self, axis: str) -> PlantPath:
         return self.paths[(axis, axis)]
 
     def path_list(self) -> list[tuple[str, str, PlantPath]]:
-        """Paths in a fixed order: ``(input_axis, output_axis, path)``."""
-        return [(i, o, self.paths[(i, o)]) for o in AXES for i in AXES if (i, o) in self.paths]
+        """Paths in a fixed order (by output axis, then input axis): ``(input_axis, output_axis, path)``."""
+        return [(i, o, self.paths[(i, o)]) for o in self.axes for i in self.axes if (i, o) in self.paths]
 
     def noiseless_output(self, u: dict) -> dict:
-        """Sensor outputs before noise and quantisation, for inputs ``{'y': U_y, 'z': U_z}`` in V."""
+        """Sensor outputs before noise and quantisation, for inputs ``{axis: U}`` in V (a missing axis: 0 V)."""
         from scipy.signal import lfilter, lfilter_zi
 
         lo, hi = self.voltage_limits_v
         n = None
         clipped = {}
-        for ax in AXES:
+        unknown = sorted(set(u) - set(self.axes))
+        if unknown:
+            raise InputError(f"the plant has no axis {unknown[0]} (its axes are {', '.join(self.axes)})")
+        for ax in self.axes:
             arr = np.asarray(u.get(ax, 0.0), dtype=float)
             clipped[ax] = arr
             if arr.ndim == 1:
                 n = arr.size if n is None else n
                 if arr.size != n:
-                    raise InputError("the two input sequences must have the same length")
+                    raise InputError("the input sequences must have the same length")
         if n is None:
             raise InputError("give at least one input sequence")
-        for ax in AXES:
+        for ax in self.axes:
             clipped[ax] = np.clip(np.broadcast_to(clipped[ax], (n,)), lo, hi)
-        out = {ax: np.zeros(n) for ax in AXES}
+        out = {ax: np.zeros(n) for ax in self.axes}
         for i, o, path in self.path_list():
             h = path.hysteresis.output(clipped[i])
             h_rest = path.hysteresis.offset + float(path.hysteresis.weights @ path.hysteresis.initial_state)
@@ -101,7 +132,7 @@ class Cantilever:
     def measure(self, y: dict, rng: np.random.Generator) -> dict:
         """Add sensor noise and quantisation to noiseless outputs."""
         res = {}
-        for ax in AXES:
+        for ax in self.axes:
             m = y[ax] + rng.normal(0.0, self.noise_std_um.get(ax, 0.0), size=y[ax].shape)
             if self.quantum_um > 0:
                 m = np.round(m / self.quantum_um) * self.quantum_um
@@ -109,7 +140,7 @@ class Cantilever:
         return res
 
     def simulate(self, u: dict, rng: np.random.Generator | None = None) -> dict:
-        """Open-loop measured outputs for inputs ``{'y': U_y, 'z': U_z}`` (V); noiseless when ``rng`` is None."""
+        """Open-loop measured outputs for inputs ``{axis: U}`` (V); noiseless when ``rng`` is None."""
         y = self.noiseless_output(u)
         return y if rng is None else self.measure(y, rng)
 
@@ -125,7 +156,7 @@ class Cantilever:
                 ax.update(sec)
             else:
                 ax.setdefault("coupling", {})[i] = sec
-        for ax in AXES:
+        for ax in self.axes:
             model["axes"][ax]["sensor"] = {"noise_std_um": float(self.noise_std_um.get(ax, 0.0)),
                                           "quantum_um": float(self.quantum_um),
                                           "sample_time": float(self.sample_time_s)}
@@ -133,8 +164,12 @@ class Cantilever:
         return model
 
     @classmethod
-    def from_model(cls, model: dict, sample_time_s: float | None = None) -> "Cantilever":
-        """Build the plant described by a MODEL.json document (coupling paths where present)."""
+    def from_model(cls, model: dict, sample_time_s: float | None = None, axes=None) -> "Cantilever":
+        """Build the plant described by a MODEL.json document (coupling paths where present).
+
+        ``axes`` (default: every axis of the model, in its order) selects the axes to simulate; coupling
+        paths from an axis not simulated are left out.
+        """
         from piezo_ident.io.modelfile import (axis_sample_time, delay_in_samples, hysteresis_delay_s,
                                               model_sample_time, voltage_limits)
 
@@ -152,7 +187,10 @@ class Cantilever:
 
         paths = {}
         noise, quantum, limits = {}, 0.0, {}
-        for o in AXES:
+        names = tuple(model.get("axes", {}) if axes is None else axes)
+        if not names:
+            raise ModelError("the model has no axes")
+        for o in names:
             ax = model.get("axes", {}).get(o)
             if not ax or "hysteresis" not in ax or "dynamics" not in ax:
                 raise ModelError(f"the model has no complete hysteresis and dynamics for axis {o}")
@@ -160,7 +198,7 @@ class Cantilever:
             try:
                 paths[(o, o)] = path(ax, axis_ts, f"axes.{o}.hysteresis")
                 for i, sec in ax.get("coupling", {}).items():
-                    if "hysteresis" in sec and "dynamics" in sec:
+                    if i in names and "hysteresis" in sec and "dynamics" in sec:
                         paths[(i, o)] = path(sec, axis_ts, f"axes.{o}.coupling.{i}.hysteresis")
             except ModelError as exc:
                 raise ModelError(f"axis {o} of the model: {exc}") from None
@@ -169,14 +207,16 @@ class Cantilever:
             noise[o] = float(sensor.get("noise_std_um", 0.0))
             quantum = max(quantum, float(sensor.get("quantum_um", 0.0)))
             limits[o] = voltage_limits(ax, o)
-        if limits["y"] != limits["z"]:
-            # one amplifier range for both inputs (the compiled loop clips both to it): refuse rather than
-            # clip one axis to the other's range
-            raise ModelError(f"the simulated plant has one voltage range for both axes, but the model gives "
-                             f"y {list(limits['y'])} V and z {list(limits['z'])} V (axes.<axis>.voltage_limits, "
-                             f"default [-10, 10]); give both axes the same range")
+        first = names[0]
+        for o in names[1:]:
+            if limits[o] != limits[first]:
+                # one amplifier range for every input (the compiled loop clips all to it): refuse rather than
+                # clip one axis to another's range
+                raise ModelError(f"the simulated plant has one voltage range for all axes, but the model gives "
+                                 f"{first} {list(limits[first])} V and {o} {list(limits[o])} V "
+                                 f"(axes.<axis>.voltage_limits, default [-10, 10]); give every axis the same range")
         return cls(paths=paths, sample_time_s=float(ts), noise_std_um=noise, quantum_um=quantum,
-                   voltage_limits_v=limits["y"])
+                   voltage_limits_v=limits[first], axes=names)
 
 
 def paper_cantilever(sample_time_s: float = 2e-4) -> Cantilever:
