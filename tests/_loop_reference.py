@@ -1,7 +1,7 @@
-"""An independent plain-Python closed loop (contract section 3 six lines + the 2-DOF plant), for the tests.
+"""An independent plain-Python closed loop (contract section 3 six lines + the plant of N axes), for the tests.
 
-Both versions of the contract: with cross terms (version 2) the errors of both axes are formed before
-either v, and every filter keeps its own output history.
+Both versions of the contract: with cross terms (version 2) the errors of every axis are formed before
+any v, and every filter keeps its own output history.
 
 Nothing here uses the project's kernels or discretisation: the play operators are
 per-sample max/min, the ZOH is computed with a matrix exponential of a companion
@@ -45,8 +45,9 @@ def play_step(state, radii, v):
 
 
 def reference_loop(plant, ctrl, r, dist, noise, quantum):
-    """Per-sample reference of the closed loop; r, dist, noise of shape (N, 2) (columns y, z)."""
-    axes = ("y", "z")
+    """Per-sample reference of the closed loop of N axes; r, dist, noise of shape (N, n_axes) (plant axis order)."""
+    axes = tuple(plant.axes)
+    na = len(axes)
     n = r.shape[0]
     ts = plant.sample_time_s
     lo_p, hi_p = plant.voltage_limits_v
@@ -60,13 +61,34 @@ def reference_loop(plant, ctrl, r, dist, noise, quantum):
                           p=list(h.initial_state), hprev=h_rest))
     cs = [ctrl.axes[ax] for ax in axes]
     cstate = [list(c.compensator.initial_state) for c in cs]
-    M = np.zeros((n, 2)); Y = np.zeros((n, 2)); V = np.zeros((n, 2)); U = np.zeros((n, 2))
-    YH = np.zeros((n, 2)); E = np.zeros((n, 2))
-    # every filter's own output history (version 2: yhat and v are sums of two filters)
-    GO = np.zeros((n, 2)); QO = np.zeros((n, 2)); GXO = np.zeros((n, 2)); QXO = np.zeros((n, 2))
-    cross = [c.cross.get(axes[1 - i]) for i, c in enumerate(cs)]
+    M = np.zeros((n, na)); Y = np.zeros((n, na)); V = np.zeros((n, na)); U = np.zeros((n, na))
+    YH = np.zeros((n, na)); E = np.zeros((n, na))
+    # every filter's own output history (version 2: yhat and v are sums of filters), keyed (axis, source axis)
+    GO = {}; QO = {}
+    for a_ in range(na):
+        GO[a_, a_] = np.zeros(n); QO[a_, a_] = np.zeros(n)
+        for o_name in cs[a_].cross:
+            GO[a_, axes.index(o_name)] = np.zeros(n); QO[a_, axes.index(o_name)] = np.zeros(n)
+
+    def terms(a_):
+        """(source axis index, imc_controller, internal_model) of axis a_: its own first, then cross in axis order."""
+        out = [(a_, cs[a_].imc_controller, cs[a_].internal_model)]
+        for o_ in range(na):
+            t = cs[a_].cross.get(axes[o_])
+            if o_ != a_ and t is not None:
+                out.append((o_, t.imc_controller, t.internal_model))
+        return out
+
+    def filt(tf, x, y, k):
+        acc = 0.0
+        for j in range(len(tf.b)):
+            acc += tf.b[j] * (x[k - j] if k - j >= 0 else 0.0)
+        for j in range(1, len(tf.a)):
+            acc -= tf.a[j] * (y[k - j] if k - j >= 0 else 0.0)
+        return acc
+
     for k in range(n):
-        for ax in range(2):
+        for ax in range(na):
             y = dist[k, ax]
             for p in paths:
                 if p["o"] == ax:
@@ -76,30 +98,19 @@ def reference_loop(plant, ctrl, r, dist, noise, quantum):
             if quantum > 0:
                 m = np.round(m / quantum) * quantum
             M[k, ax] = m
-        def filt(tf, x, y, k, col, ycol):
-            acc = 0.0
-            for j in range(len(tf.b)):
-                acc += tf.b[j] * (x[k - j, col] if k - j >= 0 else 0.0)
-            for j in range(1, len(tf.a)):
-                acc -= tf.a[j] * (y[k - j, ycol] if k - j >= 0 else 0.0)
-            return acc
-
-        for ax in range(2):       # lines 2-3 of both axes first
-            c = cs[ax]
-            GO[k, ax] = filt(c.internal_model, V, GO, k, ax, ax)   # b[0] == 0: V[k] is not used
-            yh = GO[k, ax]
-            if cross[ax] is not None:
-                GXO[k, ax] = filt(cross[ax].internal_model, V, GXO, k, 1 - ax, ax)
-                yh += GXO[k, ax]
+        for ax in range(na):       # lines 2-3 of every axis first
+            yh = 0.0
+            for o_, _, g in terms(ax):
+                GO[ax, o_][k] = filt(g, V[:, o_], GO[ax, o_], k)   # b[0] == 0: V[k] is not used
+                yh += GO[ax, o_][k]
             YH[k, ax] = yh
             E[k, ax] = r[k, ax] - (M[k, ax] - yh)
-        for ax in range(2):
+        for ax in range(na):
             c = cs[ax]
-            QO[k, ax] = filt(c.imc_controller, E, QO, k, ax, ax)
-            v = QO[k, ax]
-            if cross[ax] is not None:
-                QXO[k, ax] = filt(cross[ax].imc_controller, E, QXO, k, 1 - ax, ax)
-                v += QXO[k, ax]
+            v = 0.0
+            for o_, q, _ in terms(ax):
+                QO[ax, o_][k] = filt(q, E[:, o_], QO[ax, o_], k)
+                v += QO[ax, o_][k]
             V[k, ax] = v
             cstate[ax] = play_step(cstate[ax], c.compensator.radii, v)
             u = c.compensator.offset + sum(w * s for w, s in zip(c.compensator.weights, cstate[ax]))
@@ -200,12 +211,12 @@ def reference_loop_fine(plant, ctrl, r, dist, noise, quantum, fine: int = 40):
 
 
 def reference_replay(doc, r, m):
-    """The contract's six lines (section 3, version 1 and 2) on a CONTROLLER.json document, open loop.
+    """The contract's six lines (section 3, version 1 and 2) on a CONTROLLER.json document of N axes, open loop.
 
-    Written from the contract text alone, on the JSON lists: per axis a and other axis o, line 2 is
-    the output of a's internal_model (input v_a) plus that of cross.o.internal_model (input v_o), line 4
-    the output of a's imc_controller (input e_a) plus that of cross.o.imc_controller (input e_o); every
-    filter keeps its own output history; both axes' e_k are formed before either v_k.
+    Written from the contract text alone, on the JSON lists: per axis a, line 2 is the output of a's
+    internal_model (input v_a) plus that of every cross.o.internal_model (input v_o), line 4 the output of
+    a's imc_controller (input e_a) plus that of every cross.o.imc_controller (input e_o), summed in the
+    order of r's axes; every filter keeps its own output history; every e_k is formed before any v_k.
     r, m: {axis: sequence}; returns {'u': {axis: array}, 'v': ..., 'e': ..., 'yhat': ...}.
     """
     axes = list(r)
@@ -220,8 +231,8 @@ def reference_replay(doc, r, m):
         filt[(a, "G")] = tf(ax["internal_model"]) + ("v", a)
         filt[(a, "Q")] = tf(ax["imc_controller"]) + ("e", a)
         for o, term in (ax.get("cross") or {}).items():
-            filt[(a, "Gx")] = tf(term["internal_model"]) + ("v", o)
-            filt[(a, "Qx")] = tf(term["imc_controller"]) + ("e", o)
+            filt[(a, "Gx", o)] = tf(term["internal_model"]) + ("v", o)
+            filt[(a, "Qx", o)] = tf(term["imc_controller"]) + ("e", o)
     sig = {name: {a: [0.0] * n for a in axes} for name in ("v", "e", "yhat", "u")}
     own = {key: [0.0] * n for key in filt}
     state = {a: [float(x) for x in (doc["axes"][a]["compensator"].get("initial_state")
@@ -240,11 +251,17 @@ def reference_replay(doc, r, m):
 
     for k in range(n):
         for a in axes:                                   # lines 1-3, every axis
-            yh = output((a, "G"), k) + (output((a, "Gx"), k) if (a, "Gx") in filt else 0.0)
+            yh = output((a, "G"), k)
+            for o in axes:
+                if (a, "Gx", o) in filt:
+                    yh += output((a, "Gx", o), k)
             sig["yhat"][a][k] = yh
             sig["e"][a][k] = float(r[a][k]) - (float(m[a][k]) - yh)
         for a in axes:                                   # lines 4-5, every axis
-            v = output((a, "Q"), k) + (output((a, "Qx"), k) if (a, "Qx") in filt else 0.0)
+            v = output((a, "Q"), k)
+            for o in axes:
+                if (a, "Qx", o) in filt:
+                    v += output((a, "Qx", o), k)
             sig["v"][a][k] = v
             comp = doc["axes"][a]["compensator"]
             state[a] = play_step(state[a], comp["radii"], v)

@@ -1,0 +1,191 @@
+"""Axes as data in the real-time loop: one axis, three axes with all six cross terms, the paper's two unchanged.
+
+The reference is tests/_loop_reference.py (the contract's lines and the plant, written from their text,
+for any number of axes).  Tolerance 1e-9 µm / V: the same operations, measured a few 1e-15.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from piezo_ident.control.controller import AxisController, Controller, CrossTerm
+from piezo_ident.control.discrete import DiscreteTF
+from piezo_ident.errors import InputError, ModelError
+from piezo_ident.models.dynamics import Dynamics
+from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.simulate.loop import simulate_closed_loop
+from piezo_ident.simulate.plant import Cantilever, PlantPath, paper_cantilever
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _loop_reference import reference_loop, reference_replay  # noqa: E402
+
+TS = 2e-4
+DATA = Path(__file__).parent / "data"
+
+
+def stage3() -> Cantilever:
+    """Three axes (x, y, z) with different dynamics, a delay, an offset, and six coupling paths of 3-9 %."""
+    base = paper_cantilever()
+    hy = base.direct("y").hysteresis
+    hz = base.direct("z").hysteresis
+    hx = PIModel(hy.radii, hy.weights * 0.9, offset=0.2, initial_state=np.linspace(0.1, -0.2, hy.n_operators),
+                 delay_samples=1)
+    dyn = {"x": Dynamics(zeros=[], poles=[[-700.0, 2400.0], [-700.0, -2400.0]]),
+           "y": base.direct("y").dynamics, "z": base.direct("z").dynamics}
+    paths = {("x", "x"): PlantPath(hx, dyn["x"]), ("y", "y"): PlantPath(hy, dyn["y"]),
+             ("z", "z"): PlantPath(hz, dyn["z"])}
+    gains = {("x", "y"): 0.03, ("x", "z"): 0.05, ("y", "x"): 0.07, ("y", "z"): 0.04, ("z", "x"): 0.09,
+             ("z", "y"): 0.06}
+    for (i, o), g in gains.items():
+        paths[(i, o)] = PlantPath(PIModel([0.0, 1.5], [2.2 * g, 0.3 * g]), Dynamics(zeros=[], poles=[-1500.0, -200.0]))
+    return Cantilever(paths=paths, sample_time_s=TS, noise_std_um={"x": 0.02, "y": 0.02, "z": 0.01},
+                      quantum_um=0.0, voltage_limits_v=(-10.0, 10.0))
+
+
+def axis_controller(plant: Cantilever, ax: str, tau_s: float = 0.004, limits=(-10.0, 10.0), cross=None):
+    alpha = float(np.exp(-TS / tau_s))
+    q = DiscreteTF([(1 - alpha) * 0.8, (1 - alpha) * 0.2], [1.0, -alpha])
+    path = plant.direct(ax)
+    b, a = path.dynamics.sensor_tf(TS)
+    h = path.hysteresis
+    comp = PIModel(h.radii, h.weights, h.offset, h.initial_state).inverse()
+    return AxisController(comp, limits, q, DiscreteTF(b, a), cross=cross or {})
+
+
+def full_cross_controller(plant: Cantilever) -> Controller:
+    """Every axis with a cross term from every other axis (six on three axes): each a different filter."""
+    axes = {}
+    for n, ax in enumerate(plant.axes):
+        cross = {}
+        for m, o in enumerate(plant.axes):
+            if o == ax:
+                continue
+            s = 0.01 * (1 + n + 2 * m)
+            cross[o] = CrossTerm(DiscreteTF([-s, 0.5 * s], [1.0, -0.9]), DiscreteTF([0.0, s, -0.3 * s], [1.0, -0.7]))
+        axes[ax] = axis_controller(plant, ax, cross=cross)
+    return Controller(TS, axes)
+
+
+def steps(axes, n: int, rng: np.random.Generator) -> dict:
+    r = {}
+    for ax in axes:
+        x = np.zeros(n)
+        for k0 in range(0, n, n // 5):
+            x[k0:] = rng.uniform(-3, 22)
+        r[ax] = x
+    return r
+
+
+def test_one_axis_controller_and_plant():
+    base = paper_cantilever()
+    plant = Cantilever(paths={("x", "x"): base.direct("y")}, sample_time_s=TS, quantum_um=0.0)
+    assert plant.axes == ("x",) and plant.noise_std_um == {"x": 0.02}
+    ctrl = Controller(TS, {"x": axis_controller(plant, "x", limits=(-10.0, 9.0))})
+    rng = np.random.default_rng(2)
+    r = steps(("x",), 1500, rng)
+    r["x"][900:] = 35.0                                          # beyond the range: the limit is reached
+    noise = rng.standard_normal((1500, 1)) * 0.02
+    res = simulate_closed_loop(ctrl, plant, r, noise_um=noise)
+    assert res.axes == ("x",) and np.max(res.u["x"]) == 9.0
+    ref = reference_loop(plant, ctrl, r["x"][:, None], np.zeros((1500, 1)), noise, 0.0)
+    for name in ("m", "y_true", "v", "u", "yhat", "e"):
+        np.testing.assert_allclose(getattr(res, name)["x"], ref[name][:, 0], rtol=0, atol=1e-9, err_msg=name)
+    # an (N,) array is the reference of the one axis
+    again = simulate_closed_loop(ctrl, plant, r["x"], noise_um=noise)
+    np.testing.assert_array_equal(again.u["x"], res.u["x"])
+    # a settled step on the one axis
+    calm = simulate_closed_loop(ctrl, plant, {"x": np.full(800, 12.0)})
+    assert abs(calm.y_true["x"][-1] - 12.0) < 1e-3
+
+
+def test_three_axes_with_all_six_cross_terms_match_the_reference():
+    plant = stage3()
+    ctrl = full_cross_controller(plant)
+    assert ctrl.version == 2 and sum(len(a.cross) for a in ctrl.axes.values()) == 6
+    rng = np.random.default_rng(7)
+    n = 1200
+    r = steps(plant.axes, n, rng)
+    d = {"y": np.where(np.arange(n) > 700, 1.0, 0.0)}
+    noise = rng.standard_normal((n, 3)) * 0.02
+    res = simulate_closed_loop(ctrl, plant, r, disturbance=d, noise_um=noise)
+    assert res.axes == ("x", "y", "z")
+    cols = lambda sig: np.stack([sig[ax] for ax in plant.axes], axis=1)  # noqa: E731
+    ref = reference_loop(plant, ctrl, cols(res.r), cols(res.d), noise, 0.0)
+    for name in ("m", "y_true", "v", "u", "yhat", "e"):
+        np.testing.assert_allclose(cols(getattr(res, name)), ref[name], rtol=0, atol=1e-9, err_msg=name)
+    # Controller.replay runs the same lines; the contract's text on the JSON document agrees
+    rep = ctrl.replay(res.r, res.m)
+    doc = json.loads(json.dumps(ctrl.to_dict(), default=float))
+    text = reference_replay(doc, res.r, res.m)
+    for name in ("v", "u", "yhat", "e"):
+        for ax in plant.axes:
+            np.testing.assert_array_equal(rep[name][ax], getattr(res, name)[ax])
+            np.testing.assert_allclose(text[name][ax], rep[name][ax], rtol=0, atol=1e-9, err_msg=f"{name} {ax}")
+    # every cross term matters: dropping one changes the voltages
+    fewer = Controller(TS, {ax: (AxisController(a.compensator, a.voltage_limits_v, a.imc_controller, a.internal_model,
+                                                cross={o: t for o, t in a.cross.items() if o != "x"})
+                                 if ax == "z" else a) for ax, a in ctrl.axes.items()})
+    assert np.max(np.abs(fewer.replay(res.r, res.m)["u"]["z"] - rep["u"]["z"])) > 1e-3
+
+
+def test_axis_order_is_the_plants_and_names_are_free():
+    plant = stage3()
+    ctrl = full_cross_controller(plant)
+    renamed = {"x": "a1", "y": "a2", "z": "a3"}
+    plant2 = Cantilever(paths={(renamed[i], renamed[o]): p for (i, o), p in plant.paths.items()}, sample_time_s=TS,
+                        noise_std_um={renamed[k]: v for k, v in plant.noise_std_um.items()}, quantum_um=0.0)
+    ctrl2 = Controller(TS, {renamed[ax]: AxisController(a.compensator, a.voltage_limits_v, a.imc_controller,
+                                                        a.internal_model,
+                                                        cross={renamed[o]: t for o, t in a.cross.items()})
+                            for ax, a in ctrl.axes.items()})
+    r = steps(plant.axes, 400, np.random.default_rng(1))
+    a = simulate_closed_loop(ctrl, plant, r)
+    b = simulate_closed_loop(ctrl2, plant2, {renamed[ax]: x for ax, x in r.items()})
+    for ax in plant.axes:
+        np.testing.assert_array_equal(a.u[ax], b.u[renamed[ax]])
+
+
+def test_paper_two_axis_loop_unchanged():
+    """The paper's 2x2 IMC on the embedded device: the outputs the kernel gave before axes became data.
+
+    Measured on the development machine: bit-identical (all 80 arrays of four designs); the tolerance
+    1e-12 µm / V leaves room for another CPU's last bit only."""
+    ref = json.loads((DATA / "paper_v2_loop.json").read_text())
+    ctrl = Controller.from_dict(ref["controller"])
+    n, every = ref["n"], ref["every"]
+    k = np.arange(n)
+    r = {"y": np.where(k < 40, 0.0, np.where(k < 2300, 23.0, 4.0)),
+         "z": np.where(k < 500, 0.0, np.where(k < 3900, 11.0, -3.0))}
+    dist = {"y": np.where(k >= 5000, 1.0, 0.0), "z": np.where(k >= 4100, 1.5, 0.0)}
+    res = simulate_closed_loop(ctrl, paper_cantilever(TS), r, disturbance=dist, rng=np.random.default_rng(ref["seed"]))
+    for ax in ("y", "z"):
+        np.testing.assert_allclose(res.u[ax][::every], ref["u"][ax], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(res.y_true[ax][::every], ref["y_true"][ax], rtol=0, atol=1e-12)
+
+
+def test_axis_names_and_mismatches_are_refused():
+    plant = stage3()
+    ctrl = full_cross_controller(plant)
+    with pytest.raises(ModelError, match="axis name"):
+        Controller(TS, {"1x": ctrl.axes["x"]})
+    with pytest.raises(ModelError, match="axis name"):
+        Cantilever(paths={("x-1", "x-1"): plant.direct("x")})
+    with pytest.raises(ModelError, match="no direct path"):
+        Cantilever(paths={("x", "y"): plant.direct("x"), ("y", "y"): plant.direct("y")}, axes=("x", "y"))
+    with pytest.raises(ModelError, match="path from"):
+        Cantilever(paths={("x", "x"): plant.direct("x"), ("q", "x"): plant.direct("x")})
+    two = Controller(TS, {ax: axis_controller(plant, ax) for ax in ("x", "y")})
+    with pytest.raises(ModelError, match="no axis z"):
+        simulate_closed_loop(two, plant, {"x": np.zeros(10)})
+    small = Cantilever(paths={("x", "x"): plant.direct("x")}, sample_time_s=TS)
+    with pytest.raises(ModelError, match="axis y, which the plant does not have"):
+        simulate_closed_loop(two, small, {"x": np.zeros(10)})
+    with pytest.raises(InputError, match="shape"):
+        simulate_closed_loop(ctrl, plant, np.zeros((10, 2)))
+    with pytest.raises(InputError, match="unknown axes"):
+        simulate_closed_loop(ctrl, plant, {"w": np.zeros(10)})
