@@ -286,14 +286,12 @@ def test_cli_output_that_cannot_be_written(tmp_path, controller_file):
     assert blocker.read_text() == "x"
 
 
-def test_cli_c_refuses_a_one_axis_controller(tmp_path):
+def test_cli_exports_a_one_axis_controller(tmp_path):
     one = tmp_path / "one.json"
     c = small_controller()
-    save_controller(Controller(TS, {"y": c.axes["y"]}), one)
-    lines = _one_sentence_exit_2(run("export", one, "--format", "c", "-o", tmp_path / "fw"))
-    assert "exactly the axes y and z" in lines[0]
-    assert not (tmp_path / "fw").exists()
-    # the other formats take any axes
+    save_controller(Controller(TS, {"x": c.axes["y"]}), one)
+    assert run("export", one, "--format", "c", "-o", tmp_path / "fw").exit_code == 0
+    assert "#define PIEZO_CONTROLLER_N_AXES 1" in (tmp_path / "fw" / "piezo_controller.h").read_text()
     assert run("export", one, "--format", "matlab", "-o", tmp_path / "one.m").exit_code == 0
 
 

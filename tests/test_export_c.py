@@ -331,7 +331,10 @@ def test_c_is_self_contained(builds):
         assert word not in code
     # no mutable file-scope data: every file-scope object is static const (the state is the caller's)
     assert not re.search(r"^static\s+(?!const)[\w\s\*]+?\w+\s*(\[[^\]]*\])?\s*[=;]", code, re.M)
-    assert len(re.findall(r"^static const (double|axis_params_t) \w+", code, re.M)) == 16
+    # per axis 7 arrays (compensator, Q, G) and 2 filters; one table of the axes' parameters
+    assert len(re.findall(r"^static const double \w+", code, re.M)) == 14
+    assert len(re.findall(r"^static const filter_t \w+", code, re.M)) == 4
+    assert len(re.findall(r"^static const axis_params_t \w+", code, re.M)) == 1
     # no recursion: no function body calls the function it belongs to
     for name, body in re.findall(r"^\w[\w\s\*]*?\b(\w+)\([^;{]*\)\s*\{(.*?)^\}", code, re.S | re.M):
         assert not re.search(rf"\b{name}\s*\(", body), name
@@ -382,16 +385,22 @@ int main(void)
     assert out.returncode == 0 and out.stdout.strip() == "ok"
 
 
-def test_c_needs_exactly_axes_y_and_z(tmp_path):
+@needs_cc
+def test_c_takes_any_axes_and_keeps_the_paper_signature_for_y_and_z(tmp_path):
+    """One axis or three: the array entry point only; the axes y and z: also the paper's signature."""
     c = hand_built_controller()
-    one = Controller(TS, {"y": c.axes["y"]})
-    with pytest.raises(ModelError, match="exactly the axes y and z"):
-        export_controller(one, "c", tmp_path / "out")
-    assert not (tmp_path / "out").exists()
-    three = Controller(TS, {"x": c.axes["y"], "y": c.axes["y"], "z": c.axes["z"]})
-    with pytest.raises(ModelError, match="this one has x, y, z"):
-        export_controller(three, "c", tmp_path / "out")
-    assert list(tmp_path.iterdir()) == []
+    one = Controller(TS, {"x": c.axes["y"]})
+    header = export_controller(one, "c", tmp_path / "one").files[0].read_text()
+    assert "#define PIEZO_CONTROLLER_N_AXES 1" in header and "#define PIEZO_CONTROLLER_AXIS_x 0" in header
+    assert "piezo_controller_step_axes(" in header and "double r_y" not in header
+    three = Controller(TS, {"a1": c.axes["y"], "a2": c.axes["y"], "a3": c.axes["z"]})
+    header = export_controller(three, "c", tmp_path / "three").files[0].read_text()
+    assert "#define PIEZO_CONTROLLER_AXIS_a3 2" in header
+    for d in ("one", "three"):
+        CHarness.build(tmp_path / d, cc=CC, extra_flags=("-Wshadow",))
+    header = export_controller(c, "c", tmp_path / "yz").files[0].read_text()
+    assert "void piezo_controller_step_axes(piezo_controller_state_t *s, const double r[PIEZO_CONTROLLER_N_AXES]," \
+        in header
 
 
 def test_c_refuses_an_existing_file_and_float_elsewhere(tmp_path):

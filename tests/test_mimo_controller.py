@@ -218,11 +218,11 @@ def test_c_double_is_the_reference_replay(mimo, tmp_path):
 
 @needs_cc
 def test_c_float_runs_the_cross_controller_in_sections(mimo, tmp_path):
-    from piezo_ident.export.c_mimo import cross_sections
+    from piezo_ident.export.c import filter_sections as cross_sections
 
     result = export_controller(mimo, "c", tmp_path / "f", float_type="float")
     source = result.files[1].read_text()
-    assert "y_sos_qx" in source and "y_b_qx" not in source
+    assert "y_from_z_sos_q" in source and "y_from_z_b_q" not in source and "y_b_q" in source
     CHarness.build(tmp_path / "f", cc=CC, extra_flags=("-Wdouble-promotion", "-Wconversion", "-Wshadow"))
     # the sections are the same transfer function as the file's b, a
     q = mimo.axes["y"].cross["z"].imc_controller

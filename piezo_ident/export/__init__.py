@@ -12,8 +12,8 @@ Writers
     and two-space indentation: :func:`normalised_json`.  Its SHA-256 names the
     controller in the headers of the other formats.
 ``c``
-    ``piezo_controller.h`` and ``piezo_controller.c``: the six-line
-    loop for both axes in self-contained C99 (:mod:`piezo_ident.export.c`).
+    ``piezo_controller.h`` and ``piezo_controller.c``: the loop of every
+    axis in self-contained C99 (:mod:`piezo_ident.export.c`).
 ``matlab``
     A ``.m`` script with the compensator parameters and the ``tf`` objects of
     Q and Ĝ for Simulink users (:mod:`piezo_ident.export.matlab`).
@@ -142,8 +142,7 @@ def export_controller(controller, fmt: str, out_path, *, float_type: str = "doub
         Unknown format or float type, an output path that cannot be used or
         written (nothing is left behind).
     ModelError
-        A controller that fails the schema, or (C) does not have exactly the
-        axes ``y`` and ``z`` that the fixed C signature names.
+        A controller that fails the schema, or (C) whose axis names collide as C names.
 
     References
     ----------

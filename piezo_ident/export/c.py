@@ -1,43 +1,81 @@
-"""C99 writer: the six-line loop of docs/realtime-loop.md for the axes y and z (version 1, and version 2's cross terms).
+"""C99 writer: the real-time loop of docs/realtime-loop.md for any number of named axes (versions 1 and 2).
 
-The generated ``piezo_controller.h`` / ``piezo_controller.c`` are
-self-contained: no ``malloc``, no recursion, no library call, only
-``<stddef.h>``; every parameter is a ``static const`` array printed with
-``%.17g`` (a double round-trips exactly; in ``float`` mode the value is first
-rounded to the nearest float, printed with ``%.17g`` and an ``f`` suffix, so
-the float literal is exact too).
+The generated ``piezo_controller.h`` / ``piezo_controller.c`` are self-contained: no ``malloc``, no
+recursion, no library call, only ``<stddef.h>``; every parameter is a ``static const`` array printed
+with ``%.17g`` (a double round-trips exactly; in ``float`` mode the value is first rounded to the
+nearest float, printed with ``%.17g`` and an ``f`` suffix, so the float literal is exact too).
 
-The arithmetic is the real-time loop's (docs/realtime-loop.md), in the order of the compiled
-closed loop (:func:`piezo_ident.simulate.loop._closed_loop`): the internal model and the
-IMC controller as direct-form difference equations (``a[0] = 1``), the play
-operators as ``max(v - r, min(v + r, p))``, the weighted sum accumulated from
-the offset, then the clip.  ``Controller.replay`` adds the offset to a numpy
-dot product instead, so with ``double`` the C code agrees with it to rounding
-(tests: 1e-12 relative), not bit for bit.
+The code is the loop of :func:`piezo_ident.control.realtime.controller_step`, the project's one
+definition, line for line and in its order of operations: per sample, the prediction and the error of
+every axis (line 2 sums the axis's own internal model and every cross internal model, each from past
+samples only), then ``v`` and the voltage of every axis (line 4 sums the axis's own IMC controller and
+every cross IMC controller, each fed the error of its source axis), then the internal models take the
+new ``v``.  The N x N table of filters is ``axis_params_t.q[o]`` / ``.g[o]`` of axis ``a`` (``o == a``:
+the axis's own; ``NULL``: no term).  Every filter keeps its own state (a sum of filters is not the
+history of any of them): a direct form (``a[0] = 1``) holds its past inputs and outputs, a cascade of
+second-order sections (transposed direct form II) two states per section.
 
-Version 2 (cross terms, a 2x2 IMC): the loop is split in two passes per sample, as the real-time loop
-asks: first the prediction and the error of both axes (line 2 adds the cross internal model, fed by
-the other axis's past ``v``), then ``v`` and the voltage of both axes (line 4 adds the cross IMC
-controller, fed by the other axis's ``e``), and only then are the histories shifted.  Every filter
-keeps the history of its own output (``v`` and ``yhat`` are sums of two filters).  A version-1
-controller gets the version-1 code, unchanged.
+Entry points: ``piezo_controller_step_axes(s, r, m, u)`` with arrays ``r[N]``, ``m[N]`` (µm) and
+``u[N]`` (V), indexed by ``PIEZO_CONTROLLER_AXIS_<name>``; for a controller of the axes ``y`` and
+``z`` also the paper's ``piezo_controller_step(s, r_y, r_z, m_y, m_z, &u_y, &u_z)``.
 
-Precision and signature: ``float_type='float'`` makes *everything* single
-precision, the arguments of :c:func:`piezo_controller_step` included
-(``float r_y, ..., float *u_y``), so that a target with a single-precision
-FPU (Cortex-M4F) never touches software-emulated double.  User code that
-wants to compile against either variant uses ``piezo_controller_real_t``.
+Precision: ``float_type='float'`` makes *everything* single precision, the arguments included, so that
+a target with a single-precision FPU (Cortex-M4F) never touches software-emulated double; user code
+that compiles against either variant uses ``piezo_controller_real_t``.  The float build runs every
+cross IMC controller as second-order sections factored in double precision from the file's ``b``
+and ``a`` (:func:`filter_sections`): the cross controller carries the poles of the cross path and of
+the other axis's loop with two poles near ``z = 1``, where a float direct form loses percents of its
+static gain (and the N x N loop its integral action).  The double build keeps the file's direct form,
+the arithmetic of the compiled loop (to 1e-12, tests).
 """
 
 from __future__ import annotations
 
+import numpy as np
+
 from piezo_ident import __version__
 from piezo_ident.errors import ModelError
-from piezo_ident.export.c_fragments import COMPENSATE, PARAMS_HEAD, PUSH, RESET, params_head
-from piezo_ident.export.c_literals import C_AXES, _array, _literal
+from piezo_ident.export.c_literals import _array, _literal
 
 
-def _axis_parts(doc: dict, axis: str) -> dict:
+def filter_sections(b, a) -> np.ndarray:
+    """Second-order sections ``[b0, b1, b2, a1, a2]`` (one row each) of ``b(z^-1) / a(z^-1)``, ``a[0] = 1``.
+
+    The poles and zeros are paired by :func:`scipy.signal.tf2sos` (nearest pairs, the sections ordered
+    towards the unit circle); the overall gain sits in the first section.  The cascade is the same
+    transfer function as ``(b, a)`` to the accuracy of the roots (1e-12 relative on the frequency
+    response for separated roots).
+    """
+    from scipy.signal import tf2sos
+
+    b = np.atleast_1d(np.asarray(b, dtype=float))
+    a = np.atleast_1d(np.asarray(a, dtype=float))
+    if not np.any(b != 0.0):
+        return np.zeros((1, 5))
+    size = max(b.size, a.size)
+    sos = tf2sos(np.pad(b, (0, size - b.size)), np.pad(a, (0, size - a.size)))
+    return np.column_stack([sos[:, :3], sos[:, 4:]])
+
+
+#: the old name (the float build's cross controllers)
+cross_sections = filter_sections
+
+
+def _filter(tf: dict, what: str, strictly_causal: bool, sections: bool) -> dict:
+    """One filter of the file as the C writer's parts: a direct form, or sections when ``sections``."""
+    b = [float(x) for x in tf["b"]]
+    a = [float(x) for x in tf["a"]]
+    if a[0] != 1.0:
+        raise ModelError(f"{what}: the transfer function needs a[0] = 1")
+    if strictly_causal and b[0] != 0.0:
+        raise ModelError(f"{what}: the internal model must be strictly causal (b[0] = 0)")
+    f = {"b": b, "a": a, "order": len(a) - 1}
+    if sections:
+        f["sos"] = [float(x) for x in filter_sections(b, a).ravel()]
+    return f
+
+
+def _axis_parts(doc: dict, axis: str, names: list, float_type: str) -> dict:
     ax = doc["axes"][axis]
     comp = ax["compensator"]
     radii = [float(x) for x in comp["radii"]]
@@ -45,52 +83,24 @@ def _axis_parts(doc: dict, axis: str) -> dict:
     state = [float(x) for x in comp.get("initial_state") or [0.0] * len(radii)]
     if not (len(radii) == len(weights) == len(state)) or not radii:
         raise ModelError(f"axis {axis}: the compensator needs as many weights and initial states as radii")
-    q, g = ax["imc_controller"], ax["internal_model"]
-    parts = {
-        "radii": radii, "weights": weights, "initial_state": state,
-        "offset": float(comp.get("offset", 0.0)),
-        "u_min": float(ax["voltage_limits"][0]), "u_max": float(ax["voltage_limits"][1]),
-        "b_q": [float(x) for x in q["b"]], "a_q": [float(x) for x in q["a"]],
-        "b_g": [float(x) for x in g["b"]], "a_g": [float(x) for x in g["a"]],
-    }
-    if parts["a_q"][0] != 1.0 or parts["a_g"][0] != 1.0:
-        raise ModelError(f"axis {axis}: the transfer functions need a[0] = 1")
-    if parts["b_g"][0] != 0.0:
-        raise ModelError(f"axis {axis}: the internal model must be strictly causal (b[0] = 0)")
+    parts = {"radii": radii, "weights": weights, "initial_state": state, "offset": float(comp.get("offset", 0.0)),
+             "u_min": float(ax["voltage_limits"][0]), "u_max": float(ax["voltage_limits"][1])}
     if not parts["u_min"] < parts["u_max"]:
         raise ModelError(f"axis {axis}: the voltage limits must be [low, high] with low < high")
-    parts["n_e"] = len(parts["b_q"]) - 1
-    parts["n_v"] = max(len(parts["b_g"]) - 1, len(parts["a_q"]) - 1)
-    parts["n_yhat"] = len(parts["a_g"]) - 1
-    other = C_AXES[1 - C_AXES.index(axis)]
-    cross = (ax.get("cross") or {})
-    unknown = sorted(set(cross) - {other})
+    cross = ax.get("cross") or {}
+    unknown = sorted(set(cross) - set(names) - {axis}) + sorted(set(cross) & {axis})
     if unknown:
-        raise ModelError(f"axis {axis}: cross terms from axis {unknown[0]}, which is not the other axis {other}")
-    term = cross.get(other)
-    zero_q, zero_g = {"b": [0.0], "a": [1.0]}, {"b": [0.0], "a": [1.0]}
-    qx, gx = (term["imc_controller"], term["internal_model"]) if term else (zero_q, zero_g)
-    parts.update({"b_qx": [float(x) for x in qx["b"]], "a_qx": [float(x) for x in qx["a"]],
-                  "b_gx": [float(x) for x in gx["b"]], "a_gx": [float(x) for x in gx["a"]],
-                  "has_cross": term is not None})
-    if parts["a_qx"][0] != 1.0 or parts["a_gx"][0] != 1.0:
-        raise ModelError(f"axis {axis}: the cross transfer functions need a[0] = 1")
-    if parts["b_gx"][0] != 0.0:
-        raise ModelError(f"axis {axis}: the cross internal model must be strictly causal (b[0] = 0)")
+        raise ModelError(f"axis {axis}: cross terms from axis {unknown[0]}, which is not another axis of the file")
+    # the row of the table: (source axis, imc_controller, internal_model); own first
+    parts["q"], parts["g"] = {}, {}
+    for o in names:
+        term = ax if o == axis else cross.get(o)
+        if term is None:
+            continue
+        where = f"axis {axis}" + ("" if o == axis else f", cross terms from {o}")
+        parts["q"][o] = _filter(term["imc_controller"], where, False, float_type == "float" and o != axis)
+        parts["g"][o] = _filter(term["internal_model"], where, True, False)
     return parts
-
-
-def _mimo_sizes(parts: dict) -> None:
-    """History lengths of a version-2 controller: each input history serves this axis's filter and the
-    other axis's cross filter; each filter has an output history of its own."""
-    for ax in C_AXES:
-        p, o = parts[ax], parts[C_AXES[1 - C_AXES.index(ax)]]
-        # double: the other axis's cross Q (direct form) reads this axis's e history too
-        p["n_e"] = max(len(p["b_q"]), len(o["b_qx"])) - 1
-        p["n_v"] = max(len(p["b_g"]), len(o["b_gx"])) - 1
-        p["n_q"] = len(p["a_q"]) - 1
-        p["n_yhat"] = len(p["a_g"]) - 1
-        p["n_gx"] = len(p["a_gx"]) - 1
 
 
 def render_c(doc: dict, *, sha256: str, float_type: str = "double",
@@ -100,7 +110,7 @@ def render_c(doc: dict, *, sha256: str, float_type: str = "double",
     Parameters
     ----------
     doc : dict
-        A schema-checked CONTROLLER.json document with the axes ``y`` and ``z``.
+        A schema-checked CONTROLLER.json document (one or more axes).
     sha256 : str
         SHA-256 of the normalised document, for the header comment.
     float_type : {'double', 'float'}
@@ -116,39 +126,28 @@ def render_c(doc: dict, *, sha256: str, float_type: str = "double",
     Raises
     ------
     ModelError
-        When the axes are not exactly ``y`` and ``z`` or a section is inconsistent.
+        When a section is inconsistent, or two axes' C names collide.
 
     References
     ----------
     docs/realtime-loop.md.
     """
-    axes = sorted(doc.get("axes", {}))
-    if axes != list(C_AXES):
-        raise ModelError(f"the C export needs a controller with exactly the axes y and z "
-                         f"(piezo_controller_step takes both); this one has {', '.join(axes) or 'none'}")
+    names = list(doc.get("axes", {}))
+    if not names:
+        raise ModelError("the C export needs a controller with at least one axis")
     real = "float" if float_type == "float" else "double"
-    parts = {ax: _axis_parts(doc, ax) for ax in C_AXES}
-    if any(p["has_cross"] for p in parts.values()):
-        _mimo_sizes(parts)
-        from piezo_ident.export.c_mimo import history_sizes
-
-        sizes = history_sizes(parts, real)
-        sample_time_s = float(doc["sample_time"])
-        comment = _header_comment(doc, sha256, real, source, sample_time_s, parts)
-        from piezo_ident.export.c_mimo import mimo_source, state_fields
-
-        return {"piezo_controller.h": _header(comment, real, sizes, sample_time_s, sha256, state_fields(real)),
-                "piezo_controller.c": mimo_source(comment, real, parts)}
+    parts = {ax: _axis_parts(doc, ax, names, real) for ax in names}
+    filters = [f for p in parts.values() for key in ("q", "g") for f in p[key].values()]
     sizes = {
         "OPERATORS": max(len(p["radii"]) for p in parts.values()),
-        "E_HISTORY": max(1, max(p["n_e"] for p in parts.values())),
-        "V_HISTORY": max(1, max(p["n_v"] for p in parts.values())),
-        "YHAT_HISTORY": max(1, max(p["n_yhat"] for p in parts.values())),
+        "INPUTS": max(1, max(len(f["b"]) - 1 for f in filters if "sos" not in f)),
+        "OUTPUTS": max(1, max(len(f["a"]) - 1 for f in filters if "sos" not in f)),
+        "SECTIONS": max([1] + [len(f["sos"]) // 5 for f in filters if "sos" in f]),
     }
     sample_time_s = float(doc["sample_time"])
     comment = _header_comment(doc, sha256, real, source, sample_time_s, parts)
-    return {"piezo_controller.h": _header(comment, real, sizes, sample_time_s, sha256),
-            "piezo_controller.c": _source(comment, real, parts)}
+    return {"piezo_controller.h": _header(comment, real, sizes, sample_time_s, sha256, names),
+            "piezo_controller.c": _source(comment, real, parts, names)}
 
 
 def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
@@ -162,33 +161,26 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
     if source is not None:
         lines += [f"Read from {source[0]}, SHA-256 of the file:", "    " + source[1]]
     lines += [
-        f"Sample time: {sample_time_s!r} s; call piezo_controller_step once per sample.",
+        f"Sample time: {sample_time_s!r} s; call piezo_controller_step_axes once per sample.",
         "Arithmetic: " + real + (" (every operation, arguments included)" if real == "float" else "") + ".",
-        "Operators: y %d, z %d; IMC controller order: y %d, z %d; internal model order: y %d, z %d." % (
-            len(parts["y"]["radii"]), len(parts["z"]["radii"]),
-            len(parts["y"]["a_q"]) - 1, len(parts["z"]["a_q"]) - 1,
-            len(parts["y"]["a_g"]) - 1, len(parts["z"]["a_g"]) - 1),
+        "Axes (index: name, operators, IMC controller order, internal model order, cross terms from):",
+    ]
+    for i, (ax, p) in enumerate(parts.items()):
+        others = [o for o in p["q"] if o != ax]
+        lines.append(f"  {i}: {ax}, {len(p['radii'])}, {p['q'][ax]['order']}, {p['g'][ax]['order']}, "
+                     f"{', '.join(others) if others else 'none'}")
+    lines += [
         "",
         "Per axis, at every sample k (docs/realtime-loop.md; r, m, v in um, u in V):",
         "  1. read the sensor m_k (sampled before u_k is applied);",
-        "  2. yhat_k = internal model (b_g, a_g) from v_0 ... v_{k-1} (b_g[0] = 0);",
-        "  3. e_k = r_k - (m_k - yhat_k);",
-        "  4. v_k = IMC controller (b_q, a_q) for input e_k;",
+        "  2. yhat_k = internal model from v_0 ... v_{k-1} (b[0] = 0), plus every cross internal",
+        "     model of the axis, fed the v of its source axis, from samples up to k-1;",
+        "  3. e_k = r_k - (m_k - yhat_k);  (every axis's e_k before any v_k)",
+        "  4. v_k = IMC controller for input e_k, plus every cross IMC controller, fed the e_k of its",
+        "     source axis;",
         "  5. p_i = max(v_k - radius_i, min(v_k + radius_i, p_i)),",
         "     u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);",
         "  6. apply u_k, held until sample k+1.",
-    ]
-    if any(p.get("has_cross") for p in parts.values()):
-        lines += [
-            "Version 2, cross terms (axis a, other axis o):",
-            "  2. yhat_a,k += cross internal model (b_gx, a_gx) from v_o,0 ... v_o,k-1 (b_gx[0] = 0);",
-            "  4. v_a,k += cross IMC controller (b_qx, a_qx) for input e_o,k;",
-            "  both axes' e_k (line 3) are formed before either v_k (line 4).",
-            "Cross orders: IMC controller y %d, z %d; internal model y %d, z %d." % (
-                len(parts["y"]["a_qx"]) - 1, len(parts["z"]["a_qx"]) - 1,
-                len(parts["y"]["a_gx"]) - 1, len(parts["z"]["a_gx"]) - 1),
-        ]
-    lines += [
         "Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1.",
         "Inputs must be finite: a NaN stays in the filter states until piezo_controller_reset.",
         "No malloc, no recursion, no library call; the state is one plain struct.",
@@ -196,16 +188,16 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
     return "/*\n" + "\n".join((" * " + s).rstrip() for s in lines) + "\n */\n"
 
 
-_STATE_FIELDS = """    REAL p[PIEZO_CONTROLLER_MAX_OPERATORS];   /* play-operator states p_i after the last sample */
-    REAL e[PIEZO_CONTROLLER_MAX_E_HISTORY];   /* e_{k-1}, e_{k-2}, ... */
-    REAL v[PIEZO_CONTROLLER_MAX_V_HISTORY];   /* v_{k-1}, v_{k-2}, ... (um) */
-    REAL yhat[PIEZO_CONTROLLER_MAX_YHAT_HISTORY]; /* yhat_{k-1}, yhat_{k-2}, ... (um) */"""
-
-
-def _header(comment: str, real: str, sizes: dict, sample_time_s: float, sha256: str,
-            state_fields: str | None = None) -> str:
+def _header(comment: str, real: str, sizes: dict, sample_time_s: float, sha256: str, names: list) -> str:
     defines = "\n".join(f"#define PIEZO_CONTROLLER_MAX_{k} {v}" for k, v in sizes.items())
-    fields = state_fields if state_fields is not None else _STATE_FIELDS.replace("REAL", real)
+    axes = "\n".join(f"#define PIEZO_CONTROLLER_AXIS_{ax} {i}" for i, ax in enumerate(names))
+    legacy = ""
+    if sorted(names) == ["y", "z"]:
+        legacy = f"""
+/* The paper's two-axis signature (the same step): references, sensor readings, voltages by name. */
+void piezo_controller_step(piezo_controller_state_t *s, {real} r_y, {real} r_z, {real} m_y, {real} m_z,
+                           {real} *u_y, {real} *u_z);
+"""
     return f"""{comment}
 #ifndef PIEZO_CONTROLLER_H
 #define PIEZO_CONTROLLER_H
@@ -216,7 +208,7 @@ def _header(comment: str, real: str, sizes: dict, sample_time_s: float, sha256: 
 extern "C" {{
 #endif
 
-/* The arithmetic type of this build: the arguments of piezo_controller_step have this type. */
+/* The arithmetic type of this build: the arguments of piezo_controller_step_axes have this type. */
 typedef {real} piezo_controller_real_t;
 
 #define PIEZO_CONTROLLER_SAMPLE_TIME_S {"%.17g" % sample_time_s}
@@ -224,28 +216,41 @@ typedef {real} piezo_controller_real_t;
 #define PIEZO_CONTROLLER_GENERATOR "piezo-ident {__version__}"
 #define PIEZO_CONTROLLER_USES_FLOAT {1 if real == "float" else 0}
 
-/* Array sizes of the state (the larger of the two axes, at least 1). */
+/* The axes: the index of each in the arrays r, m, u of piezo_controller_step_axes. */
+#define PIEZO_CONTROLLER_N_AXES {len(names)}
+{axes}
+
+/* Array sizes of the state (the largest over the filters, at least 1). */
 {defines}
 
-/* The state of one axis between two samples. */
+/* The state of one filter between two samples. */
 typedef struct {{
-{fields}
+    {real} x[PIEZO_CONTROLLER_MAX_INPUTS];      /* direct form: past inputs x_{{k-1}}, x_{{k-2}}, ... */
+    {real} y[PIEZO_CONTROLLER_MAX_OUTPUTS];     /* direct form: past outputs */
+    {real} w[PIEZO_CONTROLLER_MAX_SECTIONS][2]; /* sections: the two states of each */
+}} piezo_controller_filter_state_t;
+
+/* The state of one axis: its compensator and the filters of its row, by source axis. */
+typedef struct {{
+    {real} p[PIEZO_CONTROLLER_MAX_OPERATORS];                /* play-operator states p_i after the last sample */
+    piezo_controller_filter_state_t q[PIEZO_CONTROLLER_N_AXES]; /* IMC controllers (own at the axis's index) */
+    piezo_controller_filter_state_t g[PIEZO_CONTROLLER_N_AXES]; /* internal models (own at the axis's index) */
 }} piezo_controller_axis_state_t;
 
 /* The whole controller state: allocate one (static or on the stack), reset it once, then step it. */
 typedef struct {{
-    piezo_controller_axis_state_t y;
-    piezo_controller_axis_state_t z;
+    piezo_controller_axis_state_t axis[PIEZO_CONTROLLER_N_AXES];
 }} piezo_controller_state_t;
 
-/* Put the state where the controller starts: operator initial states, zero filter histories. */
+/* Put the state where the controller starts: operator initial states, zero filter states. */
 void piezo_controller_reset(piezo_controller_state_t *s);
 
-/* One sample of both axes: references r (um) and sensor readings m (um, read before the new
- * voltage is applied) in, voltages u (V) out. Call once per PIEZO_CONTROLLER_SAMPLE_TIME_S. */
-void piezo_controller_step(piezo_controller_state_t *s, {real} r_y, {real} r_z, {real} m_y, {real} m_z,
-                           {real} *u_y, {real} *u_z);
-
+/* One sample of every axis: references r (um) and sensor readings m (um, read before the new voltage is
+ * applied) in, voltages u (V) out, indexed by PIEZO_CONTROLLER_AXIS_<name>. Call once per
+ * PIEZO_CONTROLLER_SAMPLE_TIME_S. */
+void piezo_controller_step_axes(piezo_controller_state_t *s, const {real} r[PIEZO_CONTROLLER_N_AXES],
+                                const {real} m[PIEZO_CONTROLLER_N_AXES], {real} u[PIEZO_CONTROLLER_N_AXES]);
+{legacy}
 #ifdef __cplusplus
 }}
 #endif
@@ -254,91 +259,243 @@ void piezo_controller_step(piezo_controller_state_t *s, {real} r_y, {real} r_z, 
 """
 
 
-def _source(comment: str, real: str, parts: dict) -> str:
-    zero = _literal(0.0, "float" if real == "float" else "double")
+def _source(comment: str, real: str, parts: dict, names: list) -> str:
     fl = "float" if real == "float" else "double"
-    arrays = []
-    params = []
-    for ax in C_AXES:
+    zero = _literal(0.0, fl)
+    arrays, filters, axes = [], [], []
+    taken: set = set()
+
+    def array(name: str, values) -> str:
+        if name in taken:
+            raise ModelError(f"the C names of two axes collide ({name}); rename an axis")
+        taken.add(name)
+        arrays.append(_array(name, values, fl, real))
+        return name
+
+    for ax in names:
         p = parts[ax]
-        for key in ("radii", "weights", "initial_state", "b_q", "a_q", "b_g", "a_g"):
-            arrays.append(_array(f"{ax}_{key}", p[key], fl, real))
-        params.append(f"""static const axis_params_t {ax}_params = {{
-{params_head(p, ax, fl)}
-    {p["n_e"]}, {p["n_v"]}, {p["n_yhat"]}
-}};
-""")
+        for key in ("radii", "weights", "initial_state"):
+            array(f"{ax}_{key}", p[key])
+        refs = {}
+        for kind in ("q", "g"):
+            for o, f in p[kind].items():
+                stem = f"{ax}_" if o == ax else f"{ax}_from_{o}_"
+                fname = f"{stem}{kind}"
+                if "sos" in f:
+                    init = f"0, NULL, 0, NULL, {len(f['sos']) // 5}, {array(f'{stem}sos_{kind}', f['sos'])}"
+                else:
+                    init = (f"{len(f['b'])}, {array(f'{stem}b_{kind}', f['b'])}, "
+                            f"{len(f['a'])}, {array(f'{stem}a_{kind}', f['a'])}, 0, NULL")
+                filters.append(f"static const filter_t {fname}_filter = {{{init}}};\n")
+                refs[kind, o] = f"&{fname}_filter"
+        row = {kind: ", ".join(refs.get((kind, o), "NULL") for o in names) for kind in ("q", "g")}
+        axes.append(f"""    {{ /* {ax} */
+        {len(p["radii"])}, {ax}_radii, {ax}_weights, {ax}_initial_state,
+        {_literal(p["offset"], fl)}, {_literal(p["u_min"], fl)}, {_literal(p["u_max"], fl)},
+        {{{row["q"]}}},
+        {{{row["g"]}}}
+    }}""")
+    legacy = _LEGACY if sorted(names) == ["y", "z"] else ""
     body = f"""{comment}
 #include "piezo_controller.h"
 
-/* The parameters of one axis (pointers to the static const arrays below). */
+#define N_AXES PIEZO_CONTROLLER_N_AXES
+
+/* A filter: a direct form (a[0] = 1) when n_sections is 0, else second-order sections b0 b1 b2 a1 a2. */
 typedef struct {{
-{PARAMS_HEAD.format(real=real)}
-    size_t n_e, n_v, n_yhat;      /* history lengths used by this axis */
+    size_t nb; const REAL *b; size_t na; const REAL *a;
+    size_t n_sections; const REAL *sos;
+}} filter_t;
+
+/* The parameters of one axis: compensator, limits, and its row of the table of filters by source axis
+ * (NULL: no term; the axis's own at its own index). */
+typedef struct {{
+    size_t n_operators;
+    const REAL *radii;          /* compensator play-operator radii (um) */
+    const REAL *weights;        /* compensator weights (V/um) */
+    const REAL *initial_state;  /* operator states before the first sample (um) */
+    REAL offset;                /* compensator offset (V) */
+    REAL u_min, u_max;          /* voltage limits (V) */
+    const filter_t *q[N_AXES];  /* IMC controllers: input e of the source axis, added to v */
+    const filter_t *g[N_AXES];  /* internal models: input v of the source axis, added to yhat (b[0] = 0) */
 }} axis_params_t;
 
 {"".join(arrays)}
-{"".join(params)}
+{"".join(filters)}
+static const axis_params_t params[N_AXES] = {{
+{("," + chr(10)).join(axes)}
+}};
 """
-    code = PUSH + _STEP_CODE.replace("COMPENSATE", COMPENSATE).replace("RESET_ENTRY", RESET)
-    return body + code.replace("REAL", real).replace("ZERO", zero)
+    return (body + _CODE + legacy).replace("REAL", real).replace("ZERO", zero)
 
 
 # The loop itself, the same for every controller (REAL and ZERO are substituted).
-_STEP_CODE = """
-static void axis_reset(const axis_params_t *P, piezo_controller_axis_state_t *S)
+_CODE = """
+/* Shift a history by one sample: h[0] becomes x, the oldest value drops out. */
+static void push(REAL *h, size_t n, REAL x)
 {
     size_t i;
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_OPERATORS; ++i) {
-        S->p[i] = i < P->n_operators ? P->initial_state[i] : ZERO;
+    if (n == 0) {
+        return;
     }
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_E_HISTORY; ++i) {
-        S->e[i] = ZERO;
+    for (i = n - 1; i > 0; --i) {
+        h[i] = h[i - 1];
     }
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_V_HISTORY; ++i) {
-        S->v[i] = ZERO;
+    h[0] = x;
+}
+
+/* The output at k of a filter for the input x (the state is not changed). */
+static REAL filter_output(const filter_t *F, const piezo_controller_filter_state_t *S, REAL x)
+{
+    size_t i;
+    if (F->n_sections == 0) {
+        REAL acc = F->b[0] * x;
+        for (i = 1; i < F->nb; ++i) {
+            acc += F->b[i] * S->x[i - 1];
+        }
+        for (i = 1; i < F->na; ++i) {
+            acc -= F->a[i] * S->y[i - 1];
+        }
+        return acc;
     }
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_YHAT_HISTORY; ++i) {
-        S->yhat[i] = ZERO;
+    for (i = 0; i < F->n_sections; ++i) {
+        const REAL *c = F->sos + 5 * i;
+        x = c[0] * x + S->w[i][0];
+    }
+    return x;
+}
+
+/* The state moves on with the input x and the output y of this sample. */
+static void filter_advance(const filter_t *F, piezo_controller_filter_state_t *S, REAL x, REAL y)
+{
+    size_t i;
+    if (F->n_sections == 0) {
+        push(S->x, F->nb - 1, x);
+        push(S->y, F->na - 1, y);
+        return;
+    }
+    for (i = 0; i < F->n_sections; ++i) {
+        const REAL *c = F->sos + 5 * i;
+        REAL out = c[0] * x + S->w[i][0];
+        S->w[i][0] = c[1] * x - c[3] * out + S->w[i][1];
+        S->w[i][1] = c[2] * x - c[4] * out;
+        x = out;
     }
 }
-COMPENSATE
-/* The six lines of docs/realtime-loop.md for one axis; returns u_k. */
-static REAL axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S, REAL r, REAL m)
-{
-    REAL yhat = ZERO, e, v, u;
-    size_t i;
 
-    /* 2. yhat_k from v_{k-1}, v_{k-2}, ... only (b_g[0] == 0) */
-    for (i = 1; i < P->nb_g; ++i) {
-        yhat += P->b_g[i] * S->v[i - 1];
+/* Line 5: u_k = the compensator's play operators at v, weighted from the offset, clipped to the limits. */
+static REAL compensate(const axis_params_t *P, piezo_controller_axis_state_t *S, REAL v)
+{
+    REAL u = P->offset;
+    size_t i;
+    for (i = 0; i < P->n_operators; ++i) {
+        REAL lo = v - P->radii[i];
+        REAL hi = v + P->radii[i];
+        REAL p = S->p[i];
+        if (p < lo) {
+            p = lo;
+        } else if (p > hi) {
+            p = hi;
+        }
+        S->p[i] = p;
+        u += P->weights[i] * p;
     }
-    for (i = 1; i < P->na_g; ++i) {
-        yhat -= P->a_g[i] * S->yhat[i - 1];
+    if (u < P->u_min) {
+        u = P->u_min;
+    } else if (u > P->u_max) {
+        u = P->u_max;
     }
-    /* 3. */
-    e = r - (m - yhat);
-    /* 4. v_k = Q(z) e_k */
-    v = P->b_q[0] * e;
-    for (i = 1; i < P->nb_q; ++i) {
-        v += P->b_q[i] * S->e[i - 1];
-    }
-    for (i = 1; i < P->na_q; ++i) {
-        v -= P->a_q[i] * S->v[i - 1];
-    }
-    /* 5. */
-    u = compensate(P, S, v);
-    push(S->e, P->n_e, e);
-    push(S->v, P->n_v, v);
-    push(S->yhat, P->n_yhat, yhat);
     return u;
 }
-RESET_ENTRY
-void piezo_controller_step(piezo_controller_state_t *s, REAL r_y, REAL r_z, REAL m_y, REAL m_z,
-                           REAL *u_y, REAL *u_z)
+
+static void filter_reset(piezo_controller_filter_state_t *S)
 {
-    *u_y = axis_step(&y_params, &s->y, r_y, m_y);
-    *u_z = axis_step(&z_params, &s->z, r_z, m_z);
+    size_t i;
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_INPUTS; ++i) {
+        S->x[i] = ZERO;
+    }
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_OUTPUTS; ++i) {
+        S->y[i] = ZERO;
+    }
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_SECTIONS; ++i) {
+        S->w[i][0] = ZERO;
+        S->w[i][1] = ZERO;
+    }
+}
+
+void piezo_controller_reset(piezo_controller_state_t *s)
+{
+    size_t a, i;
+    for (a = 0; a < N_AXES; ++a) {
+        for (i = 0; i < PIEZO_CONTROLLER_MAX_OPERATORS; ++i) {
+            s->axis[a].p[i] = i < params[a].n_operators ? params[a].initial_state[i] : ZERO;
+        }
+        for (i = 0; i < N_AXES; ++i) {
+            filter_reset(&s->axis[a].q[i]);
+            filter_reset(&s->axis[a].g[i]);
+        }
+    }
+}
+
+void piezo_controller_step_axes(piezo_controller_state_t *s, const REAL r[N_AXES], const REAL m[N_AXES],
+                                REAL u[N_AXES])
+{
+    REAL e[N_AXES], v[N_AXES], g[N_AXES][N_AXES];
+    size_t a, o;
+
+    /* 2.-3. the prediction (own internal model, then every cross one) and the error of every axis */
+    for (a = 0; a < N_AXES; ++a) {
+        const axis_params_t *P = &params[a];
+        piezo_controller_axis_state_t *S = &s->axis[a];
+        REAL yhat;
+        g[a][a] = filter_output(P->g[a], &S->g[a], ZERO);
+        yhat = g[a][a];
+        for (o = 0; o < N_AXES; ++o) {
+            if (o != a && P->g[o] != NULL) {
+                g[a][o] = filter_output(P->g[o], &S->g[o], ZERO);
+                yhat += g[a][o];
+            }
+        }
+        e[a] = r[a] - (m[a] - yhat);
+    }
+    /* 4.-5. v (own IMC controller, then every cross one) and the voltage of every axis */
+    for (a = 0; a < N_AXES; ++a) {
+        const axis_params_t *P = &params[a];
+        piezo_controller_axis_state_t *S = &s->axis[a];
+        REAL q = filter_output(P->q[a], &S->q[a], e[a]);
+        filter_advance(P->q[a], &S->q[a], e[a], q);
+        v[a] = q;
+        for (o = 0; o < N_AXES; ++o) {
+            if (o != a && P->q[o] != NULL) {
+                q = filter_output(P->q[o], &S->q[o], e[o]);
+                filter_advance(P->q[o], &S->q[o], e[o], q);
+                v[a] += q;
+            }
+        }
+        u[a] = compensate(P, S, v[a]);
+    }
+    /* the internal models take this sample's v */
+    for (a = 0; a < N_AXES; ++a) {
+        for (o = 0; o < N_AXES; ++o) {
+            if (params[a].g[o] != NULL) {
+                filter_advance(params[a].g[o], &s->axis[a].g[o], v[o], g[a][o]);
+            }
+        }
+    }
 }
 """
 
+_LEGACY = """
+void piezo_controller_step(piezo_controller_state_t *s, REAL r_y, REAL r_z, REAL m_y, REAL m_z,
+                           REAL *u_y, REAL *u_z)
+{
+    REAL r[N_AXES], m[N_AXES], u[N_AXES];
+    r[PIEZO_CONTROLLER_AXIS_y] = r_y;
+    r[PIEZO_CONTROLLER_AXIS_z] = r_z;
+    m[PIEZO_CONTROLLER_AXIS_y] = m_y;
+    m[PIEZO_CONTROLLER_AXIS_z] = m_z;
+    piezo_controller_step_axes(s, r, m, u);
+    *u_y = u[PIEZO_CONTROLLER_AXIS_y];
+    *u_z = u[PIEZO_CONTROLLER_AXIS_z];
+}
+"""

@@ -38,9 +38,12 @@ class CHarness:
     ----------
     executable : pathlib.Path
         The program (see :func:`harness_c` for its command line).
+    axes : tuple of str
+        The controller's axes in the order of the C arrays (read from the header).
     """
 
     executable: Path
+    axes: tuple = ("y", "z")
 
     @classmethod
     def build(cls, c_dir, *, cc: str | None = None, opt: str = "-O2", extra_flags=()) -> "CHarness":
@@ -64,6 +67,7 @@ class CHarness:
             No compiler, or the code does not compile (the compiler's message is included).
         """
         c_dir = Path(c_dir)
+        axes = _header_axes(c_dir / "piezo_controller.h")
         cc = cc or find_cc()
         if cc is None:
             raise InputError("no C compiler found (set CC or install cc)")
@@ -74,26 +78,30 @@ class CHarness:
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise InputError(f"the exported C code does not compile with {' '.join(cmd)}: {proc.stderr.strip()}")
-        return cls(exe)
+        return cls(exe, axes)
 
     def _input_file(self, directory: str, r: dict, m: dict) -> str:
-        rows = np.column_stack([np.asarray(r["y"], float), np.asarray(r["z"], float),
-                                np.asarray(m["y"], float), np.asarray(m["z"], float)])
+        missing = [ax for ax in self.axes if ax not in r or ax not in m]
+        if missing:
+            raise InputError(f"give the reference and the measurement of axis {missing[0]} "
+                             f"(the controller's axes are {', '.join(self.axes)})")
+        rows = np.column_stack([np.asarray(r[ax], float) for ax in self.axes] +
+                               [np.asarray(m[ax], float) for ax in self.axes])
         path = os.path.join(directory, "input.txt")
-        write_text_atomic(path, f"{rows.shape[0]}\n" + "".join("%.17g %.17g %.17g %.17g\n" % tuple(row)
-                                                             for row in rows))
+        fmt = " ".join(["%.17g"] * rows.shape[1]) + "\n"
+        write_text_atomic(path, f"{rows.shape[0]}\n" + "".join(fmt % tuple(row) for row in rows))
         return path
 
     def replay(self, r: dict, m: dict) -> dict:
-        """Run the C loop on ``r = {'y': r_y, 'z': r_z}``, ``m = {...}`` (µm, shape (N,)); returns ``{'y': U_y, 'z': U_z}`` (V)."""
+        """Run the C loop on ``r = {axis: r}``, ``m = {axis: m}`` (µm, shape (N,)); returns ``{axis: U}`` (V)."""
         with tempfile.TemporaryDirectory() as tmp:
             inp = self._input_file(tmp, r, m)
             proc = subprocess.run([str(self.executable), inp], capture_output=True, text=True, check=True)
         u = np.loadtxt(proc.stdout.splitlines(), ndmin=2)
-        return {"y": u[:, 0], "z": u[:, 1]}
+        return {ax: u[:, i] for i, ax in enumerate(self.axes)}
 
     def ns_per_step(self, r: dict, m: dict, *, repeats: int = 200) -> float:
-        """Wall-clock ns of one ``piezo_controller_step`` (both axes), looping ``repeats`` times over the sequence."""
+        """Wall-clock ns of one ``piezo_controller_step_axes`` (every axis), looping ``repeats`` times over the sequence."""
         with tempfile.TemporaryDirectory() as tmp:
             inp = self._input_file(tmp, r, m)
             proc = subprocess.run([str(self.executable), inp, str(int(repeats))], capture_output=True,
@@ -101,15 +109,29 @@ class CHarness:
         return float(proc.stdout.split()[1])
 
 
+def _header_axes(header: Path) -> tuple:
+    """The axis names of an exported header, in the order of its arrays (``PIEZO_CONTROLLER_AXIS_<name> <i>``)."""
+    import re
+
+    try:
+        text = header.read_text()
+    except OSError as exc:
+        raise InputError(f"cannot read {header}: {exc.strerror or exc}") from None
+    found = sorted((int(i), name) for name, i in re.findall(r"#define PIEZO_CONTROLLER_AXIS_(\w+) (\d+)", text))
+    if not found:
+        raise InputError(f"{header} is not a header exported by piezo-ident (it names no axes)")
+    return tuple(name for _, name in found)
+
+
 def harness_c() -> str:
     """A small C driver for the generated controller: replay sequences, or time the step.
 
-    ``harness INPUT`` reads ``N`` and then ``N`` lines ``r_y r_z m_y m_z``
-    (µm) from INPUT, resets the controller, steps it once per line and prints
-    ``u_y u_z`` (V) per line with ``%.17g``.  ``harness INPUT REPEATS`` steps
+    ``harness INPUT`` reads ``N`` and then ``N`` lines ``r_0 .. r_{n-1} m_0 .. m_{n-1}``
+    (µm, the axes in the header's order) from INPUT, resets the controller, steps it once per line and
+    prints ``u_0 .. u_{n-1}`` (V) per line with ``%.17g``.  ``harness INPUT REPEATS`` steps
     through the sequence REPEATS times without printing and prints
     ``ns_per_step <t> checksum <sum of u>``: the wall-clock cost of one call
-    of ``piezo_controller_step`` (both axes).  It works with both the double
+    of ``piezo_controller_step_axes`` (every axis).  It works with both the double
     and the float build (through ``piezo_controller_real_t``).
 
     Returns
@@ -128,26 +150,29 @@ _HARNESS = r"""/* Driver for piezo_controller.c generated by piezo-ident: replay
 
 #include "piezo_controller.h"
 
+#define NA PIEZO_CONTROLLER_N_AXES
+
 int main(int argc, char **argv)
 {
     FILE *f;
     long n, k, rep, reps = 0;
+    int a;
     double *x;
     piezo_controller_state_t s;
-    piezo_controller_real_t uy, uz;
+    piezo_controller_real_t r[NA], m[NA], u[NA];
 
     if (argc < 2 || (f = fopen(argv[1], "r")) == NULL || fscanf(f, "%ld", &n) != 1 || n <= 0) {
-        fprintf(stderr, "usage: harness INPUT [REPEATS]; INPUT: N, then N lines r_y r_z m_y m_z\n");
+        fprintf(stderr, "usage: harness INPUT [REPEATS]; INPUT: N, then N lines r_0 .. r_n-1 m_0 .. m_n-1\n");
         return 2;
     }
     if (argc > 2) {
         reps = strtol(argv[2], NULL, 10);
     }
-    x = (double *)malloc((size_t)n * 4 * sizeof(double));
+    x = (double *)malloc((size_t)n * 2 * NA * sizeof(double));
     if (x == NULL) {
         return 3;
     }
-    for (k = 0; k < 4 * n; ++k) {
+    for (k = 0; k < 2 * NA * n; ++k) {
         if (fscanf(f, "%lf", &x[k]) != 1) {
             fprintf(stderr, "harness: short input at value %ld\n", k);
             return 2;
@@ -157,27 +182,34 @@ int main(int argc, char **argv)
     piezo_controller_reset(&s);
     if (reps <= 0) {
         for (k = 0; k < n; ++k) {
-            const double *row = x + 4 * k;
-            piezo_controller_step(&s, (piezo_controller_real_t)row[0], (piezo_controller_real_t)row[1],
-                                  (piezo_controller_real_t)row[2], (piezo_controller_real_t)row[3], &uy, &uz);
-            printf("%.17g %.17g\n", (double)uy, (double)uz);
+            const double *row = x + 2 * NA * k;
+            for (a = 0; a < NA; ++a) {
+                r[a] = (piezo_controller_real_t)row[a];
+                m[a] = (piezo_controller_real_t)row[NA + a];
+            }
+            piezo_controller_step_axes(&s, r, m, u);
+            for (a = 0; a < NA; ++a) {
+                printf(a + 1 < NA ? "%.17g " : "%.17g\n", (double)u[a]);
+            }
         }
     } else {
         struct timespec t0, t1;
         double sum = 0.0, ns;
-        piezo_controller_real_t *xr = (piezo_controller_real_t *)malloc((size_t)n * 4 * sizeof(*xr));
+        piezo_controller_real_t *xr = (piezo_controller_real_t *)malloc((size_t)n * 2 * NA * sizeof(*xr));
         if (xr == NULL) {
             return 3;
         }
-        for (k = 0; k < 4 * n; ++k) {
+        for (k = 0; k < 2 * NA * n; ++k) {
             xr[k] = (piezo_controller_real_t)x[k];
         }
         clock_gettime(CLOCK_MONOTONIC, &t0);
         for (rep = 0; rep < reps; ++rep) {
             for (k = 0; k < n; ++k) {
-                const piezo_controller_real_t *row = xr + 4 * k;
-                piezo_controller_step(&s, row[0], row[1], row[2], row[3], &uy, &uz);
-                sum += (double)uy + (double)uz;
+                const piezo_controller_real_t *row = xr + 2 * NA * k;
+                piezo_controller_step_axes(&s, row, row + NA, u);
+                for (a = 0; a < NA; ++a) {
+                    sum += (double)u[a];
+                }
             }
         }
         clock_gettime(CLOCK_MONOTONIC, &t1);
