@@ -242,7 +242,7 @@ def test_matlab_export_has_the_cross_terms(mimo, tmp_path):
         assert f"piezo_{a}.cross.{o}.imc_controller.b = [{repr(float(term.imc_controller.b[0]))}" in text
         assert f"piezo_{a}.cross.{o}.internal_model.a = [1.0" in text
         assert f"Q_{a}_from_{o} = tf(" in text and f"Ghat_{a}_from_{o} = tf(" in text
-    assert "both axes' e_k (line 3) are formed before either v_k" in text
+    assert "every axis's e_k (line 3) is formed before any v_k" in text
     # a version-1 controller's script has no cross terms
     plain = Controller(TS, {ax: type(a)(a.compensator, a.voltage_limits_v, a.imc_controller, a.internal_model)
                             for ax, a in mimo.axes.items()})

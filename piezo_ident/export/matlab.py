@@ -9,8 +9,8 @@ variable ``z^-1``) and the continuous-time forms the controller file carries
 under ``axes.<ax>.continuous_time`` (``Q_<ax>_c``, ``Ghat_<ax>_c = K * D``,
 and every other ``{num, den}`` entry, e.g. ``F_<ax>_c``).
 
-A version-2 controller (cross terms, a 2x2 IMC) adds ``piezo_<ax>.cross.<o>.imc_controller`` and
-``.internal_model`` (the terms of axis ``ax`` fed by the other axis ``o``) and the ``tf`` objects
+A version-2 controller (cross terms, an N x N IMC) adds ``piezo_<ax>.cross.<o>.imc_controller`` and
+``.internal_model`` (the terms of axis ``ax`` fed by another axis ``o``) and the ``tf`` objects
 ``Q_<ax>_from_<o>`` and ``Ghat_<ax>_from_<o>``; the script's comment spells out the version-2 lines.
 
 Numbers are written as Python's shortest round-trip decimal (``repr``), which
@@ -143,11 +143,11 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
     ]
     if any(crossed.values()):
         lines += [
-            "% Version 2 (cross terms, a 2x2 IMC): for axis a and the other axis o,",
-            "%   2. yhat_a,k = internal_model(v_a) + cross.o.internal_model(v_o), both from samples up to k-1;",
-            "%   4. v_a,k = imc_controller(e_a) + cross.o.imc_controller(e_o);",
-            "%   both axes' e_k (line 3) are formed before either v_k. Each Discrete Filter block keeps its own",
-            "%   state: add the outputs of the two blocks, do not feed one filter the sum.",
+            "% Version 2 (cross terms, an N x N IMC): for axis a and every axis o named in its cross terms,",
+            "%   2. yhat_a,k = internal_model(v_a) + sum_o cross.o.internal_model(v_o), all from samples up to k-1;",
+            "%   4. v_a,k = imc_controller(e_a) + sum_o cross.o.imc_controller(e_o);",
+            "%   every axis's e_k (line 3) is formed before any v_k. Each Discrete Filter block keeps its own",
+            "%   state: add the outputs of the blocks, do not feed one filter the sum.",
         ]
     lines += [
         "",
