@@ -227,9 +227,11 @@ def run(sizes=(5_000, 50_000, 500_000), repeat: int = 5) -> list[dict]:
             r, d, noise = _signals(int(n), rng)
             outs_nb = [np.zeros((n, 2)) for _ in range(6)]
             outs_c = [np.zeros((n, 2)) for _ in range(6)]
+            w = np.zeros((n, 2))   # the internal models' input (v without `forward`): the C loop has none
 
             def call_nb():
-                _closed_loop(pp.ints, pp.floats, pc.ints, pc.floats, r, d, noise, 0.01, *outs_nb)
+                m, y, v, u, yhat, e = outs_nb
+                _closed_loop(pp.ints, pp.floats, pc.ints, pc.floats, r, d, noise, 0.01, m, y, v, w, u, yhat, e)
 
             def call_c():
                 so.closed_loop(_ptr(pp.ints, ctypes.c_int64), _ptr(pp.floats, ctypes.c_double), pp.floats.size,

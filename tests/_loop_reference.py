@@ -211,13 +211,16 @@ def reference_loop_fine(plant, ctrl, r, dist, noise, quantum, fine: int = 40):
 
 
 def reference_replay(doc, r, m):
-    """The contract's six lines (section 3, version 1 and 2) on a CONTROLLER.json document of N axes, open loop.
+    """The contract's six lines (section 3, versions 1-3) on a CONTROLLER.json document of N axes, open loop.
 
     Written from the contract text alone, on the JSON lists: per axis a, line 2 is the output of a's
     internal_model (input v_a) plus that of every cross.o.internal_model (input v_o), line 4 the output of
     a's imc_controller (input e_a) plus that of every cross.o.imc_controller (input e_o), summed in the
     order of r's axes; every filter keeps its own output history; every e_k is formed before any v_k.
-    r, m: {axis: sequence}; returns {'u': {axis: array}, 'v': ..., 'e': ..., 'yhat': ...}.
+    Version 3: an axis with ``forward`` feeds its internal models (own and cross, wherever they take its v)
+    w_k = forward(U_k) of the applied, clipped U_k, and when U_k was clipped its compensator's play
+    operators move from their states at k-1 with w_k instead of v_k.
+    r, m: {axis: sequence}; returns {'u': {axis: array}, 'v': ..., 'w': ..., 'e': ..., 'yhat': ...}.
     """
     axes = list(r)
     n = len(r[axes[0]])
@@ -228,15 +231,18 @@ def reference_replay(doc, r, m):
     filt = {}   # (axis, name) -> (b, a, input signal name, input axis)
     for a in axes:
         ax = doc["axes"][a]
-        filt[(a, "G")] = tf(ax["internal_model"]) + ("v", a)
+        filt[(a, "G")] = tf(ax["internal_model"]) + ("w", a)     # version 3: w (v without forward)
         filt[(a, "Q")] = tf(ax["imc_controller"]) + ("e", a)
         for o, term in (ax.get("cross") or {}).items():
-            filt[(a, "Gx", o)] = tf(term["internal_model"]) + ("v", o)
+            filt[(a, "Gx", o)] = tf(term["internal_model"]) + ("w", o)
             filt[(a, "Qx", o)] = tf(term["imc_controller"]) + ("e", o)
-    sig = {name: {a: [0.0] * n for a in axes} for name in ("v", "e", "yhat", "u")}
+    sig = {name: {a: [0.0] * n for a in axes} for name in ("v", "w", "e", "yhat", "u")}
     own = {key: [0.0] * n for key in filt}
-    state = {a: [float(x) for x in (doc["axes"][a]["compensator"].get("initial_state")
-                                    or [0.0] * len(doc["axes"][a]["compensator"]["radii"]))] for a in axes}
+    def initial(model):
+        return [float(x) for x in (model.get("initial_state") or [0.0] * len(model["radii"]))]
+
+    state = {a: initial(doc["axes"][a]["compensator"]) for a in axes}
+    fstate = {a: initial(doc["axes"][a]["forward"]) for a in axes if "forward" in doc["axes"][a]}
 
     def output(key, k):
         b, a_, name, src = filt[key]
@@ -264,8 +270,17 @@ def reference_replay(doc, r, m):
                     v += output((a, "Qx", o), k)
             sig["v"][a][k] = v
             comp = doc["axes"][a]["compensator"]
+            before = state[a]
             state[a] = play_step(state[a], comp["radii"], v)
             u = float(comp.get("offset", 0.0)) + sum(w * s for w, s in zip(comp["weights"], state[a]))
             lo, hi = doc["axes"][a]["voltage_limits"]
             sig["u"][a][k] = min(hi, max(lo, u))
+            sig["w"][a][k] = v
+            if a in fstate:                              # version 3: w_k = forward(U_k); clipped: p moves with w
+                fwd = doc["axes"][a]["forward"]
+                fstate[a] = play_step(fstate[a], fwd["radii"], sig["u"][a][k])
+                w = float(fwd.get("offset", 0.0)) + sum(x * s for x, s in zip(fwd["weights"], fstate[a]))
+                sig["w"][a][k] = w
+                if not lo <= u <= hi:
+                    state[a] = play_step(before, comp["radii"], w)
     return {name: {a: np.array(sig[name][a]) for a in axes} for name in sig}

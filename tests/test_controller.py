@@ -67,7 +67,7 @@ def test_schema_is_draft_2020_12_and_checks_the_example():
 
 
 @pytest.mark.parametrize("mutate, words", [
-    (lambda d: d.update(version=3), "version 3"),
+    (lambda d: d.update(version=4), "version 4"),
     (lambda d: d.update(schema="piezo-ident/model"), "not a piezo-ident controller"),
     (lambda d: d["axes"]["y"].pop("internal_model"), "internal_model"),
     (lambda d: d["axes"]["z"]["imc_controller"].pop("a"), "'a' is a required property"),

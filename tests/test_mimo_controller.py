@@ -60,7 +60,7 @@ def sequences(controller, n=2500, seed=5):
 def test_version_2_written_only_with_cross_terms_and_read_back(mimo, tmp_path):
     from piezo_ident.control.controller import save_controller
 
-    assert CONTROLLER_VERSION == 2 and mimo.version == 2 and mimo.is_mimo
+    assert CONTROLLER_VERSION == 3 and mimo.version == 2 and mimo.is_mimo
     d = mimo.to_dict()
     assert d["version"] == 2 and set(d["axes"]["y"]["cross"]) == {"z"} and set(d["axes"]["z"]["cross"]) == {"y"}
     for ax in "yz":

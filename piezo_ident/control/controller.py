@@ -39,13 +39,14 @@ from piezo_ident.errors import InputError, ModelError
 from piezo_ident.models.hysteresis import PIModel
 
 CONTROLLER_SCHEMA = "piezo-ident/controller"
-#: the newest format: version 2 adds the cross terms of a 2x2 IMC; a file without them is written as version 1
-CONTROLLER_VERSION = 2
-CONTROLLER_VERSIONS = (1, 2)
+#: the newest format: version 2 adds the cross terms of an N x N IMC, version 3 the limits in the loop
+#: (``forward``); a file is written in the lowest version that holds what it uses
+CONTROLLER_VERSION = 3
+CONTROLLER_VERSIONS = (1, 2, 3)
 
 #: an axis name (contract section 1): a letter, then letters, digits or underscores
 AXIS_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
-_AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model", "cross")
+_AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model", "cross", "forward")
 _CROSS_KEYS = ("imc_controller", "internal_model")
 
 
@@ -118,6 +119,11 @@ class AxisController:
     cross : dict
         ``{other axis: CrossTerm}`` (version 2); empty for the decentralised loop of version 1.
         :class:`Controller` checks that every key names another of its axes.
+    forward : PIModel, optional
+        Version 3, the limits in the loop: the hysteresis model (µm from V, no delay) whose exact inverse is
+        the compensator.  The internal models (own and cross) are then fed ``w_k`` = its output at the
+        applied, clipped ``U_k``, and when ``U_k`` was clipped the compensator's play operators advance with
+        ``w_k`` instead of ``v_k``.  None: the version-1/2 loop (``w_k = v_k``).
 
     Raises
     ------
@@ -133,12 +139,18 @@ class AxisController:
     internal_model: DiscreteTF
     extra: dict = field(default_factory=dict, compare=False, repr=False)
     cross: dict = field(default_factory=dict)
+    forward: PIModel | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.compensator, PIModel):
             raise ModelError("the compensator must be a PIModel")
         if self.compensator.delay_samples:
             raise ModelError("the compensator cannot have a delay (the real-time loop has none)")
+        if self.forward is not None:
+            if not isinstance(self.forward, PIModel):
+                raise ModelError("the forward model must be a PIModel")
+            if self.forward.delay_samples:
+                raise ModelError("the forward model cannot have a delay (the real-time loop has none)")
         try:
             lo, hi = (float(v) for v in self.voltage_limits_v)
         except (TypeError, ValueError):
@@ -198,6 +210,10 @@ class AxisController:
         }
         if self.cross:
             d["cross"] = {o: t.to_dict() for o, t in self.cross.items()}
+        if self.forward is not None:
+            f = self.forward
+            d["forward"] = {"radii": [float(x) for x in f.radii], "weights": [float(x) for x in f.weights],
+                            "offset": float(f.offset) + 0.0, "initial_state": [float(x) for x in f.initial_state]}
         d.update(self.extra)
         return d
 
@@ -214,10 +230,14 @@ class AxisController:
                     cross[other] = CrossTerm.from_dict(term)
                 except ModelError as exc:
                     raise ModelError(f"its cross terms from axis {other}: {exc}") from None
+            fwd = d.get("forward")
+            forward = None if fwd is None else PIModel(
+                radii=fwd["radii"], weights=fwd["weights"], offset=fwd.get("offset", 0.0),
+                initial_state=fwd.get("initial_state"), input_unit="V", output_unit="um")
             return cls(compensator=compensator, voltage_limits_v=tuple(d["voltage_limits"]),
                        imc_controller=DiscreteTF.from_dict(d["imc_controller"]),
                        internal_model=DiscreteTF.from_dict(d["internal_model"]),
-                       extra={k: v for k, v in d.items() if k not in _AXIS_KEYS}, cross=cross)
+                       extra={k: v for k, v in d.items() if k not in _AXIS_KEYS}, cross=cross, forward=forward)
         except ModelError as exc:
             raise ModelError(f"{where}: {exc}") from None
 
@@ -283,8 +303,15 @@ class Controller:
 
     @property
     def version(self) -> int:
-        """The format version this controller is written in: 2 when any axis has cross terms, else 1."""
+        """The format version this controller is written in: 3 with ``forward``, 2 with cross terms, else 1."""
+        if self.uses_version_3:
+            return 3
         return 2 if self.is_mimo else 1
+
+    @property
+    def uses_version_3(self) -> bool:
+        """True when an axis carries ``forward`` (docs/realtime-loop.md, version 3)."""
+        return any(ax.forward is not None for ax in self.axes.values())
 
     @property
     def is_mimo(self) -> bool:
@@ -337,12 +364,16 @@ class Controller:
         version = d.get("version")
         if version not in CONTROLLER_VERSIONS or isinstance(version, bool):
             raise ModelError(f"{source} has controller format version {version!r}; "
-                             f"this piezo-ident reads versions 1 and 2")
+                             f"this piezo-ident reads versions 1, 2 and 3")
         axes_doc = d.get("axes") if isinstance(d.get("axes"), dict) else {}
         crossed = sorted(n for n, ax in axes_doc.items() if isinstance(ax, dict) and "cross" in ax)
         if version == 1 and crossed:
             raise ModelError(f"{source} says version 1 but axis {crossed[0]} has cross terms; a controller with "
                              f"cross terms is version 2")
+        forwarded = sorted(n for n, ax in axes_doc.items() if isinstance(ax, dict) and "forward" in ax)
+        if version in (1, 2) and forwarded:
+            raise ModelError(f"{source} says version {version} but axis {forwarded[0]} has a forward model; a "
+                             f"controller with the limits in the loop is version 3")
         _check_schema(d, source)
         axes = {name: AxisController.from_dict(ax, where=f"{source}, axis {name}")
                 for name, ax in d["axes"].items()}
@@ -388,8 +419,9 @@ class Controller:
         Returns
         -------
         dict
-            ``{'v': {axis: v_k}, 'u': {axis: U_k}, 'yhat': {axis: yhat_k}, 'e': {axis: e_k}}``,
-            each shape (N,); v, yhat, e in µm, U in V.
+            ``{'v': {axis: v_k}, 'w': {axis: w_k}, 'u': {axis: U_k}, 'yhat': {axis: yhat_k}, 'e': {axis: e_k}}``,
+            each shape (N,); v, w, yhat, e in µm, U in V (``w``, the internal models' input, is ``v`` unless the
+            axis carries ``forward``).
 
         Raises
         ------
@@ -427,7 +459,7 @@ def _replay(controller: "Controller", r: dict, m: dict) -> dict:
 
     names = list(r)
     groups = [names] if len({r[a].size for a in names}) <= 1 else [[a] for a in names]
-    out = {key: {} for key in ("v", "u", "yhat", "e")}
+    out = {key: {} for key in ("v", "w", "u", "yhat", "e")}
     for group in groups:
         pc = pack_controller(controller, group)
         res = replay_packed(pc, np.stack([r[a] for a in group], axis=1).reshape(-1, len(group)),
@@ -436,6 +468,35 @@ def _replay(controller: "Controller", r: dict, m: dict) -> dict:
             for i, a in enumerate(group):
                 out[key][a] = res[key][:, i].copy()
     return {key: {a: out[key][a] for a in names} for key in out}
+
+
+def limits_in_loop(controller: Controller) -> Controller:
+    """The same controller with the limits in the loop (version 3): every axis's ``forward`` the exact
+    inverse of its compensator, i.e. the tared hysteresis model the compensator inverts.
+
+    Parameters
+    ----------
+    controller : Controller
+
+    Returns
+    -------
+    Controller
+        Every :class:`AxisController` with ``forward`` set (an existing one is kept).
+
+    Raises
+    ------
+    ModelError
+        When a compensator cannot be inverted.
+    """
+    from dataclasses import replace
+
+    axes = {}
+    for name, ax in controller.axes.items():
+        fwd = ax.forward
+        if fwd is None:
+            fwd = replace(ax.compensator.inverse(), input_unit="V", output_unit="um")
+        axes[name] = replace(ax, forward=fwd)
+    return replace(controller, axes=axes)
 
 
 def controller_schema() -> dict:

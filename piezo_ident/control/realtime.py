@@ -46,7 +46,13 @@ AXIS_STATE = 3            # play states[n] (initial state; evolves in the kernel
 AXIS_OFFSET = 4           # compensator offset (1)
 AXIS_U_LOW = 5            # controller voltage limits (1 each)
 AXIS_U_HIGH = 6
-AXIS_INTS = 7
+AXIS_FWD = 7              # 1 when the axis carries `forward` (version 3: the limits in the loop), else 0
+AXIS_FWD_N_OPS = 8        # forward model: play operators n
+AXIS_FWD_RADII = 9        # float offsets: radii[n]
+AXIS_FWD_WEIGHTS = 10     # weights[n]
+AXIS_FWD_STATE = 11       # play states[n] (initial state; evolves in the kernel's copy)
+AXIS_FWD_OFFSET = 12      # offset (1)
+AXIS_INTS = 13
 # a filter record: FILTER_INTS ints (b[nb] then a[na], in powers of z^-1; a[0] == 1 is never read)
 FILTER_B = 0              # float offset of b
 FILTER_NB = 1
@@ -159,6 +165,14 @@ def pack_controller(controller, axes=None) -> PackedController:
         ints[base + AXIS_OFFSET] = _put(floats, comp.offset)
         ints[base + AXIS_U_LOW] = _put(floats, c.voltage_limits_v[0])
         ints[base + AXIS_U_HIGH] = _put(floats, c.voltage_limits_v[1])
+        fwd = c.forward
+        if fwd is not None:
+            ints[base + AXIS_FWD] = 1
+            ints[base + AXIS_FWD_N_OPS] = fwd.n_operators
+            ints[base + AXIS_FWD_RADII] = _put(floats, fwd.radii)
+            ints[base + AXIS_FWD_WEIGHTS] = _put(floats, fwd.weights)
+            ints[base + AXIS_FWD_STATE] = _put(floats, fwd.initial_state)
+            ints[base + AXIS_FWD_OFFSET] = _put(floats, fwd.offset)
         for other in c.cross:
             if other not in names:
                 raise ModelError(f"axis {name} has cross terms from axis {other}, which is not in the loop")
@@ -175,6 +189,15 @@ def pack_controller(controller, axes=None) -> PackedController:
 
 
 # ---------------------------------------------------------------------------------------------- the lines
+@njit(inline="always", cache=True)
+def max_operators(ci):  # pragma: no cover - compiled
+    """The most play operators of any compensator (at least 1): the size of the kernels' scratch."""
+    n = 1
+    for a in range(ci[CTRL_N_AXES]):
+        n = max(n, ci[CTRL_HEADER + a * AXIS_INTS + AXIS_N_OPS])
+    return n
+
+
 @njit(inline="always", cache=True)
 def clip(x, lo, hi):  # pragma: no cover - compiled
     """``x`` limited to ``[lo, hi]``."""
@@ -216,31 +239,57 @@ def filter_output(cf, ci, rec, acc, x, y, k, xcol, ycol):  # pragma: no cover - 
 
 
 @njit(inline="always", cache=True)
-def compensate(cf, ci, cwork, rec, vk):  # pragma: no cover - compiled
-    """Line 5 of one axis: the play operators of its compensator, the weighted sum, the clip: U_k."""
-    uk = weighted_plays(vk, cf, cwork, ci[rec + AXIS_RADII], ci[rec + AXIS_WEIGHTS], ci[rec + AXIS_STATE],
-                        ci[rec + AXIS_N_OPS], cf[ci[rec + AXIS_OFFSET]])
-    return clip(uk, cf[ci[rec + AXIS_U_LOW]], cf[ci[rec + AXIS_U_HIGH]])
+def compensate(cf, ci, cwork, scratch, rec, vk, out_w, k, a):  # pragma: no cover - compiled
+    """Line 5 of one axis: the play operators of its compensator, the weighted sum, the clip: U_k.
+
+    With ``forward`` (version 3) also ``w_k`` = the forward model at the applied ``U_k`` into ``out_w[k, a]``,
+    and, when ``U_k`` was clipped, the compensator's play operators advance with ``w_k`` instead of ``v_k``
+    (from their states at ``k - 1``, kept in ``scratch``).  Without it ``w_k = v_k``.
+    """
+    nop = ci[rec + AXIS_N_OPS]
+    ro = ci[rec + AXIS_RADII]
+    wo = ci[rec + AXIS_WEIGHTS]
+    so = ci[rec + AXIS_STATE]
+    fwd = ci[rec + AXIS_FWD]
+    if fwd:
+        for i in range(nop):
+            scratch[i] = cwork[so + i]
+    u = weighted_plays(vk, cf, cwork, ro, wo, so, nop, cf[ci[rec + AXIS_OFFSET]])
+    uk = clip(u, cf[ci[rec + AXIS_U_LOW]], cf[ci[rec + AXIS_U_HIGH]])
+    if not fwd:
+        out_w[k, a] = vk
+        return uk
+    w = weighted_plays(uk, cf, cwork, ci[rec + AXIS_FWD_RADII], ci[rec + AXIS_FWD_WEIGHTS], ci[rec + AXIS_FWD_STATE],
+                       ci[rec + AXIS_FWD_N_OPS], cf[ci[rec + AXIS_FWD_OFFSET]])
+    out_w[k, a] = w
+    if uk != u:
+        for i in range(nop):
+            cwork[so + i] = scratch[i]
+        weighted_plays(w, cf, cwork, ro, wo, so, nop, 0.0)
+    return uk
 
 
 @njit(inline="always", cache=True)
-def controller_step(ci, cf, cwork, own, r, m, out_v, out_u, out_yhat, out_e, k):  # pragma: no cover - compiled
+def controller_step(ci, cf, cwork, scratch, own, r, m, out_v, out_w, out_u, out_yhat, out_e,
+                    k):  # pragma: no cover - compiled
     """Lines 2-5 of every axis at sample ``k`` (line 1, ``m[k]``, is read; line 6 is the caller's).
 
     ``own`` (shape (N, 2 n_axes^2)) holds every filter's own output: column ``2 (a n + o)`` for ``Q[a][o]``,
-    the next one for ``G[a][o]``.  ``cwork`` is the working copy of ``cf`` in which the play states evolve.
+    the next one for ``G[a][o]``.  ``cwork`` is the working copy of ``cf`` in which the play states evolve,
+    ``scratch`` room for one compensator's states.  The internal models are fed ``out_w``: ``w = v``, or with
+    ``forward`` the forward model at the applied voltage (version 3).
     """
     n_ax = ci[CTRL_N_AXES]
     # 2.-3. the prediction and the error of every axis (a cross Q needs the other axis's e_k)
     for a in range(n_ax):
         col = 2 * (a * n_ax + a) + 1
-        yhat = filter_output(cf, ci, term_record(ci, a, a) + TERM_G, 0.0, out_v, own, k, a, col)
+        yhat = filter_output(cf, ci, term_record(ci, a, a) + TERM_G, 0.0, out_w, own, k, a, col)
         own[k, col] = yhat
         for o in range(n_ax):
             rec = term_record(ci, a, o)
             if o != a and ci[rec + TERM_PRESENT]:
                 col = 2 * (a * n_ax + o) + 1
-                g = filter_output(cf, ci, rec + TERM_G, 0.0, out_v, own, k, o, col)
+                g = filter_output(cf, ci, rec + TERM_G, 0.0, out_w, own, k, o, col)
                 own[k, col] = g
                 yhat += g
         out_yhat[k, a] = yhat
@@ -260,17 +309,18 @@ def controller_step(ci, cf, cwork, own, r, m, out_v, out_u, out_yhat, out_e, k):
                 own[k, col] = q
                 vk += q
         out_v[k, a] = vk
-        out_u[k, a] = compensate(cf, ci, cwork, axis_record(ci, a), vk)
+        out_u[k, a] = compensate(cf, ci, cwork, scratch, axis_record(ci, a), vk, out_w, k, a)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _replay(ci, cf, r, m, out_v, out_u, out_yhat, out_e):  # pragma: no cover - compiled
+def _replay(ci, cf, r, m, out_v, out_w, out_u, out_yhat, out_e):  # pragma: no cover - compiled
     """The controller alone on given sensor samples ``m`` (shape (N, n_axes)), from rest."""
     n_ax = ci[CTRL_N_AXES]
     cwork = cf.copy()
+    scratch = np.empty(max_operators(ci))
     own = np.zeros((r.shape[0], 2 * n_ax * n_ax))
     for k in range(r.shape[0]):
-        controller_step(ci, cf, cwork, own, r, m, out_v, out_u, out_yhat, out_e, k)
+        controller_step(ci, cf, cwork, scratch, own, r, m, out_v, out_w, out_u, out_yhat, out_e, k)
 
 
 def replay_packed(pc: PackedController, r: np.ndarray, m: np.ndarray) -> dict:
@@ -279,10 +329,11 @@ def replay_packed(pc: PackedController, r: np.ndarray, m: np.ndarray) -> dict:
     Returns
     -------
     dict
-        ``{'v', 'u', 'yhat', 'e'}``, each shape (N, n_axes); µm, U in V.
+        ``{'v', 'w', 'u', 'yhat', 'e'}``, each shape (N, n_axes); µm, U in V (``w``: the internal models'
+        input, ``v`` without ``forward``).
     """
     r = np.ascontiguousarray(r, dtype=np.float64)
     m = np.ascontiguousarray(m, dtype=np.float64)
-    out = {key: np.zeros(r.shape) for key in ("v", "u", "yhat", "e")}
-    _replay(pc.ints, pc.floats, r, m, out["v"], out["u"], out["yhat"], out["e"])
+    out = {key: np.zeros(r.shape) for key in ("v", "w", "u", "yhat", "e")}
+    _replay(pc.ints, pc.floats, r, m, out["v"], out["w"], out["u"], out["yhat"], out["e"])
     return out

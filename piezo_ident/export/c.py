@@ -1,4 +1,4 @@
-"""C99 writer: the real-time loop of docs/realtime-loop.md for any number of named axes (versions 1 and 2).
+"""C99 writer: the real-time loop of docs/realtime-loop.md for any number of named axes (versions 1, 2 and 3).
 
 The generated ``piezo_controller.h`` / ``piezo_controller.c`` are self-contained: no ``malloc``, no
 recursion, no library call, only ``<stddef.h>``; every parameter is a ``static const`` array printed
@@ -85,6 +85,14 @@ def _axis_parts(doc: dict, axis: str, names: list, float_type: str) -> dict:
         raise ModelError(f"axis {axis}: the compensator needs as many weights and initial states as radii")
     parts = {"radii": radii, "weights": weights, "initial_state": state, "offset": float(comp.get("offset", 0.0)),
              "u_min": float(ax["voltage_limits"][0]), "u_max": float(ax["voltage_limits"][1])}
+    fwd = ax.get("forward")
+    if fwd is not None:
+        f_radii = [float(x) for x in fwd["radii"]]
+        f_state = [float(x) for x in fwd.get("initial_state") or [0.0] * len(f_radii)]
+        parts["forward"] = {"radii": f_radii, "weights": [float(x) for x in fwd["weights"]], "initial_state": f_state,
+                            "offset": float(fwd.get("offset", 0.0))}
+        if not (len(f_radii) == len(parts["forward"]["weights"]) == len(f_state)) or not f_radii:
+            raise ModelError(f"axis {axis}: the forward model needs as many weights and initial states as radii")
     if not parts["u_min"] < parts["u_max"]:
         raise ModelError(f"axis {axis}: the voltage limits must be [low, high] with low < high")
     cross = ax.get("cross") or {}
@@ -140,6 +148,7 @@ def render_c(doc: dict, *, sha256: str, float_type: str = "double",
     filters = [f for p in parts.values() for key in ("q", "g") for f in p[key].values()]
     sizes = {
         "OPERATORS": max(len(p["radii"]) for p in parts.values()),
+        "FORWARD_OPERATORS": max([1] + [len(p["forward"]["radii"]) for p in parts.values() if "forward" in p]),
         "INPUTS": max(1, max(len(f["b"]) - 1 for f in filters if "sos" not in f)),
         "OUTPUTS": max(1, max(len(f["a"]) - 1 for f in filters if "sos" not in f)),
         "SECTIONS": max([1] + [len(f["sos"]) // 5 for f in filters if "sos" in f]),
@@ -181,6 +190,9 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
         "  5. p_i = max(v_k - radius_i, min(v_k + radius_i, p_i)),",
         "     u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);",
         "  6. apply u_k, held until sample k+1.",
+        "Version 3, an axis with a forward model (the hysteresis model the compensator inverts): every",
+        "  internal model fed by the axis takes w_k = forward(u_k) of the applied, clipped u_k instead of",
+        "  v_k, and when u_k was clipped the compensator's operators move with w_k instead of v_k.",
         "Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1.",
         "Inputs must be finite: a NaN stays in the filter states until piezo_controller_reset.",
         "No malloc, no recursion, no library call; the state is one plain struct.",
@@ -233,6 +245,7 @@ typedef struct {{
 /* The state of one axis: its compensator and the filters of its row, by source axis. */
 typedef struct {{
     {real} p[PIEZO_CONTROLLER_MAX_OPERATORS];                /* play-operator states p_i after the last sample */
+    {real} pf[PIEZO_CONTROLLER_MAX_FORWARD_OPERATORS];       /* version 3: the forward model's play states */
     piezo_controller_filter_state_t q[PIEZO_CONTROLLER_N_AXES]; /* IMC controllers (own at the axis's index) */
     piezo_controller_filter_state_t g[PIEZO_CONTROLLER_N_AXES]; /* internal models (own at the axis's index) */
 }} piezo_controller_axis_state_t;
@@ -276,6 +289,14 @@ def _source(comment: str, real: str, parts: dict, names: list) -> str:
         p = parts[ax]
         for key in ("radii", "weights", "initial_state"):
             array(f"{ax}_{key}", p[key])
+        fwd = p.get("forward")
+        if fwd is not None:
+            for key in ("radii", "weights", "initial_state"):
+                array(f"{ax}_forward_{key}", fwd[key])
+            fwd_init = (f"{len(fwd['radii'])}, {ax}_forward_radii, {ax}_forward_weights, {ax}_forward_initial_state, "
+                        f"{_literal(fwd['offset'], fl)},")
+        else:
+            fwd_init = f"0, NULL, NULL, NULL, {zero},"
         refs = {}
         for kind in ("q", "g"):
             for o, f in p[kind].items():
@@ -292,6 +313,7 @@ def _source(comment: str, real: str, parts: dict, names: list) -> str:
         axes.append(f"""    {{ /* {ax} */
         {len(p["radii"])}, {ax}_radii, {ax}_weights, {ax}_initial_state,
         {_literal(p["offset"], fl)}, {_literal(p["u_min"], fl)}, {_literal(p["u_max"], fl)},
+        {fwd_init}
         {{{row["q"]}}},
         {{{row["g"]}}}
     }}""")
@@ -316,6 +338,9 @@ typedef struct {{
     const REAL *initial_state;  /* operator states before the first sample (um) */
     REAL offset;                /* compensator offset (V) */
     REAL u_min, u_max;          /* voltage limits (V) */
+    size_t n_forward;           /* version 3: the forward model (V to um; 0 operators: none) */
+    const REAL *forward_radii, *forward_weights, *forward_initial_state;
+    REAL forward_offset;
     const filter_t *q[N_AXES];  /* IMC controllers: input e of the source axis, added to v */
     const filter_t *g[N_AXES];  /* internal models: input v of the source axis, added to yhat (b[0] = 0) */
 }} axis_params_t;
@@ -383,29 +408,50 @@ static void filter_advance(const filter_t *F, piezo_controller_filter_state_t *S
     }
 }
 
-/* Line 5: u_k = the compensator's play operators at v, weighted from the offset, clipped to the limits. */
-static REAL compensate(const axis_params_t *P, piezo_controller_axis_state_t *S, REAL v)
+/* acc + sum_i weights_i p_i after moving the play operators p (radii) to x */
+static REAL plays(size_t n, const REAL *radii, const REAL *weights, REAL *state, REAL x, REAL acc)
 {
-    REAL u = P->offset;
     size_t i;
-    for (i = 0; i < P->n_operators; ++i) {
-        REAL lo = v - P->radii[i];
-        REAL hi = v + P->radii[i];
-        REAL p = S->p[i];
+    for (i = 0; i < n; ++i) {
+        REAL lo = x - radii[i];
+        REAL hi = x + radii[i];
+        REAL p = state[i];
         if (p < lo) {
             p = lo;
         } else if (p > hi) {
             p = hi;
         }
-        S->p[i] = p;
-        u += P->weights[i] * p;
+        state[i] = p;
+        acc += weights[i] * p;
     }
-    if (u < P->u_min) {
-        u = P->u_min;
-    } else if (u > P->u_max) {
-        u = P->u_max;
+    return acc;
+}
+
+/* Line 5: u_k = the compensator's play operators at v, weighted from the offset, clipped to the limits.
+ * *w: the internal models' input, v; with a forward model (version 3) its output at u_k, and when u_k
+ * was clipped the compensator's operators move with w instead of v (from their states before). */
+static REAL compensate(const axis_params_t *P, piezo_controller_axis_state_t *S, REAL v, REAL *w)
+{
+    REAL before[PIEZO_CONTROLLER_MAX_OPERATORS];
+    REAL u, uc;
+    size_t i;
+    for (i = 0; i < P->n_operators; ++i) {
+        before[i] = S->p[i];
     }
-    return u;
+    u = plays(P->n_operators, P->radii, P->weights, S->p, v, P->offset);
+    uc = u < P->u_min ? P->u_min : (u > P->u_max ? P->u_max : u);
+    if (P->n_forward == 0) {
+        *w = v;
+        return uc;
+    }
+    *w = plays(P->n_forward, P->forward_radii, P->forward_weights, S->pf, uc, P->forward_offset);
+    if (uc != u) {
+        for (i = 0; i < P->n_operators; ++i) {
+            S->p[i] = before[i];
+        }
+        (void)plays(P->n_operators, P->radii, P->weights, S->p, *w, ZERO);
+    }
+    return uc;
 }
 
 static void filter_reset(piezo_controller_filter_state_t *S)
@@ -430,6 +476,9 @@ void piezo_controller_reset(piezo_controller_state_t *s)
         for (i = 0; i < PIEZO_CONTROLLER_MAX_OPERATORS; ++i) {
             s->axis[a].p[i] = i < params[a].n_operators ? params[a].initial_state[i] : ZERO;
         }
+        for (i = 0; i < PIEZO_CONTROLLER_MAX_FORWARD_OPERATORS; ++i) {
+            s->axis[a].pf[i] = i < params[a].n_forward ? params[a].forward_initial_state[i] : ZERO;
+        }
         for (i = 0; i < N_AXES; ++i) {
             filter_reset(&s->axis[a].q[i]);
             filter_reset(&s->axis[a].g[i]);
@@ -440,7 +489,7 @@ void piezo_controller_reset(piezo_controller_state_t *s)
 void piezo_controller_step_axes(piezo_controller_state_t *s, const REAL r[N_AXES], const REAL m[N_AXES],
                                 REAL u[N_AXES])
 {
-    REAL e[N_AXES], v[N_AXES], g[N_AXES][N_AXES];
+    REAL e[N_AXES], v[N_AXES], w[N_AXES], g[N_AXES][N_AXES];
     size_t a, o;
 
     /* 2.-3. the prediction (own internal model, then every cross one) and the error of every axis */
@@ -472,13 +521,13 @@ void piezo_controller_step_axes(piezo_controller_state_t *s, const REAL r[N_AXES
                 v[a] += q;
             }
         }
-        u[a] = compensate(P, S, v[a]);
+        u[a] = compensate(P, S, v[a], &w[a]);
     }
-    /* the internal models take this sample's v */
+    /* the internal models take this sample's w (v, or the forward model at u) */
     for (a = 0; a < N_AXES; ++a) {
         for (o = 0; o < N_AXES; ++o) {
             if (params[a].g[o] != NULL) {
-                filter_advance(params[a].g[o], &s->axis[a].g[o], v[o], g[a][o]);
+                filter_advance(params[a].g[o], &s->axis[a].g[o], w[o], g[a][o]);
             }
         }
     }

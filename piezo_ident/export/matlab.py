@@ -149,6 +149,13 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
             "%   every axis's e_k (line 3) is formed before any v_k. Each Discrete Filter block keeps its own",
             "%   state: add the outputs of the blocks, do not feed one filter the sum.",
         ]
+    if any("forward" in a for a in axes.values()):
+        lines += [
+            "% Version 3 (an axis with .forward, the hysteresis model the compensator inverts): every internal",
+            "%   model fed by the axis takes w_k = offset + sum_i weights_i q_i,k, q the play operators of",
+            "%   .forward driven by the applied, clipped U_k, instead of v_k; and when U_k was clipped, the",
+            "%   compensator's play operators advance with w_k instead of v_k (from their states at k-1).",
+        ]
     lines += [
         "",
         f"Ts = {_num(ts)};",
@@ -167,6 +174,16 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
             f"{v}.compensator.offset = {_num(comp.get('offset', 0.0))};",
             f"{v}.compensator.initial_state = {_row(state)};",
             f"{v}.voltage_limits = {_row(a['voltage_limits'])};",
+        ]
+        fwd = a.get("forward")
+        if fwd is not None:
+            lines += [
+                f"{v}.forward.radii = {_row(fwd['radii'])};",
+                f"{v}.forward.weights = {_row(fwd['weights'])};",
+                f"{v}.forward.offset = {_num(fwd.get('offset', 0.0))};",
+                f"{v}.forward.initial_state = {_row(fwd.get('initial_state') or [0.0] * len(fwd['radii']))};",
+            ]
+        lines += [
             f"{v}.imc_controller.b = {_row(a['imc_controller']['b'])};",
             f"{v}.imc_controller.a = {_row(a['imc_controller']['a'])};",
             f"{v}.internal_model.b = {_row(a['internal_model']['b'])};",

@@ -35,8 +35,8 @@ import numpy as np
 from numba import njit
 
 from piezo_ident.errors import InputError, ModelError
-from piezo_ident.control.realtime import (CTRL_N_AXES, PackedController, clip, controller_step, pack_controller,
-                                          weighted_plays)
+from piezo_ident.control.realtime import (CTRL_N_AXES, PackedController, clip, controller_step, max_operators,
+                                          pack_controller, weighted_plays)
 
 # ---------------------------------------------------------------------------------------------- packed layout
 # plant ints: [PLANT_N_PATHS, PLANT_N_AXES] then one record of PATH_INTS per path at PLANT_HEADER + p * PATH_INTS
@@ -109,6 +109,9 @@ class ClosedLoopResult:
     u : dict
         The voltage ``U_k`` the controller applies, in V (before the plant's own limits).
     sample_time_s : float
+    w : dict or None
+        The internal models' input in µm: ``v``, or with ``forward`` (version 3) the forward model at the
+        applied voltage.
     """
 
     t: np.ndarray
@@ -121,6 +124,7 @@ class ClosedLoopResult:
     yhat: dict
     e: dict
     sample_time_s: float
+    w: dict | None = None
 
     @property
     def n_samples(self) -> int:
@@ -256,15 +260,16 @@ def _advance(pi, pf, work, hprev, xtmp, out_u, k):  # pragma: no cover - compile
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
-                 out_m, out_y, out_v, out_u, out_yhat, out_e):  # pragma: no cover - compiled
+                 out_m, out_y, out_v, out_w, out_u, out_yhat, out_e):  # pragma: no cover - compiled
     """The loop of every axis: sense, the controller's lines (control.realtime), advance the plant."""
     n_ax = ci[CTRL_N_AXES]
     work, hprev, xtmp = _plant_state(pi, pf)
     cwork = cf.copy()
+    scratch = np.empty(max_operators(ci))
     own = np.zeros((r.shape[0], 2 * n_ax * n_ax))
     for k in range(r.shape[0]):
         _sense(pi, pf, work, hprev, d, noise, quantum, out_m, out_y, k)
-        controller_step(ci, cf, cwork, own, r, out_m, out_v, out_u, out_yhat, out_e, k)
+        controller_step(ci, cf, cwork, scratch, own, r, out_m, out_v, out_w, out_u, out_yhat, out_e, k)
         _advance(pi, pf, work, hprev, xtmp, out_u, k)
 
 
@@ -298,13 +303,13 @@ def _as_columns(x, axes: tuple, n: int | None, what: str) -> np.ndarray:
 
 def run_packed(plant: PackedPlant, controller: PackedController, r: np.ndarray, d: np.ndarray,
                noise_um: np.ndarray, quantum_um: float) -> dict:
-    """One kernel call on packed arrays; returns the raw (N, n_axes) arrays ``m, y_true, v, u, yhat, e``."""
+    """One kernel call on packed arrays; returns the raw (N, n_axes) arrays ``m, y_true, v, w, u, yhat, e``."""
     if tuple(controller.axes) != tuple(plant.axes):
         raise ModelError(f"the packed controller's axes {list(controller.axes)} are not the plant's "
                          f"{list(plant.axes)}")
-    out = {name: np.zeros(r.shape) for name in ("m", "y_true", "v", "u", "yhat", "e")}
+    out = {name: np.zeros(r.shape) for name in ("m", "y_true", "v", "w", "u", "yhat", "e")}
     _closed_loop(plant.ints, plant.floats, controller.ints, controller.floats, r, d, noise_um,
-                 float(quantum_um), out["m"], out["y_true"], out["v"], out["u"], out["yhat"], out["e"])
+                 float(quantum_um), out["m"], out["y_true"], out["v"], out["w"], out["u"], out["yhat"], out["e"])
     return out
 
 
@@ -378,4 +383,4 @@ def simulate_closed_loop(controller, plant, reference, *, disturbance=None,
 
     return ClosedLoopResult(t=np.arange(n) * ts_c, r=split(r), m=split(raw["m"]), y_true=split(raw["y_true"]),
                             d=split(d), v=split(raw["v"]), u=split(raw["u"]), yhat=split(raw["yhat"]),
-                            e=split(raw["e"]), sample_time_s=ts_c)
+                            e=split(raw["e"]), sample_time_s=ts_c, w=split(raw["w"]))
