@@ -105,7 +105,7 @@ void closed_loop(const int64_t *pi, const double *pf, int64_t npf, const int64_t
         for (int64_t p = 0; p < np_; p++) {
             const int64_t *q = pi + PLANT_HEADER + PATH_INTS * p;
             int64_t iax = q[PATH_IN_AXIS], delay = q[PATH_DELAY];
-            double uin = clampd(k >= delay ? u[na * (k - delay) + iax] : u[iax], plo, phi);
+            double uin = clampd(k >= delay ? u[na * (k - delay) + iax] : pf[PLANT_U_REST + iax], plo, phi);
             int64_t nop = q[PATH_N_OPS], ro = q[PATH_RADII], wo = q[PATH_WEIGHTS], so = q[PATH_STATE];
             double h = pf[q[PATH_OFFSET]];
             for (int64_t i = 0; i < nop; i++) {

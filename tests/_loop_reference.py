@@ -61,6 +61,7 @@ def reference_loop(plant, ctrl, r, dist, noise, quantum):
                           p=list(h.initial_state), hprev=h_rest))
     cs = [ctrl.axes[ax] for ax in axes]
     cstate = [list(c.compensator.initial_state) for c in cs]
+    u_rest = [rest_voltage(c) for c in cs]
     M = np.zeros((n, na)); Y = np.zeros((n, na)); V = np.zeros((n, na)); U = np.zeros((n, na))
     YH = np.zeros((n, na)); E = np.zeros((n, na))
     # every filter's own output history (version 2: yhat and v are sums of filters), keyed (axis, source axis)
@@ -118,13 +119,21 @@ def reference_loop(plant, ctrl, r, dist, noise, quantum):
             U[k, ax] = min(hi, max(lo, u))
         for p in paths:
             dl = p["h"].delay_samples
-            uin = U[k - dl, p["i"]] if k >= dl else U[0, p["i"]]
+            uin = U[k - dl, p["i"]] if k >= dl else u_rest[p["i"]]
             uin = min(hi_p, max(lo_p, uin))
             p["p"] = play_step(p["p"], p["h"].radii, uin)
             h = p["h"].offset + sum(w * s for w, s in zip(p["h"].weights, p["p"]))
             p["x"] = p["a"] @ p["x"] + p["b"] * h
             p["hprev"] = h
     return dict(m=M, y_true=Y, v=V, u=U, yhat=YH, e=E)
+
+
+def rest_voltage(c):
+    """The voltage the loop applies at rest (before k = 0, v = 0): the compensator at 0, clipped."""
+    comp = c.compensator
+    u = comp.offset + sum(w * max(-r, min(r, s)) for w, r, s in zip(comp.weights, comp.radii, comp.initial_state))
+    lo, hi = c.voltage_limits_v
+    return min(hi, max(lo, u))
 
 
 def reference_loop_fine(plant, ctrl, r, dist, noise, quantum, fine: int = 40):
@@ -168,6 +177,7 @@ def reference_loop_fine(plant, ctrl, r, dist, noise, quantum, fine: int = 40):
 
     cs = [ctrl.axes[ax] for ax in axes]
     cstate = [list(c.compensator.initial_state) for c in cs]
+    u_rest = [rest_voltage(c) for c in cs]
     M = np.zeros((n, 2)); Y = np.zeros((n, 2)); V = np.zeros((n, 2)); U = np.zeros((n, 2))
     YH = np.zeros((n, 2)); E = np.zeros((n, 2))
     for k in range(n):
@@ -203,7 +213,7 @@ def reference_loop_fine(plant, ctrl, r, dist, noise, quantum, fine: int = 40):
             U[k, ax] = min(hi, max(lo, u))
         for p in paths:
             dl = p["h"].delay_samples
-            uin = U[k - dl, p["i"]] if k >= dl else U[0, p["i"]]
+            uin = U[k - dl, p["i"]] if k >= dl else u_rest[p["i"]]
             uin = min(hi_p, max(lo_p, uin))
             p["p"] = play_step(p["p"], p["h"].radii, uin)
             p["H"].append(p["h"].offset + sum(w * s for w, s in zip(p["h"].weights, p["p"])))

@@ -16,7 +16,7 @@ from piezo_ident.control.discrete import DiscreteTF
 from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.models.hysteresis import PIModel
-from piezo_ident.simulate.loop import simulate_closed_loop
+from piezo_ident.simulate.loop import rest_voltage, simulate_closed_loop
 from piezo_ident.simulate.plant import Cantilever, PlantPath, paper_cantilever
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -130,7 +130,7 @@ def test_delays_of_d_match_a_loop_simulated_forty_times_finer():
     for name in ("m", "y_true", "u", "v", "e"):
         np.testing.assert_allclose(stack(getattr(res, name)), ref[name], rtol=0, atol=1e-9, err_msg=name)
     # and the open-loop plant simulator (plant.py, through sensor_tf) agrees with the kernel's plant
-    y = plant.noiseless_output(res.u)
+    y = plant.noiseless_output(res.u, rest_voltage(ctrl))   # before k = 0 the loop was at rest
     for ax in ("y", "z"):
         np.testing.assert_allclose(y[ax] + res.d[ax], res.y_true[ax], rtol=0, atol=1e-9)
 
@@ -147,7 +147,7 @@ def test_kernel_matches_controller_replay_and_plant_simulator():
             np.testing.assert_allclose(getattr(res, name)[ax], rep[name][ax], rtol=0, atol=1e-9,
                                        err_msg=f"{name} {ax}")
     # the plant part: the open-loop simulator driven by the kernel's voltages gives the same deflection
-    y = plant.noiseless_output(res.u)
+    y = plant.noiseless_output(res.u, rest_voltage(ctrl))   # before k = 0 the loop was at rest
     for ax in ("y", "z"):
         np.testing.assert_allclose(y[ax] + res.d[ax], res.y_true[ax], rtol=0, atol=1e-9)
     # the sensor: m = quantise(y_true + noise)

@@ -133,3 +133,24 @@ def test_axis_names_and_mismatches_are_refused():
         simulate_closed_loop(ctrl, plant, np.zeros((10, 2)))
     with pytest.raises(InputError, match="unknown axes"):
         simulate_closed_loop(ctrl, plant, {"w": np.zeros(10)})
+
+
+def test_start_up_at_rest_with_a_delayed_hysteresis_path():
+    """A reference already at 5 µm at k = 0 moves the output exactly like the same step after rest (issue 22):
+    a path with a hysteresis delay sees the rest voltage before k = 0, not U_0 (which moved it a sample early,
+    by up to 9 % of the step)."""
+    from dataclasses import replace
+
+    base = paper_cantilever()
+    paths = dict(base.paths)
+    paths[("y", "y")] = replace(paths[("y", "y")], hysteresis=replace(paths[("y", "y")].hysteresis, delay_samples=2))
+    paths[("y", "z")] = replace(paths[("y", "z")], hysteresis=replace(paths[("y", "z")].hysteresis, delay_samples=3))
+    plant = Cantilever(paths=paths, sample_time_s=TS, quantum_um=0.0)
+    ctrl = Controller(TS, {ax: axis_controller(plant, ax) for ax in plant.axes})
+    n, k0 = 600, 250
+    now = simulate_closed_loop(ctrl, plant, {"y": np.full(n, 5.0)})
+    later = simulate_closed_loop(ctrl, plant, {"y": np.where(np.arange(n) >= k0, 5.0, 0.0)})
+    assert np.all(later.y_true["y"][:k0] == 0.0)
+    for ax in plant.axes:
+        np.testing.assert_allclose(now.y_true[ax][: n - k0], later.y_true[ax][k0:], rtol=0, atol=1e-9)
+    assert np.all(now.y_true["y"][:3] == 0.0) and now.y_true["y"][3] != 0.0   # 2 samples of delay + the sensor's 1

@@ -17,7 +17,9 @@ convention (:meth:`piezo_ident.models.dynamics.Dynamics.sampled`): the whole sam
 are a ring buffer of past hysteresis outputs (``delay`` is the hysteresis model's own input delay), the
 fraction of a sample is one more state of ``x``.  Each path starts at rest at its hysteresis rest output
 (the ring buffer full of it), the controller's filters start at rest (zeros) and its play operators at
-the compensator's initial state.
+the compensator's initial state.  Before ``k = 0`` the loop was at rest: a path with a hysteresis delay
+sees, for its first ``delay`` samples, the voltage the controller applies at rest (:func:`rest_voltage`),
+not ``U_0``.
 
 The plant is packed once into flat ``int64`` and ``float64`` arrays (:func:`pack_plant`; the controller:
 :func:`pack_controller`); the kernel (:func:`_closed_loop`) knows nothing of the dataclasses.  The layout
@@ -61,9 +63,10 @@ PATH_H_REST = 14          # hysteresis rest output (1): h_{-1}
 PATH_W_DELAY = 15         # whole samples m of the delay of D(s) exp(-s delay_s)
 PATH_W_BUF = 16           # ring buffer[m] of h_{k-m} .. h_{k-1} (at rest: h_rest; evolves in the kernel's copy)
 PATH_INTS = 17
-# plant floats: the plant's voltage limits first
+# plant floats: the plant's voltage limits first, then the voltage of each axis before k = 0
 PLANT_U_LOW = 0
 PLANT_U_HIGH = 1
+PLANT_U_REST = 2          # u_rest[n_axes]: what a delayed hysteresis path sees before the first sample
 
 
 def _put(floats: list[float], values) -> int:
@@ -136,7 +139,7 @@ class ClosedLoopResult:
         return tuple(self.r)
 
 
-def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
+def pack_plant(plant, sample_time_s: float | None = None, rest_voltage_v: dict | None = None) -> PackedPlant:
     """Pack a :class:`piezo_ident.simulate.plant.Cantilever` (N axes) into the kernel's flat arrays.
 
     Parameters
@@ -145,11 +148,17 @@ def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
         The coupled plant (direct paths and any coupling paths).
     sample_time_s : float, optional
         Sample time for the ZOH discretisation; the plant's own when omitted.
+    rest_voltage_v : dict, optional
+        ``{axis: V}``, the voltage applied before ``k = 0`` (what a path with a hysteresis delay sees for its
+        first samples); default the operating voltage of the plant's range
+        (:func:`piezo_ident.io.modelfile.operating_voltage`).
 
     Returns
     -------
     PackedPlant
     """
+    from piezo_ident.io.modelfile import operating_voltage
+
     ts = float(plant.sample_time_s if sample_time_s is None else sample_time_s)
     axes = tuple(plant.axes)
     paths = plant.path_list()
@@ -158,6 +167,9 @@ def pack_plant(plant, sample_time_s: float | None = None) -> PackedPlant:
     ints[PLANT_N_AXES] = len(axes)
     floats: list[float] = [0.0, 0.0]
     floats[PLANT_U_LOW], floats[PLANT_U_HIGH] = (float(v) for v in plant.voltage_limits_v)
+    rest = rest_voltage_v or {}
+    u_op = operating_voltage(tuple(plant.voltage_limits_v))
+    _put(floats, [float(rest.get(ax, u_op)) for ax in axes])
     for in_ax, out_ax, path in paths:
         h = path.hysteresis
         sp = path.dynamics.sampled(ts)
@@ -235,7 +247,7 @@ def _advance(pi, pf, work, hprev, xtmp, out_u, k):  # pragma: no cover - compile
         rec = PLANT_HEADER + p * PATH_INTS
         iax = pi[rec + PATH_IN_AXIS]
         delay = pi[rec + PATH_DELAY]
-        uin = clip(out_u[k - delay, iax] if k >= delay else out_u[0, iax], plo, phi)
+        uin = clip(out_u[k - delay, iax] if k >= delay else pf[PLANT_U_REST + iax], plo, phi)
         h = weighted_plays(uin, pf, work, pi[rec + PATH_RADII], pi[rec + PATH_WEIGHTS], pi[rec + PATH_STATE],
                            pi[rec + PATH_N_OPS], pf[pi[rec + PATH_OFFSET]])
         md = pi[rec + PATH_W_DELAY]
@@ -299,6 +311,18 @@ def _as_columns(x, axes: tuple, n: int | None, what: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise InputError(f"the {what} holds NaN or infinite values")
     return np.ascontiguousarray(arr, dtype=np.float64)
+
+
+def rest_voltage(controller) -> dict:
+    """``{axis: V}``: the voltage the controller applies at rest, before ``k = 0`` (the loop at rest has
+    ``v = 0``): its compensator at 0 from its initial state, clipped to its limits."""
+    out = {}
+    for name, ax in controller.axes.items():
+        comp = ax.compensator
+        p = np.maximum(-comp.radii, np.minimum(comp.radii, comp.initial_state))
+        lo, hi = ax.voltage_limits_v
+        out[name] = min(hi, max(lo, comp.offset + float(comp.weights @ p)))
+    return out
 
 
 def run_packed(plant: PackedPlant, controller: PackedController, r: np.ndarray, d: np.ndarray,
@@ -365,7 +389,7 @@ def simulate_closed_loop(controller, plant, reference, *, disturbance=None,
     if n == 0:
         raise InputError("the reference has no samples")
     d = np.zeros((n, len(axes))) if disturbance is None else _as_columns(disturbance, axes, n, "disturbance")
-    pp = pack_plant(plant, ts_c)
+    pp = pack_plant(plant, ts_c, rest_voltage(controller))
     pc = pack_controller(controller, axes)
     quantum = 0.0
     if noise_um is not None:

@@ -98,8 +98,13 @@ class Cantilever:
         """Paths in a fixed order (by output axis, then input axis): ``(input_axis, output_axis, path)``."""
         return [(i, o, self.paths[(i, o)]) for o in self.axes for i in self.axes if (i, o) in self.paths]
 
-    def noiseless_output(self, u: dict) -> dict:
-        """Sensor outputs before noise and quantisation, for inputs ``{axis: U}`` in V (a missing axis: 0 V)."""
+    def noiseless_output(self, u: dict, rest_voltage_v: dict | None = None) -> dict:
+        """Sensor outputs before noise and quantisation, for inputs ``{axis: U}`` in V (a missing axis: 0 V).
+
+        A path with a hysteresis delay sees, before the first sample, ``u_0`` (a recording that starts at
+        rest, contract section 4), or the voltage ``rest_voltage_v[axis]`` when given (a closed loop at rest
+        before ``k = 0``, :func:`piezo_ident.simulate.loop.rest_voltage`).
+        """
         from scipy.signal import lfilter, lfilter_zi
 
         lo, hi = self.voltage_limits_v
@@ -121,7 +126,12 @@ class Cantilever:
             clipped[ax] = np.clip(np.broadcast_to(clipped[ax], (n,)), lo, hi)
         out = {ax: np.zeros(n) for ax in self.axes}
         for i, o, path in self.path_list():
-            h = path.hysteresis.output(clipped[i])
+            hyst = path.hysteresis
+            if rest_voltage_v is not None and i in rest_voltage_v and hyst.delay_samples:
+                pad = np.full(hyst.delay_samples, float(np.clip(rest_voltage_v[i], lo, hi)))
+                h = hyst.output(np.concatenate([pad, clipped[i]])[:n], apply_delay=False)
+            else:
+                h = hyst.output(clipped[i])
             h_rest = path.hysteresis.offset + float(path.hysteresis.weights @ path.hysteresis.initial_state)
             b, a = path.dynamics.sensor_tf(self.sample_time_s)
             # a static D (no poles) has no filter state
