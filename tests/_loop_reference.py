@@ -236,6 +236,8 @@ def reference_replay(doc, r, m):
     n = len(r[axes[0]])
 
     def tf(d):
+        if "sos" in d:                                  # version 3: sections, kept as (None, rows)
+            return None, [[float(x) for x in row] for row in d["sos"]]
         return [float(x) for x in d["b"]], [float(x) for x in d["a"]]
 
     filt = {}   # (axis, name) -> (b, a, input signal name, input axis)
@@ -254,8 +256,43 @@ def reference_replay(doc, r, m):
     state = {a: initial(doc["axes"][a]["compensator"]) for a in axes}
     fstate = {a: initial(doc["axes"][a]["forward"]) for a in axes if "forward" in doc["axes"][a]}
 
+    sec = {}   # key -> per section: (its input history, its output history), direct form I each
+
+    def sections_output(key, k):
+        _, rows, name, src = filt[key]
+        if key not in sec:
+            sec[key] = [([0.0] * n, [0.0] * n) for _ in rows]
+        x = sig[name][src]
+        # an internal model's input at k is not known yet: strictly causal, its b0 * x_k term is 0 anyway
+        xk = x[k] if name == "e" else 0.0
+        for (xin, yout), row in zip(sec[key], rows):
+            xin[k] = xk
+            acc = row[0] * xk
+            for i in (1, 2):
+                acc += row[i] * (xin[k - i] if k - i >= 0 else 0.0)
+                acc -= row[3 + i] * (yout[k - i] if k - i >= 0 else 0.0)
+            yout[k] = acc
+            xk = acc
+        return xk
+
+    def sections_input(key, k):
+        """An internal model in sections, once w_k is known: the cascade again with the true input (its
+        output does not change: one section has b0 = 0)."""
+        _, rows, name, src = filt[key]
+        x = sig[name][src][k]
+        for (xin, yout), row in zip(sec[key], rows):
+            xin[k] = x
+            acc = row[0] * x
+            for i in (1, 2):
+                acc += row[i] * (xin[k - i] if k - i >= 0 else 0.0)
+                acc -= row[3 + i] * (yout[k - i] if k - i >= 0 else 0.0)
+            yout[k] = acc
+            x = acc
+
     def output(key, k):
         b, a_, name, src = filt[key]
+        if b is None:
+            return sections_output(key, k)
         x = sig[name][src]
         acc = b[0] * x[k] if name == "e" else 0.0      # the internal models are strictly causal: b[0] == 0
         for i in range(1, len(b)):
@@ -293,4 +330,7 @@ def reference_replay(doc, r, m):
                 sig["w"][a][k] = w
                 if not lo <= u <= hi:
                     state[a] = play_step(before, comp["radii"], w)
+        for key, (b, _, name, _) in filt.items():        # internal models in sections take w_k
+            if b is None and name == "w":
+                sections_input(key, k)
     return {name: {a: np.array(sig[name][a]) for a in axes} for name in sig}

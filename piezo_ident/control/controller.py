@@ -242,6 +242,13 @@ class AxisController:
             raise ModelError(f"{where}: {exc}") from None
 
 
+def _has_sections(ax: dict) -> bool:
+    """True when an axis object of a document has a filter given as ``{"sos": ...}``."""
+    terms = [ax] + [t for t in (ax.get("cross") or {}).values() if isinstance(t, dict)]
+    return any(isinstance(t.get(key), dict) and "sos" in t[key] for t in terms
+               for key in ("imc_controller", "internal_model"))
+
+
 def _check_stable(tf: DiscreteTF, key: str) -> None:
     """Refuse a filter with a pole on or outside the unit circle: the target would run it into overflow."""
     if tf.is_stable():
@@ -310,8 +317,15 @@ class Controller:
 
     @property
     def uses_version_3(self) -> bool:
-        """True when an axis carries ``forward`` (docs/realtime-loop.md, version 3)."""
-        return any(ax.forward is not None for ax in self.axes.values())
+        """True when an axis carries ``forward`` or a filter is in sections (docs/realtime-loop.md, version 3)."""
+        def filters(ax):
+            yield ax.imc_controller
+            yield ax.internal_model
+            for t in ax.cross.values():
+                yield t.imc_controller
+                yield t.internal_model
+
+        return any(ax.forward is not None or any(f.is_sections for f in filters(ax)) for ax in self.axes.values())
 
     @property
     def is_mimo(self) -> bool:
@@ -374,6 +388,10 @@ class Controller:
         if version in (1, 2) and forwarded:
             raise ModelError(f"{source} says version {version} but axis {forwarded[0]} has a forward model; a "
                              f"controller with the limits in the loop is version 3")
+        sectioned = sorted(n for n, ax in axes_doc.items() if isinstance(ax, dict) and _has_sections(ax))
+        if version in (1, 2) and sectioned:
+            raise ModelError(f"{source} says version {version} but axis {sectioned[0]} has a filter in second-order "
+                             f"sections; a controller with sections is version 3")
         _check_schema(d, source)
         axes = {name: AxisController.from_dict(ax, where=f"{source}, axis {name}")
                 for name, ax in d["axes"].items()}

@@ -27,7 +27,9 @@ array of the numbers the records point into.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -36,8 +38,13 @@ from piezo_ident.errors import ModelError
 from piezo_ident.models.play import play
 
 # ---------------------------------------------------------------------------------------------- packed layout
+#: a fingerprint of this module's source: numba caches a compiled kernel by its own file only, so a kernel of
+#: another module that inlines these lines (simulate.loop._closed_loop) is stale after an edit here; packed
+#: arrays carry the fingerprint and a kernel compiled with another one refuses them (see check_layout)
+LAYOUT_ID = zlib.crc32(Path(__file__).read_bytes())
 CTRL_N_AXES = 0
-CTRL_HEADER = 1
+CTRL_LAYOUT = 1
+CTRL_HEADER = 2
 # one axis: its compensator and voltage limits
 AXIS_N_OPS = 0            # compensator play operators n
 AXIS_RADII = 1            # float offsets: radii[n]
@@ -53,12 +60,17 @@ AXIS_FWD_WEIGHTS = 10     # weights[n]
 AXIS_FWD_STATE = 11       # play states[n] (initial state; evolves in the kernel's copy)
 AXIS_FWD_OFFSET = 12      # offset (1)
 AXIS_INTS = 13
-# a filter record: FILTER_INTS ints (b[nb] then a[na], in powers of z^-1; a[0] == 1 is never read)
+# a filter record: FILTER_INTS ints: a direct form (b[nb] then a[na], in powers of z^-1; a[0] == 1 is never
+# read) when FILTER_NSEC is 0, else FILTER_NSEC second-order sections (b0 b1 b2 a1 a2 each; version 3), with
+# two states per section in the working copy
 FILTER_B = 0              # float offset of b
 FILTER_NB = 1
 FILTER_A = 2              # float offset of a
 FILTER_NA = 3
-FILTER_INTS = 4
+FILTER_NSEC = 4           # sections (0: the direct form)
+FILTER_SOS = 5            # float offset of the sections [5 * nsec]
+FILTER_W = 6              # float offset of their states [2 * nsec] (zeros; evolve in the kernel's copy)
+FILTER_INTS = 7
 # one entry (a, o) of the table: the filters of axis a fed by axis o (o == a: the axis's own)
 TERM_PRESENT = 0          # 1 when the entry holds filters (always on the diagonal)
 TERM_Q = 1                # filter record of the imc_controller: e_o -> added to v_a
@@ -75,6 +87,12 @@ def _put(floats: list[float], values) -> int:
 
 def _filter_record(floats: list[float], tf) -> list[int]:
     rec = [0] * FILTER_INTS
+    if tf.sos is not None:
+        sos = np.asarray(tf.sos)
+        rec[FILTER_NSEC] = int(sos.shape[0])
+        rec[FILTER_SOS] = _put(floats, np.column_stack([sos[:, :3], sos[:, 4:]]))
+        rec[FILTER_W] = _put(floats, np.zeros(2 * sos.shape[0]))
+        return rec
     rec[FILTER_B], rec[FILTER_NB] = _put(floats, tf.b), int(tf.b.size)
     rec[FILTER_A], rec[FILTER_NA] = _put(floats, tf.a), int(tf.a.size)
     return rec
@@ -153,6 +171,7 @@ def pack_controller(controller, axes=None) -> PackedController:
     n = len(names)
     ints = [0] * (CTRL_HEADER + n * AXIS_INTS + n * n * TERM_INTS)
     ints[CTRL_N_AXES] = n
+    ints[CTRL_LAYOUT] = LAYOUT_ID
     floats: list[float] = []
     for a, name in enumerate(names):
         c = controller.axes[name]
@@ -239,6 +258,49 @@ def filter_output(cf, ci, rec, acc, x, y, k, xcol, ycol):  # pragma: no cover - 
 
 
 @njit(inline="always", cache=True)
+def sections_output(cf, cwork, ci, rec, x):  # pragma: no cover - compiled
+    """The output at k of the sections of the filter record at ``ci[rec:]`` for the input ``x``; no state moves.
+
+    A strictly causal cascade (one section with ``b0 = 0``) gives its output for any ``x`` (0 is passed)."""
+    so = ci[rec + FILTER_SOS]
+    wo = ci[rec + FILTER_W]
+    for i in range(ci[rec + FILTER_NSEC]):
+        x = cf[so + 5 * i] * x + cwork[wo + 2 * i]
+    return x
+
+
+@njit(inline="always", cache=True)
+def sections_advance(cf, cwork, ci, rec, x):  # pragma: no cover - compiled
+    """The sections' states move on with the input ``x`` (transposed direct form II); returns the output."""
+    so = ci[rec + FILTER_SOS]
+    wo = ci[rec + FILTER_W]
+    for i in range(ci[rec + FILTER_NSEC]):
+        c = so + 5 * i
+        w = wo + 2 * i
+        y = cf[c] * x + cwork[w]
+        cwork[w] = cf[c + 1] * x - cf[c + 3] * y + cwork[w + 1]
+        cwork[w + 1] = cf[c + 2] * x - cf[c + 4] * y
+        x = y
+    return x
+
+
+@njit(inline="always", cache=True)
+def predict(cf, ci, cwork, rec, x, own, k, xcol, col):  # pragma: no cover - compiled
+    """Output at k of a strictly causal filter (an internal model) from the past of its input ``x[:, xcol]``."""
+    if ci[rec + FILTER_NSEC]:
+        return sections_output(cf, cwork, ci, rec, 0.0)
+    return filter_output(cf, ci, rec, 0.0, x, own, k, xcol, col)
+
+
+@njit(inline="always", cache=True)
+def run_filter(cf, ci, cwork, rec, x, own, k, xcol, col):  # pragma: no cover - compiled
+    """Output at k of a filter (an IMC controller) for its input ``x[k, xcol]``; sections move on."""
+    if ci[rec + FILTER_NSEC]:
+        return sections_advance(cf, cwork, ci, rec, x[k, xcol])
+    return filter_output(cf, ci, rec, cf[ci[rec + FILTER_B]] * x[k, xcol], x, own, k, xcol, col)
+
+
+@njit(inline="always", cache=True)
 def compensate(cf, ci, cwork, scratch, rec, vk, out_w, k, a):  # pragma: no cover - compiled
     """Line 5 of one axis: the play operators of its compensator, the weighted sum, the clip: U_k.
 
@@ -283,13 +345,13 @@ def controller_step(ci, cf, cwork, scratch, own, r, m, out_v, out_w, out_u, out_
     # 2.-3. the prediction and the error of every axis (a cross Q needs the other axis's e_k)
     for a in range(n_ax):
         col = 2 * (a * n_ax + a) + 1
-        yhat = filter_output(cf, ci, term_record(ci, a, a) + TERM_G, 0.0, out_w, own, k, a, col)
+        yhat = predict(cf, ci, cwork, term_record(ci, a, a) + TERM_G, out_w, own, k, a, col)
         own[k, col] = yhat
         for o in range(n_ax):
             rec = term_record(ci, a, o)
             if o != a and ci[rec + TERM_PRESENT]:
                 col = 2 * (a * n_ax + o) + 1
-                g = filter_output(cf, ci, rec + TERM_G, 0.0, out_w, own, k, o, col)
+                g = predict(cf, ci, cwork, rec + TERM_G, out_w, own, k, o, col)
                 own[k, col] = g
                 yhat += g
         out_yhat[k, a] = yhat
@@ -297,30 +359,47 @@ def controller_step(ci, cf, cwork, scratch, own, r, m, out_v, out_w, out_u, out_
     # 4.-5. v_k and the compensator of every axis
     for a in range(n_ax):
         col = 2 * (a * n_ax + a)
-        rec = term_record(ci, a, a) + TERM_Q
-        vk = filter_output(cf, ci, rec, cf[ci[rec + FILTER_B]] * out_e[k, a], out_e, own, k, a, col)
+        vk = run_filter(cf, ci, cwork, term_record(ci, a, a) + TERM_Q, out_e, own, k, a, col)
         own[k, col] = vk
         for o in range(n_ax):
             rec = term_record(ci, a, o)
             if o != a and ci[rec + TERM_PRESENT]:
                 col = 2 * (a * n_ax + o)
-                rq = rec + TERM_Q
-                q = filter_output(cf, ci, rq, cf[ci[rq + FILTER_B]] * out_e[k, o], out_e, own, k, o, col)
+                q = run_filter(cf, ci, cwork, rec + TERM_Q, out_e, own, k, o, col)
                 own[k, col] = q
                 vk += q
         out_v[k, a] = vk
         out_u[k, a] = compensate(cf, ci, cwork, scratch, axis_record(ci, a), vk, out_w, k, a)
+    # the internal models in sections take this sample's w (a direct form reads it from out_w's history)
+    for a in range(n_ax):
+        for o in range(n_ax):
+            rec = term_record(ci, a, o)
+            if ci[rec + TERM_PRESENT] and ci[rec + TERM_G + FILTER_NSEC]:
+                sections_advance(cf, cwork, ci, rec + TERM_G, out_w[k, o])
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _replay(ci, cf, r, m, out_v, out_w, out_u, out_yhat, out_e):  # pragma: no cover - compiled
-    """The controller alone on given sensor samples ``m`` (shape (N, n_axes)), from rest."""
+    """The controller alone on given sensor samples ``m`` (shape (N, n_axes)), from rest; 0, or 1 when stale."""
+    if ci[CTRL_LAYOUT] != LAYOUT_ID:
+        return 1
     n_ax = ci[CTRL_N_AXES]
     cwork = cf.copy()
     scratch = np.empty(max_operators(ci))
     own = np.zeros((r.shape[0], 2 * n_ax * n_ax))
     for k in range(r.shape[0]):
         controller_step(ci, cf, cwork, scratch, own, r, m, out_v, out_w, out_u, out_yhat, out_e, k)
+    return 0
+
+
+def check_layout(status: int, kernel) -> None:
+    """Raise when a compiled kernel was built from another version of this module (``status`` 1)."""
+    if status:
+        import inspect
+
+        where = Path(inspect.getfile(kernel.py_func)).parent / "__pycache__"
+        raise ModelError(f"the compiled kernel {kernel.__name__} was cached from an older piezo_ident.control."
+                         f"realtime; delete the numba cache files (*.nbi, *.nbc) in {where} and run again")
 
 
 def replay_packed(pc: PackedController, r: np.ndarray, m: np.ndarray) -> dict:
@@ -335,5 +414,5 @@ def replay_packed(pc: PackedController, r: np.ndarray, m: np.ndarray) -> dict:
     r = np.ascontiguousarray(r, dtype=np.float64)
     m = np.ascontiguousarray(m, dtype=np.float64)
     out = {key: np.zeros(r.shape) for key in ("v", "w", "u", "yhat", "e")}
-    _replay(pc.ints, pc.floats, r, m, out["v"], out["w"], out["u"], out["yhat"], out["e"])
+    check_layout(_replay(pc.ints, pc.floats, r, m, out["v"], out["w"], out["u"], out["yhat"], out["e"]), _replay)
     return out

@@ -62,7 +62,14 @@ cross_sections = filter_sections
 
 
 def _filter(tf: dict, what: str, strictly_causal: bool, sections: bool) -> dict:
-    """One filter of the file as the C writer's parts: a direct form, or sections when ``sections``."""
+    """One filter of the file as the C writer's parts: a direct form, or sections (the file's, or when ``sections``)."""
+    if "sos" in tf:
+        rows = [[float(x) for x in row] for row in tf["sos"]]
+        if any(row[3] != 1.0 for row in rows):
+            raise ModelError(f"{what}: every second-order section needs a0 = 1")
+        if strictly_causal and not any(row[0] == 0.0 for row in rows):
+            raise ModelError(f"{what}: the internal model must be strictly causal (one section with b0 = 0)")
+        return {"sos": [x for row in rows for x in row[:3] + row[4:]], "order": 2 * len(rows)}
     b = [float(x) for x in tf["b"]]
     a = [float(x) for x in tf["a"]]
     if a[0] != 1.0:
@@ -149,8 +156,8 @@ def render_c(doc: dict, *, sha256: str, float_type: str = "double",
     sizes = {
         "OPERATORS": max(len(p["radii"]) for p in parts.values()),
         "FORWARD_OPERATORS": max([1] + [len(p["forward"]["radii"]) for p in parts.values() if "forward" in p]),
-        "INPUTS": max(1, max(len(f["b"]) - 1 for f in filters if "sos" not in f)),
-        "OUTPUTS": max(1, max(len(f["a"]) - 1 for f in filters if "sos" not in f)),
+        "INPUTS": max([1] + [len(f["b"]) - 1 for f in filters if "sos" not in f]),
+        "OUTPUTS": max([1] + [len(f["a"]) - 1 for f in filters if "sos" not in f]),
         "SECTIONS": max([1] + [len(f["sos"]) // 5 for f in filters if "sos" in f]),
     }
     sample_time_s = float(doc["sample_time"])
@@ -193,7 +200,8 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
         "Version 3, an axis with a forward model (the hysteresis model the compensator inverts): every",
         "  internal model fed by the axis takes w_k = forward(u_k) of the applied, clipped u_k instead of",
         "  v_k, and when u_k was clipped the compensator's operators move with w_k instead of v_k.",
-        "Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1.",
+        "Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1;",
+        "or (version 3) second-order sections in cascade, transposed direct form II, b0 b1 b2 a1 a2 each.",
         "Inputs must be finite: a NaN stays in the filter states until piezo_controller_reset.",
         "No malloc, no recursion, no library call; the state is one plain struct.",
     ]

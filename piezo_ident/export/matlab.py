@@ -71,6 +71,22 @@ def _delay(ax: dict):
     return d if isinstance(d, (int, float)) and not isinstance(d, bool) and d > 0 else None
 
 
+def _filter_lines(prefix: str, tf: dict) -> list:
+    """``prefix.b``/``.a``, or (version 3) ``prefix.sos``: one row [b0 b1 b2 a0 a1 a2] per section."""
+    if "sos" in tf:
+        rows = ("; ...\n    ").join(" ".join(_num(x) for x in row) for row in tf["sos"])
+        return [f"{prefix}.sos = [{rows}];"]
+    return [f"{prefix}.b = {_row(tf['b'])};", f"{prefix}.a = {_row(tf['a'])};"]
+
+
+def _tf_line(name: str, prefix: str, tf: dict) -> str:
+    """The discrete tf object of one filter (sections multiplied in cascade)."""
+    if "sos" in tf:
+        return (f"    {name} = tf(1, 1, Ts, 'Variable', 'z^-1'); for i_ = 1:size({prefix}.sos, 1), {name} = {name} * "
+                f"tf({prefix}.sos(i_, 1:3), {prefix}.sos(i_, 4:6), Ts, 'Variable', 'z^-1'); end")
+    return f"    {name} = tf({prefix}.b, {prefix}.a, Ts, 'Variable', 'z^-1');"
+
+
 def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controller",
                   source: tuple[str, str] | None = None) -> str:
     """The text of the MATLAB script for a controller document.
@@ -128,6 +144,8 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
             "%   Q_<axis>_from_<other>, Ghat_<axis>_from_<other>   their tf objects",
         ]
     lines += [
+        "% A filter given as .sos (version 3): second-order sections in cascade, one row [b0 b1 b2 a0 a1 a2]",
+        "% each (Simulink's Biquad Filter block, or Discrete Filter blocks in series).",
         "% Simulink: a Discrete Filter block with Numerator piezo_y.imc_controller.b and Denominator",
         "% piezo_y.imc_controller.a realises Q_y (the internal model likewise); the compensator is a",
         "% MATLAB Function block running step 5 below.",
@@ -184,19 +202,13 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
                 f"{v}.forward.initial_state = {_row(fwd.get('initial_state') or [0.0] * len(fwd['radii']))};",
             ]
         lines += [
-            f"{v}.imc_controller.b = {_row(a['imc_controller']['b'])};",
-            f"{v}.imc_controller.a = {_row(a['imc_controller']['a'])};",
-            f"{v}.internal_model.b = {_row(a['internal_model']['b'])};",
-            f"{v}.internal_model.a = {_row(a['internal_model']['a'])};",
         ]
+        lines += _filter_lines(f"{v}.imc_controller", a["imc_controller"])
+        lines += _filter_lines(f"{v}.internal_model", a["internal_model"])
         for o, term in crossed[ax].items():
             c = f"{v}.cross.{_ident(o, 'axis name')}"
-            lines += [
-                f"{c}.imc_controller.b = {_row(term['imc_controller']['b'])};",
-                f"{c}.imc_controller.a = {_row(term['imc_controller']['a'])};",
-                f"{c}.internal_model.b = {_row(term['internal_model']['b'])};",
-                f"{c}.internal_model.a = {_row(term['internal_model']['a'])};",
-            ]
+            lines += _filter_lines(f"{c}.imc_controller", term["imc_controller"])
+            lines += _filter_lines(f"{c}.internal_model", term["internal_model"])
         for name, num, den in _continuous_entries(a):
             key = _ident(name, "continuous-time entry")
             lines.append(f"{v}.continuous_time.{key}.num = {_row(num)};")
@@ -219,17 +231,14 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
     for ax, n in names.items():
         v = f"piezo_{n}"
         a = axes[ax]
-        lines += [
-            f"    Q_{n} = tf({v}.imc_controller.b, {v}.imc_controller.a, Ts, 'Variable', 'z^-1');",
-            f"    Ghat_{n} = tf({v}.internal_model.b, {v}.internal_model.a, Ts, 'Variable', 'z^-1');",
-        ]
+        lines += [_tf_line(f"Q_{n}", f"{v}.imc_controller", a["imc_controller"]),
+                  _tf_line(f"Ghat_{n}", f"{v}.internal_model", a["internal_model"])]
         for o in crossed[ax]:
             on = _ident(o, "axis name")
             c = f"{v}.cross.{on}"
-            lines += [
-                f"    Q_{n}_from_{on} = tf({c}.imc_controller.b, {c}.imc_controller.a, Ts, 'Variable', 'z^-1');",
-                f"    Ghat_{n}_from_{on} = tf({c}.internal_model.b, {c}.internal_model.a, Ts, 'Variable', 'z^-1');",
-            ]
+            term = crossed[ax][o]
+            lines += [_tf_line(f"Q_{n}_from_{on}", f"{c}.imc_controller", term["imc_controller"]),
+                      _tf_line(f"Ghat_{n}_from_{on}", f"{c}.internal_model", term["internal_model"])]
         entries = {_ident(name, "continuous-time entry") for name, _, _ in _continuous_entries(a)}
         for key in sorted(entries):
             lines.append(f"    {key}_{n}_c = tf({v}.continuous_time.{key}.num, {v}.continuous_time.{key}.den);")

@@ -37,8 +37,8 @@ import numpy as np
 from numba import njit
 
 from piezo_ident.errors import InputError, ModelError
-from piezo_ident.control.realtime import (CTRL_N_AXES, PackedController, clip, controller_step, max_operators,
-                                          pack_controller, weighted_plays)
+from piezo_ident.control.realtime import (CTRL_LAYOUT, CTRL_N_AXES, LAYOUT_ID, PackedController, check_layout, clip,
+                                          controller_step, max_operators, pack_controller, weighted_plays)
 
 # ---------------------------------------------------------------------------------------------- packed layout
 # plant ints: [PLANT_N_PATHS, PLANT_N_AXES] then one record of PATH_INTS per path at PLANT_HEADER + p * PATH_INTS
@@ -273,7 +273,10 @@ def _advance(pi, pf, work, hprev, xtmp, out_u, k):  # pragma: no cover - compile
 @njit(cache=True, nogil=True, error_model="numpy")
 def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
                  out_m, out_y, out_v, out_w, out_u, out_yhat, out_e):  # pragma: no cover - compiled
-    """The loop of every axis: sense, the controller's lines (control.realtime), advance the plant."""
+    """The loop of every axis: sense, the controller's lines (control.realtime), advance the plant; 0, or 1
+    when compiled against another version of control.realtime (a stale cache)."""
+    if ci[CTRL_LAYOUT] != LAYOUT_ID:
+        return 1
     n_ax = ci[CTRL_N_AXES]
     work, hprev, xtmp = _plant_state(pi, pf)
     cwork = cf.copy()
@@ -283,6 +286,7 @@ def _closed_loop(pi, pf, ci, cf, r, d, noise, quantum,
         _sense(pi, pf, work, hprev, d, noise, quantum, out_m, out_y, k)
         controller_step(ci, cf, cwork, scratch, own, r, out_m, out_v, out_w, out_u, out_yhat, out_e, k)
         _advance(pi, pf, work, hprev, xtmp, out_u, k)
+    return 0
 
 
 def _as_columns(x, axes: tuple, n: int | None, what: str) -> np.ndarray:
@@ -332,8 +336,10 @@ def run_packed(plant: PackedPlant, controller: PackedController, r: np.ndarray, 
         raise ModelError(f"the packed controller's axes {list(controller.axes)} are not the plant's "
                          f"{list(plant.axes)}")
     out = {name: np.zeros(r.shape) for name in ("m", "y_true", "v", "w", "u", "yhat", "e")}
-    _closed_loop(plant.ints, plant.floats, controller.ints, controller.floats, r, d, noise_um,
-                 float(quantum_um), out["m"], out["y_true"], out["v"], out["w"], out["u"], out["yhat"], out["e"])
+    status = _closed_loop(plant.ints, plant.floats, controller.ints, controller.floats, r, d, noise_um,
+                          float(quantum_um), out["m"], out["y_true"], out["v"], out["w"], out["u"], out["yhat"],
+                          out["e"])
+    check_layout(status, _closed_loop)
     return out
 
 
