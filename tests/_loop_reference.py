@@ -243,10 +243,12 @@ def reference_replay(doc, r, m):
     filt = {}   # (axis, name) -> (b, a, input signal name, input axis)
     for a in axes:
         ax = doc["axes"][a]
-        filt[(a, "G")] = tf(ax["internal_model"]) + ("w", a)     # version 3: w (v without forward)
+        if "internal_model" in ax:
+            filt[(a, "G")] = tf(ax["internal_model"]) + ("w", a)     # version 3: w (v without forward)
         filt[(a, "Q")] = tf(ax["imc_controller"]) + ("e", a)
         for o, term in (ax.get("cross") or {}).items():
-            filt[(a, "Gx", o)] = tf(term["internal_model"]) + ("w", o)
+            if "internal_model" in term:
+                filt[(a, "Gx", o)] = tf(term["internal_model"]) + ("w", o)
             filt[(a, "Qx", o)] = tf(term["imc_controller"]) + ("e", o)
     sig = {name: {a: [0.0] * n for a in axes} for name in ("v", "w", "e", "yhat", "u")}
     own = {key: [0.0] * n for key in filt}
@@ -304,6 +306,10 @@ def reference_replay(doc, r, m):
 
     for k in range(n):
         for a in axes:                                   # lines 1-3, every axis
+            if doc.get("feedback", True) is False:      # version 3, feedforward only: e_k = r_k
+                sig["yhat"][a][k] = 0.0
+                sig["e"][a][k] = float(r[a][k])
+                continue
             yh = output((a, "G"), k)
             for o in axes:
                 if (a, "Gx", o) in filt:

@@ -71,32 +71,37 @@ class CrossTerm:
     """
 
     imc_controller: DiscreteTF
-    internal_model: DiscreteTF
+    internal_model: DiscreteTF | None
     extra: dict = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         for key in _CROSS_KEYS:
-            if not isinstance(getattr(self, key), DiscreteTF):
+            if not isinstance(getattr(self, key), DiscreteTF) and not (key == "internal_model" and
+                                                                       self.internal_model is None):
                 raise ModelError(f"the cross {key} must be a discrete transfer function")
-        if not self.internal_model.is_strictly_causal:
+        if self.internal_model is not None and not self.internal_model.is_strictly_causal:
             raise ModelError(f"the cross internal model must be strictly causal: its b[0] is "
                              f"{self.internal_model.b[0]:g}, not exactly 0")
         for key in _CROSS_KEYS:
-            _check_stable(getattr(self, key), f"cross {key}")
+            if getattr(self, key) is not None:
+                _check_stable(getattr(self, key), f"cross {key}")
         clash = set(self.extra) & set(_CROSS_KEYS)
         if clash:
             raise ModelError(f"extra keys {sorted(clash)} clash with the cross terms' keys")
 
     def to_dict(self) -> dict:
-        d = {"imc_controller": self.imc_controller.to_dict(), "internal_model": self.internal_model.to_dict()}
+        d = {"imc_controller": self.imc_controller.to_dict()}
+        if self.internal_model is not None:
+            d["internal_model"] = self.internal_model.to_dict()
         d.update(self.extra)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "CrossTerm":
-        return cls(DiscreteTF.from_dict(d["imc_controller"]), DiscreteTF.from_dict(d["internal_model"]),
+        g = d.get("internal_model")
+        return cls(DiscreteTF.from_dict(d["imc_controller"]), None if g is None else DiscreteTF.from_dict(g),
                    extra={k: v for k, v in d.items() if k not in _CROSS_KEYS})
-_TOP_KEYS = ("schema", "version", "producer", "sample_time", "axes")
+_TOP_KEYS = ("schema", "version", "producer", "sample_time", "axes", "feedback")
 
 
 @dataclass(frozen=True)
@@ -112,8 +117,9 @@ class AxisController:
         ``(low, high)`` amplifier limits in V, ``low < high``.
     imc_controller : DiscreteTF
         ``Q(z)``: error e (µm) to compensator input v (µm); stable.
-    internal_model : DiscreteTF
+    internal_model : DiscreteTF or None
         ``Ĝ(z)``: v (µm) to predicted sensor sample yhat (µm); strictly causal (``b[0] == 0``), stable.
+        None exactly when the controller is feedforward only (``feedback=False``, version 3).
     extra : dict
         Free keys written next to the keys of docs/realtime-loop.md (continuous-time forms, design inputs, ...).
     cross : dict
@@ -136,7 +142,7 @@ class AxisController:
     compensator: PIModel
     voltage_limits_v: tuple[float, float]
     imc_controller: DiscreteTF
-    internal_model: DiscreteTF
+    internal_model: DiscreteTF | None
     extra: dict = field(default_factory=dict, compare=False, repr=False)
     cross: dict = field(default_factory=dict)
     forward: PIModel | None = None
@@ -157,11 +163,14 @@ class AxisController:
             raise ModelError("voltage_limits must be two numbers [low, high] in V") from None
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ModelError(f"voltage_limits must be finite with low < high, not [{lo:g}, {hi:g}] V")
-        if not self.internal_model.is_strictly_causal:
+        if self.internal_model is not None and not self.internal_model.is_strictly_causal:
             raise ModelError(f"the internal model must be strictly causal: its b[0] is "
                              f"{self.internal_model.b[0]:g}, not exactly 0")
         for key in ("imc_controller", "internal_model"):
-            _check_stable(getattr(self, key), key)
+            if key == "imc_controller" and not isinstance(self.imc_controller, DiscreteTF):
+                raise ModelError("the imc_controller must be a discrete transfer function")
+            if getattr(self, key) is not None:
+                _check_stable(getattr(self, key), key)
         clash = set(self.extra) & set(_AXIS_KEYS)
         if clash:
             raise ModelError(f"extra keys {sorted(clash)} clash with CONTROLLER.json's own axis keys")
@@ -191,11 +200,12 @@ class AxisController:
             a version-1 axis.  With cross terms also ``"cross": {other axis: {"imc_controller": Q_ao,
             "internal_model": Ĝ_ao}}``.
         """
-        tfs = {"imc_controller": self.imc_controller.to_tf(sample_time_s),
-               "internal_model": self.internal_model.to_tf(sample_time_s)}
+        tfs = {"imc_controller": self.imc_controller.to_tf(sample_time_s)}
+        if self.internal_model is not None:
+            tfs["internal_model"] = self.internal_model.to_tf(sample_time_s)
         if self.cross:
-            tfs["cross"] = {o: {key: getattr(t, key).to_tf(sample_time_s) for key in _CROSS_KEYS}
-                            for o, t in self.cross.items()}
+            tfs["cross"] = {o: {key: getattr(t, key).to_tf(sample_time_s) for key in _CROSS_KEYS
+                                if getattr(t, key) is not None} for o, t in self.cross.items()}
         return tfs
 
     def to_dict(self) -> dict:
@@ -206,8 +216,9 @@ class AxisController:
                             "offset": float(c.offset) + 0.0, "initial_state": [float(x) for x in c.initial_state]},
             "voltage_limits": [float(v) for v in self.voltage_limits_v],
             "imc_controller": self.imc_controller.to_dict(),
-            "internal_model": self.internal_model.to_dict(),
         }
+        if self.internal_model is not None:
+            d["internal_model"] = self.internal_model.to_dict()
         if self.cross:
             d["cross"] = {o: t.to_dict() for o, t in self.cross.items()}
         if self.forward is not None:
@@ -236,7 +247,8 @@ class AxisController:
                 initial_state=fwd.get("initial_state"), input_unit="V", output_unit="um")
             return cls(compensator=compensator, voltage_limits_v=tuple(d["voltage_limits"]),
                        imc_controller=DiscreteTF.from_dict(d["imc_controller"]),
-                       internal_model=DiscreteTF.from_dict(d["internal_model"]),
+                       internal_model=(DiscreteTF.from_dict(d["internal_model"]) if "internal_model" in d
+                                       else None),
                        extra={k: v for k, v in d.items() if k not in _AXIS_KEYS}, cross=cross, forward=forward)
         except ModelError as exc:
             raise ModelError(f"{where}: {exc}") from None
@@ -276,14 +288,29 @@ class Controller:
         Free top-level keys (design, producer details, ...).
     producer : str, optional
         Who made the file ("piezo-ident X.Y.Z"); a file read back keeps its own.
+    feedback : bool
+        False: feedforward only (version 3, no sensor): lines 1-3 are skipped, ``e_k = r_k``, and no axis has
+        an internal model.
     """
 
     sample_time_s: float
     axes: dict
     extra: dict = field(default_factory=dict, compare=False, repr=False)
     producer: str | None = field(default=None, compare=False, repr=False)
+    feedback: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.feedback, bool):
+            raise ModelError("feedback must be true or false")
+        for name, ax in self.axes.items():
+            models = [ax.internal_model] + [t.internal_model for t in ax.cross.values()] \
+                if isinstance(ax, AxisController) else []
+            if self.feedback and any(g is None for g in models):
+                raise ModelError(f"axis {name} of the controller has no internal model; a controller without a "
+                                 f"sensor says feedback false")
+            if not self.feedback and any(g is not None for g in models):
+                raise ModelError(f"axis {name} of a feedforward-only controller (feedback false) has an internal "
+                                 f"model; without a sensor there is none")
         ts = float(self.sample_time_s)
         if not (math.isfinite(ts) and ts > 0):
             raise ModelError(f"the controller sample time must be positive, not {self.sample_time_s!r}")
@@ -317,15 +344,15 @@ class Controller:
 
     @property
     def uses_version_3(self) -> bool:
-        """True when an axis carries ``forward`` or a filter is in sections (docs/realtime-loop.md, version 3)."""
+        """True when feedforward only, an axis carries ``forward`` or a filter is in sections (version 3)."""
         def filters(ax):
-            yield ax.imc_controller
-            yield ax.internal_model
-            for t in ax.cross.values():
-                yield t.imc_controller
-                yield t.internal_model
+            for f in [ax.imc_controller, ax.internal_model] + [g for t in ax.cross.values()
+                                                               for g in (t.imc_controller, t.internal_model)]:
+                if f is not None:
+                    yield f
 
-        return any(ax.forward is not None or any(f.is_sections for f in filters(ax)) for ax in self.axes.values())
+        return (not self.feedback or any(ax.forward is not None or any(f.is_sections for f in filters(ax))
+                                         for ax in self.axes.values()))
 
     @property
     def is_mimo(self) -> bool:
@@ -342,6 +369,8 @@ class Controller:
             "sample_time": self.sample_time_s,
             "axes": {name: ax.to_dict() for name, ax in self.axes.items()},
         }
+        if not self.feedback:
+            d["feedback"] = False
         d.update(self.extra)
         return d
 
@@ -388,6 +417,9 @@ class Controller:
         if version in (1, 2) and forwarded:
             raise ModelError(f"{source} says version {version} but axis {forwarded[0]} has a forward model; a "
                              f"controller with the limits in the loop is version 3")
+        if version in (1, 2) and d.get("feedback") is False:
+            raise ModelError(f"{source} says version {version} but feedback false; a feedforward-only controller "
+                             f"is version 3")
         sectioned = sorted(n for n, ax in axes_doc.items() if isinstance(ax, dict) and _has_sections(ax))
         if version in (1, 2) and sectioned:
             raise ModelError(f"{source} says version {version} but axis {sectioned[0]} has a filter in second-order "
@@ -398,7 +430,8 @@ class Controller:
         extra = {k: v for k, v in d.items() if k not in _TOP_KEYS}
         producer = d.get("producer") if isinstance(d.get("producer"), str) else None
         try:
-            return cls(sample_time_s=float(d["sample_time"]), axes=axes, extra=extra, producer=producer)
+            return cls(sample_time_s=float(d["sample_time"]), axes=axes, extra=extra, producer=producer,
+                       feedback=d.get("feedback", True) is not False)
         except ModelError as exc:
             raise ModelError(f"{source}: {exc}") from None
 

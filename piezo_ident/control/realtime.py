@@ -8,6 +8,7 @@ This module is the project's one definition of the lines of docs/realtime-loop.m
 
 Per sample ``k``, for axes ``a = 0 .. N-1`` (in the controller's order)::
 
+    (feedback false, version 3: lines 1-3 skipped, e_a = r_a, no internal model)
     2.-3. for every a:  yhat_a = G[a][a](v_a) + sum_{o != a, present} G[a][o](v_o)   (samples up to k-1)
                         e_a = r_a - (m_a - yhat_a)
     4.-5. for every a:  v_a = Q[a][a](e_a) + sum_{o != a, present} Q[a][o](e_o)
@@ -40,11 +41,12 @@ from piezo_ident.models.play import play
 # ---------------------------------------------------------------------------------------------- packed layout
 #: a fingerprint of this module's source: numba caches a compiled kernel by its own file only, so a kernel of
 #: another module that inlines these lines (simulate.loop._closed_loop) is stale after an edit here; packed
-#: arrays carry the fingerprint and a kernel compiled with another one refuses them (see check_layout)
+#: arrays carry the fingerprint; a kernel compiled with another one refuses them, and is recompiled once
 LAYOUT_ID = zlib.crc32(Path(__file__).read_bytes())
 CTRL_N_AXES = 0
 CTRL_LAYOUT = 1
-CTRL_HEADER = 2
+CTRL_FEEDBACK = 2         # 0: feedforward only (version 3): no sensor, e_k = r_k, no internal models
+CTRL_HEADER = 3
 # one axis: its compensator and voltage limits
 AXIS_N_OPS = 0            # compensator play operators n
 AXIS_RADII = 1            # float offsets: radii[n]
@@ -87,6 +89,8 @@ def _put(floats: list[float], values) -> int:
 
 def _filter_record(floats: list[float], tf) -> list[int]:
     rec = [0] * FILTER_INTS
+    if tf is None:                      # no filter (a feedforward controller's internal model): never read
+        return rec
     if tf.sos is not None:
         sos = np.asarray(tf.sos)
         rec[FILTER_NSEC] = int(sos.shape[0])
@@ -172,6 +176,7 @@ def pack_controller(controller, axes=None) -> PackedController:
     ints = [0] * (CTRL_HEADER + n * AXIS_INTS + n * n * TERM_INTS)
     ints[CTRL_N_AXES] = n
     ints[CTRL_LAYOUT] = LAYOUT_ID
+    ints[CTRL_FEEDBACK] = int(getattr(controller, "feedback", True))
     floats: list[float] = []
     for a, name in enumerate(names):
         c = controller.axes[name]
@@ -342,8 +347,12 @@ def controller_step(ci, cf, cwork, scratch, own, r, m, out_v, out_w, out_u, out_
     ``forward`` the forward model at the applied voltage (version 3).
     """
     n_ax = ci[CTRL_N_AXES]
+    if not ci[CTRL_FEEDBACK]:           # feedforward only: lines 1-3 skipped, e_k = r_k
+        for a in range(n_ax):
+            out_yhat[k, a] = 0.0
+            out_e[k, a] = r[k, a]
     # 2.-3. the prediction and the error of every axis (a cross Q needs the other axis's e_k)
-    for a in range(n_ax):
+    for a in range(n_ax if ci[CTRL_FEEDBACK] else 0):
         col = 2 * (a * n_ax + a) + 1
         yhat = predict(cf, ci, cwork, term_record(ci, a, a) + TERM_G, out_w, own, k, a, col)
         own[k, col] = yhat
@@ -371,7 +380,7 @@ def controller_step(ci, cf, cwork, scratch, own, r, m, out_v, out_w, out_u, out_
         out_v[k, a] = vk
         out_u[k, a] = compensate(cf, ci, cwork, scratch, axis_record(ci, a), vk, out_w, k, a)
     # the internal models in sections take this sample's w (a direct form reads it from out_w's history)
-    for a in range(n_ax):
+    for a in range(n_ax if ci[CTRL_FEEDBACK] else 0):
         for o in range(n_ax):
             rec = term_record(ci, a, o)
             if ci[rec + TERM_PRESENT] and ci[rec + TERM_G + FILTER_NSEC]:
@@ -414,5 +423,8 @@ def replay_packed(pc: PackedController, r: np.ndarray, m: np.ndarray) -> dict:
     r = np.ascontiguousarray(r, dtype=np.float64)
     m = np.ascontiguousarray(m, dtype=np.float64)
     out = {key: np.zeros(r.shape) for key in ("v", "w", "u", "yhat", "e")}
-    check_layout(_replay(pc.ints, pc.floats, r, m, out["v"], out["w"], out["u"], out["yhat"], out["e"]), _replay)
+    args = (pc.ints, pc.floats, r, m, out["v"], out["w"], out["u"], out["yhat"], out["e"])
+    if _replay(*args):
+        _replay.recompile()
+        check_layout(_replay(*args), _replay)
     return out

@@ -114,7 +114,8 @@ def _axis_parts(doc: dict, axis: str, names: list, float_type: str) -> dict:
             continue
         where = f"axis {axis}" + ("" if o == axis else f", cross terms from {o}")
         parts["q"][o] = _filter(term["imc_controller"], where, False, float_type == "float" and o != axis)
-        parts["g"][o] = _filter(term["internal_model"], where, True, False)
+        if "internal_model" in term:                 # none without a sensor (feedback false, version 3)
+            parts["g"][o] = _filter(term["internal_model"], where, True, False)
     return parts
 
 
@@ -162,6 +163,8 @@ def render_c(doc: dict, *, sha256: str, float_type: str = "double",
     }
     sample_time_s = float(doc["sample_time"])
     comment = _header_comment(doc, sha256, real, source, sample_time_s, parts)
+    feedback = doc.get("feedback", True) is not False
+    sizes["FEEDBACK"] = int(feedback)
     return {"piezo_controller.h": _header(comment, real, sizes, sample_time_s, sha256, names),
             "piezo_controller.c": _source(comment, real, parts, names)}
 
@@ -183,7 +186,8 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
     ]
     for i, (ax, p) in enumerate(parts.items()):
         others = [o for o in p["q"] if o != ax]
-        lines.append(f"  {i}: {ax}, {len(p['radii'])}, {p['q'][ax]['order']}, {p['g'][ax]['order']}, "
+        g_order = p["g"][ax]["order"] if ax in p["g"] else "none"
+        lines.append(f"  {i}: {ax}, {len(p['radii'])}, {p['q'][ax]['order']}, {g_order}, "
                      f"{', '.join(others) if others else 'none'}")
     lines += [
         "",
@@ -197,6 +201,7 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
         "  5. p_i = max(v_k - radius_i, min(v_k + radius_i, p_i)),",
         "     u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);",
         "  6. apply u_k, held until sample k+1.",
+        "Version 3, feedback false (PIEZO_CONTROLLER_FEEDBACK 0): no sensor, lines 1-3 skipped, e_k = r_k.",
         "Version 3, an axis with a forward model (the hysteresis model the compensator inverts): every",
         "  internal model fed by the axis takes w_k = forward(u_k) of the applied, clipped u_k instead of",
         "  v_k, and when u_k was clipped the compensator's operators move with w_k instead of v_k.",
@@ -209,7 +214,10 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
 
 
 def _header(comment: str, real: str, sizes: dict, sample_time_s: float, sha256: str, names: list) -> str:
+    feedback = sizes.pop("FEEDBACK", 1)
     defines = "\n".join(f"#define PIEZO_CONTROLLER_MAX_{k} {v}" for k, v in sizes.items())
+    defines += ("\n\n/* 1: the IMC loop with a sensor; 0: feedforward only (version 3): m is not read, e = r. */"
+                f"\n#define PIEZO_CONTROLLER_FEEDBACK {feedback}")
     axes = "\n".join(f"#define PIEZO_CONTROLLER_AXIS_{ax} {i}" for i, ax in enumerate(names))
     legacy = ""
     if sorted(names) == ["y", "z"]:
@@ -497,8 +505,10 @@ void piezo_controller_reset(piezo_controller_state_t *s)
 void piezo_controller_step_axes(piezo_controller_state_t *s, const REAL r[N_AXES], const REAL m[N_AXES],
                                 REAL u[N_AXES])
 {
-    REAL e[N_AXES], v[N_AXES], w[N_AXES], g[N_AXES][N_AXES];
+    REAL e[N_AXES], v[N_AXES], w[N_AXES];
     size_t a, o;
+#if PIEZO_CONTROLLER_FEEDBACK
+    REAL g[N_AXES][N_AXES];
 
     /* 2.-3. the prediction (own internal model, then every cross one) and the error of every axis */
     for (a = 0; a < N_AXES; ++a) {
@@ -515,6 +525,13 @@ void piezo_controller_step_axes(piezo_controller_state_t *s, const REAL r[N_AXES
         }
         e[a] = r[a] - (m[a] - yhat);
     }
+#else
+    /* feedforward only: no sensor, lines 1-3 skipped */
+    (void)m;
+    for (a = 0; a < N_AXES; ++a) {
+        e[a] = r[a];
+    }
+#endif
     /* 4.-5. v (own IMC controller, then every cross one) and the voltage of every axis */
     for (a = 0; a < N_AXES; ++a) {
         const axis_params_t *P = &params[a];
@@ -531,6 +548,7 @@ void piezo_controller_step_axes(piezo_controller_state_t *s, const REAL r[N_AXES
         }
         u[a] = compensate(P, S, v[a], &w[a]);
     }
+#if PIEZO_CONTROLLER_FEEDBACK
     /* the internal models take this sample's w (v, or the forward model at u) */
     for (a = 0; a < N_AXES; ++a) {
         for (o = 0; o < N_AXES; ++o) {
@@ -539,6 +557,9 @@ void piezo_controller_step_axes(piezo_controller_state_t *s, const REAL r[N_AXES
             }
         }
     }
+#else
+    (void)w;
+#endif
 }
 """
 

@@ -167,6 +167,11 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
             "%   every axis's e_k (line 3) is formed before any v_k. Each Discrete Filter block keeps its own",
             "%   state: add the outputs of the blocks, do not feed one filter the sum.",
         ]
+    if doc.get("feedback", True) is False:
+        lines += [
+            "% Version 3, feedback = false: feedforward only, no sensor. Lines 1-3 are skipped and e_k = r_k:",
+            "%   the imc_controller filters the reference, then the compensator (line 5); no internal model.",
+        ]
     if any("forward" in a for a in axes.values()):
         lines += [
             "% Version 3 (an axis with .forward, the hysteresis model the compensator inverts): every internal",
@@ -179,6 +184,8 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
         f"Ts = {_num(ts)};",
         "",
     ]
+    if doc.get("feedback", True) is False:
+        lines[-1:-1] = ["piezo_feedback = false;"]
     for ax, n in names.items():
         a = axes[ax]
         comp = a["compensator"]
@@ -204,11 +211,13 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
         lines += [
         ]
         lines += _filter_lines(f"{v}.imc_controller", a["imc_controller"])
-        lines += _filter_lines(f"{v}.internal_model", a["internal_model"])
+        if "internal_model" in a:
+            lines += _filter_lines(f"{v}.internal_model", a["internal_model"])
         for o, term in crossed[ax].items():
             c = f"{v}.cross.{_ident(o, 'axis name')}"
             lines += _filter_lines(f"{c}.imc_controller", term["imc_controller"])
-            lines += _filter_lines(f"{c}.internal_model", term["internal_model"])
+            if "internal_model" in term:
+                lines += _filter_lines(f"{c}.internal_model", term["internal_model"])
         for name, num, den in _continuous_entries(a):
             key = _ident(name, "continuous-time entry")
             lines.append(f"{v}.continuous_time.{key}.num = {_row(num)};")
@@ -231,14 +240,16 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
     for ax, n in names.items():
         v = f"piezo_{n}"
         a = axes[ax]
-        lines += [_tf_line(f"Q_{n}", f"{v}.imc_controller", a["imc_controller"]),
-                  _tf_line(f"Ghat_{n}", f"{v}.internal_model", a["internal_model"])]
+        lines.append(_tf_line(f"Q_{n}", f"{v}.imc_controller", a["imc_controller"]))
+        if "internal_model" in a:
+            lines.append(_tf_line(f"Ghat_{n}", f"{v}.internal_model", a["internal_model"]))
         for o in crossed[ax]:
             on = _ident(o, "axis name")
             c = f"{v}.cross.{on}"
             term = crossed[ax][o]
-            lines += [_tf_line(f"Q_{n}_from_{on}", f"{c}.imc_controller", term["imc_controller"]),
-                      _tf_line(f"Ghat_{n}_from_{on}", f"{c}.internal_model", term["internal_model"])]
+            lines.append(_tf_line(f"Q_{n}_from_{on}", f"{c}.imc_controller", term["imc_controller"]))
+            if "internal_model" in term:
+                lines.append(_tf_line(f"Ghat_{n}_from_{on}", f"{c}.internal_model", term["internal_model"]))
         entries = {_ident(name, "continuous-time entry") for name, _, _ in _continuous_entries(a)}
         for key in sorted(entries):
             lines.append(f"    {key}_{n}_c = tf({v}.continuous_time.{key}.num, {v}.continuous_time.{key}.den);")

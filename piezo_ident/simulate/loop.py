@@ -336,10 +336,12 @@ def run_packed(plant: PackedPlant, controller: PackedController, r: np.ndarray, 
         raise ModelError(f"the packed controller's axes {list(controller.axes)} are not the plant's "
                          f"{list(plant.axes)}")
     out = {name: np.zeros(r.shape) for name in ("m", "y_true", "v", "w", "u", "yhat", "e")}
-    status = _closed_loop(plant.ints, plant.floats, controller.ints, controller.floats, r, d, noise_um,
-                          float(quantum_um), out["m"], out["y_true"], out["v"], out["w"], out["u"], out["yhat"],
-                          out["e"])
-    check_layout(status, _closed_loop)
+    args = (plant.ints, plant.floats, controller.ints, controller.floats, r, d, noise_um, float(quantum_um),
+            out["m"], out["y_true"], out["v"], out["w"], out["u"], out["yhat"], out["e"])
+    if _closed_loop(*args):
+        # compiled (and cached) against another control.realtime: numba keys the cache by this file only
+        _closed_loop.recompile()
+        check_layout(_closed_loop(*args), _closed_loop)
     return out
 
 
