@@ -451,7 +451,7 @@ static REAL compensate(const axis_params_t *P, piezo_controller_axis_state_t *S,
     REAL before[PIEZO_CONTROLLER_MAX_OPERATORS];
     REAL u, uc;
     size_t i;
-    for (i = 0; i < P->n_operators; ++i) {
+    for (i = 0; P->n_forward > 0 && i < P->n_operators; ++i) {
         before[i] = S->p[i];
     }
     u = plays(P->n_operators, P->radii, P->weights, S->p, v, P->offset);
