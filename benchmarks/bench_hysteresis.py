@@ -171,9 +171,8 @@ def run_cli(cli: list[str], repeat: int = 3) -> dict:
     """``fit-hysteresis`` as the demo runs it (dynamics in MODEL.json, --validate), fresh processes.
 
     The baseline imports what the fit needs (numpy, numba and a kernel from its cache, pandas,
-    scipy.optimize, and cvxpy the way the fit imports it: without scipy.stats, see
-    :func:`piezo_ident.identify.hysteresis.weights.prefetch_solver`): the floor no fit can go below, as the
-    fit imports cvxpy beside its numerical work.
+    scipy.optimize, and cvxpy, which the fit imports where the constrained solve needs it): the floor no
+    fit can go below.
 
     Returns
     -------
@@ -184,7 +183,7 @@ def run_cli(cli: list[str], repeat: int = 3) -> dict:
     data = ROOT / "datasets" / "paper-cantilever"
     env_cmd = [sys.executable, "-c", "import os; os.environ.setdefault('OPENBLAS_NUM_THREADS', '1'); "
                "import numpy as np, pandas, scipy.optimize; from piezo_ident.models.play import play_bank; "
-               "from piezo_ident.identify.hysteresis.weights import _import_cvxpy_lean; _import_cvxpy_lean(); "
+               "import cvxpy; "
                "play_bank(np.zeros(3), np.zeros(1))"]
     with tempfile.TemporaryDirectory(prefix="bench_hysteresis_") as tmp:
         model = Path(tmp) / "model.json"

@@ -54,9 +54,9 @@ def emit(summary: dict, as_json: bool, text: str | None = None) -> None:
     if as_json:
         from piezo_ident.io.files import to_json_types
 
-        click.echo(json.dumps(to_json_types(summary), allow_nan=False))
+        say(json.dumps(to_json_types(summary), allow_nan=False))
     elif text:
-        click.echo(text)
+        say(text)
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
@@ -72,6 +72,11 @@ class PiezoGroup(click.Group):
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except OSError as exc:      # invoke handles the commands' own: this is click printing --help or --version
+            failed = _stdout_failure(exc, outside_command=True)
+            if failed is None:
+                raise
+            sys.exit(failed)
         except click.exceptions.NoArgsIsHelpError as exc:
             click.echo(exc.ctx.get_help(), err=True)
             sys.exit(2)
@@ -114,19 +119,50 @@ class PiezoGroup(click.Group):
 BROKEN_PIPE_EXIT = 1
 
 
+class StandardOutputError(OSError):
+    """Writing what a command says (:func:`say`, its ``--help``) failed: the standard output, not a file."""
+
+
+class PiezoCommand(click.Command):
+    """A command whose ``--help``, printed while its arguments are parsed, fails as :class:`StandardOutputError`
+    when the standard output does (parsing itself opens no file: click words its own file errors)."""
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        try:
+            return super().make_context(info_name, args, parent=parent, **extra)
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            raise StandardOutputError(exc.errno, exc.strerror) from exc
+
+
+def say(text: str) -> None:
+    """``click.echo(text)`` on the standard output; its failure raised as :class:`StandardOutputError`."""
+    try:
+        click.echo(text)
+    except BrokenPipeError:
+        raise
+    except OSError as exc:
+        raise StandardOutputError(exc.errno, exc.strerror) from exc
+
+
 def stdout_failure(exc: OSError) -> int | None:
     """The exit code when ``exc`` is the standard output failing (else None), after saying so.
 
     A closed pipe (``piezo-ident demo | head -1``) ends quietly with :data:`BROKEN_PIPE_EXIT`; any other
-    failure of the standard output (a full disk behind ``> file``) gets one sentence on the standard error and
-    exit 1: the files the command wrote are whole, what it printed is not.  Either way the standard output is
-    pointed at the null device, so that nothing tries to write the rest of it again on the way out.
+    failure of the standard output (a full disk behind ``> file``: :class:`StandardOutputError`, or an
+    ``OSError`` while click printed ``--help``/``--version``, ``outside_command``) gets one sentence on the
+    standard error and exit 1: the files the command wrote are whole, what it printed is not.  Either way the
+    standard output is pointed at the null device, so that nothing tries to write the rest of it again on the
+    way out.
     """
-    import os
+    return _stdout_failure(exc, outside_command=False)
 
+
+def _stdout_failure(exc: OSError, outside_command: bool) -> int | None:
     if isinstance(exc, BrokenPipeError):
         code = BROKEN_PIPE_EXIT
-    elif getattr(exc, "filename", None) is None and _raised_writing_output(exc):
+    elif isinstance(exc, StandardOutputError) or outside_command and getattr(exc, "filename", None) is None:
         try:
             click.echo(f"Error: cannot write to the standard output: {exc.strerror or exc}.", err=True)
         except OSError:
@@ -134,20 +170,19 @@ def stdout_failure(exc: OSError) -> int | None:
         code = 1
     else:
         return None
+    silence_stdout()
+    return code
+
+
+def silence_stdout() -> None:
+    """Point the standard output at the null device (after it failed: nothing is written to it again)."""
+    import os
+
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
     except (OSError, ValueError):
         pass
-    return code
-
-
-def _raised_writing_output(exc: BaseException) -> bool:
-    """Whether ``exc`` came from writing what the command says (``click.echo``), not from a file."""
-    import traceback
-
-    return any(frame.f_code.co_name == "echo" and "click" in frame.f_code.co_filename
-               for frame, _ in traceback.walk_tb(exc.__traceback__))
 
 
 def _fail(ctx: click.Context, message: str) -> None:

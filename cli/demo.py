@@ -6,10 +6,10 @@ import time
 
 import click
 
-from .common import emit, json_option
+from .common import PiezoCommand, emit, json_option, say
 
 
-@click.command("demo")
+@click.command("demo", cls=PiezoCommand)
 @click.option("-o", "--out", "out_dir", default="piezo-ident-demo", show_default=True, type=click.Path(file_okay=False),
               metavar="DIR", help="Where model.json, controller.json and the report go.")
 @click.option("--dataset", "dataset_dir", default=None, type=click.Path(file_okay=False, exists=True), metavar="DIR",
@@ -48,7 +48,7 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
 
     t0 = time.perf_counter()
     say = (lambda line: None) if as_json else (
-        lambda line: click.echo(f"[{time.perf_counter() - t0:5.1f} s] {line}"))
+        lambda line: say(f"[{time.perf_counter() - t0:5.1f} s] {line}"))
     out = Path(out_dir)
     with tempfile.TemporaryDirectory(prefix="piezo-ident-demo-") as tmp:
         data = Path(dataset_dir) if dataset_dir else None

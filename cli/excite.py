@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import click
 
-from .common import emit, json_option
+from .common import PiezoCommand, emit, json_option
 
 
 def _axes(value: str) -> tuple[str, ...]:
     return tuple(a.strip() for a in str(value).split(",") if a.strip())
 
 
-@click.command("excite")
+@click.command("excite", cls=PiezoCommand)
 @click.option("-o", "--output", "plan_dir", required=True, type=click.Path(), metavar="PLAN_DIR",
               help="New (or empty) directory for the experiment files and plan.json.")
 @click.option("--sample-time", "sample_time_s", type=float, default=2e-4, show_default=True, metavar="T",

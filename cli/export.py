@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import click
 
-from .common import emit, json_option
+from .common import PiezoCommand, emit, json_option
 
 
-@click.command("export")
+@click.command("export", cls=PiezoCommand)
 @click.argument("controller_path", metavar="CONTROLLER.json", type=click.Path(dir_okay=False))
 @click.option("--format", "fmt", type=click.Choice(["json", "c", "matlab"]), required=True,
               help="c: piezo_controller.h/.c (PATH is a directory); matlab: a .m script; json: the file normalised.")

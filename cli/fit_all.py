@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import click
 
-from .common import emit, json_option
+from .common import PiezoCommand, emit, json_option
 
 
-@click.command("fit-all")
+@click.command("fit-all", cls=PiezoCommand)
 @click.argument("plan_dir", metavar="PLAN_DIR", type=click.Path())
 @click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",
               help="Model file to write (an existing one is merged: the fitted sections replace theirs).")

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import click
 
-from .common import AXIS, emit, json_option, recording_options
+from .common import PiezoCommand, AXIS, emit, json_option, recording_options
 
 
-@click.command("fit-dynamics")
+@click.command("fit-dynamics", cls=PiezoCommand)
 @click.argument("data", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("--axis", type=AXIS, required=True, help="Output axis whose column is fitted.")
 @click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import click
 
-from .common import AXIS, emit, json_option, recording_options
+from .common import PiezoCommand, AXIS, emit, json_option, recording_options
 
 
-@click.command("fit-hysteresis")
+@click.command("fit-hysteresis", cls=PiezoCommand)
 @click.argument("data", type=click.Path(dir_okay=False))
 @click.option("--axis", type=AXIS, required=True, help="Output axis of the path.")
 @click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False),

@@ -18,7 +18,7 @@ import click  # noqa: E402
 
 from piezo_ident import __version__  # noqa: E402
 
-from .common import PiezoGroup
+from .common import BROKEN_PIPE_EXIT, PiezoGroup
 from .demo import demo
 from .excite import excite
 from .export import export
@@ -54,16 +54,12 @@ for _cmd in (fit_hysteresis, fit_dynamics, synth_imc, validate, export, demo, ex
 
 
 def run() -> None:
-    """The console script: :func:`main`, then the process ends without Python's tear-down of everything the
-    command loaded (half a second to a second after a fit or the demo, which the user would wait for).
-
-    Every file a command writes is written and closed (atomically) before it returns, and its temporary
-    folders are removed by then; what it printed is flushed here.  An exception click does not turn into
-    an exit takes the usual way out (its traceback).
-    """
+    """The console script: :func:`main`, with a reader of the standard output that went away (``piezo-ident
+    demo | head -1``) or a full disk behind it ending the command quietly (exit 1) instead of with a traceback
+    at the interpreter's exit.  The process then ends the usual way (Python's own tear-down)."""
     import sys
 
-    from .common import stdout_failure
+    from .common import silence_stdout, stdout_failure
 
     try:
         main()
@@ -78,12 +74,12 @@ def run() -> None:
         code = stdout_failure(exc)
         if code is None:
             raise
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):   # a closed pipe (piezo-ident ... | head): nothing more to say
-            pass
-    os._exit(code)
+    try:
+        sys.stdout.flush()
+    except (OSError, ValueError):               # a closed pipe: nothing more to say, and nothing at exit either
+        silence_stdout()
+        code = code or BROKEN_PIPE_EXIT
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import click
 
-from .common import emit, json_option
+from .common import PiezoCommand, emit, json_option
 
 
-@click.command("simulate-plan")
+@click.command("simulate-plan", cls=PiezoCommand)
 @click.argument("plan_dir", metavar="PLAN_DIR", type=click.Path())
 @click.option("--device", "device_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",
               help="The simulated device: a model file with both axes (e.g. a dataset's truth.json).")

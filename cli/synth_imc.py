@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .common import emit, json_option
+from .common import PiezoCommand, emit, json_option
 
 
 def _pct(x: float) -> str:
@@ -131,7 +131,7 @@ def _coupling_text(result) -> list[str]:
     return lines
 
 
-@click.command("synth-imc")
+@click.command("synth-imc", cls=PiezoCommand)
 @click.argument("model_path", metavar="MODEL.json", type=click.Path(dir_okay=False))
 @click.option("--settling-time", "settling_time_s", type=float, required=True, metavar="S",
               help="Closed-loop settling time wanted, in s (e.g. 0.02).")

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import click
 
-from .common import json_option
+from .common import PiezoCommand, json_option, say
 
 
-@click.command("validate")
+@click.command("validate", cls=PiezoCommand)
 @click.argument("controller_path", metavar="CONTROLLER.json", type=click.Path(dir_okay=False))
 @click.option("--model", "model_path", required=True, metavar="MODEL.json", type=click.Path(dir_okay=False),
               help="The model whose coupled plant (hysteresis, dynamics, coupling, sensor) is simulated.")
@@ -62,6 +62,6 @@ def validate(controller_path, model_path, report_dir, seed, settling_time_s, set
         lines += [f"  - {r}" for r in result.reasons]
         if report_dir is not None:
             lines.append(f"report: {summary['report']['markdown']}")
-        click.echo("\n".join(lines))
+        say("\n".join(lines))
     if not result.passed:
         raise SystemExit(1)

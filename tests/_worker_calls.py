@@ -22,6 +22,11 @@ def fails(pids: list) -> None:
     raise InputError("the file x.csv has no column y")
 
 
+def dies() -> None:
+    """Ends its interpreter at once, without an answer (a crash, as a segfault of a compiled kernel would)."""
+    os.kill(os.getpid(), 9)
+
+
 def step_fit_section(seed: int) -> tuple:
     """The process id and the MODEL.json section of a step fit (orders chosen from the data) of a first-order
     step."""

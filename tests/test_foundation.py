@@ -348,7 +348,7 @@ def test_plant_from_model_refuses_two_voltage_ranges():
     (["fit-hysteresis", "nothere.csv", "--axis", "y", "-o", "m.json"], 2, "", "nothere.csv does not exist"),
 ])
 def test_the_console_script_says_everything_and_keeps_the_exit_code(tmp_path, argv, code, out, err):
-    """run() ends the process without Python's tear-down: what was printed still arrives, the code is click's."""
+    """run() ends the process the usual way: what was printed arrives, the code is click's."""
     import subprocess
     import sys
 
@@ -400,3 +400,11 @@ def test_a_negative_seed_is_refused_by_the_option(command, tmp_path):
 
     result = CliRunner().invoke(main, command + ["--seed", "-1"])
     assert result.exit_code == 2 and "--seed" in result.output and "Traceback" not in result.output
+
+
+def test_every_command_says_a_failing_standard_output_as_such():
+    # the commands' --help is printed while their arguments are parsed: PiezoCommand words its failure
+    from piezo_ident.cli.common import PiezoCommand
+    from piezo_ident.cli.main import main
+
+    assert main.commands and all(isinstance(c, PiezoCommand) for c in main.commands.values())

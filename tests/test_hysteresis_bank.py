@@ -1,4 +1,4 @@
-"""The fit's compiled play bank: chunks in threads, the d/du_prev signals leaving the loop, the cvxpy prefetch.
+"""The fit's compiled play bank: chunks in threads, the d/du_prev signals leaving the loop, cvxpy imported plainly.
 
 The bank (:func:`piezo_ident.identify.hysteresis.bank.fit_bank`) splits the operators into chunks run in
 parallel Python threads, and drops the d/du_prev signals from its loop once every operator has moved and the
@@ -8,6 +8,7 @@ sensor filter has forgotten them; neither may change a single bit of what it ret
 from __future__ import annotations
 
 import subprocess
+from pathlib import Path
 import sys
 
 import numpy as np
@@ -81,8 +82,9 @@ def test_d_u_prev_signals_match_their_definition_after_they_leave_the_loop(n_ops
     assert np.array_equal(phi, regressors(u, radii, u_prev, sensor_filter(dyn, TS), rows))
 
 
-def test_prefetched_cvxpy_solves_the_weights_as_a_plain_import_does():
-    # a fresh interpreter, so cvxpy is not imported yet: the background import starts, the solve joins it
+def test_the_constrained_solve_imports_cvxpy_plainly_and_leaves_scipy_stats_whole():
+    # a fresh interpreter: no stand-in module of any kind while cvxpy is imported, so scipy.stats (which cvxpy
+    # itself imports) is the real package afterwards, and the solve gives what it gives in this process
     code = """
 import sys, numpy as np
 from piezo_ident.identify.hysteresis import weights
@@ -90,10 +92,9 @@ rng = np.random.default_rng(0)
 phi = np.column_stack([np.linspace(-10, 10, 400), np.abs(np.linspace(-10, 10, 400))])
 target = phi @ [2.0, 0.3] + 0.1 + rng.normal(0, 0.01, 400)
 assert 'cvxpy' not in sys.modules
-weights.prefetch_solver()
-assert weights._PREFETCH['thread'].is_alive() or 'cvxpy' in sys.modules
 w, c, rec = weights.constrained_weights(phi, target)
-assert 'error' not in weights._PREFETCH and not weights._PREFETCH['thread'].is_alive()
+import scipy.stats
+assert scipy.stats.norm.cdf(0.0) == 0.5
 print(repr(w.tolist()), repr(c), rec['status'])
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
@@ -107,101 +108,9 @@ print(repr(w.tolist()), repr(c), rec['status'])
     np.testing.assert_allclose(float(out[-2]), c, rtol=1e-9, atol=1e-12)
 
 
-def test_a_failed_background_import_is_not_raised_and_the_solve_imports_cvxpy_itself(monkeypatch):
-    import piezo_ident.identify.hysteresis.weights as weights
-
-    class Done:
-        def join(self):
-            pass
-
-    # the background thread's failure is kept, not raised; the solve imports cvxpy itself (here it works)
-    monkeypatch.setattr(weights, "_PREFETCH", {"thread": Done(), "error": ImportError("no cvxpy")})
-    phi = np.column_stack([np.linspace(-1, 1, 50), np.abs(np.linspace(-1, 1, 50))])
-    w, c, rec = weights.constrained_weights(phi, phi @ [1.0, 0.5])
-    np.testing.assert_allclose(w, [1.0, 0.5], atol=1e-6)
-
-
-def test_cvxpy_imported_without_scipy_stats_and_scipy_stats_intact_afterwards():
-    code = """
-import sys
-from piezo_ident.identify.hysteresis import weights
-weights._import_cvxpy_lean()
-assert 'cvxpy' in sys.modules and 'scipy.stats' not in sys.modules
-assert not [m for m in sys.modules if m.startswith('scipy.stats')]
-import numpy as np, cvxpy as cp, scipy.stats
-quantum_rel_entr = sys.modules['cvxpy.atoms.quantum_rel_entr']
-p = np.array([0.2, 0.3, 0.5])
-assert quantum_rel_entr.entropy(p) == scipy.stats.entropy(p)
-assert scipy.stats.norm.cdf(0.0) == 0.5 and scipy.stats._entropy.entropy is scipy.stats.entropy
-x = cp.Variable(2)
-cp.Problem(cp.Minimize(cp.sum_squares(x - [1.0, 2.0])), [x >= 1.5]).solve(solver=cp.OSQP)
-assert np.allclose(x.value, [1.5, 2.0], atol=1e-4)
-print('ok')
-"""
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          check=True).stdout.strip() == "ok"
-
-
-def test_a_module_wanting_more_of_scipy_stats_is_imported_the_plain_way(tmp_path):
-    # another cvxpy version might take more than entropy from scipy.stats at import: then the stand-in
-    # fails it, and the module is imported again with the real scipy.stats
-    (tmp_path / "wants_norm").mkdir()
-    (tmp_path / "wants_norm" / "__init__.py").write_text("from scipy.stats import entropy, norm\nHALF = norm.cdf(0.0)\n")
-    code = f"""
-import sys
-sys.path.insert(0, {str(tmp_path)!r})
-from piezo_ident.identify.hysteresis import weights
-weights._import_cvxpy_lean('wants_norm')
-import wants_norm, scipy.stats
-assert wants_norm.HALF == 0.5 and wants_norm.norm is scipy.stats.norm and hasattr(scipy.stats, 'norm')
-print('ok')
-"""
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          check=True).stdout.strip() == "ok"
-
-
-def test_a_fit_that_fails_early_waits_for_the_background_import(tmp_path):
-    # the fit refuses an input that never reverses before the constrained solve: fit_axis_hysteresis still
-    # waits for the prefetch, so its stand-in for scipy.stats never outlives the call (scipy.signal imports it)
-    rec = tmp_path / "ramp.csv"
-    t = np.arange(2000) * TS
-    rec.write_text("t,u_y,u_z,y,z\n" + "".join(f"{x:.4f},{20 * x:.5f},0.0,{60 * x:.5f},0.0\n" for x in t))
-    code = f"""
-import sys
-from piezo_ident.errors import InputError
-from piezo_ident.identify.hysteresis import weights
-from piezo_ident.identify.hysteresis.from_files import fit_axis_hysteresis
-try:
-    fit_axis_hysteresis({str(rec)!r}, 'y')
-except InputError:
-    pass
-else:
-    raise SystemExit('no InputError')
-assert 'thread' in weights._PREFETCH and not weights._PREFETCH['thread'].is_alive()
-assert 'scipy.stats' not in sys.modules and 'cvxpy' in sys.modules
-import scipy.signal, scipy.stats
-assert hasattr(scipy.stats, 'scoreatpercentile')
-print('ok')
-"""
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          check=True).stdout.strip() == "ok"
-
-
-def test_a_program_with_threads_of_its_own_gets_the_plain_background_import():
-    # another thread of the caller's could import scipy.stats while the stand-in is in place: no stand-in then
-    code = """
-import sys, threading
-from piezo_ident.identify.hysteresis import weights
-stop = threading.Event()
-other = threading.Thread(target=stop.wait, daemon=True)
-other.start()
-calls = []
-weights._import_cvxpy_lean = lambda *a: calls.append(a)
-weights.prefetch_solver()
-weights.finish_prefetch()
-stop.set()
-assert calls == [] and 'cvxpy' in sys.modules and 'error' not in weights._PREFETCH
-print('ok')
-"""
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          check=True).stdout.strip() == "ok"
+def test_no_module_of_the_package_replaces_entries_of_sys_modules():
+    # the house rule (no stand-in modules): nothing in piezo_ident or cli assigns into sys.modules
+    root = Path(__file__).resolve().parents[1]
+    offenders = [str(p.relative_to(root)) for d in ("piezo_ident", "cli") for p in (root / d).rglob("*.py")
+                 if "sys.modules[" in p.read_text() or "os._exit" in p.read_text()]
+    assert offenders == []

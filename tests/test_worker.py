@@ -36,12 +36,24 @@ def test_a_call_runs_in_another_interpreter_its_lines_and_warnings_said_here_in_
     assert job.folder is None                              # its temporary folder is gone
 
 
-def test_a_call_that_fails_there_is_made_here_and_raises_here(importable):
+def test_a_call_that_fails_there_raises_its_exception_here_and_is_not_made_again(importable):
     pids = []
     job = Elsewhere.start(importable.fails, pids)
-    with pytest.raises(InputError, match="x.csv has no column y"):
+    with pytest.raises(InputError, match="x.csv has no column y") as info:
         job.result()
-    assert pids == [os.getpid()]                            # the list of this process: the call made here
+    assert pids == []                                       # the list of this process: the call was not made here
+    assert any("raised in the other interpreter" in note and "fails" in note
+               for note in getattr(info.value, "__notes__", []))
+    assert job.folder is None
+
+
+def test_an_interpreter_that_dies_during_the_call_is_a_worker_error(importable):
+    from piezo_ident.io.worker import WorkerError
+
+    job = Elsewhere.start(importable.dies)
+    with pytest.raises(WorkerError, match="ended without an answer"):
+        job.result()
+    assert job.folder is None
 
 
 def test_an_interpreter_that_cannot_start_means_the_call_is_made_here(importable, monkeypatch):
@@ -197,7 +209,7 @@ def test_spread_without_elsewhere_and_after_cancel(importable):
             spread.results()
 
 
-def test_a_spread_call_that_fails_there_is_made_here_and_raises_here(importable):
+def test_a_spread_call_that_fails_there_raises_here(importable):
     import piezo_ident.io.worker as worker
     from piezo_ident.io.worker import Spread
 
@@ -209,4 +221,4 @@ def test_a_spread_call_that_fails_there_is_made_here_and_raises_here(importable)
         assert len(spread.running) == 1
         with pytest.raises(InputError, match="no column y"):
             spread.results()
-    assert pids == [os.getpid()]           # the other interpreter's attempt is not seen here; this one's is
+    assert pids == []                      # the other interpreter's attempt is not seen here, and none was made here

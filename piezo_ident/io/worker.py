@@ -10,10 +10,11 @@ script when it has no ``__main__`` guard.  Its start-up (the imports, one or two
 process works.  Inside :func:`interpreters` (the demo's), an interpreter whose call is done takes the next
 call instead of a new one starting: its imports are paid once.
 
-When the other interpreter fails for any reason (it could not start, the call raised, it was killed, its
-result does not unpickle), :meth:`Elsewhere.result` calls the function here instead: the same call, the same
-result, and an exception it raises is raised here as it would have been without the second interpreter.  The
-function must be importable by name (a module-level function) and its arguments and result picklable.
+A call that cannot be started there (its job does not pickle, no interpreter starts) is made here by
+:meth:`Elsewhere.result`.  A call that raised there raises the same exception here, with the other
+interpreter's traceback as a note; an interpreter that ends without answering (crashed, killed) is a
+:class:`WorkerError`: the call is never silently made again here, which would hide why it failed there.
+The function must be importable by name (a module-level function) and its arguments and result picklable.
 """
 
 from __future__ import annotations
@@ -91,6 +92,10 @@ def warm(*modules: str) -> None:
         importlib.import_module(name)
 
 
+class WorkerError(RuntimeError):
+    """The other interpreter ended without answering a call (crashed or killed): nothing to return."""
+
+
 class _Interpreter:
     """Another interpreter serving calls one after the other (``python -m piezo_ident.io.worker``)."""
 
@@ -108,13 +113,14 @@ class _Interpreter:
         self.call = call
         self.proc.stdin.write(f"{job}\t{result}\n".encode())
 
-    def answer(self, block: bool) -> bool | None:
-        """True when the call is done, False when it failed (or the interpreter is gone), None: not yet."""
+    def answer(self, block: bool) -> str | None:
+        """``"done"``, ``"raised"`` (the call raised: its exception is in the result file), ``""`` (the
+        interpreter ended without answering), or None: not yet."""
         if not block and not select.select([self.proc.stdout], [], [], 0)[0]:
             return None
         line = self.proc.stdout.readline()
         self.call = None
-        return line.strip() == b"done"
+        return line.strip().decode()
 
     def free(self) -> bool:
         """Whether it can take a call: alive, and done with the one it had (its answer kept for that one)."""
@@ -154,7 +160,7 @@ class Elsewhere:
         self.function, self.args, self.kwargs, self.progress = function, args, kwargs, progress
         self.folder: Path | None = None
         self.interpreter: _Interpreter | None = None
-        self.answered: bool | None = None              # the interpreter's answer once read
+        self.answered: str | None = None               # the interpreter's answer once read
 
     @classmethod
     def start(cls, function: Callable, *args, progress: Callable[[str], None] | None = None,
@@ -197,23 +203,33 @@ class Elsewhere:
         return self
 
     def result(self) -> Any:
-        """The call's return value (waits for the other interpreter; made here when it failed)."""
-        outcome = None
-        try:
-            if self.interpreter is not None:
-                if self.answered is None and self.interpreter.call is self:
-                    self.answered = self.interpreter.answer(block=True)
-                if self.answered:
-                    outcome = pickle.loads((self.folder / "result.pickle").read_bytes())
-                if _POOL is None or self.interpreter not in _POOL:
-                    self.interpreter.stop()
-        except Exception:
-            outcome = None
-        finally:
+        """The call's return value (waits for the other interpreter); made here only when it could not be
+        started there.
+
+        Raises
+        ------
+        Exception
+            What the call raised in the other interpreter (its traceback there as a note).
+        WorkerError
+            The other interpreter ended without an answer (it crashed or was killed).
+        """
+        if self.interpreter is None:
             self._clean()
-        if outcome is None:
             kwargs = dict(self.kwargs) if self.progress is None else dict(self.kwargs, progress=self.progress)
             return self.function(*self.args, **kwargs)
+        try:
+            if self.answered is None and self.interpreter.call is self:
+                self.answered = self.interpreter.answer(block=True)
+            if self.answered not in ("done", "raised"):
+                raise WorkerError(f"the other interpreter running {self.function.__name__} ended without an "
+                                  f"answer (exit status {self.interpreter.proc.poll()})")
+            outcome = pickle.loads((self.folder / "result.pickle").read_bytes())
+        finally:
+            if _POOL is None or self.interpreter not in _POOL:
+                self.interpreter.stop()
+            self._clean()
+        if self.answered == "raised":
+            raise outcome
         value, lines, caught = outcome
         for line in lines:
             self.progress(line)
@@ -315,8 +331,11 @@ def _run(job_file: str, result_file: str) -> None:
 
 
 def _serve() -> None:
-    """The other interpreter: a call for each ``JOB<tab>RESULT`` line on its input, ``done`` (or ``failed``)
-    on its output after each; anything the calls print goes nowhere (the output is the answers')."""
+    """The other interpreter: a call for each ``JOB<tab>RESULT`` line on its input, ``done`` (or ``raised``, the
+    exception pickled into RESULT) on its output after each; anything the calls print goes nowhere (the output
+    is the answers').  It ends, the usual way, when its input is closed."""
+    from piezo_ident.io.files import write_bytes_atomic
+
     answers = os.fdopen(os.dup(1), "w")
     sys.stdout.flush()
     os.dup2(os.open(os.devnull, os.O_WRONLY), 1)     # the calls' prints (Python's and C's) go nowhere
@@ -325,13 +344,25 @@ def _serve() -> None:
         try:
             _run(job, result)
             answer = "done"
-        except BaseException:        # the caller makes the call itself and sees the error there
-            answer = "failed"
+        except BaseException as exc:        # raised again in the caller, as it was raised here
+            write_bytes_atomic(result, _pickled_exception(exc))
+            answer = "raised"
         answers.write(answer + "\n")
         answers.flush()
-    # every result is written and answered: end without the interpreter's tear-down of everything the calls
-    # loaded (half a second or more, which the caller would wait for)
-    os._exit(0)
+    answers.close()
+
+
+def _pickled_exception(exc: BaseException) -> bytes:
+    """``exc`` pickled with this interpreter's traceback as a note; a :class:`WorkerError` saying what it was
+    where ``exc`` itself cannot be pickled."""
+    import traceback
+
+    where = "".join(traceback.format_exception(exc))
+    try:
+        exc.add_note("raised in the other interpreter:\n" + where)
+        return pickle.dumps(exc)
+    except Exception:
+        return pickle.dumps(WorkerError(f"the call raised {type(exc).__name__}: {exc}\n{where}"))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ from pathlib import Path
 
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.identify.hysteresis.pifit import PIFit
-from piezo_ident.identify.hysteresis.weights import finish_prefetch, prefetch_solver
 from piezo_ident.models.hysteresis import PIModel
 
 
@@ -199,15 +198,9 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
                               column=rec.input_col)
             warn_implausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v)
     invertible = from_axis is None
-    # the constrained solve at the end of the fit needs cvxpy: import it beside the radii search (the fit's
-    # own imports from here on are not among cvxpy's)
-    prefetch_solver()
     fitter = PIFit(n_operators=n_ops, delay=d, start_s=start_s, monotone=monotone, invertible=invertible,
                    dynamics=dynamics, voltage_limits_v=limits.limits_v)
-    try:
-        fitter.fit(data.input_v, data.output_um, data.sample_time_s, recording=f"recording {Path(data.source).name}")
-    finally:
-        finish_prefetch()
+    fitter.fit(data.input_v, data.output_um, data.sample_time_s, recording=f"recording {Path(data.source).name}")
     val_metrics = None
     if val is not None:
         val_start = start_s if start_s is not None and start_s < val.n_samples * val.sample_time_s / 2 else None

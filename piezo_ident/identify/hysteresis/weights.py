@@ -7,8 +7,6 @@ The model is linear in the weights (paper eq. 2); the analytic inverse of eq. 4-
 
 from __future__ import annotations
 
-import sys
-import threading
 import warnings
 
 import numpy as np
@@ -17,109 +15,8 @@ from piezo_ident.errors import FitError
 from piezo_ident.identify.hysteresis.metrics import line_fit
 
 
-#: the background import of :func:`prefetch_solver` (its thread, and what it raised)
-_PREFETCH: dict = {}
-
-
-def prefetch_solver() -> None:
-    """Start importing cvxpy (with OSQP) in a background thread, for :func:`constrained_weights` to use later.
-
-    Importing cvxpy takes about 0.7 s, most of it scipy.stats, which it skips (:func:`_import_cvxpy_lean`:
-    0.15 s); the radii search before the constrained solve spends most of its time in the compiled bank,
-    which releases the GIL, so the import runs beside it.  Call it where the calling thread's imports
-    until :func:`finish_prefetch` are known not to be among cvxpy's nor scipy.stats (which scipy.signal
-    imports), as ``fit_axis_hysteresis`` does around the fit: two threads importing the same not-yet-loaded
-    modules in opposite orders can deadlock, which Python detects and reports as an import error in one of
-    them, and scipy.stats is a stand-in while cvxpy is imported (only when the calling thread is the process's
-    only one: a program with threads of its own gets the plain import, in the background all the same).  The modules
-    both sides use (scipy.optimize, scipy.sparse, scipy.linalg) are imported here first, in the calling
-    thread.  A failure in the background (cvxpy missing, ...) is not lost: :func:`constrained_weights` then
-    imports cvxpy itself and reports it.  Does nothing when cvxpy is already imported or being imported.
-    """
-    if "cvxpy" in sys.modules or "thread" in _PREFETCH:
-        return
-    import scipy.linalg  # noqa: F401
-    import scipy.optimize  # noqa: F401
-    import scipy.sparse  # noqa: F401
-
-    # the stand-in for scipy.stats only where no other thread of the process (a caller's own) could import
-    # scipy.stats meanwhile: this one is then the only other, and its imports are known (above)
-    lean = threading.active_count() == 1
-
-    def run():
-        try:
-            if lean:
-                _import_cvxpy_lean()
-            else:
-                import cvxpy  # noqa: F401
-            import osqp  # noqa: F401
-        except BaseException as exc:        # reported by the import in constrained_weights
-            _PREFETCH["error"] = exc
-
-    thread = threading.Thread(target=run, name="piezo-ident-import-cvxpy", daemon=True)
-    _PREFETCH["thread"] = thread
-    thread.start()
-
-
-def _import_cvxpy_lean(module: str = "cvxpy") -> None:
-    """``import cvxpy`` without importing scipy.stats, which cvxpy imports for one function.
-
-    cvxpy's quantum relative entropy atom takes ``entropy`` from scipy.stats when cvxpy is imported;
-    importing scipy.stats builds the docstrings of a hundred distributions (about 0.55 s of the 0.7 s
-    cvxpy costs).  During cvxpy's import ``scipy.stats`` is a stand-in package holding that one function
-    (from its own module, ``scipy.stats._entropy``); afterwards the stand-in and the submodules loaded
-    under it are gone again, so a later ``import scipy.stats`` loads the real package as usual.  If cvxpy
-    wants anything else of scipy.stats at import (another version), or anything fails, the modules this
-    attempt loaded are removed and cvxpy is imported the plain way.  Only for a thread whose process
-    imports nothing of scipy.stats meanwhile (see :func:`prefetch_solver`).  ``module``: for the tests.
-    """
-    import importlib
-    import importlib.util
-    import types
-
-    if "scipy.stats" in sys.modules or module in sys.modules:
-        importlib.import_module(module)
-        return
-    import scipy
-
-    before = set(sys.modules)
-    spec = importlib.util.find_spec("scipy.stats")
-    stand_in = types.ModuleType("scipy.stats", "stand-in for scipy.stats while cvxpy is imported")
-    stand_in.__path__ = list(spec.submodule_search_locations or [])
-    stand_in.__package__ = "scipy.stats"
-    sys.modules["scipy.stats"] = stand_in
-    ok = False
-    try:
-        from scipy.stats._entropy import entropy
-
-        stand_in.entropy = entropy
-        importlib.import_module(module)
-        ok = True
-    except Exception:
-        pass
-    finally:
-        for name in set(sys.modules) - before:
-            if (name == "scipy.stats" or name.startswith("scipy.stats.")
-                    or not ok and (name == module or name.startswith(module + "."))):
-                del sys.modules[name]
-        if vars(scipy).get("stats") is stand_in:
-            delattr(scipy, "stats")
-    if not ok:
-        importlib.import_module(module)
-
-
-def finish_prefetch() -> None:
-    """Wait for the background import of :func:`prefetch_solver`, if one runs (its stand-in for scipy.stats
-    must not outlive the caller's known imports: ``fit_axis_hysteresis`` waits for it also when the fit fails
-    before the constrained solve)."""
-    thread = _PREFETCH.get("thread")
-    if thread is not None:
-        thread.join()
-
-
 def _cvxpy():
-    """cvxpy, once a background import of :func:`prefetch_solver` (if any) has ended."""
-    finish_prefetch()
+    """cvxpy, imported where the constrained solve needs it (a plain lazy import: about 0.7 s the first time)."""
     import cvxpy
 
     return cvxpy
