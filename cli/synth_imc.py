@@ -101,29 +101,35 @@ def _coupling_state(c) -> str:
     lower = any(c.predicted[ax] < 0.9 * c.predicted_decentralised[ax] for ax in c.predicted
                 if ax in c.predicted_decentralised)
     if lower:
-        return "cancelled by cross terms (2x2 IMC)"
-    return "cross terms made (2x2 IMC), but they do not lower the predicted peak (the cross paths are too weak or too uncertain to cancel)"
+        return f"cancelled by cross terms ({_size(c)} IMC)"
+    return f"cross terms made ({_size(c)} IMC), but they do not lower the predicted peak (the cross paths are too weak or too uncertain to cancel)"
+
+
+def _size(c) -> str:
+    n = len({a for key in c.paths for a in key})
+    return f"{n}x{n}"
 
 
 def _coupling_text(result) -> list[str]:
     c = result.coupling
     if c is None:
         return []
-    other = {"y": "z", "z": "y"}
     paths = ", ".join(f"U_{p.in_axis} -> {p.out_axis} {p.gain:.3g} µm/µm" for p in c.paths.values())
     lines = [f"coupling: {_coupling_state(c)}; "
              f"paths linearised in the compensated domain: {paths or 'none above the noise'}"]
     for ax, peak in c.predicted.items():
-        lines.append(f"  predicted peak of {other.get(ax, 'the other axis')} for a {ax} step: {_pct3(peak)} of the step"
+        others = [o for o in result.designs if o != ax]
+        lines.append(f"  predicted peak of {', '.join(others) or 'the other axes'} for a {ax} step: {_pct3(peak)} "
+                     f"of the step"
                      + (f" (without cross terms {_pct3(c.predicted_decentralised[ax])})" if c.decoupled else ""))
     if c.target is not None:
         lines.append(f"  target {_pct3(c.target)}: {'met' if c.meets_target else 'MISSED'}")
     if c.mimo is not None and c.mimo.robustness is not None:
         r = c.mimo.robustness
         hz = 1.0 / (2 * 3.141592653589793)
-        lines.append(f"  2x2 robustness: stable for output-multiplicative model errors below {_pct(r.small_gain_min)} "
+        lines.append(f"  {_size(c)} robustness: stable for output-multiplicative model errors below {_pct(r.small_gain_min)} "
                      f"(1/max sv(G^Q), worst at {r.small_gain_at_rad_s * hz:.3g} Hz); for independent relative errors "
-                     f"of all four paths below {_pct(r.paths_min)} (structured singular value bound); for relative errors "
+                     f"of all the paths below {_pct(r.paths_min)} (structured singular value bound); for relative errors "
                      f"of the cross paths alone {_cross_margin(r.cross_min)}")
     else:
         lines.append(f"  coupled loop: max sv(Q (G - G^)) = {c.coupled_loop_gain:.3g} on the identified cross paths "
@@ -147,7 +153,7 @@ def _coupling_text(result) -> list[str]:
 @click.option("--settling-band", type=float, default=0.05, show_default=True, metavar="FRACTION",
               help="Settling band as a fraction of the step (0.05: the paper's 20 ms = 3 tau).")
 @click.option("--decouple", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
-              help="Cancel the coupling paths of MODEL.json with cross terms (a 2x2 IMC, controller version 2): "
+              help="Cancel the coupling paths of MODEL.json with cross terms (the N×N IMC, controller version 2): "
                    "auto when the model has them; off gives the decentralised version-1 controller.")
 @click.option("--coupling-target", type=float, default=None, metavar="FRACTION",
               help="Coupling peak allowed, as a fraction of the step (e.g. 0.003): exit 1 when the prediction "
@@ -163,8 +169,9 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
     undershoot and robustness figure; each lightly damped mode of D(s) is
     checked with its frequency and damping moved over the fit's uncertainty
     (at least 3 % in frequency).  When MODEL.json holds coupling paths, the
-    cross terms that cancel them (a 2x2 IMC), the coupling predicted on the
-    identified model and the stability margins of the 2x2 loop.  Exit 1 when
+    cross terms that cancel them (the N×N IMC, any number of axes), the
+    coupling predicted on the identified model and the stability margins of
+    the N×N loop.  Exit 1 when
     the design misses the spec, nominally or on such a perturbed plant, or the
     coupling target (the file is still written).
     """

@@ -392,7 +392,9 @@ def mimo_robustness(q: dict, ghat: dict, sample_time_s: float, axes=("y", "z")) 
         return right @ qm @ left
 
     pm = 1.0 / np.maximum(_mu_upper(m_of(paths)), 1e-300)
-    if len(cross) == 2:
+    if len(cross) > 2:
+        cm = 1.0 / np.maximum(_mu_upper(m_of(cross)), 1e-300)
+    elif len(cross) == 2:
         cm = 1.0 / np.maximum(_mu_two_blocks(m_of(cross)), 1e-300)
     elif cross:
         cm = 1.0 / np.maximum(np.abs(m_of(cross)[:, 0, 0]), 1e-300)

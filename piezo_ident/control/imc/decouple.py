@@ -2,10 +2,11 @@
 
 :func:`couple` takes the per-axis SISO designs and controllers of
 :func:`piezo_ident.control.imc.synthesis.synthesize_controller` and, when MODEL.json holds coupling
-paths, linearises them (:mod:`~piezo_ident.control.imc.coupling`), designs the cross terms of the 2x2
+paths, linearises them (:mod:`~piezo_ident.control.imc.coupling`), designs the cross terms of the N×N
 IMC (:mod:`~piezo_ident.control.imc.mimo`, unless ``decouple='off'``), predicts the coupling peak on
 the identified model for this controller and for the decentralised one, and reports the stability
-margins of the 2x2 loop: :class:`CouplingResult`.
+margins of the N×N loop: :class:`CouplingResult`.  The number of axes is data: one axis has no
+coupling step, two are the paper's 2x2 IMC, three or more the same design over every path.
 """
 
 from __future__ import annotations
@@ -99,7 +100,7 @@ class CouplingResult:
 def couple(model: dict, designs: dict, controllers: dict, tared: dict, limits: dict, sample_time_s: float,
            model_ts: dict, *, decouple: str = "auto",
            coupling_target: float | None = None) -> tuple[dict, CouplingResult | None]:
-    """Cross terms for the controllers of two axes when the model has coupling paths (see the module docstring).
+    """Cross terms for the controllers of any number of axes when the model has coupling paths (module docstring).
 
     Parameters
     ----------
@@ -135,7 +136,7 @@ def couple(model: dict, designs: dict, controllers: dict, tared: dict, limits: d
     if coupling_target is not None and not (math.isfinite(coupling_target) and coupling_target > 0):
         raise ModelError(f"the coupling target must be a positive fraction of the step, not {coupling_target!r}")
     axes = list(designs)
-    sections = coupling_sections(model, axes) if len(axes) == 2 else {}
+    sections = coupling_sections(model, axes) if len(axes) > 1 else {}
     if not sections:
         if decouple == "on":
             raise ModelError("the model has no coupling path between the axes to cancel (axes.<axis>.coupling); "

@@ -3,7 +3,8 @@
 Per axis: the compensator (the tared hysteresis model's analytic inverse, eq. 4-5), the IMC design
 of :mod:`piezo_ident.control.imc.design` on the axis's D(s), and the checks that need the whole
 axis (the voltage a full-range step asks for, the fit's uncertainty against the tolerated error).
-When the model holds coupling paths, the cross terms of the 2x2 IMC that cancel them
+Any number of named axes (one stack, the paper's two, a three-axis stage). When the model holds
+coupling paths, the cross terms of the N×N IMC that cancel every one of them
 (:mod:`piezo_ident.control.imc.decouple`).
 """
 
@@ -69,7 +70,7 @@ LONG_SPEC_S = 1.0
 
 
 def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s: float | None = None,
-                          design: str = "full", settling_band: float = 0.05, axes=("y", "z"), decouple: str = "auto",
+                          design: str = "full", settling_band: float = 0.05, axes=None, decouple: str = "auto",
                           coupling_target: float | None = None) -> SynthesisResult:
     """The controller of docs/realtime-loop.md from a MODEL.json document and a settling-time spec.
 
@@ -93,10 +94,10 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         See :func:`piezo_ident.control.imc.design.design_imc`.
     settling_band : float
         Fraction of the step (default 0.05).
-    axes : sequence of str
-        Axes to design.
+    axes : sequence of str, optional
+        Axes to design, any number; by default every axis of the model, in its order.
     decouple : {'auto', 'on', 'off'}
-        Cross terms of a 2x2 IMC that cancel the model's coupling paths (docs/realtime-loop.md, version 2):
+        Cross terms of the N×N IMC that cancel the model's coupling paths (docs/realtime-loop.md, version 2):
         ``'auto'`` when the model holds them, ``'on'`` required, ``'off'`` the decentralised version-1
         controller (:func:`piezo_ident.control.imc.decouple.couple`).
     coupling_target : float, optional
@@ -124,6 +125,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         a settling time of :data:`LONG_SPEC_S` or more (milliseconds typed as seconds, most likely).
     """
     model = check_model(model)
+    axes = tuple(model["axes"]) if axes is None else tuple(axes)
     if not axes:
         raise ModelError("give at least one axis to design")
     ax_ts = {}
