@@ -14,27 +14,39 @@ from piezo_ident.errors import InputError
 from piezo_ident.io.files import write_bytes_atomic
 from piezo_ident.report.common import pyplot, save_figure
 
-AXES = ("y", "z")
-LETTERS = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}
+
+
+def _axes(result) -> tuple:
+    return tuple(result.axes)
+
+
+def _letter(axes, step_ax: str, out_ax: str) -> str:
+    """The panel letter, row by row (the paper's fig. 9: a, b over c, d)."""
+    n = len(axes)
+    k = axes.index(out_ax) * n + axes.index(step_ax)
+    return chr(ord("a") + k) if k < 26 else str(k + 1)
 
 
 def figure_steps(result, out_png, title: str = "Closed-loop step responses (cf. paper fig. 9)") -> Path:
-    """Paper fig. 9: the two single-axis steps, direct and coupled axes (``title`` on top).
+    """Paper fig. 9: the single-axis steps, direct and coupled axes (``title`` on top).
 
-    Columns: the y_r step and the z_r step; rows: the y and z deflections.
+    Columns: the step of each axis's reference; rows: each axis's deflection (any number of axes).
     Solid: the true deflection; light: the sensor samples; dashed: the reference;
     shaded: the settling band around the reference after the step; dotted
     vertical lines: the spec and spec + tolerance.
     """
     plt = pyplot()
-    fig, axs = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
+    axes = _axes(result)
+    n = len(axes)
+    size = (10, 7) if n == 2 else (5 * n, 3.5 * n)
+    fig, axs = plt.subplots(n, n, figsize=size, constrained_layout=True, squeeze=False)
     spec, band, tol = result.settling_time_s, result.settling_band, result.tolerance
-    for col, step_ax in enumerate(AXES):
+    for col, step_ax in enumerate(axes):
         exp = result.experiments[f"step_{step_ax}"]
         res, ev = exp.result, exp.events[0]
         t_ms = (res.t - res.t[ev.start]) * 1e3
         met = result.metrics[f"step_{step_ax}"][0]
-        for row, out_ax in enumerate(AXES):
+        for row, out_ax in enumerate(axes):
             ax = axs[row, col]
             ax.plot(t_ms, res.m[out_ax], color="0.75", lw=0.6, label="sensor")
             ax.plot(t_ms, res.y_true[out_ax], color="C0", lw=1.3, label="deflection")
@@ -50,12 +62,13 @@ def figure_steps(result, out_png, title: str = "Closed-loop step responses (cf. 
                 ts = met.settling_time_s
                 txt = ("settles in " + (f"{ts * 1e3:.1f} ms" if math.isfinite(ts) else "never")
                        + f" (spec {spec * 1e3:.3g} ms)\nstatic error {met.static_error_um:+.3f} µm")
-                ax.set_title(f"({LETTERS[(step_ax, out_ax)]}) {out_ax} for a {ev.size_um:.3g} µm {step_ax}_r step")
+                ax.set_title(f"({_letter(axes, step_ax, out_ax)}) {out_ax} for a {ev.size_um:.3g} µm {step_ax}_r step")
             else:
-                peak = met.coupling_peak_um
-                txt = (f"coupling peak {peak:.3f} µm = {met.coupling_peak_ratio:.2%} of the step\n"
-                       f"static coupling {met.static_coupling_um:+.3f} µm")
-                ax.set_title(f"({LETTERS[(step_ax, out_ax)]}) {out_ax} (coupled) for the {step_ax}_r step")
+                c = met.coupling.get(out_ax, {})
+                peak, static = c.get("peak_um", math.nan), c.get("static_um", math.nan)
+                txt = (f"coupling peak {peak:.3f} µm = {c.get('peak_ratio', math.nan):.2%} of the step\n"
+                       f"static coupling {static:+.3f} µm")
+                ax.set_title(f"({_letter(axes, step_ax, out_ax)}) {out_ax} (coupled) for the {step_ax}_r step")
             ax.text(0.98, 0.04, txt, transform=ax.transAxes, ha="right", va="bottom", fontsize=8,
                     bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.8"})
             ax.set_xlabel("time from the step (ms)")
@@ -85,22 +98,27 @@ def figure_coupling(results: dict, out_png) -> Path:
     controller minus the reference, in µm, with its peak in % of the step in the legend.
     """
     plt = pyplot()
-    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
-    for col, step_ax in enumerate(AXES):
-        out_ax = AXES[1 - col]
-        ax = axs[col]
+    axes = _axes(next(iter(results.values())))
+    pairs = [(s, o) for s in axes for o in axes if o != s]
+    cols = min(len(pairs), 2 if len(axes) == 2 else len(axes))
+    rows = max(1, math.ceil(len(pairs) / max(cols, 1)))
+    fig, axs = plt.subplots(rows, max(cols, 1), figsize=(5.5 * max(cols, 1), 4.2 * rows), constrained_layout=True,
+                            squeeze=False)
+    for k, (step_ax, out_ax) in enumerate(pairs):
+        ax = axs[k // cols, k % cols]
         size = None
         for i, (label, result) in enumerate(results.items()):
             exp = result.experiments[f"step_{step_ax}"]
             res, ev = exp.result, exp.events[0]
-            met = result.metrics[f"step_{step_ax}"][0]
+            c = result.metrics[f"step_{step_ax}"][0].coupling.get(out_ax, {})
             size = ev.size_um
             t_ms = (res.t - res.t[ev.start]) * 1e3
             dev = res.y_true[out_ax] - res.r[out_ax]
             ax.plot(t_ms, dev * 1e3, lw=1.3, color=f"C{i}",
-                    label=f"{label}: peak {met.coupling_peak_um * 1e3:.0f} nm = {met.coupling_peak_ratio:.2%}")
+                    label=f"{label}: peak {c.get('peak_um', math.nan) * 1e3:.0f} nm = "
+                          f"{c.get('peak_ratio', math.nan):.2%}")
         ax.axhline(0.0, color="k", lw=0.6)
-        ax.set_title(f"({LETTERS[(step_ax, out_ax)]}) {out_ax} (coupled) for a {size:.3g} µm {step_ax}_r step")
+        ax.set_title(f"({_letter(axes, step_ax, out_ax)}) {out_ax} (coupled) for a {size:.3g} µm {step_ax}_r step")
         ax.set_xlabel("time from the step (ms)")
         ax.set_ylabel(f"{out_ax} - {out_ax}_r (nm)")
         ax.grid(alpha=0.3)
@@ -110,13 +128,15 @@ def figure_coupling(results: dict, out_png) -> Path:
 
 
 def figure_series(result, out_png, name: str = "series", title: str | None = None) -> Path:
-    """Paper fig. 10 (or the disturbance run): both axes over the whole experiment, and the voltages."""
+    """Paper fig. 10 (or the disturbance run): every axis over the whole experiment, and the voltages."""
     plt = pyplot()
     exp = result.experiments[name]
     res = exp.result
-    fig, axs = plt.subplots(3, 1, figsize=(10, 8), sharex=True, constrained_layout=True,
-                            gridspec_kw={"height_ratios": [3, 3, 2]})
-    for row, out_ax in enumerate(AXES):
+    axes = _axes(result)
+    n = len(axes)
+    fig, axs = plt.subplots(n + 1, 1, figsize=(10, 8 if n == 2 else 2.7 * n + 2.6), sharex=True,
+                            constrained_layout=True, gridspec_kw={"height_ratios": [3] * n + [2]})
+    for row, out_ax in enumerate(axes):
         ax = axs[row]
         ax.plot(res.t, res.m[out_ax], color="0.75", lw=0.6, label="sensor")
         ax.plot(res.t, res.y_true[out_ax], color="C0", lw=1.2, label="deflection")
@@ -131,12 +151,12 @@ def figure_series(result, out_png, name: str = "series", title: str | None = Non
         ax.tick_params(labelbottom=True)
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize=8)
-    for out_ax in AXES:
-        axs[2].plot(res.t, res.u[out_ax], lw=1.0, label=f"U_{out_ax}")
-    axs[2].set_ylabel("voltage (V)")
-    axs[2].set_xlabel("time (s)")
-    axs[2].grid(alpha=0.3)
-    axs[2].legend(loc="upper right", fontsize=8)
+    for out_ax in axes:
+        axs[n].plot(res.t, res.u[out_ax], lw=1.0, label=f"U_{out_ax}")
+    axs[n].set_ylabel("voltage (V)")
+    axs[n].set_xlabel("time (s)")
+    axs[n].grid(alpha=0.3)
+    axs[n].legend(loc="upper right", fontsize=8)
     fig.suptitle(title or exp.title + " (shaded: the settling-time spec after each step)")
     return save_figure(fig, out_png)
 
@@ -223,7 +243,7 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
         "",
         f"Plant: sample time {p.sample_time_s * 1e3:.3g} ms, coupling paths "
         f"{', '.join(coupling) if coupling else 'none (two independent axes)'}, sensor noise "
-        + ", ".join(f"{ax} {p.noise_std_um.get(ax, 0.0):.3g} µm" for ax in AXES)
+        + ", ".join(f"{ax} {p.noise_std_um.get(ax, 0.0):.3g} µm" for ax in result.axes)
         + f", quantum {p.quantum_um:.3g} µm, voltage limits {p.voltage_limits_v[0]:g} to "
         f"{p.voltage_limits_v[1]:g} V. Metrics on the true deflection (the sensor adds its noise).",
         "",
@@ -255,7 +275,8 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
         lines += [
             "Coupling: the nominal columns are what synth-imc predicted on the identified model (cross paths "
             "linearised) for this controller and for the same design without cross terms; the controller "
-            + ("cancels the coupling paths with cross terms (a 2x2 IMC, CONTROLLER.json version 2)."
+            + (f"cancels the coupling paths with cross terms (a {len(result.axes)}x{len(result.axes)} IMC, "
+               "CONTROLLER.json version 2)."
                if result.decoupled else "has no cross terms (the coupling is rejected as a disturbance)."),
             "",
         ]

@@ -1,10 +1,12 @@
 """The paper's closed-loop experiments (section IV-D, fig. 9 and 10) on a simulated plant.
 
-- ``step_y``: a step ``y_r = 23 µm`` with ``z_r = 0`` (fig. 9-a, 9-c: direct and coupled axis);
-- ``step_z``: a step ``z_r = 11 µm`` with ``y_r = 0`` (fig. 9-d, 9-b);
-- ``series``: a series of simultaneous steps on both axes (fig. 10);
-- ``disturbance``: both axes held at a reference, then a step output
-  disturbance on y and later one on z (the rejection the IMC structure promises, eq. 9).
+- ``step_<axis>`` for every axis: a step on that axis's reference, the others held (fig. 9: on the
+  paper's device ``y_r = 23 µm`` and ``z_r = 11 µm``, the direct and the coupled axes);
+- ``series``: a series of simultaneous steps on every axis (fig. 10);
+- ``disturbance``: every axis held at a reference, then a step output
+  disturbance on each axis in turn (the rejection the IMC structure promises, eq. 9).
+
+The axes are the plant's (any number, the user's names); the paper's y and z keep its sizes and levels.
 
 Each experiment is one call of the compiled loop (:func:`piezo_ident.simulate.loop.simulate_closed_loop`)
 and lists the steps it applied, so that :mod:`piezo_ident.simulate.metrics` can measure them.
@@ -24,15 +26,31 @@ from piezo_ident.simulate.loop import ClosedLoopResult, simulate_closed_loop
 from piezo_ident.simulate.metrics import StepEvent
 from piezo_ident.io.modelfile import operating_voltage
 
-AXES = ("y", "z")
-
 #: paper section IV-D
 PAPER_STEP_UM = {"y": 23.0, "z": 11.0}
+#: the default step of an axis the paper does not name, as a fraction of what it reaches from rest
+DEFAULT_STEP_FRACTION = 0.5
 #: levels of the series, as fractions of each axis's step amplitude (steps of 25 to 100 %)
 SERIES_LEVELS = {"y": (0.5, 1.0, 0.25, 0.75, 0.0), "z": (1.0, 0.5, 0.0, 0.75, 0.25)}
+#: the levels of the other axes: this pattern, turned by one segment per axis
+SERIES_PATTERN = (0.5, 1.0, 0.25, 0.75, 0.0)
 #: disturbance experiment: hold level and disturbance size, as fractions of the step amplitude
 DISTURBANCE_HOLD = 0.5
 DISTURBANCE_SIZE = 0.1
+
+
+def plant_axes(plant) -> tuple[str, ...]:
+    """The axes of a plant: those with a direct path, in the order of its paths."""
+    return tuple(dict.fromkeys(o for (i, o) in plant.paths if i == o))
+
+
+def series_levels(axes) -> dict:
+    """The series' levels of every axis (fractions of its step): the paper's for y and z, else turned."""
+    out = {}
+    for k, ax in enumerate(axes):
+        n = len(SERIES_PATTERN)
+        out[ax] = SERIES_LEVELS.get(ax, tuple(SERIES_PATTERN[(j + k) % n] for j in range(n)))
+    return out
 
 
 @dataclass(frozen=True)
@@ -72,7 +90,7 @@ def rest_um(plant) -> dict:
     to 0 µm first.
     """
     u_op = operating_voltage(plant.voltage_limits_v)
-    out = {ax: 0.0 for ax in AXES}
+    out = {ax: 0.0 for ax in plant_axes(plant)}
     for _, o, path in plant.path_list():
         out[o] += float(path.hysteresis.output(np.array([u_op]), apply_delay=False)[0])
     return out
@@ -92,15 +110,16 @@ def reachable_um(plant, axis: str) -> float:
 def step_amplitudes(plant, step_um: dict | None = None, *, max_fraction: float = 0.8) -> dict:
     """The paper's step sizes (23 µm on y, 11 µm on z), capped at ``max_fraction`` of what each axis reaches.
 
+    An axis the paper does not name steps by :data:`DEFAULT_STEP_FRACTION` of what it reaches.
     A plant smaller than the paper's device cannot follow a 23 µm step; the
     step is then reduced (with a :class:`PiezoIdentWarning`) instead of
     measuring the voltage limit.
     """
     step_um = dict(PAPER_STEP_UM if step_um is None else step_um)
     out = {}
-    for ax in AXES:
-        amp = float(step_um[ax])
+    for ax in plant_axes(plant):
         reach = reachable_um(plant, ax)
+        amp = float(step_um[ax]) if ax in step_um else DEFAULT_STEP_FRACTION * abs(reach)
         cap = max_fraction * abs(reach)
         if not cap > 0:
             raise InputError(f"axis {ax} of the plant does not move between its operating voltage and its upper limit "
@@ -117,13 +136,13 @@ def step_amplitudes(plant, step_um: dict | None = None, *, max_fraction: float =
 
 def step_experiment(controller, plant, axis: str, step_um: float, *, duration_s: float, step_time_s: float,
                     rng: np.random.Generator | None = None) -> Experiment:
-    """A reference step on one axis, the other held at 0 (paper fig. 9).
+    """A reference step on one axis, the others held at rest (paper fig. 9).
 
     Parameters
     ----------
     controller : Controller
     plant : Cantilever
-    axis : {'y', 'z'}
+    axis : str
     step_um : float
         Step size in µm.
     duration_s, step_time_s : float
@@ -141,39 +160,40 @@ def step_experiment(controller, plant, axis: str, step_um: float, *, duration_s:
     if not 0 < k0 < n - 20:
         raise InputError(f"the step time {step_time_s:g} s must leave samples before and at least 20 after it")
     rest = rest_um(plant)
-    r = {ax: np.full(n, rest[ax]) for ax in AXES}
+    r = {ax: np.full(n, rest[ax]) for ax in rest}
     r[axis][k0:] += step_um
     res = simulate_closed_loop(controller, plant, r, rng=rng)
-    other = AXES[1 - AXES.index(axis)]
-    return Experiment(name=f"step_{axis}", title=f"{axis}_r = {step_um:.3g} µm step, {other}_r = 0",
+    held = "".join(f", {o}_r = 0" for o in rest if o != axis)
+    return Experiment(name=f"step_{axis}", title=f"{axis}_r = {step_um:.3g} µm step{held}",
                       result=res, events=(StepEvent(axis, "reference", k0, n, float(step_um)),))
 
 
 def series_experiment(controller, plant, levels_um: dict, *, segment_s: float, start_s: float,
                       rng: np.random.Generator | None = None) -> Experiment:
-    """A series of steps on both axes at the same instants (paper fig. 10).
+    """A series of steps on every axis at the same instants (paper fig. 10).
 
     Parameters
     ----------
     levels_um : dict
-        ``{'y': [...], 'z': [...]}`` reference levels in µm, one per segment, same count per axis;
+        ``{axis: [...]}`` reference levels in µm, one per segment, same count per axis, every axis;
         relative to the rest deflection (:func:`rest_um`), where the run starts; the first level
         is applied at ``start_s``.
     segment_s : float
         Duration of each level in s.
     """
     ts = float(plant.sample_time_s)
-    counts = {len(levels_um[ax]) for ax in AXES}
+    axes = plant_axes(plant)
+    counts = {len(levels_um[ax]) for ax in axes}
     if len(counts) != 1 or 0 in counts:
-        raise InputError("the series needs the same, non-zero number of levels on both axes")
+        raise InputError("the series needs the same, non-zero number of levels on every axis")
     n_seg = _check_duration(segment_s, ts, "series segment")
     k0 = max(1, _n(start_s, ts, "start time"))
     n_levels = counts.pop()
     n = k0 + n_levels * n_seg
     rest = rest_um(plant)
-    r = {ax: np.full(n, rest[ax]) for ax in AXES}
+    r = {ax: np.full(n, rest[ax]) for ax in axes}
     events = []
-    for ax in AXES:
+    for ax in axes:
         prev = 0.0
         for i, level in enumerate(levels_um[ax]):
             a, b = k0 + i * n_seg, k0 + (i + 1) * n_seg
@@ -183,34 +203,35 @@ def series_experiment(controller, plant, levels_um: dict, *, segment_s: float, s
             prev = level
     res = simulate_closed_loop(controller, plant, r, rng=rng)
     events.sort(key=lambda e: (e.start, e.axis))
-    return Experiment(name="series", title="series of steps on both axes", result=res, events=tuple(events))
+    title = "series of steps on both axes" if len(axes) == 2 else f"series of steps on {', '.join(axes)}"
+    return Experiment(name="series", title=title, result=res, events=tuple(events))
 
 
 def disturbance_experiment(controller, plant, hold_um: dict, disturbance_um: dict, *, segment_s: float,
                            start_s: float, rng: np.random.Generator | None = None) -> Experiment:
-    """Both axes held at ``hold_um``; a step output disturbance on y, then one on z.
+    """Every axis held at ``hold_um``; a step output disturbance on each axis in turn (the plant's order).
 
     Layout: rest until ``start_s``, the references step to ``hold_um`` and settle for
-    ``segment_s``; then ``disturbance_um['y']`` is added to the y output for the
-    rest of the run, and ``segment_s`` later ``disturbance_um['z']`` to z.
+    ``segment_s``; then ``disturbance_um[a]`` is added to the first axis's output for the
+    rest of the run, ``segment_s`` later that of the next axis, and so on.
     """
     ts = float(plant.sample_time_s)
+    axes = plant_axes(plant)
     n_seg = _check_duration(segment_s, ts, "disturbance segment")
     k0 = max(1, _n(start_s, ts, "start time"))
-    k1, k2 = k0 + n_seg, k0 + 2 * n_seg
-    n = k0 + 3 * n_seg
+    n = k0 + (len(axes) + 1) * n_seg
     rest = rest_um(plant)
-    r = {ax: np.full(n, rest[ax]) for ax in AXES}
-    d = {ax: np.zeros(n) for ax in AXES}
-    for ax in AXES:
+    r = {ax: np.full(n, rest[ax]) for ax in axes}
+    d = {ax: np.zeros(n) for ax in axes}
+    events = []
+    for i, ax in enumerate(axes):
         r[ax][k0:] += hold_um[ax]
-    d["y"][k1:] = disturbance_um["y"]
-    d["z"][k2:] = disturbance_um["z"]
+        k = k0 + (i + 1) * n_seg
+        d[ax][k:] = disturbance_um[ax]
+        events.append(StepEvent(ax, "disturbance", k, n, float(disturbance_um[ax])))
     res = simulate_closed_loop(controller, plant, r, disturbance=d, rng=rng)
-    events = (StepEvent("y", "disturbance", k1, n, float(disturbance_um["y"])),
-              StepEvent("z", "disturbance", k2, n, float(disturbance_um["z"])))
-    return Experiment(name="disturbance", title="step output disturbance on y, then on z", result=res,
-                      events=events)
+    return Experiment(name="disturbance", title=f"step output disturbance on {', then on '.join(axes)}", result=res,
+                      events=tuple(events))
 
 
 def paper_experiments(controller, plant, *, settling_time_s: float, rng: np.random.Generator | None = None,
@@ -233,7 +254,7 @@ def paper_experiments(controller, plant, *, settling_time_s: float, rng: np.rand
     Returns
     -------
     dict
-        ``{'step_y', 'step_z', 'series', 'disturbance'}`` -> :class:`Experiment`.
+        ``step_<axis>`` for every axis, ``series``, ``disturbance`` -> :class:`Experiment`.
 
     References
     ----------
@@ -244,13 +265,14 @@ def paper_experiments(controller, plant, *, settling_time_s: float, rng: np.rand
     seg = max(5.0 * settling_time_s, 0.1) if segment_s is None else float(segment_s)
     pre = 0.1 * seg
     amp = step_amplitudes(plant, step_um)
+    axes = plant_axes(plant)
     exps = {}
-    for ax in AXES:
+    for ax in axes:
         exps[f"step_{ax}"] = step_experiment(controller, plant, ax, amp[ax], duration_s=pre + seg,
                                              step_time_s=pre, rng=rng)
-    levels = {ax: [f * amp[ax] for f in SERIES_LEVELS[ax]] for ax in AXES}
+    levels = {ax: [f * amp[ax] for f in lv] for ax, lv in series_levels(axes).items()}
     exps["series"] = series_experiment(controller, plant, levels, segment_s=seg, start_s=pre, rng=rng)
     exps["disturbance"] = disturbance_experiment(
-        controller, plant, {ax: DISTURBANCE_HOLD * amp[ax] for ax in AXES},
-        {ax: DISTURBANCE_SIZE * amp[ax] for ax in AXES}, segment_s=seg, start_s=pre, rng=rng)
+        controller, plant, {ax: DISTURBANCE_HOLD * amp[ax] for ax in axes},
+        {ax: DISTURBANCE_SIZE * amp[ax] for ax in axes}, segment_s=seg, start_s=pre, rng=rng)
     return exps

@@ -18,22 +18,24 @@ Definitions (``s`` the step size, ``T`` the sample time, tail = the last
   undershoot = largest excursion against the step's direction from the level
   just before it (the all-pass factor of a non-minimum-phase plant makes one);
 - disturbance steps: the peak deviation ``max |y - r|`` instead of the overshoot;
-- coupling (reference steps, other axis with a constant reference): peak of
+- coupling (reference steps, every other axis with a constant reference): peak of
   ``|y_other - r_other|`` in the segment and its tail mean, in µm and as a
-  ratio of ``|s|`` (paper section IV-D: at most 0.3/23 and about 0.5/11).
+  ratio of ``|s|`` (paper section IV-D: at most 0.3/23 and about 0.5/11), per other
+  axis (``coupling``) and, in the scalar fields, that of the axis moved most.
+
+Any number of axes: the axes are the keys of the run's signals.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from piezo_ident.control.settling import band_settling_time
 from piezo_ident.errors import InputError
 
-AXES = ("y", "z")
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,7 @@ class StepMetrics:
     coupling_peak_ratio: float
     static_coupling_um: float
     static_coupling_ratio: float
+    coupling: dict = field(default_factory=dict)
 
     @property
     def settled(self) -> bool:
@@ -177,17 +180,32 @@ def step_metrics(result, event: StepEvent, *, band: float = 0.05, signal: str = 
         under = max(0.0, float(np.max(-sign * (y - y[0])))) / abs(size) * 100.0
     else:
         peak_dev = float(np.max(np.abs(y - result.r[event.axis][seg])))
-    c_peak = c_static = math.nan
-    other = AXES[1 - AXES.index(event.axis)]
-    # the other axis must hold one reference from the sample before the step to the end of the segment
-    around = slice(max(event.start - 1, 0), event.stop)
-    r_other = result.r[other][around]
-    if event.kind == "reference" and np.all(r_other == r_other[0]) and np.all(result.d[other][around] == 0.0):
-        dev = ys[other][seg] - result.r[other][seg]
-        n_tail = max(1, int(round(tail_fraction * dev.size)))
-        c_peak = float(np.max(np.abs(dev)))
-        c_static = float(np.mean(dev[-n_tail:]))
+    coupling = coupling_of(result, event, ys, tail_fraction) if event.kind == "reference" else {}
+    worst = max(coupling, key=lambda o: coupling[o][0], default=None)
+    c_peak, c_static = coupling[worst] if worst is not None else (math.nan, math.nan)
     return StepMetrics(axis=event.axis, kind=event.kind, step_time_s=event.start * ts, size_um=size, band=band,
                        settling_time_s=t_s, static_error_um=final - r_final, overshoot_pct=over,
                        undershoot_pct=under, peak_deviation_um=peak_dev, coupling_peak_um=c_peak, coupling_peak_ratio=c_peak / abs(size),
-                       static_coupling_um=c_static, static_coupling_ratio=c_static / abs(size))
+                       static_coupling_um=c_static, static_coupling_ratio=c_static / abs(size),
+                       coupling={o: {"peak_um": p, "static_um": st, "peak_ratio": p / abs(size)}
+                                 for o, (p, st) in coupling.items()})
+
+
+def coupling_of(result, event: StepEvent, ys: dict, tail_fraction: float = 0.1) -> dict:
+    """``{other axis: (peak |y - r| µm, tail mean of y - r µm)}`` over a step's segment.
+
+    Only the axes that hold one reference, without output disturbance, from the sample before the step to
+    the end of its segment (a moving axis's deviation is its own tracking, not coupling).
+    """
+    seg = slice(event.start, event.stop)
+    around = slice(max(event.start - 1, 0), event.stop)
+    out = {}
+    for other in result.r:
+        if other == event.axis:
+            continue
+        r_other = result.r[other][around]
+        if np.all(r_other == r_other[0]) and np.all(result.d[other][around] == 0.0):
+            dev = ys[other][seg] - result.r[other][seg]
+            n_tail = max(1, int(round(tail_fraction * dev.size)))
+            out[other] = (float(np.max(np.abs(dev))), float(np.mean(dev[-n_tail:])))
+    return out

@@ -1,6 +1,6 @@
 """Closed-loop validation of a controller on the coupled nonlinear plant of a model file.
 
-:func:`validate_controller` builds the 2-DOF plant of MODEL.json (direct
+:func:`validate_controller` builds the coupled plant of MODEL.json, any number of axes (direct
 hysteresis and dynamics of each axis, the coupling paths where the model has
 them, the sensor noise and quantisation, the voltage limits), runs the paper's
 experiments (:mod:`piezo_ident.simulate.experiments`) through the compiled loop
@@ -9,9 +9,9 @@ checks them against the settling-time spec.
 
 Pass criteria, for a spec ``T_s`` in a band ``b`` and a tolerance ``tol``:
 
-- every reference step (the two single-axis steps and every step of the
+- every reference step (the single-axis steps and every step of the
   series) settles within ``(1 + tol) T_s`` in the ``±b`` band (plus half a
-  sample: settling times are whole samples); in the series both axes step
+  sample: settling times are whole samples); in the series all axes step
   at the same instants, so the coupling adds to each transient;
 - every output disturbance step is rejected within ``(1 + tol) T_s``
   (IMC: the disturbance response is ``1 - T``, the same dynamics as the tracking);
@@ -20,9 +20,10 @@ Pass criteria, for a spec ``T_s`` in a band ``b`` and a tolerance ``tol``:
   saturated or mis-matched loop), or within one sensor-noise standard deviation
   when that is larger (the residual of the noise the loop feeds back).
 
-Coupling is reported, not judged (the paper treats it as a disturbance), beside the nominal coupling
-synth-imc predicted for the controller on the identified model (``coupling.nominal_peak`` of
-CONTROLLER.json; with cross terms, a 2x2 IMC, it cancels the coupling paths).
+Coupling is reported, not judged (the paper treats it as a disturbance): of every axis into every
+other (:attr:`AxisSummary.coupling`), beside the nominal coupling synth-imc predicted for the
+controller on the identified model (``coupling.nominal_peak`` of CONTROLLER.json; with cross terms,
+the N×N IMC, it cancels the coupling paths).
 """
 
 from __future__ import annotations
@@ -38,7 +39,6 @@ from piezo_ident.io.limits import check_model_limits, warn_controller_limits
 from piezo_ident.io.modelfile import model_sample_time, next_fit, operating_voltage
 from piezo_ident.simulate.experiments import Experiment, paper_experiments
 
-AXES = ("y", "z")
 DEFAULT_BAND = 0.05
 
 
@@ -48,9 +48,11 @@ class AxisSummary:
 
     ``settling_time_s`` is the axis's single step (paper fig. 9); ``worst_settling_time_s`` the
     slowest of all its reference steps and disturbance rejections; the coupling is what this
-    axis's single step does to the *other* axis, relative to this step, as the paper reports it
-    (the y_r step moves z by at most 0.3/23, fig. 9-c; the z_r step moves y by about 0.5/11, fig. 9-b).
-    ``nominal_coupling_peak_ratio`` is what synth-imc predicted for it (None when the controller does not say).
+    axis's single step does to the *other* axes, relative to this step, as the paper reports it
+    (the y_r step moves z by at most 0.3/23, fig. 9-c; the z_r step moves y by about 0.5/11, fig. 9-b):
+    the scalar fields that of the axis moved most, ``coupling`` ``{other axis: {'peak_um', 'static_um',
+    'peak_ratio'}}`` of each.  ``nominal_coupling_peak_ratio`` is what synth-imc predicted for it (None
+    when the controller does not say).
     """
 
     axis: str
@@ -66,6 +68,7 @@ class AxisSummary:
     static_coupling_um: float
     disturbance_settling_time_s: float
     nominal_coupling_peak_ratio: float | None = None
+    coupling: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         from dataclasses import asdict
@@ -86,7 +89,7 @@ class ValidationResult:
     settling_time_s, settling_band, tolerance : float
         The spec it was judged against.
     axes : dict
-        ``{'y': AxisSummary, 'z': AxisSummary}``.
+        ``{axis: AxisSummary}``, every axis of the controller.
     metrics : dict
         ``{experiment name: [StepMetrics, ...]}``, one per step applied.
     experiments : dict
@@ -128,7 +131,7 @@ class ValidationResult:
             "nominal_coupling": _nominal_record(self.coupling_record),
             "sample_time_s": float(self.plant.sample_time_s),
             "coupling_paths": sorted(f"{i}->{o}" for (i, o) in self.plant.paths if i != o),
-            "noise_std_um": {ax: float(self.plant.noise_std_um.get(ax, 0.0)) for ax in AXES},
+            "noise_std_um": {ax: float(self.plant.noise_std_um.get(ax, 0.0)) for ax in self.axes},
             "quantum_um": float(self.plant.quantum_um),
             "axes": {ax: s.to_dict() for ax, s in self.axes.items()},
             "experiments": {name: [m.to_dict() for m in ms] for name, ms in self.metrics.items()},
@@ -172,18 +175,20 @@ def controller_spec(controller) -> tuple[float | None, float | None, str | None]
     return ts, band, design
 
 
-def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
+def build_plant(model: dict, sample_time_s: float, *, resample: bool = False, axes=None):
     """The coupled plant of a model file at the controller's sample time.
 
     Parameters
     ----------
     model : dict
-        A MODEL.json document (both axes with hysteresis and dynamics; coupling paths where present).
+        A MODEL.json document (every axis with hysteresis and dynamics; coupling paths where present).
     sample_time_s : float
         The controller's sample time.
     resample : bool
         Allow a model fitted at another sample time: D(s) is continuous, so it is
         re-sampled by ZOH; the hysteresis delays are converted to the new period.
+    axes : sequence of str, optional
+        The axes that must be there (the controller's); every axis of the model by default.
 
     Raises
     ------
@@ -194,7 +199,7 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False):
 
     if not isinstance(model, dict) or not isinstance(model.get("axes"), dict):
         raise ModelError("the model has no 'axes' object")
-    for ax in AXES:
+    for ax in (tuple(model["axes"]) if axes is None else tuple(axes)):
         sec = model["axes"].get(ax)
         if not isinstance(sec, dict) or "hysteresis" not in sec or "dynamics" not in sec:
             sec = sec if isinstance(sec, dict) else {}
@@ -227,7 +232,7 @@ def _warn_saturation(controller, exps: dict) -> None:
     from piezo_ident.errors import PiezoIdentWarning
 
     for name, e in exps.items():
-        for ax in AXES:
+        for ax in controller.axes:
             lo, hi = controller.axes[ax].voltage_limits_v
             u = e.result.u[ax]
             hit = np.flatnonzero((u <= lo) | (u >= hi))
@@ -299,10 +304,10 @@ def nominal_coupling(controller) -> dict:
             if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
 
 
-def _summaries(metrics: dict, nominal: dict | None = None) -> dict:
+def _summaries(metrics: dict, axes, nominal: dict | None = None) -> dict:
     nominal = nominal or {}
     out = {}
-    for ax in AXES:
+    for ax in axes:
         own = metrics[f"step_{ax}"][0]
         mine = [m for ms in metrics.values() for m in ms if m.axis == ax]
         refs = [m for m in mine if m.kind == "reference"]
@@ -316,7 +321,7 @@ def _summaries(metrics: dict, nominal: dict | None = None) -> dict:
             coupling_peak_um=own.coupling_peak_um, coupling_peak_ratio=own.coupling_peak_ratio,
             static_coupling_um=own.static_coupling_um,
             disturbance_settling_time_s=max(m.settling_time_s for m in dist) if dist else math.nan,
-            nominal_coupling_peak_ratio=nominal.get(ax))
+            nominal_coupling_peak_ratio=nominal.get(ax), coupling=dict(own.coupling))
     return out
 
 
@@ -324,12 +329,12 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
                         settling_time_s: float | None = None, settling_band: float | None = None,
                         tolerance: float = 0.10, resample: bool = False, step_um: dict | None = None,
                         segment_s: float | None = None) -> ValidationResult:
-    """Validate a controller on the coupled nonlinear 2-DOF plant of a model file.
+    """Validate a controller on the coupled nonlinear plant of a model file, any number of axes.
 
     Parameters
     ----------
     controller : Controller
-        The controller (docs/realtime-loop.md), axes y and z.
+        The controller (docs/realtime-loop.md); the model must hold every one of its axes.
     model : dict
         The MODEL.json document; its coupling paths, sensor noise and quantisation
         and voltage limits are part of the simulated plant.
@@ -366,9 +371,7 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
     Paper section IV-D (fig. 9 and 10), eq. 9.
     """
     rng = np.random.default_rng(0) if rng is None else rng
-    for ax in AXES:
-        if ax not in controller.axes:
-            raise ModelError(f"the controller has no axis {ax}; the 2-DOF validation needs both y and z")
+    axes = tuple(controller.axes)
     spec_c, band_c, design = controller_spec(controller)
     spec = settling_time_s if settling_time_s is not None else spec_c
     if spec is None:
@@ -383,27 +386,32 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
         raise InputError(f"the settling band must be between 0 and 1, not {band:g}")
     if not (math.isfinite(tolerance) and tolerance >= 0):
         raise InputError(f"the tolerance must be a non-negative number, not {tolerance:g}")
-    plant = build_plant(model, ts, resample=resample)
+    plant = build_plant(model, ts, resample=resample, axes=axes)
+    extra = [a for a in model["axes"] if a not in axes and isinstance(model["axes"][a], dict)
+             and "dynamics" in model["axes"][a]]
+    if extra:
+        raise ModelError(f"the model has axis {', '.join(extra)} but the controller does not; design the controller "
+                         f"for every axis of the model (synth-imc does by default)")
     # the plant is clipped to the model's limits, the controller to its own: say when they are not the
     # amplifier the model was fitted on, or not the same
-    for ax in AXES:
+    for ax in axes:
         check_model_limits(model, ax)
-    warn_controller_limits({ax: controller.axes[ax].voltage_limits_v for ax in AXES},
-                           {ax: plant.voltage_limits_v for ax in AXES})
+    warn_controller_limits({ax: controller.axes[ax].voltage_limits_v for ax in axes},
+                           {ax: plant.voltage_limits_v for ax in axes})
     exps: dict[str, Experiment] = paper_experiments(controller, plant, settling_time_s=spec, rng=rng,
                                                     step_um=step_um, segment_s=segment_s)
     _warn_saturation(controller, exps)
     metrics: dict[str, list[StepMetrics]] = {
         name: [step_metrics(e.result, ev, band=band) for ev in e.events] for name, e in exps.items()}
     design_reasons = {}
-    for ax in AXES:
+    for ax in axes:
         nominal = controller.axes[ax].extra.get("nominal")
         if isinstance(nominal, dict) and isinstance(nominal.get("reason"), str):
             design_reasons[ax] = nominal["reason"]
     reasons = _criteria(metrics, spec, tolerance, plant.noise_std_um, ts, design, design_reasons)
     return ValidationResult(passed=not reasons, reasons=tuple(reasons), settling_time_s=float(spec),
                             settling_band=float(band), tolerance=float(tolerance),
-                            axes=_summaries(metrics, nominal_coupling(controller)), metrics=metrics, experiments=exps,
+                            axes=_summaries(metrics, axes, nominal_coupling(controller)), metrics=metrics, experiments=exps,
                             plant=plant, design=design, decoupled=bool(getattr(controller, "is_mimo", False)),
                             coupling_record=controller.extra.get("coupling")
                             if isinstance(controller.extra.get("coupling"), dict) else None)
@@ -429,4 +437,9 @@ def format_table(result: ValidationResult) -> str:
                      f"{s.undershoot_pct:>7.2f} {s.coupling_peak_ratio:>10.2%} {nominal:>8} "
                      f"{s.static_coupling_um:>16.3f}")
     lines.append(note)
+    if len(result.axes) > 2:
+        lines.append("coupling of every axis into every other (peak / step of the row's axis):")
+        for ax, s in result.axes.items():
+            cells = ", ".join(f"{o} {c['peak_ratio']:.3%}" for o, c in s.coupling.items())
+            lines.append(f"  {ax} step -> {cells or 'no other axis at rest'}")
     return "\n".join(lines)
