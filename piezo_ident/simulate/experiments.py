@@ -40,8 +40,8 @@ DISTURBANCE_SIZE = 0.1
 
 
 def plant_axes(plant) -> tuple[str, ...]:
-    """The axes of a plant: those with a direct path, in the order of its paths."""
-    return tuple(dict.fromkeys(o for (i, o) in plant.paths if i == o))
+    """The axes of a plant, in its order."""
+    return tuple(plant.axes)
 
 
 def series_levels(axes) -> dict:
@@ -110,12 +110,14 @@ def reachable_um(plant, axis: str) -> float:
 def step_amplitudes(plant, step_um: dict | None = None, *, max_fraction: float = 0.8) -> dict:
     """The paper's step sizes (23 µm on y, 11 µm on z), capped at ``max_fraction`` of what each axis reaches.
 
-    An axis the paper does not name steps by :data:`DEFAULT_STEP_FRACTION` of what it reaches.
+    On a device with other axes than the paper's y and z (and for an axis ``step_um`` leaves out) each
+    axis steps by :data:`DEFAULT_STEP_FRACTION` of what it reaches.
     A plant smaller than the paper's device cannot follow a 23 µm step; the
     step is then reduced (with a :class:`PiezoIdentWarning`) instead of
     measuring the voltage limit.
     """
-    step_um = dict(PAPER_STEP_UM if step_um is None else step_um)
+    paper = set(plant_axes(plant)) == set(PAPER_STEP_UM)
+    step_um = dict((PAPER_STEP_UM if paper else {}) if step_um is None else step_um)
     out = {}
     for ax in plant_axes(plant):
         reach = reachable_um(plant, ax)

@@ -213,7 +213,7 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False, ax
                              f"fitted at {ts_model:g} s; synthesise the controller at the model's sample time "
                              f"(synth-imc without --sample-time) or re-sample the model at the controller's "
                              f"(validate --resample)")
-    plant = Cantilever.from_model(model, sample_time_s=sample_time_s)
+    plant = Cantilever.from_model(model, sample_time_s=sample_time_s, axes=axes)
     u_op = operating_voltage(plant.voltage_limits_v)
     paths = {}
     for key, path in plant.paths.items():
@@ -222,7 +222,7 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False, ax
         # 5 V left an 11.8 µm kick at k = 0)
         paths[key] = PlantPath(path.hysteresis.at_rest(u_op), path.dynamics)
     return Cantilever(paths=paths, sample_time_s=sample_time_s, noise_std_um=plant.noise_std_um,
-                      quantum_um=plant.quantum_um, voltage_limits_v=plant.voltage_limits_v)
+                      quantum_um=plant.quantum_um, voltage_limits_v=plant.voltage_limits_v, axes=plant.axes)
 
 
 def _warn_saturation(controller, exps: dict) -> None:
@@ -417,6 +417,14 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
                             if isinstance(controller.extra.get("coupling"), dict) else None)
 
 
+def _ratio(x: float) -> str:
+    return "–" if not math.isfinite(x) else f"{x:.2%}"
+
+
+def _um(x: float) -> str:
+    return "–" if not math.isfinite(x) else f"{x:.3f}"
+
+
 def format_table(result: ValidationResult) -> str:
     """The per-axis table printed by ``piezo-ident validate``."""
     spec_ms = result.settling_time_s * 1e3
@@ -434,8 +442,8 @@ def format_table(result: ValidationResult) -> str:
         nominal = "–" if s.nominal_coupling_peak_ratio is None else f"{s.nominal_coupling_peak_ratio:.2%}"
         lines.append(f"{ax:<4} {s.step_um:>7.3g} {ms(s.settling_time_s):>9} {spec_ms:>7.3g} "
                      f"{ms(s.worst_settling_time_s):>8} {s.static_error_um:>9.3f} {s.overshoot_pct:>6.2f} "
-                     f"{s.undershoot_pct:>7.2f} {s.coupling_peak_ratio:>10.2%} {nominal:>8} "
-                     f"{s.static_coupling_um:>16.3f}")
+                     f"{s.undershoot_pct:>7.2f} {_ratio(s.coupling_peak_ratio):>10} {nominal:>8} "
+                     f"{_um(s.static_coupling_um):>16}")
     lines.append(note)
     if len(result.axes) > 2:
         lines.append("coupling of every axis into every other (peak / step of the row's axis):")
