@@ -16,7 +16,31 @@ def _pct3(x: float) -> str:
     return "< 0.0001 %" if abs(x) < 1e-6 else f"{100.0 * x:.3g} %"
 
 
-def _text(result, path: str) -> str:
+def _prediction_text(p) -> list[str]:
+    """The loop simulation on the model: the validation's steps, and which step sizes reach the spec."""
+    lines = ["loop simulated on the model (hysteresis, coupling, voltage limits, ideal sensor): what validate "
+             "on this model measures"]
+    for ax, a in p.axes.items():
+        coupling = ", ".join(f"{o} {_pct3(c)}" for o, c in a["coupling"].items())
+        lines.append(f"  {ax}: a {a['step_um']:.3g} µm step settles in {_ms(a['settling_time_s'])}, overshoot "
+                     f"{a['overshoot_pct']:.2f} %, static error {a['static_error_um'] * 1e3:.2g} nm"
+                     + (f"; moves {coupling} of the step" if coupling else ""))
+        steps = p.steps.get(ax, [])
+        ok = [s for s in steps if s.meets_spec]
+        slow = [s for s in steps if not s.meets_spec]
+        if steps:
+            top = p.largest_step_meeting_spec(ax)
+            head = (f"    steps up to {top:.3g} µm reach the spec" if top is not None and not slow
+                    else (f"    of the steps {', '.join(f'{abs(s.step_um):.3g}' for s in ok)} µm reach the spec"
+                          if ok else "    no step studied reaches the spec"))
+            tail = "; ".join(f"{abs(s.step_um):.3g} µm settles in {_ms(s.settling_time_s)}, overshoot "
+                             f"{s.overshoot_pct:.2f} %" + (" (saturates)" if s.saturated else "") for s in slow)
+            lines.append(head + (f"; {tail}" if tail else f" (studied: "
+                                 f"{', '.join(f'{abs(s.step_um):.3g}' for s in steps)} µm)"))
+    return lines
+
+
+def _text(result, path: str, prediction) -> str:
     from piezo_ident.control.imc import format_apart
 
     lines = []
@@ -49,13 +73,14 @@ def _text(result, path: str) -> str:
         elif not d.robust:
             lines.append(f"  NOT ROBUST: {d.resonance.reason}")
     lines += _coupling_text(result)
+    lines += _prediction_text(prediction)
     lines.append(f"wrote {path} (version {result.controller.version}, sample time "
                  f"{result.controller.sample_time_s * 1e3:.4g} ms)")
     if not result.meets_spec:
         lines.append("the design misses the settling-time spec, nominally or with a mode off by its "
                      "uncertainty (see above)")
     if not result.meets_coupling_target:
-        lines.append("the predicted coupling misses the coupling target (see above)")
+        lines.append("the linearised coupling misses the coupling target (see above)")
     return "\n".join(lines)
 
 
@@ -119,7 +144,7 @@ def _coupling_text(result) -> list[str]:
              f"paths linearised in the compensated domain: {paths or 'none above the noise'}"]
     for ax, peak in c.predicted.items():
         others = [o for o in result.designs if o != ax]
-        lines.append(f"  predicted peak of {', '.join(others) or 'the other axes'} for a {ax} step: {_pct3(peak)} "
+        lines.append(f"  linearised peak of {', '.join(others) or 'the other axes'} for a {ax} step: {_pct3(peak)} "
                      f"of the step"
                      + (f" (without cross terms {_pct3(c.predicted_decentralised[ax])})" if c.decoupled else ""))
     if c.target is not None:
@@ -176,14 +201,14 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
     coupling target (the file is still written).
     """
     from piezo_ident.control.controller import save_controller
-    from piezo_ident.control.imc import synthesize_controller
     from piezo_ident.io.modelfile import load_model
+    from piezo_ident.simulate.predict import synthesize_and_predict
 
     model = load_model(model_path)
-    result = synthesize_controller(model, settling_time_s, sample_time_s=sample_time_s, design=design,
-                                   settling_band=settling_band, decouple=decouple, coupling_target=coupling_target)
-    save_controller(result.controller, output)
-    summary = dict(result.summary(), output=output, settling_time_s=settling_time_s, settling_band=settling_band)
-    emit(summary, as_json, _text(result, output))
-    if not (result.meets_spec and result.meets_coupling_target):
+    res = synthesize_and_predict(model, settling_time_s, sample_time_s=sample_time_s, design=design,
+                                 settling_band=settling_band, decouple=decouple, coupling_target=coupling_target)
+    save_controller(res.controller, output)
+    summary = dict(res.summary(), output=output, settling_time_s=settling_time_s, settling_band=settling_band)
+    emit(summary, as_json, _text(res.synthesis, output, res.prediction))
+    if not (res.meets_spec and res.meets_coupling_target):
         click.get_current_context().exit(1)

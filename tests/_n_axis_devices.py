@@ -73,3 +73,20 @@ def three_axis_stage(coupling_factor: float = 1.0) -> dict:
         h = pi_model(coupling_factor * share * gains[o], radii=[0.0, 1.5, 4.0], shape=[1.0, 0.12, 0.06])
         paths[(i, o)] = (h, Dynamics(zeros=[], poles=cross_poles[i]))
     return model_document(paths, 2e-4)
+
+
+def coupled_paper_device(scale: float = 2.0) -> dict:
+    """The embedded device (paper-like cantilever) with its coupling paths ``scale`` times stronger.
+
+    Its coupling is about 4 % (U_z -> y) and 2 % (U_y -> z) of the receiving axis's range; ``scale = 2``
+    makes it 8 % and 4 %.
+    """
+    from dataclasses import replace
+
+    from piezo_ident.simulate.plant import PlantPath, paper_cantilever
+
+    p = paper_cantilever()
+    paths = {k: (v if k[0] == k[1] else PlantPath(replace(v.hysteresis, weights=[scale * w for w in v.hysteresis.weights]),
+                                                 v.dynamics))
+             for k, v in p.paths.items()}
+    return replace(p, paths=paths).to_model()

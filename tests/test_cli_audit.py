@@ -440,7 +440,6 @@ def _drop(*path):
 @pytest.mark.parametrize("edit,needle", [
     (_drop("axes", "z", "dynamics"), "no dynamics for axis z"),
     (_drop("axes", "y", "hysteresis"), "no hysteresis for axis y"),
-    (_drop("axes", "z"), "no axis z"),
     (lambda d: d["axes"]["y"]["hysteresis"]["weights"].__setitem__(0, -0.5), "inverted"),
     (lambda d: d["axes"]["y"]["hysteresis"]["radii"].__setitem__(1, -1.0), "non-negative"),
     (lambda d: d["axes"]["y"]["hysteresis"]["weights"].__setitem__(0, "x"), 'weights/0: "x" is not a number'),

@@ -92,3 +92,14 @@ def test_cli_designs_every_axis_of_the_model(tmp_path, make, spec, axes):
     s = json.loads(r.stdout)
     assert list(s["axes"]) == axes
     assert list(json.loads(out.read_text())["axes"]) == axes
+
+
+def test_paper_model_without_z_gets_a_y_controller(tmp_path):
+    """The paper's model with axis z removed is a one-axis model now (was 'no axis z'); y's coupling from z is
+    left out with the axis."""
+    from piezo_ident.simulate.plant import paper_cantilever
+
+    doc = paper_cantilever().to_model()
+    del doc["axes"]["z"]
+    res = _synth(doc, 0.02)
+    assert list(res.controller.axes) == ["y"] and res.coupling is None

@@ -328,7 +328,7 @@ def _summaries(metrics: dict, axes, nominal: dict | None = None) -> dict:
 def validate_controller(controller, model: dict, *, rng: np.random.Generator | None = None,
                         settling_time_s: float | None = None, settling_band: float | None = None,
                         tolerance: float = 0.10, resample: bool = False, step_um: dict | None = None,
-                        segment_s: float | None = None) -> ValidationResult:
+                        segment_s: float | None = None, ideal_sensor: bool = False) -> ValidationResult:
     """Validate a controller on the coupled nonlinear plant of a model file, any number of axes.
 
     Parameters
@@ -352,6 +352,8 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
         Step sizes per axis; the paper's 23 and 11 µm by default.
     segment_s : float, optional
         Length of each step segment; ``max(5 spec, 0.1 s)`` by default.
+    ideal_sensor : bool
+        No sensor noise and no quantisation (``rng`` unused): the model's own, nominal result.
 
     Returns
     -------
@@ -398,7 +400,8 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
         check_model_limits(model, ax)
     warn_controller_limits({ax: controller.axes[ax].voltage_limits_v for ax in axes},
                            {ax: plant.voltage_limits_v for ax in axes})
-    exps: dict[str, Experiment] = paper_experiments(controller, plant, settling_time_s=spec, rng=rng,
+    exps: dict[str, Experiment] = paper_experiments(controller, plant, settling_time_s=spec,
+                                                    rng=None if ideal_sensor else rng,
                                                     step_um=step_um, segment_s=segment_s)
     _warn_saturation(controller, exps)
     metrics: dict[str, list[StepMetrics]] = {
