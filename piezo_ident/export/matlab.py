@@ -9,8 +9,8 @@ variable ``z^-1``) and the continuous-time forms the controller file carries
 under ``axes.<ax>.continuous_time`` (``Q_<ax>_c``, ``Ghat_<ax>_c = K * D``,
 and every other ``{num, den}`` entry, e.g. ``F_<ax>_c``).
 
-A version-2 controller (cross terms, a 2x2 IMC) adds ``piezo_<ax>.cross.<o>.imc_controller`` and
-``.internal_model`` (the terms of axis ``ax`` fed by the other axis ``o``) and the ``tf`` objects
+A version-2 controller (cross terms, an N x N IMC) adds ``piezo_<ax>.cross.<o>.imc_controller`` and
+``.internal_model`` (the terms of axis ``ax`` fed by another axis ``o``) and the ``tf`` objects
 ``Q_<ax>_from_<o>`` and ``Ghat_<ax>_from_<o>``; the script's comment spells out the version-2 lines.
 
 Numbers are written as Python's shortest round-trip decimal (``repr``), which
@@ -143,11 +143,18 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
     ]
     if any(crossed.values()):
         lines += [
-            "% Version 2 (cross terms, a 2x2 IMC): for axis a and the other axis o,",
-            "%   2. yhat_a,k = internal_model(v_a) + cross.o.internal_model(v_o), both from samples up to k-1;",
-            "%   4. v_a,k = imc_controller(e_a) + cross.o.imc_controller(e_o);",
-            "%   both axes' e_k (line 3) are formed before either v_k. Each Discrete Filter block keeps its own",
-            "%   state: add the outputs of the two blocks, do not feed one filter the sum.",
+            "% Version 2 (cross terms, an N x N IMC): for axis a and every axis o named in its cross terms,",
+            "%   2. yhat_a,k = internal_model(v_a) + sum_o cross.o.internal_model(v_o), all from samples up to k-1;",
+            "%   4. v_a,k = imc_controller(e_a) + sum_o cross.o.imc_controller(e_o);",
+            "%   every axis's e_k (line 3) is formed before any v_k. Each Discrete Filter block keeps its own",
+            "%   state: add the outputs of the blocks, do not feed one filter the sum.",
+        ]
+    if any("forward" in a for a in axes.values()):
+        lines += [
+            "% Version 3 (an axis with .forward, the hysteresis model the compensator inverts): every internal",
+            "%   model fed by the axis takes w_k = offset + sum_i weights_i q_i,k, q the play operators of",
+            "%   .forward driven by the applied, clipped U_k, instead of v_k; and when U_k was clipped, the",
+            "%   compensator's play operators advance with w_k instead of v_k (from their states at k-1).",
         ]
     lines += [
         "",
@@ -167,6 +174,16 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
             f"{v}.compensator.offset = {_num(comp.get('offset', 0.0))};",
             f"{v}.compensator.initial_state = {_row(state)};",
             f"{v}.voltage_limits = {_row(a['voltage_limits'])};",
+        ]
+        fwd = a.get("forward")
+        if fwd is not None:
+            lines += [
+                f"{v}.forward.radii = {_row(fwd['radii'])};",
+                f"{v}.forward.weights = {_row(fwd['weights'])};",
+                f"{v}.forward.offset = {_num(fwd.get('offset', 0.0))};",
+                f"{v}.forward.initial_state = {_row(fwd.get('initial_state') or [0.0] * len(fwd['radii']))};",
+            ]
+        lines += [
             f"{v}.imc_controller.b = {_row(a['imc_controller']['b'])};",
             f"{v}.imc_controller.a = {_row(a['imc_controller']['a'])};",
             f"{v}.internal_model.b = {_row(a['internal_model']['b'])};",
