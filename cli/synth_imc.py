@@ -183,9 +183,14 @@ def _coupling_text(result) -> list[str]:
 @click.option("--coupling-target", type=float, default=None, metavar="FRACTION",
               help="Coupling peak allowed, as a fraction of the step (e.g. 0.003): exit 1 when the prediction "
                    "on the identified model misses it.")
+@click.option("--limits-in-loop/--no-limits-in-loop", "forward", default=True, show_default=True,
+              help="Write each axis's forward hysteresis model (controller version 3): the internal models see "
+                   "the clipped voltage, so a step beyond the limits does not wind up; --no-limits-in-loop writes "
+                   "the version-1/2 loop for targets that read only those (and refuses a spec the limits forbid).")
 @json_option
 def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_s: float | None, design: str,
-              settling_band: float, decouple: str, coupling_target: float | None, as_json: bool) -> None:
+              settling_band: float, decouple: str, coupling_target: float | None, forward: bool,
+              as_json: bool) -> None:
     """Synthesise the IMC controller from a settling-time spec.
 
     Per axis: the hysteresis compensator (the exact PI inverse), the internal
@@ -206,7 +211,8 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
 
     model = load_model(model_path)
     res = synthesize_and_predict(model, settling_time_s, sample_time_s=sample_time_s, design=design,
-                                 settling_band=settling_band, decouple=decouple, coupling_target=coupling_target)
+                                 settling_band=settling_band, decouple=decouple, coupling_target=coupling_target,
+                                 forward=forward)
     save_controller(res.controller, output)
     summary = dict(res.summary(), output=output, settling_time_s=settling_time_s, settling_band=settling_band)
     emit(summary, as_json, _text(res.synthesis, output, res.prediction))

@@ -342,6 +342,10 @@ def test_voltage_limits_make_a_too_fast_spec_an_error():
         model["axes"][ax]["dynamics"] = Dynamics(zeros=[], poles=[-20.0]).to_dict()
     with pytest.raises(ModelError, match="voltage limits"):
         synthesize_controller(model, 0.01)
+    # with the limits in the loop (version 3) the spec is safe: a warning that names the steps that reach it
+    with pytest.warns(PiezoIdentWarning, match="no windup"):
+        res = synthesize_controller(model, 0.01, forward=True)
+    assert res.controller.version == 3
 
 
 def test_full_range_saturation_is_a_warning_with_numbers():

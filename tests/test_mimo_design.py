@@ -293,7 +293,7 @@ def test_coupling_target_warns_and_exits_1(tmp_path):
                                "--coupling-target", "0.003", "--json"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout.strip().splitlines()[-1])
-    assert summary["version"] == 2 and summary["coupling"]["meets_target"] is True
+    assert summary["version"] == 3 and summary["coupling"]["meets_target"] is True
     assert summary["coupling"]["predicted_peak"]["z"] < 0.003
     assert "robustness" in summary["coupling"]
     res = runner.invoke(main, ["synth-imc", str(model_path), "--settling-time", "0.02", "-o", str(out),

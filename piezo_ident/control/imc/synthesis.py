@@ -14,7 +14,7 @@ import math
 import warnings
 from dataclasses import dataclass, replace
 
-from piezo_ident.control.controller import AxisController, Controller
+from piezo_ident.control.controller import AxisController, Controller, limits_in_loop
 from piezo_ident.control.imc.decouple import CouplingResult, couple
 from piezo_ident.control.imc.design import DOMAIN_NOTE, IMCDesign, design_imc, format_apart
 from piezo_ident.control.imc.voltage import (MIN_FEASIBLE_STEP_SHARE, NEGLIGIBLE_STEP_LOSS, VoltageDemand, tared,
@@ -71,7 +71,7 @@ LONG_SPEC_S = 1.0
 
 def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s: float | None = None,
                           design: str = "full", settling_band: float = 0.05, axes=None, decouple: str = "auto",
-                          coupling_target: float | None = None) -> SynthesisResult:
+                          coupling_target: float | None = None, forward: bool = False) -> SynthesisResult:
     """The controller of docs/realtime-loop.md from a MODEL.json document and a settling-time spec.
 
     Per axis: compensator = the analytic inverse of the hysteresis (eq. 4-5),
@@ -102,6 +102,14 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         controller (:func:`piezo_ident.control.imc.decouple.couple`).
     coupling_target : float, optional
         Coupling peak allowed (fraction of the step): warns when the prediction misses it.
+    forward : bool
+        The limits in the loop (docs/realtime-loop.md, version 3): every axis carries ``forward``, the tared
+        hysteresis its compensator inverts, so that the internal models see the voltage the amplifier gave
+        and the loop does not wind up when a step asks for more than the limits.  Then a spec faster than
+        the limits allow for large steps is not refused: those steps reach the target as fast as the limits
+        let them (:func:`piezo_ident.simulate.predict.predict` measures which steps meet the spec).  False:
+        the version-1/2 loop, which winds up at the limits, and such a spec is refused (the library's
+        default, which keeps the files of earlier releases; ``synth-imc`` writes version 3 unless told not to).
 
     Returns
     -------
@@ -201,10 +209,12 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
                         f"through Q and the compensator, beyond the "
                         f"[{limits[0]:g}, {limits[1]:g}] V limits; only steps up to {max_um} µm "
                         f"({pct} % of the range) reach the spec")
-            if share < MIN_FEASIBLE_STEP_SHARE:
+            if share < MIN_FEASIBLE_STEP_SHARE and not forward:
                 raise ModelError(f"a settling time of {settling_time_s * 1e3:.4g} ms is faster than the loop can "
                                  f"reach within the voltage limits ({sentence}); ask for a slower settling time")
-            warnings.warn(sentence + "; larger steps saturate and settle more slowly", PiezoIdentWarning,
+            warnings.warn(sentence + ("; larger steps saturate and reach the target as fast as the limits let "
+                                      "them (the limits are in the loop: no windup)" if forward else
+                                      "; larger steps saturate and settle more slowly"), PiezoIdentWarning,
                           stacklevel=2)
         d = _with_voltage(d, vd)
         r = d.robustness
@@ -229,7 +239,10 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
                         "decouple": decouple}}
     if coupling is not None:
         extra["coupling"] = coupling.to_dict()
+    extra["design"]["limits_in_loop"] = bool(forward)
     controller = Controller(sample_time_s=ts, axes=axis_ctrl, extra=extra)
+    if forward:
+        controller = limits_in_loop(controller)
     return SynthesisResult(controller=controller, designs=designs, coupling=coupling)
 
 
