@@ -300,7 +300,7 @@ def test_coupling_target_warns_and_exits_1(tmp_path):
                                "--decouple", "off", "--coupling-target", "0.003"])
     assert res.exit_code == 1
     assert "more than the 0.3 % target" in res.stderr and "MISSED" in res.stdout
-    assert json.loads(out.read_text())["version"] == 1    # the file is still written
+    assert json.loads(out.read_text())["version"] == 3    # the file is still written (limits in the loop)
 
 
 def test_coupling_paths_at_another_sample_time_are_refused(tmp_path):
