@@ -161,6 +161,39 @@ def figure_series(result, out_png, name: str = "series", title: str | None = Non
     return save_figure(fig, out_png)
 
 
+def figure_tracking(result, name: str, out_png) -> Path:
+    """A reference or scan run: reference and deflection of each axis it moves, and the tracking error."""
+    plt = pyplot()
+    exp = result.experiments[name]
+    res = exp.result
+    moved = [m.axis for m in result.tracking.get(name, [])]
+    fig, axs = plt.subplots(2, len(moved), figsize=(6 * len(moved), 6), sharex=True, constrained_layout=True,
+                            squeeze=False)
+    for col, ax_name in enumerate(moved):
+        m = next(x for x in result.tracking[name] if x.axis == ax_name)
+        top, bottom = axs[0, col], axs[1, col]
+        top.plot(res.t, res.r[ax_name], "k--", lw=1.0, label="reference")
+        top.plot(res.t, res.y_true[ax_name], color="C0", lw=1.2, label="deflection")
+        top.set_ylabel(f"{ax_name} (µm)")
+        top.set_title(f"{exp.title}")
+        top.grid(alpha=0.3)
+        top.legend(loc="upper right", fontsize=8)
+        bottom.plot(res.t, (res.y_true[ax_name] - res.r[ax_name]) * 1e3, color="C3", lw=1.0)
+        txt = f"RMS {m.rms_error_um:.3g} µm = {m.rms_error_of_range:.2%} of the range, max {m.max_error_um:.3g} µm"
+        if m.amplitude_ratio is not None:
+            txt += f"\n{m.frequency_hz:.4g} Hz: amplitude ratio {m.amplitude_ratio:.4f}, lag {m.phase_lag_deg:.2f}°"
+        off = [x for x in result.tracking_without_compensator.get(name, []) if x.axis == ax_name]
+        if off:
+            txt += f"\nwithout the compensator: RMS {off[0].rms_error_of_range:.2%} of the range"
+        bottom.text(0.02, 0.04, txt, transform=bottom.transAxes, fontsize=8, va="bottom",
+                    bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.8"})
+        bottom.set_ylabel(f"{ax_name} - {ax_name}_r (nm)")
+        bottom.set_xlabel("time (s)")
+        bottom.grid(alpha=0.3)
+    fig.suptitle(f"Tracking: {name} (true deflection)")
+    return save_figure(fig, out_png)
+
+
 def _fmt_ms(x) -> str:
     return "never" if x is None or not math.isfinite(x) else f"{x * 1e3:.1f}"
 
@@ -211,6 +244,8 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
     figs = [figure_steps(result, out / "steps.png"), figure_series(result, out / "series.png"),
             figure_series(result, out / "disturbance.png", name="disturbance",
                           title="Step output disturbances (shaded: the settling-time spec after each)")]
+    tracked = [name for name in result.tracking]
+    figs += [figure_tracking(result, name, out / f"{name}.png") for name in tracked]
     spec_ms = result.settling_time_s * 1e3
     verdict = "**passed**" if result.passed else "**missed the spec**"
     rows = []
@@ -280,6 +315,21 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
                if result.decoupled else "has no cross terms (the coupling is rejected as a disturbance)."),
             "",
         ]
+    if tracked:
+        rows_t = []
+        for name, ms in result.tracking.items():
+            for m in ms:
+                off = [x for x in result.tracking_without_compensator.get(name, []) if x.axis == m.axis]
+                rows_t.append([name, m.axis, f"{m.range_um:.3g}", f"{m.rms_error_um:.3g}", f"{m.rms_error_of_range:.2%}",
+                               f"{m.max_error_um:.3g}",
+                               "–" if m.amplitude_ratio is None else f"{m.amplitude_ratio:.4f}",
+                               "–" if m.phase_lag_deg is None else f"{m.phase_lag_deg:.2f}",
+                               f"{off[0].rms_error_of_range:.2%}" if off else "–"])
+        lines += ["## Tracking the user's references", "",
+                  _md_table(["run", "axis", "range (µm)", "error RMS (µm)", "RMS / range", "error max (µm)",
+                             "amplitude ratio", "phase lag (°)", "RMS / range without the compensator"], rows_t),
+                  ""]
+        lines += [f"![{name}]({name}.png)\n" for name in tracked]
     lines += [
         "## Every step",
         "",

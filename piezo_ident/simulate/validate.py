@@ -103,6 +103,9 @@ class ValidationResult:
     coupling_record : dict or None
         The ``coupling`` record synth-imc wrote into the controller (predicted peaks with and without cross
         terms, the cross paths, the 2x2 margins), when there is one.
+    tracking, tracking_without_compensator : dict
+        ``{experiment name: [TrackingMetrics, ...]}`` of the user's reference and scans
+        (:mod:`piezo_ident.simulate.tracking`); the scans also with each compensator a straight line.
     """
 
     passed: bool
@@ -117,6 +120,8 @@ class ValidationResult:
     design: str | None = None
     decoupled: bool = False
     coupling_record: dict | None = field(default=None, repr=False)
+    tracking: dict = field(default_factory=dict)
+    tracking_without_compensator: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """A JSON-ready summary (no time series)."""
@@ -135,6 +140,9 @@ class ValidationResult:
             "quantum_um": float(self.plant.quantum_um),
             "axes": {ax: s.to_dict() for ax, s in self.axes.items()},
             "experiments": {name: [m.to_dict() for m in ms] for name, ms in self.metrics.items()},
+            "tracking": {name: [m.to_dict() for m in ms] for name, ms in self.tracking.items()},
+            "tracking_without_compensator": {name: [m.to_dict() for m in ms]
+                                             for name, ms in self.tracking_without_compensator.items()},
         }
 
 
@@ -328,7 +336,8 @@ def _summaries(metrics: dict, axes, nominal: dict | None = None) -> dict:
 def validate_controller(controller, model: dict, *, rng: np.random.Generator | None = None,
                         settling_time_s: float | None = None, settling_band: float | None = None,
                         tolerance: float = 0.10, resample: bool = False, step_um: dict | None = None,
-                        segment_s: float | None = None, ideal_sensor: bool = False) -> ValidationResult:
+                        segment_s: float | None = None, ideal_sensor: bool = False, steps_um: dict | None = None,
+                        reference: dict | None = None, scan: dict | None = None) -> ValidationResult:
     """Validate a controller on the coupled nonlinear plant of a model file, any number of axes.
 
     Parameters
@@ -354,6 +363,15 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
         Length of each step segment; ``max(5 spec, 0.1 s)`` by default.
     ideal_sensor : bool
         No sensor noise and no quantisation (``rng`` unused): the model's own, nominal result.
+    steps_um : dict, optional
+        The user's steps: ``{axis: [size µm, ...]}``, each a step from rest, judged like the paper's.
+    reference : dict, optional
+        The user's reference ``{axis: r_k}`` (µm from rest, at the controller's sample time,
+        :func:`piezo_ident.simulate.tracking.read_reference`): its tracking is measured, not judged.
+    scan : dict, optional
+        ``{'kind': 'triangle' | 'sine', 'frequency_hz': F, 'amplitude_um': A or None, 'axes': [...] or None}``:
+        a scan of each axis in turn (the others at rest), ``A`` about the rest deflection (default 40 % of
+        the axis's range: a scan over 80 % of it); measured with the compensator and without it.
 
     Returns
     -------
@@ -403,9 +421,16 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
     exps: dict[str, Experiment] = paper_experiments(controller, plant, settling_time_s=spec,
                                                     rng=None if ideal_sensor else rng,
                                                     step_um=step_um, segment_s=segment_s)
+    noise_rng = None if ideal_sensor else rng
+    if steps_um:
+        from piezo_ident.simulate.tracking import step_size_experiments
+
+        exps.update(step_size_experiments(controller, plant, steps_um, settling_time_s=spec, rng=noise_rng))
+    tracking, tracking_off, tracking_runs = _tracking(controller, plant, reference, scan, noise_rng)
     _warn_saturation(controller, exps)
     metrics: dict[str, list[StepMetrics]] = {
         name: [step_metrics(e.result, ev, band=band) for ev in e.events] for name, e in exps.items()}
+    exps.update(tracking_runs)     # runs without steps: measured by their tracking, kept for the figures
     design_reasons = {}
     for ax in axes:
         nominal = controller.axes[ax].extra.get("nominal")
@@ -417,7 +442,40 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
                             axes=_summaries(metrics, axes, nominal_coupling(controller)), metrics=metrics, experiments=exps,
                             plant=plant, design=design, decoupled=bool(getattr(controller, "is_mimo", False)),
                             coupling_record=controller.extra.get("coupling")
-                            if isinstance(controller.extra.get("coupling"), dict) else None)
+                            if isinstance(controller.extra.get("coupling"), dict) else None,
+                            tracking=tracking, tracking_without_compensator=tracking_off)
+
+
+def _tracking(controller, plant, reference, scan, rng) -> tuple[dict, dict, dict]:
+    """The user's reference and scans, measured (the scans also without the compensator)."""
+    from piezo_ident.simulate import tracking as tr
+
+    with_c, without = {}, {}
+    experiments = {}
+    if reference:
+        e = tr.reference_experiment(controller, plant, reference, rng=rng)
+        experiments[e.name] = e
+        ts = float(plant.sample_time_s)
+        with_c[e.name] = []
+        for ax in reference:
+            f = tr.dominant_frequency(reference[ax], ts)
+            start = int(round(1.0 / (f * ts))) if f is not None else 0
+            with_c[e.name].append(tr.tracking_metrics(e, ax, tr.span_um(plant, ax), start=start, frequency_hz=f))
+    if scan:
+        axes = scan.get("axes") or list(controller.axes)
+        line = tr.without_compensator(controller, plant)
+        for ax in axes:
+            if ax not in controller.axes:
+                raise InputError(f"the scan names axis {ax}, which the controller does not have "
+                                 f"(its axes: {', '.join(controller.axes)})")
+            amp = scan.get("amplitude_um") or 0.4 * tr.span_um(plant, ax)
+            f = float(scan["frequency_hz"])
+            for ctrl, out in ((controller, with_c), (line, without)):
+                e = tr.scan_experiment(ctrl, plant, ax, scan["kind"], f, float(amp), rng=rng)
+                out[e.name] = [tr.scan_metrics(e, plant, ax, f)]
+                if ctrl is controller:
+                    experiments[e.name] = e
+    return with_c, without, experiments
 
 
 def _ratio(x: float) -> str:
@@ -454,3 +512,27 @@ def format_table(result: ValidationResult) -> str:
             cells = ", ".join(f"{o} {c['peak_ratio']:.3%}" for o, c in s.coupling.items())
             lines.append(f"  {ax} step -> {cells or 'no other axis at rest'}")
     return "\n".join(lines)
+
+
+def format_tracking(result: ValidationResult) -> list[str]:
+    """One line per user step (``steps_*``), and per axis of each reference and scan run: the tracking error,
+    and without the compensator."""
+    lines = []
+    for name, ms in result.metrics.items():
+        if name.startswith("steps_"):
+            for m in ms:
+                ts = "never" if not m.settled else f"{m.settling_time_s * 1e3:.1f} ms"
+                lines.append(f"{m.size_um:.3g} µm step on {m.axis}: settles in {ts}, overshoot {m.overshoot_pct:.2f} %, "
+                             f"static error {m.static_error_um * 1e3:.2g} nm")
+    for name, ms in result.tracking.items():
+        for m in ms:
+            line = (f"{name} {m.axis}: tracking error RMS {m.rms_error_um:.3g} µm ({m.rms_error_of_range:.2%} of the "
+                    f"{m.range_um:.3g} µm range), max {m.max_error_um:.3g} µm ({m.max_error_of_range:.2%})")
+            if m.amplitude_ratio is not None:
+                line += (f"; at {m.frequency_hz:.4g} Hz amplitude ratio {m.amplitude_ratio:.4f}, phase lag "
+                         f"{m.phase_lag_deg:.2f}°")
+            off = [x for x in result.tracking_without_compensator.get(name, []) if x.axis == m.axis]
+            if off:
+                line += f"; without the compensator RMS {off[0].rms_error_of_range:.2%} of the range"
+            lines.append(line)
+    return lines
