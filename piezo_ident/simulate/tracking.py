@@ -255,7 +255,7 @@ def without_compensator(controller, plant):
         gain_um_per_v = span_um(plant, ax) / (hi - lo)
         line = PIModel(radii=[0.0], weights=[1.0 / gain_um_per_v], offset=u_op)
         changes = {"compensator": line}
-        if getattr(c, "forward", None) is not None:
+        if c.forward is not None:
             changes["forward"] = PIModel(radii=[0.0], weights=[gain_um_per_v], offset=-u_op * gain_um_per_v)
         axes[ax] = replace(c, **changes)
     return replace(controller, axes=axes)
