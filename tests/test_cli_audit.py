@@ -189,7 +189,7 @@ def test_fixture_summaries_are_single_json_objects(work):
     for ax in "yz":
         assert {"hysteresis", "dynamics"} <= set(model["axes"][ax])
     ctrl = json.loads(work["controller"].read_text())
-    assert ctrl["schema"] == "piezo-ident/controller" and ctrl["version"] == 1
+    assert ctrl["schema"] == "piezo-ident/controller" and ctrl["version"] == 3   # synth-imc: limits in the loop
     for ax in "yz":
         assert ctrl["axes"][ax]["internal_model"]["b"][0] == 0.0
         assert ctrl["axes"][ax]["imc_controller"]["a"][0] == 1.0
