@@ -31,7 +31,7 @@ def _prediction_text(p) -> list[str]:
         if steps:
             top = p.largest_step_meeting_spec(ax)
             head = (f"    steps up to {top:.3g} µm reach the spec" if top is not None and not slow
-                    else (f"    of the steps {', '.join(f'{abs(s.step_um):.3g}' for s in ok)} µm reach the spec"
+                    else (f"    steps of {', '.join(f'{abs(s.step_um):.3g}' for s in ok)} µm reach the spec"
                           if ok else "    no step studied reaches the spec"))
             tail = "; ".join(f"{abs(s.step_um):.3g} µm settles in {_ms(s.settling_time_s)}, overshoot "
                              f"{s.overshoot_pct:.2f} %" + (" (saturates)" if s.saturated else "") for s in slow)
