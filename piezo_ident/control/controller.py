@@ -10,14 +10,15 @@ Per axis and per sample ``k`` the real-time target runs six lines:
    ``U_k = clip(offset + sum_i weights_i p_{i,k}, voltage_limits)``;
 6. apply ``U_k``, held until ``k + 1``.
 
-Version 2 (a 2x2 IMC): an axis ``a`` may carry ``cross`` terms keyed by the other axis ``o``
-(:class:`CrossTerm`): line 2 adds the output of ``cross.o.internal_model`` (input ``v_o``, strictly
-causal) to ``yhat_a``, line 4 adds the output of ``cross.o.imc_controller`` (input ``e_o``) to ``v_a``,
-and both axes' ``e_k`` are formed before either ``v_k``.  A controller with any cross term is written as
-version 2, one without as version 1; both are read.
+Axes are named by the user (one or more, ``[A-Za-z][A-Za-z0-9_]*``).  Version 2 (an N x N IMC): an axis
+``a`` may carry ``cross`` terms keyed by any other axis ``o`` (:class:`CrossTerm`): line 2 adds the output
+of every ``cross.o.internal_model`` (input ``v_o``, strictly causal) to ``yhat_a``, line 4 adds the output
+of every ``cross.o.imc_controller`` (input ``e_o``) to ``v_a``, and every axis's ``e_k`` is formed before
+any ``v_k``.  A controller with any cross term is written as version 2, one without as version 1; both
+are read.
 
-:meth:`Controller.replay` is the project's reference implementation of these
-lines (plain numpy, one sample at a time, filters at rest before ``k = 0``).
+:meth:`Controller.replay` runs these lines as the project's one definition of them
+(:mod:`piezo_ident.control.realtime`, compiled; the closed-loop simulation runs the same function).
 :meth:`Controller.to_tf` hands the filters to python-control.  Both filters
 are checked on construction, and so on every read: ``a[0] == 1``, the internal
 model strictly causal, every pole strictly inside the unit circle.
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,11 +39,14 @@ from piezo_ident.errors import InputError, ModelError
 from piezo_ident.models.hysteresis import PIModel
 
 CONTROLLER_SCHEMA = "piezo-ident/controller"
-#: the newest format: version 2 adds the cross terms of a 2x2 IMC; a file without them is written as version 1
-CONTROLLER_VERSION = 2
-CONTROLLER_VERSIONS = (1, 2)
+#: the newest format: version 2 adds the cross terms of an N x N IMC, version 3 the limits in the loop
+#: (``forward``); a file is written in the lowest version that holds what it uses
+CONTROLLER_VERSION = 3
+CONTROLLER_VERSIONS = (1, 2, 3)
 
-_AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model", "cross")
+#: an axis name (contract section 1): a letter, then letters, digits or underscores
+AXIS_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+_AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model", "cross", "forward")
 _CROSS_KEYS = ("imc_controller", "internal_model")
 
 
@@ -114,6 +119,11 @@ class AxisController:
     cross : dict
         ``{other axis: CrossTerm}`` (version 2); empty for the decentralised loop of version 1.
         :class:`Controller` checks that every key names another of its axes.
+    forward : PIModel, optional
+        Version 3, the limits in the loop: the hysteresis model (µm from V, no delay) whose exact inverse is
+        the compensator.  The internal models (own and cross) are then fed ``w_k`` = its output at the
+        applied, clipped ``U_k``, and when ``U_k`` was clipped the compensator's play operators advance with
+        ``w_k`` instead of ``v_k``.  None: the version-1/2 loop (``w_k = v_k``).
 
     Raises
     ------
@@ -129,12 +139,18 @@ class AxisController:
     internal_model: DiscreteTF
     extra: dict = field(default_factory=dict, compare=False, repr=False)
     cross: dict = field(default_factory=dict)
+    forward: PIModel | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.compensator, PIModel):
             raise ModelError("the compensator must be a PIModel")
         if self.compensator.delay_samples:
             raise ModelError("the compensator cannot have a delay (the real-time loop has none)")
+        if self.forward is not None:
+            if not isinstance(self.forward, PIModel):
+                raise ModelError("the forward model must be a PIModel")
+            if self.forward.delay_samples:
+                raise ModelError("the forward model cannot have a delay (the real-time loop has none)")
         try:
             lo, hi = (float(v) for v in self.voltage_limits_v)
         except (TypeError, ValueError):
@@ -194,6 +210,10 @@ class AxisController:
         }
         if self.cross:
             d["cross"] = {o: t.to_dict() for o, t in self.cross.items()}
+        if self.forward is not None:
+            f = self.forward
+            d["forward"] = {"radii": [float(x) for x in f.radii], "weights": [float(x) for x in f.weights],
+                            "offset": float(f.offset) + 0.0, "initial_state": [float(x) for x in f.initial_state]}
         d.update(self.extra)
         return d
 
@@ -210,10 +230,14 @@ class AxisController:
                     cross[other] = CrossTerm.from_dict(term)
                 except ModelError as exc:
                     raise ModelError(f"its cross terms from axis {other}: {exc}") from None
+            fwd = d.get("forward")
+            forward = None if fwd is None else PIModel(
+                radii=fwd["radii"], weights=fwd["weights"], offset=fwd.get("offset", 0.0),
+                initial_state=fwd.get("initial_state"), input_unit="V", output_unit="um")
             return cls(compensator=compensator, voltage_limits_v=tuple(d["voltage_limits"]),
                        imc_controller=DiscreteTF.from_dict(d["imc_controller"]),
                        internal_model=DiscreteTF.from_dict(d["internal_model"]),
-                       extra={k: v for k, v in d.items() if k not in _AXIS_KEYS}, cross=cross)
+                       extra={k: v for k, v in d.items() if k not in _AXIS_KEYS}, cross=cross, forward=forward)
         except ModelError as exc:
             raise ModelError(f"{where}: {exc}") from None
 
@@ -239,7 +263,8 @@ class Controller:
     sample_time_s : float
         Loop sample time in s.
     axes : dict
-        ``{'y': AxisController, 'z': AxisController}`` (any non-empty set of axis names).
+        ``{axis: AxisController}``: one or more axes named ``[A-Za-z][A-Za-z0-9_]*`` (the paper's ``y``, ``z``;
+        ``x``; ``x``, ``y``, ``z``; ...), in the order the loop runs them.
     extra : dict
         Free top-level keys (design, producer details, ...).
     producer : str, optional
@@ -258,6 +283,8 @@ class Controller:
         if not self.axes:
             raise ModelError("a controller needs at least one axis")
         for name, ax in self.axes.items():
+            if not (isinstance(name, str) and AXIS_NAME.fullmatch(name)):
+                raise ModelError(f"the axis name {name!r} must be a letter followed by letters, digits or _")
             if not isinstance(ax, AxisController):
                 raise ModelError(f"axis {name} of the controller is not an AxisController")
         for name, ax in self.axes.items():
@@ -276,8 +303,15 @@ class Controller:
 
     @property
     def version(self) -> int:
-        """The format version this controller is written in: 2 when any axis has cross terms, else 1."""
+        """The format version this controller is written in: 3 with ``forward``, 2 with cross terms, else 1."""
+        if self.uses_version_3:
+            return 3
         return 2 if self.is_mimo else 1
+
+    @property
+    def uses_version_3(self) -> bool:
+        """True when an axis carries ``forward`` (docs/realtime-loop.md, version 3)."""
+        return any(ax.forward is not None for ax in self.axes.values())
 
     @property
     def is_mimo(self) -> bool:
@@ -330,12 +364,16 @@ class Controller:
         version = d.get("version")
         if version not in CONTROLLER_VERSIONS or isinstance(version, bool):
             raise ModelError(f"{source} has controller format version {version!r}; "
-                             f"this piezo-ident reads versions 1 and 2")
+                             f"this piezo-ident reads versions 1, 2 and 3")
         axes_doc = d.get("axes") if isinstance(d.get("axes"), dict) else {}
         crossed = sorted(n for n, ax in axes_doc.items() if isinstance(ax, dict) and "cross" in ax)
         if version == 1 and crossed:
             raise ModelError(f"{source} says version 1 but axis {crossed[0]} has cross terms; a controller with "
                              f"cross terms is version 2")
+        forwarded = sorted(n for n, ax in axes_doc.items() if isinstance(ax, dict) and "forward" in ax)
+        if version in (1, 2) and forwarded:
+            raise ModelError(f"{source} says version {version} but axis {forwarded[0]} has a forward model; a "
+                             f"controller with the limits in the loop is version 3")
         _check_schema(d, source)
         axes = {name: AxisController.from_dict(ax, where=f"{source}, axis {name}")
                 for name, ax in d["axes"].items()}
@@ -365,9 +403,9 @@ class Controller:
     def replay(self, r: dict, m: dict) -> dict:
         """Run the six real-time lines open loop on given reference and sensor sequences.
 
-        This is the reference implementation (plain numpy, one sample at a
-        time, all filters at rest and the play operators at ``initial_state``
-        before ``k = 0``); no plant is involved: ``m`` is taken as measured.
+        It runs the project's one definition of the loop (:func:`piezo_ident.control.realtime.controller_step`,
+        the lines the closed-loop simulation runs too), all filters at rest and the play operators at
+        ``initial_state`` before ``k = 0``; no plant is involved: ``m`` is taken as measured.
         With cross terms (version 2) every axis's ``e_k`` is formed before any ``v_k``.
 
         Parameters
@@ -381,8 +419,9 @@ class Controller:
         Returns
         -------
         dict
-            ``{'v': {axis: v_k}, 'u': {axis: U_k}, 'yhat': {axis: yhat_k}, 'e': {axis: e_k}}``,
-            each shape (N,); v, yhat, e in µm, U in V.
+            ``{'v': {axis: v_k}, 'w': {axis: w_k}, 'u': {axis: U_k}, 'yhat': {axis: yhat_k}, 'e': {axis: e_k}}``,
+            each shape (N,); v, w, yhat, e in µm, U in V (``w``, the internal models' input, is ``v`` unless the
+            axis carries ``forward``).
 
         Raises
         ------
@@ -408,65 +447,56 @@ class Controller:
         sizes = {x.size for x in rr.values()}
         if len(sizes) > 1 and self.is_mimo:
             raise InputError("the axes of a controller with cross terms need sequences of one common length")
-        return _replay(self.axes, rr, mm)
+        return _replay(self, rr, mm)
 
 
-def _replay(axes: dict, r: dict, m: dict) -> dict:
-    """The six lines of every axis in ``r``, sample by sample (docs/realtime-loop.md, both versions).
+def _replay(controller: "Controller", r: dict, m: dict) -> dict:
+    """The loop's lines (control.realtime, the one definition) on every axis in ``r``, open loop.
 
-    Every filter keeps the history of its own output (a sum of two filter outputs is not the history
-    of either); a version-1 axis has no cross term, and its lines reduce to the version-1 loop.
+    Axes of one common length run together; without cross terms, axes of different lengths run one by one.
     """
+    from piezo_ident.control.realtime import pack_controller, replay_packed
+
     names = list(r)
-    out = {key: {} for key in ("v", "u", "yhat", "e")}
-    hist = {}
-    for a in names:
-        n = r[a].size
-        for key in ("v", "u", "yhat", "e"):
-            out[key][a] = np.zeros(n)
-        hist[a] = {"g": np.zeros(n), "q": np.zeros(n), "gx": {o: np.zeros(n) for o in axes[a].cross},
-                   "qx": {o: np.zeros(n) for o in axes[a].cross}, "p": axes[a].compensator.initial_state.copy()}
+    groups = [names] if len({r[a].size for a in names}) <= 1 else [[a] for a in names]
+    out = {key: {} for key in ("v", "w", "u", "yhat", "e")}
+    for group in groups:
+        pc = pack_controller(controller, group)
+        res = replay_packed(pc, np.stack([r[a] for a in group], axis=1).reshape(-1, len(group)),
+                            np.stack([m[a] for a in group], axis=1).reshape(-1, len(group)))
+        for key in out:
+            for i, a in enumerate(group):
+                out[key][a] = res[key][:, i].copy()
+    return {key: {a: out[key][a] for a in names} for key in out}
 
-    def past(x: np.ndarray, k: int, i: int) -> float:
-        return x[k - i] if k - i >= 0 else 0.0
 
-    def strictly_causal_part(tf: DiscreteTF, x: np.ndarray, y: np.ndarray, k: int, acc: float = 0.0) -> float:
-        # the b_0 x_k term (if any) comes in as acc: the sums run in the order of the compiled loop and the C code
-        for i in range(1, tf.b.size):
-            acc += tf.b[i] * past(x, k, i)
-        for i in range(1, tf.a.size):
-            acc -= tf.a[i] * past(y, k, i)
-        return acc
+def limits_in_loop(controller: Controller) -> Controller:
+    """The same controller with the limits in the loop (version 3): every axis's ``forward`` the exact
+    inverse of its compensator, i.e. the tared hysteresis model the compensator inverts.
 
-    n_max = max((x.size for x in r.values()), default=0)
-    for k in range(n_max):
-        active = [a for a in names if k < r[a].size]
-        # lines 2-3 of every axis before line 4 of any (version 2)
-        for a in active:
-            ax, h = axes[a], hist[a]
-            h["g"][k] = strictly_causal_part(ax.internal_model, out["v"][a], h["g"], k)
-            yhat = h["g"][k]
-            for o, term in ax.cross.items():
-                h["gx"][o][k] = strictly_causal_part(term.internal_model, out["v"][o], h["gx"][o], k)
-                yhat += h["gx"][o][k]
-            out["yhat"][a][k] = yhat
-            out["e"][a][k] = r[a][k] - (m[a][k] - yhat)
-        for a in active:
-            ax, h = axes[a], hist[a]
-            q = ax.imc_controller
-            h["q"][k] = strictly_causal_part(q, out["e"][a], h["q"], k, q.b[0] * out["e"][a][k])
-            v = h["q"][k]
-            for o, term in ax.cross.items():
-                qx = term.imc_controller
-                h["qx"][o][k] = strictly_causal_part(qx, out["e"][o], h["qx"][o], k, qx.b[0] * out["e"][o][k])
-                v += h["qx"][o][k]
-            out["v"][a][k] = v
-            # line 5
-            comp = ax.compensator
-            h["p"] = np.maximum(v - comp.radii, np.minimum(v + comp.radii, h["p"]))
-            lo, hi = ax.voltage_limits_v
-            out["u"][a][k] = min(hi, max(lo, comp.offset + float(comp.weights @ h["p"])))
-    return out
+    Parameters
+    ----------
+    controller : Controller
+
+    Returns
+    -------
+    Controller
+        Every :class:`AxisController` with ``forward`` set (an existing one is kept).
+
+    Raises
+    ------
+    ModelError
+        When a compensator cannot be inverted.
+    """
+    from dataclasses import replace
+
+    axes = {}
+    for name, ax in controller.axes.items():
+        fwd = ax.forward
+        if fwd is None:
+            fwd = replace(ax.compensator.inverse(), input_unit="V", output_unit="um")
+        axes[name] = replace(ax, forward=fwd)
+    return replace(controller, axes=axes)
 
 
 def controller_schema() -> dict:
