@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .common import emit, json_option
+from .common import PiezoCommand, emit, json_option
 
 
 def _pct(x: float) -> str:
@@ -16,7 +16,31 @@ def _pct3(x: float) -> str:
     return "< 0.0001 %" if abs(x) < 1e-6 else f"{100.0 * x:.3g} %"
 
 
-def _text(result, path: str) -> str:
+def _prediction_text(p) -> list[str]:
+    """The loop simulation on the model: the validation's steps, and which step sizes reach the spec."""
+    lines = ["loop simulated on the model (hysteresis, coupling, voltage limits, ideal sensor): what validate "
+             "on this model measures"]
+    for ax, a in p.axes.items():
+        coupling = ", ".join(f"{o} {_pct3(c)}" for o, c in a["coupling"].items())
+        lines.append(f"  {ax}: a {a['step_um']:.3g} µm step settles in {_ms(a['settling_time_s'])}, overshoot "
+                     f"{a['overshoot_pct']:.2f} %, static error {a['static_error_um'] * 1e3:.2g} nm"
+                     + (f"; moves {coupling} of the step" if coupling else ""))
+        steps = p.steps.get(ax, [])
+        ok = [s for s in steps if s.meets_spec]
+        slow = [s for s in steps if not s.meets_spec]
+        if steps:
+            top = p.largest_step_meeting_spec(ax)
+            head = (f"    steps up to {top:.3g} µm reach the spec" if top is not None and not slow
+                    else (f"    steps of {', '.join(f'{abs(s.step_um):.3g}' for s in ok)} µm reach the spec"
+                          if ok else "    no step studied reaches the spec"))
+            tail = "; ".join(f"{abs(s.step_um):.3g} µm settles in {_ms(s.settling_time_s)}, overshoot "
+                             f"{s.overshoot_pct:.2f} %" + (" (saturates)" if s.saturated else "") for s in slow)
+            lines.append(head + (f"; {tail}" if tail else f" (studied: "
+                                 f"{', '.join(f'{abs(s.step_um):.3g}' for s in steps)} µm)"))
+    return lines
+
+
+def _text(result, path: str, prediction) -> str:
     from piezo_ident.control.imc import format_apart
 
     lines = []
@@ -49,13 +73,14 @@ def _text(result, path: str) -> str:
         elif not d.robust:
             lines.append(f"  NOT ROBUST: {d.resonance.reason}")
     lines += _coupling_text(result)
+    lines += _prediction_text(prediction)
     lines.append(f"wrote {path} (version {result.controller.version}, sample time "
                  f"{result.controller.sample_time_s * 1e3:.4g} ms)")
     if not result.meets_spec:
         lines.append("the design misses the settling-time spec, nominally or with a mode off by its "
                      "uncertainty (see above)")
     if not result.meets_coupling_target:
-        lines.append("the predicted coupling misses the coupling target (see above)")
+        lines.append("the linearised coupling misses the coupling target (see above)")
     return "\n".join(lines)
 
 
@@ -101,29 +126,35 @@ def _coupling_state(c) -> str:
     lower = any(c.predicted[ax] < 0.9 * c.predicted_decentralised[ax] for ax in c.predicted
                 if ax in c.predicted_decentralised)
     if lower:
-        return "cancelled by cross terms (2x2 IMC)"
-    return "cross terms made (2x2 IMC), but they do not lower the predicted peak (the cross paths are too weak or too uncertain to cancel)"
+        return f"cancelled by cross terms ({_size(c)} IMC)"
+    return f"cross terms made ({_size(c)} IMC), but they do not lower the predicted peak (the cross paths are too weak or too uncertain to cancel)"
+
+
+def _size(c) -> str:
+    n = len({a for key in c.paths for a in key})
+    return f"{n}x{n}"
 
 
 def _coupling_text(result) -> list[str]:
     c = result.coupling
     if c is None:
         return []
-    other = {"y": "z", "z": "y"}
     paths = ", ".join(f"U_{p.in_axis} -> {p.out_axis} {p.gain:.3g} µm/µm" for p in c.paths.values())
     lines = [f"coupling: {_coupling_state(c)}; "
              f"paths linearised in the compensated domain: {paths or 'none above the noise'}"]
     for ax, peak in c.predicted.items():
-        lines.append(f"  predicted peak of {other.get(ax, 'the other axis')} for a {ax} step: {_pct3(peak)} of the step"
+        others = [o for o in result.designs if o != ax]
+        lines.append(f"  linearised peak of {', '.join(others) or 'the other axes'} for a {ax} step: {_pct3(peak)} "
+                     f"of the step"
                      + (f" (without cross terms {_pct3(c.predicted_decentralised[ax])})" if c.decoupled else ""))
     if c.target is not None:
         lines.append(f"  target {_pct3(c.target)}: {'met' if c.meets_target else 'MISSED'}")
     if c.mimo is not None and c.mimo.robustness is not None:
         r = c.mimo.robustness
         hz = 1.0 / (2 * 3.141592653589793)
-        lines.append(f"  2x2 robustness: stable for output-multiplicative model errors below {_pct(r.small_gain_min)} "
+        lines.append(f"  {_size(c)} robustness: stable for output-multiplicative model errors below {_pct(r.small_gain_min)} "
                      f"(1/max sv(G^Q), worst at {r.small_gain_at_rad_s * hz:.3g} Hz); for independent relative errors "
-                     f"of all four paths below {_pct(r.paths_min)} (structured singular value bound); for relative errors "
+                     f"of all the paths below {_pct(r.paths_min)} (structured singular value bound); for relative errors "
                      f"of the cross paths alone {_cross_margin(r.cross_min)}")
     else:
         lines.append(f"  coupled loop: max sv(Q (G - G^)) = {c.coupled_loop_gain:.3g} on the identified cross paths "
@@ -131,7 +162,7 @@ def _coupling_text(result) -> list[str]:
     return lines
 
 
-@click.command("synth-imc")
+@click.command("synth-imc", cls=PiezoCommand)
 @click.argument("model_path", metavar="MODEL.json", type=click.Path(dir_okay=False))
 @click.option("--settling-time", "settling_time_s", type=float, required=True, metavar="S",
               help="Closed-loop settling time wanted, in s (e.g. 0.02).")
@@ -147,14 +178,19 @@ def _coupling_text(result) -> list[str]:
 @click.option("--settling-band", type=float, default=0.05, show_default=True, metavar="FRACTION",
               help="Settling band as a fraction of the step (0.05: the paper's 20 ms = 3 tau).")
 @click.option("--decouple", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
-              help="Cancel the coupling paths of MODEL.json with cross terms (a 2x2 IMC, controller version 2): "
+              help="Cancel the coupling paths of MODEL.json with cross terms (the N×N IMC, controller version 2): "
                    "auto when the model has them; off gives the decentralised version-1 controller.")
 @click.option("--coupling-target", type=float, default=None, metavar="FRACTION",
               help="Coupling peak allowed, as a fraction of the step (e.g. 0.003): exit 1 when the prediction "
                    "on the identified model misses it.")
+@click.option("--limits-in-loop/--no-limits-in-loop", "forward", default=True, show_default=True,
+              help="Write each axis's forward hysteresis model (controller version 3): the internal models see "
+                   "the clipped voltage, so a step beyond the limits does not wind up; --no-limits-in-loop writes "
+                   "the version-1/2 loop for targets that read only those (and refuses a spec the limits forbid).")
 @json_option
 def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_s: float | None, design: str,
-              settling_band: float, decouple: str, coupling_target: float | None, as_json: bool) -> None:
+              settling_band: float, decouple: str, coupling_target: float | None, forward: bool,
+              as_json: bool) -> None:
     """Synthesise the IMC controller from a settling-time spec.
 
     Per axis: the hysteresis compensator (the exact PI inverse), the internal
@@ -163,20 +199,22 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
     undershoot and robustness figure; each lightly damped mode of D(s) is
     checked with its frequency and damping moved over the fit's uncertainty
     (at least 3 % in frequency).  When MODEL.json holds coupling paths, the
-    cross terms that cancel them (a 2x2 IMC), the coupling predicted on the
-    identified model and the stability margins of the 2x2 loop.  Exit 1 when
+    cross terms that cancel them (the N×N IMC, any number of axes), the
+    coupling predicted on the identified model and the stability margins of
+    the N×N loop.  Exit 1 when
     the design misses the spec, nominally or on such a perturbed plant, or the
     coupling target (the file is still written).
     """
     from piezo_ident.control.controller import save_controller
-    from piezo_ident.control.imc import synthesize_controller
     from piezo_ident.io.modelfile import load_model
+    from piezo_ident.simulate.predict import synthesize_and_predict
 
     model = load_model(model_path)
-    result = synthesize_controller(model, settling_time_s, sample_time_s=sample_time_s, design=design,
-                                   settling_band=settling_band, decouple=decouple, coupling_target=coupling_target)
-    save_controller(result.controller, output)
-    summary = dict(result.summary(), output=output, settling_time_s=settling_time_s, settling_band=settling_band)
-    emit(summary, as_json, _text(result, output))
-    if not (result.meets_spec and result.meets_coupling_target):
+    res = synthesize_and_predict(model, settling_time_s, sample_time_s=sample_time_s, design=design,
+                                 settling_band=settling_band, decouple=decouple, coupling_target=coupling_target,
+                                 forward=forward)
+    save_controller(res.controller, output)
+    summary = dict(res.summary(), output=output, settling_time_s=settling_time_s, settling_band=settling_band)
+    emit(summary, as_json, _text(res.synthesis, output, res.prediction))
+    if not (res.meets_spec and res.meets_coupling_target):
         click.get_current_context().exit(1)

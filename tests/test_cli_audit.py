@@ -189,7 +189,7 @@ def test_fixture_summaries_are_single_json_objects(work):
     for ax in "yz":
         assert {"hysteresis", "dynamics"} <= set(model["axes"][ax])
     ctrl = json.loads(work["controller"].read_text())
-    assert ctrl["schema"] == "piezo-ident/controller" and ctrl["version"] == 1
+    assert ctrl["schema"] == "piezo-ident/controller" and ctrl["version"] == 3   # synth-imc: limits in the loop
     for ax in "yz":
         assert ctrl["axes"][ax]["internal_model"]["b"][0] == 0.0
         assert ctrl["axes"][ax]["imc_controller"]["a"][0] == 1.0
@@ -440,7 +440,6 @@ def _drop(*path):
 @pytest.mark.parametrize("edit,needle", [
     (_drop("axes", "z", "dynamics"), "no dynamics for axis z"),
     (_drop("axes", "y", "hysteresis"), "no hysteresis for axis y"),
-    (_drop("axes", "z"), "no axis z"),
     (lambda d: d["axes"]["y"]["hysteresis"]["weights"].__setitem__(0, -0.5), "inverted"),
     (lambda d: d["axes"]["y"]["hysteresis"]["radii"].__setitem__(1, -1.0), "non-negative"),
     (lambda d: d["axes"]["y"]["hysteresis"]["weights"].__setitem__(0, "x"), 'weights/0: "x" is not a number'),

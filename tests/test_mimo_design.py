@@ -293,14 +293,14 @@ def test_coupling_target_warns_and_exits_1(tmp_path):
                                "--coupling-target", "0.003", "--json"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout.strip().splitlines()[-1])
-    assert summary["version"] == 2 and summary["coupling"]["meets_target"] is True
+    assert summary["version"] == 3 and summary["coupling"]["meets_target"] is True
     assert summary["coupling"]["predicted_peak"]["z"] < 0.003
     assert "robustness" in summary["coupling"]
     res = runner.invoke(main, ["synth-imc", str(model_path), "--settling-time", "0.02", "-o", str(out),
                                "--decouple", "off", "--coupling-target", "0.003"])
     assert res.exit_code == 1
     assert "more than the 0.3 % target" in res.stderr and "MISSED" in res.stdout
-    assert json.loads(out.read_text())["version"] == 1    # the file is still written
+    assert json.loads(out.read_text())["version"] == 3    # the file is still written (limits in the loop)
 
 
 def test_coupling_paths_at_another_sample_time_are_refused(tmp_path):

@@ -3,7 +3,8 @@
 Per axis: the compensator (the tared hysteresis model's analytic inverse, eq. 4-5), the IMC design
 of :mod:`piezo_ident.control.imc.design` on the axis's D(s), and the checks that need the whole
 axis (the voltage a full-range step asks for, the fit's uncertainty against the tolerated error).
-When the model holds coupling paths, the cross terms of the 2x2 IMC that cancel them
+Any number of named axes (one stack, the paper's two, a three-axis stage). When the model holds
+coupling paths, the cross terms of the N×N IMC that cancel every one of them
 (:mod:`piezo_ident.control.imc.decouple`).
 """
 
@@ -13,7 +14,7 @@ import math
 import warnings
 from dataclasses import dataclass, replace
 
-from piezo_ident.control.controller import AxisController, Controller
+from piezo_ident.control.controller import AxisController, Controller, limits_in_loop
 from piezo_ident.control.imc.decouple import CouplingResult, couple
 from piezo_ident.control.imc.design import DOMAIN_NOTE, IMCDesign, design_imc, format_apart
 from piezo_ident.control.imc.voltage import (MIN_FEASIBLE_STEP_SHARE, NEGLIGIBLE_STEP_LOSS, VoltageDemand, tared,
@@ -69,8 +70,8 @@ LONG_SPEC_S = 1.0
 
 
 def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s: float | None = None,
-                          design: str = "full", settling_band: float = 0.05, axes=("y", "z"), decouple: str = "auto",
-                          coupling_target: float | None = None) -> SynthesisResult:
+                          design: str = "full", settling_band: float = 0.05, axes=None, decouple: str = "auto",
+                          coupling_target: float | None = None, forward: bool = False) -> SynthesisResult:
     """The controller of docs/realtime-loop.md from a MODEL.json document and a settling-time spec.
 
     Per axis: compensator = the analytic inverse of the hysteresis (eq. 4-5),
@@ -93,14 +94,22 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         See :func:`piezo_ident.control.imc.design.design_imc`.
     settling_band : float
         Fraction of the step (default 0.05).
-    axes : sequence of str
-        Axes to design.
+    axes : sequence of str, optional
+        Axes to design, any number; by default every axis of the model, in its order.
     decouple : {'auto', 'on', 'off'}
-        Cross terms of a 2x2 IMC that cancel the model's coupling paths (docs/realtime-loop.md, version 2):
+        Cross terms of the N×N IMC that cancel the model's coupling paths (docs/realtime-loop.md, version 2):
         ``'auto'`` when the model holds them, ``'on'`` required, ``'off'`` the decentralised version-1
         controller (:func:`piezo_ident.control.imc.decouple.couple`).
     coupling_target : float, optional
         Coupling peak allowed (fraction of the step): warns when the prediction misses it.
+    forward : bool
+        The limits in the loop (docs/realtime-loop.md, version 3): every axis carries ``forward``, the tared
+        hysteresis its compensator inverts, so that the internal models see the voltage the amplifier gave
+        and the loop does not wind up when a step asks for more than the limits.  Then a spec faster than
+        the limits allow for large steps is not refused: those steps reach the target as fast as the limits
+        let them (:func:`piezo_ident.simulate.predict.predict` measures which steps meet the spec).  False:
+        the version-1/2 loop, which winds up at the limits, and such a spec is refused (the library's
+        default, which keeps the files of earlier releases; ``synth-imc`` writes version 3 unless told not to).
 
     Returns
     -------
@@ -124,6 +133,7 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         a settling time of :data:`LONG_SPEC_S` or more (milliseconds typed as seconds, most likely).
     """
     model = check_model(model)
+    axes = tuple(model["axes"]) if axes is None else tuple(axes)
     if not axes:
         raise ModelError("give at least one axis to design")
     ax_ts = {}
@@ -199,10 +209,12 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
                         f"through Q and the compensator, beyond the "
                         f"[{limits[0]:g}, {limits[1]:g}] V limits; only steps up to {max_um} µm "
                         f"({pct} % of the range) reach the spec")
-            if share < MIN_FEASIBLE_STEP_SHARE:
+            if share < MIN_FEASIBLE_STEP_SHARE and not forward:
                 raise ModelError(f"a settling time of {settling_time_s * 1e3:.4g} ms is faster than the loop can "
                                  f"reach within the voltage limits ({sentence}); ask for a slower settling time")
-            warnings.warn(sentence + "; larger steps saturate and settle more slowly", PiezoIdentWarning,
+            warnings.warn(sentence + ("; larger steps saturate and reach the target as fast as the limits let "
+                                      "them (the limits are in the loop: no windup)" if forward else
+                                      "; larger steps saturate and settle more slowly"), PiezoIdentWarning,
                           stacklevel=2)
         d = _with_voltage(d, vd)
         r = d.robustness
@@ -227,7 +239,10 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
                         "decouple": decouple}}
     if coupling is not None:
         extra["coupling"] = coupling.to_dict()
+    extra["design"]["limits_in_loop"] = bool(forward)
     controller = Controller(sample_time_s=ts, axes=axis_ctrl, extra=extra)
+    if forward:
+        controller = limits_in_loop(controller)
     return SynthesisResult(controller=controller, designs=designs, coupling=coupling)
 
 
