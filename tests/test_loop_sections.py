@@ -150,3 +150,29 @@ def test_for_target_and_series_keep_the_filter():
     assert both.is_sections
     np.testing.assert_allclose(both.freqresp(w, TS), low.freqresp(w, TS) * g.freqresp(w, TS), rtol=1e-9)
     assert replace(low).to_dict() == {"b": [0.1], "a": [1.0, -0.9]}
+
+
+def test_sections_where_needed_on_the_paper_design():
+    """The project's 2x2 IMC of the paper's device: its high-order filters go to sections, the loop is unchanged."""
+    import warnings
+
+    from piezo_ident.control.controller import sections_where_needed
+    from piezo_ident.control.imc import synthesize_controller
+    from piezo_ident.errors import PiezoIdentWarning
+    from piezo_ident.simulate.plant import paper_cantilever
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        ctrl = synthesize_controller(paper_cantilever(TS).to_model(), 0.02).controller
+    sec = sections_where_needed(ctrl)
+    assert sec.version == 3 and sec.axes["y"].cross["z"].imc_controller.is_sections
+    for ax, a in sec.axes.items():
+        for f in (a.imc_controller, a.internal_model):
+            assert f.is_sections or f.order <= 2
+    n = 3000
+    k = np.arange(n)
+    r = {"y": np.where(k > 50, 23.0, 0.0), "z": np.where(k > 1500, 11.0, 0.0)}
+    a = simulate_closed_loop(ctrl, paper_cantilever(TS), r)
+    b = simulate_closed_loop(sec, paper_cantilever(TS), r)
+    for ax in ("y", "z"):      # the same filters up to the rounding of their factoring: well below the sensor's 10 nm
+        assert np.max(np.abs(a.y_true[ax] - b.y_true[ax])) < 1e-6

@@ -550,6 +550,36 @@ def limits_in_loop(controller: Controller) -> Controller:
     return replace(controller, axes=axes)
 
 
+def sections_where_needed(controller: Controller, near_one: float | None = None) -> Controller:
+    """The same controller with every filter in second-order sections where it needs them (version 3).
+
+    Every ``imc_controller`` and ``internal_model`` (own and cross) passes through
+    :func:`piezo_ident.control.discrete.for_target`: sections when above second order or with a pole
+    within ``near_one`` of ``z = 1`` (default :data:`piezo_ident.control.discrete.NEAR_ONE`), else as it is.
+
+    Returns
+    -------
+    Controller
+        Version 3 when any filter became sections, else the same filters.
+    """
+    from dataclasses import replace
+
+    from piezo_ident.control.discrete import NEAR_ONE, for_target
+
+    limit = NEAR_ONE if near_one is None else float(near_one)
+
+    def target(tf):
+        return None if tf is None else for_target(tf, limit)
+
+    axes = {}
+    for name, ax in controller.axes.items():
+        cross = {o: replace(t, imc_controller=target(t.imc_controller), internal_model=target(t.internal_model))
+                 for o, t in ax.cross.items()}
+        axes[name] = replace(ax, imc_controller=target(ax.imc_controller), internal_model=target(ax.internal_model),
+                             cross=cross)
+    return replace(controller, axes=axes)
+
+
 def controller_schema() -> dict:
     """The JSON Schema (draft 2020-12) of CONTROLLER.json shipped with the package."""
     from piezo_ident.io.schema import CONTROLLER_SCHEMA_FILE, load_schema
