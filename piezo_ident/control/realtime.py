@@ -407,8 +407,8 @@ def check_layout(status: int, kernel) -> None:
         import inspect
 
         where = Path(inspect.getfile(kernel.py_func)).parent / "__pycache__"
-        raise ModelError(f"the compiled kernel {kernel.__name__} was cached from an older piezo_ident.control."
-                         f"realtime; delete the numba cache files (*.nbi, *.nbc) in {where} and run again")
+        raise ModelError(f"the compiled loop was cached from another version of this package and could not be "
+                         f"recompiled; delete the cache files (*.nbi, *.nbc) in {where} and run again")
 
 
 def replay_packed(pc: PackedController, r: np.ndarray, m: np.ndarray) -> dict:
