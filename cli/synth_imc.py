@@ -131,7 +131,7 @@ def _coupling_state(c) -> str:
 
 
 def _size(c) -> str:
-    n = len({a for key in c.paths for a in key})
+    n = len(c.predicted)          # one predicted peak per stepped axis: every axis of the design
     return f"{n}x{n}"
 
 

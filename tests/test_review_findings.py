@@ -67,7 +67,7 @@ def test_synth_imc_margin_and_cancellation_wording():
     assert "do not lower" in _coupling_state(weak)
     strong = SimpleNamespace(decoupled=True, predicted={"y": 0.0004, "z": 0.0013},
                              predicted_decentralised={"y": 0.008, "z": 0.017})
-    assert _coupling_state(strong).startswith("cancelled")
+    assert _coupling_state(strong).startswith("cancelled") and "2x2 IMC" in _coupling_state(strong)
 
 
 def test_a_settling_time_in_milliseconds_typed_as_seconds_is_said(tmp_path):
