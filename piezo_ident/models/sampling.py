@@ -38,7 +38,10 @@ def expm_small(m):
     """exp(m) for a small dense matrix: Taylor series of order 18 after scaling to norm 1/4, then squaring.
 
     Compiled and free of LAPACK calls: a BLAS-threaded matrix exponential of a 4x4 matrix
-    costs milliseconds on a loaded machine, this one microseconds.
+    costs milliseconds on a loaded machine, this one microseconds.  A matrix with a non-finite
+    entry (a pole sent to infinity by an optimiser's trial step) has no exponential: the result is
+    all NaN, which the fits treat as a step to reject (converting an infinite norm to a whole
+    number of squarings overflowed instead).
     """
     n = m.shape[0]
     norm = 0.0
@@ -47,10 +50,13 @@ def expm_small(m):
         for j in range(n):
             row += abs(m[i, j])
         norm = max(norm, row)
+    if not np.isfinite(norm):
+        return np.full((n, n), np.nan)
     squarings = 0
     if norm > 0.25:
-        squarings = int(np.ceil(np.log2(norm / 0.25)))
-    a = m / (2.0 ** squarings)
+        # at most 1026 for the largest finite norm (log2 first: norm / 0.25 itself may overflow)
+        squarings = int(np.ceil(np.log2(norm) + 2.0))
+    a = m * (0.5 ** squarings) if squarings < 1000 else (m * (0.5 ** 500)) * (0.5 ** (squarings - 500))
     e = np.eye(n)
     term = np.eye(n)
     for k in range(1, 19):
