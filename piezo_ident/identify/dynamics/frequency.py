@@ -60,9 +60,10 @@ MAX_POLE_TIMES_TS = 4.0
 
 
 def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: int | None = None,
-                           n_poles: int | None = None, max_poles: int = MAX_POLES,
+                           n_poles: int | None = None, max_poles: int | None = None,
                            sample_time_s: float | None = None, sampled: bool = False,
-                           max_delay_s: float | None = None) -> DynamicsEstimate:
+                           max_delay_s: float | None = None, band_hz=None, weighting: str | None = None,
+                           averages: int | None = None) -> DynamicsEstimate:
     """Fit K, D(s) (D(0) = 1) and an input delay to a measured frequency response.
 
     Parameters
@@ -75,8 +76,8 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
         Coherence (0..1) of each point; weights the fit (module docstring).
     n_zeros, n_poles : int, optional
         Force the orders; the ones not given are chosen from the data (module docstring).
-    max_poles : int
-        Largest number of poles tried when ``n_poles`` is not given.
+    max_poles : int, optional
+        Largest number of poles tried when ``n_poles`` is not given (default 24).
     sample_time_s : float, optional
         Sample time of the rig, stored in the result (and used when ``sampled``).
     sampled : bool
@@ -84,6 +85,14 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
         the model is compared as its exact ZOH-sampled response.  Needs ``sample_time_s``.
     max_delay_s : float, optional
         Largest delay tried (default: 20 sample times when known, else 4 periods of the top frequency).
+    band_hz : (float, float), optional
+        Fit only the points within this band (Hz); the metrics are those of the band.
+    weighting : {'relative', 'absolute', 'coherence'}, optional
+        The error minimised (:mod:`.frf_search`); default ``coherence`` when a coherence is given, else
+        ``relative``.
+    averages : int, optional
+        Number of averages of an H1 estimate whose ``coherence`` is given: the noise level then follows
+        from the coherence.
 
     Returns
     -------
@@ -104,9 +113,36 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
     ----------
     Paper eq. 6-8 (the form of D(s)); docs/file-formats.md, MODEL.json (``static_gain``, ``delay_s``).
     """
-    data = _FrfData.build(frequency_hz, response, coherence, sample_time_s, sampled, max_delay_s)
-    fitter, chosen, tried = search_frf_orders(data, n_zeros, n_poles, max_poles)
-    return fitter.estimate(chosen, tried)
+    from piezo_ident.identify.dynamics.frf_refine import fit_frf
+    from piezo_ident.identify.dynamics.frf_search import FRF_MAX_POLES, band_mask, check_weighting
+
+    _FrfData.build(frequency_hz, response, coherence, sample_time_s, sampled, max_delay_s)   # checks all points
+    _check_orders(n_zeros, n_poles)
+    weighting = check_weighting(weighting, coherence is not None)
+    f = np.asarray(frequency_hz, dtype=float).ravel()
+    h = np.asarray(response, dtype=complex).ravel()
+    keep = band_mask(f, band_hz)
+    coh = None if coherence is None else np.asarray(coherence, dtype=float).ravel()[keep]
+    data = _FrfData.build(f[keep], h[keep], coh, sample_time_s, sampled, max_delay_s)
+    if weighting == "relative" and coh is not None:
+        data.weight = np.ones(data.omega.size)
+    max_poles = FRF_MAX_POLES if max_poles is None else int(max_poles)
+    if n_zeros is not None and n_poles is not None and n_zeros + n_poles + 2 > data.max_parameters():
+        raise FitError(f"{data.omega.size} points cannot carry {n_zeros} zeros and {n_poles} poles: "
+                       f"{n_zeros + n_poles + 2} parameters need at least "
+                       f"{POINTS_PER_PARAMETER * (n_zeros + n_poles + 2)} points")
+    return fit_frf(data, n_zeros=n_zeros, n_poles=n_poles, max_poles=max(max_poles, n_poles or 0),
+                   weighting=weighting, band_hz=band_hz, full=(2 * np.pi * f, h), averages=averages, coherence=coh)
+
+
+def _check_orders(n_zeros, n_poles) -> None:
+    for name, v in (("n_zeros", n_zeros), ("n_poles", n_poles)):
+        if v is not None and (int(v) != v or v < 0):
+            raise InputError(f"{name} must be a whole number >= 0, not {v}")
+    if n_poles is not None and n_poles < 1:
+        raise InputError("D(s) needs at least one pole")
+    if n_zeros is not None and n_poles is not None and n_zeros > n_poles:
+        raise InputError(f"{n_zeros} zeros and {n_poles} poles: D(s) must be proper (no more zeros than poles)")
 
 
 def search_frf_orders(data: "_FrfData", n_zeros, n_poles, max_poles):

@@ -1,0 +1,198 @@
+"""The frequency-response fit end to end: band, weights, the vector-fitting search, refinement, the result.
+
+:func:`fit_frf` is what :func:`~piezo_ident.identify.dynamics.frequency.fit_frequency_response` runs; the method
+is in :mod:`.frf_search`.  The refinement is the project's Levenberg-Marquardt on the residual of
+:class:`~piezo_ident.identify.dynamics.frequency._OrderFitter` with the weights of the chosen weighting put
+on the model of the previous pass (a per-point rotation by the phase of H makes ``w (G/H - 1) |H| / |G_ref|``
+and ``w (G - H) / |G_ref|`` the same least-squares problem).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from piezo_ident.errors import FitError
+from piezo_ident.identify.dynamics import frf_search as fs
+from piezo_ident.identify.dynamics import noise as nz
+from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
+from piezo_ident.identify.dynamics.order_search import Candidate
+from piezo_ident.identify.dynamics.rational import covariance, levenberg_marquardt, root_uncertainty
+
+
+def _weighted(data, weighting: str, ref: np.ndarray, scale: float):
+    """A shallow copy of ``data`` whose weights make the residual that of ``weighting`` against ``|ref|``."""
+    out = copy.copy(data)
+    if weighting == "absolute":
+        out.weight = np.abs(data.h) / scale
+    else:
+        out.weight = data.weight * np.abs(data.h) / np.maximum(np.abs(ref), 1e-300)
+    return out
+
+
+def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.ndarray, scale: float,
+           passes: int = fs.REFINE_PASSES):
+    """Levenberg-Marquardt of ``[theta, K, delay]`` in ``passes`` passes, weights on the previous model."""
+    from piezo_ident.identify.dynamics.frequency import _OrderFitter
+
+    fitter = _OrderFitter(data, strict=True)
+    k_unit = abs(k0) if k0 != 0 else 1.0
+    x = np.concatenate([theta, [k0 / k_unit, tau / data.delay_unit]])
+    lower, upper = np.full(x.size, -np.inf), np.full(x.size, np.inf)
+    lower[:-2], upper[:-2] = form.bounds(*data.pole_range())
+    x[:-2] = np.clip(x[:-2], lower[:-2] + 1e-9, upper[:-2] - 1e-9)
+    lower[-1], upper[-1] = 0.0, data.max_delay_s / data.delay_unit
+    x[-1] = np.clip(x[-1], lower[-1], upper[-1])
+    res, wd = None, None
+    for _ in range(max(int(passes), 1)):
+        wd = _weighted(data, weighting, ref, scale)
+        res = levenberg_marquardt(lambda v: fitter.residual(form, k_unit, v, wd),
+                                  lambda v, r: fitter.jacobian(form, k_unit, v, wd, base=r),
+                                  x, lower=lower, upper=upper, max_iter=30)
+        x = res.x
+        ref = data.model(form, x[:-2], x[-2] * k_unit, x[-1] * data.delay_unit)
+    return fitter, res, k_unit, wd
+
+
+def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, full=None,
+            averages: int | None = None, coherence=None) -> DynamicsEstimate:
+    """Fit one frequency response (in-band ``data``) by the method of :mod:`.frf_search`.
+
+    Parameters
+    ----------
+    data : _FrfData
+        The in-band points, base weights (coherence or ones).
+    n_zeros, n_poles : int or None
+        Forced orders (each may be None: chosen).
+    max_poles : int
+    weighting : str
+        One of :data:`~piezo_ident.identify.dynamics.frf_search.WEIGHTINGS`.
+    band_hz : (float, float) or None
+        As asked (recorded).
+    full : (omega, h) or None
+        All measured points, for the error outside the band.
+    averages : int, optional
+        Averages of an H1 estimate with ``coherence``: the noise level then comes from the coherence.
+    coherence : ndarray, optional
+        In-band coherence.
+    """
+    d = data
+    search = fs.VFSearch(d, weighting, max_poles)
+    from piezo_ident.identify.dynamics.frequency import resonance_peaks
+
+    peaks = resonance_peaks(d.omega, d.h)
+    tau = search.delay(peaks)
+    n_res = 2 * int(np.count_nonzero(d.weight > 0))
+    limit = n_res // 2 // 2                                   # parameters the points carry (2 points each)
+    if n_poles is not None:
+        orders = [int(n_poles)]
+    else:
+        orders = [n for n in range(1, int(max_poles) + 1) if 2 * n + 2 <= limit]
+    if not orders:
+        raise FitError(f"{d.omega.size} points are too few for any order asked")
+    cands = search.candidates(tau, peaks, n_zeros, orders)
+    if not cands:
+        raise FitError(f"no usable start for {n_zeros} zeros and {n_poles} poles")
+    hd = search.corrected(tau)
+    w_vf = search.vf_weight(np.abs(d.h))
+    # noise: the richest candidate's residual, and how correlated it is
+    rich_n, rich_fit = max(cands, key=lambda c: c[0])
+    rich_r = w_vf * (rich_fit(d.s) - hd)
+    kappa = nz.correlation_inflation(rich_r[d.weight > 0])
+    sigma2 = rich_fit.cost / max(n_res - (2 * rich_n + 2), 1)
+    if averages is not None and coherence is not None and weighting != "absolute":
+        level = nz.coherence_noise(d.weight, coherence, averages)
+        sigma2 = max(sigma2, 0.5 * level**2)       # per real residual
+    # every zero count of every pole count: the residues with the relative degree constrained (linear)
+    rows, usable = [], []
+    sub = search.sub
+    for n, fit in cands:
+        for n_z in (range(n + 1) if n_zeros is None else [int(n_zeros)]):
+            if n_z > n:
+                continue
+            with np.errstate(all="ignore"):
+                one = fs.vf.fit_residues(d.s[sub], hd[sub], w_vf[sub], fit.poles, relative_degree=n - n_z,
+                                         scale=search.top)
+            usable.append((n, n_z, fit))
+            rows.append((n + n_z + 2, one.cost * n_res / (2 * sub.size)))
+    pick = fs.choose(rows, sigma2, kappa, n_res) if len(rows) > 1 else 0
+    n_sel, nz_sel, fit_sel = usable[pick]
+    tau = search.rescan_delay(tau, fit_sel)
+    fit_sel = search.final(tau, n_sel, fit_sel, peaks)
+    hd = search.corrected(tau)
+    with np.errstate(all="ignore"):
+        fit_sel = fs.vf.fit_residues(d.s, hd, search.vf_weight(np.abs(fit_sel(d.s))), fit_sel.poles,
+                                     relative_degree=n_sel - nz_sel, scale=search.top)
+    zeros_sel = fs.zeros_for(fit_sel, search.top, nz_sel, n_sel)
+    if zeros_sel is None:
+        raise FitError(f"no usable start for {nz_sel} zeros and {n_sel} poles")
+    zeros_sel, poles_sel, extra = fs.simplify(zeros_sel, fit_sel.poles, search.top, n_zeros is not None
+                                              or n_poles is not None)
+    form, theta, k0 = fs.form_start(fit_sel, zeros_sel, d.omega_ref, poles_sel)
+    n_sel = poles_sel.size
+    try:
+        fitter, res, k_unit, wd = refine(d, weighting, form, theta, k0, min(tau + extra, d.max_delay_s),
+                                         fit_sel(d.s) * np.exp(-d.s * tau) / search.half, search.scale)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise FitError(f"the refinement of {zeros_sel.size} zeros and {n_sel} poles failed ({exc})") from None
+    score = fs.scores(rows, sigma2, kappa, n_res)
+    table = []
+    for (n, n_z, _), (npar, cost), sc in zip(usable, rows, score):
+        rms = float(np.sqrt(2.0 * cost / n_res))
+        table.append(Candidate(int(n_z), int(n), int(npar), bic=float(sc), residual_rms=rms,
+                               noise_ratio=float(rms / np.sqrt(2 * sigma2)) if sigma2 > 0 else None,
+                               at_noise_level=bool(sigma2 > 0 and rms <= 1.3 * np.sqrt(2 * sigma2))))
+    chosen = Candidate(int(zeros_sel.size), int(n_sel), int(zeros_sel.size + n_sel + 2), payload=(form, res, k_unit))
+    return _estimate(fitter, wd, chosen, table, weighting=weighting, band_hz=band_hz, full=full,
+                     sigma_rich=float(np.sqrt(2 * sigma2)), kappa=kappa, max_poles=max_poles)
+
+
+def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich, kappa, max_poles
+              ) -> DynamicsEstimate:
+    d = fitter.data
+    form, res, k_unit = chosen.payload
+    if not res.converged:
+        warn_not_converged("frequency-response fit", res.message)
+    x = res.x
+    theta, gain, delay = x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit
+    m = 2 * d.omega.size
+    cov, _ = covariance(fitter.jacobian(form, k_unit, x, wd), res.cost, m)
+    unc, modes = root_uncertainty(form, theta, cov[: form.size, : form.size])
+    g = d.model(form, theta, gain, delay)
+    rel = g / d.h - 1.0
+    r = res.residual[: d.omega.size] + 1j * res.residual[d.omega.size:]
+    used = wd.weight > 0
+    rms = float(np.sqrt(np.mean(np.abs(r[used]) ** 2)))
+    free = nz.difference_noise(r[used])
+    fs.warn_above_noise(rms, free, form.nz, form.np_, max_poles)
+    in_band = float(np.sqrt(np.mean(np.abs(rel) ** 2)))
+    metrics = {
+        "in_band_error": in_band, "relative_error_rms": in_band,
+        "weighting": weighting, "weighted_residual_rms": rms, "noise_estimate": free,
+        "noise_ratio": float(rms / free) if free > 0 else None,
+        "noise_from_richest_fit": sigma_rich, "noise_correlation_inflation": float(kappa),
+        "fit_percent": float(100.0 * (1.0 - np.linalg.norm(g - d.h) / max(np.linalg.norm(d.h - np.mean(d.h)),
+                                                                           1e-300))),
+        "n_points": int(d.omega.size), "n_parameters": int(chosen.n_parameters),
+        "band_hz": [float(d.omega[0] / (2 * np.pi)), float(d.omega[-1] / (2 * np.pi))],
+        "band_asked_hz": None if band_hz is None else [float(v) for v in band_hz],
+        "converged": bool(res.converged), "iterations": int(res.iterations),
+    }
+    if full is not None and full[0].size > d.omega.size:
+        omega_all, h_all = full
+        g_all = (d.model(form, theta, gain, delay) if False else None)
+        from piezo_ident.identify.dynamics.rational import continuous_response, sampled_response
+
+        g_all = (sampled_response(form, theta, gain, delay, omega_all, d.sample_time_s) if d.sampled
+                 else continuous_response(form, theta, gain, delay, omega_all))
+        metrics["error_all_points"] = float(np.sqrt(np.mean(np.abs(g_all / h_all - 1.0) ** 2)))
+    method = (f"frequency response: vector fitting (pole relocation, stable conjugate pairs) over a grid of delays "
+              f"for the start and the order, then Levenberg-Marquardt on the {weighting} complex error of K, D(s) "
+              "and the delay jointly, weights on the model" + (", the model sampled exactly (ZOH, sensor convention)"
+                                                              if d.sampled else ""))
+    return DynamicsEstimate(
+        static_gain=float(gain), static_gain_std=float(np.sqrt(max(cov[-2, -2], 0.0)) * k_unit),
+        dynamics=form.dynamics(theta), delay_s=float(delay),
+        delay_std_s=float(np.sqrt(max(cov[-1, -1], 0.0)) * d.delay_unit), uncertainty=unc, metrics=metrics,
+        candidates=[c.to_dict() for c in table], method=method, sample_time_s=d.sample_time_s, modes=modes)
