@@ -116,7 +116,10 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
     from piezo_ident.identify.dynamics.frf_refine import fit_frf
     from piezo_ident.identify.dynamics.frf_search import FRF_MAX_POLES, band_mask, check_weighting
 
+    from piezo_ident.identify.dynamics.frf_checks import check_fitted_frf, check_phase_convention
+
     _FrfData.build(frequency_hz, response, coherence, sample_time_s, sampled, max_delay_s)   # checks all points
+    check_phase_convention(frequency_hz, response)
     _check_orders(n_zeros, n_poles)
     weighting = check_weighting(weighting, coherence is not None)
     f = np.asarray(frequency_hz, dtype=float).ravel()
@@ -131,8 +134,11 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
         raise FitError(f"{data.omega.size} points cannot carry {n_zeros} zeros and {n_poles} poles: "
                        f"{n_zeros + n_poles + 2} parameters need at least "
                        f"{POINTS_PER_PARAMETER * (n_zeros + n_poles + 2)} points")
-    return fit_frf(data, n_zeros=n_zeros, n_poles=n_poles, max_poles=max(max_poles, n_poles or 0),
-                   weighting=weighting, band_hz=band_hz, full=(2 * np.pi * f, h), averages=averages, coherence=coh)
+    est = fit_frf(data, n_zeros=n_zeros, n_poles=n_poles, max_poles=max(max_poles, n_poles or 0),
+                  weighting=weighting, band_hz=band_hz, full=(2 * np.pi * f, h), averages=averages, coherence=coh)
+    check_fitted_frf(est, forced=n_zeros is not None and n_poles is not None, sampled=bool(sampled),
+                     top_hz=float(f[keep][-1]))
+    return est
 
 
 def _check_orders(n_zeros, n_poles) -> None:

@@ -108,14 +108,12 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
     rows, usable = [], []
     sub = search.sub
     for n, fit in cands:
-        for n_z in (range(n + 1) if n_zeros is None else [int(n_zeros)]):
-            if n_z > n:
-                continue
-            with np.errstate(all="ignore"):
-                one = fs.vf.fit_residues(d.s[sub], hd[sub], w_vf[sub], fit.poles, relative_degree=n - n_z,
-                                         scale=search.top)
+        counts = [z for z in (range(n + 1) if n_zeros is None else [int(n_zeros)]) if z <= n]
+        with np.errstate(all="ignore"):
+            costs = fs.vf.residue_costs(d.s, hd, w_vf, fit.poles, [n - z for z in counts], search.top)
+        for n_z, cost in zip(counts, costs):
             usable.append((n, n_z, fit))
-            rows.append((n + n_z + 2, one.cost * n_res / (2 * sub.size)))
+            rows.append((n + n_z + 2, cost))
     pick = fs.choose(rows, sigma2, kappa, n_res) if len(rows) > 1 else 0
     n_sel, nz_sel, fit_sel = usable[pick]
     tau = search.rescan_delay(tau, fit_sel)
@@ -136,6 +134,9 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
                                          fit_sel(d.s) * np.exp(-d.s * tau) / search.half, search.scale)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise FitError(f"the refinement of {zeros_sel.size} zeros and {n_sel} poles failed ({exc})") from None
+    error = fitter._check(form, res.x)
+    if error is not None and n_zeros is not None and n_poles is not None:
+        raise FitError(error)
     score = fs.scores(rows, sigma2, kappa, n_res)
     table = []
     for (n, n_z, _), (npar, cost), sc in zip(usable, rows, score):

@@ -43,6 +43,9 @@ RELOCATION_POINTS = 1200
 #: relocation iterations per candidate of a chain, and at the chosen order on every point
 CHAIN_ITERATIONS = 4
 FINAL_ITERATIONS = 3
+#: a chain stops after this many pole counts in a row that lower its cost by less than CHAIN_GAIN (relative)
+CHAIN_PATIENCE = 3
+CHAIN_GAIN = 0.002
 #: a zero beyond this multiple of the top frequency is not carried by the band (it only scales the response)
 ZERO_BAND_FACTOR = 10.0
 #: a pole is kept within this multiple of the top frequency
@@ -177,8 +180,10 @@ class VFSearch:
         fits = {}
         for parity in (0, 1):
             counts = sorted(n for n in orders if n % 2 == parity)
-            prev = None
+            prev, stale = None, 0
             for n in counts:
+                if stale >= CHAIN_PATIENCE:
+                    break
                 if prev is None or n - prev.poles.size not in (0, 2):
                     start = None
                 else:
@@ -187,13 +192,16 @@ class VFSearch:
                     fit = self.fit(hd, w, n, poles=start, peaks=peaks)
                 except np.linalg.LinAlgError:
                     continue
-                if start is not None:           # the chain's start against Gustavsen's own: keep the better
+                gain = prev is not None and fit.cost < (1.0 - CHAIN_GAIN) * prev.cost
+                if start is not None and not gain:   # the chain is stuck: try Gustavsen's own start, keep the better
                     try:
                         fresh = self.fit(hd, w, n, peaks=peaks)
                         if fresh.cost < fit.cost:
                             fit = fresh
                     except np.linalg.LinAlgError:
                         pass
+                    gain = fit.cost < (1.0 - CHAIN_GAIN) * prev.cost
+                stale = 0 if (prev is None or gain) else stale + 1
                 fits[n] = fit
                 prev = fit
         return sorted(fits.items())

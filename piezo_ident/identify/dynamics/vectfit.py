@@ -323,3 +323,42 @@ def vector_fit(s: np.ndarray, f: np.ndarray, weight: np.ndarray, n_poles: int, *
         poles = starting_poles(float(w_abs.min()), float(w_abs.max()), n_poles, peaks)
     poles = relocate(s, f, weight, np.asarray(poles, dtype=complex), iterations, omega_max)
     return fit_residues(s, f, weight, poles)
+
+
+def residue_costs(s: np.ndarray, f: np.ndarray, weight: np.ndarray, poles: np.ndarray, degrees, scale: float
+                  ) -> list[float]:
+    """The cost of :func:`fit_residues` for each relative degree of ``degrees``, from one QR.
+
+    With ``A = Q R`` (columns: the basis and the constant), a constrained problem ``min |A N y - b|`` is
+    ``|b|^2 - |Q^T b|^2 + min |R N y - Q^T b|^2``: one small problem per degree.
+    """
+    phi = basis(s, poles)
+    n = phi.shape[1]
+    rows = np.column_stack([phi, np.ones(s.size)]) * weight[:, None]
+    a = np.vstack([rows.real, rows.imag])
+    b = np.concatenate([(weight * f).real, (weight * f).imag])
+    col = np.linalg.norm(a, axis=0)
+    col[col == 0] = 1.0
+    q, r = np.linalg.qr(a / col)
+    qb = q.T @ b
+    base = float(b @ b - qb @ qb)
+    out = []
+    for m in degrees:
+        c = degree_constraints(poles, m, scale)
+        if m >= 1:
+            c = np.vstack([np.hstack([c, np.zeros((c.shape[0], 1))]), np.eye(1, n + 1, n)])
+        else:
+            c = np.zeros((0, n + 1))
+        c = c / col[None, :] if c.size else c                 # the constraints on the scaled unknowns
+        if c.shape[0] >= n + 1:
+            out.append(float(b @ b))
+            continue
+        if c.shape[0]:
+            _, _, vt = np.linalg.svd(c)
+            null = vt[c.shape[0]:].T
+        else:
+            null = np.eye(n + 1)
+        rn = r @ null
+        y = np.linalg.lstsq(rn, qb, rcond=1e-13)[0]
+        out.append(base + float(np.sum((rn @ y - qb) ** 2)))
+    return out
