@@ -67,7 +67,7 @@ def check_fitted_frf(est, *, forced: bool, sampled: bool, top_hz: float) -> None
                            f"{what}; use fewer zeros and poles")
         warnings.warn(f"near-cancelling zero and pole ({what}): the data do not determine them; a lower order "
                       "fits as well", PiezoIdentWarning, stacklevel=4)
-    poor = est.uncertainty.get("poorly_determined") or []
+    poor = [r for r in (est.uncertainty.get("poorly_determined") or []) if _magnitude(r) <= 2 * np.pi * top_hz]
     poor_poles = [p for p in poor if p.startswith("pole")]
     if forced and poor_poles:
         raise FitError(f"the data cannot carry {d.zeros.size} zeros and {d.poles.size} poles: "
@@ -95,3 +95,11 @@ def check_direct_gain(static_gain: float, coupling: bool, what: str) -> None:
     warnings.warn(f"the static gain of {what} is negative (K = {static_gain:.4g}) on a direct path: the output or "
                   "the input has the wrong sign, or the response is the conjugate convention; check the columns "
                   "(a cross path, --from-axis, may be negative)", PiezoIdentWarning, stacklevel=4)
+
+
+def _magnitude(text: str) -> float:
+    """|root| of a ``poorly_determined`` entry (``"pole -1.2+3.4j rad/s (std ...)"``)."""
+    try:
+        return abs(complex(text.split()[1].replace("+-", "-")))
+    except (IndexError, ValueError):
+        return 0.0

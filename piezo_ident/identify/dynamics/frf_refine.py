@@ -18,7 +18,7 @@ from piezo_ident.identify.dynamics import frf_search as fs
 from piezo_ident.identify.dynamics import noise as nz
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
 from piezo_ident.identify.dynamics.order_search import Candidate
-from piezo_ident.identify.dynamics.rational import covariance, levenberg_marquardt, root_uncertainty
+from piezo_ident.identify.dynamics.rational import RationalForm, covariance, levenberg_marquardt, root_uncertainty
 
 
 def _weighted(data, weighting: str, ref: np.ndarray, scale: float):
@@ -49,7 +49,7 @@ def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.nda
         wd = _weighted(data, weighting, ref, scale)
         res = levenberg_marquardt(lambda v: fitter.residual(form, k_unit, v, wd),
                                   lambda v, r: fitter.jacobian(form, k_unit, v, wd, base=r),
-                                  x, lower=lower, upper=upper, max_iter=30)
+                                  x, lower=lower, upper=upper, max_iter=60)
         x = res.x
         ref = data.model(form, x[:-2], x[-2] * k_unit, x[-1] * data.delay_unit)
     return fitter, res, k_unit, wd
@@ -134,6 +134,23 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
                                          fit_sel(d.s) * np.exp(-d.s * tau) / search.half, search.scale)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise FitError(f"the refinement of {zeros_sel.size} zeros and {n_sel} poles failed ({exc})") from None
+    forced_any = n_zeros is not None or n_poles is not None
+    for _ in range(2):                 # what the refinement made of roots the band cannot tell: prune, refit
+        if forced_any:
+            break
+        x = res.x
+        z0, p0 = form.roots(x[:-2])
+        z1, p1, factor = fs.prune(z0, p0, float(d.omega[0]), search.top)
+        if z1.size == z0.size and p1.size == p0.size:
+            break
+        try:
+            form1, theta1 = RationalForm.from_roots(z1, p1, d.omega_ref)
+            ref = d.model(form, x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit)
+            fitter, res, k_unit, wd = refine(d, weighting, form1, theta1, x[-2] * k_unit * factor,
+                                             x[-1] * d.delay_unit, ref, search.scale, passes=1)
+            form = form1
+        except (FitError, np.linalg.LinAlgError, ValueError):
+            break
     error = fitter._check(form, res.x)
     if error is not None and n_zeros is not None and n_poles is not None:
         raise FitError(error)

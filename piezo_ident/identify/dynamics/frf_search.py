@@ -298,6 +298,9 @@ def candidate_rows(vals) -> list[Candidate]:
             for z, p, npar, score, rms, ratio in vals]
 
 
+#: a left-half-plane zero beyond this multiple of the top frequency changes the band by little: the
+#: refinement's delay and poles absorb it (it made the refinement slow to converge: a flat valley)
+FAR_ZERO_FACTOR = 3.0
 #: a zero and a pole closer than this fraction of the pole's magnitude cancel (neither is carried by the data)
 CANCEL_TOL = 0.02
 
@@ -342,6 +345,53 @@ def simplify(zeros: np.ndarray, poles: np.ndarray, top: float, forced: bool) -> 
                 break
     return (vf.conjugate_closed(np.array(zeros, dtype=complex)), vf.conjugate_closed(np.array(poles, dtype=complex)),
             max(extra, 0.0))
+
+
+def prune(zeros, poles, omega_lo: float, top: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Drop cancelling zero/pole pairs, and real pairs below the band: ``(zeros, poles, gain factor)``.
+
+    A real zero and a real pole both below a third of the lowest frequency act on the band as their ratio
+    ``p / z`` (a gain), which the band cannot split from K: both go and K takes the factor.  A zero within
+    :data:`CANCEL_TOL` of a pole goes with it (factor ``p / z`` too, about 1).
+    """
+    zeros, poles = list(np.asarray(zeros, dtype=complex)), list(np.asarray(poles, dtype=complex))
+    factor = 1.0
+    changed = True
+    while changed and len(poles) > 1:
+        changed = False
+        slow_z = [z for z in zeros if z.imag == 0 and abs(z) < omega_lo / 3]
+        slow_p = [p for p in poles if p.imag == 0 and abs(p) < omega_lo / 3]
+        far = [z for z in zeros if z.real < 0 and z.imag >= 0 and abs(z) > FAR_ZERO_FACTOR * top]
+        if far and len(zeros) > 0:
+            z = far[0]
+            zeros.remove(z)
+            if z.imag > 0:
+                zeros.remove(min(zeros, key=lambda q: abs(q - z.conjugate())))
+            changed = True
+            continue
+        if slow_z and slow_p:
+            z, p = slow_z[0], slow_p[0]
+            factor *= float((p / z).real)
+            zeros.remove(z)
+            poles.remove(p)
+            changed = True
+            continue
+        for z in zeros:
+            if z.imag < 0:
+                continue
+            near = [p for p in poles if (p.imag > 0) == (z.imag > 0) and p.imag >= 0
+                    and abs(p - z) < CANCEL_TOL * abs(p)]
+            if near and len(poles) > (2 if z.imag > 0 else 1):
+                p = near[0]
+                factor *= float((p / z).real) if z.imag == 0 else float(abs(p / z) ** 2)
+                for r, bag in ((z, zeros), (p, poles)):
+                    bag.remove(r)
+                    if r.imag > 0:
+                        bag.remove(min(bag, key=lambda q: abs(q - r.conjugate())))
+                changed = True
+                break
+    return (vf.conjugate_closed(np.array(zeros, dtype=complex)), vf.conjugate_closed(np.array(poles, dtype=complex)),
+            factor)
 
 
 def form_start(fit: vf.VectorFit, zeros: np.ndarray, omega_ref: float, poles=None):
