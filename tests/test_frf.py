@@ -12,7 +12,7 @@ import scipy.io
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from piezo_ident.errors import InputError
+from piezo_ident.errors import InputError, PiezoIdentWarning
 from piezo_ident.io.frf import FrequencyResponse, columns_kind, file_kind, read_frequency_response
 
 F_HZ = np.logspace(1, np.log10(5000.0), 60)
@@ -160,7 +160,6 @@ def _base(**over):
 
 @pytest.mark.parametrize("over, words", [
     ({"f": (4, F_HZ[2])}, ["'f'", "not strictly increasing at data row 5"]),
-    ({"f": (9, F_HZ[8])}, ["'f'", "not strictly increasing at data row 10"]),
     ({"f": (0, 0.0)}, ["'f'", "positive", "data row 1", "0 Hz"]),
     ({"f": (0, -5.0)}, ["'f'", "positive", "-5 Hz"]),
     ({"mag": (6, -0.2)}, ["'mag'", "negative magnitude (-0.2) at data row 7"]),
@@ -169,7 +168,7 @@ def _base(**over):
     ({"phase_deg": (3, "nan")}, ["'phase_deg'", "NaN", "data row 4"]),
     ({"mag": (5, "inf")}, ["'mag'", "infinite", "data row 6"]),
     ({"phase_deg": (8, "abc")}, ["'phase_deg'", "non-numeric value 'abc' at data row 9"]),
-], ids=["not increasing", "repeated", "zero", "negative", "negative magnitude", "coherence above 1",
+], ids=["not increasing", "zero", "negative", "negative magnitude", "coherence above 1",
         "coherence below 0", "NaN", "inf", "non-numeric"])
 def test_bad_values_name_column_and_row(tmp_path, over, words):
     err(words, write(tmp_path / "bad.csv", _base(**over)))
@@ -251,3 +250,37 @@ def test_file_kind(tmp_path):
 ])
 def test_columns_kind(names, kind):
     assert columns_kind(names) == kind
+
+
+def test_a_repeated_frequency_is_averaged_with_a_warning(tmp_path):
+    """Issue 21: a repeated sweep point (same frequency in consecutive rows) is averaged, and said so."""
+    cols = _base()
+    f = np.insert(F_HZ, 9, F_HZ[8])
+    g2 = G[8] * 1.1
+    mag = np.insert(np.abs(G), 9, np.abs(g2))
+    ph = np.insert(np.degrees(np.angle(G)), 9, np.degrees(np.angle(g2)))
+    coh = np.insert(COH, 9, COH[8])
+    path = write(tmp_path / "rep.csv", {"f": f, "mag": mag, "phase_deg": ph, "coherence": coh})
+    with pytest.warns(PiezoIdentWarning, match="repeats 1 frequencies"):
+        frf = read_frequency_response(path)
+    assert frf.n_points == F_HZ.size
+    np.testing.assert_allclose(frf.response_um_per_v[8], G[8] * 1.05, rtol=1e-12)
+    np.testing.assert_allclose(frf.frequency_hz, F_HZ, rtol=1e-15)
+    assert not frf.coherence.flags.writeable
+
+
+def test_degrees_in_a_radian_column_are_refused(tmp_path):
+    """Issue 21 review: degrees in 'phase_rad' fitted to garbage with exit 0; now refused with the fix."""
+    path = write(tmp_path / "deg.csv", {"f": F_HZ, "mag": np.abs(G), "phase_rad": np.degrees(np.unwrap(np.angle(G)))})
+    err(["'phase_rad'", "degrees", "phase_deg"], path)
+
+
+def test_a_radian_column_in_radians_is_read():
+    """The degree check does not refuse a true radian phase that winds beyond 2 pi (a delay)."""
+    import tempfile
+    from pathlib import Path
+
+    ph = np.unwrap(np.angle(G)) - 2 * np.pi * F_HZ * 2e-3
+    with tempfile.TemporaryDirectory() as d:
+        frf = read_frequency_response(write(Path(d) / "rad.csv", {"f": F_HZ, "mag": np.abs(G), "phase_rad": ph}))
+    np.testing.assert_allclose(np.angle(frf.response_um_per_v), np.angle(np.abs(G) * np.exp(1j * ph)), atol=1e-9)

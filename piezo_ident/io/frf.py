@@ -4,8 +4,9 @@ A frequency-response (FRF) file is a table read like a recording (CSV, ``.csv.gz
 Parquet, MATLAB ``.mat``, whitespace-separated text: :mod:`piezo_ident.io.readers`)
 with the columns, matched by name without regard to case:
 
-* ``f`` (also ``freq``, ``frequency``): the frequency in Hz, positive and strictly
-  increasing; a header unit ``[kHz]``, ``[MHz]`` or ``[rad/s]`` is converted;
+* ``f`` (also ``freq``, ``frequency``): the frequency in Hz, positive and increasing (a frequency
+  repeated in consecutive rows, a repeated sweep, is averaged with a warning); a header unit ``[kHz]``,
+  ``[MHz]`` or ``[rad/s]`` is converted;
 * the response, output per V of input, either as ``re`` and ``im`` (also ``real``,
   ``imag``), or as a magnitude ``mag`` (linear, >= 0; ``mag [dB]`` is in dB) or
   ``mag_db`` (dB) with a phase ``phase_deg`` or ``phase_rad`` (or ``phase`` with its
@@ -219,7 +220,10 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
             with np.errstate(over="ignore"):
                 mag = 10.0 ** (raw["mag_db"] / 20.0) * response_factor("mag", src, output_unit,
                                                                       sensor_gain_um_per_v, WHAT)
-        phase = raw["phase"] * _phase_factor(used["phase"], cols, label)
+        factor = _phase_factor(used["phase"], cols, label)
+        if factor == 1.0:
+            _check_not_degrees(raw["phase"], used["phase"], label)
+        phase = raw["phase"] * factor
         response = mag * np.exp(1j * phase)
     check_finite([(used.get("re") or used.get("mag") or used["mag_db"], np.abs(response))], label,
                  after="once converted to µm/V")
@@ -230,6 +234,8 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
         _check_at_most(raw["coherence"], 1.0 / scale, used["coherence"], label,
                        "a coherence above " + ("100 %" if scale != 1.0 else "1"))
         coherence = _frozen(raw["coherence"] * scale)
+    f_hz, response, coherence = _merge_repeats(f_hz, response, coherence, used["f"], label)
+    coherence = None if coherence is None else _frozen(np.asarray(coherence, dtype=float))
     names = {q if not q.startswith("phase") else "phase": c for q, c in used.items()}
     return FrequencyResponse(source=src, frequency_hz=_frozen(f_hz), response_um_per_v=_frozen(response),
                              coherence=coherence, columns=names)
@@ -288,6 +294,50 @@ def _phase_factor(name: str, cols: dict[str, str], label: str) -> float:
     return math.pi / 180.0 if kind == "deg" else 1.0
 
 
+def _merge_repeats(f_hz, response, coherence, name: str, label: str):
+    """Average the points measured at one frequency (a repeated sweep), with a warning that says so."""
+    same = np.diff(f_hz) == 0
+    if not same.any():
+        return f_hz, response, coherence
+    import warnings
+
+    from piezo_ident.errors import PiezoIdentWarning
+
+    start = np.concatenate([[0], np.flatnonzero(~same) + 1])
+    counts = np.diff(np.concatenate([start, [f_hz.size]]))
+    merged_f = f_hz[start]
+    merged_h = np.add.reduceat(response, start) / counts
+    merged_c = None if coherence is None else np.add.reduceat(np.asarray(coherence), start) / counts
+    warnings.warn(f"{label}: column '{name}' repeats {int(np.sum(counts > 1))} frequencies (first "
+                  f"{merged_f[np.argmax(counts > 1)]:.9g} Hz); the response at each is averaged "
+                  f"({f_hz.size} rows, {merged_f.size} frequencies)", PiezoIdentWarning, stacklevel=3)
+    if merged_f.size < MIN_POINTS:
+        raise InputError(f"{label} has {merged_f.size} distinct frequencies; at least {MIN_POINTS} are needed.")
+    return merged_f, merged_h, merged_c
+
+
+def _check_not_degrees(phase: np.ndarray, name: str, label: str) -> None:
+    """Refuse a radian column that holds degrees: values beyond 2 pi whose steps look random as radians.
+
+    A phase in radians (wrapped or not) moves between neighbouring points by well under a radian once its
+    whole turns are taken out; degrees read as radians move by the number of degrees, a random angle after
+    taking out the turns.  Refused: the median step (turns out) above 1 rad as radians and below 0.1 rad
+    read as degrees, with values beyond 2 pi.  (Degrees so densely sampled that they step by less than a
+    degree look like a fast-winding radian phase and are not caught.)
+    """
+    if phase.size < 4 or np.max(np.abs(phase)) <= 2 * math.pi:
+        return
+
+    def step(p):
+        d = np.diff(p)
+        return float(np.median(np.abs((d + math.pi) % (2 * math.pi) - math.pi)))
+
+    if step(phase) > 1.0 and step(np.radians(phase)) < 0.1:
+        raise InputError(f"{label}: column '{name}' is read in radians but holds {np.min(phase):.4g} to "
+                         f"{np.max(phase):.4g}, which step between rows like degrees: name it 'phase_deg' "
+                         "(or give its unit, 'phase [deg]').")
+
+
 def _coherence_factor(name: str, label: str) -> float:
     unit = split_unit(name)[1]
     if unit is None or unit == "-":
@@ -302,8 +352,8 @@ def _check_frequencies(f_hz: np.ndarray, name: str, label: str) -> None:
         raise InputError(f"{label}: column '{name}' must hold positive frequencies, but the first, at data row 1, "
                          f"is {f_hz[0]:.6g} Hz.")
     step = np.diff(f_hz)
-    if np.any(step <= 0):
-        i = int(np.argmax(step <= 0)) + 1
+    if np.any(step < 0):
+        i = int(np.argmax(step < 0)) + 1
         raise InputError(f"{label}: column '{name}' is not strictly increasing at data row {i + 1} "
                          f"({f_hz[i]:.9g} Hz after {f_hz[i - 1]:.9g} Hz).")
 
