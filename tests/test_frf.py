@@ -271,7 +271,10 @@ def test_a_repeated_frequency_is_averaged_with_a_warning(tmp_path):
 
 def test_degrees_in_a_radian_column_are_refused(tmp_path):
     """Issue 21 review: degrees in 'phase_rad' fitted to garbage with exit 0; now refused with the fix."""
-    path = write(tmp_path / "deg.csv", {"f": F_HZ, "mag": np.abs(G), "phase_rad": np.degrees(np.unwrap(np.angle(G)))})
+    f = np.geomspace(10.0, 2000.0, 60)
+    s = 2j * np.pi * f
+    g = 1.0 / (1 + 2 * 0.05 * s / 628.3 + (s / 628.3) ** 2) * np.exp(-s * 2e-4)     # a mode and a delay
+    path = write(tmp_path / "deg.csv", {"f": f, "mag": np.abs(g), "phase_rad": np.degrees(np.unwrap(np.angle(g)))})
     err(["'phase_rad'", "degrees", "phase_deg"], path)
 
 
