@@ -17,7 +17,8 @@ from .common import AXIS, emit, json_option, recording_options
 @click.option("--zeros", "n_zeros", type=click.IntRange(min=0), default=None,
               help="Number of zeros of D(s) [default: chosen from the data].")
 @click.option("--poles", "n_poles", type=click.IntRange(min=1), default=None,
-              help="Number of poles of D(s) [default: chosen from the data, up to 6 for steps, 8 otherwise].")
+              help="Number of poles of D(s) [default: chosen from the data, up to 6 for steps, 8 for broadband "
+                   "records, 24 for frequency responses].")
 @click.option("--kind", type=click.Choice(["auto", "step", "broadband", "frf"]), default="auto", show_default=True,
               help="The kind of data: auto decides by the data (see above).")
 @click.option("--delay", type=click.Choice(["auto", "fit", "none"]), default="auto", show_default=True,
@@ -33,11 +34,16 @@ from .common import AXIS, emit, json_option, recording_options
               help="Input range of the amplifier in V (default: MODEL.json's, else the plan's when DATA are files of "
                    "a plan, else -10 10: an input outside it is refused); for a direct path it is stored as "
                    "axes.<axis>.voltage_limits, the limits synth-imc and validate use.")
+@click.option("--band", "band_hz", nargs=2, type=float, default=None, metavar="LO HI",
+              help="Fit a frequency response only within LO..HI Hz (its error there is the headline).")
+@click.option("--weighting", type=click.Choice(["relative", "absolute", "coherence"]), default=None,
+              help="Error a frequency-response fit minimises [default: coherence when the file has one, else "
+                   "relative].")
 @click.option("--verbose", is_flag=True, help="List the candidate orders the fit chose from.")
 @recording_options
 @json_option
 def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate_paths, from_axis, plot_dir,
-                 voltage_limits, verbose, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v, sample_time_s,
+                 voltage_limits, band_hz, weighting, verbose, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v, sample_time_s,
                  as_json) -> None:
     """Fit K, D(s) (D(0) = 1, any order) and an input delay to DATA.
 
@@ -65,7 +71,8 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate
                             validate_paths=validate_paths, time_col=time_col, input_col=input_col,
                             output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s,
                             sensor_gain_um_per_v=sensor_gain_um_per_v, kind=kind, delay=delay,
-                            voltage_limits_v=tuple(voltage_limits) if voltage_limits else None)
+                            voltage_limits_v=tuple(voltage_limits) if voltage_limits else None,
+                            band_hz=tuple(band_hz) if band_hz else None, weighting=weighting)
     doc = update_model(model_path, axis, "dynamics", fit.section, coupling_from=fit.from_axis,
                        axis_fields=fit.axis_fields())
     summary = dict(fit.summary, kind_reason=fit.kind_reason)

@@ -109,7 +109,14 @@ class DynamicsEstimate:
         for kind, roots, stds in (("zero", d.zeros, u.get("zeros_std", [])), ("pole", d.poles, u.get("poles_std", []))):
             for r, sd in zip(roots, stds):
                 lines.append(f"  {kind} {fmt_root(r):>22} rad/s  ± {sd[0]:.3g} (re) ± {sd[1]:.3g} (im)")
-        if "relative_error_rms" in m:
+        if "in_band_error" in m:
+            lo, hi = m["band_hz"]
+            lines.append(f"  in-band error {100 * m['in_band_error']:.3g} % RMS (|G/H - 1| over {m['n_points']} points "
+                         f"of {what}, {lo:.4g}-{hi:.4g} Hz; noise {100 * m['noise_estimate']:.3g} %), "
+                         f"{m['weighting']} weighting, fit {m['fit_percent']:.2f} %")
+            if m.get("error_all_points") is not None:
+                lines.append(f"  error over all measured points {100 * m['error_all_points']:.3g} % RMS")
+        elif "relative_error_rms" in m:
             lines.append(f"  fit {m['fit_percent']:.2f} %, relative error {100 * m['relative_error_rms']:.3g} % RMS "
                          f"over {m['n_points']} points of {what}")
         else:

@@ -114,7 +114,8 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
                       time_col=None, input_col=None, output_col=None, output_unit: str | None = None,
                       sample_time_s: float | None = None, sensor_gain_um_per_v: float | None = None,
                       kind: str = "auto", delay: str = "auto",
-                      voltage_limits_v: tuple[float, float] | None = None) -> AxisDynamicsFit:
+                      voltage_limits_v: tuple[float, float] | None = None, band_hz=None,
+                      weighting: str | None = None) -> AxisDynamicsFit:
     """Fit K, D(s) and an input delay of one path to data files (the library side of ``fit-dynamics``).
 
     The kind of data decides the fit (``kind='auto'``, :mod:`piezo_ident.identify.dynamics.kinds`):
@@ -157,6 +158,10 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
         files of a plan, else ±10 V); a time recording whose input leaves the default range is refused, one
         that leaves a stated range warned about (:func:`piezo_ident.io.limits.check_input_range`).  The
         section records the input range the recordings covered (``input_range_v``).
+    band_hz : (float, float), optional
+        Fit a frequency response only within this band (Hz); its error there is the headline.
+    weighting : {'relative', 'absolute', 'coherence'}, optional
+        The error a frequency-response fit minimises (default: coherence when the file has one, else relative).
 
     Returns
     -------
@@ -216,7 +221,11 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
         if model_path is not None and Path(model_path).exists():
             load_model(model_path)
         return _fit_frf(paths[0], axis, from_axis, model_path, n_zeros, n_poles, output_unit, sample_time_s,
-                        sensor_gain_um_per_v, delay, "given" if kind == "frf" else "its columns are a frequency response")
+                        sensor_gain_um_per_v, delay, "given" if kind == "frf" else "its columns are a frequency response",
+                        band_hz=band_hz, weighting=weighting)
+    if band_hz is not None or weighting is not None:
+        raise InputError("--band and --weighting apply to frequency-response files; for a broadband recording, "
+                         "estimate its response first (piezo-ident frf) and fit that")
     validation = [load_axis_data(p, axis, **kw) for p in _paths(validate_paths)] or None
     model_doc = None
     if model_path is not None and Path(model_path).exists():
@@ -321,7 +330,7 @@ def _max_delay(delay: str):
 
 
 def _fit_frf(path, axis, from_axis, model_path, n_zeros, n_poles, output_unit, sample_time_s, sensor_gain, delay,
-             reason) -> AxisDynamicsFit:
+             reason, band_hz=None, weighting=None) -> AxisDynamicsFit:
     from piezo_ident.identify.dynamics.frequency import fit_frequency_response
     from piezo_ident.io.frf import read_frequency_response
 
@@ -329,9 +338,13 @@ def _fit_frf(path, axis, from_axis, model_path, n_zeros, n_poles, output_unit, s
     try:
         est = fit_frequency_response(frf.frequency_hz, frf.response_um_per_v, coherence=frf.coherence,
                                      n_zeros=n_zeros, n_poles=n_poles, sample_time_s=sample_time_s,
-                                     sampled=sample_time_s is not None, max_delay_s=_max_delay(delay))
+                                     sampled=sample_time_s is not None, max_delay_s=_max_delay(delay),
+                                     band_hz=band_hz, weighting=weighting)
     except (InputError, FitError) as exc:
         raise type(exc)(f"Frequency response {frf.source}: {exc}") from None
+    from piezo_ident.identify.dynamics.frf_checks import check_direct_gain
+
+    check_direct_gain(est.static_gain, from_axis is not None, f"the frequency response {frf.source}")
     section = _estimate_section(est, "frf", frf.source, n_zeros is not None and n_poles is not None)
     section["sampled"] = sample_time_s is not None
     summary = _estimate_summary(est, "frf", section, axis, from_axis, model_path)
@@ -351,6 +364,9 @@ def _fit_broadband(rec, axis, from_axis, model_path, n_zeros, n_poles, delay, re
             raise InputError(f"Recording {rec.source} is not a step recording ({reason}), and as a broadband "
                              f"recording {why}") from None
         raise InputError(f"Recording {rec.source}: {why}") from None
+    from piezo_ident.identify.dynamics.frf_checks import check_direct_gain
+
+    check_direct_gain(est.static_gain, from_axis is not None, f"the broadband record {rec.source}")
     section = _estimate_section(est, "broadband", rec.source, n_zeros is not None and n_poles is not None)
     summary = _estimate_summary(est, "broadband", section, axis, from_axis, model_path)
     return AxisDynamicsFit(None, section, summary, axis, from_axis, [rec], None, "broadband", est, reason)
