@@ -25,6 +25,7 @@ from .export import export
 from .fit_all import fit_all
 from .fit_dynamics import fit_dynamics
 from .fit_hysteresis import fit_hysteresis
+from .frf import frf
 from .simulate_plan import simulate_plan
 from .synth_imc import synth_imc
 from .validate import validate
@@ -49,7 +50,7 @@ def main() -> None:
     """
 
 
-for _cmd in (fit_hysteresis, fit_dynamics, synth_imc, validate, export, demo, excite, simulate_plan, fit_all):
+for _cmd in (fit_hysteresis, fit_dynamics, frf, synth_imc, validate, export, demo, excite, simulate_plan, fit_all):
     main.add_command(_cmd)
 
 

@@ -134,8 +134,21 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
         raise FitError(f"{data.omega.size} points cannot carry {n_zeros} zeros and {n_poles} poles: "
                        f"{n_zeros + n_poles + 2} parameters need at least "
                        f"{POINTS_PER_PARAMETER * (n_zeros + n_poles + 2)} points")
-    est = fit_frf(data, n_zeros=n_zeros, n_poles=n_poles, max_poles=max(max_poles, n_poles or 0),
-                  weighting=weighting, band_hz=band_hz, full=(2 * np.pi * f, h), averages=averages, coherence=coh)
+    if sampled:
+        # the vector-fitting search works in s, where a response near the Nyquist frequency is not rational:
+        # a response of the sampled rig keeps the grid-of-delays search on the exact ZOH model (up to 8 poles)
+        if weighting == "absolute":
+            raise InputError("a response measured on the sampled rig is fitted with relative or coherence "
+                             "weighting, not absolute")
+        fitter, chosen, tried = search_frf_orders(data, n_zeros, n_poles, min(max_poles, MAX_POLES)
+                                                  if n_poles is None else n_poles)
+        est = fitter.estimate(chosen, tried)
+        est.metrics.update(in_band_error=est.metrics["relative_error_rms"], weighting=weighting,
+                           band_asked_hz=None if band_hz is None else [float(v) for v in band_hz])
+    else:
+        est = fit_frf(data, n_zeros=n_zeros, n_poles=n_poles, max_poles=max(max_poles, n_poles or 0),
+                      weighting=weighting, band_hz=band_hz, full=(2 * np.pi * f, h), averages=averages,
+                      coherence=coh)
     check_fitted_frf(est, forced=n_zeros is not None and n_poles is not None, sampled=bool(sampled),
                      top_hz=float(f[keep][-1]))
     return est

@@ -17,6 +17,8 @@ from piezo_ident.errors import FitError, InputError, PiezoIdentWarning
 
 #: net phase lead (rad) over the band that no stage with a falling magnitude shows
 CONJUGATE_LEAD_RAD = 0.5 * np.pi
+#: the convention is judged on the points within 40 dB of the largest magnitude
+STRONG_FRACTION = 0.01
 #: a zero this close to a pole (fraction of the pole's magnitude) cancels it
 CANCEL_TOL = 0.02
 #: a mode above this fraction of the top frequency with a damping below ZOH_DAMPING, fitted as continuous,
@@ -28,8 +30,11 @@ ZOH_DAMPING = 0.005
 def check_phase_convention(frequency_hz, response) -> None:
     """Refuse a response whose phase leads by more than 90 degrees over the band while its magnitude falls."""
     h = np.asarray(response, dtype=complex)
-    if h.size < 4:
+    strong = np.abs(h) >= STRONG_FRACTION * np.max(np.abs(h))     # a noisy top decade's phase wanders
+    if np.count_nonzero(strong) < 4:
         return
+    frequency_hz = np.asarray(frequency_hz, dtype=float)[strong]
+    h = h[strong]
     phase = np.unwrap(np.angle(h))
     k = max(2, h.size // 20)
     lead = float(np.median(phase[-k:]) - np.median(phase[:k]))
