@@ -31,12 +31,71 @@ def _weighted(data, weighting: str, ref: np.ndarray, scale: float):
     return out
 
 
+def response_terms(form, theta: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``D(s)`` and ``d log D / d theta`` of :class:`RationalForm` by products (no complex logarithm).
+
+    The same values as :meth:`RationalForm.log_response` (``exp`` of its first output); the logarithm of every
+    factor at every point was most of the refinement's time.
+    """
+    s = np.asarray(s, dtype=complex)
+    num = np.ones(s.size, dtype=complex)
+    den = np.ones(s.size, dtype=complex)
+    jac = np.zeros((s.size, form.size), dtype=complex)
+    i = 0
+    for _ in range(form.n_pq):
+        wn, zeta = form.omega_ref * np.exp(theta[i]), np.exp(theta[i + 1])
+        u = s / wn
+        f = 1.0 + 2.0 * zeta * u + u * u
+        den *= f
+        jac[:, i] = (2.0 * zeta * u + 2.0 * u * u) / f
+        jac[:, i + 1] = -2.0 * zeta * u / f
+        i += 2
+    if form.n_pl:
+        u = s / (form.omega_ref * np.exp(theta[i]))
+        f = 1.0 + u
+        den *= f
+        jac[:, i] = u / f
+        i += 1
+    for q in range(form.n_zq):
+        y = s / form.zero_scales[q]
+        f = 1.0 + theta[i] * y + theta[i + 1] * y * y
+        num *= f
+        jac[:, i] = y / f
+        jac[:, i + 1] = y * y / f
+        i += 2
+    if form.n_zl:
+        y = s / form.zero_scales[-1]
+        f = 1.0 + theta[i] * y
+        num *= f
+        jac[:, i] = y / f
+    return num / den, jac
+
+
+class _Continuous:
+    """Residual and Jacobian of ``w (K D(s) e^(-s tau) / H - 1)`` for the continuous model (fast path)."""
+
+    def __init__(self, data):
+        self.data = data
+
+    def residual(self, form, k_unit, x, d):
+        dd, _ = response_terms(form, x[:-2], d.s)
+        r = d.weight * (x[-2] * k_unit * dd * np.exp(-d.s * x[-1] * d.delay_unit) / d.h - 1.0)
+        return np.concatenate([r.real, r.imag])
+
+    def jacobian(self, form, k_unit, x, d, base=None):
+        dd, dlog = response_terms(form, x[:-2], d.s)
+        gh = d.weight * x[-2] * k_unit * dd * np.exp(-d.s * x[-1] * d.delay_unit) / d.h
+        cols = np.column_stack([dlog, np.full(d.s.size, 1.0 / x[-2]), -d.s * d.delay_unit]) * gh[:, None]
+        return np.vstack([cols.real, cols.imag])
+
+
 def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.ndarray, scale: float,
            passes: int = fs.REFINE_PASSES):
     """Levenberg-Marquardt of ``[theta, K, delay]`` in ``passes`` passes, weights on the previous model."""
     from piezo_ident.identify.dynamics.frequency import _OrderFitter
 
     fitter = _OrderFitter(data, strict=True)
+    fast = fitter if data.sampled else _Continuous(data)
     k_unit = abs(k0) if k0 != 0 else 1.0
     x = np.concatenate([theta, [k0 / k_unit, tau / data.delay_unit]])
     lower, upper = np.full(x.size, -np.inf), np.full(x.size, np.inf)
@@ -47,9 +106,9 @@ def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.nda
     res, wd = None, None
     for _ in range(max(int(passes), 1)):
         wd = _weighted(data, weighting, ref, scale)
-        res = levenberg_marquardt(lambda v: fitter.residual(form, k_unit, v, wd),
-                                  lambda v, r: fitter.jacobian(form, k_unit, v, wd, base=r),
-                                  x, lower=lower, upper=upper, max_iter=60)
+        res = levenberg_marquardt(lambda v: fast.residual(form, k_unit, v, wd),
+                                  lambda v, r: fast.jacobian(form, k_unit, v, wd, base=r),
+                                  x, lower=lower, upper=upper, max_iter=60 if res is None else 20)
         x = res.x
         ref = data.model(form, x[:-2], x[-2] * k_unit, x[-1] * data.delay_unit)
     return fitter, res, k_unit, wd
