@@ -234,7 +234,13 @@ def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich
     x = res.x
     theta, gain, delay = x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit
     m = 2 * d.omega.size
-    cov, _ = covariance(fitter.jacobian(form, k_unit, x, wd), res.cost, m)
+    jac = _Continuous(d).jacobian(form, k_unit, x, wd) if not d.sampled else fitter.jacobian(form, k_unit, x, wd)
+    cov_white, _ = covariance(jac, res.cost, m)
+    cov = nz.sandwich_covariance(jac, res.residual)
+    # the wider of the two per parameter: the sandwich's own scatter must not make a white-noise fit overconfident
+    widen = np.sqrt(np.maximum(np.diag(cov), 0.0) / np.maximum(np.diag(cov_white), 1e-300))
+    widen = np.maximum(widen, 1.0)
+    cov = cov_white * np.outer(widen, widen)
     unc, modes = root_uncertainty(form, theta, cov[: form.size, : form.size])
     g = d.model(form, theta, gain, delay)
     rel = g / d.h - 1.0

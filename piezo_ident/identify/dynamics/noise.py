@@ -67,3 +67,41 @@ def coherence_noise(weight: np.ndarray, coherence: np.ndarray, averages: int) ->
     """RMS of the weighted relative residual expected from the coherence of an H1 estimate of ``averages``."""
     c2 = np.maximum(np.asarray(coherence, dtype=float) ** 2, 1e-12)
     return float(np.sqrt(np.mean(weight**2 * (1.0 - c2) / (averages * c2))))
+
+
+def sandwich_covariance(jac: np.ndarray, residual: np.ndarray, lags: int | None = None) -> np.ndarray:
+    """Covariance of least-squares parameters whose residuals are correlated between neighbouring points.
+
+    ``A^-1 S A^-1`` with ``A = J^T J`` and ``S`` the Newey-West (Bartlett-weighted, ``lags`` neighbours) sum of
+    the per-point score products ``g_k g_{k+l}^T``, ``g_k = J_k^T r_k`` over the real and imaginary rows of
+    point ``k``.  For white residuals it equals ``s^2 (J^T J)^-1`` to sampling error; for correlated ones it
+    widens the standard deviations by what the correlation costs (``s^2 (J^T J)^-1`` assumes independent points).
+
+    Parameters
+    ----------
+    jac : ndarray, shape (2M, p)
+        Jacobian, real rows of the M points first, then their imaginary rows.
+    residual : ndarray, shape (2M,)
+        The residual in the same layout.
+    lags : int, optional
+        Neighbours summed; default from the residual's lag-1 correlation ``rho``: ``4 / (1 - rho)``, 8 to 64
+        (the Bartlett window must span the correlation, which decays like ``rho^k``).
+    """
+    m = residual.size // 2
+    if lags is None:
+        r = residual[:m] + 1j * residual[m:]
+        r = r - np.mean(r)
+        rho = float(np.vdot(r[:-1], r[1:]).real / max(float(np.vdot(r, r).real), 1e-300)) if m > 2 else 0.0
+        lags = int(np.clip(np.ceil(4.0 / max(1.0 - max(rho, 0.0), 1e-3)), CORRELATION_LAGS, 64))
+    scale = np.linalg.norm(jac, axis=0)
+    scale[scale == 0] = 1.0
+    js = jac / scale
+    g = js[:m] * residual[:m, None] + js[m:] * residual[m:, None]           # scores per point, (M, p)
+    s = g.T @ g
+    for lag in range(1, lags + 1):
+        c = g[lag:].T @ g[:-lag]
+        s += (1.0 - lag / (lags + 1.0)) * (c + c.T)
+    a_inv = np.linalg.pinv(js.T @ js, rcond=1e-13, hermitian=True)
+    cov = a_inv @ s @ a_inv
+    dof = m * 2 / max(m * 2 - jac.shape[1], 1)
+    return dof * 0.5 * (cov + cov.T) / np.outer(scale, scale)
