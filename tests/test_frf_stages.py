@@ -149,7 +149,7 @@ def test_sampled_rig_response_fitted_as_continuous_warns():
 def test_residual_well_above_the_noise_is_warned():
     """Forced too low an order on a 4-mode stage: the warning says the residual is above the noise, what to do."""
     f, _, h = measure(STAGES["4 modes"], 0.01, seed=9, n_points=600)
-    _, caught = _fit(f, h, n_zeros=0, n_poles=3)
+    _, caught = _fit(f, h, n_poles=3)
     assert any("times the noise" in str(w.message) and "--poles" in str(w.message) for w in caught), caught
 
 

@@ -74,10 +74,10 @@ def check_fitted_frf(est, *, forced: bool, sampled: bool, top_hz: float) -> None
                       "fits as well", PiezoIdentWarning, stacklevel=4)
     poor = [r for r in (est.uncertainty.get("poorly_determined") or []) if _magnitude(r) <= 2 * np.pi * top_hz]
     poor_poles = [p for p in poor if p.startswith("pole")]
-    # poles poorly determined by a fit that misses structure (residual well above the noise) say "too few
-    # poles", not "too many": only a fit at the noise level is refused for them
+    # poles poorly determined by a converged fit that misses structure (residual well above the noise) say
+    # "too few poles", not "too many": only a fit at the noise level, or one that did not converge, is refused
     ratio = est.metrics.get("noise_ratio")
-    at_noise = ratio is None or ratio <= 2.0
+    at_noise = ratio is None or ratio <= 2.0 or not est.metrics.get("converged", True)
     if forced and poor_poles and at_noise:
         raise FitError(f"the data cannot carry {d.zeros.size} zeros and {d.poles.size} poles: "
                        f"{'; '.join(poor_poles[:2])} {'is' if len(poor_poles) == 1 else 'are'} not determined by the "
