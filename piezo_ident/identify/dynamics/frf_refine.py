@@ -165,7 +165,6 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
         sigma2 = max(sigma2, 0.5 * level**2)       # per real residual
     # every zero count of every pole count: the residues with the relative degree constrained (linear)
     rows, usable = [], []
-    sub = search.sub
     for n, fit in cands:
         counts = [z for z in (range(n + 1) if n_zeros is None else [int(n_zeros)]) if z <= n]
         with np.errstate(all="ignore"):
@@ -263,9 +262,9 @@ def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich
         "converged": bool(res.converged), "iterations": int(res.iterations),
     }
     if full is not None and full[0].size > d.omega.size:
-        omega_all, h_all = full
-        g_all = (d.model(form, theta, gain, delay) if False else None)
         from piezo_ident.identify.dynamics.rational import continuous_response, sampled_response
+
+        omega_all, h_all = full
 
         g_all = (sampled_response(form, theta, gain, delay, omega_all, d.sample_time_s) if d.sampled
                  else continuous_response(form, theta, gain, delay, omega_all))

@@ -29,9 +29,8 @@ import warnings
 import numpy as np
 
 from piezo_ident.errors import FitError, InputError, PiezoIdentWarning
-from piezo_ident.identify.dynamics import noise as nz
 from piezo_ident.identify.dynamics import vectfit as vf
-from piezo_ident.identify.dynamics.order_search import BIC_TIE, Candidate
+from piezo_ident.identify.dynamics.order_search import BIC_TIE
 from piezo_ident.identify.dynamics.rational import RationalForm
 
 #: the FRF fit tries up to this many poles by default
@@ -290,12 +289,6 @@ def warn_above_noise(rms: float, noise: float, n_zeros: int, n_poles: int, max_p
                   f"noise the data show (neighbour differences): it misses structure in the response; {more}, "
                   "narrow the fit to the control band (--band LO HI), or check the measurement (nonlinearity, "
                   "leakage)", PiezoIdentWarning, stacklevel=4)
-
-
-def candidate_rows(vals) -> list[Candidate]:
-    """The candidates table in the project's shape (``Candidate.to_dict``)."""
-    return [Candidate(z, p, npar, bic=score, residual_rms=rms, noise_ratio=ratio, at_noise_level=ratio <= 1.3)
-            for z, p, npar, score, rms, ratio in vals]
 
 
 #: a left-half-plane zero beyond this multiple of the top frequency changes the band by little: the
