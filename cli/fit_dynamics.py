@@ -39,11 +39,19 @@ from .common import AXIS, emit, json_option, recording_options
 @click.option("--weighting", type=click.Choice(["relative", "absolute", "coherence"]), default=None,
               help="Error a frequency-response fit minimises [default: coherence when the file has one, else "
                    "relative].")
+@click.option("--freq-col", default=None, metavar="NAME",
+              help="Frequency column of a frequency-response file (default f, freq or frequency).")
+@click.option("--freq-unit", type=click.Choice(["hz", "rad/s"]), default=None,
+              help="Unit of a frequency column without a header unit [default: hz].")
+@click.option("--response-col", "response_cols", multiple=True, metavar="QUANTITY=NAME",
+              help="A response column of a frequency-response file named for its quantity: re, im, mag, mag_db, "
+                   "phase_deg, phase_rad or coherence (repeatable, e.g. --response-col mag=Gain "
+                   "--response-col phase_deg=Phase).")
 @click.option("--verbose", is_flag=True, help="List the candidate orders the fit chose from.")
 @recording_options
 @json_option
 def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate_paths, from_axis, plot_dir,
-                 voltage_limits, band_hz, weighting, verbose, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v, sample_time_s,
+                 voltage_limits, band_hz, weighting, freq_col, freq_unit, response_cols, verbose, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v, sample_time_s,
                  as_json) -> None:
     """Fit K, D(s) (D(0) = 1, any order) and an input delay to DATA.
 
@@ -72,7 +80,8 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate
                             output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s,
                             sensor_gain_um_per_v=sensor_gain_um_per_v, kind=kind, delay=delay,
                             voltage_limits_v=tuple(voltage_limits) if voltage_limits else None,
-                            band_hz=tuple(band_hz) if band_hz else None, weighting=weighting)
+                            band_hz=tuple(band_hz) if band_hz else None, weighting=weighting,
+                            frf_columns=_frf_columns(freq_col, response_cols), frequency_unit=freq_unit)
     doc = update_model(model_path, axis, "dynamics", fit.section, coupling_from=fit.from_axis,
                        axis_fields=fit.axis_fields())
     summary = dict(fit.summary, kind_reason=fit.kind_reason)
@@ -92,3 +101,14 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate
         text += ("\n  next: fit-hysteresis on a sine recording of the path (it uses this D(s)); synth-imc and "
                  "validate need both")
     emit(summary, as_json, text + f"\n  wrote {fit.where} to {model_path}")
+
+
+def _frf_columns(freq_col, response_cols) -> dict | None:
+    """``{quantity: column}`` from --freq-col and the QUANTITY=NAME of --response-col (a usage error if malformed)."""
+    out = {"f": freq_col} if freq_col else {}
+    for item in response_cols:
+        quantity, sep, name = item.partition("=")
+        if not sep or not quantity.strip() or not name.strip():
+            raise click.BadParameter(f"{item!r} is not QUANTITY=NAME (e.g. mag=Gain)", param_hint="--response-col")
+        out[quantity.strip().lower()] = name.strip()
+    return out or None

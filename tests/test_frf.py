@@ -287,3 +287,14 @@ def test_a_radian_column_in_radians_is_read():
     with tempfile.TemporaryDirectory() as d:
         frf = read_frequency_response(write(Path(d) / "rad.csv", {"f": F_HZ, "mag": np.abs(G), "phase_rad": ph}))
     np.testing.assert_allclose(np.angle(frf.response_um_per_v), np.angle(np.abs(G) * np.exp(1j * ph)), atol=1e-9)
+
+
+def test_columns_named_for_their_quantities_and_rad_per_s(tmp_path):
+    """Issue 21: an analyser's own column names, its frequency in rad/s."""
+    path = write(tmp_path / "own.csv", {"Omega": 2 * np.pi * F_HZ, "Gain": np.abs(G), "Ph": np.degrees(np.angle(G))})
+    frf = read_frequency_response(path, columns={"f": "Omega", "mag": "Gain", "phase_deg": "Ph"},
+                                  frequency_unit="rad/s")
+    np.testing.assert_allclose(frf.frequency_hz, F_HZ, rtol=1e-13)
+    np.testing.assert_allclose(frf.response_um_per_v, G, rtol=1e-12)
+    err(["'Nope'", "named for mag"], path, columns={"f": "Omega", "mag": "Nope", "phase_deg": "Ph"})
+    err(["'volume'", "not a frequency-response quantity"], path, columns={"volume": "Gain"})

@@ -52,3 +52,18 @@ def test_a_negative_direct_gain_is_warned(tmp_path):
     res = _run("fit-dynamics", path, "--axis", "y", "-o", tmp_path / "m.json")
     assert res.exit_code == 0, res.output
     assert "negative" in res.output and "sign" in res.output
+
+
+def test_own_column_names_and_rad_per_s_through_the_cli(tmp_path):
+    f, _, h = measure(stages()[0], 0.02, seed=14, n_points=400)
+    path = tmp_path / "analyser.csv"
+    pd.DataFrame({"Omega": 2 * 3.141592653589793 * f, "Real": h.real, "Imag": h.imag}).to_csv(
+        path, index=False, float_format="%.17g")
+    res = _run("fit-dynamics", path, "--axis", "y", "-o", tmp_path / "m.json", "--freq-col", "Omega",
+               "--freq-unit", "rad/s", "--response-col", "re=Real", "--response-col", "im=Imag", "--json")
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.output.strip().splitlines()[-1])
+    assert abs(summary["metrics"]["band_hz"][1] - f[-1]) < 1e-6 * f[-1]
+    bad = CliRunner().invoke(main, ["fit-dynamics", str(path), "--axis", "y", "-o", str(tmp_path / "m2.json"),
+                                    "--response-col", "re"])
+    assert bad.exit_code == 2 and "QUANTITY=NAME" in bad.output

@@ -157,8 +157,15 @@ def file_kind(path: str | os.PathLike) -> str:
     return columns_kind(read_table(path, str(path), what="File").names)
 
 
+#: the quantities a column can be named for (``columns=`` of :func:`read_frequency_response`)
+QUANTITIES = ("f", "re", "im", "mag", "mag_db", "phase_deg", "phase_rad", "coherence")
+#: frequency units a column without a header unit can be declared in
+FREQUENCY_UNITS = {"hz": 1.0, "rad/s": 1.0 / (2.0 * math.pi)}
+
+
 def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None = None,
-                            sensor_gain_um_per_v: float | None = None) -> FrequencyResponse:
+                            sensor_gain_um_per_v: float | None = None, columns: dict | None = None,
+                            frequency_unit: str | None = None) -> FrequencyResponse:
     """Read and check a frequency-response file.
 
     Parameters
@@ -169,6 +176,11 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
         Unit of the output in the response (per V); default: the header's, else µm.
     sensor_gain_um_per_v : float, optional
         Gain in µm/V of a sensor whose voltage the response was measured in (``mag [V/V]``).
+    columns : dict, optional
+        Columns named for quantities of :data:`QUANTITIES` (``{"f": "Freq", "mag": "Gain", "phase_deg":
+        "Ph"}``): these replace the names looked for; a response named here replaces the other form.
+    frequency_unit : {"hz", "rad/s"}, optional
+        The unit of a frequency column without a header unit (default Hz).
 
     Returns
     -------
@@ -189,6 +201,10 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
     check_output_options(output_unit, sensor_gain_um_per_v, src)
     table = read_table(path, src, what=WHAT)
     cols = frequency_response_columns(table.names, label)
+    if columns:
+        cols = _named_columns(cols, dict(columns), table.names, label)
+    if frequency_unit is not None and frequency_unit.lower() not in FREQUENCY_UNITS:
+        raise InputError(f"{label}: the frequency unit must be hz or rad/s, not {frequency_unit!r}.")
     used = _choose(cols, table, label)
 
     raw = {q: table.numeric(c) for q, c in used.items()}
@@ -202,6 +218,11 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
     check_finite([(used[q], v) for q, v in raw.items()], label)
 
     f_hz = raw["f"] * frequency_factor(used["f"], src, WHAT)
+    if frequency_unit is not None:
+        if split_unit(used["f"])[1] is not None:
+            raise InputError(f"{label}: column '{used['f']}' states its unit in the header; drop the frequency "
+                             "unit option or the header's.")
+        f_hz = f_hz * FREQUENCY_UNITS[frequency_unit.lower()]
     _check_frequencies(f_hz, used["f"], label)
     if "re" in used:
         re = raw["re"] * response_factor(used["re"], src, output_unit, sensor_gain_um_per_v, WHAT)
@@ -241,6 +262,32 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
                              coherence=coherence, columns=names)
 
 
+def _named_columns(found: dict[str, str], named: dict[str, str], names: list[str], label: str) -> dict[str, str]:
+    """``found`` with the user's named columns in place (checked to exist); a named response form wins."""
+    for quantity, column in named.items():
+        if quantity not in QUANTITIES:
+            raise InputError(f"{label}: '{quantity}' is not a frequency-response quantity "
+                             f"({', '.join(QUANTITIES)}).")
+        if column not in names:
+            raise InputError(f"{label} has no column '{column}' (named for {quantity}; columns present: "
+                             f"{list_names(names)}).")
+    out = dict(found)
+    if {"re", "im"} & set(named):
+        for q in ("mag", "mag_db", "phase_deg", "phase_rad", "phase"):
+            out.pop(q, None)
+    if {"mag", "mag_db", "phase_deg", "phase_rad"} & set(named):
+        for q in ("re", "im"):
+            out.pop(q, None)
+    if {"phase_deg", "phase_rad"} & set(named):
+        for q in ("phase_deg", "phase_rad", "phase"):
+            out.pop(q, None)
+    if {"mag", "mag_db"} & set(named):
+        for q in ("mag", "mag_db"):
+            out.pop(q, None)
+    out.update(named)
+    return out
+
+
 def _choose(cols: dict[str, str], table: Table, label: str) -> dict[str, str]:
     """The columns to read: ``f``, then ``re`` + ``im`` or a magnitude + ``phase``, then ``coherence``."""
     present = f"(columns present: {list_names(table.names)})"
@@ -277,6 +324,8 @@ def _phase_factor(name: str, cols: dict[str, str], label: str) -> float:
     """Factor to rad of the phase column: by its name (``phase_deg``/``phase_rad``) and its header unit."""
     base, unit = split_unit(name)
     by_name = {"phase_deg": "deg", "phase_rad": "rad"}.get(base.strip().lower())
+    if by_name is None:                       # a column named for the quantity by the caller
+        by_name = "deg" if cols.get("phase_deg") == name else "rad" if cols.get("phase_rad") == name else None
     by_unit = None
     if unit is not None:
         key = unit.lower()

@@ -115,7 +115,8 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
                       sample_time_s: float | None = None, sensor_gain_um_per_v: float | None = None,
                       kind: str = "auto", delay: str = "auto",
                       voltage_limits_v: tuple[float, float] | None = None, band_hz=None,
-                      weighting: str | None = None) -> AxisDynamicsFit:
+                      weighting: str | None = None, frf_columns: dict | None = None,
+                      frequency_unit: str | None = None) -> AxisDynamicsFit:
     """Fit K, D(s) and an input delay of one path to data files (the library side of ``fit-dynamics``).
 
     The kind of data decides the fit (``kind='auto'``, :mod:`piezo_ident.identify.dynamics.kinds`):
@@ -162,6 +163,10 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
         Fit a frequency response only within this band (Hz); its error there is the headline.
     weighting : {'relative', 'absolute', 'coherence'}, optional
         The error a frequency-response fit minimises (default: coherence when the file has one, else relative).
+    frf_columns : dict, optional
+        Columns of a frequency-response file named for its quantities (``{"f": "Freq", "re": "Real"}``).
+    frequency_unit : {'hz', 'rad/s'}, optional
+        The unit of a frequency column without a header unit.
 
     Returns
     -------
@@ -198,6 +203,8 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
     kw = dict(from_axis=from_axis, input_col=input_col, output_col=output_col, time_col=time_col,
               output_unit=output_unit, sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v)
     records = None
+    if (frf_columns or frequency_unit is not None) and kind == "auto":
+        kind = "frf"                       # columns named for a frequency response: it is one
     if kind != "frf":
         try:
             records = [load_axis_data(p, axis, **kw) for p in paths]
@@ -222,7 +229,10 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
             load_model(model_path)
         return _fit_frf(paths[0], axis, from_axis, model_path, n_zeros, n_poles, output_unit, sample_time_s,
                         sensor_gain_um_per_v, delay, "given" if kind == "frf" else "its columns are a frequency response",
-                        band_hz=band_hz, weighting=weighting)
+                        band_hz=band_hz, weighting=weighting, frf_columns=frf_columns, frequency_unit=frequency_unit)
+    if frf_columns or frequency_unit is not None:
+        raise InputError("--freq-col, --response-col and --freq-unit apply to frequency-response files, not to "
+                         "time recordings")
     if band_hz is not None or weighting is not None:
         raise InputError("--band and --weighting apply to frequency-response files; for a broadband recording, "
                          "estimate its response first (piezo-ident frf) and fit that")
@@ -330,11 +340,12 @@ def _max_delay(delay: str):
 
 
 def _fit_frf(path, axis, from_axis, model_path, n_zeros, n_poles, output_unit, sample_time_s, sensor_gain, delay,
-             reason, band_hz=None, weighting=None) -> AxisDynamicsFit:
+             reason, band_hz=None, weighting=None, frf_columns=None, frequency_unit=None) -> AxisDynamicsFit:
     from piezo_ident.identify.dynamics.frequency import fit_frequency_response
     from piezo_ident.io.frf import read_frequency_response
 
-    frf = read_frequency_response(path, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain)
+    frf = read_frequency_response(path, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain,
+                                  columns=frf_columns, frequency_unit=frequency_unit)
     try:
         est = fit_frequency_response(frf.frequency_hz, frf.response_um_per_v, coherence=frf.coherence,
                                      n_zeros=n_zeros, n_poles=n_poles, sample_time_s=sample_time_s,
