@@ -4,8 +4,9 @@ A frequency-response (FRF) file is a table read like a recording (CSV, ``.csv.gz
 Parquet, MATLAB ``.mat``, whitespace-separated text: :mod:`piezo_ident.io.readers`)
 with the columns, matched by name without regard to case:
 
-* ``f`` (also ``freq``, ``frequency``): the frequency in Hz, positive and strictly
-  increasing; a header unit ``[kHz]``, ``[MHz]`` or ``[rad/s]`` is converted;
+* ``f`` (also ``freq``, ``frequency``): the frequency in Hz, positive and increasing (a frequency
+  repeated in consecutive rows, a repeated sweep, is averaged with a warning); a header unit ``[kHz]``,
+  ``[MHz]`` or ``[rad/s]`` is converted;
 * the response, output per V of input, either as ``re`` and ``im`` (also ``real``,
   ``imag``), or as a magnitude ``mag`` (linear, >= 0; ``mag [dB]`` is in dB) or
   ``mag_db`` (dB) with a phase ``phase_deg`` or ``phase_rad`` (or ``phase`` with its
@@ -156,8 +157,15 @@ def file_kind(path: str | os.PathLike) -> str:
     return columns_kind(read_table(path, str(path), what="File").names)
 
 
+#: the quantities a column can be named for (``columns=`` of :func:`read_frequency_response`)
+QUANTITIES = ("f", "re", "im", "mag", "mag_db", "phase_deg", "phase_rad", "coherence")
+#: frequency units a column without a header unit can be declared in
+FREQUENCY_UNITS = {"hz": 1.0, "rad/s": 1.0 / (2.0 * math.pi)}
+
+
 def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None = None,
-                            sensor_gain_um_per_v: float | None = None) -> FrequencyResponse:
+                            sensor_gain_um_per_v: float | None = None, columns: dict | None = None,
+                            frequency_unit: str | None = None) -> FrequencyResponse:
     """Read and check a frequency-response file.
 
     Parameters
@@ -168,6 +176,11 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
         Unit of the output in the response (per V); default: the header's, else µm.
     sensor_gain_um_per_v : float, optional
         Gain in µm/V of a sensor whose voltage the response was measured in (``mag [V/V]``).
+    columns : dict, optional
+        Columns named for quantities of :data:`QUANTITIES` (``{"f": "Freq", "mag": "Gain", "phase_deg":
+        "Ph"}``): these replace the names looked for; a response named here replaces the other form.
+    frequency_unit : {"hz", "rad/s"}, optional
+        The unit of a frequency column without a header unit (default Hz).
 
     Returns
     -------
@@ -188,6 +201,10 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
     check_output_options(output_unit, sensor_gain_um_per_v, src)
     table = read_table(path, src, what=WHAT)
     cols = frequency_response_columns(table.names, label)
+    if columns:
+        cols = _named_columns(cols, dict(columns), table.names, label)
+    if frequency_unit is not None and frequency_unit.lower() not in FREQUENCY_UNITS:
+        raise InputError(f"{label}: the frequency unit must be hz or rad/s, not {frequency_unit!r}.")
     used = _choose(cols, table, label)
 
     raw = {q: table.numeric(c) for q, c in used.items()}
@@ -201,6 +218,11 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
     check_finite([(used[q], v) for q, v in raw.items()], label)
 
     f_hz = raw["f"] * frequency_factor(used["f"], src, WHAT)
+    if frequency_unit is not None:
+        if split_unit(used["f"])[1] is not None:
+            raise InputError(f"{label}: column '{used['f']}' states its unit in the header; drop the frequency "
+                             "unit option or the header's.")
+        f_hz = f_hz * FREQUENCY_UNITS[frequency_unit.lower()]
     _check_frequencies(f_hz, used["f"], label)
     if "re" in used:
         re = raw["re"] * response_factor(used["re"], src, output_unit, sensor_gain_um_per_v, WHAT)
@@ -219,7 +241,10 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
             with np.errstate(over="ignore"):
                 mag = 10.0 ** (raw["mag_db"] / 20.0) * response_factor("mag", src, output_unit,
                                                                       sensor_gain_um_per_v, WHAT)
-        phase = raw["phase"] * _phase_factor(used["phase"], cols, label)
+        factor = _phase_factor(used["phase"], cols, label)
+        if factor == 1.0:
+            _check_not_degrees(raw["phase"], used["phase"], label)
+        phase = raw["phase"] * factor
         response = mag * np.exp(1j * phase)
     check_finite([(used.get("re") or used.get("mag") or used["mag_db"], np.abs(response))], label,
                  after="once converted to µm/V")
@@ -230,9 +255,37 @@ def read_frequency_response(path: str | os.PathLike, *, output_unit: str | None 
         _check_at_most(raw["coherence"], 1.0 / scale, used["coherence"], label,
                        "a coherence above " + ("100 %" if scale != 1.0 else "1"))
         coherence = _frozen(raw["coherence"] * scale)
+    f_hz, response, coherence = _merge_repeats(f_hz, response, coherence, used["f"], label)
+    coherence = None if coherence is None else _frozen(np.asarray(coherence, dtype=float))
     names = {q if not q.startswith("phase") else "phase": c for q, c in used.items()}
     return FrequencyResponse(source=src, frequency_hz=_frozen(f_hz), response_um_per_v=_frozen(response),
                              coherence=coherence, columns=names)
+
+
+def _named_columns(found: dict[str, str], named: dict[str, str], names: list[str], label: str) -> dict[str, str]:
+    """``found`` with the user's named columns in place (checked to exist); a named response form wins."""
+    for quantity, column in named.items():
+        if quantity not in QUANTITIES:
+            raise InputError(f"{label}: '{quantity}' is not a frequency-response quantity "
+                             f"({', '.join(QUANTITIES)}).")
+        if column not in names:
+            raise InputError(f"{label} has no column '{column}' (named for {quantity}; columns present: "
+                             f"{list_names(names)}).")
+    out = dict(found)
+    if {"re", "im"} & set(named):
+        for q in ("mag", "mag_db", "phase_deg", "phase_rad", "phase"):
+            out.pop(q, None)
+    if {"mag", "mag_db", "phase_deg", "phase_rad"} & set(named):
+        for q in ("re", "im"):
+            out.pop(q, None)
+    if {"phase_deg", "phase_rad"} & set(named):
+        for q in ("phase_deg", "phase_rad", "phase"):
+            out.pop(q, None)
+    if {"mag", "mag_db"} & set(named):
+        for q in ("mag", "mag_db"):
+            out.pop(q, None)
+    out.update(named)
+    return out
 
 
 def _choose(cols: dict[str, str], table: Table, label: str) -> dict[str, str]:
@@ -271,6 +324,8 @@ def _phase_factor(name: str, cols: dict[str, str], label: str) -> float:
     """Factor to rad of the phase column: by its name (``phase_deg``/``phase_rad``) and its header unit."""
     base, unit = split_unit(name)
     by_name = {"phase_deg": "deg", "phase_rad": "rad"}.get(base.strip().lower())
+    if by_name is None:                       # a column named for the quantity by the caller
+        by_name = "deg" if cols.get("phase_deg") == name else "rad" if cols.get("phase_rad") == name else None
     by_unit = None
     if unit is not None:
         key = unit.lower()
@@ -288,6 +343,50 @@ def _phase_factor(name: str, cols: dict[str, str], label: str) -> float:
     return math.pi / 180.0 if kind == "deg" else 1.0
 
 
+def _merge_repeats(f_hz, response, coherence, name: str, label: str):
+    """Average the points measured at one frequency (a repeated sweep), with a warning that says so."""
+    same = np.diff(f_hz) == 0
+    if not same.any():
+        return f_hz, response, coherence
+    import warnings
+
+    from piezo_ident.errors import PiezoIdentWarning
+
+    start = np.concatenate([[0], np.flatnonzero(~same) + 1])
+    counts = np.diff(np.concatenate([start, [f_hz.size]]))
+    merged_f = f_hz[start]
+    merged_h = np.add.reduceat(response, start) / counts
+    merged_c = None if coherence is None else np.add.reduceat(np.asarray(coherence), start) / counts
+    warnings.warn(f"{label}: column '{name}' repeats {int(np.sum(counts > 1))} frequencies (first "
+                  f"{merged_f[np.argmax(counts > 1)]:.9g} Hz); the response at each is averaged "
+                  f"({f_hz.size} rows, {merged_f.size} frequencies)", PiezoIdentWarning, stacklevel=3)
+    if merged_f.size < MIN_POINTS:
+        raise InputError(f"{label} has {merged_f.size} distinct frequencies; at least {MIN_POINTS} are needed.")
+    return merged_f, merged_h, merged_c
+
+
+def _check_not_degrees(phase: np.ndarray, name: str, label: str) -> None:
+    """Refuse a radian column that holds degrees: values beyond 2 pi whose steps look random as radians.
+
+    A phase in radians (wrapped or not) moves between neighbouring points by well under a radian once its
+    whole turns are taken out; degrees read as radians move by the number of degrees, a random angle after
+    taking out the turns.  Refused: the median step (turns out) above 1 rad as radians and below 0.1 rad
+    read as degrees, with values beyond 2 pi.  (Degrees so densely sampled that they step by less than a
+    degree look like a fast-winding radian phase and are not caught.)
+    """
+    if phase.size < 4 or np.max(np.abs(phase)) <= 2 * math.pi:
+        return
+
+    def step(p):
+        d = np.diff(p)
+        return float(np.median(np.abs((d + math.pi) % (2 * math.pi) - math.pi)))
+
+    if step(phase) > 1.0 and step(np.radians(phase)) < 0.1:
+        raise InputError(f"{label}: column '{name}' is read in radians but holds {np.min(phase):.4g} to "
+                         f"{np.max(phase):.4g}, which step between rows like degrees: name it 'phase_deg' "
+                         "(or give its unit, 'phase [deg]').")
+
+
 def _coherence_factor(name: str, label: str) -> float:
     unit = split_unit(name)[1]
     if unit is None or unit == "-":
@@ -302,8 +401,8 @@ def _check_frequencies(f_hz: np.ndarray, name: str, label: str) -> None:
         raise InputError(f"{label}: column '{name}' must hold positive frequencies, but the first, at data row 1, "
                          f"is {f_hz[0]:.6g} Hz.")
     step = np.diff(f_hz)
-    if np.any(step <= 0):
-        i = int(np.argmax(step <= 0)) + 1
+    if np.any(step < 0):
+        i = int(np.argmax(step < 0)) + 1
         raise InputError(f"{label}: column '{name}' is not strictly increasing at data row {i + 1} "
                          f"({f_hz[i]:.9g} Hz after {f_hz[i - 1]:.9g} Hz).")
 
