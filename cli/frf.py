@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import click
 
-from .common import AXIS, emit, json_option, recording_options
+from .common import PiezoCommand, AXIS, emit, json_option, recording_options
 
 
-@click.command("frf")
+@click.command("frf", cls=PiezoCommand)
 @click.argument("data", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("--axis", type=AXIS, required=True, help="Output axis whose column is the response.")
 @click.option("-o", "--output", "out_path", required=True, type=click.Path(dir_okay=False), metavar="FRF.csv",
