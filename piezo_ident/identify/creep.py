@@ -342,3 +342,73 @@ def _conclude(total, total_std, shares, sizes, wander, noise, drift) -> tuple[st
                 False)
     return (f"creep {total * 100:.2f} % +- {total_std * 100:.2f} % of the step, repeatable over {sh.size} steps "
             f"(shares {min(sh):.2f} to {max(sh):.2f}); drift {drift_txt}", True)
+
+
+def design_accuracy(fast_um: np.ndarray, sample_time_s: float, noise_um: float, *,
+                    time_constants_s=DEFAULT_TIME_CONSTANTS_S, block_s: float = BLOCK_S) -> dict:
+    """Standard deviations of the creep weights a hold record of ``fast_um`` gives at white sensor noise.
+
+    The fit's columns (lags, fast scale, offset, drift) for the planned fast output; white noise of
+    ``noise_um`` per sample is ``noise_um / sqrt(n)`` per block of ``n`` samples.  A coloured wander
+    (disturbances of 1-10 s periods) is not white: it multiplies these by about its RMS over the noise.
+
+    Returns
+    -------
+    dict
+        ``weights_std`` (per lag), ``total_std`` (their sum), both as fractions of the step, and the grid.
+    """
+    ts = float(sample_time_s)
+    n_blk = max(1, int(round(block_s / ts)))
+    grid = Creep(time_constants_s, np.zeros(len(np.ravel(time_constants_s))))
+    x = np.asarray(fast_um, float).ravel()
+    xb = _blocks(x, n_blk)
+    X = np.column_stack([_blocks(grid.lag_responses(x, ts), n_blk), xb - xb[0], np.ones(xb.size),
+                         (np.arange(xb.size) + 0.5) * n_blk * ts])
+    cov = np.linalg.pinv(X.T @ X) * (noise_um**2 / n_blk)
+    J = grid.time_constants_s.size
+    return {"time_constants_s": [float(t) for t in grid.time_constants_s],
+            "weights_std": [float(s) for s in np.sqrt(np.maximum(np.diag(cov)[:J], 0.0))],
+            "total_std": float(np.sqrt(max(np.sum(cov[:J, :J]), 0.0))), "noise_um": float(noise_um)}
+
+
+def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
+    """Fit the creep of every driven axis from the plan's step-hold records into ``doc`` (fit-all's step).
+
+    The fast model is ``doc``'s own (every path's hysteresis and D(s), fitted before), played on each
+    record's inputs; a repeatable creep goes into ``axes.<axis>.creep``, what the fit concluded in any case
+    into ``axes.<axis>.creep_fit``.
+
+    Returns
+    -------
+    list of str
+        One line per axis (for fit-all's progress), none without step-hold records.
+    """
+    from piezo_ident.errors import ModelError
+    from piezo_ident.simulate.plant import Cantilever
+
+    holds = [e for e in plan.experiments if e.kind == "creep" and e.file in recordings]
+    if not holds:
+        return []
+    try:
+        fast_model = Cantilever.from_model(doc, plan.sample_time_s)
+    except ModelError as exc:
+        return [f"creep not fitted: the fast model is incomplete ({exc})"]
+    lines = []
+    for ax in plan.axes:
+        recs = []
+        for e in holds:
+            rec = recordings[e.file]
+            x = fast_model.noiseless_output({a: rec[f"u_{a}"] for a in ("y", "z")})
+            recs.append(HoldRecord(e.file, x[ax], rec[ax], plan.sample_time_s))
+        fit = fit_creep(recs)
+        sec = doc["axes"][ax]
+        sec.pop("creep", None)
+        if fit.creep is not None:
+            sec["creep"] = fit.to_section()
+        sec["creep_fit"] = {"conclusion": fit.conclusion, "notes": list(fit.notes),
+                            "total": float(fit.total), "total_std": float(fit.total_std),
+                            "drift_um_per_s": {k: float(v) for k, v in fit.drift_um_per_s.items()},
+                            "wander_um": float(fit.wander_um), "noise_um": float(fit.noise_um)}
+        lines.append(f"creep {ax}: {fit.conclusion}")
+        lines.extend(f"creep {ax}: {n}" for n in fit.notes)
+    return lines

@@ -243,6 +243,10 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
                 else:
                     doc["axes"][o].setdefault("coupling", {})[i] = sec
     paths = {k: paths[k] for a in plan.axes for k in ((a, a), (a, _other(a)))}
+    from piezo_ident.identify.creep import fit_plan_creep
+
+    for line in fit_plan_creep(doc, plan, recordings):     # after every path's fast model
+        say(line)
     doc["plan_fit"] = _record(plan, plan_dir, paths, missing)
     for a in plan.axes:
         if not paths[(a, a)].complete:

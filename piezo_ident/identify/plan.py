@@ -254,7 +254,7 @@ PURPOSE = {
 
 
 def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, duration="default",
-                step_hold_s: float | None = None) -> Plan:
+                step_hold_s: float | None = None, creep: bool = False) -> Plan:
     """Design the experiments that identify the device (hysteresis, dynamics and coupling of every path).
 
     Parameters
@@ -273,6 +273,9 @@ def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, 
     step_hold_s : float, optional
         How long each step level is held (default ``STEP_HOLD_S``, 0.3 s): several times the device's
         slowest time constant.
+    creep : bool
+        Add the step-hold record for creep (:func:`creep_experiment`, 98 s for all axes at once: 233 s of rig
+        time for two axes with the default duration).
 
     Returns
     -------
@@ -338,7 +341,9 @@ def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, 
                 file=name, kind=kind, axis=ax, purpose=PURPOSE[kind].format(a=ax, o=other, band=band),
                 fits=fits, validates=validates, n_samples=int(u.size), duration_s=float(u.size * ts),
                 inputs=inputs, inputs_sha256=inputs_checksum(inputs["y"], inputs["z"]), details=det))
-    design = {"function": "piezo_ident.identify.plan.design_plan", "step_hold_s": hold,
+    if creep:
+        experiments.append(creep_experiment(limits, op, axes, ts))
+    design = {"function": "piezo_ident.identify.plan.design_plan", "step_hold_s": hold, "creep": bool(creep),
               "full_range_sweep_s": sweep_s, "step_blocks": n_blocks, "broadband_periods": periods,
               "rest_s": rest_n * ts}
     return Plan(sample_time_s=ts, voltage_limits_v=limits, operating_voltage_v=op, axes=axes, duration=label,
@@ -397,3 +402,64 @@ def plan_summary(plan: Plan) -> dict:
             "experiments": [{"file": e.file, "duration_s": e.duration_s, "n_samples": e.n_samples,
                              "purpose": e.purpose, "fits": list(e.fits), "validates": list(e.validates)}
                             for e in plan.experiments]}
+
+
+#: the step-hold record for creep: levels (fractions of each side's range) and how long each is held (s):
+#: four steps of three sizes (30, 60, 90, 120 % of a side), both directions, 98 s; the first step's creep
+#: is seen for the whole record (0.1 s to 98 s), the others' for 18 to 30 s
+CREEP_LEVELS = (0.6, -0.6, 0.3, 0.0)
+CREEP_HOLDS_S = (30.0, 30.0, 20.0, 18.0)
+CREEP_REST_S = 2.0
+#: the sensor noise the plan's creep accuracy is stated for (µm)
+CREEP_DESIGN_NOISE_UM = 0.02
+
+
+def creep_experiment(limits: dict, op: dict, axes, ts: float) -> PlanExperiment:
+    """The step-hold experiment for creep: every driven input steps together through ``CREEP_LEVELS``.
+
+    One file for all axes (its rig time counts once): each output sees its own input's creep and, through
+    the coupling (a few % of the range), a few % of the other's, which the fit attributes to the direct
+    path.  Starts with ``CREEP_REST_S`` at rest (the fit needs the device settled before the first step)
+    and ends at rest.  ``details`` states what a longer record would buy and the accuracy of each creep
+    weight at ``CREEP_DESIGN_NOISE_UM`` of white sensor noise (on a 30 µm/10 V fast response).
+    """
+    from piezo_ident.identify.creep import design_accuracy
+
+    parts_n = [int(round(CREEP_REST_S / ts))] + [int(round(h / ts)) for h in CREEP_HOLDS_S]
+    inputs, levels_v = {}, {}
+    for ax in AXES:
+        lim, o = limits[ax], op[ax]
+        if ax in axes:
+            lv = [o] + [_level(f, lim, o) for f in CREEP_LEVELS]
+        else:
+            lv = [o] * (len(CREEP_LEVELS) + 1)
+        inputs[ax] = _on_grid(np.concatenate([np.full(n, v) for n, v in zip(parts_n, lv)]), lim)
+        levels_v[ax] = [float(v) for v in lv[1:]]
+    _check_inside(inputs, limits, "creep")
+    first = axes[0]
+    gain = 30.0 / ((limits[first][1] - limits[first][0]) / 2)          # µm/V of a 30 µm side
+    fast = (inputs[first] - op[first]) * gain
+    acc = design_accuracy(fast, ts, CREEP_DESIGN_NOISE_UM)
+    longer = np.concatenate([np.full(2 * n if i else n, v) for i, (n, v) in
+                             enumerate(zip(parts_n, [0.0] + [f for f in CREEP_LEVELS]))]) * 30.0
+    acc2 = design_accuracy(longer, ts, CREEP_DESIGN_NOISE_UM)
+    n = inputs[first].size
+    w, w2 = np.asarray(acc["weights_std"]), np.asarray(acc2["weights_std"])
+    details = {"levels_v": levels_v, "holds_s": list(CREEP_HOLDS_S), "rest_s": CREEP_REST_S,
+               "trade_off": (f"{n * ts:g} s for every axis at once, four steps in both directions held "
+                             f"{min(CREEP_HOLDS_S):g}-{max(CREEP_HOLDS_S):g} s: the first step's creep is seen from "
+                             f"0.1 s to {n * ts - CREEP_REST_S:g} s, and the steps' alternating signs tell lags up to "
+                             f"100 s from a linear drift; at {CREEP_DESIGN_NOISE_UM * 1e3:g} nm of white noise the "
+                             f"100 s lag's weight is {w[-1] / w[2]:.1f}x less certain than the 1 s lag's; holds twice "
+                             f"as long (another {sum(CREEP_HOLDS_S):g} s) would take the 100 s lag's deviation from "
+                             f"{w[-1]:.1e} to {w2[-1]:.1e} and the 1 s lag's from {w[2]:.1e} to {w2[2]:.1e}. A "
+                             f"wander of the holds (disturbances of 1-10 s periods) multiplies every deviation by "
+                             f"about its RMS over the sensor noise"),
+               "accuracy": acc, "accuracy_with_holds_doubled": acc2}
+    sections = tuple(f"axes.{a}.creep" for a in axes)
+    return PlanExperiment(
+        file="creep_holds.csv", kind="creep", axis=first,
+        purpose=(f"steps of U_{', U_'.join(axes)} together, held 18-30 s each at several levels in both directions: "
+                 f"fits the creep of {', '.join(axes)} (told from drift by the steps' signs)"),
+        fits=sections, validates=(), n_samples=int(n), duration_s=float(n * ts), inputs=inputs,
+        inputs_sha256=inputs_checksum(inputs["y"], inputs["z"]), details=details)
