@@ -1,0 +1,69 @@
+"""A creeping device (1 % of the step per decade, 0.1 s to 100 s): the IMC loop and the feedforward-only controller."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from piezo_ident.control.feedforward import design_feedforward
+from piezo_ident.models.creep import per_decade
+from piezo_ident.simulate.experiments import rest_um, step_experiment
+from piezo_ident.simulate.metrics import step_metrics
+from piezo_ident.simulate.plant import paper_cantilever
+
+CREEP = per_decade(0.01)
+
+
+def creeping(plant, creep):
+    """The plant with ``creep`` in series on every path, exactly: D(s) C(s) / C(0), hysteresis times C(0)."""
+    paths = {}
+    for key, p in plant.paths.items():
+        d, k = creep.with_dynamics(p.dynamics)
+        h = replace(p.hysteresis, weights=p.hysteresis.weights * k, offset=p.hysteresis.offset * k)
+        paths[key] = replace(p, hysteresis=h, dynamics=d)
+    return replace(plant, paths=paths)
+
+
+@pytest.fixture(scope="module")
+def device():
+    return paper_cantilever()
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_imc_loop_at_20_ms_settles_and_holds_on_a_creeping_device(device):
+    from piezo_ident.control.imc.synthesis import synthesize_controller
+
+    ctrl = synthesize_controller(device.to_model(), 0.02).controller
+    exp = step_experiment(ctrl, creeping(device, CREEP), "y", 20.0, duration_s=3.0, step_time_s=0.01)
+    m = step_metrics(exp.result, exp.events[0], band=0.10)
+    assert m.settling_time_s <= 0.02
+    assert abs(m.static_error_um) <= 0.010
+    y = exp.result.y_true["y"]
+    k0 = int(round(0.01 / device.sample_time_s))
+    after = y[k0 + int(0.05 / device.sample_time_s):] - y[0] - 20.0
+    assert np.max(np.abs(after)) <= 0.010       # the creep's error is rejected while it is fastest
+
+
+def test_feedforward_only_holds_a_20_um_step_within_30_nm_from_1_to_60_s(device):
+    ts = device.sample_time_s
+    model = device.to_model()
+    for a in ("y", "z"):
+        model["axes"][a]["creep"] = CREEP.to_dict()
+    ff = design_feedforward(model, 0.02)
+    doc = ff.to_dict()
+    assert doc["version"] == 3 and doc["feedback"] is False and "internal_model" not in doc["axes"]["y"]
+    assert all(len(row) == 6 for row in doc["axes"]["y"]["imc_controller"]["sos"])
+    n, k0 = int(61.0 / ts), int(0.5 / ts)
+    rest = rest_um(device)
+    r = {a: np.full(n, rest[a]) for a in ("y", "z")}
+    r["y"][k0:] += 20.0
+    u = ff.run(r)
+    y = CREEP.simulate(device.simulate(u)["y"], ts)
+    t = (np.arange(n) - k0) * ts
+    hold = (t >= 1.0) & (t <= 60.0)
+    err = (y - y[0]) - (r["y"] - r["y"][0])
+    assert np.max(np.abs(err[hold])) <= 0.030
+    # and without the creep inverse it misses by far
+    plain = design_feedforward(device.to_model(), 0.02)
+    y2 = CREEP.simulate(device.simulate(plain.run(r))["y"], ts)
+    assert np.max(np.abs((y2 - y2[0]) - (r["y"] - r["y"][0]))[hold]) > 0.3
