@@ -153,3 +153,34 @@ def unsettled_steps(dynamics, prob: Problem) -> list[str]:
                 unsettled.append(f"{rec.source} at t = {s.time_s:.6g} s ({100 * reached:.1f} % of its final value "
                                  f"after {(s.segment_end - s.start_index) * ts:.4g} s)")
     return unsettled
+
+
+#: a zero or pole slower than this (rad/s; a time constant above 0.1 s) is the creep or the drift of a hold,
+#: not the actuator's dynamics (the creep model's grid starts at 0.1 s)
+CREEP_ROOT_RAD_S = 10.0
+
+
+def creep_like_roots(dynamics) -> tuple[list[str], list[str]]:
+    """Zeros and poles of a step fit slower than ``CREEP_ROOT_RAD_S``: ``(right-half-plane zeros, others)``.
+
+    A hold that creeps or drifts (a minute of it, or a record that did not rest before its first step) pulls
+    the step fit towards slow pole-zero pairs; a slow right-half-plane zero there (with a tiny static gain
+    from D(0) = 1) is the drift's turn, not a non-minimum-phase actuator.  Each as a short text.
+    """
+    rhp, slow = [], []
+    for kind, roots in (("zero", dynamics.zeros), ("pole", dynamics.poles)):
+        for r in roots:
+            if abs(r) < CREEP_ROOT_RAD_S:
+                text = f"a {kind} at {fmt_root(r)} rad/s (time constant {1.0 / abs(r):.3g} s)"
+                (rhp if kind == "zero" and r.real > 0 else slow).append(text)
+    return rhp, slow
+
+
+def creep_like_message(rhp: list[str], slow: list[str]) -> str:
+    """What to say about :func:`creep_like_roots` (and what to record instead)."""
+    what = "; ".join(rhp + slow)
+    head = ("the step fit has a right-half-plane zero slower than the actuator can be ("
+            if rhp else "the step fit's D(s) has roots slower than 0.1 s (")
+    return (head + what + "): that is creep or drift of the holds, not the actuator's dynamics; fit D(s) from "
+            "holds of under a second that start at rest (excite's step train), and the creep from step-hold "
+            "records in both directions (excite --creep, then fit-all), or limit the fit with --band")

@@ -256,6 +256,7 @@ def _with_limits(fit: AxisDynamicsFit, limits, records) -> AxisDynamicsFit:
 def _fit_records(records, validation, axis, from_axis, model_path, n_zeros, n_poles, kind, delay, output_unit,
                  sensor_gain_um_per_v) -> AxisDynamicsFit:
     """The step or broadband fit of time recordings (``kind`` 'auto' decides by the data)."""
+    from piezo_ident.identify.dynamics.checks import creep_like_message, creep_like_roots
     from piezo_ident.io.modelfile import name_sources
     from piezo_ident.io.units import warn_implausible_scale
 
@@ -284,6 +285,9 @@ def _fit_records(records, validation, axis, from_axis, model_path, n_zeros, n_po
         warn_implausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v)
     result = fit_step_dynamics(records, n_zeros=n_zeros, n_poles=n_poles, coupling=from_axis is not None,
                                validate=validation, delay=delay)
+    rhp, slow = creep_like_roots(result.fitter.dynamics_)
+    if rhp:
+        raise InputError(creep_like_message(rhp, slow))
     section = name_sources(result.section)     # provenance by file name, never a machine's absolute path
     summary = dict(result.summary)
     if model_path is not None:

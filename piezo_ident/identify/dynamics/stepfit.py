@@ -8,8 +8,8 @@ import numpy as np
 
 from piezo_ident.errors import NotFittedError, PiezoIdentWarning
 from piezo_ident.identify.dynamics.checks import (OrdersNotSupported, check_enough_samples, check_orders,
-                                                  check_poles_resolved, check_step_sizes, dead_time_samples, misfit,
-                                                  unsettled_steps)
+                                                  check_poles_resolved, check_step_sizes, creep_like_message,
+                                                  creep_like_roots, dead_time_samples, misfit, unsettled_steps)
 from piezo_ident.identify.dynamics.layout import Layout
 from piezo_ident.identify.dynamics.metrics import FitMetrics, fit_percent, overall_fit, static_gain, validation_metrics
 from piezo_ident.identify.dynamics.records import as_step_records
@@ -283,6 +283,10 @@ def _uncertainty(fit: StepFit, prob: Problem, lay: Layout, found: Refinement) ->
     if fit.poorly_determined_:
         warnings.warn(poorly_determined_warning(fit.poorly_determined_, unc, lay.nz, lay.np_,
                                                 misfit=fit.misfit_ is not None), PiezoIdentWarning, stacklevel=4)
+    rhp, slow = creep_like_roots(fit.dynamics_)
+    fit.creep_like_ = rhp + slow
+    if fit.creep_like_:
+        warnings.warn(creep_like_message(rhp, slow), PiezoIdentWarning, stacklevel=4)
     fit.unsettled_ = unsettled_steps(fit.dynamics_, prob)
     if fit.unsettled_:
         warnings.warn(

@@ -1,0 +1,68 @@
+"""The step fit on holds that creep or drift: slow roots warned about, a slow right-half-plane zero refused."""
+
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from piezo_ident.errors import InputError, PiezoIdentWarning
+from piezo_ident.identify.dynamics.checks import creep_like_message, creep_like_roots
+from piezo_ident.identify.dynamics.from_files import fit_axis_dynamics
+from piezo_ident.models.creep import per_decade
+from piezo_ident.models.dynamics import Dynamics
+from piezo_ident.simulate.plant import paper_cantilever
+
+TS = 1e-3
+
+
+def _record(tmp_path, name, hold_s, extra):
+    dev = paper_cantilever(TS)
+    n = int(hold_s / TS)
+    u = np.zeros(n)
+    u[50:] = 5.0
+    t = np.arange(n) * TS
+    x = dev.simulate({"y": u, "z": 0 * u})["y"]
+    y = extra(x, t) + np.random.default_rng(0).normal(0.0, 0.03, n)
+    path = tmp_path / f"{name}.csv"
+    pd.DataFrame({"t": t, "u_y": u, "u_z": 0 * u, "y": y}).to_csv(path, index=False)
+    return path
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,extra", [
+    ("creeping", lambda x, t: per_decade(0.01).simulate(x, TS)),
+    ("drifting_start", lambda x, t: x + 0.5 * np.exp(-t / 20.0)),
+])
+def test_a_minute_of_creep_or_drift_is_named_not_taken_for_dynamics(tmp_path, name, extra):
+    path = _record(tmp_path, name, 60.0, extra)
+    with pytest.warns(PiezoIdentWarning, match="creep or drift of the holds"):
+        fit_axis_dynamics([path], "y")
+
+
+def test_a_short_step_at_rest_has_no_such_warning(tmp_path):
+    path = _record(tmp_path, "plain", 0.5, lambda x, t: x)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fit_axis_dynamics([path], "y")
+    assert not [w for w in caught if "creep or drift" in str(w.message)]
+
+
+def test_slow_right_half_plane_zero_is_told_apart_and_its_message_says_what_to_record():
+    # the real record's fit: a zero at +1.2 rad/s beside the actuator's fast pole
+    d = Dynamics(zeros=[1.2], poles=[-1.0, -170.0])
+    rhp, slow = creep_like_roots(d)
+    assert len(rhp) == 1 and "1.2" in rhp[0] and len(slow) == 1
+    msg = creep_like_message(rhp, slow)
+    assert "right-half-plane" in msg and "excite --creep" in msg
+    assert creep_like_roots(Dynamics(zeros=[3601.0], poles=[-2328.0, -172.0])) == ([], [])
+
+
+def test_refusal_is_one_input_error(monkeypatch, tmp_path):
+    # the file-level fit refuses a slow right-half-plane zero (forced here: the search rarely lands on one)
+    import piezo_ident.identify.dynamics.checks as checks
+
+    path = _record(tmp_path, "plain", 0.5, lambda x, t: x)
+    monkeypatch.setattr(checks, "creep_like_roots", lambda d: (["a zero at +1.2 rad/s"], []))
+    with pytest.raises(InputError, match="right-half-plane zero"):
+        fit_axis_dynamics([path], "y")
