@@ -403,12 +403,42 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
         fit = fit_creep(recs)
         sec = doc["axes"][ax]
         sec.pop("creep", None)
+        joint = {}
         if fit.creep is not None:
             sec["creep"] = fit.to_section()
-        sec["creep_fit"] = {"conclusion": fit.conclusion, "notes": list(fit.notes),
+            joint = _refit_with_creep(sec, fit.creep, plan, recordings, ax)
+        sec["creep_fit"] = {**joint, "conclusion": fit.conclusion, "notes": list(fit.notes),
                             "total": float(fit.total), "total_std": float(fit.total_std),
                             "drift_um_per_s": {k: float(v) for k, v in fit.drift_um_per_s.items()},
                             "wander_um": float(fit.wander_um), "noise_um": float(fit.noise_um)}
         lines.append(f"creep {ax}: {fit.conclusion}")
         lines.extend(f"creep {ax}: {n}" for n in fit.notes)
     return lines
+
+
+def _refit_with_creep(sec: dict, creep: Creep, plan, recordings: dict, ax: str) -> dict:
+    """The direct path's PI weights refitted on its sweep with the creep (in ``sec``), the held-out sweep's
+    RMS with and without it; nothing when the sweep is not recorded."""
+    from dataclasses import replace
+
+    from piezo_ident.identify.creep_joint import held_out_rms, refit_weights
+    from piezo_ident.models.dynamics import Dynamics
+    from piezo_ident.models.hysteresis import PIModel
+
+    files = {e.kind: e.file for e in plan.experiments if e.axis == ax and e.kind.startswith("hysteresis")}
+    if files.get("hysteresis") not in recordings:
+        return {}
+    ts = plan.sample_time_s
+    h0 = PIModel.from_dict(sec["hysteresis"])
+    dyn = Dynamics.from_dict(sec["dynamics"])
+    rec = recordings[files["hysteresis"]]
+    h = refit_weights(h0, dyn, creep, rec[f"u_{ax}"], rec[ax], ts)
+    sec["hysteresis"] = {**sec["hysteresis"], "weights": [float(w) for w in h.weights], "offset": float(h.offset),
+                         "refitted_with_creep": True}
+    out = {"hysteresis_refitted_with_creep": True}
+    check = recordings.get(files.get("hysteresis_check"))
+    if check is not None:
+        u, y = check[f"u_{ax}"], check[ax]
+        out["held_out_rms_um"] = {"with_creep": held_out_rms(h, dyn, creep, u, y, ts),
+                                  "fast_model_alone": held_out_rms(h0, dyn, None, u, y, ts)}
+    return out
