@@ -64,3 +64,25 @@ def plot_creep_hold(record, fit, path, *, block_s: float = 0.01) -> Path:
     fig.suptitle(f"{verdict}: {fit.conclusion}", fontsize=8)
     fig.tight_layout()
     return save_figure(fig, path, dpi=110)
+
+
+def creep_figures(plan_fit, model_plant, fig_dir) -> list:
+    """The creep figure of every axis of a fitted plan with a step-hold record (none without one).
+
+    The fast model is ``model_plant`` (the identified one) on the record's inputs; the creep fit is run
+    again on it, as fit-all did.  Returns ``[(path, caption), ...]`` for the report.
+    """
+    from piezo_ident.identify.creep import HoldRecord, fit_creep
+
+    plan = plan_fit.plan
+    holds = [e for e in plan.experiments if e.kind == "creep" and e.file in plan_fit.recordings]
+    out = []
+    for e in holds:
+        rec = plan_fit.recordings[e.file]
+        fast = model_plant.simulate({a: rec[f"u_{a}"] for a in ("y", "z")})
+        for ax in plan.axes:
+            hold = HoldRecord(e.file, fast[ax], rec[ax], plan.sample_time_s)
+            path = plot_creep_hold(hold, fit_creep([hold]), Path(fig_dir) / f"creep_{ax}.png")
+            out.append((path, f"Axis {ax}: the step-hold record against the identified model without creep and "
+                              f"with it; right, what the fast model leaves after the first step, in log time."))
+    return out

@@ -189,6 +189,14 @@ def _sections(res, sections: list, fig_dir: Path, model_plant, device, device_na
         figures=[(f2, "Static characteristics of the hysteresis sweeps, direct and coupled (paper fig. 2)."),
                  (f3, "Open-loop step trains, measured and identified model (paper fig. 3).")]))
 
+    from piezo_ident.report.creep import creep_figures
+
+    creep = creep_figures(plan_fit, model_plant, fig_dir)
+    if creep:
+        sections.append(Section(
+            "Creep", "The step-hold record (steps in both directions, held 18-30 s) against the model with and "
+            "without the creep fitted from it; docs/creep.md says how creep is told from drift.", figures=creep))
+
     # this interpreter's figures first, the spread ones (some perhaps still to draw here) at the end
     step_fits = []
     for ax in AXES:
