@@ -24,8 +24,10 @@ def _axes(value: str) -> tuple[str, ...]:
               help="File format of the experiments.")
 @click.option("--duration", default="default", show_default=True, metavar="short|default|long|SCALE",
               help="Rig time: short (x0.5), default (about 2 min), long (x2), or a scale factor 0.25 to 4.")
+@click.option("--creep", is_flag=True, default=False,
+              help="Add the step-hold record for creep (100 s for every axis at once; fit-all fits the creep).")
 @json_option
-def excite(plan_dir, sample_time_s, voltage_limits, axes, fmt, duration, as_json) -> None:
+def excite(plan_dir, sample_time_s, voltage_limits, axes, fmt, duration, creep, as_json) -> None:
     """Write the experiments to play on the rig (one file each, and plan.json).
 
     \b
@@ -40,7 +42,8 @@ def excite(plan_dir, sample_time_s, voltage_limits, axes, fmt, duration, as_json
     from piezo_ident.identify.plan import plan_summary, write_experiment_plan
 
     plan, files = write_experiment_plan(plan_dir, fmt=fmt, sample_time_s=sample_time_s,
-                                        voltage_limits=tuple(voltage_limits), axes=_axes(axes), duration=duration)
+                                        voltage_limits=tuple(voltage_limits), axes=_axes(axes), duration=duration,
+                                        creep=creep)
     summary = dict(plan_summary(plan), plan_dir=str(plan_dir), format=fmt, files=[str(f) for f in files])
     lines = [f"{'file':26s} {'duration':>9s}  purpose"]
     for e in plan.experiments:

@@ -55,3 +55,18 @@ def test_fit_plan_creep_finds_the_creep_of_a_creeping_device_and_none_where_ther
         else:
             assert "creep" not in doc["axes"][a], fit["conclusion"]
             assert "no significant creep" in fit["conclusion"]
+
+
+def test_excite_creep_writes_the_hold_record(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from piezo_ident.cli.main import main as cli
+
+    res = CliRunner().invoke(cli, ["excite", "-o", str(tmp_path / "plan"), "--sample-time", "0.001", "--creep",
+                                   "--duration", "short"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "plan" / "plan.json").read_text())
+    assert [e["file"] for e in doc["experiments"] if e.get("kind") == "creep"] == ["creep_holds.csv"]
+    assert "creep_holds.csv" in res.output
