@@ -100,3 +100,15 @@ def test_bad_records_refused():
         fit_creep([HoldRecord("r", np.zeros(5), np.zeros(5), TS)])
     with pytest.raises(InputError, match="not finite"):
         fit_creep([HoldRecord("r", np.zeros(500), np.full(500, np.nan), TS)])
+
+
+def test_real_sine_record_has_no_holds_and_is_told_so(REAL_DATA):
+    # a real 40 s record of a 1 Hz sine (200 Hz, the output not at rest at its start): no creep claimed, and
+    # the conclusion says what to record
+    data = np.loadtxt(REAL_DATA / "Model_Vi_Do.dat")
+    u, y = data[:, 0], data[:, 4]
+    k, c = np.polyfit(u, y, 1)
+    f = fit_creep([HoldRecord("Model_Vi_Do.dat", k * u + c, y, 0.005)])
+    assert not f.repeatable
+    assert "record holds after at least 3 steps in both directions" in f.conclusion
+    assert any("does not rest before its first step" in n for n in f.notes)
