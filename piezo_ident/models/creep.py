@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from piezo_ident.errors import ModelError
+from piezo_ident.models.dynamics import check_sample_time as _check_ts
 
 #: the default grid: two time constants per decade from 0.1 s to 100 s
 DEFAULT_TIME_CONSTANTS_S = tuple(float(t) for t in np.logspace(-1, 2, 7))
@@ -252,12 +253,3 @@ def _interlaced_roots(d: np.ndarray, c: np.ndarray) -> np.ndarray:
         else:
             roots.append(brentq(g, a, b, xtol=1e-300, rtol=4 * np.finfo(float).eps, maxiter=500))
     return np.asarray(roots)
-
-
-def _check_ts(sample_time_s: float) -> None:
-    try:
-        ok = bool(np.isfinite(float(sample_time_s)) and float(sample_time_s) > 0)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ModelError(f"the sample time must be positive, not {sample_time_s!r}")

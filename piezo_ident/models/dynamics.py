@@ -148,7 +148,7 @@ class Dynamics:
         """
         from piezo_ident.models.sampling import sampled_path
 
-        _check_sample_time(sample_time_s)
+        check_sample_time(sample_time_s)
         return sampled_path(*self.realisation(), sample_time_s, self.delay_s)
 
     def state_space(self, sample_time_s: float):
@@ -169,7 +169,7 @@ class Dynamics:
         """
         from piezo_ident.models.sampling import zoh_sensor_tf_ss
 
-        _check_sample_time(sample_time_s)
+        check_sample_time(sample_time_s)
         return zoh_sensor_tf_ss(*self.realisation(), self.poles, sample_time_s, self.delay_s,
                                 strictly_proper=self.relative_degree > 0)
 
@@ -228,7 +228,7 @@ def sensor_tf_coefficients(num, den, sample_time_s: float, delay_s: float = 0.0)
     """
     from piezo_ident.models.sampling import canonical_realisation, zoh_sensor_tf_ss
 
-    _check_sample_time(sample_time_s)
+    check_sample_time(sample_time_s)
     num = np.trim_zeros(np.atleast_1d(np.asarray(num, dtype=float)), "f")
     den = np.trim_zeros(np.atleast_1d(np.asarray(den, dtype=float)), "f")
     if num.size > den.size:
@@ -247,13 +247,15 @@ def sensor_tf_coefficients(num, den, sample_time_s: float, delay_s: float = 0.0)
                             strictly_proper=num.size < den.size)
 
 
-def _check_sample_time(sample_time_s: float) -> None:
+def check_sample_time(sample_time_s: float) -> None:
+    """Raise :class:`ModelError` unless ``sample_time_s`` is a positive finite number of seconds."""
     try:
         ok = bool(np.isfinite(float(sample_time_s)) and float(sample_time_s) > 0)
     except (TypeError, ValueError):
         ok = False
     if not ok:
         raise ModelError(f"the sample time must be positive, not {sample_time_s!r}")
+
 
 
 def paper_dynamics() -> dict[str, Dynamics]:
