@@ -69,6 +69,14 @@ def refit_weights(hysteresis: PIModel, dynamics: Dynamics, creep: Creep, u_v, y_
 
 
 def held_out_rms(hysteresis: PIModel, dynamics: Dynamics, creep: Creep | None, u_v, y_um, ts: float) -> float:
-    """RMS of the measured output about the prediction of a held-out record, a constant offset removed (µm)."""
-    e = np.asarray(y_um, float) - predict(hysteresis, dynamics, creep, u_v, ts)
+    """RMS of the measured output about the prediction of a held-out record, a constant offset removed (µm).
+
+    Counted from where the input has reached both its extremes (the operators' memory of whatever came
+    before the record is wiped there) plus one second (the creep of that history has mostly settled).
+    """
+    u = np.asarray(u_v, float)
+    wiped = max(int(np.argmax(u)), int(np.argmin(u))) + int(round(1.0 / ts))
+    if wiped >= u.size - 10:
+        wiped = 0
+    e = (np.asarray(y_um, float) - predict(hysteresis, dynamics, creep, u, ts))[wiped:]
     return float(np.sqrt(np.mean((e - e.mean()) ** 2)))
