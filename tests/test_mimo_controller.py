@@ -60,7 +60,7 @@ def sequences(controller, n=2500, seed=5):
 def test_version_2_written_only_with_cross_terms_and_read_back(mimo, tmp_path):
     from piezo_ident.control.controller import save_controller
 
-    assert CONTROLLER_VERSION == 2 and mimo.version == 2 and mimo.is_mimo
+    assert CONTROLLER_VERSION == 3 and mimo.version == 2 and mimo.is_mimo
     d = mimo.to_dict()
     assert d["version"] == 2 and set(d["axes"]["y"]["cross"]) == {"z"} and set(d["axes"]["z"]["cross"]) == {"y"}
     for ax in "yz":
@@ -218,11 +218,11 @@ def test_c_double_is_the_reference_replay(mimo, tmp_path):
 
 @needs_cc
 def test_c_float_runs_the_cross_controller_in_sections(mimo, tmp_path):
-    from piezo_ident.export.c_mimo import cross_sections
+    from piezo_ident.export.c import filter_sections as cross_sections
 
     result = export_controller(mimo, "c", tmp_path / "f", float_type="float")
     source = result.files[1].read_text()
-    assert "y_sos_qx" in source and "y_b_qx" not in source
+    assert "y_from_z_sos_q" in source and "y_from_z_b_q" not in source and "y_b_q" in source
     CHarness.build(tmp_path / "f", cc=CC, extra_flags=("-Wdouble-promotion", "-Wconversion", "-Wshadow"))
     # the sections are the same transfer function as the file's b, a
     q = mimo.axes["y"].cross["z"].imc_controller
@@ -242,7 +242,7 @@ def test_matlab_export_has_the_cross_terms(mimo, tmp_path):
         assert f"piezo_{a}.cross.{o}.imc_controller.b = [{repr(float(term.imc_controller.b[0]))}" in text
         assert f"piezo_{a}.cross.{o}.internal_model.a = [1.0" in text
         assert f"Q_{a}_from_{o} = tf(" in text and f"Ghat_{a}_from_{o} = tf(" in text
-    assert "both axes' e_k (line 3) are formed before either v_k" in text
+    assert "every axis's e_k (line 3) is formed before any v_k" in text
     # a version-1 controller's script has no cross terms
     plain = Controller(TS, {ax: type(a)(a.compensator, a.voltage_limits_v, a.imc_controller, a.internal_model)
                             for ax, a in mimo.axes.items()})

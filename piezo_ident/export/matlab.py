@@ -9,8 +9,8 @@ variable ``z^-1``) and the continuous-time forms the controller file carries
 under ``axes.<ax>.continuous_time`` (``Q_<ax>_c``, ``Ghat_<ax>_c = K * D``,
 and every other ``{num, den}`` entry, e.g. ``F_<ax>_c``).
 
-A version-2 controller (cross terms, a 2x2 IMC) adds ``piezo_<ax>.cross.<o>.imc_controller`` and
-``.internal_model`` (the terms of axis ``ax`` fed by the other axis ``o``) and the ``tf`` objects
+A version-2 controller (cross terms, an N x N IMC) adds ``piezo_<ax>.cross.<o>.imc_controller`` and
+``.internal_model`` (the terms of axis ``ax`` fed by another axis ``o``) and the ``tf`` objects
 ``Q_<ax>_from_<o>`` and ``Ghat_<ax>_from_<o>``; the script's comment spells out the version-2 lines.
 
 Numbers are written as Python's shortest round-trip decimal (``repr``), which
@@ -71,6 +71,22 @@ def _delay(ax: dict):
     return d if isinstance(d, (int, float)) and not isinstance(d, bool) and d > 0 else None
 
 
+def _filter_lines(prefix: str, tf: dict) -> list:
+    """``prefix.b``/``.a``, or (version 3) ``prefix.sos``: one row [b0 b1 b2 a0 a1 a2] per section."""
+    if "sos" in tf:
+        rows = ("; ...\n    ").join(" ".join(_num(x) for x in row) for row in tf["sos"])
+        return [f"{prefix}.sos = [{rows}];"]
+    return [f"{prefix}.b = {_row(tf['b'])};", f"{prefix}.a = {_row(tf['a'])};"]
+
+
+def _tf_line(name: str, prefix: str, tf: dict) -> str:
+    """The discrete tf object of one filter (sections multiplied in cascade)."""
+    if "sos" in tf:
+        return (f"    {name} = tf(1, 1, Ts, 'Variable', 'z^-1'); for i_ = 1:size({prefix}.sos, 1), {name} = {name} * "
+                f"tf({prefix}.sos(i_, 1:3), {prefix}.sos(i_, 4:6), Ts, 'Variable', 'z^-1'); end")
+    return f"    {name} = tf({prefix}.b, {prefix}.a, Ts, 'Variable', 'z^-1');"
+
+
 def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controller",
                   source: tuple[str, str] | None = None) -> str:
     """The text of the MATLAB script for a controller document.
@@ -128,6 +144,8 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
             "%   Q_<axis>_from_<other>, Ghat_<axis>_from_<other>   their tf objects",
         ]
     lines += [
+        "% A filter given as .sos (version 3): second-order sections in cascade, one row [b0 b1 b2 a0 a1 a2]",
+        "% each (Simulink's Biquad Filter block, or Discrete Filter blocks in series).",
         "% Simulink: a Discrete Filter block with Numerator piezo_y.imc_controller.b and Denominator",
         "% piezo_y.imc_controller.a realises Q_y (the internal model likewise); the compensator is a",
         "% MATLAB Function block running step 5 below.",
@@ -143,11 +161,18 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
     ]
     if any(crossed.values()):
         lines += [
-            "% Version 2 (cross terms, a 2x2 IMC): for axis a and the other axis o,",
-            "%   2. yhat_a,k = internal_model(v_a) + cross.o.internal_model(v_o), both from samples up to k-1;",
-            "%   4. v_a,k = imc_controller(e_a) + cross.o.imc_controller(e_o);",
-            "%   both axes' e_k (line 3) are formed before either v_k. Each Discrete Filter block keeps its own",
-            "%   state: add the outputs of the two blocks, do not feed one filter the sum.",
+            "% Version 2 (cross terms, an N x N IMC): for axis a and every axis o named in its cross terms,",
+            "%   2. yhat_a,k = internal_model(v_a) + sum_o cross.o.internal_model(v_o), all from samples up to k-1;",
+            "%   4. v_a,k = imc_controller(e_a) + sum_o cross.o.imc_controller(e_o);",
+            "%   every axis's e_k (line 3) is formed before any v_k. Each Discrete Filter block keeps its own",
+            "%   state: add the outputs of the blocks, do not feed one filter the sum.",
+        ]
+    if any("forward" in a for a in axes.values()):
+        lines += [
+            "% Version 3 (an axis with .forward, the hysteresis model the compensator inverts): every internal",
+            "%   model fed by the axis takes w_k = offset + sum_i weights_i q_i,k, q the play operators of",
+            "%   .forward driven by the applied, clipped U_k, instead of v_k; and when U_k was clipped, the",
+            "%   compensator's play operators advance with w_k instead of v_k (from their states at k-1).",
         ]
     lines += [
         "",
@@ -167,19 +192,23 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
             f"{v}.compensator.offset = {_num(comp.get('offset', 0.0))};",
             f"{v}.compensator.initial_state = {_row(state)};",
             f"{v}.voltage_limits = {_row(a['voltage_limits'])};",
-            f"{v}.imc_controller.b = {_row(a['imc_controller']['b'])};",
-            f"{v}.imc_controller.a = {_row(a['imc_controller']['a'])};",
-            f"{v}.internal_model.b = {_row(a['internal_model']['b'])};",
-            f"{v}.internal_model.a = {_row(a['internal_model']['a'])};",
         ]
+        fwd = a.get("forward")
+        if fwd is not None:
+            lines += [
+                f"{v}.forward.radii = {_row(fwd['radii'])};",
+                f"{v}.forward.weights = {_row(fwd['weights'])};",
+                f"{v}.forward.offset = {_num(fwd.get('offset', 0.0))};",
+                f"{v}.forward.initial_state = {_row(fwd.get('initial_state') or [0.0] * len(fwd['radii']))};",
+            ]
+        lines += [
+        ]
+        lines += _filter_lines(f"{v}.imc_controller", a["imc_controller"])
+        lines += _filter_lines(f"{v}.internal_model", a["internal_model"])
         for o, term in crossed[ax].items():
             c = f"{v}.cross.{_ident(o, 'axis name')}"
-            lines += [
-                f"{c}.imc_controller.b = {_row(term['imc_controller']['b'])};",
-                f"{c}.imc_controller.a = {_row(term['imc_controller']['a'])};",
-                f"{c}.internal_model.b = {_row(term['internal_model']['b'])};",
-                f"{c}.internal_model.a = {_row(term['internal_model']['a'])};",
-            ]
+            lines += _filter_lines(f"{c}.imc_controller", term["imc_controller"])
+            lines += _filter_lines(f"{c}.internal_model", term["internal_model"])
         for name, num, den in _continuous_entries(a):
             key = _ident(name, "continuous-time entry")
             lines.append(f"{v}.continuous_time.{key}.num = {_row(num)};")
@@ -202,17 +231,14 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
     for ax, n in names.items():
         v = f"piezo_{n}"
         a = axes[ax]
-        lines += [
-            f"    Q_{n} = tf({v}.imc_controller.b, {v}.imc_controller.a, Ts, 'Variable', 'z^-1');",
-            f"    Ghat_{n} = tf({v}.internal_model.b, {v}.internal_model.a, Ts, 'Variable', 'z^-1');",
-        ]
+        lines += [_tf_line(f"Q_{n}", f"{v}.imc_controller", a["imc_controller"]),
+                  _tf_line(f"Ghat_{n}", f"{v}.internal_model", a["internal_model"])]
         for o in crossed[ax]:
             on = _ident(o, "axis name")
             c = f"{v}.cross.{on}"
-            lines += [
-                f"    Q_{n}_from_{on} = tf({c}.imc_controller.b, {c}.imc_controller.a, Ts, 'Variable', 'z^-1');",
-                f"    Ghat_{n}_from_{on} = tf({c}.internal_model.b, {c}.internal_model.a, Ts, 'Variable', 'z^-1');",
-            ]
+            term = crossed[ax][o]
+            lines += [_tf_line(f"Q_{n}_from_{on}", f"{c}.imc_controller", term["imc_controller"]),
+                      _tf_line(f"Ghat_{n}_from_{on}", f"{c}.internal_model", term["internal_model"])]
         entries = {_ident(name, "continuous-time entry") for name, _, _ in _continuous_entries(a)}
         for key in sorted(entries):
             lines.append(f"    {key}_{n}_c = tf({v}.continuous_time.{key}.num, {v}.continuous_time.{key}.den);")
