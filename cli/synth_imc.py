@@ -175,6 +175,12 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
     model = load_model(model_path)
     result = synthesize_controller(model, settling_time_s, sample_time_s=sample_time_s, design=design,
                                    settling_band=settling_band, decouple=decouple, coupling_target=coupling_target)
+    from dataclasses import replace
+
+    from piezo_ident.control.feedforward import with_creep
+
+    # an identified creep goes into every internal model of its axis (and its inverse before Q), in sections
+    result = replace(result, controller=with_creep(result.controller, model))
     save_controller(result.controller, output)
     summary = dict(result.summary(), output=output, settling_time_s=settling_time_s, settling_band=settling_band)
     emit(summary, as_json, _text(result, output))

@@ -67,3 +67,44 @@ def test_feedforward_only_holds_a_20_um_step_within_30_nm_from_1_to_60_s(device)
     plain = design_feedforward(device.to_model(), 0.02)
     y2 = CREEP.simulate(device.simulate(plain.run(r))["y"], ts)
     assert np.max(np.abs((y2 - y2[0]) - (r["y"] - r["y"][0]))[hold]) > 0.3
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_internal_model_with_the_creep_cancels_it(device):
+    from piezo_ident.control.feedforward import with_creep
+    from piezo_ident.control.imc.synthesis import synthesize_controller
+
+    model = device.to_model()
+    plain = synthesize_controller(model, 0.02).controller
+    for a in ("y", "z"):
+        model["axes"][a]["creep"] = CREEP.to_dict()
+    ctrl = with_creep(plain, model)
+    assert ctrl.version == 3 and ctrl.axes["y"].internal_model.is_strictly_causal
+    assert with_creep(plain, device.to_model()) is plain
+    nominal = step_experiment(plain, device, "y", 20.0, duration_s=3.0, step_time_s=0.01).result.y_true["y"]
+    exp = step_experiment(ctrl, creeping(device, CREEP), "y", 20.0, duration_s=3.0, step_time_s=0.01)
+    y = exp.result.y_true["y"]
+    # the loop on the creeping device is the nominal loop on the device without creep, to 1 nm
+    assert np.max(np.abs((y - y[0]) - (nominal - nominal[0]))) < 1e-3
+    m = step_metrics(exp.result, exp.events[0], band=0.10)
+    assert m.settling_time_s <= 0.02 and abs(m.static_error_um) < 1e-6
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_synth_imc_writes_the_creep_into_the_internal_model(device, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from piezo_ident.cli.main import main
+    from piezo_ident.io.files import write_json_atomic
+
+    model = device.to_model()
+    for a in ("y", "z"):
+        model["axes"][a]["creep"] = CREEP.to_dict()
+    write_json_atomic(tmp_path / "model.json", model)
+    res = CliRunner().invoke(main, ["synth-imc", str(tmp_path / "model.json"), "--settling-time", "0.02",
+                                    "-o", str(tmp_path / "c.json")])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "c.json").read_text())
+    assert doc["version"] == 3 and "sos" in doc["axes"]["y"]["internal_model"]

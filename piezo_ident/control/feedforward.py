@@ -112,3 +112,62 @@ def design_feedforward(model: dict, settling_time_s: float, *, sample_time_s: fl
         out[a] = FeedforwardAxis(sos=sos, compensator=ax.compensator, voltage_limits=tuple(ax.voltage_limits_v),
                                  creep=creep)
     return FeedforwardController(sample_time_s=ts, axes=out)
+
+
+def with_creep(controller, model: dict):
+    """The IMC controller with each axis's creep in its internal model, and its inverse in front of ``Q``.
+
+    With the creep ``C_a`` of axis ``a`` in series on everything that reaches its output, every internal model
+    into ``a`` (its own and each ``cross`` term) becomes ``C_a(z) Ĝ(z)`` and every ``Q`` fed by ``e_a`` (axis
+    ``a``'s own ``imc_controller`` and the ``cross.a`` terms of the other axes) ``Q(z) / C_a(z)``: the nominal
+    loop ``Q Ĝ`` is the same, and on a device that creeps as modelled the internal model cancels the creep
+    exactly.  All of it in sections (contract version 3: the creep's poles lie within 2e-6 of z = 1).
+
+    Parameters
+    ----------
+    controller : piezo_ident.control.controller.Controller
+    model : dict
+        The MODEL.json document; axes without ``creep`` are left as they are.
+
+    Returns
+    -------
+    Controller
+    """
+    from dataclasses import replace
+
+    from piezo_ident.control.discrete import DiscreteTF, series
+
+    ts = float(controller.sample_time_s)
+    creep = {a: Creep.from_dict(model["axes"][a]["creep"]) for a in controller.axes
+             if model.get("axes", {}).get(a, {}).get("creep")}
+    if not creep:
+        return controller
+    def causal(tf: DiscreteTF) -> DiscreteTF:
+        # an internal model's b[0] = 0 as a section of its own (z^-1), the rest factored: sections that stay
+        # strictly causal to the bit (factoring b with its leading zero can round it away)
+        if tf.sos is not None or tf.b[0] != 0.0:
+            return tf
+        rest = DiscreteTF(tf.b[1:], tf.a)
+        return series(DiscreteTF.from_sos([[0.0, 1.0, 0.0, 1.0, 0.0, 0.0]]), DiscreteTF.from_sos(_as_sos(rest)))
+
+    c = {a: DiscreteTF.from_sos(cr.sos(ts)) for a, cr in creep.items()}
+    ci = {a: DiscreteTF.from_sos(cr.inverse_sos(ts)) for a, cr in creep.items()}
+    axes = {}
+    for a, ax in controller.axes.items():
+        im = series(c[a], causal(ax.internal_model)) if a in c else ax.internal_model
+        q = series(ax.imc_controller, ci[a]) if a in ci else ax.imc_controller
+        cross = {}
+        for o, term in ax.cross.items():
+            cross[o] = replace(term, internal_model=(series(c[a], causal(term.internal_model)) if a in c
+                                                    else term.internal_model),
+                               imc_controller=series(term.imc_controller, ci[o]) if o in ci else term.imc_controller)
+        axes[a] = replace(ax, internal_model=im, imc_controller=q, cross=cross)
+    return replace(controller, axes=axes)
+
+
+def _as_sos(tf) -> np.ndarray:
+    """Sections of a polynomial filter (:func:`scipy.signal.tf2sos`, b and a padded to one length)."""
+    from scipy.signal import tf2sos
+
+    size = max(tf.b.size, tf.a.size)
+    return np.asarray(tf2sos(np.pad(tf.b, (0, size - tf.b.size)), np.pad(tf.a, (0, size - tf.a.size))), float)
