@@ -206,7 +206,7 @@ def fit_creep(records, *, time_constants_s=DEFAULT_TIME_CONSTANTS_S, block_s: fl
     bs = n_blk * ts
     grid = Creep(time_constants_s, np.zeros(len(np.ravel(time_constants_s))))
     tau = grid.time_constants_s
-    rows, notes, holds_all, starts_all = [], [], [], []
+    rows, notes = [], []
     noise = []
     for rec in records:
         x = np.asarray(rec.fast_um, float).ravel()
@@ -231,7 +231,6 @@ def fit_creep(records, *, time_constants_s=DEFAULT_TIME_CONSTANTS_S, block_s: fl
                 k -= 1
             move_starts.append(max(k, 0))
         rows.append({"name": rec.name, "x": x, "xb": xb, "yb": yb, "lb": lb, "tb": tb, "starts": move_starts})
-        holds_all.append(holds)
         d = np.diff(y - x)
         noise.append(float(np.median(np.abs(d - np.median(d)))) / 0.6745 / np.sqrt(2.0))
     R = len(rows)
