@@ -170,11 +170,13 @@ def _coupling_text(result) -> list[str]:
               help="Controller file to write (docs/realtime-loop.md).")
 @click.option("--sample-time", "sample_time_s", type=float, default=None, metavar="T",
               help="Loop sample time in s (default: the model's).")
-@click.option("--design", type=click.Choice(["full", "cancel", "static"]), default="full", show_default=True,
+@click.option("--design", type=click.Choice(["full", "cancel", "static", "feedforward"]), default="full",
+              show_default=True,
               help="full: invert the minimum-phase part of D (all-pass of the NMP zeros kept), cancelling a "
                    "lightly damped mode only where the loop meets the spec with the mode off by its uncertainty "
                    "(else a notch or a slower filter at the mode); cancel: invert every pole; "
-                   "static: the paper's Q = F/K.")
+                   "static: the paper's Q = F/K; feedforward: no sensor (feedback false), the full design's Q "
+                   "and the creep's exact inverse filter the reference.")
 @click.option("--settling-band", type=float, default=0.05, show_default=True, metavar="FRACTION",
               help="Settling band as a fraction of the step (0.05: the paper's 20 ms = 3 tau).")
 @click.option("--decouple", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
@@ -210,6 +212,9 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
     from piezo_ident.simulate.predict import synthesize_and_predict
 
     model = load_model(model_path)
+    if design == "feedforward":
+        _feedforward(model, settling_time_s, sample_time_s, settling_band, output, as_json)
+        return
     res = synthesize_and_predict(model, settling_time_s, sample_time_s=sample_time_s, design=design,
                                  settling_band=settling_band, decouple=decouple, coupling_target=coupling_target,
                                  forward=forward)
@@ -221,3 +226,21 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
     emit(summary, as_json, _text(res.synthesis, output, res.prediction))
     if not (res.meets_spec and res.meets_coupling_target):
         click.get_current_context().exit(1)
+
+
+def _feedforward(model: dict, settling_time_s: float, sample_time_s, settling_band: float, output: str,
+                 as_json: bool) -> None:
+    """``--design feedforward``: design, write, summarise (docs/creep.md)."""
+    from piezo_ident.control.controller import save_controller
+    from piezo_ident.control.feedforward import design_feedforward
+
+    ctrl = design_feedforward(model, settling_time_s, sample_time_s=sample_time_s, settling_band=settling_band)
+    save_controller(ctrl, output)
+    axes = {a: {"sections": int(ax.imc_controller.sos.shape[0]) if ax.imc_controller.sos is not None else 0,
+                "creep": bool(model["axes"][a].get("creep"))} for a, ax in ctrl.axes.items()}
+    lines = [f"axis {a}: feedforward only, reference filter in {d['sections']} sections"
+             + (", the creep's exact inverse included" if d["creep"] else " (no creep in the model)")
+             for a, d in axes.items()]
+    lines.append(f"wrote {output} (version {ctrl.version}, feedback false: no sensor, no internal model)")
+    emit({"design": "feedforward", "feedback": False, "version": ctrl.version, "axes": axes, "output": output,
+          "settling_time_s": settling_time_s}, as_json, "\n".join(lines))

@@ -7,7 +7,7 @@ import pytest
 
 from piezo_ident.control.feedforward import design_feedforward
 from piezo_ident.models.creep import per_decade
-from piezo_ident.simulate.experiments import rest_um, step_experiment
+from piezo_ident.simulate.experiments import step_experiment
 from piezo_ident.simulate.metrics import step_metrics
 from piezo_ident.simulate.plant import paper_cantilever
 
@@ -53,20 +53,19 @@ def test_feedforward_only_holds_a_20_um_step_within_30_nm_from_1_to_60_s(device)
     doc = ff.to_dict()
     assert doc["version"] == 3 and doc["feedback"] is False and "internal_model" not in doc["axes"]["y"]
     assert all(len(row) == 6 for row in doc["axes"]["y"]["imc_controller"]["sos"])
-    n, k0 = int(61.0 / ts), int(0.5 / ts)
-    rest = rest_um(device)
-    r = {a: np.full(n, rest[a]) for a in ("y", "z")}
-    r["y"][k0:] += 20.0
-    u = ff.run(r)
-    y = CREEP.simulate(device.simulate(u)["y"], ts)
-    t = (np.arange(n) - k0) * ts
-    hold = (t >= 1.0) & (t <= 60.0)
-    err = (y - y[0]) - (r["y"] - r["y"][0])
-    assert np.max(np.abs(err[hold])) <= 0.030
+    plant = creeping(device, CREEP)
+
+    def hold_error(ctrl):
+        # the contract's loop with feedback false, on the device creeping exactly (D(s) C(s))
+        exp = step_experiment(ctrl, plant, "y", 20.0, duration_s=61.0, step_time_s=0.5)
+        y, r = exp.result.y_true["y"], exp.result.r["y"]
+        t = (np.arange(y.size) - int(round(0.5 / ts))) * ts
+        hold = (t >= 1.0) & (t <= 60.0)
+        return np.max(np.abs((y - y[0]) - (r - r[0]))[hold])
+
+    assert hold_error(ff) <= 0.030
     # and without the creep inverse it misses by far
-    plain = design_feedforward(device.to_model(), 0.02)
-    y2 = CREEP.simulate(device.simulate(plain.run(r))["y"], ts)
-    assert np.max(np.abs((y2 - y2[0]) - (r["y"] - r["y"][0]))[hold]) > 0.3
+    assert hold_error(design_feedforward(device.to_model(), 0.02)) > 0.3
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
@@ -108,3 +107,27 @@ def test_synth_imc_writes_the_creep_into_the_internal_model(device, tmp_path):
     assert res.exit_code == 0, res.output
     doc = json.loads((tmp_path / "c.json").read_text())
     assert doc["version"] == 3 and "sos" in doc["axes"]["y"]["internal_model"]
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_synth_imc_design_feedforward_writes_a_feedback_false_controller(device, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from piezo_ident.cli.main import main
+    from piezo_ident.control.controller import load_controller
+    from piezo_ident.io.files import write_json_atomic
+
+    model = device.to_model()
+    for a in ("y", "z"):
+        model["axes"][a]["creep"] = CREEP.to_dict()
+    write_json_atomic(tmp_path / "model.json", model)
+    res = CliRunner().invoke(main, ["synth-imc", str(tmp_path / "model.json"), "--settling-time", "0.02",
+                                    "--design", "feedforward", "-o", str(tmp_path / "ff.json"), "--json"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "ff.json").read_text())
+    assert doc["version"] == 3 and doc["feedback"] is False
+    assert "sos" in doc["axes"]["y"]["imc_controller"] and "internal_model" not in doc["axes"]["y"]
+    assert load_controller(tmp_path / "ff.json").feedback is False
+    assert json.loads(res.output.strip().splitlines()[-1])["feedback"] is False

@@ -13,7 +13,6 @@ and a drift of the device is not compensated at all (docs/creep.md).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,53 +20,8 @@ from piezo_ident.errors import ModelError
 from piezo_ident.models.creep import Creep
 
 
-@dataclass(frozen=True)
-class FeedforwardAxis:
-    """One axis of a feedforward-only controller: the reference filter as sections, the compensator, the limits."""
-
-    sos: np.ndarray
-    compensator: object
-    voltage_limits: tuple
-    creep: Creep | None
-
-    def to_dict(self) -> dict:
-        return {"compensator": self.compensator.to_dict(), "voltage_limits": [float(v) for v in self.voltage_limits],
-                "imc_controller": {"sos": [[float(c) for c in row] for row in self.sos]}}
-
-
-@dataclass(frozen=True)
-class FeedforwardController:
-    """A feedforward-only controller (contract version 3, ``"feedback": false``)."""
-
-    sample_time_s: float
-    axes: dict
-
-    def to_dict(self) -> dict:
-        """The CONTROLLER.json document."""
-        from piezo_ident import __version__
-
-        return {"schema": "piezo-ident/controller", "version": 3, "producer": f"piezo-ident {__version__}",
-                "sample_time": float(self.sample_time_s), "feedback": False,
-                "axes": {a: ax.to_dict() for a, ax in self.axes.items()}}
-
-    def run(self, r: dict) -> dict:
-        """The voltages ``U`` (V) for references ``r`` (µm, each at rest at its first sample): steps 4-6.
-
-        Returns ``{axis: U}``, each clipped to the axis's limits.
-        """
-        from scipy.signal import sosfilt, sosfilt_zi
-
-        out = {}
-        for a, ax in self.axes.items():
-            ra = np.asarray(r[a], dtype=float)
-            v = sosfilt(ax.sos, ra, zi=sosfilt_zi(ax.sos) * ra[0])[0]
-            comp = ax.compensator.at_rest(float(v[0]))
-            out[a] = np.clip(comp.output(v), *ax.voltage_limits)
-        return out
-
-
 def design_feedforward(model: dict, settling_time_s: float, *, sample_time_s: float | None = None,
-                       axes=("y", "z")) -> FeedforwardController:
+                       axes=None, settling_band: float = 0.05):
     """The feedforward-only controller of a model: ``Q(z)`` of the full IMC design and the creep inverse.
 
     Parameters
@@ -78,40 +32,43 @@ def design_feedforward(model: dict, settling_time_s: float, *, sample_time_s: fl
         Settling time of the reference filter, s.
     sample_time_s : float, optional
         Defaults to the model's.
-    axes : sequence of str
+    axes : sequence of str, optional
+        Default: every axis of the model.
+    settling_band : float
 
     Returns
     -------
-    FeedforwardController
+    piezo_ident.control.controller.Controller
+        ``feedback=False`` (version 3): per axis the compensator, the limits and ``imc_controller`` in
+        sections; no internal model, no cross terms (nothing measures the coupling to cancel).
 
     Raises
     ------
     ModelError
-        An axis without hysteresis or dynamics, a creep section that is not valid.
+        An axis without hysteresis or dynamics, a creep section that is not valid, an unstable filter.
     """
-    from scipy.signal import tf2sos
+    from dataclasses import replace
 
+    from piezo_ident.control.discrete import DiscreteTF, for_target, series
     from piezo_ident.control.imc.synthesis import synthesize_controller
 
+    kw = {} if axes is None else {"axes": tuple(axes)}
     synth = synthesize_controller(model, settling_time_s, sample_time_s=sample_time_s, design="full",
-                                  axes=axes, decouple="off")
+                                  settling_band=settling_band, decouple="off", **kw)
     ctrl = synth.controller
     ts = float(ctrl.sample_time_s)
     out = {}
-    for a in axes:
-        ax = ctrl.axes[a]
+    for a, ax in ctrl.axes.items():
         q = ax.imc_controller
-        sections = [tf2sos(np.asarray(q.b, float), np.asarray(q.a, float))]
         sec = model["axes"][a].get("creep")
-        creep = Creep.from_dict(sec) if sec else None
-        if creep is not None:
-            sections.append(creep.inverse_sos(ts))
-        sos = np.vstack(sections)
-        if any(np.any(np.abs(np.roots(row[3:])) >= 1.0) for row in sos if np.any(row[4:] != 0)):
+        if sec:
+            q = series(DiscreteTF.from_sos(_as_sos(q) if q.sos is None else q.sos),
+                       DiscreteTF.from_sos(Creep.from_dict(sec).inverse_sos(ts)))
+        q = for_target(q)
+        if not q.is_stable():
             raise ModelError(f"axis {a}: the feedforward filter has a pole on or outside the unit circle")
-        out[a] = FeedforwardAxis(sos=sos, compensator=ax.compensator, voltage_limits=tuple(ax.voltage_limits_v),
-                                 creep=creep)
-    return FeedforwardController(sample_time_s=ts, axes=out)
+        out[a] = replace(ax, imc_controller=q, internal_model=None, cross={})
+    return replace(ctrl, axes=out, feedback=False)
 
 
 def with_creep(controller, model: dict):
