@@ -1,7 +1,5 @@
 """A creeping device (1 % of the step per decade, 0.1 s to 100 s): the IMC loop and the feedforward-only controller."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -9,19 +7,14 @@ from piezo_ident.control.feedforward import design_feedforward
 from piezo_ident.models.creep import per_decade
 from piezo_ident.simulate.experiments import step_experiment
 from piezo_ident.simulate.metrics import step_metrics
+from piezo_ident.simulate.creep import creeping_plant
 from piezo_ident.simulate.plant import paper_cantilever
 
 CREEP = per_decade(0.01)
 
 
 def creeping(plant, creep):
-    """The plant with ``creep`` in series on every path, exactly: D(s) C(s) / C(0), hysteresis times C(0)."""
-    paths = {}
-    for key, p in plant.paths.items():
-        d, k = creep.with_dynamics(p.dynamics)
-        h = replace(p.hysteresis, weights=p.hysteresis.weights * k, offset=p.hysteresis.offset * k)
-        paths[key] = replace(p, hysteresis=h, dynamics=d)
-    return replace(plant, paths=paths)
+    return creeping_plant(plant, creep)
 
 
 @pytest.fixture(scope="module")
@@ -131,3 +124,13 @@ def test_synth_imc_design_feedforward_writes_a_feedback_false_controller(device,
     assert "sos" in doc["axes"]["y"]["imc_controller"] and "internal_model" not in doc["axes"]["y"]
     assert load_controller(tmp_path / "ff.json").feedback is False
     assert json.loads(res.output.strip().splitlines()[-1])["feedback"] is False
+
+
+def test_creeping_plant_from_a_model_document(device):
+    model = device.to_model()
+    model["axes"]["y"]["creep"] = CREEP.to_dict()
+    p = creeping_plant(device, model)
+    assert p.paths[("y", "y")].dynamics.poles.size == device.paths[("y", "y")].dynamics.poles.size + 7
+    assert p.paths[("z", "z")] is device.paths[("z", "z")]
+    w = p.paths[("y", "y")].hysteresis.weights / device.paths[("y", "y")].hysteresis.weights
+    assert np.allclose(w, CREEP.static_factor)
