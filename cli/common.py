@@ -13,7 +13,22 @@ import click
 
 from piezo_ident.errors import PiezoIdentError, PiezoIdentWarning
 
-AXIS = click.Choice(["y", "z"])
+class AxisName(click.ParamType):
+    """An axis name: a letter followed by letters, digits or ``_`` (``x``, ``y``, ``a1``)."""
+
+    name = "NAME"
+
+    def convert(self, value, param, ctx):
+        from piezo_ident.io.axes import AXIS_NAME
+
+        text = str(value).strip()
+        if not AXIS_NAME.fullmatch(text):
+            self.fail(f"{value!r} is not an axis name (a letter followed by letters, digits or '_': x, y, a1)",
+                      param, ctx)
+        return text
+
+
+AXIS = AxisName()
 UNITS = click.Choice(["m", "mm", "um", "nm"])
 
 

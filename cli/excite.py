@@ -7,19 +7,16 @@ import click
 from .common import emit, json_option
 
 
-def _axes(value: str) -> tuple[str, ...]:
-    return tuple(a.strip() for a in str(value).split(",") if a.strip())
-
-
 @click.command("excite")
 @click.option("-o", "--output", "plan_dir", required=True, type=click.Path(), metavar="PLAN_DIR",
               help="New (or empty) directory for the experiment files and plan.json.")
 @click.option("--sample-time", "sample_time_s", type=float, default=2e-4, show_default=True, metavar="T",
               help="Sample time of the rig in s.")
 @click.option("--voltage-limits", "voltage_limits", type=float, nargs=2, default=(-10.0, 10.0), show_default=True,
-              metavar="LO HI", help="Amplifier limits of both inputs in V (e.g. 0 100 for a unipolar stack).")
-@click.option("--axes", "axes", default="y,z", show_default=True, metavar="y,z",
-              help="The inputs to drive (the other is held at its operating voltage in every file anyway).")
+              metavar="LO HI", help="Amplifier limits of every input in V (e.g. 0 100 for a unipolar stack).")
+@click.option("--axes", "axes", default="y,z", show_default=True, metavar="NAME[,NAME...]",
+              help="The device's axes, named as you like: x (a single stack), y,z (the paper's), x,y,z or "
+                   "a1,a2,a3.  Each is driven in its own files, the others held at their operating voltage.")
 @click.option("--format", "fmt", type=click.Choice(["csv", "csv.gz", "mat"]), default="csv", show_default=True,
               help="File format of the experiments.")
 @click.option("--duration", default="default", show_default=True, metavar="short|default|long|SCALE",
@@ -32,15 +29,16 @@ def excite(plan_dir, sample_time_s, voltage_limits, axes, fmt, duration, as_json
     Per driven input: a step train (dynamics of the direct and the cross path),
     a small multisine (broadband dynamics), a slow sweep with nested reversals
     (hysteresis) and another held out for validation.  Every file has the
-    columns t, u_y, u_z (both inputs, the idle one held at its operating
-    voltage), starts and ends at rest there and stays within the limits.
-    Play each file from its first sample and write the measured y and z (µm)
-    into it as two more columns; then fit-all PLAN_DIR.
+    columns t and u_<axis> of every axis (u_y, u_z by default; the idle
+    inputs held at their operating voltage), starts and ends at rest there
+    and stays within the limits.  Play each file from its first sample and
+    write the measured outputs <axis> (µm; y and z) into it as more columns;
+    then fit-all PLAN_DIR.
     """
     from piezo_ident.identify.plan import plan_summary, write_experiment_plan
 
     plan, files = write_experiment_plan(plan_dir, fmt=fmt, sample_time_s=sample_time_s,
-                                        voltage_limits=tuple(voltage_limits), axes=_axes(axes), duration=duration)
+                                        voltage_limits=tuple(voltage_limits), axes=axes, duration=duration)
     summary = dict(plan_summary(plan), plan_dir=str(plan_dir), format=fmt, files=[str(f) for f in files])
     lines = [f"{'file':26s} {'duration':>9s}  purpose"]
     for e in plan.experiments:

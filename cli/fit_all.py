@@ -19,7 +19,8 @@ def fit_all(plan_dir, model_path, plot_dir, as_json) -> None:
 
     \b
     Checks that each file is the one the plan wrote (same inputs, same
-    length, the plan's sample time, measured y and z), then fits in order:
+    length, the plan's sample time, the measured output of every axis),
+    then fits in order:
     the dynamics of every path from the step trains (cross paths too weak
     to see are recorded as negligible), the hysteresis with those dynamics
     from the sweeps, validated on the held-out sweeps, and a broadband check

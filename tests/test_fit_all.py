@@ -65,7 +65,7 @@ def fitted(recorded, tmp_path_factory):
 def recorded_z(tmp_path_factory):
     """A recorded quarter-length plan driving U_z alone (four files, two paths)."""
     d = tmp_path_factory.mktemp("fit_all_z") / "plan"
-    write_experiment_plan(d, duration=0.25, axes=("z",))
+    write_experiment_plan(d, duration=0.25, drive=("z",))
     simulate_plan(d, TRUTH, np.random.default_rng(5))
     return d
 
@@ -316,7 +316,7 @@ def test_a_cross_path_below_the_noise_is_recorded_as_negligible(tmp_path):
     paths = {**device.paths, ("y", "z"): replace(device.paths[("y", "z")], hysteresis=replace(h, weights=h.weights / 100))}
     device = replace(device, paths=paths)
     d = tmp_path / "plan"
-    write_experiment_plan(d, duration=0.25, axes=("y",))
+    write_experiment_plan(d, duration=0.25, drive=("y",))
     simulate_plan(d, device, np.random.default_rng(0))
     res = run(["fit-all", d, "-o", tmp_path / "m.json", "--json"])
     assert res.exit_code == 0, res.stderr                  # only y is driven: complete without U_z paths
@@ -341,7 +341,7 @@ def test_a_cross_path_below_the_noise_is_recorded_as_negligible(tmp_path):
 def test_fit_all_reads_compressed_and_mat_plans(tmp_path):
     for fmt in ("csv.gz", "mat"):
         d = tmp_path / fmt
-        write_experiment_plan(d, duration=0.25, fmt=fmt, axes=("z",))
+        write_experiment_plan(d, duration=0.25, fmt=fmt, drive=("z",))
         simulate_plan(d, TRUTH, np.random.default_rng(1))
         assert {p.suffix for p in d.iterdir() if p.name != "plan.json"} == {".gz" if fmt == "csv.gz" else ".mat"}
         fit = fit_plan(d, tmp_path / f"{fmt}.json")

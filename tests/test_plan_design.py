@@ -155,7 +155,7 @@ def test_duration_options_scale_the_rig_time():
 
 
 def test_one_axis_plan_still_writes_both_inputs():
-    plan = design_plan(axes=("z",))
+    plan = design_plan(drive=("z",))
     assert [e.axis for e in plan.experiments] == ["z"] * 4
     assert all(np.all(e.inputs["y"] == 0.0) for e in plan.experiments)
 
@@ -170,7 +170,8 @@ def test_the_design_is_deterministic():
     (dict(sample_time_s=1e-7), "sample time"), (dict(sample_time_s=0.05), "sample time"),
     (dict(sample_time_s=float("nan")), "sample time"), (dict(sample_time_s="fast"), "sample time"),
     (dict(voltage_limits=(5.0, 1.0)), "LOW < HIGH"), (dict(voltage_limits=(float("nan"), 1.0)), "LOW < HIGH"),
-    (dict(voltage_limits=(1.0,)), "two numbers"), (dict(axes=("x",)), "axes"), (dict(axes=()), "axes"),
+    (dict(voltage_limits=(1.0,)), "two numbers"), (dict(axes=("1x",)), "axes"), (dict(axes=()), "axes"),
+    (dict(axes=("y", "y")), "twice"), (dict(drive=("x",)), "not one of"), (dict(voltage_limits={"x": (0, 1)}), "not one"),
     (dict(duration="fast"), "duration"), (dict(duration=10.0), "scale"), (dict(step_hold_s=1e-3), "held"),
 ])
 def test_bad_settings_are_refused_in_one_sentence(kwargs, words):

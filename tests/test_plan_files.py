@@ -228,7 +228,10 @@ def _doc(plan_dir):
     (lambda d: d["experiments"][0].pop("inputs_sha256"), "schema at experiments/0"),
     (lambda d: d["experiments"][1].update(file=d["experiments"][0]["file"]), "twice"),
     (lambda d: d["voltage_limits"].update(y=[5.0, 1.0]), "low < high"),
-    (lambda d: d["experiments"][0].update(fits=["axes.q.dynamics"]), "schema at experiments/0/fits/0"),
+    (lambda d: d["experiments"][0].update(fits=["axes.y.dynamic"]), "schema at experiments/0/fits/0"),
+    (lambda d: d["experiments"][0].update(fits=["axes.q.dynamics"]), "names the axis q but gives no voltage"),
+    (lambda d: d["experiments"][0].update(fits=["axes.y.coupling.q.dynamics"]), "names the axis q"),
+    (lambda d: d["voltage_limits"].update({"1q": [0, 1]}), "schema at voltage_limits"),
 ])
 def test_a_damaged_plan_json_is_refused(plan_dir, change, match):
     doc = _doc(plan_dir)

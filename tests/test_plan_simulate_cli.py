@@ -143,13 +143,13 @@ def test_excite_with_unipolar_limits_and_one_axis(tmp_path):
                "--sample-time", "1e-3"])
     assert res.exit_code == 0, res.stderr
     summary = json.loads(res.stdout)
-    assert summary["operating_voltage"] == {"y": 50.0, "z": 50.0}
+    assert summary["operating_voltage"] == {"z": 50.0}          # a device of one axis, named z
     assert [e["file"] for e in summary["experiments"]] == ["steps_z.csv", "broadband_z.csv", "hysteresis_z.csv",
                                                            "hysteresis_z_check.csv"]
     for f in summary["files"][:-1]:
         frame = pd.read_csv(f)
-        assert frame[["u_y", "u_z"]].min().min() >= 0.0 and frame[["u_y", "u_z"]].max().max() <= 100.0
-        assert np.all(frame["u_y"] == 50.0)
+        assert list(frame.columns) == ["t", "u_z"]
+        assert frame["u_z"].min() >= 0.0 and frame["u_z"].max() <= 100.0
 
 
 @pytest.mark.parametrize("args, contains", [
@@ -158,7 +158,8 @@ def test_excite_with_unipolar_limits_and_one_axis(tmp_path):
     (["--sample-time", "0"], "sample time"),
     (["--sample-time", "0.5"], "sample time"),
     (["--sample-time", "1e-9"], "sample time"),
-    (["--axes", "x"], "axes"),
+    (["--axes", "1x"], "axes"),
+    (["--axes", "y,y"], "twice"),
     (["--axes", ","], "axes"),
     (["--duration", "fast"], "duration"),
     (["--duration", "100"], "scale"),

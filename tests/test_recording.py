@@ -419,8 +419,11 @@ def test_input_with_a_rounding_wiggle_only_is_not_excitation(tmp_path):
 
 def test_unknown_unit_and_axis(good_csv):
     _err([str(good_csv), "'inch'", "m, mm, um or nm"], load_axis_data, good_csv, "y", output_unit="inch")
-    _err(["'x'"], load_axis_data, good_csv, "x")
-    _err(["'q'"], load_axis_data, good_csv, "y", from_axis="q")
+    # any axis name is an axis (its columns must be there); a name that is not one is refused as such
+    _err(["'u_x'"], load_axis_data, good_csv, "x")
+    _err(["'u_q'"], load_axis_data, good_csv, "y", from_axis="q")
+    _err(["axis", "'1x'"], load_axis_data, good_csv, "1x")
+    _err(["input axis", "'q-1'"], load_axis_data, good_csv, "y", from_axis="q-1")
 
 
 def test_same_input_and_output_column(good_csv):

@@ -2,14 +2,15 @@
 
 :func:`fit_plan` reads ``PLAN_DIR/plan.json`` and every recorded file, checks each against the plan
 (:func:`piezo_ident.io.plan.load_experiment`: the planned inputs, the planned length, the plan's sample time,
-the output columns ``y`` and ``z``), then per input ``a`` the plan drives (``o`` the other axis):
+the output column of every axis, ``y`` and ``z`` for the paper's device), then per input ``a`` the plan drives
+(``o`` each other axis of the plan: any number of them, N×(N−1) cross paths for N axes):
 
 1. **dynamics** from ``steps_<a>`` with :func:`~piezo_ident.identify.dynamics.fit_axis_dynamics` (a step
-   fit, as the plan says): the direct path ``a -> a`` and the cross path ``a -> o``, each with its orders
+   fit, as the plan says): the direct path ``a -> a`` and every cross path ``a -> o``, each with its orders
    chosen from the data (BIC against the noise level) and an input delay when the data show one.  A cross
    path the step fit cannot see above the sensor noise is recorded as negligible
    (``axes.<o>.coupling.<a>.negligible``: no hysteresis, no dynamics, so every reader leaves it out);
-2. **hysteresis** of both paths from ``hysteresis_<a>`` with
+2. **hysteresis** of these paths from ``hysteresis_<a>`` with
    :func:`~piezo_ident.identify.hysteresis.fit_axis_hysteresis`, each path's dynamics accounted for, from
    the sample where the sweep has wiped the operators' memory (the plan's ``memory_wiped_s``: the state before
    it is not identifiable), validated on the held-out ``hysteresis_<a>_check``; the initial state is then
@@ -43,7 +44,7 @@ from typing import Callable
 import numpy as np
 
 from piezo_ident.errors import FitError, InputError, ModelError, PiezoIdentWarning
-from piezo_ident.io.plan import AXES, Plan
+from piezo_ident.io.plan import Plan
 
 DIRECT_OPERATORS = 15
 CROSS_OPERATORS = 7
@@ -51,8 +52,9 @@ CROSS_OPERATORS = 7
 KINDS = ("steps", "broadband", "hysteresis", "hysteresis_check")
 
 
-def _other(axis: str) -> str:
-    return "z" if axis == "y" else "y"
+def branch_paths(plan: Plan, axis: str) -> tuple:
+    """The paths of one driven input: ``(axis, axis)``, then ``(axis, o)`` for every other axis of the plan."""
+    return ((axis, axis),) + tuple((axis, o) for o in plan.inputs if o != axis)
 
 
 def path_label(path: tuple) -> str:
@@ -171,13 +173,13 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
     Parameters
     ----------
     plan_dir : path-like
-        A directory written by ``piezo-ident excite`` whose files hold the measured ``y`` and ``z`` (µm).
+        A directory written by ``piezo-ident excite`` whose files hold the measured output of every axis (µm).
     model_path : path-like
         MODEL.json to write (an existing one is merged: the fitted sections replace theirs).
     progress : callable, optional
         Called with one line per fit (with two workers, each input's lines once its fits are done).
     workers : int, optional
-        Processes to fit the inputs' paths in (each input's files and paths are independent of the other's):
+        Processes to fit the inputs' paths in (each input's files and paths are independent of the others'):
         default 2 on a machine with two cores or more (the second in another interpreter:
         :class:`piezo_ident.io.worker.Elsewhere`), else 1.  The result is
         the same either way.
@@ -219,11 +221,11 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
             missing.append(exp.file)
     if not recordings:
         raise InputError(f"{plan_dir} holds none of the plan's recordings ({', '.join(missing)}): play each file on "
-                         f"the rig and write the measured y and z into it")
+                         f"the rig and write the measured {', '.join(plan.inputs)} into it")
     for name in missing:
         say(f"missing {name}: the fits that need it are skipped")
     files = _files(plan)
-    doc = _start(base, plan, [(a, o) for a in plan.axes for o in (a, _other(a))])
+    doc = _start(base, plan, [k for a in plan.axes for k in branch_paths(plan, a)])
     paths = {}
     with tempfile.TemporaryDirectory(prefix="piezo-ident-fit-all-") as tmp:
         jobs = [_Branch(a, plan, plan_dir, Path(tmp) / f"model_{a}.json", doc, set(recordings), files,
@@ -242,7 +244,7 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
                     doc["axes"][o].update(sec)
                 else:
                     doc["axes"][o].setdefault("coupling", {})[i] = sec
-    paths = {k: paths[k] for a in plan.axes for k in ((a, a), (a, _other(a)))}
+    paths = {k: paths[k] for a in plan.axes for k in branch_paths(plan, a)}
     doc["plan_fit"] = _record(plan, plan_dir, paths, missing)
     for a in plan.axes:
         if not paths[(a, a)].complete:
@@ -270,7 +272,7 @@ def _start(base: dict, plan: Plan, paths: list) -> dict:
     import copy
 
     doc = copy.deepcopy(base)
-    for ax in AXES:
+    for ax in plan.inputs:
         sec = doc["axes"].setdefault(ax, {})
         sec["voltage_limits"] = [float(v) for v in plan.voltage_limits_v[ax]]
     for (i, o) in paths:
@@ -300,10 +302,10 @@ class _Branch:
 def _run_branches(jobs: list, workers: int | None, say) -> list:
     """``[(PathFits, progress lines, sections)]`` per branch, in order.
 
-    With two workers the second input's fits run in another Python process
-    (:class:`piezo_ident.io.worker.Elsewhere`) while this one fits the first input's: the two share nothing
-    but the plan.  Its start-up (the imports) overlaps the first input's fits; when it fails for any reason
-    its branch is fitted here instead: the same fits, the same result.
+    With ``w`` workers the inputs are dealt out in turn: this process fits inputs 1, w + 1, ..., each other
+    Python process (:class:`piezo_ident.io.worker.Elsewhere`) inputs k, w + k, ... (the inputs share nothing
+    but the plan).  Their start-up (the imports) overlaps this one's fits; when one fails for any reason its
+    inputs are fitted here instead: the same fits, the same result.
     """
     from piezo_ident.io.worker import Elsewhere, second_core, sharing_cores
 
@@ -311,15 +313,22 @@ def _run_branches(jobs: list, workers: int | None, say) -> list:
         workers = 2 if second_core() else 1
     if workers < 2 or len(jobs) < 2:
         return [_fit_branch(job, say) for job in jobs]
-    children = [Elsewhere.start(_fit_branch, job) for job in jobs[1:]]
+    workers = min(workers, len(jobs))
+    children = [Elsewhere.start(_fit_branches, jobs[k::workers]) for k in range(1, workers)]
     try:
         with sharing_cores():
-            results = [_fit_branch(jobs[0], say)]
+            here = [_fit_branch(job, say) for job in jobs[::workers]]
     except BaseException:
         for child in children:              # nothing waits for them any more
             child.cancel()
         raise
-    return results + [child.result() for child in children]
+    dealt = [here] + [child.result() for child in children]
+    return [dealt[n % workers][n // workers] for n in range(len(jobs))]
+
+
+def _fit_branches(jobs: list) -> list:
+    """:func:`_fit_branch` of each job, in order (one other process's share)."""
+    return [_fit_branch(job) for job in jobs]
 
 
 def _fit_branch(job: _Branch, say=None):
@@ -329,14 +338,13 @@ def _fit_branch(job: _Branch, say=None):
 
     lines = []
     fitter = _Fitter(job, say or lines.append)
-    a, o = job.axis, _other(job.axis)
-    fits = {(a, a): PathFit((a, a)), (a, o): PathFit((a, o))}
+    fits = {k: PathFit(k) for k in branch_paths(job.plan, job.axis)}
     write_json_atomic(job.work, job.doc)
     for pf in fits.values():
         fitter.dynamics(pf)
     for pf in fits.values():
         fitter.hysteresis(pf)
-    fitter.broadband(fits[(a, a)])
+    fitter.broadband(fits[(job.axis, job.axis)])
     doc = load_model(job.work)
     sections = {}
     for (i, out) in fits:

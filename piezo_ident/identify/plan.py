@@ -1,8 +1,8 @@
 """The experiment plan: what to record on the rig so that every fit is well determined (docs/file-formats.md, the experiment plan).
 
-:func:`design_plan` returns a :class:`~piezo_ident.io.plan.Plan` of, per driven input axis ``a`` (the other
-input resting at its operating voltage in every file, so each file shows both the direct path ``a -> a`` and
-the cross path ``a -> other``):
+:func:`design_plan` returns a :class:`~piezo_ident.io.plan.Plan` of, per input axis ``a`` of the device (any
+number of axes, named by the user; every other input resting at its operating voltage in every file, so each
+file shows the direct path ``a -> a`` and every cross path ``a -> o``):
 
 ``hysteresis_<a>``
     A slow, smooth sweep between turning points (raised-cosine moves, zero speed at every reversal, a
@@ -33,7 +33,8 @@ the cross path ``a -> other``):
 Every file starts and ends at rest at the operating voltage and stays within the voltage limits; the
 hysteresis sweeps cover the whole range (each side of the operating voltage scaled to its own limit).
 ``duration`` scales the sweeps' duration, the number of step blocks and of multisine periods: ``'short'``
-(x0.5, 70 s of rig time for both axes), ``'default'`` (x1, 135 s), ``'long'`` (x2, 265 s).  The step hold time is a
+(x0.5, 70 s of rig time for two axes), ``'default'`` (x1, 135 s), ``'long'`` (x2, 265 s); the rig time is the
+same per axis whatever their number (67 s per axis by default, within 90 s).  The step hold time is a
 property of the device (its slowest pole), not of the duration option.
 
 What the options cost, measured on the embedded device (sensor noise 20 nm) with seeds 0 and 1
@@ -57,6 +58,7 @@ import numpy as np
 
 from piezo_ident.errors import InputError
 from piezo_ident.io.modelfile import operating_voltage
+from piezo_ident.io.axes import parse_axes
 from piezo_ident.io.plan import AXES, INPUT_RESOLUTION_V, Plan, PlanExperiment, inputs_checksum, quantize_inputs
 
 __all__ = ["design_plan", "Plan", "PlanExperiment", "DURATIONS"]
@@ -122,9 +124,13 @@ def _limits(voltage_limits, axes) -> dict:
     if voltage_limits is None:
         voltage_limits = (-10.0, 10.0)
     if not isinstance(voltage_limits, dict):
-        voltage_limits = {ax: voltage_limits for ax in AXES}
+        voltage_limits = {ax: voltage_limits for ax in axes}
+    unknown = [ax for ax in voltage_limits if ax not in axes]
+    if unknown:
+        raise InputError(f"voltage limits are given for the axis {unknown[0]}, which is not one of the plan's axes "
+                         f"({', '.join(axes)})")
     out = {}
-    for ax in AXES:
+    for ax in axes:
         lim = voltage_limits.get(ax, (-10.0, 10.0))
         try:
             lo, hi = (float(v) for v in lim)
@@ -234,27 +240,35 @@ def _multisine(limits, op, ts, periods: int, rest_n: int) -> tuple[np.ndarray, d
     return u, details
 
 
-def _sections(axis: str, kind: str) -> tuple[tuple, tuple]:
-    other = "z" if axis == "y" else "y"
+def _sections(axis: str, kind: str, others: tuple) -> tuple[tuple, tuple]:
     part = "dynamics" if kind in ("steps", "broadband") else "hysteresis"
-    sections = (f"axes.{axis}.{part}", f"axes.{other}.coupling.{axis}.{part}")
+    sections = (f"axes.{axis}.{part}",) + tuple(f"axes.{o}.coupling.{axis}.{part}" for o in others)
     return ((), sections) if kind == "hysteresis_check" else (sections, ())
 
 
+#: ``{held}``: ", U_z held" (every other input); ``{cross}`` / ``{coupling}``: " and of U_y -> z" /
+#: " and of the coupling U_y -> z" (every cross path); both empty for a device of one axis
 PURPOSE = {
-    "hysteresis": ("slow sweep of U_{a} over its whole range (major loop and reversal curves at many levels), "
-                   "U_{o} held: fits the hysteresis of {a} and of the coupling U_{a} -> {o}"),
-    "hysteresis_check": ("another slow sweep of U_{a} (other reversal levels, off-centre minor loops), U_{o} held: "
-                         "held out, validates the hysteresis of {a} and of U_{a} -> {o}"),
-    "steps": ("step train on U_{a} (several sizes, both directions), U_{o} held: fits D(s) and K of {a} and of "
-              "the coupling U_{a} -> {o}, every pole"),
-    "broadband": ("small multisine on U_{a} around its operating voltage ({band}), U_{o} held: the "
-                  "small-signal dynamics of {a} and of U_{a} -> {o} for a broadband fit"),
+    "hysteresis": ("slow sweep of U_{a} over its whole range (major loop and reversal curves at many levels)"
+                   "{held}: fits the hysteresis of {a}{coupling}"),
+    "hysteresis_check": ("another slow sweep of U_{a} (other reversal levels, off-centre minor loops){held}: "
+                         "held out, validates the hysteresis of {a}{cross}"),
+    "steps": ("step train on U_{a} (several sizes, both directions){held}: fits D(s) and K of {a}{coupling}, "
+              "every pole"),
+    "broadband": ("small multisine on U_{a} around its operating voltage ({band}){held}: the "
+                  "small-signal dynamics of {a}{cross} for a broadband fit"),
 }
 
 
+def _purpose(kind: str, axis: str, others: tuple, band: str) -> str:
+    paths = " and ".join(f"U_{axis} -> {o}" for o in others)
+    held = f", {', '.join(f'U_{o}' for o in others)} held" if others else ""
+    return PURPOSE[kind].format(a=axis, band=band, held=held, cross=f" and of {paths}" if others else "",
+                                coupling=f" and of the coupling {paths}" if others else "")
+
+
 def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, duration="default",
-                step_hold_s: float | None = None) -> Plan:
+                step_hold_s: float | None = None, drive=None) -> Plan:
     """Design the experiments that identify the device (hysteresis, dynamics and coupling of every path).
 
     Parameters
@@ -262,17 +276,21 @@ def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, 
     sample_time_s : float
         Sample time of the rig in s (1 µs to 10 ms).
     voltage_limits : (float, float) or dict, optional
-        Amplifier limits in V, one pair for both inputs or ``{'y': (lo, hi), 'z': (lo, hi)}``
+        Amplifier limits in V, one pair for every input or one per axis ``{'y': (lo, hi), 'z': (lo, hi)}``
         (default ±10 V).  Each input rests at :func:`~piezo_ident.io.modelfile.operating_voltage` of its
         limits (0 V on a bipolar amplifier, mid-range on a unipolar one).
-    axes : sequence of {'y', 'z'}
-        The inputs to drive (both by default; the other input is held in every file anyway).
+    axes : str or sequence of str
+        The device's axes, named by the user (``'x'``, ``('y', 'z')`` by default, ``'a1,a2,a3'``): each is
+        driven in its own files, every other input held at its operating voltage there.  Every file holds
+        the input of every axis and is recorded with the output of every axis.
     duration : {'short', 'default', 'long'} or float
         Scale of the sweeps' duration, of the number of step blocks and of multisine periods
         (0.5, 1, 2; any factor from 0.25 to 4).
     step_hold_s : float, optional
         How long each step level is held (default ``STEP_HOLD_S``, 0.3 s): several times the device's
         slowest time constant.
+    drive : str or sequence of str, optional
+        The axes to drive, a subset of ``axes`` (default: all of them); the others are held in every file.
 
     Returns
     -------
@@ -282,7 +300,7 @@ def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, 
     Raises
     ------
     InputError
-        An unknown axis, limits that are not LOW < HIGH, a sample time outside 1 µs .. 10 ms, a duration
+        An axis name that is not one (or given twice), limits that are not LOW < HIGH, a sample time outside 1 µs .. 10 ms, a duration
         scale outside 0.25 .. 4.
 
     References
@@ -297,13 +315,14 @@ def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, 
     if not (math.isfinite(ts) and MIN_SAMPLE_TIME_S <= ts <= MAX_SAMPLE_TIME_S):
         raise InputError(f"the plan needs a sample time from {MIN_SAMPLE_TIME_S:g} s to {MAX_SAMPLE_TIME_S:g} s, "
                          f"not {sample_time_s!r} s")
-    axes = tuple(dict.fromkeys(str(a).strip() for a in axes))
-    bad = [a for a in axes if a not in AXES]
-    if bad or not axes:
-        raise InputError(f"the axes must be y, z or both, not {', '.join(bad) or 'none'}")
+    axes = parse_axes(axes)
+    driven = axes if drive is None else parse_axes(drive, "driven axes")
+    strays = [a for a in driven if a not in axes]
+    if strays:
+        raise InputError(f"the driven axis {strays[0]} is not one of the plan's axes ({', '.join(axes)})")
     label, scale = _scale(duration)
     limits = _limits(voltage_limits, axes)
-    op = {ax: operating_voltage(limits[ax]) for ax in AXES}
+    op = {ax: operating_voltage(limits[ax]) for ax in axes}
     hold = STEP_HOLD_S if step_hold_s is None else float(step_hold_s)
     if not (math.isfinite(hold) and hold >= 20 * ts):
         raise InputError(f"each step must be held at least 20 samples ({20 * ts:g} s), not {step_hold_s!r} s")
@@ -317,8 +336,8 @@ def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, 
     periods = max(2, int(round(BROADBAND_PERIODS * scale)))
 
     experiments = []
-    for ax in axes:
-        other = "z" if ax == "y" else "y"
+    for ax in driven:
+        others = tuple(b for b in axes if b != ax)
         lim, o = limits[ax], op[ax]
         made = {}
         u, levels = _steps(blocks, lim, o, ts, rest_n, hold)
@@ -329,19 +348,19 @@ def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, 
         made["hysteresis"] = _sweep(HYSTERESIS_TURNS, lim, o, ts, sweep_s, rest_n)
         made["hysteresis_check"] = _sweep(CHECK_TURNS, lim, o, ts, sweep_s, rest_n)
         for kind, (u, det) in made.items():
-            inputs = {ax: _on_grid(u, lim), other: _on_grid(np.full(u.size, op[other]), limits[other])}
+            inputs = {b: _on_grid(u, lim) if b == ax else _on_grid(np.full(u.size, op[b]), limits[b]) for b in axes}
             _check_inside(inputs, limits, kind)
-            fits, validates = _sections(ax, kind)
+            fits, validates = _sections(ax, kind, others)
             band = (f"{det['band_hz'][0]:g} to {det['band_hz'][1]:g} Hz" if kind == "broadband" else "")
             name = f"{kind}_{ax}.csv" if kind != "hysteresis_check" else f"hysteresis_{ax}_check.csv"
             experiments.append(PlanExperiment(
-                file=name, kind=kind, axis=ax, purpose=PURPOSE[kind].format(a=ax, o=other, band=band),
+                file=name, kind=kind, axis=ax, purpose=_purpose(kind, ax, others, band),
                 fits=fits, validates=validates, n_samples=int(u.size), duration_s=float(u.size * ts),
-                inputs=inputs, inputs_sha256=inputs_checksum(inputs["y"], inputs["z"]), details=det))
+                inputs=inputs, inputs_sha256=inputs_checksum(*(inputs[b] for b in axes)), details=det))
     design = {"function": "piezo_ident.identify.plan.design_plan", "step_hold_s": hold,
               "full_range_sweep_s": sweep_s, "step_blocks": n_blocks, "broadband_periods": periods,
               "rest_s": rest_n * ts}
-    return Plan(sample_time_s=ts, voltage_limits_v=limits, operating_voltage_v=op, axes=axes, duration=label,
+    return Plan(sample_time_s=ts, voltage_limits_v=limits, operating_voltage_v=op, axes=driven, duration=label,
                 scale=scale, experiments=tuple(experiments), design=design)
 
 

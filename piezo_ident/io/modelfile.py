@@ -139,10 +139,10 @@ def axis_sample_time(axis_section: dict, axis: str) -> float | None:
     return None
 
 
-def model_sample_time(model: dict, axes=AXES) -> float | None:
+def model_sample_time(model: dict, axes=None) -> float | None:
     """The one sample time of a model document: the default sample time of its controller and plant.
 
-    Each axis gives :func:`axis_sample_time`; the axes must agree.  Sections fitted from recordings at
+    Each axis (of ``axes``; default every axis of the model) gives :func:`axis_sample_time`; the axes must agree.  Sections fitted from recordings at
     other rates keep their own sample time, which converts their delays (:func:`hysteresis_delay_s`).
 
     Returns
@@ -156,7 +156,7 @@ def model_sample_time(model: dict, axes=AXES) -> float | None:
         When two axes state different sample times.
     """
     known = {}
-    for ax in axes:
+    for ax in (tuple(model.get("axes", {})) if axes is None else axes):
         sec = model.get("axes", {}).get(ax)
         ts = axis_sample_time(sec, ax) if isinstance(sec, dict) else None
         if ts is not None:
@@ -265,7 +265,7 @@ def update_model(path: str | os.PathLike, axis: str, part: str, section: dict,
     ----------
     path : path-like
         The model file.
-    axis : {'y', 'z'}
+    axis : str
         The output axis.
     part : str
         ``'hysteresis'``, ``'dynamics'``, ``'sensor'`` ... (or, with ``coupling_from``,

@@ -1,7 +1,8 @@
 """PLAN_DIR: the experiment plan on disk (docs/file-formats.md, the experiment plan) and the recordings made from it.
 
-``piezo-ident excite -o PLAN_DIR`` writes one file per experiment (CSV with columns ``t``, ``u_y``, ``u_z``,
-plain or gzip-compressed ``.csv.gz``, or MATLAB ``.mat`` with those vectors) and ``PLAN_DIR/plan.json``::
+``piezo-ident excite -o PLAN_DIR`` writes one file per experiment (CSV with columns ``t`` and ``u_<axis>`` for
+every axis of the plan, ``u_y``, ``u_z`` for the paper's device, plain or gzip-compressed ``.csv.gz``, or MATLAB
+``.mat`` with those vectors) and ``PLAN_DIR/plan.json``::
 
     {"schema": "piezo-ident/plan", "version": 1, "sample_time": 0.0002,
      "voltage_limits": {"y": [-10.0, 10.0], "z": [-10.0, 10.0]},
@@ -9,8 +10,8 @@ plain or gzip-compressed ``.csv.gz``, or MATLAB ``.mat`` with those vectors) and
                       "fits": ["axes.y.dynamics", "axes.z.coupling.y.dynamics"], "validates": [],
                       "inputs_sha256": "...", ...}]}
 
-The user plays each file and writes the measured outputs ``y`` and ``z`` (µm) into it (same rows, other
-columns kept).  :func:`load_experiment` then checks a recorded file against the plan: the inputs are the
+The user plays each file and writes the measured outputs ``<axis>`` (µm; ``y`` and ``z``) into it (same
+rows, other columns kept).  :func:`load_experiment` then checks a recorded file against the plan: the inputs are the
 planned ones (their checksum over the values rounded to the printed precision, 1 µV), the length is the
 planned one (a cut or resampled file is refused), the time column gives the plan's sample time, and the
 output columns are there.  Writes go to a staging directory that is renamed into place: a failed
@@ -29,6 +30,7 @@ import numpy as np
 
 from piezo_ident import __version__
 from piezo_ident.errors import InputError
+from piezo_ident.io.axes import DEFAULT_AXES
 from piezo_ident.io.files import gzip_bytes, staged_directory
 from piezo_ident.io.schema import PLAN_SCHEMA_FILE, check_document, load_schema
 from piezo_ident.io.modelfile import (operating_voltage, read_json, write_bytes_atomic,
@@ -37,7 +39,7 @@ from piezo_ident.io.modelfile import (operating_voltage, read_json, write_bytes_
 PLAN_SCHEMA = "piezo-ident/plan"
 PLAN_VERSION = 1
 PLAN_FILE = "plan.json"
-AXES = ("y", "z")
+AXES = DEFAULT_AXES
 FORMATS = ("csv", "csv.gz", "mat")
 #: the inputs are designed on, printed at and checked against this grid (CSV ``%.6f``)
 INPUT_RESOLUTION_V = 1e-6
@@ -59,7 +61,7 @@ class PlanExperiment:
         File name inside PLAN_DIR (``steps_y.csv``).
     kind : {'hysteresis', 'hysteresis_check', 'steps', 'broadband'}
     axis : str
-        The input driven; the other input rests at its operating voltage throughout.
+        The input driven; every other input rests at its operating voltage throughout.
     purpose : str
         One sentence: what the file is for.
     fits, validates : tuple of str
@@ -69,7 +71,8 @@ class PlanExperiment:
     duration_s : float
         ``n_samples`` times the plan's sample time.
     inputs : dict or None
-        ``{'y': U_y, 'z': U_z}`` in V, shape (n_samples,), on the 1 µV grid; None for a plan read from disk.
+        ``{axis: U}`` in V for every input of the plan (``{'y': U_y, 'z': U_z}``), shape (n_samples,), on the
+        1 µV grid; None for a plan read from disk.
     inputs_sha256 : str
         :func:`inputs_checksum` of ``inputs``.
     details : dict
@@ -103,12 +106,13 @@ class Plan:
     ----------
     sample_time_s : float
     voltage_limits_v : dict
-        ``{axis: (low, high)}`` in V, both axes.
+        ``{axis: (low, high)}`` in V, every input in the plan's files (:attr:`inputs`), in their order.
     operating_voltage_v : dict
         ``{axis: V}``: where each input rests before, between and after the experiments
         (:func:`piezo_ident.io.modelfile.operating_voltage`).
     axes : tuple of str
-        The inputs the plan drives.
+        The inputs the plan drives (every input of a plan designed today; a plan written before axes were
+        named by the user may drive fewer than its files hold).
     duration : str
         ``'short'``, ``'default'``, ``'long'`` or ``'x<scale>'``.
     scale : float
@@ -126,6 +130,11 @@ class Plan:
     scale: float
     experiments: tuple
     design: dict = field(default_factory=dict)
+
+    @property
+    def inputs(self) -> tuple:
+        """Every input (and output) axis of the plan's files, in their order: ``u_<axis>`` in, ``<axis>`` out."""
+        return tuple(self.voltage_limits_v)
 
     @property
     def total_duration_s(self) -> float:
@@ -148,10 +157,10 @@ class Plan:
             "operating_voltage": {ax: float(v) for ax, v in self.operating_voltage_v.items()},
             "axes": list(self.axes), "duration": self.duration, "scale": float(self.scale),
             "total_duration_s": round(self.total_duration_s, 9),
-            "units": {"t": "s", "u_y": "V", "u_z": "V", "y": "um", "z": "um"},
+            "units": {"t": "s", **{f"u_{ax}": "V" for ax in self.inputs}, **{ax: "um" for ax in self.inputs}},
             "instructions": ("Play each file on the rig from its first sample, with the device at rest at its "
-                             "operating voltage before it; write the measured outputs as columns y and z (in µm) "
-                             "into the same file (same rows, same name, other columns kept); then run "
+                             f"operating voltage before it; write the measured {_outputs_phrase(self.inputs)} "
+                             "(in µm) into the same file (same rows, same name, other columns kept); then run "
                              "piezo-ident fit-all on this folder."),
             "input_resolution_v": INPUT_RESOLUTION_V,
             "design": self.design,
@@ -170,13 +179,18 @@ def quantize_inputs(u_v) -> np.ndarray:
     return np.round(np.asarray(u_v, dtype=float) * _STEPS_PER_V) / _STEPS_PER_V
 
 
-def inputs_checksum(u_y, u_z) -> str:
-    """SHA-256 (hex) of both input columns as whole µV (int64, little-endian, u_y then u_z).
+def _outputs_phrase(axes) -> str:
+    """``'outputs as columns y and z'``, ``'output as column x'``."""
+    return f"output as column {_joined(axes)}" if len(axes) == 1 else f"outputs as columns {_joined(axes)}"
+
+
+def inputs_checksum(*inputs) -> str:
+    """SHA-256 (hex) of the input columns as whole µV (int64, little-endian), in the plan's order (u_y then u_z).
 
     Equal for any two files whose inputs agree to the printed precision, however they were printed.
     """
     h = hashlib.sha256()
-    for u in (u_y, u_z):
+    for u in inputs:
         q = np.round(np.asarray(u, dtype=float) * _STEPS_PER_V).astype("<i8")
         h.update(q.tobytes())
     return h.hexdigest()
@@ -185,12 +199,12 @@ def inputs_checksum(u_y, u_z) -> str:
 # --------------------------------------------------------------------------- writing
 
 def _csv_bytes(columns: dict[str, np.ndarray]) -> bytes:
-    """``t,u_y,u_z`` as text: the time to 12 digits, the inputs to the µV they are designed on."""
+    """``t,u_y,u_z`` (every input) as text: the time to 12 digits, the inputs to the µV they are designed on."""
     buf = io.StringIO()
     buf.write(",".join(columns) + "\n")
     # + 0.0 turns -0.0 into 0.0: "-0.000000" would read as an accident
     np.savetxt(buf, np.column_stack(list(columns.values())) + 0.0, delimiter=",",
-               fmt=[TIME_FORMAT, INPUT_FORMAT, INPUT_FORMAT])
+               fmt=[TIME_FORMAT] + [INPUT_FORMAT] * (len(columns) - 1))
     return buf.getvalue().encode("ascii")
 
 
@@ -203,11 +217,12 @@ def _mat_bytes(columns: dict[str, np.ndarray], compress: bool = True) -> bytes:
 
 
 def experiment_columns(plan: Plan, exp: PlanExperiment) -> dict[str, np.ndarray]:
-    """``{'t', 'u_y', 'u_z'}`` of one planned file (time from 0 in steps of the sample time)."""
+    """``{'t', 'u_y', 'u_z'}`` (``u_<axis>`` of every input) of one planned file (time from 0 in steps of the
+    sample time)."""
     if exp.inputs is None:
         raise InputError(f"the plan read from disk has no signals for {exp.file}; design it again")
     t = np.arange(exp.n_samples) * plan.sample_time_s
-    return {"t": t, "u_y": exp.inputs["y"], "u_z": exp.inputs["z"]}
+    return {"t": t, **{f"u_{ax}": exp.inputs[ax] for ax in plan.inputs}}
 
 
 def check_plan_dir(plan_dir: str | os.PathLike) -> Path:
@@ -325,8 +340,14 @@ def read_plan(plan_dir: str | os.PathLike) -> Plan:
         fits=tuple(e.get("fits", ())), validates=tuple(e.get("validates", ())),
         n_samples=int(e["n_samples"]), duration_s=float(e.get("duration_s", e["n_samples"] * ts)),
         inputs=None, inputs_sha256=e["inputs_sha256"], details=e.get("details", {})) for e in doc["experiments"])
+    axes = tuple(doc.get("axes", sorted({e.axis for e in exps})))
+    named = [a for e in exps for sec in e.fits + e.validates for a in sec.split(".")[1::2][:2]]
+    strays = [a for a in axes + tuple(e.axis for e in exps if e.axis) + tuple(named) if a not in limits]
+    if strays:
+        raise InputError(f"{path} names the axis {strays[0]} but gives no voltage limits for it "
+                         f"(voltage_limits has {', '.join(limits)})")
     return Plan(sample_time_s=ts, voltage_limits_v=limits, operating_voltage_v=op,
-                axes=tuple(doc.get("axes", sorted({e.axis for e in exps}))), duration=str(doc.get("duration", "")),
+                axes=axes, duration=str(doc.get("duration", "")),
                 scale=float(doc.get("scale", 1.0)), experiments=exps, design=doc.get("design", {}))
 
 
@@ -341,12 +362,13 @@ def load_experiment(plan_dir: str | os.PathLike, plan: Plan, exp: PlanExperiment
     exp : PlanExperiment
         One of ``plan.experiments``.
     require_outputs : bool
-        Also require the measured columns ``y`` and ``z`` (µm; a unit in the header is converted).
+        Also require the measured columns ``<axis>`` of every input (``y`` and ``z``; µm, a unit in the
+        header is converted).
 
     Returns
     -------
     piezo_ident.io.recording.Recording
-        With signals ``u_y``, ``u_z`` (and ``y``, ``z`` in µm).
+        With signals ``u_<axis>`` (``u_y``, ``u_z``) and the outputs ``<axis>`` (``y``, ``z``) in µm.
 
     Raises
     ------
@@ -360,15 +382,16 @@ def load_experiment(plan_dir: str | os.PathLike, plan: Plan, exp: PlanExperiment
     path = Path(plan_dir) / exp.file
     if not path.exists():
         raise InputError(f"the plan's file {path} is missing")
-    outputs = ["y", "z"] if require_outputs else []
+    outputs = list(plan.inputs) if require_outputs else []
+    in_cols = [f"u_{ax}" for ax in plan.inputs]
     try:
-        rec = read_recording(path, columns=["u_y", "u_z"], output_columns=outputs)
+        rec = read_recording(path, columns=in_cols, output_columns=outputs)
     except InputError as exc:
         if any(f"has no column '{c}'" in str(exc) for c in outputs):
             # the plan's file as excite wrote it: inputs only
             raise InputError(f"{str(exc).rstrip('.')}: the file holds the plan's inputs but no measurement yet; "
                              f"record it on the rig (or play the plan on a simulated device with simulate-plan), "
-                             f"adding the measured y and z, before fitting it") from None
+                             f"adding the measured {_joined(plan.inputs)}, before fitting it") from None
         raise
     if rec.n_samples != exp.n_samples:
         raise InputError(f"{path} has {rec.n_samples} rows but the plan wrote {exp.n_samples}: a file that was cut, "
@@ -378,18 +401,27 @@ def load_experiment(plan_dir: str | os.PathLike, plan: Plan, exp: PlanExperiment
         raise InputError(f"{path}: its time column gives a sample time of {rec.sample_time_s:.6g} s but the plan's "
                          f"is {ts:.6g} s; record at the plan's sample time (or make a plan for yours with "
                          f"excite --sample-time)")
-    if inputs_checksum(rec["u_y"], rec["u_z"]) != exp.inputs_sha256:
+    if inputs_checksum(*(rec[c] for c in in_cols)) != exp.inputs_sha256:
         where = _first_difference(plan, exp, rec)
-        raise InputError(f"{path}: the inputs u_y, u_z are not the ones the plan wrote{where}; keep the columns "
-                         f"t, u_y, u_z of the plan's file as they are and add the measured y and z")
+        names = ", ".join(in_cols)
+        raise InputError(f"{path}: the input{'s' if len(in_cols) > 1 else ''} {names} "
+                         f"{'are' if len(in_cols) > 1 else 'is'} not the "
+                         f"one{'s' if len(in_cols) > 1 else ''} the plan wrote{where}; keep the columns "
+                         f"t, {names} of the plan's file as they are and add the measured {_joined(plan.inputs)}")
     return rec
+
+
+def _joined(axes) -> str:
+    """``'y and z'``, ``'x'``, ``'x, y and z'``."""
+    names = list(axes)
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
 
 
 def _first_difference(plan: Plan, exp: PlanExperiment, rec) -> str:
     """`` (first at data row k, u_y ...)`` when the planned signals are at hand, else ``''``."""
     if exp.inputs is None:
         return " (their checksum over the values rounded to 1 µV differs)"
-    for ax in AXES:
+    for ax in plan.inputs:
         bad = np.flatnonzero(np.abs(quantize_inputs(rec[f"u_{ax}"]) - exp.inputs[ax]) > 0.5 * INPUT_RESOLUTION_V)
         if bad.size:
             k = int(bad[0])
@@ -412,7 +444,8 @@ def write_outputs(path: str | os.PathLike, outputs: dict[str, np.ndarray], *, co
     path : path-like
         A ``.csv``, ``.csv.gz`` or ``.mat`` file of a plan.
     outputs : dict
-        ``{'y': ..., 'z': ...}``, each of the file's length; existing columns of those names are replaced.
+        ``{axis: ...}`` (``{'y': ..., 'z': ...}``), each of the file's length; existing columns of those names
+        are replaced.
     compress : bool
         A ``.mat`` file written zlib-compressed inside (as :func:`write_plan`); False: about four times the
         size, written and read faster.

@@ -29,6 +29,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from piezo_ident.errors import InputError, PiezoIdentWarning
+from piezo_ident.io.axes import check_axis
 from piezo_ident.io.readers import check_finite, list_names, read_table
 from piezo_ident.io.units import (OUTPUT_UNITS_TO_UM, TIME_UNITS_TO_S, check_output_options, input_factor,
                                   output_factor, split_unit, time_factor)
@@ -51,7 +52,6 @@ SLOW_SAMPLE_TIME_S = 0.05
 #: Relative range of an input below which it counts as never changing.
 EXCITATION_RTOL = 1e-9
 
-_AXES = ("y", "z")
 _NO_TIME = "none"
 _DEFAULT_TIME_COL = "t"
 
@@ -129,7 +129,7 @@ class AxisData:
     input_col, output_col : str
         The column names used.
     axis : str
-        The output axis (``"y"`` or ``"z"``).
+        The output axis (``"y"``, ``"a1"``: any axis name).
     from_axis : str or None
         The input axis of a coupling path, or None for the direct path.
     """
@@ -376,9 +376,9 @@ def load_axis_data(
     ----------
     path : str or path-like
         Recording file (see :func:`read_recording`).
-    axis : {"y", "z"}
-        Output axis.
-    from_axis : {"y", "z"}, optional
+    axis : str
+        Output axis (any axis name, :mod:`piezo_ident.io.axes`).
+    from_axis : str, optional
         Input axis of a coupling path (paper eq. 6); default: ``axis``.
     input_col : str or int, optional
         Input-voltage column in V (or a voltage unit in its header); default ``u_<from_axis or axis>``.
@@ -399,10 +399,9 @@ def load_axis_data(
         Unknown axis, any problem of :func:`read_recording`, or an input that
         never changes.
     """
-    if axis not in _AXES:
-        raise InputError(f"Axis must be 'y' or 'z', not {axis!r}.")
-    if from_axis is not None and from_axis not in _AXES:
-        raise InputError(f"The input axis must be 'y' or 'z', not {from_axis!r}.")
+    axis = check_axis(axis)
+    if from_axis is not None:
+        from_axis = check_axis(from_axis, "input axis")
     in_col = f"u_{from_axis or axis}" if input_col is None else str(input_col).strip()
     out_col = axis if output_col is None else str(output_col).strip()
     if in_col == out_col:

@@ -1,8 +1,9 @@
 """Play an experiment plan on a simulated device: what the user does on the rig, for the demo and the tests.
 
 :func:`simulate_plan` reads every file of PLAN_DIR (checked against ``plan.json``: the planned inputs, the
-planned length), runs the device's open-loop response (:meth:`piezo_ident.simulate.plant.Cantilever.simulate`,
-sensor noise and quantisation included) and writes the measured ``y`` and ``z`` (µm) into the same file
+planned length), runs the device's open-loop response (:meth:`piezo_ident.simulate.device.Device.simulate`, a
+device of any number of axes, sensor noise and quantisation included) and writes the measured output of every
+axis (µm; ``y`` and ``z`` for the paper's device) into the same file
 (same rows, other columns kept), each file atomically.  The device rests at the plan's operating voltages
 before every file, as the plan asks of the user.
 """
@@ -17,7 +18,8 @@ import numpy as np
 
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.io.plan import load_experiment, read_plan, write_outputs
-from piezo_ident.simulate.plant import AXES, Cantilever
+from piezo_ident.simulate.device import Device
+from piezo_ident.simulate.plant import Cantilever
 
 
 @dataclass(frozen=True)
@@ -30,19 +32,20 @@ class SimulatedPlan:
 
     plan_dir: Path
     files: tuple
-    device: Cantilever
+    device: Device
     total_duration_s: float
     static_um: dict = field(default_factory=dict, repr=False)
 
     def to_dict(self) -> dict:
         return {"plan_dir": str(self.plan_dir), "files": [str(f) for f in self.files],
                 "sample_time": float(self.device.sample_time_s), "total_duration_s": self.total_duration_s,
-                "noise_std_um": {ax: float(self.device.noise_std_um.get(ax, 0.0)) for ax in AXES},
+                "noise_std_um": {ax: float(self.device.noise_std_um.get(ax, 0.0)) for ax in self.device.axes},
                 "coupling_paths": sorted(f"{i}->{o}" for (i, o) in self.device.paths if i != o)}
 
 
-def device_from(device, sample_time_s: float) -> Cantilever:
-    """A :class:`Cantilever` at ``sample_time_s`` from a Cantilever, a MODEL.json document or its path.
+def device_from(device, sample_time_s: float) -> Device:
+    """A :class:`~piezo_ident.simulate.device.Device` at ``sample_time_s`` from a Device or a Cantilever, a
+    MODEL.json document or its path (every axis of it).
 
     Raises
     ------
@@ -52,6 +55,8 @@ def device_from(device, sample_time_s: float) -> Cantilever:
         A document that is not a piezo-ident model, or lacks a complete hysteresis and dynamics on an axis.
     """
     if isinstance(device, Cantilever):
+        device = Device.of(device)
+    if isinstance(device, Device):
         return device if device.sample_time_s == sample_time_s else replace(device, sample_time_s=sample_time_s)
     from piezo_ident.io.modelfile import check_model, load_model
 
@@ -62,7 +67,7 @@ def device_from(device, sample_time_s: float) -> Cantilever:
         where = "the device model"
         model = check_model(device, where)
     try:
-        return Cantilever.from_model(model, sample_time_s=sample_time_s)
+        return Device.from_model(model, sample_time_s=sample_time_s)
     except ModelError as exc:
         raise ModelError(f"{where} cannot serve as the simulated device: {exc}") from None
 
@@ -75,10 +80,10 @@ def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator 
     ----------
     plan_dir : path-like
         A directory written by ``piezo-ident excite`` (:func:`piezo_ident.io.plan.write_plan`).
-    device : Cantilever, dict or path-like
+    device : Device, Cantilever, dict or path-like
         The device: a plant, or a MODEL.json document or file (a dataset's ``truth.json``) with the
-        hysteresis and dynamics of both axes (coupling paths where present, sensor noise and quantisation
-        from its sensor section).
+        hysteresis and dynamics of every axis (coupling paths where present, sensor noise and quantisation
+        from its sensor section); its axes must be the plan's.
     rng : numpy.random.Generator, optional
         Sensor noise; ``numpy.random.default_rng(0)`` when omitted.
     compress : bool
@@ -91,8 +96,8 @@ def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator 
     Raises
     ------
     InputError
-        The plan or one of its files does not check (:func:`~piezo_ident.io.plan.load_experiment`), or the plan
-        drives an input outside the device's voltage range.
+        The plan or one of its files does not check (:func:`~piezo_ident.io.plan.load_experiment`), the plan's
+        axes are not the device's, or the plan drives an input outside the device's voltage range.
     ModelError
         The device model is incomplete.
     """
@@ -100,12 +105,15 @@ def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator 
     plan_dir = Path(plan_dir)
     plan = read_plan(plan_dir)
     plant = device_from(device, plan.sample_time_s)
+    if set(plan.inputs) != set(plant.axes):
+        raise InputError(f"the plan in {plan_dir} is for the axes {', '.join(plan.inputs)} but the device has the "
+                         f"axes {', '.join(plant.axes)}; make the plan with excite --axes {','.join(plant.axes)}")
     lo, hi = plant.voltage_limits_v
     inputs = {}
     for exp in plan.experiments:
         rec = load_experiment(plan_dir, plan, exp, require_outputs=False)
-        u = {ax: np.asarray(rec[f"u_{ax}"], dtype=float) for ax in AXES}
-        for ax in AXES:
+        u = {ax: np.asarray(rec[f"u_{ax}"], dtype=float) for ax in plant.axes}
+        for ax in plant.axes:
             if u[ax].min() < lo - 1e-9 or u[ax].max() > hi + 1e-9:
                 raise InputError(f"{plan_dir / exp.file} drives u_{ax} over [{u[ax].min():g}, {u[ax].max():g}] V, "
                                  f"outside the device's voltage range [{lo:g}, {hi:g}] V; make the plan with "
@@ -116,19 +124,19 @@ def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator 
     outputs, static, states = {}, {}, {key: p.hysteresis.initial_state for key, p in plant.paths.items()}
     for exp in plan.experiments:
         u = inputs[exp.file]
-        played = _with_states(plant, states, {ax: float(u[ax][0]) for ax in AXES})
+        played = _with_states(plant, states, {ax: float(u[ax][0]) for ax in plant.axes})
         outputs[exp.file] = played.simulate(u, rng)
         static[exp.file], states = _hysteresis_outputs(played, u)
     files = []
     for exp in plan.experiments:
         path = plan_dir / exp.file
-        write_outputs(path, {ax: outputs[exp.file][ax] for ax in AXES}, compress=compress)
+        write_outputs(path, {ax: outputs[exp.file][ax] for ax in plant.axes}, compress=compress)
         files.append(path)
     return SimulatedPlan(plan_dir=plan_dir, files=tuple(files), device=plant, total_duration_s=plan.total_duration_s,
                          static_um=static)
 
 
-def _with_states(plant: Cantilever, states: dict, u0_v: dict) -> Cantilever:
+def _with_states(plant: Device, states: dict, u0_v: dict) -> Device:
     """The plant with every path's operators in ``states``, at rest at the file's first input.
 
     The plant's D(s) starts at rest at the hysteresis output of ``initial_state``: the states are first
@@ -141,7 +149,7 @@ def _with_states(plant: Cantilever, states: dict, u0_v: dict) -> Cantilever:
     return replace(plant, paths=paths)
 
 
-def _hysteresis_outputs(plant: Cantilever, u: dict) -> tuple[dict, dict]:
+def _hysteresis_outputs(plant: Device, u: dict) -> tuple[dict, dict]:
     """Each path's hysteresis output over the file (µm, before its D(s), noiseless) and its operator states
     after the file: ``({(in, out): output}, {(in, out): states})``."""
     from piezo_ident.models.hysteresis import delayed

@@ -130,12 +130,12 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
     ----------
     data_paths : path-like or sequence of path-like
         The data files (see above).
-    axis : {'y', 'z'}
+    axis : str
         Output axis.
     model_path : path-like, optional
         The MODEL.json the section is for: when it exists it must be a piezo-ident model (checked
         before fitting); named in the summary.
-    from_axis : {'y', 'z'}, optional
+    from_axis : str, optional
         Input axis of a coupling path (e.g. ``'y'`` with ``axis='z'``: U_y -> z).  Equal to ``axis``
         (or None): the direct path.
     n_zeros, n_poles : int, optional
@@ -177,6 +177,7 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
     from piezo_ident.identify.dynamics.orders import DELAY_MODES
     from piezo_ident.io.frf import file_kind
     from piezo_ident.io.modelfile import load_model
+    from piezo_ident.io.axes import check_axis
     from piezo_ident.io.recording import load_axis_data
 
     check_kind(kind)
@@ -186,10 +187,11 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
     if not paths:
         raise InputError("give at least one step recording, broadband recording or frequency-response file "
                          "to fit the dynamics to")
+    axis = check_axis(axis)
+    if from_axis is not None:
+        from_axis = check_axis(from_axis, "input axis")
     if from_axis == axis:
         from_axis = None
-    if axis not in ("y", "z"):
-        raise InputError(f"Axis must be 'y' or 'z', not {axis!r}.")
     kw = dict(from_axis=from_axis, input_col=input_col, output_col=output_col, time_col=time_col,
               output_unit=output_unit, sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v)
     records = None

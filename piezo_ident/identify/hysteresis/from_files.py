@@ -125,12 +125,12 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     ----------
     data_path : path-like
         The recording (see :func:`piezo_ident.io.recording.load_axis_data`).
-    axis : {'y', 'z'}
+    axis : str
         Output axis.
     model_path : path-like, optional
         An existing MODEL.json: its dynamics for this path (when present) are
         accounted for, and its ``voltage_limits`` are the stated input range.
-    from_axis : {'y', 'z'}, optional
+    from_axis : str, optional
         Input axis of a coupling path (e.g. ``'y'`` with ``axis='z'``: U_y -> z);
         such a path is fitted with free-sign weights (``invertible=False``).
     validate_path : path-like, optional
@@ -160,10 +160,12 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     """
     from piezo_ident.io.modelfile import load_model, path_section, source_name
     from piezo_ident.io.recording import load_axis_data
+    from piezo_ident.io.axes import check_axis
     from piezo_ident.models.dynamics import Dynamics
 
-    if axis not in ("y", "z"):
-        raise InputError(f"the axis must be 'y' or 'z', not {axis!r}")
+    axis = check_axis(axis)
+    if from_axis is not None:
+        from_axis = check_axis(from_axis, "input axis")
     if from_axis == axis:
         from_axis = None
     n_ops = parse_operators(operators)
