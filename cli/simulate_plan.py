@@ -10,16 +10,17 @@ from .common import emit, json_option
 @click.command("simulate-plan")
 @click.argument("plan_dir", metavar="PLAN_DIR", type=click.Path())
 @click.option("--device", "device_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",
-              help="The simulated device: a model file with both axes (e.g. a dataset's truth.json).")
+              help="The simulated device: a model file with every axis of the plan (e.g. a dataset's truth.json).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the sensor noise (0 or more).")
 @json_option
 def simulate_plan(plan_dir, device_path, seed, as_json) -> None:
-    """Play every file of PLAN_DIR on a simulated device and write its y and z into the files.
+    """Play every file of PLAN_DIR on a simulated device and write its outputs into the files.
 
     The device (hysteresis, dynamics, coupling paths, sensor noise and
     quantisation of the model file) rests at the plan's operating voltages
     and plays the files in the plan's order; the measured outputs (µm) are
-    written into each file as columns y and z, other columns kept.
+    written into each file as one column per axis (y and z for the paper's
+    device), other columns kept.
     """
     import numpy as np
 
@@ -28,4 +29,4 @@ def simulate_plan(plan_dir, device_path, seed, as_json) -> None:
     result = play(plan_dir, device_path, np.random.default_rng(seed))
     summary = dict(result.to_dict(), device=str(device_path), seed=seed)
     emit(summary, as_json, f"played {len(result.files)} files ({result.total_duration_s:.0f} s of rig time) on "
-                           f"{device_path}; wrote y and z into each file of {plan_dir}")
+                           f"{device_path}; wrote {', '.join(result.device.axes)} into each file of {plan_dir}")

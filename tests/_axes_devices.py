@@ -66,3 +66,28 @@ def range_um(h: PIModel, limits=(-10.0, 10.0)) -> float:
 
 
 DEVICES = {"stack": stack, "stage": stage}
+
+
+def multisine_realisations(device: Device, n_realisations: int, seed: int = 0, *, periods: int = 4,
+                           amplitude_v: float = 1.0) -> list:
+    """Records of random-phase multisines played on every input at once, independent phases per input and per
+    realisation (uncorrelated), lines of the plan's broadband design (2.5 Hz to 40 % of the sample rate),
+    faded in from rest over one period: ``[({axis: U}, {axis: m})]`` with sensor noise."""
+    from piezo_ident.identify.plan import BROADBAND_PERIOD_S, _multisine_lines
+
+    ts = device.sample_time_s
+    period_n = int(round(BROADBAND_PERIOD_S / ts))
+    lines = _multisine_lines(ts, period_n)
+    rng = np.random.default_rng(seed)
+    fade = 0.5 * (1.0 - np.cos(np.pi * np.arange(period_n) / period_n))
+    out = []
+    for _ in range(n_realisations):
+        u = {}
+        for a in device.axes:
+            spec = np.zeros(period_n // 2 + 1, dtype=complex)
+            spec[lines] = np.exp(1j * rng.uniform(0.0, 2 * np.pi, lines.size))
+            one = np.fft.irfft(spec, period_n)
+            one *= amplitude_v / np.max(np.abs(one))
+            u[a] = np.concatenate([np.zeros(200), one * fade, np.tile(one, periods)])
+        out.append((u, device.simulate(u, rng)))
+    return out
