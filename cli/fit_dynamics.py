@@ -55,10 +55,28 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate
 
     The result goes to axes.<axis>.dynamics of MODEL.json, or to
     axes.<axis>.coupling.<from>.dynamics with --from-axis.
+
+    Recordings in which several inputs u_<name> move (multisines played on
+    every input at once, several realisations as several files) are fitted
+    jointly: every path into --axis in one least squares over all inputs,
+    the direct path into axes.<axis>.dynamics, each other into
+    axes.<axis>.coupling.<from>.dynamics (--from-axis or --input-col fits
+    one path instead).
     """
     from piezo_ident.identify.dynamics import fit_axis_dynamics
+    from piezo_ident.identify.dynamics.miso import joint_fit_wanted
     from piezo_ident.io.modelfile import path_section, update_model
 
+    if joint_fit_wanted(data, from_axis=from_axis, input_col=input_col, kind=kind):
+        from piezo_ident.identify.dynamics.miso import fit_and_write_miso
+
+        fit = fit_and_write_miso(data, axis, model_path, n_zeros=n_zeros, n_poles=n_poles, time_col=time_col,
+                                 output_unit=output_unit, sample_time_s=sample_time_s,
+                                 sensor_gain_um_per_v=sensor_gain_um_per_v, validate_paths=validate_paths,
+                                 plot_dir=plot_dir)
+        emit(fit.summary(), as_json, fit.text() + f"\n  wrote axes.{axis}.dynamics and the coupling paths "
+                                                  f"{', '.join(a for a in fit.inputs if a != axis)} to {model_path}")
+        return
     if plot_dir is not None:
         Path(plot_dir).mkdir(parents=True, exist_ok=True)   # an unusable folder fails before the fit, not after
     fit = fit_axis_dynamics(data, axis, model_path=model_path, from_axis=from_axis, n_zeros=n_zeros, n_poles=n_poles,

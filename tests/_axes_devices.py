@@ -91,3 +91,27 @@ def multisine_realisations(device: Device, n_realisations: int, seed: int = 0, *
             u[a] = np.concatenate([np.zeros(200), one * fade, np.tile(one, periods)])
         out.append((u, device.simulate(u, rng)))
     return out
+
+
+def renamed(device: Device, names: dict) -> Device:
+    """The device with its axes renamed (``{'x': 'a1', ...}``): names are the user's."""
+    from dataclasses import replace
+
+    return replace(device, paths={(names[i], names[o]): p for (i, o), p in device.paths.items()},
+                   noise_std_um={names[a]: v for a, v in device.noise_std_um.items()})
+
+
+def write_records(records: list, folder, stem: str = "multisine", ts: float = 2e-4) -> list:
+    """Each record as a CSV file ``<stem>_<k>.csv`` with columns t, u_<axis> of every input, <axis> of every
+    output (the outputs to 10 pm); the paths."""
+    import pandas as pd
+    from pathlib import Path
+
+    out = []
+    for k, (u, m) in enumerate(records):
+        n = next(iter(u.values())).size
+        frame = {"t": np.arange(n) * ts, **{f"u_{a}": v for a, v in u.items()}, **dict(m)}
+        path = Path(folder) / f"{stem}_{k + 1}.csv"
+        pd.DataFrame(frame).to_csv(path, index=False, float_format="%.8g")
+        out.append(path)
+    return out

@@ -41,7 +41,8 @@ import numpy as np
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate
 
-__all__ = ["MisoFit", "fit_miso", "fit_miso_files", "moving_inputs", "write_miso_model"]
+__all__ = ["MisoFit", "fit_miso", "fit_miso_files", "moving_inputs", "write_miso_model", "joint_fit_wanted",
+           "fit_and_write_miso"]
 
 #: bins whose input power (trace of S_uu) is at least this fraction of the strongest bin's are fitted
 BIN_THRESHOLD = 1e-3
@@ -267,8 +268,9 @@ def _periodic_response(data, inputs, period: int):
     None when the records are too few or too alike to separate the inputs on the lines.
 
     The coherence of each path and line is ``snr / (1 + snr)`` with ``snr = |G|^2 / var G``, the variance from
-    the output's spread over the periods (the noise), through ``(U^H U)^-1``: the fit then weighs each line
-    by its standard deviation."""
+    the output's spread over the periods (the noise) or, with more records than inputs, about the joint
+    solution (noise and nonlinear distortion), through ``(U^H U)^-1``: the fit then weighs each line by its
+    standard deviation."""
     n_in = len(inputs)
     us, ys, noise = [], [], []
     for u, y in data:
@@ -292,6 +294,11 @@ def _periodic_response(data, inputs, period: int):
         return None
     g = np.stack([np.linalg.lstsq(a[i], yy[:, lines[i]], rcond=None)[0] for i in range(lines.size)])
     var_y = np.mean(np.stack(noise), axis=0)[lines]
+    if len(data) > n_in:
+        # more records than inputs: the spread about the joint solution is the noise *and* the nonlinear
+        # distortion (periodic, so the periods cannot see it), the larger of the two kept
+        fit_res = yy[:, lines].T - np.einsum("lri,li->lr", a, g)
+        var_y = np.maximum(var_y, np.sum(np.abs(fit_res) ** 2, axis=1) / (len(data) - n_in))
     inv = np.linalg.inv(np.conj(np.transpose(a, (0, 2, 1))) @ a)
     var_g = np.maximum(var_y[:, None] * np.real(np.diagonal(inv, axis1=1, axis2=2)), 1e-300)
     snr = np.abs(g) ** 2 / var_g
@@ -532,3 +539,44 @@ def write_miso_model(model_path, fit: MisoFit) -> dict:
     check_model(model, str(path))
     write_json_atomic(path, model)
     return model
+
+
+def joint_fit_wanted(data_paths, *, from_axis=None, input_col=None, kind: str = "auto") -> bool:
+    """Whether ``fit-dynamics DATA...`` makes the joint fit: no single path asked for (``from_axis``,
+    ``input_col``), a time-domain kind (``auto`` or ``broadband``), and a first file in which several inputs
+    ``u_<name>`` move.  A file that cannot be read as a table is left to the single-path fit (its message)."""
+    if from_axis is not None or input_col is not None or kind not in ("auto", "broadband"):
+        return False
+    paths = [data_paths] if isinstance(data_paths, (str, os.PathLike)) else list(data_paths)
+    if not paths:
+        return False
+    try:
+        return len(moving_inputs(paths[0])) > 1
+    except InputError:
+        return False
+
+
+def fit_and_write_miso(data_paths, axis: str, model_path, *, validate_paths=(), plot_dir=None, **options) -> MisoFit:
+    """:func:`fit_miso_files`, then :func:`write_miso_model` (the ``fit-dynamics`` command's joint fit).
+
+    Raises
+    ------
+    InputError
+        ``validate_paths`` or ``plot_dir`` given (not made for a joint fit), or as :func:`fit_miso_files`;
+        MODEL.json is not touched then.
+    """
+    if validate_paths:
+        raise InputError("--validate is not made for a joint fit of several inputs; hold a realisation out and "
+                         "compare it with the model instead")
+    if plot_dir is not None:
+        raise InputError("--plot is not made for a joint fit of several inputs")
+    path = Path(model_path)
+    if path.is_dir():
+        raise InputError(f"cannot write the model to {path}: it is a directory")
+    if path.exists():
+        from piezo_ident.io.modelfile import load_model
+
+        load_model(path)            # a foreign file is refused before the fit, not after it
+    fit = fit_miso_files(data_paths, axis, **options)
+    write_miso_model(path, fit)
+    return fit
