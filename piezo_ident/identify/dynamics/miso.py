@@ -145,7 +145,8 @@ def _sampled(dynamics, delay_s: float, ts: float):
 # --------------------------------------------------------------------------- the fit
 
 def fit_miso(records: list, axis: str, sample_time_s: float, *, n_zeros: int | None = None,
-             n_poles: int | None = None, skip_samples: int = 0, sources=()) -> MisoFit:
+             n_poles: int | None = None, orders: dict | None = None, skip_samples: int = 0,
+             sources=()) -> MisoFit:
     """Fit every path into ``axis`` jointly from records with several moving inputs (module docstring).
 
     Parameters
@@ -158,6 +159,8 @@ def fit_miso(records: list, axis: str, sample_time_s: float, *, n_zeros: int | N
     sample_time_s : float
     n_zeros, n_poles : int, optional
         Force the orders of the direct path (the others are chosen from the data).
+    orders : dict, optional
+        ``{input axis: (n_zeros, n_poles)}``: force the orders of these paths (any path, the direct one too).
     skip_samples : int
         Samples at the start of each record left out of the cost (a record that does not start at rest).
     sources : sequence of str
@@ -179,7 +182,8 @@ def fit_miso(records: list, axis: str, sample_time_s: float, *, n_zeros: int | N
 
     inputs, data = _check_records(records, skip_samples)
     ts = float(sample_time_s)
-    starts = _starts(data, inputs, axis, ts, n_zeros, n_poles)
+    forced = {axis: (n_zeros, n_poles), **(orders or {})}
+    starts = _starts(data, inputs, ts, forced)
     forms = [s[0] for s in starts]
     theta0 = np.concatenate([np.append(th, dly / ts) for _, th, dly, _ in starts])
     lo = np.concatenate([np.append(b[0], 0.0) for _, _, _, b in starts])
@@ -215,7 +219,7 @@ def _check_records(records, skip: int):
     return inputs, data
 
 
-def _starts(data, inputs, axis, ts, n_zeros, n_poles) -> list:
+def _starts(data, inputs, ts, forced: dict) -> list:
     """Per input: ``(form, theta, delay_s, (lower, upper))`` from its path's fitted frequency response."""
     from piezo_ident.identify.dynamics.frequency import (MAX_POLE_TIMES_TS, POLE_BAND_FACTOR,
                                                          fit_frequency_response)
@@ -224,13 +228,13 @@ def _starts(data, inputs, axis, ts, n_zeros, n_poles) -> list:
     f, g, coh = mimo_frequency_response(data, inputs, ts)
     out = []
     for k, a in enumerate(inputs):
-        forced = (n_zeros, n_poles) if a == axis else (None, None)
+        nz, npl = forced.get(a, (None, None))
         try:
             est = fit_frequency_response(f, g[:, k], coherence=None if coh is None else coh[:, k],
-                                         n_zeros=forced[0], n_poles=forced[1], sample_time_s=ts,
+                                         n_zeros=nz, n_poles=npl, sample_time_s=ts,
                                          sampled=True, max_delay_s=MAX_DELAY_SAMPLES * ts)
         except (FitError, InputError) as exc:
-            raise FitError(f"the path U_{a} -> {axis}: its frequency response cannot be fitted ({exc})") from None
+            raise FitError(f"the path from U_{a}: its frequency response cannot be fitted ({exc})") from None
         omega_ref = float(np.sqrt(2 * np.pi * f[0] * 2 * np.pi * f[-1]))
         form, theta = RationalForm.from_roots(est.dynamics.zeros, est.dynamics.poles, omega_ref)
         bounds = form.bounds(2 * np.pi * f[0] / 100.0, min(POLE_BAND_FACTOR * 2 * np.pi * f[-1],

@@ -1,0 +1,164 @@
+"""The joint (MISO) broadband fits against a 28-state linear model fitted to the same data (issue #20).
+
+The data: a simulated three-axis stage (``tests/_axes_devices.py``: hysteresis on every path, different
+dynamics per axis, six cross paths of 3-9 %, 20 nm sensor noise), random-phase multisines of 1 V on all three
+inputs at once (uncorrelated: independent phases per input and per realisation, the plan's lines 2.5 Hz to
+2 kHz, faded in from rest over one period, then ``--periods`` periods); ``--fit`` realisations to fit, one more
+held out.
+
+- **MISO**: per output, :func:`piezo_ident.identify.dynamics.miso.fit_miso` on the fitted realisations (every
+  path into it jointly, orders from the data).
+- **Baseline**: one 3-input 3-output state-space model of 28 states by subspace identification (PO-MOESP:
+  the LQ factor of the block-Hankel matrices of past inputs and outputs as instruments, ``--horizon`` block
+  rows; A and C from the extended observability matrix; B by linear least squares of the outputs on the
+  inputs' state responses, with an initial state and an output offset per realisation).
+
+Both predict the held-out realisation from rest (its first 0.04 s are at rest); the error is the RMS of
+measured minus predicted output after removing its mean (an output offset neither model can know: the
+hysteresis state at the start), over every sample.  A linear model cannot explain the hysteresis'
+distortion of a 1 V multisine: both errors sit above the 20 nm noise.
+
+    python benchmarks/bench_miso.py [--fit 6] [--periods 4] [--seed 1] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+N_STATES = 28
+
+
+def moesp(records: list, n_states: int, horizon: int):
+    """``(A, C)`` of an ``n_states`` model from ``[(U (N, m), Y (N, l))]`` by PO-MOESP (Verhaegen, 1994)."""
+    blocks = []
+    for u, y in records:
+        m, l, i = u.shape[1], y.shape[1], horizon
+        j = u.shape[0] - 2 * i + 1
+
+        def hankel(x, start):
+            return np.vstack([x[start + r:start + r + j].T for r in range(i)])
+
+        blocks.append(np.vstack([hankel(u, i), hankel(u, 0), hankel(y, 0), hankel(y, i)]))
+    h = np.hstack(blocks)
+    r = np.linalg.qr(h.T, mode="r")
+    low = r.T
+    im, ip = i * m, i * (m + l)
+    l32 = low[im + ip:, im:im + ip]
+    left, s, _ = np.linalg.svd(l32, full_matrices=False)
+    gamma = left[:, :n_states] * np.sqrt(s[:n_states])
+    c = gamma[:l]
+    a = np.linalg.lstsq(gamma[:-l], gamma[l:], rcond=None)[0]
+    return a, c
+
+
+def _state_regressors(a, c, u):
+    """Per sample, the outputs' regressors on vec(B) (column-major), ``(N, l, n m)``, and on x0, ``(N, l, n)``."""
+    n, m = a.shape[0], u.shape[1]
+    s = np.zeros((n, n * m))
+    p = c.copy()
+    eye = np.eye(n)
+    rb = np.empty((u.shape[0], c.shape[0], n * m))
+    rx = np.empty((u.shape[0], c.shape[0], n))
+    for k in range(u.shape[0]):
+        rb[k] = c @ s
+        rx[k] = p
+        s = a @ s + np.kron(u[k][None, :], eye)
+        p = p @ a
+    return rb, rx
+
+
+def fit_baseline(records, n_states: int = N_STATES, horizon: int = 24):
+    """A, B, C (D = 0: the sensor reads before the new input) of the subspace model."""
+    a, c = moesp(records, n_states, horizon)
+    n, m, l = a.shape[0], records[0][0].shape[1], c.shape[0]
+    rows, rhs, n_rec = [], [], len(records)
+    for r, (u, y) in enumerate(records):
+        rb, rx = _state_regressors(a, c, u)
+        for o in range(l):
+            x0 = np.zeros((u.shape[0], n * n_rec))
+            x0[:, r * n:(r + 1) * n] = rx[:, o]
+            off = np.zeros((u.shape[0], l * n_rec))
+            off[:, r * l + o] = 1.0
+            rows.append(np.hstack([rb[:, o], x0, off]))
+            rhs.append(y[:, o])
+    theta = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    b = theta[:n * m].reshape(m, n).T
+    return a, b, c
+
+
+def predict_baseline(model, u):
+    from scipy.signal import dlsim
+
+    a, b, c = model
+    _, y, _ = dlsim((a, b, c, np.zeros((c.shape[0], b.shape[1])), 1.0), u)
+    return y
+
+
+def centred_rms(e) -> float:
+    e = np.asarray(e) - np.mean(e)
+    return float(np.sqrt(np.mean(e ** 2)))
+
+
+def main(argv=None) -> int:
+    from _axes_devices import multisine_realisations, stage
+
+    from piezo_ident.identify.dynamics.miso import fit_miso
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--fit", type=int, default=6)
+    ap.add_argument("--periods", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--horizon", type=int, default=24)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    dev = stage()
+    axes = dev.axes
+    recs = multisine_realisations(dev, args.fit + 1, seed=args.seed, periods=args.periods)
+    fit_recs, (u_out, m_out) = recs[:args.fit], recs[args.fit]
+    out = {"outputs": {}, "n_states_baseline": N_STATES, "realisations_fitted": args.fit,
+           "samples_per_realisation": int(u_out[axes[0]].size)}
+    t0 = time.perf_counter()
+    model = fit_baseline([(np.column_stack([u[a] for a in axes]), np.column_stack([m[a] for a in axes]))
+                          for u, m in fit_recs], N_STATES, args.horizon)
+    out["baseline_fit_s"] = time.perf_counter() - t0
+    out["baseline_stable"] = bool(np.max(np.abs(np.linalg.eigvals(model[0]))) < 1.0)
+    y_base = predict_baseline(model, np.column_stack([u_out[a] for a in axes]))
+    miso_s = 0.0
+    steady = 200 + int(round(0.4 / dev.sample_time_s))      # after the rest and the fade-in period
+    for k, o in enumerate(axes):
+        t0 = time.perf_counter()
+        fit = fit_miso([(u, m[o]) for u, m in fit_recs], o, dev.sample_time_s)
+        miso_s += time.perf_counter() - t0
+        states = sum(e.orders["poles"] for e in fit.paths.values())
+        e_miso, e_base = m_out[o] - fit.predict(u_out), m_out[o] - y_base[:, k]
+        out["outputs"][o] = {"miso_rms_nm": 1e3 * centred_rms(e_miso), "baseline_rms_nm": 1e3 * centred_rms(e_base),
+                             "miso_steady_rms_nm": 1e3 * centred_rms(e_miso[steady:]),
+                             "baseline_steady_rms_nm": 1e3 * centred_rms(e_base[steady:]),
+                             "miso_poles": {a: e.orders["poles"] for a, e in fit.paths.items()},
+                             "miso_states": states, "noise_nm": 1e3 * dev.noise_std_um[o]}
+    out["miso_fit_s"] = miso_s
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"held-out realisation, RMS error after removing its mean (nm); {args.fit} realisations fitted, "
+              f"{out['samples_per_realisation']} samples each")
+        print(f"{'output':8s} {'MISO':>8s} {'28-state':>9s} {'MISO':>8s} {'28-state':>9s} {'noise':>6s}  MISO poles per path")
+        print(f"{'':8s} {'all samples':>18s} {'steady periods':>18s}")
+        for o, r in out["outputs"].items():
+            print(f"{o:8s} {r['miso_rms_nm']:8.2f} {r['baseline_rms_nm']:9.2f} {r['miso_steady_rms_nm']:8.2f} "
+                  f"{r['baseline_steady_rms_nm']:9.2f} {r['noise_nm']:6.1f}  {r['miso_poles']}")
+        print(f"fit time: MISO {miso_s:.1f} s (3 outputs), 28-state subspace {out['baseline_fit_s']:.1f} s "
+              f"(stable: {out['baseline_stable']})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
