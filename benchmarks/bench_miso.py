@@ -18,7 +18,7 @@ measured minus predicted output after removing its mean (an output offset neithe
 hysteresis state at the start), over every sample.  A linear model cannot explain the hysteresis'
 distortion of a 1 V multisine: both errors sit above the 20 nm noise.
 
-    python benchmarks/bench_miso.py [--fit 6] [--periods 4] [--seed 1] [--json]
+    python benchmarks/bench_miso.py [--fit 6] [--periods 4] [--seed 1] [--amplitude 1] [--linear] [--json]
 """
 
 from __future__ import annotations
@@ -117,11 +117,22 @@ def main(argv=None) -> int:
     ap.add_argument("--periods", type=int, default=4)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--horizon", type=int, default=24)
+    ap.add_argument("--amplitude", type=float, default=1.0, help="multisine amplitude in V")
+    ap.add_argument("--linear", action="store_true",
+                    help="the stage with every hysteresis replaced by its gain (a linear device)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     dev = stage()
+    if args.linear:
+        from dataclasses import replace
+
+        from piezo_ident.models.hysteresis import PIModel
+
+        dev = replace(dev, paths={k: replace(p, hysteresis=PIModel(radii=[0.0], weights=[p.hysteresis.weights.sum()]))
+                                  for k, p in dev.paths.items()})
     axes = dev.axes
-    recs = multisine_realisations(dev, args.fit + 1, seed=args.seed, periods=args.periods)
+    recs = multisine_realisations(dev, args.fit + 1, seed=args.seed, periods=args.periods,
+                                  amplitude_v=args.amplitude)
     fit_recs, (u_out, m_out) = recs[:args.fit], recs[args.fit]
     out = {"outputs": {}, "n_states_baseline": N_STATES, "realisations_fitted": args.fit,
            "samples_per_realisation": int(u_out[axes[0]].size)}

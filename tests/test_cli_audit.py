@@ -334,7 +334,8 @@ def _data(work, command, ax="y"):
 
 @pytest.mark.parametrize("command", ["fit-dynamics", "fit-hysteresis"])
 @pytest.mark.parametrize("extra,needle", [
-    (["--axis", "x"], "--axis"),
+    (["--axis", "1x"], "--axis"),
+    (["--axis", "x"], "no column 'u_x'"),          # any name is an axis; this recording has none of x
     (["--axis", "y", "--bogus"], "--bogus"),
     (["--axis", "y", "--output-unit", "inch"], "--output-unit"),
     (["--axis", "y", "--input-col", "volts"], "volts"),
@@ -738,7 +739,7 @@ def test_real_process_bad_input(script, work, tmp_path):
         (["fit-dynamics", tmp_path / "nope.csv", "--axis", "y", "-o", target], "does not exist"),
         (["fit-dynamics", work["dir"] / "nonnumeric.csv", "--axis", "y", "-o", target, "--json"], "row 50"),
         (["synth-imc", target, "--settling-time", "nan", "-o", tmp_path / "c.json"], "positive"),
-        (["fit-dynamics", STEP["y"], "--axis", "x", "-o", target], "--axis"),
+        (["fit-dynamics", STEP["y"], "--axis", "1x", "-o", target], "--axis"),
         (["no-such-command"], "no such command"),
     ]
     for args, needle in cases:
