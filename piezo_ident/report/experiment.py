@@ -30,8 +30,8 @@ def figure_plan_signals(plan, recordings: dict, axis: str, out_png) -> Path:
     ----------
     plan : Plan
     recordings : dict
-        ``{file: Recording}`` with ``u_y``, ``u_z``, ``y``, ``z`` (missing files are left empty).
-    axis : {'y', 'z'}
+        ``{file: Recording}`` with ``u_<axis>`` and ``<axis>`` of every axis (missing files are left empty).
+    axis : str
         The driven input.
     out_png : path-like
 
@@ -40,7 +40,7 @@ def figure_plan_signals(plan, recordings: dict, axis: str, out_png) -> Path:
     Path
     """
     plt = pyplot()
-    other = "z" if axis == "y" else "y"
+    others = [b for b in plan.inputs if b != axis]
     exps = [e for e in plan.experiments if e.axis == axis]
     # a fixed layout: constrained layout measured every tick label of the twelve panels (seconds per figure)
     fig, axs = plt.subplots(3, len(exps), figsize=(3.6 * len(exps), 7.5), squeeze=False)
@@ -56,9 +56,13 @@ def figure_plan_signals(plan, recordings: dict, axis: str, out_png) -> Path:
         t = rec.time_s
         sl = _thin(t.size)
         top.plot(t[sl], rec[f"u_{axis}"][sl], lw=0.6, color="k", label=f"U_{axis}")
-        top.plot(t[sl], rec[f"u_{other}"][sl], lw=0.8, color="0.6", label=f"U_{other} (held)")
+        for other in others:
+            top.plot(t[sl], rec[f"u_{other}"][sl], lw=0.8, color="0.6", label=f"U_{other} (held)")
         mid.plot(t[sl], rec[axis][sl], lw=0.6, color="C0")
-        bot.plot(t[sl], rec[other][sl], lw=0.6, color="C3")
+        for n, other in enumerate(others):
+            bot.plot(t[sl], rec[other][sl], lw=0.6, color=f"C{3 + n}", label=other)
+        if not others:
+            bot.text(0.5, 0.5, "no other axis", ha="center", va="center", transform=bot.transAxes, color="0.5")
         wiped = exp.details.get("memory_wiped_s")
         if wiped is not None:
             for a in (top, mid, bot):
@@ -74,15 +78,19 @@ def figure_plan_signals(plan, recordings: dict, axis: str, out_png) -> Path:
         first = col == 0
         top.set_ylabel("input [V]", fontsize=10 if first else 8)
         mid.set_ylabel(f"{axis} [µm]" + (" (direct)" if first else ""), fontsize=10 if first else 8)
-        bot.set_ylabel(f"{other} [µm]" + (" (coupling)" if first else ""), fontsize=10 if first else 8)
+        bot.set_ylabel(f"{', '.join(others) or 'other'} [µm]" + (" (coupling)" if first else ""),
+                       fontsize=10 if first else 8)
         if first:
             top.legend(fontsize=7, loc="upper right")
+            if len(others) > 1:
+                bot.legend(fontsize=7, loc="upper right")
         for a in (top, mid, bot):
             a.set_xlabel("t [s]", fontsize=10 if a is bot else 8)
             a.grid(alpha=0.3)
             a.tick_params(labelsize=7)
-    fig.suptitle(f"Experiments on U_{axis} (U_{other} held at {plan.operating_voltage_v[other]:g} V): "
-                 f"planned input, recorded outputs", fontsize=11)
+    held = ", ".join(f"U_{b} held at {plan.operating_voltage_v[b]:g} V" for b in others)
+    fig.suptitle(f"Experiments on U_{axis}" + (f" ({held})" if held else "") + ": planned input, recorded outputs",
+                 fontsize=11)
     return save_figure(fig, out_png)
 
 
