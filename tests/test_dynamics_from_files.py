@@ -60,5 +60,7 @@ def test_bad_files_are_refused_before_fitting(tmp_path, monkeypatch):
         fit_axis_dynamics(STEP_Y, "y", validate_paths=[tmp_path / "missing.csv"])
     with pytest.raises(InputError, match="at least one step recording"):
         fit_axis_dynamics([], "y")
-    with pytest.raises(InputError, match="'x'"):
+    with pytest.raises(InputError, match="no column 'u_x'"):        # any name is an axis: not this file's
         fit_axis_dynamics(STEP_Y, "x")
+    with pytest.raises(InputError, match="'1x'"):
+        fit_axis_dynamics(STEP_Y, "1x")
