@@ -397,7 +397,7 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
         recs = []
         for e in holds:
             rec = recordings[e.file]
-            x = fast_model.noiseless_output({a: rec[f"u_{a}"] for a in ("y", "z")})
+            x = fast_model.noiseless_output({a: rec[f"u_{a}"] for a in fast_model.axes})
             recs.append(HoldRecord(e.file, x[ax], rec[ax], plan.sample_time_s))
         fit = fit_creep(recs)
         sec = doc["axes"][ax]
