@@ -27,17 +27,22 @@ TS = 2e-4
 
 @settings(max_examples=40, deadline=None)
 @given(m=st.integers(20, 3000), k=st.integers(1, 25), spread=st.floats(0.0, 6.0), seed=st.integers(0, 2**31 - 1))
-def test_r_factor_is_the_r_of_householder_qr(m, k, spread, seed):
-    """|R| equals LAPACK's up to the rows' signs; RᵀR = AᵀA; R[0, 0] >= 0 (columns of norms over 10^spread)."""
+def test_compiled_householder_r_is_the_r_of_lapacks_qr(m, k, spread, seed):
+    """The starts' compiled QR: |R| equals LAPACK's up to the rows' signs; RᵀR = AᵀA; R[0, 0] >= 0 (columns
+    of norms over 10^spread); the library R factor of the step fit has R[0, 0] >= 0 and leaves A alone."""
     from scipy.linalg import qr
 
     k = min(k, m)
     rng = np.random.default_rng(seed)
     a = rng.normal(size=(m, k)) * 10.0 ** rng.uniform(-spread, spread, k)
-    t = r_factor(a)
+    keep = a.copy()
+    lib = r_factor(a)
+    np.testing.assert_array_equal(a, keep)
+    t = householder_r(np.array(a.T, order="C"))
     ref = qr(a, mode="r")[0][:k]
     scale = np.linalg.norm(a, axis=0)
-    assert t[0, 0] >= 0.0
+    assert t[0, 0] >= 0.0 and lib[0, 0] >= 0.0 and lib.shape == (k, k)
+    np.testing.assert_allclose(np.abs(lib) / scale, np.abs(ref) / scale, atol=1e-12)
     assert np.allclose(np.tril(t, -1), 0.0)
     np.testing.assert_allclose(np.abs(t) / scale, np.abs(ref) / scale, atol=1e-12)
     np.testing.assert_allclose((t.T @ t) / np.outer(scale, scale), (a.T @ a) / np.outer(scale, scale), atol=1e-12)
@@ -113,42 +118,6 @@ def test_levenberg_marquardt_on_n_plus_1_rows_lands_where_the_full_problem_does(
     assert np.all(np.abs(comp.x - full.x) <= 1e-3 * sigma + 1e-9 * np.abs(full.x))
 
 
-@settings(max_examples=60, deadline=None)
-@given(m=st.integers(1, 2000), k=st.integers(1, 20), seed=st.integers(0, 2**31 - 1), dense=st.integers(0, 20),
-       records=st.integers(1, 3))
-def test_staircase_r_is_householder_r(m, k, seed, dense, records):
-    """Columns zero before their start (step columns of one or several records) or dense, any order, zero
-    columns: RᵀR = AᵀA, R upper triangular with R[0, 0] >= 0, |R| as LAPACK's."""
-    from scipy.linalg import qr
-
-    from piezo_ident.identify.dynamics.compressed import staircase_r
-
-    k = min(k, m)                                # the kernel's contract: m >= k
-    rng = np.random.default_rng(seed)
-    a = rng.normal(size=(m, k)) * 10.0 ** rng.uniform(-3, 3, k)
-    bounds = np.sort(rng.integers(0, m + 1, records - 1))
-    edges = np.r_[0, bounds, m]
-    for c in range(min(dense, k), k):            # the rest: a step in one record, zero before it and after the record
-        r = rng.integers(records)
-        lo, hi = edges[r], edges[r + 1]
-        start = rng.integers(lo, hi + 1)
-        a[:start, c] = 0.0
-        a[hi:, c] = 0.0
-    at = np.array(a.T, order="C")
-    keep = at.copy()
-    t = staircase_r(at)
-    np.testing.assert_array_equal(at, keep)
-    scale = np.linalg.norm(a, axis=0)
-    scale[scale == 0.0] = 1.0
-    assert t[0, 0] >= 0.0
-    assert np.all(np.tril(t, -1) == 0.0)
-    np.testing.assert_allclose((t.T @ t) / np.outer(scale, scale), (a.T @ a) / np.outer(scale, scale), atol=1e-12)
-    ref = qr(a, mode="r")[0][:k]
-    # with a rank-deficient A (zero columns, a step on the last row) R's rows are not unique: compare full rank
-    if np.all(np.abs(np.diag(ref)) > 1e-9 * scale):
-        np.testing.assert_allclose(np.abs(t) / scale, np.abs(ref) / scale, atol=1e-11)
-
-
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), nz=st.integers(0, 2), n_steps=st.integers(1, 4))
 def test_compiled_linear_start_is_the_numpy_one(seed, nz, n_steps):
@@ -198,13 +167,11 @@ def test_linear_start_kernel_says_rank_deficient_and_not_finite():
     assert _linear_start(rt, ct, y, y, w2, starts, w2_sum)[0] == _NOT_FINITE
 
 
-def test_the_qr_kernels_refuse_fewer_rows_than_columns():
-    from piezo_ident.identify.dynamics.compressed import staircase_r
-
-    at = np.ones((5, 3))
-    for kernel in (householder_r, staircase_r):
-        with pytest.raises(ValueError, match="rows"):
-            kernel(at.copy())
+def test_the_r_factors_refuse_fewer_rows_than_columns():
+    with pytest.raises(ValueError, match="rows"):
+        householder_r(np.ones((5, 3)))
+    with pytest.raises(ValueError, match="rows"):
+        r_factor(np.ones((3, 5)))
 
 
 @settings(max_examples=15, deadline=None)

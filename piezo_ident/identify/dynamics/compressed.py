@@ -10,10 +10,10 @@ problem of n + 1 rows
 
 has the same ``‖g‖``, ``J_gᵀJ_g = JᵀJ`` and ``J_gᵀg = Jᵀr`` at every point, so the optimiser takes the
 same steps (in exact arithmetic) while its own QR is of an (n+1) x n matrix instead of m x n (m is
-thousands of rows, n a dozen or two).  ``T`` is computed by Householder QR in a compiled kernel
-(:func:`householder_r`), as stable as MINPACK's own QR; the Jacobian's step columns, zero before their
-steps, are reflected only where they are not (:func:`staircase_r`: about half the work on one record; with
-several records a step column of an early record still spans the later ones' rows, and the gain is small).
+thousands of rows, n a dozen or two).  ``T`` is LAPACK's Householder QR (:func:`r_factor`,
+``scipy.linalg.qr``), as stable as MINPACK's own.  (A compiled QR that skipped the zeros before each step
+column made no whole command 2x faster: ``benchmarks/bench_numerics.py``.)  :func:`householder_r` is the
+compiled QR for the starts' small problems, called from inside their compiled kernel.
 
 References
 ----------
@@ -46,46 +46,6 @@ def householder_r(at: np.ndarray) -> np.ndarray:
         for c in range(k):
             r[0, c] = -r[0, c]
     return r
-
-
-@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-def staircase_r(at: np.ndarray) -> np.ndarray:
-    """:func:`householder_r` of ``A = at.T`` (m x k) for columns that start late: the same R (to rounding and
-    the signs of rows 1 and on), with the work of the zeros before each column's first nonzero left out.
-
-    A step column of a step fit is zero before its step.  The rows are taken in reverse order (which
-    leaves ``AᵀA`` and hence R as they are) and the columns by increasing length of what remains, so
-    that each column's Householder reflection spans only the rows where it or an earlier reflection
-    left something: ``R_p`` of the permuted columns.  ``R_p`` with its columns put back in their order is
-    ``k x k`` with the same ``AᵀA``; its own QR (:func:`householder_r`, k x k) is R.  ``at`` is not changed.
-    """
-    k, m = at.shape
-    if m < k:
-        raise ValueError("an R factor needs at least as many rows as columns")
-    length = np.empty(k, dtype=np.int64)      # rows up to the last nonzero, in reversed order
-    for c in range(k):
-        first = m
-        for i in range(m):
-            if at[c, i] != 0.0:
-                first = i
-                break
-        length[c] = m - first
-    order = np.argsort(length, kind="mergesort")
-    w = np.empty((k, m))
-    for j in range(k):
-        src = at[order[j]]
-        for i in range(m):
-            w[j, i] = src[m - 1 - i]
-    rp = np.zeros((k, k))
-    reach = 0
-    for j in range(k):
-        reach = max(reach, length[order[j]], j + 1)     # this column is zero past ``reach`` (and so are later ones' updates)
-        _reflect(w, j, min(reach, m), rp)
-    back = np.empty((k, k))                  # back[c] = column c of A's R_p, in A's order (R_p transposed)
-    for j in range(k):
-        for i in range(k):
-            back[order[j], i] = rp[i, j]
-    return householder_r(back)
 
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract"}, inline="always")
@@ -132,8 +92,23 @@ def _reflect(at, j, hi, r):
 
 
 def r_factor(a: np.ndarray) -> np.ndarray:
-    """An upper-triangular ``T`` with ``TᵀT = AᵀA`` and ``T[0, 0] >= 0`` for a tall ``A`` (m x k, m >= k)."""
-    return householder_r(np.array(a.T, order="C", dtype=float))
+    """An upper-triangular ``T`` with ``TᵀT = AᵀA`` and ``T[0, 0] >= 0`` for a tall ``A`` (m x k, m >= k).
+
+    LAPACK's Householder QR (``scipy.linalg.qr``, R only); ``a`` is not changed.
+
+    Raises
+    ------
+    ValueError
+        ``A`` has fewer rows than columns.
+    """
+    from scipy.linalg import qr
+
+    if a.shape[0] < a.shape[1]:
+        raise ValueError("an R factor needs at least as many rows as columns")
+    t = qr(a, mode="r", check_finite=False)[0][: a.shape[1]]
+    if t[0, 0] < 0.0:
+        t[0] = -t[0]
+    return t
 
 
 class CompressedProblem:
@@ -178,4 +153,4 @@ class CompressedProblem:
         at = np.empty((self.lay.size + 1, self.prob.n_rows))     # [r J] transposed, as the QR kernel takes it
         at[0] = self._r
         self.prob.jacobian(theta, self.lay, base_steps=self._steps, out_t=at[1:])
-        return staircase_r(at)[:, 1:]          # the step columns are zero before their steps
+        return r_factor(at.T)[:, 1:]

@@ -316,7 +316,10 @@ def sample_dynamics(dynamics: Dynamics, sample_time_s: float, delay_s: float = 0
 
 @dataclass
 class LMResult:
-    """Outcome of :func:`levenberg_marquardt`: the parameters, ``sum(r^2)``, and whether it converged."""
+    """Outcome of :func:`levenberg_marquardt`: the parameters, ``sum(r^2)``, and whether it converged.
+
+    ``iterations`` counts the evaluations of the residual; ``residual`` and ``jacobian`` are those at ``x``.
+    """
 
     x: np.ndarray
     cost: float
@@ -329,135 +332,56 @@ class LMResult:
 
 def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int = 100, ftol: float = 1e-10,
                         gtol: float = 1e-9) -> LMResult:
-    """Levenberg-Marquardt on the normal equations with Marquardt's diagonal scaling and box bounds.
+    """Bounded nonlinear least squares ``min sum(fun(x)^2)``: ``scipy.optimize.least_squares``.
 
-    The normal equations (one BLAS product ``J^T J``) are several times cheaper than the QR of
-    MINPACK on the 1e5-row problems of the broadband fit; the diagonal scaling keeps them
-    conditioned for parameters of order one.  A parameter at a bound whose gradient pushes
-    outward is held there.  Converged: the predicted relative decrease of the cost falls below
-    ``ftol`` or the scaled gradient below ``gtol``; otherwise ``converged`` is False and
-    ``message`` says why (the caller warns in its own words).
+    Its trust-region reflective method (a Levenberg-Marquardt-like trust region that keeps the box
+    bounds), the variables scaled by the Jacobian's column norms.  ``jac(x, r)`` is given the residual
+    ``r = fun(x)`` already computed at ``x`` (a forward-difference Jacobian starts from it).  Converged:
+    one of scipy's tolerances met (``ftol`` on the relative decrease of the cost, ``gtol`` on the
+    scaled gradient); otherwise ``converged`` is False and ``message`` says why (the caller warns in its
+    own words).  ``max_iter`` bounds the evaluations of ``fun``.
+
+    Raises
+    ------
+    FitError
+        The model cannot be evaluated at the starting point.
     """
-    x = np.asarray(x0, dtype=float).copy()
-    lo = np.full(x.size, -np.inf) if lower is None else np.asarray(lower, float)
-    hi = np.full(x.size, np.inf) if upper is None else np.asarray(upper, float)
-    x = np.minimum(np.maximum(x, lo), hi)          # np.clip's values, without its overhead in the loop below
-    with np.errstate(all="ignore"):
-        r = fun(x)
-    cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
-    if not np.isfinite(cost):
-        raise FitError("the model cannot be evaluated at the starting point")
-    with np.errstate(all="ignore"):
-        j = jac(x, r)
-    lam = 1e-3
-    for it in range(1, max_iter + 1):
-        g = j.T @ r
-        a = j.T @ j
-        diag = np.diag(a)
-        d = np.maximum(diag, 1e-12 * max(float(np.max(diag)), 1e-300))
-        free = ~(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)))
-        every = bool(free.all())
-        g_free, d_free = (g, d) if every else (g[free], d[free])
-        if np.max(np.abs(g_free) / np.sqrt(d_free * max(cost, 1e-300)), initial=0.0) < gtol:
-            return LMResult(x, cost, True, "gradient vanishes", it, r, j)
-        # what the damping loop does not change, once per iteration
-        a_free = a if every else a[np.ix_(free, free)]
-        d_diag, minus_g = np.diag(d_free), -g_free
-        while True:
-            af = a_free + lam * d_diag
-            try:
-                solved = np.linalg.solve(af, minus_g)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                if lam > 1e16:
-                    return LMResult(x, cost, False, "the normal equations are singular", it, r, j)
-                continue
-            if every:
-                step = solved
-            else:
-                step = np.zeros(x.size)
-                step[free] = solved
-            x_new = np.minimum(np.maximum(x + step, lo), hi)
-            with np.errstate(all="ignore"):
-                r_new = fun(x_new)
-            c_new = float(r_new @ r_new) if np.isfinite(r_new).all() else np.inf
-            if c_new < cost:
-                break
-            lam *= 10.0
-            if lam > 1e16:
-                # no step lowers the cost: a minimum to working precision when the gradient is small
-                small = np.max(np.abs(g_free) / np.sqrt(d_free * max(cost, 1e-300)), initial=0.0) < 1e-5
-                return LMResult(x, cost, bool(small), "no step lowers the cost", it, r, j)
-        decrease = (cost - c_new) / cost
-        x, r, cost = x_new, r_new, c_new
-        lam = max(lam / 10.0, 1e-12)
+    from scipy.optimize import least_squares
+
+    lo = np.full(len(x0), -np.inf) if lower is None else np.asarray(lower, float)
+    hi = np.full(len(x0), np.inf) if upper is None else np.asarray(upper, float)
+    x = np.minimum(np.maximum(np.asarray(x0, dtype=float), lo), hi)
+    last = {}
+
+    def residual(xk):
         with np.errstate(all="ignore"):
-            j = jac(x, r)
-        if not np.all(np.isfinite(j)):
-            return LMResult(x, cost, False, "the Jacobian is not finite", it, r, j)
-        if decrease < ftol:
-            return LMResult(x, cost, True, "the cost no longer decreases", it, r, j)
-    return LMResult(x, cost, False, f"no convergence in {max_iter} iterations", max_iter, r, j)
+            r = np.asarray(fun(xk), dtype=float)
+        last["x"], last["r"] = xk.copy(), r
+        return r
+
+    def jacobian(xk):
+        r = last["r"] if np.array_equal(xk, last.get("x")) else residual(xk)
+        with np.errstate(all="ignore"):
+            return np.asarray(jac(xk, r), dtype=float)
+
+    if not np.all(np.isfinite(residual(x))):
+        raise FitError("the model cannot be evaluated at the starting point")
+    res = least_squares(residual, x, jac=jacobian, bounds=(lo, hi), method="trf", x_scale="jac",
+                        ftol=ftol, xtol=1e-12, gtol=gtol, max_nfev=max_iter)
+    converged = res.status > 0
+    message = res.message if converged else f"no convergence in {max_iter} iterations"
+    return LMResult(res.x, float(res.fun @ res.fun), converged, message, int(res.nfev), res.fun, res.jac)
 
 
 def least_squares_qr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``argmin |a x - b|`` by Householder QR of the column-scaled ``a`` (tall, real), compiled.
+    """``argmin |a x - b|`` of a tall, real ``a``, its columns scaled to unit norm first: ``numpy.linalg.lstsq``.
 
-    LAPACK's QR and SVD of these small problems (every vector-fitting iteration) cost tens of
-    milliseconds when OpenBLAS threads compete for a loaded machine, the compiled loop a fraction
-    of one.  A column with no independent part gets a zero coefficient.
+    A column with no independent part gets the minimum-norm coefficient (zero for a zero column).
     """
     a = np.asarray(a, dtype=float)
     scale = np.linalg.norm(a, axis=0)
     scale[scale == 0] = 1.0
-    return _householder_lstsq(np.asfortranarray(a / scale), np.asarray(b, dtype=float).copy()) / scale
-
-
-@njit(cache=True, nogil=True)
-def _householder_lstsq(a, b):
-    m, n = a.shape
-    r = a.copy()
-    y = b.copy()
-    for j in range(n):
-        norm = 0.0
-        for i in range(j, m):
-            norm += r[i, j] * r[i, j]
-        norm = np.sqrt(norm)
-        if norm == 0.0:
-            continue
-        alpha = -norm if r[j, j] > 0 else norm
-        v = r[j:, j].copy()
-        v[0] -= alpha
-        vv = 0.0
-        for i in range(v.size):
-            vv += v[i] * v[i]
-        if vv == 0.0:
-            continue
-        for k in range(j, n):
-            dot = 0.0
-            for i in range(v.size):
-                dot += v[i] * r[j + i, k]
-            f = 2.0 * dot / vv
-            for i in range(v.size):
-                r[j + i, k] -= f * v[i]
-        dot = 0.0
-        for i in range(v.size):
-            dot += v[i] * y[j + i]
-        f = 2.0 * dot / vv
-        for i in range(v.size):
-            y[j + i] -= f * v[i]
-    x = np.zeros(n)
-    big = 0.0
-    for j in range(n):
-        big = max(big, abs(r[j, j]))
-    for j in range(n - 1, -1, -1):
-        if abs(r[j, j]) <= 1e-13 * big:
-            continue
-        acc = y[j]
-        for k in range(j + 1, n):
-            acc -= r[j, k] * x[k]
-        x[j] = acc / r[j, j]
-    return x
+    return np.linalg.lstsq(a / scale, np.asarray(b, dtype=float), rcond=None)[0] / scale
 
 
 def covariance(jac: np.ndarray, cost: float, n_residuals: int) -> tuple[np.ndarray, float]:
