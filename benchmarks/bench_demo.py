@@ -10,7 +10,14 @@ scipy.signal, pandas, numba, cvxpy, matplotlib.pyplot), the floor each of them p
 
 Goal (issue #10): the demo within 15 s on an idle 2-core machine.
 
-Run ``python benchmarks/bench_demo.py`` (prints a table) or call :func:`run`.
+The first run on a fresh installation (:func:`run_first`, ``--first``): numba compiles every kernel the
+first time it runs and caches it; the demo with an empty cache (``NUMBA_CACHE_DIR`` pointed at a new
+folder: what a fresh installation has) against the same demo again (the cache filled: the warm run), and
+the set-up's ``python -m piezo_ident.compile`` into another new cache followed by the demo.  Goal (issue
+19): the first demo at most 2x the warm one.
+
+Run ``python benchmarks/bench_demo.py`` (prints a table; ``--first`` the first-run comparison) or call
+:func:`run` / :func:`run_first`.
 """
 
 from __future__ import annotations
@@ -35,9 +42,9 @@ def _children_cpu() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def _timed(cmd: list[str]) -> tuple[float, float, subprocess.CompletedProcess]:
+def _timed(cmd: list[str], env: dict | None = None) -> tuple[float, float, subprocess.CompletedProcess]:
     cpu0, t0 = _children_cpu(), time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     return time.perf_counter() - t0, _children_cpu() - cpu0, proc
 
 
@@ -89,9 +96,47 @@ def run(cli: list[str], report: bool = True, repeat_baseline: int = 3) -> dict:
             "stage_ratios": {k: v / base for k, v in parts.items()}, "goal_seconds": GOAL_SECONDS}
 
 
+def run_first(cli: list[str], report: bool = True) -> dict:
+    """The demo with an empty numba cache, again with the cache it filled, and after ``python -m
+    piezo_ident.compile`` into another empty cache (module docstring); fresh processes, wall and CPU seconds.
+
+    Returns
+    -------
+    dict
+        ``cold``, ``warm``, ``compile`` (the set-up step) and ``after_compile``: each ``{"seconds",
+        "cpu_seconds"}``; ``cold_over_warm``, ``after_compile_over_warm``, ``load_before``, ``load_after``,
+        ``goal_ratio`` (2).
+    """
+    def timed(cmd, cache):
+        wall, cpu, proc = _timed(cmd, env={**os.environ, "NUMBA_CACHE_DIR": cache})
+        if proc.returncode not in (0, 1):
+            raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
+        return {"seconds": wall, "cpu_seconds": cpu}
+
+    with tempfile.TemporaryDirectory(prefix="bench_first_") as tmp:
+        demo = lambda name: cli + ["demo", "-o", str(Path(tmp) / name)] + ([] if report else ["--no-report"])
+        load_before = os.getloadavg()[0]
+        out = {"cold": timed(demo("cold"), str(Path(tmp) / "cache_a"))}
+        out["warm"] = timed(demo("warm"), str(Path(tmp) / "cache_a"))
+        out["compile"] = timed([sys.executable, "-m", "piezo_ident.compile"], str(Path(tmp) / "cache_b"))
+        out["after_compile"] = timed(demo("after"), str(Path(tmp) / "cache_b"))
+        load_after = os.getloadavg()[0]
+    out.update(cold_over_warm=out["cold"]["seconds"] / out["warm"]["seconds"],
+               after_compile_over_warm=out["after_compile"]["seconds"] / out["warm"]["seconds"],
+               load_before=load_before, load_after=load_after, goal_ratio=2.0)
+    return out
+
+
 def main() -> int:
     from run import _cli
 
+    if "--first" in sys.argv[1:]:
+        r = run_first(_cli())
+        for k in ("cold", "warm", "compile", "after_compile"):
+            print(f"{k:14s} {r[k]['seconds']:6.1f} s wall {r[k]['cpu_seconds']:6.1f} s CPU")
+        print(f"cold / warm {r['cold_over_warm']:.2f}x, after compile / warm {r['after_compile_over_warm']:.2f}x "
+              f"(goal <= {r['goal_ratio']:g}x); load {r['load_before']:.1f} -> {r['load_after']:.1f}")
+        return 0
     r = run(_cli())
     print(f"{r['name']}: {r['seconds']:.1f} s wall, {r['cpu_seconds']:.1f} s CPU, load {r['load_before']:.1f} -> "
           f"{r['load_after']:.1f} on {r['cores']} cores (goal {r['goal_seconds']:g} s idle); import floor "

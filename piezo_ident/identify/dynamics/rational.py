@@ -339,7 +339,8 @@ def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int =
     ``r = fun(x)`` already computed at ``x`` (a forward-difference Jacobian starts from it).  Converged:
     one of scipy's tolerances met (``ftol`` on the relative decrease of the cost, ``gtol`` on the
     scaled gradient); otherwise ``converged`` is False and ``message`` says why (the caller warns in its
-    own words).  ``max_iter`` bounds the evaluations of ``fun``.
+    own words).  ``max_iter`` bounds the evaluations of ``fun``; a parameter whose bounds are equal is held
+    at them.
 
     Raises
     ------
@@ -351,26 +352,37 @@ def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int =
     lo = np.full(len(x0), -np.inf) if lower is None else np.asarray(lower, float)
     hi = np.full(len(x0), np.inf) if upper is None else np.asarray(upper, float)
     x = np.minimum(np.maximum(np.asarray(x0, dtype=float), lo), hi)
+    free = lo < hi                       # a parameter with equal bounds is held at them
     last = {}
 
-    def residual(xk):
+    def full(xf):
+        xk = x.copy()
+        xk[free] = xf
+        return xk
+
+    def residual_at(xk):
         with np.errstate(all="ignore"):
             r = np.asarray(fun(xk), dtype=float)
-        last["x"], last["r"] = xk.copy(), r
+        last["x"], last["r"] = xk, r
         return r
 
-    def jacobian(xk):
-        r = last["r"] if np.array_equal(xk, last.get("x")) else residual(xk)
+    def jacobian_at(xk):
+        r = last["r"] if np.array_equal(xk, last.get("x")) else residual_at(xk)
         with np.errstate(all="ignore"):
-            return np.asarray(jac(xk, r), dtype=float)
+            j = np.asarray(jac(xk, r), dtype=float)
+        last["jx"], last["j"] = xk, j
+        return j
 
-    if not np.all(np.isfinite(residual(x))):
+    if not np.all(np.isfinite(residual_at(x))):
         raise FitError("the model cannot be evaluated at the starting point")
-    res = least_squares(residual, x, jac=jacobian, bounds=(lo, hi), method="trf", x_scale="jac",
-                        ftol=ftol, xtol=1e-12, gtol=gtol, max_nfev=max_iter)
+    res = least_squares(lambda xf: residual_at(full(xf)), x[free], jac=lambda xf: jacobian_at(full(xf))[:, free],
+                        bounds=(lo[free], hi[free]), method="trf", x_scale="jac", ftol=ftol, xtol=1e-12, gtol=gtol,
+                        max_nfev=max_iter)
+    x = full(res.x)
+    j = last["j"] if np.array_equal(x, last.get("jx")) else jacobian_at(x)
     converged = res.status > 0
     message = res.message if converged else f"no convergence in {max_iter} iterations"
-    return LMResult(res.x, float(res.fun @ res.fun), converged, message, int(res.nfev), res.fun, res.jac)
+    return LMResult(x, float(res.fun @ res.fun), converged, message, int(res.nfev), res.fun, j)
 
 
 def least_squares_qr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
