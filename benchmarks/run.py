@@ -17,8 +17,12 @@ Measured:
 - ``piezo-ident demo`` end to end and stage by stage (bench_demo.py; ``--no-report`` with ``--smoke``) against a
   fresh interpreter importing what each of its processes imports, with the machine's load.
 
-Goals: play bank within 2x of C, loop within 3x of C, ``--help`` under 0.3 s, fit-hysteresis of 1e6 samples
-under 10 s, the demo within 15 s on an idle 2-core machine.
+Goals: play bank within 2x of C, loop within 3x of C; issue 19's speed goals, each in ``goals`` with its
+baseline of the same run: ``fit-hysteresis`` on 1e5 samples, its own work in-process after its imports (a
+second run in the interpreter that ran it once) <= 0.5 s against ``pandas.read_csv`` of the recording,
+end to end <= 2 s and on 1e6 samples <= 3 s against a fresh interpreter importing what the fit imports
+(bench_hysteresis's floor), ``--help`` <= 0.1 s against ``python -c pass``, the demo (warm numba cache)
+<= 15 s against a fresh interpreter importing what each of its processes imports.
 """
 
 from __future__ import annotations
@@ -65,7 +69,66 @@ def bench_startup(repeat: int = 5) -> dict:
     base = _time_cmd([sys.executable, "-c", "pass"], repeat)
     helpt = _time_cmd(_cli() + ["--help"], repeat)
     return {"name": "cli --help", "seconds": helpt, "baseline": "python -c pass", "baseline_seconds": base,
-            "ratio": helpt / base, "goal_seconds": 0.3, "ok": helpt < 0.3}
+            "ratio": helpt / base, "goal_seconds": 0.1, "ok": helpt <= 0.1}
+
+
+_IN_PROCESS = """
+import json, sys, time
+from piezo_ident.cli.main import main
+import pandas
+
+def once():
+    try:
+        main(args={args!r}, prog_name="piezo-ident", standalone_mode=False)
+    except SystemExit as exc:
+        if exc.code:
+            raise
+once()                                   # the imports and the kernels' loading from the cache
+t0 = time.perf_counter()
+once()
+work = time.perf_counter() - t0
+t0 = time.perf_counter()
+pandas.read_csv({path!r})
+print(json.dumps({{"seconds": work, "read_seconds": time.perf_counter() - t0}}))
+"""
+
+
+def bench_in_process(path: Path, repeat: int = 3) -> dict:
+    """``fit-hysteresis`` of ``path``: its own work in-process (after its imports), against reading the file."""
+    with tempfile.TemporaryDirectory() as tmpd:
+        args = ["fit-hysteresis", str(path), "--axis", "y", "-o", str(Path(tmpd) / "model.json")]
+        best, read = float("inf"), float("inf")
+        for _ in range(repeat):
+            proc = subprocess.run([sys.executable, "-c", _IN_PROCESS.format(args=args, path=str(path))],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"fit-hysteresis in-process failed: {proc.stderr.strip()[-800:]}")
+            row = json.loads(proc.stdout.strip().splitlines()[-1])
+            best, read = min(best, row["seconds"]), min(read, row["read_seconds"])
+    return {"name": f"fit-hysteresis {path.name} in-process, after its imports", "seconds": best,
+            "baseline": "pandas.read_csv of the same file", "baseline_seconds": read, "ratio": best / read}
+
+
+def goals(result: dict, floor_seconds: float) -> list[dict]:
+    """Issue 19's speed goals (module docstring), each with its measure, its baseline and whether it is met."""
+    fits = {row["name"]: row for row in result["fits"]}
+    sine_1e5 = fits["fit-hysteresis sine_y_10V.csv.gz"]
+    sine_long = next(row for name, row in fits.items() if name.startswith("fit-hysteresis sine_long"))
+    demo = result["demo"]
+    rows = [
+        ("fit-hysteresis 1e5 samples, own work (in-process)", result["in_process"]["seconds"], 0.5,
+         result["in_process"]["baseline"], result["in_process"]["baseline_seconds"]),
+        ("fit-hysteresis 1e5 samples, end to end", sine_1e5["seconds"], 2.0,
+         "python importing what the fit imports", floor_seconds),
+        (f"fit-hysteresis {sine_long['samples']:.0e} samples, end to end", sine_long["seconds"], 3.0,
+         "python importing what the fit imports", floor_seconds),
+        ("piezo-ident --help", result["startup"]["seconds"], 0.1, "python -c pass",
+         result["startup"]["baseline_seconds"]),
+        (demo["name"] + " (warm numba cache)", demo["seconds"], 15.0, demo["baseline"], demo["baseline_seconds"]),
+    ]
+    return [{"goal": name, "seconds": secs, "goal_seconds": goal, "baseline": base, "baseline_seconds": base_s,
+             "ratio": secs / base_s, "goal_ratio": goal / base_s, "met": bool(secs <= goal)}
+            for name, secs, goal, base, base_s in rows]
 
 
 def _long_recordings(tmp: Path, n: int) -> tuple[Path, Path]:
@@ -137,11 +200,14 @@ def main(argv: list[str] | None = None) -> int:
         "closed_loop": bench_loop.run(sizes=(5_000,) if small else (5_000, 50_000, 500_000), repeat=2 if small else 5),
         "startup": bench_startup(repeat=2 if small else 5),
         "fits": bench_fits(20_000 if small else 1_000_000),
+        "in_process": bench_in_process(ROOT / "datasets" / "paper-cantilever" / "sine_y_10V.csv.gz",
+                                       repeat=1 if small else 3),
         "hysteresis_fit": {"kernel": bench_hysteresis.run_kernel(n_samples=10_000 if small else 100_000,
                                                                  repeats=3 if small else 7),
                            "cli": bench_hysteresis.run_cli(_cli(), repeat=1 if small else 3)},
         "demo": bench_demo.run(_cli(), report=not small, repeat_baseline=1 if small else 3),
     }
+    result["goals"] = goals(result, result["hysteresis_fit"]["cli"]["baseline_seconds"])
     try:
         import bench_export_c
 
@@ -152,6 +218,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result, indent=None, default=float))
     else:
         print(json.dumps(result, indent=2, default=float))
+        print(f"\n{'goal':<52} {'measured':>9} {'goal':>7} {'baseline':>9} {'ratio':>7} {'goal/base':>9}")
+        for g in result["goals"]:
+            print(f"{g['goal']:<52} {g['seconds']:8.3f}s {g['goal_seconds']:6.2f}s {g['baseline_seconds']:8.3f}s "
+                  f"{g['ratio']:6.2f}x {g['goal_ratio']:8.2f}x {'met' if g['met'] else 'MISSED'}")
     return 0
 
 

@@ -674,16 +674,21 @@ def test_demo_bad_locations(work, tmp_path):
 
 
 @pytest.mark.slow  # a demo on a quarter-length plan: 15-30 s
-def test_demo_bad_settling_time_leaves_previous_output(demo_run, small_dataset):
+def test_demo_bad_settling_time_leaves_previous_output(demo_run, small_dataset, monkeypatch):
+    import piezo_ident.pipeline
+
     out, first = demo_run
     assert first.exit_code == 0
     guards = [Guard(out / n) for n in ("model.json", "controller.json", "controller_static.json",
                                        "controller_decentralised.json")]
-    t0 = time.perf_counter()
+
+    def chain(*args, **kw):
+        raise AssertionError("an invalid spec should be refused before any fitting")
+
+    monkeypatch.setattr(piezo_ident.pipeline, "_run", chain)      # the chain's work, after the spec check
     bad(["demo", "--dataset", small_dataset, "--out", out, "--no-report", "--settling-time", "-1"])
     for g in guards:
         g.check()
-    assert time.perf_counter() - t0 < 1.0, "an invalid spec should be refused before any fitting"
 
 
 def test_demo_bad_settling_time_is_clean_bad_input(work, tmp_path):
