@@ -18,6 +18,7 @@ from __future__ import annotations
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -69,7 +70,8 @@ def compile_kernels(progress: Callable[[str], None] | None = None) -> dict[str, 
     from piezo_ident.simulate.plant import paper_cantilever
 
     say = progress or (lambda line: None)
-    with tempfile.TemporaryDirectory(prefix="piezo_ident_compile_") as tmp:
+    with tempfile.TemporaryDirectory(prefix="piezo_ident_compile_") as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")          # the short plan's fits warn of what a full plan would fix
         work = Path(tmp)
         truth = work / "truth.json"
         write_json_atomic(truth, paper_cantilever().to_model())

@@ -1,0 +1,66 @@
+"""``python -m piezo_ident.compile``: every kernel the commands meet is compiled into the cache beforehand."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from piezo_ident.compile import compiled_kernels
+
+
+def test_compiled_kernels_lists_the_packages_numba_kernels():
+    from piezo_ident.models.play import play_bank
+
+    play_bank(np.zeros(4), np.array([0.0, 1.0]))
+    kernels = compiled_kernels()
+    assert kernels["piezo_ident.models.play._play_bank"] >= 1
+    assert all(name.startswith("piezo_ident.") for name in kernels)
+    assert all(isinstance(n, int) and n >= 0 for n in kernels.values())
+
+
+# after compile: the cantilever's fit of a step, its hysteresis fit, a design and the closed loop, and the
+# resonant stage's broadband fit, each in a fresh interpreter; every kernel they call must come from the cache
+_AFTER = """
+import json, sys
+from pathlib import Path
+from piezo_ident.cli.main import main
+root = Path({root!r}) / "datasets"
+out = Path({out!r})
+for args in (["fit-dynamics", root / "paper-cantilever" / "step_y_10V.csv.gz", "--axis", "y", "-o", out / "m.json"],
+             ["fit-hysteresis", root / "paper-cantilever" / "sine_y_10V.csv.gz", "--axis", "y", "-o", out / "m.json"],
+             ["fit-dynamics", root / "resonant-stage" / "broadband_z.csv.gz", "--axis", "z", "-o", out / "r.json"]):
+    try:
+        main(args=[str(a) for a in args], prog_name="piezo-ident", standalone_mode=False)
+    except SystemExit as exc:
+        assert not exc.code, exc.code
+from numba.core.registry import CPUDispatcher
+misses = {{}}
+for name, mod in list(sys.modules.items()):
+    if name.startswith("piezo_ident.") and mod is not None:
+        for attr, obj in vars(mod).items():
+            if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == name and obj.stats.cache_misses:
+                misses[name + "." + attr] = sum(obj.stats.cache_misses.values())
+print(json.dumps(misses))
+"""
+
+
+@pytest.mark.slow  # compiles every kernel into an empty cache: a minute or more
+def test_after_compile_the_commands_compile_nothing(tmp_path):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    proc = subprocess.run([sys.executable, "-m", "piezo_ident.compile"], capture_output=True, text=True, env=env,
+                          timeout=3000)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "compiled and cached" in proc.stdout
+    assert any(p.suffix == ".nbi" for p in (tmp_path / "cache").rglob("*"))
+    proc = subprocess.run([sys.executable, "-c", _AFTER.format(root=str(root), out=str(tmp_path))],
+                          capture_output=True, text=True, env=env, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == {}
