@@ -50,10 +50,10 @@ COMMANDS = [
 _RUNNER = """
 import sys
 sys.path.insert(0, {here!r})
+from piezo_ident.cli.main import main          # first: it sets the BLAS threads before numpy is imported
 if {handwritten!r}:
     import handwritten_numerics
     handwritten_numerics.install()
-from piezo_ident.cli.main import main
 main(args={args!r}, prog_name="piezo-ident")
 """
 

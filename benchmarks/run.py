@@ -84,28 +84,29 @@ def once():
         if exc.code:
             raise
 once()                                   # the imports and the kernels' loading from the cache
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 once()
-work = time.perf_counter() - t0
+work, cpu = time.perf_counter() - t0, time.process_time() - c0
 t0 = time.perf_counter()
 pandas.read_csv({path!r})
-print(json.dumps({{"seconds": work, "read_seconds": time.perf_counter() - t0}}))
+print(json.dumps({{"seconds": work, "cpu_seconds": cpu, "read_seconds": time.perf_counter() - t0}}))
 """
 
 
 def bench_in_process(path: Path, repeat: int = 3) -> dict:
-    """``fit-hysteresis`` of ``path``: its own work in-process (after its imports), against reading the file."""
+    """``fit-hysteresis`` of ``path``: its own work in-process (after its imports; wall and CPU seconds of every
+    thread, best of ``repeat`` fresh interpreters), against reading the file with pandas in the same process."""
     with tempfile.TemporaryDirectory() as tmpd:
         args = ["fit-hysteresis", str(path), "--axis", "y", "-o", str(Path(tmpd) / "model.json")]
-        best, read = float("inf"), float("inf")
+        best, read, cpu = float("inf"), float("inf"), float("inf")
         for _ in range(repeat):
             proc = subprocess.run([sys.executable, "-c", _IN_PROCESS.format(args=args, path=str(path))],
                                   capture_output=True, text=True)
             if proc.returncode != 0:
                 raise RuntimeError(f"fit-hysteresis in-process failed: {proc.stderr.strip()[-800:]}")
             row = json.loads(proc.stdout.strip().splitlines()[-1])
-            best, read = min(best, row["seconds"]), min(read, row["read_seconds"])
-    return {"name": f"fit-hysteresis {path.name} in-process, after its imports", "seconds": best,
+            best, read, cpu = min(best, row["seconds"]), min(read, row["read_seconds"]), min(cpu, row["cpu_seconds"])
+    return {"name": f"fit-hysteresis {path.name} in-process, after its imports", "seconds": best, "cpu_seconds": cpu,
             "baseline": "pandas.read_csv of the same file", "baseline_seconds": read, "ratio": best / read}
 
 

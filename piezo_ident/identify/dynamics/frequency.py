@@ -11,7 +11,7 @@ Method, and why:
    poles fixed, K and the numerator of the asked number of zeros follow by linear least squares.
    The three best delays of the grid give the starts of step 2.
 2. **Refinement: weighted nonlinear least squares on the relative complex error** ``G(jw)/H - 1``
-   of K, D(s) and the delay jointly (Levenberg-Marquardt).  Relative error: a stage's response spans
+   of K, D(s) and the delay jointly (``scipy.optimize.least_squares``, bounded).  Relative error: a stage's response spans
    decades in magnitude and an absolute complex error would fit the low-frequency plateau and
    ignore the high-frequency decades (or, weighted by 1/f, over-weight them); the relative error
    weights each point by its own magnitude, like a log-magnitude/phase error, and its variance
@@ -539,8 +539,8 @@ class _OrderFitter:
             "band_hz": [float(d.omega[0] / (2 * np.pi)), float(d.omega[-1] / (2 * np.pi))],
             "converged": bool(res.converged), "iterations": int(res.iterations),
         }
-        method = ("frequency response: vector fitting over a grid of delays for the start, then Levenberg-Marquardt "
-                  "on the relative complex error G/H - 1" + (" (coherence-weighted)" if np.ptp(d.weight) > 0 else "")
+        method = ("frequency response: vector fitting over a grid of delays for the start, then bounded least "
+                  "squares (scipy, trust-region reflective) on the relative complex error G/H - 1" + (" (coherence-weighted)" if np.ptp(d.weight) > 0 else "")
                   + " of K, D(s) and the delay jointly" + (", the model sampled exactly (ZOH, sensor convention)"
                                                            if d.sampled else ""))
         return DynamicsEstimate(
