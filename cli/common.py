@@ -44,9 +44,31 @@ def recording_options(fn):
     return fn
 
 
+#: where ``--json`` is noted for the error wrapper (``ctx.meta`` is shared by a command's context and its group's)
+_JSON_KEY = "piezo_ident.as_json"
+
+
+def _note_json(ctx: click.Context, param: click.Parameter, value: bool) -> bool:
+    if value:
+        ctx.meta[_JSON_KEY] = True
+    return value
+
+
 def json_option(fn):
-    """``--json``: print the result summary as one JSON object on stdout."""
-    return click.option("--json", "as_json", is_flag=True, help="Print the result summary as one JSON object on stdout.")(fn)
+    """``--json``: print the result summary (or, on an error, ``{"error": "..."}``) as one JSON object on stdout."""
+    return click.option("--json", "as_json", is_flag=True, callback=_note_json,
+                        help="Print the result summary as one JSON object on stdout (on an error: "
+                             "{\"error\": \"<the sentence>\"}, the sentence also on stderr).")(fn)
+
+
+def _error_out(message: str, as_json: bool) -> None:
+    """The one way an error is said: ``Error: <message>`` on stderr, and with --json ``{"error": ...}`` on stdout."""
+    click.echo(f"Error: {message}", err=True)
+    if as_json:
+        try:
+            click.echo(json.dumps({"error": message}))
+        except OSError:                           # the standard output itself failing: stderr has said it
+            pass
 
 
 def emit(summary: dict, as_json: bool, text: str | None = None) -> None:
@@ -70,6 +92,9 @@ class PiezoGroup(click.Group):
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        # a usage error may come before --json is parsed: then the command line says whether it was given
+        words = list(sys.argv[1:] if args is None else args)
+        as_json = "--json" in words[: words.index("--")] if "--" in words else "--json" in words
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except click.exceptions.NoArgsIsHelpError as exc:
@@ -79,10 +104,10 @@ class PiezoGroup(click.Group):
             # click would print the usage block and a hint first: the house rule is one sentence
             where = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
             message = " ".join(exc.format_message().split()).rstrip(".")
-            click.echo(f"Error: {message}{where}.", err=True)
+            _error_out(f"{message}{where}.", as_json)
             sys.exit(2)
         except click.ClickException as exc:
-            exc.show()
+            _error_out(_sentence(exc.format_message()), as_json)
             sys.exit(exc.exit_code)
         except click.Abort:
             click.echo("Aborted.", err=True)
@@ -150,10 +175,14 @@ def _raised_writing_output(exc: BaseException) -> bool:
                for frame, _ in traceback.walk_tb(exc.__traceback__))
 
 
-def _fail(ctx: click.Context, message: str) -> None:
+def _sentence(message: str) -> str:
     message = " ".join(message.split())
     if not message.endswith((".", "?", "!")):
         message += "."
-    click.echo(f"Error: {message}", err=True)
+    return message
+
+
+def _fail(ctx: click.Context, message: str) -> None:
+    _error_out(_sentence(message), bool(ctx.meta.get(_JSON_KEY)))
     ctx.exit(2)
 

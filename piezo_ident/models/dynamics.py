@@ -46,8 +46,9 @@ class Dynamics:
         High-frequency factor ``k``; computed so that D(0) = 1 when omitted.
         When given it must give D(0) = 1 to 1e-9.
     delay_s : float, optional
-        Input delay in s (>= 0): the path is ``D(s) exp(-s delay_s)``.  :meth:`__call__`, :attr:`num`,
-        :attr:`den` and :meth:`to_tf` are the rational part D(s) alone; the sampled forms include the delay.
+        Input delay in s (>= 0): the path is ``D(s) exp(-s delay_s)``.  :meth:`__call__`, :attr:`num` and
+        :attr:`den` are the rational part D(s) alone; the sampled forms include the delay, :meth:`to_tf`
+        a Padé approximant of it when asked.
     extra : dict, optional
         Other keys of the model-file section (kept on a round trip).
     """
@@ -104,13 +105,31 @@ class Dynamics:
         s = np.asarray(s, dtype=complex)
         return np.polyval(self.num, s) / np.polyval(self.den, s)
 
-    def to_tf(self):
-        """D(s) as a continuous ``control.TransferFunction`` of python-control.
+    def to_tf(self, static_gain: float = 1.0, pade: int | None = None):
+        """``K D(s)``, and its delay as a Padé approximant, as a continuous ``control.TransferFunction``.
+
+        Parameters
+        ----------
+        static_gain : float
+            K, the path's static gain (output unit per V, µm/V by default): D(s) has D(0) = 1, K is kept
+            beside it by the fits (``static_gain`` of a model-file section, ``StepFit.static_gain_``,
+            ``DynamicsEstimate.static_gain``).  The default 1 gives D(s) alone.
+        pade : int, optional
+            Order N of the Padé approximant of ``exp(-s delay_s)`` (python-control's ``pade``) that
+            multiplies the result.  None leaves the delay out: a transfer function of python-control has no
+            exact delay.  A delay of 0 needs no approximant (any N gives the same result).
 
         Returns
         -------
         control.TransferFunction
-            ``num(s) / den(s)`` (:attr:`num`, :attr:`den`, descending powers of s), D(0) = 1.
+            ``K num(s) / den(s)`` (:attr:`num`, :attr:`den`, descending powers of s), static gain K,
+            times the N-th order Padé approximant of the delay when ``pade`` is given (its static gain is
+            1, so the whole has static gain K).
+
+        Raises
+        ------
+        ModelError
+            K not a finite number, or ``pade`` not a positive whole number.
 
         Notes
         -----
@@ -119,10 +138,23 @@ class Dynamics:
         model) reads the sensor before the new input, ``m_k = C x_k + D u_{k-1}``.  The two
         agree for a strictly proper D(s); for the internal model itself convert
         ``internal_model_tf(...)`` with :meth:`piezo_ident.control.discrete.DiscreteTF.to_tf`.
+        The exact delay is in the sampled forms (:meth:`sensor_tf`, :meth:`sampled`), not an approximant.
         """
         import control
 
-        return control.tf(self.num, self.den)
+        try:
+            k = float(static_gain)
+        except (TypeError, ValueError):
+            k = float("nan")
+        if not np.isfinite(k):
+            raise ModelError(f"the static gain K must be a finite number, not {static_gain!r}")
+        tf = control.tf(k * self.num, self.den)
+        if pade is None or self.delay_s == 0.0:
+            if pade is not None:
+                _check_pade(pade)
+            return tf
+        num, den = control.pade(self.delay_s, _check_pade(pade))
+        return tf * control.tf(num, den)
 
     def realisation(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """A continuous realisation ``(A, B, C, D)`` of D(s) (without the delay): a cascade of sections.
@@ -245,6 +277,12 @@ def sensor_tf_coefficients(num, den, sample_time_s: float, delay_s: float = 0.0)
                                 sample_time_s, delay_s)
     return zoh_sensor_tf_ss(*canonical_realisation(num_x, den_x, omega), poles, sample_time_s, delay_s,
                             strictly_proper=num.size < den.size)
+
+
+def _check_pade(order) -> int:
+    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 1:
+        raise ModelError(f"the Padé order of the delay must be a whole number >= 1, not {order!r}")
+    return int(order)
 
 
 def _check_sample_time(sample_time_s: float) -> None:

@@ -62,8 +62,11 @@ def plot_loops(fit, path) -> Path:
     t = np.arange(u.size) * ts
     ud = delayed(u, model.delay_samples)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.2, 1]})
-    ax1.plot(ud[first:][sl], y[first:][sl], ".", ms=1.5, color="0.55", label="measured")
-    ax1.plot(ud[first:][sl], pred[first:][sl], "-", lw=0.9, color="C0", label=f"PI model, n = {model.n_operators}")
+    # the model as a thin translucent line underneath, the measured samples on top of it: where the model is
+    # good the dots sit on the line and both show (drawn the other way round, the line hid the data)
+    ax1.plot(ud[first:][sl], pred[first:][sl], "-", lw=0.8, alpha=0.6, color="C1", zorder=2,
+             label=f"PI model, n = {model.n_operators}")
+    ax1.plot(ud[first:][sl], y[first:][sl], ".", ms=1.2, alpha=0.5, color="k", mew=0, zorder=3, label="measured")
     ax1.set_xlabel(f"input voltage (delayed {model.delay_samples} samples) [V]")
     ax1.set_ylabel(f"output {fit.axis} [µm]")
     path_name = f"U_{fit.from_axis} → {fit.axis}" if fit.from_axis else f"U_{fit.axis} → {fit.axis}"
@@ -94,9 +97,10 @@ def plot_compensated(fit, path) -> Path:
     Left: the measured output against the best straight-line reference of the
     applied voltage (the uncompensated actuator).  Right: the measured output
     against the reference ``v = H(u)`` for which the compensator H^-1 outputs
-    exactly the applied voltage ``u``, so the points show what the compensated
-    actuator does on this recording; the model-only check ``H(H^-1(v))`` for a
-    sine reference over the range is the dashed line (its max error is printed).
+    exactly the applied voltage ``u``: what the compensated actuator would do on
+    this recording, which is the fit's residual seen as linearity (the points
+    are labelled so; no compensated run was measured).  The model-only check
+    ``H(H^-1(v))`` for a sine reference over the range is printed in the title.
     """
     plt = pyplot()
     f = fit.fitter
@@ -127,15 +131,18 @@ def plot_compensated(fit, path) -> Path:
 
     sl = _thin(ys.size)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
-    for ax, ref, title in ((axes[0], ref_line, "uncompensated (best straight line)"),
-                           (axes[1], ref_comp, "with the PI compensator H⁻¹")):
+    panels = ((axes[0], ref_line, "uncompensated (best straight line)", "measured against the line",
+               "reference: best straight line of the voltage [µm]"),
+              (axes[1], ref_comp, "with the PI compensator H⁻¹, predicted from the fit", "measured against the model "
+               "H(u): the fit residual", "reference v = H(u), the model's output [µm]"))
+    for ax, ref, title, label, xlabel in panels:
         rms, mx = stats(ref)
-        # the ideal line as a wide pale band underneath, so the measured points show on top of it
+        # the ideal line as a wide pale band underneath, so the points show on top of it
         ax.plot([lo, hi], [lo, hi], color="0.8", lw=5, solid_capstyle="butt", zorder=1,
                 label="ideal: output = reference")
-        ax.plot(ref[sl], ys[sl], ".", ms=1.5, color="C0" if ax is axes[1] else "0.4", zorder=3, label="measured")
+        ax.plot(ref[sl], ys[sl], ".", ms=1.5, color="C0" if ax is axes[1] else "0.4", zorder=3, label=label)
         ax.set_title(f"{title}\nerror RMS {rms:.2f} %, max {mx:.2f} % of range", fontsize=10)
-        ax.set_xlabel("reference [µm]")
+        ax.set_xlabel(xlabel)
         ax.set_ylabel(f"output {fit.axis} [µm]")
         ax.tick_params(labelleft=True)
         ax.grid(alpha=0.3)

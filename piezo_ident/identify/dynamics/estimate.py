@@ -34,7 +34,8 @@ class DynamicsEstimate:
     static_gain, static_gain_std : float
         K and its standard deviation, output unit per V (µm/V).
     dynamics : Dynamics
-        D(s), D(0) = 1 exactly.
+        D(s), D(0) = 1 exactly, with the input delay (``dynamics.delay_s == delay_s``, as the step fit's
+        ``StepFit.dynamics_``).
     delay_s, delay_std_s : float
         The input delay in s (>= 0) and its standard deviation.
     uncertainty : dict
@@ -63,6 +64,13 @@ class DynamicsEstimate:
     sample_time_s: float | None = None
     modes: list = field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        # one convention for every fit: the Dynamics carries the delay it was fitted with
+        if self.dynamics.delay_s != float(self.delay_s):
+            d = self.dynamics
+            object.__setattr__(self, "dynamics", Dynamics(d.zeros, d.poles, d.gain, delay_s=float(self.delay_s),
+                                                          extra=d.extra))
+
     @property
     def orders(self) -> dict:
         return {"zeros": int(self.dynamics.zeros.size), "poles": int(self.dynamics.poles.size)}
@@ -74,8 +82,18 @@ class DynamicsEstimate:
 
     @property
     def delayed_dynamics(self) -> Dynamics:
-        """D(s) with its delay (``Dynamics.delay_s``): what the plant, the internal model and the loop sample."""
-        return Dynamics(self.dynamics.zeros, self.dynamics.poles, self.dynamics.gain, delay_s=self.delay_s)
+        """D(s) with its delay (``Dynamics.delay_s``): what the plant, the internal model and the loop sample.
+
+        The same object as :attr:`dynamics` (kept for the callers that name it so).
+        """
+        return self.dynamics
+
+    def to_tf(self, pade: int | None = None):
+        """The fitted path ``K D(s)`` (times a Padé approximant of order ``pade`` of its delay) for python-control.
+
+        See :meth:`piezo_ident.models.dynamics.Dynamics.to_tf`.
+        """
+        return self.dynamics.to_tf(self.static_gain, pade=pade)
 
     def order_selection(self, forced: bool = False) -> dict:
         """The candidates the orders were chosen from, in the shape of the step fit's ``order_selection``."""

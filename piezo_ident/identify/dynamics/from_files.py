@@ -84,6 +84,13 @@ class AxisDynamicsFit:
         """K in µm/V."""
         return float(self.fitter.static_gain_ if self.fitter is not None else self.estimate.static_gain)
 
+    def to_tf(self, pade: int | None = None):
+        """The fitted path ``K D(s)`` (times a Padé approximant of order ``pade`` of its delay) for python-control.
+
+        See :meth:`piezo_ident.models.dynamics.Dynamics.to_tf`.
+        """
+        return self.dynamics.to_tf(self.static_gain, pade=pade)
+
     @property
     def fit_percent(self) -> float:
         return float(self.fitter.metrics_.fit_percent if self.fitter is not None

@@ -212,6 +212,14 @@ class StepFit:
         self._check_fitted()
         return step_section(self)
 
+    def to_tf(self, pade: int | None = None):
+        """The fitted path ``K D(s)`` (times a Padé approximant of order ``pade`` of its delay) for python-control.
+
+        See :meth:`piezo_ident.models.dynamics.Dynamics.to_tf`.
+        """
+        self._check_fitted()
+        return self.dynamics_.to_tf(self.static_gain_, pade=pade)
+
     # ------------------------------------------------------------------ internals
 
     def _check_fitted(self, complete: bool = True) -> None:

@@ -259,14 +259,23 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     else:
         raise FitError("the constrained least-squares problem for the PI weights was not solved by OSQP ("
                        + "; ".join(errors) + ")")
-    x = (r_inv @ np.asarray(xi.value, dtype=float)) / scale
+    x_hat = np.asarray(xi.value, dtype=float)
+    x = (r_inv @ x_hat) / scale
     weights, offset = x[:n], float(x[n])
+    projected = 0.0
     if invertible:
-        sums = np.cumsum(weights)
-        if np.any(sums < eps * (1 - 1e-6)):
-            raise FitError(f"OSQP returned weights whose partial sums go below {eps:g} "
-                           f"(smallest {sums.min():g}); the fit is not usable")
-        weights = weights.copy()
+        # OSQP meets S_k >= eps to its tolerance, not exactly: a shortfall within it is projected onto the
+        # constraint (so that the model written is invertible with the margin eps exactly); a larger one is a
+        # solver failure.  Its stopping rule, on the normalised rows g_k xi >= h_k: a residual of at most
+        # eps_abs + eps_rel * max(|g xi|, |h|) (infinity norms), times a factor 10 for cvxpy's own rescaling.
+        # In units of S_k that is the row's norm times it.
+        rows = np.tril(np.ones((n, n))) @ to_w @ r_inv
+        row_norm = np.linalg.norm(rows, axis=1)
+        row_norm[row_norm == 0] = 1.0
+        gx = (rows / row_norm[:, None]) @ x_hat
+        reach = max(float(np.max(np.abs(gx))), float(np.max(np.abs(eps / row_norm))))
+        allowed = 10.0 * (opts["eps_abs"] + opts["eps_rel"] * reach) * row_norm
+        weights, projected = _project_partial_sums(weights, eps, allowed)
     if monotone and n > 1:
         # OSQP meets w_i >= 0 to its tolerance; make it exact (the change is below 1e-9 of w_1)
         tiny = weights[1:] < 0
@@ -275,4 +284,48 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
         weights[1:][tiny] = 0.0
     res = phi @ weights + offset - target
     return weights * unit, offset * unit, {"solver": "OSQP", "status": str(status), "attempt": len(errors) + 1,
-                                           "eps": eps * unit, "rms_residual": float(np.sqrt(np.mean(res ** 2))) * unit}
+                                           "eps": eps * unit, "rms_residual": float(np.sqrt(np.mean(res ** 2))) * unit,
+                                           "partial_sums_projected_by": projected * unit}
+
+
+def _project_partial_sums(weights: np.ndarray, eps: float, allowed: np.ndarray) -> tuple[np.ndarray, float]:
+    """Weights whose partial sums ``S_k`` are all >= ``eps`` exactly, from a solver's answer that meets it to tolerance.
+
+    The projection is in the partial sums (the constrained quantities): each ``S_k`` below ``eps`` is raised to
+    it (plus a few rounding units, so that the cumulative sum of the new weights is >= ``eps`` again in floating
+    point), the others are kept, and the weights are their differences.
+
+    Parameters
+    ----------
+    weights : numpy.ndarray, shape (n,)
+    eps : float
+        The bound (> 0).
+    allowed : numpy.ndarray, shape (n,)
+        The largest shortfall of each ``S_k`` that is the solver's tolerance (not a failure).
+
+    Returns
+    -------
+    weights : numpy.ndarray, shape (n,)
+    largest_shortfall : float
+        By how much the lowest partial sum was raised (0 when none was below ``eps``).
+
+    Raises
+    ------
+    FitError
+        A shortfall beyond ``allowed``, or (a bug) a projection that does not meet the bound.
+    """
+    sums = np.cumsum(weights)
+    short = eps - sums
+    if not np.any(short > 0):
+        return weights.copy(), 0.0
+    beyond = short > allowed
+    if np.any(beyond):
+        k = int(np.argmax(beyond))
+        raise FitError(f"OSQP returned weights whose partial sums go below {eps:g} by more than its tolerance "
+                       f"(the sum of the first {k + 1} weights is {sums[k]:g}, {short[k]:.3g} below, more than "
+                       f"{allowed[k]:.3g}); the fit is not usable")
+    raised = np.where(short > 0, np.maximum(sums, eps * (1.0 + 1e-9)), sums)
+    new = np.diff(raised, prepend=0.0)
+    if np.any(np.cumsum(new) < eps):
+        raise FitError("the projection of the PI weights onto their invertibility constraint did not meet it")
+    return new, float(np.max(short))
