@@ -18,7 +18,8 @@ UNITS = click.Choice(["m", "mm", "um", "nm"])
 
 
 def recording_options(fn):
-    """``--time-col``, ``--input-col``, ``--output-col``, ``--output-unit``, ``--sensor-gain``, ``--sample-time``.
+    """``--time-col``, ``--input-col``, ``--output-col``, ``--output-unit``, ``--sensor-gain``, ``--sample-time``,
+    ``--trust-units``.
 
     The recording options of docs/file-formats.md, recordings (:func:`piezo_ident.io.recording.load_axis_data`).
     """
@@ -38,6 +39,10 @@ def recording_options(fn):
                           "('y [V]', 'y [mV]', or a column without a unit)."),
         click.option("--sample-time", "sample_time_s", type=float, default=None, metavar="S",
                      help="Sample time in s, for files without a time column."),
+        click.option("--trust-units", is_flag=True,
+                     help="Accept a scale no piezo actuator has (a gain over 1 mm/V or under 10 nm/V, a range "
+                          "over 10 mm, over 2 kV beyond the stated voltage limits, a sample time outside "
+                          "1 us..1 s or far from the model's): refused otherwise as a likely unit mistake."),
     ]
     for opt in reversed(opts):
         fn = opt(fn)

@@ -38,7 +38,7 @@ from .common import AXIS, emit, json_option, recording_options
 @json_option
 def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate_paths, from_axis, plot_dir,
                  voltage_limits, verbose, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v, sample_time_s,
-                 as_json) -> None:
+                 trust_units, as_json) -> None:
     """Fit K, D(s) (D(0) = 1, any order) and an input delay to DATA.
 
     DATA are step recordings (one or more steps per file; all files fitted
@@ -65,7 +65,8 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate
                             validate_paths=validate_paths, time_col=time_col, input_col=input_col,
                             output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s,
                             sensor_gain_um_per_v=sensor_gain_um_per_v, kind=kind, delay=delay,
-                            voltage_limits_v=tuple(voltage_limits) if voltage_limits else None)
+                            voltage_limits_v=tuple(voltage_limits) if voltage_limits else None,
+                            trust_units=trust_units)
     doc = update_model(model_path, axis, "dynamics", fit.section, coupling_from=fit.from_axis,
                        axis_fields=fit.axis_fields())
     summary = dict(fit.summary, kind_reason=fit.kind_reason)

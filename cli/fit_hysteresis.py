@@ -35,7 +35,7 @@ from .common import AXIS, emit, json_option, recording_options
 @json_option
 def fit_hysteresis(data, axis, model_path, operators, validate_path, delay, start_s, monotone, with_dynamics,
                    from_axis, voltage_limits, plot_dir, time_col, input_col, output_col, output_unit,
-                   sensor_gain_um_per_v, sample_time_s, as_json) -> None:
+                   sensor_gain_um_per_v, sample_time_s, trust_units, as_json) -> None:
     """Fit a Prandtl-Ishlinskii hysteresis model (and its inverse) to a sine recording.
 
     Writes axes.<axis>.hysteresis of MODEL.json (axes.<axis>.coupling.<from>.hysteresis with --from-axis):
@@ -49,7 +49,7 @@ def fit_hysteresis(data, axis, model_path, operators, validate_path, delay, star
         operators=operators, delay=delay, start_s=start_s, monotone=monotone, with_dynamics=with_dynamics,
         voltage_limits_v=tuple(voltage_limits) if voltage_limits else None, time_col=time_col,
         input_col=input_col, output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s,
-        sensor_gain_um_per_v=sensor_gain_um_per_v)
+        sensor_gain_um_per_v=sensor_gain_um_per_v, trust_units=trust_units)
     figures = []
     if plot_dir is not None:
         from piezo_ident.report.hysteresis import plot_fit

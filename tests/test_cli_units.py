@@ -34,9 +34,11 @@ def bad(args, model: Path, contains: list[str]) -> str:
     before = model.read_bytes() if model.exists() else None
     res = run(list(args) + ["-o", model, "--json"])
     assert res.exit_code == 2, (res.exit_code, res.stdout, res.stderr)
-    assert "Traceback" not in res.stderr + res.stdout and res.stdout == ""
+    assert "Traceback" not in res.stderr + res.stdout
     errors = [line for line in res.stderr.splitlines() if line.startswith("Error: ")]
     assert len(errors) == 1 and errors[0].endswith("."), res.stderr
+    # --json: the same sentence as one JSON object on stdout, and nothing else there
+    assert json.loads(res.stdout) == {"error": errors[0][len("Error: "):]}, res.stdout
     for word in contains:
         assert word in errors[0], (word, errors[0])
     assert (model.read_bytes() if model.exists() else None) == before

@@ -30,8 +30,8 @@ import numpy as np
 
 from piezo_ident.errors import InputError, PiezoIdentWarning
 from piezo_ident.io.readers import check_finite, list_names, read_table
-from piezo_ident.io.units import (OUTPUT_UNITS_TO_UM, TIME_UNITS_TO_S, check_output_options, input_factor,
-                                  output_factor, split_unit, time_factor)
+from piezo_ident.io.units import (OUTPUT_UNITS_TO_UM, TIME_UNITS_TO_S, TRUST_HINT, check_output_options,
+                                  implausible_sample_time, input_factor, output_factor, split_unit, time_factor)
 
 __all__ = [
     "Recording",
@@ -177,6 +177,7 @@ def read_recording(
     input_columns: Iterable[str | int] = (),
     sensor_gain_um_per_v: float | None = None,
     min_samples: int = 2,
+    trust_units: bool = False,
 ) -> Recording:
     """Read a recording and check that it is usable.
 
@@ -210,6 +211,9 @@ def read_recording(
         unit is then taken as V.  Not together with ``output_unit``.
     min_samples : int
         Fewest samples accepted (at least 2).
+    trust_units : bool
+        Accept a time column whose sample time is outside 1 µs .. 1 s (refused otherwise, as a unit
+        mistake: :func:`piezo_ident.io.units.implausible_sample_time`).
 
     Returns
     -------
@@ -316,6 +320,9 @@ def read_recording(
     if time_raw is not None:
         time_s = time_raw if tname in table.timestamps else time_raw * t_factor
         ts = _check_time(time_s, src, tname)
+        implausible = None if trust_units else implausible_sample_time(src, tname, ts)
+        if implausible:
+            raise InputError(f"{implausible[:-1]}; {TRUST_HINT}.")
         if sample_time_s is not None and abs(ts - sample_time_s) > JITTER_TOLERANCE * sample_time_s:
             raise InputError(
                 f"Recording {src}: time column '{tname}' gives a sample time of {ts:.6g} s "
@@ -366,6 +373,7 @@ def load_axis_data(
     sensor_gain_um_per_v: float | None = None,
     min_samples: int = 16,
     require_excitation: bool = True,
+    trust_units: bool = False,
 ) -> AxisData:
     """Read the input voltage and the measured deflection of one axis.
 
@@ -388,6 +396,8 @@ def load_axis_data(
         As in :func:`read_recording`.
     require_excitation : bool
         Refuse an input that never changes (nothing to identify).
+    trust_units : bool
+        As in :func:`read_recording`.
 
     Returns
     -------
@@ -417,6 +427,7 @@ def load_axis_data(
         output_unit=output_unit,
         sensor_gain_um_per_v=sensor_gain_um_per_v,
         min_samples=min_samples,
+        trust_units=trust_units,
     )
     u = rec[in_col]
     y = rec[out_col]

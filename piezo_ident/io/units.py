@@ -344,7 +344,7 @@ def implausible_sample_time(src: str, time_col: str, sample_time_s: float) -> st
 
 def check_plausible_scale(data, gain_um_per_v: float | None = None, *, output_unit: str | None = None,
                           sensor_gain_um_per_v: float | None = None, limits=None,
-                          trust_units: bool = False) -> None:
+                          trust_units: bool = False, check_gain: bool = True) -> None:
     """Refuse a recording whose scale no piezo actuator has, naming the likely unit mistake.
 
     Parameters
@@ -360,6 +360,9 @@ def check_plausible_scale(data, gain_um_per_v: float | None = None, *, output_un
         bounds: a 10 kV amplifier is real).
     trust_units : bool
         ``--trust-units``: the user says the scale is right; nothing is checked.
+    check_gain : bool
+        Also check the static gain (False: only the input span and the output range, for a record whose
+        gain is known only once it is fitted).
 
     Raises
     ------
@@ -368,20 +371,22 @@ def check_plausible_scale(data, gain_um_per_v: float | None = None, *, output_un
     """
     if trust_units:
         return
-    msg = _scale_message(data, gain_um_per_v, output_unit, sensor_gain_um_per_v, limits)
+    msg = _scale_message(data, gain_um_per_v, output_unit, sensor_gain_um_per_v, limits, check_gain)
     if msg:
         raise InputError(f"{msg[:-1]}; {TRUST_HINT}.")
 
 
-def _scale_message(data, gain_um_per_v, output_unit, sensor_gain_um_per_v, limits) -> str | None:
+def _scale_message(data, gain_um_per_v, output_unit, sensor_gain_um_per_v, limits, check_gain=True) -> str | None:
     from pathlib import Path
 
     import numpy as np
 
     y_range = float(np.ptp(data.output_um))
     u_range = float(np.ptp(data.input_v))
-    if gain_um_per_v is None and u_range > 0:
+    if gain_um_per_v is None and u_range > 0 and check_gain:
         gain_um_per_v = y_range / u_range
+    if not check_gain:
+        gain_um_per_v = None
     covered = False
     if limits is not None and getattr(limits, "stated", False):
         lo, hi = limits.limits_v

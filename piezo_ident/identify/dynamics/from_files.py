@@ -121,7 +121,8 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
                       time_col=None, input_col=None, output_col=None, output_unit: str | None = None,
                       sample_time_s: float | None = None, sensor_gain_um_per_v: float | None = None,
                       kind: str = "auto", delay: str = "auto",
-                      voltage_limits_v: tuple[float, float] | None = None) -> AxisDynamicsFit:
+                      voltage_limits_v: tuple[float, float] | None = None,
+                      trust_units: bool = False) -> AxisDynamicsFit:
     """Fit K, D(s) and an input delay of one path to data files (the library side of ``fit-dynamics``).
 
     The kind of data decides the fit (``kind='auto'``, :mod:`piezo_ident.identify.dynamics.kinds`):
@@ -164,6 +165,10 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
         files of a plan, else ±10 V); a time recording whose input leaves the default range is refused, one
         that leaves a stated range warned about (:func:`piezo_ident.io.limits.check_input_range`).  The
         section records the input range the recordings covered (``input_range_v``).
+    trust_units : bool
+        Accept a time recording whose scale no piezo actuator has (refused otherwise, naming the likely unit
+        mistake: :func:`piezo_ident.io.units.check_plausible_scale`), or whose sample time is far from the
+        model's other sections' (:func:`piezo_ident.io.units.check_sample_time_agrees`).
 
     Returns
     -------
@@ -198,7 +203,8 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
     if axis not in ("y", "z"):
         raise InputError(f"Axis must be 'y' or 'z', not {axis!r}.")
     kw = dict(from_axis=from_axis, input_col=input_col, output_col=output_col, time_col=time_col,
-              output_unit=output_unit, sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v)
+              output_unit=output_unit, sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v,
+              trust_units=trust_units)
     records = None
     if kind != "frf":
         try:
@@ -228,21 +234,32 @@ def fit_axis_dynamics(data_paths, axis: str, *, model_path=None, from_axis: str 
     model_doc = None
     if model_path is not None and Path(model_path).exists():
         model_doc = load_model(model_path)  # refuse a foreign file before fitting, not after
+    units = dict(output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v, trust_units=trust_units)
+    replacing = f"axes.{axis}.coupling.{from_axis}.dynamics" if from_axis else f"axes.{axis}.dynamics"
     limits = _checked_limits(paths[0], records + (validation or []), from_axis or axis, voltage_limits_v,
-                             model_doc, model_path)
+                             model_doc, model_path, units, replacing)
     return _with_limits(_fit_records(records, validation, axis, from_axis, model_path, n_zeros, n_poles, kind,
-                                     delay, output_unit, sensor_gain_um_per_v), limits, records)
+                                     delay, units, limits), limits, records)
 
 
-def _checked_limits(first_path, records, in_axis, given, model_doc, model_path):
-    """The input range in use, with every recording's input checked against it (refused or warned)."""
+def _checked_limits(first_path, records, in_axis, given, model_doc, model_path, units, replacing):
+    """The input range in use, with every recording's input checked against it (refused or warned).
+
+    Before it, what a unit mistake would give (:func:`piezo_ident.io.units.check_plausible_scale` without the
+    gain, which the kind of fit decides, and :func:`piezo_ident.io.units.check_sample_time_agrees`).
+    """
     from pathlib import Path
 
     from piezo_ident.io.limits import check_input_range, stated_limits
+    from piezo_ident.io.units import check_plausible_scale, check_sample_time_agrees
 
     limits = stated_limits(first_path, in_axis, given=given, model_doc=model_doc,
                            model_name=None if model_path is None else Path(model_path).name)
     for rec in records:
+        check_plausible_scale(rec, limits=limits, check_gain=False, **units)
+        check_sample_time_agrees(model_doc, rec.sample_time_s, src=Path(rec.source).name,
+                                 time_col=rec.recording.time_col, replacing=replacing,
+                                 trust_units=units["trust_units"])
         check_input_range(rec.input_v, limits, recording=f"recording {Path(rec.source).name}", column=rec.input_col,
                           stacklevel=4)
     return limits
@@ -260,11 +277,15 @@ def _with_limits(fit: AxisDynamicsFit, limits, records) -> AxisDynamicsFit:
     return replace(fit, voltage_limits=limits)
 
 
-def _fit_records(records, validation, axis, from_axis, model_path, n_zeros, n_poles, kind, delay, output_unit,
-                 sensor_gain_um_per_v) -> AxisDynamicsFit:
-    """The step or broadband fit of time recordings (``kind`` 'auto' decides by the data)."""
+def _fit_records(records, validation, axis, from_axis, model_path, n_zeros, n_poles, kind, delay, units,
+                 limits) -> AxisDynamicsFit:
+    """The step or broadband fit of time recordings (``kind`` 'auto' decides by the data).
+
+    ``units`` are the keyword arguments of :func:`piezo_ident.io.units.check_plausible_scale` (the recording
+    options and ``trust_units``): the static gain is checked against a piezo actuator's.
+    """
     from piezo_ident.io.modelfile import name_sources
-    from piezo_ident.io.units import warn_implausible_scale
+    from piezo_ident.io.units import check_plausible_scale
 
     kinds = {}
     if kind == "auto":
@@ -283,12 +304,14 @@ def _fit_records(records, validation, axis, from_axis, model_path, n_zeros, n_po
             raise InputError("--validate takes the step recordings of a step fit; a broadband fit is checked "
                              "by its own residual (fit %, the residual-input cross-correlation)")
         reason = kinds[records[0].source].reason if kinds else "given"
-        return _fit_broadband(records[0], axis, from_axis, model_path, n_zeros, n_poles, delay, reason,
-                              auto=bool(kinds))
+        fit = _fit_broadband(records[0], axis, from_axis, model_path, n_zeros, n_poles, delay, reason,
+                             auto=bool(kinds))
+        check_plausible_scale(records[0], fit.static_gain, limits=limits, **units)
+        return fit
     reason = "; ".join(k.reason for k in kinds.values()) if kinds else "given"
     for rec in records + (validation or []):
         # a step recording's output range over its input range is the static gain, overshoot aside
-        warn_implausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v)
+        check_plausible_scale(rec, limits=limits, **units)
     result = fit_step_dynamics(records, n_zeros=n_zeros, n_poles=n_poles, coupling=from_axis is not None,
                                validate=validation, delay=delay)
     section = name_sources(result.section)     # provenance by file name, never a machine's absolute path

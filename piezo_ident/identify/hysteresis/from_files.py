@@ -118,7 +118,8 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
                         voltage_limits_v: tuple[float, float] | None = None,
                         time_col=None, input_col=None, output_col=None, output_unit: str | None = None,
                         sample_time_s: float | None = None,
-                        sensor_gain_um_per_v: float | None = None) -> AxisHysteresisFit:
+                        sensor_gain_um_per_v: float | None = None,
+                        trust_units: bool = False) -> AxisHysteresisFit:
     """Fit the hysteresis of one path from a recording file (the library side of ``fit-hysteresis``).
 
     Parameters
@@ -149,6 +150,10 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
         (:func:`piezo_ident.io.limits.check_input_range`).
     time_col, input_col, output_col, output_unit, sample_time_s, sensor_gain_um_per_v
         The recording options (docs/file-formats.md, recordings; :func:`piezo_ident.io.recording.load_axis_data`).
+    trust_units : bool
+        Accept a scale no piezo actuator has (refused otherwise, naming the likely unit mistake:
+        :func:`piezo_ident.io.units.check_plausible_scale`, a sample time far from the model's other sections:
+        :func:`piezo_ident.io.units.check_sample_time_agrees`).
 
     Returns
     -------
@@ -169,7 +174,7 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     n_ops = parse_operators(operators)
     d = parse_delay(delay)
     rec_kw = dict(time_col=time_col, input_col=input_col, output_col=output_col, output_unit=output_unit,
-                  sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v)
+                  sample_time_s=sample_time_s, sensor_gain_um_per_v=sensor_gain_um_per_v, trust_units=trust_units)
     model_doc = None
     if model_path is not None and Path(model_path).exists():
         model_doc = load_model(model_path)
@@ -189,15 +194,20 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     data = load_axis_data(data_path, axis, from_axis=from_axis, **rec_kw)
     val = load_axis_data(validate_path, axis, from_axis=from_axis, **rec_kw) if validate_path else None
     from piezo_ident.io.limits import check_input_range, input_range, stated_limits
-    from piezo_ident.io.units import warn_implausible_scale
+    from piezo_ident.io.units import check_plausible_scale, check_sample_time_agrees
 
     limits = stated_limits(data_path, from_axis or axis, given=voltage_limits_v, model_doc=model_doc,
                            model_name=None if model_path is None else Path(model_path).name)
+    replacing = f"axes.{axis}.coupling.{from_axis}.hysteresis" if from_axis else f"axes.{axis}.hysteresis"
     for rec in (data, val):
         if rec is not None:
+            # the unit mistake first: its sentence says more than "outside the range" does
+            check_plausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v,
+                                  limits=limits, trust_units=trust_units)
+            check_sample_time_agrees(model_doc, rec.sample_time_s, src=Path(rec.source).name,
+                                     time_col=rec.recording.time_col, replacing=replacing, trust_units=trust_units)
             check_input_range(rec.input_v, limits, recording=f"recording {Path(rec.source).name}",
                               column=rec.input_col)
-            warn_implausible_scale(rec, output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v)
     invertible = from_axis is None
     # the constrained solve at the end of the fit needs cvxpy: import it beside the radii search (the fit's
     # own imports from here on are not among cvxpy's)
