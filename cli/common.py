@@ -60,10 +60,38 @@ def _note_json(ctx: click.Context, param: click.Parameter, value: bool) -> bool:
 
 
 def json_option(fn):
-    """``--json``: print the result summary (or, on an error, ``{"error": "..."}``) as one JSON object on stdout."""
-    return click.option("--json", "as_json", is_flag=True, callback=_note_json,
+    """``--json``: print the result summary (or, on an error, ``{"error": "..."}``) as one JSON object on stdout.
+
+    Eager: noted before the other options are checked, so that their errors are in JSON too.
+    """
+    return click.option("--json", "as_json", is_flag=True, is_eager=True, callback=_note_json,
                         help="Print the result summary as one JSON object on stdout (on an error: "
                              "{\"error\": \"<the sentence>\"}, the sentence also on stderr).")(fn)
+
+
+def writable_file(ctx: click.Context, param: click.Parameter, value):
+    """Option callback: the file an option names can be written (checked before the command's work)."""
+    if value is not None:
+        from piezo_ident.io.files import check_output_file
+
+        check_output_file(value, _named(param))
+    return value
+
+
+def writable_folder(ctx: click.Context, param: click.Parameter, value):
+    """Option callback: the folder an option names can be written into or created (before the command's work)."""
+    if value is not None:
+        from piezo_ident.io.files import check_output_folder
+
+        check_output_folder(value, f"into {_named(param)}")
+    return value
+
+
+def _named(param: click.Parameter) -> str:
+    """How a message names the option or argument: ``--output``, ``PLAN_DIR``."""
+    if isinstance(param, click.Option):
+        return max(param.opts, key=len)
+    return param.human_readable_name
 
 
 def _error_out(message: str, as_json: bool) -> None:

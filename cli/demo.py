@@ -6,11 +6,11 @@ import time
 
 import click
 
-from .common import emit, json_option
+from .common import emit, json_option, writable_folder
 
 
 @click.command("demo")
-@click.option("-o", "--out", "out_dir", default="piezo-ident-demo", show_default=True, type=click.Path(file_okay=False),
+@click.option("-o", "--out", "out_dir", default="piezo-ident-demo", show_default=True, type=click.Path(file_okay=False), callback=writable_folder,
               metavar="DIR", help="Where model.json, controller.json and the report go.")
 @click.option("--dataset", "dataset_dir", default=None, type=click.Path(file_okay=False, exists=True), metavar="DIR",
               help="A recorded plan (plan.json and its files with y and z), e.g. datasets/paper-cantilever or your "

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .common import emit, json_option
+from .common import emit, json_option, writable_folder
 
 
 def _axes(value: str) -> tuple[str, ...]:
@@ -12,7 +12,7 @@ def _axes(value: str) -> tuple[str, ...]:
 
 
 @click.command("excite")
-@click.option("-o", "--output", "plan_dir", required=True, type=click.Path(), metavar="PLAN_DIR",
+@click.option("-o", "--output", "plan_dir", required=True, type=click.Path(), callback=writable_folder, metavar="PLAN_DIR",
               help="New (or empty) directory for the experiment files and plan.json.")
 @click.option("--sample-time", "sample_time_s", type=float, default=2e-4, show_default=True, metavar="T",
               help="Sample time of the rig in s.")

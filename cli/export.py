@@ -25,11 +25,19 @@ def export(controller_path: str, fmt: str, out_path: str, use_float: bool, as_js
       piezo_controller_step(&s, r_y, r_z, m_y, m_z, &u_y, &u_z);
     no malloc, no recursion, only <stddef.h>. Nothing is written when anything fails.
     """
+    from pathlib import Path
+
     from piezo_ident.control.controller import load_controller
     from piezo_ident.export import export_controller
+    from piezo_ident.io.files import check_output_file, check_output_folder
 
     if use_float and fmt != "c":
         raise click.UsageError("--float applies to --format c only")
+    # where it goes depends on the format (a folder for C, a file or a folder for the others): checked first
+    if fmt == "c" or Path(out_path).is_dir():
+        check_output_folder(out_path, "into --output")
+    else:
+        check_output_file(out_path, "--output")
     controller = load_controller(controller_path)
     result = export_controller(controller, fmt, out_path, float_type="float" if use_float else "double",
                                source=controller_path)

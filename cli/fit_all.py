@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import click
 
-from .common import emit, json_option
+from .common import emit, json_option, writable_file, writable_folder
 
 
 @click.command("fit-all")
 @click.argument("plan_dir", metavar="PLAN_DIR", type=click.Path())
-@click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",
+@click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False), callback=writable_file, metavar="MODEL.json",
               help="Model file to write (an existing one is merged: the fitted sections replace theirs).")
-@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
+@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), callback=writable_folder, default=None, metavar="DIR",
               help="Write figures: the recorded signals of each input, every step fit and hysteresis fit.")
 @json_option
 def fit_all(plan_dir, model_path, plot_dir, as_json) -> None:

@@ -6,13 +6,13 @@ from pathlib import Path
 
 import click
 
-from .common import AXIS, emit, json_option, recording_options
+from .common import AXIS, emit, json_option, recording_options, writable_file, writable_folder
 
 
 @click.command("fit-dynamics")
 @click.argument("data", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("--axis", type=AXIS, required=True, help="Output axis whose column is fitted.")
-@click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",
+@click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False), callback=writable_file, metavar="MODEL.json",
               help="Model file; only axes.<axis>.dynamics (or the coupling path) is replaced.")
 @click.option("--zeros", "n_zeros", type=click.IntRange(min=0), default=None,
               help="Number of zeros of D(s) [default: chosen from the data].")
@@ -26,7 +26,7 @@ from .common import AXIS, emit, json_option, recording_options
               help="Another step recording to compute the same metrics on (repeatable; step fits).")
 @click.option("--from-axis", type=AXIS, default=None,
               help="Input axis of a coupling path (e.g. --axis z --from-axis y fits U_y -> z).")
-@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
+@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), callback=writable_folder, default=None, metavar="DIR",
               help="Write figures (PNG) into DIR: the step against the model, the Bode plot against the FRF, "
                    "or a zoom and the residual spectrum of a broadband record.")
 @click.option("--voltage-limits", nargs=2, type=float, default=None, metavar="LO HI",
@@ -59,8 +59,6 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate
     from piezo_ident.identify.dynamics import fit_axis_dynamics
     from piezo_ident.io.modelfile import path_section, update_model
 
-    if plot_dir is not None:
-        Path(plot_dir).mkdir(parents=True, exist_ok=True)   # an unusable folder fails before the fit, not after
     fit = fit_axis_dynamics(data, axis, model_path=model_path, from_axis=from_axis, n_zeros=n_zeros, n_poles=n_poles,
                             validate_paths=validate_paths, time_col=time_col, input_col=input_col,
                             output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s,
@@ -74,6 +72,7 @@ def fit_dynamics(data, axis, model_path, n_zeros, n_poles, kind, delay, validate
     if plot_dir is not None:
         from piezo_ident.report.dynamics import plot_dynamics_fit
 
+        Path(plot_dir).mkdir(parents=True, exist_ok=True)   # checked writable before the fit (writable_folder)
         stem = f"dynamics_{axis}" + (f"_from_{fit.from_axis}" if fit.from_axis else "")
         figures = plot_dynamics_fit(fit, plot_dir, stem)
         summary["figures"] = [str(f) for f in figures]

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import click
 
-from .common import AXIS, emit, json_option, recording_options
+from .common import AXIS, emit, json_option, recording_options, writable_file, writable_folder
 
 
 @click.command("fit-hysteresis")
 @click.argument("data", type=click.Path(dir_okay=False))
 @click.option("--axis", type=AXIS, required=True, help="Output axis of the path.")
-@click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False),
+@click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False), callback=writable_file,
               metavar="MODEL.json", help="Model file to write into (created, or merged: only this section changes).")
 @click.option("--operators", default="15", show_default=True, metavar="N|auto",
               help="Number of play operators, or 'auto' to choose it from held-out error.")
@@ -29,7 +29,7 @@ from .common import AXIS, emit, json_option, recording_options
               help="Input range of the amplifier in V (default: MODEL.json's, else the plan's when DATA is a file of "
                    "a plan, else -10 10: an input outside it is refused); for a direct path it is stored as "
                    "axes.<axis>.voltage_limits, the limits synth-imc and validate use.")
-@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
+@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), callback=writable_folder, default=None, metavar="DIR",
               help="Write figures: measured vs model loops, compensated linearity.")
 @recording_options
 @json_option

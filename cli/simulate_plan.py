@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import click
 
-from .common import emit, json_option
+from .common import emit, json_option, writable_folder
 
 
 @click.command("simulate-plan")
-@click.argument("plan_dir", metavar="PLAN_DIR", type=click.Path())
+@click.argument("plan_dir", metavar="PLAN_DIR", type=click.Path(), callback=writable_folder)
 @click.option("--device", "device_path", required=True, type=click.Path(dir_okay=False), metavar="MODEL.json",
               help="The simulated device: a model file with both axes (e.g. a dataset's truth.json).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the sensor noise (0 or more).")

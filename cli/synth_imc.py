@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .common import emit, json_option
+from .common import emit, json_option, writable_file
 
 
 def _pct(x: float) -> str:
@@ -135,7 +135,7 @@ def _coupling_text(result) -> list[str]:
 @click.argument("model_path", metavar="MODEL.json", type=click.Path(dir_okay=False))
 @click.option("--settling-time", "settling_time_s", type=float, required=True, metavar="S",
               help="Closed-loop settling time wanted, in s (e.g. 0.02).")
-@click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False), metavar="CONTROLLER.json",
+@click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False), callback=writable_file, metavar="CONTROLLER.json",
               help="Controller file to write (docs/realtime-loop.md).")
 @click.option("--sample-time", "sample_time_s", type=float, default=None, metavar="T",
               help="Loop sample time in s (default: the model's).")

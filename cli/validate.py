@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import click
 
-from .common import json_option
+from .common import json_option, writable_folder
 
 
 @click.command("validate")
 @click.argument("controller_path", metavar="CONTROLLER.json", type=click.Path(dir_okay=False))
 @click.option("--model", "model_path", required=True, metavar="MODEL.json", type=click.Path(dir_okay=False),
               help="The model whose coupled plant (hysteresis, dynamics, coupling, sensor) is simulated.")
-@click.option("--report", "report_dir", default=None, metavar="DIR", type=click.Path(file_okay=False),
+@click.option("--report", "report_dir", default=None, metavar="DIR", type=click.Path(file_okay=False), callback=writable_folder,
               help="Write figures like paper fig. 9/10 and validation.md into DIR.")
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0), help="Seed of the sensor noise (0 or more).")
 @click.option("--settling-time", "settling_time_s", type=float, default=None, metavar="S",

@@ -31,7 +31,7 @@ from typing import Any
 
 from piezo_ident.errors import InputError, ModelError
 
-__all__ = ["atomic_path", "gzip_bytes", "json_text", "mode_from_umask", "read_json", "staged_directory",
+__all__ = ["atomic_path", "check_output_file", "check_output_folder", "gzip_bytes", "json_text", "mode_from_umask", "read_json", "staged_directory",
            "to_json_types", "write_bytes_atomic", "write_files_atomic", "write_json_atomic", "write_text_atomic"]
 
 
@@ -148,6 +148,65 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             # read-only or full disk, or a directory in the way: one sentence, the old file intact
             raise InputError(f"cannot write {path}: {exc.strerror or exc}") from exc
         raise
+
+
+# --------------------------------------------------------------------------- before the work
+
+
+def _probe(directory: Path, target: Path, what: str) -> None:
+    """Make and remove a temporary file in ``directory``: the one test of writing there that holds for every cause
+    (permissions, a read-only file system, a full disk's inodes) and every user (``os.access`` says yes to root)."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".piezo-ident-probe.", suffix=".tmp", dir=directory)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise InputError(f"cannot write {what} {target}: {exc.strerror or exc} in {directory}") from None
+
+
+def check_output_file(path: str | os.PathLike, what: str = "the output file") -> None:
+    """Refuse, before any work, a file location that :func:`atomic_path` could not write.
+
+    Its folder must exist and take a new file; the name must not be a directory.  Nothing is left behind.
+
+    Raises
+    ------
+    InputError
+        One sentence naming the file and why.
+    """
+    path = Path(path)
+    directory = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise InputError(f"cannot write {what} {path}: it is a directory")
+    if not directory.is_dir():
+        why = "is not a directory" if directory.exists() else "does not exist"
+        raise InputError(f"cannot write {what} {path}: its folder {directory} {why}")
+    _probe(directory, path, what)
+
+
+def check_output_folder(path: str | os.PathLike, what: str = "into the output folder") -> None:
+    """Refuse, before any work, a folder that :func:`staged_directory` could not write into (or create).
+
+    An existing folder must take a new file; a missing one is created later with its missing parents, so
+    its nearest existing parent must be a folder that takes one.  Nothing is created here.
+
+    Raises
+    ------
+    InputError
+        One sentence naming the folder and why.
+    """
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise InputError(f"cannot write {what} {path}: it is a file, not a folder")
+        _probe(path, path, what)
+        return
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"cannot write {what} {path}: {parent} is a file, not a folder")
+    _probe(parent, path, what)
 
 
 def _sync(file: str | os.PathLike) -> None:
