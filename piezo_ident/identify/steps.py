@@ -17,10 +17,15 @@ import numpy as np
 
 from piezo_ident.errors import InputError
 
-#: a jump of the input counts as a step when it exceeds this fraction of the input range
-STEP_FRACTION = 0.05
-#: ... and this many robust standard deviations of the sample-to-sample input noise
-STEP_NOISE_FACTOR = 10.0
+#: a change of the input level counts as a step when it exceeds this fraction of the input range (ripple on a
+#: measured input below it is not a step; an experiment's smallest step is well above it)
+STEP_FRACTION = 0.005
+#: ... and this many standard deviations of the input's noise: a step of 5 standard deviations is found, while
+#: on the median-filtered input (below) the noise alone changes the level by at most about 2.6 of them over
+#: a million samples (measured, Gaussian noise)
+STEP_NOISE_FACTOR = 3.2
+#: ... and this many quanta of a quantised input (a flicker of one quantum is not a step)
+STEP_QUANTA = 5
 #: samples needed before the first step (the baseline) and after every step
 MIN_BASELINE_SAMPLES = 5
 MIN_SEGMENT_SAMPLES = 5
@@ -93,9 +98,14 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
                start_time_s: float = 0.0) -> list[Step]:
     """Find the steps of an input column and the output levels around them.
 
-    A step is a run of consecutive sample-to-sample changes of one sign, each
-    larger than 5 % of the input range and 10 robust standard deviations of
-    the input noise, followed by at least 5 samples at the new level.
+    The input is median-filtered over 11 samples (which keeps every step, every
+    monotone slew and every level held 6 samples or more exactly, and takes
+    most of the noise off a measured input).  A step is a run of changes of
+    the filtered input of one sign (pauses of up to 5 samples inside it) whose
+    total exceeds 0.5 % of the input range, 3.2 standard deviations of the
+    input noise (robust, from the sample-to-sample changes) and 5 quanta of a
+    quantised input, followed by at least 5 samples at the new level.  So the
+    steps of a step train are found down to 5 times the input's noise.
 
     Parameters
     ----------
@@ -127,19 +137,11 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
     n = u.size
     if n < MIN_BASELINE_SAMPLES + MIN_SEGMENT_SAMPLES:
         raise InputError(f"Recording {source} has only {n} samples; a step recording needs a baseline and a settled step")
-    du = np.diff(u)
     span = float(np.ptp(u))
     if span == 0.0:
         raise InputError(f"Recording {source}: there is no step in the input column, it stays at {u[0]:.6g} V")
-    threshold = max(STEP_FRACTION * span, STEP_NOISE_FACTOR * _robust_std(du))
-    big = np.flatnonzero(np.abs(du) > threshold)
-    # group consecutive changes of one sign into one event: (first du index, last du index)
-    events: list[list[int]] = []
-    for i in big:
-        if events and i == events[-1][1] + 1 and np.sign(du[i]) == np.sign(du[events[-1][1]]):
-            events[-1][1] = int(i)
-        else:
-            events.append([int(i), int(i)])
+    threshold = max(STEP_FRACTION * span, STEP_NOISE_FACTOR * input_noise_std(u), STEP_QUANTA * estimate_quantum(u))
+    events = _level_changes(u, threshold)
     # an event needs a settled segment after it; short pulses are merged into the next event
     kept: list[tuple[int, int]] = []
     for j, (i0, i1) in enumerate(events):
@@ -178,6 +180,36 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
     if not steps:
         raise InputError(f"Recording {source}: there is no step in the input column")
     return steps
+
+
+def input_noise_std(input_v) -> float:
+    """Standard deviation of an input's sample-to-sample noise, V (robust: steps and slow changes do not count).
+
+    ``1.4826 MAD(diff(u)) / sqrt(2)``: 0 for an input that holds exact levels (a generated one).
+    """
+    return _robust_std(np.diff(np.asarray(input_v, dtype=float).ravel())) / np.sqrt(2.0)
+
+
+def _level_changes(u: np.ndarray, threshold: float) -> list[list[int]]:
+    """``[first, last]`` indices into ``diff(u)`` of every run of one sign of the median-filtered input's changes
+    that adds up to more than ``threshold``."""
+    from scipy.ndimage import median_filter
+
+    w = MIN_SEGMENT_SAMPLES
+    d = np.diff(median_filter(u, size=2 * w + 1, mode="nearest")) if u.size > 2 * w + 1 else np.diff(u)
+    events: list[list[int]] = []
+    run: list | None = None                         # [first, last, sign, total]
+    for i in np.flatnonzero(d != 0.0):
+        sign = 1.0 if d[i] > 0 else -1.0
+        if run is not None and sign == run[2] and i - run[1] <= w:
+            run[1], run[3] = int(i), run[3] + d[i]
+            continue
+        if run is not None and abs(run[3]) > threshold:
+            events.append(run[:2])
+        run = [int(i), int(i), sign, float(d[i])]
+    if run is not None and abs(run[3]) > threshold:
+        events.append(run[:2])
+    return events
 
 
 def unit_step_inputs(input_v, steps: list[Step]) -> np.ndarray:

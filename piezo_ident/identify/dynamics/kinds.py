@@ -5,7 +5,8 @@ The rule (what ``fit-dynamics`` does unless ``--kind`` says otherwise):
 1. **Frequency response**: a file whose columns are ``f`` with a response (``re``/``im``, ``mag``/``mag_db``
    with a phase) and no time column (:func:`piezo_ident.io.frf.file_kind`) -> the frequency-response fit.
 2. **Steps**: a time recording whose input is piecewise constant -- the steps :func:`find_steps` finds
-   rebuild the input to within ``STEP_INPUT_RTOL`` of its range at every sample -- with at most
+   rebuild the input to within ``STEP_INPUT_RTOL`` of its range (or ``STEP_INPUT_NOISE_FACTOR`` times its
+   noise) at every sample -- with at most
    ``MAX_STEP_FIT_STEPS`` steps -> the step fit (each step its own amplitude, so the static hysteresis
    folds into K; the steps need not settle: their responses superpose).
 3. **Broadband**: any other time recording (chirp, multisine, PRBS or random input, a step train of more
@@ -23,6 +24,8 @@ from piezo_ident.errors import InputError
 
 #: the steps must rebuild the input to this fraction of its range (an amplifier's slew within a few samples is kept)
 STEP_INPUT_RTOL = 0.02
+#: ... or to this many standard deviations of a measured input's noise, whichever is more
+STEP_INPUT_NOISE_FACTOR = 7.0
 #: more steps than this in one record are a broadband excitation (a PRBS), not a step recording
 MAX_STEP_FIT_STEPS = 50
 #: the kinds of data
@@ -63,7 +66,7 @@ def time_record_kind(input_v, output_um, sample_time_s: float, source: str = "th
     -------
     RecordKind
     """
-    from piezo_ident.identify.steps import find_steps, unit_step_inputs
+    from piezo_ident.identify.steps import find_steps, input_noise_std, unit_step_inputs
 
     u = np.asarray(input_v, dtype=float).ravel()
     try:
@@ -74,7 +77,9 @@ def time_record_kind(input_v, output_um, sample_time_s: float, source: str = "th
     span = float(np.ptp(u))
     rebuilt = steps[0].level_before_v + np.array([s.delta_v for s in steps]) @ unit_step_inputs(u, steps)
     off = float(np.max(np.abs(rebuilt - u)))
-    if off > STEP_INPUT_RTOL * span:
+    # a measured input's noise is no departure from its levels: up to 7 of its standard deviations (more than
+    # the largest of a million Gaussian samples)
+    if off > max(STEP_INPUT_RTOL * span, STEP_INPUT_NOISE_FACTOR * input_noise_std(u)):
         k = int(np.argmax(np.abs(rebuilt - u)))
         return RecordKind("broadband", f"the input is not piecewise constant (at t = {k * sample_time_s:.6g} s it is "
                                        f"{off:.3g} V off the steps found, {100 * off / span:.2g} % of its range)",
