@@ -460,13 +460,13 @@ def _cli() -> None:
 @click.option("-o", "--out", "out", required=True)
 @recording_options
 def _load(data, axis, out, time_col, input_col, output_col, output_unit, sensor_gain_um_per_v,
-          sample_time_s) -> None:
+          sample_time_s, trust_units) -> None:
     """Load one axis and write a summary JSON."""
     from piezo_ident.io.files import write_json_atomic
 
     d = load_axis_data(data, axis, time_col=time_col, input_col=input_col, output_col=output_col,
                        output_unit=output_unit, sensor_gain_um_per_v=sensor_gain_um_per_v,
-                       sample_time_s=sample_time_s)
+                       sample_time_s=sample_time_s, trust_units=trust_units)
     write_json_atomic(out, {"n": d.n_samples, "ts": d.sample_time_s, "max_um": float(d.output_um.max())})
     click.echo(f"{d.n_samples} samples")
 

@@ -216,15 +216,22 @@ def test_an_output_overflowing_in_its_unit_conversion_is_named(tmp_path):
             load_axis_data(path, "y", output_unit="m")
 
 
-def test_a_unitless_time_column_in_ms_is_warned_about(tmp_path):
+def test_a_unitless_time_column_in_ms_is_warned_about_or_refused(tmp_path):
     from piezo_ident.errors import PiezoIdentWarning
 
     t, u, y = _cols()
     path = tmp_path / "ms.csv"
-    _write(path, ["time", "u_y", "y"], t * 1e3, u, y)       # 0, 1, 2, ... ms in a column without a unit
-    with pytest.warns(PiezoIdentWarning, match=r"ms.csv: time column 'time' gives a sample time of 1 s.*'time \[ms\]'"):
+    _write(path, ["time", "u_y", "y"], t * 1e3, u, y)       # 0, 1, 2, ... ms in a column without a unit: 1 s
+    with pytest.raises(InputError, match=r"ms.csv: time column 'time' \(read as s: no unit in its header\) gives a "
+                                         r"sample time of 1 s, slower than a piezo stage can be fitted from.*"
+                                         r"'time \[ms\]'.*--trust-units"):
+        load_axis_data(path, "y", time_col="time")
+    assert load_axis_data(path, "y", time_col="time", trust_units=True).sample_time_s == pytest.approx(1.0)
+    # 0.2 ms read as s is 0.2 s: slow but possible (a creep record), so a warning, not a refusal
+    _write(path, ["time", "u_y", "y"], t * 200.0, u, y)
+    with pytest.warns(PiezoIdentWarning, match=r"ms.csv: time column 'time' gives a sample time of 0.2 s.*'time \[ms\]'"):
         d = load_axis_data(path, "y", time_col="time")
-    assert d.sample_time_s == pytest.approx(1.0)
+    assert d.sample_time_s == pytest.approx(0.2)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         _write(path, ["time [ms]", "u_y", "y"], t * 1e3, u, y)
