@@ -18,14 +18,16 @@ import numpy as np
 from piezo_ident.errors import InputError
 
 #: a change of the input level counts as a step when it exceeds this fraction of the input range (ripple on a
-#: measured input below it is not a step; an experiment's smallest step is well above it)
+#: measured input below it is not a step, nor a flicker of one quantum of a 10-bit or finer converter; an
+#: experiment's smallest step is well above it)
 STEP_FRACTION = 0.005
 #: ... and this many standard deviations of the input's noise: a step of 5 standard deviations is found, while
 #: on the median-filtered input (below) the noise alone changes the level by at most about 2.6 of them over
 #: a million samples (measured, Gaussian noise)
 STEP_NOISE_FACTOR = 3.2
-#: ... and this many quanta of a quantised input (a flicker of one quantum is not a step)
-STEP_QUANTA = 5
+#: a step's change takes at most this many samples (an amplifier's slew; a longer run of one sign is a ramp or
+#: a sweep, not a step)
+MAX_SLEW_SAMPLES = 20
 #: samples needed before the first step (the baseline) and after every step
 MIN_BASELINE_SAMPLES = 5
 MIN_SEGMENT_SAMPLES = 5
@@ -101,10 +103,11 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
     The input is median-filtered over 11 samples (which keeps every step, every
     monotone slew and every level held 6 samples or more exactly, and takes
     most of the noise off a measured input).  A step is a run of changes of
-    the filtered input of one sign (pauses of up to 5 samples inside it) whose
-    total exceeds 0.5 % of the input range, 3.2 standard deviations of the
-    input noise (robust, from the sample-to-sample changes) and 5 quanta of a
-    quantised input, followed by at least 5 samples at the new level.  So the
+    the filtered input of one sign (pauses of up to 5 samples inside it, 20
+    samples in all at most: an amplifier's slew, not a ramp or a sweep) whose
+    total exceeds 0.5 % of the input range and 3.2 standard deviations of the
+    input noise (robust, from the sample-to-sample changes), followed by at
+    least 5 samples at the new level.  So the
     steps of a step train are found down to 5 times the input's noise.
 
     Parameters
@@ -140,7 +143,7 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
     span = float(np.ptp(u))
     if span == 0.0:
         raise InputError(f"Recording {source}: there is no step in the input column, it stays at {u[0]:.6g} V")
-    threshold = max(STEP_FRACTION * span, STEP_NOISE_FACTOR * input_noise_std(u), STEP_QUANTA * estimate_quantum(u))
+    threshold = max(STEP_FRACTION * span, STEP_NOISE_FACTOR * input_noise_std(u))
     events = _level_changes(u, threshold)
     # an event needs a settled segment after it; short pulses are merged into the next event
     kept: list[tuple[int, int]] = []
@@ -191,24 +194,38 @@ def input_noise_std(input_v) -> float:
 
 
 def _level_changes(u: np.ndarray, threshold: float) -> list[list[int]]:
-    """``[first, last]`` indices into ``diff(u)`` of every run of one sign of the median-filtered input's changes
-    that adds up to more than ``threshold``."""
+    """``[first, last]`` indices into ``diff(u)`` of every change of level of ``u`` by more than ``threshold``.
+
+    Runs of one sign of the median-filtered input's changes (pauses of up to ``MIN_SEGMENT_SAMPLES`` inside);
+    a run longer than ``MAX_SLEW_SAMPLES`` is cut to its steepest ``MAX_SLEW_SAMPLES`` (noise can lengthen a
+    step's run by a few samples of the same sign).  A change counts when the filtered input is level, within
+    ``threshold``, over ``MIN_SEGMENT_SAMPLES`` on both sides of it: a sweep or a ramp is not.
+    """
     from scipy.ndimage import median_filter
 
     w = MIN_SEGMENT_SAMPLES
-    d = np.diff(median_filter(u, size=2 * w + 1, mode="nearest")) if u.size > 2 * w + 1 else np.diff(u)
-    events: list[list[int]] = []
-    run: list | None = None                         # [first, last, sign, total]
+    m = median_filter(u, size=2 * w + 1, mode="nearest") if u.size > 2 * w + 1 else u
+    d = np.diff(m)
+    n = m.size
+    runs: list[list[int]] = []
     for i in np.flatnonzero(d != 0.0):
-        sign = 1.0 if d[i] > 0 else -1.0
-        if run is not None and sign == run[2] and i - run[1] <= w:
-            run[1], run[3] = int(i), run[3] + d[i]
-            continue
-        if run is not None and abs(run[3]) > threshold:
-            events.append(run[:2])
-        run = [int(i), int(i), sign, float(d[i])]
-    if run is not None and abs(run[3]) > threshold:
-        events.append(run[:2])
+        sign = d[i] > 0
+        if runs and sign == (d[runs[-1][0]] > 0) and i - runs[-1][1] <= w:
+            runs[-1][1] = int(i)
+        else:
+            runs.append([int(i), int(i)])
+    events = []
+    for i0, i1 in runs:
+        if i1 - i0 >= MAX_SLEW_SAMPLES:
+            starts = np.arange(i0, i1 + 2 - MAX_SLEW_SAMPLES)
+            change = m[starts + MAX_SLEW_SAMPLES] - m[starts]
+            j = int(starts[np.argmax(np.abs(change))])
+            i0, i1 = j, j + MAX_SLEW_SAMPLES - 1
+        total = m[i1 + 1] - m[i0]
+        level_before = abs(m[i0] - m[max(i0 - w, 0)]) <= threshold
+        level_after = abs(m[min(i1 + 1 + w, n - 1)] - m[i1 + 1]) <= threshold
+        if abs(total) > threshold and level_before and level_after:
+            events.append([i0, i1])
     return events
 
 
