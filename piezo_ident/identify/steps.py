@@ -225,7 +225,14 @@ def _level_changes(u: np.ndarray, threshold: float) -> list[list[int]]:
         level_before = abs(m[i0] - m[max(i0 - w, 0)]) <= threshold
         level_after = abs(m[min(i1 + 1 + w, n - 1)] - m[i1 + 1]) <= threshold
         if abs(total) > threshold and level_before and level_after:
-            events.append([i0, i1])
+            # the change itself: from the first sample off the old level to the first at the new one (by half the
+            # threshold: a clean jump is found to the sample, a noisy one to within the filter's noise)
+            seg = m[i0:i1 + 2]
+            off = np.flatnonzero(np.abs(seg - m[i0]) > 0.5 * threshold)
+            on = np.flatnonzero(np.abs(seg - m[i1 + 1]) <= 0.5 * threshold)
+            first = i0 + int(off[0]) - 1 if off.size else i0
+            last = i0 + int(on[on >= (off[0] if off.size else 0)][0]) - 1 if on.size else i1
+            events.append([max(first, i0), max(last, first, i0)])
     return events
 
 

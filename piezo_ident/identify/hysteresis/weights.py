@@ -293,7 +293,8 @@ def _project_partial_sums(weights: np.ndarray, eps: float, allowed: np.ndarray) 
 
     The projection is in the partial sums (the constrained quantities): each ``S_k`` below ``eps`` is raised to
     it (plus a few rounding units, so that the cumulative sum of the new weights is >= ``eps`` again in floating
-    point), the others are kept, and the weights are their differences.
+    point; so are those on it, whose differences could round them under it), the others are kept, and the
+    weights are their differences.
 
     Parameters
     ----------
@@ -324,7 +325,8 @@ def _project_partial_sums(weights: np.ndarray, eps: float, allowed: np.ndarray) 
         raise FitError(f"OSQP returned weights whose partial sums go below {eps:g} by more than its tolerance "
                        f"(the sum of the first {k + 1} weights is {sums[k]:g}, {short[k]:.3g} below, more than "
                        f"{allowed[k]:.3g}); the fit is not usable")
-    raised = np.where(short > 0, np.maximum(sums, eps * (1.0 + 1e-9)), sums)
+    # every sum under the bound, or on it (whose differences could round it under), is set a hair above it
+    raised = np.maximum(sums, eps * (1.0 + 1e-9))
     new = np.diff(raised, prepend=0.0)
     if np.any(np.cumsum(new) < eps):
         raise FitError("the projection of the PI weights onto their invertibility constraint did not meet it")
