@@ -163,3 +163,38 @@ def test_a_real_record_gives_weights_that_meet_the_constraint_exactly(operators)
     sign = -1.0 if model.is_decreasing() else 1.0
     assert model.is_invertible()
     assert np.all(sign * model.partial_sums() >= solver["eps"] * (1 - 1e-12))
+
+
+# --------------------------------------------------------------------------- the hysteresis figures
+
+
+def test_the_hysteresis_figures_show_the_data_on_top_and_say_what_the_right_panel_is(tmp_path, monkeypatch):
+    import pandas as pd
+
+    from piezo_ident.identify.hysteresis.from_files import fit_axis_hysteresis
+    from piezo_ident.report import hysteresis as report
+
+    t = np.arange(5000) * TS
+    u = 5.0 * np.sin(2 * np.pi * 2.0 * t)
+    y = 3.0 * u + 2.0 * np.sin(2 * np.pi * 2.0 * t - 0.5) + np.random.default_rng(0).normal(0, 0.05, t.size)
+    pd.DataFrame({"t": t, "u_y": u, "y": y}).to_csv(tmp_path / "sine.csv", index=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit = fit_axis_hysteresis(tmp_path / "sine.csv", "y", operators=5, voltage_limits_v=(-5.0, 5.0))
+    figures = {}
+
+    def keep(fig, path, **kw):
+        figures[Path(path).name] = fig
+        return Path(path)
+
+    monkeypatch.setattr(report, "save_figure", keep)
+    report.plot_fit(fit, tmp_path)
+    loops = figures["hysteresis_y_loops.png"].axes[0]
+    lines = {ln.get_label(): ln for ln in loops.get_lines()}
+    measured, model = lines["measured"], next(ln for k, ln in lines.items() if k.startswith("PI model"))
+    assert measured.get_zorder() > model.get_zorder()                 # the data drawn over the model
+    assert model.get_alpha() is not None and model.get_alpha() < 1    # the model translucent
+    right = figures["hysteresis_y_compensated.png"].axes[1]
+    labels = [ln.get_label() for ln in right.get_lines()]
+    assert any("fit residual" in lab for lab in labels) and "measured" not in labels, labels
+    assert "predicted from the fit" in right.get_title() and "H(u)" in right.get_xlabel()

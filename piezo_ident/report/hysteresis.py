@@ -62,10 +62,10 @@ def plot_loops(fit, path) -> Path:
     t = np.arange(u.size) * ts
     ud = delayed(u, model.delay_samples)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.2, 1]})
-    # the model as a thin translucent line underneath, the measured samples on top of it: where the model is
-    # good the dots sit on the line and both show (drawn the other way round, the line hid the data)
-    ax1.plot(ud[first:][sl], pred[first:][sl], "-", lw=0.8, alpha=0.6, color="C1", zorder=2,
-             label=f"PI model, n = {model.n_operators}")
+    # the model as a wide translucent band underneath, the measured samples on top of it: where the model is
+    # good the dots run inside the band and both show (drawn the other way round, the line hid the data)
+    ax1.plot(ud[first:][sl], pred[first:][sl], "-", lw=4.0, alpha=0.35, color="C1", zorder=2,
+             solid_capstyle="butt", label=f"PI model, n = {model.n_operators}")
     ax1.plot(ud[first:][sl], y[first:][sl], ".", ms=1.2, alpha=0.5, color="k", mew=0, zorder=3, label="measured")
     ax1.set_xlabel(f"input voltage (delayed {model.delay_samples} samples) [V]")
     ax1.set_ylabel(f"output {fit.axis} [µm]")
