@@ -13,8 +13,11 @@ from .common import emit, json_option, writable_file, writable_folder
               help="Model file to write (an existing one is merged: the fitted sections replace theirs).")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), callback=writable_folder, default=None, metavar="DIR",
               help="Write figures: the recorded signals of each input, every step fit and hysteresis fit.")
+@click.option("--trust-units", is_flag=True,
+              help="Fit recordings whose scale no piezo actuator has (each such fit is skipped otherwise, with a "
+                   "sentence naming the likely unit mistake).")
 @json_option
-def fit_all(plan_dir, model_path, plot_dir, as_json) -> None:
+def fit_all(plan_dir, model_path, plot_dir, trust_units, as_json) -> None:
     """Fit every path from the recordings of an experiment plan (made by excite).
 
     \b
@@ -31,7 +34,7 @@ def fit_all(plan_dir, model_path, plot_dir, as_json) -> None:
     from piezo_ident.identify.fit_all import fit_plan
 
     say = (lambda line: None) if as_json else (lambda line: click.echo(line, err=True))
-    fit = fit_plan(plan_dir, model_path, progress=say)
+    fit = fit_plan(plan_dir, model_path, progress=say, trust_units=trust_units)
     figures = []
     if plot_dir is not None:
         from piezo_ident.report.experiment import plot_plan_fit

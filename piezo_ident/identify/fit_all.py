@@ -165,7 +165,8 @@ class PlanFit:
 
 
 def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
-             progress: Callable[[str], None] | None = None, workers: int | None = None) -> PlanFit:
+             progress: Callable[[str], None] | None = None, workers: int | None = None,
+             trust_units: bool = False) -> PlanFit:
     """Fit every path a recorded plan supports and write MODEL.json once (the ``fit-all`` command).
 
     Parameters
@@ -181,6 +182,9 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
         default 2 on a machine with two cores or more (the second in another interpreter:
         :class:`piezo_ident.io.worker.Elsewhere`), else 1.  The result is
         the same either way.
+    trust_units : bool
+        Fit recordings whose scale no piezo actuator has (each such fit is refused otherwise, with a note naming
+        the likely unit mistake: :func:`piezo_ident.io.units.check_plausible_scale`).
 
     Returns
     -------
@@ -228,7 +232,7 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
     with tempfile.TemporaryDirectory(prefix="piezo-ident-fit-all-") as tmp:
         jobs = [_Branch(a, plan, plan_dir, Path(tmp) / f"model_{a}.json", doc, set(recordings), files,
                         {e.file: recordings[e.file] for e in plan.experiments
-                         if e.axis == a and e.kind == "broadband" and e.file in recordings})
+                         if e.axis == a and e.kind == "broadband" and e.file in recordings}, trust_units)
                 for a in plan.axes]
         for fits, lines, sections in _run_branches(jobs, workers, say):
             for line in lines:
@@ -295,6 +299,7 @@ class _Branch:
     recorded: set
     files: dict
     broadband: dict
+    trust_units: bool = False
 
 
 def _run_branches(jobs: list, workers: int | None, say) -> list:
@@ -354,6 +359,7 @@ class _Fitter:
     def __init__(self, job: _Branch, say):
         self.plan, self.plan_dir, self.work, self.files = job.plan, job.plan_dir, job.work, job.files
         self.recorded, self.broadband_recordings, self.say = job.recorded, job.broadband, say
+        self.trust_units = job.trust_units
 
     def _file(self, kind: str, axis: str):
         """The plan's experiment of this kind on this input, when it was recorded (else None)."""
@@ -379,7 +385,8 @@ class _Fitter:
         try:
             # the plan says what the file is (a step train): no guessing from the data; the orders and the
             # delay are chosen from the data (BIC against the noise level, a dead time when it pays)
-            fit, caught = _caught(lambda: fit_axis_dynamics(data, o, from_axis=cross, kind="step"), self.plan_dir)
+            fit, caught = _caught(lambda: fit_axis_dynamics(data, o, from_axis=cross, kind="step",
+                                                            trust_units=self.trust_units), self.plan_dir)
         except (InputError, FitError) as exc:
             if pf.is_direct:
                 pf.notes.append(f"no dynamics: the step fit of {exp.file} failed ({_sentence(exc, self.plan_dir)})")
@@ -438,7 +445,7 @@ class _Fitter:
                 self.plan_dir / sweep.file, o, model_path=self.work, from_axis=cross,
                 validate_path=None if check is None else self.plan_dir / check.file, start_s=start_s,
                 delay=delay, operators=DIRECT_OPERATORS if pf.is_direct else CROSS_OPERATORS,
-                voltage_limits_v=tuple(self.plan.voltage_limits_v[i])), self.plan_dir)
+                voltage_limits_v=tuple(self.plan.voltage_limits_v[i]), trust_units=self.trust_units), self.plan_dir)
         except (InputError, FitError, ModelError) as exc:
             pf.notes.append(f"no hysteresis: the fit of {sweep.file} failed ({_sentence(exc, self.plan_dir)})")
             return
