@@ -54,14 +54,16 @@ def one_json(result) -> dict:
 
 
 def assert_bad_input(result, *, contains: str | None = None) -> str:
-    """Exit 2, exactly one 'Error: ...' line on stderr, no traceback anywhere, nothing on stdout."""
+    """Exit 2, exactly one 'Error: ...' line on stderr, no traceback anywhere, on stdout nothing, or with --json
+    the same sentence as one JSON object ``{"error": ...}``."""
     assert result.exit_code == 2, (result.exit_code, result.stdout, result.stderr, result.exception)
     assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
     assert "Traceback" not in result.stderr and "Traceback" not in result.stdout
     errors = [line for line in result.stderr.splitlines() if line.startswith("Error: ")]
     assert len(errors) == 1, result.stderr
     assert len(errors[0]) > len("Error: ") + 10, errors[0]
-    assert result.stdout == "", result.stdout
+    if result.stdout != "":
+        assert json.loads(result.stdout) == {"error": errors[0][len("Error: "):]}, result.stdout
     if contains is not None:
         assert contains.lower() in errors[0].lower(), errors[0]
     return errors[0]
@@ -744,9 +746,12 @@ def test_real_process_bad_input(script, work, tmp_path):
     for args, needle in cases:
         p = _script(*args)
         assert p.returncode == 2, (args, p.returncode, p.stderr)
-        assert "Traceback" not in p.stderr and p.stdout == "", (args, p.stderr)
+        assert "Traceback" not in p.stderr, (args, p.stderr)
         errors = [line for line in p.stderr.splitlines() if line.startswith("Error: ")]
         assert len(errors) == 1 and needle.lower() in errors[0].lower(), (args, p.stderr)
+        # with --json the sentence is also the one JSON object on stdout
+        assert p.stdout == ("" if "--json" not in args else json.dumps({"error": errors[0][len("Error: "):]}) + "\n"), \
+            (args, p.stdout)
     g.check()
     assert not (tmp_path / "c.json").exists()
 
