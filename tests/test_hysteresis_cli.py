@@ -298,15 +298,17 @@ def test_output_in_nm_gives_the_x1000_model_without_a_solver_warning(tmp_path):
         out = tmp_path / f"{name}.json"          # the true D(s) in the model file, as after fit-dynamics
         out.write_text(json.dumps({"schema": "piezo-ident/model", "version": 1,
                                    "axes": {"y": {"dynamics": plant.direct("y").dynamics.to_dict()}}}))
-        res = CliRunner().invoke(main, ["fit-hysteresis", str(_write_csv(tmp_path / f"{name}.csv", u, scale * y)),
-                                        "--axis", "y", "-o", str(out), "--operators", "7"])
+        args = ["fit-hysteresis", str(_write_csv(tmp_path / f"{name}.csv", u, scale * y)), "--axis", "y",
+                "-o", str(out), "--operators", "7"]
+        if name == "nm":   # 60 mm read as um: refused, naming the likely unit mistake (issues #11, #19) ...
+            res = CliRunner().invoke(main, args)
+            assert res.exit_code == 2 and "if it is in nm, give --output-unit nm" in res.stderr, res.output
+            args.append("--trust-units")          # ... unless the user says the scale is right
+        res = CliRunner().invoke(main, args)
         assert res.exit_code == 0, res.output
         warned = [line for line in res.output.splitlines() if "warning" in line.lower()]
         assert "inaccurate" not in res.output.lower(), res.output
-        if name == "um":
-            assert not warned, res.output
-        else:      # 60 mm read as um: the one warning is ours, naming the likely unit mistake (issue #11)
-            assert len(warned) == 1 and "if it is in nm, give --output-unit nm" in warned[0], res.output
+        assert not warned, res.output
         sections[name] = json.loads(out.read_text())["axes"]["y"]["hysteresis"]
     um, nm = sections["um"], sections["nm"]
     assert nm["fit"]["solver"]["status"] == "optimal"
