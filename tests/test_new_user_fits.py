@@ -138,7 +138,11 @@ def test_weights_a_tolerance_below_the_bound_are_projected_onto_it_exactly(n, se
     new, shortfall = _project_partial_sums(w, eps, allowed)
     assert np.all(np.cumsum(new) >= eps)                                       # exactly, in floating point
     assert np.max(np.abs(np.cumsum(new) - np.cumsum(w))) <= 2 * short_rel * eps + 2e-9 * eps + 1e-12 * np.max(sums)
-    assert shortfall == pytest.approx(short_rel * eps if low.any() else 0.0, rel=1e-3, abs=1e-300)
+    # the shortfall made up: the solver's, or only the rounding of weights rebuilt from sums that sat on the bound
+    if low.any():
+        assert shortfall == pytest.approx(short_rel * eps, rel=1e-3, abs=1e-14 * np.max(sums))   # to rounding
+    else:
+        assert 0.0 <= shortfall <= 1e-12 * max(eps, np.max(sums))
 
 
 def test_weights_far_below_the_bound_are_a_fit_error():
