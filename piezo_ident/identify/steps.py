@@ -100,9 +100,10 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
                start_time_s: float = 0.0) -> list[Step]:
     """Find the steps of an input column and the output levels around them.
 
-    The input is median-filtered over 11 samples (which keeps every step, every
-    monotone slew and every level held 6 samples or more exactly, and takes
-    most of the noise off a measured input).  A step is a run of changes of
+    An input whose noise matters (3.2 of its standard deviations over 0.5 % of
+    its range) is median-filtered over 11 samples first (which keeps every
+    step, every monotone slew and every level held 6 samples or more, and
+    takes most of the noise off).  A step is a run of changes of
     the filtered input of one sign (pauses of up to 5 samples inside it, 20
     samples in all at most: an amplifier's slew, not a ramp or a sweep) whose
     total exceeds 0.5 % of the input range and 3.2 standard deviations of the
@@ -143,8 +144,11 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
     span = float(np.ptp(u))
     if span == 0.0:
         raise InputError(f"Recording {source}: there is no step in the input column, it stays at {u[0]:.6g} V")
-    threshold = max(STEP_FRACTION * span, STEP_NOISE_FACTOR * input_noise_std(u))
-    events = _level_changes(u, threshold)
+    noise = STEP_NOISE_FACTOR * input_noise_std(u)
+    threshold = max(STEP_FRACTION * span, noise)
+    # an input whose noise is below the threshold is taken as it is (every step to the sample, also one at the
+    # very start); a noisier one is median-filtered first
+    events = _level_changes(u, threshold, filtered=noise >= STEP_FRACTION * span)
     # an event needs a settled segment after it; short pulses are merged into the next event
     kept: list[tuple[int, int]] = []
     for j, (i0, i1) in enumerate(events):
@@ -193,18 +197,19 @@ def input_noise_std(input_v) -> float:
     return _robust_std(np.diff(np.asarray(input_v, dtype=float).ravel())) / np.sqrt(2.0)
 
 
-def _level_changes(u: np.ndarray, threshold: float) -> list[list[int]]:
+def _level_changes(u: np.ndarray, threshold: float, filtered: bool = True) -> list[list[int]]:
     """``[first, last]`` indices into ``diff(u)`` of every change of level of ``u`` by more than ``threshold``.
 
     Runs of one sign of the median-filtered input's changes (pauses of up to ``MIN_SEGMENT_SAMPLES`` inside);
     a run longer than ``MAX_SLEW_SAMPLES`` is cut to its steepest ``MAX_SLEW_SAMPLES`` (noise can lengthen a
     step's run by a few samples of the same sign).  A change counts when the filtered input is level, within
-    ``threshold``, over ``MIN_SEGMENT_SAMPLES`` on both sides of it: a sweep or a ramp is not.
+    ``threshold``, over ``MIN_SEGMENT_SAMPLES`` on both sides of it: a sweep or a ramp is not.  The filter
+    mirrors the input at its ends (repeating the end sample would turn an end sample's noise into a step).
     """
     from scipy.ndimage import median_filter
 
     w = MIN_SEGMENT_SAMPLES
-    m = median_filter(u, size=2 * w + 1, mode="nearest") if u.size > 2 * w + 1 else u
+    m = median_filter(u, size=2 * w + 1, mode="mirror") if filtered and u.size > 2 * w + 1 else u
     d = np.diff(m)
     n = m.size
     runs: list[list[int]] = []
