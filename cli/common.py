@@ -33,7 +33,8 @@ UNITS = click.Choice(["m", "mm", "um", "nm"])
 
 
 def recording_options(fn):
-    """``--time-col``, ``--input-col``, ``--output-col``, ``--output-unit``, ``--sensor-gain``, ``--sample-time``.
+    """``--time-col``, ``--input-col``, ``--output-col``, ``--output-unit``, ``--sensor-gain``, ``--sample-time``,
+    ``--trust-units``.
 
     The recording options of docs/file-formats.md, recordings (:func:`piezo_ident.io.recording.load_axis_data`).
     """
@@ -53,15 +54,69 @@ def recording_options(fn):
                           "('y [V]', 'y [mV]', or a column without a unit)."),
         click.option("--sample-time", "sample_time_s", type=float, default=None, metavar="S",
                      help="Sample time in s, for files without a time column."),
+        click.option("--trust-units", is_flag=True,
+                     help="Accept a scale no piezo actuator has (a gain over 1 mm/V or under 10 nm/V, a range "
+                          "over 10 mm, over 2 kV beyond the stated voltage limits, a sample time outside "
+                          "1 us..1 s or far from the model's): refused otherwise as a likely unit mistake."),
     ]
     for opt in reversed(opts):
         fn = opt(fn)
     return fn
 
 
+#: where ``--json`` is noted for the error wrapper (``ctx.meta`` is shared by a command's context and its group's)
+_JSON_KEY = "piezo_ident.as_json"
+
+
+def _note_json(ctx: click.Context, param: click.Parameter, value: bool) -> bool:
+    if value:
+        ctx.meta[_JSON_KEY] = True
+    return value
+
+
 def json_option(fn):
-    """``--json``: print the result summary as one JSON object on stdout."""
-    return click.option("--json", "as_json", is_flag=True, help="Print the result summary as one JSON object on stdout.")(fn)
+    """``--json``: print the result summary (or, on an error, ``{"error": "..."}``) as one JSON object on stdout.
+
+    Eager: noted before the other options are checked, so that their errors are in JSON too.
+    """
+    return click.option("--json", "as_json", is_flag=True, is_eager=True, callback=_note_json,
+                        help="Print the result summary as one JSON object on stdout (on an error: "
+                             "{\"error\": \"<the sentence>\"}, the sentence also on stderr).")(fn)
+
+
+def writable_file(ctx: click.Context, param: click.Parameter, value):
+    """Option callback: the file an option names can be written (checked before the command's work)."""
+    if value is not None:
+        from piezo_ident.io.files import check_output_file
+
+        check_output_file(value, _named(param))
+    return value
+
+
+def writable_folder(ctx: click.Context, param: click.Parameter, value):
+    """Option callback: the folder an option names can be written into or created (before the command's work)."""
+    if value is not None:
+        from piezo_ident.io.files import check_output_folder
+
+        check_output_folder(value, f"into {_named(param)}")
+    return value
+
+
+def _named(param: click.Parameter) -> str:
+    """How a message names the option or argument: ``--output``, ``PLAN_DIR``."""
+    if isinstance(param, click.Option):
+        return max(param.opts, key=len)
+    return param.human_readable_name
+
+
+def _error_out(message: str, as_json: bool) -> None:
+    """The one way an error is said: ``Error: <message>`` on stderr, and with --json ``{"error": ...}`` on stdout."""
+    click.echo(f"Error: {message}", err=True)
+    if as_json:
+        try:
+            click.echo(json.dumps({"error": message}))
+        except OSError:                           # the standard output itself failing: stderr has said it
+            pass
 
 
 def emit(summary: dict, as_json: bool, text: str | None = None) -> None:
@@ -85,6 +140,9 @@ class PiezoGroup(click.Group):
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        # a usage error may come before --json is parsed: then the command line says whether it was given
+        words = list(sys.argv[1:] if args is None else args)
+        as_json = "--json" in words[: words.index("--")] if "--" in words else "--json" in words
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except OSError as exc:      # invoke handles the commands' own: this is click printing --help or --version
@@ -99,10 +157,10 @@ class PiezoGroup(click.Group):
             # click would print the usage block and a hint first: the house rule is one sentence
             where = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
             message = " ".join(exc.format_message().split()).rstrip(".")
-            click.echo(f"Error: {message}{where}.", err=True)
+            _error_out(f"{message}{where}.", as_json)
             sys.exit(2)
         except click.ClickException as exc:
-            exc.show()
+            _error_out(_sentence(exc.format_message()), as_json)
             sys.exit(exc.exit_code)
         except click.Abort:
             click.echo("Aborted.", err=True)
@@ -200,10 +258,14 @@ def silence_stdout() -> None:
         pass
 
 
-def _fail(ctx: click.Context, message: str) -> None:
+def _sentence(message: str) -> str:
     message = " ".join(message.split())
     if not message.endswith((".", "?", "!")):
         message += "."
-    click.echo(f"Error: {message}", err=True)
+    return message
+
+
+def _fail(ctx: click.Context, message: str) -> None:
+    _error_out(_sentence(message), bool(ctx.meta.get(_JSON_KEY)))
     ctx.exit(2)
 

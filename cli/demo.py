@@ -6,11 +6,11 @@ import time
 
 import click
 
-from .common import PiezoCommand, emit, json_option, say
+from .common import PiezoCommand, emit, json_option, say, writable_folder
 
 
 @click.command("demo", cls=PiezoCommand)
-@click.option("-o", "--out", "out_dir", default="piezo-ident-demo", show_default=True, type=click.Path(file_okay=False),
+@click.option("-o", "--out", "out_dir", default="piezo-ident-demo", show_default=True, type=click.Path(file_okay=False), callback=writable_folder,
               metavar="DIR", help="Where model.json, controller.json and the report go.")
 @click.option("--dataset", "dataset_dir", default=None, type=click.Path(file_okay=False, exists=True), metavar="DIR",
               help="A recorded plan (plan.json and its files with y and z), e.g. datasets/paper-cantilever or your "
@@ -47,7 +47,7 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
     from piezo_ident.simulate.plant import paper_cantilever
 
     t0 = time.perf_counter()
-    say = (lambda line: None) if as_json else (
+    progress = (lambda line: None) if as_json else (
         lambda line: say(f"[{time.perf_counter() - t0:5.1f} s] {line}"))
     out = Path(out_dir)
     with tempfile.TemporaryDirectory(prefix="piezo-ident-demo-") as tmp:
@@ -59,7 +59,7 @@ def demo(out_dir: str, dataset_dir: str | None, settling_time_s: float, seed: in
             write_json_atomic(truth, paper_cantilever().to_model())
         # the second embedded device's chain runs beside the cantilever's (on a second core)
         res, stage = run_demo(data, out, settling_time_s=settling_time_s, seed=seed, report=not no_report,
-                              device_model=truth if truth.exists() else None, progress=say)
+                              device_model=truth if truth.exists() else None, progress=progress)
     summary = {
         "passed": res.passed,
         "model": str(res.model_path), "controller": str(res.controller_path),

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import click
 
-from .common import PiezoCommand, emit, json_option
+from .common import PiezoCommand, emit, json_option, writable_folder
 
 
 @click.command("excite", cls=PiezoCommand)
-@click.option("-o", "--output", "plan_dir", required=True, type=click.Path(), metavar="PLAN_DIR",
+@click.option("-o", "--output", "plan_dir", required=True, type=click.Path(), callback=writable_folder, metavar="PLAN_DIR",
               help="New (or empty) directory for the experiment files and plan.json.")
 @click.option("--sample-time", "sample_time_s", type=float, default=2e-4, show_default=True, metavar="T",
               help="Sample time of the rig in s.")

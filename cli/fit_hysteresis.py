@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import click
 
-from .common import PiezoCommand, AXIS, emit, json_option, recording_options
+from .common import PiezoCommand, AXIS, emit, json_option, recording_options, writable_file, writable_folder
 
 
 @click.command("fit-hysteresis", cls=PiezoCommand)
 @click.argument("data", type=click.Path(dir_okay=False))
 @click.option("--axis", type=AXIS, required=True, help="Output axis of the path.")
-@click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False),
+@click.option("-o", "--output", "model_path", required=True, type=click.Path(dir_okay=False), callback=writable_file,
               metavar="MODEL.json", help="Model file to write into (created, or merged: only this section changes).")
 @click.option("--operators", default="15", show_default=True, metavar="N|auto",
               help="Number of play operators, or 'auto' to choose it from held-out error.")
@@ -29,13 +29,13 @@ from .common import PiezoCommand, AXIS, emit, json_option, recording_options
               help="Input range of the amplifier in V (default: MODEL.json's, else the plan's when DATA is a file of "
                    "a plan, else -10 10: an input outside it is refused); for a direct path it is stored as "
                    "axes.<axis>.voltage_limits, the limits synth-imc and validate use.")
-@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
+@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), callback=writable_folder, default=None, metavar="DIR",
               help="Write figures: measured vs model loops, compensated linearity.")
 @recording_options
 @json_option
 def fit_hysteresis(data, axis, model_path, operators, validate_path, delay, start_s, monotone, with_dynamics,
                    from_axis, voltage_limits, plot_dir, time_col, input_col, output_col, output_unit,
-                   sensor_gain_um_per_v, sample_time_s, as_json) -> None:
+                   sensor_gain_um_per_v, sample_time_s, trust_units, as_json) -> None:
     """Fit a Prandtl-Ishlinskii hysteresis model (and its inverse) to a sine recording.
 
     Writes axes.<axis>.hysteresis of MODEL.json (axes.<axis>.coupling.<from>.hysteresis with --from-axis):
@@ -49,7 +49,7 @@ def fit_hysteresis(data, axis, model_path, operators, validate_path, delay, star
         operators=operators, delay=delay, start_s=start_s, monotone=monotone, with_dynamics=with_dynamics,
         voltage_limits_v=tuple(voltage_limits) if voltage_limits else None, time_col=time_col,
         input_col=input_col, output_col=output_col, output_unit=output_unit, sample_time_s=sample_time_s,
-        sensor_gain_um_per_v=sensor_gain_um_per_v)
+        sensor_gain_um_per_v=sensor_gain_um_per_v, trust_units=trust_units)
     figures = []
     if plot_dir is not None:
         from piezo_ident.report.hysteresis import plot_fit

@@ -418,7 +418,6 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
 def _refit_with_creep(sec: dict, creep: Creep, plan, recordings: dict, ax: str) -> dict:
     """The direct path's PI weights refitted on its sweep with the creep (in ``sec``), the held-out sweep's
     RMS with and without it; nothing when the sweep is not recorded."""
-    from dataclasses import replace
 
     from piezo_ident.identify.creep_joint import held_out_rms, refit_weights
     from piezo_ident.models.dynamics import Dynamics

@@ -17,10 +17,17 @@ import numpy as np
 
 from piezo_ident.errors import InputError
 
-#: a jump of the input counts as a step when it exceeds this fraction of the input range
-STEP_FRACTION = 0.05
-#: ... and this many robust standard deviations of the sample-to-sample input noise
-STEP_NOISE_FACTOR = 10.0
+#: a change of the input level counts as a step when it exceeds this fraction of the input range (ripple on a
+#: measured input below it is not a step, nor a flicker of one quantum of a 10-bit or finer converter; an
+#: experiment's smallest step is well above it)
+STEP_FRACTION = 0.005
+#: ... and this many standard deviations of the input's noise: a step of 5 standard deviations is found, while
+#: on the median-filtered input (below) the noise alone changes the level by at most about 2.6 of them over
+#: a million samples (measured, Gaussian noise)
+STEP_NOISE_FACTOR = 3.2
+#: a step's change takes at most this many samples (an amplifier's slew; a longer run of one sign is a ramp or
+#: a sweep, not a step)
+MAX_SLEW_SAMPLES = 20
 #: samples needed before the first step (the baseline) and after every step
 MIN_BASELINE_SAMPLES = 5
 MIN_SEGMENT_SAMPLES = 5
@@ -93,9 +100,16 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
                start_time_s: float = 0.0) -> list[Step]:
     """Find the steps of an input column and the output levels around them.
 
-    A step is a run of consecutive sample-to-sample changes of one sign, each
-    larger than 5 % of the input range and 10 robust standard deviations of
-    the input noise, followed by at least 5 samples at the new level.
+    An input whose noise matters (3.2 of its standard deviations over 0.5 % of
+    its range) is median-filtered over 11 samples first (which keeps every
+    step, every monotone slew and every level held 6 samples or more, and
+    takes most of the noise off).  A step is a run of changes of
+    the filtered input of one sign (pauses of up to 5 samples inside it, 20
+    samples in all at most: an amplifier's slew, not a ramp or a sweep) whose
+    total exceeds 0.5 % of the input range and 3.2 standard deviations of the
+    input noise (robust, from the sample-to-sample changes), followed by at
+    least 5 samples at the new level.  So the
+    steps of a step train are found down to 5 times the input's noise.
 
     Parameters
     ----------
@@ -127,19 +141,14 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
     n = u.size
     if n < MIN_BASELINE_SAMPLES + MIN_SEGMENT_SAMPLES:
         raise InputError(f"Recording {source} has only {n} samples; a step recording needs a baseline and a settled step")
-    du = np.diff(u)
     span = float(np.ptp(u))
     if span == 0.0:
         raise InputError(f"Recording {source}: there is no step in the input column, it stays at {u[0]:.6g} V")
-    threshold = max(STEP_FRACTION * span, STEP_NOISE_FACTOR * _robust_std(du))
-    big = np.flatnonzero(np.abs(du) > threshold)
-    # group consecutive changes of one sign into one event: (first du index, last du index)
-    events: list[list[int]] = []
-    for i in big:
-        if events and i == events[-1][1] + 1 and np.sign(du[i]) == np.sign(du[events[-1][1]]):
-            events[-1][1] = int(i)
-        else:
-            events.append([int(i), int(i)])
+    noise = STEP_NOISE_FACTOR * input_noise_std(u)
+    threshold = max(STEP_FRACTION * span, noise)
+    # an input whose noise is below the threshold is taken as it is (every step to the sample, also one at the
+    # very start); a noisier one is median-filtered first
+    events = _level_changes(u, threshold, filtered=noise >= STEP_FRACTION * span)
     # an event needs a settled segment after it; short pulses are merged into the next event
     kept: list[tuple[int, int]] = []
     for j, (i0, i1) in enumerate(events):
@@ -178,6 +187,58 @@ def find_steps(input_v, output_um, sample_time_s: float, source: str = "the reco
     if not steps:
         raise InputError(f"Recording {source}: there is no step in the input column")
     return steps
+
+
+def input_noise_std(input_v) -> float:
+    """Standard deviation of an input's sample-to-sample noise, V (robust: steps and slow changes do not count).
+
+    ``1.4826 MAD(diff(u)) / sqrt(2)``: 0 for an input that holds exact levels (a generated one).
+    """
+    return _robust_std(np.diff(np.asarray(input_v, dtype=float).ravel())) / np.sqrt(2.0)
+
+
+def _level_changes(u: np.ndarray, threshold: float, filtered: bool = True) -> list[list[int]]:
+    """``[first, last]`` indices into ``diff(u)`` of every change of level of ``u`` by more than ``threshold``.
+
+    Runs of one sign of the median-filtered input's changes (pauses of up to ``MIN_SEGMENT_SAMPLES`` inside);
+    a run longer than ``MAX_SLEW_SAMPLES`` is cut to its steepest ``MAX_SLEW_SAMPLES`` (noise can lengthen a
+    step's run by a few samples of the same sign).  A change counts when the filtered input is level, within
+    ``threshold``, over ``MIN_SEGMENT_SAMPLES`` on both sides of it: a sweep or a ramp is not.  The filter
+    mirrors the input at its ends (repeating the end sample would turn an end sample's noise into a step).
+    """
+    from scipy.ndimage import median_filter
+
+    w = MIN_SEGMENT_SAMPLES
+    m = median_filter(u, size=2 * w + 1, mode="mirror") if filtered and u.size > 2 * w + 1 else u
+    d = np.diff(m)
+    n = m.size
+    runs: list[list[int]] = []
+    for i in np.flatnonzero(d != 0.0):
+        sign = d[i] > 0
+        if runs and sign == (d[runs[-1][0]] > 0) and i - runs[-1][1] <= w:
+            runs[-1][1] = int(i)
+        else:
+            runs.append([int(i), int(i)])
+    events = []
+    for i0, i1 in runs:
+        if i1 - i0 >= MAX_SLEW_SAMPLES:
+            starts = np.arange(i0, i1 + 2 - MAX_SLEW_SAMPLES)
+            change = m[starts + MAX_SLEW_SAMPLES] - m[starts]
+            j = int(starts[np.argmax(np.abs(change))])
+            i0, i1 = j, j + MAX_SLEW_SAMPLES - 1
+        total = m[i1 + 1] - m[i0]
+        level_before = abs(m[i0] - m[max(i0 - w, 0)]) <= threshold
+        level_after = abs(m[min(i1 + 1 + w, n - 1)] - m[i1 + 1]) <= threshold
+        if abs(total) > threshold and level_before and level_after:
+            # the change itself: from the first sample off the old level to the first at the new one (by half the
+            # threshold: a clean jump is found to the sample, a noisy one to within the filter's noise)
+            seg = m[i0:i1 + 2]
+            off = np.flatnonzero(np.abs(seg - m[i0]) > 0.5 * threshold)
+            on = np.flatnonzero(np.abs(seg - m[i1 + 1]) <= 0.5 * threshold)
+            first = i0 + int(off[0]) - 1 if off.size else i0
+            last = i0 + int(on[on >= (off[0] if off.size else 0)][0]) - 1 if on.size else i1
+            events.append([max(first, i0), max(last, first, i0)])
+    return events
 
 
 def unit_step_inputs(input_v, steps: list[Step]) -> np.ndarray:
