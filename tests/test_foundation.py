@@ -335,7 +335,7 @@ def test_plant_from_model_refuses_two_voltage_ranges():
 
     doc = paper_cantilever().to_model()
     doc["axes"]["y"]["voltage_limits"] = [0.0, 100.0]
-    with pytest.raises(ModelError, match=r"one voltage range for both axes.*y \[0.0, 100.0\] V and z \[-10.0, 10.0\] V"):
+    with pytest.raises(ModelError, match=r"one voltage range for all axes.*y \[0.0, 100.0\] V and z \[-10.0, 10.0\] V"):
         Cantilever.from_model(doc)
     doc["axes"]["z"]["voltage_limits"] = [0.0, 100.0]
     assert Cantilever.from_model(doc).voltage_limits_v == (0.0, 100.0)

@@ -382,23 +382,18 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
     list of str
         One line per axis (for fit-all's progress), none without step-hold records.
     """
-    from piezo_ident.errors import ModelError
-    from piezo_ident.simulate.plant import Cantilever
-
     holds = [e for e in plan.experiments if e.kind == "creep" and e.file in recordings]
     if not holds:
         return []
-    try:
-        fast_model = Cantilever.from_model(doc, plan.sample_time_s)
-    except ModelError as exc:
-        return [f"creep not fitted: the fast model is incomplete ({exc})"]
     lines = []
     for ax in plan.axes:
         recs = []
         for e in holds:
-            rec = recordings[e.file]
-            x = fast_model.noiseless_output({a: rec[f"u_{a}"] for a in fast_model.axes})
-            recs.append(HoldRecord(e.file, x[ax], rec[ax], plan.sample_time_s))
+            x = _fast_output(doc, ax, recordings[e.file], plan.sample_time_s)
+            if x is None:
+                return [f"creep not fitted: the fast model of {ax} is incomplete (its hysteresis and dynamics "
+                        f"are needed first)"]
+            recs.append(HoldRecord(e.file, x, recordings[e.file][ax], plan.sample_time_s))
         fit = fit_creep(recs)
         sec = doc["axes"][ax]
         sec.pop("creep", None)
@@ -415,10 +410,30 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
     return lines
 
 
+def _fast_output(doc: dict, ax: str, rec, ts: float) -> np.ndarray | None:
+    """Output ``ax`` of ``doc``'s fast model (every fitted path into it: hysteresis, then D(s) with its delay,
+    at rest before the first sample) for the inputs of ``rec``; None when the direct path is not fitted."""
+    from piezo_ident.identify.creep_joint import predict
+    from piezo_ident.models.dynamics import Dynamics
+    from piezo_ident.models.hysteresis import PIModel
+
+    sec = doc["axes"].get(ax, {})
+    paths = [(ax, sec)] + list(sec.get("coupling", {}).items())
+    total = None
+    for src, part in paths:
+        if "hysteresis" not in part or "dynamics" not in part:
+            if src == ax:
+                return None
+            continue                                # a cross path found negligible: nothing to add
+        y = predict(PIModel.from_dict(part["hysteresis"]), Dynamics.from_dict(part["dynamics"]), None,
+                    np.asarray(rec[f"u_{src}"], dtype=float), ts)
+        total = y if total is None else total + y
+    return total
+
+
 def _refit_with_creep(sec: dict, creep: Creep, plan, recordings: dict, ax: str) -> dict:
     """The direct path's PI weights refitted on its sweep with the creep (in ``sec``), the held-out sweep's
     RMS with and without it; nothing when the sweep is not recorded."""
-
     from piezo_ident.identify.creep_joint import held_out_rms, refit_weights
     from piezo_ident.models.dynamics import Dynamics
     from piezo_ident.models.hysteresis import PIModel

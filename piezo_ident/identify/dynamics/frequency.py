@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from piezo_ident.errors import FitError, InputError
+from piezo_ident.identify.dynamics.vectfit import resonance_peaks
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
 from piezo_ident.identify.dynamics.numdiff import forward_points
 from piezo_ident.identify.dynamics.order_search import Candidate, bic, order_grid, search_orders
@@ -147,7 +148,8 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
                            band_asked_hz=None if band_hz is None else [float(v) for v in band_hz])
     else:
         est = fit_frf(data, n_zeros=n_zeros, n_poles=n_poles, max_poles=max(max_poles, n_poles or 0),
-                      weighting=weighting, band_hz=band_hz, full=(2 * np.pi * f, h), averages=averages,
+                      weighting=weighting, band_hz=band_hz, order_fitter=_OrderFitter, full=(2 * np.pi * f, h),
+                      averages=averages,
                       coherence=coh)
     check_fitted_frf(est, forced=n_zeros is not None and n_poles is not None, sampled=bool(sampled),
                      top_hz=float(f[keep][-1]))
@@ -304,25 +306,6 @@ def _clean_poles(p: np.ndarray) -> np.ndarray:
     while len(out) < p.size:            # a pair lost its partner to rounding: fill with real poles
         out.append(complex(reals[0] if reals else -abs(p[0])))
     return np.array(out, dtype=complex)
-
-
-def resonance_peaks(omega: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """Frequencies (rad/s) of resonance peaks of ``|h|``, most prominent first.
-
-    A peak is a local maximum of ``log|h|`` standing more than 0.3 (35 %) and four times the point-to-point
-    scatter above the running median over the neighbouring tenth of the points: lightly damped modes,
-    which vector fitting started from poles spread over the band can miss where the data are noisy.
-    """
-    m = np.log(np.abs(h))
-    n = m.size
-    k = max(3, n // 20)
-    pad = np.concatenate([np.full(k, m[0]), m, np.full(k, m[-1])])
-    windows = np.lib.stride_tricks.sliding_window_view(pad, 2 * k + 1)
-    prom = m - np.median(windows, axis=1)
-    scatter = np.median(np.abs(np.diff(m, 2))) / 0.6745 / np.sqrt(6.0) if n > 3 else 0.0
-    is_max = np.r_[False, (m[1:-1] > m[:-2]) & (m[1:-1] >= m[2:]), False]
-    found = np.flatnonzero(is_max & (prom > max(0.3, 4.0 * scatter)))
-    return omega[found[np.argsort(-prom[found])]]
 
 
 def vector_fit_poles(s: np.ndarray, h: np.ndarray, weight: np.ndarray, n_poles: int,
@@ -595,7 +578,7 @@ class _OrderFitter:
             "converged": bool(res.converged), "iterations": int(res.iterations),
         }
         method = ("frequency response: vector fitting over a grid of delays for the start, then bounded least "
-                  "squares (scipy, trust-region reflective) on the relative complex error G/H - 1" + (" (coherence-weighted)" if np.ptp(d.weight) > 0 else "")
+                  "squares (scipy, dogbox trust region) on the relative complex error G/H - 1" + (" (coherence-weighted)" if np.ptp(d.weight) > 0 else "")
                   + " of K, D(s) and the delay jointly" + (", the model sampled exactly (ZOH, sensor convention)"
                                                            if d.sampled else ""))
         return DynamicsEstimate(

@@ -90,11 +90,11 @@ class _Continuous:
 
 
 def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.ndarray, scale: float,
-           passes: int = fs.REFINE_PASSES):
-    """Levenberg-Marquardt of ``[theta, K, delay]`` in ``passes`` passes, weights on the previous model."""
-    from piezo_ident.identify.dynamics.frequency import _OrderFitter
-
-    fitter = _OrderFitter(data, strict=True)
+           order_fitter, passes: int = fs.REFINE_PASSES):
+    """Levenberg-Marquardt of ``[theta, K, delay]`` in ``passes`` passes, weights on the previous model;
+    ``order_fitter`` is the frequency fit's class of one order's fitter (passed in: that module calls this
+    one)."""
+    fitter = order_fitter(data, strict=True)
     fast = fitter if data.sampled else _Continuous(data)
     k_unit = abs(k0) if k0 != 0 else 1.0
     x = np.concatenate([theta, [k0 / k_unit, tau / data.delay_unit]])
@@ -114,7 +114,7 @@ def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.nda
     return fitter, res, k_unit, wd
 
 
-def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, full=None,
+def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, order_fitter, full=None,
             averages: int | None = None, coherence=None) -> DynamicsEstimate:
     """Fit one frequency response (in-band ``data``) by the method of :mod:`.frf_search`.
 
@@ -129,6 +129,8 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
         One of :data:`~piezo_ident.identify.dynamics.frf_search.WEIGHTINGS`.
     band_hz : (float, float) or None
         As asked (recorded).
+    order_fitter : type
+        The frequency fit's fitter of one order (``frequency._OrderFitter``), which builds the estimate.
     full : (omega, h) or None
         All measured points, for the error outside the band.
     averages : int, optional
@@ -138,7 +140,7 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
     """
     d = data
     search = fs.VFSearch(d, weighting, max_poles)
-    from piezo_ident.identify.dynamics.frequency import resonance_peaks
+    from piezo_ident.identify.dynamics.vectfit import resonance_peaks
 
     peaks = resonance_peaks(d.omega, d.h)
     tau = search.delay(peaks)
@@ -189,7 +191,8 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
     n_sel = poles_sel.size
     try:
         fitter, res, k_unit, wd = refine(d, weighting, form, theta, k0, min(tau + extra, d.max_delay_s),
-                                         fit_sel(d.s) * np.exp(-d.s * tau) / search.half, search.scale)
+                                         fit_sel(d.s) * np.exp(-d.s * tau) / search.half, search.scale,
+                                         order_fitter)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise FitError(f"the refinement of {zeros_sel.size} zeros and {n_sel} poles failed ({exc})") from None
     forced_any = n_zeros is not None or n_poles is not None
@@ -205,7 +208,7 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
             form1, theta1 = RationalForm.from_roots(z1, p1, d.omega_ref)
             ref = d.model(form, x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit)
             fitter, res, k_unit, wd = refine(d, weighting, form1, theta1, x[-2] * k_unit * factor,
-                                             x[-1] * d.delay_unit, ref, search.scale, passes=1)
+                                             x[-1] * d.delay_unit, ref, search.scale, order_fitter, passes=1)
             form = form1
         except (FitError, np.linalg.LinAlgError, ValueError):
             break

@@ -334,8 +334,10 @@ def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int =
                         gtol: float = 1e-9) -> LMResult:
     """Bounded nonlinear least squares ``min sum(fun(x)^2)``: ``scipy.optimize.least_squares``.
 
-    Its trust-region reflective method (a Levenberg-Marquardt-like trust region that keeps the box
-    bounds), the variables scaled by the Jacobian's column norms.  ``jac(x, r)`` is given the residual
+    Its dogbox method (a trust region of box shape intersected with the bounds), the variables scaled by
+    the Jacobian's column norms: on a 20 %-noise frequency response with forced orders the
+    trust-region reflective method stopped in a pole-zero cancellation that this method and the
+    earlier hand-written Levenberg-Marquardt avoid (``test_frf_stages``, seed 24).  ``jac(x, r)`` is given the residual
     ``r = fun(x)`` already computed at ``x`` (a forward-difference Jacobian starts from it).  Converged:
     one of scipy's tolerances met (``ftol`` on the relative decrease of the cost, ``gtol`` on the
     scaled gradient); otherwise ``converged`` is False and ``message`` says why (the caller warns in its
@@ -376,7 +378,7 @@ def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int =
     if not np.all(np.isfinite(residual_at(x))):
         raise FitError("the model cannot be evaluated at the starting point")
     res = least_squares(lambda xf: residual_at(full(xf)), x[free], jac=lambda xf: jacobian_at(full(xf))[:, free],
-                        bounds=(lo[free], hi[free]), method="trf", x_scale="jac", ftol=ftol, xtol=1e-12, gtol=gtol,
+                        bounds=(lo[free], hi[free]), method="dogbox", x_scale="jac", ftol=ftol, xtol=1e-12, gtol=gtol,
                         max_nfev=max_iter)
     x = full(res.x)
     j = last["j"] if np.array_equal(x, last.get("jx")) else jacobian_at(x)

@@ -362,3 +362,22 @@ def residue_costs(s: np.ndarray, f: np.ndarray, weight: np.ndarray, poles: np.nd
         y = np.linalg.lstsq(rn, qb, rcond=1e-13)[0]
         out.append(base + float(np.sum((rn @ y - qb) ** 2)))
     return out
+
+
+def resonance_peaks(omega: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Frequencies (rad/s) of resonance peaks of ``|h|``, most prominent first.
+
+    A peak is a local maximum of ``log|h|`` standing more than 0.3 (35 %) and four times the point-to-point
+    scatter above the running median over the neighbouring tenth of the points: lightly damped modes,
+    which vector fitting started from poles spread over the band can miss where the data are noisy.
+    """
+    m = np.log(np.abs(h))
+    n = m.size
+    k = max(3, n // 20)
+    pad = np.concatenate([np.full(k, m[0]), m, np.full(k, m[-1])])
+    windows = np.lib.stride_tricks.sliding_window_view(pad, 2 * k + 1)
+    prom = m - np.median(windows, axis=1)
+    scatter = np.median(np.abs(np.diff(m, 2))) / 0.6745 / np.sqrt(6.0) if n > 3 else 0.0
+    is_max = np.r_[False, (m[1:-1] > m[:-2]) & (m[1:-1] >= m[2:]), False]
+    found = np.flatnonzero(is_max & (prom > max(0.3, 4.0 * scatter)))
+    return omega[found[np.argsort(-prom[found])]]
