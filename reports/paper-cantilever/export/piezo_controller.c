@@ -3,33 +3,45 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     38b7c0423d4c1c97938dcbd8b98d1a9f97779b58b9c44226f2266a2b130b8a46
- * Sample time: 0.0002 s; call piezo_controller_step once per sample.
+ *     ea57fe541977caf04479d3ef425321500bb03a2250f2a7ed05afd939f52d5b67
+ * Sample time: 0.0002 s; call piezo_controller_step_axes once per sample.
  * Arithmetic: double.
- * Operators: y 15, z 15; IMC controller order: y 3, z 3; internal model order: y 2, z 2.
+ * Axes (index: name, operators, IMC controller order, internal model order, cross terms from):
+ *   0: y, 15, 3, 2, z
+ *   1: z, 15, 3, 2, y
  *
  * Per axis, at every sample k (docs/realtime-loop.md; r, m, v in um, u in V):
  *   1. read the sensor m_k (sampled before u_k is applied);
- *   2. yhat_k = internal model (b_g, a_g) from v_0 ... v_{k-1} (b_g[0] = 0);
- *   3. e_k = r_k - (m_k - yhat_k);
- *   4. v_k = IMC controller (b_q, a_q) for input e_k;
+ *   2. yhat_k = internal model from v_0 ... v_{k-1} (b[0] = 0), plus every cross internal
+ *      model of the axis, fed the v of its source axis, from samples up to k-1;
+ *   3. e_k = r_k - (m_k - yhat_k);  (every axis's e_k before any v_k)
+ *   4. v_k = IMC controller for input e_k, plus every cross IMC controller, fed the e_k of its
+ *      source axis;
  *   5. p_i = max(v_k - radius_i, min(v_k + radius_i, p_i)),
  *      u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);
  *   6. apply u_k, held until sample k+1.
- * Version 2, cross terms (axis a, other axis o):
- *   2. yhat_a,k += cross internal model (b_gx, a_gx) from v_o,0 ... v_o,k-1 (b_gx[0] = 0);
- *   4. v_a,k += cross IMC controller (b_qx, a_qx) for input e_o,k;
- *   both axes' e_k (line 3) are formed before either v_k (line 4).
- * Cross orders: IMC controller y 7, z 7; internal model y 2, z 2.
- * Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1.
+ * Version 3, feedback false (PIEZO_CONTROLLER_FEEDBACK 0): no sensor, lines 1-3 skipped, e_k = r_k.
+ * Version 3, an axis with a forward model (the hysteresis model the compensator inverts): every
+ *   internal model fed by the axis takes w_k = forward(u_k) of the applied, clipped u_k instead of
+ *   v_k, and when u_k was clipped the compensator's operators move with w_k instead of v_k.
+ * Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1;
+ * or (version 3) second-order sections in cascade, transposed direct form II, b0 b1 b2 a1 a2 each.
  * Inputs must be finite: a NaN stays in the filter states until piezo_controller_reset.
  * No malloc, no recursion, no library call; the state is one plain struct.
  */
 
 #include "piezo_controller.h"
 
-/* The parameters of one axis (pointers to the static const arrays below); "x" marks the cross terms
- * from the other axis. */
+#define N_AXES PIEZO_CONTROLLER_N_AXES
+
+/* A filter: a direct form (a[0] = 1) when n_sections is 0, else second-order sections b0 b1 b2 a1 a2. */
+typedef struct {
+    size_t nb; const double *b; size_t na; const double *a;
+    size_t n_sections; const double *sos;
+} filter_t;
+
+/* The parameters of one axis: compensator, limits, and its row of the table of filters by source axis
+ * (NULL: no term; the axis's own at its own index). */
 typedef struct {
     size_t n_operators;
     const double *radii;          /* compensator play-operator radii (um) */
@@ -37,29 +49,24 @@ typedef struct {
     const double *initial_state;  /* operator states before the first sample (um) */
     double offset;                /* compensator offset (V) */
     double u_min, u_max;          /* voltage limits (V) */
-    size_t nb_q; const double *b_q; size_t na_q; const double *a_q;      /* IMC controller Q(z) */
-    size_t nb_g; const double *b_g; size_t na_g; const double *a_g;      /* internal model G^(z) */
-    size_t nb_qx; const double *b_qx; size_t na_qx; const double *a_qx; size_t n_qx;  /* cross IMC controller (input e_o) */
-    size_t nb_gx; const double *b_gx; size_t na_gx; const double *a_gx;  /* cross internal model (input v_o) */
-    size_t n_e, n_v, n_q, n_yhat, n_gx;                                  /* history lengths of this axis */
+    size_t n_forward;           /* version 3: the forward model (V to um; 0 operators: none) */
+    const double *forward_radii, *forward_weights, *forward_initial_state;
+    double forward_offset;
+    const filter_t *q[N_AXES];  /* IMC controllers: input e of the source axis, added to v */
+    const filter_t *g[N_AXES];  /* internal models: input v of the source axis, added to yhat (b[0] = 0) */
 } axis_params_t;
 
-/* The values of one axis at sample k, kept until both axes are done. */
-typedef struct {
-    double g, gx, e, q, qx, v;
-} axis_now_t;
-
 static const double y_radii[15] = {
-    0.0, 1.7419783676700533, 2.0782984612233544, 2.4976136383710879,
-    2.8367335772071933, 3.1775170841293816, 3.5170142422262671, 4.1287240334280915,
-    4.5706921361089172, 7.5790076075315982, 8.0213132848790458, 8.4222906479823152,
-    11.764788714072237, 16.184868275976477, 20.885883029337609
+    0.0, 1.741933728552794, 2.0782348166638629, 2.4964696337428389,
+    2.835577886264395, 3.1763678458555491, 3.5162791087540288, 4.1210234685356362,
+    4.5709480237013995, 7.5824997686290736, 8.0199134398977314, 8.4212496044778451,
+    11.764922669598464, 16.184971872011079, 20.885927325029588
 };
 static const double y_weights[15] = {
-    0.45457304424745748, -0.058086169192781659, -0.0058686583753082009, 0.0025726189301142413,
-    -0.0019355939668917257, 0.0014824594811955034, -0.00071671244277509002, -0.00023823570706356509,
-    -0.034610292901907209, -0.0028467715957923617, -0.021620706749515248, 0.0030708294010077038,
-    -0.013227352910484233, -0.0081091560761069811, -0.0048409510396859139
+    0.45457307591026647, -0.058072097476823376, -0.0058943152524221299, 0.0025930273247087069,
+    -0.0019518570709976405, 0.0015008791367738538, -0.00073373940407340024, -0.00023857213571085146,
+    -0.034606664608979182, -0.0028333236792704992, -0.02158489406058943, 0.0030234931774870879,
+    -0.013226806581289942, -0.008109111716954099, -0.00484071790313172
 };
 static const double y_initial_state[15] = {
     0.0, 0.0, 0.0, 0.0,
@@ -68,43 +75,43 @@ static const double y_initial_state[15] = {
     0.0, 0.0, 0.0
 };
 static const double y_b_q[3] = {
-    1.0215359439540328, -1.6344073961885952, 0.62552292920274344
+    1.0215359377381756, -1.6344073882664423, 0.62552292735173087
 };
 static const double y_a_q[4] = {
-    1.0, -1.6742369669511785, 0.80648869436272519, -0.11961147938439813
+    1.0, -1.6742369743265995, 0.80648870428160158, -0.11961148206598007
+};
+static const double y_from_z_b_q[10] = {
+    -0.052360492578947128, 0.21748192702269825, -0.37588694608954515, 0.35172033971882688,
+    -0.19403759110056737, 0.064018368450492316, -0.011920513948836958, 0.00097799024556522222,
+    6.9501403035379184e-06, -2.6780508693690631e-06
+};
+static const double y_from_z_a_q[8] = {
+    1.0, -4.1018431283674923, 7.0470314809932812, -6.6066816779853861,
+    3.6706548032058439, -1.2126917711886549, 0.22059374978791596, -0.017002093742323972
 };
 static const double y_b_g[4] = {
-    0.0, -0.011203206551890901, 0.033209489691370567, -0.0096215236573891656
+    0.0, -0.011203206632161148, 0.033209489960979305, -0.0096215239130346183
 };
 static const double y_a_g[3] = {
-    1.0, -1.5999509423646285, 0.61233570184671904
+    1.0, -1.5999509443448954, 0.61233570376067892
 };
-static const double y_b_gx[4] = {
-    0.0, 0.00031413587581552443, 0.00025894777267128241, 0.0
+static const double y_from_z_b_g[4] = {
+    0.0, 0.00031413571371204817, 0.00025894763619442471, 0.0
 };
-static const double y_a_gx[3] = {
-    1.0, -1.5462029465141325, 0.55950402085238782
-};
-static const double y_b_qx[10] = {
-    -0.052360520812331564, 0.21748204451226313, -0.37588714952227587, 0.35172053036543793,
-    -0.19403769637911733, 0.064018403188126502, -0.011920520410746493, 0.00097799077487778236,
-    6.9501436499550627e-06, -2.6780521547003511e-06
-};
-static const double y_a_qx[8] = {
-    1.0, -4.1018431374196282, 7.0470315066325275, -6.6066817034097935,
-    3.6706548125298974, -1.2126917708584588, 0.22059374879754715, -0.017002093571232481
+static const double y_from_z_a_g[3] = {
+    1.0, -1.5462029273508882, 0.55950400224800123
 };
 static const double z_radii[15] = {
-    0.0, 0.35493793431883275, 0.62122130509652829, 1.223335531913246,
-    1.5472059499583046, 2.0065126084122338, 3.3703800453134227, 6.3129269151606575,
-    9.4784808352535475, 10.952187499706483, 13.48418903307191, 16.73130556307397,
-    18.50558769091635, 23.475483656577257, 25.00883442360329
+    0.0, 0.37029434202804368, 0.63980682535510469, 1.2135251758708019,
+    3.3682543915812131, 6.3081217430262306, 8.8506626937566502, 9.5522791659005222,
+    11.120264912017335, 13.484740593984931, 16.817384944219704, 18.681168117573979,
+    20.434687636858147, 23.491625297155043, 27.452629597943414
 };
 static const double z_weights[15] = {
-    0.49982494397422278, 0.00089477067911804026, -0.0021989739547932687, -0.086470141423848929,
-    0.0055643025103193078, -0.0013034193452090555, -0.045966586126738623, -0.025300541017137915,
-    -0.015838683430412358, -0.00027707749447535685, -0.010491323118170413, -9.041929878952353e-07,
-    -0.0059340889527453883, -0.0035053977314911926, -0.00035672717282806164
+    0.49981172439416788, 0.0010283674131166441, -0.0025330259814507895, -0.08193194703449394,
+    -0.046001313389551053, -0.025256774809664349, -0.0013441480965680072, -0.01487295793285935,
+    5.8563010910680855e-05, -0.010495357497389666, -0.00039707937710366513, -0.0058642954074392961,
+    0.00035066536541919512, -0.0037961191876449284, -0.00014191029051974953
 };
 static const double z_initial_state[15] = {
     0.0, 0.0, 0.0, 0.0,
@@ -112,52 +119,58 @@ static const double z_initial_state[15] = {
     0.0, 0.0, 0.0, 0.0,
     0.0, 0.0, 0.0
 };
+static const double z_from_y_b_q[7] = {
+    -0.0047781688147194969, 0.011357543744444466, -0.0052460237924210834, -0.0061685909666235371,
+    0.0064568906577887348, -0.001622836424326973, -0.0
+};
+static const double z_from_y_a_q[8] = {
+    1.0, -4.1749403761571262, 7.3060608906745284, -6.9766204333388311,
+    3.9455834417729698, -1.3260528688380406, 0.24522348436940036, -0.019196636241971158
+};
 static const double z_b_q[3] = {
-    1.0223866557043928, -1.6720001729879905, 0.66063574942722825
+    1.0223866522375409, -1.6720001639799076, 0.66063574395631142
 };
 static const double z_a_q[4] = {
-    1.0, -1.8512299962674374, 1.1086309814691251, -0.24638853594705068
+    1.0, -1.8512299990006171, 1.1086309894259447, -0.24638854109480915
+};
+static const double z_from_y_b_g[4] = {
+    0.0, 0.00013514263741910257, 0.00011600298590607084, 0.0
+};
+static const double z_from_y_a_g[3] = {
+    1.0, -1.6199603531931017, 0.63215191498066725
 };
 static const double z_b_g[4] = {
-    0.0, 0.028892461902972004, -0.025446834900095958, 0.007335257197961402
+    0.0, 0.028892461986173949, -0.02544683505234378, 0.007335257372339244
 };
 static const double z_a_g[3] = {
-    1.0, -1.6353892763164384, 0.64617016051727583
-};
-static const double z_b_gx[4] = {
-    0.0, 0.00013514263855169726, 0.00011600298695948974, 0.0
-};
-static const double z_a_gx[3] = {
-    1.0, -1.6199603545714825, 0.63215191631345857
-};
-static const double z_b_qx[7] = {
-    -0.0047781688976572378, 0.011357543944852935, -0.0052460238843598612, -0.0061685910854387778,
-    0.006456890783225055, -0.0016228364564957287, -0.0
-};
-static const double z_a_qx[8] = {
-    1.0, -4.174940367426907, 7.3060608528585007, -6.9766203668761504,
-    3.9455833812876131, -1.3260528388491724, 0.24522347669806335, -0.019196635451000463
+    1.0, -1.6353892730511077, 0.64617015735727712
 };
 
-static const axis_params_t y_params = {
-    15, y_radii, y_weights, y_initial_state,
-    0.0, -10.0, 10.0,
-    3, y_b_q, 4, y_a_q,
-    4, y_b_g, 3, y_a_g,
-    10, y_b_qx, 8, y_a_qx, 7,
-    4, y_b_gx, 3, y_a_gx,
-    6, 3, 3, 2, 2
-};
-static const axis_params_t z_params = {
-    15, z_radii, z_weights, z_initial_state,
-    0.0, -10.0, 10.0,
-    3, z_b_q, 4, z_a_q,
-    4, z_b_g, 3, z_a_g,
-    7, z_b_qx, 8, z_a_qx, 7,
-    4, z_b_gx, 3, z_a_gx,
-    9, 3, 3, 2, 2
-};
+static const filter_t y_q_filter = {3, y_b_q, 4, y_a_q, 0, NULL};
+static const filter_t y_from_z_q_filter = {10, y_from_z_b_q, 8, y_from_z_a_q, 0, NULL};
+static const filter_t y_g_filter = {4, y_b_g, 3, y_a_g, 0, NULL};
+static const filter_t y_from_z_g_filter = {4, y_from_z_b_g, 3, y_from_z_a_g, 0, NULL};
+static const filter_t z_from_y_q_filter = {7, z_from_y_b_q, 8, z_from_y_a_q, 0, NULL};
+static const filter_t z_q_filter = {3, z_b_q, 4, z_a_q, 0, NULL};
+static const filter_t z_from_y_g_filter = {4, z_from_y_b_g, 3, z_from_y_a_g, 0, NULL};
+static const filter_t z_g_filter = {4, z_b_g, 3, z_a_g, 0, NULL};
 
+static const axis_params_t params[N_AXES] = {
+    { /* y */
+        15, y_radii, y_weights, y_initial_state,
+        0.0, -10.0, 10.0,
+        0, NULL, NULL, NULL, 0.0,
+        {&y_q_filter, &y_from_z_q_filter},
+        {&y_g_filter, &y_from_z_g_filter}
+    },
+    { /* z */
+        15, z_radii, z_weights, z_initial_state,
+        0.0, -10.0, 10.0,
+        0, NULL, NULL, NULL, 0.0,
+        {&z_from_y_q_filter, &z_q_filter},
+        {&z_from_y_g_filter, &z_g_filter}
+    }
+};
 
 /* Shift a history by one sample: h[0] becomes x, the oldest value drops out. */
 static void push(double *h, size_t n, double x)
@@ -172,126 +185,192 @@ static void push(double *h, size_t n, double x)
     h[0] = x;
 }
 
-static void fill(double *h, size_t n)
+/* The output at k of a filter for the input x (the state is not changed). */
+static double filter_output(const filter_t *F, const piezo_controller_filter_state_t *S, double x)
+{
+    size_t i;
+    if (F->n_sections == 0) {
+        double acc = F->b[0] * x;
+        for (i = 1; i < F->nb; ++i) {
+            acc += F->b[i] * S->x[i - 1];
+        }
+        for (i = 1; i < F->na; ++i) {
+            acc -= F->a[i] * S->y[i - 1];
+        }
+        return acc;
+    }
+    for (i = 0; i < F->n_sections; ++i) {
+        const double *c = F->sos + 5 * i;
+        x = c[0] * x + S->w[i][0];
+    }
+    return x;
+}
+
+/* The state moves on with the input x and the output y of this sample. */
+static void filter_advance(const filter_t *F, piezo_controller_filter_state_t *S, double x, double y)
+{
+    size_t i;
+    if (F->n_sections == 0) {
+        push(S->x, F->nb - 1, x);
+        push(S->y, F->na - 1, y);
+        return;
+    }
+    for (i = 0; i < F->n_sections; ++i) {
+        const double *c = F->sos + 5 * i;
+        double out = c[0] * x + S->w[i][0];
+        S->w[i][0] = c[1] * x - c[3] * out + S->w[i][1];
+        S->w[i][1] = c[2] * x - c[4] * out;
+        x = out;
+    }
+}
+
+/* acc + sum_i weights_i p_i after moving the play operators p (radii) to x */
+static double plays(size_t n, const double *radii, const double *weights, double *state, double x, double acc)
 {
     size_t i;
     for (i = 0; i < n; ++i) {
-        h[i] = 0.0;
-    }
-}
-
-static void axis_reset(const axis_params_t *P, piezo_controller_axis_state_t *S)
-{
-    size_t i;
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_OPERATORS; ++i) {
-        S->p[i] = i < P->n_operators ? P->initial_state[i] : 0.0;
-    }
-    fill(S->e, PIEZO_CONTROLLER_MAX_E_HISTORY);
-    fill(S->v, PIEZO_CONTROLLER_MAX_V_HISTORY);
-    fill(S->q, PIEZO_CONTROLLER_MAX_Q_HISTORY);
-    fill(S->yhat, PIEZO_CONTROLLER_MAX_YHAT_HISTORY);
-    fill(S->qx, PIEZO_CONTROLLER_MAX_QX_HISTORY);
-    fill(S->gx, PIEZO_CONTROLLER_MAX_GX_HISTORY);
-}
-
-/* sum_{i>=1} b[i] x[i-1] - sum_{i>=1} a[i] y[i-1]: a filter's output from past samples only */
-static double past(size_t nb, const double *b, const double *x, size_t na, const double *a, const double *y, double acc)
-{
-    size_t i;
-    for (i = 1; i < nb; ++i) {
-        acc += b[i] * x[i - 1];
-    }
-    for (i = 1; i < na; ++i) {
-        acc -= a[i] * y[i - 1];
-    }
-    return acc;
-}
-
-
-/* The cross IMC controller in the file's direct form: input e_o (the other axis's error history). */
-static double cross_q(const axis_params_t *P, const piezo_controller_axis_state_t *S,
-                    const piezo_controller_axis_state_t *O, double x, axis_now_t *N)
-{
-    (void)N;
-    return past(P->nb_qx, P->b_qx, O->e, P->na_qx, P->a_qx, S->qx, P->b_qx[0] * x);
-}
-
-/* Lines 2-3 of one axis: the prediction (own and cross internal model) and the error. */
-static void axis_predict(const axis_params_t *P, const piezo_controller_axis_state_t *S,
-                         const piezo_controller_axis_state_t *O, double r, double m, axis_now_t *N)
-{
-    N->g = past(P->nb_g, P->b_g, S->v, P->na_g, P->a_g, S->yhat, 0.0);
-    N->gx = past(P->nb_gx, P->b_gx, O->v, P->na_gx, P->a_gx, S->gx, 0.0);
-    N->e = r - (m - (N->g + N->gx));
-}
-
-
-/* Line 5: u_k = the compensator's play operators at v, weighted from the offset, clipped to the limits. */
-static double compensate(const axis_params_t *P, piezo_controller_axis_state_t *S, double v)
-{
-    double u = P->offset;
-    size_t i;
-    for (i = 0; i < P->n_operators; ++i) {
-        double lo = v - P->radii[i];
-        double hi = v + P->radii[i];
-        double p = S->p[i];
+        double lo = x - radii[i];
+        double hi = x + radii[i];
+        double p = state[i];
         if (p < lo) {
             p = lo;
         } else if (p > hi) {
             p = hi;
         }
-        S->p[i] = p;
-        u += P->weights[i] * p;
+        state[i] = p;
+        acc += weights[i] * p;
     }
-    if (u < P->u_min) {
-        u = P->u_min;
-    } else if (u > P->u_max) {
-        u = P->u_max;
-    }
-    return u;
+    return acc;
 }
 
-/* Lines 4-5 of one axis: v from its own error and the other axis's, the compensator; returns u_k. */
-static double axis_control(const axis_params_t *P, piezo_controller_axis_state_t *S,
-                         const piezo_controller_axis_state_t *O, double e, double e_other, axis_now_t *N)
+/* Line 5: u_k = the compensator's play operators at v, weighted from the offset, clipped to the limits.
+ * *w: the internal models' input, v; with a forward model (version 3) its output at u_k, and when u_k
+ * was clipped the compensator's operators move with w instead of v (from their states before). */
+static double compensate(const axis_params_t *P, piezo_controller_axis_state_t *S, double v, double *w)
 {
-    double v;
-
-    N->q = past(P->nb_q, P->b_q, S->e, P->na_q, P->a_q, S->q, P->b_q[0] * e);
-    N->qx = cross_q(P, S, O, e_other, N);
-    v = N->q + N->qx;
-    N->v = v;
-    return compensate(P, S, v);
+    double before[PIEZO_CONTROLLER_MAX_OPERATORS];
+    double u, uc;
+    size_t i;
+    for (i = 0; P->n_forward > 0 && i < P->n_operators; ++i) {
+        before[i] = S->p[i];
+    }
+    u = plays(P->n_operators, P->radii, P->weights, S->p, v, P->offset);
+    uc = u < P->u_min ? P->u_min : (u > P->u_max ? P->u_max : u);
+    if (P->n_forward == 0) {
+        *w = v;
+        return uc;
+    }
+    *w = plays(P->n_forward, P->forward_radii, P->forward_weights, S->pf, uc, P->forward_offset);
+    if (uc != u) {
+        for (i = 0; i < P->n_operators; ++i) {
+            S->p[i] = before[i];
+        }
+        (void)plays(P->n_operators, P->radii, P->weights, S->p, *w, 0.0);
+    }
+    return uc;
 }
 
-static void axis_push(const axis_params_t *P, piezo_controller_axis_state_t *S, const axis_now_t *N)
+static void filter_reset(piezo_controller_filter_state_t *S)
 {
     size_t i;
-    push(S->e, P->n_e, N->e);
-    push(S->v, P->n_v, N->v);
-    push(S->q, P->n_q, N->q);
-    push(S->yhat, P->n_yhat, N->g);
-    (void)i;
-    push(S->qx, P->n_qx, N->qx);
-    push(S->gx, P->n_gx, N->gx);
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_INPUTS; ++i) {
+        S->x[i] = 0.0;
+    }
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_OUTPUTS; ++i) {
+        S->y[i] = 0.0;
+    }
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_SECTIONS; ++i) {
+        S->w[i][0] = 0.0;
+        S->w[i][1] = 0.0;
+    }
 }
-
 
 void piezo_controller_reset(piezo_controller_state_t *s)
 {
-    axis_reset(&y_params, &s->y);
-    axis_reset(&z_params, &s->z);
+    size_t a, i;
+    for (a = 0; a < N_AXES; ++a) {
+        for (i = 0; i < PIEZO_CONTROLLER_MAX_OPERATORS; ++i) {
+            s->axis[a].p[i] = i < params[a].n_operators ? params[a].initial_state[i] : 0.0;
+        }
+        for (i = 0; i < PIEZO_CONTROLLER_MAX_FORWARD_OPERATORS; ++i) {
+            s->axis[a].pf[i] = i < params[a].n_forward ? params[a].forward_initial_state[i] : 0.0;
+        }
+        for (i = 0; i < N_AXES; ++i) {
+            filter_reset(&s->axis[a].q[i]);
+            filter_reset(&s->axis[a].g[i]);
+        }
+    }
+}
+
+void piezo_controller_step_axes(piezo_controller_state_t *s, const double r[N_AXES], const double m[N_AXES],
+                                double u[N_AXES])
+{
+    double e[N_AXES], v[N_AXES], w[N_AXES];
+    size_t a, o;
+#if PIEZO_CONTROLLER_FEEDBACK
+    double g[N_AXES][N_AXES];
+
+    /* 2.-3. the prediction (own internal model, then every cross one) and the error of every axis */
+    for (a = 0; a < N_AXES; ++a) {
+        const axis_params_t *P = &params[a];
+        piezo_controller_axis_state_t *S = &s->axis[a];
+        double yhat;
+        g[a][a] = filter_output(P->g[a], &S->g[a], 0.0);
+        yhat = g[a][a];
+        for (o = 0; o < N_AXES; ++o) {
+            if (o != a && P->g[o] != NULL) {
+                g[a][o] = filter_output(P->g[o], &S->g[o], 0.0);
+                yhat += g[a][o];
+            }
+        }
+        e[a] = r[a] - (m[a] - yhat);
+    }
+#else
+    /* feedforward only: no sensor, lines 1-3 skipped */
+    (void)m;
+    for (a = 0; a < N_AXES; ++a) {
+        e[a] = r[a];
+    }
+#endif
+    /* 4.-5. v (own IMC controller, then every cross one) and the voltage of every axis */
+    for (a = 0; a < N_AXES; ++a) {
+        const axis_params_t *P = &params[a];
+        piezo_controller_axis_state_t *S = &s->axis[a];
+        double q = filter_output(P->q[a], &S->q[a], e[a]);
+        filter_advance(P->q[a], &S->q[a], e[a], q);
+        v[a] = q;
+        for (o = 0; o < N_AXES; ++o) {
+            if (o != a && P->q[o] != NULL) {
+                q = filter_output(P->q[o], &S->q[o], e[o]);
+                filter_advance(P->q[o], &S->q[o], e[o], q);
+                v[a] += q;
+            }
+        }
+        u[a] = compensate(P, S, v[a], &w[a]);
+    }
+#if PIEZO_CONTROLLER_FEEDBACK
+    /* the internal models take this sample's w (v, or the forward model at u) */
+    for (a = 0; a < N_AXES; ++a) {
+        for (o = 0; o < N_AXES; ++o) {
+            if (params[a].g[o] != NULL) {
+                filter_advance(params[a].g[o], &s->axis[a].g[o], w[o], g[a][o]);
+            }
+        }
+    }
+#else
+    (void)w;
+#endif
 }
 
 void piezo_controller_step(piezo_controller_state_t *s, double r_y, double r_z, double m_y, double m_z,
                            double *u_y, double *u_z)
 {
-    axis_now_t ny, nz;
-    /* both axes' errors before either v (docs/realtime-loop.md, version 2) */
-    axis_predict(&y_params, &s->y, &s->z, r_y, m_y, &ny);
-    axis_predict(&z_params, &s->z, &s->y, r_z, m_z, &nz);
-    *u_y = axis_control(&y_params, &s->y, &s->z, ny.e, nz.e, &ny);
-    *u_z = axis_control(&z_params, &s->z, &s->y, nz.e, ny.e, &nz);
-    axis_push(&y_params, &s->y, &ny);
-    axis_push(&z_params, &s->z, &nz);
+    double r[N_AXES], m[N_AXES], u[N_AXES];
+    r[PIEZO_CONTROLLER_AXIS_y] = r_y;
+    r[PIEZO_CONTROLLER_AXIS_z] = r_z;
+    m[PIEZO_CONTROLLER_AXIS_y] = m_y;
+    m[PIEZO_CONTROLLER_AXIS_z] = m_z;
+    piezo_controller_step_axes(s, r, m, u);
+    *u_y = u[PIEZO_CONTROLLER_AXIS_y];
+    *u_z = u[PIEZO_CONTROLLER_AXIS_z];
 }

@@ -3,27 +3,45 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     3043e231728b41e4f7ee5589fc3f6b0b720bb5bff5ff8fe96415d73cf12441a3
- * Sample time: 0.0001 s; call piezo_controller_step once per sample.
+ *     471fa48a416c5b317e58d29bcfa1a7b3938eb8bd9657c2f4c8cc46393f6c9a66
+ * Sample time: 0.0001 s; call piezo_controller_step_axes once per sample.
  * Arithmetic: double.
- * Operators: y 15, z 15; IMC controller order: y 4, z 3; internal model order: y 3, z 2.
+ * Axes (index: name, operators, IMC controller order, internal model order, cross terms from):
+ *   0: y, 15, 4, 3, none
+ *   1: z, 15, 3, 2, none
  *
  * Per axis, at every sample k (docs/realtime-loop.md; r, m, v in um, u in V):
  *   1. read the sensor m_k (sampled before u_k is applied);
- *   2. yhat_k = internal model (b_g, a_g) from v_0 ... v_{k-1} (b_g[0] = 0);
- *   3. e_k = r_k - (m_k - yhat_k);
- *   4. v_k = IMC controller (b_q, a_q) for input e_k;
+ *   2. yhat_k = internal model from v_0 ... v_{k-1} (b[0] = 0), plus every cross internal
+ *      model of the axis, fed the v of its source axis, from samples up to k-1;
+ *   3. e_k = r_k - (m_k - yhat_k);  (every axis's e_k before any v_k)
+ *   4. v_k = IMC controller for input e_k, plus every cross IMC controller, fed the e_k of its
+ *      source axis;
  *   5. p_i = max(v_k - radius_i, min(v_k + radius_i, p_i)),
  *      u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);
  *   6. apply u_k, held until sample k+1.
- * Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1.
+ * Version 3, feedback false (PIEZO_CONTROLLER_FEEDBACK 0): no sensor, lines 1-3 skipped, e_k = r_k.
+ * Version 3, an axis with a forward model (the hysteresis model the compensator inverts): every
+ *   internal model fed by the axis takes w_k = forward(u_k) of the applied, clipped u_k instead of
+ *   v_k, and when u_k was clipped the compensator's operators move with w_k instead of v_k.
+ * Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1;
+ * or (version 3) second-order sections in cascade, transposed direct form II, b0 b1 b2 a1 a2 each.
  * Inputs must be finite: a NaN stays in the filter states until piezo_controller_reset.
  * No malloc, no recursion, no library call; the state is one plain struct.
  */
 
 #include "piezo_controller.h"
 
-/* The parameters of one axis (pointers to the static const arrays below). */
+#define N_AXES PIEZO_CONTROLLER_N_AXES
+
+/* A filter: a direct form (a[0] = 1) when n_sections is 0, else second-order sections b0 b1 b2 a1 a2. */
+typedef struct {
+    size_t nb; const double *b; size_t na; const double *a;
+    size_t n_sections; const double *sos;
+} filter_t;
+
+/* The parameters of one axis: compensator, limits, and its row of the table of filters by source axis
+ * (NULL: no term; the axis's own at its own index). */
 typedef struct {
     size_t n_operators;
     const double *radii;          /* compensator play-operator radii (um) */
@@ -31,91 +49,99 @@ typedef struct {
     const double *initial_state;  /* operator states before the first sample (um) */
     double offset;                /* compensator offset (V) */
     double u_min, u_max;          /* voltage limits (V) */
-    size_t nb_q; const double *b_q; size_t na_q; const double *a_q;      /* IMC controller Q(z) */
-    size_t nb_g; const double *b_g; size_t na_g; const double *a_g;      /* internal model G^(z) */
-    size_t n_e, n_v, n_yhat;      /* history lengths used by this axis */
+    size_t n_forward;           /* version 3: the forward model (V to um; 0 operators: none) */
+    const double *forward_radii, *forward_weights, *forward_initial_state;
+    double forward_offset;
+    const filter_t *q[N_AXES];  /* IMC controllers: input e of the source axis, added to v */
+    const filter_t *g[N_AXES];  /* internal models: input v of the source axis, added to yhat (b[0] = 0) */
 } axis_params_t;
 
 static const double y_radii[15] = {
-    0.0, 0.73425424848623499, 1.3295855281305498, 1.7975555699839412,
-    2.1452810316741306, 3.2873134895190677, 5.1287010222230736, 6.024361400217904,
-    6.7490576252107592, 7.283201676552113, 8.1698857502433349, 8.3597821643010413,
-    10.471502952519856, 11.289860370209658, 11.705366456221807
+    0.0, 0.7342582596367031, 1.3294663460771312, 1.7975784336646665,
+    2.1444438040854776, 3.2872111960180352, 5.118106732241448, 5.4840789161131145,
+    6.0834390399829843, 6.2635532215861041, 7.2735407798215368, 8.605970749195949,
+    10.464505259875374, 11.284396938288632, 11.705511213466227
 };
 static const double y_weights[15] = {
-    0.95245477295987935, -0.097562410984491393, -0.00089446316264686946, -0.055088365535691304,
-    0.0012186950784014389, -0.036797109195536554, -0.02270733438017436, 0.00016625308933177903,
-    -0.0001189881900325153, -0.016093544592108888, 0.00028304409301482673, -0.00022745679845902412,
-    -8.8998109067625378e-05, 0.00032432486171191208, -0.00025085273969779789
+    0.95245432971867716, -0.097561644153412369, -0.00089889580454702485, -0.055067403158397865,
+    0.0011816489454141825, -0.036733173206399461, -0.022301507977008861, -0.00039228896067455642,
+    7.2897583415262231e-05, 5.0024152081850261e-05, -0.016114571657083437, -5.9303952322177373e-05,
+    -8.3220713649923857e-05, 0.0003154969622355817, -0.00024464265153805207
 };
 static const double y_initial_state[15] = {
-    5.4210108624275222e-20, 0.0011924730631385776, 0.0011924730631385776, 0.001192473063138578,
-    0.001192473063138578, 0.001192473063138578, 0.0011924730631385776, 0.0011924730631385776,
-    0.0011924730631385776, 0.0011924730631385776, 0.001192473063138578, 0.001192473063138578,
-    0.001192473063138578, 0.0011924730631385776, 0.0011924730631385776
+    5.4210108624275222e-20, 0.0011839072195797412, 0.0011839072195797412, 0.0011839072195797412,
+    0.0011839072195797412, 0.001183907219579741, 0.001183907219579741, 0.001183907219579741,
+    0.001183907219579741, 0.0011839072195797412, 0.0011839072195797412, 0.0011839072195797412,
+    0.0011839072195797412, 0.001183907219579741, 0.001183907219579741
 };
 static const double y_b_q[6] = {
-    0.01534038931834176, 0.015093512577669908, -0.094753420944887409, 0.093731686624249522,
-    -0.016480738661110581, -0.010863108036991373
+    0.015340389318277203, 0.015093512577614505, -0.094753420944473532, 0.093731686623818075,
+    -0.016480738661024556, -0.010863108036939269
 };
 static const double y_a_q[5] = {
-    1.0, -2.5948279380492369, 2.2212367531534101, -0.60685171266780491,
-    -0.017488781559096386
+    1.0, -2.5948279380487738, 2.2212367531521959, -0.60685171266674454,
+    -0.017488781559405212
 };
 static const double y_b_g[7] = {
-    0.0, 0.0, 0.0, 0.00095207050501960519,
-    0.013528943733636396, 0.010082308557014114, 0.00025511042586198274
+    0.0, 0.0, 0.0, 0.00095207050501017079,
+    0.01352894373365804, 0.010082308557106297, 0.00025511042586872615
 };
 static const double y_a_g[4] = {
-    1.0, -2.632048838191853, 2.5240056799499624, -0.86713840853657731
+    1.0, -2.6320488381913241, 2.5240056799490347, -0.86713840853606738
 };
 static const double z_radii[15] = {
-    0.0, 0.5704489181306639, 1.512791526133521, 1.9074332786831893,
-    2.0569731892406291, 2.7415573917429437, 3.5972728840764026, 4.3791375865917788,
-    5.622504138346228, 6.3165672564906918, 7.7225527008538641, 8.3052253768720945,
-    8.8652661519715572, 9.0357815893006492, 10.082368105959086
+    0.0, 0.57044560902292241, 1.5133270265495449, 1.8420246623819689,
+    2.7429385174574477, 3.6029036666360645, 4.3790914711355269, 5.6559872167573371,
+    6.3155246929140576, 7.8687961009214691, 8.2994000370041867, 8.524317503496583,
+    8.8194444253528417, 9.0008473856336533, 10.045689094675936
 };
 static const double z_weights[15] = {
-    1.0525755917212589, -0.10016456123003711, -0.059083842711744321, -0.0017009198550211927,
-    0.0016462118125030855, -0.038537856569638651, 8.8287893573016298e-05, -0.028315193697103617,
-    5.5581381715557317e-05, -0.02010011438186491, 2.181926013500208e-05, -0.012817128641627351,
-    -0.00053688312948852433, 0.00057161273451207713, -5.3774506502482538e-05
+    1.0525744702998974, -0.10015904330147353, -0.059442367039259897, 5.0248704860113104e-05,
+    -0.038274172625077395, 7.3340125998980698e-05, -0.028316358141662442, 8.4122701575051043e-05,
+    -0.020120811950106204, 0.00010185682320692852, -0.012856136976096571, 0.00014272227326204095,
+    -0.00084406396736594618, 0.00068700713727754123, -5.1384170585998047e-05
 };
 static const double z_initial_state[15] = {
-    0.0, -0.00027106517833782641, -0.00027106517833782641, -0.00027106517833782641,
-    -0.00027106517833782652, -0.00027106517833782641, -0.00027106517833782652, -0.00027106517833782652,
-    -0.00027106517833782641, -0.00027106517833782641, -0.00027106517833782652, -0.00027106517833782652,
-    -0.00027106517833782652, -0.00027106517833782652, -0.00027106517833782641
+    2.7105054312137611e-20, -0.00028247097546617615, -0.0002824709754661762, -0.00028247097546617615,
+    -0.00028247097546617615, -0.00028247097546617615, -0.00028247097546617615, -0.00028247097546617609,
+    -0.00028247097546617615, -0.00028247097546617609, -0.00028247097546617609, -0.00028247097546617615,
+    -0.0002824709754661762, -0.00028247097546617615, -0.00028247097546617615
 };
 static const double z_b_q[4] = {
-    0.0079280003813524021, -0.0028971303352032765, -0.0019796214896881095, 0.0071668911045747524
+    0.0079280003814619152, -0.0028971303352514958, -0.0019796214896968057, 0.0071668911046983644
 };
 static const double z_a_q[4] = {
-    1.0, -1.6909934714385269, 0.60487291184702019, 0.096338699252542431
+    1.0, -1.690993471419223, 0.60487291181210334, 0.096338699268331593
 };
 static const double z_b_g[6] = {
-    0.0, 0.0, 0.0, 0.12589342784854812,
-    0.48476854594754304, 0.055351907592369624
+    0.0, 0.0, 0.0, 0.12589342783477719,
+    0.48476854595387664, 0.055351907602092187
 };
 static const double z_a_g[3] = {
-    1.0, -1.30062584818938, 0.96663972957784083
+    1.0, -1.3006258481904143, 0.9666397295811604
 };
 
-static const axis_params_t y_params = {
-    15, y_radii, y_weights, y_initial_state,
-    0.00027168973161003469, -10.0, 10.0,
-    6, y_b_q, 5, y_a_q,
-    7, y_b_g, 4, y_a_g,
-    5, 6, 3
-};
-static const axis_params_t z_params = {
-    15, z_radii, z_weights, z_initial_state,
-    -7.0186028820542261e-05, -10.0, 10.0,
-    4, z_b_q, 4, z_a_q,
-    6, z_b_g, 3, z_a_g,
-    3, 5, 2
-};
+static const filter_t y_q_filter = {6, y_b_q, 5, y_a_q, 0, NULL};
+static const filter_t y_g_filter = {7, y_b_g, 4, y_a_g, 0, NULL};
+static const filter_t z_q_filter = {4, z_b_q, 4, z_a_q, 0, NULL};
+static const filter_t z_g_filter = {6, z_b_g, 3, z_a_g, 0, NULL};
 
+static const axis_params_t params[N_AXES] = {
+    { /* y */
+        15, y_radii, y_weights, y_initial_state,
+        0.0002697373773827252, -10.0, 10.0,
+        0, NULL, NULL, NULL, 0.0,
+        {&y_q_filter, NULL},
+        {&y_g_filter, NULL}
+    },
+    { /* z */
+        15, z_radii, z_weights, z_initial_state,
+        -7.313880873594581e-05, -10.0, 10.0,
+        0, NULL, NULL, NULL, 0.0,
+        {NULL, &z_q_filter},
+        {NULL, &z_g_filter}
+    }
+};
 
 /* Shift a history by one sample: h[0] becomes x, the oldest value drops out. */
 static void push(double *h, size_t n, double x)
@@ -130,88 +156,192 @@ static void push(double *h, size_t n, double x)
     h[0] = x;
 }
 
-static void axis_reset(const axis_params_t *P, piezo_controller_axis_state_t *S)
+/* The output at k of a filter for the input x (the state is not changed). */
+static double filter_output(const filter_t *F, const piezo_controller_filter_state_t *S, double x)
 {
     size_t i;
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_OPERATORS; ++i) {
-        S->p[i] = i < P->n_operators ? P->initial_state[i] : 0.0;
+    if (F->n_sections == 0) {
+        double acc = F->b[0] * x;
+        for (i = 1; i < F->nb; ++i) {
+            acc += F->b[i] * S->x[i - 1];
+        }
+        for (i = 1; i < F->na; ++i) {
+            acc -= F->a[i] * S->y[i - 1];
+        }
+        return acc;
     }
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_E_HISTORY; ++i) {
-        S->e[i] = 0.0;
+    for (i = 0; i < F->n_sections; ++i) {
+        const double *c = F->sos + 5 * i;
+        x = c[0] * x + S->w[i][0];
     }
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_V_HISTORY; ++i) {
-        S->v[i] = 0.0;
+    return x;
+}
+
+/* The state moves on with the input x and the output y of this sample. */
+static void filter_advance(const filter_t *F, piezo_controller_filter_state_t *S, double x, double y)
+{
+    size_t i;
+    if (F->n_sections == 0) {
+        push(S->x, F->nb - 1, x);
+        push(S->y, F->na - 1, y);
+        return;
     }
-    for (i = 0; i < PIEZO_CONTROLLER_MAX_YHAT_HISTORY; ++i) {
-        S->yhat[i] = 0.0;
+    for (i = 0; i < F->n_sections; ++i) {
+        const double *c = F->sos + 5 * i;
+        double out = c[0] * x + S->w[i][0];
+        S->w[i][0] = c[1] * x - c[3] * out + S->w[i][1];
+        S->w[i][1] = c[2] * x - c[4] * out;
+        x = out;
     }
 }
 
-/* Line 5: u_k = the compensator's play operators at v, weighted from the offset, clipped to the limits. */
-static double compensate(const axis_params_t *P, piezo_controller_axis_state_t *S, double v)
+/* acc + sum_i weights_i p_i after moving the play operators p (radii) to x */
+static double plays(size_t n, const double *radii, const double *weights, double *state, double x, double acc)
 {
-    double u = P->offset;
     size_t i;
-    for (i = 0; i < P->n_operators; ++i) {
-        double lo = v - P->radii[i];
-        double hi = v + P->radii[i];
-        double p = S->p[i];
+    for (i = 0; i < n; ++i) {
+        double lo = x - radii[i];
+        double hi = x + radii[i];
+        double p = state[i];
         if (p < lo) {
             p = lo;
         } else if (p > hi) {
             p = hi;
         }
-        S->p[i] = p;
-        u += P->weights[i] * p;
+        state[i] = p;
+        acc += weights[i] * p;
     }
-    if (u < P->u_min) {
-        u = P->u_min;
-    } else if (u > P->u_max) {
-        u = P->u_max;
-    }
-    return u;
+    return acc;
 }
 
-/* The six lines of docs/realtime-loop.md for one axis; returns u_k. */
-static double axis_step(const axis_params_t *P, piezo_controller_axis_state_t *S, double r, double m)
+/* Line 5: u_k = the compensator's play operators at v, weighted from the offset, clipped to the limits.
+ * *w: the internal models' input, v; with a forward model (version 3) its output at u_k, and when u_k
+ * was clipped the compensator's operators move with w instead of v (from their states before). */
+static double compensate(const axis_params_t *P, piezo_controller_axis_state_t *S, double v, double *w)
 {
-    double yhat = 0.0, e, v, u;
+    double before[PIEZO_CONTROLLER_MAX_OPERATORS];
+    double u, uc;
     size_t i;
+    for (i = 0; P->n_forward > 0 && i < P->n_operators; ++i) {
+        before[i] = S->p[i];
+    }
+    u = plays(P->n_operators, P->radii, P->weights, S->p, v, P->offset);
+    uc = u < P->u_min ? P->u_min : (u > P->u_max ? P->u_max : u);
+    if (P->n_forward == 0) {
+        *w = v;
+        return uc;
+    }
+    *w = plays(P->n_forward, P->forward_radii, P->forward_weights, S->pf, uc, P->forward_offset);
+    if (uc != u) {
+        for (i = 0; i < P->n_operators; ++i) {
+            S->p[i] = before[i];
+        }
+        (void)plays(P->n_operators, P->radii, P->weights, S->p, *w, 0.0);
+    }
+    return uc;
+}
 
-    /* 2. yhat_k from v_{k-1}, v_{k-2}, ... only (b_g[0] == 0) */
-    for (i = 1; i < P->nb_g; ++i) {
-        yhat += P->b_g[i] * S->v[i - 1];
+static void filter_reset(piezo_controller_filter_state_t *S)
+{
+    size_t i;
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_INPUTS; ++i) {
+        S->x[i] = 0.0;
     }
-    for (i = 1; i < P->na_g; ++i) {
-        yhat -= P->a_g[i] * S->yhat[i - 1];
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_OUTPUTS; ++i) {
+        S->y[i] = 0.0;
     }
-    /* 3. */
-    e = r - (m - yhat);
-    /* 4. v_k = Q(z) e_k */
-    v = P->b_q[0] * e;
-    for (i = 1; i < P->nb_q; ++i) {
-        v += P->b_q[i] * S->e[i - 1];
+    for (i = 0; i < PIEZO_CONTROLLER_MAX_SECTIONS; ++i) {
+        S->w[i][0] = 0.0;
+        S->w[i][1] = 0.0;
     }
-    for (i = 1; i < P->na_q; ++i) {
-        v -= P->a_q[i] * S->v[i - 1];
-    }
-    /* 5. */
-    u = compensate(P, S, v);
-    push(S->e, P->n_e, e);
-    push(S->v, P->n_v, v);
-    push(S->yhat, P->n_yhat, yhat);
-    return u;
 }
 
 void piezo_controller_reset(piezo_controller_state_t *s)
 {
-    axis_reset(&y_params, &s->y);
-    axis_reset(&z_params, &s->z);
+    size_t a, i;
+    for (a = 0; a < N_AXES; ++a) {
+        for (i = 0; i < PIEZO_CONTROLLER_MAX_OPERATORS; ++i) {
+            s->axis[a].p[i] = i < params[a].n_operators ? params[a].initial_state[i] : 0.0;
+        }
+        for (i = 0; i < PIEZO_CONTROLLER_MAX_FORWARD_OPERATORS; ++i) {
+            s->axis[a].pf[i] = i < params[a].n_forward ? params[a].forward_initial_state[i] : 0.0;
+        }
+        for (i = 0; i < N_AXES; ++i) {
+            filter_reset(&s->axis[a].q[i]);
+            filter_reset(&s->axis[a].g[i]);
+        }
+    }
+}
+
+void piezo_controller_step_axes(piezo_controller_state_t *s, const double r[N_AXES], const double m[N_AXES],
+                                double u[N_AXES])
+{
+    double e[N_AXES], v[N_AXES], w[N_AXES];
+    size_t a, o;
+#if PIEZO_CONTROLLER_FEEDBACK
+    double g[N_AXES][N_AXES];
+
+    /* 2.-3. the prediction (own internal model, then every cross one) and the error of every axis */
+    for (a = 0; a < N_AXES; ++a) {
+        const axis_params_t *P = &params[a];
+        piezo_controller_axis_state_t *S = &s->axis[a];
+        double yhat;
+        g[a][a] = filter_output(P->g[a], &S->g[a], 0.0);
+        yhat = g[a][a];
+        for (o = 0; o < N_AXES; ++o) {
+            if (o != a && P->g[o] != NULL) {
+                g[a][o] = filter_output(P->g[o], &S->g[o], 0.0);
+                yhat += g[a][o];
+            }
+        }
+        e[a] = r[a] - (m[a] - yhat);
+    }
+#else
+    /* feedforward only: no sensor, lines 1-3 skipped */
+    (void)m;
+    for (a = 0; a < N_AXES; ++a) {
+        e[a] = r[a];
+    }
+#endif
+    /* 4.-5. v (own IMC controller, then every cross one) and the voltage of every axis */
+    for (a = 0; a < N_AXES; ++a) {
+        const axis_params_t *P = &params[a];
+        piezo_controller_axis_state_t *S = &s->axis[a];
+        double q = filter_output(P->q[a], &S->q[a], e[a]);
+        filter_advance(P->q[a], &S->q[a], e[a], q);
+        v[a] = q;
+        for (o = 0; o < N_AXES; ++o) {
+            if (o != a && P->q[o] != NULL) {
+                q = filter_output(P->q[o], &S->q[o], e[o]);
+                filter_advance(P->q[o], &S->q[o], e[o], q);
+                v[a] += q;
+            }
+        }
+        u[a] = compensate(P, S, v[a], &w[a]);
+    }
+#if PIEZO_CONTROLLER_FEEDBACK
+    /* the internal models take this sample's w (v, or the forward model at u) */
+    for (a = 0; a < N_AXES; ++a) {
+        for (o = 0; o < N_AXES; ++o) {
+            if (params[a].g[o] != NULL) {
+                filter_advance(params[a].g[o], &s->axis[a].g[o], w[o], g[a][o]);
+            }
+        }
+    }
+#else
+    (void)w;
+#endif
 }
 
 void piezo_controller_step(piezo_controller_state_t *s, double r_y, double r_z, double m_y, double m_z,
                            double *u_y, double *u_z)
 {
-    *u_y = axis_step(&y_params, &s->y, r_y, m_y);
-    *u_z = axis_step(&z_params, &s->z, r_z, m_z);
+    double r[N_AXES], m[N_AXES], u[N_AXES];
+    r[PIEZO_CONTROLLER_AXIS_y] = r_y;
+    r[PIEZO_CONTROLLER_AXIS_z] = r_z;
+    m[PIEZO_CONTROLLER_AXIS_y] = m_y;
+    m[PIEZO_CONTROLLER_AXIS_z] = m_z;
+    piezo_controller_step_axes(s, r, m, u);
+    *u_y = u[PIEZO_CONTROLLER_AXIS_y];
+    *u_z = u[PIEZO_CONTROLLER_AXIS_z];
 }

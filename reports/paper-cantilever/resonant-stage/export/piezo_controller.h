@@ -3,20 +3,29 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     3043e231728b41e4f7ee5589fc3f6b0b720bb5bff5ff8fe96415d73cf12441a3
- * Sample time: 0.0001 s; call piezo_controller_step once per sample.
+ *     471fa48a416c5b317e58d29bcfa1a7b3938eb8bd9657c2f4c8cc46393f6c9a66
+ * Sample time: 0.0001 s; call piezo_controller_step_axes once per sample.
  * Arithmetic: double.
- * Operators: y 15, z 15; IMC controller order: y 4, z 3; internal model order: y 3, z 2.
+ * Axes (index: name, operators, IMC controller order, internal model order, cross terms from):
+ *   0: y, 15, 4, 3, none
+ *   1: z, 15, 3, 2, none
  *
  * Per axis, at every sample k (docs/realtime-loop.md; r, m, v in um, u in V):
  *   1. read the sensor m_k (sampled before u_k is applied);
- *   2. yhat_k = internal model (b_g, a_g) from v_0 ... v_{k-1} (b_g[0] = 0);
- *   3. e_k = r_k - (m_k - yhat_k);
- *   4. v_k = IMC controller (b_q, a_q) for input e_k;
+ *   2. yhat_k = internal model from v_0 ... v_{k-1} (b[0] = 0), plus every cross internal
+ *      model of the axis, fed the v of its source axis, from samples up to k-1;
+ *   3. e_k = r_k - (m_k - yhat_k);  (every axis's e_k before any v_k)
+ *   4. v_k = IMC controller for input e_k, plus every cross IMC controller, fed the e_k of its
+ *      source axis;
  *   5. p_i = max(v_k - radius_i, min(v_k + radius_i, p_i)),
  *      u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);
  *   6. apply u_k, held until sample k+1.
- * Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1.
+ * Version 3, feedback false (PIEZO_CONTROLLER_FEEDBACK 0): no sensor, lines 1-3 skipped, e_k = r_k.
+ * Version 3, an axis with a forward model (the hysteresis model the compensator inverts): every
+ *   internal model fed by the axis takes w_k = forward(u_k) of the applied, clipped u_k instead of
+ *   v_k, and when u_k was clipped the compensator's operators move with w_k instead of v_k.
+ * Transfer functions: a[0] x_k + a[1] x_{k-1} + ... = b[0] e_k + b[1] e_{k-1} + ..., a[0] = 1;
+ * or (version 3) second-order sections in cascade, transposed direct form II, b0 b1 b2 a1 a2 each.
  * Inputs must be finite: a NaN stays in the filter states until piezo_controller_reset.
  * No malloc, no recursion, no library call; the state is one plain struct.
  */
@@ -30,39 +39,59 @@
 extern "C" {
 #endif
 
-/* The arithmetic type of this build: the arguments of piezo_controller_step have this type. */
+/* The arithmetic type of this build: the arguments of piezo_controller_step_axes have this type. */
 typedef double piezo_controller_real_t;
 
 #define PIEZO_CONTROLLER_SAMPLE_TIME_S 0.0001
-#define PIEZO_CONTROLLER_SHA256 "3043e231728b41e4f7ee5589fc3f6b0b720bb5bff5ff8fe96415d73cf12441a3"   /* of the normalised CONTROLLER.json */
+#define PIEZO_CONTROLLER_SHA256 "471fa48a416c5b317e58d29bcfa1a7b3938eb8bd9657c2f4c8cc46393f6c9a66"   /* of the normalised CONTROLLER.json */
 #define PIEZO_CONTROLLER_GENERATOR "piezo-ident 0.1.0"
 #define PIEZO_CONTROLLER_USES_FLOAT 0
 
-/* Array sizes of the state (the larger of the two axes, at least 1). */
-#define PIEZO_CONTROLLER_MAX_OPERATORS 15
-#define PIEZO_CONTROLLER_MAX_E_HISTORY 5
-#define PIEZO_CONTROLLER_MAX_V_HISTORY 6
-#define PIEZO_CONTROLLER_MAX_YHAT_HISTORY 3
+/* The axes: the index of each in the arrays r, m, u of piezo_controller_step_axes. */
+#define PIEZO_CONTROLLER_N_AXES 2
+#define PIEZO_CONTROLLER_AXIS_y 0
+#define PIEZO_CONTROLLER_AXIS_z 1
 
-/* The state of one axis between two samples. */
+/* Array sizes of the state (the largest over the filters, at least 1). */
+#define PIEZO_CONTROLLER_MAX_OPERATORS 15
+#define PIEZO_CONTROLLER_MAX_FORWARD_OPERATORS 1
+#define PIEZO_CONTROLLER_MAX_INPUTS 6
+#define PIEZO_CONTROLLER_MAX_OUTPUTS 4
+#define PIEZO_CONTROLLER_MAX_SECTIONS 1
+
+/* 1: the IMC loop with a sensor; 0: feedforward only (version 3): m is not read, e = r. */
+#define PIEZO_CONTROLLER_FEEDBACK 1
+
+/* The state of one filter between two samples. */
 typedef struct {
-    double p[PIEZO_CONTROLLER_MAX_OPERATORS];   /* play-operator states p_i after the last sample */
-    double e[PIEZO_CONTROLLER_MAX_E_HISTORY];   /* e_{k-1}, e_{k-2}, ... */
-    double v[PIEZO_CONTROLLER_MAX_V_HISTORY];   /* v_{k-1}, v_{k-2}, ... (um) */
-    double yhat[PIEZO_CONTROLLER_MAX_YHAT_HISTORY]; /* yhat_{k-1}, yhat_{k-2}, ... (um) */
+    double x[PIEZO_CONTROLLER_MAX_INPUTS];      /* direct form: past inputs x_{k-1}, x_{k-2}, ... */
+    double y[PIEZO_CONTROLLER_MAX_OUTPUTS];     /* direct form: past outputs */
+    double w[PIEZO_CONTROLLER_MAX_SECTIONS][2]; /* sections: the two states of each */
+} piezo_controller_filter_state_t;
+
+/* The state of one axis: its compensator and the filters of its row, by source axis. */
+typedef struct {
+    double p[PIEZO_CONTROLLER_MAX_OPERATORS];                /* play-operator states p_i after the last sample */
+    double pf[PIEZO_CONTROLLER_MAX_FORWARD_OPERATORS];       /* version 3: the forward model's play states */
+    piezo_controller_filter_state_t q[PIEZO_CONTROLLER_N_AXES]; /* IMC controllers (own at the axis's index) */
+    piezo_controller_filter_state_t g[PIEZO_CONTROLLER_N_AXES]; /* internal models (own at the axis's index) */
 } piezo_controller_axis_state_t;
 
 /* The whole controller state: allocate one (static or on the stack), reset it once, then step it. */
 typedef struct {
-    piezo_controller_axis_state_t y;
-    piezo_controller_axis_state_t z;
+    piezo_controller_axis_state_t axis[PIEZO_CONTROLLER_N_AXES];
 } piezo_controller_state_t;
 
-/* Put the state where the controller starts: operator initial states, zero filter histories. */
+/* Put the state where the controller starts: operator initial states, zero filter states. */
 void piezo_controller_reset(piezo_controller_state_t *s);
 
-/* One sample of both axes: references r (um) and sensor readings m (um, read before the new
- * voltage is applied) in, voltages u (V) out. Call once per PIEZO_CONTROLLER_SAMPLE_TIME_S. */
+/* One sample of every axis: references r (um) and sensor readings m (um, read before the new voltage is
+ * applied) in, voltages u (V) out, indexed by PIEZO_CONTROLLER_AXIS_<name>. Call once per
+ * PIEZO_CONTROLLER_SAMPLE_TIME_S. */
+void piezo_controller_step_axes(piezo_controller_state_t *s, const double r[PIEZO_CONTROLLER_N_AXES],
+                                const double m[PIEZO_CONTROLLER_N_AXES], double u[PIEZO_CONTROLLER_N_AXES]);
+
+/* The paper's two-axis signature (the same step): references, sensor readings, voltages by name. */
 void piezo_controller_step(piezo_controller_state_t *s, double r_y, double r_z, double m_y, double m_z,
                            double *u_y, double *u_z);
 
