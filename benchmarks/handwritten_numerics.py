@@ -1,9 +1,11 @@
 """The hand-written numerics the dynamics fits used before issue 19, kept as the benchmark's baseline.
 
-``identify/dynamics/rational.py`` had its own Levenberg-Marquardt on the normal equations and a compiled
-Householder least squares; ``identify/dynamics/compressed.py`` a compiled "staircase" QR for the step fit's
-R factor.  They were replaced by ``scipy.optimize.least_squares``, ``numpy.linalg.lstsq`` and
-``scipy.linalg.qr`` because no whole command was 2x faster with them (bench_numerics.py measures it).
+``identify/dynamics/rational.py`` had a compiled Householder least squares and ``identify/dynamics/compressed.py``
+a compiled "staircase" QR for the step fit's R factor: they were replaced by ``numpy.linalg.lstsq`` and
+``scipy.linalg.qr`` because no whole command was 2x faster with them (bench_numerics.py measures it).  The
+Levenberg-Marquardt on the normal equations, measured here against ``scipy.optimize.least_squares`` the same
+way, went back into the package (``rational.levenberg_marquardt``): scipy's bounded methods left the start's
+basin on two fits the tests hold.
 :func:`install` puts them back into the running interpreter, in place of the library calls, so that one
 benchmark run times both.  Not part of the package.
 """

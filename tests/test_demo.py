@@ -254,7 +254,8 @@ def test_figures_label_every_axis_with_its_unit_and_show_the_compensated_curve(d
             assert lines["measured, compensated"] > lines["unit slope (ideal)"], ax
     for ax in FIGURES["hysteresis_y_compensated.png"]["axes"]:
         lines = dict(ax["lines"])
-        assert lines["measured"] > lines["ideal: output = reference"], ax
+        measured = [z for label, z in lines.items() if label.startswith("measured against")]   # each panel's points
+        assert len(measured) == 1 and measured[0] > lines["ideal: output = reference"], ax
     assert "static design" in FIGURES["fig9_static_design.png"]["title"]
     assert "static design" not in FIGURES["fig9_closed_loop_steps.png"]["title"]
     # the paper's "the static error is null", said as the paper says it, not as a JSON null

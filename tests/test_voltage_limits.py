@@ -191,7 +191,7 @@ def test_a_plan_file_takes_the_plans_limits_and_fits_the_same_alone_with_them(tm
                                        initial_state=h.initial_state * 5), p.dynamics)
     device = Cantilever(paths=paths, sample_time_s=2e-4, voltage_limits_v=(0.0, 100.0))
     plan_dir = tmp_path / "plan"
-    res = _run("excite", "-o", plan_dir, "--voltage-limits", "0", "100", "--axes", "y", "--duration", "short")
+    res = _run("excite", "-o", plan_dir, "--voltage-limits", "0", "100", "--axes", "y,z", "--duration", "short")
     assert res.exit_code == 0, res.output
     simulate_plan(plan_dir, device, np.random.default_rng(0))
     model = tmp_path / "model.json"

@@ -149,18 +149,28 @@ def test_a_piezo_ident_folder_where_it_runs_does_not_replace_the_one_in_use(impo
     assert job.answered and pid != os.getpid()
 
 
+def numba_threads() -> int:
+    import numba
+
+    return numba.get_num_threads()
+
+
 def test_the_bank_uses_one_thread_while_interpreters_share_the_cores(monkeypatch):
     from piezo_ident.identify.hysteresis.bank import bank_threads
     from piezo_ident.io.worker import ONE_THREAD_ENV, cores_shared, sharing_cores
 
+    from numba.np.ufunc import parallel
+
     monkeypatch.delenv(ONE_THREAD_ENV, raising=False)
     monkeypatch.setattr("numba.config.NUMBA_NUM_THREADS", 4)
-    assert not cores_shared() and bank_threads() == 4
+    alone = bank_threads()
+    # numba's setting, or (once another test of this process started numba's threading layer) its thread count
+    assert not cores_shared() and alone == (numba_threads() if getattr(parallel, "_is_initialized", False) else 4)
     with sharing_cores():
         with sharing_cores():
             assert bank_threads() == 1
         assert bank_threads() == 1
-    assert bank_threads() == 4
+    assert bank_threads() == alone
     monkeypatch.setenv(ONE_THREAD_ENV, "1")              # an interpreter started beside another
     assert cores_shared() and bank_threads() == 1
 

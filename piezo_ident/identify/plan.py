@@ -362,9 +362,11 @@ def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, 
                 inputs=inputs, inputs_sha256=inputs_checksum(*(inputs[b] for b in axes)), details=det))
     if creep:
         experiments.append(creep_experiment(limits, op, axes, ts, driven=driven))
-    design = {"function": "piezo_ident.identify.plan.design_plan", "step_hold_s": hold, "creep": bool(creep),
+    design = {"function": "piezo_ident.identify.plan.design_plan", "step_hold_s": hold,
               "full_range_sweep_s": sweep_s, "step_blocks": n_blocks, "broadband_periods": periods,
               "rest_s": rest_n * ts}
+    if creep:                          # said only when asked: a plan without holds is written as before
+        design["creep"] = True
     return Plan(sample_time_s=ts, voltage_limits_v=limits, operating_voltage_v=op, axes=driven, duration=label,
                 scale=scale, experiments=tuple(experiments), design=design)
 

@@ -24,7 +24,7 @@ Method, and why:
    ``max_delay / T + 2`` samples are not fitted: through the delay they also see inputs from before
    the record; from then on everything before the record acts through the initial state, exactly.  Output error is the maximum-likelihood
    criterion for white sensor noise and is unbiased for coloured noise too; the FRF start puts it in
-   the basin of the optimum, so a few iterations of ``scipy.optimize.least_squares`` converge.
+   the basin of the optimum, so a few iterations of Levenberg-Marquardt converge.
 4. **Order (when not forced).**  The frequency-response search proposes its choice and the best
    two other candidates of its level and the next; each is refined in the time domain and the one
    with the lowest BIC (ties: fewer parameters, then fewer zeros) is kept.  A candidate whose residual

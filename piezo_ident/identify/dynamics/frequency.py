@@ -64,7 +64,7 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
                            n_poles: int | None = None, max_poles: int | None = None,
                            sample_time_s: float | None = None, sampled: bool = False,
                            max_delay_s: float | None = None, band_hz=None, weighting: str | None = None,
-                           averages: int | None = None) -> DynamicsEstimate:
+                           averages: int | None = None, check_convention: bool = True) -> DynamicsEstimate:
     """Fit K, D(s) (D(0) = 1) and an input delay to a measured frequency response.
 
     Parameters
@@ -94,6 +94,9 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
     averages : int, optional
         Number of averages of an H1 estimate whose ``coherence`` is given: the noise level then follows
         from the coherence.
+    check_convention : bool
+        Refuse a response that looks like the conjugate phase convention (a measured file's); False for a
+        response the caller estimated itself (the joint fit's start), whose weak paths' phase wanders.
 
     Returns
     -------
@@ -120,7 +123,8 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
     from piezo_ident.identify.dynamics.frf_checks import check_fitted_frf, check_phase_convention
 
     _FrfData.build(frequency_hz, response, coherence, sample_time_s, sampled, max_delay_s)   # checks all points
-    check_phase_convention(frequency_hz, response)
+    if check_convention:
+        check_phase_convention(frequency_hz, response)
     _check_orders(n_zeros, n_poles)
     weighting = check_weighting(weighting, coherence is not None)
     f = np.asarray(frequency_hz, dtype=float).ravel()
@@ -577,8 +581,8 @@ class _OrderFitter:
             "band_hz": [float(d.omega[0] / (2 * np.pi)), float(d.omega[-1] / (2 * np.pi))],
             "converged": bool(res.converged), "iterations": int(res.iterations),
         }
-        method = ("frequency response: vector fitting over a grid of delays for the start, then bounded least "
-                  "squares (scipy, dogbox trust region) on the relative complex error G/H - 1" + (" (coherence-weighted)" if np.ptp(d.weight) > 0 else "")
+        method = ("frequency response: vector fitting over a grid of delays for the start, then Levenberg-Marquardt "
+                  "on the relative complex error G/H - 1" + (" (coherence-weighted)" if np.ptp(d.weight) > 0 else "")
                   + " of K, D(s) and the delay jointly" + (", the model sampled exactly (ZOH, sensor convention)"
                                                            if d.sampled else ""))
         return DynamicsEstimate(

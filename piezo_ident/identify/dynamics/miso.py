@@ -232,7 +232,8 @@ def _starts(data, inputs, ts, forced: dict) -> list:
         try:
             est = fit_frequency_response(f, g[:, k], coherence=None if coh is None else coh[:, k],
                                          n_zeros=nz, n_poles=npl, sample_time_s=ts,
-                                         sampled=True, max_delay_s=MAX_DELAY_SAMPLES * ts)
+                                         sampled=True, max_delay_s=MAX_DELAY_SAMPLES * ts,
+                                         check_convention=False)    # estimated here, in the one convention
         except (FitError, InputError) as exc:
             raise FitError(f"the path from U_{a}: its frequency response cannot be fitted ({exc})") from None
         omega_ref = float(np.sqrt(2 * np.pi * f[0] * 2 * np.pi * f[-1]))

@@ -332,59 +332,81 @@ class LMResult:
 
 def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int = 100, ftol: float = 1e-10,
                         gtol: float = 1e-9) -> LMResult:
-    """Bounded nonlinear least squares ``min sum(fun(x)^2)``: ``scipy.optimize.least_squares``.
+    """Levenberg-Marquardt on the normal equations with Marquardt's diagonal scaling and box bounds.
 
-    Its dogbox method (a trust region of box shape intersected with the bounds), the variables scaled by
-    the Jacobian's column norms: on a 20 %-noise frequency response with forced orders the
-    trust-region reflective method stopped in a pole-zero cancellation that this method and the
-    earlier hand-written Levenberg-Marquardt avoid (``test_frf_stages``, seed 24).  ``jac(x, r)`` is given the residual
-    ``r = fun(x)`` already computed at ``x`` (a forward-difference Jacobian starts from it).  Converged:
-    one of scipy's tolerances met (``ftol`` on the relative decrease of the cost, ``gtol`` on the
-    scaled gradient); otherwise ``converged`` is False and ``message`` says why (the caller warns in its
-    own words).  ``max_iter`` bounds the evaluations of ``fun``; a parameter whose bounds are equal is held
-    at them.
+    Kept although ``scipy.optimize.least_squares`` is as fast on whole commands (``bench_numerics.py``): on
+    two fits the tests hold, scipy's bounded methods (trust-region reflective and dogbox) wandered to a pole
+    far beyond the band or into a pole-zero cancellation, where this one stays with the start's basin: the
+    sampled frequency-response start of the joint (MISO) fit (``test_axes``) and a 20 %-noise response with
+    forced orders (``test_frf_stages``, trust-region reflective).  The step fit uses MINPACK's.
 
-    Raises
-    ------
-    FitError
-        The model cannot be evaluated at the starting point.
+    The normal equations (one BLAS product ``J^T J``) are several times cheaper than the QR of
+    MINPACK on the 1e5-row problems of the broadband fit; the diagonal scaling keeps them
+    conditioned for parameters of order one.  A parameter at a bound whose gradient pushes
+    outward is held there.  Converged: the predicted relative decrease of the cost falls below
+    ``ftol`` or the scaled gradient below ``gtol``; otherwise ``converged`` is False and
+    ``message`` says why (the caller warns in its own words).
     """
-    from scipy.optimize import least_squares
-
-    lo = np.full(len(x0), -np.inf) if lower is None else np.asarray(lower, float)
-    hi = np.full(len(x0), np.inf) if upper is None else np.asarray(upper, float)
-    x = np.minimum(np.maximum(np.asarray(x0, dtype=float), lo), hi)
-    free = lo < hi                       # a parameter with equal bounds is held at them
-    last = {}
-
-    def full(xf):
-        xk = x.copy()
-        xk[free] = xf
-        return xk
-
-    def residual_at(xk):
-        with np.errstate(all="ignore"):
-            r = np.asarray(fun(xk), dtype=float)
-        last["x"], last["r"] = xk, r
-        return r
-
-    def jacobian_at(xk):
-        r = last["r"] if np.array_equal(xk, last.get("x")) else residual_at(xk)
-        with np.errstate(all="ignore"):
-            j = np.asarray(jac(xk, r), dtype=float)
-        last["jx"], last["j"] = xk, j
-        return j
-
-    if not np.all(np.isfinite(residual_at(x))):
+    x = np.asarray(x0, dtype=float).copy()
+    lo = np.full(x.size, -np.inf) if lower is None else np.asarray(lower, float)
+    hi = np.full(x.size, np.inf) if upper is None else np.asarray(upper, float)
+    x = np.minimum(np.maximum(x, lo), hi)          # np.clip's values, without its overhead in the loop below
+    with np.errstate(all="ignore"):
+        r = fun(x)
+    cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
+    if not np.isfinite(cost):
         raise FitError("the model cannot be evaluated at the starting point")
-    res = least_squares(lambda xf: residual_at(full(xf)), x[free], jac=lambda xf: jacobian_at(full(xf))[:, free],
-                        bounds=(lo[free], hi[free]), method="dogbox", x_scale="jac", ftol=ftol, xtol=1e-12, gtol=gtol,
-                        max_nfev=max_iter)
-    x = full(res.x)
-    j = last["j"] if np.array_equal(x, last.get("jx")) else jacobian_at(x)
-    converged = res.status > 0
-    message = res.message if converged else f"no convergence in {max_iter} iterations"
-    return LMResult(x, float(res.fun @ res.fun), converged, message, int(res.nfev), res.fun, j)
+    with np.errstate(all="ignore"):
+        j = jac(x, r)
+    lam = 1e-3
+    for it in range(1, max_iter + 1):
+        g = j.T @ r
+        a = j.T @ j
+        diag = np.diag(a)
+        d = np.maximum(diag, 1e-12 * max(float(np.max(diag)), 1e-300))
+        free = ~(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)))
+        every = bool(free.all())
+        g_free, d_free = (g, d) if every else (g[free], d[free])
+        if np.max(np.abs(g_free) / np.sqrt(d_free * max(cost, 1e-300)), initial=0.0) < gtol:
+            return LMResult(x, cost, True, "gradient vanishes", it, r, j)
+        # what the damping loop does not change, once per iteration
+        a_free = a if every else a[np.ix_(free, free)]
+        d_diag, minus_g = np.diag(d_free), -g_free
+        while True:
+            af = a_free + lam * d_diag
+            try:
+                solved = np.linalg.solve(af, minus_g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                if lam > 1e16:
+                    return LMResult(x, cost, False, "the normal equations are singular", it, r, j)
+                continue
+            if every:
+                step = solved
+            else:
+                step = np.zeros(x.size)
+                step[free] = solved
+            x_new = np.minimum(np.maximum(x + step, lo), hi)
+            with np.errstate(all="ignore"):
+                r_new = fun(x_new)
+            c_new = float(r_new @ r_new) if np.isfinite(r_new).all() else np.inf
+            if c_new < cost:
+                break
+            lam *= 10.0
+            if lam > 1e16:
+                # no step lowers the cost: a minimum to working precision when the gradient is small
+                small = np.max(np.abs(g_free) / np.sqrt(d_free * max(cost, 1e-300)), initial=0.0) < 1e-5
+                return LMResult(x, cost, bool(small), "no step lowers the cost", it, r, j)
+        decrease = (cost - c_new) / cost
+        x, r, cost = x_new, r_new, c_new
+        lam = max(lam / 10.0, 1e-12)
+        with np.errstate(all="ignore"):
+            j = jac(x, r)
+        if not np.all(np.isfinite(j)):
+            return LMResult(x, cost, False, "the Jacobian is not finite", it, r, j)
+        if decrease < ftol:
+            return LMResult(x, cost, True, "the cost no longer decreases", it, r, j)
+    return LMResult(x, cost, False, f"no convergence in {max_iter} iterations", max_iter, r, j)
 
 
 def least_squares_qr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
