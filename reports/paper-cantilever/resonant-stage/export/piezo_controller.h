@@ -3,7 +3,7 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     471fa48a416c5b317e58d29bcfa1a7b3938eb8bd9657c2f4c8cc46393f6c9a66
+ *     3f2ddfbc0d7ef6a0357af6e1ae6c594290601f9c3b9bbb3e9da67341c64c756b
  * Sample time: 0.0001 s; call piezo_controller_step_axes once per sample.
  * Arithmetic: double.
  * Axes (index: name, operators, IMC controller order, internal model order, cross terms from):
@@ -43,7 +43,7 @@ extern "C" {
 typedef double piezo_controller_real_t;
 
 #define PIEZO_CONTROLLER_SAMPLE_TIME_S 0.0001
-#define PIEZO_CONTROLLER_SHA256 "471fa48a416c5b317e58d29bcfa1a7b3938eb8bd9657c2f4c8cc46393f6c9a66"   /* of the normalised CONTROLLER.json */
+#define PIEZO_CONTROLLER_SHA256 "3f2ddfbc0d7ef6a0357af6e1ae6c594290601f9c3b9bbb3e9da67341c64c756b"   /* of the normalised CONTROLLER.json */
 #define PIEZO_CONTROLLER_GENERATOR "piezo-ident 0.1.0"
 #define PIEZO_CONTROLLER_USES_FLOAT 0
 
