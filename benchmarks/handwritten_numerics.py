@@ -15,92 +15,17 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from piezo_ident.errors import FitError
 from piezo_ident.identify.dynamics.compressed import _reflect, householder_r
-from piezo_ident.identify.dynamics.rational import LMResult
 
 
 def install() -> None:
-    """Replace the library calls of the dynamics fits by the hand-written ones, in this interpreter."""
+    """Replace the library calls of the dynamics fits by the hand-written ones, in this interpreter (the
+    Levenberg-Marquardt is the package's own, ``rational.levenberg_marquardt``: nothing to replace)."""
     from piezo_ident.identify.dynamics import broadband, compressed, frequency
 
     for mod in (broadband, frequency):
-        mod.levenberg_marquardt = levenberg_marquardt
         mod.least_squares_qr = least_squares_qr
     compressed.r_factor = lambda a: staircase_r(np.ascontiguousarray(a.T))
-
-
-def levenberg_marquardt(fun, jac, x0, *, lower=None, upper=None, max_iter: int = 100, ftol: float = 1e-10,
-                        gtol: float = 1e-9) -> LMResult:
-    """Levenberg-Marquardt on the normal equations with Marquardt's diagonal scaling and box bounds.
-
-    The normal equations (one BLAS product ``J^T J``) are several times cheaper than the QR of
-    MINPACK on the 1e5-row problems of the broadband fit; the diagonal scaling keeps them
-    conditioned for parameters of order one.  A parameter at a bound whose gradient pushes
-    outward is held there.  Converged: the predicted relative decrease of the cost falls below
-    ``ftol`` or the scaled gradient below ``gtol``; otherwise ``converged`` is False and
-    ``message`` says why (the caller warns in its own words).
-    """
-    x = np.asarray(x0, dtype=float).copy()
-    lo = np.full(x.size, -np.inf) if lower is None else np.asarray(lower, float)
-    hi = np.full(x.size, np.inf) if upper is None else np.asarray(upper, float)
-    x = np.minimum(np.maximum(x, lo), hi)          # np.clip's values, without its overhead in the loop below
-    with np.errstate(all="ignore"):
-        r = fun(x)
-    cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
-    if not np.isfinite(cost):
-        raise FitError("the model cannot be evaluated at the starting point")
-    with np.errstate(all="ignore"):
-        j = jac(x, r)
-    lam = 1e-3
-    for it in range(1, max_iter + 1):
-        g = j.T @ r
-        a = j.T @ j
-        diag = np.diag(a)
-        d = np.maximum(diag, 1e-12 * max(float(np.max(diag)), 1e-300))
-        free = ~(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)))
-        every = bool(free.all())
-        g_free, d_free = (g, d) if every else (g[free], d[free])
-        if np.max(np.abs(g_free) / np.sqrt(d_free * max(cost, 1e-300)), initial=0.0) < gtol:
-            return LMResult(x, cost, True, "gradient vanishes", it, r, j)
-        # what the damping loop does not change, once per iteration
-        a_free = a if every else a[np.ix_(free, free)]
-        d_diag, minus_g = np.diag(d_free), -g_free
-        while True:
-            af = a_free + lam * d_diag
-            try:
-                solved = np.linalg.solve(af, minus_g)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                if lam > 1e16:
-                    return LMResult(x, cost, False, "the normal equations are singular", it, r, j)
-                continue
-            if every:
-                step = solved
-            else:
-                step = np.zeros(x.size)
-                step[free] = solved
-            x_new = np.minimum(np.maximum(x + step, lo), hi)
-            with np.errstate(all="ignore"):
-                r_new = fun(x_new)
-            c_new = float(r_new @ r_new) if np.isfinite(r_new).all() else np.inf
-            if c_new < cost:
-                break
-            lam *= 10.0
-            if lam > 1e16:
-                # no step lowers the cost: a minimum to working precision when the gradient is small
-                small = np.max(np.abs(g_free) / np.sqrt(d_free * max(cost, 1e-300)), initial=0.0) < 1e-5
-                return LMResult(x, cost, bool(small), "no step lowers the cost", it, r, j)
-        decrease = (cost - c_new) / cost
-        x, r, cost = x_new, r_new, c_new
-        lam = max(lam / 10.0, 1e-12)
-        with np.errstate(all="ignore"):
-            j = jac(x, r)
-        if not np.all(np.isfinite(j)):
-            return LMResult(x, cost, False, "the Jacobian is not finite", it, r, j)
-        if decrease < ftol:
-            return LMResult(x, cost, True, "the cost no longer decreases", it, r, j)
-    return LMResult(x, cost, False, f"no convergence in {max_iter} iterations", max_iter, r, j)
 
 
 def least_squares_qr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
