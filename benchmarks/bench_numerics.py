@@ -3,7 +3,7 @@
 Issue 19's rule: a hand-written optimiser or factorisation stays only where it makes the *whole command*
 at least 2x faster than the library call.  Each command runs in a fresh interpreter, once with the
 package as it is (``scipy.optimize.least_squares``, ``numpy.linalg.lstsq``, ``scipy.linalg.qr``) and once
-with the hand-written Levenberg-Marquardt, Householder least squares and staircase QR put back
+with the hand-written Householder least squares and staircase QR put back (the Levenberg-Marquardt is the package's on both sides)
 (``handwritten_numerics.install``), alternately, best of ``repeat`` each; the ratio is hand-written time
 over library time (above 1: the library is faster).  The fitted poles, zeros, gain and delay of the two
 are compared too (the largest difference, relative and in the fit's own standard deviations).
