@@ -45,6 +45,7 @@ import numpy as np
 
 from piezo_ident.errors import FitError, InputError, ModelError, PiezoIdentWarning
 from piezo_ident.io.plan import Plan
+from piezo_ident.threads import single_threaded_blas
 
 DIRECT_OPERATORS = 15
 CROSS_OPERATORS = 7
@@ -166,6 +167,7 @@ class PlanFit:
         return plan_fit_table(self)
 
 
+@single_threaded_blas
 def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
              progress: Callable[[str], None] | None = None, workers: int | None = None,
              trust_units: bool = False) -> PlanFit:

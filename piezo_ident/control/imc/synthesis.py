@@ -25,6 +25,7 @@ from piezo_ident.io.modelfile import (axis_sample_time, check_model, delay_in_sa
                                       model_sample_time, operating_voltage, section_sample_time, voltage_limits)
 from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.threads import single_threaded_blas
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,7 @@ class SynthesisResult:
 LONG_SPEC_S = 1.0
 
 
+@single_threaded_blas
 def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s: float | None = None,
                           design: str = "full", settling_band: float = 0.05, axes=None, decouple: str = "auto",
                           coupling_target: float | None = None, forward: bool = False) -> SynthesisResult:

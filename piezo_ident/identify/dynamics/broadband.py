@@ -47,6 +47,7 @@ from piezo_ident.identify.dynamics.order_search import BIC_TIE, Candidate, bic, 
 from piezo_ident.identify.dynamics.rational import (_augmented_exp, covariance, format_root, least_squares_qr,
                                                     levenberg_marquardt, root_uncertainty, zoh_sensor_tf)
 from piezo_ident.identify.dynamics.numdiff import finite_differences
+from piezo_ident.threads import single_threaded_blas
 
 #: input spectrum lines count down to this fraction of the strongest bin's power (60 dB)
 LINE_THRESHOLD = 1e-6
@@ -119,6 +120,7 @@ def excitation_lines(input_v, sample_time_s: float) -> int:
     return lines
 
 
+@single_threaded_blas
 def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | None = None,
                   n_poles: int | None = None, max_poles: int = MAX_POLES,
                   max_delay_s: float | None = None) -> DynamicsEstimate:

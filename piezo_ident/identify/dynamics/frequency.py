@@ -43,6 +43,7 @@ from piezo_ident.identify.dynamics.rational import (RationalForm, continuous_res
                                                     least_squares_qr, levenberg_marquardt, root_uncertainty,
                                                     sampled_response)
 from piezo_ident.identify.dynamics.sampled import sampled_ratios
+from piezo_ident.threads import single_threaded_blas
 
 #: candidate orders go up to this many poles by default
 MAX_POLES = 8
@@ -60,6 +61,7 @@ POLE_BAND_FACTOR = 10.0
 MAX_POLE_TIMES_TS = 4.0
 
 
+@single_threaded_blas
 def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: int | None = None,
                            n_poles: int | None = None, max_poles: int | None = None,
                            sample_time_s: float | None = None, sampled: bool = False,

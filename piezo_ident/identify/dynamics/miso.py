@@ -40,6 +40,7 @@ import numpy as np
 
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate
+from piezo_ident.threads import single_threaded_blas
 
 __all__ = ["MisoFit", "fit_miso", "fit_miso_files", "moving_inputs", "write_miso_model", "joint_fit_wanted",
            "fit_and_write_miso"]
@@ -144,6 +145,7 @@ def _sampled(dynamics, delay_s: float, ts: float):
 
 # --------------------------------------------------------------------------- the fit
 
+@single_threaded_blas
 def fit_miso(records: list, axis: str, sample_time_s: float, *, n_zeros: int | None = None,
              n_poles: int | None = None, orders: dict | None = None, skip_samples: int = 0,
              sources=()) -> MisoFit:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from piezo_ident.identify.dynamics.orders import candidates_text, choose_orders
 from piezo_ident.identify.dynamics.stepfit import StepFit
 from piezo_ident.identify.dynamics.text import fmt_root, poly_text
+from piezo_ident.threads import single_threaded_blas
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,7 @@ class DynamicsFitResult:
         return summary_text(self.fitter, self.section, verbose)
 
 
+@single_threaded_blas
 def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None = None, coupling: bool = False,
                       validate=None, delay: str = "auto") -> DynamicsFitResult:
     """Fit D(s) and K to step recordings and assemble the model-file section (the ``fit-dynamics`` command).

@@ -19,6 +19,7 @@ from piezo_ident.identify.dynamics.starts import StartCache
 from piezo_ident.identify.dynamics.uncertainty import (dynamics_uncertainty, parameter_covariance, poorly_determined,
                                                        poorly_determined_warning)
 from piezo_ident.models.dynamics import Dynamics
+from piezo_ident.threads import single_threaded_blas
 
 
 class StepFit:
@@ -93,6 +94,7 @@ class StepFit:
         self.n_starts = n_starts
         self.max_nfev = max_nfev
 
+    @single_threaded_blas
     def fit(self, data, sample_time_s: float | None = None, *, starts: StartCache | None = None,
             uncertainty: bool = True) -> "StepFit":
         """Fit the model to one or several step recordings.

@@ -31,6 +31,7 @@ from piezo_ident.identify.hysteresis.transients import (find_jumps, measure_tran
                                                         same_windows, settled_error, warn_transients)
 from piezo_ident.identify.hysteresis.weights import constrained_weights
 from piezo_ident.models.hysteresis import PIModel
+from piezo_ident.threads import single_threaded_blas
 
 AUTO_OPERATOR_CANDIDATES = (2, 3, 4, 6, 8, 10, 12, 15, 20)
 #: fits at most, when transients after jumps are found and left out (see :meth:`PIFit.fit`)
@@ -145,6 +146,7 @@ class PIFit:
         self.swap_passes = swap_passes
         self.max_iterations = max_iterations
 
+    @single_threaded_blas
     def fit(self, u_v, y_um, sample_time_s: float, *, recording: str = "the recording") -> "PIFit":
         """Identify the model from one recording.
 
@@ -335,6 +337,7 @@ class PIFit:
         return model, solver
 
 
+@single_threaded_blas
 def fit_hysteresis(u_v, y_um, sample_time_s: float, **settings) -> HysteresisFit:
     """Fit a PI model; shorthand for ``PIFit(**settings).fit(u_v, y_um, sample_time_s).result_``."""
     return PIFit(**settings).fit(u_v, y_um, sample_time_s).result_
