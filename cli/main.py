@@ -18,20 +18,48 @@ import click  # noqa: E402
 
 from piezo_ident import __version__  # noqa: E402
 
-from .common import BROKEN_PIPE_EXIT, PiezoGroup
-from .demo import demo
-from .excite import excite
-from .export import export
-from .fit_all import fit_all
-from .fit_dynamics import fit_dynamics
-from .fit_hysteresis import fit_hysteresis
-from .frf import frf
-from .simulate_plan import simulate_plan
-from .synth_imc import synth_imc
-from .validate import validate
+from .common import BROKEN_PIPE_EXIT, PiezoGroup  # noqa: E402
+
+#: every command: its module in this package (imported when the command runs or its own help is asked for,
+#: not for the group's --help), its function there, and the line the group's --help lists it with
+COMMANDS = {
+    "demo": ("demo", "demo", "Run the whole workflow on the embedded simulated device."),
+    "excite": ("excite", "excite", "Write the experiments to play on the rig (a plan)."),
+    "export": ("export", "export", "Export CONTROLLER.json as C99, MATLAB or normalised JSON."),
+    "fit-all": ("fit_all", "fit_all", "Fit every path from the recordings of a plan."),
+    "fit-dynamics": ("fit_dynamics", "fit_dynamics", "Fit K, D(s) and a delay: steps, records or an FRF."),
+    "fit-hysteresis": ("fit_hysteresis", "fit_hysteresis", "Fit a Prandtl-Ishlinskii model and its inverse."),
+    "frf": ("frf", "frf", "Estimate frequency responses from broadband records."),
+    "simulate-plan": ("simulate_plan", "simulate_plan", "Play a plan on a simulated device."),
+    "synth-imc": ("synth_imc", "synth_imc", "Synthesise the IMC controller from a settling-time spec."),
+    "validate": ("validate", "validate", "Simulate the closed loop on the nonlinear coupled plant."),
+}
 
 
-@click.group(cls=PiezoGroup, context_settings={"help_option_names": ["-h", "--help"]})
+class CommandsOnDemand(PiezoGroup):
+    """The group of :data:`COMMANDS`: a command's module is imported when the command is looked up, and the
+    group's own ``--help`` lists the commands from :data:`COMMANDS` without importing any (``piezo-ident --help``
+    pays for click and this module only)."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(COMMANDS)
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name not in COMMANDS:
+            return None
+        import importlib
+
+        module, function, line = COMMANDS[name]
+        command = getattr(importlib.import_module(f"{__package__}.{module}"), function)
+        command.short_help = line
+        return command
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        with formatter.section("Commands"):
+            formatter.write_dl([(name, COMMANDS[name][2]) for name in self.list_commands(ctx)])
+
+
+@click.group(cls=CommandsOnDemand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="piezo-ident")
 def main() -> None:
     """From raw recordings of a piezo micropositioner to a verified IMC controller.
@@ -48,10 +76,6 @@ def main() -> None:
     frequency responses). 'piezo-ident simulate-plan' plays a plan on a
     simulated device; 'piezo-ident demo' runs it all on the embedded dataset.
     """
-
-
-for _cmd in (fit_hysteresis, fit_dynamics, frf, synth_imc, validate, export, demo, excite, simulate_plan, fit_all):
-    main.add_command(_cmd)
 
 
 def run() -> None:

@@ -243,7 +243,7 @@ def test_cli_help_and_version():
     runner = CliRunner()
     res = runner.invoke(main, ["--help"])
     assert res.exit_code == 0
-    for name in main.commands:
+    for name in main.list_commands(None):
         assert name in res.output
     res = runner.invoke(main, ["--version"])
     assert res.exit_code == 0
@@ -254,9 +254,10 @@ def test_every_command_has_help_text():
     from piezo_ident.cli.main import main
 
     expected = {"fit-hysteresis", "fit-dynamics", "synth-imc", "validate", "export", "demo"}
-    assert expected <= set(main.commands)
+    assert expected <= set(main.list_commands(None))
     runner = CliRunner()
-    for name, cmd in main.commands.items():
+    for name in main.list_commands(None):
+        cmd = main.get_command(None, name)
         assert cmd.help and cmd.help.strip(), name
         assert cmd.get_short_help_str().strip(), name
         res = runner.invoke(main, [name, "--help"])
@@ -407,4 +408,32 @@ def test_every_command_says_a_failing_standard_output_as_such():
     from piezo_ident.cli.common import PiezoCommand
     from piezo_ident.cli.main import main
 
-    assert main.commands and all(isinstance(c, PiezoCommand) for c in main.commands.values())
+    commands = [main.get_command(None, name) for name in main.list_commands(None)]
+    assert commands and all(isinstance(c, PiezoCommand) for c in commands)
+
+
+def test_group_help_lists_every_command_without_importing_one():
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from click.testing import CliRunner\n"
+            "from piezo_ident.cli.main import COMMANDS, main\n"
+            "out = CliRunner().invoke(main, ['--help']).output\n"
+            "assert all(name in out and line in out for name, (_, _, line) in COMMANDS.items()), out\n"
+            "loaded = sorted(m for m in sys.modules if m.startswith('piezo_ident.cli.') and\n"
+            "                m.rsplit('.', 1)[1] in {mod for mod, _, _ in COMMANDS.values()})\n"
+            "print(loaded)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_every_listed_command_is_its_modules_command_and_unknown_ones_are_refused():
+    from piezo_ident.cli.main import COMMANDS, main
+
+    for name, (_, _, line) in COMMANDS.items():
+        cmd = main.get_command(None, name)
+        assert cmd is not None and cmd.name == name and cmd.get_short_help_str() == line
+        assert len(f"  {name:<16}{line}") <= 80, name          # one line of an 80-column --help
+    res = CliRunner().invoke(main, ["fit-hysterisis"])
+    assert res.exit_code == 2 and "fit-hysterisis" in res.output
