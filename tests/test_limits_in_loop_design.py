@@ -46,3 +46,36 @@ def test_without_the_limits_in_the_loop_it_winds_up():
 def test_one_ms_is_refused_naming_the_fastest_spec():
     with pytest.raises(ModelError, match=r"at least 10 sample periods \(2 ms\)"):
         _run(0.001)
+
+
+@pytest.mark.slow
+def test_a_faster_spec_is_not_slower_at_the_limits():
+    """Issue 22: on the paper's 23 / 11 µm steps the 2 ms spec settles no slower than the 5 ms spec, overshoot
+    <= 5 %.  The 2 ms filter alone saturates and settles them in 17.4 / 15.6 ms (5 ms: 15.2 / 8.2 ms); chosen at
+    the limits (measured: y's filter designed for 6.7 ms, z's for 5.7 ms) they settle in 13.6 / 7.8 ms."""
+    res = {spec: _run(spec) for spec in (0.005, 0.002)}
+    fast, slow = res[0.002][1], res[0.005][1]
+    for ax in ("y", "z"):
+        f, s = fast.axes[ax], slow.axes[ax]
+        assert f.overshoot_pct <= 5.0 and s.overshoot_pct <= 5.0
+        assert f.settling_time_s <= s.settling_time_s, (ax, f.settling_time_s, s.settling_time_s)
+        choice = res[0.002][0].controller.extra["design"]["at_limits"][ax]
+        assert choice["designed_for"] > 0.002          # the 2 ms filter itself is what was slower
+        assert choice["mean_settling_time"] < choice["spec_mean_settling_time"]
+    # the filters the 2 ms spec's own design would use are slower on these steps: the choice is what fixes it
+    m = paper_cantilever().to_model()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        own = validate_controller(synthesize_and_predict(m, 0.002, forward=True, at_limits=False).controller, m)
+    assert own.axes["y"].settling_time_s > slow.axes["y"].settling_time_s
+
+
+def test_candidate_specs_are_a_fixed_grid():
+    """A faster spec's candidates hold every grid point of a slower spec's (what makes the choice monotone)."""
+    from piezo_ident.simulate.limits_choice import candidate_specs
+
+    ts = 2e-4
+    a, b = candidate_specs(0.002, ts, 0.02), candidate_specs(0.005, ts, 0.02)
+    assert a[0] == 0.002 and b[0] == 0.005
+    assert set(b[1:]) <= set(a[1:])
+    assert all(0.005 < g <= 0.02 for g in b[1:]) and sorted(a) == a

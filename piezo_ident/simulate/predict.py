@@ -175,8 +175,12 @@ class PredictedSynthesis:
         return s
 
 
-def synthesize_and_predict(model: dict, settling_time_s: float, **kwargs) -> PredictedSynthesis:
+def synthesize_and_predict(model: dict, settling_time_s: float, *, at_limits: bool = True,
+                           **kwargs) -> PredictedSynthesis:
     """:func:`piezo_ident.control.imc.synthesize_controller`, then :func:`predict` on the same model.
+
+    With the limits in the loop (``forward=True``) and ``at_limits``, each axis's filter is chosen by what
+    the loop does at the voltage limits (:func:`piezo_ident.simulate.limits_choice.synthesize_at_limits`).
 
     The controller's ``prediction`` record holds the loop's numbers; its ``coupling.nominal_peak`` (what
     ``validate`` shows as "nominal") becomes the loop's coupling peaks, the linearised ones kept as
@@ -187,6 +191,9 @@ def synthesize_and_predict(model: dict, settling_time_s: float, **kwargs) -> Pre
     model : dict
         A MODEL.json document.
     settling_time_s : float
+    at_limits : bool
+        Choose the filters at the limits when a step of the study saturates and misses the spec (default);
+        False: the spec's own filters.
     **kwargs
         Passed to :func:`~piezo_ident.control.imc.synthesize_controller`.
 
@@ -196,7 +203,12 @@ def synthesize_and_predict(model: dict, settling_time_s: float, **kwargs) -> Pre
     """
     from piezo_ident.control.imc import synthesize_controller
 
-    syn = synthesize_controller(model, settling_time_s, **kwargs)
+    if at_limits and kwargs.get("forward"):
+        from piezo_ident.simulate.limits_choice import synthesize_at_limits
+
+        syn, _ = synthesize_at_limits(model, settling_time_s, **kwargs)
+    else:
+        syn = synthesize_controller(model, settling_time_s, **kwargs)
     pred = predict(syn.controller, model, settling_band=kwargs.get("settling_band"))
     extra = dict(syn.controller.extra)
     extra["prediction"] = pred.to_dict()

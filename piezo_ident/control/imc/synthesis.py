@@ -71,7 +71,8 @@ LONG_SPEC_S = 1.0
 
 def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s: float | None = None,
                           design: str = "full", settling_band: float = 0.05, axes=None, decouple: str = "auto",
-                          coupling_target: float | None = None, forward: bool = False) -> SynthesisResult:
+                          coupling_target: float | None = None, forward: bool = False,
+                          axis_settling_time_s: dict | None = None) -> SynthesisResult:
     """The controller of docs/realtime-loop.md from a MODEL.json document and a settling-time spec.
 
     Per axis: compensator = the analytic inverse of the hysteresis (eq. 4-5),
@@ -110,6 +111,10 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
         let them (:func:`piezo_ident.simulate.predict.predict` measures which steps meet the spec).  False:
         the version-1/2 loop, which winds up at the limits, and such a spec is refused (the library's
         default, which keeps the files of earlier releases; ``synth-imc`` writes version 3 unless told not to).
+    axis_settling_time_s : dict, optional
+        ``{axis: s}``: the settling time an axis's filter is designed for, when it differs from the spec (the
+        choice at the limits, :func:`piezo_ident.simulate.limits_choice.synthesize_at_limits`); the spec the
+        loop is judged by stays ``settling_time_s``.
 
     Returns
     -------
@@ -194,7 +199,8 @@ def synthesize_controller(model: dict, settling_time_s: float, *, sample_time_s:
             warnings.warn(f"axis {ax}: the model was fitted at a sample time of {model_ts:g} s and the controller "
                           f"runs at {ts:g} s; D(s) is resampled (fine for a continuous-time model, but its "
                           f"accuracy was only checked at {model_ts:g} s)", PiezoIdentWarning, stacklevel=2)
-        d = design_imc(dyn, settling_time_s, ts, design=design, settling_band=settling_band, static_gain=k,
+        spec_ax = float((axis_settling_time_s or {}).get(ax, settling_time_s))
+        d = design_imc(dyn, spec_ax, ts, design=design, settling_band=settling_band, static_gain=k,
                        delay_samples=delay, axis=ax)
         n = d.nominal.response.size
         vd = voltage_demand(d.imc_controller, hyst, comp, limits, n)

@@ -1,0 +1,210 @@
+"""The filter chosen at the voltage limits: :func:`synthesize_at_limits`.
+
+With the limits in the loop (contract version 3, ``forward``) a step whose voltage the amplifier clips
+does not wind up: the internal models see what the stage got.  But while ``U`` is clipped the loop
+runs open: ``e = r`` and ``v = Q r``, so the part of ``Q r`` the limits cut off is never made up, and
+once ``U`` is back inside the limits that deficit dies out with the device's own slowest pole (on the
+paper's device a 5.8 ms time constant).  A faster filter asks for more overdrive, loses more of it
+and so settles a large step *more slowly*: on the paper's device the 23 µm step takes 17.4 ms with the
+2 ms filter and 15.2 ms with the 5 ms one.
+
+So, when a spec is faster than the limits allow (a step of the study saturates and misses the spec),
+each axis's filter is chosen by what the loop does at the limits, measured: the filters designed for
+the spec and for the slower settling times of a fixed grid (:func:`candidate_specs`) are each run on
+the study's steps (:data:`piezo_ident.simulate.predict.STEP_FRACTIONS` of the axis's reach and the
+validation's own step) on the model (hysteresis, coupling, clipping; ideal sensor), and the one with
+the shortest mean settling time over those steps wins, unless the spec's own filter is within the
+validation's tolerance (10 %) of it (a step overshooting more than :data:`MAX_OVERSHOOT_PCT`
+disqualifies a filter).  A faster spec's candidates include every slower spec's grid points, so asking
+for a faster spec never gives a mean more than that tolerance slower; the steps the spec does reach, and
+what the others get, are then what :func:`piezo_ident.simulate.predict.predict` reports.  The price,
+said in a warning: the small steps settle in the chosen filter's time, not in the spec's.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from piezo_ident.errors import PiezoIdentWarning
+
+#: the grid of design settling times: ``MIN_SETTLING_SAMPLES`` samples times integer powers of this
+GRID_RATIO = 2.0 ** 0.25
+#: a filter whose studied steps overshoot more than this (%) is not chosen
+MAX_OVERSHOOT_PCT = 5.0
+
+
+@dataclass(frozen=True)
+class AxisChoice:
+    """The filter chosen for one axis at the limits.
+
+    ``designed_for_s``: the settling time the chosen filter is designed for (the spec when kept);
+    ``mean_settling_s`` its mean settling time over the studied steps, ``spec_mean_settling_s`` that of
+    the spec's own filter; ``candidates``: ``[(designed for, mean settling, worst overshoot %), ...]``.
+    """
+
+    axis: str
+    spec_s: float
+    designed_for_s: float
+    mean_settling_s: float
+    spec_mean_settling_s: float
+    candidates: tuple = ()
+
+    @property
+    def changed(self) -> bool:
+        return self.designed_for_s != self.spec_s
+
+    def to_dict(self) -> dict:
+        return {"spec": self.spec_s, "designed_for": self.designed_for_s,
+                "mean_settling_time": self.mean_settling_s, "spec_mean_settling_time": self.spec_mean_settling_s,
+                "candidates": [{"designed_for": c, "mean_settling_time": t, "max_overshoot_pct": o}
+                               for c, t, o in self.candidates]}
+
+
+def candidate_specs(spec_s: float, sample_time_s: float, upper_s: float) -> list[float]:
+    """The spec, then every point of the fixed grid above it up to ``upper_s`` (s).
+
+    The grid, ``MIN_SETTLING_SAMPLES · T · GRID_RATIO^k``, does not depend on the spec: a faster spec's
+    candidates hold every slower spec's grid points.
+    """
+    from piezo_ident.control.imc.filter import MIN_SETTLING_SAMPLES
+
+    base = MIN_SETTLING_SAMPLES * sample_time_s
+    out = [float(spec_s)]
+    k = max(0, math.floor(math.log(spec_s / base) / math.log(GRID_RATIO)) - 1)
+    while True:
+        g = base * GRID_RATIO ** k
+        if g > upper_s * (1.0 + 1e-9):
+            return out
+        if g > spec_s * (1.0 + 1e-9):
+            out.append(float(g))
+        k += 1
+
+
+def _study(controller, plant, sizes: dict, spec_s: float, band: float) -> dict:
+    """``{axis: [(settling s, overshoot %, saturated, static error µm), ...]}`` over ``sizes[axis]``."""
+    from piezo_ident.simulate.experiments import step_experiment
+    from piezo_ident.simulate.metrics import step_metrics
+
+    seg = max(5.0 * spec_s, 0.1)
+    pre = 0.1 * seg
+    out = {}
+    for a, ss in sizes.items():
+        lo, hi = controller.axes[a].voltage_limits_v
+        rows = []
+        for size in ss:
+            e = step_experiment(controller, plant, a, size, duration_s=pre + seg, step_time_s=pre)
+            m = step_metrics(e.result, e.events[0], band=band)
+            u = e.result.u[a]
+            rows.append((m.settling_time_s if m.settled else math.inf, m.overshoot_pct,
+                         bool(np.any((u <= lo) | (u >= hi))), m.static_error_um))
+        out[a] = rows
+    return out
+
+
+def study_sizes(plant, step_fractions) -> dict:
+    """``{axis: [µm, ...]}``: the fractions of each axis's reach and the validation's own step, by size."""
+    from piezo_ident.simulate.experiments import reachable_um, step_amplitudes
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        own = step_amplitudes(plant)
+    out = {}
+    for a in plant.axes:
+        reach = reachable_um(plant, a)
+        sizes = sorted({round(f * reach, 6) for f in step_fractions} | {round(own[a], 6)}, key=abs)
+        out[a] = [s for s in sizes if s != 0.0]
+    return out
+
+
+def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: float = 0.10, step_fractions=None,
+                         **kwargs):
+    """:func:`piezo_ident.control.imc.synthesize_controller`, each axis's filter chosen at the limits.
+
+    Parameters
+    ----------
+    model : dict
+        A MODEL.json document.
+    settling_time_s : float
+        The spec (what the loop is judged by; the filters may be designed for slower settling times).
+    tolerance : float
+        Relative margin on the spec when deciding whether a step meets it (as the validation).
+    step_fractions : sequence of float, optional
+        The study's step sizes as fractions of each axis's reach (default
+        :data:`piezo_ident.simulate.predict.STEP_FRACTIONS`).
+    **kwargs
+        Passed to ``synthesize_controller`` (``forward`` must be true: without the limits in the loop a
+        saturating spec is refused there).
+
+    Returns
+    -------
+    (SynthesisResult, dict)
+        The synthesis and ``{axis: AxisChoice}``; the controller's ``design.at_limits`` records the choice.
+
+    Warns
+    -----
+    PiezoIdentWarning
+        For each axis whose filter is designed for a slower settling time than the spec: which, and the
+        mean settling times with it and with the spec's own filter.
+    """
+    from dataclasses import replace
+
+    from piezo_ident.control.imc import synthesize_controller
+    from piezo_ident.simulate.predict import STEP_FRACTIONS
+    from piezo_ident.simulate.validate import build_plant
+
+    fractions = STEP_FRACTIONS if step_fractions is None else step_fractions
+    syn = synthesize_controller(model, settling_time_s, **kwargs)
+    if not kwargs.get("forward") or not fractions:
+        return syn, {}
+    ctrl = syn.controller
+    ts = float(ctrl.sample_time_s)
+    band = float(kwargs.get("settling_band") or 0.05)
+    spec = float(settling_time_s)
+    limit = (1.0 + tolerance) * spec + 0.5 * ts
+    plant = build_plant(model, ts, resample=True, axes=tuple(ctrl.axes))
+    sizes = study_sizes(plant, fractions)
+    base = _study(ctrl, plant, sizes, spec, band)
+    slow = {a: rows for a, rows in base.items() if any(sat and not t <= limit for t, _, sat, _ in rows)}
+    if not slow:
+        return syn, {}
+    upper = max(t for rows in slow.values() for t, *_ in rows if math.isfinite(t))
+    runs = {spec: base}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        for c in candidate_specs(spec, ts, upper)[1:]:
+            cand = synthesize_controller(model, spec, axis_settling_time_s={a: c for a in slow}, **kwargs)
+            runs[c] = _study(cand.controller, plant, {a: sizes[a] for a in slow}, spec, band)
+    choice = {}
+    for a in slow:
+        table = []
+        for c, study in runs.items():
+            rows = study[a]
+            table.append((c, float(np.mean([t for t, *_ in rows])), float(max(o for _, o, *_ in rows))))
+        ok = [row for row in table if row[2] <= MAX_OVERSHOOT_PCT and math.isfinite(row[1])] or table
+        best = min(ok, key=lambda row: (row[1], row[0]))
+        if table[0] in ok and table[0][1] <= (1.0 + tolerance) * best[1]:
+            best = table[0]       # the spec's own filter, unless another settles clearly faster on average
+        choice[a] = AxisChoice(axis=a, spec_s=spec, designed_for_s=best[0], mean_settling_s=best[1],
+                               spec_mean_settling_s=table[0][1], candidates=tuple(table))
+    chosen = {a: ch.designed_for_s for a, ch in choice.items() if ch.changed}
+    if chosen:
+        syn = synthesize_controller(model, spec, axis_settling_time_s=chosen, **kwargs)
+    for a, ch in choice.items():
+        if ch.changed:
+            warnings.warn(f"axis {a}: a {spec * 1e3:.3g} ms filter saturates on large steps and then settles them "
+                          f"slowly (the deficit the limits cut off dies out with the device's own dynamics); its "
+                          f"filter is designed for {ch.designed_for_s * 1e3:.3g} ms instead, which settles the "
+                          f"studied steps ({100 * min(fractions):.0f} to {100 * max(fractions):.0f} % of the reach) in {ch.mean_settling_s * 1e3:.3g} ms on "
+                          f"average, against {ch.spec_mean_settling_s * 1e3:.3g} ms with the {spec * 1e3:.3g} ms "
+                          f"filter; small steps then settle in about {ch.designed_for_s * 1e3:.3g} ms",
+                          PiezoIdentWarning, stacklevel=2)
+    extra = dict(syn.controller.extra)
+    design = dict(extra.get("design", {}))
+    design["at_limits"] = {a: ch.to_dict() for a, ch in choice.items()}
+    extra["design"] = design
+    syn = replace(syn, controller=replace(syn.controller, extra=extra))
+    return syn, choice
