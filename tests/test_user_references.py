@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from piezo_ident.cli.main import main as cli
 from piezo_ident.control.imc import synthesize_controller
 from piezo_ident.simulate.tracking import dominant_frequency, scan_wave, span_um, tracking_metrics
-from piezo_ident.simulate.validate import build_plant, validate_controller
+from piezo_ident.simulate.validate import build_plant, format_tracking, validate_controller
 
 from _n_axis_devices import single_stack
 
@@ -123,16 +123,58 @@ def test_cli_bad_user_references(tmp_path, stack, args, needle):
 def test_triangle_on_the_embedded_device():
     """A 10 Hz triangle over 80 % of the range: the full design at 2 ms (limits in the loop) tracks to under 2 %
     of the range RMS (measured 1.68 % on y, 1.22 % on z: the loop's lag, 3.8° and 2.8°, is most of it); the
-    paper's static design at 20 ms misses by about 17 %."""
+    paper's static design at 20 ms misses by about 17 %.  With the scan prefiltered (the loop's lag inverted
+    over the period) the full design tracks to under 1 % (measured 0.04 % / 0.04 %; with the filters synth-imc
+    chooses at the limits for 2 ms, 0.21 % / 0.17 %), the paper's static design to about 3.3 %."""
     from piezo_ident.simulate.plant import paper_cantilever
+    from piezo_ident.simulate.predict import synthesize_and_predict
 
     m = paper_cantilever().to_model()
     scan = {"kind": "triangle", "frequency_hz": 10.0, "amplitude_um": None}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         full = validate_controller(synthesize_controller(m, 0.002, forward=True).controller, m, scan=scan)
+        chosen = validate_controller(synthesize_and_predict(m, 0.002, forward=True).controller, m, scan=scan)
         static = validate_controller(synthesize_controller(m, 0.02, design="static").controller, m, scan=scan)
     for ax in ("y", "z"):
         f, s = full.tracking[f"scan_{ax}"][0], static.tracking[f"scan_{ax}"][0]
         assert f.rms_error_of_range < 0.02
         assert s.rms_error_of_range > 5 * f.rms_error_of_range
+        pf, pc, ps = (v.tracking_prefiltered[f"scan_{ax}"][0] for v in (full, chosen, static))
+        assert pf.rms_error_of_range <= 0.01 and pc.rms_error_of_range <= 0.01
+        assert abs(pf.phase_lag_deg) < 0.1 and abs(pc.phase_lag_deg) < 0.1
+        assert pf.rms_error_of_range < 0.1 * f.rms_error_of_range
+        assert ps.rms_error_of_range < 0.5 * s.rms_error_of_range
+    assert "prefiltered" in "\n".join(format_tracking(full))
+
+
+def test_prefiltered_reference_is_followed_without_lag(stack):
+    """The nominal loop T = Ĝ Q driven by the prefiltered sine gives the sine back in periodic steady state, to
+    rounding; unfiltered it lags (the test that the inverse is T's own)."""
+    from piezo_ident.control.prefilter import periodic_prefilter, reference_response
+
+    _, c = stack
+    ts = c.sample_time_s
+    p = 200                                          # 50 Hz at 0.1 ms
+    r = np.tile(3.0 * np.sin(2 * np.pi * np.arange(p) / p) + 1.0, 40)
+    rp = periodic_prefilter(c, "x", r, p)
+    ax = c.axes["x"]
+    y = ax.internal_model.filter(ax.imc_controller.filter(rp))
+    assert np.max(np.abs(y[-p:] - r[-p:])) < 1e-9 * 3.0
+    lagged = ax.internal_model.filter(ax.imc_controller.filter(r))
+    assert np.max(np.abs(lagged[-p:] - r[-p:])) > 1e-3
+    t1 = reference_response(c, "x", [2 * np.pi * 50.0])[0]
+    assert abs(t1) < 1.0 + 1e-6 and np.angle(t1) < 0    # a lag, which the prefilter inverts
+    assert reference_response(c, "x", [0.0])[0] == pytest.approx(1.0, abs=1e-9)
+
+
+def test_prefilter_refuses_what_is_not_periodic(stack):
+    from piezo_ident.control.prefilter import periodic_prefilter
+
+    _, c = stack
+    with pytest.raises(ValueError, match="whole number of periods"):
+        periodic_prefilter(c, "x", np.zeros(250), 100)
+    with pytest.raises(ValueError, match="does not repeat"):
+        periodic_prefilter(c, "x", np.arange(200.0), 100)
+    with pytest.raises(ValueError, match="no axis q"):
+        periodic_prefilter(c, "q", np.zeros(200), 100)

@@ -140,15 +140,29 @@ def tracking_metrics(exp: Experiment, axis: str, range_um: float, *, start: int 
 
 
 def scan_experiment(controller, plant, axis: str, kind: str, frequency_hz: float, amplitude_um: float, *,
-                    periods: int = SCAN_PERIODS, rng: np.random.Generator | None = None) -> Experiment:
-    """A triangle or sine of ``amplitude_um`` about the rest deflection on ``axis``, the others held at rest."""
+                    periods: int = SCAN_PERIODS, rng: np.random.Generator | None = None,
+                    prefilter: bool = False) -> Experiment:
+    """A triangle or sine of ``amplitude_um`` about the rest deflection on ``axis``, the others held at rest.
+
+    With ``prefilter`` the loop is given the scan prefiltered by the inverse of its nominal reference
+    response over the run (:func:`piezo_ident.control.prefilter.periodic_prefilter`); the result's ``r``
+    is still the scan to be tracked (what the error is measured against), the loop's input is ``r'``.
+    """
     ts = float(plant.sample_time_s)
     wave = scan_wave(kind, frequency_hz, amplitude_um, ts, periods)
+    given = wave
+    if prefilter:
+        from piezo_ident.control.prefilter import periodic_prefilter
+
+        given = periodic_prefilter(controller, axis, wave, wave.size)   # the run is whole periods of the scan
     rest = rest_um(plant)
     r = {ax: np.full(wave.size, rest[ax]) for ax in rest}
-    r[axis] = r[axis] + wave
+    r[axis] = r[axis] + given
     res = simulate_closed_loop(controller, plant, r, rng=rng)
-    return Experiment(name=f"scan_{axis}", title=f"{kind} on {axis}, {frequency_hz:g} Hz, ±{amplitude_um:.3g} µm",
+    if prefilter:
+        res = replace(res, r={**res.r, axis: rest[axis] + wave})
+    how = ", prefiltered" if prefilter else ""
+    return Experiment(name=f"scan_{axis}", title=f"{kind} on {axis}, {frequency_hz:g} Hz, ±{amplitude_um:.3g} µm{how}",
                       result=res, events=())
 
 

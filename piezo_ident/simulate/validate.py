@@ -106,6 +106,9 @@ class ValidationResult:
     tracking, tracking_without_compensator : dict
         ``{experiment name: [TrackingMetrics, ...]}`` of the user's reference and scans
         (:mod:`piezo_ident.simulate.tracking`); the scans also with each compensator a straight line.
+    tracking_prefiltered : dict
+        The scans with the loop given the scan prefiltered by the inverse of its nominal reference response
+        (:func:`piezo_ident.control.prefilter.periodic_prefilter`: no lag in periodic steady state).
     """
 
     passed: bool
@@ -122,6 +125,7 @@ class ValidationResult:
     coupling_record: dict | None = field(default=None, repr=False)
     tracking: dict = field(default_factory=dict)
     tracking_without_compensator: dict = field(default_factory=dict)
+    tracking_prefiltered: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """A JSON-ready summary (no time series)."""
@@ -143,6 +147,7 @@ class ValidationResult:
             "tracking": {name: [m.to_dict() for m in ms] for name, ms in self.tracking.items()},
             "tracking_without_compensator": {name: [m.to_dict() for m in ms]
                                              for name, ms in self.tracking_without_compensator.items()},
+            "tracking_prefiltered": {name: [m.to_dict() for m in ms] for name, ms in self.tracking_prefiltered.items()},
         }
 
 
@@ -426,7 +431,7 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
         from piezo_ident.simulate.tracking import step_size_experiments
 
         exps.update(step_size_experiments(controller, plant, steps_um, settling_time_s=spec, rng=noise_rng))
-    tracking, tracking_off, tracking_runs = _tracking(controller, plant, reference, scan, noise_rng)
+    tracking, tracking_off, tracking_pre, tracking_runs = _tracking(controller, plant, reference, scan, noise_rng)
     _warn_saturation(controller, exps)
     metrics: dict[str, list[StepMetrics]] = {
         name: [step_metrics(e.result, ev, band=band) for ev in e.events] for name, e in exps.items()}
@@ -443,14 +448,15 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
                             plant=plant, design=design, decoupled=bool(getattr(controller, "is_mimo", False)),
                             coupling_record=controller.extra.get("coupling")
                             if isinstance(controller.extra.get("coupling"), dict) else None,
-                            tracking=tracking, tracking_without_compensator=tracking_off)
+                            tracking=tracking, tracking_without_compensator=tracking_off,
+                            tracking_prefiltered=tracking_pre)
 
 
-def _tracking(controller, plant, reference, scan, rng) -> tuple[dict, dict, dict]:
-    """The user's reference and scans, measured (the scans also without the compensator)."""
+def _tracking(controller, plant, reference, scan, rng) -> tuple[dict, dict, dict, dict]:
+    """The user's reference and scans, measured (the scans also without the compensator, and prefiltered)."""
     from piezo_ident.simulate import tracking as tr
 
-    with_c, without = {}, {}
+    with_c, without, pre = {}, {}, {}
     experiments = {}
     if reference:
         e = tr.reference_experiment(controller, plant, reference, rng=rng)
@@ -475,7 +481,10 @@ def _tracking(controller, plant, reference, scan, rng) -> tuple[dict, dict, dict
                 out[e.name] = [tr.scan_metrics(e, plant, ax, f)]
                 if ctrl is controller:
                     experiments[e.name] = e
-    return with_c, without, experiments
+            if getattr(controller, "feedback", True):
+                e = tr.scan_experiment(controller, plant, ax, scan["kind"], f, float(amp), rng=rng, prefilter=True)
+                pre[e.name] = [tr.scan_metrics(e, plant, ax, f)]
+    return with_c, without, pre, experiments
 
 
 def _ratio(x: float) -> str:
@@ -534,5 +543,9 @@ def format_tracking(result: ValidationResult) -> list[str]:
             off = [x for x in result.tracking_without_compensator.get(name, []) if x.axis == m.axis]
             if off:
                 line += f"; without the compensator RMS {off[0].rms_error_of_range:.2%} of the range"
+            pre = [x for x in result.tracking_prefiltered.get(name, []) if x.axis == m.axis]
+            if pre:
+                line += (f"; with the scan prefiltered (the loop's lag inverted over the period) RMS "
+                         f"{pre[0].rms_error_of_range:.2%}, max {pre[0].max_error_of_range:.2%}")
             lines.append(line)
     return lines
