@@ -189,10 +189,15 @@ def _coupling_text(result) -> list[str]:
               help="Write each axis's forward hysteresis model (controller version 3): the internal models see "
                    "the clipped voltage, so a step beyond the limits does not wind up; --no-limits-in-loop writes "
                    "the version-1/2 loop for targets that read only those (and refuses a spec the limits forbid).")
+@click.option("--filters-at-limits/--spec-filters", "at_limits", default=True, show_default=True,
+              help="With the limits in the loop, when a step saturates and misses the spec, design each axis's "
+                   "filter for the settling time that settles the studied steps fastest on average, measured "
+                   "at the limits (small steps then settle more slowly than the spec); --spec-filters keeps "
+                   "the spec's own filters.")
 @json_option
 def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_s: float | None, design: str,
               settling_band: float, decouple: str, coupling_target: float | None, forward: bool,
-              as_json: bool) -> None:
+              at_limits: bool, as_json: bool) -> None:
     """Synthesise the IMC controller from a settling-time spec.
 
     Per axis: the hysteresis compensator (the exact PI inverse), the internal
@@ -217,7 +222,7 @@ def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_
         return
     res = synthesize_and_predict(model, settling_time_s, sample_time_s=sample_time_s, design=design,
                                  settling_band=settling_band, decouple=decouple, coupling_target=coupling_target,
-                                 forward=forward)
+                                 forward=forward, at_limits=at_limits)
     from piezo_ident.control.feedforward import with_creep
 
     # an identified creep goes into every internal model of its axis (and its inverse before Q), in sections

@@ -272,24 +272,27 @@ def test_synthesis_warns_when_the_spec_is_not_met_robustly(two_mode_files):
 
 def test_cli_reports_each_mode_and_exits_0_when_robust(two_mode_files, tmp_path):
     out = tmp_path / "c.json"
-    res = run("synth-imc", two_mode_files / "model.json", "--settling-time", "0.0025", "-o", out)
+    # the 2.5 ms filters themselves (at the limits synth-imc would design them for 4 ms: y's 2.5 ms filter
+    # overshoots 6 % on the saturating full-range step)
+    res = run("synth-imc", two_mode_files / "model.json", "--settling-time", "0.0025", "-o", out, "--spec-filters")
     assert res.exit_code == 0, res.output
     assert "412 Hz, zeta 0.03" in res.output and "2575 Hz, zeta 0.02" in res.output
     assert ": keep;" in res.output and "robust: worst perturbed loop settles in" in res.output
     rec = json.loads(out.read_text())["axes"]["y"]["resonance"]
     assert rec["robust"] is True and [m["treatment"] for m in rec["modes"]][1] == "keep"
-    js = run("synth-imc", two_mode_files / "model.json", "--settling-time", "0.0025", "-o", out, "--json")
+    js = run("synth-imc", two_mode_files / "model.json", "--settling-time", "0.0025", "-o", out, "--json",
+             "--spec-filters")
     summ = json.loads(js.stdout)["axes"]["z"]["resonance"]
     assert summ["robust"] is True and summ["worst_overshoot"] <= MAX_OVERSHOOT
 
 
 def test_cli_exits_1_with_the_reason_when_no_design_is_robust(two_mode_files, tmp_path):
     out = tmp_path / "c.json"
-    res = run("synth-imc", two_mode_files / "model.json", "--settling-time", "0.0015", "-o", out)
+    res = run("synth-imc", two_mode_files / "model.json", "--settling-time", "0.0015", "-o", out, "--spec-filters")
     assert res.exit_code == 1, res.output
     assert "NOT ROBUST: no design meets the 1.5 ms spec robustly" in res.output
     assert "a robust design reaches" in res.output and "Traceback" not in res.output
     assert out.exists()                                    # written, like a missed nominal spec
     res = run("synth-imc", two_mode_files / "model.json", "--settling-time", "0.0025", "-o", out,
-              "--design", "cancel")
+              "--design", "cancel", "--spec-filters")
     assert res.exit_code == 1 and "NOT ROBUST" in res.output

@@ -11,7 +11,7 @@ and so settles a large step *more slowly*: on the paper's device the 23 µm step
 So, when a spec is faster than the limits allow (a step of the study saturates and misses the spec),
 each axis's filter is chosen by what the loop does at the limits, measured: the filters designed for
 the spec and for the slower settling times of a fixed grid (:func:`candidate_specs`) are each run on
-the study's steps (:data:`piezo_ident.simulate.predict.STEP_FRACTIONS` of the axis's reach and the
+the study's steps (:data:`STEP_FRACTIONS` of the axis's reach and the
 validation's own step) on the model (hysteresis, coupling, clipping; ideal sensor), and the one with
 the shortest mean settling time over those steps wins, unless the spec's own filter is within the
 validation's tolerance (10 %) of it (a step overshooting more than :data:`MAX_OVERSHOOT_PCT`
@@ -31,6 +31,8 @@ import numpy as np
 
 from piezo_ident.errors import PiezoIdentWarning
 
+#: the step sizes studied, as fractions of what each axis reaches from rest to its upper voltage limit
+STEP_FRACTIONS = (0.1, 0.25, 0.5, 0.8, 0.95)
 #: the grid of design settling times: ``MIN_SETTLING_SAMPLES`` samples times integer powers of this
 GRID_RATIO = 2.0 ** 0.25
 #: a filter whose studied steps overshoot more than this (%) is not chosen
@@ -134,7 +136,7 @@ def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: floa
         Relative margin on the spec when deciding whether a step meets it (as the validation).
     step_fractions : sequence of float, optional
         The study's step sizes as fractions of each axis's reach (default
-        :data:`piezo_ident.simulate.predict.STEP_FRACTIONS`).
+        :data:`STEP_FRACTIONS`, the study of :func:`piezo_ident.simulate.predict.predict`).
     **kwargs
         Passed to ``synthesize_controller`` (``forward`` must be true: without the limits in the loop a
         saturating spec is refused there).
@@ -153,13 +155,44 @@ def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: floa
     from dataclasses import replace
 
     from piezo_ident.control.imc import synthesize_controller
-    from piezo_ident.simulate.predict import STEP_FRACTIONS
-    from piezo_ident.simulate.validate import build_plant
 
     fractions = STEP_FRACTIONS if step_fractions is None else step_fractions
-    syn = synthesize_controller(model, settling_time_s, **kwargs)
-    if not kwargs.get("forward") or not fractions:
-        return syn, {}
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        syn = synthesize_controller(model, settling_time_s, **kwargs)
+    choice = _choose(syn, model, settling_time_s, tolerance, fractions, kwargs) \
+        if kwargs.get("forward") and fractions else {}
+    chosen = {a: ch.designed_for_s for a, ch in choice.items() if ch.changed}
+    if not chosen:               # the spec's own filters: what their synthesis said
+        for w in said:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    else:
+        syn = synthesize_controller(model, settling_time_s, axis_settling_time_s=chosen, **kwargs)
+    for a, ch in choice.items():
+        if ch.changed:
+            warnings.warn(f"axis {a}: a {ch.spec_s * 1e3:.3g} ms filter saturates on large steps and then settles "
+                          f"them slowly (the deficit the limits cut off dies out with the device's own dynamics) or "
+                          f"overshoots them; its filter is designed for {ch.designed_for_s * 1e3:.3g} ms instead, "
+                          f"which settles the studied steps ({100 * min(fractions):.0f} to "
+                          f"{100 * max(fractions):.0f} % of the reach) in {ch.mean_settling_s * 1e3:.3g} ms on "
+                          f"average, against {ch.spec_mean_settling_s * 1e3:.3g} ms with the "
+                          f"{ch.spec_s * 1e3:.3g} ms filter; small steps then settle in about "
+                          f"{ch.designed_for_s * 1e3:.3g} ms (synth-imc --spec-filters keeps the spec's own)",
+                          PiezoIdentWarning, stacklevel=2)
+    if choice:
+        extra = dict(syn.controller.extra)
+        design = dict(extra.get("design", {}))
+        design["at_limits"] = {a: ch.to_dict() for a, ch in choice.items()}
+        extra["design"] = design
+        syn = replace(syn, controller=replace(syn.controller, extra=extra))
+    return syn, choice
+
+
+def _choose(syn, model: dict, settling_time_s: float, tolerance: float, fractions, kwargs) -> dict:
+    """``{axis: AxisChoice}`` for the axes with a studied step that saturates and misses the spec."""
+    from piezo_ident.control.imc import synthesize_controller
+    from piezo_ident.simulate.validate import build_plant
+
     ctrl = syn.controller
     ts = float(ctrl.sample_time_s)
     band = float(kwargs.get("settling_band") or 0.05)
@@ -170,7 +203,7 @@ def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: floa
     base = _study(ctrl, plant, sizes, spec, band)
     slow = {a: rows for a, rows in base.items() if any(sat and not t <= limit for t, _, sat, _ in rows)}
     if not slow:
-        return syn, {}
+        return {}
     upper = max(t for rows in slow.values() for t, *_ in rows if math.isfinite(t))
     runs = {spec: base}
     with warnings.catch_warnings():
@@ -190,21 +223,4 @@ def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: floa
             best = table[0]       # the spec's own filter, unless another settles clearly faster on average
         choice[a] = AxisChoice(axis=a, spec_s=spec, designed_for_s=best[0], mean_settling_s=best[1],
                                spec_mean_settling_s=table[0][1], candidates=tuple(table))
-    chosen = {a: ch.designed_for_s for a, ch in choice.items() if ch.changed}
-    if chosen:
-        syn = synthesize_controller(model, spec, axis_settling_time_s=chosen, **kwargs)
-    for a, ch in choice.items():
-        if ch.changed:
-            warnings.warn(f"axis {a}: a {spec * 1e3:.3g} ms filter saturates on large steps and then settles them "
-                          f"slowly (the deficit the limits cut off dies out with the device's own dynamics); its "
-                          f"filter is designed for {ch.designed_for_s * 1e3:.3g} ms instead, which settles the "
-                          f"studied steps ({100 * min(fractions):.0f} to {100 * max(fractions):.0f} % of the reach) in {ch.mean_settling_s * 1e3:.3g} ms on "
-                          f"average, against {ch.spec_mean_settling_s * 1e3:.3g} ms with the {spec * 1e3:.3g} ms "
-                          f"filter; small steps then settle in about {ch.designed_for_s * 1e3:.3g} ms",
-                          PiezoIdentWarning, stacklevel=2)
-    extra = dict(syn.controller.extra)
-    design = dict(extra.get("design", {}))
-    design["at_limits"] = {a: ch.to_dict() for a, ch in choice.items()}
-    extra["design"] = design
-    syn = replace(syn, controller=replace(syn.controller, extra=extra))
-    return syn, choice
+    return choice

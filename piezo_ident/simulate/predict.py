@@ -23,8 +23,9 @@ import numpy as np
 
 from piezo_ident.errors import PiezoIdentWarning
 
-#: the step sizes studied, as fractions of what each axis reaches from rest to its upper voltage limit
-STEP_FRACTIONS = (0.1, 0.25, 0.5, 0.8, 0.95)
+from piezo_ident.simulate.limits_choice import STEP_FRACTIONS, synthesize_at_limits
+
+__all__ = ["STEP_FRACTIONS", "StepSize", "Prediction", "predict", "PredictedSynthesis", "synthesize_and_predict"]
 
 
 @dataclass(frozen=True)
@@ -172,6 +173,9 @@ class PredictedSynthesis:
     def summary(self) -> dict:
         s = self.synthesis.summary()
         s["prediction"] = self.prediction.to_dict()
+        at_limits = self.controller.extra.get("design", {}).get("at_limits")
+        if at_limits:
+            s["at_limits"] = at_limits
         return s
 
 
@@ -204,8 +208,6 @@ def synthesize_and_predict(model: dict, settling_time_s: float, *, at_limits: bo
     from piezo_ident.control.imc import synthesize_controller
 
     if at_limits and kwargs.get("forward"):
-        from piezo_ident.simulate.limits_choice import synthesize_at_limits
-
         syn, _ = synthesize_at_limits(model, settling_time_s, **kwargs)
     else:
         syn = synthesize_controller(model, settling_time_s, **kwargs)
