@@ -100,6 +100,9 @@ def test_cli_reference_steps_scan_and_the_report(tmp_path, stack):
     for f in ("reference.png", "scan_x.png", "validation.md"):
         assert (tmp_path / "rep" / f).is_file()
     assert "Tracking the user's references" in (tmp_path / "rep" / "validation.md").read_text()
+    assert "scan prefiltered" in (tmp_path / "rep" / "validation.md").read_text()
+    pre = s["tracking_prefiltered"]["scan_x"][0]
+    assert pre["rms_error_of_range"] < s["tracking"]["scan_x"][0]["rms_error_of_range"]
 
 
 @pytest.mark.parametrize("args,needle", [

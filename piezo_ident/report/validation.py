@@ -185,6 +185,9 @@ def figure_tracking(result, name: str, out_png) -> Path:
         off = [x for x in result.tracking_without_compensator.get(name, []) if x.axis == ax_name]
         if off:
             txt += f"\nwithout the compensator: RMS {off[0].rms_error_of_range:.2%} of the range"
+        pre = [x for x in result.tracking_prefiltered.get(name, []) if x.axis == ax_name]
+        if pre:
+            txt += f"\nthe scan prefiltered (lag inverted): RMS {pre[0].rms_error_of_range:.2%} of the range"
         bottom.text(0.02, 0.04, txt, transform=bottom.transAxes, fontsize=8, va="bottom",
                     bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.8"})
         bottom.set_ylabel(f"{ax_name} - {ax_name}_r (nm)")
@@ -320,14 +323,17 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
         for name, ms in result.tracking.items():
             for m in ms:
                 off = [x for x in result.tracking_without_compensator.get(name, []) if x.axis == m.axis]
+                pre = [x for x in result.tracking_prefiltered.get(name, []) if x.axis == m.axis]
                 rows_t.append([name, m.axis, f"{m.range_um:.3g}", f"{m.rms_error_um:.3g}", f"{m.rms_error_of_range:.2%}",
                                f"{m.max_error_um:.3g}",
                                "–" if m.amplitude_ratio is None else f"{m.amplitude_ratio:.4f}",
                                "–" if m.phase_lag_deg is None else f"{m.phase_lag_deg:.2f}",
-                               f"{off[0].rms_error_of_range:.2%}" if off else "–"])
+                               f"{off[0].rms_error_of_range:.2%}" if off else "–",
+                               f"{pre[0].rms_error_of_range:.2%}" if pre else "–"])
         lines += ["## Tracking the user's references", "",
                   _md_table(["run", "axis", "range (µm)", "error RMS (µm)", "RMS / range", "error max (µm)",
-                             "amplitude ratio", "phase lag (°)", "RMS / range without the compensator"], rows_t),
+                             "amplitude ratio", "phase lag (°)", "RMS / range without the compensator",
+                             "RMS / range, scan prefiltered"], rows_t),
                   ""]
         lines += [f"![{name}]({name}.png)\n" for name in tracked]
     lines += [
