@@ -162,8 +162,8 @@ def scan_experiment(controller, plant, axis: str, kind: str, frequency_hz: float
     if prefilter:
         res = replace(res, r={**res.r, axis: rest[axis] + wave})
     how = ", prefiltered" if prefilter else ""
-    return Experiment(name=f"scan_{axis}", title=f"{kind} on {axis}, {frequency_hz:g} Hz, ±{amplitude_um:.3g} µm{how}",
-                      result=res, events=())
+    title = f"{kind} on {axis}, {frequency_hz:g} Hz, ±{amplitude_um:.3g} µm{how}"
+    return Experiment(name=f"scan_{axis}", title=title, result=res, events=())
 
 
 def scan_metrics(exp: Experiment, plant, axis: str, frequency_hz: float, periods: int = SCAN_PERIODS
