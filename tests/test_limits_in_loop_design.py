@@ -79,3 +79,23 @@ def test_candidate_specs_are_a_fixed_grid():
     assert a[0] == 0.002 and b[0] == 0.005
     assert set(b[1:]) <= set(a[1:])
     assert all(0.005 < g <= 0.02 for g in b[1:]) and sorted(a) == a
+
+
+def test_synth_imc_says_the_choice_and_can_keep_the_spec_filters(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from piezo_ident.cli.main import main as cli
+
+    mp, cp = tmp_path / "m.json", tmp_path / "c.json"
+    mp.write_text(json.dumps(paper_cantilever().to_model()))
+    r = CliRunner().invoke(cli, ["synth-imc", str(mp), "--settling-time", "0.002", "-o", str(cp)])
+    assert r.exit_code == 0, r.output
+    assert "its filter is designed for" in r.output and "--spec-filters" in r.output
+    rec = json.loads(cp.read_text())["design"]["at_limits"]
+    assert rec["y"]["designed_for"] > 0.002 and rec["y"]["mean_settling_time"] < rec["y"]["spec_mean_settling_time"]
+    r = CliRunner().invoke(cli, ["synth-imc", str(mp), "--settling-time", "0.002", "-o", str(cp), "--spec-filters"])
+    assert r.exit_code == 0, r.output
+    assert "its filter is designed for" not in r.output
+    assert "at_limits" not in json.loads(cp.read_text())["design"]
