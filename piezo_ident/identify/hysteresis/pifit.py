@@ -164,8 +164,7 @@ class PIFit:
         Returns
         -------
         PIFit
-            ``self``, with ``model_``, ``metrics_``, ``result_``, ``delay_samples_``,
-            ``operator_table_``, ``transients_`` set.
+            ``self``, with ``model_``, ``metrics_``, ``result_``, ``delay_samples_``, ``operator_table_``, ``transients_`` set.
 
         Raises
         ------
