@@ -16,7 +16,8 @@ from piezo_ident.identify.dynamics.records import as_step_records
 from piezo_ident.identify.dynamics.refine import Refinement, estimate
 from piezo_ident.identify.dynamics.rows import Problem, refit_levels, resolved_for, rough_tau_samples
 from piezo_ident.identify.dynamics.starts import StartCache
-from piezo_ident.identify.dynamics.uncertainty import (dynamics_uncertainty, parameter_covariance, poorly_determined,
+from piezo_ident.identify.dynamics.uncertainty import (coloured_noise_covariance, dynamics_uncertainty,
+                                                       parameter_covariance, poorly_determined,
                                                        poorly_determined_warning)
 from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.threads import single_threaded_blas
@@ -276,6 +277,11 @@ def _uncertainty(fit: StepFit, prob: Problem, lay: Layout, found: Refinement) ->
     resid = prob.residual(theta, lay)
     jac = prob.jacobian(theta, lay, central=True)
     cov, s2_all = parameter_covariance(resid, jac, full_resid)
+    bounds = np.cumsum([0] + [r.output_um.size for r in prob.records])
+    coloured = coloured_noise_covariance(jac, prob.row_a, prob.row_b, prob.row_slices, prob.weight,
+                                         [full_resid[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])])
+    if np.mean(np.diag(coloured) / np.maximum(np.diag(cov), 1e-300)) > 1.0:
+        cov = coloured                    # coloured noise: neighbouring samples tell less than white ones
     unc = dynamics_uncertainty(lay, theta, cov, *fit._roots)
     alpha = theta[lay.alpha_slice]
     fit.static_gain_, fit.static_gain_std_, fit.static_gain_data_ = static_gain(

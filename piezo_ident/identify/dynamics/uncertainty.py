@@ -5,6 +5,12 @@ Standard deviations come from ``s^2 (J^T J)^-1`` at the optimum, with ``J`` on t
 white noise this is the all-sample covariance (a block mean of n samples has variance sigma^2 / n,
 its weight sqrt(n) restores it), and when block means scatter more than white noise implies (drift,
 coloured noise) the rows' ``s^2`` grows with them instead of the result being over-confident.
+When the noise is coloured (a sensor's anti-alias filter, vibration, a residual of unmodelled slow
+dynamics), ``s^2 (J^T J)^-1`` is over-confident however ``s^2`` is taken: neighbouring samples carry less
+than independent ones.  :func:`coloured_noise_covariance` then gives the sandwich
+``(J^T J)^-1 H^T Sigma H (J^T J)^-1`` of the least squares on the rows, with ``H`` the rows' Jacobian spread
+back over the samples each row averages and ``Sigma`` the covariance of an AR noise model fitted to the
+residual of every sample (Yule-Walker, order by AIC); the step fit reports the larger of the two.
 Propagated to the zeros, the poles and the high-frequency gain to first order, jointly (the
 covariance of the roots' real and imaginary parts, cross terms included).
 """
@@ -18,6 +24,11 @@ import numpy as np
 from piezo_ident.identify.dynamics.layout import Layout
 from piezo_ident.identify.dynamics.text import fmt_root
 from piezo_ident.identify.dynamics.numdiff import finite_differences
+
+#: the largest order of the residual's AR noise model (:func:`ar_noise_model`)
+MAX_NOISE_AR_ORDER = 20
+#: samples filtered at once by :func:`coloured_noise_covariance`
+_CHUNK = 65_536
 
 #: a root whose standard deviation exceeds this fraction of its magnitude is reported as poorly determined
 POORLY_DETERMINED_REL_STD = 0.5
@@ -84,6 +95,94 @@ def parameter_covariance(resid: np.ndarray, jac: np.ndarray, full_resid: np.ndar
     js = jac / scale
     cov = s2 * np.linalg.pinv(js.T @ js, rcond=1e-13, hermitian=True) / np.outer(scale, scale)
     return cov, s2_all
+
+
+def ar_noise_model(residuals: list, max_order: int = MAX_NOISE_AR_ORDER) -> tuple[np.ndarray, float]:
+    """``(a, s2)``: an AR model ``a[0] e_k + a[1] e_{k-1} + ... = eps_k`` (``a[0] = 1``) of the residuals and the
+    variance ``s2`` of its innovations ``eps``.
+
+    Yule-Walker on the biased autocovariance pooled over the records (each about its own mean), which makes
+    the model stable; the order (0 to ``max_order``) is the one of least AIC.  White residuals get order 0 or
+    a model within sampling error of it.
+    """
+    from scipy.linalg import solve_toeplitz
+
+    lags = max_order + 1
+    acov, n_all = np.zeros(lags), 0
+    for e in residuals:
+        e = np.asarray(e, dtype=float) - np.mean(e)
+        n = e.size
+        if n <= 2 * lags:
+            continue
+        f = np.fft.rfft(e, 2 * n)
+        acov += np.fft.irfft(f * np.conj(f), 2 * n)[:lags]
+        n_all += n
+    if n_all == 0 or acov[0] <= 0.0:
+        return np.array([1.0]), float(acov[0] / max(n_all, 1))
+    acov /= n_all
+    best_aic, best = n_all * np.log(acov[0]), (np.array([1.0]), float(acov[0]))
+    for order in range(1, max_order + 1):
+        phi = solve_toeplitz(acov[:order], acov[1:order + 1], check_finite=False)
+        s2 = float(acov[0] - phi @ acov[1:order + 1])
+        if not s2 > 0.0:
+            break
+        aic = n_all * np.log(s2) + 2 * order
+        if aic < best_aic:
+            best_aic, best = aic, (np.concatenate([[1.0], -phi]), s2)
+    return best
+
+
+def coloured_noise_covariance(jac: np.ndarray, row_a: list, row_b: list, row_slices: list, weight: np.ndarray,
+                              residuals: list) -> np.ndarray:
+    """The covariance of a step fit's parameters under the AR noise model of its residual (module docstring).
+
+    Parameters
+    ----------
+    jac : ndarray, shape (rows, parameters)
+        The Jacobian of the weighted residual on the fitted rows.
+    row_a, row_b, row_slices : list
+        Per record: the first sample of each row, one past its last, and its rows in ``jac``; the rows of a
+        record cover its samples in order (:class:`piezo_ident.identify.dynamics.rows.Problem`).
+    weight : ndarray, shape (rows,)
+        The rows' weights (a row is ``weight`` times the mean of its samples).
+    residuals : list of ndarray
+        Per record, the residual on every sample.
+
+    Notes
+    -----
+    A row's noise is ``weight / n`` times the sum of its samples' noise, so the rows' noise is ``W e`` with
+    ``W`` (rows x samples) that map, and the least squares' parameter error ``(J^T J)^-1 J^T W e``.  With the
+    AR model ``A e = eps`` (``A`` the lower-triangular Toeplitz matrix of ``a``), ``Sigma = s2 A^-1 A^-T``, and
+    ``H^T Sigma H = s2 G^T G`` with ``H = W^T J`` and ``G = A^-T H``: ``H`` filtered by ``1 / a`` backwards in
+    time, in chunks.  The record's start is treated as the AR model's (zero initial state), which for a
+    record much longer than the noise's correlation time changes nothing.
+    """
+    from scipy.signal import lfilter
+
+    a, s2 = ar_noise_model(residuals)
+    p = jac.shape[1]
+    meat = np.zeros((p, p))
+    order = a.size - 1
+    for ra, rb, sl in zip(row_a, row_b, row_slices):
+        length = (rb - ra).astype(np.int64)
+        per_sample = jac[sl] * (weight[sl] / length)[:, None]
+        rows_at = np.repeat(np.arange(length.size), length)          # the row of every sample, in time order
+        zi = np.zeros((order, p)) if order else None
+        for stop in range(rows_at.size, 0, -_CHUNK):                 # backwards in time
+            start = max(stop - _CHUNK, 0)
+            h = per_sample[rows_at[start:stop][::-1]]
+            if order:
+                g, zi = lfilter([1.0], a, h, axis=0, zi=zi)
+            else:
+                g = h
+            meat += g.T @ g
+    meat *= s2
+    scale = np.linalg.norm(jac, axis=0)
+    scale[scale == 0] = 1.0
+    js = jac / scale
+    bread = np.linalg.pinv(js.T @ js, rcond=1e-13, hermitian=True)
+    cov = bread @ (meat / np.outer(scale, scale)) @ bread
+    return 0.5 * (cov + cov.T) / np.outer(scale, scale)
 
 
 def dynamics_uncertainty(lay: Layout, theta: np.ndarray, cov: np.ndarray, zeros, poles) -> DynamicsUncertainty:
