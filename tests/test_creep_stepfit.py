@@ -66,3 +66,31 @@ def test_refusal_is_one_input_error(monkeypatch, tmp_path):
     monkeypatch.setattr(checks, "creep_like_roots", lambda d: (["a zero at +1.2 rad/s"], []))
     with pytest.raises(InputError, match="right-half-plane zero"):
         fit_axis_dynamics([path], "y")
+
+
+@pytest.mark.parametrize("name,extra", [
+    # the output moves with the step, then drifts back to its baseline during the hold: fitted, a 10 s version
+    # of it gave a zero at +0.07 rad/s; 20 s of it a one-pole D(s) with a fit of 0.4 %
+    ("ramp_back", lambda x, t: x - (x[-1] - x[0]) * np.maximum(t - 0.05, 0.0) / t[-1]),
+    ("decay_back", lambda x, t: x - (x[-1] - x[0]) * (1.0 - np.exp(-np.maximum(t - 0.05, 0.0) / 2.0))),
+])
+def test_a_hold_that_drifts_back_to_its_baseline_is_refused_with_what_to_record(tmp_path, name, extra):
+    path = _record(tmp_path, name, 20.0, extra)
+    with pytest.raises(InputError, match="drifted back.*excite --creep"):
+        fit_axis_dynamics([path], "y")
+
+
+def test_a_resonant_overshoot_is_not_taken_for_drifting_back(tmp_path):
+    # a lightly damped resonance (70 % overshoot at 200 Hz) rings out within the hold: a step, fitted
+    from scipy.signal import lsim
+
+    w, z = 2 * np.pi * 200.0, 0.11
+
+    def ring(x, t):
+        _, yy, _ = lsim(([w * w], [1.0, 2 * z * w, w * w]), x - x[0], t)
+        return x[0] + yy
+
+    path = _record(tmp_path, "ringing", 2.0, ring)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit_axis_dynamics([path], "y")
