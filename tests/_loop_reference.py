@@ -229,7 +229,9 @@ def reference_replay(doc, r, m):
     order of r's axes; every filter keeps its own output history; every e_k is formed before any v_k.
     Version 3: an axis with ``forward`` feeds its internal models (own and cross, wherever they take its v)
     w_k = forward(U_k) of the applied, clipped U_k, and when U_k was clipped its compensator's play
-    operators move from their states at k-1 with w_k instead of v_k.
+    operators move from their states at k-1 with w_k instead of v_k; an axis with ``reference_slew`` (rho)
+    reads r'_k = r'_{k-1} + clip(r_k - r'_{k-1}, -rho T, rho T), r'_{-1} = m_0 (0 feedforward only), where
+    it reads r_k.
     r, m: {axis: sequence}; returns {'u': {axis: array}, 'v': ..., 'w': ..., 'e': ..., 'yhat': ...}.
     """
     axes = list(r)
@@ -304,18 +306,30 @@ def reference_replay(doc, r, m):
         own[key][k] = acc
         return acc
 
+    followed = {a: 0.0 for a in axes}                    # version 3, reference_slew: r'_{k-1}
+
+    def reference(a, k):
+        rho = doc["axes"][a].get("reference_slew")
+        if rho is None:
+            return float(r[a][k])
+        if k == 0 and doc.get("feedback", True) is not False:
+            followed[a] = float(m[a][0])                 # r'_{-1} = m_0: where the stage is as the loop starts
+        step = float(rho) * float(doc["sample_time"])
+        followed[a] += min(step, max(-step, float(r[a][k]) - followed[a]))
+        return followed[a]
+
     for k in range(n):
         for a in axes:                                   # lines 1-3, every axis
             if doc.get("feedback", True) is False:      # version 3, feedforward only: e_k = r_k
                 sig["yhat"][a][k] = 0.0
-                sig["e"][a][k] = float(r[a][k])
+                sig["e"][a][k] = reference(a, k)
                 continue
             yh = output((a, "G"), k)
             for o in axes:
                 if (a, "Gx", o) in filt:
                     yh += output((a, "Gx", o), k)
             sig["yhat"][a][k] = yh
-            sig["e"][a][k] = float(r[a][k]) - (float(m[a][k]) - yh)
+            sig["e"][a][k] = reference(a, k) - (float(m[a][k]) - yh)
         for a in axes:                                   # lines 4-5, every axis
             v = output((a, "Q"), k)
             for o in axes:

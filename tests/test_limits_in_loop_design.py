@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
 import pytest
 
 from piezo_ident.errors import ModelError
@@ -50,19 +51,30 @@ def test_one_ms_is_refused_naming_the_fastest_spec():
 
 @pytest.mark.slow
 def test_a_faster_spec_is_not_slower_at_the_limits():
-    """Issue 22: on the paper's 23 / 11 µm steps the 2 ms spec settles no slower than the 5 ms spec, overshoot
-    <= 5 %.  The 2 ms filter alone saturates and settles them in 17.4 / 15.6 ms (5 ms: 15.2 / 8.2 ms); chosen at
-    the limits (measured: y's filter designed for 6.7 ms, z's for 5.7 ms) they settle in 13.6 / 7.8 ms."""
+    """Issue 22: the 2 ms spec settles no slower than the 5 ms spec, overshoot <= 5 %, on the paper's 23 / 11 µm
+    steps and on every smaller step of the study.  Without a slew limit (the spec's filters) the 2 ms loop settles
+    the 23 / 11 µm steps in 17.4 / 15.4 ms (5 ms: 15.2 / 8.2); the filters chosen at the limits gave 13.6 / 7.8 ms but
+    small steps then took 6.8 / 5.8 ms.  Behind the slew limits chosen (measured: y 2.62 µm/ms, z 3.68 µm/ms at
+    2 ms; 3.70 / 6.19 at 5 ms) the paper's steps take 12.0 / 4.0 ms at 2 ms (12.2 / 6.0 ms at 5 ms) and the tenth
+    of the reach 2.6 / 2.4 ms (5.4 / 5.2).  Above the paper's steps (80 and 95 % of the reach) the 2 ms spec is
+    0.2 to 0.8 ms slower: one rate cannot suit them all (see the module docstring of limits_choice)."""
     res = {spec: _run(spec) for spec in (0.005, 0.002)}
     fast, slow = res[0.002][1], res[0.005][1]
     for ax in ("y", "z"):
         f, s = fast.axes[ax], slow.axes[ax]
         assert f.overshoot_pct <= 5.0 and s.overshoot_pct <= 5.0
         assert f.settling_time_s <= s.settling_time_s, (ax, f.settling_time_s, s.settling_time_s)
+        paper = abs(s.step_um)                                       # 23 µm (y), 11 µm (z)
+        fs, ss = res[0.002][0].prediction.steps[ax], res[0.005][0].prediction.steps[ax]
+        for a, b in zip(fs, ss):
+            assert a.step_um == b.step_um and a.overshoot_pct <= 5.0 and b.overshoot_pct <= 5.0
+            if abs(a.step_um) <= paper + 1e-6:
+                assert a.settling_time_s <= b.settling_time_s, (ax, a.step_um, a.settling_time_s, b.settling_time_s)
         choice = res[0.002][0].controller.extra["design"]["at_limits"][ax]
-        assert choice["designed_for"] > 0.002          # the 2 ms filter itself is what was slower
-        assert choice["mean_settling_time"] < choice["spec_mean_settling_time"]
-    # the filters the 2 ms spec's own design would use are slower on these steps: the choice is what fixes it
+        assert res[0.002][0].controller.axes[ax].reference_slew_um_per_s == choice["reference_slew"] > 0
+        assert choice["mean_settling_time"] < np.mean(choice["spec_settling_time"])
+        assert fs[0].settling_time_s <= 1.5 * 0.002                  # the smallest step keeps the spec's speed
+    # without the slew limit the 2 ms spec's own filters are slower than the 5 ms spec on the 23 µm step
     m = paper_cantilever().to_model()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -92,10 +104,13 @@ def test_synth_imc_says_the_choice_and_can_keep_the_spec_filters(tmp_path):
     mp.write_text(json.dumps(paper_cantilever().to_model()))
     r = CliRunner().invoke(cli, ["synth-imc", str(mp), "--settling-time", "0.002", "-o", str(cp)])
     assert r.exit_code == 0, r.output
-    assert "its filter is designed for" in r.output and "--spec-filters" in r.output
-    rec = json.loads(cp.read_text())["design"]["at_limits"]
-    assert rec["y"]["designed_for"] > 0.002 and rec["y"]["mean_settling_time"] < rec["y"]["spec_mean_settling_time"]
+    assert "its reference is slew-limited to" in r.output and "--spec-filters" in r.output
+    doc = json.loads(cp.read_text())
+    rec = doc["design"]["at_limits"]
+    assert doc["version"] == 3 and doc["axes"]["y"]["reference_slew"] == rec["y"]["reference_slew"] > 0
+    assert rec["y"]["mean_settling_time"] < sum(rec["y"]["spec_settling_time"]) / len(rec["y"]["spec_settling_time"])
     r = CliRunner().invoke(cli, ["synth-imc", str(mp), "--settling-time", "0.002", "-o", str(cp), "--spec-filters"])
     assert r.exit_code == 0, r.output
-    assert "its filter is designed for" not in r.output
-    assert "at_limits" not in json.loads(cp.read_text())["design"]
+    assert "slew-limited" not in r.output
+    doc = json.loads(cp.read_text())
+    assert "at_limits" not in doc["design"] and all("reference_slew" not in a for a in doc["axes"].values())

@@ -46,7 +46,8 @@ CONTROLLER_VERSIONS = (1, 2, 3)
 
 #: an axis name (contract section 1): a letter, then letters, digits or underscores
 AXIS_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
-_AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model", "cross", "forward")
+_AXIS_KEYS = ("compensator", "voltage_limits", "imc_controller", "internal_model", "cross", "forward",
+              "reference_slew")
 _CROSS_KEYS = ("imc_controller", "internal_model")
 
 
@@ -130,6 +131,10 @@ class AxisController:
         the compensator.  The internal models (own and cross) are then fed ``w_k`` = its output at the
         applied, clipped ``U_k``, and when ``U_k`` was clipped the compensator's play operators advance with
         ``w_k`` instead of ``v_k``.  None: the version-1/2 loop (``w_k = v_k``).
+    reference_slew_um_per_s : float, optional
+        Version 3: the rate ρ (µm/s, > 0) at which the reference the loop follows, ``r'_k``, may move:
+        ``r'_k = r'_{k-1} + clip(r_k - r'_{k-1}, -ρT, ρT)``, ``r'_{-1} = m_0`` (where the stage is as the
+        loop starts; 0 feedforward only); lines 3 (and, feedforward only, ``e_k``) read ``r'_k``.  None: ``r'_k = r_k``.
 
     Raises
     ------
@@ -146,8 +151,14 @@ class AxisController:
     extra: dict = field(default_factory=dict, compare=False, repr=False)
     cross: dict = field(default_factory=dict)
     forward: PIModel | None = None
+    reference_slew_um_per_s: float | None = None
 
     def __post_init__(self) -> None:
+        if self.reference_slew_um_per_s is not None:
+            rho = self.reference_slew_um_per_s
+            if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not (math.isfinite(rho) and rho > 0):
+                raise ModelError(f"reference_slew must be a finite rate > 0 in µm/s, not {rho!r}")
+            object.__setattr__(self, "reference_slew_um_per_s", float(rho))
         if not isinstance(self.compensator, PIModel):
             raise ModelError("the compensator must be a PIModel")
         if self.compensator.delay_samples:
@@ -225,6 +236,8 @@ class AxisController:
             f = self.forward
             d["forward"] = {"radii": [float(x) for x in f.radii], "weights": [float(x) for x in f.weights],
                             "offset": float(f.offset) + 0.0, "initial_state": [float(x) for x in f.initial_state]}
+        if self.reference_slew_um_per_s is not None:
+            d["reference_slew"] = self.reference_slew_um_per_s
         d.update(self.extra)
         return d
 
@@ -249,7 +262,8 @@ class AxisController:
                        imc_controller=DiscreteTF.from_dict(d["imc_controller"]),
                        internal_model=(DiscreteTF.from_dict(d["internal_model"]) if "internal_model" in d
                                        else None),
-                       extra={k: v for k, v in d.items() if k not in _AXIS_KEYS}, cross=cross, forward=forward)
+                       extra={k: v for k, v in d.items() if k not in _AXIS_KEYS}, cross=cross, forward=forward,
+                       reference_slew_um_per_s=d.get("reference_slew"))
         except ModelError as exc:
             raise ModelError(f"{where}: {exc}") from None
 
@@ -351,8 +365,8 @@ class Controller:
                 if f is not None:
                     yield f
 
-        return (not self.feedback or any(ax.forward is not None or any(f.is_sections for f in filters(ax))
-                                         for ax in self.axes.values()))
+        return (not self.feedback or any(ax.forward is not None or ax.reference_slew_um_per_s is not None
+                                         or any(f.is_sections for f in filters(ax)) for ax in self.axes.values()))
 
     @property
     def is_mimo(self) -> bool:
@@ -420,6 +434,10 @@ class Controller:
         if version in (1, 2) and d.get("feedback") is False:
             raise ModelError(f"{source} says version {version} but feedback false; a feedforward-only controller "
                              f"is version 3")
+        slewed = sorted(n for n, ax in axes_doc.items() if isinstance(ax, dict) and "reference_slew" in ax)
+        if version in (1, 2) and slewed:
+            raise ModelError(f"{source} says version {version} but axis {slewed[0]} has a reference_slew; a "
+                             f"controller with a slew-limited reference is version 3")
         sectioned = sorted(n for n, ax in axes_doc.items() if isinstance(ax, dict) and _has_sections(ax))
         if version in (1, 2) and sectioned:
             raise ModelError(f"{source} says version {version} but axis {sectioned[0]} has a filter in second-order "

@@ -8,6 +8,8 @@ This module is the project's one definition of the lines of docs/realtime-loop.m
 
 Per sample ``k``, for axes ``a = 0 .. N-1`` (in the controller's order)::
 
+    (reference_slew, version 3: r_a below is r'_a, the reference limited to move rho_a T per sample,
+     from r'_a = m_a,0 before k = 0, or 0 feedforward only)
     (feedback false, version 3: lines 1-3 skipped, e_a = r_a, no internal model)
     2.-3. for every a:  yhat_a = G[a][a](v_a) + sum_{o != a, present} G[a][o](v_o)   (samples up to k-1)
                         e_a = r_a - (m_a - yhat_a)
@@ -61,7 +63,9 @@ AXIS_FWD_RADII = 9        # float offsets: radii[n]
 AXIS_FWD_WEIGHTS = 10     # weights[n]
 AXIS_FWD_STATE = 11       # play states[n] (initial state; evolves in the kernel's copy)
 AXIS_FWD_OFFSET = 12      # offset (1)
-AXIS_INTS = 13
+AXIS_SLEW = 13            # 1 when the axis carries `reference_slew` (version 3), else 0
+AXIS_SLEW_F = 14          # float offsets: [rho T, r'_{k-1}] (the second evolves in the kernel's copy)
+AXIS_INTS = 15
 # a filter record: FILTER_INTS ints: a direct form (b[nb] then a[na], in powers of z^-1; a[0] == 1 is never
 # read) when FILTER_NSEC is 0, else FILTER_NSEC second-order sections (b0 b1 b2 a1 a2 each; version 3), with
 # two states per section in the working copy
@@ -197,6 +201,10 @@ def pack_controller(controller, axes=None) -> PackedController:
             ints[base + AXIS_FWD_WEIGHTS] = _put(floats, fwd.weights)
             ints[base + AXIS_FWD_STATE] = _put(floats, fwd.initial_state)
             ints[base + AXIS_FWD_OFFSET] = _put(floats, fwd.offset)
+        rho = getattr(c, "reference_slew_um_per_s", None)
+        if rho is not None:
+            ints[base + AXIS_SLEW] = 1
+            ints[base + AXIS_SLEW_F] = _put(floats, [slew_step(rho, controller.sample_time_s), 0.0])
         for other in c.cross:
             if other not in names:
                 raise ModelError(f"axis {name} has cross terms from axis {other}, which is not in the loop")
@@ -212,7 +220,33 @@ def pack_controller(controller, axes=None) -> PackedController:
                             float(controller.sample_time_s), names)
 
 
+def slew_step(rho_um_per_s: float, sample_time_s: float) -> float:
+    """``rho T``: how far (µm) the followed reference may move in one sample (the exports use this number)."""
+    return float(rho_um_per_s) * float(sample_time_s)
+
+
 # ---------------------------------------------------------------------------------------------- the lines
+@njit(inline="always", cache=True)
+def followed_reference(cf, ci, cwork, a, rk, start, k):  # pragma: no cover - compiled
+    """``r'_k`` of axis ``a`` for the reference ``rk``: ``rk`` itself without ``reference_slew``; with it
+    ``rk`` when within ``rho T`` of ``r'_{k-1}``, else ``r'_{k-1} +- rho T`` (its state moves on: call once per k).
+
+    ``r'_{-1}`` is ``start`` (at ``k == 0``): the sensor's ``m_0`` with a sensor, 0 feedforward only.
+    """
+    rec = axis_record(ci, a)
+    if not ci[rec + AXIS_SLEW]:
+        return rk
+    fo = ci[rec + AXIS_SLEW_F]
+    step = cf[fo]
+    prev = start if k == 0 else cwork[fo + 1]
+    if rk > prev + step:
+        rk = prev + step
+    elif rk < prev - step:
+        rk = prev - step
+    cwork[fo + 1] = rk
+    return rk
+
+
 @njit(inline="always", cache=True)
 def max_operators(ci):  # pragma: no cover - compiled
     """The most play operators of any compensator (at least 1): the size of the kernels' scratch."""
@@ -350,7 +384,7 @@ def controller_step(ci, cf, cwork, scratch, own, r, m, out_v, out_w, out_u, out_
     if not ci[CTRL_FEEDBACK]:           # feedforward only: lines 1-3 skipped, e_k = r_k
         for a in range(n_ax):
             out_yhat[k, a] = 0.0
-            out_e[k, a] = r[k, a]
+            out_e[k, a] = followed_reference(cf, ci, cwork, a, r[k, a], 0.0, k)
     # 2.-3. the prediction and the error of every axis (a cross Q needs the other axis's e_k)
     for a in range(n_ax if ci[CTRL_FEEDBACK] else 0):
         col = 2 * (a * n_ax + a) + 1
@@ -364,7 +398,7 @@ def controller_step(ci, cf, cwork, scratch, own, r, m, out_v, out_w, out_u, out_
                 own[k, col] = g
                 yhat += g
         out_yhat[k, a] = yhat
-        out_e[k, a] = r[k, a] - (m[k, a] - yhat)
+        out_e[k, a] = followed_reference(cf, ci, cwork, a, r[k, a], m[k, a], k) - (m[k, a] - yhat)
     # 4.-5. v_k and the compensator of every axis
     for a in range(n_ax):
         col = 2 * (a * n_ax + a)

@@ -100,6 +100,12 @@ def _axis_parts(doc: dict, axis: str, names: list, float_type: str) -> dict:
                             "offset": float(fwd.get("offset", 0.0))}
         if not (len(f_radii) == len(parts["forward"]["weights"]) == len(f_state)) or not f_radii:
             raise ModelError(f"axis {axis}: the forward model needs as many weights and initial states as radii")
+    rho = ax.get("reference_slew")
+    # version 3: rho T, what the followed reference may move per sample (0: no limit); the same product as
+    # control.realtime.slew_step
+    parts["slew_step"] = 0.0 if rho is None else float(rho) * float(doc["sample_time"])
+    if rho is not None and not parts["slew_step"] > 0.0:
+        raise ModelError(f"axis {axis}: reference_slew must be > 0 um/s")
     if not parts["u_min"] < parts["u_max"]:
         raise ModelError(f"axis {axis}: the voltage limits must be [low, high] with low < high")
     cross = ax.get("cross") or {}
@@ -202,6 +208,9 @@ def _header_comment(doc, sha256, real, source, sample_time_s, parts) -> str:
         "     u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);",
         "  6. apply u_k, held until sample k+1.",
         "Version 3, feedback false (PIEZO_CONTROLLER_FEEDBACK 0): no sensor, lines 1-3 skipped, e_k = r_k.",
+        "Version 3, an axis with a reference slew rate rho (slew_step = rho T > 0): where r_k is read, the",
+        "  followed reference r'_k = r'_{k-1} + clip(r_k - r'_{k-1}, -rho T, rho T) is read, from",
+        "  r'_{-1} = m_0 (the first sensor reading; 0 with feedback false).",
         "Version 3, an axis with a forward model (the hysteresis model the compensator inverts): every",
         "  internal model fed by the axis takes w_k = forward(u_k) of the applied, clipped u_k instead of",
         "  v_k, and when u_k was clipped the compensator's operators move with w_k instead of v_k.",
@@ -262,6 +271,8 @@ typedef struct {{
 typedef struct {{
     {real} p[PIEZO_CONTROLLER_MAX_OPERATORS];                /* play-operator states p_i after the last sample */
     {real} pf[PIEZO_CONTROLLER_MAX_FORWARD_OPERATORS];       /* version 3: the forward model's play states */
+    {real} r_followed;                                       /* version 3: r'_{{k-1}} (reference slew) */
+    int r_started;                                           /* 0 until the first sample after a reset */
     piezo_controller_filter_state_t q[PIEZO_CONTROLLER_N_AXES]; /* IMC controllers (own at the axis's index) */
     piezo_controller_filter_state_t g[PIEZO_CONTROLLER_N_AXES]; /* internal models (own at the axis's index) */
 }} piezo_controller_axis_state_t;
@@ -330,6 +341,7 @@ def _source(comment: str, real: str, parts: dict, names: list) -> str:
         {len(p["radii"])}, {ax}_radii, {ax}_weights, {ax}_initial_state,
         {_literal(p["offset"], fl)}, {_literal(p["u_min"], fl)}, {_literal(p["u_max"], fl)},
         {fwd_init}
+        {_literal(p["slew_step"], fl)},
         {{{row["q"]}}},
         {{{row["g"]}}}
     }}""")
@@ -357,6 +369,7 @@ typedef struct {{
     size_t n_forward;           /* version 3: the forward model (V to um; 0 operators: none) */
     const REAL *forward_radii, *forward_weights, *forward_initial_state;
     REAL forward_offset;
+    REAL slew_step;             /* version 3: rho T (um per sample) of the followed reference; 0: r' = r */
     const filter_t *q[N_AXES];  /* IMC controllers: input e of the source axis, added to v */
     const filter_t *g[N_AXES];  /* internal models: input v of the source axis, added to yhat (b[0] = 0) */
 }} axis_params_t;
@@ -470,6 +483,24 @@ static REAL compensate(const axis_params_t *P, piezo_controller_axis_state_t *S,
     return uc;
 }
 
+/* Version 3, a reference slew rate: r'_k = r_k within slew_step of r'_{k-1}, else r'_{k-1} +- slew_step. */
+static REAL followed_reference(const axis_params_t *P, piezo_controller_axis_state_t *S, REAL r, REAL start)
+{
+    if (P->slew_step > ZERO) {
+        if (!S->r_started) {    /* r'_{-1}: m_0 with a sensor, 0 feedforward only */
+            S->r_followed = start;
+            S->r_started = 1;
+        }
+        if (r > S->r_followed + P->slew_step) {
+            r = S->r_followed + P->slew_step;
+        } else if (r < S->r_followed - P->slew_step) {
+            r = S->r_followed - P->slew_step;
+        }
+        S->r_followed = r;
+    }
+    return r;
+}
+
 static void filter_reset(piezo_controller_filter_state_t *S)
 {
     size_t i;
@@ -495,6 +526,8 @@ void piezo_controller_reset(piezo_controller_state_t *s)
         for (i = 0; i < PIEZO_CONTROLLER_MAX_FORWARD_OPERATORS; ++i) {
             s->axis[a].pf[i] = i < params[a].n_forward ? params[a].forward_initial_state[i] : ZERO;
         }
+        s->axis[a].r_followed = ZERO;
+        s->axis[a].r_started = 0;
         for (i = 0; i < N_AXES; ++i) {
             filter_reset(&s->axis[a].q[i]);
             filter_reset(&s->axis[a].g[i]);
@@ -523,13 +556,13 @@ void piezo_controller_step_axes(piezo_controller_state_t *s, const REAL r[N_AXES
                 yhat += g[a][o];
             }
         }
-        e[a] = r[a] - (m[a] - yhat);
+        e[a] = followed_reference(P, S, r[a], m[a]) - (m[a] - yhat);
     }
 #else
     /* feedforward only: no sensor, lines 1-3 skipped */
     (void)m;
     for (a = 0; a < N_AXES; ++a) {
-        e[a] = r[a];
+        e[a] = followed_reference(&params[a], &s->axis[a], r[a], ZERO);
     }
 #endif
     /* 4.-5. v (own IMC controller, then every cross one) and the voltage of every axis */

@@ -179,6 +179,12 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
             "%   .forward driven by the applied, clipped U_k, instead of v_k; and when U_k was clipped, the",
             "%   compensator's play operators advance with w_k instead of v_k (from their states at k-1).",
         ]
+    if any("reference_slew" in a for a in axes.values()):
+        lines += [
+            "% Version 3 (an axis with .reference_slew, rho in um/s): where line 3 (feedforward only: e_k)",
+            "%   reads r_k it reads the followed reference r'_k = r'_{k-1} + min(max(r_k - r'_{k-1}, -rho Ts),",
+            "%   rho Ts), r'_{-1} = 0 (a Rate Limiter block at +-rho, initial output 0, before the loop).",
+        ]
     lines += [
         "",
         f"Ts = {_num(ts)};",
@@ -208,8 +214,8 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
                 f"{v}.forward.offset = {_num(fwd.get('offset', 0.0))};",
                 f"{v}.forward.initial_state = {_row(fwd.get('initial_state') or [0.0] * len(fwd['radii']))};",
             ]
-        lines += [
-        ]
+        if "reference_slew" in a:
+            lines.append(f"{v}.reference_slew = {_num(a['reference_slew'])};")
         lines += _filter_lines(f"{v}.imc_controller", a["imc_controller"])
         if "internal_model" in a:
             lines += _filter_lines(f"{v}.internal_model", a["internal_model"])

@@ -19,6 +19,18 @@ disqualifies a filter).  A faster spec's candidates include every slower spec's 
 for a faster spec never gives a mean more than that tolerance slower; the steps the spec does reach, and
 what the others get, are then what :func:`piezo_ident.simulate.predict.predict` reports.  The price,
 said in a warning: the small steps settle in the chosen filter's time, not in the spec's.
+
+That price is what a slew-rate limit on the reference avoids (contract version 3, ``reference_slew``):
+the spec's own filter follows a reference that moves at most ρ µm/s, so a small step keeps the spec's
+speed and a large one is shaped into a ramp the limits can follow.  :func:`choose_slew` measures, on
+the same steps, the spec's filters behind the rates of a fixed grid (the axis's reach over the design
+times of :func:`candidate_specs`, and no limit): the rate with the shortest mean settling time over the
+studied steps (none overshooting more than :data:`MAX_OVERSHOOT_PCT`; the largest rate among equals).
+Per axis, the slew limit replaces the filter choice when its mean is no longer than the filter
+choice's.  Measured on the paper's device at a 2 ms spec: y's steps of 3.0 / 7.4 / 14.8 / 23 / 23.7 /
+28.1 µm settle in 2.6 / 4.0 / 6.4 / 12.0 / 13.0 / 18.4 ms behind 2.6 mm/s (the filter choice: 6.8 /
+6.8 / 8.8 / 13.6 / 14.0 / 16.6 ms); only the largest step, 95 % of the reach, where the headroom left
+at the limit is what bounds it, settles more slowly.
 """
 
 from __future__ import annotations
@@ -86,6 +98,93 @@ def candidate_specs(spec_s: float, sample_time_s: float, upper_s: float) -> list
         k += 1
 
 
+@dataclass(frozen=True)
+class SlewChoice:
+    """The reference slew rate chosen for one axis at the limits.
+
+    ``rate_um_per_s``: the chosen ρ (µm/s); ``settling_s``/``overshoot_pct``: each studied step's
+    (``sizes_um``) with it; ``spec_settling_s``: the same steps with the spec's filter and no limit;
+    ``candidates``: ``[(ρ or None, mean settling, worst overshoot %), ...]``.
+    """
+
+    axis: str
+    rate_um_per_s: float
+    sizes_um: tuple
+    settling_s: tuple
+    overshoot_pct: tuple
+    spec_settling_s: tuple
+    candidates: tuple = ()
+
+    @property
+    def mean_settling_s(self) -> float:
+        return float(np.mean(self.settling_s))
+
+    def to_dict(self) -> dict:
+        return {"reference_slew": self.rate_um_per_s, "steps_um": list(self.sizes_um),
+                "settling_time": list(self.settling_s), "overshoot_pct": list(self.overshoot_pct),
+                "spec_settling_time": list(self.spec_settling_s), "mean_settling_time": self.mean_settling_s,
+                "candidates": [{"reference_slew": c, "mean_settling_time": t, "max_overshoot_pct": o}
+                               for c, t, o in self.candidates]}
+
+
+def with_slew(controller, rates: dict):
+    """The controller with ``reference_slew`` set on the axes of ``rates`` (``{axis: µm/s}``)."""
+    from dataclasses import replace
+
+    axes = {a: (replace(ax, reference_slew_um_per_s=rates[a]) if a in rates else ax)
+            for a, ax in controller.axes.items()}
+    return replace(controller, axes=axes)
+
+
+def choose_slew(controller, plant, sizes: dict, spec_s: float, band: float, axes, base: dict | None = None) -> dict:
+    """``{axis: SlewChoice}``: per axis of ``axes``, the rate of the fixed grid settling the studied steps fastest.
+
+    The grid: the axis's reach over ``MIN_SETTLING_SAMPLES · T · GRID_RATIO^k`` up to the slowest settling
+    time of the spec's own study (``base``, :func:`_study` of ``controller``), and no limit.  A rate whose
+    steps overshoot more than :data:`MAX_OVERSHOOT_PCT` is not chosen; among equal means the largest rate.
+    An axis for which no rate settles faster on average than no limit is left out.
+    """
+    from piezo_ident.simulate.experiments import reachable_um
+
+    ts = float(controller.sample_time_s)
+    base = _study(controller, plant, sizes, spec_s, band) if base is None else base
+    upper = max(t for a in axes for t, *_ in base[a] if math.isfinite(t))
+    grid = _grid_below(upper, ts)
+    runs = {None: base}
+    for t in grid:
+        rates = {a: abs(reachable_um(plant, a)) / t for a in axes}
+        runs[t] = (rates, _study(with_slew(controller, rates), plant, {a: sizes[a] for a in axes}, spec_s, band))
+    out = {}
+    for a in axes:
+        table = [(None, base[a])] + [(runs[t][0][a], runs[t][1][a]) for t in grid]
+        scored = [(rho, float(np.mean([r[0] for r in rows])), float(max(r[1] for r in rows)), rows)
+                  for rho, rows in table]
+        ok = [row for row in scored if row[2] <= MAX_OVERSHOOT_PCT and math.isfinite(row[1])]
+        if not ok:
+            continue
+        best = min(ok, key=lambda row: (round(row[1], 9), -(row[0] or math.inf)))
+        if best[0] is None:
+            continue
+        rows = best[3]
+        out[a] = SlewChoice(axis=a, rate_um_per_s=float(best[0]), sizes_um=tuple(float(x) for x in sizes[a]),
+                            settling_s=tuple(r[0] for r in rows), overshoot_pct=tuple(r[1] for r in rows),
+                            spec_settling_s=tuple(r[0] for r in base[a]),
+                            candidates=tuple((c, t, o) for c, t, o, _ in scored))
+    return out
+
+
+def _grid_below(upper_s: float, sample_time_s: float) -> list[float]:
+    """The fixed grid ``MIN_SETTLING_SAMPLES · T · GRID_RATIO^k`` (k >= 0) up to ``upper_s``."""
+    from piezo_ident.control.imc.filter import MIN_SETTLING_SAMPLES
+
+    base = MIN_SETTLING_SAMPLES * sample_time_s
+    out, k = [], 0
+    while base * GRID_RATIO ** k <= upper_s * (1.0 + 1e-9):
+        out.append(float(base * GRID_RATIO ** k))
+        k += 1
+    return out
+
+
 def _study(controller, plant, sizes: dict, spec_s: float, band: float) -> dict:
     """``{axis: [(settling s, overshoot %, saturated, static error µm), ...]}`` over ``sizes[axis]``."""
     from piezo_ident.simulate.experiments import step_experiment
@@ -124,7 +223,11 @@ def study_sizes(plant, step_fractions) -> dict:
 
 def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: float = 0.10, step_fractions=None,
                          **kwargs):
-    """:func:`piezo_ident.control.imc.synthesize_controller`, each axis's filter chosen at the limits.
+    """:func:`piezo_ident.control.imc.synthesize_controller`, each axis chosen at the limits.
+
+    Per axis whose studied steps saturate and miss the spec: a slew-rate limit on the reference in front of
+    the spec's own filter (:func:`choose_slew`), or, when that does not settle the studied steps faster on
+    average, the filter designed for a slower settling time (:func:`_choose`).
 
     Parameters
     ----------
@@ -144,32 +247,63 @@ def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: floa
     Returns
     -------
     (SynthesisResult, dict)
-        The synthesis and ``{axis: AxisChoice}``; the controller's ``design.at_limits`` records the choice.
+        The synthesis and ``{axis: SlewChoice or AxisChoice}``; the controller's ``design.at_limits``
+        records the choice.
 
     Warns
     -----
     PiezoIdentWarning
-        For each axis whose filter is designed for a slower settling time than the spec: which, and the
+        For each axis given a slew limit: the rate and what each studied step gets with it and without;
+        for each axis whose filter is designed for a slower settling time than the spec: which, and the
         mean settling times with it and with the spec's own filter.
     """
     from dataclasses import replace
 
     from piezo_ident.control.imc import synthesize_controller
+    from piezo_ident.simulate.validate import build_plant
 
     fractions = STEP_FRACTIONS if step_fractions is None else step_fractions
     with warnings.catch_warnings(record=True) as said:
         warnings.simplefilter("always")
         syn = synthesize_controller(model, settling_time_s, **kwargs)
-    choice = _choose(syn, model, settling_time_s, tolerance, fractions, kwargs) \
-        if kwargs.get("forward") and fractions else {}
-    chosen = {a: ch.designed_for_s for a, ch in choice.items() if ch.changed}
-    if not chosen:               # the spec's own filters: what their synthesis said
+    choice: dict = {}
+    if kwargs.get("forward") and fractions:
+        ctrl = syn.controller
+        ts = float(ctrl.sample_time_s)
+        band = float(kwargs.get("settling_band") or 0.05)
+        limit = (1.0 + tolerance) * settling_time_s + 0.5 * ts
+        plant = build_plant(model, ts, resample=True, axes=tuple(ctrl.axes))
+        sizes = study_sizes(plant, fractions)
+        base = _study(ctrl, plant, sizes, settling_time_s, band)
+        slow = [a for a, rows in base.items() if any(sat and not t <= limit for t, _, sat, _ in rows)]
+        if slow:
+            slew = choose_slew(ctrl, plant, sizes, settling_time_s, band, slow, base)
+            filt = _choose(model, settling_time_s, tolerance, kwargs, plant, sizes, base, slow, band)
+            for a in slow:
+                if a in slew and slew[a].mean_settling_s <= filt[a].mean_settling_s:
+                    choice[a] = slew[a]
+                else:
+                    choice[a] = filt[a]
+    chosen = {a: ch.designed_for_s for a, ch in choice.items() if isinstance(ch, AxisChoice) and ch.changed}
+    rates = {a: ch.rate_um_per_s for a, ch in choice.items() if isinstance(ch, SlewChoice)}
+    if not chosen and not rates:               # the spec's own filters: what their synthesis said
         for w in said:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    else:
+    elif chosen:
         syn = synthesize_controller(model, settling_time_s, axis_settling_time_s=chosen, **kwargs)
+    if rates:
+        syn = replace(syn, controller=with_slew(syn.controller, rates))
     for a, ch in choice.items():
-        if ch.changed:
+        if isinstance(ch, SlewChoice):
+            ms = lambda ts_: "/".join(f"{1e3 * t:.3g}" for t in ts_)  # noqa: E731
+            warnings.warn(f"axis {a}: a {settling_time_s * 1e3:.3g} ms filter saturates on large steps and then "
+                          f"settles them slowly (the deficit the limits cut off dies out with the device's own "
+                          f"dynamics); its reference is slew-limited to {ch.rate_um_per_s / 1e3:.3g} µm/ms "
+                          f"(reference_slew), which settles the studied steps of "
+                          f"{'/'.join(f'{x:.3g}' for x in ch.sizes_um)} µm in {ms(ch.settling_s)} ms, against "
+                          f"{ms(ch.spec_settling_s)} ms without the limit (synth-imc --spec-filters keeps no "
+                          f"limit)", PiezoIdentWarning, stacklevel=2)
+        elif ch.changed:
             warnings.warn(f"axis {a}: a {ch.spec_s * 1e3:.3g} ms filter saturates on large steps and then settles "
                           f"them slowly (the deficit the limits cut off dies out with the device's own dynamics) or "
                           f"overshoots them; its filter is designed for {ch.designed_for_s * 1e3:.3g} ms instead, "
@@ -188,23 +322,13 @@ def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: floa
     return syn, choice
 
 
-def _choose(syn, model: dict, settling_time_s: float, tolerance: float, fractions, kwargs) -> dict:
-    """``{axis: AxisChoice}`` for the axes with a studied step that saturates and misses the spec."""
+def _choose(model: dict, settling_time_s: float, tolerance: float, kwargs, plant, sizes, base, slow, band) -> dict:
+    """``{axis: AxisChoice}`` for the axes ``slow`` (a studied step saturates and misses the spec)."""
     from piezo_ident.control.imc import synthesize_controller
-    from piezo_ident.simulate.validate import build_plant
 
-    ctrl = syn.controller
-    ts = float(ctrl.sample_time_s)
-    band = float(kwargs.get("settling_band") or 0.05)
+    ts = float(plant.sample_time_s)
     spec = float(settling_time_s)
-    limit = (1.0 + tolerance) * spec + 0.5 * ts
-    plant = build_plant(model, ts, resample=True, axes=tuple(ctrl.axes))
-    sizes = study_sizes(plant, fractions)
-    base = _study(ctrl, plant, sizes, spec, band)
-    slow = {a: rows for a, rows in base.items() if any(sat and not t <= limit for t, _, sat, _ in rows)}
-    if not slow:
-        return {}
-    upper = max(t for rows in slow.values() for t, *_ in rows if math.isfinite(t))
+    upper = max(t for a in slow for t, *_ in base[a] if math.isfinite(t))
     runs = {spec: base}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)
