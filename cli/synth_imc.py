@@ -190,10 +190,10 @@ def _coupling_text(result) -> list[str]:
                    "the clipped voltage, so a step beyond the limits does not wind up; --no-limits-in-loop writes "
                    "the version-1/2 loop for targets that read only those (and refuses a spec the limits forbid).")
 @click.option("--filters-at-limits/--spec-filters", "at_limits", default=True, show_default=True,
-              help="With the limits in the loop, when a step saturates and misses the spec, design each axis's "
-                   "filter for the settling time that settles the studied steps fastest on average, measured "
-                   "at the limits (small steps then settle more slowly than the spec); --spec-filters keeps "
-                   "the spec's own filters.")
+              help="With the limits in the loop, when a step saturates and misses the spec, limit the rate of "
+                   "each such axis's reference (reference_slew, chosen by the studied steps on the model; or, where "
+                   "that is slower on average, a filter designed for a slower settling time); --spec-filters keeps "
+                   "the spec's own filters and no limit.")
 @json_option
 def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_s: float | None, design: str,
               settling_band: float, decouple: str, coupling_target: float | None, forward: bool,

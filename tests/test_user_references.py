@@ -127,8 +127,9 @@ def test_triangle_on_the_embedded_device():
     """A 10 Hz triangle over 80 % of the range: the full design at 2 ms (limits in the loop) tracks to under 2 %
     of the range RMS (measured 1.68 % on y, 1.22 % on z: the loop's lag, 3.8° and 2.8°, is most of it); the
     paper's static design at 20 ms misses by about 17 %.  With the scan prefiltered (the loop's lag inverted
-    over the period) the full design tracks to under 1 % (measured 0.04 % / 0.04 %; with the filters synth-imc
-    chooses at the limits for 2 ms, 0.21 % / 0.17 %), the paper's static design to about 3.3 %."""
+    over the period) the full design tracks to under 1 % (measured 0.04 % / 0.04 %; what synth-imc writes at 2 ms,
+    the same filters behind slew limits the scan does not reach, the same), the paper's static design to about
+    3.3 %."""
     from piezo_ident.simulate.plant import paper_cantilever
     from piezo_ident.simulate.predict import synthesize_and_predict
 
