@@ -191,8 +191,8 @@ def _coupling_text(result) -> list[str]:
                    "the version-1/2 loop for targets that read only those (and refuses a spec the limits forbid).")
 @click.option("--filters-at-limits/--spec-filters", "at_limits", default=True, show_default=True,
               help="With the limits in the loop, when a step saturates and misses the spec, limit the rate of "
-                   "each such axis's reference (reference_slew, chosen by the studied steps on the model; or, where "
-                   "that is slower on average, a filter designed for a slower settling time); --spec-filters keeps "
+                   "each such axis's reference (reference_slew, chosen by the studied steps on the model; where no "
+                   "rate helps, a filter designed for a slower settling time); --spec-filters keeps "
                    "the spec's own filters and no limit.")
 @json_option
 def synth_imc(model_path: str, settling_time_s: float, output: str, sample_time_s: float | None, design: str,

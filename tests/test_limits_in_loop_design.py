@@ -93,6 +93,30 @@ def test_candidate_specs_are_a_fixed_grid():
     assert all(0.005 < g <= 0.02 for g in b[1:]) and sorted(a) == a
 
 
+@pytest.mark.slow
+def test_the_filter_choice_remains_for_an_axis_no_rate_helps():
+    """The fallback (an axis on which no slew rate settles the studied steps faster on average than none): the
+    filters designed for slower settling times, measured at the limits; on the paper's device at 2 ms it picks
+    slower filters for both axes with a shorter mean settling time over the study (y 11.1 ms, z 10.2 ms, against
+    13.6 / 13.1 ms with the 2 ms filters)."""
+    from piezo_ident.control.imc import synthesize_controller
+    from piezo_ident.simulate.limits_choice import _choose, _study, study_sizes, STEP_FRACTIONS
+    from piezo_ident.simulate.validate import build_plant
+
+    m = paper_cantilever().to_model()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ctrl = synthesize_controller(m, 0.002, forward=True).controller
+        plant = build_plant(m, ctrl.sample_time_s, resample=True, axes=tuple(ctrl.axes))
+        sizes = study_sizes(plant, STEP_FRACTIONS)
+        base = _study(ctrl, plant, sizes, 0.002, 0.05)
+        choice = _choose(m, 0.002, 0.10, {"forward": True}, plant, sizes, base, ["y", "z"], 0.05)
+    for ax, ch in choice.items():
+        assert ch.changed and ch.designed_for_s > 0.002
+        assert ch.mean_settling_s < ch.spec_mean_settling_s
+        assert all(o <= 5.0 for c, t, o in ch.candidates if c == ch.designed_for_s)
+
+
 def test_synth_imc_says_the_choice_and_can_keep_the_spec_filters(tmp_path):
     import json
 

@@ -63,6 +63,8 @@ def test_the_loop_is_the_contract_text_with_the_slew_and_clipping_active(stage, 
     u = CHarness.build(tmp_path / "c", cc=CC, extra_flags=("-Wshadow",)).replay(res.r, res.m)
     for ax in plant.axes:
         np.testing.assert_allclose(u[ax], res.u[ax], rtol=0, atol=1e-9, err_msg=ax)
+    export_controller(ctrl, "c", tmp_path / "f", float_type="float")
+    CHarness.build(tmp_path / "f", cc=CC, extra_flags=("-Wdouble-promotion", "-Wconversion", "-Wshadow"))
     text = export_controller(ctrl, "matlab", tmp_path / "c.m").files[0].read_text()
     assert "piezo_x.reference_slew = 20000.0;" in text and "piezo_y.reference_slew" not in text
 
@@ -95,6 +97,29 @@ def test_the_ramp_starts_where_the_stage_is():
     followed = rep["e"]["x"] + (m["x"] - rep["yhat"]["x"])           # r'_k
     np.testing.assert_allclose(followed[50:60], -100.0 + np.arange(1, 11), rtol=0, atol=1e-9)  # 5 mm/s: 1 µm/sample
     np.testing.assert_allclose(followed[60:], -90.0, rtol=0, atol=1e-9)
+
+
+def test_feedforward_only_follows_the_ramp_from_rest(stage, tmp_path):
+    """Feedforward only (no sensor): e_k = r'_k from r'_{-1} = 0; the contract text and the C code agree."""
+    from test_loop_feedforward import feedforward
+
+    plant, ctrl, _, r = stage
+    ff = with_slew(feedforward(ctrl), {"x": 20e3, "y": 5e3})
+    res = simulate_closed_loop(ff, plant, r, rng=np.random.default_rng(3))
+    assert np.any(res.u["x"] == 10.0)
+    ramp = np.minimum(r["y"], 1.0 * np.arange(1, r["y"].size + 1))       # 5 mm/s: 1 µm per sample from 0
+    assert r["y"][0] > 3.0 and np.all(res.e["y"][:3] == ramp[:3])
+    doc = json.loads(json.dumps(ff.to_dict(), default=float))
+    text = reference_replay(doc, res.r, res.m)
+    for ax in plant.axes:
+        np.testing.assert_allclose(text["u"][ax], res.u[ax], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(text["e"][ax], res.e[ax], rtol=0, atol=1e-9)
+    if CC is None:
+        pytest.skip("no C compiler on the PATH")
+    export_controller(ff, "c", tmp_path / "d")
+    u = CHarness.build(tmp_path / "d", cc=CC, extra_flags=("-Wshadow",)).replay(res.r, res.m)
+    for ax in plant.axes:
+        np.testing.assert_allclose(u[ax], res.u[ax], rtol=0, atol=1e-9, err_msg=ax)
 
 
 def test_the_field_is_version_3_and_checked():

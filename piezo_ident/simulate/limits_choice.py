@@ -26,8 +26,8 @@ speed and a large one is shaped into a ramp the limits can follow.  :func:`choos
 the same steps, the spec's filters behind the rates of a fixed grid (the axis's reach over the design
 times of :func:`candidate_specs`, and no limit): the rate with the shortest mean settling time over the
 studied steps (none overshooting more than :data:`MAX_OVERSHOOT_PCT`; the largest rate among equals).
-Per axis, the slew limit replaces the filter choice when its mean is no longer than the filter
-choice's.  Measured on the paper's device at a 2 ms spec: y's steps of 3.0 / 7.4 / 14.8 / 23 / 23.7 /
+Per axis, the slew limit replaces the filter choice; the filter choice remains for an axis on which no
+rate settles the studied steps faster on average than none.  Measured on the paper's device at a 2 ms spec: y's steps of 3.0 / 7.4 / 14.8 / 23 / 23.7 /
 28.1 µm settle in 2.6 / 4.0 / 6.4 / 12.0 / 13.0 / 18.4 ms behind 2.6 mm/s (the filter choice: 6.8 /
 6.8 / 8.8 / 13.6 / 14.0 / 16.6 ms); only the largest step, 95 % of the reach, where the headroom left
 at the limit is what bounds it, settles more slowly.
@@ -226,8 +226,8 @@ def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: floa
     """:func:`piezo_ident.control.imc.synthesize_controller`, each axis chosen at the limits.
 
     Per axis whose studied steps saturate and miss the spec: a slew-rate limit on the reference in front of
-    the spec's own filter (:func:`choose_slew`), or, when that does not settle the studied steps faster on
-    average, the filter designed for a slower settling time (:func:`_choose`).
+    the spec's own filter (:func:`choose_slew`), or, when no rate settles the studied steps faster on average
+    than none, the filter designed for a slower settling time (:func:`_choose`).
 
     Parameters
     ----------
@@ -277,13 +277,10 @@ def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: floa
         base = _study(ctrl, plant, sizes, settling_time_s, band)
         slow = [a for a, rows in base.items() if any(sat and not t <= limit for t, _, sat, _ in rows)]
         if slow:
-            slew = choose_slew(ctrl, plant, sizes, settling_time_s, band, slow, base)
-            filt = _choose(model, settling_time_s, tolerance, kwargs, plant, sizes, base, slow, band)
-            for a in slow:
-                if a in slew and slew[a].mean_settling_s <= filt[a].mean_settling_s:
-                    choice[a] = slew[a]
-                else:
-                    choice[a] = filt[a]
+            choice = choose_slew(ctrl, plant, sizes, settling_time_s, band, slow, base)
+            rest = [a for a in slow if a not in choice]     # no rate helps: the filter chosen at the limits
+            if rest:
+                choice.update(_choose(model, settling_time_s, tolerance, kwargs, plant, sizes, base, rest, band))
     chosen = {a: ch.designed_for_s for a, ch in choice.items() if isinstance(ch, AxisChoice) and ch.changed}
     rates = {a: ch.rate_um_per_s for a, ch in choice.items() if isinstance(ch, SlewChoice)}
     if not chosen and not rates:               # the spec's own filters: what their synthesis said
