@@ -183,7 +183,8 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
         lines += [
             "% Version 3 (an axis with .reference_slew, rho in um/s): where line 3 (feedforward only: e_k)",
             "%   reads r_k it reads the followed reference r'_k = r'_{k-1} + min(max(r_k - r'_{k-1}, -rho Ts),",
-            "%   rho Ts), r'_{-1} = 0 (a Rate Limiter block at +-rho, initial output 0, before the loop).",
+            "%   rho Ts), from r'_{-1} = m_0, the first sensor reading (0 with feedback = false): a Rate Limiter",
+            "%   block with rising and falling rates +-rho ahead of line 3.",
         ]
     lines += [
         "",
