@@ -134,3 +134,34 @@ def test_creeping_plant_from_a_model_document(device):
     assert p.paths[("z", "z")] is device.paths[("z", "z")]
     w = p.paths[("y", "y")].hysteresis.weights / device.paths[("y", "y")].hysteresis.weights
     assert np.allclose(w, CREEP.static_factor)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_validate_runs_the_device_with_the_models_creep(device):
+    from piezo_ident.control.feedforward import with_creep
+    from piezo_ident.control.imc.synthesis import synthesize_controller
+    from piezo_ident.simulate.validate import validate_controller
+
+    model = device.to_model()
+    for a in ("y", "z"):
+        model["axes"][a]["creep"] = CREEP.to_dict()
+    plain = synthesize_controller(device.to_model(), 0.02).controller
+    ctrl = with_creep(plain, model)                 # what synth-imc writes for a model with creep
+    res = validate_controller(ctrl, model)
+    assert res.creep_axes == ("y", "z") and res.to_dict()["creep_simulated"] == ["y", "z"]
+    # the simulated device creeps: each path's D(s) carries the creep's slow poles
+    poles = res.plant.paths[("y", "y")].dynamics.poles
+    for tau in CREEP.time_constants_s:
+        assert np.min(np.abs(poles + 1.0 / tau)) <= 1e-9 / tau
+    assert res.passed, res.reasons
+    ms = [m for name, group in res.metrics.items() for m in group]
+    # every step and disturbance settles within the spec's 10 % tolerance, static error within 10 nm
+    # (measured: 20.2 ms, 4.5 nm with the sensor's 20 nm noise)
+    assert max(m.settling_time_s for m in ms) <= 0.022
+    assert max(abs(m.static_error_um) for m in ms) <= 0.010
+    # with the creep-free internal model the creep shows in validate (6.7 nm of static error without sensor
+    # noise, against 0.02 nm with the creep in the internal model)
+    ideal = validate_controller(ctrl, model, ideal_sensor=True)
+    blind = validate_controller(plain, model, ideal_sensor=True)
+    err = [max(abs(m.static_error_um) for g in r.metrics.values() for m in g) for r in (ideal, blind)]
+    assert err[0] <= 1e-3 and err[1] >= 3e-3, err

@@ -2,7 +2,8 @@
 
 :func:`validate_controller` builds the coupled plant of MODEL.json, any number of axes (direct
 hysteresis and dynamics of each axis, the coupling paths where the model has
-them, the sensor noise and quantisation, the voltage limits), runs the paper's
+them, the creep of each axis whose section has one (:mod:`piezo_ident.simulate.creep`), the sensor noise
+and quantisation, the voltage limits), runs the paper's
 experiments (:mod:`piezo_ident.simulate.experiments`) through the compiled loop
 (:mod:`piezo_ident.simulate.loop`), measures them (:mod:`piezo_ident.simulate.metrics`) and
 checks them against the settling-time spec.
@@ -96,6 +97,8 @@ class ValidationResult:
         ``{experiment name: Experiment}`` (the closed-loop runs, for the figures).
     plant : Cantilever
         The plant simulated.
+    creep_axes : tuple of str
+        The axes whose creep (the model's ``creep`` section) the plant simulated.
     design : str or None
         The design choice the controller states (``'full'``, ``'static'``), None when it states none.
     decoupled : bool
@@ -117,6 +120,7 @@ class ValidationResult:
     metrics: dict
     experiments: dict = field(repr=False)
     plant: object = field(repr=False)
+    creep_axes: tuple = ()
     design: str | None = None
     decoupled: bool = False
     coupling_record: dict | None = field(default=None, repr=False)
@@ -138,6 +142,7 @@ class ValidationResult:
             "coupling_paths": sorted(f"{i}->{o}" for (i, o) in self.plant.paths if i != o),
             "noise_std_um": {ax: float(self.plant.noise_std_um.get(ax, 0.0)) for ax in self.axes},
             "quantum_um": float(self.plant.quantum_um),
+            "creep_simulated": list(self.creep_axes),
             "axes": {ax: s.to_dict() for ax, s in self.axes.items()},
             "experiments": {name: [m.to_dict() for m in ms] for name, ms in self.metrics.items()},
             "tracking": {name: [m.to_dict() for m in ms] for name, ms in self.tracking.items()},
@@ -229,8 +234,19 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False, ax
         # not in the state of the first sample of the recording the model was fitted from (a sine starting at
         # 5 V left an 11.8 µm kick at k = 0)
         paths[key] = PlantPath(path.hysteresis.at_rest(u_op), path.dynamics)
-    return Cantilever(paths=paths, sample_time_s=sample_time_s, noise_std_um=plant.noise_std_um,
-                      quantum_um=plant.quantum_um, voltage_limits_v=plant.voltage_limits_v, axes=plant.axes)
+    plant = Cantilever(paths=paths, sample_time_s=sample_time_s, noise_std_um=plant.noise_std_um,
+                       quantum_um=plant.quantum_um, voltage_limits_v=plant.voltage_limits_v, axes=plant.axes)
+    if creep_axes(model, plant.axes):
+        from piezo_ident.simulate.creep import creeping_plant
+
+        # the device creeps as the model says: every path into such an axis is D(s) C(s) / C(0), exactly
+        plant = creeping_plant(plant, model)
+    return plant
+
+
+def creep_axes(model: dict, axes) -> tuple:
+    """The axes among ``axes`` whose model section has a ``creep`` (simulated by :func:`build_plant`)."""
+    return tuple(a for a in axes if isinstance(model["axes"].get(a), dict) and model["axes"][a].get("creep"))
 
 
 def _warn_saturation(controller, exps: dict) -> None:
@@ -440,7 +456,8 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
     return ValidationResult(passed=not reasons, reasons=tuple(reasons), settling_time_s=float(spec),
                             settling_band=float(band), tolerance=float(tolerance),
                             axes=_summaries(metrics, axes, nominal_coupling(controller)), metrics=metrics, experiments=exps,
-                            plant=plant, design=design, decoupled=bool(getattr(controller, "is_mimo", False)),
+                            plant=plant, creep_axes=creep_axes(model, axes), design=design,
+                            decoupled=bool(getattr(controller, "is_mimo", False)),
                             coupling_record=controller.extra.get("coupling")
                             if isinstance(controller.extra.get("coupling"), dict) else None,
                             tracking=tracking, tracking_without_compensator=tracking_off)
