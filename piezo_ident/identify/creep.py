@@ -387,20 +387,26 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
         return []
     lines = []
     for ax in plan.axes:
-        recs = []
-        for e in holds:
-            x = _fast_output(doc, ax, recordings[e.file], plan.sample_time_s)
-            if x is None:
-                return [f"creep not fitted: the fast model of {ax} is incomplete (its hysteresis and dynamics "
-                        f"are needed first)"]
-            recs.append(HoldRecord(e.file, x, recordings[e.file][ax], plan.sample_time_s))
+        def records():
+            recs = []
+            for e in holds:
+                x = _fast_output(doc, ax, recordings[e.file], plan.sample_time_s)
+                if x is None:
+                    return None
+                recs.append(HoldRecord(e.file, x, recordings[e.file][ax], plan.sample_time_s))
+            return recs
+
+        recs = records()
+        if recs is None:
+            return [f"creep not fitted: the fast model of {ax} is incomplete (its hysteresis and dynamics "
+                    f"are needed first)"]
         fit = fit_creep(recs)
         sec = doc["axes"][ax]
         sec.pop("creep", None)
         joint = {}
         if fit.creep is not None:
+            fit, joint = _alternate(doc, ax, fit, plan, recordings, records)
             sec["creep"] = fit.to_section()
-            joint = _refit_with_creep(sec, fit.creep, plan, recordings, ax)
         sec["creep_fit"] = {**joint, "conclusion": fit.conclusion, "notes": list(fit.notes),
                             "total": float(fit.total), "total_std": float(fit.total_std),
                             "drift_um_per_s": {k: float(v) for k, v in fit.drift_um_per_s.items()},
@@ -408,6 +414,91 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
         lines.append(f"creep {ax}: {fit.conclusion}")
         lines.extend(f"creep {ax}: {n}" for n in fit.notes)
     return lines
+
+
+#: rounds of (hysteresis with the creep removed, creep from the new fast model) at most
+MAX_ROUNDS = 3
+#: the rounds stop when the creep's total moves by less than this many of its standard deviations
+ROUND_TOLERANCE = 0.25
+
+
+def _alternate(doc: dict, ax: str, fit: CreepFit, plan, recordings: dict, records) -> tuple[CreepFit, dict]:
+    """Every path into ``ax`` refitted on its sweep with the creep removed, then the creep refitted from the
+    new fast model, until the creep's total settles (``ROUND_TOLERANCE``, at most ``MAX_ROUNDS``).
+
+    The creep-free hysteresis fits bend their radii and weights to absorb the creep the sweeps show, and
+    the creep fit absorbs their level errors at the holds (in its slowest lag); each round takes out some
+    of both.  A round whose creep is no longer repeatable ends the rounds with the previous one.
+
+    Returns
+    -------
+    (CreepFit, dict)
+        The last creep fit (the hysteresis in ``doc`` was fitted with its creep, or with the one before it
+        when the rounds stopped on the tolerance) and the ``creep_fit`` entries about the joint fit.
+    """
+    from piezo_ident.identify.creep_joint import held_out_rms
+    from piezo_ident.models.dynamics import Dynamics
+    from piezo_ident.models.hysteresis import PIModel
+
+    sec = doc["axes"][ax]
+    files = {(e.kind, e.axis): e.file for e in plan.experiments if e.kind.startswith("hysteresis")}
+    ts = plan.sample_time_s
+    before = dict(sec["hysteresis"])
+    totals, done = [float(fit.total)], {}
+    for _ in range(MAX_ROUNDS):
+        saved, failed = _refit_paths(doc, ax, fit.creep, plan, recordings, files)
+        if failed:
+            done["refit_failed"] = failed
+        if not saved:
+            break
+        done["hysteresis_refitted_with_creep"] = sorted(saved)
+        new = fit_creep(records())
+        if new.creep is None:
+            done["rounds_note"] = f"the creep refitted after the hysteresis was not repeatable ({new.conclusion})"
+            break
+        settled = abs(new.total - fit.total) <= ROUND_TOLERANCE * new.total_std
+        fit = new
+        totals.append(float(fit.total))
+        if settled:
+            break
+    done["creep_totals_by_round"] = totals
+    check = recordings.get(files.get(("hysteresis_check", ax)))
+    if check is not None and "hysteresis_refitted_with_creep" in done:
+        u, y = check[f"u_{ax}"], check[ax]
+        dyn = Dynamics.from_dict(sec["dynamics"])
+        done["held_out_rms_um"] = {
+            "with_creep": held_out_rms(PIModel.from_dict(sec["hysteresis"]), dyn, fit.creep, u, y, ts),
+            "fast_model_alone": held_out_rms(PIModel.from_dict(before), dyn, None, u, y, ts)}
+    return fit, done
+
+
+def _refit_paths(doc: dict, ax: str, creep: Creep, plan, recordings: dict, files: dict) -> tuple[list, list]:
+    """Every fitted path into ``ax`` refitted on its recorded sweep with ``creep`` removed.
+
+    Returns the paths done and, for a path whose refit failed (its section is kept), why.
+    """
+    from piezo_ident.identify.creep_joint import refit_section
+    from piezo_ident.models.dynamics import Dynamics
+
+    sec = doc["axes"][ax]
+    paths = [(ax, sec)] + [(src, part) for src, part in sec.get("coupling", {}).items()]
+    done, failed = [], []
+    for src, part in paths:
+        sweep = recordings.get(files.get(("hysteresis", src)))
+        if sweep is None or "hysteresis" not in part:
+            continue
+        chk = recordings.get(files.get(("hysteresis_check", src)))
+        dyn = Dynamics.from_dict(part["dynamics"]) if "dynamics" in part else None
+        name = f"{src}->{ax}" if src != ax else ax
+        try:
+            part["hysteresis"] = refit_section(
+                part["hysteresis"], dyn, creep, sweep[f"u_{src}"], sweep[ax], plan.sample_time_s,
+                float(plan.operating_voltage_v[src]), None if chk is None else (chk[f"u_{src}"], chk[ax]))
+        except (InputError, FitError) as exc:
+            failed.append(f"{name}: {exc}")
+            continue
+        done.append(name)
+    return done, failed
 
 
 def _fast_output(doc: dict, ax: str, rec, ts: float) -> np.ndarray | None:
@@ -429,29 +520,3 @@ def _fast_output(doc: dict, ax: str, rec, ts: float) -> np.ndarray | None:
                     np.asarray(rec[f"u_{src}"], dtype=float), ts)
         total = y if total is None else total + y
     return total
-
-
-def _refit_with_creep(sec: dict, creep: Creep, plan, recordings: dict, ax: str) -> dict:
-    """The direct path's PI weights refitted on its sweep with the creep (in ``sec``), the held-out sweep's
-    RMS with and without it; nothing when the sweep is not recorded."""
-    from piezo_ident.identify.creep_joint import held_out_rms, refit_weights
-    from piezo_ident.models.dynamics import Dynamics
-    from piezo_ident.models.hysteresis import PIModel
-
-    files = {e.kind: e.file for e in plan.experiments if e.axis == ax and e.kind.startswith("hysteresis")}
-    if files.get("hysteresis") not in recordings:
-        return {}
-    ts = plan.sample_time_s
-    h0 = PIModel.from_dict(sec["hysteresis"])
-    dyn = Dynamics.from_dict(sec["dynamics"])
-    rec = recordings[files["hysteresis"]]
-    h = refit_weights(h0, dyn, creep, rec[f"u_{ax}"], rec[ax], ts)
-    sec["hysteresis"] = {**sec["hysteresis"], "weights": [float(w) for w in h.weights], "offset": float(h.offset),
-                         "refitted_with_creep": True}
-    out = {"hysteresis_refitted_with_creep": True}
-    check = recordings.get(files.get("hysteresis_check"))
-    if check is not None:
-        u, y = check[f"u_{ax}"], check[ax]
-        out["held_out_rms_um"] = {"with_creep": held_out_rms(h, dyn, creep, u, y, ts),
-                                  "fast_model_alone": held_out_rms(h0, dyn, None, u, y, ts)}
-    return out
