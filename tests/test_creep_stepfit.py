@@ -66,3 +66,37 @@ def test_refusal_is_one_input_error(monkeypatch, tmp_path):
     monkeypatch.setattr(checks, "creep_like_roots", lambda d: (["a zero at +1.2 rad/s"], []))
     with pytest.raises(InputError, match="right-half-plane zero"):
         fit_axis_dynamics([path], "y")
+
+
+@pytest.mark.parametrize("name,extra", [
+    # the output moves with the step, then drifts back towards its baseline during the hold: fitted, a 10 s
+    # version of the ramp gave a zero at +0.07 rad/s after 53 s of search, 20 s of it a one-pole D(s) with a
+    # fit of 0.4 % (warned, not refused), the decay "a step too small to identify"
+    ("ramp_back", lambda x, t: x - (x[-1] - x[0]) * np.maximum(t - 0.05, 0.0) / t[-1]),
+    ("decay_back", lambda x, t: x - (x[-1] - x[0]) * (1.0 - np.exp(-np.maximum(t - 0.05, 0.0) / 2.0))),
+])
+def test_a_hold_that_drifts_back_to_its_baseline_is_refused_with_what_to_record(tmp_path, name, extra):
+    path = _record(tmp_path, name, 20.0, extra)
+    with pytest.raises(InputError, match="drifted back.*excite --creep"):
+        fit_axis_dynamics([path], "y")
+
+
+def test_a_resonant_overshoot_is_not_taken_for_drifting_back():
+    # a lightly damped resonance (88 % overshoot at 200 Hz, sampled at 1 ms) rings within the hold: the check passes it, and
+    # refuses the same record drifting back
+    from scipy.signal import lsim
+
+    from piezo_ident.identify.dynamics.checks import check_step_sizes
+    from piezo_ident.identify.dynamics.records import as_step_records
+    from piezo_ident.identify.dynamics.rows import Problem
+
+    n, w, z = 2000, 2 * np.pi * 200.0, 0.02
+    t = np.arange(n) * TS
+    u = np.where(t >= 0.05, 5.0, 0.0)
+    _, ring, _ = lsim(([w * w], [1.0, 2 * z * w, w * w]), 2.8 * u, t)
+    assert np.max(ring) > 1.85 * ring[-1]
+    y = ring + np.random.default_rng(1).normal(0.0, 0.03, n)
+    check_step_sizes(Problem.from_records(as_step_records((u, y, TS))))
+    back = y - ring[-1] * np.maximum(t - 0.05, 0.0) / t[-1]
+    with pytest.raises(InputError, match="drifted back"):
+        check_step_sizes(Problem.from_records(as_step_records((u, back, TS))))

@@ -32,6 +32,11 @@ DEAD_TIME_NOISE_FACTOR = 4.0
 #: a residual RMS above this multiple of the baseline's noise means D(s) does not describe the step
 #: (with a 20-sample baseline, white noise alone exceeds 2x with a probability of about 3e-4)
 MISFIT_NOISE_RATIO = 2.0
+#: a step whose output went this many times further than where it ended drifted back (holds of DRIFT_MIN_HOLD_S+)
+DRIFT_BACK_RATIO = 3.0
+#: holds at least this long (s) are checked for drifting back, on means of DRIFT_BLOCK_S (s)
+DRIFT_MIN_HOLD_S = 1.0
+DRIFT_BLOCK_S = 0.05
 
 
 class OrdersNotSupported(FitError):
@@ -78,6 +83,7 @@ def check_step_sizes(prob: Problem) -> tuple[float, float]:
     sigma_eff = max(noise, q / np.sqrt(12.0))
     for rec, st in zip(records, steps):
         for s in st:
+            drifted_back(rec, s, sigma_eff)
             if sigma_eff > 0:
                 snr = abs(s.delta_um) / sigma_eff
                 where = f"Recording {rec.source}: the step at t = {s.time_s:.6g} s changes the output by {s.delta_um:.3g} µm"
@@ -91,6 +97,38 @@ def check_step_sizes(prob: Problem) -> tuple[float, float]:
             elif s.delta_um == 0:
                 raise InputError(f"Recording {rec.source}: the output does not respond to the step at t = {s.time_s:.6g} s")
     return noise, q
+
+
+def drifted_back(rec, step, noise_um: float) -> None:
+    """Refuse a long hold whose output moved after the step and then drifted most of the way back.
+
+    On means of ``DRIFT_BLOCK_S`` (an actuator's transients, resonances included, are averaged out), over a
+    hold of at least ``DRIFT_MIN_HOLD_S``: when the output went ``DRIFT_BACK_RATIO`` times further from its
+    baseline (and 10 noise deviations at least) than where it ended, the end of the hold is drift or creep of
+    the record, not the settled step response.  Fitting it anyway gives a slow right-half-plane zero with a
+    tiny static gain, or a model that does not describe the step.
+
+    Raises
+    ------
+    InputError
+        Such a step, with what to record instead.
+    """
+    ts = float(rec.sample_time_s)
+    seg = np.asarray(rec.output_um[step.end_index:step.segment_end], dtype=float)
+    if seg.size * ts < DRIFT_MIN_HOLD_S:
+        return
+    n = max(1, int(round(DRIFT_BLOCK_S / ts)))
+    m = seg.size // n
+    blocks = seg[: m * n].reshape(m, n).mean(axis=1) - step.baseline_um
+    k = int(np.argmax(np.abs(blocks)))
+    far, end = float(blocks[k]), float(step.delta_um)
+    if abs(far) >= 10.0 * noise_um and abs(far) >= DRIFT_BACK_RATIO * abs(end):
+        raise InputError(
+            f"Recording {rec.source}: after the step at t = {step.time_s:.6g} s the output moved by {far:.3g} µm "
+            f"(at {step.time_s + (step.end_index - step.start_index + (k + 0.5) * n) * ts:.3g} s) but ends the "
+            f"hold {end:.3g} µm from its baseline: it drifted back, which is drift or creep of the record, not "
+            f"the actuator's step response; fit D(s) from holds of under a second that start at rest (excite's "
+            f"step train), and the creep from step-hold records in both directions (excite --creep, then fit-all)")
 
 
 def dead_time_samples(prob: Problem, noise_std_um: float, quantum_um: float) -> int:
