@@ -42,6 +42,8 @@ def test_fit_all_fits_the_creep_and_refits_the_hysteresis_with_it(tmp_path):
         # the fast model alone; it was 44 nm when only the weights were refitted (the radii kept the creep's bend)
         assert rms["with_creep"] <= 2 * noise and rms["fast_model_alone"] > 2 * rms["with_creep"], rms
         assert set(done["hysteresis_refitted_with_creep"]) == {a, f"{'z' if a == 'y' else 'y'}->{a}"}
+        # the step fit's D(s) holds the fastest creep (0.1 s and 0.32 s lags: 1 %) as a slow pair: 1.1 % measured
+        assert 0.005 <= done["creep_in_dynamics"]["share"] <= 0.02, done["creep_in_dynamics"]
     # a sweep after a hold: 20 s at 60 % of the range, then the check sweep, predicted from the record's start
     # (the hold's creep goes on under the sweep), a record the fit never saw
     check = next(e for e in plan.experiments if e.kind == "hysteresis_check" and e.axis == "y")

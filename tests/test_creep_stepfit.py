@@ -100,3 +100,19 @@ def test_a_resonant_overshoot_is_not_taken_for_drifting_back():
     back = y - ring[-1] * np.maximum(t - 0.05, 0.0) / t[-1]
     with pytest.raises(InputError, match="drifted back"):
         check_step_sizes(Problem.from_records(as_step_records((u, back, TS))))
+
+
+def test_creep_a_step_fit_holds_as_slow_pairs_is_measured_exactly():
+    # D(s) C(s) / C(0) with lags of 0.2 s and 1 s (slower than 10 rad/s) and one of 0.05 s (not counted)
+    from piezo_ident.identify.creep import creep_in_dynamics
+    from piezo_ident.models.creep import Creep
+
+    d0 = paper_cantilever(TS).direct("y").dynamics
+    slow = Creep([0.2, 1.0], [0.004, 0.007])
+    d, _ = slow.with_dynamics(d0)
+    got = creep_in_dynamics(d.to_dict())
+    assert got["share"] == pytest.approx(0.011, rel=1e-9) and len(got["pairs_rad_s"]) == 2
+    d2, _ = Creep([0.05, 0.2, 1.0], [0.01, 0.004, 0.007]).with_dynamics(d0)
+    # a faster lag moves the slow zeros a little: 1.087 % measured for the slow lags' 1.1 %
+    assert creep_in_dynamics(d2.to_dict())["share"] == pytest.approx(0.011, rel=0.02)
+    assert creep_in_dynamics(d0.to_dict()) is None

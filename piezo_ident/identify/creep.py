@@ -407,6 +407,10 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
         if fit.creep is not None:
             fit, joint = _alternate(doc, ax, fit, plan, recordings, records)
             sec["creep"] = fit.to_section()
+        in_d = creep_in_dynamics(sec.get("dynamics"))
+        if in_d is not None:
+            joint["creep_in_dynamics"] = in_d
+            joint["total_with_dynamics"] = float((1.0 + fit.total) * (1.0 + in_d["share"]) - 1.0)
         sec["creep_fit"] = {**joint, "conclusion": fit.conclusion, "notes": list(fit.notes),
                             "total": float(fit.total), "total_std": float(fit.total_std),
                             "drift_um_per_s": {k: float(v) for k, v in fit.drift_um_per_s.items()},
@@ -414,6 +418,36 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
         lines.append(f"creep {ax}: {fit.conclusion}")
         lines.extend(f"creep {ax}: {n}" for n in fit.notes)
     return lines
+
+
+def creep_in_dynamics(section: dict | None) -> dict | None:
+    """The creep a step fit's D(s) holds as slow pole-zero pairs, or None when it holds none.
+
+    A pair of a real zero ``-z`` and a real pole ``-p`` in the left half-plane, both slower than the step fit's
+    creep-like limit (10 rad/s), with ``z > p``, is a first-order creep lag (``C = 1 + c / (1 + s / p)`` has its
+    zero at ``-(1 + c) p``): D(s) (normalised to D(0) = 1) then holds ``z / p - 1`` of creep beyond its fast
+    response.  Paired slowest with slowest; ``share`` is the product of the pairs' factors less one.
+    """
+    from piezo_ident.identify.dynamics.checks import CREEP_ROOT_RAD_S
+
+    if not isinstance(section, dict):
+        return None
+    try:
+        zeros = [complex(*r) if isinstance(r, (list, tuple)) else complex(r) for r in section.get("zeros", [])]
+        poles = [complex(*r) if isinstance(r, (list, tuple)) else complex(r) for r in section.get("poles", [])]
+    except TypeError:
+        return None
+
+    def slow(roots):
+        return sorted(-r.real for r in roots if r.imag == 0 and r.real < 0 and -r.real < CREEP_ROOT_RAD_S)
+
+    pairs = [(z, p) for z, p in zip(slow(zeros), slow(poles)) if z > p]
+    if not pairs:
+        return None
+    share = float(np.prod([z / p for z, p in pairs]) - 1.0)
+    return {"pairs_rad_s": [[-z, -p] for z, p in pairs], "share": share,
+            "meaning": "creep that the step fit of D(s) took as slow pole-zero pairs (zero, pole), beside the "
+                       "creep section's; the model's linear part is D(s) C(s), so predictions hold it either way"}
 
 
 #: rounds of (hysteresis with the creep removed, creep from the new fast model) at most
