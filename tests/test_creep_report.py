@@ -32,4 +32,25 @@ def test_report_draws_the_creep_figure_of_a_plan_with_holds(tmp_path):
               for a in ("y", "z")}}
     figs = creep_figures(SimpleNamespace(plan=plan, recordings={e.file: rec}), dev, tmp_path)
     assert [p.name for p, _ in figs] == ["creep_y.png", "creep_z.png"]
+    # a model that kept a creep for y: that one is drawn (fit_with_creep), z's fitted from the record
+    model = {"axes": {"y": {"creep": per_decade(0.01).to_dict()}, "z": {}}}
+    out = tmp_path / "with_model"
+    out.mkdir()
+    figs = creep_figures(SimpleNamespace(plan=plan, recordings={e.file: rec}, model=model), dev, out)
+    assert [p.name for p, _ in figs] == ["creep_y.png", "creep_z.png"]
     assert creep_figures(SimpleNamespace(plan=design_plan(sample_time_s=1e-3), recordings={}), dev, tmp_path) == []
+
+
+def test_the_figure_draws_the_creep_the_model_kept():
+    # the model's creep against the record: offset, drift and fast scale refitted, the creep's lags fixed
+    from piezo_ident.identify.creep import fit_with_creep
+    from piezo_ident.models.creep import Creep
+
+    truth = per_decade(0.01)
+    rec = record(fast(), truth)
+    kept = fit_with_creep(rec, Creep.from_dict(truth.to_dict()), "kept")
+    none = fit_with_creep(rec, Creep(truth.time_constants_s, np.zeros(truth.weights.size)), "none")
+    # block means of 10 samples of 20 nm white noise: 6.3 nm; the creep left out: far more
+    assert kept.repeatable and kept.total == truth.weights.sum() and kept.wander_um <= 0.008
+    assert none.wander_um > 5 * kept.wander_um
+    assert abs(kept.fast_scale - 1.0) < 1e-3 and abs(kept.drift_um_per_s[rec.name]) < 1e-3

@@ -298,6 +298,31 @@ def fit_creep(records, *, time_constants_s=DEFAULT_TIME_CONSTANTS_S, block_s: fl
                     noise_um=noise_um, conclusion=conclusion, notes=tuple(notes))
 
 
+def fit_with_creep(record: HoldRecord, creep: Creep, conclusion: str, *, block_s: float = BLOCK_S) -> CreepFit:
+    """The hold record's offset, drift and fast scale for a given creep (the model's), as a CreepFit to draw.
+
+    What fit-all kept (the creep the hysteresis was refitted with) against one record: the same columns as
+    :func:`fit_creep` with the creep's lags fixed, an ordinary least squares.
+    """
+    ts = float(record.sample_time_s)
+    n_blk = max(1, int(round(block_s / ts)))
+    x = np.asarray(record.fast_um, float).ravel()
+    y = np.asarray(record.measured_um, float).ravel()
+    xb, yb = _blocks(x, n_blk), _blocks(y, n_blk)
+    lag = _blocks(creep.lag_responses(x, ts), n_blk) @ creep.weights
+    tb = (np.arange(xb.size) + 0.5) * n_blk * ts
+    X = np.column_stack([xb - xb[0], np.ones(xb.size), tb])
+    beta, *_ = np.linalg.lstsq(X, yb - xb - lag, rcond=None)
+    resid = yb - xb - lag - X @ beta
+    total = float(np.sum(creep.weights))
+    std = creep.extra.get("weights_std")
+    return CreepFit(creep=creep, candidate=creep, weights_std=np.asarray(std if std else np.zeros(creep.weights.size)),
+                    total=total, total_std=float(creep.extra.get("total_std", 0.0)), fast_scale=1.0 + float(beta[0]),
+                    drift_um_per_s={record.name: float(beta[2])}, offset_um={record.name: float(beta[1])},
+                    shares=np.zeros(0), step_sizes_um=np.zeros(0), unseparable_s=(),
+                    wander_um=float(np.sqrt(np.mean(resid**2))), noise_um=float("nan"), conclusion=conclusion)
+
+
 def _step_shares(rows, creep: Creep, nuis: np.ndarray, target: np.ndarray, n_blk: int, ts: float):
     """Each step's share of the fitted creep, refitted beside the drift columns (1 each for a repeatable creep).
 

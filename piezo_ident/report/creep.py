@@ -72,9 +72,11 @@ def creep_figures(plan_fit, model_plant, fig_dir) -> list:
     The fast model is ``model_plant`` (the identified one) on the record's inputs; the creep fit is run
     again on it, as fit-all did.  Returns ``[(path, caption), ...]`` for the report.
     """
-    from piezo_ident.identify.creep import HoldRecord, fit_creep
+    from piezo_ident.identify.creep import HoldRecord, fit_creep, fit_with_creep
+    from piezo_ident.models.creep import Creep
 
     plan = plan_fit.plan
+    axes_doc = (getattr(plan_fit, "model", None) or {}).get("axes", {})
     holds = [e for e in plan.experiments if e.kind == "creep" and e.file in plan_fit.recordings]
     out = []
     for e in holds:
@@ -82,7 +84,11 @@ def creep_figures(plan_fit, model_plant, fig_dir) -> list:
         fast = model_plant.simulate({a: rec[f"u_{a}"] for a in ("y", "z")})
         for ax in plan.axes:
             hold = HoldRecord(e.file, fast[ax], rec[ax], plan.sample_time_s)
-            path = plot_creep_hold(hold, fit_creep([hold]), Path(fig_dir) / f"creep_{ax}.png")
+            kept = axes_doc.get(ax, {}).get("creep")
+            # the creep the model kept (the hysteresis was refitted with it), else the fit on this record
+            fit = (fit_with_creep(hold, Creep.from_dict(kept), str(kept.get("conclusion", "creep kept")))
+                   if kept else fit_creep([hold]))
+            path = plot_creep_hold(hold, fit, Path(fig_dir) / f"creep_{ax}.png")
             out.append((path, f"Axis {ax}: the step-hold record against the identified model without creep and "
                               f"with it; right, what the fast model leaves after the first step, in log time."))
     return out
