@@ -104,7 +104,7 @@ def test_a_resonant_overshoot_is_not_taken_for_drifting_back():
 
 def test_creep_a_step_fit_holds_as_slow_pairs_is_measured_exactly():
     # D(s) C(s) / C(0) with lags of 0.2 s and 1 s (slower than 10 rad/s) and one of 0.05 s (not counted)
-    from piezo_ident.identify.creep import creep_in_dynamics
+    from piezo_ident.identify.creep_pairs import creep_in_dynamics
     from piezo_ident.models.creep import Creep
 
     d0 = paper_cantilever(TS).direct("y").dynamics

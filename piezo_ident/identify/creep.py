@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from piezo_ident.errors import FitError, InputError
+from piezo_ident.identify.creep_pairs import creep_in_dynamics, without_slow_pairs
 from piezo_ident.models.creep import DEFAULT_TIME_CONSTANTS_S, Creep
 
 #: the fit runs on means of blocks this long (s)
@@ -421,17 +422,24 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
                 recs.append(HoldRecord(e.file, x, recordings[e.file][ax], plan.sample_time_s))
             return recs
 
-        recs = records()
-        if recs is None:
+        if records() is None:
             return [f"creep not fitted: the fast model of {ax} is incomplete (its hysteresis and dynamics "
                     f"are needed first)"]
-        fit = fit_creep(recs)
+        # the creep the step fit's D(s) took as slow pairs goes to the creep's lags, if the holds show a creep
+        moved = _move_slow_pairs(doc, ax)
+        fit = fit_creep(records())
+        if moved and fit.creep is None:
+            _restore(doc, ax, moved)
+            moved = {}
+            fit = fit_creep(records())
         sec = doc["axes"][ax]
         sec.pop("creep", None)
         joint = {}
         if fit.creep is not None:
-            fit, joint = _alternate(doc, ax, fit, plan, recordings, records)
+            fit, joint = _alternate(doc, ax, fit, plan, recordings, records, moved.get(ax))
             sec["creep"] = fit.to_section()
+        if moved:
+            joint["dynamics_pairs_moved"] = {k: _path(doc, ax, k)["dynamics"]["creep_pairs_moved"] for k in moved}
         in_d = creep_in_dynamics(sec.get("dynamics"))
         if in_d is not None:
             joint["creep_in_dynamics"] = in_d
@@ -445,34 +453,27 @@ def fit_plan_creep(doc: dict, plan, recordings: dict) -> list[str]:
     return lines
 
 
-def creep_in_dynamics(section: dict | None) -> dict | None:
-    """The creep a step fit's D(s) holds as slow pole-zero pairs, or None when it holds none.
+def _path(doc: dict, ax: str, src: str) -> dict:
+    sec = doc["axes"][ax]
+    return sec if src == ax else sec["coupling"][src]
 
-    A pair of a real zero ``-z`` and a real pole ``-p`` in the left half-plane, both slower than the step fit's
-    creep-like limit (10 rad/s), with ``z > p``, is a first-order creep lag (``C = 1 + c / (1 + s / p)`` has its
-    zero at ``-(1 + c) p``): D(s) (normalised to D(0) = 1) then holds ``z / p - 1`` of creep beyond its fast
-    response.  Paired slowest with slowest; ``share`` is the product of the pairs' factors less one.
-    """
-    from piezo_ident.identify.dynamics.checks import CREEP_ROOT_RAD_S
 
-    if not isinstance(section, dict):
-        return None
-    try:
-        zeros = [complex(*r) if isinstance(r, (list, tuple)) else complex(r) for r in section.get("zeros", [])]
-        poles = [complex(*r) if isinstance(r, (list, tuple)) else complex(r) for r in section.get("poles", [])]
-    except TypeError:
-        return None
+def _move_slow_pairs(doc: dict, ax: str) -> dict:
+    """Every path into ``ax`` whose D(s) has creep-like pairs gets D(s) without them; ``{source: old section}``."""
+    sec = doc["axes"][ax]
+    moved = {}
+    for src in [ax] + list(sec.get("coupling", {})):
+        part = _path(doc, ax, src)
+        new = without_slow_pairs(part["dynamics"]) if isinstance(part.get("dynamics"), dict) else None
+        if new is not None:
+            moved[src] = part["dynamics"]
+            part["dynamics"] = new
+    return moved
 
-    def slow(roots):
-        return sorted(-r.real for r in roots if r.imag == 0 and r.real < 0 and -r.real < CREEP_ROOT_RAD_S)
 
-    pairs = [(z, p) for z, p in zip(slow(zeros), slow(poles)) if z > p]
-    if not pairs:
-        return None
-    share = float(np.prod([z / p for z, p in pairs]) - 1.0)
-    return {"pairs_rad_s": [[-z, -p] for z, p in pairs], "share": share,
-            "meaning": "creep that the step fit of D(s) took as slow pole-zero pairs (zero, pole), beside the "
-                       "creep section's; the model's linear part is D(s) C(s), so predictions hold it either way"}
+def _restore(doc: dict, ax: str, moved: dict) -> None:
+    for src, old in moved.items():
+        _path(doc, ax, src)["dynamics"] = old
 
 
 #: rounds of (hysteresis with the creep removed, creep from the new fast model) at most
@@ -481,13 +482,17 @@ MAX_ROUNDS = 3
 ROUND_TOLERANCE = 0.25
 
 
-def _alternate(doc: dict, ax: str, fit: CreepFit, plan, recordings: dict, records) -> tuple[CreepFit, dict]:
+def _alternate(doc: dict, ax: str, fit: CreepFit, plan, recordings: dict, records,
+               fast_dynamics: dict | None = None) -> tuple[CreepFit, dict]:
     """Every path into ``ax`` refitted on its sweep with the creep removed, then the creep refitted from the
     new fast model, until the creep's total settles (``ROUND_TOLERANCE``, at most ``MAX_ROUNDS``).
 
     The creep-free hysteresis fits bend their radii and weights to absorb the creep the sweeps show, and
     the creep fit absorbs their level errors at the holds (in its slowest lag); each round takes out some
     of both.  A round whose creep is no longer repeatable ends the rounds with the previous one.
+
+    ``fast_dynamics`` is the direct path's D(s) section of the fast model alone (the step fit's, before its
+    slow pairs moved into the creep), for the held-out comparison.
 
     Returns
     -------
@@ -525,9 +530,10 @@ def _alternate(doc: dict, ax: str, fit: CreepFit, plan, recordings: dict, record
     if check is not None and "hysteresis_refitted_with_creep" in done:
         u, y = check[f"u_{ax}"], check[ax]
         dyn = Dynamics.from_dict(sec["dynamics"])
+        alone = Dynamics.from_dict(fast_dynamics) if fast_dynamics is not None else dyn
         done["held_out_rms_um"] = {
             "with_creep": held_out_rms(PIModel.from_dict(sec["hysteresis"]), dyn, fit.creep, u, y, ts),
-            "fast_model_alone": held_out_rms(PIModel.from_dict(before), dyn, None, u, y, ts)}
+            "fast_model_alone": held_out_rms(PIModel.from_dict(before), alone, None, u, y, ts)}
     return fit, done
 
 
