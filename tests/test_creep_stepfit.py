@@ -116,3 +116,31 @@ def test_creep_a_step_fit_holds_as_slow_pairs_is_measured_exactly():
     # a faster lag moves the slow zeros a little: 1.087 % measured for the slow lags' 1.1 %
     assert creep_in_dynamics(d2.to_dict())["share"] == pytest.approx(0.011, rel=0.02)
     assert creep_in_dynamics(d0.to_dict()) is None
+
+
+def test_slow_pairs_moved_out_of_d_keep_the_rest_of_the_section():
+    from piezo_ident.identify.creep_pairs import without_slow_pairs
+    from piezo_ident.models.creep import Creep
+
+    d0 = paper_cantilever(TS).direct("y").dynamics          # zeros -7461, +3601; poles -2328, -172
+    d, _ = Creep([0.2, 1.0], [0.004, 0.007]).with_dynamics(d0)
+    sec = d.to_dict()
+    nz, npl = d.zeros.size, d.poles.size
+    labels = [["zero", i, "re"] for i in range(nz)] + [["pole", j, "re"] for j in range(npl)]
+    m = np.diag(np.arange(1.0, len(labels) + 1))
+    sec.update(orders={"zeros": nz, "poles": npl}, uncertainty={
+        "zeros_std": [[float(i), 0.0] for i in range(nz)], "poles_std": [[10.0 + j, 0.0] for j in range(npl)],
+        "covariance": {"parameters": labels, "matrix": m.tolist()}})
+    out = without_slow_pairs(sec)
+    back = Dynamics.from_dict(out)                           # D(0) = 1, or this raises
+    assert np.allclose(np.sort_complex(back.zeros), np.sort_complex(d0.zeros))
+    assert np.allclose(np.sort_complex(back.poles), np.sort_complex(d0.poles))
+    assert np.allclose(back(1j * np.logspace(0, 4, 9)), d0(1j * np.logspace(0, 4, 9)), rtol=1e-9)
+    assert out["orders"] == {"zeros": 2, "poles": 2} and out["creep_pairs_moved"]["share"] == pytest.approx(0.011)
+    kept = {(lab[0], float(r[0])): k for k, (lab, r) in enumerate(zip(
+        out["uncertainty"]["covariance"]["parameters"], out["uncertainty"]["zeros_std"] + out["uncertainty"]["poles_std"]))}
+    # every root kept has its own deviation and its own covariance entry
+    cov = np.asarray(out["uncertainty"]["covariance"]["matrix"])
+    old = {("zero", float(i)): i + 1.0 for i in range(nz)} | {("pole", 10.0 + j): nz + j + 1.0 for j in range(npl)}
+    assert len(kept) == 4 and all(cov[k, k] == old[key] for key, k in kept.items())
+    assert without_slow_pairs(d0.to_dict()) is None
