@@ -70,3 +70,15 @@ def test_excite_creep_writes_the_hold_record(tmp_path):
     doc = json.loads((tmp_path / "plan" / "plan.json").read_text())
     assert [e["file"] for e in doc["experiments"] if e.get("kind") == "creep"] == ["creep_holds.csv"]
     assert "creep_holds.csv" in res.output
+
+
+def test_plan_json_says_the_creep_trade_off_with_and_without_holds(tmp_path):
+    from piezo_ident.identify.plan import design_plan
+
+    without, with_holds = design_plan(), design_plan(creep=True)
+    per_axis = sum(e.duration_s for e in without.experiments) / len(without.axes)
+    text = without.design["creep_trade_off"]
+    assert "no step holds" in text and "--creep" in text and f"{per_axis:.0f} s" in text
+    text = with_holds.design["creep_trade_off"]
+    holds = next(e for e in with_holds.experiments if e.kind == "creep").duration_s
+    assert "included" in text and f"{holds:g} s" in text and f"{per_axis:.0f} s per axis" in text

@@ -365,8 +365,19 @@ def design_plan(*, sample_time_s: float = 2e-4, voltage_limits=None, axes=AXES, 
     design = {"function": "piezo_ident.identify.plan.design_plan", "step_hold_s": hold,
               "full_range_sweep_s": sweep_s, "step_blocks": n_blocks, "broadband_periods": periods,
               "rest_s": rest_n * ts}
-    if creep:                          # said only when asked: a plan without holds is written as before
+    holds_s = CREEP_REST_S + sum(CREEP_HOLDS_S)
+    per_axis = sum(e.duration_s for e in experiments if e.kind != "creep") / len(driven)
+    if creep:
         design["creep"] = True
+        design["creep_trade_off"] = (
+            f"step holds for creep included ({holds_s:g} s, all axes at once): creep from 0.1 s to a minute after "
+            f"a step is identified (and a feedforward-only controller can hold a position), for "
+            f"{holds_s / len(driven):.0f} s more rig time per axis than the {per_axis:.0f} s per axis without them")
+    else:
+        design["creep_trade_off"] = (
+            f"no step holds for creep: {per_axis:.0f} s of rig time per axis, creep is not identified (D(s) takes "
+            f"the part of it its 0.3 s holds show); piezo-ident excite --creep adds {holds_s:g} s of holds for all "
+            f"axes at once, for a creep model and feedforward-only operation")
     return Plan(sample_time_s=ts, voltage_limits_v=limits, operating_voltage_v=op, axes=driven, duration=label,
                 scale=scale, experiments=tuple(experiments), design=design)
 
