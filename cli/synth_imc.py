@@ -65,8 +65,12 @@ def _text(result, path: str, prediction) -> str:
             v = d.voltage
             peak = format_apart(v.peak_u_v, v.voltage_limits_v[1])[0]
             top, step = format_apart(v.max_step_um, v.step_um)
+            axis_ctrl = result.controller.axes.get(ax)
+            slew = getattr(axis_ctrl, "reference_slew_um_per_s", None)
             lines.append(f"  voltage: a full-range step of {step} µm peaks at {peak} V"
-                         + ("" if v.within_limits else f"; steps up to {top} µm stay within the limits"))
+                         + ("" if v.within_limits else f"; steps up to {top} µm stay within the limits")
+                         + ("" if slew is None else
+                            f" (as a step: behind its reference_slew of {slew / 1e3:.3g} µm/ms, see below)"))
         lines += _resonance_lines(d)
         if not n.meets_spec:
             lines.append(f"  MISSES THE SPEC: {n.reason}")

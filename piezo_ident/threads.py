@@ -28,7 +28,11 @@ _DEPTH = threading.local()
 def one_blas_thread() -> Iterator[None]:
     """BLAS (OpenBLAS, MKL, BLIS) limited to one thread inside the block, the previous limits restored after.
 
-    Nested blocks cost nothing: only the outermost one (per Python thread) changes the limits.
+    Nested blocks cost nothing: only the outermost one per Python thread changes the limits.  Meant for the
+    library's calls from one thread (the CLI's, a user's script): threadpoolctl 3.8 and newer sets a limit for
+    the calling thread where the BLAS library offers that, but where the library's setting is process-wide,
+    blocks that overlap in time in different Python threads share it, and the one that closes first restores
+    the caller's setting for both (their results stay the same; only their speed changes).
     """
     depth = getattr(_DEPTH, "n", 0)
     if depth:

@@ -77,3 +77,4 @@ def test_scipys_blas_is_limited_even_when_first_loaded_inside():
            if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
     assert out.stdout.strip() == "[1]"
+

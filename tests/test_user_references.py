@@ -182,3 +182,23 @@ def test_prefilter_refuses_what_is_not_periodic(stack):
         periodic_prefilter(c, "x", np.arange(200.0), 100)
     with pytest.raises(ValueError, match="no axis q"):
         periodic_prefilter(c, "q", np.zeros(200), 100)
+
+
+def test_a_reference_faster_than_the_slew_limit_is_said():
+    import warnings as _w
+    from types import SimpleNamespace
+
+    from piezo_ident.errors import PiezoIdentWarning
+    from piezo_ident.simulate.tracking import warn_if_slew_limited
+
+    ctrl = SimpleNamespace(sample_time_s=1e-4, axes={"y": SimpleNamespace(reference_slew_um_per_s=1000.0),
+                                                     "z": SimpleNamespace(reference_slew_um_per_s=None)})
+    slow = np.arange(100) * 0.05          # 0.05 µm per 0.1 ms: 500 µm/s, under the limit
+    fast = np.arange(100) * 0.2           # 2000 µm/s
+    with _w.catch_warnings(record=True) as said:
+        _w.simplefilter("always")
+        warn_if_slew_limited(ctrl, {"y": slow, "z": fast}, "the scan")
+        assert not said                    # y under its limit, z without one
+        warn_if_slew_limited(ctrl, {"y": fast}, "the scan")
+    assert len(said) == 1 and issubclass(said[0].category, PiezoIdentWarning)
+    assert "2 µm/ms" in str(said[0].message) and "1 µm/ms" in str(said[0].message)

@@ -27,6 +27,7 @@ model strictly causal, every pole strictly inside the unit circle.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import re
 from dataclasses import dataclass, field
@@ -37,6 +38,9 @@ from piezo_ident import __version__
 from piezo_ident.control.discrete import DiscreteTF
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.models.hysteresis import PIModel
+
+#: the smallest reference_slew accepted (µm/s): rho T stays a normal number in single precision
+MIN_REFERENCE_SLEW = 1e-6
 
 CONTROLLER_SCHEMA = "piezo-ident/controller"
 #: the newest format: version 2 adds the cross terms of an N x N IMC, version 3 the limits in the loop
@@ -156,8 +160,10 @@ class AxisController:
     def __post_init__(self) -> None:
         if self.reference_slew_um_per_s is not None:
             rho = self.reference_slew_um_per_s
-            if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not (math.isfinite(rho) and rho > 0):
-                raise ModelError(f"reference_slew must be a finite rate > 0 in µm/s, not {rho!r}")
+            if (isinstance(rho, (bool, np.bool_)) or not isinstance(rho, numbers.Real)
+                    or not (math.isfinite(rho) and rho >= MIN_REFERENCE_SLEW)):
+                raise ModelError(f"reference_slew must be a finite rate of at least {MIN_REFERENCE_SLEW:g} µm/s "
+                                 f"(a reference that moves 1 nm in 1000 s), not {rho!r}")
             object.__setattr__(self, "reference_slew_um_per_s", float(rho))
         if not isinstance(self.compensator, PIModel):
             raise ModelError("the compensator must be a PIModel")

@@ -105,7 +105,8 @@ def _axis_parts(doc: dict, axis: str, names: list, float_type: str) -> dict:
     # control.realtime.slew_step
     parts["slew_step"] = 0.0 if rho is None else float(rho) * float(doc["sample_time"])
     if rho is not None and not parts["slew_step"] > 0.0:
-        raise ModelError(f"axis {axis}: reference_slew must be > 0 um/s")
+        raise ModelError(f"axis {axis}: reference_slew must be a finite rate > 0 in µm/s (times the sample time "
+                         f"it must stay above 0), not {rho!r}")
     if not parts["u_min"] < parts["u_max"]:
         raise ModelError(f"axis {axis}: the voltage limits must be [low, high] with low < high")
     cross = ax.get("cross") or {}

@@ -183,8 +183,9 @@ def render_matlab(doc: dict, *, sha256: str, script_name: str = "piezo_controlle
         lines += [
             "% Version 3 (an axis with .reference_slew, rho in um/s): where line 3 (feedforward only: e_k)",
             "%   reads r_k it reads the followed reference r'_k = r'_{k-1} + min(max(r_k - r'_{k-1}, -rho Ts),",
-            "%   rho Ts), from r'_{-1} = m_0, the first sensor reading (0 with feedback = false): a Rate Limiter",
-            "%   block with rising and falling rates +-rho ahead of line 3.",
+            "%   rho Ts), from r'_{-1} = m_0, the first sensor reading (0 with feedback = false). In Simulink:",
+            "%   a Unit Delay of r' (its first value the first reading), a Saturation of r_k - r'_{k-1} to",
+            "%   +-rho Ts and a Sum (a Rate Limiter block starts from a fixed value: not m_0).",
         ]
     lines += [
         "",

@@ -21,8 +21,10 @@ what the others get, are then what :func:`piezo_ident.simulate.predict.predict` 
 said in a warning: the small steps settle in the chosen filter's time, not in the spec's.
 
 That price is what a slew-rate limit on the reference avoids (contract version 3, ``reference_slew``):
-the spec's own filter follows a reference that moves at most ρ µm/s, so a small step keeps the spec's
-speed and a large one is shaped into a ramp the limits can follow.  :func:`choose_slew` measures, on
+the spec's own filter follows a reference that moves at most ρ µm/s, so a small step keeps nearly the
+spec's speed (its ramp lasts step / ρ: on the paper's device at 2 ms the tenth of the reach settles in 2.6 /
+2.4 ms on y / z, against 2.4 / 2.0 ms without the limit) and a large one is shaped into a ramp the limits can
+follow.  A scan or reference faster than ρ is followed slew-limited (validate warns).  :func:`choose_slew` measures, on
 the same steps, the spec's filters behind the rates of a fixed grid (the axis's reach over the design
 times of :func:`candidate_specs`, and no limit): the rate with the shortest mean settling time over the
 studied steps (none overshooting more than :data:`MAX_OVERSHOOT_PCT`; the largest rate among equals).
@@ -148,7 +150,9 @@ def choose_slew(controller, plant, sizes: dict, spec_s: float, band: float, axes
 
     ts = float(controller.sample_time_s)
     base = _study(controller, plant, sizes, spec_s, band) if base is None else base
-    upper = max(t for a in axes for t, *_ in base[a] if math.isfinite(t))
+    upper = max((t for a in axes for t, *_ in base[a] if math.isfinite(t)), default=None)
+    if upper is None:                         # no studied step settles: no rate to compare with none
+        return {}
     grid = _grid_below(upper, ts)
     runs = {None: base}
     for t in grid:
@@ -283,7 +287,7 @@ def synthesize_at_limits(model: dict, settling_time_s: float, *, tolerance: floa
                 choice.update(_choose(model, settling_time_s, tolerance, kwargs, plant, sizes, base, rest, band))
     chosen = {a: ch.designed_for_s for a, ch in choice.items() if isinstance(ch, AxisChoice) and ch.changed}
     rates = {a: ch.rate_um_per_s for a, ch in choice.items() if isinstance(ch, SlewChoice)}
-    if not chosen and not rates:               # the spec's own filters: what their synthesis said
+    if not chosen:               # the spec's own filters (with or without slews): what their synthesis said
         for w in said:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     elif chosen:
@@ -325,7 +329,9 @@ def _choose(model: dict, settling_time_s: float, tolerance: float, kwargs, plant
 
     ts = float(plant.sample_time_s)
     spec = float(settling_time_s)
-    upper = max(t for a in slow for t, *_ in base[a] if math.isfinite(t))
+    upper = max((t for a in slow for t, *_ in base[a] if math.isfinite(t)), default=None)
+    if upper is None:                         # no studied step settles with the spec's filters: nothing to rank
+        return {}
     runs = {spec: base}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PiezoIdentWarning)

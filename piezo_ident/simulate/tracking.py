@@ -139,6 +139,27 @@ def tracking_metrics(exp: Experiment, axis: str, range_um: float, *, start: int 
                            frequency_hz=frequency_hz, amplitude_ratio=ratio, phase_lag_deg=lag, coupling_um=coupling)
 
 
+def warn_if_slew_limited(controller, r: dict, what: str) -> None:
+    """A warning for each axis whose reference ``r[axis]`` (µm per sample) moves faster than the controller's
+    ``reference_slew`` lets the loop follow: the loop then tracks a slew-limited copy of it."""
+    import warnings
+
+    from piezo_ident.errors import PiezoIdentWarning
+
+    ts = float(controller.sample_time_s)
+    for axis, values in r.items():
+        ax = controller.axes.get(axis)
+        rho = None if ax is None else getattr(ax, "reference_slew_um_per_s", None)
+        values = np.asarray(values, dtype=float)
+        if rho is None or values.size < 2:
+            continue
+        fastest = float(np.max(np.abs(np.diff(values)))) / ts
+        if fastest > rho * (1.0 + 1e-9):
+            warnings.warn(f"axis {axis}: {what} moves at up to {fastest / 1e3:.3g} µm/ms, faster than the controller's "
+                          f"reference_slew of {rho / 1e3:.3g} µm/ms: the loop follows a slew-limited copy of it (a "
+                          f"controller from synth-imc --spec-filters has no limit)", PiezoIdentWarning, stacklevel=3)
+
+
 def scan_experiment(controller, plant, axis: str, kind: str, frequency_hz: float, amplitude_um: float, *,
                     periods: int = SCAN_PERIODS, rng: np.random.Generator | None = None,
                     prefilter: bool = False) -> Experiment:
@@ -158,6 +179,8 @@ def scan_experiment(controller, plant, axis: str, kind: str, frequency_hz: float
     rest = rest_um(plant)
     r = {ax: np.full(wave.size, rest[ax]) for ax in rest}
     r[axis] = r[axis] + given
+    warn_if_slew_limited(controller, {axis: given}, f"the {kind} scan at {frequency_hz:g} Hz"
+                         + (", prefiltered," if prefilter else ""))
     res = simulate_closed_loop(controller, plant, r, rng=rng)
     if prefilter:
         res = replace(res, r={**res.r, axis: rest[axis] + wave})
@@ -240,6 +263,7 @@ def reference_experiment(controller, plant, reference: dict, *, name: str = "ref
         raise InputError("the reference columns must have the same length")
     n = n.pop()
     r = {ax: rest[ax] + (np.asarray(reference[ax], dtype=float) if ax in reference else np.zeros(n)) for ax in rest}
+    warn_if_slew_limited(controller, {ax: r[ax] for ax in reference}, "the reference")
     res = simulate_closed_loop(controller, plant, r, rng=rng)
     return Experiment(name=name, title=f"reference on {', '.join(reference)}", result=res, events=())
 

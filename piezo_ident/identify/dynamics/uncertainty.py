@@ -10,7 +10,8 @@ dynamics), ``s^2 (J^T J)^-1`` is over-confident however ``s^2`` is taken: neighb
 than independent ones.  :func:`coloured_noise_covariance` then gives the sandwich
 ``(J^T J)^-1 H^T Sigma H (J^T J)^-1`` of the least squares on the rows, with ``H`` the rows' Jacobian spread
 back over the samples each row averages and ``Sigma`` the covariance of an AR noise model fitted to the
-residual of every sample (Yule-Walker, order by AIC); the step fit reports the larger of the two.
+residual of every sample (Yule-Walker, order by AIC); the step fit reports it instead of the white
+estimate when its variances are larger on average (with white residuals the two differ by one common factor).
 Propagated to the zeros, the poles and the high-frequency gain to first order, jointly (the
 covariance of the roots' real and imaginary parts, cross terms included).
 """
