@@ -42,11 +42,13 @@ from numba import njit
 
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
-from piezo_ident.identify.dynamics.frequency import MAX_POLES, _FrfData, search_frf_orders
+from piezo_ident.identify.dynamics.broadband_start import StartFitter, start_data
+from piezo_ident.identify.dynamics.frf_search import FRF_MAX_POLES
+from piezo_ident.identify.dynamics.modal import free_columns, initial_state, modal_outputs, modal_terms
 from piezo_ident.identify.dynamics.order_search import BIC_TIE, Candidate, bic, choose_candidate
-from piezo_ident.identify.dynamics.rational import (_augmented_exp, covariance, format_root, least_squares_qr,
-                                                    levenberg_marquardt, root_uncertainty, zoh_sensor_tf)
-from piezo_ident.identify.dynamics.numdiff import finite_differences
+from piezo_ident.identify.dynamics.rational import (covariance, format_root, least_squares_qr, levenberg_marquardt,
+                                                    root_uncertainty)
+from piezo_ident.identify.dynamics.numdiff import forward_points, step_size
 
 #: input spectrum lines count down to this fraction of the strongest bin's power (60 dB)
 LINE_THRESHOLD = 1e-6
@@ -60,27 +62,9 @@ XCORR_LAGS = 50
 XCORR_LEVEL = 0.01
 #: samples per parameter needed
 SAMPLES_PER_PARAMETER = 10
-#: the time-domain search refines this many candidates per level (the best by the frequency-response BIC)
-TIME_CANDIDATES = 2
-
-
-@njit(cache=True, nogil=True)
-def _free_rows(phi, c, n_rows):
-    """``C Phi^k`` for ``k = 0 .. n_rows - 1``: the free response of each initial state, shape (n_rows, n)."""
-    n = c.size
-    out = np.zeros((n_rows, n))
-    row = c.copy()
-    for k in range(n_rows):
-        for j in range(n):
-            out[k, j] = row[j]
-        nxt = np.zeros(n)
-        for j in range(n):
-            acc = 0.0
-            for i in range(n):
-                acc += row[i] * phi[i, j]
-            nxt[j] = acc
-        row = nxt
-    return out
+#: Levenberg-Marquardt iterations of a candidate of the order search, and of the final fit
+SEARCH_ITERATIONS = 12
+FINAL_ITERATIONS = 40
 
 
 def excitation_lines(input_v, sample_time_s: float) -> int:
@@ -120,7 +104,7 @@ def excitation_lines(input_v, sample_time_s: float) -> int:
 
 
 def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | None = None,
-                  n_poles: int | None = None, max_poles: int = MAX_POLES,
+                  n_poles: int | None = None, max_poles: int = FRF_MAX_POLES,
                   max_delay_s: float | None = None) -> DynamicsEstimate:
     """Fit K, D(s) (D(0) = 1), an input delay and the initial state to a broadband recording.
 
@@ -180,36 +164,50 @@ def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | No
         raise FitError(f"{rec.n} samples cannot carry {n_zeros} zeros and {n_poles} poles: with the initial state "
                        f"and the offset that is {need + n_poles + 1} parameters, at least {SAMPLES_PER_PARAMETER} "
                        "samples each")
-    frf = rec.frequency_response(max_delay_s)
-    fitter, chosen, tried = search_frf_orders(frf, n_zeros, n_poles, max_poles)
-    oe = _OutputError(rec, frf.max_delay_s)
+    if max_delay_s is None:
+        max_delay_s = 20.0 * ts
+    data, coh, averages = start_data(rec, max_delay_s)
+    # the delay cannot exceed the record's own dead time (a poorly excited top decade can hide the delay's
+    # phase, and extra real poles then pass for a delay): the start's grid stops one sample beyond it
+    dead = rec.dead_time_s(max_delay_s)
+    data.delay_grid = data.delay_grid[data.delay_grid <= dead + 1.0001 * ts]
+    starter = StartFitter(data, coh, averages, max_delay_s)
+    oe = _OutputError(rec, max_delay_s, data.pole_range())
     if need is not None:
-        best = oe(chosen)
+        start = starter(n_zeros, n_poles)
+        if start.error is not None:
+            raise FitError(f"no start for {n_zeros} zeros and {n_poles} poles from the record's frequency response "
+                           f"({start.error})")
+        best = oe(start)
         if best.error is not None:
             raise FitError(best.error)
         return oe.estimate(best, [best])
-    cands = _search_time_domain(oe, fitter, chosen, tried, max_level=min(2 * lines - 2, 2 * max_poles), max_poles=max_poles)
-    return oe.estimate(choose_candidate(cands), cands)
+    chosen = starter.choose(max_poles)
+    cands = _search_time_domain(oe, starter, chosen, max_poles=max_poles)
+    best = choose_candidate(cands)
+    if not best.payload[1].converged:             # the search's iterations were not enough: on to convergence
+        again = oe.resume(best)
+        cands = [again if c is best else c for c in cands]
+        best = again
+    return oe.estimate(best, cands)
 
 
-def _search_time_domain(oe, fitter, chosen: Candidate, tried: list, *, max_level: int, max_poles: int,
-                        patience: int = 2) -> list:
-    """Output-error fits level by level from the frequency-response choice up (module docstring, step 4)."""
-    frf = {(c.n_zeros, c.n_poles): c for c in tried}
-    level = chosen.n_zeros + chosen.n_poles
+def _search_time_domain(oe, starter, chosen: Candidate, *, max_poles: int, patience: int = 1) -> list:
+    """Output-error fits from the frequency-response choice up (module docstring, step 4).
+
+    Level 0 is the choice and the choice with one or two zeros fewer; level ``k`` adds ``2 k`` poles (a mode) to
+    the choice, once with as many zeros more (a mode with its antiresonance) and once with the choice's zeros; each is started from the frequency-response fit of its
+    orders and refined for at most SEARCH_ITERATIONS iterations (the chosen one is then refined to convergence).
+    """
+    z0, p0 = chosen.n_zeros, chosen.n_poles
     out, best, stale = [], np.inf, 0
-    while level <= max_level:
-        here = []
-        for z in range(0, level // 2 + 1):
-            if level - z > max_poles:
-                continue
-            if (z, level - z) not in frf:
-                frf[(z, level - z)] = fitter(z, level - z)
-            here.append(frf[(z, level - z)])
-        ranked = sorted((c for c in here if c.error is None), key=lambda c: c.bic)[:TIME_CANDIDATES]
-        if chosen in here and chosen not in ranked:
-            ranked = [chosen] + ranked[: TIME_CANDIDATES - 1]
-        fitted = [oe(c) for c in ranked]
+    for extra in range(0, max_poles - p0 + 1, 2):
+        if extra == 0:          # the choice, and with one or two zeros fewer (a delay may stand for far zeros)
+            orders = [(z, p0) for z in (z0, z0 - 1, z0 - 2) if z >= 0]
+        else:
+            orders = list(dict.fromkeys([(z0 + extra, p0 + extra), (z0, p0 + extra)]))
+        fitted = [oe(chosen if (z, p) == (z0, p0) else starter(z, p), max_iter=SEARCH_ITERATIONS)
+                  for z, p in orders]
         out += fitted
         ok = [c for c in fitted if c.error is None]
         if any(c.at_noise_level for c in ok):
@@ -221,7 +219,6 @@ def _search_time_domain(oe, fitter, chosen: Candidate, tried: list, *, max_level
             stale += 1
             if stale >= patience:
                 break
-        level += 1
     return out
 
 
@@ -243,50 +240,13 @@ def _validate(input_v, output_um, sample_time_s):
 
 
 class _Record:
-    """The record, centred input, and its frequency response for the start."""
+    """The record and its centred input."""
 
     def __init__(self, u, y, ts, lines):
         self.u, self.y, self.ts, self.lines = u, y, ts, lines
         self.n = u.size
         self.du = u - u[0]
         self.y_scale = float(np.std(y)) or 1.0
-
-    def frequency_response(self, max_delay_s) -> _FrfData:
-        """H1 and coherence (Welch, Hann) on the excited lines, log-spaced selection, as fit data (sampled)."""
-        from scipy.signal import csd, welch
-
-        fs = 1.0 / self.ts
-        seg = int(2 ** np.round(np.log2(max(self.n / 32, 256))))
-        seg = min(seg, self.n)
-        uc, yc = self.u - np.mean(self.u), self.y - np.mean(self.y)
-        f, puu = welch(uc, fs=fs, nperseg=seg)
-        _, pyy = welch(yc, fs=fs, nperseg=seg)
-        _, puy = csd(uc, yc, fs=fs, nperseg=seg)
-        keep = (f > 0) & (puu > LINE_THRESHOLD * np.max(puu)) & (pyy > 0)
-        idx = np.flatnonzero(keep)
-        if idx.size < 3:
-            raise InputError("the input excites fewer than 3 frequency lines of the record's frequency response")
-        if idx.size > FRF_MAX_POINTS:
-            # half log-spaced (the low decades), half evenly spaced (modes near the Nyquist frequency)
-            half = FRF_MAX_POINTS // 2
-            pick = np.union1d(np.round(np.geomspace(1, idx.size, half)).astype(int) - 1,
-                              np.round(np.linspace(0, idx.size - 1, half)).astype(int))
-            idx = idx[pick]
-        h = puy[idx] / puu[idx]
-        coh = np.clip(np.abs(puy[idx]) ** 2 / (puu[idx] * pyy[idx]), 0.0, 1.0)
-        if max_delay_s is None:
-            max_delay_s = 20.0 * self.ts
-        data = _FrfData.build(f[idx], h, coh, self.ts, True, max_delay_s)
-        # the relative variance of H1 is (1 - coh^2) / (n coh^2) for n averages (Bendat and Piersol); Welch's
-        # 50 %-overlapping Hann segments average like n / 1.056 independent ones
-        n_avg = max((self.n - seg) // (seg // 2) + 1, 1) / 1.056
-        c2 = np.maximum(coh**2, 1e-12)
-        data.noise_level = float(np.sqrt(np.mean(data.weight**2 * (1.0 - c2) / (n_avg * c2))))
-        # the delay cannot exceed the record's own dead time (a poorly excited top decade can hide the delay's
-        # phase, and extra real poles then pass for a delay): the grid stops one sample beyond it
-        dead = self.dead_time_s(max_delay_s)
-        data.delay_grid = data.delay_grid[data.delay_grid <= dead + 1.0001 * self.ts]
-        return data
 
     def dead_time_s(self, max_delay_s: float) -> float:
         """Dead time from the impulse response (Wiener-Hopf equations on the first lags): first lag above 10 %.
@@ -313,10 +273,11 @@ class _Record:
 
 
 class _OutputError:
-    """Time-domain output-error refinement of one candidate and the result."""
+    """Time-domain output-error refinement of one candidate and the result (the modal simulation of
+    :mod:`.modal`: exact ZOH, any order)."""
 
-    def __init__(self, rec: _Record, max_delay_s: float):
-        self.rec, self.max_delay_s = rec, max_delay_s
+    def __init__(self, rec: _Record, max_delay_s: float, pole_range: tuple[float, float]):
+        self.rec, self.max_delay_s, self.pole_range = rec, max_delay_s, pole_range
         # the first samples also see inputs from before the record, through the delay: not fitted
         # (from the (delay + 2)-th sample on, everything before the record acts through the initial state)
         self.first = int(min(np.ceil(max_delay_s / rec.ts) + 2, rec.n // 10))
@@ -327,72 +288,108 @@ class _OutputError:
         p = form.size
         return x[:p], x[p] * k_unit, x[p + 1] * self.rec.ts, x[p + 2] * self.rec.y_scale, x[p + 3:] * self.rec.y_scale
 
-    def _columns(self, form, theta, delay):
-        """Forced response to ``u - u_0`` (unit gain) and the free-response rows (as long as they last)."""
-        from scipy.signal import lfilter
+    def _terms(self, form, theta, delay):
+        zeros, poles = form.roots(theta)
+        return modal_terms(zeros, poles, 1.0, delay, self.rec.ts)
 
-        rec = self.rec
-        b, a = zoh_sensor_tf(form, theta, delay, rec.ts)
-        forced = lfilter(b, a, rec.du)
-        a_c, b_c, c_c, _ = form.state_space(theta)
-        phi, _ = _augmented_exp(a_c, b_c, rec.ts)
-        _, poles = form.roots(theta)
-        slow = max(float(np.min(np.abs(poles.real))), 1e-12)
-        n_rows = int(min(rec.n, np.ceil(25.0 / (slow * rec.ts)) + 1))
-        return forced, _free_rows(phi, c_c, n_rows)
+    def models(self, form, xs, k_unit) -> np.ndarray:
+        """The model (without the offset) at every row of ``xs``, shape (rows, N): one compiled call."""
+        xs = np.atleast_2d(xs)
+        terms, inits = [], []
+        for x in xs:
+            theta, k, delay, _, x0 = self._parts(form, x, k_unit)
+            lam, g0, g1, c, d, m = self._terms(form, theta, delay)
+            terms.append((lam, g0, g1, c * k, d * k, m))
+            inits.append(initial_state(lam, x0))
+        n_sec = max(t[0].size for t in terms)
+        pack = [np.zeros((len(terms), n_sec), dtype=complex) for _ in range(5)]
+        for r, ((lam, g0, g1, c, _, _), init) in enumerate(zip(terms, inits)):
+            for arr, v in zip(pack, (lam, g0, g1, c, init)):
+                arr[r, : v.size] = v
+        return modal_outputs(pack[0], pack[1], pack[2], pack[3], np.array([t[4] for t in terms]),
+                             np.array([t[5] for t in terms], dtype=np.int64), pack[4], self.rec.du)
 
     def model(self, form, x, k_unit):
-        theta, k, delay, offset, x0 = self._parts(form, x, k_unit)
-        forced, free = self._columns(form, theta, delay)
-        out = k * forced
-        out += offset
-        out[: free.shape[0]] += free @ x0
+        out = self.models(form, x, k_unit)[0]
+        out += self._parts(form, x, k_unit)[3]
         return out
 
     def residual(self, form, x, k_unit):
         return (self.model(form, x, k_unit) - self.rec.y)[self.first:]
 
     def jacobian(self, form, x, k_unit, central=False):
+        """Finite differences for the roots and the delay (all points in one compiled call), exact columns for the
+        gain, the offset and the initial state."""
         rec = self.rec
         p = form.size
-        theta, k, delay, offset, x0 = self._parts(form, x, k_unit)
-        forced, free = self._columns(form, theta, delay)
-        base = k * forced + offset
-        base[: free.shape[0]] += free @ x0
-        jac = np.zeros((rec.n, x.size), order="F")
+        theta, k, delay, _, _ = self._parts(form, x, k_unit)
         moved = [i for i in range(p + 2) if i != p]
-        jac[:, moved] = finite_differences(lambda xi: self.model(form, xi, k_unit), x, moved, central=central,
-                                           base=base)
-        jac[:, p] = forced * k_unit
+        jac = np.empty((rec.n, x.size), order="F")
+        unit = x.copy()                    # the gain's column: the model of unit gain and no initial state
+        unit[p + 3:] = 0.0
+        unit[p] = 1.0
+        if central:
+            steps = np.array([step_size(x[i]) for i in moved])
+            pts = np.repeat(x[None, :], 2 * len(moved), axis=0)
+            pts[2 * np.arange(len(moved)), moved] += steps
+            pts[2 * np.arange(len(moved)) + 1, moved] -= steps
+            vals = self.models(form, np.vstack([unit[None, :], pts]), k_unit)
+            jac[:, moved] = ((vals[1::2] - vals[2::2]) / (2 * steps[:, None])).T
+        else:
+            steps, pts = forward_points(x, moved)
+            vals = self.models(form, np.vstack([unit[None, :], x[None, :], pts]), k_unit)
+            jac[:, moved] = ((vals[2:] - vals[1]) / steps[:, None]).T
+        jac[:, p] = vals[0]
         jac[:, p + 2] = rec.y_scale
-        jac[: free.shape[0], p + 3:] = free * rec.y_scale
+        lam = self._terms(form, theta, delay)[0]
+        jac[:, p + 3:] = free_columns(lam, rec.n) * rec.y_scale
         return jac[self.first:]
 
-    def __call__(self, cand: Candidate) -> Candidate:
+    def __call__(self, cand: Candidate, max_iter: int = FINAL_ITERATIONS) -> Candidate:
         rec = self.rec
-        form, frf_res, frf_k_unit = cand.payload
-        theta = frf_res.x[:-2].copy()
-        k0 = frf_res.x[-2] * frf_k_unit
-        delay0 = frf_res.x[-1] * rec.ts
+        if cand.error is not None:
+            return cand
+        form, theta, k0, delay0 = cand.payload
+        theta = theta.copy()
         k_unit = abs(k0) if k0 != 0 else 1.0
         n_state = form.np_
         n_par = form.size + 3 + n_state
         if n_par * SAMPLES_PER_PARAMETER > self.n_fit:
             return Candidate(cand.n_zeros, cand.n_poles, n_par,
                              error=f"{rec.n} samples cannot carry {n_par} parameters")
+        lower, upper = np.full(form.size + 3 + n_state, -np.inf), np.full(form.size + 3 + n_state, np.inf)
+        lower[: form.size], upper[: form.size] = form.bounds(*self.pole_range)
+        theta = np.clip(theta, lower[: form.size] + 1e-9, upper[: form.size] - 1e-9)
+        delay0 = float(np.clip(delay0, 0.0, self.max_delay_s))
         # gain, offset and initial state for the start by linear least squares
-        forced, free_rows = self._columns(form, theta, delay0)
-        free = np.zeros((rec.n, free_rows.shape[1]))
-        free[: free_rows.shape[0]] = free_rows
-        lin = np.column_stack([forced, np.ones(rec.n), free])
-        coef = least_squares_qr(lin[self.first:], rec.y[self.first:])
+        x_unit = np.concatenate([theta, [1.0, delay0 / rec.ts, 0.0], np.zeros(n_state)])
+        forced = self.models(form, x_unit, 1.0)[0]
+        lam = self._terms(form, theta, delay0)[0]
+        lin = np.column_stack([forced, np.ones(rec.n), free_columns(lam, rec.n)])
+        try:
+            coef = least_squares_qr(lin[self.first:], rec.y[self.first:])
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            return Candidate(cand.n_zeros, cand.n_poles, n_par, error=f"the output-error start failed ({exc})")
+        k_unit = abs(coef[0]) if coef[0] != 0 else k_unit
         x0 = np.concatenate([theta, [coef[0] / k_unit, delay0 / rec.ts], coef[1:] / rec.y_scale])
-        lower, upper = np.full(x0.size, -np.inf), np.full(x0.size, np.inf)
         lower[form.size + 1], upper[form.size + 1] = 0.0, self.max_delay_s / rec.ts
+        return self._run(cand, form, x0, k_unit, lower, upper, max_iter)
+
+    def resume(self, cand: Candidate) -> Candidate:
+        """``cand`` refined further from where its fit stopped (FINAL_ITERATIONS more iterations)."""
+        form, res, k_unit, _, _ = cand.payload
+        lower, upper = np.full(res.x.size, -np.inf), np.full(res.x.size, np.inf)
+        lower[: form.size], upper[: form.size] = form.bounds(*self.pole_range)
+        lower[form.size + 1], upper[form.size + 1] = 0.0, self.max_delay_s / self.rec.ts
+        out = self._run(cand, form, res.x, k_unit, lower, upper, FINAL_ITERATIONS)
+        return out if out.error is not None or out.payload[1].cost <= res.cost else cand
+
+    def _run(self, cand, form, x0, k_unit, lower, upper, max_iter) -> Candidate:
+        n_par = x0.size
         try:
             res = levenberg_marquardt(lambda x: self.residual(form, x, k_unit),
                                       lambda x, r: self.jacobian(form, x, k_unit), x0, lower=lower, upper=upper,
-                                      max_iter=30, ftol=1e-9)
+                                      max_iter=max_iter, ftol=1e-9)
         except (FitError, np.linalg.LinAlgError, ValueError) as exc:
             return Candidate(cand.n_zeros, cand.n_poles, n_par, error=f"the output-error fit failed ({exc})")
         error = self._check(form, res.x)

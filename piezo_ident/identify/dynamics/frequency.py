@@ -205,6 +205,8 @@ class _FrfData:
     def __init__(self, omega, h, weight, sample_time_s, sampled, max_delay_s):
         self.omega, self.h, self.weight = omega, h, weight
         self.noise_level = None        # expected RMS of the weighted residual when known (else model-free)
+        # poles kept within what the sample time resolves even for a continuous model (a sampled record's start)
+        self.cap_to_sample_time = False
         self.s = 1j * omega
         self.sample_time_s, self.sampled = sample_time_s, sampled
         self.omega_ref = float(np.sqrt(omega[0] * omega[-1]))
@@ -267,7 +269,7 @@ class _FrfData:
     def pole_range(self) -> tuple[float, float]:
         """Range of pole magnitudes (rad/s) the fit may use: two decades below the band to beyond its top."""
         hi = POLE_BAND_FACTOR * self.omega[-1]
-        if self.sampled:
+        if self.sampled or self.cap_to_sample_time:
             hi = min(hi, MAX_POLE_TIMES_TS / self.sample_time_s)
         return self.omega[0] / 100.0, hi
 
