@@ -18,7 +18,12 @@ measured minus predicted output after removing its mean (an output offset neithe
 hysteresis state at the start), over every sample.  A linear model cannot explain the hysteresis'
 distortion of a 1 V multisine: both errors sit above the 20 nm noise.
 
-    python benchmarks/bench_miso.py [--fit 6] [--periods 4] [--seed 1] [--amplitude 1] [--linear] [--json]
+``--held-out K`` holds out K realisations (default 1) and reports the RMS over them: one realisation's error
+scatters by a few nm (the 28-state model's error on the six fitted ones spans 27.6-33.6 nm for x).  "fitted":
+the same error on the fitted realisations.
+
+    python benchmarks/bench_miso.py [--fit 6] [--held-out 1] [--periods 4] [--seed 1] [--amplitude 1] [--linear]
+        [--json]
 """
 
 from __future__ import annotations
@@ -114,6 +119,8 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--fit", type=int, default=6)
+    ap.add_argument("--held-out", type=int, default=1,
+                    help="realisations held out (the RMS over them; one realisation's error scatters by a few nm)")
     ap.add_argument("--periods", type=int, default=4)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--horizon", type=int, default=24)
@@ -131,17 +138,17 @@ def main(argv=None) -> int:
         dev = replace(dev, paths={k: replace(p, hysteresis=PIModel(radii=[0.0], weights=[p.hysteresis.weights.sum()]))
                                   for k, p in dev.paths.items()})
     axes = dev.axes
-    recs = multisine_realisations(dev, args.fit + 1, seed=args.seed, periods=args.periods,
+    recs = multisine_realisations(dev, args.fit + args.held_out, seed=args.seed, periods=args.periods,
                                   amplitude_v=args.amplitude)
-    fit_recs, (u_out, m_out) = recs[:args.fit], recs[args.fit]
+    fit_recs, held = recs[:args.fit], recs[args.fit:]
     out = {"outputs": {}, "n_states_baseline": N_STATES, "realisations_fitted": args.fit,
-           "samples_per_realisation": int(u_out[axes[0]].size)}
+           "samples_per_realisation": int(held[0][0][axes[0]].size)}
     t0 = time.perf_counter()
     model = fit_baseline([(np.column_stack([u[a] for a in axes]), np.column_stack([m[a] for a in axes]))
                           for u, m in fit_recs], N_STATES, args.horizon)
     out["baseline_fit_s"] = time.perf_counter() - t0
     out["baseline_stable"] = bool(np.max(np.abs(np.linalg.eigvals(model[0]))) < 1.0)
-    y_base = predict_baseline(model, np.column_stack([u_out[a] for a in axes]))
+    y_base = [predict_baseline(model, np.column_stack([u[a] for a in axes])) for u, _ in held]
     miso_s = 0.0
     steady = 200 + int(round(0.4 / dev.sample_time_s))      # after the rest and the fade-in period
     for k, o in enumerate(axes):
@@ -149,23 +156,30 @@ def main(argv=None) -> int:
         fit = fit_miso([(u, m[o]) for u, m in fit_recs], o, dev.sample_time_s)
         miso_s += time.perf_counter() - t0
         states = sum(e.orders["poles"] for e in fit.paths.values())
-        e_miso, e_base = m_out[o] - fit.predict(u_out), m_out[o] - y_base[:, k]
-        out["outputs"][o] = {"miso_rms_nm": 1e3 * centred_rms(e_miso), "baseline_rms_nm": 1e3 * centred_rms(e_base),
-                             "miso_steady_rms_nm": 1e3 * centred_rms(e_miso[steady:]),
-                             "baseline_steady_rms_nm": 1e3 * centred_rms(e_base[steady:]),
+        e_miso = [m[o] - fit.predict(u) for u, m in held]
+        e_base = [m[o] - yb[:, k] for (_, m), yb in zip(held, y_base)]
+        rms = lambda es, first=0: float(np.sqrt(np.mean([centred_rms(e[first:]) ** 2 for e in es])))
+        train_miso = [m[o] - fit.predict(u) for u, m in fit_recs]
+        train_base = [m[o] - predict_baseline(model, np.column_stack([u[a] for a in axes]))[:, k] for u, m in fit_recs]
+        out["outputs"][o] = {"miso_rms_nm": 1e3 * rms(e_miso), "baseline_rms_nm": 1e3 * rms(e_base),
+                             "miso_steady_rms_nm": 1e3 * rms(e_miso, steady),
+                             "baseline_steady_rms_nm": 1e3 * rms(e_base, steady),
+                             "miso_fitted_rms_nm": 1e3 * rms(train_miso), "baseline_fitted_rms_nm": 1e3 * rms(train_base),
                              "miso_poles": {a: e.orders["poles"] for a, e in fit.paths.items()},
                              "miso_states": states, "noise_nm": 1e3 * dev.noise_std_um[o]}
     out["miso_fit_s"] = miso_s
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"held-out realisation, RMS error after removing its mean (nm); {args.fit} realisations fitted, "
-              f"{out['samples_per_realisation']} samples each")
-        print(f"{'output':8s} {'MISO':>8s} {'28-state':>9s} {'MISO':>8s} {'28-state':>9s} {'noise':>6s}  MISO poles per path")
-        print(f"{'':8s} {'all samples':>18s} {'steady periods':>18s}")
+        print(f"{args.held_out} held-out realisation(s), RMS error after removing its mean (nm); {args.fit} realisations "
+              f"fitted, {out['samples_per_realisation']} samples each; 'fitted': the same on the fitted realisations")
+        print(f"{'output':8s} {'MISO':>8s} {'28-state':>9s} {'MISO':>8s} {'28-state':>9s} {'MISO':>8s} {'28-state':>9s} "
+              f"{'noise':>6s}  MISO poles per path")
+        print(f"{'':8s} {'all samples':>18s} {'steady periods':>18s} {'fitted':>18s}")
         for o, r in out["outputs"].items():
             print(f"{o:8s} {r['miso_rms_nm']:8.2f} {r['baseline_rms_nm']:9.2f} {r['miso_steady_rms_nm']:8.2f} "
-                  f"{r['baseline_steady_rms_nm']:9.2f} {r['noise_nm']:6.1f}  {r['miso_poles']}")
+                  f"{r['baseline_steady_rms_nm']:9.2f} {r['miso_fitted_rms_nm']:8.2f} {r['baseline_fitted_rms_nm']:9.2f} "
+                  f"{r['noise_nm']:6.1f}  {r['miso_poles']}")
         print(f"fit time: MISO {miso_s:.1f} s (3 outputs), 28-state subspace {out['baseline_fit_s']:.1f} s "
               f"(stable: {out['baseline_stable']})")
     return 0

@@ -8,28 +8,30 @@ Method, and why:
    Each line carries two real numbers (gain and phase), so ``n`` lines are persistently exciting of
    order ``2 n``; a model of ``z`` zeros and ``p`` poles with its static gain and delay needs
    ``2 n >= z + p + 2``.  An input poorer than that is refused (InputError) before any fit.
-2. **Start and order: the record's own frequency response.**  An H1 estimate with its coherence
-   (Welch, Hann window, segments of about N/8 samples) on the excited lines is fitted by
-   :func:`~piezo_ident.identify.dynamics.frequency.fit_frequency_response` with the model sampled
-   exactly (ZOH, sensor convention): vector fitting finds lightly damped modes that a time-domain
-   start (Steiglitz-McBride, SRIVC) started from a wrong guess would need many iterations for, and
-   its order search ranks the candidates cheaply.  Its delay grid stops one sample beyond the
-   record's dead time (the first lag of the Wiener-Hopf impulse response above 10 % of its peak),
-   so extra real poles cannot pass for a delay that the record does not show.
+2. **Start and order: the record's own frequency response** (:mod:`.broadband_start`): per line of the
+   period averaged over whole periods for a periodic input (a multisine), else the H1 estimate (Welch), the
+   half sample of the ZOH taken out, up to 0.3 times the sample rate, fitted in ``s`` by vector fitting with
+   pole relocation (:mod:`.frf_refine`; orders up to 24 chosen against the noise its coherence says):
+   lightly damped modes that a time-domain start would need many iterations for, found cheaply.  Its delay
+   grid stops one sample beyond the record's dead time (the first lag of the Wiener-Hopf impulse response
+   above 10 % of its peak), so extra real poles cannot pass for a delay that the record does not show.
 3. **Refinement: output error with the exact ZOH simulation** of the continuous model, in the time
-   domain on every sample: ``y_k = offset + K (b/a)(u - u_0)_k + C Phi^k x_0 + e_k`` with ``b/a``
-   from :func:`~piezo_ident.identify.dynamics.rational.zoh_sensor_tf` (fractional delay, sensor read
-   before the new input) and the free response ``C Phi^k x_0`` of an unknown initial state: the record
-   need not start at rest, the initial state is estimated with the other parameters.  The first
-   ``max_delay / T + 2`` samples are not fitted: through the delay they also see inputs from before
-   the record; from then on everything before the record acts through the initial state, exactly.  Output error is the maximum-likelihood
-   criterion for white sensor noise and is unbiased for coloured noise too; the FRF start puts it in
-   the basin of the optimum, so a few iterations of Levenberg-Marquardt converge.
-4. **Order (when not forced).**  The frequency-response search proposes its choice and the best
-   two other candidates of its level and the next; each is refined in the time domain and the one
-   with the lowest BIC (ties: fewer parameters, then fewer zeros) is kept.  A candidate whose residual
-   is at the noise level -- uncorrelated with the input over the last 50 samples, the
-   cross-correlation test of Ljung (1999, section 16.6) at the 1 % level -- ends the search.
+   domain on every sample: ``y_k = offset + K D(q)(u - u_0)_k + free_k + e_k`` with the model simulated in its
+   partial fractions (:mod:`.modal`: one complex first-order section per pole, exact ZOH with the fractional
+   delay, sensor read before the new input; a direct-form polynomial of a dozen poles is too ill-conditioned
+   to filter with) and the free response of an unknown initial state (modal: ``Re, Im`` of ``e^(pTk)``): the
+   record need not start at rest.  The first ``max_delay / T + 2`` samples are not fitted: through the delay
+   they also see inputs from before the record; from then on everything before the record acts through the
+   initial state, exactly.  Output error is the maximum-likelihood criterion for white sensor noise and is
+   unbiased for coloured noise too; the start puts it in the basin of the optimum, so a few iterations of
+   Levenberg-Marquardt (the roots and the delay by forward differences, all of them in one compiled call;
+   the gain, offset and initial state exact) converge.
+4. **Order (when not forced).**  From the frequency-response choice: it, and it with one or two zeros fewer
+   (a delay stands for far zeros); then a mode more at a time (two poles, with two zeros more or none), each
+   started from the frequency-response fit of its orders, refined in the time domain, and the one with the
+   lowest BIC (ties: fewer parameters, then fewer zeros) kept.  A candidate whose residual is at the noise
+   level -- uncorrelated with the input over the last 50 samples, the cross-correlation test of Ljung
+   (1999, section 16.6) at the 1 % level -- ends the search, as does a level that does not lower the BIC.
 
 Standard deviations: ``s^2 (J^T J)^-1`` on all samples (central differences at the optimum),
 mapped to the roots and the modes.
@@ -38,7 +40,6 @@ mapped to the roots and the modes.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged

@@ -19,8 +19,9 @@ the same device) are fitted together.  Method:
 2. **One least squares over all inputs**, in the time domain on every sample of every record after the
    first ``skip`` (the start of a record that was not at rest): the roots and delays of every path are the
    nonlinear parameters; the gains ``K_i`` and the offsets ``c_r`` enter linearly and are eliminated for
-   each trial of them (variable projection), so the optimiser (scipy's trust-region reflective, bounds
-   keeping every pole stable and within the band) moves only the roots and the delays.
+   each trial of them (variable projection, Kaufman's Jacobian), so the optimiser (the project's bounded
+   Levenberg-Marquardt, bounds keeping every pole stable and within the band) moves only the roots and the
+   delays.  Each path is simulated in its partial fractions (:mod:`.modal`: exact ZOH at any order).
 3. **Uncertainty**: ``s^2 (J^T J)^-1`` of the full parameter vector (roots, delays, gains, offsets: forward
    differences at the optimum), mapped to each path's roots, modes, gain and delay.
 
@@ -33,6 +34,7 @@ from __future__ import annotations
 
 import os
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,9 +52,10 @@ BIN_THRESHOLD = 1e-3
 MAX_DELAY_SAMPLES = 20
 #: relative range of an input below which it does not move (held at its operating voltage)
 STILL_RTOL = 1e-9
-#: the optimiser stops when a step changes the cost by less than this fraction
+#: the optimiser (the project's bounded Levenberg-Marquardt) stops when a step changes the cost by less than this
+#: fraction, or after MAX_ITERATIONS iterations
 FTOL = 1e-10
-MAX_EVALUATIONS = 400
+MAX_ITERATIONS = 60
 
 
 @dataclass(frozen=True)
@@ -87,7 +90,7 @@ class MisoFit:
 
     def predict(self, inputs_v: dict, offset_um: float = 0.0) -> np.ndarray:
         """The model's output (µm) for inputs ``{axis: U}`` (V) starting at rest at their first samples."""
-        from scipy.signal import lfilter
+        from piezo_ident.identify.dynamics.modal import modal_response
 
         missing = [a for a in self.inputs if a not in inputs_v]
         if missing:
@@ -96,8 +99,8 @@ class MisoFit:
         for a in self.inputs:
             u = np.asarray(inputs_v[a], dtype=float)
             est = self.paths[a]
-            b, den = _sampled(est.dynamics, est.delay_s, self.sample_time_s)
-            x = est.static_gain * lfilter(b, den, u - u[0])
+            x = modal_response(est.dynamics.zeros, est.dynamics.poles, est.static_gain, est.delay_s,
+                               self.sample_time_s, u - u[0])
             out = x if out is None else out + x
         return out + offset_um
 
@@ -136,12 +139,6 @@ class MisoFit:
         return "\n".join(lines)
 
 
-def _sampled(dynamics, delay_s: float, ts: float):
-    from piezo_ident.identify.dynamics.rational import sample_dynamics
-
-    return sample_dynamics(dynamics, ts, delay_s)
-
-
 # --------------------------------------------------------------------------- the fit
 
 def fit_miso(records: list, axis: str, sample_time_s: float, *, n_zeros: int | None = None,
@@ -178,12 +175,12 @@ def fit_miso(records: list, axis: str, sample_time_s: float, *, n_zeros: int | N
         A path the frequency-response start cannot fit, or inputs so correlated that the paths cannot be
         told apart.
     """
-    from scipy.optimize import least_squares
+    from piezo_ident.identify.dynamics.rational import levenberg_marquardt
 
     inputs, data = _check_records(records, skip_samples)
     ts = float(sample_time_s)
     forced = {axis: (n_zeros, n_poles), **(orders or {})}
-    starts = _starts(data, inputs, ts, forced)
+    starts = _starts(data, inputs, ts, forced, axis)
     forms = [s[0] for s in starts]
     theta0 = np.concatenate([np.append(th, dly / ts) for _, th, dly, _ in starts])
     lo = np.concatenate([np.append(b[0], 0.0) for _, _, _, b in starts])
@@ -193,8 +190,11 @@ def fit_miso(records: list, axis: str, sample_time_s: float, *, n_zeros: int | N
     inside_hi = np.where(np.isfinite(hi), hi - 1e-9 * np.maximum(1.0, np.abs(np.where(np.isfinite(hi), hi, 0.0))), hi)
     theta0 = np.clip(theta0, inside_lo, inside_hi)
     problem = _Problem(forms, data, ts, skip_samples, hi)
-    res = least_squares(problem.projected, theta0, bounds=(lo, hi), method="trf", x_scale="jac", ftol=FTOL,
-                        xtol=1e-12, max_nfev=MAX_EVALUATIONS)
+    try:
+        res = levenberg_marquardt(problem.projected, problem.jacobian, theta0, lower=lo, upper=hi,
+                                  max_iter=MAX_ITERATIONS, ftol=FTOL)
+    except np.linalg.LinAlgError as exc:
+        raise FitError(f"the joint fit failed ({exc})") from None
     return problem.result(res, axis, inputs, starts, tuple(str(s) for s in sources))
 
 
@@ -219,29 +219,52 @@ def _check_records(records, skip: int):
     return inputs, data
 
 
-def _starts(data, inputs, ts, forced: dict) -> list:
-    """Per input: ``(form, theta, delay_s, (lower, upper))`` from its path's fitted frequency response."""
-    from piezo_ident.identify.dynamics.frequency import (MAX_POLE_TIMES_TS, POLE_BAND_FACTOR,
-                                                         fit_frequency_response)
+def _starts(data, inputs, ts, forced: dict, axis: str) -> list:
+    """Per input: ``(form, theta, delay_s, (lower, upper))`` from its path's fitted frequency response.
+
+    Each path's response up to 0.3 times the sample rate, the half sample of the ZOH taken out, is fitted in
+    ``s`` by vector fitting (:mod:`.frf_refine`: orders up to 24 chosen against the noise, every pole within
+    what the sample time resolves): a start, the time-domain fit makes the model exact.  The direct path
+    (input ``axis``) is fitted on its absolute error, the cross paths on their coherence (:func:`_weighting`).
+    """
+    from piezo_ident.identify.dynamics.broadband_start import TOP_FRACTION
+    from piezo_ident.identify.dynamics.frequency import (MAX_POLE_TIMES_TS, POLE_BAND_FACTOR, _FrfData,
+                                                         _OrderFitter)
+    from piezo_ident.identify.dynamics.frf_refine import fit_frf
+    from piezo_ident.identify.dynamics.frf_search import FRF_MAX_POLES
     from piezo_ident.identify.dynamics.rational import RationalForm
 
     f, g, coh = mimo_frequency_response(data, inputs, ts)
+    band = f <= TOP_FRACTION / ts
+    f, g, coh = f[band], g[band], None if coh is None else coh[band]
     out = []
     for k, a in enumerate(inputs):
         nz, npl = forced.get(a, (None, None))
+        c = None if coh is None else np.maximum(coh[:, k], 1e-6)
         try:
-            est = fit_frequency_response(f, g[:, k], coherence=None if coh is None else coh[:, k],
-                                         n_zeros=nz, n_poles=npl, sample_time_s=ts,
-                                         sampled=True, max_delay_s=MAX_DELAY_SAMPLES * ts,
-                                         check_convention=False)    # estimated here, in the one convention
-        except (FitError, InputError) as exc:
+            fd = _FrfData.build(f, g[:, k] * np.exp(1j * np.pi * f * ts), c, ts, False, MAX_DELAY_SAMPLES * ts)
+            fd.cap_to_sample_time = True
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")      # a start: the joint time-domain fit says what holds
+                est = fit_frf(fd, n_zeros=nz, n_poles=npl, max_poles=max(FRF_MAX_POLES, npl or 0),
+                              weighting=_weighting(a == axis, c is not None), band_hz=None,
+                              order_fitter=_OrderFitter, averages=None if c is None else 1, coherence=c)
+        except (FitError, InputError, np.linalg.LinAlgError, ValueError) as exc:
             raise FitError(f"the path from U_{a}: its frequency response cannot be fitted ({exc})") from None
         omega_ref = float(np.sqrt(2 * np.pi * f[0] * 2 * np.pi * f[-1]))
         form, theta = RationalForm.from_roots(est.dynamics.zeros, est.dynamics.poles, omega_ref)
         bounds = form.bounds(2 * np.pi * f[0] / 100.0, min(POLE_BAND_FACTOR * 2 * np.pi * f[-1],
                                                            MAX_POLE_TIMES_TS / ts))
-        out.append((form, theta, float(est.delay_s), bounds))
+        out.append((form, theta, float(min(est.delay_s, MAX_DELAY_SAMPLES * ts)), bounds))
     return out
+
+
+def _weighting(direct: bool, has_coherence: bool) -> str:
+    """The start's weighting: absolute for the direct path (the time-domain error of a flat multisine is its
+    absolute error line by line), coherence for the weak cross paths (their lines are mostly noise)."""
+    if direct or not has_coherence:
+        return "absolute"
+    return "coherence"
 
 
 def input_period(u: np.ndarray) -> int | None:
@@ -379,14 +402,13 @@ class _Problem:
 
     def regressors(self, params) -> list:
         """Per record: the matrix of every path's unit-gain response (columns in the inputs' order)."""
-        from scipy.signal import lfilter
+        from piezo_ident.identify.dynamics.modal import modal_response
 
-        from piezo_ident.identify.dynamics.rational import zoh_sensor_tf
-
-        tfs = [zoh_sensor_tf(fm, th, dly, self.ts) for fm, (th, dly) in zip(self.forms, self._split(params))]
+        roots = [(fm.roots(th), dly) for fm, (th, dly) in zip(self.forms, self._split(params))]
         out = []
         for u, _ in self.data:
-            cols = [lfilter(b, a, u[ax] - u[ax][0])[self.skip:] for (b, a), ax in zip(tfs, self.inputs)]
+            cols = [modal_response(z, p, 1.0, dly, self.ts, u[ax] - u[ax][0])[self.skip:]
+                    for ((z, p), dly), ax in zip(roots, self.inputs)]
             out.append(np.column_stack(cols))
         return out
 
@@ -404,9 +426,38 @@ class _Problem:
         return coef[:n_in], coef[n_in:], a, b
 
     def projected(self, params) -> np.ndarray:
+        """The residual with the gains and offsets eliminated: ``A c - b``, ``c`` its least squares."""
         _, _, a, b = self._linear(self.regressors(params))
-        coef = np.linalg.lstsq(a, b, rcond=None)[0]
-        return a @ coef - b
+        q, _ = np.linalg.qr(a)
+        return -(b - q @ (q.T @ b))
+
+    def path_columns(self, i: int, params) -> np.ndarray:
+        """Path ``i``'s unit-gain response over every record (stacked) for the parameters ``params``."""
+        from piezo_ident.identify.dynamics.modal import modal_response
+
+        th, dly = self._split(params)[i]
+        z, p = self.forms[i].roots(th)
+        ax = self.inputs[i]
+        return np.concatenate([modal_response(z, p, 1.0, dly, self.ts, u[ax] - u[ax][0])[self.skip:]
+                               for u, _ in self.data])
+
+    def jacobian(self, params, r=None) -> np.ndarray:
+        """Kaufman's variable-projection Jacobian ``(I - P) (dA / dtheta) c``, ``dA`` by forward differences of the
+        one column each parameter moves."""
+        gains, _, a, b = self._linear(self.regressors(params))
+        q, _ = np.linalg.qr(a)
+        jac = np.empty((a.shape[0], params.size))
+        k = 0
+        for i, n in enumerate(self.sizes):
+            for j in range(k, k + n):
+                h = 1e-6 * max(1.0, abs(params[j]))
+                h = h if params[j] + h <= self.upper[j] else -h
+                moved = params.copy()
+                moved[j] += h
+                d = (self.path_columns(i, moved) - a[:, i]) * (gains[i] / h)
+                jac[:, j] = d - q @ (q.T @ d)
+            k += n
+        return jac
 
     def result(self, res, axis, inputs, starts, sources) -> MisoFit:
         from piezo_ident.identify.dynamics.rational import covariance, root_uncertainty
@@ -447,7 +498,7 @@ class _Problem:
             k += size
         metrics = {"residual_rms_um": float(np.sqrt(cost / n)), "fit_percent": _fit_percent(r, b, offsets, a),
                    "n_samples": int(n), "n_records": len(self.data), "n_parameters": int(n_nl + a.shape[1]),
-                   "skip_samples": int(self.skip), "converged": bool(res.status > 0), "evaluations": int(res.nfev)}
+                   "skip_samples": int(self.skip), "converged": bool(res.converged), "evaluations": int(res.iterations)}
         return MisoFit(axis=axis, inputs=tuple(inputs), paths=paths, sample_time_s=self.ts,
                        offsets_um=tuple(float(c) for c in offsets), metrics=metrics, sources=sources)
 

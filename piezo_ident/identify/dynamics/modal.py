@@ -139,3 +139,11 @@ def initial_state(lam: np.ndarray, coef: np.ndarray) -> np.ndarray:
             out[i] = coef[k]
             k += 1
     return out
+
+
+def modal_response(zeros, poles, gain: float, delay_s: float, sample_time_s: float, u) -> np.ndarray:
+    """The response from rest of ``K D(s) exp(-s delay)`` (exact ZOH, sensor convention) to the samples ``u``."""
+    lam, g0, g1, c, d, m = modal_terms(zeros, poles, gain, delay_s, sample_time_s)
+    w = np.ascontiguousarray(u, dtype=float)
+    return modal_outputs(lam[None, :], g0[None, :], g1[None, :], c[None, :], np.array([d]),
+                         np.array([m], dtype=np.int64), np.zeros((1, lam.size), dtype=complex), w)[0]
