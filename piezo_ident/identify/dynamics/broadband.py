@@ -26,8 +26,8 @@ Method, and why:
    unbiased for coloured noise too; the start puts it in the basin of the optimum, so a few iterations of
    Levenberg-Marquardt (the roots and the delay by forward differences, all of them in one compiled call;
    the gain, offset and initial state exact) converge.
-4. **Order (when not forced).**  From the frequency-response choice: it, and it with one or two zeros fewer
-   (a delay stands for far zeros); then a mode more at a time (two poles, with two zeros more or none), each
+4. **Order (when not forced).**  From the frequency-response choice: a mode fewer (two poles, with two or
+   four zeros fewer), the choice, and it with one or two zeros fewer (a delay stands for far zeros); then a mode more at a time (two poles, with two zeros more or none), each
    started from the frequency-response fit of its orders, refined in the time domain, and the one with the
    lowest BIC (ties: fewer parameters, then fewer zeros) kept.  A candidate whose residual is at the noise
    level -- uncorrelated with the input over the last 50 samples, the cross-correlation test of Ljung
@@ -196,30 +196,37 @@ def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | No
 def _search_time_domain(oe, starter, chosen: Candidate, *, max_poles: int, patience: int = 1) -> list:
     """Output-error fits from the frequency-response choice up (module docstring, step 4).
 
-    Level 0 is the choice and the choice with one or two zeros fewer; level ``k`` adds ``2 k`` poles (a mode) to
+    First a mode fewer than the choice (with two or four zeros fewer: the start may cancel a mode by zeros),
+    then the choice and the choice with one or two zeros fewer; level ``k`` adds ``2 k`` poles (a mode) to
     the choice, once with as many zeros more (a mode with its antiresonance) and once with the choice's zeros; each is started from the frequency-response fit of its
     orders and refined for at most SEARCH_ITERATIONS iterations (the chosen one is then refined to convergence).
     """
     z0, p0 = chosen.n_zeros, chosen.n_poles
     out, best, stale = [], np.inf, 0
-    for extra in range(0, max_poles - p0 + 1, 2):
-        if extra == 0:          # the choice, and with one or two zeros fewer (a delay may stand for far zeros)
+    for extra in [-2] * (p0 > 2) + list(range(0, max_poles - p0 + 1, 2)):
+        if extra < 0:           # a mode fewer, with its two zeros or four (a mode the start cancelled by zeros)
+            orders = list(dict.fromkeys([(max(z0 - 2, 0), p0 - 2), (max(z0 - 4, 0), p0 - 2)]))
+        elif extra == 0:        # the choice, and with one or two zeros fewer (a delay may stand for far zeros)
             orders = [(z, p0) for z in (z0, z0 - 1, z0 - 2) if z >= 0]
         else:
             orders = list(dict.fromkeys([(z0 + extra, p0 + extra), (z0, p0 + extra)]))
-        fitted = [oe(chosen if (z, p) == (z0, p0) else starter(z, p), max_iter=SEARCH_ITERATIONS)
-                  for z, p in orders]
+        fitted = [oe(oe.without_fast_poles(chosen if (z, p) == (z0, p0) else starter(z, p)),
+                     max_iter=SEARCH_ITERATIONS) for z, p in orders]
         out += fitted
         ok = [c for c in fitted if c.error is None]
         if any(c.at_noise_level for c in ok):
             break
         level_best = min((c.bic for c in ok), default=np.inf)
-        if level_best < best - BIC_TIE:
-            best, stale = level_best, 0
+        if level_best < best - BIC_TIE or extra <= 0:
+            best, stale = min(best, level_best), 0
         else:
             stale += 1
             if stale >= patience:
                 break
+    for p in range(p0 - 1, 0, -1):           # nothing the record carries at the choice: fewer poles
+        if any(c.error is None for c in out):
+            break
+        out += [oe(oe.without_fast_poles(starter(min(z0, p - 1), p)), max_iter=SEARCH_ITERATIONS)]
     return out
 
 
@@ -375,6 +382,35 @@ class _OutputError:
         x0 = np.concatenate([theta, [coef[0] / k_unit, delay0 / rec.ts], coef[1:] / rec.y_scale])
         lower[form.size + 1], upper[form.size + 1] = 0.0, self.max_delay_s / rec.ts
         return self._run(cand, form, x0, k_unit, lower, upper, max_iter)
+
+    def without_fast_poles(self, cand: Candidate) -> Candidate:
+        """The start with its real poles at the top of the pole range (a lag of a fraction of a sample that the
+        vector fit put there for the ZOH or a delay) taken into the delay, and as many of its fastest zeros
+        dropped as keep D(s) proper."""
+        from piezo_ident.identify.dynamics.rational import RationalForm
+
+        if cand.error is not None:
+            return cand
+        form, theta, k0, delay0 = cand.payload
+        zeros, poles = form.roots(theta)
+        fast = [p for p in poles if p.imag == 0 and abs(p) >= 0.9 * self.pole_range[1]]
+        if not fast or len(fast) == poles.size:
+            return cand
+        keep = [p for p in poles if not any(p == q for q in fast)]
+        zeros = sorted(zeros, key=abs)
+        while len(zeros) > len(keep):
+            last = zeros.pop()
+            if last.imag != 0 and zeros:            # its partner goes with it
+                zeros.pop(min(range(len(zeros)), key=lambda i: abs(zeros[i] - last.conjugate())))
+        from piezo_ident.identify.dynamics.vectfit import conjugate_closed
+
+        try:
+            new, th = RationalForm.from_roots(conjugate_closed(np.array(zeros, dtype=complex)),
+                                              np.array(keep, dtype=complex), form.omega_ref)
+        except FitError:
+            return cand
+        delay = min(delay0 + sum(1.0 / abs(p) for p in fast), self.max_delay_s)
+        return Candidate(new.nz, new.np_, new.nz + new.np_ + 2, payload=(new, th, k0, delay))
 
     def resume(self, cand: Candidate) -> Candidate:
         """``cand`` refined further from where its fit stopped (FINAL_ITERATIONS more iterations)."""
