@@ -357,7 +357,7 @@ class _OutputError:
         rec = self.rec
         if cand.error is not None:
             return cand
-        form, theta, k0, delay0 = cand.payload
+        form, theta, k0, delay0 = self._slowed(*cand.payload)
         theta = theta.copy()
         k_unit = abs(k0) if k0 != 0 else 1.0
         n_state = form.np_
@@ -382,6 +382,25 @@ class _OutputError:
         x0 = np.concatenate([theta, [coef[0] / k_unit, delay0 / rec.ts], coef[1:] / rec.y_scale])
         lower[form.size + 1], upper[form.size + 1] = 0.0, self.max_delay_s / rec.ts
         return self._run(cand, form, x0, k_unit, lower, upper, max_iter)
+
+    def _slowed(self, form, theta, k0, delay0):
+        """The start with every real pole beyond half the top of the pole range moved there (the lag it adds
+        taken from the delay): the bounds hold a pair's frequency, not the fast root of an overdamped one."""
+        from piezo_ident.identify.dynamics.rational import RationalForm
+
+        zeros, poles = form.roots(theta)
+        cap = 0.5 * self.pole_range[1]
+        fast = (poles.imag == 0) & (np.abs(poles) > cap)
+        if not np.any(fast):
+            return form, theta, k0, delay0
+        lag = float(np.sum(1.0 / cap - 1.0 / np.abs(poles[fast])))
+        poles = np.where(fast, -cap + 0j, poles)
+        poles[fast] *= 1.0 + 1e-3 * np.arange(np.count_nonzero(fast))      # distinct
+        try:
+            new, th = RationalForm.from_roots(zeros, poles, form.omega_ref)
+        except FitError:
+            return form, theta, k0, delay0
+        return new, th, k0, max(delay0 - lag, 0.0)
 
     def without_fast_poles(self, cand: Candidate) -> Candidate:
         """The start with its real poles at the top of the pole range (a lag of a fraction of a sample that the
