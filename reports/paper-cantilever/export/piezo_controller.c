@@ -21,6 +21,9 @@
  *      u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);
  *   6. apply u_k, held until sample k+1.
  * Version 3, feedback false (PIEZO_CONTROLLER_FEEDBACK 0): no sensor, lines 1-3 skipped, e_k = r_k.
+ * Version 3, an axis with a reference slew rate rho (slew_step = rho T > 0): where r_k is read, the
+ *   followed reference r'_k = r'_{k-1} + clip(r_k - r'_{k-1}, -rho T, rho T) is read, from
+ *   r'_{-1} = m_0 (the first sensor reading; 0 with feedback false).
  * Version 3, an axis with a forward model (the hysteresis model the compensator inverts): every
  *   internal model fed by the axis takes w_k = forward(u_k) of the applied, clipped u_k instead of
  *   v_k, and when u_k was clipped the compensator's operators move with w_k instead of v_k.
@@ -52,6 +55,7 @@ typedef struct {
     size_t n_forward;           /* version 3: the forward model (V to um; 0 operators: none) */
     const double *forward_radii, *forward_weights, *forward_initial_state;
     double forward_offset;
+    double slew_step;             /* version 3: rho T (um per sample) of the followed reference; 0: r' = r */
     const filter_t *q[N_AXES];  /* IMC controllers: input e of the source axis, added to v */
     const filter_t *g[N_AXES];  /* internal models: input v of the source axis, added to yhat (b[0] = 0) */
 } axis_params_t;
@@ -160,6 +164,7 @@ static const axis_params_t params[N_AXES] = {
         15, y_radii, y_weights, y_initial_state,
         0.0, -10.0, 10.0,
         0, NULL, NULL, NULL, 0.0,
+        0.0,
         {&y_q_filter, &y_from_z_q_filter},
         {&y_g_filter, &y_from_z_g_filter}
     },
@@ -167,6 +172,7 @@ static const axis_params_t params[N_AXES] = {
         15, z_radii, z_weights, z_initial_state,
         0.0, -10.0, 10.0,
         0, NULL, NULL, NULL, 0.0,
+        0.0,
         {&z_from_y_q_filter, &z_q_filter},
         {&z_from_y_g_filter, &z_g_filter}
     }
@@ -270,6 +276,24 @@ static double compensate(const axis_params_t *P, piezo_controller_axis_state_t *
     return uc;
 }
 
+/* Version 3, a reference slew rate: r'_k = r_k within slew_step of r'_{k-1}, else r'_{k-1} +- slew_step. */
+static double followed_reference(const axis_params_t *P, piezo_controller_axis_state_t *S, double r, double start)
+{
+    if (P->slew_step > 0.0) {
+        if (!S->r_started) {    /* r'_{-1}: m_0 with a sensor, 0 feedforward only */
+            S->r_followed = start;
+            S->r_started = 1;
+        }
+        if (r > S->r_followed + P->slew_step) {
+            r = S->r_followed + P->slew_step;
+        } else if (r < S->r_followed - P->slew_step) {
+            r = S->r_followed - P->slew_step;
+        }
+        S->r_followed = r;
+    }
+    return r;
+}
+
 static void filter_reset(piezo_controller_filter_state_t *S)
 {
     size_t i;
@@ -295,6 +319,8 @@ void piezo_controller_reset(piezo_controller_state_t *s)
         for (i = 0; i < PIEZO_CONTROLLER_MAX_FORWARD_OPERATORS; ++i) {
             s->axis[a].pf[i] = i < params[a].n_forward ? params[a].forward_initial_state[i] : 0.0;
         }
+        s->axis[a].r_followed = 0.0;
+        s->axis[a].r_started = 0;
         for (i = 0; i < N_AXES; ++i) {
             filter_reset(&s->axis[a].q[i]);
             filter_reset(&s->axis[a].g[i]);
@@ -323,13 +349,13 @@ void piezo_controller_step_axes(piezo_controller_state_t *s, const double r[N_AX
                 yhat += g[a][o];
             }
         }
-        e[a] = r[a] - (m[a] - yhat);
+        e[a] = followed_reference(P, S, r[a], m[a]) - (m[a] - yhat);
     }
 #else
     /* feedforward only: no sensor, lines 1-3 skipped */
     (void)m;
     for (a = 0; a < N_AXES; ++a) {
-        e[a] = r[a];
+        e[a] = followed_reference(&params[a], &s->axis[a], r[a], 0.0);
     }
 #endif
     /* 4.-5. v (own IMC controller, then every cross one) and the voltage of every axis */

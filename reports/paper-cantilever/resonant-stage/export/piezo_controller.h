@@ -3,7 +3,7 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     3f2ddfbc0d7ef6a0357af6e1ae6c594290601f9c3b9bbb3e9da67341c64c756b
+ *     787de010506d2eb0b961c27c3922d0a246fca215a671e4172e4a4f217cf0957c
  * Sample time: 0.0001 s; call piezo_controller_step_axes once per sample.
  * Arithmetic: double.
  * Axes (index: name, operators, IMC controller order, internal model order, cross terms from):
@@ -21,6 +21,9 @@
  *      u_k = clip(offset + sum_i weight_i * p_i, u_min, u_max);
  *   6. apply u_k, held until sample k+1.
  * Version 3, feedback false (PIEZO_CONTROLLER_FEEDBACK 0): no sensor, lines 1-3 skipped, e_k = r_k.
+ * Version 3, an axis with a reference slew rate rho (slew_step = rho T > 0): where r_k is read, the
+ *   followed reference r'_k = r'_{k-1} + clip(r_k - r'_{k-1}, -rho T, rho T) is read, from
+ *   r'_{-1} = m_0 (the first sensor reading; 0 with feedback false).
  * Version 3, an axis with a forward model (the hysteresis model the compensator inverts): every
  *   internal model fed by the axis takes w_k = forward(u_k) of the applied, clipped u_k instead of
  *   v_k, and when u_k was clipped the compensator's operators move with w_k instead of v_k.
@@ -43,7 +46,7 @@ extern "C" {
 typedef double piezo_controller_real_t;
 
 #define PIEZO_CONTROLLER_SAMPLE_TIME_S 0.0001
-#define PIEZO_CONTROLLER_SHA256 "3f2ddfbc0d7ef6a0357af6e1ae6c594290601f9c3b9bbb3e9da67341c64c756b"   /* of the normalised CONTROLLER.json */
+#define PIEZO_CONTROLLER_SHA256 "787de010506d2eb0b961c27c3922d0a246fca215a671e4172e4a4f217cf0957c"   /* of the normalised CONTROLLER.json */
 #define PIEZO_CONTROLLER_GENERATOR "piezo-ident 0.1.0"
 #define PIEZO_CONTROLLER_USES_FLOAT 0
 
@@ -73,6 +76,8 @@ typedef struct {
 typedef struct {
     double p[PIEZO_CONTROLLER_MAX_OPERATORS];                /* play-operator states p_i after the last sample */
     double pf[PIEZO_CONTROLLER_MAX_FORWARD_OPERATORS];       /* version 3: the forward model's play states */
+    double r_followed;                                       /* version 3: r'_{k-1} (reference slew) */
+    int r_started;                                           /* 0 until the first sample after a reset */
     piezo_controller_filter_state_t q[PIEZO_CONTROLLER_N_AXES]; /* IMC controllers (own at the axis's index) */
     piezo_controller_filter_state_t g[PIEZO_CONTROLLER_N_AXES]; /* internal models (own at the axis's index) */
 } piezo_controller_axis_state_t;
