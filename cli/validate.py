@@ -26,6 +26,22 @@ def _steps(values, axes) -> dict | None:
     return out
 
 
+def _write_scans(controller, model, kind, frequency_hz, amplitude_um, folder, resample) -> list:
+    """``--scan-out``: one prefiltered period per axis into ``folder``, written together (all or none)."""
+    from piezo_ident.io.files import write_files_atomic
+    from piezo_ident.simulate.tracking import prefiltered_scans, scan_file_text
+    from piezo_ident.simulate.validate import build_plant
+
+    plant = build_plant(model, float(controller.sample_time_s), resample=resample, axes=tuple(controller.axes))
+    scans = prefiltered_scans(controller, plant, kind, frequency_hz, amplitude_um)
+    files = {f"scan_{ax}.csv": scan_file_text(ax, sc) for ax, sc in scans.items()}
+    write_files_atomic(files, folder)
+    from pathlib import Path
+
+    return [{"axis": ax, "path": str(Path(folder) / f"scan_{ax}.csv"), "frequency_hz": sc["frequency_hz"]}
+            for ax, sc in scans.items()]
+
+
 @click.command("validate", cls=PiezoCommand)
 @click.argument("controller_path", metavar="CONTROLLER.json", type=click.Path(dir_okay=False))
 @click.option("--model", "model_path", required=True, metavar="MODEL.json", type=click.Path(dir_okay=False),
@@ -52,9 +68,13 @@ def _steps(values, axes) -> dict | None:
               help="Frequency of --scan in Hz.")
 @click.option("--amplitude", "amplitude_um", type=float, default=None, metavar="A",
               help="Amplitude of --scan in µm about rest (default: 40 % of each axis's range, a scan over 80 %).")
+@click.option("--scan-out", "scan_dir", default=None, metavar="DIR", type=click.Path(file_okay=False),
+              callback=writable_folder,
+              help="With --scan: write DIR/scan_<axis>.csv per axis, one period of the scan prefiltered for the "
+                   "loop (columns t, r_<axis> to play period after period, scan_<axis>).")
 @json_option
 def validate(controller_path, model_path, report_dir, seed, settling_time_s, settling_band, resample,
-             steps, reference_path, scan, frequency_hz, amplitude_um, as_json) -> None:
+             steps, reference_path, scan, frequency_hz, amplitude_um, scan_dir, as_json) -> None:
     """Simulate the closed loop on the coupled nonlinear plant and report the metrics.
 
     Runs the paper's experiments (section IV-D): a 23 µm step on y, an 11 µm
@@ -76,6 +96,8 @@ def validate(controller_path, model_path, report_dir, seed, settling_time_s, set
         raise click.UsageError("--frequency and --amplitude go with --scan triangle|sine")
     if scan is not None and frequency_hz is None:
         raise click.UsageError("--scan needs --frequency F (Hz)")
+    if scan_dir is not None and scan is None:
+        raise click.UsageError("--scan-out goes with --scan triangle|sine --frequency F")
     scan_spec = None if scan is None else {"kind": scan, "frequency_hz": frequency_hz, "amplitude_um": amplitude_um}
     reference = None
     if reference_path is not None:
@@ -86,6 +108,8 @@ def validate(controller_path, model_path, report_dir, seed, settling_time_s, set
                                  settling_band=settling_band, resample=resample, steps_um=steps_um,
                                  reference=reference, scan=scan_spec)
     summary = result.to_dict()
+    if scan_dir is not None:
+        summary["scan_files"] = _write_scans(controller, model, scan, frequency_hz, amplitude_um, scan_dir, resample)
     if report_dir is not None:
         from piezo_ident.report.validation import write_validation_report
 
@@ -106,6 +130,9 @@ def validate(controller_path, model_path, report_dir, seed, settling_time_s, set
         lines += [f"  - {r}" for r in result.reasons]
         if report_dir is not None:
             lines.append(f"report: {summary['report']['markdown']}")
+        for f in summary.get("scan_files", []):
+            lines.append(f"wrote {f['path']} (one period, {f['frequency_hz']:.6g} Hz: play r_{f['axis']} as the "
+                         f"loop's reference)")
         say("\n".join(lines))
     if not result.passed:
         raise SystemExit(1)

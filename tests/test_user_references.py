@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -202,3 +203,33 @@ def test_a_reference_faster_than_the_slew_limit_is_said():
         warn_if_slew_limited(ctrl, {"y": fast}, "the scan")
     assert len(said) == 1 and issubclass(said[0].category, PiezoIdentWarning)
     assert "2 µm/ms" in str(said[0].message) and "1 µm/ms" in str(said[0].message)
+
+
+def test_validate_scan_out_writes_one_prefiltered_period_per_axis(tmp_path):
+    import pandas as pd
+    from click.testing import CliRunner
+
+    from piezo_ident.cli.main import main
+    from piezo_ident.control.controller import load_controller
+    from piezo_ident.control.prefilter import periodic_prefilter
+
+    rep = Path(__file__).resolve().parents[1] / "reports" / "paper-cantilever"
+    ctrl, model = rep / "controller.json", rep / "model.json"
+    out = tmp_path / "scans"
+    res = CliRunner().invoke(main, ["validate", str(ctrl), "--model", str(model), "--scan", "triangle",
+                                    "--frequency", "25", "--amplitude", "10", "--scan-out", str(out), "--json"])
+    assert res.exit_code in (0, 1), res.output
+    summary = json.loads(res.output)
+    controller = load_controller(ctrl)
+    assert sorted(f["axis"] for f in summary["scan_files"]) == sorted(controller.axes)
+    for f in summary["scan_files"]:
+        ax = f["axis"]
+        table = pd.read_csv(f["path"])
+        assert list(table.columns) == ["t", f"r_{ax}", f"scan_{ax}"]
+        n = len(table)
+        assert n == round(1 / (25 * controller.sample_time_s))            # one period, whole samples
+        assert table[f"scan_{ax}"].abs().max() == pytest.approx(10.0, rel=1e-3)
+        expect = periodic_prefilter(controller, ax, table[f"scan_{ax}"].to_numpy(), n)
+        np.testing.assert_allclose(table[f"r_{ax}"], expect, atol=1e-6)   # printed to 9 digits
+    res = CliRunner().invoke(main, ["validate", str(ctrl), "--model", str(model), "--scan-out", str(out)])
+    assert res.exit_code == 2 and "--scan-out goes with --scan" in res.output

@@ -297,3 +297,41 @@ def without_compensator(controller, plant):
             changes["forward"] = PIModel(radii=[0.0], weights=[gain_um_per_v], offset=-u_op * gain_um_per_v)
         axes[ax] = replace(c, **changes)
     return replace(controller, axes=axes)
+
+
+def prefiltered_scans(controller, plant, kind: str, frequency_hz: float, amplitude_um: float | None = None,
+                      axes=None) -> dict:
+    """One period of a scan per axis, prefiltered for the loop: what a scan generator plays as ``r_k``.
+
+    Per axis of ``axes`` (default every axis of the controller): the scan of ``kind`` about rest (amplitude
+    ``amplitude_um``, default 40 % of the axis's range: a scan over 80 %), one period rounded to whole
+    samples, and the reference whose nominal closed-loop response is that scan
+    (:func:`piezo_ident.control.prefilter.periodic_prefilter`; repeat it period after period).
+
+    Returns
+    -------
+    dict
+        ``{axis: {"t": (n,), "scan": (n,), "reference": (n,), "frequency_hz": the period's frequency}}``, µm
+        from rest and s.
+    """
+    from piezo_ident.control.prefilter import periodic_prefilter
+
+    ts = float(controller.sample_time_s)
+    out = {}
+    for ax in (axes or list(controller.axes)):
+        if ax not in controller.axes:
+            raise InputError(f"the scan names axis {ax}, which the controller does not have "
+                             f"(its axes: {', '.join(controller.axes)})")
+        amp = float(amplitude_um) if amplitude_um else 0.4 * span_um(plant, ax)
+        wave = scan_wave(kind, frequency_hz, amp, ts, periods=1)
+        ref = periodic_prefilter(controller, ax, wave, wave.size)
+        out[ax] = {"t": np.arange(wave.size) * ts, "scan": wave, "reference": ref,
+                   "frequency_hz": 1.0 / (wave.size * ts)}
+    return out
+
+
+def scan_file_text(axis: str, scan: dict) -> str:
+    """A :func:`prefiltered_scans` entry as CSV: ``t`` (s), ``r_<axis>`` (µm from rest, to play), ``scan_<axis>``."""
+    rows = [f"t,r_{axis},scan_{axis}"]
+    rows += [f"{t:.9g},{r:.9g},{s:.9g}" for t, r, s in zip(scan["t"], scan["reference"], scan["scan"])]
+    return "\n".join(rows) + "\n"
