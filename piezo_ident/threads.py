@@ -5,21 +5,19 @@ thousand rows by 15-30 columns, 2-60 ms of work each): a threaded BLAS splits ea
 then waits on its threads, which on a busy machine makes every call 10-100x slower (measured: ``fit_plan`` on
 the demo's plan, 115 s of CPU with OpenBLAS's default of one thread per core on a loaded 2-core machine,
 15.5 s with one).  The command-line interface sets ``OPENBLAS_NUM_THREADS=1`` before numpy is imported; a
-user calling the library from Python gets the same through :func:`single_threaded_blas`, which limits the
+user calling the library from Python gets the same: each fit and design runs inside :func:`one_blas_thread` (a
+``with`` block in its body, not a decorator: warnings keep pointing at the caller's line), which limits the
 BLAS libraries loaded in the process (``threadpoolctl``) for the duration of the call and restores the
 previous setting afterwards (scipy is imported first: it brings its own OpenBLAS, and only libraries already
-loaded can be limited).  BLAS thread counts are per process: another thread of the user's program that
-calls BLAS meanwhile is limited too.  The results do not depend on the number of threads beyond rounding.
+loaded can be limited).  How a limit set in one Python thread reaches the others depends on the BLAS
+library (:func:`one_blas_thread`).  The results do not depend on the number of threads beyond rounding.
 """
 
 from __future__ import annotations
 
-import functools
 import threading
 from contextlib import contextmanager
-from typing import Callable, Iterator, TypeVar
-
-F = TypeVar("F", bound=Callable)
+from typing import Iterator
 
 _DEPTH = threading.local()
 
@@ -51,14 +49,3 @@ def one_blas_thread() -> Iterator[None]:
             yield
     finally:
         _DEPTH.n = 0
-
-
-def single_threaded_blas(function: F) -> F:
-    """Decorator: ``function`` runs inside :func:`one_blas_thread`."""
-
-    @functools.wraps(function)
-    def wrapper(*args, **kwargs):
-        with one_blas_thread():
-            return function(*args, **kwargs)
-
-    return wrapper  # type: ignore[return-value]

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from piezo_ident.threads import one_blas_thread, single_threaded_blas
+from piezo_ident.threads import one_blas_thread
 
 
 def _blas_threads() -> list[int]:
@@ -26,41 +27,73 @@ def test_one_thread_inside_and_the_callers_limit_back_after():
         assert _blas_threads() == before
 
 
-def test_decorated_function_sees_one_thread_and_restores_on_error():
-    seen = []
+def test_a_block_left_by_an_exception_restores_the_callers_limit():
+    import scipy.linalg
 
-    @single_threaded_blas
-    def fit(fail: bool):
-        seen.append(_blas_threads())
-        if fail:
-            raise ValueError("bad input")
-        return 7
-
+    scipy.linalg.qr(np.eye(3))
     with threadpool_limits(limits=2, user_api="blas"):
         before = _blas_threads()
-        assert fit(False) == 7
         try:
-            fit(True)
+            with one_blas_thread():
+                assert all(n == 1 for n in _blas_threads())
+                raise ValueError("bad input")
         except ValueError:
             pass
         assert _blas_threads() == before
-    assert all(all(n == 1 for n in row) for row in seen)
-    assert fit.__name__ == "fit"
 
 
-def test_the_library_fits_run_single_threaded():
-    from piezo_ident.control.imc.synthesis import synthesize_controller
-    from piezo_ident.identify.dynamics.broadband import fit_broadband
-    from piezo_ident.identify.dynamics.frequency import fit_frequency_response
-    from piezo_ident.identify.dynamics.miso import fit_miso
-    from piezo_ident.identify.dynamics.result import fit_step_dynamics
-    from piezo_ident.identify.dynamics.stepfit import StepFit
-    from piezo_ident.identify.fit_all import fit_plan
-    from piezo_ident.identify.hysteresis.pifit import PIFit, fit_hysteresis
+CALLS = [
+    ("piezo_ident.control.imc.synthesis", "synthesize_controller", lambda f: f({}, 0.02)),
+    ("piezo_ident.identify.dynamics.broadband", "fit_broadband", lambda f: f([1.0], [1.0], 1e-4)),
+    ("piezo_ident.identify.dynamics.frequency", "fit_frequency_response", lambda f: f([1.0], [1.0])),
+    ("piezo_ident.identify.dynamics.miso", "fit_miso", lambda f: f([], "y", 1e-4)),
+    ("piezo_ident.identify.dynamics.result", "fit_step_dynamics", lambda f: f(None)),
+    ("piezo_ident.identify.dynamics.stepfit", "StepFit", lambda f: f().fit(None)),
+    ("piezo_ident.identify.fit_all", "fit_plan", lambda f: f("/nonexistent-plan", "/nonexistent/model.json")),
+    ("piezo_ident.identify.hysteresis.pifit", "PIFit", lambda f: f().fit([1.0], [1.0], 1e-4)),
+    ("piezo_ident.identify.hysteresis.pifit", "fit_hysteresis", lambda f: f([1.0], [1.0], 1e-4)),
+]
 
-    for function in (synthesize_controller, fit_broadband, fit_frequency_response, fit_miso, fit_step_dynamics,
-                     StepFit.fit, fit_plan, PIFit.fit, fit_hysteresis):
-        assert getattr(function, "__wrapped__", None) is not None, function.__qualname__
+
+@pytest.mark.parametrize("module,name,call", CALLS, ids=[f"{m.rsplit('.', 1)[1]}.{n}" for m, n, _ in CALLS])
+def test_every_fit_and_design_runs_in_one_blas_thread(monkeypatch, module, name, call):
+    # each runs its whole body inside the block, so even a call refused at once enters it
+    import importlib
+    from contextlib import contextmanager
+
+    mod = importlib.import_module(module)
+    entered = []
+
+    @contextmanager
+    def recording():
+        entered.append(True)
+        yield
+
+    monkeypatch.setattr(mod, "one_blas_thread", recording)
+    try:
+        call(getattr(mod, name))
+    except Exception:
+        pass
+    assert entered, f"{module}.{name} did not enter one_blas_thread"
+
+
+def test_a_fit_warning_points_at_the_callers_line():
+    import warnings
+
+    from piezo_ident.errors import PiezoIdentWarning
+    from piezo_ident.identify.dynamics import StepFit
+
+    rng = np.random.default_rng(0)
+    u = np.r_[np.zeros(300), np.full(700, 0.05)]          # a step far too small for its noise: warned
+    y = 3.0 * u + rng.normal(0, 0.02, u.size)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        try:
+            StepFit(n_zeros=0, n_poles=1).fit((u, y, 2e-4))
+        except Exception:
+            pass
+    ours = [w for w in said if issubclass(w.category, PiezoIdentWarning)]
+    assert ours and all(w.filename == __file__ for w in ours), [w.filename for w in ours]
 
 
 def test_scipys_blas_is_limited_even_when_first_loaded_inside():

@@ -45,7 +45,7 @@ import numpy as np
 
 from piezo_ident.errors import FitError, InputError, ModelError, PiezoIdentWarning
 from piezo_ident.io.plan import Plan
-from piezo_ident.threads import single_threaded_blas
+from piezo_ident.threads import one_blas_thread
 
 DIRECT_OPERATORS = 15
 CROSS_OPERATORS = 7
@@ -167,7 +167,6 @@ class PlanFit:
         return plan_fit_table(self)
 
 
-@single_threaded_blas
 def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
              progress: Callable[[str], None] | None = None, workers: int | None = None,
              trust_units: bool = False) -> PlanFit:
@@ -209,63 +208,64 @@ def fit_plan(plan_dir: str | os.PathLike, model_path: str | os.PathLike, *,
     Paper section II-B (the characterisation), IV-B (dynamics, eq. 7-8), III (hysteresis, eq. 2), eq. 6
     (coupling); docs/file-formats.md, the experiment plan.
     """
-    from piezo_ident.io.files import write_json_atomic
-    from piezo_ident.io.modelfile import check_model, load_model, new_model
-    from piezo_ident.io.plan import load_experiment, read_plan
+    with one_blas_thread():
+        from piezo_ident.io.files import write_json_atomic
+        from piezo_ident.io.modelfile import check_model, load_model, new_model
+        from piezo_ident.io.plan import load_experiment, read_plan
 
-    say = progress or (lambda line: None)
-    plan_dir, model_path = Path(plan_dir), Path(model_path)
-    plan = read_plan(plan_dir)
-    if model_path.is_dir():
-        raise InputError(f"cannot write the model to {model_path}: it is a directory")
-    base = load_model(model_path) if model_path.exists() else new_model()     # a foreign file: before fitting
-    recordings, missing = {}, []
-    for exp in plan.experiments:
-        if (plan_dir / exp.file).exists():
-            recordings[exp.file] = load_experiment(plan_dir, plan, exp)
-        else:
-            missing.append(exp.file)
-    if not recordings:
-        raise InputError(f"{plan_dir} holds none of the plan's recordings ({', '.join(missing)}): play each file on "
-                         f"the rig and write the measured {', '.join(plan.inputs)} into it")
-    for name in missing:
-        say(f"missing {name}: the fits that need it are skipped")
-    files = _files(plan)
-    doc = _start(base, plan, [k for a in plan.axes for k in branch_paths(plan, a)])
-    paths = {}
-    with tempfile.TemporaryDirectory(prefix="piezo-ident-fit-all-") as tmp:
-        jobs = [_Branch(a, plan, plan_dir, Path(tmp) / f"model_{a}.json", doc, set(recordings), files,
-                        {e.file: recordings[e.file] for e in plan.experiments
-                         if e.axis == a and e.kind == "broadband" and e.file in recordings}, trust_units)
-                for a in plan.axes]
-        for fits, lines, sections in _run_branches(jobs, workers, say):
-            for line in lines:
-                say(line)
-            for pf in fits.values():
-                for w in pf.warnings:
-                    warnings.warn(w, PiezoIdentWarning, stacklevel=2)
-            paths.update(fits)
-            for (i, o), sec in sections.items():
-                if i == o:
-                    doc["axes"][o].update(sec)
-                else:
-                    doc["axes"][o].setdefault("coupling", {})[i] = sec
-    paths = {k: paths[k] for a in plan.axes for k in branch_paths(plan, a)}
-    from piezo_ident.identify.creep import fit_plan_creep
+        say = progress or (lambda line: None)
+        plan_dir, model_path = Path(plan_dir), Path(model_path)
+        plan = read_plan(plan_dir)
+        if model_path.is_dir():
+            raise InputError(f"cannot write the model to {model_path}: it is a directory")
+        base = load_model(model_path) if model_path.exists() else new_model()     # a foreign file: before fitting
+        recordings, missing = {}, []
+        for exp in plan.experiments:
+            if (plan_dir / exp.file).exists():
+                recordings[exp.file] = load_experiment(plan_dir, plan, exp)
+            else:
+                missing.append(exp.file)
+        if not recordings:
+            raise InputError(f"{plan_dir} holds none of the plan's recordings ({', '.join(missing)}): play each file on "
+                             f"the rig and write the measured {', '.join(plan.inputs)} into it")
+        for name in missing:
+            say(f"missing {name}: the fits that need it are skipped")
+        files = _files(plan)
+        doc = _start(base, plan, [k for a in plan.axes for k in branch_paths(plan, a)])
+        paths = {}
+        with tempfile.TemporaryDirectory(prefix="piezo-ident-fit-all-") as tmp:
+            jobs = [_Branch(a, plan, plan_dir, Path(tmp) / f"model_{a}.json", doc, set(recordings), files,
+                            {e.file: recordings[e.file] for e in plan.experiments
+                             if e.axis == a and e.kind == "broadband" and e.file in recordings}, trust_units)
+                    for a in plan.axes]
+            for fits, lines, sections in _run_branches(jobs, workers, say):
+                for line in lines:
+                    say(line)
+                for pf in fits.values():
+                    for w in pf.warnings:
+                        warnings.warn(w, PiezoIdentWarning, stacklevel=2)
+                paths.update(fits)
+                for (i, o), sec in sections.items():
+                    if i == o:
+                        doc["axes"][o].update(sec)
+                    else:
+                        doc["axes"][o].setdefault("coupling", {})[i] = sec
+        paths = {k: paths[k] for a in plan.axes for k in branch_paths(plan, a)}
+        from piezo_ident.identify.creep import fit_plan_creep
 
-    for line in fit_plan_creep(doc, plan, recordings):     # after every path's fast model
-        say(line)
-    doc["plan_fit"] = _record(plan, plan_dir, paths, missing)
-    for a in plan.axes:
-        if not paths[(a, a)].complete:
-            lacks = " and ".join(p for p, f in (("dynamics", paths[(a, a)].dynamics),
-                                                ("hysteresis", paths[(a, a)].hysteresis)) if f is None)
-            warnings.warn(f"the model has no {lacks} for axis {a} (see the notes above): synth-imc needs both",
-                          PiezoIdentWarning, stacklevel=2)
-    check_model(doc, str(model_path))
-    write_json_atomic(model_path, doc)
-    return PlanFit(plan_dir=plan_dir, model_path=model_path, plan=plan, model=doc, paths=paths,
-                   recordings=recordings, missing=missing)
+        for line in fit_plan_creep(doc, plan, recordings):     # after every path's fast model
+            say(line)
+        doc["plan_fit"] = _record(plan, plan_dir, paths, missing)
+        for a in plan.axes:
+            if not paths[(a, a)].complete:
+                lacks = " and ".join(p for p, f in (("dynamics", paths[(a, a)].dynamics),
+                                                    ("hysteresis", paths[(a, a)].hysteresis)) if f is None)
+                warnings.warn(f"the model has no {lacks} for axis {a} (see the notes above): synth-imc needs both",
+                              PiezoIdentWarning, stacklevel=2)
+        check_model(doc, str(model_path))
+        write_json_atomic(model_path, doc)
+        return PlanFit(plan_dir=plan_dir, model_path=model_path, plan=plan, model=doc, paths=paths,
+                       recordings=recordings, missing=missing)
 
 
 def _files(plan: Plan) -> dict:

@@ -50,7 +50,7 @@ from piezo_ident.identify.dynamics.order_search import BIC_TIE, Candidate, bic, 
 from piezo_ident.identify.dynamics.rational import (covariance, format_root, least_squares_qr, levenberg_marquardt,
                                                     root_uncertainty)
 from piezo_ident.identify.dynamics.numdiff import forward_points, step_size
-from piezo_ident.threads import single_threaded_blas
+from piezo_ident.threads import one_blas_thread
 
 #: input spectrum lines count down to this fraction of the strongest bin's power (60 dB)
 LINE_THRESHOLD = 1e-6
@@ -105,7 +105,6 @@ def excitation_lines(input_v, sample_time_s: float) -> int:
     return lines
 
 
-@single_threaded_blas
 def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | None = None,
                   n_poles: int | None = None, max_poles: int = FRF_MAX_POLES,
                   max_delay_s: float | None = None) -> DynamicsEstimate:
@@ -148,51 +147,52 @@ def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | No
     ----------
     Paper eq. 6-8 (the form of D(s)); docs/realtime-loop.md (the sensor convention).
     """
-    u, y, ts = _validate(input_v, output_um, sample_time_s)
-    lines = excitation_lines(u, ts)
-    need = None if n_zeros is None or n_poles is None else n_zeros + n_poles + 2
-    if need is not None and 2 * lines < need:
-        raise InputError(
-            f"the input is not rich enough for {n_zeros} zeros and {n_poles} poles: their {need} parameters (with "
-            f"the static gain and the delay) need at least {int(np.ceil(need / 2))} distinct excited frequencies "
-            f"(persistent excitation of order {need}), but the input excites {lines} (lines within 60 dB of its "
-            "strongest); use a chirp, multisine or PRBS, or fewer poles")
-    if need is None and 2 * lines < 3:
-        raise InputError(f"the input excites {lines} frequency line{'s' if lines != 1 else ''} (within 60 dB of its "
-                         "strongest): not rich enough for even one pole with its gain and delay (3 parameters need "
-                         "2 lines); use a chirp, multisine or PRBS")
-    max_poles = int(min(max_poles, 2 * lines - 2))
-    rec = _Record(u, y, ts, lines)
-    if need is not None and need + n_poles + 1 > rec.n / SAMPLES_PER_PARAMETER:
-        raise FitError(f"{rec.n} samples cannot carry {n_zeros} zeros and {n_poles} poles: with the initial state "
-                       f"and the offset that is {need + n_poles + 1} parameters, at least {SAMPLES_PER_PARAMETER} "
-                       "samples each")
-    if max_delay_s is None:
-        max_delay_s = 20.0 * ts
-    data, coh, averages = start_data(rec, max_delay_s)
-    # the delay cannot exceed the record's own dead time (a poorly excited top decade can hide the delay's
-    # phase, and extra real poles then pass for a delay): the start's grid stops one sample beyond it
-    dead = rec.dead_time_s(max_delay_s)
-    data.delay_grid = data.delay_grid[data.delay_grid <= dead + 1.0001 * ts]
-    starter = StartFitter(data, coh, averages, max_delay_s)
-    oe = _OutputError(rec, max_delay_s, data.pole_range())
-    if need is not None:
-        start = starter(n_zeros, n_poles)
-        if start.error is not None:
-            raise FitError(f"no start for {n_zeros} zeros and {n_poles} poles from the record's frequency response "
-                           f"({start.error})")
-        best = oe(start)
-        if best.error is not None:
-            raise FitError(best.error)
-        return oe.estimate(best, [best])
-    chosen = starter.choose(max_poles)
-    cands = _search_time_domain(oe, starter, chosen, max_poles=max_poles)
-    best = choose_candidate(cands)
-    if not best.payload[1].converged:             # the search's iterations were not enough: on to convergence
-        again = oe.resume(best)
-        cands = [again if c is best else c for c in cands]
-        best = again
-    return oe.estimate(best, cands)
+    with one_blas_thread():
+        u, y, ts = _validate(input_v, output_um, sample_time_s)
+        lines = excitation_lines(u, ts)
+        need = None if n_zeros is None or n_poles is None else n_zeros + n_poles + 2
+        if need is not None and 2 * lines < need:
+            raise InputError(
+                f"the input is not rich enough for {n_zeros} zeros and {n_poles} poles: their {need} parameters (with "
+                f"the static gain and the delay) need at least {int(np.ceil(need / 2))} distinct excited frequencies "
+                f"(persistent excitation of order {need}), but the input excites {lines} (lines within 60 dB of its "
+                "strongest); use a chirp, multisine or PRBS, or fewer poles")
+        if need is None and 2 * lines < 3:
+            raise InputError(f"the input excites {lines} frequency line{'s' if lines != 1 else ''} (within 60 dB of its "
+                             "strongest): not rich enough for even one pole with its gain and delay (3 parameters need "
+                             "2 lines); use a chirp, multisine or PRBS")
+        max_poles = int(min(max_poles, 2 * lines - 2))
+        rec = _Record(u, y, ts, lines)
+        if need is not None and need + n_poles + 1 > rec.n / SAMPLES_PER_PARAMETER:
+            raise FitError(f"{rec.n} samples cannot carry {n_zeros} zeros and {n_poles} poles: with the initial state "
+                           f"and the offset that is {need + n_poles + 1} parameters, at least {SAMPLES_PER_PARAMETER} "
+                           "samples each")
+        if max_delay_s is None:
+            max_delay_s = 20.0 * ts
+        data, coh, averages = start_data(rec, max_delay_s)
+        # the delay cannot exceed the record's own dead time (a poorly excited top decade can hide the delay's
+        # phase, and extra real poles then pass for a delay): the start's grid stops one sample beyond it
+        dead = rec.dead_time_s(max_delay_s)
+        data.delay_grid = data.delay_grid[data.delay_grid <= dead + 1.0001 * ts]
+        starter = StartFitter(data, coh, averages, max_delay_s)
+        oe = _OutputError(rec, max_delay_s, data.pole_range())
+        if need is not None:
+            start = starter(n_zeros, n_poles)
+            if start.error is not None:
+                raise FitError(f"no start for {n_zeros} zeros and {n_poles} poles from the record's frequency response "
+                               f"({start.error})")
+            best = oe(start)
+            if best.error is not None:
+                raise FitError(best.error)
+            return oe.estimate(best, [best])
+        chosen = starter.choose(max_poles)
+        cands = _search_time_domain(oe, starter, chosen, max_poles=max_poles)
+        best = choose_candidate(cands)
+        if not best.payload[1].converged:             # the search's iterations were not enough: on to convergence
+            again = oe.resume(best)
+            cands = [again if c is best else c for c in cands]
+            best = again
+        return oe.estimate(best, cands)
 
 
 def _search_time_domain(oe, starter, chosen: Candidate, *, max_poles: int, patience: int = 1) -> list:

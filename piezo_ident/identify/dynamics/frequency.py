@@ -43,7 +43,7 @@ from piezo_ident.identify.dynamics.rational import (RationalForm, continuous_res
                                                     least_squares_qr, levenberg_marquardt, root_uncertainty,
                                                     sampled_response)
 from piezo_ident.identify.dynamics.sampled import sampled_ratios
-from piezo_ident.threads import single_threaded_blas
+from piezo_ident.threads import one_blas_thread
 
 #: candidate orders go up to this many poles by default
 MAX_POLES = 8
@@ -61,7 +61,6 @@ POLE_BAND_FACTOR = 10.0
 MAX_POLE_TIMES_TS = 4.0
 
 
-@single_threaded_blas
 def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: int | None = None,
                            n_poles: int | None = None, max_poles: int | None = None,
                            sample_time_s: float | None = None, sampled: bool = False,
@@ -119,47 +118,48 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
     ----------
     Paper eq. 6-8 (the form of D(s)); docs/file-formats.md, MODEL.json (``static_gain``, ``delay_s``).
     """
-    from piezo_ident.identify.dynamics.frf_refine import fit_frf
-    from piezo_ident.identify.dynamics.frf_search import FRF_MAX_POLES, band_mask, check_weighting
+    with one_blas_thread():
+        from piezo_ident.identify.dynamics.frf_refine import fit_frf
+        from piezo_ident.identify.dynamics.frf_search import FRF_MAX_POLES, band_mask, check_weighting
 
-    from piezo_ident.identify.dynamics.frf_checks import check_fitted_frf, check_phase_convention
+        from piezo_ident.identify.dynamics.frf_checks import check_fitted_frf, check_phase_convention
 
-    _FrfData.build(frequency_hz, response, coherence, sample_time_s, sampled, max_delay_s)   # checks all points
-    if check_convention:
-        check_phase_convention(frequency_hz, response)
-    _check_orders(n_zeros, n_poles)
-    weighting = check_weighting(weighting, coherence is not None)
-    f = np.asarray(frequency_hz, dtype=float).ravel()
-    h = np.asarray(response, dtype=complex).ravel()
-    keep = band_mask(f, band_hz)
-    coh = None if coherence is None else np.asarray(coherence, dtype=float).ravel()[keep]
-    data = _FrfData.build(f[keep], h[keep], coh, sample_time_s, sampled, max_delay_s)
-    if weighting == "relative" and coh is not None:
-        data.weight = np.ones(data.omega.size)
-    max_poles = FRF_MAX_POLES if max_poles is None else int(max_poles)
-    if n_zeros is not None and n_poles is not None and n_zeros + n_poles + 2 > data.max_parameters():
-        raise FitError(f"{data.omega.size} points cannot carry {n_zeros} zeros and {n_poles} poles: "
-                       f"{n_zeros + n_poles + 2} parameters need at least "
-                       f"{POINTS_PER_PARAMETER * (n_zeros + n_poles + 2)} points")
-    if sampled:
-        # the vector-fitting search works in s, where a response near the Nyquist frequency is not rational:
-        # a response of the sampled rig keeps the grid-of-delays search on the exact ZOH model (up to 8 poles)
-        if weighting == "absolute":
-            raise InputError("a response measured on the sampled rig is fitted with relative or coherence "
-                             "weighting, not absolute")
-        fitter, chosen, tried = search_frf_orders(data, n_zeros, n_poles, min(max_poles, MAX_POLES)
-                                                  if n_poles is None else n_poles)
-        est = fitter.estimate(chosen, tried)
-        est.metrics.update(in_band_error=est.metrics["relative_error_rms"], weighting=weighting,
-                           band_asked_hz=None if band_hz is None else [float(v) for v in band_hz])
-    else:
-        est = fit_frf(data, n_zeros=n_zeros, n_poles=n_poles, max_poles=max(max_poles, n_poles or 0),
-                      weighting=weighting, band_hz=band_hz, order_fitter=_OrderFitter, full=(2 * np.pi * f, h),
-                      averages=averages,
-                      coherence=coh)
-    check_fitted_frf(est, forced=n_zeros is not None and n_poles is not None, sampled=bool(sampled),
-                     top_hz=float(f[keep][-1]))
-    return est
+        _FrfData.build(frequency_hz, response, coherence, sample_time_s, sampled, max_delay_s)   # checks all points
+        if check_convention:
+            check_phase_convention(frequency_hz, response)
+        _check_orders(n_zeros, n_poles)
+        weighting = check_weighting(weighting, coherence is not None)
+        f = np.asarray(frequency_hz, dtype=float).ravel()
+        h = np.asarray(response, dtype=complex).ravel()
+        keep = band_mask(f, band_hz)
+        coh = None if coherence is None else np.asarray(coherence, dtype=float).ravel()[keep]
+        data = _FrfData.build(f[keep], h[keep], coh, sample_time_s, sampled, max_delay_s)
+        if weighting == "relative" and coh is not None:
+            data.weight = np.ones(data.omega.size)
+        max_poles = FRF_MAX_POLES if max_poles is None else int(max_poles)
+        if n_zeros is not None and n_poles is not None and n_zeros + n_poles + 2 > data.max_parameters():
+            raise FitError(f"{data.omega.size} points cannot carry {n_zeros} zeros and {n_poles} poles: "
+                           f"{n_zeros + n_poles + 2} parameters need at least "
+                           f"{POINTS_PER_PARAMETER * (n_zeros + n_poles + 2)} points")
+        if sampled:
+            # the vector-fitting search works in s, where a response near the Nyquist frequency is not rational:
+            # a response of the sampled rig keeps the grid-of-delays search on the exact ZOH model (up to 8 poles)
+            if weighting == "absolute":
+                raise InputError("a response measured on the sampled rig is fitted with relative or coherence "
+                                 "weighting, not absolute")
+            fitter, chosen, tried = search_frf_orders(data, n_zeros, n_poles, min(max_poles, MAX_POLES)
+                                                      if n_poles is None else n_poles)
+            est = fitter.estimate(chosen, tried)
+            est.metrics.update(in_band_error=est.metrics["relative_error_rms"], weighting=weighting,
+                               band_asked_hz=None if band_hz is None else [float(v) for v in band_hz])
+        else:
+            est = fit_frf(data, n_zeros=n_zeros, n_poles=n_poles, max_poles=max(max_poles, n_poles or 0),
+                          weighting=weighting, band_hz=band_hz, order_fitter=_OrderFitter, full=(2 * np.pi * f, h),
+                          averages=averages,
+                          coherence=coh)
+        check_fitted_frf(est, forced=n_zeros is not None and n_poles is not None, sampled=bool(sampled),
+                         top_hz=float(f[keep][-1]))
+        return est
 
 
 def _check_orders(n_zeros, n_poles) -> None:

@@ -42,7 +42,7 @@ import numpy as np
 
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate
-from piezo_ident.threads import single_threaded_blas
+from piezo_ident.threads import one_blas_thread
 
 __all__ = ["MisoFit", "fit_miso", "fit_miso_files", "moving_inputs", "write_miso_model", "joint_fit_wanted",
            "fit_and_write_miso"]
@@ -142,7 +142,6 @@ class MisoFit:
 
 # --------------------------------------------------------------------------- the fit
 
-@single_threaded_blas
 def fit_miso(records: list, axis: str, sample_time_s: float, *, n_zeros: int | None = None,
              n_poles: int | None = None, orders: dict | None = None, skip_samples: int = 0,
              sources=()) -> MisoFit:
@@ -177,27 +176,28 @@ def fit_miso(records: list, axis: str, sample_time_s: float, *, n_zeros: int | N
         A path the frequency-response start cannot fit, or inputs so correlated that the paths cannot be
         told apart.
     """
-    from piezo_ident.identify.dynamics.rational import levenberg_marquardt
+    with one_blas_thread():
+        from piezo_ident.identify.dynamics.rational import levenberg_marquardt
 
-    inputs, data = _check_records(records, skip_samples)
-    ts = float(sample_time_s)
-    forced = {axis: (n_zeros, n_poles), **(orders or {})}
-    starts = _starts(data, inputs, ts, forced, axis)
-    forms = [s[0] for s in starts]
-    theta0 = np.concatenate([np.append(th, dly / ts) for _, th, dly, _ in starts])
-    lo = np.concatenate([np.append(b[0], 0.0) for _, _, _, b in starts])
-    hi = np.concatenate([np.append(b[1], MAX_DELAY_SAMPLES) for _, _, _, b in starts])
-    margin = 1e-9 * np.maximum(1.0, np.abs(np.where(np.isfinite(lo), lo, 0.0)))
-    inside_lo = np.where(np.isfinite(lo), lo + margin, lo)
-    inside_hi = np.where(np.isfinite(hi), hi - 1e-9 * np.maximum(1.0, np.abs(np.where(np.isfinite(hi), hi, 0.0))), hi)
-    theta0 = np.clip(theta0, inside_lo, inside_hi)
-    problem = _Problem(forms, data, ts, skip_samples, hi)
-    try:
-        res = levenberg_marquardt(problem.projected, problem.jacobian, theta0, lower=lo, upper=hi,
-                                  max_iter=MAX_ITERATIONS, ftol=FTOL)
-    except np.linalg.LinAlgError as exc:
-        raise FitError(f"the joint fit failed ({exc})") from None
-    return problem.result(res, axis, inputs, starts, tuple(str(s) for s in sources))
+        inputs, data = _check_records(records, skip_samples)
+        ts = float(sample_time_s)
+        forced = {axis: (n_zeros, n_poles), **(orders or {})}
+        starts = _starts(data, inputs, ts, forced, axis)
+        forms = [s[0] for s in starts]
+        theta0 = np.concatenate([np.append(th, dly / ts) for _, th, dly, _ in starts])
+        lo = np.concatenate([np.append(b[0], 0.0) for _, _, _, b in starts])
+        hi = np.concatenate([np.append(b[1], MAX_DELAY_SAMPLES) for _, _, _, b in starts])
+        margin = 1e-9 * np.maximum(1.0, np.abs(np.where(np.isfinite(lo), lo, 0.0)))
+        inside_lo = np.where(np.isfinite(lo), lo + margin, lo)
+        inside_hi = np.where(np.isfinite(hi), hi - 1e-9 * np.maximum(1.0, np.abs(np.where(np.isfinite(hi), hi, 0.0))), hi)
+        theta0 = np.clip(theta0, inside_lo, inside_hi)
+        problem = _Problem(forms, data, ts, skip_samples, hi)
+        try:
+            res = levenberg_marquardt(problem.projected, problem.jacobian, theta0, lower=lo, upper=hi,
+                                      max_iter=MAX_ITERATIONS, ftol=FTOL)
+        except np.linalg.LinAlgError as exc:
+            raise FitError(f"the joint fit failed ({exc})") from None
+        return problem.result(res, axis, inputs, starts, tuple(str(s) for s in sources))
 
 
 def _check_records(records, skip: int):

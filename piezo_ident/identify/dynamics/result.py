@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from piezo_ident.identify.dynamics.orders import candidates_text, choose_orders
 from piezo_ident.identify.dynamics.stepfit import StepFit
 from piezo_ident.identify.dynamics.text import fmt_root, poly_text
-from piezo_ident.threads import single_threaded_blas
+from piezo_ident.threads import one_blas_thread
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,6 @@ class DynamicsFitResult:
         return summary_text(self.fitter, self.section, verbose)
 
 
-@single_threaded_blas
 def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None = None, coupling: bool = False,
                       validate=None, delay: str = "auto") -> DynamicsFitResult:
     """Fit D(s) and K to step recordings and assemble the model-file section (the ``fit-dynamics`` command).
@@ -63,26 +62,27 @@ def fit_step_dynamics(data, *, n_zeros: int | None = None, n_poles: int | None =
     InputError, FitError
         As :meth:`StepFit.fit`.
     """
-    fitter, extra = choose_orders(data, n_zeros, n_poles, coupling, delay)
-    section = fitter.section()
-    section.update(extra, kind="step")
-    if validate is not None:
-        section["validation"] = fitter.validate(validate)
-    summary = {
-        "gain": fitter.dynamics_.gain,
-        "zeros": section["zeros"], "poles": section["poles"],
-        "static_gain": fitter.static_gain_, "static_gain_data": fitter.static_gain_data_,
-        "fit_percent": fitter.metrics_.fit_percent, "residual_rms_um": fitter.metrics_.residual_rms_um,
-        "uncertainty": section["uncertainty"], "noise_std_um": fitter.noise_std_um_,
-        "quantum_um": fitter.quantum_um_, "sample_time": fitter.sample_time_s_,
-        "n_steps": len(section["steps"]), "orders": section["orders"], "delay_s": fitter.delay_s_,
-        "kind": "step",
-    }
-    if "validation" in section:
-        summary["validation"] = {k: section["validation"][k] for k in ("fit_percent", "residual_rms_um", "static_gain")}
-    if "order_selection" in section:
-        summary["order_selection"] = section["order_selection"]
-    return DynamicsFitResult(fitter, section, summary)
+    with one_blas_thread():
+        fitter, extra = choose_orders(data, n_zeros, n_poles, coupling, delay)
+        section = fitter.section()
+        section.update(extra, kind="step")
+        if validate is not None:
+            section["validation"] = fitter.validate(validate)
+        summary = {
+            "gain": fitter.dynamics_.gain,
+            "zeros": section["zeros"], "poles": section["poles"],
+            "static_gain": fitter.static_gain_, "static_gain_data": fitter.static_gain_data_,
+            "fit_percent": fitter.metrics_.fit_percent, "residual_rms_um": fitter.metrics_.residual_rms_um,
+            "uncertainty": section["uncertainty"], "noise_std_um": fitter.noise_std_um_,
+            "quantum_um": fitter.quantum_um_, "sample_time": fitter.sample_time_s_,
+            "n_steps": len(section["steps"]), "orders": section["orders"], "delay_s": fitter.delay_s_,
+            "kind": "step",
+        }
+        if "validation" in section:
+            summary["validation"] = {k: section["validation"][k] for k in ("fit_percent", "residual_rms_um", "static_gain")}
+        if "order_selection" in section:
+            summary["order_selection"] = section["order_selection"]
+        return DynamicsFitResult(fitter, section, summary)
 
 
 def summary_text(fitter: StepFit, section: dict, verbose: bool = False) -> str:

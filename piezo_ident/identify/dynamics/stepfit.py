@@ -20,7 +20,7 @@ from piezo_ident.identify.dynamics.uncertainty import (coloured_noise_covariance
                                                        parameter_covariance, poorly_determined,
                                                        poorly_determined_warning)
 from piezo_ident.models.dynamics import Dynamics
-from piezo_ident.threads import single_threaded_blas
+from piezo_ident.threads import one_blas_thread
 
 
 class StepFit:
@@ -95,7 +95,6 @@ class StepFit:
         self.n_starts = n_starts
         self.max_nfev = max_nfev
 
-    @single_threaded_blas
     def fit(self, data, sample_time_s: float | None = None, *, starts: StartCache | None = None,
             uncertainty: bool = True) -> "StepFit":
         """Fit the model to one or several step recordings.
@@ -138,25 +137,26 @@ class StepFit:
         ``metrics_`` (fit %, residual RMS, ``n_samples``), ``noise_std_um_`` and ``predictions_``
         are over every sample of the records.
         """
-        nz, npl = int(self.n_zeros), int(self.n_poles)
-        check_orders(nz, npl)
-        prob = Problem.from_records(as_step_records(data, sample_time_s))
-        self.noise_std_baseline_um_, self.quantum_um_ = check_step_sizes(prob)
-        omega_lo, omega_hi = prob.omega_range()
-        self.dead_time_samples_ = dead = dead_time_samples(prob, self.noise_std_baseline_um_, self.quantum_um_)
-        lay = Layout(nz, npl, float(np.sqrt(omega_lo * omega_hi)), len(prob.records), prob.n_steps,
-                     max_delay_samples=float(dead) if self.fit_delay else None)
-        check_enough_samples(prob, lay)
-        lo, hi = lay.bounds(omega_lo, omega_hi)
-        lay.lo_den, lay.hi_den = lo[:npl], hi[:npl]
-        prob.set_rows(resolved_for(rough_tau_samples(prob), prob.n_steps))
-        found = estimate(prob, lay, lo, hi, omega_lo, omega_hi, n_starts=self.n_starts, max_nfev=self.max_nfev,
-                         delay_starts=np.unique(np.round(np.linspace(0.0, dead - 1.0, min(dead, 8)))), cache=starts)
-        self._finish(prob, lay, found)
-        self._pending = (prob, lay, found)
-        if uncertainty:
-            self.complete()
-        return self
+        with one_blas_thread():
+            nz, npl = int(self.n_zeros), int(self.n_poles)
+            check_orders(nz, npl)
+            prob = Problem.from_records(as_step_records(data, sample_time_s))
+            self.noise_std_baseline_um_, self.quantum_um_ = check_step_sizes(prob)
+            omega_lo, omega_hi = prob.omega_range()
+            self.dead_time_samples_ = dead = dead_time_samples(prob, self.noise_std_baseline_um_, self.quantum_um_)
+            lay = Layout(nz, npl, float(np.sqrt(omega_lo * omega_hi)), len(prob.records), prob.n_steps,
+                         max_delay_samples=float(dead) if self.fit_delay else None)
+            check_enough_samples(prob, lay)
+            lo, hi = lay.bounds(omega_lo, omega_hi)
+            lay.lo_den, lay.hi_den = lo[:npl], hi[:npl]
+            prob.set_rows(resolved_for(rough_tau_samples(prob), prob.n_steps))
+            found = estimate(prob, lay, lo, hi, omega_lo, omega_hi, n_starts=self.n_starts, max_nfev=self.max_nfev,
+                             delay_starts=np.unique(np.round(np.linspace(0.0, dead - 1.0, min(dead, 8)))), cache=starts)
+            self._finish(prob, lay, found)
+            self._pending = (prob, lay, found)
+            if uncertainty:
+                self.complete()
+            return self
 
     def complete(self) -> "StepFit":
         """The covariance and what comes from it, for a fit made with ``uncertainty=False`` (else nothing to do).

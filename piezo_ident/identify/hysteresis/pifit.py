@@ -31,7 +31,7 @@ from piezo_ident.identify.hysteresis.transients import (find_jumps, measure_tran
                                                         same_windows, settled_error, warn_transients)
 from piezo_ident.identify.hysteresis.weights import constrained_weights
 from piezo_ident.models.hysteresis import PIModel
-from piezo_ident.threads import single_threaded_blas
+from piezo_ident.threads import one_blas_thread
 
 AUTO_OPERATOR_CANDIDATES = (2, 3, 4, 6, 8, 10, 12, 15, 20)
 #: fits at most, when transients after jumps are found and left out (see :meth:`PIFit.fit`)
@@ -146,7 +146,6 @@ class PIFit:
         self.swap_passes = swap_passes
         self.max_iterations = max_iterations
 
-    @single_threaded_blas
     def fit(self, u_v, y_um, sample_time_s: float, *, recording: str = "the recording") -> "PIFit":
         """Identify the model from one recording.
 
@@ -187,49 +186,50 @@ class PIFit:
         ----------
         Paper eq. 2 (model), eq. 4-5 (the conditions that keep it invertible).
         """
-        u, y_meas, ts = check_data(u_v, y_um, sample_time_s)
-        self._validate_settings()
-        first = self._first_sample(u.size, ts)
-        check_excitation(u[first:], y_meas[first:], invertible=self.invertible,
-                         voltage_limits_v=self.voltage_limits_v)
-        filt = sensor_filter(self.dynamics, ts)
-        max_delay = self._max_delay(u.size - first, ts)
-        # A falling characteristic is fitted as the rising one of -y (the constraints of eq. 4-5 are
-        # written for it) and negated at the end; every step of the fit is odd in y.
-        falling = self.invertible and float(line_fit(u[first:], y_meas[first:])[1][0]) < 0
-        y = -y_meas if falling else y_meas
+        with one_blas_thread():
+            u, y_meas, ts = check_data(u_v, y_um, sample_time_s)
+            self._validate_settings()
+            first = self._first_sample(u.size, ts)
+            check_excitation(u[first:], y_meas[first:], invertible=self.invertible,
+                             voltage_limits_v=self.voltage_limits_v)
+            filt = sensor_filter(self.dynamics, ts)
+            max_delay = self._max_delay(u.size - first, ts)
+            # A falling characteristic is fitted as the rising one of -y (the constraints of eq. 4-5 are
+            # written for it) and negated at the end; every step of the fit is odd in y.
+            falling = self.invertible and float(line_fit(u[first:], y_meas[first:])[1][0]) < 0
+            y = -y_meas if falling else y_meas
 
-        (n, table, found, model, solver, transients), memory = _fit_passes(self, u, y, first, filt, max_delay, ts)
-        if self.delay == "auto" and self.invertible and found.delay_range is not None:
-            warn_delay_range(u[first:], ts, found.delay_samples, found.delay_range)
-        if not found.converged:
-            warnings.warn(f"the search for the operator radii stopped at its budget of {self.max_iterations} "
-                          f"evaluation{'s' if self.max_iterations != 1 else ''} before converging, so the model may fit slightly worse than it "
-                          f"could; allow more evaluations or fit fewer operators (--operators)",
-                          PiezoIdentWarning, stacklevel=2)
-        solver = dict(solver, radii_search=found.record())
-        if falling:
-            model = model.negated()
-        pred = model_output(model, u, ts, self.dynamics)
-        keep = output_mask(u.size, transients)
-        metrics = fit_metrics(u, y_meas, pred, first, found.delay_samples, self.dynamics is not None, keep)
-        warn_transients(transients, ts, dynamics_known=self.dynamics is not None,
-                        settled_um=settled_error((y_meas - pred)[first:], keep[first:]), recording=recording)
-        warn_memory(memory.window, ts, recording=recording)
-        self.model_ = model
-        self.metrics_ = metrics
-        self.delay_samples_ = found.delay_samples
-        self.delay_range_ = found.delay_range
-        self.operator_table_ = table
-        self.sample_time_s_ = ts
-        self.result_ = HysteresisFit(
-            model=model, metrics=metrics, sample_time_s=ts, dynamics_accounted=self.dynamics is not None,
-            initial_state_method=(memory.initial_state if self.start_s is None
-                                  else f"{memory.initial_state}, start-up before {self.start_s:g} s excluded"),
-            operator_table=table, settings=self.get_params(), solver=solver,
-            excluded_s=[list(t.seconds(ts)) for t in transients], memory=memory)
-        self.transients_ = transients
-        return self
+            (n, table, found, model, solver, transients), memory = _fit_passes(self, u, y, first, filt, max_delay, ts)
+            if self.delay == "auto" and self.invertible and found.delay_range is not None:
+                warn_delay_range(u[first:], ts, found.delay_samples, found.delay_range)
+            if not found.converged:
+                warnings.warn(f"the search for the operator radii stopped at its budget of {self.max_iterations} "
+                              f"evaluation{'s' if self.max_iterations != 1 else ''} before converging, so the model may fit slightly worse than it "
+                              f"could; allow more evaluations or fit fewer operators (--operators)",
+                              PiezoIdentWarning, stacklevel=2)
+            solver = dict(solver, radii_search=found.record())
+            if falling:
+                model = model.negated()
+            pred = model_output(model, u, ts, self.dynamics)
+            keep = output_mask(u.size, transients)
+            metrics = fit_metrics(u, y_meas, pred, first, found.delay_samples, self.dynamics is not None, keep)
+            warn_transients(transients, ts, dynamics_known=self.dynamics is not None,
+                            settled_um=settled_error((y_meas - pred)[first:], keep[first:]), recording=recording)
+            warn_memory(memory.window, ts, recording=recording)
+            self.model_ = model
+            self.metrics_ = metrics
+            self.delay_samples_ = found.delay_samples
+            self.delay_range_ = found.delay_range
+            self.operator_table_ = table
+            self.sample_time_s_ = ts
+            self.result_ = HysteresisFit(
+                model=model, metrics=metrics, sample_time_s=ts, dynamics_accounted=self.dynamics is not None,
+                initial_state_method=(memory.initial_state if self.start_s is None
+                                      else f"{memory.initial_state}, start-up before {self.start_s:g} s excluded"),
+                operator_table=table, settings=self.get_params(), solver=solver,
+                excluded_s=[list(t.seconds(ts)) for t in transients], memory=memory)
+            self.transients_ = transients
+            return self
 
     def evaluate(self, u_v, y_um, sample_time_s: float | None = None, start_s: float | None = None, *,
                  recording: str = "the validation recording") -> FitMetrics:
@@ -336,10 +336,10 @@ class PIFit:
         return model, solver
 
 
-@single_threaded_blas
 def fit_hysteresis(u_v, y_um, sample_time_s: float, **settings) -> HysteresisFit:
     """Fit a PI model; shorthand for ``PIFit(**settings).fit(u_v, y_um, sample_time_s).result_``."""
-    return PIFit(**settings).fit(u_v, y_um, sample_time_s).result_
+    with one_blas_thread():
+        return PIFit(**settings).fit(u_v, y_um, sample_time_s).result_
 
 
 def _fit_passes(fitter: PIFit, u, y, first, filt, max_delay, ts):
