@@ -37,6 +37,11 @@ def _prediction_text(p) -> list[str]:
                              f"{s.overshoot_pct:.2f} %" + (" (saturates)" if s.saturated else "") for s in slow)
             lines.append(head + (f"; {tail}" if tail else f" (studied: "
                                  f"{', '.join(f'{abs(s.step_um):.3g}' for s in steps)} µm)"))
+    late = [f"{ax} ({_ms(a['settling_time_s'])})" for ax, a in p.axes.items()
+            if not (a["settling_time_s"] is not None and a["settling_time_s"] <= p.limit_s)]
+    if late:
+        lines.append(f"  at the voltage limits the validation's step misses the spec on {', '.join(late)}: "
+                     f"validate on this model will say MISSED")
     return lines
 
 

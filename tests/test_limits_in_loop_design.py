@@ -129,6 +129,9 @@ def test_synth_imc_says_the_choice_and_can_keep_the_spec_filters(tmp_path):
     r = CliRunner().invoke(cli, ["synth-imc", str(mp), "--settling-time", "0.002", "-o", str(cp)])
     assert r.exit_code == 0, r.output
     assert "its reference is slew-limited to" in r.output and "--spec-filters" in r.output
+    # the 23 µm step at the limits takes about 12 ms: the text says validate will call it missed
+    assert "the validation's step misses the spec on y" in r.output and "will say MISSED" in r.output
+    assert "(as a step: behind its reference_slew of" in r.output            # the voltage line is the raw step's
     doc = json.loads(cp.read_text())
     rec = doc["design"]["at_limits"]
     assert doc["version"] == 3 and doc["axes"]["y"]["reference_slew"] == rec["y"]["reference_slew"] > 0
