@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from piezo_ident.errors import FitError, InputError
-from piezo_ident.identify.dynamics.vectfit import resonance_peaks
+from piezo_ident.identify.dynamics.vectfit import real_realisation, resonance_peaks
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
 from piezo_ident.identify.dynamics.numdiff import forward_points
 from piezo_ident.identify.dynamics.order_search import Candidate, bic, order_grid, search_orders
@@ -174,13 +174,7 @@ def _check_orders(n_zeros, n_poles) -> None:
 
 def search_frf_orders(data: "_FrfData", n_zeros, n_poles, max_poles):
     """Check the asked orders and fit them (or search them): ``(fitter, chosen, tried)``."""
-    for name, v in (("n_zeros", n_zeros), ("n_poles", n_poles)):
-        if v is not None and (int(v) != v or v < 0):
-            raise InputError(f"{name} must be a whole number >= 0, not {v}")
-    if n_poles is not None and n_poles < 1:
-        raise InputError("D(s) needs at least one pole")
-    if n_zeros is not None and n_poles is not None and n_zeros > n_poles:
-        raise InputError(f"{n_zeros} zeros and {n_poles} poles: D(s) must be proper (no more zeros than poles)")
+    _check_orders(n_zeros, n_poles)
     forced = n_zeros is not None and n_poles is not None
     limit = data.max_parameters()
     if forced and n_zeros + n_poles + 2 > limit:
@@ -354,18 +348,7 @@ def vector_fit_poles(s: np.ndarray, h: np.ndarray, weight: np.ndarray, n_poles: 
             dt = 1.0
         ct = sol[n + 1: 2 * n + 1] / dt
         # sigma(s) = 1 + ct^T (sI - A)^-1 b: its zeros are eig(A - b ct^T)
-        amat, bvec = np.zeros((n, n)), np.zeros(n)
-        k = 0
-        for p in poles:
-            if p.imag < 0:
-                continue
-            if p.imag == 0:
-                amat[k, k], bvec[k] = p.real, 1.0
-                k += 1
-            else:
-                amat[k:k + 2, k:k + 2] = [[p.real, p.imag], [-p.imag, p.real]]
-                bvec[k] = 2.0
-                k += 2
+        amat, bvec = real_realisation(poles)
         new = np.linalg.eigvals(amat - np.outer(bvec, ct))
         if not np.all(np.isfinite(new)):
             break
