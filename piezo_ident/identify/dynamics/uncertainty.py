@@ -91,11 +91,17 @@ def parameter_covariance(resid: np.ndarray, jac: np.ndarray, full_resid: np.ndar
     # more than white noise implies (drift, coloured noise) the rows' s2 grows: take the larger
     s2 = max(float(resid @ resid) / (n - p), s2_all)
     # s^2 (J^T J)^-1 with the columns scaled to unit norm (pseudo-inverse if rank-deficient)
+    inverse, scale = _scaled_normal_inverse(jac)
+    cov = s2 * inverse / np.outer(scale, scale)
+    return cov, s2_all
+
+
+def _scaled_normal_inverse(jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(pinv(J_s^T J_s), scale)`` with ``J_s = J / scale`` (columns of unit norm; pseudo-inverse if rank-deficient)."""
     scale = np.linalg.norm(jac, axis=0)
     scale[scale == 0] = 1.0
     js = jac / scale
-    cov = s2 * np.linalg.pinv(js.T @ js, rcond=1e-13, hermitian=True) / np.outer(scale, scale)
-    return cov, s2_all
+    return np.linalg.pinv(js.T @ js, rcond=1e-13, hermitian=True), scale
 
 
 def ar_noise_model(residuals: list, max_order: int = MAX_NOISE_AR_ORDER) -> tuple[np.ndarray, float]:
@@ -178,10 +184,7 @@ def coloured_noise_covariance(jac: np.ndarray, row_a: list, row_b: list, row_sli
                 g = h
             meat += g.T @ g
     meat *= s2
-    scale = np.linalg.norm(jac, axis=0)
-    scale[scale == 0] = 1.0
-    js = jac / scale
-    bread = np.linalg.pinv(js.T @ js, rcond=1e-13, hermitian=True)
+    bread, scale = _scaled_normal_inverse(jac)
     cov = bread @ (meat / np.outer(scale, scale)) @ bread
     return 0.5 * (cov + cov.T) / np.outer(scale, scale)
 
