@@ -184,6 +184,7 @@ def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | No
             best = oe(start)
             if best.error is not None:
                 raise FitError(best.error)
+            best, _ = _missed_slow_pair(oe, data, coh, best, [best], forced=True)
             return oe.estimate(best, [best])
         chosen = starter.choose(max_poles)
         cands = _search_time_domain(oe, starter, chosen, max_poles=max_poles)
@@ -192,7 +193,37 @@ def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | No
             again = oe.resume(best)
             cands = [again if c is best else c for c in cands]
             best = again
+        best, cands = _missed_slow_pair(oe, data, coh, best, cands, forced=False)
         return oe.estimate(best, cands)
+
+
+def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bool) -> tuple[Candidate, list]:
+    """``(best, cands)`` after a refit with a slow pole/zero pair (:mod:`.slow_pair`) where the fit's ratio to
+    the record's lowest lines shows one it missed: in place of its fastest real pole and zero (forced orders:
+    kept when its residual is smaller), and also added (chosen orders: kept by the criterion)."""
+    from piezo_ident.identify.dynamics.rational import continuous_response
+    from piezo_ident.identify.dynamics.slow_pair import detect_slow_pair, with_slow_pair
+
+    if best.error is not None:
+        return best, cands
+    form, res, k_unit = best.payload[:3]
+    n = form.size
+    theta, gain, delay = res.x[:n], res.x[n] * k_unit, res.x[n + 1] * oe.rec.ts
+    zeros, poles = form.roots(theta)
+    model = continuous_response(form, theta, gain, delay, data.omega)
+    pair = detect_slow_pair(data.omega, data.h, coh, model, zeros, poles)
+    if pair is None:
+        return best, cands
+    start = Candidate(best.n_zeros, best.n_poles, best.n_parameters, payload=(form, theta, gain, delay))
+    variants = [with_slow_pair(start, pair, replace=True)] + ([] if forced else [with_slow_pair(start, pair,
+                                                                                               replace=False)])
+    fitted = [c for c in (oe(v) for v in variants if v is not None) if c.error is None]
+    fitted = [c if c.payload[1].converged else oe.resume(c) for c in fitted]
+    if forced:
+        same = [c for c in fitted if c.payload[1].cost < res.cost]
+        return (min(same, key=lambda c: c.payload[1].cost), cands) if same else (best, cands)
+    cands = cands + fitted
+    return choose_candidate(cands), cands
 
 
 def _search_time_domain(oe, starter, chosen: Candidate, *, max_poles: int, patience: int = 1) -> list:
