@@ -45,7 +45,8 @@ from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
 from piezo_ident.identify.dynamics.broadband_start import StartFitter, start_data
 from piezo_ident.identify.dynamics.frf_search import FRF_MAX_POLES
-from piezo_ident.identify.dynamics.modal import free_columns, initial_state, modal_outputs, modal_terms
+from piezo_ident.identify.dynamics.modal import (free_columns, initial_state, modal_outputs, modal_terms,
+                                                 sampled_frequency_response)
 from piezo_ident.identify.dynamics.order_search import BIC_TIE, Candidate, bic, choose_candidate
 from piezo_ident.identify.dynamics.rational import (covariance, format_root, least_squares_qr, levenberg_marquardt,
                                                     root_uncertainty)
@@ -200,18 +201,20 @@ def fit_broadband(input_v, output_um, sample_time_s: float, *, n_zeros: int | No
 def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bool) -> tuple[Candidate, list]:
     """``(best, cands)`` after a refit with a slow pole/zero pair (:mod:`.slow_pair`) where the fit's ratio to
     the record's lowest lines shows one it missed: in place of its fastest real pole and zero (forced orders:
-    kept when its residual is smaller), and also added (chosen orders: kept by the criterion)."""
-    from piezo_ident.identify.dynamics.rational import continuous_response
+    kept when its residual is smaller), and also added (chosen orders: kept by the criterion).  The ratio is
+    to the model's exact response on the sampled rig (:func:`.modal.sampled_frequency_response`)."""
     from piezo_ident.identify.dynamics.slow_pair import detect_slow_pair, with_slow_pair
 
     if best.error is not None:
         return best, cands
+    ts = oe.rec.ts
     form, res, k_unit = best.payload[:3]
     n = form.size
-    theta, gain, delay = res.x[:n], res.x[n] * k_unit, res.x[n + 1] * oe.rec.ts
+    theta, gain, delay = res.x[:n], res.x[n] * k_unit, res.x[n + 1] * ts
     zeros, poles = form.roots(theta)
-    model = continuous_response(form, theta, gain, delay, data.omega)
-    pair = detect_slow_pair(data.omega, data.h, coh, model, zeros, poles)
+    model = sampled_frequency_response(zeros, poles, gain, delay, ts, data.omega)
+    h = data.h * np.exp(-0.5j * data.omega * ts)          # the start's lines, the half sample put back
+    pair = detect_slow_pair(data.omega, h, coh, model, zeros, poles)
     if pair is None:
         return best, cands
     start = Candidate(best.n_zeros, best.n_poles, best.n_parameters, payload=(form, theta, gain, delay))

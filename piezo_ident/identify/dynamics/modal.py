@@ -141,6 +141,20 @@ def initial_state(lam: np.ndarray, coef: np.ndarray) -> np.ndarray:
     return out
 
 
+def sampled_frequency_response(zeros, poles, gain: float, delay_s: float, sample_time_s: float,
+                               omega: np.ndarray) -> np.ndarray:
+    """``H(e^(j w T))`` of ``K D(s) exp(-s delay)`` sampled as :func:`modal_response` simulates it.
+
+    Each section ``s_(k+1) = lam s_k + g0 w_k + g1 w_(k-1)`` read as ``Re(c s_k)`` gives
+    ``(c (g0 + g1 / z) / (z - lam) + conj) / 2``; the direct term ``d / z``; the whole delay ``z^-m``.
+    """
+    lam, g0, g1, c, d, m = modal_terms(zeros, poles, gain, delay_s, sample_time_s)
+    z = np.exp(1j * np.asarray(omega, dtype=float) * sample_time_s)[:, None]
+    zi = 1.0 / z
+    sec = 0.5 * (c * (g0 + g1 * zi) / (z - lam) + np.conj(c) * (np.conj(g0) + np.conj(g1) * zi) / (z - np.conj(lam)))
+    return (np.sum(sec, axis=1) + d * zi[:, 0]) * zi[:, 0] ** m
+
+
 def modal_response(zeros, poles, gain: float, delay_s: float, sample_time_s: float, u) -> np.ndarray:
     """The response from rest of ``K D(s) exp(-s delay)`` (exact ZOH, sensor convention) to the samples ``u``."""
     lam, g0, g1, c, d, m = modal_terms(zeros, poles, gain, delay_s, sample_time_s)

@@ -50,7 +50,7 @@ def detect_slow_pair(omega: np.ndarray, h: np.ndarray, coherence: np.ndarray, mo
     coherence : ndarray
         Their coherence (the noise of each line relative to its response).
     model : ndarray
-        The start's model response at ``omega``.
+        The fitted model's response at ``omega`` (on the sampled rig, as ``h`` was measured).
     zeros, poles : ndarray
         The start's roots (rad/s): a pair it already has below the low lines' top is not proposed again.
     """
