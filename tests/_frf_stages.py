@@ -87,3 +87,28 @@ def matched_mode_errors(est, stage: Stage) -> list[float]:
     """Relative frequency error of the fitted mode nearest each true mode."""
     fitted = [m["frequency_hz"] for m in est.modes]
     return [min(abs(f - t) for f in fitted) / t if fitted else np.inf for t in stage.modes_hz()]
+
+
+def sampled_response(stage: Stage, f_hz, sample_time_s: float) -> np.ndarray:
+    """The stage measured on the sampled rig (ZOH input, sensor read before the new input), exactly.
+
+    From the project's state space of the sampled path (:meth:`Dynamics.sampled`: ``m_k = C x_k + D w_{k-1}``,
+    ``w_k = u_{k-m}``), ``z^-m (C (zI - A)^-1 B + D z^-1)`` solved point by point: not the fit's partial fractions.
+    """
+    dyn = Dynamics(zeros=stage.dynamics.zeros, poles=stage.dynamics.poles, delay_s=stage.delay_s)
+    path = dyn.sampled(sample_time_s)
+    z = np.exp(2j * np.pi * np.asarray(f_hz, dtype=float) * sample_time_s)
+    n = path.b.size
+    lhs = z[:, None, None] * np.eye(n)[None] - path.a[None]
+    x = np.linalg.solve(lhs, np.broadcast_to(path.b.astype(complex), (z.size, n))[..., None])[..., 0]
+    return stage.gain * z ** (-int(path.delay_samples)) * (x @ path.c + path.d / z)
+
+
+def measure_sampled(stage: Stage, rel_noise: float, seed: int, sample_time_s: float, n_points: int = 4000,
+                    f_lo: float = 1.0, top_fraction: float = 0.98) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(f_hz, g0, h)`` of :func:`measure` for the sampled rig, up to ``top_fraction`` of the Nyquist frequency."""
+    rng = np.random.default_rng(seed)
+    f = np.geomspace(f_lo, top_fraction * 0.5 / sample_time_s, n_points)
+    g0 = sampled_response(stage, f, sample_time_s)
+    e = (rng.standard_normal(n_points) + 1j * rng.standard_normal(n_points)) / np.sqrt(2)
+    return f, g0, g0 * (1 + rel_noise * e)

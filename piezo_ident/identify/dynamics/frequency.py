@@ -37,6 +37,7 @@ import numpy as np
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.vectfit import real_realisation, resonance_peaks
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
+from piezo_ident.identify.dynamics.frf_sampled import SampledModel, start_points
 from piezo_ident.identify.dynamics.numdiff import forward_points
 from piezo_ident.identify.dynamics.order_search import Candidate, bic, order_grid, search_orders
 from piezo_ident.identify.dynamics.rational import (RationalForm, continuous_response, covariance, format_root,
@@ -142,16 +143,16 @@ def fit_frequency_response(frequency_hz, response, *, coherence=None, n_zeros: i
                            f"{n_zeros + n_poles + 2} parameters need at least "
                            f"{POINTS_PER_PARAMETER * (n_zeros + n_poles + 2)} points")
         if sampled:
-            # the vector-fitting search works in s, where a response near the Nyquist frequency is not rational:
-            # a response of the sampled rig keeps the grid-of-delays search on the exact ZOH model (up to 8 poles)
-            if weighting == "absolute":
-                raise InputError("a response measured on the sampled rig is fitted with relative or coherence "
-                                 "weighting, not absolute")
-            fitter, chosen, tried = search_frf_orders(data, n_zeros, n_poles, min(max_poles, MAX_POLES)
-                                                      if n_poles is None else n_poles)
-            est = fitter.estimate(chosen, tried)
-            est.metrics.update(in_band_error=est.metrics["relative_error_rms"], weighting=weighting,
-                               band_asked_hz=None if band_hz is None else [float(v) for v in band_hz])
+            # the search in s on the points where D(s) shows through the ZOH (its distortion taken out), the
+            # refinement on the exact ZOH model over every in-band point (frf_sampled)
+            low, h_low = start_points(f[keep], h[keep], sample_time_s)
+            search = _FrfData.build(f[keep][low], h_low, None if coh is None else coh[low], sample_time_s, False,
+                                    data.max_delay_s)
+            search.cap_to_sample_time = True
+            search.weight = data.weight[low].copy()
+            est = fit_frf(search, n_zeros=n_zeros, n_poles=n_poles, max_poles=max(max_poles, n_poles or 0),
+                          weighting=weighting, band_hz=band_hz, order_fitter=_OrderFitter, full=(2 * np.pi * f, h),
+                          averages=averages, coherence=None if coh is None else coh[low], target=data)
         else:
             est = fit_frf(data, n_zeros=n_zeros, n_poles=n_poles, max_poles=max(max_poles, n_poles or 0),
                           weighting=weighting, band_hz=band_hz, order_fitter=_OrderFitter, full=(2 * np.pi * f, h),
@@ -274,7 +275,9 @@ class _FrfData:
 
     def model(self, form: RationalForm, theta: np.ndarray, gain: float, delay_s: float) -> np.ndarray:
         if self.sampled:
-            return sampled_response(form, theta, gain, delay_s, self.omega, self.sample_time_s)
+            if getattr(self, "_zoh", None) is None:
+                self._zoh = SampledModel(self.omega, self.sample_time_s)
+            return self._zoh.response(form, theta, gain, delay_s)
         return continuous_response(form, theta, gain, delay_s, self.omega)
 
 

@@ -17,6 +17,7 @@ from piezo_ident.errors import FitError
 from piezo_ident.identify.dynamics import frf_search as fs
 from piezo_ident.identify.dynamics import noise as nz
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
+from piezo_ident.identify.dynamics.frf_sampled import SampledFit, SampledModel
 from piezo_ident.identify.dynamics.order_search import Candidate
 from piezo_ident.identify.dynamics.rational import RationalForm, covariance, levenberg_marquardt, root_uncertainty
 
@@ -95,7 +96,7 @@ def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.nda
     ``order_fitter`` is the frequency fit's class of one order's fitter (passed in: that module calls this
     one)."""
     fitter = order_fitter(data, strict=True)
-    fast = fitter if data.sampled else _Continuous(data)
+    fast = SampledFit(data) if data.sampled else _Continuous(data)
     k_unit = abs(k0) if k0 != 0 else 1.0
     x = np.concatenate([theta, [k0 / k_unit, tau / data.delay_unit]])
     lower, upper = np.full(x.size, -np.inf), np.full(x.size, np.inf)
@@ -115,7 +116,7 @@ def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.nda
 
 
 def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, order_fitter, full=None,
-            averages: int | None = None, coherence=None) -> DynamicsEstimate:
+            averages: int | None = None, coherence=None, target=None) -> DynamicsEstimate:
     """Fit one frequency response (in-band ``data``) by the method of :mod:`.frf_search`.
 
     Parameters
@@ -137,6 +138,10 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
         Averages of an H1 estimate with ``coherence``: the noise level then comes from the coherence.
     coherence : ndarray, optional
         In-band coherence.
+    target : _FrfData, optional
+        The data the chosen model is refined on and scored against, when not ``data`` itself: a response of the
+        sampled rig (:mod:`.frf_sampled`), whose points below 0.3 times the sample rate, the ZOH's distortion
+        taken out, are ``data`` (the search, the orders and the start).
     """
     d = data
     search = fs.VFSearch(d, weighting, max_poles)
@@ -187,31 +192,44 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
         raise FitError(f"no usable start for {nz_sel} zeros and {n_sel} poles")
     zeros_sel, poles_sel, extra = fs.simplify(zeros_sel, fit_sel.poles, search.top, n_zeros is not None
                                               or n_poles is not None)
-    form, theta, k0 = fs.form_start(fit_sel, zeros_sel, d.omega_ref, poles_sel)
+    t = d if target is None else target
+    form, theta, k0 = fs.form_start(fit_sel, zeros_sel, t.omega_ref, poles_sel)
     n_sel = poles_sel.size
+    tau0 = min(tau + extra, t.max_delay_s)
+    ref0 = (fit_sel(d.s) * np.exp(-d.s * tau) / search.half if target is None
+            else t.model(form, theta, k0, tau0))
+    scale = search.scale if target is None else float(np.sqrt(np.mean(np.abs(t.h) ** 2)))
     try:
-        fitter, res, k_unit, wd = refine(d, weighting, form, theta, k0, min(tau + extra, d.max_delay_s),
-                                         fit_sel(d.s) * np.exp(-d.s * tau) / search.half, search.scale,
-                                         order_fitter)
+        fitter, res, k_unit, wd = refine(t, weighting, form, theta, k0, tau0, ref0, scale, order_fitter)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise FitError(f"the refinement of {zeros_sel.size} zeros and {n_sel} poles failed ({exc})") from None
     forced_any = n_zeros is not None or n_poles is not None
-    for _ in range(2):                 # what the refinement made of roots the band cannot tell: prune, refit
+    for _ in range(2 if target is None else 3):  # what the refinement made of roots the band cannot tell: prune, refit
         if forced_any:
             break
         x = res.x
         z0, p0 = form.roots(x[:-2])
-        z1, p1, factor = fs.prune(z0, p0, float(d.omega[0]), search.top)
+        z1, p1, factor = fs.prune(z0, p0, float(t.omega[0]), float(t.omega[-1]))
+        extra = 0.0
+        if target is not None:
+            # the start's roots beyond the band: the aliases of the ZOH, which the exact model does not need
+            z1, p1, extra = fs.simplify(z1, p1, float(t.omega[-1]), False)
         if z1.size == z0.size and p1.size == p0.size:
             break
         try:
-            form1, theta1 = RationalForm.from_roots(z1, p1, d.omega_ref)
-            ref = d.model(form, x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit)
-            fitter, res, k_unit, wd = refine(d, weighting, form1, theta1, x[-2] * k_unit * factor,
-                                             x[-1] * d.delay_unit, ref, search.scale, order_fitter, passes=1)
-            form = form1
+            form1, theta1 = RationalForm.from_roots(z1, p1, t.omega_ref)
+            ref = t.model(form, x[:-2], x[-2] * k_unit, x[-1] * t.delay_unit)
+            tried = refine(t, weighting, form1, theta1, x[-2] * k_unit * factor,
+                           min(x[-1] * t.delay_unit + extra, t.max_delay_s), ref, scale, order_fitter, passes=1)
         except (FitError, np.linalg.LinAlgError, ValueError):
             break
+        if target is not None and not _simpler_is_better(res, tried[1], form.size - form1.size):
+            break
+        fitter, res, k_unit, wd = tried
+        form = form1
+    if target is not None and not forced_any:
+        fitter, res, k_unit, wd, form = _exact_steps(t, weighting, (fitter, res, k_unit, wd, form), scale,
+                                                     order_fitter, max_poles)
     error = fitter._check(form, res.x)
     if error is not None and n_zeros is not None and n_poles is not None:
         raise FitError(error)
@@ -227,6 +245,98 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
                      sigma_rich=float(np.sqrt(2 * sigma2)), kappa=kappa, max_poles=max_poles)
 
 
+#: the exact model's residual above this multiple of its model-free noise: a mode the start did not see is looked for
+MISSING_MODE_RATIO = 1.15
+#: modes added on the exact model at most
+MAX_ADDED_MODES = 3
+
+
+def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int):
+    """On the exact (sampled) model: drop the zeros beyond the band it does not need, add the modes it misses.
+
+    The start was fitted in s below 0.3 times the sample rate, where the ZOH's aliases still show: it may carry
+    zeros beyond the band that only bend the response there (with as many zeros as poles, the fraction of the
+    delay is not even determined by a sampled response), and it cannot see a mode above that band.  Each zero
+    group beyond the band's top, the largest first, is dropped while the refit's BIC (the richer fit's
+    variance) does not grow; then, while the residual is above its own model-free noise, a lightly damped pole
+    pair (alone, or with a zero pair below it, the antiresonance of a collocated stage) goes where the smoothed
+    residual is largest, kept when the BIC falls.
+    """
+    fitter, res, k_unit, wd, form = state
+    top = float(t.omega[-1])
+
+    def refit(zeros, poles, x, ref_form, passes=1, extra=0.0):
+        form1, theta1 = RationalForm.from_roots(zeros, poles, t.omega_ref)
+        ref = t.model(ref_form, x[:-2], x[-2] * k_unit, x[-1] * t.delay_unit)
+        delay = float(np.clip(x[-1] * t.delay_unit + extra, 0.0, t.max_delay_s))
+        out = refine(t, weighting, form1, theta1, x[-2] * k_unit, delay, ref, scale, order_fitter, passes=passes)
+        return out + (form1,)
+
+    def drop_far_zeros(state):
+        """All the zeros beyond the band at once, else one group (a pair or a real zero) at a time, largest first."""
+        while state[4].nz:
+            res, form = state[1], state[4]
+            x = res.x
+            z0, p0 = form.roots(x[:-2])
+            far = [i for i in np.argsort(-np.abs(z0)) if abs(z0[i]) > top and z0[i].imag >= 0]
+            if not far:
+                break
+            groups = [[i] + ([int(np.argmin(np.abs(z0 - z0[i].conjugate())))] if z0[i].imag > 0 else [])
+                      for i in far]
+            options = ([sum(groups, [])] if len(groups) > 1 else []) + groups
+            for group in options:
+                try:
+                    # 1 - s/z is exp(-s/z) to the band: the delay takes Re(1/z)
+                    tried = refit(np.delete(z0, group), p0, x, form, extra=float(np.sum(1.0 / z0[group]).real))
+                except (FitError, np.linalg.LinAlgError, ValueError):
+                    continue
+                if _simpler_is_better(res, tried[1], len(group)):
+                    state = tried
+                    break
+            else:
+                break
+        return state
+
+    state = drop_far_zeros(state)
+    for _ in range(MAX_ADDED_MODES):
+        fitter, res, k_unit, wd, form = state
+        m = t.omega.size
+        r = res.residual[:m] + 1j * res.residual[m:]
+        used = wd.weight > 0
+        noise = nz.difference_noise(r[used])
+        rms = float(np.sqrt(np.mean(np.abs(r[used]) ** 2)))
+        if not (noise > 0 and rms > MISSING_MODE_RATIO * noise) or form.np_ + 2 > max_poles:
+            break
+        k = max(1, m // 100)
+        smooth = np.convolve(np.abs(r) ** 2, np.ones(2 * k + 1) / (2 * k + 1), mode="same")
+        b = float(t.omega[int(np.argmax(smooth))])
+        x = res.x
+        z0, p0 = form.roots(x[:-2])
+        pair = [complex(-0.01 * b, b), complex(-0.01 * b, -b)]
+        anti = [complex(-0.01 * 0.9 * b, 0.9 * b), complex(-0.01 * 0.9 * b, -0.9 * b)]
+        best = None
+        for zeros in (z0, np.concatenate([z0, anti])):
+            try:
+                tried = refit(zeros, np.concatenate([p0, pair]), x, form, passes=2)
+            except (FitError, np.linalg.LinAlgError, ValueError):
+                continue
+            added = tried[4].size - form.size
+            if tried[0]._check(tried[4], tried[1].x) is None and not _simpler_is_better(tried[1], res, added) \
+                    and (best is None or tried[1].cost < best[1].cost):
+                best = tried
+        if best is None:
+            break
+        state = drop_far_zeros(best)
+    return state
+
+
+def _simpler_is_better(res, simpler, dropped: int) -> bool:
+    """BIC with the richer fit's variance: the fit with ``dropped`` parameters fewer is kept unless it costs more."""
+    n = res.residual.size
+    s2 = res.cost / max(n - res.x.size, 1)
+    return bool(simpler.cost - res.cost < max(dropped, 0) * np.log(n) * s2)
+
+
 def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich, kappa, max_poles
               ) -> DynamicsEstimate:
     d = fitter.data
@@ -236,7 +346,7 @@ def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich
     x = res.x
     theta, gain, delay = x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit
     m = 2 * d.omega.size
-    jac = _Continuous(d).jacobian(form, k_unit, x, wd) if not d.sampled else fitter.jacobian(form, k_unit, x, wd)
+    jac = (SampledFit(d) if d.sampled else _Continuous(d)).jacobian(form, k_unit, x, wd)
     cov_white, _ = covariance(jac, res.cost, m)
     cov = nz.sandwich_covariance(jac, res.residual)
     # the wider of the two per parameter: the sandwich's own scatter must not make a white-noise fit overconfident
@@ -265,11 +375,11 @@ def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich
         "converged": bool(res.converged), "iterations": int(res.iterations),
     }
     if full is not None and full[0].size > d.omega.size:
-        from piezo_ident.identify.dynamics.rational import continuous_response, sampled_response
+        from piezo_ident.identify.dynamics.rational import continuous_response
 
         omega_all, h_all = full
 
-        g_all = (sampled_response(form, theta, gain, delay, omega_all, d.sample_time_s) if d.sampled
+        g_all = (SampledModel(omega_all, d.sample_time_s).response(form, theta, gain, delay) if d.sampled
                  else continuous_response(form, theta, gain, delay, omega_all))
         metrics["error_all_points"] = float(np.sqrt(np.mean(np.abs(g_all / h_all - 1.0) ** 2)))
     method = (f"frequency response: vector fitting (pole relocation, stable conjugate pairs) over a grid of delays "

@@ -1,0 +1,178 @@
+"""The exact ZOH-sampled response of ``K D(s) exp(-s delay)`` in partial fractions, and its Jacobian, for any order.
+
+A response measured on the sampled rig (ZOH input, the sensor read just before the new input) is
+``H(z) = (1 - z^-1) Z{ step response sampled at kT- }``.  With ``D(s) = d + sum_i r_i / (s - p_i)`` (distinct
+poles, ``d`` nonzero only when D has as many zeros as poles) and the delay ``(m + f) T`` (``m`` whole samples,
+``0 <= f < 1``), the step response of the delayed path at ``kT-`` (``k >= 1``) is
+``d + sum_i (r_i / p_i) (e^(p_i (k - f) T) - 1)``, which sums to::
+
+    H(z) = K z^-(m+1) [ d + sum_i r_i g_i(z) ],
+    g_i(z) = ((alpha_i - 1) + z^-1 (lambda_i - alpha_i)) / (p_i (1 - lambda_i z^-1)),
+    lambda_i = e^(p_i T),   alpha_i = e^(p_i (1 - f) T),
+
+the same model as :func:`~piezo_ident.models.sampling.zoh_sensor_tf_ss` (the one implementation of the ZOH,
+which this module is tested against), written so that it stays exact at 24 poles: the polynomial
+``b(z^-1) / a(z^-1)`` of that function has coefficients that cancel to many digits when a creep pole sits at
+1 Hz and modes at kHz (``a``'s roots crowd ``z = 1``).  Every difference of nearly equal exponentials is an
+``expm1``.  ``H`` is holomorphic in each ``p_i`` and ``r_i``, so the Jacobian with respect to the fit's real
+parameters is ``dH/d(p, r, d)`` (analytic, one pass over the points) times ``d(p, r, d)/dtheta`` (central
+differences of the map from the parameters to the roots and residues, which costs nothing next to the points).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from piezo_ident.identify.dynamics.rational import RationalForm
+from piezo_ident.models.sampling import split_delay
+
+#: relative step of the central differences of the map theta -> (poles, residues, direct term)
+ROOT_STEP = 1e-6
+
+
+def cexpm1(x: np.ndarray) -> np.ndarray:
+    """``exp(x) - 1`` for complex ``x`` without cancellation near 0."""
+    x = np.asarray(x, dtype=complex)
+    a, b = x.real, x.imag
+    return np.expm1(a) * np.cos(b) - 2.0 * np.sin(0.5 * b) ** 2 + 1j * np.exp(a) * np.sin(b)
+
+
+def partial_fractions(form: RationalForm, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, complex]:
+    """``(poles, residues, d)`` of D(s) = d + sum r_i / (s - p_i), straight from the form's parameters.
+
+    ``D(s) = N(s) / prod(1 - s / p_j)`` with ``N`` the product of the zero factors (``N(0) = 1``), so
+    ``r_i = -p_i N(p_i) / prod_{j != i} (1 - p_i / p_j)`` and, with as many zeros as poles, ``d`` is ``N``'s
+    leading coefficient times ``prod(-p_j)``: no polynomial is formed and no zero is computed.
+    """
+    _, poles = form.roots(theta)
+    num = np.ones(poles.size, dtype=complex)
+    lead = 1.0
+    i = form.np_
+    for q in range(form.n_zq):
+        y = poles / form.zero_scales[q]
+        num *= 1.0 + theta[i] * y + theta[i + 1] * y * y
+        lead *= theta[i + 1] / form.zero_scales[q] ** 2
+        i += 2
+    if form.n_zl:
+        num *= 1.0 + theta[i] * poles / form.zero_scales[-1]
+        lead *= theta[i] / form.zero_scales[-1]
+    ratio = 1.0 - poles[:, None] / poles[None, :]
+    np.fill_diagonal(ratio, 1.0)
+    res = -poles * num / np.prod(ratio, axis=1)
+    d = complex(lead * np.prod(-poles)) if form.nz == form.np_ else 0j
+    return poles, res, d
+
+
+class SampledModel:
+    """The sampled response on fixed frequencies (rad/s) for a sample time: values and Jacobian.
+
+    Parameters
+    ----------
+    omega : ndarray, shape (M,)
+        Frequencies in rad/s, up to the Nyquist frequency.
+    sample_time_s : float
+    """
+
+    def __init__(self, omega: np.ndarray, sample_time_s: float):
+        self.omega = np.asarray(omega, dtype=float)
+        self.ts = float(sample_time_s)
+        self.zinv = np.exp(-1j * self.omega * self.ts)
+        self._jwt = -1j * self.omega * self.ts
+
+    def _terms(self, poles: np.ndarray, frac: float):
+        """``g_i`` (M, n) and the pieces of its derivatives."""
+        pt = poles * self.ts
+        lam = np.exp(pt)
+        em_a = cexpm1(pt * (1.0 - frac))                  # alpha - 1
+        alpha = em_a + 1.0
+        em_f = cexpm1(pt * frac)                          # alpha (e^(p f T) - 1) = lambda - alpha
+        q = -cexpm1(pt[None, :] + self._jwt[:, None])    # 1 - lambda z^-1
+        zi = self.zinv[:, None]
+        num = em_a[None, :] + zi * (alpha * em_f)[None, :]
+        g = num / (poles[None, :] * q)
+        return g, q, lam, alpha, zi
+
+    def response(self, form: RationalForm, theta: np.ndarray, gain: float, delay_s: float) -> np.ndarray:
+        """``K H(e^(j w T))`` of the module docstring at every frequency."""
+        poles, res, d = partial_fractions(form, theta)
+        m, frac = split_delay(delay_s, self.ts)
+        g, *_ = self._terms(poles, frac)
+        return gain * self.zinv ** (m + 1) * (d + g @ res)
+
+    def jacobian(self, form: RationalForm, theta: np.ndarray, gain: float, delay_s: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """``(H, dH/d[theta, K, delay_s])``: the response and its complex Jacobian, shape (M,), (M, size + 2)."""
+        poles, res, d = partial_fractions(form, theta)
+        m, frac = split_delay(delay_s, self.ts)
+        g, q, lam, alpha, zi = self._terms(poles, frac)
+        ts = self.ts
+        shift = self.zinv ** (m + 1)
+        inner = d + g @ res
+        h = gain * shift * inner
+        # dg/dp = dN/dp / (p Q) - g / p + g T lambda z^-1 / Q
+        dnum = (1.0 - frac) * ts * alpha[None, :] * (1.0 - zi) + zi * (ts * lam)[None, :]
+        dg_dp = dnum / (poles[None, :] * q) - g / poles[None, :] + g * (ts * lam)[None, :] * zi / q
+        dg_df = -ts * alpha[None, :] * (1.0 - zi) / q
+        # d(p, r, d)/dtheta by central differences of the cheap map
+        n = poles.size
+        dpar = np.zeros((2 * n + 1, theta.size), dtype=complex)
+        for k in range(theta.size):
+            step = ROOT_STEP * max(abs(theta[k]), 1.0)
+            up, down = theta.copy(), theta.copy()
+            up[k] += step
+            down[k] -= step
+            pu, ru, du = partial_fractions(form, up)
+            pd, rd, dd = partial_fractions(form, down)
+            dpar[:, k] = np.concatenate([pu - pd, ru - rd, [du - dd]]) / (2.0 * step)
+        a = np.hstack([dg_dp * res[None, :], g, np.ones((g.shape[0], 1))])
+        jac = np.empty((h.size, theta.size + 2), dtype=complex)
+        jac[:, : theta.size] = (gain * shift)[:, None] * (a @ dpar)
+        jac[:, -2] = shift * inner
+        jac[:, -1] = gain * shift * (dg_df @ res) / ts
+        return h, jac
+
+
+class SampledFit:
+    """Residual and Jacobian of ``w (G / H - 1)`` for the sampled model, in the refinement's interface.
+
+    The same interface as the continuous model's (:class:`~piezo_ident.identify.dynamics.frf_refine._Continuous`):
+    ``x = [theta, K / k_unit, delay_s / delay_unit]``, ``d`` the data with the pass's weights.
+    """
+
+    def __init__(self, data):
+        self.data = data
+        self.model = SampledModel(data.omega, data.sample_time_s)
+
+    def residual(self, form, k_unit, x, d):
+        g = self.model.response(form, x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit)
+        r = d.weight * (g / d.h - 1.0)
+        return np.concatenate([r.real, r.imag])
+
+    def jacobian(self, form, k_unit, x, d, base=None):
+        _, jac = self.model.jacobian(form, x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit)
+        jac[:, -2] *= k_unit
+        jac[:, -1] *= d.delay_unit
+        jac *= (d.weight / d.h)[:, None]
+        return np.vstack([jac.real, jac.imag])
+
+
+#: the search and the start use the points below this fraction of the sample rate, where D(s) shows through the ZOH
+START_FRACTION = 0.3
+#: fewer points than this below START_FRACTION: the start uses every point
+MIN_START_POINTS = 20
+
+
+def start_points(frequency_hz: np.ndarray, response: np.ndarray, sample_time_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The points of the start (a mask) and the response there with the ZOH's own distortion taken out.
+
+    The ZOH and the sampler make ``H(e^(jwT)) = sum_k G(j w_k) (1 - e^(-j w_k T)) / (j w_k T)``, ``w_k = w + 2 pi k /
+    T``; its ``k = 0`` term is ``G(jw) e^(-jwT/2) sinc(wT/2)``: dividing by ``e^(-jwT/2) sinc(wT/2)`` leaves
+    ``G(jw)`` and the aliases, small below 0.3 times the sample rate for a response that falls beyond its modes.
+    """
+    f = np.asarray(frequency_hz, dtype=float)
+    keep = f <= START_FRACTION / sample_time_s
+    if np.count_nonzero(keep) < MIN_START_POINTS:
+        keep = np.ones(f.size, dtype=bool)
+    x = np.pi * f[keep] * sample_time_s                       # w T / 2
+    corrected = np.asarray(response)[keep] * np.exp(1j * x) / np.sinc(x / np.pi)
+    return keep, corrected
