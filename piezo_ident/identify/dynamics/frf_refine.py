@@ -10,6 +10,7 @@ and ``w (G - H) / |G_ref|`` the same least-squares problem).
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 
 import numpy as np
 
@@ -112,7 +113,36 @@ def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.nda
                                   x, lower=lower, upper=upper, max_iter=60 if res is None else 20)
         x = res.x
         ref = data.model(form, x[:-2], x[-2] * k_unit, x[-1] * data.delay_unit)
-    return fitter, res, k_unit, wd
+    return fitter, _at_precision(res), k_unit, wd
+
+
+#: a Gauss-Newton step that would lower the cost by less than this fraction of one residual's variance is no step:
+#: the parameters are within sqrt(0.01) = 0.1 of their standard deviations of the optimum
+PRECISION_DECREASE = 1e-2
+
+
+def _at_precision(res):
+    """``res``, converged when no step lowered the cost and the best one would lower it by nothing that counts.
+
+    The partial fractions of a sampled model of many poles lose digits where the response is many decades below
+    its plateau (a 19-pole stage measured to 1e-11 of its static gain: 4e-7 of the response there, the terms of
+    the sum being larger than it), so the cost moves by 1e-8 of itself from one evaluation to the next and the
+    optimiser stops at a gradient the noise of the evaluation hides.  When the Gauss-Newton decrease
+    ``g^T (J^T J)^-1 g`` there is below :data:`PRECISION_DECREASE` of the variance of one residual, the
+    parameters are within a tenth of their standard deviations of the minimum: converged.
+    """
+    if res.converged or res.message != "no step lowers the cost":
+        return res
+    j, r = res.jacobian, res.residual
+    g = j.T @ r
+    try:
+        gain = float(g @ np.linalg.lstsq(j.T @ j, g, rcond=None)[0])
+    except np.linalg.LinAlgError:
+        return res
+    s2 = res.cost / max(r.size - res.x.size, 1)
+    if gain < PRECISION_DECREASE * s2:
+        return replace(res, converged=True, message="at the precision of the model's evaluation")
+    return res
 
 
 def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, order_fitter, full=None,
@@ -229,7 +259,7 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
         form = form1
     if target is not None and not forced_any:
         fitter, res, k_unit, wd, form = _exact_steps(t, weighting, (fitter, res, k_unit, wd, form), scale,
-                                                     order_fitter, max_poles)
+                                                     order_fitter, max_poles, float(d.omega[-1]))
     error = fitter._check(form, res.x)
     if error is not None and n_zeros is not None and n_poles is not None:
         raise FitError(error)
@@ -251,16 +281,18 @@ MISSING_MODE_RATIO = 1.15
 MAX_ADDED_MODES = 3
 
 
-def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int):
+def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start_top: float):
     """On the exact (sampled) model: drop the zeros beyond the band it does not need, add the modes it misses.
 
     The start was fitted in s below 0.3 times the sample rate, where the ZOH's aliases still show: it may carry
     zeros beyond the band that only bend the response there (with as many zeros as poles, the fraction of the
-    delay is not even determined by a sampled response), and it cannot see a mode above that band.  Each zero
-    group beyond the band's top, the largest first, is dropped while the refit's BIC (the richer fit's
-    variance) does not grow; then, while the residual is above its own model-free noise, a lightly damped pole
-    pair (alone, or with a zero pair below it, the antiresonance of a collocated stage) goes where the smoothed
-    residual is largest, kept when the BIC falls.
+    delay is not even determined by a sampled response), and it cannot see a mode above that band
+    (``start_top``, rad/s).  Each zero group beyond the band's top, the largest first, is dropped while the
+    refit's BIC (the richer fit's variance) does not grow; then, while the residual is above its own model-free
+    noise, a lightly damped pole pair (alone, or with a zero pair below it, the antiresonance of a collocated
+    stage) goes where the smoothed residual above ``start_top`` is largest, kept when the BIC falls and the new
+    pair is a mode: its damping off the bound and no zero cancelling it (below ``start_top`` the search in s
+    has chosen the orders already).
     """
     fitter, res, k_unit, wd, form = state
     top = float(t.omega[-1])
@@ -272,32 +304,44 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int):
         out = refine(t, weighting, form1, theta1, x[-2] * k_unit, delay, ref, scale, order_fitter, passes=passes)
         return out + (form1,)
 
-    def drop_far_zeros(state):
-        """All the zeros beyond the band at once, else one group (a pair or a real zero) at a time, largest first."""
-        while state[4].nz:
+    def far_groups(roots):
+        """Index groups (a pair, or a real root) of the roots beyond the band, largest first."""
+        far = [i for i in np.argsort(-np.abs(roots)) if abs(roots[i]) > top and roots[i].imag >= 0]
+        return [[int(i)] + ([int(np.argmin(np.abs(roots - roots[i].conjugate())))] if roots[i].imag > 0 else [])
+                for i in far]
+
+    def drop_far_roots(state):
+        """The roots beyond the band all at once, else one group (a pair or a real root) at a time, largest first.
+
+        To the band, a zero factor ``1 - s/z`` is ``exp(-s/z)`` and a pole factor ``1/(1 - s/p)`` is ``exp(s/p)``:
+        the delay takes ``Re(1/z)`` or ``-Re(1/p)`` for each root dropped.  A model with a root the sample time
+        cannot resolve (``_check``) takes the first option that has none, whatever the BIC says.
+        """
+        while True:
             res, form = state[1], state[4]
             x = res.x
+            bad = state[0]._check(form, x) is not None      # a root the sample time cannot resolve: it must go
             z0, p0 = form.roots(x[:-2])
-            far = [i for i in np.argsort(-np.abs(z0)) if abs(z0[i]) > top and z0[i].imag >= 0]
-            if not far:
-                break
-            groups = [[i] + ([int(np.argmin(np.abs(z0 - z0[i].conjugate())))] if z0[i].imag > 0 else [])
-                      for i in far]
-            options = ([sum(groups, [])] if len(groups) > 1 else []) + groups
-            for group in options:
+            options = [(g, []) for g in far_groups(z0)] + [([], g) for g in far_groups(p0)]
+            if len(options) > 1:
+                options.insert(0, (sum((o[0] for o in options), []), sum((o[1] for o in options), [])))
+            for gz, gp in options:
+                zeros, poles = np.delete(z0, gz), np.delete(p0, gp)
+                if poles.size < max(zeros.size, 1):
+                    continue
+                extra = float(np.sum(1.0 / z0[gz]).real - np.sum(1.0 / p0[gp]).real)
                 try:
-                    # 1 - s/z is exp(-s/z) to the band: the delay takes Re(1/z)
-                    tried = refit(np.delete(z0, group), p0, x, form, extra=float(np.sum(1.0 / z0[group]).real))
+                    tried = refit(zeros, poles, x, form, extra=extra)
                 except (FitError, np.linalg.LinAlgError, ValueError):
                     continue
-                if _simpler_is_better(res, tried[1], len(group)):
+                if tried[0]._check(tried[4], tried[1].x) is None and (
+                        bad or _simpler_is_better(res, tried[1], len(gz) + len(gp))):
                     state = tried
                     break
             else:
-                break
-        return state
+                return state
 
-    state = drop_far_zeros(state)
+    state = drop_far_roots(state)
     for _ in range(MAX_ADDED_MODES):
         fitter, res, k_unit, wd, form = state
         m = t.omega.size
@@ -305,11 +349,12 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int):
         used = wd.weight > 0
         noise = nz.difference_noise(r[used])
         rms = float(np.sqrt(np.mean(np.abs(r[used]) ** 2)))
-        if not (noise > 0 and rms > MISSING_MODE_RATIO * noise) or form.np_ + 2 > max_poles:
+        above = t.omega > start_top
+        if not (noise > 0 and rms > MISSING_MODE_RATIO * noise) or form.np_ + 2 > max_poles or not above.any():
             break
         k = max(1, m // 100)
         smooth = np.convolve(np.abs(r) ** 2, np.ones(2 * k + 1) / (2 * k + 1), mode="same")
-        b = float(t.omega[int(np.argmax(smooth))])
+        b = float(t.omega[int(np.argmax(np.where(above, smooth, -np.inf)))])
         x = res.x
         z0, p0 = form.roots(x[:-2])
         pair = [complex(-0.01 * b, b), complex(-0.01 * b, -b)]
@@ -322,12 +367,24 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int):
                 continue
             added = tried[4].size - form.size
             if tried[0]._check(tried[4], tried[1].x) is None and not _simpler_is_better(tried[1], res, added) \
-                    and (best is None or tried[1].cost < best[1].cost):
+                    and _new_mode(tried[4], tried[1].x, b) and (best is None or tried[1].cost < best[1].cost):
                 best = tried
         if best is None:
             break
-        state = drop_far_zeros(best)
+        state = drop_far_roots(best)
     return state
+
+
+def _new_mode(form, x, near: float) -> bool:
+    """Whether the pole pair nearest ``near`` (rad/s) is a mode: damping off its lower bound, no zero cancelling it."""
+    zeros, poles = form.roots(x[:-2])
+    upper = poles[poles.imag > 0]
+    if upper.size == 0:
+        return False
+    p = upper[int(np.argmin(np.abs(np.abs(upper) - near)))]
+    if -p.real / abs(p) <= 1.01e-4:
+        return False
+    return not np.any(np.abs(zeros - p) < fs.CANCEL_TOL * abs(p))
 
 
 def _simpler_is_better(res, simpler, dropped: int) -> bool:

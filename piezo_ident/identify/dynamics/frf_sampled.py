@@ -13,8 +13,8 @@ poles, ``d`` nonzero only when D has as many zeros as poles) and the delay ``(m 
 the same model as :func:`~piezo_ident.models.sampling.zoh_sensor_tf_ss` (the one implementation of the ZOH,
 which this module is tested against), written so that it stays exact at 24 poles: the polynomial
 ``b(z^-1) / a(z^-1)`` of that function has coefficients that cancel to many digits when a creep pole sits at
-1 Hz and modes at kHz (``a``'s roots crowd ``z = 1``).  Every difference of nearly equal exponentials is an
-``expm1``.  ``H`` is holomorphic in each ``p_i`` and ``r_i``, so the Jacobian with respect to the fit's real
+1 Hz and modes at kHz (``a``'s roots crowd ``z = 1``).  The per-pole differences of nearly equal exponentials
+are ``expm1``s.  ``H`` is holomorphic in each ``p_i`` and ``r_i``, so the Jacobian with respect to the fit's real
 parameters is ``dH/d(p, r, d)`` (analytic, one pass over the points) times ``d(p, r, d)/dtheta`` (central
 differences of the map from the parameters to the roots and residues, which costs nothing next to the points).
 """
@@ -77,7 +77,6 @@ class SampledModel:
         self.omega = np.asarray(omega, dtype=float)
         self.ts = float(sample_time_s)
         self.zinv = np.exp(-1j * self.omega * self.ts)
-        self._jwt = -1j * self.omega * self.ts
 
     def _terms(self, poles: np.ndarray, frac: float):
         """``g_i`` (M, n) and the pieces of its derivatives."""
@@ -86,8 +85,10 @@ class SampledModel:
         em_a = cexpm1(pt * (1.0 - frac))                  # alpha - 1
         alpha = em_a + 1.0
         em_f = cexpm1(pt * frac)                          # alpha (e^(p f T) - 1) = lambda - alpha
-        q = -cexpm1(pt[None, :] + self._jwt[:, None])    # 1 - lambda z^-1
         zi = self.zinv[:, None]
+        # 1 - lambda z^-1 as it stands: its rounding is eps / |1 - lambda z^-1|, 1e-12 for a pole at 0.1 Hz
+        # sampled at 20 kHz (an expm1 here was a third of the fit's time)
+        q = 1.0 - lam[None, :] * zi
         num = em_a[None, :] + zi * (alpha * em_f)[None, :]
         g = num / (poles[None, :] * q)
         return g, q, lam, alpha, zi
