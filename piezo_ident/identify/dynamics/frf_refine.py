@@ -297,12 +297,31 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
     fitter, res, k_unit, wd, form = state
     top = float(t.omega[-1])
 
-    def refit(zeros, poles, x, ref_form, passes=1, extra=0.0):
+    def refit(zeros, poles, x, ref_form, passes=1, extra=0.0, factor=1.0):
         form1, theta1 = RationalForm.from_roots(zeros, poles, t.omega_ref)
         ref = t.model(ref_form, x[:-2], x[-2] * k_unit, x[-1] * t.delay_unit)
         delay = float(np.clip(x[-1] * t.delay_unit + extra, 0.0, t.max_delay_s))
-        out = refine(t, weighting, form1, theta1, x[-2] * k_unit, delay, ref, scale, order_fitter, passes=passes)
+        out = refine(t, weighting, form1, theta1, x[-2] * k_unit * factor, delay, ref, scale, order_fitter,
+                     passes=passes)
         return out + (form1,)
+
+    def cost_on(state, ref):
+        """The cost of ``state``'s model with the weights of the model ``ref``: two models on one criterion."""
+        x = state[1].x
+        g = t.model(state[4], x[:-2], x[-2] * state[2], x[-1] * t.delay_unit)
+        return float(np.sum(np.abs(t.weight * (g - t.h) / np.maximum(np.abs(ref), 1e-300)) ** 2))
+
+    def model_of(state):
+        x = state[1].x
+        return t.model(state[4], x[:-2], x[-2] * state[2], x[-1] * t.delay_unit)
+
+    def simpler_wins(rich, simple) -> bool:
+        """BIC on the richer model's weights and variance: the simpler one is kept unless it costs more."""
+        ref = model_of(rich)
+        c_rich, c_simple = cost_on(rich, ref), cost_on(simple, ref)
+        n = 2 * t.omega.size
+        s2 = c_rich / max(n - rich[1].x.size, 1)
+        return bool(c_simple - c_rich < max(rich[4].size - simple[4].size, 0) * np.log(n) * s2)
 
     def far_groups(roots):
         """Index groups (a pair, or a real root) of the roots beyond the band, largest first."""
@@ -334,12 +353,24 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
                     tried = refit(zeros, poles, x, form, extra=extra)
                 except (FitError, np.linalg.LinAlgError, ValueError):
                     continue
-                if tried[0]._check(tried[4], tried[1].x) is None and (
-                        bad or _simpler_is_better(res, tried[1], len(gz) + len(gp))):
+                if tried[0]._check(tried[4], tried[1].x) is None and (bad or simpler_wins(state, tried)):
                     state = tried
                     break
             else:
                 return state
+
+    def prune(state):
+        """The rules of :func:`~piezo_ident.identify.dynamics.frf_search.prune` (slow real pairs, cancellations)."""
+        res, form = state[1], state[4]
+        z0, p0 = form.roots(res.x[:-2])
+        z1, p1, factor = fs.prune(z0, p0, float(t.omega[0]), top)
+        if z1.size == z0.size and p1.size == p0.size:
+            return state
+        try:
+            tried = refit(z1, p1, res.x, form, factor=factor)
+        except (FitError, np.linalg.LinAlgError, ValueError):
+            return state
+        return tried if tried[0]._check(tried[4], tried[1].x) is None else state
 
     state = drop_far_roots(state)
     for _ in range(MAX_ADDED_MODES):
@@ -365,13 +396,13 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
                 tried = refit(zeros, np.concatenate([p0, pair]), x, form, passes=2)
             except (FitError, np.linalg.LinAlgError, ValueError):
                 continue
-            added = tried[4].size - form.size
-            if tried[0]._check(tried[4], tried[1].x) is None and not _simpler_is_better(tried[1], res, added) \
-                    and _new_mode(tried[4], tried[1].x, b) and (best is None or tried[1].cost < best[1].cost):
+            if tried[0]._check(tried[4], tried[1].x) is None and not simpler_wins(tried, state) \
+                    and _new_mode(tried[4], tried[1].x, b) and (best is None or cost_on(tried, model_of(state))
+                                                                < cost_on(best, model_of(state))):
                 best = tried
         if best is None:
             break
-        state = drop_far_roots(best)
+        state = drop_far_roots(prune(best))
     return state
 
 
