@@ -279,6 +279,8 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
 MISSING_MODE_RATIO = 1.15
 #: modes added on the exact model at most
 MAX_ADDED_MODES = 3
+#: a complex zero pair in the band damped more than this is tried without (it may stand for part of the delay)
+DAMPED_ZERO = 0.15
 
 
 def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start_top: float):
@@ -292,7 +294,8 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
     noise, a lightly damped pole pair (alone, or with a zero pair below it, the antiresonance of a collocated
     stage) goes where the smoothed residual above ``start_top`` is largest, kept when the BIC falls and the new
     pair is a mode: its damping off the bound and no zero cancelling it (below ``start_top`` the search in s
-    has chosen the orders already).
+    has chosen the orders already).  A well-damped zero pair inside the band (damping above
+    :data:`DAMPED_ZERO`) is tried without as well: its phase lead trades with the delay.
     """
     fitter, res, k_unit, wd, form = state
     top = float(t.omega[-1])
@@ -316,9 +319,21 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
         return t.model(state[4], x[:-2], x[-2] * state[2], x[-1] * t.delay_unit)
 
     def simpler_wins(rich, simple) -> bool:
-        """BIC on the richer model's weights and variance: the simpler one is kept unless it costs more."""
-        ref = model_of(rich)
-        c_rich, c_simple = cost_on(rich, ref), cost_on(simple, ref)
+        """BIC on the simpler model's weights, each point scaled by its own noise: the simpler is kept unless the
+        richer lowers the cost by more than ``ln(N)`` per parameter.
+
+        The weights are those of the model without the roots in question (with the richer model's, a spurious
+        peak where the data are mostly noise would lower its own weights there and look like a gain), and each
+        residual is divided by the local noise of the simpler model's residual (:func:`_local_variance`): where
+        the noise swamps the response (an H1 estimate of few averages keeps a coherence near 0.5 there, so its
+        weights do not fall) the relative noise is tens of times the plateau's, and one variance for all points
+        would let a pair of poles fitted to that noise pass for a mode.
+        """
+        ref = model_of(simple)
+        w = t.weight / np.maximum(np.abs(ref), 1e-300)
+        r_simple, r_rich = w * (model_of(simple) - t.h), w * (model_of(rich) - t.h)
+        var = _local_variance(r_simple)
+        c_simple, c_rich = float(np.sum(np.abs(r_simple) ** 2 / var)), float(np.sum(np.abs(r_rich) ** 2 / var))
         n = 2 * t.omega.size
         s2 = c_rich / max(n - rich[1].x.size, 1)
         return bool(c_simple - c_rich < max(rich[4].size - simple[4].size, 0) * np.log(n) * s2)
@@ -328,6 +343,12 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
         far = [i for i in np.argsort(-np.abs(roots)) if abs(roots[i]) > top and roots[i].imag >= 0]
         return [[int(i)] + ([int(np.argmin(np.abs(roots - roots[i].conjugate())))] if roots[i].imag > 0 else [])
                 for i in far]
+
+    def damped_zero_pairs(zeros):
+        """Index pairs of the well-damped complex zeros in the band: what trades with a delay (an antiresonance is
+        lightly damped, a creep zero real)."""
+        return [[int(i), int(np.argmin(np.abs(zeros - zeros[i].conjugate())))] for i in range(zeros.size)
+                if zeros[i].imag > 0 and abs(zeros[i]) <= top and abs(zeros[i].real) > DAMPED_ZERO * abs(zeros[i])]
 
     def drop_far_roots(state):
         """The roots beyond the band all at once, else one group (a pair or a real root) at a time, largest first.
@@ -344,6 +365,7 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
             options = [(g, []) for g in far_groups(z0)] + [([], g) for g in far_groups(p0)]
             if len(options) > 1:
                 options.insert(0, (sum((o[0] for o in options), []), sum((o[1] for o in options), [])))
+            options += [(g, []) for g in damped_zero_pairs(z0)]
             for gz, gp in options:
                 zeros, poles = np.delete(z0, gz), np.delete(p0, gp)
                 if poles.size < max(zeros.size, 1):
@@ -404,6 +426,29 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
             break
         state = drop_far_roots(prune(best))
     return state
+
+
+#: points each side in the running median of the local noise
+LOCAL_NOISE_HALF_WIDTH = 25
+
+
+def _local_variance(r: np.ndarray) -> np.ndarray:
+    """Variance of each point of a complex residual ordered by frequency, from its neighbours' second differences.
+
+    ``|r[k+1] - 2 r[k] + r[k-1]|^2 / 6`` estimates the local complex variance (a smooth trend drops out); its
+    running median over :data:`LOCAL_NOISE_HALF_WIDTH` points each side, over ``ln 2`` (the median of an
+    exponential), is robust to a sharp feature; floored at a thousandth of the overall median (exact data).
+    """
+    from scipy.ndimage import median_filter
+
+    r = np.asarray(r, dtype=complex)
+    if r.size < 5:
+        return np.full(r.size, max(float(np.mean(np.abs(r) ** 2)), 1e-300))
+    d = np.abs(r[2:] - 2.0 * r[1:-1] + r[:-2]) ** 2 / 6.0
+    d = np.concatenate([d[:1], d, d[-1:]])
+    size = min(2 * LOCAL_NOISE_HALF_WIDTH + 1, d.size)
+    var = median_filter(d, size=size, mode="nearest") / np.log(2.0)
+    return np.maximum(var, 1e-3 * max(float(np.median(var)), 1e-300))
 
 
 def _new_mode(form, x, near: float) -> bool:
