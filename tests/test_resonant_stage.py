@@ -9,8 +9,8 @@ Tolerances:
 * the mode from each kind within 1 % of the truth in frequency (the issue's acceptance) and, like the damping
   and the delay, within 3 of the fit's own standard deviations (the small-signal records are exactly linear
   and the noise white, so the stated uncertainty must cover the error); the FRF fit's delay within 0.05
-  samples instead: its weights come from the coherence, which the fitter floors at ``1 - coh^2 = 1e-3``, and
-  on z it trades a zero far beyond the band (111 kHz) against 0.014 samples of delay;
+  samples instead: its weights come from the coherence, which the fitter floors at ``1 - coh^2 = 1e-3``, and a
+  zero beyond the band would trade against part of a sample of delay;
 * the FRF fit's relative complex error over the band up to 1.5 x the mode within 2 x the measurement's own
   noise there (the truth against the measured points), as the issue asks of an FRF fit;
 * the two kinds agree within 3 combined standard deviations in the mode's frequency and damping;
