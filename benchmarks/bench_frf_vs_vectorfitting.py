@@ -138,13 +138,14 @@ def main() -> int:
         return 0
     print(f"load average {load:.1f} before, {load_after:.1f} after")
     print(f"{'stage':8} {'z/p':>6} {'floor %':>8} {'ours %':>7} {'/floor':>7} {'VF %':>7} {'mode %':>7} "
-          f"{'VF-d %':>7} {'K':>7} {'K true':>7} {'ours s':>7} {'cpu s':>6} {'VF s':>6}")
+          f"{'VF-d %':>7} {'K':>7} {'K true':>7} {'delay':>6} {'true':>6} {'ours s':>7} {'cpu s':>6} {'VF s':>6}")
     for r in rows:
         print(f"{r['stage']:8} {r['orders']['zeros']:>2}/{r['orders']['poles']:<3} {100 * r['noise_floor']:8.3f} "
               f"{100 * r['ours_error']:7.3f} {r['ours_over_floor']:7.3f} "
               f"{100 * r.get('vectfit_error', np.nan):7.3f} {r['worst_mode_error_percent']:7.3f} "
               f"{100 * r.get('vectfit_true_delay_error', np.nan):7.3f} {r['K']:7.4f} "
-              f"{r['K_true']:7.4f} {r['ours_s']:7.2f} {r['ours_cpu_s']:6.2f} {r.get('vectfit_s', np.nan):6.2f}")
+              f"{r['K_true']:7.4f} {r['delay_us']:6.1f} {r['delay_true_us']:6.1f} {r['ours_s']:7.2f} "
+              f"{r['ours_cpu_s']:6.2f} {r.get('vectfit_s', np.nan):6.2f}")
     if sampled:
         print(f"sampled rig, T = {args.sampled:g} s:")
         print(f"{'stage':8} {'z/p':>6} {'true':>6} {'floor %':>8} {'ours %':>7} {'/floor':>7} {'mode %':>7} "

@@ -234,29 +234,22 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise FitError(f"the refinement of {zeros_sel.size} zeros and {n_sel} poles failed ({exc})") from None
     forced_any = n_zeros is not None or n_poles is not None
-    for _ in range(2 if target is None else 3):  # what the refinement made of roots the band cannot tell: prune, refit
+    for _ in range(2):                 # what the refinement made of roots the band cannot tell: prune, refit
         if forced_any:
             break
         x = res.x
         z0, p0 = form.roots(x[:-2])
         z1, p1, factor = fs.prune(z0, p0, float(t.omega[0]), float(t.omega[-1]))
-        extra = 0.0
-        if target is not None:
-            # the start's roots beyond the band: the aliases of the ZOH, which the exact model does not need
-            z1, p1, extra = fs.simplify(z1, p1, float(t.omega[-1]), False)
         if z1.size == z0.size and p1.size == p0.size:
             break
         try:
             form1, theta1 = RationalForm.from_roots(z1, p1, t.omega_ref)
             ref = t.model(form, x[:-2], x[-2] * k_unit, x[-1] * t.delay_unit)
-            tried = refine(t, weighting, form1, theta1, x[-2] * k_unit * factor,
-                           min(x[-1] * t.delay_unit + extra, t.max_delay_s), ref, scale, order_fitter, passes=1)
+            fitter, res, k_unit, wd = refine(t, weighting, form1, theta1, x[-2] * k_unit * factor,
+                                             x[-1] * t.delay_unit, ref, scale, order_fitter, passes=1)
+            form = form1
         except (FitError, np.linalg.LinAlgError, ValueError):
             break
-        if target is not None and not _simpler_is_better(res, tried[1], form.size - form1.size):
-            break
-        fitter, res, k_unit, wd = tried
-        form = form1
     if target is not None and not forced_any:
         fitter, res, k_unit, wd, form = _exact_steps(t, weighting, (fitter, res, k_unit, wd, form), scale,
                                                      order_fitter, max_poles, float(d.omega[-1]))
@@ -284,18 +277,19 @@ DAMPED_ZERO = 0.15
 
 
 def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start_top: float):
-    """On the exact (sampled) model: drop the zeros beyond the band it does not need, add the modes it misses.
+    """On the exact (sampled) model: drop the roots it does not need, add the modes it misses.
 
-    The start was fitted in s below 0.3 times the sample rate, where the ZOH's aliases still show: it may carry
-    zeros beyond the band that only bend the response there (with as many zeros as poles, the fraction of the
-    delay is not even determined by a sampled response), and it cannot see a mode above that band
-    (``start_top``, rad/s).  Each zero group beyond the band's top, the largest first, is dropped while the
-    refit's BIC (the richer fit's variance) does not grow; then, while the residual is above its own model-free
-    noise, a lightly damped pole pair (alone, or with a zero pair below it, the antiresonance of a collocated
-    stage) goes where the smoothed residual above ``start_top`` is largest, kept when the BIC falls and the new
-    pair is a mode: its damping off the bound and no zero cancelling it (below ``start_top`` the search in s
-    has chosen the orders already).  A well-damped zero pair inside the band (damping above
-    :data:`DAMPED_ZERO`) is tried without as well: its phase lead trades with the delay.
+    The start was fitted in s below 0.3 times the sample rate (``start_top``, rad/s), where the ZOH's aliases
+    still show: it may carry roots beyond the band that only bend the response there (with as many zeros as
+    poles, the fraction of the delay is not even determined by a sampled response), and it cannot see a mode
+    above that band.  The roots beyond the band (all at once, else a group at a time, the delay taking their
+    share) and the well-damped zero pairs in it (damping above :data:`DAMPED_ZERO`: their phase lead trades
+    with the delay) are dropped while the BIC allows (``simpler_wins``), a root the sample time cannot resolve
+    always; then, while the residual is above :data:`MISSING_MODE_RATIO` times its own model-free noise, a
+    lightly damped pole pair (alone, or with a zero pair below it, the antiresonance of a collocated stage) is
+    tried where the smoothed residual above ``start_top`` is largest, kept when the BIC falls and the new pair
+    is a mode: its damping off the bound and no zero cancelling it (below ``start_top`` the search in s has
+    chosen the orders already).
     """
     fitter, res, k_unit, wd, form = state
     top = float(t.omega[-1])
@@ -461,13 +455,6 @@ def _new_mode(form, x, near: float) -> bool:
     if -p.real / abs(p) <= 1.01e-4:
         return False
     return not np.any(np.abs(zeros - p) < fs.CANCEL_TOL * abs(p))
-
-
-def _simpler_is_better(res, simpler, dropped: int) -> bool:
-    """BIC with the richer fit's variance: the fit with ``dropped`` parameters fewer is kept unless it costs more."""
-    n = res.residual.size
-    s2 = res.cost / max(n - res.x.size, 1)
-    return bool(simpler.cost - res.cost < max(dropped, 0) * np.log(n) * s2)
 
 
 def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich, kappa, max_poles
