@@ -120,6 +120,28 @@ def test_the_jacobian_is_the_central_differences():
         assert np.linalg.norm(num - jac[:, k]) <= 1e-6 * np.linalg.norm(jac[:, k]), k
 
 
+@pytest.mark.parametrize("n_zeros, n_poles, delay_samples", [(3, 3, 1.4), (4, 4, 0.0), (1, 2, 2.7)])
+def test_the_jacobian_with_a_direct_term(n_zeros, n_poles, delay_samples):
+    """As many zeros as poles (D has a direct term, whose coefficient is the zeros' leading one), and few poles."""
+    ts = 1e-4
+    rng = np.random.default_rng(n_zeros + 10 * n_poles)
+    form = RationalForm(n_zeros, n_poles, 2 * np.pi * 500.0, zero_scales=rng.uniform(2e3, 3e4, (n_zeros + 1) // 2))
+    theta = rng.normal(scale=0.7, size=form.size)
+    for q in range(form.n_pq):
+        theta[2 * q + 1] = rng.uniform(np.log(3e-3), np.log(0.7))
+    sm = SampledModel(2 * np.pi * np.geomspace(5.0, 0.5 / ts, 200), ts)
+    x = np.concatenate([theta, [1.3, delay_samples * ts]])
+    _, jac = sm.jacobian(form, theta, 1.3, x[-1])
+    for k in range(x.size - 1):                      # the delay's column: a whole sample is a kink for d != 0
+        step = 1e-6 * max(abs(x[k]), 1.0)
+        up, down = x.copy(), x.copy()
+        up[k] += step
+        down[k] -= step
+        num = (sm.response(form, up[:-2], up[-2], up[-1]) - sm.response(form, down[:-2], down[-2], down[-1])) / (
+            2 * step)
+        assert np.linalg.norm(num - jac[:, k]) <= 1e-6 * np.linalg.norm(jac[:, k]), k
+
+
 def _fit(f, h, **kw):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

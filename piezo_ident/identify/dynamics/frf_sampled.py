@@ -15,8 +15,8 @@ which this module is tested against), written so that it stays exact at 24 poles
 ``b(z^-1) / a(z^-1)`` of that function has coefficients that cancel to many digits when a creep pole sits at
 1 Hz and modes at kHz (``a``'s roots crowd ``z = 1``).  The per-pole differences of nearly equal exponentials
 are ``expm1``s.  ``H`` is holomorphic in each ``p_i`` and ``r_i``, so the Jacobian with respect to the fit's real
-parameters is ``dH/d(p, r, d)`` (analytic, one pass over the points) times ``d(p, r, d)/dtheta`` (central
-differences of the map from the parameters to the roots and residues, which costs nothing next to the points).
+parameters is ``dH/d(p, r, d)`` (analytic, one pass over the points) times ``d(p, r, d)/dtheta`` (exact for the
+zeros' parameters, central differences of the cheap map from the poles' parameters to the roots and residues).
 """
 
 from __future__ import annotations
@@ -37,6 +37,52 @@ def cexpm1(x: np.ndarray) -> np.ndarray:
     return np.expm1(a) * np.cos(b) - 2.0 * np.sin(0.5 * b) ** 2 + 1j * np.exp(a) * np.sin(b)
 
 
+def form_poles(form: RationalForm, theta: np.ndarray) -> np.ndarray:
+    """The poles of ``form`` at ``theta`` as :meth:`RationalForm.roots` orders them, without its zeros (vectorised)."""
+    npq = form.n_pq
+    wn = form.omega_ref * np.exp(theta[0:2 * npq:2])
+    zeta = np.exp(theta[1:2 * npq:2])
+    poles = np.empty(form.np_, dtype=complex)
+    under = zeta < 1.0
+    root = np.sqrt(np.abs(1.0 - zeta * zeta))
+    first = np.where(under, -zeta * wn + 1j * wn * root, -wn * (zeta + root))
+    second = np.where(under, np.conj(first), wn * wn / np.where(under, 1.0, first.real))
+    poles[0:2 * npq:2], poles[1:2 * npq:2] = first, second
+    if form.n_pl:
+        poles[-1] = -form.omega_ref * np.exp(theta[2 * npq])
+    return poles
+
+
+def _zero_factors(form: RationalForm, theta: np.ndarray, poles: np.ndarray):
+    """Per zero factor: ``(indices in theta, value at the poles, [d value / d theta_k at the poles])``."""
+    out = []
+    i = form.np_
+    for q in range(form.n_zq):
+        y = poles / form.zero_scales[q]
+        out.append(((i, i + 1), 1.0 + theta[i] * y + theta[i + 1] * y * y, (y, y * y)))
+        i += 2
+    if form.n_zl:
+        y = poles / form.zero_scales[-1]
+        out.append(((i,), 1.0 + theta[i] * y, (y,)))
+    return out
+
+
+def _leading(form: RationalForm, theta: np.ndarray, skip: int | None = None) -> float:
+    """The leading coefficient of the numerator (the factor holding ``theta[skip]`` left out, for its derivative)."""
+    lead = 1.0
+    i = form.np_
+    for q in range(form.n_zq):
+        if skip != i + 1:
+            lead *= theta[i + 1]
+        lead /= form.zero_scales[q] ** 2
+        i += 2
+    if form.n_zl:
+        if skip != i:
+            lead *= theta[i]
+        lead /= form.zero_scales[-1]
+    return lead
+
+
 def partial_fractions(form: RationalForm, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, complex]:
     """``(poles, residues, d)`` of D(s) = d + sum r_i / (s - p_i), straight from the form's parameters.
 
@@ -44,23 +90,37 @@ def partial_fractions(form: RationalForm, theta: np.ndarray) -> tuple[np.ndarray
     ``r_i = -p_i N(p_i) / prod_{j != i} (1 - p_i / p_j)`` and, with as many zeros as poles, ``d`` is ``N``'s
     leading coefficient times ``prod(-p_j)``: no polynomial is formed and no zero is computed.
     """
-    _, poles = form.roots(theta)
+    poles = form_poles(form, theta)
     num = np.ones(poles.size, dtype=complex)
-    lead = 1.0
-    i = form.np_
-    for q in range(form.n_zq):
-        y = poles / form.zero_scales[q]
-        num *= 1.0 + theta[i] * y + theta[i + 1] * y * y
-        lead *= theta[i + 1] / form.zero_scales[q] ** 2
-        i += 2
-    if form.n_zl:
-        num *= 1.0 + theta[i] * poles / form.zero_scales[-1]
-        lead *= theta[i] / form.zero_scales[-1]
+    for _, value, _ in _zero_factors(form, theta, poles):
+        num *= value
     ratio = 1.0 - poles[:, None] / poles[None, :]
     np.fill_diagonal(ratio, 1.0)
     res = -poles * num / np.prod(ratio, axis=1)
-    d = complex(lead * np.prod(-poles)) if form.nz == form.np_ else 0j
+    d = complex(_leading(form, theta) * np.prod(-poles)) if form.nz == form.np_ else 0j
     return poles, res, d
+
+
+def root_jacobian(form: RationalForm, theta: np.ndarray) -> np.ndarray:
+    """``d(poles, residues, d) / d theta``, shape (2 n + 1, size): the zeros' columns exact (the residues are
+    linear in each zero factor), the poles' by central differences of :func:`partial_fractions`."""
+    poles, res, d = partial_fractions(form, theta)
+    n = poles.size
+    dpar = np.zeros((2 * n + 1, theta.size), dtype=complex)
+    for k in range(form.np_):
+        step = ROOT_STEP * max(abs(theta[k]), 1.0)
+        up, down = theta.copy(), theta.copy()
+        up[k] += step
+        down[k] -= step
+        pu, ru, du = partial_fractions(form, up)
+        pd, rd, dd = partial_fractions(form, down)
+        dpar[:, k] = np.concatenate([pu - pd, ru - rd, [du - dd]]) / (2.0 * step)
+    for idx, value, parts in _zero_factors(form, theta, poles):
+        for k, part in zip(idx, parts):
+            dpar[n:2 * n, k] = res * part / value
+        if form.nz == form.np_:                       # d = lead prod(-p): linear in the top coefficient
+            dpar[2 * n, idx[-1]] = _leading(form, theta, skip=idx[-1]) * np.prod(-poles)
+    return dpar
 
 
 class SampledModel:
@@ -114,17 +174,7 @@ class SampledModel:
         dnum = (1.0 - frac) * ts * alpha[None, :] * (1.0 - zi) + zi * (ts * lam)[None, :]
         dg_dp = dnum / (poles[None, :] * q) - g / poles[None, :] + g * (ts * lam)[None, :] * zi / q
         dg_df = -ts * alpha[None, :] * (1.0 - zi) / q
-        # d(p, r, d)/dtheta by central differences of the cheap map
-        n = poles.size
-        dpar = np.zeros((2 * n + 1, theta.size), dtype=complex)
-        for k in range(theta.size):
-            step = ROOT_STEP * max(abs(theta[k]), 1.0)
-            up, down = theta.copy(), theta.copy()
-            up[k] += step
-            down[k] -= step
-            pu, ru, du = partial_fractions(form, up)
-            pd, rd, dd = partial_fractions(form, down)
-            dpar[:, k] = np.concatenate([pu - pd, ru - rd, [du - dd]]) / (2.0 * step)
+        dpar = root_jacobian(form, theta)
         a = np.hstack([dg_dp * res[None, :], g, np.ones((g.shape[0], 1))])
         jac = np.empty((h.size, theta.size + 2), dtype=complex)
         jac[:, : theta.size] = (gain * shift)[:, None] * (a @ dpar)
