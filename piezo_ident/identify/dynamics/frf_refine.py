@@ -10,6 +10,7 @@ and ``w (G - H) / |G_ref|`` the same least-squares problem).
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 
 import numpy as np
 
@@ -17,6 +18,7 @@ from piezo_ident.errors import FitError
 from piezo_ident.identify.dynamics import frf_search as fs
 from piezo_ident.identify.dynamics import noise as nz
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
+from piezo_ident.identify.dynamics.frf_sampled import SampledFit, SampledModel
 from piezo_ident.identify.dynamics.order_search import Candidate
 from piezo_ident.identify.dynamics.rational import RationalForm, covariance, levenberg_marquardt, root_uncertainty
 
@@ -95,7 +97,7 @@ def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.nda
     ``order_fitter`` is the frequency fit's class of one order's fitter (passed in: that module calls this
     one)."""
     fitter = order_fitter(data, strict=True)
-    fast = fitter if data.sampled else _Continuous(data)
+    fast = SampledFit(data) if data.sampled else _Continuous(data)
     k_unit = abs(k0) if k0 != 0 else 1.0
     x = np.concatenate([theta, [k0 / k_unit, tau / data.delay_unit]])
     lower, upper = np.full(x.size, -np.inf), np.full(x.size, np.inf)
@@ -111,11 +113,40 @@ def refine(data, weighting: str, form, theta, k0: float, tau: float, ref: np.nda
                                   x, lower=lower, upper=upper, max_iter=60 if res is None else 20)
         x = res.x
         ref = data.model(form, x[:-2], x[-2] * k_unit, x[-1] * data.delay_unit)
-    return fitter, res, k_unit, wd
+    return fitter, _at_precision(res), k_unit, wd
+
+
+#: a Gauss-Newton step that would lower the cost by less than this fraction of one residual's variance is no step:
+#: the parameters are within sqrt(0.01) = 0.1 of their standard deviations of the optimum
+PRECISION_DECREASE = 1e-2
+
+
+def _at_precision(res):
+    """``res``, converged when no step lowered the cost and the best one would lower it by nothing that counts.
+
+    The partial fractions of a sampled model of many poles lose digits where the response is many decades below
+    its plateau (a 19-pole stage measured to 1e-11 of its static gain: 4e-7 of the response there, the terms of
+    the sum being larger than it), so the cost moves by 1e-8 of itself from one evaluation to the next and the
+    optimiser stops at a gradient the noise of the evaluation hides.  When the Gauss-Newton decrease
+    ``g^T (J^T J)^-1 g`` there is below :data:`PRECISION_DECREASE` of the variance of one residual, the
+    parameters are within a tenth of their standard deviations of the minimum: converged.
+    """
+    if res.converged or res.message != "no step lowers the cost":
+        return res
+    j, r = res.jacobian, res.residual
+    g = j.T @ r
+    try:
+        gain = float(g @ np.linalg.lstsq(j.T @ j, g, rcond=None)[0])
+    except np.linalg.LinAlgError:
+        return res
+    s2 = res.cost / max(r.size - res.x.size, 1)
+    if gain < PRECISION_DECREASE * s2:
+        return replace(res, converged=True, message="at the precision of the model's evaluation")
+    return res
 
 
 def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, order_fitter, full=None,
-            averages: int | None = None, coherence=None) -> DynamicsEstimate:
+            averages: int | None = None, coherence=None, target=None) -> DynamicsEstimate:
     """Fit one frequency response (in-band ``data``) by the method of :mod:`.frf_search`.
 
     Parameters
@@ -137,6 +168,10 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
         Averages of an H1 estimate with ``coherence``: the noise level then comes from the coherence.
     coherence : ndarray, optional
         In-band coherence.
+    target : _FrfData, optional
+        The data the chosen model is refined on and scored against, when not ``data`` itself: a response of the
+        sampled rig (:mod:`.frf_sampled`), whose points below 0.3 times the sample rate, the ZOH's distortion
+        taken out, are ``data`` (the search, the orders and the start).
     """
     d = data
     search = fs.VFSearch(d, weighting, max_poles)
@@ -187,12 +222,15 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
         raise FitError(f"no usable start for {nz_sel} zeros and {n_sel} poles")
     zeros_sel, poles_sel, extra = fs.simplify(zeros_sel, fit_sel.poles, search.top, n_zeros is not None
                                               or n_poles is not None)
-    form, theta, k0 = fs.form_start(fit_sel, zeros_sel, d.omega_ref, poles_sel)
+    t = d if target is None else target
+    form, theta, k0 = fs.form_start(fit_sel, zeros_sel, t.omega_ref, poles_sel)
     n_sel = poles_sel.size
+    tau0 = min(tau + extra, t.max_delay_s)
+    ref0 = (fit_sel(d.s) * np.exp(-d.s * tau) / search.half if target is None
+            else t.model(form, theta, k0, tau0))
+    scale = search.scale if target is None else float(np.sqrt(np.mean(np.abs(t.h) ** 2)))
     try:
-        fitter, res, k_unit, wd = refine(d, weighting, form, theta, k0, min(tau + extra, d.max_delay_s),
-                                         fit_sel(d.s) * np.exp(-d.s * tau) / search.half, search.scale,
-                                         order_fitter)
+        fitter, res, k_unit, wd = refine(t, weighting, form, theta, k0, tau0, ref0, scale, order_fitter)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise FitError(f"the refinement of {zeros_sel.size} zeros and {n_sel} poles failed ({exc})") from None
     forced_any = n_zeros is not None or n_poles is not None
@@ -201,17 +239,20 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
             break
         x = res.x
         z0, p0 = form.roots(x[:-2])
-        z1, p1, factor = fs.prune(z0, p0, float(d.omega[0]), search.top)
+        z1, p1, factor = fs.prune(z0, p0, float(t.omega[0]), float(t.omega[-1]))
         if z1.size == z0.size and p1.size == p0.size:
             break
         try:
-            form1, theta1 = RationalForm.from_roots(z1, p1, d.omega_ref)
-            ref = d.model(form, x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit)
-            fitter, res, k_unit, wd = refine(d, weighting, form1, theta1, x[-2] * k_unit * factor,
-                                             x[-1] * d.delay_unit, ref, search.scale, order_fitter, passes=1)
+            form1, theta1 = RationalForm.from_roots(z1, p1, t.omega_ref)
+            ref = t.model(form, x[:-2], x[-2] * k_unit, x[-1] * t.delay_unit)
+            fitter, res, k_unit, wd = refine(t, weighting, form1, theta1, x[-2] * k_unit * factor,
+                                             x[-1] * t.delay_unit, ref, scale, order_fitter, passes=1)
             form = form1
         except (FitError, np.linalg.LinAlgError, ValueError):
             break
+    if target is not None and not forced_any:
+        fitter, res, k_unit, wd, form = _exact_steps(t, weighting, (fitter, res, k_unit, wd, form), scale,
+                                                     order_fitter, max_poles, float(d.omega[-1]))
     error = fitter._check(form, res.x)
     if error is not None and n_zeros is not None and n_poles is not None:
         raise FitError(error)
@@ -227,6 +268,195 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
                      sigma_rich=float(np.sqrt(2 * sigma2)), kappa=kappa, max_poles=max_poles)
 
 
+#: the exact model's residual above this multiple of its model-free noise: a mode the start did not see is looked for
+MISSING_MODE_RATIO = 1.15
+#: modes added on the exact model at most
+MAX_ADDED_MODES = 3
+#: a complex zero pair in the band damped more than this is tried without (it may stand for part of the delay)
+DAMPED_ZERO = 0.15
+
+
+def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start_top: float):
+    """On the exact (sampled) model: drop the roots it does not need, add the modes it misses.
+
+    The start was fitted in s below 0.3 times the sample rate (``start_top``, rad/s), where the ZOH's aliases
+    still show: it may carry roots beyond the band that only bend the response there (with as many zeros as
+    poles, the fraction of the delay is not even determined by a sampled response), and it cannot see a mode
+    above that band.  The roots beyond the band (all at once, else a group at a time, the delay taking their
+    share) and the well-damped zero pairs in it (damping above :data:`DAMPED_ZERO`: their phase lead trades
+    with the delay) are dropped while the BIC allows (``simpler_wins``), a root the sample time cannot resolve
+    always; then, while the residual is above :data:`MISSING_MODE_RATIO` times its own model-free noise, a
+    lightly damped pole pair (alone, or with a zero pair below it, the antiresonance of a collocated stage) is
+    tried where the smoothed residual above ``start_top`` is largest, kept when the BIC falls and the new pair
+    is a mode: its damping off the bound and no zero cancelling it (below ``start_top`` the search in s has
+    chosen the orders already).
+    """
+    fitter, res, k_unit, wd, form = state
+    top = float(t.omega[-1])
+
+    def refit(zeros, poles, x, ref_form, passes=1, extra=0.0, factor=1.0):
+        form1, theta1 = RationalForm.from_roots(zeros, poles, t.omega_ref)
+        ref = t.model(ref_form, x[:-2], x[-2] * k_unit, x[-1] * t.delay_unit)
+        delay = float(np.clip(x[-1] * t.delay_unit + extra, 0.0, t.max_delay_s))
+        out = refine(t, weighting, form1, theta1, x[-2] * k_unit * factor, delay, ref, scale, order_fitter,
+                     passes=passes)
+        return out + (form1,)
+
+    def cost_on(state, ref):
+        """The cost of ``state``'s model with the weights of the model ``ref``: two models on one criterion."""
+        x = state[1].x
+        g = t.model(state[4], x[:-2], x[-2] * state[2], x[-1] * t.delay_unit)
+        return float(np.sum(np.abs(t.weight * (g - t.h) / np.maximum(np.abs(ref), 1e-300)) ** 2))
+
+    def model_of(state):
+        x = state[1].x
+        return t.model(state[4], x[:-2], x[-2] * state[2], x[-1] * t.delay_unit)
+
+    def simpler_wins(rich, simple) -> bool:
+        """BIC on the simpler model's weights, each point scaled by its own noise: the simpler is kept unless the
+        richer lowers the cost by more than ``ln(N)`` per parameter.
+
+        The weights are those of the model without the roots in question (with the richer model's, a spurious
+        peak where the data are mostly noise would lower its own weights there and look like a gain), and each
+        residual is divided by the local noise of the simpler model's residual (:func:`_local_variance`): where
+        the noise swamps the response (an H1 estimate of few averages keeps a coherence near 0.5 there, so its
+        weights do not fall) the relative noise is tens of times the plateau's, and one variance for all points
+        would let a pair of poles fitted to that noise pass for a mode.
+        """
+        ref = model_of(simple)
+        w = t.weight / np.maximum(np.abs(ref), 1e-300)
+        r_simple, r_rich = w * (model_of(simple) - t.h), w * (model_of(rich) - t.h)
+        var = _local_variance(r_simple)
+        c_simple, c_rich = float(np.sum(np.abs(r_simple) ** 2 / var)), float(np.sum(np.abs(r_rich) ** 2 / var))
+        n = 2 * t.omega.size
+        s2 = c_rich / max(n - rich[1].x.size, 1)
+        return bool(c_simple - c_rich < max(rich[4].size - simple[4].size, 0) * np.log(n) * s2)
+
+    def far_groups(roots):
+        """Index groups (a pair, or a real root) of the roots beyond the band, largest first."""
+        far = [i for i in np.argsort(-np.abs(roots)) if abs(roots[i]) > top and roots[i].imag >= 0]
+        return [[int(i)] + ([int(np.argmin(np.abs(roots - roots[i].conjugate())))] if roots[i].imag > 0 else [])
+                for i in far]
+
+    def damped_zero_pairs(zeros):
+        """Index pairs of the well-damped complex zeros in the band: what trades with a delay (an antiresonance is
+        lightly damped, a creep zero real)."""
+        return [[int(i), int(np.argmin(np.abs(zeros - zeros[i].conjugate())))] for i in range(zeros.size)
+                if zeros[i].imag > 0 and abs(zeros[i]) <= top and abs(zeros[i].real) > DAMPED_ZERO * abs(zeros[i])]
+
+    def drop_far_roots(state):
+        """The roots beyond the band all at once, else one group (a pair or a real root) at a time, largest first.
+
+        To the band, a zero factor ``1 - s/z`` is ``exp(-s/z)`` and a pole factor ``1/(1 - s/p)`` is ``exp(s/p)``:
+        the delay takes ``Re(1/z)`` or ``-Re(1/p)`` for each root dropped.  A model with a root the sample time
+        cannot resolve (``_check``) takes the first option that has none, whatever the BIC says.
+        """
+        while True:
+            res, form = state[1], state[4]
+            x = res.x
+            bad = state[0]._check(form, x) is not None      # a root the sample time cannot resolve: it must go
+            z0, p0 = form.roots(x[:-2])
+            options = [(g, []) for g in far_groups(z0)] + [([], g) for g in far_groups(p0)]
+            if len(options) > 1:
+                options.insert(0, (sum((o[0] for o in options), []), sum((o[1] for o in options), [])))
+            options += [(g, []) for g in damped_zero_pairs(z0)]
+            for gz, gp in options:
+                zeros, poles = np.delete(z0, gz), np.delete(p0, gp)
+                if poles.size < max(zeros.size, 1):
+                    continue
+                extra = float(np.sum(1.0 / z0[gz]).real - np.sum(1.0 / p0[gp]).real)
+                try:
+                    tried = refit(zeros, poles, x, form, extra=extra)
+                except (FitError, np.linalg.LinAlgError, ValueError):
+                    continue
+                if tried[0]._check(tried[4], tried[1].x) is None and (bad or simpler_wins(state, tried)):
+                    state = tried
+                    break
+            else:
+                return state
+
+    def prune(state):
+        """The rules of :func:`~piezo_ident.identify.dynamics.frf_search.prune` (slow real pairs, cancellations)."""
+        res, form = state[1], state[4]
+        z0, p0 = form.roots(res.x[:-2])
+        z1, p1, factor = fs.prune(z0, p0, float(t.omega[0]), top)
+        if z1.size == z0.size and p1.size == p0.size:
+            return state
+        try:
+            tried = refit(z1, p1, res.x, form, factor=factor)
+        except (FitError, np.linalg.LinAlgError, ValueError):
+            return state
+        return tried if tried[0]._check(tried[4], tried[1].x) is None else state
+
+    state = drop_far_roots(state)
+    for _ in range(MAX_ADDED_MODES):
+        fitter, res, k_unit, wd, form = state
+        m = t.omega.size
+        r = res.residual[:m] + 1j * res.residual[m:]
+        used = wd.weight > 0
+        noise = nz.difference_noise(r[used])
+        rms = float(np.sqrt(np.mean(np.abs(r[used]) ** 2)))
+        above = t.omega > start_top
+        if not (noise > 0 and rms > MISSING_MODE_RATIO * noise) or form.np_ + 2 > max_poles or not above.any():
+            break
+        k = max(1, m // 100)
+        smooth = np.convolve(np.abs(r) ** 2, np.ones(2 * k + 1) / (2 * k + 1), mode="same")
+        b = float(t.omega[int(np.argmax(np.where(above, smooth, -np.inf)))])
+        x = res.x
+        z0, p0 = form.roots(x[:-2])
+        pair = [complex(-0.01 * b, b), complex(-0.01 * b, -b)]
+        anti = [complex(-0.01 * 0.9 * b, 0.9 * b), complex(-0.01 * 0.9 * b, -0.9 * b)]
+        best = None
+        for zeros in (z0, np.concatenate([z0, anti])):
+            try:
+                tried = refit(zeros, np.concatenate([p0, pair]), x, form, passes=2)
+            except (FitError, np.linalg.LinAlgError, ValueError):
+                continue
+            if tried[0]._check(tried[4], tried[1].x) is None and not simpler_wins(tried, state) \
+                    and _new_mode(tried[4], tried[1].x, b) and (best is None or cost_on(tried, model_of(state))
+                                                                < cost_on(best, model_of(state))):
+                best = tried
+        if best is None:
+            break
+        state = drop_far_roots(prune(best))
+    return state
+
+
+#: points each side in the running median of the local noise
+LOCAL_NOISE_HALF_WIDTH = 25
+
+
+def _local_variance(r: np.ndarray) -> np.ndarray:
+    """Variance of each point of a complex residual ordered by frequency, from its neighbours' second differences.
+
+    ``|r[k+1] - 2 r[k] + r[k-1]|^2 / 6`` estimates the local complex variance (a smooth trend drops out); its
+    running median over :data:`LOCAL_NOISE_HALF_WIDTH` points each side, over ``ln 2`` (the median of an
+    exponential), is robust to a sharp feature; floored at a thousandth of the overall median (exact data).
+    """
+    from scipy.ndimage import median_filter
+
+    r = np.asarray(r, dtype=complex)
+    if r.size < 5:
+        return np.full(r.size, max(float(np.mean(np.abs(r) ** 2)), 1e-300))
+    d = np.abs(r[2:] - 2.0 * r[1:-1] + r[:-2]) ** 2 / 6.0
+    d = np.concatenate([d[:1], d, d[-1:]])
+    size = min(2 * LOCAL_NOISE_HALF_WIDTH + 1, d.size)
+    var = median_filter(d, size=size, mode="nearest") / np.log(2.0)
+    return np.maximum(var, 1e-3 * max(float(np.median(var)), 1e-300))
+
+
+def _new_mode(form, x, near: float) -> bool:
+    """Whether the pole pair nearest ``near`` (rad/s) is a mode: damping off its lower bound, no zero cancelling it."""
+    zeros, poles = form.roots(x[:-2])
+    upper = poles[poles.imag > 0]
+    if upper.size == 0:
+        return False
+    p = upper[int(np.argmin(np.abs(np.abs(upper) - near)))]
+    if -p.real / abs(p) <= 1.01e-4:
+        return False
+    return not np.any(np.abs(zeros - p) < fs.CANCEL_TOL * abs(p))
+
+
 def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich, kappa, max_poles
               ) -> DynamicsEstimate:
     d = fitter.data
@@ -236,7 +466,7 @@ def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich
     x = res.x
     theta, gain, delay = x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit
     m = 2 * d.omega.size
-    jac = _Continuous(d).jacobian(form, k_unit, x, wd) if not d.sampled else fitter.jacobian(form, k_unit, x, wd)
+    jac = (SampledFit(d) if d.sampled else _Continuous(d)).jacobian(form, k_unit, x, wd)
     cov_white, _ = covariance(jac, res.cost, m)
     cov = nz.sandwich_covariance(jac, res.residual)
     # the wider of the two per parameter: the sandwich's own scatter must not make a white-noise fit overconfident
@@ -265,11 +495,11 @@ def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich
         "converged": bool(res.converged), "iterations": int(res.iterations),
     }
     if full is not None and full[0].size > d.omega.size:
-        from piezo_ident.identify.dynamics.rational import continuous_response, sampled_response
+        from piezo_ident.identify.dynamics.rational import continuous_response
 
         omega_all, h_all = full
 
-        g_all = (sampled_response(form, theta, gain, delay, omega_all, d.sample_time_s) if d.sampled
+        g_all = (SampledModel(omega_all, d.sample_time_s).response(form, theta, gain, delay) if d.sampled
                  else continuous_response(form, theta, gain, delay, omega_all))
         metrics["error_all_points"] = float(np.sqrt(np.mean(np.abs(g_all / h_all - 1.0) ** 2)))
     method = (f"frequency response: vector fitting (pole relocation, stable conjugate pairs) over a grid of delays "
