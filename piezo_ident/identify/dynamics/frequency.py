@@ -26,9 +26,7 @@ import numpy as np
 from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate
 from piezo_ident.identify.dynamics.frf_sampled import SampledModel, start_points
-from piezo_ident.identify.dynamics.numdiff import forward_points
 from piezo_ident.identify.dynamics.rational import RationalForm, continuous_response, format_root
-from piezo_ident.identify.dynamics.sampled import sampled_ratios
 from piezo_ident.threads import one_blas_thread
 
 #: complex points needed per real parameter (K, delay, zeros, poles)
@@ -244,8 +242,8 @@ class _FrfData:
 class _OrderFitter:
     """One model's residual, Jacobian and checks on the data (the refinement's ``order_fitter``).
 
-    The sampled residual here is the compiled polynomial form (:mod:`.sampled`, exact to rounding up to about
-    8 poles); the sampled fit itself uses the partial fractions of :mod:`.frf_sampled`, which stay exact at 24.
+    Continuous models only: a response of the sampled rig is refined on the partial fractions of
+    :mod:`.frf_sampled` (exact at 24 poles).
     """
 
     def __init__(self, data: _FrfData, strict: bool):
@@ -254,33 +252,16 @@ class _OrderFitter:
     def residual(self, form, k_unit, x, d=None):
         d = self.data if d is None else d
         if d.sampled:
-            return self._sampled_residuals(form, k_unit, np.asarray(x, dtype=float)[None, :], d)[0]
+            raise FitError("internal: the sampled rig's response is refined by frf_sampled.SampledFit")
         g = d.model(form, x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit)
         r = d.weight * (g / d.h - 1.0)
         return np.concatenate([r.real, r.imag])
 
-    @staticmethod
-    def _sampled_residuals(form, k_unit, xs, d):
-        """The residuals of the sampled model at each row of ``xs`` (one compiled call for all rows)."""
-        ratios = sampled_ratios(form, xs[:, :-2], xs[:, -1] * d.delay_unit, d.sample_time_s, d.zinv)
-        r = d.weight * ((xs[:, -2] * k_unit)[:, None] * ratios / d.h - 1.0)
-        return np.hstack([r.real, r.imag])
-
     def jacobian(self, form, k_unit, x, d=None, base=None):
-        """d residual / d x: forward differences for the sampled model (``base``: the residual at x, when known)."""
+        """d residual / d x (continuous models)."""
         d = self.data if d is None else d
         if d.sampled:
-            base = self.residual(form, k_unit, x, d) if base is None else base
-            jac = np.zeros((base.size, x.size))
-            gain = x.size - 2
-            moved = [i for i in range(x.size) if not (i == gain and x[i] != 0.0)]
-            steps, xs = forward_points(x, moved, relative_step=1e-7)
-            moved_r = self._sampled_residuals(form, k_unit, xs, d)
-            for k, i in enumerate(moved):
-                jac[:, i] = (moved_r[k] - base) / steps[k]
-            if x[gain] != 0.0:              # the gain: the response is proportional to it
-                jac[:, gain] = (base + np.concatenate([d.weight, np.zeros_like(d.weight)])) / x[gain]
-            return jac
+            raise FitError("internal: the sampled rig's response is refined by frf_sampled.SampledFit")
         logd, dlog = form.log_response(x[:-2], d.s)
         gh = d.weight * x[-2] * k_unit * np.exp(logd - d.s * x[-1] * d.delay_unit) / d.h
         cols = np.column_stack([dlog, np.full(d.s.size, 1.0 / x[-2]), -d.s * d.delay_unit]) * gh[:, None]
