@@ -220,13 +220,22 @@ def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bo
     start = Candidate(best.n_zeros, best.n_poles, best.n_parameters, payload=(form, theta, gain, delay))
     variants = [with_slow_pair(start, pair, replace=True)] + ([] if forced else [with_slow_pair(start, pair,
                                                                                                replace=False)])
-    fitted = [c for c in (oe(v) for v in variants if v is not None) if c.error is None]
-    fitted = [c if c.payload[1].converged else oe.resume(c) for c in fitted]
+    # the search's iterations first; only the one kept is refined to convergence
+    fitted = [c for c in (oe(v, max_iter=SEARCH_ITERATIONS) for v in variants if v is not None) if c.error is None]
     if forced:
         same = [c for c in fitted if c.payload[1].cost < res.cost]
-        return (min(same, key=lambda c: c.payload[1].cost), cands) if same else (best, cands)
+        if not same:
+            return best, cands
+        pick = min(same, key=lambda c: c.payload[1].cost)
+        pick = pick if pick.payload[1].converged else oe.resume(pick)
+        return (pick, cands) if pick.payload[1].cost < res.cost else (best, cands)
     cands = cands + fitted
-    return choose_candidate(cands), cands
+    pick = choose_candidate(cands)
+    if pick in fitted and not pick.payload[1].converged:
+        again = oe.resume(pick)
+        cands = [again if c is pick else c for c in cands]
+        pick = again
+    return pick, cands
 
 
 def _search_time_domain(oe, starter, chosen: Candidate, *, max_poles: int, patience: int = 1) -> list:
