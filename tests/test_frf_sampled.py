@@ -110,8 +110,13 @@ def test_the_jacobian_is_the_central_differences():
     sm = SampledModel(2 * np.pi * np.geomspace(1.0, 0.5 / ts, 300), ts)
     x = np.concatenate([theta, [stage.gain, stage.delay_s]])
     _, jac = sm.jacobian(form, theta, stage.gain, stage.delay_s)
-    for k in range(x.size):
-        step = 1e-6 * max(abs(x[k]), 1.0) if k < x.size - 1 else 1e-3 * ts
+    _assert_central_differences(sm, form, x, jac, range(x.size), delay_step=1e-3 * ts)
+
+
+def _assert_central_differences(sm, form, x, jac, columns, delay_step) -> None:
+    """Each column of ``jac`` against central differences of the response, to 1e-6 of its norm."""
+    for k in columns:
+        step = delay_step if k == x.size - 1 else 1e-6 * max(abs(x[k]), 1.0)
         up, down = x.copy(), x.copy()
         up[k] += step
         down[k] -= step
@@ -132,14 +137,8 @@ def test_the_jacobian_with_a_direct_term(n_zeros, n_poles, delay_samples):
     sm = SampledModel(2 * np.pi * np.geomspace(5.0, 0.5 / ts, 200), ts)
     x = np.concatenate([theta, [1.3, delay_samples * ts]])
     _, jac = sm.jacobian(form, theta, 1.3, x[-1])
-    for k in range(x.size - 1):                      # the delay's column: a whole sample is a kink for d != 0
-        step = 1e-6 * max(abs(x[k]), 1.0)
-        up, down = x.copy(), x.copy()
-        up[k] += step
-        down[k] -= step
-        num = (sm.response(form, up[:-2], up[-2], up[-1]) - sm.response(form, down[:-2], down[-2], down[-1])) / (
-            2 * step)
-        assert np.linalg.norm(num - jac[:, k]) <= 1e-6 * np.linalg.norm(jac[:, k]), k
+    # the delay's column left out: a whole sample is a kink for d != 0
+    _assert_central_differences(sm, form, x, jac, range(x.size - 1), delay_step=None)
 
 
 def _fit(f, h, **kw):
