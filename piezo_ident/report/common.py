@@ -45,6 +45,37 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     return path
 
 
+def fixed_layout(fig, *, left: float = 1.1, right: float = 0.2, bottom: float = 0.6, top: float = 0.5,
+                 wspace: float = 1.15, hspace: float = 0.75) -> None:
+    """Place the figure's grid of axes with margins and gaps given in inches (no layout engine).
+
+    A layout engine (constrained or tight layout) measures every tick label, title and legend of the figure
+    before it is drawn: about a third of a report figure's time.  The report's figures have known contents
+    (their labels' font sizes, one- or two-line titles), so margins in inches that hold them are given
+    instead; in inches, not fractions of the figure, so that they hold for any figure size.  The default
+    left margin and column gap hold a y label beside the widest tick labels matplotlib writes before it
+    switches to an offset (``-0.00015``, ``-150000``: eight characters at 10 points).
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        Its axes on one grid (``plt.subplots`` or ``fig.add_gridspec``).
+    left, right, bottom, top : float
+        Space in inches between the figure's edge and the grid (tick labels, axis labels, titles).
+    wspace, hspace : float
+        Space in inches between neighbouring columns / rows of axes.
+    """
+    width, height = fig.get_size_inches()
+    grids = [ax.get_subplotspec().get_gridspec() for ax in fig.axes if ax.get_subplotspec() is not None]
+    nrows, ncols = grids[0].get_geometry() if grids else (1, 1)
+    lo_x, hi_x = left / width, 1.0 - right / width
+    lo_y, hi_y = bottom / height, 1.0 - top / height
+    # subplots_adjust takes the gaps as fractions of the mean axes width / height
+    ax_w = max(((hi_x - lo_x) * width - (ncols - 1) * wspace) / ncols, 1e-3)
+    ax_h = max(((hi_y - lo_y) * height - (nrows - 1) * hspace) / nrows, 1e-3)
+    fig.subplots_adjust(left=lo_x, right=hi_x, bottom=lo_y, top=hi_y, wspace=wspace / ax_w, hspace=hspace / ax_h)
+
+
 def _lay_out_once(fig, dpi: float) -> None:
     """Run the figure's layout engine (constrained layout) now, at the saving dpi, and switch it off.
 
@@ -162,7 +193,8 @@ def figure_static_characteristics(sines: dict, out_png: str | Path, title: str |
         The figure's title (default: the paper's sine experiment).
     """
     plt = pyplot()
-    fig, axs = plt.subplots(2, 2, figsize=(9, 7.5), constrained_layout=True)
+    fig, axs = plt.subplots(2, 2, figsize=(9, 7.5))
+    fixed_layout(fig, left=1.1, top=0.65, bottom=0.55, wspace=1.15, hspace=0.8)
     letters = {("y", "y"): "a", ("z", "y"): "b", ("y", "z"): "c", ("z", "z"): "d"}
     for col, i in enumerate(AXES):
         rec = sines.get(i)
@@ -201,7 +233,8 @@ def figure_open_loop_steps(steps: dict, out_png: str | Path, models: dict | None
         The figure's title (default: the paper's step experiment).
     """
     plt = pyplot()
-    fig, axs = plt.subplots(2, 2, figsize=(9, 7), constrained_layout=True)
+    fig, axs = plt.subplots(2, 2, figsize=(9, 7))
+    fixed_layout(fig, left=1.1, top=0.65, bottom=0.55, wspace=1.15, hspace=0.8)
     for col, i in enumerate(AXES):
         rec = steps.get(i)
         for row, o in enumerate(AXES):

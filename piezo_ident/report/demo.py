@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from piezo_ident.report.common import (Section, figure_open_loop_steps, figure_static_characteristics, format_ms,
-                                      old_objects_frozen, pyplot, save_figure, write_report)
+from piezo_ident.report.common import (Section, figure_open_loop_steps, figure_static_characteristics, fixed_layout,
+                                      format_ms, old_objects_frozen, pyplot, save_figure, write_report)
 
 AXES = ("y", "z")
 #: hand about half the figures to the other interpreters of an interpreters block as they become free (False:
@@ -59,7 +59,8 @@ def _nonlinearity_pct(x: np.ndarray, y: np.ndarray) -> float:
 def figure_compensated(data: dict, out_png: Path) -> Path:
     """Paper fig. 7: outputs against the compensated references (direct: linear; cross: remaining coupling)."""
     plt = pyplot()
-    fig, axs = plt.subplots(2, 2, figsize=(9, 7.5), constrained_layout=True)
+    fig, axs = plt.subplots(2, 2, figsize=(9, 7.5))
+    fixed_layout(fig, left=1.1, top=0.65, bottom=0.55, wspace=1.15, hspace=0.8)
     for col, i in enumerate(AXES):
         d = data[i]
         for row, o in enumerate(AXES):

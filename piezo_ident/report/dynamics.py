@@ -33,7 +33,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
     """
     from piezo_ident.identify.dynamics.metrics import fit_percent
     from piezo_ident.identify.dynamics.records import as_step_records
-    from piezo_ident.report.common import pyplot, save_figure
+    from piezo_ident.report.common import fixed_layout, pyplot, save_figure
 
     plt = pyplot()
 
@@ -84,7 +84,7 @@ def plot_step_fit(fitter, out_dir, stem: str = "dynamics", validation=None) -> l
             ax2.set_xlabel("time (ms)")
             ax2.grid(alpha=0.3)
             ax2.set_title(f"residual RMS {np.sqrt(np.mean(res_nm ** 2)):.3g} nm", fontsize=8)
-            fig.tight_layout()
+            fixed_layout(fig, left=1.1, right=0.15, top=0.6, bottom=0.55, wspace=0.9, hspace=0.8)
             name = f"{stem}_{i + 1}.png" if kind == "fit" else f"{stem}_validation_{i + 1}.png"
             path = out_dir / name
             written.append(save_figure(fig, path))
@@ -226,7 +226,7 @@ def plot_broadband_fit(est, rec, out_dir, stem: str = "dynamics") -> list[Path]:
     """
     from scipy.signal import welch
 
-    from piezo_ident.report.common import pyplot, save_figure
+    from piezo_ident.report.common import fixed_layout, pyplot, save_figure
 
     plt = pyplot()
     out_dir = Path(out_dir)
@@ -267,7 +267,7 @@ def plot_broadband_fit(est, rec, out_dir, stem: str = "dynamics") -> list[Path]:
     ax3.set_ylabel("amplitude density (nm/√Hz)")
     ax3.legend(loc="lower left", fontsize=7)
     ax3.grid(alpha=0.3, which="both")
-    fig.tight_layout()
+    fixed_layout(fig, left=1.1, right=0.15, top=0.6, bottom=0.55, hspace=0.65)
     return [save_figure(fig, out_dir / f"{stem}_broadband.png")]
 
 

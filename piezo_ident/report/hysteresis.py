@@ -13,7 +13,7 @@ from piezo_ident.models.hysteresis import delayed
 from piezo_ident.identify.hysteresis.bank import model_output
 from piezo_ident.identify.hysteresis.metrics import line_fit
 from piezo_ident.identify.hysteresis.transients import output_mask
-from piezo_ident.report.common import pyplot, save_figure
+from piezo_ident.report.common import fixed_layout, pyplot, save_figure
 
 
 def _thin(n: int, max_points: int = 20_000) -> slice:
@@ -87,7 +87,7 @@ def plot_loops(fit, path) -> Path:
     dyn = "dynamics D(s) accounted for" if met.dynamics_accounted else "no dynamics"
     fig.suptitle(f"{Path(data.source).name}: straight line would leave RMS {met.line_rms_error_pct:.2f} %, "
                  f"max {met.line_max_error_pct:.2f} % of range; {dyn}", fontsize=9)
-    fig.tight_layout()
+    fixed_layout(fig, left=1.1, right=0.15, top=0.7, bottom=0.55, wspace=1.15)
     return save_figure(fig, path, dpi=120)
 
 
@@ -149,5 +149,5 @@ def plot_compensated(fit, path) -> Path:
         ax.legend(loc="upper left", markerscale=6, fontsize=8)
     fig.suptitle(f"compensated linearity (paper fig. 7-a); model-only check max |H(H⁻¹(v)) − v| = "
                  f"{ident_err:.1e} µm", fontsize=9)
-    fig.tight_layout()
+    fixed_layout(fig, left=1.1, right=0.15, top=0.8, bottom=0.55, wspace=1.15)
     return save_figure(fig, path, dpi=120)

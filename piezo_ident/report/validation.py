@@ -12,7 +12,7 @@ import numpy as np
 
 from piezo_ident.errors import InputError
 from piezo_ident.io.files import write_bytes_atomic
-from piezo_ident.report.common import pyplot, save_figure
+from piezo_ident.report.common import fixed_layout, pyplot, save_figure
 
 
 
@@ -39,7 +39,8 @@ def figure_steps(result, out_png, title: str = "Closed-loop step responses (cf. 
     axes = _axes(result)
     n = len(axes)
     size = (10, 7) if n == 2 else (5 * n, 3.5 * n)
-    fig, axs = plt.subplots(n, n, figsize=size, constrained_layout=True, squeeze=False)
+    fig, axs = plt.subplots(n, n, figsize=size, squeeze=False)
+    fixed_layout(fig, left=1.1, top=0.65, bottom=0.55, wspace=1.15, hspace=0.8)
     spec, band, tol = result.settling_time_s, result.settling_band, result.tolerance
     for col, step_ax in enumerate(axes):
         exp = result.experiments[f"step_{step_ax}"]
@@ -102,8 +103,8 @@ def figure_coupling(results: dict, out_png) -> Path:
     pairs = [(s, o) for s in axes for o in axes if o != s]
     cols = min(len(pairs), 2 if len(axes) == 2 else len(axes))
     rows = max(1, math.ceil(len(pairs) / max(cols, 1)))
-    fig, axs = plt.subplots(rows, max(cols, 1), figsize=(5.5 * max(cols, 1), 4.2 * rows), constrained_layout=True,
-                            squeeze=False)
+    fig, axs = plt.subplots(rows, max(cols, 1), figsize=(5.5 * max(cols, 1), 4.2 * rows), squeeze=False)
+    fixed_layout(fig, left=1.1, top=0.65, bottom=0.55, wspace=1.15, hspace=0.8)
     for k, (step_ax, out_ax) in enumerate(pairs):
         ax = axs[k // cols, k % cols]
         size = None
@@ -135,7 +136,8 @@ def figure_series(result, out_png, name: str = "series", title: str | None = Non
     axes = _axes(result)
     n = len(axes)
     fig, axs = plt.subplots(n + 1, 1, figsize=(10, 8 if n == 2 else 2.7 * n + 2.6), sharex=True,
-                            constrained_layout=True, gridspec_kw={"height_ratios": [3] * n + [2]})
+                            gridspec_kw={"height_ratios": [3] * n + [2]})
+    fixed_layout(fig, left=1.1, top=0.45, bottom=0.55, hspace=0.6)
     for row, out_ax in enumerate(axes):
         ax = axs[row]
         ax.plot(res.t, res.m[out_ax], color="0.75", lw=0.6, label="sensor")
@@ -167,8 +169,8 @@ def figure_tracking(result, name: str, out_png) -> Path:
     exp = result.experiments[name]
     res = exp.result
     moved = [m.axis for m in result.tracking.get(name, [])]
-    fig, axs = plt.subplots(2, len(moved), figsize=(6 * len(moved), 6), sharex=True, constrained_layout=True,
-                            squeeze=False)
+    fig, axs = plt.subplots(2, len(moved), figsize=(6 * len(moved), 6), sharex=True, squeeze=False)
+    fixed_layout(fig, left=1.1, top=0.65, bottom=0.55, wspace=1.15, hspace=0.6)
     for col, ax_name in enumerate(moved):
         m = next(x for x in result.tracking[name] if x.axis == ax_name)
         top, bottom = axs[0, col], axs[1, col]
