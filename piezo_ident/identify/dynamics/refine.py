@@ -63,6 +63,10 @@ def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_l
     """
     npl = lay.np_
     starts = ranked_starts(prob, lay, lo, hi, omega_lo, omega_hi, n_starts, delay_starts, cache)
+    if cache is not None and not lay.n_delay:
+        # an order search: the smaller orders' optima first (nested: as good at least).  Not with a delay: its
+        # cost is flat along the delay, and from there the refinements ran to their budget without agreeing
+        starts = cache.nested_starts(lay, lo, hi, prob.sample_time_s) + starts
     best = refine(starts, prob, lay, lo, hi, max_nfev)
     if best is None:
         raise FitError("the output-error refinement of D(s) failed from every starting point")
@@ -79,6 +83,8 @@ def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_l
     theta[:npl] = np.clip(theta[:npl], lo[:npl], hi[:npl])
     if lay.n_delay:
         theta[lay.delay_slice] = lay.delay_samples(theta)     # the folded value itself
+    if cache is not None:
+        cache.remember(lay, theta)
     return Refinement(theta, converged=bool(best.status > 0), n_evaluations=int(best.nfev))
 
 

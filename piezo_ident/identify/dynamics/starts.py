@@ -47,6 +47,40 @@ class StartCache:
         self.poles: dict = {}
         self.regressors: dict = {}
         self.floats = 0
+        self.fitted: dict = {}
+
+    def remember(self, lay: Layout, theta: np.ndarray) -> None:
+        """Keep a candidate's refined parameters: the starts of the candidates that nest it
+        (:meth:`nested_starts`)."""
+        self.fitted[(lay.nz, lay.np_, lay.n_delay)] = (lay.poles(theta[lay.den_slice]), np.array(theta, dtype=float))
+
+    def nested_starts(self, lay: Layout, lo: np.ndarray, hi: np.ndarray, sample_time_s: float) -> list[np.ndarray]:
+        """Starts from the refined candidates one zero or one pole smaller (:meth:`remember`), when there are.
+
+        One zero more: the smaller fit with the new numerator coefficient 0 (a zero at infinity: the same model,
+        the same cost).  One pole more: the smaller fit with a real pole three times faster than its fastest (at
+        most 2 / T) added.  Either starts where the smaller order ended, so the refinement of the larger order
+        begins at least as good as the smaller one's optimum, whatever its other starts find.
+        """
+        out = []
+        for nz, npl in ((lay.nz - 1, lay.np_), (lay.nz, lay.np_ - 1)):
+            got = self.fitted.get((nz, npl, lay.n_delay))
+            if got is None or nz < 0 or npl < 1:
+                continue
+            poles, theta = got
+            rest = theta[npl + nz:]                            # delay, levels and step amplitudes
+            if rest.size != lay.size - lay.np_ - lay.nz:
+                continue
+            num = theta[npl: npl + nz]
+            if nz < lay.nz:
+                den, num = theta[:npl], np.append(num, 0.0)
+            else:
+                fastest = float(np.max(np.abs(poles))) if poles.size else 1.0 / sample_time_s
+                den = lay.theta_den_from_poles(np.append(poles, -min(3.0 * fastest, 2.0 / sample_time_s)))
+                if den is None:
+                    continue
+            out.append(np.clip(np.concatenate([den, num, rest]), lo + 1e-9, hi - 1e-9))
+        return out
 
     def windows_of(self, prob: Problem) -> "Windows":
         key = prob.resolved
