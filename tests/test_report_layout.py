@@ -46,8 +46,12 @@ def test_static_characteristics_labels_stay_on_the_canvas(tmp_path, scale, monke
         fig.canvas.draw()
         renderer = fig.canvas.get_renderer()
         canvas = fig.bbox
+        def shown(axis):          # the tick labels drawn: those of ticks inside the view
+            lo, hi = sorted(axis.get_view_interval())
+            return [t for loc, t in zip(axis.get_majorticklocs(), axis.get_majorticklabels()) if lo <= loc <= hi]
+
         texts = [t for ax in fig.axes for t in (ax.yaxis.label, ax.xaxis.label, ax.title,
-                                                *ax.get_yticklabels(), *ax.get_xticklabels()) if t.get_text()]
+                                                *shown(ax.yaxis), *shown(ax.xaxis)) if t.get_text()]
         drawn["outside"] = [t.get_text() for t in texts
                             if not canvas.contains(*t.get_window_extent(renderer).p0)
                             or not canvas.contains(*t.get_window_extent(renderer).p1)]
@@ -59,3 +63,20 @@ def test_static_characteristics_labels_stay_on_the_canvas(tmp_path, scale, monke
     common.figure_static_characteristics({"y": rec}, tmp_path / "f.png")
     assert (tmp_path / "f.png").stat().st_size > 0
     assert drawn["outside"] == []
+
+
+def test_fixed_layout_limits_the_linear_axes_ticks_and_leaves_log_axes_alone():
+    plt = pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(14.0, 4.0))
+    try:
+        a.plot(np.linspace(0.0, 3700.0, 50), np.linspace(-27.0, 27.0, 50))
+        b.loglog([1.0, 1e4], [1e-3, 10.0])
+        fixed_layout(fig, max_ticks=7)
+        fig.canvas.draw()
+        for axis in (a.xaxis, a.yaxis):
+            lo, hi = axis.get_view_interval()
+            shown = [t for t in axis.get_majorticklocs() if lo <= t <= hi]
+            assert 2 <= len(shown) <= 7
+        assert len([t for t in b.xaxis.get_majorticklocs() if 1.0 <= t <= 1e4]) == 5     # every decade, as before
+    finally:
+        plt.close(fig)

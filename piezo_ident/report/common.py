@@ -20,6 +20,8 @@ AXES = ("y", "z")
 #: zlib level of the PNGs (1 fastest .. 9 smallest): 3 writes an opaque figure's RGB in about 60 % of the time
 #: matplotlib's RGBA at its 6 takes, into a file about 5 % smaller
 PNG_COMPRESS_LEVEL = 3
+#: the report figures' major ticks per linear axis at most (:func:`fixed_layout`)
+MAX_TICKS = 7
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
@@ -46,7 +48,7 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
 
 
 def fixed_layout(fig, *, left: float = 1.1, right: float = 0.2, bottom: float = 0.6, top: float = 0.5,
-                 wspace: float = 1.15, hspace: float = 0.75) -> None:
+                 wspace: float = 1.15, hspace: float = 0.75, max_ticks: int | None = MAX_TICKS) -> None:
     """Place the figure's grid of axes with margins and gaps given in inches (no layout engine).
 
     A layout engine (constrained or tight layout) measures every tick label, title and legend of the figure
@@ -64,7 +66,17 @@ def fixed_layout(fig, *, left: float = 1.1, right: float = 0.2, bottom: float = 
         Space in inches between the figure's edge and the grid (tick labels, axis labels, titles).
     wspace, hspace : float
         Space in inches between neighbouring columns / rows of axes.
+    max_ticks : int or None
+        At most this many major ticks on each axis with matplotlib's default linear locator (None: its own
+        choice, up to about one per inch): every tick is a handful of artists laid out and drawn.
     """
+    from matplotlib.ticker import AutoLocator
+
+    if max_ticks is not None:
+        for ax in fig.axes:
+            for axis in (ax.xaxis, ax.yaxis):
+                if type(axis.get_major_locator()) is AutoLocator:
+                    axis.get_major_locator().set_params(nbins=max_ticks - 1)
     width, height = fig.get_size_inches()
     grids = [ax.get_subplotspec().get_gridspec() for ax in fig.axes if ax.get_subplotspec() is not None]
     nrows, ncols = grids[0].get_geometry() if grids else (1, 1)
