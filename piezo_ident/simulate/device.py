@@ -85,8 +85,6 @@ class Device:
     def noiseless_output(self, u: dict) -> dict:
         """Sensor outputs before noise and quantisation, ``{axis: m}`` in µm, for inputs ``{axis: U}`` in V
         (an input not given rests at 0 V)."""
-        from scipy.signal import lfilter, lfilter_zi
-
         lo, hi = self.voltage_limits_v
         unknown = [a for a in u if a not in self.axes]
         if unknown:
@@ -99,14 +97,22 @@ class Device:
             raise InputError("the input sequences must all have the same length")
         n = lengths.pop()
         clipped = {ax: np.clip(np.broadcast_to(a, (n,)), lo, hi) for ax, a in arrays.items()}
+        return self.through_dynamics({(i, o): path.hysteresis.output(clipped[i]) for i, o, path in self.path_list()})
+
+    def through_dynamics(self, hysteresis_um: dict) -> dict:
+        """Sensor outputs before noise, ``{axis: m}`` in µm, from each path's hysteresis output
+        ``{(input, output): h}`` (the input clipped to the voltage limits, the path's delay applied): each
+        through its D(s) from rest at the hysteresis output of its initial state, summed per output axis."""
+        from scipy.signal import lfilter, lfilter_zi
+
+        n = next(iter(hysteresis_um.values())).size
         out = {ax: np.zeros(n) for ax in self.axes}
         for i, o, path in self.path_list():
-            h = path.hysteresis.output(clipped[i])
             h_rest = path.hysteresis.offset + float(path.hysteresis.weights @ path.hysteresis.initial_state)
             b, a = path.dynamics.sensor_tf(self.sample_time_s)
             # a static D (no poles) has no filter state
             zi = lfilter_zi(b, a) * h_rest if len(a) > 1 else np.zeros(max(len(a), len(b)) - 1)
-            out[o] += lfilter(b, a, h, zi=zi)[0]
+            out[o] += lfilter(b, a, hysteresis_um[(i, o)], zi=zi)[0]
         return out
 
     def measure(self, y: dict, rng: np.random.Generator) -> dict:

@@ -125,8 +125,9 @@ def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator 
     for exp in plan.experiments:
         u = inputs[exp.file]
         played = _with_states(plant, states, {ax: float(u[ax][0]) for ax in plant.axes})
-        outputs[exp.file] = played.simulate(u, rng)
+        # each path's hysteresis output once: the static map kept and the measured output made from it
         static[exp.file], states = _hysteresis_outputs(played, u)
+        outputs[exp.file] = played.measure(played.through_dynamics(static[exp.file]), rng)
     files = []
     for exp in plan.experiments:
         path = plan_dir / exp.file
