@@ -70,13 +70,8 @@ def fixed_layout(fig, *, left: float = 1.1, right: float = 0.2, bottom: float = 
         At most this many major ticks on each axis with matplotlib's default linear locator (None: its own
         choice, up to about one per inch): every tick is a handful of artists laid out and drawn.
     """
-    from matplotlib.ticker import AutoLocator
-
     if max_ticks is not None:
-        for ax in fig.axes:
-            for axis in (ax.xaxis, ax.yaxis):
-                if type(axis.get_major_locator()) is AutoLocator:
-                    axis.get_major_locator().set_params(nbins=max_ticks - 1)
+        limit_ticks(fig, max_ticks)
     width, height = fig.get_size_inches()
     grids = [ax.get_subplotspec().get_gridspec() for ax in fig.axes if ax.get_subplotspec() is not None]
     nrows, ncols = grids[0].get_geometry() if grids else (1, 1)
@@ -86,6 +81,18 @@ def fixed_layout(fig, *, left: float = 1.1, right: float = 0.2, bottom: float = 
     ax_w = max(((hi_x - lo_x) * width - (ncols - 1) * wspace) / ncols, 1e-3)
     ax_h = max(((hi_y - lo_y) * height - (nrows - 1) * hspace) / nrows, 1e-3)
     fig.subplots_adjust(left=lo_x, right=hi_x, bottom=lo_y, top=hi_y, wspace=wspace / ax_w, hspace=hspace / ax_h)
+
+
+def limit_ticks(fig, max_ticks: int = MAX_TICKS) -> None:
+    """At most ``max_ticks`` major ticks on each axis of ``fig`` with matplotlib's default linear locator (a
+    log axis keeps its decades): matplotlib gives about one per inch, and every tick is a handful of artists
+    made, laid out and drawn."""
+    from matplotlib.ticker import AutoLocator
+
+    for ax in fig.axes:
+        for axis in (ax.xaxis, ax.yaxis):
+            if type(axis.get_major_locator()) is AutoLocator:
+                axis.get_major_locator().set_params(nbins=max_ticks - 1)
 
 
 def _lay_out_once(fig, dpi: float) -> None:

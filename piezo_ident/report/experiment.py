@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from piezo_ident.report.common import Section, pyplot, save_figure
+from piezo_ident.report.common import Section, limit_ticks, pyplot, save_figure
 
 AXES = ("y", "z")
 KIND_TITLES = {"steps": "step train", "broadband": "multisine (broadband)", "hysteresis": "hysteresis sweep",
@@ -45,6 +45,7 @@ def figure_plan_signals(plan, recordings: dict, axis: str, out_png) -> Path:
     # a fixed layout: constrained layout measured every tick label of the twelve panels (seconds per figure)
     fig, axs = plt.subplots(3, len(exps), figsize=(3.6 * len(exps), 7.5), squeeze=False)
     fig.subplots_adjust(left=0.06, right=0.99, bottom=0.07, top=0.87, wspace=0.3, hspace=0.38)
+    limit_ticks(fig, 6)           # panels 3.6 inches wide: matplotlib's choice is about ten ticks each
     for col, exp in enumerate(exps):
         rec = recordings.get(exp.file)
         top, mid, bot = axs[0, col], axs[1, col], axs[2, col]
