@@ -10,6 +10,13 @@ linear in the weights.
 The sensor model runs as a cascade of second-order sections (any order; a high-order polynomial in
 direct form loses accuracy with poles near the unit circle), over a vector of operators at each
 sample, so the loops run in SIMD registers; operator chunks run in parallel threads (:func:`fit_bank`).
+
+Without a sensor model the kernel steps only at the rows it writes and at the input's turning points: on a
+strictly monotone stretch ``u_a < ... < u_b`` (or falling) the states after ``u_b`` are those of the one step
+``play(u_b, r, p_a)``, as ``u_k - r`` and ``u_k + r`` are monotone in ``u_k`` in floating point too: the upper
+clip never acts on a rising stretch and the lower one acts last at ``u_b``; an operator that moved anywhere on
+the stretch moved at ``u_b`` (its derivatives -1/+1 and 0), one that did not never did.  A sine of 50 000
+samples a period then costs the bank about its rows instead of every sample, with the same values to the bit.
 """
 
 from __future__ import annotations
@@ -92,10 +99,20 @@ def _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1):
             z[t, j] = c * x[j]
     nxt = 0
     n_rows = rows.shape[0]
+    last = u.shape[0] - 1
     for k in range(u.shape[0]):
         if nxt >= n_rows:
             break
         uk = u[k]
+        # Without a filter, a sample inside a strictly monotone stretch of the input that is not a row is
+        # skipped: over such a stretch the play states (and their derivatives) after its last sample are
+        # those of one step from its first (module docstring), bit for bit, so only the rows and the
+        # input's turning points need a step.
+        if n_sec == 0 and 0 < k < last and rows[nxt] != k:
+            before = uk - u[k - 1]
+            after = u[k + 1] - uk
+            if (before > 0.0 and after > 0.0) or (before < 0.0 and after < 0.0):
+                continue
         if derivs:
             for j in range(n):
                 old = s[j]
