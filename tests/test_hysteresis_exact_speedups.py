@@ -154,3 +154,32 @@ def test_density_start_from_the_scan_bank():
     assert np.array_equal(phi[:, :-1], regressors(u, grid, u_prev, filt, rows))
     assert np.array_equal(density_start(u, y, rows, d, u_prev, filt, n, r_max, grid_phi=(grid, phi)),
                           density_start(u, y, rows, d, u_prev, filt, n, r_max))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_delay_scan_of_both_row_sets_from_class_blocks_same_bits(seed):
+    """The delay scan of every row and of those after the wiping, in one pass over class blocks of the bank,
+    against each set scanned alone the way before (_delay_sse_before: rows s apart in the bank of every sample)."""
+    import piezo_ident.identify.hysteresis.delay as delay
+    from piezo_ident.identify.hysteresis.bank import sample_rows
+
+    rng = np.random.default_rng(100 + seed)
+    n_samples = int(rng.choice([5000, 40_000]))
+    t = np.arange(n_samples) * TS
+    u = 9 * np.sin(2 * np.pi * rng.uniform(0.3, 3) * t) + 0.5 * np.sin(2 * np.pi * 7 * t)
+    filt = sensor_filter(paper_dynamics()["y"] if seed % 2 else None, TS)
+    grid = np.linspace(0.0, 8.0, 40)
+    y = regressors(u, grid[::4], 0.5, filt, np.arange(n_samples, dtype=np.int64)) @ rng.uniform(0, 1, 10)
+    y = y + rng.normal(0, 0.01, n_samples)
+    max_delay = int(rng.choice([7, 30, 100]))          # fewer delays than the row spacing, or several per class
+    rows = sample_rows(n_samples, int(rng.integers(0, 50)), max_delay, int(rng.choice([300, 2500])))
+    after = rows[rows >= int(rng.uniform(0.1, 0.7) * n_samples)]
+    bank = delay.delay_bank(u, grid, 0.5, filt, rows, max_delay)
+    sets = [(rows, y[rows + max_delay]), (after, y[after + max_delay])]
+    # class blocks when the bank holds every sample of its stretch (max_delay + 1 >= the row spacing)
+    spacing = int(rows[1] - rows[0])
+    assert delay._even_stretch(bank, sets, grid, max_delay) == (max_delay + 1 >= spacing)
+    both = delay.delay_sse_sets(u, grid, 0.5, filt, sets, max_delay, bank)
+    for (r, target), got in zip(sets, both):
+        assert np.array_equal(got, _delay_sse_before(u, grid, 0.5, filt, r, target, max_delay))
+        assert np.array_equal(got, delay._delay_sse_one(u, grid, 0.5, filt, r, target, max_delay, bank))

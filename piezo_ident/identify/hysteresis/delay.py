@@ -25,6 +25,39 @@ DELAY_AMBIGUITY_RTOL = 0.01
 _SCAN_VALUES = 8_000_000
 
 
+def _lapack(name: str):
+    from scipy.linalg import get_lapack_funcs
+
+    fn = _LAPACK.get(name)
+    if fn is None:
+        fn = _LAPACK[name] = get_lapack_funcs((name,), (np.empty((1, 1)),))[0]
+    return fn
+
+
+_LAPACK: dict = {}
+
+
+def cholesky(g: np.ndarray, lower: bool) -> np.ndarray | None:
+    """The Cholesky factor of ``g`` (float64) as ``scipy.linalg.cho_factor(g, lower, check_finite=False)[0]``
+    gives it (LAPACK's potrf, the other triangle left as it was), or None where that raises (not positive
+    definite).  Called directly: the fits factor thousands of small matrices, and scipy's wrappers (its checks
+    and batching) cost about as much as the factorisation."""
+    c, info = _lapack("potrf")(g, lower=lower, overwrite_a=False, clean=False)
+    if info > 0:
+        return None
+    if info < 0:
+        raise ValueError(f"LAPACK potrf: illegal value in argument {-info}")
+    return c
+
+
+def cholesky_solve(c: np.ndarray, b: np.ndarray, lower: bool) -> np.ndarray:
+    """``scipy.linalg.cho_solve((c, lower), b, check_finite=False)`` by LAPACK's potrs directly (see :func:`cholesky`)."""
+    x, info = _lapack("potrs")(c, b, lower=lower, overwrite_b=False)
+    if info != 0:
+        raise ValueError(f"LAPACK potrs: illegal value in argument {-info}")
+    return x
+
+
 def lsq_sse(a: np.ndarray, target: np.ndarray, gram: np.ndarray | None = None) -> float:
     """Residual sum of squares of the least-squares fit of ``target`` by the columns of ``a``.
 
@@ -33,8 +66,6 @@ def lsq_sse(a: np.ndarray, target: np.ndarray, gram: np.ndarray | None = None) -
     the sum only squared.  Directions whose eigenvalue is below 1e-20 of the largest (a fine
     operator grid has nearly collinear columns) are left out, as a numerical range.
     """
-    from scipy.linalg import LinAlgError, cho_factor, cho_solve
-
     if gram is None:
         gram = a.T @ a
     norm = np.sqrt(np.diag(gram))
@@ -42,12 +73,9 @@ def lsq_sse(a: np.ndarray, target: np.ndarray, gram: np.ndarray | None = None) -
     g = gram / np.outer(norm, norm)
     rhs = (a.T @ target) / norm
     coef = None
-    try:
-        cho = cho_factor(g, lower=True, check_finite=False)
-        if np.min(np.abs(np.diag(cho[0]))) ** 2 > 1e-12:
-            coef = cho_solve(cho, rhs, check_finite=False)
-    except LinAlgError:
-        pass
+    chol = cholesky(g, lower=True)
+    if chol is not None and np.min(np.abs(np.diag(chol))) ** 2 > 1e-12:
+        coef = cholesky_solve(chol, rhs, lower=True)
     if coef is None:
         vals, vecs = np.linalg.eigh(g)
         keep = vals > 1e-20 * vals[-1]
@@ -167,6 +195,68 @@ def delay_sse(u, grid, u_prev, filt, rows, target, max_delay, bank: DelayBank | 
     ``bank`` (:func:`delay_bank`, e.g. of a superset of ``rows`` with the same spacing) is used when it holds
     every row needed: the values are the same, from no further pass of the bank.
     """
+    return delay_sse_sets(u, grid, u_prev, filt, [(rows, target)], max_delay, bank)[0]
+
+
+def delay_sse_sets(u, grid, u_prev, filt, sets, max_delay, bank: DelayBank | None = None) -> list[np.ndarray]:
+    """:func:`delay_sse` of several row sets (``sets``: ``(rows, target)`` pairs), the same values to the bit.
+
+    When ``bank`` holds every sample of a stretch and every set's rows are evenly spaced with one spacing s
+    (the rows of a recording without left-out samples, and those after the wiping), the bank's rows are
+    first copied class by class (every s-th row: the rows of delays d, d + s, d + 2 s, ... are then one
+    contiguous block each, instead of rows s apart in a matrix of every sample), and each delay is scored on
+    every set while its rows are in the cache; the arithmetic is that of :func:`_delay_sse_one`.
+    """
+    fast = bank is not None and _even_stretch(bank, sets, grid, max_delay)
+    if not fast:
+        return [_delay_sse_one(u, grid, u_prev, filt, rows, target, max_delay, bank) for rows, target in sets]
+    n_delays = max_delay + 1
+    shift = _row_shift(sets[0][0])
+    first = int(bank.union[0])
+    out = [np.empty(n_delays) for _ in sets]
+    # delays d, d + s, d + 2 s, ... take their rows from one class of the bank's rows (every s-th): one class at
+    # a time, copied once into a contiguous block, which then stays in the cache for all of them
+    for d0 in range(min(shift, n_delays)):
+        grams: list[np.ndarray | None] = [None] * len(sets)
+        c = (int(sets[0][0][0]) + max_delay - d0 - first) % shift
+        block = np.ascontiguousarray(bank.a_all[c::shift])
+        for d in range(d0, n_delays, shift):
+            for k, (rows, target) in enumerate(sets):
+                m = rows.size
+                o = (int(rows[0]) + max_delay - d - first) // shift      # where the set's first row is in the block
+                a = block[o: o + m]
+                prev, gram = grams[k], None
+                # the rows of delay d are those of d - s but one: row o added, row o + m removed (_delay_sse_one)
+                if prev is not None and 2 < m // 4:
+                    gram = prev + block[o: o + 1].T @ block[o: o + 1] - block[o + m: o + m + 1].T @ block[o + m: o + m + 1]
+                if gram is None:
+                    gram = a.T @ a
+                grams[k] = gram
+                out[k][d] = lsq_sse(a, target, gram)
+    return out
+
+
+def _even_stretch(bank: DelayBank, sets, grid, max_delay: int) -> bool:
+    """Whether :func:`delay_sse_sets` can score ``sets`` from class copies of ``bank`` (see there)."""
+    union = bank.union
+    if union.size == 0 or int(union[-1]) - int(union[0]) + 1 != union.size:
+        return False
+    shift = None
+    for rows, _ in sets:
+        if rows.size < 2 or _per_block(rows, grid, max_delay) < max_delay + 1:
+            return False
+        step = np.diff(rows)
+        if shift is None:
+            shift = int(step[0])
+        if shift < 1 or not np.all(step == shift):
+            return False
+        if int(rows[0]) < int(union[0]) or int(rows[-1]) + max_delay > int(union[-1]):
+            return False
+    return True
+
+
+def _delay_sse_one(u, grid, u_prev, filt, rows, target, max_delay, bank: DelayBank | None = None) -> np.ndarray:
+    """:func:`delay_sse` of one row set, any spacing, from ``bank`` when it covers the rows, else its own passes."""
     n_delays = max_delay + 1
     end = rows + max_delay
     shift = _row_shift(rows)
@@ -240,15 +330,18 @@ def scan_delay(u, y, grid, filt, rows, max_delay, delay="auto", wiped: int | Non
     # shifting the target instead compares residuals over different noise samples, whose spread
     # (about sqrt(2 / rows) of the residual) then decides the delay.
     bank = delay_bank(u, grid, u_prev, filt, rows, max_delay)
-    sse = delay_sse(u, grid, u_prev, filt, rows, y[rows + max_delay], max_delay, bank)
     n_params = grid.size + 1
+    after = rows[rows >= wiped] if wiped is not None else rows[:0]
+    score_after = after.size >= 4 * n_params and after.size < rows.size
+    # the rows after the wiping are rows of the whole scan's bank (the same regressors): both sets in one scan
+    sets = [(rows, y[rows + max_delay])] + ([(after, y[after + max_delay])] if score_after else [])
+    sses = delay_sse_sets(u, grid, u_prev, filt, sets, max_delay, bank)
+    sse = sses[0]
     # the shortest delay whose residual is within 4 noise variances of the best: where the data
     # hardly tell delays apart (slow input, low signal-to-noise), do not chase the noise
     d, _ = _shortest_close(sse, rows.size, n_params)
-    after = rows[rows >= wiped] if wiped is not None else rows[:0]
-    if after.size >= 4 * n_params and after.size < rows.size:
-        # the rows after the wiping are rows of the whole scan's bank (the same regressors)
-        sse_after = delay_sse(u, grid, u_prev, filt, after, y[after + max_delay], max_delay, bank)
+    if score_after:
+        sse_after = sses[1]
         d_after, tol = _shortest_close(sse_after, after.size, n_params)
         if sse_after[d] > max(sse_after.min() + tol, (1.0 + DELAY_AMBIGUITY_RTOL) * sse_after.min()):
             d, sse = d_after, sse_after

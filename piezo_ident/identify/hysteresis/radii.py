@@ -22,7 +22,7 @@ import numpy as np
 from piezo_ident.errors import FitError
 from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sample_rows
 from piezo_ident.identify.hysteresis.checks import turning_points
-from piezo_ident.identify.hysteresis.delay import scan_delay
+from piezo_ident.identify.hysteresis.delay import cholesky, cholesky_solve, scan_delay
 from piezo_ident.identify.hysteresis.memory import wiped_sample
 
 
@@ -100,7 +100,6 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
     -------
     RadiiSearch
     """
-    from scipy.linalg import cho_factor, cho_solve
     from scipy.optimize import least_squares
 
     end = search_end(u, first, search_samples)
@@ -165,8 +164,10 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
             a_s = a / col
             gram = a_s.T @ a_s
             gram[np.diag_indices_from(gram)] += 1e-9 * np.trace(gram) / gram.shape[0]
-            cho = cho_factor(gram)
-            coef = cho_solve(cho, a_s.T @ target) / col
+            cho = cholesky(gram, lower=False)
+            if cho is None:
+                raise FitError("the regressors of the radii search are linearly dependent")
+            coef = cholesky_solve(cho, a_s.T @ target, lower=False) / col
             over = r[-1] - r_max
             res = np.append(a @ coef - target, penalty * max(over, 0.0))
             last.clear()
@@ -182,7 +183,7 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
             g = np.cumsum(dr_cols[:, ::-1], axis=1)[:, ::-1][:, 1:]
             g = np.column_stack([g, d_q @ w])
             # Kaufman's variable-projection Jacobian: (I - P_A) d(A w)/d theta
-            jac = g - a_s @ cho_solve(cho, a_s.T @ g)
+            jac = g - a_s @ cholesky_solve(cho, a_s.T @ g, lower=False)
             pen_row = np.zeros(n_x)
             if last["over"] > 0:
                 pen_row[: n - 1] = penalty
