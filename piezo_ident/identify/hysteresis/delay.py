@@ -9,7 +9,6 @@ The initial states come from the one-parameter family ``z0_i = clip(u_prev, u_0 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -115,20 +114,41 @@ def scan_u_prev(u, y, grid, filt, rows, delay, target=None, banks: dict | None =
     return best_sse, u_prev
 
 
-@dataclass(frozen=True)
 class DelayBank:
-    """The grid's regressors (and a column of ones) at every row a delay scan needs, from one pass of the bank.
+    """The grid's regressors (and a column of ones) at every row a delay scan needs.
 
     Attributes
     ----------
     union : numpy.ndarray of int64, shape (K,)
         The rows, ascending.
     a_all : numpy.ndarray, shape (K, n + 1)
-        The regressors there (a row's values do not depend on which other rows the bank wrote).
+        The regressors there (a row's values do not depend on which other rows the bank wrote), from one
+        pass of the bank, made when first asked for unless given.
+
+    Without a sensor model the bank steps only at the rows it writes and the input's turning points
+    (:mod:`~piezo_ident.identify.hysteresis.bank`), so :meth:`class_block` computes every s-th row on its own
+    instead of copying it out of :attr:`a_all` (then never made): the same values, without the matrix of
+    every sample.
     """
 
-    union: np.ndarray
-    a_all: np.ndarray
+    def __init__(self, union: np.ndarray, a_all: np.ndarray | None = None, source: tuple | None = None):
+        self.union = union
+        self._a_all = a_all
+        self._source = source               # (u, grid, u_prev, filt) when a_all is made on demand
+
+    @property
+    def a_all(self) -> np.ndarray:
+        if self._a_all is None:
+            u, grid, u_prev, filt = self._source
+            self._a_all = regressors(u, grid, u_prev, filt, self.union, ones=True)
+        return self._a_all
+
+    def class_block(self, c: int, shift: int) -> np.ndarray:
+        """``a_all[c::shift]``, contiguous."""
+        if self._a_all is None and self._source is not None and self._source[3].is_identity:
+            u, grid, u_prev, filt = self._source
+            return regressors(u, grid, u_prev, filt, np.ascontiguousarray(self.union[c::shift]), ones=True)
+        return np.ascontiguousarray(self.a_all[c::shift])
 
     def positions(self, samples: np.ndarray) -> np.ndarray:
         """Where ``samples`` (ascending, all in :attr:`union`) are in it."""
@@ -183,7 +203,7 @@ def delay_bank(u, grid, u_prev, filt, rows, max_delay) -> DelayBank | None:
     if _per_block(rows, grid, max_delay) < max_delay + 1:
         return None
     union = _block_rows(rows, max_delay, range(0, max_delay + 1), _row_shift(rows))
-    return DelayBank(union, regressors(u, grid, u_prev, filt, union, ones=True))
+    return DelayBank(union, source=(u, grid, u_prev, filt))
 
 
 def delay_sse(u, grid, u_prev, filt, rows, target, max_delay, bank: DelayBank | None = None) -> np.ndarray:
@@ -219,7 +239,7 @@ def delay_sse_sets(u, grid, u_prev, filt, sets, max_delay, bank: DelayBank | Non
     for d0 in range(min(shift, n_delays)):
         grams: list[np.ndarray | None] = [None] * len(sets)
         c = (int(sets[0][0][0]) + max_delay - d0 - first) % shift
-        block = np.ascontiguousarray(bank.a_all[c::shift])
+        block = bank.class_block(c, shift)
         for d in range(d0, n_delays, shift):
             for k, (rows, target) in enumerate(sets):
                 m = rows.size
