@@ -100,19 +100,9 @@ def _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1):
     nxt = 0
     n_rows = rows.shape[0]
     last = u.shape[0] - 1
-    for k in range(u.shape[0]):
-        if nxt >= n_rows:
-            break
+    k = 0
+    while k <= last and nxt < n_rows:
         uk = u[k]
-        # Without a filter, a sample inside a strictly monotone stretch of the input that is not a row is
-        # skipped: over such a stretch the play states (and their derivatives) after its last sample are
-        # those of one step from its first (module docstring), bit for bit, so only the rows and the
-        # input's turning points need a step.
-        if n_sec == 0 and 0 < k < last and rows[nxt] != k:
-            before = uk - u[k - 1]
-            after = u[k + 1] - uk
-            if (before > 0.0 and after > 0.0) or (before < 0.0 and after < 0.0):
-                continue
         if derivs:
             for j in range(n):
                 old = s[j]
@@ -161,6 +151,21 @@ def _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1):
                     d_r[nxt, i0 + j] = x[n + j]
                     d_q[nxt, i0 + j] = x[2 * n + j]
             nxt += 1
+        k += 1
+        # Without a filter, the samples inside a strictly monotone stretch of the input that are not rows are
+        # skipped: over such a stretch the play states (and their derivatives) after its last sample are those
+        # of one step from its first (module docstring), bit for bit, so only the rows and the input's turning
+        # points need a step.  Sample k is inside when u[k] - u[k-1] and u[k+1] - u[k] have the same strict sign.
+        if n_sec == 0 and nxt < n_rows and k < rows[nxt]:
+            stop = rows[nxt]
+            rise = u[k] - u[k - 1]
+            while k < stop:
+                ahead = u[k + 1] - u[k]
+                if (rise > 0.0 and ahead > 0.0) or (rise < 0.0 and ahead < 0.0):
+                    k += 1
+                    rise = ahead
+                else:
+                    break
 
 
 def fit_bank(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, n_threads: int = 1) -> None:
