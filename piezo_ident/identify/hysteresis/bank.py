@@ -11,12 +11,14 @@ The sensor model runs as a cascade of second-order sections (any order; a high-o
 direct form loses accuracy with poles near the unit circle), over a vector of operators at each
 sample, so the loops run in SIMD registers; operator chunks run in parallel threads (:func:`fit_bank`).
 
-Without a sensor model the kernel steps only at the rows it writes and at the input's turning points: on a
-strictly monotone stretch ``u_a < ... < u_b`` (or falling) the states after ``u_b`` are those of the one step
-``play(u_b, r, p_a)``, as ``u_k - r`` and ``u_k + r`` are monotone in ``u_k`` in floating point too: the upper
-clip never acts on a rising stretch and the lower one acts last at ``u_b``; an operator that moved anywhere on
-the stretch moved at ``u_b`` (its derivatives -1/+1 and 0), one that did not never did.  A sine of 50 000
-samples a period then costs the bank about its rows instead of every sample, with the same values to the bit.
+Without a sensor model the kernel steps only at the rows it writes and at the input's turning points (where
+``u[k] - u[k-1]`` and ``u[k+1] - u[k]`` do not have the same strict sign).  On a strictly rising stretch
+``u_a < ... < u_b`` the state after ``u_b`` is that of the one step ``play(u_b, r, p_a)``, bit for bit: a state
+stays within ``[u_k - r, u_k + r]`` after each step, and ``u_k - r``, ``u_k + r`` rounded are non-decreasing in
+``u_k``, so the upper clip never acts and the state is ``max(p_a, max_k (u_k - r)) = max(p_a, u_b - r)``; an
+operator the stretch moved, it moved up at ``u_b`` too (d/dr = -1, d/du_prev = 0), one it did not move stays
+as it was (a falling stretch likewise).  A sine of 50 000 samples a period then costs the bank about its rows
+instead of every sample, with the same values.
 """
 
 from __future__ import annotations
