@@ -74,3 +74,14 @@ def test_skipping_monotone_stretches_changes_no_bit(kind, n_ops, seed, offset, s
     for got, want in zip((phi_s, d_r_s, d_q_s), ref_s):
         assert np.array_equal(got, want)
     assert np.array_equal(phi, regressors(u, radii, u_prev, IDENTITY, rows))
+
+
+def test_no_skip_with_a_negative_radius():
+    # one step from a stretch's first sample equals the steps only when u - r <= u + r; a negative radius (which
+    # no fit produces) keeps every sample stepped
+    u = _inputs("slow sine", 3_000, 3)
+    radii = np.array([0.0, -0.5, 2.0])
+    rows = np.arange(0, u.size, 97, dtype=np.int64)
+    got = regressors(u, radii, 1.0, IDENTITY, rows, derivatives=True)
+    for g, want in zip(got, _reference(u, radii, *initial_state(float(u[0]), radii, 1.0), rows)):
+        assert np.array_equal(g, want)

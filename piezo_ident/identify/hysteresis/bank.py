@@ -102,6 +102,11 @@ def _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1):
     nxt = 0
     n_rows = rows.shape[0]
     last = u.shape[0] - 1
+    # the skip below needs lo = u - r <= hi = u + r (every radius >= 0) and no filter
+    skip = n_sec == 0
+    for j in range(m):
+        if not r[j] >= 0.0:
+            skip = False
     k = 0
     while k <= last and nxt < n_rows:
         uk = u[k]
@@ -158,7 +163,7 @@ def _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1):
         # skipped: over such a stretch the play states (and their derivatives) after its last sample are those
         # of one step from its first (module docstring), bit for bit, so only the rows and the input's turning
         # points need a step.  Sample k is inside when u[k] - u[k-1] and u[k+1] - u[k] have the same strict sign.
-        if n_sec == 0 and nxt < n_rows and k < rows[nxt]:
+        if skip and nxt < n_rows and k < rows[nxt]:
             stop = rows[nxt]
             rise = u[k] - u[k - 1]
             while k < stop:
