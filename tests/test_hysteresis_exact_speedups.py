@@ -183,3 +183,9 @@ def test_delay_scan_of_both_row_sets_from_class_blocks_same_bits(seed):
     for (r, target), got in zip(sets, both):
         assert np.array_equal(got, _delay_sse_before(u, grid, 0.5, filt, r, target, max_delay))
         assert np.array_equal(got, delay._delay_sse_one(u, grid, 0.5, filt, r, target, max_delay, bank))
+    # a set off the first one's lattice (its rows of a delay in another class) is scanned on its own
+    off = after[:-1] + 1
+    mixed = [sets[0], (off, y[off + max_delay])]
+    assert not delay._even_stretch(bank, mixed, grid, max_delay)
+    assert np.array_equal(delay.delay_sse_sets(u, grid, 0.5, filt, mixed, max_delay, bank)[1],
+                          _delay_sse_before(u, grid, 0.5, filt, off, y[off + max_delay], max_delay))

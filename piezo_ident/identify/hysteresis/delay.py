@@ -268,8 +268,8 @@ def _even_stretch(bank: DelayBank, sets, grid, max_delay: int) -> bool:
         step = np.diff(rows)
         if shift is None:
             shift = int(step[0])
-        if shift < 1 or not np.all(step == shift):
-            return False
+        if shift < 1 or not np.all(step == shift) or (int(rows[0]) - int(sets[0][0][0])) % shift:
+            return False            # (every set on the first one's lattice: one class block serves them all)
         if int(rows[0]) < int(union[0]) or int(rows[-1]) + max_delay > int(union[-1]):
             return False
     return True
