@@ -10,7 +10,10 @@ installation pays the compilation of every kernel it meets (the demo: several ti
 a shortened plan played on the embedded cantilever, fitted, designed for, validated and exported, and the
 resonant stage's broadband, frequency-response and hysteresis fits, designs and validation.  These are
 the code paths of every command, so every kernel they call is compiled with the argument types the
-commands give it.
+commands give it.  :func:`compile_bytecode` then writes the Python bytecode of the package and its command-line
+modules (``__pycache__/*.pyc``), as pip does when it installs a package: an editable install leaves that to the
+first import, which writes nothing where ``PYTHONDONTWRITEBYTECODE`` is set, and every command then compiles
+the modules it imports from their source again (about 35 for ``fit-hysteresis``, 0.06-0.08 s).
 """
 
 from __future__ import annotations
@@ -85,12 +88,40 @@ def compile_kernels(progress: Callable[[str], None] | None = None) -> dict[str, 
     return compiled_kernels()
 
 
+def package_dirs() -> list[Path]:
+    """The folders of the package and of its command-line modules (``piezo_ident.cli``, found without importing it)."""
+    from importlib.util import find_spec
+
+    dirs = []
+    for name in ("piezo_ident", "piezo_ident.cli"):
+        spec = find_spec(name)
+        dirs += [Path(p) for p in (spec.submodule_search_locations or [])]
+    return dirs
+
+
+def compile_bytecode(dirs: list[Path] | None = None) -> bool:
+    """Write the bytecode of every module under ``dirs`` (default :func:`package_dirs`; ``compileall``: only where
+    it is missing or stale).
+
+    Returns
+    -------
+    bool
+        Whether every module compiled.
+    """
+    import compileall
+
+    return all([bool(compileall.compile_dir(str(d), quiet=1)) for d in (package_dirs() if dirs is None else dirs)])
+
+
 def main() -> int:
     """``python -m piezo_ident.compile``: compile, say how long it took and how many kernels."""
     t0 = time.perf_counter()
     kernels = compile_kernels(progress=lambda line: print(f"[{time.perf_counter() - t0:6.1f} s] {line}", flush=True))
     done = sum(1 for n in kernels.values() if n)
-    print(f"compiled and cached {done} numba kernels in {time.perf_counter() - t0:.1f} s")
+    if not compile_bytecode():
+        print("piezo-ident: some modules did not compile to bytecode", file=sys.stderr)
+        return 1
+    print(f"compiled and cached {done} numba kernels and the bytecode in {time.perf_counter() - t0:.1f} s")
     return 0
 
 

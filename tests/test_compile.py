@@ -64,3 +64,41 @@ def test_after_compile_the_commands_compile_nothing(tmp_path):
                           capture_output=True, text=True, env=env, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == {}
+
+
+def _valid_bytecode(src) -> bool:
+    import importlib.util
+    import struct
+    from pathlib import Path
+
+    pyc = Path(importlib.util.cache_from_source(str(src)))
+    if not pyc.exists():
+        return False
+    header = pyc.read_bytes()[:16]
+    flags, mtime, size = struct.unpack("<III", header[4:16])
+    return (header[:4] == importlib.util.MAGIC_NUMBER and flags == 0
+            and (mtime, size) == (int(src.stat().st_mtime) & 0xFFFFFFFF, src.stat().st_size & 0xFFFFFFFF))
+
+
+def test_compile_writes_the_bytecode_of_every_module(tmp_path):
+    # what pip writes for a regular install; an editable one under PYTHONDONTWRITEBYTECODE would otherwise compile
+    # every module from source in every command
+    import shutil
+
+    from piezo_ident.compile import compile_bytecode, package_dirs
+
+    dirs = package_dirs()
+    assert {d.name for d in dirs} == {"piezo_ident", "cli"}
+    # modules without bytecode get it (copies in a fresh folder, one in a subpackage)
+    (tmp_path / "pkg" / "sub").mkdir(parents=True)
+    copies = [tmp_path / "pkg" / "errors.py", tmp_path / "pkg" / "sub" / "main.py"]
+    shutil.copy(dirs[0] / "errors.py", copies[0])
+    shutil.copy(dirs[1] / "main.py", copies[1])
+    assert not any(_valid_bytecode(c) for c in copies)
+    assert compile_bytecode([tmp_path / "pkg"])
+    assert all(_valid_bytecode(c) for c in copies)
+    # and every module of the package and its command-line modules has it after the compile step's call
+    assert compile_bytecode()
+    sources = [f for d in dirs for f in d.rglob("*.py")]
+    assert len(sources) > 50
+    assert all(_valid_bytecode(src) for src in sources)
