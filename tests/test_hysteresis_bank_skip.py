@@ -12,7 +12,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sensor_filter
+from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sensor_filter, stepped_samples
 from piezo_ident.models.play import play_bank
 
 IDENTITY = sensor_filter(None, 2e-4)
@@ -85,3 +85,29 @@ def test_no_skip_with_a_negative_radius():
     got = regressors(u, radii, 1.0, IDENTITY, rows, derivatives=True)
     for g, want in zip(got, _reference(u, radii, *initial_state(float(u[0]), radii, 1.0), rows)):
         assert np.array_equal(g, want)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(kind=st.sampled_from(["slow sine", "quantised walk", "tiny steps", "nested sweep"]),
+       n_ops=st.integers(1, 12), seed=st.integers(0, 2 ** 16), step=st.integers(1, 200), start=st.integers(0, 30))
+def test_the_stepped_samples_give_the_same_regressors(kind, n_ops, seed, step, start):
+    u = _inputs(kind, 4_000, seed)
+    rng = np.random.default_rng(seed + 2)
+    radii = np.sort(rng.uniform(0.0, 0.6 * max(float(np.ptp(u)), 1e-12), n_ops))
+    radii[0] = 0.0
+    rows = np.arange(start, u.size, step, dtype=np.int64)
+    u_s, rows_s = stepped_samples(u, rows, IDENTITY)
+    assert u_s[0] == u[0] and np.array_equal(u_s[rows_s], u[rows]) and u_s.size <= rows[-1] + 1
+    u_prev = float(u[0]) + rng.uniform(-2, 2)
+    for got, want in zip(regressors(u_s, radii, u_prev, IDENTITY, rows_s, derivatives=True),
+                         regressors(u, radii, u_prev, IDENTITY, rows, derivatives=True)):
+        assert np.array_equal(got, want)
+
+
+def test_with_a_sensor_model_every_sample_is_stepped():
+    u = _inputs("slow sine", 1_000, 1)
+    rows = np.arange(0, u.size, 10, dtype=np.int64)
+    from piezo_ident.models.dynamics import paper_dynamics
+
+    u_s, rows_s = stepped_samples(u, rows, sensor_filter(paper_dynamics()["y"], 2e-4))
+    assert u_s is u and rows_s is rows

@@ -406,6 +406,26 @@ def regressors(u: np.ndarray, radii: np.ndarray, u_prev: float | None, filt: Sen
     return (phi, d_r, d_q) if derivatives else phi
 
 
+def stepped_samples(u: np.ndarray, rows: np.ndarray, filt: SensorFilter) -> tuple[np.ndarray, np.ndarray]:
+    """``(u_s, rows_s)``: the input at the samples the bank steps for ``rows`` and where ``rows`` are among them.
+
+    Without a sensor model those are the first sample, the rows and the input's turning points up to the last row
+    (module docstring): :func:`regressors` of ``(u_s, rows_s)`` are those of ``(u, rows)``, the same values, and a
+    bank that runs many times on the same rows (the radii search) then does not scan the samples in between each
+    time.  With a sensor model every sample is stepped: ``(u, rows)`` themselves.
+    """
+    if not filt.is_identity or rows.size == 0:
+        return u, rows
+    end = int(rows[-1]) + 1
+    d = np.diff(u[:end])
+    keep = np.ones(end, dtype=bool)
+    # sample k (0 < k < end - 1) is skipped where u[k] - u[k-1] and u[k+1] - u[k] have the same strict sign
+    keep[1:-1] = ~(((d[:-1] > 0.0) & (d[1:] > 0.0)) | ((d[:-1] < 0.0) & (d[1:] < 0.0)))
+    keep[rows] = True
+    kept = np.flatnonzero(keep)
+    return np.ascontiguousarray(u[kept]), np.searchsorted(kept, rows).astype(np.int64)
+
+
 def filter_output(h: np.ndarray, rest: float, filt: SensorFilter) -> np.ndarray:
     """The hysteresis output ``h`` seen through the sensor filter (at rest at ``rest`` before the start)."""
     if filt.is_identity:

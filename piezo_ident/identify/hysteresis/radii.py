@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezo_ident.errors import FitError
-from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sample_rows
+from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sample_rows, stepped_samples
 from piezo_ident.identify.hysteresis.checks import turning_points
 from piezo_ident.identify.hysteresis.delay import cholesky, cholesky_solve, scan_delay
 from piezo_ident.identify.hysteresis.memory import wiped_sample
@@ -127,6 +127,8 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
         scan = scans[key]
     d, u_prev, d_range, grid_phi = scan
     target = y[rows + d]
+    # the search's banks step only where they must (without a sensor model: the rows and the turning points)
+    u_s, rows_s = stepped_samples(u, rows, filt)
     # Parameters: the gaps g_j = r_{j+1} - r_j >= delta (2 % of the input's half span h0, 20 % of
     # the grid step for n >= 10, so no two operators nearly coincide: a near-duplicate pair acts as
     # a derivative and buys noise with huge opposite weights), r_1 = 0.  The largest radius should
@@ -158,7 +160,7 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
         key = x.tobytes()
         if last.get("key") != key:
             r, q0 = unpack(x)
-            a, d_r, d_q = regressors(u, r, q0, filt, rows, derivatives=True, ones=True)
+            a, d_r, d_q = regressors(u_s, r, q0, filt, rows_s, derivatives=True, ones=True)
             col = np.linalg.norm(a, axis=0)
             col[col == 0] = 1.0
             a_s = a / col
@@ -217,8 +219,8 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
     fine = np.linspace(0.0, r_max, max(8 * n, 80) + 1)[1:]
     for _ in range(swap_passes):
         r, q0 = unpack(best.x)
-        phi_cur = regressors(u, r, q0, filt, rows)
-        phi_fine = regressors(u, fine, q0, filt, rows)
+        phi_cur = regressors(u_s, r, q0, filt, rows_s)
+        phi_fine = regressors(u_s, fine, q0, filt, rows_s)
         i_out, j_in = swap_candidate(phi_cur, phi_fine, target)
         if i_out is None:
             break
