@@ -199,7 +199,12 @@ def _per_block(rows: np.ndarray, grid: np.ndarray, max_delay: int) -> int:
 
 
 def delay_bank(u, grid, u_prev, filt, rows, max_delay) -> DelayBank | None:
-    """The regressors every delay of :func:`delay_sse` needs, when one pass of the bank holds them (else None)."""
+    """The regressors every delay of :func:`delay_sse` needs, when one pass of the bank holds them (else None).
+
+    Nothing is computed here: :attr:`DelayBank.a_all` makes that one pass when first asked for, and
+    :meth:`DelayBank.class_block` (what :func:`delay_sse_sets` asks for) passes over one class of rows at a time
+    without a sensor model.
+    """
     if _per_block(rows, grid, max_delay) < max_delay + 1:
         return None
     union = _block_rows(rows, max_delay, range(0, max_delay + 1), _row_shift(rows))
