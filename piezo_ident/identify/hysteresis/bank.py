@@ -10,6 +10,15 @@ linear in the weights.
 The sensor model runs as a cascade of second-order sections (any order; a high-order polynomial in
 direct form loses accuracy with poles near the unit circle), over a vector of operators at each
 sample, so the loops run in SIMD registers; operator chunks run in parallel threads (:func:`fit_bank`).
+
+Without a sensor model the kernel steps only at the rows it writes and at the input's turning points (where
+``u[k] - u[k-1]`` and ``u[k+1] - u[k]`` do not have the same strict sign).  On a strictly rising stretch
+``u_a < ... < u_b`` the state after ``u_b`` is that of the one step ``play(u_b, r, p_a)``, bit for bit: a state
+stays within ``[u_k - r, u_k + r]`` after each step, and ``u_k - r``, ``u_k + r`` rounded are non-decreasing in
+``u_k``, so the upper clip never acts and the state is ``max(p_a, max_k (u_k - r)) = max(p_a, u_b - r)``; an
+operator the stretch moved, it moved up at ``u_b`` too (d/dr = -1, d/du_prev = 0), one it did not move stays
+as it was (a falling stretch likewise).  A sine of 50 000 samples a period then costs the bank about its rows
+instead of every sample, with the same values.
 """
 
 from __future__ import annotations
@@ -92,9 +101,14 @@ def _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1):
             z[t, j] = c * x[j]
     nxt = 0
     n_rows = rows.shape[0]
-    for k in range(u.shape[0]):
-        if nxt >= n_rows:
-            break
+    last = u.shape[0] - 1
+    # the skip below needs lo = u - r <= hi = u + r (every radius >= 0) and no filter
+    skip = n_sec == 0
+    for j in range(m):
+        if not r[j] >= 0.0:
+            skip = False
+    k = 0
+    while k <= last and nxt < n_rows:
         uk = u[k]
         if derivs:
             for j in range(n):
@@ -144,6 +158,21 @@ def _bank_chunk(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, i0, i1):
                     d_r[nxt, i0 + j] = x[n + j]
                     d_q[nxt, i0 + j] = x[2 * n + j]
             nxt += 1
+        k += 1
+        # Without a filter, the samples inside a strictly monotone stretch of the input that are not rows are
+        # skipped: over such a stretch the play states (and their derivatives) after its last sample are those
+        # of one step from its first (module docstring), bit for bit, so only the rows and the input's turning
+        # points need a step.  Sample k is inside when u[k] - u[k-1] and u[k+1] - u[k] have the same strict sign.
+        if skip and nxt < n_rows and k < rows[nxt]:
+            stop = rows[nxt]
+            rise = u[k] - u[k - 1]
+            while k < stop:
+                ahead = u[k + 1] - u[k]
+                if (rise > 0.0 and ahead > 0.0) or (rise < 0.0 and ahead < 0.0):
+                    k += 1
+                    rise = ahead
+                else:
+                    break
 
 
 def fit_bank(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, n_threads: int = 1) -> None:
@@ -375,6 +404,26 @@ def regressors(u: np.ndarray, radii: np.ndarray, u_prev: float | None, filt: Sen
     if ones:
         phi[:, n] = 1.0
     return (phi, d_r, d_q) if derivatives else phi
+
+
+def stepped_samples(u: np.ndarray, rows: np.ndarray, filt: SensorFilter) -> tuple[np.ndarray, np.ndarray]:
+    """``(u_s, rows_s)``: the input at the samples the bank steps for ``rows`` and where ``rows`` are among them.
+
+    Without a sensor model those are the first sample, the rows and the input's turning points up to the last row
+    (module docstring): :func:`regressors` of ``(u_s, rows_s)`` are those of ``(u, rows)``, the same values, and a
+    bank that runs many times on the same rows (the radii search) then does not scan the samples in between each
+    time.  With a sensor model every sample is stepped: ``(u, rows)`` themselves.
+    """
+    if not filt.is_identity or rows.size == 0:
+        return u, rows
+    end = int(rows[-1]) + 1
+    d = np.diff(u[:end])
+    keep = np.ones(end, dtype=bool)
+    # sample k (0 < k < end - 1) is skipped where u[k] - u[k-1] and u[k+1] - u[k] have the same strict sign
+    keep[1:-1] = ~(((d[:-1] > 0.0) & (d[1:] > 0.0)) | ((d[:-1] < 0.0) & (d[1:] < 0.0)))
+    keep[rows] = True
+    kept = np.flatnonzero(keep)
+    return np.ascontiguousarray(u[kept]), np.searchsorted(kept, rows).astype(np.int64)
 
 
 def filter_output(h: np.ndarray, rest: float, filt: SensorFilter) -> np.ndarray:

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezo_ident.errors import FitError
-from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sample_rows
+from piezo_ident.identify.hysteresis.bank import initial_state, regressors, sample_rows, stepped_samples
 from piezo_ident.identify.hysteresis.checks import turning_points
-from piezo_ident.identify.hysteresis.delay import scan_delay
+from piezo_ident.identify.hysteresis.delay import cholesky, cholesky_solve, scan_delay
 from piezo_ident.identify.hysteresis.memory import wiped_sample
 
 
@@ -100,7 +100,6 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
     -------
     RadiiSearch
     """
-    from scipy.linalg import cho_factor, cho_solve
     from scipy.optimize import least_squares
 
     end = search_end(u, first, search_samples)
@@ -128,6 +127,8 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
         scan = scans[key]
     d, u_prev, d_range, grid_phi = scan
     target = y[rows + d]
+    # the search's banks step only where they must (without a sensor model: the rows and the turning points)
+    u_s, rows_s = stepped_samples(u, rows, filt)
     # Parameters: the gaps g_j = r_{j+1} - r_j >= delta (2 % of the input's half span h0, 20 % of
     # the grid step for n >= 10, so no two operators nearly coincide: a near-duplicate pair acts as
     # a derivative and buys noise with huge opposite weights), r_1 = 0.  The largest radius should
@@ -159,14 +160,16 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
         key = x.tobytes()
         if last.get("key") != key:
             r, q0 = unpack(x)
-            a, d_r, d_q = regressors(u, r, q0, filt, rows, derivatives=True, ones=True)
+            a, d_r, d_q = regressors(u_s, r, q0, filt, rows_s, derivatives=True, ones=True)
             col = np.linalg.norm(a, axis=0)
             col[col == 0] = 1.0
             a_s = a / col
             gram = a_s.T @ a_s
             gram[np.diag_indices_from(gram)] += 1e-9 * np.trace(gram) / gram.shape[0]
-            cho = cho_factor(gram)
-            coef = cho_solve(cho, a_s.T @ target) / col
+            cho = cholesky(gram, lower=False)
+            if cho is None:
+                raise FitError("the regressors of the radii search are linearly dependent")
+            coef = cholesky_solve(cho, a_s.T @ target, lower=False) / col
             over = r[-1] - r_max
             res = np.append(a @ coef - target, penalty * max(over, 0.0))
             last.clear()
@@ -182,7 +185,7 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
             g = np.cumsum(dr_cols[:, ::-1], axis=1)[:, ::-1][:, 1:]
             g = np.column_stack([g, d_q @ w])
             # Kaufman's variable-projection Jacobian: (I - P_A) d(A w)/d theta
-            jac = g - a_s @ cho_solve(cho, a_s.T @ g)
+            jac = g - a_s @ cholesky_solve(cho, a_s.T @ g, lower=False)
             pen_row = np.zeros(n_x)
             if last["over"] > 0:
                 pen_row[: n - 1] = penalty
@@ -216,8 +219,8 @@ def search_radii(u, y, first, filt, n, max_delay, *, delay="auto", search_rows=5
     fine = np.linspace(0.0, r_max, max(8 * n, 80) + 1)[1:]
     for _ in range(swap_passes):
         r, q0 = unpack(best.x)
-        phi_cur = regressors(u, r, q0, filt, rows)
-        phi_fine = regressors(u, fine, q0, filt, rows)
+        phi_cur = regressors(u_s, r, q0, filt, rows_s)
+        phi_fine = regressors(u_s, fine, q0, filt, rows_s)
         i_out, j_in = swap_candidate(phi_cur, phi_fine, target)
         if i_out is None:
             break
