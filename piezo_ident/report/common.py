@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import base64
 import html
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -149,33 +148,10 @@ def _png_bytes(fig, dpi: float) -> bytes:
     return out.getvalue()
 
 
-@contextmanager
-def old_objects_frozen():
-    """The garbage collector leaves the objects that exist now alone inside the block (``gc.freeze``).
-
-    A figure makes tens of thousands of Python objects (artists, transforms, ticks, texts): enough to start
-    several full collections per report, each walking every object of the interpreter (the pipeline's fits,
-    recordings, modules) for the figures' cycles.  Frozen, a full collection walks the objects made since;
-    garbage among the frozen ones waits for the block's end.  Does nothing when something froze objects
-    already (that freeze is its owner's to undo).
-    """
-    import gc
-
-    if gc.get_freeze_count():
-        yield
-        return
-    gc.freeze()
-    try:
-        yield
-    finally:
-        gc.unfreeze()
-
-
 def draw_figures(jobs: list) -> list:
     """``[function(*args, **kwargs) for function, args, kwargs in jobs]``: figures drawn together, e.g. in a second
     interpreter (:class:`piezo_ident.io.worker.Elsewhere`) while this one draws the others."""
-    with old_objects_frozen():
-        return [function(*args, **kwargs) for function, args, kwargs in jobs]
+    return [function(*args, **kwargs) for function, args, kwargs in jobs]
 
 
 def pyplot():

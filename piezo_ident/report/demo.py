@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from piezo_ident.report.common import (Section, figure_open_loop_steps, figure_static_characteristics, fixed_layout,
-                                      format_ms, old_objects_frozen, pyplot, save_figure, write_report)
+                                      format_ms, pyplot, save_figure, write_report)
 
 AXES = ("y", "z")
 #: hand about half the figures to the other interpreters of an interpreters block as they become free (False:
@@ -83,7 +83,6 @@ def figure_compensated(data: dict, out_png: Path) -> Path:
     return save_figure(fig, out_png)
 
 
-@old_objects_frozen()
 def write_demo_report(res, *, device_model=None) -> dict:
     """Figures and ``report.md`` / ``report.html`` for a :class:`~piezo_ident.pipeline.PipelineResult`.
 

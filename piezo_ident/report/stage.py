@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from piezo_ident.report.common import Section, format_ms, old_objects_frozen, pyplot, save_figure, write_report
+from piezo_ident.report.common import Section, format_ms, pyplot, save_figure, write_report
 
 AXES = ("y", "z")
 #: how far apart (in combined standard deviations) two fits of one parameter may be and still agree
@@ -109,7 +109,6 @@ def _mode_short(est) -> str:
     return "no mode" if m is None else f"{m['frequency_hz']:.1f} Hz ζ {m['damping']:.4f}"
 
 
-@old_objects_frozen()
 def write_stage_report(res, files: dict) -> dict:
     """Figures and ``report.md`` / ``report.html`` of a :class:`~piezo_ident.pipeline_stage.StageResult`.
 
