@@ -239,6 +239,9 @@ class _FrfData:
         return continuous_response(form, theta, gain, delay_s, self.omega)
 
 
+_NOT_SAMPLED = "a response of the sampled rig is refined on its exact sampled model, not as a continuous one"
+
+
 class _OrderFitter:
     """One model's residual, Jacobian and checks on the data (the refinement's ``order_fitter``).
 
@@ -252,7 +255,7 @@ class _OrderFitter:
     def residual(self, form, k_unit, x, d=None):
         d = self.data if d is None else d
         if d.sampled:
-            raise FitError("internal: the sampled rig's response is refined by frf_sampled.SampledFit")
+            raise FitError(_NOT_SAMPLED)
         g = d.model(form, x[:-2], x[-2] * k_unit, x[-1] * d.delay_unit)
         r = d.weight * (g / d.h - 1.0)
         return np.concatenate([r.real, r.imag])
@@ -261,7 +264,7 @@ class _OrderFitter:
         """d residual / d x (continuous models)."""
         d = self.data if d is None else d
         if d.sampled:
-            raise FitError("internal: the sampled rig's response is refined by frf_sampled.SampledFit")
+            raise FitError(_NOT_SAMPLED)
         logd, dlog = form.log_response(x[:-2], d.s)
         gh = d.weight * x[-2] * k_unit * np.exp(logd - d.s * x[-1] * d.delay_unit) / d.h
         cols = np.column_stack([dlog, np.full(d.s.size, 1.0 / x[-2]), -d.s * d.delay_unit]) * gh[:, None]
