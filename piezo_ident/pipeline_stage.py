@@ -224,8 +224,13 @@ def _identify(res: StageResult, files: dict, say) -> None:
         path = res.model_paths[kind]
         for ax in AXES:
             # the FRF was measured on the sampled rig: its sample time says so (compared as the ZOH model)
-            fit = fit_axis_dynamics(files[f"{kind}_{ax}"], ax, model_path=path,
-                                    sample_time_s=SAMPLE_TIME_S if kind == "frf" else None)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                fit = fit_axis_dynamics(files[f"{kind}_{ax}"], ax, model_path=path,
+                                        sample_time_s=SAMPLE_TIME_S if kind == "frf" else None)
+            for w in caught:                  # named by the file they are about (the demo fits four)
+                warnings.warn_explicit(f"{files[f'{kind}_{ax}'].name}: {w.message}", w.category, w.filename,
+                                       w.lineno)
             update_model(path, ax, "dynamics", fit.section)
             res.dynamics_fits[(kind, ax)] = fit
             say(f"fit-dynamics   {ax} ({kind:9s}): {_mode_text(fit.estimate)}, orders "
