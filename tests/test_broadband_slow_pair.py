@@ -78,3 +78,17 @@ def test_the_sampled_frequency_response_is_that_of_the_simulated_sections():
             h = sampled_frequency_response(zeros, poles, 1.7, delay, TS, np.array([w]))[0]
             want = np.real(h * np.exp(1j * w * k * TS))
             assert np.max(np.abs(y[-4000:] - want[-4000:])) <= 1e-9 * np.max(np.abs(want))
+
+
+def test_a_noise_free_record_s_tiny_ripple_or_two_lines_propose_no_pair():
+    """Coherence exactly 1 (a noise-free simulation): a 1e-5 ripple is below the noise floor taken, and a 0.1 %
+    step between lines is below the smallest rise proposed; two lines are too few for a pair and its level."""
+    w = 2 * np.pi * np.arange(4.0, 60.0, 4.0)
+    poles = np.array(mode(500.0, 0.02))
+    model = np.ones(w.size, dtype=complex)
+    ripple = 1 + 1e-5 * np.cos(np.arange(w.size))
+    assert detect_slow_pair(w, ripple + 0j, np.ones(w.size), model, np.array([]), poles) is None
+    small = np.where(w < w[3], 1.001, 1.0) + 0j
+    assert detect_slow_pair(w, small, np.ones(w.size), model, np.array([]), poles) is None
+    rise = (1 + 1j * w[:2] / 30.0) / (1 + 1j * w[:2] / 25.0)
+    assert detect_slow_pair(w[:2], rise, np.ones(2), model[:2], np.array([]), poles) is None

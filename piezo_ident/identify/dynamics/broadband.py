@@ -203,7 +203,7 @@ def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bo
     the record's lowest lines shows one it missed: in place of its fastest real pole and zero (forced orders:
     kept when its residual is smaller), and also added (chosen orders: kept by the criterion).  The ratio is
     to the model's exact response on the sampled rig (:func:`.modal.sampled_frequency_response`)."""
-    from piezo_ident.identify.dynamics.slow_pair import detect_slow_pair, with_slow_pair
+    from piezo_ident.identify.dynamics.slow_pair import MIN_PERIODS, detect_slow_pair, with_slow_pair
 
     if best.error is not None:
         return best, cands
@@ -214,7 +214,10 @@ def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bo
     zeros, poles = form.roots(theta)
     model = sampled_frequency_response(zeros, poles, gain, delay, ts, data.omega)
     h = data.h * np.exp(-0.5j * data.omega * ts)          # the start's lines, the half sample put back
-    pair = detect_slow_pair(data.omega, h, coh, model, zeros, poles)
+    how, count = getattr(data, "line_noise", ("periods", 0))
+    if how == "periods" and count < MIN_PERIODS:
+        return best, cands
+    pair = detect_slow_pair(data.omega, h, coh, model, zeros, poles, averages=count if how == "segments" else 1)
     if pair is None:
         return best, cands
     start = Candidate(best.n_zeros, best.n_poles, best.n_parameters, payload=(form, theta, gain, delay))
@@ -229,7 +232,13 @@ def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bo
         pick = min(same, key=lambda c: c.payload[1].cost)
         pick = pick if pick.payload[1].converged else oe.resume(pick)
         return (pick, cands) if pick.payload[1].cost < res.cost else (best, cands)
-    cands = cands + fitted
+    for c in fitted:             # one candidate per pair of orders in the table: the better of the same orders
+        same = [i for i, o in enumerate(cands) if (o.n_zeros, o.n_poles) == (c.n_zeros, c.n_poles)
+                and o.error is None]
+        if not same:
+            cands = cands + [c]
+        elif c.payload[1].cost < cands[same[0]].payload[1].cost:
+            cands = cands[:same[0]] + [c] + cands[same[0] + 1:]
     pick = choose_candidate(cands)
     if pick in fitted and not pick.payload[1].converged:
         again = oe.resume(pick)
@@ -483,7 +492,8 @@ class _OutputError:
         lower[: form.size], upper[: form.size] = form.bounds(*self.pole_range)
         lower[form.size + 1], upper[form.size + 1] = 0.0, self.max_delay_s / self.rec.ts
         out = self._run(cand, form, res.x, k_unit, lower, upper, FINAL_ITERATIONS)
-        return out if out.error is not None or out.payload[1].cost <= res.cost else cand
+        # a refinement that failed, or whose model the checks refuse, leaves the candidate as it was
+        return out if out.error is None and out.payload[1].cost <= res.cost else cand
 
     def _run(self, cand, form, x0, k_unit, lower, upper, max_iter) -> Candidate:
         n_par = x0.size

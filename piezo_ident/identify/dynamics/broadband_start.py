@@ -69,9 +69,10 @@ def start_data(rec, max_delay_s: float):
     period = input_period(rec.u)
     found = _periodic(uc, yc, period) if period is not None else None
     if found is not None:
-        idx, h, coh, _ = found
+        idx, h, coh, periods = found
         f = idx * fs / period
         averages = 1                                # the coherence is that of the averaged line already
+        line_noise = ("periods", int(periods))
     else:
         seg = int(min(2 ** np.round(np.log2(max(rec.n / 32, 256))), rec.n))
         f, puu = welch(uc, fs=fs, nperseg=seg)
@@ -81,6 +82,7 @@ def start_data(rec, max_delay_s: float):
         f, h = f[keep], puy[keep] / puu[keep]
         coh = np.sqrt(np.clip(np.abs(puy[keep]) ** 2 / (puu[keep] * pyy[keep]), 0.0, 1.0))
         averages = max((rec.n - seg) // (seg // 2) + 1, 1)
+        line_noise = ("segments", int(averages))
     band = f <= TOP_FRACTION * fs
     f, h, coh = f[band], h[band], coh[band]
     if f.size < 3:
@@ -93,6 +95,9 @@ def start_data(rec, max_delay_s: float):
     coh = np.maximum(coh, 1e-6)
     data = _FrfData.build(f, h * np.exp(1j * np.pi * f * rec.ts), coh, rec.ts, False, max_delay_s)
     data.cap_to_sample_time = True
+    # how each line's noise is known: from the spread over this many periods (the coherence of the averaged
+    # line), or from this many Welch segments (the coherence of one segment)
+    data.line_noise = line_noise
     return data, coh, int(averages)
 
 

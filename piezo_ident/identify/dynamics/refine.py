@@ -63,11 +63,13 @@ def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_l
     """
     npl = lay.np_
     starts = ranked_starts(prob, lay, lo, hi, omega_lo, omega_hi, n_starts, delay_starts, cache)
+    nested = []
     if cache is not None and not lay.n_delay:
         # an order search: the smaller orders' optima first (nested: as good at least).  Not with a delay: its
         # cost is flat along the delay, and from there the refinements ran to their budget without agreeing
-        starts = cache.nested_starts(lay, lo, hi, prob.sample_time_s) + starts
-    best = refine(starts, prob, lay, lo, hi, max_nfev)
+        nested = cache.nested_starts(lay, lo, hi, prob.sample_time_s)
+    # the nested starts begin in one basin and agree easily: at least one fresh start must be tried too
+    best = refine(nested + starts, prob, lay, lo, hi, max_nfev, min_tried=len(nested) + 1 if nested else 0)
     if best is None:
         raise FitError("the output-error refinement of D(s) failed from every starting point")
     # the rows were chosen from a rough time constant; if the fit is slower, resolve more and refine
@@ -88,11 +90,13 @@ def estimate(prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, omega_l
     return Refinement(theta, converged=bool(best.status > 0), n_evaluations=int(best.nfev))
 
 
-def refine(starts, prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, max_nfev: int):
-    """Nonlinear least squares from each start until two agree; the best ``OptimizeResult`` (or None)."""
+def refine(starts, prob: Problem, lay: Layout, lo: np.ndarray, hi: np.ndarray, max_nfev: int,
+           min_tried: int = 0):
+    """Nonlinear least squares from each start until two agree (and at least ``min_tried`` were tried); the best
+    ``OptimizeResult`` (or None)."""
     best, agreed = None, 0
-    for theta in starts:
-        if agreed >= 2:    # two starts reached the same optimum: it is not a local accident
+    for tried, theta in enumerate(starts):
+        if agreed >= 2 and tried >= min_tried:    # two starts reached the same optimum: not a local accident
             break
         best, agreed = _better(best, agreed, _refine_one(theta, prob, lay, lo, hi, max_nfev))
     return best

@@ -30,6 +30,14 @@ LOW_FRACTION = 0.1
 LOW_DECADES = 1.5
 #: the grid of the pole (rad/s), relative to the first line
 GRID_LO, GRID_HI, GRID_POINTS = 0.25, 30.0, 48
+#: at least this many low lines (a pair and its level are three numbers)
+MIN_LINES = 3
+#: a periodic record's line noise needs this many periods (fewer: its spread is too poorly known for 5 sigma)
+MIN_PERIODS = 5
+#: the relative noise of a line is taken as at least this (a noise-free record has coherence 1)
+MIN_RELATIVE_NOISE = 1e-4
+#: the smallest rise proposed: |log(wz / wp)| (2 %)
+MIN_RISE = 0.02
 
 
 def _low_lines(omega: np.ndarray, poles: np.ndarray) -> np.ndarray:
@@ -40,7 +48,7 @@ def _low_lines(omega: np.ndarray, poles: np.ndarray) -> np.ndarray:
 
 
 def detect_slow_pair(omega: np.ndarray, h: np.ndarray, coherence: np.ndarray, model: np.ndarray, zeros: np.ndarray,
-                     poles: np.ndarray) -> tuple[float, float] | None:
+                     poles: np.ndarray, *, averages: int = 1) -> tuple[float, float] | None:
     """``(wp, wz)`` (rad/s, both negative real roots' magnitudes) of a slow pair the start misses, or None.
 
     Parameters
@@ -52,10 +60,19 @@ def detect_slow_pair(omega: np.ndarray, h: np.ndarray, coherence: np.ndarray, mo
     model : ndarray
         The fitted model's response at ``omega`` (on the sampled rig, as ``h`` was measured).
     zeros, poles : ndarray
-        The start's roots (rad/s): a pair it already has below the low lines' top is not proposed again.
+        The model's roots (rad/s): a pair it already has below the low lines' top is not proposed again.
+    averages : int, optional
+        Welch segments behind each line's coherence (the noise of their average is that of one segment over
+        the square root of this); 1 when the coherence is already that of the averaged line.
+
+    Returns
+    -------
+    (float, float) or None
+        The pair's pole and zero magnitudes, when the pair lowers the chi-square of the low lines' magnitude
+        ratio by more than :data:`MIN_CHI2_DROP` and rises by at least :data:`MIN_RISE`; None otherwise.
     """
     idx = _low_lines(omega, poles)
-    if idx.size < 2:
+    if idx.size < MIN_LINES:
         return None
     top = float(omega[idx[-1]])
     if np.any((poles.imag == 0) & (np.abs(poles) < top)) or np.any((zeros.imag == 0) & (np.abs(zeros) < top)):
@@ -64,7 +81,8 @@ def detect_slow_pair(omega: np.ndarray, h: np.ndarray, coherence: np.ndarray, mo
     m2 = np.abs(h[idx] / model[idx]) ** 2
     c2 = np.clip(np.asarray(coherence, dtype=float)[idx] ** 2, 1e-12, 1.0 - 1e-15)
     # |r|^2 of a line whose complex relative noise is s: its standard deviation is about sqrt(2) |r|^2 s
-    sigma = np.sqrt(2.0) * m2 * np.maximum(np.sqrt((1.0 - c2) / c2), 1e-9)
+    rel = np.sqrt((1.0 - c2) / c2 / max(int(averages), 1))
+    sigma = np.sqrt(2.0) * m2 * np.maximum(rel, MIN_RELATIVE_NOISE)
 
     def chi2(wp: float | None) -> tuple[float, float, float]:
         # the magnitude only: a delay or ZOH phase the start got slightly wrong has the phase of a pair at
@@ -84,7 +102,7 @@ def detect_slow_pair(omega: np.ndarray, h: np.ndarray, coherence: np.ndarray, mo
     best = (np.inf, None, None)
     for wp in np.geomspace(GRID_LO * omega[0], GRID_HI * omega[0], GRID_POINTS):
         cost, c, wz = chi2(float(wp))
-        if c > 0 and np.isfinite(wz) and wz > 0 and abs(np.log(wz / wp)) > 1e-3 and cost < best[0]:
+        if c > 0 and np.isfinite(wz) and wz > 0 and abs(np.log(wz / wp)) >= MIN_RISE and cost < best[0]:
             best = (cost, float(wp), float(wz))
     if best[1] is None or base - best[0] <= MIN_CHI2_DROP:
         return None
@@ -92,8 +110,24 @@ def detect_slow_pair(omega: np.ndarray, h: np.ndarray, coherence: np.ndarray, mo
 
 
 def with_slow_pair(cand: Candidate, pair: tuple[float, float], *, replace: bool) -> Candidate | None:
-    """``cand`` (payload ``(form, theta, K, delay)``) with the pair ``(wp, wz)``: in place of its fastest real pole
-    and zero (``replace``, same orders; None when it has none of either), or added (one zero and one pole more)."""
+    """A start with a slow pair: in place of the start's fastest real pole and zero, or added to it.
+
+    Parameters
+    ----------
+    cand : Candidate
+        The start, payload ``(form, theta, K, delay)``.
+    pair : (float, float)
+        ``(wp, wz)`` of :func:`detect_slow_pair` (rad/s).
+    replace : bool
+        True: the pair takes the place of the fastest real pole and zero (the same orders); False: it is added
+        (one zero and one pole more).
+
+    Returns
+    -------
+    Candidate or None
+        The new start (K scaled to keep the gain above the pair; the time-domain fit re-solves it linearly), or
+        None when ``cand`` failed, has no real pole or zero to replace, or the roots do not form a model.
+    """
     from piezo_ident.identify.dynamics.rational import RationalForm
 
     if cand.error is not None:

@@ -59,8 +59,10 @@ class StartCache:
 
         One zero more: the smaller fit with the new numerator coefficient 0 (a zero at infinity: the same model,
         the same cost).  One pole more: the smaller fit with a real pole three times faster than its fastest (at
-        most 2 / T) added.  Either starts where the smaller order ended, so the refinement of the larger order
-        begins at least as good as the smaller one's optimum, whatever its other starts find.
+        most 2 / T) added: near the smaller fit, with the lag of that pole more.  The first starts where the
+        smaller order ended (its refinement ends at least as good as the smaller optimum); the search still tries
+        at least one of its own starts after these (``min_tried`` of :func:`.refine.refine`), since both begin
+        in the smaller fit's basin.
         """
         out = []
         for nz, npl in ((lay.nz - 1, lay.np_), (lay.nz, lay.np_ - 1)):
