@@ -92,3 +92,20 @@ def test_a_noise_free_record_s_tiny_ripple_or_two_lines_propose_no_pair():
     assert detect_slow_pair(w, small, np.ones(w.size), model, np.array([]), poles) is None
     rise = (1 + 1j * w[:2] / 30.0) / (1 + 1j * w[:2] / 25.0)
     assert detect_slow_pair(w[:2], rise, np.ones(2), model[:2], np.array([]), poles) is None
+
+
+def test_a_welch_line_s_noise_is_that_of_its_segments_averaged():
+    """H1 lines whose coherence is that of one of 57 segments: their averaged noise is 7.5 times smaller, so a
+    15 % rise that one segment's noise hides is found when the averages are given."""
+    rng = np.random.default_rng(1)
+    w = 2 * np.pi * np.arange(4.0, 200.0, 4.0)
+    poles = np.array(mode(500.0, 0.02))
+    model = np.ones(w.size, dtype=complex)
+    averages, rel = 57, 0.005
+    coh = np.full(w.size, 1.0 / np.sqrt(1.0 + averages * rel**2))
+    wp = 2 * np.pi * 10.0
+    h = (1 + 1j * w / (1.15 * wp)) / (1 + 1j * w / wp) * 1.15
+    h = h * (1 + rel * (rng.standard_normal(w.size) + 1j * rng.standard_normal(w.size)) / np.sqrt(2))
+    assert detect_slow_pair(w, h, coh, model, np.array([]), poles) is None
+    found = detect_slow_pair(w, h, coh, model, np.array([]), poles, averages=averages)
+    assert found is not None and abs(found[0] / wp - 1) < 0.3
