@@ -15,6 +15,18 @@ from piezo_ident.models.dynamics import paper_dynamics
 TS = 2e-4
 
 
+def _sine_problem(rng, seed: int, sizes: tuple[int, int], f_lo: float):
+    """``(n_samples, u, filt, grid, y)``: two sines, with the paper's y sensor dynamics for odd seeds, and an
+    output of 10 of the 40 grid radii with random weights plus noise."""
+    n_samples = int(rng.choice(list(sizes)))
+    t = np.arange(n_samples) * TS
+    u = 9 * np.sin(2 * np.pi * rng.uniform(f_lo, 3) * t) + 0.5 * np.sin(2 * np.pi * 7 * t)
+    filt = sensor_filter(paper_dynamics()["y"] if seed % 2 else None, TS)
+    grid = np.linspace(0.0, 8.0, 40)
+    y = regressors(u, grid[::4], 0.5, filt, np.arange(n_samples, dtype=np.int64)) @ rng.uniform(0, 1, 10)
+    return n_samples, u, filt, grid, y + rng.normal(0, 0.01, n_samples)
+
+
 def _bank(m: int, n: int, seed: int, dynamics=None) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     k = np.arange(m)
@@ -107,13 +119,7 @@ def test_delay_scan_bank_shared_same_bits(seed, monkeypatch):
     from piezo_ident.identify.hysteresis.bank import sample_rows
 
     rng = np.random.default_rng(seed)
-    n_samples = int(rng.choice([4000, 30_000]))
-    t = np.arange(n_samples) * TS
-    u = 9 * np.sin(2 * np.pi * rng.uniform(0.5, 3) * t) + 0.5 * np.sin(2 * np.pi * 7 * t)
-    filt = sensor_filter(paper_dynamics()["y"] if seed % 2 else None, TS)
-    grid = np.linspace(0.0, 8.0, 40)
-    y = regressors(u, grid[::4], 0.5, filt, np.arange(n_samples, dtype=np.int64)) @ rng.uniform(0, 1, 10)
-    y = y + rng.normal(0, 0.01, n_samples)
+    n_samples, u, filt, grid, y = _sine_problem(rng, seed, (4000, 30_000), 0.5)
     max_delay = int(rng.choice([10, 40]))
     mask = None
     if seed % 3 == 0:           # rows not evenly spaced: a left-out stretch and a few single samples
@@ -164,13 +170,7 @@ def test_delay_scan_of_both_row_sets_from_class_blocks_same_bits(seed):
     from piezo_ident.identify.hysteresis.bank import sample_rows
 
     rng = np.random.default_rng(100 + seed)
-    n_samples = int(rng.choice([5000, 40_000]))
-    t = np.arange(n_samples) * TS
-    u = 9 * np.sin(2 * np.pi * rng.uniform(0.3, 3) * t) + 0.5 * np.sin(2 * np.pi * 7 * t)
-    filt = sensor_filter(paper_dynamics()["y"] if seed % 2 else None, TS)
-    grid = np.linspace(0.0, 8.0, 40)
-    y = regressors(u, grid[::4], 0.5, filt, np.arange(n_samples, dtype=np.int64)) @ rng.uniform(0, 1, 10)
-    y = y + rng.normal(0, 0.01, n_samples)
+    n_samples, u, filt, grid, y = _sine_problem(rng, seed, (5000, 40_000), 0.3)
     max_delay = int(rng.choice([7, 30, 100]))          # fewer delays than the row spacing, or several per class
     rows = sample_rows(n_samples, int(rng.integers(0, 50)), max_delay, int(rng.choice([300, 2500])))
     after = rows[rows >= int(rng.uniform(0.1, 0.7) * n_samples)]
