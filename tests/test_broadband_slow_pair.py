@@ -65,8 +65,11 @@ def test_the_detector_proposes_no_pair_on_a_flat_ratio_and_finds_a_rise():
 
 
 def test_the_sampled_frequency_response_is_that_of_the_simulated_sections():
-    """The steady response to a sine of the modal simulation, whole and fractional delays: to 1e-9."""
-    from piezo_ident.identify.dynamics.modal import modal_response, sampled_frequency_response
+    """The sampled rig's response the check compares with (frf_sampled) is the steady response to a sine of the
+    broadband fit's modal simulation, whole and fractional delays: to 1e-9."""
+    from piezo_ident.identify.dynamics.frf_sampled import SampledModel
+    from piezo_ident.identify.dynamics.modal import modal_response
+    from piezo_ident.identify.dynamics.rational import RationalForm
 
     zeros = np.array(mode(700.0, 0.03) + [complex(-2 * np.pi * 30)])
     poles = np.array(mode(400.0, 0.02) + mode(2500.0, 0.03) + [complex(-2 * np.pi * 20)])
@@ -75,7 +78,8 @@ def test_the_sampled_frequency_response_is_that_of_the_simulated_sections():
         for f_hz in (37.0, 1234.0, 4000.0):
             w = 2 * np.pi * f_hz
             y = modal_response(zeros, poles, 1.7, delay, TS, np.cos(w * k * TS))
-            h = sampled_frequency_response(zeros, poles, 1.7, delay, TS, np.array([w]))[0]
+            form, theta = RationalForm.from_roots(zeros, poles, 2 * np.pi * 300.0)
+            h = SampledModel(np.array([w]), TS).response(form, theta, 1.7, delay)[0]
             want = np.real(h * np.exp(1j * w * k * TS))
             assert np.max(np.abs(y[-4000:] - want[-4000:])) <= 1e-9 * np.max(np.abs(want))
 

@@ -45,8 +45,7 @@ from piezo_ident.errors import FitError, InputError
 from piezo_ident.identify.dynamics.estimate import DynamicsEstimate, warn_not_converged
 from piezo_ident.identify.dynamics.broadband_start import StartFitter, start_data
 from piezo_ident.identify.dynamics.frf_search import FRF_MAX_POLES
-from piezo_ident.identify.dynamics.modal import (free_columns, initial_state, modal_outputs, modal_terms,
-                                                 sampled_frequency_response)
+from piezo_ident.identify.dynamics.modal import free_columns, initial_state, modal_outputs, modal_terms
 from piezo_ident.identify.dynamics.order_search import BIC_TIE, Candidate, bic, choose_candidate
 from piezo_ident.identify.dynamics.rational import (covariance, format_root, least_squares_qr, levenberg_marquardt,
                                                     root_uncertainty)
@@ -202,7 +201,8 @@ def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bo
     """``(best, cands)`` after a refit with a slow pole/zero pair (:mod:`.slow_pair`) where the fit's ratio to
     the record's lowest lines shows one it missed: in place of its fastest real pole and zero (forced orders:
     kept when its residual is smaller), and also added (chosen orders: kept by the criterion).  The ratio is
-    to the model's exact response on the sampled rig (:func:`.modal.sampled_frequency_response`)."""
+    to the model's exact response on the sampled rig (:class:`.frf_sampled.SampledModel`)."""
+    from piezo_ident.identify.dynamics.frf_sampled import SampledModel
     from piezo_ident.identify.dynamics.slow_pair import MIN_PERIODS, detect_slow_pair, with_slow_pair
 
     if best.error is not None:
@@ -212,7 +212,7 @@ def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bo
     n = form.size
     theta, gain, delay = res.x[:n], res.x[n] * k_unit, res.x[n + 1] * ts
     zeros, poles = form.roots(theta)
-    model = sampled_frequency_response(zeros, poles, gain, delay, ts, data.omega)
+    model = SampledModel(data.omega, ts).response(form, theta, gain, delay)
     h = data.h * np.exp(-0.5j * data.omega * ts)          # the start's lines, the half sample put back
     how, count = getattr(data, "line_noise", ("periods", 0))
     if how == "periods" and count < MIN_PERIODS:
@@ -240,7 +240,7 @@ def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bo
         elif c.payload[1].cost < cands[same[0]].payload[1].cost:
             cands = cands[:same[0]] + [c] + cands[same[0] + 1:]
     pick = choose_candidate(cands)
-    if pick in fitted and not pick.payload[1].converged:
+    if any(pick is c for c in fitted) and not pick.payload[1].converged:
         again = oe.resume(pick)
         cands = [again if c is pick else c for c in cands]
         pick = again

@@ -23,18 +23,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from piezo_ident.identify.dynamics.modal import cexpm1
 from piezo_ident.identify.dynamics.rational import RationalForm
 from piezo_ident.models.sampling import split_delay
 
 #: relative step of the central differences of the map theta -> (poles, residues, direct term)
 ROOT_STEP = 1e-6
-
-
-def cexpm1(x: np.ndarray) -> np.ndarray:
-    """``exp(x) - 1`` for complex ``x`` without cancellation near 0."""
-    x = np.asarray(x, dtype=complex)
-    a, b = x.real, x.imag
-    return np.expm1(a) * np.cos(b) - 2.0 * np.sin(0.5 * b) ** 2 + 1j * np.exp(a) * np.sin(b)
 
 
 def form_poles(form: RationalForm, theta: np.ndarray) -> np.ndarray:

@@ -29,8 +29,9 @@ from numba import njit
 from piezo_ident.models.sampling import split_delay
 
 
-def _expm1c(x: np.ndarray) -> np.ndarray:
+def cexpm1(x: np.ndarray) -> np.ndarray:
     """``e^x - 1`` of complex ``x`` without cancellation for small ``|x|``."""
+    x = np.asarray(x, dtype=complex)
     a, b = x.real, x.imag
     return (np.expm1(a) * np.cos(b) - 2.0 * np.sin(0.5 * b) ** 2) + 1j * np.exp(a) * np.sin(b)
 
@@ -69,8 +70,8 @@ def modal_terms(zeros, poles, gain: float, delay_s: float, sample_time_s: float)
     c = np.where(sec.imag > 0, 2.0 * res, res)
     lam = np.exp(sec * ts)
     late = np.exp(sec * (1.0 - f) * ts)
-    g0 = _expm1c(sec * (1.0 - f) * ts) / sec
-    g1 = late * _expm1c(sec * f * ts) / sec if f > 0 else np.zeros(sec.size, dtype=complex)
+    g0 = cexpm1(sec * (1.0 - f) * ts) / sec
+    g1 = late * cexpm1(sec * f * ts) / sec if f > 0 else np.zeros(sec.size, dtype=complex)
     d = float(gain * np.real(np.prod(p / z))) if z.size == p.size and z.size else 0.0
     return lam, g0, g1, c, d, int(m)
 
@@ -139,20 +140,6 @@ def initial_state(lam: np.ndarray, coef: np.ndarray) -> np.ndarray:
             out[i] = coef[k]
             k += 1
     return out
-
-
-def sampled_frequency_response(zeros, poles, gain: float, delay_s: float, sample_time_s: float,
-                               omega: np.ndarray) -> np.ndarray:
-    """``H(e^(j w T))`` of ``K D(s) exp(-s delay)`` sampled as :func:`modal_response` simulates it.
-
-    Each section ``s_(k+1) = lam s_k + g0 w_k + g1 w_(k-1)`` read as ``Re(c s_k)`` gives
-    ``(c (g0 + g1 / z) / (z - lam) + conj) / 2``; the direct term ``d / z``; the whole delay ``z^-m``.
-    """
-    lam, g0, g1, c, d, m = modal_terms(zeros, poles, gain, delay_s, sample_time_s)
-    z = np.exp(1j * np.asarray(omega, dtype=float) * sample_time_s)[:, None]
-    zi = 1.0 / z
-    sec = 0.5 * (c * (g0 + g1 * zi) / (z - lam) + np.conj(c) * (np.conj(g0) + np.conj(g1) * zi) / (z - np.conj(lam)))
-    return (np.sum(sec, axis=1) + d * zi[:, 0]) * zi[:, 0] ** m
 
 
 def modal_response(zeros, poles, gain: float, delay_s: float, sample_time_s: float, u) -> np.ndarray:
