@@ -42,6 +42,16 @@ def stage():
     return plant, ctrl, slewed, r
 
 
+def _assert_c_replays(ctrl, folder: Path, res, axes) -> None:
+    """The exported C controller replays the simulated loop's voltages to 1e-9 (skips without a compiler)."""
+    if CC is None:
+        pytest.skip("no C compiler on the PATH")
+    export_controller(ctrl, "c", folder)
+    u = CHarness.build(folder, cc=CC, extra_flags=("-Wshadow",)).replay(res.r, res.m)
+    for ax in axes:
+        np.testing.assert_allclose(u[ax], res.u[ax], rtol=0, atol=1e-9, err_msg=ax)
+
+
 def test_the_loop_is_the_contract_text_with_the_slew_and_clipping_active(stage, tmp_path):
     plant, _, ctrl, r = stage
     res = simulate_closed_loop(ctrl, plant, r, rng=np.random.default_rng(1))
@@ -57,12 +67,7 @@ def test_the_loop_is_the_contract_text_with_the_slew_and_clipping_active(stage, 
     # the slew acted: r' = e + (m - yhat) moves by at most 4 µm per sample where r jumps by over 20 µm
     jump = np.diff(res.e["x"] + (res.m["x"] - res.yhat["x"]))
     assert np.max(np.abs(jump)) <= 20e3 * TS + 1e-9 and np.max(np.abs(np.diff(r["x"]))) > 20.0
-    if CC is None:
-        pytest.skip("no C compiler on the PATH")
-    export_controller(ctrl, "c", tmp_path / "c")
-    u = CHarness.build(tmp_path / "c", cc=CC, extra_flags=("-Wshadow",)).replay(res.r, res.m)
-    for ax in plant.axes:
-        np.testing.assert_allclose(u[ax], res.u[ax], rtol=0, atol=1e-9, err_msg=ax)
+    _assert_c_replays(ctrl, tmp_path / "c", res, plant.axes)
     export_controller(ctrl, "c", tmp_path / "f", float_type="float")
     CHarness.build(tmp_path / "f", cc=CC, extra_flags=("-Wdouble-promotion", "-Wconversion", "-Wshadow"))
     text = export_controller(ctrl, "matlab", tmp_path / "c.m").files[0].read_text()
@@ -114,12 +119,7 @@ def test_feedforward_only_follows_the_ramp_from_rest(stage, tmp_path):
     for ax in plant.axes:
         np.testing.assert_allclose(text["u"][ax], res.u[ax], rtol=0, atol=1e-9)
         np.testing.assert_allclose(text["e"][ax], res.e[ax], rtol=0, atol=1e-9)
-    if CC is None:
-        pytest.skip("no C compiler on the PATH")
-    export_controller(ff, "c", tmp_path / "d")
-    u = CHarness.build(tmp_path / "d", cc=CC, extra_flags=("-Wshadow",)).replay(res.r, res.m)
-    for ax in plant.axes:
-        np.testing.assert_allclose(u[ax], res.u[ax], rtol=0, atol=1e-9, err_msg=ax)
+    _assert_c_replays(ff, tmp_path / "d", res, plant.axes)
 
 
 def test_the_field_is_version_3_and_checked():
