@@ -205,7 +205,8 @@ def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bo
     from piezo_ident.identify.dynamics.frf_sampled import SampledModel
     from piezo_ident.identify.dynamics.slow_pair import MIN_PERIODS, detect_slow_pair, with_slow_pair
 
-    if best.error is not None:
+    how, count = data.line_noise                  # how start_data knows each line's noise
+    if best.error is not None or (how == "periods" and count < MIN_PERIODS):
         return best, cands
     ts = oe.rec.ts
     form, res, k_unit = best.payload[:3]
@@ -214,9 +215,6 @@ def _missed_slow_pair(oe, data, coh, best: Candidate, cands: list, *, forced: bo
     zeros, poles = form.roots(theta)
     model = SampledModel(data.omega, ts).response(form, theta, gain, delay)
     h = data.h * np.exp(-0.5j * data.omega * ts)          # the start's lines, the half sample put back
-    how, count = getattr(data, "line_noise", ("periods", 0))
-    if how == "periods" and count < MIN_PERIODS:
-        return best, cands
     pair = detect_slow_pair(data.omega, h, coh, model, zeros, poles, averages=count if how == "segments" else 1)
     if pair is None:
         return best, cands

@@ -9,8 +9,8 @@ started without it stays in that basin (K is then the gain above the pair, 10-20
 :func:`detect_slow_pair` looks for it where it shows: the magnitude of the ratio of the measured response to
 the start's model on the lowest lines (below a tenth of the first mode), fitted by
 ``|c (1 + j w / wz) / (1 + j w / wp)|`` for ``wp`` on a log grid (linear least squares in ``c^2`` and
-``c^2 / wz^2`` for each; the magnitude only, since a slightly wrong delay has a pair's phase at low frequency), and kept when it explains
-the ratio significantly better than a constant (a drop of the chi-square, with each line's noise from its
+``c^2 / wz^2`` for each; the magnitude only, since a slightly wrong delay has a pair's phase at low
+frequency), and kept when it explains the ratio significantly better than a constant (a drop of the chi-square, with each line's noise from its
 coherence, of more than :data:`MIN_CHI2_DROP`).  :func:`with_slow_pair` puts the pair into a start: in place
 of its fastest real pole and zero (same orders), or added to it (one zero and one pole more).  The
 output-error fit then decides, by its own cost and criterion, whether the pair stays.
@@ -79,18 +79,15 @@ def detect_slow_pair(omega: np.ndarray, h: np.ndarray, coherence: np.ndarray, mo
         return None
     w = omega[idx]
     m2 = np.abs(h[idx] / model[idx]) ** 2
-    c2 = np.clip(np.asarray(coherence, dtype=float)[idx] ** 2, 1e-12, 1.0 - 1e-15)
+    c2 = np.maximum(np.asarray(coherence, dtype=float)[idx] ** 2, 1e-12)
     # |r|^2 of a line whose complex relative noise is s: its standard deviation is about sqrt(2) |r|^2 s
     rel = np.sqrt((1.0 - c2) / c2 / max(int(averages), 1))
     sigma = np.sqrt(2.0) * m2 * np.maximum(rel, MIN_RELATIVE_NOISE)
 
-    def chi2(wp: float | None) -> tuple[float, float, float]:
+    def chi2(wp: float) -> tuple[float, float, float]:
         # the magnitude only: a delay or ZOH phase the start got slightly wrong has the phase of a pair at
         # low frequency, not its magnitude; |c (1 + j w / wz) / (1 + j w / wp)|^2 (1 + w^2 / wp^2) is linear
         # in c^2 and c^2 / wz^2
-        if wp is None:
-            c = np.sum(m2 / sigma**2) / np.sum(1.0 / sigma**2)
-            return float(np.sum((m2 - c) ** 2 / sigma**2)), float(c), np.inf
         g = 1.0 + (w / wp) ** 2
         a = np.column_stack([np.ones(w.size), w**2]) / (sigma * g)[:, None]
         b = m2 * g / (sigma * g)
@@ -98,7 +95,8 @@ def detect_slow_pair(omega: np.ndarray, h: np.ndarray, coherence: np.ndarray, mo
         cost = float(np.sum((a @ coef - b) ** 2))
         return cost, float(coef[0]), float(np.sqrt(coef[0] / coef[1])) if coef[0] > 0 and coef[1] > 0 else np.inf
 
-    base, _, _ = chi2(None)
+    level = np.sum(m2 / sigma**2) / np.sum(1.0 / sigma**2)          # a constant ratio: no pair
+    base = float(np.sum((m2 - level) ** 2 / sigma**2))
     best = (np.inf, None, None)
     for wp in np.geomspace(GRID_LO * omega[0], GRID_HI * omega[0], GRID_POINTS):
         cost, c, wz = chi2(float(wp))
