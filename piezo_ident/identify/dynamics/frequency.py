@@ -170,8 +170,6 @@ class _FrfData:
         step = 0.5 * np.pi / top
         self.delay_grid = np.arange(0.0, max_delay_s + 0.5 * step, step)
         self.delay_unit = sample_time_s if sampled else 1.0 / top
-        # e^(-j w T) of the sampled model, as sampled_response forms it
-        self.zinv = np.exp(-1j * omega * sample_time_s) if sampled else None
 
     @classmethod
     def build(cls, frequency_hz, response, coherence, sample_time_s, sampled, max_delay_s) -> "_FrfData":
