@@ -91,6 +91,33 @@ def test_partial_fractions_are_the_polynomial_form_at_few_poles(n_poles, zeros_f
     np.testing.assert_allclose(g, ref, rtol=1e-8, atol=1e-12 * np.max(np.abs(ref)))
 
 
+@pytest.mark.parametrize("case", ["critically damped pair", "two equal pairs", "real pole on a critical pair"])
+def test_repeated_poles_are_split_not_nan(case):
+    """A pair at exactly zeta = 1 (what a start at the critical damping gives) or two equal factors: the
+    response is finite and the polynomial form's to 1e-5 for a double pole (measured: 3e-7 for the pair, 1.2e-6
+    for two pairs; the split moves a pole by 1.5e-8 relative, the high-frequency roll-off amplifies the relative
+    error) and to 1e-2 for a triple one (measured 1.1e-3; split by 6e-6): far below a measurement's noise for
+    what is only ever a start.  The Jacobian is finite."""
+    ts = 1e-4
+    omega = 2 * np.pi * np.geomspace(2.0, 0.5 / ts, 120)
+    pair = [np.log(0.6), 0.0]                                   # wn = 0.6 * 500 Hz * 2 pi, zeta = 1
+    if case == "critically damped pair":
+        form, theta = RationalForm(1, 2, 2 * np.pi * 500.0), np.array(pair + [0.3])
+    elif case == "two equal pairs":
+        form, theta = RationalForm(0, 4, 2 * np.pi * 500.0), np.array([0.2, np.log(0.05)] * 2)
+    else:
+        form, theta = RationalForm(0, 3, 2 * np.pi * 500.0), np.array(pair + [np.log(0.6)])
+    poles, res, _ = partial_fractions(form, theta)
+    assert np.all(np.isfinite(res)) and len(set(poles.tolist())) == poles.size
+    sm = SampledModel(omega, ts)
+    g = sm.response(form, theta, 1.3, 0.4 * ts)
+    ref = polynomial_response(form, theta, 1.3, 0.4 * ts, omega, ts)
+    tol = 1e-2 if case.startswith("real pole") else 1e-5
+    np.testing.assert_allclose(g, ref, rtol=tol, atol=1e-3 * tol * np.max(np.abs(ref)))
+    h, jac = sm.jacobian(form, theta, 1.3, 0.4 * ts)
+    assert np.all(np.isfinite(jac))
+
+
 def test_residues_rebuild_d_of_s():
     stage = STAGES["5 modes"]
     form, theta = _form(stage)

@@ -29,6 +29,8 @@ from piezo_ident.models.sampling import split_delay
 
 #: relative step of the central differences of the map theta -> (poles, residues, direct term)
 ROOT_STEP = 1e-6
+#: relative distance below which two poles count as one repeated pole, and by which they are moved apart
+SPLIT = 1e-8
 
 
 def form_poles(form: RationalForm, theta: np.ndarray) -> np.ndarray:
@@ -45,6 +47,26 @@ def form_poles(form: RationalForm, theta: np.ndarray) -> np.ndarray:
     if form.n_pl:
         poles[-1] = -form.omega_ref * np.exp(theta[2 * npq])
     return poles
+
+
+def split_repeated(poles: np.ndarray) -> np.ndarray:
+    """``poles`` with each one that repeats an earlier one moved apart: scaled by ``1 + delta c``, ``c`` the number
+    of earlier poles it repeats (to :data:`SPLIT` relative), ``delta = eps^(1/m)`` for a pole repeated ``m`` times.
+
+    Partial fractions of ``m`` poles a relative ``delta`` apart have residues of size ``delta^(1 - m)`` that cancel
+    to ``eps delta^(1 - m)``, while the split moves the response by about ``delta``: ``eps^(1/m)`` balances the
+    two (1.5e-8 for a double pole, 6e-6 for a triple one).  A pole and its conjugate repeat the same earlier
+    ones, so conjugate pairs stay pairs and real poles real.
+    """
+    if poles.size < 2:
+        return poles
+    mag = np.maximum(np.abs(poles[:, None]), np.abs(poles[None, :]))
+    close = np.abs(poles[:, None] - poles[None, :]) <= SPLIT * mag
+    count = np.tril(close, k=-1).sum(axis=1)
+    if not count.any():
+        return poles
+    delta = np.finfo(float).eps ** (1.0 / close.sum(axis=1))
+    return poles * (1.0 + delta * count)
 
 
 def _zero_factors(form: RationalForm, theta: np.ndarray, poles: np.ndarray):
@@ -82,13 +104,17 @@ def partial_fractions(form: RationalForm, theta: np.ndarray) -> tuple[np.ndarray
 
     ``D(s) = N(s) / prod(1 - s / p_j)`` with ``N`` the product of the zero factors (``N(0) = 1``), so
     ``r_i = -p_i N(p_i) / prod_{j != i} (1 - p_i / p_j)`` and, with as many zeros as poles, ``d`` is ``N``'s
-    leading coefficient times ``prod(-p_j)``: no polynomial is formed and no zero is computed.
+    leading coefficient times ``prod(-p_j)``: no polynomial is formed and no zero is computed.  Partial
+    fractions need distinct poles: a repeated one (a pair at exactly ``zeta = 1``, two equal factors) is
+    split first (:func:`split_repeated`).
     """
-    poles = form_poles(form, theta)
+    poles = split_repeated(form_poles(form, theta))
     num = np.ones(poles.size, dtype=complex)
     for _, value, _ in _zero_factors(form, theta, poles):
         num *= value
-    ratio = 1.0 - poles[:, None] / poles[None, :]
+    # 1 - p_i / p_j as (p_j - p_i) / p_j: the difference of two close poles is exact, so a split pair's
+    # residues stay accurate to rounding and cancel as they should
+    ratio = (poles[None, :] - poles[:, None]) / poles[None, :]
     np.fill_diagonal(ratio, 1.0)
     res = -poles * num / np.prod(ratio, axis=1)
     d = complex(_leading(form, theta) * np.prod(-poles)) if form.nz == form.np_ else 0j
