@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from piezo_ident.identify.dynamics.rational import RationalForm, zoh_sensor_tf
 from piezo_ident.models.dynamics import Dynamics
 
 
@@ -112,3 +113,13 @@ def measure_sampled(stage: Stage, rel_noise: float, seed: int, sample_time_s: fl
     g0 = sampled_response(stage, f, sample_time_s)
     e = (rng.standard_normal(n_points) + 1j * rng.standard_normal(n_points)) / np.sqrt(2)
     return f, g0, g0 * (1 + rel_noise * e)
+
+
+def polynomial_response(form: RationalForm, theta: np.ndarray, static_gain: float, delay_s: float,
+                        omega_rad_s: np.ndarray, sample_time_s: float) -> np.ndarray:
+    """The ZOH-sampled response ``K b(e^-jwT) / a(e^-jwT)`` from the polynomials of
+    :func:`~piezo_ident.identify.dynamics.rational.zoh_sensor_tf`: an independent reference for the partial
+    fractions, exact to rounding at a few well separated poles."""
+    b, a = zoh_sensor_tf(form, theta, delay_s, sample_time_s)
+    zinv = np.exp(-1j * np.asarray(omega_rad_s, dtype=float) * sample_time_s)
+    return static_gain * np.polyval(b[::-1], zinv) / np.polyval(a[::-1], zinv)

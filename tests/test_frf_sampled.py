@@ -24,10 +24,9 @@ from piezo_ident.errors import InputError, PiezoIdentWarning
 from piezo_ident.identify.dynamics import fit_frequency_response
 from piezo_ident.identify.dynamics.frf_sampled import SampledModel, partial_fractions
 from piezo_ident.identify.dynamics.rational import RationalForm
-from piezo_ident.identify.dynamics.rational import sampled_response as polynomial_response
 from piezo_ident.models.dynamics import Dynamics
 from tests._frf_stages import (Stage, _creep, in_band_error, matched_mode_errors, measure_sampled, mode,
-                               sampled_response, stages)
+                               polynomial_response, sampled_response, stages)
 
 STAGES = {s.name: s for s in stages()}
 

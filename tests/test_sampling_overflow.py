@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from piezo_ident.identify.dynamics.rational import RationalForm, _augmented_exp, sampled_response, zoh_sensor_tf
+from piezo_ident.identify.dynamics.rational import RationalForm, _augmented_exp, zoh_sensor_tf
 from piezo_ident.models.sampling import expm_small
+from tests._frf_stages import polynomial_response
 
 
 def _high_order(fast: float) -> tuple[RationalForm, np.ndarray]:
@@ -50,7 +51,7 @@ def test_24_poles_with_one_sent_to_infinity_sample_to_nan_not_a_traceback():
         assert not np.all(np.isfinite(b))
         phi, _ = _augmented_exp(*form.state_space(theta)[:2], 1e-4)
         assert np.all(np.isnan(phi))
-        g = sampled_response(form, theta, 1.0, 0.0, np.array([10.0, 100.0]), 1e-4)
+        g = polynomial_response(form, theta, 1.0, 0.0, np.array([10.0, 100.0]), 1e-4)
         assert not np.all(np.isfinite(g))
 
 

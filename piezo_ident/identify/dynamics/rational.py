@@ -262,30 +262,6 @@ def zoh_sensor_tf(form: RationalForm, theta: np.ndarray, delay_s: float, sample_
     return zoh_sensor_tf_ss(a_c, b_c, c_c, d_c, poles, sample_time_s, delay_s, strictly_proper=form.nz < form.np_)
 
 
-def sampled_response(form: RationalForm, theta: np.ndarray, static_gain: float, delay_s: float,
-                     omega_rad_s: np.ndarray, sample_time_s: float) -> np.ndarray:
-    """The ZOH-sampled frequency response ``K b(e^-jwT) / a(e^-jwT)`` (sensor convention)."""
-    b, a = zoh_sensor_tf(form, theta, delay_s, sample_time_s)
-    zinv = np.exp(-1j * np.asarray(omega_rad_s, dtype=float) * sample_time_s)
-    return static_gain * _polynomial_ratio(b, a, zinv)
-
-
-@njit(cache=True, nogil=True)
-def _polynomial_ratio(b, a, z):
-    """``sum_k b[k] z^k / sum_k a[k] z^k`` at each ``z`` (Horner's rule, as numpy's ``polyval``)."""
-    out = np.empty(z.size, dtype=np.complex128)
-    for i in range(z.size):
-        x = z[i]
-        num = b[b.size - 1] + 0j
-        for k in range(b.size - 2, -1, -1):
-            num = b[k] + num * x
-        den = a[a.size - 1] + 0j
-        for k in range(a.size - 2, -1, -1):
-            den = a[k] + den * x
-        out[i] = num / den
-    return out
-
-
 def sample_dynamics(dynamics: Dynamics, sample_time_s: float, delay_s: float = 0.0
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Exact ZOH model ``(b, a)`` of ``D(s) exp(-s delay_s)`` with the sensor convention (``b[0] = 0``).
