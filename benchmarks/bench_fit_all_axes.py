@@ -26,10 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 def _devices():
     from _axes_plan_devices import stage
 
-    from piezo_ident.simulate.device import Device
     from piezo_ident.simulate.plant import paper_cantilever
 
-    return {"2 axes (paper)": Device.of(paper_cantilever()), "3 axes (stage)": stage()}
+    return {"2 axes (paper)": paper_cantilever(), "3 axes (stage)": stage()}
 
 
 def _one(device, duration: float) -> dict:

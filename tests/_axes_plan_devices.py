@@ -14,7 +14,7 @@ import numpy as np
 
 from piezo_ident.models.dynamics import Dynamics
 from piezo_ident.models.hysteresis import PIModel
-from piezo_ident.simulate.device import Device, PlantPath
+from piezo_ident.simulate.plant import Cantilever, PlantPath
 
 #: the cross paths of the stage, ``(input, output): fraction of the output's direct range``
 STAGE_CROSS = {("x", "y"): 0.03, ("x", "z"): 0.09, ("y", "x"): 0.05, ("y", "z"): 0.04,
@@ -27,10 +27,10 @@ def _mode(f_hz: float, zeta: float, *real) -> Dynamics:
     return Dynamics(zeros=[], poles=pair + list(real))
 
 
-def stack() -> Device:
+def stack() -> Cantilever:
     """One stack, axis x: 1.1 kHz mode (5 % damping) and a slow pole at 600 rad/s, about 30 µm at 10 V."""
     h = PIModel(radii=[0.0, 0.7, 1.7, 2.9, 4.2, 5.7, 7.4], weights=[2.1, 0.38, 0.26, 0.19, 0.13, 0.08, 0.05])
-    return Device(paths={("x", "x"): PlantPath(h, _mode(1100.0, 0.05, -600.0))}, noise_std_um={"x": 0.02})
+    return Cantilever(paths={("x", "x"): PlantPath(h, _mode(1100.0, 0.05, -600.0))}, noise_std_um={"x": 0.02})
 
 
 def _direct_hysteresis() -> dict:
@@ -40,7 +40,7 @@ def _direct_hysteresis() -> dict:
             "z": PIModel(radii=[0.0, 0.5, 1.4, 2.6, 4.0, 6.0, 8.5], weights=[1.6, 0.45, 0.3, 0.25, 0.2, 0.12, 0.08])}
 
 
-def stage() -> Device:
+def stage() -> Cantilever:
     """Three axes x, y, z; different dynamics per axis; six cross paths of 3-9 % with their own hysteresis."""
     direct = _direct_hysteresis()
     dyn = {"x": Dynamics(zeros=[], poles=[-2100.0, -180.0]),
@@ -55,7 +55,7 @@ def stage() -> Device:
         scale = frac * range_um(direct[o]) / range_um(PIModel(radii=[0.0, 1.2, 3.5], weights=shape))
         paths[(i, o)] = PlantPath(PIModel(radii=[0.0, 1.2, 3.5], weights=shape * scale),
                                   Dynamics(zeros=[], poles=next(cross_poles)))
-    return Device(paths=paths, noise_std_um={a: 0.02 for a in ("x", "y", "z")})
+    return Cantilever(paths=paths, noise_std_um={a: 0.02 for a in ("x", "y", "z")})
 
 
 def range_um(h: PIModel, limits=(-10.0, 10.0)) -> float:
@@ -68,7 +68,7 @@ def range_um(h: PIModel, limits=(-10.0, 10.0)) -> float:
 DEVICES = {"stack": stack, "stage": stage}
 
 
-def multisine_realisations(device: Device, n_realisations: int, seed: int = 0, *, periods: int = 4,
+def multisine_realisations(device: Cantilever, n_realisations: int, seed: int = 0, *, periods: int = 4,
                            amplitude_v: float = 1.0) -> list:
     """Records of random-phase multisines played on every input at once, independent phases per input and per
     realisation (uncorrelated), lines of the plan's broadband design (2.5 Hz to 40 % of the sample rate),
@@ -93,12 +93,12 @@ def multisine_realisations(device: Device, n_realisations: int, seed: int = 0, *
     return out
 
 
-def renamed(device: Device, names: dict) -> Device:
+def renamed(device: Cantilever, names: dict) -> Cantilever:
     """The device with its axes renamed (``{'x': 'a1', ...}``): names are the user's."""
     from dataclasses import replace
 
     return replace(device, paths={(names[i], names[o]): p for (i, o), p in device.paths.items()},
-                   noise_std_um={names[a]: v for a, v in device.noise_std_um.items()})
+                   noise_std_um={names[a]: v for a, v in device.noise_std_um.items()}, axes=None)
 
 
 def write_records(records: list, folder, stem: str = "multisine", ts: float = 2e-4) -> list:

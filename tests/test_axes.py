@@ -20,8 +20,7 @@ from piezo_ident.io.axes import AXIS_NAME, check_axis, parse_axes
 from piezo_ident.io.plan import load_experiment, plan_schema, read_plan
 from piezo_ident.io.recording import load_axis_data
 from piezo_ident.models.hysteresis import PIModel
-from piezo_ident.simulate.device import Device
-from piezo_ident.simulate.plant import paper_cantilever
+from piezo_ident.simulate.plant import Cantilever, paper_cantilever
 
 
 def run(args):
@@ -122,17 +121,9 @@ def test_a_subset_can_still_be_driven():
 
 # --------------------------------------------------------------------------- the device
 
-def test_the_device_plays_the_paper_cantilever_bit_for_bit():
-    plant = paper_cantilever()
-    u = {"y": np.sin(np.arange(3000) / 40.0) * 8.0, "z": np.cos(np.arange(3000) / 70.0) * 6.0}
-    want = plant.simulate(u, np.random.default_rng(4))
-    got = Device.of(plant).simulate(u, np.random.default_rng(4))
-    assert all(np.array_equal(want[a], got[a]) for a in ("y", "z"))
-
-
 def test_a_device_round_trips_through_its_model():
     dev = renamed(stage(), {"x": "a1", "y": "a2", "z": "a3"})
-    back = Device.from_model(dev.to_model())
+    back = Cantilever.from_model(dev.to_model())
     assert back.axes == ("a1", "a2", "a3") and set(back.paths) == set(dev.paths)
     u = {a: np.sin(np.arange(800) / (20.0 + 7 * k)) for k, a in enumerate(dev.axes)}
     assert all(np.allclose(dev.simulate(u)[a], back.simulate(u)[a], rtol=0, atol=1e-12) for a in dev.axes)
@@ -140,8 +131,8 @@ def test_a_device_round_trips_through_its_model():
 
 def test_a_device_refuses_a_path_to_an_axis_it_lacks():
     s = stack()
-    with pytest.raises(ModelError, match="U_q -> x"):
-        Device(paths={**s.paths, ("q", "x"): s.paths[("x", "x")]})
+    with pytest.raises(ModelError, match="a path from q to x but its axes are x"):
+        Cantilever(paths={**s.paths, ("q", "x"): s.paths[("x", "x")]})
 
 
 def test_simulate_plan_refuses_a_plan_for_other_axes(tmp_path):
@@ -154,16 +145,16 @@ def test_simulate_plan_refuses_a_plan_for_other_axes(tmp_path):
 
 # --------------------------------------------------------------------------- MISO
 
-def _linear(dev: Device) -> Device:
+def _linear(dev: Cantilever) -> Cantilever:
     return replace(dev, paths={k: replace(p, hysteresis=PIModel(radii=[0.0], weights=[p.hysteresis.weights.sum()]))
                                for k, p in dev.paths.items()})
 
 
-def _two_inputs() -> Device:
+def _two_inputs() -> Cantilever:
     """Two axes of the stage (x and y and their cross paths), linear: what a joint fit must recover exactly."""
     s = _linear(stage())
     return replace(s, paths={k: p for k, p in s.paths.items() if "z" not in k},
-                   noise_std_um={"x": 0.02, "y": 0.02})
+                   noise_std_um={"x": 0.02, "y": 0.02}, axes=None)
 
 
 @pytest.mark.slow   # two joint fits of 2-input records: 20-60 s on a loaded machine

@@ -1,5 +1,6 @@
 """simulate_plan computes each path's hysteresis output once: the static map it keeps and the measured output
-made from it (Device.through_dynamics) are bit for bit what Device.noiseless_output / simulate give."""
+made from it (Cantilever.through_dynamics) are bit for bit what Cantilever.noiseless_output / simulate give
+(the simulated device of any number of axes, simulate/plant.py)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Play an experiment plan on a simulated device: what the user does on the rig, for the demo and the tests.
 
 :func:`simulate_plan` reads every file of PLAN_DIR (checked against ``plan.json``: the planned inputs, the
-planned length), runs the device's open-loop response (:meth:`piezo_ident.simulate.device.Device.simulate`, a
+planned length), runs the device's open-loop response (:meth:`piezo_ident.simulate.plant.Cantilever.simulate`, a
 device of any number of axes, sensor noise and quantisation included) and writes the measured output of every
 axis (µm; ``y`` and ``z`` for the paper's device) into the same file
 (same rows, other columns kept), each file atomically.  The device rests at the plan's operating voltages
@@ -18,7 +18,6 @@ import numpy as np
 
 from piezo_ident.errors import InputError, ModelError
 from piezo_ident.io.plan import load_experiment, read_plan, write_outputs
-from piezo_ident.simulate.device import Device
 from piezo_ident.simulate.plant import Cantilever
 
 
@@ -32,7 +31,7 @@ class SimulatedPlan:
 
     plan_dir: Path
     files: tuple
-    device: Device
+    device: Cantilever
     total_duration_s: float
     static_um: dict = field(default_factory=dict, repr=False)
 
@@ -43,9 +42,9 @@ class SimulatedPlan:
                 "coupling_paths": sorted(f"{i}->{o}" for (i, o) in self.device.paths if i != o)}
 
 
-def device_from(device, sample_time_s: float) -> Device:
-    """A :class:`~piezo_ident.simulate.device.Device` at ``sample_time_s`` from a Device or a Cantilever, a
-    MODEL.json document or its path (every axis of it).
+def device_from(device, sample_time_s: float) -> Cantilever:
+    """The simulated device (a :class:`~piezo_ident.simulate.plant.Cantilever`, any number of axes) at
+    ``sample_time_s`` from a device, a MODEL.json document or its path (every axis of it).
 
     Raises
     ------
@@ -55,8 +54,6 @@ def device_from(device, sample_time_s: float) -> Device:
         A document that is not a piezo-ident model, or lacks a complete hysteresis and dynamics on an axis.
     """
     if isinstance(device, Cantilever):
-        device = Device.of(device)
-    if isinstance(device, Device):
         return device if device.sample_time_s == sample_time_s else replace(device, sample_time_s=sample_time_s)
     from piezo_ident.io.modelfile import check_model, load_model
 
@@ -67,7 +64,7 @@ def device_from(device, sample_time_s: float) -> Device:
         where = "the device model"
         model = check_model(device, where)
     try:
-        return Device.from_model(model, sample_time_s=sample_time_s)
+        return Cantilever.from_model(model, sample_time_s=sample_time_s)
     except ModelError as exc:
         raise ModelError(f"{where} cannot serve as the simulated device: {exc}") from None
 
@@ -80,7 +77,7 @@ def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator 
     ----------
     plan_dir : path-like
         A directory written by ``piezo-ident excite`` (:func:`piezo_ident.io.plan.write_plan`).
-    device : Device, Cantilever, dict or path-like
+    device : Cantilever, dict or path-like
         The device: a plant, or a MODEL.json document or file (a dataset's ``truth.json``) with the
         hysteresis and dynamics of every axis (coupling paths where present, sensor noise and quantisation
         from its sensor section); its axes must be the plan's.
@@ -137,7 +134,7 @@ def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator 
                          static_um=static)
 
 
-def _with_states(plant: Device, states: dict, u0_v: dict) -> Device:
+def _with_states(plant: Cantilever, states: dict, u0_v: dict) -> Cantilever:
     """The plant with every path's operators in ``states``, at rest at the file's first input.
 
     The plant's D(s) starts at rest at the hysteresis output of ``initial_state``: the states are first
@@ -150,7 +147,7 @@ def _with_states(plant: Device, states: dict, u0_v: dict) -> Device:
     return replace(plant, paths=paths)
 
 
-def _hysteresis_outputs(plant: Device, u: dict) -> tuple[dict, dict]:
+def _hysteresis_outputs(plant: Cantilever, u: dict) -> tuple[dict, dict]:
     """Each path's hysteresis output over the file (µm, before its D(s), noiseless) and its operator states
     after the file: ``({(in, out): output}, {(in, out): states})``."""
     from piezo_ident.models.hysteresis import delayed

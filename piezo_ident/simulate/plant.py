@@ -105,8 +105,6 @@ class Cantilever:
         rest, contract section 4), or the voltage ``rest_voltage_v[axis]`` when given (a closed loop at rest
         before ``k = 0``, :func:`piezo_ident.simulate.loop.rest_voltage`).
         """
-        from scipy.signal import lfilter, lfilter_zi
-
         lo, hi = self.voltage_limits_v
         n = None
         clipped = {}
@@ -124,19 +122,30 @@ class Cantilever:
             raise InputError("give at least one input sequence")
         for ax in self.axes:
             clipped[ax] = np.clip(np.broadcast_to(clipped[ax], (n,)), lo, hi)
-        out = {ax: np.zeros(n) for ax in self.axes}
+        hysteresis_um = {}
         for i, o, path in self.path_list():
             hyst = path.hysteresis
             if rest_voltage_v is not None and i in rest_voltage_v and hyst.delay_samples:
                 pad = np.full(hyst.delay_samples, float(np.clip(rest_voltage_v[i], lo, hi)))
-                h = hyst.output(np.concatenate([pad, clipped[i]])[:n], apply_delay=False)
+                hysteresis_um[(i, o)] = hyst.output(np.concatenate([pad, clipped[i]])[:n], apply_delay=False)
             else:
-                h = hyst.output(clipped[i])
+                hysteresis_um[(i, o)] = hyst.output(clipped[i])
+        return self.through_dynamics(hysteresis_um)
+
+    def through_dynamics(self, hysteresis_um: dict) -> dict:
+        """Sensor outputs before noise, ``{axis: m}`` in µm, from each path's hysteresis output
+        ``{(input, output): h}`` (the input clipped to the voltage limits, the path's delay applied): each
+        through its D(s) from rest at the hysteresis output of its initial state, summed per output axis."""
+        from scipy.signal import lfilter, lfilter_zi
+
+        n = next(iter(hysteresis_um.values())).size
+        out = {ax: np.zeros(n) for ax in self.axes}
+        for i, o, path in self.path_list():
             h_rest = path.hysteresis.offset + float(path.hysteresis.weights @ path.hysteresis.initial_state)
             b, a = path.dynamics.sensor_tf(self.sample_time_s)
             # a static D (no poles) has no filter state
             zi = lfilter_zi(b, a) * h_rest if len(a) > 1 else np.zeros(max(len(a), len(b)) - 1)
-            out[o] += lfilter(b, a, h, zi=zi)[0]
+            out[o] += lfilter(b, a, hysteresis_um[(i, o)], zi=zi)[0]
         return out
 
     def measure(self, y: dict, rng: np.random.Generator) -> dict:
