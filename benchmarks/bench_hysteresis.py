@@ -7,8 +7,8 @@
   zeta 0.02, which the fit refused before issue #12).
 - ``fit-hysteresis`` on the embedded ``sine_y_10V`` with the dynamics in MODEL.json and ``--validate
   sine_y_5V``, as the demo runs it, fresh process (wall and CPU seconds), against a fresh process that only
-  imports what the fit needs (numpy, numba and its compiled-code cache, pandas, scipy.optimize, cvxpy): the
-  floor no fit can go below.
+  imports what the fit needs (numpy, numba and its compiled-code cache, pandas, scipy.optimize; cvxpy only
+  when a constraint on the weights binds, which it does not on this recording): the floor no fit can go below.
 
 Run ``python benchmarks/bench_hysteresis.py`` (prints a table) or call :func:`run_kernel` / :func:`run_cli`.
 """
@@ -171,7 +171,8 @@ def run_cli(cli: list[str], repeat: int = 3) -> dict:
     """``fit-hysteresis`` as the demo runs it (dynamics in MODEL.json, --validate), fresh processes.
 
     The baseline imports what the fit needs (numpy, numba and a kernel from its cache, pandas,
-    scipy.optimize, cvxpy): the floor no fit can go below.
+    scipy.optimize; cvxpy is imported only when a constraint on the weights binds, not on this recording): the
+    floor no fit can go below.
 
     Returns
     -------
@@ -181,7 +182,7 @@ def run_cli(cli: list[str], repeat: int = 3) -> dict:
     """
     data = ROOT / "datasets" / "paper-cantilever"
     env_cmd = [sys.executable, "-c", "import os; os.environ.setdefault('OPENBLAS_NUM_THREADS', '1'); "
-               "import numpy as np, pandas, scipy.optimize, cvxpy; from piezo_ident.models.play import play_bank; "
+               "import numpy as np, pandas, scipy.optimize; from piezo_ident.models.play import play_bank; "
                "play_bank(np.zeros(3), np.zeros(1))"]
     with tempfile.TemporaryDirectory(prefix="bench_hysteresis_") as tmp:
         model = Path(tmp) / "model.json"
@@ -198,7 +199,7 @@ def run_cli(cli: list[str], repeat: int = 3) -> dict:
     base, base_cpu = _time_process(env_cmd, repeat)
     return {"name": "fit-hysteresis sine_y_10V.csv.gz with dynamics and --validate (as the demo)",
             "seconds": best, "cpu_seconds": best_cpu,
-            "baseline": "python importing numpy, numba (cached kernel), pandas, scipy.optimize, cvxpy",
+            "baseline": "python importing numpy, numba (cached kernel), pandas, scipy.optimize",
             "baseline_seconds": base, "baseline_cpu_seconds": base_cpu, "ratio": best / base, "goal_seconds": 1.0}
 
 

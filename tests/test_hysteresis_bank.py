@@ -12,6 +12,7 @@ from pathlib import Path
 import sys
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.signal import lfilter, lfilter_zi
@@ -82,17 +83,20 @@ def test_d_u_prev_signals_match_their_definition_after_they_leave_the_loop(n_ops
     assert np.array_equal(phi, regressors(u, radii, u_prev, sensor_filter(dyn, TS), rows))
 
 
-def test_the_constrained_solve_imports_cvxpy_plainly_and_leaves_scipy_stats_whole():
+@pytest.mark.parametrize("second, solved", [(0.3, False), (-2.5, True)])
+def test_the_constrained_solve_imports_cvxpy_plainly_and_leaves_scipy_stats_whole(second, solved):
     # a fresh interpreter: no stand-in module of any kind while cvxpy is imported, so scipy.stats (which cvxpy
-    # itself imports) is the real package afterwards, and the solve gives what it gives in this process
-    code = """
+    # itself imports) is the real package afterwards, and the solve gives what it gives in this process.  cvxpy
+    # is imported only when a constraint binds (a second weight of -2.5: the partial sum goes negative)
+    code = f"""
 import sys, numpy as np
 from piezo_ident.identify.hysteresis import weights
 rng = np.random.default_rng(0)
 phi = np.column_stack([np.linspace(-10, 10, 400), np.abs(np.linspace(-10, 10, 400))])
-target = phi @ [2.0, 0.3] + 0.1 + rng.normal(0, 0.01, 400)
+target = phi @ [2.0, {second}] + 0.1 + rng.normal(0, 0.01, 400)
 assert 'cvxpy' not in sys.modules
 w, c, rec = weights.constrained_weights(phi, target)
+assert ('cvxpy' in sys.modules) == {solved} == (rec['attempt'] > 0)
 import scipy.stats
 assert scipy.stats.norm.cdf(0.0) == 0.5
 print(repr(w.tolist()), repr(c), rec['status'])
@@ -101,7 +105,7 @@ print(repr(w.tolist()), repr(c), rec['status'])
     from piezo_ident.identify.hysteresis.weights import constrained_weights
 
     phi = np.column_stack([np.linspace(-10, 10, 400), np.abs(np.linspace(-10, 10, 400))])
-    target = phi @ [2.0, 0.3] + 0.1 + np.random.default_rng(0).normal(0, 0.01, 400)
+    target = phi @ [2.0, second] + 0.1 + np.random.default_rng(0).normal(0, 0.01, 400)
     w, c, rec = constrained_weights(phi, target)
     assert out[-1] == "optimal" == rec["status"]
     np.testing.assert_allclose(eval(" ".join(out[:-2])), w, rtol=1e-9)

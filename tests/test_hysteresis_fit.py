@@ -235,14 +235,19 @@ def test_constrained_weights_equal_least_squares_when_inactive_and_hold_when_act
     y = phi @ [2.0, 0.3, 0.2, 0.1] + 0.5 + rng.normal(0, 0.02, u.size)
     w, c, info = constrained_weights(phi, y)
     ls = np.linalg.lstsq(np.column_stack([phi, np.ones(u.size)]), y, rcond=None)[0]
-    assert info["status"] == "optimal"
+    assert info["status"] == "optimal" and info["attempt"] == 0      # no constraint binds: no solver run
     np.testing.assert_allclose(np.append(w, c), ls, rtol=1e-5, atol=1e-6)
+    # OSQP on the same problem lands on the same point (to its tolerance, 1e-9 relative on the whitened problem)
+    w_s, c_s, info_s = constrained_weights(phi, y, always_solve=True)
+    assert info_s["solver"] == "OSQP" and info_s["status"] == "optimal"
+    np.testing.assert_allclose(np.append(w_s, c_s), np.append(w, c), rtol=1e-7, atol=1e-9 * np.max(np.abs(w)))
     # data that want a negative second weight: monotone forces it to 0, partial sums stay >= eps
     y2 = phi @ [2.0, -0.3, 0.2, 0.1] + rng.normal(0, 0.02, u.size)
     w2, _, info2 = constrained_weights(phi, y2, monotone=True)
     assert np.all(w2[1:] >= -1e-9) and w2[1] < 1e-6
     y3 = phi @ [1.0, -1.5, 0.2, 0.1]           # falls after the first operator: not invertible
     w3, _, info3 = constrained_weights(phi, y3)
+    assert info3["solver"] == "OSQP" and info3["attempt"] >= 1
     assert np.all(np.cumsum(w3) >= info3["eps"] * (1 - 1e-6))
     assert PIModel(radii=[0.0, 2.0, 4.0, 6.0], weights=w3).is_invertible()
 
@@ -410,8 +415,11 @@ def test_solver_failure_is_a_fit_error(monkeypatch):
 
     monkeypatch.setattr(cp.Problem, "solve", broken)
     phi = play_bank(sine(10.0)[::20], [0.0, 2.0])
+    # a falling second branch: the partial-sum constraint binds, so the solver is needed
     with pytest.raises(FitError, match="not solved by OSQP.*attempt 1.*attempt 2"):
-        constrained_weights(phi, phi @ [1.0, 0.2])
+        constrained_weights(phi, phi @ [1.0, -1.5])
+    with pytest.raises(FitError, match="not solved by OSQP"):
+        constrained_weights(phi, phi @ [1.0, 0.2], always_solve=True)
 
 
 def test_radii_search_that_stops_at_its_budget_is_warned():

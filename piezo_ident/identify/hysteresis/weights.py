@@ -2,7 +2,10 @@
 
 The model is linear in the weights (paper eq. 2); the analytic inverse of eq. 4-5 needs
 ``w_1 >= eps`` and every partial sum ``S_k = sum_{j<=k} w_j >= eps``; optionally ``w_i >= 0`` for
-``i >= 2`` (monotone loops).
+``i >= 2`` (monotone loops).  The problem is a strictly convex quadratic program: when its unconstrained
+optimum (the least-squares solution) already meets every constraint, that point is its solution (no
+constraint binds, the KKT conditions hold with zero multipliers) and is taken exactly as it is; OSQP
+solves the problem when a constraint binds.  cvxpy is imported only then.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from piezo_ident.errors import FitError
 from piezo_ident.identify.hysteresis.metrics import line_fit
@@ -45,7 +49,7 @@ def _column_norms(phi: np.ndarray) -> np.ndarray:
 
 
 def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool = True, monotone: bool = False,
-                        min_slope_fraction: float = 1e-3):
+                        min_slope_fraction: float = 1e-3, always_solve: bool = False):
     """Weights and offset by constrained least squares (cvxpy + OSQP).
 
     Minimises ``||phi w + c - target||^2`` subject to ``w_1 >= eps`` and
@@ -61,13 +65,17 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
         Measured output, µm.
     invertible, monotone : bool
     min_slope_fraction : float
+    always_solve : bool
+        Solve with OSQP even when the least-squares solution meets every constraint (the two agree to
+        OSQP's tolerance; for checks).
 
     Returns
     -------
     weights : numpy.ndarray, shape (n,)
     offset : float
     solver : dict
-        ``status``, ``solver``, ``attempt`` and the objective, for the record.
+        ``status``, ``solver`` (``'least squares, no constraint binding'`` or ``'OSQP'``), ``attempt`` (0: no
+        solver run) and the objective, for the record.
 
     Raises
     ------
@@ -116,6 +124,12 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     # Whitened variables xi = R v (v: the scaled weights and offset): the objective is ||xi - rhs||^2,
     # perfectly conditioned for OSQP; the ill-conditioning of the play regressors (neighbouring
     # operators are strongly correlated) moves into the few linear constraints.
+    free = solve_triangular(r, rhs) / scale
+    if not always_solve and _feasible(free[:n], eps, invertible, monotone):
+        res = phi @ free[:n] + free[n] - target
+        return free[:n] * unit, float(free[n]) * unit, {
+            "solver": "least squares, no constraint binding", "status": "optimal", "attempt": 0, "eps": eps * unit,
+            "rms_residual": float(np.sqrt(np.mean(res ** 2))) * unit, "partial_sums_projected_by": 0.0}
     r_inv = np.linalg.solve(r, np.eye(n + 1))
     to_w = np.eye(n, n + 1) / scale[:n, None]          # v -> weights
     rows_g, rows_h = [], []
@@ -183,6 +197,14 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
     return weights * unit, offset * unit, {"solver": "OSQP", "status": str(status), "attempt": len(errors) + 1,
                                            "eps": eps * unit, "rms_residual": float(np.sqrt(np.mean(res ** 2))) * unit,
                                            "partial_sums_projected_by": projected * unit}
+
+
+def _feasible(weights: np.ndarray, eps: float, invertible: bool, monotone: bool) -> bool:
+    """Whether ``weights`` meet the constraints exactly as they will be written: every partial sum >= ``eps``
+    (``invertible``), every weight after the first >= 0 (``monotone``)."""
+    if invertible and not np.all(np.cumsum(weights) >= eps):
+        return False
+    return not (monotone and weights.size > 1 and np.any(weights[1:] < 0))
 
 
 def _project_partial_sums(weights: np.ndarray, eps: float, allowed: np.ndarray) -> tuple[np.ndarray, float]:
