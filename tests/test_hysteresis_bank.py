@@ -118,3 +118,32 @@ def test_no_module_of_the_package_replaces_entries_of_sys_modules():
     offenders = [str(p.relative_to(root)) for d in ("piezo_ident", "cli") for p in (root / d).rglob("*.py")
                  if "sys.modules[" in p.read_text() or "os._exit" in p.read_text()]
     assert offenders == []
+
+
+def test_read_only_and_writable_inputs_share_one_compiled_signature():
+    # recordings are read-only and arrays computed from them are not: numba would compile (and every command
+    # load) a second signature of each kernel for the other kind; the wrappers pass read-only views
+    from piezo_ident.identify.hysteresis import bank, checks, memory
+    from piezo_ident.models import play
+
+    u = np.sin(np.linspace(0.0, 12.0, 600)) * 8.0
+    frozen = u.copy()
+    frozen.setflags(write=False)
+    radii = np.array([0.0, 1.0, 2.5])
+    filt = sensor_filter(paper_dynamics()["y"], TS)
+    rows = np.arange(10, 600, 7)
+
+    def calls(x):
+        play.play_bank(x, radii)
+        play.pi_output(x, radii, np.array([1.0, 0.2, 0.1]))
+        regressors(x, radii, 0.0, filt, rows, derivatives=True)
+        bank.filter_output(x, 0.0, filt)
+        checks.turning_points(x, 0.1)
+        memory.wiped_sample(x, 2.0)
+
+    kernels = (play._play_bank, play._pi_output, bank._bank_chunk, bank._sos_filter, checks._turning_kernel,
+               memory._wiped)
+    calls(u)
+    before = [len(k.signatures) for k in kernels]
+    calls(frozen)
+    assert [len(k.signatures) for k in kernels] == before

@@ -55,8 +55,20 @@ def _pi_output(u, radii, weights, offset, p0, out):
     return state
 
 
-def _as_f64(a) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64)
+def kernel_input(a, dtype=np.float64) -> np.ndarray:
+    """``a`` as the compiled kernels take an array they only read: contiguous, of ``dtype``, read-only.
+
+    numba types a read-only array apart from a writable one, and each type is a compilation of its own, cached
+    and loaded by every process that meets it: recordings are read-only, arrays computed from them are not, so
+    a kernel fed both would be compiled twice (and a command load both).  A read-only view (no copy) gives every
+    caller the one signature.
+    """
+    a = np.ascontiguousarray(a, dtype=dtype)
+    if a.flags.writeable:
+        a = a.view()
+        a.flags.writeable = False
+    return a
+
 
 
 def play_bank(u, radii, initial_state=None) -> np.ndarray:
@@ -80,9 +92,9 @@ def play_bank(u, radii, initial_state=None) -> np.ndarray:
     ----------
     Paper eq. 1; docs/realtime-loop.md, step 5.
     """
-    u = _as_f64(u).ravel()
-    radii = _as_f64(radii).ravel()
-    p0 = np.zeros_like(radii) if initial_state is None else _as_f64(initial_state).ravel()
+    u = kernel_input(u).ravel()
+    radii = kernel_input(radii).ravel()
+    p0 = kernel_input(np.zeros(radii.shape) if initial_state is None else np.ravel(initial_state))
     if p0.shape != radii.shape:
         raise ValueError("the initial state must have one entry per operator")
     out = np.empty((u.shape[0], radii.shape[0]))
@@ -117,12 +129,12 @@ def pi_output(u, radii, weights, offset: float = 0.0, initial_state=None,
     ----------
     Paper eq. 2.
     """
-    u = _as_f64(u).ravel()
-    radii = _as_f64(radii).ravel()
-    weights = _as_f64(weights).ravel()
+    u = kernel_input(u).ravel()
+    radii = kernel_input(radii).ravel()
+    weights = kernel_input(weights).ravel()
     if weights.shape != radii.shape:
         raise ValueError("weights and radii must have the same length")
-    p0 = np.zeros_like(radii) if initial_state is None else _as_f64(initial_state).ravel()
+    p0 = kernel_input(np.zeros(radii.shape) if initial_state is None else np.ravel(initial_state))
     if p0.shape != radii.shape:
         raise ValueError("the initial state must have one entry per operator")
     out = np.empty(u.shape[0])

@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit
 
 from piezo_ident.models.hysteresis import PIModel
-from piezo_ident.models.play import play
+from piezo_ident.models.play import kernel_input, play
 
 #: filter states below this are flushed to 0 (a decaying state would become a subnormal number,
 #: about 100x slower); far below any value the fit resolves
@@ -190,6 +190,9 @@ def fit_bank(u, radii, p0, dr0, dq0, sos, zi, rows, phi, d_r, d_q, n_threads: in
     search calls the bank about a hundred times; loading that parallel kernel from the cache also
     cost a fresh process about 0.1 s.
     """
+    # the inputs read-only, whoever made them: one compiled signature (models.play.kernel_input)
+    u, radii, p0, dr0, dq0, sos, zi = (kernel_input(a) for a in (u, radii, p0, dr0, dq0, sos, zi))
+    rows = kernel_input(rows, np.int64)
     n = radii.shape[0]
     # Chunks of at least 16 operators: the loop over the samples costs about as much as 10 operators (a
     # chunk of 8 takes 90 % of the time of one of 16), so splitting 15 operators in two would buy 10 % of
@@ -431,7 +434,7 @@ def filter_output(h: np.ndarray, rest: float, filt: SensorFilter) -> np.ndarray:
     if filt.is_identity:
         return h
     out = np.empty(h.size)
-    _sos_filter(np.ascontiguousarray(h, dtype=np.float64), filt.sos, filt.zi * rest, out)
+    _sos_filter(kernel_input(h), kernel_input(filt.sos), filt.zi * rest, out)    # its state is written
     return out
 
 

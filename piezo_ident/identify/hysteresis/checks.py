@@ -13,6 +13,7 @@ from numba import njit
 
 from piezo_ident.errors import InputError, PiezoIdentWarning
 from piezo_ident.identify.hysteresis.metrics import line_fit
+from piezo_ident.models.play import kernel_input
 
 
 @njit(cache=True, nogil=True)
@@ -45,7 +46,7 @@ def _turning_kernel(u, threshold, out):
 
 def turning_points(u: np.ndarray, threshold: float) -> list[int]:
     """Indices of the input's turning points (direction changes larger than ``threshold``)."""
-    u = np.ascontiguousarray(u, dtype=np.float64)
+    u = kernel_input(u)
     out = np.empty(u.size, dtype=np.int64)
     count = _turning_kernel(u, float(threshold), out)
     return [int(x) for x in out[:count]]

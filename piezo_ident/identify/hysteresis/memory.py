@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from piezo_ident.models.play import play
+from piezo_ident.models.play import kernel_input, play
 
 #: a state per operator is tried when the RMS error before the wiping exceeds this many times the one after it
 #: (or a transient was found at the start); on a recording whose start the one-parameter state fits, the
@@ -96,7 +96,7 @@ def wiped_sample(u_v, radius_v: float) -> int:
     ----------
     Paper eq. 1 (the play operator).
     """
-    u = np.ascontiguousarray(u_v, dtype=np.float64)
+    u = kernel_input(u_v)
     if u.size == 0:
         return 0
     return int(_wiped(u, float(radius_v)))
