@@ -43,7 +43,7 @@ void closed_loop(const int64_t *pi, const double *pf, int64_t npf, const int64_t
                  int64_t n, double *m, double *y, double *v, double *u, double *yhat, double *e)
 {
     int64_t np_ = pi[PLANT_N_PATHS], na = pi[PLANT_N_AXES], nt = 2 * na * na;
-    double plo = pf[PLANT_U_LOW], phi = pf[PLANT_U_HIGH];
+    int64_t rest = PLANT_U_LIMITS + 2 * na;
     double *work = malloc(sizeof(double) * npf), *cwork = malloc(sizeof(double) * ncf);
     double *own = calloc((size_t)(n * nt), sizeof(double));
     double hprev[64], xtmp[64];
@@ -105,7 +105,8 @@ void closed_loop(const int64_t *pi, const double *pf, int64_t npf, const int64_t
         for (int64_t p = 0; p < np_; p++) {
             const int64_t *q = pi + PLANT_HEADER + PATH_INTS * p;
             int64_t iax = q[PATH_IN_AXIS], delay = q[PATH_DELAY];
-            double uin = clampd(k >= delay ? u[na * (k - delay) + iax] : pf[PLANT_U_REST + iax], plo, phi);
+            double uin = clampd(k >= delay ? u[na * (k - delay) + iax] : pf[rest + iax], pf[PLANT_U_LIMITS + 2 * iax],
+                                pf[PLANT_U_LIMITS + 2 * iax + 1]);
             int64_t nop = q[PATH_N_OPS], ro = q[PATH_RADII], wo = q[PATH_WEIGHTS], so = q[PATH_STATE];
             double h = pf[q[PATH_OFFSET]];
             for (int64_t i = 0; i < nop; i++) {

@@ -50,7 +50,7 @@ def reference_loop(plant, ctrl, r, dist, noise, quantum):
     na = len(axes)
     n = r.shape[0]
     ts = plant.sample_time_s
-    lo_p, hi_p = plant.voltage_limits_v
+    plant_limits = [plant.limits(a) for a in axes]    # each input axis's amplifier
     paths = []
     for (i, o), path in plant.paths.items():
         h = path.hysteresis
@@ -120,6 +120,7 @@ def reference_loop(plant, ctrl, r, dist, noise, quantum):
         for p in paths:
             dl = p["h"].delay_samples
             uin = U[k - dl, p["i"]] if k >= dl else u_rest[p["i"]]
+            lo_p, hi_p = plant_limits[p["i"]]
             uin = min(hi_p, max(lo_p, uin))
             p["p"] = play_step(p["p"], p["h"].radii, uin)
             h = p["h"].offset + sum(w * s for w, s in zip(p["h"].weights, p["p"]))
@@ -149,7 +150,7 @@ def reference_loop_fine(plant, ctrl, r, dist, noise, quantum, fine: int = 40):
     axes = ("y", "z")
     n = r.shape[0]
     ts = plant.sample_time_s
-    lo_p, hi_p = plant.voltage_limits_v
+    plant_limits = [plant.limits(a) for a in axes]    # each input axis's amplifier
     paths = []
     for (i, o), path in plant.paths.items():
         h = path.hysteresis
@@ -214,6 +215,7 @@ def reference_loop_fine(plant, ctrl, r, dist, noise, quantum, fine: int = 40):
         for p in paths:
             dl = p["h"].delay_samples
             uin = U[k - dl, p["i"]] if k >= dl else u_rest[p["i"]]
+            lo_p, hi_p = plant_limits[p["i"]]
             uin = min(hi_p, max(lo_p, uin))
             p["p"] = play_step(p["p"], p["h"].radii, uin)
             p["H"].append(p["h"].offset + sum(w * s for w, s in zip(p["h"].weights, p["p"])))

@@ -329,19 +329,29 @@ def test_plant_from_model_refuses_malformed_voltage_limits():
             Cantilever.from_model(doc)
 
 
-def test_plant_from_model_refuses_two_voltage_ranges():
-    # the compiled loop clips both inputs to one range: a model with y at 0..100 V and z at the default
-    # +-10 V used to give a plant clipping both at the range of whichever axis came last
-    from piezo_ident.errors import ModelError
-
+def test_plant_from_model_gives_each_axis_its_own_voltage_range():
+    # each input is clipped to its own amplifier's range, in open loop and in the compiled closed loop
+    # (tests/test_loop.py checks the kernel against the independent loop with two ranges)
     doc = paper_cantilever().to_model()
     doc["axes"]["y"]["voltage_limits"] = [0.0, 100.0]
-    with pytest.raises(ModelError, match=r"one voltage range for all axes.*y \[0.0, 100.0\] V and z \[-10.0, 10.0\] V"):
-        Cantilever.from_model(doc)
+    plant = Cantilever.from_model(doc)
+    assert plant.limits("y") == (0.0, 100.0) and plant.limits("z") == (-10.0, 10.0)
+    assert plant.to_model()["axes"]["y"]["voltage_limits"] == [0.0, 100.0]
+    u = {"y": np.linspace(-20.0, 50.0, 400), "z": np.linspace(-20.0, 50.0, 400)}
+    wide = Cantilever(paths=plant.paths, sample_time_s=plant.sample_time_s, voltage_limits_v=(-1e3, 1e3))
+    want = wide.noiseless_output({"y": np.clip(u["y"], 0.0, 100.0), "z": np.clip(u["z"], -10.0, 10.0)})
+    got = plant.noiseless_output(u)
+    assert all(np.array_equal(got[a], want[a]) for a in ("y", "z"))
     doc["axes"]["z"]["voltage_limits"] = [0.0, 100.0]
     assert Cantilever.from_model(doc).voltage_limits_v == (0.0, 100.0)
     del doc["axes"]["y"]["voltage_limits"], doc["axes"]["z"]["voltage_limits"]
     assert Cantilever.from_model(doc).voltage_limits_v == (-10.0, 10.0)
+    from piezo_ident.errors import ModelError
+
+    with pytest.raises(ModelError, match="name the axes y but its axes are y, z"):
+        Cantilever(paths=plant.paths, voltage_limits_v={"y": (0.0, 1.0)})
+    with pytest.raises(ModelError, match="of axis z must be finite with low < high"):
+        Cantilever(paths=plant.paths, voltage_limits_v={"y": (0.0, 1.0), "z": (2.0, 1.0)})
 
 
 @pytest.mark.parametrize("argv, code, out, err", [

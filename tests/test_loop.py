@@ -78,22 +78,27 @@ def stack(sig: dict) -> np.ndarray:
     return np.stack([sig["y"], sig["z"]], axis=1)
 
 
-@pytest.mark.parametrize("quantum", [0.0, 0.01])
-def test_kernel_matches_independent_python_loop(quantum):
+@pytest.mark.parametrize("quantum, limits", [(0.0, None), (0.01, None),
+                                             (0.01, {"y": (-8.0, 6.0), "z": (-6.0, 7.5)})])
+def test_kernel_matches_independent_python_loop(quantum, limits):
     plant = awkward_plant()
-    # controller limits wider than the plant's: both clips are exercised (references up to 30 µm saturate)
+    # controller limits wider than the plant's: both clips are exercised (references up to 30 µm saturate);
+    # with ``limits`` each axis has its own amplifier
     ctrl = hand_controller(plant, limits=(-12.0, 12.0))
     rng = np.random.default_rng(1)
     n = 1500
     r, d, noise = signals(n, rng)
-    if quantum == 0.0:
-        plant = Cantilever(paths=plant.paths, sample_time_s=TS, noise_std_um=plant.noise_std_um, quantum_um=0.0,
-                           voltage_limits_v=plant.voltage_limits_v)
+    plant = Cantilever(paths=plant.paths, sample_time_s=TS, noise_std_um=plant.noise_std_um, quantum_um=quantum,
+                       voltage_limits_v=limits or plant.voltage_limits_v)
     res = simulate_closed_loop(ctrl, plant, r, disturbance=d, noise_um=noise)
     ref = reference_loop(plant, ctrl, r, d, noise, quantum)
     u = stack(res.u)
     assert np.any(u >= 12.0) or np.any(u <= -12.0), "the test must reach the controller's limits"
     assert np.any(u > 9.0), "the test must reach the plant's limits"
+    if limits:
+        for i, ax in enumerate(plant.axes):
+            lo, hi = limits[ax]
+            assert np.any((u[:, i] > hi) | (u[:, i] < lo)), f"the test must reach the plant's limits on {ax}"
     for name in ("m", "y_true", "v", "u", "yhat", "e"):
         np.testing.assert_allclose(stack(getattr(res, name)), ref[name], rtol=0, atol=1e-9, err_msg=name)
 

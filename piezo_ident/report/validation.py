@@ -220,6 +220,15 @@ def _md_table(header: list, rows: list) -> str:
     return "\n".join(lines)
 
 
+def _limits_text(plant, axes) -> str:
+    """``-10 to 10 V`` when every axis has the same amplifier, else ``x -10 to 10 V, z 0 to 100 V``."""
+    lims = {ax: plant.limits(ax) for ax in axes}
+    if len(set(lims.values())) == 1:
+        lo, hi = next(iter(lims.values()))
+        return f"{lo:g} to {hi:g} V"
+    return ", ".join(f"{ax} {lo:g} to {hi:g} V" for ax, (lo, hi) in lims.items())
+
+
 def write_validation_report(result, out_dir, *, controller_path: str = "", model_path: str = "") -> dict:
     """Write ``steps.png``, ``series.png``, ``disturbance.png`` and ``validation.md`` into ``out_dir``.
 
@@ -284,8 +293,8 @@ def write_validation_report(result, out_dir, *, controller_path: str = "", model
         f"Plant: sample time {p.sample_time_s * 1e3:.3g} ms, coupling paths "
         f"{', '.join(coupling) if coupling else 'none (two independent axes)'}, sensor noise "
         + ", ".join(f"{ax} {p.noise_std_um.get(ax, 0.0):.3g} µm" for ax in result.axes)
-        + f", quantum {p.quantum_um:.3g} µm, voltage limits {p.voltage_limits_v[0]:g} to "
-        f"{p.voltage_limits_v[1]:g} V. Metrics on the true deflection (the sensor adds its noise).",
+        + f", quantum {p.quantum_um:.3g} µm, voltage limits {_limits_text(p, result.axes)}. Metrics on the true "
+        "deflection (the sensor adds its noise).",
         "",
         "## Summary per axis",
         "",

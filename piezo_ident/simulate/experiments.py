@@ -89,9 +89,9 @@ def rest_um(plant) -> dict:
     there and steps relative to it: a sensor that reads −100 µm at rest must not be asked to go
     to 0 µm first.
     """
-    u_op = operating_voltage(plant.voltage_limits_v)
     out = {ax: 0.0 for ax in plant_axes(plant)}
-    for _, o, path in plant.path_list():
+    for i, o, path in plant.path_list():
+        u_op = operating_voltage(plant.limits(i))
         out[o] += float(path.hysteresis.output(np.array([u_op]), apply_delay=False)[0])
     return out
 
@@ -102,7 +102,8 @@ def reachable_um(plant, axis: str) -> float:
     On the initial loading curve; negative for a falling characteristic.
     """
     path = plant.direct(axis)
-    u = np.linspace(operating_voltage(plant.voltage_limits_v), float(plant.voltage_limits_v[1]), 401)
+    limits = plant.limits(axis)
+    u = np.linspace(operating_voltage(limits), float(limits[1]), 401)
     h = path.hysteresis.output(u, apply_delay=False)
     return float(h[-1] - h[0])
 
@@ -125,10 +126,10 @@ def step_amplitudes(plant, step_um: dict | None = None, *, max_fraction: float =
         cap = max_fraction * abs(reach)
         if not cap > 0:
             raise InputError(f"axis {ax} of the plant does not move between its operating voltage and its upper limit "
-                             f"{plant.voltage_limits_v[1]:g} V")
+                             f"{plant.limits(ax)[1]:g} V")
         if abs(amp) > cap:
             warnings.warn(f"a {abs(amp):g} µm step on {ax} is beyond {max_fraction:.0%} of the {abs(reach):.3g} µm "
-                          f"the plant moves from its operating voltage to {plant.voltage_limits_v[1]:g} V; using {cap:.3g} µm",
+                          f"the plant moves from its operating voltage to {plant.limits(ax)[1]:g} V; using {cap:.3g} µm",
                           PiezoIdentWarning, stacklevel=2)
             amp = math.copysign(cap, amp)
         # a falling characteristic moves the other way at the upper limit: so do the steps

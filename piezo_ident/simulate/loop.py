@@ -63,10 +63,9 @@ PATH_H_REST = 14          # hysteresis rest output (1): h_{-1}
 PATH_W_DELAY = 15         # whole samples m of the delay of D(s) exp(-s delay_s)
 PATH_W_BUF = 16           # ring buffer[m] of h_{k-m} .. h_{k-1} (at rest: h_rest; evolves in the kernel's copy)
 PATH_INTS = 17
-# plant floats: the plant's voltage limits first, then the voltage of each axis before k = 0
-PLANT_U_LOW = 0
-PLANT_U_HIGH = 1
-PLANT_U_REST = 2          # u_rest[n_axes]: what a delayed hysteresis path sees before the first sample
+# plant floats: each axis's voltage limits (low, high) first, then the voltage of each axis before k = 0
+PLANT_U_LIMITS = 0        # [low_0, high_0, low_1, high_1, ...]: the amplifier of each input axis
+# then u_rest[n_axes] at 2 n_axes: what a delayed hysteresis path sees before the first sample
 
 
 def _put(floats: list[float], values) -> int:
@@ -165,11 +164,10 @@ def pack_plant(plant, sample_time_s: float | None = None, rest_voltage_v: dict |
     ints = [0] * PLANT_HEADER
     ints[PLANT_N_PATHS] = len(paths)
     ints[PLANT_N_AXES] = len(axes)
-    floats: list[float] = [0.0, 0.0]
-    floats[PLANT_U_LOW], floats[PLANT_U_HIGH] = (float(v) for v in plant.voltage_limits_v)
+    floats: list[float] = []
+    _put(floats, [plant.limits(ax) for ax in axes])
     rest = rest_voltage_v or {}
-    u_op = operating_voltage(tuple(plant.voltage_limits_v))
-    _put(floats, [float(rest.get(ax, u_op)) for ax in axes])
+    _put(floats, [float(rest.get(ax, operating_voltage(plant.limits(ax)))) for ax in axes])
     for in_ax, out_ax, path in paths:
         h = path.hysteresis
         sp = path.dynamics.sampled(ts)
@@ -241,13 +239,13 @@ def _sense(pi, pf, work, hprev, d, noise, quantum, out_m, out_y, k):  # pragma: 
 @njit(inline="always", cache=True)
 def _advance(pi, pf, work, hprev, xtmp, out_u, k):  # pragma: no cover - compiled
     """Line 6: U_k is applied and held, every path of the plant moves to k + 1."""
-    plo = pf[PLANT_U_LOW]
-    phi = pf[PLANT_U_HIGH]
+    rest = PLANT_U_LIMITS + 2 * pi[PLANT_N_AXES]
     for p in range(pi[PLANT_N_PATHS]):
         rec = PLANT_HEADER + p * PATH_INTS
         iax = pi[rec + PATH_IN_AXIS]
         delay = pi[rec + PATH_DELAY]
-        uin = clip(out_u[k - delay, iax] if k >= delay else pf[PLANT_U_REST + iax], plo, phi)
+        uin = clip(out_u[k - delay, iax] if k >= delay else pf[rest + iax], pf[PLANT_U_LIMITS + 2 * iax],
+                   pf[PLANT_U_LIMITS + 2 * iax + 1])
         h = weighted_plays(uin, pf, work, pi[rec + PATH_RADII], pi[rec + PATH_WEIGHTS], pi[rec + PATH_STATE],
                            pi[rec + PATH_N_OPS], pf[pi[rec + PATH_OFFSET]])
         md = pi[rec + PATH_W_DELAY]

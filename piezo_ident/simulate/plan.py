@@ -105,12 +105,12 @@ def simulate_plan(plan_dir: str | os.PathLike, device, rng: np.random.Generator 
     if set(plan.inputs) != set(plant.axes):
         raise InputError(f"the plan in {plan_dir} is for the axes {', '.join(plan.inputs)} but the device has the "
                          f"axes {', '.join(plant.axes)}; make the plan with excite --axes {','.join(plant.axes)}")
-    lo, hi = plant.voltage_limits_v
     inputs = {}
     for exp in plan.experiments:
         rec = load_experiment(plan_dir, plan, exp, require_outputs=False)
         u = {ax: np.asarray(rec[f"u_{ax}"], dtype=float) for ax in plant.axes}
         for ax in plant.axes:
+            lo, hi = plant.limits(ax)
             if u[ax].min() < lo - 1e-9 or u[ax].max() > hi + 1e-9:
                 raise InputError(f"{plan_dir / exp.file} drives u_{ax} over [{u[ax].min():g}, {u[ax].max():g}] V, "
                                  f"outside the device's voltage range [{lo:g}, {hi:g}] V; make the plan with "
@@ -153,11 +153,10 @@ def _hysteresis_outputs(plant: Cantilever, u: dict) -> tuple[dict, dict]:
     from piezo_ident.models.hysteresis import delayed
     from piezo_ident.models.play import pi_output
 
-    lo, hi = plant.voltage_limits_v
     outputs, states = {}, {}
     for (i, o), p in plant.paths.items():
         h = p.hysteresis
-        outputs[(i, o)], states[(i, o)] = pi_output(delayed(np.clip(u[i], lo, hi), h.delay_samples), h.radii,
+        outputs[(i, o)], states[(i, o)] = pi_output(delayed(np.clip(u[i], *plant.limits(i)), h.delay_samples), h.radii,
                                                     h.weights, h.offset, h.initial_state, return_state=True)
     return outputs, states
 

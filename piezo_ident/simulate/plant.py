@@ -54,8 +54,9 @@ class Cantilever:
         default 0.02 µm on every axis.
     quantum_um : float
         Sensor quantisation step in µm (0 for none).
-    voltage_limits_v : tuple
-        Amplifier limits applied to each input, in V.
+    voltage_limits_v : tuple or dict
+        Amplifier limits applied to each input, in V: ``(low, high)`` for every axis, or ``{axis: (low, high)}``
+        naming each axis's own amplifier (see :meth:`limits`).
     axes : tuple of str, optional
         The axis names in order; default: the direct paths' axes in the order of ``paths``.  Names match
         ``[A-Za-z][A-Za-z0-9_]*``.
@@ -65,7 +66,7 @@ class Cantilever:
     sample_time_s: float = 2e-4
     noise_std_um: dict | None = None
     quantum_um: float = 0.01
-    voltage_limits_v: tuple = (-10.0, 10.0)
+    voltage_limits_v: tuple | dict = (-10.0, 10.0)
     axes: tuple | None = None
 
     def __post_init__(self) -> None:
@@ -88,11 +89,17 @@ class Cantilever:
         if not self.sample_time_s > 0:
             raise ModelError("the plant sample time must be positive")
         object.__setattr__(self, "axes", axes)
+        object.__setattr__(self, "voltage_limits_v", _checked_limits(self.voltage_limits_v, axes))
         if self.noise_std_um is None:
             object.__setattr__(self, "noise_std_um", {ax: _DEFAULT_NOISE_UM for ax in axes})
 
     def direct(self, axis: str) -> PlantPath:
         return self.paths[(axis, axis)]
+
+    def limits(self, axis: str) -> tuple[float, float]:
+        """The voltage limits ``(low, high)`` of ``axis``'s amplifier, in V."""
+        v = self.voltage_limits_v
+        return v[axis] if isinstance(v, dict) else v
 
     def path_list(self) -> list[tuple[str, str, PlantPath]]:
         """Paths in a fixed order (by output axis, then input axis): ``(input_axis, output_axis, path)``."""
@@ -105,7 +112,6 @@ class Cantilever:
         rest, contract section 4), or the voltage ``rest_voltage_v[axis]`` when given (a closed loop at rest
         before ``k = 0``, :func:`piezo_ident.simulate.loop.rest_voltage`).
         """
-        lo, hi = self.voltage_limits_v
         n = None
         clipped = {}
         unknown = sorted(set(u) - set(self.axes))
@@ -121,12 +127,12 @@ class Cantilever:
         if n is None:
             raise InputError("give at least one input sequence")
         for ax in self.axes:
-            clipped[ax] = np.clip(np.broadcast_to(clipped[ax], (n,)), lo, hi)
+            clipped[ax] = np.clip(np.broadcast_to(clipped[ax], (n,)), *self.limits(ax))
         hysteresis_um = {}
         for i, o, path in self.path_list():
             hyst = path.hysteresis
             if rest_voltage_v is not None and i in rest_voltage_v and hyst.delay_samples:
-                pad = np.full(hyst.delay_samples, float(np.clip(rest_voltage_v[i], lo, hi)))
+                pad = np.full(hyst.delay_samples, float(np.clip(rest_voltage_v[i], *self.limits(i))))
                 hysteresis_um[(i, o)] = hyst.output(np.concatenate([pad, clipped[i]])[:n], apply_delay=False)
             else:
                 hysteresis_um[(i, o)] = hyst.output(clipped[i])
@@ -179,7 +185,7 @@ class Cantilever:
             model["axes"][ax]["sensor"] = {"noise_std_um": float(self.noise_std_um.get(ax, 0.0)),
                                           "quantum_um": float(self.quantum_um),
                                           "sample_time": float(self.sample_time_s)}
-            model["axes"][ax]["voltage_limits"] = [float(v) for v in self.voltage_limits_v]
+            model["axes"][ax]["voltage_limits"] = [float(v) for v in self.limits(ax)]
         return model
 
     @classmethod
@@ -226,16 +232,32 @@ class Cantilever:
             noise[o] = float(sensor.get("noise_std_um", 0.0))
             quantum = max(quantum, float(sensor.get("quantum_um", 0.0)))
             limits[o] = voltage_limits(ax, o)
-        first = names[0]
-        for o in names[1:]:
-            if limits[o] != limits[first]:
-                # one amplifier range for every input (the compiled loop clips all to it): refuse rather than
-                # clip one axis to another's range
-                raise ModelError(f"the simulated plant has one voltage range for all axes, but the model gives "
-                                 f"{first} {list(limits[first])} V and {o} {list(limits[o])} V "
-                                 f"(axes.<axis>.voltage_limits, default [-10, 10]); give every axis the same range")
+        # one range for every axis where they agree (the common case), else each axis its own amplifier's
+        same = len({tuple(v) for v in limits.values()}) == 1
         return cls(paths=paths, sample_time_s=float(ts), noise_std_um=noise, quantum_um=quantum,
-                   voltage_limits_v=limits[first], axes=names)
+                   voltage_limits_v=limits[names[0]] if same else limits, axes=names)
+
+
+def _checked_limits(limits, axes: tuple) -> tuple | dict:
+    """``(low, high)`` as floats, or ``{axis: (low, high)}`` for exactly ``axes``; a ModelError otherwise."""
+
+    def pair(v, where: str) -> tuple[float, float]:
+        try:
+            lo, hi = (float(x) for x in v)
+        except (TypeError, ValueError):
+            raise ModelError(f"the plant's voltage limits{where} must be two numbers (low, high), not {v!r}") from None
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ModelError(f"the plant's voltage limits{where} must be finite with low < high, not {v!r}")
+        return lo, hi
+
+    if not isinstance(limits, dict):
+        return pair(limits, "")
+    missing = [a for a in axes if a not in limits]
+    extra = [a for a in limits if a not in axes]
+    if missing or extra:
+        raise ModelError(f"the plant's voltage limits name the axes {', '.join(map(str, limits))} but its axes are "
+                         f"{', '.join(axes)}")
+    return {a: pair(limits[a], f" of axis {a}") for a in axes}
 
 
 def paper_cantilever(sample_time_s: float = 2e-4) -> Cantilever:

@@ -70,7 +70,7 @@ def span_um(plant, axis: str) -> float:
 
     Each on the loading curve from the operating voltage (the direct path's hysteresis).
     """
-    lo, hi = (float(v) for v in plant.voltage_limits_v)
+    lo, hi = plant.limits(axis)
     u_op = operating_voltage((lo, hi))
     h = plant.direct(axis).hysteresis
     up = h.output(np.linspace(u_op, hi, 401), apply_delay=False)[-1]
@@ -287,9 +287,9 @@ def without_compensator(controller, plant):
     What tracking loses without the hysteresis compensation (the IMC and the limits as they are).
     """
     axes = {}
-    lo, hi = (float(v) for v in plant.voltage_limits_v)
-    u_op = operating_voltage((lo, hi))
     for ax, c in controller.axes.items():
+        lo, hi = plant.limits(ax)
+        u_op = operating_voltage((lo, hi))
         gain_um_per_v = span_um(plant, ax) / (hi - lo)
         line = PIModel(radii=[0.0], weights=[1.0 / gain_um_per_v], offset=u_op)
         changes = {"compensator": line}

@@ -232,13 +232,12 @@ def build_plant(model: dict, sample_time_s: float, *, resample: bool = False, ax
                              f"(synth-imc without --sample-time) or re-sample the model at the controller's "
                              f"(validate --resample)")
     plant = Cantilever.from_model(model, sample_time_s=sample_time_s, axes=axes)
-    u_op = operating_voltage(plant.voltage_limits_v)
     paths = {}
     for key, path in plant.paths.items():
         # the experiments start with the actuator resting at its operating voltage (0 V on a bipolar amplifier),
         # not in the state of the first sample of the recording the model was fitted from (a sine starting at
         # 5 V left an 11.8 µm kick at k = 0)
-        paths[key] = PlantPath(path.hysteresis.at_rest(u_op), path.dynamics)
+        paths[key] = PlantPath(path.hysteresis.at_rest(operating_voltage(plant.limits(key[0]))), path.dynamics)
     plant = Cantilever(paths=paths, sample_time_s=sample_time_s, noise_std_um=plant.noise_std_um,
                        quantum_um=plant.quantum_um, voltage_limits_v=plant.voltage_limits_v, axes=plant.axes)
     if creep_axes(model, plant.axes):
@@ -438,7 +437,7 @@ def validate_controller(controller, model: dict, *, rng: np.random.Generator | N
     for ax in axes:
         check_model_limits(model, ax)
     warn_controller_limits({ax: controller.axes[ax].voltage_limits_v for ax in axes},
-                           {ax: plant.voltage_limits_v for ax in axes})
+                           {ax: plant.limits(ax) for ax in axes})
     exps: dict[str, Experiment] = paper_experiments(controller, plant, settling_time_s=spec,
                                                     rng=None if ideal_sensor else rng,
                                                     step_um=step_um, segment_s=segment_s)
