@@ -140,17 +140,29 @@ def test_sampled_rig_response_fitted_as_continuous_warns():
     h = h * (1 + 0.01 * (rng.standard_normal(f.size) + 1j * rng.standard_normal(f.size)) / np.sqrt(2))
     _, caught = _fit(f, h)
     text = " ".join(str(w.message) for w in caught)
-    assert "--sample-time" in text or "misses structure" in text, text
+    assert "--sample-time" in text, text
     est, caught = _fit(f, h, sample_time_s=ts, sampled=True)
     assert not any("--sample-time" in str(w.message) for w in caught)
     assert min(abs(m["frequency_hz"] - 400.0) for m in est.modes) <= 4.0
 
 
 def test_residual_well_above_the_noise_is_warned():
-    """Forced too low an order on a 4-mode stage: the warning says the residual is above the noise, what to do."""
+    """Forced too low an order on a 4-mode stage: the warning says the residual is above the noise, what to do
+    (more poles); the same residual left by the order search, which tried more poles and found them not worth
+    their parameters, points at the measurement instead."""
+    from piezo_ident.identify.dynamics.frf_search import warn_above_noise
+
     f, _, h = measure(STAGES["4 modes"], 0.01, seed=9, n_points=600)
     _, caught = _fit(f, h, n_poles=3)
-    assert any("times the noise" in str(w.message) and "--poles" in str(w.message) for w in caught), caught
+    assert any("times the noise" in str(w.message) and "try more poles (--poles 5)" in str(w.message)
+               for w in caught), caught
+    with pytest.warns(PiezoIdentWarning, match=r"up to 24 poles were tried.*more likely the measurement's") as rec:
+        warn_above_noise(9.0, 1.0, 0, 3, 24, most_tried=24)
+    assert "try more poles" not in str(rec[0].message) and "--sample-time" not in str(rec[0].message)
+    with pytest.warns(PiezoIdentWarning, match="needs --sample-time"):
+        warn_above_noise(9.0, 1.0, 0, 3, 24, most_tried=24, sampled=False)
+    with pytest.warns(PiezoIdentWarning, match="24 poles were the most the search tried"):
+        warn_above_noise(9.0, 1.0, 0, 24, 24, most_tried=24)
 
 
 @pytest.mark.slow

@@ -265,7 +265,8 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
                                at_noise_level=bool(sigma2 > 0 and rms <= 1.3 * np.sqrt(2 * sigma2))))
     chosen = Candidate(int(zeros_sel.size), int(n_sel), int(zeros_sel.size + n_sel + 2), payload=(form, res, k_unit))
     return _estimate(fitter, wd, chosen, table, weighting=weighting, band_hz=band_hz, full=full,
-                     sigma_rich=float(np.sqrt(2 * sigma2)), kappa=kappa, max_poles=max_poles)
+                     sigma_rich=float(np.sqrt(2 * sigma2)), kappa=kappa, max_poles=max_poles,
+                     most_tried=None if n_poles is not None else max((c.n_poles for c in table), default=n_sel))
 
 
 #: the exact model's residual above this multiple of its model-free noise: a mode the start did not see is looked for
@@ -457,8 +458,8 @@ def _new_mode(form, x, near: float) -> bool:
     return not np.any(np.abs(zeros - p) < fs.CANCEL_TOL * abs(p))
 
 
-def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich, kappa, max_poles
-              ) -> DynamicsEstimate:
+def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich, kappa, max_poles,
+              most_tried=None) -> DynamicsEstimate:
     d = fitter.data
     form, res, k_unit = chosen.payload
     if not res.converged:
@@ -480,7 +481,7 @@ def _estimate(fitter, wd, chosen, table, *, weighting, band_hz, full, sigma_rich
     used = wd.weight > 0
     rms = float(np.sqrt(np.mean(np.abs(r[used]) ** 2)))
     free = nz.difference_noise(r[used])
-    fs.warn_above_noise(rms, free, form.nz, form.np_, max_poles)
+    fs.warn_above_noise(rms, free, form.nz, form.np_, max_poles, most_tried, sampled=bool(d.sampled))
     in_band = float(np.sqrt(np.mean(np.abs(rel) ** 2)))
     metrics = {
         "in_band_error": in_band, "relative_error_rms": in_band,

@@ -279,16 +279,35 @@ def choose(cands: list, sigma2: float, kappa: float, n_res: int) -> int:
     return min(tied, key=lambda i: cands[i][0])
 
 
-def warn_above_noise(rms: float, noise: float, n_zeros: int, n_poles: int, max_poles: int) -> None:
-    """Warn that the residual is well above the model-free noise estimate, with what to do."""
+def warn_above_noise(rms: float, noise: float, n_zeros: int, n_poles: int, max_poles: int,
+                     most_tried: int | None = None, sampled: bool = True) -> None:
+    """Warn that the residual is well above the model-free noise estimate, with what to do.
+
+    ``most_tried``: the most poles the order search fitted (None when the user gave the order).  When the search
+    tried more poles than it kept, more poles are not the advice: they did not pay for their parameters, so the
+    structure left is more likely the measurement's (a smooth error from point to point, which the neighbour
+    differences do not see as noise) than modes the model lacks.  ``sampled``: the fit models the sampled rig
+    (else a rig's response fitted as continuous is one such cause, and ``--sample-time`` its remedy).
+    """
     if not (noise > 0 and rms > NOISE_WARN_RATIO * noise):
         return
-    more = (f"try more poles (--poles {min(n_poles + 2, max_poles)})" if n_poles < max_poles
-            else "the band holds more than the largest order tried")
-    warnings.warn(f"the fit with {n_zeros} zeros and {n_poles} poles leaves a residual {rms / noise:.1f} times the "
-                  f"noise the data show (neighbour differences): it misses structure in the response; {more}, "
-                  "narrow the fit to the control band (--band LO HI), or check the measurement (nonlinearity, "
-                  "leakage)", PiezoIdentWarning, stacklevel=4)
+    head = (f"the fit with {n_zeros} zeros and {n_poles} poles leaves a residual {rms / noise:.1f} times the noise "
+            f"the data show (neighbour differences)")
+    if most_tried is None:
+        more = (f"try more poles (--poles {min(n_poles + 2, max_poles)}), " if n_poles < max_poles else "")
+        tail = (f": it misses structure in the response; {more}narrow the fit to the control band (--band LO HI), "
+                "or check the measurement (nonlinearity, leakage)")
+    elif n_poles < most_tried:
+        tail = (f"; fits of up to {most_tried} poles were tried and their extra poles did not pay for their "
+                "parameters, so what is left is more likely the measurement's than modes the model lacks: check it "
+                "(transients left in a stepped sine, leakage, nonlinearity, drift"
+                + ("" if sampled else "; a response measured on a sampled rig needs --sample-time")
+                + "), narrow the fit to the control band (--band LO HI), or give --poles N for modes you know the "
+                "device has")
+    else:
+        tail = (f": it misses structure in the response, and {most_tried} poles were the most the search tried; "
+                "narrow the fit to the control band (--band LO HI), or check the measurement (nonlinearity, leakage)")
+    warnings.warn(head + tail, PiezoIdentWarning, stacklevel=4)
 
 
 #: a left-half-plane zero beyond this multiple of the top frequency changes the band by little: the
