@@ -238,3 +238,26 @@ def test_absolute_weighting_is_refused_on_the_sampled_rig():
     f, _, h = measure_sampled(stage, 0.02, seed=2, sample_time_s=1e-4, n_points=200)
     with pytest.raises(InputError, match="relative or coherence"):
         fit_frequency_response(f, h, sample_time_s=1e-4, sampled=True, weighting="absolute")
+
+
+@pytest.mark.parametrize("seed", [1, 7, 9, 11])
+@pytest.mark.parametrize("poles_hz", [[200.0], [120.0, 1500.0]])
+def test_a_first_or_second_order_rig_gets_its_own_order_and_no_delay(seed, poles_hz):
+    """One or two real poles on a 10 kHz rig, 1 % noise: no zero, no delay.  A real zero near the band's top (or
+    a damped zero pair with a damped pole pair beyond it) and half a sample of delay reproduce such a response
+    to the noise as well; the exact model's BIC must be asked whether they are needed (these seeds once kept
+    them: 9 of 24 fits)."""
+    ts = 1e-4
+    dyn = Dynamics(zeros=[], poles=[-2 * np.pi * p for p in poles_hz])
+    f = np.geomspace(5.0, 0.98 * 0.5 / ts, 300)
+    b, a = dyn.sensor_tf(ts)
+    z = np.exp(-2j * np.pi * f * ts)
+    h = 1.2 * np.polyval(b[::-1], z) / np.polyval(a[::-1], z)
+    rng = np.random.default_rng(seed)
+    h = h * (1 + 0.01 * (rng.standard_normal(f.size) + 1j * rng.standard_normal(f.size)) / np.sqrt(2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PiezoIdentWarning)
+        est = fit_frequency_response(f, h, sample_time_s=ts, sampled=True)
+    assert est.dynamics.zeros.size == 0 and est.dynamics.poles.size == len(poles_hz)
+    assert est.delay_s < 0.05 * ts
+    np.testing.assert_allclose(np.sort(-est.dynamics.poles.real), 2 * np.pi * np.sort(poles_hz), rtol=0.02)

@@ -275,6 +275,8 @@ MISSING_MODE_RATIO = 1.15
 MAX_ADDED_MODES = 3
 #: a complex zero pair in the band damped more than this is tried without (it may stand for part of the delay)
 DAMPED_ZERO = 0.15
+#: a real left-half-plane zero above this fraction of the top frequency is tried without (the same trade)
+REAL_ZERO_DECADE = 0.1
 
 
 def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start_top: float):
@@ -340,10 +342,19 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
                 for i in far]
 
     def damped_zero_pairs(zeros):
-        """Index pairs of the well-damped complex zeros in the band: what trades with a delay (an antiresonance is
-        lightly damped, a creep zero real)."""
-        return [[int(i), int(np.argmin(np.abs(zeros - zeros[i].conjugate())))] for i in range(zeros.size)
-                if zeros[i].imag > 0 and abs(zeros[i]) <= top and abs(zeros[i].real) > DAMPED_ZERO * abs(zeros[i])]
+        """Index groups of the zeros in the band that trade with a delay: the well-damped complex pairs (an
+        antiresonance is lightly damped) and the real left-half-plane zeros in its top decade (a creep zero is
+        slow); each is a candidate the BIC decides on."""
+        pairs = [[int(i), int(np.argmin(np.abs(zeros - zeros[i].conjugate())))] for i in range(zeros.size)
+                 if zeros[i].imag > 0 and abs(zeros[i]) <= top and abs(zeros[i].real) > DAMPED_ZERO * abs(zeros[i])]
+        real = [[int(i)] for i in range(zeros.size)
+                if zeros[i].imag == 0 and zeros[i].real < 0 and REAL_ZERO_DECADE * top < abs(zeros[i]) <= top]
+        return pairs + real
+
+    def damped_top_poles(poles):
+        """Indices of the real and well-damped poles in the band's top decade or beyond (not a mode)."""
+        return [int(i) for i in range(poles.size) if abs(poles[i]) > REAL_ZERO_DECADE * top
+                and (poles[i].imag == 0 or abs(poles[i].real) > DAMPED_ZERO * abs(poles[i]))]
 
     def drop_far_roots(state):
         """The roots beyond the band all at once, else one group (a pair or a real root) at a time, largest first.
@@ -360,7 +371,12 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
             options = [(g, []) for g in far_groups(z0)] + [([], g) for g in far_groups(p0)]
             if len(options) > 1:
                 options.insert(0, (sum((o[0] for o in options), []), sum((o[1] for o in options), [])))
-            options += [(g, []) for g in damped_zero_pairs(z0)]
+            trade = damped_zero_pairs(z0)
+            options += [(g, []) for g in trade]
+            top_z, top_p = sum(trade, []), damped_top_poles(p0)
+            if top_z and top_p:                # zeros and poles near the top that only shape it together
+                options.append((sorted(set(top_z) | {i for g in far_groups(z0) for i in g}),
+                                sorted(set(top_p) | {i for g in far_groups(p0) for i in g})))
             for gz, gp in options:
                 zeros, poles = np.delete(z0, gz), np.delete(p0, gp)
                 if poles.size < max(zeros.size, 1):
@@ -420,7 +436,8 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
         if best is None:
             break
         state = drop_far_roots(prune(best))
-    return state
+    # a zero the refinement brought onto a pole (or a slow real pair) is no root of the device either
+    return drop_far_roots(prune(state))
 
 
 #: points each side in the running median of the local noise
