@@ -186,3 +186,23 @@ def test_stated_std_cover_the_truth_under_white_and_correlated_noise(rho):
     # known limit: under strongly correlated noise (rho 0.8, a correlation length about the width of the
     # resonance) the sandwich still states the mode's frequency std about 2x too small (measured RMS 2.0)
     assert 0.5 <= rms_f <= (1.8 if rho == 0 else 2.5), (rho, zf)
+
+
+@pytest.mark.parametrize("name", ["one pole", "two modes and an antiresonance", "a mode and a delay", "nmp zero"])
+def test_an_exact_response_computed_from_a_model_is_fitted_with_its_orders(name):
+    """A response computed from a transfer function (no noise at all): the order search must not pay any order to
+    fit rounding (it raised "no usable start for 8 zeros and 8 poles" on one pole, and a delay of 80 µs came out
+    as 75.5 µs and a pole pair at the bound), and no warning about a residual above the noise or a refinement
+    that did not converge."""
+    dyn = {"one pole": Dynamics([], [-2 * np.pi * 200.0]),
+           "two modes and an antiresonance": Dynamics(list(mode(900.0, 0.02)), list(mode(600.0, 0.01)) + list(mode(2500.0, 0.02))),
+           "a mode and a delay": Dynamics([], list(mode(800.0, 0.03)), delay_s=8e-5),
+           "nmp zero": Dynamics([2 * np.pi * 3000.0], list(mode(700.0, 0.04)))}[name]
+    f = np.geomspace(5.0, 5000.0, 400)
+    s = 2j * np.pi * f
+    h = 1.3 * dyn(s) * np.exp(-s * dyn.delay_s)
+    est, caught = _fit(f, h)
+    assert est.dynamics.zeros.size == dyn.zeros.size and est.dynamics.poles.size == dyn.poles.size
+    assert est.static_gain == pytest.approx(1.3, rel=1e-6) and est.delay_s == pytest.approx(dyn.delay_s, abs=1e-9)
+    np.testing.assert_allclose(np.sort_complex(est.dynamics.poles), np.sort_complex(dyn.poles), rtol=1e-6)
+    assert not caught, [str(w.message) for w in caught]

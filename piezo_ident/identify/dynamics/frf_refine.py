@@ -129,7 +129,8 @@ def _at_precision(res):
     the sum being larger than it), so the cost moves by 1e-8 of itself from one evaluation to the next and the
     optimiser stops at a gradient the noise of the evaluation hides.  When the Gauss-Newton decrease
     ``g^T (J^T J)^-1 g`` there is below :data:`PRECISION_DECREASE` of the variance of one residual, the
-    parameters are within a tenth of their standard deviations of the minimum: converged.
+    parameters are within a tenth of their standard deviations of the minimum: converged.  On exact data the
+    variance is that of :data:`~.frf_search.RELATIVE_PRECISION` at least.
     """
     if res.converged or res.message != "no step lowers the cost":
         return res
@@ -139,7 +140,8 @@ def _at_precision(res):
         gain = float(g @ np.linalg.lstsq(j.T @ j, g, rcond=None)[0])
     except np.linalg.LinAlgError:
         return res
-    s2 = res.cost / max(r.size - res.x.size, 1)
+    # the residuals are relative: on exact data their variance is rounding, below any measurement's precision
+    s2 = max(res.cost / max(r.size - res.x.size, 1), 0.5 * fs.RELATIVE_PRECISION ** 2)
     if gain < PRECISION_DECREASE * s2:
         return replace(res, converged=True, message="at the precision of the model's evaluation")
     return res
@@ -196,7 +198,9 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
     rich_n, rich_fit = max(cands, key=lambda c: c[0])
     rich_r = w_vf * (rich_fit(d.s) - hd)
     kappa = nz.correlation_inflation(rich_r[d.weight > 0])
-    sigma2 = rich_fit.cost / max(n_res - (2 * rich_n + 2), 1)
+    # at least the relative precision no measurement goes below: on exact data (a response computed from a
+    # transfer function) the richest fit's residual is rounding, and the BIC would pay any order to fit it
+    sigma2 = max(rich_fit.cost / max(n_res - (2 * rich_n + 2), 1), 0.5 * fs.RELATIVE_PRECISION ** 2)
     if averages is not None and coherence is not None and weighting != "absolute":
         level = nz.coherence_noise(d.weight, coherence, averages)
         sigma2 = max(sigma2, 0.5 * level**2)       # per real residual
@@ -250,7 +254,7 @@ def fit_frf(data, *, n_zeros, n_poles, max_poles: int, weighting: str, band_hz, 
             form = form1
         except (FitError, np.linalg.LinAlgError, ValueError):
             break
-    if target is not None and not forced_any:
+    if not forced_any:                 # on the exact model of the rig, or the continuous one: the same rules
         fitter, res, k_unit, wd, form = _exact_steps(t, weighting, (fitter, res, k_unit, wd, form), scale,
                                                      order_fitter, max_poles, float(d.omega[-1]))
     error = fitter._check(form, res.x)

@@ -53,6 +53,9 @@ POLE_BAND_FACTOR = 10.0
 REFINE_PASSES = 2
 #: the fit's residual above this multiple of the model-free noise estimate is warned about
 NOISE_WARN_RATIO = 2.0
+#: the smallest relative noise of a response the order search assumes (per complex point; a response computed
+#: from a model, or written with 7 significant digits, is exact to about this)
+RELATIVE_PRECISION = 1e-7
 
 
 def check_weighting(weighting: str | None, has_coherence: bool) -> str:
@@ -289,8 +292,8 @@ def warn_above_noise(rms: float, noise: float, n_zeros: int, n_poles: int, max_p
     differences do not see as noise) than modes the model lacks.  ``sampled``: the fit models the sampled rig
     (else a rig's response fitted as continuous is one such cause, and ``--sample-time`` its remedy).
     """
-    if not (noise > 0 and rms > NOISE_WARN_RATIO * noise):
-        return
+    if not (noise > 0 and rms > NOISE_WARN_RATIO * max(noise, RELATIVE_PRECISION)):
+        return                          # (a residual at the precision of exact data is no structure)
     head = (f"the fit with {n_zeros} zeros and {n_poles} poles leaves a residual {rms / noise:.1f} times the noise "
             f"the data show (neighbour differences)")
     if most_tried is None:
