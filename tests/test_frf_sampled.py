@@ -96,7 +96,7 @@ def test_repeated_poles_are_split_not_nan(case):
     response is finite and the polynomial form's to 1e-5 for a double pole (measured: 3e-7 for the pair, 1.2e-6
     for two pairs; the split moves a pole by 1.5e-8 relative, the high-frequency roll-off amplifies the relative
     error) and to 1e-2 for a triple one (measured 1.1e-3; split by 6e-6): far below a measurement's noise for
-    what is only ever a start.  The Jacobian is finite."""
+    what is only ever a start.  The Jacobian is the response's slope (it was 1e11 times off)."""
     ts = 1e-4
     omega = 2 * np.pi * np.geomspace(2.0, 0.5 / ts, 120)
     pair = [np.log(0.6), 0.0]                                   # wn = 0.6 * 500 Hz * 2 pi, zeta = 1
@@ -113,8 +113,37 @@ def test_repeated_poles_are_split_not_nan(case):
     ref = polynomial_response(form, theta, 1.3, 0.4 * ts, omega, ts)
     tol = 1e-2 if case.startswith("real pole") else 1e-5
     np.testing.assert_allclose(g, ref, rtol=tol, atol=1e-3 * tol * np.max(np.abs(ref)))
-    h, jac = sm.jacobian(form, theta, 1.3, 0.4 * ts)
+    # at an exact repeat the split response itself is exact only to 1e-6 (1e-3 for the triple pole), so any
+    # difference of it, the reference's too, is good to about a thousand times that
+    _assert_jacobian_is_the_response_s_slope(sm, form, theta, tol=0.1 if case.startswith("real pole") else 1e-2)
+
+
+def _assert_jacobian_is_the_response_s_slope(sm, form, theta, tol=1e-5):
+    """Every parameter's column against Richardson's extrapolation of central differences of the response (steps
+    2e-3 and 1e-3: an error of the step's fourth power, independent of the Jacobian's own step)."""
+    _, jac = sm.jacobian(form, theta, 1.3, 0.4e-4)
     assert np.all(np.isfinite(jac))
+
+    def central(k, step):
+        up, down = theta.copy(), theta.copy()
+        up[k] += step
+        down[k] -= step
+        return (sm.response(form, up, 1.3, 0.4e-4) - sm.response(form, down, 1.3, 0.4e-4)) / (2 * step)
+
+    for k in range(theta.size):
+        ref = (4 * central(k, 1e-3) - central(k, 2e-3)) / 3
+        err = np.max(np.abs(jac[:, k] - ref)) / np.max(np.abs(ref))
+        assert err < tol, (k, err)
+
+
+@pytest.mark.parametrize("zeta_offset", [1e-4, -1e-4, 1e-3, -3e-3, 2e-2])
+def test_the_jacobian_near_a_critically_damped_pair(zeta_offset):
+    """Two real poles a few % apart (a pair near zeta = 1): the map to the residues is too steep to difference
+    there (its columns were 40 % off at a 3 % gap); the response's own slope is taken instead."""
+    ts = 1e-4
+    sm = SampledModel(2 * np.pi * np.geomspace(2.0, 0.5 / ts, 120), ts)
+    _assert_jacobian_is_the_response_s_slope(sm, RationalForm(1, 2, 2 * np.pi * 500.0),
+                                             np.array([np.log(0.6), np.log1p(zeta_offset), 0.3]))
 
 
 def test_residues_rebuild_d_of_s():

@@ -31,6 +31,13 @@ from piezo_ident.models.sampling import split_delay
 ROOT_STEP = 1e-6
 #: relative distance below which two poles count as one repeated pole, and by which they are moved apart
 SPLIT = 1e-8
+#: poles closer than this (relative) make the map to the residues too steep to difference (the residues grow as
+#: 1 / gap, and a pair near zeta = 1 moves as 1 / sqrt(zeta - 1): 40 % off at a 3 % gap, 4e-4 at 9 %, 4e-7 at
+#: 28 %): the parameters' columns of the Jacobian are then central differences of the response itself, with a
+#: step (relative, in the log parameters) whose truncation, 1e-6, and whose rounding at an exact double pole,
+#: 1e-5 (the split response is exact to 1e-8), are both far below what a step of the fit needs
+CLOSE_POLES = 0.3
+RESPONSE_STEP = 1e-3
 
 
 def form_poles(form: RationalForm, theta: np.ndarray) -> np.ndarray:
@@ -67,6 +74,15 @@ def split_repeated(poles: np.ndarray) -> np.ndarray:
         return poles
     delta = np.finfo(float).eps ** (1.0 / close.sum(axis=1))
     return poles * (1.0 + delta * count)
+
+
+def _closest_poles(poles: np.ndarray) -> float:
+    """The smallest distance between two poles relative to the larger one (inf for fewer than two)."""
+    if poles.size < 2:
+        return np.inf
+    gap = np.abs(poles[:, None] - poles[None, :]) / np.maximum(np.abs(poles[:, None]), np.abs(poles[None, :]))
+    gap[np.diag_indices_from(gap)] = np.inf
+    return float(gap.min())
 
 
 def _zero_factors(form: RationalForm, theta: np.ndarray, poles: np.ndarray):
@@ -190,16 +206,25 @@ class SampledModel:
         shift = self.zinv ** (m + 1)
         inner = d + g @ res
         h = gain * shift * inner
+        jac = np.empty((h.size, theta.size + 2), dtype=complex)
+        jac[:, -2] = shift * inner
+        jac[:, -1] = gain * shift * ((-ts * alpha[None, :] * (1.0 - zi) / q) @ res) / ts
+        if _closest_poles(poles) < CLOSE_POLES:
+            # near a repeated pole the residues are of size 1 / gap and move faster than any step can follow,
+            # while the response itself is smooth in the parameters
+            for k in range(theta.size):
+                step = RESPONSE_STEP * max(abs(theta[k]), 1.0)
+                up, down = theta.copy(), theta.copy()
+                up[k] += step
+                down[k] -= step
+                jac[:, k] = (self.response(form, up, gain, delay_s) - self.response(form, down, gain, delay_s)) / (2 * step)
+            return h, jac
         # dg/dp = dN/dp / (p Q) - g / p + g T lambda z^-1 / Q
         dnum = (1.0 - frac) * ts * alpha[None, :] * (1.0 - zi) + zi * (ts * lam)[None, :]
         dg_dp = dnum / (poles[None, :] * q) - g / poles[None, :] + g * (ts * lam)[None, :] * zi / q
-        dg_df = -ts * alpha[None, :] * (1.0 - zi) / q
         dpar = root_jacobian(form, theta)
         a = np.hstack([dg_dp * res[None, :], g, np.ones((g.shape[0], 1))])
-        jac = np.empty((h.size, theta.size + 2), dtype=complex)
         jac[:, : theta.size] = (gain * shift)[:, None] * (a @ dpar)
-        jac[:, -2] = shift * inner
-        jac[:, -1] = gain * shift * (dg_df @ res) / ts
         return h, jac
 
 
