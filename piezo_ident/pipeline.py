@@ -295,7 +295,7 @@ def run_demo(dataset_dir: str | Path | None, out_dir: str | Path, *, workers: in
         # an interpreter for fit-all's second input, its imports done while this one plays the plan
         Elsewhere.start(warm, "piezo_ident.identify.fit_all", "piezo_ident.identify.dynamics",
                         "piezo_ident.identify.broadband_check", "piezo_ident.identify.hysteresis.from_files",
-                        "scipy.optimize", "scipy.signal", "scipy.io", "cvxpy")
+                        "scipy.optimize", "scipy.signal", "scipy.io")
         try:
             with sharing_cores():
                 res = run_pipeline(dataset_dir, out, progress=progress, **pipeline)

@@ -20,8 +20,7 @@ def test_through_dynamics_of_the_hysteresis_outputs_is_the_noiseless_output(seed
     rng = np.random.default_rng(seed)
     n = 3000
     u = {ax: np.cumsum(rng.normal(0.0, 0.4, n)).clip(-12.0, 12.0) for ax in dev.axes}   # past the limits too
-    lo, hi = dev.voltage_limits_v
-    h = {(i, o): pi_output(delayed(np.clip(u[i], lo, hi), p.hysteresis.delay_samples), p.hysteresis.radii,
+    h = {(i, o): pi_output(delayed(np.clip(u[i], *dev.limits(i)), p.hysteresis.delay_samples), p.hysteresis.radii,
                            p.hysteresis.weights, p.hysteresis.offset, p.hysteresis.initial_state)
          for (i, o), p in dev.paths.items()}
     direct, once = dev.noiseless_output(u), dev.through_dynamics(h)

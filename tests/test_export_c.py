@@ -438,7 +438,7 @@ class _Plant:
             assert h.delay_samples == 0
             self.paths.append({"in": in_ax, "out": out_ax, "h": h, "A": a, "B": b, "C": c, "D": d, "x": x,
                                "p": h.initial_state.copy(), "h_prev": h_rest})
-        self.limits = plant.voltage_limits_v
+        self.limits = {ax: plant.limits(ax) for ax in plant.axes}
 
     def deflection(self) -> dict:
         y = {"y": 0.0, "z": 0.0}
@@ -448,7 +448,8 @@ class _Plant:
 
     def apply(self, u: dict) -> None:
         for p in self.paths:
-            uk = min(self.limits[1], max(self.limits[0], u[p["in"]]))
+            lo, hi = self.limits[p["in"]]
+            uk = min(hi, max(lo, u[p["in"]]))
             h = p["h"]
             p["p"] = np.maximum(uk - h.radii, np.minimum(uk + h.radii, p["p"]))
             hk = h.offset + float(h.weights @ p["p"])

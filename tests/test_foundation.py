@@ -348,6 +348,9 @@ def test_plant_from_model_gives_each_axis_its_own_voltage_range():
     assert Cantilever.from_model(doc).voltage_limits_v == (-10.0, 10.0)
     from piezo_ident.errors import ModelError
 
+    doc["axes"]["y"]["coupling"]["q"] = doc["axes"]["y"]["coupling"]["z"]
+    with pytest.raises(ModelError, match="axis y of the model has a coupling from q, which is not an axis"):
+        Cantilever.from_model(doc)
     with pytest.raises(ModelError, match="name the axes y but its axes are y, z"):
         Cantilever(paths=plant.paths, voltage_limits_v={"y": (0.0, 1.0)})
     with pytest.raises(ModelError, match="of axis z must be finite with low < high"):

@@ -161,8 +161,10 @@ def test_residual_well_above_the_noise_is_warned():
     assert "try more poles" not in str(rec[0].message) and "--sample-time" not in str(rec[0].message)
     with pytest.warns(PiezoIdentWarning, match="needs --sample-time"):
         warn_above_noise(9.0, 1.0, 0, 3, 24, most_tried=24, sampled=False)
-    with pytest.warns(PiezoIdentWarning, match="24 poles were the most the search tried"):
+    with pytest.warns(PiezoIdentWarning, match="24 poles were the most the order search tried; narrow"):
         warn_above_noise(9.0, 1.0, 0, 24, 24, most_tried=24)
+    with pytest.warns(PiezoIdentWarning, match=r"8 poles were the most the order search tried \(the points carry"):
+        warn_above_noise(9.0, 1.0, 0, 10, 24, most_tried=8)   # modes added above the search's band
 
 
 @pytest.mark.slow

@@ -143,7 +143,15 @@ def test_read_only_and_writable_inputs_share_one_compiled_signature():
 
     kernels = (play._play_bank, play._pi_output, bank._bank_chunk, bank._sos_filter, checks._turning_kernel,
                memory._wiped)
+    from numba.core import types
+
     calls(u)
     before = [len(k.signatures) for k in kernels]
     calls(frozen)
     assert [len(k.signatures) for k in kernels] == before
+    # and what each kernel was compiled for (in this process or another test's) reads its inputs read-only
+    inputs = {play._play_bank: 3, play._pi_output: 5, bank._bank_chunk: 8, bank._sos_filter: 2,
+              checks._turning_kernel: 1, memory._wiped: 1}
+    for k, n_in in inputs.items():
+        for sig in k.signatures:
+            assert all(not t.mutable for t in sig[:n_in] if isinstance(t, types.Array)), (k, sig)

@@ -219,3 +219,35 @@ def test_a_plan_file_takes_the_plans_limits_and_fits_the_same_alone_with_them(tm
         assert sec["delay_samples"] == 0 and sec["metrics"]["rms_error_um"] <= 1.1 * NOISE_RMS
         assert sec["fit"]["memory"]["initial_state"] == "estimated per operator"
     assert by_itself["weights"] == pytest.approx(in_plan["weights"], rel=1e-9)
+
+
+def test_each_axis_rests_and_steps_on_its_own_amplifier():
+    """A model whose y amplifier is 0..100 V and z's +-10 V: validate's plant rests every path at the operating
+    voltage of its input axis (50 V into y's paths, 0 V into z's), the static rest, the reach, the span and the
+    report say each axis's range."""
+    from piezo_ident.report.validation import _limits_text
+    from piezo_ident.simulate.experiments import reachable_um, rest_um
+    from piezo_ident.simulate.plant import paper_cantilever
+    from piezo_ident.simulate.tracking import span_um
+    from piezo_ident.simulate.validate import build_plant
+
+    doc = paper_cantilever().to_model()
+    doc["axes"]["y"]["voltage_limits"] = [0.0, 100.0]
+    plant = build_plant(doc, 2e-4)
+    assert plant.limits("y") == (0.0, 100.0) and plant.limits("z") == (-10.0, 10.0)
+    truth = paper_cantilever()
+    for (i, o), path in plant.paths.items():
+        u_op = 50.0 if i == "y" else 0.0
+        assert np.allclose(path.hysteresis.initial_state, truth.paths[(i, o)].hysteresis.at_rest(u_op).initial_state)
+    rest = rest_um(plant)
+    for o in ("y", "z"):
+        want = sum(float(truth.paths[(i, o)].hysteresis.output(np.array([50.0 if i == "y" else 0.0]),
+                                                                apply_delay=False)[0])
+                   for i in ("y", "z") if (i, o) in truth.paths)
+        assert rest[o] == pytest.approx(want, rel=1e-12)
+    h_y = truth.direct("y").hysteresis
+    assert reachable_um(plant, "y") == pytest.approx(
+        float(np.diff(h_y.output(np.array([50.0, 100.0]), apply_delay=False))[0]), rel=1e-9)
+    assert span_um(plant, "z") == pytest.approx(span_um(truth, "z"), rel=1e-12)
+    assert _limits_text(plant, ("y", "z")) == "y 0 to 100 V, z -10 to 10 V"
+    assert _limits_text(truth, ("y", "z")) == "-10 to 10 V"

@@ -62,13 +62,23 @@ def kernel_input(a, dtype=np.float64) -> np.ndarray:
     and loaded by every process that meets it: recordings are read-only, arrays computed from them are not, so
     a kernel fed both would be compiled twice (and a command load both).  A read-only view (no copy) gives every
     caller the one signature.
+
+    Parameters
+    ----------
+    a : array_like
+    dtype : numpy dtype
+        The element type the kernel takes (float64 by default).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``a`` itself when it is already such an array, else a contiguous copy or a read-only view of it.
     """
     a = np.ascontiguousarray(a, dtype=dtype)
     if a.flags.writeable:
         a = a.view()
         a.flags.writeable = False
     return a
-
 
 
 def play_bank(u, radii, initial_state=None) -> np.ndarray:

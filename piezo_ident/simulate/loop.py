@@ -149,7 +149,7 @@ def pack_plant(plant, sample_time_s: float | None = None, rest_voltage_v: dict |
         Sample time for the ZOH discretisation; the plant's own when omitted.
     rest_voltage_v : dict, optional
         ``{axis: V}``, the voltage applied before ``k = 0`` (what a path with a hysteresis delay sees for its
-        first samples); default the operating voltage of the plant's range
+        first samples); default the operating voltage of that axis's range
         (:func:`piezo_ident.io.modelfile.operating_voltage`).
 
     Returns

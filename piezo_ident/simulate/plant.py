@@ -97,7 +97,18 @@ class Cantilever:
         return self.paths[(axis, axis)]
 
     def limits(self, axis: str) -> tuple[float, float]:
-        """The voltage limits ``(low, high)`` of ``axis``'s amplifier, in V."""
+        """The voltage limits of ``axis``'s amplifier.
+
+        Parameters
+        ----------
+        axis : str
+            One of :attr:`axes`.
+
+        Returns
+        -------
+        tuple of float
+            ``(low, high)`` in V.
+        """
         v = self.voltage_limits_v
         return v[axis] if isinstance(v, dict) else v
 
@@ -139,9 +150,22 @@ class Cantilever:
         return self.through_dynamics(hysteresis_um)
 
     def through_dynamics(self, hysteresis_um: dict) -> dict:
-        """Sensor outputs before noise, ``{axis: m}`` in µm, from each path's hysteresis output
-        ``{(input, output): h}`` (the input clipped to the voltage limits, the path's delay applied): each
-        through its D(s) from rest at the hysteresis output of its initial state, summed per output axis."""
+        """Sensor outputs before noise from each path's hysteresis output.
+
+        Each path's output goes through its D(s) from rest at the hysteresis output of its initial state; the
+        paths are summed per output axis.
+
+        Parameters
+        ----------
+        hysteresis_um : dict
+            ``{(input, output): h}``, each path's hysteresis output in µm (its input clipped to the voltage
+            limits, its delay applied), all of one length.
+
+        Returns
+        -------
+        dict
+            ``{axis: m}`` in µm, the noiseless sensor outputs.
+        """
         from scipy.signal import lfilter, lfilter_zi
 
         n = next(iter(hysteresis_um.values())).size
@@ -220,6 +244,11 @@ class Cantilever:
             if not ax or "hysteresis" not in ax or "dynamics" not in ax:
                 raise ModelError(f"the model has no complete hysteresis and dynamics for axis {o}")
             axis_ts = axis_sample_time(ax, o)
+            strays = [i for i in ax.get("coupling", {}) if i not in model.get("axes", {})]
+            if strays:
+                # a coupling from an input the device does not have: a typo or a missing axis, not a path to drop
+                raise ModelError(f"axis {o} of the model has a coupling from {strays[0]}, which is not an axis of "
+                                 f"the model (its axes are {', '.join(model.get('axes', {}))})")
             try:
                 paths[(o, o)] = path(ax, axis_ts, f"axes.{o}.hysteresis")
                 for i, sec in ax.get("coupling", {}).items():

@@ -279,7 +279,8 @@ MISSING_MODE_RATIO = 1.15
 MAX_ADDED_MODES = 3
 #: a complex zero pair in the band damped more than this is tried without (it may stand for part of the delay)
 DAMPED_ZERO = 0.15
-#: a real left-half-plane zero above this fraction of the top frequency is tried without (the same trade)
+#: the band's top decade starts at this fraction of its top frequency: a real left-half-plane zero there is tried
+#: without (the same trade), and its real or well-damped poles count as near the top
 REAL_ZERO_DECADE = 0.1
 
 
@@ -441,7 +442,8 @@ def _exact_steps(t, weighting, state, scale, order_fitter, max_poles: int, start
             break
         state = drop_far_roots(prune(best))
     # a zero the refinement brought onto a pole (or a slow real pair) is no root of the device either
-    return drop_far_roots(prune(state))
+    pruned = prune(state)
+    return state if pruned is state else drop_far_roots(pruned)
 
 
 #: points each side in the running median of the local noise

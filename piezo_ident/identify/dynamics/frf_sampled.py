@@ -57,13 +57,24 @@ def form_poles(form: RationalForm, theta: np.ndarray) -> np.ndarray:
 
 
 def split_repeated(poles: np.ndarray) -> np.ndarray:
-    """``poles`` with each one that repeats an earlier one moved apart: scaled by ``1 + delta c``, ``c`` the number
-    of earlier poles it repeats (to :data:`SPLIT` relative), ``delta = eps^(1/m)`` for a pole repeated ``m`` times.
+    """The poles with each repeated one moved apart, so that partial fractions exist.
 
-    Partial fractions of ``m`` poles a relative ``delta`` apart have residues of size ``delta^(1 - m)`` that cancel
-    to ``eps delta^(1 - m)``, while the split moves the response by about ``delta``: ``eps^(1/m)`` balances the
-    two (1.5e-8 for a double pole, 6e-6 for a triple one).  A pole and its conjugate repeat the same earlier
+    A pole that repeats earlier ones (to :data:`SPLIT` relative) is scaled by ``1 + delta c``, ``c`` the number of
+    earlier poles it repeats, ``delta = eps^(1/m)`` for a pole repeated ``m`` times.  Partial fractions of ``m``
+    poles a relative ``delta`` apart have residues of size ``delta^(1 - m)`` that cancel to ``eps delta^(1 - m)``,
+    while the split moves the response by about ``delta``: ``eps^(1/m)`` balances the two (1.5e-8 for a double
+    pole, 6e-6 for a triple one) near the poles; far above them the relative error grows as ``(w / |p|)^(m - 1)``
+    (1e-3 measured for a triple pole at 30 times its frequency).  A pole and its conjugate repeat the same earlier
     ones, so conjugate pairs stay pairs and real poles real.
+
+    Parameters
+    ----------
+    poles : numpy.ndarray of complex, shape (n,)
+
+    Returns
+    -------
+    numpy.ndarray of complex, shape (n,)
+        ``poles`` itself when none repeats.
     """
     if poles.size < 2:
         return poles

@@ -286,11 +286,23 @@ def warn_above_noise(rms: float, noise: float, n_zeros: int, n_poles: int, max_p
                      most_tried: int | None = None, sampled: bool = True) -> None:
     """Warn that the residual is well above the model-free noise estimate, with what to do.
 
-    ``most_tried``: the most poles the order search fitted (None when the user gave the order).  When the search
-    tried more poles than it kept, more poles are not the advice: they did not pay for their parameters, so the
-    structure left is more likely the measurement's (a smooth error from point to point, which the neighbour
-    differences do not see as noise) than modes the model lacks.  ``sampled``: the fit models the sampled rig
-    (else a rig's response fitted as continuous is one such cause, and ``--sample-time`` its remedy).
+    When the search tried more poles than it kept, more poles are not the advice: they did not pay for their
+    parameters, so the structure left is more likely the measurement's (a smooth error from point to point, which
+    the neighbour differences do not see as noise) than modes the model lacks.
+
+    Parameters
+    ----------
+    rms, noise : float
+        The fit's weighted residual RMS and the model-free noise estimate (relative).
+    n_zeros, n_poles : int
+        The fitted orders.
+    max_poles : int
+        The most poles allowed.
+    most_tried : int, optional
+        The most poles the order search fitted (None when the user gave the order).
+    sampled : bool
+        The fit models the sampled rig (else a rig's response fitted as continuous is one cause of such a
+        residual, and ``--sample-time`` its remedy).
     """
     if not (noise > 0 and rms > NOISE_WARN_RATIO * max(noise, RELATIVE_PRECISION)):
         return                          # (a residual at the precision of exact data is no structure)
@@ -308,8 +320,11 @@ def warn_above_noise(rms: float, noise: float, n_zeros: int, n_poles: int, max_p
                 + "), narrow the fit to the control band (--band LO HI), or give --poles N for modes you know the "
                 "device has")
     else:
-        tail = (f": it misses structure in the response, and {most_tried} poles were the most the search tried; "
-                "narrow the fit to the control band (--band LO HI), or check the measurement (nonlinearity, leakage)")
+        tail = (f": it misses structure in the response, and {most_tried} poles were the most the order search tried"
+                + ("" if most_tried >= max_poles else " (the points carry no more parameters: more points would let "
+                   "it try more)")
+                + "; narrow the fit to the control band (--band LO HI), or check the measurement (nonlinearity, "
+                "leakage)")
     warnings.warn(head + tail, PiezoIdentWarning, stacklevel=4)
 
 

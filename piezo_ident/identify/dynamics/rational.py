@@ -27,7 +27,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from piezo_ident.errors import FitError
 from piezo_ident.models.dynamics import Dynamics

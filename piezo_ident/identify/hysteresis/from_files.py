@@ -234,7 +234,8 @@ def fit_axis_hysteresis(data_path, axis: str, *, model_path=None, from_axis: str
     section["source"] = Path(data.source).name
     section["input_range_v"] = input_range(data.input_v)
     section["fit"] = {
-        "method": "variable projection over the radii; weights by constrained least squares (cvxpy/OSQP)",
+        "method": "variable projection over the radii; weights by constrained least squares (the least-squares "
+                  "solution where it meets every constraint, else cvxpy/OSQP: see solver)",
         "settings": fitter.get_params(),
         "n_operators": int(model.n_operators),
         "delay": "estimated" if d == "auto" else "given",

@@ -200,8 +200,9 @@ def constrained_weights(phi: np.ndarray, target: np.ndarray, *, invertible: bool
 
 
 def _feasible(weights: np.ndarray, eps: float, invertible: bool, monotone: bool) -> bool:
-    """Whether ``weights`` meet the constraints exactly as they will be written: every partial sum >= ``eps``
-    (``invertible``), every weight after the first >= 0 (``monotone``)."""
+    """Whether ``weights`` (in the output's own unit, as the solver sees them) meet the constraints: every partial
+    sum >= ``eps`` (``invertible``), every weight after the first >= 0 (``monotone``).  The weights written are
+    these times the unit, which keeps every sign and changes the sums by rounding only."""
     if invertible and not np.all(np.cumsum(weights) >= eps):
         return False
     return not (monotone and weights.size > 1 and np.any(weights[1:] < 0))
