@@ -353,7 +353,7 @@ def test_plant_from_model_gives_each_axis_its_own_voltage_range():
         Cantilever.from_model(doc)
     with pytest.raises(ModelError, match="name the axes y but its axes are y, z"):
         Cantilever(paths=plant.paths, voltage_limits_v={"y": (0.0, 1.0)})
-    with pytest.raises(ModelError, match="of axis z must be finite with low < high"):
+    with pytest.raises(ModelError, match="of axis z must be finite with LOW < HIGH"):
         Cantilever(paths=plant.paths, voltage_limits_v={"y": (0.0, 1.0), "z": (2.0, 1.0)})
 
 

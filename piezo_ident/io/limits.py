@@ -59,13 +59,27 @@ class StatedLimits:
         return self.source != "default"
 
 
-def _pair(value, what: str) -> tuple[float, float]:
+def voltage_pair(value, what: str, error: type = InputError) -> tuple[float, float]:
+    """``(low, high)`` in V as floats from two numbers, or ``error`` naming ``what`` (two numbers, finite, low < high).
+
+    Parameters
+    ----------
+    value : sequence of two numbers
+    what : str
+        How the message names the value (``'--voltage-limits'``, ``"the plant's voltage limits of axis z"``).
+    error : type
+        The exception raised (:class:`InputError`; a model's own values are a ModelError).
+
+    Returns
+    -------
+    tuple of float
+    """
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):
-        raise InputError(f"{what} must be two numbers LOW HIGH in V, not {value!r}") from None
+        raise error(f"{what} must be two numbers LOW HIGH in V, not {value!r}") from None
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-        raise InputError(f"{what} must be finite with LOW < HIGH, not {lo:g} {hi:g} V")
+        raise error(f"{what} must be finite with LOW < HIGH, not {lo:g} {hi:g} V")
     return lo, hi
 
 
@@ -133,7 +147,7 @@ def stated_limits(recording_path, axis: str, *, given=None, model_doc: dict | No
     from piezo_ident.io.modelfile import voltage_limits
 
     if given is not None:
-        return StatedLimits(_pair(given, "--voltage-limits"), "given", "--voltage-limits")
+        return StatedLimits(voltage_pair(given, "--voltage-limits"), "given", "--voltage-limits")
     section = ((model_doc or {}).get("axes") or {}).get(axis) or {}
     if section.get("voltage_limits") is not None:
         return StatedLimits(voltage_limits(section, axis), "model",

@@ -269,15 +269,10 @@ class Cantilever:
 
 def _checked_limits(limits, axes: tuple) -> tuple | dict:
     """``(low, high)`` as floats, or ``{axis: (low, high)}`` for exactly ``axes``; a ModelError otherwise."""
+    from piezo_ident.io.limits import voltage_pair
 
     def pair(v, where: str) -> tuple[float, float]:
-        try:
-            lo, hi = (float(x) for x in v)
-        except (TypeError, ValueError):
-            raise ModelError(f"the plant's voltage limits{where} must be two numbers (low, high), not {v!r}") from None
-        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
-            raise ModelError(f"the plant's voltage limits{where} must be finite with low < high, not {v!r}")
-        return lo, hi
+        return voltage_pair(v, f"the plant's voltage limits{where}", ModelError)
 
     if not isinstance(limits, dict):
         return pair(limits, "")
