@@ -430,7 +430,7 @@ def plan_summary(plan: Plan) -> dict:
     return {"sample_time": plan.sample_time_s,
             "voltage_limits": {ax: list(v) for ax, v in plan.voltage_limits_v.items()},
             "operating_voltage": dict(plan.operating_voltage_v), "axes": list(plan.axes),
-            "duration": plan.duration, "scale": plan.scale, "total_duration_s": plan.total_duration_s,
+            "duration": plan.duration, "scale": plan.scale, "total_duration_s": round(plan.total_duration_s, 9),
             "experiments": [{"file": e.file, "duration_s": e.duration_s, "n_samples": e.n_samples,
                              "purpose": e.purpose, "fits": list(e.fits), "validates": list(e.validates)}
                             for e in plan.experiments]}
