@@ -20,7 +20,12 @@ distortion of a 1 V multisine: both errors sit above the 20 nm noise.
 
 ``--held-out K`` holds out K realisations (default 1) and reports the RMS over them: one realisation's error
 scatters by a few nm (the 28-state model's error on the six fitted ones spans 27.6-33.6 nm for x).  "fitted":
-the same error on the fitted realisations.
+the same error on the fitted realisations.  "MISO - 28-state": per held-out realisation the difference of the
+two mean square errors (the same realisation, so its own distortion largely cancels), its mean over the held-out
+realisations and that mean's standard error (with two or more), nm^2.  The difference itself scatters: for
+seed 3, x, over 12 held-out realisations its mean is 51 nm^2 with a standard error of 35 (about 120 nm^2 for
+one realisation), so one held-out realisation cannot tell a 1 nm gap (about 60 nm^2 at 30 nm) from chance;
+over 12 or more a gap of 2 standard errors stands out.
 
     python benchmarks/bench_miso.py [--fit 6] [--held-out 1] [--periods 4] [--seed 1] [--amplitude 1] [--linear]
         [--json]
@@ -161,7 +166,11 @@ def main(argv=None) -> int:
         rms = lambda es, first=0: float(np.sqrt(np.mean([centred_rms(e[first:]) ** 2 for e in es])))
         train_miso = [m[o] - fit.predict(u) for u, m in fit_recs]
         train_base = [m[o] - predict_baseline(model, np.column_stack([u[a] for a in axes]))[:, k] for u, m in fit_recs]
+        diff = np.array([1e6 * (centred_rms(a) ** 2 - centred_rms(b) ** 2) for a, b in zip(e_miso, e_base)])
+        diff_se = float(np.std(diff, ddof=1) / np.sqrt(diff.size)) if diff.size > 1 else None
         out["outputs"][o] = {"miso_rms_nm": 1e3 * rms(e_miso), "baseline_rms_nm": 1e3 * rms(e_base),
+                             "miso_minus_baseline_mse_nm2": float(diff.mean()),
+                             "miso_minus_baseline_mse_se_nm2": diff_se,
                              "miso_steady_rms_nm": 1e3 * rms(e_miso, steady),
                              "baseline_steady_rms_nm": 1e3 * rms(e_base, steady),
                              "miso_fitted_rms_nm": 1e3 * rms(train_miso), "baseline_fitted_rms_nm": 1e3 * rms(train_base),
@@ -174,12 +183,14 @@ def main(argv=None) -> int:
         print(f"{args.held_out} held-out realisation(s), RMS error after removing its mean (nm); {args.fit} realisations "
               f"fitted, {out['samples_per_realisation']} samples each; 'fitted': the same on the fitted realisations")
         print(f"{'output':8s} {'MISO':>8s} {'28-state':>9s} {'MISO':>8s} {'28-state':>9s} {'MISO':>8s} {'28-state':>9s} "
-              f"{'noise':>6s}  MISO poles per path")
-        print(f"{'':8s} {'all samples':>18s} {'steady periods':>18s} {'fitted':>18s}")
+              f"{'noise':>6s} {'MISO - 28-state':>17s}  MISO poles per path")
+        print(f"{'':8s} {'all samples':>18s} {'steady periods':>18s} {'fitted':>18s} {'':6s} {'MSE nm^2 (s.e.)':>17s}")
         for o, r in out["outputs"].items():
+            se = r["miso_minus_baseline_mse_se_nm2"]
+            gap = f"{r['miso_minus_baseline_mse_nm2']:7.0f}" + (f" ({se:5.0f})" if se is not None else " " * 8)
             print(f"{o:8s} {r['miso_rms_nm']:8.2f} {r['baseline_rms_nm']:9.2f} {r['miso_steady_rms_nm']:8.2f} "
                   f"{r['baseline_steady_rms_nm']:9.2f} {r['miso_fitted_rms_nm']:8.2f} {r['baseline_fitted_rms_nm']:9.2f} "
-                  f"{r['noise_nm']:6.1f}  {r['miso_poles']}")
+                  f"{r['noise_nm']:6.1f} {gap:>17s}  {r['miso_poles']}")
         print(f"fit time: MISO {miso_s:.1f} s (3 outputs), 28-state subspace {out['baseline_fit_s']:.1f} s "
               f"(stable: {out['baseline_stable']})")
     return 0
