@@ -29,7 +29,8 @@ TS = 2e-4
 @given(m=st.integers(20, 3000), k=st.integers(1, 25), spread=st.floats(0.0, 6.0), seed=st.integers(0, 2**31 - 1))
 def test_compiled_householder_r_is_the_r_of_lapacks_qr(m, k, spread, seed):
     """The starts' compiled QR: |R| equals LAPACK's up to the rows' signs; RᵀR = AᵀA; R[0, 0] >= 0 (columns
-    of norms over 10^spread); the library R factor of the step fit has R[0, 0] >= 0 and leaves A alone."""
+    of norms over 10^spread); the library R factor of the step fit is LAPACK's R to the last bit, its first row's
+    sign turned to make R[0, 0] >= 0, and leaves A alone."""
     from scipy.linalg import qr
 
     k = min(k, m)
@@ -42,7 +43,10 @@ def test_compiled_householder_r_is_the_r_of_lapacks_qr(m, k, spread, seed):
     ref = qr(a, mode="r")[0][:k]
     scale = np.linalg.norm(a, axis=0)
     assert t[0, 0] >= 0.0 and lib[0, 0] >= 0.0 and lib.shape == (k, k)
-    np.testing.assert_allclose(np.abs(lib) / scale, np.abs(ref) / scale, atol=1e-12)
+    expected = ref.copy()
+    if expected[0, 0] < 0.0:
+        expected[0] = -expected[0]
+    np.testing.assert_array_equal(lib, expected)
     assert np.allclose(np.tril(t, -1), 0.0)
     np.testing.assert_allclose(np.abs(t) / scale, np.abs(ref) / scale, atol=1e-12)
     np.testing.assert_allclose((t.T @ t) / np.outer(scale, scale), (a.T @ a) / np.outer(scale, scale), atol=1e-12)

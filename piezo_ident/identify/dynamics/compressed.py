@@ -94,7 +94,9 @@ def _reflect(at, j, hi, r):
 def r_factor(a: np.ndarray) -> np.ndarray:
     """An upper-triangular ``T`` with ``TᵀT = AᵀA`` and ``T[0, 0] >= 0`` for a tall ``A`` (m x k, m >= k).
 
-    LAPACK's Householder QR (``scipy.linalg.qr``, R only); ``a`` is not changed.
+    LAPACK's Householder QR (``scipy.linalg.qr``); ``a`` is not changed.  Its ``raw`` mode: the same LAPACK
+    call as ``mode="r"``, whose R is the upper triangle of the whole m x k result (a pass over all m rows)
+    where ``raw`` takes it from the first k rows only.
 
     Raises
     ------
@@ -105,7 +107,7 @@ def r_factor(a: np.ndarray) -> np.ndarray:
 
     if a.shape[0] < a.shape[1]:
         raise ValueError("an R factor needs at least as many rows as columns")
-    t = qr(a, mode="r", check_finite=False)[0][: a.shape[1]]
+    t = qr(a, mode="raw", check_finite=False)[1]
     if t[0, 0] < 0.0:
         t[0] = -t[0]
     return t
