@@ -90,7 +90,7 @@ def run(sizes=(100_000, 1_000_000), n_operators: int = 15, repeats: int = 7) -> 
         allocates its output), the ratios ``kernel_over_c`` and ``api_over_c``,
         and ``max_abs_diff`` between the C and numba outputs (must be 0).
     """
-    from piezo_ident.models.play import _play_bank, play_bank
+    from piezo_ident.models.play import _play_bank, kernel_input, play_bank
 
     rng = np.random.default_rng(1)
     rows = []
@@ -106,7 +106,9 @@ def run(sizes=(100_000, 1_000_000), n_operators: int = 15, repeats: int = 7) -> 
             state = np.empty(n_operators)
             call_c = lambda: dll.play_bank(_ptr(u), n_samples, _ptr(radii), n_operators, _ptr(p0),
                                            _ptr(state), _ptr(out_c))
-            call_nb = lambda: _play_bank(u, radii, p0, out_nb)
+            # the kernel as play_bank calls it (read-only inputs: the one signature the library compiles)
+            u_k, radii_k, p0_k = kernel_input(u), kernel_input(radii), kernel_input(p0)
+            call_nb = lambda: _play_bank(u_k, radii_k, p0_k, out_nb)
             call_c()
             call_nb()  # compile / load from cache outside the timing
             play_bank(u[:10], radii)
