@@ -3,7 +3,7 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     81cf72b5fe8a6283f5b6cf41b506a9d83845e97b6f015cc0459ac5b4b7ec1550
+ *     8ea0e3d46025712c5d1493c90829c30e09816ddaab59d3b43b0052a2bcaa3b79
  * Sample time: 0.0002 s; call piezo_controller_step_axes once per sample.
  * Arithmetic: double.
  * Axes (index: name, operators, IMC controller order, internal model order, cross terms from):
@@ -46,7 +46,7 @@ extern "C" {
 typedef double piezo_controller_real_t;
 
 #define PIEZO_CONTROLLER_SAMPLE_TIME_S 0.00020000000000000001
-#define PIEZO_CONTROLLER_SHA256 "81cf72b5fe8a6283f5b6cf41b506a9d83845e97b6f015cc0459ac5b4b7ec1550"   /* of the normalised CONTROLLER.json */
+#define PIEZO_CONTROLLER_SHA256 "8ea0e3d46025712c5d1493c90829c30e09816ddaab59d3b43b0052a2bcaa3b79"   /* of the normalised CONTROLLER.json */
 #define PIEZO_CONTROLLER_GENERATOR "piezo-ident 0.1.0"
 #define PIEZO_CONTROLLER_USES_FLOAT 0
 

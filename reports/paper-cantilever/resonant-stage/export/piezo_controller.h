@@ -3,7 +3,7 @@
  *     piezo-ident export CONTROLLER.json --format c -o DIR
  *
  * Controller: SHA-256 of its normalised JSON (`piezo-ident export --format json`):
- *     787de010506d2eb0b961c27c3922d0a246fca215a671e4172e4a4f217cf0957c
+ *     b6573c8f2af7d9960224d7bed2cd23abf1c33063d81f58e2276c091c7a310f59
  * Sample time: 0.0001 s; call piezo_controller_step_axes once per sample.
  * Arithmetic: double.
  * Axes (index: name, operators, IMC controller order, internal model order, cross terms from):
@@ -46,7 +46,7 @@ extern "C" {
 typedef double piezo_controller_real_t;
 
 #define PIEZO_CONTROLLER_SAMPLE_TIME_S 0.0001
-#define PIEZO_CONTROLLER_SHA256 "787de010506d2eb0b961c27c3922d0a246fca215a671e4172e4a4f217cf0957c"   /* of the normalised CONTROLLER.json */
+#define PIEZO_CONTROLLER_SHA256 "b6573c8f2af7d9960224d7bed2cd23abf1c33063d81f58e2276c091c7a310f59"   /* of the normalised CONTROLLER.json */
 #define PIEZO_CONTROLLER_GENERATOR "piezo-ident 0.1.0"
 #define PIEZO_CONTROLLER_USES_FLOAT 0
 
