@@ -153,8 +153,9 @@ def _long_recordings(tmp: Path, n: int) -> tuple[Path, Path]:
     return sine, step
 
 
-def bench_fits(n_long: int) -> list[dict]:
-    """End-to-end fits through the CLI, each against reading its recording with pandas."""
+def bench_fits(n_long: int, repeat: int = 3) -> list[dict]:
+    """End-to-end fits through the CLI (best of ``repeat`` fresh processes), each against reading its recording
+    with pandas."""
     import pandas as pd
 
     data = ROOT / "datasets" / "paper-cantilever"
@@ -173,7 +174,7 @@ def bench_fits(n_long: int) -> list[dict]:
             n = len(pd.read_csv(path))
             read_s = time.perf_counter() - t0
             out = tmp / f"model_{cmd}_{path.stem}.json"
-            secs = _time_cmd(_cli() + [cmd, str(path), "--axis", "y", "-o", str(out)])
+            secs = _time_cmd(_cli() + [cmd, str(path), "--axis", "y", "-o", str(out)], repeat=repeat)
             if not out.exists():
                 raise RuntimeError(f"{cmd} {path.name} wrote no model file")
             rows.append({"name": f"{cmd} {path.name}", "samples": n, "seconds": secs,
@@ -200,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         "play_bank": bench_play.run(sizes=(10_000,) if small else (100_000, 1_000_000), repeats=3 if small else 7),
         "closed_loop": bench_loop.run(sizes=(5_000,) if small else (5_000, 50_000, 500_000), repeat=2 if small else 5),
         "startup": bench_startup(repeat=2 if small else 5),
-        "fits": bench_fits(20_000 if small else 1_000_000),
+        "fits": bench_fits(20_000 if small else 1_000_000, repeat=1 if small else 3),
         "in_process": bench_in_process(ROOT / "datasets" / "paper-cantilever" / "sine_y_10V.csv.gz",
                                        repeat=1 if small else 3),
         "hysteresis_fit": {"kernel": bench_hysteresis.run_kernel(n_samples=10_000 if small else 100_000,
