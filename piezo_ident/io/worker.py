@@ -179,13 +179,13 @@ class Elsewhere:
 
     @classmethod
     def _start(cls, function: Callable, args: tuple, kwargs: dict, progress, new: bool) -> "Elsewhere":
-        from piezo_ident.io.files import scratch_directory
+        from piezo_ident.io.files import scratch_directory, write_bytes_atomic
 
         self = cls(function, args, kwargs, progress)
         try:
             self.folder = scratch_directory("piezo-ident-worker-")
             job = self.folder / "job.pickle"
-            _write_scratch(job, pickle.dumps((function, args, kwargs, progress is not None)))
+            write_bytes_atomic(job, pickle.dumps((function, args, kwargs, progress is not None)))
             free = [i for i in _POOL if i.free()] if _POOL is not None else []
             if not free and not new:
                 raise RuntimeError("no free interpreter")
@@ -315,17 +315,10 @@ class Spread:
         self.running = {}
 
 
-def _write_scratch(path: str | Path, data: bytes) -> None:
-    """Write a job or a result file of the scratch folder: a plain write, neither synced to disk nor renamed
-    into place (its reader opens it only once told that it is complete, and the folder is removed after the
-    call; a synced write of a result of fitted recordings, tens of MB, waited for the disk for 50-80 ms)."""
-    with open(path, "wb") as fh:
-        fh.write(data)
-
-
 def _run(job_file: str, result_file: str) -> None:
     """One call from a pickled job to a pickled result (in the other interpreter)."""
     from piezo_ident.errors import PiezoIdentWarning
+    from piezo_ident.io.files import write_bytes_atomic
 
     function, args, kwargs, with_progress = pickle.loads(Path(job_file).read_bytes())
     lines: list = []
@@ -334,13 +327,15 @@ def _run(job_file: str, result_file: str) -> None:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", PiezoIdentWarning)       # each said again here (others: the defaults)
         value = function(*args, **kwargs)
-    _write_scratch(result_file, pickle.dumps((value, lines, [(w.category, str(w.message)) for w in caught])))
+    write_bytes_atomic(result_file, pickle.dumps((value, lines, [(w.category, str(w.message)) for w in caught])))
 
 
 def _serve() -> None:
     """The other interpreter: a call for each ``JOB<tab>RESULT`` line on its input, ``done`` (or ``raised``, the
     exception pickled into RESULT) on its output after each; anything the calls print goes nowhere (the output
     is the answers').  It ends, the usual way, when its input is closed."""
+    from piezo_ident.io.files import write_bytes_atomic
+
     answers = os.fdopen(os.dup(1), "w")
     sys.stdout.flush()
     os.dup2(os.open(os.devnull, os.O_WRONLY), 1)     # the calls' prints (Python's and C's) go nowhere
@@ -350,7 +345,7 @@ def _serve() -> None:
             _run(job, result)
             answer = "done"
         except BaseException as exc:        # raised again in the caller, as it was raised here
-            _write_scratch(result, _pickled_exception(exc))
+            write_bytes_atomic(result, _pickled_exception(exc))
             answer = "raised"
         answers.write(answer + "\n")
         answers.flush()
